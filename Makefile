@@ -1,0 +1,45 @@
+# fleetdata — the verbs users type. `make help` lists them.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+FD     := $(VENV)/bin/fleetdata
+STAMP  := $(VENV)/.installed
+
+SEED    ?= 0
+MINUTES ?= 3
+SAMPLE  ?= data/sample
+SPEC    ?= dags/specs/demo.yaml
+BUILD   ?= build/demo
+PYTEST_ARGS ?=
+
+.DEFAULT_GOAL := help
+.PHONY: help setup demo sample-data test test-all bench clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP) ## create .venv and install fleetdata with pinned dependencies
+
+sample-data: $(STAMP) ## generate the built-in sample fleet data into SAMPLE (MINUTES, SEED)
+	$(FD) sample-data $(SAMPLE) --seed $(SEED) --minutes $(MINUTES)
+
+demo: $(STAMP) ## sample data -> whole pipeline -> report, from nothing
+	$(FD) sample-data $(SAMPLE) --seed $(SEED) --minutes $(MINUTES)
+
+test: $(STAMP) ## the default (fast) test suite
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+test-all: $(STAMP) ## every test, slow ones included
+	$(PY) -m pytest -q -m '' $(PYTEST_ARGS)
+
+bench: $(STAMP) ## all benchmarks, JSON on stdout
+	$(FD) bench all --json
+
+clean: ## remove generated data and builds (keeps .venv)
+	rm -rf data build .pytest_cache

@@ -1,0 +1,148 @@
+"""The ``fleetdata`` command line. Each subcommand is a thin shell over a library function.
+
+Errors in arguments or inputs print one line ``fleetdata: error: ...`` and exit with status 2
+(usage) or 1 (runtime).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump), so scripts and humans see the reason."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        self.exit(2, f"{self.prog}: error: {message} (try --help)\n")
+
+
+class CliError(Exception):
+    """A runtime problem to report as one line and exit status 1."""
+
+
+def _writable_dir(path: Path) -> Path:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise CliError(f"cannot write to {path}: {exc.strerror or exc}") from exc
+    return path
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _even_size(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 32 or value % 2:
+        raise argparse.ArgumentTypeError(f"must be an even number of pixels >= 32 (H.264 4:2:0), got {text}")
+    return value
+
+
+def cmd_sample_data(args: argparse.Namespace) -> int:
+    from pipeline.sample_data.generate import SampleDataConfig, generate
+
+    out = _writable_dir(Path(args.out))
+    cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
+                           workers=args.workers)
+    manifest = generate(cfg, progress=not args.quiet)
+    by_kind: dict[str, list[dict]] = {}
+    for log in manifest["logs"]:
+        by_kind.setdefault(log["dataset"], []).append(log)
+    for dataset, logs in sorted(by_kind.items()):
+        seconds = sum(log["duration_s"] for log in logs)
+        print(f"{dataset:14s} {len(logs):3d} log(s) {seconds / 60:6.2f} min  e.g. {out / logs[0]['path']}")
+    print(f"ground truth in {out / 'truth'}, calibration in {out / 'calibration'}, manifest {out / 'manifest.json'}")
+    return 0
+
+
+def cmd_check_table(args: argparse.Namespace) -> int:
+    from schemas.validate import SchemaError, validate_parquet
+
+    try:
+        rows = validate_parquet(args.file, args.table)
+    except SchemaError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"{args.file}: valid {args.table} table, {rows} rows")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    results = {}
+    names = BENCHES if args.name == "all" else [args.name]
+    for name in names:
+        results[name] = _run_bench(name, args.quick)
+    result = results if args.name == "all" else results[args.name]
+    print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
+    return 0
+
+
+BENCHES = ["anchors"]
+
+
+def _run_bench(name: str, quick: bool) -> dict:
+    if name == "anchors":
+        from anchors.bench import run_bench
+
+        return run_bench(quick=quick)
+    raise CliError(f"unknown benchmark {name!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fleetdata", description="Build navigation-policy training data from robot logs.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("sample-data", help="write realistic synthetic logs (SCAND, SACSoN, fleet MCAP) with truth")
+    p.add_argument("out", help="output folder (created if missing)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
+    p.add_argument("--minutes", type=_positive_float, default=1.0,
+                   help="minutes of logs per source kind (default 1)")
+    p.add_argument("--width", type=_even_size, default=1920, help="fleet video width in pixels (default 1920)")
+    p.add_argument("--height", type=_even_size, default=1080, help="fleet video height in pixels (default 1080)")
+    p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sample_data)
+
+    p = sub.add_parser("check-table", help="validate a Parquet file against a table schema in schemas/")
+    p.add_argument("table", help="table name, e.g. episodes, timeline, samples")
+    p.add_argument("file", help="Parquet file")
+    p.set_defaults(func=cmd_check_table)
+
+    p = sub.add_parser("bench", help="benchmarks; each prints one JSON object of side-by-side ratios")
+    p.add_argument("name", choices=["all", *BENCHES], help="which benchmark")
+    p.add_argument("--json", action="store_true", help="compact one-line JSON")
+    p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as exc:
+        print(f"fleetdata: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("fleetdata: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

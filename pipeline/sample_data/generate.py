@@ -1,0 +1,196 @@
+"""``fleetdata sample-data``: a deterministic, realistic set of logs with ground truth.
+
+Output layout under OUT (all paths in the manifest are relative to OUT):
+  scand/jackal_000.bag, scand/spot_000.bag   SCAND-layout ROS1 bags (JPEG pinhole cameras)
+  sacson/sacson_000.bag                      SACSoN-layout ROS1 bag (JPEG dual fisheye)
+  fleet/<robot>/<segment>/                   rosbag2 directories with MCAP (H.264 fisheye)
+  calibration/<robot_instance>.json          per-instance camera calibration and mounting
+  truth/<log>.*                              ground-truth sidecars (see :mod:`.truth`)
+  manifest.json                              what was made, from which seed
+
+Same seed, minutes and size give byte-identical files, whatever the number of workers.
+``width``/``height`` set the fleet video size; the public datasets' cameras keep their native
+size scaled by ``width / 1920``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
+from pipeline.sample_data.render import Renderer
+from pipeline.sample_data.scene import make_scene
+from pipeline.sample_data.truth import write_json_atomic, write_truth
+from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
+from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
+
+FLEET_SEGMENT_S = 30.0
+MIN_LOG_S = 20.0
+FLEET_ROBOTS = ("fleet-017", "fleet-042")
+# Log start times (UTC ns): SCAND was recorded in autumn 2021 in Austin, the fleet in 2026.
+SCAND_T0_NS = 1_636_300_000_000_000_000
+FLEET_T0_NS = 1_780_000_000_000_000_000
+
+
+@dataclass(frozen=True)
+class SampleDataConfig:
+    out: Path
+    seed: int = 0
+    minutes: float = 1.0
+    width: int = 1920
+    height: int = 1080
+    workers: int = 0  # 0: one per CPU core
+    jpeg_quality: int = 90
+
+
+@dataclass(frozen=True)
+class LogJob:
+    spec: LogSpec
+    fmt: str  # "ros1_bag" | "ros2_mcap"
+    path: str  # relative to OUT
+    topics: Topics
+    calibration: dict
+
+
+def _instance_rng(seed: int, robot_instance: str) -> np.random.Generator:
+    """Per-robot randomness that does not depend on which logs are generated."""
+    digest = hashlib.sha256(f"{seed}:{robot_instance}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def instance_calibration(seed: int, dataset: str, robot_instance: str, scale: float,
+                         fleet_size: tuple[int, int]) -> dict:
+    """Camera model and mounting of one robot instance, with instance-to-instance variation."""
+    rng = _instance_rng(seed, robot_instance)
+    jit = lambda sigma: float(rng.normal(0.0, sigma))  # noqa: E731
+    if dataset == "fleet":
+        w, h = fleet_size
+        f = 0.29 * w * (1 + jit(0.02))
+        cam = OpenCVFisheye(w, h, f, f * (1 + jit(0.002)), w / 2 + jit(0.004 * w), h / 2 + jit(0.004 * w),
+                            0.02 + jit(0.005), -0.01 + jit(0.003), 0.002 + jit(0.001), -0.0005 + jit(0.0002))
+        mount = CameraMount(0.30 + jit(0.01), jit(0.005), 0.55 + jit(0.02), jit(0.01), 0.30 + jit(0.03), jit(0.01))
+    elif dataset in ("scand_jackal", "scand_spot"):
+        w, h = max(64, round(640 * scale)), max(48, round(480 * scale))
+        f = 0.82 * w * (1 + jit(0.01))
+        cam = PinholeRadtan(w, h, f, f, w / 2 + jit(0.005 * w), h / 2 + jit(0.005 * w),
+                            -0.08 + jit(0.01), 0.02 + jit(0.005), jit(0.0005), jit(0.0005))
+        height = 0.45 if dataset == "scand_jackal" else 0.70
+        mount = CameraMount(0.20, 0.0, height + jit(0.01), jit(0.005), 0.15 + jit(0.02), jit(0.005))
+    elif dataset == "sacson":
+        side = max(64, round(640 * scale))
+        lens = lambda: OpenCVFisheye(side, side, side / 3.35 * (1 + jit(0.01)), side / 3.35 * (1 + jit(0.01)),  # noqa: E731
+                                     side / 2 + jit(0.003 * side), side / 2 + jit(0.003 * side),
+                                     0.01 + jit(0.003), jit(0.002), 0.0, 0.0)
+        cam = DualFisheye(2 * side, side, lens(), lens())
+        mount = CameraMount(0.0, 0.0, 0.90 + jit(0.01), jit(0.005), 0.10 + jit(0.02), jit(0.005))
+    else:
+        raise ValueError(f"no synthetic camera for dataset {dataset!r}")
+    return {"robot_instance": robot_instance, "dataset": dataset, "camera": cam.to_dict(), "mount": mount.to_dict()}
+
+
+def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
+    """Which logs a config produces: fleet segments from two robots plus one bag per public set."""
+    scale = cfg.width / 1920
+    bag_s = max(MIN_LOG_S, cfg.minutes * 60)
+    n_seg = max(2, math.ceil(cfg.minutes * 60 / FLEET_SEGMENT_S))
+    seg_s = min(FLEET_SEGMENT_S, max(MIN_LOG_S, cfg.minutes * 60 / n_seg))
+    cal = lambda ds, robot: instance_calibration(cfg.seed, ds, robot, scale, (cfg.width, cfg.height))  # noqa: E731
+    jobs = []
+    bags = [("scand_jackal", "jackal", "jackal-01", "scand/jackal_000.bag",
+             Topics("/camera/rgb/image_raw/compressed", "/jackal_velocity_controller/odom"), 15.0, 50.0),
+            ("scand_spot", "spot", "spot-01", "scand/spot_000.bag",
+             Topics("/image_raw/compressed", "/odom"), 10.0, 30.0),
+            ("sacson", "sacson_robot", "sacson-01", "sacson/sacson_000.bag",
+             Topics("/fisheye_image/compressed", "/odometry"), 15.0, 25.0)]
+    for k, (ds, emb, robot, rel, topics, cam_hz, odom_hz) in enumerate(bags):
+        spec = LogSpec(
+            name=Path(rel).stem if ds != "sacson" else "sacson_000", dataset=ds, embodiment=emb,
+            robot_instance=robot, duration_s=bag_s, t0_ns=SCAND_T0_NS + k * 3_600_000_000_000,
+            camera=SensorSpec(topics.image, cam_hz, stamp_jitter_ms=1.0, latency_ms=30, latency_jitter_ms=8,
+                              drop_prob=0.003),
+            odom=SensorSpec(topics.odom, odom_hz, stamp_jitter_ms=0.3, latency_ms=3),
+            seed=(cfg.seed, 1, k))
+        jobs.append(LogJob(spec, "ros1_bag", rel, topics, cal(ds, robot)))
+    fleet_topics = Topics("/camera/front/h264", "/odom")
+    for k in range(n_seg):
+        robot = FLEET_ROBOTS[k % len(FLEET_ROBOTS)]
+        name = f"{robot}_seg{k:04d}"
+        spec = LogSpec(
+            name=name, dataset="fleet", embodiment="fleet_delivery", robot_instance=robot, duration_s=seg_s,
+            t0_ns=FLEET_T0_NS + k * 600_000_000_000,
+            camera=SensorSpec(fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10,
+                              drop_prob=0.002),
+            odom=SensorSpec(fleet_topics.odom, 100.0, stamp_jitter_ms=0.2, latency_ms=2),
+            gps=SensorSpec(fleet_topics.gps, 5.0, stamp_jitter_ms=2.0, latency_ms=20),
+            seed=(cfg.seed, 2, k), with_interventions=True,
+            origin_lat_deg=37.7749, origin_lon_deg=-122.4194)
+        jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
+    return jobs
+
+
+def _job_frames(job: LogJob) -> int:
+    return int(job.spec.duration_s * job.spec.camera.rate_hz)
+
+
+def _job_cost(job: LogJob) -> float:
+    cam = job.calibration["camera"]
+    return _job_frames(job) * cam["width"] * cam["height"]
+
+
+def run_job(out: str, job: LogJob, jpeg_quality: int) -> dict:
+    """Synthesise, render and write one log with its truth; returns its manifest entry."""
+    out_dir = Path(out)
+    truth = synthesize_log(job.spec)
+    camera = camera_from_dict(job.calibration["camera"])
+    mount = CameraMount.from_dict(job.calibration["mount"])
+    xs, ys = truth.poses.x_m, truth.poses.y_m
+    margin = 40.0
+    scene_rng = np.random.default_rng(list(job.spec.seed) + [7])
+    scene = make_scene(scene_rng, (xs.min() - margin, ys.min() - margin, xs.max() + margin, ys.max() + margin))
+    renderer = Renderer(camera, mount, scene)
+    target = out_dir / job.path
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if job.fmt == "ros1_bag":
+        counts = write_ros1_bag(target, truth, renderer, job.topics, jpeg_quality)
+    else:
+        counts = write_fleet_mcap(target, truth, renderer, job.topics)
+    truth_files = write_truth(out_dir / "truth", truth, job.calibration)
+    return {"name": job.spec.name, "dataset": job.spec.dataset, "format": job.fmt, "path": job.path,
+            "robot_instance": job.spec.robot_instance, "duration_s": job.spec.duration_s,
+            "calibration": f"calibration/{job.spec.robot_instance}.json", "topics": counts,
+            "interventions": len(truth.interventions), "truth": truth_files}
+
+
+def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
+    """Write the whole sample set; returns the manifest (also written to OUT/manifest.json)."""
+    out = Path(cfg.out)
+    for sub in ("truth", "calibration"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    jobs = plan_logs(cfg)
+    calibrations = {j.spec.robot_instance: j.calibration for j in jobs}
+    for robot, cal in sorted(calibrations.items()):
+        write_json_atomic(cal, out / "calibration" / f"{robot}.json")
+    workers = cfg.workers or os.cpu_count() or 1
+    order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i]))
+    entries: dict[int, dict] = {}
+    bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality): i for i in order}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            entries[i] = fut.result()
+            bar.update(_job_frames(jobs[i]))
+    bar.close()
+    manifest = {"generator": "fleetdata sample-data", "seed": cfg.seed, "minutes": cfg.minutes,
+                "fleet_video": {"width": cfg.width, "height": cfg.height, "rate_hz": 20, "codec": "h264"},
+                "logs": [entries[i] for i in range(len(jobs))]}
+    write_json_atomic(manifest, out / "manifest.json")
+    return manifest

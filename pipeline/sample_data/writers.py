@@ -1,0 +1,162 @@
+"""Write a synthetic log in its source's real on-disk format.
+
+- ROS1 bags (SCAND / SACSoN layouts) with ``rosbags.rosbag1.Writer``: JPEG
+  ``sensor_msgs/CompressedImage`` and ``nav_msgs/Odometry``.
+- Fleet segments as rosbag2 directories with MCAP storage (CDR), via ``rosbags.rosbag2.Writer``:
+  H.264 ``foxglove_msgs/CompressedVideo`` (Annex B, one access unit per message, no B-frames),
+  ``nav_msgs/Odometry``, ``sensor_msgs/NavSatFix``, ``fleet_msgs/ControlMode``, ``nav_msgs/Path``.
+
+Messages are written in receive-time order (the bag record time); header stamps carry the true
+capture times. Every file is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import heapq
+import os
+import shutil
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from rosbags.rosbag1 import Writer as Ros1Writer
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2Writer
+
+from pipeline.sample_data import messages as m
+from pipeline.sample_data.logs import GPS_SIGMA_M, LogTruth
+from pipeline.sample_data.render import Renderer
+
+H264_GOP = 40  # a keyframe every 2 s at 20 Hz, as the fleet's encoders are set
+
+
+@dataclass(frozen=True)
+class Topics:
+    image: str
+    odom: str
+    gps: str = "/gps/fix"
+    control_mode: str = "/control_mode"
+    plan: str = "/planner/path"
+
+
+Event = tuple[int, int, int]  # (receive time ns, topic rank, message index)
+
+
+def _events(*streams: np.ndarray) -> Iterator[Event]:
+    """Merge per-topic receive-time arrays into one receive-ordered stream."""
+    iters = [((int(t), rank, i) for i, t in enumerate(recv)) for rank, recv in enumerate(streams)]
+    return heapq.merge(*iters)
+
+
+def _render(truth: LogTruth, renderer: Renderer, stamp_ns: int) -> np.ndarray:
+    x, y, yaw = truth.poses.at(stamp_ns)
+    return renderer.render(float(x), float(y), float(yaw), (stamp_ns - truth.spec.t0_ns) * 1e-9)
+
+
+def _odom_msg(store, truth: LogTruth, i: int):
+    t_ns = int(truth.odom.stamp_ns[i])
+    x, y, yaw = truth.poses.at(t_ns)
+    v, w = truth.poses.velocity_at(t_ns)
+    # Odometry reports the wrapped heading, as a quaternion does.
+    return m.odometry(store, t_ns, i, x, y, float(np.angle(np.exp(1j * yaw))), v, w)
+
+
+def _replace_atomically(tmp: Path, final: Path) -> None:
+    if final.is_dir():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+def write_ros1_bag(path: Path, truth: LogTruth, renderer: Renderer, topics: Topics, jpeg_quality: int = 90,
+                   on_frame: Callable[[], None] | None = None) -> dict[str, int]:
+    """Write a ROS1 bag with JPEG images and odometry; returns message counts per topic."""
+    store = m.ros1_typestore()
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    counts = {topics.image: 0, topics.odom: 0}
+    with Ros1Writer(tmp) as writer:
+        c_img = writer.add_connection(topics.image, m.COMPRESSED_IMAGE, typestore=store)
+        c_odom = writer.add_connection(topics.odom, m.ODOMETRY, typestore=store)
+        for recv_ns, rank, i in _events(truth.camera.recv_ns, truth.odom.recv_ns):
+            if rank == 0:
+                stamp = int(truth.camera.stamp_ns[i])
+                ok, jpeg = cv2.imencode(".jpg", _render(truth, renderer, stamp),
+                                        [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+                assert ok
+                msg = m.compressed_image(store, stamp, i, "camera", jpeg.tobytes(), "rgb8; jpeg compressed bgr8")
+                writer.write(c_img, recv_ns, store.serialize_ros1(msg, m.COMPRESSED_IMAGE))
+                counts[topics.image] += 1
+                if on_frame:
+                    on_frame()
+            else:
+                writer.write(c_odom, recv_ns, store.serialize_ros1(_odom_msg(store, truth, i), m.ODOMETRY))
+                counts[topics.odom] += 1
+    _replace_atomically(tmp, path)
+    return counts
+
+
+def h264_encoder(width: int, height: int, rate_hz: int = 20) -> av.VideoCodecContext:
+    """libx264 set up like a robot's low-latency encoder: no B-frames, fixed GOP, inline SPS/PPS."""
+    ctx = av.CodecContext.create("libx264", "w")
+    ctx.width, ctx.height = width, height
+    ctx.pix_fmt = "yuv420p"
+    ctx.time_base = Fraction(1, rate_hz)
+    ctx.framerate = Fraction(rate_hz, 1)
+    ctx.thread_count = 1  # parallelism comes from one process per log; one thread keeps it simple
+    ctx.options = {"preset": "veryfast", "tune": "zerolatency", "crf": "23",
+                   "x264-params": f"keyint={H264_GOP}:min-keyint={H264_GOP}:scenecut=0:bframes=0:repeat-headers=1"}
+    return ctx
+
+
+def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: Topics,
+                     on_frame: Callable[[], None] | None = None) -> dict[str, int]:
+    """Write a fleet segment as a rosbag2 directory with one MCAP file; returns counts per topic."""
+    store = m.ros2_typestore()
+    staging = path.parent / f".{path.name}.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    # rosbags names the .mcap after its directory, so stage under the final name.
+    tmp = staging / path.name
+    cam = renderer.camera
+    encoder = h264_encoder(cam.width, cam.height, int(round(truth.spec.camera.rate_hz)))
+    counts = dict.fromkeys([topics.image, topics.odom, topics.gps, topics.control_mode, topics.plan], 0)
+    plan_recv = np.maximum.accumulate(np.array([p.stamp_ns + 15_000_000 for p in truth.plans], dtype=np.int64))
+    writer = Ros2Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+    with writer:
+        conns = [writer.add_connection(topics.image, m.COMPRESSED_VIDEO, typestore=store),
+                 writer.add_connection(topics.odom, m.ODOMETRY, typestore=store),
+                 writer.add_connection(topics.gps, m.NAV_SAT_FIX, typestore=store),
+                 writer.add_connection(topics.control_mode, m.CONTROL_MODE, typestore=store),
+                 writer.add_connection(topics.plan, m.PATH, typestore=store)]
+        streams = (truth.camera.recv_ns, truth.odom.recv_ns, truth.gps.recv_ns, truth.control.recv_ns, plan_recv)
+        for recv_ns, rank, i in _events(*streams):
+            if rank == 0:
+                stamp = int(truth.camera.stamp_ns[i])
+                frame = av.VideoFrame.from_ndarray(_render(truth, renderer, stamp), format="bgr24")
+                frame = frame.reformat(format="yuv420p")
+                frame.pts = i
+                packets = encoder.encode(frame)
+                if len(packets) != 1:
+                    raise RuntimeError(f"encoder returned {len(packets)} packets for one frame")
+                msg, msgtype = m.compressed_video(store, stamp, "camera_front", bytes(packets[0])), m.COMPRESSED_VIDEO
+                if on_frame:
+                    on_frame()
+            elif rank == 1:
+                msg, msgtype = _odom_msg(store, truth, i), m.ODOMETRY
+            elif rank == 2:
+                msg, msgtype = m.nav_sat_fix(store, int(truth.gps.stamp_ns[i]), i, truth.gps_lat_deg[i],
+                                             truth.gps_lon_deg[i], truth.gps_status[i], GPS_SIGMA_M), m.NAV_SAT_FIX
+            elif rank == 3:
+                msg, msgtype = m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
+            else:
+                p = truth.plans[i]
+                msg, msgtype = m.path(store, p.stamp_ns, p.t_ns, p.x_m, p.y_m, p.yaw_rad), m.PATH
+            writer.write(conns[rank], recv_ns, store.serialize_cdr(msg, msgtype))
+            counts[conns[rank].topic] += 1
+    _replace_atomically(tmp, path)
+    staging.rmdir()
+    return counts

@@ -1,0 +1,55 @@
+# Dataset registry: one entry per source dataset. `id` is stable and APPEND-ONLY (stored in shards).
+#   adapter:       ingest adapter (pipeline/ingest): ros1_bag | ros2_mcap | gnm_folder
+#   embodiment:    name from schemas/embodiments.yaml
+#   topics:        per role, candidate topic names; the first one present in a log is used
+#   camera:        model family, nominal rate, and where calibration comes from
+#                  (per_instance: calibration/<robot_instance>.json next to the logs; file: a path)
+#   normalization: scale_m: null = computed from data (quantile of the 4 s horizon extent);
+#                  a number overrides it (metres)
+datasets:
+  fleet:
+    id: 0
+    adapter: ros2_mcap
+    embodiment: fleet_delivery
+    topics:
+      video: [/camera/front/h264, /camera/image_h264]
+      odom: [/odom, /odometry/filtered]
+      gps: [/gps/fix, /fix]
+      control_mode: [/control_mode]
+      plan: [/planner/path, /plan]
+    camera: {model: opencv_fisheye, rate_hz: 20, encoding: h264, calibration: per_instance}
+    normalization: {quantile: 0.95, scale_m: null}
+  scand_jackal:
+    id: 1
+    adapter: ros1_bag
+    embodiment: jackal
+    topics:
+      image: [/camera/rgb/image_raw/compressed, /camera/rgb/image_raw]
+      odom: [/jackal_velocity_controller/odom, /odom]
+    camera: {model: pinhole_radtan, rate_hz: 15, encoding: jpeg, calibration: per_instance}
+    normalization: {quantile: 0.95, scale_m: null}
+  scand_spot:
+    id: 2
+    adapter: ros1_bag
+    embodiment: spot
+    topics:
+      image: [/image_raw/compressed, /image_raw]
+      odom: [/odom, /spot/odometry]
+    camera: {model: pinhole_radtan, rate_hz: 10, encoding: jpeg, calibration: per_instance}
+    normalization: {quantile: 0.95, scale_m: null}
+  sacson:
+    id: 3
+    adapter: ros1_bag
+    embodiment: sacson_robot
+    topics:
+      image: [/fisheye_image/compressed, /fisheye_image]
+      odom: [/odometry, /odom]
+    camera: {model: dual_fisheye, rate_hz: 15, encoding: jpeg, calibration: per_instance}
+    normalization: {quantile: 0.95, scale_m: null}
+  gnm_processed:
+    id: 4
+    adapter: gnm_folder
+    embodiment: jackal
+    topics: {}
+    camera: {model: pinhole_radtan, rate_hz: 4, encoding: jpeg, calibration: none}
+    normalization: {quantile: 0.95, scale_m: null}

@@ -1,0 +1,194 @@
+"""Arrow schemas of every table fleetdata writes: the single source of truth.
+
+Each field carries metadata ``unit`` (SI unless named otherwise), ``frame`` (frame of reference,
+REP-103: x forward, y left, yaw counter-clockwise) and ``doc``. Writers validate against these
+schemas (see :mod:`schemas.validate`); readers may rely on them.
+
+Conventions: times are integer nanoseconds (``*_ns``) on the source's header-stamp clock;
+``tick`` is the index on an episode's exact 20 Hz grid (``t_ns = t_start_ns + tick * 50 ms``);
+trajectories are flattened row-major ``[waypoint][dx, dy, dθ]``.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+SCHEMA_VERSION = "1"
+TICK_HZ = 20
+TICK_NS = 1_000_000_000 // TICK_HZ
+CONTEXT_FRAMES = 11
+HORIZON_WAYPOINTS = 20
+WAYPOINT_HZ = 5
+IMAGE_WIDTH = 352
+IMAGE_HEIGHT = 128
+
+CONTROL_AUTONOMOUS = 0
+CONTROL_MANUAL = 1
+CONTROL_UNKNOWN = -1
+
+
+def _f(name: str, type_: pa.DataType, doc: str, unit: str = "", frame: str = "",
+       nullable: bool = False) -> pa.Field:
+    meta = {"doc": doc}
+    if unit:
+        meta["unit"] = unit
+    if frame:
+        meta["frame"] = frame
+    return pa.field(name, type_, nullable=nullable, metadata=meta)
+
+
+def _schema(name: str, fields: list[pa.Field], doc: str) -> pa.Schema:
+    return pa.schema(fields, metadata={"fleetdata.table": name, "fleetdata.schema_version": SCHEMA_VERSION,
+                                       "doc": doc})
+
+
+def _vec(n: int, type_: pa.DataType = pa.float32()) -> pa.DataType:
+    return pa.list_(type_, n)
+
+
+EPISODE_ID = _f("episode_id", pa.string(), "stable id: hash of dataset, source identity and segment index")
+
+EPISODES = _schema("episodes", [
+    EPISODE_ID,
+    _f("dataset", pa.string(), "dataset name from schemas/datasets.yaml"),
+    _f("dataset_id", pa.int16(), "stable dataset id from schemas/datasets.yaml"),
+    _f("embodiment_id", pa.int16(), "stable embodiment id from schemas/embodiments.yaml"),
+    _f("robot_instance", pa.string(), "physical robot (serial / name) that recorded the log"),
+    _f("source", pa.string(), "source identity: dataset-relative log name, never an absolute path"),
+    _f("source_sha256", pa.string(), "sha256 of the source file's bytes"),
+    _f("segment_index", pa.int32(), "index of this episode among those cut from the source"),
+    _f("t_start_ns", pa.int64(), "time of tick 0", "ns", "source header-stamp clock"),
+    _f("n_ticks", pa.int32(), "number of 20 Hz ticks"),
+    _f("duration_s", pa.float64(), "n_ticks / 20", "s"),
+    _f("camera_rate_hz", pa.float32(), "measured source camera rate", "Hz"),
+    _f("odom_rate_hz", pa.float32(), "measured source odometry rate", "Hz"),
+    _f("stamp_source", pa.string(), "'header' or 'receive' (fallback when header stamps are unusable)"),
+    _f("frame_tolerance_ns", pa.int64(), "max |frame time - tick time| for a tick to hold a frame", "ns"),
+    _f("has_gps", pa.bool_(), "episode has GPS fixes"),
+    _f("has_control_mode", pa.bool_(), "episode has a control-mode topic"),
+    _f("has_plan", pa.bool_(), "episode has the policy's planned path"),
+    _f("calibration_id", pa.string(), "sha256 of the canonical camera calibration used"),
+    _f("split", pa.string(), "train / val / test: seeded hash of episode_id"),
+], "one row per episode: a time-contiguous span of one source log")
+
+TIMELINE = _schema("timeline", [
+    EPISODE_ID,
+    _f("tick", pa.int32(), "index on the exact 20 Hz grid"),
+    _f("t_ns", pa.int64(), "tick time", "ns", "source header-stamp clock"),
+    _f("x_m", pa.float64(), "robot position x at t_ns (interpolated)", "m", "odom"),
+    _f("y_m", pa.float64(), "robot position y at t_ns (interpolated)", "m", "odom"),
+    _f("yaw_rad", pa.float64(), "robot heading at t_ns, unwrapped (continuous)", "rad", "odom"),
+    _f("v_mps", pa.float32(), "forward speed", "m/s", "base_link"),
+    _f("w_radps", pa.float32(), "yaw rate, counter-clockwise positive", "rad/s", "base_link"),
+    _f("lat_deg", pa.float64(), "GPS latitude interpolated at t_ns (null without a fix)", "deg", "WGS84",
+       nullable=True),
+    _f("lon_deg", pa.float64(), "GPS longitude interpolated at t_ns (null without a fix)", "deg", "WGS84",
+       nullable=True),
+    _f("control_mode", pa.int8(), "0 autonomous, 1 manual (human), -1 unknown"),
+    _f("frame_index", pa.int32(), "index of the source frame shown at this tick, -1 if none"),
+    _f("frame_offset_ns", pa.int64(), "source frame time minus tick time", "ns"),
+    _f("valid", pa.bool_(), "pose and frame present and trustworthy at this tick"),
+], "one row per 20 Hz tick of an episode")
+
+FRAMES = _schema("frames", [
+    EPISODE_ID,
+    _f("tick", pa.int32(), "tick the frame belongs to"),
+    _f("t_ns", pa.int64(), "tick time", "ns", "source header-stamp clock"),
+    _f("frame_offset_ns", pa.int64(), "source frame time minus tick time", "ns"),
+    _f("jpeg", pa.binary(), "undistorted 352x128 RGB frame, JPEG"),
+    _f("width", pa.int16(), "image width", "px"),
+    _f("height", pa.int16(), "image height", "px"),
+    _f("view_id", pa.string(), "hash of the target view definition (fov, pitch, size)"),
+], "one undistorted, resized frame per valid tick")
+
+SAMPLES = _schema("samples", [
+    EPISODE_ID,
+    _f("tick", pa.int32(), "target tick t (the newest context frame)"),
+    _f("t_ns", pa.int64(), "time of tick t", "ns", "source header-stamp clock"),
+    _f("dataset_id", pa.int16(), "stable dataset id"),
+    _f("embodiment_id", pa.int16(), "stable embodiment id"),
+    _f("robot_instance", pa.string(), "physical robot"),
+    _f("split", pa.string(), "train / val / test"),
+    _f("traj_m", _vec(HORIZON_WAYPOINTS * 3),
+       "future (dx, dy, dθ) at t+0.2..t+4.0 s; dθ unwrapped", "m, m, rad", "robot frame at t"),
+    _f("traj_norm", _vec(HORIZON_WAYPOINTS * 3), "xy / scale_m clipped to [-1,1], dθ / π", "1",
+       "robot frame at t"),
+    _f("vo", _vec((CONTEXT_FRAMES - 1) * 3),
+       "frame-to-frame (dx, dy, dθ) between consecutive context frames", "m, m, rad",
+       "robot frame of the earlier frame"),
+    _f("goal_xy_m", _vec(2), "goal point", "m", "robot frame at t"),
+    _f("goal_source", pa.string(), "'gps' or 'odometry'"),
+    _f("scale_m", pa.float32(), "dataset scale factor s_d used for traj_norm", "m"),
+    _f("stationary", pa.bool_(), "robot essentially stopped over the horizon"),
+    _f("reversing", pa.bool_(), "robot drives backwards within the horizon"),
+    _f("near_intervention", pa.bool_(), "a human intervention starts within the horizon"),
+    _f("clipped", pa.bool_(), "some normalised waypoint was clipped"),
+    _f("anchor_id", pa.int16(), "nearest of the K anchors (null before the anchor stage)", nullable=True),
+], "one training sample per tick with full context and horizon")
+
+CHUNKS = _schema("chunks", [
+    _f("chunk_id", pa.string(), "episode_id and first target tick"),
+    EPISODE_ID,
+    _f("dataset_id", pa.int16(), "stable dataset id"),
+    _f("embodiment_id", pa.int16(), "stable embodiment id"),
+    _f("first_tick", pa.int32(), "tick of frames[0]"),
+    _f("frames", pa.list_(pa.binary()), "consecutive 352x128 JPEG frames (10 context + targets)"),
+    _f("target_ticks", pa.list_(pa.int32()), "ticks of the samples this chunk holds"),
+    _f("traj_m", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: future trajectory", "m, m, rad",
+       "robot frame at target"),
+    _f("traj_norm", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: normalised trajectory", "1",
+       "robot frame at target"),
+    _f("vo", pa.list_(_vec((CONTEXT_FRAMES - 1) * 3)), "per target: VO labels", "m, m, rad",
+       "robot frame of the earlier frame"),
+    _f("goal_xy_m", pa.list_(_vec(2)), "per target: goal point", "m", "robot frame at target"),
+    _f("anchor_id", pa.list_(pa.int16()), "per target: nearest anchor"),
+    _f("scale_m", pa.float32(), "dataset scale factor", "m"),
+], "shard rows: chunks of consecutive frames of one episode with every target's labels")
+
+PREFERENCE_PAIRS = _schema("preference_pairs", [
+    _f("pair_id", pa.string(), "episode_id, intervention index and tick"),
+    EPISODE_ID,
+    _f("tick", pa.int32(), "tick t of the context's newest frame"),
+    _f("t_ns", pa.int64(), "time of tick t", "ns", "source header-stamp clock"),
+    _f("intervention_index", pa.int32(), "index of the intervention within the episode"),
+    _f("robot_instance", pa.string(), "physical robot"),
+    _f("dataset_id", pa.int16(), "stable dataset id"),
+    _f("embodiment_id", pa.int16(), "stable embodiment id"),
+    _f("x_plus_m", _vec(HORIZON_WAYPOINTS * 3), "human's executed 4 s", "m, m, rad", "robot frame at t"),
+    _f("x_minus_m", _vec(HORIZON_WAYPOINTS * 3), "policy's last plan before takeover", "m, m, rad",
+       "robot frame at t"),
+    _f("h_plus", pa.int16(), "anchor id of x+"),
+    _f("h_minus", pa.int16(), "anchor id of x-"),
+    _f("plan_age_ns", pa.int64(), "t minus the plan's header stamp", "ns"),
+    _f("context_frames", pa.list_(pa.binary()), "11 context frames, JPEG"),
+], "(context, x+, x-) pairs from human interventions")
+
+QUARANTINE = _schema("quarantine", [
+    _f("source", pa.string(), "source identity (dataset-relative log name)"),
+    _f("stage", pa.string(), "stage that rejected it"),
+    _f("reason", pa.string(), "machine-readable reason code, see schemas.tables.QUARANTINE_REASONS"),
+    _f("detail", pa.string(), "human-readable explanation naming the file and what is wrong"),
+    _f("episode_id", pa.string(), "affected episode, if any", nullable=True),
+    _f("t_start_ns", pa.int64(), "start of the rejected span", "ns", nullable=True),
+    _f("t_end_ns", pa.int64(), "end of the rejected span", "ns", nullable=True),
+], "everything rejected: nothing is dropped silently")
+
+QUARANTINE_REASONS = {
+    "unreadable": "file cannot be opened or parsed (truncated, corrupt, wrong format)",
+    "missing_topic": "a required topic is absent",
+    "wrong_schema": "a topic has an unexpected message type or schema",
+    "missing_calibration": "no camera calibration for the robot instance",
+    "nan_pose": "odometry with non-finite values",
+    "stamp_order": "stamps out of order or duplicated",
+    "camera_gap": "no camera frame within tolerance of a tick",
+    "clock_jump": "the clock jumps backwards or far forward",
+    "teleport": "pose jump faster than the embodiment's speed limit",
+    "too_short": "span shorter than context plus horizon",
+    "corrupt_frame": "an image or video packet fails to decode",
+    "task_failed": "a build task raised an exception",
+}
+
+TABLES: dict[str, pa.Schema] = {
+    s.metadata[b"fleetdata.table"].decode(): s
+    for s in (EPISODES, TIMELINE, FRAMES, SAMPLES, CHUNKS, PREFERENCE_PAIRS, QUARANTINE)
+}
