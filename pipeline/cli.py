@@ -72,6 +72,66 @@ def cmd_sample_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from dags.spec import SpecError, load_spec, resolve_sources
+    from pipeline.ingest.run import format_summary, ingest_sources
+    from pipeline.ingest.stage import SplitConfig
+    from schemas.registry import load_datasets, load_embodiments
+
+    datasets, embodiments = load_datasets(), load_embodiments()
+    try:
+        spec = load_spec(Path(args.spec), datasets)
+    except SpecError as exc:
+        raise CliError(str(exc)) from exc
+    refs = resolve_sources(spec)
+    if not refs:
+        raise CliError(f"{args.spec}: the spec's globs match no logs (run `make sample-data` first?)")
+    out = _writable_dir(Path(args.out))
+    summaries = ingest_sources(refs, datasets, embodiments, out, split_cfg=SplitConfig(**spec.params.get("split", {})),
+                               progress=not args.quiet)
+    print(format_summary(summaries))
+    quarantined = sum(s["quarantined"] for s in summaries)
+    if quarantined:
+        print(f"{quarantined} quarantine row(s): {out / 'quarantine.parquet'}")
+    return 1 if args.strict and quarantined else 0
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    import pyarrow.parquet as pq
+
+    from dags.runner import format_report, run_build
+    from dags.spec import SpecError
+
+    out = _writable_dir(Path(args.out))
+    try:
+        report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
+                           product=args.product, progress=not args.quiet)
+    except SpecError as exc:
+        raise CliError(str(exc)) from exc
+    if report.dashboard:
+        print(f"dask dashboard: {report.dashboard}")
+    print(format_report(report))
+    print(f"manifest: {report.manifest_path}")
+    quarantined = pq.read_metadata(out / "quarantine.parquet").num_rows if (out / "quarantine.parquet").exists() else 0
+    if quarantined:
+        print(f"{quarantined} quarantine row(s): {out / 'quarantine.parquet'}")
+    if report.failed:
+        return 1
+    return 1 if args.strict and quarantined else 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from dags.manifest import validate_build
+
+    problems = validate_build(Path(args.build))
+    for p in problems:
+        print(p)
+    if problems:
+        raise CliError(f"{args.build}: {len(problems)} problem(s)")
+    print(f"{args.build}: every artefact matches the manifest and its schema")
+    return 0
+
+
 def cmd_check_table(args: argparse.Namespace) -> int:
     from schemas.validate import SchemaError, validate_parquet
 
@@ -118,6 +178,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample_data)
+
+    p = sub.add_parser("ingest", help="ingest a build spec's sources into episodes, timelines and quarantine")
+    p.add_argument("spec", help="build spec YAML, e.g. dags/specs/demo.yaml")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--strict", action="store_true", help="exit 1 if anything was quarantined")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("build", help="run a build spec's stage graph on dask (incremental, resumable)")
+    p.add_argument("spec", help="build spec YAML, e.g. dags/specs/demo.yaml")
+    p.add_argument("--out", required=True, help="build folder, e.g. build/demo")
+    p.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
+    p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
+    p.add_argument("--product", choices=["pretrain", "fleet_sft", "preferences"], help="default: spec's, else pretrain")
+    p.add_argument("--strict", action="store_true", help="exit 1 if anything was quarantined")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("validate", help="re-check a build against its manifest and the schemas")
+    p.add_argument("build", help="build folder")
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("check-table", help="validate a Parquet file against a table schema in schemas/")
     p.add_argument("table", help="table name, e.g. episodes, timeline, samples")

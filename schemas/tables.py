@@ -182,6 +182,7 @@ QUARANTINE_REASONS = {
     "stamp_order": "stamps out of order or duplicated",
     "camera_gap": "no camera frame within tolerance of a tick",
     "clock_jump": "the clock jumps backwards or far forward",
+    "odom_gap": "odometry missing for longer than the allowed gap",
     "teleport": "pose jump faster than the embodiment's speed limit",
     "too_short": "span shorter than context plus horizon",
     "corrupt_frame": "an image or video packet fails to decode",

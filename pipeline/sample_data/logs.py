@@ -123,9 +123,10 @@ def _sensor_stamps(rng: np.random.Generator, spec: SensorSpec, t0_ns: int, t_end
                    ) -> tuple[Stamps, np.ndarray]:
     """Periodic stamps with jitter, drops and latency; returns (kept stamps, dropped stamps)."""
     period_ns = 1e9 / spec.rate_hz
-    n = int((t_end_ns - t0_ns - 2e6) // period_ns)
+    # Half a period of margin at both ends keeps jittered stamps inside the true trajectory.
+    n = int((t_end_ns - t0_ns) // period_ns)
     # Offsets from t0 in float, then integer ns: float64 cannot hold epoch nanoseconds exactly.
-    offset = 1_000_000 + np.arange(n) * period_ns
+    offset = period_ns / 2 + np.arange(n) * period_ns
     jitter = np.clip(rng.normal(0.0, spec.stamp_jitter_ms * 1e6, n), -0.3 * period_ns, 0.3 * period_ns)
     stamp = t0_ns + np.round(offset + jitter).astype(np.int64)
     keep = rng.random(n) >= spec.drop_prob

@@ -116,12 +116,12 @@ def integrate(cmd: Commands, x0_m: float = 0.0, y0_m: float = 0.0, yaw0_rad: flo
 
 def _rate_limit(target: np.ndarray, max_step: float, start: float = 0.0) -> np.ndarray:
     """First-order rate limiter: the commanded value approaches the target at a bounded rate."""
-    out = np.empty_like(target)
-    cur = start
-    for i, goal in enumerate(target):
-        cur += float(np.clip(goal - cur, -max_step, max_step))
-        out[i] = cur
-    return out
+    out = []
+    cur = float(start)
+    for goal in target.tolist():  # plain floats: a per-element numpy call is 10x slower here
+        cur += min(max(goal - cur, -max_step), max_step)
+        out.append(cur)
+    return np.array(out, dtype=np.float64)
 
 
 BEHAVIOURS = ("straight", "turn", "stop", "yield", "reverse", "wiggle")

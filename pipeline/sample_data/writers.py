@@ -48,8 +48,10 @@ Event = tuple[int, int, int]  # (receive time ns, topic rank, message index)
 
 def _events(*streams: np.ndarray) -> Iterator[Event]:
     """Merge per-topic receive-time arrays into one receive-ordered stream."""
-    iters = [((int(t), rank, i) for i, t in enumerate(recv)) for rank, recv in enumerate(streams)]
-    return heapq.merge(*iters)
+    def tagged(rank: int, recv: np.ndarray) -> Iterator[Event]:
+        return ((int(t), rank, i) for i, t in enumerate(recv))
+
+    return heapq.merge(*(tagged(rank, recv) for rank, recv in enumerate(streams)))
 
 
 def _render(truth: LogTruth, renderer: Renderer, stamp_ns: int) -> np.ndarray:
@@ -126,6 +128,7 @@ def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: To
     counts = dict.fromkeys([topics.image, topics.odom, topics.gps, topics.control_mode, topics.plan], 0)
     plan_recv = np.maximum.accumulate(np.array([p.stamp_ns + 15_000_000 for p in truth.plans], dtype=np.int64))
     writer = Ros2Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_custom_data("robot_instance", truth.spec.robot_instance)
     with writer:
         conns = [writer.add_connection(topics.image, m.COMPRESSED_VIDEO, typestore=store),
                  writer.add_connection(topics.odom, m.ODOMETRY, typestore=store),

@@ -1,0 +1,149 @@
+"""Exact size-constrained assignment of every row to fixed centres, block by block.
+
+``assign_blocks`` is the driver: one scan over the blocks (``blocks.scan_block``: O(N K F) GEMM in
+chunks) yields the best cluster of every row plus the "active" rows that a price move within a
+per-cluster radius R could reassign; the sparse solver (``sparse.solve_sparse``) solves the
+constrained problem on those exactly and certifies the result for all rows. Without a
+certificate it rescans with the new prices and a wider radius; with all rows active and all
+clusters as candidates the problem is the full one, so the loop always ends with the exact
+optimum of
+    min sum_i ||x_i - mu_l(i)||^2  s.t.  size_min <= |cluster j| <= size_max
+(the min-cost-flow optimum, up to float rounding). Warm prices and radii (from the previous
+Lloyd iteration or a fit on a sample) make one scan with few active rows the common case.
+
+``constrained_assign`` is the public entry for in-memory feature rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .blocks import DEFAULT_CHUNK_SIZE, NumpyBlocks, label_dtype, scan_block
+from .sparse import SparseProblem, SparseSolution, solve_sparse
+from .validate import check_features, resolve_sizes
+
+DEFAULT_N_CAND = 6       # candidate clusters kept per active row
+MAX_PASSES = 6           # scans before the last one takes all rows x all clusters
+RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster)
+RADIUS_FLOOR_REL = 1e-4  # smallest radius, relative to the mean cost per row
+ESCALATE = 8.0           # radius growth after an uncertified scan
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """labels (N,) cluster per row; prices (K,) dual prices (row i takes argmin_j c_ij - p_j up to
+    ties; p_j > 0 only at size_min, < 0 only at size_max); cost = sum_i c_i,l(i) (normalised units
+    squared); sizes (K,); passes: scans used; active: rows in the last sparse solve; gap: final
+    duality gap; next_radius (K,): radius suggested for a warm-started next call."""
+
+    labels: np.ndarray
+    prices: np.ndarray
+    cost: float
+    sizes: np.ndarray
+    passes: int
+    active: int
+    gap: float
+    next_radius: np.ndarray
+
+
+def _merge(scans: list, offsets: np.ndarray, p0: np.ndarray, radius: np.ndarray | None,
+           lo: int, hi: int) -> tuple[SparseProblem, np.ndarray, np.ndarray, float]:
+    """Concatenate block scans in block order: problem, best labels, global active rows, cost."""
+    k = p0.shape[0]
+    counts = np.zeros(k, dtype=np.int64)
+    excess = np.full(k, np.inf)
+    cost = 0.0
+    for s in scans:
+        counts += s.interior_counts
+        np.minimum(excess, s.interior_excess, out=excess)
+        cost += s.interior_cost
+    prob = SparseProblem(
+        cand=np.concatenate([s.cand for s in scans]),
+        cost=np.concatenate([s.cand_cost for s in scans]),
+        floor=np.concatenate([s.floor for s in scans]),
+        fixed_counts=counts, fixed_excess=excess, radius=radius, p0=p0, lo=lo, hi=hi)
+    best = np.concatenate([s.best for s in scans])
+    rows = np.concatenate([off + s.active for s, off in zip(scans, offsets[:-1])])
+    return prob, best, rows, cost
+
+
+def assign_blocks(blocks: Any, cols: np.ndarray | None, centers: np.ndarray, lo: int, hi: int,
+                  prices: np.ndarray | None = None, radius: np.ndarray | None = None,
+                  n_cand: int = DEFAULT_N_CAND, validate: bool = False) -> Assignment:
+    """Exact constrained assignment of all rows of ``blocks`` (NumpyBlocks or DaskBlocks).
+
+    centers (K, F) in the feature space given by ``cols``; lo, hi size bounds (already checked
+    feasible). prices (K,) warm start (None: zeros); radius (K,) how far each price may move
+    before a rescan is needed (None: every row is active on the first scan).
+    """
+    k = centers.shape[0]
+    centers = np.ascontiguousarray(centers, dtype=np.float64)
+    p0 = np.zeros(k) if prices is None else np.asarray(prices, dtype=np.float64).copy()
+    radius = None if radius is None else np.asarray(radius, dtype=np.float64).copy()
+    n_cand = max(2, min(n_cand, k))
+    per_block = [(int(o),) for o in blocks.offsets[:-1]]
+    for attempt in range(MAX_PASSES):
+        last = attempt == MAX_PASSES - 1
+        if last:   # the full problem: the certificate holds by construction
+            radius, n_cand = None, k
+        scans = blocks.map(scan_block, cols, centers, p0, radius, n_cand,
+                           validate and attempt == 0, per_block=per_block)
+        prob, best, rows, cost = _merge(scans, blocks.offsets, p0, radius, lo, hi)
+        sol = solve_sparse(prob)
+        if sol.certified:
+            break
+        if last:
+            raise RuntimeError("constrained assignment failed on the full problem")
+        p0, radius, n_cand = _escalate(sol, prob, radius, n_cand, k, attempt)
+    return _finish(sol, prob, best, rows, cost, attempt + 1)
+
+
+def _escalate(sol: SparseSolution, prob: SparseProblem, radius: np.ndarray | None, n_cand: int,
+              k: int, attempt: int) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """Prices, radius and candidate count for the next scan after an uncertified solve."""
+    if not sol.feasible:           # the candidates could not meet the bounds
+        n_cand = min(2 * n_cand, k)
+    if radius is not None and attempt < MAX_PASSES - 3:
+        move = np.abs(sol.prices - prob.p0)
+        radius = np.maximum(ESCALATE * radius, RADIUS_GROWTH * move)
+    else:
+        radius = None
+    return sol.prices, radius, n_cand
+
+
+def _finish(sol: SparseSolution, prob: SparseProblem, best: np.ndarray, rows: np.ndarray,
+            cost: float, passes: int) -> Assignment:
+    k = prob.p0.shape[0]
+    n = best.shape[0]
+    labels = best.astype(label_dtype(k))
+    pick = np.arange(rows.size), sol.slot
+    labels[rows] = prob.cand[pick]
+    cost += float(prob.cost[pick].sum())
+    sizes = np.bincount(labels, minlength=k).astype(np.int64)
+    floor = RADIUS_FLOOR_REL * max(cost, 0.0) / max(n, 1)
+    next_radius = np.maximum(RADIUS_GROWTH * np.abs(sol.prices - prob.p0), floor)
+    return Assignment(labels=labels, prices=sol.prices, cost=cost, sizes=sizes, passes=passes,
+                      active=int(rows.size), gap=sol.gap, next_radius=next_radius)
+
+
+def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None = None,
+                       size_max: int | None = None, *, prices: np.ndarray | None = None,
+                       chunk_size: int = DEFAULT_CHUNK_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """Exact min/max-size assignment of feature rows X (N, F) to centres (K, F).
+
+    Minimises sum_i ||x_i - mu_l(i)||^2 subject to size_min <= cluster size <= size_max (defaults:
+    0 and N). Returns (labels (N,) int, prices (K,) float64); ``prices`` warm-starts from an
+    earlier solution. Raises ValueError on NaN/inf, shape mismatch or infeasible sizes.
+    """
+    X = check_features(X)
+    centers = np.asarray(centers, dtype=np.float64)
+    if centers.ndim != 2 or centers.shape[1] != X.shape[1]:
+        raise ValueError(f"centers must be (K, {X.shape[1]}), got {centers.shape}")
+    check_features(centers)
+    lo, hi = resolve_sizes(X.shape[0], centers.shape[0], size_min if size_min is not None else 0,
+                           size_max)
+    res = assign_blocks(NumpyBlocks(X, chunk_size), None, centers, lo, hi, prices=prices)
+    return res.labels, res.prices

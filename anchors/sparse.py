@@ -1,0 +1,291 @@
+"""Exact size-constrained assignment on a sparse candidate set, with a certificate of optimality.
+
+Problem (the transportation LP behind constrained K-means, integral by total unimodularity):
+    minimise sum_i c_{i,l(i)}  subject to  lo <= |{i : l(i) = j}| <= hi  for every cluster j.
+Its dual has one price p_j per cluster: each point takes argmin_j (c_ij - p_j); p_j > 0 only where
+cluster j is exactly at lo, p_j < 0 only where it is exactly at hi.
+
+Here only the "active" points are free, each among its m candidate clusters; the other points are
+fixed to their best cluster and enter as counts. The solver
+1. runs price adjustment (coordinate ascent on the dual: per violated cluster, move its price by
+   the exact amount that pulls in or pushes out the missing points, plus a small overshoot eps so
+   that ties cannot ping-pong), O(entries of that cluster) per step;
+2. computes the duality gap  gap = sum_i r_i + sum_j CS_j  (r_i = reduced cost of i's cluster
+   over its best; CS_j = p_j (s_j - lo) or -p_j (hi - s_j)). Every optimal solution only uses
+   arcs whose reduced cost is <= gap, so all points with a single such arc are fixed and the
+   rest (the boundary: ties and near-ties) are solved exactly by min-cost flow;
+3. certifies that the fixed points and non-candidate clusters cannot matter: their reduced cost
+   under the final prices, bounded from the scan-time margins and price moves, exceeds the gap.
+If step 3 fails (or the candidates cannot meet the bounds) the caller rescans with the new prices
+and wider margins; with all points active and all clusters candidates the certificate is trivial.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mcf import min_cost_assignment
+
+EPS_START_REL = 1e-2  # first price overshoot, relative to the mean assigned cost
+EPS_FACTOR = 0.1      # overshoot shrink per eps-scaling phase
+EPS_REL = 1e-8        # last overshoot
+TOL_REL = 1e-11     # float slack in reduced-cost comparisons, relative to the largest cost
+MAX_SWEEPS = 200    # price-adjustment sweeps before the min-cost flow takes over the whole set
+
+
+@dataclass(frozen=True)
+class SparseProblem:
+    """Active points (n, m candidates each) plus fixed interior counts; see module docstring.
+
+    cand (n, m) cluster ids, cost (n, m) float64 true costs c_ij, floor (n,) lower bound on
+    c_ik - p0_k for clusters k outside cand; fixed_counts (K,) interior points per cluster,
+    fixed_excess (K,) their smallest scan slack z (see ``blocks.BlockScan``), radius (K,) the
+    scan radius R (None: no interior points); p0 (K,) scan prices; bounds lo <= size <= hi.
+    """
+
+    cand: np.ndarray
+    cost: np.ndarray
+    floor: np.ndarray
+    fixed_counts: np.ndarray
+    fixed_excess: np.ndarray
+    radius: np.ndarray | None
+    p0: np.ndarray
+    lo: int
+    hi: int
+
+
+@dataclass(frozen=True)
+class SparseSolution:
+    """slot (n,): chosen column of cand per active point; prices (K,); gap: final duality gap;
+    certified: the assignment is optimal for the full problem; feasible: bounds met;
+    steps: price-adjustment steps; boundary: points handed to min-cost flow."""
+
+    slot: np.ndarray
+    prices: np.ndarray
+    gap: float
+    certified: bool
+    feasible: bool
+    steps: int
+    boundary: int
+
+
+class _Ascent:
+    """Mutable state of the price adjustment; internal to ``solve_sparse``."""
+
+    def __init__(self, prob: SparseProblem, prices: np.ndarray, eps: float):
+        self.cand = prob.cand.astype(np.intp)
+        self.cost = prob.cost
+        self.lo, self.hi, self.eps = prob.lo, prob.hi, eps
+        n, m = self.cand.shape
+        k = prob.p0.shape[0]
+        self.p = prices.astype(np.float64).copy()
+        self.fixed = prob.fixed_counts
+        self.size = np.zeros(k, dtype=np.int64)
+        self.reassign()
+        flat = self.cand.ravel()
+        order = np.argsort(flat, kind="stable")
+        self.starts = np.searchsorted(flat[order], np.arange(k + 1))
+        self.by_pt = order // m
+        self.by_slot = order % m
+        self.by_cost = self.cost.ravel()[order]
+        self.steps = 0
+        self.stuck = False
+
+    def reassign(self) -> None:
+        """Every point to its cheapest candidate under the current prices."""
+        rows = np.arange(self.cand.shape[0])
+        self.slot = (self.cost - self.p[self.cand]).argmin(axis=1)
+        self.a = self.cand[rows, self.slot]
+        self.acost = self.cost[rows, self.slot]
+        self.size = self.fixed + np.bincount(self.a, minlength=self.size.shape[0])
+
+    def _move(self, pts: np.ndarray, slots: np.ndarray) -> None:
+        old = self.a[pts]
+        self.a[pts] = self.cand[pts, slots]
+        self.slot[pts] = slots
+        self.acost[pts] = self.cost[pts, slots]
+        k = self.size.shape[0]
+        self.size += np.bincount(self.a[pts], minlength=k) - np.bincount(old, minlength=k)
+
+    def _pull(self, j: int, need: int, cap: float) -> None:
+        """Raise p_j (by at most ``cap``) until ``need`` more points take cluster j."""
+        e = slice(self.starts[j], self.starts[j + 1])
+        pts, slots, cj = self.by_pt[e], self.by_slot[e], self.by_cost[e]
+        out = self.a[pts] != j
+        pts, slots, cj = pts[out], slots[out], cj[out]
+        marg = (cj - self.p[j]) - (self.acost[pts] - self.p[self.a[pts]])
+        if pts.size < need:   # not enough candidates: move all, flag for a wider rescan
+            self.stuck = True
+            if pts.size:
+                self.p[j] += marg.max() + self.eps
+                self._move(pts, slots)
+            return
+        sel = np.argpartition(marg, need - 1)[:need]
+        theta = marg[sel].max()
+        if theta >= cap:      # the price reaches 0, where any size in [lo, hi] is optimal
+            self.p[j] = 0.0
+            sel = np.flatnonzero(marg < cap)
+        else:
+            self.p[j] += theta + self.eps
+        self._move(pts[sel], slots[sel])
+
+    def _push(self, j: int, need: int, cap: float) -> None:
+        """Lower p_j (by at most ``cap``) until ``need`` of its points leave for their next best."""
+        e = slice(self.starts[j], self.starts[j + 1])
+        pts, slots = self.by_pt[e], self.by_slot[e]
+        mem = self.a[pts] == j
+        pts, slots = pts[mem], slots[mem]
+        red = self.cost[pts] - self.p[self.cand[pts]]
+        red[np.arange(pts.size), slots] = np.inf
+        alt = red.argmin(axis=1)
+        exit_ = red[np.arange(pts.size), alt] - (self.acost[pts] - self.p[j])
+        ok = np.isfinite(exit_)
+        if ok.sum() < need:
+            self.stuck = True
+            if ok.any():
+                self.p[j] -= exit_[ok].max() + self.eps
+                self._move(pts[ok], alt[ok])
+            return
+        sel = np.argpartition(np.where(ok, exit_, np.inf), need - 1)[:need]
+        theta = exit_[sel].max()
+        if theta >= cap:
+            self.p[j] = 0.0
+            sel = np.flatnonzero(exit_ < cap)
+        else:
+            self.p[j] -= theta + self.eps
+        self._move(pts[sel], alt[sel])
+
+    def violated(self) -> np.ndarray:
+        s, p = self.size, self.p
+        return np.flatnonzero((s < self.lo) | (s > self.hi) | ((p > 0) & (s > self.lo))
+                              | ((p < 0) & (s < self.hi)))
+
+    def step(self, j: int) -> None:
+        s, p = int(self.size[j]), float(self.p[j])
+        if s < self.lo:
+            self._pull(j, self.lo - s, np.inf)
+        elif s > self.hi:
+            self._push(j, s - self.hi, np.inf)
+        elif p > 0 and s > self.lo:
+            self._push(j, s - self.lo, p)
+        elif p < 0 and s < self.hi:
+            self._pull(j, self.hi - s, -p)
+        else:
+            return
+        self.steps += 1
+
+    def run(self, max_sweeps: int) -> bool:
+        """Sweep over violated clusters until none is left (True) or the budget is spent."""
+        for _ in range(max_sweeps):
+            todo = self.violated()
+            if todo.size == 0:
+                return True
+            for j in todo:
+                self.step(int(j))
+                if self.stuck:
+                    return False
+        return False
+
+
+def duality_gap(cost: np.ndarray, cand: np.ndarray, slot: np.ndarray, prices: np.ndarray,
+                sizes: np.ndarray, lo: int, hi: int) -> tuple[float, np.ndarray]:
+    """(gap, reduced) for a feasible assignment: gap = primal - dual >= 0 as a sum of
+    non-negative terms; reduced (n, m) = c_ij - p_j - min_k (c_ik - p_k)."""
+    red = cost - prices[cand]
+    red -= red.min(axis=1, keepdims=True)
+    r_assigned = red[np.arange(cand.shape[0]), slot].sum()
+    cs = np.where(prices > 0, prices * (sizes - lo), np.where(prices < 0, -prices * (hi - sizes), 0))
+    return float(r_assigned + cs.sum()), red
+
+
+def _max_excluding(values: np.ndarray, excluded: np.ndarray) -> np.ndarray:
+    """Per row of ``excluded`` (n, m) ids: max of ``values`` over ids not in that row."""
+    order = np.argsort(-values, kind="stable")[: excluded.shape[1] + 1]
+    out = np.full(excluded.shape[0], -np.inf)
+    todo = np.ones(excluded.shape[0], dtype=bool)
+    for k in order:   # at most m + 1 rounds: among the m + 1 largest one is not excluded
+        hit = todo & ~(excluded == k).any(axis=1)
+        out[hit] = values[k]
+        todo &= ~hit
+    return out
+
+
+def _two_smallest_excluding(values: np.ndarray) -> np.ndarray:
+    """out[b] = min over k != b of values[k] (inf when K == 1)."""
+    k = values.shape[0]
+    out = np.full(k, np.inf)
+    if k > 1:
+        order = np.argsort(values, kind="stable")[:2]
+        out[:] = values[order[0]]
+        out[order[0]] = values[order[1]]
+    return out
+
+
+def _certified(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: float,
+               tol: float) -> bool:
+    """True when no fixed point and no non-candidate cluster can improve on ``gap``.
+
+    A fixed point i of cluster b has, for every k != b, reduced cost
+    (v_ik - delta_k) - (v_ib - delta_b) >= z_i + (R_k - delta_k) + (R_b + delta_b) with
+    delta = prices - p0; a non-candidate k of an active point has c_ik - p_k >= floor_i - delta_k.
+    """
+    delta = prices - prob.p0
+    has_fixed = (prob.fixed_counts > 0) & np.isfinite(prob.fixed_excess)
+    if has_fixed.any():
+        r = prob.radius
+        slack = prob.fixed_excess + _two_smallest_excluding(r - delta) + r + delta
+        if (slack[has_fixed] <= gap + tol).any():
+            return False
+    if prob.cand.shape[1] < delta.shape[0] and prob.cand.shape[0]:
+        dmax = _max_excluding(delta, prob.cand.astype(np.intp))
+        if (prob.floor - dmax - red_min <= gap + tol).any():
+            return False
+    return True
+
+
+def solve_sparse(prob: SparseProblem, prices: np.ndarray | None = None,
+                 max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
+    """Solve ``prob`` exactly on its candidate arcs and certify it for the full problem."""
+    n, m = prob.cand.shape
+    k = prob.p0.shape[0]
+    start = prob.p0 if prices is None else prices
+    scale = float(np.abs(prob.cost).max()) if n else 1.0
+    mean_cost = float(np.abs(prob.cost).min(axis=1).mean()) if n else 1.0
+    tol = TOL_REL * max(scale, 1e-300)
+    st = _Ascent(prob, start, EPS_START_REL * max(mean_cost, 1e-300))
+    eps_end = EPS_REL * max(mean_cost, 1e-300)
+    while True:   # eps-scaling: coarse overshoot ends price wars fast, fine overshoot is exact
+        st.run(max_sweeps)
+        if st.eps <= eps_end or st.stuck:
+            break
+        st.eps = max(st.eps * EPS_FACTOR, eps_end)
+        st.reassign()   # drop the coarse phase's eps-slack: every point back to its best
+    cand = st.cand
+    p = st.p
+    if st.stuck:
+        return SparseSolution(st.slot, p, np.inf, False, False, st.steps, 0)
+
+    feasible = bool(((st.size >= prob.lo) & (st.size <= prob.hi)).all())
+    if feasible:
+        gap, red = duality_gap(prob.cost, cand, st.slot, p, st.size, prob.lo, prob.hi)
+        allowed = red <= gap + tol
+    else:   # sweeps ran out: hand every candidate arc to the min-cost flow
+        red = None
+        allowed = np.ones((n, m), dtype=bool)
+    free = np.flatnonzero(allowed.sum(axis=1) > 1)
+    slot = st.slot.copy()
+    if free.size:
+        base = st.size - np.bincount(st.a[free], minlength=k)
+        sub = min_cost_assignment(cand[free], prob.cost[free], allowed[free],
+                                  prob.lo - base, prob.hi - base)
+        if sub is None:
+            return SparseSolution(slot, p, np.inf, False, False, st.steps, int(free.size))
+        slot[free] = sub
+    labels = cand[np.arange(n), slot]
+    sizes = prob.fixed_counts + np.bincount(labels, minlength=k)
+    gap, red = duality_gap(prob.cost, cand, slot, p, sizes, prob.lo, prob.hi)
+    red_min = (prob.cost - p[cand]).min(axis=1)
+    ok = _certified(prob, red_min, p, gap, tol)
+    return SparseSolution(slot, p, gap, ok, True, st.steps, int(free.size))

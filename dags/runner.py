@@ -1,0 +1,112 @@
+"""Run a build spec's stage graph on dask.distributed.
+
+``run_build`` fingerprints every source (content hashes, in parallel), expands the product's graph
+into content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster
+sized to the machine, or an existing scheduler by address), shows a progress bar per stage, and
+finally writes ``BUILD/manifest.json``. Completed tasks are skipped after verifying their
+checksums; a SIGKILLed build re-runs only what had not completed; failed tasks are reported with
+their input and their dependants are not run, while reductions go on with what succeeded.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from distributed import Client, LocalCluster, as_completed
+from tqdm import tqdm
+
+from dags.graph import PRODUCTS, expand
+from dags.manifest import prune_stale, write_manifest
+from dags.spec import load_spec, resolve_sources
+from dags.stages import source_fingerprint
+from dags.tasks import TaskResult, execute
+from schemas.registry import load_datasets
+
+
+@dataclass(frozen=True)
+class BuildReport:
+    results: list[TaskResult]
+    manifest_path: Path
+    dashboard: str | None
+
+    @property
+    def failed(self) -> list[TaskResult]:
+        return [r for r in self.results if not r.ok]
+
+    def counts(self) -> dict[str, Counter]:
+        out: dict[str, Counter] = {}
+        for r in self.results:
+            out.setdefault(r.stage, Counter())["skipped" if r.skipped else "ran" if r.ok else "failed"] += 1
+        return out
+
+
+def remove_partial_files(root: Path) -> int:
+    """Delete temporary files an interrupted run left behind (``.<name>.<pid>.tmp``)."""
+    n = 0
+    for p in root.rglob(".*.tmp"):
+        if p.is_file():
+            p.unlink()
+            n += 1
+    return n
+
+
+def _client(scheduler: str | None, workers: int | None) -> tuple[Client, LocalCluster | None]:
+    if scheduler:
+        return Client(scheduler), None
+    n = workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=40)
+    return Client(cluster), cluster
+
+
+def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers: int | None = None,
+              product: str | None = None, progress: bool = True) -> BuildReport:
+    datasets = load_datasets()
+    spec = load_spec(spec_path, datasets)
+    prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
+    refs = resolve_sources(spec)
+    out.mkdir(parents=True, exist_ok=True)
+    remove_partial_files(out)
+    client, cluster = _client(scheduler, workers)
+    dashboard = client.dashboard_link if scheduler else None
+    try:
+        fingerprints = client.gather(client.map(source_fingerprint, refs, pure=False))
+        tasks = expand(prod, refs, fingerprints, spec.params)
+        futures = {}
+        for task in tasks:
+            futures[task.key] = client.submit(execute, task, str(out), [futures[d] for d in task.deps],
+                                              key=f"{task.stage}-{task.key}", pure=False)
+        bars = {name: tqdm(total=sum(t.stage == name for t in tasks), desc=f"{name:>14s}", unit="task",
+                           disable=not progress, leave=True) for name in prod.stages}
+        results: dict[str, TaskResult] = {}
+        for fut in as_completed(list(futures.values())):
+            r: TaskResult = fut.result()
+            results[r.key] = r
+            bars[r.stage].update(1)
+        for bar in bars.values():
+            bar.close()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    ordered = [results[t.key] for t in tasks]
+    manifest = write_manifest(out, spec, prod, refs, fingerprints, tasks, ordered)
+    prune_stale(out, manifest)
+    return BuildReport(ordered, out / "manifest.json", dashboard)
+
+
+def format_report(report: BuildReport) -> str:
+    """Per-stage counts and seconds, then every failure with its input."""
+    lines = [f"{'stage':>14s} {'ran':>5s} {'skipped':>7s} {'failed':>6s} {'task-s':>8s}"]
+    secs: dict[str, float] = {}
+    for r in report.results:
+        secs[r.stage] = secs.get(r.stage, 0.0) + r.seconds
+    for stage, c in report.counts().items():
+        lines.append(f"{stage:>14s} {c['ran']:5d} {c['skipped']:7d} {c['failed']:6d} {secs[stage]:8.1f}")
+    for r in report.failed:
+        lines.append(f"FAILED {r.stage} [{r.label}]: {r.error}")
+    return "\n".join(lines)
+

@@ -1,0 +1,88 @@
+"""Build specs: which sources go into a build, and with which parameters.
+
+A spec is YAML::
+
+    name: demo
+    sources:
+      - dataset: fleet                 # a name from schemas/datasets.yaml
+        root: data/sample              # relative paths resolve against the working directory
+        glob: "fleet/*/*"              # logs under root; the match relative to root is the
+                                       # source identity (stable when the root moves)
+        robot_instance: "{parent}"     # literal, or {parent} (log's parent folder) / {stem}
+        calibration: "calibration/{robot_instance}.json"   # relative to root
+    params:
+      split: {seed: 0, val: 0.1, test: 0.1}
+      timeline: {max_missing_ticks: 2}
+
+``load_spec`` validates it and ``resolve_sources`` expands the globs in sorted order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from pipeline.ingest.stage import SourceRef
+from schemas.registry import DatasetDef
+
+
+class SpecError(ValueError):
+    """A build spec is malformed."""
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    dataset: str
+    root: Path
+    glob: str
+    robot_instance: str
+    calibration: str | None = None
+
+
+@dataclass(frozen=True)
+class BuildSpec:
+    name: str
+    sources: tuple[SourceSpec, ...]
+    params: dict = field(default_factory=dict)
+    path: Path | None = None
+
+
+def load_spec(path: Path, datasets: dict[str, DatasetDef]) -> BuildSpec:
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise SpecError(f"{path}: cannot read build spec: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("sources"), list) or not data["sources"]:
+        raise SpecError(f"{path}: a build spec needs a non-empty 'sources' list")
+    sources = []
+    for i, src in enumerate(data["sources"]):
+        if not isinstance(src, dict):
+            raise SpecError(f"{path}: sources[{i}] is not a mapping")
+        missing = [k for k in ("dataset", "root", "glob") if k not in src]
+        if missing:
+            raise SpecError(f"{path}: sources[{i}] lacks {', '.join(missing)}")
+        if src["dataset"] not in datasets:
+            raise SpecError(f"{path}: sources[{i}] names unknown dataset {src['dataset']!r} "
+                            f"(known: {', '.join(sorted(datasets))})")
+        sources.append(SourceSpec(src["dataset"], Path(src["root"]), src["glob"],
+                                  str(src.get("robot_instance", f"{src['dataset']}-unknown")), src.get("calibration")))
+    return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path))
+
+
+def _template(text: str, log: Path, robot_instance: str = "") -> str:
+    return text.format(parent=log.parent.name, stem=log.stem, name=log.name, robot_instance=robot_instance)
+
+
+def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
+    """Every log the spec names, in a deterministic order (spec order, then sorted path)."""
+    refs = []
+    for src in spec.sources:
+        for log in sorted(src.root.glob(src.glob)):
+            if log.name.startswith("."):
+                continue  # temporary files of an unfinished write
+            robot = _template(src.robot_instance, log)
+            cal = src.root / _template(src.calibration, log, robot) if src.calibration else None
+            refs.append(SourceRef(log, log.relative_to(src.root).as_posix(), src.dataset, robot, cal))
+    return refs

@@ -1,0 +1,132 @@
+"""Content-keyed, resumable tasks: the unit the runner schedules.
+
+A :class:`Task` names a stage function, its parameters and its inputs (plain values and upstream
+task keys). Its ``key`` is a hash of the stage name and version, the parameters, the input
+fingerprints and the upstream keys, so changing any of them changes the key and nothing else does.
+
+Executing a task (:func:`execute`) calls ``fn(ctx, *args, upstream=[payloads])``; the function
+writes its artefacts atomically under the build root and returns a :class:`TaskOutput`. The runner
+then hashes every artefact and writes the task's marker ``.tasks/<stage>/<key>.json`` last, so a
+task either completed (marker present, checksums match) or is re-run. A task that raises returns a
+failure record instead of raising, so the rest of the graph can go on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MARKER_DIR = ".tasks"
+
+
+@dataclass(frozen=True)
+class Artefact:
+    path: str  # relative to the build root, posix
+    kind: str  # table name (schemas/) or a file kind ("json", "npy", "tar", ...)
+    rows: int | None = None
+
+
+@dataclass(frozen=True)
+class TaskOutput:
+    artefacts: list[Artefact]
+    payload: dict = field(default_factory=dict)  # JSON-able facts for downstream tasks
+
+
+@dataclass(frozen=True)
+class Task:
+    stage: str
+    stage_version: str
+    label: str  # human-readable: what this task works on
+    fn: Callable[..., TaskOutput]
+    args: tuple = ()
+    params: dict = field(default_factory=dict)
+    fingerprint: str = ""  # content hash of the task's non-task inputs
+    deps: tuple[str, ...] = ()
+    tolerates_failed_upstream: bool = False  # reductions go on with what succeeded
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps({"stage": self.stage, "version": self.stage_version, "params": self.params,
+                           "fingerprint": self.fingerprint, "deps": list(self.deps)}, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    key: str
+    stage: str
+    label: str
+    ok: bool
+    skipped: bool  # completed in an earlier run and verified
+    artefacts: list[dict]
+    payload: dict
+    error: str = ""
+    seconds: float = 0.0
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while block := fh.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def marker_path(root: Path, task: Task) -> Path:
+    return root / MARKER_DIR / task.stage / f"{task.key}.json"
+
+
+def _verified(root: Path, marker: Path) -> dict | None:
+    """The marker's record if every artefact it lists still has its checksum, else None."""
+    try:
+        record = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return None
+    for art in record["artefacts"]:
+        p = root / art["path"]
+        if not p.is_file() or file_sha256(p) != art["sha256"]:
+            return None
+    return record
+
+
+def write_json_atomic(data: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
+    """Run a task unless a verified marker says it is done; never raises."""
+    failed = [u for u in upstream if not u.ok]
+    if failed and not task.tolerates_failed_upstream:
+        return TaskResult(task.key, task.stage, task.label, False, False, [], {},
+                          f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
+    root_path = Path(root)
+    marker = marker_path(root_path, task)
+    start = time.perf_counter()
+    record = _verified(root_path, marker) if marker.exists() else None
+    if record is not None:
+        return TaskResult(task.key, task.stage, task.label, True, True, record["artefacts"], record["payload"],
+                          seconds=time.perf_counter() - start)
+    try:
+        out = task.fn(root_path, *task.args, upstream=upstream, **task.params)
+        artefacts = [{"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(root_path / a.path)}
+                     for a in out.artefacts]
+    except Exception as exc:  # noqa: BLE001 - a failing task is reported, not fatal to the build
+        detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+        return TaskResult(task.key, task.stage, task.label, False, False, [], {}, f"{detail}{where}",
+                          time.perf_counter() - start)
+    write_json_atomic({"stage": task.stage, "key": task.key, "label": task.label, "deps": list(task.deps),
+                       "artefacts": artefacts, "payload": out.payload}, marker)
+    return TaskResult(task.key, task.stage, task.label, True, False, artefacts, out.payload,
+                      seconds=time.perf_counter() - start)

@@ -1,0 +1,54 @@
+"""Ingest many sources into one output folder, one source at a time (the build DAG runs the same
+per-source function as parallel tasks).
+
+Layout under ``out_dir``: ``timeline/<episode_id>.parquet`` per episode, ``episodes.parquet`` and
+``quarantine.parquet`` merged over all sources in source order. All writes are atomic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import pyarrow as pa
+from tqdm import tqdm
+
+from pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result, write_parquet_atomic
+from pipeline.timeline import TimelineConfig
+from schemas.registry import DatasetDef, Embodiment
+from schemas.validate import conform, schema_for
+
+
+def merge_tables(tables: Sequence[pa.Table], table_name: str) -> pa.Table:
+    """Concatenate per-source tables of one schema (an empty table when there are none)."""
+    if not tables:
+        return conform(pa.Table.from_pylist([], schema=schema_for(table_name)), table_name)
+    return conform(pa.concat_tables(tables), table_name)
+
+
+def ingest_sources(refs: Sequence[SourceRef], datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment],
+                   out_dir: Path, timeline_cfg: TimelineConfig = TimelineConfig(),
+                   split_cfg: SplitConfig = SplitConfig(), progress: bool = True) -> list[dict]:
+    """Ingest each source, write timelines, then the merged episodes and quarantine tables."""
+    results: list[IngestResult] = []
+    for ref in tqdm(refs, desc="ingest", unit="log", disable=not progress):
+        result = ingest_log(ref, datasets, embodiments, timeline_cfg, split_cfg)
+        write_ingest_result(result, out_dir)
+        results.append(result)
+    write_parquet_atomic(merge_tables([r.episodes for r in results], "episodes"), out_dir / "episodes.parquet")
+    write_parquet_atomic(merge_tables([r.quarantine for r in results], "quarantine"), out_dir / "quarantine.parquet")
+    return [r.summary for r in results]
+
+
+def format_summary(summaries: Sequence[dict]) -> str:
+    """Per-dataset table: logs, episodes, hours, ticks, quarantine rows."""
+    per: dict[str, dict] = {}
+    for s in summaries:
+        d = per.setdefault(s.get("dataset", "?"), {"logs": 0, "episodes": 0, "hours": 0.0, "ticks": 0, "quarantined": 0})
+        d["logs"] += 1
+        for k in ("episodes", "hours", "ticks", "quarantined"):
+            d[k] += s.get(k, 0)
+    lines = [f"{'dataset':14s} {'logs':>5s} {'episodes':>8s} {'hours':>8s} {'ticks':>8s} {'quarantined':>11s}"]
+    for name, d in sorted(per.items()):
+        lines.append(f"{name:14s} {d['logs']:5d} {d['episodes']:8d} {d['hours']:8.3f} {d['ticks']:8d} {d['quarantined']:11d}")
+    return "\n".join(lines)

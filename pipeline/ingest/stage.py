@@ -1,0 +1,168 @@
+"""Ingest stage: one source log -> episodes, 20 Hz timelines and quarantine rows.
+
+Inputs: a :class:`SourceRef` (where the log is, its dataset-relative identity, dataset, robot
+instance and calibration file) and the registries. Outputs (:class:`IngestResult`): an
+``episodes`` table, one ``timeline`` table per episode and a ``quarantine`` table, all conforming
+to ``schemas/``. Nothing raises for bad input: an unusable log yields no episodes and a quarantine
+row naming the file and the reason.
+
+Ids: ``episode_id`` = sha256 of (dataset, source identity, segment index), truncated to 16 hex;
+``split`` = a seeded hash of the episode id, so adding logs never moves existing episodes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.ingest.gnm_folder import read_gnm_folder
+from pipeline.ingest.raw import Problem, RawLog, SourceError
+from pipeline.ingest.rosbags_reader import read_rosbags_log
+from pipeline.timeline import EpisodeTimeline, TimelineConfig, build_timelines
+from schemas.registry import DatasetDef, Embodiment
+from schemas.validate import conform, schema_for
+
+STAGE = "ingest"
+STAGE_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class SourceRef:
+    path: Path
+    source: str
+    dataset: str
+    robot_instance: str
+    calibration: Path | None = None
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    seed: int = 0
+    val: float = 0.1
+    test: float = 0.1
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    episodes: pa.Table
+    timelines: dict[str, pa.Table]
+    quarantine: pa.Table
+    summary: dict = field(default_factory=dict)
+
+
+def sha256_of(path: Path) -> str:
+    """Content hash of a file, or of a directory's files (names relative to it, sorted)."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for f in files:
+        if path.is_dir():
+            h.update(f.relative_to(path).as_posix().encode() + b"\0")
+        with f.open("rb") as fh:
+            while block := fh.read(1 << 20):
+                h.update(block)
+    return h.hexdigest()
+
+
+def episode_id(dataset: str, source: str, segment_index: int) -> str:
+    return hashlib.sha256(f"{dataset}\0{source}\0{segment_index}".encode()).hexdigest()[:16]
+
+
+def split_of(ep_id: str, cfg: SplitConfig) -> str:
+    u = int.from_bytes(hashlib.sha256(f"{cfg.seed}:{ep_id}".encode()).digest()[:8], "big") / 2 ** 64
+    return "test" if u < cfg.test else "val" if u < cfg.test + cfg.val else "train"
+
+
+def calibration_id(path: Path) -> str:
+    """Hash of the calibration's canonical JSON (key order and whitespace do not matter)."""
+    return hashlib.sha256(json.dumps(json.loads(path.read_text()), sort_keys=True).encode()).hexdigest()
+
+
+def read_source(ref: SourceRef, ds: DatasetDef, digest: str) -> RawLog:
+    if ds.adapter in ("ros1_bag", "ros2_mcap"):
+        return read_rosbags_log([ref.path], ds, ref.source, ref.robot_instance, digest)
+    if ds.adapter == "gnm_folder":
+        return read_gnm_folder(ref.path, ds, ref.source, ref.robot_instance, digest)
+    raise SourceError("unreadable", f"{ref.source}: dataset {ds.name!r} has unknown adapter {ds.adapter!r}")
+
+
+def _quarantine(ref: SourceRef, problems: list[Problem]) -> pa.Table:
+    rows = [{"source": ref.source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": None,
+             "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for p in problems]
+    return conform(pa.Table.from_pylist(rows, schema=schema_for("quarantine")), "quarantine")
+
+
+def _timeline_table(ep_id: str, ep: EpisodeTimeline) -> pa.Table:
+    n = ep.n_ticks
+    lat = pa.array(ep.lat_deg, mask=np.isnan(ep.lat_deg))
+    lon = pa.array(ep.lon_deg, mask=np.isnan(ep.lon_deg))
+    return conform(pa.table({
+        "episode_id": [ep_id] * n, "tick": np.arange(n, dtype=np.int32), "t_ns": ep.t_ns,
+        "x_m": ep.x_m, "y_m": ep.y_m, "yaw_rad": ep.yaw_rad, "v_mps": ep.v_mps, "w_radps": ep.w_radps,
+        "lat_deg": lat, "lon_deg": lon, "control_mode": ep.control_mode, "frame_index": ep.frame_index,
+        "frame_offset_ns": ep.frame_offset_ns, "valid": ep.valid}), "timeline")
+
+
+def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment],
+               timeline_cfg: TimelineConfig = TimelineConfig(), split_cfg: SplitConfig = SplitConfig()) -> IngestResult:
+    """Ingest one log; never raises for bad input (see module docstring)."""
+    ds = datasets[ref.dataset]
+    emb = embodiments[ds.embodiment]
+    empty = conform(pa.Table.from_pylist([], schema=schema_for("episodes")), "episodes")
+    try:
+        if not ref.path.exists():
+            raise SourceError("unreadable", f"{ref.source}: {ref.path} does not exist")
+        cal_id = ""
+        if ds.camera is not None and ds.camera.calibration == "per_instance":
+            if ref.calibration is None or not ref.calibration.is_file():
+                raise SourceError("missing_calibration", f"{ref.source}: no calibration for robot "
+                                  f"{ref.robot_instance!r} (looked for {ref.calibration})")
+            cal_id = calibration_id(ref.calibration)
+        digest = sha256_of(ref.path)
+        raw = read_source(ref, ds, digest)
+    except SourceError as err:
+        q = _quarantine(ref, [Problem(err.reason, err.detail)])
+        return IngestResult(empty, {}, q, {"source": ref.source, "dataset": ds.name, "episodes": 0, "ticks": 0,
+                                           "hours": 0.0, "quarantined": 1})
+    result = build_timelines(raw, emb.max_speed_mps, emb.max_yaw_rate_radps, timeline_cfg)
+    timelines: dict[str, pa.Table] = {}
+    rows = []
+    for ep in result.episodes:
+        ep_id = episode_id(ds.name, ref.source, ep.segment_index)
+        timelines[ep_id] = _timeline_table(ep_id, ep)
+        rows.append({
+            "episode_id": ep_id, "dataset": ds.name, "dataset_id": ds.id, "embodiment_id": emb.id,
+            "robot_instance": ref.robot_instance, "source": ref.source, "source_sha256": digest,
+            "segment_index": ep.segment_index, "t_start_ns": ep.t_start_ns, "n_ticks": ep.n_ticks,
+            "duration_s": ep.n_ticks * timeline_cfg.tick_ns / 1e9, "camera_rate_hz": result.camera_rate_hz,
+            "odom_rate_hz": result.odom_rate_hz, "stamp_source": raw.stamp_source,
+            "frame_tolerance_ns": result.frame_tolerance_ns, "has_gps": bool(np.isfinite(ep.lat_deg).any()),
+            "has_control_mode": bool((ep.control_mode >= 0).any()), "has_plan": "plan" in raw.topics,
+            "calibration_id": cal_id, "split": split_of(ep_id, split_cfg)})
+    episodes = conform(pa.Table.from_pylist(rows, schema=schema_for("episodes")), "episodes") if rows else empty
+    q = _quarantine(ref, result.problems)
+    summary = {"source": ref.source, "dataset": ds.name, "episodes": len(rows),
+               "ticks": int(sum(r["n_ticks"] for r in rows)), "hours": sum(r["duration_s"] for r in rows) / 3600,
+               "quarantined": q.num_rows}
+    return IngestResult(episodes, timelines, q, summary)
+
+
+def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    """Write under a temporary name in the same folder, then rename: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+def write_ingest_result(result: IngestResult, out_dir: Path) -> None:
+    """``out_dir/timeline/<episode_id>.parquet`` for each episode (episodes and quarantine are
+    merged across sources by the caller)."""
+    for ep_id, table in sorted(result.timelines.items()):
+        write_parquet_atomic(table, out_dir / "timeline" / f"{ep_id}.parquet")

@@ -1,0 +1,419 @@
+"""Render what a robot-mounted camera sees in a synthetic Scene.
+
+Frames: world (REP-103, z up, ground z = 0) -> robot base at pose (x_m, y_m, yaw_rad) on the ground ->
+camera optical frame via ``CameraMount.T_base_optical()`` -> pixels via the camera model. Pixel
+(row i, column j) shows the scene along the ray of pixel centre (u, v) = (j, i), point-sampled, so a
+world point appears exactly where ``Renderer.project_world_points`` puts it.
+
+How it stays fast: the robot only translates and yaws on flat ground, so every pixel's ray, and
+where it meets the ground in the ROBOT frame, is fixed per camera and precomputed. A frame is then a
+2D rigid transform of those ground points plus texture lookups (cv2.remap), a static sky, and ray
+casts against objects only inside the pixel blocks whose rays can reach each object.
+
+Ground anti-aliasing: each pixel's ground footprint is fixed too, so each pixel reads one mip level
+of the ground texture chosen from it (stochastically dithered between the two nearest levels to hide
+level seams). Level 0 is read nearest-neighbour, which reproduces texel-aligned edges exactly;
+coarser levels bilinearly. Pixels whose footprint exceeds the coarsest level get the mean ground
+colour, so distant ground fades to it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.sample_data.scene import Pedestrian, Post, Scene
+from pipeline.video.camera import CameraModel, CameraMount
+
+_LOD_MAX = 7  # coarsest mip level (texel 2**7 * texel_m); beyond it the mean colour
+_COMPACT_WIDTH = 2048  # row length of the packed per-level ground buffers
+_BLOCK_PX = 16  # side of the pixel blocks used to find which pixels can see an object
+_MAX_TEXTURE_PX = 32000  # cv2.remap handles source coordinates below 2**15
+_AMBIENT = 0.45  # object shading: ambient share, the rest is Lambertian sunlight
+_LEG_FRACTION = 0.45  # lower part of a pedestrian box, drawn darker (trousers)
+_LEG_SHADE = 0.55
+
+
+@dataclass(frozen=True)
+class _GroundLevel:
+    """One mip level: the pixels that read it and the (padded, periodic) texture they read."""
+
+    texture: np.ndarray  # (n + 2 pad, n + 2 pad, 3) uint8; texel [pad + j, pad + i] <-> world square (i, j)
+    texel_m: float
+    pad_texels: int
+    robot_xy: np.ndarray  # (rows, _COMPACT_WIDTH, 2) float32 ground points in the robot frame, packed
+    row0: int  # first row of this level in the packed colour buffer
+    interpolation: int
+
+
+def _rot_z(yaw_rad: float) -> np.ndarray:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _pixel_grid(width: int, height: int) -> np.ndarray:
+    """(H*W, 2) pixel centres (u, v) in raster order."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+def _smooth_side_diff(g: np.ndarray, axis: int) -> np.ndarray:
+    """Per-pixel derivative of the (H, W, 2) ground map along an axis: the shorter of the forward and
+    backward differences, so image borders, the horizon and lens seams use their smooth side (inf
+    where neither side exists)."""
+    d = np.diff(g, axis=axis)
+    norm = np.linalg.norm(d, axis=-1)
+    norm = np.where(np.isfinite(norm), norm, np.inf)
+    pad_end = [(0, 0)] * 3
+    pad_start = [(0, 0)] * 3
+    pad_end[axis], pad_start[axis] = (0, 1), (1, 0)
+    fwd = np.pad(d, pad_end, constant_values=np.inf)
+    bwd = np.pad(d, pad_start, constant_values=np.inf)
+    n_fwd = np.pad(norm, pad_end[:2], constant_values=np.inf)
+    n_bwd = np.pad(norm, pad_start[:2], constant_values=np.inf)
+    return np.where((n_fwd <= n_bwd)[..., None], fwd, bwd)
+
+
+def _ground_footprint_m(ground_xy: np.ndarray) -> np.ndarray:
+    """(H, W) side of the ground area one pixel covers, sqrt(|det d(ground)/d(pixel)|), metres."""
+    du = _smooth_side_diff(ground_xy, axis=1)
+    dv = _smooth_side_diff(ground_xy, axis=0)
+    with np.errstate(invalid="ignore"):
+        area = np.abs(du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0])
+    return np.sqrt(np.where(np.isfinite(area), area, np.inf))
+
+
+def _mip_pyramid(texture: np.ndarray, levels: int) -> list[np.ndarray]:
+    """Box-filtered halvings of a periodic texture (exact 2x2 means keep the period)."""
+    pyramid = [texture]
+    for _ in range(levels):
+        n = pyramid[-1].shape[0] // 2
+        pyramid.append(cv2.resize(pyramid[-1], (n, n), interpolation=cv2.INTER_AREA))
+    return pyramid
+
+
+def _pack_levels(pyramid: list[np.ndarray], level: np.ndarray, ground_xy: np.ndarray, texel_m: float
+                 ) -> tuple[list[_GroundLevel], np.ndarray]:
+    """Group the pixels by mip level and pack each group's robot-frame ground points into rows of
+    _COMPACT_WIDTH. Returns the levels and the (H*W, 2) int16 gather map from each pixel to its
+    packed colour (-1 for pixels that read no level)."""
+    levels: list[_GroundLevel] = []
+    gather = np.full((level.size, 2), -1, dtype=np.int16)
+    row0 = 0
+    for lod, tex in enumerate(pyramid):
+        idx = np.flatnonzero(level == lod)
+        if idx.size == 0:
+            continue
+        lod_texel_m = texel_m * 2**lod
+        # Padding covers every point the pixels can reach from a pose folded into one period.
+        pad = math.ceil(float(np.linalg.norm(ground_xy[idx], axis=1).max()) / lod_texel_m) + 2
+        if tex.shape[0] + 2 * pad > _MAX_TEXTURE_PX:
+            raise ValueError(f"mip level {lod} would need a {tex.shape[0] + 2 * pad}px texture")
+        rows = -(-idx.size // _COMPACT_WIDTH)
+        packed = np.zeros((rows * _COMPACT_WIDTH, 2), dtype=np.float32)
+        packed[: idx.size] = ground_xy[idx]
+        k = np.arange(idx.size)
+        gather[idx, 0] = k % _COMPACT_WIDTH
+        gather[idx, 1] = row0 + k // _COMPACT_WIDTH
+        levels.append(_GroundLevel(
+            texture=np.pad(tex, ((pad, pad), (pad, pad), (0, 0)), mode="wrap"),
+            texel_m=lod_texel_m, pad_texels=pad, robot_xy=packed.reshape(rows, _COMPACT_WIDTH, 2),
+            row0=row0, interpolation=cv2.INTER_NEAREST if lod == 0 else cv2.INTER_LINEAR))
+        row0 += rows
+    return levels, gather
+
+
+@dataclass(frozen=True)
+class _Blocks:
+    """The image cut into _BLOCK_PX x _BLOCK_PX blocks, for finding the pixels that can see an object.
+
+    Per block: its pixels' flat indices (the sentinel H*W for padding and invalid pixels), their
+    base-frame ray components, and the azimuth/elevation intervals holding those rays.
+    """
+
+    pixels: np.ndarray  # (nb, B*B) int32
+    dx: np.ndarray  # (nb, B*B) float32, and dy, dz alike
+    dy: np.ndarray
+    dz: np.ndarray
+    azimuth_cos: np.ndarray  # (nb,) cos and sin of the azimuth interval centre
+    azimuth_sin: np.ndarray
+    half_width_cos: np.ndarray  # (nb,) cos and sin of its half width (<= pi/2)
+    half_width_sin: np.ndarray
+    full_turn: np.ndarray  # (nb,) bool: the block may hold any azimuth
+    elevation_lo_rad: np.ndarray  # (nb,) +inf for blocks without valid rays
+    elevation_hi_rad: np.ndarray
+
+
+def _wrap_rad(a: np.ndarray) -> np.ndarray:
+    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+
+
+def _make_blocks(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> _Blocks:
+    b = _BLOCK_PX
+    nby, nbx = -(-height // b), -(-width // b)
+    sentinel = height * width
+    index = np.full((nby * b, nbx * b), sentinel, dtype=np.int64)
+    index[:height, :width] = np.where(valid, np.arange(sentinel), sentinel).reshape(height, width)
+    pixels = index.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby * nbx, b * b)
+    ok = pixels < sentinel
+    padded = np.concatenate([rays, [(0.0, 0.0, 1.0)]])
+    d = padded[pixels]  # (nb, B*B, 3)
+    horizontal = np.hypot(d[..., 0], d[..., 1])
+    azimuth = np.arctan2(d[..., 1], d[..., 0])
+    mean = np.where(ok[..., None], d[..., :2] / np.maximum(horizontal, 1e-12)[..., None], 0.0).sum(axis=1)
+    centre = np.arctan2(mean[:, 1], mean[:, 0])
+    spread = np.where(ok, np.abs(_wrap_rad(azimuth - centre[:, None])), 0.0).max(axis=1)
+    near_vertical = (ok & (horizontal < 1e-6)).any(axis=1)
+    # A block spanning more than a half turn (around the zenith or nadir) may hold any azimuth.
+    full_turn = near_vertical | (spread + 1e-5 > np.pi / 2)
+    half_width = np.where(full_turn, np.pi / 2, spread + 1e-5)
+    elevation = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
+    lo = np.where(ok, elevation, np.inf).min(axis=1) - 1e-5
+    hi = np.where(ok, elevation, -np.inf).max(axis=1) + 1e-5
+    d32 = d.astype(np.float32)
+    return _Blocks(pixels.astype(np.int32), d32[..., 0].copy(), d32[..., 1].copy(), d32[..., 2].copy(),
+                   np.cos(centre), np.sin(centre), np.cos(half_width), np.sin(half_width), full_turn, lo, hi)
+
+
+def _finest_pixel_rad(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> float:
+    """Smallest angle between the rays of horizontally or vertically adjacent valid pixels."""
+    grid = rays.reshape(height, width, 3)
+    ok = valid.reshape(height, width)
+    cosines = [np.einsum("ijc,ijc->ij", grid[:, 1:], grid[:, :-1])[ok[:, 1:] & ok[:, :-1]],
+               np.einsum("ijc,ijc->ij", grid[1:], grid[:-1])[ok[1:] & ok[:-1]]]
+    largest = max((float(c.max()) for c in cosines if c.size), default=1.0)
+    return math.acos(min(largest, 1.0))
+
+
+def _angular_extent(rel_xy: np.ndarray, radius: np.ndarray, z_top: np.ndarray, oz: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Azimuth centre, half width and elevation range that contain vertical cylinders (axis at rel_xy
+    from the lens, radius, z in [0, z_top]) seen from a lens at height oz. Radians, (n,) each."""
+    rho = np.hypot(rel_xy[:, 0], rel_xy[:, 1])
+    inside = rho <= radius * 1.001 + 1e-6
+    near, far = np.maximum(rho - radius, 1e-9), rho + radius
+    dz_lo, dz_hi = -oz, z_top - oz
+    lo = np.arctan2(dz_lo, np.where(dz_lo < 0, near, far))
+    hi = np.arctan2(dz_hi, np.where(dz_hi > 0, near, far))
+    half_width = np.arcsin(np.clip(radius / np.where(inside, 1.0, rho), 0.0, 1.0)) + 1e-5
+    return (np.arctan2(rel_xy[:, 1], rel_xy[:, 0]), np.where(inside, np.pi, half_width),
+            np.where(inside, -np.pi / 2, lo - 1e-5), np.where(inside, np.pi / 2, hi + 1e-5))
+
+
+def _cylinder_hits(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, qx: float, qy: float, oz: float,
+                   radius: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """First entry of rays from (0, 0, oz) along unit (dx, dy, dz) into the vertical cylinder with axis
+    at (qx, qy), z in [0, height]: distance t (inf for a miss or from inside) and whether the entry is
+    through the top cap."""
+    a = dx * dx + dy * dy
+    b = dx * qx + dy * qy
+    c = qx * qx + qy * qy - radius * radius
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (b - np.sqrt(disc)) / a
+        z = oz + t_side * dz
+        t = np.where((disc >= 0) & (t_side > 0) & (z >= 0) & (z <= height), t_side, np.inf)
+        cap = np.zeros(t.shape, dtype=bool)
+        if oz > height:  # the top cap is visible from above
+            t_cap = (height - oz) / dz
+            cx, cy = t_cap * dx - qx, t_cap * dy - qy
+            cap = (dz < 0) & (cx * cx + cy * cy <= radius * radius) & (t_cap < t)
+            t = np.where(cap, t_cap, t)
+    return t, cap
+
+
+def _box_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: np.ndarray, hi: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """First entry of rays from the origin along d = (dx, dy, dz) into the axis-aligned box [lo, hi]:
+    distance t (inf for a miss, or when the origin is inside) and the entry face's axis (0, 1, 2)."""
+    t_near = np.full(d[0].shape, -np.inf, dtype=np.float32)
+    t_far = np.full(d[0].shape, np.inf, dtype=np.float32)
+    axis = np.zeros(d[0].shape, dtype=np.int8)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(3):
+            t1, t2 = lo[k] / d[k], hi[k] / d[k]
+            entry = np.fmin(t1, t2)
+            axis = np.where(entry > t_near, np.int8(k), axis)
+            t_near = np.fmax(t_near, entry)
+            t_far = np.fmin(t_far, np.fmax(t1, t2))
+    hit = (t_near <= t_far) & (t_near > 0)
+    return np.where(hit, t_near, np.inf), axis
+
+
+def _post_fragments(post: Post, d: tuple[np.ndarray, np.ndarray, np.ndarray], q: tuple[float, float],
+                    oz: float, sun: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Hit distance (inf for a miss) and shading factor of rays d from the lens, at height oz and
+    xy q from the post's axis (world-aligned)."""
+    t, cap = _cylinder_hits(*d, *q, oz, post.radius_m, post.height_m)
+    with np.errstate(invalid="ignore"):
+        side = ((t * d[0] - q[0]) * sun[0] + (t * d[1] - q[1]) * sun[1]) / post.radius_m
+    return t, _AMBIENT + (1 - _AMBIENT) * np.maximum(np.where(cap, sun[2], side), 0.0)
+
+
+def _pedestrian_fragments(ped: Pedestrian, d: tuple[np.ndarray, np.ndarray, np.ndarray],
+                          q: tuple[float, float], oz: float, sun: tuple[float, float, float]
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """As _post_fragments for a pedestrian box centred at q; its lower part is darker (legs)."""
+    half_x, half_y = ped.length_m / 2, ped.width_m / 2
+    t, axis = _box_hits(d, (q[0] - half_x, q[1] - half_y, -oz), (q[0] + half_x, q[1] + half_y, ped.height_m - oz))
+    facing = -np.sign(np.choose(axis, d)) * np.asarray(sun, np.float32)[axis]
+    with np.errstate(invalid="ignore"):
+        legs = oz + t * d[2] < _LEG_FRACTION * ped.height_m
+    return t, (_AMBIENT + (1 - _AMBIENT) * np.maximum(facing, 0.0)) * np.where(legs, _LEG_SHADE, 1.0)
+
+
+class Renderer:
+    """Renders ``scene`` through ``camera`` mounted on the robot at ``mount``.
+
+    All per-camera work happens here, once; ``render`` does not modify the instance, so a Renderer
+    may be shared. ``ground_texture`` may pass a precomputed ``scene.ground_texture()`` (it must be
+    that scene's) so several cameras of one scene build it once.
+    """
+
+    def __init__(self, camera: CameraModel, mount: CameraMount, scene: Scene,
+                 ground_texture: np.ndarray | None = None) -> None:
+        self.camera, self.mount, self.scene = camera, mount, scene
+        h, w = camera.height, camera.width
+        T = mount.T_base_optical()
+        self._R_base_optical = T[:3, :3]
+        self._origin = T[:3, 3]
+        rays_opt, valid = camera.unproject(_pixel_grid(w, h))
+        rays = rays_opt @ self._R_base_optical.T
+        self._blocks = _make_blocks(rays, valid, h, w)
+        self._pixel_rad = _finest_pixel_rad(rays, valid, h, w)
+        peds = scene.pedestrians
+        self._post_xy = np.array([(p.x_m, p.y_m) for p in scene.posts]).reshape(-1, 2)
+        # Objects as vertical cylinders for culling: posts exactly, pedestrian boxes circumscribed.
+        self._object_radius = np.array([p.radius_m for p in scene.posts]
+                                       + [0.5 * math.hypot(q.length_m, q.width_m) for q in peds])
+        self._object_top = np.array([p.height_m for p in scene.posts] + [q.height_m for q in peds])
+
+        oz = self._origin[2]
+        hits = valid & (rays[:, 2] < 0) & (oz > 0)
+        t_hit = np.where(hits, -oz / np.where(hits, rays[:, 2], -1.0), 0.0)
+        ground = np.where(hits[:, None], self._origin[:2] + t_hit[:, None] * rays[:, :2], np.nan)
+        footprint = _ground_footprint_m(ground.reshape(h, w, 2)).ravel()
+
+        texture = scene.ground_texture() if ground_texture is None else ground_texture
+        n = texture.shape[0]
+        levels = min(_LOD_MAX, (n & -n).bit_length() - 1)  # halvings that keep the period exact
+        dither = np.random.default_rng(0).random(h * w)  # static: same pixels, same level, every frame
+        with np.errstate(divide="ignore", invalid="ignore"):
+            level = np.floor(np.log2(footprint / scene.texel_m) + dither)
+        level = np.where(hits & np.isfinite(level), np.maximum(level, 0), levels + 1).astype(int)
+        self._levels, gather = _pack_levels(_mip_pyramid(texture, levels), level, ground, scene.texel_m)
+        self._packed_rows = sum(lvl.robot_xy.shape[0] for lvl in self._levels)
+        textured_rows = np.flatnonzero((level <= levels).reshape(h, w).any(axis=1))
+        self._band = (int(textured_rows[0]), int(textured_rows[-1]) + 1) if textured_rows.size else (0, 0)
+        self._gather = gather.reshape(h, w, 2)[self._band[0]:self._band[1]].copy()
+
+        # Flat (H*W + 1) buffers: the extra last entry is the sentinel that padding pixels point at.
+        far_bgr = texture.reshape(-1, 3).mean(axis=0)
+        elevation = np.clip(rays[:, 2], 0.0, 1.0)[:, None] ** 0.6
+        sky = (1 - elevation) * np.asarray(scene.sky_horizon_bgr) + elevation * np.asarray(scene.sky_zenith_bgr)
+        background = np.where(hits[:, None], far_bgr, sky)
+        background[~valid] = 0.0
+        self._background = np.rint(np.concatenate([background, [(0.0, 0.0, 0.0)]])).astype(np.uint8)
+        depth = np.where(hits, t_hit, np.inf)
+        depth[~valid] = 0.0  # nothing is nearer than 0: invalid pixels are never drawn over
+        self._depth = np.concatenate([depth, [0.0]]).astype(np.float32)
+
+    def project_world_points(self, points_world: np.ndarray, x_m: float, y_m: float, yaw_rad: float
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) -> pixels (N, 2) and validity (camera model's; ignores occlusion) with
+        the robot at (x_m, y_m, yaw_rad)."""
+        p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        base = (p - (x_m, y_m, 0.0)) @ _rot_z(yaw_rad)  # row-vector form of Rz(yaw)^T (p - pose)
+        optical = (base - self._origin) @ self._R_base_optical
+        return self.camera.project(optical)
+
+    def render(self, x_m: float, y_m: float, yaw_rad: float, t_s: float) -> np.ndarray:
+        """(H, W, 3) uint8 BGR image seen with the robot at world pose (x_m, y_m, yaw_rad) at time t_s."""
+        h, w = self.camera.height, self.camera.width
+        flat = self._background.copy()
+        image = flat[: h * w].reshape(h, w, 3)
+        if self._packed_rows:
+            self._draw_ground(image, x_m, y_m, yaw_rad)
+        self._draw_objects(flat, x_m, y_m, yaw_rad, t_s)
+        gain = self.scene.lighting_gain_bgr(t_s)
+        lut = np.clip(np.rint(np.arange(256.0)[:, None] * gain), 0, 255).astype(np.uint8)
+        return cv2.LUT(image, lut.reshape(256, 1, 3))
+
+    def _draw_ground(self, image: np.ndarray, x_m: float, y_m: float, yaw_rad: float) -> None:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        period = self.scene.period_m
+        # Fold the pose into one period (float64) so texture coordinates stay small and exact.
+        x0, y0 = math.fmod(x_m, period) % period, math.fmod(y_m, period) % period
+        packed = np.empty((self._packed_rows, _COMPACT_WIDTH, 3), dtype=np.uint8)
+        for lvl in self._levels:
+            k = 1.0 / lvl.texel_m
+            shift = lvl.pad_texels - 0.5  # texel centres sit at integer map coordinates
+            to_texels = np.array([[c * k, -s * k, x0 * k + shift], [s * k, c * k, y0 * k + shift]])
+            maps = cv2.transform(lvl.robot_xy, to_texels)
+            rows = lvl.robot_xy.shape[0]
+            cv2.remap(lvl.texture, maps, None, lvl.interpolation,
+                      dst=packed[lvl.row0:lvl.row0 + rows], borderMode=cv2.BORDER_REPLICATE)
+        r0, r1 = self._band
+        cv2.remap(packed, self._gather, None, cv2.INTER_NEAREST, dst=image[r0:r1],
+                  borderMode=cv2.BORDER_TRANSPARENT)
+
+    def _draw_objects(self, flat: np.ndarray, x_m: float, y_m: float, yaw_rad: float, t_s: float) -> None:
+        """Ray-cast posts and pedestrians into ``flat`` ((H*W + 1, 3) image), nearest hit wins."""
+        scene = self.scene
+        posts, peds = scene.posts, scene.pedestrians
+        if not posts and not peds:
+            return
+        n_posts = len(posts)
+        xy = np.concatenate([self._post_xy, scene.pedestrian_xy(t_s)])
+        rot = _rot_z(yaw_rad)
+        cam = np.array([x_m, y_m, 0.0]) + rot @ self._origin
+        oz = float(cam[2])
+        rel = xy - cam[:2]  # world-aligned, lens at the origin
+        # Objects narrower than half the finest pixel could only flicker in and out: skip them.
+        near = np.hypot(rel[:, 0], rel[:, 1]) - self._object_radius
+        candidates = np.flatnonzero(2 * self._object_radius >= 0.5 * self._pixel_rad * np.maximum(near, 1e-9))
+        if candidates.size == 0:
+            return
+        az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], self._object_radius[candidates],
+                                                       self._object_top[candidates], oz)
+        seen = self._blocks_seeing(az, half_width, el_lo, el_hi)
+        visible = np.flatnonzero(seen.any(axis=1))
+        if visible.size == 0:
+            return
+        depth = self._depth.copy()
+        blk = self._blocks
+        el, azs = scene.sun_elevation_rad, scene.sun_azimuth_rad
+        sun = (math.cos(el) * math.cos(azs), math.cos(el) * math.sin(azs), math.sin(el))
+        c, s = np.float32(rot[0, 0]), np.float32(rot[1, 0])
+        for j in visible:
+            i = int(candidates[j])
+            sel = np.flatnonzero(seen[j])
+            pix = blk.pixels[sel].ravel()
+            bx, by, dz = blk.dx[sel].ravel(), blk.dy[sel].ravel(), blk.dz[sel].ravel()
+            d = (c * bx - s * by, s * bx + c * by, dz)  # base -> world-aligned directions
+            q = (float(rel[i, 0]), float(rel[i, 1]))
+            if i < n_posts:
+                t, shade, bgr = *_post_fragments(posts[i], d, q, oz, sun), posts[i].colour_bgr
+            else:
+                t, shade, bgr = *_pedestrian_fragments(peds[i - n_posts], d, q, oz, sun), peds[i - n_posts].colour_bgr
+            nearer = t < depth[pix]
+            target = pix[nearer]
+            depth[target] = t[nearer]
+            flat[target] = np.clip(np.rint(shade[nearer, None] * np.asarray(bgr, np.float32)), 0, 255)
+
+    def _blocks_seeing(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray,
+                       el_hi: np.ndarray) -> np.ndarray:
+        """(objects, blocks) bool: the block's rays and the object's angular extent overlap."""
+        blk = self._blocks
+        # |wrap(a_b - a_o)| <= w_b + w_o  <=>  cos(a_b - a_o) >= cos(w_b + w_o) while w_b + w_o <= pi;
+        # both cosines expand into products of per-block and per-object terms (broadcast, not BLAS:
+        # a threaded matmul of this shape costs more than it saves).
+        # float64: near cos = 1, float32 would blur the test by more than the 1e-5 rad margins.
+        cos_delta = np.cos(az)[:, None] * blk.azimuth_cos + np.sin(az)[:, None] * blk.azimuth_sin
+        cos_sum = np.cos(half_width)[:, None] * blk.half_width_cos - np.sin(half_width)[:, None] * blk.half_width_sin
+        azimuth_ok = (cos_delta >= cos_sum) | blk.full_turn | (half_width >= np.pi / 2)[:, None]
+        return (azimuth_ok & (blk.elevation_lo_rad <= el_hi[:, None])
+                & (blk.elevation_hi_rad >= el_lo[:, None]))

@@ -1,0 +1,469 @@
+"""Camera models and camera mounts (pure numpy, vectorised).
+
+Conventions shared by every model in this module:
+
+- Optical frame (ROS optical convention): z forward along the optical axis, x right, y down.
+  3D points are in metres (only their direction matters for projection).
+- Pixel coordinates (u, v) = (column, row) in pixels, OpenCV convention: the centre of the pixel at
+  row i, column j is (u, v) = (j, i), so an image of width W and height H covers
+  -0.5 <= u < W - 0.5 and -0.5 <= v < H - 0.5 ("inside the image").
+- Angles are in radians.
+
+Every model offers:
+
+- ``project(points_cam (N,3)) -> (uv (N,2) float64, valid (N,) bool)``; valid means in front of the
+  lens, within its field of view and inside the image. Invalid rows still hold finite numbers (or NaN
+  where no projection exists); callers must mask them.
+- ``unproject(uv (N,2)) -> (rays (N,3) unit vectors in the optical frame, valid (N,) bool)``; valid means
+  the pixel is inside the image and maps to a ray of the lens. Invalid rows hold (0, 0, 1).
+- ``scaled(factor)``: the same lens for the image resized to round(W*factor) x round(H*factor)
+  (as cv2.resize does, pixel centres mapped with u' = (u + 0.5) * sx - 0.5, sx = W'/W).
+- ``to_dict()`` / ``from_dict()``: JSON-serialisable dicts with a "model" key; floats round-trip exactly.
+  ``camera_from_dict`` dispatches on the "model" key.
+
+Single-lens models also expose ``K`` (3x3) and ``D`` (distortion vector) in OpenCV's conventions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Union
+
+import numpy as np
+
+_NEWTON_MAX_ITER = 60
+_NEWTON_TOL = 1e-15
+
+
+def _smallest_positive_root(coeffs_low_to_high: list[float], upper: float) -> float:
+    """Smallest real root s in (0, upper] of the polynomial sum(c_i * s**i), or ``upper`` if none."""
+    coeffs = np.trim_zeros(np.asarray(coeffs_low_to_high, dtype=np.float64), "b")
+    if coeffs.size <= 1:
+        return upper
+    roots = np.roots(coeffs[::-1])
+    real = roots[np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots.real))].real
+    real = real[(real > 0.0) & (real <= upper)]
+    return float(real.min()) if real.size else upper
+
+
+def _inside_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    u, v = uv[:, 0], uv[:, 1]
+    return (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+
+
+def _as_points(points: np.ndarray, dim: int) -> np.ndarray:
+    return np.asarray(points, dtype=np.float64).reshape(-1, dim)
+
+
+def _scaled_size(width: int, height: int, factor: float) -> tuple[int, int, float, float]:
+    """New (width, height) for a resize by ``factor`` and the exact per-axis scales cv2.resize uses."""
+    if factor <= 0:
+        raise ValueError(f"scale factor must be positive, got {factor}")
+    new_w, new_h = max(1, round(width * factor)), max(1, round(height * factor))
+    return new_w, new_h, new_w / width, new_h / height
+
+
+def _check_intrinsics(width: int, height: int, fx: float, fy: float) -> None:
+    if width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    if not (fx > 0 and fy > 0):
+        raise ValueError(f"focal lengths must be positive, got fx={fx}, fy={fy}")
+
+
+def _dict_of(obj: Any, model: str) -> dict[str, Any]:
+    out: dict[str, Any] = {"model": model}
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if f.name in ("width", "height"):
+            out[f.name] = int(value)
+        else:
+            out[f.name] = None if value is None else float(value)
+    return out
+
+
+def _kwargs_from(cls: type, d: dict[str, Any], model: str) -> dict[str, Any]:
+    if d.get("model") != model:
+        raise ValueError(f"expected model {model!r}, got {d.get('model')!r}")
+    names = {f.name for f in fields(cls)}
+    unknown = set(d) - names - {"model"}
+    if unknown:
+        raise ValueError(f"unknown keys for {model}: {sorted(unknown)}")
+    return {k: v for k, v in d.items() if k in names}
+
+
+@dataclass(frozen=True)
+class OpenCVFisheye:
+    """OpenCV fisheye (equidistant + polynomial) lens, exactly as cv2.fisheye.projectPoints defines it.
+
+    A point (X, Y, Z) in the optical frame at angle theta = atan2(sqrt(X^2 + Y^2), Z) from the optical
+    axis maps to theta_d = theta * (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8) and
+    u = fx * theta_d * X / r + cx, v = fy * theta_d * Y / r + cy (r = sqrt(X^2 + Y^2); no skew).
+    Using atan2 instead of OpenCV's atan(r / Z) keeps the model valid beyond 90 degrees off-axis; for
+    Z > 0 both agree. Intrinsics are in pixels (pixel-centre convention of the module docstring).
+
+    max_theta_rad is the lens half field of view: the largest theta that reaches the sensor (None: the
+    largest theta for which theta_d(theta) is increasing, at most pi). It must not exceed that limit,
+    so that unproject is unambiguous.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+    max_theta_rad: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_intrinsics(self.width, self.height, self.fx, self.fy)
+        limit = self._monotonic_theta_rad()
+        if self.max_theta_rad is not None and not 0.0 < self.max_theta_rad <= limit:
+            raise ValueError(
+                f"max_theta_rad={self.max_theta_rad} outside (0, {limit}] where theta_d is increasing"
+            )
+
+    def _monotonic_theta_rad(self) -> float:
+        # d theta_d / d theta = 1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3 + 9 k4 s^4 with s = theta^2.
+        s = _smallest_positive_root([1.0, 3 * self.k1, 5 * self.k2, 7 * self.k3, 9 * self.k4], math.pi**2)
+        return math.sqrt(s)
+
+    @property
+    def theta_max_rad(self) -> float:
+        """Half field of view actually used (max_theta_rad resolved), radians."""
+        return self._monotonic_theta_rad() if self.max_theta_rad is None else self.max_theta_rad
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def D(self) -> np.ndarray:
+        """(k1, k2, k3, k4), as cv2.fisheye expects."""
+        return np.array([self.k1, self.k2, self.k3, self.k4])
+
+    def _theta_d(self, theta: np.ndarray) -> np.ndarray:
+        t2 = theta * theta
+        return theta * (1.0 + t2 * (self.k1 + t2 * (self.k2 + t2 * (self.k3 + t2 * self.k4))))
+
+    def _dtheta_d(self, theta: np.ndarray) -> np.ndarray:
+        t2 = theta * theta
+        return 1.0 + t2 * (3 * self.k1 + t2 * (5 * self.k2 + t2 * (7 * self.k3 + t2 * 9 * self.k4)))
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Optical-frame points (N,3) -> pixels (N,2) and validity (N,), see the module docstring."""
+        p = _as_points(points_cam, 3)
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        r = np.hypot(x, y)
+        theta = np.arctan2(r, z)
+        # theta_d / r, with the on-axis limit (r == 0) mapping to the principal point.
+        scale = np.divide(self._theta_d(theta), r, out=np.zeros_like(r), where=r > 0)
+        uv = np.stack([self.fx * scale * x + self.cx, self.fy * scale * y + self.cy], axis=1)
+        on_axis_behind = (r == 0) & (z <= 0)
+        valid = ~on_axis_behind & (theta <= self.theta_max_rad) & _inside_image(uv, self.width, self.height)
+        return uv, valid
+
+    def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N,2) -> unit rays (N,3) in the optical frame and validity (N,).
+
+        Inverts theta_d(theta) by safeguarded Newton iterations (bisection fallback) on [0, theta_max].
+        """
+        q = _as_points(uv, 2)
+        mx = (q[:, 0] - self.cx) / self.fx
+        my = (q[:, 1] - self.cy) / self.fy
+        theta_d = np.hypot(mx, my)
+        theta_max = self.theta_max_rad
+        reachable = theta_d <= self._theta_d(np.float64(theta_max))
+        target = np.minimum(theta_d, self._theta_d(np.float64(theta_max)))
+        lo = np.zeros_like(target)
+        hi = np.full_like(target, theta_max)
+        theta = np.minimum(target, theta_max)
+        for _ in range(_NEWTON_MAX_ITER):
+            f = self._theta_d(theta) - target
+            if np.max(np.abs(f), initial=0.0) <= _NEWTON_TOL:
+                break
+            hi = np.where(f > 0, theta, hi)
+            lo = np.where(f <= 0, theta, lo)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = theta - f / self._dtheta_d(theta)
+            theta = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+        sin_over = np.divide(np.sin(theta), theta_d, out=np.zeros_like(theta), where=theta_d > 0)
+        rays = np.stack([sin_over * mx, sin_over * my, np.cos(theta)], axis=1)
+        valid = reachable & _inside_image(q, self.width, self.height)
+        rays[~valid] = (0.0, 0.0, 1.0)
+        return rays, valid
+
+    def scaled(self, factor: float) -> OpenCVFisheye:
+        """The same lens for the image resized by ``factor`` (see the module docstring)."""
+        w, h, sx, sy = _scaled_size(self.width, self.height, factor)
+        return OpenCVFisheye(w, h, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
+                             (self.cy + 0.5) * sy - 0.5, self.k1, self.k2, self.k3, self.k4,
+                             self.max_theta_rad)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _dict_of(self, "opencv_fisheye")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> OpenCVFisheye:
+        return cls(**_kwargs_from(cls, d, "opencv_fisheye"))
+
+
+@dataclass(frozen=True)
+class PinholeRadtan:
+    """OpenCV pinhole camera with plumb_bob distortion, as cv2.projectPoints with D = (k1, k2, p1, p2, k3).
+
+    x = X/Z, y = Y/Z, r^2 = x^2 + y^2, radial = 1 + k1 r^2 + k2 r^4 + k3 r^6,
+    x_d = x radial + 2 p1 x y + p2 (r^2 + 2 x^2), y_d = y radial + p1 (r^2 + 2 y^2) + 2 p2 x y,
+    u = fx x_d + cx, v = fy y_d + cy. Intrinsics in pixels.
+
+    Radial distortion folds back beyond the radius where r * radial(r) stops increasing; points beyond
+    it (``r2_max``) are invalid, so far off-axis points never alias into the image.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_intrinsics(self.width, self.height, self.fx, self.fy)
+
+    @property
+    def r2_max(self) -> float:
+        """Largest squared normalised radius with increasing radial distortion (inf if unbounded)."""
+        return _smallest_positive_root([1.0, 3 * self.k1, 5 * self.k2, 7 * self.k3], math.inf)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def D(self) -> np.ndarray:
+        """(k1, k2, p1, p2, k3), as cv2.projectPoints expects."""
+        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
+
+    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        xd = x * radial + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
+        yd = y * radial + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
+        return xd, yd
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Optical-frame points (N,3) -> pixels (N,2) and validity (N,), see the module docstring."""
+        p = _as_points(points_cam, 3)
+        z = p[:, 2]
+        front = z > 0
+        safe_z = np.where(front, z, 1.0)
+        x, y = p[:, 0] / safe_z, p[:, 1] / safe_z
+        xd, yd = self._distort(x, y)
+        uv = np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
+        valid = front & (x * x + y * y <= self.r2_max) & _inside_image(uv, self.width, self.height)
+        return uv, valid
+
+    def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N,2) -> unit rays (N,3) and validity (N,).
+
+        Solves distort(x, y) = observed by 2D Newton iterations started, like cv2.undistortPoints, at
+        the distorted point; converges to the same undistorted point as cv2.undistortPoints iterated to
+        convergence.
+        """
+        q = _as_points(uv, 2)
+        xd0 = (q[:, 0] - self.cx) / self.fx
+        yd0 = (q[:, 1] - self.cy) / self.fy
+        x, y = xd0.copy(), yd0.copy()
+        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
+        for _ in range(_NEWTON_MAX_ITER):
+            xd, yd = self._distort(x, y)
+            ex, ey = xd - xd0, yd - yd0
+            if np.max(np.abs(ex) + np.abs(ey), initial=0.0) <= _NEWTON_TOL:
+                break
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dradial = k1 + r2 * (2 * k2 + r2 * 3 * k3)  # d radial / d r^2
+            jxx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+            jyy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+            jxy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+            det = jxx * jyy - jxy * jxy
+            safe_det = np.where(det != 0, det, 1.0)
+            x = x - (jyy * ex - jxy * ey) / safe_det
+            y = y - (jxx * ey - jxy * ex) / safe_det
+        xd, yd = self._distort(x, y)
+        converged = np.abs(xd - xd0) + np.abs(yd - yd0) <= 1e-9
+        valid = converged & (x * x + y * y <= self.r2_max) & _inside_image(q, self.width, self.height)
+        rays = np.stack([x, y, np.ones_like(x)], axis=1)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        rays[~valid] = (0.0, 0.0, 1.0)
+        return rays, valid
+
+    def scaled(self, factor: float) -> PinholeRadtan:
+        """The same lens for the image resized by ``factor`` (see the module docstring)."""
+        w, h, sx, sy = _scaled_size(self.width, self.height, factor)
+        return PinholeRadtan(w, h, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
+                             (self.cy + 0.5) * sy - 0.5, self.k1, self.k2, self.p1, self.p2, self.k3)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _dict_of(self, "pinhole_radtan")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PinholeRadtan:
+        return cls(**_kwargs_from(cls, d, "pinhole_radtan"))
+
+
+def _flip_front_back(p: np.ndarray) -> np.ndarray:
+    """Rotate 180 degrees about the optical y axis: front-lens frame <-> back-lens frame."""
+    return p * np.array([-1.0, 1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class DualFisheye:
+    """Side-by-side dual fisheye image (Ricoh Theta style), width x height pixels.
+
+    The front lens fills the left half (columns 0 .. width/2 - 1), the back lens the right half. The
+    camera's optical frame is the front lens's; the back lens's optical frame is rotated 180 degrees
+    about the optical y axis (it looks backward: back-lens point = (-X, Y, -Z)). Each lens's intrinsics
+    are in its own half-image pixels (the back lens's cx is measured from column width/2), and each
+    lens's width/height must be width/2 x height.
+
+    project uses the lens whose optical axis is nearer the point (front when Z >= 0), falling back to
+    the other lens when the point is outside the nearer lens's image. K and D are per lens
+    (``front.K``, ``back.D``): no single OpenCV matrix describes the whole image.
+    """
+
+    width: int
+    height: int
+    front: OpenCVFisheye
+    back: OpenCVFisheye
+
+    def __post_init__(self) -> None:
+        half = self.width // 2
+        if self.width % 2 or any((lens.width, lens.height) != (half, self.height)
+                                 for lens in (self.front, self.back)):
+            raise ValueError(
+                f"dual fisheye {self.width}x{self.height} needs two {half}x{self.height} lenses, got "
+                f"{self.front.width}x{self.front.height} and {self.back.width}x{self.back.height}"
+            )
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Front-lens optical-frame points (N,3) -> whole-image pixels (N,2) and validity (N,)."""
+        p = _as_points(points_cam, 3)
+        uv_f, valid_f = self.front.project(p)
+        uv_b, valid_b = self.back.project(_flip_front_back(p))
+        uv_b[:, 0] += self.width // 2
+        use_front = valid_f & ((p[:, 2] >= 0) | ~valid_b)
+        uv = np.where(use_front[:, None], uv_f, uv_b)
+        return uv, valid_f | valid_b
+
+    def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whole-image pixels (N,2) -> unit rays (N,3) in the front-lens optical frame and validity."""
+        q = _as_points(uv, 2)
+        half = self.width // 2
+        in_back = q[:, 0] >= half - 0.5
+        rays = np.empty((q.shape[0], 3))
+        valid = np.empty(q.shape[0], dtype=bool)
+        rays[~in_back], valid[~in_back] = self.front.unproject(q[~in_back])
+        back_rays, valid[in_back] = self.back.unproject(q[in_back] - (half, 0.0))
+        rays[in_back] = _flip_front_back(back_rays)
+        valid &= _inside_image(q, self.width, self.height)
+        rays[~valid] = (0.0, 0.0, 1.0)
+        return rays, valid
+
+    def scaled(self, factor: float) -> DualFisheye:
+        """Both lenses scaled by ``factor``; the whole image is 2 * round(width/2 * factor) wide."""
+        front, back = self.front.scaled(factor), self.back.scaled(factor)
+        return DualFisheye(2 * front.width, front.height, front, back)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": "dual_fisheye", "width": self.width, "height": self.height,
+                "front": self.front.to_dict(), "back": self.back.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DualFisheye:
+        kw = _kwargs_from(cls, d, "dual_fisheye")
+        return cls(kw["width"], kw["height"], OpenCVFisheye.from_dict(kw["front"]),
+                   OpenCVFisheye.from_dict(kw["back"]))
+
+
+CameraModel = Union[OpenCVFisheye, PinholeRadtan, DualFisheye]
+
+_MODELS: dict[str, type] = {"opencv_fisheye": OpenCVFisheye, "pinhole_radtan": PinholeRadtan,
+                            "dual_fisheye": DualFisheye}
+
+
+def camera_from_dict(d: dict[str, Any]) -> CameraModel:
+    """Rebuild any camera model from its ``to_dict()`` output (dispatch on the "model" key)."""
+    try:
+        cls = _MODELS[d["model"]]
+    except KeyError:
+        raise ValueError(f"unknown camera model {d.get('model')!r}; known: {sorted(_MODELS)}") from None
+    return cls.from_dict(d)
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# Columns: the optical axes expressed in the camera body frame (x forward, y left, z up):
+# optical x (right) = -body y, optical y (down) = -body z, optical z (forward) = body x.
+_R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    """Pose of the camera body in the robot base frame (REP-103: x forward, y left, z up; metres).
+
+    The camera body frame is x forward (along the optical axis), y left, z up. Its orientation is
+    R_base_body = Rz(yaw_rad) @ Ry(pitch_rad) @ Rx(roll_rad) (ROS roll-pitch-yaw). Because y points
+    left, pitch_rad > 0 tilts the optical axis DOWN toward the ground; yaw_rad > 0 turns it left;
+    roll_rad > 0 turns the body about its forward axis so that its left (y) side goes up.
+    The optical frame (z forward, x right, y down) is fixed to the body: z = body x, x = -body y,
+    y = -body z.
+    """
+
+    x_m: float
+    y_m: float
+    z_m: float
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+    def R_base_body(self) -> np.ndarray:
+        """3x3 rotation taking body-frame vectors to base-frame vectors."""
+        return _rot_z(self.yaw_rad) @ _rot_y(self.pitch_rad) @ _rot_x(self.roll_rad)
+
+    def T_base_optical(self) -> np.ndarray:
+        """4x4 homogeneous transform mapping points in the optical frame to the robot base frame:
+        p_base = T[:3, :3] @ p_optical + T[:3, 3] (T[:3, 3] is the lens centre in the base frame)."""
+        T = np.eye(4)
+        T[:3, :3] = self.R_base_body() @ _R_BODY_OPTICAL
+        T[:3, 3] = (self.x_m, self.y_m, self.z_m)
+        return T
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CameraMount:
+        return cls(**{f.name: float(d[f.name]) for f in fields(cls)})
