@@ -6,14 +6,14 @@ FD     := $(VENV)/bin/fleetdata
 STAMP  := $(VENV)/.installed
 
 SEED    ?= 0
-MINUTES ?= 3
+MINUTES ?= 2
 SAMPLE  ?= data/sample
 SPEC    ?= dags/specs/demo.yaml
 BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo sample-data test test-all bench clean
+.PHONY: help setup demo sample-data build validate test test-all bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -31,6 +31,14 @@ sample-data: $(STAMP) ## generate the built-in sample fleet data into SAMPLE (MI
 
 demo: $(STAMP) ## sample data -> whole pipeline -> report, from nothing
 	$(FD) sample-data $(SAMPLE) --seed $(SEED) --minutes $(MINUTES)
+	$(FD) build $(SPEC) --out $(BUILD)
+	$(FD) validate $(BUILD)
+
+build: $(STAMP) ## run the build graph of SPEC into BUILD (incremental: only what changed re-runs)
+	$(FD) build $(SPEC) --out $(BUILD)
+
+validate: $(STAMP) ## re-check BUILD against its manifest and the schemas
+	$(FD) validate $(BUILD)
 
 test: $(STAMP) ## the default (fast) test suite
 	$(PY) -m pytest -q $(PYTEST_ARGS)

@@ -53,24 +53,26 @@ def remove_partial_files(root: Path) -> int:
     return n
 
 
-def _client(scheduler: str | None, workers: int | None) -> tuple[Client, LocalCluster | None]:
+def _client(scheduler: str | None, workers: int | None, processes: bool) -> tuple[Client, LocalCluster | None]:
     if scheduler:
         return Client(scheduler), None
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None,
                            silence_logs=40)
     return Client(cluster), cluster
 
 
 def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers: int | None = None,
-              product: str | None = None, progress: bool = True) -> BuildReport:
+              product: str | None = None, progress: bool = True, processes: bool = True) -> BuildReport:
+    """Build ``spec_path`` into ``out``; ``processes=False`` runs the LocalCluster's workers as
+    threads of this process (for debugging)."""
     datasets = load_datasets()
     spec = load_spec(spec_path, datasets)
     prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
     refs = resolve_sources(spec)
     out.mkdir(parents=True, exist_ok=True)
     remove_partial_files(out)
-    client, cluster = _client(scheduler, workers)
+    client, cluster = _client(scheduler, workers, processes)
     dashboard = client.dashboard_link if scheduler else None
     try:
         fingerprints = client.gather(client.map(source_fingerprint, refs, pure=False))

@@ -110,6 +110,11 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if report.dashboard:
         print(f"dask dashboard: {report.dashboard}")
+    from pipeline.ingest.run import format_summary
+
+    merged = [r for r in report.results if r.stage == "ingest_merge" and r.ok]
+    if merged:
+        print(format_summary(merged[0].payload["summaries"]))
     print(format_report(report))
     print(f"manifest: {report.manifest_path}")
     quarantined = pq.read_metadata(out / "quarantine.parquet").num_rows if (out / "quarantine.parquet").exists() else 0

@@ -229,3 +229,35 @@ def test_episode_ids_do_not_depend_on_where_the_data_lives(sample_dir: Path, tmp
     b = ingest_log(SourceRef(moved / JACKAL, JACKAL, "scand_jackal", "jackal-01",
                              moved / "calibration" / "jackal-01.json"), DATASETS, EMBODIMENTS)
     assert a.episodes.equals(b.episodes)
+
+
+def test_a_bag_larger_than_the_memory_limit_is_streamed(sample_dir: Path, tmp_path: Path):
+    """Ingest keeps at most a chunk in memory: a 120 MB bag ingests with a 40 MB allocation peak."""
+    import tracemalloc
+
+    from rosbags.rosbag1 import Writer
+
+    from pipeline.sample_data import messages as m
+
+    store = m.ros1_typestore()
+    big = tmp_path / "big.bag"
+    payload = np.random.default_rng(0).integers(0, 255, 500_000, dtype=np.uint8).tobytes()
+    t0 = 1_600_000_000_000_000_000
+    with Writer(big) as w:
+        c_img = w.add_connection(IMAGE, m.COMPRESSED_IMAGE, typestore=store)
+        c_odom = w.add_connection(ODOM, m.ODOMETRY, typestore=store)
+        for k in range(240 * 5):
+            t = t0 + k * 10_000_000
+            w.write(c_odom, t, store.serialize_ros1(m.odometry(store, t, k, 0.01 * k, 0.0, 0.0, 1.0, 0.0), m.ODOMETRY))
+            if k % 5 == 0:
+                msg = m.compressed_image(store, t, k, "camera", payload, "jpeg")
+                w.write(c_img, t, store.serialize_ros1(msg, m.COMPRESSED_IMAGE))
+    limit = 40 * 2 ** 20
+    assert big.stat().st_size > 2.5 * limit
+    tracemalloc.start()
+    result = ingest_log(SourceRef(big, "big.bag", "scand_jackal", "jackal-01",
+                                  sample_dir / "calibration" / "jackal-01.json"), DATASETS, EMBODIMENTS)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert result.summary["episodes"] == 1 and result.summary["ticks"] > 200
+    assert peak < limit, f"peak {peak / 2**20:.1f} MiB"

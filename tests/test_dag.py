@@ -1,0 +1,158 @@
+"""The build runner: deterministic manifests, cluster parity, crash safety, incrementality."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dags import graph
+from dags.graph import Product, StageDef
+from dags.manifest import validate_build
+from dags.runner import run_build
+from dags.stages import ingest_task
+from dags.tasks import TaskOutput
+
+DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
+
+
+def _spec(tmp: Path, root: Path, extra_sources: list[dict] | None = None) -> Path:
+    spec = {"name": "t", "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]] + (extra_sources or []),
+            "params": DEMO_SPEC["params"]}
+    path = tmp / f"spec-{len(spec['sources'])}.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def _tmp_files(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*.tmp")]
+
+
+def test_two_builds_give_identical_manifests_and_validate(sample_dir: Path, tmp_path: Path):
+    spec = _spec(tmp_path, sample_dir)
+    a = run_build(spec, tmp_path / "a", workers=2, progress=False)
+    b = run_build(spec, tmp_path / "b", workers=1, progress=False)
+    assert not a.failed and not b.failed
+    assert (tmp_path / "a/manifest.json").read_bytes() == (tmp_path / "b/manifest.json").read_bytes()
+    assert validate_build(tmp_path / "a") == []
+    # Re-running skips everything, after verifying checksums.
+    again = run_build(spec, tmp_path / "a", workers=2, progress=False)
+    assert all(r.skipped for r in again.results)
+    # A tampered artefact is found by validate and re-made by the next build.
+    victim = next((tmp_path / "a/timeline").glob("*.parquet"))
+    victim.write_bytes(victim.read_bytes()[:-10])
+    assert any("sha256 differs" in p or "cannot read" in p for p in validate_build(tmp_path / "a"))
+    fixed = run_build(spec, tmp_path / "a", workers=2, progress=False)
+    assert sum(not r.skipped for r in fixed.results) >= 1
+    assert (tmp_path / "a/manifest.json").read_bytes() == (tmp_path / "b/manifest.json").read_bytes()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Path, tmp_path: Path):
+    spec = _spec(tmp_path, sample_dir)
+    local = run_build(spec, tmp_path / "local", workers=2, progress=False)
+    port = _free_port()
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        address = f"tcp://127.0.0.1:{port}"
+        for _ in range(2):
+            procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--no-dashboard"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        from distributed import Client
+
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(2, timeout=60)
+        remote = run_build(spec, tmp_path / "remote", scheduler=address, progress=False)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    assert not local.failed and not remote.failed
+    assert (tmp_path / "local/manifest.json").read_bytes() == (tmp_path / "remote/manifest.json").read_bytes()
+
+
+def test_sigkill_mid_build_then_rerun_completes_identically(sample_dir: Path, tmp_path: Path):
+    spec = _spec(tmp_path, sample_dir)
+    reference = tmp_path / "ref"
+    run_build(spec, reference, workers=1, progress=False)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "pipeline.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / ".tasks").rglob("*.json")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists(), "killed before the end"
+    report = run_build(spec, out, workers=1, progress=False)
+    assert any(r.skipped for r in report.results) and any(not r.skipped for r in report.results)
+    assert (out / "manifest.json").read_bytes() == (reference / "manifest.json").read_bytes()
+    assert _tmp_files(out) == []
+
+
+def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: Path, tmp_path: Path):
+    extra_root = tmp_path / "extra"
+    (extra_root / "scand").mkdir(parents=True)
+    shutil.copy(sample_dir / "scand/jackal_000.bag", extra_root / "scand/jackal_777.bag")
+    shutil.copytree(sample_dir / "calibration", extra_root / "calibration")
+    out = tmp_path / "inc"
+    first = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False)
+    n_sources = sum(r.stage == "ingest" for r in first.results)
+    extra = [{"dataset": "scand_jackal", "root": str(extra_root), "glob": "scand/jackal_777.bag",
+              "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"}]
+    second = run_build(_spec(tmp_path, sample_dir, extra), out, workers=2, progress=False)
+    counts = second.counts()
+    assert counts["ingest"]["ran"] == 1 and counts["ingest"]["skipped"] == n_sources
+    assert counts["ingest_merge"]["ran"] == 1
+    assert validate_build(out) == []
+
+
+def _explode_on_spot(root: Path, ref, *, upstream, **params) -> TaskOutput:
+    if "spot" in ref.source:
+        raise RuntimeError("synthetic failure for the test")
+    return ingest_task(root, ref, upstream=upstream, **params)
+
+
+def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_path: Path, monkeypatch):
+    monkeypatch.setitem(graph.STAGES, "ingest", StageDef("ingest", "test-explode", _explode_on_spot, True,
+                                                         params_key=("timeline", "split")))
+    monkeypatch.setitem(graph.PRODUCTS, "pretrain", Product("pretrain", ("ingest", "ingest_merge"), None))
+    out = tmp_path / "fail"
+    report = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False, processes=False)
+    failed = report.failed
+    assert len(failed) == 1 and "spot_000.bag" in failed[0].label and "synthetic failure" in failed[0].error
+    counts = report.counts()
+    assert counts["ingest"]["ran"] == sum(r.stage == "ingest" for r in report.results) - 1
+    assert counts["ingest_merge"]["ran"] == 1
+    import pyarrow.parquet as pq
+
+    q = pq.read_table(out / "quarantine.parquet").to_pylist()
+    assert any(r["reason"] == "task_failed" and "spot_000.bag" in r["detail"] for r in q)
+    episodes = pq.read_table(out / "episodes.parquet").to_pylist()
+    assert {e["dataset"] for e in episodes} == {"fleet", "scand_jackal", "sacson"}
+
+
+@pytest.mark.parametrize("product, datasets", [("fleet_sft", {"fleet"})])
+def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, product, datasets):
+    import pyarrow.parquet as pq
+
+    report = run_build(_spec(tmp_path, sample_dir), tmp_path / product, workers=1, product=product, progress=False)
+    assert not report.failed
+    assert {e["dataset"] for e in pq.read_table(tmp_path / product / "episodes.parquet").to_pylist()} == datasets
