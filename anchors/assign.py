@@ -28,7 +28,7 @@ from .validate import check_features, resolve_sizes
 DEFAULT_N_CAND = 6       # candidate clusters kept per active row
 MAX_PASSES = 6           # scans before the last one takes all rows x all clusters
 RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster)
-RADIUS_FLOOR_REL = 1e-4  # smallest radius, relative to the mean cost per row
+RADIUS_FLOOR_REL = 1e-2  # smallest radius, relative to the mean cost per row
 ESCALATE = 8.0           # radius growth after an uncertified scan
 
 
@@ -103,14 +103,16 @@ def assign_blocks(blocks: Any, cols: np.ndarray | None, centers: np.ndarray, lo:
 
 def _escalate(sol: SparseSolution, prob: SparseProblem, radius: np.ndarray | None, n_cand: int,
               k: int, attempt: int) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """Prices, radius and candidate count for the next scan after an uncertified solve."""
-    if not sol.feasible:           # the candidates could not meet the bounds
+    """Prices, radius and candidate count for the next scan after an uncertified solve:
+    clusters that were stuck or moved past their radius get a wider one."""
+    if not sol.feasible and sol.stuck.size == 0:   # the candidate arcs cannot meet the bounds
         n_cand = min(2 * n_cand, k)
-    if radius is not None and attempt < MAX_PASSES - 3:
-        move = np.abs(sol.prices - prob.p0)
-        radius = np.maximum(ESCALATE * radius, RADIUS_GROWTH * move)
-    else:
-        radius = None
+    if radius is None or attempt >= MAX_PASSES - 3:
+        return sol.prices, None, n_cand
+    move = np.abs(sol.prices - prob.p0)
+    grow = move > radius
+    grow[sol.stuck] = True
+    radius = np.where(grow, np.maximum(ESCALATE * radius, RADIUS_GROWTH * move), radius)
     return sol.prices, radius, n_cand
 
 

@@ -28,9 +28,10 @@ import numpy as np
 
 from .mcf import min_cost_assignment
 
-EPS_START_REL = 1e-2  # first price overshoot, relative to the mean assigned cost
+EPS_START_REL = 1e-2  # first price overshoot (cold start), relative to the mean assigned cost
+EPS_WARM = 0.1        # first overshoot of a warm start, relative to the median scan radius
 EPS_FACTOR = 0.1      # overshoot shrink per eps-scaling phase
-EPS_REL = 1e-8        # last overshoot
+EPS_REL = 1e-7        # last overshoot
 TOL_REL = 1e-11     # float slack in reduced-cost comparisons, relative to the largest cost
 MAX_SWEEPS = 200    # price-adjustment sweeps before the min-cost flow takes over the whole set
 
@@ -60,13 +61,15 @@ class SparseProblem:
 class SparseSolution:
     """slot (n,): chosen column of cand per active point; prices (K,); gap: final duality gap;
     certified: the assignment is optimal for the full problem; feasible: bounds met;
-    steps: price-adjustment steps; boundary: points handed to min-cost flow."""
+    stuck: clusters whose bounds the candidates could not meet; steps: price-adjustment steps;
+    boundary: points handed to min-cost flow."""
 
     slot: np.ndarray
     prices: np.ndarray
     gap: float
     certified: bool
     feasible: bool
+    stuck: np.ndarray
     steps: int
     boundary: int
 
@@ -91,7 +94,7 @@ class _Ascent:
         self.by_slot = order % m
         self.by_cost = self.cost.ravel()[order]
         self.steps = 0
-        self.stuck = False
+        self.stuck = np.zeros(k, dtype=bool)
 
     def reassign(self) -> None:
         """Every point to its cheapest candidate under the current prices."""
@@ -116,11 +119,8 @@ class _Ascent:
         out = self.a[pts] != j
         pts, slots, cj = pts[out], slots[out], cj[out]
         marg = (cj - self.p[j]) - (self.acost[pts] - self.p[self.a[pts]])
-        if pts.size < need:   # not enough candidates: move all, flag for a wider rescan
-            self.stuck = True
-            if pts.size:
-                self.p[j] += marg.max() + self.eps
-                self._move(pts, slots)
+        if pts.size < need:   # not enough candidates: leave j for a wider rescan
+            self.stuck[j] = True
             return
         sel = np.argpartition(marg, need - 1)[:need]
         theta = marg[sel].max()
@@ -142,11 +142,8 @@ class _Ascent:
         alt = red.argmin(axis=1)
         exit_ = red[np.arange(pts.size), alt] - (self.acost[pts] - self.p[j])
         ok = np.isfinite(exit_)
-        if ok.sum() < need:
-            self.stuck = True
-            if ok.any():
-                self.p[j] -= exit_[ok].max() + self.eps
-                self._move(pts[ok], alt[ok])
+        if ok.sum() < need:   # too many of j's points are fixed: leave j for a wider rescan
+            self.stuck[j] = True
             return
         sel = np.argpartition(np.where(ok, exit_, np.inf), need - 1)[:need]
         theta = exit_[sel].max()
@@ -159,8 +156,9 @@ class _Ascent:
 
     def violated(self) -> np.ndarray:
         s, p = self.size, self.p
-        return np.flatnonzero((s < self.lo) | (s > self.hi) | ((p > 0) & (s > self.lo))
-                              | ((p < 0) & (s < self.hi)))
+        return np.flatnonzero(~self.stuck & ((s < self.lo) | (s > self.hi)
+                                             | ((p > 0) & (s > self.lo))
+                                             | ((p < 0) & (s < self.hi))))
 
     def step(self, j: int) -> None:
         s, p = int(self.size[j]), float(self.p[j])
@@ -184,8 +182,6 @@ class _Ascent:
                 return True
             for j in todo:
                 self.step(int(j))
-                if self.stuck:
-                    return False
         return False
 
 
@@ -245,34 +241,35 @@ def _certified(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap
     return True
 
 
-def solve_sparse(prob: SparseProblem, prices: np.ndarray | None = None,
-                 max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
+def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
     """Solve ``prob`` exactly on its candidate arcs and certify it for the full problem."""
     n, m = prob.cand.shape
     k = prob.p0.shape[0]
-    start = prob.p0 if prices is None else prices
     scale = float(np.abs(prob.cost).max()) if n else 1.0
-    mean_cost = float(np.abs(prob.cost).min(axis=1).mean()) if n else 1.0
+    mean_cost = max(float(np.abs(prob.cost).min(axis=1).mean()) if n else 1.0, 1e-300)
     tol = TOL_REL * max(scale, 1e-300)
-    st = _Ascent(prob, start, EPS_START_REL * max(mean_cost, 1e-300))
-    eps_end = EPS_REL * max(mean_cost, 1e-300)
+    eps_end = EPS_REL * mean_cost
+    eps = EPS_START_REL * mean_cost
+    if prob.radius is not None:   # warm start: prices only move by about the radius
+        eps = min(eps, max(eps_end, EPS_WARM * float(np.median(prob.radius))))
+    st = _Ascent(prob, prob.p0, eps)
     while True:   # eps-scaling: coarse overshoot ends price wars fast, fine overshoot is exact
         st.run(max_sweeps)
-        if st.eps <= eps_end or st.stuck:
+        if st.eps <= eps_end:
             break
         st.eps = max(st.eps * EPS_FACTOR, eps_end)
         st.reassign()   # drop the coarse phase's eps-slack: every point back to its best
     cand = st.cand
     p = st.p
-    if st.stuck:
-        return SparseSolution(st.slot, p, np.inf, False, False, st.steps, 0)
+    stuck = np.flatnonzero(st.stuck)
+    if stuck.size:
+        return SparseSolution(st.slot, p, np.inf, False, False, stuck, st.steps, 0)
 
     feasible = bool(((st.size >= prob.lo) & (st.size <= prob.hi)).all())
     if feasible:
         gap, red = duality_gap(prob.cost, cand, st.slot, p, st.size, prob.lo, prob.hi)
         allowed = red <= gap + tol
     else:   # sweeps ran out: hand every candidate arc to the min-cost flow
-        red = None
         allowed = np.ones((n, m), dtype=bool)
     free = np.flatnonzero(allowed.sum(axis=1) > 1)
     slot = st.slot.copy()
@@ -281,11 +278,11 @@ def solve_sparse(prob: SparseProblem, prices: np.ndarray | None = None,
         sub = min_cost_assignment(cand[free], prob.cost[free], allowed[free],
                                   prob.lo - base, prob.hi - base)
         if sub is None:
-            return SparseSolution(slot, p, np.inf, False, False, st.steps, int(free.size))
+            return SparseSolution(slot, p, np.inf, False, False, stuck, st.steps, int(free.size))
         slot[free] = sub
     labels = cand[np.arange(n), slot]
     sizes = prob.fixed_counts + np.bincount(labels, minlength=k)
-    gap, red = duality_gap(prob.cost, cand, slot, p, sizes, prob.lo, prob.hi)
+    gap, _ = duality_gap(prob.cost, cand, slot, p, sizes, prob.lo, prob.hi)
     red_min = (prob.cost - p[cand]).min(axis=1)
     ok = _certified(prob, red_min, p, gap, tol)
-    return SparseSolution(slot, p, gap, ok, True, st.steps, int(free.size))
+    return SparseSolution(slot, p, gap, ok, True, stuck, st.steps, int(free.size))

@@ -13,7 +13,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from dags.graph import STAGES
-from dags.tasks import Task, TaskResult, file_sha256, write_json_atomic
+from dags.tasks import Task, TaskResult, file_sha256
+from pipeline.atomic import write_json_atomic
 from schemas.tables import SCHEMA_VERSION, TABLES
 from schemas.validate import SchemaError, validate_parquet
 

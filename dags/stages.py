@@ -14,8 +14,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dags.tasks import Artefact, TaskOutput, TaskResult
+from pipeline.atomic import write_parquet_atomic
 from pipeline.ingest.run import merge_tables
-from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, sha256_of, write_parquet_atomic
+from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, sha256_of
 from pipeline.timeline import TimelineConfig
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import QUARANTINE

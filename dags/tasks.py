@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+
+from pipeline.atomic import write_json_atomic
 
 MARKER_DIR = ".tasks"
 
@@ -94,13 +94,6 @@ def _verified(root: Path, marker: Path) -> dict | None:
         if not p.is_file() or file_sha256(p) != art["sha256"]:
             return None
     return record
-
-
-def write_json_atomic(data: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:

@@ -261,3 +261,27 @@ def test_a_bag_larger_than_the_memory_limit_is_streamed(sample_dir: Path, tmp_pa
     tracemalloc.stop()
     assert result.summary["episodes"] == 1 and result.summary["ticks"] > 200
     assert peak < limit, f"peak {peak / 2**20:.1f} MiB"
+
+
+def test_cli_ingest_prints_summary_and_strict_fails_on_quarantine(sample_dir: Path, tmp_path: Path):
+    import subprocess
+    import sys
+
+    import yaml
+
+    broken = tmp_path / "root"
+    (broken / "scand").mkdir(parents=True)
+    truncate(sample_dir / JACKAL, broken / "scand/jackal_000.bag", 0.5)
+    shutil.copytree(sample_dir / "calibration", broken / "calibration")
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"name": "s", "sources": [
+        {"dataset": "scand_spot", "root": str(sample_dir), "glob": "scand/spot_*.bag", "robot_instance": "spot-01",
+         "calibration": "calibration/{robot_instance}.json"},
+        {"dataset": "scand_jackal", "root": str(broken), "glob": "scand/*.bag", "robot_instance": "jackal-01",
+         "calibration": "calibration/{robot_instance}.json"}]}))
+    run = lambda *extra: subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", str(spec), "--out",  # noqa: E731
+                                         str(tmp_path / "out"), "--quiet", *extra], capture_output=True, text=True)
+    relaxed = run()
+    assert relaxed.returncode == 0, relaxed.stderr
+    assert "scand_spot" in relaxed.stdout and "1 quarantine row(s)" in relaxed.stdout
+    assert run("--strict").returncode == 1

@@ -14,10 +14,13 @@ FISHEYE = OpenCVFisheye(1920, 1080, 561.3, 559.8, 961.2, 538.4, 0.021, -0.0062, 
 PINHOLE = PinholeRadtan(640, 480, 502.1, 499.7, 321.4, 238.6, -0.12, 0.03, 0.0006, -0.0004)
 LENS = OpenCVFisheye(640, 640, 190.0, 190.5, 319.2, 320.4, 0.03, -0.01, 0.002, 0.0, math.radians(97))
 DUAL = DualFisheye(1280, 640, LENS, dataclasses.replace(LENS, cx=320.6, cy=318.9))
-RIGS = {  # camera, mount, max ground distance (m) at which a pixel covers under ~1.5 cm
-    "fisheye": (FISHEYE, CameraMount(0.30, 0.0, 0.55, 0.0, 0.30, 0.0), 1.3),
-    "pinhole": (PINHOLE, CameraMount(0.20, 0.0, 0.50, 0.0, 0.25, 0.0), 3.5),
-    "dual": (DUAL, CameraMount(0.0, 0.0, 0.90, 0.0, 0.10, 0.0), 1.8),
+# camera, mount, and the ground distance d (m) within which a pixel spans under 1.5 cm along the
+# viewing direction (d^2 / (lens height * focal length)), so the pixel nearest a 2 cm joint's centre
+# line lies on the joint.
+RIGS = {
+    "fisheye": (FISHEYE, CameraMount(0.30, 0.0, 0.55, 0.0, 0.30, 0.0), 1.1),
+    "pinhole": (PINHOLE, CameraMount(0.20, 0.0, 0.50, 0.0, 0.25, 0.0), 1.9),
+    "dual": (DUAL, CameraMount(0.0, 0.0, 0.90, 0.0, 0.10, 0.0), 1.6),
 }
 T_S = 3.0
 YAW = 0.35
@@ -101,7 +104,7 @@ class _EveryBlock(Renderer):
     """Ray-casts every object against every pixel block: the reference for the block culling."""
 
     def _blocks_seeing(self, az, half_width, el_lo, el_hi):
-        return np.ones((len(az), self._blocks.pixels.shape[0]), dtype=bool)
+        return [np.arange(self._blocks.pixels.shape[0])] * len(az)
 
 
 @pytest.mark.parametrize("name", ["fisheye", "dual"])
@@ -173,13 +176,13 @@ def test_tile_joints_are_dark_where_projected(rig, pose, scene):
     lens = _lens_xy(pose, rig["mount"])
     tile, (ox, oy) = scene.tile_m, scene.tile_offset_xy_m
     k = np.arange(-3, 4)
-    along = np.arange(-4.0, 4.0, 0.05)
+    along = np.arange(-4.0, 4.0, 0.02)
     kx = np.round((lens[0] - ox) / tile) + k
     ky = np.round((lens[1] - oy) / tile) + k
     on_x = np.stack(np.broadcast_arrays((ox + kx * tile)[:, None], lens[1] + along[None, :]), -1).reshape(-1, 2)
     on_y = np.stack(np.broadcast_arrays(lens[0] + along[None, :], (oy + ky * tile)[:, None]), -1).reshape(-1, 2)
     joints = np.concatenate([on_x, on_y])
-    offsets = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 5), np.linspace(-0.4, 0.4, 5)), -1).reshape(-1, 2)
+    offsets = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 11), np.linspace(-0.5, 0.5, 11)), -1).reshape(-1, 2)
     centres = np.stack(np.meshgrid(ox + (kx + 0.5) * tile, oy + (ky + 0.5) * tile), -1).reshape(-1, 1, 2)
     middles = (centres + offsets).reshape(-1, 2)
 
@@ -225,19 +228,23 @@ def test_ground_is_point_sampled_exactly(scene, texture, pose):
 
 
 def test_sky_and_distant_ground(rig, pose, scene, texture):
-    renderer = rig["ground"]
-    lens = _lens_xy(pose, rig["mount"])
+    renderer, camera, mount = rig["ground"], rig["camera"], rig["mount"]
+    lens = _lens_xy(pose, mount)
     heading = np.array([math.cos(YAW), math.sin(YAW)])
-    sky_point = [*(lens + 100 * heading), rig["mount"].z_m + 100 * math.tan(math.radians(8))]
-    far_ground = [*(lens + 150 * heading), 0.0]
-    uv, valid = renderer.project_world_points(np.array([sky_point, far_ground]), *pose)
+    sky_point = [*(lens + 100 * heading), mount.z_m + 100 * math.tan(math.radians(8))]
+    horizon_point = [*(lens + 1e5 * heading), 0.0]
+    uv, valid = renderer.project_world_points(np.array([sky_point, horizon_point]), *pose)
     assert valid.all()
-    uv[1, 1] += 1.0  # one row lower, so the pixel is surely below the horizon (still > 50 m away)
+    # The first pixel below the horizon sees the farthest ground, which has faded to the mean colour.
+    u, v = np.rint(uv[1]).astype(int)
+    rays, _ = camera.unproject(np.array([[u, v], [u, v + 1]], dtype=float))
+    below = (rays @ mount.T_base_optical()[:3, :3].T)[:, 2] < 0
+    uv[1] = (u, v if below[0] else v + 1)
     image = renderer.render(*pose, T_S).astype(float)
     sky, ground = _pixel_values(image, uv)
     assert sky[0] > sky[2] + 20  # blue sky
     mean_bgr = texture.reshape(-1, 3).mean(axis=0) * scene.lighting_gain_bgr(T_S)
-    np.testing.assert_allclose(ground, mean_bgr, atol=2.0)  # far ground has faded to the mean colour
+    np.testing.assert_allclose(ground, mean_bgr, atol=1.0)
 
 
 def test_pedestrians_move_and_stay_in_bounds(scene, texture, pose):

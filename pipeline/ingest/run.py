@@ -13,7 +13,8 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
-from pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result, write_parquet_atomic
+from pipeline.atomic import write_parquet_atomic
+from pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result
 from pipeline.timeline import TimelineConfig
 from schemas.registry import DatasetDef, Embodiment
 from schemas.validate import conform, schema_for

@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
+from pipeline.atomic import write_parquet_atomic
 from pipeline.ingest.gnm_folder import read_gnm_folder
 from pipeline.ingest.raw import Problem, RawLog, SourceError
 from pipeline.ingest.rosbags_reader import read_rosbags_log
@@ -151,14 +150,6 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
                "ticks": int(sum(r["n_ticks"] for r in rows)), "hours": sum(r["duration_s"] for r in rows) / 3600,
                "quarantined": q.num_rows}
     return IngestResult(episodes, timelines, q, summary)
-
-
-def write_parquet_atomic(table: pa.Table, path: Path) -> None:
-    """Write under a temporary name in the same folder, then rename: readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
 
 
 def write_ingest_result(result: IngestResult, out_dir: Path) -> None:

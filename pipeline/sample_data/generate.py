@@ -28,7 +28,8 @@ from tqdm import tqdm
 from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
 from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import make_scene
-from pipeline.sample_data.truth import write_json_atomic, write_truth
+from pipeline.atomic import write_json_atomic
+from pipeline.sample_data.truth import write_truth
 from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
 from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
 

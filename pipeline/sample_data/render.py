@@ -20,7 +20,7 @@ colour, so distant ground fades to it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -31,6 +31,7 @@ from pipeline.video.camera import CameraModel, CameraMount
 _LOD_MAX = 7  # coarsest mip level (texel 2**7 * texel_m); beyond it the mean colour
 _COMPACT_WIDTH = 2048  # row length of the packed per-level ground buffers
 _BLOCK_PX = 16  # side of the pixel blocks used to find which pixels can see an object
+_SUPER = 4  # blocks per side of a superblock, the coarse level of that search
 _MAX_TEXTURE_PX = 32000  # cv2.remap handles source coordinates below 2**15
 _AMBIENT = 0.45  # object shading: ambient share, the rest is Lambertian sunlight
 _LEG_FRACTION = 0.45  # lower part of a pedestrian box, drawn darker (trousers)
@@ -126,56 +127,93 @@ def _pack_levels(pyramid: list[np.ndarray], level: np.ndarray, ground_xy: np.nda
     return levels, gather
 
 
-@dataclass(frozen=True)
-class _Blocks:
-    """The image cut into _BLOCK_PX x _BLOCK_PX blocks, for finding the pixels that can see an object.
-
-    Per block: its pixels' flat indices (the sentinel H*W for padding and invalid pixels), their
-    base-frame ray components, and the azimuth/elevation intervals holding those rays.
-    """
-
-    pixels: np.ndarray  # (nb, B*B) int32
-    dx: np.ndarray  # (nb, B*B) float32, and dy, dz alike
-    dy: np.ndarray
-    dz: np.ndarray
-    azimuth_cos: np.ndarray  # (nb,) cos and sin of the azimuth interval centre
-    azimuth_sin: np.ndarray
-    half_width_cos: np.ndarray  # (nb,) cos and sin of its half width (<= pi/2)
-    half_width_sin: np.ndarray
-    full_turn: np.ndarray  # (nb,) bool: the block may hold any azimuth
-    elevation_lo_rad: np.ndarray  # (nb,) +inf for blocks without valid rays
-    elevation_hi_rad: np.ndarray
-
-
 def _wrap_rad(a: np.ndarray) -> np.ndarray:
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
-def _make_blocks(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> _Blocks:
-    b = _BLOCK_PX
-    nby, nbx = -(-height // b), -(-width // b)
-    sentinel = height * width
-    index = np.full((nby * b, nbx * b), sentinel, dtype=np.int64)
-    index[:height, :width] = np.where(valid, np.arange(sentinel), sentinel).reshape(height, width)
-    pixels = index.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby * nbx, b * b)
-    ok = pixels < sentinel
-    padded = np.concatenate([rays, [(0.0, 0.0, 1.0)]])
-    d = padded[pixels]  # (nb, B*B, 3)
+@dataclass(frozen=True)
+class _Cones:
+    """Per group of base-frame rays: an azimuth interval and an elevation interval holding them all
+    (1e-5 rad margins). Groups without rays have an empty elevation interval and match nothing."""
+
+    azimuth_cos: np.ndarray  # (n,) cos and sin of the azimuth interval centre
+    azimuth_sin: np.ndarray
+    half_width_cos: np.ndarray  # (n,) cos and sin of its half width (<= pi/2)
+    half_width_sin: np.ndarray
+    full_turn: np.ndarray  # (n,) bool: the group may hold any azimuth
+    elevation_lo_rad: np.ndarray  # (n,)
+    elevation_hi_rad: np.ndarray
+
+    def take(self, index: np.ndarray) -> _Cones:
+        return _Cones(*(getattr(self, f.name)[index] for f in fields(self)))
+
+    def overlapping(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray, el_hi: np.ndarray
+                    ) -> np.ndarray:
+        """(objects, groups) bool: an object's angular extent (see _angular_extent) meets the group's."""
+        # |wrap(a_g - a_o)| <= w_g + w_o  <=>  cos(a_g - a_o) >= cos(w_g + w_o) while w_g + w_o <= pi;
+        # both cosines expand into products of per-group and per-object terms. float64: near
+        # cos = 1, float32 would blur the test by more than the margins.
+        cos_delta = np.cos(az)[:, None] * self.azimuth_cos + np.sin(az)[:, None] * self.azimuth_sin
+        cos_sum = np.cos(half_width)[:, None] * self.half_width_cos - np.sin(half_width)[:, None] * self.half_width_sin
+        azimuth_ok = (cos_delta >= cos_sum) | self.full_turn | (half_width >= np.pi / 2)[:, None]
+        return azimuth_ok & (self.elevation_lo_rad <= el_hi[:, None]) & (self.elevation_hi_rad >= el_lo[:, None])
+
+
+def _cones(d: np.ndarray, ok: np.ndarray) -> _Cones:
+    """Cones of the groups of unit rays d (n, k, 3) where ok (n, k)."""
     horizontal = np.hypot(d[..., 0], d[..., 1])
-    azimuth = np.arctan2(d[..., 1], d[..., 0])
-    mean = np.where(ok[..., None], d[..., :2] / np.maximum(horizontal, 1e-12)[..., None], 0.0).sum(axis=1)
+    unit = np.where(ok[..., None], d[..., :2] / np.maximum(horizontal, 1e-12)[..., None], 0.0)
+    mean = unit.sum(axis=1)
     centre = np.arctan2(mean[:, 1], mean[:, 0])
-    spread = np.where(ok, np.abs(_wrap_rad(azimuth - centre[:, None])), 0.0).max(axis=1)
-    near_vertical = (ok & (horizontal < 1e-6)).any(axis=1)
-    # A block spanning more than a half turn (around the zenith or nadir) may hold any azimuth.
-    full_turn = near_vertical | (spread + 1e-5 > np.pi / 2)
+    spread = np.where(ok, np.abs(_wrap_rad(np.arctan2(d[..., 1], d[..., 0]) - centre[:, None])), 0.0).max(axis=1)
+    # Near-vertical rays, or rays spread over more than a half turn (around the zenith or nadir),
+    # may come with any azimuth.
+    full_turn = (ok & (horizontal < 1e-6)).any(axis=1) | (spread + 1e-5 > np.pi / 2)
     half_width = np.where(full_turn, np.pi / 2, spread + 1e-5)
     elevation = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
     lo = np.where(ok, elevation, np.inf).min(axis=1) - 1e-5
     hi = np.where(ok, elevation, -np.inf).max(axis=1) + 1e-5
+    return _Cones(np.cos(centre), np.sin(centre), np.cos(half_width), np.sin(half_width), full_turn, lo, hi)
+
+
+@dataclass(frozen=True)
+class _Blocks:
+    """The image cut into _BLOCK_PX-square blocks (plus one empty block at the end), grouped in
+    _SUPER x _SUPER superblocks, for finding the pixels that may see an object: superblocks are tested
+    first, then the blocks inside the matching ones."""
+
+    pixels: np.ndarray  # (nb + 1, B*B) int32 flat pixel indices; H*W (a sentinel) for padding/invalid
+    dx: np.ndarray  # (nb + 1, B*B) float32 base-frame ray components; dy, dz alike
+    dy: np.ndarray
+    dz: np.ndarray
+    cones: _Cones  # (nb + 1)
+    children: np.ndarray  # (ns, _SUPER**2) block indices of each superblock (nb: the empty block)
+    super_cones: _Cones  # (ns)
+
+
+def _tiles(index: np.ndarray, size: int, fill: int) -> np.ndarray:
+    """Cut a 2D index array into size x size tiles (padded with fill): (n_tiles, size*size)."""
+    rows, cols = -(-index.shape[0] // size), -(-index.shape[1] // size)
+    padded = np.full((rows * size, cols * size), fill, dtype=index.dtype)
+    padded[: index.shape[0], : index.shape[1]] = index
+    return padded.reshape(rows, size, cols, size).transpose(0, 2, 1, 3).reshape(rows * cols, size * size)
+
+
+def _make_blocks(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> _Blocks:
+    b, sentinel = _BLOCK_PX, height * width
+    index = np.where(valid, np.arange(sentinel), sentinel).reshape(height, width)
+    pixels = _tiles(index, b, sentinel)
+    n_blocks = pixels.shape[0]
+    pixels = np.concatenate([pixels, np.full((1, b * b), sentinel)])
+    padded = np.concatenate([rays, [(0.0, 0.0, 1.0)]])
+    d = padded[pixels]
+    block_grid = np.arange(n_blocks).reshape(-(-height // b), -(-width // b))
+    children = _tiles(block_grid, _SUPER, n_blocks)
+    super_pixels = pixels[children].reshape(children.shape[0], -1)
     d32 = d.astype(np.float32)
     return _Blocks(pixels.astype(np.int32), d32[..., 0].copy(), d32[..., 1].copy(), d32[..., 2].copy(),
-                   np.cos(centre), np.sin(centre), np.cos(half_width), np.sin(half_width), full_turn, lo, hi)
+                   _cones(d, pixels < sentinel), children,
+                   _cones(padded[super_pixels], super_pixels < sentinel))
 
 
 def _finest_pixel_rad(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> float:
@@ -338,9 +376,8 @@ class Renderer:
         if self._packed_rows:
             self._draw_ground(image, x_m, y_m, yaw_rad)
         self._draw_objects(flat, x_m, y_m, yaw_rad, t_s)
-        gain = self.scene.lighting_gain_bgr(t_s)
-        lut = np.clip(np.rint(np.arange(256.0)[:, None] * gain), 0, 255).astype(np.uint8)
-        return cv2.LUT(image, lut.reshape(256, 1, 3))
+        # Global light: a per-channel gain (cv2.transform rounds and saturates).
+        return cv2.transform(image, np.diag(self.scene.lighting_gain_bgr(t_s)))
 
     def _draw_ground(self, image: np.ndarray, x_m: float, y_m: float, yaw_rad: float) -> None:
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -379,41 +416,45 @@ class Renderer:
             return
         az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], self._object_radius[candidates],
                                                        self._object_top[candidates], oz)
-        seen = self._blocks_seeing(az, half_width, el_lo, el_hi)
-        visible = np.flatnonzero(seen.any(axis=1))
-        if visible.size == 0:
+        blocks = self._blocks_seeing(az, half_width, el_lo, el_hi)
+        if not any(b.size for b in blocks):
             return
         depth = self._depth.copy()
-        blk = self._blocks
         el, azs = scene.sun_elevation_rad, scene.sun_azimuth_rad
         sun = (math.cos(el) * math.cos(azs), math.cos(el) * math.sin(azs), math.sin(el))
         c, s = np.float32(rot[0, 0]), np.float32(rot[1, 0])
-        for j in visible:
-            i = int(candidates[j])
-            sel = np.flatnonzero(seen[j])
+        blk = self._blocks
+        for i, sel in zip(candidates, blocks):
+            if sel.size == 0:
+                continue
             pix = blk.pixels[sel].ravel()
             bx, by, dz = blk.dx[sel].ravel(), blk.dy[sel].ravel(), blk.dz[sel].ravel()
             d = (c * bx - s * by, s * bx + c * by, dz)  # base -> world-aligned directions
             q = (float(rel[i, 0]), float(rel[i, 1]))
             if i < n_posts:
-                t, shade, bgr = *_post_fragments(posts[i], d, q, oz, sun), posts[i].colour_bgr
+                t, shade = _post_fragments(posts[i], d, q, oz, sun)
+                bgr = posts[i].colour_bgr
             else:
-                t, shade, bgr = *_pedestrian_fragments(peds[i - n_posts], d, q, oz, sun), peds[i - n_posts].colour_bgr
+                t, shade = _pedestrian_fragments(peds[i - n_posts], d, q, oz, sun)
+                bgr = peds[i - n_posts].colour_bgr
             nearer = t < depth[pix]
             target = pix[nearer]
             depth[target] = t[nearer]
             flat[target] = np.clip(np.rint(shade[nearer, None] * np.asarray(bgr, np.float32)), 0, 255)
 
     def _blocks_seeing(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray,
-                       el_hi: np.ndarray) -> np.ndarray:
-        """(objects, blocks) bool: the block's rays and the object's angular extent overlap."""
+                       el_hi: np.ndarray) -> list[np.ndarray]:
+        """Per object (angular extents as from _angular_extent), the indices of the blocks whose rays
+        may hit it: superblocks first, then the blocks inside the matching superblocks."""
         blk = self._blocks
-        # |wrap(a_b - a_o)| <= w_b + w_o  <=>  cos(a_b - a_o) >= cos(w_b + w_o) while w_b + w_o <= pi;
-        # both cosines expand into products of per-block and per-object terms (broadcast, not BLAS:
-        # a threaded matmul of this shape costs more than it saves).
-        # float64: near cos = 1, float32 would blur the test by more than the 1e-5 rad margins.
-        cos_delta = np.cos(az)[:, None] * blk.azimuth_cos + np.sin(az)[:, None] * blk.azimuth_sin
-        cos_sum = np.cos(half_width)[:, None] * blk.half_width_cos - np.sin(half_width)[:, None] * blk.half_width_sin
-        azimuth_ok = (cos_delta >= cos_sum) | blk.full_turn | (half_width >= np.pi / 2)[:, None]
-        return (azimuth_ok & (blk.elevation_lo_rad <= el_hi[:, None])
-                & (blk.elevation_hi_rad >= el_lo[:, None]))
+        coarse = blk.super_cones.overlapping(az, half_width, el_lo, el_hi)
+        found = []
+        for j, row in enumerate(coarse):
+            if not row.any():
+                found.append(np.zeros(0, dtype=int))
+                continue
+            blocks = blk.children[row].ravel()
+            fine = blk.cones.take(blocks).overlapping(az[j:j + 1], half_width[j:j + 1], el_lo[j:j + 1],
+                                                      el_hi[j:j + 1])[0]
+            found.append(blocks[fine])
+        return found

@@ -11,28 +11,15 @@ Per log ``NAME`` under ``OUT/truth/``:
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.sample_data.logs import LogTruth
 from pipeline.sample_data.trajectory import TruePoses
-
-
-def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
-
-
-def write_json_atomic(data: dict, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str, str]:
@@ -43,7 +30,7 @@ def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str
                       "v_mps": p.v_mps, "w_radps": p.w_radps},
                      metadata={"frame": "odom", "dt_ns": str(p.dt_ns), "t0_ns": str(p.t0_ns)})
     files = {"poses": f"truth/{name}.poses.parquet", "meta": f"truth/{name}.json"}
-    _write_parquet_atomic(poses, truth_dir / f"{name}.poses.parquet")
+    write_parquet_atomic(poses, truth_dir / f"{name}.poses.parquet")
     if truth.plans:
         plans = pa.table({
             "stamp_ns": np.concatenate([np.full(len(pl.t_ns), pl.stamp_ns, dtype=np.int64) for pl in truth.plans]),
@@ -52,7 +39,7 @@ def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str
             "y_m": np.concatenate([pl.y_m for pl in truth.plans]),
             "yaw_rad": np.concatenate([pl.yaw_rad for pl in truth.plans])}, metadata={"frame": "odom"})
         files["plans"] = f"truth/{name}.plans.parquet"
-        _write_parquet_atomic(plans, truth_dir / f"{name}.plans.parquet")
+        write_parquet_atomic(plans, truth_dir / f"{name}.plans.parquet")
     s = truth.spec
     meta = {
         "name": name, "dataset": s.dataset, "embodiment": s.embodiment, "robot_instance": s.robot_instance,
