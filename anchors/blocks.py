@@ -1,7 +1,7 @@
 """Row blocks of a data set and the two per-block passes the constrained K-means needs.
 
-A data set is seen as consecutive row blocks of a 2-D float array (n_rows, n_raw): a trajectory
-array (N, T, 3) is viewed as (N, 3T). ``NumpyBlocks`` slices an in-memory array into blocks of
+A data set is seen as consecutive row blocks of a 2-D float array (n_rows, n_cols): feature rows
+(N, F) for the clustering, or a trajectory array (N, T, 3) viewed as (N, 3T). ``NumpyBlocks`` slices an in-memory array into blocks of
 ``chunk_size`` rows; ``DaskBlocks`` uses the row chunks of a dask array and runs every block as one
 dask task (threads locally, or the active dask.distributed client). Both hand the same block
 functions the same rows, and the driver merges block results in block order, so numpy and dask
@@ -10,8 +10,9 @@ give bitwise-identical results when the dask row chunks equal ``chunk_size``.
 Block functions:
 - ``scan_block``: squared distances to the centres minus prices, per-row best cluster, and the
   "active" rows (those a price move within the given per-cluster radius could reassign) with
-  their ``n_cand`` cheapest clusters; the rest is summarised per cluster (count, cost, slack).
-- ``sum_block``: per-cluster sums of all raw columns and counts for given labels.
+  their ``n_cand`` cheapest clusters and their rows; the rest is summarised per cluster
+  (count, cost, slack, feature sums), so a Lloyd iteration needs one pass over the data.
+- ``sum_block``: per-cluster sums of all columns and counts for given labels.
 Memory per block is O(chunk_size x K); nothing N x K is ever built.
 """
 
@@ -24,8 +25,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
-DEFAULT_CHUNK_SIZE = 16_384
+DEFAULT_CHUNK_SIZE = 65_536   # rows per block (one dask task, one thread-pool job)
+SUBCHUNK = 4_096              # rows per piece inside a block, sized for the CPU cache
 
 
 def label_dtype(k: int) -> np.dtype:
@@ -34,36 +37,40 @@ def label_dtype(k: int) -> np.dtype:
 
 
 @dataclass(frozen=True)
-class BlockScan:
-    """Result of ``scan_block`` for one block of n rows against K centres, prices p0, radius R.
+class ActiveRows:
+    """Rows of one block that the sparse solver treats as free.
 
-    Values v_ij = c_ij - p0_j with c_ij = ||x_i - mu_j||^2 (feature space, normalised units);
-    b(i) = argmin_j v_ij (lowest index on ties). A row is "interior" when
-        z_i = min_{k != b} (v_ik - R_k) - (v_ib + R_b) > 0,
-    i.e. no price move with |delta_j| <= R_j can make another cluster as cheap; all others are
-    "active".
-    best: (n,) b(i) for every row.
-    interior_counts (K,), interior_cost (sum of c_i,b), interior_excess (K,): per best cluster,
-      the count, and the smallest z_i (inf when none), over interior rows.
-    active: (n_a,) block-local row indices; cand (n_a, m) their m cheapest clusters (unordered),
-      cand_cost (n_a, m) the true costs c_ij of those, floor (n_a,) a lower bound on v_ik for
-      every cluster k not in cand (inf when m == K).
+    idx (n_a,) block-local row indices; cand (n_a, m) their m cheapest clusters (unordered);
+    vals (n_a, m) the shifted costs s_ij of those; floor (n_a,) a lower bound on v_ik for every
+    cluster k not in cand (inf when m == K); x (n_a, F) the rows themselves.
+    """
+
+    idx: np.ndarray
+    cand: np.ndarray
+    vals: np.ndarray
+    floor: np.ndarray
+    x: np.ndarray
+
+
+@dataclass(frozen=True)
+class BlockScan:
+    """Result of ``scan_block`` for one block of n feature rows x_i (F,) against K centres
+    mu_j, prices p0 and radius R.
+
+    Costs are "shifted": s_ij = ||x_i - mu_j||^2 - ||x_i||^2 (a per-row constant changes no
+    decision and saves a pass); v_ij = s_ij - p0_j; b(i) = argmin_j v_ij (lowest index on ties).
+    best (n,) b(i); w1 (n,) v_ib; zmin (n,) min_{k != b} (v_ik - R_k) (-inf when every row is
+    active). A row is "interior" when z_i = zmin_i - v_ib - R_b > 0: no price move with
+    |delta_j| <= R_j can make another cluster as cheap. The others are in ``active``.
+    sq_total: sum_i ||x_i||^2; best_sums (K, F): sum of x_i per best cluster, all rows.
     """
 
     best: np.ndarray
-    interior_counts: np.ndarray
-    interior_cost: float
-    interior_excess: np.ndarray
-    active: np.ndarray
-    cand: np.ndarray
-    cand_cost: np.ndarray
-    floor: np.ndarray
-
-
-def features(rows: np.ndarray, cols: np.ndarray | None) -> np.ndarray:
-    """Float64 feature rows: the selected raw columns (all when ``cols`` is None)."""
-    x = np.asarray(rows, dtype=np.float64)
-    return x if cols is None else x[:, cols]
+    w1: np.ndarray
+    zmin: np.ndarray
+    sq_total: float
+    best_sums: np.ndarray
+    active: ActiveRows
 
 
 def check_finite(rows: np.ndarray, offset: int = 0) -> None:
@@ -77,71 +84,120 @@ def _first_argmin(w: np.ndarray, wmin: np.ndarray) -> np.ndarray:
     """Lowest row index k with w[k, i] == wmin[i], per column i of a (K, n) array."""
     out = np.empty(w.shape[1], dtype=np.intp)
     # argmin along axis 0 of a (K, n) array is strided and slow in numpy; K row compares
-    # (last to first, so the lowest index wins) are contiguous and about twice as fast.
+    # (last to first, so the lowest index wins) are contiguous and faster.
     for k in range(w.shape[0] - 1, -1, -1):
         out[w[k] == wmin] = k
     return out
 
 
-def scan_block(rows: np.ndarray, offset: int, cols: np.ndarray | None, centers: np.ndarray,
-               prices: np.ndarray, radius: np.ndarray | None, n_cand: int,
-               validate: bool) -> BlockScan:
-    """Scan one block (global first row ``offset``) against ``centers`` (K, F), prices (K,).
-
-    radius (K,) or None (every row active); ``validate`` checks the rows for NaN/inf first.
-    See ``BlockScan`` for the outputs.
-    """
-    if validate:
-        check_finite(rows, offset)
-    x = features(rows, cols)
-    n, k = x.shape[0], centers.shape[0]
-    xx = np.einsum("ij,ij->i", x, x)
-    # w[j, i] = c_ij - p_j - ||x_i||^2, cluster-major so that reductions over clusters are
-    # contiguous; the per-row constant drops out of every comparison and scaling by -2 is exact.
+def _values(x: np.ndarray, centers: np.ndarray, prices: np.ndarray) -> np.ndarray:
+    """(K, n) values v_ij = ||mu_j||^2 - 2 x_i.mu_j - p_j, cluster-major so that reductions
+    over clusters are contiguous; scaling by -2 is exact, so one GEMM and one add give it."""
     w = (-2.0 * centers) @ x.T
     w += (np.einsum("ij,ij->i", centers, centers) - prices)[:, None]
-    cols_n = np.arange(n)
-    w1 = w.min(axis=0)
-    best = _first_argmin(w, w1)
-    if radius is None:
-        is_active = np.ones(n, dtype=bool)
-        z = np.zeros(n)
-    elif k == 1:
-        is_active = np.zeros(n, dtype=bool)
-        z = np.full(n, np.inf)
-    else:
-        shifted = w - radius[:, None]
-        shifted[best, cols_n] = np.inf
-        z = shifted.min(axis=0) - w1 - radius[best]
-        is_active = z <= 0.0
+    return w
 
-    inner = ~is_active
-    ib = best[inner]
-    interior_counts = np.bincount(ib, minlength=k).astype(np.int64)
-    interior_excess = np.full(k, np.inf)
-    np.minimum.at(interior_excess, ib, z[inner])
-    interior_cost = float((w1[inner] + xx[inner] + prices[ib]).sum())
 
-    active = np.flatnonzero(is_active)
-    wa = w[:, active].T
-    ra = np.arange(active.size)[:, None]
+def _candidates(wa: np.ndarray, n_cand: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """m cheapest clusters of each row of wa (n_a, K), their values, and the next value."""
+    n_a, k = wa.shape
     m = min(n_cand, k)
     if m < k:
         part = np.argpartition(wa, m, axis=1)
         cand = part[:, :m]
-        floor = wa[ra[:, 0], part[:, m]] + xx[active]
+        floor = wa[np.arange(n_a), part[:, m]]
     else:
-        cand = np.broadcast_to(np.arange(k), (active.size, k)).copy()
-        floor = np.full(active.size, np.inf)
-    cand_cost = wa[ra, cand] + xx[active, None] + prices[cand]
+        cand = np.broadcast_to(np.arange(k), (n_a, k)).copy()
+        floor = np.full(n_a, np.inf)
+    return cand, np.take_along_axis(wa, cand, axis=1), floor
+
+
+def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndarray,
+                 n_cand: int, k: int) -> ActiveRows:
+    cand, vals, floor = _candidates(wa, n_cand)
+    return ActiveRows(idx=idx, cand=cand.astype(label_dtype(k)), vals=vals + prices[cand],
+                      floor=floor, x=x[idx])
+
+
+def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
+                radius: np.ndarray | None) -> tuple:
+    """best, w1, zmin, w (K, n) for one cache-sized piece of rows."""
+    n, k = x.shape[0], centers.shape[0]
+    w = _values(x, centers, prices)
+    w1 = w.min(axis=0)
+    best = _first_argmin(w, w1)
+    if radius is None:
+        return best, w1, np.full(n, -np.inf), w
+    if k == 1:
+        return best, w1, np.full(n, np.inf), w
+    cols = np.arange(n)
+    w -= radius[:, None]
+    w[best, cols] = np.inf
+    zmin = w.min(axis=0)
+    w += radius[:, None]   # an ulp of rounding here is far inside the certificate's tolerance
+    w[best, cols] = w1
+    return best, w1, zmin, w
+
+
+def scan_block(rows: np.ndarray, offset: int, centers: np.ndarray, prices: np.ndarray,
+               radius: np.ndarray | None, n_cand: int, validate: bool) -> BlockScan:
+    """Scan one block of feature rows (n, F), global first row ``offset``, against ``centers``
+    (K, F) with prices (K,) and radius (K,) (None: every row active). ``validate`` checks the
+    rows for NaN/inf first. Works in pieces of ``SUBCHUNK`` rows so the (K, piece) value
+    matrix stays in cache. See ``BlockScan`` for the outputs.
+    """
+    if validate:
+        check_finite(rows, offset)
+    x = np.asarray(rows, dtype=np.float64)
+    n, k = x.shape[0], centers.shape[0]
     dt = label_dtype(k)
-    return BlockScan(best=best.astype(dt), interior_counts=interior_counts,
-                     interior_cost=interior_cost, interior_excess=interior_excess,
-                     active=active, cand=cand.astype(dt), cand_cost=cand_cost, floor=floor)
+    best = np.empty(n, dtype=dt)
+    w1 = np.empty(n)
+    zmin = np.empty(n)
+    pieces = []
+    for s in range(0, n, SUBCHUNK):
+        b, v1, zm, w = _scan_piece(x[s:s + SUBCHUNK], centers, prices, radius)
+        best[s:s + b.size], w1[s:s + b.size], zmin[s:s + b.size] = b, v1, zm
+        rad_b = 0.0 if radius is None else radius[b]
+        act = np.flatnonzero(zm - v1 - rad_b <= 0.0)
+        pieces.append((s + act, w[:, act].T))
+    idx = np.concatenate([q[0] for q in pieces])
+    wa = np.concatenate([q[1] for q in pieces]) if pieces else np.zeros((0, k))
+    best_sums, _ = sum_block(x, best, k)
+    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=float(np.square(x).sum()),
+                     best_sums=best_sums, active=_active_rows(x, idx, wa, prices, n_cand, k))
+
+
+def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.ndarray,
+                 is_active: np.ndarray, centers: np.ndarray, prices: np.ndarray,
+                 radius_old: np.ndarray, radius_new: np.ndarray,
+                 n_cand: int) -> tuple[np.ndarray, ActiveRows]:
+    """Widen one block's scan from radius_old to radius_new (>=, elementwise) at the same
+    prices, computing distances only to the clusters whose radius grew (G).
+
+    best, w1, zmin, is_active: this block's rows from the earlier scan. Returns the new zmin
+    (a lower bound: min(old zmin, min_{k in G, k != b} v_ik - R'_k)) and the rows that become
+    active, with their full candidate lists.
+    """
+    x = np.asarray(rows, dtype=np.float64)
+    k = centers.shape[0]
+    grown = np.flatnonzero(radius_new > radius_old)
+    best_i = best.astype(np.intp)
+    zmin_new = zmin.copy()
+    for s in range(0, x.shape[0], SUBCHUNK):
+        sl = slice(s, s + SUBCHUNK)
+        wg = _values(x[sl], centers[grown], prices[grown] + radius_new[grown])
+        wg[grown[:, None] == best_i[None, sl]] = np.inf
+        np.minimum(zmin_new[sl], wg.min(axis=0), out=zmin_new[sl])
+    newly = np.flatnonzero(~is_active & (zmin_new - w1 - radius_new[best_i] <= 0.0))
+    wa = np.zeros((0, k))
+    if newly.size:
+        wa = _values(x[newly], centers, prices).T
+    return zmin_new, _active_rows(x, newly, wa, prices, n_cand, k)
 
 
 def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cluster sums (K, n_raw) of all raw columns, and counts (K,), for ``labels``."""
+    """Per-cluster sums (K, n_cols) of all columns, and counts (K,), for ``labels``."""
     x = np.asarray(rows, dtype=np.float64)
     n = x.shape[0]
     onehot = sp.csr_matrix((np.ones(n), (labels.astype(np.intp), np.arange(n))), shape=(k, n))
@@ -149,7 +205,7 @@ def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray,
 
 
 class NumpyBlocks:
-    """In-memory rows (n, n_raw) split into blocks of ``chunk_size`` rows, run on a thread pool."""
+    """In-memory rows (n, n_cols) split into blocks of ``chunk_size`` rows, run on a thread pool."""
 
     def __init__(self, rows: np.ndarray, chunk_size: int = DEFAULT_CHUNK_SIZE,
                  n_threads: int | None = None):
@@ -170,9 +226,10 @@ class NumpyBlocks:
         n_blocks = len(self.offsets) - 1
         if self.n_threads == 1 or n_blocks == 1:
             return [run(i) for i in range(n_blocks)]
-        # numpy and BLAS release the GIL, so threads over blocks use every core; results are
-        # collected in block order, so the thread schedule cannot change them.
-        with ThreadPoolExecutor(self.n_threads) as pool:
+        # numpy and BLAS release the GIL, so threads over blocks use every core (one BLAS
+        # thread each, or they oversubscribe); results are collected in block order, so the
+        # thread schedule cannot change them.
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self.n_threads) as pool:
             return list(pool.map(run, range(n_blocks)))
 
 
@@ -195,4 +252,6 @@ class DaskBlocks:
 
         tasks = [dask.delayed(fn)(b, *(per_block[i] if per_block is not None else ()), *args)
                  for i, b in enumerate(self._blocks)]
-        return list(dask.compute(*tasks, scheduler=self.scheduler))
+        # One BLAS thread per task, as in NumpyBlocks: dask supplies the parallelism.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return list(dask.compute(*tasks, scheduler=self.scheduler))

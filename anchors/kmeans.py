@@ -99,15 +99,14 @@ def kmeans_plusplus(X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarr
     return centers
 
 
-def _block_moments(rows: np.ndarray, cols: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+def _block_moments(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     x = np.asarray(rows, dtype=np.float64)
-    x = x if cols is None else x[:, cols]
     return x.sum(axis=0), np.einsum("ij,ij->j", x, x), x.shape[0]
 
 
-def _tolerance(blocks: Any, cols: np.ndarray | None, tol: float) -> float:
+def _tolerance(blocks: Any, tol: float) -> float:
     """scikit-learn's convergence threshold: tol x mean feature variance."""
-    parts = blocks.map(_block_moments, cols)
+    parts = blocks.map(_block_moments)
     s = sum(p[0] for p in parts)
     ss = sum(p[1] for p in parts)
     n = sum(p[2] for p in parts)
@@ -129,20 +128,17 @@ class _Lloyd:
     converged: bool
 
 
-def _lloyd(blocks: Any, cols: np.ndarray | None, centers: np.ndarray, lo: int, hi: int,
+def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int,
            max_iter: int, tol: float, progress: bool, desc: str) -> _Lloyd:
-    k = centers.shape[0]
-    tol_abs = _tolerance(blocks, cols, tol)
+    tol_abs = _tolerance(blocks, tol)
     prices, radius, converged, it = None, None, False, 0
     bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False)
     for it in range(1, max_iter + 1):
-        a = assign_blocks(blocks, cols, centers, lo, hi, prices=prices, radius=radius,
+        a = assign_blocks(blocks, centers, lo, hi, prices=prices, radius=radius,
                           validate=it == 1)
-        sums, counts = _cluster_sums(blocks, a.labels, k)
         new = centers.copy()
-        full = counts > 0   # an empty cluster (only possible with size_min 0) keeps its centre
-        feat = sums if cols is None else sums[:, cols]
-        new[full] = feat[full] / counts[full, None]
+        full = a.sizes > 0   # an empty cluster (only possible with size_min 0) keeps its centre
+        new[full] = a.sums[full] / a.sizes[full, None]
         shift = float(((new - centers) ** 2).sum())
         centers, prices, radius = new, a.prices, a.next_radius
         bar.update(1)
@@ -151,64 +147,81 @@ def _lloyd(blocks: Any, cols: np.ndarray | None, centers: np.ndarray, lo: int, h
             converged = True
             break
     bar.close()
-    final = assign_blocks(blocks, cols, centers, lo, hi, prices=prices, radius=radius,
+    final = assign_blocks(blocks, centers, lo, hi, prices=prices, radius=radius,
                           validate=max_iter == 0)
     return _Lloyd(centers, final, it, converged)
 
 
-def _anchors(centers: np.ndarray, sums: np.ndarray, counts: np.ndarray, horizon: int,
-             use_theta: bool) -> np.ndarray:
+def _anchors(centers: np.ndarray, theta_mean: np.ndarray | None, horizon: int) -> np.ndarray:
+    """(K, T, 3) anchors: xy (and θ when clustered on it) from the centres, else θ means."""
     k = centers.shape[0]
-    if use_theta:
+    if theta_mean is None:
         return centers.reshape(k, horizon, 3).copy()
     anchors = np.zeros((k, horizon, 3))
     anchors[:, :, :2] = centers.reshape(k, horizon, 2)
-    full = counts > 0
-    anchors[full, :, 2] = (sums[full] / counts[full, None]).reshape(-1, horizon, 3)[:, :, 2]
+    anchors[:, :, 2] = theta_mean
     return anchors
 
 
-def _fit(full: Any, fit_rows: Any, take_rows: Any, n: int, horizon: int, k: int,
-         size_min: int | None, size_max: int | None, seed: int, sample_size: int | None,
-         max_iter: int, tol: float, use_theta: bool, init_size: int, progress: bool,
-         make_blocks: Any) -> AnchorFit:
-    """Shared driver. full: blocks over all rows; take_rows(idx) -> numpy rows (len(idx), 3T)."""
+def _theta_means(raw: Any, labels: np.ndarray, k: int, horizon: int) -> np.ndarray:
+    """(K, T) mean θ per cluster over the raw (N, 3T) rows; 0 for an empty cluster."""
+    sums, counts = _cluster_sums(raw, labels, k)
+    out = np.zeros((k, horizon))
+    full = counts > 0
+    out[full] = (sums[full] / counts[full, None]).reshape(-1, horizon, 3)[:, :, 2]
+    return out
+
+
+@dataclass(frozen=True)
+class _Data:
+    """One data set as the driver sees it: blocks over the feature rows (N, F), blocks over the
+    raw rows (N, 3T) for θ means (None with use_theta), a way to pull feature rows by index
+    into memory, and a way to make in-memory blocks for a sample."""
+
+    feats: Any
+    raw: Any
+    take: Any
+    make_blocks: Any
+    n: int
+    horizon: int
+
+
+def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: int,
+         sample_size: int | None, max_iter: int, tol: float, use_theta: bool, init_size: int,
+         progress: bool) -> AnchorFit:
+    """Shared driver of the numpy and dask fits."""
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+    n = data.n
     lo_req = default_size_min(n, k) if size_min is None else size_min
     lo, hi = resolve_sizes(n, k, lo_req, size_max)
-    cols = feature_columns(horizon, use_theta)
     rng = np.random.default_rng(seed)
 
     if sample_size is not None and sample_size < n:
         if sample_size < k:
             raise ValueError(f"sample_size={sample_size} is smaller than k={k}")
         idx = np.sort(rng.choice(n, size=sample_size, replace=False))
-        sample = check_features(take_rows(idx))
-        fit_blocks = make_blocks(sample)
-        n_fit = sample_size
+        sample = check_features(data.take(idx))
+        fit_blocks, n_fit = data.make_blocks(sample), sample_size
         # Scale the bounds to the sample; floor/ceil keep them feasible there.
-        lo_fit = (lo * n_fit) // n
-        hi_fit = min(n_fit, -(-hi * n_fit // n))
+        lo_fit, hi_fit = (lo * n_fit) // n, min(n_fit, -(-hi * n_fit // n))
+        take_fit = sample.__getitem__
     else:
-        fit_blocks, n_fit, lo_fit, hi_fit = full, n, lo, hi
+        fit_blocks, n_fit, lo_fit, hi_fit, take_fit = data.feats, n, lo, hi, data.take
 
     n_init = min(n_fit, init_size)
     init_idx = np.sort(rng.choice(n_fit, size=n_init, replace=False)) if n_init < n_fit \
         else np.arange(n_fit)
-    init_raw = fit_rows(fit_blocks, init_idx)
-    init = check_features(init_raw if cols is None else init_raw[:, cols])
-    centers0 = kmeans_plusplus(init, k, rng)
+    centers0 = kmeans_plusplus(check_features(take_fit(init_idx)), k, rng)
 
-    run = _lloyd(fit_blocks, cols, centers0, lo_fit, hi_fit, max_iter, tol, progress,
+    run = _lloyd(fit_blocks, centers0, lo_fit, hi_fit, max_iter, tol, progress,
                  desc=f"anchors k={k} n={n_fit}")
     final = run.final
-    if fit_blocks is not full:
-        final = assign_blocks(full, cols, run.centers, lo, hi, prices=final.prices,
+    if fit_blocks is not data.feats:
+        final = assign_blocks(data.feats, run.centers, lo, hi, prices=final.prices,
                               radius=final.next_radius, validate=True)
-    sums, counts = _cluster_sums(full, final.labels, k)
-    return AnchorFit(centers=run.centers, anchors=_anchors(run.centers, sums, counts, horizon,
-                                                            use_theta),
+    theta = None if data.raw is None else _theta_means(data.raw, final.labels, k, data.horizon)
+    return AnchorFit(centers=run.centers, anchors=_anchors(run.centers, theta, data.horizon),
                      labels=final.labels, prices=final.prices, cost=final.cost,
                      sizes=final.sizes, iterations=run.iterations, converged=run.converged,
                      k=k, seed=seed, use_theta=use_theta, size_min=lo, size_max=size_max,
@@ -226,21 +239,23 @@ def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | No
     size_min defaults to floor(N / (4k)); size_max None means unbounded. sample_size: fit on
     that many random rows, then assign all rows (None: fit on all). tol: stop when the summed
     squared centre shift is <= tol x mean feature variance (scikit-learn's rule). Work is done
-    in row blocks of chunk_size on n_threads threads. Raises ValueError for bad shapes, NaN/inf,
-    k > N or infeasible size bounds.
+    in row blocks of chunk_size on n_threads threads; the feature rows (N, F) float64 are copied
+    once. Raises ValueError for bad shapes, NaN/inf, k > N or infeasible size bounds.
     """
     X = np.asarray(X)
     check_trajectory_shape(X.shape)
     n, horizon = X.shape[0], X.shape[1]
     rows = X.reshape(n, 3 * horizon)
+    cols = feature_columns(horizon, use_theta)
+    feats = np.ascontiguousarray(rows if cols is None else rows[:, cols], dtype=np.float64)
 
     def make_blocks(a: np.ndarray) -> NumpyBlocks:
         return NumpyBlocks(a, chunk_size, n_threads)
 
-    full = make_blocks(rows)
-    return _fit(full, lambda b, idx: np.asarray(b.rows[idx], dtype=np.float64),
-                lambda idx: rows[idx], n, horizon, k, size_min, size_max, seed, sample_size,
-                max_iter, tol, use_theta, init_size, progress, make_blocks)
+    data = _Data(feats=make_blocks(feats), raw=None if use_theta else make_blocks(rows),
+                 take=feats.__getitem__, make_blocks=make_blocks, n=n, horizon=horizon)
+    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
+                init_size, progress)
 
 
 def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None = None,
@@ -253,7 +268,7 @@ def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None
     """``fit_constrained_kmeans`` for a dask array X (N, T, 3), e.g. larger than memory.
 
     Every pass over all rows is one dask graph over X's row chunks (per-block partial sums,
-    counts and boundary selections, merged in block order on the client); runs on the active
+    counts and boundary selections, merged in block order on the client); it runs on the active
     dask.distributed client if there is one, else on ``scheduler``. A sample (sample_size) is
     pulled into memory and fitted with numpy blocks of chunk_size rows. With sample_size None and
     row chunks equal to chunk_size the result equals fit_constrained_kmeans bitwise.
@@ -261,14 +276,14 @@ def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None
     check_trajectory_shape(X.shape)
     n, horizon = int(X.shape[0]), int(X.shape[1])
     rows = X.rechunk({1: -1, 2: -1}).reshape(n, 3 * horizon)
-    full = DaskBlocks(rows, scheduler)
+    cols = feature_columns(horizon, use_theta)
+    feats = (rows if cols is None else rows[:, cols]).astype(np.float64)
 
-    def fit_rows(blocks: Any, idx: np.ndarray) -> np.ndarray:
-        if isinstance(blocks, DaskBlocks):
-            return np.asarray(blocks.rows[idx].compute(scheduler=scheduler), dtype=np.float64)
-        return np.asarray(blocks.rows[idx], dtype=np.float64)
+    def take(idx: np.ndarray) -> np.ndarray:
+        return np.asarray(feats[idx].compute(scheduler=scheduler))
 
-    return _fit(full, fit_rows,
-                lambda idx: np.asarray(rows[idx].compute(scheduler=scheduler)), n, horizon, k,
-                size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size,
-                progress, lambda a: NumpyBlocks(a, chunk_size))
+    data = _Data(feats=DaskBlocks(feats, scheduler),
+                 raw=None if use_theta else DaskBlocks(rows, scheduler), take=take,
+                 make_blocks=lambda a: NumpyBlocks(a, chunk_size), n=n, horizon=horizon)
+    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
+                init_size, progress)

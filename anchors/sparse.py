@@ -84,11 +84,15 @@ class _Ascent:
         n, m = self.cand.shape
         k = prob.p0.shape[0]
         self.p = prices.astype(np.float64).copy()
+        # Moves past the scan radius would leave the certified region: such a cluster is
+        # marked stuck instead, and the caller rescans around the new prices with a wider radius.
+        self.p_min = prices - (np.inf if prob.radius is None else prob.radius)
+        self.p_max = prices + (np.inf if prob.radius is None else prob.radius)
         self.fixed = prob.fixed_counts
         self.size = np.zeros(k, dtype=np.int64)
         self.reassign()
-        flat = self.cand.ravel()
-        order = np.argsort(flat, kind="stable")
+        flat = prob.cand.ravel()
+        order = np.argsort(flat, kind="stable")   # radix sort on the small-int ids
         self.starts = np.searchsorted(flat[order], np.arange(k + 1))
         self.by_pt = order // m
         self.by_slot = order % m
@@ -124,9 +128,12 @@ class _Ascent:
             return
         sel = np.argpartition(marg, need - 1)[:need]
         theta = marg[sel].max()
-        if theta >= cap:      # the price reaches 0, where any size in [lo, hi] is optimal
+        if theta + self.eps >= cap:   # the price reaches 0: any size in [lo, hi] is optimal
             self.p[j] = 0.0
             sel = np.flatnonzero(marg < cap)
+        elif self.p[j] + theta > self.p_max[j]:
+            self.stuck[j] = True
+            return
         else:
             self.p[j] += theta + self.eps
         self._move(pts[sel], slots[sel])
@@ -147,9 +154,12 @@ class _Ascent:
             return
         sel = np.argpartition(np.where(ok, exit_, np.inf), need - 1)[:need]
         theta = exit_[sel].max()
-        if theta >= cap:
+        if theta + self.eps >= cap:
             self.p[j] = 0.0
             sel = np.flatnonzero(exit_ < cap)
+        elif self.p[j] - theta < self.p_min[j]:
+            self.stuck[j] = True
+            return
         else:
             self.p[j] -= theta + self.eps
         self._move(pts[sel], alt[sel])
@@ -185,15 +195,17 @@ class _Ascent:
         return False
 
 
-def duality_gap(cost: np.ndarray, cand: np.ndarray, slot: np.ndarray, prices: np.ndarray,
-                sizes: np.ndarray, lo: int, hi: int) -> tuple[float, np.ndarray]:
-    """(gap, reduced) for a feasible assignment: gap = primal - dual >= 0 as a sum of
-    non-negative terms; reduced (n, m) = c_ij - p_j - min_k (c_ik - p_k)."""
-    red = cost - prices[cand]
-    red -= red.min(axis=1, keepdims=True)
-    r_assigned = red[np.arange(cand.shape[0]), slot].sum()
-    cs = np.where(prices > 0, prices * (sizes - lo), np.where(prices < 0, -prices * (hi - sizes), 0))
-    return float(r_assigned + cs.sum()), red
+def duality_gap(red: np.ndarray, slot: np.ndarray, prices: np.ndarray, sizes: np.ndarray,
+                lo: int, hi: int) -> float:
+    """Primal minus dual objective of a feasible assignment, as a sum of non-negative terms.
+
+    red (n, m): reduced costs c_ij - p_j - min_k (c_ik - p_k); slot (n,): chosen columns;
+    sizes (K,): cluster sizes including fixed points.
+    """
+    r_assigned = red[np.arange(red.shape[0]), slot].sum()
+    cs = np.where(prices > 0, prices * (sizes - lo),
+                  np.where(prices < 0, -prices * (hi - sizes), 0.0))
+    return float(r_assigned + cs.sum())
 
 
 def _max_excluding(values: np.ndarray, excluded: np.ndarray) -> np.ndarray:
@@ -265,11 +277,14 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
     if stuck.size:
         return SparseSolution(st.slot, p, np.inf, False, False, stuck, st.steps, 0)
 
-    feasible = bool(((st.size >= prob.lo) & (st.size <= prob.hi)).all())
-    if feasible:
-        gap, red = duality_gap(prob.cost, cand, st.slot, p, st.size, prob.lo, prob.hi)
+    vals = prob.cost - p[cand]
+    red_min = vals.min(axis=1)
+    red = vals - red_min[:, None]
+    if ((st.size >= prob.lo) & (st.size <= prob.hi)).all():
+        gap = duality_gap(red, st.slot, p, st.size, prob.lo, prob.hi)
         allowed = red <= gap + tol
     else:   # sweeps ran out: hand every candidate arc to the min-cost flow
+        gap = np.inf
         allowed = np.ones((n, m), dtype=bool)
     free = np.flatnonzero(allowed.sum(axis=1) > 1)
     slot = st.slot.copy()
@@ -280,9 +295,9 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
         if sub is None:
             return SparseSolution(slot, p, np.inf, False, False, stuck, st.steps, int(free.size))
         slot[free] = sub
-    labels = cand[np.arange(n), slot]
-    sizes = prob.fixed_counts + np.bincount(labels, minlength=k)
-    gap, _ = duality_gap(prob.cost, cand, slot, p, sizes, prob.lo, prob.hi)
-    red_min = (prob.cost - p[cand]).min(axis=1)
+        sizes = prob.fixed_counts + np.bincount(cand[np.arange(n), slot], minlength=k)
+        gap = duality_gap(red, slot, p, sizes, prob.lo, prob.hi)
+    if not np.isfinite(gap):
+        return SparseSolution(slot, p, np.inf, False, False, stuck, st.steps, 0)
     ok = _certified(prob, red_min, p, gap, tol)
     return SparseSolution(slot, p, gap, ok, True, stuck, st.steps, int(free.size))

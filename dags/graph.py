@@ -1,8 +1,10 @@
 """The stage graphs per product, declared as data, and their expansion into tasks.
 
-A :class:`StageDef` is either per source (one task per log, chained on the same log's earlier
-per-source stages) or a reduction over the whole build (one task depending on every task of the
-stages it names). Products pick the stages and which datasets they take:
+A :class:`StageDef` is either per source (one task per log, chained on the same log's previous
+per-source stage) or a reduction over the whole build (one task depending on every task of the
+stages it names). A per-source stage may also read a reduction's result (``uses``): its key then
+takes only the part of that result it depends on (``keyed_by``), so a reduction that changes for
+other datasets does not re-run it. Products pick the stages and the datasets they take:
 
 - ``pretrain``: every source in the spec (the pretraining mixture);
 - ``fleet_sft``: fleet logs only (fine-tuning set);
@@ -14,9 +16,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from dags.stages import ingest_task, merge_ingest_task
-from dags.tasks import Task
-from pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
+from dags import stages as st
+from dags.tasks import Task, TaskResult
 from pipeline.ingest.stage import SourceRef
 
 
@@ -26,13 +27,18 @@ class StageDef:
     version: str
     fn: Callable
     per_source: bool
-    after: tuple[str, ...] = ()
+    after: tuple[str, ...] = ()  # reductions: the stages whose tasks they reduce
     params_key: tuple[str, ...] = ()  # which spec.params sections the stage takes
+    uses: str | None = None  # per-source stages: a reduction whose result they read
+    keyed_by: Callable[[dict, SourceRef], str] | None = None  # the part of that result they depend on
 
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
-    StageDef("ingest", INGEST_VERSION, ingest_task, True, params_key=("timeline", "split")),
-    StageDef("ingest_merge", "1", merge_ingest_task, False, after=("ingest",)),
+    StageDef("ingest", st.INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
+    StageDef("ingest_merge", "1", st.merge_ingest_task, False, after=("ingest",)),
+    StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",)),
+    StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
+    StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
 )}
 
 
@@ -43,34 +49,47 @@ class Product:
     datasets: tuple[str, ...] | None  # None: every dataset in the spec
 
 
+_TRAINING = ("ingest", "ingest_merge", "labels", "normalize", "samples")
 PRODUCTS: dict[str, Product] = {p.name: p for p in (
-    Product("pretrain", ("ingest", "ingest_merge"), None),
-    Product("fleet_sft", ("ingest", "ingest_merge"), ("fleet",)),
+    Product("pretrain", _TRAINING, None),
+    Product("fleet_sft", _TRAINING, ("fleet",)),
     Product("preferences", ("ingest", "ingest_merge"), ("fleet",)),
 )}
 
 
-def expand(product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict) -> list[Task]:
-    """Tasks in topological order. Keys depend on content, parameters and upstream keys only."""
-    chosen = [(r, f) for r, f in zip(refs, fingerprints) if product.datasets is None or r.dataset in product.datasets]
-    tasks: list[Task] = []
-    by_stage: dict[str, list[Task]] = {}
-    last_per_source: dict[int, Task] = {}
-    for name in product.stages:
+class GraphBuilder:
+    """Expands a product stage by stage; a stage after a reduction is expanded once that
+    reduction's result is known (the runner waits for it), so keys can depend on it."""
+
+    def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict):
+        self.product = product
+        self.sources = [(r, f) for r, f in zip(refs, fingerprints)
+                        if product.datasets is None or r.dataset in product.datasets]
+        self.params = params
+        self.by_stage: dict[str, list[Task]] = {}
+        self._last: dict[int, Task] = {}
+
+    def tasks_for(self, name: str, results: dict[str, TaskResult]) -> list[Task]:
+        """The tasks of stage ``name``; ``results`` must hold the result of a reduction it uses."""
         stage = STAGES[name]
-        stage_params = {k: params[k] for k in stage.params_key if k in params}
-        if stage.per_source:
-            for i, (ref, fp) in enumerate(chosen):
-                prev = last_per_source.get(i)
-                task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref,), stage_params,
-                            fingerprint=fp, deps=(prev.key,) if prev else ())
-                last_per_source[i] = task
-                by_stage.setdefault(name, []).append(task)
-                tasks.append(task)
+        params = {k: self.params[k] for k in stage.params_key if k in self.params}
+        if not stage.per_source:
+            deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
+            tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (), params, deps=deps,
+                          tolerates_failed_upstream=True)]
         else:
-            deps = tuple(t.key for s in stage.after for t in by_stage.get(s, []))
-            task = Task(stage.name, stage.version, product.name, stage.fn, (), stage_params, deps=deps,
-                        tolerates_failed_upstream=True)
-            by_stage[name] = [task]
-            tasks.append(task)
-    return tasks
+            used = self.by_stage[stage.uses][0] if stage.uses else None
+            used_result = results.get(used.key) if used else None
+            tasks = []
+            for i, (ref, fp) in enumerate(self.sources):
+                prev = self._last.get(i)
+                if used is not None:
+                    part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
+                    fp = f"{fp}:{part}"
+                task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref,), params,
+                            fingerprint=fp, deps=(prev.key,) if prev else (),
+                            unkeyed_deps=(used.key,) if used else ())
+                self._last[i] = task
+                tasks.append(task)
+        self.by_stage[name] = tasks
+        return tasks

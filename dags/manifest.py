@@ -28,7 +28,7 @@ def code_version() -> str:
 
 def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Task],
                    results: list[TaskResult]) -> dict:
-    deps = {t.key: list(t.deps) for t in tasks}
+    deps = {t.key: list(t.deps + t.unkeyed_deps) for t in tasks}
     artefacts = sorted(({**a, "stage": r.stage, "task": r.key, "inputs": deps[r.key]}
                         for r in results if r.ok for a in r.artefacts), key=lambda a: a["path"])
     manifest = {

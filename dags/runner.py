@@ -18,7 +18,7 @@ from pathlib import Path
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
-from dags.graph import PRODUCTS, expand
+from dags.graph import PRODUCTS, STAGES, GraphBuilder
 from dags.manifest import prune_stale, write_manifest
 from dags.spec import load_spec, resolve_sources
 from dags.stages import source_fingerprint
@@ -62,6 +62,14 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
     return Client(cluster), cluster
 
 
+def _collect(futures: dict, results: dict[str, TaskResult], bars: dict) -> None:
+    pending = [f for k, f in futures.items() if k not in results]
+    for fut in as_completed(pending):
+        r: TaskResult = fut.result()
+        results[r.key] = r
+        bars[r.stage].update(1)
+
+
 def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers: int | None = None,
               product: str | None = None, progress: bool = True, processes: bool = True) -> BuildReport:
     """Build ``spec_path`` into ``out``; ``processes=False`` runs the LocalCluster's workers as
@@ -76,18 +84,23 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
     dashboard = client.dashboard_link if scheduler else None
     try:
         fingerprints = client.gather(client.map(source_fingerprint, refs, pure=False))
-        tasks = expand(prod, refs, fingerprints, spec.params)
-        futures = {}
-        for task in tasks:
-            futures[task.key] = client.submit(execute, task, str(out), [futures[d] for d in task.deps],
-                                              key=f"{task.stage}-{task.key}", pure=False)
-        bars = {name: tqdm(total=sum(t.stage == name for t in tasks), desc=f"{name:>14s}", unit="task",
-                           disable=not progress, leave=True) for name in prod.stages}
+        builder = GraphBuilder(prod, refs, fingerprints, spec.params)
+        futures: dict = {}
         results: dict[str, TaskResult] = {}
-        for fut in as_completed(list(futures.values())):
-            r: TaskResult = fut.result()
-            results[r.key] = r
-            bars[r.stage].update(1)
+        tasks = []
+        bars = {}
+        for name in prod.stages:
+            stage_tasks = builder.tasks_for(name, results)
+            tasks += stage_tasks
+            bars[name] = tqdm(total=len(stage_tasks), desc=f"{name:>14s}", unit="task", disable=not progress)
+            for task in stage_tasks:
+                upstream = [futures[d] for d in task.deps + task.unkeyed_deps]
+                futures[task.key] = client.submit(execute, task, str(out), upstream,
+                                                  key=f"{task.stage}-{task.key}", pure=False)
+            if not STAGES[name].per_source:
+                # Later stages may key on this reduction's result: collect everything up to it.
+                _collect(futures, results, bars)
+        _collect(futures, results, bars)
         for bar in bars.values():
             bar.close()
     finally:

@@ -8,15 +8,22 @@ Per-source functions get a :class:`SourceRef`; reductions read what their upstre
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dags.tasks import Artefact, TaskOutput, TaskResult
-from pipeline.atomic import write_parquet_atomic
+from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.ingest.run import merge_tables
+from pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
 from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, sha256_of
+from pipeline.labels import LABELS_VERSION, LabelConfig, label_episode
+from pipeline.normalize import (
+    NORMALIZE_VERSION, compute_scales, merge_stats, normalize_samples, partial_from_json, partial_to_json,
+    read_normalization_json, write_normalization_json, write_samples,
+)
 from pipeline.timeline import TimelineConfig
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import QUARANTINE
@@ -72,3 +79,55 @@ def merge_ingest_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
     return TaskOutput([Artefact("episodes.parquet", "episodes", episodes.num_rows),
                        Artefact("quarantine.parquet", "quarantine", quarantine.num_rows)],
                       {"summaries": [r.payload["summary"] for r in ok], "failed": len(failed)})
+
+
+def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
+    """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
+    (samples without the normalised fields) and ``labels/<episode_id>.stats.json``."""
+    ingest = upstream[0]
+    cfg = LabelConfig(**(labels or {}))
+    arts, episodes = [], []
+    for row in pq.read_table(root / ingest.payload["episodes"]).to_pylist():
+        ep = row["episode_id"]
+        result = label_episode(row, pq.read_table(root / f"timeline/{ep}.parquet"), cfg)
+        write_parquet_atomic(result.samples, root / f"labels/{ep}.parquet")
+        write_json_atomic(partial_to_json(result.partial), root / f"labels/{ep}.stats.json")
+        arts += [Artefact(f"labels/{ep}.parquet", "raw_samples", result.samples.num_rows),
+                 Artefact(f"labels/{ep}.stats.json", "json")]
+        episodes.append({"episode_id": ep, "dataset": row["dataset"], "rows": result.samples.num_rows})
+    return TaskOutput(arts, {"episodes": episodes})
+
+
+def normalize_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+    """Merge every episode's stats partial; per-dataset scales (config override, else frozen from
+    the previous ``stats/normalization.json``, else computed); write that file."""
+    partials = [partial_from_json(json.loads((root / f"labels/{e['episode_id']}.stats.json").read_text()))
+                for r in upstream if r.ok for e in r.payload["episodes"]]
+    merged = merge_stats(partials)
+    path = root / "stats/normalization.json"
+    scales = compute_scales(merged, load_datasets(), previous=read_normalization_json(path))
+    write_normalization_json(path, merged, scales)
+    return TaskOutput([Artefact("stats/normalization.json", "json")],
+                      {"scales": {name: {"scale_m": s.scale_m, "key": s.key(), "source": s.scale_source}
+                                  for name, s in sorted(scales.items())}})
+
+
+def scale_key(normalize_payload: dict, ref: SourceRef) -> str:
+    """What a source's normalised samples depend on: its dataset's scale, nothing else."""
+    scale = normalize_payload.get("scales", {}).get(ref.dataset)
+    return scale["key"] if scale else "no-scale"
+
+
+def samples_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult]) -> TaskOutput:
+    """``samples/<episode_id>.parquet``: the raw labels normalised with the dataset's scale."""
+    labels, normalize = upstream
+    scale = normalize.payload["scales"].get(ref.dataset)
+    arts = []
+    for e in labels.payload["episodes"]:
+        raw = pq.read_table(root / f"labels/{e['episode_id']}.parquet")
+        if raw.num_rows and scale is None:
+            raise ValueError(f"{ref.source}: dataset {ref.dataset!r} has samples but no scale")
+        table = normalize_samples(raw, scale["scale_m"] if scale else 1.0)
+        write_samples(table, root / f"samples/{e['episode_id']}.parquet")
+        arts.append(Artefact(f"samples/{e['episode_id']}.parquet", "samples", table.num_rows))
+    return TaskOutput(arts, {"episodes": labels.payload["episodes"]})

@@ -49,6 +49,9 @@ class Task:
     params: dict = field(default_factory=dict)
     fingerprint: str = ""  # content hash of the task's non-task inputs
     deps: tuple[str, ...] = ()
+    # Upstream whose result is passed in but whose key is not part of this task's key, because
+    # the part of it this task depends on is already in ``fingerprint`` (e.g. one dataset's scale).
+    unkeyed_deps: tuple[str, ...] = ()
     tolerates_failed_upstream: bool = False  # reductions go on with what succeeded
 
     @property

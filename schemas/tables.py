@@ -127,13 +127,18 @@ SAMPLES = _schema("samples", [
 ], "one training sample per tick with full context and horizon")
 
 CHUNKS = _schema("chunks", [
-    _f("chunk_id", pa.string(), "episode_id and first target tick"),
+    _f("chunk_id", pa.string(), "'<episode_id>_<first target tick:06d>', dot-free (a WebDataset key)"),
     EPISODE_ID,
     _f("dataset_id", pa.int16(), "stable dataset id"),
     _f("embodiment_id", pa.int16(), "stable embodiment id"),
-    _f("first_tick", pa.int32(), "tick of frames[0]"),
-    _f("frames", pa.list_(pa.binary()), "consecutive 352x128 JPEG frames (10 context + targets)"),
-    _f("target_ticks", pa.list_(pa.int32()), "ticks of the samples this chunk holds"),
+    _f("robot_instance", pa.string(), "physical robot"),
+    _f("split", pa.string(), "train / val / test (of the episode)"),
+    _f("first_tick", pa.int32(), "tick of frames[0]; frames[i] is tick first_tick + i"),
+    _f("frames", pa.list_(pa.binary()),
+       "every tick's 352x128 JPEG from first_tick to the last target tick, no gaps (10 context + targets)"),
+    _f("target_ticks", pa.list_(pa.int32()),
+       "ascending ticks of the samples this chunk holds, each >= first_tick + 10; per-target lists below "
+       "are in this order"),
     _f("traj_m", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: future trajectory", "m, m, rad",
        "robot frame at target"),
     _f("traj_norm", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: normalised trajectory", "1",
@@ -141,8 +146,13 @@ CHUNKS = _schema("chunks", [
     _f("vo", pa.list_(_vec((CONTEXT_FRAMES - 1) * 3)), "per target: VO labels", "m, m, rad",
        "robot frame of the earlier frame"),
     _f("goal_xy_m", pa.list_(_vec(2)), "per target: goal point", "m", "robot frame at target"),
-    _f("anchor_id", pa.list_(pa.int16()), "per target: nearest anchor"),
-    _f("scale_m", pa.float32(), "dataset scale factor", "m"),
+    _f("goal_source", pa.list_(pa.string()), "per target: 'gps' or 'odometry'"),
+    _f("stationary", pa.list_(pa.bool_()), "per target: robot essentially stopped over the horizon"),
+    _f("reversing", pa.list_(pa.bool_()), "per target: robot drives backwards within the horizon"),
+    _f("near_intervention", pa.list_(pa.bool_()), "per target: a human intervention starts within the horizon"),
+    _f("clipped", pa.list_(pa.bool_()), "per target: some normalised waypoint was clipped"),
+    _f("anchor_id", pa.list_(pa.int16()), "per target: nearest anchor, -1 before the anchor stage"),
+    _f("scale_m", pa.float32(), "dataset scale factor s_d used for traj_norm", "m"),
 ], "shard rows: chunks of consecutive frames of one episode with every target's labels")
 
 PREFERENCE_PAIRS = _schema("preference_pairs", [

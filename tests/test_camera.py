@@ -41,7 +41,8 @@ def test_fisheye_project_matches_opencv():
     rng = np.random.default_rng(0)
     points = _directions(rng, 5000, math.radians(89)) * rng.uniform(0.2, 50.0, (5000, 1))
     uv, valid = FISHEYE.project(points)
-    ref, _ = cv2.fisheye.projectPoints(points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), FISHEYE.K, FISHEYE.D)
+    ref, _ = cv2.fisheye.projectPoints(points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                                       FISHEYE.K, FISHEYE.D)
     np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-6, rtol=0)
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < 1919.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 1079.5)
     np.testing.assert_array_equal(valid, inside)
@@ -157,7 +158,8 @@ def test_scaled_matches_a_resized_image(camera):
 
 
 def test_dual_fisheye_halves():
-    uv, valid = DUAL.project(np.array([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [1.0, 0.2, 0.05], [1.0, 0.2, -0.05]]))
+    points = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [1.0, 0.2, 0.05], [1.0, 0.2, -0.05]])
+    uv, valid = DUAL.project(points)
     assert valid.all()
     np.testing.assert_allclose(uv[0], (LENS.cx, LENS.cy))
     np.testing.assert_allclose(uv[1], (640 + DUAL.back.cx, DUAL.back.cy))

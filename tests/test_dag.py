@@ -121,6 +121,9 @@ def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: 
     counts = second.counts()
     assert counts["ingest"]["ran"] == 1 and counts["ingest"]["skipped"] == n_sources
     assert counts["ingest_merge"]["ran"] == 1
+    # Labels and normalised samples: only the new log's; the frozen scale keeps the others' keys.
+    assert counts["labels"]["ran"] == 1 and counts["normalize"]["ran"] == 1
+    assert counts["samples"]["ran"] == 1 and counts["samples"]["skipped"] == n_sources
     assert validate_build(out) == []
 
 

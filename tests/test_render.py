@@ -75,12 +75,11 @@ def _mask(image, bgr):
 
 @pytest.fixture(scope="module", params=list(RIGS))
 def rig(request, scene, texture, pose):
+    """A camera with the marker posts (and no other objects) in the scene."""
     camera, mount, max_range_m = RIGS[request.param]
-    ground_only = dataclasses.replace(scene, posts=(), pedestrians=())
-    markers = dataclasses.replace(ground_only, posts=_marker_posts(pose, mount))
+    markers = dataclasses.replace(scene, posts=_marker_posts(pose, mount), pedestrians=())
     return dict(name=request.param, camera=camera, mount=mount, max_range_m=max_range_m,
-                ground=Renderer(camera, mount, ground_only, texture),
-                markers=Renderer(camera, mount, markers, texture))
+                renderer=Renderer(camera, mount, markers, texture))
 
 
 def test_make_scene_is_deterministic(scene):
@@ -104,27 +103,32 @@ class _EveryBlock(Renderer):
     """Ray-casts every object against every pixel block: the reference for the block culling."""
 
     def _blocks_seeing(self, az, half_width, el_lo, el_hi):
-        return [np.arange(self._blocks.pixels.shape[0])] * len(az)
+        n_blocks = self._blocks.pixels.shape[0]
+        return np.repeat(np.arange(len(az)), n_blocks), np.tile(np.arange(n_blocks), len(az))
 
 
 @pytest.mark.parametrize("name", ["fisheye", "dual"])
 def test_object_culling_loses_no_pixel(scene, texture, pose, name):
     camera, mount, _ = RIGS[name]
-    camera = camera.scaled(0.5) if name == "dual" else camera
+    camera = camera.scaled(0.25) if name == "dual" else camera
     fast, reference = Renderer(camera, mount, scene, texture), _EveryBlock(camera, mount, scene, texture)
+    empty = Renderer(camera, mount, dataclasses.replace(scene, posts=(), pedestrians=()), texture)
     for k in range(2):
         args = (pose[0] + 3.1 * k, pose[1] - 2.3 * k, pose[2] + 1.7 * k, T_S + 4.0 * k)
-        assert fast.render(*args).tobytes() == reference.render(*args).tobytes()
+        image = fast.render(*args)
+        assert image.tobytes() == reference.render(*args).tobytes()
+        assert (image != empty.render(*args)).any(axis=2).mean() > 0.005  # objects were drawn
 
 
 def test_post_edges_land_where_projected(rig, pose):
-    renderer = rig["markers"]
+    renderer = rig["renderer"]
     image = renderer.render(*pose, T_S)
     post = renderer.scene.posts[0]
     mask = _mask(image, MAGENTA)
     # The lowest image point of the post is on its bottom rim, the highest on its top rim.
     angle = np.linspace(-math.pi, math.pi, 3600)
-    rim_xy = np.column_stack([post.x_m + post.radius_m * np.cos(angle), post.y_m + post.radius_m * np.sin(angle)])
+    rim_xy = np.column_stack([post.x_m + post.radius_m * np.cos(angle),
+                              post.y_m + post.radius_m * np.sin(angle)])
     for z_m, pick, edge in ((0.0, np.argmax, np.max), (post.height_m, np.argmin, np.min)):
         uv, valid = renderer.project_world_points(np.column_stack([rim_xy, np.full(len(angle), z_m)]), *pose)
         assert valid.all()
@@ -140,7 +144,7 @@ def test_post_edges_land_where_projected(rig, pose):
 
 
 def test_nearest_object_wins(rig, pose):
-    renderer = rig["markers"]
+    renderer = rig["renderer"]
     red, yellow = renderer.scene.posts[2:4]
     uv, valid = renderer.project_world_points(np.array([[red.x_m, red.y_m, 0.75]]), *pose)
     assert valid.all()
@@ -150,15 +154,17 @@ def test_nearest_object_wins(rig, pose):
     assert _mask(image, YELLOW)[v - 3:v + 4].any()  # the far post shows around the near one
 
 
-def test_dual_fisheye_sees_behind(scene, texture, pose):
-    rig_camera, mount, _ = RIGS["dual"]
-    markers = dataclasses.replace(scene, posts=_marker_posts(pose, mount), pedestrians=())
-    renderer = Renderer(rig_camera.scaled(0.5), mount, markers, texture)
-    back = markers.posts[1]
+def test_post_behind_the_robot(rig, pose):
+    """Only the dual fisheye's back lens sees behind the robot."""
+    renderer = rig["renderer"]
+    back = renderer.scene.posts[1]
     uv, valid = renderer.project_world_points(np.array([[back.x_m, back.y_m, 0.6]]), *pose)
-    assert valid.all() and uv[0, 0] >= renderer.camera.width / 2
-    u, v = np.rint(uv[0]).astype(int)
-    assert _mask(renderer.render(*pose, T_S), CYAN)[v, u]
+    cyan = _mask(renderer.render(*pose, T_S), CYAN)
+    if rig["name"] == "dual":
+        u, v = np.rint(uv[0]).astype(int)
+        assert valid.all() and u >= renderer.camera.width // 2 and cyan[v, u]
+    else:
+        assert not valid.any() and not cyan.any()
 
 
 def _normalised(image, scene, t_s):
@@ -172,15 +178,15 @@ def _pixel_values(image, uv):
 
 
 def test_tile_joints_are_dark_where_projected(rig, pose, scene):
-    renderer = rig["ground"]
+    renderer = rig["renderer"]
     lens = _lens_xy(pose, rig["mount"])
     tile, (ox, oy) = scene.tile_m, scene.tile_offset_xy_m
     k = np.arange(-3, 4)
     along = np.arange(-4.0, 4.0, 0.02)
     kx = np.round((lens[0] - ox) / tile) + k
     ky = np.round((lens[1] - oy) / tile) + k
-    on_x = np.stack(np.broadcast_arrays((ox + kx * tile)[:, None], lens[1] + along[None, :]), -1).reshape(-1, 2)
-    on_y = np.stack(np.broadcast_arrays(lens[0] + along[None, :], (oy + ky * tile)[:, None]), -1).reshape(-1, 2)
+    on_x = np.stack(np.broadcast_arrays((ox + kx * tile)[:, None], lens[1] + along), -1).reshape(-1, 2)
+    on_y = np.stack(np.broadcast_arrays(lens[0] + along, (oy + ky * tile)[:, None]), -1).reshape(-1, 2)
     joints = np.concatenate([on_x, on_y])
     offsets = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 11), np.linspace(-0.5, 0.5, 11)), -1).reshape(-1, 2)
     centres = np.stack(np.meshgrid(ox + (kx + 0.5) * tile, oy + (ky + 0.5) * tile), -1).reshape(-1, 1, 2)
@@ -188,14 +194,18 @@ def test_tile_joints_are_dark_where_projected(rig, pose, scene):
 
     def visible(xy, material):
         dist = np.hypot(*(xy - lens).T)
-        keep = (scene.ground_material(xy[:, 0], xy[:, 1]) == material) & (dist > 0.3) & (dist < rig["max_range_m"])
+        keep = scene.ground_material(xy[:, 0], xy[:, 1]) == material
+        keep &= (dist > 0.3) & (dist < rig["max_range_m"])
         uv, valid = renderer.project_world_points(np.column_stack([xy[keep], np.zeros(keep.sum())]), *pose)
         return uv[valid]
 
-    lum = _normalised(renderer.render(*pose, T_S), scene, T_S)
+    image = renderer.render(*pose, T_S)
+    on_posts = np.any([_mask(image, bgr) for bgr in (MAGENTA, CYAN, RED, YELLOW)], axis=0)
+    lum = np.where(on_posts, np.nan, _normalised(image, scene, T_S))  # ground hidden by a post: skip
     joint_uv, middle_uv = visible(joints, Material.JOINT), visible(middles, Material.SIDEWALK)
     assert len(joint_uv) > 20 and len(middle_uv) > 20
     dark, bright = _pixel_values(lum, joint_uv), _pixel_values(lum, middle_uv)
+    dark, bright = dark[~np.isnan(dark)], bright[~np.isnan(bright)]
     assert np.median(dark) < 0.7 * np.median(bright)
     assert np.mean(dark < np.percentile(bright, 1)) > 0.9
 
@@ -228,7 +238,7 @@ def test_ground_is_point_sampled_exactly(scene, texture, pose):
 
 
 def test_sky_and_distant_ground(rig, pose, scene, texture):
-    renderer, camera, mount = rig["ground"], rig["camera"], rig["mount"]
+    renderer, camera, mount = rig["renderer"], rig["camera"], rig["mount"]
     lens = _lens_xy(pose, mount)
     heading = np.array([math.cos(YAW), math.sin(YAW)])
     sky_point = [*(lens + 100 * heading), mount.z_m + 100 * math.tan(math.radians(8))]
@@ -265,7 +275,8 @@ def test_pedestrians_move_and_stay_in_bounds(scene, texture, pose):
     for t_s in (0.0, 1.5):
         centre = [*solo.pedestrian_xy(t_s)[0], 1.2]
         uv, valid = renderer.project_world_points(np.array([centre]), *pose)
-        assert valid.all() and _mask(renderer.render(*pose, t_s), BLUE)[tuple(np.rint(uv[0, ::-1]).astype(int))]
+        u, v = np.rint(uv[0]).astype(int)
+        assert valid.all() and _mask(renderer.render(*pose, t_s), BLUE)[v, u]
 
 
 def test_lighting_changes_slowly(scene):

@@ -17,12 +17,15 @@ from __future__ import annotations
 
 import hashlib
 import math
+import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
@@ -146,6 +149,15 @@ def _job_cost(job: LogJob) -> float:
     return _job_frames(job) * cam["width"] * cam["height"]
 
 
+def _posts_clear_of_path(posts, xs: np.ndarray, ys: np.ndarray, clearance_m: float = 0.6) -> tuple:
+    """Drop posts the robot would drive through (the renderer does not draw their insides)."""
+    if not posts:
+        return tuple(posts)
+    tree = cKDTree(np.stack([xs[::10], ys[::10]], axis=1))
+    dist, _ = tree.query([(p.x_m, p.y_m) for p in posts])
+    return tuple(p for p, d in zip(posts, dist) if d > p.radius_m + clearance_m)
+
+
 def run_job(out: str, job: LogJob, jpeg_quality: int) -> dict:
     """Synthesise, render and write one log with its truth; returns its manifest entry."""
     out_dir = Path(out)
@@ -156,6 +168,8 @@ def run_job(out: str, job: LogJob, jpeg_quality: int) -> dict:
     margin = 40.0
     scene_rng = np.random.default_rng(list(job.spec.seed) + [7])
     scene = make_scene(scene_rng, (xs.min() - margin, ys.min() - margin, xs.max() + margin, ys.max() + margin))
+    scene = replace(scene, posts=_posts_clear_of_path(scene.posts, xs, ys))
+    cv2.setNumThreads(1)  # one process per log already uses every core
     renderer = Renderer(camera, mount, scene)
     target = out_dir / job.path
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -183,7 +197,8 @@ def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
     order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i]))
     entries: dict[int, dict] = {}
     bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+    # "spawn": forking a process whose OpenCV/FFmpeg thread pools are running can deadlock the child.
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality): i for i in order}
         for fut in as_completed(futures):
             i = futures[fut]

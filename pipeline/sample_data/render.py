@@ -19,19 +19,22 @@ colour, so distant ground fades to it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
 
-from pipeline.sample_data.scene import Pedestrian, Post, Scene
+from pipeline.sample_data.scene import Scene
 from pipeline.video.camera import CameraModel, CameraMount
 
 _LOD_MAX = 7  # coarsest mip level (texel 2**7 * texel_m); beyond it the mean colour
 _COMPACT_WIDTH = 2048  # row length of the packed per-level ground buffers
-_BLOCK_PX = 16  # side of the pixel blocks used to find which pixels can see an object
-_SUPER = 4  # blocks per side of a superblock, the coarse level of that search
+_BLOCK_PX = 8  # side of the pixel blocks used to find which pixels can see an object
+_SUPER = 8  # blocks per side of a superblock, the coarse level of that search
+_PAIRS_PER_CHUNK = 2048  # (object, block) pairs ray-cast at once
+_UNPROJECT_PIXELS = 1 << 18  # pixels unprojected at once while precomputing
 _MAX_TEXTURE_PX = 32000  # cv2.remap handles source coordinates below 2**15
 _AMBIENT = 0.45  # object shading: ambient share, the rest is Lambertian sunlight
 _LEG_FRACTION = 0.45  # lower part of a pedestrian box, drawn darker (trousers)
@@ -55,10 +58,15 @@ def _rot_z(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _pixel_grid(width: int, height: int) -> np.ndarray:
-    """(H*W, 2) pixel centres (u, v) in raster order."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    return np.stack([u.ravel(), v.ravel()], axis=1)
+def _pixel_rays(camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rays (H*W, 3) in the optical frame of every pixel centre, raster order, and validity.
+    Done in bands of rows to bound the memory of the iterative inverse."""
+    w, h = camera.width, camera.height
+    u = np.arange(w, dtype=np.float64)
+    rows = max(1, _UNPROJECT_PIXELS // w)
+    parts = [camera.unproject(np.stack(np.broadcast_arrays(u, np.arange(r, min(h, r + rows))[:, None]),
+                                       axis=-1).reshape(-1, 2)) for r in range(0, h, rows)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def _smooth_side_diff(g: np.ndarray, axis: int) -> np.ndarray:
@@ -149,31 +157,41 @@ class _Cones:
 
     def overlapping(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray, el_hi: np.ndarray
                     ) -> np.ndarray:
-        """(objects, groups) bool: an object's angular extent (see _angular_extent) meets the group's."""
+        """Whether object angular extents (see _angular_extent) meet the groups' cones, with numpy
+        broadcasting between object and group arrays: (n, 1) object arrays give an (n, groups) table,
+        arrays matching the groups give one answer per (object, group) pair."""
         # |wrap(a_g - a_o)| <= w_g + w_o  <=>  cos(a_g - a_o) >= cos(w_g + w_o) while w_g + w_o <= pi;
-        # both cosines expand into products of per-group and per-object terms. float64: near
-        # cos = 1, float32 would blur the test by more than the margins.
-        cos_delta = np.cos(az)[:, None] * self.azimuth_cos + np.sin(az)[:, None] * self.azimuth_sin
-        cos_sum = np.cos(half_width)[:, None] * self.half_width_cos - np.sin(half_width)[:, None] * self.half_width_sin
-        azimuth_ok = (cos_delta >= cos_sum) | self.full_turn | (half_width >= np.pi / 2)[:, None]
-        return azimuth_ok & (self.elevation_lo_rad <= el_hi[:, None]) & (self.elevation_hi_rad >= el_lo[:, None])
+        # both cosines expand into products of group and object terms. float64: near cos = 1,
+        # float32 would blur the test by more than the margins.
+        cos_delta = np.cos(az) * self.azimuth_cos + np.sin(az) * self.azimuth_sin
+        cos_sum = np.cos(half_width) * self.half_width_cos - np.sin(half_width) * self.half_width_sin
+        azimuth_ok = (cos_delta >= cos_sum) | self.full_turn | (half_width >= np.pi / 2)
+        return azimuth_ok & (self.elevation_lo_rad <= el_hi) & (self.elevation_hi_rad >= el_lo)
 
 
 def _cones(d: np.ndarray, ok: np.ndarray) -> _Cones:
-    """Cones of the groups of unit rays d (n, k, 3) where ok (n, k)."""
+    """Cones of the groups of unit rays d (n, k, 3) where ok (n, k); float64 results. Computed in
+    bands of groups to bound the temporaries."""
+    step = max(1, _UNPROJECT_PIXELS // d.shape[1])
+    parts = [_cone_arrays(d[i:i + step], ok[i:i + step]) for i in range(0, d.shape[0], step)]
+    return _Cones(*(np.concatenate(column) for column in zip(*parts)))
+
+
+def _cone_arrays(d: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, ...]:
     horizontal = np.hypot(d[..., 0], d[..., 1])
     unit = np.where(ok[..., None], d[..., :2] / np.maximum(horizontal, 1e-12)[..., None], 0.0)
-    mean = unit.sum(axis=1)
+    mean = unit.sum(axis=1, dtype=np.float64)
     centre = np.arctan2(mean[:, 1], mean[:, 0])
-    spread = np.where(ok, np.abs(_wrap_rad(np.arctan2(d[..., 1], d[..., 0]) - centre[:, None])), 0.0).max(axis=1)
+    offset = np.abs(_wrap_rad(np.arctan2(d[..., 1], d[..., 0]) - centre[:, None]))
+    spread = np.where(ok, offset, 0.0).max(axis=1)
     # Near-vertical rays, or rays spread over more than a half turn (around the zenith or nadir),
     # may come with any azimuth.
     full_turn = (ok & (horizontal < 1e-6)).any(axis=1) | (spread + 1e-5 > np.pi / 2)
     half_width = np.where(full_turn, np.pi / 2, spread + 1e-5)
-    elevation = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
+    elevation = np.arcsin(np.clip(d[..., 2], -1.0, 1.0)).astype(np.float64)
     lo = np.where(ok, elevation, np.inf).min(axis=1) - 1e-5
     hi = np.where(ok, elevation, -np.inf).max(axis=1) + 1e-5
-    return _Cones(np.cos(centre), np.sin(centre), np.cos(half_width), np.sin(half_width), full_turn, lo, hi)
+    return np.cos(centre), np.sin(centre), np.cos(half_width), np.sin(half_width), full_turn, lo, hi
 
 
 @dataclass(frozen=True)
@@ -205,13 +223,13 @@ def _make_blocks(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -
     pixels = _tiles(index, b, sentinel)
     n_blocks = pixels.shape[0]
     pixels = np.concatenate([pixels, np.full((1, b * b), sentinel)])
-    padded = np.concatenate([rays, [(0.0, 0.0, 1.0)]])
+    # float32 rays: the ones the objects are ray-cast with, so the cones hold exactly those.
+    padded = np.concatenate([rays, [(0.0, 0.0, 1.0)]]).astype(np.float32)
     d = padded[pixels]
     block_grid = np.arange(n_blocks).reshape(-(-height // b), -(-width // b))
     children = _tiles(block_grid, _SUPER, n_blocks)
     super_pixels = pixels[children].reshape(children.shape[0], -1)
-    d32 = d.astype(np.float32)
-    return _Blocks(pixels.astype(np.int32), d32[..., 0].copy(), d32[..., 1].copy(), d32[..., 2].copy(),
+    return _Blocks(pixels.astype(np.int32), d[..., 0].copy(), d[..., 1].copy(), d[..., 2].copy(),
                    _cones(d, pixels < sentinel), children,
                    _cones(padded[super_pixels], super_pixels < sentinel))
 
@@ -241,11 +259,12 @@ def _angular_extent(rel_xy: np.ndarray, radius: np.ndarray, z_top: np.ndarray, o
             np.where(inside, -np.pi / 2, lo - 1e-5), np.where(inside, np.pi / 2, hi + 1e-5))
 
 
-def _cylinder_hits(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, qx: float, qy: float, oz: float,
-                   radius: float, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """First entry of rays from (0, 0, oz) along unit (dx, dy, dz) into the vertical cylinder with axis
-    at (qx, qy), z in [0, height]: distance t (inf for a miss or from inside) and whether the entry is
-    through the top cap."""
+def _cylinder_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], qx: np.ndarray, qy: np.ndarray, oz: float,
+                   radius: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First entry of rays from (0, 0, oz) along unit d = (dx, dy, dz) into vertical cylinders with
+    axis at (qx, qy), z in [0, height] (all per ray): distance t (inf for a miss, or from inside) and
+    whether the entry is through the top cap."""
+    dx, dy, dz = d
     a = dx * dx + dy * dy
     b = dx * qx + dy * qy
     c = qx * qx + qy * qy - radius * radius
@@ -254,22 +273,20 @@ def _cylinder_hits(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, qx: float, qy
         t_side = (b - np.sqrt(disc)) / a
         z = oz + t_side * dz
         t = np.where((disc >= 0) & (t_side > 0) & (z >= 0) & (z <= height), t_side, np.inf)
-        cap = np.zeros(t.shape, dtype=bool)
-        if oz > height:  # the top cap is visible from above
-            t_cap = (height - oz) / dz
-            cx, cy = t_cap * dx - qx, t_cap * dy - qy
-            cap = (dz < 0) & (cx * cx + cy * cy <= radius * radius) & (t_cap < t)
-            t = np.where(cap, t_cap, t)
-    return t, cap
+        t_cap = (height - oz) / dz  # the top cap, seen from above
+        cx, cy = t_cap * dx - qx, t_cap * dy - qy
+    cap = (oz > height) & (dz < 0) & (cx * cx + cy * cy <= radius * radius) & (t_cap < t)
+    return np.where(cap, t_cap, t), cap
 
 
-def _box_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: np.ndarray, hi: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """First entry of rays from the origin along d = (dx, dy, dz) into the axis-aligned box [lo, hi]:
-    distance t (inf for a miss, or when the origin is inside) and the entry face's axis (0, 1, 2)."""
-    t_near = np.full(d[0].shape, -np.inf, dtype=np.float32)
-    t_far = np.full(d[0].shape, np.inf, dtype=np.float32)
-    axis = np.zeros(d[0].shape, dtype=np.int8)
+def _box_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: tuple[np.ndarray, ...],
+              hi: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """First entry of rays from the origin along d = (dx, dy, dz) into axis-aligned boxes [lo, hi]
+    (per ray): distance t (inf for a miss, or when the origin is inside) and the entry face's axis."""
+    shape = np.broadcast_shapes(d[0].shape, lo[0].shape)
+    t_near = np.full(shape, -np.inf, dtype=np.float32)
+    t_far = np.full(shape, np.inf, dtype=np.float32)
+    axis = np.zeros(shape, dtype=np.int8)
     with np.errstate(divide="ignore", invalid="ignore"):
         for k in range(3):
             t1, t2 = lo[k] / d[k], hi[k] / d[k]
@@ -281,26 +298,84 @@ def _box_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: np.ndarray, hi: 
     return np.where(hit, t_near, np.inf), axis
 
 
-def _post_fragments(post: Post, d: tuple[np.ndarray, np.ndarray, np.ndarray], q: tuple[float, float],
-                    oz: float, sun: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Hit distance (inf for a miss) and shading factor of rays d from the lens, at height oz and
-    xy q from the post's axis (world-aligned)."""
-    t, cap = _cylinder_hits(*d, *q, oz, post.radius_m, post.height_m)
-    with np.errstate(invalid="ignore"):
-        side = ((t * d[0] - q[0]) * sun[0] + (t * d[1] - q[1]) * sun[1]) / post.radius_m
-    return t, _AMBIENT + (1 - _AMBIENT) * np.maximum(np.where(cap, sun[2], side), 0.0)
+def _lambert(cos_sun: np.ndarray) -> np.ndarray:
+    return _AMBIENT + (1 - _AMBIENT) * np.maximum(cos_sun, 0.0)
 
 
-def _pedestrian_fragments(ped: Pedestrian, d: tuple[np.ndarray, np.ndarray, np.ndarray],
-                          q: tuple[float, float], oz: float, sun: tuple[float, float, float]
+@dataclass(frozen=True)
+class _Objects:
+    """Posts then pedestrians as float32 arrays. q is the centre relative to the lens in the
+    world-aligned frame, filled in per frame."""
+
+    qx: np.ndarray  # (n,)
+    qy: np.ndarray
+    half_x: np.ndarray  # posts: radius; pedestrians: half length and half width
+    half_y: np.ndarray
+    height: np.ndarray
+    bgr: np.ndarray  # (n, 3)
+
+    def take(self, index: np.ndarray) -> _Objects:
+        return _Objects(*(getattr(self, f.name)[index] for f in fields(self)))
+
+
+def _object_table(scene: Scene) -> _Objects:
+    posts, peds = scene.posts, scene.pedestrians
+    n = len(posts) + len(peds)
+    return _Objects(
+        qx=np.zeros(n, np.float32), qy=np.zeros(n, np.float32),
+        half_x=np.array([p.radius_m for p in posts] + [q.length_m / 2 for q in peds], np.float32),
+        half_y=np.array([p.radius_m for p in posts] + [q.width_m / 2 for q in peds], np.float32),
+        height=np.array([p.height_m for p in posts] + [q.height_m for q in peds], np.float32),
+        bgr=np.array([p.colour_bgr for p in posts] + [q.colour_bgr for q in peds], np.float32).reshape(-1, 3))
+
+
+def _post_fragments(d: tuple[np.ndarray, ...], posts: _Objects, oz: float, sun: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Rays d (each (n, k)) from the lens at height oz against posts (one per row, parameters (n,)):
+    hit distance (inf for a miss) and shading factor, (n, k) each."""
+    qx, qy, radius, height = (a[:, None] for a in (posts.qx, posts.qy, posts.half_x, posts.height))
+    t, cap = _cylinder_hits(d, qx, qy, oz, radius, height)
+    at = np.where(np.isfinite(t), t, 0.0)  # misses get some finite, unused shade
+    side = ((at * d[0] - qx) * sun[0] + (at * d[1] - qy) * sun[1]) / radius
+    return t, _lambert(np.where(cap, sun[2], side))
+
+
+def _pedestrian_fragments(d: tuple[np.ndarray, ...], peds: _Objects, oz: float, sun: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
-    """As _post_fragments for a pedestrian box centred at q; its lower part is darker (legs)."""
-    half_x, half_y = ped.length_m / 2, ped.width_m / 2
-    t, axis = _box_hits(d, (q[0] - half_x, q[1] - half_y, -oz), (q[0] + half_x, q[1] + half_y, ped.height_m - oz))
-    facing = -np.sign(np.choose(axis, d)) * np.asarray(sun, np.float32)[axis]
-    with np.errstate(invalid="ignore"):
-        legs = oz + t * d[2] < _LEG_FRACTION * ped.height_m
-    return t, (_AMBIENT + (1 - _AMBIENT) * np.maximum(facing, 0.0)) * np.where(legs, _LEG_SHADE, 1.0)
+    """As _post_fragments for pedestrian boxes; their lower part (legs) is darker."""
+    qx, qy, hx, hy, height = (a[:, None] for a in (peds.qx, peds.qy, peds.half_x, peds.half_y, peds.height))
+    t, axis = _box_hits(d, (qx - hx, qy - hy, np.full_like(qx, -oz)), (qx + hx, qy + hy, height - oz))
+    facing = -np.sign(np.choose(axis, d)) * sun[axis]
+    legs = oz + np.where(np.isfinite(t), t, 0.0) * d[2] < _LEG_FRACTION * height
+    return t, _lambert(facing) * np.where(legs, _LEG_SHADE, 1.0)
+
+
+def _ground_lookup(ground_xy: np.ndarray, texture: np.ndarray, texel_m: float
+                   ) -> tuple[list[_GroundLevel], tuple[int, int], np.ndarray]:
+    """From the (H, W, 2) robot-frame ground point of each pixel (NaN: none): the mip levels, the
+    band of image rows holding textured ground and the int16 gather map of that band."""
+    h, w = ground_xy.shape[:2]
+    footprint = _ground_footprint_m(ground_xy.astype(np.float32)).ravel()  # float32: mm suffice
+    n = texture.shape[0]
+    levels = min(_LOD_MAX, (n & -n).bit_length() - 1)  # halvings that keep the period exact
+    dither = np.random.default_rng(0).random(h * w, dtype=np.float32)  # static: same level every frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        level = np.floor(np.log2(footprint / np.float32(texel_m)) + dither)
+    level = np.where(np.isfinite(level), np.maximum(level, 0), levels + 1).astype(np.int16)
+    packed, gather = _pack_levels(_mip_pyramid(texture, levels), level, ground_xy.reshape(-1, 2), texel_m)
+    textured_rows = np.flatnonzero((level <= levels).reshape(h, w).any(axis=1))
+    band = (int(textured_rows[0]), int(textured_rows[-1]) + 1) if textured_rows.size else (0, 0)
+    return packed, band, gather.reshape(h, w, 2)[band[0]:band[1]].copy()
+
+
+def _background_bgr(ray_z: np.ndarray, ground: np.ndarray, texture: np.ndarray, scene: Scene) -> np.ndarray:
+    """(N, 3) uint8 static colours: a sky gradient by elevation (ray_z = sine of it, base frame), and
+    for ground pixels the mean ground colour (what pixels reading no mip level keep)."""
+    up = (np.clip(ray_z, 0.0, 1.0) ** 0.6).astype(np.float32)[:, None]
+    horizon = np.asarray(scene.sky_horizon_bgr, dtype=np.float32)
+    sky = horizon + up * (np.asarray(scene.sky_zenith_bgr, dtype=np.float32) - horizon)
+    far_bgr = texture.reshape(-1, 3).mean(axis=0).astype(np.float32)
+    return np.rint(np.where(ground[:, None], far_bgr, sky)).astype(np.uint8)
 
 
 class Renderer:
@@ -318,46 +393,35 @@ class Renderer:
         T = mount.T_base_optical()
         self._R_base_optical = T[:3, :3]
         self._origin = T[:3, 3]
-        rays_opt, valid = camera.unproject(_pixel_grid(w, h))
+        rays_opt, valid = _pixel_rays(camera)
         rays = rays_opt @ self._R_base_optical.T
+        del rays_opt
         self._blocks = _make_blocks(rays, valid, h, w)
         self._pixel_rad = _finest_pixel_rad(rays, valid, h, w)
-        peds = scene.pedestrians
         self._post_xy = np.array([(p.x_m, p.y_m) for p in scene.posts]).reshape(-1, 2)
+        self._n_posts = len(scene.posts)
+        self._objects = _object_table(scene)
         # Objects as vertical cylinders for culling: posts exactly, pedestrian boxes circumscribed.
-        self._object_radius = np.array([p.radius_m for p in scene.posts]
-                                       + [0.5 * math.hypot(q.length_m, q.width_m) for q in peds])
-        self._object_top = np.array([p.height_m for p in scene.posts] + [q.height_m for q in peds])
+        is_post = np.arange(self._objects.height.size) < self._n_posts
+        half_x, half_y = self._objects.half_x.astype(np.float64), self._objects.half_y.astype(np.float64)
+        self._bounding_radius = np.where(is_post, half_x, np.hypot(half_x, half_y))
 
         oz = self._origin[2]
         hits = valid & (rays[:, 2] < 0) & (oz > 0)
         t_hit = np.where(hits, -oz / np.where(hits, rays[:, 2], -1.0), 0.0)
         ground = np.where(hits[:, None], self._origin[:2] + t_hit[:, None] * rays[:, :2], np.nan)
-        footprint = _ground_footprint_m(ground.reshape(h, w, 2)).ravel()
-
         texture = scene.ground_texture() if ground_texture is None else ground_texture
-        n = texture.shape[0]
-        levels = min(_LOD_MAX, (n & -n).bit_length() - 1)  # halvings that keep the period exact
-        dither = np.random.default_rng(0).random(h * w)  # static: same pixels, same level, every frame
-        with np.errstate(divide="ignore", invalid="ignore"):
-            level = np.floor(np.log2(footprint / scene.texel_m) + dither)
-        level = np.where(hits & np.isfinite(level), np.maximum(level, 0), levels + 1).astype(int)
-        self._levels, gather = _pack_levels(_mip_pyramid(texture, levels), level, ground, scene.texel_m)
+        self._levels, self._band, self._gather = _ground_lookup(ground.reshape(h, w, 2), texture, scene.texel_m)
         self._packed_rows = sum(lvl.robot_xy.shape[0] for lvl in self._levels)
-        textured_rows = np.flatnonzero((level <= levels).reshape(h, w).any(axis=1))
-        self._band = (int(textured_rows[0]), int(textured_rows[-1]) + 1) if textured_rows.size else (0, 0)
-        self._gather = gather.reshape(h, w, 2)[self._band[0]:self._band[1]].copy()
+        del ground
 
         # Flat (H*W + 1) buffers: the extra last entry is the sentinel that padding pixels point at.
-        far_bgr = texture.reshape(-1, 3).mean(axis=0)
-        elevation = np.clip(rays[:, 2], 0.0, 1.0)[:, None] ** 0.6
-        sky = (1 - elevation) * np.asarray(scene.sky_horizon_bgr) + elevation * np.asarray(scene.sky_zenith_bgr)
-        background = np.where(hits[:, None], far_bgr, sky)
-        background[~valid] = 0.0
-        self._background = np.rint(np.concatenate([background, [(0.0, 0.0, 0.0)]])).astype(np.uint8)
-        depth = np.where(hits, t_hit, np.inf)
-        depth[~valid] = 0.0  # nothing is nearer than 0: invalid pixels are never drawn over
-        self._depth = np.concatenate([depth, [0.0]]).astype(np.float32)
+        self._background = np.zeros((h * w + 1, 3), dtype=np.uint8)
+        self._background[:-1] = _background_bgr(rays[:, 2], hits, texture, scene)
+        self._background[:-1][~valid] = 0
+        self._depth = np.zeros(h * w + 1, dtype=np.float32)
+        self._depth[:-1] = np.where(hits, t_hit, np.inf)
+        self._depth[:-1][~valid] = 0.0  # nothing is nearer than 0: invalid pixels are never drawn over
 
     def project_world_points(self, points_world: np.ndarray, x_m: float, y_m: float, yaw_rad: float
                              ) -> tuple[np.ndarray, np.ndarray]:
@@ -400,61 +464,57 @@ class Renderer:
     def _draw_objects(self, flat: np.ndarray, x_m: float, y_m: float, yaw_rad: float, t_s: float) -> None:
         """Ray-cast posts and pedestrians into ``flat`` ((H*W + 1, 3) image), nearest hit wins."""
         scene = self.scene
-        posts, peds = scene.posts, scene.pedestrians
-        if not posts and not peds:
+        if not scene.posts and not scene.pedestrians:
             return
-        n_posts = len(posts)
         xy = np.concatenate([self._post_xy, scene.pedestrian_xy(t_s)])
         rot = _rot_z(yaw_rad)
         cam = np.array([x_m, y_m, 0.0]) + rot @ self._origin
         oz = float(cam[2])
         rel = xy - cam[:2]  # world-aligned, lens at the origin
+        radius = self._bounding_radius
         # Objects narrower than half the finest pixel could only flicker in and out: skip them.
-        near = np.hypot(rel[:, 0], rel[:, 1]) - self._object_radius
-        candidates = np.flatnonzero(2 * self._object_radius >= 0.5 * self._pixel_rad * np.maximum(near, 1e-9))
-        if candidates.size == 0:
+        near = np.maximum(np.hypot(rel[:, 0], rel[:, 1]) - radius, 1e-9)
+        candidates = np.flatnonzero(2 * radius >= 0.5 * self._pixel_rad * near)
+        height = self._objects.height[candidates].astype(np.float64)
+        az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], radius[candidates],
+                                                       height, oz)
+        owner, block = self._blocks_seeing(az, half_width, el_lo, el_hi)
+        if owner.size == 0:
             return
-        az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], self._object_radius[candidates],
-                                                       self._object_top[candidates], oz)
-        blocks = self._blocks_seeing(az, half_width, el_lo, el_hi)
-        if not any(b.size for b in blocks):
-            return
-        depth = self._depth.copy()
-        el, azs = scene.sun_elevation_rad, scene.sun_azimuth_rad
-        sun = (math.cos(el) * math.cos(azs), math.cos(el) * math.sin(azs), math.sin(el))
+        objects = dataclasses.replace(self._objects, qx=rel[:, 0].astype(np.float32),
+                                      qy=rel[:, 1].astype(np.float32)).take(candidates)
+        n_posts = int(np.searchsorted(candidates, self._n_posts))
+        el, az_sun = scene.sun_elevation_rad, scene.sun_azimuth_rad
+        sun = np.array([math.cos(el) * math.cos(az_sun), math.cos(el) * math.sin(az_sun), math.sin(el)],
+                       dtype=np.float32)
         c, s = np.float32(rot[0, 0]), np.float32(rot[1, 0])
         blk = self._blocks
-        for i, sel in zip(candidates, blocks):
-            if sel.size == 0:
-                continue
-            pix = blk.pixels[sel].ravel()
-            bx, by, dz = blk.dx[sel].ravel(), blk.dy[sel].ravel(), blk.dz[sel].ravel()
-            d = (c * bx - s * by, s * bx + c * by, dz)  # base -> world-aligned directions
-            q = (float(rel[i, 0]), float(rel[i, 1]))
-            if i < n_posts:
-                t, shade = _post_fragments(posts[i], d, q, oz, sun)
-                bgr = posts[i].colour_bgr
-            else:
-                t, shade = _pedestrian_fragments(peds[i - n_posts], d, q, oz, sun)
-                bgr = peds[i - n_posts].colour_bgr
-            nearer = t < depth[pix]
-            target = pix[nearer]
-            depth[target] = t[nearer]
-            flat[target] = np.clip(np.rint(shade[nearer, None] * np.asarray(bgr, np.float32)), 0, 255)
+        depth = self._depth.copy()
+        # Pairs come sorted by object, posts first; chunks bound the memory for large objects.
+        for start in range(0, owner.size, _PAIRS_PER_CHUNK):
+            o, b = owner[start:start + _PAIRS_PER_CHUNK], block[start:start + _PAIRS_PER_CHUNK]
+            bx, by = blk.dx[b], blk.dy[b]
+            d = (c * bx - s * by, s * bx + c * by, blk.dz[b])  # (pairs, B*B), base -> world-aligned
+            split = int(np.searchsorted(o, n_posts))
+            parts = [_post_fragments(tuple(a[:split] for a in d), objects.take(o[:split]), oz, sun),
+                     _pedestrian_fragments(tuple(a[split:] for a in d), objects.take(o[split:]), oz, sun)]
+            t = np.concatenate([p[0] for p in parts]).ravel()
+            shade = np.concatenate([p[1] for p in parts]).ravel()
+            pix = blk.pixels[b].ravel()
+            front = np.flatnonzero(t < depth[pix])
+            np.minimum.at(depth, pix[front], t[front])  # depth test between objects sharing a pixel
+            won = front[t[front] == depth[pix[front]]]
+            bgr = objects.bgr[o[won // blk.pixels.shape[1]]]
+            flat[pix[won]] = (bgr * shade[won, None] + 0.5).astype(np.uint8)  # shade <= 1: no overflow
 
     def _blocks_seeing(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray,
-                       el_hi: np.ndarray) -> list[np.ndarray]:
-        """Per object (angular extents as from _angular_extent), the indices of the blocks whose rays
-        may hit it: superblocks first, then the blocks inside the matching superblocks."""
+                       el_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(object, block) index pairs such that the block's rays may hit the object (angular extents
+        as from _angular_extent): superblocks first, then the blocks inside matching superblocks."""
         blk = self._blocks
-        coarse = blk.super_cones.overlapping(az, half_width, el_lo, el_hi)
-        found = []
-        for j, row in enumerate(coarse):
-            if not row.any():
-                found.append(np.zeros(0, dtype=int))
-                continue
-            blocks = blk.children[row].ravel()
-            fine = blk.cones.take(blocks).overlapping(az[j:j + 1], half_width[j:j + 1], el_lo[j:j + 1],
-                                                      el_hi[j:j + 1])[0]
-            found.append(blocks[fine])
-        return found
+        obj, sup = np.nonzero(blk.super_cones.overlapping(az[:, None], half_width[:, None], el_lo[:, None],
+                                                          el_hi[:, None]))
+        obj = np.repeat(obj, blk.children.shape[1])
+        block = blk.children[sup].ravel()
+        fine = blk.cones.take(block).overlapping(az[obj], half_width[obj], el_lo[obj], el_hi[obj])
+        return obj[fine], block[fine]

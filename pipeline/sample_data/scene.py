@@ -18,7 +18,7 @@ linearly and bounce off the bounds. Lighting is a slow global gain/tint of time 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum
 
 import cv2
@@ -38,17 +38,17 @@ class Material(IntEnum):
     GRASS = 5
 
 
-# Texture style per material: amplitudes of (per-tile shade, 1-texel grain, ~8 cm mottling,
+# Texture style, indexed by Material: amplitudes of (per-tile shade, 1-texel grain, ~8 cm mottling,
 # ~64 cm stains) as relative brightness modulation, and the (min, max) clip of that modulation.
 # The clip keeps sidewalk and joints separable by brightness whatever the noise does.
-_STYLE: dict[Material, tuple[tuple[float, float, float, float], tuple[float, float]]] = {
-    Material.SIDEWALK: ((0.04, 0.05, 0.04, 0.05), (0.82, 1.18)),
-    Material.JOINT: ((0.0, 0.08, 0.05, 0.0), (0.8, 1.2)),
-    Material.CURB: ((0.0, 0.04, 0.03, 0.04), (0.85, 1.15)),
-    Material.ROAD: ((0.0, 0.12, 0.06, 0.06), (0.6, 1.4)),
-    Material.MARKING: ((0.0, 0.03, 0.02, 0.04), (0.85, 1.1)),
-    Material.GRASS: ((0.0, 0.18, 0.15, 0.10), (0.5, 1.5)),
-}
+_STYLE: tuple[tuple[tuple[float, float, float, float], tuple[float, float]], ...] = (
+    ((0.04, 0.05, 0.04, 0.05), (0.82, 1.18)),  # SIDEWALK
+    ((0.0, 0.08, 0.05, 0.0), (0.8, 1.2)),  # JOINT
+    ((0.0, 0.04, 0.03, 0.04), (0.85, 1.15)),  # CURB
+    ((0.0, 0.12, 0.06, 0.06), (0.6, 1.4)),  # ROAD
+    ((0.0, 0.03, 0.02, 0.04), (0.85, 1.1)),  # MARKING
+    ((0.0, 0.18, 0.15, 0.10), (0.5, 1.5)),  # GRASS
+)
 
 
 @dataclass(frozen=True)
@@ -121,13 +121,15 @@ class Scene:
     cloud_depth: float  # fraction of light removed under full cloud
 
     def __post_init__(self) -> None:
-        lengths = [self.period_m, self.road_width_m, self.curb_width_m, self.marking_width_m / 2,
+        lengths = [self.period_m, self.road_width_m / 2, self.curb_width_m, self.marking_width_m / 2,
                    self.dash_m, self.tile_m, self.joint_width_m / 2, *self.road_offset_xy_m,
                    *self.tile_offset_xy_m, *(v for patch in self.grass_patches for v in patch)]
         if not all(_on_grid(v, self.texel_m) for v in lengths):
             raise ValueError("ground layout lengths must be multiples of texel_m (half for widths)")
         if not (_on_grid(self.period_m, self.tile_m) and _on_grid(self.period_m, 2 * self.dash_m)):
             raise ValueError("period_m must be a multiple of tile_m and of 2 * dash_m")
+        if not _on_grid(self.period_m, 64 * self.texel_m):
+            raise ValueError("period_m must span a multiple of 64 texels (periodic noise and mip levels)")
         if len(self.material_bgr) != len(Material):
             raise ValueError(f"material_bgr needs {len(Material)} colours")
 
@@ -184,8 +186,8 @@ class Scene:
                   rng.standard_normal((n, n), dtype=np.float32),
                   _periodic_noise(rng, n, 8),
                   _periodic_noise(rng, n, 64))
-        amplitudes = np.array([_STYLE[m][0] for m in Material], dtype=np.float32)
-        clip = np.array([_STYLE[m][1] for m in Material], dtype=np.float32)
+        amplitudes = np.array([style[0] for style in _STYLE], dtype=np.float32)
+        clip = np.array([style[1] for style in _STYLE], dtype=np.float32)
         modulation = np.ones((n, n), dtype=np.float32)
         for k, layer in enumerate(layers):
             modulation += amplitudes[:, k][mat] * layer
@@ -234,13 +236,14 @@ def _snap(value_m: float, step_m: float) -> float:
 
 def make_scene(rng: np.random.Generator,
                bounds_xy: tuple[float, float, float, float] = (-40.0, -40.0, 40.0, 40.0)) -> Scene:
-    """A random but fully deterministic (given rng's state) sidewalk world with objects in bounds_xy."""
+    """A random sidewalk world, fully determined by rng's state. The ground is infinite; posts and
+    pedestrians are placed inside bounds_xy = (xmin, ymin, xmax, ymax) in metres (their number grows
+    with its area)."""
     period, texel, tile = 25.6, 0.01, 1.6
     road_w, curb_w = 6.0, 0.2
     ox = _snap(rng.uniform(0, period), texel)
     oy = _snap(rng.uniform(0, period), texel)
     walk0 = road_w + curb_w  # sidewalk starts after road and curb, in cell coordinates
-    tile_offset = (_snap((ox + walk0) % period, texel), _snap((oy + walk0) % period, texel))
 
     patches: list[tuple[float, float, float, float]] = []
     for along_x in (True, False):  # planting strips next to the curbs
@@ -253,29 +256,26 @@ def make_scene(rng: np.random.Generator,
             patches.append((_snap(x0 % period, texel), _snap(y0 % period, texel), *size))
 
     def jitter(bgr: BGR, amount: int) -> BGR:
-        return tuple(int(np.clip(c + rng.integers(-amount, amount + 1), 0, 255)) for c in bgr)
+        """Shift the brightness by up to amount, tint each channel by up to 2 (keeps the hue)."""
+        shift = rng.integers(-amount, amount + 1) + rng.integers(-2, 3, size=3)
+        return tuple(int(v) for v in np.clip(np.asarray(bgr) + shift, 0, 255))  # type: ignore[return-value]
 
-    materials = (jitter((168, 172, 174), 8), (70, 74, 78), jitter((196, 198, 200), 6),
-                 jitter((72, 74, 76), 6), (225, 240, 245), jitter((62, 138, 84), 10))
-    layout = dict(period_m=period, texel_m=texel, road_offset_xy_m=(ox, oy), road_width_m=road_w,
-                  curb_width_m=curb_w, marking_width_m=0.12, dash_m=1.6, tile_m=tile,
-                  tile_offset_xy_m=tile_offset, joint_width_m=0.02,
-                  grass_patches=tuple(patches))  # type: ignore[arg-type]
-    probe = Scene(bounds_xy=bounds_xy, material_bgr=materials, texture_seed=0, posts=(), pedestrians=(),
-                  sky_zenith_bgr=(0, 0, 0), sky_horizon_bgr=(0, 0, 0), sun_azimuth_rad=0.0,
-                  sun_elevation_rad=0.0, cloud_periods_s=(1.0,), cloud_phases_rad=(0.0,), cloud_depth=0.0,
-                  **layout)
-    posts = _make_posts(rng, probe)
-    pedestrians = _make_pedestrians(rng, probe)
-    return Scene(
-        bounds_xy=bounds_xy, material_bgr=materials, texture_seed=int(rng.integers(2**62)),
-        posts=posts, pedestrians=pedestrians,
+    bare = Scene(
+        bounds_xy=bounds_xy, period_m=period, texel_m=texel, road_offset_xy_m=(ox, oy), road_width_m=road_w,
+        curb_width_m=curb_w, marking_width_m=0.12, dash_m=1.6, tile_m=tile,
+        tile_offset_xy_m=(_snap((ox + walk0) % period, texel), _snap((oy + walk0) % period, texel)),
+        joint_width_m=0.02, grass_patches=tuple(patches),
+        material_bgr=(jitter((168, 172, 174), 8), (70, 74, 78), jitter((196, 198, 200), 6),
+                      jitter((72, 74, 76), 6), (225, 240, 245), jitter((62, 138, 84), 10)),
+        texture_seed=int(rng.integers(2**62)), posts=(), pedestrians=(),
         sky_zenith_bgr=jitter((205, 150, 95), 10), sky_horizon_bgr=jitter((235, 222, 208), 6),
         sun_azimuth_rad=float(rng.uniform(-math.pi, math.pi)),
         sun_elevation_rad=float(rng.uniform(math.radians(30), math.radians(60))),
         cloud_periods_s=tuple(float(v) for v in rng.uniform(20.0, 90.0, 3)),
         cloud_phases_rad=tuple(float(v) for v in rng.uniform(0, 2 * math.pi, 3)),
-        cloud_depth=float(rng.uniform(0.15, 0.3)), **layout)
+        cloud_depth=float(rng.uniform(0.15, 0.3)))
+    posts = _make_posts(rng, bare)
+    return replace(bare, posts=posts, pedestrians=_make_pedestrians(rng, bare))
 
 
 def _sidewalk_points(rng: np.random.Generator, scene: Scene, n: int) -> np.ndarray:

@@ -12,8 +12,8 @@ Conventions shared by every model in this module:
 Every model offers:
 
 - ``project(points_cam (N,3)) -> (uv (N,2) float64, valid (N,) bool)``; valid means in front of the
-  lens, within its field of view and inside the image. Invalid rows still hold finite numbers (or NaN
-  where no projection exists); callers must mask them.
+  lens, within its field of view and inside the image. Invalid rows hold finite but meaningless
+  numbers; callers must mask them.
 - ``unproject(uv (N,2)) -> (rays (N,3) unit vectors in the optical frame, valid (N,) bool)``; valid means
   the pixel is inside the image and maps to a ray of the lens. Invalid rows hold (0, 0, 1).
 - ``scaled(factor)``: the same lens for the image resized to round(W*factor) x round(H*factor)

@@ -1,0 +1,135 @@
+"""The loaders users have today, rebuilt on our data for a like-for-like benchmark.
+
+- GNM/ViNT style (``vint_dataset.py``): one JPEG file per frame, ``<root>/<episode>/<tick>.jpg``;
+  each sample opens, reads and decodes its 11 context frames.
+- LeRobot style: one H.264 MP4 per episode (``<root>/<episode>.mp4``, PyAV/libx264, yuv420p,
+  LeRobot's encoding defaults g=2 and crf=30, pts = tick at 1/20 s); each sample opens the video,
+  seeks to the keyframe before tick t-10 and decodes forward to t (like LeRobot's
+  ``decode_video_frames`` with the pyav backend).
+
+Both are map-style datasets yielding the same sample fields as ours (``obs`` uint8
+[11, 3, 128, 352] RGB, ``traj``, ``traj_m``, ``vo``, ``goal``, ids); labels are held in memory
+(neither tool's label handling is what is being compared).
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import Dataset
+
+from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, TICK_HZ
+
+CONTEXT_TICKS = CONTEXT_FRAMES - 1
+
+
+def complete_targets(frames: pa.Table, samples: pa.Table) -> pa.Table:
+    """The samples whose 11 context frames all exist (what the shards keep)."""
+    have = set(frames.column("tick").to_pylist())
+    ok = [all(t - k in have for k in range(CONTEXT_FRAMES)) for t in samples.column("tick").to_pylist()]
+    return samples.filter(pa.array(ok, pa.bool_()))
+
+
+class _Labels:
+    """Per-sample labels of a samples table, as arrays (in memory)."""
+
+    def __init__(self, samples: pa.Table):
+        self.episode = samples.column("episode_id").to_pylist()
+        self.tick = samples.column("tick").to_numpy()
+
+        def vec(name, shape):
+            return samples.column(name).combine_chunks().flatten().to_numpy().reshape(-1, *shape)
+
+        self.traj = vec("traj_norm", (HORIZON_WAYPOINTS, 3))
+        self.traj_m = vec("traj_m", (HORIZON_WAYPOINTS, 3))
+        self.vo = vec("vo", (CONTEXT_TICKS, 3))
+        self.goal = vec("goal_xy_m", (2,))
+        self.dataset_id = samples.column("dataset_id").to_numpy().astype(np.int64)
+        self.embodiment_id = samples.column("embodiment_id").to_numpy().astype(np.int64)
+
+    def __len__(self) -> int:
+        return len(self.tick)
+
+    def sample(self, i: int, obs: np.ndarray) -> dict:
+        return {"obs": torch.from_numpy(obs), "traj": torch.from_numpy(self.traj[i].copy()),
+                "traj_m": torch.from_numpy(self.traj_m[i].copy()), "vo": torch.from_numpy(self.vo[i].copy()),
+                "goal": torch.from_numpy(self.goal[i].copy()), "dataset_id": int(self.dataset_id[i]),
+                "embodiment_id": int(self.embodiment_id[i]), "tick": int(self.tick[i]), "episode_id": self.episode[i]}
+
+
+def write_gnm_layout(frames: dict[str, pa.Table], root: Path) -> None:
+    for ep, table in frames.items():
+        (root / ep).mkdir(parents=True, exist_ok=True)
+        for tick, jpeg in zip(table.column("tick").to_pylist(), table.column("jpeg").to_pylist()):
+            (root / ep / f"{tick}.jpg").write_bytes(jpeg)
+
+
+class GnmStyleDataset(Dataset):
+    """11 file reads and JPEG decodes per sample."""
+
+    def __init__(self, root: Path, samples: pa.Table):
+        self.root, self.labels = Path(root), _Labels(samples)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitem__(self, i: int) -> dict:
+        ep, t = self.labels.episode[i], int(self.labels.tick[i])
+        frames = []
+        for tick in range(t - CONTEXT_TICKS, t + 1):
+            with open(self.root / ep / f"{tick}.jpg", "rb") as f:
+                img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR_RGB)
+            frames.append(img.transpose(2, 0, 1))
+        return self.labels.sample(i, np.stack(frames))
+
+
+def write_lerobot_layout(frames: dict[str, pa.Table], root: Path, gop: int = 2, crf: int = 30) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    for ep, table in frames.items():
+        with av.open(str(root / f"{ep}.mp4"), "w") as out:
+            stream = out.add_stream("libx264", rate=TICK_HZ, options={"g": str(gop), "crf": str(crf)})
+            stream.width, stream.height, stream.pix_fmt = 352, 128, "yuv420p"
+            stream.time_base = Fraction(1, TICK_HZ)
+            for tick, jpeg in zip(table.column("tick").to_pylist(), table.column("jpeg").to_pylist()):
+                rgb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR_RGB)
+                frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+                frame.pts, frame.time_base = tick, Fraction(1, TICK_HZ)
+                out.mux(stream.encode(frame))
+            out.mux(stream.encode(None))
+
+
+class LeRobotStyleDataset(Dataset):
+    """Per sample: open the episode's MP4, seek, decode the 11 context frames."""
+
+    def __init__(self, root: Path, samples: pa.Table):
+        self.root, self.labels = Path(root), _Labels(samples)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitem__(self, i: int) -> dict:
+        ep, t = self.labels.episode[i], int(self.labels.tick[i])
+        first = t - CONTEXT_TICKS
+        frames: dict[int, np.ndarray] = {}
+        with av.open(str(self.root / f"{ep}.mp4")) as container:
+            stream = container.streams.video[0]
+            container.seek(int(Fraction(first, TICK_HZ) / stream.time_base), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                tick = round(frame.time * TICK_HZ)
+                if tick >= first:
+                    frames[tick] = frame.to_ndarray(format="rgb24").transpose(2, 0, 1)
+                if tick >= t:
+                    break
+        return self.labels.sample(i, np.stack([frames[k] for k in range(first, t + 1)]))
+
+
+def read_tables(folder: Path) -> dict[str, pa.Table]:
+    """``<episode_id>.parquet`` tables of a folder, by episode id."""
+    return {p.stem: pq.read_table(p) for p in sorted(Path(folder).glob("*.parquet"))}

@@ -1,0 +1,102 @@
+"""The chunk index a loader plans over: every chunk of one split, from one or more shard folders.
+
+A *source* is a local path or fsspec URL of either a ``<format>/<split>/`` folder (it holds
+``index.json``) or a build folder holding ``parquet/<split>/`` and/or ``wds/<split>/``
+(``fmt=None`` prefers ``wds``). :func:`load_index` reads each source's ``index.json`` (written by
+:mod:`pipeline.shards`) into flat per-chunk arrays; chunk ``i`` of the result is
+``(shard[i], pos[i])``: position ``pos`` in shard ``shards[shard[i]]``. Nothing else is read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import fsspec
+import numpy as np
+
+from pipeline.shards_format import FORMATS, INDEX_NAME, INDEX_VERSION
+
+
+class ShardIndexError(ValueError):
+    """A source has no usable index."""
+
+
+@dataclass(frozen=True)
+class ShardRef:
+    url: str  # fsspec URL or local path
+    fmt: str
+    sha256: str
+    bytes: int
+
+
+@dataclass(frozen=True, eq=False)
+class ChunkIndex:
+    shards: tuple[ShardRef, ...]
+    shard: np.ndarray  # int32 [n_chunks]
+    pos: np.ndarray  # int32: chunk position in its shard (Parquet row group, tar order)
+    n_targets: np.ndarray  # int32
+    dataset_id: np.ndarray  # int16
+    embodiment_id: np.ndarray  # int16
+    offset: np.ndarray  # int64: byte range of a tar chunk's members (0 for Parquet)
+    size: np.ndarray  # int64
+    crc32: np.ndarray  # int64: crc32 of that range (0 for Parquet)
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.shard)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.n_targets.sum())
+
+    def fingerprint(self) -> str:
+        """Identifies the data (shard hashes, in order): a resume state only fits the same data."""
+        return hashlib.sha256("\n".join(s.sha256 for s in self.shards).encode()).hexdigest()[:16]
+
+
+def _join(base: str, *parts: str) -> str:
+    return "/".join([base.rstrip("/"), *parts])
+
+
+def _index_url(source: str, split: str, fmt: str | None) -> str:
+    fs, path = fsspec.core.url_to_fs(source)
+    if fs.exists(_join(path, INDEX_NAME)):
+        return _join(source, INDEX_NAME)
+    for f in (fmt,) if fmt else ("wds", "parquet"):
+        if fs.exists(_join(path, f, split, INDEX_NAME)):
+            return _join(source, f, split, INDEX_NAME)
+    raise ShardIndexError(f"{source}: no {INDEX_NAME} for split {split!r} (looked in {source}/"
+                      f"{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/ and {source}/)")
+
+
+def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | None = None) -> ChunkIndex:
+    """The chunks of ``split`` in every source, sources in the given order, shards in index order."""
+    if fmt is not None and fmt not in FORMATS:
+        raise ValueError(f"fmt must be one of {FORMATS} or None, got {fmt!r}")
+    shards: list[ShardRef] = []
+    cols: dict[str, list] = {k: [] for k in ("shard", "pos", "n_targets", "dataset_id", "embodiment_id",
+                                             "offset", "size", "crc32")}
+    for source in [sources] if isinstance(sources, str) else list(sources):
+        url = _index_url(str(source), split, fmt)
+        with fsspec.open(url, "rb") as f:
+            doc = json.load(f)
+        if doc.get("fleetdata.shard_index") != INDEX_VERSION or doc.get("split") != split:
+            raise ShardIndexError(f"{url}: not a version-{INDEX_VERSION} shard index of split {split!r}")
+        folder = url[: -len(INDEX_NAME) - 1]
+        for s in doc["shards"]:
+            c = s["chunks"]
+            n = s["n_chunks"]
+            cols["shard"].append(np.full(n, len(shards), np.int32))
+            cols["pos"].append(np.arange(n, dtype=np.int32))
+            for k in ("n_targets", "dataset_id", "embodiment_id"):
+                cols[k].append(np.asarray(c[k], np.int64))
+            for k in ("offset", "size", "crc32"):
+                cols[k].append(np.asarray(c.get(k, np.zeros(n)), np.int64))
+            shards.append(ShardRef(_join(folder, s["name"]), doc["format"], s["sha256"], s["bytes"]))
+    cat = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in cols.items()}
+    return ChunkIndex(tuple(shards), cat["shard"].astype(np.int32), cat["pos"].astype(np.int32),
+                      cat["n_targets"].astype(np.int32), cat["dataset_id"].astype(np.int16),
+                      cat["embodiment_id"].astype(np.int16), cat["offset"], cat["size"], cat["crc32"])

@@ -1,0 +1,80 @@
+"""``ResumableLoader``: a DataLoader over a :class:`~loaders.stream.ShardStream` that records, in the
+training process, what the loop has actually received, so a checkpoint resumes mid-epoch exactly.
+
+Each batch comes from one worker and holds consecutive positions of that worker's plan (tags
+``worker`` and ``pos``); after the loop receives a batch from worker w, ``consumed[w]`` is its
+last ``pos`` + 1. Batches prefetched but not yet received are not counted, so they are produced
+again after a resume. ``state_dict()`` = (epoch, consumed per worker) plus what it must match;
+``load_state_dict`` then ``iter`` continues from there. An iteration that runs to the end
+advances the epoch; one that is abandoned (``break``) continues where it stopped on the next
+``iter``. Workers are started per iteration (they receive the state when they start), so
+``persistent_workers`` is not supported; ``drop_last`` is not either (a dropped tail would be
+consumed but never seen).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import torch
+from torch.utils.data import DataLoader
+
+from loaders.stream import ShardStream
+
+_UNSUPPORTED = ("persistent_workers", "drop_last", "sampler", "batch_sampler", "shuffle")
+
+
+class ResumableLoader:
+    """``DataLoader(dataset, batch_size, num_workers=..., **kwargs)`` with exact resume.
+
+    ``skipped`` counts samples of unreadable chunks the workers skipped (``on_error="skip"``),
+    worked out from the gaps in the positions received.
+    """
+
+    def __init__(self, dataset: ShardStream, batch_size: int | None = 32, *, num_workers: int = 0, **kwargs):
+        bad = [k for k in _UNSUPPORTED if k in kwargs]
+        if bad:
+            raise ValueError(f"ResumableLoader does not support {', '.join(bad)}")
+        self.dataset, self.batch_size, self.num_workers, self.kwargs = dataset, batch_size, num_workers, kwargs
+        self._workers = max(num_workers, 1)
+        self._epoch = dataset.epoch
+        self._consumed = [0] * self._workers
+        self.skipped = 0
+
+    @property
+    def epoch(self) -> int:
+        return self._epoch
+
+    def state_dict(self) -> dict:
+        state = self.dataset.state_dict()
+        return state | {"epoch": self._epoch, "consumed": list(self._consumed), "num_workers": self._workers}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.dataset.load_state_dict(state)  # validates it against the data and ranks
+        if state["num_workers"] != self._workers and any(state["consumed"]):
+            raise ValueError(f"resume state was saved with {state['num_workers']} worker(s), this loader has "
+                             f"{self._workers}: resume with the same num_workers")
+        self._epoch = int(state["epoch"])
+        self._consumed = [int(c) for c in state["consumed"]] if state["num_workers"] == self._workers \
+            else [0] * self._workers
+
+    def __len__(self) -> int:
+        """Batches per epoch on this rank (each worker's last batch may be partial)."""
+        if self.batch_size is None:
+            return self.dataset.rank_samples(self._workers)
+        return sum(-(-self.dataset.worker_samples(w, self._workers) // self.batch_size) for w in range(self._workers))
+
+    def __iter__(self) -> Iterator:
+        self.dataset.load_state_dict(self.state_dict())
+        loader = DataLoader(self.dataset, batch_size=self.batch_size, num_workers=self.num_workers, **self.kwargs)
+        for batch in loader:
+            worker = int(torch.as_tensor(batch["worker"]).reshape(-1)[0])
+            pos = torch.as_tensor(batch["pos"]).reshape(-1)
+            end = int(pos.max()) + 1
+            self.skipped += end - self._consumed[worker] - len(pos)
+            self._consumed[worker] = end
+            yield batch
+        for w in range(self._workers):  # skipped chunks at a worker's very end left no gap to see
+            self.skipped += self.dataset.worker_samples(w, self._workers) - self._consumed[w]
+        self._epoch += 1
+        self._consumed = [0] * self._workers

@@ -1,0 +1,197 @@
+"""Labels stage: one episode's 20 Hz timeline -> raw training samples and a stats partial.
+
+Inputs: the episode's ``episodes`` row (dict) and its ``timeline`` table (ticks 0..n-1 on the
+exact 50 ms grid; x_m, y_m, yaw_rad in the odom frame; lat/lon WGS84, null without a fix).
+Output (:class:`LabelResult`): a ``RAW_SAMPLES`` table (SAMPLES without the normalisation
+fields, which :func:`pipeline.normalize.normalize_samples` adds once the dataset scale is known)
+and a :class:`~pipeline.normalize.StatsPartial` over its trajectory targets.
+
+Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
+- exists iff the 11 context ticks t-10..t are all ``valid`` and the horizon's last tick t+80 is
+  inside the episode;
+- ``traj_m``: for k = 1..20 and tick u = t+4k (t+0.2 … t+4.0 s): (dx, dy) = R(-yaw_t)(p_u - p_t),
+  dθ = yaw_u - yaw_t on the continuous heading (yaw is re-unwrapped here, so wrapped input works);
+- ``vo``: for ticks a = t-10..t-1, b = a+1: R(-yaw_a)(p_b - p_a), yaw_b - yaw_a (earlier frame);
+- ``goal_xy_m``: the position at tick g = min(t + goal_horizon, last tick), in the robot frame at
+  t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by the episode's
+  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`pipeline.geo`), used only when the fit
+  is well-conditioned and the fix at g exists; otherwise the odometry pose at g ("odometry");
+- flags: ``stationary`` (every waypoint within ``stationary_extent_m`` of the start and within
+  ``stationary_yaw_rad`` of its heading),
+  ``near_intervention`` (a human takeover, a manual run of at least ``min_intervention_s``, starts
+  in [t, t+4 s]; shorter manual blips are glitches), ``reversing`` (some 0.2 s waypoint interval
+  of the horizon moves backwards by more than ``reverse_step_m``).
+Stops and yielding stay (flagged); reversing targets are dropped and counted, or with
+``keep_reversing`` kept flagged but left out of the statistics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.geo import Rigid2D, fit_rigid_2d, wgs84_to_enu
+from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
+from schemas.tables import CONTEXT_FRAMES, CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
+
+LABELS_VERSION = "1"
+STRIDE = TICK_HZ // WAYPOINT_HZ  # ticks between waypoints
+HORIZON_TICKS = STRIDE * HORIZON_WAYPOINTS
+CONTEXT_TICKS = CONTEXT_FRAMES - 1
+_ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Label parameters (SI units as named). ``goal_horizon_s``: how far ahead the goal lies,
+    clamped to the episode's last tick; GPS goals need ``gps_min_ticks`` ticks with a fix and a fit
+    with odometry that is well-conditioned (``gps_min_spread_m``) and consistent (``gps_max_rms_m``)."""
+
+    goal_horizon_s: float = 8.0
+    stationary_extent_m: float = 0.2
+    stationary_yaw_rad: float = 0.2
+    reverse_step_m: float = 0.02  # backwards per 0.2 s, i.e. 0.1 m/s
+    min_intervention_s: float = 0.3  # the control topic has one-message glitches (0.1 s)
+    keep_reversing: bool = False
+    gps_min_ticks: int = 40
+    gps_min_spread_m: float = 2.0  # the rotation is unobservable on a smaller track
+    gps_max_rms_m: float = 2.0  # larger residuals mean GPS and odometry disagree (drift, multipath)
+
+
+@dataclass(frozen=True)
+class LabelResult:
+    samples: pa.Table  # RAW_SAMPLES
+    partial: StatsPartial
+    enu_fit: Rigid2D | None  # odom -> ENU, when the episode has enough GPS fixes
+    gps_usable: bool  # the fit is good enough for GPS goals
+
+
+def _in_frame(x0, y0, yaw0, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Points (x, y) in the robot frame at pose (x0, y0, yaw0)."""
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    dx, dy = x - x0, y - y0
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def _relative(x, y, yaw, a, b) -> np.ndarray:
+    """Poses at ticks ``b`` in the robot frames at ticks ``a`` (index arrays of one shape): (..., 3)."""
+    dx, dy = _in_frame(x[a], y[a], yaw[a], x[b], y[b])
+    return np.stack([dx, dy, yaw[b] - yaw[a]], axis=-1)
+
+
+def _eligible_ticks(valid: np.ndarray) -> np.ndarray:
+    """Ticks t with ticks t-10..t all valid and t+80 inside the episode."""
+    bad = np.concatenate([[0], np.cumsum(~valid)])  # bad[i]: invalid ticks before i
+    t = np.arange(CONTEXT_TICKS, len(valid) - HORIZON_TICKS)
+    return t[bad[t + 1] - bad[t - CONTEXT_TICKS] == 0]
+
+
+def _near_intervention(mode: np.ndarray, t: np.ndarray, cfg: LabelConfig) -> np.ndarray:
+    """Whether a takeover (a manual run of at least ``min_intervention_s`` that follows a
+    non-manual tick) starts in ticks [t, t+80]."""
+    manual = np.concatenate([[False], mode == CONTROL_MANUAL, [False]])
+    edges = np.flatnonzero(np.diff(manual.astype(np.int8)))
+    starts, ends = edges[::2], edges[1::2]
+    starts = starts[(ends - starts >= int(np.ceil(cfg.min_intervention_s * TICK_HZ))) & (starts > 0)]
+    before = np.zeros(len(mode) + 1, np.int64)
+    before[starts + 1] = 1
+    before = np.cumsum(before)  # before[i]: takeovers starting before tick i
+    return before[t + HORIZON_TICKS + 1] - before[t] > 0
+
+
+def _enu_fit(x, y, lat, lon, cfg: LabelConfig) -> tuple[Rigid2D | None, np.ndarray, np.ndarray]:
+    """odom -> ENU fit over the ticks with a fix, and every tick's ENU (NaN without a fix)."""
+    fix = ~(np.isnan(lat) | np.isnan(lon))
+    if fix.sum() < cfg.gps_min_ticks:
+        return None, np.full(len(x), np.nan), np.full(len(x), np.nan)
+    k0 = int(np.flatnonzero(fix)[0])
+    east, north = wgs84_to_enu(lat, lon, lat[k0], lon[k0])
+    return fit_rigid_2d(x[fix], y[fix], east[fix], north[fix]), east, north
+
+
+def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig
+           ) -> tuple[np.ndarray, np.ndarray, Rigid2D | None, bool]:
+    """Goal xy in the robot frame at each tick t (m, 2), whether it came from GPS, the fit, usable."""
+    g = np.minimum(t + int(round(cfg.goal_horizon_s * TICK_HZ)), len(x) - 1)
+    goal = _relative(x, y, yaw, t, g)[:, :2]
+    fit, east, north = _enu_fit(x, y, lat, lon, cfg)
+    usable = fit is not None and fit.spread_m >= cfg.gps_min_spread_m and fit.rms_m <= cfg.gps_max_rms_m
+    gps = usable & ~np.isnan(east[g])
+    if gps.any():
+        # The GPS goal goes ENU -> odom through the fit; the robot's own pose stays odometry, so
+        # only one noisy fix enters each goal.
+        gx, gy = fit.invert(east[g[gps]], north[g[gps]])
+        goal[gps] = np.stack(_in_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx, gy), axis=1)
+    return goal, gps, fit, bool(usable)
+
+
+def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig) -> str:
+    """Content hash of everything the labels of an episode depend on."""
+    h = hashlib.sha256(f"labels:{LABELS_VERSION}\0".encode())
+    h.update(json.dumps({"cfg": asdict(cfg), "row": {k: row[k] for k in _ROW_FIELDS}}, sort_keys=True).encode())
+    for name in ("t_ns", "x_m", "y_m", "yaw_rad", "lat_deg", "lon_deg", "control_mode", "valid"):
+        col = timeline.column(name).combine_chunks()
+        h.update(name.encode() + np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
+        h.update(col.is_null().to_numpy(zero_copy_only=False).tobytes())
+    return h.hexdigest()
+
+
+def _floats(timeline: pa.Table, name: str) -> np.ndarray:
+    """A float column as float64 with NaN where null."""
+    return timeline.column(name).to_numpy().astype(np.float64)
+
+
+def _vectors(a: np.ndarray) -> pa.FixedSizeListArray:
+    """(m, k, d) float -> fixed-size list<float32, k·d> rows."""
+    return pa.FixedSizeListArray.from_arrays(pa.array(a.astype(np.float32).reshape(-1)), a.shape[1] * a.shape[2])
+
+
+def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = LabelConfig(),
+                  stats_cfg: NormalizeConfig = NormalizeConfig()) -> LabelResult:
+    """Raw samples and stats partial of one episode; see the module docstring for every label."""
+    ep_id = episode_row["episode_id"]
+    t_ns = timeline.column("t_ns").to_numpy()
+    n = timeline.num_rows
+    ticks = timeline.column("tick").to_numpy()
+    if (timeline.column("episode_id").unique().to_pylist() not in ([ep_id], [])
+            or not np.array_equal(ticks, np.arange(n)) or np.any(np.diff(t_ns) != TICK_NS)):
+        raise ValueError(f"timeline of {ep_id} is not that episode's exact 20 Hz grid of ticks 0..n-1")
+    x, y = _floats(timeline, "x_m"), _floats(timeline, "y_m")
+    yaw = np.unwrap(_floats(timeline, "yaw_rad"))
+
+    t = _eligible_ticks(timeline.column("valid").to_numpy())
+    ks = STRIDE * np.arange(1, HORIZON_WAYPOINTS + 1)
+    traj = _relative(x, y, yaw, t[:, None], t[:, None] + ks)  # (m, 20, 3)
+    steps = _relative(x, y, yaw, t[:, None] + ks - STRIDE, t[:, None] + ks)  # each 0.2 s interval
+    reversing = (steps[:, :, 0] < -cfg.reverse_step_m).any(axis=1)
+    j = t[:, None] - CONTEXT_TICKS + np.arange(CONTEXT_TICKS)
+    vo = _relative(x, y, yaw, j, j + 1)  # (m, 10, 3)
+    goal, gps, fit, usable = _goals(x, y, yaw, _floats(timeline, "lat_deg"), _floats(timeline, "lon_deg"), t, cfg)
+    stationary = (np.hypot(traj[:, :, 0], traj[:, :, 1]).max(axis=1) < cfg.stationary_extent_m) & \
+                 (np.abs(traj[:, :, 2]).max(axis=1) < cfg.stationary_yaw_rad)
+    near = _near_intervention(timeline.column("control_mode").to_numpy(), t, cfg)
+
+    keep = np.ones(len(t), bool) if cfg.keep_reversing else ~reversing
+    m = int(keep.sum())
+    samples = pa.table({
+        "episode_id": [ep_id] * m, "tick": t[keep].astype(np.int32), "t_ns": t_ns[t[keep]],
+        "dataset_id": np.full(m, episode_row["dataset_id"], np.int16),
+        "embodiment_id": np.full(m, episode_row["embodiment_id"], np.int16),
+        "robot_instance": [episode_row["robot_instance"]] * m, "split": [episode_row["split"]] * m,
+        "traj_m": _vectors(traj[keep]), "vo": _vectors(vo[keep]), "goal_xy_m": _vectors(goal[keep][:, None]),
+        "goal_source": np.where(gps[keep], "gps", "odometry").tolist(),
+        "stationary": stationary[keep], "reversing": reversing[keep], "near_intervention": near[keep],
+        "anchor_id": pa.nulls(m, pa.int16())}).select(RAW_SAMPLES.names).cast(RAW_SAMPLES)
+
+    target = keep & ~reversing  # reversing never enters the statistics or the scale
+    counts = {"ticks": n, "eligible": len(t), "samples": m, "targets": int(target.sum()),
+              "reversing": int(reversing.sum()), "stationary": int(stationary[keep].sum()),
+              "near_intervention": int(near[keep].sum()), "goal_gps": int(gps[keep].sum())}
+    partial = stats_partial(traj[target].astype(np.float32).reshape(-1, HORIZON_WAYPOINTS * 3),
+                            episode_row["dataset"], episode_row["dataset_id"],
+                            [(ep_id, _hash_inputs(episode_row, timeline, cfg))], counts, stats_cfg)
+    return LabelResult(samples, partial, fit, usable)

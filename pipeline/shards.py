@@ -1,0 +1,311 @@
+"""Shards stage: frames + samples of one split -> chunked Parquet parts and WebDataset tars.
+
+Inputs: ``frames`` (a ``frames/`` folder of ``<episode_id>.parquet`` FRAMES tables, or a mapping
+episode id -> table) and ``samples`` (a ``samples/`` folder of SAMPLES tables, or tables in any
+grouping); only samples whose ``split`` is ``split`` are used. Episodes are processed one at a
+time in episode-id order (memory: one episode plus one row group).
+
+Chunking, per episode (ticks ascending): a target t is *complete* when frames t-10..t all exist;
+incomplete targets are excluded and counted per episode. Complete targets are grouped greedily:
+a target joins the current chunk when it lies fewer than ``chunk_targets`` ticks after the
+chunk's first target and every frame between is present; otherwise it opens a new chunk whose
+frames start at t-10. So a chunk holds at most ``chunk_targets`` targets and
+``chunk_targets + 10`` frames, and a frame is decoded about ``(n + 10) / n`` times per epoch
+instead of 11.
+
+Output under ``out_dir`` (see :mod:`pipeline.shards_format` for the byte layout):
+``parquet/<split>/part-NNNNNN.parquet``, ``wds/<split>/shard-NNNNNN.tar`` and each folder's
+``index.json``. Chunks go to shards in order; a shard closes before the chunk that would take its
+payload past ``shard_bytes``, and both formats cut at the same chunks, so part N and shard N hold
+the same chunks. Same inputs and config give byte-identical files. Every file is written under a
+temporary name and renamed; shard files of this split left from an earlier, larger run are removed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline.atomic import temp_path, write_bytes_atomic
+from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, chunk_key, chunk_members,
+                                    chunks_table, crc32, index_bytes, shard_name, tar_end, tar_member)
+from schemas.tables import CHUNKS, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+from schemas.validate import validate_table
+
+SHARDS_VERSION = "1"
+CONTEXT_TICKS = CONTEXT_FRAMES - 1
+_EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m")
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    chunk_targets: int = 32  # max targets (and target-tick span) per chunk
+    shard_bytes: int = 256 * 1024 * 1024  # payload per shard, approximate (cut at chunk boundaries)
+    formats: tuple[str, ...] = FORMATS
+
+    def __post_init__(self):
+        if not 1 <= self.chunk_targets <= 9990:  # frame member names have four digits
+            raise ValueError(f"chunk_targets must be in 1..9990, got {self.chunk_targets}")
+        if self.shard_bytes <= 0:
+            raise ValueError(f"shard_bytes must be > 0, got {self.shard_bytes}")
+        if not self.formats or set(self.formats) - set(FORMATS) or len(set(self.formats)) != len(self.formats):
+            raise ValueError(f"formats must be distinct names from {FORMATS}, got {self.formats}")
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: str  # relative to out_dir, '/'-separated
+    format: str  # 'parquet' or 'wds'
+    split: str
+    sha256: str
+    n_chunks: int
+    n_samples: int
+    bytes: int
+
+
+@dataclass(frozen=True)
+class ShardReport:
+    split: str
+    config: ShardConfig
+    shards: tuple[ShardInfo, ...]  # every format's shards, format by format, in shard order
+    indexes: tuple[str, ...]  # index.json per format, relative to out_dir
+    n_chunks: int  # per format
+    n_samples: int  # per format
+    excluded: Mapping[str, int] = field(default_factory=dict)  # episode id -> targets with a missing context frame
+
+    @property
+    def n_excluded(self) -> int:
+        return sum(self.excluded.values())
+
+
+# --- chunking (pure) ------------------------------------------------------------------------------
+
+def plan_chunks(frame_ticks: np.ndarray, target_ticks: np.ndarray, chunk_targets: int
+                ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Group targets into chunks (module docstring). ``target_ticks`` ascending and unique.
+    Returns per chunk the positions (into ``target_ticks``) of its targets, and the positions of
+    the excluded (incomplete) targets."""
+    top = int(max(frame_ticks.max(initial=-1), target_ticks.max(initial=-1))) + 1
+    have = np.zeros(top, bool)
+    have[frame_ticks] = True
+    present = np.concatenate([[0], np.cumsum(have)])  # present[i]: frames at ticks < i
+
+    def complete(a: int, b: int) -> bool:  # frames at every tick in [a, b]
+        return a >= 0 and present[b + 1] - present[a] == b - a + 1
+
+    groups: list[list[int]] = []
+    excluded = []
+    for i, t in enumerate(target_ticks.tolist()):
+        if not complete(t - CONTEXT_TICKS, t):
+            excluded.append(i)
+            continue
+        if groups:
+            first, last = target_ticks[groups[-1][0]], target_ticks[groups[-1][-1]]
+            if t - first < chunk_targets and complete(last + 1, t):
+                groups[-1].append(i)
+                continue
+        groups.append([i])
+    return [np.asarray(g) for g in groups], np.asarray(excluded, np.int64)
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        return col.flatten().to_numpy().reshape(len(col), -1)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> tuple[list[Chunk], int]:
+    """Chunks of one episode (tables of that episode only) and the number of excluded targets."""
+    ep_id = samples.column("episode_id")[0].as_py()
+    samples = samples.sort_by("tick")
+    ticks = _column(samples, "tick")
+    if np.any(np.diff(ticks) == 0):
+        raise ValueError(f"samples of episode {ep_id} repeat a tick")
+    consts = {}
+    for name in _EPISODE_CONSTANT:
+        values = samples.column(name).unique().to_pylist()
+        if len(values) != 1:
+            raise ValueError(f"samples of episode {ep_id} have several values of {name}: {values[:5]}")
+        consts[name] = values[0]
+    if frames.column("episode_id").unique().to_pylist() not in ([ep_id], []):
+        raise ValueError(f"frames table of episode {ep_id} holds other episodes")
+    frame_ticks = _column(frames, "tick").astype(np.int64)
+    if len(np.unique(frame_ticks)) != len(frame_ticks):
+        raise ValueError(f"frames of episode {ep_id} repeat a tick")
+    sizes = set(zip(_column(frames, "width").tolist(), _column(frames, "height").tolist()))
+    if sizes - {(IMAGE_WIDTH, IMAGE_HEIGHT)}:
+        raise ValueError(f"frames of episode {ep_id} are not all {IMAGE_WIDTH}x{IMAGE_HEIGHT}: {sorted(sizes)}")
+
+    groups, excluded = plan_chunks(frame_ticks, ticks.astype(np.int64), chunk_targets)
+    jpeg_of = dict(zip(frame_ticks.tolist(), frames.column("jpeg").to_pylist()))
+    labels = {name: _column(samples, name).astype(np.float32, copy=False).reshape(-1, *shape)
+              for name, shape in ARRAYS.items()}
+    flags = {f: _column(samples, f).astype(bool) for f in FLAGS}
+    anchors = pc.fill_null(samples.column("anchor_id"), -1).to_numpy()
+    goal_source = samples.column("goal_source").to_pylist()
+    chunks = []
+    for g in groups:
+        first_tick = int(ticks[g[0]]) - CONTEXT_TICKS
+        last_tick = int(ticks[g[-1]])
+        chunks.append(Chunk(
+            chunk_id=chunk_key(ep_id, int(ticks[g[0]])), episode_id=ep_id,
+            dataset_id=consts["dataset_id"], embodiment_id=consts["embodiment_id"],
+            robot_instance=consts["robot_instance"], split=consts["split"], first_tick=first_tick,
+            frames=tuple(jpeg_of[t] for t in range(first_tick, last_tick + 1)),
+            target_ticks=ticks[g].astype(np.int32), **{k: v[g] for k, v in labels.items()},
+            goal_source=tuple(goal_source[i] for i in g), **{k: v[g] for k, v in flags.items()},
+            anchor_id=anchors[g].astype(np.int16), scale_m=float(np.float32(consts["scale_m"]))))
+    return chunks, len(excluded)
+
+
+# --- inputs ---------------------------------------------------------------------------------------
+
+def _episode_inputs(frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table],
+                    split: str) -> Iterator[tuple[str, pa.Table, pa.Table | None]]:
+    """(episode id, its samples of ``split``, its frames or None) in episode-id order, one at a time."""
+    if isinstance(samples, (str, Path)):
+        files = sorted(Path(samples).glob("*.parquet"))
+        by_episode = ((p.stem, lambda p=p: pq.read_table(p)) for p in files)
+    else:
+        tables = [t for t in samples if t.num_rows]
+        merged = pa.concat_tables(tables) if tables else None
+        ids = sorted(merged.column("episode_id").unique().to_pylist()) if merged is not None else []
+        by_episode = ((e, lambda e=e: merged.filter(pc.equal(merged.column("episode_id"), e))) for e in ids)
+    for ep_id, load in by_episode:
+        table = load()
+        validate_table(table, "samples", where=f"samples of {ep_id}")
+        table = table.filter(pc.equal(table.column("split"), split))
+        if not table.num_rows:
+            continue
+        if table.column("episode_id").unique().to_pylist() != [ep_id]:
+            raise ValueError(f"samples file of {ep_id} holds other episodes")
+        if isinstance(frames, (str, Path)):
+            path = Path(frames) / f"{ep_id}.parquet"
+            frame_table = pq.read_table(path) if path.exists() else None
+        else:
+            frame_table = frames.get(ep_id)
+        if frame_table is not None:
+            validate_table(frame_table, "frames", where=f"frames of {ep_id}")
+        yield ep_id, table, frame_table
+
+
+# --- writers (I/O) --------------------------------------------------------------------------------
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+class _ShardWriter:
+    """One open shard of one format; chunks are appended, ``close`` renames it into place."""
+
+    def __init__(self, fmt: str, path: Path):
+        self.fmt, self.path, self.tmp = fmt, path, temp_path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.chunks: dict[str, list] = {"n_targets": [], "dataset_id": [], "embodiment_id": []}
+        if fmt == "wds":
+            self.chunks |= {"offset": [], "size": [], "crc32": []}
+            self.file = open(self.tmp, "wb")
+            self.hash = hashlib.sha256()
+            self.size = 0
+        else:
+            # One row group per chunk: readers fetch a chunk by row-group index. JPEGs do not
+            # compress; statistics on binary frames would only bloat the footer.
+            self.writer = pq.ParquetWriter(self.tmp, CHUNKS, compression={n: ("none" if n == "frames" else "zstd")
+                                                                           for n in CHUNKS.names},
+                                           write_statistics=False, write_page_checksum=True)
+
+    def add(self, chunk: Chunk) -> None:
+        for name in ("dataset_id", "embodiment_id"):
+            self.chunks[name].append(getattr(chunk, name))
+        self.chunks["n_targets"].append(chunk.n_targets)
+        if self.fmt == "wds":
+            block = b"".join(tar_member(name, data) for name, data in chunk_members(chunk))
+            self.chunks["offset"].append(self.size)
+            self.chunks["size"].append(len(block))
+            self.chunks["crc32"].append(crc32(block))
+            self._write(block)
+        else:
+            self.writer.write_table(chunks_table([chunk]))
+
+    def _write(self, data: bytes) -> None:
+        self.file.write(data)
+        self.hash.update(data)
+        self.size += len(data)
+
+    def close(self) -> dict:
+        if self.fmt == "wds":
+            self._write(tar_end(self.size))
+            self.file.close()
+            sha, size = self.hash.hexdigest(), self.size
+        else:
+            self.writer.close()
+            sha, size = _sha256_file(self.tmp), self.tmp.stat().st_size
+        os.replace(self.tmp, self.path)
+        return {"name": self.path.name, "sha256": sha, "bytes": size, "n_chunks": len(self.chunks["n_targets"]),
+                "n_samples": int(sum(self.chunks["n_targets"])), "chunks": self.chunks}
+
+
+def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table],
+                 out_dir: str | Path, split: str, *, chunk_targets: int = ShardConfig.chunk_targets,
+                 shard_bytes: int = ShardConfig.shard_bytes, formats: tuple[str, ...] = FORMATS) -> ShardReport:
+    """Write the shards of ``split`` (module docstring); return what was written, for the manifest."""
+    cfg = ShardConfig(chunk_targets, shard_bytes, tuple(formats))
+    out_dir = Path(out_dir)
+    folders = {fmt: out_dir / fmt / split for fmt in cfg.formats}
+    written: dict[str, list[dict]] = {fmt: [] for fmt in cfg.formats}
+    open_shards: dict[str, _ShardWriter] = {}
+    payload = 0
+    excluded: dict[str, int] = {}
+
+    def close_all() -> None:
+        for fmt, w in open_shards.items():
+            written[fmt].append(w.close())
+        open_shards.clear()
+
+    for ep_id, ep_samples, ep_frames in _episode_inputs(frames, samples, split):
+        if ep_frames is None:
+            excluded[ep_id] = ep_samples.num_rows
+            continue
+        chunks, n_excluded = episode_chunks(ep_frames, ep_samples, cfg.chunk_targets)
+        if n_excluded:
+            excluded[ep_id] = n_excluded
+        for chunk in chunks:
+            size = chunk.payload_bytes()
+            if open_shards and payload + size > cfg.shard_bytes:
+                close_all()
+            if not open_shards:
+                payload = 0
+                n = len(written[cfg.formats[0]])
+                open_shards = {fmt: _ShardWriter(fmt, folders[fmt] / shard_name(fmt, n)) for fmt in cfg.formats}
+            for w in open_shards.values():
+                w.add(chunk)
+            payload += size
+    close_all()
+
+    shards, indexes = [], []
+    for fmt in cfg.formats:
+        write_bytes_atomic(index_bytes(fmt, split, written[fmt]), folders[fmt] / INDEX_NAME)
+        names = {s["name"] for s in written[fmt]}
+        stale = "part-*.parquet" if fmt == "parquet" else "shard-*.tar"
+        for old in folders[fmt].glob(stale):
+            if old.name not in names:
+                old.unlink()
+        indexes.append(f"{fmt}/{split}/{INDEX_NAME}")
+        shards += [ShardInfo(f"{fmt}/{split}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
+                             s["bytes"]) for s in written[fmt]]
+    first = written[cfg.formats[0]]
+    return ShardReport(split, cfg, tuple(shards), tuple(indexes), sum(s["n_chunks"] for s in first),
+                       sum(s["n_samples"] for s in first), excluded)

@@ -1,0 +1,245 @@
+"""Video benchmark: our one-pass remap against decoding alone and against the naive full-size path.
+
+``run_bench(quick=False) -> dict`` makes a 1920x1080 fisheye H.264 clip with the sample-data
+generator (one fleet segment: 300 frames, 100 with ``quick``) in a temporary folder, reads its
+packets into memory, and measures in the same run, with the same decoder settings (PyAV h264,
+thread_type AUTO, thread_count 0 = one thread per core):
+
+- ``decode_fps``: decoding only (frames stay in the decoder's YUV);
+- ``ours_fps``: decode -> RemapPlan on the Y/U/V planes -> 352x128 BGR -> JPEG;
+- ``naive_fps``: decode -> BGR at full size -> cv2.fisheye.initUndistortRectifyMap per frame (what
+  cv2.fisheye.undistortImage does on every call; with our rotation, so it shows the same level view)
+  -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA to 352x128 -> JPEG;
+- ``naive_cached_maps_fps``: the same with the maps built once (a stronger baseline, reported too);
+- ``stage_fps``: the whole ``undistort_log`` (read the MCAP, decode, remap, JPEG, write Parquet);
+- ``psnr_db``: ours against the naive output, BGR before JPEG, over every frame.
+
+Wall-clock timings are the best of ``rounds`` interleaved rounds after a warm-up (the machine may be
+shared); process CPU times per frame are reported too. JPEG encoding is counted in ours and both
+naive paths, not in decode-only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.video.calibration import Calibration, load_calibration
+from pipeline.video.undistort import MapCache, RemapPlan, yuv_to_bgr_matrix
+from pipeline.video.view import TargetView, default_view
+
+WIDTH, HEIGHT = 1920, 1080
+JPEG_QUALITY = 90
+VIDEO_TOPIC = "/camera/front/h264"
+
+
+def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str]:
+    """One 1920x1080 fleet segment of ``seconds`` under ``out``: (log dir, calibration JSON, robot)."""
+    from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+    from pipeline.sample_data.truth import write_json_atomic
+
+    cfg = SampleDataConfig(out=out, seed=seed, minutes=seconds / 60, width=WIDTH, height=HEIGHT)
+    job = next(j for j in plan_logs(cfg) if j.spec.dataset == "fleet")
+    job = dataclasses.replace(job, spec=dataclasses.replace(job.spec, duration_s=seconds))
+    for sub in ("truth", "calibration"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    robot = job.spec.robot_instance
+    calibration = out / "calibration" / f"{robot}.json"
+    write_json_atomic(job.calibration, calibration)
+    # In a worker process, as the generator runs it: rendering sets process-wide OpenCV options.
+    with ProcessPoolExecutor(max_workers=1) as pool:
+        pool.submit(run_job, str(out), job, JPEG_QUALITY).result()
+    return out / job.path, calibration, robot
+
+
+def read_packets(log_dir: Path, topic: str = VIDEO_TOPIC) -> list[bytes]:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([log_dir]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [bytes(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages(connections=conns)]
+
+
+def _decoder() -> av.VideoCodecContext:
+    ctx = av.CodecContext.create("h264", "r")
+    ctx.thread_type = "AUTO"
+    ctx.thread_count = 0
+    return ctx
+
+
+def _decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:
+    ctx = _decoder()
+    n = 0
+    for data in packets:
+        for frame in ctx.decode(av.Packet(data)):
+            per_frame(frame)
+            n += 1
+    for frame in ctx.decode(None):
+        per_frame(frame)
+        n += 1
+    return n
+
+
+def _planes(frame: av.VideoFrame) -> list[np.ndarray]:
+    return [np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, :p.width] for p in frame.planes]
+
+
+def naive_rectification(calibration: Calibration, view: TargetView) -> tuple[np.ndarray, np.ndarray]:
+    """(R, P) for cv2.fisheye.initUndistortRectifyMap giving our view at 1920x1080 (anisotropic
+    pixels that cv2.resize to 352x128 turns square): R rotates camera-optical into view-optical."""
+    mount = calibration.mount
+    R_base_cam = mount.T_base_optical()[:3, :3]
+    R = view.R_base_optical().T @ R_base_cam
+    K = view.K
+    sx, sy = WIDTH / view.width_px, HEIGHT / view.height_px
+    P = np.array([[K[0, 0] * sx, 0.0, (K[0, 2] + 0.5) * sx - 0.5],
+                  [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+    return R, P
+
+
+def _methods(calibration: Calibration, view: TargetView, plan: RemapPlan) -> dict[str, Callable]:
+    cam = calibration.camera
+    R, P = naive_rectification(calibration, view)
+    maps = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
+    matrix = yuv_to_bgr_matrix()  # the sample encoder's BT.601 limited range, what FFmpeg assumes too
+    size = (view.width_px, view.height_px)
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+
+    def ours(frame):
+        return plan.apply_yuv420(*_planes(frame)[:3], matrix)
+
+    def naive(frame):
+        m1, m2 = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
+        full = cv2.remap(frame.to_ndarray(format="bgr24"), m1, m2, cv2.INTER_LINEAR)
+        return cv2.resize(full, size, interpolation=cv2.INTER_AREA)
+
+    def naive_cached_maps(frame):
+        full = cv2.remap(frame.to_ndarray(format="bgr24"), *maps, cv2.INTER_LINEAR)
+        return cv2.resize(full, size, interpolation=cv2.INTER_AREA)
+
+    return {"ours": ours, "naive": naive, "naive_cached_maps": naive_cached_maps}
+
+
+def _timed(packets: list[bytes], to_view: Callable | None) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds over all threads) to decode every packet, passing each
+    frame through ``to_view`` and JPEG encoding (nothing when ``to_view`` is None)."""
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+
+    def per_frame(frame):
+        if to_view is not None:
+            cv2.imencode(".jpg", to_view(frame), jpeg)
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    _decode_all(packets, per_frame)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
+    """PSNR of ours against the reference over every frame (uint8 BGR, all pixels and channels)."""
+    total = [0.0, 0]
+
+    def per_frame(frame):
+        a, b = ours(frame).astype(np.float64), reference(frame).astype(np.float64)
+        total[0] += float(np.sum((a - b) ** 2))
+        total[1] += a.size
+
+    _decode_all(packets, per_frame)
+    mse = total[0] / total[1]
+    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+
+
+def _stage_fps(log_dir: Path, calibration_path: Path, robot: str, view: TargetView, out: Path) -> float:
+    """Frames per second of the whole video stage on the clip (ingest first, untimed)."""
+    from pipeline.ingest.stage import SourceRef, ingest_log
+    from pipeline.video.stage import undistort_log
+    from schemas.registry import load_datasets, load_embodiments
+
+    datasets = load_datasets()
+    ref = SourceRef(log_dir, log_dir.name, "fleet", robot, calibration_path)
+    timelines = sorted(ingest_log(ref, datasets, load_embodiments()).timelines.items())
+    start = time.perf_counter()
+    result = undistort_log(log_dir, datasets["fleet"], timelines, calibration_path, view, out / "build",
+                           JPEG_QUALITY, MapCache(), ref.source)
+    return sum(result.frames.values()) / (time.perf_counter() - start)
+
+
+def run_bench(quick: bool = False, progress: bool = False) -> dict:
+    """Run the benchmark (see the module docstring); returns one JSON-serialisable dict."""
+    seconds, rounds = (5.0, 2) if quick else (15.0, 3)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-video-") as tmp:
+        out = Path(tmp)
+        log_dir, calibration_path, robot = make_clip(out, seconds)
+        packets = read_packets(log_dir)
+        calibration = load_calibration(calibration_path)
+        view = default_view(calibration.camera)
+        start = time.perf_counter()
+        plan = MapCache().plan(calibration, view, (WIDTH, HEIGHT), "yuv420")
+        plan_ms = (time.perf_counter() - start) * 1e3
+        methods = _methods(calibration, view, plan)
+        runs = {"decode": None, **methods}
+        wall = dict.fromkeys(runs, float("inf"))
+        cpu = dict.fromkeys(runs, float("inf"))
+        _timed(packets, None)  # warm-up: caches, clocks, the decoder's first allocations
+        with tqdm(total=rounds * len(runs), desc="bench video", disable=not progress) as bar:
+            for _ in range(rounds):  # interleaved, so a busy spell on a shared machine hurts every method alike
+                for name, fn in runs.items():
+                    w, c = _timed(packets, fn)
+                    wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
+                    bar.update(1)
+        quality = psnr_db(packets, methods["ours"], methods["naive"])
+        stage = _stage_fps(log_dir, calibration_path, robot, view, out)
+    n = len(packets)
+    fps = {name: n / t for name, t in wall.items()}
+    return {
+        "decode_fps": round(fps["decode"], 1), "ours_fps": round(fps["ours"], 1),
+        "naive_fps": round(fps["naive"], 1), "naive_cached_maps_fps": round(fps["naive_cached_maps"], 1),
+        "stage_fps": round(stage, 1),
+        "ours_vs_decode": round(fps["ours"] / fps["decode"], 3),
+        "ours_vs_naive": round(fps["ours"] / fps["naive"], 3),
+        "ours_vs_naive_cached_maps": round(fps["ours"] / fps["naive_cached_maps"], 3),
+        "psnr_db": round(quality, 2),
+        "cpu_ms_per_frame": {name: round(t / n * 1e3, 2) for name, t in cpu.items()},
+        "cpu_ours_vs_decode": round(cpu["decode"] / cpu["ours"], 3),
+        "cpu_ours_vs_naive": round(cpu["naive"] / cpu["ours"], 3),
+        "frames": len(packets), "source_size": [WIDTH, HEIGHT], "output_size": [view.width_px, view.height_px],
+        "view": dataclasses.asdict(view), "view_id": view.view_id,
+        "pre_reduce": {"luma_halvings": plan.planes[0].halvings, "luma_crop_xywh": list(plan.planes[0].crop)},
+        "plan_build_ms": round(plan_ms, 1), "rounds": rounds, "cpu_count": os.cpu_count(),
+        "opencv_threads": cv2.getNumThreads(),
+        "notes": {
+            "timing": f"*_fps: wall clock, best of {rounds} interleaved rounds after a warm-up; cpu_*: process "
+                      "CPU time over all threads (robust to other load on the machine); packets read into "
+                      "memory before timing",
+            "decoder": "PyAV h264, thread_type AUTO, thread_count 0 (one per core), same for every method",
+            "jpeg": f"ours, naive and naive_cached_maps include JPEG encoding (quality {JPEG_QUALITY}) of the "
+                    "352x128 output; decode_fps does not",
+            "naive": "frame.to_ndarray('bgr24') -> cv2.fisheye.initUndistortRectifyMap per frame (as "
+                     "cv2.fisheye.undistortImage does) -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA",
+            "naive_cached_maps": "as naive with the CV_16SC2 maps built once",
+            "stage": "undistort_log end to end: MCAP read, decode, remap, JPEG, Parquet write",
+            "psnr": "ours vs naive, BGR before JPEG, every frame, all pixels",
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.video.bench [--quick]``: print the result as one JSON object."""
+    args = sys.argv[1:] if argv is None else argv
+    print(json.dumps(run_bench(quick="--quick" in args, progress="--quiet" not in args)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

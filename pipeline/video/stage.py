@@ -1,0 +1,319 @@
+"""Video stage: one log and its episodes' timelines -> one frames table per episode, plus problems.
+
+Inputs: the log (ROS1 bag, rosbag2 directory or ``.mcap``), its dataset definition (image topic
+candidates), ``(episode_id, TIMELINE table)`` pairs for the episodes cut from that log, the robot's
+calibration file (any format :func:`pipeline.video.calibration.load_calibration` reads), the target
+view (None: :func:`pipeline.video.view.default_view` of the camera) and a :class:`MapCache`.
+
+Outputs: ``out_dir/frames/<episode_id>.parquet`` for every episode given (FRAMES schema, rows in
+tick order, one per tick whose timeline ``frame_index`` >= 0 and whose frame decodes; ticks without
+a frame get no row; written in row groups under a temporary name, then renamed), and a
+:class:`VideoResult` with per-episode row counts and the problems, as :class:`Problem` and as
+QUARANTINE rows (stage "video"). Nothing raises for bad input: a corrupt or truncated frame (and,
+for video, the frames that reference it up to the next keyframe) loses only its ticks, reported as
+one ``corrupt_frame`` problem per span and episode naming the file, the source frames and the tick
+times (t_start_ns / t_end_ns: first and last tick that lost its frame); a damaged span no tick uses
+is still reported, without an episode, with its frame stamps. A missing calibration, unreadable log
+or missing topic loses the log's frames with one problem per episode.
+
+The log is read once for all its episodes, streaming: memory holds the decoder's frames, the remap
+plan and at most about a row group of JPEGs per episode.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.ingest.raw import Problem
+from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
+from pipeline.video.decode import Decoded, Failure, ReadError, image_topic, iter_frames, open_reader
+from pipeline.video.undistort import MapCache, RemapPlan
+from pipeline.video.view import TargetView, default_view
+from schemas.registry import DatasetDef
+from schemas.validate import conform, schema_for
+
+STAGE = "video"
+STAGE_VERSION = "1"
+ROW_GROUP_ROWS = 256
+
+
+@dataclass(frozen=True)
+class VideoResult:
+    """What ``undistort_log`` wrote and what it rejected."""
+
+    frames: dict[str, int]  # episode_id -> rows in frames/<episode_id>.parquet
+    paths: dict[str, Path]  # episode_id -> that file
+    view_id: str | None  # None when no view could be set up (no calibration)
+    problems: list[Problem]
+    quarantine: pa.Table  # the problems as QUARANTINE rows, with their episode ids
+    summary: dict = field(default_factory=dict)
+
+
+def encode_jpeg(bgr: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def render_view(plan: RemapPlan, frame: Decoded) -> np.ndarray:
+    """A decoded frame through its remap plan: (h, w, 3) uint8 BGR target view."""
+    if frame.layout == "yuv420":
+        return plan.apply_yuv420(*frame.planes, frame.bgr_matrix, frame.full_range)
+    if frame.layout == "gray":
+        return plan.apply_gray(frame.planes[0])
+    out = plan.apply_bgr(frame.planes[0])
+    return cv2.cvtColor(out, cv2.COLOR_RGB2BGR) if frame.layout == "rgb" else out
+
+
+def plan_layout(layout: str) -> str:
+    """The remap layout for a decoded layout (rgb shares bgr's geometry; channels swap after the remap)."""
+    return "bgr" if layout == "rgb" else layout
+
+
+class _EpisodeFrames:
+    """One episode's frames file: JPEGs and failures per tick, written in tick order as they resolve.
+
+    The log is read in frame-index order, so once index i is processed every tick whose frame index
+    (and every earlier tick's) is <= i is final, and that prefix can be written.
+    """
+
+    def __init__(self, episode_id: str, timeline: pa.Table, path: Path, view: TargetView):
+        fi = timeline.column("frame_index").to_numpy()
+        keep = np.flatnonzero(fi >= 0)
+        keep = keep[np.argsort(timeline.column("tick").to_numpy()[keep], kind="stable")]
+        self.episode_id, self.path, self.view = episode_id, path, view
+        self.tick = timeline.column("tick").to_numpy()[keep]
+        self.t_ns = timeline.column("t_ns").to_numpy()[keep]
+        self.offset_ns = timeline.column("frame_offset_ns").to_numpy()[keep]
+        self.frame_index = fi[keep].astype(np.int64)
+        t_all = timeline.column("t_ns").to_numpy()
+        self.t_span_ns = (int(t_all.min()), int(t_all.max())) if len(t_all) else (None, None)
+        self.jpeg: list[bytes | None] = [None] * len(keep)
+        self.failure: list[Failure | None] = [None] * len(keep)
+        self.rows = 0
+        self._resolved_after = np.maximum.accumulate(self.frame_index) if len(keep) else self.frame_index
+        self._next = 0
+        self._tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        self._writer: pq.ParquetWriter | None = None
+
+    def advance(self, processed_index: int) -> None:
+        resolved = int(np.searchsorted(self._resolved_after, processed_index, side="right"))
+        if resolved - self._next >= ROW_GROUP_ROWS:
+            self._flush(resolved)
+
+    def _table(self, sel: list[int]) -> pa.Table:
+        n = len(sel)
+        return conform(pa.table({
+            "episode_id": pa.array([self.episode_id] * n, pa.string()),
+            "tick": self.tick[sel], "t_ns": self.t_ns[sel], "frame_offset_ns": self.offset_ns[sel],
+            "jpeg": pa.array([self.jpeg[k] for k in sel], pa.binary()),
+            "width": np.full(n, self.view.width_px, np.int16), "height": np.full(n, self.view.height_px, np.int16),
+            "view_id": pa.array([self.view.view_id] * n, pa.string())}), "frames")
+
+    def _flush(self, upto: int) -> None:
+        sel = [k for k in range(self._next, upto) if self.jpeg[k] is not None]
+        if sel:
+            if self._writer is None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._writer = pq.ParquetWriter(self._tmp, schema_for("frames"), compression="zstd")
+            self._writer.write_table(self._table(sel))
+            self.rows += len(sel)
+        for k in range(self._next, upto):
+            self.jpeg[k] = None  # written: free the bytes
+        self._next = upto
+
+    def close(self) -> int:
+        """Write what is left and rename into place; returns the row count."""
+        self._flush(len(self.tick))
+        if self._writer is None:
+            write_empty_frames(self.path)
+        else:
+            self._writer.close()
+            os.replace(self._tmp, self.path)
+        return self.rows
+
+
+def write_empty_frames(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(conform(pa.Table.from_pylist([], schema=schema_for("frames")), "frames"), tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+class _Rows:
+    """Which (episode, row) pairs show each source frame index."""
+
+    def __init__(self, episodes: list[_EpisodeFrames]):
+        fi = np.concatenate([e.frame_index for e in episodes] + [np.zeros(0, np.int64)])
+        ep = np.concatenate([np.full(len(e.frame_index), k) for k, e in enumerate(episodes)] + [np.zeros(0, int)])
+        row = np.concatenate([np.arange(len(e.frame_index)) for e in episodes] + [np.zeros(0, int)])
+        order = np.argsort(fi, kind="stable")
+        self.index = fi[order]
+        self._pairs = list(zip(ep[order].tolist(), row[order].tolist()))
+
+    def at(self, index: int) -> list[tuple[int, int]]:
+        lo, hi = np.searchsorted(self.index, index, "left"), np.searchsorted(self.index, index, "right")
+        return self._pairs[lo:hi]
+
+
+def _span_detail(source: str, failures: list[Failure], n_ticks: int | None) -> str:
+    """'<source>: source frames a..b (stamps ..) unusable, <what was lost>: <causes>'."""
+    first, last = failures[0], failures[-1]
+    causes = list(dict.fromkeys(f.cause for f in failures))
+    why = "; ".join(causes[:2]) + (f"; and {len(causes) - 2} more" if len(causes) > 2 else "")
+    what = f"{n_ticks} tick(s) lost their frame" if n_ticks is not None else "no tick uses them"
+    return (f"{source}: source frames {first.index}..{last.index} (stamps {first.stamp_ns}..{last.stamp_ns} ns) "
+            f"unusable, {what}: {why}")
+
+
+def _episode_problems(source: str, ep: _EpisodeFrames) -> list[Problem]:
+    """One problem per run of failed ticks with one reason (ticks without a frame index do not break a run)."""
+    out: list[Problem] = []
+    run: list[int] = []
+
+    def close_run() -> None:
+        if run:
+            fails = [ep.failure[k] for k in run]
+            distinct = sorted({f.index for f in fails})
+            by_index = {f.index: f for f in fails}
+            out.append(Problem(fails[0].reason, _span_detail(source, [by_index[i] for i in distinct], len(run)),
+                               int(ep.t_ns[run[0]]), int(ep.t_ns[run[-1]])))
+            run.clear()
+
+    for k, fail in enumerate(ep.failure):
+        if fail is None or (run and ep.failure[run[-1]].reason != fail.reason):
+            close_run()
+        if fail is not None:
+            run.append(k)
+    close_run()
+    return out
+
+
+def _unused_problems(source: str, failures: list[Failure]) -> list[Problem]:
+    """Damaged frames that no tick shows, one problem per run of consecutive indices and reason."""
+    out: list[Problem] = []
+    run: list[Failure] = []
+    for f in failures + [None]:
+        if run and (f is None or f.index != run[-1].index + 1 or f.reason != run[-1].reason):
+            out.append(Problem(run[0].reason, _span_detail(source, run, None), run[0].stamp_ns, run[-1].stamp_ns))
+            run = []
+        if f is not None:
+            run.append(f)
+    return out
+
+
+def _quarantine(source: str, rows: list[tuple[str | None, Problem]]) -> pa.Table:
+    return conform(pa.Table.from_pylist(
+        [{"source": source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": ep,
+          "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for ep, p in rows],
+        schema=schema_for("quarantine")), "quarantine")
+
+
+def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_dir: Path, reason: str,
+                    detail: str, view_id: str | None) -> VideoResult:
+    """Every episode gets an empty frames file and one problem: the log's frames are unusable."""
+    rows: list[tuple[str | None, Problem]] = []
+    paths = {}
+    for ep_id, timeline in episodes:
+        paths[ep_id] = out_dir / "frames" / f"{ep_id}.parquet"
+        write_empty_frames(paths[ep_id])
+        t = timeline.column("t_ns").to_numpy()
+        rows.append((ep_id, Problem(reason, detail, int(t.min()) if len(t) else None, int(t.max()) if len(t) else None)))
+    return VideoResult({ep: 0 for ep in paths}, paths, view_id, [p for _, p in rows], _quarantine(source, rows),
+                       {"source": source, "episodes": len(paths), "frames": 0, "lost_ticks": None})
+
+
+def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[tuple[str, pa.Table]],
+                  calibration_path: str | Path | None, view: TargetView | None, out_dir: str | Path,
+                  jpeg_quality: int = 90, cache: MapCache | None = None, source: str | None = None,
+                  progress: bool = False) -> VideoResult:
+    """Undistort and resize every frame the episodes' timelines point at (see the module docstring).
+
+    ``source``: the log's dataset-relative identity for problem texts and quarantine rows (default:
+    the file name). ``cache``: remap plans shared across calls (a fresh one when None).
+    """
+    log_path, out_dir = Path(log_path), Path(out_dir)
+    source = source or log_path.name
+    cache = cache if cache is not None else MapCache()
+    started = time.perf_counter()
+    try:
+        if calibration_path is None:
+            raise CalibrationError(f"{source}: no calibration file given")
+        calibration = load_calibration(calibration_path)
+    except CalibrationError as exc:
+        return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
+    view = view or default_view(calibration.camera)
+    topics = dataset.topics.get("video") or dataset.topics.get("image") or ()
+    try:
+        reader = open_reader(log_path, source)
+    except ReadError as exc:
+        return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
+    try:
+        try:
+            topic = image_topic(reader, tuple(topics), source)
+        except ReadError as exc:
+            return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
+        eps = [_EpisodeFrames(ep_id, tl, out_dir / "frames" / f"{ep_id}.parquet", view) for ep_id, tl in episodes]
+        unused = _stream(reader, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
+    finally:
+        reader.close()
+    rows = [(ep.episode_id, p) for ep in eps for p in _episode_problems(source, ep)]
+    rows += [(None, p) for p in _unused_problems(source, unused)]
+    counts = {ep.episode_id: ep.close() for ep in eps}
+    lost = sum(f is not None for ep in eps for f in ep.failure)
+    summary = {"source": source, "episodes": len(eps), "frames": sum(counts.values()), "lost_ticks": lost,
+               "seconds": round(time.perf_counter() - started, 3), "plans_built": cache.misses}
+    return VideoResult(counts, {ep.episode_id: ep.path for ep in eps}, view.view_id, [p for _, p in rows],
+                       _quarantine(source, rows), summary)
+
+
+def _stream(reader, topic: str, eps: list[_EpisodeFrames], calibration: Calibration, view: TargetView,
+            cache: MapCache, jpeg_quality: int, source: str, progress: bool) -> list[Failure]:
+    """Decode the topic once, filling every episode's rows; returns the failures no tick uses."""
+    rows = _Rows(eps)
+    wanted = np.unique(rows.index)
+    unused: list[Failure] = []
+    plans: dict[tuple[str, tuple[int, int]], RemapPlan | CalibrationError] = {}
+    last = -1
+    cause = f"the topic {topic} has fewer messages than the timeline points at"
+    try:
+        for item in iter_frames(reader, topic, wanted, progress, source):
+            last = item.index
+            targets = rows.at(item.index)
+            if isinstance(item, Decoded) and targets:
+                key = (plan_layout(item.layout), item.size)
+                if key not in plans:  # one lookup per frame size and layout, not per frame
+                    try:
+                        plans[key] = cache.plan(calibration, view, item.size, key[0])
+                    except CalibrationError as exc:
+                        plans[key] = exc
+                plan = plans[key]
+                if isinstance(plan, CalibrationError):
+                    item = Failure(item.index, item.stamp_ns, "missing_calibration", str(plan))
+                else:
+                    jpeg = encode_jpeg(render_view(plan, item), jpeg_quality)
+                    for e, r in targets:
+                        eps[e].jpeg[r] = jpeg
+            if isinstance(item, Failure):
+                if not targets:
+                    unused.append(item)
+                for e, r in targets:
+                    eps[e].failure[r] = item
+            for ep in eps:
+                ep.advance(item.index)
+    except ReadError as exc:  # the log breaks off: keep everything before it
+        cause = exc.detail
+    for i in wanted[wanted > last].tolist():
+        for e, r in rows.at(i):
+            eps[e].failure[r] = Failure(i, 0, "unreadable", cause)
+    return unused
