@@ -3,10 +3,11 @@
 ``assign_blocks`` is the driver: one scan over the blocks (``blocks.scan_block``: O(N K F) GEMM in
 chunks) yields the best cluster of every row plus the "active" rows that a price move within a
 per-cluster radius R could reassign; the sparse solver (``sparse.solve_sparse``) solves the
-constrained problem on those exactly and certifies the result for all rows. Without a
-certificate it rescans with the new prices and a wider radius; with all rows active and all
-clusters as candidates the problem is the full one, so the loop always ends with the exact
-optimum of
+constrained problem on those exactly and certifies the result for all rows. When a cluster's
+price has to move past its radius, a partial rescan (distances to the grown clusters only)
+widens the active set; other certificate failures rescan fully around the new prices. With all
+rows active and all clusters as candidates the problem is the full one, so the loop always ends
+with the exact optimum of
     min sum_i ||x_i - mu_l(i)||^2  s.t.  size_min <= |cluster j| <= size_max
 (the min-cost-flow optimum, up to float rounding). Warm prices and radii (from the previous
 Lloyd iteration or a fit on a sample) make one scan with few active rows the common case.
@@ -21,16 +22,18 @@ from typing import Any
 
 import numpy as np
 
-from .blocks import DEFAULT_CHUNK_SIZE, NumpyBlocks, label_dtype, scan_block, sum_block
+from .blocks import DEFAULT_CHUNK_SIZE, ActiveRows, NumpyBlocks, label_dtype, rescan_block, \
+    scan_block, sum_block
 from .sparse import SparseProblem, SparseSolution, solve_sparse
 from .validate import check_features, resolve_sizes
 
 DEFAULT_N_CAND = 6       # candidate clusters kept per active row
-MAX_PASSES = 6           # scans before the last one takes all rows x all clusters
-RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster)
-RADIUS_FLOOR_REL = 1e-2  # smallest radius, relative to the mean cost per row
-RADIUS_SHARE = 0.5       # smallest radius, relative to this call's largest price move
-ESCALATE = 8.0           # radius growth after an uncertified scan
+MAX_SCANS = 4            # full scans before the last one takes all rows x all clusters
+MAX_WIDENINGS = 3        # partial rescans per full scan
+RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster) ...
+RADIUS_SHARE = 1.0       # ... and at least this share of the largest move
+RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean shifted cost scale
+ESCALATE = 4.0           # radius growth of a cluster that had to move past its radius
 
 
 @dataclass(frozen=True)
@@ -38,53 +41,89 @@ class Assignment:
     """labels (N,) cluster per row; prices (K,) dual prices (row i takes argmin_j c_ij - p_j up to
     ties; p_j > 0 only at size_min, < 0 only at size_max); cost = sum_i c_i,l(i) (normalised units
     squared); sizes (K,); sums (K, F): per-cluster sums of the rows (for the mean update);
-    passes: scans used; active: rows in the last sparse solve; gap: final duality gap;
-    next_radius (K,): radius suggested for a warm-started next call."""
+    scans / widenings: full and partial passes used; active: rows in the last sparse solve;
+    gap: final duality gap; next_radius (K,): radius suggested for a warm-started next call."""
 
     labels: np.ndarray
     prices: np.ndarray
     cost: float
     sizes: np.ndarray
     sums: np.ndarray
-    passes: int
+    scans: int
+    widenings: int
     active: int
     gap: float
     next_radius: np.ndarray
 
 
 @dataclass(frozen=True)
-class _Merged:
-    """Block scans concatenated in block order (see ``blocks.BlockScan``)."""
+class _Scan:
+    """All block scans of one pass, concatenated in block order (see ``blocks.BlockScan``);
+    ``active`` rows carry global indices."""
 
-    prob: SparseProblem
     best: np.ndarray
-    rows: np.ndarray
-    active_x: np.ndarray
-    fixed_sums: np.ndarray
-    cost: float
+    w1: np.ndarray
+    zmin: np.ndarray
+    is_active: np.ndarray
+    active: ActiveRows
+    best_sums: np.ndarray
+    sq_total: float
 
 
-def _merge(scans: list, offsets: np.ndarray, p0: np.ndarray, radius: np.ndarray | None,
-           lo: int, hi: int) -> _Merged:
+def _concat_active(parts: list[ActiveRows], offsets: list[int]) -> ActiveRows:
+    return ActiveRows(idx=np.concatenate([o + a.idx for a, o in zip(parts, offsets)]),
+                      cand=np.concatenate([a.cand for a in parts]),
+                      vals=np.concatenate([a.vals for a in parts]),
+                      floor=np.concatenate([a.floor for a in parts]),
+                      x=np.concatenate([a.x for a in parts]))
+
+
+def _full_scan(blocks: Any, centers: np.ndarray, p0: np.ndarray, radius: np.ndarray | None,
+               n_cand: int, validate: bool) -> _Scan:
+    offs = [int(o) for o in blocks.offsets[:-1]]
+    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate,
+                       per_block=[(o,) for o in offs])
+    active = _concat_active([s.active for s in scans], offs)
+    is_active = np.zeros(blocks.n_rows, dtype=bool)
+    is_active[active.idx] = True
+    best_sums = scans[0].best_sums.copy()
+    for s in scans[1:]:
+        best_sums += s.best_sums
+    return _Scan(best=np.concatenate([s.best for s in scans]),
+                 w1=np.concatenate([s.w1 for s in scans]),
+                 zmin=np.concatenate([s.zmin for s in scans]), is_active=is_active,
+                 active=active, best_sums=best_sums,
+                 sq_total=float(sum(s.sq_total for s in scans)))
+
+
+def _widen(blocks: Any, scan: _Scan, centers: np.ndarray, p0: np.ndarray,
+           radius_old: np.ndarray, radius_new: np.ndarray, n_cand: int) -> _Scan:
+    """Partial rescan: the same scan at a wider radius (see ``blocks.rescan_block``)."""
+    o = blocks.offsets
+    per = [(scan.best[o[i]:o[i + 1]], scan.w1[o[i]:o[i + 1]], scan.zmin[o[i]:o[i + 1]],
+            scan.is_active[o[i]:o[i + 1]]) for i in range(len(o) - 1)]
+    res = blocks.map(rescan_block, centers, p0, radius_old, radius_new, n_cand, per_block=per)
+    new = _concat_active([r[1] for r in res], [int(v) for v in o[:-1]])
+    is_active = scan.is_active.copy()
+    is_active[new.idx] = True
+    return _Scan(best=scan.best, w1=scan.w1, zmin=np.concatenate([r[0] for r in res]),
+                 is_active=is_active, active=_concat_active([scan.active, new], [0, 0]),
+                 best_sums=scan.best_sums, sq_total=scan.sq_total)
+
+
+def _problem(scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray | None,
+             lo: int, hi: int) -> tuple[SparseProblem, float]:
+    """Sparse problem of a scan, and the shifted cost of its fixed (interior) rows."""
     k = p0.shape[0]
-    counts = np.zeros(k, dtype=np.int64)
+    inner = ~scan.is_active
+    ib = scan.best[inner].astype(np.intp)
     excess = np.full(k, np.inf)
-    sums = np.zeros_like(scans[0].interior_sums)
-    cost = 0.0
-    for s in scans:
-        counts += s.interior_counts
-        np.minimum(excess, s.interior_excess, out=excess)
-        sums += s.interior_sums
-        cost += s.interior_cost + s.sq_total
-    prob = SparseProblem(
-        cand=np.concatenate([s.cand for s in scans]),
-        cost=np.concatenate([s.cand_cost for s in scans]),
-        floor=np.concatenate([s.floor for s in scans]),
-        fixed_counts=counts, fixed_excess=excess, radius=radius, p0=p0, lo=lo, hi=hi)
-    return _Merged(prob=prob, best=np.concatenate([s.best for s in scans]),
-                   rows=np.concatenate([off + s.active for s, off in zip(scans, offsets[:-1])]),
-                   active_x=np.concatenate([s.active_x for s in scans]), fixed_sums=sums,
-                   cost=cost)
+    if radius is not None:
+        np.minimum.at(excess, ib, scan.zmin[inner] - scan.w1[inner] - radius[ib])
+    prob = SparseProblem(cand=scan.active.cand, cost=scan.active.vals, floor=scan.active.floor,
+                         fixed_counts=np.bincount(ib, minlength=k).astype(np.int64),
+                         fixed_excess=excess, radius=radius, p0=p0, start=start, lo=lo, hi=hi)
+    return prob, float((scan.w1[inner] + p0[ib]).sum())
 
 
 def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
@@ -92,66 +131,78 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
                   n_cand: int = DEFAULT_N_CAND, validate: bool = False) -> Assignment:
     """Exact constrained assignment of all feature rows of ``blocks`` (NumpyBlocks/DaskBlocks).
 
-    centers (K, F); lo, hi size bounds (already checked
-    feasible). prices (K,) warm start (None: zeros); radius (K,) how far each price may move
-    before a rescan is needed (None: every row is active on the first scan).
+    centers (K, F); lo, hi size bounds (already checked feasible). prices (K,) warm start
+    (None: zeros); radius (K,) how far each price may move before a rescan is needed (None:
+    every row is active on the first scan). ``validate`` checks rows for NaN/inf.
     """
     k = centers.shape[0]
     centers = np.ascontiguousarray(centers, dtype=np.float64)
-    p0 = np.zeros(k) if prices is None else np.asarray(prices, dtype=np.float64).copy()
-    p_start = p0
+    p_start = np.zeros(k) if prices is None else np.asarray(prices, dtype=np.float64).copy()
+    p0 = p_start
     radius = None if radius is None else np.asarray(radius, dtype=np.float64).copy()
     n_cand = max(2, min(n_cand, k))
-    per_block = [(int(o),) for o in blocks.offsets[:-1]]
-    for attempt in range(MAX_PASSES):
-        last = attempt == MAX_PASSES - 1
-        if last:   # the full problem: the certificate holds by construction
+    widenings = 0
+    for attempt in range(MAX_SCANS):
+        if attempt == MAX_SCANS - 1:   # the full problem: the certificate holds by construction
             radius, n_cand = None, k
-        scans = blocks.map(scan_block, centers, p0, radius, n_cand,
-                           validate and attempt == 0, per_block=per_block)
-        merged = _merge(scans, blocks.offsets, p0, radius, lo, hi)
-        prob = merged.prob
-        sol = solve_sparse(prob)
+        scan = _full_scan(blocks, centers, p0, radius, n_cand, validate and attempt == 0)
+        start = p0
+        for widening in range(MAX_WIDENINGS + 1):
+            prob, fixed_cost = _problem(scan, p0, start, radius, lo, hi)
+            sol = solve_sparse(prob)
+            if sol.certified or sol.failure != "radius" or widening == MAX_WIDENINGS:
+                break
+            wider = _wider(sol, prob)
+            scan = _widen(blocks, scan, centers, p0, radius, wider, n_cand)
+            radius, start = wider, sol.prices
+            widenings += 1
         if sol.certified:
             break
-        if last:
+        if attempt == MAX_SCANS - 1:
             raise RuntimeError("constrained assignment failed on the full problem")
-        p0, radius, n_cand = _escalate(sol, prob, radius, n_cand, k, attempt)
-    return _finish(sol, merged, attempt + 1, p_start)
+        p0, radius, n_cand = _rescan_setup(sol, prob, radius, n_cand, k)
+    return _finish(sol, prob, scan, fixed_cost, attempt + 1, widenings, p_start)
 
 
-def _escalate(sol: SparseSolution, prob: SparseProblem, radius: np.ndarray | None, n_cand: int,
-              k: int, attempt: int) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """Prices, radius and candidate count for the next scan after an uncertified solve:
-    clusters that were stuck or moved past their radius get a wider one."""
-    if not sol.feasible and sol.stuck.size == 0:   # the candidate arcs cannot meet the bounds
-        n_cand = min(2 * n_cand, k)
-    if radius is None or attempt >= MAX_PASSES - 3:
-        return sol.prices, None, n_cand
+def _wider(sol: SparseSolution, prob: SparseProblem) -> np.ndarray:
+    """Radius after a solve that needed to move prices past it: stuck clusters and clusters
+    that moved past their radius get ESCALATE times more room."""
     move = np.abs(sol.prices - prob.p0)
-    grow = move > radius
+    grow = move > prob.radius
     grow[sol.stuck] = True
-    radius = np.where(grow, np.maximum(ESCALATE * radius, RADIUS_GROWTH * move), radius)
+    return np.where(grow, np.maximum(ESCALATE * prob.radius, RADIUS_GROWTH * move), prob.radius)
+
+
+def _rescan_setup(sol: SparseSolution, prob: SparseProblem, radius: np.ndarray | None,
+                  n_cand: int, k: int) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """Prices, radius and candidate count for a full rescan after an uncertified solve."""
+    if sol.failure == "candidates":   # the candidate arcs could not meet the bounds
+        n_cand = min(2 * n_cand, k)
+    if radius is not None:
+        radius = _wider(sol, prob)
     return sol.prices, radius, n_cand
 
 
-def _finish(sol: SparseSolution, merged: _Merged, passes: int, p_start: np.ndarray) -> Assignment:
-    prob, rows = merged.prob, merged.rows
+def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, fixed_cost: float,
+            scans: int, widenings: int, p_start: np.ndarray) -> Assignment:
     k = prob.p0.shape[0]
-    n = merged.best.shape[0]
-    labels = merged.best.astype(label_dtype(k))
-    pick = np.arange(rows.size), sol.slot
+    act = scan.active
+    labels = scan.best.copy()
+    pick = np.arange(act.idx.size), sol.slot
     chosen = prob.cand[pick]
-    labels[rows] = chosen
-    cost = merged.cost + float(prob.cost[pick].sum())
+    labels[act.idx] = chosen
+    cost = scan.sq_total + fixed_cost + float(prob.cost[pick].sum())
     sizes = np.bincount(labels, minlength=k).astype(np.int64)
-    active_sums, _ = sum_block(merged.active_x, chosen, k)
+    # Sums by best cluster, corrected for the active rows that ended elsewhere.
+    moved = chosen != scan.best[act.idx]
+    sums = scan.best_sums + sum_block(act.x[moved], chosen[moved], k)[0] \
+        - sum_block(act.x[moved], scan.best[act.idx][moved], k)[0]
+    n = labels.shape[0]
     move = np.abs(sol.prices - p_start)
-    floor = max(RADIUS_FLOOR_REL * max(cost, 0.0) / max(n, 1), RADIUS_SHARE * float(move.max()))
-    next_radius = np.maximum(RADIUS_GROWTH * move, floor)
-    return Assignment(labels=labels, prices=sol.prices, cost=cost, sizes=sizes,
-                      sums=merged.fixed_sums + active_sums, passes=passes,
-                      active=int(rows.size), gap=sol.gap, next_radius=next_radius)
+    floor = max(RADIUS_FLOOR_REL * abs(cost) / max(n, 1), RADIUS_SHARE * float(move.max()))
+    return Assignment(labels=labels, prices=sol.prices, cost=cost, sizes=sizes, sums=sums,
+                      scans=scans, widenings=widenings, active=int(act.idx.size), gap=sol.gap,
+                      next_radius=np.maximum(RADIUS_GROWTH * move, floor))
 
 
 def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None = None,

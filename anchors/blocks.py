@@ -121,22 +121,29 @@ def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndar
 
 def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
                 radius: np.ndarray | None) -> tuple:
-    """best, w1, zmin, w (K, n) for one cache-sized piece of rows."""
+    """best, w1, zmin, active indices and their values (n_a, K) for one cache-sized piece."""
     n, k = x.shape[0], centers.shape[0]
     w = _values(x, centers, prices)
     w1 = w.min(axis=0)
     best = _first_argmin(w, w1)
-    if radius is None:
-        return best, w1, np.full(n, -np.inf), w
-    if k == 1:
-        return best, w1, np.full(n, np.inf), w
+    if radius is None or k == 1:
+        zmin = np.full(n, -np.inf if radius is None else np.inf)
+        act = np.flatnonzero(zmin <= w1)
+        return best, w1, zmin, act, w[:, act].T
+    # min_k (v_ik - R_k) = min_k (v_ik - e_k) - r0 with r0 = min R: only the clusters with a
+    # radius above the floor (usually few) need their row shifted.
+    r0 = float(radius.min())
+    extra = radius - r0
+    wide = np.flatnonzero(extra > 0)
     cols = np.arange(n)
-    w -= radius[:, None]
+    w[wide] -= extra[wide, None]
     w[best, cols] = np.inf
-    zmin = w.min(axis=0)
-    w += radius[:, None]   # an ulp of rounding here is far inside the certificate's tolerance
-    w[best, cols] = w1
-    return best, w1, zmin, w
+    zmin = w.min(axis=0) - r0
+    act = np.flatnonzero(zmin - w1 - radius[best] <= 0.0)
+    wa = w[:, act].T
+    wa[:, wide] += extra[wide]   # an ulp of rounding here is far inside the certificate's tolerance
+    wa[np.arange(act.size), best[act]] = w1[act]
+    return best, w1, zmin, act, wa
 
 
 def scan_block(rows: np.ndarray, offset: int, centers: np.ndarray, prices: np.ndarray,
@@ -150,22 +157,23 @@ def scan_block(rows: np.ndarray, offset: int, centers: np.ndarray, prices: np.nd
         check_finite(rows, offset)
     x = np.asarray(rows, dtype=np.float64)
     n, k = x.shape[0], centers.shape[0]
-    dt = label_dtype(k)
-    best = np.empty(n, dtype=dt)
+    best = np.empty(n, dtype=label_dtype(k))
     w1 = np.empty(n)
     zmin = np.empty(n)
-    pieces = []
+    idx, vals = [], []
+    sq_total = 0.0
     for s in range(0, n, SUBCHUNK):
-        b, v1, zm, w = _scan_piece(x[s:s + SUBCHUNK], centers, prices, radius)
+        xp = x[s:s + SUBCHUNK]
+        b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius)
         best[s:s + b.size], w1[s:s + b.size], zmin[s:s + b.size] = b, v1, zm
-        rad_b = 0.0 if radius is None else radius[b]
-        act = np.flatnonzero(zm - v1 - rad_b <= 0.0)
-        pieces.append((s + act, w[:, act].T))
-    idx = np.concatenate([q[0] for q in pieces])
-    wa = np.concatenate([q[1] for q in pieces]) if pieces else np.zeros((0, k))
+        idx.append(s + act)
+        vals.append(wa)
+        sq_total += float(np.einsum("ij,ij->", xp, xp))
+    wa = np.concatenate(vals) if vals else np.zeros((0, k))
+    idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
     best_sums, _ = sum_block(x, best, k)
-    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=float(np.square(x).sum()),
-                     best_sums=best_sums, active=_active_rows(x, idx, wa, prices, n_cand, k))
+    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=sq_total, best_sums=best_sums,
+                     active=_active_rows(x, idx, wa, prices, n_cand, k))
 
 
 def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.ndarray,
@@ -184,7 +192,7 @@ def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.nd
     grown = np.flatnonzero(radius_new > radius_old)
     best_i = best.astype(np.intp)
     zmin_new = zmin.copy()
-    for s in range(0, x.shape[0], SUBCHUNK):
+    for s in range(0, x.shape[0] if grown.size else 0, SUBCHUNK):
         sl = slice(s, s + SUBCHUNK)
         wg = _values(x[sl], centers[grown], prices[grown] + radius_new[grown])
         wg[grown[:, None] == best_i[None, sl]] = np.inf

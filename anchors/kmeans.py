@@ -142,7 +142,7 @@ def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int,
         shift = float(((new - centers) ** 2).sum())
         centers, prices, radius = new, a.prices, a.next_radius
         bar.update(1)
-        bar.set_postfix(cost=f"{a.cost:.4g}", scans=a.passes, active=a.active)
+        bar.set_postfix(cost=f"{a.cost:.4g}", scans=a.scans, widen=a.widenings, active=a.active)
         if shift <= tol_abs:
             converged = True
             break

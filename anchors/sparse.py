@@ -43,7 +43,8 @@ class SparseProblem:
     cand (n, m) cluster ids, cost (n, m) float64 true costs c_ij, floor (n,) lower bound on
     c_ik - p0_k for clusters k outside cand; fixed_counts (K,) interior points per cluster,
     fixed_excess (K,) their smallest scan slack z (see ``blocks.BlockScan``), radius (K,) the
-    scan radius R (None: no interior points); p0 (K,) scan prices; bounds lo <= size <= hi.
+    scan radius R (None: no interior points); p0 (K,) scan prices; start (K,) prices to start
+    the ascent from (a warm start within the radius); bounds lo <= size <= hi.
     """
 
     cand: np.ndarray
@@ -53,6 +54,7 @@ class SparseProblem:
     fixed_excess: np.ndarray
     radius: np.ndarray | None
     p0: np.ndarray
+    start: np.ndarray
     lo: int
     hi: int
 
@@ -60,15 +62,17 @@ class SparseProblem:
 @dataclass(frozen=True)
 class SparseSolution:
     """slot (n,): chosen column of cand per active point; prices (K,); gap: final duality gap;
-    certified: the assignment is optimal for the full problem; feasible: bounds met;
-    stuck: clusters whose bounds the candidates could not meet; steps: price-adjustment steps;
-    boundary: points handed to min-cost flow."""
+    certified: the assignment is optimal for the full problem; failure: why not ("radius": a
+    price must move past its radius, or fixed points would have to move; "floor": a
+    non-candidate cluster may have become cheaper; "candidates": the candidate arcs cannot meet
+    the bounds; "" when certified); stuck: clusters the ascent could not settle within the
+    radius; steps: price-adjustment steps; boundary: points handed to min-cost flow."""
 
     slot: np.ndarray
     prices: np.ndarray
     gap: float
     certified: bool
-    feasible: bool
+    failure: str
     stuck: np.ndarray
     steps: int
     boundary: int
@@ -77,17 +81,17 @@ class SparseSolution:
 class _Ascent:
     """Mutable state of the price adjustment; internal to ``solve_sparse``."""
 
-    def __init__(self, prob: SparseProblem, prices: np.ndarray, eps: float):
+    def __init__(self, prob: SparseProblem, eps: float):
         self.cand = prob.cand.astype(np.intp)
         self.cost = prob.cost
         self.lo, self.hi, self.eps = prob.lo, prob.hi, eps
         n, m = self.cand.shape
         k = prob.p0.shape[0]
-        self.p = prices.astype(np.float64).copy()
+        self.p = prob.start.astype(np.float64).copy()
         # Moves past the scan radius would leave the certified region: such a cluster is
-        # marked stuck instead, and the caller rescans around the new prices with a wider radius.
-        self.p_min = prices - (np.inf if prob.radius is None else prob.radius)
-        self.p_max = prices + (np.inf if prob.radius is None else prob.radius)
+        # marked stuck instead, and the caller widens the scan.
+        self.p_min = prob.p0 - (np.inf if prob.radius is None else prob.radius)
+        self.p_max = prob.p0 + (np.inf if prob.radius is None else prob.radius)
         self.fixed = prob.fixed_counts
         self.size = np.zeros(k, dtype=np.int64)
         self.reassign()
@@ -231,9 +235,10 @@ def _two_smallest_excluding(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _certified(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: float,
-               tol: float) -> bool:
-    """True when no fixed point and no non-candidate cluster can improve on ``gap``.
+def _certify(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: float,
+             tol: float) -> str:
+    """"" when no fixed point and no non-candidate cluster can improve on ``gap``, else the
+    failure kind ("radius" or "floor", see ``SparseSolution``).
 
     A fixed point i of cluster b has, for every k != b, reduced cost
     (v_ik - delta_k) - (v_ib - delta_b) >= z_i + (R_k - delta_k) + (R_b + delta_b) with
@@ -245,12 +250,12 @@ def _certified(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap
         r = prob.radius
         slack = prob.fixed_excess + _two_smallest_excluding(r - delta) + r + delta
         if (slack[has_fixed] <= gap + tol).any():
-            return False
+            return "radius"
     if prob.cand.shape[1] < delta.shape[0] and prob.cand.shape[0]:
         dmax = _max_excluding(delta, prob.cand.astype(np.intp))
         if (prob.floor - dmax - red_min <= gap + tol).any():
-            return False
-    return True
+            return "floor"
+    return ""
 
 
 def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
@@ -264,18 +269,18 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
     eps = EPS_START_REL * mean_cost
     if prob.radius is not None:   # warm start: prices only move by about the radius
         eps = min(eps, max(eps_end, EPS_WARM * float(np.median(prob.radius))))
-    st = _Ascent(prob, prob.p0, eps)
+    short = "candidates" if prob.radius is None else "radius"
+    st = _Ascent(prob, eps)
     while True:   # eps-scaling: coarse overshoot ends price wars fast, fine overshoot is exact
         st.run(max_sweeps)
         if st.eps <= eps_end:
             break
         st.eps = max(st.eps * EPS_FACTOR, eps_end)
         st.reassign()   # drop the coarse phase's eps-slack: every point back to its best
-    cand = st.cand
-    p = st.p
+    cand, p = st.cand, st.p
     stuck = np.flatnonzero(st.stuck)
     if stuck.size:
-        return SparseSolution(st.slot, p, np.inf, False, False, stuck, st.steps, 0)
+        return SparseSolution(st.slot, p, np.inf, False, short, stuck, st.steps, 0)
 
     vals = prob.cost - p[cand]
     red_min = vals.min(axis=1)
@@ -293,11 +298,11 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
         sub = min_cost_assignment(cand[free], prob.cost[free], allowed[free],
                                   prob.lo - base, prob.hi - base)
         if sub is None:
-            return SparseSolution(slot, p, np.inf, False, False, stuck, st.steps, int(free.size))
+            return SparseSolution(slot, p, np.inf, False, short, stuck, st.steps, free.size)
         slot[free] = sub
         sizes = prob.fixed_counts + np.bincount(cand[np.arange(n), slot], minlength=k)
         gap = duality_gap(red, slot, p, sizes, prob.lo, prob.hi)
     if not np.isfinite(gap):
-        return SparseSolution(slot, p, np.inf, False, False, stuck, st.steps, 0)
-    ok = _certified(prob, red_min, p, gap, tol)
-    return SparseSolution(slot, p, gap, ok, True, stuck, st.steps, int(free.size))
+        return SparseSolution(slot, p, np.inf, False, short, stuck, st.steps, 0)
+    failure = _certify(prob, red_min, p, gap, tol)
+    return SparseSolution(slot, p, gap, not failure, failure, stuck, st.steps, int(free.size))

@@ -10,6 +10,11 @@ advances the epoch; one that is abandoned (``break``) continues where it stopped
 ``iter``. Workers are started per iteration (they receive the state when they start), so
 ``persistent_workers`` is not supported; ``drop_last`` is not either (a dropped tail would be
 consumed but never seen).
+
+Transport: ``packed=True`` (default) moves each decoded chunk from a worker once and cuts the
+windows in this process on ``device`` (:mod:`loaders.packed`); ``packed=False`` uses default
+collation of samples (each sample's 11 frames copied) and then moves the batch to ``device``.
+Both give the same batches: every sample field stacked, ``episode_id`` a list.
 """
 
 from __future__ import annotations
@@ -19,9 +24,11 @@ from collections.abc import Iterator
 import torch
 from torch.utils.data import DataLoader
 
+from loaders.packed import ChunkAssembler, PackedBatches
 from loaders.stream import ShardStream
 
 _UNSUPPORTED = ("persistent_workers", "drop_last", "sampler", "batch_sampler", "shuffle")
+_TAGS = ("worker", "pos")  # provenance, kept on the CPU
 
 
 class ResumableLoader:
@@ -31,11 +38,15 @@ class ResumableLoader:
     worked out from the gaps in the positions received.
     """
 
-    def __init__(self, dataset: ShardStream, batch_size: int | None = 32, *, num_workers: int = 0, **kwargs):
+    def __init__(self, dataset: ShardStream, batch_size: int = 32, *, num_workers: int = 0, packed: bool = True,
+                 device: torch.device | str | None = None, **kwargs):
         bad = [k for k in _UNSUPPORTED if k in kwargs]
         if bad:
             raise ValueError(f"ResumableLoader does not support {', '.join(bad)}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.dataset, self.batch_size, self.num_workers, self.kwargs = dataset, batch_size, num_workers, kwargs
+        self.packed, self.device = packed, torch.device(device or "cpu")
         self._workers = max(num_workers, 1)
         self._epoch = dataset.epoch
         self._consumed = [0] * self._workers
@@ -60,14 +71,21 @@ class ResumableLoader:
 
     def __len__(self) -> int:
         """Batches per epoch on this rank (each worker's last batch may be partial)."""
-        if self.batch_size is None:
-            return self.dataset.rank_samples(self._workers)
         return sum(-(-self.dataset.worker_samples(w, self._workers) // self.batch_size) for w in range(self._workers))
 
-    def __iter__(self) -> Iterator:
-        self.dataset.load_state_dict(self.state_dict())
+    def _batches(self) -> Iterator[dict]:
+        if self.packed:
+            assemble = ChunkAssembler(self.device)
+            loader = DataLoader(PackedBatches(self.dataset, self.batch_size), batch_size=None,
+                                num_workers=self.num_workers, **self.kwargs)
+            return map(assemble, loader)
         loader = DataLoader(self.dataset, batch_size=self.batch_size, num_workers=self.num_workers, **self.kwargs)
-        for batch in loader:
+        return ({k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) and k not in _TAGS else v
+                 for k, v in batch.items()} for batch in loader)
+
+    def __iter__(self) -> Iterator[dict]:
+        self.dataset.load_state_dict(self.state_dict())
+        for batch in self._batches():
             worker = int(torch.as_tensor(batch["worker"]).reshape(-1)[0])
             pos = torch.as_tensor(batch["pos"]).reshape(-1)
             end = int(pos.max()) + 1

@@ -96,13 +96,25 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return 1 if args.strict and quarantined else 0
 
 
+def _local_root(text: str) -> Path:
+    """A build root given as a path or an fsspec URL; only local filesystems are supported yet."""
+    import fsspec.core
+    from fsspec.implementations.local import LocalFileSystem
+
+    fs, path = fsspec.core.url_to_fs(text)
+    if not isinstance(fs, LocalFileSystem):
+        raise CliError(f"{text}: build roots on {fs.protocol!r} are not supported yet; build to a local path "
+                       "and copy it (the build's manifest lets you verify the copy with `fleetdata validate`)")
+    return Path(path)
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
     from dags.runner import format_report, run_build
     from dags.spec import SpecError
 
-    out = _writable_dir(Path(args.out))
+    out = _writable_dir(_local_root(args.out))
     try:
         report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
                            product=args.product, progress=not args.quiet)
@@ -128,7 +140,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from dags.manifest import validate_build
 
-    problems = validate_build(Path(args.build))
+    problems = validate_build(_local_root(args.build))
     for p in problems:
         print(p)
     if problems:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import torch
 from torch.utils.data import DataLoader
 
@@ -38,27 +39,32 @@ class BenchConfig:
     ticks: int = 600  # per synthetic episode (30 s)
     workers: int = 2
     batch_size: int = 32
-    ours_samples: int = 3072  # timed samples per loader
-    baseline_samples: int = 768
+    rounds: int = 3  # loaders take turns, each round; the median round counts (the machine's load varies)
+    ours_samples: int = 1024  # timed samples per loader and round
+    baseline_samples: int = 256
     chunk_targets: int = 32
     seed: int = 0
 
 
-QUICK = BenchConfig(episodes=3, ticks=300, ours_samples=512, baseline_samples=192)
+QUICK = BenchConfig(episodes=3, ticks=300, rounds=1, ours_samples=384, baseline_samples=128)
 
 
-def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> tuple[float, int]:
-    """(samples/s, samples timed) over ``batches`` after ``warmup`` untimed batches."""
-    seen, start, it = 0, None, iter(batches)
-    for k, batch in enumerate(it):
+def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> float:
+    """Samples/s over ``batches`` after ``warmup`` untimed batches. Each batch's ``obs`` is copied
+    into one preallocated tensor, the stand-in for the copy to the GPU: every loader pays for
+    bringing its pixels into the training process."""
+    seen, start, sink = 0, None, None
+    for k, batch in enumerate(batches):
+        obs = batch["obs"]
+        if sink is None or sink.shape[0] < len(obs):
+            sink = torch.empty_like(obs)
+        sink[:len(obs)].copy_(obs)
         if k == warmup:
             start, seen = time.perf_counter(), 0
-        seen += len(batch["tick"])
+        seen += len(obs)
         if start is not None and seen >= n_samples:
-            break
-    if start is None:
-        raise ValueError(f"only {k + 1} batches: too little data for {warmup} warm-up batches")
-    return seen / (time.perf_counter() - start), seen
+            return seen / (time.perf_counter() - start)
+    raise ValueError("the loader ended before the timed samples")
 
 
 def _epochs(loader: ResumableLoader) -> Iterable[dict]:
@@ -82,37 +88,43 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         else:
             src = Path(build_dir)
         frames = read_tables(src / "frames")
-        samples = [t.filter(pa.compute.equal(t.column("split"), "train")) for t in read_tables(src / "samples").values()]
+        samples = [t.filter(pc.equal(t.column("split"), "train")) for t in read_tables(src / "samples").values()]
+        samples = [t for t in samples if t.num_rows and t.column("episode_id")[0].as_py() in frames]
         report = write_shards(frames, samples, tmp / "shards", "train", chunk_targets=cfg.chunk_targets)
-        kept = pa.concat_tables([complete_targets(frames[t.column("episode_id")[0].as_py()], t)
-                                 for t in samples if t.num_rows and t.column("episode_id")[0].as_py() in frames])
+        kept = pa.concat_tables([complete_targets(frames[t.column("episode_id")[0].as_py()], t) for t in samples])
         write_gnm_layout(frames, tmp / "gnm")
         write_lerobot_layout(frames, tmp / "lerobot")
 
-        warmup = 2 * max(cfg.workers, 1)
-        results = {}
-        for fmt in ("wds", "parquet"):
+        def ours(fmt: str, packed: bool):
             stream = ShardStream(str(tmp / "shards"), "train", fmt=fmt, config=StreamConfig(seed=cfg.seed))
-            loader = ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers)
-            results[fmt] = _throughput(_epochs(loader), cfg.ours_samples, warmup)
-        results["gnm"] = _throughput(_map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg),
-                                     cfg.baseline_samples, warmup)
-        results["lerobot"] = _throughput(_map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg),
-                                         cfg.baseline_samples, warmup)
+            return _epochs(ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, packed=packed))
+
+        loaders = {  # name -> (make batches, timed samples)
+            "ours": (lambda: ours("wds", True), cfg.ours_samples),
+            "ours_parquet": (lambda: ours("parquet", True), cfg.ours_samples),
+            "ours_unpacked": (lambda: ours("wds", False), cfg.ours_samples),
+            "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples),
+            "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples),
+        }
+        warmup = 2 * max(cfg.workers, 1)
+        rounds: dict[str, list[float]] = {name: [] for name in loaders}
+        for _ in range(cfg.rounds):
+            for name, (make, n) in loaders.items():
+                rounds[name].append(_throughput(make(), n, warmup))
         n_frames = sum(t.num_rows for t in frames.values())
         jpeg_bytes = sum(sum(map(len, t.column("jpeg").to_pylist())) for t in frames.values())
 
-    ours, gnm, lerobot = results["wds"][0], results["gnm"][0], results["lerobot"][0]
+    sps = {name: float(np.median(v)) for name, v in rounds.items()}
     return {
-        "ours_sps": round(ours, 1), "ours_parquet_sps": round(results["parquet"][0], 1),
-        "gnm_sps": round(gnm, 1), "lerobot_sps": round(lerobot, 1),
-        "ours_vs_gnm": round(ours / gnm, 2), "ours_vs_lerobot": round(ours / lerobot, 2),
-        "timed_samples": {k: v[1] for k, v in results.items()},
+        "ours_sps": round(sps["ours"], 1), "ours_parquet_sps": round(sps["ours_parquet"], 1),
+        "ours_unpacked_sps": round(sps["ours_unpacked"], 1),
+        "gnm_sps": round(sps["gnm"], 1), "lerobot_sps": round(sps["lerobot"], 1),
+        "ours_vs_gnm": round(sps["ours"] / sps["gnm"], 2), "ours_vs_lerobot": round(sps["ours"] / sps["lerobot"], 2),
+        "rounds_sps": {name: [round(x, 1) for x in v] for name, v in rounds.items()},
         "data": {"source": str(build_dir) if build_dir else "synthetic", "episodes": len(frames), "frames": n_frames,
                  "samples": report.n_samples, "chunks": report.n_chunks, "jpeg_mean_bytes": round(jpeg_bytes / n_frames),
-                 "frame_decodes_per_sample": {"ours": round(
-                     (report.n_samples + 10 * report.n_chunks) / max(report.n_samples, 1), 3),
-                     "gnm": 11, "lerobot": "11-12 (GOP 2)"}},
-        "config": asdict(cfg), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-        "numpy": np.__version__,
+                 "frames_decoded_per_sample": {
+                     "ours": round((report.n_samples + 10 * report.n_chunks) / max(report.n_samples, 1), 3),
+                     "gnm": 11, "lerobot": "11 + up to 1 before the keyframe (GOP 2)"}},
+        "config": asdict(cfg), "cpu_count": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2),
     }
