@@ -6,7 +6,7 @@ FD     := $(VENV)/bin/fleetdata
 STAMP  := $(VENV)/.installed
 
 SEED    ?= 0
-MINUTES ?= 2
+MINUTES ?= 1
 SAMPLE  ?= data/sample
 SPEC    ?= dags/specs/demo.yaml
 BUILD   ?= build/demo

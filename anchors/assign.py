@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .blocks import DEFAULT_CHUNK_SIZE, ActiveRows, NumpyBlocks, label_dtype, rescan_block, \
+from .blocks import DEFAULT_CHUNK_SIZE, NumpyBlocks, label_dtype, rescan_block, \
     scan_block, sum_block
 from .sparse import SparseProblem, SparseSolution, solve_sparse
 from .validate import check_features, resolve_sizes
@@ -34,6 +34,18 @@ RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cl
 RADIUS_SHARE = 1.0       # ... and at least this share of the largest move
 RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean shifted cost scale
 ESCALATE = 4.0           # radius growth of a cluster that had to move past its radius
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """What an earlier assignment tells the next one: prices (K,); radius (K,) or None (how
+    far each price may move before a rescan, None: every row active on the first scan); and,
+    for the same rows only, labels (N,) with their per-cluster sums (K, F)."""
+
+    prices: np.ndarray
+    radius: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    sums: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -55,45 +67,70 @@ class Assignment:
     gap: float
     next_radius: np.ndarray
 
+    def warm(self) -> WarmStart:
+        """Warm start for the next assignment of the same rows."""
+        return WarmStart(self.prices, self.next_radius, self.labels, self.sums)
+
+
+@dataclass(frozen=True)
+class _Active:
+    """Active rows of all blocks in block order: idx global row indices, cand, vals, floor as
+    in ``blocks.ActiveRows``; their rows stay in per-block pieces (x_parts, same order), since
+    only the few that end in another cluster than their best are ever read."""
+
+    idx: np.ndarray
+    cand: np.ndarray
+    vals: np.ndarray
+    floor: np.ndarray
+    x_parts: list
+
+    def rows(self, which: np.ndarray) -> np.ndarray:
+        """Feature rows of the active rows at sorted positions ``which`` of this order."""
+        starts = np.cumsum([0] + [len(x) for x in self.x_parts])
+        part = np.searchsorted(starts, which, side="right") - 1
+        pieces = [self.x_parts[p][which[part == p] - starts[p]] for p in np.unique(part)]
+        return np.concatenate(pieces) if pieces else np.zeros((0, self.x_parts[0].shape[1]))
+
 
 @dataclass(frozen=True)
 class _Scan:
-    """All block scans of one pass, concatenated in block order (see ``blocks.BlockScan``);
-    ``active`` rows carry global indices."""
+    """All block scans of one pass, concatenated in block order (see ``blocks.BlockScan``)."""
 
     best: np.ndarray
     w1: np.ndarray
     zmin: np.ndarray
     is_active: np.ndarray
-    active: ActiveRows
-    best_sums: np.ndarray
+    active: _Active
+    sums: np.ndarray
     sq_total: float
 
 
-def _concat_active(parts: list[ActiveRows], offsets: list[int]) -> ActiveRows:
-    return ActiveRows(idx=np.concatenate([o + a.idx for a, o in zip(parts, offsets)]),
-                      cand=np.concatenate([a.cand for a in parts]),
-                      vals=np.concatenate([a.vals for a in parts]),
-                      floor=np.concatenate([a.floor for a in parts]),
-                      x=np.concatenate([a.x for a in parts]))
+def _concat_active(parts: list, offsets: list[int]) -> _Active:
+    """ActiveRows (or _Active) pieces, with their global row offsets, as one _Active."""
+    return _Active(idx=np.concatenate([o + a.idx for a, o in zip(parts, offsets)]),
+                   cand=np.concatenate([a.cand for a in parts]),
+                   vals=np.concatenate([a.vals for a in parts]),
+                   floor=np.concatenate([a.floor for a in parts]),
+                   x_parts=[x for a in parts for x in (a.x_parts if isinstance(a, _Active)
+                                                       else [a.x])])
 
 
 def _full_scan(blocks: Any, centers: np.ndarray, p0: np.ndarray, radius: np.ndarray | None,
-               n_cand: int, validate: bool) -> _Scan:
-    offs = [int(o) for o in blocks.offsets[:-1]]
-    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate,
-                       per_block=[(o,) for o in offs])
-    active = _concat_active([s.active for s in scans], offs)
+               warm: WarmStart | None, n_cand: int, validate: bool) -> _Scan:
+    o = [int(v) for v in blocks.offsets]
+    hint = None if warm is None else warm.labels
+    per = [(o[i], None if hint is None else hint[o[i]:o[i + 1]]) for i in range(len(o) - 1)]
+    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate, per_block=per)
+    active = _concat_active([s.active for s in scans], o[:-1])
     is_active = np.zeros(blocks.n_rows, dtype=bool)
     is_active[active.idx] = True
-    best_sums = scans[0].best_sums.copy()
-    for s in scans[1:]:
-        best_sums += s.best_sums
+    sums = np.zeros_like(scans[0].sums) if hint is None else warm.sums.copy()
+    for s in scans:
+        sums += s.sums
     return _Scan(best=np.concatenate([s.best for s in scans]),
                  w1=np.concatenate([s.w1 for s in scans]),
                  zmin=np.concatenate([s.zmin for s in scans]), is_active=is_active,
-                 active=active, best_sums=best_sums,
-                 sq_total=float(sum(s.sq_total for s in scans)))
+                 active=active, sums=sums, sq_total=float(sum(s.sq_total for s in scans)))
 
 
 def _widen(blocks: Any, scan: _Scan, centers: np.ndarray, p0: np.ndarray,
@@ -108,7 +145,7 @@ def _widen(blocks: Any, scan: _Scan, centers: np.ndarray, p0: np.ndarray,
     is_active[new.idx] = True
     return _Scan(best=scan.best, w1=scan.w1, zmin=np.concatenate([r[0] for r in res]),
                  is_active=is_active, active=_concat_active([scan.active, new], [0, 0]),
-                 best_sums=scan.best_sums, sq_total=scan.sq_total)
+                 sums=scan.sums, sq_total=scan.sq_total)
 
 
 def _problem(scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray | None,
@@ -120,32 +157,35 @@ def _problem(scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray 
     excess = np.full(k, np.inf)
     if radius is not None:
         np.minimum.at(excess, ib, scan.zmin[inner] - scan.w1[inner] - radius[ib])
+    n = scan.best.shape[0]
+    best_cost = float((scan.w1 + p0[scan.best]).sum()) + scan.sq_total   # cost of all-best
     prob = SparseProblem(cand=scan.active.cand, cost=scan.active.vals, floor=scan.active.floor,
                          fixed_counts=np.bincount(ib, minlength=k).astype(np.int64),
-                         fixed_excess=excess, radius=radius, p0=p0, start=start, lo=lo, hi=hi)
+                         fixed_excess=excess, radius=radius, p0=p0, start=start, lo=lo, hi=hi,
+                         cost_scale=max(best_cost / max(n, 1), 1e-12))
     return prob, float((scan.w1[inner] + p0[ib]).sum())
 
 
 def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
-                  prices: np.ndarray | None = None, radius: np.ndarray | None = None,
-                  n_cand: int = DEFAULT_N_CAND, validate: bool = False) -> Assignment:
+                  warm: WarmStart | None = None, n_cand: int = DEFAULT_N_CAND,
+                  validate: bool = False) -> Assignment:
     """Exact constrained assignment of all feature rows of ``blocks`` (NumpyBlocks/DaskBlocks).
 
-    centers (K, F); lo, hi size bounds (already checked feasible). prices (K,) warm start
-    (None: zeros); radius (K,) how far each price may move before a rescan is needed (None:
-    every row is active on the first scan). ``validate`` checks rows for NaN/inf.
+    centers (K, F); lo, hi size bounds (already checked feasible); warm: see ``WarmStart``
+    (None: zero prices, every row active on the first scan). ``validate`` checks for NaN/inf.
     """
     k = centers.shape[0]
     centers = np.ascontiguousarray(centers, dtype=np.float64)
-    p_start = np.zeros(k) if prices is None else np.asarray(prices, dtype=np.float64).copy()
+    p_start = np.zeros(k) if warm is None else np.asarray(warm.prices, dtype=np.float64).copy()
     p0 = p_start
-    radius = None if radius is None else np.asarray(radius, dtype=np.float64).copy()
+    radius = None if warm is None or warm.radius is None else \
+        np.asarray(warm.radius, dtype=np.float64).copy()
     n_cand = max(2, min(n_cand, k))
     widenings = 0
     for attempt in range(MAX_SCANS):
         if attempt == MAX_SCANS - 1:   # the full problem: the certificate holds by construction
             radius, n_cand = None, k
-        scan = _full_scan(blocks, centers, p0, radius, n_cand, validate and attempt == 0)
+        scan = _full_scan(blocks, centers, p0, radius, warm, n_cand, validate and attempt == 0)
         start = p0
         for widening in range(MAX_WIDENINGS + 1):
             prob, fixed_cost = _problem(scan, p0, start, radius, lo, hi)
@@ -194,9 +234,10 @@ def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, fixed_cost: f
     cost = scan.sq_total + fixed_cost + float(prob.cost[pick].sum())
     sizes = np.bincount(labels, minlength=k).astype(np.int64)
     # Sums by best cluster, corrected for the active rows that ended elsewhere.
-    moved = chosen != scan.best[act.idx]
-    sums = scan.best_sums + sum_block(act.x[moved], chosen[moved], k)[0] \
-        - sum_block(act.x[moved], scan.best[act.idx][moved], k)[0]
+    moved = np.flatnonzero(chosen != scan.best[act.idx])
+    x_moved = act.rows(moved)
+    sums = scan.sums + sum_block(x_moved, chosen[moved], k)[0] \
+        - sum_block(x_moved, scan.best[act.idx][moved], k)[0]
     n = labels.shape[0]
     move = np.abs(sol.prices - p_start)
     floor = max(RADIUS_FLOOR_REL * abs(cost) / max(n, 1), RADIUS_SHARE * float(move.max()))
@@ -221,5 +262,6 @@ def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None 
     check_features(centers)
     lo, hi = resolve_sizes(X.shape[0], centers.shape[0], size_min if size_min is not None else 0,
                            size_max)
-    res = assign_blocks(NumpyBlocks(X, chunk_size), centers, lo, hi, prices=prices)
+    warm = None if prices is None else WarmStart(np.asarray(prices, dtype=np.float64))
+    res = assign_blocks(NumpyBlocks(X, chunk_size), centers, lo, hi, warm)
     return res.labels, res.prices

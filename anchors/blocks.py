@@ -62,14 +62,16 @@ class BlockScan:
     best (n,) b(i); w1 (n,) v_ib; zmin (n,) min_{k != b} (v_ik - R_k) (-inf when every row is
     active). A row is "interior" when z_i = zmin_i - v_ib - R_b > 0: no price move with
     |delta_j| <= R_j can make another cluster as cheap. The others are in ``active``.
-    sq_total: sum_i ||x_i||^2; best_sums (K, F): sum of x_i per best cluster, all rows.
+    sq_total: sum_i ||x_i||^2; sums (K, F): sum of x_i per best cluster over all rows or, when
+    the scan was given hint labels h, that sum minus the same sum per h (so that the caller
+    updates the sums it had for h by the few rows whose best differs).
     """
 
     best: np.ndarray
     w1: np.ndarray
     zmin: np.ndarray
     sq_total: float
-    best_sums: np.ndarray
+    sums: np.ndarray
     active: ActiveRows
 
 
@@ -119,13 +121,26 @@ def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndar
                       floor=floor, x=x[idx])
 
 
+def _best(w: np.ndarray, w1: np.ndarray, hint: np.ndarray | None) -> np.ndarray:
+    """A cluster attaining the column minimum w1 of w (K, n): the lowest index, or the hint
+    where the hint attains it. Interior rows have a unique minimum, so this only picks among
+    ties of active rows, which the solver settles anyway; checking a hint is one gather."""
+    if hint is None:
+        return _first_argmin(w, w1)
+    best = hint.astype(np.intp)
+    miss = np.flatnonzero(w[best, np.arange(w.shape[1])] != w1)
+    if miss.size:
+        best[miss] = _first_argmin(w[:, miss], w1[miss])
+    return best
+
+
 def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
-                radius: np.ndarray | None) -> tuple:
+                radius: np.ndarray | None, hint: np.ndarray | None) -> tuple:
     """best, w1, zmin, active indices and their values (n_a, K) for one cache-sized piece."""
     n, k = x.shape[0], centers.shape[0]
     w = _values(x, centers, prices)
     w1 = w.min(axis=0)
-    best = _first_argmin(w, w1)
+    best = _best(w, w1, hint)
     if radius is None or k == 1:
         zmin = np.full(n, -np.inf if radius is None else np.inf)
         act = np.flatnonzero(zmin <= w1)
@@ -146,12 +161,14 @@ def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
     return best, w1, zmin, act, wa
 
 
-def scan_block(rows: np.ndarray, offset: int, centers: np.ndarray, prices: np.ndarray,
-               radius: np.ndarray | None, n_cand: int, validate: bool) -> BlockScan:
+def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: np.ndarray,
+               prices: np.ndarray, radius: np.ndarray | None, n_cand: int,
+               validate: bool) -> BlockScan:
     """Scan one block of feature rows (n, F), global first row ``offset``, against ``centers``
-    (K, F) with prices (K,) and radius (K,) (None: every row active). ``validate`` checks the
-    rows for NaN/inf first. Works in pieces of ``SUBCHUNK`` rows so the (K, piece) value
-    matrix stays in cache. See ``BlockScan`` for the outputs.
+    (K, F) with prices (K,) and radius (K,) (None: every row active). hint (n,): labels of
+    these rows from the previous scan, or None. ``validate`` checks the rows for NaN/inf first.
+    Works in pieces of ``SUBCHUNK`` rows so the (K, piece) value matrix stays in cache. See
+    ``BlockScan`` for the outputs.
     """
     if validate:
         check_finite(rows, offset)
@@ -164,15 +181,20 @@ def scan_block(rows: np.ndarray, offset: int, centers: np.ndarray, prices: np.nd
     sq_total = 0.0
     for s in range(0, n, SUBCHUNK):
         xp = x[s:s + SUBCHUNK]
-        b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius)
+        hp = None if hint is None else hint[s:s + SUBCHUNK]
+        b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius, hp)
         best[s:s + b.size], w1[s:s + b.size], zmin[s:s + b.size] = b, v1, zm
         idx.append(s + act)
         vals.append(wa)
         sq_total += float(np.einsum("ij,ij->", xp, xp))
     wa = np.concatenate(vals) if vals else np.zeros((0, k))
     idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
-    best_sums, _ = sum_block(x, best, k)
-    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=sq_total, best_sums=best_sums,
+    if hint is None:
+        sums, _ = sum_block(x, best, k)
+    else:
+        ch = np.flatnonzero(best != hint)
+        sums = sum_block(x[ch], best[ch], k)[0] - sum_block(x[ch], hint[ch], k)[0]
+    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=sq_total, sums=sums,
                      active=_active_rows(x, idx, wa, prices, n_cand, k))
 
 
@@ -232,13 +254,14 @@ class NumpyBlocks:
             return fn(self.rows[self.offsets[i]:self.offsets[i + 1]], *extra, *args)
 
         n_blocks = len(self.offsets) - 1
-        if self.n_threads == 1 or n_blocks == 1:
-            return [run(i) for i in range(n_blocks)]
-        # numpy and BLAS release the GIL, so threads over blocks use every core (one BLAS
-        # thread each, or they oversubscribe); results are collected in block order, so the
-        # thread schedule cannot change them.
-        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self.n_threads) as pool:
-            return list(pool.map(run, range(n_blocks)))
+        # numpy and BLAS release the GIL, so threads over blocks use every core. BLAS gets one
+        # thread per block (its own threads spin on these small GEMMs and oversubscribe the
+        # cores). Results are collected in block order: the schedule cannot change them.
+        with threadpool_limits(limits=1, user_api="blas"):
+            if self.n_threads == 1 or n_blocks == 1:
+                return [run(i) for i in range(n_blocks)]
+            with ThreadPoolExecutor(self.n_threads) as pool:
+                return list(pool.map(run, range(n_blocks)))
 
 
 class DaskBlocks:

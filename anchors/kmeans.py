@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .assign import Assignment, assign_blocks
+from .assign import Assignment, WarmStart, assign_blocks
 from .blocks import DEFAULT_CHUNK_SIZE, DaskBlocks, NumpyBlocks, sum_block
 from .validate import check_features, check_trajectory_shape, resolve_sizes
 
@@ -131,24 +131,22 @@ class _Lloyd:
 def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int,
            max_iter: int, tol: float, progress: bool, desc: str) -> _Lloyd:
     tol_abs = _tolerance(blocks, tol)
-    prices, radius, converged, it = None, None, False, 0
+    warm, converged, it = None, False, 0
     bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False)
     for it in range(1, max_iter + 1):
-        a = assign_blocks(blocks, centers, lo, hi, prices=prices, radius=radius,
-                          validate=it == 1)
+        a = assign_blocks(blocks, centers, lo, hi, warm, validate=it == 1)
         new = centers.copy()
         full = a.sizes > 0   # an empty cluster (only possible with size_min 0) keeps its centre
         new[full] = a.sums[full] / a.sizes[full, None]
         shift = float(((new - centers) ** 2).sum())
-        centers, prices, radius = new, a.prices, a.next_radius
+        centers, warm = new, a.warm()
         bar.update(1)
         bar.set_postfix(cost=f"{a.cost:.4g}", scans=a.scans, widen=a.widenings, active=a.active)
         if shift <= tol_abs:
             converged = True
             break
     bar.close()
-    final = assign_blocks(blocks, centers, lo, hi, prices=prices, radius=radius,
-                          validate=max_iter == 0)
+    final = assign_blocks(blocks, centers, lo, hi, warm, validate=max_iter == 0)
     return _Lloyd(centers, final, it, converged)
 
 
@@ -218,8 +216,8 @@ def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: 
                  desc=f"anchors k={k} n={n_fit}")
     final = run.final
     if fit_blocks is not data.feats:
-        final = assign_blocks(data.feats, run.centers, lo, hi, prices=final.prices,
-                              radius=final.next_radius, validate=True)
+        final = assign_blocks(data.feats, run.centers, lo, hi,
+                              WarmStart(final.prices, final.next_radius), validate=True)
     theta = None if data.raw is None else _theta_means(data.raw, final.labels, k, data.horizon)
     return AnchorFit(centers=run.centers, anchors=_anchors(run.centers, theta, data.horizon),
                      labels=final.labels, prices=final.prices, cost=final.cost,

@@ -28,12 +28,12 @@ import numpy as np
 
 from .mcf import min_cost_assignment
 
-EPS_START_REL = 1e-2  # first price overshoot (cold start), relative to the mean assigned cost
+EPS_START_REL = 1e-2  # first price overshoot (cold start), relative to the cost scale
 EPS_WARM = 0.1        # first overshoot of a warm start, relative to the median scan radius
-EPS_FACTOR = 0.1      # overshoot shrink per eps-scaling phase
-EPS_REL = 1e-7        # last overshoot
-TOL_REL = 1e-11     # float slack in reduced-cost comparisons, relative to the largest cost
-MAX_SWEEPS = 200    # price-adjustment sweeps before the min-cost flow takes over the whole set
+EPS_FACTOR = 0.05     # overshoot shrink per eps-scaling phase
+EPS_REL = 1e-6        # last overshoot, relative to the cost scale
+TOL_REL = 1e-11       # float slack in reduced-cost comparisons, relative to the largest |cost|
+MAX_SWEEPS = 200      # price-adjustment sweeps before the min-cost flow takes over the whole set
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,8 @@ class SparseProblem:
     c_ik - p0_k for clusters k outside cand; fixed_counts (K,) interior points per cluster,
     fixed_excess (K,) their smallest scan slack z (see ``blocks.BlockScan``), radius (K,) the
     scan radius R (None: no interior points); p0 (K,) scan prices; start (K,) prices to start
-    the ascent from (a warm start within the radius); bounds lo <= size <= hi.
+    the ascent from (a warm start within the radius); bounds lo <= size <= hi; cost_scale > 0:
+    the typical cost of a point (sets the price overshoots).
     """
 
     cand: np.ndarray
@@ -57,6 +58,7 @@ class SparseProblem:
     start: np.ndarray
     lo: int
     hi: int
+    cost_scale: float
 
 
 @dataclass(frozen=True)
@@ -252,21 +254,74 @@ def _certify(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: 
         if (slack[has_fixed] <= gap + tol).any():
             return "radius"
     if prob.cand.shape[1] < delta.shape[0] and prob.cand.shape[0]:
-        dmax = _max_excluding(delta, prob.cand.astype(np.intp))
-        if (prob.floor - dmax - red_min <= gap + tol).any():
+        slack = prob.floor - red_min - gap - tol
+        risky = np.flatnonzero(slack <= delta.max())   # the others pass for any non-candidate
+        if risky.size and (slack[risky] <= _max_excluding(delta, prob.cand[risky])).any():
             return "floor"
     return ""
+
+
+def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
+                tol: float) -> np.ndarray | None:
+    """Prices proving a given assignment of ``prob`` optimal for the full problem, or None.
+
+    The conditions are difference constraints p_v - p_u <= w_uv on the K clusters plus a zero
+    node: for every active point i in cluster a and candidate k, c_ik - c_ia; for the clusters
+    outside its candidates, the bound floor_i + p0_k - c_ia (c_ik >= floor_i + p0_k); for fixed
+    points of cluster b, their scan slack z >= fixed_excess_b gives
+    excess_b + R_k + R_b + p0_k - p0_b; p_j <= 0 where size_j > lo, p_j >= 0 where size_j < hi.
+    Any solution makes every reduced cost of every point non-negative with complementary
+    slackness, i.e. a zero duality gap. Bellman-Ford finds the largest solution; a cluster no
+    constraint bounds from above gets its smallest feasible price. None on a negative cycle
+    (beyond the float slack ``tol``).
+    """
+    k = sizes.shape[0]
+    cand, cost, p0 = prob.cand.astype(np.intp), prob.cost, prob.p0
+    rows = np.arange(cand.shape[0])
+    a = cand[rows, slot]
+    own = cost[rows, slot]
+    w = np.full((k + 1, k + 1), np.inf)   # w[u, v] bounds p_v - p_u; node k is the zero node
+    np.minimum.at(w, (np.broadcast_to(a[:, None], cand.shape), cand), cost - own[:, None])
+    if cand.shape[1] < k and rows.size:
+        far = np.full(k, np.inf)
+        np.minimum.at(far, a, prob.floor - own)
+        w[:k, :k] = np.minimum(w[:k, :k], far[:, None] + p0[None, :])
+    if prob.radius is not None:
+        r = prob.radius
+        fixed = np.where(prob.fixed_counts > 0, prob.fixed_excess, np.inf)
+        w[:k, :k] = np.minimum(w[:k, :k], (fixed + r - p0)[:, None] + (r + p0)[None, :])
+    w[np.arange(k), np.arange(k)] = np.inf
+    w[k, :k] = np.where(sizes > prob.lo, 0.0, np.inf)
+    w[:k, k] = np.where(sizes < prob.hi, 0.0, np.inf)
+    d = np.full(k + 1, np.inf)
+    d[k] = 0.0
+    for _ in range(k + 2):
+        nd = np.minimum(d, (d[:, None] + w).min(axis=0))
+        if np.array_equal(nd, d):
+            break
+        d = nd
+    else:
+        return None
+    p = d[:k]
+    bounded = np.isfinite(p)
+    if not bounded.all():   # unbounded above: take the largest lower bound p_j >= p_u - w[j, u]
+        ok = np.isfinite(w[:k, :k]) & bounded[None, :]
+        low = np.where(ok, np.where(ok, p[None, :], 0.0) - w[:k, :k], -np.inf).max(axis=1)
+        low = np.maximum(low, np.where(sizes < prob.hi, 0.0, -np.inf))
+        p = np.where(bounded, p, np.where(np.isfinite(low), low, 0.0))
+    pz = np.append(p, 0.0)
+    if ((pz[None, :] - pz[:, None]) > w + tol).any():
+        return None
+    return p
 
 
 def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
     """Solve ``prob`` exactly on its candidate arcs and certify it for the full problem."""
     n, m = prob.cand.shape
     k = prob.p0.shape[0]
-    scale = float(np.abs(prob.cost).max()) if n else 1.0
-    mean_cost = max(float(np.abs(prob.cost).min(axis=1).mean()) if n else 1.0, 1e-300)
-    tol = TOL_REL * max(scale, 1e-300)
-    eps_end = EPS_REL * mean_cost
-    eps = EPS_START_REL * mean_cost
+    tol = TOL_REL * max(float(np.abs(prob.cost).max()) if n else 0.0, prob.cost_scale, 1e-300)
+    eps_end = EPS_REL * prob.cost_scale
+    eps = EPS_START_REL * prob.cost_scale
     if prob.radius is not None:   # warm start: prices only move by about the radius
         eps = min(eps, max(eps_end, EPS_WARM * float(np.median(prob.radius))))
     short = "candidates" if prob.radius is None else "radius"
@@ -302,6 +357,11 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
         slot[free] = sub
         sizes = prob.fixed_counts + np.bincount(cand[np.arange(n), slot], minlength=k)
         gap = duality_gap(red, slot, p, sizes, prob.lo, prob.hi)
+        # The flow fixed the assignment; prices that fit it exactly are a certificate of their
+        # own and a better warm start than the ascent's.
+        exact = dual_prices(prob, slot, sizes, tol)
+        if exact is not None:
+            return SparseSolution(slot, exact, 0.0, True, "", stuck, st.steps, int(free.size))
     if not np.isfinite(gap):
         return SparseSolution(slot, p, np.inf, False, short, stuck, st.steps, 0)
     failure = _certify(prob, red_min, p, gap, tol)

@@ -19,7 +19,6 @@ written), ``anchor_mask`` (anchor assigned), ``goal_gps``, ``stationary``, ``rev
 
 from __future__ import annotations
 
-import tarfile
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -34,7 +33,7 @@ from loaders.index import ChunkIndex, ShardRef
 from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, crc32, iter_tar_members
 from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
 
-_READ_ERRORS = (OSError, ValueError, KeyError, EOFError, tarfile.TarError, pa.ArrowException, cv2.error)
+_READ_ERRORS = (OSError, ValueError, KeyError, EOFError, pa.ArrowException, cv2.error)
 
 
 class ShardReadError(RuntimeError):

@@ -1,11 +1,12 @@
 """``ResumableLoader``: a DataLoader over a :class:`~loaders.stream.ShardStream` that records, in the
 training process, what the loop has actually received, so a checkpoint resumes mid-epoch exactly.
 
-Each batch comes from one worker and holds consecutive positions of that worker's plan (tags
-``worker`` and ``pos``); after the loop receives a batch from worker w, ``consumed[w]`` is its
-last ``pos`` + 1. Batches prefetched but not yet received are not counted, so they are produced
-again after a resume. ``state_dict()`` = (epoch, consumed per worker) plus what it must match;
-``load_state_dict`` then ``iter`` continues from there. An iteration that runs to the end
+Each batch comes from one worker and holds consecutive positions of one plan slot (tags
+``worker`` and ``pos``); after the loop receives a batch from slot w, ``consumed[w]`` is its last
+``pos`` + 1 and the next batch is due from slot w + 1. Batches prefetched but not yet received
+are not counted, so they are produced again after a resume. ``state_dict()`` = (epoch, consumed
+per slot, next slot) plus what it must match; ``load_state_dict`` then ``iter`` continues with
+exactly the batches, in the order, that the uninterrupted loop would have received. An iteration that runs to the end
 advances the epoch; one that is abandoned (``break``) continues where it stopped on the next
 ``iter``. Workers are started per iteration (they receive the state when they start), so
 ``persistent_workers`` is not supported; ``drop_last`` is not either (a dropped tail would be
@@ -48,8 +49,7 @@ class ResumableLoader:
         self.dataset, self.batch_size, self.num_workers, self.kwargs = dataset, batch_size, num_workers, kwargs
         self.packed, self.device = packed, torch.device(device or "cpu")
         self._workers = max(num_workers, 1)
-        self._epoch = dataset.epoch
-        self._consumed = [0] * self._workers
+        self._epoch, self._consumed, self._next = dataset.epoch, [0] * self._workers, 0
         self.skipped = 0
 
     @property
@@ -57,17 +57,18 @@ class ResumableLoader:
         return self._epoch
 
     def state_dict(self) -> dict:
-        state = self.dataset.state_dict()
-        return state | {"epoch": self._epoch, "consumed": list(self._consumed), "num_workers": self._workers}
+        return self.dataset.state_dict() | {"epoch": self._epoch, "consumed": list(self._consumed),
+                                            "next_worker": self._next, "num_workers": self._workers}
 
     def load_state_dict(self, state: dict) -> None:
-        self.dataset.load_state_dict(state)  # validates it against the data and ranks
+        self.dataset.load_state_dict(state)  # validates it against the data, plan and ranks
         if state["num_workers"] != self._workers and any(state["consumed"]):
             raise ValueError(f"resume state was saved with {state['num_workers']} worker(s), this loader has "
                              f"{self._workers}: resume with the same num_workers")
+        same = state["num_workers"] == self._workers
         self._epoch = int(state["epoch"])
-        self._consumed = [int(c) for c in state["consumed"]] if state["num_workers"] == self._workers \
-            else [0] * self._workers
+        self._consumed = [int(c) for c in state["consumed"]] if same else [0] * self._workers
+        self._next = int(state["next_worker"]) if same else 0
 
     def __len__(self) -> int:
         """Batches per epoch on this rank (each worker's last batch may be partial)."""
@@ -86,13 +87,13 @@ class ResumableLoader:
     def __iter__(self) -> Iterator[dict]:
         self.dataset.load_state_dict(self.state_dict())
         for batch in self._batches():
-            worker = int(torch.as_tensor(batch["worker"]).reshape(-1)[0])
+            slot = int(torch.as_tensor(batch["worker"]).reshape(-1)[0])
             pos = torch.as_tensor(batch["pos"]).reshape(-1)
             end = int(pos.max()) + 1
-            self.skipped += end - self._consumed[worker] - len(pos)
-            self._consumed[worker] = end
+            self.skipped += end - self._consumed[slot] - len(pos)
+            self._consumed[slot] = end
+            self._next = (slot + 1) % self._workers
             yield batch
-        for w in range(self._workers):  # skipped chunks at a worker's very end left no gap to see
+        for w in range(self._workers):  # skipped chunks at a slot's very end left no gap to see
             self.skipped += self.dataset.worker_samples(w, self._workers) - self._consumed[w]
-        self._epoch += 1
-        self._consumed = [0] * self._workers
+        self._epoch, self._consumed, self._next = self._epoch + 1, [0] * self._workers, 0

@@ -2,23 +2,27 @@
 
 Each DataLoader worker of each rank follows its own deterministic plan (:mod:`loaders.plan`):
 a disjoint share of the epoch, chunks decoded once each and held in a bounded pool. Every sample
-carries ``worker`` (the DataLoader worker that made it) and ``pos`` (its position in that
-worker's plan), which is how :class:`loaders.resume.ResumableLoader` knows, in the training
+carries ``worker`` (the plan slot of this rank it came from) and ``pos`` (its position in that
+slot's plan), which is how :class:`loaders.resume.ResumableLoader` knows, in the training
 process, exactly what was consumed.
 
-Resume: state = (epoch, samples consumed per worker). ``load_state_dict`` before iterating makes
-each worker skip its first ``consumed[w]`` plan positions without reading them. Iterated in the
-main process (no workers), the stream tracks its own progress (``state_dict`` returns it) and an
-iteration that runs to the end moves on to the next epoch. With
-workers, use :class:`~loaders.resume.ResumableLoader` (the copies in worker processes cannot
-report back). A state only fits the same data (index fingerprint), seed, rank, world size and,
-once consumed is non-zero, worker count.
+Resume state: ``epoch``, ``consumed`` (plan positions consumed per slot) and ``next_worker`` (the
+slot whose batch was due next), plus what it must match (data fingerprint, plan config, rank,
+world size, and the worker count once anything was consumed). After ``load_state_dict``, each
+worker skips its slot's first ``consumed`` positions without reading them, and DataLoader worker
+i takes slot (i + next_worker) mod num_workers: DataLoader hands out batches round-robin from
+worker 0, so the resumed loader continues the uninterrupted order batch for batch. Iterated in
+the main process (no workers), the stream tracks its own progress (``state_dict`` returns it) and
+an iteration that runs to the end moves on to the next epoch. With workers, use
+:class:`~loaders.resume.ResumableLoader` (the copies in worker processes cannot report back).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -35,8 +39,8 @@ log = logging.getLogger(__name__)
 
 
 class Step(NamedTuple):
-    """One plan position of a worker: target ``target`` of visit ``visit`` (``chunk`` None when
-    unreadable and skipped); ``first``/``last``: the visit's first/last use."""
+    """Position ``pos`` of plan slot ``worker``: target ``target`` of visit ``visit`` (``chunk``
+    None when unreadable and skipped); ``first``/``last``: the visit's first/last use."""
 
     worker: int
     pos: int
@@ -73,20 +77,19 @@ class ShardStream(IterableDataset):
         self.index: ChunkIndex = load_index(sources, split, fmt)
         self.config = config
         self.rank, self.world_size = resolve_rank(rank, world_size)
-        self._epoch = 0
-        self._consumed: list[int] = [0]
+        self._epoch, self._consumed, self._next = 0, [0], 0
         self.skipped = 0  # samples of unreadable chunks skipped in this process (on_error="skip")
 
     # --- plan ---
 
     def plan(self, worker: int = 0, num_workers: int = 1, epoch: int | None = None) -> Plan:
-        """The plan of DataLoader worker ``worker`` of ``num_workers`` on this rank."""
+        """The plan of slot ``worker`` of ``num_workers`` on this rank."""
         epoch = self._epoch if epoch is None else epoch
         return epoch_plan(self.index, self.config, epoch, self.rank * num_workers + worker,
                           self.world_size * num_workers)
 
     def worker_samples(self, worker: int = 0, num_workers: int = 1) -> int:
-        """Samples worker ``worker`` yields per epoch."""
+        """Samples slot ``worker`` yields per epoch."""
         return epoch_length(self.index, self.config, self.rank * num_workers + worker, self.world_size * num_workers)
 
     def rank_samples(self, num_workers: int = 1) -> int:
@@ -102,36 +105,43 @@ class ShardStream(IterableDataset):
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch; a different epoch than the current one starts from its beginning."""
         if epoch != self._epoch:
-            self._epoch, self._consumed = epoch, [0] * len(self._consumed)
+            self._epoch, self._consumed, self._next = epoch, [0] * len(self._consumed), 0
+
+    def _plan_key(self) -> str:
+        """What fixes the plans besides epoch and slot; on_error changes no order."""
+        return hashlib.sha256(repr(replace(self.config, on_error="raise")).encode()).hexdigest()[:16]
 
     def state_dict(self) -> dict:
-        return {"epoch": self._epoch, "consumed": list(self._consumed), "num_workers": len(self._consumed),
-                "rank": self.rank, "world_size": self.world_size, "seed": self.config.seed,
-                "data": self.index.fingerprint()}
+        return {"epoch": self._epoch, "consumed": list(self._consumed), "next_worker": self._next,
+                "num_workers": len(self._consumed), "rank": self.rank, "world_size": self.world_size,
+                "data": self.index.fingerprint(), "plan": self._plan_key()}
 
     def load_state_dict(self, state: dict) -> None:
         mine = self.state_dict()
-        for key in ("rank", "world_size", "seed", "data"):
+        for key in ("rank", "world_size", "data", "plan"):
             if state[key] != mine[key]:
                 raise ValueError(f"resume state is for {key}={state[key]!r}, this stream has {mine[key]!r}")
         consumed = [int(c) for c in state["consumed"]]
-        if len(consumed) != state["num_workers"] or any(c < 0 for c in consumed):
-            raise ValueError(f"malformed resume state: consumed={consumed}, num_workers={state['num_workers']}")
-        self._epoch, self._consumed = int(state["epoch"]), consumed
+        if len(consumed) != state["num_workers"] or any(c < 0 for c in consumed) \
+                or not 0 <= state["next_worker"] < len(consumed):
+            raise ValueError(f"malformed resume state: consumed={consumed}, num_workers={state['num_workers']}, "
+                             f"next_worker={state['next_worker']}")
+        self._epoch, self._consumed, self._next = int(state["epoch"]), consumed, int(state["next_worker"])
 
     # --- iteration ---
 
     def walk(self) -> Iterator[Step]:
-        """The plan of the calling worker from its resume position, chunks loaded on first use and
+        """The calling worker's plan from its resume position, chunks loaded on first use and
         released after their last; the base of :meth:`__iter__` and :class:`loaders.packed.PackedBatches`."""
         worker, num_workers = _worker()
         if len(self._consumed) != num_workers:
             if any(self._consumed):
                 raise ValueError(f"resume state was saved with {len(self._consumed)} DataLoader worker(s), "
                                  f"this loader has {num_workers}: resume with the same num_workers")
-            self._consumed = [0] * num_workers
-        plan = self.plan(worker, num_workers)
-        start = self._consumed[worker]
+            self._consumed, self._next = [0] * num_workers, 0
+        slot = (worker + self._next) % num_workers
+        plan = self.plan(slot, num_workers)
+        start = self._consumed[slot]
         in_process = get_worker_info() is None
         remaining = np.bincount(plan.visit[start:], minlength=len(plan.visit_chunk))
         live: dict[int, DecodedChunk | None] = {}  # None: unreadable, skipped
@@ -149,7 +159,7 @@ class ShardStream(IterableDataset):
                     self._consumed[0] = pos + 1
                 if chunk is None:
                     self.skipped += 1
-                yield Step(worker, pos, v, chunk, int(plan.target[pos]), first, last)
+                yield Step(slot, pos, v, chunk, int(plan.target[pos]), first, last)
         finally:
             reader.close()
         if in_process:  # ran to the end: the next iteration is the next epoch

@@ -108,9 +108,14 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         }
         warmup = 2 * max(cfg.workers, 1)
         rounds: dict[str, list[float]] = {name: [] for name in loaders}
-        for _ in range(cfg.rounds):
-            for name, (make, n) in loaders.items():
-                rounds[name].append(_throughput(make(), n, warmup))
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the workers own the cores; the trainer's copies run on one thread, for every loader
+        try:
+            for _ in range(cfg.rounds):
+                for name, (make, n) in loaders.items():
+                    rounds[name].append(_throughput(make(), n, warmup))
+        finally:
+            torch.set_num_threads(threads)
         n_frames = sum(t.num_rows for t in frames.values())
         jpeg_bytes = sum(sum(map(len, t.column("jpeg").to_pylist())) for t in frames.values())
 

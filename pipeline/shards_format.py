@@ -160,6 +160,18 @@ def _npy(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _from_npy(data: bytes, shape: tuple[int, ...]) -> np.ndarray:
+    """The float32 array of ``shape`` in ``data``, written by :func:`_npy`. The header must be
+    exactly the one ``np.save`` writes for that shape; checking it byte for byte avoids
+    ``np.load``'s header parser (``ast``, which CPython 3.11 can trip in forked workers)."""
+    nbytes = 4 * int(np.prod(shape))
+    expected = _npy(np.zeros(shape, "<f4"))
+    header = expected[:len(expected) - nbytes]
+    if not data.startswith(header) or len(data) != len(expected):
+        raise ValueError(f"not a float32 {list(shape)} .npy member")
+    return np.frombuffer(data, "<f4", offset=len(header)).reshape(shape)
+
+
 def chunk_members(chunk: Chunk) -> list[tuple[str, bytes]]:
     """The tar members of one chunk, in their fixed order."""
     key = chunk.chunk_id
@@ -178,10 +190,8 @@ def chunk_from_members(members: Mapping[str, bytes], key: str) -> Chunk:
     meta = json.loads(members[f"{key}.json"])
     if meta["chunk_id"] != key:
         raise ValueError(f"member {key}.json describes chunk {meta['chunk_id']!r}")
-    arrays = {}
-    for name in ARRAYS:
-        a = np.load(io.BytesIO(members[f"{key}.{name}.npy"]), allow_pickle=False)
-        arrays[name] = a.astype(np.float32, copy=False)
+    n = len(meta["target_ticks"])
+    arrays = {name: _from_npy(members[f"{key}.{name}.npy"], (n, *shape)) for name, shape in ARRAYS.items()}
     chunk = Chunk(**{name: meta[name] for name in _META},
                   frames=tuple(members[f"{key}.frame{i:04d}.jpg"] for i in range(meta["n_frames"])),
                   target_ticks=np.asarray(meta["target_ticks"], np.int32), **arrays,
@@ -209,16 +219,22 @@ def tar_end(size_so_far: int) -> bytes:
 
 
 def iter_tar_members(buf: bytes) -> Iterator[tuple[str, bytes]]:
-    """(name, data) of the members in ``buf``, a run of whole members; raises tarfile.TarError or
-    ValueError when a header is corrupt (checksum) or the data is cut short."""
+    """(name, data) of the members in ``buf``, a run of whole USTAR members as :func:`tar_member`
+    writes them; raises ValueError on a bad header or data cut short. (Headers are parsed here,
+    not by ``tarfile``, which costs more than decoding a frame; readers check a crc32 over the
+    whole run, so header checksums are not re-verified.)"""
     pos = 0
     while pos < len(buf):
-        info = tarfile.TarInfo.frombuf(buf[pos:pos + TAR_BLOCK], "utf-8", "strict")
+        header = buf[pos:pos + TAR_BLOCK]
+        if len(header) < TAR_BLOCK or header[257:262] != b"ustar":
+            raise ValueError(f"no USTAR header at byte {pos}")
+        name = header[:100].split(b"\0", 1)[0].decode()
+        size = int(header[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
         start = pos + TAR_BLOCK
-        if start + info.size > len(buf):
-            raise ValueError(f"member {info.name} is cut short ({len(buf) - start} of {info.size} bytes)")
-        yield info.name, buf[start:start + info.size]
-        pos = start + info.size + (-info.size % TAR_BLOCK)
+        if start + size > len(buf):
+            raise ValueError(f"member {name} is cut short ({len(buf) - start} of {size} bytes)")
+        yield name, buf[start:start + size]
+        pos = start + size + (-size % TAR_BLOCK)
 
 
 def crc32(data: bytes) -> int:

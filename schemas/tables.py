@@ -173,6 +173,28 @@ PREFERENCE_PAIRS = _schema("preference_pairs", [
     _f("context_frames", pa.list_(pa.binary()), "11 context frames, JPEG"),
 ], "(context, x+, x-) pairs from human interventions")
 
+INTERVENTIONS = _schema("interventions", [
+    _f("source", pa.string(), "source identity (dataset-relative log name)"),
+    _f("dataset_id", pa.int16(), "stable dataset id"),
+    _f("embodiment_id", pa.int16(), "stable embodiment id"),
+    _f("robot_instance", pa.string(), "physical robot"),
+    _f("log_index", pa.int32(), "index of the intervention within the log, in time order"),
+    _f("episode_id", pa.string(), "episode whose tick span holds the start (null: none)", nullable=True),
+    _f("intervention_index", pa.int32(), "index within that episode, as in preference_pairs", nullable=True),
+    _f("start_ns", pa.int64(), "takeover time: midpoint of the last non-manual and first manual message", "ns",
+       "source header-stamp clock"),
+    _f("end_ns", pa.int64(), "hand-back time: midpoint of the last manual and next non-manual message", "ns",
+       "source header-stamp clock"),
+    _f("duration_s", pa.float64(), "end_ns - start_ns", "s"),
+    _f("start_err_ns", pa.int64(), "bound on the start's error: half the gap between those messages", "ns"),
+    _f("end_err_ns", pa.int64(), "bound on the end's error", "ns"),
+    _f("open_start", pa.bool_(), "the log begins in manual: start is its first message, not a takeover"),
+    _f("open_end", pa.bool_(), "the log ends in manual: end is its last message"),
+    _f("plan_stamp_ns", pa.int64(), "header stamp of the policy's last plan before the takeover", "ns",
+       "source header-stamp clock", nullable=True),
+    _f("n_pairs", pa.int32(), "preference pairs made from this intervention"),
+], "debounced human interventions (manual control spans) per log")
+
 QUARANTINE = _schema("quarantine", [
     _f("source", pa.string(), "source identity (dataset-relative log name)"),
     _f("stage", pa.string(), "stage that rejected it"),
@@ -201,5 +223,5 @@ QUARANTINE_REASONS = {
 
 TABLES: dict[str, pa.Schema] = {
     s.metadata[b"fleetdata.table"].decode(): s
-    for s in (EPISODES, TIMELINE, FRAMES, SAMPLES, CHUNKS, PREFERENCE_PAIRS, QUARANTINE)
+    for s in (EPISODES, TIMELINE, FRAMES, SAMPLES, CHUNKS, PREFERENCE_PAIRS, INTERVENTIONS, QUARANTINE)
 }

@@ -17,7 +17,8 @@ FROZEN_DATASETS = {0: "fleet", 1: "scand_jackal", 2: "scand_spot", 3: "sacson", 
 
 
 def test_every_design_table_has_a_schema_with_documented_fields():
-    assert set(TABLES) == {"episodes", "timeline", "frames", "samples", "chunks", "preference_pairs", "quarantine"}
+    assert set(TABLES) == {"episodes", "timeline", "frames", "samples", "chunks", "preference_pairs", "interventions",
+                           "quarantine"}
     for name, schema in TABLES.items():
         for field in schema:
             assert field.metadata and b"doc" in field.metadata, f"{name}.{field.name} lacks a doc"

@@ -20,6 +20,7 @@ import pytest
 from pipeline.sample_data.generate import instance_calibration
 from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import Scene, make_scene
+from pipeline.video.bench import naive_rectification
 from pipeline.video.camera import CameraMount, camera_from_dict
 from pipeline.video.undistort import build_plan, choose_halvings, local_scale_px, source_pixels, yuv_to_bgr_matrix
 from pipeline.video.view import TargetView, default_view
@@ -258,10 +259,7 @@ def test_one_pass_matches_full_size_undistort_then_resize(rigs):
     rig = rigs["fisheye"]
     image = rig.frame()
     cam, view = rig.camera, rig.view
-    R = view.R_base_optical().T @ rig.mount.T_base_optical()[:3, :3]
-    K = view.K
-    sx, sy = cam.width / view.width_px, cam.height / view.height_px
-    P = np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]])
+    R, P = naive_rectification(rig.mount, view, (cam.width, cam.height))
     m1, m2 = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (cam.width, cam.height), cv2.CV_16SC2)
     naive = cv2.resize(cv2.remap(image, m1, m2, cv2.INTER_LINEAR), (view.width_px, view.height_px),
                        interpolation=cv2.INTER_AREA)

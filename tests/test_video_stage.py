@@ -8,7 +8,6 @@ truncated / non-image JPEG payloads, a truncated bag, a missing calibration.
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -21,10 +20,10 @@ from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
+from pipeline.atomic import write_json_atomic
 from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
-from pipeline.sample_data.truth import write_json_atomic
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache
 from pipeline.video.view import TargetView
@@ -69,16 +68,14 @@ def logs(tmp_path_factory) -> dict[str, Log]:
     jobs = plan_logs(SampleDataConfig(out=out, seed=5, minutes=0.1, width=320, height=180))
     picked = {ds: next(j for j in jobs if j.spec.dataset == ds) for ds in ("fleet", "scand_jackal")}
     result = {}
-    with ProcessPoolExecutor(max_workers=2) as pool:  # the generator's own way: a process per log
-        futures = []
-        for ds, job in picked.items():
-            job = dataclasses.replace(job, spec=dataclasses.replace(job.spec, duration_s=LOG_S))
-            cal = out / "calibration" / f"{job.spec.robot_instance}.json"
-            write_json_atomic(job.calibration, cal)
-            futures.append(pool.submit(run_job, str(out), job, 90))
-            result[ds] = Log(out / job.path, ds, job.spec.robot_instance, cal)
-        for f in futures:
-            f.result()
+    threads = cv2.getNumThreads()
+    for ds, job in picked.items():
+        job = dataclasses.replace(job, spec=dataclasses.replace(job.spec, duration_s=LOG_S))
+        cal = out / "calibration" / f"{job.spec.robot_instance}.json"
+        write_json_atomic(job.calibration, cal)
+        run_job(str(out), job, 90)
+        result[ds] = Log(out / job.path, ds, job.spec.robot_instance, cal)
+    cv2.setNumThreads(threads)  # rendering sets OpenCV to one thread for the whole process
     return result
 
 
@@ -120,7 +117,7 @@ def _keyframes(log_dir: Path) -> list[int]:
 
 def rewrite_video(src: Path, dst: Path, edit) -> None:
     """Copy a rosbag2 MCAP log; each video message (index i on the topic) goes through edit(i, msg),
-    which returns the message to write or None to drop it."""
+    which returns the message to write, raw bytes to write instead, or None to drop it."""
     store = ros2_typestore()
     with Ros2Reader(src) as reader, Ros2Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=store) for c in reader.connections}
@@ -131,7 +128,7 @@ def rewrite_video(src: Path, dst: Path, edit) -> None:
                 index += 1
                 if msg is None:
                     continue
-                raw = store.serialize_cdr(msg, c.msgtype)
+                raw = msg if isinstance(msg, bytes) else store.serialize_cdr(msg, c.msgtype)
             writer.write(conns[c.id], recv, raw)
 
 
@@ -157,7 +154,7 @@ def test_same_inputs_give_byte_identical_frames(clean, logs, tmp_path: Path):
         assert path.read_bytes() == clean["result"].paths[ep].read_bytes()
 
 
-@pytest.mark.parametrize("damage", ["truncated", "garbled"])
+@pytest.mark.parametrize("damage", ["truncated", "garbled", "not a message"])
 def test_corrupt_h264_packet_quarantines_its_span_and_the_rest_decodes(clean, logs, tmp_path: Path, damage: str):
     bad = 50
     keys = _keyframes(logs["fleet"].path)
@@ -166,6 +163,8 @@ def test_corrupt_h264_packet_quarantines_its_span_and_the_rest_decodes(clean, lo
     def edit(i, msg):
         if i == bad:
             data = bytes(msg.data)
+            if damage == "not a message":
+                return b"\x00\x01\x00\x00 broken CDR"
             if damage == "truncated":
                 data = data[: len(data) // 3]
             else:
@@ -210,13 +209,14 @@ def test_stream_starting_before_a_keyframe_loses_only_the_frames_before_it(clean
 
 def rewrite_images(src: Path, dst: Path, edit, raw_encoding: str | None = None) -> None:
     """Copy a ROS1 bag; image messages (index i) go through edit(i, msg). With raw_encoding, images
-    are re-published as sensor_msgs/Image (rows padded by 8 bytes) on RAW_TOPIC."""
+    are re-published as sensor_msgs/Image (rows padded by 8 bytes) on RAW_TOPIC; with "png", as PNG
+    CompressedImages."""
     store = ros1_typestore()
     image_cls = store.types["sensor_msgs/msg/Image"]
     with Ros1Reader(src) as reader, Ros1Writer(dst) as writer:
         out = {}
         for c in reader.connections:
-            if c.topic == JPEG_TOPIC and raw_encoding:
+            if c.topic == JPEG_TOPIC and raw_encoding not in (None, "png"):
                 out[c.id] = (writer.add_connection(RAW_TOPIC, "sensor_msgs/msg/Image", typestore=store),
                              "sensor_msgs/msg/Image")
             else:
@@ -228,7 +228,10 @@ def rewrite_images(src: Path, dst: Path, edit, raw_encoding: str | None = None) 
             if c.topic == JPEG_TOPIC:
                 msg = edit(index, msg)
                 index += 1
-                if raw_encoding:
+                if raw_encoding == "png":
+                    png = cv2.imencode(".png", cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR))[1]
+                    msg = dataclasses.replace(msg, format="png", data=png.ravel())
+                elif raw_encoding:
                     bgr = cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR)
                     pixels = {"bgr8": bgr, "rgb8": bgr[..., ::-1], "mono8": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)}[raw_encoding]
                     pixels = pixels.reshape(pixels.shape[0], -1)
@@ -265,8 +268,27 @@ def test_bad_jpegs_lose_only_their_ticks(logs, tmp_path: Path):
     assert "truncated JPEG" in result.problems[0].detail and "neither JPEG nor PNG" in result.problems[1].detail
 
 
-@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "mono8"])
-def test_raw_images_with_row_padding(logs, tmp_path: Path, encoding: str):
+def test_a_bag_damaged_part_way_keeps_the_frames_before_the_damage(logs, tmp_path: Path):
+    jackal = logs["scand_jackal"]
+    episodes = jackal.ingest()
+    (ep_id, _), = episodes
+    clean = _rows(jackal.video(tmp_path / "clean", episodes), ep_id)
+    data = bytearray(jackal.path.read_bytes())
+    at = len(data) // 3
+    data[at:at + 4000] = bytes(4000)  # a zeroed stretch, as a bad disk block leaves it
+    broken = tmp_path / "zeroed.bag"
+    broken.write_bytes(bytes(data))
+    result = jackal.video(tmp_path / "out", episodes, path=broken)
+    rows = _rows(result, ep_id)
+    assert 0 < len(rows) < len(clean) and rows == clean[:len(rows)]
+    (problem,) = result.problems
+    assert problem.reason == "unreadable" and "cannot be read after message" in problem.detail
+    assert (problem.t_start_ns, problem.t_end_ns) == (clean[len(rows)]["t_ns"], clean[-1]["t_ns"])
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "mono8", "png"])
+def test_raw_and_png_images(logs, tmp_path: Path, encoding: str):
+    """Raw images (rows padded) and PNGs holding the JPEG's decoded pixels give the same frames."""
     jackal = logs["scand_jackal"]
     episodes = jackal.ingest()
     compressed = jackal.video(tmp_path / "jpeg", episodes)
@@ -316,6 +338,23 @@ def test_unusable_inputs_give_empty_frames_and_one_problem_per_episode(clean, lo
         assert [p.reason for p in result.problems] == [reason]
         assert result.frames == {ep_id: 0} and validate_parquet(result.paths[ep_id], "frames") == 0
         assert result.quarantine.to_pylist()[0]["episode_id"] == ep_id
+
+
+def test_damage_no_tick_uses_is_still_reported(clean, logs, tmp_path: Path):
+    (ep_id, timeline), = clean["episodes"]
+    fi = timeline.column("frame_index").to_numpy()
+    episodes = [("early", timeline.filter(fi < 40)), ("late", timeline.filter(fi >= 85))]
+
+    def edit(i, msg):
+        return dataclasses.replace(msg, data=msg.data[:200]) if i == 50 else msg
+
+    broken = tmp_path / "seg"
+    rewrite_video(logs["fleet"].path, broken, edit)
+    result = logs["fleet"].video(tmp_path / "out", episodes, path=broken)
+    assert result.frames == {"early": len(_ticks_with_frames(timeline, 0, 40)),
+                             "late": len(_ticks_with_frames(timeline, 85))}
+    (row,) = result.quarantine.to_pylist()
+    assert row["episode_id"] is None and row["reason"] == "corrupt_frame" and "no tick uses them" in row["detail"]
 
 
 def test_view_and_cache_are_the_callers(clean, logs, tmp_path: Path):

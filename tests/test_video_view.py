@@ -32,12 +32,12 @@ def test_view_id_is_a_stable_hash_of_the_definition():
 
 
 def test_view_is_a_level_pinhole_at_the_lens_pitched_down():
-    v = TargetView(hfov_deg=90.0, pitch_down_deg=20.0)
+    v = TargetView(hfov_deg=90.0, pitch_down_deg=15.0)
     assert v.focal_px == pytest.approx(176.0)
-    # A point level with the lens, straight ahead, sits 20 degrees above the image centre, mid-row:
+    # A point level with the lens, straight ahead, sits 15 degrees above the image centre, mid-row:
     # whatever the physical mount's pitch, roll and yaw.
     uv, ok = v.project_base_points(np.array([[10.3, 0.0, 0.55]]), MOUNT)
-    assert ok[0] and uv[0, 0] == pytest.approx(175.5) and uv[0, 1] == pytest.approx(63.5 - 176 * math.tan(math.radians(20)))
+    assert ok[0] and uv[0, 0] == pytest.approx(175.5) and uv[0, 1] == pytest.approx(63.5 - 176 * math.tan(math.radians(15)))
     # Points behind the lens are not visible.
     assert not v.project_base_points(np.array([[-5.0, 0.0, 0.0]]), MOUNT)[1][0]
 

@@ -29,16 +29,25 @@ import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
+from rosbags.highlevel import AnyReader
 from tqdm import tqdm
 
+from pipeline.atomic import write_json_atomic
+from pipeline.ingest.stage import SourceRef, ingest_log
+from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.video.calibration import Calibration, load_calibration
+from pipeline.video.camera import CameraMount
+from pipeline.video.decode import open_decoder, plane_view
+from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache, RemapPlan, yuv_to_bgr_matrix
 from pipeline.video.view import TargetView, default_view
+from schemas.registry import load_datasets, load_embodiments
 
 WIDTH, HEIGHT = 1920, 1080
 JPEG_QUALITY = 90
@@ -47,9 +56,6 @@ VIDEO_TOPIC = "/camera/front/h264"
 
 def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str]:
     """One 1920x1080 fleet segment of ``seconds`` under ``out``: (log dir, calibration JSON, robot)."""
-    from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-    from pipeline.sample_data.truth import write_json_atomic
-
     cfg = SampleDataConfig(out=out, seed=seed, minutes=seconds / 60, width=WIDTH, height=HEIGHT)
     job = next(j for j in plan_logs(cfg) if j.spec.dataset == "fleet")
     job = dataclasses.replace(job, spec=dataclasses.replace(job.spec, duration_s=seconds))
@@ -59,28 +65,21 @@ def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str
     calibration = out / "calibration" / f"{robot}.json"
     write_json_atomic(job.calibration, calibration)
     # In a worker process, as the generator runs it: rendering sets process-wide OpenCV options.
-    with ProcessPoolExecutor(max_workers=1) as pool:
+    # Spawned: forking a process whose OpenCV / FFmpeg thread pools are running can deadlock the child.
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
         pool.submit(run_job, str(out), job, JPEG_QUALITY).result()
     return out / job.path, calibration, robot
 
 
 def read_packets(log_dir: Path, topic: str = VIDEO_TOPIC) -> list[bytes]:
-    from rosbags.highlevel import AnyReader
-
+    """The payloads of a topic's CompressedVideo messages, in file order."""
     with AnyReader([log_dir]) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
         return [bytes(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages(connections=conns)]
 
 
-def _decoder() -> av.VideoCodecContext:
-    ctx = av.CodecContext.create("h264", "r")
-    ctx.thread_type = "AUTO"
-    ctx.thread_count = 0
-    return ctx
-
-
 def _decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:
-    ctx = _decoder()
+    ctx = open_decoder("h264")  # the video stage's decoder settings
     n = 0
     for data in packets:
         for frame in ctx.decode(av.Packet(data)):
@@ -92,18 +91,13 @@ def _decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]
     return n
 
 
-def _planes(frame: av.VideoFrame) -> list[np.ndarray]:
-    return [np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, :p.width] for p in frame.planes]
-
-
-def naive_rectification(calibration: Calibration, view: TargetView) -> tuple[np.ndarray, np.ndarray]:
-    """(R, P) for cv2.fisheye.initUndistortRectifyMap giving our view at 1920x1080 (anisotropic
-    pixels that cv2.resize to 352x128 turns square): R rotates camera-optical into view-optical."""
-    mount = calibration.mount
-    R_base_cam = mount.T_base_optical()[:3, :3]
-    R = view.R_base_optical().T @ R_base_cam
+def naive_rectification(mount: CameraMount, view: TargetView, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(R, P) for cv2.fisheye.initUndistortRectifyMap giving our view at the full ``size`` (w, h),
+    with anisotropic pixels that cv2.resize to the view's size turns square. R rotates the camera's
+    optical frame into the view's; P is the view's K scaled (pixel centres as cv2.resize maps them)."""
+    R = view.R_base_optical().T @ mount.T_base_optical()[:3, :3]
     K = view.K
-    sx, sy = WIDTH / view.width_px, HEIGHT / view.height_px
+    sx, sy = size[0] / view.width_px, size[1] / view.height_px
     P = np.array([[K[0, 0] * sx, 0.0, (K[0, 2] + 0.5) * sx - 0.5],
                   [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
     return R, P
@@ -111,14 +105,14 @@ def naive_rectification(calibration: Calibration, view: TargetView) -> tuple[np.
 
 def _methods(calibration: Calibration, view: TargetView, plan: RemapPlan) -> dict[str, Callable]:
     cam = calibration.camera
-    R, P = naive_rectification(calibration, view)
+    R, P = naive_rectification(calibration.mount, view, (WIDTH, HEIGHT))
     maps = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
     matrix = yuv_to_bgr_matrix()  # the sample encoder's BT.601 limited range, what FFmpeg assumes too
     size = (view.width_px, view.height_px)
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
 
     def ours(frame):
-        return plan.apply_yuv420(*_planes(frame)[:3], matrix)
+        return plan.apply_yuv420(*(plane_view(p) for p in frame.planes[:3]), matrix)
 
     def naive(frame):
         m1, m2 = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
@@ -162,10 +156,6 @@ def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
 
 def _stage_fps(log_dir: Path, calibration_path: Path, robot: str, view: TargetView, out: Path) -> float:
     """Frames per second of the whole video stage on the clip (ingest first, untimed)."""
-    from pipeline.ingest.stage import SourceRef, ingest_log
-    from pipeline.video.stage import undistort_log
-    from schemas.registry import load_datasets, load_embodiments
-
     datasets = load_datasets()
     ref = SourceRef(log_dir, log_dir.name, "fleet", robot, calibration_path)
     timelines = sorted(ingest_log(ref, datasets, load_embodiments()).timelines.items())

@@ -62,7 +62,8 @@ class _Doc:
     def __init__(self, data: Any, path: Path, where: str = ""):
         self.data, self.path, self.where = data, path, where
 
-    def _name(self, key: str) -> str:
+    def key_name(self, key: str) -> str:
+        """The dotted path of ``key`` under this part of the file."""
         return f"{self.where}.{key}" if self.where else key
 
     def has(self, key: str) -> bool:
@@ -72,35 +73,35 @@ class _Doc:
         if not isinstance(self.data, dict):
             raise CalibrationError(f"{self.path}: {self.where or 'top level'} is not a mapping")
         if key not in self.data or self.data[key] is None:
-            raise CalibrationError(f"{self.path}: missing key {self._name(key)!r}")
+            raise CalibrationError(f"{self.path}: missing key {self.key_name(key)!r}")
         return self.data[key]
 
     def sub(self, key: str) -> _Doc:
-        return _Doc(self.get(key), self.path, self._name(key))
+        return _Doc(self.get(key), self.path, self.key_name(key))
 
     def first(self, *keys: str) -> Any:
         """Value of the first key present (for formats that spell a field several ways)."""
         for key in keys:
             if self.has(key) and self.data[key] is not None:
                 return self.data[key]
-        raise CalibrationError(f"{self.path}: missing key {' / '.join(self._name(k) for k in keys)!r}")
+        raise CalibrationError(f"{self.path}: missing key {' / '.join(self.key_name(k) for k in keys)!r}")
 
     def floats(self, key: str, n: int | None = None, value: Any = None) -> list[float]:
         raw = self.get(key) if value is None else value
         try:
             flat = [float(x) for row in raw for x in (row if isinstance(row, (list, tuple)) else [row])]
         except (TypeError, ValueError):
-            raise CalibrationError(f"{self.path}: key {self._name(key)!r} is not a list of numbers: {raw!r}") from None
+            raise CalibrationError(f"{self.path}: key {self.key_name(key)!r} is not a list of numbers: {raw!r}") from None
         if n is not None and len(flat) != n:
-            raise CalibrationError(f"{self.path}: key {self._name(key)!r} needs {n} numbers, got {len(flat)}")
+            raise CalibrationError(f"{self.path}: key {self.key_name(key)!r} needs {n} numbers, got {len(flat)}")
         return flat
 
-    def integer(self, key: str, value: Any = None) -> int:
-        raw = self.get(key) if value is None else value
+    def integer(self, key: str) -> int:
+        raw = self.get(key)
         try:
             return int(raw)
         except (TypeError, ValueError):
-            raise CalibrationError(f"{self.path}: key {self._name(key)!r} is not an integer: {raw!r}") from None
+            raise CalibrationError(f"{self.path}: key {self.key_name(key)!r} is not an integer: {raw!r}") from None
 
 
 def _model(path: Path, build: Callable[[], CameraModel]) -> CameraModel:
@@ -135,7 +136,7 @@ def _check_camera_keys(doc: _Doc) -> None:
     model = doc.get("model")
     cls = _MODEL_CLASSES.get(model)
     if cls is None:
-        raise CalibrationError(f"{doc.path}: key {doc._name('model')!r}: unknown camera model {model!r} "
+        raise CalibrationError(f"{doc.path}: key {doc.key_name('model')!r}: unknown camera model {model!r} "
                                f"(known: {sorted(_MODEL_CLASSES)})")
     for f in fields(cls):
         if f.default is MISSING:

@@ -17,8 +17,9 @@ Only indices in ``wanted`` are decoded for still images; video must decode every
 references earlier ones) but only wanted frames need their pixels. A video frame is good only if the
 decoder reports no damage and every frame back to its keyframe was good: after a corrupt, truncated
 or missing packet, frames until the next keyframe are Failures ("corrupt_frame"), as are frames
-before the stream's first keyframe. Decode order is taken as output order (robot encoders use no
-B-frames); the decoder's reorder delay (``has_b_frames``) is tolerated before a frame counts as lost.
+before the stream's first keyframe. Pictures are judged and yielded in index (decode) order; one
+still missing after the decoder returned a picture ``has_b_frames`` indices later counts as lost
+(robot encoders use no B-frames, so that is at once).
 Stamps are header stamps in ns (the receive time where a header stamp is zero).
 """
 
@@ -73,7 +74,7 @@ class Failure:
     """A message that gives no usable image; ``cause`` says why (shared by the frames of one span)."""
 
     index: int
-    stamp_ns: int
+    stamp_ns: int | None  # None where the message was never read
     reason: str  # a schemas.tables.QUARANTINE_REASONS code
     cause: str
 
@@ -86,25 +87,44 @@ class ReadError(Exception):
         self.reason, self.detail = reason, detail
 
 
+class LogBroken(Exception):
+    """The log stops being readable part-way through the topic; ``cause`` says after what and why."""
+
+    def __init__(self, cause: str):
+        super().__init__(cause)
+        self.cause = cause
+
+
 def _stamp_ns(msg, recv_ns: int) -> int:
     stamp = msg.timestamp if hasattr(msg, "timestamp") else msg.header.stamp
     t = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
     return t or int(recv_ns)
 
 
-def _plane_view(plane) -> np.ndarray:
+def plane_view(plane) -> np.ndarray:
     """A frame plane as an (h, w) uint8 array without copying (rows are line_size bytes apart)."""
     return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, :plane.width]
 
 
+def open_decoder(codec: str, threads: int = 0) -> av.VideoCodecContext:
+    """A libavcodec decoder with frame + slice threads (``threads`` 0: FFmpeg picks, one per core)."""
+    ctx = av.CodecContext.create(codec, "r")
+    ctx.thread_type = "AUTO"
+    ctx.thread_count = threads
+    return ctx
+
+
 class VideoDecoder:
-    """One H.264/H.265 stream: packets in, Decoded / Failure out in index order (see module docstring)."""
+    """One H.264/H.265 stream: packets in, Decoded / Failure out in increasing index order (see the
+    module docstring). Pictures are judged in decode order, so damage taints the frames after it."""
 
     def __init__(self, codec: str, threads: int = 0):
-        self.ctx = av.CodecContext.create(codec, "r")
-        self.ctx.thread_type = "AUTO"
-        self.ctx.thread_count = threads  # 0: one per core
-        self._pending: deque[tuple[int, int]] = deque()  # (index, stamp) sent, no picture yet
+        self.ctx = open_decoder(codec, threads)
+        self._pending: deque[int] = deque()  # indices sent or skipped, not yet emitted (increasing)
+        self._stamps: dict[int, int] = {}
+        self._skipped: dict[int, str] = {}  # index -> why it never reached the decoder
+        self._ready: dict[int, av.VideoFrame] = {}  # pictures out of the decoder, waiting for earlier indices
+        self._newest = -1  # highest index the decoder has returned a picture for
         self._seen_keyframe = False
         self._taint: str | None = None  # why the frames from here to the next keyframe are unusable
         self._matrices: dict[tuple[int, int], np.ndarray] = {}
@@ -112,12 +132,20 @@ class VideoDecoder:
     def send(self, index: int, stamp_ns: int, data: bytes) -> list[Decoded | Failure]:
         packet = av.Packet(data)
         packet.pts = index
-        self._pending.append((index, stamp_ns))
+        self._pending.append(index)
+        self._stamps[index] = stamp_ns
         try:
             frames = self.ctx.decode(packet)
         except av.FFmpegError:
             frames = []  # the damaged picture then never comes out, or comes out flagged corrupt
         return self._collect(frames, final=False)
+
+    def skip(self, index: int, stamp_ns: int, cause: str) -> list[Decoded | Failure]:
+        """A packet that cannot be sent (unreadable message): a gap in the stream, like a lost picture."""
+        self._pending.append(index)
+        self._stamps[index] = stamp_ns
+        self._skipped[index] = cause
+        return self._collect([], final=False)
 
     def flush(self) -> list[Decoded | Failure]:
         try:
@@ -126,27 +154,30 @@ class VideoDecoder:
             frames = []
         return self._collect(frames, final=True)
 
-    def _lost(self, index: int, stamp_ns: int) -> Failure:
+    def _collect(self, frames, final: bool) -> list[Decoded | Failure]:
+        for frame in frames:
+            if frame.pts in self._stamps:
+                self._ready[frame.pts] = frame
+                self._newest = max(self._newest, int(frame.pts))
+        out: list[Decoded | Failure] = []
+        window = self.ctx.has_b_frames  # how far the decoder may reorder pictures
+        while self._pending:
+            index = self._pending[0]
+            if index in self._ready:
+                out.append(self._judge(self._ready.pop(index), self._stamps[index]))
+            elif index in self._skipped or final or index < self._newest - window:
+                out.append(self._lost(index, self._stamps[index], self._skipped.pop(index, None)))
+            else:
+                break  # its picture may still come
+            self._pending.popleft()
+            del self._stamps[index]
+        return out
+
+    def _lost(self, index: int, stamp_ns: int, cause: str | None) -> Failure:
         if not self._seen_keyframe:
             return Failure(index, stamp_ns, "corrupt_frame", "before the stream's first keyframe")
         self._taint = f"later frames reference frame {index}, which did not decode, up to the next keyframe"
-        return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: no picture decoded (corrupt or truncated)")
-
-    def _collect(self, frames, final: bool) -> list[Decoded | Failure]:
-        out: list[Decoded | Failure] = []
-        window = self.ctx.has_b_frames
-        for frame in frames:
-            while self._pending and self._pending[0][0] < frame.pts - window:
-                out.append(self._lost(*self._pending.popleft()))
-            stamp = next((s for i, s in self._pending if i == frame.pts), None)
-            if stamp is None:
-                continue  # already reported lost
-            self._pending.remove((frame.pts, stamp))
-            out.append(self._judge(frame, stamp))
-        if final:
-            out.extend(self._lost(*p) for p in self._pending)
-            self._pending.clear()
-        return out
+        return Failure(index, stamp_ns, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)")
 
     def _judge(self, frame: av.VideoFrame, stamp_ns: int) -> Decoded | Failure:
         index = int(frame.pts)
@@ -166,7 +197,7 @@ class VideoDecoder:
         if key not in self._matrices:
             self._matrices[key] = yuv_to_bgr_matrix(*key)
         return Decoded(index, stamp_ns, "yuv420", (frame.width, frame.height),
-                       tuple(_plane_view(p) for p in frame.planes[:3]), self._matrices[key], full)
+                       tuple(plane_view(p) for p in frame.planes[:3]), self._matrices[key], full)
 
 
 def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
@@ -219,8 +250,8 @@ def image_topic(reader: AnyReader, candidates: tuple[str, ...], where: str) -> s
     return present[0]
 
 
-def _messages(reader: AnyReader, conns: list, where: str) -> Iterator[tuple[int, object, int, bytes]]:
-    """(index, connection, receive ns, raw bytes) per message; a reader failure becomes ReadError."""
+def _messages(reader: AnyReader, conns: list) -> Iterator[tuple[int, object, int, bytes]]:
+    """(index, connection, receive ns, raw bytes) per message; a reader failure becomes LogBroken."""
     messages = reader.messages(connections=conns)
     index = 0
     while True:
@@ -229,27 +260,36 @@ def _messages(reader: AnyReader, conns: list, where: str) -> Iterator[tuple[int,
         except StopIteration:
             return
         except READ_ERRORS as exc:
-            raise ReadError("unreadable", f"{where}: the log cannot be read after message {index - 1} of the "
-                            f"image topic: {type(exc).__name__}: {exc}") from exc
+            raise LogBroken(f"the log cannot be read after message {index - 1} of the image topic: "
+                            f"{type(exc).__name__}: {exc}") from exc
         yield index, conn, recv_ns, raw
         index += 1
 
 
+def _unusable(video: VideoDecoder | None, index: int, stamp_ns: int, reason: str, cause: str
+              ) -> list[Decoded | Failure]:
+    """A message that gives no packet or image: through the video decoder once there is one (a gap
+    in the stream taints what follows, and results stay in index order), else a Failure now."""
+    if video is not None:
+        return video.skip(index, stamp_ns, cause)
+    return [Failure(index, stamp_ns, reason, cause)]
+
+
 def iter_frames(reader: AnyReader, topic: str, wanted: np.ndarray, progress: bool = False, where: str = ""
                 ) -> Iterator[Decoded | Failure]:
-    """Decode ``topic`` of an open reader (see module docstring). ``wanted``: sorted message indices
-    whose pixels are needed; reading stops after the last of them. A reader failure part-way raises
-    ReadError after everything before it has been yielded."""
+    """Decode ``topic`` of an open reader (see module docstring), yielding in increasing index order.
+    ``wanted``: sorted message indices whose pixels are needed; reading stops after the last of them. A reader failure part-way raises
+    LogBroken after everything before it has been yielded."""
     if not len(wanted):
         return
     conns = [c for c in reader.connections if c.topic == topic]
     last = int(wanted[-1])
     wanted_set = set(wanted.tolist())
     video: VideoDecoder | None = None
-    error: ReadError | None = None
+    error: LogBroken | None = None
     bar = tqdm(total=last + 1, unit="frame", desc=f"video {where or topic}", disable=not progress)
     try:
-        for index, conn, recv_ns, raw in _messages(reader, conns, where or topic):
+        for index, conn, recv_ns, raw in _messages(reader, conns):
             if index > last:
                 break
             bar.update(1)
@@ -258,15 +298,15 @@ def iter_frames(reader: AnyReader, topic: str, wanted: np.ndarray, progress: boo
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except READ_ERRORS as exc:
-                yield Failure(index, int(recv_ns), "corrupt_frame", f"frame {index}: message does not deserialise "
-                              f"({type(exc).__name__}: {exc})")
+                yield from _unusable(video, index, int(recv_ns), "corrupt_frame",
+                                     f"frame {index}: message does not deserialise ({type(exc).__name__}: {exc})")
                 continue
             stamp = _stamp_ns(msg, recv_ns)
             if conn.msgtype == VIDEO_TYPE:
                 codec = VIDEO_CODECS.get(str(msg.format).lower())
                 if codec is None:
-                    yield Failure(index, stamp, "wrong_schema", f"video format {msg.format!r} is not supported "
-                                  f"(supported: {sorted(VIDEO_CODECS)})")
+                    yield from _unusable(video, index, stamp, "wrong_schema", f"video format {msg.format!r} is not "
+                                         f"supported (supported: {sorted(VIDEO_CODECS)})")
                     continue
                 video = video or VideoDecoder(codec)
                 yield from video.send(index, stamp, bytes(msg.data))
@@ -274,7 +314,7 @@ def iter_frames(reader: AnyReader, topic: str, wanted: np.ndarray, progress: boo
                 yield decode_still(index, stamp, bytes(msg.data))
             else:
                 yield decode_raw(index, stamp, msg)
-    except ReadError as exc:
+    except LogBroken as exc:
         error = exc
     finally:
         bar.close()

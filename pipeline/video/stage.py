@@ -33,9 +33,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.atomic import temp_path, write_parquet_atomic
 from pipeline.ingest.raw import Problem
 from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
-from pipeline.video.decode import Decoded, Failure, ReadError, image_topic, iter_frames, open_reader
+from pipeline.video.decode import Decoded, Failure, LogBroken, ReadError, image_topic, iter_frames, open_reader
 from pipeline.video.undistort import MapCache, RemapPlan
 from pipeline.video.view import TargetView, default_view
 from schemas.registry import DatasetDef
@@ -96,14 +97,12 @@ class _EpisodeFrames:
         self.t_ns = timeline.column("t_ns").to_numpy()[keep]
         self.offset_ns = timeline.column("frame_offset_ns").to_numpy()[keep]
         self.frame_index = fi[keep].astype(np.int64)
-        t_all = timeline.column("t_ns").to_numpy()
-        self.t_span_ns = (int(t_all.min()), int(t_all.max())) if len(t_all) else (None, None)
         self.jpeg: list[bytes | None] = [None] * len(keep)
         self.failure: list[Failure | None] = [None] * len(keep)
         self.rows = 0
         self._resolved_after = np.maximum.accumulate(self.frame_index) if len(keep) else self.frame_index
         self._next = 0
-        self._tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        self._tmp = temp_path(path)
         self._writer: pq.ParquetWriter | None = None
 
     def advance(self, processed_index: int) -> None:
@@ -132,6 +131,12 @@ class _EpisodeFrames:
             self.jpeg[k] = None  # written: free the bytes
         self._next = upto
 
+    def discard(self) -> None:
+        """Drop the partial file (the stage failed part-way)."""
+        if self._writer is not None:
+            self._writer.close()
+        self._tmp.unlink(missing_ok=True)
+
     def close(self) -> int:
         """Write what is left and rename into place; returns the row count."""
         self._flush(len(self.tick))
@@ -144,10 +149,8 @@ class _EpisodeFrames:
 
 
 def write_empty_frames(path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(conform(pa.Table.from_pylist([], schema=schema_for("frames")), "frames"), tmp, compression="zstd")
-    os.replace(tmp, path)
+    """A FRAMES file with no rows (atomically), for an episode that got no frame."""
+    write_parquet_atomic(conform(pa.Table.from_pylist([], schema=schema_for("frames")), "frames"), path)
 
 
 class _Rows:
@@ -169,11 +172,11 @@ class _Rows:
 def _span_detail(source: str, failures: list[Failure], n_ticks: int | None) -> str:
     """'<source>: source frames a..b (stamps ..) unusable, <what was lost>: <causes>'."""
     first, last = failures[0], failures[-1]
+    stamps = "stamps unknown" if first.stamp_ns is None else f"stamps {first.stamp_ns}..{last.stamp_ns} ns"
     causes = list(dict.fromkeys(f.cause for f in failures))
     why = "; ".join(causes[:2]) + (f"; and {len(causes) - 2} more" if len(causes) > 2 else "")
     what = f"{n_ticks} tick(s) lost their frame" if n_ticks is not None else "no tick uses them"
-    return (f"{source}: source frames {first.index}..{last.index} (stamps {first.stamp_ns}..{last.stamp_ns} ns) "
-            f"unusable, {what}: {why}")
+    return f"{source}: source frames {first.index}..{last.index} ({stamps}) unusable, {what}: {why}"
 
 
 def _episode_problems(source: str, ep: _EpisodeFrames) -> list[Problem]:
@@ -229,8 +232,9 @@ def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_d
         write_empty_frames(paths[ep_id])
         t = timeline.column("t_ns").to_numpy()
         rows.append((ep_id, Problem(reason, detail, int(t.min()) if len(t) else None, int(t.max()) if len(t) else None)))
+    lost = sum(int((tl.column("frame_index").to_numpy() >= 0).sum()) for _, tl in episodes)
     return VideoResult({ep: 0 for ep in paths}, paths, view_id, [p for _, p in rows], _quarantine(source, rows),
-                       {"source": source, "episodes": len(paths), "frames": 0, "lost_ticks": None})
+                       {"source": source, "episodes": len(paths), "frames": 0, "lost_ticks": lost})
 
 
 def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[tuple[str, pa.Table]],
@@ -245,26 +249,32 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
     log_path, out_dir = Path(log_path), Path(out_dir)
     source = source or log_path.name
     cache = cache if cache is not None else MapCache()
-    started = time.perf_counter()
+    started, misses_before = time.perf_counter(), cache.misses
     try:
         if calibration_path is None:
             raise CalibrationError(f"{source}: no calibration file given")
         calibration = load_calibration(calibration_path)
     except CalibrationError as exc:
         return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
-    view = view or default_view(calibration.camera)
-    topics = dataset.topics.get("video") or dataset.topics.get("image") or ()
+    view = view if view is not None else default_view(calibration.camera)
+    # Ingest's rule: the first present 'video' topic, else the first present 'image' topic.
+    topics = tuple(dataset.topics.get("video", ())) + tuple(dataset.topics.get("image", ()))
     try:
         reader = open_reader(log_path, source)
     except ReadError as exc:
         return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
     try:
         try:
-            topic = image_topic(reader, tuple(topics), source)
+            topic = image_topic(reader, topics, source)
         except ReadError as exc:
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
         eps = [_EpisodeFrames(ep_id, tl, out_dir / "frames" / f"{ep_id}.parquet", view) for ep_id, tl in episodes]
-        unused = _stream(reader, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
+        try:
+            unused = _stream(reader, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
+        except BaseException:
+            for ep in eps:
+                ep.discard()
+            raise
     finally:
         reader.close()
     rows = [(ep.episode_id, p) for ep in eps for p in _episode_problems(source, ep)]
@@ -272,7 +282,7 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
     counts = {ep.episode_id: ep.close() for ep in eps}
     lost = sum(f is not None for ep in eps for f in ep.failure)
     summary = {"source": source, "episodes": len(eps), "frames": sum(counts.values()), "lost_ticks": lost,
-               "seconds": round(time.perf_counter() - started, 3), "plans_built": cache.misses}
+               "seconds": round(time.perf_counter() - started, 3), "plans_built": cache.misses - misses_before}
     return VideoResult(counts, {ep.episode_id: ep.path for ep in eps}, view.view_id, [p for _, p in rows],
                        _quarantine(source, rows), summary)
 
@@ -311,9 +321,9 @@ def _stream(reader, topic: str, eps: list[_EpisodeFrames], calibration: Calibrat
                     eps[e].failure[r] = item
             for ep in eps:
                 ep.advance(item.index)
-    except ReadError as exc:  # the log breaks off: keep everything before it
-        cause = exc.detail
+    except LogBroken as exc:  # the log breaks off: keep everything before it
+        cause = exc.cause
     for i in wanted[wanted > last].tolist():
         for e, r in rows.at(i):
-            eps[e].failure[r] = Failure(i, 0, "unreadable", cause)
+            eps[e].failure[r] = Failure(i, None, "unreadable", cause)
     return unused

@@ -1,0 +1,136 @@
+"""Writing the anchor artefacts, atomically, and hashing the input they came from.
+
+``write_anchors(out_dir, fit, scales_m, evaluation=None, data_hash=None)`` writes into out_dir
+(e.g. build/<name>/anchors/):
+- anchors.npy: (K, T, 3) float64 anchors in normalised units (xy / s_d, θ / π);
+- anchors_m.npz: one (K, T, 3) array per dataset in metres and radians (xy * s_d, θ * π);
+- assignment.npz: ``constrained`` (N,) the size-constrained cluster of every sample, and, with an
+  evaluation, ``nearest`` (N,) its nearest anchor (the id the sample table stores);
+- anchors.json: K, dims, seed, size bounds, fit settings, data hash, metrics and the sha256 of
+  each file above.
+Every file goes to a temporary name in out_dir first and is then os.replace()d, so a reader sees
+either the old or the new file, never a partial one; anchors.json is written last.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .kmeans import AnchorFit
+from .metrics import AnchorEvaluation
+
+FORMAT_VERSION = 1
+HASH_ROWS = 65_536   # rows per hashed block; fixed, so the hash does not depend on chunking
+
+
+def _atomic_write(path: Path, data: bytes) -> str:
+    """Write bytes to path via a temporary file and os.replace; returns their sha256."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return hashlib.sha256(data).hexdigest()
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _block_digest(block: np.ndarray) -> bytes:
+    return hashlib.sha256(np.ascontiguousarray(block).tobytes()).digest()
+
+
+def trajectory_hash(X: Any) -> str:
+    """sha256 of an (N, ...) array's dtype, shape and values (numpy, or dask computed per
+    block); identical for the same values however the dask array is chunked."""
+    h = hashlib.sha256(f"{np.dtype(X.dtype).str}|{tuple(int(d) for d in X.shape)}".encode())
+    n = int(X.shape[0])
+    if hasattr(X, "dask"):
+        import dask
+
+        rows = X.rechunk({0: HASH_ROWS, **{a: -1 for a in range(1, X.ndim)}})
+        digests = dask.compute(*[dask.delayed(_block_digest)(b)
+                                 for b in rows.to_delayed().ravel()])
+    else:
+        digests = [_block_digest(X[s:s + HASH_ROWS]) for s in range(0, n, HASH_ROWS)]
+    for d in digests:
+        h.update(d)
+    return h.hexdigest()
+
+
+def anchors_in_metres(anchors: np.ndarray, scale_m: float) -> np.ndarray:
+    """(K, T, 3) anchors in metres and radians: xy * scale_m, θ * π."""
+    if not (scale_m > 0 and math.isfinite(scale_m)):
+        raise ValueError(f"scale must be a positive number of metres, got {scale_m}")
+    out = np.array(anchors, dtype=np.float64)
+    out[..., :2] *= scale_m
+    out[..., 2] *= np.pi
+    return out
+
+
+def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str, float],
+                  evaluation: AnchorEvaluation | None = None,
+                  data_hash: str | None = None) -> dict[str, Path]:
+    """Write the anchor artefacts of ``fit`` (see module docstring); returns name -> path.
+
+    scales_m: dataset id -> s_d, metres per normalised xy unit. data_hash: hash of the input
+    (e.g. ``trajectory_hash``), recorded in anchors.json.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if evaluation is not None and evaluation.nearest.shape != fit.labels.shape:
+        raise ValueError("evaluation and fit cover different numbers of samples")
+    metres = {str(name): anchors_in_metres(fit.anchors, float(s)) for name, s in scales_m.items()}
+    assignment = {"constrained": fit.labels}
+    if evaluation is not None:
+        assignment["nearest"] = evaluation.nearest
+    files = {"anchors.npy": _npy_bytes(fit.anchors), "anchors_m.npz": _npz_bytes(metres),
+             "assignment.npz": _npz_bytes(assignment)}
+    digests = {name: _atomic_write(out / name, data) for name, data in files.items()}
+    k, horizon = fit.anchors.shape[0], fit.anchors.shape[1]
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "k": k, "horizon": horizon,
+        "dims": "xy_theta" if fit.use_theta else "xy",
+        "feature_dim": int(fit.centers.shape[1]),
+        "units": {"anchors.npy": "normalised (xy / s_d, theta / pi)",
+                  "anchors_m.npz": "metres, radians (per dataset)"},
+        "seed": fit.seed,
+        "size_min": fit.size_min, "size_max": fit.size_max,
+        "n_samples": fit.n_samples, "n_fit": fit.n_fit,
+        "max_iter": fit.max_iter, "tol": fit.tol,
+        "iterations": fit.iterations, "converged": fit.converged,
+        "cost": fit.cost,
+        "cluster_size_min": int(fit.sizes.min()), "cluster_size_max": int(fit.sizes.max()),
+        "scales_m": {name: float(s) for name, s in scales_m.items()},
+        "data_hash": data_hash,
+        "metrics": None if evaluation is None else evaluation.metrics.to_dict(),
+        "files": digests,
+    }
+    text = json.dumps(meta, indent=2, sort_keys=True).encode()
+    _atomic_write(out / "anchors.json", text)
+    return {name: out / name for name in [*files, "anchors.json"]}

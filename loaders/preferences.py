@@ -1,0 +1,216 @@
+"""PyTorch loading of preference pairs (``preferences/pairs/*.parquet``, PREFERENCE_PAIRS rows).
+
+- :class:`PreferencePairs` (map-style ``Dataset``): pair i -> :class:`PreferenceSample`
+  ``(obs, x_plus, x_minus, h_plus, h_minus)``: ``obs`` uint8 [11, 3, 128, 352] (RGB, CHW, ticks
+  t-10 … t), ``x_plus`` / ``x_minus`` float32 [20, 3] (dx, dy, dθ in the robot frame at t; metres
+  and radians, or normalised — xy / scale clipped to [-1, 1], dθ / π — when ``scale_m`` is given),
+  ``h_plus`` / ``h_minus`` int64 (anchor ids, -1 = unassigned). Pairs are numbered in file-name
+  order, then row order; a pair is read from its Parquet row group (files are written with small
+  row groups), with a small per-process cache of row groups.
+- :class:`PreferenceLoader`: a ``DataLoader`` over it with a seeded shuffle, a rank split and
+  exact mid-epoch resume. Epoch e's order is a permutation of all pairs seeded by (seed, e); rank
+  r of R takes positions r, r+R, … of it (ranks differ by at most one pair; no padding, so every
+  pair is seen exactly once per epoch across ranks); its batches are consecutive runs of that
+  list, spread over the DataLoader's worker processes (each batch is fetched by one worker and
+  batches come back in order). ``state_dict()`` = (epoch, pairs the loop has received) plus what
+  it must match (data fingerprint, seed, shuffle, rank, world size); after ``load_state_dict``
+  iteration continues with exactly the batches an uninterrupted run would have given (same batch
+  size). A run to the end advances the epoch; an abandoned one (``break``) continues where it
+  stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+
+from pipeline.preferences_traj import normalize_traj
+from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
+
+_COLUMNS = ["context_frames", "x_plus_m", "x_minus_m", "h_plus", "h_minus"]
+_UNSUPPORTED = ("sampler", "batch_sampler", "shuffle", "drop_last", "persistent_workers")
+
+
+class PreferenceSample(NamedTuple):
+    """One pair (or, from :class:`PreferenceLoader`, a batch: each field stacked on a first axis)."""
+
+    obs: torch.Tensor
+    x_plus: torch.Tensor
+    x_minus: torch.Tensor
+    h_plus: torch.Tensor
+    h_minus: torch.Tensor
+
+
+def _pair_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
+    """Pair files: an explicit list, or a preferences folder (its ``pairs/``), or a folder of them."""
+    if isinstance(source, (str, Path)):
+        root = Path(source)
+        folder = root / "pairs" if (root / "pairs").is_dir() else root
+        return sorted(folder.glob("*.parquet"))
+    return [Path(p) for p in source]
+
+
+def decode_context(jpegs: Sequence[bytes], pair_id: str) -> torch.Tensor:
+    """11 JPEGs -> uint8 [11, 3, 128, 352] RGB; ValueError naming the pair if any is missing or wrong."""
+    if len(jpegs) != CONTEXT_FRAMES:
+        raise ValueError(f"pair {pair_id} has {len(jpegs)} context frames, expected {CONTEXT_FRAMES} "
+                         f"(were the pairs built without a frames folder?)")
+    out = np.empty((CONTEXT_FRAMES, 3, IMAGE_HEIGHT, IMAGE_WIDTH), np.uint8)
+    for i, jpeg in enumerate(jpegs):
+        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None or bgr.shape != (IMAGE_HEIGHT, IMAGE_WIDTH, 3):
+            raise ValueError(f"pair {pair_id}: context frame {i} does not decode to "
+                             f"{IMAGE_WIDTH}x{IMAGE_HEIGHT} RGB")
+        out[i] = bgr[:, :, ::-1].transpose(2, 0, 1)
+    return torch.from_numpy(out)
+
+
+class PreferencePairs(Dataset):
+    """Preference pairs of ``source`` (a preferences folder, a folder of pair files, or a list of
+    files); see the module docstring. ``cache_row_groups``: row groups held per process."""
+
+    def __init__(self, source: str | Path | Sequence[str | Path], *, scale_m: float | None = None,
+                 cache_row_groups: int = 4):
+        if scale_m is not None and not scale_m > 0:
+            raise ValueError(f"scale_m must be positive, got {scale_m}")
+        self.files = _pair_files(source)
+        self.scale_m, self.cache_row_groups = scale_m, cache_row_groups
+        where, ids, sizes = [], [], []
+        for f, path in enumerate(self.files):
+            meta = pq.ParquetFile(path).metadata
+            for g in range(meta.num_row_groups):
+                where += [(f, g, r) for r in range(meta.row_group(g).num_rows)]
+            ids += pq.read_table(path, columns=["pair_id"]).column("pair_id").to_pylist()
+            sizes.append(path.stat().st_size)
+        self._where = np.array(where, np.int64).reshape(-1, 3)
+        self.pair_ids: list[str] = ids
+        h = hashlib.sha256(repr(sizes).encode())
+        for pid in ids:
+            h.update(pid.encode() + b"\0")
+        self._fingerprint = h.hexdigest()[:16]
+        self._cache: OrderedDict = OrderedDict()
+        self._pid = os.getpid()
+
+    def fingerprint(self) -> str:
+        """Identity of the data (pair ids, order, file sizes): a resume state only fits the same."""
+        return self._fingerprint
+
+    def __len__(self) -> int:
+        return len(self._where)
+
+    def __getstate__(self) -> dict:
+        return self.__dict__ | {"_cache": OrderedDict()}  # open files stay in their process
+
+    def _row_group(self, f: int, g: int) -> dict:
+        if self._pid != os.getpid():  # forked into a worker: do not share the parent's open files
+            self._cache, self._pid = OrderedDict(), os.getpid()
+        key = (f, g)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        table = pq.ParquetFile(self.files[f]).read_row_group(g, columns=_COLUMNS)
+        self._cache[key] = {name: table.column(name) for name in _COLUMNS}
+        while len(self._cache) > self.cache_row_groups:
+            self._cache.popitem(last=False)
+        return self._cache[key]
+
+    def _traj(self, flat) -> torch.Tensor:
+        a = np.asarray(flat, np.float64).reshape(HORIZON_WAYPOINTS, 3)
+        return torch.from_numpy((normalize_traj(a, self.scale_m) if self.scale_m else a).astype(np.float32))
+
+    def __getitem__(self, i: int) -> PreferenceSample:
+        f, g, r = (int(v) for v in self._where[i])
+        cols = self._row_group(f, g)
+        return PreferenceSample(
+            decode_context(cols["context_frames"][r].as_py(), self.pair_ids[i]),
+            self._traj(cols["x_plus_m"][r].values.to_numpy()), self._traj(cols["x_minus_m"][r].values.to_numpy()),
+            torch.tensor(cols["h_plus"][r].as_py(), dtype=torch.int64),
+            torch.tensor(cols["h_minus"][r].as_py(), dtype=torch.int64))
+
+
+def rank_order(n: int, seed: int, epoch: int, rank: int, world_size: int, shuffle: bool = True) -> np.ndarray:
+    """Indices of the pairs rank ``rank`` of ``world_size`` visits in ``epoch``, in order."""
+    order = np.random.default_rng([seed, epoch]).permutation(n) if shuffle else np.arange(n)
+    return order[rank::world_size]
+
+
+def _resolve_rank(rank: int | None, world_size: int | None) -> tuple[int, int]:
+    """Explicit values win; otherwise torch.distributed's when initialised; otherwise (0, 1)."""
+    if (rank is None or world_size is None) and dist.is_available() and dist.is_initialized():
+        rank = dist.get_rank() if rank is None else rank
+        world_size = dist.get_world_size() if world_size is None else world_size
+    rank, world_size = rank or 0, world_size or 1
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} not in 0..{world_size - 1}")
+    return rank, world_size
+
+
+class PreferenceLoader:
+    """``DataLoader`` over a :class:`PreferencePairs` with seeded shuffle, rank split and exact
+    resume (module docstring). Yields :class:`PreferenceSample` batches. Extra keyword arguments go
+    to ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ...), except those that would change
+    which pairs come when."""
+
+    def __init__(self, dataset: PreferencePairs, batch_size: int = 32, *, seed: int = 0, shuffle: bool = True,
+                 rank: int | None = None, world_size: int | None = None, num_workers: int = 0, **kwargs):
+        bad = [k for k in _UNSUPPORTED if k in kwargs]
+        if bad:
+            raise ValueError(f"PreferenceLoader does not support {', '.join(bad)}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.dataset, self.batch_size, self.seed, self.shuffle = dataset, batch_size, seed, shuffle
+        self.rank, self.world_size = _resolve_rank(rank, world_size)
+        self.num_workers, self.kwargs = num_workers, kwargs
+        self._epoch, self._consumed = 0, 0
+
+    @property
+    def epoch(self) -> int:
+        return self._epoch
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch; another epoch than the current one starts from its beginning."""
+        if epoch != self._epoch:
+            self._epoch, self._consumed = epoch, 0
+
+    def order(self) -> np.ndarray:
+        """This rank's pair indices for the current epoch."""
+        return rank_order(len(self.dataset), self.seed, self._epoch, self.rank, self.world_size, self.shuffle)
+
+    def __len__(self) -> int:
+        """Batches per epoch on this rank."""
+        return -(-len(self.order()) // self.batch_size)
+
+    def state_dict(self) -> dict:
+        return {"epoch": self._epoch, "consumed": self._consumed, "seed": self.seed, "shuffle": self.shuffle,
+                "rank": self.rank, "world_size": self.world_size, "data": self.dataset.fingerprint()}
+
+    def load_state_dict(self, state: dict) -> None:
+        mine = self.state_dict()
+        for key in ("seed", "shuffle", "rank", "world_size", "data"):
+            if state[key] != mine[key]:
+                raise ValueError(f"resume state is for {key}={state[key]!r}, this loader has {mine[key]!r}")
+        consumed = int(state["consumed"])
+        if not 0 <= consumed <= len(rank_order(len(self.dataset), self.seed, int(state["epoch"]), self.rank,
+                                               self.world_size, self.shuffle)):
+            raise ValueError(f"malformed resume state: consumed={consumed}")
+        self._epoch, self._consumed = int(state["epoch"]), consumed
+
+    def __iter__(self) -> Iterator[PreferenceSample]:
+        rest = self.order()[self._consumed:].tolist()
+        batches = [rest[i:i + self.batch_size] for i in range(0, len(rest), self.batch_size)]
+        loader = DataLoader(self.dataset, batch_sampler=batches, num_workers=self.num_workers, **self.kwargs)
+        for batch in loader:
+            self._consumed += len(batch.h_plus)  # counted on receipt: prefetched batches are not consumed
+            yield batch
+        self._epoch, self._consumed = self._epoch + 1, 0

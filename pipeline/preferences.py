@@ -1,0 +1,416 @@
+"""Preferences stage: one fleet log with control mode -> (context, x+, x-) pairs from human
+interventions, an interventions table and counts of what was skipped.
+
+Inputs (:func:`extract_preferences`): the log (read through :mod:`pipeline.preferences_read`:
+control-mode and plan topics from ``DatasetDef.topics``), the ``episodes`` rows cut from it and
+their ``timeline`` tables (exact 20 Hz ticks; x_m, y_m, yaw_rad in odom), optionally the video
+stage's ``frames/<episode_id>.parquet`` folder, the K anchors (K, 20, 3; normalised) with the
+dataset scale, and a :class:`PreferenceConfig`.
+
+Pairs. Interventions are the debounced manual spans of the control-mode topic
+(:mod:`pipeline.preferences_interventions`). For each, in the episode whose ticks hold its start,
+the *start tick* is the first tick at or after the takeover; pair ticks are start tick + each of
+``pair_offsets_ticks`` that is still before the intervention's end. At pair tick t (robot frame
+at t, REP-103, metres / radians):
+
+- x- (``x_minus_m``): the policy's last plan stamped at or before the takeover, resampled at
+  t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences_traj.plan_trajectory`);
+- x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline;
+- ``plan_age_ns`` = t - plan stamp; ``h_plus`` / ``h_minus``: nearest anchors (-1 without anchors);
+- ``context_frames``: the JPEGs of ticks t-10 … t (empty when no frames folder is given).
+
+Skips are counted under the first failing check, in :data:`SKIP_REASONS` order: ``open_start``
+and ``outside_episode`` once per intervention, the others once per candidate tick; context
+frames are read last, only for candidates that passed every other check.
+
+Outputs (:func:`write_preferences`, all atomic, same inputs same bytes) under the preferences folder,
+per log ``KEY`` = :func:`log_key`: ``pairs/KEY.parquet`` (PREFERENCE_PAIRS, row groups of
+``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`pipeline.preferences_wds`),
+``interventions/KEY.parquet`` (:data:`INTERVENTIONS`), ``quarantine/KEY.parquet`` (QUARANTINE,
+stage "preferences") and ``summary/KEY.json`` (:meth:`PreferenceResult.summary`: counts, skips by
+reason, exposure, stage version). :func:`read_interventions` gathers a folder's interventions and
+exposure for :func:`pipeline.preferences_interventions.intervention_stats`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.atomic import temp_path, write_json_atomic, write_parquet_atomic
+from pipeline.ingest.raw import Problem
+from pipeline.preferences_interventions import (
+    Exposure, Intervention, detect_interventions, exposure_of,
+)
+from pipeline.preferences_read import LogStreams, Plan, read_log_streams
+from pipeline.preferences_traj import (
+    HORIZON_TICKS, ade_m, executed_trajectory, nearest_anchor, plan_covers, plan_trajectory,
+)
+from pipeline.preferences_wds import write_pairs_tar
+from schemas.registry import DatasetDef
+from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS
+from schemas.validate import conform, schema_for
+
+STAGE = "preferences"
+PREFERENCES_VERSION = "1"
+PAIRS_ROW_GROUP_ROWS = 16
+SKIP_REASONS = {
+    "open_start": "the log begins in manual: no takeover moment and no plan before it",
+    "outside_episode": "the start tick lies in no episode of the log (before, after or between episodes)",
+    "horizon_cut": "t+4.0 s lies beyond the episode's last tick",
+    "context_missing": "a context tick t-10..t is before the episode, not valid, or has no frame",
+    "no_plan": "no plan was published before the takeover (or the log has no plan topic)",
+    "stale_plan": "the last plan before the takeover is older than max_plan_age_s at t",
+    "plan_frame": "the plan is not in the odom frame, or its pose stamps do not increase",
+    "plan_short": "the plan's poses do not span t .. t+4.0 s",
+    "similar": "x+ and x- are nearly identical: ADE below min_ade_m",
+}
+CONTEXT_TICKS = CONTEXT_FRAMES - 1
+FrameReader = Callable[[str, np.ndarray], dict[int, bytes]]  # (episode_id, ticks) -> tick -> JPEG
+
+
+@dataclass(frozen=True)
+class PreferenceConfig:
+    """Stage parameters (SI units as named).
+
+    ``min_switch_s``: a control mode must persist this long to count (the topic has one-message
+    glitches of 0.1 s); ``pair_offsets_ticks``: pair ticks relative to each start tick (0 = the
+    takeover; later ones inside the intervention); ``max_plan_age_s``: older plans are stale;
+    ``min_ade_m``: pairs closer than this teach nothing; ``odom_frame``: the frame plans must be in
+    (that of the timelines); ``anchor_use_yaw``: anchor distance includes dθ/π."""
+
+    min_switch_s: float = 0.3
+    pair_offsets_ticks: tuple[int, ...] = (0,)
+    max_plan_age_s: float = 0.5
+    min_ade_m: float = 0.1
+    odom_frame: str = "odom"
+    anchor_use_yaw: bool = False
+
+    def __post_init__(self):
+        offsets = tuple(int(k) for k in self.pair_offsets_ticks)
+        object.__setattr__(self, "pair_offsets_ticks", offsets)  # a YAML list becomes a tuple
+        if not offsets or any(k < 0 for k in offsets) or list(offsets) != sorted(set(offsets)):
+            raise ValueError(f"pair_offsets_ticks must be ascending, unique, >= 0; got {offsets}")
+        if self.min_switch_s < 0 or self.max_plan_age_s <= 0 or self.min_ade_m < 0:
+            raise ValueError(f"invalid preference config {self}")
+
+    @property
+    def max_plan_age_ns(self) -> int:
+        return round(self.max_plan_age_s * 1e9)
+
+
+@dataclass(frozen=True)
+class PreferenceResult:
+    """Everything one log gave. ``skipped`` holds every reason of SKIP_REASONS (zeros included)."""
+
+    source: str
+    dataset: str
+    pairs: pa.Table  # PREFERENCE_PAIRS
+    interventions: pa.Table  # INTERVENTIONS
+    skipped: dict[str, int]
+    problems: pa.Table  # QUARANTINE, stage "preferences"
+    exposure: Exposure
+
+    def summary(self) -> dict:
+        return {"source": self.source, "dataset": self.dataset, "interventions": self.interventions.num_rows,
+                "pairs": self.pairs.num_rows, "skipped": dict(self.skipped), "problems": self.problems.num_rows,
+                "exposure": asdict(self.exposure), "version": PREFERENCES_VERSION}
+
+
+@dataclass(frozen=True)
+class WrittenFile:
+    """A file :func:`write_preferences` wrote: path relative to its folder, kind, rows."""
+
+    path: str
+    kind: str
+    rows: int
+
+
+@dataclass(frozen=True)
+class _Episode:
+    """One episode's row and timeline arrays (odom frame; yaw re-unwrapped)."""
+
+    row: dict
+    t_ns: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray
+    valid: np.ndarray
+
+    @staticmethod
+    def of(row: dict, timeline: pa.Table) -> _Episode:
+        t = timeline.column("t_ns").to_numpy()
+        ticks = timeline.column("tick").to_numpy()
+        if not np.array_equal(ticks, np.arange(len(t))) or np.any(np.diff(t) != TICK_NS):
+            raise ValueError(f"timeline of {row['episode_id']} is not that episode's exact 20 Hz grid of ticks 0..n-1")
+        col = lambda name: timeline.column(name).to_numpy().astype(np.float64)  # noqa: E731
+        return _Episode(row, t, col("x_m"), col("y_m"), np.unwrap(col("yaw_rad")),
+                        timeline.column("valid").to_numpy(zero_copy_only=False))
+
+    def start_tick(self, t_ns: int) -> int | None:
+        """First tick at or after ``t_ns``, if ``t_ns`` lies within the episode's span."""
+        if len(self.t_ns) == 0 or not self.t_ns[0] <= t_ns <= self.t_ns[-1]:
+            return None
+        return int(-(-(t_ns - self.t_ns[0]) // TICK_NS))
+
+
+@dataclass(frozen=True)
+class _Pair:
+    episode: _Episode
+    intervention_index: int
+    tick: int
+    x_plus_m: np.ndarray  # (20, 3)
+    x_minus_m: np.ndarray  # (20, 3)
+    plan_age_ns: int
+
+
+def log_key(dataset: str, source: str) -> str:
+    """File stem of a log's outputs: hash of dataset and source identity (dot- and slash-free)."""
+    return hashlib.sha256(f"{dataset}\0{source}".encode()).hexdigest()[:16]
+
+
+def _plan_usable(plan: Plan, odom_frame: str) -> bool:
+    return plan.frame_id == odom_frame and len(plan.t_ns) >= 2 and bool(np.all(np.diff(plan.t_ns) > 0))
+
+
+def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig
+              ) -> tuple[np.ndarray, np.ndarray, int] | str:
+    """x+, x- and plan age of a candidate at ``tick``, or the skip reason (checks in SKIP_REASONS order)."""
+    if tick + HORIZON_TICKS >= len(ep.t_ns):
+        return "horizon_cut"
+    if tick < CONTEXT_TICKS or not ep.valid[tick - CONTEXT_TICKS:tick + 1].all():
+        return "context_missing"
+    j = int(np.searchsorted(streams.plan_stamp_ns, iv.start_ns, side="right")) - 1
+    if j < 0:
+        return "no_plan"
+    t_ns, stamp = int(ep.t_ns[tick]), int(streams.plan_stamp_ns[j])
+    if t_ns - stamp > cfg.max_plan_age_ns:
+        return "stale_plan"
+    plan = streams.plans[stamp]  # a fresh plan is always kept by the reader (PlanKeeper)
+    if not _plan_usable(plan, cfg.odom_frame):
+        return "plan_frame"
+    if not plan_covers(plan.t_ns, t_ns):
+        return "plan_short"
+    x_plus = executed_trajectory(ep.x_m, ep.y_m, ep.yaw_rad, tick)
+    x_minus = plan_trajectory(plan.t_ns, plan.x_m, plan.y_m, plan.yaw_rad, t_ns,
+                              ep.x_m[tick], ep.y_m[tick], ep.yaw_rad[tick])
+    if ade_m(x_plus, x_minus) < cfg.min_ade_m:
+        return "similar"
+    return x_plus, x_minus, t_ns - stamp
+
+
+def _vectors(a: list[np.ndarray]) -> pa.FixedSizeListArray:
+    """(20, 3) arrays -> fixed-size list<float32, 60> rows (waypoint-major)."""
+    flat = np.asarray(a, np.float32).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), HORIZON_WAYPOINTS * 3)
+
+
+def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: np.ndarray,
+                 h_minus: np.ndarray) -> pa.Table:
+    rows = {
+        "pair_id": [f"{p.episode.row['episode_id']}_{p.intervention_index:03d}_{p.tick:06d}" for p in pairs],
+        "episode_id": [p.episode.row["episode_id"] for p in pairs],
+        "tick": pa.array([p.tick for p in pairs], pa.int32()),
+        "t_ns": pa.array([int(p.episode.t_ns[p.tick]) for p in pairs], pa.int64()),
+        "intervention_index": pa.array([p.intervention_index for p in pairs], pa.int32()),
+        "robot_instance": [p.episode.row["robot_instance"] for p in pairs],
+        "dataset_id": pa.array([p.episode.row["dataset_id"] for p in pairs], pa.int16()),
+        "embodiment_id": pa.array([p.episode.row["embodiment_id"] for p in pairs], pa.int16()),
+        "x_plus_m": _vectors([p.x_plus_m for p in pairs]),
+        "x_minus_m": _vectors([p.x_minus_m for p in pairs]),
+        "h_plus": pa.array(h_plus, pa.int16()), "h_minus": pa.array(h_minus, pa.int16()),
+        "plan_age_ns": pa.array([p.plan_age_ns for p in pairs], pa.int64()),
+        "context_frames": pa.array(list(frames), pa.list_(pa.binary())),
+    }
+    return conform(pa.table(rows), "preference_pairs")
+
+
+def _problems_table(source: str, problems: Sequence[Problem]) -> pa.Table:
+    rows = [{"source": source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": None,
+             "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for p in problems]
+    return conform(pa.Table.from_pylist(rows, schema=schema_for("quarantine")), "quarantine")
+
+
+def _assign(interventions: Sequence[Intervention], episodes: Sequence[_Episode]
+            ) -> list[tuple[_Episode, int, int] | None]:
+    """Per intervention: (episode holding its start, start tick, index within that episode) or None."""
+    out, count = [], {}
+    for iv in interventions:
+        hit = next(((ep, k) for ep in episodes if (k := ep.start_tick(iv.start_ns)) is not None), None)
+        if hit is None:
+            out.append(None)
+            continue
+        ep_id = hit[0].row["episode_id"]
+        out.append((hit[0], hit[1], count.get(ep_id, 0)))
+        count[ep_id] = count.get(ep_id, 0) + 1
+    return out
+
+
+def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_Episode, int, int] | None],
+                streams: LogStreams, cfg: PreferenceConfig, skipped: dict[str, int]) -> list[tuple[int, _Pair]]:
+    """Pairs passing every check but the frames, as (log index of the intervention, pair); counts
+    the others into ``skipped``."""
+    found = []
+    for n, (iv, where) in enumerate(zip(interventions, placed)):
+        if iv.open_start or where is None:
+            skipped["open_start" if iv.open_start else "outside_episode"] += 1
+            continue
+        ep, start_tick, index = where
+        for k in cfg.pair_offsets_ticks:
+            tick = start_tick + k
+            if tick < len(ep.t_ns) and ep.t_ns[tick] >= iv.end_ns:
+                break  # this and later offsets are past the intervention: not candidates
+            got = _evaluate(ep, tick, iv, streams, cfg)
+            if isinstance(got, str):
+                skipped[got] += 1
+            else:
+                found.append((n, _Pair(ep, index, tick, *got)))
+    return found
+
+
+def _with_frames(found: list[tuple[int, _Pair]], read_frames: FrameReader | None, skipped: dict[str, int]
+                 ) -> tuple[list[tuple[int, _Pair]], list[list[bytes]]]:
+    """The candidates whose 11 context frames exist, with them (one read per episode); without a
+    reader every candidate, with no frames."""
+    if read_frames is None:
+        return found, [[] for _ in found]
+    context = {id(p): np.arange(p.tick - CONTEXT_TICKS, p.tick + 1) for _, p in found}
+    jpegs: dict[str, dict[int, bytes]] = {}
+    for ep_id in dict.fromkeys(p.episode.row["episode_id"] for _, p in found):
+        ticks = np.unique(np.concatenate([context[id(p)] for _, p in found if p.episode.row["episode_id"] == ep_id]))
+        jpegs[ep_id] = read_frames(ep_id, ticks)
+    kept, frames = [], []
+    for n, pair in found:
+        have = jpegs[pair.episode.row["episode_id"]]
+        if any(int(t) not in have for t in context[id(pair)]):
+            skipped["context_missing"] += 1
+            continue
+        kept.append((n, pair))
+        frames.append([have[int(t)] for t in context[id(pair)]])
+    return kept, frames
+
+
+def _interventions_table(source: str, ids: Mapping, interventions: Sequence[Intervention],
+                         placed: Sequence[tuple[_Episode, int, int] | None], plan_stamp_ns: np.ndarray,
+                         n_pairs: np.ndarray) -> pa.Table:
+    rows = []
+    for n, (iv, where) in enumerate(zip(interventions, placed)):
+        j = int(np.searchsorted(plan_stamp_ns, iv.start_ns, side="right")) - 1
+        rows.append({
+            "source": source, "dataset_id": ids["dataset_id"], "embodiment_id": ids["embodiment_id"],
+            "robot_instance": ids["robot_instance"], "log_index": n,
+            "episode_id": where[0].row["episode_id"] if where else None,
+            "intervention_index": where[2] if where else None,
+            "start_ns": iv.start_ns, "end_ns": iv.end_ns, "duration_s": iv.duration_s,
+            "start_err_ns": iv.start_err_ns, "end_err_ns": iv.end_err_ns, "open_start": iv.open_start,
+            "open_end": iv.open_end, "plan_stamp_ns": int(plan_stamp_ns[j]) if j >= 0 and not iv.open_start else None,
+            "n_pairs": int(n_pairs[n])})
+    return conform(pa.Table.from_pylist(rows, schema=INTERVENTIONS), "interventions")
+
+
+def preferences_from_streams(streams: LogStreams, source: str, dataset: str, episodes_rows: Sequence[dict],
+                             timelines: Mapping[str, pa.Table], read_frames: FrameReader | None,
+                             anchors: np.ndarray | None, scale_m: float | None,
+                             cfg: PreferenceConfig = PreferenceConfig()) -> PreferenceResult:
+    """The stage on already-read streams (module docstring). ``read_frames(episode_id, ticks)``
+    returns the JPEGs it has of those ticks (None: pairs without frames); it is the only I/O."""
+    if anchors is not None and scale_m is None:
+        raise ValueError("anchors need the dataset scale_m they were normalised with")
+    episodes = [_Episode.of(row, timelines[row["episode_id"]]) for row in episodes_rows]
+    # A log without episodes has nothing to pair or weigh (ingest has quarantined it).
+    interventions = detect_interventions(streams.control_stamp_ns, streams.control_mode, cfg.min_switch_s) \
+        if episodes else []
+    placed = _assign(interventions, episodes)
+    skipped = dict.fromkeys(SKIP_REASONS, 0)
+    kept, frames = _with_frames(_candidates(interventions, placed, streams, cfg, skipped), read_frames, skipped)
+    pairs = [p for _, p in kept]
+    if anchors is not None and pairs:
+        h_plus = nearest_anchor(np.stack([p.x_plus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
+        h_minus = nearest_anchor(np.stack([p.x_minus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
+    else:
+        h_plus = h_minus = np.full(len(pairs), -1, np.int16)
+    n_pairs = np.bincount(np.array([n for n, _ in kept], np.int64), minlength=len(interventions))
+    ids = episodes_rows[0] if episodes_rows else {}
+    return PreferenceResult(
+        source, dataset, _pairs_table(pairs, frames, h_plus, h_minus),
+        _interventions_table(source, ids, interventions, placed, streams.plan_stamp_ns, n_pairs), skipped,
+        _problems_table(source, streams.problems),
+        exposure_of((timelines[r["episode_id"]] for r in episodes_rows), interventions))
+
+
+def frames_reader(frames_dir: Path) -> FrameReader:
+    """Reads the JPEGs of given ticks from ``frames_dir/<episode_id>.parquet`` (FRAMES schema),
+    touching only the row groups that hold them; a missing file has no frames."""
+    def read(episode_id: str, ticks: np.ndarray) -> dict[int, bytes]:
+        path = frames_dir / f"{episode_id}.parquet"
+        if not path.is_file():
+            return {}
+        table = pq.read_table(path, columns=["tick", "jpeg"], filters=[("tick", "in", [int(t) for t in ticks])])
+        return dict(zip(table.column("tick").to_pylist(), table.column("jpeg").to_pylist()))
+    return read
+
+
+def extract_preferences(log_path: Path, dataset_def: DatasetDef, episodes_rows: Sequence[dict],
+                        timelines: Mapping[str, pa.Table], frames_dir: Path | None, anchors: np.ndarray | None,
+                        scale_m: float | None, cfg: PreferenceConfig = PreferenceConfig()) -> PreferenceResult:
+    """Pairs, interventions, skip counts and problems of one log (module docstring).
+
+    ``episodes_rows``: the EPISODES rows (dicts) cut from this log, ``timelines`` their TIMELINE
+    tables by episode id; ``frames_dir``: the video stage's ``frames/`` folder or None; ``anchors``
+    (K, 20, 3) normalised with ``scale_m`` (m), or None (anchor ids -1). Streams are read on the
+    clock the episodes use. Never raises for bad input: an unreadable log or missing topic becomes
+    a problem row and yields what could be read."""
+    source = episodes_rows[0]["source"] if episodes_rows else Path(log_path).name
+    clock = "receive" if any(r["stamp_source"] == "receive" for r in episodes_rows) else "header"
+    streams = read_log_streams(Path(log_path), dataset_def, source, cfg.max_plan_age_ns, clock)
+    return preferences_from_streams(streams, source, dataset_def.name, episodes_rows, timelines,
+                                    frames_reader(Path(frames_dir)) if frames_dir is not None else None,
+                                    anchors, scale_m, cfg)
+
+
+def write_pairs_parquet(pairs: pa.Table, path: Path, row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> None:
+    """Write PREFERENCE_PAIRS rows atomically like :func:`pipeline.atomic.write_parquet_atomic`,
+    in row groups of ``row_group_rows`` so a loader reads one pair without the whole file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    pq.write_table(pairs, tmp, compression="zstd", row_group_size=row_group_rows)
+    os.replace(tmp, path)
+
+
+def write_preferences(result: PreferenceResult, out_dir: Path,
+                      row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> list[WrittenFile]:
+    """Write one log's outputs under ``out_dir`` (the preferences folder; layout in the module
+    docstring); returns what was written, paths relative to ``out_dir``."""
+    key = log_key(result.dataset, result.source)
+    out_dir = Path(out_dir)
+    files = [WrittenFile(f"pairs/{key}.parquet", "preference_pairs", result.pairs.num_rows),
+             WrittenFile(f"wds/{key}.tar", "wds", result.pairs.num_rows),
+             WrittenFile(f"interventions/{key}.parquet", "interventions", result.interventions.num_rows),
+             WrittenFile(f"quarantine/{key}.parquet", "quarantine", result.problems.num_rows),
+             WrittenFile(f"summary/{key}.json", "json", 1)]
+    write_pairs_parquet(result.pairs, out_dir / files[0].path, row_group_rows)
+    write_pairs_tar(result.pairs, out_dir / files[1].path)
+    write_parquet_atomic(result.interventions, out_dir / files[2].path)
+    write_parquet_atomic(result.problems, out_dir / files[3].path)
+    write_json_atomic(result.summary(), out_dir / files[4].path)
+    return files
+
+
+def read_interventions(out_dir: Path) -> tuple[pa.Table, Exposure]:
+    """Every log's interventions under a preferences folder (in file-name order) and their summed
+    exposure: the inputs of :func:`pipeline.preferences_interventions.intervention_stats`."""
+    out_dir = Path(out_dir)
+    tables = [pq.read_table(p) for p in sorted((out_dir / "interventions").glob("*.parquet"))]
+    table = conform(pa.concat_tables(tables), "interventions") if tables else INTERVENTIONS.empty_table()
+    exposure = Exposure()
+    for p in sorted((out_dir / "summary").glob("*.json")):
+        exposure += Exposure(**json.loads(p.read_text())["exposure"])
+    return table, exposure

@@ -1,0 +1,202 @@
+"""Read a log's control-mode and plan topics for preference pairs: the stage's only log I/O.
+
+:func:`read_log_streams` streams one ROS1 bag / rosbag2 directory / ``.mcap`` through rosbags'
+``AnyReader`` (chunk by chunk) over the topics ``DatasetDef.topics["control_mode"]`` and
+``["plan"]`` (first present wins) and returns a :class:`LogStreams`:
+
+- every control-mode message's time and mode (``fleet_msgs/msg/ControlMode`` ``mode``, or
+  ``std_msgs/msg/UInt8`` ``data``, which has no header and is timed by its receive time);
+- every plan's time (``nav_msgs/msg/Path`` header stamp), and the full poses of only the plans a
+  takeover can use (:class:`PlanKeeper`), so memory grows with the interventions, not the log.
+
+Clock: ``"header"`` uses header stamps (the timelines' clock); ``"receive"`` (a log whose episodes
+fell back to receive times) uses receive times, and a plan's pose times keep their offsets from
+its header stamp. Plan poses are in ``Path.header.frame_id`` (checked downstream against the
+odom frame), yaw from the quaternion (wrapped). Nothing raises for bad input: problems come back
+as :class:`~pipeline.ingest.raw.Problem` (reasons from ``schemas.tables.QUARANTINE_REASONS``).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.highlevel.anyreader import AnyReaderError
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+from rosbags.serde import SerdeError
+
+from pipeline.ingest.raw import Problem
+from schemas.registry import DatasetDef
+from schemas.tables import CONTROL_MANUAL
+
+CONTROL_TYPES = frozenset({"fleet_msgs/msg/ControlMode", "std_msgs/msg/UInt8"})
+PLAN_TYPES = frozenset({"nav_msgs/msg/Path"})
+_READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, OSError, ValueError, KeyError,
+                AssertionError, EOFError, IndexError)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One published plan: ``stamp_ns`` (its time), poses at ``t_ns`` in frame ``frame_id``."""
+
+    stamp_ns: int
+    frame_id: str
+    t_ns: np.ndarray  # int64
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray  # wrapped, as read
+
+
+@dataclass(frozen=True)
+class LogStreams:
+    """What the preferences stage needs from a log. Arrays sorted by time."""
+
+    control_stamp_ns: np.ndarray  # int64
+    control_mode: np.ndarray  # int8
+    plan_stamp_ns: np.ndarray  # int64, every plan
+    plans: dict[int, Plan]  # by stamp: the plans a takeover can use (see PlanKeeper)
+    topics: dict[str, str] = field(default_factory=dict)  # role -> topic used
+    problems: list[Problem] = field(default_factory=list)
+
+
+class PlanKeeper:
+    """Streaming filter that keeps exactly the plans a takeover can use.
+
+    A pair at tick t >= takeover uses the newest plan stamped before the takeover, and only if it
+    is at most ``lookback_ns`` older than t. The takeover lies after the message preceding a
+    manual message, so a plan matters only if its stamp is in [prev - lookback, s] for some manual
+    message at s whose preceding control message is at prev. Those intervals (merged) are kept;
+    plans are held briefly until no later control message can cover them. Assumes the control
+    topic's messages arrive in stamp order (one publisher); plans may arrive in any order."""
+
+    def __init__(self, lookback_ns: int):
+        self.lookback_ns = lookback_ns
+        self.kept: dict[int, Plan] = {}
+        self._pending: deque[Plan] = deque()
+        self._starts: list[int] = []  # merged intervals [start, end], ascending
+        self._ends: list[int] = []
+        self._prev_control: int | None = None
+
+    def _covered(self, stamp_ns: int) -> bool:
+        i = bisect.bisect_right(self._starts, stamp_ns) - 1
+        return i >= 0 and stamp_ns <= self._ends[i]
+
+    def on_plan(self, plan: Plan) -> None:
+        if self._covered(plan.stamp_ns):
+            self.kept[plan.stamp_ns] = plan
+        else:
+            self._pending.append(plan)
+
+    def on_control(self, stamp_ns: int, manual: bool) -> None:
+        if manual:
+            lo = (stamp_ns if self._prev_control is None else self._prev_control) - self.lookback_ns
+            if self._ends and lo <= self._ends[-1]:
+                self._ends[-1] = max(self._ends[-1], stamp_ns)
+            else:
+                self._starts.append(lo)
+                self._ends.append(stamp_ns)
+            still = deque()
+            for p in self._pending:
+                if self._covered(p.stamp_ns):
+                    self.kept[p.stamp_ns] = p
+                else:
+                    still.append(p)
+            self._pending = still
+        self._prev_control = stamp_ns
+        # Later manual messages reach back at most to this message minus the lookback.
+        horizon = stamp_ns - self.lookback_ns
+        self._pending = deque(p for p in self._pending if p.stamp_ns >= horizon)
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _yaw(q) -> float:
+    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
+
+
+def _plan(msg, recv_ns: int, clock: str) -> Plan:
+    stamp = _stamp_ns(msg.header.stamp)
+    shift = recv_ns - stamp if clock == "receive" else 0
+    poses = msg.poses
+    return Plan(stamp + shift, str(msg.header.frame_id),
+                np.array([_stamp_ns(p.header.stamp) + shift for p in poses], np.int64),
+                np.array([p.pose.position.x for p in poses], np.float64),
+                np.array([p.pose.position.y for p in poses], np.float64),
+                np.array([_yaw(p.pose.orientation) for p in poses], np.float64))
+
+
+def _select(available: dict[str, str], ds: DatasetDef, role: str, types: frozenset[str], source: str,
+            problems: list[Problem]) -> str | None:
+    """First configured topic of ``role`` present in the log, or None with a problem."""
+    candidates = ds.topics.get(role, ())
+    present = [t for t in candidates if t in available]
+    if not present:
+        problems.append(Problem("missing_topic", f"{source}: none of the {role} topics {list(candidates)} is in "
+                                f"the log (topics present: {sorted(available)})"))
+        return None
+    if available[present[0]] not in types:
+        problems.append(Problem("wrong_schema", f"{source}: topic {present[0]} has type {available[present[0]]}, "
+                                f"expected one of {sorted(types)}"))
+        return None
+    return present[0]
+
+
+def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_ns: int,
+                     clock: str = "header") -> LogStreams:
+    """Stream the control-mode and plan topics of one log (module docstring).
+
+    ``max_plan_age_ns``: the oldest plan (relative to a pair's tick) a pair may use; older plans'
+    poses are not kept. A log that cannot be opened, lacks the control-mode topic or breaks off
+    mid-way gives what was read plus a problem; a missing plan topic leaves ``plan_stamp_ns``
+    empty (every pair then lacks a plan) plus a problem."""
+    if clock not in ("header", "receive"):
+        raise ValueError(f"clock must be 'header' or 'receive', got {clock!r}")
+    problems: list[Problem] = []
+    control: list[tuple[int, int]] = []
+    plan_stamps: list[int] = []
+    keeper = PlanKeeper(max_plan_age_ns)
+    topics: dict[str, str] = {}
+    try:
+        reader = AnyReader([Path(log_path)])
+        reader.open()
+    except _READ_ERRORS as exc:
+        problems.append(Problem("unreadable", f"{source}: cannot open: {type(exc).__name__}: {exc}"))
+        return LogStreams(np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros(0, np.int64), {}, topics, problems)
+    last_recv = None
+    try:
+        available = {c.topic: c.msgtype for c in reader.connections}
+        for role, types in (("control_mode", CONTROL_TYPES), ("plan", PLAN_TYPES)):
+            topic = _select(available, ds, role, types, source, problems)
+            if topic is not None:
+                topics[role] = topic
+        conns = [c for c in reader.connections if c.topic in topics.values()]
+        if "control_mode" in topics:
+            try:
+                for conn, recv_ns, raw in reader.messages(connections=conns):
+                    last_recv = recv_ns
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    if conn.topic == topics["control_mode"]:
+                        has_header = hasattr(msg, "header")
+                        stamp = _stamp_ns(msg.header.stamp) if has_header and clock == "header" else recv_ns
+                        mode = int(msg.mode if has_header else msg.data)
+                        control.append((stamp, mode))
+                        keeper.on_control(stamp, mode == CONTROL_MANUAL)
+                    else:
+                        plan = _plan(msg, recv_ns, clock)
+                        plan_stamps.append(plan.stamp_ns)
+                        keeper.on_plan(plan)
+            except _READ_ERRORS as exc:
+                problems.append(Problem("unreadable", f"{source}: reading stopped after receive time {last_recv}: "
+                                        f"{type(exc).__name__}: {exc}; kept the messages before it", last_recv, None))
+    finally:
+        reader.close()
+    c = np.array(sorted(control), np.int64).reshape(-1, 2)
+    return LogStreams(c[:, 0].copy(), c[:, 1].astype(np.int8), np.sort(np.array(plan_stamps, np.int64)),
+                      keeper.kept, topics, problems)

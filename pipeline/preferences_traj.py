@@ -1,0 +1,101 @@
+"""Trajectory geometry of preference pairs: pure functions on numpy arrays, no I/O.
+
+Frames follow REP-103 (x forward, y left, θ counter-clockwise). A *trajectory* is the data
+contract's 4 s horizon: 20 waypoints (dx, dy, dθ) at t+0.2 … t+4.0 s, in the robot frame at t
+(metres, metres, radians; dθ continuous, i.e. unwrapped along the horizon). Times are integer
+nanoseconds on the log's stamp clock.
+
+- :func:`relative_poses`: odom-frame poses expressed in the robot frame of another pose;
+- :func:`executed_trajectory`: x+ from an episode's 20 Hz timeline (the poses at ticks t+4k);
+- :func:`plan_trajectory`: x- from a logged plan (odom-frame poses with times), linearly
+  interpolated in x, y and unwrapped yaw at t+0.2k s;
+- :func:`ade_m`: average displacement error between two trajectories (xy only);
+- :func:`normalize_traj` / :func:`nearest_anchor`: the dataset-scale normalisation of
+  ``pipeline.normalize`` (xy / scale clipped to [-1, 1], dθ / π) and nearest-anchor assignment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.tables import HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
+
+STRIDE_TICKS = TICK_HZ // WAYPOINT_HZ  # ticks between waypoints (4)
+HORIZON_TICKS = STRIDE_TICKS * HORIZON_WAYPOINTS  # t+4.0 s is tick t+80
+_PIECE_ROWS = 1024
+WAYPOINT_OFFSETS_NS = STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
+
+
+def relative_poses(x0_m: float, y0_m: float, yaw0_rad: float, x_m: np.ndarray, y_m: np.ndarray,
+                   yaw_rad: np.ndarray) -> np.ndarray:
+    """Odom-frame poses (x, y, yaw) in the robot frame at pose (x0, y0, yaw0): array (..., 3) of
+    (dx, dy, dθ) with dθ = yaw - yaw0 (the caller keeps yaw continuous with yaw0)."""
+    c, s = np.cos(yaw0_rad), np.sin(yaw0_rad)
+    dx, dy = np.asarray(x_m) - x0_m, np.asarray(y_m) - y0_m
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, np.asarray(yaw_rad) - yaw0_rad], axis=-1)
+
+
+def executed_trajectory(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, tick: int) -> np.ndarray:
+    """x+: the timeline's poses at ticks tick+4, …, tick+80 in the robot frame at ``tick``; (20, 3).
+
+    ``x_m``, ``y_m``, ``yaw_rad``: one episode's ticks 0..n-1 (odom frame, yaw unwrapped); the
+    caller checks that tick+80 < n."""
+    k = tick + STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
+    return relative_poses(x_m[tick], y_m[tick], yaw_rad[tick], x_m[k], y_m[k], yaw_rad[k])
+
+
+def plan_covers(plan_t_ns: np.ndarray, t_ns: int) -> bool:
+    """Whether a plan's pose times span [t, t+4.0 s], so x- needs no extrapolation."""
+    return len(plan_t_ns) >= 2 and plan_t_ns[0] <= t_ns and plan_t_ns[-1] >= t_ns + WAYPOINT_OFFSETS_NS[-1]
+
+
+def plan_trajectory(plan_t_ns: np.ndarray, plan_x_m: np.ndarray, plan_y_m: np.ndarray, plan_yaw_rad: np.ndarray,
+                    t_ns: int, x0_m: float, y0_m: float, yaw0_rad: float) -> np.ndarray:
+    """x-: the plan resampled at t+0.2 … t+4.0 s, in the robot frame at the pose (x0, y0, yaw0) the
+    robot had at ``t_ns``; (20, 3).
+
+    Plan poses are in the odom frame with strictly increasing times ``plan_t_ns`` that cover the
+    horizon (:func:`plan_covers`); yaw may be wrapped. Between poses, x, y and the unwrapped yaw are
+    interpolated linearly in time. dθ is continuous and starts from the plan's heading at t taken
+    within ±π of ``yaw0_rad`` (headings read from quaternions lose whole turns)."""
+    rel_s = (np.asarray(plan_t_ns, np.int64) - t_ns) * 1e-9  # relative first: epoch ns exceed float64 precision
+    yaw = np.unwrap(np.asarray(plan_yaw_rad, np.float64))
+    q_s = WAYPOINT_OFFSETS_NS * 1e-9
+    x, y, th = (np.interp(q_s, rel_s, v) for v in (plan_x_m, plan_y_m, yaw))
+    turns = np.round((np.interp(0.0, rel_s, yaw) - yaw0_rad) / (2 * np.pi))
+    return relative_poses(x0_m, y0_m, yaw0_rad, x, y, th - 2 * np.pi * turns)
+
+
+def ade_m(a: np.ndarray, b: np.ndarray) -> float:
+    """Average displacement error: mean over waypoints of the xy distance between two (20, 3)."""
+    return float(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]).mean())
+
+
+def normalize_traj(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
+    """(..., 20, 3) metres/radians -> normalised: dx, dy / scale_m clipped to [-1, 1]; dθ / π."""
+    out = np.array(traj_m, np.float64)
+    out[..., :2] = np.clip(out[..., :2] / scale_m, -1.0, 1.0)
+    out[..., 2] /= np.pi
+    return out
+
+
+def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False) -> np.ndarray:
+    """Id of the nearest anchor for each trajectory: int16 (N,).
+
+    ``traj_m``: (N, 20, 3) in metres/radians; ``anchors_norm``: (K, 20, 3) normalised anchors;
+    ``scale_m``: the dataset scale the anchors were normalised with. Distance: squared Euclidean
+    over the normalised xy of all 20 waypoints (plus dθ/π when ``use_yaw``), computed as a direct
+    difference (no expansion), so ids agree with the anchor stage's nearest assignment; ties go to
+    the lower id."""
+    anchors = np.asarray(anchors_norm, np.float64)
+    if anchors.ndim != 3 or anchors.shape[1:] != (HORIZON_WAYPOINTS, 3) or len(anchors) == 0:
+        raise ValueError(f"anchors must be (K, {HORIZON_WAYPOINTS}, 3) with K >= 1, got {anchors.shape}")
+    if not scale_m > 0:
+        raise ValueError(f"scale_m must be positive, got {scale_m}")
+    dims = 3 if use_yaw else 2
+    x = normalize_traj(np.asarray(traj_m, np.float64).reshape(-1, HORIZON_WAYPOINTS, 3), scale_m)
+    x, a = x[..., :dims].reshape(len(x), -1), anchors[..., :dims].reshape(len(anchors), -1)
+    out = np.empty(len(x), np.int16)
+    for s in range(0, len(x), _PIECE_ROWS):  # pieces bound the (rows, K, 40) difference block
+        out[s:s + _PIECE_ROWS] = ((x[s:s + _PIECE_ROWS, None, :] - a[None]) ** 2).sum(axis=2).argmin(axis=1)
+    return out

@@ -1,0 +1,441 @@
+"""Report stage: what is in a build, at a glance, as ``report/index.html`` with PNG plots and the
+numbers behind each plot as CSV / JSON beside it.
+
+``build_report(build_dir, out_dir=None, progress=False) -> dict`` reads the build's tables
+(queries in :mod:`pipeline.report_data`, polars lazy + streaming, so a build larger than memory is
+fine), draws the plots (:mod:`pipeline.report_plots`, matplotlib Agg, no global state) and writes
+the page (:mod:`pipeline.report_page`). Sections, in order:
+
+1. volume: hours, episodes, ticks, frames, samples per dataset / embodiment / robot / split
+2. motion: histograms of speed, yaw rate, 4 s path length and curvature per dataset; behaviour shares
+3. trajectories: a fan of sampled 4 s trajectories per dataset
+4. anchors: the K anchors in metres (every dataset's scale) and their usage
+5. normalisation: scales, extents and clip rates (stats/normalization.json)
+6. quarantine: rows by reason and by source
+7. interventions: human takeovers from the timelines' control mode; what preferences/ holds
+8. frames: frames per view and a contact sheet of undistorted frames per dataset
+
+A section whose inputs are absent says "not in this build" and picks them up once they exist.
+Output is deterministic (same build, same bytes: sorted queries, no timestamps, PNGs without
+software metadata) and every file is written atomically; files of a previous report that this one
+no longer makes (listed in its summary.json) are removed. The returned dict is also written as
+``summary.json``: build metadata, which inputs were present, each section's key numbers and the
+list of files.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import polars as pl
+from tqdm import tqdm
+
+from pipeline import report_data as rd
+from pipeline import report_plots as rp
+from pipeline.atomic import write_bytes_atomic, write_json_atomic
+from pipeline.labels import LabelConfig
+from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
+from schemas.tables import QUARANTINE_REASONS, TICK_HZ
+
+REPORT_VERSION = "1"
+FAN_SAMPLES_PER_DATASET = 150
+CONTACT_FRAMES_PER_DATASET = 12
+
+
+@dataclass(frozen=True)
+class Context:
+    """What every section reads: the build root, registry names, dataset colours, and the
+    per-episode and behaviour tables several sections share (None when not in the build)."""
+
+    root: Path
+    names: rd.Names
+    colours: dict
+    episodes: pl.DataFrame | None
+    behaviour: pl.DataFrame | None
+
+
+def _rows(df: pl.DataFrame | None) -> list[dict] | None:
+    return None if df is None else df.to_dicts()
+
+
+# --- sections -----------------------------------------------------------------------------------
+
+def volume_section(ctx: Context) -> Section:
+    """Hours, episodes, ticks, frames and samples per dataset, embodiment, robot instance, split."""
+    title = "Volume: hours, episodes, frames and samples"
+    if ctx.episodes is None:
+        return absent("volume", title, "How much data each dataset, embodiment, robot and split holds.",
+                      [rd.EPISODES])
+    if ctx.episodes.height == 0:
+        return Section("volume", title, "This build has no episodes.", summary={"present": True, "episodes": 0})
+    tables = {key: rd.volume_by(ctx.episodes, key) for key in rd.GROUP_KEYS}
+    missing = [p for p, col in ((rd.FRAMES, "frames"), (rd.SAMPLES, "samples"))
+               if ctx.episodes[col].null_count() == ctx.episodes.height]
+    intro = ("Hours are episode durations (20 Hz ticks / 20); frames are rows of frames/ (one undistorted "
+             "352x128 JPEG per tick that has a source frame); samples are rows of samples/ (one per tick with "
+             "full context and horizon). Columns of inputs not in this build are empty.")
+    plot = Plot("hours", rp.volume_figure(tables), "Hours per dataset, embodiment, robot instance and split; bars "
+                "are labelled with the episode count.", "bar charts of hours per grouping",
+                tuple(f"by_{k}" for k in tables))
+    return Section("volume", title, intro, (plot,),
+                   tuple(Table(f"by_{k}", f"Per {k.replace('_', ' ')}.", t) for k, t in tables.items()),
+                   summary={"present": True, "total": rd.volume_total(ctx.episodes),
+                            **{f"by_{k}": t.to_dicts() for k, t in tables.items()}},
+                   missing=tuple(missing))
+
+
+def motion_section(ctx: Context) -> Section:
+    """Speed, yaw-rate, path-length and curvature histograms per dataset, plus behaviour shares."""
+    title = "Motion: speeds, turns and stops"
+    ticks, samples = rd.timeline_motion(ctx.root), rd.sample_motion(ctx.root)
+    if ticks is None and samples is None:
+        return absent("motion", title, "Distributions of speed, yaw rate, 4 s path length and curvature.",
+                      [rd.TIMELINE, rd.SAMPLES])
+    sources = {"speed_mps": ticks, "yaw_rate_radps": ticks, "path_length_4s_m": samples, "curvature_radpm": samples}
+    hists = {q: rd.histogram(lf, q, rd.HISTOGRAMS[q], ctx.names) for q, lf in sources.items() if lf is not None}
+    stats = pl.concat([rd.quantity_stats(lf, qs, ctx.names) for lf, qs in
+                       ((ticks, ("speed_mps", "yaw_rate_radps")), (samples, ("path_length_4s_m", "curvature_radpm")))
+                       if lf is not None])
+    intro = (f"Speed and yaw rate over valid 20 Hz timeline ticks; 4 s path length is the polyline length from the "
+             f"robot through the 20 future waypoints of each sample; curvature is the heading change over those "
+             f"4 s divided by the path length, for samples moving at least {rd.CURVATURE_MIN_PATH_M} m. "
+             f"Histogram bins are fixed (see the CSVs); values beyond the range count in the outermost bins.")
+    plots = [Plot("histograms", rp.histograms_figure(hists, ctx.colours),
+                  "Share of each dataset's values per bin (each dataset sums to 1).",
+                  "histograms of speed, yaw rate, path length and curvature", tuple(f"hist_{q}" for q in hists))]
+    tables = [Table("stats", "Per dataset and quantity: count, mean, min and max.", stats)]
+    if ctx.behaviour is not None:
+        plots.append(Plot("behaviour_bars", rp.behaviour_figure(ctx.behaviour, ctx.colours),
+                          f"Share of samples flagged stationary, reversing, near an intervention (one starts within "
+                          f"the horizon) or clipped by normalisation; stopped ticks: valid ticks slower than "
+                          f"{rd.STOP_SPEED_MPS} m/s.", "bars of behaviour shares per dataset", ("behaviour",)))
+        tables.append(Table("behaviour", "Behaviour shares per dataset.", ctx.behaviour))
+    bins = {q: {"lo": s.lo, "width": s.width, "n": s.n} for q, s in rd.HISTOGRAMS.items() if q in hists}
+    missing = [p for p, lf in ((rd.TIMELINE, ticks), (rd.SAMPLES, samples)) if lf is None]
+    return Section("motion", title, intro, tuple(plots), tuple(tables),
+                   tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
+                   {"present": True, "stats": stats.to_dicts(), "behaviour": _rows(ctx.behaviour), "bins": bins},
+                   tuple(missing))
+
+
+def fan_section(ctx: Context) -> Section:
+    """A fan of sampled 4 s future trajectories per dataset, in metres."""
+    title = "Trajectories: a fan per dataset"
+    intro = (f"About {FAN_SAMPLES_PER_DATASET} samples per dataset, spread evenly over its rows; each line is the "
+             f"4 s future (20 waypoints at 5 Hz) in the robot frame at t, drawn from above (forward up, left left).")
+    if ctx.episodes is None or ctx.episodes["samples"].null_count() == ctx.episodes.height:
+        return absent("trajectories", title, intro, [rd.SAMPLES])
+    per_dataset = {int(d): int(n) for d, n in ctx.episodes.group_by("dataset_id").agg(pl.col("samples").sum())
+                   .sort("dataset_id").iter_rows() if n}
+    if not per_dataset:
+        return Section("trajectories", title, intro + " This build has no samples.",
+                       summary={"present": True, "samples_drawn": {}})
+    picked = rd.fan_samples(ctx.root, per_dataset, FAN_SAMPLES_PER_DATASET)
+    fans, rows = {}, []
+    for (dataset_id,), part in picked.group_by("dataset_id", maintain_order=True):
+        name = ctx.names.dataset(dataset_id)
+        traj = np.asarray(part["traj_m"].to_numpy(), np.float64).reshape(part.height, -1, 3)
+        fans[name] = traj
+        rows.append(pl.DataFrame({
+            "dataset": name, "episode_id": np.repeat(part["episode_id"].to_numpy(), traj.shape[1]),
+            "tick": np.repeat(part["tick"].to_numpy(), traj.shape[1]),
+            "waypoint": np.tile(np.arange(1, traj.shape[1] + 1), part.height),
+            # float32, as stored: the CSV stays short and exact
+            "x_m": traj[:, :, 0].ravel().astype(np.float32), "y_m": traj[:, :, 1].ravel().astype(np.float32),
+            "dyaw_rad": traj[:, :, 2].ravel().astype(np.float32)}))
+    plot = Plot("fan", rp.fan_figure(fans, ctx.colours), "Sampled 4 s trajectories per dataset (metres).",
+                "trajectory fans per dataset", ("fan_samples",))
+    return Section("trajectories", title, intro, (plot,), (), (Data("fan_samples", pl.concat(rows)),),
+                   {"present": True, "samples_drawn": {k: len(v) for k, v in fans.items()}})
+
+
+def _usage_matrix(usage: pl.DataFrame, k: int) -> dict[str, np.ndarray]:
+    """Per dataset (in table order), counts per anchor id 0..k-1."""
+    if usage["anchor_id"].max() >= k or usage["anchor_id"].min() < 0:
+        raise ValueError(f"anchor ids {usage['anchor_id'].min()}..{usage['anchor_id'].max()} outside 0..{k - 1}")
+    out: dict[str, np.ndarray] = {}
+    for (dataset,), part in usage.sort(["dataset", "anchor_id"]).group_by("dataset", maintain_order=True):
+        counts = np.zeros(k, np.int64)
+        counts[part["anchor_id"].to_numpy()] = part["count"].to_numpy()
+        out[dataset] = counts
+    return out
+
+
+def _evenness_table(matrix: dict[str, np.ndarray]) -> pl.DataFrame:
+    rows = [{"dataset": "all", **rd.usage_evenness(sum(matrix.values()))}]
+    rows += [{"dataset": d, **rd.usage_evenness(c)} for d, c in matrix.items()]
+    return pl.DataFrame(rows)
+
+
+def _anchor_meta_table(meta: dict) -> pl.DataFrame | None:
+    """anchors.json's top-level scalar entries (parameters, quality numbers) as key / value."""
+    rows = [{"key": k, "value": json.dumps(v)} for k, v in sorted(meta.items())
+            if isinstance(v, (str, int, float, bool)) or v is None]
+    return pl.DataFrame(rows, schema={"key": pl.String, "value": pl.String}) if rows else None
+
+
+def anchors_section(ctx: Context) -> Section:
+    """The anchors drawn in metres at every dataset's scale, and how evenly they are used."""
+    title = "Anchors: shapes and usage"
+    anchors = rd.load_anchors(ctx.root)
+    found = rd.anchor_usage(ctx.root, ctx.names)
+    intro = ("The anchors are normalised trajectories (dx/s_d, dy/s_d, dθ/π) shared by every dataset; in metres an "
+             "anchor is as long as the dataset's scale s_d makes it, so each is drawn once per dataset. Usage is "
+             "the number of samples assigned to each anchor.")
+    if anchors is None and found is None:
+        return absent("anchors", title, intro, [rd.ANCHORS, rd.ASSIGNMENT])
+    k = anchors.shape[0] if anchors is not None else int(found[0]["anchor_id"].max()) + 1
+    matrix = _usage_matrix(found[0], k) if found is not None else None
+    plots, tables, data, summary = [], [], [], {"present": True, "anchors": k}
+    if anchors is not None:
+        scales = rd.dataset_scales(ctx.root)
+        in_m = {d: rd.anchors_in_metres(anchors, s) for d, s in scales.items()} or {"normalised units": anchors}
+        geometry = pl.concat([pl.DataFrame({
+            "dataset": d, "anchor_id": np.repeat(np.arange(k), a.shape[1]),
+            "waypoint": np.tile(np.arange(1, a.shape[1] + 1), k),
+            "x_m": a[:, :, 0].ravel(), "y_m": a[:, :, 1].ravel(), "dyaw_rad": a[:, :, 2].ravel()})
+            for d, a in in_m.items()])
+        data.append(Data("geometry", geometry))
+        total = sum(matrix.values()) if matrix is not None else None
+        drawn_from = ("geometry", "usage") if matrix is not None else ("geometry",)
+        plots.append(Plot("grid", rp.anchors_grid_figure(in_m, total, ctx.colours),
+                          "Each anchor in metres at each dataset's scale (a colour per dataset; "
+                          + ("no stats/normalization.json, so in normalised units" if not scales else
+                             ", ".join(f"{d}: s = {s:.3g} m" for d, s in scales.items()))
+                          + "); n is the samples assigned to it.", "grid of anchor trajectories", drawn_from))
+        summary["scales_m"] = scales
+    if matrix is not None:
+        usage = found[0]
+        data.append(Data("usage", usage))
+        plots.append(Plot("usage_bars", rp.anchor_usage_figure(matrix, ctx.colours),
+                          f"Samples per anchor, stacked by dataset (from {found[1]}); the dashed line is even use.",
+                          "bar chart of samples per anchor", ("usage", "evenness")))
+        evenness = _evenness_table(matrix)
+        tables.append(Table("evenness", "How evenly the anchors are used: unused anchors, min / max samples per "
+                            "anchor, max / mean, coefficient of variation and entropy / log K (1 = even).", evenness))
+        summary.update(usage_source=found[1], evenness=evenness.to_dicts(),
+                       counts=[int(c) for c in sum(matrix.values())])
+    meta = rd.read_json(ctx.root, rd.ANCHORS_META)
+    meta_table = _anchor_meta_table(meta) if isinstance(meta, dict) else None
+    if meta_table is not None:
+        tables.append(Table("meta", "anchors/anchors.json (top-level values).", meta_table))
+    missing = [p for p, have in ((rd.ANCHORS, anchors is not None), (f"{rd.ASSIGNMENT} (or samples.anchor_id)",
+                                                                     matrix is not None)) if not have]
+    return Section("anchors", title, intro, tuple(plots), tuple(tables), tuple(data), summary, tuple(missing))
+
+
+def normalization_section(ctx: Context) -> Section:
+    """Per-dataset scales s_d, extents, and clip rates."""
+    title = "Normalisation: scales and clip rates"
+    intro = ("traj_norm = (dx/s_d, dy/s_d) clipped to [-1, 1] and dθ/π; s_d is a quantile of the 4 s extent "
+             "(max over waypoints of max(|dx|, |dy|)) unless configured. Clip rate: share of targets with "
+             "extent above s_d (stats/normalization.json); clipped samples: share of samples/ rows flagged clipped.")
+    clipped = ({r["dataset"]: r["clipped_share"] for r in ctx.behaviour.iter_rows(named=True)}
+               if ctx.behaviour is not None else {})
+    table = rd.normalization_table(ctx.root, clipped)
+    if table is None or table.height == 0:
+        return absent("normalisation", title, intro, [rd.NORMALIZATION])
+    plot = Plot("scale_bars", rp.normalization_figure(table, ctx.colours), "Scale s_d with the median and 99th "
+                "percentile of the extent; clip rates per dataset.", "bar charts of scales and clip rates",
+                ("scales",))
+    return Section("normalisation", title, intro, (plot,), (Table("scales", "Per dataset.", table),),
+                   summary={"present": True, "datasets": table.to_dicts()})
+
+
+def quarantine_section(ctx: Context) -> Section:
+    """Quarantined rows by stage and reason, and by source."""
+    title = "Quarantine: what was rejected and why"
+    intro = ("Every file or span a stage rejected, with its machine-readable reason; lost_s sums the rejected "
+             "spans that have a time range.")
+    tables = rd.quarantine_tables(ctx.root)
+    if tables is None:
+        return absent("quarantine", title, intro, [rd.QUARANTINE])
+    by_reason, by_source = tables
+    if by_reason.height == 0:
+        return Section("quarantine", title, intro + " Nothing was quarantined in this build.",
+                       summary={"present": True, "rows": 0, "by_reason": [], "by_source": []})
+    by_reason = by_reason.with_columns(pl.col("reason").replace_strict(QUARANTINE_REASONS, default="(unknown reason)",
+                                                                       return_dtype=pl.String).alias("meaning"))
+    plot = Plot("counts", rp.quarantine_figure(by_reason, by_source), "Quarantined rows by stage and reason, and "
+                "by source.", "bar charts of quarantined rows", ("by_reason", "by_source"))
+    return Section("quarantine", title, intro, (plot,),
+                   (Table("by_reason", "By stage and reason.", by_reason),
+                    Table("by_source", "By source, stage and reason.", by_source)),
+                   summary={"present": True, "rows": int(by_reason["rows"].sum()), "by_reason": by_reason.to_dicts(),
+                            "by_source": by_source.to_dicts()})
+
+
+def min_takeover_s(root: Path) -> float:
+    """The shortest manual run that counts as a takeover: the build's labels parameter, so the
+    report counts what near_intervention flags (default: the labels stage's)."""
+    params = (rd.read_json(root, "manifest.json") or {}).get("params", {})
+    return float((params.get("labels") or {}).get("min_intervention_s", LabelConfig().min_intervention_s))
+
+
+def _preferences_parts(ctx: Context) -> tuple[list[Table], dict]:
+    tables_in = rd.preference_tables(ctx.root)
+    if tables_in is None:
+        return [], {"present": False}
+    tables = [Table("preferences", "Tables in preferences/ (rows from the Parquet footers).", tables_in)]
+    pairs = rd.preference_pairs(ctx.root, ctx.names)
+    if pairs is not None:
+        tables.append(Table("pairs", "Preference pairs per robot: pairs, share whose x+ and x- have different "
+                            "anchors, mean age of the policy's plan at takeover.", pairs))
+    return tables, {"present": True, "tables": tables_in.to_dicts(), "pairs": _rows(pairs)}
+
+
+def interventions_section(ctx: Context) -> Section:
+    """Human interventions (manual control-mode runs in the timelines) and preferences/ contents."""
+    title = "Interventions and preference pairs"
+    min_s = min_takeover_s(ctx.root)
+    intro = (f"An intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual control mode in a "
+             f"timeline, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
+             f"shorter runs are control-topic glitches, counted apart. Duration: the run's length / 20 Hz. Rates "
+             f"are per hour of the episodes that record control mode.")
+    spans = rd.intervention_spans(ctx.root, ctx.episodes, min_s) if ctx.episodes is not None else None
+    pref_tables, pref_summary = _preferences_parts(ctx)
+    missing = [] if pref_summary["present"] else ["preferences/"]
+    if spans is None:
+        absent_inputs = [p for p in (rd.EPISODES, rd.TIMELINE) if not rd.input_files(ctx.root, p)]
+        return Section("interventions", title, intro, tables=tuple(pref_tables),
+                       summary={"present": False, "preferences": pref_summary},
+                       missing=tuple(absent_inputs + missing))
+    if not ctx.episodes["has_control_mode"].any():
+        return Section("interventions", title, intro + " No episode in this build records control mode.",
+                       tables=tuple(pref_tables), summary={"present": True, "interventions": 0,
+                                                           "preferences": pref_summary}, missing=tuple(missing))
+    by_robot = rd.interventions_by_robot(ctx.episodes, spans)
+    durations = rd.duration_histogram(spans)
+    plot = Plot("counts", rp.interventions_figure(by_robot, durations), "Interventions per robot instance and "
+                "the distribution of their durations (1 s bins; the last bin holds longer ones).",
+                "bar chart of interventions per robot and duration histogram", ("by_robot", "durations"))
+    takeovers = spans.filter(pl.col("kind") == "takeover")
+    summary = {"present": True, "min_takeover_s": min_s, "interventions": takeovers.height,
+               "manual_s": float(takeovers["duration_s"].sum()),
+               "glitches": int((spans["kind"] == "glitch").sum()), "by_robot": by_robot.to_dicts(),
+               "preferences": pref_summary}
+    return Section("interventions", title, intro, (plot,),
+                   (Table("by_robot", "Per robot instance.", by_robot), *pref_tables),
+                   (Data("spans", spans), Data("durations", durations)), summary, tuple(missing))
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", text)
+
+
+def _decode_rgb(jpeg: bytes, where: str) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{where}: frame JPEG does not decode")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def frames_section(ctx: Context) -> Section:
+    """Frames per dataset and view, and a contact sheet of undistorted frames per dataset."""
+    title = "Frames: example undistorted images"
+    intro = (f"Up to {CONTACT_FRAMES_PER_DATASET} frames per dataset from frames/, spread over its episodes (sorted "
+             f"by id), each from the middle of its share of the episode; titles give robot, episode and time.")
+    views = rd.frames_by_view(ctx.root, ctx.names) if ctx.episodes is not None else None
+    if views is None:
+        return absent("frames", title, intro, [rd.FRAMES])
+    if views.height == 0:
+        return Section("frames", title, intro + " frames/ holds no frames.",
+                       summary={"present": True, "by_view": [], "contact_sheets": {}})
+    plots, data, sheets = [], [], {}
+    robots = dict(ctx.episodes.select("episode_id", "robot_instance").iter_rows())
+    for dataset in dict.fromkeys(views["dataset"].to_list()):
+        picks = rd.contact_picks(ctx.episodes, dataset, CONTACT_FRAMES_PER_DATASET)
+        frames = rd.contact_frames(ctx.root, picks)
+        if not frames:
+            continue
+        images = [_decode_rgb(f["jpeg"], f"frames/{f['episode_id']}.parquet tick {f['tick']}") for f in frames]
+        titles = [f"{robots[f['episode_id']]} · {f['episode_id'][:8]} · {f['tick'] / TICK_HZ:.1f} s" for f in frames]
+        name = _slug(dataset)
+        listing = pl.DataFrame([{"dataset": dataset, "slot": i, "episode_id": f["episode_id"],
+                                 "robot_instance": robots[f["episode_id"]], "tick": f["tick"], "width": f["width"],
+                                 "height": f["height"], "jpeg_bytes": len(f["jpeg"])} for i, f in enumerate(frames)])
+        data.append(Data(f"picks_{name}", listing))
+        plots.append(Plot(f"sheet_{name}", rp.contact_sheet_figure(images, titles), f"{dataset}: undistorted frames.",
+                          f"contact sheet of {dataset} frames", (f"picks_{name}",)))
+        sheets[dataset] = len(frames)
+    return Section("frames", title, intro, tuple(plots),
+                   (Table("views", "Frames per dataset, target view and size.", views),), tuple(data),
+                   {"present": True, "by_view": views.to_dicts(), "contact_sheets": sheets})
+
+
+SECTIONS: tuple[Callable[[Context], Section], ...] = (
+    volume_section, motion_section, fan_section, anchors_section, normalization_section, quarantine_section,
+    interventions_section, frames_section)
+
+
+# --- assembly -----------------------------------------------------------------------------------
+
+def build_meta(root: Path) -> dict:
+    """Name, product, schema and code version from the build's manifest.json (name only without one)."""
+    manifest = rd.read_json(root, "manifest.json")
+    if manifest is None:
+        return {"name": root.name, "product": None, "schema_version": None, "fleetdata": None}
+    return {"name": manifest.get("build"), "product": manifest.get("product"),
+            "schema_version": manifest.get("schema_version"),
+            "fleetdata": manifest.get("code", {}).get("fleetdata")}
+
+
+def jsonable(value):
+    """Plain JSON values: numpy scalars to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def previous_files(out: Path) -> set[str]:
+    """Files a previous report in ``out`` wrote (from its summary.json), plain names only."""
+    try:
+        listed = json.loads((out / "summary.json").read_text()).get("files", [])
+    except (OSError, ValueError):
+        return set()
+    return {f for f in listed if isinstance(f, str) and "/" not in f and "\\" not in f and not f.startswith(".")}
+
+
+def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = False) -> dict:
+    """Write the report of ``build_dir`` into ``out_dir`` (default ``build_dir/report``):
+    index.html, PNG plots, CSV / JSON data, summary.json. Returns the summary dict.
+
+    Raises FileNotFoundError when ``build_dir`` is not a directory; every other input may be absent.
+    """
+    root = Path(build_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such build directory")
+    out = Path(out_dir) if out_dir is not None else root / "report"
+    names = rd.Names.from_registry()
+    ctx = Context(root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names))
+    sections = [fn(ctx) for fn in tqdm(SECTIONS, desc="report", unit="section", disable=not progress)]
+    files: dict[str, bytes] = {}
+    for s in sections:
+        files.update(s.files())
+    meta = build_meta(root)
+    present = rd.present_inputs(root)
+    summary = jsonable({"report_version": REPORT_VERSION, "build": meta, "inputs": present,
+                        "sections": {s.id: s.summary for s in sections},
+                        "files": sorted([*files, "index.html", "summary.json"])})
+    title = f"Dataset report: {meta['name']}"
+    line = " · ".join(f"{k} {v}" for k, v in meta.items() if k != "name" and v is not None)
+    files["index.html"] = render_page(title, line, {rd.INPUTS[k]: v for k, v in present.items()}, sections).encode()
+    stale = previous_files(out) - set(summary["files"])
+    for name, content in sorted(files.items()):
+        write_bytes_atomic(content, out / name)
+    write_json_atomic(summary, out / "summary.json")  # last: a complete summary means a complete report
+    for name in sorted(stale):
+        (out / name).unlink(missing_ok=True)
+    return summary

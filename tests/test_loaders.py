@@ -1,0 +1,315 @@
+"""Streaming loader: exactly-once across ranks and workers, exact resume, mixing, faults, exact tensors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
+from loaders.index import ChunkIndex, ShardRef
+from loaders.plan import epoch_plan
+from pipeline.shards import write_shards
+from pipeline.shards_synthetic import SyntheticEpisode, episode_id, write_synthetic
+
+FORMATS = ("wds", "parquet")
+# (dataset_id, embodiment_id) per episode: datasets 0, 1, 2; embodiments 0, 1.
+GROUPS = [(0, 0), (1, 1), (2, 1), (0, 0), (1, 1), (2, 1)]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Single-threaded torch in the test process, so it does not fight its own DataLoader workers."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def build(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("loader_build")
+    # Targets t = 10 .. n_ticks - 82 per episode; episode 2 loses frame 15, so its targets 15..25 go.
+    episodes = [SyntheticEpisode(episode_id(11, i), 105 + 5 * i, d, e, missing_ticks=(15,) if i == 2 else ())
+                for i, (d, e) in enumerate(GROUPS)]
+    write_synthetic(root, episodes, seed=11)
+    report = write_shards(root / "frames", root / "samples", root, "train", chunk_targets=8, shard_bytes=600_000)
+    assert len(report.shards) >= 8 and report.n_excluded == 11
+    return root
+
+
+@pytest.fixture(scope="module")
+def truth(build) -> dict:
+    """(episode_id, tick) -> source labels and decoded context, for every complete target."""
+    out = {}
+    for path in sorted((build / "samples").glob("*.parquet")):
+        frames = pq.read_table(build / "frames" / path.name)
+        jpeg = dict(zip(frames.column("tick").to_pylist(), frames.column("jpeg").to_pylist()))
+        for row in pq.read_table(path).to_pylist():
+            t = row["tick"]
+            if all(t - k in jpeg for k in range(11)):
+                out[(row["episode_id"], t)] = row | {"jpegs": [jpeg[k] for k in range(t - 10, t + 1)]}
+    return out
+
+
+def _keys(batches) -> list[tuple[str, int]]:
+    return [(e, int(t)) for b in batches for e, t in zip(b["episode_id"], b["tick"])]
+
+
+def _bits(a) -> np.ndarray:
+    return np.asarray(a, np.float32).reshape(-1).view(np.uint32)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_sample_exactly_once_with_2_ranks_x_2_workers(build, truth, fmt):
+    per_rank = []
+    for rank in range(2):
+        stream = ShardStream(str(build), fmt=fmt, rank=rank, world_size=2, config=StreamConfig(seed=3, buffer_chunks=4))
+        loader = ResumableLoader(stream, batch_size=4, num_workers=2)
+        per_rank.append(_keys(loader))
+        assert loader.epoch == 1 and loader.skipped == 0
+    seen = Counter(per_rank[0] + per_rank[1])
+    assert set(seen) == set(truth) and set(seen.values()) == {1}
+    assert abs(len(per_rank[0]) - len(per_rank[1])) <= 2  # at most one sample per worker slot
+
+
+def test_epochs_reshuffle_and_an_unshuffled_stream_is_in_index_order(build, truth):
+    stream = ShardStream(str(build), config=StreamConfig(seed=5))
+    e0, e1 = [(s["episode_id"], int(s["tick"])) for s in stream], [(s["episode_id"], int(s["tick"])) for s in stream]
+    assert stream.epoch == 2 and e0 != e1 and sorted(e0) == sorted(e1) == sorted(truth)
+    ordered = [(s["episode_id"], int(s["tick"])) for s in ShardStream(str(build), config=StreamConfig(shuffle=False))]
+    assert ordered == [(s["episode_id"], int(s["tick"])) for s in ChunkSamples(str(build), "train", fmt="wds")]
+
+
+@pytest.mark.parametrize("packed,stop_after", [(True, 3), (False, 8)])
+def test_resumed_loader_continues_exactly_as_the_uninterrupted_one(build, packed, stop_after):
+    def loader():
+        return ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=9, buffer_chunks=3)), batch_size=6,
+                               num_workers=2, packed=packed)
+
+    full = loader()
+    uninterrupted = _keys(full) + _keys(full)  # two epochs
+    first = loader()
+    head = []
+    for i, batch in enumerate(first):
+        head.append(batch)
+        if i + 1 == stop_after:
+            break
+    state = json.loads(json.dumps(first.state_dict()))  # a checkpoint survives serialisation
+    resumed = loader()
+    resumed.load_state_dict(state)
+    rest = _keys(resumed) + _keys(resumed)
+    assert _keys(head) + rest == uninterrupted
+
+
+def test_resume_in_process_and_with_mixing(build):
+    cfg = StreamConfig(seed=2, mix=MixConfig("dataset", {0: 1.0, 2: 3.0}, samples_per_epoch=200))
+    whole = [(s["episode_id"], int(s["tick"])) for s in ShardStream(str(build), config=cfg)]
+    assert len(whole) == 200
+    part = ShardStream(str(build), config=cfg)
+    it = iter(part)
+    head = [next(it) for _ in range(77)]  # past the end of dataset 0's first group-epoch
+    state = part.state_dict()
+    again = ShardStream(str(build), config=cfg)
+    again.load_state_dict(state)
+    assert [(s["episode_id"], int(s["tick"])) for s in head + list(again)] == whole
+
+
+def test_resume_state_must_fit(build):
+    a = ResumableLoader(ShardStream(str(build), rank=0, world_size=2), batch_size=4)
+    next(iter(a))
+    state = a.state_dict()
+    with pytest.raises(ValueError, match="world_size"):
+        ShardStream(str(build), rank=0, world_size=3).load_state_dict(state)
+    with pytest.raises(ValueError, match="plan"):
+        ShardStream(str(build), rank=0, world_size=2, config=StreamConfig(seed=1)).load_state_dict(state)
+    with pytest.raises(ValueError, match="same num_workers"):
+        ResumableLoader(ShardStream(str(build), rank=0, world_size=2), batch_size=4, num_workers=2).load_state_dict(state)
+
+
+def _fake_index(n_targets: list[int], shards: int, groups: list[int]) -> ChunkIndex:
+    n = len(n_targets)
+    z = np.zeros(n, np.int64)
+    shard = np.arange(n) % shards
+    return ChunkIndex(tuple(ShardRef(f"s{i}", "wds", "0", 0) for i in range(shards)), shard.astype(np.int32),
+                      z.astype(np.int32), np.asarray(n_targets, np.int32), np.asarray(groups, np.int16),
+                      np.asarray(groups, np.int16), z, z, z)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(1, 12), min_size=1, max_size=40), st.integers(1, 4), st.integers(1, 3),
+       st.integers(1, 5), st.booleans(), st.integers(0, 1000))
+def test_plans_partition_each_epoch_and_hold_at_most_the_pool(n_targets, shards, world, workers, drop, seed):
+    index = _fake_index(n_targets, shards, [0] * len(n_targets))
+    cfg = StreamConfig(seed=seed, buffer_chunks=3, drop_remainder=drop)
+    slots = world * workers
+    seen = Counter()
+    lengths = []
+    for slot in range(slots):
+        plan = epoch_plan(index, cfg, 4, slot, slots)
+        lengths.append(len(plan))
+        chunk = plan.visit_chunk[plan.visit]
+        seen.update(zip(chunk.tolist(), plan.target.tolist()))
+        last = {v: i for i, v in enumerate(plan.visit.tolist())}
+        first = {}
+        for i, v in enumerate(plan.visit.tolist()):
+            first.setdefault(v, i)
+        live = max((sum(first[v] <= i <= last[v] for v in first) for i in range(len(plan))), default=0)
+        assert live <= 3
+    everything = {(c, t) for c, n in enumerate(n_targets) for t in range(n)}
+    assert set(seen.values()) <= {1} and set(seen) <= everything
+    if drop:
+        assert len(set(lengths)) == 1 and sum(n_targets) - len(seen) < slots
+    else:
+        assert set(seen) == everything and max(lengths) - min(lengths) <= 1
+
+
+@pytest.mark.parametrize("by,weights", [("dataset", {0: 0.6, 1: 0.3, 2: 0.1}), ("embodiment", {0: 0.25, 1: 0.75})])
+def test_mixing_weights_are_met_within_sampling_error(build, by, weights):
+    stream = ShardStream(str(build), config=StreamConfig(seed=4, mix=MixConfig(by, weights, samples_per_epoch=20_000)))
+    group = stream.index.dataset_id if by == "dataset" else stream.index.embodiment_id
+    counts = Counter()
+    for slot in range(4):  # 2 ranks x 2 workers
+        plan = epoch_plan(stream.index, stream.config, 1, slot, 4)
+        counts.update(group[plan.visit_chunk[plan.visit]].tolist())
+    n = sum(counts.values())
+    assert n == 20_000
+    for g, w in weights.items():
+        p = w / sum(weights.values())
+        assert abs(counts[g] / n - p) < 4 * np.sqrt(p * (1 - p) / n), (g, counts)
+    # The samples actually yielded carry the planned group.
+    got = Counter(int(s[f"{by}_id"]) for _, s in zip(range(150), stream))
+    assert set(got) == set(weights)
+
+
+def test_mixing_names_unknown_groups(build):
+    with pytest.raises(ValueError, match=r"absent from the data"):
+        list(ShardStream(str(build), config=StreamConfig(mix=MixConfig("dataset", {7: 1.0}))))
+
+
+def _check_sample(sample: dict, truth: dict) -> None:
+    row = truth[(sample["episode_id"], int(sample["tick"]))]
+    for key, name in (("traj", "traj_norm"), ("traj_m", "traj_m"), ("vo", "vo"), ("goal", "goal_xy_m")):
+        assert np.array_equal(_bits(sample[key].cpu().numpy()), _bits(row[name])), key
+    assert _bits(sample["scale"].cpu().numpy()).tolist() == _bits(row["scale_m"]).tolist()
+    assert int(sample["anchor_id"]) == (-1 if row["anchor_id"] is None else row["anchor_id"])
+    assert bool(sample["anchor_mask"]) == (row["anchor_id"] is not None)
+    assert bool(sample["goal_gps"]) == (row["goal_source"] == "gps")
+    for flag in ("stationary", "reversing", "near_intervention", "clipped"):
+        assert bool(sample[flag]) == row[flag]
+    assert (int(sample["dataset_id"]), int(sample["embodiment_id"])) == (row["dataset_id"], row["embodiment_id"])
+    obs = np.stack([cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR_RGB).transpose(2, 0, 1)
+                    for j in row["jpegs"]])
+    assert sample["obs"].dtype == torch.uint8 and np.array_equal(sample["obs"].cpu().numpy(), obs)
+    assert sample["obs_mask"].all() and sample["traj_mask"].all()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_tensors_match_the_source_bit_for_bit(build, truth, fmt):
+    stream = ShardStream(str(build), fmt=fmt)
+    samples = list(stream)
+    assert len(samples) == len(truth)
+    for s in samples:
+        assert s["obs"].shape == (11, 3, 128, 352) and s["traj"].shape == (20, 3) and s["vo"].shape == (10, 3)
+        _check_sample(s, truth)
+
+
+def test_packed_and_collated_batches_are_identical(build, truth):
+    def batches(packed):
+        return list(ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=1)), batch_size=5,
+                                    num_workers=2, packed=packed))
+
+    packed, collated = batches(True), batches(False)
+    assert len(packed) == len(collated)
+    for p, c in zip(packed, collated):
+        assert set(p) == set(c)
+        for k in p:
+            if isinstance(p[k], torch.Tensor):
+                assert p[k].dtype == c[k].dtype and torch.equal(p[k], c[k]), k
+            else:
+                assert list(p[k]) == list(c[k]), k
+    for i in range(len(packed[0]["tick"])):
+        _check_sample({k: v[i] for k, v in packed[0].items()}, truth)
+
+
+def test_map_style_dataset_over_parquet(build, truth):
+    ds = ChunkSamples(str(build), "train")
+    assert len(ds) == len(truth)
+    picks = [0, 1, len(ds) // 2, len(ds) - 1]
+    for i in picks:
+        _check_sample(ds[i], truth)
+    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, num_workers=2,
+                                         generator=torch.Generator().manual_seed(0))
+    assert sorted(_keys(loader)) == sorted(truth)
+    with pytest.raises(IndexError):
+        ds[len(ds)]
+
+
+def test_fsspec_urls(build, truth):
+    stream = ShardStream(f"file://{build}/wds/train", config=StreamConfig(seed=1))
+    assert sorted((s["episode_id"], int(s["tick"])) for s in stream) == sorted(truth)
+
+
+def _broken_copy(build: Path, dst: Path, fmt: str, how: str) -> Path:
+    shutil.copytree(build / fmt, dst / fmt)
+    shard = sorted((dst / fmt / "train").glob("*.tar" if fmt == "wds" else "*.parquet"))[1]
+    data = bytearray(shard.read_bytes())
+    if how == "truncate":
+        data = data[: len(data) // 2]
+    else:  # flip bytes inside the first chunk's frames
+        for k in range(len(data) // 3, len(data) // 3 + 8):
+            data[k] ^= 0x5A
+    shard.write_bytes(bytes(data))
+    return shard
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("how", ["corrupt", "truncate"])
+def test_a_broken_shard_raises_an_error_naming_it(build, tmp_path, fmt, how):
+    shard = _broken_copy(build, tmp_path, fmt, how)
+    loader = ResumableLoader(ShardStream(str(tmp_path), fmt=fmt), batch_size=8, num_workers=2)
+    with pytest.raises(ShardReadError, match=shard.name):
+        list(loader)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_broken_shard_can_be_skipped_and_counted(build, tmp_path, truth, fmt):
+    shard = _broken_copy(build, tmp_path, fmt, "truncate")
+    stream = ShardStream(str(tmp_path), fmt=fmt, config=StreamConfig(on_error="skip"))
+    loader = ResumableLoader(stream, batch_size=8, num_workers=2)
+    keys = _keys(loader)
+    broken = next(i for i, s in enumerate(stream.index.shards) if s.url.endswith(shard.name))
+    lost = int(stream.index.n_targets[stream.index.shard == broken].sum())
+    assert lost > 0 and loader.skipped == lost
+    assert len(keys) == len(set(keys)) == len(truth) - lost and set(keys) <= set(truth)
+
+
+def test_train_tiny_reports_the_data_wait_share(build, capsys):
+    from loaders.examples.train_tiny import main
+
+    assert main(["--build", str(build), "--steps", "3", "--batch-size", "2", "--workers", "0", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["steps"] == 3 and 0.0 <= report["data_wait_share"] <= 1.0 and np.isfinite(report["final_loss"])
+
+
+def test_loader_bench_reports_every_ratio(build):
+    from pipeline.loader_bench import BenchConfig, run_bench
+
+    cfg = BenchConfig(workers=0, rounds=1, ours_samples=32, baseline_samples=16, batch_size=8)
+    result = run_bench(build_dir=build, cfg=cfg)
+    for key in ("ours_sps", "gnm_sps", "lerobot_sps", "ours_vs_gnm", "ours_vs_lerobot"):
+        assert result[key] > 0, key
+    assert result["data"]["samples"] == pa.concat_tables(
+        pq.read_table(p) for p in (build / "samples").glob("*.parquet")).num_rows - 11

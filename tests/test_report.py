@@ -1,0 +1,429 @@
+"""The dataset report: its numbers against an independent recomputation from the tables (pyarrow and
+numpy, no polars), missing inputs, determinism, and the page rendered in headless Chromium."""
+
+from __future__ import annotations
+
+import csv
+import html
+import json
+import re
+import shutil
+import subprocess
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from dags.runner import run_build
+from pipeline.report import build_report
+from schemas.registry import load_datasets, load_embodiments
+from schemas.tables import FRAMES, PREFERENCE_PAIRS, TICK_HZ
+from tests.faults import truncate
+
+DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
+DATASET = {d.id: d.name for d in load_datasets().values()}
+EMBODIMENT = {e.id: e.name for e in load_embodiments().values()}
+K = 64
+
+
+# --- fixtures: one real build (with a broken log), and a copy with frames, anchors and preferences ---
+
+def _spec(tmp: Path, sample_dir: Path, extra_root: Path) -> Path:
+    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]
+    sources.append({"dataset": "scand_jackal", "root": str(extra_root), "glob": "scand/jackal_*.bag",
+                    "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"})
+    path = tmp / "spec.yaml"
+    path.write_text(yaml.safe_dump({"name": "report-test", "sources": sources, "params": DEMO_SPEC["params"]}))
+    return path
+
+
+def _add_frames(root: Path) -> None:
+    """FRAMES tables: a 352x128 JPEG for every 5th tick that has a source frame."""
+    for tl_path in sorted((root / "timeline").glob("*.parquet")):
+        tl = pq.read_table(tl_path, columns=["tick", "t_ns", "frame_index", "frame_offset_ns"]).to_pylist()
+        rows = []
+        for r in tl:
+            if r["frame_index"] < 0 or r["tick"] % 5:
+                continue
+            img = np.full((128, 352, 3), (40 + r["tick"] % 200, 120, 200), np.uint8)
+            cv2.putText(img, f"{tl_path.stem[:6]} {r['tick']}", (10, 70), cv2.FONT_HERSHEY_SIMPLEX, 1.0,
+                        (255, 255, 255))
+            rows.append({"episode_id": tl_path.stem, "tick": r["tick"], "t_ns": r["t_ns"],
+                         "frame_offset_ns": r["frame_offset_ns"], "jpeg": cv2.imencode(".jpg", img)[1].tobytes(),
+                         "width": 352, "height": 128, "view_id": "view-test"})
+        (root / "frames").mkdir(exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(rows, schema=FRAMES), root / "frames" / tl_path.name)
+
+
+def _samples(root: Path, columns: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Per episode id, the named samples columns as numpy (fixed-size lists as 2-D arrays)."""
+    out = {}
+    for f in sorted((root / "samples").glob("*.parquet")):
+        t = pq.read_table(f, columns=columns)
+        out[f.stem] = {c: (t.column(c).combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1)
+                           if pa.types.is_fixed_size_list(t.schema.field(c).type) else t.column(c).to_numpy())
+                       for c in columns}
+    return out
+
+
+def _add_anchors(root: Path) -> None:
+    """K anchors taken from evenly spaced samples' traj_norm; every sample assigned to its nearest."""
+    s = _samples(root, ["tick", "traj_norm"])
+    ids = np.concatenate([np.full(len(v["tick"]), e) for e, v in s.items()])
+    ticks = np.concatenate([v["tick"] for v in s.values()])
+    x = np.concatenate([v["traj_norm"] for v in s.values()]).astype(np.float64)
+    anchors = x[np.linspace(0, len(x) - 1, K).astype(int)]
+    nearest = ((x[:, None, :] - anchors[None]) ** 2).sum(-1).argmin(1)
+    (root / "anchors").mkdir()
+    np.save(root / "anchors/anchors.npy", anchors.reshape(K, 20, 3).astype(np.float32))
+    (root / "anchors/anchors.json").write_text(json.dumps({"k": K, "method": "test", "inertia": 1.5}))
+    pq.write_table(pa.table({"episode_id": ids, "tick": pa.array(ticks, pa.int32()),
+                             "anchor_id": pa.array(nearest, pa.int16())}), root / "anchors/assignment.parquet")
+
+
+def _add_preferences(root: Path) -> None:
+    eps = [e for e in pq.read_table(root / "episodes.parquet").to_pylist() if e["has_control_mode"]]
+    rows = [{"pair_id": f"{e['episode_id']}_0_{j}", "episode_id": e["episode_id"], "tick": 100 + j, "t_ns": 0,
+             "intervention_index": 0, "robot_instance": e["robot_instance"], "dataset_id": e["dataset_id"],
+             "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_minus_m": [0.1] * 60, "h_plus": j,
+             "h_minus": 1, "plan_age_ns": 100_000_000 * (j + 1), "context_frames": [b"jpeg"] * 11}
+            for e in eps for j in range(3)]
+    (root / "preferences/pairs").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows, schema=PREFERENCE_PAIRS), root / "preferences/pairs/part-000000.parquet")
+    # a table without schema metadata: named after its file
+    pq.write_table(pa.table({"episode_id": ["a", "b"], "start_tick": [1, 2]}),
+                   root / "preferences/interventions.parquet")
+
+
+@pytest.fixture(scope="module")
+def builds(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
+    """(plain: what the pipeline builds today; full: plain plus frames/, anchors/, preferences/)."""
+    tmp = tmp_path_factory.mktemp("report")
+    extra = tmp / "extra"
+    (extra / "scand").mkdir(parents=True)
+    truncate(sample_dir / "scand/jackal_000.bag", extra / "scand/jackal_666.bag", 0.6)  # -> quarantine
+    shutil.copytree(sample_dir / "calibration", extra / "calibration")
+    plain = tmp / "plain"
+    # threads, not processes: a small build does not pay for starting worker processes
+    assert not run_build(_spec(tmp, sample_dir, extra), plain, workers=2, progress=False, processes=False).failed
+    full = tmp / "full"
+    shutil.copytree(plain, full)
+    _add_frames(full)
+    _add_anchors(full)
+    _add_preferences(full)
+    return plain, full
+
+
+@pytest.fixture(scope="module")
+def plain_report(builds) -> dict:
+    return build_report(builds[0])
+
+
+@pytest.fixture(scope="module")
+def full_report(builds) -> dict:
+    return build_report(builds[1])
+
+
+def _csv(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _episodes(root: Path) -> list[dict]:
+    return pq.read_table(root / "episodes.parquet").to_pylist()
+
+
+def _rows_per_episode(root: Path, folder: str) -> dict[str, int]:
+    return {f.stem: pq.read_metadata(f).num_rows for f in sorted((root / folder).glob("*.parquet"))}
+
+
+# --- the numbers -------------------------------------------------------------------------------
+
+def test_volume_equals_the_tables(builds, full_report):
+    root = builds[1]
+    frames, samples = _rows_per_episode(root, "frames"), _rows_per_episode(root, "samples")
+    groupings = {"dataset": lambda e: DATASET[e["dataset_id"]], "embodiment": lambda e: EMBODIMENT[e["embodiment_id"]],
+                 "robot_instance": lambda e: e["robot_instance"], "split": lambda e: e["split"]}
+    for key, of in groupings.items():
+        expected = defaultdict(lambda: Counter())
+        for e in _episodes(root):
+            g = expected[of(e)]
+            g["episodes"] += 1
+            g["seconds"] += e["duration_s"]
+            g["ticks"] += e["n_ticks"]
+            g["frames"] += frames.get(e["episode_id"], 0)
+            g["samples"] += samples.get(e["episode_id"], 0)
+        got = {r[key]: r for r in full_report["sections"]["volume"][f"by_{key}"]}
+        assert set(got) == set(expected)
+        for name, g in expected.items():
+            r = got[name]
+            assert (r["episodes"], r["ticks"], r["frames"], r["samples"]) == (g["episodes"], g["ticks"], g["frames"],
+                                                                              g["samples"])
+            assert r["hours"] == pytest.approx(g["seconds"] / 3600, rel=1e-12)
+        on_disk = {r[key]: r for r in _csv(root / f"report/volume-by_{key}.csv")}
+        assert {n: int(r["samples"]) for n, r in on_disk.items()} == {n: g["samples"] for n, g in expected.items()}
+    total = full_report["sections"]["volume"]["total"]
+    assert total["frames"] == sum(frames.values()) and total["samples"] == sum(samples.values())
+
+
+def _motion_values(root: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Per quantity and dataset name, the values the report histograms, recomputed with numpy."""
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    out: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for f in sorted((root / "timeline").glob("*.parquet")):
+        t = pq.read_table(f, columns=["v_mps", "w_radps", "valid"])
+        valid = t.column("valid").to_numpy(zero_copy_only=False)
+        out["speed_mps"][ds[f.stem]].append(t.column("v_mps").to_numpy().astype(np.float64)[valid])
+        out["yaw_rate_radps"][ds[f.stem]].append(t.column("w_radps").to_numpy().astype(np.float64)[valid])
+    for ep, s in _samples(root, ["traj_m"]).items():
+        traj = s["traj_m"].astype(np.float64).reshape(-1, 20, 3)
+        length, px, py = None, 0.0, 0.0
+        for i in range(20):  # waypoint by waypoint, like the report
+            x, y = traj[:, i, 0], traj[:, i, 1]
+            seg = np.sqrt((x - px) * (x - px) + (y - py) * (y - py))
+            length = seg if length is None else length + seg
+            px, py = x, y
+        out["path_length_4s_m"][ds[ep]].append(length)
+        moving = length >= 0.5
+        out["curvature_radpm"][ds[ep]].append(traj[moving, 19, 2] / length[moving])
+    return {q: {d: np.concatenate(v) for d, v in per.items()} for q, per in out.items()}
+
+
+def test_motion_histograms_and_stats_equal_numpy(builds, full_report):
+    root = builds[1]
+    values = _motion_values(root)
+    bins = full_report["sections"]["motion"]["bins"]
+    stats = {(r["dataset"], r["quantity"]): r for r in full_report["sections"]["motion"]["stats"]}
+    for quantity, per_dataset in values.items():
+        b = bins[quantity]
+        rows = _csv(root / f"report/motion-hist_{quantity}.csv")
+        for dataset, v in per_dataset.items():
+            idx = np.clip(np.floor((v - b["lo"]) / b["width"]), 0, b["n"] - 1).astype(int)
+            expected = np.bincount(idx, minlength=b["n"])
+            got = [int(r["count"]) for r in rows if r["dataset"] == dataset]
+            assert got == expected.tolist(), (quantity, dataset)
+            s = stats[(dataset, quantity)]
+            assert s["n"] == len(v) and s["min"] == v.min() and s["max"] == v.max()
+            assert s["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12)
+
+
+def test_behaviour_and_normalisation_equal_the_tables(builds, full_report):
+    root = builds[1]
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    flags = ["stationary", "reversing", "near_intervention", "clipped"]
+    per: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for ep, s in _samples(root, flags).items():
+        for f in flags:
+            per[ds[ep]][f].append(s[f])
+    got = {r["dataset"]: r for r in full_report["sections"]["motion"]["behaviour"]}
+    for dataset, fl in per.items():
+        for f in flags:
+            assert got[dataset][f"{f}_share"] == pytest.approx(np.concatenate(fl[f]).mean(), rel=1e-12)
+    norm = json.loads((root / "stats/normalization.json").read_text())["datasets"]
+    table = {r["dataset"]: r for r in full_report["sections"]["normalisation"]["datasets"]}
+    assert set(table) == set(norm)
+    for name, d in norm.items():
+        assert table[name]["scale_m"] == d["scale"]["scale_m"]
+        assert table[name]["clip_rate"] == d["scale"]["clip_rate"]
+        assert table[name]["extent_q95_m"] == d["stats"]["extent_m"]["q95"]
+        assert table[name]["clipped_sample_share"] == pytest.approx(got[name]["clipped_share"], rel=1e-12)
+
+
+def test_fan_samples_are_real_samples(builds, full_report):
+    root = builds[1]
+    s = _samples(root, ["tick", "traj_m"])
+    rows = _csv(root / "report/trajectories-fan_samples.csv")
+    drawn = Counter()
+    for r in rows:
+        ep = s[r["episode_id"]]
+        i = int(np.flatnonzero(ep["tick"] == int(r["tick"]))[0])
+        w = int(r["waypoint"]) - 1
+        assert np.float32(r["x_m"]) == ep["traj_m"][i, 3 * w] and np.float32(r["y_m"]) == ep["traj_m"][i, 3 * w + 1]
+        drawn[r["dataset"]] += 1
+    assert {d: n // 20 for d, n in drawn.items()} == full_report["sections"]["trajectories"]["samples_drawn"]
+    assert all(100 <= n <= 150 for n in full_report["sections"]["trajectories"]["samples_drawn"].values())
+
+
+def test_quarantine_equals_the_table(builds, full_report):
+    rows = pq.read_table(builds[1] / "quarantine.parquet").to_pylist()
+    assert rows, "the truncated bag is quarantined"
+    section = full_report["sections"]["quarantine"]
+    assert section["rows"] == len(rows)
+    by_reason = Counter((r["stage"], r["reason"]) for r in rows)
+    assert {(r["stage"], r["reason"]): r["rows"] for r in section["by_reason"]} == by_reason
+    by_source = Counter((r["source"], r["stage"], r["reason"]) for r in rows)
+    assert {(r["source"], r["stage"], r["reason"]): r["rows"] for r in section["by_source"]} == by_source
+    assert any(r["reason"] == "unreadable" and "jackal_666" in r["source"] for r in rows)
+
+
+def _manual_runs(mode: np.ndarray) -> list[tuple[int, int]]:
+    manual = np.concatenate([[False], mode == 1, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(manual))
+    return list(zip(edges[::2].tolist(), (edges[1::2] - 1).tolist()))
+
+
+def test_interventions_equal_manual_runs_in_the_timelines(builds, full_report):
+    root = builds[1]
+    section = full_report["sections"]["interventions"]
+    eps = {e["episode_id"]: e for e in _episodes(root)}
+    expected, spans = Counter(), []
+    for f in sorted((root / "timeline").glob("*.parquet")):
+        for start, end in _manual_runs(pq.read_table(f, columns=["control_mode"]).column("control_mode").to_numpy()):
+            long_enough = end - start + 1 >= np.ceil(section["min_takeover_s"] * TICK_HZ)
+            kind = "manual_at_start" if start == 0 else "takeover" if long_enough else "glitch"
+            spans.append((f.stem, start, end, kind))
+            expected[(eps[f.stem]["robot_instance"], kind)] += 1
+    got = [(r["episode_id"], int(r["start_tick"]), int(r["end_tick"]), r["kind"])
+           for r in _csv(root / "report/interventions-spans.csv")]
+    assert got == spans
+    assert section["interventions"] == sum(1 for s in spans if s[3] == "takeover") > 0
+    for r in section["by_robot"]:
+        assert r["interventions"] == expected[(r["robot_instance"], "takeover")]
+        assert r["glitches"] == expected[(r["robot_instance"], "glitch")]
+        logged = [e for e in eps.values() if e["robot_instance"] == r["robot_instance"] and e["has_control_mode"]]
+        assert r["hours"] == pytest.approx(sum(e["duration_s"] for e in logged) / 3600, rel=1e-12)
+    prefs = {t["table"]: t["rows"] for t in section["preferences"]["tables"]}
+    assert prefs == {"interventions": 2, "preference_pairs": 3 * sum(e["has_control_mode"] for e in eps.values())}
+
+
+def test_anchor_usage_and_geometry_equal_the_files(builds, full_report):
+    root = builds[1]
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    a = pq.read_table(root / "anchors/assignment.parquet").to_pylist()
+    usage = Counter((ds[r["episode_id"]], r["anchor_id"]) for r in a)
+    got = {(r["dataset"], int(r["anchor_id"])): int(r["count"]) for r in _csv(root / "report/anchors-usage.csv")}
+    assert got == usage
+    section = full_report["sections"]["anchors"]
+    counts = np.bincount([r["anchor_id"] for r in a], minlength=K)
+    assert section["counts"] == counts.tolist()
+    overall = section["evenness"][0]
+    assert (overall["dataset"], overall["assigned"], overall["unused"]) == ("all", len(a), int((counts == 0).sum()))
+    anchors = np.load(root / "anchors/anchors.npy").astype(np.float64)
+    scales = {n: d["scale"]["scale_m"] for n, d in
+              json.loads((root / "stats/normalization.json").read_text())["datasets"].items()}
+    for r in _csv(root / "report/anchors-geometry.csv")[::97]:
+        k, w = int(r["anchor_id"]), int(r["waypoint"]) - 1
+        assert float(r["x_m"]) == pytest.approx(anchors[k, w, 0] * scales[r["dataset"]], rel=1e-12)
+        assert float(r["dyaw_rad"]) == pytest.approx(anchors[k, w, 2] * np.pi, rel=1e-12)
+
+
+def test_frames_section_uses_frames(builds, full_report):
+    root = builds[1]
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    per = Counter()
+    for f in sorted((root / "frames").glob("*.parquet")):
+        per[ds[f.stem]] += pq.read_metadata(f).num_rows
+    section = full_report["sections"]["frames"]
+    assert {r["dataset"]: r["frames"] for r in section["by_view"]} == per
+    assert section["contact_sheets"] == {d: 12 for d in per}
+    for d in per:
+        assert (root / f"report/frames-sheet_{d}.png").is_file()
+        for r in _csv(root / f"report/frames-picks_{d}.csv"):
+            ticks = pq.read_table(root / f"frames/{r['episode_id']}.parquet", columns=["tick"]).column("tick")
+            assert int(r["tick"]) in ticks.to_pylist()
+
+
+# --- missing inputs, files, determinism ---------------------------------------------------------
+
+def test_a_build_without_frames_anchors_or_preferences_says_so(builds, plain_report):
+    root = builds[0]
+    assert not plain_report["inputs"]["frames"] and not plain_report["inputs"]["anchors"]
+    sections = plain_report["sections"]
+    assert sections["anchors"]["present"] is False and sections["frames"]["present"] is False
+    assert sections["interventions"]["preferences"] == {"present": False}
+    assert sections["volume"]["total"]["frames"] is None
+    page = (root / "report/index.html").read_text()
+    for missing in ("frames/*.parquet", "anchors/anchors.npy", "preferences/"):
+        assert re.search(r"Not in this build:[^<]*<code>" + re.escape(missing), page), missing
+    assert sorted(p.name for p in (root / "report").iterdir()) == plain_report["files"]
+
+
+def test_an_empty_build_gives_a_page_of_absent_sections(tmp_path: Path):
+    (tmp_path / "build").mkdir()
+    summary = build_report(tmp_path / "build")
+    assert not any(summary["inputs"].values())
+    assert all(s["present"] is False for s in summary["sections"].values())
+    assert summary["files"] == ["index.html", "summary.json"]
+    assert (tmp_path / "build/report/index.html").read_text().count("Not in this build") == len(summary["sections"])
+
+
+def test_anchor_usage_falls_back_to_the_samples_anchor_id(builds, tmp_path: Path):
+    """Without anchors/, usage comes from samples.anchor_id once the anchor stage has filled it."""
+    root = tmp_path / "build"
+    (root / "samples").mkdir(parents=True)
+    shutil.copy(builds[0] / "episodes.parquet", root)
+    expected = Counter()
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    for f in sorted((builds[0] / "samples").glob("*.parquet")):
+        t = pq.read_table(f)
+        anchor = (t.column("tick").to_numpy() % 7).astype(np.int16)
+        expected.update((ds[f.stem], int(a)) for a in anchor)
+        t = t.set_column(t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"), pa.array(anchor))
+        pq.write_table(t, root / "samples" / f.name)
+    section = build_report(root)["sections"]["anchors"]
+    assert section["usage_source"] == "samples/*.parquet" and section["anchors"] == 7
+    got = {(r["dataset"], int(r["anchor_id"])): int(r["count"]) for r in _csv(root / "report/anchors-usage.csv")}
+    assert got == expected
+
+
+def test_same_build_same_bytes_and_stale_files_go(builds, full_report, tmp_path: Path):
+    full = builds[1]
+    again = build_report(full, tmp_path / "again")
+    assert again == full_report
+    for name in full_report["files"]:
+        assert (tmp_path / "again" / name).read_bytes() == (full / "report" / name).read_bytes(), name
+    # Reporting the plain build over the full report removes the files it no longer makes.
+    plain = build_report(builds[0], tmp_path / "again")
+    assert sorted(p.name for p in (tmp_path / "again").iterdir()) == plain["files"]
+    assert json.loads((tmp_path / "again/summary.json").read_text()) == plain
+
+
+def test_every_link_on_the_page_exists(builds, full_report):
+    report = builds[1] / "report"
+    page = (report / "index.html").read_text()
+    links = set(re.findall(r'(?:src|href)="([^"#][^"]*)"', page))
+    assert links and all((report / link).is_file() for link in links)
+    assert {p.name for p in report.glob("*.png")} == {link for link in links if link.endswith(".png")}
+
+
+# --- the page in a browser ----------------------------------------------------------------------
+
+CHECK_JS = """<script>
+window.addEventListener('load', () => {
+  const images = [...document.images].map(i => ({src: i.getAttribute('src'), width: i.naturalWidth}));
+  const tables = [...document.querySelectorAll('table')].map(t => ({
+    caption: t.caption ? t.caption.textContent.slice(0, 40) : '', rows: t.querySelectorAll('tbody tr').length}));
+  const out = document.createElement('pre');
+  out.id = 'report-check';
+  out.textContent = JSON.stringify({images, tables, sections: document.querySelectorAll('section').length});
+  document.body.appendChild(out);
+});
+</script>"""
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _chromium() -> str | None:
+    return next((p for p in map(shutil.which, ("chromium", "chromium-browser")) if p), None)
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no chromium binary on PATH (Debian: apt-get install chromium)")
+def test_page_renders_in_headless_chromium(builds, full_report, tmp_path: Path):
+    site = tmp_path / "site"
+    shutil.copytree(builds[1] / "report", site)
+    page = (site / "index.html").read_text()
+    (site / "check.html").write_text(page.replace("</body>", CHECK_JS + "\n</body>"))
+    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
+                           (site / "check.html").as_uri()], capture_output=True, text=True, timeout=120)
+    found = re.search(r'<pre id="report-check">(.*?)</pre>', proc.stdout, re.S)
+    assert found, f"no check output from chromium (rc {proc.returncode}): {proc.stderr[-2000:]}"
+    check = json.loads(html.unescape(found.group(1)))
+    assert check["sections"] == len(full_report["sections"])
+    assert len(check["images"]) == page.count("<img ") > 0
+    assert [i for i in check["images"] if i["width"] <= 0] == []
+    assert check["tables"] and [t for t in check["tables"] if t["rows"] == 0] == []
