@@ -1,0 +1,22 @@
+"""Constrained K-means trajectory anchors: exact size-constrained assignment at scale.
+
+Public API (normalised units unless stated):
+- fit_constrained_kmeans(X (N, T, 3), k, size_min, size_max, seed, sample_size, ...) -> AnchorFit
+- fit_constrained_kmeans_dask(X: dask array (N, T, 3), ...) -> AnchorFit
+- constrained_assign(X (N, F), centers (K, F), size_min, size_max) -> (labels, prices)
+- evaluate_anchors(traj, anchors, labels, scale_m) -> AnchorEvaluation (metrics in metres)
+- assign_nearest(traj, anchors) -> nearest anchor id per sample
+- write_anchors(out_dir, fit, scales_m, evaluation, data_hash) -> written paths
+- trajectory_hash(X) -> sha256 hex
+"""
+
+from .assign import constrained_assign
+from .io import trajectory_hash, write_anchors
+from .kmeans import AnchorFit, fit_constrained_kmeans, fit_constrained_kmeans_dask
+from .metrics import AnchorEvaluation, AnchorMetrics, assign_nearest, evaluate_anchors
+
+__all__ = [
+    "AnchorEvaluation", "AnchorFit", "AnchorMetrics", "assign_nearest", "constrained_assign",
+    "evaluate_anchors", "fit_constrained_kmeans", "fit_constrained_kmeans_dask",
+    "trajectory_hash", "write_anchors",
+]

@@ -34,6 +34,9 @@ RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cl
 RADIUS_SHARE = 1.0       # ... and at least this share of the largest move
 RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean shifted cost scale
 ESCALATE = 4.0           # radius growth of a cluster that had to move past its radius
+COLD_SAMPLE = 65_536     # rows of the subsample that prices a cold start ...
+COLD_MIN_ROWS = 8 * COLD_SAMPLE   # ... used from this many rows on
+COLD_RADIUS = 0.25       # cold-start radius, relative to the subsample's prices
 
 
 @dataclass(frozen=True)
@@ -176,6 +179,8 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
     """
     k = centers.shape[0]
     centers = np.ascontiguousarray(centers, dtype=np.float64)
+    if warm is None and blocks.n_rows >= COLD_MIN_ROWS:
+        warm = _cold_start(blocks, centers, lo, hi)
     p_start = np.zeros(k) if warm is None else np.asarray(warm.prices, dtype=np.float64).copy()
     p0 = p_start
     radius = None if warm is None or warm.radius is None else \
@@ -202,6 +207,24 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
             raise RuntimeError("constrained assignment failed on the full problem")
         p0, radius, n_cand = _rescan_setup(sol, prob, radius, n_cand, k)
     return _finish(sol, prob, scan, fixed_cost, attempt + 1, widenings, p_start)
+
+
+def _every(rows: np.ndarray, stride: int) -> np.ndarray:
+    return np.ascontiguousarray(rows[::stride], dtype=np.float64)
+
+
+def _cold_start(blocks: Any, centers: np.ndarray, lo: int, hi: int) -> WarmStart:
+    """Prices from the exact assignment of an evenly spaced subsample (prices depend on the
+    distribution, not on N), with a radius wide enough for their sampling error: the full scan
+    then holds only the rows near the boundaries instead of all of them."""
+    n = blocks.n_rows
+    stride = max(1, n // COLD_SAMPLE)
+    sub = np.concatenate(blocks.map(_every, stride))
+    m = sub.shape[0]
+    res = assign_blocks(NumpyBlocks(sub), centers, (lo * m) // n, min(m, -(-hi * m // n)))
+    scale = float(np.abs(res.prices).max())
+    return WarmStart(res.prices, np.maximum(COLD_RADIUS * np.abs(res.prices), COLD_RADIUS * scale)
+                     + RADIUS_FLOOR_REL * abs(res.cost) / m)
 
 
 def _wider(sol: SparseSolution, prob: SparseProblem) -> np.ndarray:

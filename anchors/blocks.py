@@ -172,7 +172,9 @@ def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: 
     """
     if validate:
         check_finite(rows, offset)
-    x = np.asarray(rows, dtype=np.float64)
+    # One memory layout for every caller (numpy view or dask chunk): numpy's reductions pick
+    # their loops by layout, and identical inputs must give bitwise-identical results.
+    x = np.ascontiguousarray(rows, dtype=np.float64)
     n, k = x.shape[0], centers.shape[0]
     best = np.empty(n, dtype=label_dtype(k))
     w1 = np.empty(n)
@@ -209,7 +211,7 @@ def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.nd
     (a lower bound: min(old zmin, min_{k in G, k != b} v_ik - R'_k)) and the rows that become
     active, with their full candidate lists.
     """
-    x = np.asarray(rows, dtype=np.float64)
+    x = np.ascontiguousarray(rows, dtype=np.float64)
     k = centers.shape[0]
     grown = np.flatnonzero(radius_new > radius_old)
     best_i = best.astype(np.intp)
@@ -228,7 +230,7 @@ def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.nd
 
 def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-cluster sums (K, n_cols) of all columns, and counts (K,), for ``labels``."""
-    x = np.asarray(rows, dtype=np.float64)
+    x = np.ascontiguousarray(rows, dtype=np.float64)
     n = x.shape[0]
     onehot = sp.csr_matrix((np.ones(n), (labels.astype(np.intp), np.arange(n))), shape=(k, n))
     return np.asarray(onehot @ x), np.bincount(labels, minlength=k).astype(np.int64)

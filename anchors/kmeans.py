@@ -100,7 +100,7 @@ def kmeans_plusplus(X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarr
 
 
 def _block_moments(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    x = np.asarray(rows, dtype=np.float64)
+    x = np.ascontiguousarray(rows, dtype=np.float64)
     return x.sum(axis=0), np.einsum("ij,ij->j", x, x), x.shape[0]
 
 

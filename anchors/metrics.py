@@ -61,7 +61,7 @@ def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
                    use_theta: bool) -> tuple[float, float, int, int, np.ndarray]:
     """Sums of minADE and minFDE, counts within 0.5 m and 1 m, and nearest ids of one block."""
     k, horizon = anchors.shape[0], anchors.shape[1]
-    traj = np.asarray(rows, dtype=np.float64).reshape(-1, horizon, 3)
+    traj = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1, horizon, 3)
     scale = np.asarray(scale, dtype=np.float64)
     a32 = anchors[:, :, :2].astype(np.float32)
     sum_ade = sum_fde = 0.0

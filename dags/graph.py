@@ -35,10 +35,12 @@ class StageDef:
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
     StageDef("ingest", st.INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
-    StageDef("ingest_merge", "1", st.merge_ingest_task, False, after=("ingest",)),
+    StageDef("episodes", "1", st.merge_episodes_task, False, after=("ingest",)),
+    StageDef("video", st.VIDEO_VERSION, st.video_task, True, params_key=("video",)),
     StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",)),
     StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
     StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
+    StageDef("quarantine", "1", st.merge_quarantine_task, False, after=("ingest", "video", "labels", "samples")),
 )}
 
 
@@ -49,11 +51,11 @@ class Product:
     datasets: tuple[str, ...] | None  # None: every dataset in the spec
 
 
-_TRAINING = ("ingest", "ingest_merge", "labels", "normalize", "samples")
+_TRAINING = ("ingest", "episodes", "video", "labels", "normalize", "samples", "quarantine")
 PRODUCTS: dict[str, Product] = {p.name: p for p in (
     Product("pretrain", _TRAINING, None),
     Product("fleet_sft", _TRAINING, ("fleet",)),
-    Product("preferences", ("ingest", "ingest_merge"), ("fleet",)),
+    Product("preferences", ("ingest", "episodes", "video", "quarantine"), ("fleet",)),
 )}
 
 

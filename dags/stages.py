@@ -25,6 +25,9 @@ from pipeline.normalize import (
     read_normalization_json, write_normalization_json, write_samples,
 )
 from pipeline.timeline import TimelineConfig
+from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
+from pipeline.video.stage import undistort_log
+from pipeline.video.undistort import MapCache
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import QUARANTINE
 from schemas.validate import conform
@@ -66,28 +69,51 @@ def failed_task_rows(upstream: list[TaskResult]) -> list[dict]:
              "episode_id": None, "t_start_ns": None, "t_end_ns": None} for r in upstream if not r.ok]
 
 
-def merge_ingest_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+def merge_episodes_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+    """``episodes.parquet``: every source's episodes, in source order."""
     ok = [r for r in upstream if r.ok]
     episodes = merge_tables([pq.read_table(root / r.payload["episodes"]) for r in ok], "episodes")
-    parts = [pq.read_table(root / r.payload["quarantine"]) for r in ok]
+    write_parquet_atomic(episodes, root / "episodes.parquet")
+    return TaskOutput([Artefact("episodes.parquet", "episodes", episodes.num_rows)],
+                      {"summaries": [r.payload["summary"] for r in ok]})
+
+
+def merge_quarantine_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+    """``quarantine.parquet``: every stage's quarantine rows plus one per failed task."""
+    parts = [pq.read_table(root / r.payload["quarantine"]) for r in upstream if r.ok and "quarantine" in r.payload]
     failed = failed_task_rows(upstream)
     if failed:
         parts.append(conform(pa.Table.from_pylist(failed, schema=QUARANTINE), "quarantine"))
     quarantine = merge_tables(parts, "quarantine")
-    write_parquet_atomic(episodes, root / "episodes.parquet")
     write_parquet_atomic(quarantine, root / "quarantine.parquet")
-    return TaskOutput([Artefact("episodes.parquet", "episodes", episodes.num_rows),
-                       Artefact("quarantine.parquet", "quarantine", quarantine.num_rows)],
-                      {"summaries": [r.payload["summary"] for r in ok], "failed": len(failed)})
+    return TaskOutput([Artefact("quarantine.parquet", "quarantine", quarantine.num_rows)],
+                      {"rows": quarantine.num_rows, "failed": len(failed)})
+
+
+def video_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], video: dict | None = None) -> TaskOutput:
+    """``frames/<episode_id>.parquet``: each episode's ticks undistorted to 352x128 JPEG, the log
+    decoded once for all its episodes; undecodable spans become quarantine rows."""
+    ingest = upstream[0].payload
+    rows = pq.read_table(root / ingest["episodes"]).to_pylist()
+    episodes = [(r["episode_id"], pq.read_table(root / f"timeline/{r['episode_id']}.parquet")) for r in rows]
+    ds = load_datasets()[ref.dataset]
+    opts = video or {}
+    result = undistort_log(ref.path, ds, episodes, ref.calibration, None, root, jpeg_quality=opts.get("jpeg_quality", 90),
+                           cache=MapCache(), source=ref.source)
+    part = f"video/{source_slug(ref)}/quarantine.parquet"
+    write_parquet_atomic(result.quarantine, root / part)
+    arts = [Artefact(f"frames/{ep}.parquet", "frames", n) for ep, n in sorted(result.frames.items())]
+    arts.append(Artefact(part, "quarantine", result.quarantine.num_rows))
+    return TaskOutput(arts, {"episodes": ingest["episodes"], "quarantine": part, "view_id": result.view_id,
+                             "summary": result.summary})
 
 
 def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
     """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
     (samples without the normalised fields) and ``labels/<episode_id>.stats.json``."""
-    ingest = upstream[0]
     cfg = LabelConfig(**(labels or {}))
     arts, episodes = [], []
-    for row in pq.read_table(root / ingest.payload["episodes"]).to_pylist():
+    for row in pq.read_table(root / upstream[0].payload["episodes"]).to_pylist():
         ep = row["episode_id"]
         result = label_episode(row, pq.read_table(root / f"timeline/{ep}.parquet"), cfg)
         write_parquet_atomic(result.samples, root / f"labels/{ep}.parquet")

@@ -124,7 +124,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         print(f"dask dashboard: {report.dashboard}")
     from pipeline.ingest.run import format_summary
 
-    merged = [r for r in report.results if r.stage == "ingest_merge" and r.ok]
+    merged = [r for r in report.results if r.stage == "episodes" and r.ok]
     if merged:
         print(format_summary(merged[0].payload["summaries"]))
     print(format_report(report))

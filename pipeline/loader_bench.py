@@ -1,12 +1,23 @@
 """Loader benchmark: samples/s of our shard stream against GNM-style and LeRobot-style loaders on
 the same data, in one run, through the same ``torch.utils.data.DataLoader`` settings (workers,
-batch size, default collate). ``fleetdata bench loader --json`` prints :func:`run_bench`'s dict.
+batch size). ``fleetdata bench loader --json`` prints :func:`run_bench`'s dict.
 
 Data: ``build_dir``'s ``frames/`` and ``samples/`` (train split), or, when none is given, a
 synthetic set (:mod:`pipeline.shards_synthetic`) in a temporary folder. From it, in a temporary
 folder: our shards (both formats), one JPEG per frame (GNM) and one MP4 per episode (LeRobot).
-Throughput is measured in steady state: the first ``2 * workers`` batches (worker start, pipeline
-fill) are not timed. Every loader visits samples in a shuffled order.
+
+Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset shards, packed
+transport); ``ours_parquet`` the same over Parquet; ``ours_unpacked`` with default collation of
+samples, for reference; ``gnm`` and ``lerobot`` are :mod:`loaders.baselines` through a shuffling
+DataLoader with default collation. Every loader visits samples in a shuffled order, and every
+batch's ``obs`` [B, 11, 3, 128, 352] is copied into one preallocated tensor (the stand-in for the
+copy to the GPU), so each pays for bringing its pixels into the training process.
+
+Measures, in steady state (the first ``2 * workers`` batches are not timed): samples per second
+of wall time (``*_sps``, the headline ratios) and samples per CPU second of the training process
+plus its workers (``samples_per_cpu_s``), which does not depend on what else the machine runs.
+Loaders take turns for ``rounds`` rounds; the median round counts. The training process runs
+torch on one thread during the runs (the workers own the cores), for every loader alike.
 """
 
 from __future__ import annotations
@@ -29,7 +40,7 @@ from loaders.baselines import (GnmStyleDataset, LeRobotStyleDataset, complete_ta
 from loaders.config import StreamConfig
 from loaders.resume import ResumableLoader
 from loaders.stream import ShardStream
-from pipeline.shards import write_shards
+from pipeline.shards import ShardConfig, write_shards
 from pipeline.shards_synthetic import synthetic_episodes, write_synthetic
 
 
@@ -42,17 +53,34 @@ class BenchConfig:
     rounds: int = 3  # loaders take turns, each round; the median round counts (the machine's load varies)
     ours_samples: int = 1024  # timed samples per loader and round
     baseline_samples: int = 256
-    chunk_targets: int = 32
+    chunk_targets: int = ShardConfig.chunk_targets
     seed: int = 0
 
 
 QUICK = BenchConfig(episodes=3, ticks=300, rounds=1, ours_samples=384, baseline_samples=128)
 
 
-def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> float:
-    """Samples/s over ``batches`` after ``warmup`` untimed batches. Each batch's ``obs`` is copied
-    into one preallocated tensor, the stand-in for the copy to the GPU: every loader pays for
-    bringing its pixels into the training process."""
+def _cpu_seconds() -> float | None:
+    """CPU time of this process and its live children (the DataLoader workers), from /proc; None
+    where there is no /proc. Unlike wall time it does not depend on what else the machine runs."""
+    if not Path("/proc/self/stat").exists():
+        return None
+    total, me, tick = time.process_time(), os.getpid(), os.sysconf("SC_CLK_TCK")
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        if int(fields[1]) == me:
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+    return total
+
+
+def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> tuple[float, float | None]:
+    """(samples per second of wall time, samples per CPU second of the loader's processes) over
+    ``batches`` after ``warmup`` untimed batches. Each batch's ``obs`` is copied into one
+    preallocated tensor, the stand-in for the copy to the GPU: every loader pays for bringing its
+    pixels into the training process."""
     seen, start, sink = 0, None, None
     for k, batch in enumerate(batches):
         obs = batch["obs"]
@@ -60,10 +88,12 @@ def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> float:
             sink = torch.empty_like(obs)
         sink[:len(obs)].copy_(obs)
         if k == warmup:
-            start, seen = time.perf_counter(), 0
+            start, cpu, seen = time.perf_counter(), _cpu_seconds(), 0
         seen += len(obs)
         if start is not None and seen >= n_samples:
-            return seen / (time.perf_counter() - start)
+            wall = time.perf_counter() - start
+            cpu_end = _cpu_seconds()
+            return seen / wall, (seen / (cpu_end - cpu) if cpu is not None and cpu_end > cpu else None)
     raise ValueError("the loader ended before the timed samples")
 
 
@@ -107,7 +137,7 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
             "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples),
         }
         warmup = 2 * max(cfg.workers, 1)
-        rounds: dict[str, list[float]] = {name: [] for name in loaders}
+        rounds: dict[str, list[tuple[float, float | None]]] = {name: [] for name in loaders}
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the workers own the cores; the trainer's copies run on one thread, for every loader
         try:
@@ -119,13 +149,22 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         n_frames = sum(t.num_rows for t in frames.values())
         jpeg_bytes = sum(sum(map(len, t.column("jpeg").to_pylist())) for t in frames.values())
 
-    sps = {name: float(np.median(v)) for name, v in rounds.items()}
+    sps = {name: float(np.median([w for w, _ in v])) for name, v in rounds.items()}
+    per_cpu = {name: (float(np.median([c for _, c in v])) if all(c for _, c in v) else None)
+               for name, v in rounds.items()}
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return round(a / b, 2) if a and b else None
+
     return {
         "ours_sps": round(sps["ours"], 1), "ours_parquet_sps": round(sps["ours_parquet"], 1),
         "ours_unpacked_sps": round(sps["ours_unpacked"], 1),
         "gnm_sps": round(sps["gnm"], 1), "lerobot_sps": round(sps["lerobot"], 1),
-        "ours_vs_gnm": round(sps["ours"] / sps["gnm"], 2), "ours_vs_lerobot": round(sps["ours"] / sps["lerobot"], 2),
-        "rounds_sps": {name: [round(x, 1) for x in v] for name, v in rounds.items()},
+        "ours_vs_gnm": ratio(sps["ours"], sps["gnm"]), "ours_vs_lerobot": ratio(sps["ours"], sps["lerobot"]),
+        "samples_per_cpu_s": {name: (round(v, 1) if v else None) for name, v in per_cpu.items()},
+        "ours_vs_gnm_per_cpu_s": ratio(per_cpu["ours"], per_cpu["gnm"]),
+        "ours_vs_lerobot_per_cpu_s": ratio(per_cpu["ours"], per_cpu["lerobot"]),
+        "rounds_sps": {name: [round(w, 1) for w, _ in v] for name, v in rounds.items()},
         "data": {"source": str(build_dir) if build_dir else "synthetic", "episodes": len(frames), "frames": n_frames,
                  "samples": report.n_samples, "chunks": report.n_chunks, "jpeg_mean_bytes": round(jpeg_bytes / n_frames),
                  "frames_decoded_per_sample": {

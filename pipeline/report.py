@@ -279,6 +279,7 @@ def min_takeover_s(root: Path) -> float:
 
 
 def _preferences_parts(ctx: Context) -> tuple[list[Table], dict]:
+    """Tables about preferences/ (what it holds, pairs per robot, skipped candidates) and their summary."""
     tables_in = rd.preference_tables(ctx.root)
     if tables_in is None:
         return [], {"present": False}
@@ -287,18 +288,26 @@ def _preferences_parts(ctx: Context) -> tuple[list[Table], dict]:
     if pairs is not None:
         tables.append(Table("pairs", "Preference pairs per robot: pairs, share whose x+ and x- have different "
                             "anchors, mean age of the policy's plan at takeover.", pairs))
-    return tables, {"present": True, "tables": tables_in.to_dicts(), "pairs": _rows(pairs)}
+    skips = rd.pair_skips(ctx.root)
+    if skips is not None:
+        tables.append(Table("skips", "Pair candidates the preferences stage skipped, by reason "
+                            "(preferences/summary/*.json).", skips))
+    return tables, {"present": True, "tables": tables_in.to_dicts(), "pairs": _rows(pairs), "skipped": _rows(skips)}
 
 
 def interventions_section(ctx: Context) -> Section:
-    """Human interventions (manual control-mode runs in the timelines) and preferences/ contents."""
+    """Human interventions: manual control-mode runs in the timelines and, when the preferences
+    stage has run, its logged (debounced) interventions; what preferences/ holds."""
     title = "Interventions and preference pairs"
     min_s = min_takeover_s(ctx.root)
-    intro = (f"An intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual control mode in a "
-             f"timeline, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
-             f"shorter runs are control-topic glitches, counted apart. Duration: the run's length / 20 Hz. Rates "
-             f"are per hour of the episodes that record control mode.")
+    intro = (f"From the timelines, an intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual "
+             f"control mode, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
+             f"shorter runs are control-topic glitches, counted apart; duration: the run's length / 20 Hz. Logged "
+             f"interventions are the preferences stage's interventions tables (debounced on the control-mode "
+             f"topic's own stamps), without those already open when the log starts. Rates are per hour of the "
+             f"episodes that record control mode.")
     spans = rd.intervention_spans(ctx.root, ctx.episodes, min_s) if ctx.episodes is not None else None
+    logged = rd.logged_interventions(ctx.root, ctx.names)
     pref_tables, pref_summary = _preferences_parts(ctx)
     missing = [] if pref_summary["present"] else ["preferences/"]
     if spans is None:
@@ -311,18 +320,31 @@ def interventions_section(ctx: Context) -> Section:
                        tables=tuple(pref_tables), summary={"present": True, "interventions": 0,
                                                            "preferences": pref_summary}, missing=tuple(missing))
     by_robot = rd.interventions_by_robot(ctx.episodes, spans)
-    durations = rd.duration_histogram(spans)
-    plot = Plot("counts", rp.interventions_figure(by_robot, durations), "Interventions per robot instance and "
-                "the distribution of their durations (1 s bins; the last bin holds longer ones).",
-                "bar chart of interventions per robot and duration histogram", ("by_robot", "durations"))
     takeovers = spans.filter(pl.col("kind") == "takeover")
     summary = {"present": True, "min_takeover_s": min_s, "interventions": takeovers.height,
-               "manual_s": float(takeovers["duration_s"].sum()),
-               "glitches": int((spans["kind"] == "glitch").sum()), "by_robot": by_robot.to_dicts(),
-               "preferences": pref_summary}
+               "manual_s": float(takeovers["duration_s"].sum()), "glitches": int((spans["kind"] == "glitch").sum())}
+    if logged is not None:
+        by_robot = (by_robot.join(rd.logged_by_robot(logged), on=["dataset", "robot_instance"], how="full",
+                                  coalesce=True)
+                    .with_columns(pl.col("episodes", "interventions", "glitches", "logged", "pairs").fill_null(0),
+                                  pl.col("hours", "manual_s").fill_null(0.0))
+                    .sort(["dataset", "robot_instance"]))
+        summary.update(logged=logged.height, logged_manual_s=float(logged["duration_s"].sum()))
+    source, column = ("logged interventions", "logged") if logged is not None else ("timeline interventions",
+                                                                                  "interventions")
+    durations = rd.duration_histogram((logged if logged is not None else takeovers)["duration_s"])
+    plot = Plot("counts", rp.interventions_figure(by_robot, column, source, durations),
+                f"{source.capitalize()} per robot instance and their durations (1 s bins; the last bin holds "
+                f"longer ones).",
+                "bar chart of interventions per robot and duration histogram", ("by_robot", "durations"))
+    summary.update(by_robot=by_robot.to_dicts(), plotted=source, preferences=pref_summary)
+    data = [Data("spans", spans), Data("durations", durations)]
+    if logged is not None:
+        data.append(Data("logged", logged))
     return Section("interventions", title, intro, (plot,),
-                   (Table("by_robot", "Per robot instance.", by_robot), *pref_tables),
-                   (Data("spans", spans), Data("durations", durations)), summary, tuple(missing))
+                   (Table("by_robot", "Per robot instance: from the timelines (episodes, hours, interventions, "
+                          "manual_s, glitches) and, when present, from the preferences stage (logged, pairs).",
+                          by_robot), *pref_tables), tuple(data), summary, tuple(missing))
 
 
 def _slug(text: str) -> str:
@@ -430,7 +452,8 @@ def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = 
                         "sections": {s.id: s.summary for s in sections},
                         "files": sorted([*files, "index.html", "summary.json"])})
     title = f"Dataset report: {meta['name']}"
-    line = " · ".join(f"{k} {v}" for k, v in meta.items() if k != "name" and v is not None)
+    labels = {"product": "product", "schema_version": "schema", "fleetdata": "fleetdata"}
+    line = " · ".join(f"{label} {meta[k]}" for k, label in labels.items() if meta[k] is not None)
     files["index.html"] = render_page(title, line, {rd.INPUTS[k]: v for k, v in present.items()}, sections).encode()
     stale = previous_files(out) - set(summary["files"])
     for name, content in sorted(files.items()):

@@ -17,9 +17,11 @@ Definitions (the report's captions repeat them):
   least ``CURVATURE_MIN_PATH_M``.
 - histograms: fixed bins ``[lo + k·w, lo + (k+1)·w)``; values outside the range count in the
   outermost bins.
-- interventions: maximal runs of consecutive ticks with ``control_mode`` = manual in a timeline,
+- interventions from timelines: maximal runs of consecutive ticks with ``control_mode`` = manual,
   at least the labels stage's ``min_intervention_s`` long and after a non-manual tick (shorter runs
-  are control-topic glitches); duration = run length / 20 Hz.
+  are control-topic glitches); duration = run length / 20 Hz. Logged interventions: the
+  preferences stage's ``interventions`` tables (debounced from the control-mode topic itself),
+  without those open at the log's start.
 """
 
 from __future__ import annotations
@@ -437,13 +439,45 @@ def interventions_by_robot(episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.Da
         "interventions_per_hour", "glitches")
 
 
-def duration_histogram(spans: pl.DataFrame, spec: BinSpec = INTERVENTION_BINS) -> pl.DataFrame:
-    """Takeovers per duration bin: bin, lo_s, hi_s, count (every bin listed)."""
-    takeovers = spans.filter(pl.col("kind") == "takeover")
-    counts = takeovers.group_by(spec.index(pl.col("duration_s")).alias("bin")).agg(
-        pl.len().cast(pl.Int64).alias("count"))
+def duration_histogram(durations_s: pl.Series, spec: BinSpec = INTERVENTION_BINS) -> pl.DataFrame:
+    """Interventions per duration bin: bin, lo_s, hi_s, count (every bin listed)."""
+    counts = (pl.DataFrame({"duration_s": durations_s}).group_by(spec.index(pl.col("duration_s")).alias("bin"))
+              .agg(pl.len().cast(pl.Int64).alias("count")))
     grid = spec.grid().rename({"lo": "lo_s", "hi": "hi_s"})
     return grid.join(counts, on="bin", how="left").with_columns(pl.col("count").fill_null(0)).sort("bin")
+
+
+def logged_interventions(root: Path, names: Names) -> pl.DataFrame | None:
+    """The preferences stage's interventions tables (debounced from the control-mode topic), those
+    whose takeover lies in the log (not ``open_start``): dataset, robot_instance, source,
+    duration_s, n_pairs; sorted by source and start. None when preferences/ has none."""
+    files = preference_files(root, "interventions")
+    if not files:
+        return None
+    rows = collect(pl.scan_parquet(files).filter(~pl.col("open_start"))
+                   .select("dataset_id", "robot_instance", "source", "start_ns", "duration_s", "n_pairs"))
+    return (rows.with_columns(name_expr("dataset_id", names.datasets, "dataset")).sort(["source", "start_ns"])
+            .select("dataset", "robot_instance", "source", "duration_s", "n_pairs"))
+
+
+def logged_by_robot(logged: pl.DataFrame) -> pl.DataFrame:
+    """Per dataset and robot: logged interventions, their manual seconds and mean duration, pairs."""
+    return logged.group_by("dataset", "robot_instance").agg(
+        pl.len().cast(pl.Int64).alias("logged"), pl.col("duration_s").sum().alias("logged_manual_s"),
+        pl.col("duration_s").mean().alias("logged_mean_duration_s"),
+        pl.col("n_pairs").cast(pl.Int64).sum().alias("pairs")).sort(["dataset", "robot_instance"])
+
+
+def pair_skips(root: Path) -> pl.DataFrame | None:
+    """Pair candidates the preferences stage skipped, by reason, summed over preferences/summary/*.json."""
+    files = input_files(root, "preferences/summary/*.json")
+    if not files:
+        return None
+    skipped: Counter = Counter()
+    for f in files:
+        skipped.update(json.loads(f.read_text()).get("skipped", {}))
+    rows = sorted(skipped.items(), key=lambda kv: (-kv[1], kv[0]))
+    return pl.DataFrame(rows, schema={"reason": pl.String, "skipped": pl.Int64}, orient="row")
 
 
 def preference_tables(root: Path) -> pl.DataFrame | None:
@@ -465,10 +499,15 @@ def preference_table_name(root: Path, path: Path) -> str:
     return rel.parts[0] if len(rel.parts) > 1 else rel.stem
 
 
+def preference_files(root: Path, table: str) -> list[Path]:
+    """The Parquet files under preferences/ that hold ``table`` (see :func:`preference_table_name`)."""
+    return [f for f in input_files(root, PREFERENCES) if preference_table_name(root, f) == table]
+
+
 def preference_pairs(root: Path, names: Names) -> pl.DataFrame | None:
     """Per dataset and robot, over preferences/ files of table preference_pairs: pairs, the share
     whose x+ and x- fall on different anchors, and the mean plan age in seconds."""
-    files = [f for f in input_files(root, PREFERENCES) if preference_table_name(root, f) == "preference_pairs"]
+    files = preference_files(root, "preference_pairs")
     if not files:
         return None
     pairs = pl.scan_parquet(files).group_by("dataset_id", "robot_instance").agg(

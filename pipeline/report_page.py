@@ -129,9 +129,10 @@ def table_html(table: Table, href: str) -> str:
         f"{format_cell(c, v)}</td>" for c, v in zip(df.columns, row)) + "</tr>"
         for row in df.head(MAX_TABLE_ROWS).iter_rows())
     more = (f" Showing {MAX_TABLE_ROWS} of {df.height} rows." if df.height > MAX_TABLE_ROWS else "")
-    return (f"<div class=\"scroll\"><table>\n<caption>{html.escape(table.caption)}{more} "
-            f"<a href=\"{href}\">{href}</a></caption>\n"
-            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table></div>")
+    # a figure, not <caption>: a caption is only as wide as its table, and these tables can be narrow
+    return (f"<figure class=\"table\">\n<figcaption>{html.escape(table.caption)}{more} "
+            f"<a href=\"{href}\">{href}</a></figcaption>\n<div class=\"scroll\"><table>\n"
+            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table></div>\n</figure>")
 
 
 def plot_html(section: Section, plot: Plot) -> str:
@@ -167,10 +168,10 @@ h2 { font-size: 1.25em; border-bottom: 1px solid #ddd; padding-bottom: 0.2em; ma
 nav ol { columns: 2; }
 figure { margin: 1em 0; }
 figure img { max-width: 100%; border: 1px solid #eee; }
-figcaption, caption { color: #555; font-size: 0.92em; text-align: left; }
-table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
+figcaption { color: #555; font-size: 0.92em; }
+figure.table figcaption { padding-bottom: 0.3em; }
+table { border-collapse: collapse; font-size: 0.9em; }
 .scroll { overflow-x: auto; }
-caption { caption-side: top; padding-bottom: 0.3em; }
 th, td { border-bottom: 1px solid #e6e6e6; padding: 0.2em 0.7em; }
 th { background: #f6f6f6; text-align: left; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
@@ -208,13 +209,15 @@ def render_page(title: str, meta: str, inputs: Mapping[str, bool], sections: Seq
 {toc}
 </ol>
 </nav>
+<figure class="table">
+<figcaption>Inputs read from the build. <a href="summary.json">summary.json</a></figcaption>
 <table>
-<caption>Inputs read from the build. <a href="summary.json">summary.json</a></caption>
 <thead><tr><th>input</th><th>status</th></tr></thead>
 <tbody>
 {inputs_rows}
 </tbody>
 </table>
+</figure>
 {body}
 </body>
 </html>

@@ -268,19 +268,19 @@ def quarantine_figure(by_reason: pl.DataFrame, by_source: pl.DataFrame) -> bytes
     return png_bytes(fig)
 
 
-def interventions_figure(by_robot: pl.DataFrame, durations: pl.DataFrame) -> bytes:
-    """Left: interventions per robot instance (largest TOP_BARS); right: duration histogram."""
-    top = by_robot.sort(["interventions", "robot_instance"], descending=[True, False]).head(TOP_BARS)
+def interventions_figure(by_robot: pl.DataFrame, count_column: str, label: str, durations: pl.DataFrame) -> bytes:
+    """Left: ``count_column`` (``label``) per robot instance (largest TOP_BARS); right: duration histogram."""
+    top = by_robot.sort([count_column, "robot_instance"], descending=[True, False]).head(TOP_BARS)
     fig = _figure(11, max(3.0, 1.0 + 0.24 * top.height))
     left, right = fig.subplots(1, 2)
     more = f" (top {TOP_BARS} of {by_robot.height})" if by_robot.height > TOP_BARS else ""
-    _barh(left, top["robot_instance"].to_list(), top["interventions"].to_list(), "#55a868",
-          f"interventions per robot{more}", "interventions")
+    _barh(left, top["robot_instance"].to_list(), top[count_column].to_list(), "#55a868",
+          f"{label} per robot{more}", "interventions")
     edges = np.append(durations["lo_s"].to_numpy(), durations["hi_s"][-1])
     right.stairs(durations["count"].to_numpy(), edges, fill=True, color="#55a868")
     _zoom_to_counts(right, durations, "lo_s", "hi_s")
     right.yaxis.set_major_locator(MaxNLocator(integer=True))
-    _style(right, "intervention durations", "duration (s)", "interventions")
+    _style(right, f"{label}: durations", "duration (s)", "interventions")
     return png_bytes(fig)
 
 

@@ -47,7 +47,7 @@ _EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "
 
 @dataclass(frozen=True)
 class ShardConfig:
-    chunk_targets: int = 32  # max targets (and target-tick span) per chunk
+    chunk_targets: int = 64  # max targets (and target-tick span) per chunk: (64 + 10) / 64 decodes per sample
     shard_bytes: int = 256 * 1024 * 1024  # payload per shard, approximate (cut at chunk boundaries)
     formats: tuple[str, ...] = FORMATS
 

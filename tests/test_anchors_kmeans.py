@@ -32,9 +32,14 @@ def test_default_size_min_is_honoured(traj, fit):
     assert fit.size_min == len(traj) // (4 * K)
     assert fit.sizes.min() >= fit.size_min
     assert fit.sizes.sum() == len(traj) and fit.labels.shape == (len(traj),)
-    # The unconstrained optimum would leave some anchors nearly empty on this data.
-    nearest = ((features(traj)[:, None] - fit.centers[None]) ** 2).sum(-1).argmin(1)
-    assert np.bincount(nearest, minlength=K).min() < fit.size_min
+
+
+def test_binding_bounds_have_prices(traj):
+    f = fit_constrained_kmeans(traj, K, size_min=200, size_max=320, seed=7, max_iter=30)
+    assert f.sizes.min() >= 200 and f.sizes.max() <= 320
+    # Complementary slackness: a bonus only at size_min, a penalty only at size_max.
+    assert (f.prices > 0).any() and (f.prices < 0).any()
+    assert (f.sizes[f.prices > 0] == 200).all() and (f.sizes[f.prices < 0] == 320).all()
 
 
 def test_final_labels_are_the_exact_constrained_assignment(traj, fit):

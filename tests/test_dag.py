@@ -120,7 +120,8 @@ def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: 
     second = run_build(_spec(tmp_path, sample_dir, extra), out, workers=2, progress=False)
     counts = second.counts()
     assert counts["ingest"]["ran"] == 1 and counts["ingest"]["skipped"] == n_sources
-    assert counts["ingest_merge"]["ran"] == 1
+    assert counts["episodes"]["ran"] == 1 and counts["quarantine"]["ran"] == 1
+    assert counts["video"]["ran"] == 1 and counts["video"]["skipped"] == n_sources
     # Labels and normalised samples: only the new log's; the frozen scale keeps the others' keys.
     assert counts["labels"]["ran"] == 1 and counts["normalize"]["ran"] == 1
     assert counts["samples"]["ran"] == 1 and counts["samples"]["skipped"] == n_sources
@@ -136,14 +137,14 @@ def _explode_on_spot(root: Path, ref, *, upstream, **params) -> TaskOutput:
 def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_path: Path, monkeypatch):
     monkeypatch.setitem(graph.STAGES, "ingest", StageDef("ingest", "test-explode", _explode_on_spot, True,
                                                          params_key=("timeline", "split")))
-    monkeypatch.setitem(graph.PRODUCTS, "pretrain", Product("pretrain", ("ingest", "ingest_merge"), None))
+    monkeypatch.setitem(graph.PRODUCTS, "pretrain", Product("pretrain", ("ingest", "episodes", "quarantine"), None))
     out = tmp_path / "fail"
     report = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False, processes=False)
     failed = report.failed
     assert len(failed) == 1 and "spot_000.bag" in failed[0].label and "synthetic failure" in failed[0].error
     counts = report.counts()
     assert counts["ingest"]["ran"] == sum(r.stage == "ingest" for r in report.results) - 1
-    assert counts["ingest_merge"]["ran"] == 1
+    assert counts["episodes"]["ran"] == 1 and counts["quarantine"]["ran"] == 1
     import pyarrow.parquet as pq
 
     q = pq.read_table(out / "quarantine.parquet").to_pylist()

@@ -22,7 +22,7 @@ import yaml
 from dags.runner import run_build
 from pipeline.report import build_report
 from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import FRAMES, PREFERENCE_PAIRS, TICK_HZ
+from schemas.tables import FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
 from tests.faults import truncate
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
@@ -73,6 +73,7 @@ def _samples(root: Path, columns: list[str]) -> dict[str, dict[str, np.ndarray]]
 
 def _add_anchors(root: Path) -> None:
     """K anchors taken from evenly spaced samples' traj_norm; every sample assigned to its nearest."""
+    shutil.rmtree(root / "anchors", ignore_errors=True)
     s = _samples(root, ["tick", "traj_norm"])
     ids = np.concatenate([np.full(len(v["tick"]), e) for e, v in s.items()])
     ticks = np.concatenate([v["tick"] for v in s.values()])
@@ -87,36 +88,60 @@ def _add_anchors(root: Path) -> None:
 
 
 def _add_preferences(root: Path) -> None:
+    """The preferences stage's layout: per log pairs/, interventions/ (one takeover per episode
+    with control mode and one open at the log's start), quarantine/ (empty) and summary/."""
     eps = [e for e in pq.read_table(root / "episodes.parquet").to_pylist() if e["has_control_mode"]]
-    rows = [{"pair_id": f"{e['episode_id']}_0_{j}", "episode_id": e["episode_id"], "tick": 100 + j, "t_ns": 0,
-             "intervention_index": 0, "robot_instance": e["robot_instance"], "dataset_id": e["dataset_id"],
-             "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_minus_m": [0.1] * 60, "h_plus": j,
-             "h_minus": 1, "plan_age_ns": 100_000_000 * (j + 1), "context_frames": [b"jpeg"] * 11}
-            for e in eps for j in range(3)]
-    (root / "preferences/pairs").mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist(rows, schema=PREFERENCE_PAIRS), root / "preferences/pairs/part-000000.parquet")
-    # a table without schema metadata: named after its file
-    pq.write_table(pa.table({"episode_id": ["a", "b"], "start_tick": [1, 2]}),
-                   root / "preferences/interventions.parquet")
+    for i, e in enumerate(eps):
+        key = f"log{i:02d}"
+        pairs = [{"pair_id": f"{e['episode_id']}_0_{j}", "episode_id": e["episode_id"], "tick": 100 + j, "t_ns": 0,
+                  "intervention_index": 0, "robot_instance": e["robot_instance"], "dataset_id": e["dataset_id"],
+                  "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_minus_m": [0.1] * 60,
+                  "h_plus": j, "h_minus": 1, "plan_age_ns": 100_000_000 * (j + 1), "context_frames": [b"jpeg"] * 11}
+                 for j in range(3)]
+        common = {"source": e["source"], "dataset_id": e["dataset_id"], "embodiment_id": e["embodiment_id"],
+                  "robot_instance": e["robot_instance"], "start_err_ns": 0, "end_err_ns": 0, "open_end": False,
+                  "plan_stamp_ns": None}
+        interventions = [
+            {**common, "log_index": 0, "episode_id": None, "intervention_index": None, "start_ns": 0,
+             "end_ns": 1_000_000_000, "duration_s": 1.0, "open_start": True, "n_pairs": 0},
+            {**common, "log_index": 1, "episode_id": e["episode_id"], "intervention_index": 0,
+             "start_ns": 5_000_000_000, "end_ns": 7_500_000_000 + i * 1_000_000_000, "duration_s": 2.5 + i,
+             "open_start": False, "n_pairs": 3}]
+        tables = {"pairs": (pairs, PREFERENCE_PAIRS), "interventions": (interventions, INTERVENTIONS),
+                  "quarantine": ([], QUARANTINE)}
+        for folder, (rows, schema) in tables.items():
+            (root / "preferences" / folder).mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.Table.from_pylist(rows, schema=schema), root / "preferences" / folder / f"{key}.parquet")
+        (root / "preferences/summary").mkdir(exist_ok=True)
+        (root / f"preferences/summary/{key}.json").write_text(json.dumps(
+            {"interventions": 2, "pairs": 3, "skipped": {"open_start": 1, "similar": i}}))
+
+
+LATER_STAGES = ("frames", "anchors", "preferences")  # folders other stages are adding to builds
 
 
 @pytest.fixture(scope="module")
 def builds(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
-    """(plain: what the pipeline builds today; full: plain plus frames/, anchors/, preferences/)."""
+    """(bare: a real build without frames/, anchors/ and preferences/; full: the real build with
+    each of them, synthesised where the pipeline does not make it yet; preferences/ always
+    synthetic, since the tests check its exact contents)."""
     tmp = tmp_path_factory.mktemp("report")
     extra = tmp / "extra"
     (extra / "scand").mkdir(parents=True)
     truncate(sample_dir / "scand/jackal_000.bag", extra / "scand/jackal_666.bag", 0.6)  # -> quarantine
     shutil.copytree(sample_dir / "calibration", extra / "calibration")
-    plain = tmp / "plain"
-    # threads, not processes: a small build does not pay for starting worker processes
-    assert not run_build(_spec(tmp, sample_dir, extra), plain, workers=2, progress=False, processes=False).failed
     full = tmp / "full"
-    shutil.copytree(plain, full)
-    _add_frames(full)
-    _add_anchors(full)
+    # threads, not processes: a small build does not pay for starting worker processes
+    assert not run_build(_spec(tmp, sample_dir, extra), full, workers=2, progress=False, processes=False).failed
+    bare = tmp / "bare"
+    shutil.copytree(full, bare, ignore=lambda folder, names: LATER_STAGES if Path(folder) == full else ())
+    if not (full / "frames").is_dir():
+        _add_frames(full)
+    if not (full / "anchors/anchors.npy").is_file():
+        _add_anchors(full)
+    shutil.rmtree(full / "preferences", ignore_errors=True)
     _add_preferences(full)
-    return plain, full
+    return bare, full
 
 
 @pytest.fixture(scope="module")
@@ -287,8 +312,20 @@ def test_interventions_equal_manual_runs_in_the_timelines(builds, full_report):
         assert r["glitches"] == expected[(r["robot_instance"], "glitch")]
         logged = [e for e in eps.values() if e["robot_instance"] == r["robot_instance"] and e["has_control_mode"]]
         assert r["hours"] == pytest.approx(sum(e["duration_s"] for e in logged) / 3600, rel=1e-12)
-    prefs = {t["table"]: t["rows"] for t in section["preferences"]["tables"]}
-    assert prefs == {"interventions": 2, "preference_pairs": 3 * sum(e["has_control_mode"] for e in eps.values())}
+    # The preferences stage's tables: logged interventions (not the open one) and skipped candidates.
+    logs = sum(e["has_control_mode"] for e in eps.values())
+    prefs = {t["table"]: (t["files"], t["rows"]) for t in section["preferences"]["tables"]}
+    assert prefs == {"interventions": (logs, 2 * logs), "preference_pairs": (logs, 3 * logs), "quarantine": (logs, 0)}
+    logged = [r for f in sorted((root / "preferences/interventions").glob("*.parquet"))
+              for r in pq.read_table(f).to_pylist() if not r["open_start"]]
+    assert section["logged"] == len(logged) and section["plotted"] == "logged interventions"
+    by_robot = {r["robot_instance"]: r for r in section["by_robot"]}
+    for robot, n in Counter(r["robot_instance"] for r in logged).items():
+        assert by_robot[robot]["logged"] == n and by_robot[robot]["pairs"] == 3 * n
+    hist = [int(r["count"]) for r in _csv(root / "report/interventions-durations.csv")]
+    assert hist == np.bincount(np.clip([int(r["duration_s"]) for r in logged], 0, 59), minlength=60).tolist()
+    assert {r["reason"]: r["skipped"] for r in section["preferences"]["skipped"]} == {
+        "open_start": logs, "similar": sum(range(logs))}
 
 
 def test_anchor_usage_and_geometry_equal_the_files(builds, full_report):
@@ -377,10 +414,11 @@ def test_same_build_same_bytes_and_stale_files_go(builds, full_report, tmp_path:
     assert again == full_report
     for name in full_report["files"]:
         assert (tmp_path / "again" / name).read_bytes() == (full / "report" / name).read_bytes(), name
-    # Reporting the plain build over the full report removes the files it no longer makes.
-    plain = build_report(builds[0], tmp_path / "again")
-    assert sorted(p.name for p in (tmp_path / "again").iterdir()) == plain["files"]
-    assert json.loads((tmp_path / "again/summary.json").read_text()) == plain
+    # Reporting an empty build over the full report removes every file it no longer makes.
+    (tmp_path / "empty").mkdir()
+    empty = build_report(tmp_path / "empty", tmp_path / "again")
+    assert sorted(p.name for p in (tmp_path / "again").iterdir()) == empty["files"] == ["index.html", "summary.json"]
+    assert json.loads((tmp_path / "again/summary.json").read_text()) == empty
 
 
 def test_every_link_on_the_page_exists(builds, full_report):
@@ -397,7 +435,8 @@ CHECK_JS = """<script>
 window.addEventListener('load', () => {
   const images = [...document.images].map(i => ({src: i.getAttribute('src'), width: i.naturalWidth}));
   const tables = [...document.querySelectorAll('table')].map(t => ({
-    caption: t.caption ? t.caption.textContent.slice(0, 40) : '', rows: t.querySelectorAll('tbody tr').length}));
+    caption: t.closest('figure').querySelector('figcaption').textContent.slice(0, 40),
+    rows: t.querySelectorAll('tbody tr').length}));
   const out = document.createElement('pre');
   out.id = 'report-check';
   out.textContent = JSON.stringify({images, tables, sections: document.querySelectorAll('section').length});

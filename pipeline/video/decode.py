@@ -130,6 +130,7 @@ class VideoDecoder:
         self._matrices: dict[tuple[int, int], np.ndarray] = {}
 
     def send(self, index: int, stamp_ns: int, data: bytes) -> list[Decoded | Failure]:
+        """Decode one access unit; returns the results that became final (maybe none, maybe several)."""
         packet = av.Packet(data)
         packet.pts = index
         self._pending.append(index)
@@ -148,6 +149,7 @@ class VideoDecoder:
         return self._collect([], final=False)
 
     def flush(self) -> list[Decoded | Failure]:
+        """End of stream: drain the decoder; every index sent gets its result."""
         try:
             frames = self.ctx.decode(None)
         except av.FFmpegError:

@@ -60,6 +60,7 @@ class VideoResult:
 
 
 def encode_jpeg(bgr: np.ndarray, quality: int) -> bytes:
+    """(h, w, 3) uint8 BGR -> JPEG bytes (libjpeg via OpenCV: deterministic for equal pixels)."""
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
@@ -106,6 +107,7 @@ class _EpisodeFrames:
         self._writer: pq.ParquetWriter | None = None
 
     def advance(self, processed_index: int) -> None:
+        """Every frame index <= processed_index is final: write whole row groups that are complete."""
         resolved = int(np.searchsorted(self._resolved_after, processed_index, side="right"))
         if resolved - self._next >= ROW_GROUP_ROWS:
             self._flush(resolved)
@@ -165,6 +167,7 @@ class _Rows:
         self._pairs = list(zip(ep[order].tolist(), row[order].tolist()))
 
     def at(self, index: int) -> list[tuple[int, int]]:
+        """(episode position, row) pairs showing source frame ``index``."""
         lo, hi = np.searchsorted(self.index, index, "left"), np.searchsorted(self.index, index, "right")
         return self._pairs[lo:hi]
 

@@ -72,7 +72,10 @@ def choose_halvings(scale_px: np.ndarray) -> int:
 
 
 def _aligned_span(lo: float, hi: float, size: int, step: int) -> tuple[int, int]:
-    """[start, start + length) covering [lo, hi] inside [0, size), start and length multiples of step."""
+    """[start, start + length) covering [lo, hi] inside [0, size), start and length multiples of step.
+
+    When size is not a multiple of step, its last size % step pixels are never read: rays landing
+    there (under one reduced pixel from the image edge) get the border value."""
     usable = (size // step) * step
     start = max(0, math.floor(lo / step) * step)
     end = min(usable, math.ceil(hi / step) * step)
@@ -212,6 +215,8 @@ class MapCache:
         self._plans: OrderedDict[tuple, RemapPlan] = OrderedDict()
 
     def plan(self, calibration: Calibration, view: TargetView, frame_size: tuple[int, int], layout: str) -> RemapPlan:
+        """The plan for frames of ``frame_size`` (w, h) and ``layout``, built on first use; raises
+        CalibrationError (naming the calibration file) when the frames do not fit the calibration."""
         key = (calibration.calibration_hash, view.view_id, tuple(frame_size), layout)
         found = self._plans.get(key)
         if found is not None:

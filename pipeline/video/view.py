@@ -56,6 +56,7 @@ class TargetView:
 
     @property
     def vfov_deg(self) -> float:
+        """Vertical field of view (square pixels), degrees."""
         return math.degrees(2 * math.atan((self.height_px / 2) / self.focal_px))
 
     @property
