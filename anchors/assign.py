@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .blocks import DEFAULT_CHUNK_SIZE, NumpyBlocks, label_dtype, rescan_block, \
-    scan_block, sum_block
+from .blocks import DEFAULT_CHUNK_SIZE, Interior, NumpyBlocks, rescan_block, scan_block, \
+    sum_block
 from .sparse import SparseProblem, SparseSolution, solve_sparse
 from .validate import check_features, resolve_sizes
 
@@ -32,23 +32,22 @@ MAX_SCANS = 4            # full scans before the last one takes all rows x all c
 MAX_WIDENINGS = 3        # partial rescans per full scan
 RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster) ...
 RADIUS_SHARE = 1.0       # ... and at least this share of the largest move
-RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean shifted cost scale
+RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean cost per row,
+RADIUS_CAP_REL = 0.1     # ... and at most this
 ESCALATE = 4.0           # radius growth of a cluster that had to move past its radius
-COLD_SAMPLE = 65_536     # rows of the subsample that prices a cold start ...
-COLD_MIN_ROWS = 8 * COLD_SAMPLE   # ... used from this many rows on
-COLD_RADIUS = 0.25       # cold-start radius, relative to the subsample's prices
 
 
 @dataclass(frozen=True)
 class WarmStart:
     """What an earlier assignment tells the next one: prices (K,); radius (K,) or None (how
     far each price may move before a rescan, None: every row active on the first scan); and,
-    for the same rows only, labels (N,) with their per-cluster sums (K, F)."""
+    for the same rows only, labels (N,) with their per-cluster sums (K, F), and sum ||x||^2."""
 
     prices: np.ndarray
     radius: np.ndarray | None = None
     labels: np.ndarray | None = None
     sums: np.ndarray | None = None
+    sq_total: float | None = None
 
 
 @dataclass(frozen=True)
@@ -64,6 +63,7 @@ class Assignment:
     cost: float
     sizes: np.ndarray
     sums: np.ndarray
+    sq_total: float
     scans: int
     widenings: int
     active: int
@@ -72,7 +72,7 @@ class Assignment:
 
     def warm(self) -> WarmStart:
         """Warm start for the next assignment of the same rows."""
-        return WarmStart(self.prices, self.next_radius, self.labels, self.sums)
+        return WarmStart(self.prices, self.next_radius, self.labels, self.sums, self.sq_total)
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,7 @@ class _Scan:
     zmin: np.ndarray
     is_active: np.ndarray
     active: _Active
+    interior: Interior
     sums: np.ndarray
     sq_total: float
 
@@ -118,12 +119,22 @@ def _concat_active(parts: list, offsets: list[int]) -> _Active:
                                                        else [a.x])])
 
 
+def _merge_interior(parts: list[Interior]) -> Interior:
+    excess = parts[0].excess.copy()
+    for q in parts[1:]:
+        np.minimum(excess, q.excess, out=excess)
+    return Interior(counts=sum(q.counts for q in parts), cost=float(sum(q.cost for q in parts)),
+                    excess=excess)
+
+
 def _full_scan(blocks: Any, centers: np.ndarray, p0: np.ndarray, radius: np.ndarray | None,
                warm: WarmStart | None, n_cand: int, validate: bool) -> _Scan:
     o = [int(v) for v in blocks.offsets]
     hint = None if warm is None else warm.labels
+    known_sq = None if warm is None else warm.sq_total
     per = [(o[i], None if hint is None else hint[o[i]:o[i + 1]]) for i in range(len(o) - 1)]
-    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate, per_block=per)
+    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate, known_sq is None,
+                       per_block=per)
     active = _concat_active([s.active for s in scans], o[:-1])
     is_active = np.zeros(blocks.n_rows, dtype=bool)
     is_active[active.idx] = True
@@ -133,7 +144,9 @@ def _full_scan(blocks: Any, centers: np.ndarray, p0: np.ndarray, radius: np.ndar
     return _Scan(best=np.concatenate([s.best for s in scans]),
                  w1=np.concatenate([s.w1 for s in scans]),
                  zmin=np.concatenate([s.zmin for s in scans]), is_active=is_active,
-                 active=active, sums=sums, sq_total=float(sum(s.sq_total for s in scans)))
+                 active=active, interior=_merge_interior([s.interior for s in scans]),
+                 sums=sums, sq_total=known_sq if known_sq is not None
+                 else float(sum(s.sq_total for s in scans)))
 
 
 def _widen(blocks: Any, scan: _Scan, centers: np.ndarray, p0: np.ndarray,
@@ -148,25 +161,21 @@ def _widen(blocks: Any, scan: _Scan, centers: np.ndarray, p0: np.ndarray,
     is_active[new.idx] = True
     return _Scan(best=scan.best, w1=scan.w1, zmin=np.concatenate([r[0] for r in res]),
                  is_active=is_active, active=_concat_active([scan.active, new], [0, 0]),
-                 sums=scan.sums, sq_total=scan.sq_total)
+                 interior=_merge_interior([r[2] for r in res]), sums=scan.sums,
+                 sq_total=scan.sq_total)
 
 
 def _problem(scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray | None,
-             lo: int, hi: int) -> tuple[SparseProblem, float]:
-    """Sparse problem of a scan, and the shifted cost of its fixed (interior) rows."""
-    k = p0.shape[0]
-    inner = ~scan.is_active
-    ib = scan.best[inner].astype(np.intp)
-    excess = np.full(k, np.inf)
-    if radius is not None:
-        np.minimum.at(excess, ib, scan.zmin[inner] - scan.w1[inner] - radius[ib])
+             lo: int, hi: int) -> SparseProblem:
     n = scan.best.shape[0]
-    best_cost = float((scan.w1 + p0[scan.best]).sum()) + scan.sq_total   # cost of all-best
-    prob = SparseProblem(cand=scan.active.cand, cost=scan.active.vals, floor=scan.active.floor,
-                         fixed_counts=np.bincount(ib, minlength=k).astype(np.int64),
-                         fixed_excess=excess, radius=radius, p0=p0, start=start, lo=lo, hi=hi,
+    act = scan.active
+    # cost of every row at its best cluster: the scale that sets the price overshoots
+    best_cost = scan.interior.cost + float(act.vals.min(axis=1).sum()) + scan.sq_total \
+        if act.idx.size else scan.interior.cost + scan.sq_total
+    return SparseProblem(cand=act.cand, cost=act.vals, floor=act.floor,
+                         fixed_counts=scan.interior.counts, fixed_excess=scan.interior.excess,
+                         radius=radius, p0=p0, start=start, lo=lo, hi=hi,
                          cost_scale=max(best_cost / max(n, 1), 1e-12))
-    return prob, float((scan.w1[inner] + p0[ib]).sum())
 
 
 def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
@@ -179,8 +188,6 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
     """
     k = centers.shape[0]
     centers = np.ascontiguousarray(centers, dtype=np.float64)
-    if warm is None and blocks.n_rows >= COLD_MIN_ROWS:
-        warm = _cold_start(blocks, centers, lo, hi)
     p_start = np.zeros(k) if warm is None else np.asarray(warm.prices, dtype=np.float64).copy()
     p0 = p_start
     radius = None if warm is None or warm.radius is None else \
@@ -193,7 +200,7 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
         scan = _full_scan(blocks, centers, p0, radius, warm, n_cand, validate and attempt == 0)
         start = p0
         for widening in range(MAX_WIDENINGS + 1):
-            prob, fixed_cost = _problem(scan, p0, start, radius, lo, hi)
+            prob = _problem(scan, p0, start, radius, lo, hi)
             sol = solve_sparse(prob)
             if sol.certified or sol.failure != "radius" or widening == MAX_WIDENINGS:
                 break
@@ -206,25 +213,7 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
         if attempt == MAX_SCANS - 1:
             raise RuntimeError("constrained assignment failed on the full problem")
         p0, radius, n_cand = _rescan_setup(sol, prob, radius, n_cand, k)
-    return _finish(sol, prob, scan, fixed_cost, attempt + 1, widenings, p_start)
-
-
-def _every(rows: np.ndarray, stride: int) -> np.ndarray:
-    return np.ascontiguousarray(rows[::stride], dtype=np.float64)
-
-
-def _cold_start(blocks: Any, centers: np.ndarray, lo: int, hi: int) -> WarmStart:
-    """Prices from the exact assignment of an evenly spaced subsample (prices depend on the
-    distribution, not on N), with a radius wide enough for their sampling error: the full scan
-    then holds only the rows near the boundaries instead of all of them."""
-    n = blocks.n_rows
-    stride = max(1, n // COLD_SAMPLE)
-    sub = np.concatenate(blocks.map(_every, stride))
-    m = sub.shape[0]
-    res = assign_blocks(NumpyBlocks(sub), centers, (lo * m) // n, min(m, -(-hi * m // n)))
-    scale = float(np.abs(res.prices).max())
-    return WarmStart(res.prices, np.maximum(COLD_RADIUS * np.abs(res.prices), COLD_RADIUS * scale)
-                     + RADIUS_FLOOR_REL * abs(res.cost) / m)
+    return _finish(sol, prob, scan, attempt + 1, widenings, p_start)
 
 
 def _wider(sol: SparseSolution, prob: SparseProblem) -> np.ndarray:
@@ -246,15 +235,15 @@ def _rescan_setup(sol: SparseSolution, prob: SparseProblem, radius: np.ndarray |
     return sol.prices, radius, n_cand
 
 
-def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, fixed_cost: float,
-            scans: int, widenings: int, p_start: np.ndarray) -> Assignment:
+def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, scans: int,
+            widenings: int, p_start: np.ndarray) -> Assignment:
     k = prob.p0.shape[0]
     act = scan.active
     labels = scan.best.copy()
     pick = np.arange(act.idx.size), sol.slot
     chosen = prob.cand[pick]
     labels[act.idx] = chosen
-    cost = scan.sq_total + fixed_cost + float(prob.cost[pick].sum())
+    cost = scan.sq_total + scan.interior.cost + float(prob.cost[pick].sum())
     sizes = np.bincount(labels, minlength=k).astype(np.int64)
     # Sums by best cluster, corrected for the active rows that ended elsewhere.
     moved = np.flatnonzero(chosen != scan.best[act.idx])
@@ -263,10 +252,14 @@ def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, fixed_cost: f
         - sum_block(x_moved, scan.best[act.idx][moved], k)[0]
     n = labels.shape[0]
     move = np.abs(sol.prices - p_start)
-    floor = max(RADIUS_FLOOR_REL * abs(cost) / max(n, 1), RADIUS_SHARE * float(move.max()))
+    per_row = abs(cost) / max(n, 1)
+    floor = max(RADIUS_FLOOR_REL * per_row, RADIUS_SHARE * float(move.max()))
+    # Capped: a one-off jump (e.g. from a sample's prices to the full data's) must not make
+    # every later scan wide; a cluster that needs more room gets it by widening.
+    radius = np.minimum(np.maximum(RADIUS_GROWTH * move, floor), RADIUS_CAP_REL * per_row)
     return Assignment(labels=labels, prices=sol.prices, cost=cost, sizes=sizes, sums=sums,
-                      scans=scans, widenings=widenings, active=int(act.idx.size), gap=sol.gap,
-                      next_radius=np.maximum(RADIUS_GROWTH * move, floor))
+                      sq_total=scan.sq_total, scans=scans, widenings=widenings, active=int(act.idx.size), gap=sol.gap,
+                      next_radius=radius)
 
 
 def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None = None,

@@ -53,6 +53,16 @@ class ActiveRows:
 
 
 @dataclass(frozen=True)
+class Interior:
+    """Per best cluster over a block's interior rows: counts (K,), cost (sum of s_i,b) and
+    excess (K,): the smallest slack z_i (inf when none or when every row is active)."""
+
+    counts: np.ndarray
+    cost: float
+    excess: np.ndarray
+
+
+@dataclass(frozen=True)
 class BlockScan:
     """Result of ``scan_block`` for one block of n feature rows x_i (F,) against K centres
     mu_j, prices p0 and radius R.
@@ -62,15 +72,17 @@ class BlockScan:
     best (n,) b(i); w1 (n,) v_ib; zmin (n,) min_{k != b} (v_ik - R_k) (-inf when every row is
     active). A row is "interior" when z_i = zmin_i - v_ib - R_b > 0: no price move with
     |delta_j| <= R_j can make another cluster as cheap. The others are in ``active``.
-    sq_total: sum_i ||x_i||^2; sums (K, F): sum of x_i per best cluster over all rows or, when
-    the scan was given hint labels h, that sum minus the same sum per h (so that the caller
-    updates the sums it had for h by the few rows whose best differs).
+    interior: their summary; sq_total: sum_i ||x_i||^2 (None unless asked for); sums (K, F):
+    sum of x_i per best cluster over all rows or, when the scan was given hint labels h, that
+    sum minus the same sum per h (so that the caller updates the sums it had for h by the few
+    rows whose best differs).
     """
 
     best: np.ndarray
     w1: np.ndarray
     zmin: np.ndarray
-    sq_total: float
+    interior: Interior
+    sq_total: float | None
     sums: np.ndarray
     active: ActiveRows
 
@@ -161,13 +173,26 @@ def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
     return best, w1, zmin, act, wa
 
 
+def _interior(best: np.ndarray, w1: np.ndarray, zmin: np.ndarray, is_active: np.ndarray,
+              prices: np.ndarray, radius: np.ndarray | None) -> Interior:
+    k = prices.shape[0]
+    inner = ~is_active
+    ib = best[inner].astype(np.intp)
+    excess = np.full(k, np.inf)
+    if radius is not None:
+        np.minimum.at(excess, ib, zmin[inner] - w1[inner] - radius[ib])
+    return Interior(counts=np.bincount(ib, minlength=k).astype(np.int64),
+                    cost=float((w1[inner] + prices[ib]).sum()), excess=excess)
+
+
 def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: np.ndarray,
-               prices: np.ndarray, radius: np.ndarray | None, n_cand: int,
-               validate: bool) -> BlockScan:
+               prices: np.ndarray, radius: np.ndarray | None, n_cand: int, validate: bool,
+               want_sq: bool) -> BlockScan:
     """Scan one block of feature rows (n, F), global first row ``offset``, against ``centers``
     (K, F) with prices (K,) and radius (K,) (None: every row active). hint (n,): labels of
-    these rows from the previous scan, or None. ``validate`` checks the rows for NaN/inf first.
-    Works in pieces of ``SUBCHUNK`` rows so the (K, piece) value matrix stays in cache. See
+    these rows from the previous scan, or None. ``validate`` checks the rows for NaN/inf first;
+    ``want_sq`` asks for sum ||x||^2 (a constant of the rows, so callers keep it). Works in
+    pieces of ``SUBCHUNK`` rows so the (K, piece) value matrix stays in cache. See
     ``BlockScan`` for the outputs.
     """
     if validate:
@@ -188,28 +213,33 @@ def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: 
         best[s:s + b.size], w1[s:s + b.size], zmin[s:s + b.size] = b, v1, zm
         idx.append(s + act)
         vals.append(wa)
-        sq_total += float(np.einsum("ij,ij->", xp, xp))
+        if want_sq:
+            sq_total += float(np.einsum("ij,ij->", xp, xp))
     wa = np.concatenate(vals) if vals else np.zeros((0, k))
     idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
+    is_active = np.zeros(n, dtype=bool)
+    is_active[idx] = True
     if hint is None:
         sums, _ = sum_block(x, best, k)
     else:
         ch = np.flatnonzero(best != hint)
         sums = sum_block(x[ch], best[ch], k)[0] - sum_block(x[ch], hint[ch], k)[0]
-    return BlockScan(best=best, w1=w1, zmin=zmin, sq_total=sq_total, sums=sums,
+    return BlockScan(best=best, w1=w1, zmin=zmin,
+                     interior=_interior(best, w1, zmin, is_active, prices, radius),
+                     sq_total=sq_total if want_sq else None, sums=sums,
                      active=_active_rows(x, idx, wa, prices, n_cand, k))
 
 
 def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.ndarray,
                  is_active: np.ndarray, centers: np.ndarray, prices: np.ndarray,
                  radius_old: np.ndarray, radius_new: np.ndarray,
-                 n_cand: int) -> tuple[np.ndarray, ActiveRows]:
+                 n_cand: int) -> tuple[np.ndarray, ActiveRows, Interior]:
     """Widen one block's scan from radius_old to radius_new (>=, elementwise) at the same
     prices, computing distances only to the clusters whose radius grew (G).
 
     best, w1, zmin, is_active: this block's rows from the earlier scan. Returns the new zmin
-    (a lower bound: min(old zmin, min_{k in G, k != b} v_ik - R'_k)) and the rows that become
-    active, with their full candidate lists.
+    (a lower bound: min(old zmin, min_{k in G, k != b} v_ik - R'_k)), the rows that become
+    active, with their full candidate lists, and the new interior summary.
     """
     x = np.ascontiguousarray(rows, dtype=np.float64)
     k = centers.shape[0]
@@ -225,7 +255,10 @@ def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.nd
     wa = np.zeros((0, k))
     if newly.size:
         wa = _values(x[newly], centers, prices).T
-    return zmin_new, _active_rows(x, newly, wa, prices, n_cand, k)
+    now_active = is_active.copy()
+    now_active[newly] = True
+    return (zmin_new, _active_rows(x, newly, wa, prices, n_cand, k),
+            _interior(best, w1, zmin_new, now_active, prices, radius_new))
 
 
 def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ DEFAULT_K = 64
 DEFAULT_MAX_ITER = 100
 DEFAULT_TOL = 1e-4
 DEFAULT_INIT_SIZE = 131_072   # rows k-means++ seeds from; its cost is O(init_size K log K F)
+DEFAULT_INIT_ITER = 10        # constrained Lloyd iterations refining the seeds on those rows
 
 
 @dataclass(frozen=True)
@@ -128,10 +129,11 @@ class _Lloyd:
     converged: bool
 
 
-def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int,
-           max_iter: int, tol: float, progress: bool, desc: str) -> _Lloyd:
+def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int, max_iter: int, tol: float,
+           progress: bool, desc: str, warm: WarmStart | None = None) -> _Lloyd:
+    """Lloyd iterations with exact constrained assignments, then a final assignment."""
     tol_abs = _tolerance(blocks, tol)
-    warm, converged, it = None, False, 0
+    converged, it = False, 0
     bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False)
     for it in range(1, max_iter + 1):
         a = assign_blocks(blocks, centers, lo, hi, warm, validate=it == 1)
@@ -186,7 +188,7 @@ class _Data:
 
 def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: int,
          sample_size: int | None, max_iter: int, tol: float, use_theta: bool, init_size: int,
-         progress: bool) -> AnchorFit:
+         init_iter: int, progress: bool) -> AnchorFit:
     """Shared driver of the numpy and dask fits."""
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
@@ -210,10 +212,20 @@ def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: 
     n_init = min(n_fit, init_size)
     init_idx = np.sort(rng.choice(n_fit, size=n_init, replace=False)) if n_init < n_fit \
         else np.arange(n_fit)
-    centers0 = kmeans_plusplus(check_features(take_fit(init_idx)), k, rng)
+    init_rows = check_features(take_fit(init_idx))
+    centers0 = kmeans_plusplus(init_rows, k, rng)
+    warm = None
+    if init_iter > 0 and n_init < n_fit:
+        # Refine the seeding on the k-means++ subset: the big early moves of centres and prices
+        # happen there, and the full-data iterations start warm (prices carry over: they depend
+        # on the distribution, not on N).
+        ref = _lloyd(data.make_blocks(init_rows), centers0, (lo_fit * n_init) // n_fit,
+                     min(n_init, -(-hi_fit * n_init // n_fit)), init_iter, tol, progress,
+                     desc=f"anchors init k={k} n={n_init}")
+        centers0, warm = ref.centers, WarmStart(ref.final.prices, ref.final.next_radius)
 
     run = _lloyd(fit_blocks, centers0, lo_fit, hi_fit, max_iter, tol, progress,
-                 desc=f"anchors k={k} n={n_fit}")
+                 desc=f"anchors k={k} n={n_fit}", warm=warm)
     final = run.final
     if fit_blocks is not data.feats:
         final = assign_blocks(data.feats, run.centers, lo, hi,
@@ -231,7 +243,8 @@ def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | No
                            sample_size: int | None = None, max_iter: int = DEFAULT_MAX_ITER,
                            chunk_size: int = DEFAULT_CHUNK_SIZE, *, tol: float = DEFAULT_TOL,
                            use_theta: bool = False, init_size: int = DEFAULT_INIT_SIZE,
-                           n_threads: int | None = None, progress: bool = False) -> AnchorFit:
+                           init_iter: int = DEFAULT_INIT_ITER, n_threads: int | None = None,
+                           progress: bool = False) -> AnchorFit:
     """Constrained K-means on in-memory trajectories X (N, T, 3), normalised units.
 
     size_min defaults to floor(N / (4k)); size_max None means unbounded. sample_size: fit on
@@ -253,7 +266,7 @@ def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | No
     data = _Data(feats=make_blocks(feats), raw=None if use_theta else make_blocks(rows),
                  take=feats.__getitem__, make_blocks=make_blocks, n=n, horizon=horizon)
     return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
-                init_size, progress)
+                init_size, init_iter, progress)
 
 
 def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None = None,
@@ -261,6 +274,7 @@ def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None
                                 sample_size: int | None = None,
                                 max_iter: int = DEFAULT_MAX_ITER, *, tol: float = DEFAULT_TOL,
                                 use_theta: bool = False, init_size: int = DEFAULT_INIT_SIZE,
+                                init_iter: int = DEFAULT_INIT_ITER,
                                 chunk_size: int = DEFAULT_CHUNK_SIZE, scheduler: Any = None,
                                 progress: bool = False) -> AnchorFit:
     """``fit_constrained_kmeans`` for a dask array X (N, T, 3), e.g. larger than memory.
@@ -284,4 +298,4 @@ def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None
                  raw=None if use_theta else DaskBlocks(rows, scheduler), take=take,
                  make_blocks=lambda a: NumpyBlocks(a, chunk_size), n=n, horizon=horizon)
     return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
-                init_size, progress)
+                init_size, init_iter, progress)

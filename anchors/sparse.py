@@ -29,9 +29,9 @@ import numpy as np
 from .mcf import min_cost_assignment
 
 EPS_START_REL = 1e-2  # first price overshoot (cold start), relative to the cost scale
-EPS_WARM = 0.1        # first overshoot of a warm start, relative to the median scan radius
+EPS_WARM = 0.02       # first overshoot of a warm start, relative to the median scan radius
 EPS_FACTOR = 0.05     # overshoot shrink per eps-scaling phase
-EPS_REL = 1e-6        # last overshoot, relative to the cost scale
+EPS_REL = 1e-5        # last overshoot, relative to the cost scale
 TOL_REL = 1e-11       # float slack in reduced-cost comparisons, relative to the largest |cost|
 MAX_SWEEPS = 200      # price-adjustment sweeps before the min-cost flow takes over the whole set
 

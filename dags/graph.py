@@ -31,6 +31,7 @@ class StageDef:
     params_key: tuple[str, ...] = ()  # which spec.params sections the stage takes
     uses: str | None = None  # per-source stages: a reduction whose result they read
     keyed_by: Callable[[dict, SourceRef], str] | None = None  # the part of that result they depend on
+    takes_build: bool = False  # gets the build's identity (name, product, params) as ``build=``
 
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
@@ -40,7 +41,14 @@ STAGES: dict[str, StageDef] = {s.name: s for s in (
     StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",)),
     StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
     StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
-    StageDef("quarantine", "1", st.merge_quarantine_task, False, after=("ingest", "video", "labels", "samples")),
+    StageDef("anchors", "1", st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+    StageDef("shards", st.SHARDS_VERSION, st.shards_task, False, after=("samples", "anchors"), params_key=("shards",)),
+    StageDef("preferences", st.PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
+             uses="anchors", keyed_by=st.anchors_key),
+    StageDef("quarantine", "1", st.merge_quarantine_task, False,
+             after=("ingest", "video", "labels", "samples", "preferences")),
+    StageDef("report", "1", st.report_task, False,
+             after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"), takes_build=True),
 )}
 
 
@@ -51,11 +59,11 @@ class Product:
     datasets: tuple[str, ...] | None  # None: every dataset in the spec
 
 
-_TRAINING = ("ingest", "episodes", "video", "labels", "normalize", "samples", "quarantine")
+_SAMPLES = ("ingest", "episodes", "video", "labels", "normalize", "samples", "anchors")
 PRODUCTS: dict[str, Product] = {p.name: p for p in (
-    Product("pretrain", _TRAINING, None),
-    Product("fleet_sft", _TRAINING, ("fleet",)),
-    Product("preferences", ("ingest", "episodes", "video", "quarantine"), ("fleet",)),
+    Product("pretrain", (*_SAMPLES, "shards", "preferences", "quarantine", "report"), None),
+    Product("fleet_sft", (*_SAMPLES, "shards", "quarantine", "report"), ("fleet",)),
+    Product("preferences", (*_SAMPLES, "preferences", "quarantine", "report"), ("fleet",)),
 )}
 
 
@@ -63,8 +71,10 @@ class GraphBuilder:
     """Expands a product stage by stage; a stage after a reduction is expanded once that
     reduction's result is known (the runner waits for it), so keys can depend on it."""
 
-    def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict):
+    def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict,
+                 build_name: str = ""):
         self.product = product
+        self.build_name = build_name
         self.sources = [(r, f) for r, f in zip(refs, fingerprints)
                         if product.datasets is None or r.dataset in product.datasets]
         self.params = params
@@ -75,6 +85,8 @@ class GraphBuilder:
         """The tasks of stage ``name``; ``results`` must hold the result of a reduction it uses."""
         stage = STAGES[name]
         params = {k: self.params[k] for k in stage.params_key if k in self.params}
+        if stage.takes_build:
+            params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
         if not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
             tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (), params, deps=deps,

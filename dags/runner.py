@@ -84,7 +84,7 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
     dashboard = client.dashboard_link if scheduler else None
     try:
         fingerprints = client.gather(client.map(source_fingerprint, refs, pure=False))
-        builder = GraphBuilder(prod, refs, fingerprints, spec.params)
+        builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.name)
         futures: dict = {}
         results: dict[str, TaskResult] = {}
         tasks = []

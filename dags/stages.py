@@ -11,9 +11,13 @@ import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from anchors.io import trajectory_hash, write_anchors
+from anchors.kmeans import DEFAULT_K, fit_constrained_kmeans
+from anchors.metrics import evaluate_anchors
 from dags.tasks import Artefact, TaskOutput, TaskResult
 from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.ingest.run import merge_tables
@@ -24,6 +28,9 @@ from pipeline.normalize import (
     NORMALIZE_VERSION, compute_scales, merge_stats, normalize_samples, partial_from_json, partial_to_json,
     read_normalization_json, write_normalization_json, write_samples,
 )
+from pipeline.preferences import PREFERENCES_VERSION, PreferenceConfig, extract_preferences, write_preferences
+from pipeline.report import build_report
+from pipeline.shards import SHARDS_VERSION, write_shards
 from pipeline.timeline import TimelineConfig
 from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from pipeline.video.stage import undistort_log
@@ -59,7 +66,7 @@ def ingest_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], timel
     write_parquet_atomic(result.quarantine, root / part / "quarantine.parquet")
     arts += [Artefact(f"{part}/episodes.parquet", "episodes", result.episodes.num_rows),
              Artefact(f"{part}/quarantine.parquet", "quarantine", result.quarantine.num_rows)]
-    return TaskOutput(arts, {"summary": result.summary, "episodes": f"{part}/episodes.parquet",
+    return TaskOutput(arts, {"summary": result.summary, "episodes_table": f"{part}/episodes.parquet",
                              "quarantine": f"{part}/quarantine.parquet"})
 
 
@@ -72,7 +79,7 @@ def failed_task_rows(upstream: list[TaskResult]) -> list[dict]:
 def merge_episodes_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
     """``episodes.parquet``: every source's episodes, in source order."""
     ok = [r for r in upstream if r.ok]
-    episodes = merge_tables([pq.read_table(root / r.payload["episodes"]) for r in ok], "episodes")
+    episodes = merge_tables([pq.read_table(root / r.payload["episodes_table"]) for r in ok], "episodes")
     write_parquet_atomic(episodes, root / "episodes.parquet")
     return TaskOutput([Artefact("episodes.parquet", "episodes", episodes.num_rows)],
                       {"summaries": [r.payload["summary"] for r in ok]})
@@ -94,7 +101,7 @@ def video_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], video:
     """``frames/<episode_id>.parquet``: each episode's ticks undistorted to 352x128 JPEG, the log
     decoded once for all its episodes; undecodable spans become quarantine rows."""
     ingest = upstream[0].payload
-    rows = pq.read_table(root / ingest["episodes"]).to_pylist()
+    rows = pq.read_table(root / ingest["episodes_table"]).to_pylist()
     episodes = [(r["episode_id"], pq.read_table(root / f"timeline/{r['episode_id']}.parquet")) for r in rows]
     ds = load_datasets()[ref.dataset]
     opts = video or {}
@@ -104,7 +111,7 @@ def video_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], video:
     write_parquet_atomic(result.quarantine, root / part)
     arts = [Artefact(f"frames/{ep}.parquet", "frames", n) for ep, n in sorted(result.frames.items())]
     arts.append(Artefact(part, "quarantine", result.quarantine.num_rows))
-    return TaskOutput(arts, {"episodes": ingest["episodes"], "quarantine": part, "view_id": result.view_id,
+    return TaskOutput(arts, {"episodes_table": ingest["episodes_table"], "quarantine": part, "view_id": result.view_id,
                              "summary": result.summary})
 
 
@@ -113,7 +120,8 @@ def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], label
     (samples without the normalised fields) and ``labels/<episode_id>.stats.json``."""
     cfg = LabelConfig(**(labels or {}))
     arts, episodes = [], []
-    for row in pq.read_table(root / upstream[0].payload["episodes"]).to_pylist():
+    table = upstream[0].payload["episodes_table"]
+    for row in pq.read_table(root / table).to_pylist():
         ep = row["episode_id"]
         result = label_episode(row, pq.read_table(root / f"timeline/{ep}.parquet"), cfg)
         write_parquet_atomic(result.samples, root / f"labels/{ep}.parquet")
@@ -121,14 +129,14 @@ def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], label
         arts += [Artefact(f"labels/{ep}.parquet", "raw_samples", result.samples.num_rows),
                  Artefact(f"labels/{ep}.stats.json", "json")]
         episodes.append({"episode_id": ep, "dataset": row["dataset"], "rows": result.samples.num_rows})
-    return TaskOutput(arts, {"episodes": episodes})
+    return TaskOutput(arts, {"episodes_table": table, "labelled": episodes})
 
 
 def normalize_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
     """Merge every episode's stats partial; per-dataset scales (config override, else frozen from
     the previous ``stats/normalization.json``, else computed); write that file."""
     partials = [partial_from_json(json.loads((root / f"labels/{e['episode_id']}.stats.json").read_text()))
-                for r in upstream if r.ok for e in r.payload["episodes"]]
+                for r in upstream if r.ok for e in r.payload["labelled"]]
     merged = merge_stats(partials)
     path = root / "stats/normalization.json"
     scales = compute_scales(merged, load_datasets(), previous=read_normalization_json(path))
@@ -149,11 +157,105 @@ def samples_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult]) -> T
     labels, normalize = upstream
     scale = normalize.payload["scales"].get(ref.dataset)
     arts = []
-    for e in labels.payload["episodes"]:
+    for e in labels.payload["labelled"]:
         raw = pq.read_table(root / f"labels/{e['episode_id']}.parquet")
         if raw.num_rows and scale is None:
             raise ValueError(f"{ref.source}: dataset {ref.dataset!r} has samples but no scale")
         table = normalize_samples(raw, scale["scale_m"] if scale else 1.0)
         write_samples(table, root / f"samples/{e['episode_id']}.parquet")
         arts.append(Artefact(f"samples/{e['episode_id']}.parquet", "samples", table.num_rows))
-    return TaskOutput(arts, {"episodes": labels.payload["episodes"]})
+    return TaskOutput(arts, {"episodes_table": labels.payload["episodes_table"], "labelled": labels.payload["labelled"]})
+
+
+def anchors_task(root: Path, *, upstream: list[TaskResult], anchors: dict | None = None) -> TaskOutput:
+    """K anchors by constrained K-means over the normalised trajectories, then every sample's
+    nearest anchor: ``anchors/`` (anchors.npy, anchors_m.npz, anchors.json with quality
+    metrics) and ``anchors/assignment.parquet`` (episode_id, tick, anchor_id)."""
+    opts = {"k": DEFAULT_K, "seed": 0, "sample_size": None} | (anchors or {})
+    files = [root / f"samples/{e['episode_id']}.parquet" for r in upstream if r.ok for e in r.payload["labelled"]]
+    cols = ["episode_id", "tick", "dataset_id", "split", "traj_norm", "scale_m"]
+    table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]) if files else None
+    if table is None or table.num_rows == 0:
+        return TaskOutput([], {"anchors_sha256": None, "scales_m": {}})
+    traj = table.column("traj_norm").combine_chunks().flatten().to_numpy().reshape(-1, 20, 3).astype(np.float64)
+    scale = table.column("scale_m").to_numpy().astype(np.float64)
+    # Fit on every sample (anchors are a vocabulary of motions, not a predictor; fitting on all
+    # splits keeps size_min meaningful for the assignment that the shards carry).
+    fit = fit_constrained_kmeans(traj, k=min(opts["k"], len(traj)), seed=opts["seed"], sample_size=opts["sample_size"])
+    evaluation = evaluate_anchors(traj, fit.anchors, fit.labels, scale)
+    nearest = evaluation.nearest
+    names = {d.id: d.name for d in load_datasets().values()}
+    ids = table.column("dataset_id").to_numpy()
+    scales_m = {names[int(i)]: float(scale[ids == i][0]) for i in np.unique(ids)}
+    written = write_anchors(root / "anchors", fit, scales_m, evaluation, data_hash=trajectory_hash(traj))
+    assignment = pa.table({"episode_id": table.column("episode_id"), "tick": table.column("tick"),
+                           "anchor_id": pa.array(nearest.astype(np.int16))})
+    write_parquet_atomic(assignment, root / "anchors/assignment.parquet")
+    arts = [Artefact(f"anchors/{p.name}", p.suffix.lstrip(".")) for p in written.values()]
+    arts.append(Artefact("anchors/assignment.parquet", "anchor_assignment", assignment.num_rows))
+    digest = hashlib.sha256((root / "anchors/anchors.npy").read_bytes()).hexdigest()
+    return TaskOutput(arts, {"anchors_sha256": digest, "scales_m": scales_m, "k": int(fit.anchors.shape[0])})
+
+
+def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
+    """Parquet and WebDataset shards per split from frames/ and samples/ (anchor ids joined in)."""
+    opts = shards or {}
+    anchors = next((r for r in upstream if r.ok and r.stage == "anchors"), None)
+    assignment = None
+    if anchors is not None and anchors.payload.get("anchors_sha256"):
+        a = pq.read_table(root / "anchors/assignment.parquet").to_pydict()
+        assignment = {(e, int(t)): int(k) for e, t, k in zip(a["episode_id"], a["tick"], a["anchor_id"])}
+    files = sorted({e["episode_id"] for r in upstream if r.ok and r.stage == "samples" for e in r.payload["labelled"]})
+
+    def samples_with_anchors():
+        for ep in files:
+            t = pq.read_table(root / f"samples/{ep}.parquet")
+            if assignment is not None:
+                ids = [assignment.get((ep, int(k))) for k in t.column("tick").to_pylist()]
+                t = t.set_column(t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"),
+                                 pa.array(ids, pa.int16()))
+            yield t
+
+    arts, counts = [], {}
+    for split in ("train", "val", "test"):
+        report = write_shards(root / "frames", samples_with_anchors(), root, split,
+                              **{k: v for k, v in opts.items() if k in ("chunk_targets", "shard_bytes")})
+        arts += [Artefact(s.path, "shard", s.n_samples) for s in report.shards]
+        arts += [Artefact(p, "json") for p in report.indexes]
+        counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
+    return TaskOutput(arts, {"splits": counts})
+
+
+def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:
+    """What a source's preference pairs depend on from the anchors: the anchors and its scale."""
+    return f"{anchors_payload.get('anchors_sha256')}:{anchors_payload.get('scales_m', {}).get(ref.dataset)}"
+
+
+def preferences_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult],
+                     preferences: dict | None = None) -> TaskOutput:
+    """Preference pairs from the log's interventions (sources that log control mode only)."""
+    ds = load_datasets()[ref.dataset]
+    if "control_mode" not in ds.topics:
+        return TaskOutput([], {})
+    samples, anchors = upstream
+    rows = pq.read_table(root / samples.payload["episodes_table"]).to_pylist()
+    timelines = {r["episode_id"]: pq.read_table(root / f"timeline/{r['episode_id']}.parquet") for r in rows}
+    anchor_array = np.load(root / "anchors/anchors.npy") if anchors.payload.get("anchors_sha256") else None
+    scale = anchors.payload.get("scales_m", {}).get(ref.dataset)
+    cfg = PreferenceConfig(**(preferences or {}))
+    result = extract_preferences(ref.path, ds, rows, timelines, root / "frames", anchor_array, scale, cfg)
+    written = write_preferences(result, root / "preferences")
+    arts = [Artefact(f"preferences/{w.path}", w.kind, w.rows) for w in written]
+    quarantine = next((f"preferences/{w.path}" for w in written if w.kind == "quarantine"), None)
+    payload = {"summary": result.summary()}
+    if quarantine:
+        payload["quarantine"] = quarantine
+    return TaskOutput(arts, payload)
+
+
+def report_task(root: Path, *, upstream: list[TaskResult], build: dict) -> TaskOutput:
+    """``report/index.html`` with plots and the numbers behind them; ``build`` identifies the
+    build (name, product, params) as its manifest will."""
+    summary = build_report(root, manifest=build)
+    return TaskOutput([Artefact(f"report/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
+                      {"sections": sorted(summary["sections"])})

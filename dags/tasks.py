@@ -122,7 +122,9 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         return TaskResult(task.key, task.stage, task.label, False, False, [], {}, f"{detail}{where}",
                           time.perf_counter() - start)
-    write_json_atomic({"stage": task.stage, "key": task.key, "label": task.label, "deps": list(task.deps),
-                       "artefacts": artefacts, "payload": out.payload}, marker)
+    # Outputs made without some failed upstream are not final: no marker, so the next run redoes them.
+    if not failed:
+        write_json_atomic({"stage": task.stage, "key": task.key, "label": task.label, "deps": list(task.deps),
+                           "artefacts": artefacts, "payload": out.payload}, marker)
     return TaskResult(task.key, task.stage, task.label, True, False, artefacts, out.payload,
                       seconds=time.perf_counter() - start)

@@ -43,7 +43,7 @@ class PackedBatches(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         steps: list[Step] = []
-        for step in self.stream.walk():
+        for step in self.stream.walk(shared_frames=True):
             if step.chunk is not None:
                 steps.append(step)
             if len(steps) == self.batch_size:

@@ -106,9 +106,11 @@ class DecodedChunk:
     labels: dict[str, torch.Tensor]  # per-target tensors, first axis = target
 
 
-def decode_frames(jpegs: tuple[bytes, ...]) -> np.ndarray:
-    """JPEGs -> uint8 [F, 3, 128, 352] RGB; raises ValueError on an undecodable or wrong-size frame."""
-    out = np.empty((len(jpegs), 3, IMAGE_HEIGHT, IMAGE_WIDTH), np.uint8)
+def decode_frames(jpegs: tuple[bytes, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """JPEGs -> uint8 [F, 3, 128, 352] RGB, into ``out`` if given; raises ValueError on an
+    undecodable or wrong-size frame."""
+    if out is None:
+        out = np.empty((len(jpegs), 3, IMAGE_HEIGHT, IMAGE_WIDTH), np.uint8)
     for i, jpeg in enumerate(jpegs):
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR_RGB)
         if img is None or img.shape != (IMAGE_HEIGHT, IMAGE_WIDTH, 3):
@@ -121,10 +123,15 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.tensor(a)  # a copy: label arrays may be read-only views of Arrow or tar buffers
 
 
-def decode_chunk(chunk: Chunk, where: str = "") -> DecodedChunk:
-    """Decode every frame of ``chunk`` once; ``where`` (the shard) goes into error messages."""
+def decode_chunk(chunk: Chunk, where: str = "", shared: bool = False) -> DecodedChunk:
+    """Decode every frame of ``chunk`` once; ``where`` (the shard) goes into error messages.
+    ``shared``: decode straight into shared memory, where a DataLoader worker's tensors must go
+    anyway (saves a copy and fresh private pages per chunk)."""
+    frames = torch.empty((len(chunk.frames), 3, IMAGE_HEIGHT, IMAGE_WIDTH), dtype=torch.uint8)
+    if shared:
+        frames.share_memory_()
     try:
-        frames = torch.from_numpy(decode_frames(chunk.frames))
+        decode_frames(chunk.frames, frames.numpy())
     except ValueError as exc:
         raise ShardReadError(f"shard {where}: chunk {chunk.chunk_id}: {exc}") from exc
     n = chunk.n_targets

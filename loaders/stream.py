@@ -130,9 +130,10 @@ class ShardStream(IterableDataset):
 
     # --- iteration ---
 
-    def walk(self) -> Iterator[Step]:
+    def walk(self, shared_frames: bool = False) -> Iterator[Step]:
         """The calling worker's plan from its resume position, chunks loaded on first use and
-        released after their last; the base of :meth:`__iter__` and :class:`loaders.packed.PackedBatches`."""
+        released after their last; the base of :meth:`__iter__` and :class:`loaders.packed.PackedBatches`.
+        ``shared_frames``: in a DataLoader worker, decode frames into shared memory (they will be sent)."""
         worker, num_workers = _worker()
         if len(self._consumed) != num_workers:
             if any(self._consumed):
@@ -151,7 +152,7 @@ class ShardStream(IterableDataset):
                 v = int(plan.visit[pos])
                 first = v not in live
                 if first:
-                    live[v] = self._load(reader, int(plan.visit_chunk[v]))
+                    live[v] = self._load(reader, int(plan.visit_chunk[v]), shared_frames and not in_process)
                 remaining[v] -= 1
                 last = remaining[v] == 0
                 chunk = live.pop(v) if last else live[v]  # released after its last use: the pool stays bounded
@@ -173,9 +174,9 @@ class ShardStream(IterableDataset):
                 sample["pos"] = torch.tensor(step.pos)
                 yield sample
 
-    def _load(self, reader: ChunkReader, i: int) -> DecodedChunk | None:
+    def _load(self, reader: ChunkReader, i: int, shared: bool) -> DecodedChunk | None:
         try:
-            return decode_chunk(reader.read(i), self.index.shards[self.index.shard[i]].url)
+            return decode_chunk(reader.read(i), self.index.shards[self.index.shard[i]].url, shared)
         except ShardReadError as exc:
             if self.config.on_error == "raise":
                 raise

@@ -170,14 +170,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHES = ["anchors"]
+BENCHES = ["video", "anchors", "loader"]
 
 
 def _run_bench(name: str, quick: bool) -> dict:
-    if name == "anchors":
-        from anchors.bench import run_bench
+    if name == "video":
+        from pipeline.video.bench import run_bench as video_bench
 
-        return run_bench(quick=quick)
+        return video_bench(quick=quick)
+    if name == "anchors":
+        from anchors.bench import QUICK_SIZES, run_bench as anchors_bench
+
+        return anchors_bench(sizes=QUICK_SIZES) if quick else anchors_bench()
+    if name == "loader":
+        from pipeline.loader_bench import run_bench as loader_bench
+
+        return loader_bench(quick=quick)
     raise CliError(f"unknown benchmark {name!r}")
 
 

@@ -13,16 +13,20 @@ DataLoader with default collation. Every loader visits samples in a shuffled ord
 batch's ``obs`` [B, 11, 3, 128, 352] is copied into one preallocated tensor (the stand-in for the
 copy to the GPU), so each pays for bringing its pixels into the training process.
 
-Measures, in steady state (the first ``2 * workers`` batches are not timed): samples per second
-of wall time (``*_sps``, the headline ratios) and samples per CPU second of the training process
-plus its workers (``samples_per_cpu_s``), which does not depend on what else the machine runs.
+Measures: samples per second of wall time (``*_sps``, the headline ratios) and samples per CPU
+second of the training process plus its workers (``samples_per_cpu_s``), which depends less on
+what else the machine runs. Ours is timed over whole epochs from the first request (worker
+start-up, pool fill and drain included); the baselines, whose cost per sample is the same
+throughout, in steady state after ``2 * workers`` untimed batches.
 Loaders take turns for ``rounds`` rounds; the median round counts. The training process runs
 torch on one thread during the runs (the workers own the cores), for every loader alike.
 """
 
 from __future__ import annotations
 
+import gc
 import os
+import resource
 import tempfile
 import time
 from collections.abc import Iterable
@@ -51,21 +55,22 @@ class BenchConfig:
     workers: int = 2
     batch_size: int = 32
     rounds: int = 3  # loaders take turns, each round; the median round counts (the machine's load varies)
-    ours_samples: int = 1024  # timed samples per loader and round
-    baseline_samples: int = 256
+    baseline_samples: int = 256  # timed per baseline and round (ours: a whole epoch)
     chunk_targets: int = ShardConfig.chunk_targets
     seed: int = 0
 
 
-QUICK = BenchConfig(episodes=3, ticks=300, rounds=1, ours_samples=384, baseline_samples=128)
+QUICK = BenchConfig(episodes=3, ticks=300, rounds=1, baseline_samples=128)
 
 
 def _cpu_seconds() -> float | None:
-    """CPU time of this process and its live children (the DataLoader workers), from /proc; None
-    where there is no /proc. Unlike wall time it does not depend on what else the machine runs."""
+    """CPU time of this process and its children (the DataLoader workers): finished ones from
+    ``getrusage``, running ones from /proc; None where there is no /proc. Unlike wall time it
+    does not depend on what else the machine runs."""
     if not Path("/proc/self/stat").exists():
         return None
-    total, me, tick = time.process_time(), os.getpid(), os.sysconf("SC_CLK_TCK")
+    done = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total, me, tick = time.process_time() + done.ru_utime + done.ru_stime, os.getpid(), os.sysconf("SC_CLK_TCK")
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
@@ -76,30 +81,31 @@ def _cpu_seconds() -> float | None:
     return total
 
 
-def _throughput(batches: Iterable[dict], n_samples: int, warmup: int) -> tuple[float, float | None]:
-    """(samples per second of wall time, samples per CPU second of the loader's processes) over
-    ``batches`` after ``warmup`` untimed batches. Each batch's ``obs`` is copied into one
-    preallocated tensor, the stand-in for the copy to the GPU: every loader pays for bringing its
-    pixels into the training process."""
-    seen, start, sink = 0, None, None
+def _throughput(batches: Iterable[dict], n_samples: int | None, warmup: int) -> tuple[float, float | None]:
+    """(samples per second of wall time, samples per CPU second of the loader's processes).
+
+    ``warmup`` > 0: a steady-state window of ``n_samples`` after ``warmup`` untimed batches.
+    ``warmup`` = 0: everything from the first request to the end of ``batches`` (start-up
+    included). Each batch's ``obs`` is copied into one preallocated tensor, the stand-in for the
+    copy to the GPU: every loader pays for bringing its pixels into the training process."""
+    gc.collect()  # the previous loader's workers are gone (and counted) before this one is timed
+    seen, sink = 0, None
+    start, cpu = (time.perf_counter(), _cpu_seconds()) if warmup == 0 else (None, None)
     for k, batch in enumerate(batches):
         obs = batch["obs"]
         if sink is None or sink.shape[0] < len(obs):
             sink = torch.empty_like(obs)
         sink[:len(obs)].copy_(obs)
-        if k == warmup:
+        if warmup and k == warmup:
             start, cpu, seen = time.perf_counter(), _cpu_seconds(), 0
         seen += len(obs)
-        if start is not None and seen >= n_samples:
-            wall = time.perf_counter() - start
-            cpu_end = _cpu_seconds()
-            return seen / wall, (seen / (cpu_end - cpu) if cpu is not None and cpu_end > cpu else None)
-    raise ValueError("the loader ended before the timed samples")
-
-
-def _epochs(loader: ResumableLoader) -> Iterable[dict]:
-    while True:
-        yield from loader
+        if start is not None and n_samples is not None and seen >= n_samples:
+            break
+    else:
+        if n_samples is not None or start is None:
+            raise ValueError("the loader ended before the timed samples")
+    wall, cpu_end = time.perf_counter() - start, _cpu_seconds()
+    return seen / wall, (seen / (cpu_end - cpu) if cpu is not None and cpu_end > cpu else None)
 
 
 def _map_loader(ds, cfg: BenchConfig) -> Iterable[dict]:
@@ -127,23 +133,27 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
 
         def ours(fmt: str, packed: bool):
             stream = ShardStream(str(tmp / "shards"), "train", fmt=fmt, config=StreamConfig(seed=cfg.seed))
-            return _epochs(ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, packed=packed))
+            return ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, packed=packed)
 
-        loaders = {  # name -> (make batches, timed samples)
-            "ours": (lambda: ours("wds", True), cfg.ours_samples),
-            "ours_parquet": (lambda: ours("parquet", True), cfg.ours_samples),
-            "ours_unpacked": (lambda: ours("wds", False), cfg.ours_samples),
-            "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples),
-            "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples),
-        }
+        # Ours is timed over a whole epoch, start-up included: its pool decodes chunks ahead of
+        # use, so a short window would miss decoding work. The baselines cost the same per sample
+        # throughout; they get a steady-state window after 2 batches per worker.
         warmup = 2 * max(cfg.workers, 1)
+        loaders = {  # name -> (make batches, timed samples, warm-up batches)
+            "ours": (lambda: ours("wds", True), None, 0),
+            "ours_parquet": (lambda: ours("parquet", True), None, 0),
+            "ours_unpacked": (lambda: ours("wds", False), None, 0),
+            "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples, warmup),
+            "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples,
+                        warmup),
+        }
         rounds: dict[str, list[tuple[float, float | None]]] = {name: [] for name in loaders}
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the workers own the cores; the trainer's copies run on one thread, for every loader
         try:
             for _ in range(cfg.rounds):
-                for name, (make, n) in loaders.items():
-                    rounds[name].append(_throughput(make(), n, warmup))
+                for name, (make, n, warm) in loaders.items():
+                    rounds[name].append(_throughput(make(), n, warm))
         finally:
             torch.set_num_threads(threads)
         n_frames = sum(t.num_rows for t in frames.values())

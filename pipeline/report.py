@@ -1,5 +1,5 @@
-"""Report stage: what is in a build, at a glance, as ``report/index.html`` with PNG plots and the
-numbers behind each plot as CSV / JSON beside it.
+"""Report stage: what is in a build, at a glance, as ``report/index.html`` with PNG plots, the
+numbers behind each plot as CSV beside it, and ``summary.json`` for scripts.
 
 ``build_report(build_dir, out_dir=None, progress=False) -> dict`` reads the build's tables
 (queries in :mod:`pipeline.report_data`, polars lazy + streaming, so a build larger than memory is
@@ -26,6 +26,7 @@ list of files.
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -58,6 +59,7 @@ class Context:
     colours: dict
     episodes: pl.DataFrame | None
     behaviour: pl.DataFrame | None
+    manifest: dict
 
 
 def _rows(df: pl.DataFrame | None) -> list[dict] | None:
@@ -271,10 +273,10 @@ def quarantine_section(ctx: Context) -> Section:
                             "by_source": by_source.to_dicts()})
 
 
-def min_takeover_s(root: Path) -> float:
+def min_takeover_s(manifest: dict) -> float:
     """The shortest manual run that counts as a takeover: the build's labels parameter, so the
     report counts what near_intervention flags (default: the labels stage's)."""
-    params = (rd.read_json(root, "manifest.json") or {}).get("params", {})
+    params = manifest.get("params", {})
     return float((params.get("labels") or {}).get("min_intervention_s", LabelConfig().min_intervention_s))
 
 
@@ -299,7 +301,7 @@ def interventions_section(ctx: Context) -> Section:
     """Human interventions: manual control-mode runs in the timelines and, when the preferences
     stage has run, its logged (debounced) interventions; what preferences/ holds."""
     title = "Interventions and preference pairs"
-    min_s = min_takeover_s(ctx.root)
+    min_s = min_takeover_s(ctx.manifest)
     intro = (f"From the timelines, an intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual "
              f"control mode, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
              f"shorter runs are control-topic glitches, counted apart; duration: the run's length / 20 Hz. Logged "
@@ -398,10 +400,9 @@ SECTIONS: tuple[Callable[[Context], Section], ...] = (
 
 # --- assembly -----------------------------------------------------------------------------------
 
-def build_meta(root: Path) -> dict:
-    """Name, product, schema and code version from the build's manifest.json (name only without one)."""
-    manifest = rd.read_json(root, "manifest.json")
-    if manifest is None:
+def build_meta(root: Path, manifest: dict) -> dict:
+    """Name, product, schema and code version from the build's manifest (name only without one)."""
+    if not manifest:
         return {"name": root.name, "product": None, "schema_version": None, "fleetdata": None}
     return {"name": manifest.get("build"), "product": manifest.get("product"),
             "schema_version": manifest.get("schema_version"),
@@ -409,14 +410,12 @@ def build_meta(root: Path) -> dict:
 
 
 def jsonable(value):
-    """Plain JSON values: numpy scalars to Python, non-finite floats to None."""
+    """Strict JSON values: non-finite floats (a mean over nothing, say) become None."""
     if isinstance(value, dict):
         return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
+    if isinstance(value, list):
         return [jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not np.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
 
@@ -430,9 +429,13 @@ def previous_files(out: Path) -> set[str]:
     return {f for f in listed if isinstance(f, str) and "/" not in f and "\\" not in f and not f.startswith(".")}
 
 
-def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = False) -> dict:
+def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = False,
+                 manifest: dict | None = None) -> dict:
     """Write the report of ``build_dir`` into ``out_dir`` (default ``build_dir/report``):
     index.html, PNG plots, CSV / JSON data, summary.json. Returns the summary dict.
+
+    ``manifest``: the build's identity (build, product, schema_version, code, params); default:
+    its manifest.json. The build DAG passes it, since its manifest is written after the report.
 
     Raises FileNotFoundError when ``build_dir`` is not a directory; every other input may be absent.
     """
@@ -440,13 +443,15 @@ def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = 
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such build directory")
     out = Path(out_dir) if out_dir is not None else root / "report"
+    manifest = manifest if manifest is not None else (rd.read_json(root, "manifest.json") or {})
     names = rd.Names.from_registry()
-    ctx = Context(root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names))
+    ctx = Context(root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names),
+                  manifest)
     sections = [fn(ctx) for fn in tqdm(SECTIONS, desc="report", unit="section", disable=not progress)]
     files: dict[str, bytes] = {}
     for s in sections:
         files.update(s.files())
-    meta = build_meta(root)
+    meta = build_meta(root, manifest)
     present = rd.present_inputs(root)
     summary = jsonable({"report_version": REPORT_VERSION, "build": meta, "inputs": present,
                         "sections": {s.id: s.summary for s in sections},

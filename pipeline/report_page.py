@@ -1,6 +1,6 @@
 """The report's page model (sections holding plots, tables and data files) and its HTML.
 
-A :class:`Section` knows the files it contributes (``<section id>-<name>.png|csv|json``); the page
+A :class:`Section` knows the files it contributes (``<section id>-<name>.png|csv``); the page
 is one self-contained HTML file (inline CSS, no scripts, no external resources) with a table of
 contents, each section's plots with captions and links to the numbers behind them, and its
 tables. Rendering is a pure function of the sections, so the same numbers give the same bytes.
@@ -9,7 +9,6 @@ tables. Rendering is a pure function of the sections, so the same numbers give t
 from __future__ import annotations
 
 import html
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -30,10 +29,10 @@ class Table:
 
 @dataclass(frozen=True)
 class Data:
-    """Numbers behind a plot that are not shown as a table: a DataFrame (CSV) or a dict (JSON)."""
+    """Numbers behind a plot that are not shown as a table (too long to read), written as CSV."""
 
     name: str
-    content: pl.DataFrame | dict
+    df: pl.DataFrame
 
 
 @dataclass(frozen=True)
@@ -67,24 +66,16 @@ class Section:
 
     def file_of(self, name: str) -> str:
         """The file name of the section's table, data file or plot called ``name``."""
-        for t in self.tables:
-            if t.name == name:
-                return f"{self.id}-{name}.csv"
-        for d in self.data:
-            if d.name == name:
-                return f"{self.id}-{name}.{'csv' if isinstance(d.content, pl.DataFrame) else 'json'}"
-        for p in self.plots:
-            if p.name == name:
-                return f"{self.id}-{name}.png"
+        if any(x.name == name for x in (*self.tables, *self.data)):
+            return f"{self.id}-{name}.csv"
+        if any(p.name == name for p in self.plots):
+            return f"{self.id}-{name}.png"
         raise KeyError(f"section {self.id!r} has nothing called {name!r}")
 
     def files(self) -> dict[str, bytes]:
         """Every file this section contributes, by file name."""
         out = {self.file_of(p.name): p.png for p in self.plots}
-        out.update({self.file_of(t.name): csv_bytes(t.df) for t in self.tables})
-        for d in self.data:
-            content = d.content
-            out[self.file_of(d.name)] = csv_bytes(content) if isinstance(content, pl.DataFrame) else json_bytes(content)
+        out.update({self.file_of(t.name): csv_bytes(t.df) for t in (*self.tables, *self.data)})
         return out
 
 
@@ -96,11 +87,6 @@ def absent(section_id: str, title: str, intro: str, missing: Sequence[str]) -> S
 
 def csv_bytes(df: pl.DataFrame) -> bytes:
     return df.write_csv().encode()
-
-
-def json_bytes(data) -> bytes:
-    """Sorted keys, a trailing newline: same data, same bytes (as pipeline.atomic.write_json_atomic)."""
-    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode()
 
 
 def format_cell(column: str, value) -> str:

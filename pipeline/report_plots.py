@@ -43,8 +43,7 @@ def png_bytes(fig: Figure) -> bytes:
 
 
 def _figure(width_in: float, height_in: float, layout: str | None = "constrained") -> Figure:
-    """A figure; grids of many small panels pass layout=None and place panels themselves
-    (constrained layout costs seconds for 64 panels)."""
+    """A figure, laid out by matplotlib unless ``layout`` is None (the figure places its axes itself)."""
     return Figure(figsize=(width_in, height_in), dpi=DPI, layout=layout)
 
 
@@ -135,9 +134,10 @@ def behaviour_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> bytes
     return png_bytes(fig)
 
 
-def _panel_grid(fig: Figure, n: int, cols: int, **kw):
+def _panel_grid(fig: Figure, n: int, cols: int):
+    """``n`` axes in rows of ``cols``; the grid's spare cells are hidden."""
     rows = max(1, math.ceil(n / cols))
-    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False, **kw).ravel())
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax in axes[n:]:
         ax.set_visible(False)
     return axes[:n]

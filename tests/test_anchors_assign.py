@@ -112,14 +112,15 @@ def test_warm_starts_with_narrow_radius_stay_exact():
 
 
 def test_labels_do_not_depend_on_chunking():
-    # Float sums differ in the last bits between chunkings (prices too); labels do not.
+    # Float sums differ in the last bits between chunkings, and with them the price overshoot
+    # eps, so the (eps-optimal) prices may differ by about eps; the labels do not.
     rng = np.random.default_rng(4)
     X = np.round(rng.normal(size=(2000, 3)), 1)
     C = X[rng.choice(2000, 10, replace=False)]
     runs = [constrained_assign(X, C, 150, 260, chunk_size=c) for c in (7, 300, 5000)]
     for labels, prices in runs[1:]:
         assert np.array_equal(labels, runs[0][0])
-        assert np.allclose(prices, runs[0][1], rtol=1e-9, atol=1e-12)
+        assert np.allclose(prices, runs[0][1], rtol=0, atol=1e-5)   # eps-optimal duals
 
 
 @pytest.mark.parametrize("n,k,lo,hi,msg", [

@@ -307,7 +307,7 @@ def test_train_tiny_reports_the_data_wait_share(build, capsys):
 def test_loader_bench_reports_every_ratio(build):
     from pipeline.loader_bench import BenchConfig, run_bench
 
-    cfg = BenchConfig(workers=0, rounds=1, ours_samples=32, baseline_samples=16, batch_size=8)
+    cfg = BenchConfig(workers=0, rounds=1, baseline_samples=16, batch_size=8)
     result = run_bench(build_dir=build, cfg=cfg)
     for key in ("ours_sps", "gnm_sps", "lerobot_sps", "ours_vs_gnm", "ours_vs_lerobot"):
         assert result[key] > 0, key

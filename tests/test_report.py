@@ -31,7 +31,7 @@ EMBODIMENT = {e.id: e.name for e in load_embodiments().values()}
 K = 64
 
 
-# --- fixtures: one real build (with a broken log), and a copy with frames, anchors and preferences ---
+# --- fixtures: a real build (with a broken log), with and without frames, anchors and preferences ---
 
 def _spec(tmp: Path, sample_dir: Path, extra_root: Path) -> Path:
     sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]
@@ -145,7 +145,7 @@ def builds(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
 
 
 @pytest.fixture(scope="module")
-def plain_report(builds) -> dict:
+def bare_report(builds) -> dict:
     return build_report(builds[0])
 
 
@@ -367,17 +367,17 @@ def test_frames_section_uses_frames(builds, full_report):
 
 # --- missing inputs, files, determinism ---------------------------------------------------------
 
-def test_a_build_without_frames_anchors_or_preferences_says_so(builds, plain_report):
+def test_a_build_without_frames_anchors_or_preferences_says_so(builds, bare_report):
     root = builds[0]
-    assert not plain_report["inputs"]["frames"] and not plain_report["inputs"]["anchors"]
-    sections = plain_report["sections"]
+    assert not bare_report["inputs"]["frames"] and not bare_report["inputs"]["anchors"]
+    sections = bare_report["sections"]
     assert sections["anchors"]["present"] is False and sections["frames"]["present"] is False
     assert sections["interventions"]["preferences"] == {"present": False}
     assert sections["volume"]["total"]["frames"] is None
     page = (root / "report/index.html").read_text()
     for missing in ("frames/*.parquet", "anchors/anchors.npy", "preferences/"):
         assert re.search(r"Not in this build:[^<]*<code>" + re.escape(missing), page), missing
-    assert sorted(p.name for p in (root / "report").iterdir()) == plain_report["files"]
+    assert sorted(p.name for p in (root / "report").iterdir()) == bare_report["files"]
 
 
 def test_an_empty_build_gives_a_page_of_absent_sections(tmp_path: Path):
@@ -444,7 +444,8 @@ window.addEventListener('load', () => {
 });
 </script>"""
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-dev-shm-usage"]  # containers often have a tiny /dev/shm
 
 
 def _chromium() -> str | None:

@@ -14,9 +14,10 @@ thread_type AUTO, thread_count 0 = one thread per core):
 - ``stage_fps``: the whole ``undistort_log`` (read the MCAP, decode, remap, JPEG, write Parquet);
 - ``psnr_db``: ours against the naive output, BGR before JPEG, over every frame.
 
-Wall-clock timings are the best of ``rounds`` interleaved rounds after a warm-up (the machine may be
-shared); process CPU times per frame are reported too. JPEG encoding is counted in ours and both
-naive paths, not in decode-only.
+Timing on a possibly shared machine: per GOP (a block that decodes on its own) the methods take
+turns, several times, and each keeps its fastest turn; the clip's time is the sum over GOPs.
+Process CPU times per frame are reported too. JPEG encoding is counted in ours and both naive
+paths, not in decode-only.
 """
 
 from __future__ import annotations
@@ -140,6 +141,16 @@ def _timed(packets: list[bytes], to_view: Callable | None) -> tuple[float, float
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
+def gop_blocks(packets: list[bytes]) -> list[list[bytes]]:
+    """The packets cut at every IDR access unit (NAL type 5): blocks that decode on their own."""
+    def is_idr(data: bytes) -> bool:
+        starts = [k + 3 for k in range(len(data) - 3) if data[k:k + 3] == b"\x00\x00\x01"]
+        return any(data[k] & 0x1F == 5 for k in starts if k < len(data))
+
+    cuts = [i for i, data in enumerate(packets) if i == 0 or is_idr(data[:4096])]
+    return [packets[a:b] for a, b in zip(cuts, cuts[1:] + [len(packets)])]
+
+
 def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
     """PSNR of ours against the reference over every frame (uint8 BGR, all pixels and channels)."""
     total = [0.0, 0]
@@ -167,11 +178,12 @@ def _stage_fps(log_dir: Path, calibration_path: Path, robot: str, view: TargetVi
 
 def run_bench(quick: bool = False, progress: bool = False) -> dict:
     """Run the benchmark (see the module docstring); returns one JSON-serialisable dict."""
-    seconds, rounds = (5.0, 2) if quick else (15.0, 3)
+    seconds, repeats, naive_repeats = (5.0, 3, 1) if quick else (15.0, 5, 2)
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-video-") as tmp:
         out = Path(tmp)
         log_dir, calibration_path, robot = make_clip(out, seconds)
         packets = read_packets(log_dir)
+        blocks = gop_blocks(packets)
         calibration = load_calibration(calibration_path)
         view = default_view(calibration.camera)
         start = time.perf_counter()
@@ -179,14 +191,22 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
         plan_ms = (time.perf_counter() - start) * 1e3
         methods = _methods(calibration, view, plan)
         runs = {"decode": None, **methods}
-        wall = dict.fromkeys(runs, float("inf"))
-        cpu = dict.fromkeys(runs, float("inf"))
+        wall = dict.fromkeys(runs, 0.0)
+        cpu = dict.fromkeys(runs, 0.0)
         _timed(packets, None)  # warm-up: caches, clocks, the decoder's first allocations
-        with tqdm(total=rounds * len(runs), desc="bench video", disable=not progress) as bar:
-            for _ in range(rounds):  # interleaved, so a busy spell on a shared machine hurts every method alike
-                for name, fn in runs.items():
-                    w, c = _timed(packets, fn)
-                    wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
+        with tqdm(total=len(blocks) * len(runs), desc="bench video", disable=not progress) as bar:
+            # Per GOP, the methods take turns, each repeated, and each keeps its fastest repeat: on a
+            # shared machine a busy spell then hurts all alike, and the sums approach the idle timings.
+            for block in blocks:
+                best = {name: (float("inf"), float("inf")) for name in runs}
+                for rep in range(repeats):
+                    for name, fn in runs.items():
+                        if name != "naive" or rep < naive_repeats:
+                            w, c = _timed(block, fn)
+                            best[name] = (min(best[name][0], w), min(best[name][1], c))
+                for name in runs:
+                    wall[name] += best[name][0]
+                    cpu[name] += best[name][1]
                     bar.update(1)
         quality = psnr_db(packets, methods["ours"], methods["naive"])
         stage = _stage_fps(log_dir, calibration_path, robot, view, out)
@@ -206,11 +226,13 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
         "frames": len(packets), "source_size": [WIDTH, HEIGHT], "output_size": [view.width_px, view.height_px],
         "view": dataclasses.asdict(view), "view_id": view.view_id,
         "pre_reduce": {"luma_halvings": plan.planes[0].halvings, "luma_crop_xywh": list(plan.planes[0].crop)},
-        "plan_build_ms": round(plan_ms, 1), "rounds": rounds, "cpu_count": os.cpu_count(),
+        "plan_build_ms": round(plan_ms, 1), "gops": len(blocks), "repeats": repeats,
+        "naive_repeats": naive_repeats, "cpu_count": os.cpu_count(),
         "opencv_threads": cv2.getNumThreads(),
         "notes": {
-            "timing": f"*_fps: wall clock, best of {rounds} interleaved rounds after a warm-up; cpu_*: process "
-                      "CPU time over all threads (robust to other load on the machine); packets read into "
+            "timing": f"*_fps: wall clock; per GOP the methods take turns, {repeats} times each ({naive_repeats} "
+                      "for naive), and the fastest turn counts; summed over the clip; each turn opens its own "
+                      "decoder; cpu_*: process CPU time over all threads, the same way; packets read into "
                       "memory before timing",
             "decoder": "PyAV h264, thread_type AUTO, thread_count 0 (one per core), same for every method",
             "jpeg": f"ours, naive and naive_cached_maps include JPEG encoding (quality {JPEG_QUALITY}) of the "
@@ -218,7 +240,8 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
             "naive": "frame.to_ndarray('bgr24') -> cv2.fisheye.initUndistortRectifyMap per frame (as "
                      "cv2.fisheye.undistortImage does) -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA",
             "naive_cached_maps": "as naive with the CV_16SC2 maps built once",
-            "stage": "undistort_log end to end: MCAP read, decode, remap, JPEG, Parquet write",
+            "stage": "undistort_log end to end: MCAP read, decode, remap, JPEG, Parquet write; one run, "
+                     "not repeated: indicative only",
             "psnr": "ours vs naive, BGR before JPEG, every frame, all pixels",
         },
     }
