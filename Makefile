@@ -13,7 +13,7 @@ BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo sample-data build validate test test-all bench clean
+.PHONY: help setup demo sample-data build anchors shards stats validate train-smoke test test-all bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -36,6 +36,15 @@ demo: $(STAMP) ## sample data -> whole pipeline -> report, from nothing
 
 build: $(STAMP) ## run the build graph of SPEC into BUILD (incremental: only what changed re-runs)
 	$(FD) build $(SPEC) --out $(BUILD)
+
+anchors: $(STAMP) ## build SPEC into BUILD up to the trajectory anchors
+	$(FD) build $(SPEC) --out $(BUILD) --until anchors
+
+shards: $(STAMP) ## build SPEC into BUILD up to the Parquet and WebDataset shards
+	$(FD) build $(SPEC) --out $(BUILD) --until shards
+
+stats: $(STAMP) ## (re)write the statistics report BUILD/report/index.html
+	$(FD) report $(BUILD)
 
 validate: $(STAMP) ## re-check BUILD against its manifest and the schemas
 	$(FD) validate $(BUILD)

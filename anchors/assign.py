@@ -24,16 +24,18 @@ import numpy as np
 
 from .blocks import DEFAULT_CHUNK_SIZE, Interior, NumpyBlocks, rescan_block, scan_block, \
     sum_block
-from .sparse import SparseProblem, SparseSolution, solve_sparse
+from .sparse import SparseProblem, SparseSolution, polish_prices, solve_sparse
 from .validate import check_features, resolve_sizes
 
 DEFAULT_N_CAND = 6       # candidate clusters kept per active row
 MAX_SCANS = 4            # full scans before the last one takes all rows x all clusters
 MAX_WIDENINGS = 3        # partial rescans per full scan
-RADIUS_GROWTH = 2.0      # next radius = growth x this call's price move (per cluster) ...
-RADIUS_SHARE = 1.0       # ... and at least this share of the largest move
-RADIUS_FLOOR_REL = 1e-2  # ... and at least this, relative to the mean cost per row,
-RADIUS_CAP_REL = 0.1     # ... and at most this
+# Radius suggested for the next call (per cluster): a narrow scan has few active rows and a
+# cluster that needs more room gets it by a cheap widening, so these err on the small side.
+RADIUS_GROWTH = 2.0      # growth x this call's price move ...
+RADIUS_SHARE = 0.25      # ... and at least this share of the largest move
+RADIUS_FLOOR_REL = 3e-3  # ... and at least this, relative to the mean cost per row,
+RADIUS_CAP_REL = 0.05    # ... and at most this
 ESCALATE = 4.0           # radius growth of a cluster that had to move past its radius
 
 
@@ -180,11 +182,13 @@ def _problem(scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray 
 
 def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
                   warm: WarmStart | None = None, n_cand: int = DEFAULT_N_CAND,
-                  validate: bool = False) -> Assignment:
+                  validate: bool = False, exact_prices: bool = False) -> Assignment:
     """Exact constrained assignment of all feature rows of ``blocks`` (NumpyBlocks/DaskBlocks).
 
     centers (K, F); lo, hi size bounds (already checked feasible); warm: see ``WarmStart``
     (None: zero prices, every row active on the first scan). ``validate`` checks for NaN/inf.
+    exact_prices: return prices with a zero duality gap (``sparse.dual_prices``) instead of
+    the price adjustment's eps-optimal ones (which are what a warm start needs).
     """
     k = centers.shape[0]
     centers = np.ascontiguousarray(centers, dtype=np.float64)
@@ -213,6 +217,8 @@ def assign_blocks(blocks: Any, centers: np.ndarray, lo: int, hi: int,
         if attempt == MAX_SCANS - 1:
             raise RuntimeError("constrained assignment failed on the full problem")
         p0, radius, n_cand = _rescan_setup(sol, prob, radius, n_cand, k)
+    if exact_prices:
+        sol = polish_prices(sol, prob)
     return _finish(sol, prob, scan, attempt + 1, widenings, p_start)
 
 
@@ -268,7 +274,9 @@ def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None 
     """Exact min/max-size assignment of feature rows X (N, F) to centres (K, F).
 
     Minimises sum_i ||x_i - mu_l(i)||^2 subject to size_min <= cluster size <= size_max (defaults:
-    0 and N). Returns (labels (N,) int, prices (K,) float64); ``prices`` warm-starts from an
+    0 and N). Returns (labels (N,) int, prices (K,) float64): dual prices with a zero duality
+    gap, i.e. each row's label minimises c_ij - p_j (up to ties), p_j > 0 only where cluster j
+    has size_min rows and p_j < 0 only where it has size_max. ``prices`` warm-starts from an
     earlier solution. Raises ValueError on NaN/inf, shape mismatch or infeasible sizes.
     """
     X = check_features(X)
@@ -279,5 +287,5 @@ def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None 
     lo, hi = resolve_sizes(X.shape[0], centers.shape[0], size_min if size_min is not None else 0,
                            size_max)
     warm = None if prices is None else WarmStart(np.asarray(prices, dtype=np.float64))
-    res = assign_blocks(NumpyBlocks(X, chunk_size), centers, lo, hi, warm)
+    res = assign_blocks(NumpyBlocks(X, chunk_size), centers, lo, hi, warm, exact_prices=True)
     return res.labels, res.prices

@@ -148,7 +148,8 @@ def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int, max_iter: int, to
             converged = True
             break
     bar.close()
-    final = assign_blocks(blocks, centers, lo, hi, warm, validate=max_iter == 0)
+    final = assign_blocks(blocks, centers, lo, hi, warm, validate=max_iter == 0,
+                          exact_prices=True)
     return _Lloyd(centers, final, it, converged)
 
 
@@ -229,7 +230,8 @@ def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: 
     final = run.final
     if fit_blocks is not data.feats:
         final = assign_blocks(data.feats, run.centers, lo, hi,
-                              WarmStart(final.prices, final.next_radius), validate=True)
+                              WarmStart(final.prices, final.next_radius), validate=True,
+                              exact_prices=True)
     theta = None if data.raw is None else _theta_means(data.raw, final.labels, k, data.horizon)
     return AnchorFit(centers=run.centers, anchors=_anchors(run.centers, theta, data.horizon),
                      labels=final.labels, prices=final.prices, cost=final.cost,

@@ -34,6 +34,7 @@ EPS_FACTOR = 0.05     # overshoot shrink per eps-scaling phase
 EPS_REL = 1e-5        # last overshoot, relative to the cost scale
 TOL_REL = 1e-11       # float slack in reduced-cost comparisons, relative to the largest |cost|
 MAX_SWEEPS = 200      # price-adjustment sweeps before the min-cost flow takes over the whole set
+FLOOR_DEPTH = 16      # points per cluster examined for the non-candidate bounds of dual_prices
 
 
 @dataclass(frozen=True)
@@ -271,8 +272,7 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
     points of cluster b, their scan slack z >= fixed_excess_b gives
     excess_b + R_k + R_b + p0_k - p0_b; p_j <= 0 where size_j > lo, p_j >= 0 where size_j < hi.
     Any solution makes every reduced cost of every point non-negative with complementary
-    slackness, i.e. a zero duality gap. Bellman-Ford finds the largest solution; a cluster no
-    constraint bounds from above gets its smallest feasible price. None on a negative cycle
+    slackness, i.e. a zero duality gap; Bellman-Ford finds one. None on a negative cycle
     (beyond the float slack ``tol``).
     """
     k = sizes.shape[0]
@@ -283,9 +283,8 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
     w = np.full((k + 1, k + 1), np.inf)   # w[u, v] bounds p_v - p_u; node k is the zero node
     np.minimum.at(w, (np.broadcast_to(a[:, None], cand.shape), cand), cost - own[:, None])
     if cand.shape[1] < k and rows.size:
-        far = np.full(k, np.inf)
-        np.minimum.at(far, a, prob.floor - own)
-        w[:k, :k] = np.minimum(w[:k, :k], far[:, None] + p0[None, :])
+        w[:k, :k] = np.minimum(w[:k, :k], _floor_bounds(a, cand, prob.floor - own, k)
+                               + p0[None, :])
     if prob.radius is not None:
         r = prob.radius
         fixed = np.where(prob.fixed_counts > 0, prob.fixed_excess, np.inf)
@@ -293,26 +292,40 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
     w[np.arange(k), np.arange(k)] = np.inf
     w[k, :k] = np.where(sizes > prob.lo, 0.0, np.inf)
     w[:k, k] = np.where(sizes < prob.hi, 0.0, np.inf)
-    d = np.full(k + 1, np.inf)
-    d[k] = 0.0
+    # Bellman-Ford from a virtual source joined to every node by 0-weight arcs (d starts at
+    # 0 everywhere): the distances satisfy every constraint; shifting them so that the zero
+    # node sits at 0 keeps the differences.
+    d = np.zeros(k + 1)
     for _ in range(k + 2):
         nd = np.minimum(d, (d[:, None] + w).min(axis=0))
-        if np.array_equal(nd, d):
-            break
+        done = (d - nd).max() <= tol
         d = nd
+        if done:
+            break
     else:
         return None
-    p = d[:k]
-    bounded = np.isfinite(p)
-    if not bounded.all():   # unbounded above: take the largest lower bound p_j >= p_u - w[j, u]
-        ok = np.isfinite(w[:k, :k]) & bounded[None, :]
-        low = np.where(ok, np.where(ok, p[None, :], 0.0) - w[:k, :k], -np.inf).max(axis=1)
-        low = np.maximum(low, np.where(sizes < prob.hi, 0.0, -np.inf))
-        p = np.where(bounded, p, np.where(np.isfinite(low), low, 0.0))
+    p = d[:k] - d[k]
     pz = np.append(p, 0.0)
-    if ((pz[None, :] - pz[:, None]) > w + tol).any():
+    if ((pz[None, :] - pz[:, None]) > w + (k + 2) * tol).any():
         return None
     return p
+
+
+def _floor_bounds(a: np.ndarray, cand: np.ndarray, slack: np.ndarray, k: int) -> np.ndarray:
+    """(K, K): for cluster u and every cluster v, the smallest slack_i over points i of u that
+    do not have v as a candidate (inf when none). Only u's FLOOR_DEPTH smallest slacks are
+    looked at; a v they all have gets the largest of them (a bound no larger than the truth)."""
+    order = np.lexsort((slack, a))
+    a_s, starts = a[order], np.searchsorted(a[order], np.arange(k + 1))
+    out = np.full((k, k), np.inf)
+    for u in np.flatnonzero(np.diff(starts)):
+        top = order[starts[u]:min(starts[u + 1], starts[u] + FLOOR_DEPTH)]
+        has = np.zeros((top.size, k), dtype=bool)
+        has[np.arange(top.size)[:, None], cand[top]] = True
+        first = np.argmin(has, axis=0)              # first of the top points without v
+        cut = starts[u + 1] - starts[u] > FLOOR_DEPTH
+        out[u] = np.where(has.all(axis=0), slack[top[-1]] if cut else np.inf, slack[top[first]])
+    return out
 
 
 def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSolution:
@@ -366,3 +379,17 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
         return SparseSolution(slot, p, np.inf, False, short, stuck, st.steps, 0)
     failure = _certify(prob, red_min, p, gap, tol)
     return SparseSolution(slot, p, gap, not failure, failure, stuck, st.steps, int(free.size))
+
+
+def polish_prices(sol: SparseSolution, prob: SparseProblem) -> SparseSolution:
+    """``sol`` with zero-gap prices (``dual_prices``) when they exist; a certified assignment
+    is optimal, so they do up to float rounding."""
+    n = prob.cand.shape[0]
+    k = prob.p0.shape[0]
+    sizes = prob.fixed_counts + np.bincount(prob.cand[np.arange(n), sol.slot], minlength=k)
+    tol = TOL_REL * max(float(np.abs(prob.cost).max()) if n else 0.0, prob.cost_scale, 1e-300)
+    exact = dual_prices(prob, sol.slot, sizes, tol)
+    if exact is None:
+        return sol
+    return SparseSolution(sol.slot, exact, 0.0, sol.certified, sol.failure, sol.stuck,
+                          sol.steps, sol.boundary)

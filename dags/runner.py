@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from distributed import Client, LocalCluster, as_completed
@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from dags.graph import PRODUCTS, STAGES, GraphBuilder
 from dags.manifest import prune_stale, write_manifest
-from dags.spec import load_spec, resolve_sources
+from dags.spec import SpecError, load_spec, resolve_sources
 from dags.stages import source_fingerprint
 from dags.tasks import TaskResult, execute
 from schemas.registry import load_datasets
@@ -71,12 +71,17 @@ def _collect(futures: dict, results: dict[str, TaskResult], bars: dict) -> None:
 
 
 def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers: int | None = None,
-              product: str | None = None, progress: bool = True, processes: bool = True) -> BuildReport:
-    """Build ``spec_path`` into ``out``; ``processes=False`` runs the LocalCluster's workers as
-    threads of this process (for debugging)."""
+              product: str | None = None, progress: bool = True, processes: bool = True,
+              until: str | None = None) -> BuildReport:
+    """Build ``spec_path`` into ``out``; ``until``: stop after that stage (and what it needs);
+    ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging)."""
     datasets = load_datasets()
     spec = load_spec(spec_path, datasets)
     prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
+    if until is not None:
+        if until not in prod.stages:
+            raise SpecError(f"stage {until!r} is not in product {prod.name!r} ({', '.join(prod.stages)})")
+        prod = replace(prod, stages=prod.stages[: prod.stages.index(until) + 1])
     refs = resolve_sources(spec)
     out.mkdir(parents=True, exist_ok=True)
     remove_partial_files(out)

@@ -1,7 +1,10 @@
 """PyTorch datasets over the shards written by :mod:`pipeline.shards`.
 
 - :class:`ShardStream` (``IterableDataset``): shuffled, worker- and rank-partitioned, mixable,
-  resumable stream of samples; wrap it in :class:`ResumableLoader` to checkpoint mid-epoch.
+  resumable stream of samples (:mod:`loaders.plan` fixes every order from seed and epoch).
+- :class:`ResumableLoader`: the DataLoader to train with: exact mid-epoch ``state_dict`` /
+  ``load_state_dict``, and packed transport (each decoded chunk crosses to the trainer once and
+  the 11-frame windows are cut on the training device, :mod:`loaders.packed`).
 - :class:`ChunkSamples` (map-style): samples in index order, for evaluation.
 """
 

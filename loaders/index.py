@@ -83,8 +83,10 @@ def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | No
         url = _index_url(str(source), split, fmt)
         with fsspec.open(url, "rb") as f:
             doc = json.load(f)
-        if doc.get("fleetdata.shard_index") != INDEX_VERSION or doc.get("split") != split:
-            raise ShardIndexError(f"{url}: not a version-{INDEX_VERSION} shard index of split {split!r}")
+        if doc.get("fleetdata.shard_index") != INDEX_VERSION:
+            raise ShardIndexError(f"{url}: not a version-{INDEX_VERSION} shard index")
+        if doc.get("split") != split:
+            raise ShardIndexError(f"{url}: indexes split {doc.get('split')!r}, not {split!r}")
         folder = url[: -len(INDEX_NAME) - 1]
         for s in doc["shards"]:
             c = s["chunks"]

@@ -14,7 +14,8 @@ Epoch mode (no mixing weights):
    [floor(kN/K), floor((k+1)N/K)) (``drop_remainder``: k*floor(N/K) + [0, floor(N/K))). Spans
    partition the epoch, so no sample is yielded twice or lost; only the chunks at span ends are
    shared (decoded by both neighbours).
-3. pool: the slot's chunks enter a pool of ``pool_size`` chunks in order; each step draws a
+3. pool: the slot's chunks enter a pool of ``pool_size`` chunks in order (at the start one more
+   per 8 draws, so the first batch waits for a few decodes, not a full pool); each step draws a
    pooled chunk at random and yields one of its remaining targets at random; an exhausted chunk
    leaves and the next enters. Each chunk (a *visit*) is decoded once, on first use, and at most
    ``pool_size`` are held. Unshuffled, chunks and targets go in order.
@@ -37,6 +38,7 @@ from loaders.config import StreamConfig
 from loaders.index import ChunkIndex
 
 _ORDER, _POOL, _MIX, _GROUP = 0, 1, 2, 3  # rng stream salts
+_RAMP_DRAWS = 8  # the pool grows by one chunk per 8 draws: the first batch waits for a few decodes, not a full pool
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,7 +97,7 @@ def pool_plan(chunks: np.ndarray, t0: np.ndarray, t1: np.ndarray, pool_size: int
     pool: list[list] = []  # [visit, shuffled targets, next]
     nxt = 0
     for i in range(n):
-        while len(pool) < pool_size and nxt < len(chunks):
+        while len(pool) < min(pool_size, 1 + i // _RAMP_DRAWS) and nxt < len(chunks):
             pool.append([nxt, (t0[nxt] + rng.permutation(int(counts[nxt]))).tolist(), 0])
             nxt += 1
         j = int(u[i] * len(pool))

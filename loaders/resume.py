@@ -5,12 +5,13 @@ Each batch comes from one worker and holds consecutive positions of one plan slo
 ``worker`` and ``pos``); after the loop receives a batch from slot w, ``consumed[w]`` is its last
 ``pos`` + 1 and the next batch is due from slot w + 1. Batches prefetched but not yet received
 are not counted, so they are produced again after a resume. ``state_dict()`` = (epoch, consumed
-per slot, next slot) plus what it must match; ``load_state_dict`` then ``iter`` continues with
-exactly the batches, in the order, that the uninterrupted loop would have received. An iteration that runs to the end
-advances the epoch; one that is abandoned (``break``) continues where it stopped on the next
-``iter``. Workers are started per iteration (they receive the state when they start), so
-``persistent_workers`` is not supported; ``drop_last`` is not either (a dropped tail would be
-consumed but never seen).
+per slot, next slot) plus what it must match; ``load_state_dict`` then ``iter`` yields exactly
+the batches, in the order, that the uninterrupted loop would have received (the order relies on
+DataLoader's default ``in_order=True``; without it the same batches come, interleaved
+differently). An iteration that runs to the end advances the epoch; one that is abandoned
+(``break``) continues where it stopped on the next ``iter``. Workers are started per iteration
+(they receive the state when they start), so ``persistent_workers`` is not supported;
+``drop_last`` is not either (a dropped tail would be consumed but never seen).
 
 Transport: ``packed=True`` (default) moves each decoded chunk from a worker once and cuts the
 windows in this process on ``device`` (:mod:`loaders.packed`); ``packed=False`` uses default
@@ -41,7 +42,8 @@ class ResumableLoader:
 
     def __init__(self, dataset: ShardStream, batch_size: int = 32, *, num_workers: int = 0, packed: bool = True,
                  device: torch.device | str | None = None, **kwargs):
-        bad = [k for k in _UNSUPPORTED if k in kwargs]
+        bad = [k for k in _UNSUPPORTED if k in kwargs] + (["collate_fn with packed=True"] if packed and "collate_fn" in kwargs
+                                                           else [])
         if bad:
             raise ValueError(f"ResumableLoader does not support {', '.join(bad)}")
         if batch_size < 1:

@@ -20,9 +20,10 @@ an iteration that runs to the end moves on to the next epoch. With workers, use
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 from collections.abc import Iterator, Sequence
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -109,7 +110,8 @@ class ShardStream(IterableDataset):
 
     def _plan_key(self) -> str:
         """What fixes the plans besides epoch and slot; on_error changes no order."""
-        return hashlib.sha256(repr(replace(self.config, on_error="raise")).encode()).hexdigest()[:16]
+        cfg = json.dumps(asdict(replace(self.config, on_error="raise")), sort_keys=True, default=str)
+        return hashlib.sha256(cfg.encode()).hexdigest()[:16]
 
     def state_dict(self) -> dict:
         return {"epoch": self._epoch, "consumed": list(self._consumed), "next_worker": self._next,

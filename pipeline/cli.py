@@ -117,7 +117,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     out = _writable_dir(_local_root(args.out))
     try:
         report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
-                           product=args.product, progress=not args.quiet)
+                           product=args.product, progress=not args.quiet, until=args.until)
     except SpecError as exc:
         raise CliError(str(exc)) from exc
     if report.dashboard:
@@ -135,6 +135,20 @@ def cmd_build(args: argparse.Namespace) -> int:
     if report.failed:
         return 1
     return 1 if args.strict and quarantined else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pipeline.report import build_report
+
+    root = _local_root(args.build)
+    if not root.is_dir():
+        raise CliError(f"{args.build}: no such build folder")
+    summary = build_report(root)
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(f"report: {root / 'report' / 'index.html'}")
+    return 0
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -217,9 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
     p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
     p.add_argument("--product", choices=["pretrain", "fleet_sft", "preferences"], help="default: spec's, else pretrain")
+    p.add_argument("--until", help="stop after this stage, e.g. anchors or shards")
     p.add_argument("--strict", action="store_true", help="exit 1 if anything was quarantined")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("report", help="write BUILD/report/index.html: plots and tables of what is in a build")
+    p.add_argument("build", help="build folder")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("validate", help="re-check a build against its manifest and the schemas")
     p.add_argument("build", help="build folder")

@@ -10,8 +10,9 @@ Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset sha
 transport); ``ours_parquet`` the same over Parquet; ``ours_unpacked`` with default collation of
 samples, for reference; ``gnm`` and ``lerobot`` are :mod:`loaders.baselines` through a shuffling
 DataLoader with default collation. Every loader visits samples in a shuffled order, and every
-batch's ``obs`` [B, 11, 3, 128, 352] is copied into one preallocated tensor (the stand-in for the
-copy to the GPU), so each pays for bringing its pixels into the training process.
+byte of every batch's ``obs`` [B, 11, 3, 128, 352] is read once in the training process (the
+stand-in for the host-to-device copy, which reads host memory once), so each loader pays for
+bringing its pixels into the trainer.
 
 Measures: samples per second of wall time (``*_sps``, the headline ratios) and samples per CPU
 second of the training process plus its workers (``samples_per_cpu_s``), which depends less on
@@ -50,7 +51,7 @@ from pipeline.shards_synthetic import synthetic_episodes, write_synthetic
 
 @dataclass(frozen=True)
 class BenchConfig:
-    episodes: int = 8  # synthetic data only
+    episodes: int = 12  # synthetic data only
     ticks: int = 600  # per synthetic episode (30 s)
     workers: int = 2
     batch_size: int = 32
@@ -86,16 +87,14 @@ def _throughput(batches: Iterable[dict], n_samples: int | None, warmup: int) -> 
 
     ``warmup`` > 0: a steady-state window of ``n_samples`` after ``warmup`` untimed batches.
     ``warmup`` = 0: everything from the first request to the end of ``batches`` (start-up
-    included). Each batch's ``obs`` is copied into one preallocated tensor, the stand-in for the
-    copy to the GPU: every loader pays for bringing its pixels into the training process."""
+    included). Every byte of each batch's ``obs`` is read once in the training process, as the
+    copy to the GPU would: every loader pays for bringing its pixels into the trainer."""
     gc.collect()  # the previous loader's workers are gone (and counted) before this one is timed
-    seen, sink = 0, None
+    seen = 0
     start, cpu = (time.perf_counter(), _cpu_seconds()) if warmup == 0 else (None, None)
     for k, batch in enumerate(batches):
         obs = batch["obs"]
-        if sink is None or sink.shape[0] < len(obs):
-            sink = torch.empty_like(obs)
-        sink[:len(obs)].copy_(obs)
+        obs.reshape(-1).view(torch.int64).sum()  # read every byte once, as a host-to-device copy would
         if warmup and k == warmup:
             start, cpu, seen = time.perf_counter(), _cpu_seconds(), 0
         seen += len(obs)
@@ -123,6 +122,9 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
             src = write_synthetic(tmp / "src", synthetic_episodes(cfg.episodes, cfg.ticks, cfg.seed), cfg.seed)
         else:
             src = Path(build_dir)
+            missing = [d for d in ("frames", "samples") if not (src / d).is_dir()]
+            if missing:
+                raise FileNotFoundError(f"{src}: no {' or '.join(missing)} folder (run the frames and labels stages)")
         frames = read_tables(src / "frames")
         samples = [t.filter(pc.equal(t.column("split"), "train")) for t in read_tables(src / "samples").values()]
         samples = [t for t in samples if t.num_rows and t.column("episode_id")[0].as_py() in frames]

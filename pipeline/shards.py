@@ -1,9 +1,11 @@
 """Shards stage: frames + samples of one split -> chunked Parquet parts and WebDataset tars.
 
 Inputs: ``frames`` (a ``frames/`` folder of ``<episode_id>.parquet`` FRAMES tables, or a mapping
-episode id -> table) and ``samples`` (a ``samples/`` folder of SAMPLES tables, or tables in any
-grouping); only samples whose ``split`` is ``split`` are used. Episodes are processed one at a
-time in episode-id order (memory: one episode plus one row group).
+episode id -> table) and ``samples`` (a ``samples/`` folder of ``<episode_id>.parquet`` SAMPLES
+tables, or an iterable of SAMPLES tables, each holding whole episodes); only samples whose
+``split`` is ``split`` are used. Episodes are processed one at a time, in file-name order for a
+folder and in the given order for tables (memory: one table or episode plus one row group), so
+pass tables in a fixed order (e.g. sorted by episode id) for reproducible shards.
 
 Chunking, per episode (ticks ascending): a target t is *complete* when frames t-10..t all exist;
 incomplete targets are excluded and counted per episode. Complete targets are grouped greedily:
@@ -40,7 +42,7 @@ from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, c
 from schemas.tables import CHUNKS, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_table
 
-SHARDS_VERSION = "1"
+SHARDS_VERSION = "1"  # stage version, for the DAG's task key: bump when the output for the same input changes
 CONTEXT_TICKS = CONTEXT_FRAMES - 1
 _EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m")
 
@@ -169,25 +171,34 @@ def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> t
 
 # --- inputs ---------------------------------------------------------------------------------------
 
+def _sample_tables(samples: str | Path | Iterable[pa.Table]) -> Iterator[tuple[str, pa.Table]]:
+    """(episode id, its samples table), one episode at a time, in input order (folder: sorted by
+    file name; tables: as given, the episodes of one table sorted). An episode must be whole in
+    one table: its targets are chunked together."""
+    if isinstance(samples, (str, Path)):
+        for path in sorted(Path(samples).glob("*.parquet")):
+            table = pq.read_table(path)
+            if table.column("episode_id").unique().to_pylist() not in ([path.stem], []):
+                raise ValueError(f"{path}: holds samples of other episodes than {path.stem}")
+            yield path.stem, table
+        return
+    seen: set[str] = set()
+    for table in samples:
+        for ep_id in sorted(table.column("episode_id").unique().to_pylist()):
+            if ep_id in seen:
+                raise ValueError(f"samples of episode {ep_id} come in more than one table")
+            seen.add(ep_id)
+            yield ep_id, table.filter(pc.equal(table.column("episode_id"), ep_id))
+
+
 def _episode_inputs(frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table],
                     split: str) -> Iterator[tuple[str, pa.Table, pa.Table | None]]:
-    """(episode id, its samples of ``split``, its frames or None) in episode-id order, one at a time."""
-    if isinstance(samples, (str, Path)):
-        files = sorted(Path(samples).glob("*.parquet"))
-        by_episode = ((p.stem, lambda p=p: pq.read_table(p)) for p in files)
-    else:
-        tables = [t for t in samples if t.num_rows]
-        merged = pa.concat_tables(tables) if tables else None
-        ids = sorted(merged.column("episode_id").unique().to_pylist()) if merged is not None else []
-        by_episode = ((e, lambda e=e: merged.filter(pc.equal(merged.column("episode_id"), e))) for e in ids)
-    for ep_id, load in by_episode:
-        table = load()
+    """(episode id, its samples of ``split``, its frames or None), one episode at a time."""
+    for ep_id, table in _sample_tables(samples):
         validate_table(table, "samples", where=f"samples of {ep_id}")
         table = table.filter(pc.equal(table.column("split"), split))
         if not table.num_rows:
             continue
-        if table.column("episode_id").unique().to_pylist() != [ep_id]:
-            raise ValueError(f"samples file of {ep_id} holds other episodes")
         if isinstance(frames, (str, Path)):
             path = Path(frames) / f"{ep_id}.parquet"
             frame_table = pq.read_table(path) if path.exists() else None

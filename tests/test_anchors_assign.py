@@ -10,6 +10,7 @@ from anchors.assign import WarmStart, assign_blocks, constrained_assign
 from anchors.blocks import NumpyBlocks
 
 REL = 1e-6
+DUAL_REL = 1e-4   # prices are exact duals when found, else eps-optimal (eps ~ 1e-5 x cost/row)
 
 
 def sqdist(X, C):
@@ -42,10 +43,10 @@ def check_optimal(X, C, lo, hi, labels, prices=None):
     ours = D[np.arange(n), labels].sum()
     ref = oracle_cost(X, C, lo, hi)
     assert abs(ours - ref) <= REL * max(ref, 1e-12), (ours, ref)
-    if prices is not None:   # the prices certify it: dual bound within REL of the cost
+    if prices is not None:   # the prices are near-optimal duals: a lower bound close to it
         dual = (D - prices).min(axis=1).sum() + np.where(prices > 0, lo * prices, hi * prices).sum()
         assert dual <= ours + REL * max(ours, 1e-12)
-        assert ours - dual <= REL * max(ours, 1e-12)
+        assert ours - dual <= DUAL_REL * max(ours, 1e-12)
 
 
 def random_case(rng):

@@ -6,7 +6,7 @@ from anchors import bench
 
 
 def test_bench_smoke(capsys):
-    assert bench.main(["--sizes", "700", "1000", "--json"]) == 0
+    assert bench.main(["--sizes", "700", "1000", "--repeats", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("ours_s", "sklearn_s", "kmc_s_2e4", "ours_vs_sklearn_1e6", "kmc_vs_ours_2e4",
                 "min_cluster_ok", "settings"):

@@ -313,3 +313,20 @@ def test_loader_bench_reports_every_ratio(build):
         assert result[key] > 0, key
     assert result["data"]["samples"] == pa.concat_tables(
         pq.read_table(p) for p in (build / "samples").glob("*.parquet")).num_rows - 11
+
+
+def test_host_buffers_are_reused_only_when_no_tensor_uses_them():
+    from loaders.packed import HostBuffers
+
+    pool = HostBuffers(max_buffers=2)
+    a = pool.empty((4, 8))
+    part = a[1:]  # a view keeps the buffer in use after `a` is gone
+    address = part.data_ptr() - part.storage_offset()
+    del a
+    b = pool.empty((4, 8))
+    assert b.untyped_storage().data_ptr() != address
+    del part
+    c = pool.empty((3, 8))
+    assert c.untyped_storage().data_ptr() == address and c.shape == (3, 8)
+    d = pool.empty((4, 8))  # pool full, both in use: fresh memory
+    assert d.untyped_storage().data_ptr() not in (address, b.untyped_storage().data_ptr())

@@ -26,7 +26,8 @@ from pipeline.preferences import (
     SKIP_REASONS, PreferenceConfig, extract_preferences, frames_reader, preferences_from_streams, read_interventions,
     write_preferences,
 )
-from pipeline.preferences_interventions import INTERVENTIONS, intervention_stats
+from pipeline.preferences_interventions import intervention_stats
+from schemas.tables import INTERVENTIONS
 from pipeline.preferences_read import read_log_streams
 from pipeline.preferences_traj import normalize_traj
 from pipeline.sample_data.truth import load_true_poses

@@ -143,9 +143,12 @@ def test_shards_cut_by_size_same_chunks_in_both_formats_and_stale_files_go(src, 
 def test_tables_in_memory_give_the_same_shards_and_splits_stay_apart(src, tmp_path):
     from_dirs = _write(src, tmp_path / "dirs")
     frames = {p.stem: pq.read_table(p) for p in (src / "frames").glob("*.parquet")}
-    samples = [pq.read_table(p) for p in (src / "samples").glob("*.parquet")]
+    samples = [pq.read_table(p) for p in sorted((src / "samples").glob("*.parquet"))]
     from_tables = write_shards(frames, samples, tmp_path / "tables", "train", chunk_targets=16)
     assert from_tables.shards == from_dirs.shards
+    halves = [samples[0].slice(0, 5), samples[0].slice(5)]
+    with pytest.raises(ValueError, match="more than one table"):
+        write_shards(frames, halves, tmp_path / "halves", "train")
     val = write_shards(frames, samples, tmp_path / "tables", "val", chunk_targets=16)
     assert val.n_samples == _source_samples(src, "val").num_rows
     assert (tmp_path / "tables/wds/val/shard-000000.tar").exists()
