@@ -264,8 +264,8 @@ def _finish(sol: SparseSolution, prob: SparseProblem, scan: _Scan, scans: int,
     # every later scan wide; a cluster that needs more room gets it by widening.
     radius = np.minimum(np.maximum(RADIUS_GROWTH * move, floor), RADIUS_CAP_REL * per_row)
     return Assignment(labels=labels, prices=sol.prices, cost=cost, sizes=sizes, sums=sums,
-                      sq_total=scan.sq_total, scans=scans, widenings=widenings, active=int(act.idx.size), gap=sol.gap,
-                      next_radius=radius)
+                      sq_total=scan.sq_total, scans=scans, widenings=widenings,
+                      active=int(act.idx.size), gap=sol.gap, next_radius=radius)
 
 
 def constrained_assign(X: np.ndarray, centers: np.ndarray, size_min: int | None = None,

@@ -1,17 +1,20 @@
-"""Row blocks of a data set and the two per-block passes the constrained K-means needs.
+"""Row blocks of a data set and the per-block passes of the constrained K-means.
 
-A data set is seen as consecutive row blocks of a 2-D float array (n_rows, n_cols): feature rows
-(N, F) for the clustering, or a trajectory array (N, T, 3) viewed as (N, 3T). ``NumpyBlocks`` slices an in-memory array into blocks of
-``chunk_size`` rows; ``DaskBlocks`` uses the row chunks of a dask array and runs every block as one
-dask task (threads locally, or the active dask.distributed client). Both hand the same block
-functions the same rows, and the driver merges block results in block order, so numpy and dask
-give bitwise-identical results when the dask row chunks equal ``chunk_size``.
+A data set is seen as consecutive row blocks of a 2-D float array (n_rows, n_cols): feature
+rows (N, F) for the clustering, or a trajectory array (N, T, 3) viewed as (N, 3T).
+``NumpyBlocks`` slices an in-memory array into blocks of ``chunk_size`` rows; ``DaskBlocks``
+uses the row chunks of a dask array and runs every block as one dask task (threads locally, or
+the active dask.distributed client). Both hand the same block functions the same rows, and the
+driver merges block results in block order, so numpy and dask give bitwise-identical results
+when the dask row chunks equal ``chunk_size``.
 
 Block functions:
 - ``scan_block``: squared distances to the centres minus prices, per-row best cluster, and the
   "active" rows (those a price move within the given per-cluster radius could reassign) with
   their ``n_cand`` cheapest clusters and their rows; the rest is summarised per cluster
-  (count, cost, slack, feature sums), so a Lloyd iteration needs one pass over the data.
+  (count, cost, slack) and the feature sums come along, so a Lloyd iteration needs one pass.
+- ``rescan_block``: the same scan at a wider radius, computing distances only to the clusters
+  whose radius grew.
 - ``sum_block``: per-cluster sums of all columns and counts for given labels.
 Memory per block is O(chunk_size x K); nothing N x K is ever built.
 """
@@ -168,7 +171,7 @@ def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
     zmin = w.min(axis=0) - r0
     act = np.flatnonzero(zmin - w1 - radius[best] <= 0.0)
     wa = w[:, act].T
-    wa[:, wide] += extra[wide]   # an ulp of rounding here is far inside the certificate's tolerance
+    wa[:, wide] += extra[wide]   # an ulp of rounding here is far inside the certificate's slack
     wa[np.arange(act.size), best[act]] = w1[act]
     return best, w1, zmin, act, wa
 

@@ -5,6 +5,9 @@ xy values by default, or all T x 3 with ``use_theta``. Lloyd iterations alternat
 constrained assignment (``assign.assign_blocks``: same optimum as min-cost flow) with the mean
 update; prices carry over between iterations so each assignment is warm-started.
 
+Seeding: greedy k-means++ on a random subset of ``init_size`` rows, refined there by
+``init_iter`` constrained Lloyd iterations when the data is larger (the large early moves of
+centres and prices then cost little), before up to ``max_iter`` iterations on the fit rows.
 With ``sample_size`` < N the iterations run on a seeded random sample (size bounds scaled to the
 sample) and a final constrained pass assigns all N rows with the full bounds; otherwise they run
 on all rows and the final pass makes the labels consistent with the final centres.
@@ -251,9 +254,11 @@ def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | No
 
     size_min defaults to floor(N / (4k)); size_max None means unbounded. sample_size: fit on
     that many random rows, then assign all rows (None: fit on all). tol: stop when the summed
-    squared centre shift is <= tol x mean feature variance (scikit-learn's rule). Work is done
-    in row blocks of chunk_size on n_threads threads; the feature rows (N, F) float64 are copied
-    once. Raises ValueError for bad shapes, NaN/inf, k > N or infeasible size bounds.
+    squared centre shift is <= tol x mean feature variance (scikit-learn's rule). init_size,
+    init_iter: see the module docstring (init_iter=0: plain k-means++ seeding). Work is done in
+    row blocks of chunk_size on n_threads threads (default: all cores); the feature rows
+    (N, F) float64 are copied once. progress: tqdm bars on stderr. Raises ValueError for bad
+    shapes, NaN/inf, k > N or infeasible size bounds.
     """
     X = np.asarray(X)
     check_trajectory_shape(X.shape)

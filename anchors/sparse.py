@@ -306,7 +306,7 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
         return None
     p = d[:k] - d[k]
     pz = np.append(p, 0.0)
-    if ((pz[None, :] - pz[:, None]) > w + (k + 2) * tol).any():
+    if ((pz[None, :] - pz[:, None]) > w + tol).any():   # every condition, to float slack
         return None
     return p
 
@@ -316,7 +316,7 @@ def _floor_bounds(a: np.ndarray, cand: np.ndarray, slack: np.ndarray, k: int) ->
     do not have v as a candidate (inf when none). Only u's FLOOR_DEPTH smallest slacks are
     looked at; a v they all have gets the largest of them (a bound no larger than the truth)."""
     order = np.lexsort((slack, a))
-    a_s, starts = a[order], np.searchsorted(a[order], np.arange(k + 1))
+    starts = np.searchsorted(a[order], np.arange(k + 1))
     out = np.full((k, k), np.inf)
     for u in np.flatnonzero(np.diff(starts)):
         top = order[starts[u]:min(starts[u + 1], starts[u] + FLOOR_DEPTH)]

@@ -1,9 +1,9 @@
 """Synthetic normalised 4 s trajectories for benchmarks and tests.
 
 Contract: ``synthetic_trajectories(n, seed)`` returns a float64 array (n, 20, 3) of waypoints
-(dx, dy, dθ) in the robot frame at t (REP-103: x forward, y left, θ counter-clockwise), 5 Hz over
-4 s, normalised like the pipeline does: xy divided by ``scale_m`` (metres per unit), dθ divided by π,
-both clipped to [-1, 1]. The same (n, seed, scale_m) gives the same array bitwise.
+(dx, dy, dθ) in the robot frame at t (REP-103: x forward, y left, θ counter-clockwise), 5 Hz
+over 4 s, normalised like the pipeline does: xy divided by ``scale_m`` (metres per unit), dθ
+divided by π, both clipped to [-1, 1]. The same (n, seed, scale_m) gives the same array bitwise.
 
 The motion model is a unicycle with per-sample speed, acceleration and curvature (straight lines,
 gentle and sharp arcs, turn-in-place) plus a share of exact stops, which makes duplicate rows (the

@@ -1,4 +1,4 @@
-"""Input checks shared by the anchor functions; every failure is a ValueError saying what is wrong."""
+"""Input checks shared by the anchor functions; each failure is a ValueError that says what."""
 
 from __future__ import annotations
 

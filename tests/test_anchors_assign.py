@@ -26,8 +26,8 @@ def oracle_cost(X, C, lo, hi):
     tails = np.concatenate([np.repeat(np.arange(n), k), n + np.arange(k)]).astype(np.int32)
     heads = np.concatenate([n + np.tile(np.arange(k), n), np.full(k, n + k)]).astype(np.int32)
     caps = np.concatenate([np.ones(n * k), np.full(k, hi - lo)]).astype(np.int64)
-    flow.add_arcs_with_capacity_and_unit_cost(tails, heads, caps,
-                                              np.concatenate([q.ravel(), np.zeros(k)]).astype(np.int64))
+    costs = np.concatenate([q.ravel(), np.zeros(k)]).astype(np.int64)
+    flow.add_arcs_with_capacity_and_unit_cost(tails, heads, caps, costs)
     supplies = np.concatenate([np.ones(n), np.full(k, -lo), [-(n - lo * k)]]).astype(np.int64)
     flow.set_nodes_supplies(np.arange(n + k + 1, dtype=np.int32), supplies)
     assert flow.solve() == flow.OPTIMAL
