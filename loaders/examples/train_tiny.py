@@ -2,8 +2,8 @@
 
     python -m loaders.examples.train_tiny --build build/demo [--steps 300] [--workers 4] [--json]
 
-``TinyPolicy`` (two convolutions over the 11 stacked frames -> 20 normalised waypoints, MSE on
-``traj``) is fed through :class:`loaders.ResumableLoader`: DataLoader workers with prefetch,
+``TinyPolicy`` (two convolutions over the 11 stacked frames, 4x subsampled -> 20 normalised
+waypoints, MSE on ``traj``) is fed through :class:`loaders.ResumableLoader`: DataLoader workers with prefetch,
 pinned memory on a GPU, and packed transport, so windows are cut on the training device. The
 report gives steps, samples/s and ``data_wait_share``, the share of the loop's wall time spent
 waiting for the next batch (near 0: the loader keeps up; near 1: the model waits for data).
@@ -44,16 +44,17 @@ class TrainConfig:
 
 
 class TinyPolicy(nn.Module):
-    """uint8 obs [B, 11, 3, 128, 352] -> normalised trajectory [B, 20, 3]."""
+    """uint8 obs [B, 11, 3, 128, 352] -> normalised trajectory [B, 20, 3]. Deliberately small (it
+    sees every 4th pixel): the example is about feeding a model, not about the model."""
 
     def __init__(self):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(33, 32, 5, stride=4, padding=2), nn.ReLU(),
+        self.net = nn.Sequential(nn.Conv2d(33, 32, 3, stride=2, padding=1), nn.ReLU(),
                                  nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
                                  nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 60))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs.flatten(1, 2).float() / 255).view(-1, 20, 3)
+        return self.net(obs[..., ::4, ::4].flatten(1, 2).float() / 255).view(-1, 20, 3)
 
 
 def _forever(loader: ResumableLoader) -> Iterator[dict]:
