@@ -71,14 +71,18 @@ def write_gnm_layout(frames: dict[str, pa.Table], root: Path) -> None:
             (root / ep / f"{tick}.jpg").write_bytes(jpeg)
 
 
-class GnmStyleDataset(Dataset):
-    """11 file reads and JPEG decodes per sample."""
+class _BaselineDataset(Dataset):
+    """Map-style dataset over a baseline layout in ``root`` with the labels of ``samples``."""
 
     def __init__(self, root: Path, samples: pa.Table):
         self.root, self.labels = Path(root), _Labels(samples)
 
     def __len__(self) -> int:
         return len(self.labels)
+
+
+class GnmStyleDataset(_BaselineDataset):
+    """11 file reads and JPEG decodes per sample."""
 
     def __getitem__(self, i: int) -> dict:
         ep, t = self.labels.episode[i], int(self.labels.tick[i])
@@ -105,14 +109,8 @@ def write_lerobot_layout(frames: dict[str, pa.Table], root: Path, gop: int = 2, 
             out.mux(stream.encode(None))
 
 
-class LeRobotStyleDataset(Dataset):
+class LeRobotStyleDataset(_BaselineDataset):
     """Per sample: open the episode's MP4, seek, decode the 11 context frames."""
-
-    def __init__(self, root: Path, samples: pa.Table):
-        self.root, self.labels = Path(root), _Labels(samples)
-
-    def __len__(self) -> int:
-        return len(self.labels)
 
     def __getitem__(self, i: int) -> dict:
         ep, t = self.labels.episode[i], int(self.labels.tick[i])
