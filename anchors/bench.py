@@ -81,7 +81,7 @@ def _kmc(feats: np.ndarray, seed: int, size_min: int) -> tuple[float, float, dic
 
 
 def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True,
-              repeats: int = 2, progress: bool = False) -> dict:
+              repeats: int = 1, progress: bool = False) -> dict:
     """Run every method on every size (k-means-constrained on the smallest only); see module."""
     sizes = sorted(int(n) for n in sizes)
     t_start, load_start = time.perf_counter(), os.getloadavg()
@@ -156,7 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-kmc", action="store_true", help="skip k-means-constrained")
     parser.add_argument("--json", action="store_true", help="accepted for the CLI; output is JSON")
-    parser.add_argument("--repeats", type=int, default=2, help="runs per method and size")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs per method and size (best is reported; the full run with 1 "
+                             "takes about 6 minutes on 2 cores)")
     parser.add_argument("--progress", action="store_true", help="tqdm bars on stderr")
     args = parser.parse_args(argv)
     sizes = args.sizes or (QUICK_SIZES if args.quick else FULL_SIZES)

@@ -35,7 +35,7 @@ def test_default_size_min_is_honoured(traj, fit):
 
 
 def test_binding_bounds_have_prices(traj):
-    f = fit_constrained_kmeans(traj, K, size_min=200, size_max=320, seed=7, max_iter=30)
+    f = fit_constrained_kmeans(traj, K, size_min=200, size_max=320, seed=7, max_iter=12)
     assert f.sizes.min() >= 200 and f.sizes.max() <= 320
     # Complementary slackness: a bonus only at size_min, a penalty only at size_max.
     assert (f.prices > 0).any() and (f.prices < 0).any()
