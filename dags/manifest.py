@@ -13,8 +13,9 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from dags.graph import STAGES
-from dags.tasks import Task, TaskResult, file_sha256
+from dags.tasks import Task, TaskResult
 from pipeline.atomic import write_json_atomic
+from pipeline.digest import file_sha256
 from schemas.tables import SCHEMA_VERSION, TABLES
 from schemas.validate import SchemaError, validate_parquet
 

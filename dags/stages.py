@@ -22,7 +22,8 @@ from dags.tasks import Artefact, TaskOutput, TaskResult
 from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.ingest.run import merge_tables
 from pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
-from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, sha256_of
+from pipeline.digest import tree_sha256
+from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log
 from pipeline.labels import LABELS_VERSION, LabelConfig, label_episode
 from pipeline.normalize import (
     NORMALIZE_VERSION, compute_scales, merge_stats, normalize_samples, partial_from_json, partial_to_json,
@@ -46,9 +47,9 @@ def source_slug(ref: SourceRef) -> str:
 def source_fingerprint(ref: SourceRef) -> str:
     """Content hash of everything a source's tasks read: the log and its calibration."""
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
-    h.update(sha256_of(ref.path).encode() if ref.path.exists() else b"missing")
+    h.update(tree_sha256(ref.path).encode() if ref.path.exists() else b"missing")
     if ref.calibration is not None and ref.calibration.is_file():
-        h.update(sha256_of(ref.calibration).encode())
+        h.update(tree_sha256(ref.calibration).encode())
     return h.hexdigest()
 
 

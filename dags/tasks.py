@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.atomic import write_json_atomic
+from pipeline.digest import file_sha256
 
 MARKER_DIR = ".tasks"
 
@@ -72,14 +73,6 @@ class TaskResult:
     payload: dict
     error: str = ""
     seconds: float = 0.0
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
 
 
 def marker_path(root: Path, task: Task) -> Path:

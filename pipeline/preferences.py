@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,7 +44,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.atomic import temp_path, write_json_atomic, write_parquet_atomic
+from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.ingest.raw import Problem
 from pipeline.preferences_interventions import (
     Exposure, Intervention, detect_interventions, exposure_of,
@@ -377,12 +376,9 @@ def extract_preferences(log_path: Path, dataset_def: DatasetDef, episodes_rows: 
 
 
 def write_pairs_parquet(pairs: pa.Table, path: Path, row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> None:
-    """Write PREFERENCE_PAIRS rows atomically like :func:`pipeline.atomic.write_parquet_atomic`,
-    in row groups of ``row_group_rows`` so a loader reads one pair without the whole file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
-    pq.write_table(pairs, tmp, compression="zstd", row_group_size=row_group_rows)
-    os.replace(tmp, path)
+    """Write PREFERENCE_PAIRS rows atomically, in row groups of ``row_group_rows`` so a loader
+    reads one pair without the whole file."""
+    write_parquet_atomic(pairs, path, row_group_size=row_group_rows)
 
 
 def write_preferences(result: PreferenceResult, out_dir: Path,

@@ -37,6 +37,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.atomic import temp_path, write_bytes_atomic
+from pipeline.digest import file_sha256
 from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, chunk_key, chunk_members,
                                     chunks_table, crc32, index_bytes, shard_name, tar_end, tar_member)
 from schemas.tables import CHUNKS, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
@@ -211,14 +212,6 @@ def _episode_inputs(frames: str | Path | Mapping[str, pa.Table], samples: str | 
 
 # --- writers (I/O) --------------------------------------------------------------------------------
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 class _ShardWriter:
     """One open shard of one format; chunks are appended, ``close`` renames it into place."""
 
@@ -263,7 +256,7 @@ class _ShardWriter:
             sha, size = self.hash.hexdigest(), self.size
         else:
             self.writer.close()
-            sha, size = _sha256_file(self.tmp), self.tmp.stat().st_size
+            sha, size = file_sha256(self.tmp), self.tmp.stat().st_size
         os.replace(self.tmp, self.path)
         return {"name": self.path.name, "sha256": sha, "bytes": size, "n_chunks": len(self.chunks["n_targets"]),
                 "n_samples": int(sum(self.chunks["n_targets"])), "chunks": self.chunks}

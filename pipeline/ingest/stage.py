@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.atomic import write_parquet_atomic
+from pipeline.digest import tree_sha256
 from pipeline.ingest.gnm_folder import read_gnm_folder
 from pipeline.ingest.raw import Problem, RawLog, SourceError
 from pipeline.ingest.rosbags_reader import read_rosbags_log
@@ -54,19 +55,6 @@ class IngestResult:
     timelines: dict[str, pa.Table]
     quarantine: pa.Table
     summary: dict = field(default_factory=dict)
-
-
-def sha256_of(path: Path) -> str:
-    """Content hash of a file, or of a directory's files (names relative to it, sorted)."""
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for f in files:
-        if path.is_dir():
-            h.update(f.relative_to(path).as_posix().encode() + b"\0")
-        with f.open("rb") as fh:
-            while block := fh.read(1 << 20):
-                h.update(block)
-    return h.hexdigest()
 
 
 def episode_id(dataset: str, source: str, segment_index: int) -> str:
@@ -123,7 +111,7 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
                 raise SourceError("missing_calibration", f"{ref.source}: no calibration for robot "
                                   f"{ref.robot_instance!r} (looked for {ref.calibration})")
             cal_id = calibration_id(ref.calibration)
-        digest = sha256_of(ref.path)
+        digest = tree_sha256(ref.path)
         raw = read_source(ref, ds, digest)
     except SourceError as err:
         q = _quarantine(ref, [Problem(err.reason, err.detail)])

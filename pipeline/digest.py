@@ -1,0 +1,30 @@
+"""Content hashes of files and folders (sha256, hex), read in 1 MiB blocks."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+
+def _update(h, path: Path) -> None:
+    with path.open("rb") as fh:
+        while block := fh.read(1 << 20):
+            h.update(block)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    _update(h, Path(path))
+    return h.hexdigest()
+
+
+def tree_sha256(path: Path) -> str:
+    """Hash of a file, or of a folder's files (names relative to it, sorted, then contents)."""
+    path = Path(path)
+    if path.is_file():
+        return file_sha256(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(f.relative_to(path).as_posix().encode() + b"\0")
+        _update(h, f)
+    return h.hexdigest()
