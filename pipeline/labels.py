@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from pipeline.geo import Rigid2D, fit_rigid_2d, wgs84_to_enu
+from pipeline.geo import Rigid2D, fit_rigid_2d, in_robot_frame, relative_poses, wgs84_to_enu
 from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
 from schemas.tables import CONTEXT_FRAMES, CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
 
@@ -70,17 +70,9 @@ class LabelResult:
     gps_usable: bool  # the fit is good enough for GPS goals
 
 
-def _in_frame(x0, y0, yaw0, x, y) -> tuple[np.ndarray, np.ndarray]:
-    """Points (x, y) in the robot frame at pose (x0, y0, yaw0)."""
-    c, s = np.cos(yaw0), np.sin(yaw0)
-    dx, dy = x - x0, y - y0
-    return c * dx + s * dy, -s * dx + c * dy
-
-
 def _relative(x, y, yaw, a, b) -> np.ndarray:
     """Poses at ticks ``b`` in the robot frames at ticks ``a`` (index arrays of one shape): (..., 3)."""
-    dx, dy = _in_frame(x[a], y[a], yaw[a], x[b], y[b])
-    return np.stack([dx, dy, yaw[b] - yaw[a]], axis=-1)
+    return relative_poses(x[a], y[a], yaw[a], x[b], y[b], yaw[b])
 
 
 def _eligible_ticks(valid: np.ndarray) -> np.ndarray:
@@ -125,7 +117,7 @@ def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig
         # The GPS goal goes ENU -> odom through the fit; the robot's own pose stays odometry, so
         # only one noisy fix enters each goal.
         gx, gy = fit.invert(east[g[gps]], north[g[gps]])
-        goal[gps] = np.stack(_in_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx, gy), axis=1)
+        goal[gps] = np.stack(in_robot_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx, gy), axis=1)
     return goal, gps, fit, bool(usable)
 
 

@@ -5,7 +5,6 @@ contract's 4 s horizon: 20 waypoints (dx, dy, dθ) at t+0.2 … t+4.0 s, in the 
 (metres, metres, radians; dθ continuous, i.e. unwrapped along the horizon). Times are integer
 nanoseconds on the log's stamp clock.
 
-- :func:`relative_poses`: odom-frame poses expressed in the robot frame of another pose;
 - :func:`executed_trajectory`: x+ from an episode's 20 Hz timeline (the poses at ticks t+4k);
 - :func:`plan_trajectory`: x- from a logged plan (odom-frame poses with times), linearly
   interpolated in x, y and unwrapped yaw at t+0.2k s;
@@ -18,21 +17,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.geo import relative_poses
 from schemas.tables import HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
 
 STRIDE_TICKS = TICK_HZ // WAYPOINT_HZ  # ticks between waypoints (4)
 HORIZON_TICKS = STRIDE_TICKS * HORIZON_WAYPOINTS  # t+4.0 s is tick t+80
 _PIECE_ROWS = 1024
 WAYPOINT_OFFSETS_NS = STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
-
-
-def relative_poses(x0_m: float, y0_m: float, yaw0_rad: float, x_m: np.ndarray, y_m: np.ndarray,
-                   yaw_rad: np.ndarray) -> np.ndarray:
-    """Odom-frame poses (x, y, yaw) in the robot frame at pose (x0, y0, yaw0): array (..., 3) of
-    (dx, dy, dθ) with dθ = yaw - yaw0 (the caller keeps yaw continuous with yaw0)."""
-    c, s = np.cos(yaw0_rad), np.sin(yaw0_rad)
-    dx, dy = np.asarray(x_m) - x0_m, np.asarray(y_m) - y0_m
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, np.asarray(yaw_rad) - yaw0_rad], axis=-1)
 
 
 def executed_trajectory(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, tick: int) -> np.ndarray:
