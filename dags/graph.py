@@ -1,7 +1,7 @@
 """The stage graphs per product, declared as data, and their expansion into tasks.
 
-A :class:`StageDef` is either per source (one task per log, chained on the same log's previous
-per-source stage) or a reduction over the whole build (one task depending on every task of the
+A :class:`StageDef` is either per source (one task per log, depending on the same log's tasks of
+the per-source stages it ``needs``, by default the previous one) or a reduction over the whole build (one task depending on every task of the
 stages it names). A per-source stage may also read a reduction's result (``uses``): its key then
 takes only the part of that result it depends on (``keyed_by``), so a reduction that changes for
 other datasets does not re-run it. Products pick the stages and the datasets they take:
@@ -32,19 +32,25 @@ class StageDef:
     uses: str | None = None  # per-source stages: a reduction whose result they read
     keyed_by: Callable[[dict, SourceRef], str] | None = None  # the part of that result they depend on
     takes_build: bool = False  # gets the build's identity (name, product, params) as ``build=``
+    needs: tuple[str, ...] | None = None  # per-source: the same log's stages it reads (None: the previous one)
+    priority: int | None = None  # among ready tasks, higher runs first (None: its position in the product)
 
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
     StageDef("ingest", st.INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
     StageDef("episodes", "1", st.merge_episodes_task, False, after=("ingest",)),
-    StageDef("video", st.VIDEO_VERSION, st.video_task, True, params_key=("video",)),
-    StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",)),
+    # The long video tasks yield to every other ready task: the cheap stages and reductions that
+    # run beside them then never wait for the whole video to finish.
+    StageDef("video", st.VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
+    # Labels come from poses only: they need the ingest, not the video, so they run beside it.
+    StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
     StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
     StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
     StageDef("anchors", "1", st.anchors_task, False, after=("samples",), params_key=("anchors",)),
-    StageDef("shards", st.SHARDS_VERSION, st.shards_task, False, after=("samples", "anchors"), params_key=("shards",)),
+    StageDef("shards", st.SHARDS_VERSION, st.shards_task, False, after=("video", "samples", "anchors"),
+             params_key=("shards",)),
     StageDef("preferences", st.PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
-             uses="anchors", keyed_by=st.anchors_key),
+             uses="anchors", keyed_by=st.anchors_key, needs=("samples", "video")),
     StageDef("quarantine", "1", st.merge_quarantine_task, False,
              after=("ingest", "video", "labels", "samples", "preferences")),
     StageDef("report", "1", st.report_task, False,
@@ -68,7 +74,7 @@ PRODUCTS: dict[str, Product] = {p.name: p for p in (
 
 
 class GraphBuilder:
-    """Expands a product stage by stage; a stage after a reduction is expanded once that
+    """Expands a product stage by stage; a stage that ``uses`` a reduction is expanded once that
     reduction's result is known (the runner waits for it), so keys can depend on it."""
 
     def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict,
@@ -79,7 +85,8 @@ class GraphBuilder:
                         if product.datasets is None or r.dataset in product.datasets]
         self.params = params
         self.by_stage: dict[str, list[Task]] = {}
-        self._last: dict[int, Task] = {}
+        self._per_source: list[dict[str, Task]] = [{} for _ in self.sources]  # source -> stage -> its task
+        self._last: str | None = None  # the latest per-source stage expanded
 
     def tasks_for(self, name: str, results: dict[str, TaskResult]) -> list[Task]:
         """The tasks of stage ``name``; ``results`` must hold the result of a reduction it uses."""
@@ -95,15 +102,19 @@ class GraphBuilder:
             used = self.by_stage[stage.uses][0] if stage.uses else None
             used_result = results.get(used.key) if used else None
             tasks = []
+            needs = stage.needs if stage.needs is not None else ((self._last,) if self._last else ())
+            missing = [n for n in needs if n not in self.by_stage]
+            if missing:
+                raise ValueError(f"stage {name!r} needs {', '.join(missing)}, which the product does not run first")
             for i, (ref, fp) in enumerate(self.sources):
-                prev = self._last.get(i)
                 if used is not None:
                     part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
                     fp = f"{fp}:{part}"
                 task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref,), params,
-                            fingerprint=fp, deps=(prev.key,) if prev else (),
+                            fingerprint=fp, deps=tuple(self._per_source[i][n].key for n in needs),
                             unkeyed_deps=(used.key,) if used else ())
-                self._last[i] = task
+                self._per_source[i][name] = task
                 tasks.append(task)
+            self._last = name
         self.by_stage[name] = tasks
         return tasks

@@ -15,6 +15,7 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import dask
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
@@ -57,13 +58,17 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
     if scheduler:
         return Client(scheduler), None
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None,
-                           silence_logs=40)
+    # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
+    # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
+    with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None,
+                               silence_logs=40)
     return Client(cluster), cluster
 
 
-def _collect(futures: dict, results: dict[str, TaskResult], bars: dict) -> None:
-    pending = [f for k, f in futures.items() if k not in results]
+def _collect(futures: dict, results: dict[str, TaskResult], bars: dict, keys: list[str] | None = None) -> None:
+    """Wait for the tasks ``keys`` (None: every submitted task) and record their results."""
+    pending = [f for k, f in futures.items() if k not in results and (keys is None or k in keys)]
     for fut in as_completed(pending):
         r: TaskResult = fut.result()
         results[r.key] = r
@@ -94,17 +99,19 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
         results: dict[str, TaskResult] = {}
         tasks = []
         bars = {}
-        for name in prod.stages:
+        for depth, name in enumerate(prod.stages):
+            used = STAGES[name].uses
+            if used is not None:
+                # This stage's keys depend on that reduction's result: wait for it (only it).
+                _collect(futures, results, bars, [t.key for t in builder.by_stage[used]])
             stage_tasks = builder.tasks_for(name, results)
             tasks += stage_tasks
             bars[name] = tqdm(total=len(stage_tasks), desc=f"{name:>14s}", unit="task", disable=not progress)
+            priority = depth if STAGES[name].priority is None else STAGES[name].priority
             for task in stage_tasks:
                 upstream = [futures[d] for d in task.deps + task.unkeyed_deps]
-                futures[task.key] = client.submit(execute, task, str(out), upstream,
+                futures[task.key] = client.submit(execute, task, str(out), upstream, priority=priority,
                                                   key=f"{task.stage}-{task.key}", pure=False)
-            if not STAGES[name].per_source:
-                # Later stages may key on this reduction's result: collect everything up to it.
-                _collect(futures, results, bars)
         _collect(futures, results, bars)
         for bar in bars.values():
             bar.close()

@@ -238,7 +238,7 @@ def preferences_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult],
     ds = load_datasets()[ref.dataset]
     if "control_mode" not in ds.topics:
         return TaskOutput([], {})
-    samples, anchors = upstream
+    samples, anchors = upstream[0], upstream[-1]  # needs (samples, video), then uses anchors
     rows = pq.read_table(root / samples.payload["episodes_table"]).to_pylist()
     timelines = {r["episode_id"]: pq.read_table(root / f"timeline/{r['episode_id']}.parquet") for r in rows}
     anchor_array = np.load(root / "anchors/anchors.npy") if anchors.payload.get("anchors_sha256") else None

@@ -60,7 +60,7 @@ def cmd_sample_data(args: argparse.Namespace) -> int:
 
     out = _writable_dir(Path(args.out))
     cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
-                           workers=args.workers)
+                           workers=args.workers, datasets=tuple(args.only) if args.only else None)
     manifest = generate(cfg, progress=not args.quiet)
     by_kind: dict[str, list[dict]] = {}
     for log in manifest["logs"]:
@@ -184,7 +184,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHES = ["video", "anchors", "loader"]
+BENCHES = ["video", "anchors", "loader", "e2e"]
+SAMPLE_DATASETS = ["fleet", "scand_jackal", "scand_spot", "sacson"]  # what ``sample-data --only`` takes
 
 
 def _run_bench(name: str, quick: bool) -> dict:
@@ -200,6 +201,10 @@ def _run_bench(name: str, quick: bool) -> dict:
         from pipeline.loader_bench import run_bench as loader_bench
 
         return loader_bench(quick=quick)
+    if name == "e2e":
+        from pipeline.e2e_bench import run_bench as e2e_bench
+
+        return e2e_bench(quick=quick)
     raise CliError(f"unknown benchmark {name!r}")
 
 
@@ -215,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=_even_size, default=1920, help="fleet video width in pixels (default 1920)")
     p.add_argument("--height", type=_even_size, default=1080, help="fleet video height in pixels (default 1080)")
     p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
+    p.add_argument("--only", nargs="+", choices=SAMPLE_DATASETS, metavar="DATASET",
+                   help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample_data)
 

@@ -53,6 +53,7 @@ class SampleDataConfig:
     height: int = 1080
     workers: int = 0  # 0: one per CPU core
     jpeg_quality: int = 90
+    datasets: tuple[str, ...] | None = None  # only these datasets' logs (None: all)
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,8 @@ def instance_calibration(seed: int, dataset: str, robot_instance: str, scale: fl
 
 
 def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
-    """Which logs a config produces: fleet segments from two robots plus one bag per public set."""
+    """Which logs a config produces: fleet segments from two robots plus one bag per public set
+    (only ``cfg.datasets``' logs when set; each log's bytes do not depend on which others are made)."""
     scale = cfg.width / 1920
     bag_s = max(MIN_LOG_S, cfg.minutes * 60)
     n_seg = max(2, math.ceil(cfg.minutes * 60 / FLEET_SEGMENT_S))
@@ -137,6 +139,11 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
             seed=(cfg.seed, 2, k), with_interventions=True,
             origin_lat_deg=37.7749, origin_lon_deg=-122.4194)
         jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
+    if cfg.datasets is not None:
+        unknown = set(cfg.datasets) - {j.spec.dataset for j in jobs}
+        if unknown:
+            raise ValueError(f"no sample logs for dataset(s) {', '.join(sorted(unknown))}")
+        jobs = [j for j in jobs if j.spec.dataset in cfg.datasets]
     return jobs
 
 

@@ -79,7 +79,7 @@ def read_packets(log_dir: Path, topic: str = VIDEO_TOPIC) -> list[bytes]:
         return [bytes(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages(connections=conns)]
 
 
-def _decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:
+def decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:
     ctx = open_decoder("h264")  # the video stage's decoder settings
     n = 0
     for data in packets:
@@ -137,7 +137,7 @@ def _timed(packets: list[bytes], to_view: Callable | None) -> tuple[float, float
             cv2.imencode(".jpg", to_view(frame), jpeg)
 
     wall, cpu = time.perf_counter(), time.process_time()
-    _decode_all(packets, per_frame)
+    decode_all(packets, per_frame)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -160,7 +160,7 @@ def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
         total[0] += float(np.sum((a - b) ** 2))
         total[1] += a.size
 
-    _decode_all(packets, per_frame)
+    decode_all(packets, per_frame)
     mse = total[0] / total[1]
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 

@@ -1,0 +1,92 @@
+"""End-to-end benchmark: the whole build's wall time against decoding its video alone, in one run.
+
+``run_bench(quick=False) -> dict`` (``fleetdata bench e2e --json``), in a temporary folder:
+
+1. makes a fleet-only sample set at 1920x1080 (``sample-data --only fleet``: 5 minutes of 20 Hz
+   H.264 fisheye video in 30 s segments, 1 minute with ``quick``), untimed;
+2. ``decode_s``: every fleet log's video packets, read into memory untimed, decoded in this process
+   with the video stage's decoder settings (PyAV h264, one thread per core), frames left in the
+   decoder's YUV; timed once before and once after the build, the faster run counts (which makes
+   the ratio harder to meet, not easier);
+3. ``build_s``: :func:`dags.runner.run_build` of a spec naming those logs, product ``pretrain``, on
+   a LocalCluster with one worker per core, from the call to its return: cluster start, every
+   stage (ingest, video, labels, ..., shards in both formats, preferences, report) and the manifest.
+
+Reports ``build_vs_decode`` = build_s / decode_s (the build's cost over the one thing it cannot
+skip) and ``hours_per_core_hour`` = hours of 20 Hz video written as frames / (build hours x cores),
+with the per-stage task seconds of the build.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import yaml
+
+from dags.runner import run_build
+from pipeline.sample_data.generate import SampleDataConfig, generate
+from pipeline.video.bench import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
+
+RATE_HZ = 20.0
+
+
+def _decode_s(logs: list[Path]) -> tuple[float, int]:
+    """(wall seconds, frames) to decode every log's packets, one decoder per log, in order."""
+    packets = [read_packets(log, VIDEO_TOPIC) for log in logs]
+    start = time.perf_counter()
+    frames = sum(decode_all(p, lambda frame: None) for p in packets)
+    return time.perf_counter() - start, frames
+
+
+def _spec(root: Path, path: Path) -> Path:
+    """A build spec naming the fleet logs under ``root`` (the demo spec's fleet source)."""
+    spec = {"name": "bench-e2e",
+            "sources": [{"dataset": "fleet", "root": str(root), "glob": "fleet/*/*", "robot_instance": "{parent}",
+                         "calibration": "calibration/{robot_instance}.json"}],
+            "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1}}}
+    path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return path
+
+
+def run_bench(quick: bool = False, progress: bool = False) -> dict:
+    """Run the benchmark (see the module docstring); returns one JSON-serialisable dict."""
+    minutes = 1.0 if quick else 5.0
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-e2e-") as tmp:
+        tmp = Path(tmp)
+        generate(SampleDataConfig(out=tmp / "data", minutes=minutes, width=WIDTH, height=HEIGHT,
+                                  datasets=("fleet",)), progress=progress)
+        logs = sorted(p for p in (tmp / "data" / "fleet").glob("*/*") if p.is_dir())
+        spec = _spec(tmp / "data", tmp / "spec.yaml")
+        decode_before, frames_in = _decode_s(logs)
+        start = time.perf_counter()
+        report = run_build(spec, tmp / "build", progress=progress)
+        build_s = time.perf_counter() - start
+        decode_after, _ = _decode_s(logs)
+        if report.failed:
+            raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
+        frames_out = sum(pq.read_metadata(p).num_rows for p in (tmp / "build" / "frames").glob("*.parquet"))
+    decode_s = min(decode_before, decode_after)
+    stage_s: dict[str, float] = {}
+    for r in report.results:
+        stage_s[r.stage] = stage_s.get(r.stage, 0.0) + r.seconds
+    cores = os.cpu_count() or 1
+    video_h = frames_out / RATE_HZ / 3600
+    return {
+        "build_s": round(build_s, 2), "decode_s": round(decode_s, 2),
+        "build_vs_decode": round(build_s / decode_s, 3),
+        "hours_per_core_hour": round(video_h / (build_s / 3600 * cores), 3),
+        "decode_runs_s": [round(decode_before, 2), round(decode_after, 2)],
+        "decode_fps": round(frames_in / decode_s, 1), "build_fps": round(frames_out / build_s, 1),
+        "stage_task_s": {k: round(v, 2) for k, v in stage_s.items()},
+        "data": {"logs": len(logs), "video_minutes": minutes, "frames_in": frames_in, "frames_built": frames_out,
+                 "size": [WIDTH, HEIGHT], "rate_hz": RATE_HZ},
+        "notes": {"decode": "PyAV h264 thread_type AUTO, thread_count 0 (the video stage's settings); packets in "
+                            "memory; one process; faster of a run before and a run after the build",
+                  "build": "run_build, product pretrain, LocalCluster one worker per core, cluster start to "
+                           "manifest; sample generation not timed"},
+        "cpu_count": cores, "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
