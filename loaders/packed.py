@@ -11,72 +11,133 @@ and on the training device, keeps each worker's live chunks until their last use
 A packed batch (dict), from one worker, holds consecutive plan positions (gaps only where samples
 were skipped): ``worker`` int; ``new_visits`` list[int] and ``new_frames`` (tensors uint8
 [F_v, 3, 128, 352]): chunks first used here; ``release`` list[int]: visits last used here;
-``fields``: per dtype one [B, k] tensor holding every label of :func:`loaders.read.make_sample`
+``fields``: per numpy dtype one [B, k] array holding every label of :func:`loaders.read.make_sample`
 plus ``pos``, ``visit`` (the sample's chunk) and ``rel`` (index of its newest frame in the
-chunk), laid out by ``layout`` (name, dtype, shape, column); ``episode_id`` list[str]. Few
-tensors, because each tensor crossing processes costs a shared-memory file and a descriptor.
+chunk), laid out by ``layout`` (name, dtype, shape, column); ``episode_id`` list[str]. Labels
+travel as a few numpy arrays, pickled inline: each tensor crossing processes would cost a
+shared-memory file and a descriptor passed over a socket, only the frames are worth that.
 :meth:`ChunkAssembler.__call__` turns it into the batch default collation would have made.
 """
 
 from __future__ import annotations
 
 import weakref
+from collections import deque
 from collections.abc import Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import IterableDataset
+from torch.utils.data import IterableDataset, get_worker_info
 
+from loaders.read import channels_first
 from loaders.stream import ShardStream, Step
-from schemas.tables import CONTEXT_FRAMES
+from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 _ROUTING = ("visit", "rel")  # transport only, not in the assembled batch
+RECENT_BUFFERS = 64  # released frame buffers the trainer keeps mapped, per loader iteration
+
+
+def as_sent(packed: dict) -> dict:
+    """DataLoader ``collate_fn`` for packed batches: keep the numpy label arrays as they are (the
+    default would turn them into tensors, one shared-memory file each)."""
+    return packed
+
+
+class FrameBuffers:
+    """Worker side: the frame buffers chunks are decoded into, recycled once the trainer has
+    assembled the batch that last used them.
+
+    Why: fresh shared memory costs a page fault per 4 KiB page on first touch, in the worker and
+    again in the trainer (measured: about a quarter of a worker's time per sample); a recycled
+    buffer is mapped already on both sides (torch maps a storage the receiver still holds only
+    once, and :class:`ChunkAssembler` holds recent ones). ``assembled[worker]`` is the number of
+    this worker's batches the trainer has assembled (a shared tensor the trainer advances); a
+    buffer last used in batch b is handed out again once that count exceeds b. Nothing waits:
+    with no buffer free, a new one is made, so the count stays at the pool plus the batches in
+    flight.
+    """
+
+    def __init__(self, assembled: torch.Tensor, worker: int, shared: bool):
+        self.assembled, self.worker, self.shared = assembled, worker, shared
+        self._free: list[torch.Tensor] = []
+        self._pending: list[tuple[int, torch.Tensor]] = []  # (batch of last use, buffer)
+        self._owner: dict[int, torch.Tensor] = {}  # storage address -> its buffer
+
+    def alloc(self, n_frames: int) -> torch.Tensor:
+        """A uint8 [n_frames, 128, 352, 3] buffer (contents undefined)."""
+        done = int(self.assembled[self.worker])
+        self._free += [buf for b, buf in self._pending if b < done]
+        self._pending = [(b, buf) for b, buf in self._pending if b >= done]
+        for k, buf in enumerate(self._free):
+            if buf.shape[0] >= n_frames:
+                return self._free.pop(k)[:n_frames]
+        buf = torch.empty((n_frames, IMAGE_HEIGHT, IMAGE_WIDTH, 3), dtype=torch.uint8)
+        if self.shared:
+            buf.share_memory_()
+        self._owner[buf.untyped_storage().data_ptr()] = buf
+        return buf
+
+    def release(self, frames: torch.Tensor, batch: int) -> None:
+        """``frames`` (decoded into one of these buffers) is last used in this worker's batch ``batch``."""
+        self._pending.append((batch, self._owner[frames.untyped_storage().data_ptr()]))
 
 
 class PackedBatches(IterableDataset):
-    """Packed batches of ``batch_size`` samples over ``stream`` (use with ``DataLoader(batch_size=None)``)."""
+    """Packed batches of ``batch_size`` samples over ``stream``
+    (use with ``DataLoader(batch_size=None, collate_fn=as_sent)``). With ``assembled`` (a shared
+    int64 tensor, one zero per DataLoader worker, advanced by the :class:`ChunkAssembler` of the
+    same iteration) frame buffers are recycled (:class:`FrameBuffers`)."""
 
-    def __init__(self, stream: ShardStream, batch_size: int):
+    def __init__(self, stream: ShardStream, batch_size: int, assembled: torch.Tensor | None = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.stream, self.batch_size = stream, batch_size
+        self.stream, self.batch_size, self.assembled = stream, batch_size, assembled
 
     def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        loader_worker = 0 if info is None else info.id
+        buffers = None if self.assembled is None else FrameBuffers(self.assembled, loader_worker, info is not None)
         steps: list[Step] = []
-        for step in self.stream.walk(shared_frames=True):
+        sent = 0
+
+        def batch() -> dict:
+            if buffers is not None:
+                for s in steps:
+                    if s.last:
+                        buffers.release(s.chunk.frames, sent)
+            return pack(steps) | {"loader_worker": loader_worker}
+
+        for step in self.stream.walk(shared_frames=True, alloc=None if buffers is None else buffers.alloc):
             if step.chunk is not None:
                 steps.append(step)
             if len(steps) == self.batch_size:
-                yield pack(steps)
-                steps = []
+                yield batch()
+                steps, sent = [], sent + 1
         if steps:
-            yield pack(steps)
+            yield batch()
 
 
 def pack(steps: list[Step]) -> dict:
     """The packed batch of ``steps`` (consecutive steps of one worker, none skipped)."""
-    fields = {k: torch.stack([s.chunk.labels[k][s.target] for s in steps]) for k in steps[0].chunk.labels}
-    fields["pos"] = torch.tensor([s.pos for s in steps])
-    fields["visit"] = torch.tensor([s.visit for s in steps])
-    fields["rel"] = torch.tensor([int(s.chunk.chunk.target_ticks[s.target]) - s.chunk.chunk.first_tick
-                                  for s in steps])
-    groups: dict[torch.dtype, list[torch.Tensor]] = {}
-    layout = []
-    for name, t in fields.items():
-        cols = groups.setdefault(t.dtype, [])
-        layout.append((name, t.dtype, tuple(t.shape[1:]), sum(c.shape[1] for c in cols)))
-        cols.append(t.reshape(len(steps), -1))
-    return {"worker": steps[0].worker, "layout": layout,
-            "fields": {str(dtype): torch.cat(cols, dim=1) for dtype, cols in groups.items()},
+    first = steps[0].chunk
+    fields = {dtype: np.stack([s.chunk.rows[dtype][s.target] for s in steps]) for dtype in first.rows}
+    routing = np.array([[s.pos, s.visit, int(s.chunk.chunk.target_ticks[s.target]) - s.chunk.chunk.first_tick]
+                        for s in steps], np.int64)
+    int64 = np.dtype(np.int64).str
+    base = fields[int64].shape[1] if int64 in fields else 0
+    fields[int64] = np.concatenate([fields[int64], routing], axis=1) if int64 in fields else routing
+    layout = first.layout + tuple((name, int64, (), base + k) for k, name in enumerate(("pos", *_ROUTING)))
+    return {"worker": steps[0].worker, "layout": layout, "fields": fields,
             "new_visits": [s.visit for s in steps if s.first], "new_frames": [s.chunk.frames for s in steps if s.first],
             "release": [s.visit for s in steps if s.last], "episode_id": [s.chunk.chunk.episode_id for s in steps]}
 
 
-def unpack_fields(packed: dict) -> dict[str, torch.Tensor]:
-    """The [B, ...] fields of a packed batch, each a contiguous tensor on the groups' device."""
+def unpack_fields(packed: dict, device: torch.device | None = None) -> dict[str, torch.Tensor]:
+    """The [B, ...] fields of a packed batch, each a contiguous tensor on ``device`` (default CPU)."""
+    groups = {dtype: torch.from_numpy(g).to(device or "cpu", non_blocking=True) for dtype, g in packed["fields"].items()}
     out = {}
     for name, dtype, shape, col in packed["layout"]:
-        group = packed["fields"][str(dtype)]
+        group = groups[dtype]
         width = int(np.prod(shape, dtype=np.int64))
         out[name] = group[:, col:col + width].reshape(len(group), *shape).contiguous()
     return out
@@ -109,13 +170,17 @@ class HostBuffers:
 
 class ChunkAssembler:
     """Consumer side of packed batches: holds live chunks per worker on ``device`` and returns full
-    batches (``obs`` uint8 [B, 11, 3, 128, 352] and every field on ``device``, ``pos`` on the CPU
-    for the resume count). Make one per iteration of a loader."""
+    batches (``obs`` uint8 [B, 11, 3, 128, 352] in channels-last memory and every field on ``device``, ``pos`` on the CPU
+    for the resume count). Make one per iteration of a loader; ``assembled``: the tensor given to
+    the :class:`PackedBatches` of that iteration."""
 
-    def __init__(self, device: torch.device | str | None = None):
+    def __init__(self, device: torch.device | str | None = None, assembled: torch.Tensor | None = None):
         self.device = torch.device(device or "cpu")
+        self.assembled = assembled
         self._live: dict[tuple[int, int], torch.Tensor] = {}
         self._host = HostBuffers() if self.device.type == "cpu" else None
+        # Released frames, kept mapped: a worker sends its recycled buffers again (FrameBuffers).
+        self._recent: deque[torch.Tensor] = deque(maxlen=RECENT_BUFFERS)
 
     @property
     def live_chunks(self) -> int:
@@ -124,21 +189,23 @@ class ChunkAssembler:
     def __call__(self, packed: dict) -> dict:
         w = packed["worker"]
         for v, frames in zip(packed["new_visits"], packed["new_frames"]):
-            self._live[(w, v)] = frames.to(self.device, non_blocking=True)
+            # Kept as [F, H, W, 3]: the frames' memory order, so each window is one contiguous block.
+            self._live[(w, v)] = frames.to(self.device, non_blocking=True).movedim(-3, -1)
         pos = unpack_fields({**packed, "layout": [f for f in packed["layout"] if f[0] == "pos"]})["pos"]
-        moved = {**packed, "fields": {k: g.to(self.device, non_blocking=True) for k, g in packed["fields"].items()}}
-        batch = unpack_fields(moved)
+        batch = unpack_fields(packed, self.device)
         first = CONTEXT_FRAMES - 1
         windows = [self._live[(w, v)][r - first:r + 1]
                    for v, r in zip(batch["visit"].tolist(), batch["rel"].tolist())]
         if self._host is None:
-            batch["obs"] = torch.stack(windows)
+            obs = torch.stack(windows)
         else:  # numpy's single-threaded copy: the trainer's thread pool would fight the workers for cores
             obs = self._host.empty((len(windows), *windows[0].shape))
             np.stack([w.numpy() for w in windows], out=obs.numpy())
-            batch["obs"] = obs
+        batch["obs"] = channels_first(obs)
         for v in packed["release"]:
-            del self._live[(w, v)]
+            self._recent.append(self._live.pop((w, v)))
+        if self.assembled is not None:
+            self.assembled[packed["loader_worker"]] += 1
         for name in _ROUTING:
             del batch[name]
         batch |= {"pos": pos, "worker": torch.full_like(pos, w), "episode_id": packed["episode_id"]}

@@ -28,15 +28,15 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
+from loaders.read import channels_first, decode_frames
 from pipeline.preferences_traj import normalize_traj
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
+from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
 
 _COLUMNS = ["context_frames", "x_plus_m", "x_minus_m", "h_plus", "h_minus"]
 _UNSUPPORTED = ("sampler", "batch_sampler", "shuffle", "drop_last", "persistent_workers")
@@ -62,18 +62,15 @@ def _pair_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
 
 
 def decode_context(jpegs: Sequence[bytes], pair_id: str) -> torch.Tensor:
-    """11 JPEGs -> uint8 [11, 3, 128, 352] RGB; ValueError naming the pair if any is missing or wrong."""
+    """11 JPEGs -> uint8 [11, 3, 128, 352] RGB (channels-last memory, as :mod:`loaders.read`);
+    ValueError naming the pair if any is missing or wrong."""
     if len(jpegs) != CONTEXT_FRAMES:
         raise ValueError(f"pair {pair_id} has {len(jpegs)} context frames, expected {CONTEXT_FRAMES} "
                          f"(were the pairs built without a frames folder?)")
-    out = np.empty((CONTEXT_FRAMES, 3, IMAGE_HEIGHT, IMAGE_WIDTH), np.uint8)
-    for i, jpeg in enumerate(jpegs):
-        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None or bgr.shape != (IMAGE_HEIGHT, IMAGE_WIDTH, 3):
-            raise ValueError(f"pair {pair_id}: context frame {i} does not decode to "
-                             f"{IMAGE_WIDTH}x{IMAGE_HEIGHT} RGB")
-        out[i] = bgr[:, :, ::-1].transpose(2, 0, 1)
-    return torch.from_numpy(out)
+    try:
+        return channels_first(torch.from_numpy(decode_frames(jpegs)))
+    except ValueError as exc:
+        raise ValueError(f"pair {pair_id}: context {exc}") from None
 
 
 class PreferencePairs(Dataset):

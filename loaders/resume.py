@@ -26,7 +26,7 @@ from collections.abc import Iterator
 import torch
 from torch.utils.data import DataLoader
 
-from loaders.packed import ChunkAssembler, PackedBatches
+from loaders.packed import ChunkAssembler, PackedBatches, as_sent
 from loaders.stream import ShardStream
 
 _UNSUPPORTED = ("persistent_workers", "drop_last", "sampler", "batch_sampler", "shuffle")
@@ -78,9 +78,10 @@ class ResumableLoader:
 
     def _batches(self) -> Iterator[dict]:
         if self.packed:
-            assemble = ChunkAssembler(self.device)
-            loader = DataLoader(PackedBatches(self.dataset, self.batch_size), batch_size=None,
-                                num_workers=self.num_workers, **self.kwargs)
+            assembled = torch.zeros(self._workers, dtype=torch.int64).share_memory_()
+            assemble = ChunkAssembler(self.device, assembled)
+            loader = DataLoader(PackedBatches(self.dataset, self.batch_size, assembled), batch_size=None,
+                                num_workers=self.num_workers, collate_fn=as_sent, **self.kwargs)
             return map(assemble, loader)
         loader = DataLoader(self.dataset, batch_size=self.batch_size, num_workers=self.num_workers, **self.kwargs)
         return ({k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) and k not in _TAGS else v

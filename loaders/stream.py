@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, replace
 from typing import NamedTuple
 
@@ -132,10 +132,11 @@ class ShardStream(IterableDataset):
 
     # --- iteration ---
 
-    def walk(self, shared_frames: bool = False) -> Iterator[Step]:
+    def walk(self, shared_frames: bool = False, alloc: Callable[[int], torch.Tensor] | None = None) -> Iterator[Step]:
         """The calling worker's plan from its resume position, chunks loaded on first use and
         released after their last; the base of :meth:`__iter__` and :class:`loaders.packed.PackedBatches`.
-        ``shared_frames``: in a DataLoader worker, decode frames into shared memory (they will be sent)."""
+        ``shared_frames``: in a DataLoader worker, decode frames into shared memory (they will be sent);
+        ``alloc``: decode into the buffers it hands out instead (see :func:`loaders.read.decode_chunk`)."""
         worker, num_workers = _worker()
         if len(self._consumed) != num_workers:
             if any(self._consumed):
@@ -154,7 +155,7 @@ class ShardStream(IterableDataset):
                 v = int(plan.visit[pos])
                 first = v not in live
                 if first:
-                    live[v] = self._load(reader, int(plan.visit_chunk[v]), shared_frames and not in_process)
+                    live[v] = self._load(reader, int(plan.visit_chunk[v]), shared_frames and not in_process, alloc)
                 remaining[v] -= 1
                 last = remaining[v] == 0
                 chunk = live.pop(v) if last else live[v]  # released after its last use: the pool stays bounded
@@ -176,9 +177,10 @@ class ShardStream(IterableDataset):
                 sample["pos"] = torch.tensor(step.pos)
                 yield sample
 
-    def _load(self, reader: ChunkReader, i: int, shared: bool) -> DecodedChunk | None:
+    def _load(self, reader: ChunkReader, i: int, shared: bool, alloc: Callable[[int], torch.Tensor] | None
+              ) -> DecodedChunk | None:
         try:
-            return decode_chunk(reader.read(i), self.index.shards[self.index.shard[i]].url, shared)
+            return decode_chunk(reader.read(i), self.index.shards[self.index.shard[i]].url, shared, alloc)
         except ShardReadError as exc:
             if self.config.on_error == "raise":
                 raise

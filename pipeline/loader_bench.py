@@ -82,6 +82,13 @@ def _cpu_seconds() -> float | None:
     return total
 
 
+def read_every_byte(t: torch.Tensor) -> torch.Tensor:
+    """Read each byte of a dense tensor once, in memory order whatever its strides (a host-to-device
+    copy reads memory the same way; ``reshape`` of a channels-last tensor would copy it first)."""
+    dense = t.permute(*sorted(range(t.dim()), key=lambda d: -t.stride(d)))
+    return dense.reshape(-1).view(torch.int64).sum()
+
+
 def _throughput(batches: Iterable[dict], n_samples: int | None, warmup: int) -> tuple[float, float | None]:
     """(samples per second of wall time, samples per CPU second of the loader's processes).
 
@@ -94,7 +101,7 @@ def _throughput(batches: Iterable[dict], n_samples: int | None, warmup: int) -> 
     start, cpu = (time.perf_counter(), _cpu_seconds()) if warmup == 0 else (None, None)
     for k, batch in enumerate(batches):
         obs = batch["obs"]
-        obs.reshape(-1).view(torch.int64).sum()  # read every byte once, as a host-to-device copy would
+        read_every_byte(obs)  # as a host-to-device copy would
         if warmup and k == warmup:
             start, cpu, seen = time.perf_counter(), _cpu_seconds(), 0
         seen += len(obs)
