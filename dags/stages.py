@@ -199,7 +199,8 @@ def anchors_task(root: Path, *, upstream: list[TaskResult], anchors: dict | None
 
 
 def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
-    """Parquet and WebDataset shards per split from frames/ and samples/ (anchor ids joined in)."""
+    """Parquet and WebDataset shards per split from frames/ and samples/ (anchor ids joined in);
+    targets left out for a missing context frame become ``shards/quarantine.parquet`` rows."""
     opts = shards or {}
     anchors = next((r for r in upstream if r.ok and r.stage == "anchors"), None)
     assignment = None
@@ -207,9 +208,14 @@ def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None =
         a = pq.read_table(root / "anchors/assignment.parquet").to_pydict()
         assignment = {(e, int(t)): int(k) for e, t, k in zip(a["episode_id"], a["tick"], a["anchor_id"])}
     files = sorted({e["episode_id"] for r in upstream if r.ok and r.stage == "samples" for e in r.payload["labelled"]})
+    by_split: dict[str, list[str]] = {}
+    for ep in files:  # an episode lies in one split: read each samples file once, for its split only
+        split = pq.read_table(root / f"samples/{ep}.parquet", columns=["split"]).column("split")
+        if len(split):
+            by_split.setdefault(split[0].as_py(), []).append(ep)
 
-    def samples_with_anchors():
-        for ep in files:
+    def samples_with_anchors(episodes: list[str]):
+        for ep in episodes:
             t = pq.read_table(root / f"samples/{ep}.parquet")
             if assignment is not None:
                 ids = [assignment.get((ep, int(k))) for k in t.column("tick").to_pylist()]
@@ -217,14 +223,24 @@ def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None =
                                  pa.array(ids, pa.int16()))
             yield t
 
-    arts, counts = [], {}
+    episodes = pq.read_table(root / "episodes.parquet", columns=["episode_id", "source"]).to_pydict()
+    source_of = dict(zip(episodes["episode_id"], episodes["source"]))
+    arts, counts, rows = [], {}, []
     for split in ("train", "val", "test"):
-        report = write_shards(root / "frames", samples_with_anchors(), root, split,
+        report = write_shards(root / "frames", samples_with_anchors(by_split.get(split, [])), root, split,
                               **{k: v for k, v in opts.items() if k in ("chunk_targets", "shard_bytes")})
         arts += [Artefact(s.path, "shard", s.n_samples) for s in report.shards]
         arts += [Artefact(p, "json") for p in report.indexes]
         counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
-    return TaskOutput(arts, {"splits": counts})
+        rows += [{"source": source_of.get(s.episode_id, s.episode_id), "stage": "shards", "reason": "missing_frame",
+                  "detail": f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
+                            f"left out of the {split} shards: {s.why}",
+                  "episode_id": s.episode_id, "t_start_ns": s.t_start_ns, "t_end_ns": s.t_end_ns}
+                 for s in report.excluded_spans]
+    quarantine = conform(pa.Table.from_pylist(rows, schema=QUARANTINE), "quarantine")
+    write_parquet_atomic(quarantine, root / "shards/quarantine.parquet")
+    arts.append(Artefact("shards/quarantine.parquet", "quarantine", quarantine.num_rows))
+    return TaskOutput(arts, {"splits": counts, "quarantine": "shards/quarantine.parquet"})
 
 
 def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:

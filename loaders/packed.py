@@ -117,8 +117,8 @@ class PackedBatches(IterableDataset):
             yield batch()
 
 
-def pack(steps: list[Step]) -> dict:
-    """The packed batch of ``steps`` (consecutive steps of one worker, none skipped)."""
+def pack_fields(steps: list[Step]) -> dict:
+    """``layout`` and ``fields`` of the steps' samples (module docstring), plus ``worker`` and ``episode_id``."""
     first = steps[0].chunk
     fields = {dtype: np.stack([s.chunk.rows[dtype][s.target] for s in steps]) for dtype in first.rows}
     routing = np.array([[s.pos, s.visit, int(s.chunk.chunk.target_ticks[s.target]) - s.chunk.chunk.first_tick]
@@ -128,8 +128,14 @@ def pack(steps: list[Step]) -> dict:
     fields[int64] = np.concatenate([fields[int64], routing], axis=1) if int64 in fields else routing
     layout = first.layout + tuple((name, int64, (), base + k) for k, name in enumerate(("pos", *_ROUTING)))
     return {"worker": steps[0].worker, "layout": layout, "fields": fields,
-            "new_visits": [s.visit for s in steps if s.first], "new_frames": [s.chunk.frames for s in steps if s.first],
-            "release": [s.visit for s in steps if s.last], "episode_id": [s.chunk.chunk.episode_id for s in steps]}
+            "episode_id": [s.chunk.chunk.episode_id for s in steps]}
+
+
+def pack(steps: list[Step]) -> dict:
+    """The packed batch of ``steps`` (consecutive steps of one worker, none skipped)."""
+    return pack_fields(steps) | {"new_visits": [s.visit for s in steps if s.first],
+                                 "new_frames": [s.chunk.frames for s in steps if s.first],
+                                 "release": [s.visit for s in steps if s.last]}
 
 
 def unpack_fields(packed: dict, device: torch.device | None = None) -> dict[str, torch.Tensor]:
@@ -141,6 +147,16 @@ def unpack_fields(packed: dict, device: torch.device | None = None) -> dict[str,
         width = int(np.prod(shape, dtype=np.int64))
         out[name] = group[:, col:col + width].reshape(len(group), *shape).contiguous()
     return out
+
+
+def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[int]]:
+    """(the batch without ``obs``: labels on ``device``, ``pos`` and ``worker`` on the CPU,
+    ``episode_id``; each sample's visit; each sample's newest frame in its chunk)."""
+    pos = unpack_fields({**packed, "layout": [f for f in packed["layout"] if f[0] == "pos"]})["pos"]
+    batch = unpack_fields(packed, device)
+    visits, rels = (batch.pop(name).tolist() for name in _ROUTING)
+    return batch | {"pos": pos, "worker": torch.full_like(pos, packed["worker"]), "episode_id": packed["episode_id"]}, \
+        visits, rels
 
 
 class HostBuffers:
@@ -191,11 +207,9 @@ class ChunkAssembler:
         for v, frames in zip(packed["new_visits"], packed["new_frames"]):
             # Kept as [F, H, W, 3]: the frames' memory order, so each window is one contiguous block.
             self._live[(w, v)] = frames.to(self.device, non_blocking=True).movedim(-3, -1)
-        pos = unpack_fields({**packed, "layout": [f for f in packed["layout"] if f[0] == "pos"]})["pos"]
-        batch = unpack_fields(packed, self.device)
+        batch, visits, rels = unpack_labels(packed, self.device)
         first = CONTEXT_FRAMES - 1
-        windows = [self._live[(w, v)][r - first:r + 1]
-                   for v, r in zip(batch["visit"].tolist(), batch["rel"].tolist())]
+        windows = [self._live[(w, v)][r - first:r + 1] for v, r in zip(visits, rels)]
         if self._host is None:
             obs = torch.stack(windows)
         else:  # numpy's single-threaded copy: the trainer's thread pool would fight the workers for cores
@@ -206,7 +220,4 @@ class ChunkAssembler:
             self._recent.append(self._live.pop((w, v)))
         if self.assembled is not None:
             self.assembled[packed["loader_worker"]] += 1
-        for name in _ROUTING:
-            del batch[name]
-        batch |= {"pos": pos, "worker": torch.full_like(pos, w), "episode_id": packed["episode_id"]}
         return batch

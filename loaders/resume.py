@@ -13,10 +13,14 @@ differently). An iteration that runs to the end advances the epoch; one that is 
 (they receive the state when they start), so ``persistent_workers`` is not supported;
 ``drop_last`` is not either (a dropped tail would be consumed but never seen).
 
-Transport: ``packed=True`` (default) moves each decoded chunk from a worker once and cuts the
-windows in this process on ``device`` (:mod:`loaders.packed`); ``packed=False`` uses default
-collation of samples (each sample's 11 frames copied) and then moves the batch to ``device``.
-Both give the same batches: every sample field stacked, ``episode_id`` a list.
+Transport (``transport``): ``"chunks"`` moves each decoded chunk from a worker once and cuts the
+windows in this process on ``device`` (:mod:`loaders.packed`: for accelerators, where each frame
+then crosses PCIe once); ``"batches"`` cuts the windows in the workers into recycled shared
+buffers (:mod:`loaders.batches`: for the CPU, where the one training process would otherwise do
+all the copying); ``"samples"`` uses default collation of samples (each sample's 11 frames
+copied, into fresh shared memory per batch: the reference). ``"auto"`` (default): ``batches`` on
+a CPU ``device``, else ``chunks``. All give the same batches: every sample field stacked,
+``episode_id`` a list.
 """
 
 from __future__ import annotations
@@ -26,11 +30,13 @@ from collections.abc import Iterator
 import torch
 from torch.utils.data import DataLoader
 
+from loaders.batches import MAX_BATCH_BUFFERS, BatchReceiver, WorkerBatches
 from loaders.packed import ChunkAssembler, PackedBatches, as_sent
 from loaders.stream import ShardStream
 
 _UNSUPPORTED = ("persistent_workers", "drop_last", "sampler", "batch_sampler", "shuffle")
 _TAGS = ("worker", "pos")  # provenance, kept on the CPU
+TRANSPORTS = ("auto", "chunks", "batches", "samples")
 
 
 class ResumableLoader:
@@ -40,16 +46,21 @@ class ResumableLoader:
     worked out from the gaps in the positions received.
     """
 
-    def __init__(self, dataset: ShardStream, batch_size: int = 32, *, num_workers: int = 0, packed: bool = True,
+    def __init__(self, dataset: ShardStream, batch_size: int = 32, *, num_workers: int = 0, transport: str = "auto",
                  device: torch.device | str | None = None, **kwargs):
-        bad = [k for k in _UNSUPPORTED if k in kwargs] + (["collate_fn with packed=True"] if packed and "collate_fn" in kwargs
-                                                           else [])
+        if transport not in TRANSPORTS:
+            raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+        self.device = torch.device(device or "cpu")
+        if transport == "auto":
+            transport = "batches" if self.device.type == "cpu" else "chunks"
+        bad = [k for k in _UNSUPPORTED if k in kwargs] + ([f"collate_fn with transport={transport!r}"]
+                                                           if transport != "samples" and "collate_fn" in kwargs else [])
         if bad:
             raise ValueError(f"ResumableLoader does not support {', '.join(bad)}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.dataset, self.batch_size, self.num_workers, self.kwargs = dataset, batch_size, num_workers, kwargs
-        self.packed, self.device = packed, torch.device(device or "cpu")
+        self.transport = transport
         self._workers = max(num_workers, 1)
         self._epoch, self._consumed, self._next = dataset.epoch, [0] * self._workers, 0
         self.skipped = 0
@@ -77,12 +88,16 @@ class ResumableLoader:
         return sum(-(-self.dataset.worker_samples(w, self._workers) // self.batch_size) for w in range(self._workers))
 
     def _batches(self) -> Iterator[dict]:
-        if self.packed:
+        if self.transport == "chunks":
             assembled = torch.zeros(self._workers, dtype=torch.int64).share_memory_()
-            assemble = ChunkAssembler(self.device, assembled)
             loader = DataLoader(PackedBatches(self.dataset, self.batch_size, assembled), batch_size=None,
                                 num_workers=self.num_workers, collate_fn=as_sent, **self.kwargs)
-            return map(assemble, loader)
+            return map(ChunkAssembler(self.device, assembled), loader)
+        if self.transport == "batches":
+            free = torch.zeros((self._workers, MAX_BATCH_BUFFERS), dtype=torch.int8).share_memory_()
+            loader = DataLoader(WorkerBatches(self.dataset, self.batch_size, free), batch_size=None,
+                                num_workers=self.num_workers, collate_fn=as_sent, **self.kwargs)
+            return map(BatchReceiver(self.device, free), loader)
         loader = DataLoader(self.dataset, batch_size=self.batch_size, num_workers=self.num_workers, **self.kwargs)
         return ({k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) and k not in _TAGS else v
                  for k, v in batch.items()} for batch in loader)

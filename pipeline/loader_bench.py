@@ -6,10 +6,15 @@ Data: ``build_dir``'s ``frames/`` and ``samples/`` (train split), or, when none 
 synthetic set (:mod:`pipeline.shards_synthetic`) in a temporary folder. From it, in a temporary
 folder: our shards (both formats), one JPEG per frame (GNM) and one MP4 per episode (LeRobot).
 
-Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset shards, packed
-transport); ``ours_parquet`` the same over Parquet; ``ours_unpacked`` with default collation of
-samples, for reference; ``gnm`` and ``lerobot`` are :mod:`loaders.baselines` through a shuffling
-DataLoader with default collation. Every loader visits samples in a shuffled order, and every
+Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset shards, default
+transport, which on the CPU cuts the windows in the workers: :mod:`loaders.batches`);
+``ours_parquet`` the same over Parquet; ``ours_chunks`` with the accelerator transport (decoded
+chunks cross once, windows cut in the trainer: :mod:`loaders.packed`; here the trainer is the
+CPU, so it does the copying) and ``ours_samples`` with default collation of samples, for
+reference; ``gnm`` and ``lerobot`` are :mod:`loaders.baselines` through a shuffling DataLoader
+with default collation. JPEG decoding: ours uses simplejpeg into reused buffers, the GNM-style
+loader cv2.imdecode (faster than the PIL path GNM itself takes); LeRobot-style decodes H.264
+with PyAV. Every loader visits samples in a shuffled order, and every
 byte of every batch's ``obs`` [B, 11, 3, 128, 352] is read once in the training process (the
 stand-in for the host-to-device copy, which reads host memory once), so each loader pays for
 bringing its pixels into the trainer.
@@ -51,7 +56,7 @@ from pipeline.shards_synthetic import synthetic_episodes, write_synthetic
 
 @dataclass(frozen=True)
 class BenchConfig:
-    episodes: int = 12  # synthetic data only
+    episodes: int = 24  # synthetic data only: 12 minutes, so each worker's epoch is several pools (16 chunks) long
     ticks: int = 600  # per synthetic episode (30 s)
     workers: int = 2
     batch_size: int = 32
@@ -140,18 +145,19 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         write_gnm_layout(frames, tmp / "gnm")
         write_lerobot_layout(frames, tmp / "lerobot")
 
-        def ours(fmt: str, packed: bool):
+        def ours(fmt: str, transport: str):
             stream = ShardStream(str(tmp / "shards"), "train", fmt=fmt, config=StreamConfig(seed=cfg.seed))
-            return ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, packed=packed)
+            return ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, transport=transport)
 
         # Ours is timed over a whole epoch, start-up included: its pool decodes chunks ahead of
         # use, so a short window would miss decoding work. The baselines cost the same per sample
         # throughout; they get a steady-state window after 2 batches per worker.
         warmup = 2 * max(cfg.workers, 1)
         loaders = {  # name -> (make batches, timed samples, warm-up batches)
-            "ours": (lambda: ours("wds", True), None, 0),
-            "ours_parquet": (lambda: ours("parquet", True), None, 0),
-            "ours_unpacked": (lambda: ours("wds", False), None, 0),
+            "ours": (lambda: ours("wds", "auto"), None, 0),
+            "ours_parquet": (lambda: ours("parquet", "auto"), None, 0),
+            "ours_chunks": (lambda: ours("wds", "chunks"), None, 0),
+            "ours_samples": (lambda: ours("wds", "samples"), None, 0),
             "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples, warmup),
             "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples,
                         warmup),
@@ -177,7 +183,7 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
 
     return {
         "ours_sps": round(sps["ours"], 1), "ours_parquet_sps": round(sps["ours_parquet"], 1),
-        "ours_unpacked_sps": round(sps["ours_unpacked"], 1),
+        "ours_chunks_sps": round(sps["ours_chunks"], 1), "ours_samples_sps": round(sps["ours_samples"], 1),
         "gnm_sps": round(sps["gnm"], 1), "lerobot_sps": round(sps["lerobot"], 1),
         "ours_vs_gnm": ratio(sps["ours"], sps["gnm"]), "ours_vs_lerobot": ratio(sps["ours"], sps["lerobot"]),
         "samples_per_cpu_s": {name: (round(v, 1) if v else None) for name, v in per_cpu.items()},

@@ -8,7 +8,8 @@ folder and in the given order for tables (memory: one table or episode plus one 
 pass tables in a fixed order (e.g. sorted by episode id) for reproducible shards.
 
 Chunking, per episode (ticks ascending): a target t is *complete* when frames t-10..t all exist;
-incomplete targets are excluded and counted per episode. Complete targets are grouped greedily:
+incomplete targets are excluded, counted per episode and reported as runs (``excluded_spans``,
+which the build turns into quarantine rows). Complete targets are grouped greedily:
 a target joins the current chunk when it lies fewer than ``chunk_targets`` ticks after the
 chunk's first target and every frame between is present; otherwise it opens a new chunk whose
 frames start at t-10. So a chunk holds at most ``chunk_targets`` targets and
@@ -43,7 +44,7 @@ from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, c
 from schemas.tables import CHUNKS, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_table
 
-SHARDS_VERSION = "1"  # stage version, for the DAG's task key: bump when the output for the same input changes
+SHARDS_VERSION = "2"  # stage version, for the DAG's task key: bump when the output for the same input changes
 CONTEXT_TICKS = CONTEXT_FRAMES - 1
 _EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m")
 
@@ -75,6 +76,19 @@ class ShardInfo:
 
 
 @dataclass(frozen=True)
+class ExcludedSpan:
+    """Consecutive targets of one episode left out of the shards (ticks and times inclusive)."""
+
+    episode_id: str
+    first_tick: int
+    last_tick: int
+    t_start_ns: int
+    t_end_ns: int
+    n_targets: int
+    why: str  # "a context frame is missing" or "the episode has no frames"
+
+
+@dataclass(frozen=True)
 class ShardReport:
     split: str
     config: ShardConfig
@@ -83,6 +97,7 @@ class ShardReport:
     n_chunks: int  # per format
     n_samples: int  # per format
     excluded: Mapping[str, int] = field(default_factory=dict)  # episode id -> targets with a missing context frame
+    excluded_spans: tuple[ExcludedSpan, ...] = ()  # the same targets as runs of consecutive ones
 
     @property
     def n_excluded(self) -> int:
@@ -126,8 +141,19 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
-def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> tuple[list[Chunk], int]:
-    """Chunks of one episode (tables of that episode only) and the number of excluded targets."""
+def excluded_spans(samples: pa.Table, positions: np.ndarray, why: str) -> list[ExcludedSpan]:
+    """Runs of consecutive ``positions`` (rows of one episode's ``samples``, sorted by tick)."""
+    if not len(positions):
+        return []
+    ep_id = samples.column("episode_id")[0].as_py()
+    ticks, t_ns = _column(samples, "tick"), _column(samples, "t_ns")
+    runs = np.split(positions, np.flatnonzero(np.diff(positions) != 1) + 1)
+    return [ExcludedSpan(ep_id, int(ticks[r[0]]), int(ticks[r[-1]]), int(t_ns[r[0]]), int(t_ns[r[-1]]), len(r), why)
+            for r in runs]
+
+
+def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> tuple[list[Chunk], list[ExcludedSpan]]:
+    """Chunks of one episode (tables of that episode only) and the targets it excludes."""
     ep_id = samples.column("episode_id")[0].as_py()
     samples = samples.sort_by("tick")
     ticks = _column(samples, "tick")
@@ -167,7 +193,7 @@ def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> t
             target_ticks=ticks[g].astype(np.int32), **{k: v[g] for k, v in labels.items()},
             goal_source=tuple(goal_source[i] for i in g), **{k: v[g] for k, v in flags.items()},
             anchor_id=anchors[g].astype(np.int16), scale_m=float(np.float32(consts["scale_m"]))))
-    return chunks, len(excluded)
+    return chunks, excluded_spans(samples, excluded, "a context frame is missing")
 
 
 # --- inputs ---------------------------------------------------------------------------------------
@@ -272,7 +298,7 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
     written: dict[str, list[dict]] = {fmt: [] for fmt in cfg.formats}
     open_shards: dict[str, _ShardWriter] = {}
     payload = 0
-    excluded: dict[str, int] = {}
+    spans: list[ExcludedSpan] = []
 
     def close_all() -> None:
         for fmt, w in open_shards.items():
@@ -281,11 +307,11 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
 
     for ep_id, ep_samples, ep_frames in _episode_inputs(frames, samples, split):
         if ep_frames is None:
-            excluded[ep_id] = ep_samples.num_rows
+            ep_samples = ep_samples.sort_by("tick")
+            spans += excluded_spans(ep_samples, np.arange(ep_samples.num_rows), "the episode has no frames")
             continue
-        chunks, n_excluded = episode_chunks(ep_frames, ep_samples, cfg.chunk_targets)
-        if n_excluded:
-            excluded[ep_id] = n_excluded
+        chunks, ep_spans = episode_chunks(ep_frames, ep_samples, cfg.chunk_targets)
+        spans += ep_spans
         for chunk in chunks:
             size = chunk.payload_bytes()
             if open_shards and payload + size > cfg.shard_bytes:
@@ -311,5 +337,8 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
         shards += [ShardInfo(f"{fmt}/{split}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
                              s["bytes"]) for s in written[fmt]]
     first = written[cfg.formats[0]]
+    excluded: dict[str, int] = {}
+    for span in spans:
+        excluded[span.episode_id] = excluded.get(span.episode_id, 0) + span.n_targets
     return ShardReport(split, cfg, tuple(shards), tuple(indexes), sum(s["n_chunks"] for s in first),
-                       sum(s["n_samples"] for s in first), excluded)
+                       sum(s["n_samples"] for s in first), excluded, tuple(spans))

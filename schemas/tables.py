@@ -219,6 +219,7 @@ QUARANTINE_REASONS = {
     "too_short": "span shorter than context plus horizon",
     "corrupt_frame": "an image or video packet fails to decode",
     "task_failed": "a build task raised an exception",
+    "missing_frame": "targets whose 11 context frames are not all there, left out of the shards",
 }
 
 TABLES: dict[str, pa.Schema] = {

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 import yaml
 
@@ -86,6 +87,13 @@ def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Pa
             p.wait(timeout=30)
     assert not local.failed and not remote.failed
     assert (tmp_path / "local/manifest.json").read_bytes() == (tmp_path / "remote/manifest.json").read_bytes()
+    # Targets the shards leave out (dropped camera frames) are quarantined, none silently.
+    shards = next(r for r in local.results if r.stage == "shards")
+    left_out = sum(c["excluded"] for c in shards.payload["splits"].values())
+    rows = pq.read_table(tmp_path / "local/quarantine.parquet").to_pylist()
+    spans = [r for r in rows if r["stage"] == "shards"]
+    assert all(r["reason"] == "missing_frame" and r["episode_id"] and r["t_start_ns"] <= r["t_end_ns"] for r in spans)
+    assert sum(int(r["detail"].split(": ", 1)[1].split(" ", 1)[0]) for r in spans) == left_out
 
 
 def test_sigkill_mid_build_then_rerun_completes_identically(sample_dir: Path, tmp_path: Path):
@@ -145,8 +153,6 @@ def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_p
     counts = report.counts()
     assert counts["ingest"]["ran"] == sum(r.stage == "ingest" for r in report.results) - 1
     assert counts["episodes"]["ran"] == 1 and counts["quarantine"]["ran"] == 1
-    import pyarrow.parquet as pq
-
     q = pq.read_table(out / "quarantine.parquet").to_pylist()
     assert any(r["reason"] == "task_failed" and "spot_000.bag" in r["detail"] for r in q)
     episodes = pq.read_table(out / "episodes.parquet").to_pylist()

@@ -91,11 +91,11 @@ def test_epochs_reshuffle_and_an_unshuffled_stream_is_in_index_order(build, trut
     assert ordered == [(s["episode_id"], int(s["tick"])) for s in ChunkSamples(str(build), "train", fmt="wds")]
 
 
-@pytest.mark.parametrize("packed,stop_after", [(True, 3), (False, 8)])
-def test_resumed_loader_continues_exactly_as_the_uninterrupted_one(build, packed, stop_after):
+@pytest.mark.parametrize("transport,stop_after", [("chunks", 3), ("batches", 5), ("samples", 8)])
+def test_resumed_loader_continues_exactly_as_the_uninterrupted_one(build, transport, stop_after):
     def loader():
         return ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=9, buffer_chunks=3)), batch_size=6,
-                               num_workers=2, packed=packed)
+                               num_workers=2, transport=transport)
 
     full = loader()
     uninterrupted = _keys(full) + _keys(full)  # two epochs
@@ -224,22 +224,27 @@ def test_tensors_match_the_source_bit_for_bit(build, truth, fmt):
         _check_sample(s, truth)
 
 
-def test_packed_and_collated_batches_are_identical(build, truth):
-    def batches(packed):
-        return list(ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=1)), batch_size=5,
-                                    num_workers=2, packed=packed))
+@pytest.mark.parametrize("transport", ["chunks", "batches"])
+def test_every_transport_gives_the_collated_batches(build, truth, transport):
+    def loader(transport):
+        return ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=1)), batch_size=5,
+                               num_workers=2, transport=transport)
 
-    packed, collated = batches(True), batches(False)
-    assert len(packed) == len(collated)
-    for p, c in zip(packed, collated):
+    # The loop holds every batch: recycled buffers must never be written while a batch uses them.
+    ours, collated = list(loader(transport)), list(loader("samples"))
+    assert len(ours) == len(collated)
+    for p, c in zip(ours, collated):
         assert set(p) == set(c)
         for k in p:
             if isinstance(p[k], torch.Tensor):
                 assert p[k].dtype == c[k].dtype and torch.equal(p[k], c[k]), k
             else:
                 assert list(p[k]) == list(c[k]), k
-    for i in range(len(packed[0]["tick"])):
-        _check_sample({k: v[i] for k, v in packed[0].items()}, truth)
+    for i in range(len(ours[0]["tick"])):
+        _check_sample({k: v[i] for k, v in ours[0].items()}, truth)
+    # A loop that drops each batch before the next: buffers are recycled, the pixels stay right.
+    sums = [b["obs"].sum(dim=(1, 2, 3, 4)) for b in loader(transport)]
+    assert all(torch.equal(s, c["obs"].sum(dim=(1, 2, 3, 4))) for s, c in zip(sums, collated))
 
 
 def test_map_style_dataset_over_parquet(build, truth):

@@ -64,6 +64,11 @@ def test_chunks_hold_every_complete_target_once_with_exact_labels(src, tmp_path)
     want = samples.filter(pa.array(complete))
     # Episode 1 loses the targets whose context holds tick 30, 31 or 55: t in 30..41 and 55..65.
     assert report.excluded == {episode_id(7, 1): 12 + 11}
+    assert [(s.episode_id, s.first_tick, s.last_tick, s.n_targets) for s in report.excluded_spans] == \
+        [(episode_id(7, 1), 30, 41, 12), (episode_id(7, 1), 55, 65, 11)]
+    ep = samples.filter(pa.compute.equal(samples.column("episode_id"), episode_id(7, 1)))
+    t_ns = dict(zip(ep.column("tick").to_pylist(), ep.column("t_ns").to_pylist()))
+    assert [(s.t_start_ns, s.t_end_ns) for s in report.excluded_spans] == [(t_ns[30], t_ns[41]), (t_ns[55], t_ns[65])]
     assert report.n_samples == want.num_rows == samples.num_rows - 23
 
     rows = {(r["episode_id"], r["tick"]): r for r in want.to_pylist()}
@@ -161,7 +166,10 @@ def test_an_episode_without_frames_is_excluded_and_counted(src, tmp_path):
     del frames[lost]
     report = write_shards(frames, [pq.read_table(p) for p in (src / "samples").glob("*.parquet")], tmp_path,
                           "train")
-    assert report.excluded[lost] == pq.read_table(src / "samples" / f"{lost}.parquet").num_rows
+    n = pq.read_table(src / "samples" / f"{lost}.parquet").num_rows
+    assert report.excluded[lost] == n
+    assert [(s.n_targets, s.why) for s in report.excluded_spans if s.episode_id == lost] == \
+        [(n, "the episode has no frames")]
 
 
 @settings(max_examples=200, deadline=None)
