@@ -19,11 +19,12 @@ import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pipeline.atomic import write_bytes_atomic
 
 from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation
@@ -32,19 +33,9 @@ FORMAT_VERSION = 1
 HASH_ROWS = 65_536   # rows per hashed block; fixed, so the hash does not depend on chunking
 
 
-def _atomic_write(path: Path, data: bytes) -> str:
-    """Write bytes to path via a temporary file and os.replace; returns their sha256."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _write(path: Path, data: bytes) -> str:
+    """Write bytes atomically (:func:`pipeline.atomic.write_bytes_atomic`); returns their sha256."""
+    write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 
 
@@ -110,7 +101,7 @@ def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str
         assignment["nearest"] = evaluation.nearest
     files = {"anchors.npy": _npy_bytes(fit.anchors), "anchors_m.npz": _npz_bytes(metres),
              "assignment.npz": _npz_bytes(assignment)}
-    digests = {name: _atomic_write(out / name, data) for name, data in files.items()}
+    digests = {name: _write(out / name, data) for name, data in files.items()}
     k, horizon = fit.anchors.shape[0], fit.anchors.shape[1]
     meta = {
         "format_version": FORMAT_VERSION,
@@ -132,5 +123,5 @@ def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str
         "files": digests,
     }
     text = json.dumps(meta, indent=2, sort_keys=True).encode()
-    _atomic_write(out / "anchors.json", text)
+    _write(out / "anchors.json", text)
     return {name: out / name for name in [*files, "anchors.json"]}

@@ -29,6 +29,7 @@ from pipeline.normalize import (
     NORMALIZE_VERSION, compute_scales, merge_stats, normalize_samples, partial_from_json, partial_to_json,
     read_normalization_json, write_normalization_json, write_samples,
 )
+from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.preferences import PREFERENCES_VERSION, PreferenceConfig, extract_preferences, write_preferences
 from pipeline.report import build_report
 from pipeline.shards import SHARDS_VERSION, write_shards
@@ -37,8 +38,6 @@ from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache
 from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import QUARANTINE
-from schemas.validate import conform
 
 def source_slug(ref: SourceRef) -> str:
     return hashlib.sha256(f"{ref.dataset}\0{ref.source}".encode()).hexdigest()[:16]
@@ -91,7 +90,7 @@ def merge_quarantine_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutp
     parts = [pq.read_table(root / r.payload["quarantine"]) for r in upstream if r.ok and "quarantine" in r.payload]
     failed = failed_task_rows(upstream)
     if failed:
-        parts.append(conform(pa.Table.from_pylist(failed, schema=QUARANTINE), "quarantine"))
+        parts.append(quarantine_table(failed))
     quarantine = merge_tables(parts, "quarantine")
     write_parquet_atomic(quarantine, root / "quarantine.parquet")
     return TaskOutput([Artefact("quarantine.parquet", "quarantine", quarantine.num_rows)],
@@ -232,12 +231,12 @@ def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None =
         arts += [Artefact(s.path, "shard", s.n_samples) for s in report.shards]
         arts += [Artefact(p, "json") for p in report.indexes]
         counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
-        rows += [{"source": source_of.get(s.episode_id, s.episode_id), "stage": "shards", "reason": "missing_frame",
-                  "detail": f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
-                            f"left out of the {split} shards: {s.why}",
-                  "episode_id": s.episode_id, "t_start_ns": s.t_start_ns, "t_end_ns": s.t_end_ns}
-                 for s in report.excluded_spans]
-    quarantine = conform(pa.Table.from_pylist(rows, schema=QUARANTINE), "quarantine")
+        for s in report.excluded_spans:
+            detail = (f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
+                      f"left out of the {split} shards: {s.why}")
+            rows += quarantine_rows(source_of.get(s.episode_id, s.episode_id), "shards",
+                                    [(s.episode_id, Problem("missing_frame", detail, s.t_start_ns, s.t_end_ns))])
+    quarantine = quarantine_table(rows)
     write_parquet_atomic(quarantine, root / "shards/quarantine.parquet")
     arts.append(Artefact("shards/quarantine.parquet", "quarantine", quarantine.num_rows))
     return TaskOutput(arts, {"splits": counts, "quarantine": "shards/quarantine.parquet"})

@@ -3,8 +3,9 @@
 - :class:`ShardStream` (``IterableDataset``): shuffled, worker- and rank-partitioned, mixable,
   resumable stream of samples (:mod:`loaders.plan` fixes every order from seed and epoch).
 - :class:`ResumableLoader`: the DataLoader to train with: exact mid-epoch ``state_dict`` /
-  ``load_state_dict``, and packed transport (each decoded chunk crosses to the trainer once and
-  the 11-frame windows are cut on the training device, :mod:`loaders.packed`).
+  ``load_state_dict``, and a transport for the device: on an accelerator each decoded chunk
+  crosses once and the 11-frame windows are cut on the device (:mod:`loaders.packed`); on the
+  CPU the workers cut them into recycled shared buffers (:mod:`loaders.batches`).
 - :class:`ChunkSamples` (map-style): samples in index order, for evaluation.
 """
 

@@ -25,9 +25,8 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, TICK_HZ
+from schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
 
-CONTEXT_TICKS = CONTEXT_FRAMES - 1
 
 
 def complete_targets(frames: pa.Table, samples: pa.Table) -> pa.Table:

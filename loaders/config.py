@@ -33,8 +33,8 @@ class MixConfig:
 class StreamConfig:
     """``seed`` and the epoch fix every order. ``buffer_chunks``: decoded chunks a worker holds
     and draws samples from at random; memory per worker ~ buffer_chunks x (chunk_targets + 10) x
-    135 KB (16 x 74 x 135 KB = 160 MB by default), and as much again per worker in the training
-    process (on the training device) with packed transport.
+    135 KB (16 x 74 x 135 KB = 160 MB by default), and as much again per worker on the training
+    device with the ``chunks`` transport (the ``batches`` transport holds a few batches instead).
     ``drop_remainder``: every worker of every rank gets exactly floor(N / slots) samples (equal
     step counts for DDP; up to slots - 1 samples per epoch are left out, others each epoch);
     otherwise every sample is used once and ranks differ by at most one sample per worker.

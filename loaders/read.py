@@ -33,7 +33,8 @@ import simplejpeg
 import torch
 
 from loaders.index import ChunkIndex, ShardRef
-from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, crc32, iter_tar_members
+from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, crc32
+from pipeline.tar import iter_tar_members
 from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
 
 _READ_ERRORS = (OSError, ValueError, KeyError, EOFError, pa.ArrowException)

@@ -1,13 +1,14 @@
 """Atomic file writes: write under a temporary name in the target folder, then rename.
 
-Readers never see half a file, and a killed process leaves only ``.<name>.<pid>.tmp`` files,
-which the build runner removes on its next start.
+Readers never see half a file; a write that fails removes its temporary file, and a killed
+process leaves only ``.<name>.<pid>.tmp`` files, which the build runner removes on its next start.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,11 +20,20 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
+def _replace_with(path: Path, write: Callable[[Path], Any]) -> None:
+    """``write(tmp)``, then rename tmp to ``path``; on any failure the temporary file goes."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
-    pq.write_table(table, tmp, compression="zstd", row_group_size=row_group_size)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
+    _replace_with(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=row_group_size))
 
 
 def write_json_atomic(data: Any, path: Path) -> None:
@@ -32,7 +42,4 @@ def write_json_atomic(data: Any, path: Path) -> None:
 
 
 def write_bytes_atomic(data: bytes, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    _replace_with(path, lambda tmp: tmp.write_bytes(data))

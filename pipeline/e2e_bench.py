@@ -52,12 +52,14 @@ def _spec(root: Path, path: Path) -> Path:
     return path
 
 
-def run_bench(quick: bool = False, progress: bool = False) -> dict:
-    """Run the benchmark (see the module docstring); returns one JSON-serialisable dict."""
-    minutes = 1.0 if quick else 5.0
+def run_bench(quick: bool = False, progress: bool = False, minutes: float | None = None,
+              size: tuple[int, int] = (WIDTH, HEIGHT)) -> dict:
+    """Run the benchmark (see the module docstring); returns one JSON-serialisable dict.
+    ``minutes`` and ``size`` (width, height) override the video's length and size (tests)."""
+    minutes = minutes or (1.0 if quick else 5.0)
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-e2e-") as tmp:
         tmp = Path(tmp)
-        generate(SampleDataConfig(out=tmp / "data", minutes=minutes, width=WIDTH, height=HEIGHT,
+        generate(SampleDataConfig(out=tmp / "data", minutes=minutes, width=size[0], height=size[1],
                                   datasets=("fleet",)), progress=progress)
         logs = sorted(p for p in (tmp / "data" / "fleet").glob("*/*") if p.is_dir())
         spec = _spec(tmp / "data", tmp / "spec.yaml")
@@ -83,7 +85,7 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
         "decode_fps": round(frames_in / decode_s, 1), "build_fps": round(frames_out / build_s, 1),
         "stage_task_s": {k: round(v, 2) for k, v in stage_s.items()},
         "data": {"logs": len(logs), "video_minutes": minutes, "frames_in": frames_in, "frames_built": frames_out,
-                 "size": [WIDTH, HEIGHT], "rate_hz": RATE_HZ},
+                 "size": list(size), "rate_hz": RATE_HZ},
         "notes": {"decode": "PyAV h264 thread_type AUTO, thread_count 0 (the video stage's settings); packets in "
                             "memory; one process; faster of a run before and a run after the build",
                   "build": "run_build, product pretrain, LocalCluster one worker per core, cluster start to "

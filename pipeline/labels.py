@@ -36,12 +36,10 @@ import pyarrow as pa
 
 from pipeline.geo import Rigid2D, fit_rigid_2d, in_robot_frame, relative_poses, wgs84_to_enu
 from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
-from schemas.tables import CONTEXT_FRAMES, CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
+from schemas.tables import (CONTEXT_TICKS, CONTROL_MANUAL, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
+                           WAYPOINT_STRIDE_TICKS)
 
 LABELS_VERSION = "1"
-STRIDE = TICK_HZ // WAYPOINT_HZ  # ticks between waypoints
-HORIZON_TICKS = STRIDE * HORIZON_WAYPOINTS
-CONTEXT_TICKS = CONTEXT_FRAMES - 1
 _ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")
 
 
@@ -156,9 +154,9 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
     yaw = np.unwrap(_floats(timeline, "yaw_rad"))
 
     t = _eligible_ticks(timeline.column("valid").to_numpy())
-    ks = STRIDE * np.arange(1, HORIZON_WAYPOINTS + 1)
+    ks = WAYPOINT_STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
     traj = _relative(x, y, yaw, t[:, None], t[:, None] + ks)  # (m, 20, 3)
-    steps = _relative(x, y, yaw, t[:, None] + ks - STRIDE, t[:, None] + ks)  # each 0.2 s interval
+    steps = _relative(x, y, yaw, t[:, None] + ks - WAYPOINT_STRIDE_TICKS, t[:, None] + ks)  # each 0.2 s interval
     reversing = (steps[:, :, 0] < -cfg.reverse_step_m).any(axis=1)
     j = t[:, None] - CONTEXT_TICKS + np.arange(CONTEXT_TICKS)
     vo = _relative(x, y, yaw, j, j + 1)  # (m, 10, 3)

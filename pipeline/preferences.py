@@ -45,18 +45,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.atomic import write_json_atomic, write_parquet_atomic
-from pipeline.ingest.raw import Problem
+from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.preferences_interventions import (
     Exposure, Intervention, detect_interventions, exposure_of,
 )
 from pipeline.preferences_read import LogStreams, Plan, read_log_streams
 from pipeline.preferences_traj import (
-    HORIZON_TICKS, ade_m, executed_trajectory, nearest_anchor, plan_covers, plan_trajectory,
+    ade_m, executed_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
 from pipeline.preferences_wds import write_pairs_tar
 from schemas.registry import DatasetDef
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS
-from schemas.validate import conform, schema_for
+from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS
+from schemas.validate import conform
 
 STAGE = "preferences"
 PREFERENCES_VERSION = "1"
@@ -72,7 +72,6 @@ SKIP_REASONS = {
     "plan_short": "the plan's poses do not span t .. t+4.0 s",
     "similar": "x+ and x- are nearly identical: ADE below min_ade_m",
 }
-CONTEXT_TICKS = CONTEXT_FRAMES - 1
 FrameReader = Callable[[str, np.ndarray], dict[int, bytes]]  # (episode_id, ticks) -> tick -> JPEG
 
 
@@ -233,9 +232,7 @@ def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: 
 
 
 def _problems_table(source: str, problems: Sequence[Problem]) -> pa.Table:
-    rows = [{"source": source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": None,
-             "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for p in problems]
-    return conform(pa.Table.from_pylist(rows, schema=schema_for("quarantine")), "quarantine")
+    return quarantine_table(quarantine_rows(source, STAGE, ((None, p) for p in problems)))
 
 
 def _assign(interventions: Sequence[Intervention], episodes: Sequence[_Episode]

@@ -30,7 +30,7 @@ from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.serde import SerdeError
 
-from pipeline.ingest.raw import Problem
+from pipeline.problems import Problem
 from schemas.registry import DatasetDef
 from schemas.tables import CONTROL_MANUAL
 

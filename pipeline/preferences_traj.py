@@ -18,12 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geo import relative_poses
-from schemas.tables import HORIZON_WAYPOINTS, TICK_HZ, TICK_NS, WAYPOINT_HZ
+from schemas.tables import HORIZON_WAYPOINTS, TICK_NS, WAYPOINT_STRIDE_TICKS
 
-STRIDE_TICKS = TICK_HZ // WAYPOINT_HZ  # ticks between waypoints (4)
-HORIZON_TICKS = STRIDE_TICKS * HORIZON_WAYPOINTS  # t+4.0 s is tick t+80
 _PIECE_ROWS = 1024
-WAYPOINT_OFFSETS_NS = STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
+WAYPOINT_OFFSETS_NS = WAYPOINT_STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
 
 
 def executed_trajectory(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, tick: int) -> np.ndarray:
@@ -31,7 +29,7 @@ def executed_trajectory(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, t
 
     ``x_m``, ``y_m``, ``yaw_rad``: one episode's ticks 0..n-1 (odom frame, yaw unwrapped); the
     caller checks that tick+80 < n."""
-    k = tick + STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
+    k = tick + WAYPOINT_STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
     return relative_poses(x_m[tick], y_m[tick], yaw_rad[tick], x_m[k], y_m[k], yaw_rad[k])
 
 

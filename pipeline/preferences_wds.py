@@ -17,7 +17,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import tarfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.atomic import temp_path
+from pipeline.tar import tar_end, tar_member
 from schemas.tables import HORIZON_WAYPOINTS
 
 _META = ("pair_id", "episode_id", "tick", "t_ns", "intervention_index", "robot_instance", "dataset_id",
@@ -59,13 +59,11 @@ def write_pairs_tar(pairs: pa.Table, path: Path) -> int:
     returns the number of samples."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
-    with open(tmp, "wb") as fh, tarfile.open(fileobj=fh, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+    size = 0
+    with open(tmp, "wb") as fh:
         for row in _rows(pairs):
             for name, data in pair_members(row):
-                info = tarfile.TarInfo(name)
-                info.size, info.mtime, info.mode = len(data), 0, 0o644
-                info.uid = info.gid = 0
-                info.uname = info.gname = ""
-                tar.addfile(info, io.BytesIO(data))
+                size += fh.write(tar_member(name, data))
+        fh.write(tar_end(size))
     os.replace(tmp, path)
     return pairs.num_rows

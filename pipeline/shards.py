@@ -40,12 +40,12 @@ import pyarrow.parquet as pq
 from pipeline.atomic import temp_path, write_bytes_atomic
 from pipeline.digest import file_sha256
 from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, chunk_key, chunk_members,
-                                    chunks_table, crc32, index_bytes, shard_name, tar_end, tar_member)
-from schemas.tables import CHUNKS, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+                                    chunks_table, crc32, index_bytes, shard_name)
+from pipeline.tar import tar_end, tar_member
+from schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_table
 
 SHARDS_VERSION = "2"  # stage version, for the DAG's task key: bump when the output for the same input changes
-CONTEXT_TICKS = CONTEXT_FRAMES - 1
 _EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m")
 
 

@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import io
 import json
-import tarfile
 import zlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +34,6 @@ from schemas.validate import conform
 FORMATS = ("parquet", "wds")
 INDEX_NAME = "index.json"
 INDEX_VERSION = 1
-TAR_BLOCK = 512
 ARRAYS = {"traj_m": (HORIZON_WAYPOINTS, 3), "traj_norm": (HORIZON_WAYPOINTS, 3),
           "vo": (CONTEXT_FRAMES - 1, 3), "goal_xy_m": (2,)}
 FLAGS = ("stationary", "reversing", "near_intervention", "clipped")
@@ -202,39 +200,6 @@ def chunk_from_members(members: Mapping[str, bytes], key: str) -> Chunk:
     return chunk
 
 
-def tar_member(name: str, data: bytes) -> bytes:
-    """One USTAR member (header, data, zero padding) with fixed owner, mode and mtime."""
-    info = tarfile.TarInfo(name)
-    info.size, info.mtime, info.mode = len(data), 0, 0o644
-    info.uid = info.gid = 0
-    info.uname = info.gname = ""
-    pad = -len(data) % TAR_BLOCK
-    return info.tobuf(format=tarfile.USTAR_FORMAT, encoding="utf-8", errors="strict") + data + b"\0" * pad
-
-
-def tar_end(size_so_far: int) -> bytes:
-    """End-of-archive blocks, padded to tar's 10 KiB record like ``tarfile`` does."""
-    end = 2 * TAR_BLOCK
-    return b"\0" * (end + (-(size_so_far + end) % tarfile.RECORDSIZE))
-
-
-def iter_tar_members(buf: bytes) -> Iterator[tuple[str, bytes]]:
-    """(name, data) of the members in ``buf``, a run of whole USTAR members as :func:`tar_member`
-    writes them; raises ValueError on a bad header or data cut short. (Headers are parsed here,
-    not by ``tarfile``, which costs more than decoding a frame; readers check a crc32 over the
-    whole run, so header checksums are not re-verified.)"""
-    pos = 0
-    while pos < len(buf):
-        header = buf[pos:pos + TAR_BLOCK]
-        if len(header) < TAR_BLOCK or header[257:262] != b"ustar":
-            raise ValueError(f"no USTAR header at byte {pos}")
-        name = header[:100].split(b"\0", 1)[0].decode()
-        size = int(header[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
-        start = pos + TAR_BLOCK
-        if start + size > len(buf):
-            raise ValueError(f"member {name} is cut short ({len(buf) - start} of {size} bytes)")
-        yield name, buf[start:start + size]
-        pos = start + size + (-size % TAR_BLOCK)
 
 
 def crc32(data: bytes) -> int:

@@ -20,11 +20,9 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.atomic import write_parquet_atomic
-from schemas.tables import (CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH, TICK_NS, WAYPOINT_HZ,
-                            TICK_HZ)
+from schemas.tables import CONTEXT_FRAMES, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH, TICK_NS
 from schemas.validate import conform
 
-HORIZON_TICKS = HORIZON_WAYPOINTS * (TICK_HZ // WAYPOINT_HZ)
 PAN_PX = 3  # camera pan per tick
 
 

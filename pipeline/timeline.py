@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.ingest.raw import Problem, RawLog
+from pipeline.ingest.raw import RawLog
+from pipeline.problems import Problem
 from schemas.tables import CONTROL_UNKNOWN, TICK_NS
 
 NS = 1_000_000_000

@@ -7,7 +7,7 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from anchors import io as anchors_io
+from pipeline import atomic
 from anchors.io import anchors_in_metres, trajectory_hash, write_anchors
 from anchors.kmeans import fit_constrained_kmeans
 from anchors.metrics import assign_nearest, evaluate_anchors
@@ -97,7 +97,7 @@ def test_failed_write_keeps_old_file(tmp_path, fit, monkeypatch):
     def boom(*args):
         raise OSError("disk full")
 
-    monkeypatch.setattr(anchors_io.os, "replace", boom)
+    monkeypatch.setattr(atomic.os, "replace", boom)
     changed = fit_constrained_kmeans(synthetic_trajectories(400, 9), 8, seed=1, max_iter=3)
     with pytest.raises(OSError):
         write_anchors(tmp_path, changed, {"d": 1.0})

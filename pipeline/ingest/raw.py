@@ -13,15 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Problem:
-    """Something wrong with a source: becomes a quarantine row."""
-
-    reason: str
-    detail: str
-    t_start_ns: int | None = None
-    t_end_ns: int | None = None
+from pipeline.problems import Problem
 
 
 @dataclass(frozen=True)

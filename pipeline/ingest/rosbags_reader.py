@@ -25,7 +25,8 @@ from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.serde import SerdeError
 
-from pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, Problem, RawLog, SourceError
+from pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog, SourceError
+from pipeline.problems import Problem
 from schemas.registry import DatasetDef
 
 IMAGE_TYPES = {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image", "foxglove_msgs/msg/CompressedVideo"}

@@ -23,7 +23,8 @@ import pyarrow as pa
 from pipeline.atomic import write_parquet_atomic
 from pipeline.digest import tree_sha256
 from pipeline.ingest.gnm_folder import read_gnm_folder
-from pipeline.ingest.raw import Problem, RawLog, SourceError
+from pipeline.ingest.raw import RawLog, SourceError
+from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.ingest.rosbags_reader import read_rosbags_log
 from pipeline.timeline import EpisodeTimeline, TimelineConfig, build_timelines
 from schemas.registry import DatasetDef, Embodiment
@@ -80,9 +81,7 @@ def read_source(ref: SourceRef, ds: DatasetDef, digest: str) -> RawLog:
 
 
 def _quarantine(ref: SourceRef, problems: list[Problem]) -> pa.Table:
-    rows = [{"source": ref.source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": None,
-             "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for p in problems]
-    return conform(pa.Table.from_pylist(rows, schema=schema_for("quarantine")), "quarantine")
+    return quarantine_table(quarantine_rows(ref.source, STAGE, ((None, p) for p in problems)))
 
 
 def _timeline_table(ep_id: str, ep: EpisodeTimeline) -> pa.Table:

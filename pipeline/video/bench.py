@@ -110,7 +110,6 @@ def _methods(calibration: Calibration, view: TargetView, plan: RemapPlan) -> dic
     maps = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
     matrix = yuv_to_bgr_matrix()  # the sample encoder's BT.601 limited range, what FFmpeg assumes too
     size = (view.width_px, view.height_px)
-    jpeg = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
 
     def ours(frame):
         return plan.apply_yuv420(*(plane_view(p) for p in frame.planes[:3]), matrix)

@@ -34,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.atomic import temp_path, write_parquet_atomic
-from pipeline.ingest.raw import Problem
+from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
 from pipeline.video.decode import Decoded, Failure, LogBroken, ReadError, image_topic, iter_frames, open_reader
 from pipeline.video.undistort import MapCache, RemapPlan
@@ -219,10 +219,7 @@ def _unused_problems(source: str, failures: list[Failure]) -> list[Problem]:
 
 
 def _quarantine(source: str, rows: list[tuple[str | None, Problem]]) -> pa.Table:
-    return conform(pa.Table.from_pylist(
-        [{"source": source, "stage": STAGE, "reason": p.reason, "detail": p.detail, "episode_id": ep,
-          "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for ep, p in rows],
-        schema=schema_for("quarantine")), "quarantine")
+    return quarantine_table(quarantine_rows(source, STAGE, rows))
 
 
 def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_dir: Path, reason: str,
