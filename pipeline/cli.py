@@ -178,7 +178,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     results = {}
     names = BENCHES if args.name == "all" else [args.name]
     for name in names:
-        results[name] = _run_bench(name, args.quick)
+        results[name] = _run_bench(name, args.quick, args.build)
     result = results if args.name == "all" else results[args.name]
     print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
     return 0
@@ -188,7 +188,7 @@ BENCHES = ["video", "anchors", "loader", "e2e"]
 SAMPLE_DATASETS = ["fleet", "scand_jackal", "scand_spot", "sacson"]  # what ``sample-data --only`` takes
 
 
-def _run_bench(name: str, quick: bool) -> dict:
+def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
     if name == "video":
         from pipeline.video.bench import run_bench as video_bench
 
@@ -200,7 +200,9 @@ def _run_bench(name: str, quick: bool) -> dict:
     if name == "loader":
         from pipeline.loader_bench import run_bench as loader_bench
 
-        return loader_bench(quick=quick)
+        if build is not None and not Path(build, "frames").is_dir():
+            raise CliError(f"{build}: no frames/ folder (build up to the samples stage first)")
+        return loader_bench(build_dir=build, quick=quick)
     if name == "e2e":
         from pipeline.e2e_bench import run_bench as e2e_bench
 
@@ -261,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=["all", *BENCHES], help="which benchmark")
     p.add_argument("--json", action="store_true", help="compact one-line JSON")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    p.add_argument("--build", metavar="BUILD", help="loader: take a build's frames/ and samples/ instead of "
+                                                     "synthetic data")
     p.set_defaults(func=cmd_bench)
     return parser
 
