@@ -335,3 +335,26 @@ def test_host_buffers_are_reused_only_when_no_tensor_uses_them():
     assert c.untyped_storage().data_ptr() == address and c.shape == (3, 8)
     d = pool.empty((4, 8))  # pool full, both in use: fresh memory
     assert d.untyped_storage().data_ptr() not in (address, b.untyped_storage().data_ptr())
+
+
+def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_it():
+    from loaders.batches import BatchBuffers, BatchReceiver
+
+    free = torch.zeros((1, 2), dtype=torch.int8)
+    buffers, receiver = BatchBuffers(free, 0, shared=False), BatchReceiver("cpu", free)
+    sent = {"worker": 0, "layout": (("pos", np.dtype(np.int64).str, (), 0), ("visit", np.dtype(np.int64).str, (), 1),
+                                    ("rel", np.dtype(np.int64).str, (), 2)),
+            "fields": {np.dtype(np.int64).str: np.zeros((3, 3), np.int64)}, "episode_id": ["e"] * 3,
+            "loader_worker": 0}
+    k, out, obs = buffers.take(3)
+    out[:] = 7
+    batch = receiver({**sent, "obs": obs, "buffer": k})
+    view = batch.pop("obs")[1:, 2]  # a view of the buffer, kept by the loop
+    del batch
+    receiver._reclaim()
+    assert free[0, k] == 0 and buffers.take(3)[0] != k  # in use: the worker makes another
+    del view
+    receiver._reclaim()
+    assert free[0, k] == 1
+    again, out2, _ = buffers.take(2)
+    assert again == k and free[0, k] == 0 and np.all(out2 == 7)  # the same memory, handed out again
