@@ -9,8 +9,9 @@ and on the training device, keeps each worker's live chunks until their last use
 ``obs`` there. About (n + 10) / n frames per sample travel instead of 11.
 
 A packed batch (dict), from one worker, holds consecutive plan positions (gaps only where samples
-were skipped): ``worker`` int; ``new_visits`` list[int] and ``new_frames`` (tensors uint8
-[F_v, 3, 128, 352]): chunks first used here; ``release`` list[int]: visits last used here;
+were skipped): ``worker`` int (plan slot); ``loader_worker`` int (DataLoader worker id);
+``new_visits`` list[int] and ``new_frames`` (tensors uint8 [F_v, 3, 128, 352], channels-last
+memory): chunks first used here; ``release`` list[int]: visits last used here;
 ``fields``: per numpy dtype one [B, k] array holding every label of :func:`loaders.read.make_sample`
 plus ``pos``, ``visit`` (the sample's chunk) and ``rel`` (index of its newest frame in the
 chunk), laid out by ``layout`` (name, dtype, shape, column); ``episode_id`` list[str]. Labels
