@@ -60,8 +60,8 @@ class BenchConfig:
     ticks: int = 600  # per synthetic episode (30 s)
     workers: int = 2
     batch_size: int = 32
-    rounds: int = 3  # loaders take turns, each round; the median round counts (the machine's load varies)
-    baseline_samples: int = 256  # timed per baseline and round (ours: a whole epoch)
+    rounds: int = 5  # loaders take turns, each round; the median round counts (the machine's load varies)
+    baseline_samples: int = 512  # timed per baseline and round (ours: a whole epoch)
     chunk_targets: int = ShardConfig.chunk_targets
     seed: int = 0
 
