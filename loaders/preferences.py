@@ -1,19 +1,21 @@
 """PyTorch loading of preference pairs (``preferences/pairs/*.parquet``, PREFERENCE_PAIRS rows).
 
 - :class:`PreferencePairs` (map-style ``Dataset``): pair i -> :class:`PreferenceSample`
-  ``(obs, x_plus, x_minus, h_plus, h_minus)``: ``obs`` uint8 [11, 3, 128, 352] (RGB, CHW, ticks
-  t-10 … t), ``x_plus`` / ``x_minus`` float32 [20, 3] (dx, dy, dθ in the robot frame at t; metres
+  ``(obs, x_plus, x_minus, h_plus, h_minus)``: ``obs`` uint8 [11, 3, 128, 352] (RGB, channels-last
+  memory, ticks t-10 … t), ``x_plus`` / ``x_minus`` float32 [20, 3] (dx, dy, dθ in the robot frame at t; metres
   and radians, or normalised — xy / scale clipped to [-1, 1], dθ / π — when ``scale_m`` is given),
   ``h_plus`` / ``h_minus`` int64 (anchor ids, -1 = unassigned). Pairs are numbered in file-name
   order, then row order; a pair is read from its Parquet row group (files are written with small
   row groups), with a small per-process cache of row groups.
 - :class:`PreferenceLoader`: a ``DataLoader`` over it with a seeded shuffle, a rank split and
   exact mid-epoch resume. Epoch e's order is a permutation of all pairs seeded by (seed, e); rank
-  r of R takes positions r, r+R, … of it (ranks differ by at most one pair; no padding, so every
-  pair is seen exactly once per epoch across ranks); its batches are consecutive runs of that
+  r of R takes positions r, r+R, … of it (ranks differ by at most one pair, and every pair is seen
+  exactly once per epoch across ranks; with ``drop_remainder`` the permutation is first cut to a
+  multiple of R, so every rank has the same number of pairs and batches, as DDP needs, and up to
+  R - 1 pairs, different ones each epoch, sit the epoch out); its batches are consecutive runs of that
   list, spread over the DataLoader's worker processes (each batch is fetched by one worker and
   batches come back in order). ``state_dict()`` = (epoch, pairs the loop has received) plus what
-  it must match (data fingerprint, seed, shuffle, rank, world size); after ``load_state_dict``
+  it must match (data fingerprint, seed, shuffle, drop_remainder, rank, world size); after ``load_state_dict``
   iteration continues with exactly the batches an uninterrupted run would have given (same batch
   size). A run to the end advances the epoch; an abandoned one (``break``) continues where it
   stopped.
@@ -136,9 +138,12 @@ class PreferencePairs(Dataset):
             torch.tensor(cols["h_minus"][r].as_py(), dtype=torch.int64))
 
 
-def rank_order(n: int, seed: int, epoch: int, rank: int, world_size: int, shuffle: bool = True) -> np.ndarray:
+def rank_order(n: int, seed: int, epoch: int, rank: int, world_size: int, shuffle: bool = True,
+               drop_remainder: bool = False) -> np.ndarray:
     """Indices of the pairs rank ``rank`` of ``world_size`` visits in ``epoch``, in order."""
     order = np.random.default_rng([seed, epoch]).permutation(n) if shuffle else np.arange(n)
+    if drop_remainder:
+        order = order[:n - n % world_size]
     return order[rank::world_size]
 
 
@@ -160,13 +165,15 @@ class PreferenceLoader:
     which pairs come when."""
 
     def __init__(self, dataset: PreferencePairs, batch_size: int = 32, *, seed: int = 0, shuffle: bool = True,
-                 rank: int | None = None, world_size: int | None = None, num_workers: int = 0, **kwargs):
+                 rank: int | None = None, world_size: int | None = None, num_workers: int = 0,
+                 drop_remainder: bool = False, **kwargs):
         bad = [k for k in _UNSUPPORTED if k in kwargs]
         if bad:
             raise ValueError(f"PreferenceLoader does not support {', '.join(bad)}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.dataset, self.batch_size, self.seed, self.shuffle = dataset, batch_size, seed, shuffle
+        self.drop_remainder = drop_remainder
         self.rank, self.world_size = _resolve_rank(rank, world_size)
         self.num_workers, self.kwargs = num_workers, kwargs
         self._epoch, self._consumed = 0, 0
@@ -182,7 +189,11 @@ class PreferenceLoader:
 
     def order(self) -> np.ndarray:
         """This rank's pair indices for the current epoch."""
-        return rank_order(len(self.dataset), self.seed, self._epoch, self.rank, self.world_size, self.shuffle)
+        return self._order(self._epoch)
+
+    def _order(self, epoch: int) -> np.ndarray:
+        return rank_order(len(self.dataset), self.seed, epoch, self.rank, self.world_size, self.shuffle,
+                          self.drop_remainder)
 
     def __len__(self) -> int:
         """Batches per epoch on this rank."""
@@ -190,16 +201,15 @@ class PreferenceLoader:
 
     def state_dict(self) -> dict:
         return {"epoch": self._epoch, "consumed": self._consumed, "seed": self.seed, "shuffle": self.shuffle,
-                "rank": self.rank, "world_size": self.world_size, "data": self.dataset.fingerprint()}
+                "drop_remainder": self.drop_remainder, "rank": self.rank, "world_size": self.world_size, "data": self.dataset.fingerprint()}
 
     def load_state_dict(self, state: dict) -> None:
         mine = self.state_dict()
-        for key in ("seed", "shuffle", "rank", "world_size", "data"):
-            if state[key] != mine[key]:
+        for key in ("seed", "shuffle", "drop_remainder", "rank", "world_size", "data"):
+            if state.get(key, False if key == "drop_remainder" else None) != mine[key]:
                 raise ValueError(f"resume state is for {key}={state[key]!r}, this loader has {mine[key]!r}")
         consumed = int(state["consumed"])
-        if not 0 <= consumed <= len(rank_order(len(self.dataset), self.seed, int(state["epoch"]), self.rank,
-                                               self.world_size, self.shuffle)):
+        if not 0 <= consumed <= len(self._order(int(state["epoch"]))):
             raise ValueError(f"malformed resume state: consumed={consumed}")
         self._epoch, self._consumed = int(state["epoch"]), consumed
 

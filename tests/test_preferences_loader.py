@@ -96,6 +96,19 @@ def test_every_pair_exactly_once_over_two_ranks_and_two_workers(pairs_dir: Path)
     assert rank_order(len(ds), 11, 0, 0, 1, shuffle=False).tolist() == list(range(len(ds)))
 
 
+@pytest.mark.parametrize("n", [7, 8, 9])
+def test_drop_remainder_gives_every_rank_the_same_pairs_count(n: int):
+    for world in (2, 3, 4):
+        ranks = [rank_order(n, 3, 0, r, world, drop_remainder=True) for r in range(world)]
+        flat = np.concatenate(ranks)
+        assert {len(r) for r in ranks} == {n // world} and len(set(flat.tolist())) == len(flat) == n - n % world
+    # Other pairs sit out in another epoch (a new permutation); without the flag, none sits out.
+    left = [set(range(n)) - set(np.concatenate([rank_order(n, 3, e, r, 2, drop_remainder=True) for r in range(2)])
+                                .tolist()) for e in range(6)]
+    assert n % 2 == 0 or len(set().union(*left)) > 1
+    assert sorted(np.concatenate([rank_order(n, 3, 0, r, 2) for r in range(2)]).tolist()) == list(range(n))
+
+
 @pytest.mark.parametrize("num_workers", [0, 2])
 def test_resume_mid_epoch_equals_uninterrupted(pairs_dir: Path, num_workers: int):
     def loader() -> PreferenceLoader:
@@ -124,7 +137,7 @@ def test_resume_state_must_fit(pairs_dir: Path):
     ds = PreferencePairs(pairs_dir)
     state = PreferenceLoader(ds, seed=1, rank=0, world_size=2).state_dict()
     for other in (dict(seed=2, rank=0, world_size=2), dict(seed=1, rank=1, world_size=2),
-                  dict(seed=1, rank=0, world_size=4)):
+                  dict(seed=1, rank=0, world_size=4), dict(seed=1, rank=0, world_size=2, drop_remainder=True)):
         with pytest.raises(ValueError, match="resume state"):
             PreferenceLoader(ds, **other).load_state_dict(state)
     fewer = PreferencePairs(sorted((pairs_dir / "pairs").glob("*.parquet"))[:2])
