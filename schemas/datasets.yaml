@@ -3,7 +3,10 @@
 #   embodiment:    name from schemas/embodiments.yaml
 #   topics:        per role, candidate topic names; the first one present in a log is used
 #   camera:        model family, nominal rate, and where calibration comes from
-#                  (per_instance: calibration/<robot_instance>.json next to the logs; file: a path)
+#                  (per_instance: calibration/<robot_instance>.json next to the logs; file: a path);
+#                  view_hfov_deg: the 352x128 view's horizontal field of view, so every robot of
+#                  the dataset gives the same view (absent: derived from each camera, see
+#                  pipeline/video/view.py: 120 for fisheye, native rounded down to 5 for pinhole)
 #   normalization: scale_m: null = computed from data (quantile of the 4 s horizon extent);
 #                  a number overrides it (metres)
 datasets:
@@ -26,7 +29,7 @@ datasets:
     topics:
       image: [/camera/rgb/image_raw/compressed, /camera/rgb/image_raw]
       odom: [/jackal_velocity_controller/odom, /odom]
-    camera: {model: pinhole_radtan, rate_hz: 15, encoding: jpeg, calibration: per_instance}
+    camera: {model: pinhole_radtan, rate_hz: 15, encoding: jpeg, calibration: per_instance, view_hfov_deg: 60}
     normalization: {quantile: 0.95, scale_m: null}
   scand_spot:
     id: 2
@@ -35,7 +38,7 @@ datasets:
     topics:
       image: [/image_raw/compressed, /image_raw]
       odom: [/odom, /spot/odometry]
-    camera: {model: pinhole_radtan, rate_hz: 10, encoding: jpeg, calibration: per_instance}
+    camera: {model: pinhole_radtan, rate_hz: 10, encoding: jpeg, calibration: per_instance, view_hfov_deg: 60}
     normalization: {quantile: 0.95, scale_m: null}
   sacson:
     id: 3

@@ -32,6 +32,7 @@ class CameraDef:
     rate_hz: float
     encoding: str
     calibration: str
+    view_hfov_deg: float | None = None  # the 352x128 view's field of view (None: derived per camera)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,8 @@ from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache
-from pipeline.video.view import TargetView
+from pipeline.video.calibration import load_calibration
+from pipeline.video.view import TargetView, default_view
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_parquet
@@ -366,3 +367,16 @@ def test_view_and_cache_are_the_callers(clean, logs, tmp_path: Path):
     assert (cache.misses, cache.hits) == (1, 1)
     (ep_id, _), = clean["episodes"]
     assert second.paths[ep_id].stat().st_size < first.paths[ep_id].stat().st_size
+
+
+def test_a_datasets_pinned_field_of_view_sets_the_default_view(logs, tmp_path: Path):
+    jackal = logs["scand_jackal"]
+    assert DATASETS["scand_jackal"].camera.view_hfov_deg == 60
+    episodes = jackal.ingest()
+    pinned = dataclasses.replace(DATASETS["scand_jackal"],
+                                 camera=dataclasses.replace(DATASETS["scand_jackal"].camera, view_hfov_deg=45.0))
+    result = undistort_log(jackal.path, pinned, episodes, jackal.calibration, None, tmp_path, source=jackal.path.name)
+    assert result.view_id == TargetView(hfov_deg=45.0).view_id
+    derived = undistort_log(jackal.path, dataclasses.replace(pinned, camera=None), episodes, jackal.calibration, None,
+                            tmp_path / "derived", source=jackal.path.name)
+    assert derived.view_id == default_view(load_calibration(jackal.calibration).camera).view_id != result.view_id

@@ -3,7 +3,8 @@
 Inputs: the log (ROS1 bag, rosbag2 directory or ``.mcap``), its dataset definition (image topic
 candidates), ``(episode_id, TIMELINE table)`` pairs for the episodes cut from that log, the robot's
 calibration file (any format :func:`pipeline.video.calibration.load_calibration` reads), the target
-view (None: :func:`pipeline.video.view.default_view` of the camera) and a :class:`MapCache`.
+view (None: :func:`pipeline.video.view.default_view` of the camera, with the dataset's
+``camera.view_hfov_deg`` when set) and a :class:`MapCache`.
 
 Outputs: ``out_dir/frames/<episode_id>.parquet`` for every episode given (FRAMES schema, rows in
 tick order, one per tick whose timeline ``frame_index`` >= 0 and whose frame decodes; ticks without
@@ -256,7 +257,8 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
         calibration = load_calibration(calibration_path)
     except CalibrationError as exc:
         return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
-    view = view if view is not None else default_view(calibration.camera)
+    if view is None:  # the dataset's pinned field of view, else one derived from this camera
+        view = default_view(calibration.camera, hfov_deg=dataset.camera.view_hfov_deg if dataset.camera else None)
     # Ingest's rule: the first present 'video' topic, else the first present 'image' topic.
     topics = tuple(dataset.topics.get("video", ())) + tuple(dataset.topics.get("image", ()))
     try:
