@@ -7,6 +7,7 @@ Per-source functions get a :class:`SourceRef`; reductions read what their upstre
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -44,8 +45,11 @@ def source_slug(ref: SourceRef) -> str:
 
 
 def source_fingerprint(ref: SourceRef) -> str:
-    """Content hash of everything a source's tasks read: the log and its calibration."""
+    """Content hash of everything a source's tasks read: the log, its calibration and its dataset's
+    registry entry (topics, camera view, normalisation: editing it re-runs that dataset's tasks)."""
+    dataset = load_datasets().get(ref.dataset)
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
+    h.update(json.dumps(dataclasses.asdict(dataset) if dataset else None, sort_keys=True, default=str).encode())
     h.update(tree_sha256(ref.path).encode() if ref.path.exists() else b"missing")
     if ref.calibration is not None and ref.calibration.is_file():
         h.update(tree_sha256(ref.calibration).encode())

@@ -166,3 +166,22 @@ def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, produc
     report = run_build(_spec(tmp_path, sample_dir), tmp_path / product, workers=1, product=product, progress=False)
     assert not report.failed
     assert {e["dataset"] for e in pq.read_table(tmp_path / product / "episodes.parquet").to_pylist()} == datasets
+
+
+def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path, monkeypatch):
+    import dataclasses
+
+    from dags import stages
+    from pipeline.ingest.stage import SourceRef
+    from schemas.registry import load_datasets
+
+    ref = SourceRef(sample_dir / "scand/jackal_000.bag", "scand/jackal_000.bag", "scand_jackal", "jackal-01",
+                    sample_dir / "calibration/jackal-01.json")
+    before = stages.source_fingerprint(ref)
+    datasets = load_datasets()
+    jackal = datasets["scand_jackal"]
+    edited = dataclasses.replace(jackal, camera=dataclasses.replace(jackal.camera, view_hfov_deg=50.0))
+    monkeypatch.setattr(stages, "load_datasets", lambda: datasets | {"scand_jackal": edited})
+    assert stages.source_fingerprint(ref) != before
+    monkeypatch.setattr(stages, "load_datasets", lambda: datasets | {"fleet": edited})  # another dataset's edit
+    assert stages.source_fingerprint(ref) == before
