@@ -45,11 +45,14 @@ def source_slug(ref: SourceRef) -> str:
 
 
 def source_fingerprint(ref: SourceRef) -> str:
-    """Content hash of everything a source's tasks read: the log, its calibration and its dataset's
-    registry entry (topics, camera view, normalisation: editing it re-runs that dataset's tasks)."""
+    """Content hash of everything a source's tasks read: the log, its calibration and the registry
+    entries of its dataset and embodiment (topics, camera view, normalisation, speed limits:
+    editing them re-runs that dataset's tasks)."""
     dataset = load_datasets().get(ref.dataset)
+    embodiment = load_embodiments().get(dataset.embodiment) if dataset else None
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
-    h.update(json.dumps(dataclasses.asdict(dataset) if dataset else None, sort_keys=True, default=str).encode())
+    entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
+    h.update(json.dumps(entries, sort_keys=True, default=str).encode())
     h.update(tree_sha256(ref.path).encode() if ref.path.exists() else b"missing")
     if ref.calibration is not None and ref.calibration.is_file():
         h.update(tree_sha256(ref.calibration).encode())

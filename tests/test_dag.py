@@ -173,7 +173,7 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
 
     from dags import stages
     from pipeline.ingest.stage import SourceRef
-    from schemas.registry import load_datasets
+    from schemas.registry import load_datasets, load_embodiments
 
     ref = SourceRef(sample_dir / "scand/jackal_000.bag", "scand/jackal_000.bag", "scand_jackal", "jackal-01",
                     sample_dir / "calibration/jackal-01.json")
@@ -185,3 +185,8 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
     assert stages.source_fingerprint(ref) != before
     monkeypatch.setattr(stages, "load_datasets", lambda: datasets | {"fleet": edited})  # another dataset's edit
     assert stages.source_fingerprint(ref) == before
+    embodiments = load_embodiments()
+    own = embodiments[jackal.embodiment]
+    faster = dataclasses.replace(own, max_speed_mps=own.max_speed_mps + 1)
+    monkeypatch.setattr(stages, "load_embodiments", lambda: embodiments | {jackal.embodiment: faster})
+    assert stages.source_fingerprint(ref) != before
