@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from loaders.packed import FrameBuffers, pack_fields, unpack_labels
-from loaders.read import channels_first
+from loaders.read import channels_first, newest_frame
 from loaders.stream import ShardStream, Step
 from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
@@ -42,20 +42,20 @@ class BatchBuffers:
         self.free, self.worker, self.shared = free, worker, shared
         self._buffers: list[torch.Tensor] = []
 
-    def take(self, n: int) -> tuple[int, np.ndarray, torch.Tensor]:
-        """(buffer id or -1, numpy view, tensor view) of a uint8 [n, 11, 128, 352, 3] buffer."""
+    def take(self, n: int) -> tuple[int, torch.Tensor]:
+        """(buffer id or -1, view) of a uint8 [n, 11, 128, 352, 3] buffer."""
         row = self.free[self.worker]
         for k, buf in enumerate(self._buffers):
             if row[k] == 1 and buf.shape[0] >= n:
                 row[k] = 0
-                return k, buf.numpy()[:n], buf[:n]
+                return k, buf[:n]
         buf = torch.empty((n, CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), dtype=torch.uint8)
         if self.shared:
             buf.share_memory_()
         if len(self._buffers) == row.numel():
-            return -1, buf.numpy(), buf
+            return -1, buf
         self._buffers.append(buf)
-        return len(self._buffers) - 1, buf.numpy(), buf
+        return len(self._buffers) - 1, buf
 
 
 class WorkerBatches(IterableDataset):
@@ -77,9 +77,10 @@ class WorkerBatches(IterableDataset):
         first = CONTEXT_FRAMES - 1
 
         def batch() -> dict:
-            k, out, obs = buffers.take(len(steps))
+            k, obs = buffers.take(len(steps))
+            out = obs.numpy()
             for i, s in enumerate(steps):
-                rel = int(s.chunk.chunk.target_ticks[s.target]) - s.chunk.chunk.first_tick
+                rel = newest_frame(s.chunk.chunk, s.target)
                 # Back to [11, H, W, 3], the frames' memory order: one contiguous block to copy.
                 np.copyto(out[i], s.chunk.frames.numpy()[rel - first:rel + 1].transpose(0, 2, 3, 1))
                 if s.last:

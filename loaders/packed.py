@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from loaders.read import channels_first
+from loaders.read import channels_first, label_views, newest_frame
 from loaders.stream import ShardStream, Step
 from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
@@ -122,8 +122,7 @@ def pack_fields(steps: list[Step]) -> dict:
     """``layout`` and ``fields`` of the steps' samples (module docstring), plus ``worker`` and ``episode_id``."""
     first = steps[0].chunk
     fields = {dtype: np.stack([s.chunk.rows[dtype][s.target] for s in steps]) for dtype in first.rows}
-    routing = np.array([[s.pos, s.visit, int(s.chunk.chunk.target_ticks[s.target]) - s.chunk.chunk.first_tick]
-                        for s in steps], np.int64)
+    routing = np.array([[s.pos, s.visit, newest_frame(s.chunk.chunk, s.target)] for s in steps], np.int64)
     int64 = np.dtype(np.int64).str
     base = fields[int64].shape[1] if int64 in fields else 0
     fields[int64] = np.concatenate([fields[int64], routing], axis=1) if int64 in fields else routing
@@ -139,23 +138,18 @@ def pack(steps: list[Step]) -> dict:
                                  "release": [s.visit for s in steps if s.last]}
 
 
-def unpack_fields(packed: dict, device: torch.device | None = None) -> dict[str, torch.Tensor]:
-    """The [B, ...] fields of a packed batch, each a contiguous tensor on ``device`` (default CPU)."""
-    groups = {dtype: torch.from_numpy(g).to(device or "cpu", non_blocking=True) for dtype, g in packed["fields"].items()}
-    out = {}
-    for name, dtype, shape, col in packed["layout"]:
-        group = groups[dtype]
-        width = int(np.prod(shape, dtype=np.int64))
-        out[name] = group[:, col:col + width].reshape(len(group), *shape).contiguous()
-    return out
-
-
 def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[int]]:
-    """(the batch without ``obs``: labels on ``device``, ``pos`` and ``worker`` on the CPU,
-    ``episode_id``; each sample's visit; each sample's newest frame in its chunk)."""
-    pos = unpack_fields({**packed, "layout": [f for f in packed["layout"] if f[0] == "pos"]})["pos"]
-    batch = unpack_fields(packed, device)
-    visits, rels = (batch.pop(name).tolist() for name in _ROUTING)
+    """(the batch without ``obs``: labels contiguous on ``device``, ``pos`` and ``worker`` on the
+    CPU, ``episode_id``; each sample's visit; each sample's newest frame in its chunk). The
+    routing is read on the host, so nothing waits for the device."""
+    host_rows = {dtype: torch.from_numpy(g) for dtype, g in packed["fields"].items()}
+    host = label_views(host_rows, packed["layout"])
+    pos = host.pop("pos").contiguous()
+    visits, rels = (host.pop(name).tolist() for name in _ROUTING)
+    if device.type != "cpu":
+        moved = label_views({d: g.to(device, non_blocking=True) for d, g in host_rows.items()}, packed["layout"])
+        host = {name: moved[name] for name in host}
+    batch = {name: t.contiguous() for name, t in host.items()}
     return batch | {"pos": pos, "worker": torch.full_like(pos, packed["worker"]), "episode_id": packed["episode_id"]}, \
         visits, rels
 
@@ -196,7 +190,10 @@ class ChunkAssembler:
         self.assembled = assembled
         self._live: dict[tuple[int, int], torch.Tensor] = {}
         self._host = HostBuffers() if self.device.type == "cpu" else None
-        # Released frames, kept mapped: a worker sends its recycled buffers again (FrameBuffers).
+        # Workers' shared frame buffers as received, live and recently released, kept mapped: a
+        # worker sends its recycled buffers again (FrameBuffers), and on an accelerator ``_live``
+        # holds device copies, not them.
+        self._received: dict[tuple[int, int], torch.Tensor] = {}
         self._recent: deque[torch.Tensor] = deque(maxlen=RECENT_BUFFERS)
 
     @property
@@ -208,6 +205,8 @@ class ChunkAssembler:
         for v, frames in zip(packed["new_visits"], packed["new_frames"]):
             # Kept as [F, H, W, 3]: the frames' memory order, so each window is one contiguous block.
             self._live[(w, v)] = frames.to(self.device, non_blocking=True).movedim(-3, -1)
+            if frames.is_shared():  # a worker's buffer (not a pinned copy): keep it mapped for its reuse
+                self._received[(w, v)] = frames
         batch, visits, rels = unpack_labels(packed, self.device)
         first = CONTEXT_FRAMES - 1
         windows = [self._live[(w, v)][r - first:r + 1] for v, r in zip(visits, rels)]
@@ -218,7 +217,9 @@ class ChunkAssembler:
             np.stack([w.numpy() for w in windows], out=obs.numpy())
         batch["obs"] = channels_first(obs)
         for v in packed["release"]:
-            self._recent.append(self._live.pop((w, v)))
+            del self._live[(w, v)]
+            if (w, v) in self._received:
+                self._recent.append(self._received.pop((w, v)))
         if self.assembled is not None:
             self.assembled[packed["loader_worker"]] += 1
         return batch

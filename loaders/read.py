@@ -22,7 +22,7 @@ written), ``anchor_mask`` (anchor assigned), ``goal_gps``, ``stationary``, ``rev
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import fsspec
@@ -153,13 +153,14 @@ def label_rows(labels: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], La
     return {dtype: np.ascontiguousarray(np.concatenate(cols, axis=1)) for dtype, cols in groups.items()}, tuple(layout)
 
 
-def label_views(rows: dict[str, np.ndarray], layout: LabelLayout) -> dict[str, torch.Tensor]:
-    """The labels of :func:`label_rows` output as [n, ...] tensors (views of ``rows``)."""
+def label_views(rows: Mapping[str, torch.Tensor], layout: LabelLayout) -> dict[str, torch.Tensor]:
+    """The labels laid out by ``layout`` in ``rows`` (one [n, width] tensor per dtype, as
+    :func:`label_rows` makes them) as [n, ...] views of those tensors."""
     out = {}
     for name, dtype, shape, col in layout:
         group = rows[dtype]
         width = int(np.prod(shape, dtype=np.int64))
-        out[name] = torch.from_numpy(group[:, col:col + width]).reshape(len(group), *shape)
+        out[name] = group[:, col:col + width].reshape(len(group), *shape)
     return out
 
 
@@ -196,12 +197,18 @@ def decode_chunk(chunk: Chunk, where: str = "", shared: bool = False,
         "obs_mask": np.ones((n, CONTEXT_FRAMES), bool),
         "traj_mask": np.ones((n, HORIZON_WAYPOINTS), bool),
     })  # label_rows copies: label arrays may be read-only views of Arrow or tar buffers
-    return DecodedChunk(chunk, channels_first(hwc), label_views(rows, layout), rows, layout)
+    labels = label_views({dtype: torch.from_numpy(r) for dtype, r in rows.items()}, layout)
+    return DecodedChunk(chunk, channels_first(hwc), labels, rows, layout)
+
+
+def newest_frame(chunk: Chunk, j: int) -> int:
+    """Index in ``chunk.frames`` of target ``j``'s tick, the newest of its 11 context frames."""
+    return int(chunk.target_ticks[j]) - chunk.first_tick
 
 
 def make_sample(d: DecodedChunk, j: int) -> dict:
     """Sample of target ``j`` of a decoded chunk (module docstring); ``obs`` is a view of its frames."""
-    rel = int(d.chunk.target_ticks[j]) - d.chunk.first_tick
+    rel = newest_frame(d.chunk, j)
     sample = {name: value[j] for name, value in d.labels.items()}
     sample["obs"] = d.frames[rel - CONTEXT_FRAMES + 1: rel + 1]
     sample["episode_id"] = d.chunk.episode_id

@@ -29,7 +29,7 @@ from __future__ import annotations
 import hashlib
 import os
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -96,8 +96,15 @@ class ShardReport:
     indexes: tuple[str, ...]  # index.json per format, relative to out_dir
     n_chunks: int  # per format
     n_samples: int  # per format
-    excluded: Mapping[str, int] = field(default_factory=dict)  # episode id -> targets with a missing context frame
-    excluded_spans: tuple[ExcludedSpan, ...] = ()  # the same targets as runs of consecutive ones
+    excluded_spans: tuple[ExcludedSpan, ...] = ()  # targets left out, as runs of consecutive ones
+
+    @property
+    def excluded(self) -> dict[str, int]:
+        """Episode id -> targets left out (a missing context frame, or no frames at all)."""
+        out: dict[str, int] = {}
+        for span in self.excluded_spans:
+            out[span.episode_id] = out.get(span.episode_id, 0) + span.n_targets
+        return out
 
     @property
     def n_excluded(self) -> int:
@@ -337,8 +344,5 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
         shards += [ShardInfo(f"{fmt}/{split}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
                              s["bytes"]) for s in written[fmt]]
     first = written[cfg.formats[0]]
-    excluded: dict[str, int] = {}
-    for span in spans:
-        excluded[span.episode_id] = excluded.get(span.episode_id, 0) + span.n_targets
     return ShardReport(split, cfg, tuple(shards), tuple(indexes), sum(s["n_chunks"] for s in first),
-                       sum(s["n_samples"] for s in first), excluded, tuple(spans))
+                       sum(s["n_samples"] for s in first), tuple(spans))

@@ -346,8 +346,8 @@ def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_i
                                     ("rel", np.dtype(np.int64).str, (), 2)),
             "fields": {np.dtype(np.int64).str: np.zeros((3, 3), np.int64)}, "episode_id": ["e"] * 3,
             "loader_worker": 0}
-    k, out, obs = buffers.take(3)
-    out[:] = 7
+    k, obs = buffers.take(3)
+    obs[:] = 7
     batch = receiver({**sent, "obs": obs, "buffer": k})
     view = batch.pop("obs")[1:, 2]  # a view of the buffer, kept by the loop
     del batch
@@ -356,5 +356,5 @@ def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_i
     del view
     receiver._reclaim()
     assert free[0, k] == 1
-    again, out2, _ = buffers.take(2)
-    assert again == k and free[0, k] == 0 and np.all(out2 == 7)  # the same memory, handed out again
+    again, reused = buffers.take(2)
+    assert again == k and free[0, k] == 0 and bool((reused == 7).all())  # the same memory, handed out again
