@@ -221,6 +221,8 @@ QUARANTINE_REASONS = {
     "teleport": "pose jump faster than the embodiment's speed limit",
     "too_short": "span shorter than context plus horizon",
     "corrupt_frame": "an image or video packet fails to decode",
+    "no_keyframe_yet": "video frames before the stream's first keyframe (a recording that starts mid-GOP)",
+    "unsupported_encoding": "an image encoding or video format no decoder here reads (named in the detail)",
     "task_failed": "a build task raised an exception",
     "missing_frame": "targets whose 11 context frames are not all there, left out of the shards",
 }

@@ -44,7 +44,7 @@ from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.video.calibration import Calibration, load_calibration
 from pipeline.video.camera import CameraMount
-from pipeline.video.decode import open_decoder, plane_view
+from pipeline.video.codec import open_decoder, plane_view
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache, RemapPlan, yuv_to_bgr_matrix
 from pipeline.video.view import TargetView, default_view

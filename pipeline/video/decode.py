@@ -25,13 +25,10 @@ Stamps are header stamps in ns (the receive time where a header stamp is zero).
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from struct import error as struct_error
 
-import av
 import cv2
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -41,42 +38,19 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.serde import SerdeError
 from tqdm import tqdm
 
-from pipeline.video.undistort import yuv_to_bgr_matrix
+from pipeline.video.codec import VIDEO_CODECS, VideoDecoder
+from pipeline.video.pictures import Decoded, Failure
+from pipeline.video.raw_image import decode_raw
 
 VIDEO_TYPE = "foxglove_msgs/msg/CompressedVideo"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 RAW_TYPE = "sensor_msgs/msg/Image"
 IMAGE_TYPES = (VIDEO_TYPE, COMPRESSED_TYPE, RAW_TYPE)
-VIDEO_CODECS = {"h264": "h264", "avc": "h264", "h265": "hevc", "hevc": "hevc"}
-RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 # What rosbags raises for a damaged file or message (as the ingest stage treats them).
 READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, OSError, ValueError, KeyError,
                AssertionError, EOFError, IndexError, struct_error)
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"
-
-
-@dataclass(frozen=True, eq=False)
-class Decoded:
-    """Pixels of one message. ``planes``: yuv420 -> (Y, U, V); bgr / rgb / gray -> (image,)."""
-
-    index: int
-    stamp_ns: int
-    layout: str  # yuv420 | bgr | rgb | gray
-    size: tuple[int, int]  # (w, h) of the full-resolution image
-    planes: tuple[np.ndarray, ...]
-    bgr_matrix: np.ndarray | None = None  # yuv420: (3, 4) colour transform for cv2.transform
-    full_range: bool = False  # yuv420: full-range (JPEG) levels
-
-
-@dataclass(frozen=True)
-class Failure:
-    """A message that gives no usable image; ``cause`` says why (shared by the frames of one span)."""
-
-    index: int
-    stamp_ns: int | None  # None where the message was never read
-    reason: str  # a schemas.tables.QUARANTINE_REASONS code
-    cause: str
 
 
 class ReadError(Exception):
@@ -101,107 +75,6 @@ def _stamp_ns(msg, recv_ns: int) -> int:
     return t or int(recv_ns)
 
 
-def plane_view(plane) -> np.ndarray:
-    """A frame plane as an (h, w) uint8 array without copying (rows are line_size bytes apart)."""
-    return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, :plane.width]
-
-
-def open_decoder(codec: str, threads: int = 0) -> av.VideoCodecContext:
-    """A libavcodec decoder with frame + slice threads (``threads`` 0: FFmpeg picks, one per core)."""
-    ctx = av.CodecContext.create(codec, "r")
-    ctx.thread_type = "AUTO"
-    ctx.thread_count = threads
-    return ctx
-
-
-class VideoDecoder:
-    """One H.264/H.265 stream: packets in, Decoded / Failure out in increasing index order (see the
-    module docstring). Pictures are judged in decode order, so damage taints the frames after it."""
-
-    def __init__(self, codec: str, threads: int = 0):
-        self.ctx = open_decoder(codec, threads)
-        self._pending: deque[int] = deque()  # indices sent or skipped, not yet emitted (increasing)
-        self._stamps: dict[int, int] = {}
-        self._skipped: dict[int, str] = {}  # index -> why it never reached the decoder
-        self._ready: dict[int, av.VideoFrame] = {}  # pictures out of the decoder, waiting for earlier indices
-        self._newest = -1  # highest index the decoder has returned a picture for
-        self._seen_keyframe = False
-        self._taint: str | None = None  # why the frames from here to the next keyframe are unusable
-        self._matrices: dict[tuple[int, int], np.ndarray] = {}
-
-    def send(self, index: int, stamp_ns: int, data: bytes) -> list[Decoded | Failure]:
-        """Decode one access unit; returns the results that became final (maybe none, maybe several)."""
-        packet = av.Packet(data)
-        packet.pts = index
-        self._pending.append(index)
-        self._stamps[index] = stamp_ns
-        try:
-            frames = self.ctx.decode(packet)
-        except av.FFmpegError:
-            frames = []  # the damaged picture then never comes out, or comes out flagged corrupt
-        return self._collect(frames, final=False)
-
-    def skip(self, index: int, stamp_ns: int, cause: str) -> list[Decoded | Failure]:
-        """A packet that cannot be sent (unreadable message): a gap in the stream, like a lost picture."""
-        self._pending.append(index)
-        self._stamps[index] = stamp_ns
-        self._skipped[index] = cause
-        return self._collect([], final=False)
-
-    def flush(self) -> list[Decoded | Failure]:
-        """End of stream: drain the decoder; every index sent gets its result."""
-        try:
-            frames = self.ctx.decode(None)
-        except av.FFmpegError:
-            frames = []
-        return self._collect(frames, final=True)
-
-    def _collect(self, frames, final: bool) -> list[Decoded | Failure]:
-        for frame in frames:
-            if frame.pts in self._stamps:
-                self._ready[frame.pts] = frame
-                self._newest = max(self._newest, int(frame.pts))
-        out: list[Decoded | Failure] = []
-        window = self.ctx.has_b_frames  # how far the decoder may reorder pictures
-        while self._pending:
-            index = self._pending[0]
-            if index in self._ready:
-                out.append(self._judge(self._ready.pop(index), self._stamps[index]))
-            elif index in self._skipped or final or index < self._newest - window:
-                out.append(self._lost(index, self._stamps[index], self._skipped.pop(index, None)))
-            else:
-                break  # its picture may still come
-            self._pending.popleft()
-            del self._stamps[index]
-        return out
-
-    def _lost(self, index: int, stamp_ns: int, cause: str | None) -> Failure:
-        if not self._seen_keyframe:
-            return Failure(index, stamp_ns, "corrupt_frame", "before the stream's first keyframe")
-        self._taint = f"later frames reference frame {index}, which did not decode, up to the next keyframe"
-        return Failure(index, stamp_ns, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)")
-
-    def _judge(self, frame: av.VideoFrame, stamp_ns: int) -> Decoded | Failure:
-        index = int(frame.pts)
-        if frame.key_frame and not frame.is_corrupt:
-            self._seen_keyframe, self._taint = True, None
-        if frame.is_corrupt and self._seen_keyframe:
-            self._taint = f"later frames reference frame {index}, which was damaged, up to the next keyframe"
-            return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: decoder reported a damaged picture")
-        if not self._seen_keyframe:
-            return Failure(index, stamp_ns, "corrupt_frame", "before the stream's first keyframe")
-        if self._taint is not None:
-            return Failure(index, stamp_ns, "corrupt_frame", self._taint)
-        if frame.format.name not in ("yuv420p", "yuvj420p"):
-            frame = frame.reformat(format="yuv420p")
-        full = frame.format.name == "yuvj420p" or int(frame.color_range) == 2
-        key = (int(frame.colorspace), 2 if full else 1)
-        if key not in self._matrices:
-            self._matrices[key] = yuv_to_bgr_matrix(*key)
-        return Decoded(index, stamp_ns, "yuv420", (frame.width, frame.height),
-                       tuple(plane_view(p) for p in frame.planes[:3]), self._matrices[key], full)
-
-
 def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
     """One JPEG or PNG image (kind read from its bytes) -> ``bgr`` Decoded, or a Failure."""
     if data[:2] == b"\xff\xd8":
@@ -216,27 +89,6 @@ def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
     if image is None:
         return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: {kind} does not decode")
     return Decoded(index, stamp_ns, "bgr", (image.shape[1], image.shape[0]), (image,))
-
-
-def decode_raw(index: int, stamp_ns: int, msg) -> Decoded | Failure:
-    """A sensor_msgs/Image (rgb8, bgr8, mono8; ``step`` bytes per row) -> Decoded view, or a Failure."""
-    encoding = str(msg.encoding).lower()
-    channels = RAW_CHANNELS.get(encoding)
-    if channels is None:
-        return Failure(index, stamp_ns, "wrong_schema",
-                       f"raw image encoding {msg.encoding!r} is not supported (supported: {sorted(RAW_CHANNELS)})")
-    w, h, step = int(msg.width), int(msg.height), int(msg.step)
-    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
-    row = w * channels
-    if w <= 0 or h <= 0 or step < row or data.size < step * (h - 1) + row:
-        return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: {encoding} {w}x{h} step {step} needs "
-                       f"{step * (h - 1) + row} bytes, message has {data.size}")
-    if data.size < step * h:  # last row's padding omitted
-        data = np.concatenate([data, np.zeros(step * h - data.size, np.uint8)])
-    rows = data[:step * h].reshape(h, step)[:, :row]
-    layout = {"rgb8": "rgb", "bgr8": "bgr", "mono8": "gray"}[encoding]
-    image = rows if channels == 1 else rows.reshape(h, w, channels)
-    return Decoded(index, stamp_ns, layout, (w, h), (image,))
 
 
 def image_topic(reader: AnyReader, candidates: tuple[str, ...], where: str) -> str:

@@ -37,7 +37,8 @@ import pyarrow.parquet as pq
 from pipeline.atomic import temp_path, write_parquet_atomic
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
-from pipeline.video.decode import Decoded, Failure, LogBroken, ReadError, image_topic, iter_frames, open_reader
+from pipeline.video.decode import LogBroken, ReadError, image_topic, iter_frames, open_reader
+from pipeline.video.pictures import Decoded, Failure
 from pipeline.video.undistort import MapCache, RemapPlan
 from pipeline.video.view import TargetView, default_view
 from schemas.registry import DatasetDef
