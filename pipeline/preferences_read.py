@@ -1,7 +1,7 @@
 """Read a log's control-mode and plan topics for preference pairs: the stage's only log I/O.
 
-:func:`read_log_streams` streams one ROS1 bag / rosbag2 directory / ``.mcap`` through rosbags'
-``AnyReader`` (chunk by chunk) over the topics ``DatasetDef.topics["control_mode"]`` and
+:func:`read_log_streams` streams one log through the log layer (:mod:`pipeline.logs`, chunk by
+chunk) over the topics ``DatasetDef.topics["control_mode"]`` and
 ``["plan"]`` (first present wins) and returns a :class:`LogStreams`:
 
 - every control-mode message's time and mode (``fleet_msgs/msg/ControlMode`` ``mode``, or
@@ -24,20 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from rosbags.highlevel import AnyReader
-from rosbags.highlevel.anyreader import AnyReaderError
-from rosbags.rosbag1 import ReaderError as Ros1ReaderError
-from rosbags.rosbag2 import ReaderError as Ros2ReaderError
-from rosbags.serde import SerdeError
 
+from pipeline.logs import LogBroken, LogError, open_log
+from pipeline.logs.messages import BadMsg, ControlMsg, PlanMsg, stamp_on
+from pipeline.logs.topics import missing_detail, pick_topics
 from pipeline.problems import Problem
 from schemas.registry import DatasetDef
 from schemas.tables import CONTROL_MANUAL
-
-CONTROL_TYPES = frozenset({"fleet_msgs/msg/ControlMode", "std_msgs/msg/UInt8"})
-PLAN_TYPES = frozenset({"nav_msgs/msg/Path"})
-_READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, OSError, ValueError, KeyError,
-                AssertionError, EOFError, IndexError)
 
 
 @dataclass(frozen=True)
@@ -113,39 +106,11 @@ class PlanKeeper:
         self._pending = deque(p for p in self._pending if p.stamp_ns >= horizon)
 
 
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def _yaw(q) -> float:
-    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
-
-
-def _plan(msg, recv_ns: int, clock: str) -> Plan:
-    stamp = _stamp_ns(msg.header.stamp)
-    shift = recv_ns - stamp if clock == "receive" else 0
-    poses = msg.poses
-    return Plan(stamp + shift, str(msg.header.frame_id),
-                np.array([_stamp_ns(p.header.stamp) + shift for p in poses], np.int64),
-                np.array([p.pose.position.x for p in poses], np.float64),
-                np.array([p.pose.position.y for p in poses], np.float64),
-                np.array([_yaw(p.pose.orientation) for p in poses], np.float64))
-
-
-def _select(available: dict[str, str], ds: DatasetDef, role: str, types: frozenset[str], source: str,
-            problems: list[Problem]) -> str | None:
-    """First configured topic of ``role`` present in the log, or None with a problem."""
-    candidates = ds.topics.get(role, ())
-    present = [t for t in candidates if t in available]
-    if not present:
-        problems.append(Problem("missing_topic", f"{source}: none of the {role} topics {list(candidates)} is in "
-                                f"the log (topics present: {sorted(available)})"))
-        return None
-    if available[present[0]] not in types:
-        problems.append(Problem("wrong_schema", f"{source}: topic {present[0]} has type {available[present[0]]}, "
-                                f"expected one of {sorted(types)}"))
-        return None
-    return present[0]
+def _plan(msg: PlanMsg, clock: str) -> Plan:
+    """A plan on ``clock``: on the receive clock its pose times keep their offsets from its stamp."""
+    stamp = stamp_on(clock, msg.header_ns, msg.recv_ns)
+    shift = stamp - msg.header_ns
+    return Plan(stamp, msg.frame_id, msg.pose_ns + shift, msg.x_m, msg.y_m, msg.yaw_rad)
 
 
 def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_ns: int,
@@ -164,39 +129,28 @@ def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_n
     keeper = PlanKeeper(max_plan_age_ns)
     topics: dict[str, str] = {}
     try:
-        reader = AnyReader([Path(log_path)])
-        reader.open()
-    except _READ_ERRORS as exc:
-        problems.append(Problem("unreadable", f"{source}: cannot open: {type(exc).__name__}: {exc}"))
-        return LogStreams(np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros(0, np.int64), {}, topics, problems)
-    last_recv = None
-    try:
-        available = {c.topic: c.msgtype for c in reader.connections}
-        for role, types in (("control_mode", CONTROL_TYPES), ("plan", PLAN_TYPES)):
-            topic = _select(available, ds, role, types, source, problems)
-            if topic is not None:
-                topics[role] = topic
-        conns = [c for c in reader.connections if c.topic in topics.values()]
-        if "control_mode" in topics:
+        with open_log(log_path, source, ds) as log:
+            topics = pick_topics(log.topics, ds.topics, ("control_mode", "plan"), ("control_mode",), source)
+            if "plan" not in topics:
+                problems.append(Problem("missing_topic", missing_detail(source, "plan", ds.topics.get("plan", ()),
+                                                                        log.topics)))
             try:
-                for conn, recv_ns, raw in reader.messages(connections=conns):
-                    last_recv = recv_ns
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    if conn.topic == topics["control_mode"]:
-                        has_header = hasattr(msg, "header")
-                        stamp = _stamp_ns(msg.header.stamp) if has_header and clock == "header" else recv_ns
-                        mode = int(msg.mode if has_header else msg.data)
-                        control.append((stamp, mode))
-                        keeper.on_control(stamp, mode == CONTROL_MANUAL)
+                for role, msg in log.read(topics):
+                    if isinstance(msg, BadMsg):
+                        problems.append(Problem("unreadable", f"{source}: {msg.cause}; skipped", msg.recv_ns, msg.recv_ns))
+                    elif isinstance(msg, ControlMsg):
+                        stamp = stamp_on(clock, msg.header_ns, msg.recv_ns)
+                        control.append((stamp, msg.mode))
+                        keeper.on_control(stamp, msg.mode == CONTROL_MANUAL)
                     else:
-                        plan = _plan(msg, recv_ns, clock)
+                        plan = _plan(msg, clock)
                         plan_stamps.append(plan.stamp_ns)
                         keeper.on_plan(plan)
-            except _READ_ERRORS as exc:
-                problems.append(Problem("unreadable", f"{source}: reading stopped after receive time {last_recv}: "
-                                        f"{type(exc).__name__}: {exc}; kept the messages before it", last_recv, None))
-    finally:
-        reader.close()
+            except LogBroken as exc:
+                problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it",
+                                        exc.after_recv_ns, None))
+    except LogError as exc:
+        problems.append(Problem(exc.reason, exc.detail))
     c = np.array(sorted(control), np.int64).reshape(-1, 2)
     return LogStreams(c[:, 0].copy(), c[:, 1].astype(np.int8), np.sort(np.array(plan_stamps, np.int64)),
                       keeper.kept, topics, problems)

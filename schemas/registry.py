@@ -50,6 +50,7 @@ class DatasetDef:
     topics: dict[str, tuple[str, ...]] = field(default_factory=dict)
     camera: CameraDef | None = None
     normalization: NormalizationDef = NormalizationDef(quantile=0.95)
+    tf_frames: tuple[str, str] | None = None  # (parent, child) when odometry comes from a tf topic
 
 
 def _read_yaml(path: Path | None, default_name: str) -> dict:

@@ -145,7 +145,7 @@ def _make_faults(sample_dir: Path, root: Path) -> dict[str, tuple[str, str]]:
 
 
 def _wrong_schema_mcap(sample_dir: Path, dst: Path) -> None:
-    """A fleet segment whose /odom channel carries geometry_msgs/PoseStamped."""
+    """A fleet segment whose /odom channel carries geometry_msgs/PointStamped (no pose type the log layer reads)."""
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
     from pipeline.sample_data.messages import ros2_typestore
@@ -155,13 +155,13 @@ def _wrong_schema_mcap(sample_dir: Path, dst: Path) -> None:
     with Reader(seg) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conns = {}
         for c in reader.connections:
-            msgtype = "geometry_msgs/msg/PoseStamped" if c.topic == "/odom" else c.msgtype
+            msgtype = "geometry_msgs/msg/PointStamped" if c.topic == "/odom" else c.msgtype
             conns[c.id] = (writer.add_connection(c.topic, msgtype, typestore=store), msgtype, c.msgtype)
         for c, recv, raw in reader.messages():
             out, msgtype, orig = conns[c.id]
             msg = store.deserialize_cdr(raw, orig)
             if msgtype != orig:
-                msg = store.types[msgtype](header=msg.header, pose=msg.pose.pose)
+                msg = store.types[msgtype](header=msg.header, point=msg.pose.pose.position)
             writer.write(out, recv, store.serialize_cdr(msg, msgtype))
 
 

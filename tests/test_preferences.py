@@ -286,7 +286,7 @@ def test_bad_logs_give_problems_not_exceptions(fleet, sample_dir: Path, tmp_path
     log = logs[0]
     bag = sample_dir / "scand/jackal_000.bag"
     got = read_log_streams(bag, FLEET, "scand/jackal_000.bag", MAX_AGE_NS)
-    assert [p.reason for p in got.problems] == ["missing_topic", "missing_topic"]
+    assert [p.reason for p in got.problems] == ["missing_topic"] and "control_mode" in got.problems[0].detail
     broken = tmp_path / log.name
     shutil.copytree(log.ref.path, broken)
     mcap = next(broken.glob("*.mcap"))

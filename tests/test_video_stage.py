@@ -283,7 +283,7 @@ def test_a_bag_damaged_part_way_keeps_the_frames_before_the_damage(logs, tmp_pat
     rows = _rows(result, ep_id)
     assert 0 < len(rows) < len(clean) and rows == clean[:len(rows)]
     (problem,) = result.problems
-    assert problem.reason == "unreadable" and "cannot be read after message" in problem.detail
+    assert problem.reason == "unreadable" and "cannot be read after" in problem.detail
     assert (problem.t_start_ns, problem.t_end_ns) == (clean[len(rows)]["t_ns"], clean[-1]["t_ns"])
 
 

@@ -30,7 +30,6 @@ class PoseStream:
 class FrameStream:
     stamp_ns: np.ndarray
     index: np.ndarray
-    encoding: str  # jpeg | png | raw | h264
     topic: str
 
 
@@ -62,11 +61,3 @@ class RawLog:
     topics: dict[str, str] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
 
-
-class SourceError(Exception):
-    """A source cannot be used at all; carries the quarantine reason."""
-
-    def __init__(self, reason: str, detail: str):
-        super().__init__(detail)
-        self.reason = reason
-        self.detail = detail

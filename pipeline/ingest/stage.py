@@ -22,10 +22,9 @@ import pyarrow as pa
 
 from pipeline.atomic import write_parquet_atomic
 from pipeline.digest import tree_sha256
-from pipeline.ingest.gnm_folder import read_gnm_folder
-from pipeline.ingest.raw import RawLog, SourceError
+from pipeline.ingest.read_log import read_raw_log
+from pipeline.logs import LogError
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.ingest.rosbags_reader import read_rosbags_log
 from pipeline.timeline import EpisodeTimeline, TimelineConfig, build_timelines
 from schemas.registry import DatasetDef, Embodiment
 from schemas.validate import conform, schema_for
@@ -72,14 +71,6 @@ def calibration_id(path: Path) -> str:
     return hashlib.sha256(json.dumps(json.loads(path.read_text()), sort_keys=True).encode()).hexdigest()
 
 
-def read_source(ref: SourceRef, ds: DatasetDef, digest: str) -> RawLog:
-    if ds.adapter in ("ros1_bag", "ros2_mcap"):
-        return read_rosbags_log([ref.path], ds, ref.source, ref.robot_instance, digest)
-    if ds.adapter == "gnm_folder":
-        return read_gnm_folder(ref.path, ds, ref.source, ref.robot_instance, digest)
-    raise SourceError("unreadable", f"{ref.source}: dataset {ds.name!r} has unknown adapter {ds.adapter!r}")
-
-
 def _quarantine(ref: SourceRef, problems: list[Problem]) -> pa.Table:
     return quarantine_table(quarantine_rows(ref.source, STAGE, ((None, p) for p in problems)))
 
@@ -103,16 +94,16 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
     empty = conform(pa.Table.from_pylist([], schema=schema_for("episodes")), "episodes")
     try:
         if not ref.path.exists():
-            raise SourceError("unreadable", f"{ref.source}: {ref.path} does not exist")
+            raise LogError("unreadable", f"{ref.source}: {ref.path} does not exist")
         cal_id = ""
         if ds.camera is not None and ds.camera.calibration == "per_instance":
             if ref.calibration is None or not ref.calibration.is_file():
-                raise SourceError("missing_calibration", f"{ref.source}: no calibration for robot "
+                raise LogError("missing_calibration", f"{ref.source}: no calibration for robot "
                                   f"{ref.robot_instance!r} (looked for {ref.calibration})")
             cal_id = calibration_id(ref.calibration)
         digest = tree_sha256(ref.path)
-        raw = read_source(ref, ds, digest)
-    except SourceError as err:
+        raw = read_raw_log(ref.path, ds, ref.source, ref.robot_instance, digest)
+    except LogError as err:
         q = _quarantine(ref, [Problem(err.reason, err.detail)])
         return IngestResult(empty, {}, q, {"source": ref.source, "dataset": ds.name, "episodes": 0, "ticks": 0,
                                            "hours": 0.0, "quarantined": 1})

@@ -36,7 +36,6 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
-from rosbags.highlevel import AnyReader
 from tqdm import tqdm
 
 from pipeline.atomic import write_json_atomic
@@ -44,6 +43,7 @@ from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.video.calibration import Calibration, load_calibration
 from pipeline.video.camera import CameraMount
+from pipeline.logs import open_log
 from pipeline.video.codec import open_decoder, plane_view
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache, RemapPlan, yuv_to_bgr_matrix
@@ -74,9 +74,8 @@ def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str
 
 def read_packets(log_dir: Path, topic: str = VIDEO_TOPIC) -> list[bytes]:
     """The payloads of a topic's CompressedVideo messages, in file order."""
-    with AnyReader([log_dir]) as reader:
-        conns = [c for c in reader.connections if c.topic == topic]
-        return [bytes(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages(connections=conns)]
+    with open_log(log_dir, log_dir.name, load_datasets()["fleet"]) as log:
+        return [msg.data for _, msg in log.read({"image": topic})]
 
 
 def decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:

@@ -37,7 +37,9 @@ import pyarrow.parquet as pq
 from pipeline.atomic import temp_path, write_parquet_atomic
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
-from pipeline.video.decode import LogBroken, ReadError, image_topic, iter_frames, open_reader
+from pipeline.logs import LogBroken, LogError, open_log
+from pipeline.logs.topics import pick_topics
+from pipeline.video.decode import iter_frames
 from pipeline.video.pictures import Decoded, Failure
 from pipeline.video.undistort import MapCache, RemapPlan
 from pipeline.video.view import TargetView, default_view
@@ -260,26 +262,22 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
         return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
     if view is None:  # the dataset's pinned field of view, else one derived from this camera
         view = default_view(calibration.camera, hfov_deg=dataset.camera.view_hfov_deg if dataset.camera else None)
-    # Ingest's rule: the first present 'video' topic, else the first present 'image' topic.
-    topics = tuple(dataset.topics.get("video", ())) + tuple(dataset.topics.get("image", ()))
     try:
-        reader = open_reader(log_path, source)
-    except ReadError as exc:
+        log = open_log(log_path, source, dataset)
+    except LogError as exc:
         return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
-    try:
+    with log:
         try:
-            topic = image_topic(reader, topics, source)
-        except ReadError as exc:
+            topic = pick_topics(log.topics, dataset.topics, ("image",), ("image",), source)["image"]
+        except LogError as exc:
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
         eps = [_EpisodeFrames(ep_id, tl, out_dir / "frames" / f"{ep_id}.parquet", view) for ep_id, tl in episodes]
         try:
-            unused = _stream(reader, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
+            unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
         except BaseException:
             for ep in eps:
                 ep.discard()
             raise
-    finally:
-        reader.close()
     rows = [(ep.episode_id, p) for ep in eps for p in _episode_problems(source, ep)]
     rows += [(None, p) for p in _unused_problems(source, unused)]
     counts = {ep.episode_id: ep.close() for ep in eps}
@@ -290,7 +288,7 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
                        _quarantine(source, rows), summary)
 
 
-def _stream(reader, topic: str, eps: list[_EpisodeFrames], calibration: Calibration, view: TargetView,
+def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration, view: TargetView,
             cache: MapCache, jpeg_quality: int, source: str, progress: bool) -> list[Failure]:
     """Decode the topic once, filling every episode's rows; returns the failures no tick uses."""
     rows = _Rows(eps)
@@ -300,7 +298,7 @@ def _stream(reader, topic: str, eps: list[_EpisodeFrames], calibration: Calibrat
     last = -1
     cause = f"the topic {topic} has fewer messages than the timeline points at"
     try:
-        for item in iter_frames(reader, topic, wanted, progress, source):
+        for item in iter_frames(log, topic, wanted, progress, source):
             last = item.index
             targets = rows.at(item.index)
             if isinstance(item, Decoded) and targets:

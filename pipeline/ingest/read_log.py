@@ -1,0 +1,106 @@
+"""One log -> a :class:`~pipeline.ingest.raw.RawLog` (streams without pixels), through the log layer.
+
+Reads the dataset's image, odometry, GPS and control-mode topics (``pipeline.logs`` picks them:
+image and odometry required) in one streaming pass; image payloads are deserialised only to
+read their stamps and discarded (the video stage re-reads them by index). Clock: header stamps,
+unless the image or odometry topic has none at all, then receive times for every stream
+(``stamp_source='receive'``). Odometry without velocities (PoseStamped, tf, GNM) gets them from
+the poses: forward speed = displacement along the heading per second, yaw rate = unwrapped yaw
+change per second (central differences in stamp order).
+
+A message that does not deserialise costs only itself (one ``unreadable`` problem per topic,
+counting them); a log that breaks off part-way keeps what came before, with a problem.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog
+from pipeline.logs import LogBroken, LogError, open_log
+from pipeline.logs.messages import BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
+from pipeline.logs.topics import pick_topics
+from pipeline.problems import Problem
+from schemas.registry import DatasetDef
+
+READ_ROLES = ("image", "odom", "gps", "control_mode")
+
+
+def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, source_sha256: str) -> RawLog:
+    """Stream one log into a RawLog; raises LogError when it cannot be used at all."""
+    with open_log(path, source, ds) as log:
+        topics = pick_topics(log.topics, ds.topics, (*READ_ROLES, "plan"), ("image", "odom"), source)
+        cols: dict[str, list] = {role: [] for role in READ_ROLES}
+        bad: dict[str, list[BadMsg]] = {}
+        problems: list[Problem] = []
+        try:
+            for role, rec in log.read({r: t for r, t in topics.items() if r in READ_ROLES}, tf_frames=ds.tf_frames):
+                if isinstance(rec, BadMsg):
+                    bad.setdefault(role, []).append(rec)
+                elif isinstance(rec, ImageMsg):
+                    cols[role].append((rec.header_ns, rec.recv_ns, rec.index))
+                elif isinstance(rec, PoseMsg):
+                    cols[role].append((rec.header_ns, rec.recv_ns, rec.x_m, rec.y_m, rec.yaw_rad, rec.v_mps, rec.w_radps))
+                elif isinstance(rec, GpsMsg):
+                    cols[role].append((rec.header_ns, rec.recv_ns, rec.lat_deg, rec.lon_deg, rec.status))
+                elif isinstance(rec, ControlMsg):
+                    cols[role].append((rec.header_ns, rec.recv_ns, rec.mode))
+        except LogBroken as exc:
+            problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it", exc.after_recv_ns, None))
+    for role, msgs in bad.items():
+        problems.append(Problem("unreadable", f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: "
+                                f"{msgs[0].cause}", msgs[0].recv_ns, msgs[-1].recv_ns))
+    return _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems)
+
+
+def _int_columns(rows: list[tuple], n: int) -> list[np.ndarray]:
+    """The first ``n`` columns of ``rows`` as exact int64 arrays (stamps do not fit float64)."""
+    return [np.array([r[k] for r in rows], dtype=np.int64) for k in range(n)]
+
+
+def derived_velocities(t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(forward m/s, yaw rad/s) per pose from finite, distinct-stamp poses; NaN where none apply."""
+    v, w = np.full(len(t_ns), np.nan), np.full(len(t_ns), np.nan)
+    ok = np.flatnonzero(np.isfinite(x_m) & np.isfinite(y_m) & np.isfinite(yaw_rad))
+    order = ok[np.argsort(t_ns[ok], kind="stable")]
+    _, first = np.unique(t_ns[order], return_index=True)
+    order = order[first]
+    if len(order) < 2:
+        return v, w
+    t_s = (t_ns[order] - t_ns[order[0]]) / 1e9
+    yaw = np.unwrap(yaw_rad[order])
+    dx, dy = np.gradient(x_m[order], t_s), np.gradient(y_m[order], t_s)
+    v[order] = dx * np.cos(yaw) + dy * np.sin(yaw)
+    w[order] = np.gradient(yaw, t_s)
+    return v, w
+
+
+def _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems) -> RawLog:
+    for role, name in (("image", "image"), ("odom", "odometry")):
+        if not cols[role]:
+            raise LogError("missing_topic", f"{source}: {name} topic {topics[role]} has no messages")
+    img_head, img_recv, img_index = _int_columns(cols["image"], 3)
+    odo_head, odo_recv = _int_columns(cols["odom"], 2)
+    odo = np.array([r[2:] for r in cols["odom"]], dtype=np.float64)
+    clock = pick_clock(img_head, odo_head)
+    odo_st = stamp_on(clock, odo_head, odo_recv)
+    v, w = odo[:, 3], odo[:, 4]
+    if np.isnan(v).all() and np.isnan(w).all():  # the message type carries no twist
+        v, w = derived_velocities(odo_st, odo[:, 0], odo[:, 1], odo[:, 2])
+    gps = control = None
+    if cols["gps"]:
+        head, recv = _int_columns(cols["gps"], 2)
+        g = np.array([r[2:] for r in cols["gps"]], dtype=np.float64)
+        gps = GpsStream(stamp_on(clock, head, recv), g[:, 0], g[:, 1], g[:, 2].astype(np.int8))
+    if cols["control_mode"]:
+        head, recv = _int_columns(cols["control_mode"], 2)
+        control = ControlStream(stamp_on(clock, head, recv),
+                                np.array([r[2] for r in cols["control_mode"]], dtype=np.int8))
+    return RawLog(
+        source=source, dataset=ds.name, robot_instance=robot_instance, source_sha256=source_sha256,
+        stamp_source=clock, odom=PoseStream(odo_st, odo[:, 0], odo[:, 1], odo[:, 2], v, w),
+        frames=FrameStream(stamp_on(clock, img_head, img_recv), img_index, topics["image"]),
+        gps=gps, control=control, topics=dict(topics), problems=problems)

@@ -1,0 +1,42 @@
+"""The one way to open a robot log and read typed streams from it.
+
+:func:`open_log` picks the container reader from what the path is:
+
+| container | reader |
+|---|---|
+| ROS 1 ``.bag`` | :class:`~pipeline.logs.rosbags_log.RosbagsLog` (rosbags) |
+| rosbag2 directory (``metadata.yaml`` + ``.mcap`` / ``.db3``) | ``RosbagsLog`` |
+| bare ``.mcap`` (ROS 2 ``ros2msg`` schemas) | ``RosbagsLog`` |
+| GNM processed folder (``traj_data.pkl`` + numbered JPEGs) | :class:`~pipeline.logs.gnm_log.GnmLog` |
+
+Topics are picked with :func:`~pipeline.logs.topics.pick_topics`; message types, records and the
+stamp rule are in :mod:`pipeline.logs.messages`. Every failure to use a log is a
+:class:`~pipeline.logs.errors.LogError` (quarantine reason + a detail naming the file); a log that
+breaks off part-way raises :class:`~pipeline.logs.errors.LogBroken` after what came before it.
+No stage opens a log any other way.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.logs.errors import LogBroken, LogError
+from pipeline.logs.gnm_log import GnmLog
+from pipeline.logs.reader import LogReader
+from pipeline.logs.rosbags_log import RosbagsLog
+from schemas.registry import DatasetDef
+
+ADAPTERS = ("ros1_bag", "ros2_mcap", "gnm_folder")
+
+__all__ = ["ADAPTERS", "LogBroken", "LogError", "LogReader", "open_log"]
+
+
+def open_log(path: str | Path, source: str, dataset: DatasetDef) -> LogReader:
+    """An open reader for the log at ``path`` (see the module docstring); ``source`` names it in
+    every problem. Raises LogError('unreadable') when it does not exist or cannot be opened."""
+    path = Path(path)
+    if not path.exists():
+        raise LogError("unreadable", f"{source}: {path} does not exist")
+    if dataset.adapter == "gnm_folder" or (path.is_dir() and (path / "traj_data.pkl").exists()):
+        return GnmLog(path, source, dataset.camera.rate_hz if dataset.camera else 0.0)
+    return RosbagsLog(path, source)

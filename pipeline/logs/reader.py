@@ -1,0 +1,39 @@
+"""What every container reader offers: topics, and one streaming pass over chosen topics.
+
+A reader is a context manager. ``topics`` maps topic -> message type (ROS 2 spelling).
+:meth:`LogReader.read` yields ``(role, record)`` in file order (records from
+:mod:`pipeline.logs.messages`); a message that does not deserialise is a ``BadMsg`` and reading
+goes on; if the container itself breaks off part-way, everything before is yielded and then
+:class:`~pipeline.logs.errors.LogBroken` is raised. Opening raises
+:class:`~pipeline.logs.errors.LogError` (``unreadable``) naming the file.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+
+from pipeline.logs.messages import Record
+
+
+class LogReader(ABC):
+    path: Path
+    source: str  # the log's identity in problem texts
+    topics: dict[str, str]
+
+    @abstractmethod
+    def read(self, roles: Mapping[str, str], want_image: Callable[[int], bool] | None = None,
+             tf_frames: tuple[str, str] | None = None) -> Iterator[tuple[str, Record]]:
+        """Stream the topics ``roles`` (role -> topic). ``want_image(index)`` False: that still
+        image is counted but not deserialised (video packets are always read: frames reference
+        each other). ``tf_frames``: the (parent, child) pair a tf odometry topic is read for."""
+
+    def close(self) -> None:
+        """Release the container (idempotent)."""
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
