@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from dags import stages as st
 from dags.tasks import Task, TaskResult
 from pipeline.ingest.stage import SourceRef
+from schemas.registry import Registry
 
 
 @dataclass(frozen=True)
@@ -78,8 +79,9 @@ class GraphBuilder:
     reduction's result is known (the runner waits for it), so keys can depend on it."""
 
     def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict,
-                 build_name: str = ""):
+                 registry: Registry, build_name: str = ""):
         self.product = product
+        self.registry = registry
         self.build_name = build_name
         self.sources = [(r, f) for r, f in zip(refs, fingerprints)
                         if product.datasets is None or r.dataset in product.datasets]
@@ -96,7 +98,7 @@ class GraphBuilder:
             params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
         if not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
-            tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (), params, deps=deps,
+            tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (self.registry,), params, deps=deps,
                           tolerates_failed_upstream=True)]
         else:
             used = self.by_stage[stage.uses][0] if stage.uses else None
@@ -110,7 +112,7 @@ class GraphBuilder:
                 if used is not None:
                     part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
                     fp = f"{fp}:{part}"
-                task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref,), params,
+                task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref, self.registry), params,
                             fingerprint=fp, deps=tuple(self._per_source[i][n].key for n in needs),
                             unkeyed_deps=(used.key,) if used else ())
                 self._per_source[i][name] = task

@@ -36,6 +36,7 @@ def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Ta
         "build": spec.name, "product": product.name, "schema_version": SCHEMA_VERSION,
         "code": {"fleetdata": code_version(), "stages": {n: STAGES[n].version for n in product.stages}},
         "params": spec.params,
+        "registry": spec.registry.document(),
         "sources": [{"dataset": r.dataset, "source": r.source, "robot_instance": r.robot_instance, "fingerprint": f}
                     for r, f in zip(refs, fingerprints)],
         "artefacts": artefacts,

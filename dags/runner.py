@@ -24,7 +24,6 @@ from dags.manifest import prune_stale, write_manifest
 from dags.spec import SpecError, load_spec, resolve_sources
 from dags.stages import source_fingerprint
 from dags.tasks import TaskResult, execute
-from schemas.registry import load_datasets
 
 
 @dataclass(frozen=True)
@@ -80,8 +79,7 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
               until: str | None = None) -> BuildReport:
     """Build ``spec_path`` into ``out``; ``until``: stop after that stage (and what it needs);
     ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging)."""
-    datasets = load_datasets()
-    spec = load_spec(spec_path, datasets)
+    spec = load_spec(spec_path)
     prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
     if until is not None:
         if until not in prod.stages:
@@ -93,8 +91,8 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
     client, cluster = _client(scheduler, workers, processes)
     dashboard = client.dashboard_link if scheduler else None
     try:
-        fingerprints = client.gather(client.map(source_fingerprint, refs, pure=False))
-        builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.name)
+        fingerprints = client.gather(client.map(source_fingerprint, refs, registry=spec.registry, pure=False))
+        builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.registry, spec.name)
         futures: dict = {}
         results: dict[str, TaskResult] = {}
         tasks = []

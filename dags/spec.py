@@ -13,8 +13,12 @@ A spec is YAML::
     params:
       split: {seed: 0, val: 0.1, test: 0.1}
       timeline: {max_missing_ticks: 2}
+    registry: [robots/husky.yaml]      # optional: user registry files (relative to the spec)
+    embodiments: [...]                 # optional: new or overriding entries, exactly the schema
+    datasets: {...}                    # of schemas/embodiments.yaml and schemas/datasets.yaml
 
-``load_spec`` validates it and ``resolve_sources`` expands the globs in sorted order.
+``load_spec`` validates it (the registry layers included, see :mod:`schemas.registry`) and
+``resolve_sources`` expands the globs in sorted order.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.ingest.stage import SourceRef
-from schemas.registry import DatasetDef
+from schemas.registry import Registry, RegistryError, build_registry
 
 
 class SpecError(ValueError):
@@ -47,15 +51,29 @@ class BuildSpec:
     sources: tuple[SourceSpec, ...]
     params: dict = field(default_factory=dict)
     path: Path | None = None
+    registry: Registry | None = None  # the packaged registry plus the spec's user entries
 
 
-def load_spec(path: Path, datasets: dict[str, DatasetDef]) -> BuildSpec:
+def _spec_registry(path: Path, data: dict) -> Registry:
+    files = data.get("registry") or []
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        raise SpecError(f"{path}: 'registry' must be a list of registry file paths")
+    inline = {k: data[k] for k in ("embodiments", "datasets") if data.get(k)}
+    try:
+        return build_registry([Path(path).parent / f for f in files], inline, where=f"{path}")
+    except RegistryError as exc:
+        raise SpecError(str(exc)) from exc
+
+
+def load_spec(path: Path) -> BuildSpec:
     try:
         data = yaml.safe_load(Path(path).read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise SpecError(f"{path}: cannot read build spec: {exc}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("sources"), list) or not data["sources"]:
         raise SpecError(f"{path}: a build spec needs a non-empty 'sources' list")
+    registry = _spec_registry(Path(path), data)
+    datasets = registry.datasets
     sources = []
     for i, src in enumerate(data["sources"]):
         if not isinstance(src, dict):
@@ -68,7 +86,8 @@ def load_spec(path: Path, datasets: dict[str, DatasetDef]) -> BuildSpec:
                             f"(known: {', '.join(sorted(datasets))})")
         sources.append(SourceSpec(src["dataset"], Path(src["root"]), src["glob"],
                                   str(src.get("robot_instance", f"{src['dataset']}-unknown")), src.get("calibration")))
-    return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path))
+    return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path),
+                     registry)
 
 
 def _template(text: str, log: Path, robot_instance: str = "") -> str:

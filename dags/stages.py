@@ -2,7 +2,10 @@
 its outputs atomically under the build root and returns a :class:`TaskOutput`.
 
 Signature of every task function: ``fn(root: Path, *args, upstream: list[TaskResult], **params)``.
-Per-source functions get a :class:`SourceRef`; reductions read what their upstream produced.
+Per-source functions get ``(ref: SourceRef, registry: Registry)``, reductions ``(registry,)``: the
+build's registry (packaged plus the spec's entries). It is not part of task keys: a per-source
+task's fingerprint holds its own dataset's and embodiment's entries, so editing one entry re-runs
+only that dataset's tasks and the reductions over them.
 """
 
 from __future__ import annotations
@@ -38,18 +41,18 @@ from pipeline.timeline import TimelineConfig
 from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache
-from schemas.registry import load_datasets, load_embodiments
+from schemas.registry import Registry
 
 def source_slug(ref: SourceRef) -> str:
     return hashlib.sha256(f"{ref.dataset}\0{ref.source}".encode()).hexdigest()[:16]
 
 
-def source_fingerprint(ref: SourceRef) -> str:
+def source_fingerprint(ref: SourceRef, registry: Registry) -> str:
     """Content hash of everything a source's tasks read: the log, its calibration and the registry
     entries of its dataset and embodiment (topics, camera view, normalisation, speed limits:
     editing them re-runs that dataset's tasks)."""
-    dataset = load_datasets().get(ref.dataset)
-    embodiment = load_embodiments().get(dataset.embodiment) if dataset else None
+    dataset = registry.datasets.get(ref.dataset)
+    embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
     entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
     h.update(json.dumps(entries, sort_keys=True, default=str).encode())
@@ -59,9 +62,9 @@ def source_fingerprint(ref: SourceRef) -> str:
     return h.hexdigest()
 
 
-def ingest_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], timeline: dict | None = None,
+def ingest_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], timeline: dict | None = None,
                 split: dict | None = None) -> TaskOutput:
-    result = ingest_log(ref, load_datasets(), load_embodiments(), TimelineConfig(**(timeline or {})),
+    result = ingest_log(ref, registry.datasets, registry.embodiments, TimelineConfig(**(timeline or {})),
                         SplitConfig(**(split or {})))
     arts = []
     for ep_id, table in sorted(result.timelines.items()):
@@ -83,7 +86,7 @@ def failed_task_rows(upstream: list[TaskResult]) -> list[dict]:
              "episode_id": None, "t_start_ns": None, "t_end_ns": None} for r in upstream if not r.ok]
 
 
-def merge_episodes_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """``episodes.parquet``: every source's episodes, in source order."""
     ok = [r for r in upstream if r.ok]
     episodes = merge_tables([pq.read_table(root / r.payload["episodes_table"]) for r in ok], "episodes")
@@ -92,7 +95,7 @@ def merge_episodes_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput
                       {"summaries": [r.payload["summary"] for r in ok]})
 
 
-def merge_quarantine_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+def merge_quarantine_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """``quarantine.parquet``: every stage's quarantine rows plus one per failed task."""
     parts = [pq.read_table(root / r.payload["quarantine"]) for r in upstream if r.ok and "quarantine" in r.payload]
     failed = failed_task_rows(upstream)
@@ -104,13 +107,13 @@ def merge_quarantine_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutp
                       {"rows": quarantine.num_rows, "failed": len(failed)})
 
 
-def video_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], video: dict | None = None) -> TaskOutput:
+def video_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], video: dict | None = None) -> TaskOutput:
     """``frames/<episode_id>.parquet``: each episode's ticks undistorted to 352x128 JPEG, the log
     decoded once for all its episodes; undecodable spans become quarantine rows."""
     ingest = upstream[0].payload
     rows = pq.read_table(root / ingest["episodes_table"]).to_pylist()
     episodes = [(r["episode_id"], pq.read_table(root / f"timeline/{r['episode_id']}.parquet")) for r in rows]
-    ds = load_datasets()[ref.dataset]
+    ds = registry.datasets[ref.dataset]
     opts = video or {}
     result = undistort_log(ref.path, ds, episodes, ref.calibration, None, root, jpeg_quality=opts.get("jpeg_quality", 90),
                            cache=MapCache(), source=ref.source)
@@ -122,7 +125,7 @@ def video_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], video:
                              "summary": result.summary})
 
 
-def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
+def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
     """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
     (samples without the normalised fields) and ``labels/<episode_id>.stats.json``."""
     cfg = LabelConfig(**(labels or {}))
@@ -139,14 +142,14 @@ def labels_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult], label
     return TaskOutput(arts, {"episodes_table": table, "labelled": episodes})
 
 
-def normalize_task(root: Path, *, upstream: list[TaskResult]) -> TaskOutput:
+def normalize_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """Merge every episode's stats partial; per-dataset scales (config override, else frozen from
     the previous ``stats/normalization.json``, else computed); write that file."""
     partials = [partial_from_json(json.loads((root / f"labels/{e['episode_id']}.stats.json").read_text()))
                 for r in upstream if r.ok for e in r.payload["labelled"]]
     merged = merge_stats(partials)
     path = root / "stats/normalization.json"
-    scales = compute_scales(merged, load_datasets(), previous=read_normalization_json(path))
+    scales = compute_scales(merged, registry.datasets, previous=read_normalization_json(path))
     write_normalization_json(path, merged, scales)
     return TaskOutput([Artefact("stats/normalization.json", "json")],
                       {"scales": {name: {"scale_m": s.scale_m, "key": s.key(), "source": s.scale_source}
@@ -159,7 +162,7 @@ def scale_key(normalize_payload: dict, ref: SourceRef) -> str:
     return scale["key"] if scale else "no-scale"
 
 
-def samples_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult]) -> TaskOutput:
+def samples_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """``samples/<episode_id>.parquet``: the raw labels normalised with the dataset's scale."""
     labels, normalize = upstream
     scale = normalize.payload["scales"].get(ref.dataset)
@@ -174,7 +177,7 @@ def samples_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult]) -> T
     return TaskOutput(arts, {"episodes_table": labels.payload["episodes_table"], "labelled": labels.payload["labelled"]})
 
 
-def anchors_task(root: Path, *, upstream: list[TaskResult], anchors: dict | None = None) -> TaskOutput:
+def anchors_task(root: Path, registry: Registry, *, upstream: list[TaskResult], anchors: dict | None = None) -> TaskOutput:
     """K anchors by constrained K-means over the normalised trajectories, then every sample's
     nearest anchor: ``anchors/`` (anchors.npy, anchors_m.npz, anchors.json with quality
     metrics) and ``anchors/assignment.parquet`` (episode_id, tick, anchor_id)."""
@@ -191,7 +194,7 @@ def anchors_task(root: Path, *, upstream: list[TaskResult], anchors: dict | None
     fit = fit_constrained_kmeans(traj, k=min(opts["k"], len(traj)), seed=opts["seed"], sample_size=opts["sample_size"])
     evaluation = evaluate_anchors(traj, fit.anchors, fit.labels, scale)
     nearest = evaluation.nearest
-    names = {d.id: d.name for d in load_datasets().values()}
+    names = {d.id: d.name for d in registry.datasets.values()}
     ids = table.column("dataset_id").to_numpy()
     scales_m = {names[int(i)]: float(scale[ids == i][0]) for i in np.unique(ids)}
     written = write_anchors(root / "anchors", fit, scales_m, evaluation, data_hash=trajectory_hash(traj))
@@ -204,7 +207,7 @@ def anchors_task(root: Path, *, upstream: list[TaskResult], anchors: dict | None
     return TaskOutput(arts, {"anchors_sha256": digest, "scales_m": scales_m, "k": int(fit.anchors.shape[0])})
 
 
-def shards_task(root: Path, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
+def shards_task(root: Path, registry: Registry, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
     """Parquet and WebDataset shards per split from frames/ and samples/ (anchor ids joined in);
     targets left out for a missing context frame become ``shards/quarantine.parquet`` rows."""
     opts = shards or {}
@@ -254,10 +257,10 @@ def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:
     return f"{anchors_payload.get('anchors_sha256')}:{anchors_payload.get('scales_m', {}).get(ref.dataset)}"
 
 
-def preferences_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult],
+def preferences_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult],
                      preferences: dict | None = None) -> TaskOutput:
     """Preference pairs from the log's interventions (sources that log control mode only)."""
-    ds = load_datasets()[ref.dataset]
+    ds = registry.datasets[ref.dataset]
     if "control_mode" not in ds.topics:
         return TaskOutput([], {})
     samples, anchors = upstream[0], upstream[-1]  # needs (samples, video), then uses anchors
@@ -276,9 +279,9 @@ def preferences_task(root: Path, ref: SourceRef, *, upstream: list[TaskResult],
     return TaskOutput(arts, payload)
 
 
-def report_task(root: Path, *, upstream: list[TaskResult], build: dict) -> TaskOutput:
+def report_task(root: Path, registry: Registry, *, upstream: list[TaskResult], build: dict) -> TaskOutput:
     """``report/index.html`` with plots and the numbers behind them; ``build`` identifies the
     build (name, product, params) as its manifest will."""
-    summary = build_report(root, manifest=build)
+    summary = build_report(root, manifest=build, registry=registry)
     return TaskOutput([Artefact(f"report/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
                       {"sections": sorted(summary["sections"])})

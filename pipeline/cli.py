@@ -60,7 +60,8 @@ def cmd_sample_data(args: argparse.Namespace) -> int:
 
     out = _writable_dir(Path(args.out))
     cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
-                           workers=args.workers, datasets=tuple(args.only) if args.only else None)
+                           workers=args.workers, datasets=tuple(args.only) if args.only else None,
+                           h264_bframes=args.h264_bframes)
     manifest = generate(cfg, progress=not args.quiet)
     by_kind: dict[str, list[dict]] = {}
     for log in manifest["logs"]:
@@ -76,13 +77,12 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     from dags.spec import SpecError, load_spec, resolve_sources
     from pipeline.ingest.run import format_summary, ingest_sources
     from pipeline.ingest.stage import SplitConfig
-    from schemas.registry import load_datasets, load_embodiments
 
-    datasets, embodiments = load_datasets(), load_embodiments()
     try:
-        spec = load_spec(Path(args.spec), datasets)
+        spec = load_spec(Path(args.spec))
     except SpecError as exc:
         raise CliError(str(exc)) from exc
+    datasets, embodiments = spec.registry.datasets, spec.registry.embodiments
     refs = resolve_sources(spec)
     if not refs:
         raise CliError(f"{args.spec}: the spec's globs match no logs (run `make sample-data` first?)")
@@ -224,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
     p.add_argument("--only", nargs="+", choices=SAMPLE_DATASETS, metavar="DATASET",
                    help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all)")
+    p.add_argument("--h264-bframes", type=int, choices=range(17), default=0, metavar="N",
+                   help="fleet video with N B-frames (B-pyramid, open GOP) like a phone camera "
+                        "(0-16; default 0: no B-frames, like a robot's encoder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample_data)
 

@@ -42,6 +42,7 @@ from pipeline import report_plots as rp
 from pipeline.atomic import write_bytes_atomic, write_json_atomic
 from pipeline.labels import LabelConfig
 from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
+from schemas.registry import Registry, packaged_registry, registry_from_document
 from schemas.tables import QUARANTINE_REASONS, TICK_HZ
 
 REPORT_VERSION = "1"
@@ -430,12 +431,14 @@ def previous_files(out: Path) -> set[str]:
 
 
 def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = False,
-                 manifest: dict | None = None) -> dict:
+                 manifest: dict | None = None, registry: Registry | None = None) -> dict:
     """Write the report of ``build_dir`` into ``out_dir`` (default ``build_dir/report``):
     index.html, PNG plots, CSV / JSON data, summary.json. Returns the summary dict.
 
     ``manifest``: the build's identity (build, product, schema_version, code, params); default:
     its manifest.json. The build DAG passes it, since its manifest is written after the report.
+    ``registry``: names datasets and embodiments; default: the one the manifest records, else the
+    packaged one.
 
     Raises FileNotFoundError when ``build_dir`` is not a directory; every other input may be absent.
     """
@@ -444,7 +447,10 @@ def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = 
         raise FileNotFoundError(f"{root}: no such build directory")
     out = Path(out_dir) if out_dir is not None else root / "report"
     manifest = manifest if manifest is not None else (rd.read_json(root, "manifest.json") or {})
-    names = rd.Names.from_registry()
+    if registry is None:
+        recorded = manifest.get("registry")
+        registry = registry_from_document(recorded, "manifest.json") if recorded else packaged_registry()
+    names = rd.Names.from_registry(registry)
     ctx = Context(root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names),
                   manifest)
     sections = [fn(ctx) for fn in tqdm(SECTIONS, desc="report", unit="section", disable=not progress)]

@@ -35,7 +35,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from schemas.registry import load_datasets, load_embodiments
+from schemas.registry import Registry
 from schemas.tables import CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ
 
 EPISODES = "episodes.parquet"
@@ -67,9 +67,9 @@ class Names:
     embodiments: dict[int, str]
 
     @staticmethod
-    def from_registry() -> Names:
-        return Names({d.id: d.name for d in load_datasets().values()},
-                     {e.id: e.name for e in load_embodiments().values()})
+    def from_registry(registry: Registry) -> Names:
+        return Names({d.id: d.name for d in registry.datasets.values()},
+                     {e.id: e.name for e in registry.embodiments.values()})
 
     def dataset(self, dataset_id: int | None) -> str:
         if dataset_id is None:

@@ -1,12 +1,16 @@
-"""Typed access to the embodiment and dataset registries (``schemas/*.yaml``).
+"""Typed access to the embodiment and dataset registries (``schemas/*.yaml``), and their user layers.
 
 Ids come from the registry files, never from sort order; loading checks that ids are unique,
-names are unique, and every dataset names a known embodiment.
+names are unique, every dataset names a known embodiment, adapter and topic roles, and no key is
+unknown. A build's :class:`Registry` is the packaged one plus the user's entries (registry files
+named by the spec, then the spec's own ``embodiments:`` / ``datasets:`` sections, in exactly the
+packaged files' schema): a user entry overrides a packaged one of the same name and id, or adds a
+new one with an id from ``USER_ID_MIN`` (1000) up; any other clash of ids or names is an error.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -51,6 +55,35 @@ class DatasetDef:
     camera: CameraDef | None = None
     normalization: NormalizationDef = NormalizationDef(quantile=0.95)
     tf_frames: tuple[str, str] | None = None  # (parent, child) when odometry comes from a tf topic
+    context_stride: int = 1  # ticks between the 11 context frames (a slow camera: see DESIGN)
+
+
+USER_ID_MIN = 1000  # ids from here up are the users' (build specs, user registry files)
+ADAPTERS = ("ros1_bag", "ros2_mcap", "gnm_folder")
+TOPIC_ROLES = ("image", "video", "odom", "gps", "control_mode", "plan")
+_DATASET_KEYS = {"id", "adapter", "embodiment", "topics", "camera", "normalization", "tf_frames", "context_stride"}
+
+
+@dataclass(frozen=True)
+class Registry:
+    """The embodiments and datasets one build uses: the packaged ones plus the user's."""
+
+    datasets: dict[str, DatasetDef]
+    embodiments: dict[str, Embodiment]
+
+    def document(self) -> dict:
+        """The registry in the registry files' own schema (JSON-ready; loads back with
+        :func:`registry_from_document`)."""
+        return {"embodiments": [asdict(e) for e in sorted(self.embodiments.values(), key=lambda e: e.id)],
+                "datasets": {d.name: _dataset_document(d) for d in sorted(self.datasets.values(), key=lambda d: d.id)}}
+
+
+def _dataset_document(ds: DatasetDef) -> dict:
+    doc = asdict(ds)
+    del doc["name"]
+    doc["topics"] = {role: list(names) for role, names in ds.topics.items()}
+    doc["tf_frames"] = list(ds.tf_frames) if ds.tf_frames else None
+    return doc
 
 
 def _read_yaml(path: Path | None, default_name: str) -> dict:
@@ -58,7 +91,11 @@ def _read_yaml(path: Path | None, default_name: str) -> dict:
         text = resources.files("schemas").joinpath(default_name).read_text()
         where = f"schemas/{default_name}"
     else:
-        text, where = Path(path).read_text(), str(path)
+        where = str(path)
+        try:
+            text = Path(path).read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RegistryError(f"{where}: cannot read registry file: {exc}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -68,44 +105,137 @@ def _read_yaml(path: Path | None, default_name: str) -> dict:
     return data
 
 
+def _embodiment(row, where: str) -> Embodiment:
+    if not isinstance(row, dict):
+        raise RegistryError(f"{where}: embodiment entry {row!r} is not a mapping")
+    try:
+        return Embodiment(**row)
+    except TypeError as exc:
+        raise RegistryError(f"{where}: embodiment entry {row!r}: {exc}") from exc
+
+
+def _dataset(name: str, row, where: str) -> DatasetDef:
+    if not isinstance(row, dict):
+        raise RegistryError(f"{where}: dataset {name!r} is not a mapping")
+    unknown = sorted(set(row) - _DATASET_KEYS)
+    if unknown:
+        raise RegistryError(f"{where}: dataset {name!r} has unknown key(s) {unknown} (known: {sorted(_DATASET_KEYS)})")
+    try:
+        topics = {role: tuple(names) for role, names in (row.get("topics") or {}).items()}
+        ds = DatasetDef(
+            name=name, id=int(row["id"]), adapter=row["adapter"], embodiment=row["embodiment"], topics=topics,
+            camera=CameraDef(**row["camera"]) if row.get("camera") else None,
+            normalization=NormalizationDef(**(row.get("normalization") or {"quantile": 0.95})),
+            tf_frames=tuple(row["tf_frames"]) if row.get("tf_frames") else None,
+            context_stride=int(row.get("context_stride", 1)),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RegistryError(f"{where}: dataset {name!r}: malformed entry ({type(exc).__name__}: {exc})") from exc
+    if ds.adapter not in ADAPTERS:
+        raise RegistryError(f"{where}: dataset {name!r} has unknown adapter {ds.adapter!r} (known: {list(ADAPTERS)})")
+    bad_roles = sorted(set(topics) - set(TOPIC_ROLES))
+    if bad_roles:
+        raise RegistryError(f"{where}: dataset {name!r} has unknown topic role(s) {bad_roles} (known: {list(TOPIC_ROLES)})")
+    if ds.tf_frames is not None and len(ds.tf_frames) != 2:
+        raise RegistryError(f"{where}: dataset {name!r}: tf_frames must be [parent, child], got {list(ds.tf_frames)}")
+    if ds.context_stride < 1:
+        raise RegistryError(f"{where}: dataset {name!r}: context_stride must be >= 1, got {ds.context_stride}")
+    return ds
+
+
+def _merge(base: dict, entries: dict, kind: str, where: str, user: bool) -> dict:
+    """``base`` plus ``entries`` (both name -> entry with ``.id``), checking ids and names.
+
+    Within one layer ids and names are unique. A user entry either overrides a packaged one (same
+    name and same id) or is new (a name and an id no earlier entry uses, the id >= USER_ID_MIN)."""
+    out = dict(base)
+    ids = {e.id: n for n, e in base.items()}
+    seen: dict[int, str] = {}
+    for name, entry in entries.items():
+        if entry.id in seen:
+            raise RegistryError(f"{where}: {kind} id {entry.id} is used by both {seen[entry.id]!r} and {name!r}")
+        seen[entry.id] = name
+        if name in base:
+            if entry.id != base[name].id:
+                raise RegistryError(f"{where}: {kind} {name!r} has id {entry.id}, but {name!r} already has id "
+                                    f"{base[name].id} (an override keeps the id; a new {kind} needs a new name)")
+        elif entry.id in ids:
+            raise RegistryError(f"{where}: {kind} {name!r} takes id {entry.id}, which is {ids[entry.id]!r}'s")
+        elif user and entry.id < USER_ID_MIN:
+            raise RegistryError(f"{where}: new {kind} {name!r} has id {entry.id}; user ids start at {USER_ID_MIN} "
+                                f"(lower ids are the package's)")
+        out[name] = entry
+    return out
+
+
+def _layer(data: dict, where: str) -> tuple[dict[str, Embodiment], dict]:
+    embodiments = data.get("embodiments") or []
+    datasets = data.get("datasets") or {}
+    if not isinstance(embodiments, list):
+        raise RegistryError(f"{where}: 'embodiments' must be a list")
+    if not isinstance(datasets, dict):
+        raise RegistryError(f"{where}: 'datasets' must be a mapping of name -> entry")
+    embs: dict[str, Embodiment] = {}
+    for row in embodiments:
+        emb = _embodiment(row, where)
+        if emb.name in embs:
+            raise RegistryError(f"{where}: embodiment name {emb.name!r} is used twice")
+        embs[emb.name] = emb
+    return embs, {str(name): _dataset(str(name), row, where) for name, row in datasets.items()}
+
+
+def _check_embodiments(datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment], where: str) -> None:
+    for ds in datasets.values():
+        if ds.embodiment not in embodiments:
+            raise RegistryError(f"{where}: dataset {ds.name!r} names unknown embodiment {ds.embodiment!r} "
+                                f"(known: {', '.join(sorted(embodiments))})")
+
+
+def registry_from_document(data: dict, where: str, base: Registry | None = None) -> Registry:
+    """``base`` (None: nothing) extended and overridden by one document in the registry files'
+    schema (``embodiments:`` list, ``datasets:`` mapping); a base means its entries are the
+    package's and the document's are the user's (ids from USER_ID_MIN for new ones)."""
+    embs, dss = _layer(data, where)
+    user = base is not None
+    base = base or Registry({}, {})
+    embodiments = _merge(base.embodiments, embs, "embodiment", where, user)
+    datasets = _merge(base.datasets, dss, "dataset", where, user)
+    _check_embodiments(datasets, embodiments, where)
+    return Registry(datasets, embodiments)
+
+
+def packaged_registry() -> Registry:
+    """The registry shipped in ``schemas/embodiments.yaml`` and ``schemas/datasets.yaml``."""
+    embs = registry_from_document(_read_yaml(None, "embodiments.yaml"), "schemas/embodiments.yaml")
+    data = {"embodiments": [asdict(e) for e in embs.embodiments.values()],
+            "datasets": _read_yaml(None, "datasets.yaml").get("datasets") or {}}
+    return registry_from_document(data, "schemas/datasets.yaml")
+
+
+def build_registry(files: list[Path] = (), inline: dict | None = None, where: str = "build spec") -> Registry:
+    """The packaged registry, then each user registry file in order, then ``inline`` (a spec's
+    ``embodiments:`` / ``datasets:`` sections), each layer validated as the packaged files are."""
+    registry = packaged_registry()
+    for path in files:
+        registry = registry_from_document(_read_yaml(Path(path), ""), str(path), base=registry)
+    if inline and (inline.get("embodiments") or inline.get("datasets")):
+        registry = registry_from_document(inline, where, base=registry)
+    return registry
+
+
 def load_embodiments(path: Path | None = None) -> dict[str, Embodiment]:
     """Embodiments by name, from ``path`` or the packaged ``schemas/embodiments.yaml``."""
-    data = _read_yaml(path, "embodiments.yaml")
-    out: dict[str, Embodiment] = {}
-    seen_ids: set[int] = set()
-    for row in data.get("embodiments", []):
-        try:
-            emb = Embodiment(**row)
-        except TypeError as exc:
-            raise RegistryError(f"embodiment entry {row!r}: {exc}") from exc
-        if emb.id in seen_ids or emb.name in out:
-            raise RegistryError(f"embodiment id {emb.id} or name {emb.name!r} is used twice")
-        seen_ids.add(emb.id)
-        out[emb.name] = emb
-    return out
+    if path is None:
+        return packaged_registry().embodiments
+    return registry_from_document(_read_yaml(path, ""), str(path)).embodiments
 
 
 def load_datasets(path: Path | None = None, embodiments: dict[str, Embodiment] | None = None
                   ) -> dict[str, DatasetDef]:
     """Dataset definitions by name, checked against the embodiment registry."""
+    if path is None and embodiments is None:
+        return packaged_registry().datasets
     embodiments = load_embodiments() if embodiments is None else embodiments
-    data = _read_yaml(path, "datasets.yaml")
-    out: dict[str, DatasetDef] = {}
-    seen_ids: dict[int, str] = {}
-    for name, row in (data.get("datasets") or {}).items():
-        try:
-            ds = DatasetDef(
-                name=name, id=int(row["id"]), adapter=row["adapter"], embodiment=row["embodiment"],
-                topics={role: tuple(names) for role, names in (row.get("topics") or {}).items()},
-                camera=CameraDef(**row["camera"]) if row.get("camera") else None,
-                normalization=NormalizationDef(**(row.get("normalization") or {"quantile": 0.95})),
-            )
-        except (KeyError, TypeError) as exc:
-            raise RegistryError(f"dataset {name!r}: malformed entry ({exc})") from exc
-        if ds.id in seen_ids:
-            raise RegistryError(f"dataset id {ds.id} used by both {seen_ids[ds.id]!r} and {name!r}")
-        if ds.embodiment not in embodiments:
-            raise RegistryError(f"dataset {name!r} names unknown embodiment {ds.embodiment!r}")
-        seen_ids[ds.id] = name
-        out[name] = ds
-    return out
+    data = {"embodiments": [asdict(e) for e in embodiments.values()],
+            "datasets": (_read_yaml(path, "datasets.yaml").get("datasets") or {})}
+    return registry_from_document(data, str(path or "schemas/datasets.yaml")).datasets

@@ -136,10 +136,10 @@ def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: 
     assert validate_build(out) == []
 
 
-def _explode_on_spot(root: Path, ref, *, upstream, **params) -> TaskOutput:
+def _explode_on_spot(root: Path, ref, registry, *, upstream, **params) -> TaskOutput:
     if "spot" in ref.source:
         raise RuntimeError("synthetic failure for the test")
-    return ingest_task(root, ref, upstream=upstream, **params)
+    return ingest_task(root, ref, registry, upstream=upstream, **params)
 
 
 def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_path: Path, monkeypatch):
@@ -168,25 +168,23 @@ def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, produc
     assert {e["dataset"] for e in pq.read_table(tmp_path / product / "episodes.parquet").to_pylist()} == datasets
 
 
-def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path, monkeypatch):
+def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path):
     import dataclasses
 
     from dags import stages
     from pipeline.ingest.stage import SourceRef
-    from schemas.registry import load_datasets, load_embodiments
+    from schemas.registry import Registry, packaged_registry
 
     ref = SourceRef(sample_dir / "scand/jackal_000.bag", "scand/jackal_000.bag", "scand_jackal", "jackal-01",
                     sample_dir / "calibration/jackal-01.json")
-    before = stages.source_fingerprint(ref)
-    datasets = load_datasets()
+    registry = packaged_registry()
+    before = stages.source_fingerprint(ref, registry)
+    datasets = registry.datasets
     jackal = datasets["scand_jackal"]
     edited = dataclasses.replace(jackal, camera=dataclasses.replace(jackal.camera, view_hfov_deg=50.0))
-    monkeypatch.setattr(stages, "load_datasets", lambda: datasets | {"scand_jackal": edited})
-    assert stages.source_fingerprint(ref) != before
-    monkeypatch.setattr(stages, "load_datasets", lambda: datasets | {"fleet": edited})  # another dataset's edit
-    assert stages.source_fingerprint(ref) == before
-    embodiments = load_embodiments()
-    own = embodiments[jackal.embodiment]
+    assert stages.source_fingerprint(ref, Registry(datasets | {"scand_jackal": edited}, registry.embodiments)) != before
+    other = Registry(datasets | {"fleet": dataclasses.replace(datasets["fleet"], id=7)}, registry.embodiments)
+    assert stages.source_fingerprint(ref, other) == before  # another dataset's edit
+    own = registry.embodiments[jackal.embodiment]
     faster = dataclasses.replace(own, max_speed_mps=own.max_speed_mps + 1)
-    monkeypatch.setattr(stages, "load_embodiments", lambda: embodiments | {jackal.embodiment: faster})
-    assert stages.source_fingerprint(ref) != before
+    assert stages.source_fingerprint(ref, Registry(datasets, registry.embodiments | {jackal.embodiment: faster})) != before

@@ -26,7 +26,7 @@ IMAGE = "/camera/rgb/image_raw/compressed"
 
 
 def _refs(sample_dir: Path) -> list[SourceRef]:
-    spec = load_spec(Path("dags/specs/demo.yaml"), DATASETS)
+    spec = load_spec(Path("dags/specs/demo.yaml"))
     spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
     return resolve_sources(spec)
 

@@ -68,7 +68,7 @@ def assert_close_to_truth(got: np.ndarray, want: np.ndarray, xy_m: float = XY_TO
 def labelled(sample_dir: Path, sample_manifest, tmp_path_factory) -> list[dict]:
     """Every sample-data episode ingested and labelled, with its truth."""
     out = tmp_path_factory.mktemp("labels_ingest")
-    spec = load_spec(Path("dags/specs/demo.yaml"), DATASETS)
+    spec = load_spec(Path("dags/specs/demo.yaml"))
     spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
     ingest_sources(resolve_sources(spec), DATASETS, EMBODIMENTS, out, progress=False)
     names = {log["path"]: log["name"] for log in sample_manifest["logs"]}

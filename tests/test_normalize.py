@@ -33,7 +33,7 @@ DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 
 
 def _refs(sample_dir: Path):
-    spec = load_spec(Path("dags/specs/demo.yaml"), DATASETS)
+    spec = load_spec(Path("dags/specs/demo.yaml"))
     return resolve_sources(replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources)))
 
 

@@ -69,7 +69,7 @@ class Log:
 @pytest.fixture(scope="module")
 def fleet(sample_dir: Path, tmp_path_factory) -> tuple[list[Log], Path]:
     """The sample's fleet logs ingested, and a frames folder with every tick's (synthetic) frame."""
-    spec = load_spec(Path("dags/specs/demo.yaml"), DATASETS)
+    spec = load_spec(Path("dags/specs/demo.yaml"))
     spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
     frames_dir = tmp_path_factory.mktemp("frames")
     logs = []

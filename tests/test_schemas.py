@@ -38,7 +38,7 @@ def test_registry_rejects_duplicate_ids_and_unknown_embodiments(tmp_path: Path):
     bad = tmp_path / "emb.yaml"
     bad.write_text("embodiments:\n - {id: 0, name: a, description: x, max_speed_mps: 1, max_yaw_rate_radps: 1}\n"
                    " - {id: 0, name: b, description: y, max_speed_mps: 1, max_yaw_rate_radps: 1}\n")
-    with pytest.raises(RegistryError, match="used twice"):
+    with pytest.raises(RegistryError, match="used by both"):
         load_embodiments(bad)
     ds = tmp_path / "ds.yaml"
     ds.write_text("datasets:\n  x: {id: 9, adapter: ros1_bag, embodiment: nobody}\n")
