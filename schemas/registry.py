@@ -160,7 +160,8 @@ def _merge(base: dict, entries: dict, kind: str, where: str, user: bool) -> dict
                 raise RegistryError(f"{where}: {kind} {name!r} has id {entry.id}, but {name!r} already has id "
                                     f"{base[name].id} (an override keeps the id; a new {kind} needs a new name)")
         elif entry.id in ids:
-            raise RegistryError(f"{where}: {kind} {name!r} takes id {entry.id}, which is {ids[entry.id]!r}'s")
+            raise RegistryError(f"{where}: {kind} {name!r} takes id {entry.id}, which {kind} {ids[entry.id]!r} "
+                                f"already has")
         elif user and entry.id < USER_ID_MIN:
             raise RegistryError(f"{where}: new {kind} {name!r} has id {entry.id}; user ids start at {USER_ID_MIN} "
                                 f"(lower ids are the package's)")
