@@ -3,12 +3,18 @@
 #   embodiment:    name from schemas/embodiments.yaml
 #   topics:        per role, candidate topic names; the first one present in a log is used
 #   camera:        model family, nominal rate, and where calibration comes from
-#                  (per_instance: calibration/<robot_instance>.json next to the logs; file: a path);
+#                  (per_instance: calibration/<robot_instance>.json next to the logs; file: a path;
+#                  none: no calibration exists, the frames are taken as a distortion-free pinhole
+#                  with horizontal field of view assumed_hfov_deg, centred, level, looking ahead);
 #                  view_hfov_deg: the 352x128 view's horizontal field of view, so every robot of
 #                  the dataset gives the same view (absent: derived from each camera, see
 #                  pipeline/video/view.py: 120 for fisheye, native rounded down to 5 for pinhole)
 #   normalization: scale_m: null = computed from data (quantile of the 4 s horizon extent);
 #                  a number overrides it (metres)
+#   tf_frames:     [parent, child] when the odom topic is tf (tf2_msgs/TFMessage)
+#   context_stride: ticks between the 11 context frames (default 1 = 20 Hz); a slower camera can
+#                  set its frame period in ticks so the context frames are distinct
+# A build spec may add datasets (ids from 1000) or override these in its `datasets:` section.
 datasets:
   fleet:
     id: 0
@@ -50,9 +56,13 @@ datasets:
     camera: {model: dual_fisheye, rate_hz: 15, encoding: jpeg, calibration: per_instance}
     normalization: {quantile: 0.95, scale_m: null}
   gnm_processed:
+    # GNM/ViNT's processed layout: one folder per trajectory, traj_data.pkl + 0.jpg, 1.jpg ... at
+    # 4 Hz, no timestamps, no calibration (the GNM pipeline centre-crops without undistorting).
     id: 4
     adapter: gnm_folder
     embodiment: jackal
-    topics: {}
-    camera: {model: pinhole_radtan, rate_hz: 4, encoding: jpeg, calibration: none}
+    topics: {image: [images], odom: [traj_data]}
+    camera: {model: pinhole_radtan, rate_hz: 4, encoding: jpeg, calibration: none, assumed_hfov_deg: 90,
+             view_hfov_deg: 80}
     normalization: {quantile: 0.95, scale_m: null}
+    context_stride: 5

@@ -37,6 +37,7 @@ class CameraDef:
     encoding: str
     calibration: str
     view_hfov_deg: float | None = None  # the 352x128 view's field of view (None: derived per camera)
+    assumed_hfov_deg: float | None = None  # calibration 'none': the pinhole field of view assumed
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class DatasetDef:
 
 USER_ID_MIN = 1000  # ids from here up are the users' (build specs, user registry files)
 ADAPTERS = ("ros1_bag", "ros2_mcap", "gnm_folder")
+CALIBRATION_SOURCES = ("per_instance", "file", "none")
 TOPIC_ROLES = ("image", "video", "odom", "gps", "control_mode", "plan")
 _DATASET_KEYS = {"id", "adapter", "embodiment", "topics", "camera", "normalization", "tf_frames", "context_stride"}
 
@@ -138,6 +140,11 @@ def _dataset(name: str, row, where: str) -> DatasetDef:
         raise RegistryError(f"{where}: dataset {name!r} has unknown topic role(s) {bad_roles} (known: {list(TOPIC_ROLES)})")
     if ds.tf_frames is not None and len(ds.tf_frames) != 2:
         raise RegistryError(f"{where}: dataset {name!r}: tf_frames must be [parent, child], got {list(ds.tf_frames)}")
+    if ds.camera is not None and ds.camera.calibration not in CALIBRATION_SOURCES:
+        raise RegistryError(f"{where}: dataset {name!r}: camera.calibration must be one of {list(CALIBRATION_SOURCES)}, "
+                            f"got {ds.camera.calibration!r}")
+    if ds.camera is not None and ds.camera.calibration == "none" and not ds.camera.assumed_hfov_deg:
+        raise RegistryError(f"{where}: dataset {name!r}: camera.calibration 'none' needs camera.assumed_hfov_deg")
     if ds.context_stride < 1:
         raise RegistryError(f"{where}: dataset {name!r}: context_stride must be >= 1, got {ds.context_stride}")
     return ds

@@ -3,6 +3,8 @@
 Output layout under OUT (all paths in the manifest are relative to OUT):
   scand/jackal_000.bag, scand/spot_000.bag   SCAND-layout ROS1 bags (JPEG pinhole cameras)
   sacson/sacson_000.bag                      SACSoN-layout ROS1 bag (JPEG dual fisheye)
+  gnm/jackal_traj_000/                       GNM processed layout (traj_data.pkl + 4 Hz JPEGs), only
+                                             when asked for (``--only gnm``)
   fleet/<robot>/<segment>/                   rosbag2 directories with MCAP (H.264 fisheye)
   calibration/<robot_instance>.json          per-instance camera calibration and mounting
   truth/<log>.*                              ground-truth sidecars (see :mod:`.truth`)
@@ -28,17 +30,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from pipeline.sample_data.gnm_writer import write_gnm_folder
 from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
 from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import make_scene
 from pipeline.atomic import write_json_atomic
 from pipeline.sample_data.truth import write_truth
 from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
+from pipeline.video.calibration import assumed_pinhole
 from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
 
 FLEET_SEGMENT_S = 30.0
 MIN_LOG_S = 20.0
 FLEET_ROBOTS = ("fleet-017", "fleet-042")
+GNM_RATE_HZ, GNM_ASSUMED_HFOV_DEG = 4.0, 90.0  # as schemas/datasets.yaml describes gnm_processed
+OPT_IN = ("gnm_processed",)  # made only when asked for by name (or folder)
 # Log start times (UTC ns): SCAND was recorded in autumn 2021 in Austin, the fleet in 2026.
 SCAND_T0_NS = 1_636_300_000_000_000_000
 FLEET_T0_NS = 1_780_000_000_000_000_000
@@ -54,12 +60,13 @@ class SampleDataConfig:
     workers: int = 0  # 0: one per CPU core
     jpeg_quality: int = 90
     datasets: tuple[str, ...] | None = None  # only these datasets' logs (None: all)
+    h264_bframes: int = 0  # fleet video B-frames (pyramid, open GOP) like a phone camera; 0: a robot's encoder
 
 
 @dataclass(frozen=True)
 class LogJob:
     spec: LogSpec
-    fmt: str  # "ros1_bag" | "ros2_mcap"
+    fmt: str  # "ros1_bag" | "ros2_mcap" | "gnm_folder"
     path: str  # relative to OUT
     topics: Topics
     calibration: dict
@@ -89,6 +96,11 @@ def instance_calibration(seed: int, dataset: str, robot_instance: str, scale: fl
                             -0.08 + jit(0.01), 0.02 + jit(0.005), jit(0.0005), jit(0.0005))
         height = 0.45 if dataset == "scand_jackal" else 0.70
         mount = CameraMount(0.20, 0.0, height + jit(0.01), jit(0.005), 0.15 + jit(0.02), jit(0.005))
+    elif dataset == "gnm_processed":
+        # What a GNM folder is taken to be (no calibration): pinhole, centred, level, looking ahead.
+        w, h = max(64, round(640 * scale)), max(48, round(480 * scale))
+        cam = assumed_pinhole(w, h, GNM_ASSUMED_HFOV_DEG).camera
+        mount = CameraMount(0.0, 0.0, 0.45, 0.0, 0.0, 0.0)
     elif dataset == "sacson":
         side = max(64, round(640 * scale))
         lens = lambda: OpenCVFisheye(side, side, side / 3.35 * (1 + jit(0.01)), side / 3.35 * (1 + jit(0.01)),  # noqa: E731
@@ -139,12 +151,23 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
             seed=(cfg.seed, 2, k), with_interventions=True,
             origin_lat_deg=37.7749, origin_lon_deg=-122.4194)
         jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
-    if cfg.datasets is not None:
-        unknown = set(cfg.datasets) - {j.spec.dataset for j in jobs}
-        if unknown:
-            raise ValueError(f"no sample logs for dataset(s) {', '.join(sorted(unknown))}")
-        jobs = [j for j in jobs if j.spec.dataset in cfg.datasets]
-    return jobs
+    period_ns = int(1e9 / GNM_RATE_HZ)
+    gnm = LogSpec(
+        name="jackal_traj_000", dataset="gnm_processed", embodiment="jackal", robot_instance="gnm-01",
+        duration_s=bag_s, t0_ns=-period_ns // 2,  # frame i at exactly i / 4 Hz, as the layout times it
+        camera=SensorSpec("images", GNM_RATE_HZ, stamp_jitter_ms=0.0, latency_ms=0.0, latency_jitter_ms=0.0),
+        odom=SensorSpec("traj_data", GNM_RATE_HZ, stamp_jitter_ms=0.0, latency_ms=0.0, latency_jitter_ms=0.0),
+        seed=(cfg.seed, 3, 0))
+    jobs.append(LogJob(gnm, "gnm_folder", "gnm/jackal_traj_000", Topics("images", "traj_data"),
+                       cal("gnm_processed", "gnm-01")))
+    if cfg.datasets is None:
+        return [j for j in jobs if j.spec.dataset not in OPT_IN]
+    # A name matches a dataset or the folder its logs are in (``scand``, ``gnm``).
+    wanted = set(cfg.datasets)
+    unknown = wanted - {j.spec.dataset for j in jobs} - {j.path.split("/")[0] for j in jobs}
+    if unknown:
+        raise ValueError(f"no sample logs for dataset(s) {', '.join(sorted(unknown))}")
+    return [j for j in jobs if j.spec.dataset in wanted or j.path.split("/")[0] in wanted]
 
 
 def _job_frames(job: LogJob) -> int:
@@ -165,7 +188,7 @@ def _posts_clear_of_path(posts, xs: np.ndarray, ys: np.ndarray, clearance_m: flo
     return tuple(p for p, d in zip(posts, dist) if d > p.radius_m + clearance_m)
 
 
-def run_job(out: str, job: LogJob, jpeg_quality: int) -> dict:
+def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0) -> dict:
     """Synthesise, render and write one log with its truth; returns its manifest entry."""
     out_dir = Path(out)
     truth = synthesize_log(job.spec)
@@ -182,8 +205,10 @@ def run_job(out: str, job: LogJob, jpeg_quality: int) -> dict:
     target.parent.mkdir(parents=True, exist_ok=True)
     if job.fmt == "ros1_bag":
         counts = write_ros1_bag(target, truth, renderer, job.topics, jpeg_quality)
+    elif job.fmt == "gnm_folder":
+        counts = write_gnm_folder(target, truth, renderer, jpeg_quality)
     else:
-        counts = write_fleet_mcap(target, truth, renderer, job.topics)
+        counts = write_fleet_mcap(target, truth, renderer, job.topics, h264_bframes=h264_bframes)
     truth_files = write_truth(out_dir / "truth", truth, job.calibration)
     return {"name": job.spec.name, "dataset": job.spec.dataset, "format": job.fmt, "path": job.path,
             "robot_instance": job.spec.robot_instance, "duration_s": job.spec.duration_s,
@@ -206,7 +231,7 @@ def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
     bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
     # "spawn": forking a process whose OpenCV/FFmpeg thread pools are running can deadlock the child.
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality): i for i in order}
+        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality, cfg.h264_bframes): i for i in order}
         for fut in as_completed(futures):
             i = futures[fut]
             entries[i] = fut.result()

@@ -17,12 +17,18 @@ Formats understood (``load_calibration`` picks one from the suffix and the top-l
 
 Intrinsics are in pixels with OpenCV's pixel-centre convention in every format. Every problem raises
 :class:`CalibrationError` naming the file and the missing or bad key.
+
+A dataset without calibration (``camera.calibration: none``, e.g. the GNM processed layout) gets
+:func:`assumed_pinhole`: a distortion-free pinhole of the frames' size with the dataset's
+``camera.assumed_hfov_deg``, principal point at the image centre, square pixels, level and
+looking straight ahead (no mount).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
@@ -46,7 +52,7 @@ class Calibration:
     camera: CameraModel
     mount: CameraMount | None
     path: str
-    format: str  # fleetdata_json | camera_info_yaml | kalibr_yaml | lens_profile_json
+    format: str  # fleetdata_json | camera_info_yaml | kalibr_yaml | lens_profile_json | assumed
 
     @property
     def calibration_hash(self) -> str:
@@ -54,6 +60,16 @@ class Calibration:
         text = json.dumps({"camera": self.camera.to_dict(),
                            "mount": None if self.mount is None else self.mount.to_dict()}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+def assumed_pinhole(width: int, height: int, hfov_deg: float) -> Calibration:
+    """The camera a dataset without calibration is taken to have, for frames of width x height px
+    (see the module docstring)."""
+    if not 0 < hfov_deg < 180:
+        raise CalibrationError(f"assumed pinhole: horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    camera = PinholeRadtan(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+    return Calibration(camera, None, f"assumed pinhole {width}x{height}, {hfov_deg:g} deg horizontal", "assumed")
 
 
 class _Doc:

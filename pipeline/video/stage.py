@@ -1,9 +1,10 @@
 """Video stage: one log and its episodes' timelines -> one frames table per episode, plus problems.
 
-Inputs: the log (ROS1 bag, rosbag2 directory or ``.mcap``), its dataset definition (image topic
+Inputs: the log (any container :func:`pipeline.logs.open_log` reads), its dataset definition (image topic
 candidates), ``(episode_id, TIMELINE table)`` pairs for the episodes cut from that log, the robot's
-calibration file (any format :func:`pipeline.video.calibration.load_calibration` reads), the target
-view (None: :func:`pipeline.video.view.default_view` of the camera, with the dataset's
+calibration file (any format :func:`pipeline.video.calibration.load_calibration` reads; a dataset
+with ``camera.calibration: none`` gets :func:`pipeline.video.calibration.assumed_pinhole` per frame
+size instead), the target view (None: :func:`pipeline.video.view.default_view` of the camera, with the dataset's
 ``camera.view_hfov_deg`` when set) and a :class:`MapCache`.
 
 Outputs: ``out_dir/frames/<episode_id>.parquet`` for every episode given (FRAMES schema, rows in
@@ -36,7 +37,7 @@ import pyarrow.parquet as pq
 
 from pipeline.atomic import temp_path, write_parquet_atomic
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.video.calibration import Calibration, CalibrationError, load_calibration
+from pipeline.video.calibration import Calibration, CalibrationError, assumed_pinhole, load_calibration
 from pipeline.logs import LogBroken, LogError, open_log
 from pipeline.logs.topics import pick_topics
 from pipeline.video.decode import iter_frames
@@ -254,14 +255,21 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
     source = source or log_path.name
     cache = cache if cache is not None else MapCache()
     started, misses_before = time.perf_counter(), cache.misses
+    assumed = dataset.camera is not None and dataset.camera.calibration == "none"
     try:
-        if calibration_path is None:
+        if assumed:
+            calibration = None  # made per frame size: see assumed_pinhole
+        elif calibration_path is None:
             raise CalibrationError(f"{source}: no calibration file given")
-        calibration = load_calibration(calibration_path)
+        else:
+            calibration = load_calibration(calibration_path)
     except CalibrationError as exc:
         return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
     if view is None:  # the dataset's pinned field of view, else one derived from this camera
-        view = default_view(calibration.camera, hfov_deg=dataset.camera.view_hfov_deg if dataset.camera else None)
+        pinned = dataset.camera.view_hfov_deg if dataset.camera else None
+        # An assumed pinhole's default view depends on its field of view only, not on the frame size.
+        camera = calibration.camera if calibration else assumed_pinhole(640, 480, dataset.camera.assumed_hfov_deg).camera
+        view = default_view(camera, hfov_deg=pinned)
     try:
         log = open_log(log_path, source, dataset)
     except LogError as exc:
@@ -273,7 +281,8 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
         eps = [_EpisodeFrames(ep_id, tl, out_dir / "frames" / f"{ep_id}.parquet", view) for ep_id, tl in episodes]
         try:
-            unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress)
+            unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress,
+                             dataset.camera.assumed_hfov_deg if assumed else None)
         except BaseException:
             for ep in eps:
                 ep.discard()
@@ -288,9 +297,11 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
                        _quarantine(source, rows), summary)
 
 
-def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration, view: TargetView,
-            cache: MapCache, jpeg_quality: int, source: str, progress: bool) -> list[Failure]:
-    """Decode the topic once, filling every episode's rows; returns the failures no tick uses."""
+def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration | None, view: TargetView,
+            cache: MapCache, jpeg_quality: int, source: str, progress: bool, assumed_hfov_deg: float | None
+            ) -> list[Failure]:
+    """Decode the topic once, filling every episode's rows; returns the failures no tick uses.
+    ``calibration`` None: the assumed pinhole of ``assumed_hfov_deg`` for each frame size."""
     rows = _Rows(eps)
     wanted = np.unique(rows.index)
     unused: list[Failure] = []
@@ -305,7 +316,8 @@ def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration
                 key = (plan_layout(item.layout), item.size)
                 if key not in plans:  # one lookup per frame size and layout, not per frame
                     try:
-                        plans[key] = cache.plan(calibration, view, item.size, key[0])
+                        plans[key] = cache.plan(calibration or assumed_pinhole(*item.size, assumed_hfov_deg), view,
+                                                item.size, key[0])
                     except CalibrationError as exc:
                         plans[key] = exc
                 plan = plans[key]
