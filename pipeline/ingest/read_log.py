@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog
 from pipeline.logs import LogBroken, LogError, open_log
-from pipeline.logs.messages import BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
+from pipeline.logs.messages import TF_TYPE, BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
 from pipeline.logs.topics import pick_topics
 from pipeline.problems import Problem
 from schemas.registry import DatasetDef
@@ -32,6 +32,9 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
     """Stream one log into a RawLog; raises LogError when it cannot be used at all."""
     with open_log(path, source, ds) as log:
         topics = pick_topics(log.topics, ds.topics, (*READ_ROLES, "plan"), ("image", "odom"), source)
+        if log.topics[topics["odom"]] == TF_TYPE and ds.tf_frames is None:
+            raise LogError("wrong_schema", f"{source}: odometry topic {topics['odom']} is tf; the dataset "
+                           f"{ds.name!r} must name the frame pair to read (tf_frames: [parent, child])")
         cols: dict[str, list] = {role: [] for role in READ_ROLES}
         bad: dict[str, list[BadMsg]] = {}
         problems: list[Problem] = []
