@@ -135,3 +135,17 @@ def test_no_stage_opens_a_log_but_the_log_layer():
     out = subprocess.run(["git", "grep", "-n", r"AnyReader\|make_reader", "--", "pipeline", "dags", "loaders"],
                          capture_output=True, text=True, check=False).stdout.splitlines()
     assert out and all(line.startswith("pipeline/logs/") for line in out), out
+
+
+def test_a_bare_mcap_reads_like_its_rosbag2_directory(sample_dir: Path, tmp_path: Path):
+    seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
+    bare = tmp_path / "bare.mcap"
+    bare.write_bytes(next(seg.glob("*.mcap")).read_bytes())
+    fleet = packaged_registry().datasets["fleet"]
+    a = read_raw_log(seg, fleet, seg.name, seg.parent.name, "")
+    b = read_raw_log(bare, fleet, bare.name, seg.parent.name, "")
+    assert a.topics == b.topics and a.stamp_source == b.stamp_source == "header"
+    for stream in ("odom", "frames", "gps", "control"):
+        for field in dataclasses.fields(getattr(a, stream)):
+            x, y = getattr(getattr(a, stream), field.name), getattr(getattr(b, stream), field.name)
+            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y, (stream, field.name)
