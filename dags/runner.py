@@ -3,8 +3,9 @@
 ``run_build`` fingerprints every source (content hashes, in parallel), expands the product's graph
 into content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster
 sized to the machine, or an existing scheduler by address), shows a progress bar per stage, and
-finally writes ``BUILD/manifest.json``. Completed tasks are skipped after verifying their
-checksums; a SIGKILLed build re-runs only what had not completed; failed tasks are reported with
+finally writes ``BUILD/manifest.json``, all under the build folder's lock (:mod:`dags.lock`): a
+second build into the same folder fails at once, naming the first one's pid. Completed tasks are
+skipped after verifying their checksums; a SIGKILLed build re-runs only what had not completed; failed tasks are reported with
 their input and their dependants are not run, while reductions go on with what succeeded.
 """
 
@@ -20,6 +21,7 @@ from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
 from dags.graph import PRODUCTS, STAGES, GraphBuilder
+from dags.lock import BuildLock
 from dags.manifest import prune_stale, write_manifest
 from dags.spec import SpecError, load_spec, resolve_sources
 from dags.stages import source_fingerprint
@@ -86,7 +88,13 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
             raise SpecError(f"stage {until!r} is not in product {prod.name!r} ({', '.join(prod.stages)})")
         prod = replace(prod, stages=prod.stages[: prod.stages.index(until) + 1])
     refs = resolve_sources(spec)
-    out.mkdir(parents=True, exist_ok=True)
+    with BuildLock(out):
+        return _run_locked(spec, prod, refs, out, scheduler, workers, progress, processes)
+
+
+def _run_locked(spec, prod, refs, out: Path, scheduler: str | None, workers: int | None, progress: bool,
+                processes: bool) -> BuildReport:
+    """The build, with ``out``'s lock held: no other build's temporary files can be live there."""
     remove_partial_files(out)
     client, cluster = _client(scheduler, workers, processes)
     dashboard = client.dashboard_link if scheduler else None

@@ -111,6 +111,7 @@ def _local_root(text: str) -> Path:
 def cmd_build(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
+    from dags.lock import BuildLocked
     from dags.runner import format_report, run_build
     from dags.spec import SpecError
 
@@ -118,7 +119,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     try:
         report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
                            product=args.product, progress=not args.quiet, until=args.until)
-    except SpecError as exc:
+    except (SpecError, BuildLocked) as exc:
         raise CliError(str(exc)) from exc
     if report.dashboard:
         print(f"dask dashboard: {report.dashboard}")
