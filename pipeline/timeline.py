@@ -124,7 +124,8 @@ def _clean_odometry(raw: RawLog, cfg: TimelineConfig, max_speed: float, max_yaw_
         n_back = int(np.sum(np.diff(st) < 0))
         order = piece[np.argsort(st, kind="stable")]
         st = o.stamp_ns[order]
-        dup = np.concatenate([[False], np.diff(st) == 0])
+        dup = np.zeros(len(st), bool)  # also right for an empty piece (all odometry non-finite)
+        dup[1:] = np.diff(st) == 0
         if n_back:
             problems.append(Problem("stamp_order", f"{raw.source}: {n_back} odometry message(s) out of stamp order,"
                                     " re-sorted", int(st[0]), int(st[-1])))

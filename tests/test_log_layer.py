@@ -149,3 +149,43 @@ def test_a_bare_mcap_reads_like_its_rosbag2_directory(sample_dir: Path, tmp_path
         for field in dataclasses.fields(getattr(a, stream)):
             x, y = getattr(getattr(a, stream), field.name), getattr(getattr(b, stream), field.name)
             assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y, (stream, field.name)
+
+
+def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path: Path):
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
+    from pipeline.sample_data.messages import ros2_typestore
+
+    seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
+    dst = tmp_path / "far_future"
+    store = ros2_typestore()
+    with Reader(seg) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=store) for c in reader.connections}
+        odom = 0
+        for c, t, raw in reader.messages():
+            odom += c.topic == "/odom"
+            writer.write(conns[c.id], 2 ** 64 - 5 if c.topic == "/odom" and odom == 500 else t, raw)
+    fleet = packaged_registry().datasets["fleet"]
+    clean = read_raw_log(seg, fleet, seg.name, seg.parent.name, "")
+    raw = read_raw_log(dst, fleet, dst.name, seg.parent.name, "")
+    assert len(raw.odom.stamp_ns) == len(clean.odom.stamp_ns) - 1
+    (problem,) = raw.problems
+    assert problem.reason == "unreadable" and "outside the int64" in problem.detail and dst.name in problem.detail
+
+
+def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):
+    from pipeline.ingest.stage import SourceRef, ingest_log
+    from tests.faults import rewrite_ros1
+
+    def nan(topic, recv, msg):
+        if topic == ODOM:
+            msg.pose.pose.position.x = float("nan")
+        return [(recv, msg)]
+
+    bag = tmp_path / "nan.bag"
+    rewrite_ros1(sample_dir / JACKAL, bag, nan)
+    registry = packaged_registry()
+    result = ingest_log(SourceRef(bag, "nan.bag", "scand_jackal", "jackal-01", sample_dir / "calibration/jackal-01.json"),
+                        registry.datasets, registry.embodiments)
+    assert result.episodes.num_rows == 0
+    assert [r["reason"] for r in result.quarantine.to_pylist()] == ["nan_pose"]

@@ -204,7 +204,7 @@ def test_stream_starting_before_a_keyframe_loses_only_the_frames_before_it(clean
     assert lost and {r["tick"] for r in rows} == _ticks_with_frames(timeline) - lost
     assert all(r["jpeg"] == clean["by_stamp"][r["t_ns"] + r["frame_offset_ns"]] for r in rows)
     (problem,) = result.problems
-    assert problem.reason == "corrupt_frame" and "first keyframe" in problem.detail
+    assert problem.reason == "no_keyframe_yet" and "first keyframe" in problem.detail
     assert f"source frames 0..{first_key - 1}" in problem.detail and late.name in problem.detail
 
 
@@ -326,8 +326,11 @@ def test_several_episodes_of_one_log(clean, logs, tmp_path: Path):
 def test_unusable_inputs_give_empty_frames_and_one_problem_per_episode(clean, logs, tmp_path: Path):
     fleet = logs["fleet"]
     (ep_id, _), = clean["episodes"]
+    garbage = tmp_path / "garbage.json"
+    garbage.write_bytes(b'{"camera": {"model": "opencv_fisheye", \xff\xfe')
     cases = {
         "missing_calibration": fleet.video(tmp_path / "a", clean["episodes"], calibration_path=tmp_path / "nope.json"),
+        "bad_calibration": fleet.video(tmp_path / "d", clean["episodes"], calibration_path=garbage),
         "missing_topic": undistort_log(fleet.path, dataclasses.replace(DATASETS["fleet"], topics={"video": ("/nope",)}),
                                        clean["episodes"], fleet.calibration, None, tmp_path / "b"),
     }

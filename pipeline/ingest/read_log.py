@@ -26,6 +26,7 @@ from pipeline.problems import Problem
 from schemas.registry import DatasetDef
 
 READ_ROLES = ("image", "odom", "gps", "control_mode")
+NS_LIMIT = 2 ** 63  # stamps are int64 ns (up to the year 2262); a larger one is a damaged record
 
 
 def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, source_sha256: str) -> RawLog:
@@ -40,6 +41,9 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
         problems: list[Problem] = []
         try:
             for role, rec in log.read({r: t for r, t in topics.items() if r in READ_ROLES}, tf_frames=ds.tf_frames):
+                if not isinstance(rec, BadMsg) and not (0 <= rec.recv_ns < NS_LIMIT and 0 <= rec.header_ns < NS_LIMIT):
+                    rec = BadMsg(role, -1, rec.recv_ns, f"a message of {topics[role]} has a stamp outside the int64 "
+                                 f"ns range (header {rec.header_ns}, receive {rec.recv_ns})")
                 if isinstance(rec, BadMsg):
                     bad.setdefault(role, []).append(rec)
                 elif isinstance(rec, ImageMsg):
@@ -53,8 +57,9 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
         except LogBroken as exc:
             problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it", exc.after_recv_ns, None))
     for role, msgs in bad.items():
+        span = [m.recv_ns for m in msgs if 0 <= m.recv_ns < NS_LIMIT] or [None]
         problems.append(Problem("unreadable", f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: "
-                                f"{msgs[0].cause}", msgs[0].recv_ns, msgs[-1].recv_ns))
+                                f"{msgs[0].cause}", span[0], span[-1]))
     return _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems)
 
 

@@ -66,9 +66,17 @@ def split_of(ep_id: str, cfg: SplitConfig) -> str:
     return "test" if u < cfg.test else "val" if u < cfg.test + cfg.val else "train"
 
 
-def calibration_id(path: Path) -> str:
-    """Hash of the calibration's canonical JSON (key order and whitespace do not matter)."""
-    return hashlib.sha256(json.dumps(json.loads(path.read_text()), sort_keys=True).encode()).hexdigest()
+def calibration_id(path: Path, source: str) -> str:
+    """Hash of a calibration file: of its canonical JSON (key order and whitespace do not matter)
+    when it is JSON, else of its bytes (YAML formats). LogError('bad_calibration') when unreadable."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogError("bad_calibration", f"{source}: cannot read calibration {path}: {exc}") from exc
+    try:
+        return hashlib.sha256(json.dumps(json.loads(data), sort_keys=True).encode()).hexdigest()
+    except (ValueError, RecursionError):  # not JSON: the YAML formats the video stage also reads
+        return hashlib.sha256(data).hexdigest()
 
 
 def _quarantine(ref: SourceRef, problems: list[Problem]) -> pa.Table:
@@ -100,7 +108,7 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
             if ref.calibration is None or not ref.calibration.is_file():
                 raise LogError("missing_calibration", f"{ref.source}: no calibration for robot "
                                   f"{ref.robot_instance!r} (looked for {ref.calibration})")
-            cal_id = calibration_id(ref.calibration)
+            cal_id = calibration_id(ref.calibration, ref.source)
         digest = tree_sha256(ref.path)
         raw = read_raw_log(ref.path, ds, ref.source, ref.robot_instance, digest)
     except LogError as err:

@@ -264,7 +264,9 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
         else:
             calibration = load_calibration(calibration_path)
     except CalibrationError as exc:
-        return _whole_log_lost(source, episodes, out_dir, "missing_calibration", f"{source}: {exc}", None)
+        reason = "bad_calibration" if calibration_path is not None and Path(calibration_path).exists() \
+            else "missing_calibration"
+        return _whole_log_lost(source, episodes, out_dir, reason, f"{source}: {exc}", None)
     if view is None:  # the dataset's pinned field of view, else one derived from this camera
         pinned = dataset.camera.view_hfov_deg if dataset.camera else None
         # An assumed pinhole's default view depends on its field of view only, not on the frame size.
@@ -322,7 +324,7 @@ def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration
                         plans[key] = exc
                 plan = plans[key]
                 if isinstance(plan, CalibrationError):
-                    item = Failure(item.index, item.stamp_ns, "missing_calibration", str(plan))
+                    item = Failure(item.index, item.stamp_ns, "bad_calibration", str(plan))
                 else:
                     jpeg = encode_jpeg(render_view(plan, item), jpeg_quality)
                     for e, r in targets:
