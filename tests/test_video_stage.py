@@ -251,22 +251,26 @@ def test_bad_jpegs_lose_only_their_ticks(logs, tmp_path: Path):
     clean = jackal.video(tmp_path / "clean", episodes)
 
     def edit(i, msg):
-        if i in (30, 60):
+        if i in (30, 45, 60):
             data = bytes(msg.data)
-            data = data[: len(data) // 2] if i == 30 else b"not an image at all"
+            if i == 45:  # a stray marker in the entropy data: libjpeg decodes it with a warning (and garbage)
+                mid = len(data) // 2
+                data = data[:mid] + b"\xff\xd5" + data[mid + 2:]
+            data = data[: len(data) // 2] if i == 30 else b"not an image at all" if i == 60 else data
             msg = dataclasses.replace(msg, data=np.frombuffer(data, np.uint8))
         return msg
 
     broken = tmp_path / "broken.bag"
     rewrite_images(jackal.path, broken, edit)
     result = jackal.video(tmp_path / "out", episodes, path=broken)
-    lost = _ticks_with_frames(timeline, 30, 31) | _ticks_with_frames(timeline, 60, 61)
+    lost = set().union(*(_ticks_with_frames(timeline, i, i + 1) for i in (30, 45, 60)))
     rows = _rows(result, ep_id)
     assert lost and {r["tick"] for r in rows} == _ticks_with_frames(timeline) - lost
     clean_rows = {r["tick"]: r["jpeg"] for r in _rows(clean, ep_id)}
     assert all(r["jpeg"] == clean_rows[r["tick"]] for r in rows)
-    assert [p.reason for p in result.problems] == ["corrupt_frame", "corrupt_frame"]
-    assert "truncated JPEG" in result.problems[0].detail and "neither JPEG nor PNG" in result.problems[1].detail
+    assert [p.reason for p in result.problems] == ["corrupt_frame"] * 3
+    assert "truncated JPEG" in result.problems[0].detail and "not decode cleanly" in result.problems[1].detail
+    assert "neither JPEG nor PNG" in result.problems[2].detail
 
 
 def test_a_bag_damaged_part_way_keeps_the_frames_before_the_damage(logs, tmp_path: Path):

@@ -8,7 +8,8 @@ message's position on the topic in file order: the same count as TIMELINE.frame_
 Message kinds (the log layer's image table, :mod:`pipeline.logs.messages`):
 - video (``foxglove_msgs/msg/CompressedVideo``, h264 / h265, one access unit per message): one
   :class:`~pipeline.video.codec.VideoDecoder` for the whole stream, ``yuv420`` planes;
-- compressed stills (JPEG or PNG, kind read from the bytes): ``bgr``;
+- compressed stills (JPEG or PNG, kind read from the bytes; JPEG decoded strictly: a frame libjpeg
+  warns about is corrupt): ``bgr``;
 - raw ``sensor_msgs/msg/Image``: :func:`pipeline.video.raw_image.decode_raw`.
 
 Only indices in ``wanted`` are decoded for still images; video must decode every packet (each frame
@@ -24,6 +25,7 @@ from collections.abc import Iterator
 
 import cv2
 import numpy as np
+import simplejpeg
 from tqdm import tqdm
 
 from pipeline.logs import LogBroken, LogReader
@@ -46,9 +48,17 @@ def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
         return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: neither JPEG nor PNG data")
     if not complete:
         return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: truncated {kind} (no end marker)")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: {kind} does not decode")
+    if kind == "JPEG":
+        # Strict: libjpeg's warnings (corrupt entropy data it papers over) fail the frame; the
+        # pixels of a clean JPEG are cv2.imdecode's (both libjpeg-turbo, same IDCT and upsampling).
+        try:
+            image = simplejpeg.decode_jpeg(data, colorspace="BGR", strict=True)
+        except ValueError as exc:
+            return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: JPEG does not decode cleanly ({exc})")
+    else:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: PNG does not decode")
     return Decoded(index, stamp_ns, "bgr", (image.shape[1], image.shape[0]), (image,))
 
 
