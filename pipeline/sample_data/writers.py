@@ -3,11 +3,15 @@
 - ROS1 bags (SCAND / SACSoN layouts) with ``rosbags.rosbag1.Writer``: JPEG
   ``sensor_msgs/CompressedImage`` and ``nav_msgs/Odometry``.
 - Fleet segments as rosbag2 directories with MCAP storage (CDR), via ``rosbags.rosbag2.Writer``:
-  H.264 ``foxglove_msgs/CompressedVideo`` (Annex B, one access unit per message, no B-frames),
-  ``nav_msgs/Odometry``, ``sensor_msgs/NavSatFix``, ``fleet_msgs/ControlMode``, ``nav_msgs/Path``.
+  H.264 ``foxglove_msgs/CompressedVideo`` (Annex B, one access unit per message; no B-frames, like
+  a robot's encoder, or ``bframes`` B-frames in a B-pyramid with open GOPs, like a phone or action
+  camera), ``nav_msgs/Odometry``, ``sensor_msgs/NavSatFix``, ``fleet_msgs/ControlMode``,
+  ``nav_msgs/Path``.
 
 Messages are written in receive-time order (the bag record time); header stamps carry the true
-capture times. Every file is written under a temporary name and renamed when complete.
+capture times. With B-frames, video messages come in decode order, so their stamps (each the
+capture time of the picture it holds) are not monotone. Every file is written under a temporary
+name and renamed when complete.
 """
 
 from __future__ import annotations
@@ -101,22 +105,64 @@ def write_ros1_bag(path: Path, truth: LogTruth, renderer: Renderer, topics: Topi
     return counts
 
 
-def h264_encoder(width: int, height: int, rate_hz: int = 20) -> av.VideoCodecContext:
-    """libx264 set up like a robot's low-latency encoder: no B-frames, fixed GOP, inline SPS/PPS."""
+def h264_encoder(width: int, height: int, rate_hz: int = 20, bframes: int = 0) -> av.VideoCodecContext:
+    """libx264 with a fixed GOP and inline SPS/PPS. ``bframes`` 0: like a robot's low-latency
+    encoder (no B-frames, one packet per frame at once); else like a phone or action camera:
+    always ``bframes`` B-frames between references, in a B-pyramid, open GOPs, and packets that
+    come out in decode order after the encoder's lookahead delay."""
     ctx = av.CodecContext.create("libx264", "w")
     ctx.width, ctx.height = width, height
     ctx.pix_fmt = "yuv420p"
     ctx.time_base = Fraction(1, rate_hz)
     ctx.framerate = Fraction(rate_hz, 1)
     ctx.thread_count = 1  # parallelism comes from one process per log; one thread keeps it simple
-    ctx.options = {"preset": "veryfast", "tune": "zerolatency", "crf": "23",
-                   "x264-params": f"keyint={H264_GOP}:min-keyint={H264_GOP}:scenecut=0:bframes=0:repeat-headers=1"}
+    gop = f"keyint={H264_GOP}:min-keyint={H264_GOP}:scenecut=0"
+    if bframes:
+        ctx.options = {"preset": "veryfast", "crf": "23",
+                       "x264-params": f"{gop}:bframes={bframes}:b-adapt=0:b-pyramid=normal:open-gop=1:repeat-headers=1"}
+    else:
+        ctx.options = {"preset": "veryfast", "tune": "zerolatency", "crf": "23",
+                       "x264-params": f"{gop}:bframes=0:repeat-headers=1"}
     return ctx
 
 
+def _write_video(writer: Ros2Writer, conn, store, encoder: av.VideoCodecContext, truth: LogTruth,
+                 renderer: Renderer, i: int, recv_ns: int) -> int:
+    """Encode camera frame ``i`` (pts ``i``; the encoder drained after the last frame) and write the
+    packets that came out, in decode order, each stamped with its own frame's capture time and
+    received at ``recv_ns``; returns how many."""
+    image = _render(truth, renderer, int(truth.camera.stamp_ns[i]))
+    frame = av.VideoFrame.from_ndarray(image, format="bgr24").reformat(format="yuv420p")
+    frame.pts = i
+    packets = encoder.encode(frame)
+    if i == len(truth.camera.stamp_ns) - 1:
+        packets += encoder.encode(None)
+    for packet in packets:
+        msg = m.compressed_video(store, int(truth.camera.stamp_ns[packet.pts]), "camera_front", bytes(packet))
+        writer.write(conn, recv_ns, store.serialize_cdr(msg, m.COMPRESSED_VIDEO))
+    return len(packets)
+
+
+def _fleet_msg(store, truth: LogTruth, rank: int, i: int) -> tuple[object, str]:
+    """Message ``i`` of a fleet topic other than the video: rank 1 odometry, 2 GPS, 3 control mode, 4 plan."""
+    if rank == 1:
+        return _odom_msg(store, truth, i), m.ODOMETRY
+    if rank == 2:
+        return m.nav_sat_fix(store, int(truth.gps.stamp_ns[i]), i, truth.gps_lat_deg[i], truth.gps_lon_deg[i],
+                             truth.gps_status[i], GPS_SIGMA_M), m.NAV_SAT_FIX
+    if rank == 3:
+        return m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
+    p = truth.plans[i]
+    return m.path(store, p.stamp_ns, p.t_ns, p.x_m, p.y_m, p.yaw_rad), m.PATH
+
+
 def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: Topics,
-                     on_frame: Callable[[], None] | None = None) -> dict[str, int]:
-    """Write a fleet segment as a rosbag2 directory with one MCAP file; returns counts per topic."""
+                     on_frame: Callable[[], None] | None = None, h264_bframes: int = 0) -> dict[str, int]:
+    """Write a fleet segment as a rosbag2 directory with one MCAP file; returns counts per topic.
+
+    Video: one message per encoder packet, in decode order, stamped with the capture time of the
+    frame it holds and received when the frame whose encoding released it arrived (so never before
+    its own frame's receive time); ``h264_bframes`` as in :func:`h264_encoder`."""
     store = m.ros2_typestore()
     staging = path.parent / f".{path.name}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
@@ -124,7 +170,7 @@ def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: To
     # rosbags names the .mcap after its directory, so stage under the final name.
     tmp = staging / path.name
     cam = renderer.camera
-    encoder = h264_encoder(cam.width, cam.height, int(round(truth.spec.camera.rate_hz)))
+    encoder = h264_encoder(cam.width, cam.height, int(round(truth.spec.camera.rate_hz)), h264_bframes)
     counts = dict.fromkeys([topics.image, topics.odom, topics.gps, topics.control_mode, topics.plan], 0)
     plan_recv = np.maximum.accumulate(np.array([p.stamp_ns + 15_000_000 for p in truth.plans], dtype=np.int64))
     writer = Ros2Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
@@ -138,28 +184,13 @@ def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: To
         streams = (truth.camera.recv_ns, truth.odom.recv_ns, truth.gps.recv_ns, truth.control.recv_ns, plan_recv)
         for recv_ns, rank, i in _events(*streams):
             if rank == 0:
-                stamp = int(truth.camera.stamp_ns[i])
-                frame = av.VideoFrame.from_ndarray(_render(truth, renderer, stamp), format="bgr24")
-                frame = frame.reformat(format="yuv420p")
-                frame.pts = i
-                packets = encoder.encode(frame)
-                if len(packets) != 1:
-                    raise RuntimeError(f"encoder returned {len(packets)} packets for one frame")
-                msg, msgtype = m.compressed_video(store, stamp, "camera_front", bytes(packets[0])), m.COMPRESSED_VIDEO
+                counts[topics.image] += _write_video(writer, conns[0], store, encoder, truth, renderer, i, recv_ns)
                 if on_frame:
                     on_frame()
-            elif rank == 1:
-                msg, msgtype = _odom_msg(store, truth, i), m.ODOMETRY
-            elif rank == 2:
-                msg, msgtype = m.nav_sat_fix(store, int(truth.gps.stamp_ns[i]), i, truth.gps_lat_deg[i],
-                                             truth.gps_lon_deg[i], truth.gps_status[i], GPS_SIGMA_M), m.NAV_SAT_FIX
-            elif rank == 3:
-                msg, msgtype = m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
             else:
-                p = truth.plans[i]
-                msg, msgtype = m.path(store, p.stamp_ns, p.t_ns, p.x_m, p.y_m, p.yaw_rad), m.PATH
-            writer.write(conns[rank], recv_ns, store.serialize_cdr(msg, msgtype))
-            counts[conns[rank].topic] += 1
+                msg, msgtype = _fleet_msg(store, truth, rank, i)
+                writer.write(conns[rank], recv_ns, store.serialize_cdr(msg, msgtype))
+                counts[conns[rank].topic] += 1
     _replace_atomically(tmp, path)
     staging.rmdir()
     return counts

@@ -1,9 +1,14 @@
 """H.264 / H.265 access units in, pictures out: one libavcodec decoder per stream.
 
 Input: one access unit per :meth:`VideoDecoder.send` (Annex B), in decode (file) order, each with
-its message index and stamp. Output: :class:`~pipeline.video.pictures.Decoded` (``yuv420`` planes,
-views into the decoder's frame, no copy) or :class:`~pipeline.video.pictures.Failure`, in
-increasing index order.
+its message index and stamp (the presentation time of the picture it holds). Output, one result
+per index sent or skipped, in increasing index order: :class:`~pipeline.video.pictures.Decoded`
+(``yuv420`` planes, views into the decoder's frame, no copy) or
+:class:`~pipeline.video.pictures.Failure`.
+
+Streams may reorder (B-frames, B-pyramids, open GOPs): libavcodec returns pictures in
+presentation order, each carrying the pts of its packet, which is its message index; the decoder
+holds finished pictures until every lower index has its result.
 """
 
 from __future__ import annotations
@@ -16,7 +21,20 @@ import numpy as np
 from pipeline.video.pictures import Decoded, Failure
 from pipeline.video.undistort import yuv_to_bgr_matrix
 
-VIDEO_CODECS = {"h264": "h264", "avc": "h264", "h265": "hevc", "hevc": "hevc"}
+# x264 and x265 allow at most 16 consecutive B-frames, and the B-frames an anchor picture precedes
+# in presentation come right after it in decode order: a reordering decoder returns a picture
+# before any picture sent more than 16 packets after it.
+MAX_B_FRAMES = 16
+NO_KEYFRAME = ("no_keyframe_yet", "before the stream's first keyframe")
+FIRST_LEADING = ("no_keyframe_yet", "leading picture of the stream's first keyframe (references frames from "
+                 "before the stream starts)")
+
+Taint = tuple[str, str]  # (reason, cause) shared by the frames from here to the next keyframe
+
+
+def _unkeyed(taint: Taint | None) -> bool:
+    """Whether a taint says the stream has not reached its first keyframe (expected, not damage)."""
+    return taint is not None and taint[0] == NO_KEYFRAME[0]
 
 
 def plane_view(plane) -> np.ndarray:
@@ -34,7 +52,16 @@ def open_decoder(codec: str, threads: int = 0) -> av.VideoCodecContext:
 
 class VideoDecoder:
     """One H.264/H.265 stream: packets in, Decoded / Failure out in increasing index order (see the
-    module docstring). Pictures are judged in decode order, so damage taints the frames after it."""
+    module docstring).
+
+    Verdicts follow decode (index) order: frames before the first keyframe are ``no_keyframe_yet``;
+    a damaged or missing picture is ``corrupt_frame`` and taints every later index up to the next
+    keyframe. A keyframe's leading pictures (decoded after it, presented before it: stamp earlier)
+    may reference what preceded it, so they share the verdict of the frames before that keyframe;
+    nothing references them, so losing one taints nothing else. A picture counts as missing only
+    once it can no longer come: a later index came out of a decoder that does not reorder, or one
+    more than ``MAX_B_FRAMES`` later out of one that does, or the stream ended. Finished pictures
+    wait at most that long for a missing lower index."""
 
     def __init__(self, codec: str, threads: int = 0):
         self.ctx = open_decoder(codec, threads)
@@ -43,8 +70,8 @@ class VideoDecoder:
         self._skipped: dict[int, str] = {}  # index -> why it never reached the decoder
         self._ready: dict[int, av.VideoFrame] = {}  # pictures out of the decoder, waiting for earlier indices
         self._newest = -1  # highest index the decoder has returned a picture for
-        self._seen_keyframe = False
-        self._taint: str | None = None  # why the frames from here to the next keyframe are unusable
+        self._taint: Taint | None = NO_KEYFRAME  # why the frames from here to the next keyframe are unusable
+        self._key: tuple[int, Taint | None] | None = None  # latest keyframe's stamp and the taint before it
         self._matrices: dict[tuple[int, int], np.ndarray] = {}
 
     def send(self, index: int, stamp_ns: int, data: bytes) -> list[Decoded | Failure]:
@@ -71,50 +98,67 @@ class VideoDecoder:
         try:
             frames = self.ctx.decode(None)
         except av.FFmpegError:
-            frames = []
+            frames = []  # what did not come out by now is lost
         return self._collect(frames, final=True)
 
     def _collect(self, frames, final: bool) -> list[Decoded | Failure]:
         for frame in frames:
-            if frame.pts in self._stamps:
+            if frame.pts in self._stamps:  # else its index was already given up as lost
                 self._ready[frame.pts] = frame
                 self._newest = max(self._newest, int(frame.pts))
+        # ctx.has_b_frames is a bool in PyAV; reorder_depth is libavcodec's count, read after each
+        # packet because the decoder raises it when a stream turns out to reorder more.
+        horizon = self._newest - (MAX_B_FRAMES if self.ctx.reorder_depth else 0)
         out: list[Decoded | Failure] = []
-        window = self.ctx.has_b_frames  # how far the decoder may reorder pictures
         while self._pending:
             index = self._pending[0]
             if index in self._ready:
-                out.append(self._judge(self._ready.pop(index), self._stamps[index]))
-            elif index in self._skipped or final or index < self._newest - window:
-                out.append(self._lost(index, self._stamps[index], self._skipped.pop(index, None)))
+                out.append(self._judge(index, self._ready.pop(index)))
+            elif index in self._skipped or final or index < horizon:
+                out.append(self._lost(index, self._skipped.pop(index, None)))
             else:
                 break  # its picture may still come
             self._pending.popleft()
             del self._stamps[index]
         return out
 
-    def _lost(self, index: int, stamp_ns: int, cause: str | None) -> Failure:
-        if not self._seen_keyframe:
-            return Failure(index, stamp_ns, "corrupt_frame", "before the stream's first keyframe")
-        self._taint = f"later frames reference frame {index}, which did not decode, up to the next keyframe"
-        return Failure(index, stamp_ns, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)")
+    def _before(self, index: int) -> tuple[bool, Taint | None]:
+        """Whether ``index`` (decoded after the latest keyframe) is one of its leading pictures, and the
+        taint it inherits: for a leading picture, the one in force before that keyframe."""
+        if self._key is None or self._stamps[index] >= self._key[0]:
+            return False, self._taint
+        return True, FIRST_LEADING if self._key[1] == NO_KEYFRAME else self._key[1]
 
-    def _judge(self, frame: av.VideoFrame, stamp_ns: int) -> Decoded | Failure:
-        index = int(frame.pts)
-        if frame.key_frame and not frame.is_corrupt:
-            self._seen_keyframe, self._taint = True, None
-        if frame.is_corrupt and self._seen_keyframe:
-            self._taint = f"later frames reference frame {index}, which was damaged, up to the next keyframe"
-            return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: decoder reported a damaged picture")
-        if not self._seen_keyframe:
-            return Failure(index, stamp_ns, "corrupt_frame", "before the stream's first keyframe")
-        if self._taint is not None:
-            return Failure(index, stamp_ns, "corrupt_frame", self._taint)
+    def _lost(self, index: int, cause: str | None) -> Failure:
+        stamp = self._stamps[index]
+        leading, before = self._before(index)
+        if _unkeyed(before):
+            return Failure(index, stamp, *before)
+        if not leading:
+            self._taint = ("corrupt_frame", f"later frames reference frame {index}, which did not decode, "
+                           "up to the next keyframe")
+        return Failure(index, stamp, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)")
+
+    def _judge(self, index: int, frame: av.VideoFrame) -> Decoded | Failure:
+        stamp = self._stamps[index]
+        leading, before = self._before(index)
+        if frame.key_frame and not frame.is_corrupt and not leading:
+            self._key, self._taint, before = (stamp, self._taint), None, None
+        if frame.is_corrupt and not _unkeyed(before):
+            if not leading:
+                self._taint = ("corrupt_frame", f"later frames reference frame {index}, which was damaged, "
+                               "up to the next keyframe")
+            return Failure(index, stamp, "corrupt_frame", f"frame {index}: decoder reported a damaged picture")
+        if before is not None:
+            return Failure(index, stamp, *before)
+        return self._decoded(index, stamp, frame)
+
+    def _decoded(self, index: int, stamp: int, frame: av.VideoFrame) -> Decoded:
         if frame.format.name not in ("yuv420p", "yuvj420p"):
             frame = frame.reformat(format="yuv420p")
         full = frame.format.name == "yuvj420p" or int(frame.color_range) == 2
         key = (int(frame.colorspace), 2 if full else 1)
         if key not in self._matrices:
             self._matrices[key] = yuv_to_bgr_matrix(*key)
-        return Decoded(index, stamp_ns, "yuv420", (frame.width, frame.height),
+        return Decoded(index, stamp, "yuv420", (frame.width, frame.height),
                        tuple(plane_view(p) for p in frame.planes[:3]), self._matrices[key], full)
