@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+import av
 import cv2
 import numpy as np
 import simplejpeg
@@ -102,9 +103,14 @@ def iter_frames(log: LogReader, topic: str, wanted: np.ndarray, progress: bool =
         raise error
 
 
+def _decodable(encoding: str) -> bool:
+    """A video format with a decoder in this FFmpeg build (an FFmpeg without HEVC exists)."""
+    return encoding in VIDEO_FORMATS and VIDEO_FORMATS[encoding] in av.codecs_available
+
+
 def _video_for(msg: ImageMsg, video: VideoDecoder | None) -> VideoDecoder | None:
     """The stream's decoder, made at its first packet in a format a decoder reads."""
-    if video is None and msg.kind == "video" and msg.encoding in VIDEO_FORMATS:
+    if video is None and msg.kind == "video" and _decodable(msg.encoding):
         return VideoDecoder(VIDEO_FORMATS[msg.encoding])
     return video
 
@@ -115,7 +121,8 @@ def _decode(msg: ImageMsg, video: VideoDecoder | None) -> list[Decoded | Failure
         return [decode_still(msg.index, stamp, msg.data)]
     if msg.kind == "raw":
         return [decode_raw(msg.index, stamp, msg.data)]
-    if msg.encoding not in VIDEO_FORMATS:
+    if video is None or not _decodable(msg.encoding):
+        supported = sorted(f for f in VIDEO_FORMATS if _decodable(f))
         return _unusable(video, msg.index, stamp, "unsupported_encoding", f"video format {msg.encoding!r} is not "
-                         f"supported (supported: {sorted(VIDEO_FORMATS)})")
+                         f"supported here (supported: {supported})")
     return video.send(msg.index, stamp, msg.data)
