@@ -6,7 +6,8 @@
 |---|---|
 | ROS 1 ``.bag`` | :class:`~pipeline.logs.rosbags_log.RosbagsLog` (rosbags) |
 | rosbag2 directory (``metadata.yaml`` + ``.mcap`` / ``.db3``) | ``RosbagsLog`` |
-| bare ``.mcap`` (ROS 2 ``ros2msg`` schemas) | ``RosbagsLog`` |
+| bare ``.mcap``, every channel ROS 2 (``cdr`` with ``ros2msg`` / ``ros2idl`` schemas) | ``RosbagsLog`` |
+| bare ``.mcap`` otherwise (Foxglove schemas in ``json`` / ``protobuf``, maybe beside ``cdr``) | :class:`~pipeline.logs.mcap_log.McapLog` (mcap) |
 | GNM processed folder (``traj_data.pkl`` + numbered JPEGs) | :class:`~pipeline.logs.gnm_log.GnmLog` |
 
 Topics are picked with :func:`~pipeline.logs.topics.pick_topics`; message types, records and the
@@ -22,6 +23,7 @@ from pathlib import Path
 
 from pipeline.logs.errors import LogBroken, LogError
 from pipeline.logs.gnm_log import GnmLog
+from pipeline.logs.mcap_log import McapLog
 from pipeline.logs.reader import LogReader
 from pipeline.logs.rosbags_log import RosbagsLog
 from schemas.registry import DatasetDef
@@ -39,4 +41,9 @@ def open_log(path: str | Path, source: str, dataset: DatasetDef) -> LogReader:
         raise LogError("unreadable", f"{source}: {path} does not exist")
     if dataset.adapter == "gnm_folder" or (path.is_dir() and (path / "traj_data.pkl").exists()):
         return GnmLog(path, source, dataset.camera.rate_hz if dataset.camera else 0.0)
+    if path.is_file() and path.suffix == ".mcap":
+        log = McapLog(path, source)  # reads only the summary where there is one
+        if not log.all_ros2:
+            return log
+        log.close()
     return RosbagsLog(path, source)

@@ -1,12 +1,14 @@
 """The one table of message types the pipeline reads, and the typed records the log layer yields.
 
-Roles and the message types each accepts (ROS 2 spelling; ROS 1 bags report the same names):
+Roles and the message types each accepts (ROS 2 spelling; ROS 1 bags report the same names;
+``foxglove.*``: Foxglove's own schemas in bare MCAP, JSON or protobuf, read by
+:mod:`pipeline.logs.mcap_log`):
 
 | role | message types |
 |---|---|
-| image | ``sensor_msgs/msg/CompressedImage`` (jpeg, png), ``sensor_msgs/msg/Image`` (raw, any ``encoding``), ``foxglove_msgs/msg/CompressedVideo`` (h264, h265) |
-| odom | ``nav_msgs/msg/Odometry`` (pose + twist), ``geometry_msgs/msg/PoseStamped``, ``geometry_msgs/msg/PoseWithCovarianceStamped``, ``tf2_msgs/msg/TFMessage`` (one parent/child frame pair) |
-| gps | ``sensor_msgs/msg/NavSatFix`` |
+| image | ``sensor_msgs/msg/CompressedImage`` (jpeg, png), ``sensor_msgs/msg/Image`` (raw, any ``encoding``), ``foxglove_msgs/msg/CompressedVideo`` (h264, h265); ``foxglove.CompressedImage``, ``foxglove.RawImage``, ``foxglove.CompressedVideo`` |
+| odom | ``nav_msgs/msg/Odometry`` (pose + twist), ``geometry_msgs/msg/PoseStamped``, ``geometry_msgs/msg/PoseWithCovarianceStamped``, ``tf2_msgs/msg/TFMessage`` (one parent/child frame pair); ``foxglove.PoseInFrame``, ``foxglove.FrameTransform`` / ``foxglove.FrameTransforms`` (one parent/child frame pair) |
+| gps | ``sensor_msgs/msg/NavSatFix``; ``foxglove.LocationFix`` (no fix status: a fix unless lat/lon is NaN) |
 | control_mode | ``fleet_msgs/msg/ControlMode`` (``mode``), ``std_msgs/msg/UInt8`` (``data``; no header) |
 | plan | ``nav_msgs/msg/Path`` |
 
@@ -34,10 +36,18 @@ ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
+FOXGLOVE_VIDEO_TYPE = "foxglove.CompressedVideo"
+FOXGLOVE_COMPRESSED_TYPE = "foxglove.CompressedImage"
+FOXGLOVE_RAW_TYPE = "foxglove.RawImage"
+FOXGLOVE_POSE_TYPE = "foxglove.PoseInFrame"
+FOXGLOVE_TF_TYPE = "foxglove.FrameTransform"
+FOXGLOVE_TFS_TYPE = "foxglove.FrameTransforms"
+FOXGLOVE_FIX_TYPE = "foxglove.LocationFix"
 ROLE_TYPES: dict[str, frozenset[str]] = {
-    "image": IMAGE_TYPES,
-    "odom": frozenset({ODOMETRY_TYPE, POSE_TYPE, POSE_COV_TYPE, TF_TYPE}),
-    "gps": frozenset({"sensor_msgs/msg/NavSatFix"}),
+    "image": IMAGE_TYPES | {FOXGLOVE_VIDEO_TYPE, FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_RAW_TYPE},
+    "odom": frozenset({ODOMETRY_TYPE, POSE_TYPE, POSE_COV_TYPE, TF_TYPE,
+                       FOXGLOVE_POSE_TYPE, FOXGLOVE_TF_TYPE, FOXGLOVE_TFS_TYPE}),
+    "gps": frozenset({"sensor_msgs/msg/NavSatFix", FOXGLOVE_FIX_TYPE}),
     "control_mode": frozenset({"fleet_msgs/msg/ControlMode", "std_msgs/msg/UInt8"}),
     "plan": frozenset({"nav_msgs/msg/Path"}),
 }
