@@ -86,7 +86,7 @@ def run_bench(quick: bool = False, progress: bool = False, minutes: float | None
         "stage_task_s": {k: round(v, 2) for k, v in stage_s.items()},
         "data": {"logs": len(logs), "video_minutes": minutes, "frames_in": frames_in, "frames_built": frames_out,
                  "size": list(size), "rate_hz": RATE_HZ},
-        "notes": {"decode": "PyAV h264 thread_type AUTO, thread_count 0 (the video stage's settings); packets in "
+        "notes": {"decode": "PyAV h264 single-threaded (the video stage's settings); packets in "
                             "memory; one process; faster of a run before and a run after the build",
                   "build": "run_build, product pretrain, LocalCluster one worker per core, cluster start to "
                            "manifest; sample generation not timed"},

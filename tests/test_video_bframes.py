@@ -59,9 +59,9 @@ def video_packets(log_dir: Path) -> list[Packet]:
     return out
 
 
-def decode_all(packets: list[Packet], codec: str = "h264", threads: int = 0) -> list:
+def decode_all(packets: list[Packet], codec: str = "h264") -> list:
     """Every result of one VideoDecoder over the packets (indices = positions in the list)."""
-    decoder = VideoDecoder(codec, threads)
+    decoder = VideoDecoder(codec)
     results = [r for i, p in enumerate(packets) for r in decoder.send(i, p.stamp_ns, p.data)]
     return results + decoder.flush()
 
@@ -163,9 +163,8 @@ def test_generator_writes_b_frames_in_decode_order_with_presentation_stamps(bfra
     assert decoder.ctx.reorder_depth >= 2, "a B-pyramid: the decoder holds more than one picture"
 
 
-@pytest.mark.parametrize("threads", [1, 4])
-def test_every_b_frame_decodes_in_index_order_pixel_equal_to_ffmpeg(packets, reference, threads):
-    results = decode_all(packets, threads=threads)
+def test_every_b_frame_decodes_in_index_order_pixel_equal_to_ffmpeg(packets, reference):
+    results = decode_all(packets)
     assert [r.index for r in results] == list(range(len(packets)))
     assert [r.stamp_ns for r in results] == [p.stamp_ns for p in packets]
     assert_pixels(results, reference)

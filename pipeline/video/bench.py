@@ -3,7 +3,7 @@
 ``run_bench(quick=False) -> dict`` makes a 1920x1080 fisheye H.264 clip with the sample-data
 generator (one fleet segment: 300 frames, 100 with ``quick``) in a temporary folder, reads its
 packets into memory, and measures in the same run, with the same decoder settings (PyAV h264,
-thread_type AUTO, thread_count 0 = one thread per core):
+single-threaded, as the video stage):
 
 - ``decode_fps``: decoding only (frames stay in the decoder's YUV);
 - ``ours_fps``: decode -> RemapPlan on the Y/U/V planes -> 352x128 BGR -> JPEG;
@@ -232,7 +232,7 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
                       "for naive), and the fastest turn counts; summed over the clip; each turn opens its own "
                       "decoder; cpu_*: process CPU time over all threads, the same way; packets read into "
                       "memory before timing",
-            "decoder": "PyAV h264, thread_type AUTO, thread_count 0 (one per core), same for every method",
+            "decoder": "PyAV h264, single-threaded, same for every method",
             "jpeg": f"ours, naive and naive_cached_maps include JPEG encoding (quality {JPEG_QUALITY}) of the "
                     "352x128 output; decode_fps does not",
             "naive": "frame.to_ndarray('bgr24') -> cv2.fisheye.initUndistortRectifyMap per frame (as "

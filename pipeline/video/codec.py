@@ -42,11 +42,17 @@ def plane_view(plane) -> np.ndarray:
     return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, :plane.width]
 
 
-def open_decoder(codec: str, threads: int = 0) -> av.VideoCodecContext:
-    """A libavcodec decoder with frame + slice threads (``threads`` 0: FFmpeg picks, one per core)."""
+def open_decoder(codec: str) -> av.VideoCodecContext:
+    """A single-threaded libavcodec decoder: the only setting whose damage detection is deterministic.
+
+    Measured on a damaged H.264 stream: with frame threads FFmpeg reports a damaged packet's error
+    packets late and, by thread timing, sometimes passes its concealed picture as good (1 of 15
+    runs of a truncated packet); with slice threads a garbled packet's picture is not flagged at
+    all. Single-threaded, both are caught every time. The build runs one single-threaded worker per
+    core, so decoder threads would only oversubscribe the cores anyway."""
     ctx = av.CodecContext.create(codec, "r")
-    ctx.thread_type = "AUTO"
-    ctx.thread_count = threads
+    ctx.thread_type = "NONE"
+    ctx.thread_count = 1
     return ctx
 
 
@@ -63,8 +69,8 @@ class VideoDecoder:
     more than ``MAX_B_FRAMES`` later out of one that does, or the stream ended. Finished pictures
     wait at most that long for a missing lower index."""
 
-    def __init__(self, codec: str, threads: int = 0):
-        self.ctx = open_decoder(codec, threads)
+    def __init__(self, codec: str):
+        self.ctx = open_decoder(codec)
         self._pending: deque[int] = deque()  # indices sent or skipped, not yet emitted (increasing)
         self._stamps: dict[int, int] = {}
         self._skipped: dict[int, str] = {}  # index -> why it never reached the decoder
