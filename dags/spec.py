@@ -29,6 +29,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.ingest.stage import SourceRef
+from pipeline.problems import printable
 from schemas.registry import Registry, RegistryError, build_registry
 
 
@@ -81,6 +82,8 @@ def load_spec(path: Path) -> BuildSpec:
         missing = [k for k in ("dataset", "root", "glob") if k not in src]
         if missing:
             raise SpecError(f"{path}: sources[{i}] lacks {', '.join(missing)}")
+        if Path(str(src["glob"])).is_absolute():
+            raise SpecError(f"{path}: sources[{i}] glob {src['glob']!r} is absolute; globs are relative to 'root'")
         if src["dataset"] not in datasets:
             raise SpecError(f"{path}: sources[{i}] names unknown dataset {src['dataset']!r} "
                             f"(known: {', '.join(sorted(datasets))})")
@@ -94,6 +97,12 @@ def _template(text: str, log: Path, robot_instance: str = "") -> str:
     return text.format(parent=log.parent.name, stem=log.stem, name=log.name, robot_instance=robot_instance)
 
 
+def source_identity(log: Path, root: Path) -> str:
+    """The match relative to the root, as valid UTF-8: a file name that is not (bytes from another
+    locale) keeps its bytes, backslash-escaped, so it still names the file and stays unique."""
+    return printable(log.relative_to(root).as_posix())
+
+
 def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
     """Every log the spec names, in a deterministic order (spec order, then sorted path)."""
     refs = []
@@ -103,5 +112,5 @@ def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
                 continue  # temporary files of an unfinished write
             robot = _template(src.robot_instance, log)
             cal = src.root / _template(src.calibration, log, robot) if src.calibration else None
-            refs.append(SourceRef(log, log.relative_to(src.root).as_posix(), src.dataset, robot, cal))
+            refs.append(SourceRef(log, source_identity(log, src.root), src.dataset, robot, cal))
     return refs

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 
@@ -25,6 +26,6 @@ def tree_sha256(path: Path) -> str:
         return file_sha256(path)
     h = hashlib.sha256()
     for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        h.update(f.relative_to(path).as_posix().encode() + b"\0")
+        h.update(os.fsencode(f.relative_to(path).as_posix()) + b"\0")  # any file name, UTF-8 or not
         _update(h, f)
     return h.hexdigest()

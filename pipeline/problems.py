@@ -27,10 +27,16 @@ class Problem:
     t_end_ns: int | None = None
 
 
+def printable(text: str) -> str:
+    """``text`` as valid UTF-8: bytes of a non-UTF-8 file name (which Python holds as lone
+    surrogates) become backslash escapes, so the row still names the file."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
 def quarantine_rows(source: str, stage: str, problems: Iterable[tuple[str | None, Problem]]) -> list[dict]:
     """QUARANTINE rows (dicts) of ``(episode id or None, problem)`` pairs of one source and stage."""
-    return [{"source": source, "stage": stage, "reason": p.reason, "detail": p.detail, "episode_id": ep,
-             "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for ep, p in problems]
+    return [{"source": printable(source), "stage": stage, "reason": p.reason, "detail": printable(p.detail),
+             "episode_id": ep, "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for ep, p in problems]
 
 
 def quarantine_table(rows: list[dict]) -> pa.Table:

@@ -102,14 +102,17 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
     empty = conform(pa.Table.from_pylist([], schema=schema_for("episodes")), "episodes")
     try:
         if not ref.path.exists():
-            raise LogError("unreadable", f"{ref.source}: {ref.path} does not exist")
+            raise LogError("unreadable_file", f"{ref.source}: {ref.path} does not exist (or is a broken link)")
         cal_id = ""
         if ds.camera is not None and ds.camera.calibration == "per_instance":
             if ref.calibration is None or not ref.calibration.is_file():
                 raise LogError("missing_calibration", f"{ref.source}: no calibration for robot "
                                   f"{ref.robot_instance!r} (looked for {ref.calibration})")
             cal_id = calibration_id(ref.calibration, ref.source)
-        digest = tree_sha256(ref.path)
+        try:
+            digest = tree_sha256(ref.path)
+        except OSError as exc:
+            raise LogError("unreadable_file", f"{ref.source}: cannot read {ref.path}: {exc}") from exc
         raw = read_raw_log(ref.path, ds, ref.source, ref.robot_instance, digest)
     except LogError as err:
         q = _quarantine(ref, [Problem(err.reason, err.detail)])
