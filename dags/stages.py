@@ -56,10 +56,20 @@ def source_fingerprint(ref: SourceRef, registry: Registry) -> str:
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
     entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
     h.update(json.dumps(entries, sort_keys=True, default=str).encode())
-    h.update(tree_sha256(ref.path).encode() if ref.path.exists() else b"missing")
-    if ref.calibration is not None and ref.calibration.is_file():
-        h.update(tree_sha256(ref.calibration).encode())
+    for path in (ref.path, ref.calibration):
+        h.update(_content_hash(path).encode())
     return h.hexdigest()
+
+
+def _content_hash(path: Path | None) -> str:
+    """A file or folder's content hash; a stand-in naming why when it has none (absent,
+    unreadable): the ingest task then reports that file, and the rest of the build goes on."""
+    if path is None:
+        return "none"
+    try:
+        return tree_sha256(path) if path.exists() else "missing"
+    except OSError as exc:
+        return f"unreadable: {type(exc).__name__} {exc.errno}"
 
 
 def ingest_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], timeline: dict | None = None,
@@ -127,13 +137,15 @@ def video_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list
 
 def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
     """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
-    (samples without the normalised fields) and ``labels/<episode_id>.stats.json``."""
+    (samples without the normalised fields) and ``labels/<episode_id>.stats.json``; the context
+    is spaced by the dataset's ``context_stride`` (in the source fingerprint, so editing it re-labels)."""
     cfg = LabelConfig(**(labels or {}))
+    stride = registry.datasets[ref.dataset].context_stride
     arts, episodes = [], []
     table = upstream[0].payload["episodes_table"]
     for row in pq.read_table(root / table).to_pylist():
         ep = row["episode_id"]
-        result = label_episode(row, pq.read_table(root / f"timeline/{ep}.parquet"), cfg)
+        result = label_episode(row, pq.read_table(root / f"timeline/{ep}.parquet"), cfg, context_stride=stride)
         write_parquet_atomic(result.samples, root / f"labels/{ep}.parquet")
         write_json_atomic(partial_to_json(result.partial), root / f"labels/{ep}.stats.json")
         arts += [Artefact(f"labels/{ep}.parquet", "raw_samples", result.samples.num_rows),
@@ -209,7 +221,8 @@ def anchors_task(root: Path, registry: Registry, *, upstream: list[TaskResult], 
 
 def shards_task(root: Path, registry: Registry, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
     """Parquet and WebDataset shards per split from frames/ and samples/ (anchor ids joined in);
-    targets left out for a missing context frame become ``shards/quarantine.parquet`` rows."""
+    targets left out for a missing frame (a context frame, or one between two at a context stride
+    above 1) become ``shards/quarantine.parquet`` rows. Each chunk's context stride is its samples'."""
     opts = shards or {}
     anchors = next((r for r in upstream if r.ok and r.stage == "anchors"), None)
     assignment = None

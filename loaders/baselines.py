@@ -4,8 +4,10 @@
   each sample opens, reads and decodes its 11 context frames.
 - LeRobot style: one H.264 MP4 per episode (``<root>/<episode>.mp4``, PyAV/libx264, yuv420p,
   LeRobot's encoding defaults g=2 and crf=30, pts = tick at 1/20 s); each sample opens the video,
-  seeks to the keyframe before tick t-10 and decodes forward to t (like LeRobot's
+  seeks to the keyframe before tick t-10·s and decodes forward to t (like LeRobot's
   ``decode_video_frames`` with the pyav backend).
+
+The context frames are ticks t-10·s, …, t with s the sample's ``context_stride``, as in ours.
 
 Both are map-style datasets yielding the same sample fields as ours (``obs`` uint8
 [11, 3, 128, 352] RGB, ``traj``, ``traj_m``, ``vo``, ``goal``, ids); labels are held in memory
@@ -25,14 +27,21 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
-from schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
+from schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
 
+
+
+def context_ticks(t: int, stride: int) -> range:
+    """The 11 context ticks of target tick ``t``, ``stride`` ticks apart, ascending."""
+    return range(t - CONTEXT_TICKS * stride, t + 1, stride)
 
 
 def complete_targets(frames: pa.Table, samples: pa.Table) -> pa.Table:
-    """The samples whose 11 context frames all exist (what the shards keep)."""
+    """The samples whose 11 context frames all exist (what the shards keep, but for the rare target
+    at a context stride above 1 that lacks only a frame between two)."""
     have = set(frames.column("tick").to_pylist())
-    ok = [all(t - k in have for k in range(CONTEXT_FRAMES)) for t in samples.column("tick").to_pylist()]
+    ok = [all(k in have for k in context_ticks(t, s))
+          for t, s in zip(samples.column("tick").to_pylist(), samples.column("context_stride").to_pylist())]
     return samples.filter(pa.array(ok, pa.bool_()))
 
 
@@ -42,6 +51,7 @@ class _Labels:
     def __init__(self, samples: pa.Table):
         self.episode = samples.column("episode_id").to_pylist()
         self.tick = samples.column("tick").to_numpy()
+        self.stride = samples.column("context_stride").to_numpy()
 
         def vec(name, shape):
             return samples.column(name).combine_chunks().flatten().to_numpy().reshape(-1, *shape)
@@ -86,7 +96,7 @@ class GnmStyleDataset(_BaselineDataset):
     def __getitem__(self, i: int) -> dict:
         ep, t = self.labels.episode[i], int(self.labels.tick[i])
         frames = []
-        for tick in range(t - CONTEXT_TICKS, t + 1):
+        for tick in context_ticks(t, int(self.labels.stride[i])):
             with open(self.root / ep / f"{tick}.jpg", "rb") as f:
                 img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR_RGB)
             frames.append(img.transpose(2, 0, 1))
@@ -113,18 +123,19 @@ class LeRobotStyleDataset(_BaselineDataset):
 
     def __getitem__(self, i: int) -> dict:
         ep, t = self.labels.episode[i], int(self.labels.tick[i])
-        first = t - CONTEXT_TICKS
+        ticks = context_ticks(t, int(self.labels.stride[i]))
+        first = ticks[0]
         frames: dict[int, np.ndarray] = {}
         with av.open(str(self.root / f"{ep}.mp4")) as container:
             stream = container.streams.video[0]
             container.seek(int(Fraction(first, TICK_HZ) / stream.time_base), stream=stream, backward=True)
             for frame in container.decode(stream):
                 tick = round(frame.time * TICK_HZ)
-                if tick >= first:
+                if tick in ticks:
                     frames[tick] = frame.to_ndarray(format="rgb24").transpose(2, 0, 1)
                 if tick >= t:
                     break
-        return self.labels.sample(i, np.stack([frames[k] for k in range(first, t + 1)]))
+        return self.labels.sample(i, np.stack([frames[k] for k in ticks]))
 
 
 def read_tables(folder: Path) -> dict[str, pa.Table]:

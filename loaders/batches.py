@@ -1,6 +1,7 @@
 """Worker-assembled batches, for training on the CPU: each DataLoader worker cuts its batch's
-11-frame windows straight into a shared-memory ``obs`` buffer that is recycled once the training
-loop has dropped the batch, so the training process copies no pixels at all.
+11-frame windows (:func:`loaders.read.context_window`) straight into a shared-memory ``obs``
+buffer that is recycled once the training loop has dropped the batch, so the training process
+copies no pixels at all.
 
 Why (against :mod:`loaders.packed`, which suits accelerators: there each decoded frame crosses
 PCIe once and the windows are cut on the device): on the CPU the windows must be cut in host
@@ -28,7 +29,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from loaders.packed import FrameBuffers, pack_fields, unpack_labels
-from loaders.read import channels_first, newest_frame
+from loaders.read import channels_first, context_window
 from loaders.stream import ShardStream, Step
 from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
@@ -74,15 +75,14 @@ class WorkerBatches(IterableDataset):
         frames = FrameBuffers(cut, 0, shared=False)  # private: frames never leave this worker
         buffers = BatchBuffers(self.free, loader_worker, info is not None)
         steps: list[Step] = []
-        first = CONTEXT_FRAMES - 1
 
         def batch() -> dict:
             k, obs = buffers.take(len(steps))
             out = obs.numpy()
             for i, s in enumerate(steps):
-                rel = newest_frame(s.chunk.chunk, s.target)
-                # Back to [11, H, W, 3], the frames' memory order: one contiguous block to copy.
-                np.copyto(out[i], s.chunk.frames.numpy()[rel - first:rel + 1].transpose(0, 2, 3, 1))
+                window = context_window(s.chunk.chunk, s.target)
+                # Back to [11, H, W, 3], the frames' memory order: contiguous frames to copy.
+                np.copyto(out[i], s.chunk.frames.numpy()[window].transpose(0, 2, 3, 1))
                 if s.last:
                     frames.release(s.chunk.frames, int(cut[0]))
             cut[0] += 1

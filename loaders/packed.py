@@ -14,9 +14,10 @@ were skipped): ``worker`` int (plan slot); ``loader_worker`` int (DataLoader wor
 memory): chunks first used here; ``release`` list[int]: visits last used here;
 ``fields``: per numpy dtype one [B, k] array holding every label of :func:`loaders.read.make_sample`
 plus ``pos``, ``visit`` (the sample's chunk) and ``rel`` (index of its newest frame in the
-chunk), laid out by ``layout`` (name, dtype, shape, column); ``episode_id`` list[str]. Labels
-travel as a few numpy arrays, pickled inline: each tensor crossing processes would cost a
-shared-memory file and a descriptor passed over a socket, only the frames are worth that.
+chunk; with its ``context_stride`` label, where its window lies), laid out by ``layout`` (name,
+dtype, shape, column); ``episode_id`` list[str]. Labels travel as a few numpy arrays, pickled
+inline: each tensor crossing processes would cost a shared-memory file and a descriptor passed
+over a socket, only the frames are worth that.
 :meth:`ChunkAssembler.__call__` turns it into the batch default collation would have made.
 """
 
@@ -32,7 +33,8 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from loaders.read import channels_first, label_views, newest_frame
 from loaders.stream import ShardStream, Step
-from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+from pipeline.shards_format import context_slice
+from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 _ROUTING = ("visit", "rel")  # transport only, not in the assembled batch
 RECENT_BUFFERS = 64  # released frame buffers the trainer keeps mapped, per loader iteration
@@ -138,20 +140,21 @@ def pack(steps: list[Step]) -> dict:
                                  "release": [s.visit for s in steps if s.last]}
 
 
-def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[int]]:
+def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[slice]]:
     """(the batch without ``obs``: labels contiguous on ``device``, ``pos`` and ``worker`` on the
-    CPU, ``episode_id``; each sample's visit; each sample's newest frame in its chunk). The
-    routing is read on the host, so nothing waits for the device."""
+    CPU, ``episode_id``; each sample's visit; each sample's context window in its chunk's frames).
+    The routing is read on the host, so nothing waits for the device."""
     host_rows = {dtype: torch.from_numpy(g) for dtype, g in packed["fields"].items()}
     host = label_views(host_rows, packed["layout"])
     pos = host.pop("pos").contiguous()
     visits, rels = (host.pop(name).tolist() for name in _ROUTING)
+    windows = [context_slice(r, s) for r, s in zip(rels, host["context_stride"].tolist())]
     if device.type != "cpu":
         moved = label_views({d: g.to(device, non_blocking=True) for d, g in host_rows.items()}, packed["layout"])
         host = {name: moved[name] for name in host}
     batch = {name: t.contiguous() for name, t in host.items()}
     return batch | {"pos": pos, "worker": torch.full_like(pos, packed["worker"]), "episode_id": packed["episode_id"]}, \
-        visits, rels
+        visits, windows
 
 
 class HostBuffers:
@@ -203,13 +206,12 @@ class ChunkAssembler:
     def __call__(self, packed: dict) -> dict:
         w = packed["worker"]
         for v, frames in zip(packed["new_visits"], packed["new_frames"]):
-            # Kept as [F, H, W, 3]: the frames' memory order, so each window is one contiguous block.
+            # Kept as [F, H, W, 3]: the frames' memory order, so each window's frames are contiguous blocks.
             self._live[(w, v)] = frames.to(self.device, non_blocking=True).movedim(-3, -1)
             if frames.is_shared():  # a worker's buffer (not a pinned copy): keep it mapped for its reuse
                 self._received[(w, v)] = frames
-        batch, visits, rels = unpack_labels(packed, self.device)
-        first = CONTEXT_FRAMES - 1
-        windows = [self._live[(w, v)][r - first:r + 1] for v, r in zip(visits, rels)]
+        batch, visits, slices = unpack_labels(packed, self.device)
+        windows = [self._live[(w, v)][window] for v, window in zip(visits, slices)]
         if self._host is None:
             obs = torch.stack(windows)
         else:  # numpy's single-threaded copy: the trainer's thread pool would fight the workers for cores

@@ -8,12 +8,16 @@ target count against the index. Any failure raises :class:`ShardReadError` namin
 :func:`decode_chunk` decodes every frame once into ``uint8 [F, 3, 128, 352]`` (RGB) held in
 channels-last memory (``[F, 128, 352, 3]`` underneath, what the JPEG decoder writes, so no
 transposing copy; ``.contiguous()`` gives CHW memory, convolutions take either);
-:func:`make_sample` is then a view of 11 consecutive frames plus that target's labels.
+:func:`make_sample` is then a view of the 11 context frames (a strided slice of the chunk's
+frames, :func:`context_window`) plus that target's labels.
 
 Sample (tensors; frames REP-103, robot frame at the target tick):
-``obs`` uint8 [11, 3, 128, 352] (ticks t-10..t; channels-last memory), ``traj`` float32 [20, 3] (normalised),
-``traj_m`` float32 [20, 3] (m, m, rad), ``vo`` float32 [10, 3], ``goal`` float32 [2] (m),
-``scale`` float32 (m), ``anchor_id`` / ``dataset_id`` / ``embodiment_id`` / ``tick`` int64,
+``obs`` uint8 [11, 3, 128, 352] (ticks t-10·s, t-9·s, …, t with s = ``context_stride``; channels-last
+memory), ``traj`` float32 [20, 3] (normalised), ``traj_m`` float32 [20, 3] (m, m, rad), ``vo`` float32
+[10, 3] (between consecutive context frames), ``goal`` float32 [2] (m), ``scale`` float32 (m),
+``anchor_id`` / ``dataset_id`` / ``embodiment_id`` / ``tick`` int64, ``context_stride`` int64 (ticks
+between context frames) and ``context_distinct_frames`` int64 (distinct camera frames among the 11:
+filter or weight on it where a slow camera repeats frames),
 ``obs_mask`` bool [11], ``traj_mask`` bool [20] (all true: incomplete windows are never
 written), ``anchor_mask`` (anchor assigned), ``goal_gps``, ``stationary``, ``reversing``,
 ``near_intervention``, ``clipped`` bool, ``episode_id`` str.
@@ -33,7 +37,7 @@ import simplejpeg
 import torch
 
 from loaders.index import ChunkIndex, ShardRef
-from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, crc32
+from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, context_slice, crc32
 from pipeline.tar import iter_tar_members
 from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
 
@@ -191,6 +195,8 @@ def decode_chunk(chunk: Chunk, where: str = "", shared: bool = False,
         "stationary": chunk.stationary, "reversing": chunk.reversing,
         "near_intervention": chunk.near_intervention, "clipped": chunk.clipped,
         "tick": chunk.target_ticks.astype(np.int64),
+        "context_stride": np.full(n, chunk.context_stride, np.int64),
+        "context_distinct_frames": chunk.context_distinct_frames.astype(np.int64),
         "scale": np.full(n, chunk.scale_m, np.float32),
         "dataset_id": np.full(n, chunk.dataset_id, np.int64),
         "embodiment_id": np.full(n, chunk.embodiment_id, np.int64),
@@ -206,11 +212,15 @@ def newest_frame(chunk: Chunk, j: int) -> int:
     return int(chunk.target_ticks[j]) - chunk.first_tick
 
 
+def context_window(chunk: Chunk, j: int) -> slice:
+    """The positions in ``chunk.frames`` of target ``j``'s 11 context frames (``context_stride`` apart)."""
+    return context_slice(newest_frame(chunk, j), chunk.context_stride)
+
+
 def make_sample(d: DecodedChunk, j: int) -> dict:
     """Sample of target ``j`` of a decoded chunk (module docstring); ``obs`` is a view of its frames."""
-    rel = newest_frame(d.chunk, j)
     sample = {name: value[j] for name, value in d.labels.items()}
-    sample["obs"] = d.frames[rel - CONTEXT_FRAMES + 1: rel + 1]
+    sample["obs"] = d.frames[context_window(d.chunk, j)]
     sample["episode_id"] = d.chunk.episode_id
     return sample
 

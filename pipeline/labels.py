@@ -6,12 +6,21 @@ Output (:class:`LabelResult`): a ``RAW_SAMPLES`` table (SAMPLES without the norm
 fields, which :func:`pipeline.normalize.normalize_samples` adds once the dataset scale is known)
 and a :class:`~pipeline.normalize.StatsPartial` over its trajectory targets.
 
+Context: ``context_stride`` s (ticks, >= 1; the dataset's ``DatasetDef.context_stride``) spaces the
+11 context frames of target t at ticks t-10·s, t-9·s, …, t (s = 1: 0.5 s at 20 Hz; a slow camera
+takes a larger s, so the frames are distinct images rather than repeats of one).
+
 Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
-- exists iff the 11 context ticks t-10..t are all ``valid`` and the horizon's last tick t+80 is
-  inside the episode;
+- exists iff every tick t-10·s..t is ``valid`` (the ticks between context frames too: the poses
+  and frames of the whole span are trustworthy) and the horizon's last tick t+80 is inside the
+  episode;
 - ``traj_m``: for k = 1..20 and tick u = t+4k (t+0.2 … t+4.0 s): (dx, dy) = R(-yaw_t)(p_u - p_t),
   dθ = yaw_u - yaw_t on the continuous heading (yaw is re-unwrapped here, so wrapped input works);
-- ``vo``: for ticks a = t-10..t-1, b = a+1: R(-yaw_a)(p_b - p_a), yaw_b - yaw_a (earlier frame);
+- ``vo``: for consecutive context ticks a = t-(10-k)·s, b = a+s (k = 0..9): R(-yaw_a)(p_b - p_a),
+  yaw_b - yaw_a (robot frame at the earlier one);
+- ``context_stride`` = s; ``context_distinct_frames``: how many distinct source frames (timeline
+  ``frame_index``) the 11 context ticks point at (11 for a 20 Hz camera at s = 1; a 15 Hz camera
+  repeats some at s = 1);
 - ``goal_xy_m``: the position at tick g = min(t + goal_horizon, last tick), in the robot frame at
   t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by the episode's
   least-squares rigid fit of GPS (ENU) onto odometry (:mod:`pipeline.geo`), used only when the fit
@@ -39,7 +48,7 @@ from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats
 from schemas.tables import (CONTEXT_TICKS, CONTROL_MANUAL, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
                            WAYPOINT_STRIDE_TICKS)
 
-LABELS_VERSION = "1"
+LABELS_VERSION = "2"  # 2: context_stride, context_distinct_frames
 _ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")
 
 
@@ -73,11 +82,23 @@ def _relative(x, y, yaw, a, b) -> np.ndarray:
     return relative_poses(x[a], y[a], yaw[a], x[b], y[b], yaw[b])
 
 
-def _eligible_ticks(valid: np.ndarray) -> np.ndarray:
-    """Ticks t with ticks t-10..t all valid and t+80 inside the episode."""
+def _eligible_ticks(valid: np.ndarray, stride: int) -> np.ndarray:
+    """Ticks t with ticks t-10·stride..t all valid and t+80 inside the episode."""
+    span = CONTEXT_TICKS * stride
     bad = np.concatenate([[0], np.cumsum(~valid)])  # bad[i]: invalid ticks before i
-    t = np.arange(CONTEXT_TICKS, len(valid) - HORIZON_TICKS)
-    return t[bad[t + 1] - bad[t - CONTEXT_TICKS] == 0]
+    t = np.arange(span, len(valid) - HORIZON_TICKS)
+    return t[bad[t + 1] - bad[t - span] == 0]
+
+
+def _context_ticks(t: np.ndarray, stride: int) -> np.ndarray:
+    """The 11 context ticks t-10·stride, …, t of each target tick t, ascending: (m, 11)."""
+    return t[:, None] - stride * np.arange(CONTEXT_TICKS, -1, -1)
+
+
+def _distinct_frames(frame_index: np.ndarray, context: np.ndarray) -> np.ndarray:
+    """Per row of ``context`` (tick indices), how many distinct ``frame_index`` values it points at."""
+    idx = np.sort(frame_index[context], axis=1)
+    return 1 + (np.diff(idx, axis=1) != 0).sum(axis=1)
 
 
 def _near_intervention(mode: np.ndarray, t: np.ndarray, cfg: LabelConfig) -> np.ndarray:
@@ -119,11 +140,12 @@ def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig
     return goal, gps, fit, bool(usable)
 
 
-def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig) -> str:
+def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig, context_stride: int) -> str:
     """Content hash of everything the labels of an episode depend on."""
     h = hashlib.sha256(f"labels:{LABELS_VERSION}\0".encode())
-    h.update(json.dumps({"cfg": asdict(cfg), "row": {k: row[k] for k in _ROW_FIELDS}}, sort_keys=True).encode())
-    for name in ("t_ns", "x_m", "y_m", "yaw_rad", "lat_deg", "lon_deg", "control_mode", "valid"):
+    h.update(json.dumps({"cfg": asdict(cfg), "context_stride": context_stride,
+                         "row": {k: row[k] for k in _ROW_FIELDS}}, sort_keys=True).encode())
+    for name in ("t_ns", "x_m", "y_m", "yaw_rad", "lat_deg", "lon_deg", "control_mode", "frame_index", "valid"):
         col = timeline.column(name).combine_chunks()
         h.update(name.encode() + np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
         h.update(col.is_null().to_numpy(zero_copy_only=False).tobytes())
@@ -141,8 +163,11 @@ def _vectors(a: np.ndarray) -> pa.FixedSizeListArray:
 
 
 def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = LabelConfig(),
-                  stats_cfg: NormalizeConfig = NormalizeConfig()) -> LabelResult:
-    """Raw samples and stats partial of one episode; see the module docstring for every label."""
+                  stats_cfg: NormalizeConfig = NormalizeConfig(), context_stride: int = 1) -> LabelResult:
+    """Raw samples and stats partial of one episode; see the module docstring for every label.
+    ``context_stride``: ticks between context frames, the episode's dataset's ``context_stride``."""
+    if context_stride < 1:
+        raise ValueError(f"context_stride must be >= 1, got {context_stride}")
     ep_id = episode_row["episode_id"]
     t_ns = timeline.column("t_ns").to_numpy()
     n = timeline.num_rows
@@ -153,13 +178,14 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
     x, y = _floats(timeline, "x_m"), _floats(timeline, "y_m")
     yaw = np.unwrap(_floats(timeline, "yaw_rad"))
 
-    t = _eligible_ticks(timeline.column("valid").to_numpy())
+    t = _eligible_ticks(timeline.column("valid").to_numpy(), context_stride)
     ks = WAYPOINT_STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
     traj = _relative(x, y, yaw, t[:, None], t[:, None] + ks)  # (m, 20, 3)
     steps = _relative(x, y, yaw, t[:, None] + ks - WAYPOINT_STRIDE_TICKS, t[:, None] + ks)  # each 0.2 s interval
     reversing = (steps[:, :, 0] < -cfg.reverse_step_m).any(axis=1)
-    j = t[:, None] - CONTEXT_TICKS + np.arange(CONTEXT_TICKS)
-    vo = _relative(x, y, yaw, j, j + 1)  # (m, 10, 3)
+    context = _context_ticks(t, context_stride)
+    vo = _relative(x, y, yaw, context[:, :-1], context[:, 1:])  # (m, 10, 3)
+    distinct = _distinct_frames(timeline.column("frame_index").to_numpy(), context)
     goal, gps, fit, usable = _goals(x, y, yaw, _floats(timeline, "lat_deg"), _floats(timeline, "lon_deg"), t, cfg)
     stationary = (np.hypot(traj[:, :, 0], traj[:, :, 1]).max(axis=1) < cfg.stationary_extent_m) & \
                  (np.abs(traj[:, :, 2]).max(axis=1) < cfg.stationary_yaw_rad)
@@ -172,7 +198,10 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
         "dataset_id": np.full(m, episode_row["dataset_id"], np.int16),
         "embodiment_id": np.full(m, episode_row["embodiment_id"], np.int16),
         "robot_instance": [episode_row["robot_instance"]] * m, "split": [episode_row["split"]] * m,
-        "traj_m": _vectors(traj[keep]), "vo": _vectors(vo[keep]), "goal_xy_m": _vectors(goal[keep][:, None]),
+        "traj_m": _vectors(traj[keep]), "vo": _vectors(vo[keep]),
+        "context_stride": np.full(m, context_stride, np.int16),
+        "context_distinct_frames": distinct[keep].astype(np.int16),
+        "goal_xy_m": _vectors(goal[keep][:, None]),
         "goal_source": np.where(gps[keep], "gps", "odometry").tolist(),
         "stationary": stationary[keep], "reversing": reversing[keep], "near_intervention": near[keep],
         "anchor_id": pa.nulls(m, pa.int16())}).select(RAW_SAMPLES.names).cast(RAW_SAMPLES)
@@ -183,5 +212,5 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
               "near_intervention": int(near[keep].sum()), "goal_gps": int(gps[keep].sum())}
     partial = stats_partial(traj[target].astype(np.float32).reshape(-1, HORIZON_WAYPOINTS * 3),
                             episode_row["dataset"], episode_row["dataset_id"],
-                            [(ep_id, _hash_inputs(episode_row, timeline, cfg))], counts, stats_cfg)
+                            [(ep_id, _hash_inputs(episode_row, timeline, cfg, context_stride))], counts, stats_cfg)
     return LabelResult(samples, partial, fit, usable)

@@ -17,7 +17,9 @@ at t, REP-103, metres / radians):
   t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences_traj.plan_trajectory`);
 - x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline;
 - ``plan_age_ns`` = t - plan stamp; ``h_plus`` / ``h_minus``: nearest anchors (-1 without anchors);
-- ``context_frames``: the JPEGs of ticks t-10 … t (empty when no frames folder is given).
+- ``context_frames``: the JPEGs of ticks t-10·s, t-9·s, …, t, s being the dataset's
+  ``context_stride`` as in the samples (fleet logs are 20 Hz: s = 1); every tick t-10·s … t must
+  be valid, as for a sample (empty when no frames folder is given).
 
 Skips are counted under the first failing check, in :data:`SKIP_REASONS` order: ``open_start``
 and ``outside_episode`` once per intervention, the others once per candidate tick; context
@@ -65,7 +67,8 @@ SKIP_REASONS = {
     "open_start": "the log begins in manual: no takeover moment and no plan before it",
     "outside_episode": "the start tick lies in no episode of the log (before, after or between episodes)",
     "horizon_cut": "t+4.0 s lies beyond the episode's last tick",
-    "context_missing": "a context tick t-10..t is before the episode, not valid, or has no frame",
+    "context_missing": "a tick of t-10·s..t (s: the context stride) is before the episode or not valid, "
+                       "or a context frame (every s-th of them) is missing",
     "no_plan": "no plan was published before the takeover (or the log has no plan topic)",
     "stale_plan": "the last plan before the takeover is older than max_plan_age_s at t",
     "plan_frame": "the plan is not in the odom frame, or its pose stamps do not increase",
@@ -179,12 +182,18 @@ def _plan_usable(plan: Plan, odom_frame: str) -> bool:
     return plan.frame_id == odom_frame and len(plan.t_ns) >= 2 and bool(np.all(np.diff(plan.t_ns) > 0))
 
 
-def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig
-              ) -> tuple[np.ndarray, np.ndarray, int] | str:
+def _context_ticks(tick: int, stride: int) -> np.ndarray:
+    """The 11 context ticks of ``tick``, ``stride`` apart, ascending."""
+    return np.arange(tick - CONTEXT_TICKS * stride, tick + 1, stride)
+
+
+def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig,
+              stride: int) -> tuple[np.ndarray, np.ndarray, int] | str:
     """x+, x- and plan age of a candidate at ``tick``, or the skip reason (checks in SKIP_REASONS order)."""
     if tick + HORIZON_TICKS >= len(ep.t_ns):
         return "horizon_cut"
-    if tick < CONTEXT_TICKS or not ep.valid[tick - CONTEXT_TICKS:tick + 1].all():
+    span = CONTEXT_TICKS * stride
+    if tick < span or not ep.valid[tick - span:tick + 1].all():
         return "context_missing"
     j = int(np.searchsorted(streams.plan_stamp_ns, iv.start_ns, side="right")) - 1
     if j < 0:
@@ -251,7 +260,8 @@ def _assign(interventions: Sequence[Intervention], episodes: Sequence[_Episode]
 
 
 def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_Episode, int, int] | None],
-                streams: LogStreams, cfg: PreferenceConfig, skipped: dict[str, int]) -> list[tuple[int, _Pair]]:
+                streams: LogStreams, cfg: PreferenceConfig, stride: int, skipped: dict[str, int]
+                ) -> list[tuple[int, _Pair]]:
     """Pairs passing every check but the frames, as (log index of the intervention, pair); counts
     the others into ``skipped``."""
     found = []
@@ -264,7 +274,7 @@ def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_E
             tick = start_tick + k
             if tick < len(ep.t_ns) and ep.t_ns[tick] >= iv.end_ns:
                 break  # this and later offsets are past the intervention: not candidates
-            got = _evaluate(ep, tick, iv, streams, cfg)
+            got = _evaluate(ep, tick, iv, streams, cfg, stride)
             if isinstance(got, str):
                 skipped[got] += 1
             else:
@@ -272,13 +282,13 @@ def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_E
     return found
 
 
-def _with_frames(found: list[tuple[int, _Pair]], read_frames: FrameReader | None, skipped: dict[str, int]
-                 ) -> tuple[list[tuple[int, _Pair]], list[list[bytes]]]:
-    """The candidates whose 11 context frames exist, with them (one read per episode); without a
-    reader every candidate, with no frames."""
+def _with_frames(found: list[tuple[int, _Pair]], read_frames: FrameReader | None, stride: int,
+                 skipped: dict[str, int]) -> tuple[list[tuple[int, _Pair]], list[list[bytes]]]:
+    """The candidates whose 11 context frames (``stride`` ticks apart) exist, with them (one read
+    per episode); without a reader every candidate, with no frames."""
     if read_frames is None:
         return found, [[] for _ in found]
-    context = {id(p): np.arange(p.tick - CONTEXT_TICKS, p.tick + 1) for _, p in found}
+    context = {id(p): _context_ticks(p.tick, stride) for _, p in found}
     jpegs: dict[str, dict[int, bytes]] = {}
     for ep_id in dict.fromkeys(p.episode.row["episode_id"] for _, p in found):
         ticks = np.unique(np.concatenate([context[id(p)] for _, p in found if p.episode.row["episode_id"] == ep_id]))
@@ -315,18 +325,22 @@ def _interventions_table(source: str, ids: Mapping, interventions: Sequence[Inte
 def preferences_from_streams(streams: LogStreams, source: str, dataset: str, episodes_rows: Sequence[dict],
                              timelines: Mapping[str, pa.Table], read_frames: FrameReader | None,
                              anchors: np.ndarray | None, scale_m: float | None,
-                             cfg: PreferenceConfig = PreferenceConfig()) -> PreferenceResult:
+                             cfg: PreferenceConfig = PreferenceConfig(), context_stride: int = 1) -> PreferenceResult:
     """The stage on already-read streams (module docstring). ``read_frames(episode_id, ticks)``
-    returns the JPEGs it has of those ticks (None: pairs without frames); it is the only I/O."""
+    returns the JPEGs it has of those ticks (None: pairs without frames); it is the only I/O.
+    ``context_stride``: ticks between context frames (the dataset's)."""
     if anchors is not None and scale_m is None:
         raise ValueError("anchors need the dataset scale_m they were normalised with")
+    if context_stride < 1:
+        raise ValueError(f"context_stride must be >= 1, got {context_stride}")
     episodes = [_Episode.of(row, timelines[row["episode_id"]]) for row in episodes_rows]
     # A log without episodes has nothing to pair or weigh (ingest has quarantined it).
     interventions = detect_interventions(streams.control_stamp_ns, streams.control_mode, cfg.min_switch_s) \
         if episodes else []
     placed = _assign(interventions, episodes)
     skipped = dict.fromkeys(SKIP_REASONS, 0)
-    kept, frames = _with_frames(_candidates(interventions, placed, streams, cfg, skipped), read_frames, skipped)
+    found = _candidates(interventions, placed, streams, cfg, context_stride, skipped)
+    kept, frames = _with_frames(found, read_frames, context_stride, skipped)
     pairs = [p for _, p in kept]
     if anchors is not None and pairs:
         h_plus = nearest_anchor(np.stack([p.x_plus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
@@ -369,7 +383,7 @@ def extract_preferences(log_path: Path, dataset_def: DatasetDef, episodes_rows: 
     streams = read_log_streams(Path(log_path), dataset_def, source, cfg.max_plan_age_ns, clock)
     return preferences_from_streams(streams, source, dataset_def.name, episodes_rows, timelines,
                                     frames_reader(Path(frames_dir)) if frames_dir is not None else None,
-                                    anchors, scale_m, cfg)
+                                    anchors, scale_m, cfg, dataset_def.context_stride)
 
 
 def write_pairs_parquet(pairs: pa.Table, path: Path, row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> None:

@@ -7,14 +7,17 @@ tables, or an iterable of SAMPLES tables, each holding whole episodes); only sam
 folder and in the given order for tables (memory: one table or episode plus one row group), so
 pass tables in a fixed order (e.g. sorted by episode id) for reproducible shards.
 
-Chunking, per episode (ticks ascending): a target t is *complete* when frames t-10..t all exist;
-incomplete targets are excluded, counted per episode and reported as runs (``excluded_spans``,
-which the build turns into quarantine rows). Complete targets are grouped greedily:
-a target joins the current chunk when it lies fewer than ``chunk_targets`` ticks after the
-chunk's first target and every frame between is present; otherwise it opens a new chunk whose
-frames start at t-10. So a chunk holds at most ``chunk_targets`` targets and
-``chunk_targets + 10`` frames, and a frame is decoded about ``(n + 10) / n`` times per epoch
-instead of 11.
+Chunking, per episode (ticks ascending), with the episode's ``context_stride`` s (the samples'
+column, one value per episode): a target t is *complete* when its 11 context frames, ticks
+t-10·s, t-9·s, …, t, all exist. A chunk stores every tick from its first frame on (so a window is
+a plain strided slice of it), so a complete target also needs the frames between its context
+frames (always the case at s = 1). Targets lacking either are excluded, counted per episode and
+reported as runs (``excluded_spans``, which the build turns into quarantine rows). The others
+are grouped greedily: a target joins the current chunk when it lies fewer than
+``chunk_targets`` ticks after the chunk's first target and every frame between is present;
+otherwise it opens a new chunk whose frames start at t-10·s. So a chunk holds at most
+``chunk_targets`` targets and ``chunk_targets + 10·s`` frames, and a frame is decoded about
+``(n + 10·s) / n`` times per epoch instead of 11.
 
 Output under ``out_dir`` (see :mod:`pipeline.shards_format` for the byte layout):
 ``parquet/<split>/part-NNNNNN.parquet``, ``wds/<split>/shard-NNNNNN.tar`` and each folder's
@@ -39,25 +42,27 @@ import pyarrow.parquet as pq
 
 from pipeline.atomic import temp_path, write_bytes_atomic
 from pipeline.digest import file_sha256
-from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, Chunk, chunk_key, chunk_members,
-                                    chunks_table, crc32, index_bytes, shard_name)
+from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key,
+                                    chunk_members, chunks_table, crc32, index_bytes, shard_name)
 from pipeline.tar import tar_end, tar_member
 from schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_table
 
-SHARDS_VERSION = "2"  # stage version, for the DAG's task key: bump when the output for the same input changes
-_EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m")
+SHARDS_VERSION = "3"  # stage version, for the DAG's task key: bump when the output for the same input changes
+_EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m", "context_stride")
+MISSING_CONTEXT = "a context frame is missing"
+MISSING_STRIDED = "a context frame, or a frame between two (a chunk holds every tick), is missing"
 
 
 @dataclass(frozen=True)
 class ShardConfig:
-    chunk_targets: int = 64  # max targets (and target-tick span) per chunk: (64 + 10) / 64 decodes per sample
+    chunk_targets: int = 64  # max targets (and target-tick span) per chunk: (64 + 10·s) / 64 decodes per sample
     shard_bytes: int = 256 * 1024 * 1024  # payload per shard, approximate (cut at chunk boundaries)
     formats: tuple[str, ...] = FORMATS
 
     def __post_init__(self):
-        if not 1 <= self.chunk_targets <= 9990:  # frame member names have four digits
-            raise ValueError(f"chunk_targets must be in 1..9990, got {self.chunk_targets}")
+        if not 1 <= self.chunk_targets <= MAX_FRAMES - CONTEXT_TICKS:  # frames of a stride-1 chunk
+            raise ValueError(f"chunk_targets must be in 1..{MAX_FRAMES - CONTEXT_TICKS}, got {self.chunk_targets}")
         if self.shard_bytes <= 0:
             raise ValueError(f"shard_bytes must be > 0, got {self.shard_bytes}")
         if not self.formats or set(self.formats) - set(FORMATS) or len(set(self.formats)) != len(self.formats):
@@ -85,7 +90,7 @@ class ExcludedSpan:
     t_start_ns: int
     t_end_ns: int
     n_targets: int
-    why: str  # "a context frame is missing" or "the episode has no frames"
+    why: str  # MISSING_CONTEXT (MISSING_STRIDED at a context stride above 1) or "the episode has no frames"
 
 
 @dataclass(frozen=True)
@@ -113,32 +118,29 @@ class ShardReport:
 
 # --- chunking (pure) ------------------------------------------------------------------------------
 
-def plan_chunks(frame_ticks: np.ndarray, target_ticks: np.ndarray, chunk_targets: int
+def plan_chunks(frame_ticks: np.ndarray, target_ticks: np.ndarray, chunk_targets: int, context_stride: int = 1
                 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Group targets into chunks (module docstring). ``target_ticks`` ascending and unique.
-    Returns per chunk the positions (into ``target_ticks``) of its targets, and the positions of
-    the excluded (incomplete) targets."""
+    """Group targets into chunks (module docstring). ``target_ticks`` ascending and unique;
+    ``context_stride``: ticks between context frames. Returns per chunk the positions (into
+    ``target_ticks``) of its targets, and the positions of the excluded targets (a context frame
+    or, at a stride above 1, a frame between two is missing)."""
+    span = CONTEXT_TICKS * context_stride
     top = int(max(frame_ticks.max(initial=-1), target_ticks.max(initial=-1))) + 1
-    have = np.zeros(top, bool)
-    have[frame_ticks] = True
-    present = np.concatenate([[0], np.cumsum(have)])  # present[i]: frames at ticks < i
-
-    def complete(a: int, b: int) -> bool:  # frames at every tick in [a, b]
-        return a >= 0 and present[b + 1] - present[a] == b - a + 1
-
+    no_frame = np.ones(top, bool)
+    no_frame[frame_ticks] = False
+    t = target_ticks.astype(np.int64)
+    gap = np.maximum.accumulate(np.where(no_frame, np.arange(top), -1))[t]  # latest tick <= t without a frame, or -1
+    gapless = (t >= span) & (gap < t - span)  # every frame of t-span..t (the strided context among them)
     groups: list[list[int]] = []
-    excluded = []
-    for i, t in enumerate(target_ticks.tolist()):
-        if not complete(t - CONTEXT_TICKS, t):
-            excluded.append(i)
-            continue
+    t_of, gap_of = t.tolist(), gap.tolist()  # Python ints: the loop runs once per target
+    for i in np.flatnonzero(gapless).tolist():
         if groups:
-            first, last = target_ticks[groups[-1][0]], target_ticks[groups[-1][-1]]
-            if t - first < chunk_targets and complete(last + 1, t):
+            first, last = t_of[groups[-1][0]], t_of[groups[-1][-1]]
+            if t_of[i] - first < chunk_targets and gap_of[i] <= last:  # no frame missing after the last target
                 groups[-1].append(i)
                 continue
         groups.append([i])
-    return [np.asarray(g) for g in groups], np.asarray(excluded, np.int64)
+    return [np.asarray(g) for g in groups], np.flatnonzero(~gapless)
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
@@ -181,26 +183,32 @@ def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> t
     if sizes - {(IMAGE_WIDTH, IMAGE_HEIGHT)}:
         raise ValueError(f"frames of episode {ep_id} are not all {IMAGE_WIDTH}x{IMAGE_HEIGHT}: {sorted(sizes)}")
 
-    groups, excluded = plan_chunks(frame_ticks, ticks.astype(np.int64), chunk_targets)
+    stride = consts["context_stride"]
+    if chunk_targets + CONTEXT_TICKS * stride > MAX_FRAMES:
+        raise ValueError(f"episode {ep_id}: chunks of {chunk_targets} targets at context stride {stride} would hold "
+                         f"more than {MAX_FRAMES} frames")
+    groups, excluded = plan_chunks(frame_ticks, ticks.astype(np.int64), chunk_targets, stride)
     jpeg_of = dict(zip(frame_ticks.tolist(), frames.column("jpeg").to_pylist()))
     labels = {name: _column(samples, name).astype(np.float32, copy=False).reshape(-1, *shape)
               for name, shape in ARRAYS.items()}
     flags = {f: _column(samples, f).astype(bool) for f in FLAGS}
     anchors = pc.fill_null(samples.column("anchor_id"), -1).to_numpy()
+    distinct = _column(samples, "context_distinct_frames").astype(np.int16)
     goal_source = samples.column("goal_source").to_pylist()
     chunks = []
     for g in groups:
-        first_tick = int(ticks[g[0]]) - CONTEXT_TICKS
+        first_tick = int(ticks[g[0]]) - CONTEXT_TICKS * stride
         last_tick = int(ticks[g[-1]])
         chunks.append(Chunk(
             chunk_id=chunk_key(ep_id, int(ticks[g[0]])), episode_id=ep_id,
             dataset_id=consts["dataset_id"], embodiment_id=consts["embodiment_id"],
             robot_instance=consts["robot_instance"], split=consts["split"], first_tick=first_tick,
-            frames=tuple(jpeg_of[t] for t in range(first_tick, last_tick + 1)),
+            context_stride=stride, frames=tuple(jpeg_of[t] for t in range(first_tick, last_tick + 1)),
             target_ticks=ticks[g].astype(np.int32), **{k: v[g] for k, v in labels.items()},
-            goal_source=tuple(goal_source[i] for i in g), **{k: v[g] for k, v in flags.items()},
+            context_distinct_frames=distinct[g], goal_source=tuple(goal_source[i] for i in g),
+            **{k: v[g] for k, v in flags.items()},
             anchor_id=anchors[g].astype(np.int16), scale_m=float(np.float32(consts["scale_m"]))))
-    return chunks, excluded_spans(samples, excluded, "a context frame is missing")
+    return chunks, excluded_spans(samples, excluded, MISSING_CONTEXT if stride == 1 else MISSING_STRIDED)
 
 
 # --- inputs ---------------------------------------------------------------------------------------

@@ -1,12 +1,15 @@
 """The shard formats' contract, shared by the shards stage (writer) and ``loaders/`` (readers).
 
 A *chunk* is a run of consecutive ticks of one episode: every frame from ``first_tick`` to its last
-target tick (no gaps) plus the labels of each target tick in it; target t's context is frames
-``t - first_tick - 10 .. t - first_tick``. In memory it is a :class:`Chunk`; on disk it is
+target tick (no gaps) plus the labels of each target tick in it; with ``context_stride`` s (ticks
+between context frames, one value per chunk), target t's context is the 11 frames at positions
+``t - first_tick - 10·s, …, t - first_tick`` (:func:`context_slice`: a plain strided slice). In
+memory it is a :class:`Chunk`; on disk it is
 
 - Parquet: one ``schemas.tables.CHUNKS`` row per chunk, **one row group per chunk** (so readers
   fetch a chunk by row-group index), data page checksums on;
-- WebDataset tar: members ``<chunk_id>.json`` (ids, ticks, flags, anchors, scale),
+- WebDataset tar: members ``<chunk_id>.json`` (ids, ticks, context stride, distinct-frame counts,
+  flags, anchors, scale),
   ``<chunk_id>.{traj_m,traj_norm,vo,goal_xy_m}.npy`` (little-endian float32, shapes [n,20,3],
   [n,20,3], [n,10,3], [n,2]) and ``<chunk_id>.frame<i:04d>.jpg``; USTAR headers with mtime 0,
   uid/gid 0, mode 0644; keys are dot-free, so ``webdataset`` groups them into one sample.
@@ -28,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
+from schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYPOINTS
 from schemas.validate import conform
 
 FORMATS = ("parquet", "wds")
@@ -37,11 +40,20 @@ INDEX_VERSION = 1
 ARRAYS = {"traj_m": (HORIZON_WAYPOINTS, 3), "traj_norm": (HORIZON_WAYPOINTS, 3),
           "vo": (CONTEXT_FRAMES - 1, 3), "goal_xy_m": (2,)}
 FLAGS = ("stationary", "reversing", "near_intervention", "clipped")
-_META = ("chunk_id", "episode_id", "dataset_id", "embodiment_id", "robot_instance", "split", "first_tick")
+INT16S = ("context_distinct_frames", "anchor_id")  # per-target int16 lists
+MAX_FRAMES = 10_000  # per chunk: WebDataset frame member names have four digits
+_META = ("chunk_id", "episode_id", "dataset_id", "embodiment_id", "robot_instance", "split", "first_tick",
+         "context_stride")
 
 
 def shard_name(fmt: str, index: int) -> str:
     return f"part-{index:06d}.parquet" if fmt == "parquet" else f"shard-{index:06d}.tar"
+
+
+def context_slice(newest: int, stride: int) -> slice:
+    """Positions in a chunk's ``frames`` of the 11 context frames ending at position ``newest``,
+    ``stride`` ticks apart: newest - 10·stride, …, newest (ascending)."""
+    return slice(newest - CONTEXT_TICKS * stride, newest + 1, stride)
 
 
 def chunk_key(episode_id: str, first_target_tick: int) -> str:
@@ -62,11 +74,13 @@ class Chunk:
     robot_instance: str
     split: str
     first_tick: int
+    context_stride: int  # ticks between consecutive context frames (>= 1)
     frames: tuple[bytes, ...]  # JPEG of tick first_tick + i
     target_ticks: np.ndarray  # int32 [n], ascending
     traj_m: np.ndarray  # float32 [n, 20, 3]
     traj_norm: np.ndarray  # float32 [n, 20, 3]
     vo: np.ndarray  # float32 [n, 10, 3]
+    context_distinct_frames: np.ndarray  # int16 [n], 1..11
     goal_xy_m: np.ndarray  # float32 [n, 2]
     goal_source: tuple[str, ...]
     stationary: np.ndarray  # bool [n], and the three flags below
@@ -85,19 +99,27 @@ class Chunk:
         return sum(map(len, self.frames)) + sum(getattr(self, k).nbytes for k in ARRAYS) + 64 * self.n_targets
 
     def check(self) -> None:
-        """Raise ValueError unless every per-target field has ``n`` entries and every context is held."""
+        """Raise ValueError unless every per-target field has ``n`` entries, distinct-frame counts are
+        1..11 and every target's strided context is held."""
         n = self.n_targets
         for name, shape in ARRAYS.items():
             a = getattr(self, name)
             if a.dtype != np.float32 or a.shape != (n, *shape):
                 raise ValueError(f"chunk {self.chunk_id}: {name} is {a.dtype}{list(a.shape)}, expected float32{[n, *shape]}")
-        for name in (*FLAGS, "anchor_id", "goal_source"):
+        for name in (*FLAGS, *INT16S, "goal_source"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"chunk {self.chunk_id}: {name} has {len(getattr(self, name))} entries, expected {n}")
+        distinct = self.context_distinct_frames
+        if np.any(distinct < 1) or np.any(distinct > CONTEXT_FRAMES):
+            raise ValueError(f"chunk {self.chunk_id}: context_distinct_frames {distinct.tolist()} not all in "
+                             f"1..{CONTEXT_FRAMES}")
+        if not isinstance(self.context_stride, int) or self.context_stride < 1:
+            raise ValueError(f"chunk {self.chunk_id}: context_stride {self.context_stride!r} is not an int >= 1")
         rel = self.target_ticks.astype(np.int64) - self.first_tick
-        if n == 0 or rel[0] < CONTEXT_FRAMES - 1 or np.any(np.diff(rel) <= 0) or rel[-1] != len(self.frames) - 1:
-            raise ValueError(f"chunk {self.chunk_id}: target ticks {self.target_ticks.tolist()} do not fit "
-                             f"{len(self.frames)} frames from tick {self.first_tick}")
+        if n == 0 or rel[0] < CONTEXT_TICKS * self.context_stride or np.any(np.diff(rel) <= 0) \
+                or rel[-1] != len(self.frames) - 1:
+            raise ValueError(f"chunk {self.chunk_id}: target ticks {self.target_ticks.tolist()} at context stride "
+                             f"{self.context_stride} do not fit {len(self.frames)} frames from tick {self.first_tick}")
 
 
 # --- Parquet rows ---------------------------------------------------------------------------------
@@ -120,7 +142,8 @@ def chunks_table(chunks: Sequence[Chunk]) -> pa.Table:
     cols["goal_source"] = pa.array([list(c.goal_source) for c in chunks], pa.list_(pa.string()))
     for name in FLAGS:
         cols[name] = pa.array([getattr(c, name).tolist() for c in chunks], pa.list_(pa.bool_()))
-    cols["anchor_id"] = pa.array([c.anchor_id.tolist() for c in chunks], pa.list_(pa.int16()))
+    for name in INT16S:
+        cols[name] = pa.array([getattr(c, name).tolist() for c in chunks], pa.list_(pa.int16()))
     cols["scale_m"] = pa.array([c.scale_m for c in chunks], pa.float32())
     return conform(pa.table(cols), "chunks")
 
@@ -142,8 +165,7 @@ def chunks_from_table(table: pa.Table) -> list[Chunk]:
         chunk = Chunk(**meta, frames=tuple(_values(cols["frames"], r).to_pylist()),
                       target_ticks=_values(cols["target_ticks"], r).to_numpy(zero_copy_only=False),
                       **arrays, goal_source=tuple(_values(cols["goal_source"], r).to_pylist()),
-                      **{f: _values(cols[f], r).to_numpy(zero_copy_only=False) for f in FLAGS},
-                      anchor_id=_values(cols["anchor_id"], r).to_numpy(zero_copy_only=False),
+                      **{f: _values(cols[f], r).to_numpy(zero_copy_only=False) for f in (*FLAGS, *INT16S)},
                       scale_m=cols["scale_m"][r].as_py())
         chunk.check()
         out.append(chunk)
@@ -175,8 +197,8 @@ def chunk_members(chunk: Chunk) -> list[tuple[str, bytes]]:
     key = chunk.chunk_id
     meta = {name: getattr(chunk, name) for name in _META}
     meta |= {"target_ticks": chunk.target_ticks.tolist(), "goal_source": list(chunk.goal_source),
-             "anchor_id": chunk.anchor_id.tolist(), "scale_m": chunk.scale_m, "n_frames": len(chunk.frames)}
-    meta |= {f: getattr(chunk, f).tolist() for f in FLAGS}
+             "scale_m": chunk.scale_m, "n_frames": len(chunk.frames)}
+    meta |= {f: getattr(chunk, f).tolist() for f in (*FLAGS, *INT16S)}
     members = [(f"{key}.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode())]
     members += [(f"{key}.{name}.npy", _npy(getattr(chunk, name))) for name in ARRAYS]
     members += [(f"{key}.frame{i:04d}.jpg", jpeg) for i, jpeg in enumerate(chunk.frames)]
@@ -194,8 +216,8 @@ def chunk_from_members(members: Mapping[str, bytes], key: str) -> Chunk:
                   frames=tuple(members[f"{key}.frame{i:04d}.jpg"] for i in range(meta["n_frames"])),
                   target_ticks=np.asarray(meta["target_ticks"], np.int32), **arrays,
                   goal_source=tuple(meta["goal_source"]),
-                  **{f: np.asarray(meta[f], bool) for f in FLAGS},
-                  anchor_id=np.asarray(meta["anchor_id"], np.int16), scale_m=float(np.float32(meta["scale_m"])))
+                  **{f: np.asarray(meta[f], bool) for f in FLAGS}, **{f: np.asarray(meta[f], np.int16) for f in INT16S},
+                  scale_m=float(np.float32(meta["scale_m"])))
     chunk.check()
     return chunk
 

@@ -4,8 +4,9 @@ loader tests, the loader benchmark and the training example (no dependence on up
 Frames: a camera panning over a textured strip (multi-scale noise, edges), so consecutive
 frames are similar like real video (fair to H.264) and JPEGs have a realistic size (~15 KB at
 352x128, quality 90). Labels: random but valid (float32 trajectories, ``traj_norm`` = xy /
-scale_m clipped to [-1, 1] and dθ / π, flags, anchors in 0..63 or null). Sample ticks follow the
-labels stage: t in [10, n_ticks - 81]. ``missing_ticks`` drops frames (as a failed decode would).
+scale_m clipped to [-1, 1] and dθ / π, flags, anchors in 0..63 or null, context_distinct_frames
+in 1..11). Sample ticks follow the labels stage at the episode's ``context_stride`` s: t in
+[10·s, n_ticks - 82]. ``missing_ticks`` drops frames (as a failed decode would).
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.atomic import write_parquet_atomic
-from schemas.tables import CONTEXT_FRAMES, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH, TICK_NS
+from schemas.tables import (CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH,
+                           TICK_NS)
 from schemas.validate import conform
 
 PAN_PX = 3  # camera pan per tick
@@ -35,6 +37,7 @@ class SyntheticEpisode:
     split: str = "train"
     scale_m: float = 2.5
     missing_ticks: tuple[int, ...] = ()
+    context_stride: int = 1
 
 
 def episode_id(seed: int, index: int) -> str:
@@ -78,7 +81,7 @@ def _vectors(a: np.ndarray) -> pa.FixedSizeListArray:
 
 
 def samples_table(ep: SyntheticEpisode, rng: np.random.Generator) -> pa.Table:
-    ticks = np.arange(CONTEXT_FRAMES - 1, ep.n_ticks - HORIZON_TICKS - 1)
+    ticks = np.arange(CONTEXT_TICKS * ep.context_stride, ep.n_ticks - HORIZON_TICKS - 1)
     n = len(ticks)
     traj = np.cumsum(rng.normal([0.15, 0.0, 0.0], [0.08, 0.05, 0.04], (n, HORIZON_WAYPOINTS, 3)), axis=1)
     traj = traj.astype(np.float32)
@@ -86,19 +89,23 @@ def samples_table(ep: SyntheticEpisode, rng: np.random.Generator) -> pa.Table:
                           axis=-1).astype(np.float32)
     anchors = rng.integers(0, 64, n)
     flags = rng.random((5, n)) < [[0.1], [0.05], [0.05], [0.02], [0.3]]
-    return conform(pa.table({
+    table = pa.table({
         "episode_id": [ep.episode_id] * n, "tick": pa.array(ticks, pa.int32()),
         "t_ns": pa.array(ticks * TICK_NS, pa.int64()), "dataset_id": pa.array([ep.dataset_id] * n, pa.int16()),
         "embodiment_id": pa.array([ep.embodiment_id] * n, pa.int16()), "robot_instance": [f"robot-{ep.dataset_id}"] * n,
         "split": [ep.split] * n, "traj_m": _vectors(traj), "traj_norm": _vectors(norm),
-        "vo": _vectors(rng.normal(0, 0.05, (n, CONTEXT_FRAMES - 1, 3))),
+        "vo": _vectors(rng.normal(0, 0.05, (n, CONTEXT_TICKS, 3))),
+        "context_stride": pa.array([ep.context_stride] * n, pa.int16()),
         "goal_xy_m": _vectors(rng.normal(0, 5, (n, 1, 2))),
         "goal_source": np.where(flags[4], "gps", "odometry").tolist(),
         "scale_m": pa.array([ep.scale_m] * n, pa.float32()),
         "stationary": flags[0], "reversing": flags[1], "near_intervention": flags[2],
         "clipped": np.any(np.abs(traj[..., :2]) > ep.scale_m, axis=(1, 2)),
         "anchor_id": pa.array(anchors, pa.int16(), mask=flags[3]),
-    }), "samples")
+    })
+    # Drawn after every other label, so those stay what they were before this column existed.
+    distinct = pa.array(rng.integers(1, CONTEXT_FRAMES + 1, n), pa.int16())
+    return conform(table.append_column("context_distinct_frames", distinct), "samples")
 
 
 def write_synthetic(root: str | Path, episodes: Sequence[SyntheticEpisode], seed: int = 0) -> Path:

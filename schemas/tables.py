@@ -117,8 +117,15 @@ SAMPLES = _schema("samples", [
     _f("traj_norm", _vec(HORIZON_WAYPOINTS * 3), "xy / scale_m clipped to [-1,1], dθ / π", "1",
        "robot frame at t"),
     _f("vo", _vec((CONTEXT_FRAMES - 1) * 3),
-       "frame-to-frame (dx, dy, dθ) between consecutive context frames", "m, m, rad",
+       "frame-to-frame (dx, dy, dθ) between consecutive context frames: for k = 0..9, from tick "
+       "t-(10-k)·context_stride to the next context tick, context_stride ticks later", "m, m, rad",
        "robot frame of the earlier frame"),
+    _f("context_stride", pa.int16(),
+       "ticks between consecutive context frames (the dataset's context_stride s, >= 1): the context of "
+       "target t is ticks t-10·s, t-9·s, …, t", "ticks"),
+    _f("context_distinct_frames", pa.int16(),
+       "distinct source camera frames (timeline frame_index) among the 11 context ticks, 1..11: 11 when "
+       "every context frame is its own camera image; fewer when a camera slower than 20 / s Hz repeats frames"),
     _f("goal_xy_m", _vec(2), "goal point", "m", "robot frame at t"),
     _f("goal_source", pa.string(), "'gps' or 'odometry'"),
     _f("scale_m", pa.float32(), "dataset scale factor s_d used for traj_norm", "m"),
@@ -137,17 +144,24 @@ CHUNKS = _schema("chunks", [
     _f("robot_instance", pa.string(), "physical robot"),
     _f("split", pa.string(), "train / val / test (of the episode)"),
     _f("first_tick", pa.int32(), "tick of frames[0]; frames[i] is tick first_tick + i"),
+    _f("context_stride", pa.int16(),
+       "ticks s between consecutive context frames of every target here (the samples' context_stride): "
+       "the window of target tick t is frames[t - first_tick - 10·s : t - first_tick + 1 : s]", "ticks"),
     _f("frames", pa.list_(pa.binary()),
-       "every tick's 352x128 JPEG from first_tick to the last target tick, no gaps (10 context + targets)"),
+       "every tick's 352x128 JPEG from first_tick to the last target tick, no gaps (10·s ticks before the "
+       "first target, then the targets' span)"),
     _f("target_ticks", pa.list_(pa.int32()),
-       "ascending ticks of the samples this chunk holds, each >= first_tick + 10; per-target lists below "
+       "ascending ticks of the samples this chunk holds, each >= first_tick + 10·s; per-target lists below "
        "are in this order"),
     _f("traj_m", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: future trajectory", "m, m, rad",
        "robot frame at target"),
     _f("traj_norm", pa.list_(_vec(HORIZON_WAYPOINTS * 3)), "per target: normalised trajectory", "1",
        "robot frame at target"),
-    _f("vo", pa.list_(_vec((CONTEXT_FRAMES - 1) * 3)), "per target: VO labels", "m, m, rad",
+    _f("vo", pa.list_(_vec((CONTEXT_FRAMES - 1) * 3)),
+       "per target: VO labels between consecutive context frames (s ticks apart)", "m, m, rad",
        "robot frame of the earlier frame"),
+    _f("context_distinct_frames", pa.list_(pa.int16()),
+       "per target: distinct source camera frames among its 11 context frames (1..11)"),
     _f("goal_xy_m", pa.list_(_vec(2)), "per target: goal point", "m", "robot frame at target"),
     _f("goal_source", pa.list_(pa.string()), "per target: 'gps' or 'odometry'"),
     _f("stationary", pa.list_(pa.bool_()), "per target: robot essentially stopped over the horizon"),
@@ -224,7 +238,8 @@ QUARANTINE_REASONS = {
     "no_keyframe_yet": "video frames before the stream's first keyframe (a recording that starts mid-GOP)",
     "unsupported_encoding": "an image encoding or video format no decoder here reads (named in the detail)",
     "task_failed": "a build task raised an exception",
-    "missing_frame": "targets whose 11 context frames are not all there, left out of the shards",
+    "missing_frame": "targets left out of the shards: one of their 11 context frames (ticks t-10·s … t, s the "
+                     "context_stride) is not there, or a frame between two (a chunk holds every tick)",
 }
 
 TABLES: dict[str, pa.Schema] = {

@@ -52,10 +52,26 @@ def expected_traj(truth: TruePoses, t_ns: np.ndarray) -> np.ndarray:
     return _in_frame(x0, y0, a0, *truth.at(t_ns[:, None] + WAYPOINT_NS * np.arange(1, 21)))
 
 
-def expected_vo(truth: TruePoses, t_ns: np.ndarray) -> np.ndarray:
-    """True frame-to-frame motion over ticks t-10..t, in the earlier frame: (m, 10, 3)."""
-    x, y, a = truth.at(t_ns[:, None] + TICK_NS * np.arange(-10, 1))
+def expected_vo(truth: TruePoses, t_ns: np.ndarray, stride: int = 1) -> np.ndarray:
+    """True frame-to-frame motion between the context ticks t-10·stride, …, t, in the earlier frame: (m, 10, 3)."""
+    x, y, a = truth.at(t_ns[:, None] + stride * TICK_NS * np.arange(-10, 1))
     return _in_frame(x[:, :-1], y[:, :-1], a[:, :-1], x[:, 1:], y[:, 1:], a[:, 1:])
+
+
+def true_distinct_frames(camera: dict, t_ns: np.ndarray, stride: int) -> list[int]:
+    """Per target time, how many distinct camera images (the generator's capture stamps, nearest to
+    each of the 11 context tick times) its context shows."""
+    dropped = set(camera["dropped_stamp_ns"])
+    stamps = np.array(sorted(s for s in camera["stamp_ns"] if s not in dropped), np.int64)
+    out = []
+    for t in t_ns.tolist():
+        nearest = set()
+        for k in range(-10, 1):
+            tick_ns = t + k * stride * TICK_NS
+            i = int(np.searchsorted(stamps, tick_ns))
+            nearest.add(min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - tick_ns)))
+        out.append(len(nearest))
+    return out
 
 
 def assert_close_to_truth(got: np.ndarray, want: np.ndarray, xy_m: float = XY_TOL_M, yaw_deg: float = YAW_TOL_DEG
@@ -147,6 +163,53 @@ def test_continuous_heading_from_wrapped_input_and_frame_invariance():
         assert np.allclose(traj[:, -1, 2], 4.8, atol=1e-6), "dθ is continuous past π"
         assert np.all(np.diff(traj[:, :, 2], axis=1) > 0)
     assert np.abs(_goal(plain) - _goal(moved)).max() < 1e-5
+
+
+def test_a_strided_context_spans_stride_ticks_per_frame_on_real_logs(labelled):
+    stride = 3
+    for ep in labelled:
+        one, tl = ep["result"].samples, ep["timeline"]
+        s = label_episode(ep["row"], tl, context_stride=stride).samples
+        valid = tl.column("valid").to_numpy()
+        assert s.column("tick").to_pylist() == [t for t in range(10 * stride, tl.num_rows - 80)
+                                               if valid[t - 10 * stride:t + 1].all()]
+        assert set(s.column("context_stride").to_pylist()) == {stride}
+        t_ns = s.column("t_ns").to_numpy()
+        assert_close_to_truth(_vectors(s, "vo", 3), expected_vo(ep["truth"], t_ns, stride))
+        # Only the context follows the stride: the targets' other labels are those at stride 1.
+        same = np.isin(one.column("tick").to_numpy(), s.column("tick").to_numpy())
+        for name in ("traj_m", "goal_xy_m", "goal_source", "stationary", "near_intervention"):
+            assert one.column(name).filter(same).equals(s.column(name)), name
+        assert s.column("context_distinct_frames").to_pylist() == true_distinct_frames(ep["meta"]["camera"], t_ns,
+                                                                                        stride)
+        if ep["row"]["dataset"] == "scand_jackal":  # 15 Hz: 150 ms apart, no two ticks share an image
+            assert set(s.column("context_distinct_frames").to_pylist()) == {11}
+
+
+def test_context_distinct_frames_count_the_camera_images_behind_the_context(labelled):
+    jackal = [ep for ep in labelled if ep["row"]["dataset"] == "scand_jackal"]
+    fleet = [ep for ep in labelled if ep["row"]["dataset"] == "fleet"]
+    assert jackal and fleet
+    for ep in jackal:
+        s, tl = ep["result"].samples, ep["timeline"]
+        distinct = s.column("context_distinct_frames").to_pylist()
+        assert set(s.column("context_stride").to_pylist()) == {1}
+        frame_index = tl.column("frame_index").to_pylist()
+        assert distinct == [len({frame_index[t - k] for k in range(11)}) for t in s.column("tick").to_pylist()]
+        assert distinct == true_distinct_frames(ep["meta"]["camera"], s.column("t_ns").to_numpy(), 1)
+        # 15 Hz behind 20 Hz ticks: 0.5 s of context shows 1 + 7.5 images on average, never 11.
+        assert max(distinct) < 11 and 8 <= np.mean(distinct) <= 9
+    for ep in fleet:  # 20 Hz: every context tick its own image
+        assert set(ep["result"].samples.column("context_distinct_frames").to_pylist()) == {11}
+
+
+def test_a_changed_stride_changes_the_labels_input_hash():
+    truth = _drive([(12.0, 1.0, 0.1)])
+    tl = _timeline(truth)
+    hashes = [label_episode(ROW, tl, context_stride=s).partial.inputs for s in (1, 1, 2)]
+    assert hashes[0] == hashes[1] != hashes[2]
+    with pytest.raises(ValueError, match="context_stride"):
+        label_episode(ROW, tl, context_stride=0)
 
 
 def test_a_sample_needs_eleven_valid_context_ticks_and_the_whole_horizon():

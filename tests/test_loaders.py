@@ -48,18 +48,37 @@ def build(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def truth(build) -> dict:
-    """(episode_id, tick) -> source labels and decoded context, for every complete target."""
+def _truth_of(root: Path) -> dict:
+    """(episode_id, tick) -> source labels and the JPEGs of its context ticks t-10·s, …, t (s: its
+    context_stride), for every target the shards keep (every frame of t-10·s..t there)."""
     out = {}
-    for path in sorted((build / "samples").glob("*.parquet")):
-        frames = pq.read_table(build / "frames" / path.name)
+    for path in sorted((root / "samples").glob("*.parquet")):
+        frames = pq.read_table(root / "frames" / path.name)
         jpeg = dict(zip(frames.column("tick").to_pylist(), frames.column("jpeg").to_pylist()))
         for row in pq.read_table(path).to_pylist():
-            t = row["tick"]
-            if all(t - k in jpeg for k in range(11)):
-                out[(row["episode_id"], t)] = row | {"jpegs": [jpeg[k] for k in range(t - 10, t + 1)]}
+            t, s = row["tick"], row["context_stride"]
+            if all(k in jpeg for k in range(t - 10 * s, t + 1)):
+                out[(row["episode_id"], t)] = row | {"jpegs": [jpeg[k] for k in range(t - 10 * s, t + 1, s)]}
     return out
+
+
+@pytest.fixture(scope="module")
+def truth(build) -> dict:
+    return _truth_of(build)
+
+
+@pytest.fixture(scope="module")
+def strided_build(tmp_path_factory) -> Path:
+    """Episodes at context strides 3, 2 and 1 in one split; the stride-3 one loses frame 70, so its
+    targets 70..100 go (the chunks hold every tick from 30 before a target)."""
+    root = tmp_path_factory.mktemp("strided_build")
+    episodes = [SyntheticEpisode(episode_id(12, 0), 200, 0, 0, missing_ticks=(70,), context_stride=3),
+                SyntheticEpisode(episode_id(12, 1), 130, 1, 1, context_stride=2),
+                SyntheticEpisode(episode_id(12, 2), 110, 2, 1)]
+    write_synthetic(root, episodes, seed=12)
+    report = write_shards(root / "frames", root / "samples", root, "train", chunk_targets=8, shard_bytes=600_000)
+    assert len(report.shards) >= 4 and report.n_excluded == 100 - 70 + 1
+    return root
 
 
 def _keys(batches) -> list[tuple[str, int]]:
@@ -208,6 +227,8 @@ def _check_sample(sample: dict, truth: dict) -> None:
     for flag in ("stationary", "reversing", "near_intervention", "clipped"):
         assert bool(sample[flag]) == row[flag]
     assert (int(sample["dataset_id"]), int(sample["embodiment_id"])) == (row["dataset_id"], row["embodiment_id"])
+    assert (int(sample["context_stride"]), int(sample["context_distinct_frames"])) == \
+        (row["context_stride"], row["context_distinct_frames"])
     obs = np.stack([cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR_RGB).transpose(2, 0, 1)
                     for j in row["jpegs"]])
     assert sample["obs"].dtype == torch.uint8 and np.array_equal(sample["obs"].cpu().numpy(), obs)
@@ -232,19 +253,46 @@ def test_every_transport_gives_the_collated_batches(build, truth, transport):
 
     # The loop holds every batch: recycled buffers must never be written while a batch uses them.
     ours, collated = list(loader(transport)), list(loader("samples"))
-    assert len(ours) == len(collated)
-    for p, c in zip(ours, collated):
+    _assert_same_batches(ours, collated)
+    for i in range(len(ours[0]["tick"])):
+        _check_sample({k: v[i] for k, v in ours[0].items()}, truth)
+    # A loop that drops each batch before the next: buffers are recycled, the pixels stay right.
+    sums = [b["obs"].sum(dim=(1, 2, 3, 4)) for b in loader(transport)]
+    assert all(torch.equal(s, c["obs"].sum(dim=(1, 2, 3, 4))) for s, c in zip(sums, collated))
+
+
+def _assert_same_batches(ours: list[dict], reference: list[dict]) -> None:
+    assert len(ours) == len(reference)
+    for p, c in zip(ours, reference):
         assert set(p) == set(c)
         for k in p:
             if isinstance(p[k], torch.Tensor):
                 assert p[k].dtype == c[k].dtype and torch.equal(p[k], c[k]), k
             else:
                 assert list(p[k]) == list(c[k]), k
-    for i in range(len(ours[0]["tick"])):
-        _check_sample({k: v[i] for k, v in ours[0].items()}, truth)
-    # A loop that drops each batch before the next: buffers are recycled, the pixels stay right.
-    sums = [b["obs"].sum(dim=(1, 2, 3, 4)) for b in loader(transport)]
-    assert all(torch.equal(s, c["obs"].sum(dim=(1, 2, 3, 4))) for s, c in zip(sums, collated))
+
+
+def test_strided_windows_are_the_strided_frames_in_every_transport_and_format(strided_build):
+    truth = _truth_of(strided_build)
+    assert {row["context_stride"] for row in truth.values()} == {1, 2, 3}
+    for fmt in FORMATS:
+        samples = list(ShardStream(str(strided_build), fmt=fmt))
+        assert sorted((s["episode_id"], int(s["tick"])) for s in samples) == sorted(truth)
+        for s in samples:
+            assert s["obs"].shape == (11, 3, 128, 352)
+            _check_sample(s, truth)
+
+    def loader(transport):
+        return ResumableLoader(ShardStream(str(strided_build), config=StreamConfig(seed=2)), batch_size=5,
+                               num_workers=2, transport=transport)
+
+    reference = list(loader("samples"))
+    for transport in ("chunks", "batches"):
+        _assert_same_batches(list(loader(transport)), reference)
+    ds = ChunkSamples(str(strided_build), "train")
+    assert len(ds) == len(truth)
+    for i in (0, len(ds) // 3, len(ds) - 1):
+        _check_sample(ds[i], truth)
 
 
 def test_map_style_dataset_over_parquet(build, truth):
@@ -342,9 +390,10 @@ def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_i
 
     free = torch.zeros((1, 2), dtype=torch.int8)
     buffers, receiver = BatchBuffers(free, 0, shared=False), BatchReceiver("cpu", free)
-    sent = {"worker": 0, "layout": (("pos", np.dtype(np.int64).str, (), 0), ("visit", np.dtype(np.int64).str, (), 1),
-                                    ("rel", np.dtype(np.int64).str, (), 2)),
-            "fields": {np.dtype(np.int64).str: np.zeros((3, 3), np.int64)}, "episode_id": ["e"] * 3,
+    int64 = np.dtype(np.int64).str
+    sent = {"worker": 0, "layout": (("context_stride", int64, (), 0), ("pos", int64, (), 1), ("visit", int64, (), 2),
+                                    ("rel", int64, (), 3)),
+            "fields": {int64: np.ones((3, 4), np.int64)}, "episode_id": ["e"] * 3,
             "loader_worker": 0}
     k, obs = buffers.take(3)
     obs[:] = 7

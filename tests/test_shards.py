@@ -6,6 +6,7 @@ import hashlib
 import io
 import json
 import tarfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,8 @@ import webdataset as wds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.shards import plan_chunks, write_shards
-from pipeline.shards_format import chunk_from_members, chunks_from_table
+from pipeline.shards import MISSING_STRIDED, plan_chunks, write_shards
+from pipeline.shards_format import chunk_from_members, chunks_from_table, context_slice
 from pipeline.shards_synthetic import SyntheticEpisode, episode_id, write_synthetic
 from schemas.validate import validate_parquet
 
@@ -173,17 +174,70 @@ def test_an_episode_without_frames_is_excluded_and_counted(src, tmp_path):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.booleans(), min_size=1, max_size=120), st.integers(1, 12), st.integers(0, 2**32 - 1))
-def test_plan_chunks_covers_complete_targets_once_with_gapless_frames(present, chunk_targets, seed):
+@given(st.lists(st.booleans(), min_size=1, max_size=120), st.integers(1, 12), st.integers(1, 3),
+       st.integers(0, 2**32 - 1))
+def test_plan_chunks_covers_complete_targets_once_with_gapless_frames(present, chunk_targets, stride, seed):
     frame_ticks = np.flatnonzero(present)
     rng = np.random.default_rng(seed)
     targets = np.flatnonzero(rng.random(len(present)) < 0.6)
-    groups, excluded = plan_chunks(frame_ticks, targets, chunk_targets)
+    groups, excluded = plan_chunks(frame_ticks, targets, chunk_targets, stride)
     have = set(frame_ticks.tolist())
-    complete = {i for i, t in enumerate(targets) if all(t - k in have for k in range(11))}
+    # A chunk holds every tick from its first frame: a target needs every frame of t-10·s..t.
+    complete = {i for i, t in enumerate(targets) if all(t - k in have for k in range(10 * stride + 1))}
     assert set(excluded.tolist()) == set(range(len(targets))) - complete
     assert sorted(i for g in groups for i in g.tolist()) == sorted(complete)
     for g in groups:
         ticks = targets[g]
         assert len(g) <= chunk_targets and ticks[-1] - ticks[0] < chunk_targets
-        assert all(t in have for t in range(ticks[0] - 10, ticks[-1] + 1))
+        assert all(t in have for t in range(ticks[0] - 10 * stride, ticks[-1] + 1))
+
+
+STRIDED_MISSING = 60  # a frame lost in the stride-3 episode
+
+
+def _strided_episodes() -> list[SyntheticEpisode]:
+    return [SyntheticEpisode(episode_id(9, 0), 160, 3, 1, missing_ticks=(STRIDED_MISSING,), context_stride=3),
+            SyntheticEpisode(episode_id(9, 1), 130, 0, 0),
+            SyntheticEpisode(episode_id(9, 2), 140, 4, 1, context_stride=2)]
+
+
+def test_strided_chunks_start_10_strides_before_and_carry_the_stride_in_both_formats(tmp_path):
+    src = write_synthetic(tmp_path / "src", _strided_episodes(), seed=9)
+    report = _write(src, tmp_path / "out")
+    ep = episode_id(9, 0)
+    # Targets 30..78 of the stride-3 episode; tick 60 lies in the 0.5·3 s span of targets 60..90.
+    assert report.excluded == {ep: 78 - 60 + 1}
+    assert [(s.first_tick, s.last_tick, s.why) for s in report.excluded_spans] == [(60, 78, MISSING_STRIDED)]
+    samples = _source_samples(src)
+    rows = {(r["episode_id"], r["tick"]): r for r in samples.to_pylist()}
+    frames = {p.stem: pq.read_table(p) for p in (src / "frames").glob("*.parquet")}
+    jpeg_of = {e: dict(zip(t.column("tick").to_pylist(), t.column("jpeg").to_pylist())) for e, t in frames.items()}
+    for fmt in ("parquet", "wds"):
+        seen = []
+        for info in [s for s in report.shards if s.format == fmt]:
+            path = tmp_path / "out" / info.path
+            if fmt == "parquet":
+                assert validate_parquet(path, "chunks") == info.n_chunks
+            for c in chunks_from_table(pq.read_table(path)) if fmt == "parquet" else _tar_chunks(path):
+                s = rows[(c.episode_id, int(c.target_ticks[0]))]["context_stride"]
+                assert c.context_stride == s and c.first_tick == c.target_ticks[0] - 10 * s
+                assert list(c.frames) == [jpeg_of[c.episode_id][c.first_tick + i] for i in range(len(c.frames))]
+                for j, t in enumerate(c.target_ticks.tolist()):
+                    window = c.frames[context_slice(t - c.first_tick, s)]
+                    assert list(window) == [jpeg_of[c.episode_id][k] for k in range(t - 10 * s, t + 1, s)]
+                    assert int(c.context_distinct_frames[j]) == rows[(c.episode_id, t)]["context_distinct_frames"]
+                    seen.append((c.episode_id, t))
+        assert sorted(seen) == sorted(k for k in rows if not (k[0] == ep and 60 <= k[1] <= 78)), fmt
+    assert {s["context_stride"] for s in rows.values()} == {1, 2, 3}
+
+
+def test_a_chunk_checks_its_stride_and_distinct_frame_counts(src, tmp_path):
+    report = _write(src, tmp_path)
+    chunk = chunks_from_table(pq.read_table(tmp_path / report.shards[0].path))[0]
+    chunk.check()
+    with pytest.raises(ValueError, match="context stride 2 do not fit"):
+        replace(chunk, context_stride=2).check()  # its first target is only 10 ticks in
+    with pytest.raises(ValueError, match="context_stride 0"):
+        replace(chunk, context_stride=0).check()
+    with pytest.raises(ValueError, match="context_distinct_frames"):
+        replace(chunk, context_distinct_frames=np.full(chunk.n_targets, 12, np.int16)).check()
