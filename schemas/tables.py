@@ -224,9 +224,11 @@ QUARANTINE = _schema("quarantine", [
 
 QUARANTINE_REASONS = {
     "unreadable": "file cannot be opened or parsed (truncated, corrupt, wrong format)",
+    "unreadable_file": "a file under a source root that cannot be read at all (permissions, broken link, I/O error)",
     "missing_topic": "a required topic is absent",
     "wrong_schema": "a topic has an unexpected message type or schema",
     "missing_calibration": "no camera calibration for the robot instance",
+    "bad_calibration": "a calibration file that cannot be read or does not fit the frames",
     "nan_pose": "odometry with non-finite values",
     "stamp_order": "stamps out of order or duplicated",
     "camera_gap": "no camera frame within tolerance of a tick",

@@ -338,3 +338,33 @@ def test_raw_bag_gives_the_jpeg_paths_frames(jackal: Jackal, jpeg_frames: list[d
             b = cv2.cvtColor(cv2.cvtColor(b, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
         # Bilinear demosaicing of the sharp, aliased synthetic renders measures 29..34 dB; 4:2:2 about 48.
         assert cv2.PSNR(a, b) > (28 if encoding.startswith("bayer") else 40), encoding
+
+
+def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Path):
+    """One build over one re-published bag per encoding: every log gives episodes, frames for every
+    tick with a frame, and training samples in the shards; validate passes."""
+    import yaml
+
+    from dags.manifest import validate_build
+    from dags.runner import run_build
+
+    raw = tmp_path / "raw"
+    (raw / "calibration").mkdir(parents=True)
+    (raw / "calibration" / f"{jackal.robot}.json").write_bytes(jackal.calibration.read_bytes())
+    for encoding in STAGE_ENCODINGS:
+        republish_raw(jackal.path, raw / f"{encoding}.bag", encoding)
+    spec = tmp_path / "raw.yaml"
+    spec.write_text(yaml.safe_dump({"name": "raw", "sources": [
+        {"dataset": "scand_jackal", "root": str(raw), "glob": "*.bag", "robot_instance": jackal.robot,
+         "calibration": "calibration/{robot_instance}.json"}], "params": {"split": {"val": 0.0, "test": 0.0}}}))
+    out = tmp_path / "build"
+    report = run_build(spec, out, workers=2, progress=False)
+    assert not report.failed and validate_build(out) == []
+    assert [q for q in pq.read_table(out / "quarantine.parquet").to_pylist() if q["reason"] != "missing_frame"] == []
+    episodes = pq.read_table(out / "episodes.parquet").to_pylist()
+    assert sorted(e["source"] for e in episodes) == sorted(f"{e}.bag" for e in STAGE_ENCODINGS)
+    for e in episodes:
+        assert pq.read_table(out / f"frames/{e['episode_id']}.parquet").num_rows > 0, e["source"]
+    parts = sorted((out / "parquet/train").glob("part-*.parquet"))
+    chunks = [e for p in parts for e in pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist()]
+    assert {e["episode_id"] for e in episodes} <= set(chunks), "every encoding's log reaches the shards"

@@ -53,11 +53,11 @@ from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
 from pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
 from pipeline.logs.messages import (
-    FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_FIX_TYPE, FOXGLOVE_POSE_TYPE, FOXGLOVE_RAW_TYPE, FOXGLOVE_TFS_TYPE,
-    FOXGLOVE_VIDEO_TYPE, IMAGE_KIND, BadMsg, GpsMsg, ImageMsg, PoseMsg, Record, control_msg, gps_msg, image_msg,
-    plan_msg, pose_msgs, still_encoding, yaw_of,
+    FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_POSE_TYPE, FOXGLOVE_RAW_TYPE, FOXGLOVE_TFS_TYPE,
+    FOXGLOVE_VIDEO_TYPE, IMAGE_KIND, GpsMsg, ImageMsg, PoseMsg, Record, ros_records, still_encoding,
+    yaw_of,
 )
-from pipeline.logs.reader import LogReader
+from pipeline.logs.reader import LogReader, message_records
 
 # (message encoding, schema encoding) pairs this reader decodes; ROS 2 ones rosbags reads as well.
 DECODED = {("json", "jsonschema"), ("protobuf", "protobuf"), ("cdr", "ros2msg")}
@@ -255,17 +255,13 @@ def foxglove_fix(msg, recv_ns: int) -> GpsMsg:
 def _records(role: str, msgtype: str, msg, recv_ns: int, index: int,
              tf_frames: tuple[str, str] | None) -> list[Record]:
     """The records of one decoded message: Foxglove schemas here, ROS 2 types by the shared table."""
-    foxglove = msgtype.startswith("foxglove.")
+    if not msgtype.startswith("foxglove."):
+        return ros_records(role, msgtype, msg, recv_ns, index, tf_frames)
     if role == "image":
-        return [foxglove_image(index, recv_ns, msgtype, msg) if foxglove else image_msg(index, recv_ns, msgtype, msg)]
+        return [foxglove_image(index, recv_ns, msgtype, msg)]
     if role == "odom":
-        return foxglove_poses(msgtype, msg, recv_ns, tf_frames) if foxglove else pose_msgs(msgtype, msg, recv_ns,
-                                                                                             tf_frames)
-    if role == "gps":
-        return [foxglove_fix(msg, recv_ns) if msgtype == FOXGLOVE_FIX_TYPE else gps_msg(msg, recv_ns)]
-    if role == "control_mode":
-        return [control_msg(msg, recv_ns)]
-    return [plan_msg(msg, recv_ns)]
+        return foxglove_poses(msgtype, msg, recv_ns, tf_frames)
+    return [foxglove_fix(msg, recv_ns)]
 
 
 class McapLog(LogReader):
@@ -326,18 +322,8 @@ class McapLog(LogReader):
         index = counts[channel.topic]
         counts[channel.topic] += 1
         msgtype, recv_ns = self._types.get(channel.id, ""), message.log_time
-        kind = KIND.get(msgtype, "raw")
-        if role == "image" and want_image is not None and kind != "video" and not want_image(index):
-            yield role, ImageMsg(index, 0, recv_ns, kind, "")
-            return
-        try:
-            records = _records(role, msgtype, decoders.decode(channel, message.data), recv_ns, index, tf_frames)
-        except MESSAGE_ERRORS as exc:
-            yield role, BadMsg(role, index, recv_ns, f"message {index} of {channel.topic} does not decode "
-                               f"({type(exc).__name__}: {exc})")
-            return
-        for record in records:
-            yield role, record
+        yield from message_records(role, channel.topic, KIND.get(msgtype, "raw"), index, recv_ns, lambda: _records(
+            role, msgtype, decoders.decode(channel, message.data), recv_ns, index, tf_frames), MESSAGE_ERRORS, want_image)
 
     def close(self) -> None:
         if getattr(self, "_file", None) is not None:

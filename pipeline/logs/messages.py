@@ -205,3 +205,17 @@ def plan_msg(msg, recv_ns: int) -> PlanMsg:
                    np.array([p.pose.position.x for p in poses], np.float64),
                    np.array([p.pose.position.y for p in poses], np.float64),
                    np.array([yaw_of(p.pose.orientation) for p in poses], np.float64))
+
+
+def ros_records(role: str, msgtype: str, msg, recv_ns: int, index: int,
+                tf_frames: tuple[str, str] | None) -> list[Record]:
+    """The records of one deserialised ROS message of ``role`` (``index``: its position on its topic)."""
+    if role == "image":
+        return [image_msg(index, recv_ns, msgtype, msg)]
+    if role == "odom":
+        return pose_msgs(msgtype, msg, recv_ns, tf_frames)
+    if role == "gps":
+        return [gps_msg(msg, recv_ns)]
+    if role == "control_mode":
+        return [control_msg(msg, recv_ns)]
+    return [plan_msg(msg, recv_ns)]

@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
-from pipeline.logs.messages import Record
+from pipeline.logs.messages import BadMsg, ImageMsg, Record
 
 
 class LogReader(ABC):
@@ -37,3 +37,21 @@ class LogReader(ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def message_records(role: str, topic: str, kind: str, index: int, recv_ns: int, decode: Callable[[], list[Record]],
+                    errors: tuple[type[BaseException], ...], want_image: Callable[[int], bool] | None
+                    ) -> Iterator[tuple[str, Record]]:
+    """``(role, record)`` of one message, the same way in every container: a still image nobody
+    wants is counted without decoding (``kind``: video | compressed | raw), ``decode()`` raising
+    one of ``errors`` gives a BadMsg naming the message, and reading goes on."""
+    if role == "image" and want_image is not None and kind != "video" and not want_image(index):
+        yield role, ImageMsg(index, 0, recv_ns, kind, "")
+        return
+    try:
+        records = decode()
+    except errors as exc:
+        yield role, BadMsg(role, index, recv_ns, f"message {index} of {topic} does not decode ({type(exc).__name__}: {exc})")
+        return
+    for record in records:
+        yield role, record

@@ -12,26 +12,11 @@ from pathlib import Path
 from rosbags.highlevel import AnyReader
 
 from pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
-from pipeline.logs.messages import (
-    IMAGE_KIND, BadMsg, ImageMsg, Record, control_msg, gps_msg, image_msg, plan_msg, pose_msgs,
-)
-from pipeline.logs.reader import LogReader
+from pipeline.logs.messages import IMAGE_KIND, Record, ros_records
+from pipeline.logs.reader import LogReader, message_records
 
 # A message whose stored definition differs from what its type name promises fails on conversion.
 _MESSAGE_ERRORS = READ_ERRORS + (AttributeError, TypeError)
-
-
-def _records(role: str, msgtype: str, msg, recv_ns: int, index: int,
-             tf_frames: tuple[str, str] | None) -> list[Record]:
-    if role == "image":
-        return [image_msg(index, recv_ns, msgtype, msg)]
-    if role == "odom":
-        return list(pose_msgs(msgtype, msg, recv_ns, tf_frames))
-    if role == "gps":
-        return [gps_msg(msg, recv_ns)]
-    if role == "control_mode":
-        return [control_msg(msg, recv_ns)]
-    return [plan_msg(msg, recv_ns)]
 
 
 class RosbagsLog(LogReader):
@@ -65,19 +50,10 @@ class RosbagsLog(LogReader):
             role = role_of[conn.topic]
             index = counts[conn.topic]
             counts[conn.topic] += 1
-            if (role == "image" and want_image is not None and IMAGE_KIND.get(conn.msgtype) != "video"
-                    and not want_image(index)):
-                yield role, ImageMsg(index, 0, recv_ns, IMAGE_KIND.get(conn.msgtype, "raw"), "")
-                continue
-            try:
-                msg = self._reader.deserialize(raw, conn.msgtype)
-                records = _records(role, conn.msgtype, msg, recv_ns, index, tf_frames)
-            except _MESSAGE_ERRORS as exc:
-                yield role, BadMsg(role, index, recv_ns, f"message {index} of {conn.topic} does not deserialise "
-                                   f"({type(exc).__name__}: {exc})")
-                continue
-            for record in records:
-                yield role, record
+            kind = IMAGE_KIND.get(conn.msgtype, "raw")
+            yield from message_records(role, conn.topic, kind, index, recv_ns, lambda: ros_records(
+                role, conn.msgtype, self._reader.deserialize(raw, conn.msgtype), recv_ns, index, tf_frames),
+                _MESSAGE_ERRORS, want_image)
 
     def close(self) -> None:
         if self._reader is not None:
