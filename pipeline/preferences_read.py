@@ -137,7 +137,8 @@ def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_n
             try:
                 for role, msg in log.read(topics):
                     if isinstance(msg, BadMsg):
-                        problems.append(Problem("unreadable", f"{source}: {msg.cause}; skipped", msg.recv_ns, msg.recv_ns))
+                        problems.append(Problem("undecodable_message", f"{source}: {msg.cause}; skipped", msg.recv_ns,
+                                                msg.recv_ns))
                     elif isinstance(msg, ControlMsg):
                         stamp = stamp_on(clock, msg.header_ns, msg.recv_ns)
                         control.append((stamp, msg.mode))

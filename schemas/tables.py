@@ -224,6 +224,7 @@ QUARANTINE = _schema("quarantine", [
 
 QUARANTINE_REASONS = {
     "unreadable": "file cannot be opened or parsed (truncated, corrupt, wrong format)",
+    "undecodable_message": "one message that does not deserialise (topic and time in the detail); the rest is kept",
     "unreadable_file": "a file under a source root that cannot be read at all (permissions, broken link, I/O error)",
     "missing_topic": "a required topic is absent",
     "wrong_schema": "a topic has an unexpected message type or schema",

@@ -117,7 +117,7 @@ def test_one_undecodable_message_costs_only_itself(sample_dir: Path, tmp_path: P
     raw = read_raw_log(bag, DS, bag.name, "jackal-01", "")
     assert len(raw.odom.stamp_ns) == len(reference.odom.stamp_ns) - 1, "the rest of the log is kept"
     (problem,) = raw.problems
-    assert problem.reason == "unreadable" and "1 message(s)" in problem.detail and bag.name in problem.detail
+    assert problem.reason == "undecodable_message" and "1 message(s)" in problem.detail and bag.name in problem.detail
 
 
 def test_unusable_logs_are_log_errors_naming_the_file(tmp_path: Path):
@@ -170,7 +170,7 @@ def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path:
     raw = read_raw_log(dst, fleet, dst.name, seg.parent.name, "")
     assert len(raw.odom.stamp_ns) == len(clean.odom.stamp_ns) - 1
     (problem,) = raw.problems
-    assert problem.reason == "unreadable" and "outside the int64" in problem.detail and dst.name in problem.detail
+    assert problem.reason == "undecodable_message" and "outside the int64" in problem.detail and dst.name in problem.detail
 
 
 def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):

@@ -376,7 +376,7 @@ def test_one_corrupt_json_message_costs_only_itself(tmp_path):
     messages[tf_at[7]] = (log_time, topic, schema, b'{"transforms": [{"timestamp": {"sec": 1,')
     write_json_log(path, messages)
     raw = read(path, dataset(image=("/camera/jpeg",), odom=("/tf",)))
-    assert [p.reason for p in raw.problems] == ["unreadable"]
+    assert [p.reason for p in raw.problems] == ["undecodable_message"]
     assert "1 message(s) of /tf skipped" in raw.problems[0].detail and "message 7 of /tf" in raw.problems[0].detail
     keep = np.arange(len(truth["poses"][0])) != 7
     np.testing.assert_array_equal(raw.odom.stamp_ns, truth["poses"][0][keep])

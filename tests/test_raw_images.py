@@ -356,7 +356,9 @@ def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Pa
     spec = tmp_path / "raw.yaml"
     spec.write_text(yaml.safe_dump({"name": "raw", "sources": [
         {"dataset": "scand_jackal", "root": str(raw), "glob": "*.bag", "robot_instance": jackal.robot,
-         "calibration": "calibration/{robot_instance}.json"}], "params": {"split": {"val": 0.0, "test": 0.0}}}))
+         "calibration": "calibration/{robot_instance}.json"}],
+        # 14 copies of one log: K=64 constrained anchors over their identical samples take minutes.
+        "params": {"split": {"val": 0.0, "test": 0.0}, "anchors": {"k": 8}}}))
     out = tmp_path / "build"
     report = run_build(spec, out, workers=2, progress=False)
     assert not report.failed and validate_build(out) == []

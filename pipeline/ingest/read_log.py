@@ -8,8 +8,8 @@ unless the image or odometry topic has none at all, then receive times for every
 the poses: forward speed = displacement along the heading per second, yaw rate = unwrapped yaw
 change per second (central differences in stamp order).
 
-A message that does not deserialise costs only itself (one ``unreadable`` problem per topic,
-counting them); a log that breaks off part-way keeps what came before, with a problem.
+A message that does not deserialise costs only itself (one ``undecodable_message`` problem per
+topic, counting them, with the first one's cause and the receive-time span); a log that breaks off part-way keeps what came before, with a problem.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
             problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it", exc.after_recv_ns, None))
     for role, msgs in bad.items():
         span = [m.recv_ns for m in msgs if 0 <= m.recv_ns < NS_LIMIT] or [None]
-        problems.append(Problem("unreadable", f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: "
+        problems.append(Problem("undecodable_message", f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: "
                                 f"{msgs[0].cause}", span[0], span[-1]))
     return _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems)
 
