@@ -101,3 +101,8 @@ def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tmp_path: Path):
     quarantine = pq.read_table(out / "quarantine.parquet").to_pylist()
     assert [q for q in quarantine if q["reason"] != "missing_frame"] == []
     assert list((out / "wds/train").glob("shard-*.tar")) and list((out / "parquet/train").glob("part-*.parquet"))
+    # 4 Hz images: the dataset's context stride of 5 ticks makes all 11 context frames distinct.
+    (episode,) = pq.read_table(out / "episodes.parquet").to_pylist()
+    samples = pq.read_table(out / f"samples/{episode['episode_id']}.parquet",
+                            columns=["context_stride", "context_distinct_frames"]).to_pylist()
+    assert samples and all(s["context_stride"] == 5 and s["context_distinct_frames"] == 11 for s in samples)
