@@ -1,0 +1,99 @@
+"""One build over healthy logs plus every damaged input of the fault corpus (tests/fault_corpus.py):
+each damaged input costs only itself (its named reason, no failed task), the build validates, and
+the healthy logs' per-log artefacts are byte-identical to a build over the healthy logs alone."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from dags.manifest import validate_build
+from dags.runner import run_build
+from pipeline.sample_data.generate import SampleDataConfig, generate
+from schemas.tables import QUARANTINE_REASONS
+from tests.fault_corpus import JACKAL, SACSON, corpus_sources, make_corpus
+
+PARAMS = {"split": {"seed": 0, "val": 0.0, "test": 0.0}, "anchors": {"k": 8}}
+# Per-log artefact folders that depend on nothing but the log (samples/shards/anchors use data-derived scales).
+PER_LOG = ("timeline", "frames", "labels")
+
+
+@pytest.fixture(scope="module")
+def gnm_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("gnm")
+    generate(SampleDataConfig(out=out, seed=4, minutes=0.34, width=320, height=180, datasets=("gnm",)), progress=False)
+    return out
+
+
+def _healthy(sample_dir: Path, gnm_dir: Path, root: Path) -> list[dict]:
+    """Copy one log of each container under ``root``; return their build sources."""
+    seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
+    gnm = next(p for p in sorted((gnm_dir / "gnm").iterdir()) if p.is_dir())
+    for rel, src in [(JACKAL, sample_dir / JACKAL), (SACSON, sample_dir / SACSON),
+                     (str(seg.relative_to(sample_dir)), seg), (f"gnm/{gnm.name}", gnm)]:
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if src.is_dir() else shutil.copyfile)(src, root / rel)
+    if not (root / "calibration").exists():
+        shutil.copytree(sample_dir / "calibration", root / "calibration")
+    cal = "calibration/{robot_instance}.json"
+    return [{"dataset": "scand_jackal", "root": str(root), "glob": JACKAL, "robot_instance": "jackal-01",
+             "calibration": cal},
+            {"dataset": "sacson", "root": str(root), "glob": SACSON, "robot_instance": "sacson-01", "calibration": cal},
+            {"dataset": "fleet", "root": str(root), "glob": str(seg.relative_to(sample_dir)),
+             "robot_instance": "{parent}", "calibration": cal},
+            {"dataset": "gnm_processed", "root": str(root), "glob": "gnm/*", "robot_instance": "gnm-01"}]
+
+
+def _build(tmp: Path, name: str, sources: list[dict]) -> tuple[Path, object]:
+    spec = tmp / f"{name}.yaml"
+    spec.write_text(yaml.safe_dump({"name": name, "sources": sources, "params": PARAMS}))
+    out = tmp / name
+    return out, run_build(spec, out, workers=2, progress=False)
+
+
+def _per_log_files(out: Path, episode_ids: set[str]) -> dict[str, bytes]:
+    """The per-log artefacts of those episodes, by path relative to the build."""
+    files = {}
+    for folder in PER_LOG:
+        for p in sorted((out / folder).rglob("*")):
+            if p.is_file() and any(e in p.name for e in episode_ids):
+                files[str(p.relative_to(out))] = p.read_bytes()
+    return files
+
+
+def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, tmp_path: Path):
+    healthy_root, root = tmp_path / "healthy", tmp_path / "root"
+    healthy_root.mkdir()
+    clean_out, clean = _build(tmp_path, "clean", _healthy(sample_dir, gnm_dir, healthy_root))
+    assert not clean.failed, [r.error for r in clean.failed]
+    faults = make_corpus(sample_dir, gnm_dir, root)
+    out, report = _build(tmp_path, "corpus", _healthy(sample_dir, gnm_dir, root) + corpus_sources(root))
+    assert not report.failed, [r.error for r in report.failed]
+    assert validate_build(out) == []
+
+    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
+    assert "task_failed" not in {r["reason"] for r in rows}
+    by_source: dict[str, set[str]] = {}
+    for r in rows:
+        by_source.setdefault(r["source"], set()).add(r["reason"])
+    wrong = {f.path: (f.reason, sorted(by_source.get(f.path, ()))) for f in faults
+             if f.reason not in by_source.get(f.path, set())}
+    assert not wrong, f"expected reason, got: {wrong}"
+    assert {f.reason for f in faults} <= set(QUARANTINE_REASONS)
+    reasons = {f.reason for f in faults}
+    print(f"\nfault corpus: {len(faults)} damaged inputs, {len(reasons)} distinct reasons: {sorted(reasons)}")
+    assert len(faults) >= 25 and len(reasons) >= 12
+
+    # Healthy logs: same episodes, byte-identical per-log artefacts.
+    healthy = {"scand/", "sacson/", "fleet/", "gnm/"}
+    eps = [e for e in pq.read_table(out / "episodes.parquet").to_pylist()
+           if any(e["source"].startswith(h) for h in healthy)]
+    assert eps == pq.read_table(clean_out / "episodes.parquet").to_pylist()
+    ids = {e["episode_id"] for e in eps}
+    a, b = _per_log_files(clean_out, ids), _per_log_files(out, ids)
+    assert a and a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
