@@ -5,6 +5,7 @@
 | container | reader |
 |---|---|
 | ROS 1 ``.bag`` | :class:`~pipeline.logs.rosbags_log.RosbagsLog` (rosbags) |
+| ROS 1 ``.bag`` whose index rosbags cannot use (truncated, damaged tail) | :class:`~pipeline.logs.ros1_chunks.Ros1ChunksLog` (record by record) |
 | rosbag2 directory (``metadata.yaml`` + ``.mcap`` / ``.db3``) | ``RosbagsLog`` |
 | bare ``.mcap``, every channel ROS 2 (``cdr`` with ``ros2msg`` / ``ros2idl`` schemas) | ``RosbagsLog`` |
 | bare ``.mcap`` otherwise (Foxglove schemas in ``json`` / ``protobuf``, maybe beside ``cdr``) | :class:`~pipeline.logs.mcap_log.McapLog` (mcap) |
@@ -25,6 +26,7 @@ from pipeline.logs.errors import LogBroken, LogError
 from pipeline.logs.gnm_log import GnmLog
 from pipeline.logs.mcap_log import McapLog
 from pipeline.logs.reader import LogReader
+from pipeline.logs.ros1_chunks import Ros1ChunksLog, index_unusable
 from pipeline.logs.rosbags_log import RosbagsLog
 from schemas.registry import DatasetDef
 
@@ -46,4 +48,9 @@ def open_log(path: str | Path, source: str, dataset: DatasetDef) -> LogReader:
         if not log.all_ros2:
             return log
         log.close()
-    return RosbagsLog(path, source)
+    try:
+        return RosbagsLog(path, source)
+    except LogError as refused:
+        if path.is_file() and path.suffix == ".bag" and index_unusable(path):
+            return Ros1ChunksLog(path, source, refused)  # raises LogError (refused, and why) too
+        raise

@@ -2,6 +2,8 @@
 
 ``AnyReader`` streams chunk by chunk (memory bounded by a chunk, not the log) and deserialises
 with the message definitions stored in the log. See :class:`~pipeline.logs.reader.LogReader`.
+A ``.bag`` it cannot open because of its index (cut short, damaged tail) is read record by record
+by :class:`~pipeline.logs.ros1_chunks.Ros1ChunksLog` instead (:func:`pipeline.logs.open_log` picks it).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
   H.264 ``foxglove_msgs/CompressedVideo`` (Annex B, one access unit per message; no B-frames, like
   a robot's encoder, or ``bframes`` B-frames in a B-pyramid with open GOPs, like a phone or action
   camera), ``nav_msgs/Odometry``, ``sensor_msgs/NavSatFix``, ``fleet_msgs/ControlMode``,
-  ``nav_msgs/Path``.
+  ``nav_msgs/Path``; every chunk's CRC is filled in (:func:`write_chunk_crcs`), so readers check it.
 
 Messages are written in receive-time order (the bag record time); header stamps carry the true
 capture times. With B-frames, video messages come in decode order, so their stamps (each the
@@ -19,6 +19,7 @@ from __future__ import annotations
 import heapq
 import os
 import shutil
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
@@ -27,6 +28,10 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.reader import SeekingReader
+from mcap.records import Chunk
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
@@ -69,6 +74,24 @@ def _odom_msg(store, truth: LogTruth, i: int):
     v, w = truth.poses.velocity_at(t_ns)
     # Odometry reports the wrapped heading, as a quaternion does.
     return m.odometry(store, t_ns, i, x, y, float(np.angle(np.exp(1j * yaw))), v, w)
+
+
+MCAP_CRC_AT = 1 + 8 + 3 * 8  # a chunk record's opcode and length, then start, end, uncompressed size
+
+
+def write_chunk_crcs(mcap_path: Path) -> None:
+    """Fill in the CRC32 of every chunk's records in a finished MCAP file, in place: rosbags'
+    MCAP writer stores 0 ("not computed", so no reader can check a chunk) and has no option to
+    compute them. Only those 4-byte fields change; the same file gives the same bytes."""
+    with mcap_path.open("r+b") as f:
+        summary = SeekingReader(f).get_summary()
+        for index in summary.chunk_indexes if summary else ():
+            f.seek(index.chunk_start_offset + 1 + 8)
+            chunk = Chunk.read(ReadDataStream(f))
+            records = chunk.data if chunk.compression == "" else zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size)  # rosbags writes none or zstd
+            f.seek(index.chunk_start_offset + MCAP_CRC_AT)
+            f.write(zlib.crc32(records).to_bytes(4, "little"))
 
 
 def _replace_atomically(tmp: Path, final: Path) -> None:
@@ -191,6 +214,7 @@ def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: To
                 msg, msgtype = _fleet_msg(store, truth, rank, i)
                 writer.write(conns[rank], recv_ns, store.serialize_cdr(msg, msgtype))
                 counts[conns[rank].topic] += 1
+    write_chunk_crcs(tmp / f"{tmp.name}.mcap")
     _replace_atomically(tmp, path)
     staging.rmdir()
     return counts
