@@ -20,6 +20,7 @@ from tests.fault_corpus import JACKAL, SACSON, corpus_sources, make_corpus
 PARAMS = {"split": {"seed": 0, "val": 0.0, "test": 0.0}, "anchors": {"k": 8}}
 # Per-log artefact folders that depend on nothing but the log (samples/shards/anchors use data-derived scales).
 PER_LOG = ("timeline", "frames", "labels")
+PER_LOG_UNTIL = "labels"  # the reference build stops once the per-log artefacts are made
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +49,11 @@ def _healthy(sample_dir: Path, gnm_dir: Path, root: Path) -> list[dict]:
             {"dataset": "gnm_processed", "root": str(root), "glob": "gnm/*", "robot_instance": "gnm-01"}]
 
 
-def _build(tmp: Path, name: str, sources: list[dict]) -> tuple[Path, object]:
+def _build(tmp: Path, name: str, sources: list[dict], until: str | None = None) -> tuple[Path, object]:
     spec = tmp / f"{name}.yaml"
     spec.write_text(yaml.safe_dump({"name": name, "sources": sources, "params": PARAMS}))
     out = tmp / name
-    return out, run_build(spec, out, workers=2, progress=False)
+    return out, run_build(spec, out, workers=2, progress=False, until=until)
 
 
 def _per_log_files(out: Path, episode_ids: set[str]) -> dict[str, bytes]:
@@ -68,7 +69,7 @@ def _per_log_files(out: Path, episode_ids: set[str]) -> dict[str, bytes]:
 def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, tmp_path: Path):
     healthy_root, root = tmp_path / "healthy", tmp_path / "root"
     healthy_root.mkdir()
-    clean_out, clean = _build(tmp_path, "clean", _healthy(sample_dir, gnm_dir, healthy_root))
+    clean_out, clean = _build(tmp_path, "clean", _healthy(sample_dir, gnm_dir, healthy_root), until=PER_LOG_UNTIL)
     assert not clean.failed, [r.error for r in clean.failed]
     faults = make_corpus(sample_dir, gnm_dir, root)
     out, report = _build(tmp_path, "corpus", _healthy(sample_dir, gnm_dir, root) + corpus_sources(root))
