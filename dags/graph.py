@@ -2,7 +2,7 @@
 
 A :class:`StageDef` is either per source (one task per log, depending on the same log's tasks of
 the per-source stages it ``needs``, by default the previous one) or a reduction over the whole build (one task depending on every task of the
-stages it names). A per-source stage may also read a reduction's result (``uses``): its key then
+stages it names; keyed also by the content of every input, see :mod:`dags.tasks`). A per-source stage may also read a reduction's result (``uses``): its key then
 takes only the part of that result it depends on (``keyed_by``), so a reduction that changes for
 other datasets does not re-run it. Products pick the stages and the datasets they take:
 
@@ -16,10 +16,16 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from anchors.io import FORMAT_VERSION as ANCHORS_VERSION
 from dags import stages as st
 from dags.tasks import Task, TaskResult
 from pipeline.ingest.stage import SourceRef
+from pipeline.report import REPORT_VERSION
 from schemas.registry import Registry
+
+# The episodes and quarantine merges (dags.stages) concatenate tables as they are: bump when
+# what they write for the same inputs changes.
+MERGE_VERSION = "1"
 
 
 @dataclass(frozen=True)
@@ -39,7 +45,7 @@ class StageDef:
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
     StageDef("ingest", st.INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
-    StageDef("episodes", "1", st.merge_episodes_task, False, after=("ingest",)),
+    StageDef("episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",)),
     # The long video tasks yield to every other ready task: the cheap stages and reductions that
     # run beside them then never wait for the whole video to finish.
     StageDef("video", st.VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
@@ -47,14 +53,14 @@ STAGES: dict[str, StageDef] = {s.name: s for s in (
     StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
     StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
     StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
-    StageDef("anchors", "1", st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+    StageDef("anchors", str(ANCHORS_VERSION), st.anchors_task, False, after=("samples",), params_key=("anchors",)),
     StageDef("shards", st.SHARDS_VERSION, st.shards_task, False, after=("episodes", "video", "samples", "anchors"),
              params_key=("shards",)),
     StageDef("preferences", st.PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
              uses="anchors", keyed_by=st.anchors_key, needs=("samples", "video")),
-    StageDef("quarantine", "1", st.merge_quarantine_task, False,
+    StageDef("quarantine", MERGE_VERSION, st.merge_quarantine_task, False,
              after=("ingest", "video", "labels", "samples", "shards", "preferences")),
-    StageDef("report", "1", st.report_task, False,
+    StageDef("report", REPORT_VERSION, st.report_task, False,
              after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"), takes_build=True),
 )}
 
@@ -99,7 +105,7 @@ class GraphBuilder:
         if not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
             tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (self.registry,), params, deps=deps,
-                          tolerates_failed_upstream=True)]
+                          tolerates_failed_upstream=True, content_keyed=True)]
         else:
             used = self.by_stage[stage.uses][0] if stage.uses else None
             used_result = results.get(used.key) if used else None

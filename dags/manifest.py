@@ -3,7 +3,8 @@
 The manifest holds no times and no absolute paths, so two builds of the same inputs and
 parameters, on a laptop or on a cluster, write the same bytes. Per artefact: path (relative to the
 build root), sha256, rows, kind (a table name from ``schemas/`` or a file kind), producing stage,
-task key and the keys of the tasks it was computed from.
+task key and the keys of the tasks it was computed from; and every completed task (stage, key),
+whose marker ``.tasks/<stage>/<key>.json`` must agree with it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from dags.graph import STAGES
-from dags.tasks import Task, TaskResult
+from dags.lock import LOCK_NAME
+from dags.tasks import MARKER_DIR, Task, TaskResult
 from pipeline.atomic import write_json_atomic
 from pipeline.digest import file_sha256
 from schemas.tables import SCHEMA_VERSION, TABLES
@@ -40,29 +42,81 @@ def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Ta
         "sources": [{"dataset": r.dataset, "source": r.source, "robot_instance": r.robot_instance, "fingerprint": f}
                     for r, f in zip(refs, fingerprints)],
         "artefacts": artefacts,
+        "tasks": _completed(tasks, results),
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
     }
     write_json_atomic(manifest, root / "manifest.json")
     return manifest
 
 
+def _completed(tasks: list[Task], results: list[TaskResult]) -> list[dict]:
+    """The tasks that wrote a marker: succeeded with every upstream succeeded (see dags.tasks)."""
+    ok = {r.key for r in results if r.ok}
+    return [{"stage": t.stage, "key": t.key} for t in tasks
+            if t.key in ok and all(d in ok for d in t.deps + t.unkeyed_deps)]
+
+
+def _unlisted_in_folders(root: Path, manifest: dict) -> list[Path]:
+    """Files in the build's artefact folders (the top-level folders of listed artefacts) that the
+    manifest does not list, sorted."""
+    listed = {a["path"] for a in manifest["artefacts"]}
+    folders = {a["path"].split("/")[0] for a in manifest["artefacts"] if "/" in a["path"]}
+    return [p for folder in sorted(folders) for p in sorted((root / folder).rglob("*"))
+            if p.is_file() and p.relative_to(root).as_posix() not in listed]
+
+
 def prune_stale(root: Path, manifest: dict) -> list[str]:
     """Remove files in the build's artefact folders that the manifest no longer lists (e.g. the
     timelines of a source taken out of the spec); returns what was removed."""
-    listed = {a["path"] for a in manifest["artefacts"]}
-    folders = {a["path"].split("/")[0] for a in manifest["artefacts"] if "/" in a["path"]}
     removed = []
-    for folder in sorted(folders):
-        for p in sorted((root / folder).rglob("*")):
-            rel = p.relative_to(root).as_posix()
-            if p.is_file() and rel not in listed:
-                p.unlink()
-                removed.append(rel)
+    for p in _unlisted_in_folders(root, manifest):
+        p.unlink()
+        removed.append(p.relative_to(root).as_posix())
     return removed
 
 
+def _extra_files(root: Path, manifest: dict) -> list[str]:
+    """Problems for files the manifest does not list: in its artefact folders, or at the build
+    root other than the manifest itself and the lock (task markers live apart, in .tasks/)."""
+    listed = {a["path"] for a in manifest["artefacts"]} | {"manifest.json", LOCK_NAME}
+    top = [p for p in sorted(root.iterdir()) if p.is_file() and p.name not in listed]
+    return [f"{p.relative_to(root).as_posix()}: not listed in the manifest"
+            for p in top + _unlisted_in_folders(root, manifest)]
+
+
+def _marker_problem(root: Path, stage: str, key: str, listed: set) -> str | None:
+    """What is wrong with one task's marker, if anything: missing, unreadable, or naming other
+    artefacts or checksums than the manifest's ``listed`` ``(path, sha256)`` for that task."""
+    rel = f"{MARKER_DIR}/{stage}/{key}.json"
+    try:
+        record = json.loads((root / rel).read_text())
+        recorded = {(a["path"], a["sha256"]) for a in record["artefacts"]}
+    except FileNotFoundError:
+        return f"{rel}: task marker missing (stage {stage})"
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return f"{rel}: task marker unreadable (stage {stage}): {type(exc).__name__}: {exc}"
+    if record.get("key") != key or record.get("stage") != stage or recorded != listed:
+        differ = sorted(p for p, _ in recorded ^ listed)
+        return f"{rel}: task marker disagrees with the manifest (stage {stage}): {', '.join(differ) or 'key'}"
+    return None
+
+
+def _marker_problems(root: Path, manifest: dict) -> list[str]:
+    """One problem per completed task whose marker is missing, unreadable or tampered (tasks that
+    ran beside a failed upstream have none and are not listed; a manifest from before the task
+    list lists none)."""
+    by_task: dict[tuple[str, str], set] = {(t["stage"], t["key"]): set() for t in manifest.get("tasks", [])}
+    for a in manifest["artefacts"]:
+        if (a["stage"], a["task"]) in by_task:
+            by_task[a["stage"], a["task"]].add((a["path"], a["sha256"]))
+    problems = (_marker_problem(root, stage, key, listed) for (stage, key), listed in sorted(by_task.items()))
+    return [p for p in problems if p]
+
+
 def validate_build(root: Path) -> list[str]:
-    """Problems with a build: missing or changed artefacts, schema violations, row counts."""
+    """Problems with a build, one line each naming the file: missing or changed artefacts, schema
+    violations, row counts, files the manifest does not list, task markers missing, unreadable or
+    disagreeing with the manifest, and failed tasks. A clean build has none."""
     try:
         manifest = json.loads((root / "manifest.json").read_text())
     except (OSError, ValueError) as exc:
@@ -83,6 +137,7 @@ def validate_build(root: Path) -> list[str]:
                 continue
             if art["rows"] is not None and rows != art["rows"]:
                 problems.append(f"{art['path']}: {rows} rows, manifest says {art['rows']}")
+    problems += _extra_files(root, manifest) + _marker_problems(root, manifest)
     for failure in manifest.get("failures", []):
         problems.append(f"build recorded a failed task: {failure['stage']} [{failure['label']}]: {failure['error']}")
     return problems

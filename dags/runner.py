@@ -23,9 +23,22 @@ from tqdm import tqdm
 from dags.graph import PRODUCTS, STAGES, GraphBuilder
 from dags.lock import BuildLock
 from dags.manifest import prune_stale, write_manifest
-from dags.spec import SpecError, load_spec, resolve_sources
+from dags.spec import load_spec, resolve_sources
 from dags.stages import source_fingerprint
 from dags.tasks import TaskResult, execute
+
+
+# How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at
+# fails in seconds, not after distributed's default of half a minute of retries.
+CONNECT_TIMEOUT_S = 5
+
+
+class BuildArgumentError(ValueError):
+    """An argument of :func:`run_build` is out of range (a usage error, not a build failure)."""
+
+
+class SchedulerUnreachable(RuntimeError):
+    """No dask scheduler answered at the given address."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +70,11 @@ def remove_partial_files(root: Path) -> int:
 
 def _client(scheduler: str | None, workers: int | None, processes: bool) -> tuple[Client, LocalCluster | None]:
     if scheduler:
-        return Client(scheduler), None
+        try:
+            return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SchedulerUnreachable(f"cannot reach the dask scheduler at {scheduler} "
+                                       f"within {CONNECT_TIMEOUT_S} s: {exc}") from exc
     n = workers or os.cpu_count() or 1
     # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
     # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
@@ -80,12 +97,17 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
               product: str | None = None, progress: bool = True, processes: bool = True,
               until: str | None = None) -> BuildReport:
     """Build ``spec_path`` into ``out``; ``until``: stop after that stage (and what it needs);
-    ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging)."""
+    ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging).
+    Raises :class:`BuildArgumentError` for ``workers`` < 1 or an ``until`` the product lacks,
+    :class:`SchedulerUnreachable` when nobody answers at ``scheduler``."""
+    if workers is not None and workers < 1:
+        raise BuildArgumentError(f"--workers must be at least 1, got {workers}")
     spec = load_spec(spec_path)
     prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
     if until is not None:
         if until not in prod.stages:
-            raise SpecError(f"stage {until!r} is not in product {prod.name!r} ({', '.join(prod.stages)})")
+            raise BuildArgumentError(f"--until: stage {until!r} is not in product {prod.name!r} "
+                                     f"({', '.join(prod.stages)})")
         prod = replace(prod, stages=prod.stages[: prod.stages.index(until) + 1])
     refs = resolve_sources(spec)
     with BuildLock(out):

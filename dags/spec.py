@@ -6,6 +6,7 @@ A spec is YAML::
     sources:
       - dataset: fleet                 # a name from schemas/datasets.yaml
         root: data/sample              # relative paths resolve against the working directory
+                                       # at load time (workers get absolute paths)
         glob: "fleet/*/*"              # logs under root; the match relative to root is the
                                        # source identity (stable when the root moves)
         robot_instance: "{parent}"     # literal, or {parent} (log's parent folder) / {stem}
@@ -87,7 +88,8 @@ def load_spec(path: Path) -> BuildSpec:
         if src["dataset"] not in datasets:
             raise SpecError(f"{path}: sources[{i}] names unknown dataset {src['dataset']!r} "
                             f"(known: {', '.join(sorted(datasets))})")
-        sources.append(SourceSpec(src["dataset"], Path(src["root"]), src["glob"],
+        # Resolved here, on the client: remote workers have another working directory.
+        sources.append(SourceSpec(src["dataset"], Path(src["root"]).resolve(), src["glob"],
                                   str(src.get("robot_instance", f"{src['dataset']}-unknown")), src.get("calibration")))
     return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path),
                      registry)

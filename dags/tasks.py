@@ -3,6 +3,9 @@
 A :class:`Task` names a stage function, its parameters and its inputs (plain values and upstream
 task keys). Its ``key`` is a hash of the stage name and version, the parameters, the input
 fingerprints and the upstream keys, so changing any of them changes the key and nothing else does.
+A reduction (``content_keyed``) is also keyed by the content of its inputs: its marker records a
+digest of every upstream artefact's checksum, and it is done only if that digest still holds and
+no upstream task was re-made in this run (a restored or changed input re-runs it).
 
 Executing a task (:func:`execute`) calls ``fn(ctx, *args, upstream=[payloads])``; the function
 writes its artefacts atomically under the build root and returns a :class:`TaskOutput`. The runner
@@ -54,6 +57,7 @@ class Task:
     # the part of it this task depends on is already in ``fingerprint`` (e.g. one dataset's scale).
     unkeyed_deps: tuple[str, ...] = ()
     tolerates_failed_upstream: bool = False  # reductions go on with what succeeded
+    content_keyed: bool = False  # reductions: done only while their inputs' content is unchanged
 
     @property
     def key(self) -> str:
@@ -79,11 +83,20 @@ def marker_path(root: Path, task: Task) -> Path:
     return root / MARKER_DIR / task.stage / f"{task.key}.json"
 
 
-def _verified(root: Path, marker: Path) -> dict | None:
-    """The marker's record if every artefact it lists still has its checksum, else None."""
+def inputs_digest(upstream: list[TaskResult]) -> str:
+    """A digest of what a task reads: each upstream task's key, outcome and artefact checksums."""
+    parts = sorted((u.key, u.ok, sorted((a["path"], a["sha256"]) for a in u.artefacts)) for u in upstream)
+    return hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:20]
+
+
+def _verified(root: Path, marker: Path, inputs: str | None) -> dict | None:
+    """The marker's record if every artefact it lists still has its checksum and it was made
+    from ``inputs`` (None: not content-keyed), else None."""
     try:
         record = json.loads(marker.read_text())
     except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("inputs") != inputs:
         return None
     for art in record["artefacts"]:
         p = root / art["path"]
@@ -101,7 +114,11 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
     root_path = Path(root)
     marker = marker_path(root_path, task)
     start = time.perf_counter()
-    record = _verified(root_path, marker) if marker.exists() else None
+    inputs = inputs_digest(upstream) if task.content_keyed else None
+    # An upstream re-made in this run was missing or changed before: what this reduction read
+    # then is not known to be what is there now, so it re-runs even if the bytes came back equal.
+    remade = task.content_keyed and any(not u.skipped for u in upstream)
+    record = _verified(root_path, marker, inputs) if marker.exists() and not remade else None
     if record is not None:
         return TaskResult(task.key, task.stage, task.label, True, True, record["artefacts"], record["payload"],
                           seconds=time.perf_counter() - start)
@@ -118,6 +135,6 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
     # Outputs made without some failed upstream are not final: no marker, so the next run redoes them.
     if not failed:
         write_json_atomic({"stage": task.stage, "key": task.key, "label": task.label, "deps": list(task.deps),
-                           "artefacts": artefacts, "payload": out.payload}, marker)
+                           "inputs": inputs, "artefacts": artefacts, "payload": out.payload}, marker)
     return TaskResult(task.key, task.stage, task.label, True, False, artefacts, out.payload,
                       seconds=time.perf_counter() - start)

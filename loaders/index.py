@@ -5,6 +5,8 @@ A *source* is a local path or fsspec URL of either a ``<format>/<split>/`` folde
 (``fmt=None`` prefers ``wds``). :func:`load_index` reads each source's ``index.json`` (written by
 :mod:`pipeline.shards`) into flat per-chunk arrays; chunk ``i`` of the result is
 ``(shard[i], pos[i])``: position ``pos`` in shard ``shards[shard[i]]``. Nothing else is read.
+An index file that is not valid (garbage, truncated) raises :class:`~loaders.read.ShardReadError`
+naming it; a valid index of another version or split raises :class:`ShardIndexError`.
 """
 
 from __future__ import annotations
@@ -72,6 +74,25 @@ def _index_url(source: str, split: str, fmt: str | None) -> str:
                       f"{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/ and {source}/)")
 
 
+def _garbage(url: str, exc: Exception) -> Exception:
+    """The loaders' read error for an index file that is not what :mod:`pipeline.shards` writes."""
+    from loaders.read import ShardReadError  # loaders.read imports this module
+
+    return ShardReadError(f"{url}: not a readable shard index: {type(exc).__name__}: {exc}")
+
+
+def _read_index(url: str) -> dict:
+    """``index.json`` at ``url`` as a JSON object; raises ``ShardReadError`` naming it otherwise."""
+    try:
+        with fsspec.open(url, "rb") as f:
+            doc = json.load(f)
+    except (ValueError, OSError) as exc:  # ValueError: bad JSON or UTF-8
+        raise _garbage(url, exc) from exc
+    if not isinstance(doc, dict):
+        raise _garbage(url, TypeError(f"a JSON {type(doc).__name__}, not an object"))
+    return doc
+
+
 def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | None = None) -> ChunkIndex:
     """The chunks of ``split`` in every source, sources in the given order, shards in index order."""
     if fmt is not None and fmt not in FORMATS:
@@ -81,23 +102,25 @@ def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | No
                                              "offset", "size", "crc32")}
     for source in [sources] if isinstance(sources, str) else list(sources):
         url = _index_url(str(source), split, fmt)
-        with fsspec.open(url, "rb") as f:
-            doc = json.load(f)
+        doc = _read_index(url)
         if doc.get("fleetdata.shard_index") != INDEX_VERSION:
             raise ShardIndexError(f"{url}: not a version-{INDEX_VERSION} shard index")
         if doc.get("split") != split:
             raise ShardIndexError(f"{url}: indexes split {doc.get('split')!r}, not {split!r}")
         folder = url[: -len(INDEX_NAME) - 1]
-        for s in doc["shards"]:
-            c = s["chunks"]
-            n = s["n_chunks"]
-            cols["shard"].append(np.full(n, len(shards), np.int32))
-            cols["pos"].append(np.arange(n, dtype=np.int32))
-            for k in ("n_targets", "dataset_id", "embodiment_id"):
-                cols[k].append(np.asarray(c[k], np.int64))
-            for k in ("offset", "size", "crc32"):
-                cols[k].append(np.asarray(c.get(k, np.zeros(n)), np.int64))
-            shards.append(ShardRef(_join(folder, s["name"]), doc["format"], s["sha256"], s["bytes"]))
+        try:
+            for s in doc["shards"]:
+                c = s["chunks"]
+                n = s["n_chunks"]
+                cols["shard"].append(np.full(n, len(shards), np.int32))
+                cols["pos"].append(np.arange(n, dtype=np.int32))
+                for k in ("n_targets", "dataset_id", "embodiment_id"):
+                    cols[k].append(np.asarray(c[k], np.int64))
+                for k in ("offset", "size", "crc32"):
+                    cols[k].append(np.asarray(c.get(k, np.zeros(n)), np.int64))
+                shards.append(ShardRef(_join(folder, s["name"]), doc["format"], s["sha256"], s["bytes"]))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise _garbage(url, exc) from exc
     cat = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in cols.items()}
     return ChunkIndex(tuple(shards), cat["shard"].astype(np.int32), cat["pos"].astype(np.int32),
                       cat["n_targets"].astype(np.int32), cat["dataset_id"].astype(np.int16),

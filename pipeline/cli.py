@@ -24,6 +24,11 @@ class CliError(Exception):
     """A runtime problem to report as one line and exit status 1."""
 
 
+class UsageError(CliError):
+    """An argument found wrong only once its context is known (e.g. a stage the product lacks):
+    one line and exit status 2, like argparse's own errors."""
+
+
 def _writable_dir(path: Path) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -45,6 +50,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
 def _even_size(text: str) -> int:
     try:
         value = int(text)
@@ -56,13 +71,16 @@ def _even_size(text: str) -> int:
 
 
 def cmd_sample_data(args: argparse.Namespace) -> int:
-    from pipeline.sample_data.generate import SampleDataConfig, generate
+    from pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, generate
 
     out = _writable_dir(Path(args.out))
     cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
                            workers=args.workers, datasets=tuple(args.only) if args.only else None,
-                           h264_bframes=args.h264_bframes)
-    manifest = generate(cfg, progress=not args.quiet)
+                           h264_bframes=args.h264_bframes, force=args.force)
+    try:
+        manifest = generate(cfg, progress=not args.quiet)
+    except OutputFolderError as exc:
+        raise CliError(str(exc)) from exc
     by_kind: dict[str, list[dict]] = {}
     for log in manifest["logs"]:
         by_kind.setdefault(log["dataset"], []).append(log)
@@ -112,14 +130,16 @@ def cmd_build(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
     from dags.lock import BuildLocked
-    from dags.runner import format_report, run_build
+    from dags.runner import BuildArgumentError, SchedulerUnreachable, format_report, run_build
     from dags.spec import SpecError
 
     out = _writable_dir(_local_root(args.out))
     try:
         report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
                            product=args.product, progress=not args.quiet, until=args.until)
-    except (SpecError, BuildLocked) as exc:
+    except BuildArgumentError as exc:
+        raise UsageError(str(exc)) from exc
+    except (SpecError, BuildLocked, SchedulerUnreachable) as exc:
         raise CliError(str(exc)) from exc
     if report.dashboard:
         print(f"dask dashboard: {report.dashboard}")
@@ -229,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--h264-bframes", type=int, choices=range(17), default=0, metavar="N",
                    help="fleet video with N B-frames (B-pyramid, open GOP) like a phone camera "
                         "(0-16; default 0: no B-frames, like a robot's encoder)")
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty folder it did not make (still never replacing a file it did not write)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample_data)
 
@@ -243,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("spec", help="build spec YAML, e.g. dags/specs/demo.yaml")
     p.add_argument("--out", required=True, help="build folder, e.g. build/demo")
     p.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
-    p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
+    p.add_argument("--workers", type=_positive_int, help="LocalCluster worker processes (default: one per core)")
     p.add_argument("--product", choices=["pretrain", "fleet_sft", "preferences"], help="default: spec's, else pretrain")
     p.add_argument("--until", help="stop after this stage, e.g. anchors or shards")
     p.add_argument("--strict", action="store_true", help="exit 1 if anything was quarantined")
@@ -280,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except CliError as exc:
         print(f"fleetdata: error: {exc}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(exc, UsageError) else 1
     except KeyboardInterrupt:
         print("fleetdata: interrupted", file=sys.stderr)
         return 130

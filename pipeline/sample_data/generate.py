@@ -13,15 +13,24 @@ Output layout under OUT (all paths in the manifest are relative to OUT):
 Same seed, minutes and size give byte-identical files, whatever the number of workers.
 ``width``/``height`` set the fleet video size; the public datasets' cameras keep their native
 size scaled by ``width / 1920``.
+
+OUT must be empty (or missing), or made by this generator (its ``manifest.json`` says so), unless
+``force``; either way no file the generator did not write is replaced: a path it is about to
+write must be absent or listed in its own manifest there (the writers replace only those, and
+their own ``.<name>.tmp`` names). The manifest is written first listing what is being made, so an
+interrupted run's files are still its own.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import queue
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -40,6 +49,7 @@ from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_ba
 from pipeline.video.calibration import assumed_pinhole
 from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
 
+GENERATOR = "fleetdata sample-data"  # the manifest's mark of a folder this generator made
 FLEET_SEGMENT_S = 30.0
 MIN_LOG_S = 20.0
 FLEET_ROBOTS = ("fleet-017", "fleet-042")
@@ -61,6 +71,11 @@ class SampleDataConfig:
     jpeg_quality: int = 90
     datasets: tuple[str, ...] | None = None  # only these datasets' logs (None: all)
     h264_bframes: int = 0  # fleet video B-frames (pyramid, open GOP) like a phone camera; 0: a robot's encoder
+    force: bool = False  # write into a non-empty folder this generator did not make
+
+
+class OutputFolderError(ValueError):
+    """OUT holds files this generator did not write where it would write."""
 
 
 @dataclass(frozen=True)
@@ -188,8 +203,10 @@ def _posts_clear_of_path(posts, xs: np.ndarray, ys: np.ndarray, clearance_m: flo
     return tuple(p for p, d in zip(posts, dist) if d > p.radius_m + clearance_m)
 
 
-def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0) -> dict:
-    """Synthesise, render and write one log with its truth; returns its manifest entry."""
+def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0, frames: queue.Queue | None = None,
+            index: int = 0) -> dict:
+    """Synthesise, render and write one log with its truth; returns its manifest entry. Puts
+    ``index`` on ``frames`` (when given) after each camera frame written."""
     out_dir = Path(out)
     truth = synthesize_log(job.spec)
     camera = camera_from_dict(job.calibration["camera"])
@@ -203,12 +220,13 @@ def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0) -> 
     renderer = Renderer(camera, mount, scene)
     target = out_dir / job.path
     target.parent.mkdir(parents=True, exist_ok=True)
+    on_frame = (lambda: frames.put(index)) if frames is not None else None  # noqa: E731
     if job.fmt == "ros1_bag":
-        counts = write_ros1_bag(target, truth, renderer, job.topics, jpeg_quality)
+        counts = write_ros1_bag(target, truth, renderer, job.topics, jpeg_quality, on_frame=on_frame)
     elif job.fmt == "gnm_folder":
-        counts = write_gnm_folder(target, truth, renderer, jpeg_quality)
+        counts = write_gnm_folder(target, truth, renderer, jpeg_quality, on_frame=on_frame)
     else:
-        counts = write_fleet_mcap(target, truth, renderer, job.topics, h264_bframes=h264_bframes)
+        counts = write_fleet_mcap(target, truth, renderer, job.topics, on_frame=on_frame, h264_bframes=h264_bframes)
     truth_files = write_truth(out_dir / "truth", truth, job.calibration)
     return {"name": job.spec.name, "dataset": job.spec.dataset, "format": job.fmt, "path": job.path,
             "robot_instance": job.spec.robot_instance, "duration_s": job.spec.duration_s,
@@ -216,28 +234,100 @@ def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0) -> 
             "interventions": len(truth.interventions), "truth": truth_files}
 
 
-def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
-    """Write the whole sample set; returns the manifest (also written to OUT/manifest.json)."""
+def _job_paths(job: LogJob) -> list[str]:
+    """What one job writes, relative to OUT: the log, its calibration and its truth sidecars."""
+    name = job.spec.name
+    return [job.path, f"calibration/{job.spec.robot_instance}.json", f"truth/{name}.json",
+            f"truth/{name}.poses.parquet", f"truth/{name}.plans.parquet"]
+
+
+def _own_paths(out: Path) -> set[str] | None:
+    """The paths this generator's manifest in ``out`` lists (finished or in progress), or None
+    when ``out`` has no manifest of this generator's."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict) or manifest.get("generator") != GENERATOR:
+        return None
+    listed = {"manifest.json", *manifest.get("writing", [])}
+    for log in manifest.get("logs", []):
+        listed |= {log["path"], log["calibration"], *log["truth"].values()}
+    return listed
+
+
+def check_output_folder(out: Path, jobs: list[LogJob], force: bool) -> list[str]:
+    """The paths the jobs will write, after checking ``out`` may take them: raises
+    :class:`OutputFolderError` if ``out`` is non-empty and not this generator's (unless
+    ``force``), or if one of those paths exists and is not listed as this generator's."""
+    own = _own_paths(out)
+    if own is None and not force and out.is_dir() and any(out.iterdir()):
+        raise OutputFolderError(f"{out} is not empty and has no manifest.json of `{GENERATOR}`; "
+                                "choose an empty folder or pass --force")
+    paths = sorted({p for job in jobs for p in _job_paths(job)} | {"manifest.json"})
+    foreign = [p for p in paths if p not in (own or set()) and ((out / p).exists() or (out / p).is_symlink())]
+    if foreign:
+        raise OutputFolderError(f"{out}: would replace {len(foreign)} path(s) it did not write, e.g. "
+                                f"{out / foreign[0]}; move them away first")
+    return paths
+
+
+def _drain(frames: queue.Queue, bar: tqdm, seen: dict[int, int]) -> None:
+    """Count every frame reported so far."""
+    while True:
+        try:
+            i = frames.get_nowait()
+        except queue.Empty:
+            return
+        seen[i] = seen.get(i, 0) + 1
+        bar.update(1)
+
+
+def _run_jobs(cfg: SampleDataConfig, jobs: list[LogJob], bar: tqdm) -> dict[int, dict]:
+    """Every job's manifest entry by job index; ``bar`` moves per frame written (when enabled)."""
     out = Path(cfg.out)
-    for sub in ("truth", "calibration"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    jobs = plan_logs(cfg)
-    calibrations = {j.spec.robot_instance: j.calibration for j in jobs}
-    for robot, cal in sorted(calibrations.items()):
-        write_json_atomic(cal, out / "calibration" / f"{robot}.json")
     workers = cfg.workers or os.cpu_count() or 1
     order = sorted(range(len(jobs)), key=lambda i: -_job_cost(jobs[i]))
     entries: dict[int, dict] = {}
-    bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
+    seen: dict[int, int] = {}
     # "spawn": forking a process whose OpenCV/FFmpeg thread pools are running can deadlock the child.
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality, cfg.h264_bframes): i for i in order}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            entries[i] = fut.result()
-            bar.update(_job_frames(jobs[i]))
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() if not bar.disable else nullcontext() as manager, \
+            ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        frames = manager.Queue() if manager is not None else None
+        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality, cfg.h264_bframes, frames, i): i
+                   for i in order}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            if frames is not None:
+                _drain(frames, bar, seen)
+            for fut in done:
+                i = futures[fut]
+                entries[i] = fut.result()
+                # The plan's frame count is an estimate (dropped frames): end each log at it.
+                bar.update(_job_frames(jobs[i]) - seen.get(i, 0))
+                seen[i] = _job_frames(jobs[i])
+    return entries
+
+
+def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
+    """Write the whole sample set; returns the manifest (also written to OUT/manifest.json).
+    Raises :class:`OutputFolderError` before writing anything if OUT may not take it."""
+    out = Path(cfg.out)
+    jobs = plan_logs(cfg)
+    paths = check_output_folder(out, jobs, cfg.force)
+    for sub in ("truth", "calibration"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    # Claim what is about to be written first, so a re-run after an interruption owns it.
+    write_json_atomic({"generator": GENERATOR, "writing": paths, "logs": []}, out / "manifest.json")
+    calibrations = {j.spec.robot_instance: j.calibration for j in jobs}
+    for robot, cal in sorted(calibrations.items()):
+        write_json_atomic(cal, out / "calibration" / f"{robot}.json")
+    bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
+    entries = _run_jobs(cfg, jobs, bar)
     bar.close()
-    manifest = {"generator": "fleetdata sample-data", "seed": cfg.seed, "minutes": cfg.minutes,
+    manifest = {"generator": GENERATOR, "seed": cfg.seed, "minutes": cfg.minutes,
                 "fleet_video": {"width": cfg.width, "height": cfg.height, "rate_hz": 20, "codec": "h264"},
                 "logs": [entries[i] for i in range(len(jobs))]}
     write_json_atomic(manifest, out / "manifest.json")
