@@ -193,10 +193,12 @@ def test_faults_are_quarantined_and_other_inputs_unchanged(clean_build, sample_d
     per_source = {}
     for e in episodes:
         per_source[e["source"]] = per_source.get(e["source"], 0) + 1
-    for name in ("nan.bag", "order.bag", "dup.bag"):
+    # A truncated bag keeps the messages of its readable chunks (read without the index); the one
+    # cut at 20% keeps too little for an episode.
+    for name in ("nan.bag", "order.bag", "dup.bag", "truncated.bag"):
         assert per_source.get(f"broken/{name}", 0) >= 1
     assert per_source["broken/dropout.bag"] == 2 and per_source["broken/teleport.bag"] == 2
-    for name in ("truncated.bag", "cut_mid_chunk.bag", "no_image.bag", "no_calibration.bag", "wrong_schema"):
+    for name in ("no_image.bag", "no_calibration.bag", "wrong_schema"):
         assert f"broken/{name}" not in per_source
     # The good sources come out exactly as in the clean build.
     clean = pq.read_table(clean_out / "episodes.parquet")

@@ -31,7 +31,6 @@ from pipeline.video.view import TargetView, default_view
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_parquet
-from tests.faults import truncate
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 VIDEO = "/camera/front/h264"
@@ -339,7 +338,7 @@ def test_unusable_inputs_give_empty_frames_and_one_problem_per_episode(clean, lo
                                        clean["episodes"], fleet.calibration, None, tmp_path / "b"),
     }
     bag = tmp_path / "truncated.bag"
-    truncate(logs["scand_jackal"].path, bag, 0.5)
+    bag.write_bytes(logs["scand_jackal"].path.read_bytes()[:4200])  # no readable chunk at all
     cases["unreadable"] = undistort_log(bag, DATASETS["scand_jackal"], [(ep_id, clean["episodes"][0][1])],
                                         logs["scand_jackal"].calibration, None, tmp_path / "c")
     for reason, result in cases.items():
