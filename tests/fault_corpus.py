@@ -24,6 +24,7 @@ Each fault is ``Fault(path, reason)``: ``path`` relative to ``root`` (the quaran
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pickle
 import shutil
@@ -301,8 +302,6 @@ def _calibration_faults(sample: Path, root: Path) -> list[Fault]:
     good = (sample / "calibration/jackal-01.json").read_text()
     (cal / "jackal-bin.json").write_bytes(bytes(range(256)) * 4)
     (cal / "jackal-json.json").write_text(good[: len(good) // 2])
-    import json
-
     doc = json.loads(good)
     doc["camera"].update(width=doc["camera"]["width"] * 3, height=doc["camera"]["height"] * 2)  # another aspect
     (cal / "jackal-size.json").write_text(json.dumps(doc))

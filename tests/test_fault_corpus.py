@@ -96,5 +96,5 @@ def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, 
     assert eps == pq.read_table(clean_out / "episodes.parquet").to_pylist()
     ids = {e["episode_id"] for e in eps}
     a, b = _per_log_files(clean_out, ids), _per_log_files(out, ids)
-    assert a and a.keys() == b.keys()
+    assert {k.split("/")[0] for k in a} == set(PER_LOG) and a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []

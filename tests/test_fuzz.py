@@ -18,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline.atomic import write_json_atomic
@@ -96,8 +97,6 @@ def run_log(control: Control, path: Path, out: Path) -> dict:
     video = undistort_log(path, DATASETS[control.dataset], episodes, calibration_path=control.calibration,
                           view=None, out_dir=out, source=path.name)
     rows += video.quarantine.to_pylist()
-    import pyarrow.parquet as pq
-
     frames = {}
     for ep, p in video.paths.items():
         for r in pq.read_table(p, columns=["t_ns", "frame_offset_ns", "jpeg"]).to_pylist():
