@@ -106,3 +106,18 @@ def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tmp_path: Path):
     samples = pq.read_table(out / f"samples/{episode['episode_id']}.parquet",
                             columns=["context_stride", "context_distinct_frames"]).to_pylist()
     assert samples and all(s["context_stride"] == 5 and s["context_distinct_frames"] == 11 for s in samples)
+
+
+def test_a_missing_image_is_a_gap_not_the_end(gnm_dir: Path, tmp_path: Path):
+    import shutil
+
+    folder = tmp_path / "gnm/jackal_traj_000"
+    shutil.copytree(gnm_dir / TRAJ, folder)
+    (folder / "40.jpg").unlink()
+    result = ingest_log(SourceRef(folder, TRAJ, "gnm_processed", "gnm-01", None), REGISTRY.datasets,
+                        REGISTRY.embodiments)
+    reasons = [r["reason"] for r in result.quarantine.to_pylist()]
+    assert "undecodable_message" in reasons and "camera_gap" in reasons
+    kept = sum(t.num_rows for t in result.timelines.values())
+    full = sum(t.num_rows for t in ingest_log(_ref(gnm_dir), REGISTRY.datasets, REGISTRY.embodiments).timelines.values())
+    assert kept >= full - 20, "only the ticks around the missing image are lost"

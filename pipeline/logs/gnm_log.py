@@ -8,8 +8,8 @@ receive time, with no header stamp, so consumers fall back to the receive clock 
 Topics (fixed names, what a dataset's ``topics:`` lists): ``images``
 (``sensor_msgs/msg/CompressedImage``: the bytes of ``<i>.jpg``) and ``traj_data``
 (``geometry_msgs/msg/PoseStamped``: position and yaw, no velocities). Messages come in time order,
-pose i before image i; only the first min(poses, images) entries are used, and a missing or
-unreadable ``<i>.jpg`` is a ``BadMsg``.
+pose i before image i; only the first min(poses, highest image number + 1) entries are used,
+and a missing or unreadable ``<i>.jpg`` in between is a ``BadMsg`` (its ticks then lack a frame).
 """
 
 from __future__ import annotations
@@ -27,13 +27,11 @@ from pipeline.logs.reader import LogReader
 IMAGE_TOPIC, POSE_TOPIC = "images", "traj_data"
 
 
-def _image_numbers(folder: Path) -> int:
-    """How many images 0.jpg .. n-1.jpg there are (the numbered run from 0)."""
-    numbers = {int(p.stem) for p in folder.glob("*.jpg") if p.stem.isdigit()}
-    n = 0
-    while n in numbers:
-        n += 1
-    return n
+def _image_count(folder: Path) -> int:
+    """1 + the highest N of the ``N.jpg`` files (0 without any): a missing one in between is a gap
+    in the stream (a BadMsg when read), not the end of the trajectory."""
+    numbers = [int(p.stem) for p in folder.glob("*.jpg") if p.stem.isdigit()]
+    return max(numbers) + 1 if numbers else 0
 
 
 class GnmLog(LogReader):
@@ -49,7 +47,7 @@ class GnmLog(LogReader):
             raise LogError("unreadable", f"{source}: cannot read traj_data.pkl: {type(exc).__name__}: {exc}") from exc
         if rate_hz <= 0:
             raise LogError("unreadable", f"{source}: a GNM folder needs the dataset's camera.rate_hz (got {rate_hz})")
-        self._n = min(len(self._xy), len(self._yaw), _image_numbers(self.path))
+        self._n = min(len(self._xy), len(self._yaw), _image_count(self.path))
         self._period_ns = 1e9 / rate_hz
         self.topics = {IMAGE_TOPIC: COMPRESSED_TYPE, POSE_TOPIC: POSE_TYPE}
 
