@@ -38,7 +38,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
-from tests.faults import rewrite_ros1, truncate
+from tests.faults import keyframe_messages, rewrite_ros1, truncate
 
 JACKAL, SACSON = "scand/jackal_000.bag", "sacson/sacson_000.bag"
 J_ODOM, J_IMAGE = "/jackal_velocity_controller/odom", "/camera/rgb/image_raw/compressed"
@@ -168,20 +168,6 @@ def _raw_image_bag(src: Path, dst: Path, encoding: str) -> None:
                 msg = image_cls(header=msg.header, height=h, width=w, encoding=encoding, is_bigendian=0,
                                 step=w * 3, data=bgr.ravel())
             writer.write(conn, recv, store.serialize_ros1(msg, msgtype))
-
-
-def _keyframes(seg: Path) -> list[int]:
-    """Video message indices holding an IDR slice (NAL type 5)."""
-    out = []
-    store = ros2_typestore()
-    with Ros2Reader(seg) as reader:
-        conns = [c for c in reader.connections if c.topic == F_VIDEO]
-        for i, (c, _, raw) in enumerate(reader.messages(connections=conns)):
-            data = bytes(store.deserialize_cdr(raw, c.msgtype).data)
-            starts = [k + 3 for k in range(len(data) - 3) if data[k:k + 3] == b"\x00\x00\x01"]
-            if any(data[k] & 0x1F == 5 for k in starts):
-                out.append(i)
-    return out
 
 
 # ---------------------------------------------------------------------------------------- groups
@@ -331,7 +317,7 @@ def _fleet_faults(sample: Path, root: Path) -> list[Fault]:
     robot = seg.parent.name
     d = root / "bad_fleet" / robot
     d.mkdir(parents=True)
-    keys = _keyframes(seg)
+    keys = keyframe_messages(seg, F_VIDEO)
     bad = keys[0] + 5
     store = ros2_typestore()
 

@@ -31,6 +31,7 @@ from pipeline.video.view import TargetView, default_view
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_parquet
+from tests.faults import keyframe_messages
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 VIDEO = "/camera/front/h264"
@@ -101,20 +102,6 @@ def _ticks_with_frames(timeline, lo: int = 0, hi: int = 1 << 30) -> set[int]:
     return set(timeline.column("tick").to_numpy()[(fi >= lo) & (fi < hi)].tolist())
 
 
-def _keyframes(log_dir: Path) -> list[int]:
-    """Video message indices holding an IDR slice (NAL type 5), read from the Annex B bytes."""
-    out = []
-    with Ros2Reader(log_dir) as reader:
-        conns = [c for c in reader.connections if c.topic == VIDEO]
-        store = ros2_typestore()
-        for i, (c, _, raw) in enumerate(reader.messages(connections=conns)):
-            data = bytes(store.deserialize_cdr(raw, c.msgtype).data)
-            starts = [k + 3 for k in range(len(data) - 3) if data[k:k + 3] == b"\x00\x00\x01"]
-            if any(data[k] & 0x1F == 5 for k in starts):
-                out.append(i)
-    return out
-
-
 def rewrite_video(src: Path, dst: Path, edit) -> None:
     """Copy a rosbag2 MCAP log; each video message (index i on the topic) goes through edit(i, msg),
     which returns the message to write, raw bytes to write instead, or None to drop it."""
@@ -157,7 +144,7 @@ def test_same_inputs_give_byte_identical_frames(clean, logs, tmp_path: Path):
 @pytest.mark.parametrize("damage", ["truncated", "garbled", "not a message"])
 def test_corrupt_h264_packet_quarantines_its_span_and_the_rest_decodes(clean, logs, tmp_path: Path, damage: str):
     bad = 50
-    keys = _keyframes(logs["fleet"].path)
+    keys = keyframe_messages(logs["fleet"].path, VIDEO)
     next_key = min(k for k in keys if k > bad)
 
     def edit(i, msg):
@@ -192,7 +179,7 @@ def test_corrupt_h264_packet_quarantines_its_span_and_the_rest_decodes(clean, lo
 
 def test_stream_starting_before_a_keyframe_loses_only_the_frames_before_it(clean, logs, tmp_path: Path):
     skip = 15  # the recording starts 15 frames into a GOP
-    first_key = min(k for k in _keyframes(logs["fleet"].path) if k > skip) - skip
+    first_key = min(k for k in keyframe_messages(logs["fleet"].path, VIDEO) if k > skip) - skip
     late = tmp_path / "late_seg"
     rewrite_video(logs["fleet"].path, late, lambda i, msg: None if i < skip else msg)
     episodes = logs["fleet"].ingest(late)
