@@ -30,9 +30,7 @@ from pipeline.logs.ros1_chunks import Ros1ChunksLog, index_unusable
 from pipeline.logs.rosbags_log import RosbagsLog
 from schemas.registry import DatasetDef
 
-ADAPTERS = ("ros1_bag", "ros2_mcap", "gnm_folder")
-
-__all__ = ["ADAPTERS", "LogBroken", "LogError", "LogReader", "open_log"]
+__all__ = ["LogBroken", "LogError", "LogReader", "open_log"]
 
 
 def open_log(path: str | Path, source: str, dataset: DatasetDef) -> LogReader:
