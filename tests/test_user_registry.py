@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
@@ -16,6 +15,7 @@ from rosbags.rosbag1 import Writer as Ros1Writer
 from dags.manifest import validate_build
 from dags.runner import run_build
 from dags.spec import SpecError, load_spec
+from pipeline.sample_data.logs import enu_to_wgs84
 from pipeline.sample_data.messages import NAV_SAT_FIX, nav_sat_fix, ros1_typestore
 from schemas.registry import RegistryError, build_registry, packaged_registry
 
@@ -29,7 +29,7 @@ HUSKY_DATASET = {
                "view_hfov_deg": 60},
     "normalization": {"quantile": 0.95, "scale_m": None},
 }
-LAT0, LON0, EARTH_M = 30.2862, -97.7394, 6_378_137.0
+LAT0, LON0 = 30.2862, -97.7394
 
 
 def husky_bag(jackal_bag: Path, out: Path) -> None:
@@ -51,8 +51,7 @@ def husky_bag(jackal_bag: Path, out: Path) -> None:
             msg = store.deserialize_ros1(raw, c.msgtype)
             t_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             p = msg.pose.pose.position
-            lat = LAT0 + np.degrees(p.y / EARTH_M)
-            lon = LON0 + np.degrees(p.x / (EARTH_M * np.cos(np.radians(LAT0))))
+            lat, lon = enu_to_wgs84(p.x, p.y, LAT0, LON0)
             fix = nav_sat_fix(store, t_ns, n_odom // 10, lat, lon, 0, 0.05)
             writer.write(gps, recv + 1, store.serialize_ros1(fix, NAV_SAT_FIX))
 

@@ -53,7 +53,7 @@ ROLE_TYPES: dict[str, frozenset[str]] = {
 }
 # CompressedVideo ``format`` values and the libavcodec decoder for each.
 VIDEO_FORMATS = {"h264": "h264", "avc": "h264", "h265": "hevc", "hevc": "hevc"}
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,7 +146,7 @@ def stamp_on(clock: str, header: int | np.ndarray, recv: int | np.ndarray):
 
 def still_encoding(data: bytes) -> str:
     """'png' or 'jpeg' from a compressed still's bytes (the ``format`` string is often wrong)."""
-    return "png" if data[:8] == _PNG_MAGIC else "jpeg"
+    return "png" if data[:8] == PNG_MAGIC else "jpeg"
 
 
 def image_encoding(msgtype: str, msg) -> str:

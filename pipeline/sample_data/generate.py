@@ -44,7 +44,7 @@ from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
 from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import make_scene
 from pipeline.atomic import write_json_atomic
-from pipeline.sample_data.truth import write_truth
+from pipeline.sample_data.truth import truth_files, write_truth
 from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
 from pipeline.video.calibration import assumed_pinhole
 from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
@@ -227,18 +227,16 @@ def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0, fra
         counts = write_gnm_folder(target, truth, renderer, jpeg_quality, on_frame=on_frame)
     else:
         counts = write_fleet_mcap(target, truth, renderer, job.topics, on_frame=on_frame, h264_bframes=h264_bframes)
-    truth_files = write_truth(out_dir / "truth", truth, job.calibration)
+    sidecars = write_truth(out_dir / "truth", truth, job.calibration)
     return {"name": job.spec.name, "dataset": job.spec.dataset, "format": job.fmt, "path": job.path,
             "robot_instance": job.spec.robot_instance, "duration_s": job.spec.duration_s,
             "calibration": f"calibration/{job.spec.robot_instance}.json", "topics": counts,
-            "interventions": len(truth.interventions), "truth": truth_files}
+            "interventions": len(truth.interventions), "truth": sidecars}
 
 
 def _job_paths(job: LogJob) -> list[str]:
     """What one job writes, relative to OUT: the log, its calibration and its truth sidecars."""
-    name = job.spec.name
-    return [job.path, f"calibration/{job.spec.robot_instance}.json", f"truth/{name}.json",
-            f"truth/{name}.poses.parquet", f"truth/{name}.plans.parquet"]
+    return [job.path, f"calibration/{job.spec.robot_instance}.json", *truth_files(job.spec.name).values()]
 
 
 def _own_paths(out: Path) -> set[str] | None:

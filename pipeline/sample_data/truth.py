@@ -22,6 +22,11 @@ from pipeline.sample_data.logs import LogTruth
 from pipeline.sample_data.trajectory import TruePoses
 
 
+def truth_files(name: str) -> dict[str, str]:
+    """Every sidecar a log ``name`` may have, relative to OUT (``plans`` only for logs with plans)."""
+    return {"poses": f"truth/{name}.poses.parquet", "meta": f"truth/{name}.json", "plans": f"truth/{name}.plans.parquet"}
+
+
 def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str, str]:
     """Write the sidecars of one log; returns their paths relative to ``truth_dir``'s parent."""
     name = truth.spec.name
@@ -29,7 +34,8 @@ def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str
     poses = pa.table({"t_ns": p.t_ns, "x_m": p.x_m, "y_m": p.y_m, "yaw_rad": p.yaw_rad,
                       "v_mps": p.v_mps, "w_radps": p.w_radps},
                      metadata={"frame": "odom", "dt_ns": str(p.dt_ns), "t0_ns": str(p.t0_ns)})
-    files = {"poses": f"truth/{name}.poses.parquet", "meta": f"truth/{name}.json"}
+    every = truth_files(name)
+    files = {k: every[k] for k in ("poses", "meta")}
     write_parquet_atomic(poses, truth_dir / f"{name}.poses.parquet")
     if truth.plans:
         plans = pa.table({
@@ -38,7 +44,7 @@ def write_truth(truth_dir: Path, truth: LogTruth, calibration: dict) -> dict[str
             "x_m": np.concatenate([pl.x_m for pl in truth.plans]),
             "y_m": np.concatenate([pl.y_m for pl in truth.plans]),
             "yaw_rad": np.concatenate([pl.yaw_rad for pl in truth.plans])}, metadata={"frame": "odom"})
-        files["plans"] = f"truth/{name}.plans.parquet"
+        files["plans"] = every["plans"]
         write_parquet_atomic(plans, truth_dir / f"{name}.plans.parquet")
     s = truth.spec
     meta = {

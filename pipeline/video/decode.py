@@ -30,12 +30,11 @@ import simplejpeg
 from tqdm import tqdm
 
 from pipeline.logs import LogBroken, LogReader
-from pipeline.logs.messages import VIDEO_FORMATS, BadMsg, ImageMsg, stamp_on
+from pipeline.logs.messages import PNG_MAGIC, VIDEO_FORMATS, BadMsg, ImageMsg, stamp_on
 from pipeline.video.codec import VideoDecoder
 from pipeline.video.pictures import Decoded, Failure
 from pipeline.video.raw_image import decode_raw
 
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"
 
 
@@ -43,7 +42,7 @@ def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
     """One JPEG or PNG image (kind read from its bytes) -> ``bgr`` Decoded, or a Failure."""
     if data[:2] == b"\xff\xd8":
         kind, complete = "JPEG", data.rstrip(b"\x00")[-2:] == b"\xff\xd9"
-    elif data[:8] == _PNG_MAGIC:
+    elif data[:8] == PNG_MAGIC:
         kind, complete = "PNG", data.rstrip(b"\x00")[-8:] == _PNG_END
     else:
         return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: neither JPEG nor PNG data")
