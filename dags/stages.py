@@ -137,11 +137,13 @@ def video_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list
 
 def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
     """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
-    (samples without the normalised fields) and ``labels/<episode_id>.stats.json``; the context
-    is spaced by the dataset's ``context_stride`` (in the source fingerprint, so editing it re-labels)."""
+    (samples without the normalised fields) and ``labels/<episode_id>.stats.json``, and the
+    episodes' label problems (``gps_unusable``) in ``labels/<source>/quarantine.parquet``; the
+    context is spaced by the dataset's ``context_stride`` (in the source fingerprint, so editing it
+    re-labels)."""
     cfg = LabelConfig(**(labels or {}))
     stride = registry.datasets[ref.dataset].context_stride
-    arts, episodes = [], []
+    arts, episodes, problems = [], [], []
     table = upstream[0].payload["episodes_table"]
     for row in pq.read_table(root / table).to_pylist():
         ep = row["episode_id"]
@@ -151,7 +153,12 @@ def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: lis
         arts += [Artefact(f"labels/{ep}.parquet", "raw_samples", result.samples.num_rows),
                  Artefact(f"labels/{ep}.stats.json", "json")]
         episodes.append({"episode_id": ep, "dataset": row["dataset"], "rows": result.samples.num_rows})
-    return TaskOutput(arts, {"episodes_table": table, "labelled": episodes})
+        problems += [(ep, p) for p in result.problems]
+    part = f"labels/{source_slug(ref)}/quarantine.parquet"
+    quarantine = quarantine_table(quarantine_rows(ref.source, "labels", problems))
+    write_parquet_atomic(quarantine, root / part)
+    arts.append(Artefact(part, "quarantine", quarantine.num_rows))
+    return TaskOutput(arts, {"episodes_table": table, "labelled": episodes, "quarantine": part})
 
 
 def normalize_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:

@@ -206,8 +206,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 BENCHES = ["video", "anchors", "loader", "e2e"]
-# What ``sample-data --only`` takes: datasets and the folders their logs go in; gnm only on request.
-SAMPLE_DATASETS = ["fleet", "scand", "scand_jackal", "scand_spot", "sacson", "gnm", "gnm_processed"]
+# What ``sample-data --only`` takes: datasets and the folders their logs go in; gnm and fleet_long only on request.
+SAMPLE_DATASETS = ["fleet", "fleet_long", "scand", "scand_jackal", "scand_spot", "sacson", "gnm", "gnm_processed"]
 
 
 def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=_even_size, default=1080, help="fleet video height in pixels (default 1080)")
     p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
     p.add_argument("--only", nargs="+", choices=SAMPLE_DATASETS, metavar="DATASET",
-                   help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all but gnm)")
+                   help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all but gnm and fleet_long)")
     p.add_argument("--h264-bframes", type=int, choices=range(17), default=0, metavar="N",
                    help="fleet video with N B-frames (B-pyramid, open GOP) like a phone camera "
                         "(0-16; default 0: no B-frames, like a robot's encoder)")

@@ -5,10 +5,13 @@ and odometry.
   East-North tangent plane at a reference point, in metres. Exact (geodetic -> ECEF -> ENU); the
   vertical component is dropped, which is what a 2D ground robot needs.
 - :func:`fit_rigid_2d`: the least-squares 2D rotation + translation (Umeyama/Kabsch without scale)
-  taking points ``src`` onto ``dst``; used to find odom -> ENU from an episode's odometry track
-  and its GPS track sampled at the same ticks. GPS and odometry live in different frames (ENU vs.
-  the odometry's arbitrary start frame), so an ENU point can only be expressed in the robot frame
+  taking points ``src`` onto ``dst``; used to find odom -> ENU from an odometry track and its GPS
+  track sampled at the same ticks. GPS and odometry live in different frames (ENU vs. the
+  odometry's arbitrary start frame), so an ENU point can only be expressed in the robot frame
   after this rotation is known.
+- :func:`fit_rigid_2d_windows`: the same fit over many index windows of one track at once. Wheel
+  odometry drifts (a few percent of the distance), so over minutes no single rigid transform
+  matches it to GPS; over a window of tens of seconds one does.
 """
 
 from __future__ import annotations
@@ -44,13 +47,14 @@ def wgs84_to_enu(lat_deg: np.ndarray, lon_deg: np.ndarray, lat0_deg: float, lon0
 @dataclass(frozen=True)
 class Rigid2D:
     """``dst = R(theta_rad) @ src + (tx_m, ty_m)``; ``rms_m`` is the fit's residual RMS and
-    ``spread_m`` the RMS distance of ``src`` from its centroid (how well the rotation is observed)."""
+    ``spread_m`` the RMS distance of ``src`` from its centroid (how well the rotation is observed).
+    Fields are floats for one fit, or arrays of one shape for a batch (methods then broadcast)."""
 
-    theta_rad: float
-    tx_m: float
-    ty_m: float
-    rms_m: float
-    spread_m: float
+    theta_rad: float | np.ndarray
+    tx_m: float | np.ndarray
+    ty_m: float | np.ndarray
+    rms_m: float | np.ndarray
+    spread_m: float | np.ndarray
 
     def apply(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c, s = np.cos(self.theta_rad), np.sin(self.theta_rad)
@@ -77,6 +81,42 @@ def fit_rigid_2d(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray, dst_y:
     rx, ry = c * src_x - s * src_y + tx - dst_x, s * src_x + c * src_y + ty - dst_y
     return Rigid2D(theta, float(tx), float(ty), float(np.sqrt(np.mean(rx ** 2 + ry ** 2))),
                    float(np.sqrt(np.mean(px ** 2 + py ** 2))))
+
+
+def fit_rigid_2d_windows(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray, dst_y: np.ndarray,
+                         use: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[Rigid2D, np.ndarray]:
+    """:func:`fit_rigid_2d` over the pairs ``i`` with ``use[i]`` in each index window ``[lo[j], hi[j])``:
+    a batch :class:`Rigid2D` (one fit per window, NaN where a window has fewer than two pairs) and
+    the pair count per window. O(len + windows): every fit comes from prefix sums of the pairs."""
+    use = np.asarray(use, bool)
+    lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+    if not use.any():
+        nan = np.full(lo.shape, np.nan)
+        return Rigid2D(nan, nan, nan, nan, nan), np.zeros(lo.shape, np.int64)
+    # Centre on the used pairs' means first: the sums of squares then stay small (no cancellation).
+    x0, y0, e0, n0 = (float(np.mean(v[use])) for v in (src_x, src_y, dst_x, dst_y))
+    px, py = np.where(use, src_x - x0, 0.0), np.where(use, src_y - y0, 0.0)
+    qx, qy = np.where(use, dst_x - e0, 0.0), np.where(use, dst_y - n0, 0.0)
+
+    def window_sum(v: np.ndarray) -> np.ndarray:
+        c = np.concatenate([[0.0], np.cumsum(v)])
+        return c[hi] - c[lo]
+
+    count = window_sum(use.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(count >= 2, count, np.nan)
+        mx, my, nx, ny = (window_sum(v) / k for v in (px, py, qx, qy))
+        a = window_sum(px * qx + py * qy) - k * (mx * nx + my * ny)
+        b = window_sum(px * qy - py * qx) - k * (mx * ny - my * nx)
+        pp = window_sum(px * px + py * py) - k * (mx * mx + my * my)
+        qq = window_sum(qx * qx + qy * qy) - k * (nx * nx + ny * ny)
+        theta = np.arctan2(b, a)
+        c, s = np.cos(theta), np.sin(theta)
+        tx = nx + e0 - (c * (mx + x0) - s * (my + y0))
+        ty = ny + n0 - (s * (mx + x0) + c * (my + y0))
+        rms = np.sqrt(np.maximum(pp + qq - 2 * np.hypot(a, b), 0.0) / k)
+        spread = np.sqrt(np.maximum(pp, 0.0) / k)
+    return Rigid2D(theta, tx, ty, rms, spread), count.astype(np.int64)
 
 
 def in_robot_frame(x0_m, y0_m, yaw0_rad, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:

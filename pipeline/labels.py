@@ -3,8 +3,8 @@
 Inputs: the episode's ``episodes`` row (dict) and its ``timeline`` table (ticks 0..n-1 on the
 exact 50 ms grid; x_m, y_m, yaw_rad in the odom frame; lat/lon WGS84, null without a fix).
 Output (:class:`LabelResult`): a ``RAW_SAMPLES`` table (SAMPLES without the normalisation
-fields, which :func:`pipeline.normalize.normalize_samples` adds once the dataset scale is known)
-and a :class:`~pipeline.normalize.StatsPartial` over its trajectory targets.
+fields, which :func:`pipeline.normalize.normalize_samples` adds once the dataset scale is known),
+a :class:`~pipeline.normalize.StatsPartial` over its trajectory targets, and the episode's problems.
 
 Context: ``context_stride`` s (ticks, >= 1; the dataset's ``DatasetDef.context_stride``) spaces the
 11 context frames of target t at ticks t-10·s, t-9·s, …, t (s = 1: 0.5 s at 20 Hz; a slow camera
@@ -22,9 +22,14 @@ Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
   ``frame_index``) the 11 context ticks point at (11 for a 20 Hz camera at s = 1; a 15 Hz camera
   repeats some at s = 1);
 - ``goal_xy_m``: the position at tick g = min(t + goal_horizon, last tick), in the robot frame at
-  t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by the episode's
-  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`pipeline.geo`), used only when the fit
-  is well-conditioned and the fix at g exists; otherwise the odometry pose at g ("odometry");
+  t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by a local
+  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`pipeline.geo`) over the ticks with a fix
+  in a window of ``gps_window_s`` centred between t and g (odometry drifts, so one fit per episode
+  fails on long logs), used only when that fit is well-conditioned and consistent and the fix at g
+  exists; ``goal_fit_rms_m`` is that fit's residual RMS. Otherwise the odometry pose at g
+  ("odometry", ``goal_fit_rms_m`` null). An episode with GPS whose fits are usable for less than
+  ``gps_min_goal_share`` of its goals with a fix gets a ``gps_unusable`` problem (a quarantine row;
+  nothing is dropped, those goals are odometry goals);
 - flags: ``stationary`` (every waypoint within ``stationary_extent_m`` of the start and within
   ``stationary_yaw_rad`` of its heading),
   ``near_intervention`` (a human takeover, a manual run of at least ``min_intervention_s``, starts
@@ -43,20 +48,23 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from pipeline.geo import Rigid2D, fit_rigid_2d, in_robot_frame, relative_poses, wgs84_to_enu
+from pipeline.geo import Rigid2D, fit_rigid_2d_windows, in_robot_frame, relative_poses, wgs84_to_enu
 from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
+from pipeline.problems import Problem
 from schemas.tables import (CONTEXT_TICKS, CONTROL_MANUAL, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
                            WAYPOINT_STRIDE_TICKS)
 
-LABELS_VERSION = "2"  # 2: context_stride, context_distinct_frames
+LABELS_VERSION = "3"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m
 _ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")
 
 
 @dataclass(frozen=True)
 class LabelConfig:
     """Label parameters (SI units as named). ``goal_horizon_s``: how far ahead the goal lies,
-    clamped to the episode's last tick; GPS goals need ``gps_min_ticks`` ticks with a fix and a fit
-    with odometry that is well-conditioned (``gps_min_spread_m``) and consistent (``gps_max_rms_m``)."""
+    clamped to the episode's last tick. A GPS goal needs a fit over the ``gps_window_s`` around it
+    with at least ``gps_min_ticks`` ticks with a fix, well-conditioned (``gps_min_spread_m``) and
+    consistent (``gps_max_rms_m``); ``gps_min_goal_share``: below this share of GPS goals among the
+    goals with a fix, the episode's GPS is reported ``gps_unusable``."""
 
     goal_horizon_s: float = 8.0
     stationary_extent_m: float = 0.2
@@ -64,17 +72,32 @@ class LabelConfig:
     reverse_step_m: float = 0.02  # backwards per 0.2 s, i.e. 0.1 m/s
     min_intervention_s: float = 0.3  # the control topic has one-message glitches (0.1 s)
     keep_reversing: bool = False
+    gps_window_s: float = 20.0  # wheel odometry drifts a few percent: well under 1 m over 20 s
     gps_min_ticks: int = 40
     gps_min_spread_m: float = 2.0  # the rotation is unobservable on a smaller track
     gps_max_rms_m: float = 2.0  # larger residuals mean GPS and odometry disagree (drift, multipath)
+    gps_min_goal_share: float = 0.5
+
+
+@dataclass(frozen=True)
+class GoalLabels:
+    """Goals of an episode's samples: ``xy_m`` (m, 2) in the robot frame at t, ``gps`` (m,) whether
+    each came from GPS, ``fit_rms_m`` (m,) the residual of its window's fit (NaN without a fit),
+    ``with_fix`` (m,) whether a fix exists at its tick, ``has_gps``: the episode has enough fixes."""
+
+    xy_m: np.ndarray
+    gps: np.ndarray
+    fit_rms_m: np.ndarray
+    with_fix: np.ndarray
+    has_gps: bool
 
 
 @dataclass(frozen=True)
 class LabelResult:
     samples: pa.Table  # RAW_SAMPLES
     partial: StatsPartial
-    enu_fit: Rigid2D | None  # odom -> ENU, when the episode has enough GPS fixes
-    gps_usable: bool  # the fit is good enough for GPS goals
+    goals: GoalLabels  # over every eligible tick (reversing ones included)
+    problems: list[Problem]
 
 
 def _relative(x, y, yaw, a, b) -> np.ndarray:
@@ -114,30 +137,41 @@ def _near_intervention(mode: np.ndarray, t: np.ndarray, cfg: LabelConfig) -> np.
     return before[t + HORIZON_TICKS + 1] - before[t] > 0
 
 
-def _enu_fit(x, y, lat, lon, cfg: LabelConfig) -> tuple[Rigid2D | None, np.ndarray, np.ndarray]:
-    """odom -> ENU fit over the ticks with a fix, and every tick's ENU (NaN without a fix)."""
+def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig) -> GoalLabels:
+    """Goal of each target tick t (see the module docstring)."""
+    n = len(x)
+    g = np.minimum(t + int(round(cfg.goal_horizon_s * TICK_HZ)), n - 1)
+    goal = _relative(x, y, yaw, t, g)[:, :2]
     fix = ~(np.isnan(lat) | np.isnan(lon))
     if fix.sum() < cfg.gps_min_ticks:
-        return None, np.full(len(x), np.nan), np.full(len(x), np.nan)
+        return GoalLabels(goal, np.zeros(len(t), bool), np.full(len(t), np.nan), fix[g], False)
     k0 = int(np.flatnonzero(fix)[0])
     east, north = wgs84_to_enu(lat, lon, lat[k0], lon[k0])
-    return fit_rigid_2d(x[fix], y[fix], east[fix], north[fix]), east, north
-
-
-def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig
-           ) -> tuple[np.ndarray, np.ndarray, Rigid2D | None, bool]:
-    """Goal xy in the robot frame at each tick t (m, 2), whether it came from GPS, the fit, usable."""
-    g = np.minimum(t + int(round(cfg.goal_horizon_s * TICK_HZ)), len(x) - 1)
-    goal = _relative(x, y, yaw, t, g)[:, :2]
-    fit, east, north = _enu_fit(x, y, lat, lon, cfg)
-    usable = fit is not None and fit.spread_m >= cfg.gps_min_spread_m and fit.rms_m <= cfg.gps_max_rms_m
-    gps = usable & ~np.isnan(east[g])
+    half = int(round(cfg.gps_window_s * TICK_HZ / 2))
+    centre = (t + g) // 2
+    fits, count = fit_rigid_2d_windows(x, y, east, north, fix, np.maximum(centre - half, 0),
+                                       np.minimum(centre + half + 1, n))
+    gps = fix[g] & (count >= cfg.gps_min_ticks) & (fits.spread_m >= cfg.gps_min_spread_m) & \
+        (fits.rms_m <= cfg.gps_max_rms_m)
     if gps.any():
-        # The GPS goal goes ENU -> odom through the fit; the robot's own pose stays odometry, so
-        # only one noisy fix enters each goal.
-        gx, gy = fit.invert(east[g[gps]], north[g[gps]])
+        # The GPS goal goes ENU -> odom through its window's fit; the robot's own pose stays
+        # odometry, so only one noisy fix enters each goal.
+        one = Rigid2D(*(np.asarray(f)[gps] for f in (fits.theta_rad, fits.tx_m, fits.ty_m, fits.rms_m, fits.spread_m)))
+        gx, gy = one.invert(east[g[gps]], north[g[gps]])
         goal[gps] = np.stack(in_robot_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx, gy), axis=1)
-    return goal, gps, fit, bool(usable)
+    return GoalLabels(goal, gps, np.where(count >= cfg.gps_min_ticks, fits.rms_m, np.nan), fix[g], True)
+
+
+def _gps_problems(goals: GoalLabels, t_ns: np.ndarray, cfg: LabelConfig, ep_id: str) -> list[Problem]:
+    """``gps_unusable`` when an episode with GPS gets GPS goals for too few of its goals with a fix."""
+    with_fix = int(goals.with_fix.sum())
+    if not goals.has_gps or with_fix == 0 or goals.gps.sum() >= cfg.gps_min_goal_share * with_fix:
+        return []
+    finite = goals.fit_rms_m[np.isfinite(goals.fit_rms_m)]
+    residual = f"median window fit RMS {np.median(finite):.2f} m" if len(finite) else "no window could be fitted"
+    return [Problem("gps_unusable", f"{ep_id}: GPS goals for {int(goals.gps.sum())} of {with_fix} goals with a fix "
+                    f"({residual}; limits: RMS <= {cfg.gps_max_rms_m} m, spread >= {cfg.gps_min_spread_m} m over "
+                    f"{cfg.gps_window_s} s windows); the others are odometry goals", int(t_ns[0]), int(t_ns[-1]))]
 
 
 def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig, context_stride: int) -> str:
@@ -186,7 +220,8 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
     context = _context_ticks(t, context_stride)
     vo = _relative(x, y, yaw, context[:, :-1], context[:, 1:])  # (m, 10, 3)
     distinct = _distinct_frames(timeline.column("frame_index").to_numpy(), context)
-    goal, gps, fit, usable = _goals(x, y, yaw, _floats(timeline, "lat_deg"), _floats(timeline, "lon_deg"), t, cfg)
+    goals = _goals(x, y, yaw, _floats(timeline, "lat_deg"), _floats(timeline, "lon_deg"), t, cfg)
+    gps = goals.gps
     stationary = (np.hypot(traj[:, :, 0], traj[:, :, 1]).max(axis=1) < cfg.stationary_extent_m) & \
                  (np.abs(traj[:, :, 2]).max(axis=1) < cfg.stationary_yaw_rad)
     near = _near_intervention(timeline.column("control_mode").to_numpy(), t, cfg)
@@ -201,16 +236,18 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
         "traj_m": _vectors(traj[keep]), "vo": _vectors(vo[keep]),
         "context_stride": np.full(m, context_stride, np.int16),
         "context_distinct_frames": distinct[keep].astype(np.int16),
-        "goal_xy_m": _vectors(goal[keep][:, None]),
+        "goal_xy_m": _vectors(goals.xy_m[keep][:, None]),
         "goal_source": np.where(gps[keep], "gps", "odometry").tolist(),
+        "goal_fit_rms_m": pa.array(goals.fit_rms_m[keep], pa.float32(), mask=~gps[keep]),
         "stationary": stationary[keep], "reversing": reversing[keep], "near_intervention": near[keep],
         "anchor_id": pa.nulls(m, pa.int16())}).select(RAW_SAMPLES.names).cast(RAW_SAMPLES)
 
     target = keep & ~reversing  # reversing never enters the statistics or the scale
     counts = {"ticks": n, "eligible": len(t), "samples": m, "targets": int(target.sum()),
               "reversing": int(reversing.sum()), "stationary": int(stationary[keep].sum()),
-              "near_intervention": int(near[keep].sum()), "goal_gps": int(gps[keep].sum())}
+              "near_intervention": int(near[keep].sum()), "goal_gps": int(gps[keep].sum()),
+              "goal_with_fix": int(goals.with_fix[keep].sum())}
     partial = stats_partial(traj[target].astype(np.float32).reshape(-1, HORIZON_WAYPOINTS * 3),
                             episode_row["dataset"], episode_row["dataset_id"],
                             [(ep_id, _hash_inputs(episode_row, timeline, cfg, context_stride))], counts, stats_cfg)
-    return LabelResult(samples, partial, fit, usable)
+    return LabelResult(samples, partial, goals, _gps_problems(goals, t_ns[t], cfg, ep_id))

@@ -10,6 +10,10 @@ Rules (see DESIGN "Time is explicit"):
   backwards by less than ``max_reorder_ns`` are re-sorted (``stamp_order``); a larger backward step
   is a ``clock_jump``; an odometry gap longer than ``max_odom_gap_ns`` splits (``odom_gap``); a
   displacement faster than the embodiment allows splits (``teleport``).
+- The grid of a camera at ``phase_align_min_hz`` or faster is phase-aligned to the camera clock:
+  of the phases that put a tick on some frame, the one with the smallest median |frame_offset|
+  over the span (ties: the earliest), so ticks sit on frames rather than up to half a frame
+  period off them. A slower camera's grid starts where the span does (its frames repeat anyway).
 - Each tick points at its nearest camera frame if within ``frame_tolerance_ns`` (default: half
   the source frame period plus 3 sigma of its stamp jitter); up to ``max_missing_ticks`` consecutive ticks without a frame stay in
   the episode as invalid ticks, a longer gap splits it (``camera_gap``).
@@ -39,6 +43,9 @@ class TimelineConfig:
     min_ticks: int = 90  # 10 context ticks + 4 s horizon at 20 Hz
     teleport_margin: float = 1.5
     gps_max_gap_ns: int = 1 * NS
+    phase_align_min_hz: float = 19.0  # a 20 Hz camera measures a little off 20 Hz
+    phase_candidates: int = 256  # frames whose phase is tried, evenly spread over the span
+    phase_probe_ticks: int = 2048  # ticks the median is taken over, evenly spread
 
 
 @dataclass(frozen=True)
@@ -160,6 +167,31 @@ def _interp_yaw(t: np.ndarray, st: np.ndarray, yaw_wrapped: np.ndarray) -> np.nd
     return np.interp(t, st, np.unwrap(yaw_wrapped))
 
 
+def _nearest(f_st: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index into sorted ``f_st`` (at least one stamp) of the stamp nearest each time ``t``."""
+    if len(f_st) == 1:
+        return np.zeros(len(t), np.int64)
+    j = np.clip(np.searchsorted(f_st, t), 1, len(f_st) - 1)
+    return np.where(np.abs(f_st[j - 1] - t) <= np.abs(f_st[j] - t), j - 1, j)
+
+
+def _grid(start_ns: int, end_ns: int, f_st: np.ndarray, phase_aligned: bool, cfg: TimelineConfig) -> np.ndarray:
+    """Tick times in [start_ns, end_ns], ``cfg.tick_ns`` apart, phase-aligned to the frames when asked."""
+    n = (end_ns - start_ns) // cfg.tick_ns + 1
+    if not phase_aligned or n < 2:
+        return start_ns + cfg.tick_ns * np.arange(n, dtype=np.int64)
+    inside = f_st[(f_st >= start_ns) & (f_st <= end_ns)]
+    if not len(inside):
+        return start_ns + cfg.tick_ns * np.arange(n, dtype=np.int64)
+    picks = inside[np.unique(np.linspace(0, len(inside) - 1, cfg.phase_candidates).astype(np.int64))]
+    phases = np.unique((picks - start_ns) % cfg.tick_ns)
+    probe = np.unique(np.linspace(0, n - 2, cfg.phase_probe_ticks).astype(np.int64))  # n - 1 ticks fit every phase
+    t = start_ns + phases[:, None] + cfg.tick_ns * probe[None, :]
+    off = np.abs(f_st[_nearest(f_st, t.ravel())].reshape(t.shape) - t)
+    phase = int(phases[np.argmin(np.median(off, axis=1))])  # argmin: the first (earliest) of equal medians
+    return start_ns + phase + cfg.tick_ns * np.arange((end_ns - start_ns - phase) // cfg.tick_ns + 1, dtype=np.int64)
+
+
 def build_timelines(raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float,
                     cfg: TimelineConfig = TimelineConfig()) -> TimelineResult:
     """Cut a log into episodes on the exact tick grid; see the module docstring for the rules."""
@@ -187,10 +219,8 @@ def build_timelines(raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float
         end = min(int(st[-1]), int(f_st[-1]) + tol)
         if end <= start:
             continue
-        t = start + cfg.tick_ns * np.arange((end - start) // cfg.tick_ns + 1, dtype=np.int64)
-        j = np.clip(np.searchsorted(f_st, t), 1, len(f_st) - 1) if len(f_st) > 1 else np.zeros(len(t), int)
-        if len(f_st) > 1:
-            j = np.where(np.abs(f_st[j - 1] - t) <= np.abs(f_st[j] - t), j - 1, j)
+        t = _grid(start, end, f_st, cam_hz >= cfg.phase_align_min_hz, cfg)
+        j = _nearest(f_st, t)
         offset = f_st[j] - t
         has_frame = np.abs(offset) <= tol
         # Long frame gaps split the run; short ones stay as invalid ticks.

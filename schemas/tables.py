@@ -128,6 +128,8 @@ SAMPLES = _schema("samples", [
        "every context frame is its own camera image; fewer when a camera slower than 20 / s Hz repeats frames"),
     _f("goal_xy_m", _vec(2), "goal point", "m", "robot frame at t"),
     _f("goal_source", pa.string(), "'gps' or 'odometry'"),
+    _f("goal_fit_rms_m", pa.float32(), "GPS goals: residual RMS of the local rigid fit of GPS onto odometry that "
+       "brought the fix into the odom frame; null for odometry goals", "m", nullable=True),
     _f("scale_m", pa.float32(), "dataset scale factor s_d used for traj_norm", "m"),
     _f("stationary", pa.bool_(), "robot essentially stopped over the horizon"),
     _f("reversing", pa.bool_(), "robot drives backwards within the horizon"),
@@ -240,6 +242,8 @@ QUARANTINE_REASONS = {
     "corrupt_frame": "an image or video packet fails to decode",
     "no_keyframe_yet": "video frames before the stream's first keyframe (a recording that starts mid-GOP)",
     "unsupported_encoding": "an image encoding or video format no decoder here reads (named in the detail)",
+    "gps_unusable": "an episode's GPS fixes disagree with its odometry (or leave the rotation unobservable) for "
+                    "most of its goals, which are then odometry goals (the detail gives the fit residuals)",
     "task_failed": "a build task raised an exception",
     "missing_frame": "targets left out of the shards: one of their 11 context frames (ticks t-10·s … t, s the "
                      "context_stride) is not there, or a frame between two (a chunk holds every tick)",

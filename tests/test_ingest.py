@@ -73,6 +73,19 @@ def test_every_source_kind_ingests_and_matches_ground_truth(clean_build, sample_
             assert set(np.unique(modes)) <= {0, 1} and (modes == 1).any()
 
 
+def test_a_20hz_camera_gets_ticks_on_its_frames(clean_build):
+    """The tick grid of a 20 Hz camera is phase-aligned to it: a tick sits on a frame up to the
+    stamp jitter (1 ms sigma in the sample fleet data), not up to half a frame period off."""
+    out, _ = clean_build
+    for ep in pq.read_table(out / "episodes.parquet").to_pylist():
+        tl = pq.read_table(out / "timeline" / f"{ep['episode_id']}.parquet")
+        offset_ms = np.abs(tl["frame_offset_ns"].to_numpy()[tl["valid"].to_numpy()]) / 1e6
+        if ep["dataset"] == "fleet":
+            assert np.median(offset_ms) <= 2.0
+        else:  # 10 and 15 Hz cameras: nearest frame within half their period plus jitter
+            assert offset_ms.max() <= ep["frame_tolerance_ns"] / 1e6
+
+
 def _summary_by_source(out: Path) -> dict[str, list[dict]]:
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()
     by: dict[str, list[dict]] = {}

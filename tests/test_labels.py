@@ -243,11 +243,12 @@ def test_gps_goal_uses_the_estimated_enu_rotation(labelled):
     assert fleet
     for ep in fleet:
         res, s, row = ep["result"], ep["result"].samples, ep["row"]
-        assert res.gps_usable
-        true_theta = ep["meta"]["odom_to_enu"]["theta_rad"]
-        assert abs(np.angle(np.exp(1j * (res.enu_fit.theta_rad - true_theta)))) < np.radians(1.0)
+        assert res.goals.has_gps and not res.problems
         gps = np.array(s.column("goal_source").to_pylist()) == "gps"
         assert gps.mean() > 0.4
+        rms = s.column("goal_fit_rms_m").to_numpy(zero_copy_only=False)
+        # The fit residual is the GPS noise (0.3 m per axis): about 0.42 m.
+        assert np.all(np.isnan(rms[~gps])) and 0.25 < np.median(rms[gps]) < 0.6
         tick = s.column("tick").to_numpy().astype(np.int64)[gps]
         g_ns = row["t_start_ns"] + TICK_NS * np.minimum(tick + 160, row["n_ticks"] - 1)
         want = _in_frame(*ep["truth"].at(s.column("t_ns").to_numpy()[gps]), *ep["truth"].at(g_ns))[:, :2]
@@ -271,8 +272,7 @@ def test_gps_goal_is_exact_with_noise_free_fixes_and_refused_on_a_tiny_track():
     res = label_episode(ROW, _timeline(truth, latlon=fixes(truth)))
     s = res.samples
     gps = np.array(s.column("goal_source").to_pylist()) == "gps"
-    assert res.gps_usable and 0.5 < gps.mean() < 1.0
-    assert abs(res.enu_fit.theta_rad - theta) < np.radians(0.2)
+    assert res.goals.has_gps and not res.problems and 0.5 < gps.mean() < 1.0
     tick = s.column("tick").to_numpy().astype(np.int64)
     g_ns = T0 + TICK_NS * np.minimum(tick + 160, len(t) - 1)
     want = _in_frame(*truth.at(s.column("t_ns").to_numpy()), *truth.at(g_ns))[:, :2]
@@ -283,7 +283,8 @@ def test_gps_goal_is_exact_with_noise_free_fixes_and_refused_on_a_tiny_track():
 
     spin = _drive([(12.0, 0.05, 1.0)])  # a 5 cm circle: the rotation is unobservable
     res = label_episode(ROW, _timeline(spin, latlon=fixes(spin)))
-    assert not res.gps_usable and set(res.samples.column("goal_source").to_pylist()) == {"odometry"}
+    assert set(res.samples.column("goal_source").to_pylist()) == {"odometry"}
+    assert [p.reason for p in res.problems] == ["gps_unusable"] and "spread >= 2.0 m" in res.problems[0].detail
 
 
 def test_near_intervention_marks_takeovers_and_ignores_glitches(labelled):

@@ -6,6 +6,11 @@ Output layout under OUT (all paths in the manifest are relative to OUT):
   gnm/jackal_traj_000/                       GNM processed layout (traj_data.pkl + 4 Hz JPEGs), only
                                              when asked for (``--only gnm``)
   fleet/<robot>/<segment>/                   rosbag2 directories with MCAP (H.264 fisheye)
+  fleet_long/<robot>/<segment>/              one 6.5-minute fleet segment whose wheel odometry drifts
+                                             (2 % speed and 3 % yaw-rate scale error, 0.11 deg/s
+                                             heading drift) with 2.5 Hz GPS of 1 m RMS error, as
+                                             real long logs are; only when asked for (``--only
+                                             fleet_long``)
   calibration/<robot_instance>.json          per-instance camera calibration and mounting
   truth/<log>.*                              ground-truth sidecars (see :mod:`.truth`)
   manifest.json                              what was made, from which seed
@@ -40,7 +45,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from pipeline.sample_data.gnm_writer import write_gnm_folder
-from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
+from pipeline.sample_data.logs import LogSpec, OdomDrift, SensorSpec, synthesize_log
 from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import make_scene
 from pipeline.atomic import write_json_atomic
@@ -54,7 +59,9 @@ FLEET_SEGMENT_S = 30.0
 MIN_LOG_S = 20.0
 FLEET_ROBOTS = ("fleet-017", "fleet-042")
 GNM_RATE_HZ, GNM_ASSUMED_HFOV_DEG = 4.0, 90.0  # as schemas/datasets.yaml describes gnm_processed
-OPT_IN = ("gnm_processed",)  # made only when asked for by name (or folder)
+OPT_IN_FOLDERS = ("gnm", "fleet_long")  # made only when asked for by folder, or by a dataset only they hold
+LONG_LOG_S = 390.0
+LONG_ROBOT = "fleet-099"
 # Log start times (UTC ns): SCAND was recorded in autumn 2021 in Austin, the fleet in 2026.
 SCAND_T0_NS = 1_636_300_000_000_000_000
 FLEET_T0_NS = 1_780_000_000_000_000_000
@@ -166,6 +173,19 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
             seed=(cfg.seed, 2, k), with_interventions=True,
             origin_lat_deg=37.7749, origin_lon_deg=-122.4194)
         jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
+    long_name = f"{LONG_ROBOT}_long0000"
+    long_log = LogSpec(
+        name=long_name, dataset="fleet", embodiment="fleet_delivery", robot_instance=LONG_ROBOT, duration_s=LONG_LOG_S,
+        t0_ns=FLEET_T0_NS + 100 * 600_000_000_000,
+        camera=SensorSpec(fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10,
+                          drop_prob=0.002),
+        odom=SensorSpec(fleet_topics.odom, 50.0, stamp_jitter_ms=0.2, latency_ms=2),
+        gps=SensorSpec(fleet_topics.gps, 2.5, stamp_jitter_ms=2.0, latency_ms=20),
+        seed=(cfg.seed, 4, 0), with_interventions=True, origin_lat_deg=37.7749, origin_lon_deg=-122.4194,
+        odom_drift=OdomDrift(speed_scale=0.02, yaw_rate_scale=0.03, yaw_rate_bias_radps=0.002),
+        gps_sigma_m=1.0 / math.sqrt(2))  # 1 m RMS horizontal error
+    jobs.append(LogJob(long_log, "ros2_mcap", f"fleet_long/{LONG_ROBOT}/{long_name}", fleet_topics,
+                       cal("fleet", LONG_ROBOT)))
     period_ns = int(1e9 / GNM_RATE_HZ)
     gnm = LogSpec(
         name="jackal_traj_000", dataset="gnm_processed", embodiment="jackal", robot_instance="gnm-01",
@@ -175,14 +195,18 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
         seed=(cfg.seed, 3, 0))
     jobs.append(LogJob(gnm, "gnm_folder", "gnm/jackal_traj_000", Topics("images", "traj_data"),
                        cal("gnm_processed", "gnm-01")))
+    folder = lambda job: job.path.split("/")[0]  # noqa: E731
     if cfg.datasets is None:
-        return [j for j in jobs if j.spec.dataset not in OPT_IN]
-    # A name matches a dataset or the folder its logs are in (``scand``, ``gnm``).
+        return [j for j in jobs if folder(j) not in OPT_IN_FOLDERS]
+    # A name matches a dataset or the folder its logs are in (``scand``, ``gnm``); an opt-in log
+    # only by its folder, or by a dataset that only opt-in logs hold (``gnm_processed``).
     wanted = set(cfg.datasets)
-    unknown = wanted - {j.spec.dataset for j in jobs} - {j.path.split("/")[0] for j in jobs}
+    unknown = wanted - {j.spec.dataset for j in jobs} - {folder(j) for j in jobs}
     if unknown:
         raise ValueError(f"no sample logs for dataset(s) {', '.join(sorted(unknown))}")
-    return [j for j in jobs if j.spec.dataset in wanted or j.path.split("/")[0] in wanted]
+    regular = {j.spec.dataset for j in jobs if folder(j) not in OPT_IN_FOLDERS}
+    return [j for j in jobs if folder(j) in wanted
+            or (j.spec.dataset in wanted and (folder(j) not in OPT_IN_FOLDERS or j.spec.dataset not in regular))]
 
 
 def _job_frames(job: LogJob) -> int:

@@ -12,7 +12,7 @@ Everything here is ground truth, produced deterministically from ``LogSpec.seed`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,8 +43,21 @@ class SensorSpec:
 
 
 @dataclass(frozen=True)
+class OdomDrift:
+    """Wheel-odometry error: the reported track integrates the true commands with the forward speed
+    scaled by ``1 + speed_scale``, the yaw rate by ``1 + yaw_rate_scale`` and ``yaw_rate_bias_radps``
+    added, so it drifts from the truth as real dead reckoning does (error grows with distance)."""
+
+    speed_scale: float
+    yaw_rate_scale: float
+    yaw_rate_bias_radps: float
+
+
+@dataclass(frozen=True)
 class LogSpec:
-    """One log to synthesise. ``seed`` fully determines its contents."""
+    """One log to synthesise. ``seed`` fully determines its contents. ``intervention_s``: the range
+    of a human takeover's duration; ``odom_drift``: the odometry's error (None: exact odometry);
+    ``gps_sigma_m``: GPS noise per axis."""
 
     name: str
     dataset: str
@@ -59,6 +72,9 @@ class LogSpec:
     with_interventions: bool = False
     origin_lat_deg: float = 30.2862
     origin_lon_deg: float = -97.7394
+    intervention_s: tuple[float, float] = (2.0, 4.0)
+    odom_drift: OdomDrift | None = None
+    gps_sigma_m: float = GPS_SIGMA_M
 
 
 @dataclass(frozen=True)
@@ -103,6 +119,12 @@ class LogTruth:
     control_blips_ns: list[int] = field(default_factory=list)
     interventions: list[Intervention] = field(default_factory=list)
     plans: list[Plan] = field(default_factory=list)
+    odom_poses: TruePoses | None = None  # what the odometry reports, when it drifts from ``poses``
+
+    @property
+    def reported_odometry(self) -> TruePoses:
+        """The track the odometry messages carry: ``poses`` itself unless the spec has drift."""
+        return self.poses if self.odom_poses is None else self.odom_poses
 
     def enu(self, x_m: np.ndarray, y_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Odom-frame positions to local ENU (east, north) metres."""
@@ -136,12 +158,14 @@ def _sensor_stamps(rng: np.random.Generator, spec: SensorSpec, t0_ns: int, t_end
     return Stamps(stamp[keep], recv[keep]), stamp[~keep]
 
 
-def _interventions(rng: np.random.Generator, duration_s: float) -> list[tuple[float, float, str]]:
-    """Human takeovers (start_s, end_s, kind), at least 4 s of autonomy before and 5 s after each."""
+def _interventions(rng: np.random.Generator, duration_s: float, length_s: tuple[float, float]
+                   ) -> list[tuple[float, float, str]]:
+    """Human takeovers (start_s, end_s, kind) lasting ``length_s`` (min, max), at least 4 s of
+    autonomy before and 5 s after each."""
     spans = []
     t = rng.uniform(5.0, 9.0)
-    while t + 4.0 + 5.0 < duration_s:
-        length = rng.uniform(2.0, 4.0)
+    while t + length_s[1] + 5.0 < duration_s:
+        length = rng.uniform(*length_s)
         spans.append((t, t + length, str(rng.choice(["swerve_left", "swerve_right", "stop"]))))
         t += length + rng.uniform(9.0, 16.0)
     return spans
@@ -167,7 +191,7 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
     v_exec, w_exec = v_nom.copy(), w_nom.copy()
     interventions: list[Intervention] = []
     if spec.with_interventions:
-        for start_s, end_s, kind in _interventions(rng, spec.duration_s):
+        for start_s, end_s, kind in _interventions(rng, spec.duration_s, spec.intervention_s):
             i, j = int(round(start_s / dt_s)), int(round(end_s / dt_s))
             v_exec[i:j], w_exec[i:j] = _human_targets(kind, j - i, dt_s, profile.cruise_mps,
                                                        profile.max_yaw_rate_radps)
@@ -175,11 +199,16 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
     n = int(round(spec.duration_s / dt_s)) + 1
     cmd = smooth_commands(v_exec[:n], w_exec[:n], profile, spec.t0_ns, dt_ns)
     poses = integrate(cmd)
+    odom_poses = None
+    if spec.odom_drift is not None:
+        d = spec.odom_drift
+        odom_poses = integrate(replace(cmd, v_mps=cmd.v_mps * (1 + d.speed_scale),
+                                       w_radps=cmd.w_radps * (1 + d.yaw_rate_scale) + d.yaw_rate_bias_radps))
     camera, dropped = _sensor_stamps(rng, spec.camera, spec.t0_ns, poses.t_end_ns)
     odom, _ = _sensor_stamps(rng, spec.odom, spec.t0_ns, poses.t_end_ns)
     odom_to_enu = (float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-500, 500)), float(rng.uniform(-500, 500)))
     truth = dict(spec=spec, poses=poses, camera=camera, dropped_frame_ns=dropped, odom=odom,
-                 behaviours=behaviours, odom_to_enu=odom_to_enu)
+                 behaviours=behaviours, odom_to_enu=odom_to_enu, odom_poses=odom_poses)
     if spec.gps is not None:
         truth.update(_gps(rng, spec, poses, odom_to_enu))
     if spec.with_interventions:
@@ -191,8 +220,8 @@ def _gps(rng: np.random.Generator, spec: LogSpec, poses: TruePoses, odom_to_enu)
     stamps, _ = _sensor_stamps(rng, spec.gps, spec.t0_ns, poses.t_end_ns)
     x, y, _ = poses.at(stamps.stamp_ns)
     theta, e0, n0 = odom_to_enu
-    east = e0 + np.cos(theta) * x - np.sin(theta) * y + rng.normal(0, GPS_SIGMA_M, len(x))
-    north = n0 + np.sin(theta) * x + np.cos(theta) * y + rng.normal(0, GPS_SIGMA_M, len(x))
+    east = e0 + np.cos(theta) * x - np.sin(theta) * y + rng.normal(0, spec.gps_sigma_m, len(x))
+    north = n0 + np.sin(theta) * x + np.cos(theta) * y + rng.normal(0, spec.gps_sigma_m, len(x))
     lat, lon = enu_to_wgs84(east, north, spec.origin_lat_deg, spec.origin_lon_deg)
     # NavSatStatus: 0 = STATUS_FIX, -1 = STATUS_NO_FIX; one short outage, as under trees or bridges.
     status = np.zeros(len(x), dtype=np.int8)

@@ -37,7 +37,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from pipeline.sample_data import messages as m
-from pipeline.sample_data.logs import GPS_SIGMA_M, LogTruth
+from pipeline.sample_data.logs import LogTruth
 from pipeline.sample_data.render import Renderer
 
 H264_GOP = 40  # a keyframe every 2 s at 20 Hz, as the fleet's encoders are set
@@ -70,8 +70,9 @@ def _render(truth: LogTruth, renderer: Renderer, stamp_ns: int) -> np.ndarray:
 
 def _odom_msg(store, truth: LogTruth, i: int):
     t_ns = int(truth.odom.stamp_ns[i])
-    x, y, yaw = truth.poses.at(t_ns)
-    v, w = truth.poses.velocity_at(t_ns)
+    odometry = truth.reported_odometry
+    x, y, yaw = odometry.at(t_ns)
+    v, w = odometry.velocity_at(t_ns)
     # Odometry reports the wrapped heading, as a quaternion does.
     return m.odometry(store, t_ns, i, x, y, float(np.angle(np.exp(1j * yaw))), v, w)
 
@@ -172,7 +173,7 @@ def _fleet_msg(store, truth: LogTruth, rank: int, i: int) -> tuple[object, str]:
         return _odom_msg(store, truth, i), m.ODOMETRY
     if rank == 2:
         return m.nav_sat_fix(store, int(truth.gps.stamp_ns[i]), i, truth.gps_lat_deg[i], truth.gps_lon_deg[i],
-                             truth.gps_status[i], GPS_SIGMA_M), m.NAV_SAT_FIX
+                             truth.gps_status[i], truth.spec.gps_sigma_m), m.NAV_SAT_FIX
     if rank == 3:
         return m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
     p = truth.plans[i]
