@@ -8,12 +8,13 @@ the page (:mod:`pipeline.report_page`). Sections, in order:
 
 1. volume: hours, episodes, ticks, frames, samples per dataset / embodiment / robot / split
 2. motion: histograms of speed, yaw rate, 4 s path length and curvature per dataset; behaviour shares
-3. trajectories: a fan of sampled 4 s trajectories per dataset
-4. anchors: the K anchors in metres (every dataset's scale) and their usage
-5. normalisation: scales, extents and clip rates (stats/normalization.json)
-6. quarantine: rows by reason and by source
-7. interventions: human takeovers from the timelines' control mode; what preferences/ holds
-8. frames: frames per view and a contact sheet of undistorted frames per dataset
+3. sync: frame offsets of the ticks, GPS-goal share and the goals' fit residuals per dataset
+4. trajectories: a fan of sampled 4 s trajectories per dataset
+5. anchors: the K anchors in metres (every dataset's scale) and their usage
+6. normalisation: scales, extents and clip rates (stats/normalization.json)
+7. quarantine: rows by reason and by source
+8. interventions: human takeovers from the timelines' control mode; what preferences/ holds
+9. frames: frames per view and a contact sheet of undistorted frames per dataset
 
 A section whose inputs are absent says "not in this build" and picks them up once they exist.
 Output is deterministic (same build, same bytes: sorted queries, no timestamps, PNGs without
@@ -45,7 +46,7 @@ from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
 from schemas.registry import Registry, packaged_registry, registry_from_document
 from schemas.tables import QUARANTINE_REASONS, TICK_HZ
 
-REPORT_VERSION = "1"
+REPORT_VERSION = "2"  # 2: the sync and goals section
 FAN_SAMPLES_PER_DATASET = 150
 CONTACT_FRAMES_PER_DATASET = 12
 
@@ -233,6 +234,37 @@ def anchors_section(ctx: Context) -> Section:
     return Section("anchors", title, intro, tuple(plots), tuple(tables), tuple(data), summary, tuple(missing))
 
 
+def sync_section(ctx: Context) -> Section:
+    """How far each tick's frame is from the tick, and where the goals came from."""
+    title = "Sync and goals: frame offsets, GPS goals and their fits"
+    offsets, goals = rd.frame_offsets(ctx.root), rd.goal_sources(ctx.root)
+    intro = ("Frame offset: |source frame time - tick time| over the timeline ticks that hold a frame (the grid of a "
+             "camera at 20 Hz or faster is phase-aligned to it, so its offsets are its stamp jitter; a slower "
+             "camera's frames are up to half its period off). GPS-goal share: samples whose goal is a GPS fix "
+             "brought into odometry by a local fit (the rest are odometry goals); fit residual: that fit's RMS "
+             "(goal_fit_rms_m). Episodes whose GPS could not be used are quarantine rows (gps_unusable).")
+    if offsets is None and goals is None:
+        return absent("sync", title, intro, [rd.TIMELINE, rd.SAMPLES])
+    parts = {"frame_offset_ms": offsets, "goal_fit_rms_m": goals}
+    hists = {q: rd.histogram(lf, q, rd.SYNC_HISTOGRAMS[q], ctx.names) for q, lf in parts.items() if lf is not None}
+    tables, summary = [], {"present": True}
+    if offsets is not None:
+        summary["frame_offset_ms"] = rd.quantiles(offsets, "frame_offset_ms", ctx.names)
+        tables.append(Table("frame_offsets", "Per dataset: |frame offset| quantiles, ms.", summary["frame_offset_ms"]))
+    if goals is not None:
+        summary["goals"] = rd.goal_share(goals, ctx.names)
+        summary["goal_fit_rms_m"] = rd.quantiles(goals, "goal_fit_rms_m", ctx.names)
+        tables += [Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
+                   Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.",
+                         summary["goal_fit_rms_m"])]
+    plot = Plot("sync_histograms", rp.histograms_figure(hists, ctx.colours),
+                "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
+                "histograms of frame offsets and goal fit residuals", tuple(f"hist_{q}" for q in hists))
+    missing = [p for p, lf in ((rd.TIMELINE, offsets), (rd.SAMPLES, goals)) if lf is None]
+    return Section("sync", title, intro, (plot,), tuple(tables), tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
+                   {k: v.to_dicts() if isinstance(v, pl.DataFrame) else v for k, v in summary.items()}, tuple(missing))
+
+
 def normalization_section(ctx: Context) -> Section:
     """Per-dataset scales s_d, extents, and clip rates."""
     title = "Normalisation: scales and clip rates"
@@ -395,8 +427,8 @@ def frames_section(ctx: Context) -> Section:
 
 
 SECTIONS: tuple[Callable[[Context], Section], ...] = (
-    volume_section, motion_section, fan_section, anchors_section, normalization_section, quarantine_section,
-    interventions_section, frames_section)
+    volume_section, motion_section, sync_section, fan_section, anchors_section, normalization_section,
+    quarantine_section, interventions_section, frames_section)
 
 
 # --- assembly -----------------------------------------------------------------------------------

@@ -22,6 +22,9 @@ Definitions (the report's captions repeat them):
   are control-topic glitches); duration = run length / 20 Hz. Logged interventions: the
   preferences stage's ``interventions`` tables (debounced from the control-mode topic itself),
   without those open at the log's start.
+- frame offset: |source frame time - tick time| in ms over the timeline ticks that hold a frame.
+- GPS-goal share: samples whose ``goal_source`` is "gps" over all samples; goal fit residual:
+  ``goal_fit_rms_m`` of the GPS goals.
 """
 
 from __future__ import annotations
@@ -111,6 +114,7 @@ HISTOGRAMS = {
     "curvature_radpm": BinSpec(-2.0, 0.05, 80),
 }
 INTERVENTION_BINS = BinSpec(0.0, 1.0, 60)
+SYNC_HISTOGRAMS = {"frame_offset_ms": BinSpec(0.0, 1.0, 60), "goal_fit_rms_m": BinSpec(0.0, 0.1, 30)}
 
 
 def collect(lf: pl.LazyFrame) -> pl.DataFrame:
@@ -197,6 +201,46 @@ def timeline_motion(root: Path) -> pl.LazyFrame | None:
             .join(eps, on="episode_id", how="inner")
             .select("dataset_id", pl.col("v_mps").cast(pl.Float64).alias("speed_mps"),
                     pl.col("w_radps").cast(pl.Float64).alias("yaw_rate_radps")))
+
+
+def frame_offsets(root: Path) -> pl.LazyFrame | None:
+    """Timeline ticks that hold a frame: dataset_id, frame_offset_ms (absolute)."""
+    tl, eps = scan(root, TIMELINE), dataset_of_episodes(root)
+    if tl is None or eps is None:
+        return None
+    return (tl.filter(pl.col("frame_index") >= 0).select("episode_id", "frame_offset_ns")
+            .join(eps, on="episode_id", how="inner")
+            .select("dataset_id", (pl.col("frame_offset_ns").abs().cast(pl.Float64) / 1e6).alias("frame_offset_ms")))
+
+
+def goal_sources(root: Path) -> pl.LazyFrame | None:
+    """Samples: dataset_id, gps (the goal came from GPS), goal_fit_rms_m (null for odometry goals)."""
+    samples = scan(root, SAMPLES)
+    if samples is None:
+        return None
+    return samples.select("dataset_id", (pl.col("goal_source") == "gps").alias("gps"),
+                          pl.col("goal_fit_rms_m").cast(pl.Float64))
+
+
+def quantiles(lf: pl.LazyFrame, quantity: str, names: Names, qs: tuple[float, ...] = (0.5, 0.9, 0.99)
+              ) -> pl.DataFrame:
+    """Per dataset: n (finite values of ``quantity``), the quantiles ``qs`` and max. Quantile q is the
+    sorted values' element floor(q·(n-1)) (0-based; no interpolation: offsets can be bimodal)."""
+    v = pl.col(quantity).filter(pl.col(quantity).is_finite())
+    table = collect(lf.group_by("dataset_id").agg(
+        v.len().cast(pl.Int64).alias("n"), *(v.quantile(q, "lower").alias(f"p{round(q * 100)}") for q in qs),
+        v.max().alias("max")))
+    return (table.with_columns(name_expr("dataset_id", names.datasets, "dataset")).sort("dataset_id")
+            .select("dataset", "n", *(f"p{round(q * 100)}" for q in qs), "max"))
+
+
+def goal_share(lf: pl.LazyFrame, names: Names) -> pl.DataFrame:
+    """Per dataset: samples, gps_goals and gps_goal_share."""
+    table = collect(lf.group_by("dataset_id").agg(pl.len().cast(pl.Int64).alias("samples"),
+                                                   pl.col("gps").sum().cast(pl.Int64).alias("gps_goals")))
+    return (table.with_columns(name_expr("dataset_id", names.datasets, "dataset"),
+                               (pl.col("gps_goals") / pl.col("samples")).alias("gps_goal_share"))
+            .sort("dataset_id").select("dataset", "samples", "gps_goals", "gps_goal_share"))
 
 
 def path_length_expr(column: str = "traj_m") -> pl.Expr:

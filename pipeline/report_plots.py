@@ -100,9 +100,12 @@ AXIS_LABELS = {"speed_mps": "speed (m/s)", "yaw_rate_radps": "yaw rate (rad/s)",
 
 
 def histograms_figure(hists: Mapping[str, pl.DataFrame], colours: Mapping[str, tuple]) -> bytes:
-    """One panel per quantity; per dataset, the share of its values in each bin (step lines)."""
-    fig = _figure(11, 6.5)
-    axes = fig.subplots(2, 2).ravel()
+    """One panel per quantity, two per row; per dataset, the share of its values in each bin (step lines)."""
+    rows = max(1, math.ceil(len(hists) / 2))
+    fig = _figure(11, 3.25 * rows)
+    axes = np.atleast_1d(fig.subplots(rows, 2)).ravel()
+    for ax in axes[len(hists):]:
+        ax.set_visible(False)
     for ax, (quantity, table) in zip(axes, hists.items()):
         for (dataset,), part in table.group_by("dataset", maintain_order=True):
             edges = np.append(part["lo"].to_numpy(), part["hi"][-1])

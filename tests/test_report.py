@@ -237,6 +237,37 @@ def test_motion_histograms_and_stats_equal_numpy(builds, full_report):
             assert s["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12)
 
 
+def test_sync_section_equals_the_timelines_and_samples(builds, full_report):
+    """Frame-offset quantiles (element floor(q·(n-1)) of the sorted values) and GPS-goal shares equal numpy over the tables; the
+    20 Hz fleet camera's ticks sit on its frames."""
+    root = builds[1]
+    section = full_report["sections"]["sync"]
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    offsets, gps, rms = defaultdict(list), defaultdict(list), defaultdict(list)
+    for f in sorted((root / "timeline").glob("*.parquet")):
+        tl = pq.read_table(f, columns=["frame_index", "frame_offset_ns"])
+        held = tl["frame_index"].to_numpy() >= 0
+        offsets[ds[f.stem]].append(np.abs(tl["frame_offset_ns"].to_numpy()[held]) / 1e6)
+    for f in sorted((root / "samples").glob("*.parquet")):
+        s = pq.read_table(f, columns=["goal_source", "goal_fit_rms_m"])
+        gps[ds[f.stem]].append(np.array(s["goal_source"].to_pylist()) == "gps")
+        rms[ds[f.stem]].append(s["goal_fit_rms_m"].to_numpy(zero_copy_only=False))
+    for row in section["frame_offset_ms"]:
+        v = np.sort(np.concatenate(offsets[row["dataset"]]))
+        assert row["n"] == len(v) and row["max"] == pytest.approx(v.max(), rel=1e-12)
+        assert row["p50"] == pytest.approx(v[(len(v) - 1) // 2], rel=1e-12)
+        assert row["p90"] == pytest.approx(v[int(np.floor(0.9 * (len(v) - 1)))], rel=1e-12)
+    assert {r["dataset"]: r["p50"] for r in section["frame_offset_ms"]}["fleet"] <= 2.0
+    for row in section["goals"]:
+        g = np.concatenate(gps[row["dataset"]])
+        assert (row["samples"], row["gps_goals"]) == (len(g), int(g.sum()))
+    fleet = {r["dataset"]: r for r in section["goals"]}["fleet"]
+    assert fleet["gps_goal_share"] > 0.4
+    fits = {r["dataset"]: r for r in section["goal_fit_rms_m"]}
+    v = np.concatenate(rms["fleet"])
+    assert fits["fleet"]["n"] == np.isfinite(v).sum() == fleet["gps_goals"]
+
+
 def test_behaviour_and_normalisation_equal_the_tables(builds, full_report):
     root = builds[1]
     ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}

@@ -30,7 +30,7 @@ from schemas.registry import DatasetDef, Embodiment
 from schemas.validate import conform, schema_for
 
 STAGE = "ingest"
-STAGE_VERSION = "1"
+STAGE_VERSION = "2"  # 2: the tick grid is phase-aligned to 20 Hz cameras
 
 
 @dataclass(frozen=True)
