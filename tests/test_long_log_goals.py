@@ -9,14 +9,17 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from dags.spec import load_spec, resolve_sources
+from dags.stages import ingest_task, labels_task
+from dags.tasks import TaskResult
 from pipeline.ingest.stage import ingest_log
 from pipeline.labels import LabelConfig, label_episode
 from pipeline.sample_data.generate import LONG_ROBOT, SampleDataConfig, generate
 from pipeline.sample_data.truth import load_true_poses
-from schemas.registry import load_datasets, load_embodiments
+from schemas.registry import load_datasets, load_embodiments, packaged_registry
 from schemas.tables import TICK_NS
 
 
@@ -30,7 +33,7 @@ def long_log(tmp_path_factory) -> dict:
     ingested = ingest_log(ref, load_datasets(), load_embodiments())
     (row,) = ingested.episodes.to_pylist()
     (log,) = json.loads((out / "manifest.json").read_text())["logs"]
-    return {"row": row, "timeline": ingested.timelines[row["episode_id"]],
+    return {"ref": ref, "row": row, "timeline": ingested.timelines[row["episode_id"]],
             "truth": load_true_poses(out / log["truth"]["poses"])}
 
 
@@ -68,3 +71,16 @@ def test_one_fit_per_episode_cannot_follow_the_drift_and_says_so(long_log):
     assert set(res.samples.column("goal_source").to_pylist()) == {"odometry"}
     (problem,) = res.problems
     assert problem.reason == "gps_unusable" and long_log["row"]["episode_id"] in problem.detail
+
+
+def test_the_labels_task_writes_gps_unusable_as_a_quarantine_row(long_log, tmp_path: Path):
+    ref, registry = long_log["ref"], packaged_registry()
+    ingested = ingest_task(tmp_path, ref, registry, upstream=[])
+    upstream = [TaskResult("k", "ingest", "ingest", True, False, [], ingested.payload)]
+    out = labels_task(tmp_path, ref, registry, upstream=upstream, labels={"gps_window_s": 1e6})
+    rows = pq.read_table(tmp_path / out.payload["quarantine"]).to_pylist()
+    assert [(r["stage"], r["reason"], r["episode_id"]) for r in rows] == \
+        [("labels", "gps_unusable", long_log["row"]["episode_id"])]
+    assert rows[0]["source"] == ref.source
+    local = labels_task(tmp_path, ref, registry, upstream=upstream)  # the default local windows
+    assert pq.read_table(tmp_path / local.payload["quarantine"]).num_rows == 0
