@@ -1,9 +1,11 @@
 """PyTorch loading of preference pairs (``preferences/pairs/*.parquet``, PREFERENCE_PAIRS rows).
 
 - :class:`PreferencePairs` (map-style ``Dataset``): pair i -> :class:`PreferenceSample`
-  ``(obs, x_plus, x_minus, h_plus, h_minus)``: ``obs`` uint8 [11, 3, 128, 352] (RGB, channels-last
-  memory, ticks t-10 … t), ``x_plus`` / ``x_minus`` float32 [20, 3] (dx, dy, dθ in the robot frame at t; metres
-  and radians, or normalised — xy / scale clipped to [-1, 1], dθ / π — when ``scale_m`` is given),
+  ``(obs, x_plus, x_plus_valid, x_minus, h_plus, h_minus)``: ``obs`` uint8 [11, 3, 128, 352]
+  (RGB, channels-last memory, ticks t-10 … t), ``x_plus`` / ``x_minus`` float32 [20, 3] (dx, dy,
+  dθ in the robot frame at t; metres and radians, or normalised — xy / scale clipped to [-1, 1],
+  dθ / π — when ``scale_m`` is given), ``x_plus_valid`` bool [20] (the waypoints of x+ the human
+  drove, up to the hand-back; x+ is 0 elsewhere, so a loss on x+ must be masked with it),
   ``h_plus`` / ``h_minus`` int64 (anchor ids, -1 = unassigned). Pairs are numbered in file-name
   order, then row order; a pair is read from its Parquet row group (files are written with small
   row groups), with a small per-process cache of row groups.
@@ -40,7 +42,7 @@ from loaders.read import channels_first, decode_frames
 from pipeline.preferences_traj import normalize_traj
 from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
 
-_COLUMNS = ["context_frames", "x_plus_m", "x_minus_m", "h_plus", "h_minus"]
+_COLUMNS = ["context_frames", "x_plus_m", "x_plus_valid", "x_minus_m", "h_plus", "h_minus"]
 _UNSUPPORTED = ("sampler", "batch_sampler", "shuffle", "drop_last", "persistent_workers")
 
 
@@ -49,6 +51,7 @@ class PreferenceSample(NamedTuple):
 
     obs: torch.Tensor
     x_plus: torch.Tensor
+    x_plus_valid: torch.Tensor  # bool [20]: waypoints of x_plus the human drove
     x_minus: torch.Tensor
     h_plus: torch.Tensor
     h_minus: torch.Tensor
@@ -133,7 +136,9 @@ class PreferencePairs(Dataset):
         cols = self._row_group(f, g)
         return PreferenceSample(
             decode_context(cols["context_frames"][r].as_py(), self.pair_ids[i]),
-            self._traj(cols["x_plus_m"][r].values.to_numpy()), self._traj(cols["x_minus_m"][r].values.to_numpy()),
+            self._traj(cols["x_plus_m"][r].values.to_numpy()),
+            torch.from_numpy(cols["x_plus_valid"][r].values.to_numpy(zero_copy_only=False).astype(bool)),
+            self._traj(cols["x_minus_m"][r].values.to_numpy()),
             torch.tensor(cols["h_plus"][r].as_py(), dtype=torch.int64),
             torch.tensor(cols["h_minus"][r].as_py(), dtype=torch.int64))
 

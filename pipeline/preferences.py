@@ -15,7 +15,15 @@ at t, REP-103, metres / radians):
 
 - x- (``x_minus_m``): the policy's last plan stamped at or before the takeover, resampled at
   t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences_traj.plan_trajectory`);
-- x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline;
+- x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline, *masked at the
+  hand-back*. Takeovers are often shorter than the 4 s horizon, and after the hand-back the policy
+  drives again, so ``x_plus_valid`` marks the waypoints at or before the hand-back (the
+  intervention's end at its earliest, :attr:`Intervention.earliest_end_ns`, so no marked waypoint
+  is the policy's): a leading run of trues. The later waypoints are 0 in ``x_plus_m`` and must be
+  ignored. Masking rather than cutting keeps every pair at the contract's fixed 20 waypoints (one
+  tensor shape for a trainer). A candidate whose human segment (t to the hand-back) is shorter than
+  ``min_human_s`` is skipped (``human_short``); the ``similar`` check and ``h_plus`` use the marked
+  waypoints only;
 - ``plan_age_ns`` = t - plan stamp; ``h_plus`` / ``h_minus``: nearest anchors (-1 without anchors);
 - ``context_frames``: the JPEGs of ticks t-10·s, t-9·s, …, t, s being the dataset's
   ``context_stride`` as in the samples (fleet logs are 20 Hz: s = 1); every tick t-10·s … t must
@@ -53,15 +61,15 @@ from pipeline.preferences_interventions import (
 )
 from pipeline.preferences_read import LogStreams, Plan, read_log_streams
 from pipeline.preferences_traj import (
-    ade_m, executed_trajectory, nearest_anchor, plan_covers, plan_trajectory,
+    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
 from pipeline.preferences_wds import write_pairs_tar
 from schemas.registry import DatasetDef
-from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS
+from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
 from schemas.validate import conform
 
 STAGE = "preferences"
-PREFERENCES_VERSION = "1"
+PREFERENCES_VERSION = "2"  # 2: x+ masked at the hand-back (x_plus_valid), human_short
 PAIRS_ROW_GROUP_ROWS = 16
 SKIP_REASONS = {
     "open_start": "the log begins in manual: no takeover moment and no plan before it",
@@ -73,8 +81,10 @@ SKIP_REASONS = {
     "stale_plan": "the last plan before the takeover is older than max_plan_age_s at t",
     "plan_frame": "the plan is not in the odom frame, or its pose stamps do not increase",
     "plan_short": "the plan's poses do not span t .. t+4.0 s",
+    "human_short": "the hand-back comes less than min_human_s after t: too little human motion for x+",
     "similar": "x+ and x- are nearly identical: ADE below min_ade_m",
 }
+WAYPOINT_PERIOD_S = 1 / WAYPOINT_HZ
 FrameReader = Callable[[str, np.ndarray], dict[int, bytes]]  # (episode_id, ticks) -> tick -> JPEG
 
 
@@ -85,13 +95,16 @@ class PreferenceConfig:
     ``min_switch_s``: a control mode must persist this long to count (the topic has one-message
     glitches of 0.1 s); ``pair_offsets_ticks``: pair ticks relative to each start tick (0 = the
     takeover; later ones inside the intervention); ``max_plan_age_s``: older plans are stale;
-    ``min_ade_m``: pairs closer than this teach nothing; ``odom_frame``: the frame plans must be in
-    (that of the timelines); ``anchor_use_yaw``: anchor distance includes dθ/π."""
+    ``min_ade_m``: pairs closer than this teach nothing; ``min_human_s``: the least time from a pair's
+    tick to the hand-back, i.e. of human-driven x+ (at least one waypoint period, 0.2 s, so x+ has a
+    waypoint); ``odom_frame``: the frame plans must be in (that of the timelines);
+    ``anchor_use_yaw``: anchor distance includes dθ/π."""
 
     min_switch_s: float = 0.3
     pair_offsets_ticks: tuple[int, ...] = (0,)
     max_plan_age_s: float = 0.5
     min_ade_m: float = 0.1
+    min_human_s: float = 1.0
     odom_frame: str = "odom"
     anchor_use_yaw: bool = False
 
@@ -100,12 +113,17 @@ class PreferenceConfig:
         object.__setattr__(self, "pair_offsets_ticks", offsets)  # a YAML list becomes a tuple
         if not offsets or any(k < 0 for k in offsets) or list(offsets) != sorted(set(offsets)):
             raise ValueError(f"pair_offsets_ticks must be ascending, unique, >= 0; got {offsets}")
-        if self.min_switch_s < 0 or self.max_plan_age_s <= 0 or self.min_ade_m < 0:
+        if self.min_switch_s < 0 or self.max_plan_age_s <= 0 or self.min_ade_m < 0 \
+                or self.min_human_s < WAYPOINT_PERIOD_S:
             raise ValueError(f"invalid preference config {self}")
 
     @property
     def max_plan_age_ns(self) -> int:
         return round(self.max_plan_age_s * 1e9)
+
+    @property
+    def min_human_ns(self) -> int:
+        return round(self.min_human_s * 1e9)
 
 
 @dataclass(frozen=True)
@@ -168,7 +186,8 @@ class _Pair:
     episode: _Episode
     intervention_index: int
     tick: int
-    x_plus_m: np.ndarray  # (20, 3)
+    x_plus_m: np.ndarray  # (20, 3), 0 where not x_plus_valid
+    x_plus_valid: np.ndarray  # (20,) bool: waypoint at or before the hand-back
     x_minus_m: np.ndarray  # (20, 3)
     plan_age_ns: int
 
@@ -188,8 +207,9 @@ def _context_ticks(tick: int, stride: int) -> np.ndarray:
 
 
 def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig,
-              stride: int) -> tuple[np.ndarray, np.ndarray, int] | str:
-    """x+, x- and plan age of a candidate at ``tick``, or the skip reason (checks in SKIP_REASONS order)."""
+              stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | str:
+    """Masked x+, its mask, x- and plan age of a candidate at ``tick``, or the skip reason (checks
+    in SKIP_REASONS order)."""
     if tick + HORIZON_TICKS >= len(ep.t_ns):
         return "horizon_cut"
     span = CONTEXT_TICKS * stride
@@ -206,18 +226,28 @@ def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cf
         return "plan_frame"
     if not plan_covers(plan.t_ns, t_ns):
         return "plan_short"
-    x_plus = executed_trajectory(ep.x_m, ep.y_m, ep.yaw_rad, tick)
+    hand_back = iv.earliest_end_ns
+    if hand_back - t_ns < cfg.min_human_ns:
+        return "human_short"
+    valid = human_waypoints(t_ns, hand_back)
+    x_plus = mask_trajectory(executed_trajectory(ep.x_m, ep.y_m, ep.yaw_rad, tick), valid)
     x_minus = plan_trajectory(plan.t_ns, plan.x_m, plan.y_m, plan.yaw_rad, t_ns,
                               ep.x_m[tick], ep.y_m[tick], ep.yaw_rad[tick])
-    if ade_m(x_plus, x_minus) < cfg.min_ade_m:
+    if ade_m(x_plus, x_minus, valid) < cfg.min_ade_m:
         return "similar"
-    return x_plus, x_minus, t_ns - stamp
+    return x_plus, valid, x_minus, t_ns - stamp
 
 
 def _vectors(a: list[np.ndarray]) -> pa.FixedSizeListArray:
     """(20, 3) arrays -> fixed-size list<float32, 60> rows (waypoint-major)."""
     flat = np.asarray(a, np.float32).reshape(-1)
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), HORIZON_WAYPOINTS * 3)
+
+
+def _masks(a: list[np.ndarray]) -> pa.FixedSizeListArray:
+    """(20,) bool arrays -> fixed-size list<bool, 20> rows."""
+    flat = np.asarray(a, bool).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.bool_()), HORIZON_WAYPOINTS)
 
 
 def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: np.ndarray,
@@ -232,6 +262,7 @@ def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: 
         "dataset_id": pa.array([p.episode.row["dataset_id"] for p in pairs], pa.int16()),
         "embodiment_id": pa.array([p.episode.row["embodiment_id"] for p in pairs], pa.int16()),
         "x_plus_m": _vectors([p.x_plus_m for p in pairs]),
+        "x_plus_valid": _masks([p.x_plus_valid for p in pairs]),
         "x_minus_m": _vectors([p.x_minus_m for p in pairs]),
         "h_plus": pa.array(h_plus, pa.int16()), "h_minus": pa.array(h_minus, pa.int16()),
         "plan_age_ns": pa.array([p.plan_age_ns for p in pairs], pa.int64()),
@@ -343,7 +374,8 @@ def preferences_from_streams(streams: LogStreams, source: str, dataset: str, epi
     kept, frames = _with_frames(found, read_frames, context_stride, skipped)
     pairs = [p for _, p in kept]
     if anchors is not None and pairs:
-        h_plus = nearest_anchor(np.stack([p.x_plus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
+        h_plus = nearest_anchor(np.stack([p.x_plus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw,
+                                np.stack([p.x_plus_valid for p in pairs]))
         h_minus = nearest_anchor(np.stack([p.x_minus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
     else:
         h_plus = h_minus = np.full(len(pairs), -1, np.int16)

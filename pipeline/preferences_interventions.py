@@ -48,7 +48,11 @@ class Intervention:
     def duration_s(self) -> float:
         return (self.end_ns - self.start_ns) * 1e-9
 
-
+    @property
+    def earliest_end_ns(self) -> int:
+        """The earliest the hand-back can have been: ``end_ns`` minus its error bound. Motion up to
+        here is surely the human's (preference pairs mask x+ after it)."""
+        return self.end_ns - self.end_err_ns
 
 
 def _midpoint(a_ns: int, b_ns: int) -> tuple[int, int]:

@@ -6,9 +6,12 @@ contract's 4 s horizon: 20 waypoints (dx, dy, dθ) at t+0.2 … t+4.0 s, in the 
 nanoseconds on the log's stamp clock.
 
 - :func:`executed_trajectory`: x+ from an episode's 20 Hz timeline (the poses at ticks t+4k);
+- :func:`human_waypoints` / :func:`mask_trajectory`: which of x+'s waypoints the human drove
+  (those at or before the hand-back), and x+ with the others zeroed;
 - :func:`plan_trajectory`: x- from a logged plan (odom-frame poses with times), linearly
   interpolated in x, y and unwrapped yaw at t+0.2k s;
-- :func:`ade_m`: average displacement error between two trajectories (xy only);
+- :func:`ade_m`: average displacement error between two trajectories (xy only; optionally over
+  the waypoints of a mask);
 - :func:`normalize_traj` / :func:`nearest_anchor`: the dataset-scale normalisation of
   ``pipeline.normalize`` (xy / scale clipped to [-1, 1], dθ / π) and nearest-anchor assignment.
 """
@@ -33,6 +36,19 @@ def executed_trajectory(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, t
     return relative_poses(x_m[tick], y_m[tick], yaw_rad[tick], x_m[k], y_m[k], yaw_rad[k])
 
 
+def human_waypoints(t_ns: int, hand_back_ns: int) -> np.ndarray:
+    """Which of the 20 waypoints at t+0.2 … t+4.0 s lie at or before ``hand_back_ns``: bool (20,).
+
+    The pose at the hand-back instant is still the human's doing; later ones are the policy's."""
+    return t_ns + WAYPOINT_OFFSETS_NS <= hand_back_ns
+
+
+def mask_trajectory(traj_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``traj_m`` (20, 3) with the waypoints where ``valid`` (20,) is false set to 0 (padding), so a
+    reader that ignores the mask sees no motion the human did not drive."""
+    return np.where(valid[:, None], traj_m, 0.0)
+
+
 def plan_covers(plan_t_ns: np.ndarray, t_ns: int) -> bool:
     """Whether a plan's pose times span [t, t+4.0 s], so x- needs no extrapolation."""
     return len(plan_t_ns) >= 2 and plan_t_ns[0] <= t_ns and plan_t_ns[-1] >= t_ns + WAYPOINT_OFFSETS_NS[-1]
@@ -55,9 +71,11 @@ def plan_trajectory(plan_t_ns: np.ndarray, plan_x_m: np.ndarray, plan_y_m: np.nd
     return relative_poses(x0_m, y0_m, yaw0_rad, x, y, th - 2 * np.pi * turns)
 
 
-def ade_m(a: np.ndarray, b: np.ndarray) -> float:
-    """Average displacement error: mean over waypoints of the xy distance between two (20, 3)."""
-    return float(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]).mean())
+def ade_m(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Average displacement error: mean over waypoints (those where ``valid`` (20,) is true, at least
+    one; every one without it) of the xy distance between two (20, 3)."""
+    d = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])
+    return float(d.mean() if valid is None else d[valid].mean())
 
 
 def normalize_traj(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
@@ -68,13 +86,15 @@ def normalize_traj(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
     return out
 
 
-def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False) -> np.ndarray:
+def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False,
+                   valid: np.ndarray | None = None) -> np.ndarray:
     """Id of the nearest anchor for each trajectory: int16 (N,).
 
     ``traj_m``: (N, 20, 3) in metres/radians; ``anchors_norm``: (K, 20, 3) normalised anchors;
-    ``scale_m``: the dataset scale the anchors were normalised with. Distance: squared Euclidean
-    over the normalised xy of all 20 waypoints (plus dθ/π when ``use_yaw``), computed as a direct
-    difference (no expansion), so ids agree with the anchor stage's nearest assignment; ties go to
+    ``scale_m``: the dataset scale the anchors were normalised with; ``valid``: (N, 20) bool, the
+    waypoints that count (None: all 20). Distance: squared Euclidean over the normalised xy of the
+    counted waypoints (plus dθ/π when ``use_yaw``), computed as a direct difference (no
+    expansion), so ids agree with the anchor stage's nearest assignment when all count; ties go to
     the lower id."""
     anchors = np.asarray(anchors_norm, np.float64)
     if anchors.ndim != 3 or anchors.shape[1:] != (HORIZON_WAYPOINTS, 3) or len(anchors) == 0:
@@ -83,8 +103,12 @@ def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float,
         raise ValueError(f"scale_m must be positive, got {scale_m}")
     dims = 3 if use_yaw else 2
     x = normalize_traj(np.asarray(traj_m, np.float64).reshape(-1, HORIZON_WAYPOINTS, 3), scale_m)
+    weight = np.ones(x.shape[:2], bool) if valid is None else np.asarray(valid, bool).reshape(x.shape[:2])
+    # Uncounted waypoints weigh 0 in every anchor's distance (the same 0 for each, so no bias).
+    w = np.repeat(weight, dims, axis=1).astype(np.float64)
     x, a = x[..., :dims].reshape(len(x), -1), anchors[..., :dims].reshape(len(anchors), -1)
     out = np.empty(len(x), np.int16)
     for s in range(0, len(x), _PIECE_ROWS):  # pieces bound the (rows, K, 40) difference block
-        out[s:s + _PIECE_ROWS] = ((x[s:s + _PIECE_ROWS, None, :] - a[None]) ** 2).sum(axis=2).argmin(axis=1)
+        d2 = (x[s:s + _PIECE_ROWS, None, :] - a[None]) ** 2 * w[s:s + _PIECE_ROWS, None, :]
+        out[s:s + _PIECE_ROWS] = d2.sum(axis=2).argmin(axis=1)
     return out

@@ -7,6 +7,8 @@ this order:
   dataset_id, embodiment_id, h_plus, h_minus, plan_age_ns, n_frames (compact, sorted keys);
 - ``<key>.x_plus_m.npy`` / ``<key>.x_minus_m.npy``: little-endian float32 [20, 3] (dx, dy, dθ in
   m, m, rad; robot frame at the pair's tick);
+- ``<key>.x_plus_valid.npy``: bool [20], the waypoints of x+ the human drove (at or before the
+  hand-back); x+ is 0 where false and a trainer must mask those out;
 - ``<key>.frame0000.jpg`` … ``frame<n-1>.jpg``: the context frames, ticks t-10 … t.
 
 USTAR headers with mtime 0, uid/gid 0, empty owner names, mode 0644.
@@ -31,10 +33,15 @@ _META = ("pair_id", "episode_id", "tick", "t_ns", "intervention_index", "robot_i
          "embodiment_id", "h_plus", "h_minus", "plan_age_ns")
 
 
-def _npy(flat: list[float]) -> bytes:
+def _npy(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, np.asarray(flat, "<f4").reshape(HORIZON_WAYPOINTS, 3), allow_pickle=False)
+    np.save(buf, array, allow_pickle=False)
     return buf.getvalue()
+
+
+def _traj_npy(flat: list[float]) -> bytes:
+    """A flattened trajectory as float32 [20, 3]."""
+    return _npy(np.asarray(flat, "<f4").reshape(HORIZON_WAYPOINTS, 3))
 
 
 def pair_members(row: dict) -> list[tuple[str, bytes]]:
@@ -45,7 +52,9 @@ def pair_members(row: dict) -> list[tuple[str, bytes]]:
     frames = row["context_frames"]
     meta = {k: row[k] for k in _META} | {"n_frames": len(frames)}
     members = [(f"{key}.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
-               (f"{key}.x_plus_m.npy", _npy(row["x_plus_m"])), (f"{key}.x_minus_m.npy", _npy(row["x_minus_m"]))]
+               (f"{key}.x_plus_m.npy", _traj_npy(row["x_plus_m"])),
+               (f"{key}.x_plus_valid.npy", _npy(np.asarray(row["x_plus_valid"], bool))),
+               (f"{key}.x_minus_m.npy", _traj_npy(row["x_minus_m"]))]
     return members + [(f"{key}.frame{i:04d}.jpg", jpeg) for i, jpeg in enumerate(frames)]
 
 

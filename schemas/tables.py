@@ -183,10 +183,17 @@ PREFERENCE_PAIRS = _schema("preference_pairs", [
     _f("robot_instance", pa.string(), "physical robot"),
     _f("dataset_id", pa.int16(), "stable dataset id"),
     _f("embodiment_id", pa.int16(), "stable embodiment id"),
-    _f("x_plus_m", _vec(HORIZON_WAYPOINTS * 3), "human's executed 4 s", "m, m, rad", "robot frame at t"),
+    _f("x_plus_m", _vec(HORIZON_WAYPOINTS * 3),
+       "the human's executed motion: (dx, dy, dθ) at t+0.2..t+4.0 s where x_plus_valid, 0 after the hand-back",
+       "m, m, rad", "robot frame at t"),
+    _f("x_plus_valid", _vec(HORIZON_WAYPOINTS, pa.bool_()),
+       "per waypoint k = 0..19 (time t+0.2·(k+1) s): true when it lies at or before the hand-back (the "
+       "intervention's end_ns - end_err_ns), i.e. the human drove it; false after it (the policy drives "
+       "again; x_plus_m holds 0 there and must be ignored). A leading run of trues: the hand-back comes at "
+       "least the preferences config's min_human_s (default 1.0 s) after t"),
     _f("x_minus_m", _vec(HORIZON_WAYPOINTS * 3), "policy's last plan before takeover", "m, m, rad",
        "robot frame at t"),
-    _f("h_plus", pa.int16(), "anchor id of x+"),
+    _f("h_plus", pa.int16(), "anchor id of x+: nearest over its x_plus_valid waypoints only"),
     _f("h_minus", pa.int16(), "anchor id of x-"),
     _f("plan_age_ns", pa.int64(), "t minus the plan's header stamp", "ns"),
     _f("context_frames", pa.list_(pa.binary()), "11 context frames, JPEG"),

@@ -134,8 +134,12 @@ def test_pairs_match_ground_truth_within_a_centimetre(fleet):
             t = row["t_ns"]
             assert t >= true_start - TICK_NS
             ts = t + np.arange(1, 21) * 200_000_000
+            # x+: the true poses up to the hand-back, 0 after it.
             x_plus = _truth_traj(log, t, *log.poses.at(ts))
-            assert np.abs(np.array(row["x_plus_m"]).reshape(20, 3) - x_plus).max() < 0.01
+            valid = np.array(row["x_plus_valid"])
+            got = np.array(row["x_plus_m"]).reshape(20, 3)
+            assert np.abs(got[valid] - x_plus[valid]).max() < 0.01 and not got[~valid].any()
+            assert valid[0] and not np.all(valid)  # the sample's takeovers are shorter than 4 s
             # x-: the truth's last plan before the takeover, interpolated at t+0.2k, in the true frame at t.
             stamp = t - row["plan_age_ns"]
             assert stamp == stamps[stamps <= true_start].max()
@@ -179,6 +183,8 @@ def test_skipped_pairs_are_counted_by_reason(fleet, tmp_path: Path):
 
     assert _extract(log, frames_dir, PreferenceConfig(min_ade_m=1e3)).skipped["similar"] == 1
     assert _extract(log, frames_dir, PreferenceConfig(odom_frame="map")).skipped["plan_frame"] == 1
+    # The sample's takeovers last 2–4 s: a 10 s minimum human segment leaves none.
+    assert _extract(log, frames_dir, PreferenceConfig(min_human_s=10.0)).skipped["human_short"] == 1
 
     # The episode ends 2 s after the takeover: the horizon is cut.
     cut = log.timelines[ep_id].slice(0, start_tick + 40)
@@ -257,6 +263,8 @@ def test_outputs_validate_are_deterministic_and_readable(fleet, tmp_path: Path):
         for name in ("x_plus_m", "x_minus_m"):
             arr = np.load(io.BytesIO(s[f"{name}.npy"]))
             assert arr.dtype == np.float32 and np.array_equal(arr.reshape(-1), np.float32(row[name]))
+        mask = np.load(io.BytesIO(s["x_plus_valid.npy"]))
+        assert mask.dtype == bool and mask.tolist() == row["x_plus_valid"]
         assert [s[f"frame{i:04d}.jpg"] for i in range(11)] == row["context_frames"]
         seen.append(s["__key__"])
     assert sorted(seen) == sorted(by_id)
@@ -267,6 +275,8 @@ def test_outputs_validate_are_deterministic_and_readable(fleet, tmp_path: Path):
     sample = ds[0]
     assert sample.obs.shape == (11, 3, IMAGE_HEIGHT, IMAGE_WIDTH) and sample.obs.dtype == torch.uint8
     assert np.allclose(sample.x_plus.numpy().reshape(-1), pairs.column("x_plus_m")[0].as_py())
+    assert sample.x_plus_valid.dtype == torch.bool
+    assert sample.x_plus_valid.tolist() == pairs.column("x_plus_valid")[0].as_py()
 
     # Statistics over everything written.
     table, exposure = read_interventions(out)

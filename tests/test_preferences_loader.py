@@ -27,7 +27,8 @@ def _jpeg(value: int) -> bytes:
 
 @pytest.fixture(scope="module")
 def pairs_dir(tmp_path_factory) -> Path:
-    """A preferences folder of synthetic pairs; pair k has x_plus[0, 0] == k and h_plus == k % 7."""
+    """A preferences folder of synthetic pairs; pair k has x_plus[0, 0] == k, h_plus == k % 7 and
+    its first 1 + k % 20 waypoints of x+ valid."""
     root = tmp_path_factory.mktemp("prefs")
     frames = [_jpeg(20 * i) for i in range(11)]
     k = 0
@@ -42,6 +43,8 @@ def pairs_dir(tmp_path_factory) -> Path:
             "intervention_index": pa.array(np.zeros(n), pa.int32()), "robot_instance": ["r"] * n,
             "dataset_id": pa.array(np.zeros(n), pa.int16()), "embodiment_id": pa.array(np.zeros(n), pa.int16()),
             "x_plus_m": pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), 60),
+            "x_plus_valid": pa.FixedSizeListArray.from_arrays(
+                pa.array((np.arange(20)[None] <= ids[:, None] % 20).reshape(-1)), 20),
             "x_minus_m": pa.FixedSizeListArray.from_arrays(pa.array(-x.reshape(-1)), 60),
             "h_plus": pa.array(ids % 7, pa.int16()), "h_minus": pa.array(ids % 5, pa.int16()),
             "plan_age_ns": pa.array(np.zeros(n), pa.int64()),
@@ -67,14 +70,19 @@ def _run(loader: PreferenceLoader, stop_after: int | None = None) -> list[list[i
 def test_samples_decode_to_the_contract(pairs_dir: Path):
     ds = PreferencePairs(pairs_dir)
     assert len(ds) == sum(FILE_ROWS) and ds.pair_ids[13] == "ep2_000_000013"
-    obs, x_plus, x_minus, h_plus, h_minus = ds[15]
+    obs, x_plus, x_plus_valid, x_minus, h_plus, h_minus = ds[15]
     assert obs.shape == (11, 3, IMAGE_HEIGHT, IMAGE_WIDTH) and obs.dtype == torch.uint8
     assert abs(int(obs[3, 0, 5, 5]) - 60) <= 2 and abs(int(obs[3, 2, 5, 5]) - 195) <= 2  # RGB, tick order
     assert x_plus.shape == x_minus.shape == (20, 3) and x_plus.dtype == torch.float32
     assert x_plus[0, 0] == 15 and torch.equal(x_minus, -x_plus)
+    assert x_plus_valid.dtype == torch.bool and x_plus_valid.tolist() == [k <= 15 for k in range(20)]
     assert h_plus.dtype == torch.int64 and int(h_plus) == 15 % 7 and int(h_minus) == 15 % 5
     normed = PreferencePairs(pairs_dir, scale_m=5.0)[15].x_plus
     assert normed[0, 0] == 1.0 and normed[1, 1] == 1.0 and normed[2, 2] == 0.0
+    # Batches stack the mask beside x+: [B, 20] bool, row for row.
+    batch = next(iter(PreferenceLoader(ds, batch_size=5, shuffle=False)))
+    assert batch.x_plus_valid.shape == (5, 20) and batch.x_plus_valid.dtype == torch.bool
+    assert batch.x_plus_valid.sum(dim=1).tolist() == [1 + k for k in _ids(batch)]
 
 
 def test_every_pair_exactly_once_over_two_ranks_and_two_workers(pairs_dir: Path):

@@ -16,8 +16,10 @@ from pipeline.preferences_interventions import (
 from pipeline.preferences_read import Plan, PlanKeeper
 from schemas.tables import INTERVENTIONS
 from schemas.validate import conform
+from pipeline.preferences import PreferenceConfig
 from pipeline.preferences_traj import (
-    ade_m, executed_trajectory, nearest_anchor, normalize_traj, plan_covers, plan_trajectory,
+    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, normalize_traj, plan_covers,
+    plan_trajectory,
 )
 
 PERIOD_NS = 100_000_000  # the fleet's control topic runs at 10 Hz
@@ -145,6 +147,39 @@ def test_executed_trajectory_and_ade():
     assert np.allclose(np.hypot(traj[:, 0], traj[:, 1]), 2 * (1.2 / 0.6) * np.sin(0.6 * 0.2 * np.arange(1, 21) / 2))
     shifted = traj + np.array([0.3, 0.4, 1.0])
     assert ade_m(traj, shifted) == pytest.approx(0.5)
+    far_tail = shifted.copy()
+    far_tail[5:] += 100.0
+    assert ade_m(traj, far_tail, np.arange(20) < 5) == pytest.approx(0.5)  # only the masked-in waypoints
+
+
+def test_human_waypoints_end_at_the_hand_back():
+    # Hand-back 1.0 s after t: waypoints at 0.2 .. 1.0 s are the human's (the pose at the instant too).
+    valid = human_waypoints(T0, T0 + 1_000_000_000)
+    assert valid.tolist() == [k < 5 for k in range(20)]
+    assert human_waypoints(T0, T0 + 999_999_999).sum() == 4 and human_waypoints(T0, T0 + 10 ** 10).all()
+    traj = np.ones((20, 3))
+    masked = mask_trajectory(traj, valid)
+    assert np.array_equal(masked[:5], traj[:5]) and not masked[5:].any()
+    with pytest.raises(ValueError, match="preference config"):
+        PreferenceConfig(min_human_s=0.1)  # under one waypoint period: x+ could be empty
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 9), st.booleans(), st.integers(0, 2 ** 31))
+def test_nearest_anchor_with_a_mask_ignores_the_masked_waypoints(n, k, use_yaw, seed):
+    rng = np.random.default_rng(seed)
+    traj = rng.normal(0, 3, (n, 20, 3))
+    anchors = rng.uniform(-1, 1, (k, 20, 3))
+    valid = np.arange(20)[None] < rng.integers(1, 21, (n, 1))
+    noisy = np.where(valid[..., None], traj, rng.normal(0, 30, traj.shape))  # garbage where masked out
+    got = nearest_anchor(noisy, anchors, 4.0, use_yaw, valid)
+    x = normalize_traj(traj, 4.0)
+    dims = 3 if use_yaw else 2
+    d = (((x[:, None, :, :dims] - anchors[None, :, :, :dims]) ** 2) * valid[:, None, :, None]).sum(axis=(2, 3))
+    best = d.min(axis=1)
+    assert np.all(d[np.arange(n), got] <= best + 1e-9 * (1 + best))
+    assert np.array_equal(nearest_anchor(traj, anchors, 4.0, use_yaw, np.ones((n, 20), bool)),
+                          nearest_anchor(traj, anchors, 4.0, use_yaw))
 
 
 @settings(max_examples=40, deadline=None)
