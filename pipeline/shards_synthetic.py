@@ -105,7 +105,9 @@ def samples_table(ep: SyntheticEpisode, rng: np.random.Generator) -> pa.Table:
     })
     # Drawn after every other label, so those stay what they were before this column existed.
     distinct = pa.array(rng.integers(1, CONTEXT_FRAMES + 1, n), pa.int16())
-    return conform(table.append_column("context_distinct_frames", distinct), "samples")
+    fit_rms = pa.array(rng.uniform(0.2, 1.5, n), pa.float32(), mask=~flags[4])  # GPS goals only
+    table = table.append_column("context_distinct_frames", distinct).append_column("goal_fit_rms_m", fit_rms)
+    return conform(table, "samples")
 
 
 def write_synthetic(root: str | Path, episodes: Sequence[SyntheticEpisode], seed: int = 0) -> Path:
