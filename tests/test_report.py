@@ -95,7 +95,8 @@ def _add_preferences(root: Path) -> None:
         key = f"log{i:02d}"
         pairs = [{"pair_id": f"{e['episode_id']}_0_{j}", "episode_id": e["episode_id"], "tick": 100 + j, "t_ns": 0,
                   "intervention_index": 0, "robot_instance": e["robot_instance"], "dataset_id": e["dataset_id"],
-                  "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_minus_m": [0.1] * 60,
+                  "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_plus_valid": [True] * 20,
+                  "x_minus_m": [0.1] * 60,
                   "h_plus": j, "h_minus": 1, "plan_age_ns": 100_000_000 * (j + 1), "context_frames": [b"jpeg"] * 11}
                  for j in range(3)]
         common = {"source": e["source"], "dataset_id": e["dataset_id"], "embodiment_id": e["embodiment_id"],
