@@ -64,14 +64,17 @@ def _join(base: str, *parts: str) -> str:
 
 
 def _index_url(source: str, split: str, fmt: str | None) -> str:
+    """The index of ``split`` under ``source``: a split folder, a format folder or a build root."""
     fs, path = fsspec.core.url_to_fs(source)
     if fs.exists(_join(path, INDEX_NAME)):
         return _join(source, INDEX_NAME)
+    if fs.exists(_join(path, split, INDEX_NAME)):
+        return _join(source, split, INDEX_NAME)
     for f in (fmt,) if fmt else ("wds", "parquet"):
         if fs.exists(_join(path, f, split, INDEX_NAME)):
             return _join(source, f, split, INDEX_NAME)
-    raise ShardIndexError(f"{source}: no {INDEX_NAME} for split {split!r} (looked in {source}/"
-                      f"{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/ and {source}/)")
+    raise ShardIndexError(f"{source}: no {INDEX_NAME} for split {split!r} (looked in {source}/, {source}/{split}/ "
+                          f"and {source}/{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/)")
 
 
 def _garbage(url: str, exc: Exception) -> Exception:
