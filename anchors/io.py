@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.atomic import write_bytes_atomic
+from schemas.atomic import write_bytes_atomic
 
 from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation
@@ -34,7 +34,7 @@ HASH_ROWS = 65_536   # rows per hashed block; fixed, so the hash does not depend
 
 
 def _write(path: Path, data: bytes) -> str:
-    """Write bytes atomically (:func:`pipeline.atomic.write_bytes_atomic`); returns their sha256."""
+    """Write bytes atomically (:func:`schemas.atomic.write_bytes_atomic`); returns their sha256."""
     write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 

@@ -16,8 +16,8 @@ from pathlib import Path
 from dags.graph import STAGES
 from dags.lock import LOCK_NAME
 from dags.tasks import MARKER_DIR, Task, TaskResult
-from pipeline.atomic import write_json_atomic
 from pipeline.digest import file_sha256
+from schemas.atomic import write_json_atomic
 from schemas.tables import SCHEMA_VERSION, TABLES
 from schemas.validate import SchemaError, validate_parquet
 

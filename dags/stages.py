@@ -23,7 +23,6 @@ from anchors.io import trajectory_hash, write_anchors
 from anchors.kmeans import DEFAULT_K, fit_constrained_kmeans
 from anchors.metrics import evaluate_anchors
 from dags.tasks import Artefact, TaskOutput, TaskResult
-from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.ingest.run import merge_tables
 from pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
 from pipeline.digest import tree_sha256
@@ -41,6 +40,7 @@ from pipeline.timeline import TimelineConfig
 from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from pipeline.video.stage import undistort_log
 from pipeline.video.undistort import MapCache
+from schemas.atomic import write_json_atomic, write_parquet_atomic
 from schemas.registry import Registry
 
 def source_slug(ref: SourceRef) -> str:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import fsspec
 import numpy as np
 
-from pipeline.shards_format import FORMATS, INDEX_NAME, INDEX_VERSION
+from schemas.shard_format import FORMATS, INDEX_NAME, INDEX_VERSION
 
 
 class ShardIndexError(ValueError):

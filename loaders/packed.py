@@ -33,7 +33,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from loaders.read import channels_first, label_views, newest_frame
 from loaders.stream import ShardStream, Step
-from pipeline.shards_format import context_slice
+from schemas.shard_format import context_slice
 from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 _ROUTING = ("visit", "rel")  # transport only, not in the assembled batch

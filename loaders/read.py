@@ -37,8 +37,8 @@ import simplejpeg
 import torch
 
 from loaders.index import ChunkIndex, ShardRef
-from pipeline.shards_format import Chunk, chunk_from_members, chunks_from_table, context_slice, crc32
-from pipeline.tar import iter_tar_members
+from schemas.shard_format import Chunk, context_slice, crc32
+from schemas.shard_format.reader import chunk_from_members, chunks_from_table, iter_tar_members
 from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
 
 _READ_ERRORS = (OSError, ValueError, KeyError, EOFError, pa.ArrowException)

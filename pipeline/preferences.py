@@ -54,7 +54,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.atomic import write_json_atomic, write_parquet_atomic
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.preferences_interventions import (
     Exposure, Intervention, detect_interventions, exposure_of,
@@ -64,6 +63,7 @@ from pipeline.preferences_traj import (
     ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
 from pipeline.preferences_wds import write_pairs_tar
+from schemas.atomic import write_json_atomic, write_parquet_atomic
 from schemas.registry import DatasetDef
 from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
 from schemas.validate import conform

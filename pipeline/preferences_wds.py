@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.atomic import temp_path
-from pipeline.tar import tar_end, tar_member
+from schemas.atomic import temp_path
+from schemas.shard_format.writer import tar_end, tar_member
 from schemas.tables import HORIZON_WAYPOINTS
 
 _META = ("pair_id", "episode_id", "tick", "t_ns", "intervention_index", "robot_instance", "dataset_id",

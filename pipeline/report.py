@@ -40,9 +40,9 @@ from tqdm import tqdm
 
 from pipeline import report_data as rd
 from pipeline import report_plots as rp
-from pipeline.atomic import write_bytes_atomic, write_json_atomic
 from pipeline.labels import LabelConfig
 from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
+from schemas.atomic import write_bytes_atomic, write_json_atomic
 from schemas.registry import Registry, packaged_registry, registry_from_document
 from schemas.tables import QUARANTINE_REASONS, TICK_HZ
 

@@ -19,7 +19,7 @@ otherwise it opens a new chunk whose frames start at t-10·s. So a chunk holds a
 ``chunk_targets`` targets and ``chunk_targets + 10·s`` frames, and a frame is decoded about
 ``(n + 10·s) / n`` times per epoch instead of 11.
 
-Output under ``out_dir`` (see :mod:`pipeline.shards_format` for the byte layout):
+Output under ``out_dir`` (see :mod:`schemas.shard_format` for the byte layout):
 ``parquet/<split>/part-NNNNNN.parquet``, ``wds/<split>/shard-NNNNNN.tar`` and each folder's
 ``index.json``. Chunks go to shards in order; a shard closes before the chunk that would take its
 payload past ``shard_bytes``, and both formats cut at the same chunks, so part N and shard N hold
@@ -40,11 +40,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.atomic import temp_path, write_bytes_atomic
 from pipeline.digest import file_sha256
-from pipeline.shards_format import (ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key,
-                                    chunk_members, chunks_table, crc32, index_bytes, shard_name)
-from pipeline.tar import tar_end, tar_member
+from schemas.atomic import temp_path, write_bytes_atomic
+from schemas.shard_format import ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key, crc32, shard_name
+from schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
 from schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from schemas.validate import validate_table
 

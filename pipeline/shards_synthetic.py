@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from pipeline.atomic import write_parquet_atomic
+from schemas.atomic import write_parquet_atomic
 from schemas.tables import (CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH,
                            TICK_NS)
 from schemas.validate import conform

@@ -1,4 +1,5 @@
-"""Atomic file writes: write under a temporary name in the target folder, then rename.
+"""Atomic file writes, the build's "nothing half-written is ever visible" contract: write under a
+temporary name in the target folder, then rename.
 
 Readers never see half a file; a write that fails removes its temporary file, and a killed
 process leaves only ``.<name>.<pid>.tmp`` files, which the build runner removes on its next start.

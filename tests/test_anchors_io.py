@@ -7,11 +7,11 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from pipeline import atomic
 from anchors.io import anchors_in_metres, trajectory_hash, write_anchors
 from anchors.kmeans import fit_constrained_kmeans
 from anchors.metrics import assign_nearest, evaluate_anchors
 from anchors.synthetic import synthetic_trajectories
+from schemas import atomic
 
 
 @pytest.fixture(scope="module")

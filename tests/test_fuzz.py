@@ -21,10 +21,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.atomic import write_json_atomic
 from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.video.stage import undistort_log
+from schemas.atomic import write_json_atomic
 from schemas.registry import load_datasets, load_embodiments
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.atomic import write_json_atomic
 from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.preferences import PreferenceConfig, extract_preferences
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.sample_data.truth import load_true_poses
+from schemas.atomic import write_json_atomic
 from schemas.registry import load_datasets, load_embodiments
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()

@@ -23,13 +23,13 @@ import pytest
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
-from pipeline.atomic import write_json_atomic
 from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.sample_data.messages import ros1_typestore
 from pipeline.video.pictures import Decoded, Failure
 from pipeline.video.raw_image import RAW_ENCODINGS, decode_raw
 from pipeline.video.stage import undistort_log
+from schemas.atomic import write_json_atomic
 from schemas.registry import load_datasets, load_embodiments
 
 W, H, PAD = 37, 23, 5  # odd sizes; rows padded by PAD junk bytes

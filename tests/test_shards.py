@@ -18,8 +18,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.shards import MISSING_STRIDED, plan_chunks, write_shards
-from pipeline.shards_format import chunk_from_members, chunks_from_table, context_slice
 from pipeline.shards_synthetic import SyntheticEpisode, episode_id, write_synthetic
+from schemas.shard_format import context_slice
+from schemas.shard_format.reader import chunk_from_members, chunks_from_table
 from schemas.validate import validate_parquet
 
 MISSING = (30, 31, 55)  # frames lost in episode 1 (e.g. undecodable)

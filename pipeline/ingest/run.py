@@ -13,9 +13,9 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
-from pipeline.atomic import write_parquet_atomic
 from pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result
 from pipeline.timeline import TimelineConfig
+from schemas.atomic import write_parquet_atomic
 from schemas.registry import DatasetDef, Embodiment
 from schemas.validate import conform, schema_for
 

@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.atomic import write_parquet_atomic
 from pipeline.digest import tree_sha256
 from pipeline.ingest.read_log import read_raw_log
 from pipeline.logs import LogError
 from pipeline.problems import Problem, quarantine_rows, quarantine_table
 from pipeline.timeline import EpisodeTimeline, TimelineConfig, build_timelines
+from schemas.atomic import write_parquet_atomic
 from schemas.registry import DatasetDef, Embodiment
 from schemas.validate import conform, schema_for
 
