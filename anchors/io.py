@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from schemas.atomic import write_bytes_atomic
+from schemas.trajectory import traj_in_metres
 
 from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation
@@ -73,16 +73,6 @@ def trajectory_hash(X: Any) -> str:
     return h.hexdigest()
 
 
-def anchors_in_metres(anchors: np.ndarray, scale_m: float) -> np.ndarray:
-    """(K, T, 3) anchors in metres and radians: xy * scale_m, θ * π."""
-    if not (scale_m > 0 and math.isfinite(scale_m)):
-        raise ValueError(f"scale must be a positive number of metres, got {scale_m}")
-    out = np.array(anchors, dtype=np.float64)
-    out[..., :2] *= scale_m
-    out[..., 2] *= np.pi
-    return out
-
-
 def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str, float],
                   evaluation: AnchorEvaluation | None = None,
                   data_hash: str | None = None) -> dict[str, Path]:
@@ -95,7 +85,7 @@ def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str
     out.mkdir(parents=True, exist_ok=True)
     if evaluation is not None and evaluation.nearest.shape != fit.labels.shape:
         raise ValueError("evaluation and fit cover different numbers of samples")
-    metres = {str(name): anchors_in_metres(fit.anchors, float(s)) for name, s in scales_m.items()}
+    metres = {str(name): traj_in_metres(fit.anchors, float(s)) for name, s in scales_m.items()}
     assignment = {"constrained": fit.labels}
     if evaluation is not None:
         assignment["nearest"] = evaluation.nearest

@@ -6,7 +6,8 @@ assignment, scale_m (N,) metres per normalised xy unit of each sample (its datas
 Per sample: ADE_k = s_i * mean_t ||xy_it - a_kt||, FDE_k = s_i * ||xy_iT - a_kT|| (metres);
 minADE = min_k ADE_k, minFDE = min_k FDE_k (each minimised on its own, the usual definition).
 The "nearest" anchor of a sample is the unconstrained argmin of the clustering metric (squared
-normalised distance over xy, or xyθ with use_theta): the anchor id the data contract stores.
+normalised distance over xy, or xyθ with use_theta; :func:`schemas.trajectory.nearest_anchor`): the
+anchor id the data contract stores.
 Work is chunked; the (piece, K, T) distance block is float32 (centimetre-level error at most).
 """
 
@@ -16,6 +17,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+
+from schemas.trajectory import nearest_anchor
 
 from .blocks import DaskBlocks, NumpyBlocks, label_dtype
 from .validate import check_trajectory_shape
@@ -49,14 +52,6 @@ class AnchorEvaluation:
     nearest: np.ndarray
 
 
-def _nearest_piece(traj: np.ndarray, anchors: np.ndarray, use_theta: bool) -> np.ndarray:
-    """Nearest anchor of each trajectory of a piece (n, T, 3) under the clustering metric."""
-    k = anchors.shape[0]
-    fa = (anchors if use_theta else anchors[:, :, :2]).reshape(k, -1)
-    f = (traj if use_theta else traj[:, :, :2]).reshape(traj.shape[0], -1)
-    return ((f[:, None, :] - fa[None]) ** 2).sum(axis=2).argmin(axis=1)
-
-
 def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
                    use_theta: bool) -> tuple[float, float, int, int, np.ndarray]:
     """Sums of minADE and minFDE, counts within 0.5 m and 1 m, and nearest ids of one block."""
@@ -77,7 +72,7 @@ def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
         sum_fde += float(fde.sum())
         n05 += int((ade <= 0.5).sum())
         n10 += int((ade <= 1.0).sum())
-        nearest[s:s + PIECE] = _nearest_piece(t, anchors, use_theta)
+        nearest[s:s + PIECE] = nearest_anchor(t, anchors, use_theta)
     return sum_ade, sum_fde, n05, n10, nearest
 
 
@@ -131,7 +126,4 @@ def assign_nearest(traj: np.ndarray, anchors: np.ndarray, use_theta: bool = Fals
     traj = np.asarray(traj, dtype=np.float64)
     check_trajectory_shape(traj.shape)
     anchors = np.asarray(anchors, dtype=np.float64)
-    out = np.empty(traj.shape[0], dtype=label_dtype(anchors.shape[0]))
-    for s in range(0, traj.shape[0], PIECE):
-        out[s:s + PIECE] = _nearest_piece(traj[s:s + PIECE], anchors, use_theta)
-    return out
+    return nearest_anchor(traj, anchors, use_theta).astype(label_dtype(anchors.shape[0]))

@@ -118,16 +118,3 @@ def fit_rigid_2d_windows(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray
         spread = np.sqrt(np.maximum(pp, 0.0) / k)
     return Rigid2D(theta, tx, ty, rms, spread), count.astype(np.int64)
 
-
-def in_robot_frame(x0_m, y0_m, yaw0_rad, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
-    """Odom-frame points (x, y) in the robot frame at pose (x0, y0, yaw0) (REP-103; arrays broadcast)."""
-    c, s = np.cos(yaw0_rad), np.sin(yaw0_rad)
-    dx, dy = np.asarray(x_m) - x0_m, np.asarray(y_m) - y0_m
-    return c * dx + s * dy, -s * dx + c * dy
-
-
-def relative_poses(x0_m, y0_m, yaw0_rad, x_m, y_m, yaw_rad) -> np.ndarray:
-    """Odom-frame poses (x, y, yaw) in the robot frame at pose (x0, y0, yaw0): array (..., 3) of
-    (dx, dy, dθ) with dθ = yaw - yaw0 (the caller keeps yaw continuous with yaw0)."""
-    dx, dy = in_robot_frame(x0_m, y0_m, yaw0_rad, x_m, y_m)
-    return np.stack([dx, dy, np.asarray(yaw_rad) - yaw0_rad], axis=-1)

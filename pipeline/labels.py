@@ -32,8 +32,9 @@ Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
   nothing is dropped, those goals are odometry goals);
 - flags: ``stationary`` (every waypoint within ``stationary_extent_m`` of the start and within
   ``stationary_yaw_rad`` of its heading),
-  ``near_intervention`` (a human takeover, a manual run of at least ``min_intervention_s``, starts
-  in [t, t+4 s]; shorter manual blips are glitches), ``reversing`` (some 0.2 s waypoint interval
+  ``near_intervention`` (a human takeover, a manual run of at least ``min_intervention_s`` after a
+  non-manual tick (:mod:`schemas.interventions`), starts in [t, t+4 s]; shorter manual blips are
+  glitches), ``reversing`` (some 0.2 s waypoint interval
   of the horizon moves backwards by more than ``reverse_step_m``).
 Stops and yielding stay (flagged); reversing targets are dropped and counted, or with
 ``keep_reversing`` kept flagged but left out of the statistics.
@@ -48,11 +49,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from pipeline.geo import Rigid2D, fit_rigid_2d_windows, in_robot_frame, relative_poses, wgs84_to_enu
+from pipeline.geo import Rigid2D, fit_rigid_2d_windows, wgs84_to_enu
 from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
 from pipeline.problems import Problem
-from schemas.tables import (CONTEXT_TICKS, CONTROL_MANUAL, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
+from schemas.tables import (CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
                            WAYPOINT_STRIDE_TICKS)
+from schemas.interventions import MIN_TAKEOVER_S, takeover_runs
+from schemas.trajectory import in_robot_frame, relative_poses
 
 LABELS_VERSION = "3"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m
 _ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")
@@ -70,7 +73,7 @@ class LabelConfig:
     stationary_extent_m: float = 0.2
     stationary_yaw_rad: float = 0.2
     reverse_step_m: float = 0.02  # backwards per 0.2 s, i.e. 0.1 m/s
-    min_intervention_s: float = 0.3  # the control topic has one-message glitches (0.1 s)
+    min_intervention_s: float = MIN_TAKEOVER_S
     keep_reversing: bool = False
     gps_window_s: float = 20.0  # wheel odometry drifts a few percent: well under 1 m over 20 s
     gps_min_ticks: int = 40
@@ -125,12 +128,9 @@ def _distinct_frames(frame_index: np.ndarray, context: np.ndarray) -> np.ndarray
 
 
 def _near_intervention(mode: np.ndarray, t: np.ndarray, cfg: LabelConfig) -> np.ndarray:
-    """Whether a takeover (a manual run of at least ``min_intervention_s`` that follows a
-    non-manual tick) starts in ticks [t, t+80]."""
-    manual = np.concatenate([[False], mode == CONTROL_MANUAL, [False]])
-    edges = np.flatnonzero(np.diff(manual.astype(np.int8)))
-    starts, ends = edges[::2], edges[1::2]
-    starts = starts[(ends - starts >= int(np.ceil(cfg.min_intervention_s * TICK_HZ))) & (starts > 0)]
+    """Whether a takeover (:mod:`schemas.interventions`, at least ``min_intervention_s``) starts in
+    ticks [t, t+80]."""
+    starts, _ = takeover_runs(mode, cfg.min_intervention_s)
     before = np.zeros(len(mode) + 1, np.int64)
     before[starts + 1] = 1
     before = np.cumsum(before)  # before[i]: takeovers starting before tick i

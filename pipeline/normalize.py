@@ -45,9 +45,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.atomic import write_json_atomic, write_parquet_atomic
+from schemas.atomic import write_json_atomic, write_parquet_atomic
 from schemas.registry import DatasetDef
 from schemas.tables import HORIZON_WAYPOINTS, SAMPLES
+from schemas.trajectory import exceeds_scale, normalize_traj
 from schemas.validate import conform
 
 NORMALIZE_VERSION = "1"
@@ -352,12 +353,12 @@ def scale_for(scales: Mapping[str, DatasetScale], dataset: str) -> float:
 
 def normalize_samples(raw: pa.Table, scale_m: float) -> pa.Table:
     """Raw labels (``RAW_SAMPLES``) -> ``samples`` rows: traj_norm = (dx/s, dy/s clipped to
-    [-1, 1], dθ/π), scale_m = s, clipped = some |dx| or |dy| > s. Validated against SAMPLES."""
+    [-1, 1], dθ/π; :func:`schemas.trajectory.normalize_traj`), scale_m = s, clipped = some |dx| or
+    |dy| / s > 1. Validated against SAMPLES."""
     traj = raw.column("traj_m").combine_chunks().flatten().to_numpy().astype(np.float64)
     traj = traj.reshape(raw.num_rows, HORIZON_WAYPOINTS, 3)
-    xy = traj[:, :, :2] / scale_m
-    clipped = (np.abs(xy) > 1.0).any(axis=(1, 2))
-    norm = np.concatenate([np.clip(xy, -1.0, 1.0), traj[:, :, 2:] / np.pi], axis=2).astype(np.float32)
+    clipped = exceeds_scale(traj, scale_m)
+    norm = normalize_traj(traj, scale_m).astype(np.float32)
     table = raw.append_column("traj_norm", pa.FixedSizeListArray.from_arrays(norm.reshape(-1), N_CHANNELS))
     table = table.append_column("scale_m", pa.array(np.full(raw.num_rows, scale_m, np.float32)))
     table = table.append_column("clipped", pa.array(clipped, pa.bool_()))

@@ -64,6 +64,7 @@ from pipeline.preferences_traj import (
 )
 from pipeline.preferences_wds import write_pairs_tar
 from schemas.atomic import write_json_atomic, write_parquet_atomic
+from schemas.interventions import MIN_TAKEOVER_S
 from schemas.registry import DatasetDef
 from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
 from schemas.validate import conform
@@ -100,7 +101,7 @@ class PreferenceConfig:
     waypoint); ``odom_frame``: the frame plans must be in (that of the timelines);
     ``anchor_use_yaw``: anchor distance includes dθ/π."""
 
-    min_switch_s: float = 0.3
+    min_switch_s: float = MIN_TAKEOVER_S  # the takeover minimum of schemas.interventions
     pair_offsets_ticks: tuple[int, ...] = (0,)
     max_plan_age_s: float = 0.5
     min_ade_m: float = 0.1

@@ -7,7 +7,8 @@ Input: control-mode messages of one log, ``stamp_ns`` (int64, the log's stamp cl
 Debouncing (:func:`detect_interventions`): messages sorted by stamp form *runs* of equal
 manual/not-manual state; a run *persists* when the time from its first message to the first
 message of the next run (for the last run: to its last message, so a switch in a log's final
-``min_switch_s`` is unconfirmed and ignored) is at least ``min_switch_s``.
+``min_switch_s`` is unconfirmed and ignored) is at least ``min_switch_s`` (the stage's default:
+``schemas.interventions.MIN_TAKEOVER_S``, the shortest manual run the timelines count as a takeover).
 The debounced state starts as the first persisting run's state and switches only at persisting
 runs; shorter runs (one-message glitches) are absorbed into the state around them. A switch
 happened between the run's first message and the message before it, so its time is estimated as

@@ -12,18 +12,17 @@ nanoseconds on the log's stamp clock.
   interpolated in x, y and unwrapped yaw at t+0.2k s;
 - :func:`ade_m`: average displacement error between two trajectories (xy only; optionally over
   the waypoints of a mask);
-- :func:`normalize_traj` / :func:`nearest_anchor`: the dataset-scale normalisation of
-  ``pipeline.normalize`` (xy / scale clipped to [-1, 1], dθ / π) and nearest-anchor assignment.
+- :func:`nearest_anchor`: :func:`schemas.trajectory.nearest_anchor` for trajectories in metres.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geo import relative_poses
 from schemas.tables import HORIZON_WAYPOINTS, TICK_NS, WAYPOINT_STRIDE_TICKS
+from schemas.trajectory import nearest_anchor as nearest_normalised
+from schemas.trajectory import normalize_traj, relative_poses
 
-_PIECE_ROWS = 1024
 WAYPOINT_OFFSETS_NS = WAYPOINT_STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
 
 
@@ -78,37 +77,19 @@ def ade_m(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> floa
     return float(d.mean() if valid is None else d[valid].mean())
 
 
-def normalize_traj(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
-    """(..., 20, 3) metres/radians -> normalised: dx, dy / scale_m clipped to [-1, 1]; dθ / π."""
-    out = np.array(traj_m, np.float64)
-    out[..., :2] = np.clip(out[..., :2] / scale_m, -1.0, 1.0)
-    out[..., 2] /= np.pi
-    return out
-
-
 def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False,
                    valid: np.ndarray | None = None) -> np.ndarray:
     """Id of the nearest anchor for each trajectory: int16 (N,).
 
     ``traj_m``: (N, 20, 3) in metres/radians; ``anchors_norm``: (K, 20, 3) normalised anchors;
     ``scale_m``: the dataset scale the anchors were normalised with; ``valid``: (N, 20) bool, the
-    waypoints that count (None: all 20). Distance: squared Euclidean over the normalised xy of the
-    counted waypoints (plus dθ/π when ``use_yaw``), computed as a direct difference (no
-    expansion), so ids agree with the anchor stage's nearest assignment when all count; ties go to
-    the lower id."""
+    waypoints that count (None: all 20). The trajectories are normalised with ``scale_m`` and
+    matched by :func:`schemas.trajectory.nearest_anchor`, the anchor stage's own nearest
+    assignment."""
     anchors = np.asarray(anchors_norm, np.float64)
     if anchors.ndim != 3 or anchors.shape[1:] != (HORIZON_WAYPOINTS, 3) or len(anchors) == 0:
         raise ValueError(f"anchors must be (K, {HORIZON_WAYPOINTS}, 3) with K >= 1, got {anchors.shape}")
     if not scale_m > 0:
         raise ValueError(f"scale_m must be positive, got {scale_m}")
-    dims = 3 if use_yaw else 2
     x = normalize_traj(np.asarray(traj_m, np.float64).reshape(-1, HORIZON_WAYPOINTS, 3), scale_m)
-    weight = np.ones(x.shape[:2], bool) if valid is None else np.asarray(valid, bool).reshape(x.shape[:2])
-    # Uncounted waypoints weigh 0 in every anchor's distance (the same 0 for each, so no bias).
-    w = np.repeat(weight, dims, axis=1).astype(np.float64)
-    x, a = x[..., :dims].reshape(len(x), -1), anchors[..., :dims].reshape(len(anchors), -1)
-    out = np.empty(len(x), np.int16)
-    for s in range(0, len(x), _PIECE_ROWS):  # pieces bound the (rows, K, 40) difference block
-        d2 = (x[s:s + _PIECE_ROWS, None, :] - a[None]) ** 2 * w[s:s + _PIECE_ROWS, None, :]
-        out[s:s + _PIECE_ROWS] = d2.sum(axis=2).argmin(axis=1)
-    return out
+    return nearest_normalised(x, anchors, use_yaw, valid).astype(np.int16)

@@ -43,8 +43,10 @@ from pipeline import report_plots as rp
 from pipeline.labels import LabelConfig
 from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
 from schemas.atomic import write_bytes_atomic, write_json_atomic
+from schemas.interventions import GLITCH, TAKEOVER
 from schemas.registry import Registry, packaged_registry, registry_from_document
 from schemas.tables import QUARANTINE_REASONS, TICK_HZ
+from schemas.trajectory import traj_in_metres
 
 REPORT_VERSION = "2"  # 2: the sync and goals section
 FAN_SAMPLES_PER_DATASET = 150
@@ -199,7 +201,7 @@ def anchors_section(ctx: Context) -> Section:
     plots, tables, data, summary = [], [], [], {"present": True, "anchors": k}
     if anchors is not None:
         scales = rd.dataset_scales(ctx.root)
-        in_m = {d: rd.anchors_in_metres(anchors, s) for d, s in scales.items()} or {"normalised units": anchors}
+        in_m = {d: traj_in_metres(anchors, s) for d, s in scales.items()} or {"normalised units": anchors}
         geometry = pl.concat([pl.DataFrame({
             "dataset": d, "anchor_id": np.repeat(np.arange(k), a.shape[1]),
             "waypoint": np.tile(np.arange(1, a.shape[1] + 1), k),
@@ -355,9 +357,9 @@ def interventions_section(ctx: Context) -> Section:
                        tables=tuple(pref_tables), summary={"present": True, "interventions": 0,
                                                            "preferences": pref_summary}, missing=tuple(missing))
     by_robot = rd.interventions_by_robot(ctx.episodes, spans)
-    takeovers = spans.filter(pl.col("kind") == "takeover")
+    takeovers = spans.filter(pl.col("kind") == TAKEOVER)
     summary = {"present": True, "min_takeover_s": min_s, "interventions": takeovers.height,
-               "manual_s": float(takeovers["duration_s"].sum()), "glitches": int((spans["kind"] == "glitch").sum())}
+               "manual_s": float(takeovers["duration_s"].sum()), "glitches": int((spans["kind"] == GLITCH).sum())}
     if logged is not None:
         by_robot = (by_robot.join(rd.logged_by_robot(logged), on=["dataset", "robot_instance"], how="full",
                                   coalesce=True)

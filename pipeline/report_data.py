@@ -38,6 +38,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from schemas.interventions import GLITCH, TAKEOVER, run_kinds
 from schemas.registry import Registry
 from schemas.tables import CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ
 
@@ -369,11 +370,6 @@ def dataset_scales(root: Path) -> dict[str, float]:
             if d.get("scale")}
 
 
-def anchors_in_metres(anchors: np.ndarray, scale_m: float) -> np.ndarray:
-    """(K, 20, 3) normalised anchors -> metres and radians for a dataset of scale ``scale_m``."""
-    return anchors * np.array([scale_m, scale_m, np.pi])
-
-
 def usage_evenness(counts: np.ndarray) -> dict:
     """How evenly K anchors are used: unused anchors, min / max count, max/mean ratio, coefficient
     of variation and normalised entropy (1 = perfectly even)."""
@@ -432,9 +428,10 @@ def quarantine_tables(root: Path) -> tuple[pl.DataFrame, pl.DataFrame] | None:
 
 def intervention_spans(root: Path, episodes: pl.DataFrame, min_takeover_s: float) -> pl.DataFrame | None:
     """Every manual run: episode_id, dataset, robot_instance, start_tick, end_tick (inclusive),
-    duration_s and kind; sorted by episode and start. kind: "takeover" (at least ``min_takeover_s``
-    and after a non-manual tick: a human intervention, as the labels stage counts them), "glitch"
-    (shorter: a control-topic blip) or "manual_at_start" (the episode begins in manual mode).
+    duration_s and kind; sorted by episode and start. kind (:func:`schemas.interventions.run_kinds`,
+    the labels stage's definition): "takeover" (at least ``min_takeover_s`` and after a non-manual
+    tick: a human intervention), "glitch" (shorter: a control-topic blip) or "manual_at_start" (the
+    episode begins in manual mode).
 
     A run's first tick is a manual tick whose previous tick is not manual, its last one a manual
     tick whose next tick is not (anti-joins, so the scan streams); the k-th start and the k-th end
@@ -449,11 +446,9 @@ def intervention_spans(root: Path, episodes: pl.DataFrame, min_takeover_s: float
     starts, ends = (df.sort(keys) for df in pl.collect_all([starts, ends], engine="streaming"))
     spans = pl.DataFrame({"episode_id": starts["episode_id"], "start_tick": starts["tick"],
                           "end_tick": ends["tick"]})
-    n_ticks = pl.col("end_tick") - pl.col("start_tick") + 1
-    spans = spans.with_columns((n_ticks / TICK_HZ).alias("duration_s"), pl.when(pl.col("start_tick") == 0)
-                               .then(pl.lit("manual_at_start"))
-                               .when(n_ticks >= int(np.ceil(min_takeover_s * TICK_HZ))).then(pl.lit("takeover"))
-                               .otherwise(pl.lit("glitch")).alias("kind"))
+    n_ticks = spans["end_tick"] - spans["start_tick"] + 1
+    spans = spans.with_columns((n_ticks / TICK_HZ).alias("duration_s"), pl.Series(
+        "kind", run_kinds(spans["start_tick"].to_numpy(), n_ticks.to_numpy(), min_takeover_s), pl.String))
     meta = episodes.select("episode_id", "dataset", "robot_instance")
     return spans.join(meta, on="episode_id", how="left").select(
         "episode_id", "dataset", "robot_instance", "start_tick", "end_tick", "duration_s", "kind"
@@ -467,12 +462,12 @@ def interventions_by_robot(episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.Da
     logged = episodes.filter(pl.col("has_control_mode"))
     hours = logged.group_by("dataset", "robot_instance").agg(
         pl.len().cast(pl.Int64).alias("episodes"), (pl.col("duration_s").sum() / 3600).alias("hours"))
-    takeover = pl.col("kind") == "takeover"
+    takeover = pl.col("kind") == TAKEOVER
     per = spans.group_by("dataset", "robot_instance").agg(
         takeover.sum().cast(pl.Int64).alias("interventions"),
         pl.col("duration_s").filter(takeover).sum().alias("manual_s"),
         pl.col("duration_s").filter(takeover).mean().alias("mean_duration_s"),
-        (pl.col("kind") == "glitch").sum().cast(pl.Int64).alias("glitches"))
+        (pl.col("kind") == GLITCH).sum().cast(pl.Int64).alias("glitches"))
     out = hours.join(per, on=["dataset", "robot_instance"], how="full", coalesce=True).with_columns(
         pl.col("episodes").fill_null(0), pl.col("hours").fill_null(0.0), pl.col("interventions").fill_null(0),
         pl.col("manual_s").fill_null(0.0), pl.col("glitches").fill_null(0))

@@ -29,10 +29,10 @@ from pipeline.preferences import (
 from pipeline.preferences_interventions import intervention_stats
 from schemas.tables import INTERVENTIONS
 from pipeline.preferences_read import read_log_streams
-from pipeline.preferences_traj import normalize_traj
 from pipeline.sample_data.truth import load_true_poses
 from schemas.registry import load_datasets, load_embodiments
 from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from schemas.trajectory import normalize_traj
 from schemas.validate import validate_parquet
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()

@@ -18,9 +18,9 @@ from schemas.tables import INTERVENTIONS
 from schemas.validate import conform
 from pipeline.preferences import PreferenceConfig
 from pipeline.preferences_traj import (
-    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, normalize_traj, plan_covers,
-    plan_trajectory,
+    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
+from schemas.trajectory import normalize_traj
 
 PERIOD_NS = 100_000_000  # the fleet's control topic runs at 10 Hz
 T0 = 1_780_000_000_000_000_000
