@@ -22,7 +22,7 @@ from pipeline.sample_data.render import Renderer
 from pipeline.sample_data.scene import Scene, make_scene
 from pipeline.video.bench import naive_rectification
 from pipeline.video.camera import CameraMount, camera_from_dict
-from pipeline.video.undistort import build_plan, choose_halvings, local_scale_px, source_pixels, yuv_to_bgr_matrix
+from pipeline.video.undistort import build_plan, local_scale_px, mip_levels, source_pixels, yuv_to_bgr_matrix
 from pipeline.video.view import TargetView, default_view
 
 JOINT_M = 0.10  # wide joints: a clear, symmetric dark line to locate to a fraction of a pixel
@@ -243,14 +243,15 @@ def test_known_3d_points_land_where_the_target_view_predicts(rigs, name: str, la
     assert np.median(errors) < 0.2, errors  # no half-pixel convention slip hides under the 1 px bound
 
 
-def test_fisheye_pre_reduction_is_chosen_from_the_map(rigs):
+def test_fisheye_pre_filter_levels_are_chosen_from_the_map(rigs):
     rig = rigs["fisheye"]
     uv, valid = source_pixels(rig.camera, rig.mount, rig.view)
-    scale = local_scale_px(uv, valid)
-    assert 2 <= np.median(scale) < 8 and choose_halvings(scale) >= 1
+    scale, levels = local_scale_px(uv, valid), mip_levels(uv, valid)[valid]
+    assert 2 <= np.median(scale) < 8 and levels.max() >= 1
+    assert np.corrcoef(scale, levels)[0, 1] > 0.5  # coarser levels where the map compresses more
     small = rig.camera.scaled(1 / 6)
     uv, valid = source_pixels(small, rig.mount, rig.view)
-    assert choose_halvings(local_scale_px(uv, valid)) == 0
+    assert mip_levels(uv, valid)[valid].max() == 0
 
 
 def test_one_pass_matches_full_size_undistort_then_resize(rigs):

@@ -12,7 +12,14 @@ single-threaded, as the video stage):
   -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA to 352x128 -> JPEG;
 - ``naive_cached_maps_fps``: the same with the maps built once (a stronger baseline, reported too);
 - ``stage_fps``: the whole ``undistort_log`` (read the MCAP, decode, remap, JPEG, write Parquet);
-- ``psnr_db``: ours against the naive output, BGR before JPEG, over every frame.
+- ``psnr_db``: ours against the supersampled oracle, BGR before JPEG, over every frame: each of the
+  decoder's Y, U, V planes remapped exactly (float maps from the same camera model, bilinear) at
+  ``ORACLE_SUPERSAMPLING`` x the output size from the full plane, area-averaged down (INTER_AREA),
+  then the same colour matrix; so it measures the resampling filter alone;
+- ``psnr_synthetic_db``: the same oracle comparison on one high-detail image (seeded 1/f noise,
+  :func:`fractal_noise`, mono) through the clip's calibration and view: the rendered clip is smoother
+  than camera footage, so this one shows aliasing the clip may not;
+- ``psnr_vs_naive_db``: ours against the naive output, BGR before JPEG, over every frame.
 
 Timing on a possibly shared machine: per GOP (a block that decodes on its own) the methods take
 turns, several times, and each keeps its fastest turn; the clip's time is the sum over GOPs.
@@ -42,17 +49,18 @@ from pipeline.atomic import write_json_atomic
 from pipeline.ingest.stage import SourceRef, ingest_log
 from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from pipeline.video.calibration import Calibration, load_calibration
-from pipeline.video.camera import CameraMount
+from pipeline.video.camera import CameraModel, CameraMount
 from pipeline.logs import open_log
 from pipeline.video.codec import open_decoder, plane_view
 from pipeline.video.stage import undistort_log
-from pipeline.video.undistort import MapCache, RemapPlan, yuv_to_bgr_matrix
+from pipeline.video.undistort import MapCache, RemapPlan, build_plan, source_pixels, supersampled, yuv_to_bgr_matrix
 from pipeline.video.view import TargetView, default_view
 from schemas.registry import load_datasets, load_embodiments
 
 WIDTH, HEIGHT = 1920, 1080
 JPEG_QUALITY = 90
 VIDEO_TOPIC = "/camera/front/h264"
+ORACLE_SUPERSAMPLING = 4  # oracle samples per output pixel and axis
 
 
 def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str]:
@@ -163,6 +171,60 @@ def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
+def oracle_maps(camera: CameraModel, mount: CameraMount | None, view: TargetView, plane_scale: int = 1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 (map_x, map_y) for cv2.remap at ORACLE_SUPERSAMPLING x the view's size: where each
+    sub-pixel centre looks in a plane of 1 / ``plane_scale`` the frame's resolution (2: 4:2:0 chroma,
+    sited as the remap plan sites it); rays that miss the lens or the image map outside the plane."""
+    uv, valid = source_pixels(camera, mount, supersampled(view, ORACLE_SUPERSAMPLING))
+    uv = (uv + 0.5) / plane_scale - 0.5
+    return tuple(np.where(valid, uv[..., i], -64.0).astype(np.float32) for i in (0, 1))
+
+
+def oracle_view(plane: np.ndarray, maps: tuple[np.ndarray, np.ndarray], view: TargetView,
+                fill: float | tuple[float, ...]) -> np.ndarray:
+    """The reference resampling of ``plane`` into ``view``: bilinear from the whole plane at the
+    supersampled ``maps`` (:func:`oracle_maps`), then each ORACLE_SUPERSAMPLING^2 block averaged."""
+    fine = cv2.remap(plane, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+    return cv2.resize(fine, (view.width_px, view.height_px), interpolation=cv2.INTER_AREA)
+
+
+def yuv420_oracle(camera: CameraModel, mount: CameraMount | None, view: TargetView) -> Callable:
+    """frame -> the oracle's BGR view of a decoded yuv420 frame (planes resampled as
+    :func:`oracle_view`, then the colour matrix ours uses)."""
+    luma, chroma = oracle_maps(camera, mount, view), oracle_maps(camera, mount, view, plane_scale=2)
+    matrix = yuv_to_bgr_matrix()
+
+    def oracle(frame):
+        y, u, v = (plane_view(p) for p in frame.planes[:3])
+        yuv = cv2.merge([oracle_view(y, luma, view, 16.0), oracle_view(u, chroma, view, 128.0),
+                         oracle_view(v, chroma, view, 128.0)])
+        return cv2.transform(yuv, matrix)
+
+    return oracle
+
+
+def fractal_noise(width: int, height: int, seed: int = 0, beta: float = 1.0, contrast: float = 40.0) -> np.ndarray:
+    """(height, width) uint8 seeded 1/f**beta noise (amplitude spectrum; beta = 1 is as detailed as
+    natural images at every scale, up to the pixel's Nyquist limit): mean 128, standard deviation
+    ``contrast`` before clipping to 0..255. Periodic, so it has no edge discontinuity."""
+    rng = np.random.default_rng(seed)
+    freq = np.hypot(np.fft.rfftfreq(width)[None, :], np.fft.fftfreq(height)[:, None])
+    freq[0, 0] = 1.0
+    spectrum = (rng.standard_normal(freq.shape) + 1j * rng.standard_normal(freq.shape)) / freq ** beta
+    spectrum[0, 0] = 0.0
+    field = np.fft.irfft2(spectrum, s=(height, width))
+    return np.clip(np.rint(128 + contrast * field / field.std()), 0, 255).astype(np.uint8)
+
+
+def psnr_synthetic_db(calibration: Calibration, view: TargetView) -> float:
+    """PSNR of ours against the oracle on :func:`fractal_noise` at the bench's frame size, mono."""
+    image = fractal_noise(WIDTH, HEIGHT)
+    ours = build_plan(calibration.camera, calibration.mount, view, (WIDTH, HEIGHT), "gray").apply_gray(image)
+    oracle = oracle_view(image, oracle_maps(calibration.camera, calibration.mount, view), view, 0)
+    return float(cv2.PSNR(ours[..., 0], oracle))
+
+
 def _stage_fps(log_dir: Path, calibration_path: Path, robot: str, view: TargetView, out: Path) -> float:
     """Frames per second of the whole video stage on the clip (ingest first, untimed)."""
     datasets = load_datasets()
@@ -206,7 +268,9 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
                     wall[name] += best[name][0]
                     cpu[name] += best[name][1]
                     bar.update(1)
-        quality = psnr_db(packets, methods["ours"], methods["naive"])
+        quality = psnr_db(packets, methods["ours"], yuv420_oracle(calibration.camera, calibration.mount, view))
+        quality_vs_naive = psnr_db(packets, methods["ours"], methods["naive"])
+        quality_synthetic = psnr_synthetic_db(calibration, view)
         stage = _stage_fps(log_dir, calibration_path, robot, view, out)
     n = len(packets)
     fps = {name: n / t for name, t in wall.items()}
@@ -217,13 +281,16 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
         "ours_vs_decode": round(fps["ours"] / fps["decode"], 3),
         "ours_vs_naive": round(fps["ours"] / fps["naive"], 3),
         "ours_vs_naive_cached_maps": round(fps["ours"] / fps["naive_cached_maps"], 3),
-        "psnr_db": round(quality, 2),
+        "psnr_db": round(quality, 2), "psnr_synthetic_db": round(quality_synthetic, 2),
+        "psnr_vs_naive_db": round(quality_vs_naive, 2),
         "cpu_ms_per_frame": {name: round(t / n * 1e3, 2) for name, t in cpu.items()},
         "cpu_ours_vs_decode": round(cpu["decode"] / cpu["ours"], 3),
         "cpu_ours_vs_naive": round(cpu["naive"] / cpu["ours"], 3),
         "frames": len(packets), "source_size": [WIDTH, HEIGHT], "output_size": [view.width_px, view.height_px],
         "view": dataclasses.asdict(view), "view_id": view.view_id,
-        "pre_reduce": {"luma_halvings": plan.planes[0].halvings, "luma_crop_xywh": list(plan.planes[0].crop)},
+        "pre_filter": {"luma_levels": plan.planes[0].levels, "chroma_levels": plan.planes[1].levels,
+                       "luma_samples_per_px": plan.planes[0].supersampling ** 2,
+                       "luma_crop_xywh": list(plan.planes[0].crop)},
         "plan_build_ms": round(plan_ms, 1), "gops": len(blocks), "repeats": repeats,
         "naive_repeats": naive_repeats, "cpu_count": os.cpu_count(),
         "opencv_threads": cv2.getNumThreads(),
@@ -240,7 +307,11 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
             "naive_cached_maps": "as naive with the CV_16SC2 maps built once",
             "stage": "undistort_log end to end: MCAP read, decode, remap, JPEG, Parquet write; one run, "
                      "not repeated: indicative only",
-            "psnr": "ours vs naive, BGR before JPEG, every frame, all pixels",
+            "psnr": f"psnr_db: ours vs the oracle (each Y/U/V plane remapped exactly, bilinear, at "
+                    f"{ORACLE_SUPERSAMPLING}x the output size from the full plane, INTER_AREA down by "
+                    f"{ORACLE_SUPERSAMPLING}, same colour matrix), BGR before JPEG, every frame, all pixels; "
+                    "psnr_synthetic_db: the same on seeded 1/f noise at the clip's size (mono, contrast 40); "
+                    "psnr_vs_naive_db: ours vs naive (its own BGR conversion, then a full-size remap, INTER_AREA)",
         },
     }
 

@@ -48,7 +48,7 @@ from schemas.registry import DatasetDef
 from schemas.validate import conform, schema_for
 
 STAGE = "video"
-STAGE_VERSION = "1"
+STAGE_VERSION = "2"  # 2: per-sample pyramid levels and 2x2 supersampling (issue #16): every frame changes
 ROW_GROUP_ROWS = 256
 
 

@@ -4,16 +4,30 @@ A :class:`RemapPlan` is built once per (calibration, view, frame size, pixel lay
 every frame. Per source plane it does:
 
 1. crop to the rectangle the view reads (the forward lens of a dual fisheye, say);
-2. ``halvings`` exact 2x2 box reductions (``cv2.resize`` INTER_AREA, which has a fast path for
-   exact halvings): the anti-aliasing. The count is chosen from the map's own local scale so that
-   the remap then steps about one reduced pixel per output pixel where most of the view lies;
-3. one bilinear ``cv2.remap`` with a fixed-point map (``cv2.convertMaps`` CV_16SC2, 1/32 px) into the
-   output size.
+2. build a pyramid of exact 2x2 box reductions of the crop (``cv2.resize`` INTER_AREA, which has a
+   fast path for exact halvings; the crop is aligned so that every level is one), laid out in one
+   atlas image with border-value gaps between the levels;
+3. one bilinear ``cv2.remap`` from the atlas at ``SUPERSAMPLING`` x the output size in each axis,
+   with float32 maps (OpenCV 5's vectorised path for them measured faster than CV_16SC2 maps): each
+   sample reads the pyramid level that matches its own footprint in the source, chosen per sample
+   from the map's local Jacobian (:func:`mip_levels`; mip-mapping), so the pre-filter follows the
+   local scale across the view (a 120-degree view of a fisheye spans 1 to 6 source pixels per
+   output pixel);
+4. a box reduction (INTER_AREA) of each SUPERSAMPLING x SUPERSAMPLING block to one output pixel, so
+   every output pixel integrates its whole footprint (one sample per pixel from the nearest level
+   alone stays 5 to 10 dB further from the reference on 1/f noise).
+
+The reference it approximates is the exact map at 4x the output size, bilinear from the
+full-resolution plane, area-averaged down by 4 (``fleetdata bench video`` reports the PSNR against it).
 
 Layouts: ``yuv420`` (decoder output: full-resolution Y, half-resolution U and V, each plane remapped
 straight to the output size, then one colour-matrix transform to BGR), ``bgr`` (decoded JPEG / PNG /
-raw colour) and ``gray`` (mono8, replicated to BGR). Output: (view.height_px, view.width_px, 3) uint8
-BGR; output pixels whose ray misses the lens or the image are black.
+raw colour) and ``gray`` (mono8, replicated to BGR). Chroma gets pyramid levels chosen from its own
+(half-resolution) map but one sample per output pixel: the 4:2:0 JPEG output stores chroma as the
+mean of each 2x2 block of output pixels, which is that supersampling box; supersampling U and V
+as well cost about 1 ms more per frame (+7 % over decoding) for 0.1 to 0.2 dB on the benchmark clip.
+Output: (view.height_px, view.width_px, 3) uint8 BGR; output pixels whose ray misses the lens or the
+image are black. The same plan and input give byte-identical output.
 
 Geometry: the ray of view pixel (u, v) in the view's optical frame goes to the robot base frame
 (``TargetView.R_base_optical``) and into the physical camera's optical frame (``CameraMount``; no
@@ -27,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -38,7 +52,9 @@ from pipeline.video.view import TargetView
 
 LAYOUTS = ("yuv420", "bgr", "gray")
 _OUTSIDE = -64.0  # map coordinate for rays that miss the source: far enough out for BORDER_CONSTANT
-_MAX_HALVINGS = 6
+_MAX_LEVEL = 6  # pyramid halvings at most (64 source pixels per sample)
+_ATLAS_GAP_PX = 2  # border-value pixels between atlas levels: a bilinear read never mixes two levels
+SUPERSAMPLING = 2  # samples per output pixel and axis for luma / single-plane layouts
 
 
 def source_pixels(camera: CameraModel, mount: CameraMount | None, view: TargetView
@@ -54,28 +70,52 @@ def source_pixels(camera: CameraModel, mount: CameraMount | None, view: TargetVi
     return uv.reshape(*shape, 2), valid.reshape(shape)
 
 
+def _derivative(a: np.ndarray, axis: int) -> np.ndarray:
+    """Central difference along ``axis`` (per grid step), one-sided where a neighbour is NaN, NaN where
+    both are."""
+    fwd = np.diff(a, axis=axis, append=np.nan)
+    bwd = np.diff(a, axis=axis, prepend=np.nan)
+    return np.where(np.isnan(fwd), bwd, np.where(np.isnan(bwd), fwd, (fwd + bwd) / 2))
+
+
+def _jacobian(src_uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(du/dx, du/dy, dv/dx, dv/dy) of the map per grid step, (H, W) each, from valid neighbours only
+    (rays that miss the lens hold meaningless coordinates); NaN where no neighbour is valid."""
+    u = np.where(valid, src_uv[..., 0], np.nan)
+    v = np.where(valid, src_uv[..., 1], np.nan)
+    return _derivative(u, 1), _derivative(u, 0), _derivative(v, 1), _derivative(v, 0)
+
+
 def local_scale_px(src_uv: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Source pixels per output pixel at each valid output pixel: sqrt(|det J|) of the map (1D array)."""
-    du_dx, du_dy = np.gradient(src_uv[..., 0], axis=(1, 0))
-    dv_dx, dv_dy = np.gradient(src_uv[..., 1], axis=(1, 0))
+    du_dx, du_dy, dv_dx, dv_dy = _jacobian(src_uv, valid)
     det = np.abs(du_dx * dv_dy - du_dy * dv_dx)
     ok = valid & np.isfinite(det)
     return np.sqrt(det[ok])
 
 
-def choose_halvings(scale_px: np.ndarray) -> int:
-    """Power-of-two pre-reduction: the largest n with 2**n <= the median local scale (so the bilinear
-    remap steps 1..2 reduced pixels per output pixel over most of the view)."""
-    if scale_px.size == 0:
-        return 0
-    return int(np.clip(math.floor(math.log2(max(float(np.median(scale_px)), 1.0))), 0, _MAX_HALVINGS))
+def mip_levels(src_uv: np.ndarray, valid: np.ndarray, max_level: int = _MAX_LEVEL) -> np.ndarray:
+    """Pyramid level (0 = full resolution, n = n exact halvings) each sample reads, (H, W) int.
+
+    The filter a sample should have: its footprint, a box of one grid step mapped by the map's
+    Jacobian J (covariance J J^T / 12), smoothed by the bilinear tent of one source pixel (1/6 on
+    average): C = J J^T / 12 + I / 6. Bilinear reads of level k filter with about 4**k / 4 per axis
+    (box 4**k / 12 plus tent 4**k / 6), so the level is the nearest integer to
+    log4(4 * trace(C) / 2) = log2(|J|_F**2 / 6 + 2 / 3) / 2 (at a scale of s source pixels per step:
+    level 0 up to s = 2, level 1 up to s = 4.7). The trace, not the largest eigenvalue: it measured
+    closest to the supersampled oracle on wide fisheye views of 1/f noise.
+    """
+    du_dx, du_dy, dv_dx, dv_dy = _jacobian(src_uv, valid)
+    frobenius_sq = du_dx ** 2 + du_dy ** 2 + dv_dx ** 2 + dv_dy ** 2
+    level = np.floor(0.5 * np.log2(np.nan_to_num(frobenius_sq, nan=0.0) / 6 + 2 / 3) + 0.5)
+    return np.clip(level, 0, max_level).astype(np.int64)
 
 
 def _aligned_span(lo: float, hi: float, size: int, step: int) -> tuple[int, int]:
     """[start, start + length) covering [lo, hi] inside [0, size), start and length multiples of step.
 
     When size is not a multiple of step, its last size % step pixels are never read: rays landing
-    there (under one reduced pixel from the image edge) get the border value."""
+    there (under one coarsest-level pixel from the image edge) get the border value."""
     usable = (size // step) * step
     start = max(0, math.floor(lo / step) * step)
     end = min(usable, math.ceil(hi / step) * step)
@@ -84,35 +124,74 @@ def _aligned_span(lo: float, hi: float, size: int, step: int) -> tuple[int, int]
     return start, end - start
 
 
+def _atlas_layout(width: int, height: int, levels: int) -> tuple[tuple[int, int], tuple[tuple[int, int], ...]]:
+    """Where the pyramid of a (width, height) crop with ``levels`` halvings lies in one image: level 0
+    at the top left, levels 1.. stacked in a column to its right, _ATLAS_GAP_PX apart.
+    Returns ((atlas width, atlas height), ((x, y) of each level's top-left corner, level 0 first))."""
+    if levels == 0:
+        return (width, height), ((0, 0),)
+    x = width + _ATLAS_GAP_PX
+    origins, y = [(0, 0)], 0
+    for k in range(1, levels + 1):
+        origins.append((x, y))
+        y += (height >> k) + _ATLAS_GAP_PX
+    return (x + (width >> 1), max(height, y - _ATLAS_GAP_PX)), tuple(origins)
+
+
 @dataclass(frozen=True, eq=False)
 class PlaneMap:
-    """Crop (x, y, w, h) in this plane's pixels, ``halvings`` 2x2 box reductions, then a fixed-point remap."""
+    """Crop (x, y, w, h) in this plane's pixels, a pyramid of ``levels`` 2x2 box reductions laid out in
+    one atlas image, one bilinear remap from the atlas at ``supersampling`` x the output size, then
+    a box reduction by ``supersampling`` to the output size."""
 
     crop: tuple[int, int, int, int]
-    halvings: int
-    map_xy: np.ndarray  # (H_out, W_out, 2) int16, cv2.convertMaps CV_16SC2 part 1
-    map_frac: np.ndarray  # (H_out, W_out) uint16, part 2 (interpolation table index)
+    levels: int
+    atlas_size: tuple[int, int]  # (w, h)
+    origins: tuple[tuple[int, int], ...]  # (x, y) of level k in the atlas, k = 0..levels
+    supersampling: int
+    map_x: np.ndarray  # (S H_out, S W_out) float32 atlas column of each sample
+    map_y: np.ndarray  # (S H_out, S W_out) float32 atlas row of each sample
+
+    def atlas(self, plane: np.ndarray, fill: float | tuple[float, ...]) -> np.ndarray:
+        """The cropped plane and its exact halvings (cv2.resize INTER_AREA fast path) in one image,
+        ``fill`` between the levels; the crop itself (a view, no copy) when there is one level."""
+        x0, y0, w, h = self.crop
+        crop = plane[y0:y0 + h, x0:x0 + w]
+        if self.levels == 0:
+            return crop
+        width, height = self.atlas_size
+        atlas = np.empty((height, width) + plane.shape[2:], np.uint8)
+        atlas[:h, :w] = crop
+        atlas[h:, :w] = fill  # (only when the column of coarser levels is the taller)
+        atlas[:, w:] = fill  # the gaps around the coarser levels; they are written over next
+        previous = atlas[:h, :w]
+        for k, (x, y) in enumerate(self.origins[1:], start=1):
+            level = atlas[y:y + (h >> k), x:x + (w >> k)]
+            cv2.resize(previous, (w >> k, h >> k), dst=level, interpolation=cv2.INTER_AREA)
+            previous = level
+        return atlas
 
     def apply(self, plane: np.ndarray, fill: float | tuple[float, ...]) -> np.ndarray:
         """(H, W[, C]) uint8 source plane -> (H_out, W_out[, C]) uint8."""
-        x0, y0, w, h = self.crop
-        img = plane[y0:y0 + h, x0:x0 + w]
-        for _ in range(self.halvings):
-            img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        return cv2.remap(img, self.map_xy, self.map_frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=fill)
+        out = cv2.remap(self.atlas(plane, fill), self.map_x, self.map_y, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+        if self.supersampling == 1:
+            return out
+        size = (out.shape[1] // self.supersampling, out.shape[0] // self.supersampling)
+        return cv2.resize(out, size, interpolation=cv2.INTER_AREA)
 
 
-def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int], halvings: int | None = None
+def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int], supersampling: int = 1
               ) -> PlaneMap:
-    """Build the PlaneMap for one source plane of ``plane_size`` (w, h) from per-output-pixel source
-    coordinates in that plane's pixels (pixel centres at integers)."""
+    """Build the PlaneMap for one source plane of ``plane_size`` (w, h) from the source coordinates, in
+    that plane's pixels (pixel centres at integers), of a grid ``supersampling`` x finer than the
+    output in each axis ((S H_out, S W_out, 2), the centres of the S x S sub-pixels of each output pixel)."""
     width, height = plane_size
-    if halvings is None:
-        halvings = choose_halvings(local_scale_px(src_uv, valid))
-    halvings = min(halvings, max(0, int(math.log2(max(1, min(width, height) // 2)))))
-    step = 2 ** halvings
-    pad = step + 1.0  # bilinear support plus one reduced pixel
+    max_level = min(_MAX_LEVEL, max(0, int(math.log2(max(1, min(width, height) // 2)))))
+    level = mip_levels(src_uv, valid, max_level)
+    levels = int(level[valid].max()) if valid.any() else 0
+    step = 2 ** levels
+    pad = step + 1.0  # bilinear support plus one coarsest-level pixel
     if valid.any():
         u, v = src_uv[..., 0][valid], src_uv[..., 1][valid]
         x0, w = _aligned_span(float(u.min()) - pad, float(u.max()) + pad, width, step)
@@ -120,11 +199,18 @@ def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int]
     else:
         x0, w = _aligned_span(0, width, width, step)
         y0, h = _aligned_span(0, height, height, step)
-    # Exact halvings map a pixel centre u to (u + 0.5) / 2 - 0.5; n of them to (u + 0.5) / 2**n - 0.5.
-    mx = np.where(valid, (src_uv[..., 0] - x0 + 0.5) / step - 0.5, _OUTSIDE).astype(np.float32)
-    my = np.where(valid, (src_uv[..., 1] - y0 + 0.5) / step - 0.5, _OUTSIDE).astype(np.float32)
-    map_xy, map_frac = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-    return PlaneMap((x0, y0, w, h), halvings, map_xy, map_frac)
+    atlas_size, origins = _atlas_layout(w, h, levels)
+    # Exact halvings map a pixel centre u to (u + 0.5) / 2 - 0.5; k of them to (u + 0.5) / 2**k - 0.5.
+    scale = 2.0 ** level
+    lx = (src_uv[..., 0] - x0 + 0.5) / scale - 0.5
+    ly = (src_uv[..., 1] - y0 + 0.5) / scale - 0.5
+    # A bilinear read at [-1, n] touches only the level and the fill around it; past that it would
+    # reach the next level (rays in the last pixels of an image edge that the aligned crop drops).
+    inside = valid & (lx >= -1) & (lx <= (w / scale)) & (ly >= -1) & (ly <= (h / scale))
+    ox, oy = (np.array(c, np.float64)[level] for c in zip(*origins))
+    map_x = np.where(inside, ox + lx, _OUTSIDE).astype(np.float32)
+    map_y = np.where(inside, oy + ly, _OUTSIDE).astype(np.float32)
+    return PlaneMap((x0, y0, w, h), levels, atlas_size, origins, supersampling, map_x, map_y)
 
 
 def yuv_to_bgr_matrix(colorspace: int = 2, color_range: int = 0) -> np.ndarray:
@@ -185,19 +271,24 @@ def camera_for_frame(camera: CameraModel, frame_size: tuple[int, int]) -> Camera
     return scaled
 
 
+def supersampled(view: TargetView, factor: int) -> TargetView:
+    """``view`` with ``factor`` x the pixels per axis: its pixel centres are those of the factor x factor
+    sub-pixels of each ``view`` pixel (the box reduction by ``factor`` maps them back)."""
+    return replace(view, width_px=view.width_px * factor, height_px=view.height_px * factor)
+
+
 def build_plan(camera: CameraModel, mount: CameraMount | None, view: TargetView, frame_size: tuple[int, int],
-               layout: str, halvings: int | None = None) -> RemapPlan:
-    """Plan the remap of ``layout`` frames of ``frame_size`` (w, h) into ``view`` (see module docstring).
-    ``halvings`` overrides the luma pre-reduction (chroma, at half resolution, uses one fewer)."""
+               layout: str) -> RemapPlan:
+    """Plan the remap of ``layout`` frames of ``frame_size`` (w, h) into ``view`` (see module docstring)."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; known: {LAYOUTS}")
-    uv, valid = source_pixels(camera_for_frame(camera, frame_size), mount, view)
+    camera = camera_for_frame(camera, frame_size)
     w, h = frame_size
-    main = plane_map(uv, valid, (w, h), halvings)
+    main = plane_map(*source_pixels(camera, mount, supersampled(view, SUPERSAMPLING)), (w, h), SUPERSAMPLING)
     if layout != "yuv420":
         return RemapPlan(layout, (w, h), view, (main,))
-    chroma_uv = (uv + 0.5) / 2 - 0.5
-    chroma = plane_map(chroma_uv, valid, ((w + 1) // 2, (h + 1) // 2), max(0, main.halvings - 1))
+    uv, valid = source_pixels(camera, mount, view)
+    chroma = plane_map((uv + 0.5) / 2 - 0.5, valid, ((w + 1) // 2, (h + 1) // 2))
     return RemapPlan(layout, (w, h), view, (main, chroma))
 
 
@@ -205,7 +296,8 @@ class MapCache:
     """Remap plans by (calibration hash, view id, frame size, layout), least recently used evicted.
 
     Explicit and owned by the caller (one per worker process, say): no global state. Building a plan
-    costs a few milliseconds; applying it is the per-frame work.
+    costs about 0.1 s for a 1080p fisheye (rays of the supersampled grid); applying it is the
+    per-frame work.
     """
 
     def __init__(self, max_entries: int = 64):
