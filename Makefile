@@ -47,7 +47,7 @@ stats: $(STAMP) ## (re)write the statistics report BUILD/report/index.html
 	$(FD) report $(BUILD)
 
 train-smoke: $(STAMP) ## a few hundred steps of a tiny model fed from BUILD's shards; reports data-wait share
-	$(PY) -m loaders.examples.train_tiny --build $(BUILD) --steps 200
+	$(PY) examples/train_tiny.py --build $(BUILD) --steps 200
 
 validate: $(STAMP) ## re-check BUILD against its manifest and the schemas
 	$(FD) validate $(BUILD)

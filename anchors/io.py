@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from schemas.atomic import write_bytes_atomic
-from schemas.trajectory import traj_in_metres
+from fleetdata.schemas.atomic import write_bytes_atomic
+from fleetdata.schemas.trajectory import traj_in_metres
 
 from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation

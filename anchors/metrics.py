@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.trajectory import nearest_anchor
+from fleetdata.schemas.trajectory import nearest_anchor
 
 from .blocks import DaskBlocks, NumpyBlocks, label_dtype
 from .validate import check_trajectory_shape

@@ -16,12 +16,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from anchors.io import FORMAT_VERSION as ANCHORS_VERSION
-from dags import stages as st
-from dags.tasks import Task, TaskResult
-from pipeline.ingest.stage import SourceRef
-from pipeline.report import REPORT_VERSION
-from schemas.registry import Registry
+from fleetdata.anchors.io import FORMAT_VERSION as ANCHORS_VERSION
+from fleetdata.dags import stages as st
+from fleetdata.dags.tasks import Task, TaskResult
+from fleetdata.pipeline.ingest.stage import SourceRef
+from fleetdata.pipeline.report.stage import REPORT_VERSION
+from fleetdata.schemas.registry import Registry
 
 # The episodes and quarantine merges (dags.stages) concatenate tables as they are: bump when
 # what they write for the same inputs changes.

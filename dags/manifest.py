@@ -13,13 +13,13 @@ import json
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from dags.graph import STAGES
-from dags.lock import LOCK_NAME
-from dags.tasks import MARKER_DIR, Task, TaskResult
-from pipeline.digest import file_sha256
-from schemas.atomic import write_json_atomic
-from schemas.tables import SCHEMA_VERSION, TABLES
-from schemas.validate import SchemaError, validate_parquet
+from fleetdata.dags.graph import STAGES
+from fleetdata.dags.lock import LOCK_NAME
+from fleetdata.dags.tasks import MARKER_DIR, Task, TaskResult
+from fleetdata.pipeline.digest import file_sha256
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
+from fleetdata.schemas.validate import SchemaError, validate_parquet
 
 
 def code_version() -> str:

@@ -20,12 +20,12 @@ import dask
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
-from dags.graph import PRODUCTS, STAGES, GraphBuilder
-from dags.lock import BuildLock
-from dags.manifest import prune_stale, write_manifest
-from dags.spec import load_spec, resolve_sources
-from dags.stages import source_fingerprint
-from dags.tasks import TaskResult, execute
+from fleetdata.dags.graph import PRODUCTS, STAGES, GraphBuilder
+from fleetdata.dags.lock import BuildLock
+from fleetdata.dags.manifest import prune_stale, write_manifest
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.dags.stages import source_fingerprint
+from fleetdata.dags.tasks import TaskResult, execute
 
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.ingest.stage import SourceRef
-from pipeline.problems import printable
-from schemas.registry import Registry, RegistryError, build_registry
+from fleetdata.pipeline.ingest.stage import SourceRef
+from fleetdata.pipeline.problems import printable
+from fleetdata.schemas.registry import Registry, RegistryError, build_registry
 
 
 class SpecError(ValueError):

@@ -19,29 +19,29 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from anchors.io import trajectory_hash, write_anchors
-from anchors.kmeans import DEFAULT_K, fit_constrained_kmeans
-from anchors.metrics import evaluate_anchors
-from dags.tasks import Artefact, TaskOutput, TaskResult
-from pipeline.ingest.run import merge_tables
-from pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
-from pipeline.digest import tree_sha256
-from pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log
-from pipeline.labels import LABELS_VERSION, LabelConfig, label_episode
-from pipeline.normalize import (
+from fleetdata.anchors.io import trajectory_hash, write_anchors
+from fleetdata.anchors.kmeans import DEFAULT_K, fit_constrained_kmeans
+from fleetdata.anchors.metrics import evaluate_anchors
+from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
+from fleetdata.pipeline.ingest.run import merge_tables
+from fleetdata.pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
+from fleetdata.pipeline.digest import tree_sha256
+from fleetdata.pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log
+from fleetdata.pipeline.labels import LABELS_VERSION, LabelConfig, label_episode
+from fleetdata.pipeline.normalize import (
     NORMALIZE_VERSION, compute_scales, merge_stats, normalize_samples, partial_from_json, partial_to_json,
     read_normalization_json, write_normalization_json, write_samples,
 )
-from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.preferences import PREFERENCES_VERSION, PreferenceConfig, extract_preferences, write_preferences
-from pipeline.report import build_report
-from pipeline.shards import SHARDS_VERSION, write_shards
-from pipeline.timeline import TimelineConfig
-from pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
-from pipeline.video.stage import undistort_log
-from pipeline.video.undistort import MapCache
-from schemas.atomic import write_json_atomic, write_parquet_atomic
-from schemas.registry import Registry
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.pipeline.preferences.stage import PREFERENCES_VERSION, PreferenceConfig, extract_preferences, write_preferences
+from fleetdata.pipeline.report.stage import build_report
+from fleetdata.pipeline.shards.stage import SHARDS_VERSION, write_shards
+from fleetdata.pipeline.ingest.timeline import TimelineConfig
+from fleetdata.pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
+from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.pipeline.video.undistort import MapCache
+from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.schemas.registry import Registry
 
 def source_slug(ref: SourceRef) -> str:
     return hashlib.sha256(f"{ref.dataset}\0{ref.source}".encode()).hexdigest()[:16]

@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.digest import file_sha256
-from schemas.atomic import write_json_atomic
+from fleetdata.pipeline.digest import file_sha256
+from fleetdata.schemas.atomic import write_json_atomic
 
 MARKER_DIR = ".tasks"
 

@@ -1,4 +1,4 @@
-"""PyTorch datasets over the shards written by :mod:`pipeline.shards`.
+"""PyTorch datasets over the shards written by :mod:`pipeline.shards.stage`.
 
 - :class:`ShardStream` (``IterableDataset``): shuffled, worker- and rank-partitioned, mixable,
   resumable stream of samples (:mod:`loaders.plan` fixes every order from seed and epoch).
@@ -9,12 +9,12 @@
 - :class:`ChunkSamples` (map-style): samples in index order, for evaluation.
 """
 
-from loaders.config import MixConfig, StreamConfig
-from loaders.index import ChunkIndex, ShardIndexError, load_index
-from loaders.mapstyle import ChunkSamples
-from loaders.read import ShardReadError
-from loaders.resume import ResumableLoader
-from loaders.stream import ShardStream
+from fleetdata.loaders.config import MixConfig, StreamConfig
+from fleetdata.loaders.index import ChunkIndex, ShardIndexError, load_index
+from fleetdata.loaders.mapstyle import ChunkSamples
+from fleetdata.loaders.read import ShardReadError
+from fleetdata.loaders.resume import ResumableLoader
+from fleetdata.loaders.stream import ShardStream
 
 __all__ = ["ChunkIndex", "ChunkSamples", "MixConfig", "ResumableLoader", "ShardIndexError", "ShardReadError",
            "ShardStream", "StreamConfig", "load_index"]

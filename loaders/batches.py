@@ -28,10 +28,10 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from loaders.packed import FrameBuffers, pack_fields, unpack_labels
-from loaders.read import channels_first, context_window
-from loaders.stream import ShardStream, Step
-from schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.loaders.packed import FrameBuffers, pack_fields, unpack_labels
+from fleetdata.loaders.read import channels_first, context_window
+from fleetdata.loaders.stream import ShardStream, Step
+from fleetdata.schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 MAX_BATCH_BUFFERS = 8  # per worker: prefetched batches, the one being filled and those the loop holds
 

@@ -3,7 +3,7 @@
 A *source* is a local path or fsspec URL of either a ``<format>/<split>/`` folder (it holds
 ``index.json``) or a build folder holding ``parquet/<split>/`` and/or ``wds/<split>/``
 (``fmt=None`` prefers ``wds``). :func:`load_index` reads each source's ``index.json`` (written by
-:mod:`pipeline.shards`) into flat per-chunk arrays; chunk ``i`` of the result is
+:mod:`pipeline.shards.stage`) into flat per-chunk arrays; chunk ``i`` of the result is
 ``(shard[i], pos[i])``: position ``pos`` in shard ``shards[shard[i]]``. Nothing else is read.
 An index file that is not valid (garbage, truncated) raises :class:`~loaders.read.ShardReadError`
 naming it; a valid index of another version or split raises :class:`ShardIndexError`.
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import fsspec
 import numpy as np
 
-from schemas.shard_format import FORMATS, INDEX_NAME, INDEX_VERSION
+from fleetdata.schemas.shard_format import FORMATS, INDEX_NAME, INDEX_VERSION
 
 
 class ShardIndexError(ValueError):
@@ -78,8 +78,8 @@ def _index_url(source: str, split: str, fmt: str | None) -> str:
 
 
 def _garbage(url: str, exc: Exception) -> Exception:
-    """The loaders' read error for an index file that is not what :mod:`pipeline.shards` writes."""
-    from loaders.read import ShardReadError  # loaders.read imports this module
+    """The loaders' read error for an index file that is not what :mod:`pipeline.shards.stage` writes."""
+    from fleetdata.loaders.read import ShardReadError  # loaders.read imports this module
 
     return ShardReadError(f"{url}: not a readable shard index: {type(exc).__name__}: {exc}")
 

@@ -31,10 +31,10 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from loaders.read import channels_first, label_views, newest_frame
-from loaders.stream import ShardStream, Step
-from schemas.shard_format import context_slice
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.loaders.read import channels_first, label_views, newest_frame
+from fleetdata.loaders.stream import ShardStream, Step
+from fleetdata.schemas.shard_format import context_slice
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 _ROUTING = ("visit", "rel")  # transport only, not in the assembled batch
 RECENT_BUFFERS = 64  # released frame buffers the trainer keeps mapped, per loader iteration

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loaders.config import StreamConfig
-from loaders.index import ChunkIndex
+from fleetdata.loaders.config import StreamConfig
+from fleetdata.loaders.index import ChunkIndex
 
 _ORDER, _POOL, _MIX, _GROUP = 0, 1, 2, 3  # rng stream salts
 _RAMP_DRAWS = 8  # the pool grows by one chunk per 8 draws: the first batch waits for a few decodes, not a full pool

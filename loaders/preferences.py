@@ -38,9 +38,9 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from loaders.read import channels_first, decode_frames
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
-from schemas.trajectory import normalize_traj
+from fleetdata.loaders.read import channels_first, decode_frames
+from fleetdata.schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
+from fleetdata.schemas.trajectory import normalize_traj
 
 _COLUMNS = ["context_frames", "x_plus_m", "x_plus_valid", "x_minus_m", "h_plus", "h_minus"]
 _UNSUPPORTED = ("sampler", "batch_sampler", "shuffle", "drop_last", "persistent_workers")

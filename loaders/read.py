@@ -36,10 +36,10 @@ import pyarrow.parquet as pq
 import simplejpeg
 import torch
 
-from loaders.index import ChunkIndex, ShardRef
-from schemas.shard_format import Chunk, context_slice, crc32
-from schemas.shard_format.reader import chunk_from_members, chunks_from_table, iter_tar_members
-from schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.loaders.index import ChunkIndex, ShardRef
+from fleetdata.schemas.shard_format import Chunk, context_slice, crc32
+from fleetdata.schemas.shard_format.reader import chunk_from_members, chunks_from_table, iter_tar_members
+from fleetdata.schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH
 
 _READ_ERRORS = (OSError, ValueError, KeyError, EOFError, pa.ArrowException)
 

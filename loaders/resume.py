@@ -30,9 +30,9 @@ from collections.abc import Iterator
 import torch
 from torch.utils.data import DataLoader
 
-from loaders.batches import MAX_BATCH_BUFFERS, BatchReceiver, WorkerBatches
-from loaders.packed import ChunkAssembler, PackedBatches, as_sent
-from loaders.stream import ShardStream
+from fleetdata.loaders.batches import MAX_BATCH_BUFFERS, BatchReceiver, WorkerBatches
+from fleetdata.loaders.packed import ChunkAssembler, PackedBatches, as_sent
+from fleetdata.loaders.stream import ShardStream
 
 _UNSUPPORTED = ("persistent_workers", "drop_last", "sampler", "batch_sampler", "shuffle")
 _TAGS = ("worker", "pos")  # provenance, kept on the CPU

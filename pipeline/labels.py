@@ -49,13 +49,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from pipeline.geo import Rigid2D, fit_rigid_2d_windows, wgs84_to_enu
-from pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
-from pipeline.problems import Problem
-from schemas.tables import (CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
+from fleetdata.pipeline.geo import Rigid2D, fit_rigid_2d_windows, wgs84_to_enu
+from fleetdata.pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
+from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.tables import (CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
                            WAYPOINT_STRIDE_TICKS)
-from schemas.interventions import MIN_TAKEOVER_S, takeover_runs
-from schemas.trajectory import in_robot_frame, relative_poses
+from fleetdata.schemas.interventions import MIN_TAKEOVER_S, takeover_runs
+from fleetdata.schemas.trajectory import in_robot_frame, relative_poses
 
 LABELS_VERSION = "3"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m
 _ROW_FIELDS = ("episode_id", "dataset", "dataset_id", "embodiment_id", "robot_instance", "split")

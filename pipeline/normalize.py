@@ -45,11 +45,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from schemas.atomic import write_json_atomic, write_parquet_atomic
-from schemas.registry import DatasetDef
-from schemas.tables import HORIZON_WAYPOINTS, SAMPLES
-from schemas.trajectory import exceeds_scale, normalize_traj
-from schemas.validate import conform
+from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.schemas.registry import DatasetDef
+from fleetdata.schemas.tables import HORIZON_WAYPOINTS, SAMPLES
+from fleetdata.schemas.trajectory import exceeds_scale, normalize_traj
+from fleetdata.schemas.validate import conform
 
 NORMALIZE_VERSION = "1"
 NORMALIZED_FIELDS = ("traj_norm", "scale_m", "clipped")

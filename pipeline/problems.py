@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import pyarrow as pa
 
-from schemas.validate import conform, schema_for
+from fleetdata.schemas.validate import conform, schema_for
 
 
 @dataclass(frozen=True)

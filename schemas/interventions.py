@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.tables import CONTROL_MANUAL, TICK_HZ
+from fleetdata.schemas.tables import CONTROL_MANUAL, TICK_HZ
 
 MIN_TAKEOVER_S = 0.3  # 3 ticks: longer than the topic's one-message (0.1 s) glitches
 TAKEOVER, GLITCH, MANUAL_AT_START = "takeover", "glitch", "manual_at_start"

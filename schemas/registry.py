@@ -90,7 +90,7 @@ def _dataset_document(ds: DatasetDef) -> dict:
 
 def _read_yaml(path: Path | None, default_name: str) -> dict:
     if path is None:
-        text = resources.files("schemas").joinpath(default_name).read_text()
+        text = resources.files("fleetdata.schemas").joinpath(default_name).read_text()
         where = f"schemas/{default_name}"
     else:
         where = str(path)

@@ -12,7 +12,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from schemas.tables import TABLES
+from fleetdata.schemas.tables import TABLES
 
 
 class SchemaError(ValueError):

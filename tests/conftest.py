@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.sample_data.generate import SampleDataConfig, generate
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
 SMALL = dict(seed=3, minutes=0.34, width=320, height=180)
 

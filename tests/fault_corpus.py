@@ -37,7 +37,7 @@ from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
-from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
+from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
 from tests.faults import keyframe_messages, rewrite_ros1, truncate
 
 JACKAL, SACSON = "scand/jackal_000.bag", "sacson/sacson_000.bag"

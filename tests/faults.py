@@ -9,7 +9,7 @@ from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import Reader as Ros2Reader
 
-from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
+from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
 
 # (topic, receive time ns, message) -> list of (receive time ns, message) to write instead
 Edit = Callable[[str, int, object], list[tuple[int, object]]]

@@ -6,8 +6,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from ortools.graph.python.min_cost_flow import SimpleMinCostFlow
 
-from anchors.assign import WarmStart, assign_blocks, constrained_assign
-from anchors.blocks import NumpyBlocks
+from fleetdata.anchors.assign import WarmStart, assign_blocks, constrained_assign
+from fleetdata.anchors.blocks import NumpyBlocks
 
 REL = 1e-6
 DUAL_REL = 1e-4   # prices are exact duals when found, else eps-optimal (eps ~ 1e-5 x cost/row)

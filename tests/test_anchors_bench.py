@@ -2,7 +2,7 @@
 
 import json
 
-from anchors import bench
+from fleetdata.bench import anchors as bench
 
 
 def test_bench_smoke(capsys):

@@ -7,12 +7,12 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from anchors.io import trajectory_hash, write_anchors
-from anchors.kmeans import fit_constrained_kmeans
-from anchors.metrics import assign_nearest, evaluate_anchors
-from anchors.synthetic import synthetic_trajectories
-from schemas import atomic
-from schemas.trajectory import traj_in_metres as anchors_in_metres
+from fleetdata.anchors.io import trajectory_hash, write_anchors
+from fleetdata.anchors.kmeans import fit_constrained_kmeans
+from fleetdata.anchors.metrics import assign_nearest, evaluate_anchors
+from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
+from fleetdata.schemas import atomic
+from fleetdata.schemas.trajectory import traj_in_metres as anchors_in_metres
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from anchors.assign import constrained_assign
-from anchors.kmeans import feature_columns, fit_constrained_kmeans, fit_constrained_kmeans_dask
-from anchors.synthetic import synthetic_trajectories
+from fleetdata.anchors.assign import constrained_assign
+from fleetdata.anchors.kmeans import feature_columns, fit_constrained_kmeans, fit_constrained_kmeans_dask
+from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
 
 K = 16
 

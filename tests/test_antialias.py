@@ -1,6 +1,6 @@
 """The remap's pre-filter against the supersampled oracle on high-detail synthetic fisheye images.
 
-The oracle (pipeline.video.bench): the exact map at 4x the output size, bilinear from the full
+The oracle (bench.video): the exact map at 4x the output size, bilinear from the full
 plane, area-averaged down by 4. The image: seeded 1/f noise (detail at every scale up to the
 source's Nyquist limit), so a filter that is too weak aliases and one that is too strong blurs.
 """
@@ -13,10 +13,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.video.bench import fractal_noise, oracle_maps, oracle_view
-from pipeline.video.camera import CameraMount, OpenCVFisheye
-from pipeline.video.undistort import build_plan, local_scale_px, source_pixels
-from pipeline.video.view import FISHEYE_HFOV_DEG, TargetView
+from fleetdata.bench.video import fractal_noise, oracle_maps, oracle_view
+from fleetdata.pipeline.video.camera import CameraMount, OpenCVFisheye
+from fleetdata.pipeline.video.undistort import build_plan, local_scale_px, source_pixels
+from fleetdata.pipeline.video.view import FISHEYE_HFOV_DEG, TargetView
 
 # The Intel T265 calibration of issue #16 (wide, 848x800) and a fleet-like 1080p lens.
 T265 = OpenCVFisheye(848, 800, 286.2, 286.3, 424.5, 400.1, -0.0075, 0.043, -0.041, 0.0077)

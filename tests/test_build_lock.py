@@ -14,9 +14,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.lock import BuildLock, BuildLocked
-from dags.manifest import validate_build
-from dags.runner import run_build
+from fleetdata.dags.lock import BuildLock, BuildLocked
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 
@@ -41,7 +41,7 @@ def _wait_for_holder(out: Path, proc: subprocess.Popen) -> None:
 def test_a_second_build_into_a_live_build_folder_refuses(sample_dir: Path, tmp_path: Path):
     spec = _spec(tmp_path, sample_dir)
     out = tmp_path / "build"
-    cmd = [sys.executable, "-m", "pipeline.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
+    cmd = [sys.executable, "-m", "fleetdata.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     _wait_for_holder(out, first)
     with pytest.raises(BuildLocked, match=f"pid {first.pid}"):

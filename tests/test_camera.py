@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.video.camera import (
+from fleetdata.pipeline.video.camera import (
     CameraMount,
     DualFisheye,
     OpenCVFisheye,

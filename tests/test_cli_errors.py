@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dags.runner import BuildArgumentError, run_build
-from dags.spec import load_spec, resolve_sources
-from loaders import ShardReadError, load_index
-from pipeline.cli import main
-from pipeline.sample_data import generate as gen
-from pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, check_output_folder, plan_logs
+from fleetdata.dags.runner import BuildArgumentError, run_build
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.loaders import ShardReadError, load_index
+from fleetdata.cli import main
+from fleetdata.pipeline.sample_data import generate as gen
+from fleetdata.pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, check_output_folder, plan_logs
 
 
 def _spec(tmp: Path, root: str = "data") -> Path:
@@ -34,7 +34,7 @@ def _one_error_line(text: str) -> str:
 
 
 def test_an_unknown_until_stage_is_a_usage_error(tmp_path: Path):
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(_spec(tmp_path)), "--out",
+    proc = subprocess.run([sys.executable, "-m", "fleetdata.cli", "build", str(_spec(tmp_path)), "--out",
                            str(tmp_path / "b"), "--until", "bogus", "--quiet"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "'bogus'" in _one_error_line(proc.stderr)

@@ -13,14 +13,14 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.manifest import validate_build
-from dags.runner import run_build
-from dags.spec import load_spec, resolve_sources
-from dags.stages import ingest_task, labels_task, source_fingerprint
-from dags.tasks import TaskResult
-from loaders import ChunkSamples
-from pipeline.preferences import extract_preferences
-from schemas.registry import build_registry, packaged_registry
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.dags.stages import ingest_task, labels_task, source_fingerprint
+from fleetdata.dags.tasks import TaskResult
+from fleetdata.loaders import ChunkSamples
+from fleetdata.pipeline.preferences.stage import extract_preferences
+from fleetdata.schemas.registry import build_registry, packaged_registry
 from test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
 

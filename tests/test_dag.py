@@ -15,12 +15,12 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags import graph
-from dags.graph import Product, StageDef
-from dags.manifest import validate_build
-from dags.runner import run_build
-from dags.stages import ingest_task
-from dags.tasks import TaskOutput
+from fleetdata.dags import graph
+from fleetdata.dags.graph import Product, StageDef
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.dags.stages import ingest_task
+from fleetdata.dags.tasks import TaskOutput
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 
@@ -101,7 +101,7 @@ def test_sigkill_mid_build_then_rerun_completes_identically(sample_dir: Path, tm
     reference = tmp_path / "ref"
     run_build(spec, reference, workers=1, progress=False)
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pipeline.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
+    cmd = [sys.executable, "-m", "fleetdata.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / ".tasks").rglob("*.json")):
@@ -171,9 +171,9 @@ def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, produc
 def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path):
     import dataclasses
 
-    from dags import stages
-    from pipeline.ingest.stage import SourceRef
-    from schemas.registry import Registry, packaged_registry
+    from fleetdata.dags import stages
+    from fleetdata.pipeline.ingest.stage import SourceRef
+    from fleetdata.schemas.registry import Registry, packaged_registry
 
     ref = SourceRef(sample_dir / "scand/jackal_000.bag", "scand/jackal_000.bag", "scand_jackal", "jackal-01",
                     sample_dir / "calibration/jackal-01.json")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.e2e_bench import run_bench
+from fleetdata.bench.e2e import run_bench
 
 
 def test_e2e_bench_builds_the_generated_logs_and_reports_its_ratios():

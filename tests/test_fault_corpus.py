@@ -11,10 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.manifest import validate_build
-from dags.runner import run_build
-from pipeline.sample_data.generate import SampleDataConfig, generate
-from schemas.tables import QUARANTINE_REASONS
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+from fleetdata.schemas.tables import QUARANTINE_REASONS
 from tests.fault_corpus import JACKAL, SACSON, corpus_sources, make_corpus
 
 PARAMS = {"split": {"seed": 0, "val": 0.0, "test": 0.0}, "anchors": {"k": 8}}

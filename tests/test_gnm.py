@@ -13,14 +13,14 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.manifest import validate_build
-from dags.runner import run_build
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.sample_data.generate import SampleDataConfig, generate
-from pipeline.sample_data.truth import load_true_poses
-from pipeline.video.stage import undistort_log
-from schemas.registry import packaged_registry
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 REGISTRY = packaged_registry()
 GNM = REGISTRY.datasets["gnm_processed"]

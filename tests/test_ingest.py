@@ -11,12 +11,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from dags.spec import load_spec, resolve_sources
-from pipeline.ingest.run import ingest_sources
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.sample_data.truth import load_true_poses
-from schemas.registry import load_datasets, load_embodiments
-from schemas.validate import validate_parquet
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.pipeline.ingest.run import ingest_sources
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.validate import validate_parquet
 from tests.faults import rewrite_ros1, truncate
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
@@ -161,7 +161,7 @@ def _wrong_schema_mcap(sample_dir: Path, dst: Path) -> None:
     """A fleet segment whose /odom channel carries geometry_msgs/PointStamped (no pose type the log layer reads)."""
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-    from pipeline.sample_data.messages import ros2_typestore
+    from fleetdata.pipeline.sample_data.messages import ros2_typestore
 
     store = ros2_typestore()
     seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
@@ -252,7 +252,7 @@ def test_a_bag_larger_than_the_memory_limit_is_streamed(sample_dir: Path, tmp_pa
 
     from rosbags.rosbag1 import Writer
 
-    from pipeline.sample_data import messages as m
+    from fleetdata.pipeline.sample_data import messages as m
 
     store = m.ros1_typestore()
     big = tmp_path / "big.bag"
@@ -294,7 +294,7 @@ def test_cli_ingest_prints_summary_and_strict_fails_on_quarantine(sample_dir: Pa
          "calibration": "calibration/{robot_instance}.json"},
         {"dataset": "scand_jackal", "root": str(broken), "glob": "scand/*.bag", "robot_instance": "jackal-01",
          "calibration": "calibration/{robot_instance}.json"}]}))
-    run = lambda *extra: subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", str(spec), "--out",  # noqa: E731
+    run = lambda *extra: subprocess.run([sys.executable, "-m", "fleetdata.cli", "ingest", str(spec), "--out",  # noqa: E731
                                          str(tmp_path / "out"), "--quiet", *extra], capture_output=True, text=True)
     relaxed = run()
     assert relaxed.returncode == 0, relaxed.stderr

@@ -15,15 +15,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from dags.spec import load_spec, resolve_sources
-from pipeline.ingest.run import ingest_sources
-from pipeline.labels import LabelConfig, label_episode
-from pipeline.sample_data.logs import enu_to_wgs84
-from pipeline.sample_data.trajectory import Commands, TruePoses, integrate
-from pipeline.sample_data.truth import load_true_poses
-from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import TICK_NS
-from schemas.validate import conform
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.pipeline.ingest.run import ingest_sources
+from fleetdata.pipeline.labels import LabelConfig, label_episode
+from fleetdata.pipeline.sample_data.logs import enu_to_wgs84
+from fleetdata.pipeline.sample_data.trajectory import Commands, TruePoses, integrate
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.tables import TICK_NS
+from fleetdata.schemas.validate import conform
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 T0 = 1_700_000_000_000_000_000

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import runpy
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -16,11 +17,11 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
-from loaders.index import ChunkIndex, ShardRef
-from loaders.plan import epoch_plan
-from pipeline.shards import write_shards
-from pipeline.shards_synthetic import SyntheticEpisode, episode_id, write_synthetic
+from fleetdata.loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
+from fleetdata.loaders.index import ChunkIndex, ShardRef
+from fleetdata.loaders.plan import epoch_plan
+from fleetdata.pipeline.shards.stage import write_shards
+from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 
 FORMATS = ("wds", "parquet")
 # (dataset_id, embodiment_id) per episode: datasets 0, 1, 2; embodiments 0, 1.
@@ -350,15 +351,14 @@ def test_a_broken_shard_can_be_skipped_and_counted(build, tmp_path, truth, fmt):
 
 
 def test_train_tiny_reports_the_data_wait_share(build, capsys):
-    from loaders.examples.train_tiny import main
-
+    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples/train_tiny.py"), run_name="train_tiny")["main"]
     assert main(["--build", str(build), "--steps", "3", "--batch-size", "2", "--workers", "0", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["steps"] == 3 and 0.0 <= report["data_wait_share"] <= 1.0 and np.isfinite(report["final_loss"])
 
 
 def test_loader_bench_reports_every_ratio(build):
-    from pipeline.loader_bench import BenchConfig, run_bench
+    from fleetdata.bench.loader import BenchConfig, run_bench
 
     cfg = BenchConfig(workers=0, rounds=1, baseline_samples=16, batch_size=8)
     result = run_bench(build_dir=build, cfg=cfg)
@@ -369,7 +369,7 @@ def test_loader_bench_reports_every_ratio(build):
 
 
 def test_host_buffers_are_reused_only_when_no_tensor_uses_them():
-    from loaders.packed import HostBuffers
+    from fleetdata.loaders.packed import HostBuffers
 
     pool = HostBuffers(max_buffers=2)
     a = pool.empty((4, 8))
@@ -386,7 +386,7 @@ def test_host_buffers_are_reused_only_when_no_tensor_uses_them():
 
 
 def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_it():
-    from loaders.batches import BatchBuffers, BatchReceiver
+    from fleetdata.loaders.batches import BatchBuffers, BatchReceiver
 
     free = torch.zeros((1, 2), dtype=torch.int8)
     buffers, receiver = BatchBuffers(free, 0, shared=False), BatchReceiver("cpu", free)

@@ -13,10 +13,10 @@ from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from pipeline.ingest.read_log import read_raw_log
-from pipeline.logs import LogError, open_log
-from pipeline.sample_data.messages import header
-from schemas.registry import packaged_registry
+from fleetdata.pipeline.ingest.read_log import read_raw_log
+from fleetdata.pipeline.logs import LogError, open_log
+from fleetdata.pipeline.sample_data.messages import header
+from fleetdata.schemas.registry import packaged_registry
 
 JACKAL = "scand/jackal_000.bag"
 ODOM = "/jackal_velocity_controller/odom"
@@ -154,7 +154,7 @@ def test_a_bare_mcap_reads_like_its_rosbag2_directory(sample_dir: Path, tmp_path
 def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path: Path):
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-    from pipeline.sample_data.messages import ros2_typestore
+    from fleetdata.pipeline.sample_data.messages import ros2_typestore
 
     seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
     dst = tmp_path / "far_future"
@@ -174,7 +174,7 @@ def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path:
 
 
 def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):
-    from pipeline.ingest.stage import SourceRef, ingest_log
+    from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
     from tests.faults import rewrite_ros1
 
     def nan(topic, recv, msg):

@@ -12,15 +12,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from dags.spec import load_spec, resolve_sources
-from dags.stages import ingest_task, labels_task
-from dags.tasks import TaskResult
-from pipeline.ingest.stage import ingest_log
-from pipeline.labels import LabelConfig, label_episode
-from pipeline.sample_data.generate import LONG_ROBOT, SampleDataConfig, generate
-from pipeline.sample_data.truth import load_true_poses
-from schemas.registry import load_datasets, load_embodiments, packaged_registry
-from schemas.tables import TICK_NS
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.dags.stages import ingest_task, labels_task
+from fleetdata.dags.tasks import TaskResult
+from fleetdata.pipeline.ingest.stage import ingest_log
+from fleetdata.pipeline.labels import LabelConfig, label_episode
+from fleetdata.pipeline.sample_data.generate import LONG_ROBOT, SampleDataConfig, generate
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.schemas.registry import load_datasets, load_embodiments, packaged_registry
+from fleetdata.schemas.tables import TICK_NS
 
 
 @pytest.fixture(scope="module")

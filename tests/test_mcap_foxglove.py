@@ -25,14 +25,14 @@ from mcap.writer import Writer
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from rosbags.typesys import Stores, get_typestore
 
-from pipeline.ingest.read_log import read_raw_log
-from pipeline.logs import LogBroken, LogError, open_log
-from pipeline.logs.mcap_log import McapLog
-from pipeline.logs.messages import BadMsg, GpsMsg, PoseMsg
-from pipeline.logs.rosbags_log import RosbagsLog
-from pipeline.video.decode import iter_frames
-from pipeline.video.pictures import Decoded
-from schemas.registry import DatasetDef
+from fleetdata.pipeline.ingest.read_log import read_raw_log
+from fleetdata.pipeline.logs import LogBroken, LogError, open_log
+from fleetdata.pipeline.logs.mcap_log import McapLog
+from fleetdata.pipeline.logs.messages import BadMsg, GpsMsg, PoseMsg
+from fleetdata.pipeline.logs.rosbags_log import RosbagsLog
+from fleetdata.pipeline.video.decode import iter_frames
+from fleetdata.pipeline.video.pictures import Decoded
+from fleetdata.schemas.registry import DatasetDef
 
 T0_NS = 1_700_000_000_123_456_789  # a unix time with nanoseconds, to see every digit survive
 R_M, W_RADPS = 4.0, 0.5  # the robot drives a circle: speed R*W = 2 m/s, yaw rate W

@@ -17,17 +17,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from dags.spec import load_spec, resolve_sources
-from pipeline.ingest.run import ingest_sources
-from pipeline.labels import label_episode
-from pipeline.normalize import (
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.pipeline.ingest.run import ingest_sources
+from fleetdata.pipeline.labels import label_episode
+from fleetdata.pipeline.normalize import (
     N_CHANNELS, NormalizeConfig, ScaleError, compute_scales, merge_partials, merge_stats, normalization_report,
     normalize_samples, partial_from_json, partial_to_json, read_normalization_json, scale_for, stats_partial,
     traj_extent_m,
     write_normalization_json, write_samples,
 )
-from schemas.registry import load_datasets, load_embodiments
-from schemas.validate import validate_parquet
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.validate import validate_parquet
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 

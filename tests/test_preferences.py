@@ -19,21 +19,21 @@ import pytest
 import torch
 import webdataset as wds
 
-from dags.spec import load_spec, resolve_sources
-from loaders.preferences import PreferencePairs
-from pipeline.ingest.stage import ingest_log
-from pipeline.preferences import (
+from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.loaders.preferences import PreferencePairs
+from fleetdata.pipeline.ingest.stage import ingest_log
+from fleetdata.pipeline.preferences.stage import (
     SKIP_REASONS, PreferenceConfig, extract_preferences, frames_reader, preferences_from_streams, read_interventions,
     write_preferences,
 )
-from pipeline.preferences_interventions import intervention_stats
-from schemas.tables import INTERVENTIONS
-from pipeline.preferences_read import read_log_streams
-from pipeline.sample_data.truth import load_true_poses
-from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
-from schemas.trajectory import normalize_traj
-from schemas.validate import validate_parquet
+from fleetdata.pipeline.preferences.interventions import intervention_stats
+from fleetdata.schemas.tables import INTERVENTIONS
+from fleetdata.pipeline.preferences.read import read_log_streams
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.trajectory import normalize_traj
+from fleetdata.schemas.validate import validate_parquet
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 FLEET = DATASETS["fleet"]

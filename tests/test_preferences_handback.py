@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.preferences import PreferenceConfig, extract_preferences
-from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-from pipeline.sample_data.truth import load_true_poses
-from schemas.atomic import write_json_atomic
-from schemas.registry import load_datasets, load_embodiments
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.preferences.stage import PreferenceConfig, extract_preferences
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+from fleetdata.pipeline.sample_data.truth import load_true_poses
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.schemas.registry import load_datasets, load_embodiments
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 LOG_S = 90.0  # room for about five takeovers per log

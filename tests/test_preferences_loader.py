@@ -11,10 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from loaders.preferences import PreferenceLoader, PreferencePairs, rank_order
-from pipeline.preferences import write_pairs_parquet
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
-from schemas.validate import conform
+from fleetdata.loaders.preferences import PreferenceLoader, PreferencePairs, rank_order
+from fleetdata.pipeline.preferences.stage import write_pairs_parquet
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.validate import conform
 
 FILE_ROWS = (13, 0, 10, 14)  # 37 pairs over four files, one empty
 

@@ -9,18 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.preferences_interventions import (
+from fleetdata.pipeline.preferences.interventions import (
     Exposure, Intervention, detect_interventions, exposure_of,
     intervention_stats,
 )
-from pipeline.preferences_read import Plan, PlanKeeper
-from schemas.tables import INTERVENTIONS
-from schemas.validate import conform
-from pipeline.preferences import PreferenceConfig
-from pipeline.preferences_traj import (
+from fleetdata.pipeline.preferences.read import Plan, PlanKeeper
+from fleetdata.schemas.tables import INTERVENTIONS
+from fleetdata.schemas.validate import conform
+from fleetdata.pipeline.preferences.stage import PreferenceConfig
+from fleetdata.pipeline.preferences.traj import (
     ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
-from schemas.trajectory import normalize_traj
+from fleetdata.schemas.trajectory import normalize_traj
 
 PERIOD_NS = 100_000_000  # the fleet's control topic runs at 10 Hz
 T0 = 1_780_000_000_000_000_000

@@ -23,14 +23,14 @@ import pytest
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-from pipeline.sample_data.messages import ros1_typestore
-from pipeline.video.pictures import Decoded, Failure
-from pipeline.video.raw_image import RAW_ENCODINGS, decode_raw
-from pipeline.video.stage import undistort_log
-from schemas.atomic import write_json_atomic
-from schemas.registry import load_datasets, load_embodiments
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+from fleetdata.pipeline.sample_data.messages import ros1_typestore
+from fleetdata.pipeline.video.pictures import Decoded, Failure
+from fleetdata.pipeline.video.raw_image import RAW_ENCODINGS, decode_raw
+from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.schemas.registry import load_datasets, load_embodiments
 
 W, H, PAD = 37, 23, 5  # odd sizes; rows padded by PAD junk bytes
 JUNK = 0xA5
@@ -345,8 +345,8 @@ def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Pa
     tick with a frame, and training samples in the shards; validate passes."""
     import yaml
 
-    from dags.manifest import validate_build
-    from dags.runner import run_build
+    from fleetdata.dags.manifest import validate_build
+    from fleetdata.dags.runner import run_build
 
     raw = tmp_path / "raw"
     (raw / "calibration").mkdir(parents=True)

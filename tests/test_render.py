@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.sample_data.render import Renderer
-from pipeline.sample_data.scene import Material, Pedestrian, Post, Scene, make_scene
-from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
+from fleetdata.pipeline.sample_data.render import Renderer
+from fleetdata.pipeline.sample_data.scene import Material, Pedestrian, Post, Scene, make_scene
+from fleetdata.pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
 
 FISHEYE = OpenCVFisheye(1920, 1080, 561.3, 559.8, 961.2, 538.4, 0.021, -0.0062, 0.0013, -0.00021).scaled(0.25)
 PINHOLE = PinholeRadtan(640, 480, 502.1, 499.7, 321.4, 238.6, -0.12, 0.03, 0.0006, -0.0004)

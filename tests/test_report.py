@@ -19,10 +19,10 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.runner import run_build
-from pipeline.report import build_report
-from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
+from fleetdata.dags.runner import run_build
+from fleetdata.pipeline.report.stage import build_report
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.tables import FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
 from tests.faults import truncate
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from pipeline.sample_data.generate import SampleDataConfig, generate
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from tests.conftest import SMALL
 
 EXPECTED_TOPICS = {
@@ -138,7 +138,7 @@ def test_different_seed_different_data(tmp_path: Path):
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "fleetdata.cli", *args], capture_output=True, text=True, timeout=120)
 
 
 @pytest.mark.parametrize("args, needle", [

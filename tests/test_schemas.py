@@ -6,9 +6,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from schemas.registry import RegistryError, load_datasets, load_embodiments
-from schemas.tables import TABLES
-from schemas.validate import SchemaError, conform, validate_parquet
+from fleetdata.schemas.registry import RegistryError, load_datasets, load_embodiments
+from fleetdata.schemas.tables import TABLES
+from fleetdata.schemas.validate import SchemaError, conform, validate_parquet
 
 # The registry is append-only: these ids must never change meaning.
 FROZEN_EMBODIMENTS = {0: "fleet_delivery", 1: "jackal", 2: "spot", 3: "sacson_robot", 4: "unitree_go2",

@@ -17,11 +17,11 @@ import webdataset as wds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.shards import MISSING_STRIDED, plan_chunks, write_shards
-from pipeline.shards_synthetic import SyntheticEpisode, episode_id, write_synthetic
-from schemas.shard_format import context_slice
-from schemas.shard_format.reader import chunk_from_members, chunks_from_table
-from schemas.validate import validate_parquet
+from fleetdata.pipeline.shards.stage import MISSING_STRIDED, plan_chunks, write_shards
+from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
+from fleetdata.schemas.shard_format import context_slice
+from fleetdata.schemas.shard_format.reader import chunk_from_members, chunks_from_table
+from fleetdata.schemas.validate import validate_parquet
 
 MISSING = (30, 31, 55)  # frames lost in episode 1 (e.g. undecodable)
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.ingest.raw import FrameStream, PoseStream, RawLog
-from pipeline.timeline import build_timelines
+from fleetdata.pipeline.ingest.raw import FrameStream, PoseStream, RawLog
+from fleetdata.pipeline.ingest.timeline import build_timelines
 
 T0 = 1_700_000_000_000_000_000
 NS = 1_000_000_000

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
-from pipeline.sample_data.trajectory import Commands, integrate
+from fleetdata.pipeline.sample_data.logs import LogSpec, SensorSpec, synthesize_log
+from fleetdata.pipeline.sample_data.trajectory import Commands, integrate
 
 T0 = 1_700_000_000_000_000_000
 

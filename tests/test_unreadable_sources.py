@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from dags.manifest import validate_build
-from dags.runner import run_build
-from dags.spec import SpecError, load_spec
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.dags.spec import SpecError, load_spec
 
 
 def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tmp_path: Path):

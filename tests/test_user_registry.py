@@ -12,12 +12,12 @@ import yaml
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
-from dags.manifest import validate_build
-from dags.runner import run_build
-from dags.spec import SpecError, load_spec
-from pipeline.sample_data.logs import enu_to_wgs84
-from pipeline.sample_data.messages import NAV_SAT_FIX, nav_sat_fix, ros1_typestore
-from schemas.registry import RegistryError, build_registry, packaged_registry
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
+from fleetdata.dags.spec import SpecError, load_spec
+from fleetdata.pipeline.sample_data.logs import enu_to_wgs84
+from fleetdata.pipeline.sample_data.messages import NAV_SAT_FIX, nav_sat_fix, ros1_typestore
+from fleetdata.schemas.registry import RegistryError, build_registry, packaged_registry
 
 HUSKY_IMAGE, HUSKY_ODOM, HUSKY_GPS = "/camera/image_color/compressed", "/husky_velocity_controller/odom", "/fix"
 HUSKY = {"id": 1000, "name": "husky", "description": "Clearpath Husky UGV", "max_speed_mps": 2.5,

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from dags.manifest import validate_build
-from dags.runner import run_build
+from fleetdata.dags.manifest import validate_build
+from fleetdata.dags.runner import run_build
 from tests.test_dag import _spec
 
 

@@ -23,16 +23,16 @@ import pyarrow.parquet as pq
 import pytest
 from rosbags.rosbag2 import Reader as Ros2Reader
 
-from pipeline.atomic import write_json_atomic
-from pipeline.cli import main as cli_main
-from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-from pipeline.sample_data.messages import ros2_typestore
-from pipeline.video.calibration import load_calibration
-from pipeline.video.codec import VideoDecoder, plane_view
-from pipeline.video.pictures import Decoded
-from pipeline.video.stage import encode_jpeg, plan_layout, render_view
-from pipeline.video.undistort import MapCache
-from pipeline.video.view import default_view
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.cli import main as cli_main
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+from fleetdata.pipeline.sample_data.messages import ros2_typestore
+from fleetdata.pipeline.video.calibration import load_calibration
+from fleetdata.pipeline.video.codec import VideoDecoder, plane_view
+from fleetdata.pipeline.video.pictures import Decoded
+from fleetdata.pipeline.video.stage import encode_jpeg, plan_layout, render_view
+from fleetdata.pipeline.video.undistort import MapCache
+from fleetdata.pipeline.video.view import default_view
 from tests.test_video_stage import VIDEO, Log, rewrite_video
 
 LOG_S = 6.0

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.sample_data.generate import instance_calibration
-from pipeline.video.calibration import CalibrationError, load_calibration
-from pipeline.video.camera import CameraMount, OpenCVFisheye, PinholeRadtan, camera_from_dict
+from fleetdata.pipeline.sample_data.generate import instance_calibration
+from fleetdata.pipeline.video.calibration import CalibrationError, load_calibration
+from fleetdata.pipeline.video.camera import CameraMount, OpenCVFisheye, PinholeRadtan, camera_from_dict
 
 FISHEYE = OpenCVFisheye(1920, 1080, 557.3, 556.9, 961.2, 538.4, 0.021, -0.0104, 0.0019, -0.00051)
 PINHOLE = PinholeRadtan(640, 480, 525.1, 524.7, 322.5, 238.9, -0.081, 0.021, 0.00031, -0.00042, 0.0013)

@@ -17,13 +17,13 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.sample_data.generate import instance_calibration
-from pipeline.sample_data.render import Renderer
-from pipeline.sample_data.scene import Scene, make_scene
-from pipeline.video.bench import naive_rectification
-from pipeline.video.camera import CameraMount, camera_from_dict
-from pipeline.video.undistort import build_plan, local_scale_px, mip_levels, source_pixels, yuv_to_bgr_matrix
-from pipeline.video.view import TargetView, default_view
+from fleetdata.pipeline.sample_data.generate import instance_calibration
+from fleetdata.pipeline.sample_data.render import Renderer
+from fleetdata.pipeline.sample_data.scene import Scene, make_scene
+from fleetdata.bench.video import naive_rectification
+from fleetdata.pipeline.video.camera import CameraMount, camera_from_dict
+from fleetdata.pipeline.video.undistort import build_plan, local_scale_px, mip_levels, source_pixels, yuv_to_bgr_matrix
+from fleetdata.pipeline.video.view import TargetView, default_view
 
 JOINT_M = 0.10  # wide joints: a clear, symmetric dark line to locate to a fraction of a pixel
 

@@ -20,17 +20,17 @@ from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
-from pipeline.atomic import write_json_atomic
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-from pipeline.sample_data.messages import ros1_typestore, ros2_typestore
-from pipeline.video.stage import undistort_log
-from pipeline.video.undistort import MapCache
-from pipeline.video.calibration import load_calibration
-from pipeline.video.view import TargetView, default_view
-from schemas.registry import load_datasets, load_embodiments
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
-from schemas.validate import validate_parquet
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
+from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.pipeline.video.undistort import MapCache
+from fleetdata.pipeline.video.calibration import load_calibration
+from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.validate import validate_parquet
 from tests.faults import keyframe_messages
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.video.calibration import Calibration, CalibrationError
-from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
-from pipeline.video.undistort import MapCache, build_plan, camera_for_frame, yuv_to_bgr_matrix
-from pipeline.video.view import TargetView, default_view, native_hfov_deg
+from fleetdata.pipeline.video.calibration import Calibration, CalibrationError
+from fleetdata.pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
+from fleetdata.pipeline.video.undistort import MapCache, build_plan, camera_for_frame, yuv_to_bgr_matrix
+from fleetdata.pipeline.video.view import TargetView, default_view, native_hfov_deg
 
 FISHEYE = OpenCVFisheye(640, 360, 186.0, 186.0, 319.5, 179.5, 0.02, -0.01, 0.002, -0.0005)
 PINHOLE = PinholeRadtan(640, 480, 525.0, 525.0, 319.5, 239.5, -0.08, 0.02)

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog
-from pipeline.logs import LogBroken, LogError, open_log
-from pipeline.logs.messages import TF_TYPE, BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
-from pipeline.logs.topics import pick_topics
-from pipeline.problems import Problem
-from schemas.registry import DatasetDef
+from fleetdata.pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog
+from fleetdata.pipeline.logs import LogBroken, LogError, open_log
+from fleetdata.pipeline.logs.messages import TF_TYPE, BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
+from fleetdata.pipeline.logs.topics import pick_topics
+from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.registry import DatasetDef
 
 READ_ROLES = ("image", "odom", "gps", "control_mode")
 NS_LIMIT = 2 ** 63  # stamps are int64 ns (up to the year 2262); a larger one is a damaged record

@@ -13,11 +13,11 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
-from pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result
-from pipeline.timeline import TimelineConfig
-from schemas.atomic import write_parquet_atomic
-from schemas.registry import DatasetDef, Embodiment
-from schemas.validate import conform, schema_for
+from fleetdata.pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result
+from fleetdata.pipeline.ingest.timeline import TimelineConfig
+from fleetdata.schemas.atomic import write_parquet_atomic
+from fleetdata.schemas.registry import DatasetDef, Embodiment
+from fleetdata.schemas.validate import conform, schema_for
 
 
 def merge_tables(tables: Sequence[pa.Table], table_name: str) -> pa.Table:

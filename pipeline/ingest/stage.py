@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.digest import tree_sha256
-from pipeline.ingest.read_log import read_raw_log
-from pipeline.logs import LogError
-from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.timeline import EpisodeTimeline, TimelineConfig, build_timelines
-from schemas.atomic import write_parquet_atomic
-from schemas.registry import DatasetDef, Embodiment
-from schemas.validate import conform, schema_for
+from fleetdata.pipeline.digest import tree_sha256
+from fleetdata.pipeline.ingest.read_log import read_raw_log
+from fleetdata.pipeline.logs import LogError
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.pipeline.ingest.timeline import EpisodeTimeline, TimelineConfig, build_timelines
+from fleetdata.schemas.atomic import write_parquet_atomic
+from fleetdata.schemas.registry import DatasetDef, Embodiment
+from fleetdata.schemas.validate import conform, schema_for
 
 STAGE = "ingest"
 STAGE_VERSION = "2"  # 2: the tick grid is phase-aligned to 20 Hz cameras

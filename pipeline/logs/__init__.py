@@ -22,13 +22,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.logs.errors import LogBroken, LogError
-from pipeline.logs.gnm_log import GnmLog
-from pipeline.logs.mcap_log import McapLog
-from pipeline.logs.reader import LogReader
-from pipeline.logs.ros1_chunks import Ros1ChunksLog, index_unusable
-from pipeline.logs.rosbags_log import RosbagsLog
-from schemas.registry import DatasetDef
+from fleetdata.pipeline.logs.errors import LogBroken, LogError
+from fleetdata.pipeline.logs.gnm_log import GnmLog
+from fleetdata.pipeline.logs.mcap_log import McapLog
+from fleetdata.pipeline.logs.reader import LogReader
+from fleetdata.pipeline.logs.ros1_chunks import Ros1ChunksLog, index_unusable
+from fleetdata.pipeline.logs.rosbags_log import RosbagsLog
+from fleetdata.schemas.registry import DatasetDef
 
 __all__ = ["LogBroken", "LogError", "LogReader", "open_log"]
 

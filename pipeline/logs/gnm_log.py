@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.logs.errors import READ_ERRORS, LogError
-from pipeline.logs.messages import COMPRESSED_TYPE, POSE_TYPE, BadMsg, ImageMsg, PoseMsg, Record, still_encoding
-from pipeline.logs.reader import LogReader
+from fleetdata.pipeline.logs.errors import READ_ERRORS, LogError
+from fleetdata.pipeline.logs.messages import COMPRESSED_TYPE, POSE_TYPE, BadMsg, ImageMsg, PoseMsg, Record, still_encoding
+from fleetdata.pipeline.logs.reader import LogReader
 
 IMAGE_TOPIC, POSE_TOPIC = "images", "traj_data"
 

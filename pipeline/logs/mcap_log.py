@@ -51,13 +51,13 @@ from mcap.summary import Summary
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
-from pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
-from pipeline.logs.messages import (
+from fleetdata.pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
+from fleetdata.pipeline.logs.messages import (
     FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_POSE_TYPE, FOXGLOVE_RAW_TYPE, FOXGLOVE_TFS_TYPE,
     FOXGLOVE_VIDEO_TYPE, IMAGE_KIND, GpsMsg, ImageMsg, PoseMsg, Record, ros_records, still_encoding,
     yaw_of,
 )
-from pipeline.logs.reader import LogReader, message_records
+from fleetdata.pipeline.logs.reader import LogReader, message_records
 
 # (message encoding, schema encoding) pairs this reader decodes; ROS 2 ones rosbags reads as well.
 DECODED = {("json", "jsonschema"), ("protobuf", "protobuf"), ("cdr", "ros2msg")}

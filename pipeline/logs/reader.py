@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
-from pipeline.logs.messages import BadMsg, ImageMsg, Record
+from fleetdata.pipeline.logs.messages import BadMsg, ImageMsg, Record
 
 
 class LogReader(ABC):

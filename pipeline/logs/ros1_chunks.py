@@ -34,9 +34,9 @@ from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typest
 from rosbags.typesys.msg import normalize_msgtype
 from rosbags.typesys.store import Typestore
 
-from pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
-from pipeline.logs.messages import IMAGE_KIND, Record, ros_records
-from pipeline.logs.reader import LogReader, message_records
+from fleetdata.pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
+from fleetdata.pipeline.logs.messages import IMAGE_KIND, Record, ros_records
+from fleetdata.pipeline.logs.reader import LogReader, message_records
 
 MAGIC = b"#ROSBAG V2.0\n"
 OP_MESSAGE, OP_BAG_HEADER, OP_INDEX_DATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 2, 3, 4, 5, 6, 7

@@ -13,9 +13,9 @@ from pathlib import Path
 
 from rosbags.highlevel import AnyReader
 
-from pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
-from pipeline.logs.messages import IMAGE_KIND, Record, ros_records
-from pipeline.logs.reader import LogReader, message_records
+from fleetdata.pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
+from fleetdata.pipeline.logs.messages import IMAGE_KIND, Record, ros_records
+from fleetdata.pipeline.logs.reader import LogReader, message_records
 
 # A message whose stored definition differs from what its type name promises fails on conversion.
 _MESSAGE_ERRORS = READ_ERRORS + (AttributeError, TypeError)

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 
-from pipeline.logs.errors import LogError
-from pipeline.logs.messages import ROLE_TYPES
+from fleetdata.pipeline.logs.errors import LogError
+from fleetdata.pipeline.logs.messages import ROLE_TYPES
 
 
 def role_candidates(topics: Mapping[str, Iterable[str]], role: str) -> tuple[str, ...]:

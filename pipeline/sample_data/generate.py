@@ -44,15 +44,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from pipeline.sample_data.gnm_writer import write_gnm_folder
-from pipeline.sample_data.logs import LogSpec, OdomDrift, SensorSpec, synthesize_log
-from pipeline.sample_data.render import Renderer
-from pipeline.sample_data.scene import make_scene
-from pipeline.sample_data.truth import truth_files, write_truth
-from pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
-from pipeline.video.calibration import assumed_pinhole
-from pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
-from schemas.atomic import write_json_atomic
+from fleetdata.pipeline.sample_data.gnm_writer import write_gnm_folder
+from fleetdata.pipeline.sample_data.logs import LogSpec, OdomDrift, SensorSpec, synthesize_log
+from fleetdata.pipeline.sample_data.render import Renderer
+from fleetdata.pipeline.sample_data.scene import make_scene
+from fleetdata.pipeline.sample_data.truth import truth_files, write_truth
+from fleetdata.pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
+from fleetdata.pipeline.video.calibration import assumed_pinhole
+from fleetdata.pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
+from fleetdata.schemas.atomic import write_json_atomic
 
 GENERATOR = "fleetdata sample-data"  # the manifest's mark of a folder this generator made
 FLEET_SEGMENT_S = 30.0

@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.sample_data.logs import LogTruth
-from pipeline.sample_data.render import Renderer
+from fleetdata.pipeline.sample_data.logs import LogTruth
+from fleetdata.pipeline.sample_data.render import Renderer
 
 
 def write_gnm_folder(path: Path, truth: LogTruth, renderer: Renderer, jpeg_quality: int = 90,

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.sample_data.trajectory import (
+from fleetdata.pipeline.sample_data.trajectory import (
     DEFAULT_DT_NS, PROFILES, TruePoses, behaviour_targets, integrate, smooth_commands,
 )
-from schemas.tables import CONTROL_AUTONOMOUS, CONTROL_MANUAL
+from fleetdata.schemas.tables import CONTROL_AUTONOMOUS, CONTROL_MANUAL
 
 EARTH_RADIUS_M = 6_378_137.0
 PLAN_HORIZON_S = 5.0

@@ -26,8 +26,8 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 
-from pipeline.sample_data.scene import Scene
-from pipeline.video.camera import CameraModel, CameraMount
+from fleetdata.pipeline.sample_data.scene import Scene
+from fleetdata.pipeline.video.camera import CameraModel, CameraMount
 
 _LOD_MAX = 7  # coarsest mip level (texel 2**7 * texel_m); beyond it the mean colour
 _COMPACT_WIDTH = 2048  # row length of the packed per-level ground buffers

@@ -17,9 +17,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.sample_data.logs import LogTruth
-from pipeline.sample_data.trajectory import TruePoses
-from schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.pipeline.sample_data.logs import LogTruth
+from fleetdata.pipeline.sample_data.trajectory import TruePoses
+from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 
 
 def truth_files(name: str) -> dict[str, str]:

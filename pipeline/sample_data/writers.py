@@ -36,9 +36,9 @@ from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
-from pipeline.sample_data import messages as m
-from pipeline.sample_data.logs import LogTruth
-from pipeline.sample_data.render import Renderer
+from fleetdata.pipeline.sample_data import messages as m
+from fleetdata.pipeline.sample_data.logs import LogTruth
+from fleetdata.pipeline.sample_data.render import Renderer
 
 H264_GOP = 40  # a keyframe every 2 s at 20 Hz, as the fleet's encoders are set
 

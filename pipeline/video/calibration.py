@@ -36,7 +36,7 @@ from typing import Any
 
 import yaml
 
-from pipeline.video.camera import (
+from fleetdata.pipeline.video.camera import (
     CameraModel, CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict,
 )
 

@@ -18,8 +18,8 @@ from collections import deque
 import av
 import numpy as np
 
-from pipeline.video.pictures import Decoded, Failure
-from pipeline.video.undistort import yuv_to_bgr_matrix
+from fleetdata.pipeline.video.pictures import Decoded, Failure
+from fleetdata.pipeline.video.undistort import yuv_to_bgr_matrix
 
 # x264 and x265 allow at most 16 consecutive B-frames, and the B-frames an anchor picture precedes
 # in presentation come right after it in decode order: a reordering decoder returns a picture

@@ -29,11 +29,11 @@ import numpy as np
 import simplejpeg
 from tqdm import tqdm
 
-from pipeline.logs import LogBroken, LogReader
-from pipeline.logs.messages import PNG_MAGIC, VIDEO_FORMATS, BadMsg, ImageMsg, stamp_on
-from pipeline.video.codec import VideoDecoder
-from pipeline.video.pictures import Decoded, Failure
-from pipeline.video.raw_image import decode_raw
+from fleetdata.pipeline.logs import LogBroken, LogReader
+from fleetdata.pipeline.logs.messages import PNG_MAGIC, VIDEO_FORMATS, BadMsg, ImageMsg, stamp_on
+from fleetdata.pipeline.video.codec import VideoDecoder
+from fleetdata.pipeline.video.pictures import Decoded, Failure
+from fleetdata.pipeline.video.raw_image import decode_raw
 
 _PNG_END = b"IEND\xaeB`\x82"
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.video.pictures import Decoded, Failure
+from fleetdata.pipeline.video.pictures import Decoded, Failure
 
 # (h, w, bytes_per_pixel) uint8 view, is_bigendian -> (layout, image)
 Convert = Callable[[np.ndarray, bool], tuple[str, np.ndarray]]

@@ -35,17 +35,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.atomic import temp_path, write_parquet_atomic
-from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.video.calibration import Calibration, CalibrationError, assumed_pinhole, load_calibration
-from pipeline.logs import LogBroken, LogError, open_log
-from pipeline.logs.topics import pick_topics
-from pipeline.video.decode import iter_frames
-from pipeline.video.pictures import Decoded, Failure
-from pipeline.video.undistort import MapCache, RemapPlan
-from pipeline.video.view import TargetView, default_view
-from schemas.registry import DatasetDef
-from schemas.validate import conform, schema_for
+from fleetdata.schemas.atomic import temp_path, write_parquet_atomic
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.pipeline.video.calibration import Calibration, CalibrationError, assumed_pinhole, load_calibration
+from fleetdata.pipeline.logs import LogBroken, LogError, open_log
+from fleetdata.pipeline.logs.topics import pick_topics
+from fleetdata.pipeline.video.decode import iter_frames
+from fleetdata.pipeline.video.pictures import Decoded, Failure
+from fleetdata.pipeline.video.undistort import MapCache, RemapPlan
+from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas.registry import DatasetDef
+from fleetdata.schemas.validate import conform, schema_for
 
 STAGE = "video"
 STAGE_VERSION = "2"  # 2: per-sample pyramid levels and 2x2 supersampling (issue #16): every frame changes

@@ -46,9 +46,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from pipeline.video.calibration import Calibration, CalibrationError
-from pipeline.video.camera import CameraModel, CameraMount, DualFisheye
-from pipeline.video.view import TargetView
+from fleetdata.pipeline.video.calibration import Calibration, CalibrationError
+from fleetdata.pipeline.video.camera import CameraModel, CameraMount, DualFisheye
+from fleetdata.pipeline.video.view import TargetView
 
 LAYOUTS = ("yuv420", "bgr", "gray")
 _OUTSIDE = -64.0  # map coordinate for rays that miss the source: far enough out for BORDER_CONSTANT

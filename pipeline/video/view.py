@@ -21,8 +21,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from pipeline.video.camera import CameraModel, CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
-from schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.pipeline.video.camera import CameraModel, CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 VIEW_VERSION = 1  # bump when the meaning of a view definition changes (changes every view_id)
 FISHEYE_HFOV_DEG = 120.0

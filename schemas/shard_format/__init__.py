@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYPOINTS
+from fleetdata.schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYPOINTS
 
 FORMATS = ("parquet", "wds")
 INDEX_NAME = "index.json"

@@ -12,8 +12,8 @@ from collections.abc import Iterator, Mapping
 import numpy as np
 import pyarrow as pa
 
-from schemas.shard_format import ARRAYS, FLAGS, INT16S, META, TAR_BLOCK, Chunk
-from schemas.shard_format.writer import npy_bytes
+from fleetdata.schemas.shard_format import ARRAYS, FLAGS, INT16S, META, TAR_BLOCK, Chunk
+from fleetdata.schemas.shard_format.writer import npy_bytes
 
 
 def _values(column: pa.ChunkedArray | pa.Array, row: int) -> pa.Array:

@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pyarrow as pa
 
-from schemas.shard_format import ARRAYS, FLAGS, INDEX_VERSION, INT16S, META, TAR_BLOCK, Chunk
-from schemas.validate import conform
+from fleetdata.schemas.shard_format import ARRAYS, FLAGS, INDEX_VERSION, INT16S, META, TAR_BLOCK, Chunk
+from fleetdata.schemas.validate import conform
 
 
 # --- Parquet rows ---------------------------------------------------------------------------------

@@ -45,17 +45,17 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.atomic import write_json_atomic
-from pipeline.ingest.stage import SourceRef, ingest_log
-from pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
-from pipeline.video.calibration import Calibration, load_calibration
-from pipeline.video.camera import CameraModel, CameraMount
-from pipeline.logs import open_log
-from pipeline.video.codec import open_decoder, plane_view
-from pipeline.video.stage import undistort_log
-from pipeline.video.undistort import MapCache, RemapPlan, build_plan, source_pixels, supersampled, yuv_to_bgr_matrix
-from pipeline.video.view import TargetView, default_view
-from schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
+from fleetdata.pipeline.video.calibration import Calibration, load_calibration
+from fleetdata.pipeline.video.camera import CameraModel, CameraMount
+from fleetdata.pipeline.logs import open_log
+from fleetdata.pipeline.video.codec import open_decoder, plane_view
+from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.pipeline.video.undistort import MapCache, RemapPlan, build_plan, source_pixels, supersampled, yuv_to_bgr_matrix
+from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas.registry import load_datasets, load_embodiments
 
 WIDTH, HEIGHT = 1920, 1080
 JPEG_QUALITY = 90
@@ -317,7 +317,7 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m pipeline.video.bench [--quick]``: print the result as one JSON object."""
+    """``python -m bench.video [--quick]``: print the result as one JSON object."""
     args = sys.argv[1:] if argv is None else argv
     print(json.dumps(run_bench(quick="--quick" in args, progress="--quiet" not in args)))
     return 0

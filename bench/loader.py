@@ -3,7 +3,7 @@ the same data, in one run, through the same ``torch.utils.data.DataLoader`` sett
 batch size). ``fleetdata bench loader --json`` prints :func:`run_bench`'s dict.
 
 Data: ``build_dir``'s ``frames/`` and ``samples/`` (train split), or, when none is given, a
-synthetic set (:mod:`pipeline.shards_synthetic`) in a temporary folder. From it, in a temporary
+synthetic set (:mod:`bench.synthetic_shards`) in a temporary folder. From it, in a temporary
 folder: our shards (both formats), one JPEG per frame (GNM) and one MP4 per episode (LeRobot).
 
 Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset shards, default
@@ -11,7 +11,7 @@ transport, which on the CPU cuts the windows in the workers: :mod:`loaders.batch
 ``ours_parquet`` the same over Parquet; ``ours_chunks`` with the accelerator transport (decoded
 chunks cross once, windows cut in the trainer: :mod:`loaders.packed`; here the trainer is the
 CPU, so it does the copying) and ``ours_samples`` with default collation of samples, for
-reference; ``gnm`` and ``lerobot`` are :mod:`loaders.baselines` through a shuffling DataLoader
+reference; ``gnm`` and ``lerobot`` are :mod:`bench.loader_baselines` through a shuffling DataLoader
 with default collation. JPEG decoding: ours uses simplejpeg into reused buffers, the GNM-style
 loader cv2.imdecode (faster than the PIL path GNM itself takes); LeRobot-style decodes H.264
 with PyAV. Every loader visits samples in a shuffled order, and every
@@ -45,13 +45,13 @@ import pyarrow.compute as pc
 import torch
 from torch.utils.data import DataLoader
 
-from loaders.baselines import (GnmStyleDataset, LeRobotStyleDataset, complete_targets, read_tables, write_gnm_layout,
+from fleetdata.bench.loader_baselines import (GnmStyleDataset, LeRobotStyleDataset, complete_targets, read_tables, write_gnm_layout,
                                write_lerobot_layout)
-from loaders.config import StreamConfig
-from loaders.resume import ResumableLoader
-from loaders.stream import ShardStream
-from pipeline.shards import ShardConfig, write_shards
-from pipeline.shards_synthetic import synthetic_episodes, write_synthetic
+from fleetdata.loaders.config import StreamConfig
+from fleetdata.loaders.resume import ResumableLoader
+from fleetdata.loaders.stream import ShardStream
+from fleetdata.pipeline.shards.stage import ShardConfig, write_shards
+from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 
 
 @dataclass(frozen=True)

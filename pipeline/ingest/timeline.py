@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.ingest.raw import RawLog
-from pipeline.problems import Problem
-from schemas.tables import CONTROL_UNKNOWN, TICK_NS
+from fleetdata.pipeline.ingest.raw import RawLog
+from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.tables import CONTROL_UNKNOWN, TICK_NS
 
 NS = 1_000_000_000
 

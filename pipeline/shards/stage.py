@@ -40,12 +40,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.digest import file_sha256
-from schemas.atomic import temp_path, write_bytes_atomic
-from schemas.shard_format import ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key, crc32, shard_name
-from schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
-from schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
-from schemas.validate import validate_table
+from fleetdata.pipeline.digest import file_sha256
+from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
+from fleetdata.schemas.shard_format import ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key, crc32, shard_name
+from fleetdata.schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
+from fleetdata.schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.validate import validate_table
 
 SHARDS_VERSION = "3"  # stage version, for the DAG's task key: bump when the output for the same input changes
 _EPISODE_CONSTANT = ("dataset_id", "embodiment_id", "robot_instance", "split", "scale_m", "context_stride")

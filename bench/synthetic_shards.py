@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from schemas.atomic import write_parquet_atomic
-from schemas.tables import (CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH,
+from fleetdata.schemas.atomic import write_parquet_atomic
+from fleetdata.schemas.tables import (CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH,
                            TICK_NS)
-from schemas.validate import conform
+from fleetdata.schemas.validate import conform
 
 PAN_PX = 3  # camera pan per tick
 

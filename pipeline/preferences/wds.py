@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from schemas.atomic import temp_path
-from schemas.shard_format.writer import tar_end, tar_member
-from schemas.tables import HORIZON_WAYPOINTS
+from fleetdata.schemas.atomic import temp_path
+from fleetdata.schemas.shard_format.writer import tar_end, tar_member
+from fleetdata.schemas.tables import HORIZON_WAYPOINTS
 
 _META = ("pair_id", "episode_id", "tick", "t_ns", "intervention_index", "robot_instance", "dataset_id",
          "embodiment_id", "h_plus", "h_minus", "plan_age_ns")

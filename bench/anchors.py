@@ -28,9 +28,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, \
+from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, \
     fit_constrained_kmeans
-from .synthetic import synthetic_trajectories
+from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
 
 K = 64
 MAX_ITER = 100

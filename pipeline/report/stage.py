@@ -2,9 +2,9 @@
 numbers behind each plot as CSV beside it, and ``summary.json`` for scripts.
 
 ``build_report(build_dir, out_dir=None, progress=False) -> dict`` reads the build's tables
-(queries in :mod:`pipeline.report_data`, polars lazy + streaming, so a build larger than memory is
-fine), draws the plots (:mod:`pipeline.report_plots`, matplotlib Agg, no global state) and writes
-the page (:mod:`pipeline.report_page`). Sections, in order:
+(queries in :mod:`pipeline.report.data`, polars lazy + streaming, so a build larger than memory is
+fine), draws the plots (:mod:`pipeline.report.plots`, matplotlib Agg, no global state) and writes
+the page (:mod:`pipeline.report.page`). Sections, in order:
 
 1. volume: hours, episodes, ticks, frames, samples per dataset / embodiment / robot / split
 2. motion: histograms of speed, yaw rate, 4 s path length and curvature per dataset; behaviour shares
@@ -38,15 +38,15 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from pipeline import report_data as rd
-from pipeline import report_plots as rp
-from pipeline.labels import LabelConfig
-from pipeline.report_page import Data, Plot, Section, Table, absent, render_page
-from schemas.atomic import write_bytes_atomic, write_json_atomic
-from schemas.interventions import GLITCH, TAKEOVER
-from schemas.registry import Registry, packaged_registry, registry_from_document
-from schemas.tables import QUARANTINE_REASONS, TICK_HZ
-from schemas.trajectory import traj_in_metres
+from fleetdata.pipeline.report import data as rd
+from fleetdata.pipeline.report import plots as rp
+from fleetdata.pipeline.labels import LabelConfig
+from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
+from fleetdata.schemas.atomic import write_bytes_atomic, write_json_atomic
+from fleetdata.schemas.interventions import GLITCH, TAKEOVER
+from fleetdata.schemas.registry import Registry, packaged_registry, registry_from_document
+from fleetdata.schemas.tables import QUARANTINE_REASONS, TICK_HZ
+from fleetdata.schemas.trajectory import traj_in_metres
 
 REPORT_VERSION = "2"  # 2: the sync and goals section
 FAN_SAMPLES_PER_DATASET = 150

@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
-from schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
+from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
 
 
 

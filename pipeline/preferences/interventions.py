@@ -31,7 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from schemas.tables import CONTROL_MANUAL, TICK_HZ
+from fleetdata.schemas.tables import CONTROL_MANUAL, TICK_HZ
 
 
 @dataclass(frozen=True)

@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.logs import LogBroken, LogError, open_log
-from pipeline.logs.messages import BadMsg, ControlMsg, PlanMsg, stamp_on
-from pipeline.logs.topics import missing_detail, pick_topics
-from pipeline.problems import Problem
-from schemas.registry import DatasetDef
-from schemas.tables import CONTROL_MANUAL
+from fleetdata.pipeline.logs import LogBroken, LogError, open_log
+from fleetdata.pipeline.logs.messages import BadMsg, ControlMsg, PlanMsg, stamp_on
+from fleetdata.pipeline.logs.topics import missing_detail, pick_topics
+from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.registry import DatasetDef
+from fleetdata.schemas.tables import CONTROL_MANUAL
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from matplotlib.ticker import MaxNLocator
 
-from pipeline.report_data import Names
+from fleetdata.pipeline.report.data import Names
 
 DPI = 100
 FONT_PT = 8

@@ -1,20 +1,20 @@
 """Preferences stage: one fleet log with control mode -> (context, x+, x-) pairs from human
 interventions, an interventions table and counts of what was skipped.
 
-Inputs (:func:`extract_preferences`): the log (read through :mod:`pipeline.preferences_read`:
+Inputs (:func:`extract_preferences`): the log (read through :mod:`pipeline.preferences.read`:
 control-mode and plan topics from ``DatasetDef.topics``), the ``episodes`` rows cut from it and
 their ``timeline`` tables (exact 20 Hz ticks; x_m, y_m, yaw_rad in odom), optionally the video
 stage's ``frames/<episode_id>.parquet`` folder, the K anchors (K, 20, 3; normalised) with the
 dataset scale, and a :class:`PreferenceConfig`.
 
 Pairs. Interventions are the debounced manual spans of the control-mode topic
-(:mod:`pipeline.preferences_interventions`). For each, in the episode whose ticks hold its start,
+(:mod:`pipeline.preferences.interventions`). For each, in the episode whose ticks hold its start,
 the *start tick* is the first tick at or after the takeover; pair ticks are start tick + each of
 ``pair_offsets_ticks`` that is still before the intervention's end. At pair tick t (robot frame
 at t, REP-103, metres / radians):
 
 - x- (``x_minus_m``): the policy's last plan stamped at or before the takeover, resampled at
-  t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences_traj.plan_trajectory`);
+  t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences.traj.plan_trajectory`);
 - x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline, *masked at the
   hand-back*. Takeovers are often shorter than the 4 s horizon, and after the hand-back the policy
   drives again, so ``x_plus_valid`` marks the waypoints at or before the hand-back (the
@@ -35,11 +35,11 @@ frames are read last, only for candidates that passed every other check.
 
 Outputs (:func:`write_preferences`, all atomic, same inputs same bytes) under the preferences folder,
 per log ``KEY`` = :func:`log_key`: ``pairs/KEY.parquet`` (PREFERENCE_PAIRS, row groups of
-``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`pipeline.preferences_wds`),
+``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`pipeline.preferences.wds`),
 ``interventions/KEY.parquet`` (:data:`INTERVENTIONS`), ``quarantine/KEY.parquet`` (QUARANTINE,
 stage "preferences") and ``summary/KEY.json`` (:meth:`PreferenceResult.summary`: counts, skips by
 reason, exposure, stage version). :func:`read_interventions` gathers a folder's interventions and
-exposure for :func:`pipeline.preferences_interventions.intervention_stats`.
+exposure for :func:`pipeline.preferences.interventions.intervention_stats`.
 """
 
 from __future__ import annotations
@@ -54,20 +54,20 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.problems import Problem, quarantine_rows, quarantine_table
-from pipeline.preferences_interventions import (
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.pipeline.preferences.interventions import (
     Exposure, Intervention, detect_interventions, exposure_of,
 )
-from pipeline.preferences_read import LogStreams, Plan, read_log_streams
-from pipeline.preferences_traj import (
+from fleetdata.pipeline.preferences.read import LogStreams, Plan, read_log_streams
+from fleetdata.pipeline.preferences.traj import (
     ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
 )
-from pipeline.preferences_wds import write_pairs_tar
-from schemas.atomic import write_json_atomic, write_parquet_atomic
-from schemas.interventions import MIN_TAKEOVER_S
-from schemas.registry import DatasetDef
-from schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
-from schemas.validate import conform
+from fleetdata.pipeline.preferences.wds import write_pairs_tar
+from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.schemas.interventions import MIN_TAKEOVER_S
+from fleetdata.schemas.registry import DatasetDef
+from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
+from fleetdata.schemas.validate import conform
 
 STAGE = "preferences"
 PREFERENCES_VERSION = "2"  # 2: x+ masked at the hand-back (x_plus_valid), human_short
@@ -446,7 +446,7 @@ def write_preferences(result: PreferenceResult, out_dir: Path,
 
 def read_interventions(out_dir: Path) -> tuple[pa.Table, Exposure]:
     """Every log's interventions under a preferences folder (in file-name order) and their summed
-    exposure: the inputs of :func:`pipeline.preferences_interventions.intervention_stats`."""
+    exposure: the inputs of :func:`pipeline.preferences.interventions.intervention_stats`."""
     out_dir = Path(out_dir)
     tables = [pq.read_table(p) for p in sorted((out_dir / "interventions").glob("*.parquet"))]
     table = conform(pa.concat_tables(tables), "interventions") if tables else INTERVENTIONS.empty_table()

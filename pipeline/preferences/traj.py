@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.tables import HORIZON_WAYPOINTS, TICK_NS, WAYPOINT_STRIDE_TICKS
-from schemas.trajectory import nearest_anchor as nearest_normalised
-from schemas.trajectory import normalize_traj, relative_poses
+from fleetdata.schemas.tables import HORIZON_WAYPOINTS, TICK_NS, WAYPOINT_STRIDE_TICKS
+from fleetdata.schemas.trajectory import nearest_anchor as nearest_normalised
+from fleetdata.schemas.trajectory import normalize_traj, relative_poses
 
 WAYPOINT_OFFSETS_NS = WAYPOINT_STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
 

@@ -27,9 +27,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import yaml
 
-from dags.runner import run_build
-from pipeline.sample_data.generate import SampleDataConfig, generate
-from pipeline.video.bench import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
+from fleetdata.dags.runner import run_build
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+from fleetdata.bench.video import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
 
 RATE_HZ = 20.0
 

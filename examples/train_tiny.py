@@ -24,9 +24,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from loaders import ResumableLoader, ShardStream, StreamConfig
-from pipeline.shards import write_shards
-from pipeline.shards_synthetic import synthetic_episodes, write_synthetic
+from fleetdata.loaders import ResumableLoader, ShardStream, StreamConfig
+from fleetdata.pipeline.shards.stage import write_shards
+from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,7 @@ def _even_size(text: str) -> int:
 
 
 def cmd_sample_data(args: argparse.Namespace) -> int:
-    from pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, generate
+    from fleetdata.pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, generate
 
     out = _writable_dir(Path(args.out))
     cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
@@ -92,9 +92,9 @@ def cmd_sample_data(args: argparse.Namespace) -> int:
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
-    from dags.spec import SpecError, load_spec, resolve_sources
-    from pipeline.ingest.run import format_summary, ingest_sources
-    from pipeline.ingest.stage import SplitConfig
+    from fleetdata.dags.spec import SpecError, load_spec, resolve_sources
+    from fleetdata.pipeline.ingest.run import format_summary, ingest_sources
+    from fleetdata.pipeline.ingest.stage import SplitConfig
 
     try:
         spec = load_spec(Path(args.spec))
@@ -129,9 +129,9 @@ def _local_root(text: str) -> Path:
 def cmd_build(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
-    from dags.lock import BuildLocked
-    from dags.runner import BuildArgumentError, SchedulerUnreachable, format_report, run_build
-    from dags.spec import SpecError
+    from fleetdata.dags.lock import BuildLocked
+    from fleetdata.dags.runner import BuildArgumentError, SchedulerUnreachable, format_report, run_build
+    from fleetdata.dags.spec import SpecError
 
     out = _writable_dir(_local_root(args.out))
     try:
@@ -143,7 +143,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if report.dashboard:
         print(f"dask dashboard: {report.dashboard}")
-    from pipeline.ingest.run import format_summary
+    from fleetdata.pipeline.ingest.run import format_summary
 
     merged = [r for r in report.results if r.stage == "episodes" and r.ok]
     if merged:
@@ -159,7 +159,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from pipeline.report import build_report
+    from fleetdata.pipeline.report.stage import build_report
 
     root = _local_root(args.build)
     if not root.is_dir():
@@ -173,7 +173,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from dags.manifest import validate_build
+    from fleetdata.dags.manifest import validate_build
 
     problems = validate_build(_local_root(args.build))
     for p in problems:
@@ -185,7 +185,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_check_table(args: argparse.Namespace) -> int:
-    from schemas.validate import SchemaError, validate_parquet
+    from fleetdata.schemas.validate import SchemaError, validate_parquet
 
     try:
         rows = validate_parquet(args.file, args.table)
@@ -212,21 +212,21 @@ SAMPLE_DATASETS = ["fleet", "fleet_long", "scand", "scand_jackal", "scand_spot",
 
 def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
     if name == "video":
-        from pipeline.video.bench import run_bench as video_bench
+        from fleetdata.bench.video import run_bench as video_bench
 
         return video_bench(quick=quick)
     if name == "anchors":
-        from anchors.bench import QUICK_SIZES, run_bench as anchors_bench
+        from fleetdata.bench.anchors import QUICK_SIZES, run_bench as anchors_bench
 
         return anchors_bench(sizes=QUICK_SIZES) if quick else anchors_bench()
     if name == "loader":
-        from pipeline.loader_bench import run_bench as loader_bench
+        from fleetdata.bench.loader import run_bench as loader_bench
 
         if build is not None and not Path(build, "frames").is_dir():
             raise CliError(f"{build}: no frames/ folder (build up to the samples stage first)")
         return loader_bench(build_dir=build, quick=quick)
     if name == "e2e":
-        from pipeline.e2e_bench import run_bench as e2e_bench
+        from fleetdata.bench.e2e import run_bench as e2e_bench
 
         return e2e_bench(quick=quick)
     raise CliError(f"unknown benchmark {name!r}")

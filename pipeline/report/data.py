@@ -38,9 +38,9 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from schemas.interventions import GLITCH, TAKEOVER, run_kinds
-from schemas.registry import Registry
-from schemas.tables import CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ
+from fleetdata.schemas.interventions import GLITCH, TAKEOVER, run_kinds
+from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.tables import CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ
 
 EPISODES = "episodes.parquet"
 TIMELINE = "timeline/*.parquet"
