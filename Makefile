@@ -13,7 +13,7 @@ BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo sample-data build anchors shards stats validate train-smoke test test-all bench clean
+.PHONY: help setup demo sample-data build anchors shards stats validate train-smoke test test-all lint bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -54,6 +54,10 @@ validate: $(STAMP) ## re-check BUILD against its manifest and the schemas
 
 test: $(STAMP) ## the default (fast) test suite
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP) ## ruff: lint rules and formatting (the tree is kept clean under both)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test-all: $(STAMP) ## every test, slow ones included
 	$(PY) -m pytest -q -m '' $(PYTEST_ARGS)

@@ -40,31 +40,30 @@ def _writable_dir(path: Path) -> Path:
     return path
 
 
-def _positive_float(text: str) -> float:
+def _parse(text: str, kind: type) -> int | float:
+    """``text`` as an int or float, or the argparse error saying what it is not."""
     try:
-        value = float(text)
+        return kind(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+
+
+def _positive_float(text: str) -> float:
+    value = _parse(text, float)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    value = _parse(text, int)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
     return value
 
 
 def _even_size(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    value = _parse(text, int)
     if value < 32 or value % 2:
         raise argparse.ArgumentTypeError(f"must be an even number of pixels >= 32 (H.264 4:2:0), got {text}")
     return value
