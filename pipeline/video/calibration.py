@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
@@ -37,7 +36,13 @@ from typing import Any
 import yaml
 
 from fleetdata.pipeline.video.camera import (
-    CameraModel, CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict,
+    CameraModel,
+    CameraMount,
+    DualFisheye,
+    OpenCVFisheye,
+    PinholeRadtan,
+    camera_from_dict,
+    model_class,
 )
 
 
@@ -67,8 +72,7 @@ def assumed_pinhole(width: int, height: int, hfov_deg: float) -> Calibration:
     (see the module docstring)."""
     if not 0 < hfov_deg < 180:
         raise CalibrationError(f"assumed pinhole: horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
-    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
-    camera = PinholeRadtan(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+    camera = PinholeRadtan.centred(width, height, hfov_deg)
     return Calibration(camera, None, f"assumed pinhole {width}x{height}, {hfov_deg:g} deg horizontal", "assumed")
 
 
@@ -128,15 +132,21 @@ def _model(path: Path, build: Callable[[], CameraModel]) -> CameraModel:
         raise CalibrationError(f"{path}: invalid camera parameters: {exc}") from exc
 
 
+# distortion_model names of ROS camera_info and Kalibr files, by the lens they mean (ours for the
+# fisheye as well: the lens-profile loader passes it).
+_RADTAN_NAMES = ("plumb_bob", "radtan", "rational_polynomial")
+_EQUIDISTANT_NAMES = ("equidistant", "fisheye", OpenCVFisheye.MODEL)
+
+
 def _pinhole(path: Path, w: int, h: int, k9: list[float], d: list[float], model: str, key: str) -> CameraModel:
     fx, fy, cx, cy = k9[0], k9[4], k9[2], k9[5]
-    if model in ("plumb_bob", "radtan", "rational_polynomial"):
+    if model in _RADTAN_NAMES:
         d = d + [0.0] * (5 - len(d)) if len(d) < 5 else d
         if len(d) > 5 and any(d[5:]):
             raise CalibrationError(f"{path}: key {key!r}: rational coefficients k4..k6 = {d[5:8]} are not supported "
                                    "(only plumb_bob / radtan: k1, k2, p1, p2, k3)")
         return _model(path, lambda: PinholeRadtan(w, h, fx, fy, cx, cy, d[0], d[1], d[2], d[3], d[4]))
-    if model in ("equidistant", "fisheye", "opencv_fisheye"):
+    if model in _EQUIDISTANT_NAMES:
         if len(d) != 4:
             raise CalibrationError(f"{path}: key {key!r}: equidistant model needs 4 coefficients, got {len(d)}")
         return _model(path, lambda: OpenCVFisheye(w, h, fx, fy, cx, cy, *d))
@@ -144,16 +154,13 @@ def _pinhole(path: Path, w: int, h: int, k9: list[float], d: list[float], model:
                            "(supported: plumb_bob, rational_polynomial with k4..k6 = 0, equidistant)")
 
 
-_MODEL_CLASSES = {"opencv_fisheye": OpenCVFisheye, "pinhole_radtan": PinholeRadtan, "dual_fisheye": DualFisheye}
-
-
 def _check_camera_keys(doc: _Doc) -> None:
     """Every required field of the camera dict's model present (the lenses of a dual fisheye too)."""
     model = doc.get("model")
-    cls = _MODEL_CLASSES.get(model)
-    if cls is None:
-        raise CalibrationError(f"{doc.path}: key {doc.key_name('model')!r}: unknown camera model {model!r} "
-                               f"(known: {sorted(_MODEL_CLASSES)})")
+    try:
+        cls = model_class(model)
+    except ValueError as exc:
+        raise CalibrationError(f"{doc.path}: key {doc.key_name('model')!r}: {exc}") from None
     for f in fields(cls):
         if f.default is MISSING:
             doc.get(f.name)
@@ -214,12 +221,17 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> Calibration:
                        "kalibr_yaml")
 
 
+# Gyroflow's word for the one lens model of its profiles that we read: the file format's, not
+# OpenCVFisheye.MODEL (which may be renamed without changing what those files say).
+_LENS_PROFILE_MODEL = "opencv_fisheye"
+
+
 def load_lens_profile_json(path: Path) -> Calibration:
     """Gyroflow-style OpenCV-fisheye lens profile (intrinsics at ``calib_dimension``)."""
     doc = _Doc(_read_json(path), path)
     model = doc.data.get("distortion_model") if isinstance(doc.data, dict) else None
-    if model not in (None, "opencv_fisheye"):
-        raise CalibrationError(f"{path}: distortion_model {model!r} is not supported (only opencv_fisheye)")
+    if model not in (None, _LENS_PROFILE_MODEL):
+        raise CalibrationError(f"{path}: distortion_model {model!r} is not supported (only {_LENS_PROFILE_MODEL})")
     for key in ("input_horizontal_stretch", "input_vertical_stretch"):
         if doc.has(key) and doc.data[key] not in (None, 1, 1.0):
             raise CalibrationError(f"{path}: key {key!r} = {doc.data[key]} (anamorphic profiles are not supported)")
@@ -228,7 +240,7 @@ def load_lens_profile_json(path: Path) -> Calibration:
     params = doc.sub("fisheye_params")
     k9 = params.floats("camera_matrix", 9)
     d = params.floats("distortion_coeffs", 4)
-    return Calibration(_pinhole(path, w, h, k9, d, "opencv_fisheye", "fisheye_params.distortion_coeffs"), None,
+    return Calibration(_pinhole(path, w, h, k9, d, OpenCVFisheye.MODEL, "fisheye_params.distortion_coeffs"), None,
                        str(path), "lens_profile_json")
 
 

@@ -18,8 +18,9 @@ Every model offers:
   the pixel is inside the image and maps to a ray of the lens. Invalid rows hold (0, 0, 1).
 - ``scaled(factor)``: the same lens for the image resized to round(W*factor) x round(H*factor)
   (as cv2.resize does, pixel centres mapped with u' = (u + 0.5) * sx - 0.5, sx = W'/W).
-- ``to_dict()`` / ``from_dict()``: JSON-serialisable dicts with a "model" key; floats round-trip exactly.
-  ``camera_from_dict`` dispatches on the "model" key.
+- ``to_dict()`` / ``from_dict()``: JSON-serialisable dicts whose "model" key is the class's ``MODEL``;
+  floats round-trip exactly. ``camera_from_dict`` dispatches on the "model" key through
+  :data:`CAMERA_MODELS`, the one registry of model names (:func:`model_class` looks one up).
 
 Single-lens models also expose ``K`` (3x3) and ``D`` (distortion vector) in OpenCV's conventions.
 """
@@ -27,8 +28,8 @@ Single-lens models also expose ``K`` (3x3) and ``D`` (distortion vector) in Open
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from typing import Any, Union
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar, Self, Union, get_args
 
 import numpy as np
 
@@ -47,7 +48,9 @@ def _smallest_positive_root(coeffs_low_to_high: list[float], upper: float) -> fl
     return float(real.min()) if real.size else upper
 
 
-def _inside_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+def inside_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) bool: pixels uv (N,2) inside a width x height image, -0.5 <= u < W - 0.5 and
+    -0.5 <= v < H - 0.5 (the pixel-centre convention of the module docstring)."""
     u, v = uv[:, 0], uv[:, 1]
     return (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
 
@@ -71,18 +74,10 @@ def _check_intrinsics(width: int, height: int, fx: float, fy: float) -> None:
         raise ValueError(f"focal lengths must be positive, got fx={fx}, fy={fy}")
 
 
-def _dict_of(obj: Any, model: str) -> dict[str, Any]:
-    out: dict[str, Any] = {"model": model}
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        if f.name in ("width", "height"):
-            out[f.name] = int(value)
-        else:
-            out[f.name] = None if value is None else float(value)
-    return out
-
-
-def _kwargs_from(cls: type, d: dict[str, Any], model: str) -> dict[str, Any]:
+def _kwargs_from(cls: type, d: dict[str, Any]) -> dict[str, Any]:
+    """The constructor arguments in ``d``, a ``cls.to_dict()`` output; ValueError for another model or
+    unknown keys."""
+    model = cls.MODEL
     if d.get("model") != model:
         raise ValueError(f"expected model {model!r}, got {d.get('model')!r}")
     names = {f.name for f in fields(cls)}
@@ -93,7 +88,55 @@ def _kwargs_from(cls: type, d: dict[str, Any], model: str) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class OpenCVFisheye:
+class _SingleLens:
+    """What every single-lens model shares: image size and OpenCV pinhole intrinsics (pixels, no skew).
+
+    Subclasses add their distortion coefficients as further fields (after these six, so positional
+    construction and ``to_dict`` key order are width, height, fx, fy, cx, cy, coefficients...) and
+    set ``MODEL``.
+    """
+
+    MODEL: ClassVar[str]
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        _check_intrinsics(self.width, self.height, self.fx, self.fy)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> Self:
+        """The same lens (same class and coefficients) for the image resized by ``factor`` (see the
+        module docstring)."""
+        w, h, sx, sy = _scaled_size(self.width, self.height, factor)
+        return replace(self, width=w, height=h, fx=self.fx * sx, fy=self.fy * sy,
+                       cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
+
+    def to_dict(self) -> dict[str, Any]:
+        """{"model": MODEL, then every field in declaration order}: sizes as int, the rest as float or None."""
+        out: dict[str, Any] = {"model": self.MODEL}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("width", "height"):
+                out[f.name] = int(value)
+            else:
+                out[f.name] = None if value is None else float(value)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Self:
+        return cls(**_kwargs_from(cls, d))
+
+
+@dataclass(frozen=True)
+class OpenCVFisheye(_SingleLens):
     """OpenCV fisheye (equidistant + polynomial) lens, exactly as cv2.fisheye.projectPoints defines it.
 
     A point (X, Y, Z) in the optical frame at angle theta = atan2(sqrt(X^2 + Y^2), Z) from the optical
@@ -107,12 +150,8 @@ class OpenCVFisheye:
     so that unproject is unambiguous.
     """
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    MODEL: ClassVar[str] = "opencv_fisheye"
+
     k1: float = 0.0
     k2: float = 0.0
     k3: float = 0.0
@@ -120,7 +159,7 @@ class OpenCVFisheye:
     max_theta_rad: float | None = None
 
     def __post_init__(self) -> None:
-        _check_intrinsics(self.width, self.height, self.fx, self.fy)
+        super().__post_init__()
         limit = self._monotonic_theta_rad()
         if self.max_theta_rad is not None and not 0.0 < self.max_theta_rad <= limit:
             raise ValueError(
@@ -136,10 +175,6 @@ class OpenCVFisheye:
     def theta_max_rad(self) -> float:
         """Half field of view actually used (max_theta_rad resolved), radians."""
         return self._monotonic_theta_rad() if self.max_theta_rad is None else self.max_theta_rad
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
     def D(self) -> np.ndarray:
@@ -164,7 +199,7 @@ class OpenCVFisheye:
         scale = np.divide(self._theta_d(theta), r, out=np.zeros_like(r), where=r > 0)
         uv = np.stack([self.fx * scale * x + self.cx, self.fy * scale * y + self.cy], axis=1)
         on_axis_behind = (r == 0) & (z <= 0)
-        valid = ~on_axis_behind & (theta <= self.theta_max_rad) & _inside_image(uv, self.width, self.height)
+        valid = ~on_axis_behind & (theta <= self.theta_max_rad) & inside_image(uv, self.width, self.height)
         return uv, valid
 
     def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,27 +228,13 @@ class OpenCVFisheye:
             theta = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
         sin_over = np.divide(np.sin(theta), theta_d, out=np.zeros_like(theta), where=theta_d > 0)
         rays = np.stack([sin_over * mx, sin_over * my, np.cos(theta)], axis=1)
-        valid = reachable & _inside_image(q, self.width, self.height)
+        valid = reachable & inside_image(q, self.width, self.height)
         rays[~valid] = (0.0, 0.0, 1.0)
         return rays, valid
 
-    def scaled(self, factor: float) -> OpenCVFisheye:
-        """The same lens for the image resized by ``factor`` (see the module docstring)."""
-        w, h, sx, sy = _scaled_size(self.width, self.height, factor)
-        return OpenCVFisheye(w, h, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
-                             (self.cy + 0.5) * sy - 0.5, self.k1, self.k2, self.k3, self.k4,
-                             self.max_theta_rad)
-
-    def to_dict(self) -> dict[str, Any]:
-        return _dict_of(self, "opencv_fisheye")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> OpenCVFisheye:
-        return cls(**_kwargs_from(cls, d, "opencv_fisheye"))
-
 
 @dataclass(frozen=True)
-class PinholeRadtan:
+class PinholeRadtan(_SingleLens):
     """OpenCV pinhole camera with plumb_bob distortion, as cv2.projectPoints with D = (k1, k2, p1, p2, k3).
 
     x = X/Z, y = Y/Z, r^2 = x^2 + y^2, radial = 1 + k1 r^2 + k2 r^4 + k3 r^6,
@@ -224,29 +245,25 @@ class PinholeRadtan:
     it (``r2_max``) are invalid, so far off-axis points never alias into the image.
     """
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    MODEL: ClassVar[str] = "pinhole_radtan"
+
     k1: float = 0.0
     k2: float = 0.0
     p1: float = 0.0
     p2: float = 0.0
     k3: float = 0.0
 
-    def __post_init__(self) -> None:
-        _check_intrinsics(self.width, self.height, self.fx, self.fy)
+    @classmethod
+    def centred(cls, width: int, height: int, hfov_deg: float) -> PinholeRadtan:
+        """The distortion-free pinhole of width x height square pixels whose image spans ``hfov_deg``
+        (in (0, 180)) horizontally, principal point at the image centre ((W - 1) / 2, (H - 1) / 2)."""
+        f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+        return cls(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
 
     @property
     def r2_max(self) -> float:
         """Largest squared normalised radius with increasing radial distortion (inf if unbounded)."""
         return _smallest_positive_root([1.0, 3 * self.k1, 5 * self.k2, 7 * self.k3], math.inf)
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
     def D(self) -> np.ndarray:
@@ -269,7 +286,7 @@ class PinholeRadtan:
         x, y = p[:, 0] / safe_z, p[:, 1] / safe_z
         xd, yd = self._distort(x, y)
         uv = np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
-        valid = front & (x * x + y * y <= self.r2_max) & _inside_image(uv, self.width, self.height)
+        valid = front & (x * x + y * y <= self.r2_max) & inside_image(uv, self.width, self.height)
         return uv, valid
 
     def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -301,24 +318,11 @@ class PinholeRadtan:
             y = y - (jxx * ey - jxy * ex) / safe_det
         xd, yd = self._distort(x, y)
         converged = np.abs(xd - xd0) + np.abs(yd - yd0) <= 1e-9
-        valid = converged & (x * x + y * y <= self.r2_max) & _inside_image(q, self.width, self.height)
+        valid = converged & (x * x + y * y <= self.r2_max) & inside_image(q, self.width, self.height)
         rays = np.stack([x, y, np.ones_like(x)], axis=1)
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         rays[~valid] = (0.0, 0.0, 1.0)
         return rays, valid
-
-    def scaled(self, factor: float) -> PinholeRadtan:
-        """The same lens for the image resized by ``factor`` (see the module docstring)."""
-        w, h, sx, sy = _scaled_size(self.width, self.height, factor)
-        return PinholeRadtan(w, h, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
-                             (self.cy + 0.5) * sy - 0.5, self.k1, self.k2, self.p1, self.p2, self.k3)
-
-    def to_dict(self) -> dict[str, Any]:
-        return _dict_of(self, "pinhole_radtan")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PinholeRadtan:
-        return cls(**_kwargs_from(cls, d, "pinhole_radtan"))
 
 
 def _flip_front_back(p: np.ndarray) -> np.ndarray:
@@ -340,6 +344,8 @@ class DualFisheye:
     the other lens when the point is outside the nearer lens's image. K and D are per lens
     (``front.K``, ``back.D``): no single OpenCV matrix describes the whole image.
     """
+
+    MODEL: ClassVar[str] = "dual_fisheye"
 
     width: int
     height: int
@@ -375,7 +381,7 @@ class DualFisheye:
         rays[~in_back], valid[~in_back] = self.front.unproject(q[~in_back])
         back_rays, valid[in_back] = self.back.unproject(q[in_back] - (half, 0.0))
         rays[in_back] = _flip_front_back(back_rays)
-        valid &= _inside_image(q, self.width, self.height)
+        valid &= inside_image(q, self.width, self.height)
         rays[~valid] = (0.0, 0.0, 1.0)
         return rays, valid
 
@@ -385,29 +391,34 @@ class DualFisheye:
         return DualFisheye(2 * front.width, front.height, front, back)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"model": "dual_fisheye", "width": self.width, "height": self.height,
+        return {"model": self.MODEL, "width": self.width, "height": self.height,
                 "front": self.front.to_dict(), "back": self.back.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DualFisheye:
-        kw = _kwargs_from(cls, d, "dual_fisheye")
+        kw = _kwargs_from(cls, d)
         return cls(kw["width"], kw["height"], OpenCVFisheye.from_dict(kw["front"]),
                    OpenCVFisheye.from_dict(kw["back"]))
 
 
+# Adding a model is adding its class here: CAMERA_MODELS, model_class and camera_from_dict follow.
 CameraModel = Union[OpenCVFisheye, PinholeRadtan, DualFisheye]
 
-_MODELS: dict[str, type] = {"opencv_fisheye": OpenCVFisheye, "pinhole_radtan": PinholeRadtan,
-                            "dual_fisheye": DualFisheye}
+CAMERA_MODELS: dict[str, type[CameraModel]] = {cls.MODEL: cls for cls in get_args(CameraModel)}
+
+
+def model_class(name: Any) -> type[CameraModel]:
+    """The camera class whose ``MODEL`` is ``name``; ValueError naming the known models for any other
+    value (an unknown or missing name, or one that is not a string)."""
+    cls = CAMERA_MODELS.get(name) if isinstance(name, str) else None
+    if cls is None:
+        raise ValueError(f"unknown camera model {name!r}; known: {sorted(CAMERA_MODELS)}")
+    return cls
 
 
 def camera_from_dict(d: dict[str, Any]) -> CameraModel:
     """Rebuild any camera model from its ``to_dict()`` output (dispatch on the "model" key)."""
-    try:
-        cls = _MODELS[d["model"]]
-    except KeyError:
-        raise ValueError(f"unknown camera model {d.get('model')!r}; known: {sorted(_MODELS)}") from None
-    return cls.from_dict(d)
+    return model_class(d.get("model")).from_dict(d)
 
 
 def _rot_x(a: float) -> np.ndarray:

@@ -21,7 +21,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from fleetdata.pipeline.video.camera import CameraModel, CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan
+from fleetdata.pipeline.video.camera import (
+    CameraModel,
+    CameraMount,
+    DualFisheye,
+    OpenCVFisheye,
+    PinholeRadtan,
+    inside_image,
+)
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 VIEW_VERSION = 1  # bump when the meaning of a view definition changes (changes every view_id)
@@ -50,9 +57,14 @@ class TargetView:
             raise ValueError(f"view size must be positive, got {self.width_px}x{self.height_px}")
 
     @property
+    def camera(self) -> PinholeRadtan:
+        """The view as a camera model (distortion-free, principal point at the image centre)."""
+        return PinholeRadtan.centred(self.width_px, self.height_px, self.hfov_deg)
+
+    @property
     def focal_px(self) -> float:
         """Focal length (fx = fy, square pixels), pixels."""
-        return (self.width_px / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+        return self.camera.fx
 
     @property
     def vfov_deg(self) -> float:
@@ -62,9 +74,7 @@ class TargetView:
     @property
     def K(self) -> np.ndarray:
         """3x3 intrinsics; the principal point is the image centre ((W - 1) / 2, (H - 1) / 2)."""
-        f = self.focal_px
-        return np.array([[f, 0.0, (self.width_px - 1) / 2], [0.0, f, (self.height_px - 1) / 2],
-                         [0.0, 0.0, 1.0]])
+        return self.camera.K
 
     @property
     def view_id(self) -> str:
@@ -95,9 +105,7 @@ class TargetView:
         z = np.where(front, q[:, 2], 1.0)
         K = self.K
         uv = np.stack([K[0, 0] * q[:, 0] / z + K[0, 2], K[1, 1] * q[:, 1] / z + K[1, 2]], axis=1)
-        inside = ((uv[:, 0] >= -0.5) & (uv[:, 0] < self.width_px - 0.5)
-                  & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height_px - 0.5))
-        return uv, front & inside
+        return uv, front & inside_image(uv, self.width_px, self.height_px)
 
 
 def native_hfov_deg(camera: PinholeRadtan) -> float:
