@@ -15,8 +15,9 @@ from pathlib import Path
 
 from fleetdata.dags.graph import STAGES
 from fleetdata.dags.lock import LOCK_NAME
-from fleetdata.dags.tasks import MARKER_DIR, Task, TaskResult
+from fleetdata.dags.tasks import Task, TaskResult
 from fleetdata.pipeline.digest import file_sha256
+from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
 from fleetdata.schemas.validate import SchemaError, validate_parquet
@@ -45,7 +46,7 @@ def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Ta
         "tasks": _completed(tasks, results),
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
     }
-    write_json_atomic(manifest, root / "manifest.json")
+    write_json_atomic(manifest, root / layout.MANIFEST)
     return manifest
 
 
@@ -78,7 +79,7 @@ def prune_stale(root: Path, manifest: dict) -> list[str]:
 def _extra_files(root: Path, manifest: dict) -> list[str]:
     """Problems for files the manifest does not list: in its artefact folders, or at the build
     root other than the manifest itself and the lock (task markers live apart, in .tasks/)."""
-    listed = {a["path"] for a in manifest["artefacts"]} | {"manifest.json", LOCK_NAME}
+    listed = {a["path"] for a in manifest["artefacts"]} | {layout.MANIFEST, LOCK_NAME}
     top = [p for p in sorted(root.iterdir()) if p.is_file() and p.name not in listed]
     return [f"{p.relative_to(root).as_posix()}: not listed in the manifest"
             for p in top + _unlisted_in_folders(root, manifest)]
@@ -87,7 +88,7 @@ def _extra_files(root: Path, manifest: dict) -> list[str]:
 def _marker_problem(root: Path, stage: str, key: str, listed: set) -> str | None:
     """What is wrong with one task's marker, if anything: missing, unreadable, or naming other
     artefacts or checksums than the manifest's ``listed`` ``(path, sha256)`` for that task."""
-    rel = f"{MARKER_DIR}/{stage}/{key}.json"
+    rel = layout.TASK_MARKER.format(stage=stage, key=key)
     try:
         record = json.loads((root / rel).read_text())
         recorded = {(a["path"], a["sha256"]) for a in record["artefacts"]}
@@ -118,9 +119,9 @@ def validate_build(root: Path) -> list[str]:
     violations, row counts, files the manifest does not list, task markers missing, unreadable or
     disagreeing with the manifest, and failed tasks. A clean build has none."""
     try:
-        manifest = json.loads((root / "manifest.json").read_text())
+        manifest = json.loads((root / layout.MANIFEST).read_text())
     except (OSError, ValueError) as exc:
-        return [f"{root / 'manifest.json'}: cannot read manifest: {exc}"]
+        return [f"{root / layout.MANIFEST}: cannot read manifest: {exc}"]
     problems = []
     for art in manifest["artefacts"]:
         path = root / art["path"]

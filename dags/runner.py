@@ -26,6 +26,7 @@ from fleetdata.dags.manifest import prune_stale, write_manifest
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.stages import source_fingerprint
 from fleetdata.dags.tasks import TaskResult, execute
+from fleetdata.schemas import layout
 
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at
@@ -150,7 +151,7 @@ def _run_locked(spec, prod, refs, out: Path, scheduler: str | None, workers: int
     ordered = [results[t.key] for t in tasks]
     manifest = write_manifest(out, spec, prod, refs, fingerprints, tasks, ordered)
     prune_stale(out, manifest)
-    return BuildReport(ordered, out / "manifest.json", dashboard)
+    return BuildReport(ordered, out / layout.MANIFEST, dashboard)
 
 
 def format_report(report: BuildReport) -> str:

@@ -25,10 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleetdata.pipeline.digest import file_sha256
+from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic
-
-MARKER_DIR = ".tasks"
-
 
 @dataclass(frozen=True)
 class Artefact:
@@ -80,7 +78,7 @@ class TaskResult:
 
 
 def marker_path(root: Path, task: Task) -> Path:
-    return root / MARKER_DIR / task.stage / f"{task.key}.json"
+    return root / layout.TASK_MARKER.format(stage=task.stage, key=task.key)
 
 
 def inputs_digest(upstream: list[TaskResult]) -> str:

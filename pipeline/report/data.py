@@ -38,20 +38,22 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from fleetdata.schemas import layout
 from fleetdata.schemas.interventions import GLITCH, TAKEOVER, run_kinds
 from fleetdata.schemas.registry import Registry
 from fleetdata.schemas.tables import CONTROL_MANUAL, HORIZON_WAYPOINTS, TICK_HZ
 
-EPISODES = "episodes.parquet"
-TIMELINE = "timeline/*.parquet"
-SAMPLES = "samples/*.parquet"
-FRAMES = "frames/*.parquet"
-QUARANTINE = "quarantine.parquet"
-NORMALIZATION = "stats/normalization.json"
-ANCHORS = "anchors/anchors.npy"
-ANCHORS_META = "anchors/anchors.json"
-ASSIGNMENT = "anchors/assignment.parquet"
-PREFERENCES = "preferences/**/*.parquet"
+# The report's inputs, as paths or globs of the build layout.
+EPISODES = layout.EPISODES
+TIMELINE = layout.pattern(layout.TIMELINE)
+SAMPLES = layout.pattern(layout.SAMPLES)
+FRAMES = layout.pattern(layout.FRAMES)
+QUARANTINE = layout.QUARANTINE
+NORMALIZATION = layout.NORMALIZATION
+ANCHORS = layout.ANCHORS
+ANCHORS_META = layout.ANCHORS_META
+ASSIGNMENT = layout.ANCHOR_ASSIGNMENT
+PREFERENCES = f"{layout.PREFERENCES_DIR}/**/*.parquet"
 
 #: every input the report reads, by the name the page and summary use
 INPUTS = {"episodes": EPISODES, "timeline": TIMELINE, "samples": SAMPLES, "frames": FRAMES,
@@ -509,7 +511,7 @@ def logged_by_robot(logged: pl.DataFrame) -> pl.DataFrame:
 
 def pair_skips(root: Path) -> pl.DataFrame | None:
     """Pair candidates the preferences stage skipped, by reason, summed over preferences/summary/*.json."""
-    files = input_files(root, "preferences/summary/*.json")
+    files = input_files(root, f"{layout.PREFERENCES_DIR}/summary/*.json")
     if not files:
         return None
     skipped: Counter = Counter()
@@ -596,7 +598,7 @@ def contact_frames(root: Path, picks: list[tuple[str, int, int]]) -> list[dict]:
     episode_id, tick, width, height, jpeg. Reads one episode file at a time, two columns, then one row."""
     out = []
     for episode_id, slot, slots in picks:
-        lf = pl.scan_parquet(root / f"frames/{episode_id}.parquet")
+        lf = pl.scan_parquet(root / layout.FRAMES.format(episode_id=episode_id))
         ticks = collect(lf.select("tick"))["tick"].sort()
         tick = int(ticks[min(len(ticks) - 1, int((slot + 0.5) * len(ticks) / slots))])
         row = collect(lf.filter(pl.col("tick") == tick).select("tick", "width", "height", "jpeg")).row(0, named=True)

@@ -44,6 +44,7 @@ from fleetdata.pipeline.video.decode import iter_frames
 from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.undistort import MapCache, RemapPlan
 from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas import layout
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.validate import conform, schema_for
 
@@ -233,7 +234,7 @@ def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_d
     rows: list[tuple[str | None, Problem]] = []
     paths = {}
     for ep_id, timeline in episodes:
-        paths[ep_id] = out_dir / "frames" / f"{ep_id}.parquet"
+        paths[ep_id] = out_dir / layout.FRAMES.format(episode_id=ep_id)
         write_empty_frames(paths[ep_id])
         t = timeline.column("t_ns").to_numpy()
         rows.append((ep_id, Problem(reason, detail, int(t.min()) if len(t) else None, int(t.max()) if len(t) else None)))
@@ -281,7 +282,7 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
             topic = pick_topics(log.topics, dataset.topics, ("image",), ("image",), source)["image"]
         except LogError as exc:
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
-        eps = [_EpisodeFrames(ep_id, tl, out_dir / "frames" / f"{ep_id}.parquet", view) for ep_id, tl in episodes]
+        eps = [_EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view) for ep_id, tl in episodes]
         try:
             unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress,
                              dataset.camera.assumed_hfov_deg if assumed else None)
