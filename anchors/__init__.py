@@ -8,6 +8,8 @@ Public API (normalised units unless stated):
 - assign_nearest(traj, anchors) -> nearest anchor id per sample
 - write_anchors(out_dir, fit, scales_m, evaluation, data_hash) -> written paths
 - trajectory_hash(X) -> sha256 hex
+- stage.run_anchors(build root, episode ids, registry, k, seed, sample_size) -> AnchorsResult: the
+  build's anchors stage (reads samples/, writes anchors/)
 """
 
 from .assign import constrained_assign

@@ -16,16 +16,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from fleetdata.anchors.io import FORMAT_VERSION as ANCHORS_VERSION
+from fleetdata.anchors.stage import STAGE_VERSION as ANCHORS_VERSION
 from fleetdata.dags import stages as st
 from fleetdata.dags.tasks import Task, TaskResult
-from fleetdata.pipeline.ingest.stage import SourceRef
+from fleetdata.pipeline.ingest.stage import MERGE_VERSION, SourceRef
+from fleetdata.pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
+from fleetdata.pipeline.labels import LABELS_VERSION
+from fleetdata.pipeline.normalize import NORMALIZE_VERSION
+from fleetdata.pipeline.preferences.stage import PREFERENCES_VERSION
 from fleetdata.pipeline.report.stage import REPORT_VERSION
+from fleetdata.pipeline.shards.stage import SHARDS_VERSION
+from fleetdata.pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from fleetdata.schemas.registry import Registry
-
-# The episodes and quarantine merges (dags.stages) concatenate tables as they are: bump when
-# what they write for the same inputs changes.
-MERGE_VERSION = "1"
 
 
 @dataclass(frozen=True)
@@ -44,19 +46,19 @@ class StageDef:
 
 
 STAGES: dict[str, StageDef] = {s.name: s for s in (
-    StageDef("ingest", st.INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
+    StageDef("ingest", INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
     StageDef("episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",)),
     # The long video tasks yield to every other ready task: the cheap stages and reductions that
     # run beside them then never wait for the whole video to finish.
-    StageDef("video", st.VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
+    StageDef("video", VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
     # Labels come from poses only: they need the ingest, not the video, so they run beside it.
-    StageDef("labels", st.LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
-    StageDef("normalize", st.NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
-    StageDef("samples", st.NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
-    StageDef("anchors", str(ANCHORS_VERSION), st.anchors_task, False, after=("samples",), params_key=("anchors",)),
-    StageDef("shards", st.SHARDS_VERSION, st.shards_task, False, after=("episodes", "video", "samples", "anchors"),
+    StageDef("labels", LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
+    StageDef("normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
+    StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
+    StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+    StageDef("shards", SHARDS_VERSION, st.shards_task, False, after=("episodes", "video", "samples", "anchors"),
              params_key=("shards",)),
-    StageDef("preferences", st.PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
+    StageDef("preferences", PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
              uses="anchors", keyed_by=st.anchors_key, needs=("samples", "video")),
     StageDef("quarantine", MERGE_VERSION, st.merge_quarantine_task, False,
              after=("ingest", "video", "labels", "samples", "shards", "preferences")),

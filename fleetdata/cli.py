@@ -94,6 +94,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     from fleetdata.dags.spec import SpecError, load_spec, resolve_sources
     from fleetdata.pipeline.ingest.run import format_summary, ingest_sources
     from fleetdata.pipeline.ingest.stage import SplitConfig
+    from fleetdata.schemas import layout
 
     try:
         spec = load_spec(Path(args.spec))
@@ -109,7 +110,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     print(format_summary(summaries))
     quarantined = sum(s["quarantined"] for s in summaries)
     if quarantined:
-        print(f"{quarantined} quarantine row(s): {out / 'quarantine.parquet'}")
+        print(f"{quarantined} quarantine row(s): {out / layout.QUARANTINE}")
     return 1 if args.strict and quarantined else 0
 
 

@@ -1,8 +1,8 @@
-"""Ingest many sources into one output folder, one source at a time (the build DAG runs the same
-per-source function as parallel tasks).
+"""``fleetdata ingest``: many sources into one output folder, one source at a time (the build DAG
+schedules the same per-source functions of :mod:`pipeline.ingest.stage` as parallel tasks).
 
-Layout under ``out_dir``: ``timeline/<episode_id>.parquet`` per episode, ``episodes.parquet`` and
-``quarantine.parquet`` merged over all sources in source order. All writes are atomic.
+Writes under ``out_dir`` (:mod:`schemas.layout`): each episode's timeline, then ``episodes.parquet``
+and ``quarantine.parquet`` merged over all sources in source order. All writes are atomic.
 """
 
 from __future__ import annotations
@@ -10,21 +10,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import pyarrow as pa
 from tqdm import tqdm
 
-from fleetdata.pipeline.ingest.stage import IngestResult, SourceRef, SplitConfig, ingest_log, write_ingest_result
+from fleetdata.pipeline.ingest.stage import (
+    IngestResult,
+    SourceRef,
+    SplitConfig,
+    ingest_log,
+    merge_tables,
+    write_ingest_result,
+)
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
+from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef, Embodiment
-from fleetdata.schemas.validate import conform, schema_for
-
-
-def merge_tables(tables: Sequence[pa.Table], table_name: str) -> pa.Table:
-    """Concatenate per-source tables of one schema (an empty table when there are none)."""
-    if not tables:
-        return conform(pa.Table.from_pylist([], schema=schema_for(table_name)), table_name)
-    return conform(pa.concat_tables(tables), table_name)
 
 
 def ingest_sources(refs: Sequence[SourceRef], datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment],
@@ -36,8 +35,8 @@ def ingest_sources(refs: Sequence[SourceRef], datasets: dict[str, DatasetDef], e
         result = ingest_log(ref, datasets, embodiments, timeline_cfg, split_cfg)
         write_ingest_result(result, out_dir)
         results.append(result)
-    write_parquet_atomic(merge_tables([r.episodes for r in results], "episodes"), out_dir / "episodes.parquet")
-    write_parquet_atomic(merge_tables([r.quarantine for r in results], "quarantine"), out_dir / "quarantine.parquet")
+    write_parquet_atomic(merge_tables([r.episodes for r in results], "episodes"), out_dir / layout.EPISODES)
+    write_parquet_atomic(merge_tables([r.quarantine for r in results], "quarantine"), out_dir / layout.QUARANTINE)
     return [r.summary for r in results]
 
 

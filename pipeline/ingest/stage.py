@@ -4,7 +4,8 @@ Inputs: a :class:`SourceRef` (where the log is, its dataset-relative identity, d
 instance and calibration file) and the registries. Outputs (:class:`IngestResult`): an
 ``episodes`` table, one ``timeline`` table per episode and a ``quarantine`` table, all conforming
 to ``schemas/``. Nothing raises for bad input: an unusable log yields no episodes and a quarantine
-row naming the file and the reason.
+row naming the file and the reason. :func:`write_ingest_result` writes one result (both drivers,
+``fleetdata ingest`` and the build, call it); :func:`merge_tables` merges the sources' tables.
 
 Ids: ``episode_id`` = sha256 of (dataset, source identity, segment index), truncated to 16 hex;
 ``split`` = a seeded hash of the episode id, so adding logs never moves existing episodes.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,15 +24,19 @@ import pyarrow as pa
 
 from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.pipeline.ingest.read_log import read_raw_log
+from fleetdata.pipeline.ingest.timeline import EpisodeTimeline, TimelineConfig, build_timelines
 from fleetdata.pipeline.logs import LogError
 from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
-from fleetdata.pipeline.ingest.timeline import EpisodeTimeline, TimelineConfig, build_timelines
+from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef, Embodiment
 from fleetdata.schemas.validate import conform, schema_for
 
 STAGE = "ingest"
 STAGE_VERSION = "2"  # 2: the tick grid is phase-aligned to 20 Hz cameras
+# The episodes and quarantine merges (:func:`merge_tables` in source order) concatenate tables as
+# they are: bump when what they write for the same inputs changes.
+MERGE_VERSION = "1"
 
 
 @dataclass(frozen=True)
@@ -141,8 +147,28 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
     return IngestResult(episodes, timelines, q, summary)
 
 
-def write_ingest_result(result: IngestResult, out_dir: Path) -> None:
-    """``out_dir/timeline/<episode_id>.parquet`` for each episode (episodes and quarantine are
-    merged across sources by the caller)."""
+def merge_tables(tables: Sequence[pa.Table], table_name: str) -> pa.Table:
+    """Concatenate per-source tables of one schema, in the order given (an empty table when there
+    are none)."""
+    if not tables:
+        return conform(pa.Table.from_pylist([], schema=schema_for(table_name)), table_name)
+    return conform(pa.concat_tables(tables), table_name)
+
+
+def write_ingest_result(result: IngestResult, out_dir: Path, source: str | None = None) -> list[tuple[str, str, int]]:
+    """Write one source's result under ``out_dir`` (paths in :mod:`schemas.layout`): its
+    timelines, and with ``source`` (its :func:`~schemas.layout.source_slug`) its episodes and
+    quarantine parts, which the build merges later (``fleetdata ingest`` merges them in memory).
+    Returns ``(path, kind, rows)`` of each file written, paths relative to ``out_dir``."""
+    written = []
     for ep_id, table in sorted(result.timelines.items()):
-        write_parquet_atomic(table, out_dir / "timeline" / f"{ep_id}.parquet")
+        rel = layout.TIMELINE.format(episode_id=ep_id)
+        write_parquet_atomic(table, out_dir / rel)
+        written.append((rel, "timeline", table.num_rows))
+    if source is not None:
+        for template, kind, table in ((layout.INGEST_EPISODES, "episodes", result.episodes),
+                                      (layout.INGEST_QUARANTINE, "quarantine", result.quarantine)):
+            rel = template.format(source=source)
+            write_parquet_atomic(table, out_dir / rel)
+            written.append((rel, kind, table.num_rows))
+    return written

@@ -25,13 +25,16 @@ Output under ``out_dir`` (see :mod:`schemas.shard_format` for the byte layout):
 payload past ``shard_bytes``, and both formats cut at the same chunks, so part N and shard N hold
 the same chunks. Same inputs and config give byte-identical files. Every file is written under a
 temporary name and renamed; shard files of this split left from an earlier, larger run are removed.
+
+:func:`run_shards` is the build's stage: every split of a build folder, with the anchor ids joined
+in and the left-out targets as quarantine rows.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,8 +44,20 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from fleetdata.pipeline.digest import file_sha256
-from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
-from fleetdata.schemas.shard_format import ARRAYS, FLAGS, FORMATS, INDEX_NAME, MAX_FRAMES, Chunk, chunk_key, crc32, shard_name
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.schemas import layout
+from fleetdata.schemas.atomic import temp_path, write_bytes_atomic, write_parquet_atomic
+from fleetdata.schemas.shard_format import (
+    ARRAYS,
+    FLAGS,
+    FORMATS,
+    INDEX_NAME,
+    MAX_FRAMES,
+    Chunk,
+    chunk_key,
+    crc32,
+    shard_name,
+)
 from fleetdata.schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
 from fleetdata.schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_table
@@ -308,7 +323,7 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
     """Write the shards of ``split`` (module docstring); return what was written, for the manifest."""
     cfg = ShardConfig(chunk_targets, shard_bytes, tuple(formats))
     out_dir = Path(out_dir)
-    folders = {fmt: out_dir / fmt / split for fmt in cfg.formats}
+    folders = {fmt: out_dir / layout.SHARDS.format(fmt=fmt, split=split) for fmt in cfg.formats}
     written: dict[str, list[dict]] = {fmt: [] for fmt in cfg.formats}
     open_shards: dict[str, _ShardWriter] = {}
     payload = 0
@@ -347,9 +362,65 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
         for old in folders[fmt].glob(stale):
             if old.name not in names:
                 old.unlink()
-        indexes.append(f"{fmt}/{split}/{INDEX_NAME}")
-        shards += [ShardInfo(f"{fmt}/{split}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
+        folder = layout.SHARDS.format(fmt=fmt, split=split)
+        indexes.append(f"{folder}/{INDEX_NAME}")
+        shards += [ShardInfo(f"{folder}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
                              s["bytes"]) for s in written[fmt]]
     first = written[cfg.formats[0]]
     return ShardReport(split, cfg, tuple(shards), tuple(indexes), sum(s["n_chunks"] for s in first),
                        sum(s["n_samples"] for s in first), tuple(spans))
+
+
+# --- the build's shards ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BuildShards:
+    written: list[tuple[str, str, int | None]]  # (path relative to the build root, kind, rows)
+    splits: dict[str, dict]  # split -> chunks, samples, excluded targets
+
+
+def run_shards(root: Path, episode_ids: Sequence[str], with_anchors: bool, *,
+               chunk_targets: int = ShardConfig.chunk_targets,
+               shard_bytes: int = ShardConfig.shard_bytes) -> BuildShards:
+    """Every split's shards of a build (paths in :mod:`schemas.layout`) from its ``frames/`` and
+    the episodes' ``samples/``, with ``anchors/assignment.parquet``'s anchor ids joined in when
+    ``with_anchors``; the targets left out (a missing context frame, or one between two at a
+    context stride above 1) become ``shards/quarantine.parquet`` rows, named by their episode's
+    source in ``episodes.parquet``. Each chunk's context stride is its samples'."""
+    assignment = None
+    if with_anchors:
+        a = pq.read_table(root / layout.ANCHOR_ASSIGNMENT).to_pydict()
+        assignment = {(e, int(t)): int(k) for e, t, k in zip(a["episode_id"], a["tick"], a["anchor_id"])}
+    by_split: dict[str, list[str]] = {}
+    for ep in sorted(set(episode_ids)):  # an episode lies in one split: read each file once, for its split only
+        split = pq.read_table(root / layout.SAMPLES.format(episode_id=ep), columns=["split"]).column("split")
+        if len(split):
+            by_split.setdefault(split[0].as_py(), []).append(ep)
+
+    def samples_with_anchors(episodes: list[str]) -> Iterator[pa.Table]:
+        for ep in episodes:
+            t = pq.read_table(root / layout.SAMPLES.format(episode_id=ep))
+            if assignment is not None:
+                ids = [assignment.get((ep, int(k))) for k in t.column("tick").to_pylist()]
+                t = t.set_column(t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"),
+                                 pa.array(ids, pa.int16()))
+            yield t
+
+    episodes = pq.read_table(root / layout.EPISODES, columns=["episode_id", "source"]).to_pydict()
+    source_of = dict(zip(episodes["episode_id"], episodes["source"]))
+    written, counts, rows = [], {}, []
+    for split in ("train", "val", "test"):
+        report = write_shards(root / layout.FRAMES_DIR, samples_with_anchors(by_split.get(split, [])), root, split,
+                              chunk_targets=chunk_targets, shard_bytes=shard_bytes)
+        written += [(s.path, "shard", s.n_samples) for s in report.shards]
+        written += [(p, "json", None) for p in report.indexes]
+        counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
+        for s in report.excluded_spans:
+            detail = (f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
+                      f"left out of the {split} shards: {s.why}")
+            rows += quarantine_rows(source_of.get(s.episode_id, s.episode_id), "shards",
+                                    [(s.episode_id, Problem("missing_frame", detail, s.t_start_ns, s.t_end_ns))])
+    quarantine = quarantine_table(rows)
+    write_parquet_atomic(quarantine, root / layout.SHARDS_QUARANTINE)
+    written.append((layout.SHARDS_QUARANTINE, "quarantine", quarantine.num_rows))
+    return BuildShards(written, counts)

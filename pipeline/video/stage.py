@@ -282,7 +282,8 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
             topic = pick_topics(log.topics, dataset.topics, ("image",), ("image",), source)["image"]
         except LogError as exc:
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
-        eps = [_EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view) for ep_id, tl in episodes]
+        eps = [_EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view)
+               for ep_id, tl in episodes]
         try:
             unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress,
                              dataset.camera.assumed_hfov_deg if assumed else None)
