@@ -18,7 +18,14 @@ from .kmeans import AnchorFit, fit_constrained_kmeans, fit_constrained_kmeans_da
 from .metrics import AnchorEvaluation, AnchorMetrics, assign_nearest, evaluate_anchors
 
 __all__ = [
-    "AnchorEvaluation", "AnchorFit", "AnchorMetrics", "assign_nearest", "constrained_assign",
-    "evaluate_anchors", "fit_constrained_kmeans", "fit_constrained_kmeans_dask",
-    "trajectory_hash", "write_anchors",
+    "AnchorEvaluation",
+    "AnchorFit",
+    "AnchorMetrics",
+    "assign_nearest",
+    "constrained_assign",
+    "evaluate_anchors",
+    "fit_constrained_kmeans",
+    "fit_constrained_kmeans_dask",
+    "trajectory_hash",
+    "write_anchors",
 ]

@@ -30,8 +30,8 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
-DEFAULT_CHUNK_SIZE = 65_536   # rows per block (one dask task, one thread-pool job)
-SUBCHUNK = 4_096              # rows per piece inside a block, sized for the CPU cache
+DEFAULT_CHUNK_SIZE = 65_536  # rows per block (one dask task, one thread-pool job)
+SUBCHUNK = 4_096  # rows per piece inside a block, sized for the CPU cache
 
 
 def label_dtype(k: int) -> np.dtype:
@@ -129,11 +129,9 @@ def _candidates(wa: np.ndarray, n_cand: int) -> tuple[np.ndarray, np.ndarray, np
     return cand, np.take_along_axis(wa, cand, axis=1), floor
 
 
-def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndarray,
-                 n_cand: int, k: int) -> ActiveRows:
+def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndarray, n_cand: int, k: int) -> ActiveRows:
     cand, vals, floor = _candidates(wa, n_cand)
-    return ActiveRows(idx=idx, cand=cand.astype(label_dtype(k)), vals=vals + prices[cand],
-                      floor=floor, x=x[idx])
+    return ActiveRows(idx=idx, cand=cand.astype(label_dtype(k)), vals=vals + prices[cand], floor=floor, x=x[idx])
 
 
 def _best(w: np.ndarray, w1: np.ndarray, hint: np.ndarray | None) -> np.ndarray:
@@ -149,8 +147,9 @@ def _best(w: np.ndarray, w1: np.ndarray, hint: np.ndarray | None) -> np.ndarray:
     return best
 
 
-def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
-                radius: np.ndarray | None, hint: np.ndarray | None) -> tuple:
+def _scan_piece(
+    x: np.ndarray, centers: np.ndarray, prices: np.ndarray, radius: np.ndarray | None, hint: np.ndarray | None
+) -> tuple:
     """best, w1, zmin, active indices and their values (n_a, K) for one cache-sized piece."""
     n, k = x.shape[0], centers.shape[0]
     w = _values(x, centers, prices)
@@ -171,26 +170,41 @@ def _scan_piece(x: np.ndarray, centers: np.ndarray, prices: np.ndarray,
     zmin = w.min(axis=0) - r0
     act = np.flatnonzero(zmin - w1 - radius[best] <= 0.0)
     wa = w[:, act].T
-    wa[:, wide] += extra[wide]   # an ulp of rounding here is far inside the certificate's slack
+    wa[:, wide] += extra[wide]  # an ulp of rounding here is far inside the certificate's slack
     wa[np.arange(act.size), best[act]] = w1[act]
     return best, w1, zmin, act, wa
 
 
-def _interior(best: np.ndarray, w1: np.ndarray, zmin: np.ndarray, is_active: np.ndarray,
-              prices: np.ndarray, radius: np.ndarray | None) -> Interior:
+def _interior(
+    best: np.ndarray,
+    w1: np.ndarray,
+    zmin: np.ndarray,
+    is_active: np.ndarray,
+    prices: np.ndarray,
+    radius: np.ndarray | None,
+) -> Interior:
     k = prices.shape[0]
     inner = ~is_active
     ib = best[inner].astype(np.intp)
     excess = np.full(k, np.inf)
     if radius is not None:
         np.minimum.at(excess, ib, zmin[inner] - w1[inner] - radius[ib])
-    return Interior(counts=np.bincount(ib, minlength=k).astype(np.int64),
-                    cost=float((w1[inner] + prices[ib]).sum()), excess=excess)
+    return Interior(
+        counts=np.bincount(ib, minlength=k).astype(np.int64), cost=float((w1[inner] + prices[ib]).sum()), excess=excess
+    )
 
 
-def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: np.ndarray,
-               prices: np.ndarray, radius: np.ndarray | None, n_cand: int, validate: bool,
-               want_sq: bool) -> BlockScan:
+def scan_block(
+    rows: np.ndarray,
+    offset: int,
+    hint: np.ndarray | None,
+    centers: np.ndarray,
+    prices: np.ndarray,
+    radius: np.ndarray | None,
+    n_cand: int,
+    validate: bool,
+    want_sq: bool,
+) -> BlockScan:
     """Scan one block of feature rows (n, F), global first row ``offset``, against ``centers``
     (K, F) with prices (K,) and radius (K,) (None: every row active). hint (n,): labels of
     these rows from the previous scan, or None. ``validate`` checks the rows for NaN/inf first;
@@ -210,10 +224,10 @@ def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: 
     idx, vals = [], []
     sq_total = 0.0
     for s in range(0, n, SUBCHUNK):
-        xp = x[s:s + SUBCHUNK]
-        hp = None if hint is None else hint[s:s + SUBCHUNK]
+        xp = x[s : s + SUBCHUNK]
+        hp = None if hint is None else hint[s : s + SUBCHUNK]
         b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius, hp)
-        best[s:s + b.size], w1[s:s + b.size], zmin[s:s + b.size] = b, v1, zm
+        best[s : s + b.size], w1[s : s + b.size], zmin[s : s + b.size] = b, v1, zm
         idx.append(s + act)
         vals.append(wa)
         if want_sq:
@@ -227,16 +241,29 @@ def scan_block(rows: np.ndarray, offset: int, hint: np.ndarray | None, centers: 
     else:
         ch = np.flatnonzero(best != hint)
         sums = sum_block(x[ch], best[ch], k)[0] - sum_block(x[ch], hint[ch], k)[0]
-    return BlockScan(best=best, w1=w1, zmin=zmin,
-                     interior=_interior(best, w1, zmin, is_active, prices, radius),
-                     sq_total=sq_total if want_sq else None, sums=sums,
-                     active=_active_rows(x, idx, wa, prices, n_cand, k))
+    return BlockScan(
+        best=best,
+        w1=w1,
+        zmin=zmin,
+        interior=_interior(best, w1, zmin, is_active, prices, radius),
+        sq_total=sq_total if want_sq else None,
+        sums=sums,
+        active=_active_rows(x, idx, wa, prices, n_cand, k),
+    )
 
 
-def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.ndarray,
-                 is_active: np.ndarray, centers: np.ndarray, prices: np.ndarray,
-                 radius_old: np.ndarray, radius_new: np.ndarray,
-                 n_cand: int) -> tuple[np.ndarray, ActiveRows, Interior]:
+def rescan_block(
+    rows: np.ndarray,
+    best: np.ndarray,
+    w1: np.ndarray,
+    zmin: np.ndarray,
+    is_active: np.ndarray,
+    centers: np.ndarray,
+    prices: np.ndarray,
+    radius_old: np.ndarray,
+    radius_new: np.ndarray,
+    n_cand: int,
+) -> tuple[np.ndarray, ActiveRows, Interior]:
     """Widen one block's scan from radius_old to radius_new (>=, elementwise) at the same
     prices, computing distances only to the clusters whose radius grew (G).
 
@@ -260,8 +287,11 @@ def rescan_block(rows: np.ndarray, best: np.ndarray, w1: np.ndarray, zmin: np.nd
         wa = _values(x[newly], centers, prices).T
     now_active = is_active.copy()
     now_active[newly] = True
-    return (zmin_new, _active_rows(x, newly, wa, prices, n_cand, k),
-            _interior(best, w1, zmin_new, now_active, prices, radius_new))
+    return (
+        zmin_new,
+        _active_rows(x, newly, wa, prices, n_cand, k),
+        _interior(best, w1, zmin_new, now_active, prices, radius_new),
+    )
 
 
 def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -275,8 +305,7 @@ def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray,
 class NumpyBlocks:
     """In-memory rows (n, n_cols) split into blocks of ``chunk_size`` rows, run on a thread pool."""
 
-    def __init__(self, rows: np.ndarray, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 n_threads: int | None = None):
+    def __init__(self, rows: np.ndarray, chunk_size: int = DEFAULT_CHUNK_SIZE, n_threads: int | None = None):
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.rows = rows
@@ -284,12 +313,12 @@ class NumpyBlocks:
         self.offsets = np.append(np.arange(0, self.n_rows, chunk_size), self.n_rows)
         self.n_threads = n_threads or min(os.cpu_count() or 1, 8)
 
-    def map(self, fn: Callable[..., Any], *args: Any,
-            per_block: Sequence[tuple] | None = None) -> list:
+    def map(self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None) -> list:
         """[fn(block_i, *per_block[i], *args) for every block], in block order."""
+
         def run(i: int) -> Any:
             extra = per_block[i] if per_block is not None else ()
-            return fn(self.rows[self.offsets[i]:self.offsets[i + 1]], *extra, *args)
+            return fn(self.rows[self.offsets[i] : self.offsets[i + 1]], *extra, *args)
 
         n_blocks = len(self.offsets) - 1
         # numpy and BLAS release the GIL, so threads over blocks use every core. BLAS gets one
@@ -314,13 +343,14 @@ class DaskBlocks:
         self.scheduler = scheduler
         self._blocks = self.rows.to_delayed().ravel().tolist()
 
-    def map(self, fn: Callable[..., Any], *args: Any,
-            per_block: Sequence[tuple] | None = None) -> list:
+    def map(self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None) -> list:
         """Same contract as ``NumpyBlocks.map``; runs as one dask graph."""
         import dask
 
-        tasks = [dask.delayed(fn)(b, *(per_block[i] if per_block is not None else ()), *args)
-                 for i, b in enumerate(self._blocks)]
+        tasks = [
+            dask.delayed(fn)(b, *(per_block[i] if per_block is not None else ()), *args)
+            for i, b in enumerate(self._blocks)
+        ]
         # One BLAS thread per task, as in NumpyBlocks: dask supplies the parallelism.
         with threadpool_limits(limits=1, user_api="blas"):
             return list(dask.compute(*tasks, scheduler=self.scheduler))

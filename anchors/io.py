@@ -30,11 +30,11 @@ from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation
 
 FORMAT_VERSION = 1
-HASH_ROWS = 65_536   # rows per hashed block; fixed, so the hash does not depend on chunking
+HASH_ROWS = 65_536  # rows per hashed block; fixed, so the hash does not depend on chunking
 
 
 def _write(path: Path, data: bytes) -> str:
-    """Write bytes atomically (:func:`schemas.atomic.write_bytes_atomic`); returns their sha256."""
+    """Write bytes atomically (:func:`fleetdata.schemas.atomic.write_bytes_atomic`); returns their sha256."""
     write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 
@@ -64,18 +64,21 @@ def trajectory_hash(X: Any) -> str:
         import dask
 
         rows = X.rechunk({0: HASH_ROWS, **{a: -1 for a in range(1, X.ndim)}})
-        digests = dask.compute(*[dask.delayed(_block_digest)(b)
-                                 for b in rows.to_delayed().ravel()])
+        digests = dask.compute(*[dask.delayed(_block_digest)(b) for b in rows.to_delayed().ravel()])
     else:
-        digests = [_block_digest(X[s:s + HASH_ROWS]) for s in range(0, n, HASH_ROWS)]
+        digests = [_block_digest(X[s : s + HASH_ROWS]) for s in range(0, n, HASH_ROWS)]
     for d in digests:
         h.update(d)
     return h.hexdigest()
 
 
-def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str, float],
-                  evaluation: AnchorEvaluation | None = None,
-                  data_hash: str | None = None) -> dict[str, Path]:
+def write_anchors(
+    out_dir: str | os.PathLike,
+    fit: AnchorFit,
+    scales_m: dict[str, float],
+    evaluation: AnchorEvaluation | None = None,
+    data_hash: str | None = None,
+) -> dict[str, Path]:
     """Write the anchor artefacts of ``fit`` (see module docstring); returns name -> path.
 
     scales_m: dataset id -> s_d, metres per normalised xy unit. data_hash: hash of the input
@@ -89,24 +92,32 @@ def write_anchors(out_dir: str | os.PathLike, fit: AnchorFit, scales_m: dict[str
     assignment = {"constrained": fit.labels}
     if evaluation is not None:
         assignment["nearest"] = evaluation.nearest
-    files = {"anchors.npy": _npy_bytes(fit.anchors), "anchors_m.npz": _npz_bytes(metres),
-             "assignment.npz": _npz_bytes(assignment)}
+    files = {
+        "anchors.npy": _npy_bytes(fit.anchors),
+        "anchors_m.npz": _npz_bytes(metres),
+        "assignment.npz": _npz_bytes(assignment),
+    }
     digests = {name: _write(out / name, data) for name, data in files.items()}
     k, horizon = fit.anchors.shape[0], fit.anchors.shape[1]
     meta = {
         "format_version": FORMAT_VERSION,
-        "k": k, "horizon": horizon,
+        "k": k,
+        "horizon": horizon,
         "dims": "xy_theta" if fit.use_theta else "xy",
         "feature_dim": int(fit.centers.shape[1]),
-        "units": {"anchors.npy": "normalised (xy / s_d, theta / pi)",
-                  "anchors_m.npz": "metres, radians (per dataset)"},
+        "units": {"anchors.npy": "normalised (xy / s_d, theta / pi)", "anchors_m.npz": "metres, radians (per dataset)"},
         "seed": fit.seed,
-        "size_min": fit.size_min, "size_max": fit.size_max,
-        "n_samples": fit.n_samples, "n_fit": fit.n_fit,
-        "max_iter": fit.max_iter, "tol": fit.tol,
-        "iterations": fit.iterations, "converged": fit.converged,
+        "size_min": fit.size_min,
+        "size_max": fit.size_max,
+        "n_samples": fit.n_samples,
+        "n_fit": fit.n_fit,
+        "max_iter": fit.max_iter,
+        "tol": fit.tol,
+        "iterations": fit.iterations,
+        "converged": fit.converged,
         "cost": fit.cost,
-        "cluster_size_min": int(fit.sizes.min()), "cluster_size_max": int(fit.sizes.max()),
+        "cluster_size_min": int(fit.sizes.min()),
+        "cluster_size_max": int(fit.sizes.max()),
         "scales_m": {name: float(s) for name, s in scales_m.items()},
         "data_hash": data_hash,
         "metrics": None if evaluation is None else evaluation.metrics.to_dict(),

@@ -30,8 +30,8 @@ from .validate import check_features, check_trajectory_shape, resolve_sizes
 DEFAULT_K = 64
 DEFAULT_MAX_ITER = 100
 DEFAULT_TOL = 1e-4
-DEFAULT_INIT_SIZE = 131_072   # rows k-means++ seeds from; its cost is O(init_size K log K F)
-DEFAULT_INIT_ITER = 10        # constrained Lloyd iterations refining the seeds on those rows
+DEFAULT_INIT_SIZE = 131_072  # rows k-means++ seeds from; its cost is O(init_size K log K F)
+DEFAULT_INIT_ITER = 10  # constrained Lloyd iterations refining the seeds on those rows
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ def kmeans_plusplus(X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarr
     closest = np.maximum(xx - 2 * X @ X[first] + xx[first], 0.0)
     for c in range(1, k):
         total = closest.sum()
-        if total <= 0:   # fewer distinct rows than k: any row will do
+        if total <= 0:  # fewer distinct rows than k: any row will do
             pick = np.array([int(rng.integers(n))])
         else:
             pick = np.searchsorted(np.cumsum(closest), rng.random(trials) * total)
@@ -119,8 +119,7 @@ def _tolerance(blocks: Any, tol: float) -> float:
 
 def _cluster_sums(blocks: Any, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     offs = blocks.offsets
-    parts = blocks.map(sum_block, k, per_block=[(labels[offs[i]:offs[i + 1]],)
-                                                for i in range(len(offs) - 1)])
+    parts = blocks.map(sum_block, k, per_block=[(labels[offs[i] : offs[i + 1]],) for i in range(len(offs) - 1)])
     return sum(p[0] for p in parts), sum(p[1] for p in parts)
 
 
@@ -132,8 +131,17 @@ class _Lloyd:
     converged: bool
 
 
-def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int, max_iter: int, tol: float,
-           progress: bool, desc: str, warm: WarmStart | None = None) -> _Lloyd:
+def _lloyd(
+    blocks: Any,
+    centers: np.ndarray,
+    lo: int,
+    hi: int,
+    max_iter: int,
+    tol: float,
+    progress: bool,
+    desc: str,
+    warm: WarmStart | None = None,
+) -> _Lloyd:
     """Lloyd iterations with exact constrained assignments, then a final assignment."""
     tol_abs = _tolerance(blocks, tol)
     converged, it = False, 0
@@ -141,7 +149,7 @@ def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int, max_iter: int, to
     for it in range(1, max_iter + 1):
         a = assign_blocks(blocks, centers, lo, hi, warm, validate=it == 1)
         new = centers.copy()
-        full = a.sizes > 0   # an empty cluster (only possible with size_min 0) keeps its centre
+        full = a.sizes > 0  # an empty cluster (only possible with size_min 0) keeps its centre
         new[full] = a.sums[full] / a.sizes[full, None]
         shift = float(((new - centers) ** 2).sum())
         centers, warm = new, a.warm()
@@ -151,8 +159,7 @@ def _lloyd(blocks: Any, centers: np.ndarray, lo: int, hi: int, max_iter: int, to
             converged = True
             break
     bar.close()
-    final = assign_blocks(blocks, centers, lo, hi, warm, validate=max_iter == 0,
-                          exact_prices=True)
+    final = assign_blocks(blocks, centers, lo, hi, warm, validate=max_iter == 0, exact_prices=True)
     return _Lloyd(centers, final, it, converged)
 
 
@@ -190,9 +197,20 @@ class _Data:
     horizon: int
 
 
-def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: int,
-         sample_size: int | None, max_iter: int, tol: float, use_theta: bool, init_size: int,
-         init_iter: int, progress: bool) -> AnchorFit:
+def _fit(
+    data: _Data,
+    k: int,
+    size_min: int | None,
+    size_max: int | None,
+    seed: int,
+    sample_size: int | None,
+    max_iter: int,
+    tol: float,
+    use_theta: bool,
+    init_size: int,
+    init_iter: int,
+    progress: bool,
+) -> AnchorFit:
     """Shared driver of the numpy and dask fits."""
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
@@ -214,8 +232,7 @@ def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: 
         fit_blocks, n_fit, lo_fit, hi_fit, take_fit = data.feats, n, lo, hi, data.take
 
     n_init = min(n_fit, init_size)
-    init_idx = np.sort(rng.choice(n_fit, size=n_init, replace=False)) if n_init < n_fit \
-        else np.arange(n_fit)
+    init_idx = np.sort(rng.choice(n_fit, size=n_init, replace=False)) if n_init < n_fit else np.arange(n_fit)
     init_rows = check_features(take_fit(init_idx))
     centers0 = kmeans_plusplus(init_rows, k, rng)
     warm = None
@@ -223,33 +240,71 @@ def _fit(data: _Data, k: int, size_min: int | None, size_max: int | None, seed: 
         # Refine the seeding on the k-means++ subset: the big early moves of centres and prices
         # happen there, and the full-data iterations start warm (prices carry over: they depend
         # on the distribution, not on N).
-        ref = _lloyd(data.make_blocks(init_rows), centers0, (lo_fit * n_init) // n_fit,
-                     min(n_init, -(-hi_fit * n_init // n_fit)), init_iter, tol, progress,
-                     desc=f"anchors init k={k} n={n_init}")
+        ref = _lloyd(
+            data.make_blocks(init_rows),
+            centers0,
+            (lo_fit * n_init) // n_fit,
+            min(n_init, -(-hi_fit * n_init // n_fit)),
+            init_iter,
+            tol,
+            progress,
+            desc=f"anchors init k={k} n={n_init}",
+        )
         centers0, warm = ref.centers, WarmStart(ref.final.prices, ref.final.next_radius)
 
-    run = _lloyd(fit_blocks, centers0, lo_fit, hi_fit, max_iter, tol, progress,
-                 desc=f"anchors k={k} n={n_fit}", warm=warm)
+    run = _lloyd(
+        fit_blocks, centers0, lo_fit, hi_fit, max_iter, tol, progress, desc=f"anchors k={k} n={n_fit}", warm=warm
+    )
     final = run.final
     if fit_blocks is not data.feats:
-        final = assign_blocks(data.feats, run.centers, lo, hi,
-                              WarmStart(final.prices, final.next_radius), validate=True,
-                              exact_prices=True)
+        final = assign_blocks(
+            data.feats,
+            run.centers,
+            lo,
+            hi,
+            WarmStart(final.prices, final.next_radius),
+            validate=True,
+            exact_prices=True,
+        )
     theta = None if data.raw is None else _theta_means(data.raw, final.labels, k, data.horizon)
-    return AnchorFit(centers=run.centers, anchors=_anchors(run.centers, theta, data.horizon),
-                     labels=final.labels, prices=final.prices, cost=final.cost,
-                     sizes=final.sizes, iterations=run.iterations, converged=run.converged,
-                     k=k, seed=seed, use_theta=use_theta, size_min=lo, size_max=size_max,
-                     n_samples=n, n_fit=n_fit, max_iter=max_iter, tol=tol)
+    return AnchorFit(
+        centers=run.centers,
+        anchors=_anchors(run.centers, theta, data.horizon),
+        labels=final.labels,
+        prices=final.prices,
+        cost=final.cost,
+        sizes=final.sizes,
+        iterations=run.iterations,
+        converged=run.converged,
+        k=k,
+        seed=seed,
+        use_theta=use_theta,
+        size_min=lo,
+        size_max=size_max,
+        n_samples=n,
+        n_fit=n_fit,
+        max_iter=max_iter,
+        tol=tol,
+    )
 
 
-def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | None = None,
-                           size_max: int | None = None, seed: int = 0,
-                           sample_size: int | None = None, max_iter: int = DEFAULT_MAX_ITER,
-                           chunk_size: int = DEFAULT_CHUNK_SIZE, *, tol: float = DEFAULT_TOL,
-                           use_theta: bool = False, init_size: int = DEFAULT_INIT_SIZE,
-                           init_iter: int = DEFAULT_INIT_ITER, n_threads: int | None = None,
-                           progress: bool = False) -> AnchorFit:
+def fit_constrained_kmeans(
+    X: np.ndarray,
+    k: int = DEFAULT_K,
+    size_min: int | None = None,
+    size_max: int | None = None,
+    seed: int = 0,
+    sample_size: int | None = None,
+    max_iter: int = DEFAULT_MAX_ITER,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    *,
+    tol: float = DEFAULT_TOL,
+    use_theta: bool = False,
+    init_size: int = DEFAULT_INIT_SIZE,
+    init_iter: int = DEFAULT_INIT_ITER,
+    n_threads: int | None = None,
+    progress: bool = False,
+) -> AnchorFit:
     """Constrained K-means on in-memory trajectories X (N, T, 3), normalised units.
 
     size_min defaults to floor(N / (4k)); size_max None means unbounded. sample_size: fit on
@@ -270,20 +325,36 @@ def fit_constrained_kmeans(X: np.ndarray, k: int = DEFAULT_K, size_min: int | No
     def make_blocks(a: np.ndarray) -> NumpyBlocks:
         return NumpyBlocks(a, chunk_size, n_threads)
 
-    data = _Data(feats=make_blocks(feats), raw=None if use_theta else make_blocks(rows),
-                 take=feats.__getitem__, make_blocks=make_blocks, n=n, horizon=horizon)
-    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
-                init_size, init_iter, progress)
+    data = _Data(
+        feats=make_blocks(feats),
+        raw=None if use_theta else make_blocks(rows),
+        take=feats.__getitem__,
+        make_blocks=make_blocks,
+        n=n,
+        horizon=horizon,
+    )
+    return _fit(
+        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
+    )
 
 
-def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None = None,
-                                size_max: int | None = None, seed: int = 0,
-                                sample_size: int | None = None,
-                                max_iter: int = DEFAULT_MAX_ITER, *, tol: float = DEFAULT_TOL,
-                                use_theta: bool = False, init_size: int = DEFAULT_INIT_SIZE,
-                                init_iter: int = DEFAULT_INIT_ITER,
-                                chunk_size: int = DEFAULT_CHUNK_SIZE, scheduler: Any = None,
-                                progress: bool = False) -> AnchorFit:
+def fit_constrained_kmeans_dask(
+    X: Any,
+    k: int = DEFAULT_K,
+    size_min: int | None = None,
+    size_max: int | None = None,
+    seed: int = 0,
+    sample_size: int | None = None,
+    max_iter: int = DEFAULT_MAX_ITER,
+    *,
+    tol: float = DEFAULT_TOL,
+    use_theta: bool = False,
+    init_size: int = DEFAULT_INIT_SIZE,
+    init_iter: int = DEFAULT_INIT_ITER,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    scheduler: Any = None,
+    progress: bool = False,
+) -> AnchorFit:
     """``fit_constrained_kmeans`` for a dask array X (N, T, 3), e.g. larger than memory.
 
     Every pass over all rows is one dask graph over X's row chunks (per-block partial sums,
@@ -301,8 +372,14 @@ def fit_constrained_kmeans_dask(X: Any, k: int = DEFAULT_K, size_min: int | None
     def take(idx: np.ndarray) -> np.ndarray:
         return np.asarray(feats[idx].compute(scheduler=scheduler))
 
-    data = _Data(feats=DaskBlocks(feats, scheduler),
-                 raw=None if use_theta else DaskBlocks(rows, scheduler), take=take,
-                 make_blocks=lambda a: NumpyBlocks(a, chunk_size), n=n, horizon=horizon)
-    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta,
-                init_size, init_iter, progress)
+    data = _Data(
+        feats=DaskBlocks(feats, scheduler),
+        raw=None if use_theta else DaskBlocks(rows, scheduler),
+        take=take,
+        make_blocks=lambda a: NumpyBlocks(a, chunk_size),
+        n=n,
+        horizon=horizon,
+    )
+    return _fit(
+        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
+    )

@@ -19,8 +19,9 @@ from ortools.graph.python.min_cost_flow import SimpleMinCostFlow
 QUANT_LEVELS = float(2**31)
 
 
-def min_cost_assignment(cand: np.ndarray, cost: np.ndarray, allowed: np.ndarray,
-                        lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+def min_cost_assignment(
+    cand: np.ndarray, cost: np.ndarray, allowed: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
     """Optimal slot (column of ``cand``) per point, or None when the bounds cannot be met.
 
     cand: (n, m) cluster ids; cost: (n, m) float64; allowed: (n, m) bool, at least one per row;
@@ -37,8 +38,7 @@ def min_cost_assignment(cand: np.ndarray, cost: np.ndarray, allowed: np.ndarray,
     scale = QUANT_LEVELS / top if top > 0 else 1.0
     q = np.where(allowed, np.rint(np.where(allowed, shifted, 0.0) * scale), 0).astype(np.int64)
     keys = np.concatenate([np.where(allowed, cand, -1).astype(np.int64), q], axis=1)
-    uniq, first, inverse, weight = np.unique(keys, axis=0, return_index=True,
-                                             return_inverse=True, return_counts=True)
+    uniq, first, inverse, weight = np.unique(keys, axis=0, return_index=True, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     g_rows, g_slots = np.nonzero(allowed[first])
     u = uniq.shape[0]

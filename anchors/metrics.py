@@ -6,7 +6,7 @@ assignment, scale_m (N,) metres per normalised xy unit of each sample (its datas
 Per sample: ADE_k = s_i * mean_t ||xy_it - a_kt||, FDE_k = s_i * ||xy_iT - a_kT|| (metres);
 minADE = min_k ADE_k, minFDE = min_k FDE_k (each minimised on its own, the usual definition).
 The "nearest" anchor of a sample is the unconstrained argmin of the clustering metric (squared
-normalised distance over xy, or xyθ with use_theta; :func:`schemas.trajectory.nearest_anchor`): the
+normalised distance over xy, or xyθ with use_theta; :func:`fleetdata.schemas.trajectory.nearest_anchor`): the
 anchor id the data contract stores.
 Work is chunked; the (piece, K, T) distance block is float32 (centimetre-level error at most).
 """
@@ -23,7 +23,7 @@ from fleetdata.schemas.trajectory import nearest_anchor
 from .blocks import DaskBlocks, NumpyBlocks, label_dtype
 from .validate import check_trajectory_shape
 
-PIECE = 512   # rows per float32 (piece, K, T) distance block: ~2.6 MB at K=64, T=20
+PIECE = 512  # rows per float32 (piece, K, T) distance block: ~2.6 MB at K=64, T=20
 
 
 @dataclass(frozen=True)
@@ -52,8 +52,9 @@ class AnchorEvaluation:
     nearest: np.ndarray
 
 
-def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
-                   use_theta: bool) -> tuple[float, float, int, int, np.ndarray]:
+def _metrics_block(
+    rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray, use_theta: bool
+) -> tuple[float, float, int, int, np.ndarray]:
     """Sums of minADE and minFDE, counts within 0.5 m and 1 m, and nearest ids of one block."""
     k, horizon = anchors.shape[0], anchors.shape[1]
     traj = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1, horizon, 3)
@@ -63,8 +64,8 @@ def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
     n05 = n10 = 0
     nearest = np.empty(traj.shape[0], dtype=label_dtype(k))
     for s in range(0, traj.shape[0], PIECE):
-        t = traj[s:s + PIECE]
-        sc = scale[s:s + PIECE]
+        t = traj[s : s + PIECE]
+        sc = scale[s : s + PIECE]
         d = np.linalg.norm(t[:, None, :, :2].astype(np.float32) - a32[None], axis=-1)
         ade = d.mean(axis=2).min(axis=1).astype(np.float64) * sc
         fde = d[:, :, -1].min(axis=1).astype(np.float64) * sc
@@ -72,13 +73,19 @@ def _metrics_block(rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray,
         sum_fde += float(fde.sum())
         n05 += int((ade <= 0.5).sum())
         n10 += int((ade <= 1.0).sum())
-        nearest[s:s + PIECE] = nearest_anchor(t, anchors, use_theta)
+        nearest[s : s + PIECE] = nearest_anchor(t, anchors, use_theta)
     return sum_ade, sum_fde, n05, n10, nearest
 
 
-def evaluate_anchors(traj: Any, anchors: np.ndarray, labels: np.ndarray, scale_m: Any,
-                     use_theta: bool = False, chunk_size: int = 65_536,
-                     scheduler: Any = None) -> AnchorEvaluation:
+def evaluate_anchors(
+    traj: Any,
+    anchors: np.ndarray,
+    labels: np.ndarray,
+    scale_m: Any,
+    use_theta: bool = False,
+    chunk_size: int = 65_536,
+    scheduler: Any = None,
+) -> AnchorEvaluation:
     """Quality metrics of ``anchors`` for the samples ``traj``; see the module docstring.
 
     traj and scale_m may both be numpy or both dask arrays (scale_m is rechunked to traj's row
@@ -91,8 +98,7 @@ def evaluate_anchors(traj: Any, anchors: np.ndarray, labels: np.ndarray, scale_m
         raise ValueError(f"anchors must be (K, {horizon}, 3), got {anchors.shape}")
     labels = np.asarray(labels)
     if labels.shape != (n,) or tuple(scale_m.shape) != (n,):
-        raise ValueError(f"labels and scale_m must have shape ({n},), "
-                         f"got {labels.shape} and {tuple(scale_m.shape)}")
+        raise ValueError(f"labels and scale_m must have shape ({n},), got {labels.shape} and {tuple(scale_m.shape)}")
     k = anchors.shape[0]
     if hasattr(traj, "dask"):
         rows = traj.rechunk({1: -1, 2: -1}).reshape(n, 3 * horizon)
@@ -105,18 +111,22 @@ def evaluate_anchors(traj: Any, anchors: np.ndarray, labels: np.ndarray, scale_m
         if not (scale > 0).all():
             raise ValueError("scale_m must be positive metres per normalised unit")
         o = blocks.offsets
-        per_block = [(scale[o[i]:o[i + 1]],) for i in range(len(o) - 1)]
+        per_block = [(scale[o[i] : o[i + 1]],) for i in range(len(o) - 1)]
     parts = blocks.map(_metrics_block, anchors, use_theta, per_block=per_block)
     nearest = np.concatenate([p[4] for p in parts])
     sizes = np.bincount(labels, minlength=k)
     near_counts = np.bincount(nearest, minlength=k)
     metrics = AnchorMetrics(
         n_samples=n,
-        min_ade_m=sum(p[0] for p in parts) / n, min_fde_m=sum(p[1] for p in parts) / n,
+        min_ade_m=sum(p[0] for p in parts) / n,
+        min_fde_m=sum(p[1] for p in parts) / n,
         share_min_ade_le_0_5m=sum(p[2] for p in parts) / n,
         share_min_ade_le_1_0m=sum(p[3] for p in parts) / n,
-        cluster_size_min=int(sizes.min()), cluster_size_max=int(sizes.max()),
-        nearest_count_min=int(near_counts.min()), nearest_count_max=int(near_counts.max()))
+        cluster_size_min=int(sizes.min()),
+        cluster_size_max=int(sizes.max()),
+        nearest_count_min=int(near_counts.min()),
+        nearest_count_max=int(near_counts.max()),
+    )
     return AnchorEvaluation(metrics=metrics, nearest=nearest)
 
 

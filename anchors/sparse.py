@@ -29,12 +29,12 @@ import numpy as np
 from .mcf import min_cost_assignment
 
 EPS_START_REL = 1e-2  # first price overshoot (cold start), relative to the cost scale
-EPS_WARM = 0.02       # first overshoot of a warm start, relative to the median scan radius
-EPS_FACTOR = 0.05     # overshoot shrink per eps-scaling phase
-EPS_REL = 1e-5        # last overshoot, relative to the cost scale
-TOL_REL = 1e-11       # float slack in reduced-cost comparisons, relative to the largest |cost|
-MAX_SWEEPS = 200      # price-adjustment sweeps before the min-cost flow takes over the whole set
-FLOOR_DEPTH = 16      # points per cluster examined for the non-candidate bounds of dual_prices
+EPS_WARM = 0.02  # first overshoot of a warm start, relative to the median scan radius
+EPS_FACTOR = 0.05  # overshoot shrink per eps-scaling phase
+EPS_REL = 1e-5  # last overshoot, relative to the cost scale
+TOL_REL = 1e-11  # float slack in reduced-cost comparisons, relative to the largest |cost|
+MAX_SWEEPS = 200  # price-adjustment sweeps before the min-cost flow takes over the whole set
+FLOOR_DEPTH = 16  # points per cluster examined for the non-candidate bounds of dual_prices
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class _Ascent:
         self.size = np.zeros(k, dtype=np.int64)
         self.reassign()
         flat = prob.cand.ravel()
-        order = np.argsort(flat, kind="stable")   # radix sort on the small-int ids
+        order = np.argsort(flat, kind="stable")  # radix sort on the small-int ids
         self.starts = np.searchsorted(flat[order], np.arange(k + 1))
         self.by_pt = order // m
         self.by_slot = order % m
@@ -130,12 +130,12 @@ class _Ascent:
         out = self.a[pts] != j
         pts, slots, cj = pts[out], slots[out], cj[out]
         marg = (cj - self.p[j]) - (self.acost[pts] - self.p[self.a[pts]])
-        if pts.size < need:   # not enough candidates: leave j for a wider rescan
+        if pts.size < need:  # not enough candidates: leave j for a wider rescan
             self.stuck[j] = True
             return
         sel = np.argpartition(marg, need - 1)[:need]
         theta = marg[sel].max()
-        if theta + self.eps >= cap:   # the price reaches 0: any size in [lo, hi] is optimal
+        if theta + self.eps >= cap:  # the price reaches 0: any size in [lo, hi] is optimal
             self.p[j] = 0.0
             sel = np.flatnonzero(marg < cap)
         elif self.p[j] + theta > self.p_max[j]:
@@ -156,7 +156,7 @@ class _Ascent:
         alt = red.argmin(axis=1)
         exit_ = red[np.arange(pts.size), alt] - (self.acost[pts] - self.p[j])
         ok = np.isfinite(exit_)
-        if ok.sum() < need:   # too many of j's points are fixed: leave j for a wider rescan
+        if ok.sum() < need:  # too many of j's points are fixed: leave j for a wider rescan
             self.stuck[j] = True
             return
         sel = np.argpartition(np.where(ok, exit_, np.inf), need - 1)[:need]
@@ -173,9 +173,9 @@ class _Ascent:
 
     def violated(self) -> np.ndarray:
         s, p = self.size, self.p
-        return np.flatnonzero(~self.stuck & ((s < self.lo) | (s > self.hi)
-                                             | ((p > 0) & (s > self.lo))
-                                             | ((p < 0) & (s < self.hi))))
+        return np.flatnonzero(
+            ~self.stuck & ((s < self.lo) | (s > self.hi) | ((p > 0) & (s > self.lo)) | ((p < 0) & (s < self.hi)))
+        )
 
     def step(self, j: int) -> None:
         s, p = int(self.size[j]), float(self.p[j])
@@ -202,16 +202,14 @@ class _Ascent:
         return False
 
 
-def duality_gap(red: np.ndarray, slot: np.ndarray, prices: np.ndarray, sizes: np.ndarray,
-                lo: int, hi: int) -> float:
+def duality_gap(red: np.ndarray, slot: np.ndarray, prices: np.ndarray, sizes: np.ndarray, lo: int, hi: int) -> float:
     """Primal minus dual objective of a feasible assignment, as a sum of non-negative terms.
 
     red (n, m): reduced costs c_ij - p_j - min_k (c_ik - p_k); slot (n,): chosen columns;
     sizes (K,): cluster sizes including fixed points.
     """
     r_assigned = red[np.arange(red.shape[0]), slot].sum()
-    cs = np.where(prices > 0, prices * (sizes - lo),
-                  np.where(prices < 0, -prices * (hi - sizes), 0.0))
+    cs = np.where(prices > 0, prices * (sizes - lo), np.where(prices < 0, -prices * (hi - sizes), 0.0))
     return float(r_assigned + cs.sum())
 
 
@@ -220,7 +218,7 @@ def _max_excluding(values: np.ndarray, excluded: np.ndarray) -> np.ndarray:
     order = np.argsort(-values, kind="stable")[: excluded.shape[1] + 1]
     out = np.full(excluded.shape[0], -np.inf)
     todo = np.ones(excluded.shape[0], dtype=bool)
-    for k in order:   # at most m + 1 rounds: among the m + 1 largest one is not excluded
+    for k in order:  # at most m + 1 rounds: among the m + 1 largest one is not excluded
         hit = todo & ~(excluded == k).any(axis=1)
         out[hit] = values[k]
         todo &= ~hit
@@ -238,9 +236,8 @@ def _two_smallest_excluding(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _certify(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: float,
-             tol: float) -> str:
-    """"" when no fixed point and no non-candidate cluster can improve on ``gap``, else the
+def _certify(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: float, tol: float) -> str:
+    """ "" when no fixed point and no non-candidate cluster can improve on ``gap``, else the
     failure kind ("radius" or "floor", see ``SparseSolution``).
 
     A fixed point i of cluster b has, for every k != b, reduced cost
@@ -256,14 +253,13 @@ def _certify(prob: SparseProblem, red_min: np.ndarray, prices: np.ndarray, gap: 
             return "radius"
     if prob.cand.shape[1] < delta.shape[0] and prob.cand.shape[0]:
         slack = prob.floor - red_min - gap - tol
-        risky = np.flatnonzero(slack <= delta.max())   # the others pass for any non-candidate
+        risky = np.flatnonzero(slack <= delta.max())  # the others pass for any non-candidate
         if risky.size and (slack[risky] <= _max_excluding(delta, prob.cand[risky])).any():
             return "floor"
     return ""
 
 
-def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
-                tol: float) -> np.ndarray | None:
+def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray, tol: float) -> np.ndarray | None:
     """Prices proving a given assignment of ``prob`` optimal for the full problem, or None.
 
     The conditions are difference constraints p_v - p_u <= w_uv on the K clusters plus a zero
@@ -280,11 +276,10 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
     rows = np.arange(cand.shape[0])
     a = cand[rows, slot]
     own = cost[rows, slot]
-    w = np.full((k + 1, k + 1), np.inf)   # w[u, v] bounds p_v - p_u; node k is the zero node
+    w = np.full((k + 1, k + 1), np.inf)  # w[u, v] bounds p_v - p_u; node k is the zero node
     np.minimum.at(w, (np.broadcast_to(a[:, None], cand.shape), cand), cost - own[:, None])
     if cand.shape[1] < k and rows.size:
-        w[:k, :k] = np.minimum(w[:k, :k], _floor_bounds(a, cand, prob.floor - own, k)
-                               + p0[None, :])
+        w[:k, :k] = np.minimum(w[:k, :k], _floor_bounds(a, cand, prob.floor - own, k) + p0[None, :])
     if prob.radius is not None:
         r = prob.radius
         fixed = np.where(prob.fixed_counts > 0, prob.fixed_excess, np.inf)
@@ -306,7 +301,7 @@ def dual_prices(prob: SparseProblem, slot: np.ndarray, sizes: np.ndarray,
         return None
     p = d[:k] - d[k]
     pz = np.append(p, 0.0)
-    if ((pz[None, :] - pz[:, None]) > w + tol).any():   # every condition, to float slack
+    if ((pz[None, :] - pz[:, None]) > w + tol).any():  # every condition, to float slack
         return None
     return p
 
@@ -319,10 +314,10 @@ def _floor_bounds(a: np.ndarray, cand: np.ndarray, slack: np.ndarray, k: int) ->
     starts = np.searchsorted(a[order], np.arange(k + 1))
     out = np.full((k, k), np.inf)
     for u in np.flatnonzero(np.diff(starts)):
-        top = order[starts[u]:min(starts[u + 1], starts[u] + FLOOR_DEPTH)]
+        top = order[starts[u] : min(starts[u + 1], starts[u] + FLOOR_DEPTH)]
         has = np.zeros((top.size, k), dtype=bool)
         has[np.arange(top.size)[:, None], cand[top]] = True
-        first = np.argmin(has, axis=0)              # first of the top points without v
+        first = np.argmin(has, axis=0)  # first of the top points without v
         cut = starts[u + 1] - starts[u] > FLOOR_DEPTH
         out[u] = np.where(has.all(axis=0), slack[top[-1]] if cut else np.inf, slack[top[first]])
     return out
@@ -335,16 +330,16 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
     tol = TOL_REL * max(float(np.abs(prob.cost).max()) if n else 0.0, prob.cost_scale, 1e-300)
     eps_end = EPS_REL * prob.cost_scale
     eps = EPS_START_REL * prob.cost_scale
-    if prob.radius is not None:   # warm start: prices only move by about the radius
+    if prob.radius is not None:  # warm start: prices only move by about the radius
         eps = min(eps, max(eps_end, EPS_WARM * float(np.median(prob.radius))))
     short = "candidates" if prob.radius is None else "radius"
     st = _Ascent(prob, eps)
-    while True:   # eps-scaling: coarse overshoot ends price wars fast, fine overshoot is exact
+    while True:  # eps-scaling: coarse overshoot ends price wars fast, fine overshoot is exact
         st.run(max_sweeps)
         if st.eps <= eps_end:
             break
         st.eps = max(st.eps * EPS_FACTOR, eps_end)
-        st.reassign()   # drop the coarse phase's eps-slack: every point back to its best
+        st.reassign()  # drop the coarse phase's eps-slack: every point back to its best
     cand, p = st.cand, st.p
     stuck = np.flatnonzero(st.stuck)
     if stuck.size:
@@ -356,15 +351,14 @@ def solve_sparse(prob: SparseProblem, max_sweeps: int = MAX_SWEEPS) -> SparseSol
     if ((st.size >= prob.lo) & (st.size <= prob.hi)).all():
         gap = duality_gap(red, st.slot, p, st.size, prob.lo, prob.hi)
         allowed = red <= gap + tol
-    else:   # sweeps ran out: hand every candidate arc to the min-cost flow
+    else:  # sweeps ran out: hand every candidate arc to the min-cost flow
         gap = np.inf
         allowed = np.ones((n, m), dtype=bool)
     free = np.flatnonzero(allowed.sum(axis=1) > 1)
     slot = st.slot.copy()
     if free.size:
         base = st.size - np.bincount(st.a[free], minlength=k)
-        sub = min_cost_assignment(cand[free], prob.cost[free], allowed[free],
-                                  prob.lo - base, prob.hi - base)
+        sub = min_cost_assignment(cand[free], prob.cost[free], allowed[free], prob.lo - base, prob.hi - base)
         if sub is None:
             return SparseSolution(slot, p, np.inf, False, short, stuck, st.steps, free.size)
         slot[free] = sub
@@ -391,5 +385,4 @@ def polish_prices(sol: SparseSolution, prob: SparseProblem) -> SparseSolution:
     exact = dual_prices(prob, sol.slot, sizes, tol)
     if exact is None:
         return sol
-    return SparseSolution(sol.slot, exact, 0.0, sol.certified, sol.failure, sol.stuck,
-                          sol.steps, sol.boundary)
+    return SparseSolution(sol.slot, exact, 0.0, sol.certified, sol.failure, sol.stuck, sol.steps, sol.boundary)

@@ -1,8 +1,8 @@
 """Anchors stage: the build's normalised samples -> K anchors and every sample's nearest anchor.
 
 Reads ``samples/<episode_id>.parquet`` of the given episodes (schemas: samples; paths in
-:mod:`schemas.layout`), fits constrained K-means on every sample, evaluates the fit and writes
-under the build root: the anchor files of :mod:`anchors.io` in ``anchors/`` and
+:mod:`fleetdata.schemas.layout`), fits constrained K-means on every sample, evaluates the fit and writes
+under the build root: the anchor files of :mod:`fleetdata.anchors.io` in ``anchors/`` and
 ``anchors/assignment.parquet`` (episode_id, tick, anchor_id: the nearest anchor, the id the
 shards carry). No samples: nothing is written and :func:`run_anchors` returns None.
 """
@@ -40,8 +40,15 @@ class AnchorsResult:
     k: int
 
 
-def run_anchors(root: Path, episode_ids: Sequence[str], registry: Registry, *, k: int = DEFAULT_K, seed: int = 0,
-                sample_size: int | None = None) -> AnchorsResult | None:
+def run_anchors(
+    root: Path,
+    episode_ids: Sequence[str],
+    registry: Registry,
+    *,
+    k: int = DEFAULT_K,
+    seed: int = 0,
+    sample_size: int | None = None,
+) -> AnchorsResult | None:
     """Fit, evaluate and write the anchors of the episodes' samples (module docstring)."""
     files = [root / layout.SAMPLES.format(episode_id=ep) for ep in episode_ids]
     table = pa.concat_tables([pq.read_table(f, columns=_COLUMNS) for f in files]) if files else None
@@ -57,8 +64,13 @@ def run_anchors(root: Path, episode_ids: Sequence[str], registry: Registry, *, k
     ids = table.column("dataset_id").to_numpy()
     scales_m = {names[int(i)]: float(scale[ids == i][0]) for i in np.unique(ids)}
     written = write_anchors(root / layout.ANCHORS_DIR, fit, scales_m, evaluation, data_hash=trajectory_hash(traj))
-    assignment = pa.table({"episode_id": table.column("episode_id"), "tick": table.column("tick"),
-                           "anchor_id": pa.array(evaluation.nearest.astype(np.int16))})
+    assignment = pa.table(
+        {
+            "episode_id": table.column("episode_id"),
+            "tick": table.column("tick"),
+            "anchor_id": pa.array(evaluation.nearest.astype(np.int16)),
+        }
+    )
     write_parquet_atomic(assignment, root / layout.ANCHOR_ASSIGNMENT)
     files_written = [(f"{layout.ANCHORS_DIR}/{p.name}", p.suffix.lstrip("."), None) for p in written.values()]
     files_written.append((layout.ANCHOR_ASSIGNMENT, "anchor_assignment", assignment.num_rows))

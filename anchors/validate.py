@@ -6,7 +6,7 @@ import numpy as np
 
 from .blocks import check_finite
 
-FINITE_CHECK_ROWS = 262_144   # rows per NaN check, so the check never copies the whole input
+FINITE_CHECK_ROWS = 262_144  # rows per NaN check, so the check never copies the whole input
 
 
 def check_features(X: np.ndarray) -> np.ndarray:
@@ -18,7 +18,7 @@ def check_features(X: np.ndarray) -> np.ndarray:
         raise ValueError(f"expected a numeric array, got dtype {X.dtype}")
     X = X.astype(np.float64, copy=False)
     for start in range(0, X.shape[0], FINITE_CHECK_ROWS):
-        check_finite(X[start:start + FINITE_CHECK_ROWS], start)
+        check_finite(X[start : start + FINITE_CHECK_ROWS], start)
     return X
 
 

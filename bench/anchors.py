@@ -28,8 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, \
-    fit_constrained_kmeans
+from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, fit_constrained_kmeans
 from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
 
 K = 64
@@ -50,38 +49,72 @@ def _time(fn: Any) -> tuple[float, float, Any]:
     return time.perf_counter() - t0, time.process_time() - c0, out
 
 
-def _ours(traj: np.ndarray, seed: int, progress: bool,
-          init_iter: int = DEFAULT_INIT_ITER) -> tuple[float, float, dict]:
-    wall, cpu, fit = _time(lambda: fit_constrained_kmeans(
-        traj, K, seed=seed, max_iter=MAX_ITER, tol=TOL, init_iter=init_iter, progress=progress))
-    return wall, cpu, {"min_cluster": int(fit.sizes.min()), "cost": fit.cost,
-                       "iterations": fit.iterations, "ok": bool(fit.sizes.min() >= fit.size_min)}
+def _ours(traj: np.ndarray, seed: int, progress: bool, init_iter: int = DEFAULT_INIT_ITER) -> tuple[float, float, dict]:
+    wall, cpu, fit = _time(
+        lambda: fit_constrained_kmeans(
+            traj, K, seed=seed, max_iter=MAX_ITER, tol=TOL, init_iter=init_iter, progress=progress
+        )
+    )
+    return (
+        wall,
+        cpu,
+        {
+            "min_cluster": int(fit.sizes.min()),
+            "cost": fit.cost,
+            "iterations": fit.iterations,
+            "ok": bool(fit.sizes.min() >= fit.size_min),
+        },
+    )
 
 
 def _sklearn(feats: np.ndarray, seed: int) -> tuple[float, float, dict]:
     from sklearn.cluster import KMeans
 
-    km = KMeans(n_clusters=K, init="k-means++", n_init=1, max_iter=MAX_ITER, tol=TOL,
-                algorithm="lloyd", random_state=seed)
+    km = KMeans(
+        n_clusters=K, init="k-means++", n_init=1, max_iter=MAX_ITER, tol=TOL, algorithm="lloyd", random_state=seed
+    )
     wall, cpu, km = _time(lambda: km.fit(feats))
-    return wall, cpu, {"min_cluster": int(np.bincount(km.labels_, minlength=K).min()),
-                       "cost": float(km.inertia_), "iterations": int(km.n_iter_)}
+    return (
+        wall,
+        cpu,
+        {
+            "min_cluster": int(np.bincount(km.labels_, minlength=K).min()),
+            "cost": float(km.inertia_),
+            "iterations": int(km.n_iter_),
+        },
+    )
 
 
 def _kmc(feats: np.ndarray, seed: int, size_min: int) -> tuple[float, float, dict]:
     from k_means_constrained import KMeansConstrained
 
-    km = KMeansConstrained(n_clusters=K, size_min=size_min, init="k-means++", n_init=1,
-                           max_iter=MAX_ITER, tol=TOL, random_state=seed, n_jobs=1)
+    km = KMeansConstrained(
+        n_clusters=K,
+        size_min=size_min,
+        init="k-means++",
+        n_init=1,
+        max_iter=MAX_ITER,
+        tol=TOL,
+        random_state=seed,
+        n_jobs=1,
+    )
     wall, cpu, km = _time(lambda: km.fit(feats))
     labels = km.labels_
     cost = float(((feats - km.cluster_centers_[labels]) ** 2).sum())
-    return wall, cpu, {"min_cluster": int(np.bincount(labels, minlength=K).min()), "cost": cost,
-                       "iterations": int(getattr(km, "n_iter_", -1))}
+    return (
+        wall,
+        cpu,
+        {
+            "min_cluster": int(np.bincount(labels, minlength=K).min()),
+            "cost": cost,
+            "iterations": int(getattr(km, "n_iter_", -1)),
+        },
+    )
 
 
-def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True,
-              repeats: int = 1, progress: bool = False) -> dict:
+def run_bench(
+    sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True, repeats: int = 1, progress: bool = False
+) -> dict:
     """Run every method on every size (k-means-constrained on the smallest only); see module."""
     sizes = sorted(int(n) for n in sizes)
     t_start, load_start = time.perf_counter(), os.getloadavg()
@@ -95,9 +128,11 @@ def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True
         key = str(n)
         for method in ("ours", "sklearn"):
             runs[method][key], cpu[method][key] = [], None
-        for _ in range(repeats):   # alternate, so a burst of load hits both alike
-            for method, fn in (("ours", lambda: _ours(traj, seed, progress)),
-                               ("sklearn", lambda: _sklearn(feats, seed))):
+        for _ in range(repeats):  # alternate, so a burst of load hits both alike
+            for method, fn in (
+                ("ours", lambda: _ours(traj, seed, progress)),
+                ("sklearn", lambda: _sklearn(feats, seed)),
+            ):
                 wall, c, d = fn()
                 if not runs[method][key] or wall < min(runs[method][key]):
                     cpu[method][key], detail[method][key] = c, d
@@ -115,9 +150,12 @@ def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True
         "ours_vs_sklearn_1e6": best["ours"][large] / best["sklearn"][large],
         "kmc_vs_ours_2e4": None if kmc_wall is None else kmc_wall / best["ours"][small],
         "min_cluster_ok": all(d["ok"] for d in detail["ours"].values()) and plain["ok"],
-        "ours_cpu_s": cpu["ours"], "sklearn_cpu_s": cpu["sklearn"], "kmc_cpu_s_2e4": kmc_cpu,
+        "ours_cpu_s": cpu["ours"],
+        "sklearn_cpu_s": cpu["sklearn"],
+        "kmc_cpu_s_2e4": kmc_cpu,
         "ours_vs_sklearn_cpu_1e6": cpu["ours"][large] / cpu["sklearn"][large],
-        "ours_runs_s": runs["ours"], "sklearn_runs_s": runs["sklearn"],
+        "ours_runs_s": runs["ours"],
+        "sklearn_runs_s": runs["sklearn"],
         "ours_no_init_refine_s": {large: plain_wall},
         "ours_no_init_refine_cpu_s": {large: plain_cpu},
         "min_cluster": {m: {n: d["min_cluster"] for n, d in v.items()} for m, v in detail.items()},
@@ -128,18 +166,27 @@ def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         "elapsed_s": time.perf_counter() - t_start,
         "settings": {
-            "k": K, "features": "20 waypoints x (x, y), normalised, float64", "seed": seed,
-            "n_init": 1, "init": "k-means++", "max_iter": MAX_ITER, "tol": TOL,
+            "k": K,
+            "features": "20 waypoints x (x, y), normalised, float64",
+            "seed": seed,
+            "n_init": 1,
+            "init": "k-means++",
+            "max_iter": MAX_ITER,
+            "tol": TOL,
             "repeats": repeats,
             "size_min": "floor(N / (4K)) for ours and k-means-constrained; none for sklearn",
-            "ours": ("fit_constrained_kmeans on all N rows (no sampling), exact constrained "
-                     "assignment every iteration; k-means++ seeded on min(N, "
-                     f"{DEFAULT_INIT_SIZE}) rows and, when N is larger, refined there by "
-                     f"{DEFAULT_INIT_ITER} constrained Lloyd iterations (init_iter) before the "
-                     "max_iter iterations on all rows"),
+            "ours": (
+                "fit_constrained_kmeans on all N rows (no sampling), exact constrained "
+                "assignment every iteration; k-means++ seeded on min(N, "
+                f"{DEFAULT_INIT_SIZE}) rows and, when N is larger, refined there by "
+                f"{DEFAULT_INIT_ITER} constrained Lloyd iterations (init_iter) before the "
+                "max_iter iterations on all rows"
+            ),
             "sklearn": "KMeans(algorithm='lloyd'), unconstrained, k-means++ on all rows",
-            "kmc": ("KMeansConstrained(n_jobs=1): min-cost flow over N x K arcs per iteration "
-                    "(its arc costs are rounded Euclidean, not squared, distances)"),
+            "kmc": (
+                "KMeansConstrained(n_jobs=1): min-cost flow over N x K arcs per iteration "
+                "(its arc costs are rounded Euclidean, not squared, distances)"
+            ),
             "cpu_count": os.cpu_count(),
             "timing": "wall clock; sizes smallest first",
         },
@@ -148,22 +195,24 @@ def run_bench(sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: print the benchmark as one JSON object on stdout (progress bars on stderr)."""
-    parser = argparse.ArgumentParser(prog="fleetdata bench anchors", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true",
-                        help=f"small sizes {QUICK_SIZES} for a smoke test")
+    parser = argparse.ArgumentParser(
+        prog="fleetdata bench anchors", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help=f"small sizes {QUICK_SIZES} for a smoke test")
     parser.add_argument("--sizes", type=int, nargs="+", help="override the sizes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-kmc", action="store_true", help="skip k-means-constrained")
     parser.add_argument("--json", action="store_true", help="accepted for the CLI; output is JSON")
-    parser.add_argument("--repeats", type=int, default=1,
-                        help="runs per method and size (best is reported; the full run with 1 "
-                             "takes about 6 minutes on 2 cores)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="runs per method and size (best is reported; the full run with 1 takes about 6 minutes on 2 cores)",
+    )
     parser.add_argument("--progress", action="store_true", help="tqdm bars on stderr")
     args = parser.parse_args(argv)
     sizes = args.sizes or (QUICK_SIZES if args.quick else FULL_SIZES)
-    result = run_bench(sizes, seed=args.seed, kmc=not args.no_kmc, repeats=args.repeats,
-                       progress=args.progress)
+    result = run_bench(sizes, seed=args.seed, kmc=not args.no_kmc, repeats=args.repeats, progress=args.progress)
     json.dump(result, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0

@@ -8,7 +8,7 @@
    with the video stage's decoder settings (PyAV h264, one thread per core), frames left in the
    decoder's YUV; timed once before and once after the build, the faster run counts (which makes
    the ratio harder to meet, not easier);
-3. ``build_s``: :func:`dags.runner.run_build` of a spec naming those logs, product ``pretrain``, on
+3. ``build_s``: :func:`fleetdata.dags.runner.run_build` of a spec naming those logs, product ``pretrain``, on
    a LocalCluster with one worker per core, from the call to its return: cluster start, every
    stage (ingest, video, labels, ..., shards in both formats, preferences, report) and the manifest.
 
@@ -27,9 +27,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import yaml
 
+from fleetdata.bench.video import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
 from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
-from fleetdata.bench.video import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
 
 RATE_HZ = 20.0
 
@@ -44,23 +44,35 @@ def _decode_s(logs: list[Path]) -> tuple[float, int]:
 
 def _spec(root: Path, path: Path) -> Path:
     """A build spec naming the fleet logs under ``root`` (the demo spec's fleet source)."""
-    spec = {"name": "bench-e2e",
-            "sources": [{"dataset": "fleet", "root": str(root), "glob": "fleet/*/*", "robot_instance": "{parent}",
-                         "calibration": "calibration/{robot_instance}.json"}],
-            "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1}}}
+    spec = {
+        "name": "bench-e2e",
+        "sources": [
+            {
+                "dataset": "fleet",
+                "root": str(root),
+                "glob": "fleet/*/*",
+                "robot_instance": "{parent}",
+                "calibration": "calibration/{robot_instance}.json",
+            }
+        ],
+        "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1}},
+    }
     path.write_text(yaml.safe_dump(spec, sort_keys=False))
     return path
 
 
-def run_bench(quick: bool = False, progress: bool = False, minutes: float | None = None,
-              size: tuple[int, int] = (WIDTH, HEIGHT)) -> dict:
+def run_bench(
+    quick: bool = False, progress: bool = False, minutes: float | None = None, size: tuple[int, int] = (WIDTH, HEIGHT)
+) -> dict:
     """Run the benchmark (see the module docstring); returns one JSON-serialisable dict.
     ``minutes`` and ``size`` (width, height) override the video's length and size (tests)."""
     minutes = minutes or (1.0 if quick else 5.0)
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-e2e-") as tmp:
         tmp = Path(tmp)
-        generate(SampleDataConfig(out=tmp / "data", minutes=minutes, width=size[0], height=size[1],
-                                  datasets=("fleet",)), progress=progress)
+        generate(
+            SampleDataConfig(out=tmp / "data", minutes=minutes, width=size[0], height=size[1], datasets=("fleet",)),
+            progress=progress,
+        )
         logs = sorted(p for p in (tmp / "data" / "fleet").glob("*/*") if p.is_dir())
         spec = _spec(tmp / "data", tmp / "spec.yaml")
         decode_before, frames_in = _decode_s(logs)
@@ -78,17 +90,28 @@ def run_bench(quick: bool = False, progress: bool = False, minutes: float | None
     cores = os.cpu_count() or 1
     video_h = frames_out / RATE_HZ / 3600
     return {
-        "build_s": round(build_s, 2), "decode_s": round(decode_s, 2),
+        "build_s": round(build_s, 2),
+        "decode_s": round(decode_s, 2),
         "build_vs_decode": round(build_s / decode_s, 3),
         "hours_per_core_hour": round(video_h / (build_s / 3600 * cores), 3),
         "decode_runs_s": [round(decode_before, 2), round(decode_after, 2)],
-        "decode_fps": round(frames_in / decode_s, 1), "build_fps": round(frames_out / build_s, 1),
+        "decode_fps": round(frames_in / decode_s, 1),
+        "build_fps": round(frames_out / build_s, 1),
         "stage_task_s": {k: round(v, 2) for k, v in stage_s.items()},
-        "data": {"logs": len(logs), "video_minutes": minutes, "frames_in": frames_in, "frames_built": frames_out,
-                 "size": list(size), "rate_hz": RATE_HZ},
-        "notes": {"decode": "PyAV h264 single-threaded (the video stage's settings); packets in "
-                            "memory; one process; faster of a run before and a run after the build",
-                  "build": "run_build, product pretrain, LocalCluster one worker per core, cluster start to "
-                           "manifest; sample generation not timed"},
-        "cpu_count": cores, "load_avg_1min": round(os.getloadavg()[0], 2),
+        "data": {
+            "logs": len(logs),
+            "video_minutes": minutes,
+            "frames_in": frames_in,
+            "frames_built": frames_out,
+            "size": list(size),
+            "rate_hz": RATE_HZ,
+        },
+        "notes": {
+            "decode": "PyAV h264 single-threaded (the video stage's settings); packets in "
+            "memory; one process; faster of a run before and a run after the build",
+            "build": "run_build, product pretrain, LocalCluster one worker per core, cluster start to "
+            "manifest; sample generation not timed",
+        },
+        "cpu_count": cores,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
     }

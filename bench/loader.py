@@ -3,15 +3,15 @@ the same data, in one run, through the same ``torch.utils.data.DataLoader`` sett
 batch size). ``fleetdata bench loader --json`` prints :func:`run_bench`'s dict.
 
 Data: ``build_dir``'s ``frames/`` and ``samples/`` (train split), or, when none is given, a
-synthetic set (:mod:`bench.synthetic_shards`) in a temporary folder. From it, in a temporary
+synthetic set (:mod:`fleetdata.bench.synthetic_shards`) in a temporary folder. From it, in a temporary
 folder: our shards (both formats), one JPEG per frame (GNM) and one MP4 per episode (LeRobot).
 
-Loaders: ``ours`` is :class:`loaders.ResumableLoader` as shipped (WebDataset shards, default
-transport, which on the CPU cuts the windows in the workers: :mod:`loaders.batches`);
+Loaders: ``ours`` is :class:`fleetdata.loaders.ResumableLoader` as shipped (WebDataset shards, default
+transport, which on the CPU cuts the windows in the workers: :mod:`fleetdata.loaders.batches`);
 ``ours_parquet`` the same over Parquet; ``ours_chunks`` with the accelerator transport (decoded
-chunks cross once, windows cut in the trainer: :mod:`loaders.packed`; here the trainer is the
+chunks cross once, windows cut in the trainer: :mod:`fleetdata.loaders.packed`; here the trainer is the
 CPU, so it does the copying) and ``ours_samples`` with default collation of samples, for
-reference; ``gnm`` and ``lerobot`` are :mod:`bench.loader_baselines` through a shuffling DataLoader
+reference; ``gnm`` and ``lerobot`` are :mod:`fleetdata.bench.loader_baselines` through a shuffling DataLoader
 with default collation. JPEG decoding: ours uses simplejpeg into reused buffers, the GNM-style
 loader cv2.imdecode (faster than the PIL path GNM itself takes); LeRobot-style decodes H.264
 with PyAV. Every loader visits samples in a shuffled order, and every
@@ -45,13 +45,19 @@ import pyarrow.compute as pc
 import torch
 from torch.utils.data import DataLoader
 
-from fleetdata.bench.loader_baselines import (GnmStyleDataset, LeRobotStyleDataset, complete_targets, read_tables, write_gnm_layout,
-                               write_lerobot_layout)
+from fleetdata.bench.loader_baselines import (
+    GnmStyleDataset,
+    LeRobotStyleDataset,
+    complete_targets,
+    read_tables,
+    write_gnm_layout,
+    write_lerobot_layout,
+)
+from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.loaders.config import StreamConfig
 from fleetdata.loaders.resume import ResumableLoader
 from fleetdata.loaders.stream import ShardStream
 from fleetdata.pipeline.shards.stage import ShardConfig, write_shards
-from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 
 
 @dataclass(frozen=True)
@@ -159,8 +165,11 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
             "ours_chunks": (lambda: ours("wds", "chunks"), None, 0),
             "ours_samples": (lambda: ours("wds", "samples"), None, 0),
             "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples, warmup),
-            "lerobot": (lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg), cfg.baseline_samples,
-                        warmup),
+            "lerobot": (
+                lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg),
+                cfg.baseline_samples,
+                warmup,
+            ),
         }
         rounds: dict[str, list[tuple[float, float | None]]] = {name: [] for name in loaders}
         threads = torch.get_num_threads()
@@ -175,25 +184,40 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         jpeg_bytes = sum(sum(map(len, t.column("jpeg").to_pylist())) for t in frames.values())
 
     sps = {name: float(np.median([w for w, _ in v])) for name, v in rounds.items()}
-    per_cpu = {name: (float(np.median([c for _, c in v])) if all(c for _, c in v) else None)
-               for name, v in rounds.items()}
+    per_cpu = {
+        name: (float(np.median([c for _, c in v])) if all(c for _, c in v) else None) for name, v in rounds.items()
+    }
 
     def ratio(a: float | None, b: float | None) -> float | None:
         return round(a / b, 2) if a and b else None
 
     return {
-        "ours_sps": round(sps["ours"], 1), "ours_parquet_sps": round(sps["ours_parquet"], 1),
-        "ours_chunks_sps": round(sps["ours_chunks"], 1), "ours_samples_sps": round(sps["ours_samples"], 1),
-        "gnm_sps": round(sps["gnm"], 1), "lerobot_sps": round(sps["lerobot"], 1),
-        "ours_vs_gnm": ratio(sps["ours"], sps["gnm"]), "ours_vs_lerobot": ratio(sps["ours"], sps["lerobot"]),
+        "ours_sps": round(sps["ours"], 1),
+        "ours_parquet_sps": round(sps["ours_parquet"], 1),
+        "ours_chunks_sps": round(sps["ours_chunks"], 1),
+        "ours_samples_sps": round(sps["ours_samples"], 1),
+        "gnm_sps": round(sps["gnm"], 1),
+        "lerobot_sps": round(sps["lerobot"], 1),
+        "ours_vs_gnm": ratio(sps["ours"], sps["gnm"]),
+        "ours_vs_lerobot": ratio(sps["ours"], sps["lerobot"]),
         "samples_per_cpu_s": {name: (round(v, 1) if v else None) for name, v in per_cpu.items()},
         "ours_vs_gnm_per_cpu_s": ratio(per_cpu["ours"], per_cpu["gnm"]),
         "ours_vs_lerobot_per_cpu_s": ratio(per_cpu["ours"], per_cpu["lerobot"]),
         "rounds_sps": {name: [round(w, 1) for w, _ in v] for name, v in rounds.items()},
-        "data": {"source": str(build_dir) if build_dir else "synthetic", "episodes": len(frames), "frames": n_frames,
-                 "samples": report.n_samples, "chunks": report.n_chunks, "jpeg_mean_bytes": round(jpeg_bytes / n_frames),
-                 "frames_decoded_per_sample": {
-                     "ours": round((report.n_samples + 10 * report.n_chunks) / max(report.n_samples, 1), 3),
-                     "gnm": 11, "lerobot": "11 + up to 1 before the keyframe (GOP 2)"}},
-        "config": asdict(cfg), "cpu_count": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2),
+        "data": {
+            "source": str(build_dir) if build_dir else "synthetic",
+            "episodes": len(frames),
+            "frames": n_frames,
+            "samples": report.n_samples,
+            "chunks": report.n_chunks,
+            "jpeg_mean_bytes": round(jpeg_bytes / n_frames),
+            "frames_decoded_per_sample": {
+                "ours": round((report.n_samples + 10 * report.n_chunks) / max(report.n_samples, 1), 3),
+                "gnm": 11,
+                "lerobot": "11 + up to 1 before the keyframe (GOP 2)",
+            },
+        },
+        "config": asdict(cfg),
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
     }

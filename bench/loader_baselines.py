@@ -30,7 +30,6 @@ from torch.utils.data import Dataset
 from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, TICK_HZ
 
 
-
 def context_ticks(t: int, stride: int) -> range:
     """The 11 context ticks of target tick ``t``, ``stride`` ticks apart, ascending."""
     return range(t - CONTEXT_TICKS * stride, t + 1, stride)
@@ -40,8 +39,10 @@ def complete_targets(frames: pa.Table, samples: pa.Table) -> pa.Table:
     """The samples whose 11 context frames all exist (what the shards keep, but for the rare target
     at a context stride above 1 that lacks only a frame between two)."""
     have = set(frames.column("tick").to_pylist())
-    ok = [all(k in have for k in context_ticks(t, s))
-          for t, s in zip(samples.column("tick").to_pylist(), samples.column("context_stride").to_pylist())]
+    ok = [
+        all(k in have for k in context_ticks(t, s))
+        for t, s in zip(samples.column("tick").to_pylist(), samples.column("context_stride").to_pylist())
+    ]
     return samples.filter(pa.array(ok, pa.bool_()))
 
 
@@ -67,10 +68,17 @@ class _Labels:
         return len(self.tick)
 
     def sample(self, i: int, obs: np.ndarray) -> dict:
-        return {"obs": torch.from_numpy(obs), "traj": torch.from_numpy(self.traj[i].copy()),
-                "traj_m": torch.from_numpy(self.traj_m[i].copy()), "vo": torch.from_numpy(self.vo[i].copy()),
-                "goal": torch.from_numpy(self.goal[i].copy()), "dataset_id": int(self.dataset_id[i]),
-                "embodiment_id": int(self.embodiment_id[i]), "tick": int(self.tick[i]), "episode_id": self.episode[i]}
+        return {
+            "obs": torch.from_numpy(obs),
+            "traj": torch.from_numpy(self.traj[i].copy()),
+            "traj_m": torch.from_numpy(self.traj_m[i].copy()),
+            "vo": torch.from_numpy(self.vo[i].copy()),
+            "goal": torch.from_numpy(self.goal[i].copy()),
+            "dataset_id": int(self.dataset_id[i]),
+            "embodiment_id": int(self.embodiment_id[i]),
+            "tick": int(self.tick[i]),
+            "episode_id": self.episode[i],
+        }
 
 
 def write_gnm_layout(frames: dict[str, pa.Table], root: Path) -> None:

@@ -21,8 +21,15 @@ import numpy as np
 import pyarrow as pa
 
 from fleetdata.schemas.atomic import write_parquet_atomic
-from fleetdata.schemas.tables import (CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH,
-                           TICK_NS)
+from fleetdata.schemas.tables import (
+    CONTEXT_FRAMES,
+    CONTEXT_TICKS,
+    HORIZON_TICKS,
+    HORIZON_WAYPOINTS,
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    TICK_NS,
+)
 from fleetdata.schemas.validate import conform
 
 PAN_PX = 3  # camera pan per tick
@@ -52,8 +59,8 @@ def _texture(rng: np.random.Generator, width: int) -> np.ndarray:
         img += amp * cv2.GaussianBlur(rng.standard_normal((h, width, 3)).astype(np.float32), (0, 0), sigma)
     for _ in range(width // 40):  # posts and tile joints: sharp edges
         x, w = int(rng.integers(0, width)), int(rng.integers(2, 12))
-        img[:, x:x + w] += rng.uniform(-60, 60, 3)
-    img[h // 2:] += np.linspace(0, 40, h - h // 2)[:, None, None]
+        img[:, x : x + w] += rng.uniform(-60, 60, 3)
+    img[h // 2 :] += np.linspace(0, 40, h - h // 2)[:, None, None]
     return np.clip(img + 120, 0, 255).astype(np.uint8)
 
 
@@ -62,18 +69,28 @@ def frames_table(ep: SyntheticEpisode, rng: np.random.Generator, quality: int = 
     ticks = [t for t in range(ep.n_ticks) if t not in set(ep.missing_ticks)]
     jpegs = []
     for t in ticks:
-        view = strip[:, PAN_PX * t:PAN_PX * t + IMAGE_WIDTH]
+        view = strip[:, PAN_PX * t : PAN_PX * t + IMAGE_WIDTH]
         noisy = np.clip(view.astype(np.int16) + rng.integers(-3, 4, view.shape), 0, 255).astype(np.uint8)
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(noisy, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for tick {t}")
         jpegs.append(buf.tobytes())
     n = len(ticks)
-    return conform(pa.table({
-        "episode_id": [ep.episode_id] * n, "tick": pa.array(ticks, pa.int32()),
-        "t_ns": pa.array([t * TICK_NS for t in ticks], pa.int64()), "frame_offset_ns": pa.array([0] * n, pa.int64()),
-        "jpeg": pa.array(jpegs, pa.binary()), "width": pa.array([IMAGE_WIDTH] * n, pa.int16()),
-        "height": pa.array([IMAGE_HEIGHT] * n, pa.int16()), "view_id": ["synthetic"] * n}), "frames")
+    return conform(
+        pa.table(
+            {
+                "episode_id": [ep.episode_id] * n,
+                "tick": pa.array(ticks, pa.int32()),
+                "t_ns": pa.array([t * TICK_NS for t in ticks], pa.int64()),
+                "frame_offset_ns": pa.array([0] * n, pa.int64()),
+                "jpeg": pa.array(jpegs, pa.binary()),
+                "width": pa.array([IMAGE_WIDTH] * n, pa.int16()),
+                "height": pa.array([IMAGE_HEIGHT] * n, pa.int16()),
+                "view_id": ["synthetic"] * n,
+            }
+        ),
+        "frames",
+    )
 
 
 def _vectors(a: np.ndarray) -> pa.FixedSizeListArray:
@@ -85,24 +102,34 @@ def samples_table(ep: SyntheticEpisode, rng: np.random.Generator) -> pa.Table:
     n = len(ticks)
     traj = np.cumsum(rng.normal([0.15, 0.0, 0.0], [0.08, 0.05, 0.04], (n, HORIZON_WAYPOINTS, 3)), axis=1)
     traj = traj.astype(np.float32)
-    norm = np.concatenate([np.clip(traj[..., :2] / np.float32(ep.scale_m), -1, 1), traj[..., 2:] / np.float32(np.pi)],
-                          axis=-1).astype(np.float32)
+    norm = np.concatenate(
+        [np.clip(traj[..., :2] / np.float32(ep.scale_m), -1, 1), traj[..., 2:] / np.float32(np.pi)], axis=-1
+    ).astype(np.float32)
     anchors = rng.integers(0, 64, n)
     flags = rng.random((5, n)) < [[0.1], [0.05], [0.05], [0.02], [0.3]]
-    table = pa.table({
-        "episode_id": [ep.episode_id] * n, "tick": pa.array(ticks, pa.int32()),
-        "t_ns": pa.array(ticks * TICK_NS, pa.int64()), "dataset_id": pa.array([ep.dataset_id] * n, pa.int16()),
-        "embodiment_id": pa.array([ep.embodiment_id] * n, pa.int16()), "robot_instance": [f"robot-{ep.dataset_id}"] * n,
-        "split": [ep.split] * n, "traj_m": _vectors(traj), "traj_norm": _vectors(norm),
-        "vo": _vectors(rng.normal(0, 0.05, (n, CONTEXT_TICKS, 3))),
-        "context_stride": pa.array([ep.context_stride] * n, pa.int16()),
-        "goal_xy_m": _vectors(rng.normal(0, 5, (n, 1, 2))),
-        "goal_source": np.where(flags[4], "gps", "odometry").tolist(),
-        "scale_m": pa.array([ep.scale_m] * n, pa.float32()),
-        "stationary": flags[0], "reversing": flags[1], "near_intervention": flags[2],
-        "clipped": np.any(np.abs(traj[..., :2]) > ep.scale_m, axis=(1, 2)),
-        "anchor_id": pa.array(anchors, pa.int16(), mask=flags[3]),
-    })
+    table = pa.table(
+        {
+            "episode_id": [ep.episode_id] * n,
+            "tick": pa.array(ticks, pa.int32()),
+            "t_ns": pa.array(ticks * TICK_NS, pa.int64()),
+            "dataset_id": pa.array([ep.dataset_id] * n, pa.int16()),
+            "embodiment_id": pa.array([ep.embodiment_id] * n, pa.int16()),
+            "robot_instance": [f"robot-{ep.dataset_id}"] * n,
+            "split": [ep.split] * n,
+            "traj_m": _vectors(traj),
+            "traj_norm": _vectors(norm),
+            "vo": _vectors(rng.normal(0, 0.05, (n, CONTEXT_TICKS, 3))),
+            "context_stride": pa.array([ep.context_stride] * n, pa.int16()),
+            "goal_xy_m": _vectors(rng.normal(0, 5, (n, 1, 2))),
+            "goal_source": np.where(flags[4], "gps", "odometry").tolist(),
+            "scale_m": pa.array([ep.scale_m] * n, pa.float32()),
+            "stationary": flags[0],
+            "reversing": flags[1],
+            "near_intervention": flags[2],
+            "clipped": np.any(np.abs(traj[..., :2]) > ep.scale_m, axis=(1, 2)),
+            "anchor_id": pa.array(anchors, pa.int16(), mask=flags[3]),
+        }
+    )
     # Drawn after every other label, so those stay what they were before this column existed.
     distinct = pa.array(rng.integers(1, CONTEXT_FRAMES + 1, n), pa.int16())
     fit_rms = pa.array(rng.uniform(0.2, 1.5, n), pa.float32(), mask=~flags[4])  # GPS goals only
@@ -120,7 +147,8 @@ def write_synthetic(root: str | Path, episodes: Sequence[SyntheticEpisode], seed
     return root
 
 
-def synthetic_episodes(n: int, n_ticks: int, seed: int = 0, groups: Sequence[tuple[int, int]] = ((0, 0), (1, 1)),
-                       split: str = "train") -> list[SyntheticEpisode]:
+def synthetic_episodes(
+    n: int, n_ticks: int, seed: int = 0, groups: Sequence[tuple[int, int]] = ((0, 0), (1, 1)), split: str = "train"
+) -> list[SyntheticEpisode]:
     """``n`` episodes cycling over (dataset_id, embodiment_id) ``groups``."""
     return [SyntheticEpisode(episode_id(seed, i), n_ticks, *groups[i % len(groups)], split=split) for i in range(n)]

@@ -45,16 +45,23 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.video.calibration import Calibration, load_calibration
 from fleetdata.pipeline.video.camera import CameraModel, CameraMount
-from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.video.codec import open_decoder, plane_view
 from fleetdata.pipeline.video.stage import undistort_log
-from fleetdata.pipeline.video.undistort import MapCache, RemapPlan, build_plan, source_pixels, supersampled, yuv_to_bgr_matrix
+from fleetdata.pipeline.video.undistort import (
+    MapCache,
+    RemapPlan,
+    build_plan,
+    source_pixels,
+    supersampled,
+    yuv_to_bgr_matrix,
+)
 from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 
 WIDTH, HEIGHT = 1920, 1080
@@ -106,8 +113,13 @@ def naive_rectification(mount: CameraMount, view: TargetView, size: tuple[int, i
     R = view.R_base_optical().T @ mount.T_base_optical()[:3, :3]
     K = view.K
     sx, sy = size[0] / view.width_px, size[1] / view.height_px
-    P = np.array([[K[0, 0] * sx, 0.0, (K[0, 2] + 0.5) * sx - 0.5],
-                  [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+    P = np.array(
+        [
+            [K[0, 0] * sx, 0.0, (K[0, 2] + 0.5) * sx - 0.5],
+            [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     return R, P
 
 
@@ -149,8 +161,9 @@ def _timed(packets: list[bytes], to_view: Callable | None) -> tuple[float, float
 
 def gop_blocks(packets: list[bytes]) -> list[list[bytes]]:
     """The packets cut at every IDR access unit (NAL type 5): blocks that decode on their own."""
+
     def is_idr(data: bytes) -> bool:
-        starts = [k + 3 for k in range(len(data) - 3) if data[k:k + 3] == b"\x00\x00\x01"]
+        starts = [k + 3 for k in range(len(data) - 3) if data[k : k + 3] == b"\x00\x00\x01"]
         return any(data[k] & 0x1F == 5 for k in starts if k < len(data))
 
     cuts = [i for i, data in enumerate(packets) if i == 0 or is_idr(data[:4096])]
@@ -168,11 +181,12 @@ def psnr_db(packets: list[bytes], ours: Callable, reference: Callable) -> float:
 
     decode_all(packets, per_frame)
     mse = total[0] / total[1]
-    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+    return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
 
 
-def oracle_maps(camera: CameraModel, mount: CameraMount | None, view: TargetView, plane_scale: int = 1
-                ) -> tuple[np.ndarray, np.ndarray]:
+def oracle_maps(
+    camera: CameraModel, mount: CameraMount | None, view: TargetView, plane_scale: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Float32 (map_x, map_y) for cv2.remap at ORACLE_SUPERSAMPLING x the view's size: where each
     sub-pixel centre looks in a plane of 1 / ``plane_scale`` the frame's resolution (2: 4:2:0 chroma,
     sited as the remap plan sites it); rays that miss the lens or the image map outside the plane."""
@@ -181,8 +195,9 @@ def oracle_maps(camera: CameraModel, mount: CameraMount | None, view: TargetView
     return tuple(np.where(valid, uv[..., i], -64.0).astype(np.float32) for i in (0, 1))
 
 
-def oracle_view(plane: np.ndarray, maps: tuple[np.ndarray, np.ndarray], view: TargetView,
-                fill: float | tuple[float, ...]) -> np.ndarray:
+def oracle_view(
+    plane: np.ndarray, maps: tuple[np.ndarray, np.ndarray], view: TargetView, fill: float | tuple[float, ...]
+) -> np.ndarray:
     """The reference resampling of ``plane`` into ``view``: bilinear from the whole plane at the
     supersampled ``maps`` (:func:`oracle_maps`), then each ORACLE_SUPERSAMPLING^2 block averaged."""
     fine = cv2.remap(plane, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
@@ -197,8 +212,9 @@ def yuv420_oracle(camera: CameraModel, mount: CameraMount | None, view: TargetVi
 
     def oracle(frame):
         y, u, v = (plane_view(p) for p in frame.planes[:3])
-        yuv = cv2.merge([oracle_view(y, luma, view, 16.0), oracle_view(u, chroma, view, 128.0),
-                         oracle_view(v, chroma, view, 128.0)])
+        yuv = cv2.merge(
+            [oracle_view(y, luma, view, 16.0), oracle_view(u, chroma, view, 128.0), oracle_view(v, chroma, view, 128.0)]
+        )
         return cv2.transform(yuv, matrix)
 
     return oracle
@@ -211,7 +227,7 @@ def fractal_noise(width: int, height: int, seed: int = 0, beta: float = 1.0, con
     rng = np.random.default_rng(seed)
     freq = np.hypot(np.fft.rfftfreq(width)[None, :], np.fft.fftfreq(height)[:, None])
     freq[0, 0] = 1.0
-    spectrum = (rng.standard_normal(freq.shape) + 1j * rng.standard_normal(freq.shape)) / freq ** beta
+    spectrum = (rng.standard_normal(freq.shape) + 1j * rng.standard_normal(freq.shape)) / freq**beta
     spectrum[0, 0] = 0.0
     field = np.fft.irfft2(spectrum, s=(height, width))
     return np.clip(np.rint(128 + contrast * field / field.std()), 0, 255).astype(np.uint8)
@@ -231,8 +247,17 @@ def _stage_fps(log_dir: Path, calibration_path: Path, robot: str, view: TargetVi
     ref = SourceRef(log_dir, log_dir.name, "fleet", robot, calibration_path)
     timelines = sorted(ingest_log(ref, datasets, load_embodiments()).timelines.items())
     start = time.perf_counter()
-    result = undistort_log(log_dir, datasets["fleet"], timelines, calibration_path, view, out / "build",
-                           JPEG_QUALITY, MapCache(), ref.source)
+    result = undistort_log(
+        log_dir,
+        datasets["fleet"],
+        timelines,
+        calibration_path,
+        view,
+        out / "build",
+        JPEG_QUALITY,
+        MapCache(),
+        ref.source,
+    )
     return sum(result.frames.values()) / (time.perf_counter() - start)
 
 
@@ -275,43 +300,55 @@ def run_bench(quick: bool = False, progress: bool = False) -> dict:
     n = len(packets)
     fps = {name: n / t for name, t in wall.items()}
     return {
-        "decode_fps": round(fps["decode"], 1), "ours_fps": round(fps["ours"], 1),
-        "naive_fps": round(fps["naive"], 1), "naive_cached_maps_fps": round(fps["naive_cached_maps"], 1),
+        "decode_fps": round(fps["decode"], 1),
+        "ours_fps": round(fps["ours"], 1),
+        "naive_fps": round(fps["naive"], 1),
+        "naive_cached_maps_fps": round(fps["naive_cached_maps"], 1),
         "stage_fps": round(stage, 1),
         "ours_vs_decode": round(fps["ours"] / fps["decode"], 3),
         "ours_vs_naive": round(fps["ours"] / fps["naive"], 3),
         "ours_vs_naive_cached_maps": round(fps["ours"] / fps["naive_cached_maps"], 3),
-        "psnr_db": round(quality, 2), "psnr_synthetic_db": round(quality_synthetic, 2),
+        "psnr_db": round(quality, 2),
+        "psnr_synthetic_db": round(quality_synthetic, 2),
         "psnr_vs_naive_db": round(quality_vs_naive, 2),
         "cpu_ms_per_frame": {name: round(t / n * 1e3, 2) for name, t in cpu.items()},
         "cpu_ours_vs_decode": round(cpu["decode"] / cpu["ours"], 3),
         "cpu_ours_vs_naive": round(cpu["naive"] / cpu["ours"], 3),
-        "frames": len(packets), "source_size": [WIDTH, HEIGHT], "output_size": [view.width_px, view.height_px],
-        "view": dataclasses.asdict(view), "view_id": view.view_id,
-        "pre_filter": {"luma_levels": plan.planes[0].levels, "chroma_levels": plan.planes[1].levels,
-                       "luma_samples_per_px": plan.planes[0].supersampling ** 2,
-                       "luma_crop_xywh": list(plan.planes[0].crop)},
-        "plan_build_ms": round(plan_ms, 1), "gops": len(blocks), "repeats": repeats,
-        "naive_repeats": naive_repeats, "cpu_count": os.cpu_count(),
+        "frames": len(packets),
+        "source_size": [WIDTH, HEIGHT],
+        "output_size": [view.width_px, view.height_px],
+        "view": dataclasses.asdict(view),
+        "view_id": view.view_id,
+        "pre_filter": {
+            "luma_levels": plan.planes[0].levels,
+            "chroma_levels": plan.planes[1].levels,
+            "luma_samples_per_px": plan.planes[0].supersampling ** 2,
+            "luma_crop_xywh": list(plan.planes[0].crop),
+        },
+        "plan_build_ms": round(plan_ms, 1),
+        "gops": len(blocks),
+        "repeats": repeats,
+        "naive_repeats": naive_repeats,
+        "cpu_count": os.cpu_count(),
         "opencv_threads": cv2.getNumThreads(),
         "notes": {
             "timing": f"*_fps: wall clock; per GOP the methods take turns, {repeats} times each ({naive_repeats} "
-                      "for naive), and the fastest turn counts; summed over the clip; each turn opens its own "
-                      "decoder; cpu_*: process CPU time over all threads, the same way; packets read into "
-                      "memory before timing",
+            "for naive), and the fastest turn counts; summed over the clip; each turn opens its own "
+            "decoder; cpu_*: process CPU time over all threads, the same way; packets read into "
+            "memory before timing",
             "decoder": "PyAV h264, single-threaded, same for every method",
             "jpeg": f"ours, naive and naive_cached_maps include JPEG encoding (quality {JPEG_QUALITY}) of the "
-                    "352x128 output; decode_fps does not",
+            "352x128 output; decode_fps does not",
             "naive": "frame.to_ndarray('bgr24') -> cv2.fisheye.initUndistortRectifyMap per frame (as "
-                     "cv2.fisheye.undistortImage does) -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA",
+            "cv2.fisheye.undistortImage does) -> cv2.remap to 1920x1080 -> cv2.resize INTER_AREA",
             "naive_cached_maps": "as naive with the CV_16SC2 maps built once",
             "stage": "undistort_log end to end: MCAP read, decode, remap, JPEG, Parquet write; one run, "
-                     "not repeated: indicative only",
+            "not repeated: indicative only",
             "psnr": f"psnr_db: ours vs the oracle (each Y/U/V plane remapped exactly, bilinear, at "
-                    f"{ORACLE_SUPERSAMPLING}x the output size from the full plane, INTER_AREA down by "
-                    f"{ORACLE_SUPERSAMPLING}, same colour matrix), BGR before JPEG, every frame, all pixels; "
-                    "psnr_synthetic_db: the same on seeded 1/f noise at the clip's size (mono, contrast 40); "
-                    "psnr_vs_naive_db: ours vs naive (its own BGR conversion, then a full-size remap, INTER_AREA)",
+            f"{ORACLE_SUPERSAMPLING}x the output size from the full plane, INTER_AREA down by "
+            f"{ORACLE_SUPERSAMPLING}, same colour matrix), BGR before JPEG, every frame, all pixels; "
+            "psnr_synthetic_db: the same on seeded 1/f noise at the clip's size (mono, contrast 40); "
+            "psnr_vs_naive_db: ours vs naive (its own BGR conversion, then a full-size remap, INTER_AREA)",
         },
     }
 

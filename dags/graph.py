@@ -1,10 +1,11 @@
 """The stage graphs per product, declared as data, and their expansion into tasks.
 
 A :class:`StageDef` is either per source (one task per log, depending on the same log's tasks of
-the per-source stages it ``needs``, by default the previous one) or a reduction over the whole build (one task depending on every task of the
-stages it names; keyed also by the content of every input, see :mod:`dags.tasks`). A per-source stage may also read a reduction's result (``uses``): its key then
-takes only the part of that result it depends on (``keyed_by``), so a reduction that changes for
-other datasets does not re-run it. Products pick the stages and the datasets they take:
+the per-source stages it ``needs``, by default the previous one) or a reduction over the whole
+build (one task depending on every task of the stages it names; keyed also by the content of every
+input, see :mod:`fleetdata.dags.tasks`). A per-source stage may also read a reduction's result
+(``uses``): its key then takes only the part of that result it depends on (``keyed_by``), so a
+reduction that changes for other datasets does not re-run it. Products pick the stages and the datasets they take:
 
 - ``pretrain``: every source in the spec (the pretraining mixture);
 - ``fleet_sft``: fleet logs only (fine-tuning set);
@@ -45,26 +46,54 @@ class StageDef:
     priority: int | None = None  # among ready tasks, higher runs first (None: its position in the product)
 
 
-STAGES: dict[str, StageDef] = {s.name: s for s in (
-    StageDef("ingest", INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
-    StageDef("episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",)),
-    # The long video tasks yield to every other ready task: the cheap stages and reductions that
-    # run beside them then never wait for the whole video to finish.
-    StageDef("video", VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
-    # Labels come from poses only: they need the ingest, not the video, so they run beside it.
-    StageDef("labels", LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
-    StageDef("normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
-    StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
-    StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
-    StageDef("shards", SHARDS_VERSION, st.shards_task, False, after=("episodes", "video", "samples", "anchors"),
-             params_key=("shards",)),
-    StageDef("preferences", PREFERENCES_VERSION, st.preferences_task, True, params_key=("preferences",),
-             uses="anchors", keyed_by=st.anchors_key, needs=("samples", "video")),
-    StageDef("quarantine", MERGE_VERSION, st.merge_quarantine_task, False,
-             after=("ingest", "video", "labels", "samples", "shards", "preferences")),
-    StageDef("report", REPORT_VERSION, st.report_task, False,
-             after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"), takes_build=True),
-)}
+STAGES: dict[str, StageDef] = {
+    s.name: s
+    for s in (
+        StageDef("ingest", INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
+        StageDef("episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",)),
+        # The long video tasks yield to every other ready task: the cheap stages and reductions that
+        # run beside them then never wait for the whole video to finish.
+        StageDef("video", VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
+        # Labels come from poses only: they need the ingest, not the video, so they run beside it.
+        StageDef("labels", LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
+        StageDef("normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
+        StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
+        StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+        StageDef(
+            "shards",
+            SHARDS_VERSION,
+            st.shards_task,
+            False,
+            after=("episodes", "video", "samples", "anchors"),
+            params_key=("shards",),
+        ),
+        StageDef(
+            "preferences",
+            PREFERENCES_VERSION,
+            st.preferences_task,
+            True,
+            params_key=("preferences",),
+            uses="anchors",
+            keyed_by=st.anchors_key,
+            needs=("samples", "video"),
+        ),
+        StageDef(
+            "quarantine",
+            MERGE_VERSION,
+            st.merge_quarantine_task,
+            False,
+            after=("ingest", "video", "labels", "samples", "shards", "preferences"),
+        ),
+        StageDef(
+            "report",
+            REPORT_VERSION,
+            st.report_task,
+            False,
+            after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"),
+            takes_build=True,
+        ),
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -75,24 +104,35 @@ class Product:
 
 
 _SAMPLES = ("ingest", "episodes", "video", "labels", "normalize", "samples", "anchors")
-PRODUCTS: dict[str, Product] = {p.name: p for p in (
-    Product("pretrain", (*_SAMPLES, "shards", "preferences", "quarantine", "report"), None),
-    Product("fleet_sft", (*_SAMPLES, "shards", "quarantine", "report"), ("fleet",)),
-    Product("preferences", (*_SAMPLES, "preferences", "quarantine", "report"), ("fleet",)),
-)}
+PRODUCTS: dict[str, Product] = {
+    p.name: p
+    for p in (
+        Product("pretrain", (*_SAMPLES, "shards", "preferences", "quarantine", "report"), None),
+        Product("fleet_sft", (*_SAMPLES, "shards", "quarantine", "report"), ("fleet",)),
+        Product("preferences", (*_SAMPLES, "preferences", "quarantine", "report"), ("fleet",)),
+    )
+}
 
 
 class GraphBuilder:
     """Expands a product stage by stage; a stage that ``uses`` a reduction is expanded once that
     reduction's result is known (the runner waits for it), so keys can depend on it."""
 
-    def __init__(self, product: Product, refs: list[SourceRef], fingerprints: list[str], params: dict,
-                 registry: Registry, build_name: str = ""):
+    def __init__(
+        self,
+        product: Product,
+        refs: list[SourceRef],
+        fingerprints: list[str],
+        params: dict,
+        registry: Registry,
+        build_name: str = "",
+    ):
         self.product = product
         self.registry = registry
         self.build_name = build_name
-        self.sources = [(r, f) for r, f in zip(refs, fingerprints)
-                        if product.datasets is None or r.dataset in product.datasets]
+        self.sources = [
+            (r, f) for r, f in zip(refs, fingerprints) if product.datasets is None or r.dataset in product.datasets
+        ]
         self.params = params
         self.by_stage: dict[str, list[Task]] = {}
         self._per_source: list[dict[str, Task]] = [{} for _ in self.sources]  # source -> stage -> its task
@@ -106,8 +146,19 @@ class GraphBuilder:
             params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
         if not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
-            tasks = [Task(stage.name, stage.version, self.product.name, stage.fn, (self.registry,), params, deps=deps,
-                          tolerates_failed_upstream=True, content_keyed=True)]
+            tasks = [
+                Task(
+                    stage.name,
+                    stage.version,
+                    self.product.name,
+                    stage.fn,
+                    (self.registry,),
+                    params,
+                    deps=deps,
+                    tolerates_failed_upstream=True,
+                    content_keyed=True,
+                )
+            ]
         else:
             used = self.by_stage[stage.uses][0] if stage.uses else None
             used_result = results.get(used.key) if used else None
@@ -120,9 +171,17 @@ class GraphBuilder:
                 if used is not None:
                     part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
                     fp = f"{fp}:{part}"
-                task = Task(stage.name, stage.version, f"{ref.dataset}:{ref.source}", stage.fn, (ref, self.registry), params,
-                            fingerprint=fp, deps=tuple(self._per_source[i][n].key for n in needs),
-                            unkeyed_deps=(used.key,) if used else ())
+                task = Task(
+                    stage.name,
+                    stage.version,
+                    f"{ref.dataset}:{ref.source}",
+                    stage.fn,
+                    (ref, self.registry),
+                    params,
+                    fingerprint=fp,
+                    deps=tuple(self._per_source[i][n].key for n in needs),
+                    unkeyed_deps=(used.key,) if used else (),
+                )
                 self._per_source[i][name] = task
                 tasks.append(task)
             self._last = name

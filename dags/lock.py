@@ -33,8 +33,10 @@ class BuildLock:
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
-            raise BuildLocked(f"{self.path.parent}: another build (pid {holder}) is writing this build folder; "
-                              f"wait for it to finish or use another --out") from None
+            raise BuildLocked(
+                f"{self.path.parent}: another build (pid {holder}) is writing this build folder; "
+                f"wait for it to finish or use another --out"
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._fd = fd

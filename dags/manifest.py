@@ -30,18 +30,23 @@ def code_version() -> str:
         return "unknown"
 
 
-def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Task],
-                   results: list[TaskResult]) -> dict:
+def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Task], results: list[TaskResult]) -> dict:
     deps = {t.key: list(t.deps + t.unkeyed_deps) for t in tasks}
-    artefacts = sorted(({**a, "stage": r.stage, "task": r.key, "inputs": deps[r.key]}
-                        for r in results if r.ok for a in r.artefacts), key=lambda a: a["path"])
+    artefacts = sorted(
+        ({**a, "stage": r.stage, "task": r.key, "inputs": deps[r.key]} for r in results if r.ok for a in r.artefacts),
+        key=lambda a: a["path"],
+    )
     manifest = {
-        "build": spec.name, "product": product.name, "schema_version": SCHEMA_VERSION,
+        "build": spec.name,
+        "product": product.name,
+        "schema_version": SCHEMA_VERSION,
         "code": {"fleetdata": code_version(), "stages": {n: STAGES[n].version for n in product.stages}},
         "params": spec.params,
         "registry": spec.registry.document(),
-        "sources": [{"dataset": r.dataset, "source": r.source, "robot_instance": r.robot_instance, "fingerprint": f}
-                    for r, f in zip(refs, fingerprints)],
+        "sources": [
+            {"dataset": r.dataset, "source": r.source, "robot_instance": r.robot_instance, "fingerprint": f}
+            for r, f in zip(refs, fingerprints)
+        ],
         "artefacts": artefacts,
         "tasks": _completed(tasks, results),
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
@@ -53,8 +58,9 @@ def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Ta
 def _completed(tasks: list[Task], results: list[TaskResult]) -> list[dict]:
     """The tasks that wrote a marker: succeeded with every upstream succeeded (see dags.tasks)."""
     ok = {r.key for r in results if r.ok}
-    return [{"stage": t.stage, "key": t.key} for t in tasks
-            if t.key in ok and all(d in ok for d in t.deps + t.unkeyed_deps)]
+    return [
+        {"stage": t.stage, "key": t.key} for t in tasks if t.key in ok and all(d in ok for d in t.deps + t.unkeyed_deps)
+    ]
 
 
 def _unlisted_in_folders(root: Path, manifest: dict) -> list[Path]:
@@ -62,8 +68,12 @@ def _unlisted_in_folders(root: Path, manifest: dict) -> list[Path]:
     manifest does not list, sorted."""
     listed = {a["path"] for a in manifest["artefacts"]}
     folders = {a["path"].split("/")[0] for a in manifest["artefacts"] if "/" in a["path"]}
-    return [p for folder in sorted(folders) for p in sorted((root / folder).rglob("*"))
-            if p.is_file() and p.relative_to(root).as_posix() not in listed]
+    return [
+        p
+        for folder in sorted(folders)
+        for p in sorted((root / folder).rglob("*"))
+        if p.is_file() and p.relative_to(root).as_posix() not in listed
+    ]
 
 
 def prune_stale(root: Path, manifest: dict) -> list[str]:
@@ -81,8 +91,10 @@ def _extra_files(root: Path, manifest: dict) -> list[str]:
     root other than the manifest itself and the lock (task markers live apart, in .tasks/)."""
     listed = {a["path"] for a in manifest["artefacts"]} | {layout.MANIFEST, LOCK_NAME}
     top = [p for p in sorted(root.iterdir()) if p.is_file() and p.name not in listed]
-    return [f"{p.relative_to(root).as_posix()}: not listed in the manifest"
-            for p in top + _unlisted_in_folders(root, manifest)]
+    return [
+        f"{p.relative_to(root).as_posix()}: not listed in the manifest"
+        for p in top + _unlisted_in_folders(root, manifest)
+    ]
 
 
 def _marker_problem(root: Path, stage: str, key: str, listed: set) -> str | None:
@@ -142,4 +154,3 @@ def validate_build(root: Path) -> list[str]:
     for failure in manifest.get("failures", []):
         problems.append(f"build recorded a failed task: {failure['stage']} [{failure['label']}]: {failure['error']}")
     return problems
-

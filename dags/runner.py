@@ -3,10 +3,11 @@
 ``run_build`` fingerprints every source (content hashes, in parallel), expands the product's graph
 into content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster
 sized to the machine, or an existing scheduler by address), shows a progress bar per stage, and
-finally writes ``BUILD/manifest.json``, all under the build folder's lock (:mod:`dags.lock`): a
+finally writes ``BUILD/manifest.json``, all under the build folder's lock (:mod:`fleetdata.dags.lock`): a
 second build into the same folder fails at once, naming the first one's pid. Completed tasks are
-skipped after verifying their checksums; a SIGKILLed build re-runs only what had not completed; failed tasks are reported with
-their input and their dependants are not run, while reductions go on with what succeeded.
+skipped after verifying their checksums; a SIGKILLed build re-runs only what had not
+completed; failed tasks are reported with their input and their dependants are not run, while
+reductions go on with what succeeded.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.stages import source_fingerprint
 from fleetdata.dags.tasks import TaskResult, execute
 from fleetdata.schemas import layout
-
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at
 # fails in seconds, not after distributed's default of half a minute of retries.
@@ -74,14 +74,16 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
         try:
             return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
         except (OSError, TimeoutError, ValueError) as exc:
-            raise SchedulerUnreachable(f"cannot reach the dask scheduler at {scheduler} "
-                                       f"within {CONNECT_TIMEOUT_S} s: {exc}") from exc
+            raise SchedulerUnreachable(
+                f"cannot reach the dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s: {exc}"
+            ) from exc
     n = workers or os.cpu_count() or 1
     # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
     # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
     with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None,
-                               silence_logs=40)
+        cluster = LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None, silence_logs=40
+        )
     return Client(cluster), cluster
 
 
@@ -94,9 +96,16 @@ def _collect(futures: dict, results: dict[str, TaskResult], bars: dict, keys: li
         bars[r.stage].update(1)
 
 
-def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers: int | None = None,
-              product: str | None = None, progress: bool = True, processes: bool = True,
-              until: str | None = None) -> BuildReport:
+def run_build(
+    spec_path: Path,
+    out: Path,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    product: str | None = None,
+    progress: bool = True,
+    processes: bool = True,
+    until: str | None = None,
+) -> BuildReport:
     """Build ``spec_path`` into ``out``; ``until``: stop after that stage (and what it needs);
     ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging).
     Raises :class:`BuildArgumentError` for ``workers`` < 1 or an ``until`` the product lacks,
@@ -107,16 +116,18 @@ def run_build(spec_path: Path, out: Path, scheduler: str | None = None, workers:
     prod = PRODUCTS[product or spec.params.get("product", "pretrain")]
     if until is not None:
         if until not in prod.stages:
-            raise BuildArgumentError(f"--until: stage {until!r} is not in product {prod.name!r} "
-                                     f"({', '.join(prod.stages)})")
+            raise BuildArgumentError(
+                f"--until: stage {until!r} is not in product {prod.name!r} ({', '.join(prod.stages)})"
+            )
         prod = replace(prod, stages=prod.stages[: prod.stages.index(until) + 1])
     refs = resolve_sources(spec)
     with BuildLock(out):
         return _run_locked(spec, prod, refs, out, scheduler, workers, progress, processes)
 
 
-def _run_locked(spec, prod, refs, out: Path, scheduler: str | None, workers: int | None, progress: bool,
-                processes: bool) -> BuildReport:
+def _run_locked(
+    spec, prod, refs, out: Path, scheduler: str | None, workers: int | None, progress: bool, processes: bool
+) -> BuildReport:
     """The build, with ``out``'s lock held: no other build's temporary files can be live there."""
     remove_partial_files(out)
     client, cluster = _client(scheduler, workers, processes)
@@ -139,8 +150,9 @@ def _run_locked(spec, prod, refs, out: Path, scheduler: str | None, workers: int
             priority = depth if STAGES[name].priority is None else STAGES[name].priority
             for task in stage_tasks:
                 upstream = [futures[d] for d in task.deps + task.unkeyed_deps]
-                futures[task.key] = client.submit(execute, task, str(out), upstream, priority=priority,
-                                                  key=f"{task.stage}-{task.key}", pure=False)
+                futures[task.key] = client.submit(
+                    execute, task, str(out), upstream, priority=priority, key=f"{task.stage}-{task.key}", pure=False
+                )
         _collect(futures, results, bars)
         for bar in bars.values():
             bar.close()
@@ -165,4 +177,3 @@ def format_report(report: BuildReport) -> str:
     for r in report.failed:
         lines.append(f"FAILED {r.stage} [{r.label}]: {r.error}")
     return "\n".join(lines)
-

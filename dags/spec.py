@@ -18,7 +18,7 @@ A spec is YAML::
     embodiments: [...]                 # optional: new or overriding entries, exactly the schema
     datasets: {...}                    # of schemas/embodiments.yaml and schemas/datasets.yaml
 
-``load_spec`` validates it (the registry layers included, see :mod:`schemas.registry`) and
+``load_spec`` validates it (the registry layers included, see :mod:`fleetdata.schemas.registry`) and
 ``resolve_sources`` expands the globs in sorted order.
 """
 
@@ -86,13 +86,22 @@ def load_spec(path: Path) -> BuildSpec:
         if Path(str(src["glob"])).is_absolute():
             raise SpecError(f"{path}: sources[{i}] glob {src['glob']!r} is absolute; globs are relative to 'root'")
         if src["dataset"] not in datasets:
-            raise SpecError(f"{path}: sources[{i}] names unknown dataset {src['dataset']!r} "
-                            f"(known: {', '.join(sorted(datasets))})")
+            raise SpecError(
+                f"{path}: sources[{i}] names unknown dataset {src['dataset']!r} (known: {', '.join(sorted(datasets))})"
+            )
         # Resolved here, on the client: remote workers have another working directory.
-        sources.append(SourceSpec(src["dataset"], Path(src["root"]).resolve(), src["glob"],
-                                  str(src.get("robot_instance", f"{src['dataset']}-unknown")), src.get("calibration")))
-    return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path),
-                     registry)
+        sources.append(
+            SourceSpec(
+                src["dataset"],
+                Path(src["root"]).resolve(),
+                src["glob"],
+                str(src.get("robot_instance", f"{src['dataset']}-unknown")),
+                src.get("calibration"),
+            )
+        )
+    return BuildSpec(
+        str(data.get("name", Path(path).stem)), tuple(sources), dict(data.get("params") or {}), Path(path), registry
+    )
 
 
 def _template(text: str, log: Path, robot_instance: str = "") -> str:

@@ -1,6 +1,6 @@
 """The pipeline's stages as DAG task functions, wiring only: each reads its upstream payloads,
 calls one stage's library function, which writes its outputs atomically under the build root (at
-the paths of :mod:`schemas.layout`), and returns a :class:`TaskOutput` naming them.
+the paths of :mod:`fleetdata.schemas.layout`), and returns a :class:`TaskOutput` naming them.
 
 Signature of every task function: ``fn(root: Path, *args, upstream: list[TaskResult], **params)``.
 Per-source functions get ``(ref: SourceRef, registry: Registry)``, reductions ``(registry,)``: the
@@ -72,15 +72,29 @@ def _content_hash(path: Path | None) -> str:
         return f"unreadable: {type(exc).__name__} {exc.errno}"
 
 
-def ingest_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], timeline: dict | None = None,
-                split: dict | None = None) -> TaskOutput:
+def ingest_task(
+    root: Path,
+    ref: SourceRef,
+    registry: Registry,
+    *,
+    upstream: list[TaskResult],
+    timeline: dict | None = None,
+    split: dict | None = None,
+) -> TaskOutput:
     """One source's timelines and its episodes and quarantine parts (merged by the reductions)."""
-    result = ingest_log(ref, registry.datasets, registry.embodiments, TimelineConfig(**(timeline or {})),
-                        SplitConfig(**(split or {})))
+    result = ingest_log(
+        ref, registry.datasets, registry.embodiments, TimelineConfig(**(timeline or {})), SplitConfig(**(split or {}))
+    )
     slug = layout.source_slug(ref.dataset, ref.source)
     arts = [Artefact(*w) for w in write_ingest_result(result, root, slug)]
-    return TaskOutput(arts, {"summary": result.summary, "episodes_table": layout.INGEST_EPISODES.format(source=slug),
-                             "quarantine": layout.INGEST_QUARANTINE.format(source=slug)})
+    return TaskOutput(
+        arts,
+        {
+            "summary": result.summary,
+            "episodes_table": layout.INGEST_EPISODES.format(source=slug),
+            "quarantine": layout.INGEST_QUARANTINE.format(source=slug),
+        },
+    )
 
 
 def _labelled(upstream: list[TaskResult], stage: str | None = None) -> list[str]:
@@ -94,8 +108,19 @@ def _timeline(root: Path, episode_id: str) -> pa.Table:
 
 def failed_task_rows(upstream: list[TaskResult]) -> list[dict]:
     """Quarantine rows for upstream tasks that failed, so a crash is never silent."""
-    return [{"source": r.label, "stage": r.stage, "reason": "task_failed", "detail": f"{r.label}: {r.error}",
-             "episode_id": None, "t_start_ns": None, "t_end_ns": None} for r in upstream if not r.ok]
+    return [
+        {
+            "source": r.label,
+            "stage": r.stage,
+            "reason": "task_failed",
+            "detail": f"{r.label}: {r.error}",
+            "episode_id": None,
+            "t_start_ns": None,
+            "t_end_ns": None,
+        }
+        for r in upstream
+        if not r.ok
+    ]
 
 
 def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
@@ -103,8 +128,9 @@ def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskRe
     ok = [r for r in upstream if r.ok]
     episodes = merge_tables([pq.read_table(root / r.payload["episodes_table"]) for r in ok], "episodes")
     write_parquet_atomic(episodes, root / layout.EPISODES)
-    return TaskOutput([Artefact(layout.EPISODES, "episodes", episodes.num_rows)],
-                      {"summaries": [r.payload["summary"] for r in ok]})
+    return TaskOutput(
+        [Artefact(layout.EPISODES, "episodes", episodes.num_rows)], {"summaries": [r.payload["summary"] for r in ok]}
+    )
 
 
 def merge_quarantine_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
@@ -115,11 +141,15 @@ def merge_quarantine_task(root: Path, registry: Registry, *, upstream: list[Task
         parts.append(quarantine_table(failed))
     quarantine = merge_tables(parts, "quarantine")
     write_parquet_atomic(quarantine, root / layout.QUARANTINE)
-    return TaskOutput([Artefact(layout.QUARANTINE, "quarantine", quarantine.num_rows)],
-                      {"rows": quarantine.num_rows, "failed": len(failed)})
+    return TaskOutput(
+        [Artefact(layout.QUARANTINE, "quarantine", quarantine.num_rows)],
+        {"rows": quarantine.num_rows, "failed": len(failed)},
+    )
 
 
-def video_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], video: dict | None = None) -> TaskOutput:
+def video_task(
+    root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], video: dict | None = None
+) -> TaskOutput:
     """``frames/<episode_id>.parquet``: each episode's ticks undistorted to 352x128 JPEG, the log
     decoded once for all its episodes; undecodable spans become quarantine rows."""
     ingest = upstream[0].payload
@@ -127,18 +157,35 @@ def video_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list
     episodes = [(r["episode_id"], _timeline(root, r["episode_id"])) for r in rows]
     ds = registry.datasets[ref.dataset]
     opts = video or {}
-    result = undistort_log(ref.path, ds, episodes, ref.calibration, None, root, jpeg_quality=opts.get("jpeg_quality", 90),
-                           cache=MapCache(), source=ref.source)
+    result = undistort_log(
+        ref.path,
+        ds,
+        episodes,
+        ref.calibration,
+        None,
+        root,
+        jpeg_quality=opts.get("jpeg_quality", 90),
+        cache=MapCache(),
+        source=ref.source,
+    )
     part = layout.VIDEO_QUARANTINE.format(source=layout.source_slug(ref.dataset, ref.source))
     write_parquet_atomic(result.quarantine, root / part)
-    arts = [Artefact(layout.FRAMES.format(episode_id=ep), "frames", n)
-            for ep, n in sorted(result.frames.items())]
+    arts = [Artefact(layout.FRAMES.format(episode_id=ep), "frames", n) for ep, n in sorted(result.frames.items())]
     arts.append(Artefact(part, "quarantine", result.quarantine.num_rows))
-    return TaskOutput(arts, {"episodes_table": ingest["episodes_table"], "quarantine": part, "view_id": result.view_id,
-                             "summary": result.summary})
+    return TaskOutput(
+        arts,
+        {
+            "episodes_table": ingest["episodes_table"],
+            "quarantine": part,
+            "view_id": result.view_id,
+            "summary": result.summary,
+        },
+    )
 
 
-def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None) -> TaskOutput:
+def labels_task(
+    root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None
+) -> TaskOutput:
     """Raw labels and a stats partial per episode of the source: ``labels/<episode_id>.parquet``
     (samples without the normalised fields) and ``labels/<episode_id>.stats.json``, and the
     episodes' label problems (``gps_unusable``) in ``labels/<source>/quarantine.parquet``; the
@@ -167,15 +214,23 @@ def labels_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: lis
 def normalize_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """Merge every episode's stats partial; per-dataset scales (config override, else frozen from
     the previous ``stats/normalization.json``, else computed); write that file."""
-    partials = [partial_from_json(json.loads((root / layout.LABEL_STATS.format(episode_id=ep)).read_text()))
-                for ep in _labelled(upstream)]
+    partials = [
+        partial_from_json(json.loads((root / layout.LABEL_STATS.format(episode_id=ep)).read_text()))
+        for ep in _labelled(upstream)
+    ]
     merged = merge_stats(partials)
     path = root / layout.NORMALIZATION
     scales = compute_scales(merged, registry.datasets, previous=read_normalization_json(path))
     write_normalization_json(path, merged, scales)
-    return TaskOutput([Artefact(layout.NORMALIZATION, "json")],
-                      {"scales": {name: {"scale_m": s.scale_m, "key": s.key(), "source": s.scale_source}
-                                  for name, s in sorted(scales.items())}})
+    return TaskOutput(
+        [Artefact(layout.NORMALIZATION, "json")],
+        {
+            "scales": {
+                name: {"scale_m": s.scale_m, "key": s.key(), "source": s.scale_source}
+                for name, s in sorted(scales.items())
+            }
+        },
+    )
 
 
 def scale_key(normalize_payload: dict, ref: SourceRef) -> str:
@@ -197,28 +252,37 @@ def samples_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: li
         rel = layout.SAMPLES.format(episode_id=e["episode_id"])
         write_samples(table, root / rel)
         arts.append(Artefact(rel, "samples", table.num_rows))
-    return TaskOutput(arts, {"episodes_table": labels.payload["episodes_table"], "labelled": labels.payload["labelled"]})
+    return TaskOutput(
+        arts, {"episodes_table": labels.payload["episodes_table"], "labelled": labels.payload["labelled"]}
+    )
 
 
-def anchors_task(root: Path, registry: Registry, *, upstream: list[TaskResult], anchors: dict | None = None) -> TaskOutput:
-    """The anchors of every labelled episode's samples (:mod:`anchors.stage`)."""
+def anchors_task(
+    root: Path, registry: Registry, *, upstream: list[TaskResult], anchors: dict | None = None
+) -> TaskOutput:
+    """The anchors of every labelled episode's samples (:mod:`fleetdata.anchors.stage`)."""
     opts = {k: v for k, v in (anchors or {}).items() if k in ("k", "seed", "sample_size")}
     result = run_anchors(root, _labelled(upstream), registry, **opts)
     if result is None:
         return TaskOutput([], {"anchors_sha256": None, "scales_m": {}})
-    return TaskOutput([Artefact(*w) for w in result.written],
-                      {"anchors_sha256": result.anchors_sha256, "scales_m": result.scales_m, "k": result.k})
+    return TaskOutput(
+        [Artefact(*w) for w in result.written],
+        {"anchors_sha256": result.anchors_sha256, "scales_m": result.scales_m, "k": result.k},
+    )
 
 
-def shards_task(root: Path, registry: Registry, *, upstream: list[TaskResult], shards: dict | None = None) -> TaskOutput:
+def shards_task(
+    root: Path, registry: Registry, *, upstream: list[TaskResult], shards: dict | None = None
+) -> TaskOutput:
     """Every split's shards, with the anchor ids when the anchors task produced anchors
-    (:func:`pipeline.shards.stage.run_shards`)."""
+    (:func:`fleetdata.pipeline.shards.stage.run_shards`)."""
     anchors = next((r for r in upstream if r.ok and r.stage == "anchors"), None)
     with_anchors = anchors is not None and bool(anchors.payload.get("anchors_sha256"))
     opts = {k: v for k, v in (shards or {}).items() if k in ("chunk_targets", "shard_bytes")}
     result = run_shards(root, _labelled(upstream, "samples"), with_anchors, **opts)
-    return TaskOutput([Artefact(*w) for w in result.written],
-                      {"splits": result.splits, "quarantine": layout.SHARDS_QUARANTINE})
+    return TaskOutput(
+        [Artefact(*w) for w in result.written], {"splits": result.splits, "quarantine": layout.SHARDS_QUARANTINE}
+    )
 
 
 def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:
@@ -226,8 +290,9 @@ def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:
     return f"{anchors_payload.get('anchors_sha256')}:{anchors_payload.get('scales_m', {}).get(ref.dataset)}"
 
 
-def preferences_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult],
-                     preferences: dict | None = None) -> TaskOutput:
+def preferences_task(
+    root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], preferences: dict | None = None
+) -> TaskOutput:
     """Preference pairs from the log's interventions (sources that log control mode only)."""
     ds = registry.datasets[ref.dataset]
     if "control_mode" not in ds.topics:
@@ -252,5 +317,7 @@ def report_task(root: Path, registry: Registry, *, upstream: list[TaskResult], b
     """``report/index.html`` with plots and the numbers behind them; ``build`` identifies the
     build (name, product, params) as its manifest will."""
     summary = build_report(root, manifest=build, registry=registry)
-    return TaskOutput([Artefact(f"{layout.REPORT_DIR}/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
-                      {"sections": sorted(summary["sections"])})
+    return TaskOutput(
+        [Artefact(f"{layout.REPORT_DIR}/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
+        {"sections": sorted(summary["sections"])},
+    )

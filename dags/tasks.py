@@ -28,6 +28,7 @@ from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic
 
+
 @dataclass(frozen=True)
 class Artefact:
     path: str  # relative to the build root, posix
@@ -59,8 +60,17 @@ class Task:
 
     @property
     def key(self) -> str:
-        blob = json.dumps({"stage": self.stage, "version": self.stage_version, "params": self.params,
-                           "fingerprint": self.fingerprint, "deps": list(self.deps)}, sort_keys=True, default=str)
+        blob = json.dumps(
+            {
+                "stage": self.stage,
+                "version": self.stage_version,
+                "params": self.params,
+                "fingerprint": self.fingerprint,
+                "deps": list(self.deps),
+            },
+            sort_keys=True,
+            default=str,
+        )
         return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
@@ -107,8 +117,16 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
     """Run a task unless a verified marker says it is done; never raises."""
     failed = [u for u in upstream if not u.ok]
     if failed and not task.tolerates_failed_upstream:
-        return TaskResult(task.key, task.stage, task.label, False, False, [], {},
-                          f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
+        return TaskResult(
+            task.key,
+            task.stage,
+            task.label,
+            False,
+            False,
+            [],
+            {},
+            f"not run: upstream {failed[0].stage} failed ({failed[0].error})",
+        )
     root_path = Path(root)
     marker = marker_path(root_path, task)
     start = time.perf_counter()
@@ -118,21 +136,43 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
     remade = task.content_keyed and any(not u.skipped for u in upstream)
     record = _verified(root_path, marker, inputs) if marker.exists() and not remade else None
     if record is not None:
-        return TaskResult(task.key, task.stage, task.label, True, True, record["artefacts"], record["payload"],
-                          seconds=time.perf_counter() - start)
+        return TaskResult(
+            task.key,
+            task.stage,
+            task.label,
+            True,
+            True,
+            record["artefacts"],
+            record["payload"],
+            seconds=time.perf_counter() - start,
+        )
     try:
         out = task.fn(root_path, *task.args, upstream=upstream, **task.params)
-        artefacts = [{"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(root_path / a.path)}
-                     for a in out.artefacts]
+        artefacts = [
+            {"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(root_path / a.path)}
+            for a in out.artefacts
+        ]
     except Exception as exc:  # noqa: BLE001 - a failing task is reported, not fatal to the build
         detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-        return TaskResult(task.key, task.stage, task.label, False, False, [], {}, f"{detail}{where}",
-                          time.perf_counter() - start)
+        return TaskResult(
+            task.key, task.stage, task.label, False, False, [], {}, f"{detail}{where}", time.perf_counter() - start
+        )
     # Outputs made without some failed upstream are not final: no marker, so the next run redoes them.
     if not failed:
-        write_json_atomic({"stage": task.stage, "key": task.key, "label": task.label, "deps": list(task.deps),
-                           "inputs": inputs, "artefacts": artefacts, "payload": out.payload}, marker)
-    return TaskResult(task.key, task.stage, task.label, True, False, artefacts, out.payload,
-                      seconds=time.perf_counter() - start)
+        write_json_atomic(
+            {
+                "stage": task.stage,
+                "key": task.key,
+                "label": task.label,
+                "deps": list(task.deps),
+                "inputs": inputs,
+                "artefacts": artefacts,
+                "payload": out.payload,
+            },
+            marker,
+        )
+    return TaskResult(
+        task.key, task.stage, task.label, True, False, artefacts, out.payload, seconds=time.perf_counter() - start
+    )

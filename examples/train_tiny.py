@@ -3,7 +3,7 @@
     python -m loaders.examples.train_tiny --build build/demo [--steps 300] [--workers 4] [--json]
 
 ``TinyPolicy`` (two convolutions over the 11 stacked frames, 4x subsampled -> 20 normalised
-waypoints, MSE on ``traj``) is fed through :class:`loaders.ResumableLoader`: DataLoader workers with prefetch,
+waypoints, MSE on ``traj``) is fed through :class:`fleetdata.loaders.ResumableLoader`: DataLoader workers with prefetch,
 pinned memory on a GPU, and packed transport, so windows are cut on the training device. The
 report gives steps, samples/s and ``data_wait_share``, the share of the loop's wall time spent
 waiting for the next batch (near 0: the loader keeps up; near 1: the model waits for data).
@@ -24,9 +24,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.loaders import ResumableLoader, ShardStream, StreamConfig
 from fleetdata.pipeline.shards.stage import write_shards
-from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 
 
 @dataclass(frozen=True)
@@ -49,9 +49,15 @@ class TinyPolicy(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(33, 32, 3, stride=2, padding=1), nn.ReLU(),
-                                 nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
-                                 nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 60))
+        self.net = nn.Sequential(
+            nn.Conv2d(33, 32, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.AdaptiveAvgPool2d(1),
+            nn.Flatten(),
+            nn.Linear(64, 60),
+        )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs[..., ::4, ::4].flatten(1, 2).float() / 255).view(-1, 20, 3)
@@ -67,8 +73,9 @@ def train(cfg: TrainConfig, build: str) -> dict:
     torch.manual_seed(cfg.seed)
     stream = ShardStream(build, cfg.split, fmt=cfg.fmt, config=StreamConfig(seed=cfg.seed))
     extra = {"prefetch_factor": cfg.prefetch} if cfg.workers > 0 else {}
-    loader = ResumableLoader(stream, cfg.batch_size, num_workers=cfg.workers, device=device,
-                             pin_memory=device.type == "cuda", **extra)
+    loader = ResumableLoader(
+        stream, cfg.batch_size, num_workers=cfg.workers, device=device, pin_memory=device.type == "cuda", **extra
+    )
     model = TinyPolicy().to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     batches = _forever(loader)
@@ -87,9 +94,17 @@ def train(cfg: TrainConfig, build: str) -> dict:
         loss = mse.item()  # waits for the step, so the timing is honest on a GPU
         samples += len(batch["tick"])
     seconds = time.perf_counter() - start
-    return {"steps": cfg.steps, "samples": samples, "seconds": round(seconds, 3),
-            "samples_per_s": round(samples / seconds, 1), "data_wait_share": round(waited / seconds, 4),
-            "final_loss": loss, "device": str(device), "epoch": loader.epoch, "config": asdict(cfg)}
+    return {
+        "steps": cfg.steps,
+        "samples": samples,
+        "seconds": round(seconds, 3),
+        "samples_per_s": round(samples / seconds, 1),
+        "data_wait_share": round(waited / seconds, 4),
+        "final_loss": loss,
+        "device": str(device),
+        "epoch": loader.epoch,
+        "config": asdict(cfg),
+    }
 
 
 def _synthetic_build(root: Path, seed: int) -> str:
@@ -109,15 +124,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="auto", help="auto (cuda if present), cpu, cuda, cuda:1, ...")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
     args = p.parse_args(argv)
-    cfg = TrainConfig(args.build, args.split, args.fmt, args.steps, args.batch_size, args.workers, args.prefetch,
-                      args.device, args.lr, args.seed)
+    cfg = TrainConfig(
+        args.build,
+        args.split,
+        args.fmt,
+        args.steps,
+        args.batch_size,
+        args.workers,
+        args.prefetch,
+        args.device,
+        args.lr,
+        args.seed,
+    )
     with tempfile.TemporaryDirectory(prefix="train-tiny-") as tmp:
         report = train(cfg, cfg.build or _synthetic_build(Path(tmp), cfg.seed))
     if args.json:
         print(json.dumps(report, sort_keys=True))
     else:
-        print(f"{report['steps']} steps, {report['samples_per_s']} samples/s on {report['device']}, "
-              f"waiting for data {100 * report['data_wait_share']:.1f}% of the time, final loss {report['final_loss']:.4f}")
+        print(
+            f"{report['steps']} steps, {report['samples_per_s']} samples/s on {report['device']}, "
+            f"waiting for data {100 * report['data_wait_share']:.1f}% of the time, "
+            f"final loss {report['final_loss']:.4f}"
+        )
     return 0
 
 

@@ -73,9 +73,17 @@ def cmd_sample_data(args: argparse.Namespace) -> int:
     from fleetdata.pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, generate
 
     out = _writable_dir(Path(args.out))
-    cfg = SampleDataConfig(out=out, seed=args.seed, minutes=args.minutes, width=args.width, height=args.height,
-                           workers=args.workers, datasets=tuple(args.only) if args.only else None,
-                           h264_bframes=args.h264_bframes, force=args.force)
+    cfg = SampleDataConfig(
+        out=out,
+        seed=args.seed,
+        minutes=args.minutes,
+        width=args.width,
+        height=args.height,
+        workers=args.workers,
+        datasets=tuple(args.only) if args.only else None,
+        h264_bframes=args.h264_bframes,
+        force=args.force,
+    )
     try:
         manifest = generate(cfg, progress=not args.quiet)
     except OutputFolderError as exc:
@@ -105,8 +113,9 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     if not refs:
         raise CliError(f"{args.spec}: the spec's globs match no logs (run `make sample-data` first?)")
     out = _writable_dir(Path(args.out))
-    summaries = ingest_sources(refs, datasets, embodiments, out, split_cfg=SplitConfig(**spec.params.get("split", {})),
-                               progress=not args.quiet)
+    summaries = ingest_sources(
+        refs, datasets, embodiments, out, split_cfg=SplitConfig(**spec.params.get("split", {})), progress=not args.quiet
+    )
     print(format_summary(summaries))
     quarantined = sum(s["quarantined"] for s in summaries)
     if quarantined:
@@ -121,8 +130,10 @@ def _local_root(text: str) -> Path:
 
     fs, path = fsspec.core.url_to_fs(text)
     if not isinstance(fs, LocalFileSystem):
-        raise CliError(f"{text}: build roots on {fs.protocol!r} are not supported yet; build to a local path "
-                       "and copy it (the build's manifest lets you verify the copy with `fleetdata validate`)")
+        raise CliError(
+            f"{text}: build roots on {fs.protocol!r} are not supported yet; build to a local path "
+            "and copy it (the build's manifest lets you verify the copy with `fleetdata validate`)"
+        )
     return Path(path)
 
 
@@ -135,8 +146,15 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     out = _writable_dir(_local_root(args.out))
     try:
-        report = run_build(Path(args.spec), out, scheduler=args.scheduler, workers=args.workers,
-                           product=args.product, progress=not args.quiet, until=args.until)
+        report = run_build(
+            Path(args.spec),
+            out,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            product=args.product,
+            progress=not args.quiet,
+            until=args.until,
+        )
     except BuildArgumentError as exc:
         raise UsageError(str(exc)) from exc
     except (SpecError, BuildLocked, SchedulerUnreachable) as exc:
@@ -216,7 +234,8 @@ def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
 
         return video_bench(quick=quick)
     if name == "anchors":
-        from fleetdata.bench.anchors import QUICK_SIZES, run_bench as anchors_bench
+        from fleetdata.bench.anchors import QUICK_SIZES
+        from fleetdata.bench.anchors import run_bench as anchors_bench
 
         return anchors_bench(sizes=QUICK_SIZES) if quick else anchors_bench()
     if name == "loader":
@@ -239,18 +258,31 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sample-data", help="write realistic synthetic logs (SCAND, SACSoN, fleet MCAP) with truth")
     p.add_argument("out", help="output folder (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
-    p.add_argument("--minutes", type=_positive_float, default=1.0,
-                   help="minutes of logs per source kind (default 1)")
+    p.add_argument("--minutes", type=_positive_float, default=1.0, help="minutes of logs per source kind (default 1)")
     p.add_argument("--width", type=_even_size, default=1920, help="fleet video width in pixels (default 1920)")
     p.add_argument("--height", type=_even_size, default=1080, help="fleet video height in pixels (default 1080)")
     p.add_argument("--workers", type=int, default=0, help="processes (default: one per core)")
-    p.add_argument("--only", nargs="+", choices=SAMPLE_DATASETS, metavar="DATASET",
-                   help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all but gnm and fleet_long)")
-    p.add_argument("--h264-bframes", type=int, choices=range(17), default=0, metavar="N",
-                   help="fleet video with N B-frames (B-pyramid, open GOP) like a phone camera "
-                        "(0-16; default 0: no B-frames, like a robot's encoder)")
-    p.add_argument("--force", action="store_true",
-                   help="write into a non-empty folder it did not make (still never replacing a file it did not write)")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=SAMPLE_DATASETS,
+        metavar="DATASET",
+        help=f"only these datasets' logs ({', '.join(SAMPLE_DATASETS)}; default: all but gnm and fleet_long)",
+    )
+    p.add_argument(
+        "--h264-bframes",
+        type=int,
+        choices=range(17),
+        default=0,
+        metavar="N",
+        help="fleet video with N B-frames (B-pyramid, open GOP) like a phone camera "
+        "(0-16; default 0: no B-frames, like a robot's encoder)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty folder it did not make (still never replacing a file it did not write)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample_data)
 
@@ -290,8 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=["all", *BENCHES], help="which benchmark")
     p.add_argument("--json", action="store_true", help="compact one-line JSON")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
-    p.add_argument("--build", metavar="BUILD", help="loader: take a build's frames/ and samples/ instead of "
-                                                     "synthetic data")
+    p.add_argument(
+        "--build", metavar="BUILD", help="loader: take a build's frames/ and samples/ instead of synthetic data"
+    )
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -1,9 +1,9 @@
 """Worker-assembled batches, for training on the CPU: each DataLoader worker cuts its batch's
-11-frame windows (:func:`loaders.read.context_window`) straight into a shared-memory ``obs``
+11-frame windows (:func:`fleetdata.loaders.read.context_window`) straight into a shared-memory ``obs``
 buffer that is recycled once the training loop has dropped the batch, so the training process
 copies no pixels at all.
 
-Why (against :mod:`loaders.packed`, which suits accelerators: there each decoded frame crosses
+Why (against :mod:`fleetdata.loaders.packed`, which suits accelerators: there each decoded frame crosses
 PCIe once and the windows are cut on the device): on the CPU the windows must be cut in host
 memory somewhere, and the training process is one process while the workers are many; cutting
 them in the workers keeps the trainer's share of the work small. Fresh shared memory per batch
@@ -12,7 +12,7 @@ measured here); recycled buffers stay mapped on both sides.
 
 A batch (dict), from one worker: ``obs`` uint8 [B, 11, 128, 352, 3] (a view of shared buffer
 ``buffer`` of DataLoader worker ``loader_worker``; -1: not recycled), and ``worker``, ``layout``,
-``fields``, ``episode_id`` as in :func:`loaders.packed.pack_fields`. ``free`` (int8
+``fields``, ``episode_id`` as in :func:`fleetdata.loaders.packed.pack_fields`. ``free`` (int8
 [num_workers, MAX_BATCH_BUFFERS], shared, zeros) is the return channel: :class:`BatchReceiver`
 sets ``free[w, k] = 1`` once no tensor of the batch delivered from buffer k is left; the worker
 sets it back to 0 when it takes the buffer again. Nothing waits: with no buffer free, a worker

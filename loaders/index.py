@@ -3,9 +3,9 @@
 A *source* is a local path or fsspec URL of either a ``<format>/<split>/`` folder (it holds
 ``index.json``) or a build folder holding ``parquet/<split>/`` and/or ``wds/<split>/``
 (``fmt=None`` prefers ``wds``). :func:`load_index` reads each source's ``index.json`` (written by
-:mod:`pipeline.shards.stage`) into flat per-chunk arrays; chunk ``i`` of the result is
+:mod:`fleetdata.pipeline.shards.stage`) into flat per-chunk arrays; chunk ``i`` of the result is
 ``(shard[i], pos[i])``: position ``pos`` in shard ``shards[shard[i]]``. Nothing else is read.
-An index file that is not valid (garbage, truncated) raises :class:`~loaders.read.ShardReadError`
+An index file that is not valid (garbage, truncated) raises :class:`~fleetdata.loaders.read.ShardReadError`
 naming it; a valid index of another version or split raises :class:`ShardIndexError`.
 """
 
@@ -73,12 +73,14 @@ def _index_url(source: str, split: str, fmt: str | None) -> str:
     for f in (fmt,) if fmt else ("wds", "parquet"):
         if fs.exists(_join(path, f, split, INDEX_NAME)):
             return _join(source, f, split, INDEX_NAME)
-    raise ShardIndexError(f"{source}: no {INDEX_NAME} for split {split!r} (looked in {source}/, {source}/{split}/ "
-                          f"and {source}/{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/)")
+    raise ShardIndexError(
+        f"{source}: no {INDEX_NAME} for split {split!r} (looked in {source}/, {source}/{split}/ "
+        f"and {source}/{'{' + ','.join((fmt,) if fmt else FORMATS) + '}'}/{split}/)"
+    )
 
 
 def _garbage(url: str, exc: Exception) -> Exception:
-    """The loaders' read error for an index file that is not what :mod:`pipeline.shards.stage` writes."""
+    """The loaders' read error for an index file that is not what :mod:`fleetdata.pipeline.shards.stage` writes."""
     from fleetdata.loaders.read import ShardReadError  # loaders.read imports this module
 
     return ShardReadError(f"{url}: not a readable shard index: {type(exc).__name__}: {exc}")
@@ -101,8 +103,9 @@ def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | No
     if fmt is not None and fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {FORMATS} or None, got {fmt!r}")
     shards: list[ShardRef] = []
-    cols: dict[str, list] = {k: [] for k in ("shard", "pos", "n_targets", "dataset_id", "embodiment_id",
-                                             "offset", "size", "crc32")}
+    cols: dict[str, list] = {
+        k: [] for k in ("shard", "pos", "n_targets", "dataset_id", "embodiment_id", "offset", "size", "crc32")
+    }
     for source in [sources] if isinstance(sources, str) else list(sources):
         url = _index_url(str(source), split, fmt)
         doc = _read_index(url)
@@ -125,6 +128,14 @@ def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | No
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise _garbage(url, exc) from exc
     cat = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in cols.items()}
-    return ChunkIndex(tuple(shards), cat["shard"].astype(np.int32), cat["pos"].astype(np.int32),
-                      cat["n_targets"].astype(np.int32), cat["dataset_id"].astype(np.int16),
-                      cat["embodiment_id"].astype(np.int16), cat["offset"], cat["size"], cat["crc32"])
+    return ChunkIndex(
+        tuple(shards),
+        cat["shard"].astype(np.int32),
+        cat["pos"].astype(np.int32),
+        cat["n_targets"].astype(np.int32),
+        cat["dataset_id"].astype(np.int16),
+        cat["embodiment_id"].astype(np.int16),
+        cat["offset"],
+        cat["size"],
+        cat["crc32"],
+    )

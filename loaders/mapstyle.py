@@ -1,7 +1,7 @@
 """``ChunkSamples``: a map-style dataset over shards (Parquet by default), for evaluation.
 
 Item i is the i-th sample in index order (shards in order, chunks in order, targets ascending),
-the same sample dict as the stream (:func:`loaders.read.make_sample`) without ``worker``/``pos``.
+the same sample dict as the stream (:func:`fleetdata.loaders.read.make_sample`) without ``worker``/``pos``.
 The last decoded chunk is cached, so reading in order decodes each frame about once; random
 access decodes one chunk per item. Use it with any sampler (e.g. ``DistributedSampler``).
 """

@@ -12,7 +12,7 @@ A packed batch (dict), from one worker, holds consecutive plan positions (gaps o
 were skipped): ``worker`` int (plan slot); ``loader_worker`` int (DataLoader worker id);
 ``new_visits`` list[int] and ``new_frames`` (tensors uint8 [F_v, 3, 128, 352], channels-last
 memory): chunks first used here; ``release`` list[int]: visits last used here;
-``fields``: per numpy dtype one [B, k] array holding every label of :func:`loaders.read.make_sample`
+``fields``: per numpy dtype one [B, k] array holding every label of :func:`fleetdata.loaders.read.make_sample`
 plus ``pos``, ``visit`` (the sample's chunk) and ``rel`` (index of its newest frame in the
 chunk; with its ``context_stride`` label, where its window lies), laid out by ``layout`` (name,
 dtype, shape, column); ``episode_id`` list[str]. Labels travel as a few numpy arrays, pickled
@@ -129,15 +129,21 @@ def pack_fields(steps: list[Step]) -> dict:
     base = fields[int64].shape[1] if int64 in fields else 0
     fields[int64] = np.concatenate([fields[int64], routing], axis=1) if int64 in fields else routing
     layout = first.layout + tuple((name, int64, (), base + k) for k, name in enumerate(("pos", *_ROUTING)))
-    return {"worker": steps[0].worker, "layout": layout, "fields": fields,
-            "episode_id": [s.chunk.chunk.episode_id for s in steps]}
+    return {
+        "worker": steps[0].worker,
+        "layout": layout,
+        "fields": fields,
+        "episode_id": [s.chunk.chunk.episode_id for s in steps],
+    }
 
 
 def pack(steps: list[Step]) -> dict:
     """The packed batch of ``steps`` (consecutive steps of one worker, none skipped)."""
-    return pack_fields(steps) | {"new_visits": [s.visit for s in steps if s.first],
-                                 "new_frames": [s.chunk.frames for s in steps if s.first],
-                                 "release": [s.visit for s in steps if s.last]}
+    return pack_fields(steps) | {
+        "new_visits": [s.visit for s in steps if s.first],
+        "new_frames": [s.chunk.frames for s in steps if s.first],
+        "release": [s.visit for s in steps if s.last],
+    }
 
 
 def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[slice]]:
@@ -153,8 +159,11 @@ def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], 
         moved = label_views({d: g.to(device, non_blocking=True) for d, g in host_rows.items()}, packed["layout"])
         host = {name: moved[name] for name in host}
     batch = {name: t.contiguous() for name, t in host.items()}
-    return batch | {"pos": pos, "worker": torch.full_like(pos, packed["worker"]), "episode_id": packed["episode_id"]}, \
-        visits, windows
+    return (
+        batch | {"pos": pos, "worker": torch.full_like(pos, packed["worker"]), "episode_id": packed["episode_id"]},
+        visits,
+        windows,
+    )
 
 
 class HostBuffers:
@@ -172,7 +181,7 @@ class HostBuffers:
         for entry in self._pool:
             buf, ref = entry
             if buf.shape[1:] == shape[1:] and buf.shape[0] >= shape[0] and (ref is None or ref() is None):
-                view = buf[:shape[0]]
+                view = buf[: shape[0]]
                 entry[1] = weakref.ref(view)
                 return torch.from_numpy(view)
         buf = np.empty(shape, np.uint8)
@@ -184,9 +193,9 @@ class HostBuffers:
 
 class ChunkAssembler:
     """Consumer side of packed batches: holds live chunks per worker on ``device`` and returns full
-    batches (``obs`` uint8 [B, 11, 3, 128, 352] in channels-last memory and every field on ``device``, ``pos`` on the CPU
-    for the resume count). Make one per iteration of a loader; ``assembled``: the tensor given to
-    the :class:`PackedBatches` of that iteration."""
+    batches (``obs`` uint8 [B, 11, 3, 128, 352] in channels-last memory and every field on
+    ``device``, ``pos`` on the CPU for the resume count). Make one per iteration of a loader;
+    ``assembled``: the tensor given to the :class:`PackedBatches` of that iteration."""
 
     def __init__(self, device: torch.device | str | None = None, assembled: torch.Tensor | None = None):
         self.device = torch.device(device or "cpu")

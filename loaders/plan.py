@@ -69,8 +69,9 @@ def chunk_order(index: ChunkIndex, chunks: np.ndarray, rng: np.random.Generator 
     return chunks[np.lexsort((rng.random(len(chunks)), shard_rank[index.shard[chunks]]))]
 
 
-def span_pieces(order: np.ndarray, n_targets: np.ndarray, start: int, end: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def span_pieces(
+    order: np.ndarray, n_targets: np.ndarray, start: int, end: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(chunk, t0, t1) of the chunks of ``order`` overlapping samples [start, end): targets
     [t0, t1) of each. ``n_targets`` is per entry of ``order``."""
     cum = np.concatenate([[0], np.cumsum(n_targets, dtype=np.int64)])
@@ -83,13 +84,14 @@ def span_pieces(order: np.ndarray, n_targets: np.ndarray, start: int, end: int
     return order[j[keep]].astype(np.int64), t0[keep], t1[keep]
 
 
-def pool_plan(chunks: np.ndarray, t0: np.ndarray, t1: np.ndarray, pool_size: int,
-              rng: np.random.Generator | None) -> Plan:
+def pool_plan(
+    chunks: np.ndarray, t0: np.ndarray, t1: np.ndarray, pool_size: int, rng: np.random.Generator | None
+) -> Plan:
     """Plan drawing from a pool of ``pool_size`` chunks (module docstring, step 3)."""
     counts = t1 - t0
     if rng is None:
         visit = np.repeat(np.arange(len(chunks)), counts)
-        target = (np.arange(len(visit)) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(t0, counts))
+        target = np.arange(len(visit)) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(t0, counts)
         return Plan(chunks, visit, target.astype(np.int32))
     n = int(counts.sum())
     visit, target = np.empty(n, np.int64), np.empty(n, np.int32)
@@ -110,8 +112,15 @@ def pool_plan(chunks: np.ndarray, t0: np.ndarray, t1: np.ndarray, pool_size: int
     return Plan(chunks, visit, target)
 
 
-def _subset_plan(index: ChunkIndex, chunks: np.ndarray, key: tuple[int, ...], slot: int, n_slots: int,
-                 pool_size: int, cfg: StreamConfig) -> Plan:
+def _subset_plan(
+    index: ChunkIndex,
+    chunks: np.ndarray,
+    key: tuple[int, ...],
+    slot: int,
+    n_slots: int,
+    pool_size: int,
+    cfg: StreamConfig,
+) -> Plan:
     """Epoch-mode plan of slot ``slot`` over ``chunks``, seeded by ``key``."""
     order_rng = np.random.default_rng([cfg.seed, _ORDER, *key]) if cfg.shuffle else None
     pool_rng = np.random.default_rng([cfg.seed, _POOL, *key, slot]) if cfg.shuffle else None
@@ -125,9 +134,11 @@ def _concat(plans: list[Plan]) -> Plan:
     if not plans:
         return Plan(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32))
     offsets = np.cumsum([0] + [len(p.visit_chunk) for p in plans[:-1]])
-    return Plan(np.concatenate([p.visit_chunk for p in plans]),
-                np.concatenate([p.visit + o for p, o in zip(plans, offsets)]),
-                np.concatenate([p.target for p in plans]))
+    return Plan(
+        np.concatenate([p.visit_chunk for p in plans]),
+        np.concatenate([p.visit + o for p, o in zip(plans, offsets)]),
+        np.concatenate([p.target for p in plans]),
+    )
 
 
 def _take(plan: Plan, start: int, stop: int) -> Plan:
@@ -141,8 +152,10 @@ def mix_groups(index: ChunkIndex, cfg: StreamConfig) -> tuple[np.ndarray, np.nda
     ids = np.array(sorted(g for g, w in mix.weights.items() if w > 0), np.int64)
     missing = sorted(set(ids.tolist()) - set(np.unique(gid).tolist()))
     if missing:
-        raise ValueError(f"mixing weights name {mix.by} id(s) {missing} absent from the data "
-                         f"(present: {sorted(np.unique(gid).tolist())})")
+        raise ValueError(
+            f"mixing weights name {mix.by} id(s) {missing} absent from the data "
+            f"(present: {sorted(np.unique(gid).tolist())})"
+        )
     w = np.array([mix.weights[int(g)] for g in ids], np.float64)
     return ids, w / w.sum(), gid
 
@@ -185,8 +198,12 @@ def epoch_plan(index: ChunkIndex, cfg: StreamConfig, epoch: int, slot: int, n_sl
             continue
         first, last = int(base[g]), int(base[g]) + len(take)
         pool = max(1, round(cfg.buffer_chunks * p[g]))
-        stream = _concat([_subset_plan(index, chunks, (_GROUP, group, ge), slot, n_slots, pool, cfg)
-                          for ge in range(first // per_epoch, (last - 1) // per_epoch + 1)])
+        stream = _concat(
+            [
+                _subset_plan(index, chunks, (_GROUP, group, ge), slot, n_slots, pool, cfg)
+                for ge in range(first // per_epoch, (last - 1) // per_epoch + 1)
+            ]
+        )
         off = (first // per_epoch) * per_epoch
         parts.append(_take(stream, first - off, last - off))
         where.append(take)
@@ -194,7 +211,7 @@ def epoch_plan(index: ChunkIndex, cfg: StreamConfig, epoch: int, slot: int, n_sl
     visit, target = np.empty(length, np.int64), np.empty(length, np.int32)
     at = 0
     for part, take in zip(parts, where):
-        visit[take] = merged.visit[at:at + len(take)]
-        target[take] = merged.target[at:at + len(take)]
+        visit[take] = merged.visit[at : at + len(take)]
+        target[take] = merged.target[at : at + len(take)]
         at += len(take)
     return Plan(merged.visit_chunk, visit, target)

@@ -67,11 +67,13 @@ def _pair_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
 
 
 def decode_context(jpegs: Sequence[bytes], pair_id: str) -> torch.Tensor:
-    """11 JPEGs -> uint8 [11, 3, 128, 352] RGB (channels-last memory, as :mod:`loaders.read`);
+    """11 JPEGs -> uint8 [11, 3, 128, 352] RGB (channels-last memory, as :mod:`fleetdata.loaders.read`);
     ValueError naming the pair if any is missing or wrong."""
     if len(jpegs) != CONTEXT_FRAMES:
-        raise ValueError(f"pair {pair_id} has {len(jpegs)} context frames, expected {CONTEXT_FRAMES} "
-                         f"(were the pairs built without a frames folder?)")
+        raise ValueError(
+            f"pair {pair_id} has {len(jpegs)} context frames, expected {CONTEXT_FRAMES} "
+            f"(were the pairs built without a frames folder?)"
+        )
     try:
         return channels_first(torch.from_numpy(decode_frames(jpegs)))
     except ValueError as exc:
@@ -82,8 +84,9 @@ class PreferencePairs(Dataset):
     """Preference pairs of ``source`` (a preferences folder, a folder of pair files, or a list of
     files); see the module docstring. ``cache_row_groups``: row groups held per process."""
 
-    def __init__(self, source: str | Path | Sequence[str | Path], *, scale_m: float | None = None,
-                 cache_row_groups: int = 4):
+    def __init__(
+        self, source: str | Path | Sequence[str | Path], *, scale_m: float | None = None, cache_row_groups: int = 4
+    ):
         if scale_m is not None and not scale_m > 0:
             raise ValueError(f"scale_m must be positive, got {scale_m}")
         self.files = _pair_files(source)
@@ -140,15 +143,17 @@ class PreferencePairs(Dataset):
             torch.from_numpy(cols["x_plus_valid"][r].values.to_numpy(zero_copy_only=False).astype(bool)),
             self._traj(cols["x_minus_m"][r].values.to_numpy()),
             torch.tensor(cols["h_plus"][r].as_py(), dtype=torch.int64),
-            torch.tensor(cols["h_minus"][r].as_py(), dtype=torch.int64))
+            torch.tensor(cols["h_minus"][r].as_py(), dtype=torch.int64),
+        )
 
 
-def rank_order(n: int, seed: int, epoch: int, rank: int, world_size: int, shuffle: bool = True,
-               drop_remainder: bool = False) -> np.ndarray:
+def rank_order(
+    n: int, seed: int, epoch: int, rank: int, world_size: int, shuffle: bool = True, drop_remainder: bool = False
+) -> np.ndarray:
     """Indices of the pairs rank ``rank`` of ``world_size`` visits in ``epoch``, in order."""
     order = np.random.default_rng([seed, epoch]).permutation(n) if shuffle else np.arange(n)
     if drop_remainder:
-        order = order[:n - n % world_size]
+        order = order[: n - n % world_size]
     return order[rank::world_size]
 
 
@@ -169,9 +174,19 @@ class PreferenceLoader:
     to ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ...), except those that would change
     which pairs come when."""
 
-    def __init__(self, dataset: PreferencePairs, batch_size: int = 32, *, seed: int = 0, shuffle: bool = True,
-                 rank: int | None = None, world_size: int | None = None, num_workers: int = 0,
-                 drop_remainder: bool = False, **kwargs):
+    def __init__(
+        self,
+        dataset: PreferencePairs,
+        batch_size: int = 32,
+        *,
+        seed: int = 0,
+        shuffle: bool = True,
+        rank: int | None = None,
+        world_size: int | None = None,
+        num_workers: int = 0,
+        drop_remainder: bool = False,
+        **kwargs,
+    ):
         bad = [k for k in _UNSUPPORTED if k in kwargs]
         if bad:
             raise ValueError(f"PreferenceLoader does not support {', '.join(bad)}")
@@ -197,16 +212,25 @@ class PreferenceLoader:
         return self._order(self._epoch)
 
     def _order(self, epoch: int) -> np.ndarray:
-        return rank_order(len(self.dataset), self.seed, epoch, self.rank, self.world_size, self.shuffle,
-                          self.drop_remainder)
+        return rank_order(
+            len(self.dataset), self.seed, epoch, self.rank, self.world_size, self.shuffle, self.drop_remainder
+        )
 
     def __len__(self) -> int:
         """Batches per epoch on this rank."""
         return -(-len(self.order()) // self.batch_size)
 
     def state_dict(self) -> dict:
-        return {"epoch": self._epoch, "consumed": self._consumed, "seed": self.seed, "shuffle": self.shuffle,
-                "drop_remainder": self.drop_remainder, "rank": self.rank, "world_size": self.world_size, "data": self.dataset.fingerprint()}
+        return {
+            "epoch": self._epoch,
+            "consumed": self._consumed,
+            "seed": self.seed,
+            "shuffle": self.shuffle,
+            "drop_remainder": self.drop_remainder,
+            "rank": self.rank,
+            "world_size": self.world_size,
+            "data": self.dataset.fingerprint(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         mine = self.state_dict()
@@ -219,8 +243,8 @@ class PreferenceLoader:
         self._epoch, self._consumed = int(state["epoch"]), consumed
 
     def __iter__(self) -> Iterator[PreferenceSample]:
-        rest = self.order()[self._consumed:].tolist()
-        batches = [rest[i:i + self.batch_size] for i in range(0, len(rest), self.batch_size)]
+        rest = self.order()[self._consumed :].tolist()
+        batches = [rest[i : i + self.batch_size] for i in range(0, len(rest), self.batch_size)]
         loader = DataLoader(self.dataset, batch_sampler=batches, num_workers=self.num_workers, **self.kwargs)
         for batch in loader:
             self._consumed += len(batch.h_plus)  # counted on receipt: prefetched batches are not consumed

@@ -1,6 +1,6 @@
 """Reading one chunk from a shard, decoding its frames once, and cutting it into samples.
 
-:class:`ChunkReader` fetches chunk i of a :class:`~loaders.index.ChunkIndex` (a tar byte range
+:class:`ChunkReader` fetches chunk i of a :class:`~fleetdata.loaders.index.ChunkIndex` (a tar byte range
 or a Parquet row group, through fsspec) and checks it: shard size against the index (a truncated
 or replaced shard), tar range crc32, Parquet page checksums, member layout, label shapes and the
 target count against the index. Any failure raises :class:`ShardReadError` naming the shard.
@@ -68,8 +68,10 @@ class ChunkReader:
         f = fs.open(path, "rb")
         handle = (f, pq.ParquetFile(f, page_checksum_verification=True) if ref.fmt == "parquet" else None)
         if handle[1] is not None and handle[1].metadata.num_row_groups != int((self.index.shard == s).sum()):
-            raise ValueError(f"{handle[1].metadata.num_row_groups} row groups, the index lists "
-                             f"{int((self.index.shard == s).sum())} chunks")
+            raise ValueError(
+                f"{handle[1].metadata.num_row_groups} row groups, the index lists "
+                f"{int((self.index.shard == s).sum())} chunks"
+            )
         self._open[s] = handle
         if len(self._open) > self.max_open:
             self._open.popitem(last=False)[1][0].close()
@@ -95,7 +97,9 @@ class ChunkReader:
                 key = next(iter(members)).split(".", 1)[0]
                 chunk = chunk_from_members(members, key)
             if chunk.n_targets != ix.n_targets[i]:
-                raise ValueError(f"chunk {chunk.chunk_id} has {chunk.n_targets} targets, the index says {ix.n_targets[i]}")
+                raise ValueError(
+                    f"chunk {chunk.chunk_id} has {chunk.n_targets} targets, the index says {ix.n_targets[i]}"
+                )
             return chunk
         except _READ_ERRORS as exc:
             raise ShardReadError(f"shard {ref.url}: chunk {ix.pos[i]}: {type(exc).__name__}: {exc}") from exc
@@ -164,16 +168,17 @@ def label_views(rows: Mapping[str, torch.Tensor], layout: LabelLayout) -> dict[s
     for name, dtype, shape, col in layout:
         group = rows[dtype]
         width = int(np.prod(shape, dtype=np.int64))
-        out[name] = group[:, col:col + width].reshape(len(group), *shape)
+        out[name] = group[:, col : col + width].reshape(len(group), *shape)
     return out
 
 
-def decode_chunk(chunk: Chunk, where: str = "", shared: bool = False,
-                 alloc: Callable[[int], torch.Tensor] | None = None) -> DecodedChunk:
+def decode_chunk(
+    chunk: Chunk, where: str = "", shared: bool = False, alloc: Callable[[int], torch.Tensor] | None = None
+) -> DecodedChunk:
     """Decode every frame of ``chunk`` once; ``where`` (the shard) goes into error messages.
     ``shared``: decode straight into shared memory, where a DataLoader worker's tensors must go
     anyway (saves a copy and fresh private pages per chunk). ``alloc(F)``: where to decode
-    instead, a uint8 [F, 128, 352, 3] tensor (recycled buffers, :class:`loaders.packed.FrameBuffers`)."""
+    instead, a uint8 [F, 128, 352, 3] tensor (recycled buffers, :class:`fleetdata.loaders.packed.FrameBuffers`)."""
     shape = (len(chunk.frames), IMAGE_HEIGHT, IMAGE_WIDTH, 3)
     if alloc is not None:
         hwc = alloc(shape[0])
@@ -188,21 +193,29 @@ def decode_chunk(chunk: Chunk, where: str = "", shared: bool = False,
     except ValueError as exc:
         raise ShardReadError(f"shard {where}: chunk {chunk.chunk_id}: {exc}") from exc
     n = chunk.n_targets
-    rows, layout = label_rows({
-        "traj": chunk.traj_norm, "traj_m": chunk.traj_m, "vo": chunk.vo, "goal": chunk.goal_xy_m,
-        "anchor_id": chunk.anchor_id.astype(np.int64), "anchor_mask": chunk.anchor_id >= 0,
-        "goal_gps": np.array([s == "gps" for s in chunk.goal_source], bool),
-        "stationary": chunk.stationary, "reversing": chunk.reversing,
-        "near_intervention": chunk.near_intervention, "clipped": chunk.clipped,
-        "tick": chunk.target_ticks.astype(np.int64),
-        "context_stride": np.full(n, chunk.context_stride, np.int64),
-        "context_distinct_frames": chunk.context_distinct_frames.astype(np.int64),
-        "scale": np.full(n, chunk.scale_m, np.float32),
-        "dataset_id": np.full(n, chunk.dataset_id, np.int64),
-        "embodiment_id": np.full(n, chunk.embodiment_id, np.int64),
-        "obs_mask": np.ones((n, CONTEXT_FRAMES), bool),
-        "traj_mask": np.ones((n, HORIZON_WAYPOINTS), bool),
-    })  # label_rows copies: label arrays may be read-only views of Arrow or tar buffers
+    rows, layout = label_rows(
+        {
+            "traj": chunk.traj_norm,
+            "traj_m": chunk.traj_m,
+            "vo": chunk.vo,
+            "goal": chunk.goal_xy_m,
+            "anchor_id": chunk.anchor_id.astype(np.int64),
+            "anchor_mask": chunk.anchor_id >= 0,
+            "goal_gps": np.array([s == "gps" for s in chunk.goal_source], bool),
+            "stationary": chunk.stationary,
+            "reversing": chunk.reversing,
+            "near_intervention": chunk.near_intervention,
+            "clipped": chunk.clipped,
+            "tick": chunk.target_ticks.astype(np.int64),
+            "context_stride": np.full(n, chunk.context_stride, np.int64),
+            "context_distinct_frames": chunk.context_distinct_frames.astype(np.int64),
+            "scale": np.full(n, chunk.scale_m, np.float32),
+            "dataset_id": np.full(n, chunk.dataset_id, np.int64),
+            "embodiment_id": np.full(n, chunk.embodiment_id, np.int64),
+            "obs_mask": np.ones((n, CONTEXT_FRAMES), bool),
+            "traj_mask": np.ones((n, HORIZON_WAYPOINTS), bool),
+        }
+    )  # label_rows copies: label arrays may be read-only views of Arrow or tar buffers
     labels = label_views({dtype: torch.from_numpy(r) for dtype, r in rows.items()}, layout)
     return DecodedChunk(chunk, channels_first(hwc), labels, rows, layout)
 
@@ -223,4 +236,3 @@ def make_sample(d: DecodedChunk, j: int) -> dict:
     sample["obs"] = d.frames[context_window(d.chunk, j)]
     sample["episode_id"] = d.chunk.episode_id
     return sample
-

@@ -1,4 +1,4 @@
-"""``ResumableLoader``: a DataLoader over a :class:`~loaders.stream.ShardStream` that records, in the
+"""``ResumableLoader``: a DataLoader over a :class:`~fleetdata.loaders.stream.ShardStream` that records, in the
 training process, what the loop has actually received, so a checkpoint resumes mid-epoch exactly.
 
 Each batch comes from one worker and holds consecutive positions of one plan slot (tags
@@ -14,9 +14,9 @@ differently). An iteration that runs to the end advances the epoch; one that is 
 ``drop_last`` is not either (a dropped tail would be consumed but never seen).
 
 Transport (``transport``): ``"chunks"`` moves each decoded chunk from a worker once and cuts the
-windows in this process on ``device`` (:mod:`loaders.packed`: for accelerators, where each frame
+windows in this process on ``device`` (:mod:`fleetdata.loaders.packed`: for accelerators, where each frame
 then crosses PCIe once); ``"batches"`` cuts the windows in the workers into recycled shared
-buffers (:mod:`loaders.batches`: for the CPU, where the one training process would otherwise do
+buffers (:mod:`fleetdata.loaders.batches`: for the CPU, where the one training process would otherwise do
 all the copying); ``"samples"`` uses default collation of samples (each sample's 11 frames
 copied, into fresh shared memory per batch: the reference). ``"auto"`` (default): ``batches`` on
 a CPU ``device``, else ``chunks``. All give the same batches: every sample field stacked,
@@ -46,15 +46,24 @@ class ResumableLoader:
     worked out from the gaps in the positions received.
     """
 
-    def __init__(self, dataset: ShardStream, batch_size: int = 32, *, num_workers: int = 0, transport: str = "auto",
-                 device: torch.device | str | None = None, **kwargs):
+    def __init__(
+        self,
+        dataset: ShardStream,
+        batch_size: int = 32,
+        *,
+        num_workers: int = 0,
+        transport: str = "auto",
+        device: torch.device | str | None = None,
+        **kwargs,
+    ):
         if transport not in TRANSPORTS:
             raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
         self.device = torch.device(device or "cpu")
         if transport == "auto":
             transport = "batches" if self.device.type == "cpu" else "chunks"
-        bad = [k for k in _UNSUPPORTED if k in kwargs] + ([f"collate_fn with transport={transport!r}"]
-                                                           if transport != "samples" and "collate_fn" in kwargs else [])
+        bad = [k for k in _UNSUPPORTED if k in kwargs] + (
+            [f"collate_fn with transport={transport!r}"] if transport != "samples" and "collate_fn" in kwargs else []
+        )
         if bad:
             raise ValueError(f"ResumableLoader does not support {', '.join(bad)}")
         if batch_size < 1:
@@ -70,14 +79,20 @@ class ResumableLoader:
         return self._epoch
 
     def state_dict(self) -> dict:
-        return self.dataset.state_dict() | {"epoch": self._epoch, "consumed": list(self._consumed),
-                                            "next_worker": self._next, "num_workers": self._workers}
+        return self.dataset.state_dict() | {
+            "epoch": self._epoch,
+            "consumed": list(self._consumed),
+            "next_worker": self._next,
+            "num_workers": self._workers,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.dataset.load_state_dict(state)  # validates it against the data, plan and ranks
         if state["num_workers"] != self._workers and any(state["consumed"]):
-            raise ValueError(f"resume state was saved with {state['num_workers']} worker(s), this loader has "
-                             f"{self._workers}: resume with the same num_workers")
+            raise ValueError(
+                f"resume state was saved with {state['num_workers']} worker(s), this loader has "
+                f"{self._workers}: resume with the same num_workers"
+            )
         same = state["num_workers"] == self._workers
         self._epoch = int(state["epoch"])
         self._consumed = [int(c) for c in state["consumed"]] if same else [0] * self._workers
@@ -90,17 +105,32 @@ class ResumableLoader:
     def _batches(self) -> Iterator[dict]:
         if self.transport == "chunks":
             assembled = torch.zeros(self._workers, dtype=torch.int64).share_memory_()
-            loader = DataLoader(PackedBatches(self.dataset, self.batch_size, assembled), batch_size=None,
-                                num_workers=self.num_workers, collate_fn=as_sent, **self.kwargs)
+            loader = DataLoader(
+                PackedBatches(self.dataset, self.batch_size, assembled),
+                batch_size=None,
+                num_workers=self.num_workers,
+                collate_fn=as_sent,
+                **self.kwargs,
+            )
             return map(ChunkAssembler(self.device, assembled), loader)
         if self.transport == "batches":
             free = torch.zeros((self._workers, MAX_BATCH_BUFFERS), dtype=torch.int8).share_memory_()
-            loader = DataLoader(WorkerBatches(self.dataset, self.batch_size, free), batch_size=None,
-                                num_workers=self.num_workers, collate_fn=as_sent, **self.kwargs)
+            loader = DataLoader(
+                WorkerBatches(self.dataset, self.batch_size, free),
+                batch_size=None,
+                num_workers=self.num_workers,
+                collate_fn=as_sent,
+                **self.kwargs,
+            )
             return map(BatchReceiver(self.device, free), loader)
         loader = DataLoader(self.dataset, batch_size=self.batch_size, num_workers=self.num_workers, **self.kwargs)
-        return ({k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) and k not in _TAGS else v
-                 for k, v in batch.items()} for batch in loader)
+        return (
+            {
+                k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) and k not in _TAGS else v
+                for k, v in batch.items()
+            }
+            for batch in loader
+        )
 
     def __iter__(self) -> Iterator[dict]:
         self.dataset.load_state_dict(self.state_dict())

@@ -1,9 +1,9 @@
 """``ShardStream``: a torch ``IterableDataset`` of samples from chunk shards (either format).
 
-Each DataLoader worker of each rank follows its own deterministic plan (:mod:`loaders.plan`):
+Each DataLoader worker of each rank follows its own deterministic plan (:mod:`fleetdata.loaders.plan`):
 a disjoint share of the epoch, chunks decoded once each and held in a bounded pool. Every sample
 carries ``worker`` (the plan slot of this rank it came from) and ``pos`` (its position in that
-slot's plan), which is how :class:`loaders.resume.ResumableLoader` knows, in the training
+slot's plan), which is how :class:`fleetdata.loaders.resume.ResumableLoader` knows, in the training
 process, exactly what was consumed.
 
 Resume state: ``epoch``, ``consumed`` (plan positions consumed per slot) and ``next_worker`` (the
@@ -14,7 +14,7 @@ i takes slot (i + next_worker) mod num_workers: DataLoader hands out batches rou
 worker 0, so the resumed loader continues the uninterrupted order batch for batch. Iterated in
 the main process (no workers), the stream tracks its own progress (``state_dict`` returns it) and
 an iteration that runs to the end moves on to the next epoch. With workers, use
-:class:`~loaders.resume.ResumableLoader` (the copies in worker processes cannot report back).
+:class:`~fleetdata.loaders.resume.ResumableLoader` (the copies in worker processes cannot report back).
 """
 
 from __future__ import annotations
@@ -71,10 +71,18 @@ def _worker() -> tuple[int, int]:
 
 
 class ShardStream(IterableDataset):
-    """Samples of ``split`` from ``sources`` (paths or fsspec URLs; see :func:`loaders.index.load_index`)."""
+    """Samples of ``split`` from ``sources`` (paths or fsspec URLs; see :func:`fleetdata.loaders.index.load_index`)."""
 
-    def __init__(self, sources: str | Sequence[str], split: str = "train", *, fmt: str | None = None,
-                 config: StreamConfig = StreamConfig(), rank: int | None = None, world_size: int | None = None):
+    def __init__(
+        self,
+        sources: str | Sequence[str],
+        split: str = "train",
+        *,
+        fmt: str | None = None,
+        config: StreamConfig = StreamConfig(),
+        rank: int | None = None,
+        world_size: int | None = None,
+    ):
         self.index: ChunkIndex = load_index(sources, split, fmt)
         self.config = config
         self.rank, self.world_size = resolve_rank(rank, world_size)
@@ -86,8 +94,9 @@ class ShardStream(IterableDataset):
     def plan(self, worker: int = 0, num_workers: int = 1, epoch: int | None = None) -> Plan:
         """The plan of slot ``worker`` of ``num_workers`` on this rank."""
         epoch = self._epoch if epoch is None else epoch
-        return epoch_plan(self.index, self.config, epoch, self.rank * num_workers + worker,
-                          self.world_size * num_workers)
+        return epoch_plan(
+            self.index, self.config, epoch, self.rank * num_workers + worker, self.world_size * num_workers
+        )
 
     def worker_samples(self, worker: int = 0, num_workers: int = 1) -> int:
         """Samples slot ``worker`` yields per epoch."""
@@ -114,9 +123,16 @@ class ShardStream(IterableDataset):
         return hashlib.sha256(cfg.encode()).hexdigest()[:16]
 
     def state_dict(self) -> dict:
-        return {"epoch": self._epoch, "consumed": list(self._consumed), "next_worker": self._next,
-                "num_workers": len(self._consumed), "rank": self.rank, "world_size": self.world_size,
-                "data": self.index.fingerprint(), "plan": self._plan_key()}
+        return {
+            "epoch": self._epoch,
+            "consumed": list(self._consumed),
+            "next_worker": self._next,
+            "num_workers": len(self._consumed),
+            "rank": self.rank,
+            "world_size": self.world_size,
+            "data": self.index.fingerprint(),
+            "plan": self._plan_key(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         mine = self.state_dict()
@@ -124,24 +140,31 @@ class ShardStream(IterableDataset):
             if state[key] != mine[key]:
                 raise ValueError(f"resume state is for {key}={state[key]!r}, this stream has {mine[key]!r}")
         consumed = [int(c) for c in state["consumed"]]
-        if len(consumed) != state["num_workers"] or any(c < 0 for c in consumed) \
-                or not 0 <= state["next_worker"] < len(consumed):
-            raise ValueError(f"malformed resume state: consumed={consumed}, num_workers={state['num_workers']}, "
-                             f"next_worker={state['next_worker']}")
+        if (
+            len(consumed) != state["num_workers"]
+            or any(c < 0 for c in consumed)
+            or not 0 <= state["next_worker"] < len(consumed)
+        ):
+            raise ValueError(
+                f"malformed resume state: consumed={consumed}, num_workers={state['num_workers']}, "
+                f"next_worker={state['next_worker']}"
+            )
         self._epoch, self._consumed, self._next = int(state["epoch"]), consumed, int(state["next_worker"])
 
     # --- iteration ---
 
     def walk(self, shared_frames: bool = False, alloc: Callable[[int], torch.Tensor] | None = None) -> Iterator[Step]:
         """The calling worker's plan from its resume position, chunks loaded on first use and
-        released after their last; the base of :meth:`__iter__` and :class:`loaders.packed.PackedBatches`.
+        released after their last; the base of :meth:`__iter__` and :class:`fleetdata.loaders.packed.PackedBatches`.
         ``shared_frames``: in a DataLoader worker, decode frames into shared memory (they will be sent);
-        ``alloc``: decode into the buffers it hands out instead (see :func:`loaders.read.decode_chunk`)."""
+        ``alloc``: decode into the buffers it hands out instead (see :func:`fleetdata.loaders.read.decode_chunk`)."""
         worker, num_workers = _worker()
         if len(self._consumed) != num_workers:
             if any(self._consumed):
-                raise ValueError(f"resume state was saved with {len(self._consumed)} DataLoader worker(s), "
-                                 f"this loader has {num_workers}: resume with the same num_workers")
+                raise ValueError(
+                    f"resume state was saved with {len(self._consumed)} DataLoader worker(s), "
+                    f"this loader has {num_workers}: resume with the same num_workers"
+                )
             self._consumed, self._next = [0] * num_workers, 0
         slot = (worker + self._next) % num_workers
         plan = self.plan(slot, num_workers)
@@ -177,8 +200,9 @@ class ShardStream(IterableDataset):
                 sample["pos"] = torch.tensor(step.pos)
                 yield sample
 
-    def _load(self, reader: ChunkReader, i: int, shared: bool, alloc: Callable[[int], torch.Tensor] | None
-              ) -> DecodedChunk | None:
+    def _load(
+        self, reader: ChunkReader, i: int, shared: bool, alloc: Callable[[int], torch.Tensor] | None
+    ) -> DecodedChunk | None:
         try:
             return decode_chunk(reader.read(i), self.index.shards[self.index.shard[i]].url, shared, alloc)
         except ShardReadError as exc:

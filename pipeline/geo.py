@@ -27,12 +27,16 @@ WGS84_E2 = WGS84_F * (2 - WGS84_F)
 
 def _ecef(lat_rad: np.ndarray, lon_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = WGS84_A_M / np.sqrt(1 - WGS84_E2 * np.sin(lat_rad) ** 2)
-    return (n * np.cos(lat_rad) * np.cos(lon_rad), n * np.cos(lat_rad) * np.sin(lon_rad),
-            n * (1 - WGS84_E2) * np.sin(lat_rad))
+    return (
+        n * np.cos(lat_rad) * np.cos(lon_rad),
+        n * np.cos(lat_rad) * np.sin(lon_rad),
+        n * (1 - WGS84_E2) * np.sin(lat_rad),
+    )
 
 
-def wgs84_to_enu(lat_deg: np.ndarray, lon_deg: np.ndarray, lat0_deg: float, lon0_deg: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def wgs84_to_enu(
+    lat_deg: np.ndarray, lon_deg: np.ndarray, lat0_deg: float, lon0_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(east_m, north_m) of WGS84 points in the tangent plane at (lat0_deg, lon0_deg)."""
     lat, lon = np.radians(np.asarray(lat_deg, float)), np.radians(np.asarray(lon_deg, float))
     lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
@@ -79,12 +83,20 @@ def fit_rigid_2d(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray, dst_y:
     c, s = np.cos(theta), np.sin(theta)
     tx, ty = nx - (c * mx - s * my), ny - (s * mx + c * my)
     rx, ry = c * src_x - s * src_y + tx - dst_x, s * src_x + c * src_y + ty - dst_y
-    return Rigid2D(theta, float(tx), float(ty), float(np.sqrt(np.mean(rx ** 2 + ry ** 2))),
-                   float(np.sqrt(np.mean(px ** 2 + py ** 2))))
+    return Rigid2D(
+        theta, float(tx), float(ty), float(np.sqrt(np.mean(rx**2 + ry**2))), float(np.sqrt(np.mean(px**2 + py**2)))
+    )
 
 
-def fit_rigid_2d_windows(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray, dst_y: np.ndarray,
-                         use: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[Rigid2D, np.ndarray]:
+def fit_rigid_2d_windows(
+    src_x: np.ndarray,
+    src_y: np.ndarray,
+    dst_x: np.ndarray,
+    dst_y: np.ndarray,
+    use: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> tuple[Rigid2D, np.ndarray]:
     """:func:`fit_rigid_2d` over the pairs ``i`` with ``use[i]`` in each index window ``[lo[j], hi[j])``:
     a batch :class:`Rigid2D` (one fit per window, NaN where a window has fewer than two pairs) and
     the pair count per window. O(len + windows): every fit comes from prefix sums of the pairs."""
@@ -117,4 +129,3 @@ def fit_rigid_2d_windows(src_x: np.ndarray, src_y: np.ndarray, dst_x: np.ndarray
         rms = np.sqrt(np.maximum(pp + qq - 2 * np.hypot(a, b), 0.0) / k)
         spread = np.sqrt(np.maximum(pp, 0.0) / k)
     return Rigid2D(theta, tx, ty, rms, spread), count.astype(np.int64)
-

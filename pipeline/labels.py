@@ -3,8 +3,8 @@
 Inputs: the episode's ``episodes`` row (dict) and its ``timeline`` table (ticks 0..n-1 on the
 exact 50 ms grid; x_m, y_m, yaw_rad in the odom frame; lat/lon WGS84, null without a fix).
 Output (:class:`LabelResult`): a ``RAW_SAMPLES`` table (SAMPLES without the normalisation
-fields, which :func:`pipeline.normalize.normalize_samples` adds once the dataset scale is known),
-a :class:`~pipeline.normalize.StatsPartial` over its trajectory targets, and the episode's problems.
+fields, which :func:`fleetdata.pipeline.normalize.normalize_samples` adds once the dataset scale is known),
+a :class:`~fleetdata.pipeline.normalize.StatsPartial` over its trajectory targets, and the episode's problems.
 
 Context: ``context_stride`` s (ticks, >= 1; the dataset's ``DatasetDef.context_stride``) spaces the
 11 context frames of target t at ticks t-10·s, t-9·s, …, t (s = 1: 0.5 s at 20 Hz; a slow camera
@@ -23,7 +23,7 @@ Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
   repeats some at s = 1);
 - ``goal_xy_m``: the position at tick g = min(t + goal_horizon, last tick), in the robot frame at
   t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by a local
-  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`pipeline.geo`) over the ticks with a fix
+  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`fleetdata.pipeline.geo`) over the ticks with a fix
   in a window of ``gps_window_s`` centred between t and g (odometry drifts, so one fit per episode
   fails on long logs), used only when that fit is well-conditioned and consistent and the fix at g
   exists; ``goal_fit_rms_m`` is that fit's residual RMS. Otherwise the odometry pose at g
@@ -33,7 +33,7 @@ Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
 - flags: ``stationary`` (every waypoint within ``stationary_extent_m`` of the start and within
   ``stationary_yaw_rad`` of its heading),
   ``near_intervention`` (a human takeover, a manual run of at least ``min_intervention_s`` after a
-  non-manual tick (:mod:`schemas.interventions`), starts in [t, t+4 s]; shorter manual blips are
+  non-manual tick (:mod:`fleetdata.schemas.interventions`), starts in [t, t+4 s]; shorter manual blips are
   glitches), ``reversing`` (some 0.2 s waypoint interval
   of the horizon moves backwards by more than ``reverse_step_m``).
 Stops and yielding stay (flagged); reversing targets are dropped and counted, or with
@@ -52,9 +52,15 @@ import pyarrow as pa
 from fleetdata.pipeline.geo import Rigid2D, fit_rigid_2d_windows, wgs84_to_enu
 from fleetdata.pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
 from fleetdata.pipeline.problems import Problem
-from fleetdata.schemas.tables import (CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, TICK_HZ, TICK_NS,
-                           WAYPOINT_STRIDE_TICKS)
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S, takeover_runs
+from fleetdata.schemas.tables import (
+    CONTEXT_TICKS,
+    HORIZON_TICKS,
+    HORIZON_WAYPOINTS,
+    TICK_HZ,
+    TICK_NS,
+    WAYPOINT_STRIDE_TICKS,
+)
 from fleetdata.schemas.trajectory import in_robot_frame, relative_poses
 
 LABELS_VERSION = "3"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m
@@ -128,7 +134,7 @@ def _distinct_frames(frame_index: np.ndarray, context: np.ndarray) -> np.ndarray
 
 
 def _near_intervention(mode: np.ndarray, t: np.ndarray, cfg: LabelConfig) -> np.ndarray:
-    """Whether a takeover (:mod:`schemas.interventions`, at least ``min_intervention_s``) starts in
+    """Whether a takeover (:mod:`fleetdata.schemas.interventions`, at least ``min_intervention_s``) starts in
     ticks [t, t+80]."""
     starts, _ = takeover_runs(mode, cfg.min_intervention_s)
     before = np.zeros(len(mode) + 1, np.int64)
@@ -149,10 +155,15 @@ def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig) -> GoalLabels:
     east, north = wgs84_to_enu(lat, lon, lat[k0], lon[k0])
     half = int(round(cfg.gps_window_s * TICK_HZ / 2))
     centre = (t + g) // 2
-    fits, count = fit_rigid_2d_windows(x, y, east, north, fix, np.maximum(centre - half, 0),
-                                       np.minimum(centre + half + 1, n))
-    gps = fix[g] & (count >= cfg.gps_min_ticks) & (fits.spread_m >= cfg.gps_min_spread_m) & \
-        (fits.rms_m <= cfg.gps_max_rms_m)
+    fits, count = fit_rigid_2d_windows(
+        x, y, east, north, fix, np.maximum(centre - half, 0), np.minimum(centre + half + 1, n)
+    )
+    gps = (
+        fix[g]
+        & (count >= cfg.gps_min_ticks)
+        & (fits.spread_m >= cfg.gps_min_spread_m)
+        & (fits.rms_m <= cfg.gps_max_rms_m)
+    )
     if gps.any():
         # The GPS goal goes ENU -> odom through its window's fit; the robot's own pose stays
         # odometry, so only one noisy fix enters each goal.
@@ -169,16 +180,27 @@ def _gps_problems(goals: GoalLabels, t_ns: np.ndarray, cfg: LabelConfig, ep_id: 
         return []
     finite = goals.fit_rms_m[np.isfinite(goals.fit_rms_m)]
     residual = f"median window fit RMS {np.median(finite):.2f} m" if len(finite) else "no window could be fitted"
-    return [Problem("gps_unusable", f"{ep_id}: GPS goals for {int(goals.gps.sum())} of {with_fix} goals with a fix "
-                    f"({residual}; limits: RMS <= {cfg.gps_max_rms_m} m, spread >= {cfg.gps_min_spread_m} m over "
-                    f"{cfg.gps_window_s} s windows); the others are odometry goals", int(t_ns[0]), int(t_ns[-1]))]
+    return [
+        Problem(
+            "gps_unusable",
+            f"{ep_id}: GPS goals for {int(goals.gps.sum())} of {with_fix} goals with a fix "
+            f"({residual}; limits: RMS <= {cfg.gps_max_rms_m} m, spread >= {cfg.gps_min_spread_m} m over "
+            f"{cfg.gps_window_s} s windows); the others are odometry goals",
+            int(t_ns[0]),
+            int(t_ns[-1]),
+        )
+    ]
 
 
 def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig, context_stride: int) -> str:
     """Content hash of everything the labels of an episode depend on."""
     h = hashlib.sha256(f"labels:{LABELS_VERSION}\0".encode())
-    h.update(json.dumps({"cfg": asdict(cfg), "context_stride": context_stride,
-                         "row": {k: row[k] for k in _ROW_FIELDS}}, sort_keys=True).encode())
+    h.update(
+        json.dumps(
+            {"cfg": asdict(cfg), "context_stride": context_stride, "row": {k: row[k] for k in _ROW_FIELDS}},
+            sort_keys=True,
+        ).encode()
+    )
     for name in ("t_ns", "x_m", "y_m", "yaw_rad", "lat_deg", "lon_deg", "control_mode", "frame_index", "valid"):
         col = timeline.column(name).combine_chunks()
         h.update(name.encode() + np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
@@ -196,8 +218,13 @@ def _vectors(a: np.ndarray) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(pa.array(a.astype(np.float32).reshape(-1)), a.shape[1] * a.shape[2])
 
 
-def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = LabelConfig(),
-                  stats_cfg: NormalizeConfig = NormalizeConfig(), context_stride: int = 1) -> LabelResult:
+def label_episode(
+    episode_row: dict,
+    timeline: pa.Table,
+    cfg: LabelConfig = LabelConfig(),
+    stats_cfg: NormalizeConfig = NormalizeConfig(),
+    context_stride: int = 1,
+) -> LabelResult:
     """Raw samples and stats partial of one episode; see the module docstring for every label.
     ``context_stride``: ticks between context frames, the episode's dataset's ``context_stride``."""
     if context_stride < 1:
@@ -206,8 +233,11 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
     t_ns = timeline.column("t_ns").to_numpy()
     n = timeline.num_rows
     ticks = timeline.column("tick").to_numpy()
-    if (timeline.column("episode_id").unique().to_pylist() not in ([ep_id], [])
-            or not np.array_equal(ticks, np.arange(n)) or np.any(np.diff(t_ns) != TICK_NS)):
+    if (
+        timeline.column("episode_id").unique().to_pylist() not in ([ep_id], [])
+        or not np.array_equal(ticks, np.arange(n))
+        or np.any(np.diff(t_ns) != TICK_NS)
+    ):
         raise ValueError(f"timeline of {ep_id} is not that episode's exact 20 Hz grid of ticks 0..n-1")
     x, y = _floats(timeline, "x_m"), _floats(timeline, "y_m")
     yaw = np.unwrap(_floats(timeline, "yaw_rad"))
@@ -222,32 +252,58 @@ def label_episode(episode_row: dict, timeline: pa.Table, cfg: LabelConfig = Labe
     distinct = _distinct_frames(timeline.column("frame_index").to_numpy(), context)
     goals = _goals(x, y, yaw, _floats(timeline, "lat_deg"), _floats(timeline, "lon_deg"), t, cfg)
     gps = goals.gps
-    stationary = (np.hypot(traj[:, :, 0], traj[:, :, 1]).max(axis=1) < cfg.stationary_extent_m) & \
-                 (np.abs(traj[:, :, 2]).max(axis=1) < cfg.stationary_yaw_rad)
+    stationary = (np.hypot(traj[:, :, 0], traj[:, :, 1]).max(axis=1) < cfg.stationary_extent_m) & (
+        np.abs(traj[:, :, 2]).max(axis=1) < cfg.stationary_yaw_rad
+    )
     near = _near_intervention(timeline.column("control_mode").to_numpy(), t, cfg)
 
     keep = np.ones(len(t), bool) if cfg.keep_reversing else ~reversing
     m = int(keep.sum())
-    samples = pa.table({
-        "episode_id": [ep_id] * m, "tick": t[keep].astype(np.int32), "t_ns": t_ns[t[keep]],
-        "dataset_id": np.full(m, episode_row["dataset_id"], np.int16),
-        "embodiment_id": np.full(m, episode_row["embodiment_id"], np.int16),
-        "robot_instance": [episode_row["robot_instance"]] * m, "split": [episode_row["split"]] * m,
-        "traj_m": _vectors(traj[keep]), "vo": _vectors(vo[keep]),
-        "context_stride": np.full(m, context_stride, np.int16),
-        "context_distinct_frames": distinct[keep].astype(np.int16),
-        "goal_xy_m": _vectors(goals.xy_m[keep][:, None]),
-        "goal_source": np.where(gps[keep], "gps", "odometry").tolist(),
-        "goal_fit_rms_m": pa.array(goals.fit_rms_m[keep], pa.float32(), mask=~gps[keep]),
-        "stationary": stationary[keep], "reversing": reversing[keep], "near_intervention": near[keep],
-        "anchor_id": pa.nulls(m, pa.int16())}).select(RAW_SAMPLES.names).cast(RAW_SAMPLES)
+    samples = (
+        pa.table(
+            {
+                "episode_id": [ep_id] * m,
+                "tick": t[keep].astype(np.int32),
+                "t_ns": t_ns[t[keep]],
+                "dataset_id": np.full(m, episode_row["dataset_id"], np.int16),
+                "embodiment_id": np.full(m, episode_row["embodiment_id"], np.int16),
+                "robot_instance": [episode_row["robot_instance"]] * m,
+                "split": [episode_row["split"]] * m,
+                "traj_m": _vectors(traj[keep]),
+                "vo": _vectors(vo[keep]),
+                "context_stride": np.full(m, context_stride, np.int16),
+                "context_distinct_frames": distinct[keep].astype(np.int16),
+                "goal_xy_m": _vectors(goals.xy_m[keep][:, None]),
+                "goal_source": np.where(gps[keep], "gps", "odometry").tolist(),
+                "goal_fit_rms_m": pa.array(goals.fit_rms_m[keep], pa.float32(), mask=~gps[keep]),
+                "stationary": stationary[keep],
+                "reversing": reversing[keep],
+                "near_intervention": near[keep],
+                "anchor_id": pa.nulls(m, pa.int16()),
+            }
+        )
+        .select(RAW_SAMPLES.names)
+        .cast(RAW_SAMPLES)
+    )
 
     target = keep & ~reversing  # reversing never enters the statistics or the scale
-    counts = {"ticks": n, "eligible": len(t), "samples": m, "targets": int(target.sum()),
-              "reversing": int(reversing.sum()), "stationary": int(stationary[keep].sum()),
-              "near_intervention": int(near[keep].sum()), "goal_gps": int(gps[keep].sum()),
-              "goal_with_fix": int(goals.with_fix[keep].sum())}
-    partial = stats_partial(traj[target].astype(np.float32).reshape(-1, HORIZON_WAYPOINTS * 3),
-                            episode_row["dataset"], episode_row["dataset_id"],
-                            [(ep_id, _hash_inputs(episode_row, timeline, cfg, context_stride))], counts, stats_cfg)
+    counts = {
+        "ticks": n,
+        "eligible": len(t),
+        "samples": m,
+        "targets": int(target.sum()),
+        "reversing": int(reversing.sum()),
+        "stationary": int(stationary[keep].sum()),
+        "near_intervention": int(near[keep].sum()),
+        "goal_gps": int(gps[keep].sum()),
+        "goal_with_fix": int(goals.with_fix[keep].sum()),
+    }
+    partial = stats_partial(
+        traj[target].astype(np.float32).reshape(-1, HORIZON_WAYPOINTS * 3),
+        episode_row["dataset"],
+        episode_row["dataset_id"],
+        [(ep_id, _hash_inputs(episode_row, timeline, cfg, context_stride))],
+        counts,
+        stats_cfg,
+    )
     return LabelResult(samples, partial, goals, _gps_problems(goals, t_ns[t], cfg, ep_id))

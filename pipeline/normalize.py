@@ -53,8 +53,10 @@ from fleetdata.schemas.validate import conform
 
 NORMALIZE_VERSION = "1"
 NORMALIZED_FIELDS = ("traj_norm", "scale_m", "clipped")
-RAW_SAMPLES = pa.schema([f for f in SAMPLES if f.name not in NORMALIZED_FIELDS],
-                        metadata={**SAMPLES.metadata, b"fleetdata.table": b"samples_raw"})
+RAW_SAMPLES = pa.schema(
+    [f for f in SAMPLES if f.name not in NORMALIZED_FIELDS],
+    metadata={**SAMPLES.metadata, b"fleetdata.table": b"samples_raw"},
+)
 N_CHANNELS = HORIZON_WAYPOINTS * 3
 EXTENT = "max over waypoints of max(|dx|, |dy|)"
 
@@ -160,8 +162,14 @@ def traj_extent_m(traj_m: np.ndarray) -> np.ndarray:
     return np.abs(xy).max(axis=(1, 2)) if len(traj_m) else np.zeros(0)
 
 
-def stats_partial(traj_m: np.ndarray, dataset: str, dataset_id: int, inputs: Iterable[tuple[str, str]],
-                  counts: Mapping[str, int], cfg: NormalizeConfig = NormalizeConfig()) -> StatsPartial:
+def stats_partial(
+    traj_m: np.ndarray,
+    dataset: str,
+    dataset_id: int,
+    inputs: Iterable[tuple[str, str]],
+    counts: Mapping[str, int],
+    cfg: NormalizeConfig = NormalizeConfig(),
+) -> StatsPartial:
     """One pass over target trajectories ``traj_m`` (m, 60) as stored (float32 values, in metres
     and radians, robot frame at t)."""
     x = np.asarray(traj_m, np.float64).reshape(-1, N_CHANNELS)
@@ -169,28 +177,41 @@ def stats_partial(traj_m: np.ndarray, dataset: str, dataset_id: int, inputs: Ite
     mean = x.mean(axis=0) if n else np.zeros(N_CHANNELS)
     bins = cfg.channel_bins()
     return StatsPartial(
-        dataset, int(dataset_id), tuple(sorted(inputs)), dict(counts), n, mean,
-        ((x - mean) ** 2).sum(axis=0), x.min(axis=0) if n else np.full(N_CHANNELS, np.inf),
+        dataset,
+        int(dataset_id),
+        tuple(sorted(inputs)),
+        dict(counts),
+        n,
+        mean,
+        ((x - mean) ** 2).sum(axis=0),
+        x.min(axis=0) if n else np.full(N_CHANNELS, np.inf),
         x.max(axis=0) if n else np.full(N_CHANNELS, -np.inf),
         tuple(SparseHistogram.of(x[:, c], float(bins[c])) for c in range(N_CHANNELS)),
-        SparseHistogram.of(traj_extent_m(x), cfg.extent_bin_m), _params(cfg))
+        SparseHistogram.of(traj_extent_m(x), cfg.extent_bin_m),
+        _params(cfg),
+    )
 
 
 def _params(cfg: NormalizeConfig) -> dict:
     """What makes partials mergeable: the same statistics version and histogram bins."""
-    return {"version": NORMALIZE_VERSION, "xy_bin_m": cfg.xy_bin_m, "yaw_bin_rad": cfg.yaw_bin_rad,
-            "extent_bin_m": cfg.extent_bin_m}
+    return {
+        "version": NORMALIZE_VERSION,
+        "xy_bin_m": cfg.xy_bin_m,
+        "yaw_bin_rad": cfg.yaw_bin_rad,
+        "extent_bin_m": cfg.extent_bin_m,
+    }
 
 
-def _chan(a: tuple[int, np.ndarray, np.ndarray], b: tuple[int, np.ndarray, np.ndarray]
-          ) -> tuple[int, np.ndarray, np.ndarray]:
+def _chan(
+    a: tuple[int, np.ndarray, np.ndarray], b: tuple[int, np.ndarray, np.ndarray]
+) -> tuple[int, np.ndarray, np.ndarray]:
     """Chan et al.'s parallel update of (count, mean, M2)."""
     (na, ma, m2a), (nb, mb, m2b) = a, b
     n = na + nb
     if n == 0:
         return a
     delta = mb - ma
-    return n, ma + delta * (nb / n), m2a + m2b + delta ** 2 * (na * nb / n)
+    return n, ma + delta * (nb / n), m2a + m2b + delta**2 * (na * nb / n)
 
 
 def merge_partials(partials: Iterable[StatsPartial]) -> StatsPartial:
@@ -212,10 +233,17 @@ def merge_partials(partials: Iterable[StatsPartial]) -> StatsPartial:
         for k, v in p.counts.items():
             counts[k] = counts.get(k, 0) + v
     return StatsPartial(
-        dataset, dataset_id, tuple(sorted(i for p in ps for i in p.inputs)), dict(sorted(counts.items())),
-        *moments, np.min([p.min for p in ps], axis=0), np.max([p.max for p in ps], axis=0),
+        dataset,
+        dataset_id,
+        tuple(sorted(i for p in ps for i in p.inputs)),
+        dict(sorted(counts.items())),
+        *moments,
+        np.min([p.min for p in ps], axis=0),
+        np.max([p.max for p in ps], axis=0),
         tuple(SparseHistogram.merge_all([p.hist[c] for p in ps]) for c in range(N_CHANNELS)),
-        SparseHistogram.merge_all([p.extent for p in ps]), ps[0].params)
+        SparseHistogram.merge_all([p.extent for p in ps]),
+        ps[0].params,
+    )
 
 
 @dataclass(frozen=True)
@@ -237,6 +265,7 @@ def merge_stats(partials: Iterable[StatsPartial]) -> MergedStats:
 
 def summarize(p: StatsPartial) -> dict:
     """JSON-ready statistics, each a [waypoint][dx, dy, dθ] nested list (units m, m, rad)."""
+
     def grid(v) -> list:
         return np.asarray(v, dtype=object).reshape(HORIZON_WAYPOINTS, 3).tolist()
 
@@ -257,19 +286,38 @@ def summarize(p: StatsPartial) -> dict:
 def partial_to_json(p: StatsPartial) -> dict:
     """Lossless JSON form of a partial (floats round-trip exactly)."""
     finite = lambda a: [v if math.isfinite(v) else None for v in a.tolist()]  # noqa: E731
-    return {"dataset": p.dataset, "dataset_id": p.dataset_id, "inputs": [list(i) for i in p.inputs],
-            "counts": p.counts, "n": p.n, "mean": p.mean.tolist(), "m2": p.m2.tolist(), "min": finite(p.min),
-            "max": finite(p.max), "hist": [h.to_json() for h in p.hist], "extent": p.extent.to_json(),
-            "params": p.params}
+    return {
+        "dataset": p.dataset,
+        "dataset_id": p.dataset_id,
+        "inputs": [list(i) for i in p.inputs],
+        "counts": p.counts,
+        "n": p.n,
+        "mean": p.mean.tolist(),
+        "m2": p.m2.tolist(),
+        "min": finite(p.min),
+        "max": finite(p.max),
+        "hist": [h.to_json() for h in p.hist],
+        "extent": p.extent.to_json(),
+        "params": p.params,
+    }
 
 
 def partial_from_json(d: Mapping) -> StatsPartial:
     arr = lambda v, empty: np.array([empty if x is None else x for x in v], np.float64)  # noqa: E731
-    return StatsPartial(d["dataset"], d["dataset_id"], tuple(tuple(i) for i in d["inputs"]), dict(d["counts"]),
-                        int(d["n"]), np.asarray(d["mean"], np.float64), np.asarray(d["m2"], np.float64),
-                        arr(d["min"], np.inf), arr(d["max"], -np.inf),
-                        tuple(SparseHistogram.from_json(h) for h in d["hist"]),
-                        SparseHistogram.from_json(d["extent"]), dict(d["params"]))
+    return StatsPartial(
+        d["dataset"],
+        d["dataset_id"],
+        tuple(tuple(i) for i in d["inputs"]),
+        dict(d["counts"]),
+        int(d["n"]),
+        np.asarray(d["mean"], np.float64),
+        np.asarray(d["m2"], np.float64),
+        arr(d["min"], np.inf),
+        arr(d["max"], -np.inf),
+        tuple(SparseHistogram.from_json(h) for h in d["hist"]),
+        SparseHistogram.from_json(d["extent"]),
+        dict(d["params"]),
+    )
 
 
 def inputs_sha256(inputs: Iterable[tuple[str, str]]) -> str:
@@ -307,12 +355,21 @@ class DatasetScale:
 
 
 def _scale_params(ds: DatasetDef, cfg: NormalizeConfig) -> dict:
-    return {"quantile": ds.normalization.quantile, "extent": EXTENT, "extent_bin_m": cfg.extent_bin_m,
-            "version": NORMALIZE_VERSION}
+    return {
+        "quantile": ds.normalization.quantile,
+        "extent": EXTENT,
+        "extent_bin_m": cfg.extent_bin_m,
+        "version": NORMALIZE_VERSION,
+    }
 
 
-def compute_scales(merged: MergedStats, datasets: Mapping[str, DatasetDef], cfg: NormalizeConfig = NormalizeConfig(),
-                   previous: Mapping | None = None, refreeze: Collection[str] = ()) -> dict[str, DatasetScale]:
+def compute_scales(
+    merged: MergedStats,
+    datasets: Mapping[str, DatasetDef],
+    cfg: NormalizeConfig = NormalizeConfig(),
+    previous: Mapping | None = None,
+    refreeze: Collection[str] = (),
+) -> dict[str, DatasetScale]:
     """Scale per dataset present in ``merged``: config override, else the frozen data scale from
     ``previous`` (a parsed normalization.json) when its parameters match, else computed now.
     A dataset without targets and without a configured or frozen scale gets no entry."""
@@ -321,39 +378,50 @@ def compute_scales(merged: MergedStats, datasets: Mapping[str, DatasetDef], cfg:
     for name, p in merged.per_dataset.items():
         ds = datasets.get(name)
         if ds is None or ds.id != p.dataset_id:
-            raise ScaleError(f"dataset {name!r} (id {p.dataset_id}) does not match the registry "
-                             f"({'absent' if ds is None else f'id {ds.id}'})")
+            raise ScaleError(
+                f"dataset {name!r} (id {p.dataset_id}) does not match the registry "
+                f"({'absent' if ds is None else f'id {ds.id}'})"
+            )
         params = _scale_params(ds, cfg)
         data_scale = p.extent.quantile(ds.normalization.quantile)
         old = prev.get(name, {}).get("scale", {})
         if ds.normalization.scale_m is not None:
             scale, source, frozen, origin = float(ds.normalization.scale_m), "config", False, None
-        elif (name not in refreeze and old.get("scale_source") == "data" and old.get("scale_params") == params
-              and prev[name].get("dataset_id") == ds.id):
+        elif (
+            name not in refreeze
+            and old.get("scale_source") == "data"
+            and old.get("scale_params") == params
+            and prev[name].get("dataset_id") == ds.id
+        ):
             scale, source, frozen, origin = float(old["scale_m"]), "data", True, old["computed_from"]
         elif data_scale is None:
             continue  # no targets and nothing configured: no scale (scale_for says so if rows need one)
         else:
             scale, source, frozen, origin = data_scale, "data", False, inputs_sha256(p.inputs)
         if scale < cfg.min_scale_m:
-            raise ScaleError(f"dataset {name!r}: scale {scale:.4f} m is below {cfg.min_scale_m} m "
-                             f"({p.n} targets); set normalization.scale_m in schemas/datasets.yaml")
-        out[name] = DatasetScale(name, ds.id, scale, source, frozen, origin, params, data_scale,
-                                 p.extent.share_above(scale))
+            raise ScaleError(
+                f"dataset {name!r}: scale {scale:.4f} m is below {cfg.min_scale_m} m "
+                f"({p.n} targets); set normalization.scale_m in schemas/datasets.yaml"
+            )
+        out[name] = DatasetScale(
+            name, ds.id, scale, source, frozen, origin, params, data_scale, p.extent.share_above(scale)
+        )
     return out
 
 
 def scale_for(scales: Mapping[str, DatasetScale], dataset: str) -> float:
     """The scale to pass to :func:`normalize_samples` for an episode of ``dataset``."""
     if dataset not in scales:
-        raise ScaleError(f"dataset {dataset!r} has no scale: it has no trajectory targets to compute one from; "
-                         "set normalization.scale_m in schemas/datasets.yaml")
+        raise ScaleError(
+            f"dataset {dataset!r} has no scale: it has no trajectory targets to compute one from; "
+            "set normalization.scale_m in schemas/datasets.yaml"
+        )
     return scales[dataset].scale_m
 
 
 def normalize_samples(raw: pa.Table, scale_m: float) -> pa.Table:
     """Raw labels (``RAW_SAMPLES``) -> ``samples`` rows: traj_norm = (dx/s, dy/s clipped to
-    [-1, 1], dθ/π; :func:`schemas.trajectory.normalize_traj`), scale_m = s, clipped = some |dx| or
+    [-1, 1], dθ/π; :func:`fleetdata.schemas.trajectory.normalize_traj`), scale_m = s, clipped = some |dx| or
     |dy| / s > 1. Validated against SAMPLES."""
     traj = raw.column("traj_m").combine_chunks().flatten().to_numpy().astype(np.float64)
     traj = traj.reshape(raw.num_rows, HORIZON_WAYPOINTS, 3)
@@ -370,27 +438,43 @@ def write_samples(table: pa.Table, path: Path) -> None:
     write_parquet_atomic(conform(table, "samples"), path)
 
 
-def normalization_report(merged: MergedStats, scales: Mapping[str, DatasetScale],
-                         cfg: NormalizeConfig = NormalizeConfig()) -> dict:
+def normalization_report(
+    merged: MergedStats, scales: Mapping[str, DatasetScale], cfg: NormalizeConfig = NormalizeConfig()
+) -> dict:
     """The content of ``stats/normalization.json``; ``key`` hashes every input (episode ids and
     input hashes), the parameters, and where each scale came from."""
     datasets = {}
     for name, p in merged.per_dataset.items():
-        datasets[name] = {"dataset_id": p.dataset_id, "n_episodes": len(p.inputs),
-                          "inputs_sha256": inputs_sha256(p.inputs), "counts": p.counts,
-                          "scale": asdict(scales[name]) if name in scales else None, "stats": summarize(p)}
+        datasets[name] = {
+            "dataset_id": p.dataset_id,
+            "n_episodes": len(p.inputs),
+            "inputs_sha256": inputs_sha256(p.inputs),
+            "counts": p.counts,
+            "scale": asdict(scales[name]) if name in scales else None,
+            "stats": summarize(p),
+        }
     params = {"version": NORMALIZE_VERSION, **asdict(cfg)}
-    provenance = {name: [s.scale_m, s.scale_source, s.computed_from, s.scale_params]
-                  for name, s in sorted(scales.items())}
-    key = hashlib.sha256(json.dumps({"inputs": inputs_sha256(merged.overall.inputs), "params": params,
-                                     "scales": provenance}, sort_keys=True).encode()).hexdigest()
-    return {"key": key, "params": params, "inputs_sha256": inputs_sha256(merged.overall.inputs),
-            "n_episodes": len(merged.overall.inputs), "datasets": datasets,
-            "overall": {"counts": merged.overall.counts, "stats": summarize(merged.overall)}}
+    provenance = {
+        name: [s.scale_m, s.scale_source, s.computed_from, s.scale_params] for name, s in sorted(scales.items())
+    }
+    key = hashlib.sha256(
+        json.dumps(
+            {"inputs": inputs_sha256(merged.overall.inputs), "params": params, "scales": provenance}, sort_keys=True
+        ).encode()
+    ).hexdigest()
+    return {
+        "key": key,
+        "params": params,
+        "inputs_sha256": inputs_sha256(merged.overall.inputs),
+        "n_episodes": len(merged.overall.inputs),
+        "datasets": datasets,
+        "overall": {"counts": merged.overall.counts, "stats": summarize(merged.overall)},
+    }
 
 
-def write_normalization_json(path: Path, merged: MergedStats, scales: Mapping[str, DatasetScale],
-                             cfg: NormalizeConfig = NormalizeConfig()) -> dict:
+def write_normalization_json(
+    path: Path, merged: MergedStats, scales: Mapping[str, DatasetScale], cfg: NormalizeConfig = NormalizeConfig()
+) -> dict:
     """Write :func:`normalization_report` atomically (sorted keys: same content, same bytes)."""
     report = normalization_report(merged, scales, cfg)
     write_json_atomic(report, path)
@@ -400,4 +484,3 @@ def write_normalization_json(path: Path, merged: MergedStats, scales: Mapping[st
 def read_normalization_json(path: Path) -> dict | None:
     """A previous build's normalization.json (for frozen scales), or None if there is none."""
     return json.loads(path.read_text()) if path.is_file() else None
-

@@ -35,8 +35,18 @@ def printable(text: str) -> str:
 
 def quarantine_rows(source: str, stage: str, problems: Iterable[tuple[str | None, Problem]]) -> list[dict]:
     """QUARANTINE rows (dicts) of ``(episode id or None, problem)`` pairs of one source and stage."""
-    return [{"source": printable(source), "stage": stage, "reason": p.reason, "detail": printable(p.detail),
-             "episode_id": ep, "t_start_ns": p.t_start_ns, "t_end_ns": p.t_end_ns} for ep, p in problems]
+    return [
+        {
+            "source": printable(source),
+            "stage": stage,
+            "reason": p.reason,
+            "detail": printable(p.detail),
+            "episode_id": ep,
+            "t_start_ns": p.t_start_ns,
+            "t_end_ns": p.t_end_ns,
+        }
+        for ep, p in problems
+    ]
 
 
 def quarantine_table(rows: list[dict]) -> pa.Table:

@@ -2,7 +2,7 @@
 
 Templates are ``str.format`` strings (``TIMELINE.format(episode_id=...)``); :func:`pattern`
 turns one into a glob. ``{source}`` is a source's folder name, :func:`source_slug`; ``{split}``
-one of train/val/test; ``{name}`` a shard file name (:func:`schemas.shard_format.shard_name`)::
+one of train/val/test; ``{name}`` a shard file name (:func:`fleetdata.schemas.shard_format.shard_name`)::
 
     manifest.json                          every artefact: path, sha256, rows, kind, stage, task key
     episodes.parquet                       one row per episode, every source (schemas: episodes)

@@ -76,8 +76,10 @@ class Registry:
     def document(self) -> dict:
         """The registry in the registry files' own schema (JSON-ready; loads back with
         :func:`registry_from_document`)."""
-        return {"embodiments": [asdict(e) for e in sorted(self.embodiments.values(), key=lambda e: e.id)],
-                "datasets": {d.name: _dataset_document(d) for d in sorted(self.datasets.values(), key=lambda d: d.id)}}
+        return {
+            "embodiments": [asdict(e) for e in sorted(self.embodiments.values(), key=lambda e: e.id)],
+            "datasets": {d.name: _dataset_document(d) for d in sorted(self.datasets.values(), key=lambda d: d.id)},
+        }
 
 
 def _dataset_document(ds: DatasetDef) -> dict:
@@ -125,7 +127,11 @@ def _dataset(name: str, row, where: str) -> DatasetDef:
     try:
         topics = {role: tuple(names) for role, names in (row.get("topics") or {}).items()}
         ds = DatasetDef(
-            name=name, id=int(row["id"]), adapter=row["adapter"], embodiment=row["embodiment"], topics=topics,
+            name=name,
+            id=int(row["id"]),
+            adapter=row["adapter"],
+            embodiment=row["embodiment"],
+            topics=topics,
             camera=CameraDef(**row["camera"]) if row.get("camera") else None,
             normalization=NormalizationDef(**(row.get("normalization") or {"quantile": 0.95})),
             tf_frames=tuple(row["tf_frames"]) if row.get("tf_frames") else None,
@@ -137,12 +143,16 @@ def _dataset(name: str, row, where: str) -> DatasetDef:
         raise RegistryError(f"{where}: dataset {name!r} has unknown adapter {ds.adapter!r} (known: {list(ADAPTERS)})")
     bad_roles = sorted(set(topics) - set(TOPIC_ROLES))
     if bad_roles:
-        raise RegistryError(f"{where}: dataset {name!r} has unknown topic role(s) {bad_roles} (known: {list(TOPIC_ROLES)})")
+        raise RegistryError(
+            f"{where}: dataset {name!r} has unknown topic role(s) {bad_roles} (known: {list(TOPIC_ROLES)})"
+        )
     if ds.tf_frames is not None and len(ds.tf_frames) != 2:
         raise RegistryError(f"{where}: dataset {name!r}: tf_frames must be [parent, child], got {list(ds.tf_frames)}")
     if ds.camera is not None and ds.camera.calibration not in CALIBRATION_SOURCES:
-        raise RegistryError(f"{where}: dataset {name!r}: camera.calibration must be one of {list(CALIBRATION_SOURCES)}, "
-                            f"got {ds.camera.calibration!r}")
+        raise RegistryError(
+            f"{where}: dataset {name!r}: camera.calibration must be one of {list(CALIBRATION_SOURCES)}, "
+            f"got {ds.camera.calibration!r}"
+        )
     if ds.camera is not None and ds.camera.calibration == "none" and not ds.camera.assumed_hfov_deg:
         raise RegistryError(f"{where}: dataset {name!r}: camera.calibration 'none' needs camera.assumed_hfov_deg")
     if ds.context_stride < 1:
@@ -164,14 +174,19 @@ def _merge(base: dict, entries: dict, kind: str, where: str, user: bool) -> dict
         seen[entry.id] = name
         if name in base:
             if entry.id != base[name].id:
-                raise RegistryError(f"{where}: {kind} {name!r} has id {entry.id}, but {name!r} already has id "
-                                    f"{base[name].id} (an override keeps the id; a new {kind} needs a new name)")
+                raise RegistryError(
+                    f"{where}: {kind} {name!r} has id {entry.id}, but {name!r} already has id "
+                    f"{base[name].id} (an override keeps the id; a new {kind} needs a new name)"
+                )
         elif entry.id in ids:
-            raise RegistryError(f"{where}: {kind} {name!r} takes id {entry.id}, which {kind} {ids[entry.id]!r} "
-                                f"already has")
+            raise RegistryError(
+                f"{where}: {kind} {name!r} takes id {entry.id}, which {kind} {ids[entry.id]!r} already has"
+            )
         elif user and entry.id < USER_ID_MIN:
-            raise RegistryError(f"{where}: new {kind} {name!r} has id {entry.id}; user ids start at {USER_ID_MIN} "
-                                f"(lower ids are the package's)")
+            raise RegistryError(
+                f"{where}: new {kind} {name!r} has id {entry.id}; user ids start at {USER_ID_MIN} "
+                f"(lower ids are the package's)"
+            )
         out[name] = entry
     return out
 
@@ -195,8 +210,10 @@ def _layer(data: dict, where: str) -> tuple[dict[str, Embodiment], dict]:
 def _check_embodiments(datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment], where: str) -> None:
     for ds in datasets.values():
         if ds.embodiment not in embodiments:
-            raise RegistryError(f"{where}: dataset {ds.name!r} names unknown embodiment {ds.embodiment!r} "
-                                f"(known: {', '.join(sorted(embodiments))})")
+            raise RegistryError(
+                f"{where}: dataset {ds.name!r} names unknown embodiment {ds.embodiment!r} "
+                f"(known: {', '.join(sorted(embodiments))})"
+            )
 
 
 def registry_from_document(data: dict, where: str, base: Registry | None = None) -> Registry:
@@ -215,8 +232,10 @@ def registry_from_document(data: dict, where: str, base: Registry | None = None)
 def packaged_registry() -> Registry:
     """The registry shipped in ``schemas/embodiments.yaml`` and ``schemas/datasets.yaml``."""
     embs = registry_from_document(_read_yaml(None, "embodiments.yaml"), "schemas/embodiments.yaml")
-    data = {"embodiments": [asdict(e) for e in embs.embodiments.values()],
-            "datasets": _read_yaml(None, "datasets.yaml").get("datasets") or {}}
+    data = {
+        "embodiments": [asdict(e) for e in embs.embodiments.values()],
+        "datasets": _read_yaml(None, "datasets.yaml").get("datasets") or {},
+    }
     return registry_from_document(data, "schemas/datasets.yaml")
 
 
@@ -238,12 +257,13 @@ def load_embodiments(path: Path | None = None) -> dict[str, Embodiment]:
     return registry_from_document(_read_yaml(path, ""), str(path)).embodiments
 
 
-def load_datasets(path: Path | None = None, embodiments: dict[str, Embodiment] | None = None
-                  ) -> dict[str, DatasetDef]:
+def load_datasets(path: Path | None = None, embodiments: dict[str, Embodiment] | None = None) -> dict[str, DatasetDef]:
     """Dataset definitions by name, checked against the embodiment registry."""
     if path is None and embodiments is None:
         return packaged_registry().datasets
     embodiments = load_embodiments() if embodiments is None else embodiments
-    data = {"embodiments": [asdict(e) for e in embodiments.values()],
-            "datasets": (_read_yaml(path, "datasets.yaml").get("datasets") or {})}
+    data = {
+        "embodiments": [asdict(e) for e in embodiments.values()],
+        "datasets": (_read_yaml(path, "datasets.yaml").get("datasets") or {}),
+    }
     return registry_from_document(data, str(path or "schemas/datasets.yaml")).datasets

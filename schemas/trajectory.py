@@ -62,8 +62,9 @@ def traj_in_metres(traj_norm: np.ndarray, scale_m: float) -> np.ndarray:
     return out
 
 
-def nearest_anchor(traj_norm: np.ndarray, anchors_norm: np.ndarray, use_yaw: bool = False,
-                   valid: np.ndarray | None = None) -> np.ndarray:
+def nearest_anchor(
+    traj_norm: np.ndarray, anchors_norm: np.ndarray, use_yaw: bool = False, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Id of the nearest anchor of each trajectory: intp (N,).
 
     ``traj_norm``: (N, T, 3) and ``anchors_norm``: (K, T, 3), both normalised; ``valid``: (N, T)
@@ -80,8 +81,8 @@ def nearest_anchor(traj_norm: np.ndarray, anchors_norm: np.ndarray, use_yaw: boo
     w = None if valid is None else np.repeat(np.asarray(valid, bool).reshape(traj.shape[:2]), dims, axis=1)
     out = np.empty(len(x), np.intp)
     for s in range(0, len(x), _PIECE_ROWS):
-        d2 = (x[s:s + _PIECE_ROWS, None, :] - a[None]) ** 2
+        d2 = (x[s : s + _PIECE_ROWS, None, :] - a[None]) ** 2
         if w is not None:
-            d2 = d2 * w[s:s + _PIECE_ROWS, None, :]
-        out[s:s + _PIECE_ROWS] = d2.sum(axis=2).argmin(axis=1)
+            d2 = d2 * w[s : s + _PIECE_ROWS, None, :]
+        out[s : s + _PIECE_ROWS] = d2.sum(axis=2).argmin(axis=1)
     return out

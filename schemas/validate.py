@@ -1,4 +1,4 @@
-"""Check tables and Parquet files against the schemas in :mod:`schemas.tables`.
+"""Check tables and Parquet files against the schemas in :mod:`fleetdata.schemas.tables`.
 
 ``check_table`` returns a list of human-readable problems (empty means valid);
 ``validate_parquet`` raises :class:`SchemaError` naming the file and every problem.

@@ -68,11 +68,20 @@ GROUPS = [
 
 def corpus_sources(root: Path) -> list[dict]:
     """Build-spec sources covering every group of a corpus written under ``root``."""
-    return [{"dataset": ds, "root": str(root), "glob": glob, "robot_instance": robot,
-             "calibration": "calibration/{robot_instance}.json"} for glob, ds, robot in GROUPS]
+    return [
+        {
+            "dataset": ds,
+            "root": str(root),
+            "glob": glob,
+            "robot_instance": robot,
+            "calibration": "calibration/{robot_instance}.json",
+        }
+        for glob, ds, robot in GROUPS
+    ]
 
 
 # ---------------------------------------------------------------------------------------- helpers
+
 
 def _stamp(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
@@ -108,7 +117,7 @@ def zero_range(src: Path, dst: Path, at: float, n: int) -> None:
     """A copy with ``n`` bytes zeroed at fraction ``at`` of the file (a bad disk block)."""
     data = bytearray(src.read_bytes())
     k = int(len(data) * at)
-    data[k:k + n] = bytes(min(n, len(data) - k))
+    data[k : k + n] = bytes(min(n, len(data) - k))
     dst.write_bytes(bytes(data))
 
 
@@ -156,7 +165,10 @@ def _raw_image_bag(src: Path, dst: Path, encoding: str) -> None:
         out = {}
         for c in reader.connections:
             if c.topic == J_IMAGE:
-                out[c.id] = (writer.add_connection(J_RAW, "sensor_msgs/msg/Image", typestore=store), "sensor_msgs/msg/Image")
+                out[c.id] = (
+                    writer.add_connection(J_RAW, "sensor_msgs/msg/Image", typestore=store),
+                    "sensor_msgs/msg/Image",
+                )
             else:
                 out[c.id] = (writer.add_connection(c.topic, c.msgtype, typestore=store), c.msgtype)
         for c, recv, raw in reader.messages():
@@ -165,12 +177,20 @@ def _raw_image_bag(src: Path, dst: Path, encoding: str) -> None:
             if c.topic == J_IMAGE:
                 bgr = cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR)
                 h, w = bgr.shape[:2]
-                msg = image_cls(header=msg.header, height=h, width=w, encoding=encoding, is_bigendian=0,
-                                step=w * 3, data=bgr.ravel())
+                msg = image_cls(
+                    header=msg.header,
+                    height=h,
+                    width=w,
+                    encoding=encoding,
+                    is_bigendian=0,
+                    step=w * 3,
+                    data=bgr.ravel(),
+                )
             writer.write(conn, recv, store.serialize_ros1(msg, msgtype))
 
 
 # ---------------------------------------------------------------------------------------- groups
+
 
 def _file_faults(src: Path, d: Path, prefix: str) -> list[Fault]:
     """Damage to the bytes of a file, no message parsed: truncations, zeroed block, wrong magic, empty."""
@@ -181,8 +201,13 @@ def _file_faults(src: Path, d: Path, prefix: str) -> list[Fault]:
     data = src.read_bytes()
     (d / "wrong_magic.bag").write_bytes(b"#NOTBAG V9.9\n" + data[13:])
     (d / "empty.bag").write_bytes(b"")
-    names = {"truncated_50.bag": "unreadable", "truncated_90.bag": "unreadable", "zeroed_block.bag": "unreadable",
-             "wrong_magic.bag": "unreadable", "empty.bag": "unreadable"}
+    names = {
+        "truncated_50.bag": "unreadable",
+        "truncated_90.bag": "unreadable",
+        "zeroed_block.bag": "unreadable",
+        "wrong_magic.bag": "unreadable",
+        "empty.bag": "unreadable",
+    }
     return [Fault(f"{prefix}/{n}", r) for n, r in names.items()]
 
 
@@ -195,8 +220,10 @@ def _jackal_faults(sample: Path, root: Path) -> list[Fault]:
 
     def at(lo_s: float, hi_s: float, topic: str, change: Callable) -> Callable:
         """An edit applying ``change(recv, msg) -> [(recv, msg)]`` to ``topic`` messages in [lo, hi) s."""
+
         def edit(t, recv, msg):
             return change(recv, msg) if t == topic and lo_s * 1e9 <= rel(msg) < hi_s * 1e9 else [(recv, msg)]
+
         return edit
 
     def nan_pose(recv, msg):
@@ -222,19 +249,22 @@ def _jackal_faults(sample: Path, root: Path) -> list[Fault]:
                 if index[0] - 1 in i_want:
                     msg = _with_data(msg, change(bytes(msg.data)))
             return [(recv, msg)]
+
         return edit
 
     def stray_marker(data: bytes) -> bytes:
         mid = len(data) // 2
-        return data[:mid] + b"\xff\xd5" + data[mid + 2:]
+        return data[:mid] + b"\xff\xd5" + data[mid + 2 :]
 
     edits = {
         "nan_poses.bag": (at(5.0, 5.1, J_ODOM, nan_pose), "nan_pose"),
         "all_nan_odom.bag": (all_nan, "nan_pose"),
         "out_of_order.bag": (at(6.0, 6.05, J_ODOM, lambda r, m: [(r, _shift_stamp(m, 30_000_000))]), "stamp_order"),
         "duplicated.bag": (at(7.0, 7.1, J_ODOM, lambda r, m: [(r, m), (r + 1, m)]), "stamp_order"),
-        "clock_jump_back.bag": (at(8.0, 30.0, J_ODOM, lambda r, m: [(r, _shift_stamp(m, -3_000_000_000))]),
-                                "clock_jump"),
+        "clock_jump_back.bag": (
+            at(8.0, 30.0, J_ODOM, lambda r, m: [(r, _shift_stamp(m, -3_000_000_000))]),
+            "clock_jump",
+        ),
         "teleport.bag": (at(9.0, 30.0, J_ODOM, teleport), "teleport"),
         "camera_dropout.bag": (at(8.0, 10.0, J_IMAGE, lambda r, m: []), "camera_gap"),
         "jpeg_truncated.bag": (jpeg({30}, lambda b: b[: len(b) // 2]), "corrupt_frame"),
@@ -257,6 +287,7 @@ def _jackal_message_faults(src: Path, d: Path) -> list[Fault]:
         def edit(t, recv, raw):
             seen[t] = seen.get(t, 0) + 1
             return b"\x01\x02garbage" if t == topic and seen[t] == 100 else raw
+
         return edit
 
     rewrite_raw_ros1(src, d / "undecodable_odom.bag", one_bad(J_ODOM))
@@ -264,10 +295,12 @@ def _jackal_message_faults(src: Path, d: Path) -> list[Fault]:
     rewrite_raw_ros1(src, d / "undecodable_image.bag", one_bad(J_IMAGE))
     _raw_image_bag(src, d / "raw_32fc3.bag", "32FC3")
     rewrite_ros1(src, d / "no_image_topic.bag", lambda t, r, m: [(r, m)], drop_topics=(J_IMAGE,))
-    return [Fault("bad_jackal/undecodable_odom.bag", "undecodable_message"),
-            Fault("bad_jackal/undecodable_image.bag", "undecodable_message"),
-            Fault("bad_jackal/raw_32fc3.bag", "unsupported_encoding"),
-            Fault("bad_jackal/no_image_topic.bag", "missing_topic")]
+    return [
+        Fault("bad_jackal/undecodable_odom.bag", "undecodable_message"),
+        Fault("bad_jackal/undecodable_image.bag", "undecodable_message"),
+        Fault("bad_jackal/raw_32fc3.bag", "unsupported_encoding"),
+        Fault("bad_jackal/no_image_topic.bag", "missing_topic"),
+    ]
 
 
 def _odd_files(src: Path, d: Path) -> list[Fault]:
@@ -277,8 +310,11 @@ def _odd_files(src: Path, d: Path) -> list[Fault]:
     (d / "folder.bag").mkdir()
     with open(os.path.join(os.fsencode(d), b"latin1_\xe9.bag"), "wb") as fh:
         fh.write(src.read_bytes()[: len(src.read_bytes()) // 2])
-    return [Fault("bad_jackal/broken_link.bag", "unreadable_file"), Fault("bad_jackal/folder.bag", "unreadable"),
-            Fault("bad_jackal/latin1_\\xe9.bag", "unreadable")]
+    return [
+        Fault("bad_jackal/broken_link.bag", "unreadable_file"),
+        Fault("bad_jackal/folder.bag", "unreadable"),
+        Fault("bad_jackal/latin1_\\xe9.bag", "unreadable"),
+    ]
 
 
 def _calibration_faults(sample: Path, root: Path) -> list[Fault]:
@@ -292,8 +328,12 @@ def _calibration_faults(sample: Path, root: Path) -> list[Fault]:
     doc["camera"].update(width=doc["camera"]["width"] * 3, height=doc["camera"]["height"] * 2)  # another aspect
     (cal / "jackal-size.json").write_text(json.dumps(doc))
     out = []
-    for folder, reason in [("bad_nocal", "missing_calibration"), ("bad_bincal", "bad_calibration"),
-                           ("bad_jsoncal", "bad_calibration"), ("bad_sizecal", "bad_calibration")]:
+    for folder, reason in [
+        ("bad_nocal", "missing_calibration"),
+        ("bad_bincal", "bad_calibration"),
+        ("bad_jsoncal", "bad_calibration"),
+        ("bad_sizecal", "bad_calibration"),
+    ]:
         (root / folder).mkdir()
         shutil.copyfile(sample / JACKAL, root / folder / "jackal.bag")
         out.append(Fault(f"{folder}/jackal.bag", reason))
@@ -324,6 +364,7 @@ def _fleet_faults(sample: Path, root: Path) -> list[Fault]:
     def video(change: Callable) -> Callable:
         def edit(topic, i, recv, msg):
             return change(i, recv, msg) if topic == F_VIDEO else [(recv, msg)]
+
         return edit
 
     def truncated_packet(i, recv, msg):
@@ -344,11 +385,13 @@ def _fleet_faults(sample: Path, root: Path) -> list[Fault]:
     rewrite_mcap(seg, d / "mid_gop_start", video(lambda i, r, m: [] if i < skip else [(r, m)]))
     rewrite_mcap(seg, d / "odom_wrong_type", wrong_odom, retype={F_ODOM: "geometry_msgs/msg/PointStamped"})
     rewrite_mcap(seg, d / "no_video_topic", lambda t, i, r, m: [] if t == F_VIDEO else [(r, m)])
-    faults = [Fault(f"bad_fleet/{robot}/h264_truncated", "corrupt_frame"),
-              Fault(f"bad_fleet/{robot}/h264_garbled", "corrupt_frame"),
-              Fault(f"bad_fleet/{robot}/mid_gop_start", "no_keyframe_yet"),
-              Fault(f"bad_fleet/{robot}/odom_wrong_type", "wrong_schema"),
-              Fault(f"bad_fleet/{robot}/no_video_topic", "missing_topic")]
+    faults = [
+        Fault(f"bad_fleet/{robot}/h264_truncated", "corrupt_frame"),
+        Fault(f"bad_fleet/{robot}/h264_garbled", "corrupt_frame"),
+        Fault(f"bad_fleet/{robot}/mid_gop_start", "no_keyframe_yet"),
+        Fault(f"bad_fleet/{robot}/odom_wrong_type", "wrong_schema"),
+        Fault(f"bad_fleet/{robot}/no_video_topic", "missing_topic"),
+    ]
     faults += _fleet_file_faults(seg, d, f"bad_fleet/{robot}")
     return faults
 
@@ -365,7 +408,10 @@ def _fleet_file_faults(seg: Path, d: Path, prefix: str) -> list[Fault]:
         return [((1 << 63) + recv if topic == F_ODOM and i == 50 else recv, msg)]
 
     rewrite_mcap(seg, d / "stamp_beyond_int64", huge)
-    return [Fault(f"{prefix}/mcap_truncated", "unreadable"), Fault(f"{prefix}/stamp_beyond_int64", "undecodable_message")]
+    return [
+        Fault(f"{prefix}/mcap_truncated", "unreadable"),
+        Fault(f"{prefix}/stamp_beyond_int64", "undecodable_message"),
+    ]
 
 
 def _gnm_faults(gnm: Path, root: Path) -> list[Fault]:
@@ -383,8 +429,11 @@ def _gnm_faults(gnm: Path, root: Path) -> list[Fault]:
     traj["position"] = np.array(traj["position"], dtype=float)
     traj["position"][20:24] = np.nan
     (d / "nan_positions/traj_data.pkl").write_bytes(pickle.dumps(traj))
-    return [Fault("bad_gnm/corrupt_pickle", "unreadable"), Fault("bad_gnm/corrupt_jpg", "corrupt_frame"),
-            Fault("bad_gnm/nan_positions", "nan_pose")]
+    return [
+        Fault("bad_gnm/corrupt_pickle", "unreadable"),
+        Fault("bad_gnm/corrupt_jpg", "corrupt_frame"),
+        Fault("bad_gnm/nan_positions", "nan_pose"),
+    ]
 
 
 def make_corpus(sample_dir: Path, gnm_dir: Path, root: Path) -> list[Fault]:

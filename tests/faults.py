@@ -45,7 +45,7 @@ def keyframe_messages(log_dir: Path, topic: str) -> list[int]:
         conns = [c for c in reader.connections if c.topic == topic]
         for i, (c, _, raw) in enumerate(reader.messages(connections=conns)):
             data = bytes(store.deserialize_cdr(raw, c.msgtype).data)
-            starts = [k + 3 for k in range(len(data) - 3) if data[k:k + 3] == b"\x00\x00\x01"]
+            starts = [k + 3 for k in range(len(data) - 3) if data[k : k + 3] == b"\x00\x00\x01"]
             if any(data[k] & 0x1F == 5 for k in starts):
                 out.append(i)
     return out

@@ -10,7 +10,7 @@ from fleetdata.anchors.assign import WarmStart, assign_blocks, constrained_assig
 from fleetdata.anchors.blocks import NumpyBlocks
 
 REL = 1e-6
-DUAL_REL = 1e-4   # prices are exact duals when found, else eps-optimal (eps ~ 1e-5 x cost/row)
+DUAL_REL = 1e-4  # prices are exact duals when found, else eps-optimal (eps ~ 1e-5 x cost/row)
 
 
 def sqdist(X, C):
@@ -43,7 +43,7 @@ def check_optimal(X, C, lo, hi, labels, prices=None):
     ours = D[np.arange(n), labels].sum()
     ref = oracle_cost(X, C, lo, hi)
     assert abs(ours - ref) <= REL * max(ref, 1e-12), (ours, ref)
-    if prices is not None:   # the prices are near-optimal duals: a lower bound close to it
+    if prices is not None:  # the prices are near-optimal duals: a lower bound close to it
         dual = (D - prices).min(axis=1).sum() + np.where(prices > 0, lo * prices, hi * prices).sum()
         assert dual <= ours + REL * max(ours, 1e-12)
         assert ours - dual <= DUAL_REL * max(ours, 1e-12)
@@ -54,7 +54,7 @@ def random_case(rng):
     k = int(rng.integers(1, min(n, 12) + 1))
     X = rng.normal(size=(n, int(rng.integers(1, 5))))
     if rng.random() < 0.5:
-        X = np.round(X)   # many exact ties
+        X = np.round(X)  # many exact ties
     C = X[rng.choice(n, k, replace=False)] + 0.1 * rng.normal(size=(k, X.shape[1]))
     lo = int(rng.integers(0, n // k + 1))
     hi = n if rng.random() < 0.5 else int(rng.integers(max(lo, -(-n // k)), n + 1))
@@ -75,12 +75,9 @@ def test_matches_min_cost_flow_property(data):
     n = data.draw(st.integers(2, 30))
     k = data.draw(st.integers(1, min(n, 6)))
     f = data.draw(st.integers(1, 3))
-    vals = st.integers(-3, 3) if data.draw(st.booleans()) else \
-        st.floats(-2, 2, allow_nan=False, width=32)
-    X = np.array(data.draw(st.lists(st.lists(vals, min_size=f, max_size=f),
-                                    min_size=n, max_size=n)), dtype=np.float64)
-    C = np.array(data.draw(st.lists(st.lists(vals, min_size=f, max_size=f),
-                                    min_size=k, max_size=k)), dtype=np.float64)
+    vals = st.integers(-3, 3) if data.draw(st.booleans()) else st.floats(-2, 2, allow_nan=False, width=32)
+    X = np.array(data.draw(st.lists(st.lists(vals, min_size=f, max_size=f), min_size=n, max_size=n)), dtype=np.float64)
+    C = np.array(data.draw(st.lists(st.lists(vals, min_size=f, max_size=f), min_size=k, max_size=k)), dtype=np.float64)
     lo = data.draw(st.integers(0, n // k))
     hi = data.draw(st.one_of(st.none(), st.integers(max(lo, -(-n // k)), n)))
     labels, prices = constrained_assign(X, C, lo, hi, chunk_size=data.draw(st.integers(1, 50)))
@@ -102,9 +99,11 @@ def test_warm_starts_with_narrow_radius_stay_exact():
     X = rng.normal(size=(3000, 4))
     C = X[rng.choice(3000, 16, replace=False)]
     lo, hi = 3000 // 32, 3000
-    for prices, radius in [(np.zeros(16), np.full(16, 1e-9)),
-                           (rng.random(16), np.full(16, 1e-3)),
-                           (rng.random(16), None)]:
+    for prices, radius in [
+        (np.zeros(16), np.full(16, 1e-9)),
+        (rng.random(16), np.full(16, 1e-3)),
+        (rng.random(16), None),
+    ]:
         res = assign_blocks(NumpyBlocks(X, 257), C, lo, hi, WarmStart(prices, radius), n_cand=3)
         check_optimal(X, C, lo, hi, res.labels)
         assert np.isclose(res.cost, sqdist(X, C)[np.arange(3000), res.labels].sum(), rtol=1e-12)
@@ -121,16 +120,19 @@ def test_labels_do_not_depend_on_chunking():
     runs = [constrained_assign(X, C, 150, 260, chunk_size=c) for c in (7, 300, 5000)]
     for labels, prices in runs[1:]:
         assert np.array_equal(labels, runs[0][0])
-        assert np.allclose(prices, runs[0][1], rtol=0, atol=1e-5)   # eps-optimal duals
+        assert np.allclose(prices, runs[0][1], rtol=0, atol=1e-5)  # eps-optimal duals
 
 
-@pytest.mark.parametrize("n,k,lo,hi,msg", [
-    (5, 6, 0, None, "more than"),
-    (10, 3, 4, None, "size_min"),
-    (10, 3, 0, 3, "size_max"),
-    (10, 3, 3, 2, "size_max"),
-    (10, 3, -1, None, "size_min"),
-])
+@pytest.mark.parametrize(
+    "n,k,lo,hi,msg",
+    [
+        (5, 6, 0, None, "more than"),
+        (10, 3, 4, None, "size_min"),
+        (10, 3, 0, 3, "size_max"),
+        (10, 3, 3, 2, "size_max"),
+        (10, 3, -1, None, "size_min"),
+    ],
+)
 def test_infeasible_sizes_raise(n, k, lo, hi, msg):
     X = np.arange(2.0 * n).reshape(n, 2)
     with pytest.raises(ValueError, match=msg):

@@ -27,14 +27,17 @@ def fit(traj):
 
 @pytest.fixture(scope="module")
 def scale(traj):
-    return np.where(np.arange(len(traj)) % 2 == 0, 6.0, 2.5)   # two datasets' s_d
+    return np.where(np.arange(len(traj)) % 2 == 0, 6.0, 2.5)  # two datasets' s_d
 
 
 def brute_metrics(traj, anchors, scale):
     d = np.linalg.norm(traj[:, None, :, :2] - anchors[None, :, :, :2], axis=-1)
     ade = d.mean(axis=2).min(axis=1) * scale
     fde = d[:, :, -1].min(axis=1) * scale
-    feat = lambda t: t[..., :2].reshape(len(t), -1)
+
+    def feat(t):
+        return t[..., :2].reshape(len(t), -1)
+
     nearest = ((feat(traj)[:, None] - feat(anchors)[None]) ** 2).sum(-1).argmin(1)
     return ade, fde, nearest
 
@@ -55,8 +58,13 @@ def test_metrics_match_brute_force(traj, fit, scale):
 
 def test_metrics_on_dask_match_numpy(traj, fit, scale):
     a = evaluate_anchors(traj, fit.anchors, fit.labels, scale)
-    b = evaluate_anchors(da.from_array(traj, chunks=(300, 20, 3)), fit.anchors, fit.labels,
-                         da.from_array(scale, chunks=250), scheduler="sync")
+    b = evaluate_anchors(
+        da.from_array(traj, chunks=(300, 20, 3)),
+        fit.anchors,
+        fit.labels,
+        da.from_array(scale, chunks=250),
+        scheduler="sync",
+    )
     assert np.array_equal(a.nearest, b.nearest)
     assert np.isclose(a.metrics.min_ade_m, b.metrics.min_ade_m, rtol=1e-12)
 
@@ -72,11 +80,11 @@ def test_hash_is_chunking_independent_and_value_sensitive(traj):
 
 def test_write_anchors(tmp_path, traj, fit, scale):
     ev = evaluate_anchors(traj, fit.anchors, fit.labels, scale)
-    paths = write_anchors(tmp_path / "anchors", fit, {"sidewalks300": 6.0, "scand": 2.5}, ev,
-                          data_hash=trajectory_hash(traj))
+    paths = write_anchors(
+        tmp_path / "anchors", fit, {"sidewalks300": 6.0, "scand": 2.5}, ev, data_hash=trajectory_hash(traj)
+    )
     out = tmp_path / "anchors"
-    assert sorted(os.listdir(out)) == ["anchors.json", "anchors.npy", "anchors_m.npz",
-                                       "assignment.npz"]
+    assert sorted(os.listdir(out)) == ["anchors.json", "anchors.npy", "anchors_m.npz", "assignment.npz"]
     assert np.array_equal(np.load(paths["anchors.npy"]), fit.anchors)
     metres = np.load(paths["anchors_m.npz"])
     assert np.allclose(metres["scand"][..., :2], fit.anchors[..., :2] * 2.5)

@@ -80,8 +80,7 @@ def test_sampled_fit_assigns_every_row_within_bounds(traj):
     assert f.n_fit == 1500 and f.labels.shape == (len(traj),)
     assert f.sizes.min() >= f.size_min and f.sizes.max() <= 400
     darr = da.from_array(traj, chunks=(700, 20, 3))
-    d = fit_constrained_kmeans_dask(darr, K, seed=1, sample_size=1500, chunk_size=700,
-                                    size_max=400, scheduler="sync")
+    d = fit_constrained_kmeans_dask(darr, K, seed=1, sample_size=1500, chunk_size=700, size_max=400, scheduler="sync")
     assert np.array_equal(f.labels, d.labels) and np.array_equal(f.centers, d.centers)
 
 
@@ -92,13 +91,16 @@ def test_theta_features(traj):
     assert f.sizes.min() >= f.size_min
 
 
-@pytest.mark.parametrize("kwargs,msg", [
-    ({"k": 11}, "more than"),
-    ({"k": 2, "size_min": 6}, "size_min"),
-    ({"k": 2, "size_max": 4}, "size_max"),
-    ({"k": 2, "sample_size": 1}, "sample_size"),
-    ({"k": 2, "max_iter": -1}, "max_iter"),
-])
+@pytest.mark.parametrize(
+    "kwargs,msg",
+    [
+        ({"k": 11}, "more than"),
+        ({"k": 2, "size_min": 6}, "size_min"),
+        ({"k": 2, "size_max": 4}, "size_max"),
+        ({"k": 2, "sample_size": 1}, "sample_size"),
+        ({"k": 2, "max_iter": -1}, "max_iter"),
+    ],
+)
 def test_bad_parameters_raise(kwargs, msg):
     with pytest.raises(ValueError, match=msg):
         fit_constrained_kmeans(synthetic_trajectories(10, 0), **kwargs)

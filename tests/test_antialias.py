@@ -41,7 +41,7 @@ def _median_halvings(image: np.ndarray, camera: OpenCVFisheye, view: TargetView)
     halvings = max(0, math.floor(math.log2(max(1.0, float(np.median(local_scale_px(uv, valid)))))))
     for _ in range(halvings):
         image = cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    step = 2 ** halvings
+    step = 2**halvings
     mx, my = (np.where(valid, (uv[..., i] + 0.5) / step - 0.5, -64.0).astype(np.float32) for i in (0, 1))
     return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -53,8 +53,10 @@ def _detail(image: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def noise() -> dict[str, np.ndarray]:
-    return {"t265": fractal_noise(T265.width, T265.height, seed=16),
-            "fleet": fractal_noise(FLEET.width, FLEET.height, seed=16)}
+    return {
+        "t265": fractal_noise(T265.width, T265.height, seed=16),
+        "fleet": fractal_noise(FLEET.width, FLEET.height, seed=16),
+    }
 
 
 @pytest.mark.parametrize("name,camera", [("t265", T265), ("fleet", FLEET)])

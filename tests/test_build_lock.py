@@ -23,8 +23,15 @@ DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 
 def _spec(tmp: Path, root: Path) -> Path:
     path = tmp / "spec.yaml"
-    path.write_text(yaml.safe_dump({"name": "t", "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]],
-                                    "params": DEMO_SPEC["params"]}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "name": "t",
+                "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]],
+                "params": DEMO_SPEC["params"],
+            }
+        )
+    )
     return path
 
 
@@ -56,10 +63,13 @@ def test_a_second_build_into_a_live_build_folder_refuses(sample_dir: Path, tmp_p
 
 
 def test_the_lock_dies_with_its_holder(tmp_path: Path):
-    code = ("import sys, time; from dags.lock import BuildLock\n"
-            "with BuildLock(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)")
-    holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True,
-                              start_new_session=True)
+    code = (
+        "import sys, time; from dags.lock import BuildLock\n"
+        "with BuildLock(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
     assert holder.stdout.readline().strip() == "held"
     with pytest.raises(BuildLocked):
         BuildLock(tmp_path).__enter__()

@@ -18,8 +18,9 @@ from fleetdata.pipeline.video.camera import (
 FISHEYE = OpenCVFisheye(1920, 1080, 561.3, 559.8, 961.2, 538.4, 0.021, -0.0062, 0.0013, -0.00021)
 PINHOLE = PinholeRadtan(640, 480, 502.1, 499.7, 321.4, 238.6, -0.28, 0.071, 0.0006, -0.0004, 0.011)
 LENS = OpenCVFisheye(640, 640, 190.0, 190.5, 319.2, 320.4, 0.03, -0.01, 0.002, 0.0, math.radians(97))
-DUAL = DualFisheye(1280, 640, LENS, OpenCVFisheye(640, 640, 191.0, 190.2, 320.6, 318.9, 0.028, -0.009,
-                                                  0.0015, 0.0, math.radians(97)))
+DUAL = DualFisheye(
+    1280, 640, LENS, OpenCVFisheye(640, 640, 191.0, 190.2, 320.6, 318.9, 0.028, -0.009, 0.0015, 0.0, math.radians(97))
+)
 
 
 def _directions(rng: np.random.Generator, n: int, max_theta_rad: float) -> np.ndarray:
@@ -41,8 +42,7 @@ def test_fisheye_project_matches_opencv():
     rng = np.random.default_rng(0)
     points = _directions(rng, 5000, math.radians(89)) * rng.uniform(0.2, 50.0, (5000, 1))
     uv, valid = FISHEYE.project(points)
-    ref, _ = cv2.fisheye.projectPoints(points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                                       FISHEYE.K, FISHEYE.D)
+    ref, _ = cv2.fisheye.projectPoints(points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), FISHEYE.K, FISHEYE.D)
     np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-6, rtol=0)
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < 1919.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 1079.5)
     np.testing.assert_array_equal(valid, inside)
@@ -72,7 +72,7 @@ def test_fisheye_unproject_inverts_project_to_95_degrees():
 
 def test_fisheye_every_pixel_round_trips():
     cam = FISHEYE.scaled(0.25)
-    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     uv = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
     rays, valid = cam.unproject(uv)
     assert valid.all()
@@ -83,8 +83,14 @@ def test_fisheye_every_pixel_round_trips():
 
 def test_fisheye_field_of_view_limits_validity():
     lens = OpenCVFisheye(2000, 2000, 300.0, 300.0, 999.5, 999.5, max_theta_rad=math.radians(80))
-    uv, valid = lens.project(np.array([[math.sin(math.radians(79)), 0, math.cos(math.radians(79))],
-                                       [math.sin(math.radians(81)), 0, math.cos(math.radians(81))]]))
+    uv, valid = lens.project(
+        np.array(
+            [
+                [math.sin(math.radians(79)), 0, math.cos(math.radians(79))],
+                [math.sin(math.radians(81)), 0, math.cos(math.radians(81))],
+            ]
+        )
+    )
     assert valid.tolist() == [True, False]
     rays, ok = lens.unproject(np.array([[999.5 + 300 * math.radians(81), 999.5]]))
     assert not ok[0]
@@ -173,7 +179,7 @@ def test_dual_fisheye_halves():
 
 def test_dual_fisheye_every_pixel_round_trips():
     cam = DUAL.scaled(0.25)
-    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     uv = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
     rays, valid = cam.unproject(uv)
     in_back = uv[:, 0] >= cam.width // 2

@@ -12,18 +12,24 @@ from pathlib import Path
 import pytest
 import yaml
 
+from fleetdata.cli import main
 from fleetdata.dags.runner import BuildArgumentError, run_build
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders import ShardReadError, load_index
-from fleetdata.cli import main
 from fleetdata.pipeline.sample_data import generate as gen
 from fleetdata.pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, check_output_folder, plan_logs
 
 
 def _spec(tmp: Path, root: str = "data") -> Path:
     path = tmp / "spec.yaml"
-    path.write_text(yaml.safe_dump({"name": "t", "sources": [
-        {"dataset": "scand_jackal", "root": root, "glob": "*.bag", "robot_instance": "jackal-01"}]}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "name": "t",
+                "sources": [{"dataset": "scand_jackal", "root": root, "glob": "*.bag", "robot_instance": "jackal-01"}],
+            }
+        )
+    )
     return path
 
 
@@ -34,8 +40,22 @@ def _one_error_line(text: str) -> str:
 
 
 def test_an_unknown_until_stage_is_a_usage_error(tmp_path: Path):
-    proc = subprocess.run([sys.executable, "-m", "fleetdata.cli", "build", str(_spec(tmp_path)), "--out",
-                           str(tmp_path / "b"), "--until", "bogus", "--quiet"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fleetdata.cli",
+            "build",
+            str(_spec(tmp_path)),
+            "--out",
+            str(tmp_path / "b"),
+            "--until",
+            "bogus",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert "'bogus'" in _one_error_line(proc.stderr)
 
@@ -52,8 +72,9 @@ def test_workers_below_one_is_a_usage_error(tmp_path: Path, capsys, workers):
 
 def test_an_unreachable_scheduler_is_one_line_within_seconds(tmp_path: Path, capsys):
     start = time.monotonic()
-    rc = main(["build", str(_spec(tmp_path)), "--out", str(tmp_path / "b"), "--scheduler", "tcp://127.0.0.1:1",
-               "--quiet"])
+    rc = main(
+        ["build", str(_spec(tmp_path)), "--out", str(tmp_path / "b"), "--scheduler", "tcp://127.0.0.1:1", "--quiet"]
+    )
     assert rc == 1 and time.monotonic() - start < 20
     assert "tcp://127.0.0.1:1" in _one_error_line(capsys.readouterr().err)
 
@@ -71,8 +92,14 @@ def test_relative_roots_resolve_on_the_client(tmp_path: Path, monkeypatch):
     assert spec.exists()
 
 
-@pytest.mark.parametrize("text", ["{not json", "[1, 2]", '{"fleetdata.shard_index": 1, "split": "train", '
-                                  '"format": "wds", "shards": [{"name": "x"}]}'])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "{not json",
+        "[1, 2]",
+        '{"fleetdata.shard_index": 1, "split": "train", "format": "wds", "shards": [{"name": "x"}]}',
+    ],
+)
 def test_a_garbage_shard_index_is_a_read_error_naming_it(tmp_path: Path, text):
     index = tmp_path / "wds/train/index.json"
     index.parent.mkdir(parents=True)
@@ -102,7 +129,9 @@ def test_sample_data_never_replaces_a_file_it_did_not_write_even_with_force(tmp_
         gen.generate(cfg, progress=False)
     assert (tmp_path / "scand/jackal_000.bag").read_text() == "someone's bag"
     # Listed in its own manifest there: its own to replace.
-    (tmp_path / "manifest.json").write_text(json.dumps({"generator": gen.GENERATOR, "writing": ["scand/jackal_000.bag"]}))
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"generator": gen.GENERATOR, "writing": ["scand/jackal_000.bag"]})
+    )
     check_output_folder(tmp_path, jobs, force=False)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
@@ -21,7 +22,6 @@ from fleetdata.dags.tasks import TaskResult
 from fleetdata.loaders import ChunkSamples
 from fleetdata.pipeline.preferences.stage import extract_preferences
 from fleetdata.schemas.registry import build_registry, packaged_registry
-from test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
 
 def _jackal(stride: int) -> dict:
@@ -31,11 +31,25 @@ def _jackal(stride: int) -> dict:
 
 def _spec(path: Path, sample_dir: Path, stride: int) -> Path:
     """A build of the sample SCAND Jackal log, its dataset entry overridden to ``stride``."""
-    path.write_text(yaml.safe_dump({
-        "name": "strided", "datasets": {"scand_jackal": _jackal(stride)},
-        "sources": [{"dataset": "scand_jackal", "root": str(sample_dir), "glob": "scand/jackal_*.bag",
-                     "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"}],
-        "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0}}}, sort_keys=False))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "name": "strided",
+                "datasets": {"scand_jackal": _jackal(stride)},
+                "sources": [
+                    {
+                        "dataset": "scand_jackal",
+                        "root": str(sample_dir),
+                        "glob": "scand/jackal_*.bag",
+                        "robot_instance": "jackal-01",
+                        "calibration": "calibration/{robot_instance}.json",
+                    }
+                ],
+                "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0}},
+            },
+            sort_keys=False,
+        )
+    )
     return path
 
 
@@ -88,8 +102,9 @@ def test_a_strided_dataset_builds_validates_and_loads_strided_windows(sample_dir
 
 def _pairs(log, frames_dir: Path, stride: int):
     """The log's preference pairs with the fleet dataset's context stride set to ``stride``."""
-    return extract_preferences(log.ref.path, replace(FLEET, context_stride=stride), log.episodes, log.timelines,
-                               frames_dir, None, None)
+    return extract_preferences(
+        log.ref.path, replace(FLEET, context_stride=stride), log.episodes, log.timelines, frames_dir, None, None
+    )
 
 
 def test_preference_pairs_take_their_context_at_the_dataset_stride(fleet, tmp_path: Path):  # noqa: F811

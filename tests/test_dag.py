@@ -26,8 +26,11 @@ DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 
 
 def _spec(tmp: Path, root: Path, extra_sources: list[dict] | None = None) -> Path:
-    spec = {"name": "t", "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]] + (extra_sources or []),
-            "params": DEMO_SPEC["params"]}
+    spec = {
+        "name": "t",
+        "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]] + (extra_sources or []),
+        "params": DEMO_SPEC["params"],
+    }
     path = tmp / f"spec-{len(spec['sources'])}.yaml"
     path.write_text(yaml.safe_dump(spec))
     return path
@@ -68,13 +71,25 @@ def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Pa
     port = _free_port()
     dask = str(Path(sys.executable).with_name("dask"))
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    procs = [
+        subprocess.Popen(
+            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+    ]
     try:
         address = f"tcp://127.0.0.1:{port}"
         for _ in range(2):
-            procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--no-dashboard"],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+            procs.append(
+                subprocess.Popen(
+                    [dask, "worker", address, "--nthreads", "1", "--no-dashboard"],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                )
+            )
         from distributed import Client
 
         with Client(address, timeout=60) as c:
@@ -123,8 +138,15 @@ def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: 
     out = tmp_path / "inc"
     first = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False)
     n_sources = sum(r.stage == "ingest" for r in first.results)
-    extra = [{"dataset": "scand_jackal", "root": str(extra_root), "glob": "scand/jackal_777.bag",
-              "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"}]
+    extra = [
+        {
+            "dataset": "scand_jackal",
+            "root": str(extra_root),
+            "glob": "scand/jackal_777.bag",
+            "robot_instance": "jackal-01",
+            "calibration": "calibration/{robot_instance}.json",
+        }
+    ]
     second = run_build(_spec(tmp_path, sample_dir, extra), out, workers=2, progress=False)
     counts = second.counts()
     assert counts["ingest"]["ran"] == 1 and counts["ingest"]["skipped"] == n_sources
@@ -143,8 +165,11 @@ def _explode_on_spot(root: Path, ref, registry, *, upstream, **params) -> TaskOu
 
 
 def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_path: Path, monkeypatch):
-    monkeypatch.setitem(graph.STAGES, "ingest", StageDef("ingest", "test-explode", _explode_on_spot, True,
-                                                         params_key=("timeline", "split")))
+    monkeypatch.setitem(
+        graph.STAGES,
+        "ingest",
+        StageDef("ingest", "test-explode", _explode_on_spot, True, params_key=("timeline", "split")),
+    )
     monkeypatch.setitem(graph.PRODUCTS, "pretrain", Product("pretrain", ("ingest", "episodes", "quarantine"), None))
     out = tmp_path / "fail"
     report = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False, processes=False)
@@ -175,8 +200,13 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
     from fleetdata.pipeline.ingest.stage import SourceRef
     from fleetdata.schemas.registry import Registry, packaged_registry
 
-    ref = SourceRef(sample_dir / "scand/jackal_000.bag", "scand/jackal_000.bag", "scand_jackal", "jackal-01",
-                    sample_dir / "calibration/jackal-01.json")
+    ref = SourceRef(
+        sample_dir / "scand/jackal_000.bag",
+        "scand/jackal_000.bag",
+        "scand_jackal",
+        "jackal-01",
+        sample_dir / "calibration/jackal-01.json",
+    )
     registry = packaged_registry()
     before = stages.source_fingerprint(ref, registry)
     datasets = registry.datasets
@@ -187,4 +217,6 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
     assert stages.source_fingerprint(ref, other) == before  # another dataset's edit
     own = registry.embodiments[jackal.embodiment]
     faster = dataclasses.replace(own, max_speed_mps=own.max_speed_mps + 1)
-    assert stages.source_fingerprint(ref, Registry(datasets, registry.embodiments | {jackal.embodiment: faster})) != before
+    assert (
+        stages.source_fingerprint(ref, Registry(datasets, registry.embodiments | {jackal.embodiment: faster})) != before
+    )

@@ -39,12 +39,14 @@ def _raw(path: Path, dataset: str = "scand_jackal"):
 def _streams(raw) -> dict[str, list[tuple]]:
     """Per-topic records, exact: frame (stamp, index), odometry (stamp, x, y, yaw)."""
     o = raw.odom
-    return {"frames": list(zip(raw.frames.stamp_ns.tolist(), raw.frames.index.tolist())),
-            "odom": list(zip(o.stamp_ns.tolist(), o.x_m.tolist(), o.y_m.tolist(), o.yaw_rad.tolist()))}
+    return {
+        "frames": list(zip(raw.frames.stamp_ns.tolist(), raw.frames.index.tolist())),
+        "odom": list(zip(o.stamp_ns.tolist(), o.x_m.tolist(), o.y_m.tolist(), o.yaw_rad.tolist())),
+    }
 
 
 def _is_prefix(part: dict[str, list], whole: dict[str, list]) -> bool:
-    return all(part[k] == whole[k][:len(part[k])] for k in whole)
+    return all(part[k] == whole[k][: len(part[k])] for k in whole)
 
 
 def _complete_chunk_counts(bag: Path, cut: int) -> dict[str, int]:
@@ -63,7 +65,7 @@ def _complete_chunk_counts(bag: Path, cut: int) -> dict[str, int]:
 def _index_pos(bag: Path) -> int:
     data = bag.read_bytes()
     at = data.index(b"index_pos=") + len(b"index_pos=")
-    return struct.unpack("<Q", data[at:at + 8])[0]
+    return struct.unpack("<Q", data[at : at + 8])[0]
 
 
 def _cut(src: Path, dst: Path, fraction: float) -> int:
@@ -101,8 +103,13 @@ def test_a_truncated_bag_keeps_every_whole_chunk_and_record_before_the_cut(intac
     offset = _damage_offset(problem.detail)
     assert cut - 200_000 < offset <= cut  # the last whole record ends where the damage starts
 
-    ref = SourceRef(cut_bag, f"broken/{cut_bag.name}", "scand_jackal", "jackal-01",
-                    bag.parent.parent / "calibration" / "jackal-01.json")
+    ref = SourceRef(
+        cut_bag,
+        f"broken/{cut_bag.name}",
+        "scand_jackal",
+        "jackal-01",
+        bag.parent.parent / "calibration" / "jackal-01.json",
+    )
     result = ingest_log(ref, DATASETS, EMBODIMENTS)
     assert result.episodes.num_rows >= 1
     rows = result.quarantine.to_pylist()
@@ -176,7 +183,7 @@ def test_the_video_stage_on_a_truncated_bag_gives_the_frames_before_the_cut(inta
     kept = 0
     for ep, ep_rows in clean_rows.items():
         got = rows[ep]
-        assert got == ep_rows[:len(got)]
+        assert got == ep_rows[: len(got)]
         kept += len(got)
     assert 0 < kept < sum(len(r) for r in clean_rows.values())
     assert broken.problems and all(p.reason == "unreadable" and "cut.bag" in p.detail for p in broken.problems)
@@ -226,12 +233,12 @@ def test_a_bag_left_by_a_killed_recorder_reads_up_to_the_cut(intact, tmp_path: P
     bag, whole = intact
     data = bytearray(bag.read_bytes())
     at = data.index(b"index_pos=") + len(b"index_pos=")
-    data[at:at + 8] = bytes(8)
+    data[at : at + 8] = bytes(8)
     with Ros1Reader(bag) as reader:
         last = reader.chunks[reader.chunk_infos[-1].pos]
-    data[last.datapos - 4:last.datapos] = bytes(4)  # the open chunk's data length
+    data[last.datapos - 4 : last.datapos] = bytes(4)  # the open chunk's data length
     killed = tmp_path / "killed.bag"
-    killed.write_bytes(bytes(data[:int(len(data) * 0.9)]))
+    killed.write_bytes(bytes(data[: int(len(data) * 0.9)]))
     raw = _raw(killed)
     got = _streams(raw)
     assert _is_prefix(got, whole) and len(got["frames"]) > _complete_chunk_counts(bag, last.datapos)[IMAGE]

@@ -34,19 +34,35 @@ def _healthy(sample_dir: Path, gnm_dir: Path, root: Path) -> list[dict]:
     """Copy one log of each container under ``root``; return their build sources."""
     seg = sorted((sample_dir / "fleet").glob("*/*"))[0]
     gnm = next(p for p in sorted((gnm_dir / "gnm").iterdir()) if p.is_dir())
-    for rel, src in [(JACKAL, sample_dir / JACKAL), (SACSON, sample_dir / SACSON),
-                     (str(seg.relative_to(sample_dir)), seg), (f"gnm/{gnm.name}", gnm)]:
+    for rel, src in [
+        (JACKAL, sample_dir / JACKAL),
+        (SACSON, sample_dir / SACSON),
+        (str(seg.relative_to(sample_dir)), seg),
+        (f"gnm/{gnm.name}", gnm),
+    ]:
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copyfile)(src, root / rel)
     if not (root / "calibration").exists():
         shutil.copytree(sample_dir / "calibration", root / "calibration")
     cal = "calibration/{robot_instance}.json"
-    return [{"dataset": "scand_jackal", "root": str(root), "glob": JACKAL, "robot_instance": "jackal-01",
-             "calibration": cal},
-            {"dataset": "sacson", "root": str(root), "glob": SACSON, "robot_instance": "sacson-01", "calibration": cal},
-            {"dataset": "fleet", "root": str(root), "glob": str(seg.relative_to(sample_dir)),
-             "robot_instance": "{parent}", "calibration": cal},
-            {"dataset": "gnm_processed", "root": str(root), "glob": "gnm/*", "robot_instance": "gnm-01"}]
+    return [
+        {
+            "dataset": "scand_jackal",
+            "root": str(root),
+            "glob": JACKAL,
+            "robot_instance": "jackal-01",
+            "calibration": cal,
+        },
+        {"dataset": "sacson", "root": str(root), "glob": SACSON, "robot_instance": "sacson-01", "calibration": cal},
+        {
+            "dataset": "fleet",
+            "root": str(root),
+            "glob": str(seg.relative_to(sample_dir)),
+            "robot_instance": "{parent}",
+            "calibration": cal,
+        },
+        {"dataset": "gnm_processed", "root": str(root), "glob": "gnm/*", "robot_instance": "gnm-01"},
+    ]
 
 
 def _build(tmp: Path, name: str, sources: list[dict], until: str | None = None) -> tuple[Path, object]:
@@ -81,8 +97,11 @@ def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, 
     by_source: dict[str, set[str]] = {}
     for r in rows:
         by_source.setdefault(r["source"], set()).add(r["reason"])
-    wrong = {f.path: (f.reason, sorted(by_source.get(f.path, ()))) for f in faults
-             if f.reason not in by_source.get(f.path, set())}
+    wrong = {
+        f.path: (f.reason, sorted(by_source.get(f.path, ())))
+        for f in faults
+        if f.reason not in by_source.get(f.path, set())
+    }
     assert not wrong, f"expected reason, got: {wrong}"
     assert {f.reason for f in faults} <= set(QUARANTINE_REASONS)
     reasons = {f.reason for f in faults}
@@ -91,8 +110,11 @@ def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, 
 
     # Healthy logs: same episodes, byte-identical per-log artefacts.
     healthy = {"scand/", "sacson/", "fleet/", "gnm/"}
-    eps = [e for e in pq.read_table(out / "episodes.parquet").to_pylist()
-           if any(e["source"].startswith(h) for h in healthy)]
+    eps = [
+        e
+        for e in pq.read_table(out / "episodes.parquet").to_pylist()
+        if any(e["source"].startswith(h) for h in healthy)
+    ]
     assert eps == pq.read_table(clean_out / "episodes.parquet").to_pylist()
     ids = {e["episode_id"] for e in eps}
     a, b = _per_log_files(clean_out, ids), _per_log_files(out, ids)

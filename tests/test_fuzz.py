@@ -82,9 +82,9 @@ def mutate(data: bytes, kind: str, rng: np.random.Generator) -> bytes:
     elif kind == "truncate":
         del b[at:]
     elif kind == "zero":
-        b[at:at + size] = bytes(size)
+        b[at : at + size] = bytes(size)
     elif kind == "duplicate":
-        b[at:at] = b[at:at + size]
+        b[at:at] = b[at : at + size]
     return bytes(b)
 
 
@@ -94,8 +94,15 @@ def run_log(control: Control, path: Path, out: Path) -> dict:
     result = ingest_log(ref, DATASETS, EMBODIMENTS)
     rows = result.quarantine.to_pylist()
     episodes = sorted(result.timelines.items())
-    video = undistort_log(path, DATASETS[control.dataset], episodes, calibration_path=control.calibration,
-                          view=None, out_dir=out, source=path.name)
+    video = undistort_log(
+        path,
+        DATASETS[control.dataset],
+        episodes,
+        calibration_path=control.calibration,
+        view=None,
+        out_dir=out,
+        source=path.name,
+    )
     rows += video.quarantine.to_pylist()
     frames = {}
     for ep, p in video.paths.items():
@@ -171,8 +178,10 @@ def fuzz(controls: list[Control], n: int, tmp: Path, seed: int) -> dict:
 
 
 def _check(report: dict) -> None:
-    print(f"\nfuzz: {report['files']} files, {len(report['crashes'])} crashes, {len(report['hangs'])} hangs, "
-          f"{len(report['unexplained'])} with unexplained frames")
+    print(
+        f"\nfuzz: {report['files']} files, {len(report['crashes'])} crashes, {len(report['hangs'])} hangs, "
+        f"{len(report['unexplained'])} with unexplained frames"
+    )
     assert report["crashes"] == [], "\n\n".join(report["crashes"])
     assert report["hangs"] == []
     assert report["unexplained"] == []

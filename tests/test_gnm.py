@@ -79,7 +79,7 @@ def test_gnm_frames_go_through_the_video_stage(gnm_dir: Path, tmp_path: Path):
     episodes = sorted(ingest_log(ref, REGISTRY.datasets, REGISTRY.embodiments).timelines.items())
     result = undistort_log(ref.path, GNM, episodes, None, None, tmp_path, source=ref.source)
     assert result.problems == []
-    (ep_id, timeline), = episodes
+    ((ep_id, timeline),) = episodes
     rows = pq.read_table(result.paths[ep_id]).to_pylist()
     assert len(rows) == timeline.num_rows  # every tick has its frame
     img = cv2.imdecode(np.frombuffer(rows[len(rows) // 2]["jpeg"], np.uint8), cv2.IMREAD_COLOR)
@@ -91,9 +91,17 @@ def test_gnm_frames_go_through_the_video_stage(gnm_dir: Path, tmp_path: Path):
 
 def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tmp_path: Path):
     spec = tmp_path / "gnm.yaml"
-    spec.write_text(yaml.safe_dump({"name": "gnm", "sources": [
-        {"dataset": "gnm_processed", "root": str(gnm_dir), "glob": "gnm/*", "robot_instance": "gnm-01"}],
-        "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0}}}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "name": "gnm",
+                "sources": [
+                    {"dataset": "gnm_processed", "root": str(gnm_dir), "glob": "gnm/*", "robot_instance": "gnm-01"}
+                ],
+                "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0}},
+            }
+        )
+    )
     out = tmp_path / "build"
     report = run_build(spec, out, workers=1, progress=False)
     assert not report.failed, report.failed
@@ -103,8 +111,9 @@ def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tmp_path: Path):
     assert list((out / "wds/train").glob("shard-*.tar")) and list((out / "parquet/train").glob("part-*.parquet"))
     # 4 Hz images: the dataset's context stride of 5 ticks makes all 11 context frames distinct.
     (episode,) = pq.read_table(out / "episodes.parquet").to_pylist()
-    samples = pq.read_table(out / f"samples/{episode['episode_id']}.parquet",
-                            columns=["context_stride", "context_distinct_frames"]).to_pylist()
+    samples = pq.read_table(
+        out / f"samples/{episode['episode_id']}.parquet", columns=["context_stride", "context_distinct_frames"]
+    ).to_pylist()
     assert samples and all(s["context_stride"] == 5 and s["context_distinct_frames"] == 11 for s in samples)
 
 
@@ -114,10 +123,13 @@ def test_a_missing_image_is_a_gap_not_the_end(gnm_dir: Path, tmp_path: Path):
     folder = tmp_path / "gnm/jackal_traj_000"
     shutil.copytree(gnm_dir / TRAJ, folder)
     (folder / "40.jpg").unlink()
-    result = ingest_log(SourceRef(folder, TRAJ, "gnm_processed", "gnm-01", None), REGISTRY.datasets,
-                        REGISTRY.embodiments)
+    result = ingest_log(
+        SourceRef(folder, TRAJ, "gnm_processed", "gnm-01", None), REGISTRY.datasets, REGISTRY.embodiments
+    )
     reasons = [r["reason"] for r in result.quarantine.to_pylist()]
     assert "undecodable_message" in reasons and "camera_gap" in reasons
     kept = sum(t.num_rows for t in result.timelines.values())
-    full = sum(t.num_rows for t in ingest_log(_ref(gnm_dir), REGISTRY.datasets, REGISTRY.embodiments).timelines.values())
+    full = sum(
+        t.num_rows for t in ingest_log(_ref(gnm_dir), REGISTRY.datasets, REGISTRY.embodiments).timelines.values()
+    )
     assert kept >= full - 20, "only the ticks around the missing image are lost"

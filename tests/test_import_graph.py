@@ -1,6 +1,7 @@
 """The one-way package graph of DESIGN.md: ``schemas`` <- ``pipeline``, ``anchors``, ``loaders`` <-
-``dags`` <- CLI and ``bench``, all under the one import root ``fleetdata``. Every import statement of every source file counts, function-level ones included
-(a lazy import is still a dependency)."""
+``dags`` <- CLI and ``bench``, all under the one import root ``fleetdata``. Every import
+statement of every source file counts, function-level ones included (a lazy import is still a
+dependency)."""
 
 from __future__ import annotations
 
@@ -61,8 +62,11 @@ def test_every_import_goes_through_the_fleetdata_root():
     """`import pipeline` would load a second copy of a module next to `fleetdata.pipeline` (and
     does not exist in an installed wheel)."""
     files = [p for folder in (*PACKAGES, "fleetdata", "tests", "examples") for p in (ROOT / folder).rglob("*.py")]
-    unrooted = [f"{p.relative_to(ROOT)}: {sorted(n for n in imported_packages(p) if n.startswith('unrooted:'))}"
-                for p in files if any(n.startswith("unrooted:") for n in imported_packages(p))]
+    unrooted = [
+        f"{p.relative_to(ROOT)}: {sorted(n for n in imported_packages(p) if n.startswith('unrooted:'))}"
+        for p in files
+        if any(n.startswith("unrooted:") for n in imported_packages(p))
+    ]
     assert unrooted == []
 
 

@@ -147,13 +147,26 @@ def _make_faults(sample_dir: Path, root: Path) -> dict[str, tuple[str, str]]:
             msg.pose.pose.position.x += 5.0
         return [(recv, msg)]
 
-    for name, edit in [("nan.bag", nan_odom), ("order.bag", out_of_order), ("dup.bag", duplicate),
-                       ("dropout.bag", dropout), ("teleport.bag", teleport)]:
+    for name, edit in [
+        ("nan.bag", nan_odom),
+        ("order.bag", out_of_order),
+        ("dup.bag", duplicate),
+        ("dropout.bag", dropout),
+        ("teleport.bag", teleport),
+    ]:
         rewrite_ros1(src, root / name, edit)
-    with_stamp.update({
-        "truncated.bag": "unreadable", "cut_mid_chunk.bag": "unreadable", "no_image.bag": "missing_topic",
-        "nan.bag": "nan_pose", "order.bag": "stamp_order", "dup.bag": "stamp_order", "dropout.bag": "camera_gap",
-        "teleport.bag": "teleport"})
+    with_stamp.update(
+        {
+            "truncated.bag": "unreadable",
+            "cut_mid_chunk.bag": "unreadable",
+            "no_image.bag": "missing_topic",
+            "nan.bag": "nan_pose",
+            "order.bag": "stamp_order",
+            "dup.bag": "stamp_order",
+            "dropout.bag": "camera_gap",
+            "teleport.bag": "teleport",
+        }
+    )
     return with_stamp
 
 
@@ -185,13 +198,27 @@ def test_faults_are_quarantined_and_other_inputs_unchanged(clean_build, sample_d
     expected = _make_faults(sample_dir, broken)
     cal = sample_dir / "calibration" / "jackal-01.json"
     fault_refs = [SourceRef(broken / name, f"broken/{name}", "scand_jackal", "jackal-01", cal) for name in expected]
-    fault_refs.append(SourceRef(sample_dir / JACKAL, "broken/no_calibration.bag", "scand_jackal", "jackal-99",
-                                sample_dir / "calibration" / "jackal-99.json"))
+    fault_refs.append(
+        SourceRef(
+            sample_dir / JACKAL,
+            "broken/no_calibration.bag",
+            "scand_jackal",
+            "jackal-99",
+            sample_dir / "calibration" / "jackal-99.json",
+        )
+    )
     expected["no_calibration.bag"] = "missing_calibration"
     _wrong_schema_mcap(sample_dir, broken / "wrong_schema")
     seg_robot = sorted((sample_dir / "fleet").glob("*/*"))[0].parent.name
-    fault_refs.append(SourceRef(broken / "wrong_schema", "broken/wrong_schema", "fleet", seg_robot,
-                                sample_dir / "calibration" / f"{seg_robot}.json"))
+    fault_refs.append(
+        SourceRef(
+            broken / "wrong_schema",
+            "broken/wrong_schema",
+            "fleet",
+            seg_robot,
+            sample_dir / "calibration" / f"{seg_robot}.json",
+        )
+    )
     expected["wrong_schema"] = "wrong_schema"
 
     out = tmp_path / "out"
@@ -239,10 +266,18 @@ def test_episode_ids_do_not_depend_on_where_the_data_lives(sample_dir: Path, tmp
     moved = tmp_path / "elsewhere"
     shutil.copytree(sample_dir / "scand", moved / "scand")
     shutil.copytree(sample_dir / "calibration", moved / "calibration")
-    a = ingest_log(SourceRef(sample_dir / JACKAL, JACKAL, "scand_jackal", "jackal-01",
-                             sample_dir / "calibration" / "jackal-01.json"), DATASETS, EMBODIMENTS)
-    b = ingest_log(SourceRef(moved / JACKAL, JACKAL, "scand_jackal", "jackal-01",
-                             moved / "calibration" / "jackal-01.json"), DATASETS, EMBODIMENTS)
+    a = ingest_log(
+        SourceRef(
+            sample_dir / JACKAL, JACKAL, "scand_jackal", "jackal-01", sample_dir / "calibration" / "jackal-01.json"
+        ),
+        DATASETS,
+        EMBODIMENTS,
+    )
+    b = ingest_log(
+        SourceRef(moved / JACKAL, JACKAL, "scand_jackal", "jackal-01", moved / "calibration" / "jackal-01.json"),
+        DATASETS,
+        EMBODIMENTS,
+    )
     assert a.episodes.equals(b.episodes)
 
 
@@ -267,11 +302,14 @@ def test_a_bag_larger_than_the_memory_limit_is_streamed(sample_dir: Path, tmp_pa
             if k % 5 == 0:
                 msg = m.compressed_image(store, t, k, "camera", payload, "jpeg")
                 w.write(c_img, t, store.serialize_ros1(msg, m.COMPRESSED_IMAGE))
-    limit = 40 * 2 ** 20
+    limit = 40 * 2**20
     assert big.stat().st_size > 2.5 * limit
     tracemalloc.start()
-    result = ingest_log(SourceRef(big, "big.bag", "scand_jackal", "jackal-01",
-                                  sample_dir / "calibration" / "jackal-01.json"), DATASETS, EMBODIMENTS)
+    result = ingest_log(
+        SourceRef(big, "big.bag", "scand_jackal", "jackal-01", sample_dir / "calibration" / "jackal-01.json"),
+        DATASETS,
+        EMBODIMENTS,
+    )
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert result.summary["episodes"] == 1 and result.summary["ticks"] > 200
@@ -289,13 +327,47 @@ def test_cli_ingest_prints_summary_and_strict_fails_on_quarantine(sample_dir: Pa
     truncate(sample_dir / JACKAL, broken / "scand/jackal_000.bag", 0.5)
     shutil.copytree(sample_dir / "calibration", broken / "calibration")
     spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "s", "sources": [
-        {"dataset": "scand_spot", "root": str(sample_dir), "glob": "scand/spot_*.bag", "robot_instance": "spot-01",
-         "calibration": "calibration/{robot_instance}.json"},
-        {"dataset": "scand_jackal", "root": str(broken), "glob": "scand/*.bag", "robot_instance": "jackal-01",
-         "calibration": "calibration/{robot_instance}.json"}]}))
-    run = lambda *extra: subprocess.run([sys.executable, "-m", "fleetdata.cli", "ingest", str(spec), "--out",  # noqa: E731
-                                         str(tmp_path / "out"), "--quiet", *extra], capture_output=True, text=True)
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "name": "s",
+                "sources": [
+                    {
+                        "dataset": "scand_spot",
+                        "root": str(sample_dir),
+                        "glob": "scand/spot_*.bag",
+                        "robot_instance": "spot-01",
+                        "calibration": "calibration/{robot_instance}.json",
+                    },
+                    {
+                        "dataset": "scand_jackal",
+                        "root": str(broken),
+                        "glob": "scand/*.bag",
+                        "robot_instance": "jackal-01",
+                        "calibration": "calibration/{robot_instance}.json",
+                    },
+                ],
+            }
+        )
+    )
+
+    def run(*extra):
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "fleetdata.cli",
+                "ingest",
+                str(spec),
+                "--out",
+                str(tmp_path / "out"),
+                "--quiet",
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+        )
+
     relaxed = run()
     assert relaxed.returncode == 0, relaxed.stderr
     assert "scand_spot" in relaxed.stdout and "1 quarantine row(s)" in relaxed.stdout

@@ -74,8 +74,9 @@ def true_distinct_frames(camera: dict, t_ns: np.ndarray, stride: int) -> list[in
     return out
 
 
-def assert_close_to_truth(got: np.ndarray, want: np.ndarray, xy_m: float = XY_TOL_M, yaw_deg: float = YAW_TOL_DEG
-                          ) -> None:
+def assert_close_to_truth(
+    got: np.ndarray, want: np.ndarray, xy_m: float = XY_TOL_M, yaw_deg: float = YAW_TOL_DEG
+) -> None:
     assert np.abs(got[..., :2] - want[..., :2]).max() < xy_m
     assert np.degrees(np.abs(got[..., 2] - want[..., 2])).max() < yaw_deg
 
@@ -92,9 +93,15 @@ def labelled(sample_dir: Path, sample_manifest, tmp_path_factory) -> list[dict]:
     for row in pq.read_table(out / "episodes.parquet").to_pylist():
         timeline = pq.read_table(out / "timeline" / f"{row['episode_id']}.parquet")
         name = names[row["source"]]
-        eps.append({"row": row, "timeline": timeline, "result": label_episode(row, timeline),
-                    "truth": load_true_poses(sample_dir / "truth" / f"{name}.poses.parquet"),
-                    "meta": json.loads((sample_dir / "truth" / f"{name}.json").read_text())})
+        eps.append(
+            {
+                "row": row,
+                "timeline": timeline,
+                "result": label_episode(row, timeline),
+                "truth": load_true_poses(sample_dir / "truth" / f"{name}.poses.parquet"),
+                "meta": json.loads((sample_dir / "truth" / f"{name}.json").read_text()),
+            }
+        )
     return eps
 
 
@@ -123,13 +130,25 @@ def _drive(segments: list[tuple[float, float, float]], yaw0_rad: float = 0.0) ->
     return integrate(Commands(T0, dt_ns, v, w), yaw0_rad=yaw0_rad)
 
 
-ROW = {"episode_id": "synthetic0000000", "dataset": "scand_jackal", "dataset_id": 1, "embodiment_id": 1,
-       "robot_instance": "jackal-01", "split": "train"}
+ROW = {
+    "episode_id": "synthetic0000000",
+    "dataset": "scand_jackal",
+    "dataset_id": 1,
+    "embodiment_id": 1,
+    "robot_instance": "jackal-01",
+    "split": "train",
+}
 
 
-def _timeline(truth: TruePoses, *, valid: np.ndarray | None = None, mode: np.ndarray | None = None,
-              latlon: tuple[np.ndarray, np.ndarray] | None = None, wrap_yaw: bool = False,
-              odom_transform: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> pa.Table:
+def _timeline(
+    truth: TruePoses,
+    *,
+    valid: np.ndarray | None = None,
+    mode: np.ndarray | None = None,
+    latlon: tuple[np.ndarray, np.ndarray] | None = None,
+    wrap_yaw: bool = False,
+    odom_transform: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> pa.Table:
     """A TIMELINE table sampled from truth at 20 Hz; ``odom_transform`` = (theta, x, y) moves the
     odometry frame rigidly (the labels must not change)."""
     t = T0 + TICK_NS * np.arange((truth.t_end_ns - T0) // TICK_NS + 1, dtype=np.int64)
@@ -140,13 +159,27 @@ def _timeline(truth: TruePoses, *, valid: np.ndarray | None = None, mode: np.nda
     if wrap_yaw:
         yaw = np.angle(np.exp(1j * yaw))
     lat, lon = latlon if latlon is not None else (np.full(n, np.nan), np.full(n, np.nan))
-    return conform(pa.table({
-        "episode_id": [ROW["episode_id"]] * n, "tick": np.arange(n, dtype=np.int32), "t_ns": t,
-        "x_m": x, "y_m": y, "yaw_rad": yaw, "v_mps": np.zeros(n, np.float32), "w_radps": np.zeros(n, np.float32),
-        "lat_deg": pa.array(lat, mask=np.isnan(lat)), "lon_deg": pa.array(lon, mask=np.isnan(lon)),
-        "control_mode": np.full(n, -1, np.int8) if mode is None else mode.astype(np.int8),
-        "frame_index": np.arange(n, dtype=np.int32), "frame_offset_ns": np.zeros(n, np.int64),
-        "valid": np.ones(n, bool) if valid is None else valid}), "timeline")
+    return conform(
+        pa.table(
+            {
+                "episode_id": [ROW["episode_id"]] * n,
+                "tick": np.arange(n, dtype=np.int32),
+                "t_ns": t,
+                "x_m": x,
+                "y_m": y,
+                "yaw_rad": yaw,
+                "v_mps": np.zeros(n, np.float32),
+                "w_radps": np.zeros(n, np.float32),
+                "lat_deg": pa.array(lat, mask=np.isnan(lat)),
+                "lon_deg": pa.array(lon, mask=np.isnan(lon)),
+                "control_mode": np.full(n, -1, np.int8) if mode is None else mode.astype(np.int8),
+                "frame_index": np.arange(n, dtype=np.int32),
+                "frame_offset_ns": np.zeros(n, np.int64),
+                "valid": np.ones(n, bool) if valid is None else valid,
+            }
+        ),
+        "timeline",
+    )
 
 
 def test_continuous_heading_from_wrapped_input_and_frame_invariance():
@@ -171,8 +204,9 @@ def test_a_strided_context_spans_stride_ticks_per_frame_on_real_logs(labelled):
         one, tl = ep["result"].samples, ep["timeline"]
         s = label_episode(ep["row"], tl, context_stride=stride).samples
         valid = tl.column("valid").to_numpy()
-        assert s.column("tick").to_pylist() == [t for t in range(10 * stride, tl.num_rows - 80)
-                                               if valid[t - 10 * stride:t + 1].all()]
+        assert s.column("tick").to_pylist() == [
+            t for t in range(10 * stride, tl.num_rows - 80) if valid[t - 10 * stride : t + 1].all()
+        ]
         assert set(s.column("context_stride").to_pylist()) == {stride}
         t_ns = s.column("t_ns").to_numpy()
         assert_close_to_truth(_vectors(s, "vo", 3), expected_vo(ep["truth"], t_ns, stride))
@@ -180,8 +214,9 @@ def test_a_strided_context_spans_stride_ticks_per_frame_on_real_logs(labelled):
         same = np.isin(one.column("tick").to_numpy(), s.column("tick").to_numpy())
         for name in ("traj_m", "goal_xy_m", "goal_source", "stationary", "near_intervention"):
             assert one.column(name).filter(same).equals(s.column(name)), name
-        assert s.column("context_distinct_frames").to_pylist() == true_distinct_frames(ep["meta"]["camera"], t_ns,
-                                                                                        stride)
+        assert s.column("context_distinct_frames").to_pylist() == true_distinct_frames(
+            ep["meta"]["camera"], t_ns, stride
+        )
         if ep["row"]["dataset"] == "scand_jackal":  # 15 Hz: 150 ms apart, no two ticks share an image
             assert set(s.column("context_distinct_frames").to_pylist()) == {11}
 
@@ -218,7 +253,7 @@ def test_a_sample_needs_eleven_valid_context_ticks_and_the_whole_horizon():
     valid[[50, 51, 200]] = False
     s = label_episode(ROW, _timeline(truth, valid=valid)).samples
     n = 241
-    want = [t for t in range(10, n - 80) if valid[t - 10:t + 1].all()]
+    want = [t for t in range(10, n - 80) if valid[t - 10 : t + 1].all()]
     assert s.column("tick").to_pylist() == want
     assert 61 not in want and 62 in want and 49 in want and 160 in want  # horizon may hold invalid ticks
 

@@ -27,16 +27,36 @@ def test_templates_format_and_glob():
 
 def test_every_artefact_of_a_build_lies_at_a_layout_path(sample_dir: Path, tmp_path: Path):
     spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "t", "params": DEMO_SPEC["params"],
-                                    "sources": [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "name": "t",
+                "params": DEMO_SPEC["params"],
+                "sources": [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]],
+            }
+        )
+    )
     run_build(spec, tmp_path / "b", workers=1, progress=False)
-    files = [layout.EPISODES, layout.QUARANTINE, layout.TIMELINE, layout.INGEST_EPISODES, layout.INGEST_QUARANTINE,
-             layout.FRAMES, layout.VIDEO_QUARANTINE, layout.LABELS, layout.LABEL_STATS, layout.LABELS_QUARANTINE,
-             layout.NORMALIZATION, layout.SAMPLES, layout.SHARDS_QUARANTINE]
+    files = [
+        layout.EPISODES,
+        layout.QUARANTINE,
+        layout.TIMELINE,
+        layout.INGEST_EPISODES,
+        layout.INGEST_QUARANTINE,
+        layout.FRAMES,
+        layout.VIDEO_QUARANTINE,
+        layout.LABELS,
+        layout.LABEL_STATS,
+        layout.LABELS_QUARANTINE,
+        layout.NORMALIZATION,
+        layout.SAMPLES,
+        layout.SHARDS_QUARANTINE,
+    ]
     folders = [layout.ANCHORS_DIR, layout.SHARDS, layout.PREFERENCES_DIR, layout.REPORT_DIR]
     patterns = [layout.pattern(t) for t in files] + [layout.pattern(f) + "/*" for f in folders]
     manifest = json.loads((tmp_path / "b" / layout.MANIFEST).read_text())
     stray = [a["path"] for a in manifest["artefacts"] if not any(fnmatchcase(a["path"], p) for p in patterns)]
     assert not stray
     assert {layout.EPISODES, layout.QUARANTINE, layout.NORMALIZATION, layout.ANCHOR_ASSIGNMENT} <= {
-        a["path"] for a in manifest["artefacts"]}
+        a["path"] for a in manifest["artefacts"]
+    }

@@ -17,11 +17,11 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
 from fleetdata.loaders.index import ChunkIndex, ShardRef
 from fleetdata.loaders.plan import epoch_plan
 from fleetdata.pipeline.shards.stage import write_shards
-from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 
 FORMATS = ("wds", "parquet")
 # (dataset_id, embodiment_id) per episode: datasets 0, 1, 2; embodiments 0, 1.
@@ -41,8 +41,10 @@ def one_torch_thread():
 def build(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("loader_build")
     # Targets t = 10 .. n_ticks - 82 per episode; episode 2 loses frame 15, so its targets 15..25 go.
-    episodes = [SyntheticEpisode(episode_id(11, i), 105 + 5 * i, d, e, missing_ticks=(15,) if i == 2 else ())
-                for i, (d, e) in enumerate(GROUPS)]
+    episodes = [
+        SyntheticEpisode(episode_id(11, i), 105 + 5 * i, d, e, missing_ticks=(15,) if i == 2 else ())
+        for i, (d, e) in enumerate(GROUPS)
+    ]
     write_synthetic(root, episodes, seed=11)
     report = write_shards(root / "frames", root / "samples", root, "train", chunk_targets=8, shard_bytes=600_000)
     assert len(report.shards) >= 8 and report.n_excluded == 11
@@ -73,9 +75,11 @@ def strided_build(tmp_path_factory) -> Path:
     """Episodes at context strides 3, 2 and 1 in one split; the stride-3 one loses frame 70, so its
     targets 70..100 go (the chunks hold every tick from 30 before a target)."""
     root = tmp_path_factory.mktemp("strided_build")
-    episodes = [SyntheticEpisode(episode_id(12, 0), 200, 0, 0, missing_ticks=(70,), context_stride=3),
-                SyntheticEpisode(episode_id(12, 1), 130, 1, 1, context_stride=2),
-                SyntheticEpisode(episode_id(12, 2), 110, 2, 1)]
+    episodes = [
+        SyntheticEpisode(episode_id(12, 0), 200, 0, 0, missing_ticks=(70,), context_stride=3),
+        SyntheticEpisode(episode_id(12, 1), 130, 1, 1, context_stride=2),
+        SyntheticEpisode(episode_id(12, 2), 110, 2, 1),
+    ]
     write_synthetic(root, episodes, seed=12)
     report = write_shards(root / "frames", root / "samples", root, "train", chunk_targets=8, shard_bytes=600_000)
     assert len(report.shards) >= 4 and report.n_excluded == 100 - 70 + 1
@@ -114,8 +118,12 @@ def test_epochs_reshuffle_and_an_unshuffled_stream_is_in_index_order(build, trut
 @pytest.mark.parametrize("transport,stop_after", [("chunks", 3), ("batches", 5), ("samples", 8)])
 def test_resumed_loader_continues_exactly_as_the_uninterrupted_one(build, transport, stop_after):
     def loader():
-        return ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=9, buffer_chunks=3)), batch_size=6,
-                               num_workers=2, transport=transport)
+        return ResumableLoader(
+            ShardStream(str(build), config=StreamConfig(seed=9, buffer_chunks=3)),
+            batch_size=6,
+            num_workers=2,
+            transport=transport,
+        )
 
     full = loader()
     uninterrupted = _keys(full) + _keys(full)  # two epochs
@@ -154,21 +162,37 @@ def test_resume_state_must_fit(build):
     with pytest.raises(ValueError, match="plan"):
         ShardStream(str(build), rank=0, world_size=2, config=StreamConfig(seed=1)).load_state_dict(state)
     with pytest.raises(ValueError, match="same num_workers"):
-        ResumableLoader(ShardStream(str(build), rank=0, world_size=2), batch_size=4, num_workers=2).load_state_dict(state)
+        ResumableLoader(ShardStream(str(build), rank=0, world_size=2), batch_size=4, num_workers=2).load_state_dict(
+            state
+        )
 
 
 def _fake_index(n_targets: list[int], shards: int, groups: list[int]) -> ChunkIndex:
     n = len(n_targets)
     z = np.zeros(n, np.int64)
     shard = np.arange(n) % shards
-    return ChunkIndex(tuple(ShardRef(f"s{i}", "wds", "0", 0) for i in range(shards)), shard.astype(np.int32),
-                      z.astype(np.int32), np.asarray(n_targets, np.int32), np.asarray(groups, np.int16),
-                      np.asarray(groups, np.int16), z, z, z)
+    return ChunkIndex(
+        tuple(ShardRef(f"s{i}", "wds", "0", 0) for i in range(shards)),
+        shard.astype(np.int32),
+        z.astype(np.int32),
+        np.asarray(n_targets, np.int32),
+        np.asarray(groups, np.int16),
+        np.asarray(groups, np.int16),
+        z,
+        z,
+        z,
+    )
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.integers(1, 12), min_size=1, max_size=40), st.integers(1, 4), st.integers(1, 3),
-       st.integers(1, 5), st.booleans(), st.integers(0, 1000))
+@given(
+    st.lists(st.integers(1, 12), min_size=1, max_size=40),
+    st.integers(1, 4),
+    st.integers(1, 3),
+    st.integers(1, 5),
+    st.booleans(),
+    st.integers(0, 1000),
+)
 def test_plans_partition_each_epoch_and_hold_at_most_the_pool(n_targets, shards, world, workers, drop, seed):
     index = _fake_index(n_targets, shards, [0] * len(n_targets))
     cfg = StreamConfig(seed=seed, buffer_chunks=3, drop_remainder=drop)
@@ -228,10 +252,13 @@ def _check_sample(sample: dict, truth: dict) -> None:
     for flag in ("stationary", "reversing", "near_intervention", "clipped"):
         assert bool(sample[flag]) == row[flag]
     assert (int(sample["dataset_id"]), int(sample["embodiment_id"])) == (row["dataset_id"], row["embodiment_id"])
-    assert (int(sample["context_stride"]), int(sample["context_distinct_frames"])) == \
-        (row["context_stride"], row["context_distinct_frames"])
-    obs = np.stack([cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR_RGB).transpose(2, 0, 1)
-                    for j in row["jpegs"]])
+    assert (int(sample["context_stride"]), int(sample["context_distinct_frames"])) == (
+        row["context_stride"],
+        row["context_distinct_frames"],
+    )
+    obs = np.stack(
+        [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR_RGB).transpose(2, 0, 1) for j in row["jpegs"]]
+    )
     assert sample["obs"].dtype == torch.uint8 and np.array_equal(sample["obs"].cpu().numpy(), obs)
     assert sample["obs_mask"].all() and sample["traj_mask"].all()
 
@@ -249,8 +276,9 @@ def test_tensors_match_the_source_bit_for_bit(build, truth, fmt):
 @pytest.mark.parametrize("transport", ["chunks", "batches"])
 def test_every_transport_gives_the_collated_batches(build, truth, transport):
     def loader(transport):
-        return ResumableLoader(ShardStream(str(build), config=StreamConfig(seed=1)), batch_size=5,
-                               num_workers=2, transport=transport)
+        return ResumableLoader(
+            ShardStream(str(build), config=StreamConfig(seed=1)), batch_size=5, num_workers=2, transport=transport
+        )
 
     # The loop holds every batch: recycled buffers must never be written while a batch uses them.
     ours, collated = list(loader(transport)), list(loader("samples"))
@@ -284,8 +312,12 @@ def test_strided_windows_are_the_strided_frames_in_every_transport_and_format(st
             _check_sample(s, truth)
 
     def loader(transport):
-        return ResumableLoader(ShardStream(str(strided_build), config=StreamConfig(seed=2)), batch_size=5,
-                               num_workers=2, transport=transport)
+        return ResumableLoader(
+            ShardStream(str(strided_build), config=StreamConfig(seed=2)),
+            batch_size=5,
+            num_workers=2,
+            transport=transport,
+        )
 
     reference = list(loader("samples"))
     for transport in ("chunks", "batches"):
@@ -302,8 +334,9 @@ def test_map_style_dataset_over_parquet(build, truth):
     picks = [0, 1, len(ds) // 2, len(ds) - 1]
     for i in picks:
         _check_sample(ds[i], truth)
-    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, num_workers=2,
-                                         generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=16, shuffle=True, num_workers=2, generator=torch.Generator().manual_seed(0)
+    )
     assert sorted(_keys(loader)) == sorted(truth)
     with pytest.raises(IndexError):
         ds[len(ds)]
@@ -351,7 +384,9 @@ def test_a_broken_shard_can_be_skipped_and_counted(build, tmp_path, truth, fmt):
 
 
 def test_train_tiny_reports_the_data_wait_share(build, capsys):
-    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples/train_tiny.py"), run_name="train_tiny")["main"]
+    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples/train_tiny.py"), run_name="train_tiny")[
+        "main"
+    ]
     assert main(["--build", str(build), "--steps", "3", "--batch-size", "2", "--workers", "0", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["steps"] == 3 and 0.0 <= report["data_wait_share"] <= 1.0 and np.isfinite(report["final_loss"])
@@ -364,8 +399,10 @@ def test_loader_bench_reports_every_ratio(build):
     result = run_bench(build_dir=build, cfg=cfg)
     for key in ("ours_sps", "gnm_sps", "lerobot_sps", "ours_vs_gnm", "ours_vs_lerobot"):
         assert result[key] > 0, key
-    assert result["data"]["samples"] == pa.concat_tables(
-        pq.read_table(p) for p in (build / "samples").glob("*.parquet")).num_rows - 11
+    assert (
+        result["data"]["samples"]
+        == pa.concat_tables(pq.read_table(p) for p in (build / "samples").glob("*.parquet")).num_rows - 11
+    )
 
 
 def test_host_buffers_are_reused_only_when_no_tensor_uses_them():
@@ -391,10 +428,18 @@ def test_a_batch_buffer_returns_to_its_worker_only_once_the_loop_holds_none_of_i
     free = torch.zeros((1, 2), dtype=torch.int8)
     buffers, receiver = BatchBuffers(free, 0, shared=False), BatchReceiver("cpu", free)
     int64 = np.dtype(np.int64).str
-    sent = {"worker": 0, "layout": (("context_stride", int64, (), 0), ("pos", int64, (), 1), ("visit", int64, (), 2),
-                                    ("rel", int64, (), 3)),
-            "fields": {int64: np.ones((3, 4), np.int64)}, "episode_id": ["e"] * 3,
-            "loader_worker": 0}
+    sent = {
+        "worker": 0,
+        "layout": (
+            ("context_stride", int64, (), 0),
+            ("pos", int64, (), 1),
+            ("visit", int64, (), 2),
+            ("rel", int64, (), 3),
+        ),
+        "fields": {int64: np.ones((3, 4), np.int64)},
+        "episode_id": ["e"] * 3,
+        "loader_worker": 0,
+    }
     k, obs = buffers.take(3)
     obs[:] = 7
     batch = receiver({**sent, "obs": obs, "buffer": k})

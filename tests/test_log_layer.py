@@ -61,11 +61,16 @@ def _tf(store, odom, _):
     def transform(parent: str, child: str, x: float):
         return t["geometry_msgs/msg/TransformStamped"](
             header=header(store, odom.header.stamp.sec * 1_000_000_000 + odom.header.stamp.nanosec, parent),
-            child_frame_id=child, transform=t["geometry_msgs/msg/Transform"](
-                translation=t["geometry_msgs/msg/Vector3"](x=x, y=p.y, z=0.0), rotation=q))
+            child_frame_id=child,
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=t["geometry_msgs/msg/Vector3"](x=x, y=p.y, z=0.0), rotation=q
+            ),
+        )
+
     # Another pair in the same message must not be taken for the odometry.
-    return t["tf2_msgs/msg/TFMessage"](transforms=[transform("map", "odom", 100.0),
-                                                   transform("odom", "base_link", p.x)])
+    return t["tf2_msgs/msg/TFMessage"](
+        transforms=[transform("map", "odom", 100.0), transform("odom", "base_link", p.x)]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +83,12 @@ def test_odometry_variants_give_the_same_poses(sample_dir: Path, tmp_path: Path,
     msgtype, convert, topic, ds = {
         "pose_stamped": ("geometry_msgs/msg/PoseStamped", _pose_stamped, ODOM, DS),
         "pose_with_covariance": ("geometry_msgs/msg/PoseWithCovarianceStamped", _pose_cov, ODOM, DS),
-        "tf": ("tf2_msgs/msg/TFMessage", _tf, "/tf", dataclasses.replace(
-            DS, topics=DS.topics | {"odom": ("/tf",)}, tf_frames=("odom", "base_link"))),
+        "tf": (
+            "tf2_msgs/msg/TFMessage",
+            _tf,
+            "/tf",
+            dataclasses.replace(DS, topics=DS.topics | {"odom": ("/tf",)}, tf_frames=("odom", "base_link")),
+        ),
     }[variant]
     bag = tmp_path / f"{variant}.bag"
     _rewrite_odom(sample_dir / JACKAL, bag, msgtype, convert, topic)
@@ -132,8 +141,12 @@ def test_unusable_logs_are_log_errors_naming_the_file(tmp_path: Path):
 
 
 def test_no_stage_opens_a_log_but_the_log_layer():
-    out = subprocess.run(["git", "grep", "-n", r"AnyReader\|make_reader", "--", "pipeline", "dags", "loaders"],
-                         capture_output=True, text=True, check=False).stdout.splitlines()
+    out = subprocess.run(
+        ["git", "grep", "-n", r"AnyReader\|make_reader", "--", "pipeline", "dags", "loaders"],
+        capture_output=True,
+        text=True,
+        check=False,
+    ).stdout.splitlines()
     assert out and all(line.startswith("pipeline/logs/") for line in out), out
 
 
@@ -164,13 +177,15 @@ def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path:
         odom = 0
         for c, t, raw in reader.messages():
             odom += c.topic == "/odom"
-            writer.write(conns[c.id], 2 ** 64 - 5 if c.topic == "/odom" and odom == 500 else t, raw)
+            writer.write(conns[c.id], 2**64 - 5 if c.topic == "/odom" and odom == 500 else t, raw)
     fleet = packaged_registry().datasets["fleet"]
     clean = read_raw_log(seg, fleet, seg.name, seg.parent.name, "")
     raw = read_raw_log(dst, fleet, dst.name, seg.parent.name, "")
     assert len(raw.odom.stamp_ns) == len(clean.odom.stamp_ns) - 1
     (problem,) = raw.problems
-    assert problem.reason == "undecodable_message" and "outside the int64" in problem.detail and dst.name in problem.detail
+    assert (
+        problem.reason == "undecodable_message" and "outside the int64" in problem.detail and dst.name in problem.detail
+    )
 
 
 def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):
@@ -185,7 +200,10 @@ def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):
     bag = tmp_path / "nan.bag"
     rewrite_ros1(sample_dir / JACKAL, bag, nan)
     registry = packaged_registry()
-    result = ingest_log(SourceRef(bag, "nan.bag", "scand_jackal", "jackal-01", sample_dir / "calibration/jackal-01.json"),
-                        registry.datasets, registry.embodiments)
+    result = ingest_log(
+        SourceRef(bag, "nan.bag", "scand_jackal", "jackal-01", sample_dir / "calibration/jackal-01.json"),
+        registry.datasets,
+        registry.embodiments,
+    )
     assert result.episodes.num_rows == 0
     assert [r["reason"] for r in result.quarantine.to_pylist()] == ["nan_pose"]

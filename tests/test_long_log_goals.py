@@ -33,8 +33,12 @@ def long_log(tmp_path_factory) -> dict:
     ingested = ingest_log(ref, load_datasets(), load_embodiments())
     (row,) = ingested.episodes.to_pylist()
     (log,) = json.loads((out / "manifest.json").read_text())["logs"]
-    return {"ref": ref, "row": row, "timeline": ingested.timelines[row["episode_id"]],
-            "truth": load_true_poses(out / log["truth"]["poses"])}
+    return {
+        "ref": ref,
+        "row": row,
+        "timeline": ingested.timelines[row["episode_id"]],
+        "truth": load_true_poses(out / log["truth"]["poses"]),
+    }
 
 
 def _true_goals(long_log: dict, samples, horizon_ticks: int) -> np.ndarray:
@@ -79,8 +83,9 @@ def test_the_labels_task_writes_gps_unusable_as_a_quarantine_row(long_log, tmp_p
     upstream = [TaskResult("k", "ingest", "ingest", True, False, [], ingested.payload)]
     out = labels_task(tmp_path, ref, registry, upstream=upstream, labels={"gps_window_s": 1e6})
     rows = pq.read_table(tmp_path / out.payload["quarantine"]).to_pylist()
-    assert [(r["stage"], r["reason"], r["episode_id"]) for r in rows] == \
-        [("labels", "gps_unusable", long_log["row"]["episode_id"])]
+    assert [(r["stage"], r["reason"], r["episode_id"]) for r in rows] == [
+        ("labels", "gps_unusable", long_log["row"]["episode_id"])
+    ]
     assert rows[0]["source"] == ref.source
     local = labels_task(tmp_path, ref, registry, upstream=upstream)  # the default local windows
     assert pq.read_table(tmp_path / local.payload["quarantine"]).num_rows == 0

@@ -47,14 +47,24 @@ FOXGLOVE_PROTO = {
     "Quaternion": (("x", 1, F.TYPE_DOUBLE), ("y", 2, F.TYPE_DOUBLE), ("z", 3, F.TYPE_DOUBLE), ("w", 4, F.TYPE_DOUBLE)),
     "Pose": (("position", 1, ".foxglove.Vector3"), ("orientation", 2, ".foxglove.Quaternion")),
     "PoseInFrame": (("timestamp", 1, TIMESTAMP), ("frame_id", 2, F.TYPE_STRING), ("pose", 3, ".foxglove.Pose")),
-    "CompressedVideo": (("timestamp", 1, TIMESTAMP), ("frame_id", 2, F.TYPE_STRING), ("data", 3, F.TYPE_BYTES),
-                        ("format", 4, F.TYPE_STRING)),
-    "LocationFix": (("timestamp", 6, TIMESTAMP), ("frame_id", 7, F.TYPE_STRING), ("latitude", 1, F.TYPE_DOUBLE),
-                    ("longitude", 2, F.TYPE_DOUBLE), ("altitude", 3, F.TYPE_DOUBLE)),
+    "CompressedVideo": (
+        ("timestamp", 1, TIMESTAMP),
+        ("frame_id", 2, F.TYPE_STRING),
+        ("data", 3, F.TYPE_BYTES),
+        ("format", 4, F.TYPE_STRING),
+    ),
+    "LocationFix": (
+        ("timestamp", 6, TIMESTAMP),
+        ("frame_id", 7, F.TYPE_STRING),
+        ("latitude", 1, F.TYPE_DOUBLE),
+        ("longitude", 2, F.TYPE_DOUBLE),
+        ("altitude", 3, F.TYPE_DOUBLE),
+    ),
 }
 
 
 # ---- ground truth ----
+
 
 def pose_truth(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(stamp ns, x m, y m, yaw rad) of ``n`` poses at POSE_HZ on the circle, starting at T0."""
@@ -87,7 +97,7 @@ def recv_of(stamp_ns: int, latency_ns: int) -> int:
 def frame_image(i: int) -> np.ndarray:
     """Video frame ``i``: a white square moving 2 px per frame right over a dark background (BGR)."""
     image = np.full((VIDEO_H, VIDEO_W, 3), 40, np.uint8)
-    image[40:40 + SQUARE, 2 * i:2 * i + SQUARE] = 255
+    image[40 : 40 + SQUARE, 2 * i : 2 * i + SQUARE] = 255
     return image
 
 
@@ -103,8 +113,11 @@ def h264_packets(n: int) -> list[bytes]:
     ctx = av.CodecContext.create("libx264", "w")
     ctx.width, ctx.height, ctx.pix_fmt = VIDEO_W, VIDEO_H, "yuv420p"
     ctx.time_base, ctx.framerate = Fraction(1, CAMERA_HZ), Fraction(CAMERA_HZ, 1)
-    ctx.options = {"preset": "ultrafast", "tune": "zerolatency",
-                   "x264-params": "keyint=16:min-keyint=16:scenecut=0:bframes=0:repeat-headers=1"}
+    ctx.options = {
+        "preset": "ultrafast",
+        "tune": "zerolatency",
+        "x264-params": "keyint=16:min-keyint=16:scenecut=0:bframes=0:repeat-headers=1",
+    }
     packets = []
     for i in range(n):
         frame = av.VideoFrame.from_ndarray(frame_image(i), format="bgr24").reformat(format="yuv420p")
@@ -116,8 +129,14 @@ def h264_packets(n: int) -> list[bytes]:
 
 
 def dataset(**topics: tuple[str, ...]) -> DatasetDef:
-    return DatasetDef(name="foxglove_test", id=1000, adapter="ros2_mcap", embodiment="test_robot", topics=topics,
-                      tf_frames=("odom", "base_link"))
+    return DatasetDef(
+        name="foxglove_test",
+        id=1000,
+        adapter="ros2_mcap",
+        embodiment="test_robot",
+        topics=topics,
+        tf_frames=("odom", "base_link"),
+    )
 
 
 def read(path: Path, ds: DatasetDef):
@@ -125,6 +144,7 @@ def read(path: Path, ds: DatasetDef):
 
 
 # ---- protobuf ----
+
 
 def _proto_file(name: str, fields) -> descriptor_pb2.FileDescriptorProto:
     """foxglove/<name>.proto holding message foxglove.<name> with ``fields`` (name, number, type)."""
@@ -150,8 +170,9 @@ def foxglove_classes() -> dict[str, type]:
     pool.Add(timestamp)
     for name, fields in FOXGLOVE_PROTO.items():
         pool.Add(_proto_file(name, fields))
-    return {name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"foxglove.{name}"))
-            for name in FOXGLOVE_PROTO}
+    return {
+        name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"foxglove.{name}")) for name in FOXGLOVE_PROTO
+    }
 
 
 def _pb_stamp(msg, stamp_ns: int) -> None:
@@ -185,6 +206,7 @@ def write_protobuf_log(path: Path, n_frames: int = 64) -> dict:
 
 # ---- JSON ----
 
+
 def _json_stamp(stamp_ns: int) -> dict:
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
@@ -198,8 +220,9 @@ def write_json_log(path: Path, messages: list[tuple[int, str, str, dict | bytes]
         channels: dict[str, int] = {}
         for log_time, topic, schema, body in sorted(messages, key=lambda m: m[0]):
             if topic not in channels:
-                schema_id = writer.register_schema(schema, "jsonschema",
-                                                   json.dumps({"title": schema, "type": "object"}).encode())
+                schema_id = writer.register_schema(
+                    schema, "jsonschema", json.dumps({"title": schema, "type": "object"}).encode()
+                )
                 channels[topic] = writer.register_channel(topic, "json", schema_id)
             data = body if isinstance(body, bytes) else json.dumps(body).encode()
             writer.add_message(channels[topic], log_time, data, log_time)
@@ -207,9 +230,13 @@ def write_json_log(path: Path, messages: list[tuple[int, str, str, dict | bytes]
 
 
 def _transform(stamp_ns: int, parent: str, child: str, x: float, y: float, yaw: float) -> dict:
-    return {"timestamp": _json_stamp(stamp_ns), "parent_frame_id": parent, "child_frame_id": child,
-            "translation": {"x": x, "y": y, "z": 0.0},
-            "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
+    return {
+        "timestamp": _json_stamp(stamp_ns),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": {"x": x, "y": y, "z": 0.0},
+        "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)},
+    }
 
 
 def json_stills_log(n_frames: int = 20, png_at: int = 3) -> tuple[list, dict]:
@@ -217,24 +244,52 @@ def json_stills_log(n_frames: int = 20, png_at: int = 3) -> tuple[list, dict]:
     odom -> base_link truth beside a map -> odom transform), LocationFix with a NaN and a null fix."""
     poses, fixes, cams = streams_truth(n_frames)
     stills = [cv2.imencode(".png" if i == png_at else ".jpg", still_image(i))[1].tobytes() for i in range(n_frames)]
-    out = [(recv_of(s, 30_000_000), "/camera/jpeg", "foxglove.CompressedImage",
-            {"timestamp": _json_stamp(s), "frame_id": "camera", "format": "jpeg",
-             "data": base64.b64encode(data).decode()}) for s, data in zip(cams, stills)]
-    out += [(recv_of(s, 2_000_000), "/tf", "foxglove.FrameTransforms",
-             {"transforms": [_transform(s, "map", "odom", 100.0, -50.0, 1.0),
-                             _transform(s, "odom", "base_link", x, y, yaw)]})
-            for s, x, y, yaw in zip(*poses)]
+    out = [
+        (
+            recv_of(s, 30_000_000),
+            "/camera/jpeg",
+            "foxglove.CompressedImage",
+            {
+                "timestamp": _json_stamp(s),
+                "frame_id": "camera",
+                "format": "jpeg",
+                "data": base64.b64encode(data).decode(),
+            },
+        )
+        for s, data in zip(cams, stills)
+    ]
+    out += [
+        (
+            recv_of(s, 2_000_000),
+            "/tf",
+            "foxglove.FrameTransforms",
+            {
+                "transforms": [
+                    _transform(s, "map", "odom", 100.0, -50.0, 1.0),
+                    _transform(s, "odom", "base_link", x, y, yaw),
+                ]
+            },
+        )
+        for s, x, y, yaw in zip(*poses)
+    ]
     lat = fixes[1].copy()
     lat[2] = np.nan
     lats: list = lat.tolist()
     lats[4] = None  # JSON has no NaN: writers that follow the spec put null
-    out += [(recv_of(s, 5_000_000), "/gps/fix", "foxglove.LocationFix",
-             {"timestamp": _json_stamp(s), "frame_id": "gps", "latitude": la, "longitude": lo, "altitude": 400.0})
-            for s, la, lo in zip(fixes[0], lats, fixes[2])]
+    out += [
+        (
+            recv_of(s, 5_000_000),
+            "/gps/fix",
+            "foxglove.LocationFix",
+            {"timestamp": _json_stamp(s), "frame_id": "gps", "latitude": la, "longitude": lo, "altitude": 400.0},
+        )
+        for s, la, lo in zip(fixes[0], lats, fixes[2])
+    ]
     return out, {"poses": poses, "fixes": fixes, "camera": cams, "stills": stills}
 
 
 # ---- tests ----
+
 
 @pytest.fixture(scope="module")
 def protobuf_log(tmp_path_factory) -> tuple[Path, dict]:
@@ -247,8 +302,11 @@ def test_protobuf_video_pose_gps(protobuf_log):
     ds = dataset(video=("/camera/h264",), odom=("/odom/pose",), gps=("/gps/fix",))
     with open_log(path, "fleet/phone.mcap", ds) as log:
         assert isinstance(log, McapLog)
-        assert log.topics == {"/camera/h264": "foxglove.CompressedVideo", "/odom/pose": "foxglove.PoseInFrame",
-                              "/gps/fix": "foxglove.LocationFix"}
+        assert log.topics == {
+            "/camera/h264": "foxglove.CompressedVideo",
+            "/odom/pose": "foxglove.PoseInFrame",
+            "/gps/fix": "foxglove.LocationFix",
+        }
     raw = read(path, ds)
     assert raw.problems == [] and raw.stamp_source == "header"
     np.testing.assert_array_equal(raw.frames.stamp_ns, truth["camera"])
@@ -276,7 +334,7 @@ def test_protobuf_video_decodes_every_frame(protobuf_log):
     assert all(isinstance(f, Decoded) and f.layout == "yuv420" and f.size == (VIDEO_W, VIDEO_H) for f in frames)
     np.testing.assert_array_equal([f.stamp_ns for f in frames], truth["camera"])
     for f in frames:  # frame i shows the square where frame_image(i) drew it
-        bright = np.flatnonzero(f.planes[0][40:40 + SQUARE].mean(axis=0) > 128)
+        bright = np.flatnonzero(f.planes[0][40 : 40 + SQUARE].mean(axis=0) > 128)
         assert abs(bright.mean() - (2 * f.index + (SQUARE - 1) / 2)) <= 1.0
 
 
@@ -316,11 +374,24 @@ def test_json_raw_images_decode_like_ros_images(tmp_path):
     step = 96 * 3 + 8  # rows padded, as some drivers do
     padded = [np.zeros((64, step), np.uint8) for _ in range(3)]
     for i, rows in enumerate(padded):
-        rows[:, :96 * 3] = still_image(i)[..., ::-1].reshape(64, -1)  # RGB
-    messages = [(recv_of(s, 1_000_000), "/camera/raw", "foxglove.RawImage",
-                 {"timestamp": _json_stamp(s), "frame_id": "camera", "width": 96, "height": 64, "encoding": "rgb8",
-                  "step": step, "data": base64.b64encode(rows.tobytes()).decode()})
-                for s, rows in zip(cams, padded)]
+        rows[:, : 96 * 3] = still_image(i)[..., ::-1].reshape(64, -1)  # RGB
+    messages = [
+        (
+            recv_of(s, 1_000_000),
+            "/camera/raw",
+            "foxglove.RawImage",
+            {
+                "timestamp": _json_stamp(s),
+                "frame_id": "camera",
+                "width": 96,
+                "height": 64,
+                "encoding": "rgb8",
+                "step": step,
+                "data": base64.b64encode(rows.tobytes()).decode(),
+            },
+        )
+        for s, rows in zip(cams, padded)
+    ]
     write_json_log(path, messages)
     with McapLog(path, "fleet/raw.mcap") as log:
         frames = list(iter_frames(log, "/camera/raw", np.arange(3)))
@@ -334,7 +405,7 @@ def test_truncated_file_keeps_what_came_before(tmp_path):
     messages, truth = json_stills_log(n_frames=40)
     write_json_log(full, messages, chunk_size=8 << 10)
     data = full.read_bytes()
-    cut.write_bytes(data[:int(len(data) * 0.6)])
+    cut.write_bytes(data[: int(len(data) * 0.6)])
     # Ground truth from the intact file's chunk index: the chunks that end before the cut survive.
     with full.open("rb") as fh:
         chunks = make_reader(fh).get_summary().chunk_indexes
@@ -386,6 +457,7 @@ def test_one_corrupt_json_message_costs_only_itself(tmp_path):
 
 # ---- ROS 2 channels: all of them -> rosbags; beside Foxglove ones -> this reader ----
 
+
 def _ros2_poses(writer: Writer, store, n: int) -> None:
     """Register a ROS 2 PoseStamped channel /pose_ros on ``writer`` and write ``n`` poses on it."""
     typename = "geometry_msgs/msg/PoseStamped"
@@ -398,7 +470,8 @@ def _ros2_poses(writer: Writer, store, n: int) -> None:
         header = t["std_msgs/msg/Header"](stamp=time, frame_id="odom")
         pose = t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
-            orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+            orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)),
+        )
         data = bytes(store.serialize_cdr(t[typename](header=header, pose=pose), typename))
         writer.add_message(channel, recv_of(stamp, 1_000), data, recv_of(stamp, 1_000))
 
@@ -410,8 +483,11 @@ def write_ros2_log(path: Path, with_foxglove_fix: bool) -> None:
         writer.start(profile="ros2")
         _ros2_poses(writer, store, 50)
         if with_foxglove_fix:
-            fix = writer.register_channel("/gps/fix", "json", writer.register_schema(
-                "foxglove.LocationFix", "jsonschema", b'{"title": "foxglove.LocationFix"}'))
+            fix = writer.register_channel(
+                "/gps/fix",
+                "json",
+                writer.register_schema("foxglove.LocationFix", "jsonschema", b'{"title": "foxglove.LocationFix"}'),
+            )
             for s, lat, lon in zip(*gps_truth(5)):
                 body = {"timestamp": _json_stamp(s), "frame_id": "gps", "latitude": lat, "longitude": lon}
                 writer.add_message(fix, int(s), json.dumps(body).encode(), int(s))

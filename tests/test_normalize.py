@@ -21,10 +21,22 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
 from fleetdata.pipeline.labels import label_episode
 from fleetdata.pipeline.normalize import (
-    N_CHANNELS, NormalizeConfig, ScaleError, compute_scales, merge_partials, merge_stats, normalization_report,
-    normalize_samples, partial_from_json, partial_to_json, read_normalization_json, scale_for, stats_partial,
+    N_CHANNELS,
+    NormalizeConfig,
+    ScaleError,
+    compute_scales,
+    merge_partials,
+    merge_stats,
+    normalization_report,
+    normalize_samples,
+    partial_from_json,
+    partial_to_json,
+    read_normalization_json,
+    scale_for,
+    stats_partial,
     traj_extent_m,
-    write_normalization_json, write_samples,
+    write_normalization_json,
+    write_samples,
 )
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.validate import validate_parquet
@@ -53,8 +65,10 @@ def ingested(sample_dir: Path, tmp_path_factory) -> dict[str, Path]:
 def _build(ingest: Path, out: Path, datasets=DATASETS, previous: dict | None = None, refreeze=()) -> dict:
     """The three steps; returns normalization.json's content plus each dataset's scale key."""
     episodes = pq.read_table(ingest / "episodes.parquet").to_pylist()
-    labels = {e["episode_id"]: label_episode(e, pq.read_table(ingest / "timeline" / f"{e['episode_id']}.parquet"))
-              for e in episodes}
+    labels = {
+        e["episode_id"]: label_episode(e, pq.read_table(ingest / "timeline" / f"{e['episode_id']}.parquet"))
+        for e in episodes
+    }
     partials = [partial_from_json(json.loads(json.dumps(partial_to_json(r.partial)))) for r in labels.values()]
     merged = merge_stats(partials)
     scales = compute_scales(merged, datasets, previous=previous, refreeze=refreeze)
@@ -74,8 +88,9 @@ def test_adding_sources_changes_no_existing_split_or_sample_row(ingested, tmp_pa
     first = _build(ingested["before"], tmp_path / "a")
     assert _build(ingested["before"], tmp_path / "a2") == first
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert all((tmp_path / "a" / f).read_bytes() == (tmp_path / "a2" / f).read_bytes() for f in files), \
+    assert all((tmp_path / "a" / f).read_bytes() == (tmp_path / "a2" / f).read_bytes() for f in files), (
         "same inputs, same bytes"
+    )
     previous = read_normalization_json(tmp_path / "a/stats/normalization.json")
     assert previous == {k: v for k, v in first.items() if k != "scale_keys"}
     again = _build(ingested["all"], tmp_path / "b", previous=previous)
@@ -104,8 +119,9 @@ def test_adding_sources_changes_no_existing_split_or_sample_row(ingested, tmp_pa
     assert third["datasets"]["fleet"]["scale"]["scale_m"] == fleet_b["data_scale_m"]
     assert third["scale_keys"]["fleet"] != again["scale_keys"]["fleet"]
     for ep_id, row in new.items():
-        same = (tmp_path / "b/samples" / f"{ep_id}.parquet").read_bytes() == \
-            (tmp_path / "c/samples" / f"{ep_id}.parquet").read_bytes()
+        same = (tmp_path / "b/samples" / f"{ep_id}.parquet").read_bytes() == (
+            tmp_path / "c/samples" / f"{ep_id}.parquet"
+        ).read_bytes()
         assert same == (row["dataset"] != "fleet")
 
 
@@ -159,8 +175,10 @@ def test_a_hand_set_scale_overrides_the_data_and_says_so(ingested, tmp_path: Pat
 
 
 def _partials(episodes: list[tuple[int, np.ndarray]]):
-    return [stats_partial(traj, f"ds{d}", d, [(f"ep{i:03d}", f"h{i}")], {"samples": len(traj)})
-            for i, (d, traj) in enumerate(episodes)]
+    return [
+        stats_partial(traj, f"ds{d}", d, [(f"ep{i:03d}", f"h{i}")], {"samples": len(traj)})
+        for i, (d, traj) in enumerate(episodes)
+    ]
 
 
 def _exact(p) -> dict:
@@ -169,8 +187,10 @@ def _exact(p) -> dict:
     return {k: d[k] for k in ("dataset", "dataset_id", "inputs", "counts", "n", "min", "max", "hist", "extent")}
 
 
-episode_st = st.tuples(st.integers(0, 1), st.integers(0, 12).flatmap(
-    lambda m: arrays(np.float32, (m, N_CHANNELS), elements=st.floats(-8, 8, width=32))))
+episode_st = st.tuples(
+    st.integers(0, 1),
+    st.integers(0, 12).flatmap(lambda m: arrays(np.float32, (m, N_CHANNELS), elements=st.floats(-8, 8, width=32))),
+)
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
@@ -179,8 +199,13 @@ def test_merging_in_any_order_or_grouping_equals_one_pass(episodes, rnd):
     partials = _partials(episodes)
     for d in {d for d, _ in episodes}:
         mine = [(i, t) for i, (dd, t) in enumerate(episodes) if dd == d]
-        one = stats_partial(np.concatenate([t for _, t in mine]), f"ds{d}", d,
-                            [(f"ep{i:03d}", f"h{i}") for i, _ in mine], {"samples": sum(len(t) for _, t in mine)})
+        one = stats_partial(
+            np.concatenate([t for _, t in mine]),
+            f"ds{d}",
+            d,
+            [(f"ep{i:03d}", f"h{i}") for i, _ in mine],
+            {"samples": sum(len(t) for _, t in mine)},
+        )
         group = [partials[i] for i, _ in mine]
         rnd.shuffle(group)
         cut = sorted(rnd.sample(range(1, len(group)), rnd.randint(0, len(group) - 1))) if len(group) > 1 else []

@@ -25,14 +25,29 @@ def wheel(tmp_path_factory) -> Path:
     """The wheel of the repository's files (tracked or new, not ignored), built from a copy so that
     setuptools' build/ folder neither lands in the repository nor carries stale modules."""
     src, out = tmp_path_factory.mktemp("src"), tmp_path_factory.mktemp("wheel")
-    listed = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, check=True,
-                            capture_output=True, text=True).stdout.splitlines()
+    listed = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, check=True, capture_output=True, text=True
+    ).stdout.splitlines()
     for rel in listed:
         if (REPO / rel).is_file():
             (src / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(REPO / rel, src / rel)
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-                    "--wheel-dir", str(out), str(src)], check=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--wheel-dir",
+            str(out),
+            str(src),
+        ],
+        check=True,
+        timeout=300,
+    )
     (path,) = out.glob("fleetdata-*.whl")
     return path
 
@@ -46,8 +61,11 @@ def test_the_wheel_holds_every_module_under_fleetdata_only(wheel: Path):
             rel = path.relative_to(REPO)
             installed = rel if folder == "fleetdata" else Path("fleetdata") / rel
             assert installed.as_posix() in names, f"{rel} is not in the wheel (pyproject's package list)"
-    assert {"fleetdata/schemas/datasets.yaml", "fleetdata/schemas/embodiments.yaml",
-            "fleetdata/dags/specs/demo.yaml"} <= names
+    assert {
+        "fleetdata/schemas/datasets.yaml",
+        "fleetdata/schemas/embodiments.yaml",
+        "fleetdata/dags/specs/demo.yaml",
+    } <= names
 
 
 def _runtime_site(tmp: Path) -> Path:
@@ -71,8 +89,11 @@ def _runtime_site(tmp: Path) -> Path:
 
 def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel: Path, tmp_path: Path):
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
-                    str(wheel)], check=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target), str(wheel)],
+        check=True,
+        timeout=300,
+    )
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     (site_packages,) = (venv / "lib").glob("python3*/site-packages")
@@ -90,12 +111,28 @@ def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel
     for name in ("pipeline", "schemas", "loaders", "dags", "anchors", "pytest"):
         assert run("-c", f"import {name}").returncode != 0, f"{name} is importable from a clean install"
     sample = tmp_path / "sample"
-    generate(SampleDataConfig(out=sample, seed=1, minutes=0.34, width=160, height=90,
-                              datasets=("scand_spot",)), progress=False)
+    generate(
+        SampleDataConfig(out=sample, seed=1, minutes=0.34, width=160, height=90, datasets=("scand_spot",)),
+        progress=False,
+    )
     spec = tmp_path / "spot.yaml"
-    spec.write_text(json.dumps({"name": "spot", "sources": [{
-        "dataset": "scand_spot", "root": str(sample), "glob": "scand/spot_*.bag", "robot_instance": "spot-01",
-        "calibration": "calibration/{robot_instance}.json"}], "params": {"anchors": {"k": 4}}}))
+    spec.write_text(
+        json.dumps(
+            {
+                "name": "spot",
+                "sources": [
+                    {
+                        "dataset": "scand_spot",
+                        "root": str(sample),
+                        "glob": "scand/spot_*.bag",
+                        "robot_instance": "spot-01",
+                        "calibration": "calibration/{robot_instance}.json",
+                    }
+                ],
+                "params": {"anchors": {"k": 4}},
+            }
+        )
+    )
     build = run("-m", "fleetdata", "build", str(spec), "--out", str(tmp_path / "out"), "--workers", "1", "--quiet")
     assert build.returncode == 0, build.stdout + build.stderr
     assert run("-m", "fleetdata", "validate", str(tmp_path / "out")).returncode == 0

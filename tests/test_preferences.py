@@ -22,16 +22,20 @@ import webdataset as wds
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.preferences import PreferencePairs
 from fleetdata.pipeline.ingest.stage import ingest_log
+from fleetdata.pipeline.preferences.interventions import intervention_stats
+from fleetdata.pipeline.preferences.read import read_log_streams
 from fleetdata.pipeline.preferences.stage import (
-    SKIP_REASONS, PreferenceConfig, extract_preferences, frames_reader, preferences_from_streams, read_interventions,
+    SKIP_REASONS,
+    PreferenceConfig,
+    extract_preferences,
+    frames_reader,
+    preferences_from_streams,
+    read_interventions,
     write_preferences,
 )
-from fleetdata.pipeline.preferences.interventions import intervention_stats
-from fleetdata.schemas.tables import INTERVENTIONS
-from fleetdata.pipeline.preferences.read import read_log_streams
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments
-from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH, INTERVENTIONS
 from fleetdata.schemas.trajectory import normalize_traj
 from fleetdata.schemas.validate import validate_parquet
 
@@ -50,9 +54,17 @@ def _tick_jpeg(tick: int) -> bytes:
 
 def _write_frames(frames_dir: Path, ep_id: str, ticks: np.ndarray) -> None:
     frames_dir.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table({"episode_id": [ep_id] * len(ticks), "tick": pa.array(ticks, pa.int32()),
-                             "jpeg": [_tick_jpeg(int(t)) for t in ticks]}), frames_dir / f"{ep_id}.parquet",
-                   row_group_size=64)
+    pq.write_table(
+        pa.table(
+            {
+                "episode_id": [ep_id] * len(ticks),
+                "tick": pa.array(ticks, pa.int32()),
+                "jpeg": [_tick_jpeg(int(t)) for t in ticks],
+            }
+        ),
+        frames_dir / f"{ep_id}.parquet",
+        row_group_size=64,
+    )
 
 
 @dataclasses.dataclass
@@ -78,18 +90,32 @@ def fleet(sample_dir: Path, tmp_path_factory) -> tuple[list[Log], Path]:
         name = Path(ref.source).name
         for ep_id, tl in res.timelines.items():
             _write_frames(frames_dir, ep_id, tl.column("tick").to_numpy())
-        logs.append(Log(ref, name, res.episodes.to_pylist(), res.timelines,
-                        json.loads((sample_dir / "truth" / f"{name}.json").read_text()),
-                        load_true_poses(sample_dir / "truth" / f"{name}.poses.parquet"),
-                        pq.read_table(sample_dir / "truth" / f"{name}.plans.parquet")))
+        logs.append(
+            Log(
+                ref,
+                name,
+                res.episodes.to_pylist(),
+                res.timelines,
+                json.loads((sample_dir / "truth" / f"{name}.json").read_text()),
+                load_true_poses(sample_dir / "truth" / f"{name}.poses.parquet"),
+                pq.read_table(sample_dir / "truth" / f"{name}.plans.parquet"),
+            )
+        )
     assert len(logs) == 2 and all(log.truth["interventions"] for log in logs)
     return logs, frames_dir
 
 
 def _extract(log: Log, frames_dir: Path | None, cfg: PreferenceConfig = PreferenceConfig(), **kw):
-    return extract_preferences(log.ref.path, FLEET, kw.get("episodes", log.episodes),
-                               kw.get("timelines", log.timelines), frames_dir, kw.get("anchors"),
-                               kw.get("scale_m"), cfg)
+    return extract_preferences(
+        log.ref.path,
+        FLEET,
+        kw.get("episodes", log.episodes),
+        kw.get("timelines", log.timelines),
+        frames_dir,
+        kw.get("anchors"),
+        kw.get("scale_m"),
+        cfg,
+    )
 
 
 def _truth_traj(log: Log, t_ns: int, x, y, yaw) -> np.ndarray:
@@ -145,14 +171,17 @@ def test_pairs_match_ground_truth_within_a_centimetre(fleet):
             assert stamp == stamps[stamps <= true_start].max()
             plan = log.plans.filter(pc.equal(log.plans.column("stamp_ns"), stamp))
             rel_s = (plan.column("t_ns").to_numpy() - t) * 1e-9
-            x, y, yaw = (np.interp((ts - t) * 1e-9, rel_s, plan.column(c).to_numpy())
-                         for c in ("x_m", "y_m", "yaw_rad"))
+            x, y, yaw = (
+                np.interp((ts - t) * 1e-9, rel_s, plan.column(c).to_numpy()) for c in ("x_m", "y_m", "yaw_rad")
+            )
             x_minus = _truth_traj(log, t, x, y, yaw)
             assert np.abs(np.array(row["x_minus_m"]).reshape(20, 3) - x_minus).max() < 0.01
             assert 0 <= row["plan_age_ns"] <= MAX_AGE_NS
             # Context: the frames of ticks t-10..t, in order.
-            ticks = [int(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)[64, 176, 2]) for j in
-                     row["context_frames"]]
+            ticks = [
+                int(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)[64, 176, 2])
+                for j in row["context_frames"]
+            ]
             assert np.allclose(ticks, [(k * 7) % 256 for k in range(row["tick"] - 10, row["tick"] + 1)], atol=3)
             assert row["robot_instance"] == log.ref.robot_instance and row["dataset_id"] == FLEET.id
             assert row["pair_id"] == f"{row['episode_id']}_{row['intervention_index']:03d}_{row['tick']:06d}"
@@ -164,8 +193,9 @@ def _expected_stale(log: Log, result, offsets) -> int:
     tl = log.timelines[iv["episode_id"]]
     t = tl.column("t_ns").to_numpy()
     start_tick = int(np.searchsorted(t, iv["start_ns"]))
-    return sum(1 for k in offsets if t[start_tick + k] < iv["end_ns"]
-               and t[start_tick + k] - iv["plan_stamp_ns"] > MAX_AGE_NS)
+    return sum(
+        1 for k in offsets if t[start_tick + k] < iv["end_ns"] and t[start_tick + k] - iv["plan_stamp_ns"] > MAX_AGE_NS
+    )
 
 
 def test_skipped_pairs_are_counted_by_reason(fleet, tmp_path: Path):
@@ -204,8 +234,9 @@ def test_skipped_pairs_are_counted_by_reason(fleet, tmp_path: Path):
     assert _extract(log, holes).skipped["context_missing"] == 1
     valid = log.timelines[ep_id].column("valid").to_numpy().copy()
     valid[start_tick - 5] = False
-    invalid = log.timelines[ep_id].set_column(log.timelines[ep_id].schema.get_field_index("valid"), "valid",
-                                              pa.array(valid))
+    invalid = log.timelines[ep_id].set_column(
+        log.timelines[ep_id].schema.get_field_index("valid"), "valid", pa.array(valid)
+    )
     assert _extract(log, None, timelines={ep_id: invalid}).skipped["context_missing"] == 1
 
     # No plan before the takeover; a plan that does not reach t+4 s.
@@ -213,10 +244,13 @@ def test_skipped_pairs_are_counted_by_reason(fleet, tmp_path: Path):
     no_plan = replace(streams, plan_stamp_ns=np.zeros(0, np.int64), plans={})
     got = preferences_from_streams(no_plan, log.ref.source, "fleet", log.episodes, log.timelines, None, None, None)
     assert got.skipped["no_plan"] == 1 and got.interventions.column("plan_stamp_ns").null_count == 1
-    short = {s: replace(p, t_ns=p.t_ns[:30], x_m=p.x_m[:30], y_m=p.y_m[:30], yaw_rad=p.yaw_rad[:30])
-             for s, p in streams.plans.items()}
-    got = preferences_from_streams(replace(streams, plans=short), log.ref.source, "fleet", log.episodes,
-                                   log.timelines, None, None, None)
+    short = {
+        s: replace(p, t_ns=p.t_ns[:30], x_m=p.x_m[:30], y_m=p.y_m[:30], yaw_rad=p.yaw_rad[:30])
+        for s, p in streams.plans.items()
+    }
+    got = preferences_from_streams(
+        replace(streams, plans=short), log.ref.source, "fleet", log.episodes, log.timelines, None, None, None
+    )
     assert got.skipped["plan_short"] == 1
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,15 +39,22 @@ def logs(tmp_path_factory) -> list[dict]:
         res = ingest_log(ref, DATASETS, EMBODIMENTS)
         assert res.episodes.num_rows == 1
         name = job.spec.name
-        got.append({"ref": ref, "episodes": res.episodes.to_pylist(), "timelines": res.timelines,
-                    "truth": json.loads((out / "truth" / f"{name}.json").read_text())["interventions"],
-                    "poses": load_true_poses(out / "truth" / f"{name}.poses.parquet")})
+        got.append(
+            {
+                "ref": ref,
+                "episodes": res.episodes.to_pylist(),
+                "timelines": res.timelines,
+                "truth": json.loads((out / "truth" / f"{name}.json").read_text())["interventions"],
+                "poses": load_true_poses(out / "truth" / f"{name}.poses.parquet"),
+            }
+        )
     return got
 
 
 def _extract(log: dict, cfg: PreferenceConfig):
-    return extract_preferences(log["ref"].path, DATASETS["fleet"], log["episodes"], log["timelines"], None,
-                               None, None, cfg)
+    return extract_preferences(
+        log["ref"].path, DATASETS["fleet"], log["episodes"], log["timelines"], None, None, None, cfg
+    )
 
 
 def _true_traj(poses, t_ns: int) -> np.ndarray:

@@ -37,18 +37,27 @@ def pairs_dir(tmp_path_factory) -> Path:
         x = np.zeros((n, 20, 3), np.float32)
         x[:, 0, 0] = ids
         x[:, 1:, 1] = 8.0  # beyond a 5 m scale: clipped when normalised
-        table = pa.table({
-            "pair_id": [f"ep{f}_000_{i:06d}" for i in ids], "episode_id": [f"ep{f}"] * n,
-            "tick": pa.array(ids, pa.int32()), "t_ns": pa.array(ids * 50_000_000, pa.int64()),
-            "intervention_index": pa.array(np.zeros(n), pa.int32()), "robot_instance": ["r"] * n,
-            "dataset_id": pa.array(np.zeros(n), pa.int16()), "embodiment_id": pa.array(np.zeros(n), pa.int16()),
-            "x_plus_m": pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), 60),
-            "x_plus_valid": pa.FixedSizeListArray.from_arrays(
-                pa.array((np.arange(20)[None] <= ids[:, None] % 20).reshape(-1)), 20),
-            "x_minus_m": pa.FixedSizeListArray.from_arrays(pa.array(-x.reshape(-1)), 60),
-            "h_plus": pa.array(ids % 7, pa.int16()), "h_minus": pa.array(ids % 5, pa.int16()),
-            "plan_age_ns": pa.array(np.zeros(n), pa.int64()),
-            "context_frames": pa.array([frames] * n, pa.list_(pa.binary()))})
+        table = pa.table(
+            {
+                "pair_id": [f"ep{f}_000_{i:06d}" for i in ids],
+                "episode_id": [f"ep{f}"] * n,
+                "tick": pa.array(ids, pa.int32()),
+                "t_ns": pa.array(ids * 50_000_000, pa.int64()),
+                "intervention_index": pa.array(np.zeros(n), pa.int32()),
+                "robot_instance": ["r"] * n,
+                "dataset_id": pa.array(np.zeros(n), pa.int16()),
+                "embodiment_id": pa.array(np.zeros(n), pa.int16()),
+                "x_plus_m": pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), 60),
+                "x_plus_valid": pa.FixedSizeListArray.from_arrays(
+                    pa.array((np.arange(20)[None] <= ids[:, None] % 20).reshape(-1)), 20
+                ),
+                "x_minus_m": pa.FixedSizeListArray.from_arrays(pa.array(-x.reshape(-1)), 60),
+                "h_plus": pa.array(ids % 7, pa.int16()),
+                "h_minus": pa.array(ids % 5, pa.int16()),
+                "plan_age_ns": pa.array(np.zeros(n), pa.int64()),
+                "context_frames": pa.array([frames] * n, pa.list_(pa.binary())),
+            }
+        )
         write_pairs_parquet(conform(table, "preference_pairs"), root / "pairs" / f"log{f}.parquet", 4)
         k += n
     return root
@@ -111,8 +120,10 @@ def test_drop_remainder_gives_every_rank_the_same_pairs_count(n: int):
         flat = np.concatenate(ranks)
         assert {len(r) for r in ranks} == {n // world} and len(set(flat.tolist())) == len(flat) == n - n % world
     # Other pairs sit out in another epoch (a new permutation); without the flag, none sits out.
-    left = [set(range(n)) - set(np.concatenate([rank_order(n, 3, e, r, 2, drop_remainder=True) for r in range(2)])
-                                .tolist()) for e in range(6)]
+    left = [
+        set(range(n)) - set(np.concatenate([rank_order(n, 3, e, r, 2, drop_remainder=True) for r in range(2)]).tolist())
+        for e in range(6)
+    ]
     assert n % 2 == 0 or len(set().union(*left)) > 1
     assert sorted(np.concatenate([rank_order(n, 3, 0, r, 2) for r in range(2)]).tolist()) == list(range(n))
 
@@ -120,8 +131,9 @@ def test_drop_remainder_gives_every_rank_the_same_pairs_count(n: int):
 @pytest.mark.parametrize("num_workers", [0, 2])
 def test_resume_mid_epoch_equals_uninterrupted(pairs_dir: Path, num_workers: int):
     def loader() -> PreferenceLoader:
-        return PreferenceLoader(PreferencePairs(pairs_dir), batch_size=3, seed=5, rank=1, world_size=2,
-                                num_workers=num_workers)
+        return PreferenceLoader(
+            PreferencePairs(pairs_dir), batch_size=3, seed=5, rank=1, world_size=2, num_workers=num_workers
+        )
 
     straight = loader()
     epochs = [_run(straight), _run(straight)]
@@ -144,15 +156,19 @@ def test_resume_mid_epoch_equals_uninterrupted(pairs_dir: Path, num_workers: int
 def test_resume_state_must_fit(pairs_dir: Path):
     ds = PreferencePairs(pairs_dir)
     state = PreferenceLoader(ds, seed=1, rank=0, world_size=2).state_dict()
-    for other in (dict(seed=2, rank=0, world_size=2), dict(seed=1, rank=1, world_size=2),
-                  dict(seed=1, rank=0, world_size=4), dict(seed=1, rank=0, world_size=2, drop_remainder=True)):
+    for other in (
+        dict(seed=2, rank=0, world_size=2),
+        dict(seed=1, rank=1, world_size=2),
+        dict(seed=1, rank=0, world_size=4),
+        dict(seed=1, rank=0, world_size=2, drop_remainder=True),
+    ):
         with pytest.raises(ValueError, match="resume state"):
             PreferenceLoader(ds, **other).load_state_dict(state)
     fewer = PreferencePairs(sorted((pairs_dir / "pairs").glob("*.parquet"))[:2])
     with pytest.raises(ValueError, match="data"):
         PreferenceLoader(fewer, seed=1, rank=0, world_size=2).load_state_dict(state)
     with pytest.raises(ValueError, match="consumed"):
-        PreferenceLoader(ds, seed=1, rank=0, world_size=2).load_state_dict(state | {"consumed": 10 ** 6})
+        PreferenceLoader(ds, seed=1, rank=0, world_size=2).load_state_dict(state | {"consumed": 10**6})
     with pytest.raises(ValueError, match="does not support"):
         PreferenceLoader(ds, shuffle=True, drop_last=True)
     with pytest.raises(ValueError, match="rank"):
@@ -161,8 +177,11 @@ def test_resume_state_must_fit(pairs_dir: Path):
 
 def test_pairs_without_frames_are_a_clear_error(pairs_dir: Path, tmp_path: Path):
     table = pq.read_table(pairs_dir / "pairs" / "log0.parquet")
-    table = table.set_column(table.schema.get_field_index("context_frames"), "context_frames",
-                             pa.array([[]] * table.num_rows, pa.list_(pa.binary())))
+    table = table.set_column(
+        table.schema.get_field_index("context_frames"),
+        "context_frames",
+        pa.array([[]] * table.num_rows, pa.list_(pa.binary())),
+    )
     write_pairs_parquet(conform(table, "preference_pairs"), tmp_path / "pairs" / "x.parquet")
     with pytest.raises(ValueError, match="0 context frames"):
         PreferencePairs(tmp_path)[0]

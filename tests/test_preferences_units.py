@@ -10,17 +10,26 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetdata.pipeline.preferences.interventions import (
-    Exposure, Intervention, detect_interventions, exposure_of,
+    Exposure,
+    Intervention,
+    detect_interventions,
+    exposure_of,
     intervention_stats,
 )
 from fleetdata.pipeline.preferences.read import Plan, PlanKeeper
-from fleetdata.schemas.tables import INTERVENTIONS
-from fleetdata.schemas.validate import conform
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
 from fleetdata.pipeline.preferences.traj import (
-    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
+    ade_m,
+    executed_trajectory,
+    human_waypoints,
+    mask_trajectory,
+    nearest_anchor,
+    plan_covers,
+    plan_trajectory,
 )
+from fleetdata.schemas.tables import INTERVENTIONS
 from fleetdata.schemas.trajectory import normalize_traj
+from fleetdata.schemas.validate import conform
 
 PERIOD_NS = 100_000_000  # the fleet's control topic runs at 10 Hz
 T0 = 1_780_000_000_000_000_000
@@ -99,8 +108,9 @@ def streams(draw):
 @given(streams(), st.integers(50_000_000, 700_000_000))
 def test_plan_keeper_keeps_exactly_the_usable_plans(s, lookback_ns):
     ctrl_t, manual, plan_t, plan_recv = s
-    events = sorted([(int(r), 1, i) for i, r in enumerate(plan_recv)] + [(int(t) + 2_000_000, 0, i)
-                                                                         for i, t in enumerate(ctrl_t)])
+    events = sorted(
+        [(int(r), 1, i) for i, r in enumerate(plan_recv)] + [(int(t) + 2_000_000, 0, i) for i, t in enumerate(ctrl_t)]
+    )
     keeper = PlanKeeper(lookback_ns)
     for _, kind, i in events:
         if kind == 0:
@@ -108,8 +118,9 @@ def test_plan_keeper_keeps_exactly_the_usable_plans(s, lookback_ns):
         else:
             z = np.zeros(1)
             keeper.on_plan(Plan(int(plan_t[i]), "odom", np.zeros(1, np.int64), z, z, z))
-    want = {int(p) for p in plan_t for k in np.flatnonzero(manual)
-            if ctrl_t[max(k - 1, 0)] - lookback_ns <= p <= ctrl_t[k]}
+    want = {
+        int(p) for p in plan_t for k in np.flatnonzero(manual) if ctrl_t[max(k - 1, 0)] - lookback_ns <= p <= ctrl_t[k]
+    }
     assert set(keeper.kept) == want
 
 
@@ -156,7 +167,7 @@ def test_human_waypoints_end_at_the_hand_back():
     # Hand-back 1.0 s after t: waypoints at 0.2 .. 1.0 s are the human's (the pose at the instant too).
     valid = human_waypoints(T0, T0 + 1_000_000_000)
     assert valid.tolist() == [k < 5 for k in range(20)]
-    assert human_waypoints(T0, T0 + 999_999_999).sum() == 4 and human_waypoints(T0, T0 + 10 ** 10).all()
+    assert human_waypoints(T0, T0 + 999_999_999).sum() == 4 and human_waypoints(T0, T0 + 10**10).all()
     traj = np.ones((20, 3))
     masked = mask_trajectory(traj, valid)
     assert np.array_equal(masked[:5], traj[:5]) and not masked[5:].any()
@@ -165,7 +176,7 @@ def test_human_waypoints_end_at_the_hand_back():
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 30), st.integers(1, 9), st.booleans(), st.integers(0, 2 ** 31))
+@given(st.integers(1, 30), st.integers(1, 9), st.booleans(), st.integers(0, 2**31))
 def test_nearest_anchor_with_a_mask_ignores_the_masked_waypoints(n, k, use_yaw, seed):
     rng = np.random.default_rng(seed)
     traj = rng.normal(0, 3, (n, 20, 3))
@@ -178,12 +189,13 @@ def test_nearest_anchor_with_a_mask_ignores_the_masked_waypoints(n, k, use_yaw, 
     d = (((x[:, None, :, :dims] - anchors[None, :, :, :dims]) ** 2) * valid[:, None, :, None]).sum(axis=(2, 3))
     best = d.min(axis=1)
     assert np.all(d[np.arange(n), got] <= best + 1e-9 * (1 + best))
-    assert np.array_equal(nearest_anchor(traj, anchors, 4.0, use_yaw, np.ones((n, 20), bool)),
-                          nearest_anchor(traj, anchors, 4.0, use_yaw))
+    assert np.array_equal(
+        nearest_anchor(traj, anchors, 4.0, use_yaw, np.ones((n, 20), bool)), nearest_anchor(traj, anchors, 4.0, use_yaw)
+    )
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 30), st.integers(1, 9), st.booleans(), st.integers(0, 2 ** 31))
+@given(st.integers(1, 30), st.integers(1, 9), st.booleans(), st.integers(0, 2**31))
 def test_nearest_anchor_matches_brute_force(n, k, use_yaw, seed):
     rng = np.random.default_rng(seed)
     traj = rng.normal(0, 3, (n, 20, 3))
@@ -216,10 +228,27 @@ def test_stats_and_exposure():
     exp = exposure_of([timeline], ivs)
     assert exp.duration_s == pytest.approx(10.0) and exp.distance_m == pytest.approx(10.0)
     assert exp.autonomous_duration_s == pytest.approx(8.0) and exp.autonomous_distance_m == pytest.approx(8.0)
-    rows = [{"source": "a", "dataset_id": 0, "embodiment_id": 0, "robot_instance": r, "log_index": i,
-             "episode_id": None, "intervention_index": None, "start_ns": 0, "end_ns": int(d * 1e9), "duration_s": d,
-             "start_err_ns": 0, "end_err_ns": 0, "open_start": o, "open_end": False, "plan_stamp_ns": None,
-             "n_pairs": 0} for i, (r, d, o) in enumerate([("r1", 2.0, False), ("r2", 4.0, False), ("r1", 9.0, True)])]
+    rows = [
+        {
+            "source": "a",
+            "dataset_id": 0,
+            "embodiment_id": 0,
+            "robot_instance": r,
+            "log_index": i,
+            "episode_id": None,
+            "intervention_index": None,
+            "start_ns": 0,
+            "end_ns": int(d * 1e9),
+            "duration_s": d,
+            "start_err_ns": 0,
+            "end_err_ns": 0,
+            "open_start": o,
+            "open_end": False,
+            "plan_stamp_ns": None,
+            "n_pairs": 0,
+        }
+        for i, (r, d, o) in enumerate([("r1", 2.0, False), ("r2", 4.0, False), ("r1", 9.0, True)])
+    ]
     table = conform(pa.Table.from_pylist(rows, schema=INTERVENTIONS), "interventions")
     stats = intervention_stats(table, exp + exp)
     assert stats["count"] == 2 and stats["by_robot"] == {"r1": 1, "r2": 1}  # the open-start one is not a takeover

@@ -52,7 +52,7 @@ def patches(w: int = 33, h: int = 11) -> np.ndarray:
     out = np.zeros((h, w, 3), np.uint8)
     third = w // 3
     for k, colour in enumerate((RED, GREEN, BLUE)):
-        out[:, k * third:(k + 1) * third if k < 2 else w] = colour
+        out[:, k * third : (k + 1) * third if k < 2 else w] = colour
     return out
 
 
@@ -103,20 +103,32 @@ def encode(encoding: str, bgr: np.ndarray, big_endian: bool = False) -> np.ndarr
         return mosaic(bgr, name[6:10])
     if name in YUV422:
         return to_yuv422(bgr, YUV422[name])
-    channels = {"bgr8": bgr, "rgb8": bgr[..., ::-1], "bgra8": np.concatenate([bgr, alpha], -1),
-                "rgba8": np.concatenate([bgr[..., ::-1], alpha], -1)}[name]
+    channels = {
+        "bgr8": bgr,
+        "rgb8": bgr[..., ::-1],
+        "bgra8": np.concatenate([bgr, alpha], -1),
+        "rgba8": np.concatenate([bgr[..., ::-1], alpha], -1),
+    }[name]
     return np.ascontiguousarray(channels).reshape(h, -1)
 
 
-def message(encoding: str, rows: np.ndarray, width: int, pad: int = PAD, big_endian: bool = False,
-            last_row_padded: bool = True, data_type=np.asarray) -> SimpleNamespace:
+def message(
+    encoding: str,
+    rows: np.ndarray,
+    width: int,
+    pad: int = PAD,
+    big_endian: bool = False,
+    last_row_padded: bool = True,
+    data_type=np.asarray,
+) -> SimpleNamespace:
     """A sensor_msgs/Image-like message holding ``rows`` ((h, row bytes) uint8), each padded by ``pad`` junk bytes."""
     h, row = rows.shape
     padded = np.full((h, row + pad), JUNK, np.uint8)
     padded[:, :row] = rows
     data = padded.ravel()[: None if last_row_padded else padded.size - pad]
-    return SimpleNamespace(encoding=encoding, width=width, height=h, step=row + pad, is_bigendian=int(big_endian),
-                           data=data_type(data))
+    return SimpleNamespace(
+        encoding=encoding, width=width, height=h, step=row + pad, is_bigendian=int(big_endian), data=data_type(data)
+    )
 
 
 def decode(encoding: str, bgr: np.ndarray, **kw) -> Decoded:
@@ -220,8 +232,11 @@ def test_yuv422_with_an_odd_width_is_a_corrupt_frame():
 
 @pytest.mark.parametrize("encoding", ["32FC1", "nv12"])
 def test_unknown_encoding_is_unsupported_and_named(encoding: str):
-    out = decode_raw(4, 99, SimpleNamespace(encoding=encoding, width=2, height=2, step=8, is_bigendian=0,
-                                            data=np.zeros(16, np.uint8)))
+    out = decode_raw(
+        4,
+        99,
+        SimpleNamespace(encoding=encoding, width=2, height=2, step=8, is_bigendian=0, data=np.zeros(16, np.uint8)),
+    )
     assert isinstance(out, Failure) and (out.index, out.stamp_ns, out.reason) == (4, 99, "unsupported_encoding")
     assert repr(encoding) in out.cause and all(name in out.cause for name in RAW_ENCODINGS)
 
@@ -232,7 +247,7 @@ def test_truncated_data_is_a_corrupt_frame_naming_the_numbers(encoding: str):
     rows = np.zeros((6, 8 * bpp), np.uint8)
     msg = message(encoding, rows, 8, last_row_padded=False)
     need = msg.data.size
-    msg.data = msg.data[:need - 1]
+    msg.data = msg.data[: need - 1]
     out = decode_raw(2, 10, msg)
     assert isinstance(out, Failure) and out.reason == "corrupt_frame"
     assert f"8x6 step {8 * bpp + PAD} needs {need} bytes, message has {need - 1}" in out.cause
@@ -240,8 +255,13 @@ def test_truncated_data_is_a_corrupt_frame_naming_the_numbers(encoding: str):
 
 @pytest.mark.parametrize("width, height, step", [(0, 4, 0), (4, 0, 4), (4, 4, 3)])
 def test_impossible_sizes_are_corrupt_frames(width: int, height: int, step: int):
-    out = decode_raw(0, 0, SimpleNamespace(encoding="mono8", width=width, height=height, step=step, is_bigendian=0,
-                                           data=np.zeros(64, np.uint8)))
+    out = decode_raw(
+        0,
+        0,
+        SimpleNamespace(
+            encoding="mono8", width=width, height=height, step=step, is_bigendian=0, data=np.zeros(64, np.uint8)
+        ),
+    )
     assert isinstance(out, Failure) and out.reason == "corrupt_frame" and f"step {step}" in out.cause
 
 
@@ -264,9 +284,8 @@ class Jackal:
         ref = SourceRef(path, path.name, "scand_jackal", self.robot, self.calibration)
         ingested = ingest_log(ref, DATASETS, EMBODIMENTS)
         episodes = sorted(ingested.timelines.items())
-        result = undistort_log(path, DATASETS["scand_jackal"], episodes, self.calibration, None, out,
-                               source=path.name)
-        (ep_id, _), = episodes
+        result = undistort_log(path, DATASETS["scand_jackal"], episodes, self.calibration, None, out, source=path.name)
+        ((ep_id, _),) = episodes
         return ingested.quarantine.to_pylist() + result.problems, pq.read_table(result.paths[ep_id]).to_pylist()
 
 
@@ -302,17 +321,27 @@ def republish_raw(src: Path, dst: Path, encoding: str) -> None:
     image_type = "sensor_msgs/msg/Image"
     image_cls = store.types[image_type]
     with Ros1Reader(src) as reader, Ros1Writer(dst) as writer:
-        out = {c.id: (writer.add_connection(RAW_TOPIC, image_type, typestore=store), image_type)
-               if c.topic == JPEG_TOPIC else (writer.add_connection(c.topic, c.msgtype, typestore=store), c.msgtype)
-               for c in reader.connections}
+        out = {
+            c.id: (writer.add_connection(RAW_TOPIC, image_type, typestore=store), image_type)
+            if c.topic == JPEG_TOPIC
+            else (writer.add_connection(c.topic, c.msgtype, typestore=store), c.msgtype)
+            for c in reader.connections
+        }
         for c, recv, raw in reader.messages():
             conn, msgtype = out[c.id]
             msg = store.deserialize_ros1(raw, c.msgtype)
             if c.topic == JPEG_TOPIC:
                 bgr = cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR)
                 m = message(encoding, encode(encoding, bgr), bgr.shape[1], pad=8)
-                msg = image_cls(header=msg.header, height=m.height, width=m.width, encoding=encoding,
-                                is_bigendian=0, step=m.step, data=m.data)
+                msg = image_cls(
+                    header=msg.header,
+                    height=m.height,
+                    width=m.width,
+                    encoding=encoding,
+                    is_bigendian=0,
+                    step=m.step,
+                    data=m.data,
+                )
             writer.write(conn, recv, store.serialize_ros1(msg, msgtype))
 
 
@@ -321,8 +350,7 @@ def _pixels(row: dict) -> np.ndarray:
 
 
 @pytest.mark.parametrize("encoding", STAGE_ENCODINGS)
-def test_raw_bag_gives_the_jpeg_paths_frames(jackal: Jackal, jpeg_frames: list[dict], tmp_path: Path,
-                                             encoding: str):
+def test_raw_bag_gives_the_jpeg_paths_frames(jackal: Jackal, jpeg_frames: list[dict], tmp_path: Path, encoding: str):
     bag = tmp_path / f"{encoding}.bag"
     republish_raw(jackal.path, bag, encoding)
     problems, rows = jackal.frames(bag, tmp_path / "out")
@@ -354,11 +382,24 @@ def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Pa
     for encoding in STAGE_ENCODINGS:
         republish_raw(jackal.path, raw / f"{encoding}.bag", encoding)
     spec = tmp_path / "raw.yaml"
-    spec.write_text(yaml.safe_dump({"name": "raw", "sources": [
-        {"dataset": "scand_jackal", "root": str(raw), "glob": "*.bag", "robot_instance": jackal.robot,
-         "calibration": "calibration/{robot_instance}.json"}],
-        # 14 copies of one log: K=64 constrained anchors over their identical samples take minutes.
-        "params": {"split": {"val": 0.0, "test": 0.0}, "anchors": {"k": 8}}}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "name": "raw",
+                "sources": [
+                    {
+                        "dataset": "scand_jackal",
+                        "root": str(raw),
+                        "glob": "*.bag",
+                        "robot_instance": jackal.robot,
+                        "calibration": "calibration/{robot_instance}.json",
+                    }
+                ],
+                # 14 copies of one log: K=64 constrained anchors over their identical samples take minutes.
+                "params": {"split": {"val": 0.0, "test": 0.0}, "anchors": {"k": 8}},
+            }
+        )
+    )
     out = tmp_path / "build"
     report = run_build(spec, out, workers=2, progress=False)
     assert not report.failed and validate_build(out) == []

@@ -48,8 +48,10 @@ def pose(scene):
 
 def _ahead(pose, forward_m, left_m):
     x, y, yaw = pose
-    return (x + forward_m * math.cos(yaw) - left_m * math.sin(yaw),
-            y + forward_m * math.sin(yaw) + left_m * math.cos(yaw))
+    return (
+        x + forward_m * math.cos(yaw) - left_m * math.sin(yaw),
+        y + forward_m * math.sin(yaw) + left_m * math.cos(yaw),
+    )
 
 
 def _lens_xy(pose, mount):
@@ -60,10 +62,12 @@ def _marker_posts(pose, mount):
     lens = _lens_xy(pose, mount)
     red = np.array(_ahead(pose, 2.0, -1.0))
     yellow = lens + 2.0 * (red - lens)  # straight behind the red post, seen from the lens
-    return (Post(*_ahead(pose, 2.5, 0.3), 0.06, 0.8, MAGENTA),
-            Post(*_ahead(pose, -2.5, 0.0), 0.08, 1.2, CYAN),
-            Post(*red, 0.08, 1.5, RED),
-            Post(*yellow, 0.3, 1.5, YELLOW))
+    return (
+        Post(*_ahead(pose, 2.5, 0.3), 0.06, 0.8, MAGENTA),
+        Post(*_ahead(pose, -2.5, 0.0), 0.08, 1.2, CYAN),
+        Post(*red, 0.08, 1.5, RED),
+        Post(*yellow, 0.3, 1.5, YELLOW),
+    )
 
 
 def _mask(image, bgr):
@@ -78,8 +82,13 @@ def rig(request, scene, texture, pose):
     """A camera with the marker posts (and no other objects) in the scene."""
     camera, mount, max_range_m = RIGS[request.param]
     markers = dataclasses.replace(scene, posts=_marker_posts(pose, mount), pedestrians=())
-    return dict(name=request.param, camera=camera, mount=mount, max_range_m=max_range_m,
-                renderer=Renderer(camera, mount, markers, texture))
+    return dict(
+        name=request.param,
+        camera=camera,
+        mount=mount,
+        max_range_m=max_range_m,
+        renderer=Renderer(camera, mount, markers, texture),
+    )
 
 
 def test_make_scene_is_deterministic(scene):
@@ -127,8 +136,7 @@ def test_post_edges_land_where_projected(rig, pose):
     mask = _mask(image, MAGENTA)
     # The lowest image point of the post is on its bottom rim, the highest on its top rim.
     angle = np.linspace(-math.pi, math.pi, 3600)
-    rim_xy = np.column_stack([post.x_m + post.radius_m * np.cos(angle),
-                              post.y_m + post.radius_m * np.sin(angle)])
+    rim_xy = np.column_stack([post.x_m + post.radius_m * np.cos(angle), post.y_m + post.radius_m * np.sin(angle)])
     for z_m, pick, edge in ((0.0, np.argmax, np.max), (post.height_m, np.argmin, np.min)):
         uv, valid = renderer.project_world_points(np.column_stack([rim_xy, np.full(len(angle), z_m)]), *pose)
         assert valid.all()
@@ -151,7 +159,7 @@ def test_nearest_object_wins(rig, pose):
     image = renderer.render(*pose, T_S)
     u, v = np.rint(uv[0]).astype(int)
     assert _mask(image, RED)[v, u]
-    assert _mask(image, YELLOW)[v - 3:v + 4].any()  # the far post shows around the near one
+    assert _mask(image, YELLOW)[v - 3 : v + 4].any()  # the far post shows around the near one
 
 
 def test_post_behind_the_robot(rig, pose):
@@ -214,7 +222,7 @@ def test_ground_is_point_sampled_exactly(scene, texture, pose):
     """Every fine pixel shows the material of the exact world point its ray hits (pinhole rig)."""
     camera, mount, _ = RIGS["pinhole"]
     renderer = Renderer(camera, mount, dataclasses.replace(scene, posts=(), pedestrians=()), texture)
-    v, u = np.mgrid[0:camera.height, 0:camera.width]
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width]
     rays, valid = camera.unproject(np.stack([u.ravel(), v.ravel()], 1).astype(float))
     T = mount.T_base_optical()
     d = rays @ T[:3, :3].T
@@ -228,8 +236,10 @@ def test_ground_is_point_sampled_exactly(scene, texture, pose):
     footprint = np.sqrt(np.abs(gx[1] * gy[0] - gx[0] * gy[1])).ravel()
     material = scene.ground_material(wx, wy)
     eps = 1e-4  # skip points within float rounding of a material edge
-    steady = np.all([scene.ground_material(wx + a, wy + b) == material
-                     for a, b in ((eps, 0), (-eps, 0), (0, eps), (0, -eps))], axis=0)
+    steady = np.all(
+        [scene.ground_material(wx + a, wy + b) == material for a, b in ((eps, 0), (-eps, 0), (0, eps), (0, -eps))],
+        axis=0,
+    )
     fine = hits & steady & (footprint < 0.7 * scene.texel_m)  # such pixels read the full-detail texture
     lum = _normalised(renderer.render(*pose, T_S), scene, T_S).ravel()
     joint, sidewalk = fine & (material == Material.JOINT), fine & (material == Material.SIDEWALK)

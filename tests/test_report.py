@@ -33,10 +33,18 @@ K = 64
 
 # --- fixtures: a real build (with a broken log), with and without frames, anchors and preferences ---
 
+
 def _spec(tmp: Path, sample_dir: Path, extra_root: Path) -> Path:
     sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]
-    sources.append({"dataset": "scand_jackal", "root": str(extra_root), "glob": "scand/jackal_*.bag",
-                    "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"})
+    sources.append(
+        {
+            "dataset": "scand_jackal",
+            "root": str(extra_root),
+            "glob": "scand/jackal_*.bag",
+            "robot_instance": "jackal-01",
+            "calibration": "calibration/{robot_instance}.json",
+        }
+    )
     path = tmp / "spec.yaml"
     path.write_text(yaml.safe_dump({"name": "report-test", "sources": sources, "params": DEMO_SPEC["params"]}))
     return path
@@ -51,11 +59,21 @@ def _add_frames(root: Path) -> None:
             if r["frame_index"] < 0 or r["tick"] % 5:
                 continue
             img = np.full((128, 352, 3), (40 + r["tick"] % 200, 120, 200), np.uint8)
-            cv2.putText(img, f"{tl_path.stem[:6]} {r['tick']}", (10, 70), cv2.FONT_HERSHEY_SIMPLEX, 1.0,
-                        (255, 255, 255))
-            rows.append({"episode_id": tl_path.stem, "tick": r["tick"], "t_ns": r["t_ns"],
-                         "frame_offset_ns": r["frame_offset_ns"], "jpeg": cv2.imencode(".jpg", img)[1].tobytes(),
-                         "width": 352, "height": 128, "view_id": "view-test"})
+            cv2.putText(
+                img, f"{tl_path.stem[:6]} {r['tick']}", (10, 70), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255)
+            )
+            rows.append(
+                {
+                    "episode_id": tl_path.stem,
+                    "tick": r["tick"],
+                    "t_ns": r["t_ns"],
+                    "frame_offset_ns": r["frame_offset_ns"],
+                    "jpeg": cv2.imencode(".jpg", img)[1].tobytes(),
+                    "width": 352,
+                    "height": 128,
+                    "view_id": "view-test",
+                }
+            )
         (root / "frames").mkdir(exist_ok=True)
         pq.write_table(pa.Table.from_pylist(rows, schema=FRAMES), root / "frames" / tl_path.name)
 
@@ -65,9 +83,14 @@ def _samples(root: Path, columns: list[str]) -> dict[str, dict[str, np.ndarray]]
     out = {}
     for f in sorted((root / "samples").glob("*.parquet")):
         t = pq.read_table(f, columns=columns)
-        out[f.stem] = {c: (t.column(c).combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1)
-                           if pa.types.is_fixed_size_list(t.schema.field(c).type) else t.column(c).to_numpy())
-                       for c in columns}
+        out[f.stem] = {
+            c: (
+                t.column(c).combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1)
+                if pa.types.is_fixed_size_list(t.schema.field(c).type)
+                else t.column(c).to_numpy()
+            )
+            for c in columns
+        }
     return out
 
 
@@ -83,8 +106,10 @@ def _add_anchors(root: Path) -> None:
     (root / "anchors").mkdir()
     np.save(root / "anchors/anchors.npy", anchors.reshape(K, 20, 3).astype(np.float32))
     (root / "anchors/anchors.json").write_text(json.dumps({"k": K, "method": "test", "inertia": 1.5}))
-    pq.write_table(pa.table({"episode_id": ids, "tick": pa.array(ticks, pa.int32()),
-                             "anchor_id": pa.array(nearest, pa.int16())}), root / "anchors/assignment.parquet")
+    pq.write_table(
+        pa.table({"episode_id": ids, "tick": pa.array(ticks, pa.int32()), "anchor_id": pa.array(nearest, pa.int16())}),
+        root / "anchors/assignment.parquet",
+    )
 
 
 def _add_preferences(root: Path) -> None:
@@ -93,29 +118,72 @@ def _add_preferences(root: Path) -> None:
     eps = [e for e in pq.read_table(root / "episodes.parquet").to_pylist() if e["has_control_mode"]]
     for i, e in enumerate(eps):
         key = f"log{i:02d}"
-        pairs = [{"pair_id": f"{e['episode_id']}_0_{j}", "episode_id": e["episode_id"], "tick": 100 + j, "t_ns": 0,
-                  "intervention_index": 0, "robot_instance": e["robot_instance"], "dataset_id": e["dataset_id"],
-                  "embodiment_id": e["embodiment_id"], "x_plus_m": [0.0] * 60, "x_plus_valid": [True] * 20,
-                  "x_minus_m": [0.1] * 60,
-                  "h_plus": j, "h_minus": 1, "plan_age_ns": 100_000_000 * (j + 1), "context_frames": [b"jpeg"] * 11}
-                 for j in range(3)]
-        common = {"source": e["source"], "dataset_id": e["dataset_id"], "embodiment_id": e["embodiment_id"],
-                  "robot_instance": e["robot_instance"], "start_err_ns": 0, "end_err_ns": 0, "open_end": False,
-                  "plan_stamp_ns": None}
+        pairs = [
+            {
+                "pair_id": f"{e['episode_id']}_0_{j}",
+                "episode_id": e["episode_id"],
+                "tick": 100 + j,
+                "t_ns": 0,
+                "intervention_index": 0,
+                "robot_instance": e["robot_instance"],
+                "dataset_id": e["dataset_id"],
+                "embodiment_id": e["embodiment_id"],
+                "x_plus_m": [0.0] * 60,
+                "x_plus_valid": [True] * 20,
+                "x_minus_m": [0.1] * 60,
+                "h_plus": j,
+                "h_minus": 1,
+                "plan_age_ns": 100_000_000 * (j + 1),
+                "context_frames": [b"jpeg"] * 11,
+            }
+            for j in range(3)
+        ]
+        common = {
+            "source": e["source"],
+            "dataset_id": e["dataset_id"],
+            "embodiment_id": e["embodiment_id"],
+            "robot_instance": e["robot_instance"],
+            "start_err_ns": 0,
+            "end_err_ns": 0,
+            "open_end": False,
+            "plan_stamp_ns": None,
+        }
         interventions = [
-            {**common, "log_index": 0, "episode_id": None, "intervention_index": None, "start_ns": 0,
-             "end_ns": 1_000_000_000, "duration_s": 1.0, "open_start": True, "n_pairs": 0},
-            {**common, "log_index": 1, "episode_id": e["episode_id"], "intervention_index": 0,
-             "start_ns": 5_000_000_000, "end_ns": 7_500_000_000 + i * 1_000_000_000, "duration_s": 2.5 + i,
-             "open_start": False, "n_pairs": 3}]
-        tables = {"pairs": (pairs, PREFERENCE_PAIRS), "interventions": (interventions, INTERVENTIONS),
-                  "quarantine": ([], QUARANTINE)}
+            {
+                **common,
+                "log_index": 0,
+                "episode_id": None,
+                "intervention_index": None,
+                "start_ns": 0,
+                "end_ns": 1_000_000_000,
+                "duration_s": 1.0,
+                "open_start": True,
+                "n_pairs": 0,
+            },
+            {
+                **common,
+                "log_index": 1,
+                "episode_id": e["episode_id"],
+                "intervention_index": 0,
+                "start_ns": 5_000_000_000,
+                "end_ns": 7_500_000_000 + i * 1_000_000_000,
+                "duration_s": 2.5 + i,
+                "open_start": False,
+                "n_pairs": 3,
+            },
+        ]
+        tables = {
+            "pairs": (pairs, PREFERENCE_PAIRS),
+            "interventions": (interventions, INTERVENTIONS),
+            "quarantine": ([], QUARANTINE),
+        }
         for folder, (rows, schema) in tables.items():
             (root / "preferences" / folder).mkdir(parents=True, exist_ok=True)
             pq.write_table(pa.Table.from_pylist(rows, schema=schema), root / "preferences" / folder / f"{key}.parquet")
         (root / "preferences/summary").mkdir(exist_ok=True)
-        (root / f"preferences/summary/{key}.json").write_text(json.dumps(
-            {"interventions": 2, "pairs": 3, "skipped": {"open_start": 1, "similar": i}}))
+        (root / f"preferences/summary/{key}.json").write_text(
+            json.dumps({"interventions": 2, "pairs": 3, "skipped": {"open_start": 1, "similar": i}})
+        )
 
 
 LATER_STAGES = ("frames", "anchors", "preferences")  # folders other stages are adding to builds
@@ -170,11 +238,16 @@ def _rows_per_episode(root: Path, folder: str) -> dict[str, int]:
 
 # --- the numbers -------------------------------------------------------------------------------
 
+
 def test_volume_equals_the_tables(builds, full_report):
     root = builds[1]
     frames, samples = _rows_per_episode(root, "frames"), _rows_per_episode(root, "samples")
-    groupings = {"dataset": lambda e: DATASET[e["dataset_id"]], "embodiment": lambda e: EMBODIMENT[e["embodiment_id"]],
-                 "robot_instance": lambda e: e["robot_instance"], "split": lambda e: e["split"]}
+    groupings = {
+        "dataset": lambda e: DATASET[e["dataset_id"]],
+        "embodiment": lambda e: EMBODIMENT[e["embodiment_id"]],
+        "robot_instance": lambda e: e["robot_instance"],
+        "split": lambda e: e["split"],
+    }
     for key, of in groupings.items():
         expected = defaultdict(lambda: Counter())
         for e in _episodes(root):
@@ -188,8 +261,12 @@ def test_volume_equals_the_tables(builds, full_report):
         assert set(got) == set(expected)
         for name, g in expected.items():
             r = got[name]
-            assert (r["episodes"], r["ticks"], r["frames"], r["samples"]) == (g["episodes"], g["ticks"], g["frames"],
-                                                                              g["samples"])
+            assert (r["episodes"], r["ticks"], r["frames"], r["samples"]) == (
+                g["episodes"],
+                g["ticks"],
+                g["frames"],
+                g["samples"],
+            )
             assert r["hours"] == pytest.approx(g["seconds"] / 3600, rel=1e-12)
         on_disk = {r[key]: r for r in _csv(root / f"report/volume-by_{key}.csv")}
         assert {n: int(r["samples"]) for n, r in on_disk.items()} == {n: g["samples"] for n, g in expected.items()}
@@ -239,8 +316,8 @@ def test_motion_histograms_and_stats_equal_numpy(builds, full_report):
 
 
 def test_sync_section_equals_the_timelines_and_samples(builds, full_report):
-    """Frame-offset quantiles (element floor(q·(n-1)) of the sorted values) and GPS-goal shares equal numpy over the tables; the
-    20 Hz fleet camera's ticks sit on its frames."""
+    """Frame-offset quantiles (element floor(q·(n-1)) of the sorted values) and GPS-goal shares
+    equal numpy over the tables; the 20 Hz fleet camera's ticks sit on its frames."""
     root = builds[1]
     section = full_report["sections"]["sync"]
     ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
@@ -335,8 +412,10 @@ def test_interventions_equal_manual_runs_in_the_timelines(builds, full_report):
             kind = "manual_at_start" if start == 0 else "takeover" if long_enough else "glitch"
             spans.append((f.stem, start, end, kind))
             expected[(eps[f.stem]["robot_instance"], kind)] += 1
-    got = [(r["episode_id"], int(r["start_tick"]), int(r["end_tick"]), r["kind"])
-           for r in _csv(root / "report/interventions-spans.csv")]
+    got = [
+        (r["episode_id"], int(r["start_tick"]), int(r["end_tick"]), r["kind"])
+        for r in _csv(root / "report/interventions-spans.csv")
+    ]
     assert got == spans
     assert section["interventions"] == sum(1 for s in spans if s[3] == "takeover") > 0
     for r in section["by_robot"]:
@@ -348,8 +427,12 @@ def test_interventions_equal_manual_runs_in_the_timelines(builds, full_report):
     logs = sum(e["has_control_mode"] for e in eps.values())
     prefs = {t["table"]: (t["files"], t["rows"]) for t in section["preferences"]["tables"]}
     assert prefs == {"interventions": (logs, 2 * logs), "preference_pairs": (logs, 3 * logs), "quarantine": (logs, 0)}
-    logged = [r for f in sorted((root / "preferences/interventions").glob("*.parquet"))
-              for r in pq.read_table(f).to_pylist() if not r["open_start"]]
+    logged = [
+        r
+        for f in sorted((root / "preferences/interventions").glob("*.parquet"))
+        for r in pq.read_table(f).to_pylist()
+        if not r["open_start"]
+    ]
     assert section["logged"] == len(logged) and section["plotted"] == "logged interventions"
     by_robot = {r["robot_instance"]: r for r in section["by_robot"]}
     for robot, n in Counter(r["robot_instance"] for r in logged).items():
@@ -357,7 +440,9 @@ def test_interventions_equal_manual_runs_in_the_timelines(builds, full_report):
     hist = [int(r["count"]) for r in _csv(root / "report/interventions-durations.csv")]
     assert hist == np.bincount(np.clip([int(r["duration_s"]) for r in logged], 0, 59), minlength=60).tolist()
     assert {r["reason"]: r["skipped"] for r in section["preferences"]["skipped"]} == {
-        "open_start": logs, "similar": sum(range(logs))}
+        "open_start": logs,
+        "similar": sum(range(logs)),
+    }
 
 
 def test_anchor_usage_and_geometry_equal_the_files(builds, full_report):
@@ -373,8 +458,10 @@ def test_anchor_usage_and_geometry_equal_the_files(builds, full_report):
     overall = section["evenness"][0]
     assert (overall["dataset"], overall["assigned"], overall["unused"]) == ("all", len(a), int((counts == 0).sum()))
     anchors = np.load(root / "anchors/anchors.npy").astype(np.float64)
-    scales = {n: d["scale"]["scale_m"] for n, d in
-              json.loads((root / "stats/normalization.json").read_text())["datasets"].items()}
+    scales = {
+        n: d["scale"]["scale_m"]
+        for n, d in json.loads((root / "stats/normalization.json").read_text())["datasets"].items()
+    }
     for r in _csv(root / "report/anchors-geometry.csv")[::97]:
         k, w = int(r["anchor_id"]), int(r["waypoint"]) - 1
         assert float(r["x_m"]) == pytest.approx(anchors[k, w, 0] * scales[r["dataset"]], rel=1e-12)
@@ -398,6 +485,7 @@ def test_frames_section_uses_frames(builds, full_report):
 
 
 # --- missing inputs, files, determinism ---------------------------------------------------------
+
 
 def test_a_build_without_frames_anchors_or_preferences_says_so(builds, bare_report):
     root = builds[0]
@@ -475,9 +563,17 @@ window.addEventListener('load', () => {
   document.body.appendChild(out);
 });
 </script>"""
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--disable-dev-shm-usage"]  # containers often have a tiny /dev/shm
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+]  # containers often have a tiny /dev/shm
 
 
 def _chromium() -> str | None:
@@ -490,8 +586,18 @@ def test_page_renders_in_headless_chromium(builds, full_report, tmp_path: Path):
     shutil.copytree(builds[1] / "report", site)
     page = (site / "index.html").read_text()
     (site / "check.html").write_text(page.replace("</body>", CHECK_JS + "\n</body>"))
-    proc = subprocess.run([_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
-                           (site / "check.html").as_uri()], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            _chromium(),
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--dump-dom",
+            (site / "check.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     found = re.search(r'<pre id="report-check">(.*?)</pre>', proc.stdout, re.S)
     assert found, f"no check output from chromium (rc {proc.returncode}): {proc.stderr[-2000:]}"
     check = json.loads(html.unescape(found.group(1)))

@@ -20,15 +20,26 @@ from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from tests.conftest import SMALL
 
 EXPECTED_TOPICS = {
-    "scand/jackal_000.bag": {"/camera/rgb/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
-                             "/jackal_velocity_controller/odom": "nav_msgs/msg/Odometry"},
-    "scand/spot_000.bag": {"/image_raw/compressed": "sensor_msgs/msg/CompressedImage", "/odom": "nav_msgs/msg/Odometry"},
-    "sacson/sacson_000.bag": {"/fisheye_image/compressed": "sensor_msgs/msg/CompressedImage",
-                              "/odometry": "nav_msgs/msg/Odometry"},
+    "scand/jackal_000.bag": {
+        "/camera/rgb/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+        "/jackal_velocity_controller/odom": "nav_msgs/msg/Odometry",
+    },
+    "scand/spot_000.bag": {
+        "/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+        "/odom": "nav_msgs/msg/Odometry",
+    },
+    "sacson/sacson_000.bag": {
+        "/fisheye_image/compressed": "sensor_msgs/msg/CompressedImage",
+        "/odometry": "nav_msgs/msg/Odometry",
+    },
 }
-FLEET_TOPICS = {"/camera/front/h264": "foxglove_msgs/msg/CompressedVideo", "/odom": "nav_msgs/msg/Odometry",
-                "/gps/fix": "sensor_msgs/msg/NavSatFix", "/control_mode": "fleet_msgs/msg/ControlMode",
-                "/planner/path": "nav_msgs/msg/Path"}
+FLEET_TOPICS = {
+    "/camera/front/h264": "foxglove_msgs/msg/CompressedVideo",
+    "/odom": "nav_msgs/msg/Odometry",
+    "/gps/fix": "sensor_msgs/msg/NavSatFix",
+    "/control_mode": "fleet_msgs/msg/ControlMode",
+    "/planner/path": "nav_msgs/msg/Path",
+}
 
 
 def _stamp(msg) -> int:
@@ -119,8 +130,11 @@ def test_fleet_h264_decodes_to_stated_size_and_rate(sample_dir: Path, sample_man
 
 
 def _digest_tree(root: Path) -> dict[str, str]:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_same_seed_same_bytes_regardless_of_workers(sample_dir: Path, tmp_path: Path):
@@ -141,12 +155,15 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fleetdata.cli", *args], capture_output=True, text=True, timeout=120)
 
 
-@pytest.mark.parametrize("args, needle", [
-    (("sample-data", "OUT", "--bogus"), "unrecognized arguments: --bogus"),
-    (("sample-data", "OUT", "--minutes", "-1"), "must be > 0"),
-    (("sample-data", "OUT", "--width", "321"), "even number"),
-    (("no-such-command",), "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("sample-data", "OUT", "--bogus"), "unrecognized arguments: --bogus"),
+        (("sample-data", "OUT", "--minutes", "-1"), "must be > 0"),
+        (("sample-data", "OUT", "--width", "321"), "even number"),
+        (("no-such-command",), "invalid choice"),
+    ],
+)
 def test_bad_arguments_give_one_line_error(args, needle):
     result = _cli(*args)
     assert result.returncode == 2

@@ -11,14 +11,28 @@ from fleetdata.schemas.tables import TABLES
 from fleetdata.schemas.validate import SchemaError, conform, validate_parquet
 
 # The registry is append-only: these ids must never change meaning.
-FROZEN_EMBODIMENTS = {0: "fleet_delivery", 1: "jackal", 2: "spot", 3: "sacson_robot", 4: "unitree_go2",
-                      5: "human_walking"}
+FROZEN_EMBODIMENTS = {
+    0: "fleet_delivery",
+    1: "jackal",
+    2: "spot",
+    3: "sacson_robot",
+    4: "unitree_go2",
+    5: "human_walking",
+}
 FROZEN_DATASETS = {0: "fleet", 1: "scand_jackal", 2: "scand_spot", 3: "sacson", 4: "gnm_processed"}
 
 
 def test_every_design_table_has_a_schema_with_documented_fields():
-    assert set(TABLES) == {"episodes", "timeline", "frames", "samples", "chunks", "preference_pairs", "interventions",
-                           "quarantine"}
+    assert set(TABLES) == {
+        "episodes",
+        "timeline",
+        "frames",
+        "samples",
+        "chunks",
+        "preference_pairs",
+        "interventions",
+        "quarantine",
+    }
     for name, schema in TABLES.items():
         for field in schema:
             assert field.metadata and b"doc" in field.metadata, f"{name}.{field.name} lacks a doc"
@@ -36,8 +50,10 @@ def test_registry_ids_are_stable():
 
 def test_registry_rejects_duplicate_ids_and_unknown_embodiments(tmp_path: Path):
     bad = tmp_path / "emb.yaml"
-    bad.write_text("embodiments:\n - {id: 0, name: a, description: x, max_speed_mps: 1, max_yaw_rate_radps: 1}\n"
-                   " - {id: 0, name: b, description: y, max_speed_mps: 1, max_yaw_rate_radps: 1}\n")
+    bad.write_text(
+        "embodiments:\n - {id: 0, name: a, description: x, max_speed_mps: 1, max_yaw_rate_radps: 1}\n"
+        " - {id: 0, name: b, description: y, max_speed_mps: 1, max_yaw_rate_radps: 1}\n"
+    )
     with pytest.raises(RegistryError, match="used by both"):
         load_embodiments(bad)
     ds = tmp_path / "ds.yaml"
@@ -47,8 +63,15 @@ def test_registry_rejects_duplicate_ids_and_unknown_embodiments(tmp_path: Path):
 
 
 def _quarantine_rows(**override):
-    row = {"source": "scand/a.bag", "stage": "ingest", "reason": "unreadable", "detail": "truncated",
-           "episode_id": None, "t_start_ns": None, "t_end_ns": None} | override
+    row = {
+        "source": "scand/a.bag",
+        "stage": "ingest",
+        "reason": "unreadable",
+        "detail": "truncated",
+        "episode_id": None,
+        "t_start_ns": None,
+        "t_end_ns": None,
+    } | override
     return pa.table({k: [v] for k, v in row.items()})
 
 

@@ -17,8 +17,8 @@ import webdataset as wds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleetdata.pipeline.shards.stage import MISSING_STRIDED, plan_chunks, write_shards
 from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
+from fleetdata.pipeline.shards.stage import MISSING_STRIDED, plan_chunks, write_shards
 from fleetdata.schemas.shard_format import context_slice
 from fleetdata.schemas.shard_format.reader import chunk_from_members, chunks_from_table
 from fleetdata.schemas.validate import validate_parquet
@@ -27,10 +27,12 @@ MISSING = (30, 31, 55)  # frames lost in episode 1 (e.g. undecodable)
 
 
 def _episodes() -> list[SyntheticEpisode]:
-    return [SyntheticEpisode(episode_id(7, 0), 130, 0, 0),
-            SyntheticEpisode(episode_id(7, 1), 150, 1, 1, missing_ticks=MISSING),
-            SyntheticEpisode(episode_id(7, 2), 120, 1, 1, split="val"),
-            SyntheticEpisode(episode_id(7, 3), 140, 2, 1)]
+    return [
+        SyntheticEpisode(episode_id(7, 0), 130, 0, 0),
+        SyntheticEpisode(episode_id(7, 1), 150, 1, 1, missing_ticks=MISSING),
+        SyntheticEpisode(episode_id(7, 2), 120, 1, 1, split="val"),
+        SyntheticEpisode(episode_id(7, 3), 140, 2, 1),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -61,13 +63,17 @@ def test_chunks_hold_every_complete_target_once_with_exact_labels(src, tmp_path)
     samples = _source_samples(src)
     frames = {p.stem: pq.read_table(p) for p in (src / "frames").glob("*.parquet")}
     have = {e: set(t.column("tick").to_pylist()) for e, t in frames.items()}
-    complete = [all(t - k in have[e] for k in range(11))
-                for e, t in zip(samples.column("episode_id").to_pylist(), samples.column("tick").to_pylist())]
+    complete = [
+        all(t - k in have[e] for k in range(11))
+        for e, t in zip(samples.column("episode_id").to_pylist(), samples.column("tick").to_pylist())
+    ]
     want = samples.filter(pa.array(complete))
     # Episode 1 loses the targets whose context holds tick 30, 31 or 55: t in 30..41 and 55..65.
     assert report.excluded == {episode_id(7, 1): 12 + 11}
-    assert [(s.episode_id, s.first_tick, s.last_tick, s.n_targets) for s in report.excluded_spans] == \
-        [(episode_id(7, 1), 30, 41, 12), (episode_id(7, 1), 55, 65, 11)]
+    assert [(s.episode_id, s.first_tick, s.last_tick, s.n_targets) for s in report.excluded_spans] == [
+        (episode_id(7, 1), 30, 41, 12),
+        (episode_id(7, 1), 55, 65, 11),
+    ]
     ep = samples.filter(pa.compute.equal(samples.column("episode_id"), episode_id(7, 1)))
     t_ns = dict(zip(ep.column("tick").to_pylist(), ep.column("t_ns").to_pylist()))
     assert [(s.t_start_ns, s.t_end_ns) for s in report.excluded_spans] == [(t_ns[30], t_ns[41]), (t_ns[55], t_ns[65])]
@@ -82,21 +88,34 @@ def test_chunks_hold_every_complete_target_once_with_exact_labels(src, tmp_path)
             assert sum(c.n_targets for c in chunks) == info.n_samples and len(chunks) == info.n_chunks
             for c in chunks:
                 assert len(c.frames) <= 16 + 10 and c.n_targets <= 16
-                jpeg_of = dict(zip(frames[c.episode_id].column("tick").to_pylist(),
-                                   frames[c.episode_id].column("jpeg").to_pylist()))
+                jpeg_of = dict(
+                    zip(
+                        frames[c.episode_id].column("tick").to_pylist(), frames[c.episode_id].column("jpeg").to_pylist()
+                    )
+                )
                 assert list(c.frames) == [jpeg_of[c.first_tick + i] for i in range(len(c.frames))]
                 for j, t in enumerate(c.target_ticks.tolist()):
                     row = rows[(c.episode_id, t)]
                     seen.append((c.episode_id, t))
-                    for name, got in (("traj_m", c.traj_m), ("traj_norm", c.traj_norm), ("vo", c.vo),
-                                      ("goal_xy_m", c.goal_xy_m)):
-                        assert np.array_equal(np.asarray(row[name], np.float32).view(np.uint32),
-                                              got[j].reshape(-1).view(np.uint32)), name
+                    for name, got in (
+                        ("traj_m", c.traj_m),
+                        ("traj_norm", c.traj_norm),
+                        ("vo", c.vo),
+                        ("goal_xy_m", c.goal_xy_m),
+                    ):
+                        assert np.array_equal(
+                            np.asarray(row[name], np.float32).view(np.uint32), got[j].reshape(-1).view(np.uint32)
+                        ), name
                     assert c.goal_source[j] == row["goal_source"]
-                    assert [bool(getattr(c, f)[j]) for f in ("stationary", "reversing", "near_intervention", "clipped")] \
-                        == [row[f] for f in ("stationary", "reversing", "near_intervention", "clipped")]
+                    assert [
+                        bool(getattr(c, f)[j]) for f in ("stationary", "reversing", "near_intervention", "clipped")
+                    ] == [row[f] for f in ("stationary", "reversing", "near_intervention", "clipped")]
                     assert int(c.anchor_id[j]) == (-1 if row["anchor_id"] is None else row["anchor_id"])
-                    assert (c.dataset_id, c.embodiment_id, c.split) == (row["dataset_id"], row["embodiment_id"], "train")
+                    assert (c.dataset_id, c.embodiment_id, c.split) == (
+                        row["dataset_id"],
+                        row["embodiment_id"],
+                        "train",
+                    )
                     assert np.float32(c.scale_m) == np.float32(row["scale_m"])
         assert sorted(seen) == sorted(rows), fmt
 
@@ -139,8 +158,19 @@ def test_shards_cut_by_size_same_chunks_in_both_formats_and_stale_files_go(src, 
         assert validate_parquet(tmp_path / s.path, "chunks") == s.n_chunks
         assert pq.ParquetFile(tmp_path / s.path).metadata.num_row_groups == s.n_chunks
         # JPEG payload per shard stays within the budget plus one chunk (26 frames of ~14 KB).
-        assert sum(map(len, pq.read_table(tmp_path / s.path, columns=["frames"]).column("frames")
-                       .combine_chunks().flatten().to_pylist())) < 800_000
+        assert (
+            sum(
+                map(
+                    len,
+                    pq.read_table(tmp_path / s.path, columns=["frames"])
+                    .column("frames")
+                    .combine_chunks()
+                    .flatten()
+                    .to_pylist(),
+                )
+            )
+            < 800_000
+        )
     big = _write(src, tmp_path, shard_bytes=1 << 30)
     assert [p.name for p in sorted((tmp_path / "wds/train").glob("*.tar"))] == ["shard-000000.tar"]
     assert [p.name for p in sorted((tmp_path / "parquet/train").glob("*.parquet"))] == ["part-000000.parquet"]
@@ -166,17 +196,18 @@ def test_an_episode_without_frames_is_excluded_and_counted(src, tmp_path):
     frames = {p.stem: pq.read_table(p) for p in (src / "frames").glob("*.parquet")}
     lost = episode_id(7, 0)
     del frames[lost]
-    report = write_shards(frames, [pq.read_table(p) for p in (src / "samples").glob("*.parquet")], tmp_path,
-                          "train")
+    report = write_shards(frames, [pq.read_table(p) for p in (src / "samples").glob("*.parquet")], tmp_path, "train")
     n = pq.read_table(src / "samples" / f"{lost}.parquet").num_rows
     assert report.excluded[lost] == n
-    assert [(s.n_targets, s.why) for s in report.excluded_spans if s.episode_id == lost] == \
-        [(n, "the episode has no frames")]
+    assert [(s.n_targets, s.why) for s in report.excluded_spans if s.episode_id == lost] == [
+        (n, "the episode has no frames")
+    ]
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.booleans(), min_size=1, max_size=120), st.integers(1, 12), st.integers(1, 3),
-       st.integers(0, 2**32 - 1))
+@given(
+    st.lists(st.booleans(), min_size=1, max_size=120), st.integers(1, 12), st.integers(1, 3), st.integers(0, 2**32 - 1)
+)
 def test_plan_chunks_covers_complete_targets_once_with_gapless_frames(present, chunk_targets, stride, seed):
     frame_ticks = np.flatnonzero(present)
     rng = np.random.default_rng(seed)
@@ -197,9 +228,11 @@ STRIDED_MISSING = 60  # a frame lost in the stride-3 episode
 
 
 def _strided_episodes() -> list[SyntheticEpisode]:
-    return [SyntheticEpisode(episode_id(9, 0), 160, 3, 1, missing_ticks=(STRIDED_MISSING,), context_stride=3),
-            SyntheticEpisode(episode_id(9, 1), 130, 0, 0),
-            SyntheticEpisode(episode_id(9, 2), 140, 4, 1, context_stride=2)]
+    return [
+        SyntheticEpisode(episode_id(9, 0), 160, 3, 1, missing_ticks=(STRIDED_MISSING,), context_stride=3),
+        SyntheticEpisode(episode_id(9, 1), 130, 0, 0),
+        SyntheticEpisode(episode_id(9, 2), 140, 4, 1, context_stride=2),
+    ]
 
 
 def test_strided_chunks_start_10_strides_before_and_carry_the_stride_in_both_formats(tmp_path):

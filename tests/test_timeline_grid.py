@@ -15,7 +15,9 @@ NS = 1_000_000_000
 def _log(camera_hz: float, phase_ns: int, jitter_ms: float, seconds: float = 30.0, seed: int = 0) -> RawLog:
     rng = np.random.default_rng(seed)
     n = int(seconds * camera_hz)
-    frames = T0 + phase_ns + np.round(np.arange(n) * NS / camera_hz + rng.normal(0, jitter_ms * 1e6, n)).astype(np.int64)
+    frames = (
+        T0 + phase_ns + np.round(np.arange(n) * NS / camera_hz + rng.normal(0, jitter_ms * 1e6, n)).astype(np.int64)
+    )
     odom_t = T0 + np.arange(int(seconds * 100) + 50) * 10_000_000
     k = len(odom_t)
     odom = PoseStream(odom_t, np.linspace(0, 30, k), np.zeros(k), np.zeros(k), np.ones(k), np.zeros(k))

@@ -18,14 +18,25 @@ def test_constant_arc_is_exact_and_at_interpolates_on_the_arc():
     assert np.isclose(poses.y_m[-1], radius * (1 - np.cos(0.5 * t_s)), atol=1e-12)
     x, y, yaw = poses.at(T0 + 1_234_567_891)
     tau = 1.234567891
-    assert np.allclose([x, y, yaw], [radius * np.sin(0.5 * tau), radius * (1 - np.cos(0.5 * tau)), 0.5 * tau],
-                       atol=1e-12)
+    assert np.allclose(
+        [x, y, yaw], [radius * np.sin(0.5 * tau), radius * (1 - np.cos(0.5 * tau)), 0.5 * tau], atol=1e-12
+    )
 
 
 def _fleet_spec(seed=(0, 1)) -> LogSpec:
-    return LogSpec("f", "fleet", "fleet_delivery", "fleet-017", 30.0, T0,
-                   SensorSpec("/cam", 20, latency_ms=40, latency_jitter_ms=10),
-                   SensorSpec("/odom", 100), seed, gps=SensorSpec("/gps/fix", 5), with_interventions=True)
+    return LogSpec(
+        "f",
+        "fleet",
+        "fleet_delivery",
+        "fleet-017",
+        30.0,
+        T0,
+        SensorSpec("/cam", 20, latency_ms=40, latency_jitter_ms=10),
+        SensorSpec("/odom", 100),
+        seed,
+        gps=SensorSpec("/gps/fix", 5),
+        with_interventions=True,
+    )
 
 
 def test_synthetic_log_is_deterministic_and_sane():
@@ -59,4 +70,4 @@ def test_plans_equal_the_executed_future_when_no_human_takes_over():
     iv = truth.interventions[0]
     last = max((p for p in truth.plans if p.stamp_ns <= iv.start_ns), key=lambda p: p.stamp_ns)
     x, y, _ = truth.poses.at(last.t_ns[last.t_ns <= truth.poses.t_end_ns])
-    assert np.hypot(x - last.x_m[:len(x)], y - last.y_m[:len(y)]).max() > 0.3
+    assert np.hypot(x - last.x_m[: len(x)], y - last.y_m[: len(y)]).max() > 0.3

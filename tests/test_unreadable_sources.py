@@ -29,17 +29,34 @@ def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tm
     with open(os.path.join(os.fsencode(root / "scand"), b"latin1_\xe9.bag"), "wb") as fh:  # not UTF-8
         fh.write(bag)
     spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "odd", "sources": [
-        {"dataset": "scand_jackal", "root": str(root), "glob": "scand/*.bag", "robot_instance": "jackal-01",
-         "calibration": "calibration/{robot_instance}.json"}], "params": {"split": {"val": 0.0, "test": 0.0}}}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "name": "odd",
+                "sources": [
+                    {
+                        "dataset": "scand_jackal",
+                        "root": str(root),
+                        "glob": "scand/*.bag",
+                        "robot_instance": "jackal-01",
+                        "calibration": "calibration/{robot_instance}.json",
+                    }
+                ],
+                "params": {"split": {"val": 0.0, "test": 0.0}},
+            }
+        )
+    )
     out = tmp_path / "build"
     report = run_build(spec, out, workers=2, progress=False)
     assert not report.failed, [r.error for r in report.failed]
     assert validate_build(out) == []
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()
     reasons = {r["source"]: r["reason"] for r in rows if r["reason"] != "missing_frame"}
-    assert reasons == {"scand/loop.bag": "unreadable_file", "scand/gone.bag": "unreadable_file",
-                       "scand/dir.bag": "unreadable"}
+    assert reasons == {
+        "scand/loop.bag": "unreadable_file",
+        "scand/gone.bag": "unreadable_file",
+        "scand/dir.bag": "unreadable",
+    }
     assert all(r["source"] in r["detail"] for r in rows if r["source"] in reasons)
     sources = set(pq.read_table(out / "episodes.parquet", columns=["source"]).column("source").to_pylist())
     assert sources == {"scand/jackal_000.bag", "scand/latin1_\\xe9.bag"}, "the name keeps its byte, escaped"

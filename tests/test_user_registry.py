@@ -20,13 +20,25 @@ from fleetdata.pipeline.sample_data.messages import NAV_SAT_FIX, nav_sat_fix, ro
 from fleetdata.schemas.registry import RegistryError, build_registry, packaged_registry
 
 HUSKY_IMAGE, HUSKY_ODOM, HUSKY_GPS = "/camera/image_color/compressed", "/husky_velocity_controller/odom", "/fix"
-HUSKY = {"id": 1000, "name": "husky", "description": "Clearpath Husky UGV", "max_speed_mps": 2.5,
-         "max_yaw_rate_radps": 4.0}
+HUSKY = {
+    "id": 1000,
+    "name": "husky",
+    "description": "Clearpath Husky UGV",
+    "max_speed_mps": 2.5,
+    "max_yaw_rate_radps": 4.0,
+}
 HUSKY_DATASET = {
-    "id": 1000, "adapter": "ros1_bag", "embodiment": "husky",
+    "id": 1000,
+    "adapter": "ros1_bag",
+    "embodiment": "husky",
     "topics": {"image": [HUSKY_IMAGE], "odom": [HUSKY_ODOM], "gps": [HUSKY_GPS]},
-    "camera": {"model": "pinhole_radtan", "rate_hz": 15, "encoding": "jpeg", "calibration": "per_instance",
-               "view_hfov_deg": 60},
+    "camera": {
+        "model": "pinhole_radtan",
+        "rate_hz": 15,
+        "encoding": "jpeg",
+        "calibration": "per_instance",
+        "view_hfov_deg": 60,
+    },
     "normalization": {"quantile": 0.95, "scale_m": None},
 }
 LAT0, LON0 = 30.2862, -97.7394
@@ -62,10 +74,20 @@ def _write_spec(path: Path, sample_dir: Path, husky_root: Path, dataset: dict) -
         "embodiments": [HUSKY],
         "datasets": {"husky_outdoor": dataset},
         "sources": [
-            {"dataset": "husky_outdoor", "root": str(husky_root), "glob": "*.bag", "robot_instance": "husky-01",
-             "calibration": "calibration/{robot_instance}.json"},
-            {"dataset": "scand_jackal", "root": str(sample_dir), "glob": "scand/jackal_*.bag",
-             "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"},
+            {
+                "dataset": "husky_outdoor",
+                "root": str(husky_root),
+                "glob": "*.bag",
+                "robot_instance": "husky-01",
+                "calibration": "calibration/{robot_instance}.json",
+            },
+            {
+                "dataset": "scand_jackal",
+                "root": str(sample_dir),
+                "glob": "scand/jackal_*.bag",
+                "robot_instance": "jackal-01",
+                "calibration": "calibration/{robot_instance}.json",
+            },
         ],
         "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0}},
     }
@@ -120,8 +142,10 @@ def test_registry_layers_validate_like_the_packaged_files(tmp_path: Path):
         "unknown embodiment 'husky'": {"datasets": {"husky_outdoor": HUSKY_DATASET}},
         "unknown key": {"embodiments": [HUSKY], "datasets": {"husky_outdoor": dict(HUSKY_DATASET, topic={})}},
         "unknown adapter": {"embodiments": [HUSKY], "datasets": {"husky_outdoor": dict(HUSKY_DATASET, adapter="zip")}},
-        "unknown topic role": {"embodiments": [HUSKY],
-                               "datasets": {"husky_outdoor": dict(HUSKY_DATASET, topics={"imu": ["/imu"]})}},
+        "unknown topic role": {
+            "embodiments": [HUSKY],
+            "datasets": {"husky_outdoor": dict(HUSKY_DATASET, topics={"imu": ["/imu"]})},
+        },
         "used by both": {"embodiments": [HUSKY, dict(HUSKY, name="husky2")]},
     }
     for message, inline in cases.items():
@@ -131,15 +155,25 @@ def test_registry_layers_validate_like_the_packaged_files(tmp_path: Path):
 
 def test_a_spec_names_registry_files_relative_to_itself(sample_dir: Path, tmp_path: Path):
     (tmp_path / "robots").mkdir()
-    (tmp_path / "robots/husky.yaml").write_text(yaml.safe_dump({"embodiments": [HUSKY],
-                                                                "datasets": {"husky_outdoor": HUSKY_DATASET}}))
+    (tmp_path / "robots/husky.yaml").write_text(
+        yaml.safe_dump({"embodiments": [HUSKY], "datasets": {"husky_outdoor": HUSKY_DATASET}})
+    )
     spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"registry": ["robots/husky.yaml"], "sources": [
-        {"dataset": "husky_outdoor", "root": str(tmp_path), "glob": "*.bag"}]}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "registry": ["robots/husky.yaml"],
+                "sources": [{"dataset": "husky_outdoor", "root": str(tmp_path), "glob": "*.bag"}],
+            }
+        )
+    )
     loaded = load_spec(spec)
     assert loaded.registry.embodiments["husky"].id == 1000 and loaded.sources[0].dataset == "husky_outdoor"
-    spec.write_text(yaml.safe_dump({"registry": ["robots/missing.yaml"], "sources": [
-        {"dataset": "fleet", "root": str(tmp_path), "glob": "*"}]}))
+    spec.write_text(
+        yaml.safe_dump(
+            {"registry": ["robots/missing.yaml"], "sources": [{"dataset": "fleet", "root": str(tmp_path), "glob": "*"}]}
+        )
+    )
     with pytest.raises(SpecError, match="missing.yaml"):
         load_spec(spec)
     spec.write_text(yaml.safe_dump({"sources": [{"dataset": "husky_outdoor", "root": str(tmp_path), "glob": "*"}]}))

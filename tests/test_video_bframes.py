@@ -23,7 +23,6 @@ import pyarrow.parquet as pq
 import pytest
 from rosbags.rosbag2 import Reader as Ros2Reader
 
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.cli import main as cli_main
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.sample_data.messages import ros2_typestore
@@ -33,6 +32,7 @@ from fleetdata.pipeline.video.pictures import Decoded
 from fleetdata.pipeline.video.stage import encode_jpeg, plan_layout, render_view
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.pipeline.video.view import default_view
+from fleetdata.schemas.atomic import write_json_atomic
 from tests.test_video_stage import VIDEO, Log, rewrite_video
 
 LOG_S = 6.0
@@ -128,21 +128,21 @@ def reference(packets) -> dict[int, tuple[np.ndarray, ...]]:
     return by_stamp(packets, ffmpeg_pictures(packets))
 
 
-def stage_jpegs(log: Log, path: Path, out: Path, pictures: dict[int, tuple[np.ndarray, ...]],
-                codec: str = "h264") -> tuple:
+def stage_jpegs(
+    log: Log, path: Path, out: Path, pictures: dict[int, tuple[np.ndarray, ...]], codec: str = "h264"
+) -> tuple:
     """Run ingest + the video stage on ``path``; returns (result, episode, rows, expected JPEG by
     source stamp), the expectation rendered from ``pictures`` through the same view."""
     episodes = log.ingest(path)
     calibration = load_calibration(log.calibration)
     view = default_view(calibration.camera)
     result = log.video(out, episodes, path=path, view=view)
-    (ep_id, timeline), = episodes
+    ((ep_id, timeline),) = episodes
     rows = pq.read_table(result.paths[ep_id]).to_pylist()
     decoded = {r.stamp_ns: r for r in decode_all(video_packets(path), codec) if isinstance(r, Decoded)}
     some = next(iter(decoded.values()))
     plan = MapCache().plan(calibration, view, some.size, plan_layout("yuv420"))
-    want = {s: encode_jpeg(render_view(plan, dataclasses.replace(decoded[s], planes=pictures[s])), 90)
-            for s in decoded}
+    want = {s: encode_jpeg(render_view(plan, dataclasses.replace(decoded[s], planes=pictures[s])), 90) for s in decoded}
     return result, timeline, rows, want
 
 
@@ -154,8 +154,11 @@ def test_generator_writes_b_frames_in_decode_order_with_presentation_stamps(bfra
     assert (np.diff(stamps) < 0).sum() > len(packets) // 4, "decode order differs from presentation order"
     assert (np.diff(recv) >= 0).all() and (recv > stamps).all(), "received in order, after capture"
     keys = keyframe_indices(packets)
-    idr = [i for i, p in enumerate(packets) if any(p.data[k + 3] & 0x1F == 5 for k in range(len(p.data) - 3)
-                                                    if p.data[k:k + 3] == b"\x00\x00\x01")]
+    idr = [
+        i
+        for i, p in enumerate(packets)
+        if any(p.data[k + 3] & 0x1F == 5 for k in range(len(p.data) - 3) if p.data[k : k + 3] == b"\x00\x00\x01")
+    ]
     assert len(keys) >= 3 and idr == [0], "later GOPs are open: recovery-point I-frames, not IDR"
     decoder = VideoDecoder("h264")
     for i, p in enumerate(packets):
@@ -179,7 +182,8 @@ def test_video_stage_gives_every_tick_its_frame(bframe_log, reference, tmp_path:
 
 
 def test_recording_cut_between_keyframes_loses_only_the_frames_before_its_first_keyframe(
-        bframe_log, packets, reference, tmp_path: Path):
+    bframe_log, packets, reference, tmp_path: Path
+):
     cut = packets[CUT:]
     first_key = keyframe_indices(cut)[0]
     before = {i for i, p in enumerate(cut) if p.stamp_ns < cut[first_key].stamp_ns}
@@ -206,8 +210,9 @@ def test_recording_cut_between_keyframes_loses_only_the_frames_before_its_first_
 def test_damage_loses_its_span_to_the_next_keyframe_and_its_leading_frames(packets, reference, damage: str):
     keys = keyframe_indices(packets)
     bad, nxt = keys[1] - 9, keys[1]  # mid-GOP, and the next keyframe
-    span = {i for i in range(bad, nxt)} | {i for i in range(nxt, len(packets))
-                                           if packets[i].stamp_ns < packets[nxt].stamp_ns}
+    span = {i for i in range(bad, nxt)} | {
+        i for i in range(nxt, len(packets)) if packets[i].stamp_ns < packets[nxt].stamp_ns
+    }
     decoder = VideoDecoder("h264")
     results = []
     for i, p in enumerate(packets):
@@ -224,8 +229,28 @@ def test_damage_loses_its_span_to_the_next_keyframe_and_its_leading_frames(packe
 
 def test_sample_data_cli_writes_b_frame_video(tmp_path: Path):
     out = tmp_path / "sample"
-    assert cli_main(["sample-data", str(out), "--only", "fleet", "--minutes", "0.1", "--width", "160",
-                     "--height", "90", "--h264-bframes", "2", "--workers", "2", "--quiet"]) == 0
+    assert (
+        cli_main(
+            [
+                "sample-data",
+                str(out),
+                "--only",
+                "fleet",
+                "--minutes",
+                "0.1",
+                "--width",
+                "160",
+                "--height",
+                "90",
+                "--h264-bframes",
+                "2",
+                "--workers",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     log = next(x for x in json.loads((out / "manifest.json").read_text())["logs"])
     packets = video_packets(out / log["path"])
     stamps = [p.stamp_ns for p in packets]
@@ -243,8 +268,11 @@ def hevc_packets(packets: list[Packet], reference: dict[int, tuple[np.ndarray, .
     (y, _, _) = next(iter(reference.values()))
     enc.width, enc.height, enc.pix_fmt = y.shape[1], y.shape[0], "yuv420p"
     enc.time_base, enc.framerate = Fraction(1, 20), Fraction(20, 1)
-    enc.options = {"preset": "veryfast", "x265-params": "keyint=40:min-keyint=40:scenecut=0:bframes=3:b-adapt=0:"
-                   "b-pyramid=1:open-gop=1:repeat-headers=1:frame-threads=1:pools=none:log-level=error"}
+    enc.options = {
+        "preset": "veryfast",
+        "x265-params": "keyint=40:min-keyint=40:scenecut=0:bframes=3:b-adapt=0:"
+        "b-pyramid=1:open-gop=1:repeat-headers=1:frame-threads=1:pools=none:log-level=error",
+    }
     stamps = sorted(reference)
     out = []
     for i, s in enumerate(stamps + [None]):
@@ -274,8 +302,12 @@ def test_h265_with_b_frames_decodes_every_frame(bframe_log, hevc, tmp_path: Path
 
     def to_h265(i, msg):
         sec, nanosec = divmod(hevc[i].stamp_ns, 1_000_000_000)
-        return dataclasses.replace(msg, format="h265", data=np.frombuffer(hevc[i].data, np.uint8),
-                                   timestamp=dataclasses.replace(msg.timestamp, sec=sec, nanosec=nanosec))
+        return dataclasses.replace(
+            msg,
+            format="h265",
+            data=np.frombuffer(hevc[i].data, np.uint8),
+            timestamp=dataclasses.replace(msg.timestamp, sec=sec, nanosec=nanosec),
+        )
 
     h265_log = tmp_path / "h265_seg"
     rewrite_video(bframe_log.path, h265_log, to_h265)

@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
+from fleetdata.bench.video import naive_rectification
 from fleetdata.pipeline.sample_data.generate import instance_calibration
 from fleetdata.pipeline.sample_data.render import Renderer
 from fleetdata.pipeline.sample_data.scene import Scene, make_scene
-from fleetdata.bench.video import naive_rectification
 from fleetdata.pipeline.video.camera import CameraMount, camera_from_dict
 from fleetdata.pipeline.video.undistort import build_plan, local_scale_px, mip_levels, source_pixels, yuv_to_bgr_matrix
 from fleetdata.pipeline.video.view import TargetView, default_view
@@ -56,8 +56,9 @@ class Rig:
 @pytest.fixture(scope="module")
 def scene() -> tuple[Scene, np.ndarray]:
     """Sidewalk without objects or grass, and a noise-free texture (each texel its material colour)."""
-    s = replace(make_scene(np.random.default_rng(11)), joint_width_m=JOINT_M, posts=(), pedestrians=(),
-                grass_patches=())
+    s = replace(
+        make_scene(np.random.default_rng(11)), joint_width_m=JOINT_M, posts=(), pedestrians=(), grass_patches=()
+    )
     centres = (np.arange(s.texture_size) + 0.5) * s.texel_m
     texture = np.asarray(s.material_bgr, np.uint8)[s.ground_material(centres[None, :], centres[:, None])]
     return s, texture
@@ -79,9 +80,13 @@ def rigs(scene) -> dict[str, Rig]:
     tilted = CameraMount(0.3, 0.0, 0.55, roll_rad=math.radians(3), pitch_rad=math.radians(25), yaw_rad=math.radians(2))
     for name, cam, mount in [
         ("fisheye", fleet, tilted),
-        *[(name, camera_from_dict(c["camera"]), CameraMount.from_dict(c["mount"]))
-          for name, c in [("pinhole", instance_calibration(0, "scand_jackal", "jackal-geom", 1.0, (1920, 1080))),
-                          ("dual_fisheye", instance_calibration(0, "sacson", "sacson-geom", 1.0, (1920, 1080)))]],
+        *[
+            (name, camera_from_dict(c["camera"]), CameraMount.from_dict(c["mount"]))
+            for name, c in [
+                ("pinhole", instance_calibration(0, "scand_jackal", "jackal-geom", 1.0, (1920, 1080))),
+                ("dual_fisheye", instance_calibration(0, "sacson", "sacson-geom", 1.0, (1920, 1080))),
+            ]
+        ],
     ]:
         out[name] = Rig(name, Renderer(cam, mount, s, texture), default_view(cam), _pose(s))
     return out
@@ -132,7 +137,14 @@ def measure_lines(rig: Rig, s: Scene, output_bgr: np.ndarray) -> list[dict]:
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
         width_px = np.abs(np.sum((edge_a - edge_b) * normal, axis=1))
-        ok &= (width_px > 0.5) & (width_px < 5) & (uv[:, 0] > 6) & (uv[:, 0] < w - 7) & (uv[:, 1] > 6) & (uv[:, 1] < h - 7)
+        ok &= (
+            (width_px > 0.5)
+            & (width_px < 5)
+            & (uv[:, 0] > 6)
+            & (uv[:, 0] < w - 7)
+            & (uv[:, 1] > 6)
+            & (uv[:, 1] < h - 7)
+        )
         found, predicted = [], []
         for p, n, wp in zip(uv[ok], normal[ok], width_px[ok]):
             inner = wp / 2 + 1.5
@@ -152,16 +164,21 @@ def measure_lines(rig: Rig, s: Scene, output_bgr: np.ndarray) -> list[dict]:
         predicted = np.asarray(predicted[:k]).reshape(-1, 4, 2).mean(axis=1)
         centre = found.mean(axis=0)
         line_normal = np.linalg.svd(found - centre)[2][1]
-        results.append({"kind": kind, "points": len(found),
-                        "straight_px": float(np.abs((found - centre) @ line_normal).max()),
-                        "offset_px": float(np.abs((predicted - centre) @ line_normal).max())})
+        results.append(
+            {
+                "kind": kind,
+                "points": len(found),
+                "straight_px": float(np.abs((found - centre) @ line_normal).max()),
+                "offset_px": float(np.abs((predicted - centre) @ line_normal).max()),
+            }
+        )
     return results
 
 
 def _yuv420(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """BGR -> Y, U, V planes as an H.264 encoder gets them (libswscale, BT.601 limited range)."""
     frame = av.VideoFrame.from_ndarray(bgr, format="bgr24").reformat(format="yuv420p")
-    return tuple(np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, :p.width].copy() for p in frame.planes)
+    return tuple(np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, : p.width].copy() for p in frame.planes)
 
 
 def _view(rig: Rig, image: np.ndarray, layout: str, camera=None, mount=None) -> np.ndarray:
@@ -172,8 +189,9 @@ def _view(rig: Rig, image: np.ndarray, layout: str, camera=None, mount=None) -> 
     return plan.apply_bgr(image)
 
 
-@pytest.mark.parametrize("name,layout", [("fisheye", "bgr"), ("fisheye", "yuv420"), ("pinhole", "bgr"),
-                                         ("dual_fisheye", "bgr")])
+@pytest.mark.parametrize(
+    "name,layout", [("fisheye", "bgr"), ("fisheye", "yuv420"), ("pinhole", "bgr"), ("dual_fisheye", "bgr")]
+)
 def test_straight_3d_lines_come_out_straight_where_the_view_predicts(rigs, scene, name: str, layout: str):
     rig = rigs[name]
     lines = measure_lines(rig, scene[0], _view(rig, rig.frame(), layout))
@@ -197,12 +215,22 @@ def test_line_check_catches_a_wrong_lens_or_mount(rigs, scene, wrong: str):
 def _blob_points(rig: Rig) -> np.ndarray:
     """World points spread over the view (on the ground and above it), at least 14 px apart in it."""
     x0, y0, _ = rig.pose
-    cands = [(x0 + d, y0 + d * math.tan(math.radians(a)), z) for d in (1.5, 2.5, 4.0, 7.0)
-             for a in np.linspace(-50, 50, 9) for z in (0.0, 0.5, 1.0, 1.6)]
+    cands = [
+        (x0 + d, y0 + d * math.tan(math.radians(a)), z)
+        for d in (1.5, 2.5, 4.0, 7.0)
+        for a in np.linspace(-50, 50, 9)
+        for z in (0.0, 0.5, 1.0, 1.6)
+    ]
     world = np.array(cands)
     uv, ok = rig.view.project_base_points(rig.to_base(world), rig.mount)
     _, in_source = rig.renderer.project_world_points(world, *rig.pose)
-    ok &= in_source & (uv[:, 0] > 8) & (uv[:, 0] < rig.view.width_px - 9) & (uv[:, 1] > 8) & (uv[:, 1] < rig.view.height_px - 9)
+    ok &= (
+        in_source
+        & (uv[:, 0] > 8)
+        & (uv[:, 0] < rig.view.width_px - 9)
+        & (uv[:, 1] > 8)
+        & (uv[:, 1] < rig.view.height_px - 9)
+    )
     chosen: list[int] = []
     for i in np.flatnonzero(ok):
         if all(np.linalg.norm(uv[i] - uv[j]) > 14 for j in chosen):
@@ -210,8 +238,9 @@ def _blob_points(rig: Rig) -> np.ndarray:
     return world[chosen]
 
 
-@pytest.mark.parametrize("name,layout", [("fisheye", "bgr"), ("fisheye", "yuv420"), ("pinhole", "bgr"),
-                                         ("dual_fisheye", "bgr")])
+@pytest.mark.parametrize(
+    "name,layout", [("fisheye", "bgr"), ("fisheye", "yuv420"), ("pinhole", "bgr"), ("dual_fisheye", "bgr")]
+)
 def test_known_3d_points_land_where_the_target_view_predicts(rigs, name: str, layout: str):
     rig = rigs[name]
     world = _blob_points(rig)
@@ -228,16 +257,18 @@ def test_known_3d_points_land_where_the_target_view_predicts(rigs, name: str, la
     for (su, sv), sg in zip(src, sigma):
         r = int(4 * sg) + 2
         a, b = max(0, int(sv) - r), max(0, int(su) - r)
-        image[a:int(sv) + r, b:int(su) + r] += 200 * np.exp(
-            -((u[a:int(sv) + r, b:int(su) + r] - su) ** 2 + (v[a:int(sv) + r, b:int(su) + r] - sv) ** 2) / (2 * sg * sg))
+        image[a : int(sv) + r, b : int(su) + r] += 200 * np.exp(
+            -((u[a : int(sv) + r, b : int(su) + r] - su) ** 2 + (v[a : int(sv) + r, b : int(su) + r] - sv) ** 2)
+            / (2 * sg * sg)
+        )
     image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
     out = cv2.cvtColor(_view(rig, cv2.merge([image] * 3), layout), cv2.COLOR_BGR2GRAY).astype(np.float64)
     errors = []
     for pu, pv in predicted:
         a, b = int(round(pv)) - 6, int(round(pu)) - 6
-        win = out[a:a + 13, b:b + 13]
+        win = out[a : a + 13, b : b + 13]
         win = np.maximum(win - np.median(out), 0)
-        gv, gu = np.mgrid[a:a + 13, b:b + 13]
+        gv, gu = np.mgrid[a : a + 13, b : b + 13]
         errors.append(math.hypot(np.sum(win * gu) / win.sum() - pu, np.sum(win * gv) / win.sum() - pv))
     assert max(errors) < 1.0, errors
     assert np.median(errors) < 0.2, errors  # no half-pixel convention slip hides under the 1 px bound
@@ -262,7 +293,8 @@ def test_one_pass_matches_full_size_undistort_then_resize(rigs):
     cam, view = rig.camera, rig.view
     R, P = naive_rectification(rig.mount, view, (cam.width, cam.height))
     m1, m2 = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (cam.width, cam.height), cv2.CV_16SC2)
-    naive = cv2.resize(cv2.remap(image, m1, m2, cv2.INTER_LINEAR), (view.width_px, view.height_px),
-                       interpolation=cv2.INTER_AREA)
+    naive = cv2.resize(
+        cv2.remap(image, m1, m2, cv2.INTER_LINEAR), (view.width_px, view.height_px), interpolation=cv2.INTER_AREA
+    )
     for layout in ("bgr", "yuv420"):
         assert cv2.PSNR(_view(rig, image, layout), naive) > 30.0

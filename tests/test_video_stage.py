@@ -20,14 +20,14 @@ from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
+from fleetdata.pipeline.video.calibration import load_calibration
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
-from fleetdata.pipeline.video.calibration import load_calibration
 from fleetdata.pipeline.video.view import TargetView, default_view
+from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_parquet
@@ -56,8 +56,9 @@ class Log:
         path = path or self.path
         episodes = self.ingest(path) if episodes is None else episodes
         kw.setdefault("calibration_path", self.calibration)
-        return undistort_log(path, DATASETS[self.dataset], episodes, view=kw.pop("view", None), out_dir=out,
-                             source=path.name, **kw)
+        return undistort_log(
+            path, DATASETS[self.dataset], episodes, view=kw.pop("view", None), out_dir=out, source=path.name, **kw
+        )
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +121,7 @@ def rewrite_video(src: Path, dst: Path, edit) -> None:
 
 
 def test_clean_fleet_log_gives_one_frame_per_tick_with_a_frame(clean, logs):
-    (ep_id, timeline), = clean["episodes"]
+    ((ep_id, timeline),) = clean["episodes"]
     result = clean["result"]
     assert result.problems == [] and result.quarantine.num_rows == 0
     assert validate_parquet(result.paths[ep_id], "frames") == result.frames[ep_id]
@@ -129,7 +130,10 @@ def test_clean_fleet_log_gives_one_frame_per_tick_with_a_frame(clean, logs):
     by_tick = {t: i for i, t in enumerate(timeline.column("tick").to_pylist())}
     for r in rows:
         i = by_tick[r["tick"]]
-        assert (r["t_ns"], r["frame_offset_ns"]) == (timeline["t_ns"][i].as_py(), timeline["frame_offset_ns"][i].as_py())
+        assert (r["t_ns"], r["frame_offset_ns"]) == (
+            timeline["t_ns"][i].as_py(),
+            timeline["frame_offset_ns"][i].as_py(),
+        )
         assert (r["width"], r["height"], r["view_id"]) == (IMAGE_WIDTH, IMAGE_HEIGHT, result.view_id)
     img = cv2.imdecode(np.frombuffer(rows[len(rows) // 2]["jpeg"], np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (IMAGE_HEIGHT, IMAGE_WIDTH, 3) and 40 < img.mean() < 220
@@ -161,7 +165,7 @@ def test_corrupt_h264_packet_quarantines_its_span_and_the_rest_decodes(clean, lo
 
     broken = tmp_path / f"{damage}_seg"
     rewrite_video(logs["fleet"].path, broken, edit)
-    (ep_id, timeline), = clean["episodes"]
+    ((ep_id, timeline),) = clean["episodes"]
     result = logs["fleet"].video(tmp_path / "out", clean["episodes"], path=broken)
     rows = _rows(result, ep_id)
     lost = _ticks_with_frames(timeline, bad, next_key)
@@ -183,7 +187,7 @@ def test_stream_starting_before_a_keyframe_loses_only_the_frames_before_it(clean
     late = tmp_path / "late_seg"
     rewrite_video(logs["fleet"].path, late, lambda i, msg: None if i < skip else msg)
     episodes = logs["fleet"].ingest(late)
-    (ep_id, timeline), = episodes
+    ((ep_id, timeline),) = episodes
     result = logs["fleet"].video(tmp_path / "out", episodes, path=late)
     rows = _rows(result, ep_id)
     lost = _ticks_with_frames(timeline, 0, first_key)
@@ -204,8 +208,10 @@ def rewrite_images(src: Path, dst: Path, edit, raw_encoding: str | None = None) 
         out = {}
         for c in reader.connections:
             if c.topic == JPEG_TOPIC and raw_encoding not in (None, "png"):
-                out[c.id] = (writer.add_connection(RAW_TOPIC, "sensor_msgs/msg/Image", typestore=store),
-                             "sensor_msgs/msg/Image")
+                out[c.id] = (
+                    writer.add_connection(RAW_TOPIC, "sensor_msgs/msg/Image", typestore=store),
+                    "sensor_msgs/msg/Image",
+                )
             else:
                 out[c.id] = (writer.add_connection(c.topic, c.msgtype, typestore=store), c.msgtype)
         index = 0
@@ -220,20 +226,29 @@ def rewrite_images(src: Path, dst: Path, edit, raw_encoding: str | None = None) 
                     msg = dataclasses.replace(msg, format="png", data=png.ravel())
                 elif raw_encoding:
                     bgr = cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR)
-                    pixels = {"bgr8": bgr, "rgb8": bgr[..., ::-1], "mono8": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)}[raw_encoding]
+                    pixels = {"bgr8": bgr, "rgb8": bgr[..., ::-1], "mono8": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)}[
+                        raw_encoding
+                    ]
                     pixels = pixels.reshape(pixels.shape[0], -1)
                     step = pixels.shape[1] + 8
                     padded = np.zeros((pixels.shape[0], step), np.uint8)
-                    padded[:, :pixels.shape[1]] = pixels
-                    msg = image_cls(header=msg.header, height=bgr.shape[0], width=bgr.shape[1], encoding=raw_encoding,
-                                    is_bigendian=0, step=step, data=padded.ravel())
+                    padded[:, : pixels.shape[1]] = pixels
+                    msg = image_cls(
+                        header=msg.header,
+                        height=bgr.shape[0],
+                        width=bgr.shape[1],
+                        encoding=raw_encoding,
+                        is_bigendian=0,
+                        step=step,
+                        data=padded.ravel(),
+                    )
             writer.write(conn, recv, store.serialize_ros1(msg, msgtype))
 
 
 def test_bad_jpegs_lose_only_their_ticks(logs, tmp_path: Path):
     jackal = logs["scand_jackal"]
     episodes = jackal.ingest()
-    (ep_id, timeline), = episodes
+    ((ep_id, timeline),) = episodes
     clean = jackal.video(tmp_path / "clean", episodes)
 
     def edit(i, msg):
@@ -241,7 +256,7 @@ def test_bad_jpegs_lose_only_their_ticks(logs, tmp_path: Path):
             data = bytes(msg.data)
             if i == 45:  # a stray marker in the entropy data: libjpeg decodes it with a warning (and garbage)
                 mid = len(data) // 2
-                data = data[:mid] + b"\xff\xd5" + data[mid + 2:]
+                data = data[:mid] + b"\xff\xd5" + data[mid + 2 :]
             data = data[: len(data) // 2] if i == 30 else b"not an image at all" if i == 60 else data
             msg = dataclasses.replace(msg, data=np.frombuffer(data, np.uint8))
         return msg
@@ -262,16 +277,16 @@ def test_bad_jpegs_lose_only_their_ticks(logs, tmp_path: Path):
 def test_a_bag_damaged_part_way_keeps_the_frames_before_the_damage(logs, tmp_path: Path):
     jackal = logs["scand_jackal"]
     episodes = jackal.ingest()
-    (ep_id, _), = episodes
+    ((ep_id, _),) = episodes
     clean = _rows(jackal.video(tmp_path / "clean", episodes), ep_id)
     data = bytearray(jackal.path.read_bytes())
     at = len(data) // 3
-    data[at:at + 4000] = bytes(4000)  # a zeroed stretch, as a bad disk block leaves it
+    data[at : at + 4000] = bytes(4000)  # a zeroed stretch, as a bad disk block leaves it
     broken = tmp_path / "zeroed.bag"
     broken.write_bytes(bytes(data))
     result = jackal.video(tmp_path / "out", episodes, path=broken)
     rows = _rows(result, ep_id)
-    assert 0 < len(rows) < len(clean) and rows == clean[:len(rows)]
+    assert 0 < len(rows) < len(clean) and rows == clean[: len(rows)]
     (problem,) = result.problems
     assert problem.reason == "unreadable" and "cannot be read after" in problem.detail
     assert (problem.t_start_ns, problem.t_end_ns) == (clean[len(rows)]["t_ns"], clean[-1]["t_ns"])
@@ -286,24 +301,27 @@ def test_raw_and_png_images(logs, tmp_path: Path, encoding: str):
     raw_bag = tmp_path / f"{encoding}.bag"
     rewrite_images(jackal.path, raw_bag, lambda i, msg: msg, raw_encoding=encoding)
     raw_episodes = jackal.ingest(raw_bag)
-    assert [tl.column("frame_index").to_pylist() for _, tl in raw_episodes] == \
-        [tl.column("frame_index").to_pylist() for _, tl in episodes]
+    assert [tl.column("frame_index").to_pylist() for _, tl in raw_episodes] == [
+        tl.column("frame_index").to_pylist() for _, tl in episodes
+    ]
     result = jackal.video(tmp_path / "raw", raw_episodes, path=raw_bag)
     assert result.problems == []
-    (ep_id, _), = episodes
-    (raw_id, _), = raw_episodes
+    ((ep_id, _),) = episodes
+    ((raw_id, _),) = raw_episodes
     ref, got = _rows(compressed, ep_id), _rows(result, raw_id)
     assert [r["tick"] for r in got] == [r["tick"] for r in ref]
     if encoding != "mono8":  # same pixels as the decoded JPEGs: the same output bytes
         assert all(a["jpeg"] == b["jpeg"] for a, b in zip(ref, got))
     else:
         a = cv2.imdecode(np.frombuffer(got[40]["jpeg"], np.uint8), cv2.IMREAD_COLOR)
-        b = cv2.cvtColor(cv2.imdecode(np.frombuffer(ref[40]["jpeg"], np.uint8), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2BGR)
+        b = cv2.cvtColor(
+            cv2.imdecode(np.frombuffer(ref[40]["jpeg"], np.uint8), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2BGR
+        )
         assert np.abs(a.astype(int)[..., 0] - a[..., 2]).max() <= 2 and cv2.PSNR(a, b) > 30
 
 
 def test_several_episodes_of_one_log(clean, logs, tmp_path: Path):
-    (ep_id, timeline), = clean["episodes"]
+    ((ep_id, timeline),) = clean["episodes"]
     half = timeline.num_rows // 2
     episodes = [("first_half", timeline.slice(0, half)), ("second_half", timeline.slice(half))]
     result = logs["fleet"].video(tmp_path, episodes)
@@ -315,19 +333,31 @@ def test_several_episodes_of_one_log(clean, logs, tmp_path: Path):
 
 def test_unusable_inputs_give_empty_frames_and_one_problem_per_episode(clean, logs, tmp_path: Path):
     fleet = logs["fleet"]
-    (ep_id, _), = clean["episodes"]
+    ((ep_id, _),) = clean["episodes"]
     garbage = tmp_path / "garbage.json"
     garbage.write_bytes(b'{"camera": {"model": "opencv_fisheye", \xff\xfe')
     cases = {
         "missing_calibration": fleet.video(tmp_path / "a", clean["episodes"], calibration_path=tmp_path / "nope.json"),
         "bad_calibration": fleet.video(tmp_path / "d", clean["episodes"], calibration_path=garbage),
-        "missing_topic": undistort_log(fleet.path, dataclasses.replace(DATASETS["fleet"], topics={"video": ("/nope",)}),
-                                       clean["episodes"], fleet.calibration, None, tmp_path / "b"),
+        "missing_topic": undistort_log(
+            fleet.path,
+            dataclasses.replace(DATASETS["fleet"], topics={"video": ("/nope",)}),
+            clean["episodes"],
+            fleet.calibration,
+            None,
+            tmp_path / "b",
+        ),
     }
     bag = tmp_path / "truncated.bag"
     bag.write_bytes(logs["scand_jackal"].path.read_bytes()[:4200])  # no readable chunk at all
-    cases["unreadable"] = undistort_log(bag, DATASETS["scand_jackal"], [(ep_id, clean["episodes"][0][1])],
-                                        logs["scand_jackal"].calibration, None, tmp_path / "c")
+    cases["unreadable"] = undistort_log(
+        bag,
+        DATASETS["scand_jackal"],
+        [(ep_id, clean["episodes"][0][1])],
+        logs["scand_jackal"].calibration,
+        None,
+        tmp_path / "c",
+    )
     for reason, result in cases.items():
         assert [p.reason for p in result.problems] == [reason]
         assert result.frames == {ep_id: 0} and validate_parquet(result.paths[ep_id], "frames") == 0
@@ -335,7 +365,7 @@ def test_unusable_inputs_give_empty_frames_and_one_problem_per_episode(clean, lo
 
 
 def test_damage_no_tick_uses_is_still_reported(clean, logs, tmp_path: Path):
-    (ep_id, timeline), = clean["episodes"]
+    ((ep_id, timeline),) = clean["episodes"]
     fi = timeline.column("frame_index").to_numpy()
     episodes = [("early", timeline.filter(fi < 40)), ("late", timeline.filter(fi >= 85))]
 
@@ -345,8 +375,10 @@ def test_damage_no_tick_uses_is_still_reported(clean, logs, tmp_path: Path):
     broken = tmp_path / "seg"
     rewrite_video(logs["fleet"].path, broken, edit)
     result = logs["fleet"].video(tmp_path / "out", episodes, path=broken)
-    assert result.frames == {"early": len(_ticks_with_frames(timeline, 0, 40)),
-                             "late": len(_ticks_with_frames(timeline, 85))}
+    assert result.frames == {
+        "early": len(_ticks_with_frames(timeline, 0, 40)),
+        "late": len(_ticks_with_frames(timeline, 85)),
+    }
     (row,) = result.quarantine.to_pylist()
     assert row["episode_id"] is None and row["reason"] == "corrupt_frame" and "no tick uses them" in row["detail"]
 
@@ -358,7 +390,7 @@ def test_view_and_cache_are_the_callers(clean, logs, tmp_path: Path):
     second = logs["fleet"].video(tmp_path / "b", clean["episodes"], view=view, cache=cache, jpeg_quality=50)
     assert first.view_id == second.view_id == view.view_id != clean["result"].view_id
     assert (cache.misses, cache.hits) == (1, 1)
-    (ep_id, _), = clean["episodes"]
+    ((ep_id, _),) = clean["episodes"]
     assert second.paths[ep_id].stat().st_size < first.paths[ep_id].stat().st_size
 
 
@@ -366,10 +398,18 @@ def test_a_datasets_pinned_field_of_view_sets_the_default_view(logs, tmp_path: P
     jackal = logs["scand_jackal"]
     assert DATASETS["scand_jackal"].camera.view_hfov_deg == 60
     episodes = jackal.ingest()
-    pinned = dataclasses.replace(DATASETS["scand_jackal"],
-                                 camera=dataclasses.replace(DATASETS["scand_jackal"].camera, view_hfov_deg=45.0))
+    pinned = dataclasses.replace(
+        DATASETS["scand_jackal"], camera=dataclasses.replace(DATASETS["scand_jackal"].camera, view_hfov_deg=45.0)
+    )
     result = undistort_log(jackal.path, pinned, episodes, jackal.calibration, None, tmp_path, source=jackal.path.name)
     assert result.view_id == TargetView(hfov_deg=45.0).view_id
-    derived = undistort_log(jackal.path, dataclasses.replace(pinned, camera=None), episodes, jackal.calibration, None,
-                            tmp_path / "derived", source=jackal.path.name)
+    derived = undistort_log(
+        jackal.path,
+        dataclasses.replace(pinned, camera=None),
+        episodes,
+        jackal.calibration,
+        None,
+        tmp_path / "derived",
+        source=jackal.path.name,
+    )
     assert derived.view_id == default_view(load_calibration(jackal.calibration).camera).view_id != result.view_id

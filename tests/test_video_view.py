@@ -26,8 +26,12 @@ def test_view_id_is_a_stable_hash_of_the_definition():
     v = TargetView(hfov_deg=120.0)
     assert v.view_id == TargetView(hfov_deg=120.0, pitch_down_deg=15.0, width_px=352, height_px=128).view_id
     assert len(v.view_id) == 16
-    others = {replace(v, hfov_deg=110.0).view_id, replace(v, pitch_down_deg=10.0).view_id,
-              replace(v, width_px=320).view_id, replace(v, height_px=96).view_id}
+    others = {
+        replace(v, hfov_deg=110.0).view_id,
+        replace(v, pitch_down_deg=10.0).view_id,
+        replace(v, width_px=320).view_id,
+        replace(v, height_px=96).view_id,
+    }
     assert v.view_id not in others and len(others) == 4
 
 
@@ -37,7 +41,11 @@ def test_view_is_a_level_pinhole_at_the_lens_pitched_down():
     # A point level with the lens, straight ahead, sits 15 degrees above the image centre, mid-row:
     # whatever the physical mount's pitch, roll and yaw.
     uv, ok = v.project_base_points(np.array([[10.3, 0.0, 0.55]]), MOUNT)
-    assert ok[0] and uv[0, 0] == pytest.approx(175.5) and uv[0, 1] == pytest.approx(63.5 - 176 * math.tan(math.radians(15)))
+    assert (
+        ok[0]
+        and uv[0, 0] == pytest.approx(175.5)
+        and uv[0, 1] == pytest.approx(63.5 - 176 * math.tan(math.radians(15)))
+    )
     # Points behind the lens are not visible.
     assert not v.project_base_points(np.array([[-5.0, 0.0, 0.0]]), MOUNT)[1][0]
 
@@ -99,7 +107,7 @@ def test_colour_matrix_matches_libswscale():
     rng = np.random.default_rng(1)
     bgr = cv2.GaussianBlur(rng.integers(0, 256, (64, 96, 3), dtype=np.uint8), (0, 0), 3)
     frame = av.VideoFrame.from_ndarray(bgr, format="bgr24").reformat(format="yuv420p")
-    y, u, v = (np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, :p.width] for p in frame.planes)
+    y, u, v = (np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, : p.width] for p in frame.planes)
     full = cv2.merge([y, *(cv2.resize(c, (96, 64), interpolation=cv2.INTER_NEAREST) for c in (u, v))])
     ours = cv2.transform(full, yuv_to_bgr_matrix())
     theirs = frame.reformat(format="bgr24").to_ndarray()

@@ -60,4 +60,3 @@ class RawLog:
     control: ControlStream | None = None
     topics: dict[str, str] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
-

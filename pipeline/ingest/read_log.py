@@ -1,4 +1,4 @@
-"""One log -> a :class:`~pipeline.ingest.raw.RawLog` (streams without pixels), through the log layer.
+"""One log -> a :class:`~fleetdata.pipeline.ingest.raw.RawLog` (streams without pixels), through the log layer.
 
 Reads the dataset's image, odometry, GPS and control-mode topics (``pipeline.logs`` picks them:
 image and odometry required) in one streaming pass; image payloads are deserialised only to
@@ -9,7 +9,8 @@ the poses: forward speed = displacement along the heading per second, yaw rate =
 change per second (central differences in stamp order).
 
 A message that does not deserialise costs only itself (one ``undecodable_message`` problem per
-topic, counting them, with the first one's cause and the receive-time span); a log that breaks off part-way keeps what came before, with a problem.
+topic, counting them, with the first one's cause and the receive-time span); a log that breaks
+off part-way keeps what came before, with a problem.
 """
 
 from __future__ import annotations
@@ -20,13 +21,22 @@ import numpy as np
 
 from fleetdata.pipeline.ingest.raw import ControlStream, FrameStream, GpsStream, PoseStream, RawLog
 from fleetdata.pipeline.logs import LogBroken, LogError, open_log
-from fleetdata.pipeline.logs.messages import TF_TYPE, BadMsg, ControlMsg, GpsMsg, ImageMsg, PoseMsg, pick_clock, stamp_on
+from fleetdata.pipeline.logs.messages import (
+    TF_TYPE,
+    BadMsg,
+    ControlMsg,
+    GpsMsg,
+    ImageMsg,
+    PoseMsg,
+    pick_clock,
+    stamp_on,
+)
 from fleetdata.pipeline.logs.topics import pick_topics
 from fleetdata.pipeline.problems import Problem
 from fleetdata.schemas.registry import DatasetDef
 
 READ_ROLES = ("image", "odom", "gps", "control_mode")
-NS_LIMIT = 2 ** 63  # stamps are int64 ns (up to the year 2262); a larger one is a damaged record
+NS_LIMIT = 2**63  # stamps are int64 ns (up to the year 2262); a larger one is a damaged record
 
 
 def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, source_sha256: str) -> RawLog:
@@ -34,22 +44,32 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
     with open_log(path, source, ds) as log:
         topics = pick_topics(log.topics, ds.topics, (*READ_ROLES, "plan"), ("image", "odom"), source)
         if log.topics[topics["odom"]] == TF_TYPE and ds.tf_frames is None:
-            raise LogError("wrong_schema", f"{source}: odometry topic {topics['odom']} is tf; the dataset "
-                           f"{ds.name!r} must name the frame pair to read (tf_frames: [parent, child])")
+            raise LogError(
+                "wrong_schema",
+                f"{source}: odometry topic {topics['odom']} is tf; the dataset "
+                f"{ds.name!r} must name the frame pair to read (tf_frames: [parent, child])",
+            )
         cols: dict[str, list] = {role: [] for role in READ_ROLES}
         bad: dict[str, list[BadMsg]] = {}
         problems: list[Problem] = []
         try:
             for role, rec in log.read({r: t for r, t in topics.items() if r in READ_ROLES}, tf_frames=ds.tf_frames):
                 if not isinstance(rec, BadMsg) and not (0 <= rec.recv_ns < NS_LIMIT and 0 <= rec.header_ns < NS_LIMIT):
-                    rec = BadMsg(role, -1, rec.recv_ns, f"a message of {topics[role]} has a stamp outside the int64 "
-                                 f"ns range (header {rec.header_ns}, receive {rec.recv_ns})")
+                    rec = BadMsg(
+                        role,
+                        -1,
+                        rec.recv_ns,
+                        f"a message of {topics[role]} has a stamp outside the int64 "
+                        f"ns range (header {rec.header_ns}, receive {rec.recv_ns})",
+                    )
                 if isinstance(rec, BadMsg):
                     bad.setdefault(role, []).append(rec)
                 elif isinstance(rec, ImageMsg):
                     cols[role].append((rec.header_ns, rec.recv_ns, rec.index))
                 elif isinstance(rec, PoseMsg):
-                    cols[role].append((rec.header_ns, rec.recv_ns, rec.x_m, rec.y_m, rec.yaw_rad, rec.v_mps, rec.w_radps))
+                    cols[role].append(
+                        (rec.header_ns, rec.recv_ns, rec.x_m, rec.y_m, rec.yaw_rad, rec.v_mps, rec.w_radps)
+                    )
                 elif isinstance(rec, GpsMsg):
                     cols[role].append((rec.header_ns, rec.recv_ns, rec.lat_deg, rec.lon_deg, rec.status))
                 elif isinstance(rec, ControlMsg):
@@ -58,8 +78,14 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
             problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it", exc.after_recv_ns, None))
     for role, msgs in bad.items():
         span = [m.recv_ns for m in msgs if 0 <= m.recv_ns < NS_LIMIT] or [None]
-        problems.append(Problem("undecodable_message", f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: "
-                                f"{msgs[0].cause}", span[0], span[-1]))
+        problems.append(
+            Problem(
+                "undecodable_message",
+                f"{source}: {len(msgs)} message(s) of {topics[role]} skipped, first: {msgs[0].cause}",
+                span[0],
+                span[-1],
+            )
+        )
     return _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems)
 
 
@@ -68,8 +94,9 @@ def _int_columns(rows: list[tuple], n: int) -> list[np.ndarray]:
     return [np.array([r[k] for r in rows], dtype=np.int64) for k in range(n)]
 
 
-def derived_velocities(t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def derived_velocities(
+    t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(forward m/s, yaw rad/s) per pose from finite, distinct-stamp poses; NaN where none apply."""
     v, w = np.full(len(t_ns), np.nan), np.full(len(t_ns), np.nan)
     ok = np.flatnonzero(np.isfinite(x_m) & np.isfinite(y_m) & np.isfinite(yaw_rad))
@@ -105,10 +132,19 @@ def _assemble(cols, topics, ds, source, robot_instance, source_sha256, problems)
         gps = GpsStream(stamp_on(clock, head, recv), g[:, 0], g[:, 1], g[:, 2].astype(np.int8))
     if cols["control_mode"]:
         head, recv = _int_columns(cols["control_mode"], 2)
-        control = ControlStream(stamp_on(clock, head, recv),
-                                np.array([r[2] for r in cols["control_mode"]], dtype=np.int8))
+        control = ControlStream(
+            stamp_on(clock, head, recv), np.array([r[2] for r in cols["control_mode"]], dtype=np.int8)
+        )
     return RawLog(
-        source=source, dataset=ds.name, robot_instance=robot_instance, source_sha256=source_sha256,
-        stamp_source=clock, odom=PoseStream(odo_st, odo[:, 0], odo[:, 1], odo[:, 2], v, w),
+        source=source,
+        dataset=ds.name,
+        robot_instance=robot_instance,
+        source_sha256=source_sha256,
+        stamp_source=clock,
+        odom=PoseStream(odo_st, odo[:, 0], odo[:, 1], odo[:, 2], v, w),
         frames=FrameStream(stamp_on(clock, img_head, img_recv), img_index, topics["image"]),
-        gps=gps, control=control, topics=dict(topics), problems=problems)
+        gps=gps,
+        control=control,
+        topics=dict(topics),
+        problems=problems,
+    )

@@ -1,7 +1,7 @@
 """``fleetdata ingest``: many sources into one output folder, one source at a time (the build DAG
-schedules the same per-source functions of :mod:`pipeline.ingest.stage` as parallel tasks).
+schedules the same per-source functions of :mod:`fleetdata.pipeline.ingest.stage` as parallel tasks).
 
-Writes under ``out_dir`` (:mod:`schemas.layout`): each episode's timeline, then ``episodes.parquet``
+Writes under ``out_dir`` (:mod:`fleetdata.schemas.layout`): each episode's timeline, then ``episodes.parquet``
 and ``quarantine.parquet`` merged over all sources in source order. All writes are atomic.
 """
 
@@ -26,9 +26,15 @@ from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef, Embodiment
 
 
-def ingest_sources(refs: Sequence[SourceRef], datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment],
-                   out_dir: Path, timeline_cfg: TimelineConfig = TimelineConfig(),
-                   split_cfg: SplitConfig = SplitConfig(), progress: bool = True) -> list[dict]:
+def ingest_sources(
+    refs: Sequence[SourceRef],
+    datasets: dict[str, DatasetDef],
+    embodiments: dict[str, Embodiment],
+    out_dir: Path,
+    timeline_cfg: TimelineConfig = TimelineConfig(),
+    split_cfg: SplitConfig = SplitConfig(),
+    progress: bool = True,
+) -> list[dict]:
     """Ingest each source, write timelines, then the merged episodes and quarantine tables."""
     results: list[IngestResult] = []
     for ref in tqdm(refs, desc="ingest", unit="log", disable=not progress):
@@ -44,11 +50,15 @@ def format_summary(summaries: Sequence[dict]) -> str:
     """Per-dataset table: logs, episodes, hours, ticks, quarantine rows."""
     per: dict[str, dict] = {}
     for s in summaries:
-        d = per.setdefault(s.get("dataset", "?"), {"logs": 0, "episodes": 0, "hours": 0.0, "ticks": 0, "quarantined": 0})
+        d = per.setdefault(
+            s.get("dataset", "?"), {"logs": 0, "episodes": 0, "hours": 0.0, "ticks": 0, "quarantined": 0}
+        )
         d["logs"] += 1
         for k in ("episodes", "hours", "ticks", "quarantined"):
             d[k] += s.get(k, 0)
     lines = [f"{'dataset':14s} {'logs':>5s} {'episodes':>8s} {'hours':>8s} {'ticks':>8s} {'quarantined':>11s}"]
     for name, d in sorted(per.items()):
-        lines.append(f"{name:14s} {d['logs']:5d} {d['episodes']:8d} {d['hours']:8.3f} {d['ticks']:8d} {d['quarantined']:11d}")
+        lines.append(
+            f"{name:14s} {d['logs']:5d} {d['episodes']:8d} {d['hours']:8.3f} {d['ticks']:8d} {d['quarantined']:11d}"
+        )
     return "\n".join(lines)

@@ -68,7 +68,7 @@ def episode_id(dataset: str, source: str, segment_index: int) -> str:
 
 
 def split_of(ep_id: str, cfg: SplitConfig) -> str:
-    u = int.from_bytes(hashlib.sha256(f"{cfg.seed}:{ep_id}".encode()).digest()[:8], "big") / 2 ** 64
+    u = int.from_bytes(hashlib.sha256(f"{cfg.seed}:{ep_id}".encode()).digest()[:8], "big") / 2**64
     return "test" if u < cfg.test else "val" if u < cfg.test + cfg.val else "train"
 
 
@@ -93,15 +93,36 @@ def _timeline_table(ep_id: str, ep: EpisodeTimeline) -> pa.Table:
     n = ep.n_ticks
     lat = pa.array(ep.lat_deg, mask=np.isnan(ep.lat_deg))
     lon = pa.array(ep.lon_deg, mask=np.isnan(ep.lon_deg))
-    return conform(pa.table({
-        "episode_id": [ep_id] * n, "tick": np.arange(n, dtype=np.int32), "t_ns": ep.t_ns,
-        "x_m": ep.x_m, "y_m": ep.y_m, "yaw_rad": ep.yaw_rad, "v_mps": ep.v_mps, "w_radps": ep.w_radps,
-        "lat_deg": lat, "lon_deg": lon, "control_mode": ep.control_mode, "frame_index": ep.frame_index,
-        "frame_offset_ns": ep.frame_offset_ns, "valid": ep.valid}), "timeline")
+    return conform(
+        pa.table(
+            {
+                "episode_id": [ep_id] * n,
+                "tick": np.arange(n, dtype=np.int32),
+                "t_ns": ep.t_ns,
+                "x_m": ep.x_m,
+                "y_m": ep.y_m,
+                "yaw_rad": ep.yaw_rad,
+                "v_mps": ep.v_mps,
+                "w_radps": ep.w_radps,
+                "lat_deg": lat,
+                "lon_deg": lon,
+                "control_mode": ep.control_mode,
+                "frame_index": ep.frame_index,
+                "frame_offset_ns": ep.frame_offset_ns,
+                "valid": ep.valid,
+            }
+        ),
+        "timeline",
+    )
 
 
-def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dict[str, Embodiment],
-               timeline_cfg: TimelineConfig = TimelineConfig(), split_cfg: SplitConfig = SplitConfig()) -> IngestResult:
+def ingest_log(
+    ref: SourceRef,
+    datasets: dict[str, DatasetDef],
+    embodiments: dict[str, Embodiment],
+    timeline_cfg: TimelineConfig = TimelineConfig(),
+    split_cfg: SplitConfig = SplitConfig(),
+) -> IngestResult:
     """Ingest one log; never raises for bad input (see module docstring)."""
     ds = datasets[ref.dataset]
     emb = embodiments[ds.embodiment]
@@ -112,8 +133,10 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
         cal_id = ""
         if ds.camera is not None and ds.camera.calibration == "per_instance":
             if ref.calibration is None or not ref.calibration.is_file():
-                raise LogError("missing_calibration", f"{ref.source}: no calibration for robot "
-                                  f"{ref.robot_instance!r} (looked for {ref.calibration})")
+                raise LogError(
+                    "missing_calibration",
+                    f"{ref.source}: no calibration for robot {ref.robot_instance!r} (looked for {ref.calibration})",
+                )
             cal_id = calibration_id(ref.calibration, ref.source)
         try:
             digest = tree_sha256(ref.path)
@@ -122,28 +145,52 @@ def ingest_log(ref: SourceRef, datasets: dict[str, DatasetDef], embodiments: dic
         raw = read_raw_log(ref.path, ds, ref.source, ref.robot_instance, digest)
     except LogError as err:
         q = _quarantine(ref, [Problem(err.reason, err.detail)])
-        return IngestResult(empty, {}, q, {"source": ref.source, "dataset": ds.name, "episodes": 0, "ticks": 0,
-                                           "hours": 0.0, "quarantined": 1})
+        return IngestResult(
+            empty,
+            {},
+            q,
+            {"source": ref.source, "dataset": ds.name, "episodes": 0, "ticks": 0, "hours": 0.0, "quarantined": 1},
+        )
     result = build_timelines(raw, emb.max_speed_mps, emb.max_yaw_rate_radps, timeline_cfg)
     timelines: dict[str, pa.Table] = {}
     rows = []
     for ep in result.episodes:
         ep_id = episode_id(ds.name, ref.source, ep.segment_index)
         timelines[ep_id] = _timeline_table(ep_id, ep)
-        rows.append({
-            "episode_id": ep_id, "dataset": ds.name, "dataset_id": ds.id, "embodiment_id": emb.id,
-            "robot_instance": ref.robot_instance, "source": ref.source, "source_sha256": digest,
-            "segment_index": ep.segment_index, "t_start_ns": ep.t_start_ns, "n_ticks": ep.n_ticks,
-            "duration_s": ep.n_ticks * timeline_cfg.tick_ns / 1e9, "camera_rate_hz": result.camera_rate_hz,
-            "odom_rate_hz": result.odom_rate_hz, "stamp_source": raw.stamp_source,
-            "frame_tolerance_ns": result.frame_tolerance_ns, "has_gps": bool(np.isfinite(ep.lat_deg).any()),
-            "has_control_mode": bool((ep.control_mode >= 0).any()), "has_plan": "plan" in raw.topics,
-            "calibration_id": cal_id, "split": split_of(ep_id, split_cfg)})
+        rows.append(
+            {
+                "episode_id": ep_id,
+                "dataset": ds.name,
+                "dataset_id": ds.id,
+                "embodiment_id": emb.id,
+                "robot_instance": ref.robot_instance,
+                "source": ref.source,
+                "source_sha256": digest,
+                "segment_index": ep.segment_index,
+                "t_start_ns": ep.t_start_ns,
+                "n_ticks": ep.n_ticks,
+                "duration_s": ep.n_ticks * timeline_cfg.tick_ns / 1e9,
+                "camera_rate_hz": result.camera_rate_hz,
+                "odom_rate_hz": result.odom_rate_hz,
+                "stamp_source": raw.stamp_source,
+                "frame_tolerance_ns": result.frame_tolerance_ns,
+                "has_gps": bool(np.isfinite(ep.lat_deg).any()),
+                "has_control_mode": bool((ep.control_mode >= 0).any()),
+                "has_plan": "plan" in raw.topics,
+                "calibration_id": cal_id,
+                "split": split_of(ep_id, split_cfg),
+            }
+        )
     episodes = conform(pa.Table.from_pylist(rows, schema=schema_for("episodes")), "episodes") if rows else empty
     q = _quarantine(ref, result.problems)
-    summary = {"source": ref.source, "dataset": ds.name, "episodes": len(rows),
-               "ticks": int(sum(r["n_ticks"] for r in rows)), "hours": sum(r["duration_s"] for r in rows) / 3600,
-               "quarantined": q.num_rows}
+    summary = {
+        "source": ref.source,
+        "dataset": ds.name,
+        "episodes": len(rows),
+        "ticks": int(sum(r["n_ticks"] for r in rows)),
+        "hours": sum(r["duration_s"] for r in rows) / 3600,
+        "quarantined": q.num_rows,
+    }
     return IngestResult(episodes, timelines, q, summary)
 
 
@@ -156,8 +203,8 @@ def merge_tables(tables: Sequence[pa.Table], table_name: str) -> pa.Table:
 
 
 def write_ingest_result(result: IngestResult, out_dir: Path, source: str | None = None) -> list[tuple[str, str, int]]:
-    """Write one source's result under ``out_dir`` (paths in :mod:`schemas.layout`): its
-    timelines, and with ``source`` (its :func:`~schemas.layout.source_slug`) its episodes and
+    """Write one source's result under ``out_dir`` (paths in :mod:`fleetdata.schemas.layout`): its
+    timelines, and with ``source`` (its :func:`~fleetdata.schemas.layout.source_slug`) its episodes and
     quarantine parts, which the build merges later (``fleetdata ingest`` merges them in memory).
     Returns ``(path, kind, rows)`` of each file written, paths relative to ``out_dir``."""
     written = []
@@ -166,8 +213,10 @@ def write_ingest_result(result: IngestResult, out_dir: Path, source: str | None 
         write_parquet_atomic(table, out_dir / rel)
         written.append((rel, "timeline", table.num_rows))
     if source is not None:
-        for template, kind, table in ((layout.INGEST_EPISODES, "episodes", result.episodes),
-                                      (layout.INGEST_QUARANTINE, "quarantine", result.quarantine)):
+        for template, kind, table in (
+            (layout.INGEST_EPISODES, "episodes", result.episodes),
+            (layout.INGEST_QUARANTINE, "quarantine", result.quarantine),
+        ):
             rel = template.format(source=source)
             write_parquet_atomic(table, out_dir / rel)
             written.append((rel, kind, table.num_rows))

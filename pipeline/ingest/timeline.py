@@ -1,6 +1,6 @@
 """Canonical 20 Hz episode timelines from one log's raw streams (sync, resample, segment).
 
-Input: a :class:`~pipeline.ingest.raw.RawLog`. Output: :class:`EpisodeTimeline` spans on an exact
+Input: a :class:`~fleetdata.pipeline.ingest.raw.RawLog`. Output: :class:`EpisodeTimeline` spans on an exact
 tick grid (``t_ns = t_start_ns + tick * 50 ms``) plus :class:`Problem` rows for everything cut.
 
 Rules (see DESIGN "Time is explicit"):
@@ -15,8 +15,8 @@ Rules (see DESIGN "Time is explicit"):
   over the span (ties: the earliest), so ticks sit on frames rather than up to half a frame
   period off them. A slower camera's grid starts where the span does (its frames repeat anyway).
 - Each tick points at its nearest camera frame if within ``frame_tolerance_ns`` (default: half
-  the source frame period plus 3 sigma of its stamp jitter); up to ``max_missing_ticks`` consecutive ticks without a frame stay in
-  the episode as invalid ticks, a longer gap splits it (``camera_gap``).
+  the source frame period plus 3 sigma of its stamp jitter); up to ``max_missing_ticks``
+  consecutive ticks without a frame stay in the episode as invalid ticks, a longer gap splits it (``camera_gap``).
 - Spans shorter than ``min_ticks`` (context + horizon) are dropped (``too_short``).
 """
 
@@ -107,23 +107,36 @@ def _default_tolerance_ns(frame_stamps_ns: np.ndarray, cfg: TimelineConfig) -> i
     return int(period / 2 + 3 * jitter)
 
 
-def _clean_odometry(raw: RawLog, cfg: TimelineConfig, max_speed: float, max_yaw_rate: float
-                    ) -> tuple[list[np.ndarray], list[Problem]]:
+def _clean_odometry(
+    raw: RawLog, cfg: TimelineConfig, max_speed: float, max_yaw_rate: float
+) -> tuple[list[np.ndarray], list[Problem]]:
     """Index arrays (into raw.odom, stamp-ordered) of usable odometry runs, and the problems found."""
     o = raw.odom
     problems: list[Problem] = []
     values = np.stack([o.x_m, o.y_m, o.yaw_rad, o.v_mps, o.w_radps])
     finite = np.all(np.isfinite(values), axis=0)
     for a, b in _runs(~finite):
-        problems.append(Problem("nan_pose", f"{raw.source}: {b - a} odometry message(s) with non-finite values",
-                                int(o.stamp_ns[a]), int(o.stamp_ns[b - 1])))
+        problems.append(
+            Problem(
+                "nan_pose",
+                f"{raw.source}: {b - a} odometry message(s) with non-finite values",
+                int(o.stamp_ns[a]),
+                int(o.stamp_ns[b - 1]),
+            )
+        )
     idx = np.flatnonzero(finite)
     # Split file-order odometry where the clock jumps backwards by more than a reorder window.
     stamps = o.stamp_ns[idx]
     back = np.flatnonzero(np.diff(stamps) < -cfg.max_reorder_ns) + 1
     for k in back:
-        problems.append(Problem("clock_jump", f"{raw.source}: odometry stamp jumps back "
-                                f"{(stamps[k - 1] - stamps[k]) / NS:.3f} s", int(stamps[k]), int(stamps[k - 1])))
+        problems.append(
+            Problem(
+                "clock_jump",
+                f"{raw.source}: odometry stamp jumps back {(stamps[k - 1] - stamps[k]) / NS:.3f} s",
+                int(stamps[k]),
+                int(stamps[k - 1]),
+            )
+        )
     pieces = np.split(idx, back)
     runs: list[np.ndarray] = []
     for piece in pieces:
@@ -134,11 +147,23 @@ def _clean_odometry(raw: RawLog, cfg: TimelineConfig, max_speed: float, max_yaw_
         dup = np.zeros(len(st), bool)  # also right for an empty piece (all odometry non-finite)
         dup[1:] = np.diff(st) == 0
         if n_back:
-            problems.append(Problem("stamp_order", f"{raw.source}: {n_back} odometry message(s) out of stamp order,"
-                                    " re-sorted", int(st[0]), int(st[-1])))
+            problems.append(
+                Problem(
+                    "stamp_order",
+                    f"{raw.source}: {n_back} odometry message(s) out of stamp order, re-sorted",
+                    int(st[0]),
+                    int(st[-1]),
+                )
+            )
         if dup.any():
-            problems.append(Problem("stamp_order", f"{raw.source}: {int(dup.sum())} duplicated odometry stamp(s),"
-                                    " dropped", int(st[dup][0]), int(st[dup][-1])))
+            problems.append(
+                Problem(
+                    "stamp_order",
+                    f"{raw.source}: {int(dup.sum())} duplicated odometry stamp(s), dropped",
+                    int(st[dup][0]),
+                    int(st[dup][-1]),
+                )
+            )
         order = order[~dup]
         st = o.stamp_ns[order]
         if len(order) < 2:
@@ -149,15 +174,24 @@ def _clean_odometry(raw: RawLog, cfg: TimelineConfig, max_speed: float, max_yaw_
         speed = dist / (dt / NS)
         yaw_rate = dyaw / (dt / NS)
         # Margin for noise: a few cm of jitter over a 10 ms step is not a teleport.
-        teleport = (speed > max_speed * cfg.teleport_margin + 0.05 / (dt / NS)) | \
-                   (yaw_rate > max_yaw_rate * cfg.teleport_margin + 0.05 / (dt / NS))
+        teleport = (speed > max_speed * cfg.teleport_margin + 0.05 / (dt / NS)) | (
+            yaw_rate > max_yaw_rate * cfg.teleport_margin + 0.05 / (dt / NS)
+        )
         gap = dt > cfg.max_odom_gap_ns
         for k in np.flatnonzero(teleport):
-            problems.append(Problem("teleport", f"{raw.source}: odometry jumps {dist[k]:.2f} m / "
-                                    f"{np.degrees(dyaw[k]):.1f} deg in {dt[k] / 1e6:.1f} ms", int(st[k]), int(st[k + 1])))
+            problems.append(
+                Problem(
+                    "teleport",
+                    f"{raw.source}: odometry jumps {dist[k]:.2f} m / "
+                    f"{np.degrees(dyaw[k]):.1f} deg in {dt[k] / 1e6:.1f} ms",
+                    int(st[k]),
+                    int(st[k + 1]),
+                )
+            )
         for k in np.flatnonzero(gap & ~teleport):
-            problems.append(Problem("odom_gap", f"{raw.source}: no odometry for {dt[k] / NS:.3f} s",
-                                    int(st[k]), int(st[k + 1])))
+            problems.append(
+                Problem("odom_gap", f"{raw.source}: no odometry for {dt[k] / NS:.3f} s", int(st[k]), int(st[k + 1]))
+            )
         cuts = np.flatnonzero(teleport | gap) + 1
         runs.extend(r for r in np.split(order, cuts) if len(r) >= 2)
     return runs, problems
@@ -192,8 +226,9 @@ def _grid(start_ns: int, end_ns: int, f_st: np.ndarray, phase_aligned: bool, cfg
     return start_ns + phase + cfg.tick_ns * np.arange((end_ns - start_ns - phase) // cfg.tick_ns + 1, dtype=np.int64)
 
 
-def build_timelines(raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float,
-                    cfg: TimelineConfig = TimelineConfig()) -> TimelineResult:
+def build_timelines(
+    raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float, cfg: TimelineConfig = TimelineConfig()
+) -> TimelineResult:
     """Cut a log into episodes on the exact tick grid; see the module docstring for the rules."""
     problems = list(raw.problems)
     runs, odom_problems = _clean_odometry(raw, cfg, max_speed_mps, max_yaw_rate_radps)
@@ -202,8 +237,14 @@ def build_timelines(raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float
     f_st = raw.frames.stamp_ns[f_order]
     f_dup = np.concatenate([[False], np.diff(f_st) == 0]) if len(f_st) else np.zeros(0, bool)
     if f_dup.any():
-        problems.append(Problem("stamp_order", f"{raw.source}: {int(f_dup.sum())} duplicated frame stamp(s), dropped",
-                                int(f_st[f_dup][0]), int(f_st[f_dup][-1])))
+        problems.append(
+            Problem(
+                "stamp_order",
+                f"{raw.source}: {int(f_dup.sum())} duplicated frame stamp(s), dropped",
+                int(f_st[f_dup][0]),
+                int(f_st[f_dup][-1]),
+            )
+        )
     f_order, f_st = f_order[~f_dup], f_st[~f_dup]
     cam_hz = _median_rate_hz(f_st)
     odom_hz = _median_rate_hz(raw.odom.stamp_ns)
@@ -229,19 +270,42 @@ def build_timelines(raw: RawLog, max_speed_mps: float, max_yaw_rate_radps: float
             if b - a > cfg.max_missing_ticks or a == 0 or b == len(t):
                 keep[a:b] = False
                 if b - a > cfg.max_missing_ticks:
-                    problems.append(Problem("camera_gap", f"{raw.source}: no camera frame for {(b - a) * cfg.tick_ns / NS:.2f} s",
-                                            int(t[a]), int(t[b - 1])))
+                    problems.append(
+                        Problem(
+                            "camera_gap",
+                            f"{raw.source}: no camera frame for {(b - a) * cfg.tick_ns / NS:.2f} s",
+                            int(t[a]),
+                            int(t[b - 1]),
+                        )
+                    )
         for a, b in _runs(keep):
             if b - a < cfg.min_ticks:
-                problems.append(Problem("too_short", f"{raw.source}: span of {(b - a) * cfg.tick_ns / NS:.2f} s is shorter"
-                                        f" than {cfg.min_ticks * cfg.tick_ns / NS:.2f} s", int(t[a]), int(t[b - 1])))
+                problems.append(
+                    Problem(
+                        "too_short",
+                        f"{raw.source}: span of {(b - a) * cfg.tick_ns / NS:.2f} s is shorter"
+                        f" than {cfg.min_ticks * cfg.tick_ns / NS:.2f} s",
+                        int(t[a]),
+                        int(t[b - 1]),
+                    )
+                )
                 continue
-            episodes.append(_episode(raw, run, t[a:b], f_order[j[a:b]], offset[a:b], has_frame[a:b], len(episodes), cfg))
+            episodes.append(
+                _episode(raw, run, t[a:b], f_order[j[a:b]], offset[a:b], has_frame[a:b], len(episodes), cfg)
+            )
     return TimelineResult(episodes, problems, tol, cam_hz, odom_hz)
 
 
-def _episode(raw: RawLog, run: np.ndarray, t: np.ndarray, frame_pos: np.ndarray, offset: np.ndarray,
-             has_frame: np.ndarray, segment_index: int, cfg: TimelineConfig) -> EpisodeTimeline:
+def _episode(
+    raw: RawLog,
+    run: np.ndarray,
+    t: np.ndarray,
+    frame_pos: np.ndarray,
+    offset: np.ndarray,
+    has_frame: np.ndarray,
+    segment_index: int,
+    cfg: TimelineConfig,
+) -> EpisodeTimeline:
     o = raw.odom
     st = o.stamp_ns[run]
     # Interpolate relative to the first stamp: float64 cannot hold epoch nanoseconds exactly.
@@ -273,6 +337,19 @@ def _episode(raw: RawLog, run: np.ndarray, t: np.ndarray, frame_pos: np.ndarray,
         k = np.searchsorted(c_st, t, side="right") - 1
         mode = np.where(k >= 0, raw.control.mode[order][np.maximum(k, 0)], CONTROL_UNKNOWN).astype(np.int8)
     frame_index = np.where(has_frame, raw.frames.index[frame_pos], -1).astype(np.int32)
-    return EpisodeTimeline(segment_index, int(t[0]), t, x, y, yaw, v.astype(np.float32), w.astype(np.float32),
-                           lat, lon, mode, frame_index, np.where(has_frame, offset, 0).astype(np.int64),
-                           has_frame.copy())
+    return EpisodeTimeline(
+        segment_index,
+        int(t[0]),
+        t,
+        x,
+        y,
+        yaw,
+        v.astype(np.float32),
+        w.astype(np.float32),
+        lat,
+        lon,
+        mode,
+        frame_index,
+        np.where(has_frame, offset, 0).astype(np.int64),
+        has_frame.copy(),
+    )

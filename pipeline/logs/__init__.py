@@ -4,17 +4,17 @@
 
 | container | reader |
 |---|---|
-| ROS 1 ``.bag`` | :class:`~pipeline.logs.rosbags_log.RosbagsLog` (rosbags) |
-| ROS 1 ``.bag`` whose index rosbags cannot use (truncated, damaged tail) | :class:`~pipeline.logs.ros1_chunks.Ros1ChunksLog` (record by record) |
+| ROS 1 ``.bag`` | :class:`~fleetdata.pipeline.logs.rosbags_log.RosbagsLog` (rosbags) |
+| ROS 1 ``.bag`` whose index rosbags cannot use (truncated, damaged tail) | :class:`~fleetdata.pipeline.logs.ros1_chunks.Ros1ChunksLog` (record by record) |
 | rosbag2 directory (``metadata.yaml`` + ``.mcap`` / ``.db3``) | ``RosbagsLog`` |
 | bare ``.mcap``, every channel ROS 2 (``cdr`` with ``ros2msg`` / ``ros2idl`` schemas) | ``RosbagsLog`` |
-| bare ``.mcap`` otherwise (Foxglove schemas in ``json`` / ``protobuf``, maybe beside ``cdr``) | :class:`~pipeline.logs.mcap_log.McapLog` (mcap) |
-| GNM processed folder (``traj_data.pkl`` + numbered JPEGs) | :class:`~pipeline.logs.gnm_log.GnmLog` |
+| bare ``.mcap`` otherwise (Foxglove schemas in ``json`` / ``protobuf``, maybe beside ``cdr``) | :class:`~fleetdata.pipeline.logs.mcap_log.McapLog` (mcap) |
+| GNM processed folder (``traj_data.pkl`` + numbered JPEGs) | :class:`~fleetdata.pipeline.logs.gnm_log.GnmLog` |
 
-Topics are picked with :func:`~pipeline.logs.topics.pick_topics`; message types, records and the
-stamp rule are in :mod:`pipeline.logs.messages`. Every failure to use a log is a
-:class:`~pipeline.logs.errors.LogError` (quarantine reason + a detail naming the file); a log that
-breaks off part-way raises :class:`~pipeline.logs.errors.LogBroken` after what came before it.
+Topics are picked with :func:`~fleetdata.pipeline.logs.topics.pick_topics`; message types, records and the
+stamp rule are in :mod:`fleetdata.pipeline.logs.messages`. Every failure to use a log is a
+:class:`~fleetdata.pipeline.logs.errors.LogError` (quarantine reason + a detail naming the file); a log that
+breaks off part-way raises :class:`~fleetdata.pipeline.logs.errors.LogBroken` after what came before it.
 No stage opens a log any other way.
 """
 

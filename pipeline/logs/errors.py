@@ -15,8 +15,22 @@ from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 from rosbags.serde import SerdeError
 
 # OverflowError / MemoryError: absurd lengths or stamps in damaged records.
-READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError, OSError, ValueError, KeyError,
-               AssertionError, EOFError, IndexError, struct_error, OverflowError, MemoryError, UnicodeDecodeError)
+READ_ERRORS = (
+    AnyReaderError,
+    Ros1ReaderError,
+    Ros2ReaderError,
+    SerdeError,
+    OSError,
+    ValueError,
+    KeyError,
+    AssertionError,
+    EOFError,
+    IndexError,
+    struct_error,
+    OverflowError,
+    MemoryError,
+    UnicodeDecodeError,
+)
 
 
 class LogError(Exception):

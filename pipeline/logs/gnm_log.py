@@ -21,7 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from fleetdata.pipeline.logs.errors import READ_ERRORS, LogError
-from fleetdata.pipeline.logs.messages import COMPRESSED_TYPE, POSE_TYPE, BadMsg, ImageMsg, PoseMsg, Record, still_encoding
+from fleetdata.pipeline.logs.messages import (
+    COMPRESSED_TYPE,
+    POSE_TYPE,
+    BadMsg,
+    ImageMsg,
+    PoseMsg,
+    Record,
+    still_encoding,
+)
 from fleetdata.pipeline.logs.reader import LogReader
 
 IMAGE_TOPIC, POSE_TOPIC = "images", "traj_data"
@@ -51,14 +59,20 @@ class GnmLog(LogReader):
         self._period_ns = 1e9 / rate_hz
         self.topics = {IMAGE_TOPIC: COMPRESSED_TYPE, POSE_TOPIC: POSE_TYPE}
 
-    def read(self, roles: Mapping[str, str], want_image: Callable[[int], bool] | None = None,
-             tf_frames: tuple[str, str] | None = None) -> Iterator[tuple[str, Record]]:
+    def read(
+        self,
+        roles: Mapping[str, str],
+        want_image: Callable[[int], bool] | None = None,
+        tf_frames: tuple[str, str] | None = None,
+    ) -> Iterator[tuple[str, Record]]:
         role_of = {topic: role for role, topic in roles.items()}
         for i in range(self._n):
             t_ns = int(round(i * self._period_ns))
             if POSE_TOPIC in role_of:
-                yield role_of[POSE_TOPIC], PoseMsg(0, t_ns, float(self._xy[i, 0]), float(self._xy[i, 1]),
-                                                   float(self._yaw[i]))
+                yield (
+                    role_of[POSE_TOPIC],
+                    PoseMsg(0, t_ns, float(self._xy[i, 0]), float(self._xy[i, 1]), float(self._yaw[i])),
+                )
             if IMAGE_TOPIC in role_of:
                 yield role_of[IMAGE_TOPIC], self._image(i, t_ns, want_image)
 
@@ -70,4 +84,3 @@ class GnmLog(LogReader):
         except OSError as exc:
             return BadMsg("image", i, t_ns, f"{i}.jpg cannot be read ({type(exc).__name__}: {exc})")
         return ImageMsg(i, 0, t_ns, "compressed", still_encoding(data), data)
-

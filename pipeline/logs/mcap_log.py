@@ -3,7 +3,7 @@
 Channels read (message encoding / schema encoding): ``json`` / ``jsonschema`` (bytes fields are
 base64 text), ``protobuf`` / ``protobuf`` (a FileDescriptorSet, decoded by mcap-protobuf-support),
 and ``cdr`` / ``ros2msg`` (ROS 2 channels in the same file, decoded by mcap-ros2-support into the
-ROS types of :mod:`pipeline.logs.messages`). ``topics`` maps topic -> schema name
+ROS types of :mod:`fleetdata.pipeline.logs.messages`). ``topics`` maps topic -> schema name
 (``foxglove.CompressedVideo``, ``sensor_msgs/msg/NavSatFix``); a channel in any other encoding is
 listed as ``"<schema name> [<message>/<schema encoding>]"``, a type no role accepts, so picking it
 is ``wrong_schema``.
@@ -25,7 +25,7 @@ Reading is in file order, one chunk in memory at a time: with a summary, the chu
 order, skipping chunks that hold none of the wanted channels (mcap's own seeking reader, asked for
 file order, reads every chunk before yielding the first message); without one (a truncated file,
 or a writer that wrote none), one linear pass. Chunk CRCs are checked: a damaged or truncated
-chunk breaks the log off (:class:`~pipeline.logs.errors.LogBroken`) after every message before it.
+chunk breaks the log off (:class:`~fleetdata.pipeline.logs.errors.LogBroken`) after every message before it.
 """
 
 from __future__ import annotations
@@ -53,8 +53,18 @@ from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
 from fleetdata.pipeline.logs.errors import READ_ERRORS, LogBroken, LogError
 from fleetdata.pipeline.logs.messages import (
-    FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_POSE_TYPE, FOXGLOVE_RAW_TYPE, FOXGLOVE_TFS_TYPE,
-    FOXGLOVE_VIDEO_TYPE, IMAGE_KIND, GpsMsg, ImageMsg, PoseMsg, Record, ros_records, still_encoding,
+    FOXGLOVE_COMPRESSED_TYPE,
+    FOXGLOVE_POSE_TYPE,
+    FOXGLOVE_RAW_TYPE,
+    FOXGLOVE_TFS_TYPE,
+    FOXGLOVE_VIDEO_TYPE,
+    IMAGE_KIND,
+    GpsMsg,
+    ImageMsg,
+    PoseMsg,
+    Record,
+    ros_records,
+    still_encoding,
     yaw_of,
 )
 from fleetdata.pipeline.logs.reader import LogReader, message_records
@@ -73,7 +83,7 @@ KIND = {**IMAGE_KIND, FOXGLOVE_VIDEO_TYPE: "video", FOXGLOVE_COMPRESSED_TYPE: "c
 @dataclass(frozen=True, eq=False)
 class RawPixels:
     """A ``foxglove.RawImage`` in the shape of a ROS ``sensor_msgs/Image`` (what
-    :func:`pipeline.video.raw_image.decode_raw` reads): sizes in pixels, ``step`` bytes per row,
+    :func:`fleetdata.pipeline.video.raw_image.decode_raw` reads): sizes in pixels, ``step`` bytes per row,
     ``data`` the uint8 buffer. Foxglove's raw images carry no byte-order flag: little-endian."""
 
     encoding: str
@@ -145,7 +155,8 @@ def _linear(stream: IO[bytes], topics: Iterable[str]) -> Iterator[tuple[Channel,
     """The messages of ``topics`` in one pass from the start of the file."""
     stream.seek(0)
     for _schema, channel, message in NonSeekingReader(stream, validate_crcs=True).iter_messages(
-            topics=list(topics), log_time_order=False):
+        topics=list(topics), log_time_order=False
+    ):
         yield channel, message
 
 
@@ -195,8 +206,10 @@ class _Decoders:
         factory = {"protobuf": self._protobuf, "cdr": self._ros2}.get(channel.message_encoding)
         decoder = factory.decoder_for(channel.message_encoding, schema) if factory else None
         if decoder is None:
-            raise McapError(f"no decoder for message encoding {channel.message_encoding!r} with schema encoding "
-                            f"{schema.encoding if schema else None!r}")
+            raise McapError(
+                f"no decoder for message encoding {channel.message_encoding!r} with schema encoding "
+                f"{schema.encoding if schema else None!r}"
+            )
         return decoder
 
 
@@ -221,8 +234,13 @@ def foxglove_image(index: int, recv_ns: int, msgtype: str, msg) -> ImageMsg:
     """An ImageMsg from a Foxglove CompressedVideo / CompressedImage / RawImage."""
     stamp = _stamp_ns(msg.timestamp)
     if msgtype == FOXGLOVE_RAW_TYPE:
-        pixels = RawPixels(str(msg.encoding), int(msg.width), int(msg.height), int(msg.step),
-                           np.frombuffer(_payload(msg.data), np.uint8))
+        pixels = RawPixels(
+            str(msg.encoding),
+            int(msg.width),
+            int(msg.height),
+            int(msg.step),
+            np.frombuffer(_payload(msg.data), np.uint8),
+        )
         return ImageMsg(index, stamp, recv_ns, "raw", pixels.encoding, pixels)
     data = _payload(msg.data)
     if msgtype == FOXGLOVE_VIDEO_TYPE:
@@ -234,16 +252,18 @@ def foxglove_poses(msgtype: str, msg, recv_ns: int, tf_frames: tuple[str, str] |
     """Pose records of a PoseInFrame (one) or a FrameTransform(s) (one per transform of the pair)."""
     if msgtype == FOXGLOVE_POSE_TYPE:
         p = msg.pose
-        return [PoseMsg(_stamp_ns(msg.timestamp), recv_ns, float(p.position.x), float(p.position.y),
-                        yaw_of(p.orientation))]
+        return [
+            PoseMsg(_stamp_ns(msg.timestamp), recv_ns, float(p.position.x), float(p.position.y), yaw_of(p.orientation))
+        ]
     if tf_frames is None:
         raise ValueError("a tf odometry topic needs the dataset's tf_frames (parent, child)")
     parent, child = (f.lstrip("/") for f in tf_frames)
     transforms = msg.transforms if msgtype == FOXGLOVE_TFS_TYPE else [msg]
-    return [PoseMsg(_stamp_ns(t.timestamp), recv_ns, float(t.translation.x), float(t.translation.y),
-                    yaw_of(t.rotation))
-            for t in transforms
-            if t.parent_frame_id.lstrip("/") == parent and t.child_frame_id.lstrip("/") == child]
+    return [
+        PoseMsg(_stamp_ns(t.timestamp), recv_ns, float(t.translation.x), float(t.translation.y), yaw_of(t.rotation))
+        for t in transforms
+        if t.parent_frame_id.lstrip("/") == parent and t.child_frame_id.lstrip("/") == child
+    ]
 
 
 def foxglove_fix(msg, recv_ns: int) -> GpsMsg:
@@ -252,8 +272,7 @@ def foxglove_fix(msg, recv_ns: int) -> GpsMsg:
     return GpsMsg(_stamp_ns(msg.timestamp), recv_ns, lat, lon, -1 if math.isnan(lat) or math.isnan(lon) else 0)
 
 
-def _records(role: str, msgtype: str, msg, recv_ns: int, index: int,
-             tf_frames: tuple[str, str] | None) -> list[Record]:
+def _records(role: str, msgtype: str, msg, recv_ns: int, index: int, tf_frames: tuple[str, str] | None) -> list[Record]:
     """The records of one decoded message: Foxglove schemas here, ROS 2 types by the shared table."""
     if not msgtype.startswith("foxglove."):
         return ros_records(role, msgtype, msg, recv_ns, index, tf_frames)
@@ -275,17 +294,19 @@ class McapLog(LogReader):
             self._listing = _listing(self._file)
         except CONTAINER_ERRORS as exc:
             self.close()
-            raise LogError("unreadable", f"{source}: cannot open {self.path.name}: {type(exc).__name__}: {exc}"
-                           ) from exc
-        self._types = {cid: _type_name(c, self._listing.schemas.get(c.schema_id))
-                       for cid, c in self._listing.channels.items()}
+            raise LogError(
+                "unreadable", f"{source}: cannot open {self.path.name}: {type(exc).__name__}: {exc}"
+            ) from exc
+        self._types = {
+            cid: _type_name(c, self._listing.schemas.get(c.schema_id)) for cid, c in self._listing.channels.items()
+        }
         self.topics = {}
         for cid, channel in sorted(self._listing.channels.items()):
             self.topics.setdefault(channel.topic, self._types[cid])
 
     @property
     def all_ros2(self) -> bool:
-        """The file has channels and all are ROS 2 CDR (what :class:`~pipeline.logs.rosbags_log.RosbagsLog`
+        """The file has channels and all are ROS 2 CDR (what :class:`~fleetdata.pipeline.logs.rosbags_log.RosbagsLog`
         reads)."""
         channels = self._listing.channels.values()
         return bool(channels) and all(_is_ros2(c, self._listing.schemas.get(c.schema_id)) for c in channels)
@@ -296,8 +317,12 @@ class McapLog(LogReader):
             return _linear(self._file, topics)
         return _indexed(self._file, summary, {cid for cid, c in summary.channels.items() if c.topic in topics})
 
-    def read(self, roles: Mapping[str, str], want_image: Callable[[int], bool] | None = None,
-             tf_frames: tuple[str, str] | None = None) -> Iterator[tuple[str, Record]]:
+    def read(
+        self,
+        roles: Mapping[str, str],
+        want_image: Callable[[int], bool] | None = None,
+        tf_frames: tuple[str, str] | None = None,
+    ) -> Iterator[tuple[str, Record]]:
         role_of = {topic: role for role, topic in roles.items()}
         counts = dict.fromkeys(role_of, 0)
         decoders = _Decoders(self._listing.schemas)
@@ -315,15 +340,30 @@ class McapLog(LogReader):
             last_recv = message.log_time
             yield from self._convert(role_of[channel.topic], channel, message, counts, decoders, want_image, tf_frames)
 
-    def _convert(self, role: str, channel: Channel, message: Message, counts: dict[str, int], decoders: _Decoders,
-                 want_image: Callable[[int], bool] | None, tf_frames: tuple[str, str] | None
-                 ) -> Iterator[tuple[str, Record]]:
+    def _convert(
+        self,
+        role: str,
+        channel: Channel,
+        message: Message,
+        counts: dict[str, int],
+        decoders: _Decoders,
+        want_image: Callable[[int], bool] | None,
+        tf_frames: tuple[str, str] | None,
+    ) -> Iterator[tuple[str, Record]]:
         """The records of one message (a BadMsg when it does not decode); counts it on its topic."""
         index = counts[channel.topic]
         counts[channel.topic] += 1
         msgtype, recv_ns = self._types.get(channel.id, ""), message.log_time
-        yield from message_records(role, channel.topic, KIND.get(msgtype, "raw"), index, recv_ns, lambda: _records(
-            role, msgtype, decoders.decode(channel, message.data), recv_ns, index, tf_frames), MESSAGE_ERRORS, want_image)
+        yield from message_records(
+            role,
+            channel.topic,
+            KIND.get(msgtype, "raw"),
+            index,
+            recv_ns,
+            lambda: _records(role, msgtype, decoders.decode(channel, message.data), recv_ns, index, tf_frames),
+            MESSAGE_ERRORS,
+            want_image,
+        )
 
     def close(self) -> None:
         if getattr(self, "_file", None) is not None:

@@ -2,7 +2,7 @@
 
 Roles and the message types each accepts (ROS 2 spelling; ROS 1 bags report the same names;
 ``foxglove.*``: Foxglove's own schemas in bare MCAP, JSON or protobuf, read by
-:mod:`pipeline.logs.mcap_log`):
+:mod:`fleetdata.pipeline.logs.mcap_log`):
 
 | role | message types |
 |---|---|
@@ -45,8 +45,9 @@ FOXGLOVE_TFS_TYPE = "foxglove.FrameTransforms"
 FOXGLOVE_FIX_TYPE = "foxglove.LocationFix"
 ROLE_TYPES: dict[str, frozenset[str]] = {
     "image": IMAGE_TYPES | {FOXGLOVE_VIDEO_TYPE, FOXGLOVE_COMPRESSED_TYPE, FOXGLOVE_RAW_TYPE},
-    "odom": frozenset({ODOMETRY_TYPE, POSE_TYPE, POSE_COV_TYPE, TF_TYPE,
-                       FOXGLOVE_POSE_TYPE, FOXGLOVE_TF_TYPE, FOXGLOVE_TFS_TYPE}),
+    "odom": frozenset(
+        {ODOMETRY_TYPE, POSE_TYPE, POSE_COV_TYPE, TF_TYPE, FOXGLOVE_POSE_TYPE, FOXGLOVE_TF_TYPE, FOXGLOVE_TFS_TYPE}
+    ),
     "gps": frozenset({"sensor_msgs/msg/NavSatFix", FOXGLOVE_FIX_TYPE}),
     "control_mode": frozenset({"fleet_msgs/msg/ControlMode", "std_msgs/msg/UInt8"}),
     "plan": frozenset({"nav_msgs/msg/Path"}),
@@ -173,23 +174,40 @@ def pose_msgs(msgtype: str, msg, recv_ns: int, tf_frames: tuple[str, str] | None
     """Pose records of one odometry-role message (a TFMessage gives one per matching transform)."""
     if msgtype == ODOMETRY_TYPE:
         p, tw = msg.pose.pose, msg.twist.twist
-        return [PoseMsg(header_ns(msg.header.stamp), recv_ns, p.position.x, p.position.y, yaw_of(p.orientation),
-                        tw.linear.x, tw.angular.z)]
+        return [
+            PoseMsg(
+                header_ns(msg.header.stamp),
+                recv_ns,
+                p.position.x,
+                p.position.y,
+                yaw_of(p.orientation),
+                tw.linear.x,
+                tw.angular.z,
+            )
+        ]
     if msgtype in (POSE_TYPE, POSE_COV_TYPE):
         p = msg.pose if msgtype == POSE_TYPE else msg.pose.pose
         return [PoseMsg(header_ns(msg.header.stamp), recv_ns, p.position.x, p.position.y, yaw_of(p.orientation))]
     if tf_frames is None:
         raise ValueError("a tf odometry topic needs the dataset's tf_frames (parent, child)")
     parent, child = (f.lstrip("/") for f in tf_frames)
-    return [PoseMsg(header_ns(t.header.stamp), recv_ns, t.transform.translation.x, t.transform.translation.y,
-                    yaw_of(t.transform.rotation))
-            for t in msg.transforms
-            if t.header.frame_id.lstrip("/") == parent and t.child_frame_id.lstrip("/") == child]
+    return [
+        PoseMsg(
+            header_ns(t.header.stamp),
+            recv_ns,
+            t.transform.translation.x,
+            t.transform.translation.y,
+            yaw_of(t.transform.rotation),
+        )
+        for t in msg.transforms
+        if t.header.frame_id.lstrip("/") == parent and t.child_frame_id.lstrip("/") == child
+    ]
 
 
 def gps_msg(msg, recv_ns: int) -> GpsMsg:
-    return GpsMsg(header_ns(msg.header.stamp), recv_ns, float(msg.latitude), float(msg.longitude),
-                  int(msg.status.status))
+    return GpsMsg(
+        header_ns(msg.header.stamp), recv_ns, float(msg.latitude), float(msg.longitude), int(msg.status.status)
+    )
 
 
 def control_msg(msg, recv_ns: int) -> ControlMsg:
@@ -200,15 +218,20 @@ def control_msg(msg, recv_ns: int) -> ControlMsg:
 
 def plan_msg(msg, recv_ns: int) -> PlanMsg:
     poses = msg.poses
-    return PlanMsg(header_ns(msg.header.stamp), recv_ns, str(msg.header.frame_id),
-                   np.array([header_ns(p.header.stamp) for p in poses], np.int64),
-                   np.array([p.pose.position.x for p in poses], np.float64),
-                   np.array([p.pose.position.y for p in poses], np.float64),
-                   np.array([yaw_of(p.pose.orientation) for p in poses], np.float64))
+    return PlanMsg(
+        header_ns(msg.header.stamp),
+        recv_ns,
+        str(msg.header.frame_id),
+        np.array([header_ns(p.header.stamp) for p in poses], np.int64),
+        np.array([p.pose.position.x for p in poses], np.float64),
+        np.array([p.pose.position.y for p in poses], np.float64),
+        np.array([yaw_of(p.pose.orientation) for p in poses], np.float64),
+    )
 
 
-def ros_records(role: str, msgtype: str, msg, recv_ns: int, index: int,
-                tf_frames: tuple[str, str] | None) -> list[Record]:
+def ros_records(
+    role: str, msgtype: str, msg, recv_ns: int, index: int, tf_frames: tuple[str, str] | None
+) -> list[Record]:
     """The records of one deserialised ROS message of ``role`` (``index``: its position on its topic)."""
     if role == "image":
         return [image_msg(index, recv_ns, msgtype, msg)]

@@ -2,10 +2,10 @@
 
 A reader is a context manager. ``topics`` maps topic -> message type (ROS 2 spelling).
 :meth:`LogReader.read` yields ``(role, record)`` in file order (records from
-:mod:`pipeline.logs.messages`); a message that does not deserialise is a ``BadMsg`` and reading
+:mod:`fleetdata.pipeline.logs.messages`); a message that does not deserialise is a ``BadMsg`` and reading
 goes on; if the container itself breaks off part-way, everything before is yielded and then
-:class:`~pipeline.logs.errors.LogBroken` is raised. Opening raises
-:class:`~pipeline.logs.errors.LogError` (``unreadable``) naming the file.
+:class:`~fleetdata.pipeline.logs.errors.LogBroken` is raised. Opening raises
+:class:`~fleetdata.pipeline.logs.errors.LogError` (``unreadable``) naming the file.
 """
 
 from __future__ import annotations
@@ -23,8 +23,12 @@ class LogReader(ABC):
     topics: dict[str, str]
 
     @abstractmethod
-    def read(self, roles: Mapping[str, str], want_image: Callable[[int], bool] | None = None,
-             tf_frames: tuple[str, str] | None = None) -> Iterator[tuple[str, Record]]:
+    def read(
+        self,
+        roles: Mapping[str, str],
+        want_image: Callable[[int], bool] | None = None,
+        tf_frames: tuple[str, str] | None = None,
+    ) -> Iterator[tuple[str, Record]]:
         """Stream the topics ``roles`` (role -> topic). ``want_image(index)`` False: that still
         image is counted but not deserialised (video packets are always read: frames reference
         each other). ``tf_frames``: the (parent, child) pair a tf odometry topic is read for."""
@@ -39,9 +43,16 @@ class LogReader(ABC):
         self.close()
 
 
-def message_records(role: str, topic: str, kind: str, index: int, recv_ns: int, decode: Callable[[], list[Record]],
-                    errors: tuple[type[BaseException], ...], want_image: Callable[[int], bool] | None
-                    ) -> Iterator[tuple[str, Record]]:
+def message_records(
+    role: str,
+    topic: str,
+    kind: str,
+    index: int,
+    recv_ns: int,
+    decode: Callable[[], list[Record]],
+    errors: tuple[type[BaseException], ...],
+    want_image: Callable[[int], bool] | None,
+) -> Iterator[tuple[str, Record]]:
     """``(role, record)`` of one message, the same way in every container: a still image nobody
     wants is counted without decoding (``kind``: video | compressed | raw), ``decode()`` raising
     one of ``errors`` gives a BadMsg naming the message, and reading goes on."""
@@ -51,7 +62,10 @@ def message_records(role: str, topic: str, kind: str, index: int, recv_ns: int, 
     try:
         records = decode()
     except errors as exc:
-        yield role, BadMsg(role, index, recv_ns, f"message {index} of {topic} does not decode ({type(exc).__name__}: {exc})")
+        yield (
+            role,
+            BadMsg(role, index, recv_ns, f"message {index} of {topic} does not decode ({type(exc).__name__}: {exc})"),
+        )
         return
     for record in records:
         yield role, record

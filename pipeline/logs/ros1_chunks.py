@@ -16,7 +16,7 @@ when it was added; rosbag's recorder repeats them in every chunk using them), so
 what is readable. Messages are deserialised with the connections' message definitions, as
 rosbags' ``AnyReader`` builds its typestore, and come as rosbags would give them: by receive
 time within a chunk (ties in connection order), chunk after chunk. After the last readable one,
-:class:`~pipeline.logs.errors.LogBroken` names the file and the byte offset where the damage
+:class:`~fleetdata.pipeline.logs.errors.LogBroken` names the file and the byte offset where the damage
 starts (for a bag that reads to its end, where its index should be).
 """
 
@@ -104,7 +104,7 @@ def _fields(raw: bytes | memoryview) -> dict[str, bytes]:
         pos += 4
         if pos + size > len(raw):
             raise ValueError("a header field is longer than its header")
-        name, sep, value = bytes(raw[pos:pos + size]).partition(b"=")
+        name, sep, value = bytes(raw[pos : pos + size]).partition(b"=")
         if not sep:
             raise ValueError("a header field without '='")
         fields[name.decode()] = value
@@ -130,9 +130,13 @@ def _time_ns(fields: dict[str, bytes]) -> int:
 
 def _connection(fields: dict[str, bytes], data: bytes | memoryview) -> _Connection:
     info = _fields(data)
-    return _Connection(_uint32(fields, "conn"), normalize(fields["topic"].decode()),
-                       normalize_msgtype(info["type"].decode()), info["md5sum"].decode(),
-                       info["message_definition"].decode())
+    return _Connection(
+        _uint32(fields, "conn"),
+        normalize(fields["topic"].decode()),
+        normalize_msgtype(info["type"].decode()),
+        info["md5sum"].decode(),
+        info["message_definition"].decode(),
+    )
 
 
 def _records(buf: memoryview) -> Iterator[tuple[int, dict[str, bytes], memoryview]]:
@@ -146,14 +150,14 @@ def _records(buf: memoryview) -> Iterator[tuple[int, dict[str, bytes], memoryvie
             (head,) = _U32.unpack_from(buf, pos)
             if pos + 8 + head > len(buf):
                 raise ValueError("the data ends inside a record header")
-            fields = _fields(buf[pos + 4:pos + 4 + head])
+            fields = _fields(buf[pos + 4 : pos + 4 + head])
             (size,) = _U32.unpack_from(buf, pos + 4 + head)
             start = pos + 8 + head
             if start + size > len(buf):
                 raise ValueError("the data ends inside a record")
         except _PARSE_ERRORS as exc:
             raise _Bad(pos, _why(exc)) from exc
-        yield pos, fields, buf[start:start + size]
+        yield pos, fields, buf[start : start + size]
         pos = start + size
 
 
@@ -210,8 +214,9 @@ class _Walk:
         self._file.seek(at)
         return self._file.read(n)
 
-    def _chunk(self, pos: int, fields: dict[str, bytes], data_at: int, data_len: int
-               ) -> Iterator[_Connection | _Message]:
+    def _chunk(
+        self, pos: int, fields: dict[str, bytes], data_at: int, data_len: int
+    ) -> Iterator[_Connection | _Message]:
         """The records of one chunk; _Bad at the first one that is not there whole."""
         compression = fields["compression"].decode()
         if compression not in decompressors:
@@ -251,8 +256,7 @@ class _Walk:
             raise ValueError(f"a record of op {op} where a connection or message belongs")
 
 
-def _in_order(walk: Iterator[_Connection | _Message | Damage], rank: Mapping[int, int]
-              ) -> Iterator[_Message | Damage]:
+def _in_order(walk: Iterator[_Connection | _Message | Damage], rank: Mapping[int, int]) -> Iterator[_Message | Damage]:
     """The messages of the connections in ``rank`` (conn id -> position), sorted by receive time
     within each chunk (ties by connection position), as rosbags' index gives them; then the Damage."""
     group: list[_Message] = []
@@ -283,8 +287,7 @@ class Ros1ChunksLog(LogReader):
             self._size = self.path.stat().st_size
             self._start, index_pos = self._bag_header()
             connections: dict[int, _Connection] = {}
-            end = Damage(index_pos if 0 < index_pos <= self._size else self._size,
-                         "the bag has no usable index")
+            end = Damage(index_pos if 0 < index_pos <= self._size else self._size, "the bag has no usable index")
             for item in _Walk(self._file, self._size, self._start):
                 if isinstance(item, _Connection):
                     connections.setdefault(item.conn_id, item)
@@ -327,13 +330,16 @@ class Ros1ChunksLog(LogReader):
                 raise ValueError(f"message type {c.msgtype!r} hash mismatch {have} != {c.md5sum}")
         return store
 
-    def read(self, roles: Mapping[str, str], want_image: Callable[[int], bool] | None = None,
-             tf_frames: tuple[str, str] | None = None) -> Iterator[tuple[str, Record]]:
+    def read(
+        self,
+        roles: Mapping[str, str],
+        want_image: Callable[[int], bool] | None = None,
+        tf_frames: tuple[str, str] | None = None,
+    ) -> Iterator[tuple[str, Record]]:
         role_of = {topic: role for role, topic in roles.items()}
         wanted = [cid for cid, c in self._connections.items() if c.topic in role_of]
         counts = dict.fromkeys(role_of, 0)
-        messages = _in_order(iter(_Walk(self._file, self._size, self._start)),
-                             {cid: k for k, cid in enumerate(wanted)})
+        messages = _in_order(iter(_Walk(self._file, self._size, self._start)), {cid: k for k, cid in enumerate(wanted)})
         last_recv = None
         end = self._end
         for item in messages:  # the walk turns every failure, I/O included, into its Damage
@@ -344,14 +350,30 @@ class Ros1ChunksLog(LogReader):
             conn = self._connections[item.conn_id]
             role, index = role_of[conn.topic], counts[conn.topic]
             counts[conn.topic] += 1
-            yield from message_records(role, conn.topic, IMAGE_KIND.get(conn.msgtype, "raw"), index, item.recv_ns,
-                                       lambda: ros_records(role, conn.msgtype, self._store.deserialize_ros1(
-                                           bytes(item.data), conn.msgtype), item.recv_ns, index, tf_frames),
-                                       _MESSAGE_ERRORS, want_image)
+            yield from message_records(
+                role,
+                conn.topic,
+                IMAGE_KIND.get(conn.msgtype, "raw"),
+                index,
+                item.recv_ns,
+                lambda: ros_records(
+                    role,
+                    conn.msgtype,
+                    self._store.deserialize_ros1(bytes(item.data), conn.msgtype),
+                    item.recv_ns,
+                    index,
+                    tf_frames,
+                ),
+                _MESSAGE_ERRORS,
+                want_image,
+            )
         where = "before the first message" if last_recv is None else f"after receive time {last_recv}"
-        raise LogBroken(f"{self.source}: the log cannot be read {where}: {self.path.name} is damaged from byte "
-                        f"{end.offset} ({end.why}); read chunk by chunk up to there, as rosbags cannot open it "
-                        f"({self._refused})", last_recv)
+        raise LogBroken(
+            f"{self.source}: the log cannot be read {where}: {self.path.name} is damaged from byte "
+            f"{end.offset} ({end.why}); read chunk by chunk up to there, as rosbags cannot open it "
+            f"({self._refused})",
+            last_recv,
+        )
 
     def close(self) -> None:
         if self._file is not None:

@@ -3,7 +3,7 @@
 ``candidates`` come from a dataset's registry entry (``topics:``); the role ``video`` is an alias
 of ``image`` (a dataset may list both: video topics are tried first). A required role with no
 present topic is ``missing_topic``; a present topic of a type the role does not accept
-(:data:`pipeline.logs.messages.ROLE_TYPES`) is ``wrong_schema``. Both name the log and list what
+(:data:`fleetdata.pipeline.logs.messages.ROLE_TYPES`) is ``wrong_schema``. Both name the log and list what
 the log has.
 """
 
@@ -23,12 +23,16 @@ def role_candidates(topics: Mapping[str, Iterable[str]], role: str) -> tuple[str
 
 
 def missing_detail(source: str, role: str, candidates: Iterable[str], available: Mapping[str, str]) -> str:
-    return (f"{source}: none of the {role} topics {list(candidates)} is in the log "
-            f"(topics present: {sorted(available)})")
+    return f"{source}: none of the {role} topics {list(candidates)} is in the log (topics present: {sorted(available)})"
 
 
-def pick_topics(available: Mapping[str, str], topics: Mapping[str, Iterable[str]], roles: Iterable[str],
-                required: Iterable[str], source: str) -> dict[str, str]:
+def pick_topics(
+    available: Mapping[str, str],
+    topics: Mapping[str, Iterable[str]],
+    roles: Iterable[str],
+    required: Iterable[str],
+    source: str,
+) -> dict[str, str]:
     """role -> topic for each of ``roles`` that the log has; raises LogError (see module docstring)."""
     chosen: dict[str, str] = {}
     for role in roles:
@@ -38,8 +42,10 @@ def pick_topics(available: Mapping[str, str], topics: Mapping[str, Iterable[str]
             continue
         topic = present[0]
         if available[topic] not in ROLE_TYPES[role]:
-            raise LogError("wrong_schema", f"{source}: topic {topic} has type {available[topic]}, expected one of "
-                           f"{sorted(ROLE_TYPES[role])}")
+            raise LogError(
+                "wrong_schema",
+                f"{source}: topic {topic} has type {available[topic]}, expected one of {sorted(ROLE_TYPES[role])}",
+            )
         chosen[role] = topic
     for role in required:
         if role not in chosen:

@@ -154,10 +154,22 @@ def intervention_stats(interventions: pa.Table, exposure: Exposure) -> dict:
         "per_km": _rate(n, auto_km),
         "per_hour": _rate(n, auto_h),
         "km_per_intervention": auto_km / n if n else None,
-        "duration_s": {k: (float(f(dur)) if n else None) for k, f in (
-            ("mean", np.mean), ("median", np.median), ("p90", lambda d: np.quantile(d, 0.9)),
-            ("min", np.min), ("max", np.max), ("total", np.sum))},
+        "duration_s": {
+            k: (float(f(dur)) if n else None)
+            for k, f in (
+                ("mean", np.mean),
+                ("median", np.median),
+                ("p90", lambda d: np.quantile(d, 0.9)),
+                ("min", np.min),
+                ("max", np.max),
+                ("total", np.sum),
+            )
+        },
         "by_robot": {r: robots.count(r) for r in sorted(set(robots))},
-        "exposure": {"hours": exposure.duration_s / 3600, "km": exposure.distance_m / 1000,
-                     "autonomous_hours": auto_h, "autonomous_km": auto_km},
+        "exposure": {
+            "hours": exposure.duration_s / 3600,
+            "km": exposure.distance_m / 1000,
+            "autonomous_hours": auto_h,
+            "autonomous_km": auto_km,
+        },
     }

@@ -1,6 +1,6 @@
 """Read a log's control-mode and plan topics for preference pairs: the stage's only log I/O.
 
-:func:`read_log_streams` streams one log through the log layer (:mod:`pipeline.logs`, chunk by
+:func:`read_log_streams` streams one log through the log layer (:mod:`fleetdata.pipeline.logs`, chunk by
 chunk) over the topics ``DatasetDef.topics["control_mode"]`` and
 ``["plan"]`` (first present wins) and returns a :class:`LogStreams`:
 
@@ -13,7 +13,7 @@ Clock: ``"header"`` uses header stamps (the timelines' clock); ``"receive"`` (a 
 fell back to receive times) uses receive times, and a plan's pose times keep their offsets from
 its header stamp. Plan poses are in ``Path.header.frame_id`` (checked downstream against the
 odom frame), yaw from the quaternion (wrapped). Nothing raises for bad input: problems come back
-as :class:`~pipeline.ingest.raw.Problem` (reasons from ``schemas.tables.QUARANTINE_REASONS``).
+as :class:`~fleetdata.pipeline.ingest.raw.Problem` (reasons from ``schemas.tables.QUARANTINE_REASONS``).
 """
 
 from __future__ import annotations
@@ -113,8 +113,9 @@ def _plan(msg: PlanMsg, clock: str) -> Plan:
     return Plan(stamp, msg.frame_id, msg.pose_ns + shift, msg.x_m, msg.y_m, msg.yaw_rad)
 
 
-def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_ns: int,
-                     clock: str = "header") -> LogStreams:
+def read_log_streams(
+    log_path: Path, ds: DatasetDef, source: str, max_plan_age_ns: int, clock: str = "header"
+) -> LogStreams:
     """Stream the control-mode and plan topics of one log (module docstring).
 
     ``max_plan_age_ns``: the oldest plan (relative to a pair's tick) a pair may use; older plans'
@@ -132,13 +133,15 @@ def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_n
         with open_log(log_path, source, ds) as log:
             topics = pick_topics(log.topics, ds.topics, ("control_mode", "plan"), ("control_mode",), source)
             if "plan" not in topics:
-                problems.append(Problem("missing_topic", missing_detail(source, "plan", ds.topics.get("plan", ()),
-                                                                        log.topics)))
+                problems.append(
+                    Problem("missing_topic", missing_detail(source, "plan", ds.topics.get("plan", ()), log.topics))
+                )
             try:
                 for role, msg in log.read(topics):
                     if isinstance(msg, BadMsg):
-                        problems.append(Problem("undecodable_message", f"{source}: {msg.cause}; skipped", msg.recv_ns,
-                                                msg.recv_ns))
+                        problems.append(
+                            Problem("undecodable_message", f"{source}: {msg.cause}; skipped", msg.recv_ns, msg.recv_ns)
+                        )
                     elif isinstance(msg, ControlMsg):
                         stamp = stamp_on(clock, msg.header_ns, msg.recv_ns)
                         control.append((stamp, msg.mode))
@@ -148,10 +151,12 @@ def read_log_streams(log_path: Path, ds: DatasetDef, source: str, max_plan_age_n
                         plan_stamps.append(plan.stamp_ns)
                         keeper.on_plan(plan)
             except LogBroken as exc:
-                problems.append(Problem("unreadable", f"{exc.cause}; kept the messages before it",
-                                        exc.after_recv_ns, None))
+                problems.append(
+                    Problem("unreadable", f"{exc.cause}; kept the messages before it", exc.after_recv_ns, None)
+                )
     except LogError as exc:
         problems.append(Problem(exc.reason, exc.detail))
     c = np.array(sorted(control), np.int64).reshape(-1, 2)
-    return LogStreams(c[:, 0].copy(), c[:, 1].astype(np.int8), np.sort(np.array(plan_stamps, np.int64)),
-                      keeper.kept, topics, problems)
+    return LogStreams(
+        c[:, 0].copy(), c[:, 1].astype(np.int8), np.sort(np.array(plan_stamps, np.int64)), keeper.kept, topics, problems
+    )

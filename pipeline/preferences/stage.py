@@ -1,20 +1,20 @@
 """Preferences stage: one fleet log with control mode -> (context, x+, x-) pairs from human
 interventions, an interventions table and counts of what was skipped.
 
-Inputs (:func:`extract_preferences`): the log (read through :mod:`pipeline.preferences.read`:
+Inputs (:func:`extract_preferences`): the log (read through :mod:`fleetdata.pipeline.preferences.read`:
 control-mode and plan topics from ``DatasetDef.topics``), the ``episodes`` rows cut from it and
 their ``timeline`` tables (exact 20 Hz ticks; x_m, y_m, yaw_rad in odom), optionally the video
 stage's ``frames/<episode_id>.parquet`` folder, the K anchors (K, 20, 3; normalised) with the
 dataset scale, and a :class:`PreferenceConfig`.
 
 Pairs. Interventions are the debounced manual spans of the control-mode topic
-(:mod:`pipeline.preferences.interventions`). For each, in the episode whose ticks hold its start,
+(:mod:`fleetdata.pipeline.preferences.interventions`). For each, in the episode whose ticks hold its start,
 the *start tick* is the first tick at or after the takeover; pair ticks are start tick + each of
 ``pair_offsets_ticks`` that is still before the intervention's end. At pair tick t (robot frame
 at t, REP-103, metres / radians):
 
 - x- (``x_minus_m``): the policy's last plan stamped at or before the takeover, resampled at
-  t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`pipeline.preferences.traj.plan_trajectory`);
+  t+0.2 … t+4.0 s (linear in x, y, unwrapped yaw; :func:`fleetdata.pipeline.preferences.traj.plan_trajectory`);
 - x+ (``x_plus_m``): the executed poses at ticks t+4 … t+80 from the timeline, *masked at the
   hand-back*. Takeovers are often shorter than the 4 s horizon, and after the hand-back the policy
   drives again, so ``x_plus_valid`` marks the waypoints at or before the hand-back (the
@@ -35,11 +35,11 @@ frames are read last, only for candidates that passed every other check.
 
 Outputs (:func:`write_preferences`, all atomic, same inputs same bytes) under the preferences folder,
 per log ``KEY`` = :func:`log_key`: ``pairs/KEY.parquet`` (PREFERENCE_PAIRS, row groups of
-``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`pipeline.preferences.wds`),
+``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`fleetdata.pipeline.preferences.wds`),
 ``interventions/KEY.parquet`` (:data:`INTERVENTIONS`), ``quarantine/KEY.parquet`` (QUARANTINE,
 stage "preferences") and ``summary/KEY.json`` (:meth:`PreferenceResult.summary`: counts, skips by
 reason, exposure, stage version). :func:`read_interventions` gathers a folder's interventions and
-exposure for :func:`pipeline.preferences.interventions.intervention_stats`.
+exposure for :func:`fleetdata.pipeline.preferences.interventions.intervention_stats`.
 """
 
 from __future__ import annotations
@@ -54,19 +54,35 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.pipeline.preferences.interventions import (
-    Exposure, Intervention, detect_interventions, exposure_of,
+    Exposure,
+    Intervention,
+    detect_interventions,
+    exposure_of,
 )
 from fleetdata.pipeline.preferences.read import LogStreams, Plan, read_log_streams
 from fleetdata.pipeline.preferences.traj import (
-    ade_m, executed_trajectory, human_waypoints, mask_trajectory, nearest_anchor, plan_covers, plan_trajectory,
+    ade_m,
+    executed_trajectory,
+    human_waypoints,
+    mask_trajectory,
+    nearest_anchor,
+    plan_covers,
+    plan_trajectory,
 )
 from fleetdata.pipeline.preferences.wds import write_pairs_tar
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S
 from fleetdata.schemas.registry import DatasetDef
-from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_TICKS, HORIZON_WAYPOINTS, INTERVENTIONS, TICK_NS, WAYPOINT_HZ
+from fleetdata.schemas.tables import (
+    CONTEXT_TICKS,
+    HORIZON_TICKS,
+    HORIZON_WAYPOINTS,
+    INTERVENTIONS,
+    TICK_NS,
+    WAYPOINT_HZ,
+)
 from fleetdata.schemas.validate import conform
 
 STAGE = "preferences"
@@ -77,7 +93,7 @@ SKIP_REASONS = {
     "outside_episode": "the start tick lies in no episode of the log (before, after or between episodes)",
     "horizon_cut": "t+4.0 s lies beyond the episode's last tick",
     "context_missing": "a tick of t-10·s..t (s: the context stride) is before the episode or not valid, "
-                       "or a context frame (every s-th of them) is missing",
+    "or a context frame (every s-th of them) is missing",
     "no_plan": "no plan was published before the takeover (or the log has no plan topic)",
     "stale_plan": "the last plan before the takeover is older than max_plan_age_s at t",
     "plan_frame": "the plan is not in the odom frame, or its pose stamps do not increase",
@@ -114,8 +130,12 @@ class PreferenceConfig:
         object.__setattr__(self, "pair_offsets_ticks", offsets)  # a YAML list becomes a tuple
         if not offsets or any(k < 0 for k in offsets) or list(offsets) != sorted(set(offsets)):
             raise ValueError(f"pair_offsets_ticks must be ascending, unique, >= 0; got {offsets}")
-        if self.min_switch_s < 0 or self.max_plan_age_s <= 0 or self.min_ade_m < 0 \
-                or self.min_human_s < WAYPOINT_PERIOD_S:
+        if (
+            self.min_switch_s < 0
+            or self.max_plan_age_s <= 0
+            or self.min_ade_m < 0
+            or self.min_human_s < WAYPOINT_PERIOD_S
+        ):
             raise ValueError(f"invalid preference config {self}")
 
     @property
@@ -140,9 +160,16 @@ class PreferenceResult:
     exposure: Exposure
 
     def summary(self) -> dict:
-        return {"source": self.source, "dataset": self.dataset, "interventions": self.interventions.num_rows,
-                "pairs": self.pairs.num_rows, "skipped": dict(self.skipped), "problems": self.problems.num_rows,
-                "exposure": asdict(self.exposure), "version": PREFERENCES_VERSION}
+        return {
+            "source": self.source,
+            "dataset": self.dataset,
+            "interventions": self.interventions.num_rows,
+            "pairs": self.pairs.num_rows,
+            "skipped": dict(self.skipped),
+            "problems": self.problems.num_rows,
+            "exposure": asdict(self.exposure),
+            "version": PREFERENCES_VERSION,
+        }
 
 
 @dataclass(frozen=True)
@@ -172,8 +199,14 @@ class _Episode:
         if not np.array_equal(ticks, np.arange(len(t))) or np.any(np.diff(t) != TICK_NS):
             raise ValueError(f"timeline of {row['episode_id']} is not that episode's exact 20 Hz grid of ticks 0..n-1")
         col = lambda name: timeline.column(name).to_numpy().astype(np.float64)  # noqa: E731
-        return _Episode(row, t, col("x_m"), col("y_m"), np.unwrap(col("yaw_rad")),
-                        timeline.column("valid").to_numpy(zero_copy_only=False))
+        return _Episode(
+            row,
+            t,
+            col("x_m"),
+            col("y_m"),
+            np.unwrap(col("yaw_rad")),
+            timeline.column("valid").to_numpy(zero_copy_only=False),
+        )
 
     def start_tick(self, t_ns: int) -> int | None:
         """First tick at or after ``t_ns``, if ``t_ns`` lies within the episode's span."""
@@ -207,14 +240,15 @@ def _context_ticks(tick: int, stride: int) -> np.ndarray:
     return np.arange(tick - CONTEXT_TICKS * stride, tick + 1, stride)
 
 
-def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig,
-              stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | str:
+def _evaluate(
+    ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cfg: PreferenceConfig, stride: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | str:
     """Masked x+, its mask, x- and plan age of a candidate at ``tick``, or the skip reason (checks
     in SKIP_REASONS order)."""
     if tick + HORIZON_TICKS >= len(ep.t_ns):
         return "horizon_cut"
     span = CONTEXT_TICKS * stride
-    if tick < span or not ep.valid[tick - span:tick + 1].all():
+    if tick < span or not ep.valid[tick - span : tick + 1].all():
         return "context_missing"
     j = int(np.searchsorted(streams.plan_stamp_ns, iv.start_ns, side="right")) - 1
     if j < 0:
@@ -232,8 +266,9 @@ def _evaluate(ep: _Episode, tick: int, iv: Intervention, streams: LogStreams, cf
         return "human_short"
     valid = human_waypoints(t_ns, hand_back)
     x_plus = mask_trajectory(executed_trajectory(ep.x_m, ep.y_m, ep.yaw_rad, tick), valid)
-    x_minus = plan_trajectory(plan.t_ns, plan.x_m, plan.y_m, plan.yaw_rad, t_ns,
-                              ep.x_m[tick], ep.y_m[tick], ep.yaw_rad[tick])
+    x_minus = plan_trajectory(
+        plan.t_ns, plan.x_m, plan.y_m, plan.yaw_rad, t_ns, ep.x_m[tick], ep.y_m[tick], ep.yaw_rad[tick]
+    )
     if ade_m(x_plus, x_minus, valid) < cfg.min_ade_m:
         return "similar"
     return x_plus, valid, x_minus, t_ns - stamp
@@ -251,8 +286,9 @@ def _masks(a: list[np.ndarray]) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.bool_()), HORIZON_WAYPOINTS)
 
 
-def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: np.ndarray,
-                 h_minus: np.ndarray) -> pa.Table:
+def _pairs_table(
+    pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: np.ndarray, h_minus: np.ndarray
+) -> pa.Table:
     rows = {
         "pair_id": [f"{p.episode.row['episode_id']}_{p.intervention_index:03d}_{p.tick:06d}" for p in pairs],
         "episode_id": [p.episode.row["episode_id"] for p in pairs],
@@ -265,7 +301,8 @@ def _pairs_table(pairs: Sequence[_Pair], frames: Sequence[list[bytes]], h_plus: 
         "x_plus_m": _vectors([p.x_plus_m for p in pairs]),
         "x_plus_valid": _masks([p.x_plus_valid for p in pairs]),
         "x_minus_m": _vectors([p.x_minus_m for p in pairs]),
-        "h_plus": pa.array(h_plus, pa.int16()), "h_minus": pa.array(h_minus, pa.int16()),
+        "h_plus": pa.array(h_plus, pa.int16()),
+        "h_minus": pa.array(h_minus, pa.int16()),
         "plan_age_ns": pa.array([p.plan_age_ns for p in pairs], pa.int64()),
         "context_frames": pa.array(list(frames), pa.list_(pa.binary())),
     }
@@ -276,8 +313,9 @@ def _problems_table(source: str, problems: Sequence[Problem]) -> pa.Table:
     return quarantine_table(quarantine_rows(source, STAGE, ((None, p) for p in problems)))
 
 
-def _assign(interventions: Sequence[Intervention], episodes: Sequence[_Episode]
-            ) -> list[tuple[_Episode, int, int] | None]:
+def _assign(
+    interventions: Sequence[Intervention], episodes: Sequence[_Episode]
+) -> list[tuple[_Episode, int, int] | None]:
     """Per intervention: (episode holding its start, start tick, index within that episode) or None."""
     out, count = [], {}
     for iv in interventions:
@@ -291,9 +329,14 @@ def _assign(interventions: Sequence[Intervention], episodes: Sequence[_Episode]
     return out
 
 
-def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_Episode, int, int] | None],
-                streams: LogStreams, cfg: PreferenceConfig, stride: int, skipped: dict[str, int]
-                ) -> list[tuple[int, _Pair]]:
+def _candidates(
+    interventions: Sequence[Intervention],
+    placed: Sequence[tuple[_Episode, int, int] | None],
+    streams: LogStreams,
+    cfg: PreferenceConfig,
+    stride: int,
+    skipped: dict[str, int],
+) -> list[tuple[int, _Pair]]:
     """Pairs passing every check but the frames, as (log index of the intervention, pair); counts
     the others into ``skipped``."""
     found = []
@@ -314,8 +357,9 @@ def _candidates(interventions: Sequence[Intervention], placed: Sequence[tuple[_E
     return found
 
 
-def _with_frames(found: list[tuple[int, _Pair]], read_frames: FrameReader | None, stride: int,
-                 skipped: dict[str, int]) -> tuple[list[tuple[int, _Pair]], list[list[bytes]]]:
+def _with_frames(
+    found: list[tuple[int, _Pair]], read_frames: FrameReader | None, stride: int, skipped: dict[str, int]
+) -> tuple[list[tuple[int, _Pair]], list[list[bytes]]]:
     """The candidates whose 11 context frames (``stride`` ticks apart) exist, with them (one read
     per episode); without a reader every candidate, with no frames."""
     if read_frames is None:
@@ -336,28 +380,52 @@ def _with_frames(found: list[tuple[int, _Pair]], read_frames: FrameReader | None
     return kept, frames
 
 
-def _interventions_table(source: str, ids: Mapping, interventions: Sequence[Intervention],
-                         placed: Sequence[tuple[_Episode, int, int] | None], plan_stamp_ns: np.ndarray,
-                         n_pairs: np.ndarray) -> pa.Table:
+def _interventions_table(
+    source: str,
+    ids: Mapping,
+    interventions: Sequence[Intervention],
+    placed: Sequence[tuple[_Episode, int, int] | None],
+    plan_stamp_ns: np.ndarray,
+    n_pairs: np.ndarray,
+) -> pa.Table:
     rows = []
     for n, (iv, where) in enumerate(zip(interventions, placed)):
         j = int(np.searchsorted(plan_stamp_ns, iv.start_ns, side="right")) - 1
-        rows.append({
-            "source": source, "dataset_id": ids["dataset_id"], "embodiment_id": ids["embodiment_id"],
-            "robot_instance": ids["robot_instance"], "log_index": n,
-            "episode_id": where[0].row["episode_id"] if where else None,
-            "intervention_index": where[2] if where else None,
-            "start_ns": iv.start_ns, "end_ns": iv.end_ns, "duration_s": iv.duration_s,
-            "start_err_ns": iv.start_err_ns, "end_err_ns": iv.end_err_ns, "open_start": iv.open_start,
-            "open_end": iv.open_end, "plan_stamp_ns": int(plan_stamp_ns[j]) if j >= 0 and not iv.open_start else None,
-            "n_pairs": int(n_pairs[n])})
+        rows.append(
+            {
+                "source": source,
+                "dataset_id": ids["dataset_id"],
+                "embodiment_id": ids["embodiment_id"],
+                "robot_instance": ids["robot_instance"],
+                "log_index": n,
+                "episode_id": where[0].row["episode_id"] if where else None,
+                "intervention_index": where[2] if where else None,
+                "start_ns": iv.start_ns,
+                "end_ns": iv.end_ns,
+                "duration_s": iv.duration_s,
+                "start_err_ns": iv.start_err_ns,
+                "end_err_ns": iv.end_err_ns,
+                "open_start": iv.open_start,
+                "open_end": iv.open_end,
+                "plan_stamp_ns": int(plan_stamp_ns[j]) if j >= 0 and not iv.open_start else None,
+                "n_pairs": int(n_pairs[n]),
+            }
+        )
     return conform(pa.Table.from_pylist(rows, schema=INTERVENTIONS), "interventions")
 
 
-def preferences_from_streams(streams: LogStreams, source: str, dataset: str, episodes_rows: Sequence[dict],
-                             timelines: Mapping[str, pa.Table], read_frames: FrameReader | None,
-                             anchors: np.ndarray | None, scale_m: float | None,
-                             cfg: PreferenceConfig = PreferenceConfig(), context_stride: int = 1) -> PreferenceResult:
+def preferences_from_streams(
+    streams: LogStreams,
+    source: str,
+    dataset: str,
+    episodes_rows: Sequence[dict],
+    timelines: Mapping[str, pa.Table],
+    read_frames: FrameReader | None,
+    anchors: np.ndarray | None,
+    scale_m: float | None,
+    cfg: PreferenceConfig = PreferenceConfig(),
+    context_stride: int = 1,
+) -> PreferenceResult:
     """The stage on already-read streams (module docstring). ``read_frames(episode_id, ticks)``
     returns the JPEGs it has of those ticks (None: pairs without frames); it is the only I/O.
     ``context_stride``: ticks between context frames (the dataset's)."""
@@ -367,43 +435,62 @@ def preferences_from_streams(streams: LogStreams, source: str, dataset: str, epi
         raise ValueError(f"context_stride must be >= 1, got {context_stride}")
     episodes = [_Episode.of(row, timelines[row["episode_id"]]) for row in episodes_rows]
     # A log without episodes has nothing to pair or weigh (ingest has quarantined it).
-    interventions = detect_interventions(streams.control_stamp_ns, streams.control_mode, cfg.min_switch_s) \
-        if episodes else []
+    interventions = (
+        detect_interventions(streams.control_stamp_ns, streams.control_mode, cfg.min_switch_s) if episodes else []
+    )
     placed = _assign(interventions, episodes)
     skipped = dict.fromkeys(SKIP_REASONS, 0)
     found = _candidates(interventions, placed, streams, cfg, context_stride, skipped)
     kept, frames = _with_frames(found, read_frames, context_stride, skipped)
     pairs = [p for _, p in kept]
     if anchors is not None and pairs:
-        h_plus = nearest_anchor(np.stack([p.x_plus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw,
-                                np.stack([p.x_plus_valid for p in pairs]))
+        h_plus = nearest_anchor(
+            np.stack([p.x_plus_m for p in pairs]),
+            anchors,
+            scale_m,
+            cfg.anchor_use_yaw,
+            np.stack([p.x_plus_valid for p in pairs]),
+        )
         h_minus = nearest_anchor(np.stack([p.x_minus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
     else:
         h_plus = h_minus = np.full(len(pairs), -1, np.int16)
     n_pairs = np.bincount(np.array([n for n, _ in kept], np.int64), minlength=len(interventions))
     ids = episodes_rows[0] if episodes_rows else {}
     return PreferenceResult(
-        source, dataset, _pairs_table(pairs, frames, h_plus, h_minus),
-        _interventions_table(source, ids, interventions, placed, streams.plan_stamp_ns, n_pairs), skipped,
+        source,
+        dataset,
+        _pairs_table(pairs, frames, h_plus, h_minus),
+        _interventions_table(source, ids, interventions, placed, streams.plan_stamp_ns, n_pairs),
+        skipped,
         _problems_table(source, streams.problems),
-        exposure_of((timelines[r["episode_id"]] for r in episodes_rows), interventions))
+        exposure_of((timelines[r["episode_id"]] for r in episodes_rows), interventions),
+    )
 
 
 def frames_reader(frames_dir: Path) -> FrameReader:
     """Reads the JPEGs of given ticks from ``frames_dir/<episode_id>.parquet`` (FRAMES schema),
     touching only the row groups that hold them; a missing file has no frames."""
+
     def read(episode_id: str, ticks: np.ndarray) -> dict[int, bytes]:
         path = frames_dir / f"{episode_id}.parquet"
         if not path.is_file():
             return {}
         table = pq.read_table(path, columns=["tick", "jpeg"], filters=[("tick", "in", [int(t) for t in ticks])])
         return dict(zip(table.column("tick").to_pylist(), table.column("jpeg").to_pylist()))
+
     return read
 
 
-def extract_preferences(log_path: Path, dataset_def: DatasetDef, episodes_rows: Sequence[dict],
-                        timelines: Mapping[str, pa.Table], frames_dir: Path | None, anchors: np.ndarray | None,
-                        scale_m: float | None, cfg: PreferenceConfig = PreferenceConfig()) -> PreferenceResult:
+def extract_preferences(
+    log_path: Path,
+    dataset_def: DatasetDef,
+    episodes_rows: Sequence[dict],
+    timelines: Mapping[str, pa.Table],
+    frames_dir: Path | None,
+    anchors: np.ndarray | None,
+    scale_m: float | None,
+    cfg: PreferenceConfig = PreferenceConfig(),
+) -> PreferenceResult:
     """Pairs, interventions, skip counts and problems of one log (module docstring).
 
     ``episodes_rows``: the EPISODES rows (dicts) cut from this log, ``timelines`` their TIMELINE
@@ -414,9 +501,18 @@ def extract_preferences(log_path: Path, dataset_def: DatasetDef, episodes_rows: 
     source = episodes_rows[0]["source"] if episodes_rows else Path(log_path).name
     clock = "receive" if any(r["stamp_source"] == "receive" for r in episodes_rows) else "header"
     streams = read_log_streams(Path(log_path), dataset_def, source, cfg.max_plan_age_ns, clock)
-    return preferences_from_streams(streams, source, dataset_def.name, episodes_rows, timelines,
-                                    frames_reader(Path(frames_dir)) if frames_dir is not None else None,
-                                    anchors, scale_m, cfg, dataset_def.context_stride)
+    return preferences_from_streams(
+        streams,
+        source,
+        dataset_def.name,
+        episodes_rows,
+        timelines,
+        frames_reader(Path(frames_dir)) if frames_dir is not None else None,
+        anchors,
+        scale_m,
+        cfg,
+        dataset_def.context_stride,
+    )
 
 
 def write_pairs_parquet(pairs: pa.Table, path: Path, row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> None:
@@ -425,17 +521,20 @@ def write_pairs_parquet(pairs: pa.Table, path: Path, row_group_rows: int = PAIRS
     write_parquet_atomic(pairs, path, row_group_size=row_group_rows)
 
 
-def write_preferences(result: PreferenceResult, out_dir: Path,
-                      row_group_rows: int = PAIRS_ROW_GROUP_ROWS) -> list[WrittenFile]:
+def write_preferences(
+    result: PreferenceResult, out_dir: Path, row_group_rows: int = PAIRS_ROW_GROUP_ROWS
+) -> list[WrittenFile]:
     """Write one log's outputs under ``out_dir`` (the preferences folder; layout in the module
     docstring); returns what was written, paths relative to ``out_dir``."""
     key = log_key(result.dataset, result.source)
     out_dir = Path(out_dir)
-    files = [WrittenFile(f"pairs/{key}.parquet", "preference_pairs", result.pairs.num_rows),
-             WrittenFile(f"wds/{key}.tar", "wds", result.pairs.num_rows),
-             WrittenFile(f"interventions/{key}.parquet", "interventions", result.interventions.num_rows),
-             WrittenFile(f"quarantine/{key}.parquet", "quarantine", result.problems.num_rows),
-             WrittenFile(f"summary/{key}.json", "json", 1)]
+    files = [
+        WrittenFile(f"pairs/{key}.parquet", "preference_pairs", result.pairs.num_rows),
+        WrittenFile(f"wds/{key}.tar", "wds", result.pairs.num_rows),
+        WrittenFile(f"interventions/{key}.parquet", "interventions", result.interventions.num_rows),
+        WrittenFile(f"quarantine/{key}.parquet", "quarantine", result.problems.num_rows),
+        WrittenFile(f"summary/{key}.json", "json", 1),
+    ]
     write_pairs_parquet(result.pairs, out_dir / files[0].path, row_group_rows)
     write_pairs_tar(result.pairs, out_dir / files[1].path)
     write_parquet_atomic(result.interventions, out_dir / files[2].path)
@@ -446,7 +545,7 @@ def write_preferences(result: PreferenceResult, out_dir: Path,
 
 def read_interventions(out_dir: Path) -> tuple[pa.Table, Exposure]:
     """Every log's interventions under a preferences folder (in file-name order) and their summed
-    exposure: the inputs of :func:`pipeline.preferences.interventions.intervention_stats`."""
+    exposure: the inputs of :func:`fleetdata.pipeline.preferences.interventions.intervention_stats`."""
     out_dir = Path(out_dir)
     tables = [pq.read_table(p) for p in sorted((out_dir / "interventions").glob("*.parquet"))]
     table = conform(pa.concat_tables(tables), "interventions") if tables else INTERVENTIONS.empty_table()

@@ -12,7 +12,7 @@ nanoseconds on the log's stamp clock.
   interpolated in x, y and unwrapped yaw at t+0.2k s;
 - :func:`ade_m`: average displacement error between two trajectories (xy only; optionally over
   the waypoints of a mask);
-- :func:`nearest_anchor`: :func:`schemas.trajectory.nearest_anchor` for trajectories in metres.
+- :func:`nearest_anchor`: :func:`fleetdata.schemas.trajectory.nearest_anchor` for trajectories in metres.
 """
 
 from __future__ import annotations
@@ -53,8 +53,16 @@ def plan_covers(plan_t_ns: np.ndarray, t_ns: int) -> bool:
     return len(plan_t_ns) >= 2 and plan_t_ns[0] <= t_ns and plan_t_ns[-1] >= t_ns + WAYPOINT_OFFSETS_NS[-1]
 
 
-def plan_trajectory(plan_t_ns: np.ndarray, plan_x_m: np.ndarray, plan_y_m: np.ndarray, plan_yaw_rad: np.ndarray,
-                    t_ns: int, x0_m: float, y0_m: float, yaw0_rad: float) -> np.ndarray:
+def plan_trajectory(
+    plan_t_ns: np.ndarray,
+    plan_x_m: np.ndarray,
+    plan_y_m: np.ndarray,
+    plan_yaw_rad: np.ndarray,
+    t_ns: int,
+    x0_m: float,
+    y0_m: float,
+    yaw0_rad: float,
+) -> np.ndarray:
     """x-: the plan resampled at t+0.2 … t+4.0 s, in the robot frame at the pose (x0, y0, yaw0) the
     robot had at ``t_ns``; (20, 3).
 
@@ -77,14 +85,15 @@ def ade_m(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> floa
     return float(d.mean() if valid is None else d[valid].mean())
 
 
-def nearest_anchor(traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False,
-                   valid: np.ndarray | None = None) -> np.ndarray:
+def nearest_anchor(
+    traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Id of the nearest anchor for each trajectory: int16 (N,).
 
     ``traj_m``: (N, 20, 3) in metres/radians; ``anchors_norm``: (K, 20, 3) normalised anchors;
     ``scale_m``: the dataset scale the anchors were normalised with; ``valid``: (N, 20) bool, the
     waypoints that count (None: all 20). The trajectories are normalised with ``scale_m`` and
-    matched by :func:`schemas.trajectory.nearest_anchor`, the anchor stage's own nearest
+    matched by :func:`fleetdata.schemas.trajectory.nearest_anchor`, the anchor stage's own nearest
     assignment."""
     anchors = np.asarray(anchors_norm, np.float64)
     if anchors.ndim != 3 or anchors.shape[1:] != (HORIZON_WAYPOINTS, 3) or len(anchors) == 0:

@@ -29,8 +29,19 @@ from fleetdata.schemas.atomic import temp_path
 from fleetdata.schemas.shard_format.writer import tar_end, tar_member
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS
 
-_META = ("pair_id", "episode_id", "tick", "t_ns", "intervention_index", "robot_instance", "dataset_id",
-         "embodiment_id", "h_plus", "h_minus", "plan_age_ns")
+_META = (
+    "pair_id",
+    "episode_id",
+    "tick",
+    "t_ns",
+    "intervention_index",
+    "robot_instance",
+    "dataset_id",
+    "embodiment_id",
+    "h_plus",
+    "h_minus",
+    "plan_age_ns",
+)
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -51,10 +62,12 @@ def pair_members(row: dict) -> list[tuple[str, bytes]]:
         raise ValueError(f"pair id {key!r} contains '.' or '/': not usable as a WebDataset key")
     frames = row["context_frames"]
     meta = {k: row[k] for k in _META} | {"n_frames": len(frames)}
-    members = [(f"{key}.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
-               (f"{key}.x_plus_m.npy", _traj_npy(row["x_plus_m"])),
-               (f"{key}.x_plus_valid.npy", _npy(np.asarray(row["x_plus_valid"], bool))),
-               (f"{key}.x_minus_m.npy", _traj_npy(row["x_minus_m"]))]
+    members = [
+        (f"{key}.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()),
+        (f"{key}.x_plus_m.npy", _traj_npy(row["x_plus_m"])),
+        (f"{key}.x_plus_valid.npy", _npy(np.asarray(row["x_plus_valid"], bool))),
+        (f"{key}.x_minus_m.npy", _traj_npy(row["x_minus_m"])),
+    ]
     return members + [(f"{key}.frame{i:04d}.jpg", jpeg) for i, jpeg in enumerate(frames)]
 
 

@@ -56,9 +56,18 @@ ASSIGNMENT = layout.ANCHOR_ASSIGNMENT
 PREFERENCES = f"{layout.PREFERENCES_DIR}/**/*.parquet"
 
 #: every input the report reads, by the name the page and summary use
-INPUTS = {"episodes": EPISODES, "timeline": TIMELINE, "samples": SAMPLES, "frames": FRAMES,
-          "quarantine": QUARANTINE, "normalization": NORMALIZATION, "anchors": ANCHORS,
-          "anchors_meta": ANCHORS_META, "anchor_assignment": ASSIGNMENT, "preferences": PREFERENCES}
+INPUTS = {
+    "episodes": EPISODES,
+    "timeline": TIMELINE,
+    "samples": SAMPLES,
+    "frames": FRAMES,
+    "quarantine": QUARANTINE,
+    "normalization": NORMALIZATION,
+    "anchors": ANCHORS,
+    "anchors_meta": ANCHORS_META,
+    "anchor_assignment": ASSIGNMENT,
+    "preferences": PREFERENCES,
+}
 
 STOP_SPEED_MPS = 0.05  # below this a tick counts as stopped
 CURVATURE_MIN_PATH_M = 0.5  # shorter paths make heading / length meaningless
@@ -74,8 +83,9 @@ class Names:
 
     @staticmethod
     def from_registry(registry: Registry) -> Names:
-        return Names({d.id: d.name for d in registry.datasets.values()},
-                     {e.id: e.name for e in registry.embodiments.values()})
+        return Names(
+            {d.id: d.name for d in registry.datasets.values()}, {e.id: e.name for e in registry.embodiments.values()}
+        )
 
     def dataset(self, dataset_id: int | None) -> str:
         if dataset_id is None:
@@ -85,8 +95,12 @@ class Names:
 
 def name_expr(column: str, names: dict[int, str], alias: str) -> pl.Expr:
     """``column`` (an id) mapped to its registry name, as column ``alias``."""
-    return (pl.col(column).replace_strict(names, default=pl.format("unregistered id {}", pl.col(column)),
-                                          return_dtype=pl.String).fill_null("unknown").alias(alias))
+    return (
+        pl.col(column)
+        .replace_strict(names, default=pl.format("unregistered id {}", pl.col(column)), return_dtype=pl.String)
+        .fill_null("unknown")
+        .alias(alias)
+    )
 
 
 @dataclass(frozen=True)
@@ -146,6 +160,7 @@ def read_json(root: Path, rel: str) -> dict | None:
 
 # --- volume -------------------------------------------------------------------------------------
 
+
 def per_episode(root: Path, names: Names) -> pl.DataFrame | None:
     """One row per episode, sorted by id: episode_id, dataset_id, embodiment_id, robot_instance,
     split, duration_s, n_ticks, has_control_mode, its rows in frames/ and samples/ (null when that
@@ -154,8 +169,16 @@ def per_episode(root: Path, names: Names) -> pl.DataFrame | None:
     eps = scan(root, EPISODES)
     if eps is None:
         return None
-    eps = eps.select("episode_id", "dataset_id", "embodiment_id", "robot_instance", "split", "duration_s",
-                     "n_ticks", "has_control_mode")
+    eps = eps.select(
+        "episode_id",
+        "dataset_id",
+        "embodiment_id",
+        "robot_instance",
+        "split",
+        "duration_s",
+        "n_ticks",
+        "has_control_mode",
+    )
     for column, pattern in (("frames", FRAMES), ("samples", SAMPLES)):
         rows = scan(root, pattern)
         if rows is None:
@@ -163,8 +186,9 @@ def per_episode(root: Path, names: Names) -> pl.DataFrame | None:
         else:
             counts = rows.group_by("episode_id").agg(pl.len().cast(pl.Int64).alias(column))
             eps = eps.join(counts, on="episode_id", how="left").with_columns(pl.col(column).fill_null(0))
-    eps = eps.with_columns(name_expr("dataset_id", names.datasets, "dataset"),
-                           name_expr("embodiment_id", names.embodiments, "embodiment"))
+    eps = eps.with_columns(
+        name_expr("dataset_id", names.datasets, "dataset"), name_expr("embodiment_id", names.embodiments, "embodiment")
+    )
     return collect(eps).sort("episode_id")
 
 
@@ -176,11 +200,17 @@ def _sum_or_null(column: str) -> pl.Expr:
 def volume_by(episodes: pl.DataFrame, key: str) -> pl.DataFrame:
     """Episodes, hours, ticks, frames and samples per value of ``key`` (a column of
     :func:`per_episode`), sorted by hours descending, then key."""
-    return (episodes.group_by(key)
-            .agg(pl.len().cast(pl.Int64).alias("episodes"), (pl.col("duration_s").sum() / 3600).alias("hours"),
-                 pl.col("n_ticks").cast(pl.Int64).sum().alias("ticks"), _sum_or_null("frames"),
-                 _sum_or_null("samples"))
-            .sort(["hours", key], descending=[True, False]))
+    return (
+        episodes.group_by(key)
+        .agg(
+            pl.len().cast(pl.Int64).alias("episodes"),
+            (pl.col("duration_s").sum() / 3600).alias("hours"),
+            pl.col("n_ticks").cast(pl.Int64).sum().alias("ticks"),
+            _sum_or_null("frames"),
+            _sum_or_null("samples"),
+        )
+        .sort(["hours", key], descending=[True, False])
+    )
 
 
 def volume_total(episodes: pl.DataFrame) -> dict:
@@ -189,6 +219,7 @@ def volume_total(episodes: pl.DataFrame) -> dict:
 
 
 # --- motion -------------------------------------------------------------------------------------
+
 
 def dataset_of_episodes(root: Path) -> pl.LazyFrame | None:
     eps = scan(root, EPISODES)
@@ -200,10 +231,16 @@ def timeline_motion(root: Path) -> pl.LazyFrame | None:
     tl, eps = scan(root, TIMELINE), dataset_of_episodes(root)
     if tl is None or eps is None:
         return None
-    return (tl.filter(pl.col("valid")).select("episode_id", "v_mps", "w_radps")
-            .join(eps, on="episode_id", how="inner")
-            .select("dataset_id", pl.col("v_mps").cast(pl.Float64).alias("speed_mps"),
-                    pl.col("w_radps").cast(pl.Float64).alias("yaw_rate_radps")))
+    return (
+        tl.filter(pl.col("valid"))
+        .select("episode_id", "v_mps", "w_radps")
+        .join(eps, on="episode_id", how="inner")
+        .select(
+            "dataset_id",
+            pl.col("v_mps").cast(pl.Float64).alias("speed_mps"),
+            pl.col("w_radps").cast(pl.Float64).alias("yaw_rate_radps"),
+        )
+    )
 
 
 def frame_offsets(root: Path) -> pl.LazyFrame | None:
@@ -211,9 +248,12 @@ def frame_offsets(root: Path) -> pl.LazyFrame | None:
     tl, eps = scan(root, TIMELINE), dataset_of_episodes(root)
     if tl is None or eps is None:
         return None
-    return (tl.filter(pl.col("frame_index") >= 0).select("episode_id", "frame_offset_ns")
-            .join(eps, on="episode_id", how="inner")
-            .select("dataset_id", (pl.col("frame_offset_ns").abs().cast(pl.Float64) / 1e6).alias("frame_offset_ms")))
+    return (
+        tl.filter(pl.col("frame_index") >= 0)
+        .select("episode_id", "frame_offset_ns")
+        .join(eps, on="episode_id", how="inner")
+        .select("dataset_id", (pl.col("frame_offset_ns").abs().cast(pl.Float64) / 1e6).alias("frame_offset_ms"))
+    )
 
 
 def goal_sources(root: Path) -> pl.LazyFrame | None:
@@ -221,29 +261,44 @@ def goal_sources(root: Path) -> pl.LazyFrame | None:
     samples = scan(root, SAMPLES)
     if samples is None:
         return None
-    return samples.select("dataset_id", (pl.col("goal_source") == "gps").alias("gps"),
-                          pl.col("goal_fit_rms_m").cast(pl.Float64))
+    return samples.select(
+        "dataset_id", (pl.col("goal_source") == "gps").alias("gps"), pl.col("goal_fit_rms_m").cast(pl.Float64)
+    )
 
 
-def quantiles(lf: pl.LazyFrame, quantity: str, names: Names, qs: tuple[float, ...] = (0.5, 0.9, 0.99)
-              ) -> pl.DataFrame:
+def quantiles(lf: pl.LazyFrame, quantity: str, names: Names, qs: tuple[float, ...] = (0.5, 0.9, 0.99)) -> pl.DataFrame:
     """Per dataset: n (finite values of ``quantity``), the quantiles ``qs`` and max. Quantile q is the
     sorted values' element floor(q·(n-1)) (0-based; no interpolation: offsets can be bimodal)."""
     v = pl.col(quantity).filter(pl.col(quantity).is_finite())
-    table = collect(lf.group_by("dataset_id").agg(
-        v.len().cast(pl.Int64).alias("n"), *(v.quantile(q, "lower").alias(f"p{round(q * 100)}") for q in qs),
-        v.max().alias("max")))
-    return (table.with_columns(name_expr("dataset_id", names.datasets, "dataset")).sort("dataset_id")
-            .select("dataset", "n", *(f"p{round(q * 100)}" for q in qs), "max"))
+    table = collect(
+        lf.group_by("dataset_id").agg(
+            v.len().cast(pl.Int64).alias("n"),
+            *(v.quantile(q, "lower").alias(f"p{round(q * 100)}") for q in qs),
+            v.max().alias("max"),
+        )
+    )
+    return (
+        table.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
+        .sort("dataset_id")
+        .select("dataset", "n", *(f"p{round(q * 100)}" for q in qs), "max")
+    )
 
 
 def goal_share(lf: pl.LazyFrame, names: Names) -> pl.DataFrame:
     """Per dataset: samples, gps_goals and gps_goal_share."""
-    table = collect(lf.group_by("dataset_id").agg(pl.len().cast(pl.Int64).alias("samples"),
-                                                   pl.col("gps").sum().cast(pl.Int64).alias("gps_goals")))
-    return (table.with_columns(name_expr("dataset_id", names.datasets, "dataset"),
-                               (pl.col("gps_goals") / pl.col("samples")).alias("gps_goal_share"))
-            .sort("dataset_id").select("dataset", "samples", "gps_goals", "gps_goal_share"))
+    table = collect(
+        lf.group_by("dataset_id").agg(
+            pl.len().cast(pl.Int64).alias("samples"), pl.col("gps").sum().cast(pl.Int64).alias("gps_goals")
+        )
+    )
+    return (
+        table.with_columns(
+            name_expr("dataset_id", names.datasets, "dataset"),
+            (pl.col("gps_goals") / pl.col("samples")).alias("gps_goal_share"),
+        )
+        .sort("dataset_id")
+        .select("dataset", "samples", "gps_goals", "gps_goal_share")
+    )
 
 
 def path_length_expr(column: str = "traj_m") -> pl.Expr:
@@ -264,25 +319,36 @@ def sample_motion(root: Path) -> pl.LazyFrame | None:
     if samples is None:
         return None
     yaw = pl.col("traj_m").arr.get(3 * HORIZON_WAYPOINTS - 1).cast(pl.Float64)
-    return (samples.select("dataset_id", path_length_expr().alias("path_length_4s_m"), yaw.alias("yaw_4s_rad"))
-            .select("dataset_id", "path_length_4s_m",
-                    pl.when(pl.col("path_length_4s_m") >= CURVATURE_MIN_PATH_M)
-                    .then(pl.col("yaw_4s_rad") / pl.col("path_length_4s_m")).otherwise(None)
-                    .alias("curvature_radpm")))
+    return samples.select("dataset_id", path_length_expr().alias("path_length_4s_m"), yaw.alias("yaw_4s_rad")).select(
+        "dataset_id",
+        "path_length_4s_m",
+        pl.when(pl.col("path_length_4s_m") >= CURVATURE_MIN_PATH_M)
+        .then(pl.col("yaw_4s_rad") / pl.col("path_length_4s_m"))
+        .otherwise(None)
+        .alias("curvature_radpm"),
+    )
 
 
 def histogram(lf: pl.LazyFrame, quantity: str, spec: BinSpec, names: Names) -> pl.DataFrame:
     """Counts of ``quantity`` per dataset and bin, every bin listed (zeros included):
     dataset, bin, lo, hi, count, share (of the dataset's finite values)."""
-    counts = collect(lf.filter(pl.col(quantity).is_finite())
-                     .group_by("dataset_id", spec.index(pl.col(quantity)).alias("bin"))
-                     .agg(pl.len().cast(pl.Int64).alias("count")))
+    counts = collect(
+        lf.filter(pl.col(quantity).is_finite())
+        .group_by("dataset_id", spec.index(pl.col(quantity)).alias("bin"))
+        .agg(pl.len().cast(pl.Int64).alias("count"))
+    )
     datasets = counts.select(pl.col("dataset_id").unique().sort())
-    full = (datasets.join(spec.grid(), how="cross")
-            .join(counts, on=["dataset_id", "bin"], how="left").with_columns(pl.col("count").fill_null(0)))
+    full = (
+        datasets.join(spec.grid(), how="cross")
+        .join(counts, on=["dataset_id", "bin"], how="left")
+        .with_columns(pl.col("count").fill_null(0))
+    )
     full = full.with_columns((pl.col("count") / pl.col("count").sum().over("dataset_id")).alias("share"))
-    return (full.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-            .sort(["dataset_id", "bin"]).select("dataset", "bin", "lo", "hi", "count", "share"))
+    return (
+        full.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
+        .sort(["dataset_id", "bin"])
+        .select("dataset", "bin", "lo", "hi", "count", "share")
+    )
 
 
 def quantity_stats(lf: pl.LazyFrame, quantities: tuple[str, ...], names: Names) -> pl.DataFrame:
@@ -290,12 +356,21 @@ def quantity_stats(lf: pl.LazyFrame, quantities: tuple[str, ...], names: Names) 
     parts = []
     for q in quantities:
         v = pl.col(q).filter(pl.col(q).is_finite())
-        parts.append(lf.group_by("dataset_id").agg(pl.lit(q).alias("quantity"), v.len().cast(pl.Int64).alias("n"),
-                                                    v.mean().alias("mean"), v.min().alias("min"),
-                                                    v.max().alias("max")))
+        parts.append(
+            lf.group_by("dataset_id").agg(
+                pl.lit(q).alias("quantity"),
+                v.len().cast(pl.Int64).alias("n"),
+                v.mean().alias("mean"),
+                v.min().alias("min"),
+                v.max().alias("max"),
+            )
+        )
     stats = pl.concat([collect(p) for p in parts])
-    return (stats.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-            .sort(["quantity", "dataset_id"]).select("dataset", "quantity", "n", "mean", "min", "max"))
+    return (
+        stats.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
+        .sort(["quantity", "dataset_id"])
+        .select("dataset", "quantity", "n", "mean", "min", "max")
+    )
 
 
 def behaviour(root: Path, names: Names) -> pl.DataFrame | None:
@@ -305,18 +380,27 @@ def behaviour(root: Path, names: Names) -> pl.DataFrame | None:
     if samples is None:
         return None
     flags = ("stationary", "reversing", "near_intervention", "clipped")
-    out = collect(samples.group_by("dataset_id").agg(
-        pl.len().cast(pl.Int64).alias("samples"),
-        *[pl.col(f).cast(pl.Float64).mean().alias(f"{f}_share") for f in flags]))
+    out = collect(
+        samples.group_by("dataset_id").agg(
+            pl.len().cast(pl.Int64).alias("samples"),
+            *[pl.col(f).cast(pl.Float64).mean().alias(f"{f}_share") for f in flags],
+        )
+    )
     ticks = timeline_motion(root)
     if ticks is not None:
-        stopped = collect(ticks.group_by("dataset_id").agg(
-            (pl.col("speed_mps").abs() < STOP_SPEED_MPS).cast(pl.Float64).mean().alias("stopped_tick_share")))
+        stopped = collect(
+            ticks.group_by("dataset_id").agg(
+                (pl.col("speed_mps").abs() < STOP_SPEED_MPS).cast(pl.Float64).mean().alias("stopped_tick_share")
+            )
+        )
         out = out.join(stopped, on="dataset_id", how="left")
     else:
         out = out.with_columns(pl.lit(None, pl.Float64).alias("stopped_tick_share"))
-    return (out.with_columns(name_expr("dataset_id", names.datasets, "dataset")).sort("dataset_id")
-            .select("dataset", "samples", *[f"{f}_share" for f in flags], "stopped_tick_share"))
+    return (
+        out.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
+        .sort("dataset_id")
+        .select("dataset", "samples", *[f"{f}_share" for f in flags], "stopped_tick_share")
+    )
 
 
 def fan_samples(root: Path, samples_per_dataset: dict[int, int], target: int) -> pl.DataFrame | None:
@@ -327,13 +411,17 @@ def fan_samples(root: Path, samples_per_dataset: dict[int, int], target: int) ->
         return None
     strides = {d: max(1, n // target) for d, n in samples_per_dataset.items()}
     stride = pl.col("dataset_id").replace_strict(strides, default=1, return_dtype=pl.Int64)
-    picked = collect(samples.select("dataset_id", "episode_id", "tick", "traj_m").with_row_index("row")
-                     .filter(pl.col("row").cast(pl.Int64) % stride == 0).drop("row"))
-    return (picked.sort(["dataset_id", "episode_id", "tick"])
-            .group_by("dataset_id", maintain_order=True).head(target))
+    picked = collect(
+        samples.select("dataset_id", "episode_id", "tick", "traj_m")
+        .with_row_index("row")
+        .filter(pl.col("row").cast(pl.Int64) % stride == 0)
+        .drop("row")
+    )
+    return picked.sort(["dataset_id", "episode_id", "tick"]).group_by("dataset_id", maintain_order=True).head(target)
 
 
 # --- anchors ------------------------------------------------------------------------------------
+
 
 def load_anchors(root: Path) -> np.ndarray | None:
     """``anchors/anchors.npy`` as float64 (K, 20, 3) normalised (dx/s, dy/s, dθ/π); None if absent."""
@@ -360,16 +448,16 @@ def anchor_usage(root: Path, names: Names) -> tuple[pl.DataFrame, str] | None:
     usage = collect(rows.group_by("dataset_id", "anchor_id").agg(pl.len().cast(pl.Int64).alias("count")))
     if usage.height == 0:
         return None
-    usage = usage.with_columns(name_expr("dataset_id", names.datasets, "dataset"),
-                               pl.col("anchor_id").cast(pl.Int64))
+    usage = usage.with_columns(name_expr("dataset_id", names.datasets, "dataset"), pl.col("anchor_id").cast(pl.Int64))
     return usage.sort(["anchor_id", "dataset_id"]).select("dataset", "anchor_id", "count"), source
 
 
 def dataset_scales(root: Path) -> dict[str, float]:
     """Each dataset's scale s_d (metres per normalised unit) from stats/normalization.json."""
     norm = read_json(root, NORMALIZATION) or {}
-    return {name: float(d["scale"]["scale_m"]) for name, d in sorted(norm.get("datasets", {}).items())
-            if d.get("scale")}
+    return {
+        name: float(d["scale"]["scale_m"]) for name, d in sorted(norm.get("datasets", {}).items()) if d.get("scale")
+    }
 
 
 def usage_evenness(counts: np.ndarray) -> dict:
@@ -379,12 +467,20 @@ def usage_evenness(counts: np.ndarray) -> dict:
     k = len(counts)
     p = counts[counts > 0] / total
     entropy = float(-(p * np.log(p)).sum() / np.log(k)) if k > 1 else 1.0
-    return {"anchors": k, "assigned": total, "unused": int((counts == 0).sum()), "min_count": int(counts.min()),
-            "max_count": int(counts.max()), "max_over_mean": float(counts.max() / (total / k)),
-            "cv": float(counts.std() / counts.mean()), "normalised_entropy": entropy}
+    return {
+        "anchors": k,
+        "assigned": total,
+        "unused": int((counts == 0).sum()),
+        "min_count": int(counts.min()),
+        "max_count": int(counts.max()),
+        "max_over_mean": float(counts.max() / (total / k)),
+        "cv": float(counts.std() / counts.mean()),
+        "normalised_entropy": entropy,
+    }
 
 
 # --- normalisation ------------------------------------------------------------------------------
+
 
 def normalization_table(root: Path, clipped_share: dict[str, float]) -> pl.DataFrame | None:
     """Per dataset from stats/normalization.json: scale and where it came from, targets, extent
@@ -396,20 +492,41 @@ def normalization_table(root: Path, clipped_share: dict[str, float]) -> pl.DataF
     for name, d in sorted(norm.get("datasets", {}).items(), key=lambda kv: kv[1]["dataset_id"]):
         scale = d.get("scale") or {}
         extent = d.get("stats", {}).get("extent_m", {})
-        rows.append({"dataset": name, "scale_m": scale.get("scale_m"), "scale_source": scale.get("scale_source"),
-                     "frozen": scale.get("frozen"), "data_scale_m": scale.get("data_scale_m"),
-                     "episodes": d.get("n_episodes"), "targets": d.get("stats", {}).get("count"),
-                     "extent_q50_m": extent.get("q50"), "extent_q95_m": extent.get("q95"),
-                     "extent_q99_m": extent.get("q99"), "clip_rate": scale.get("clip_rate"),
-                     "clipped_sample_share": clipped_share.get(name)})
-    schema = {"dataset": pl.String, "scale_m": pl.Float64, "scale_source": pl.String, "frozen": pl.Boolean,
-              "data_scale_m": pl.Float64, "episodes": pl.Int64, "targets": pl.Int64, "extent_q50_m": pl.Float64,
-              "extent_q95_m": pl.Float64, "extent_q99_m": pl.Float64, "clip_rate": pl.Float64,
-              "clipped_sample_share": pl.Float64}
+        rows.append(
+            {
+                "dataset": name,
+                "scale_m": scale.get("scale_m"),
+                "scale_source": scale.get("scale_source"),
+                "frozen": scale.get("frozen"),
+                "data_scale_m": scale.get("data_scale_m"),
+                "episodes": d.get("n_episodes"),
+                "targets": d.get("stats", {}).get("count"),
+                "extent_q50_m": extent.get("q50"),
+                "extent_q95_m": extent.get("q95"),
+                "extent_q99_m": extent.get("q99"),
+                "clip_rate": scale.get("clip_rate"),
+                "clipped_sample_share": clipped_share.get(name),
+            }
+        )
+    schema = {
+        "dataset": pl.String,
+        "scale_m": pl.Float64,
+        "scale_source": pl.String,
+        "frozen": pl.Boolean,
+        "data_scale_m": pl.Float64,
+        "episodes": pl.Int64,
+        "targets": pl.Int64,
+        "extent_q50_m": pl.Float64,
+        "extent_q95_m": pl.Float64,
+        "extent_q99_m": pl.Float64,
+        "clip_rate": pl.Float64,
+        "clipped_sample_share": pl.Float64,
+    }
     return pl.DataFrame(rows, schema=schema)
 
 
 # --- quarantine ---------------------------------------------------------------------------------
+
 
 def quarantine_tables(root: Path) -> tuple[pl.DataFrame, pl.DataFrame] | None:
     """(by reason: stage, reason, rows, sources, lost_s; by source: source, stage, reason, rows),
@@ -418,19 +535,26 @@ def quarantine_tables(root: Path) -> tuple[pl.DataFrame, pl.DataFrame] | None:
     if q is None:
         return None
     span_s = (pl.col("t_end_ns") - pl.col("t_start_ns")).cast(pl.Float64) / 1e9
-    by_reason = collect(q.group_by("stage", "reason").agg(
-        pl.len().cast(pl.Int64).alias("rows"), pl.col("source").n_unique().cast(pl.Int64).alias("sources"),
-        span_s.sum().alias("lost_s")))
+    by_reason = collect(
+        q.group_by("stage", "reason").agg(
+            pl.len().cast(pl.Int64).alias("rows"),
+            pl.col("source").n_unique().cast(pl.Int64).alias("sources"),
+            span_s.sum().alias("lost_s"),
+        )
+    )
     by_source = collect(q.group_by("source", "stage", "reason").agg(pl.len().cast(pl.Int64).alias("rows")))
-    return (by_reason.sort(["rows", "stage", "reason"], descending=[True, False, False]),
-            by_source.sort(["rows", "source", "stage", "reason"], descending=[True, False, False, False]))
+    return (
+        by_reason.sort(["rows", "stage", "reason"], descending=[True, False, False]),
+        by_source.sort(["rows", "source", "stage", "reason"], descending=[True, False, False, False]),
+    )
 
 
 # --- interventions ------------------------------------------------------------------------------
 
+
 def intervention_spans(root: Path, episodes: pl.DataFrame, min_takeover_s: float) -> pl.DataFrame | None:
     """Every manual run: episode_id, dataset, robot_instance, start_tick, end_tick (inclusive),
-    duration_s and kind; sorted by episode and start. kind (:func:`schemas.interventions.run_kinds`,
+    duration_s and kind; sorted by episode and start. kind (:func:`fleetdata.schemas.interventions.run_kinds`,
     the labels stage's definition): "takeover" (at least ``min_takeover_s`` and after a non-manual
     tick: a human intervention), "glitch" (shorter: a control-topic blip) or "manual_at_start" (the
     episode begins in manual mode).
@@ -446,15 +570,18 @@ def intervention_spans(root: Path, episodes: pl.DataFrame, min_takeover_s: float
     starts = manual.join(manual.with_columns(pl.col("tick") + 1), on=keys, how="anti")
     ends = manual.join(manual.with_columns(pl.col("tick") - 1), on=keys, how="anti")
     starts, ends = (df.sort(keys) for df in pl.collect_all([starts, ends], engine="streaming"))
-    spans = pl.DataFrame({"episode_id": starts["episode_id"], "start_tick": starts["tick"],
-                          "end_tick": ends["tick"]})
+    spans = pl.DataFrame({"episode_id": starts["episode_id"], "start_tick": starts["tick"], "end_tick": ends["tick"]})
     n_ticks = spans["end_tick"] - spans["start_tick"] + 1
-    spans = spans.with_columns((n_ticks / TICK_HZ).alias("duration_s"), pl.Series(
-        "kind", run_kinds(spans["start_tick"].to_numpy(), n_ticks.to_numpy(), min_takeover_s), pl.String))
+    spans = spans.with_columns(
+        (n_ticks / TICK_HZ).alias("duration_s"),
+        pl.Series("kind", run_kinds(spans["start_tick"].to_numpy(), n_ticks.to_numpy(), min_takeover_s), pl.String),
+    )
     meta = episodes.select("episode_id", "dataset", "robot_instance")
-    return spans.join(meta, on="episode_id", how="left").select(
-        "episode_id", "dataset", "robot_instance", "start_tick", "end_tick", "duration_s", "kind"
-    ).sort(["episode_id", "start_tick"])
+    return (
+        spans.join(meta, on="episode_id", how="left")
+        .select("episode_id", "dataset", "robot_instance", "start_tick", "end_tick", "duration_s", "kind")
+        .sort(["episode_id", "start_tick"])
+    )
 
 
 def interventions_by_robot(episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.DataFrame:
@@ -463,27 +590,48 @@ def interventions_by_robot(episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.Da
     glitches."""
     logged = episodes.filter(pl.col("has_control_mode"))
     hours = logged.group_by("dataset", "robot_instance").agg(
-        pl.len().cast(pl.Int64).alias("episodes"), (pl.col("duration_s").sum() / 3600).alias("hours"))
+        pl.len().cast(pl.Int64).alias("episodes"), (pl.col("duration_s").sum() / 3600).alias("hours")
+    )
     takeover = pl.col("kind") == TAKEOVER
     per = spans.group_by("dataset", "robot_instance").agg(
         takeover.sum().cast(pl.Int64).alias("interventions"),
         pl.col("duration_s").filter(takeover).sum().alias("manual_s"),
         pl.col("duration_s").filter(takeover).mean().alias("mean_duration_s"),
-        (pl.col("kind") == GLITCH).sum().cast(pl.Int64).alias("glitches"))
+        (pl.col("kind") == GLITCH).sum().cast(pl.Int64).alias("glitches"),
+    )
     out = hours.join(per, on=["dataset", "robot_instance"], how="full", coalesce=True).with_columns(
-        pl.col("episodes").fill_null(0), pl.col("hours").fill_null(0.0), pl.col("interventions").fill_null(0),
-        pl.col("manual_s").fill_null(0.0), pl.col("glitches").fill_null(0))
-    out = out.with_columns(pl.when(pl.col("hours") > 0).then(pl.col("interventions") / pl.col("hours"))
-                           .otherwise(None).alias("interventions_per_hour"))
+        pl.col("episodes").fill_null(0),
+        pl.col("hours").fill_null(0.0),
+        pl.col("interventions").fill_null(0),
+        pl.col("manual_s").fill_null(0.0),
+        pl.col("glitches").fill_null(0),
+    )
+    out = out.with_columns(
+        pl.when(pl.col("hours") > 0)
+        .then(pl.col("interventions") / pl.col("hours"))
+        .otherwise(None)
+        .alias("interventions_per_hour")
+    )
     return out.sort(["dataset", "robot_instance"]).select(
-        "dataset", "robot_instance", "episodes", "hours", "interventions", "manual_s", "mean_duration_s",
-        "interventions_per_hour", "glitches")
+        "dataset",
+        "robot_instance",
+        "episodes",
+        "hours",
+        "interventions",
+        "manual_s",
+        "mean_duration_s",
+        "interventions_per_hour",
+        "glitches",
+    )
 
 
 def duration_histogram(durations_s: pl.Series, spec: BinSpec = INTERVENTION_BINS) -> pl.DataFrame:
     """Interventions per duration bin: bin, lo_s, hi_s, count (every bin listed)."""
-    counts = (pl.DataFrame({"duration_s": durations_s}).group_by(spec.index(pl.col("duration_s")).alias("bin"))
-              .agg(pl.len().cast(pl.Int64).alias("count")))
+    counts = (
+        pl.DataFrame({"duration_s": durations_s})
+        .group_by(spec.index(pl.col("duration_s")).alias("bin"))
+        .agg(pl.len().cast(pl.Int64).alias("count"))
+    )
     grid = spec.grid().rename({"lo": "lo_s", "hi": "hi_s"})
     return grid.join(counts, on="bin", how="left").with_columns(pl.col("count").fill_null(0)).sort("bin")
 
@@ -495,18 +643,30 @@ def logged_interventions(root: Path, names: Names) -> pl.DataFrame | None:
     files = preference_files(root, "interventions")
     if not files:
         return None
-    rows = collect(pl.scan_parquet(files).filter(~pl.col("open_start"))
-                   .select("dataset_id", "robot_instance", "source", "start_ns", "duration_s", "n_pairs"))
-    return (rows.with_columns(name_expr("dataset_id", names.datasets, "dataset")).sort(["source", "start_ns"])
-            .select("dataset", "robot_instance", "source", "duration_s", "n_pairs"))
+    rows = collect(
+        pl.scan_parquet(files)
+        .filter(~pl.col("open_start"))
+        .select("dataset_id", "robot_instance", "source", "start_ns", "duration_s", "n_pairs")
+    )
+    return (
+        rows.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
+        .sort(["source", "start_ns"])
+        .select("dataset", "robot_instance", "source", "duration_s", "n_pairs")
+    )
 
 
 def logged_by_robot(logged: pl.DataFrame) -> pl.DataFrame:
     """Per dataset and robot: logged interventions, their manual seconds and mean duration, pairs."""
-    return logged.group_by("dataset", "robot_instance").agg(
-        pl.len().cast(pl.Int64).alias("logged"), pl.col("duration_s").sum().alias("logged_manual_s"),
-        pl.col("duration_s").mean().alias("logged_mean_duration_s"),
-        pl.col("n_pairs").cast(pl.Int64).sum().alias("pairs")).sort(["dataset", "robot_instance"])
+    return (
+        logged.group_by("dataset", "robot_instance")
+        .agg(
+            pl.len().cast(pl.Int64).alias("logged"),
+            pl.col("duration_s").sum().alias("logged_manual_s"),
+            pl.col("duration_s").mean().alias("logged_mean_duration_s"),
+            pl.col("n_pairs").cast(pl.Int64).sum().alias("pairs"),
+        )
+        .sort(["dataset", "robot_instance"])
+    )
 
 
 def pair_skips(root: Path) -> pl.DataFrame | None:
@@ -528,8 +688,12 @@ def preference_tables(root: Path) -> pl.DataFrame | None:
     if not files:
         return None
     rows = [{"table": preference_table_name(root, f), "rows": pq.ParquetFile(f).metadata.num_rows} for f in files]
-    return (pl.DataFrame(rows, schema={"table": pl.String, "rows": pl.Int64}).group_by("table")
-            .agg(pl.len().cast(pl.Int64).alias("files"), pl.col("rows").sum()).sort("table"))
+    return (
+        pl.DataFrame(rows, schema={"table": pl.String, "rows": pl.Int64})
+        .group_by("table")
+        .agg(pl.len().cast(pl.Int64).alias("files"), pl.col("rows").sum())
+        .sort("table")
+    )
 
 
 def preference_table_name(root: Path, path: Path) -> str:
@@ -551,28 +715,44 @@ def preference_pairs(root: Path, names: Names) -> pl.DataFrame | None:
     files = preference_files(root, "preference_pairs")
     if not files:
         return None
-    pairs = pl.scan_parquet(files).group_by("dataset_id", "robot_instance").agg(
-        pl.len().cast(pl.Int64).alias("pairs"),
-        (pl.col("h_plus") != pl.col("h_minus")).cast(pl.Float64).mean().alias("distinct_anchor_share"),
-        (pl.col("plan_age_ns").cast(pl.Float64).mean() / 1e9).alias("mean_plan_age_s"))
+    pairs = (
+        pl.scan_parquet(files)
+        .group_by("dataset_id", "robot_instance")
+        .agg(
+            pl.len().cast(pl.Int64).alias("pairs"),
+            (pl.col("h_plus") != pl.col("h_minus")).cast(pl.Float64).mean().alias("distinct_anchor_share"),
+            (pl.col("plan_age_ns").cast(pl.Float64).mean() / 1e9).alias("mean_plan_age_s"),
+        )
+    )
     out = collect(pairs).with_columns(name_expr("dataset_id", names.datasets, "dataset"))
     return out.sort(["dataset_id", "robot_instance"]).select(
-        "dataset", "robot_instance", "pairs", "distinct_anchor_share", "mean_plan_age_s")
+        "dataset", "robot_instance", "pairs", "distinct_anchor_share", "mean_plan_age_s"
+    )
 
 
 # --- frames -------------------------------------------------------------------------------------
+
 
 def frames_by_view(root: Path, names: Names) -> pl.DataFrame | None:
     """Frames per dataset, target view and image size (JPEG bytes are never read)."""
     frames, eps = scan(root, FRAMES), dataset_of_episodes(root)
     if frames is None or eps is None:
         return None
-    out = collect(frames.select("episode_id", "view_id", "width", "height").join(eps, on="episode_id", how="left")
-                  .group_by("dataset_id", "view_id", "width", "height").agg(pl.len().cast(pl.Int64).alias("frames")))
-    return (out.with_columns(name_expr("dataset_id", names.datasets, "dataset"),
-                             pl.col("width").cast(pl.Int64), pl.col("height").cast(pl.Int64))
-            .sort(["dataset_id", "view_id", "width", "height"])
-            .select("dataset", "view_id", "width", "height", "frames"))
+    out = collect(
+        frames.select("episode_id", "view_id", "width", "height")
+        .join(eps, on="episode_id", how="left")
+        .group_by("dataset_id", "view_id", "width", "height")
+        .agg(pl.len().cast(pl.Int64).alias("frames"))
+    )
+    return (
+        out.with_columns(
+            name_expr("dataset_id", names.datasets, "dataset"),
+            pl.col("width").cast(pl.Int64),
+            pl.col("height").cast(pl.Int64),
+        )
+        .sort(["dataset_id", "view_id", "width", "height"])
+        .select("dataset", "view_id", "width", "height", "frames")
+    )
 
 
 def contact_picks(episodes: pl.DataFrame, dataset: str, n: int) -> list[tuple[str, int, int]]:

@@ -81,8 +81,9 @@ class Section:
 
 def absent(section_id: str, title: str, intro: str, missing: Sequence[str]) -> Section:
     """A section whose inputs are not in this build."""
-    return Section(section_id, title, intro, missing=tuple(missing),
-                   summary={"present": False, "missing": list(missing)})
+    return Section(
+        section_id, title, intro, missing=tuple(missing), summary={"present": False, "missing": list(missing)}
+    )
 
 
 def csv_bytes(df: pl.DataFrame) -> bytes:
@@ -108,39 +109,58 @@ def table_html(table: Table, href: str) -> str:
     """The table (its first MAX_TABLE_ROWS rows) with caption and CSV link; no rows: a line saying so."""
     df = table.df
     if df.height == 0:
-        return f"<p class=\"data\">{html.escape(table.caption)} No rows. <a href=\"{href}\">{href}</a></p>"
+        return f'<p class="data">{html.escape(table.caption)} No rows. <a href="{href}">{href}</a></p>'
     head = "".join(f"<th>{html.escape(c)}</th>" for c in df.columns)
-    body = "\n".join("<tr>" + "".join(
-        f"<td class=\"{'num' if isinstance(v, (int, float)) and not isinstance(v, bool) else 'txt'}\">"
-        f"{format_cell(c, v)}</td>" for c, v in zip(df.columns, row)) + "</tr>"
-        for row in df.head(MAX_TABLE_ROWS).iter_rows())
-    more = (f" Showing {MAX_TABLE_ROWS} of {df.height} rows." if df.height > MAX_TABLE_ROWS else "")
+    body = "\n".join(
+        "<tr>"
+        + "".join(
+            f'<td class="{"num" if isinstance(v, (int, float)) and not isinstance(v, bool) else "txt"}">'
+            f"{format_cell(c, v)}</td>"
+            for c, v in zip(df.columns, row)
+        )
+        + "</tr>"
+        for row in df.head(MAX_TABLE_ROWS).iter_rows()
+    )
+    more = f" Showing {MAX_TABLE_ROWS} of {df.height} rows." if df.height > MAX_TABLE_ROWS else ""
     # a figure, not <caption>: a caption is only as wide as its table, and these tables can be narrow
-    return (f"<figure class=\"table\">\n<figcaption>{html.escape(table.caption)}{more} "
-            f"<a href=\"{href}\">{href}</a></figcaption>\n<div class=\"scroll\"><table>\n"
-            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table></div>\n</figure>")
+    return (
+        f'<figure class="table">\n<figcaption>{html.escape(table.caption)}{more} '
+        f'<a href="{href}">{href}</a></figcaption>\n<div class="scroll"><table>\n'
+        f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody>\n</table></div>\n</figure>"
+    )
 
 
 def plot_html(section: Section, plot: Plot) -> str:
-    links = ", ".join(f"<a href=\"{f}\">{f}</a>" for f in (section.file_of(n) for n in plot.data))
-    data = f" <span class=\"data\">Data: {links}.</span>" if links else ""
+    links = ", ".join(f'<a href="{f}">{f}</a>' for f in (section.file_of(n) for n in plot.data))
+    data = f' <span class="data">Data: {links}.</span>' if links else ""
     src = section.file_of(plot.name)
-    return (f"<figure>\n<img src=\"{src}\" alt=\"{html.escape(plot.alt)}\">\n"
-            f"<figcaption>{html.escape(plot.caption)}{data}</figcaption>\n</figure>")
+    return (
+        f'<figure>\n<img src="{src}" alt="{html.escape(plot.alt)}">\n'
+        f"<figcaption>{html.escape(plot.caption)}{data}</figcaption>\n</figure>"
+    )
 
 
 def section_html(number: int, section: Section) -> str:
-    parts = [f"<section id=\"{section.id}\">", f"<h2>{number}. {html.escape(section.title)}</h2>",
-             f"<p>{html.escape(section.intro)}</p>"]
+    parts = [
+        f'<section id="{section.id}">',
+        f"<h2>{number}. {html.escape(section.title)}</h2>",
+        f"<p>{html.escape(section.intro)}</p>",
+    ]
     if section.missing:
-        parts.append("<p class=\"absent\">Not in this build: "
-                     + ", ".join(f"<code>{html.escape(m)}</code>" for m in section.missing) + ".</p>")
+        parts.append(
+            '<p class="absent">Not in this build: '
+            + ", ".join(f"<code>{html.escape(m)}</code>" for m in section.missing)
+            + ".</p>"
+        )
     parts += [plot_html(section, p) for p in section.plots]
     parts += [table_html(t, section.file_of(t.name)) for t in section.tables]
     extra = [d for d in section.data if not any(d.name in p.data for p in section.plots)]
     if extra:
-        parts.append("<p class=\"data\">More data: " + ", ".join(
-            f"<a href=\"{section.file_of(d.name)}\">{section.file_of(d.name)}</a>" for d in extra) + ".</p>")
+        parts.append(
+            '<p class="data">More data: '
+            + ", ".join(f'<a href="{section.file_of(d.name)}">{section.file_of(d.name)}</a>' for d in extra)
+            + ".</p>"
+        )
     parts.append("</section>")
     return "\n".join(parts)
 
@@ -169,12 +189,17 @@ code { font-size: 0.95em; }
 
 def render_page(title: str, meta: str, inputs: Mapping[str, bool], sections: Sequence[Section]) -> str:
     """The whole page: header, inputs present, contents, then the sections in order."""
-    toc = "\n".join(f"<li><a href=\"#{s.id}\">{html.escape(s.title)}</a>"
-                    + (" <span class=\"meta\">(not in this build)</span>" if s.missing and not s.plots else "")
-                    + "</li>" for s in sections)
-    inputs_rows = "\n".join(f"<tr><td class=\"txt\"><code>{html.escape(k)}</code></td>"
-                            f"<td class=\"txt\">{'present' if v else 'not in this build'}</td></tr>"
-                            for k, v in inputs.items())
+    toc = "\n".join(
+        f'<li><a href="#{s.id}">{html.escape(s.title)}</a>'
+        + (' <span class="meta">(not in this build)</span>' if s.missing and not s.plots else "")
+        + "</li>"
+        for s in sections
+    )
+    inputs_rows = "\n".join(
+        f'<tr><td class="txt"><code>{html.escape(k)}</code></td>'
+        f'<td class="txt">{"present" if v else "not in this build"}</td></tr>'
+        for k, v in inputs.items()
+    )
     body = "\n".join(section_html(i + 1, s) for i, s in enumerate(sections))
     return f"""<!DOCTYPE html>
 <html lang="en">

@@ -95,8 +95,12 @@ def _zoom_to_counts(ax, table: pl.DataFrame, lo: str, hi: str) -> None:
         ax.set_xlim(float(used[lo].min()) - pad, float(used[hi].max()) + pad)
 
 
-AXIS_LABELS = {"speed_mps": "speed (m/s)", "yaw_rate_radps": "yaw rate (rad/s)",
-               "path_length_4s_m": "4 s path length (m)", "curvature_radpm": "curvature over 4 s (rad/m)"}
+AXIS_LABELS = {
+    "speed_mps": "speed (m/s)",
+    "yaw_rate_radps": "yaw rate (rad/s)",
+    "path_length_4s_m": "4 s path length (m)",
+    "curvature_radpm": "curvature over 4 s (rad/m)",
+}
 
 
 def histograms_figure(hists: Mapping[str, pl.DataFrame], colours: Mapping[str, tuple]) -> bytes:
@@ -104,7 +108,7 @@ def histograms_figure(hists: Mapping[str, pl.DataFrame], colours: Mapping[str, t
     rows = max(1, math.ceil(len(hists) / 2))
     fig = _figure(11, 3.25 * rows)
     axes = np.atleast_1d(fig.subplots(rows, 2)).ravel()
-    for ax in axes[len(hists):]:
+    for ax in axes[len(hists) :]:
         ax.set_visible(False)
     for ax, (quantity, table) in zip(axes, hists.items()):
         for (dataset,), part in table.group_by("dataset", maintain_order=True):
@@ -116,8 +120,7 @@ def histograms_figure(hists: Mapping[str, pl.DataFrame], colours: Mapping[str, t
     return png_bytes(fig)
 
 
-BEHAVIOURS = ("stationary_share", "reversing_share", "near_intervention_share", "clipped_share",
-              "stopped_tick_share")
+BEHAVIOURS = ("stationary_share", "reversing_share", "near_intervention_share", "clipped_share", "stopped_tick_share")
 
 
 def behaviour_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> bytes:
@@ -129,8 +132,13 @@ def behaviour_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> bytes
     x = np.arange(len(flags))
     for i, row in enumerate(table.iter_rows(named=True)):
         values = [row[f] if row[f] is not None else 0.0 for f in flags]
-        ax.bar(x + (i - (table.height - 1) / 2) * width, values, width, label=row["dataset"],
-               color=_colour(colours, row["dataset"]))
+        ax.bar(
+            x + (i - (table.height - 1) / 2) * width,
+            values,
+            width,
+            label=row["dataset"],
+            color=_colour(colours, row["dataset"]),
+        )
     ax.set_xticks(x, [f.removesuffix("_share").replace("_", " ") for f in flags])
     _style(ax, "stops, reversals, interventions and clipping", "", "share")
     ax.legend(fontsize=FONT_PT - 1, frameon=False)
@@ -160,8 +168,9 @@ def fan_figure(fans: Mapping[str, np.ndarray], colours: Mapping[str, tuple]) -> 
     return png_bytes(fig)
 
 
-def anchors_grid_figure(anchors_m: Mapping[str, np.ndarray], counts: np.ndarray | None,
-                        colours: Mapping[str, tuple]) -> bytes:
+def anchors_grid_figure(
+    anchors_m: Mapping[str, np.ndarray], counts: np.ndarray | None, colours: Mapping[str, tuple]
+) -> bytes:
     """Every anchor in its own cell of one metric grid: its path in metres at each dataset's scale
     (a colour each), labelled with its id and usage count; one scale bar for all cells.
 
@@ -179,16 +188,29 @@ def anchors_grid_figure(anchors_m: Mapping[str, np.ndarray], counts: np.ndarray 
     for a in range(k):
         # the robot sits mid-cell, ahead_m below the cell top less a margin for the label
         cx, cy = (a % cols + 0.5) * cell_w, -(a // cols) * cell_h - 0.15 * cell_h - ahead_m
-        ax.add_patch(Rectangle((cx - cell_w / 2, -(a // cols + 1) * cell_h), cell_w, cell_h, fill=False,
-                               edgecolor="#e0e0e0", linewidth=0.6))
+        ax.add_patch(
+            Rectangle(
+                (cx - cell_w / 2, -(a // cols + 1) * cell_h),
+                cell_w,
+                cell_h,
+                fill=False,
+                edgecolor="#e0e0e0",
+                linewidth=0.6,
+            )
+        )
         for dataset, anchors in anchors_m.items():
             x = np.concatenate([[0.0], anchors[a, :, 0]])
             y = np.concatenate([[0.0], anchors[a, :, 1]])
-            ax.plot(cx - y, cy + x, color=_colour(colours, dataset), linewidth=1.0,
-                    label=dataset if a == 0 else None)
+            ax.plot(cx - y, cy + x, color=_colour(colours, dataset), linewidth=1.0, label=dataset if a == 0 else None)
         label = f"#{a}" + (f" n={int(counts[a])}" if counts is not None else "")
-        ax.text(cx - cell_w / 2 + 0.03 * cell_w, -(a // cols) * cell_h - 0.03 * cell_h, label, fontsize=FONT_PT - 1,
-                va="top", ha="left")
+        ax.text(
+            cx - cell_w / 2 + 0.03 * cell_w,
+            -(a // cols) * cell_h - 0.03 * cell_h,
+            label,
+            fontsize=FONT_PT - 1,
+            va="top",
+            ha="left",
+        )
     bar_m = _nice_length(cell_w / 2)
     ax.plot([0, bar_m], [-rows * cell_h - 0.15 * cell_h] * 2, color="black", linewidth=2)
     ax.text(bar_m / 2, -rows * cell_h - 0.25 * cell_h, f"{bar_m:g} m", ha="center", va="top", fontsize=FONT_PT)
@@ -197,8 +219,9 @@ def anchors_grid_figure(anchors_m: Mapping[str, np.ndarray], counts: np.ndarray 
     ax.set_ylim(-rows * cell_h - 0.45 * cell_h, 0)
     ax.set_axis_off()
     ax.legend(loc="lower right", ncols=len(anchors_m), fontsize=FONT_PT, frameon=False)
-    ax.set_title("anchors in metres, one cell each (forward up, left to the left; n = samples assigned)",
-                 fontsize=FONT_PT + 1)
+    ax.set_title(
+        "anchors in metres, one cell each (forward up, left to the left; n = samples assigned)", fontsize=FONT_PT + 1
+    )
     return png_bytes(fig)
 
 
@@ -230,18 +253,27 @@ def normalization_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> b
     left, right = fig.subplots(1, 2)
     names = table["dataset"].to_list()
     x = np.arange(len(names))
-    left.bar(x, table["scale_m"].fill_null(0.0).to_numpy(), color=[_colour(colours, n) for n in names],
-             label="scale s_d")
+    left.bar(
+        x, table["scale_m"].fill_null(0.0).to_numpy(), color=[_colour(colours, n) for n in names], label="scale s_d"
+    )
     for col, marker in (("extent_q50_m", "o"), ("extent_q99_m", "^")):
-        left.scatter(x, table[col].fill_null(np.nan).to_numpy(), marker=marker, color="black", zorder=3,
-                     s=18, label=col.removeprefix("extent_").removesuffix("_m") + " of extent")
+        left.scatter(
+            x,
+            table[col].fill_null(np.nan).to_numpy(),
+            marker=marker,
+            color="black",
+            zorder=3,
+            s=18,
+            label=col.removeprefix("extent_").removesuffix("_m") + " of extent",
+        )
     left.set_xticks(x, names)
     _style(left, "normalisation scale per dataset", "", "metres")
     left.legend(fontsize=FONT_PT - 1, frameon=False)
     w = 0.38
     right.bar(x - w / 2, table["clip_rate"].fill_null(0.0).to_numpy(), w, color="#4c72b0", label="clip rate (stats)")
-    right.bar(x + w / 2, table["clipped_sample_share"].fill_null(0.0).to_numpy(), w, color="#dd8452",
-              label="clipped samples")
+    right.bar(
+        x + w / 2, table["clipped_sample_share"].fill_null(0.0).to_numpy(), w, color="#dd8452", label="clipped samples"
+    )
     right.set_xticks(x, names)
     _style(right, "share of targets clipped to [-1, 1]", "", "share")
     right.legend(fontsize=FONT_PT - 1, frameon=False)
@@ -258,13 +290,20 @@ def _barh(ax, labels: Sequence[str], values: Sequence[float], colour: str, title
 
 def quarantine_figure(by_reason: pl.DataFrame, by_source: pl.DataFrame) -> bytes:
     """Left: rows per stage:reason; right: rows per source (largest TOP_BARS)."""
-    per_source = (by_source.group_by("source").agg(pl.col("rows").sum())
-                  .sort(["rows", "source"], descending=[True, False]))
+    per_source = (
+        by_source.group_by("source").agg(pl.col("rows").sum()).sort(["rows", "source"], descending=[True, False])
+    )
     n = max(by_reason.height, min(per_source.height, TOP_BARS))
     fig = _figure(11, max(2.6, 1.0 + 0.24 * n))
     left, right = fig.subplots(1, 2)
-    _barh(left, [f"{s}: {r}" for s, r in by_reason.select("stage", "reason").iter_rows()], by_reason["rows"].to_list(),
-          "#c44e52", "quarantined rows by stage: reason", "rows")
+    _barh(
+        left,
+        [f"{s}: {r}" for s, r in by_reason.select("stage", "reason").iter_rows()],
+        by_reason["rows"].to_list(),
+        "#c44e52",
+        "quarantined rows by stage: reason",
+        "rows",
+    )
     top = per_source.head(TOP_BARS)
     more = f" (top {TOP_BARS} of {per_source.height})" if per_source.height > TOP_BARS else ""
     _barh(right, top["source"].to_list(), top["rows"].to_list(), "#8172b3", f"quarantined rows by source{more}", "rows")
@@ -277,8 +316,14 @@ def interventions_figure(by_robot: pl.DataFrame, count_column: str, label: str, 
     fig = _figure(11, max(3.0, 1.0 + 0.24 * top.height))
     left, right = fig.subplots(1, 2)
     more = f" (top {TOP_BARS} of {by_robot.height})" if by_robot.height > TOP_BARS else ""
-    _barh(left, top["robot_instance"].to_list(), top[count_column].to_list(), "#55a868",
-          f"{label} per robot{more}", "interventions")
+    _barh(
+        left,
+        top["robot_instance"].to_list(),
+        top[count_column].to_list(),
+        "#55a868",
+        f"{label} per robot{more}",
+        "interventions",
+    )
     edges = np.append(durations["lo_s"].to_numpy(), durations["hi_s"][-1])
     right.stairs(durations["count"].to_numpy(), edges, fill=True, color="#55a868")
     _zoom_to_counts(right, durations, "lo_s", "hi_s")
@@ -298,7 +343,7 @@ def contact_sheet_figure(images: Sequence[np.ndarray], titles: Sequence[str], co
     ax = fig.add_axes((0, 0, 1, 1))
     for i, (img, title) in enumerate(zip(images, titles)):
         top, left = (i // cols) * (h + title_px + gap) + title_px, (i % cols) * (w + gap)
-        sheet[top:top + h, left:left + w] = img
+        sheet[top : top + h, left : left + w] = img
         ax.text(left + w / 2, top - 4, title, ha="center", va="bottom", fontsize=FONT_PT - 1)
     ax.imshow(sheet, interpolation="nearest")
     ax.set_axis_off()

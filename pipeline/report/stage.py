@@ -2,9 +2,9 @@
 numbers behind each plot as CSV beside it, and ``summary.json`` for scripts.
 
 ``build_report(build_dir, out_dir=None, progress=False) -> dict`` reads the build's tables
-(queries in :mod:`pipeline.report.data`, polars lazy + streaming, so a build larger than memory is
-fine), draws the plots (:mod:`pipeline.report.plots`, matplotlib Agg, no global state) and writes
-the page (:mod:`pipeline.report.page`). Sections, in order:
+(queries in :mod:`fleetdata.pipeline.report.data`, polars lazy + streaming, so a build larger than memory is
+fine), draws the plots (:mod:`fleetdata.pipeline.report.plots`, matplotlib Agg, no global state) and writes
+the page (:mod:`fleetdata.pipeline.report.page`). Sections, in order:
 
 1. volume: hours, episodes, ticks, frames, samples per dataset / embodiment / robot / split
 2. motion: histograms of speed, yaw rate, 4 s path length and curvature per dataset; behaviour shares
@@ -38,9 +38,9 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
+from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import plots as rp
-from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
 from fleetdata.schemas.atomic import write_bytes_atomic, write_json_atomic
 from fleetdata.schemas.interventions import GLITCH, TAKEOVER
@@ -72,28 +72,45 @@ def _rows(df: pl.DataFrame | None) -> list[dict] | None:
 
 # --- sections -----------------------------------------------------------------------------------
 
+
 def volume_section(ctx: Context) -> Section:
     """Hours, episodes, ticks, frames and samples per dataset, embodiment, robot instance, split."""
     title = "Volume: hours, episodes, frames and samples"
     if ctx.episodes is None:
-        return absent("volume", title, "How much data each dataset, embodiment, robot and split holds.",
-                      [rd.EPISODES])
+        return absent("volume", title, "How much data each dataset, embodiment, robot and split holds.", [rd.EPISODES])
     if ctx.episodes.height == 0:
         return Section("volume", title, "This build has no episodes.", summary={"present": True, "episodes": 0})
     tables = {key: rd.volume_by(ctx.episodes, key) for key in rd.GROUP_KEYS}
-    missing = [p for p, col in ((rd.FRAMES, "frames"), (rd.SAMPLES, "samples"))
-               if ctx.episodes[col].null_count() == ctx.episodes.height]
-    intro = ("Hours are episode durations (20 Hz ticks / 20); frames are rows of frames/ (one undistorted "
-             "352x128 JPEG per tick that has a source frame); samples are rows of samples/ (one per tick with "
-             "full context and horizon). Columns of inputs not in this build are empty.")
-    plot = Plot("hours", rp.volume_figure(tables), "Hours per dataset, embodiment, robot instance and split; bars "
-                "are labelled with the episode count.", "bar charts of hours per grouping",
-                tuple(f"by_{k}" for k in tables))
-    return Section("volume", title, intro, (plot,),
-                   tuple(Table(f"by_{k}", f"Per {k.replace('_', ' ')}.", t) for k, t in tables.items()),
-                   summary={"present": True, "total": rd.volume_total(ctx.episodes),
-                            **{f"by_{k}": t.to_dicts() for k, t in tables.items()}},
-                   missing=tuple(missing))
+    missing = [
+        p
+        for p, col in ((rd.FRAMES, "frames"), (rd.SAMPLES, "samples"))
+        if ctx.episodes[col].null_count() == ctx.episodes.height
+    ]
+    intro = (
+        "Hours are episode durations (20 Hz ticks / 20); frames are rows of frames/ (one undistorted "
+        "352x128 JPEG per tick that has a source frame); samples are rows of samples/ (one per tick with "
+        "full context and horizon). Columns of inputs not in this build are empty."
+    )
+    plot = Plot(
+        "hours",
+        rp.volume_figure(tables),
+        "Hours per dataset, embodiment, robot instance and split; bars are labelled with the episode count.",
+        "bar charts of hours per grouping",
+        tuple(f"by_{k}" for k in tables),
+    )
+    return Section(
+        "volume",
+        title,
+        intro,
+        (plot,),
+        tuple(Table(f"by_{k}", f"Per {k.replace('_', ' ')}.", t) for k, t in tables.items()),
+        summary={
+            "present": True,
+            "total": rd.volume_total(ctx.episodes),
+            **{f"by_{k}": t.to_dicts() for k, t in tables.items()},
+        },
+        missing=tuple(missing),
+    )
 
 
 def motion_section(ctx: Context) -> Section:
@@ -101,64 +118,118 @@ def motion_section(ctx: Context) -> Section:
     title = "Motion: speeds, turns and stops"
     ticks, samples = rd.timeline_motion(ctx.root), rd.sample_motion(ctx.root)
     if ticks is None and samples is None:
-        return absent("motion", title, "Distributions of speed, yaw rate, 4 s path length and curvature.",
-                      [rd.TIMELINE, rd.SAMPLES])
+        return absent(
+            "motion",
+            title,
+            "Distributions of speed, yaw rate, 4 s path length and curvature.",
+            [rd.TIMELINE, rd.SAMPLES],
+        )
     sources = {"speed_mps": ticks, "yaw_rate_radps": ticks, "path_length_4s_m": samples, "curvature_radpm": samples}
     hists = {q: rd.histogram(lf, q, rd.HISTOGRAMS[q], ctx.names) for q, lf in sources.items() if lf is not None}
-    stats = pl.concat([rd.quantity_stats(lf, qs, ctx.names) for lf, qs in
-                       ((ticks, ("speed_mps", "yaw_rate_radps")), (samples, ("path_length_4s_m", "curvature_radpm")))
-                       if lf is not None])
-    intro = (f"Speed and yaw rate over valid 20 Hz timeline ticks; 4 s path length is the polyline length from the "
-             f"robot through the 20 future waypoints of each sample; curvature is the heading change over those "
-             f"4 s divided by the path length, for samples moving at least {rd.CURVATURE_MIN_PATH_M} m. "
-             f"Histogram bins are fixed (see the CSVs); values beyond the range count in the outermost bins.")
-    plots = [Plot("histograms", rp.histograms_figure(hists, ctx.colours),
-                  "Share of each dataset's values per bin (each dataset sums to 1).",
-                  "histograms of speed, yaw rate, path length and curvature", tuple(f"hist_{q}" for q in hists))]
+    stats = pl.concat(
+        [
+            rd.quantity_stats(lf, qs, ctx.names)
+            for lf, qs in ((ticks, ("speed_mps", "yaw_rate_radps")), (samples, ("path_length_4s_m", "curvature_radpm")))
+            if lf is not None
+        ]
+    )
+    intro = (
+        f"Speed and yaw rate over valid 20 Hz timeline ticks; 4 s path length is the polyline length from the "
+        f"robot through the 20 future waypoints of each sample; curvature is the heading change over those "
+        f"4 s divided by the path length, for samples moving at least {rd.CURVATURE_MIN_PATH_M} m. "
+        f"Histogram bins are fixed (see the CSVs); values beyond the range count in the outermost bins."
+    )
+    plots = [
+        Plot(
+            "histograms",
+            rp.histograms_figure(hists, ctx.colours),
+            "Share of each dataset's values per bin (each dataset sums to 1).",
+            "histograms of speed, yaw rate, path length and curvature",
+            tuple(f"hist_{q}" for q in hists),
+        )
+    ]
     tables = [Table("stats", "Per dataset and quantity: count, mean, min and max.", stats)]
     if ctx.behaviour is not None:
-        plots.append(Plot("behaviour_bars", rp.behaviour_figure(ctx.behaviour, ctx.colours),
-                          f"Share of samples flagged stationary, reversing, near an intervention (one starts within "
-                          f"the horizon) or clipped by normalisation; stopped ticks: valid ticks slower than "
-                          f"{rd.STOP_SPEED_MPS} m/s.", "bars of behaviour shares per dataset", ("behaviour",)))
+        plots.append(
+            Plot(
+                "behaviour_bars",
+                rp.behaviour_figure(ctx.behaviour, ctx.colours),
+                f"Share of samples flagged stationary, reversing, near an intervention (one starts within "
+                f"the horizon) or clipped by normalisation; stopped ticks: valid ticks slower than "
+                f"{rd.STOP_SPEED_MPS} m/s.",
+                "bars of behaviour shares per dataset",
+                ("behaviour",),
+            )
+        )
         tables.append(Table("behaviour", "Behaviour shares per dataset.", ctx.behaviour))
     bins = {q: {"lo": s.lo, "width": s.width, "n": s.n} for q, s in rd.HISTOGRAMS.items() if q in hists}
     missing = [p for p, lf in ((rd.TIMELINE, ticks), (rd.SAMPLES, samples)) if lf is None]
-    return Section("motion", title, intro, tuple(plots), tuple(tables),
-                   tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
-                   {"present": True, "stats": stats.to_dicts(), "behaviour": _rows(ctx.behaviour), "bins": bins},
-                   tuple(missing))
+    return Section(
+        "motion",
+        title,
+        intro,
+        tuple(plots),
+        tuple(tables),
+        tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
+        {"present": True, "stats": stats.to_dicts(), "behaviour": _rows(ctx.behaviour), "bins": bins},
+        tuple(missing),
+    )
 
 
 def fan_section(ctx: Context) -> Section:
     """A fan of sampled 4 s future trajectories per dataset, in metres."""
     title = "Trajectories: a fan per dataset"
-    intro = (f"About {FAN_SAMPLES_PER_DATASET} samples per dataset, spread evenly over its rows; each line is the "
-             f"4 s future (20 waypoints at 5 Hz) in the robot frame at t, drawn from above (forward up, left left).")
+    intro = (
+        f"About {FAN_SAMPLES_PER_DATASET} samples per dataset, spread evenly over its rows; each line is the "
+        f"4 s future (20 waypoints at 5 Hz) in the robot frame at t, drawn from above (forward up, left left)."
+    )
     if ctx.episodes is None or ctx.episodes["samples"].null_count() == ctx.episodes.height:
         return absent("trajectories", title, intro, [rd.SAMPLES])
-    per_dataset = {int(d): int(n) for d, n in ctx.episodes.group_by("dataset_id").agg(pl.col("samples").sum())
-                   .sort("dataset_id").iter_rows() if n}
+    per_dataset = {
+        int(d): int(n)
+        for d, n in ctx.episodes.group_by("dataset_id").agg(pl.col("samples").sum()).sort("dataset_id").iter_rows()
+        if n
+    }
     if not per_dataset:
-        return Section("trajectories", title, intro + " This build has no samples.",
-                       summary={"present": True, "samples_drawn": {}})
+        return Section(
+            "trajectories", title, intro + " This build has no samples.", summary={"present": True, "samples_drawn": {}}
+        )
     picked = rd.fan_samples(ctx.root, per_dataset, FAN_SAMPLES_PER_DATASET)
     fans, rows = {}, []
     for (dataset_id,), part in picked.group_by("dataset_id", maintain_order=True):
         name = ctx.names.dataset(dataset_id)
         traj = np.asarray(part["traj_m"].to_numpy(), np.float64).reshape(part.height, -1, 3)
         fans[name] = traj
-        rows.append(pl.DataFrame({
-            "dataset": name, "episode_id": np.repeat(part["episode_id"].to_numpy(), traj.shape[1]),
-            "tick": np.repeat(part["tick"].to_numpy(), traj.shape[1]),
-            "waypoint": np.tile(np.arange(1, traj.shape[1] + 1), part.height),
-            # float32, as stored: the CSV stays short and exact
-            "x_m": traj[:, :, 0].ravel().astype(np.float32), "y_m": traj[:, :, 1].ravel().astype(np.float32),
-            "dyaw_rad": traj[:, :, 2].ravel().astype(np.float32)}))
-    plot = Plot("fan", rp.fan_figure(fans, ctx.colours), "Sampled 4 s trajectories per dataset (metres).",
-                "trajectory fans per dataset", ("fan_samples",))
-    return Section("trajectories", title, intro, (plot,), (), (Data("fan_samples", pl.concat(rows)),),
-                   {"present": True, "samples_drawn": {k: len(v) for k, v in fans.items()}})
+        rows.append(
+            pl.DataFrame(
+                {
+                    "dataset": name,
+                    "episode_id": np.repeat(part["episode_id"].to_numpy(), traj.shape[1]),
+                    "tick": np.repeat(part["tick"].to_numpy(), traj.shape[1]),
+                    "waypoint": np.tile(np.arange(1, traj.shape[1] + 1), part.height),
+                    # float32, as stored: the CSV stays short and exact
+                    "x_m": traj[:, :, 0].ravel().astype(np.float32),
+                    "y_m": traj[:, :, 1].ravel().astype(np.float32),
+                    "dyaw_rad": traj[:, :, 2].ravel().astype(np.float32),
+                }
+            )
+        )
+    plot = Plot(
+        "fan",
+        rp.fan_figure(fans, ctx.colours),
+        "Sampled 4 s trajectories per dataset (metres).",
+        "trajectory fans per dataset",
+        ("fan_samples",),
+    )
+    return Section(
+        "trajectories",
+        title,
+        intro,
+        (plot,),
+        (),
+        (Data("fan_samples", pl.concat(rows)),),
+        {"present": True, "samples_drawn": {k: len(v) for k, v in fans.items()}},
+    )
 
 
 def _usage_matrix(usage: pl.DataFrame, k: int) -> dict[str, np.ndarray]:
@@ -181,8 +252,11 @@ def _evenness_table(matrix: dict[str, np.ndarray]) -> pl.DataFrame:
 
 def _anchor_meta_table(meta: dict) -> pl.DataFrame | None:
     """anchors.json's top-level scalar entries (parameters, quality numbers) as key / value."""
-    rows = [{"key": k, "value": json.dumps(v)} for k, v in sorted(meta.items())
-            if isinstance(v, (str, int, float, bool)) or v is None]
+    rows = [
+        {"key": k, "value": json.dumps(v)}
+        for k, v in sorted(meta.items())
+        if isinstance(v, (str, int, float, bool)) or v is None
+    ]
     return pl.DataFrame(rows, schema={"key": pl.String, "value": pl.String}) if rows else None
 
 
@@ -191,9 +265,11 @@ def anchors_section(ctx: Context) -> Section:
     title = "Anchors: shapes and usage"
     anchors = rd.load_anchors(ctx.root)
     found = rd.anchor_usage(ctx.root, ctx.names)
-    intro = ("The anchors are normalised trajectories (dx/s_d, dy/s_d, dθ/π) shared by every dataset; in metres an "
-             "anchor is as long as the dataset's scale s_d makes it, so each is drawn once per dataset. Usage is "
-             "the number of samples assigned to each anchor.")
+    intro = (
+        "The anchors are normalised trajectories (dx/s_d, dy/s_d, dθ/π) shared by every dataset; in metres an "
+        "anchor is as long as the dataset's scale s_d makes it, so each is drawn once per dataset. Usage is "
+        "the number of samples assigned to each anchor."
+    )
     if anchors is None and found is None:
         return absent("anchors", title, intro, [rd.ANCHORS, rd.ASSIGNMENT])
     k = anchors.shape[0] if anchors is not None else int(found[0]["anchor_id"].max()) + 1
@@ -202,37 +278,76 @@ def anchors_section(ctx: Context) -> Section:
     if anchors is not None:
         scales = rd.dataset_scales(ctx.root)
         in_m = {d: traj_in_metres(anchors, s) for d, s in scales.items()} or {"normalised units": anchors}
-        geometry = pl.concat([pl.DataFrame({
-            "dataset": d, "anchor_id": np.repeat(np.arange(k), a.shape[1]),
-            "waypoint": np.tile(np.arange(1, a.shape[1] + 1), k),
-            "x_m": a[:, :, 0].ravel(), "y_m": a[:, :, 1].ravel(), "dyaw_rad": a[:, :, 2].ravel()})
-            for d, a in in_m.items()])
+        geometry = pl.concat(
+            [
+                pl.DataFrame(
+                    {
+                        "dataset": d,
+                        "anchor_id": np.repeat(np.arange(k), a.shape[1]),
+                        "waypoint": np.tile(np.arange(1, a.shape[1] + 1), k),
+                        "x_m": a[:, :, 0].ravel(),
+                        "y_m": a[:, :, 1].ravel(),
+                        "dyaw_rad": a[:, :, 2].ravel(),
+                    }
+                )
+                for d, a in in_m.items()
+            ]
+        )
         data.append(Data("geometry", geometry))
         total = sum(matrix.values()) if matrix is not None else None
         drawn_from = ("geometry", "usage") if matrix is not None else ("geometry",)
-        plots.append(Plot("grid", rp.anchors_grid_figure(in_m, total, ctx.colours),
-                          "Each anchor in metres at each dataset's scale (a colour per dataset; "
-                          + ("no stats/normalization.json, so in normalised units" if not scales else
-                             ", ".join(f"{d}: s = {s:.3g} m" for d, s in scales.items()))
-                          + "); n is the samples assigned to it.", "grid of anchor trajectories", drawn_from))
+        plots.append(
+            Plot(
+                "grid",
+                rp.anchors_grid_figure(in_m, total, ctx.colours),
+                "Each anchor in metres at each dataset's scale (a colour per dataset; "
+                + (
+                    "no stats/normalization.json, so in normalised units"
+                    if not scales
+                    else ", ".join(f"{d}: s = {s:.3g} m" for d, s in scales.items())
+                )
+                + "); n is the samples assigned to it.",
+                "grid of anchor trajectories",
+                drawn_from,
+            )
+        )
         summary["scales_m"] = scales
     if matrix is not None:
         usage = found[0]
         data.append(Data("usage", usage))
-        plots.append(Plot("usage_bars", rp.anchor_usage_figure(matrix, ctx.colours),
-                          f"Samples per anchor, stacked by dataset (from {found[1]}); the dashed line is even use.",
-                          "bar chart of samples per anchor", ("usage", "evenness")))
+        plots.append(
+            Plot(
+                "usage_bars",
+                rp.anchor_usage_figure(matrix, ctx.colours),
+                f"Samples per anchor, stacked by dataset (from {found[1]}); the dashed line is even use.",
+                "bar chart of samples per anchor",
+                ("usage", "evenness"),
+            )
+        )
         evenness = _evenness_table(matrix)
-        tables.append(Table("evenness", "How evenly the anchors are used: unused anchors, min / max samples per "
-                            "anchor, max / mean, coefficient of variation and entropy / log K (1 = even).", evenness))
-        summary.update(usage_source=found[1], evenness=evenness.to_dicts(),
-                       counts=[int(c) for c in sum(matrix.values())])
+        tables.append(
+            Table(
+                "evenness",
+                "How evenly the anchors are used: unused anchors, min / max samples per "
+                "anchor, max / mean, coefficient of variation and entropy / log K (1 = even).",
+                evenness,
+            )
+        )
+        summary.update(
+            usage_source=found[1], evenness=evenness.to_dicts(), counts=[int(c) for c in sum(matrix.values())]
+        )
     meta = rd.read_json(ctx.root, rd.ANCHORS_META)
     meta_table = _anchor_meta_table(meta) if isinstance(meta, dict) else None
     if meta_table is not None:
         tables.append(Table("meta", "anchors/anchors.json (top-level values).", meta_table))
-    missing = [p for p, have in ((rd.ANCHORS, anchors is not None), (f"{rd.ASSIGNMENT} (or samples.anchor_id)",
-                                                                     matrix is not None)) if not have]
+    missing = [
+        p
+        for p, have in (
+            (rd.ANCHORS, anchors is not None),
+            (f"{rd.ASSIGNMENT} (or samples.anchor_id)", matrix is not None),
+        )
+        if not have
+    ]
     return Section("anchors", title, intro, tuple(plots), tuple(tables), tuple(data), summary, tuple(missing))
 
 
@@ -240,11 +355,13 @@ def sync_section(ctx: Context) -> Section:
     """How far each tick's frame is from the tick, and where the goals came from."""
     title = "Sync and goals: frame offsets, GPS goals and their fits"
     offsets, goals = rd.frame_offsets(ctx.root), rd.goal_sources(ctx.root)
-    intro = ("Frame offset: |source frame time - tick time| over the timeline ticks that hold a frame (the grid of a "
-             "camera at 20 Hz or faster is phase-aligned to it, so its offsets are its stamp jitter; a slower "
-             "camera's frames are up to half its period off). GPS-goal share: samples whose goal is a GPS fix "
-             "brought into odometry by a local fit (the rest are odometry goals); fit residual: that fit's RMS "
-             "(goal_fit_rms_m). Episodes whose GPS could not be used are quarantine rows (gps_unusable).")
+    intro = (
+        "Frame offset: |source frame time - tick time| over the timeline ticks that hold a frame (the grid of a "
+        "camera at 20 Hz or faster is phase-aligned to it, so its offsets are its stamp jitter; a slower "
+        "camera's frames are up to half its period off). GPS-goal share: samples whose goal is a GPS fix "
+        "brought into odometry by a local fit (the rest are odometry goals); fit residual: that fit's RMS "
+        "(goal_fit_rms_m). Episodes whose GPS could not be used are quarantine rows (gps_unusable)."
+    )
     if offsets is None and goals is None:
         return absent("sync", title, intro, [rd.TIMELINE, rd.SAMPLES])
     parts = {"frame_offset_ms": offsets, "goal_fit_rms_m": goals}
@@ -256,56 +373,109 @@ def sync_section(ctx: Context) -> Section:
     if goals is not None:
         summary["goals"] = rd.goal_share(goals, ctx.names)
         summary["goal_fit_rms_m"] = rd.quantiles(goals, "goal_fit_rms_m", ctx.names)
-        tables += [Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
-                   Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.",
-                         summary["goal_fit_rms_m"])]
-    plot = Plot("sync_histograms", rp.histograms_figure(hists, ctx.colours),
-                "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
-                "histograms of frame offsets and goal fit residuals", tuple(f"hist_{q}" for q in hists))
+        tables += [
+            Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
+            Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.", summary["goal_fit_rms_m"]),
+        ]
+    plot = Plot(
+        "sync_histograms",
+        rp.histograms_figure(hists, ctx.colours),
+        "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
+        "histograms of frame offsets and goal fit residuals",
+        tuple(f"hist_{q}" for q in hists),
+    )
     missing = [p for p, lf in ((rd.TIMELINE, offsets), (rd.SAMPLES, goals)) if lf is None]
-    return Section("sync", title, intro, (plot,), tuple(tables), tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
-                   {k: v.to_dicts() if isinstance(v, pl.DataFrame) else v for k, v in summary.items()}, tuple(missing))
+    return Section(
+        "sync",
+        title,
+        intro,
+        (plot,),
+        tuple(tables),
+        tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
+        {k: v.to_dicts() if isinstance(v, pl.DataFrame) else v for k, v in summary.items()},
+        tuple(missing),
+    )
 
 
 def normalization_section(ctx: Context) -> Section:
     """Per-dataset scales s_d, extents, and clip rates."""
     title = "Normalisation: scales and clip rates"
-    intro = ("traj_norm = (dx/s_d, dy/s_d) clipped to [-1, 1] and dθ/π; s_d is a quantile of the 4 s extent "
-             "(max over waypoints of max(|dx|, |dy|)) unless configured. Clip rate: share of targets with "
-             "extent above s_d (stats/normalization.json); clipped samples: share of samples/ rows flagged clipped.")
-    clipped = ({r["dataset"]: r["clipped_share"] for r in ctx.behaviour.iter_rows(named=True)}
-               if ctx.behaviour is not None else {})
+    intro = (
+        "traj_norm = (dx/s_d, dy/s_d) clipped to [-1, 1] and dθ/π; s_d is a quantile of the 4 s extent "
+        "(max over waypoints of max(|dx|, |dy|)) unless configured. Clip rate: share of targets with "
+        "extent above s_d (stats/normalization.json); clipped samples: share of samples/ rows flagged clipped."
+    )
+    clipped = (
+        {r["dataset"]: r["clipped_share"] for r in ctx.behaviour.iter_rows(named=True)}
+        if ctx.behaviour is not None
+        else {}
+    )
     table = rd.normalization_table(ctx.root, clipped)
     if table is None or table.height == 0:
         return absent("normalisation", title, intro, [rd.NORMALIZATION])
-    plot = Plot("scale_bars", rp.normalization_figure(table, ctx.colours), "Scale s_d with the median and 99th "
-                "percentile of the extent; clip rates per dataset.", "bar charts of scales and clip rates",
-                ("scales",))
-    return Section("normalisation", title, intro, (plot,), (Table("scales", "Per dataset.", table),),
-                   summary={"present": True, "datasets": table.to_dicts()})
+    plot = Plot(
+        "scale_bars",
+        rp.normalization_figure(table, ctx.colours),
+        "Scale s_d with the median and 99th percentile of the extent; clip rates per dataset.",
+        "bar charts of scales and clip rates",
+        ("scales",),
+    )
+    return Section(
+        "normalisation",
+        title,
+        intro,
+        (plot,),
+        (Table("scales", "Per dataset.", table),),
+        summary={"present": True, "datasets": table.to_dicts()},
+    )
 
 
 def quarantine_section(ctx: Context) -> Section:
     """Quarantined rows by stage and reason, and by source."""
     title = "Quarantine: what was rejected and why"
-    intro = ("Every file or span a stage rejected, with its machine-readable reason; lost_s sums the rejected "
-             "spans that have a time range.")
+    intro = (
+        "Every file or span a stage rejected, with its machine-readable reason; lost_s sums the rejected "
+        "spans that have a time range."
+    )
     tables = rd.quarantine_tables(ctx.root)
     if tables is None:
         return absent("quarantine", title, intro, [rd.QUARANTINE])
     by_reason, by_source = tables
     if by_reason.height == 0:
-        return Section("quarantine", title, intro + " Nothing was quarantined in this build.",
-                       summary={"present": True, "rows": 0, "by_reason": [], "by_source": []})
-    by_reason = by_reason.with_columns(pl.col("reason").replace_strict(QUARANTINE_REASONS, default="(unknown reason)",
-                                                                       return_dtype=pl.String).alias("meaning"))
-    plot = Plot("counts", rp.quarantine_figure(by_reason, by_source), "Quarantined rows by stage and reason, and "
-                "by source.", "bar charts of quarantined rows", ("by_reason", "by_source"))
-    return Section("quarantine", title, intro, (plot,),
-                   (Table("by_reason", "By stage and reason.", by_reason),
-                    Table("by_source", "By source, stage and reason.", by_source)),
-                   summary={"present": True, "rows": int(by_reason["rows"].sum()), "by_reason": by_reason.to_dicts(),
-                            "by_source": by_source.to_dicts()})
+        return Section(
+            "quarantine",
+            title,
+            intro + " Nothing was quarantined in this build.",
+            summary={"present": True, "rows": 0, "by_reason": [], "by_source": []},
+        )
+    by_reason = by_reason.with_columns(
+        pl.col("reason")
+        .replace_strict(QUARANTINE_REASONS, default="(unknown reason)", return_dtype=pl.String)
+        .alias("meaning")
+    )
+    plot = Plot(
+        "counts",
+        rp.quarantine_figure(by_reason, by_source),
+        "Quarantined rows by stage and reason, and by source.",
+        "bar charts of quarantined rows",
+        ("by_reason", "by_source"),
+    )
+    return Section(
+        "quarantine",
+        title,
+        intro,
+        (plot,),
+        (
+            Table("by_reason", "By stage and reason.", by_reason),
+            Table("by_source", "By source, stage and reason.", by_source),
+        ),
+        summary={
+            "present": True,
+            "rows": int(by_reason["rows"].sum()),
+            "by_reason": by_reason.to_dicts(),
+            "by_source": by_source.to_dicts(),
+        },
+    )
 
 
 def min_takeover_s(manifest: dict) -> float:
@@ -323,12 +493,21 @@ def _preferences_parts(ctx: Context) -> tuple[list[Table], dict]:
     tables = [Table("preferences", "Tables in preferences/ (rows from the Parquet footers).", tables_in)]
     pairs = rd.preference_pairs(ctx.root, ctx.names)
     if pairs is not None:
-        tables.append(Table("pairs", "Preference pairs per robot: pairs, share whose x+ and x- have different "
-                            "anchors, mean age of the policy's plan at takeover.", pairs))
+        tables.append(
+            Table(
+                "pairs",
+                "Preference pairs per robot: pairs, share whose x+ and x- have different "
+                "anchors, mean age of the policy's plan at takeover.",
+                pairs,
+            )
+        )
     skips = rd.pair_skips(ctx.root)
     if skips is not None:
-        tables.append(Table("skips", "Pair candidates the preferences stage skipped, by reason "
-                            "(preferences/summary/*.json).", skips))
+        tables.append(
+            Table(
+                "skips", "Pair candidates the preferences stage skipped, by reason (preferences/summary/*.json).", skips
+            )
+        )
     return tables, {"present": True, "tables": tables_in.to_dicts(), "pairs": _rows(pairs), "skipped": _rows(skips)}
 
 
@@ -337,51 +516,89 @@ def interventions_section(ctx: Context) -> Section:
     stage has run, its logged (debounced) interventions; what preferences/ holds."""
     title = "Interventions and preference pairs"
     min_s = min_takeover_s(ctx.manifest)
-    intro = (f"From the timelines, an intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual "
-             f"control mode, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
-             f"shorter runs are control-topic glitches, counted apart; duration: the run's length / 20 Hz. Logged "
-             f"interventions are the preferences stage's interventions tables (debounced on the control-mode "
-             f"topic's own stamps), without those already open when the log starts. Rates are per hour of the "
-             f"episodes that record control mode.")
+    intro = (
+        f"From the timelines, an intervention (takeover) is a maximal run of consecutive 20 Hz ticks in manual "
+        f"control mode, at least {min_s} s long and after a non-manual tick, as the labels stage counts them; "
+        f"shorter runs are control-topic glitches, counted apart; duration: the run's length / 20 Hz. Logged "
+        f"interventions are the preferences stage's interventions tables (debounced on the control-mode "
+        f"topic's own stamps), without those already open when the log starts. Rates are per hour of the "
+        f"episodes that record control mode."
+    )
     spans = rd.intervention_spans(ctx.root, ctx.episodes, min_s) if ctx.episodes is not None else None
     logged = rd.logged_interventions(ctx.root, ctx.names)
     pref_tables, pref_summary = _preferences_parts(ctx)
     missing = [] if pref_summary["present"] else ["preferences/"]
     if spans is None:
         absent_inputs = [p for p in (rd.EPISODES, rd.TIMELINE) if not rd.input_files(ctx.root, p)]
-        return Section("interventions", title, intro, tables=tuple(pref_tables),
-                       summary={"present": False, "preferences": pref_summary},
-                       missing=tuple(absent_inputs + missing))
+        return Section(
+            "interventions",
+            title,
+            intro,
+            tables=tuple(pref_tables),
+            summary={"present": False, "preferences": pref_summary},
+            missing=tuple(absent_inputs + missing),
+        )
     if not ctx.episodes["has_control_mode"].any():
-        return Section("interventions", title, intro + " No episode in this build records control mode.",
-                       tables=tuple(pref_tables), summary={"present": True, "interventions": 0,
-                                                           "preferences": pref_summary}, missing=tuple(missing))
+        return Section(
+            "interventions",
+            title,
+            intro + " No episode in this build records control mode.",
+            tables=tuple(pref_tables),
+            summary={"present": True, "interventions": 0, "preferences": pref_summary},
+            missing=tuple(missing),
+        )
     by_robot = rd.interventions_by_robot(ctx.episodes, spans)
     takeovers = spans.filter(pl.col("kind") == TAKEOVER)
-    summary = {"present": True, "min_takeover_s": min_s, "interventions": takeovers.height,
-               "manual_s": float(takeovers["duration_s"].sum()), "glitches": int((spans["kind"] == GLITCH).sum())}
+    summary = {
+        "present": True,
+        "min_takeover_s": min_s,
+        "interventions": takeovers.height,
+        "manual_s": float(takeovers["duration_s"].sum()),
+        "glitches": int((spans["kind"] == GLITCH).sum()),
+    }
     if logged is not None:
-        by_robot = (by_robot.join(rd.logged_by_robot(logged), on=["dataset", "robot_instance"], how="full",
-                                  coalesce=True)
-                    .with_columns(pl.col("episodes", "interventions", "glitches", "logged", "pairs").fill_null(0),
-                                  pl.col("hours", "manual_s").fill_null(0.0))
-                    .sort(["dataset", "robot_instance"]))
+        by_robot = (
+            by_robot.join(rd.logged_by_robot(logged), on=["dataset", "robot_instance"], how="full", coalesce=True)
+            .with_columns(
+                pl.col("episodes", "interventions", "glitches", "logged", "pairs").fill_null(0),
+                pl.col("hours", "manual_s").fill_null(0.0),
+            )
+            .sort(["dataset", "robot_instance"])
+        )
         summary.update(logged=logged.height, logged_manual_s=float(logged["duration_s"].sum()))
-    source, column = ("logged interventions", "logged") if logged is not None else ("timeline interventions",
-                                                                                  "interventions")
+    source, column = (
+        ("logged interventions", "logged") if logged is not None else ("timeline interventions", "interventions")
+    )
     durations = rd.duration_histogram((logged if logged is not None else takeovers)["duration_s"])
-    plot = Plot("counts", rp.interventions_figure(by_robot, column, source, durations),
-                f"{source.capitalize()} per robot instance and their durations (1 s bins; the last bin holds "
-                f"longer ones).",
-                "bar chart of interventions per robot and duration histogram", ("by_robot", "durations"))
+    plot = Plot(
+        "counts",
+        rp.interventions_figure(by_robot, column, source, durations),
+        f"{source.capitalize()} per robot instance and their durations (1 s bins; the last bin holds longer ones).",
+        "bar chart of interventions per robot and duration histogram",
+        ("by_robot", "durations"),
+    )
     summary.update(by_robot=by_robot.to_dicts(), plotted=source, preferences=pref_summary)
     data = [Data("spans", spans), Data("durations", durations)]
     if logged is not None:
         data.append(Data("logged", logged))
-    return Section("interventions", title, intro, (plot,),
-                   (Table("by_robot", "Per robot instance: from the timelines (episodes, hours, interventions, "
-                          "manual_s, glitches) and, when present, from the preferences stage (logged, pairs).",
-                          by_robot), *pref_tables), tuple(data), summary, tuple(missing))
+    return Section(
+        "interventions",
+        title,
+        intro,
+        (plot,),
+        (
+            Table(
+                "by_robot",
+                "Per robot instance: from the timelines (episodes, hours, interventions, "
+                "manual_s, glitches) and, when present, from the preferences stage (logged, pairs).",
+                by_robot,
+            ),
+            *pref_tables,
+        ),
+        tuple(data),
+        summary,
+        tuple(missing),
+    )
 
 
 def _slug(text: str) -> str:
@@ -398,14 +615,20 @@ def _decode_rgb(jpeg: bytes, where: str) -> np.ndarray:
 def frames_section(ctx: Context) -> Section:
     """Frames per dataset and view, and a contact sheet of undistorted frames per dataset."""
     title = "Frames: example undistorted images"
-    intro = (f"Up to {CONTACT_FRAMES_PER_DATASET} frames per dataset from frames/, spread over its episodes (sorted "
-             f"by id), each from the middle of its share of the episode; titles give robot, episode and time.")
+    intro = (
+        f"Up to {CONTACT_FRAMES_PER_DATASET} frames per dataset from frames/, spread over its episodes (sorted "
+        f"by id), each from the middle of its share of the episode; titles give robot, episode and time."
+    )
     views = rd.frames_by_view(ctx.root, ctx.names) if ctx.episodes is not None else None
     if views is None:
         return absent("frames", title, intro, [rd.FRAMES])
     if views.height == 0:
-        return Section("frames", title, intro + " frames/ holds no frames.",
-                       summary={"present": True, "by_view": [], "contact_sheets": {}})
+        return Section(
+            "frames",
+            title,
+            intro + " frames/ holds no frames.",
+            summary={"present": True, "by_view": [], "contact_sheets": {}},
+        )
     plots, data, sheets = [], [], {}
     robots = dict(ctx.episodes.select("episode_id", "robot_instance").iter_rows())
     for dataset in dict.fromkeys(views["dataset"].to_list()):
@@ -416,32 +639,69 @@ def frames_section(ctx: Context) -> Section:
         images = [_decode_rgb(f["jpeg"], f"frames/{f['episode_id']}.parquet tick {f['tick']}") for f in frames]
         titles = [f"{robots[f['episode_id']]} · {f['episode_id'][:8]} · {f['tick'] / TICK_HZ:.1f} s" for f in frames]
         name = _slug(dataset)
-        listing = pl.DataFrame([{"dataset": dataset, "slot": i, "episode_id": f["episode_id"],
-                                 "robot_instance": robots[f["episode_id"]], "tick": f["tick"], "width": f["width"],
-                                 "height": f["height"], "jpeg_bytes": len(f["jpeg"])} for i, f in enumerate(frames)])
+        listing = pl.DataFrame(
+            [
+                {
+                    "dataset": dataset,
+                    "slot": i,
+                    "episode_id": f["episode_id"],
+                    "robot_instance": robots[f["episode_id"]],
+                    "tick": f["tick"],
+                    "width": f["width"],
+                    "height": f["height"],
+                    "jpeg_bytes": len(f["jpeg"]),
+                }
+                for i, f in enumerate(frames)
+            ]
+        )
         data.append(Data(f"picks_{name}", listing))
-        plots.append(Plot(f"sheet_{name}", rp.contact_sheet_figure(images, titles), f"{dataset}: undistorted frames.",
-                          f"contact sheet of {dataset} frames", (f"picks_{name}",)))
+        plots.append(
+            Plot(
+                f"sheet_{name}",
+                rp.contact_sheet_figure(images, titles),
+                f"{dataset}: undistorted frames.",
+                f"contact sheet of {dataset} frames",
+                (f"picks_{name}",),
+            )
+        )
         sheets[dataset] = len(frames)
-    return Section("frames", title, intro, tuple(plots),
-                   (Table("views", "Frames per dataset, target view and size.", views),), tuple(data),
-                   {"present": True, "by_view": views.to_dicts(), "contact_sheets": sheets})
+    return Section(
+        "frames",
+        title,
+        intro,
+        tuple(plots),
+        (Table("views", "Frames per dataset, target view and size.", views),),
+        tuple(data),
+        {"present": True, "by_view": views.to_dicts(), "contact_sheets": sheets},
+    )
 
 
 SECTIONS: tuple[Callable[[Context], Section], ...] = (
-    volume_section, motion_section, sync_section, fan_section, anchors_section, normalization_section,
-    quarantine_section, interventions_section, frames_section)
+    volume_section,
+    motion_section,
+    sync_section,
+    fan_section,
+    anchors_section,
+    normalization_section,
+    quarantine_section,
+    interventions_section,
+    frames_section,
+)
 
 
 # --- assembly -----------------------------------------------------------------------------------
+
 
 def build_meta(root: Path, manifest: dict) -> dict:
     """Name, product, schema and code version from the build's manifest (name only without one)."""
     if not manifest:
         return {"name": root.name, "product": None, "schema_version": None, "fleetdata": None}
-    return {"name": manifest.get("build"), "product": manifest.get("product"),
-            "schema_version": manifest.get("schema_version"),
-            "fleetdata": manifest.get("code", {}).get("fleetdata")}
+    return {
+        "name": manifest.get("build"),
+        "product": manifest.get("product"),
+        "schema_version": manifest.get("schema_version"),
+        "fleetdata": manifest.get("code", {}).get("fleetdata"),
+    }
 
 
 def jsonable(value):
@@ -464,8 +724,13 @@ def previous_files(out: Path) -> set[str]:
     return {f for f in listed if isinstance(f, str) and "/" not in f and "\\" not in f and not f.startswith(".")}
 
 
-def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = False,
-                 manifest: dict | None = None, registry: Registry | None = None) -> dict:
+def build_report(
+    build_dir: Path,
+    out_dir: Path | None = None,
+    progress: bool = False,
+    manifest: dict | None = None,
+    registry: Registry | None = None,
+) -> dict:
     """Write the report of ``build_dir`` into ``out_dir`` (default ``build_dir/report``):
     index.html, PNG plots, CSV / JSON data, summary.json. Returns the summary dict.
 
@@ -485,17 +750,24 @@ def build_report(build_dir: Path, out_dir: Path | None = None, progress: bool = 
         recorded = manifest.get("registry")
         registry = registry_from_document(recorded, "manifest.json") if recorded else packaged_registry()
     names = rd.Names.from_registry(registry)
-    ctx = Context(root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names),
-                  manifest)
+    ctx = Context(
+        root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names), manifest
+    )
     sections = [fn(ctx) for fn in tqdm(SECTIONS, desc="report", unit="section", disable=not progress)]
     files: dict[str, bytes] = {}
     for s in sections:
         files.update(s.files())
     meta = build_meta(root, manifest)
     present = rd.present_inputs(root)
-    summary = jsonable({"report_version": REPORT_VERSION, "build": meta, "inputs": present,
-                        "sections": {s.id: s.summary for s in sections},
-                        "files": sorted([*files, "index.html", "summary.json"])})
+    summary = jsonable(
+        {
+            "report_version": REPORT_VERSION,
+            "build": meta,
+            "inputs": present,
+            "sections": {s.id: s.summary for s in sections},
+            "files": sorted([*files, "index.html", "summary.json"]),
+        }
+    )
     title = f"Dataset report: {meta['name']}"
     labels = {"product": "product", "schema_version": "schema", "fleetdata": "fleetdata"}
     line = " · ".join(f"{label} {meta[k]}" for k, label in labels.items() if meta[k] is not None)

@@ -100,22 +100,43 @@ def _instance_rng(seed: int, robot_instance: str) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
-def instance_calibration(seed: int, dataset: str, robot_instance: str, scale: float,
-                         fleet_size: tuple[int, int]) -> dict:
+def instance_calibration(
+    seed: int, dataset: str, robot_instance: str, scale: float, fleet_size: tuple[int, int]
+) -> dict:
     """Camera model and mounting of one robot instance, with instance-to-instance variation."""
     rng = _instance_rng(seed, robot_instance)
     jit = lambda sigma: float(rng.normal(0.0, sigma))  # noqa: E731
     if dataset == "fleet":
         w, h = fleet_size
         f = 0.29 * w * (1 + jit(0.02))
-        cam = OpenCVFisheye(w, h, f, f * (1 + jit(0.002)), w / 2 + jit(0.004 * w), h / 2 + jit(0.004 * w),
-                            0.02 + jit(0.005), -0.01 + jit(0.003), 0.002 + jit(0.001), -0.0005 + jit(0.0002))
+        cam = OpenCVFisheye(
+            w,
+            h,
+            f,
+            f * (1 + jit(0.002)),
+            w / 2 + jit(0.004 * w),
+            h / 2 + jit(0.004 * w),
+            0.02 + jit(0.005),
+            -0.01 + jit(0.003),
+            0.002 + jit(0.001),
+            -0.0005 + jit(0.0002),
+        )
         mount = CameraMount(0.30 + jit(0.01), jit(0.005), 0.55 + jit(0.02), jit(0.01), 0.30 + jit(0.03), jit(0.01))
     elif dataset in ("scand_jackal", "scand_spot"):
         w, h = max(64, round(640 * scale)), max(48, round(480 * scale))
         f = 0.82 * w * (1 + jit(0.01))
-        cam = PinholeRadtan(w, h, f, f, w / 2 + jit(0.005 * w), h / 2 + jit(0.005 * w),
-                            -0.08 + jit(0.01), 0.02 + jit(0.005), jit(0.0005), jit(0.0005))
+        cam = PinholeRadtan(
+            w,
+            h,
+            f,
+            f,
+            w / 2 + jit(0.005 * w),
+            h / 2 + jit(0.005 * w),
+            -0.08 + jit(0.01),
+            0.02 + jit(0.005),
+            jit(0.0005),
+            jit(0.0005),
+        )
         height = 0.45 if dataset == "scand_jackal" else 0.70
         mount = CameraMount(0.20, 0.0, height + jit(0.01), jit(0.005), 0.15 + jit(0.02), jit(0.005))
     elif dataset == "gnm_processed":
@@ -125,9 +146,21 @@ def instance_calibration(seed: int, dataset: str, robot_instance: str, scale: fl
         mount = CameraMount(0.0, 0.0, 0.45, 0.0, 0.0, 0.0)
     elif dataset == "sacson":
         side = max(64, round(640 * scale))
-        lens = lambda: OpenCVFisheye(side, side, side / 3.35 * (1 + jit(0.01)), side / 3.35 * (1 + jit(0.01)),  # noqa: E731
-                                     side / 2 + jit(0.003 * side), side / 2 + jit(0.003 * side),
-                                     0.01 + jit(0.003), jit(0.002), 0.0, 0.0)
+
+        def lens() -> OpenCVFisheye:
+            return OpenCVFisheye(
+                side,
+                side,
+                side / 3.35 * (1 + jit(0.01)),
+                side / 3.35 * (1 + jit(0.01)),
+                side / 2 + jit(0.003 * side),
+                side / 2 + jit(0.003 * side),
+                0.01 + jit(0.003),
+                jit(0.002),
+                0.0,
+                0.0,
+            )
+
         cam = DualFisheye(2 * side, side, lens(), lens())
         mount = CameraMount(0.0, 0.0, 0.90 + jit(0.01), jit(0.005), 0.10 + jit(0.02), jit(0.005))
     else:
@@ -144,57 +177,102 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
     seg_s = min(FLEET_SEGMENT_S, max(MIN_LOG_S, cfg.minutes * 60 / n_seg))
     cal = lambda ds, robot: instance_calibration(cfg.seed, ds, robot, scale, (cfg.width, cfg.height))  # noqa: E731
     jobs = []
-    bags = [("scand_jackal", "jackal", "jackal-01", "scand/jackal_000.bag",
-             Topics("/camera/rgb/image_raw/compressed", "/jackal_velocity_controller/odom"), 15.0, 50.0),
-            ("scand_spot", "spot", "spot-01", "scand/spot_000.bag",
-             Topics("/image_raw/compressed", "/odom"), 10.0, 30.0),
-            ("sacson", "sacson_robot", "sacson-01", "sacson/sacson_000.bag",
-             Topics("/fisheye_image/compressed", "/odometry"), 15.0, 25.0)]
+    bags = [
+        (
+            "scand_jackal",
+            "jackal",
+            "jackal-01",
+            "scand/jackal_000.bag",
+            Topics("/camera/rgb/image_raw/compressed", "/jackal_velocity_controller/odom"),
+            15.0,
+            50.0,
+        ),
+        ("scand_spot", "spot", "spot-01", "scand/spot_000.bag", Topics("/image_raw/compressed", "/odom"), 10.0, 30.0),
+        (
+            "sacson",
+            "sacson_robot",
+            "sacson-01",
+            "sacson/sacson_000.bag",
+            Topics("/fisheye_image/compressed", "/odometry"),
+            15.0,
+            25.0,
+        ),
+    ]
     for k, (ds, emb, robot, rel, topics, cam_hz, odom_hz) in enumerate(bags):
         spec = LogSpec(
-            name=Path(rel).stem if ds != "sacson" else "sacson_000", dataset=ds, embodiment=emb,
-            robot_instance=robot, duration_s=bag_s, t0_ns=SCAND_T0_NS + k * 3_600_000_000_000,
-            camera=SensorSpec(topics.image, cam_hz, stamp_jitter_ms=1.0, latency_ms=30, latency_jitter_ms=8,
-                              drop_prob=0.003),
+            name=Path(rel).stem if ds != "sacson" else "sacson_000",
+            dataset=ds,
+            embodiment=emb,
+            robot_instance=robot,
+            duration_s=bag_s,
+            t0_ns=SCAND_T0_NS + k * 3_600_000_000_000,
+            camera=SensorSpec(
+                topics.image, cam_hz, stamp_jitter_ms=1.0, latency_ms=30, latency_jitter_ms=8, drop_prob=0.003
+            ),
             odom=SensorSpec(topics.odom, odom_hz, stamp_jitter_ms=0.3, latency_ms=3),
-            seed=(cfg.seed, 1, k))
+            seed=(cfg.seed, 1, k),
+        )
         jobs.append(LogJob(spec, "ros1_bag", rel, topics, cal(ds, robot)))
     fleet_topics = Topics("/camera/front/h264", "/odom")
     for k in range(n_seg):
         robot = FLEET_ROBOTS[k % len(FLEET_ROBOTS)]
         name = f"{robot}_seg{k:04d}"
         spec = LogSpec(
-            name=name, dataset="fleet", embodiment="fleet_delivery", robot_instance=robot, duration_s=seg_s,
+            name=name,
+            dataset="fleet",
+            embodiment="fleet_delivery",
+            robot_instance=robot,
+            duration_s=seg_s,
             t0_ns=FLEET_T0_NS + k * 600_000_000_000,
-            camera=SensorSpec(fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10,
-                              drop_prob=0.002),
+            camera=SensorSpec(
+                fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10, drop_prob=0.002
+            ),
             odom=SensorSpec(fleet_topics.odom, 100.0, stamp_jitter_ms=0.2, latency_ms=2),
             gps=SensorSpec(fleet_topics.gps, 5.0, stamp_jitter_ms=2.0, latency_ms=20),
-            seed=(cfg.seed, 2, k), with_interventions=True,
-            origin_lat_deg=37.7749, origin_lon_deg=-122.4194)
+            seed=(cfg.seed, 2, k),
+            with_interventions=True,
+            origin_lat_deg=37.7749,
+            origin_lon_deg=-122.4194,
+        )
         jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
     long_name = f"{LONG_ROBOT}_long0000"
     long_log = LogSpec(
-        name=long_name, dataset="fleet", embodiment="fleet_delivery", robot_instance=LONG_ROBOT, duration_s=LONG_LOG_S,
+        name=long_name,
+        dataset="fleet",
+        embodiment="fleet_delivery",
+        robot_instance=LONG_ROBOT,
+        duration_s=LONG_LOG_S,
         t0_ns=FLEET_T0_NS + 100 * 600_000_000_000,
-        camera=SensorSpec(fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10,
-                          drop_prob=0.002),
+        camera=SensorSpec(
+            fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10, drop_prob=0.002
+        ),
         odom=SensorSpec(fleet_topics.odom, 50.0, stamp_jitter_ms=0.2, latency_ms=2),
         gps=SensorSpec(fleet_topics.gps, 2.5, stamp_jitter_ms=2.0, latency_ms=20),
-        seed=(cfg.seed, 4, 0), with_interventions=True, origin_lat_deg=37.7749, origin_lon_deg=-122.4194,
+        seed=(cfg.seed, 4, 0),
+        with_interventions=True,
+        origin_lat_deg=37.7749,
+        origin_lon_deg=-122.4194,
         odom_drift=OdomDrift(speed_scale=0.02, yaw_rate_scale=0.03, yaw_rate_bias_radps=0.002),
-        gps_sigma_m=1.0 / math.sqrt(2))  # 1 m RMS horizontal error
-    jobs.append(LogJob(long_log, "ros2_mcap", f"fleet_long/{LONG_ROBOT}/{long_name}", fleet_topics,
-                       cal("fleet", LONG_ROBOT)))
+        gps_sigma_m=1.0 / math.sqrt(2),
+    )  # 1 m RMS horizontal error
+    jobs.append(
+        LogJob(long_log, "ros2_mcap", f"fleet_long/{LONG_ROBOT}/{long_name}", fleet_topics, cal("fleet", LONG_ROBOT))
+    )
     period_ns = int(1e9 / GNM_RATE_HZ)
     gnm = LogSpec(
-        name="jackal_traj_000", dataset="gnm_processed", embodiment="jackal", robot_instance="gnm-01",
-        duration_s=bag_s, t0_ns=-period_ns // 2,  # frame i at exactly i / 4 Hz, as the layout times it
+        name="jackal_traj_000",
+        dataset="gnm_processed",
+        embodiment="jackal",
+        robot_instance="gnm-01",
+        duration_s=bag_s,
+        t0_ns=-period_ns // 2,  # frame i at exactly i / 4 Hz, as the layout times it
         camera=SensorSpec("images", GNM_RATE_HZ, stamp_jitter_ms=0.0, latency_ms=0.0, latency_jitter_ms=0.0),
         odom=SensorSpec("traj_data", GNM_RATE_HZ, stamp_jitter_ms=0.0, latency_ms=0.0, latency_jitter_ms=0.0),
-        seed=(cfg.seed, 3, 0))
-    jobs.append(LogJob(gnm, "gnm_folder", "gnm/jackal_traj_000", Topics("images", "traj_data"),
-                       cal("gnm_processed", "gnm-01")))
+        seed=(cfg.seed, 3, 0),
+    )
+    jobs.append(
+        LogJob(gnm, "gnm_folder", "gnm/jackal_traj_000", Topics("images", "traj_data"), cal("gnm_processed", "gnm-01"))
+    )
     folder = lambda job: job.path.split("/")[0]  # noqa: E731
     if cfg.datasets is None:
         return [j for j in jobs if folder(j) not in OPT_IN_FOLDERS]
@@ -205,8 +283,12 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
     if unknown:
         raise ValueError(f"no sample logs for dataset(s) {', '.join(sorted(unknown))}")
     regular = {j.spec.dataset for j in jobs if folder(j) not in OPT_IN_FOLDERS}
-    return [j for j in jobs if folder(j) in wanted
-            or (j.spec.dataset in wanted and (folder(j) not in OPT_IN_FOLDERS or j.spec.dataset not in regular))]
+    return [
+        j
+        for j in jobs
+        if folder(j) in wanted
+        or (j.spec.dataset in wanted and (folder(j) not in OPT_IN_FOLDERS or j.spec.dataset not in regular))
+    ]
 
 
 def _job_frames(job: LogJob) -> int:
@@ -227,8 +309,9 @@ def _posts_clear_of_path(posts, xs: np.ndarray, ys: np.ndarray, clearance_m: flo
     return tuple(p for p, d in zip(posts, dist) if d > p.radius_m + clearance_m)
 
 
-def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0, frames: queue.Queue | None = None,
-            index: int = 0) -> dict:
+def run_job(
+    out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0, frames: queue.Queue | None = None, index: int = 0
+) -> dict:
     """Synthesise, render and write one log with its truth; returns its manifest entry. Puts
     ``index`` on ``frames`` (when given) after each camera frame written."""
     out_dir = Path(out)
@@ -252,10 +335,18 @@ def run_job(out: str, job: LogJob, jpeg_quality: int, h264_bframes: int = 0, fra
     else:
         counts = write_fleet_mcap(target, truth, renderer, job.topics, on_frame=on_frame, h264_bframes=h264_bframes)
     sidecars = write_truth(out_dir / "truth", truth, job.calibration)
-    return {"name": job.spec.name, "dataset": job.spec.dataset, "format": job.fmt, "path": job.path,
-            "robot_instance": job.spec.robot_instance, "duration_s": job.spec.duration_s,
-            "calibration": f"calibration/{job.spec.robot_instance}.json", "topics": counts,
-            "interventions": len(truth.interventions), "truth": sidecars}
+    return {
+        "name": job.spec.name,
+        "dataset": job.spec.dataset,
+        "format": job.fmt,
+        "path": job.path,
+        "robot_instance": job.spec.robot_instance,
+        "duration_s": job.spec.duration_s,
+        "calibration": f"calibration/{job.spec.robot_instance}.json",
+        "topics": counts,
+        "interventions": len(truth.interventions),
+        "truth": sidecars,
+    }
 
 
 def _job_paths(job: LogJob) -> list[str]:
@@ -284,13 +375,16 @@ def check_output_folder(out: Path, jobs: list[LogJob], force: bool) -> list[str]
     ``force``), or if one of those paths exists and is not listed as this generator's."""
     own = _own_paths(out)
     if own is None and not force and out.is_dir() and any(out.iterdir()):
-        raise OutputFolderError(f"{out} is not empty and has no manifest.json of `{GENERATOR}`; "
-                                "choose an empty folder or pass --force")
+        raise OutputFolderError(
+            f"{out} is not empty and has no manifest.json of `{GENERATOR}`; choose an empty folder or pass --force"
+        )
     paths = sorted({p for job in jobs for p in _job_paths(job)} | {"manifest.json"})
     foreign = [p for p in paths if p not in (own or set()) and ((out / p).exists() or (out / p).is_symlink())]
     if foreign:
-        raise OutputFolderError(f"{out}: would replace {len(foreign)} path(s) it did not write, e.g. "
-                                f"{out / foreign[0]}; move them away first")
+        raise OutputFolderError(
+            f"{out}: would replace {len(foreign)} path(s) it did not write, e.g. "
+            f"{out / foreign[0]}; move them away first"
+        )
     return paths
 
 
@@ -314,11 +408,14 @@ def _run_jobs(cfg: SampleDataConfig, jobs: list[LogJob], bar: tqdm) -> dict[int,
     seen: dict[int, int] = {}
     # "spawn": forking a process whose OpenCV/FFmpeg thread pools are running can deadlock the child.
     ctx = mp.get_context("spawn")
-    with ctx.Manager() if not bar.disable else nullcontext() as manager, \
-            ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+    with (
+        ctx.Manager() if not bar.disable else nullcontext() as manager,
+        ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool,
+    ):
         frames = manager.Queue() if manager is not None else None
-        futures = {pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality, cfg.h264_bframes, frames, i): i
-                   for i in order}
+        futures = {
+            pool.submit(run_job, str(out), jobs[i], cfg.jpeg_quality, cfg.h264_bframes, frames, i): i for i in order
+        }
         pending = set(futures)
         while pending:
             done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -349,8 +446,12 @@ def generate(cfg: SampleDataConfig, progress: bool = True) -> dict:
     bar = tqdm(total=sum(_job_frames(j) for j in jobs), unit="frame", desc="sample-data", disable=not progress)
     entries = _run_jobs(cfg, jobs, bar)
     bar.close()
-    manifest = {"generator": GENERATOR, "seed": cfg.seed, "minutes": cfg.minutes,
-                "fleet_video": {"width": cfg.width, "height": cfg.height, "rate_hz": 20, "codec": "h264"},
-                "logs": [entries[i] for i in range(len(jobs))]}
+    manifest = {
+        "generator": GENERATOR,
+        "seed": cfg.seed,
+        "minutes": cfg.minutes,
+        "fleet_video": {"width": cfg.width, "height": cfg.height, "rate_hz": 20, "codec": "h264"},
+        "logs": [entries[i] for i in range(len(jobs))],
+    }
     write_json_atomic(manifest, out / "manifest.json")
     return manifest

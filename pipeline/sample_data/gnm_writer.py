@@ -22,8 +22,9 @@ from fleetdata.pipeline.sample_data.logs import LogTruth
 from fleetdata.pipeline.sample_data.render import Renderer
 
 
-def write_gnm_folder(path: Path, truth: LogTruth, renderer: Renderer, jpeg_quality: int = 90,
-                     on_frame: Callable[[], None] | None = None) -> dict[str, int]:
+def write_gnm_folder(
+    path: Path, truth: LogTruth, renderer: Renderer, jpeg_quality: int = 90, on_frame: Callable[[], None] | None = None
+) -> dict[str, int]:
     """One trajectory folder; returns counts (``images``, ``traj_data``)."""
     stamps = truth.camera.stamp_ns
     if len(stamps) > 1 and len(np.unique(np.diff(stamps))) != 1:
@@ -44,8 +45,11 @@ def write_gnm_folder(path: Path, truth: LogTruth, renderer: Renderer, jpeg_quali
         if on_frame:
             on_frame()
     with (tmp / "traj_data.pkl").open("wb") as fh:
-        pickle.dump({"position": np.array(position, np.float64).reshape(-1, 2), "yaw": np.array(yaw, np.float64)},
-                    fh, protocol=4)
+        pickle.dump(
+            {"position": np.array(position, np.float64).reshape(-1, 2), "yaw": np.array(yaw, np.float64)},
+            fh,
+            protocol=4,
+        )
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)

@@ -17,7 +17,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from fleetdata.pipeline.sample_data.trajectory import (
-    DEFAULT_DT_NS, PROFILES, TruePoses, behaviour_targets, integrate, smooth_commands,
+    DEFAULT_DT_NS,
+    PROFILES,
+    TruePoses,
+    behaviour_targets,
+    integrate,
+    smooth_commands,
 )
 from fleetdata.schemas.tables import CONTROL_AUTONOMOUS, CONTROL_MANUAL
 
@@ -133,16 +138,16 @@ class LogTruth:
         return e0 + c * x_m - s * y_m, n0 + s * x_m + c * y_m
 
 
-def enu_to_wgs84(east_m: np.ndarray, north_m: np.ndarray, lat0_deg: float, lon0_deg: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def enu_to_wgs84(
+    east_m: np.ndarray, north_m: np.ndarray, lat0_deg: float, lon0_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Local tangent-plane (equirectangular) conversion; exact enough over a few km."""
     lat = lat0_deg + np.degrees(north_m / EARTH_RADIUS_M)
     lon = lon0_deg + np.degrees(east_m / (EARTH_RADIUS_M * np.cos(np.radians(lat0_deg))))
     return lat, lon
 
 
-def _sensor_stamps(rng: np.random.Generator, spec: SensorSpec, t0_ns: int, t_end_ns: int
-                   ) -> tuple[Stamps, np.ndarray]:
+def _sensor_stamps(rng: np.random.Generator, spec: SensorSpec, t0_ns: int, t_end_ns: int) -> tuple[Stamps, np.ndarray]:
     """Periodic stamps with jitter, drops and latency; returns (kept stamps, dropped stamps)."""
     period_ns = 1e9 / spec.rate_hz
     # Half a period of margin at both ends keeps jittered stamps inside the true trajectory.
@@ -158,8 +163,9 @@ def _sensor_stamps(rng: np.random.Generator, spec: SensorSpec, t0_ns: int, t_end
     return Stamps(stamp[keep], recv[keep]), stamp[~keep]
 
 
-def _interventions(rng: np.random.Generator, duration_s: float, length_s: tuple[float, float]
-                   ) -> list[tuple[float, float, str]]:
+def _interventions(
+    rng: np.random.Generator, duration_s: float, length_s: tuple[float, float]
+) -> list[tuple[float, float, str]]:
     """Human takeovers (start_s, end_s, kind) lasting ``length_s`` (min, max), at least 4 s of
     autonomy before and 5 s after each."""
     spans = []
@@ -171,8 +177,7 @@ def _interventions(rng: np.random.Generator, duration_s: float, length_s: tuple[
     return spans
 
 
-def _human_targets(kind: str, n: int, dt_s: float, cruise_mps: float, max_w: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def _human_targets(kind: str, n: int, dt_s: float, cruise_mps: float, max_w: float) -> tuple[np.ndarray, np.ndarray]:
     tt = np.arange(n) * dt_s
     if kind == "stop":
         return np.zeros(n), np.zeros(n)
@@ -193,8 +198,7 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
     if spec.with_interventions:
         for start_s, end_s, kind in _interventions(rng, spec.duration_s, spec.intervention_s):
             i, j = int(round(start_s / dt_s)), int(round(end_s / dt_s))
-            v_exec[i:j], w_exec[i:j] = _human_targets(kind, j - i, dt_s, profile.cruise_mps,
-                                                       profile.max_yaw_rate_radps)
+            v_exec[i:j], w_exec[i:j] = _human_targets(kind, j - i, dt_s, profile.cruise_mps, profile.max_yaw_rate_radps)
             interventions.append(Intervention(spec.t0_ns + i * dt_ns, spec.t0_ns + j * dt_ns, kind))
     n = int(round(spec.duration_s / dt_s)) + 1
     cmd = smooth_commands(v_exec[:n], w_exec[:n], profile, spec.t0_ns, dt_ns)
@@ -202,13 +206,26 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
     odom_poses = None
     if spec.odom_drift is not None:
         d = spec.odom_drift
-        odom_poses = integrate(replace(cmd, v_mps=cmd.v_mps * (1 + d.speed_scale),
-                                       w_radps=cmd.w_radps * (1 + d.yaw_rate_scale) + d.yaw_rate_bias_radps))
+        odom_poses = integrate(
+            replace(
+                cmd,
+                v_mps=cmd.v_mps * (1 + d.speed_scale),
+                w_radps=cmd.w_radps * (1 + d.yaw_rate_scale) + d.yaw_rate_bias_radps,
+            )
+        )
     camera, dropped = _sensor_stamps(rng, spec.camera, spec.t0_ns, poses.t_end_ns)
     odom, _ = _sensor_stamps(rng, spec.odom, spec.t0_ns, poses.t_end_ns)
     odom_to_enu = (float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-500, 500)), float(rng.uniform(-500, 500)))
-    truth = dict(spec=spec, poses=poses, camera=camera, dropped_frame_ns=dropped, odom=odom,
-                 behaviours=behaviours, odom_to_enu=odom_to_enu, odom_poses=odom_poses)
+    truth = dict(
+        spec=spec,
+        poses=poses,
+        camera=camera,
+        dropped_frame_ns=dropped,
+        odom=odom,
+        behaviours=behaviours,
+        odom_to_enu=odom_to_enu,
+        odom_poses=odom_poses,
+    )
     if spec.gps is not None:
         truth.update(_gps(rng, spec, poses, odom_to_enu))
     if spec.with_interventions:
@@ -227,12 +244,13 @@ def _gps(rng: np.random.Generator, spec: LogSpec, poses: TruePoses, odom_to_enu)
     status = np.zeros(len(x), dtype=np.int8)
     if len(x) > 40:
         k = int(rng.integers(10, len(x) - 20))
-        status[k:k + int(GPS_RATE_HZ * 2)] = -1
+        status[k : k + int(GPS_RATE_HZ * 2)] = -1
     return dict(gps=stamps, gps_lat_deg=lat, gps_lon_deg=lon, gps_status=status)
 
 
-def _control_and_plans(rng, spec: LogSpec, poses: TruePoses, cmd, v_nom, w_nom,
-                       interventions: list[Intervention], profile) -> dict:
+def _control_and_plans(
+    rng, spec: LogSpec, poses: TruePoses, cmd, v_nom, w_nom, interventions: list[Intervention], profile
+) -> dict:
     period_ns = int(1e9 / CONTROL_RATE_HZ)
     stamps_ns = spec.t0_ns + 1_000_000 + np.arange(int((poses.t_end_ns - spec.t0_ns - 2e6) // period_ns)) * period_ns
     mode = np.full(len(stamps_ns), CONTROL_AUTONOMOUS, dtype=np.int8)
@@ -248,8 +266,13 @@ def _control_and_plans(rng, spec: LogSpec, poses: TruePoses, cmd, v_nom, w_nom,
             blips.append(int(stamps_ns[k]))
     recv = stamps_ns + np.round(2e6 + np.abs(rng.normal(0, 1e6, len(stamps_ns)))).astype(np.int64)
     plans = _plans(spec, poses, cmd, v_nom, w_nom, interventions, profile)
-    return dict(control=Stamps(stamps_ns, recv), control_mode=mode, control_blips_ns=blips,
-                interventions=interventions, plans=plans)
+    return dict(
+        control=Stamps(stamps_ns, recv),
+        control_mode=mode,
+        control_blips_ns=blips,
+        interventions=interventions,
+        plans=plans,
+    )
 
 
 def _plans(spec: LogSpec, poses: TruePoses, cmd, v_nom, w_nom, interventions, profile) -> list[Plan]:
@@ -264,8 +287,15 @@ def _plans(spec: LogSpec, poses: TruePoses, cmd, v_nom, w_nom, interventions, pr
         t_ns = poses.t0_ns + k * dt_ns
         if any(iv.start_ns <= t_ns < iv.end_ns for iv in interventions):
             continue
-        plan_cmd = smooth_commands(v_nom[k:k + steps + 1], w_nom[k:k + steps + 1], profile, t_ns, dt_ns,
-                                   v0_mps=float(cmd.v_mps[k - 1]), w0_radps=float(cmd.w_radps[k - 1]))
+        plan_cmd = smooth_commands(
+            v_nom[k : k + steps + 1],
+            w_nom[k : k + steps + 1],
+            profile,
+            t_ns,
+            dt_ns,
+            v0_mps=float(cmd.v_mps[k - 1]),
+            w0_radps=float(cmd.w_radps[k - 1]),
+        )
         p = integrate(plan_cmd, poses.x_m[k], poses.y_m[k], poses.yaw_rad[k])
         plans.append(Plan(t_ns, p.t_ns[::stride], p.x_m[::stride], p.y_m[::stride], p.yaw_rad[::stride]))
     return plans

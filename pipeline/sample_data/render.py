@@ -64,8 +64,12 @@ def _pixel_rays(camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     w, h = camera.width, camera.height
     u = np.arange(w, dtype=np.float64)
     rows = max(1, _UNPROJECT_PIXELS // w)
-    parts = [camera.unproject(np.stack(np.broadcast_arrays(u, np.arange(r, min(h, r + rows))[:, None]),
-                                       axis=-1).reshape(-1, 2)) for r in range(0, h, rows)]
+    parts = [
+        camera.unproject(
+            np.stack(np.broadcast_arrays(u, np.arange(r, min(h, r + rows))[:, None]), axis=-1).reshape(-1, 2)
+        )
+        for r in range(0, h, rows)
+    ]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
@@ -104,8 +108,9 @@ def _mip_pyramid(texture: np.ndarray, levels: int) -> list[np.ndarray]:
     return pyramid
 
 
-def _pack_levels(pyramid: list[np.ndarray], level: np.ndarray, ground_xy: np.ndarray, texel_m: float
-                 ) -> tuple[list[_GroundLevel], np.ndarray]:
+def _pack_levels(
+    pyramid: list[np.ndarray], level: np.ndarray, ground_xy: np.ndarray, texel_m: float
+) -> tuple[list[_GroundLevel], np.ndarray]:
     """Group the pixels by mip level and pack each group's robot-frame ground points into rows of
     _COMPACT_WIDTH. Returns the levels and the (H*W, 2) int16 gather map from each pixel to its
     packed colour (-1 for pixels that read no level)."""
@@ -127,10 +132,16 @@ def _pack_levels(pyramid: list[np.ndarray], level: np.ndarray, ground_xy: np.nda
         k = np.arange(idx.size)
         gather[idx, 0] = k % _COMPACT_WIDTH
         gather[idx, 1] = row0 + k // _COMPACT_WIDTH
-        levels.append(_GroundLevel(
-            texture=np.pad(tex, ((pad, pad), (pad, pad), (0, 0)), mode="wrap"),
-            texel_m=lod_texel_m, pad_texels=pad, robot_xy=packed.reshape(rows, _COMPACT_WIDTH, 2),
-            row0=row0, interpolation=cv2.INTER_NEAREST if lod == 0 else cv2.INTER_LINEAR))
+        levels.append(
+            _GroundLevel(
+                texture=np.pad(tex, ((pad, pad), (pad, pad), (0, 0)), mode="wrap"),
+                texel_m=lod_texel_m,
+                pad_texels=pad,
+                robot_xy=packed.reshape(rows, _COMPACT_WIDTH, 2),
+                row0=row0,
+                interpolation=cv2.INTER_NEAREST if lod == 0 else cv2.INTER_LINEAR,
+            )
+        )
         row0 += rows
     return levels, gather
 
@@ -155,8 +166,7 @@ class _Cones:
     def take(self, index: np.ndarray) -> _Cones:
         return _Cones(*(getattr(self, f.name)[index] for f in fields(self)))
 
-    def overlapping(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray, el_hi: np.ndarray
-                    ) -> np.ndarray:
+    def overlapping(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray, el_hi: np.ndarray) -> np.ndarray:
         """Whether object angular extents (see _angular_extent) meet the groups' cones, with numpy
         broadcasting between object and group arrays: (n, 1) object arrays give an (n, groups) table,
         arrays matching the groups give one answer per (object, group) pair."""
@@ -173,7 +183,7 @@ def _cones(d: np.ndarray, ok: np.ndarray) -> _Cones:
     """Cones of the groups of unit rays d (n, k, 3) where ok (n, k); float64 results. Computed in
     bands of groups to bound the temporaries."""
     step = max(1, _UNPROJECT_PIXELS // d.shape[1])
-    parts = [_cone_arrays(d[i:i + step], ok[i:i + step]) for i in range(0, d.shape[0], step)]
+    parts = [_cone_arrays(d[i : i + step], ok[i : i + step]) for i in range(0, d.shape[0], step)]
     return _Cones(*(np.concatenate(column) for column in zip(*parts)))
 
 
@@ -229,23 +239,32 @@ def _make_blocks(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -
     block_grid = np.arange(n_blocks).reshape(-(-height // b), -(-width // b))
     children = _tiles(block_grid, _SUPER, n_blocks)
     super_pixels = pixels[children].reshape(children.shape[0], -1)
-    return _Blocks(pixels.astype(np.int32), d[..., 0].copy(), d[..., 1].copy(), d[..., 2].copy(),
-                   _cones(d, pixels < sentinel), children,
-                   _cones(padded[super_pixels], super_pixels < sentinel))
+    return _Blocks(
+        pixels.astype(np.int32),
+        d[..., 0].copy(),
+        d[..., 1].copy(),
+        d[..., 2].copy(),
+        _cones(d, pixels < sentinel),
+        children,
+        _cones(padded[super_pixels], super_pixels < sentinel),
+    )
 
 
 def _finest_pixel_rad(rays: np.ndarray, valid: np.ndarray, height: int, width: int) -> float:
     """Smallest angle between the rays of horizontally or vertically adjacent valid pixels."""
     grid = rays.reshape(height, width, 3)
     ok = valid.reshape(height, width)
-    cosines = [np.einsum("ijc,ijc->ij", grid[:, 1:], grid[:, :-1])[ok[:, 1:] & ok[:, :-1]],
-               np.einsum("ijc,ijc->ij", grid[1:], grid[:-1])[ok[1:] & ok[:-1]]]
+    cosines = [
+        np.einsum("ijc,ijc->ij", grid[:, 1:], grid[:, :-1])[ok[:, 1:] & ok[:, :-1]],
+        np.einsum("ijc,ijc->ij", grid[1:], grid[:-1])[ok[1:] & ok[:-1]],
+    ]
     largest = max((float(c.max()) for c in cosines if c.size), default=1.0)
     return math.acos(min(largest, 1.0))
 
 
-def _angular_extent(rel_xy: np.ndarray, radius: np.ndarray, z_top: np.ndarray, oz: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _angular_extent(
+    rel_xy: np.ndarray, radius: np.ndarray, z_top: np.ndarray, oz: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Azimuth centre, half width and elevation range that contain vertical cylinders (axis at rel_xy
     from the lens, radius, z in [0, z_top]) seen from a lens at height oz. Radians, (n,) each."""
     rho = np.hypot(rel_xy[:, 0], rel_xy[:, 1])
@@ -255,12 +274,22 @@ def _angular_extent(rel_xy: np.ndarray, radius: np.ndarray, z_top: np.ndarray, o
     lo = np.arctan2(dz_lo, np.where(dz_lo < 0, near, far))
     hi = np.arctan2(dz_hi, np.where(dz_hi > 0, near, far))
     half_width = np.arcsin(np.clip(radius / np.where(inside, 1.0, rho), 0.0, 1.0)) + 1e-5
-    return (np.arctan2(rel_xy[:, 1], rel_xy[:, 0]), np.where(inside, np.pi, half_width),
-            np.where(inside, -np.pi / 2, lo - 1e-5), np.where(inside, np.pi / 2, hi + 1e-5))
+    return (
+        np.arctan2(rel_xy[:, 1], rel_xy[:, 0]),
+        np.where(inside, np.pi, half_width),
+        np.where(inside, -np.pi / 2, lo - 1e-5),
+        np.where(inside, np.pi / 2, hi + 1e-5),
+    )
 
 
-def _cylinder_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], qx: np.ndarray, qy: np.ndarray, oz: float,
-                   radius: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cylinder_hits(
+    d: tuple[np.ndarray, np.ndarray, np.ndarray],
+    qx: np.ndarray,
+    qy: np.ndarray,
+    oz: float,
+    radius: np.ndarray,
+    height: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """First entry of rays from (0, 0, oz) along unit d = (dx, dy, dz) into vertical cylinders with
     axis at (qx, qy), z in [0, height] (all per ray): distance t (inf for a miss, or from inside) and
     whether the entry is through the top cap."""
@@ -279,8 +308,9 @@ def _cylinder_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], qx: np.ndarray,
     return np.where(cap, t_cap, t), cap
 
 
-def _box_hits(d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: tuple[np.ndarray, ...],
-              hi: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _box_hits(
+    d: tuple[np.ndarray, np.ndarray, np.ndarray], lo: tuple[np.ndarray, ...], hi: tuple[np.ndarray, ...]
+) -> tuple[np.ndarray, np.ndarray]:
     """First entry of rays from the origin along d = (dx, dy, dz) into axis-aligned boxes [lo, hi]
     (per ray): distance t (inf for a miss, or when the origin is inside) and the entry face's axis."""
     shape = np.broadcast_shapes(d[0].shape, lo[0].shape)
@@ -322,15 +352,18 @@ def _object_table(scene: Scene) -> _Objects:
     posts, peds = scene.posts, scene.pedestrians
     n = len(posts) + len(peds)
     return _Objects(
-        qx=np.zeros(n, np.float32), qy=np.zeros(n, np.float32),
+        qx=np.zeros(n, np.float32),
+        qy=np.zeros(n, np.float32),
         half_x=np.array([p.radius_m for p in posts] + [q.length_m / 2 for q in peds], np.float32),
         half_y=np.array([p.radius_m for p in posts] + [q.width_m / 2 for q in peds], np.float32),
         height=np.array([p.height_m for p in posts] + [q.height_m for q in peds], np.float32),
-        bgr=np.array([p.colour_bgr for p in posts] + [q.colour_bgr for q in peds], np.float32).reshape(-1, 3))
+        bgr=np.array([p.colour_bgr for p in posts] + [q.colour_bgr for q in peds], np.float32).reshape(-1, 3),
+    )
 
 
-def _post_fragments(d: tuple[np.ndarray, ...], posts: _Objects, oz: float, sun: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _post_fragments(
+    d: tuple[np.ndarray, ...], posts: _Objects, oz: float, sun: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Rays d (each (n, k)) from the lens at height oz against posts (one per row, parameters (n,)):
     hit distance (inf for a miss) and shading factor, (n, k) each."""
     qx, qy, radius, height = (a[:, None] for a in (posts.qx, posts.qy, posts.half_x, posts.height))
@@ -340,8 +373,9 @@ def _post_fragments(d: tuple[np.ndarray, ...], posts: _Objects, oz: float, sun: 
     return t, _lambert(np.where(cap, sun[2], side))
 
 
-def _pedestrian_fragments(d: tuple[np.ndarray, ...], peds: _Objects, oz: float, sun: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def _pedestrian_fragments(
+    d: tuple[np.ndarray, ...], peds: _Objects, oz: float, sun: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """As _post_fragments for pedestrian boxes; their lower part (legs) is darker."""
     qx, qy, hx, hy, height = (a[:, None] for a in (peds.qx, peds.qy, peds.half_x, peds.half_y, peds.height))
     t, axis = _box_hits(d, (qx - hx, qy - hy, np.full_like(qx, -oz)), (qx + hx, qy + hy, height - oz))
@@ -350,8 +384,9 @@ def _pedestrian_fragments(d: tuple[np.ndarray, ...], peds: _Objects, oz: float, 
     return t, _lambert(facing) * np.where(legs, _LEG_SHADE, 1.0)
 
 
-def _ground_lookup(ground_xy: np.ndarray, texture: np.ndarray, texel_m: float
-                   ) -> tuple[list[_GroundLevel], tuple[int, int], np.ndarray]:
+def _ground_lookup(
+    ground_xy: np.ndarray, texture: np.ndarray, texel_m: float
+) -> tuple[list[_GroundLevel], tuple[int, int], np.ndarray]:
     """From the (H, W, 2) robot-frame ground point of each pixel (NaN: none): the mip levels, the
     band of image rows holding textured ground and the int16 gather map of that band."""
     h, w = ground_xy.shape[:2]
@@ -365,7 +400,7 @@ def _ground_lookup(ground_xy: np.ndarray, texture: np.ndarray, texel_m: float
     packed, gather = _pack_levels(_mip_pyramid(texture, levels), level, ground_xy.reshape(-1, 2), texel_m)
     textured_rows = np.flatnonzero((level <= levels).reshape(h, w).any(axis=1))
     band = (int(textured_rows[0]), int(textured_rows[-1]) + 1) if textured_rows.size else (0, 0)
-    return packed, band, gather.reshape(h, w, 2)[band[0]:band[1]].copy()
+    return packed, band, gather.reshape(h, w, 2)[band[0] : band[1]].copy()
 
 
 def _background_bgr(ray_z: np.ndarray, ground: np.ndarray, texture: np.ndarray, scene: Scene) -> np.ndarray:
@@ -386,8 +421,9 @@ class Renderer:
     that scene's) so several cameras of one scene build it once.
     """
 
-    def __init__(self, camera: CameraModel, mount: CameraMount, scene: Scene,
-                 ground_texture: np.ndarray | None = None) -> None:
+    def __init__(
+        self, camera: CameraModel, mount: CameraMount, scene: Scene, ground_texture: np.ndarray | None = None
+    ) -> None:
         self.camera, self.mount, self.scene = camera, mount, scene
         h, w = camera.height, camera.width
         T = mount.T_base_optical()
@@ -423,8 +459,9 @@ class Renderer:
         self._depth[:-1] = np.where(hits, t_hit, np.inf)
         self._depth[:-1][~valid] = 0.0  # nothing is nearer than 0: invalid pixels are never drawn over
 
-    def project_world_points(self, points_world: np.ndarray, x_m: float, y_m: float, yaw_rad: float
-                             ) -> tuple[np.ndarray, np.ndarray]:
+    def project_world_points(
+        self, points_world: np.ndarray, x_m: float, y_m: float, yaw_rad: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """World points (N, 3) -> pixels (N, 2) and validity (camera model's; ignores occlusion) with
         the robot at (x_m, y_m, yaw_rad)."""
         p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
@@ -455,11 +492,16 @@ class Renderer:
             to_texels = np.array([[c * k, -s * k, x0 * k + shift], [s * k, c * k, y0 * k + shift]])
             maps = cv2.transform(lvl.robot_xy, to_texels)
             rows = lvl.robot_xy.shape[0]
-            cv2.remap(lvl.texture, maps, None, lvl.interpolation,
-                      dst=packed[lvl.row0:lvl.row0 + rows], borderMode=cv2.BORDER_REPLICATE)
+            cv2.remap(
+                lvl.texture,
+                maps,
+                None,
+                lvl.interpolation,
+                dst=packed[lvl.row0 : lvl.row0 + rows],
+                borderMode=cv2.BORDER_REPLICATE,
+            )
         r0, r1 = self._band
-        cv2.remap(packed, self._gather, None, cv2.INTER_NEAREST, dst=image[r0:r1],
-                  borderMode=cv2.BORDER_TRANSPARENT)
+        cv2.remap(packed, self._gather, None, cv2.INTER_NEAREST, dst=image[r0:r1], borderMode=cv2.BORDER_TRANSPARENT)
 
     def _draw_objects(self, flat: np.ndarray, x_m: float, y_m: float, yaw_rad: float, t_s: float) -> None:
         """Ray-cast posts and pedestrians into ``flat`` ((H*W + 1, 3) image), nearest hit wins."""
@@ -476,28 +518,31 @@ class Renderer:
         near = np.maximum(np.hypot(rel[:, 0], rel[:, 1]) - radius, 1e-9)
         candidates = np.flatnonzero(2 * radius >= 0.5 * self._pixel_rad * near)
         height = self._objects.height[candidates].astype(np.float64)
-        az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], radius[candidates],
-                                                       height, oz)
+        az, half_width, el_lo, el_hi = _angular_extent(rel[candidates] @ rot[:2, :2], radius[candidates], height, oz)
         owner, block = self._blocks_seeing(az, half_width, el_lo, el_hi)
         if owner.size == 0:
             return
-        objects = dataclasses.replace(self._objects, qx=rel[:, 0].astype(np.float32),
-                                      qy=rel[:, 1].astype(np.float32)).take(candidates)
+        objects = dataclasses.replace(
+            self._objects, qx=rel[:, 0].astype(np.float32), qy=rel[:, 1].astype(np.float32)
+        ).take(candidates)
         n_posts = int(np.searchsorted(candidates, self._n_posts))
         el, az_sun = scene.sun_elevation_rad, scene.sun_azimuth_rad
-        sun = np.array([math.cos(el) * math.cos(az_sun), math.cos(el) * math.sin(az_sun), math.sin(el)],
-                       dtype=np.float32)
+        sun = np.array(
+            [math.cos(el) * math.cos(az_sun), math.cos(el) * math.sin(az_sun), math.sin(el)], dtype=np.float32
+        )
         c, s = np.float32(rot[0, 0]), np.float32(rot[1, 0])
         blk = self._blocks
         depth = self._depth.copy()
         # Pairs come sorted by object, posts first; chunks bound the memory for large objects.
         for start in range(0, owner.size, _PAIRS_PER_CHUNK):
-            o, b = owner[start:start + _PAIRS_PER_CHUNK], block[start:start + _PAIRS_PER_CHUNK]
+            o, b = owner[start : start + _PAIRS_PER_CHUNK], block[start : start + _PAIRS_PER_CHUNK]
             bx, by = blk.dx[b], blk.dy[b]
             d = (c * bx - s * by, s * bx + c * by, blk.dz[b])  # (pairs, B*B), base -> world-aligned
             split = int(np.searchsorted(o, n_posts))
-            parts = [_post_fragments(tuple(a[:split] for a in d), objects.take(o[:split]), oz, sun),
-                     _pedestrian_fragments(tuple(a[split:] for a in d), objects.take(o[split:]), oz, sun)]
+            parts = [
+                _post_fragments(tuple(a[:split] for a in d), objects.take(o[:split]), oz, sun),
+                _pedestrian_fragments(tuple(a[split:] for a in d), objects.take(o[split:]), oz, sun),
+            ]
             t = np.concatenate([p[0] for p in parts]).ravel()
             shade = np.concatenate([p[1] for p in parts]).ravel()
             pix = blk.pixels[b].ravel()
@@ -507,13 +552,15 @@ class Renderer:
             bgr = objects.bgr[o[won // blk.pixels.shape[1]]]
             flat[pix[won]] = (bgr * shade[won, None] + 0.5).astype(np.uint8)  # shade <= 1: no overflow
 
-    def _blocks_seeing(self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray,
-                       el_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _blocks_seeing(
+        self, az: np.ndarray, half_width: np.ndarray, el_lo: np.ndarray, el_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(object, block) index pairs such that the block's rays may hit the object (angular extents
         as from _angular_extent): superblocks first, then the blocks inside matching superblocks."""
         blk = self._blocks
-        obj, sup = np.nonzero(blk.super_cones.overlapping(az[:, None], half_width[:, None], el_lo[:, None],
-                                                          el_hi[:, None]))
+        obj, sup = np.nonzero(
+            blk.super_cones.overlapping(az[:, None], half_width[:, None], el_lo[:, None], el_hi[:, None])
+        )
         obj = np.repeat(obj, blk.children.shape[1])
         block = blk.children[sup].ravel()
         fine = blk.cones.take(block).overlapping(az[obj], half_width[obj], el_lo[obj], el_hi[obj])

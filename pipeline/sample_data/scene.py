@@ -79,8 +79,7 @@ class Pedestrian:
     colour_bgr: BGR
 
 
-def _bounce(start: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-            t_s: float) -> np.ndarray:
+def _bounce(start: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray, t_s: float) -> np.ndarray:
     """Position of a point moving at constant velocity, reflected at lo and hi (triangle wave)."""
     span = np.maximum(hi - lo, 1e-9)
     phase = np.mod(np.clip(start, lo, hi) - lo + velocity * t_s, 2 * span)
@@ -121,9 +120,18 @@ class Scene:
     cloud_depth: float  # fraction of light removed under full cloud
 
     def __post_init__(self) -> None:
-        lengths = [self.period_m, self.road_width_m / 2, self.curb_width_m, self.marking_width_m / 2,
-                   self.dash_m, self.tile_m, self.joint_width_m / 2, *self.road_offset_xy_m,
-                   *self.tile_offset_xy_m, *(v for patch in self.grass_patches for v in patch)]
+        lengths = [
+            self.period_m,
+            self.road_width_m / 2,
+            self.curb_width_m,
+            self.marking_width_m / 2,
+            self.dash_m,
+            self.tile_m,
+            self.joint_width_m / 2,
+            *self.road_offset_xy_m,
+            *self.tile_offset_xy_m,
+            *(v for patch in self.grass_patches for v in patch),
+        ]
         if not all(_on_grid(v, self.texel_m) for v in lengths):
             raise ValueError("ground layout lengths must be multiples of texel_m (half for widths)")
         if not (_on_grid(self.period_m, self.tile_m) and _on_grid(self.period_m, 2 * self.dash_m)):
@@ -182,10 +190,12 @@ class Scene:
         tile_shade = rng.standard_normal((tiles_per_period, tiles_per_period)).astype(np.float32)
         tile_x = (np.mod(centres - self.tile_offset_xy_m[0], self.period_m) // self.tile_m).astype(int)
         tile_y = (np.mod(centres - self.tile_offset_xy_m[1], self.period_m) // self.tile_m).astype(int)
-        layers = (tile_shade[tile_y[:, None], tile_x[None, :]],
-                  rng.standard_normal((n, n), dtype=np.float32),
-                  _periodic_noise(rng, n, 8),
-                  _periodic_noise(rng, n, 64))
+        layers = (
+            tile_shade[tile_y[:, None], tile_x[None, :]],
+            rng.standard_normal((n, n), dtype=np.float32),
+            _periodic_noise(rng, n, 8),
+            _periodic_noise(rng, n, 64),
+        )
         amplitudes = np.array([style[0] for style in _STYLE], dtype=np.float32)
         clip = np.array([style[1] for style in _STYLE], dtype=np.float32)
         modulation = np.ones((n, n), dtype=np.float32)
@@ -224,9 +234,8 @@ def _periodic_noise(rng: np.random.Generator, n: int, cell: int) -> np.ndarray:
     m = n // cell
     coarse = rng.standard_normal((m, m)).astype(np.float32)
     pad = 2  # bicubic support, so the wrap padding makes the result exactly periodic
-    up = cv2.resize(np.pad(coarse, pad, mode="wrap"), ((m + 2 * pad) * cell,) * 2,
-                    interpolation=cv2.INTER_CUBIC)
-    out = up[pad * cell:pad * cell + n, pad * cell:pad * cell + n]
+    up = cv2.resize(np.pad(coarse, pad, mode="wrap"), ((m + 2 * pad) * cell,) * 2, interpolation=cv2.INTER_CUBIC)
+    out = up[pad * cell : pad * cell + n, pad * cell : pad * cell + n]
     return (out / out.std()).astype(np.float32)
 
 
@@ -234,8 +243,9 @@ def _snap(value_m: float, step_m: float) -> float:
     return round(value_m / step_m) * step_m
 
 
-def make_scene(rng: np.random.Generator,
-               bounds_xy: tuple[float, float, float, float] = (-40.0, -40.0, 40.0, 40.0)) -> Scene:
+def make_scene(
+    rng: np.random.Generator, bounds_xy: tuple[float, float, float, float] = (-40.0, -40.0, 40.0, 40.0)
+) -> Scene:
     """A random sidewalk world, fully determined by rng's state. The ground is infinite; posts and
     pedestrians are placed inside bounds_xy = (xmin, ymin, xmax, ymax) in metres (their number grows
     with its area)."""
@@ -261,19 +271,37 @@ def make_scene(rng: np.random.Generator,
         return tuple(int(v) for v in np.clip(np.asarray(bgr) + shift, 0, 255))  # type: ignore[return-value]
 
     bare = Scene(
-        bounds_xy=bounds_xy, period_m=period, texel_m=texel, road_offset_xy_m=(ox, oy), road_width_m=road_w,
-        curb_width_m=curb_w, marking_width_m=0.12, dash_m=1.6, tile_m=tile,
+        bounds_xy=bounds_xy,
+        period_m=period,
+        texel_m=texel,
+        road_offset_xy_m=(ox, oy),
+        road_width_m=road_w,
+        curb_width_m=curb_w,
+        marking_width_m=0.12,
+        dash_m=1.6,
+        tile_m=tile,
         tile_offset_xy_m=(_snap((ox + walk0) % period, texel), _snap((oy + walk0) % period, texel)),
-        joint_width_m=0.02, grass_patches=tuple(patches),
-        material_bgr=(jitter((168, 172, 174), 8), (70, 74, 78), jitter((196, 198, 200), 6),
-                      jitter((72, 74, 76), 6), (225, 240, 245), jitter((62, 138, 84), 10)),
-        texture_seed=int(rng.integers(2**62)), posts=(), pedestrians=(),
-        sky_zenith_bgr=jitter((205, 150, 95), 10), sky_horizon_bgr=jitter((235, 222, 208), 6),
+        joint_width_m=0.02,
+        grass_patches=tuple(patches),
+        material_bgr=(
+            jitter((168, 172, 174), 8),
+            (70, 74, 78),
+            jitter((196, 198, 200), 6),
+            jitter((72, 74, 76), 6),
+            (225, 240, 245),
+            jitter((62, 138, 84), 10),
+        ),
+        texture_seed=int(rng.integers(2**62)),
+        posts=(),
+        pedestrians=(),
+        sky_zenith_bgr=jitter((205, 150, 95), 10),
+        sky_horizon_bgr=jitter((235, 222, 208), 6),
         sun_azimuth_rad=float(rng.uniform(-math.pi, math.pi)),
         sun_elevation_rad=float(rng.uniform(math.radians(30), math.radians(60))),
         cloud_periods_s=tuple(float(v) for v in rng.uniform(20.0, 90.0, 3)),
         cloud_phases_rad=tuple(float(v) for v in rng.uniform(0, 2 * math.pi, 3)),
-        cloud_depth=float(rng.uniform(0.15, 0.3)))
+        cloud_depth=float(rng.uniform(0.15, 0.3)),
+    )
     posts = _make_posts(rng, bare)
     return replace(bare, posts=posts, pedestrians=_make_pedestrians(rng, bare))
 
@@ -305,8 +333,7 @@ def _make_posts(rng: np.random.Generator, scene: Scene) -> tuple[Post, ...]:
     palette = ((40, 40, 200), (30, 190, 230), (150, 150, 150), (160, 90, 30), (40, 70, 110))
     for x, y in _sidewalk_points(rng, scene, int(area / 120)):
         colour = palette[int(rng.integers(len(palette)))]
-        posts.append(Post(float(x), float(y), float(rng.uniform(0.05, 0.2)),
-                          float(rng.uniform(0.8, 2.8)), colour))
+        posts.append(Post(float(x), float(y), float(rng.uniform(0.05, 0.2)), float(rng.uniform(0.8, 2.8)), colour))
     return tuple(posts)
 
 
@@ -318,7 +345,16 @@ def _make_pedestrians(rng: np.random.Generator, scene: Scene) -> tuple[Pedestria
         speed = rng.uniform(0.8, 1.6)
         heading = rng.integers(4) * math.pi / 2  # people walk along the sidewalks
         colour = tuple(int(c) for c in rng.integers(30, 230, 3))
-        peds.append(Pedestrian(float(x), float(y), float(speed * math.cos(heading)),
-                               float(speed * math.sin(heading)), 0.45, 0.4,
-                               float(rng.uniform(1.5, 1.9)), colour))  # type: ignore[arg-type]
+        peds.append(
+            Pedestrian(
+                float(x),
+                float(y),
+                float(speed * math.cos(heading)),
+                float(speed * math.sin(heading)),
+                0.45,
+                0.4,
+                float(rng.uniform(1.5, 1.9)),
+                colour,
+            )
+        )  # type: ignore[arg-type]
     return tuple(peds)

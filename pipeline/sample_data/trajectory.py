@@ -127,8 +127,9 @@ def _rate_limit(target: np.ndarray, max_step: float, start: float = 0.0) -> np.n
 BEHAVIOURS = ("straight", "turn", "stop", "yield", "reverse", "wiggle")
 
 
-def behaviour_targets(rng: np.random.Generator, profile: MotionProfile, duration_s: float, dt_ns: int
-                      ) -> tuple[np.ndarray, np.ndarray, list[tuple[str, float, float]]]:
+def behaviour_targets(
+    rng: np.random.Generator, profile: MotionProfile, duration_s: float, dt_ns: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[str, float, float]]]:
     """Target (v, w) per grid sample from a random sequence of behaviours.
 
     Returns the targets and the behaviour spans ``(name, t_start_s, t_end_s)`` relative to t0.
@@ -173,8 +174,15 @@ def behaviour_targets(rng: np.random.Generator, profile: MotionProfile, duration
     return v_t, w_t, spans
 
 
-def smooth_commands(v_target: np.ndarray, w_target: np.ndarray, profile: MotionProfile, t0_ns: int,
-                    dt_ns: int, v0_mps: float | None = None, w0_radps: float = 0.0) -> Commands:
+def smooth_commands(
+    v_target: np.ndarray,
+    w_target: np.ndarray,
+    profile: MotionProfile,
+    t0_ns: int,
+    dt_ns: int,
+    v0_mps: float | None = None,
+    w0_radps: float = 0.0,
+) -> Commands:
     """Rate-limit targets by the profile's accelerations, as a real controller would, starting
     from (v0_mps, w0_radps); v0 defaults to the first target (the log starts in motion)."""
     dt_s = dt_ns * 1e-9

@@ -57,6 +57,7 @@ Event = tuple[int, int, int]  # (receive time ns, topic rank, message index)
 
 def _events(*streams: np.ndarray) -> Iterator[Event]:
     """Merge per-topic receive-time arrays into one receive-ordered stream."""
+
     def tagged(rank: int, recv: np.ndarray) -> Iterator[Event]:
         return ((int(t), rank, i) for i, t in enumerate(recv))
 
@@ -89,8 +90,11 @@ def write_chunk_crcs(mcap_path: Path) -> None:
         for index in summary.chunk_indexes if summary else ():
             f.seek(index.chunk_start_offset + 1 + 8)
             chunk = Chunk.read(ReadDataStream(f))
-            records = chunk.data if chunk.compression == "" else zstandard.ZstdDecompressor().decompress(
-                chunk.data, max_output_size=chunk.uncompressed_size)  # rosbags writes none or zstd
+            records = (
+                chunk.data
+                if chunk.compression == ""
+                else zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+            )  # rosbags writes none or zstd
             f.seek(index.chunk_start_offset + MCAP_CRC_AT)
             f.write(zlib.crc32(records).to_bytes(4, "little"))
 
@@ -101,8 +105,14 @@ def _replace_atomically(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def write_ros1_bag(path: Path, truth: LogTruth, renderer: Renderer, topics: Topics, jpeg_quality: int = 90,
-                   on_frame: Callable[[], None] | None = None) -> dict[str, int]:
+def write_ros1_bag(
+    path: Path,
+    truth: LogTruth,
+    renderer: Renderer,
+    topics: Topics,
+    jpeg_quality: int = 90,
+    on_frame: Callable[[], None] | None = None,
+) -> dict[str, int]:
     """Write a ROS1 bag with JPEG images and odometry; returns message counts per topic."""
     store = m.ros1_typestore()
     tmp = path.with_name(f".{path.name}.tmp")
@@ -114,8 +124,9 @@ def write_ros1_bag(path: Path, truth: LogTruth, renderer: Renderer, topics: Topi
         for recv_ns, rank, i in _events(truth.camera.recv_ns, truth.odom.recv_ns):
             if rank == 0:
                 stamp = int(truth.camera.stamp_ns[i])
-                ok, jpeg = cv2.imencode(".jpg", _render(truth, renderer, stamp),
-                                        [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+                ok, jpeg = cv2.imencode(
+                    ".jpg", _render(truth, renderer, stamp), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+                )
                 assert ok
                 msg = m.compressed_image(store, stamp, i, "camera", jpeg.tobytes(), "rgb8; jpeg compressed bgr8")
                 writer.write(c_img, recv_ns, store.serialize_ros1(msg, m.COMPRESSED_IMAGE))
@@ -142,16 +153,31 @@ def h264_encoder(width: int, height: int, rate_hz: int = 20, bframes: int = 0) -
     ctx.thread_count = 1  # parallelism comes from one process per log; one thread keeps it simple
     gop = f"keyint={H264_GOP}:min-keyint={H264_GOP}:scenecut=0"
     if bframes:
-        ctx.options = {"preset": "veryfast", "crf": "23",
-                       "x264-params": f"{gop}:bframes={bframes}:b-adapt=0:b-pyramid=normal:open-gop=1:repeat-headers=1"}
+        ctx.options = {
+            "preset": "veryfast",
+            "crf": "23",
+            "x264-params": f"{gop}:bframes={bframes}:b-adapt=0:b-pyramid=normal:open-gop=1:repeat-headers=1",
+        }
     else:
-        ctx.options = {"preset": "veryfast", "tune": "zerolatency", "crf": "23",
-                       "x264-params": f"{gop}:bframes=0:repeat-headers=1"}
+        ctx.options = {
+            "preset": "veryfast",
+            "tune": "zerolatency",
+            "crf": "23",
+            "x264-params": f"{gop}:bframes=0:repeat-headers=1",
+        }
     return ctx
 
 
-def _write_video(writer: Ros2Writer, conn, store, encoder: av.VideoCodecContext, truth: LogTruth,
-                 renderer: Renderer, i: int, recv_ns: int) -> int:
+def _write_video(
+    writer: Ros2Writer,
+    conn,
+    store,
+    encoder: av.VideoCodecContext,
+    truth: LogTruth,
+    renderer: Renderer,
+    i: int,
+    recv_ns: int,
+) -> int:
     """Encode camera frame ``i`` (pts ``i``; the encoder drained after the last frame) and write the
     packets that came out, in decode order, each stamped with its own frame's capture time and
     received at ``recv_ns``; returns how many."""
@@ -172,16 +198,29 @@ def _fleet_msg(store, truth: LogTruth, rank: int, i: int) -> tuple[object, str]:
     if rank == 1:
         return _odom_msg(store, truth, i), m.ODOMETRY
     if rank == 2:
-        return m.nav_sat_fix(store, int(truth.gps.stamp_ns[i]), i, truth.gps_lat_deg[i], truth.gps_lon_deg[i],
-                             truth.gps_status[i], truth.spec.gps_sigma_m), m.NAV_SAT_FIX
+        return m.nav_sat_fix(
+            store,
+            int(truth.gps.stamp_ns[i]),
+            i,
+            truth.gps_lat_deg[i],
+            truth.gps_lon_deg[i],
+            truth.gps_status[i],
+            truth.spec.gps_sigma_m,
+        ), m.NAV_SAT_FIX
     if rank == 3:
         return m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
     p = truth.plans[i]
     return m.path(store, p.stamp_ns, p.t_ns, p.x_m, p.y_m, p.yaw_rad), m.PATH
 
 
-def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: Topics,
-                     on_frame: Callable[[], None] | None = None, h264_bframes: int = 0) -> dict[str, int]:
+def write_fleet_mcap(
+    path: Path,
+    truth: LogTruth,
+    renderer: Renderer,
+    topics: Topics,
+    on_frame: Callable[[], None] | None = None,
+    h264_bframes: int = 0,
+) -> dict[str, int]:
     """Write a fleet segment as a rosbag2 directory with one MCAP file; returns counts per topic.
 
     Video: one message per encoder packet, in decode order, stamped with the capture time of the
@@ -200,11 +239,13 @@ def write_fleet_mcap(path: Path, truth: LogTruth, renderer: Renderer, topics: To
     writer = Ros2Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.set_custom_data("robot_instance", truth.spec.robot_instance)
     with writer:
-        conns = [writer.add_connection(topics.image, m.COMPRESSED_VIDEO, typestore=store),
-                 writer.add_connection(topics.odom, m.ODOMETRY, typestore=store),
-                 writer.add_connection(topics.gps, m.NAV_SAT_FIX, typestore=store),
-                 writer.add_connection(topics.control_mode, m.CONTROL_MODE, typestore=store),
-                 writer.add_connection(topics.plan, m.PATH, typestore=store)]
+        conns = [
+            writer.add_connection(topics.image, m.COMPRESSED_VIDEO, typestore=store),
+            writer.add_connection(topics.odom, m.ODOMETRY, typestore=store),
+            writer.add_connection(topics.gps, m.NAV_SAT_FIX, typestore=store),
+            writer.add_connection(topics.control_mode, m.CONTROL_MODE, typestore=store),
+            writer.add_connection(topics.plan, m.PATH, typestore=store),
+        ]
         streams = (truth.camera.recv_ns, truth.odom.recv_ns, truth.gps.recv_ns, truth.control.recv_ns, plan_recv)
         for recv_ns, rank, i in _events(*streams):
             if rank == 0:

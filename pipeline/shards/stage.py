@@ -19,7 +19,7 @@ otherwise it opens a new chunk whose frames start at t-10·s. So a chunk holds a
 ``chunk_targets`` targets and ``chunk_targets + 10·s`` frames, and a frame is decoded about
 ``(n + 10·s) / n`` times per epoch instead of 11.
 
-Output under ``out_dir`` (see :mod:`schemas.shard_format` for the byte layout):
+Output under ``out_dir`` (see :mod:`fleetdata.schemas.shard_format` for the byte layout):
 ``parquet/<split>/part-NNNNNN.parquet``, ``wds/<split>/shard-NNNNNN.tar`` and each folder's
 ``index.json``. Chunks go to shards in order; a shard closes before the chunk that would take its
 payload past ``shard_bytes``, and both formats cut at the same chunks, so part N and shard N hold
@@ -132,8 +132,10 @@ class ShardReport:
 
 # --- chunking (pure) ------------------------------------------------------------------------------
 
-def plan_chunks(frame_ticks: np.ndarray, target_ticks: np.ndarray, chunk_targets: int, context_stride: int = 1
-                ) -> tuple[list[np.ndarray], np.ndarray]:
+
+def plan_chunks(
+    frame_ticks: np.ndarray, target_ticks: np.ndarray, chunk_targets: int, context_stride: int = 1
+) -> tuple[list[np.ndarray], np.ndarray]:
     """Group targets into chunks (module docstring). ``target_ticks`` ascending and unique;
     ``context_stride``: ticks between context frames. Returns per chunk the positions (into
     ``target_ticks``) of its targets, and the positions of the excluded targets (a context frame
@@ -171,8 +173,10 @@ def excluded_spans(samples: pa.Table, positions: np.ndarray, why: str) -> list[E
     ep_id = samples.column("episode_id")[0].as_py()
     ticks, t_ns = _column(samples, "tick"), _column(samples, "t_ns")
     runs = np.split(positions, np.flatnonzero(np.diff(positions) != 1) + 1)
-    return [ExcludedSpan(ep_id, int(ticks[r[0]]), int(ticks[r[-1]]), int(t_ns[r[0]]), int(t_ns[r[-1]]), len(r), why)
-            for r in runs]
+    return [
+        ExcludedSpan(ep_id, int(ticks[r[0]]), int(ticks[r[-1]]), int(t_ns[r[0]]), int(t_ns[r[-1]]), len(r), why)
+        for r in runs
+    ]
 
 
 def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> tuple[list[Chunk], list[ExcludedSpan]]:
@@ -199,12 +203,16 @@ def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> t
 
     stride = consts["context_stride"]
     if chunk_targets + CONTEXT_TICKS * stride > MAX_FRAMES:
-        raise ValueError(f"episode {ep_id}: chunks of {chunk_targets} targets at context stride {stride} would hold "
-                         f"more than {MAX_FRAMES} frames")
+        raise ValueError(
+            f"episode {ep_id}: chunks of {chunk_targets} targets at context stride {stride} would hold "
+            f"more than {MAX_FRAMES} frames"
+        )
     groups, excluded = plan_chunks(frame_ticks, ticks.astype(np.int64), chunk_targets, stride)
     jpeg_of = dict(zip(frame_ticks.tolist(), frames.column("jpeg").to_pylist()))
-    labels = {name: _column(samples, name).astype(np.float32, copy=False).reshape(-1, *shape)
-              for name, shape in ARRAYS.items()}
+    labels = {
+        name: _column(samples, name).astype(np.float32, copy=False).reshape(-1, *shape)
+        for name, shape in ARRAYS.items()
+    }
     flags = {f: _column(samples, f).astype(bool) for f in FLAGS}
     anchors = pc.fill_null(samples.column("anchor_id"), -1).to_numpy()
     distinct = _column(samples, "context_distinct_frames").astype(np.int16)
@@ -213,19 +221,31 @@ def episode_chunks(frames: pa.Table, samples: pa.Table, chunk_targets: int) -> t
     for g in groups:
         first_tick = int(ticks[g[0]]) - CONTEXT_TICKS * stride
         last_tick = int(ticks[g[-1]])
-        chunks.append(Chunk(
-            chunk_id=chunk_key(ep_id, int(ticks[g[0]])), episode_id=ep_id,
-            dataset_id=consts["dataset_id"], embodiment_id=consts["embodiment_id"],
-            robot_instance=consts["robot_instance"], split=consts["split"], first_tick=first_tick,
-            context_stride=stride, frames=tuple(jpeg_of[t] for t in range(first_tick, last_tick + 1)),
-            target_ticks=ticks[g].astype(np.int32), **{k: v[g] for k, v in labels.items()},
-            context_distinct_frames=distinct[g], goal_source=tuple(goal_source[i] for i in g),
-            **{k: v[g] for k, v in flags.items()},
-            anchor_id=anchors[g].astype(np.int16), scale_m=float(np.float32(consts["scale_m"]))))
+        chunks.append(
+            Chunk(
+                chunk_id=chunk_key(ep_id, int(ticks[g[0]])),
+                episode_id=ep_id,
+                dataset_id=consts["dataset_id"],
+                embodiment_id=consts["embodiment_id"],
+                robot_instance=consts["robot_instance"],
+                split=consts["split"],
+                first_tick=first_tick,
+                context_stride=stride,
+                frames=tuple(jpeg_of[t] for t in range(first_tick, last_tick + 1)),
+                target_ticks=ticks[g].astype(np.int32),
+                **{k: v[g] for k, v in labels.items()},
+                context_distinct_frames=distinct[g],
+                goal_source=tuple(goal_source[i] for i in g),
+                **{k: v[g] for k, v in flags.items()},
+                anchor_id=anchors[g].astype(np.int16),
+                scale_m=float(np.float32(consts["scale_m"])),
+            )
+        )
     return chunks, excluded_spans(samples, excluded, MISSING_CONTEXT if stride == 1 else MISSING_STRIDED)
 
 
 # --- inputs ---------------------------------------------------------------------------------------
+
 
 def _sample_tables(samples: str | Path | Iterable[pa.Table]) -> Iterator[tuple[str, pa.Table]]:
     """(episode id, its samples table), one episode at a time, in input order (folder: sorted by
@@ -247,8 +267,9 @@ def _sample_tables(samples: str | Path | Iterable[pa.Table]) -> Iterator[tuple[s
             yield ep_id, table.filter(pc.equal(table.column("episode_id"), ep_id))
 
 
-def _episode_inputs(frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table],
-                    split: str) -> Iterator[tuple[str, pa.Table, pa.Table | None]]:
+def _episode_inputs(
+    frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table], split: str
+) -> Iterator[tuple[str, pa.Table, pa.Table | None]]:
     """(episode id, its samples of ``split``, its frames or None), one episode at a time."""
     for ep_id, table in _sample_tables(samples):
         validate_table(table, "samples", where=f"samples of {ep_id}")
@@ -267,6 +288,7 @@ def _episode_inputs(frames: str | Path | Mapping[str, pa.Table], samples: str | 
 
 # --- writers (I/O) --------------------------------------------------------------------------------
 
+
 class _ShardWriter:
     """One open shard of one format; chunks are appended, ``close`` renames it into place."""
 
@@ -282,9 +304,13 @@ class _ShardWriter:
         else:
             # One row group per chunk: readers fetch a chunk by row-group index. JPEGs do not
             # compress; statistics on binary frames would only bloat the footer.
-            self.writer = pq.ParquetWriter(self.tmp, CHUNKS, compression={n: ("none" if n == "frames" else "zstd")
-                                                                           for n in CHUNKS.names},
-                                           write_statistics=False, write_page_checksum=True)
+            self.writer = pq.ParquetWriter(
+                self.tmp,
+                CHUNKS,
+                compression={n: ("none" if n == "frames" else "zstd") for n in CHUNKS.names},
+                write_statistics=False,
+                write_page_checksum=True,
+            )
 
     def add(self, chunk: Chunk) -> None:
         for name in ("dataset_id", "embodiment_id"):
@@ -313,13 +339,26 @@ class _ShardWriter:
             self.writer.close()
             sha, size = file_sha256(self.tmp), self.tmp.stat().st_size
         os.replace(self.tmp, self.path)
-        return {"name": self.path.name, "sha256": sha, "bytes": size, "n_chunks": len(self.chunks["n_targets"]),
-                "n_samples": int(sum(self.chunks["n_targets"])), "chunks": self.chunks}
+        return {
+            "name": self.path.name,
+            "sha256": sha,
+            "bytes": size,
+            "n_chunks": len(self.chunks["n_targets"]),
+            "n_samples": int(sum(self.chunks["n_targets"])),
+            "chunks": self.chunks,
+        }
 
 
-def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Path | Iterable[pa.Table],
-                 out_dir: str | Path, split: str, *, chunk_targets: int = ShardConfig.chunk_targets,
-                 shard_bytes: int = ShardConfig.shard_bytes, formats: tuple[str, ...] = FORMATS) -> ShardReport:
+def write_shards(
+    frames: str | Path | Mapping[str, pa.Table],
+    samples: str | Path | Iterable[pa.Table],
+    out_dir: str | Path,
+    split: str,
+    *,
+    chunk_targets: int = ShardConfig.chunk_targets,
+    shard_bytes: int = ShardConfig.shard_bytes,
+    formats: tuple[str, ...] = FORMATS,
+) -> ShardReport:
     """Write the shards of ``split`` (module docstring); return what was written, for the manifest."""
     cfg = ShardConfig(chunk_targets, shard_bytes, tuple(formats))
     out_dir = Path(out_dir)
@@ -364,14 +403,24 @@ def write_shards(frames: str | Path | Mapping[str, pa.Table], samples: str | Pat
                 old.unlink()
         folder = layout.SHARDS.format(fmt=fmt, split=split)
         indexes.append(f"{folder}/{INDEX_NAME}")
-        shards += [ShardInfo(f"{folder}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"],
-                             s["bytes"]) for s in written[fmt]]
+        shards += [
+            ShardInfo(f"{folder}/{s['name']}", fmt, split, s["sha256"], s["n_chunks"], s["n_samples"], s["bytes"])
+            for s in written[fmt]
+        ]
     first = written[cfg.formats[0]]
-    return ShardReport(split, cfg, tuple(shards), tuple(indexes), sum(s["n_chunks"] for s in first),
-                       sum(s["n_samples"] for s in first), tuple(spans))
+    return ShardReport(
+        split,
+        cfg,
+        tuple(shards),
+        tuple(indexes),
+        sum(s["n_chunks"] for s in first),
+        sum(s["n_samples"] for s in first),
+        tuple(spans),
+    )
 
 
 # --- the build's shards ---------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class BuildShards:
@@ -379,10 +428,15 @@ class BuildShards:
     splits: dict[str, dict]  # split -> chunks, samples, excluded targets
 
 
-def run_shards(root: Path, episode_ids: Sequence[str], with_anchors: bool, *,
-               chunk_targets: int = ShardConfig.chunk_targets,
-               shard_bytes: int = ShardConfig.shard_bytes) -> BuildShards:
-    """Every split's shards of a build (paths in :mod:`schemas.layout`) from its ``frames/`` and
+def run_shards(
+    root: Path,
+    episode_ids: Sequence[str],
+    with_anchors: bool,
+    *,
+    chunk_targets: int = ShardConfig.chunk_targets,
+    shard_bytes: int = ShardConfig.shard_bytes,
+) -> BuildShards:
+    """Every split's shards of a build (paths in :mod:`fleetdata.schemas.layout`) from its ``frames/`` and
     the episodes' ``samples/``, with ``anchors/assignment.parquet``'s anchor ids joined in when
     ``with_anchors``; the targets left out (a missing context frame, or one between two at a
     context stride above 1) become ``shards/quarantine.parquet`` rows, named by their episode's
@@ -402,24 +456,36 @@ def run_shards(root: Path, episode_ids: Sequence[str], with_anchors: bool, *,
             t = pq.read_table(root / layout.SAMPLES.format(episode_id=ep))
             if assignment is not None:
                 ids = [assignment.get((ep, int(k))) for k in t.column("tick").to_pylist()]
-                t = t.set_column(t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"),
-                                 pa.array(ids, pa.int16()))
+                t = t.set_column(
+                    t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"), pa.array(ids, pa.int16())
+                )
             yield t
 
     episodes = pq.read_table(root / layout.EPISODES, columns=["episode_id", "source"]).to_pydict()
     source_of = dict(zip(episodes["episode_id"], episodes["source"]))
     written, counts, rows = [], {}, []
     for split in ("train", "val", "test"):
-        report = write_shards(root / layout.FRAMES_DIR, samples_with_anchors(by_split.get(split, [])), root, split,
-                              chunk_targets=chunk_targets, shard_bytes=shard_bytes)
+        report = write_shards(
+            root / layout.FRAMES_DIR,
+            samples_with_anchors(by_split.get(split, [])),
+            root,
+            split,
+            chunk_targets=chunk_targets,
+            shard_bytes=shard_bytes,
+        )
         written += [(s.path, "shard", s.n_samples) for s in report.shards]
         written += [(p, "json", None) for p in report.indexes]
         counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
         for s in report.excluded_spans:
-            detail = (f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
-                      f"left out of the {split} shards: {s.why}")
-            rows += quarantine_rows(source_of.get(s.episode_id, s.episode_id), "shards",
-                                    [(s.episode_id, Problem("missing_frame", detail, s.t_start_ns, s.t_end_ns))])
+            detail = (
+                f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
+                f"left out of the {split} shards: {s.why}"
+            )
+            rows += quarantine_rows(
+                source_of.get(s.episode_id, s.episode_id),
+                "shards",
+                [(s.episode_id, Problem("missing_frame", detail, s.t_start_ns, s.t_end_ns))],
+            )
     quarantine = quarantine_table(rows)
     write_parquet_atomic(quarantine, root / layout.SHARDS_QUARANTINE)
     written.append((layout.SHARDS_QUARANTINE, "quarantine", quarantine.num_rows))

@@ -3,7 +3,7 @@
 Formats understood (``load_calibration`` picks one from the suffix and the top-level keys):
 
 - fleetdata JSON (``calibration/<robot>.json``): ``{"camera": camera.to_dict(), "mount": mount.to_dict(), ...}``;
-  camera and mount as :mod:`pipeline.video.camera` defines them.
+  camera and mount as :mod:`fleetdata.pipeline.video.camera` defines them.
 - ROS ``camera_info`` YAML, as camera_calibration writes it (``image_width``, ``camera_matrix.data``,
   ``distortion_model``, ``distortion_coefficients.data``), or a dumped ``sensor_msgs/CameraInfo``
   message (``width``, ``K``/``k``, ``D``/``d``). ``plumb_bob`` (and ``rational_polynomial`` with
@@ -62,8 +62,10 @@ class Calibration:
     @property
     def calibration_hash(self) -> str:
         """sha256 of the canonical JSON of camera and mount: equal geometry, equal hash, whatever the file format."""
-        text = json.dumps({"camera": self.camera.to_dict(),
-                           "mount": None if self.mount is None else self.mount.to_dict()}, sort_keys=True)
+        text = json.dumps(
+            {"camera": self.camera.to_dict(), "mount": None if self.mount is None else self.mount.to_dict()},
+            sort_keys=True,
+        )
         return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -111,7 +113,9 @@ class _Doc:
         try:
             flat = [float(x) for row in raw for x in (row if isinstance(row, (list, tuple)) else [row])]
         except (TypeError, ValueError):
-            raise CalibrationError(f"{self.path}: key {self.key_name(key)!r} is not a list of numbers: {raw!r}") from None
+            raise CalibrationError(
+                f"{self.path}: key {self.key_name(key)!r} is not a list of numbers: {raw!r}"
+            ) from None
         if n is not None and len(flat) != n:
             raise CalibrationError(f"{self.path}: key {self.key_name(key)!r} needs {n} numbers, got {len(flat)}")
         return flat
@@ -143,15 +147,19 @@ def _pinhole(path: Path, w: int, h: int, k9: list[float], d: list[float], model:
     if model in _RADTAN_NAMES:
         d = d + [0.0] * (5 - len(d)) if len(d) < 5 else d
         if len(d) > 5 and any(d[5:]):
-            raise CalibrationError(f"{path}: key {key!r}: rational coefficients k4..k6 = {d[5:8]} are not supported "
-                                   "(only plumb_bob / radtan: k1, k2, p1, p2, k3)")
+            raise CalibrationError(
+                f"{path}: key {key!r}: rational coefficients k4..k6 = {d[5:8]} are not supported "
+                "(only plumb_bob / radtan: k1, k2, p1, p2, k3)"
+            )
         return _model(path, lambda: PinholeRadtan(w, h, fx, fy, cx, cy, d[0], d[1], d[2], d[3], d[4]))
     if model in _EQUIDISTANT_NAMES:
         if len(d) != 4:
             raise CalibrationError(f"{path}: key {key!r}: equidistant model needs 4 coefficients, got {len(d)}")
         return _model(path, lambda: OpenCVFisheye(w, h, fx, fy, cx, cy, *d))
-    raise CalibrationError(f"{path}: unsupported distortion model {model!r} "
-                           "(supported: plumb_bob, rational_polynomial with k4..k6 = 0, equidistant)")
+    raise CalibrationError(
+        f"{path}: unsupported distortion model {model!r} "
+        "(supported: plumb_bob, rational_polynomial with k4..k6 = 0, equidistant)"
+    )
 
 
 def _check_camera_keys(doc: _Doc) -> None:
@@ -216,9 +224,12 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> Calibration:
     model = str(doc.get("distortion_model")).lower()
     k9 = [fu, 0.0, pu, 0.0, fv, pv, 0.0, 0.0, 1.0]
     if model == "radtan" and len(d) != 4:
-        raise CalibrationError(f"{path}: key '{camera}.distortion_coeffs': radtan needs 4 (k1, k2, r1, r2), got {len(d)}")
-    return Calibration(_pinhole(path, w, h, k9, d, model, f"{camera}.distortion_coeffs"), None, str(path),
-                       "kalibr_yaml")
+        raise CalibrationError(
+            f"{path}: key '{camera}.distortion_coeffs': radtan needs 4 (k1, k2, r1, r2), got {len(d)}"
+        )
+    return Calibration(
+        _pinhole(path, w, h, k9, d, model, f"{camera}.distortion_coeffs"), None, str(path), "kalibr_yaml"
+    )
 
 
 # Gyroflow's word for the one lens model of its profiles that we read: the file format's, not
@@ -240,8 +251,12 @@ def load_lens_profile_json(path: Path) -> Calibration:
     params = doc.sub("fisheye_params")
     k9 = params.floats("camera_matrix", 9)
     d = params.floats("distortion_coeffs", 4)
-    return Calibration(_pinhole(path, w, h, k9, d, OpenCVFisheye.MODEL, "fisheye_params.distortion_coeffs"), None,
-                       str(path), "lens_profile_json")
+    return Calibration(
+        _pinhole(path, w, h, k9, d, OpenCVFisheye.MODEL, "fisheye_params.distortion_coeffs"),
+        None,
+        str(path),
+        "lens_profile_json",
+    )
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -256,16 +271,22 @@ def load_calibration(path: str | Path) -> Calibration:
             return load_lens_profile_json(path)
         if isinstance(data, dict) and "camera" in data:
             return load_fleetdata_json(path)
-        raise CalibrationError(f"{path}: unrecognised calibration JSON: expected key 'camera' (fleetdata) or "
-                               "'fisheye_params' (lens profile)")
+        raise CalibrationError(
+            f"{path}: unrecognised calibration JSON: expected key 'camera' (fleetdata) or "
+            "'fisheye_params' (lens profile)"
+        )
     if suffix in (".yaml", ".yml"):
         data = _read_yaml(path)
         if isinstance(data, dict) and any(isinstance(v, dict) and "intrinsics" in v for v in data.values()):
-            return load_kalibr_camchain(path, next(k for k, v in data.items() if isinstance(v, dict) and "intrinsics" in v))
+            return load_kalibr_camchain(
+                path, next(k for k, v in data.items() if isinstance(v, dict) and "intrinsics" in v)
+            )
         if isinstance(data, dict) and ({"camera_matrix", "K", "k"} & set(data)):
             return load_camera_info_yaml(path)
-        raise CalibrationError(f"{path}: unrecognised calibration YAML: expected 'camera_matrix' / 'K' (camera_info) "
-                               "or 'cam0.intrinsics' (Kalibr camchain)")
+        raise CalibrationError(
+            f"{path}: unrecognised calibration YAML: expected 'camera_matrix' / 'K' (camera_info) "
+            "or 'cam0.intrinsics' (Kalibr camchain)"
+        )
     raise CalibrationError(f"{path}: unknown calibration file type {suffix!r} (expected .json, .yaml or .yml)")
 
 

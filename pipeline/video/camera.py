@@ -116,8 +116,15 @@ class _SingleLens:
         """The same lens (same class and coefficients) for the image resized by ``factor`` (see the
         module docstring)."""
         w, h, sx, sy = _scaled_size(self.width, self.height, factor)
-        return replace(self, width=w, height=h, fx=self.fx * sx, fy=self.fy * sy,
-                       cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
+        return replace(
+            self,
+            width=w,
+            height=h,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """{"model": MODEL, then every field in declaration order}: sizes as int, the rest as float or None."""
@@ -162,9 +169,7 @@ class OpenCVFisheye(_SingleLens):
         super().__post_init__()
         limit = self._monotonic_theta_rad()
         if self.max_theta_rad is not None and not 0.0 < self.max_theta_rad <= limit:
-            raise ValueError(
-                f"max_theta_rad={self.max_theta_rad} outside (0, {limit}] where theta_d is increasing"
-            )
+            raise ValueError(f"max_theta_rad={self.max_theta_rad} outside (0, {limit}] where theta_d is increasing")
 
     def _monotonic_theta_rad(self) -> float:
         # d theta_d / d theta = 1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3 + 9 k4 s^4 with s = theta^2.
@@ -354,8 +359,7 @@ class DualFisheye:
 
     def __post_init__(self) -> None:
         half = self.width // 2
-        if self.width % 2 or any((lens.width, lens.height) != (half, self.height)
-                                 for lens in (self.front, self.back)):
+        if self.width % 2 or any((lens.width, lens.height) != (half, self.height) for lens in (self.front, self.back)):
             raise ValueError(
                 f"dual fisheye {self.width}x{self.height} needs two {half}x{self.height} lenses, got "
                 f"{self.front.width}x{self.front.height} and {self.back.width}x{self.back.height}"
@@ -391,14 +395,18 @@ class DualFisheye:
         return DualFisheye(2 * front.width, front.height, front, back)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"model": self.MODEL, "width": self.width, "height": self.height,
-                "front": self.front.to_dict(), "back": self.back.to_dict()}
+        return {
+            "model": self.MODEL,
+            "width": self.width,
+            "height": self.height,
+            "front": self.front.to_dict(),
+            "back": self.back.to_dict(),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DualFisheye:
         kw = _kwargs_from(cls, d)
-        return cls(kw["width"], kw["height"], OpenCVFisheye.from_dict(kw["front"]),
-                   OpenCVFisheye.from_dict(kw["back"]))
+        return cls(kw["width"], kw["height"], OpenCVFisheye.from_dict(kw["front"]), OpenCVFisheye.from_dict(kw["back"]))
 
 
 # Adding a model is adding its class here: CAMERA_MODELS, model_class and camera_from_dict follow.

@@ -2,9 +2,9 @@
 
 Input: one access unit per :meth:`VideoDecoder.send` (Annex B), in decode (file) order, each with
 its message index and stamp (the presentation time of the picture it holds). Output, one result
-per index sent or skipped, in increasing index order: :class:`~pipeline.video.pictures.Decoded`
+per index sent or skipped, in increasing index order: :class:`~fleetdata.pipeline.video.pictures.Decoded`
 (``yuv420`` planes, views into the decoder's frame, no copy) or
-:class:`~pipeline.video.pictures.Failure`.
+:class:`~fleetdata.pipeline.video.pictures.Failure`.
 
 Streams may reorder (B-frames, B-pyramids, open GOPs): libavcodec returns pictures in
 presentation order, each carrying the pts of its packet, which is its message index; the decoder
@@ -26,8 +26,10 @@ from fleetdata.pipeline.video.undistort import yuv_to_bgr_matrix
 # before any picture sent more than 16 packets after it.
 MAX_B_FRAMES = 16
 NO_KEYFRAME = ("no_keyframe_yet", "before the stream's first keyframe")
-FIRST_LEADING = ("no_keyframe_yet", "leading picture of the stream's first keyframe (references frames from "
-                 "before the stream starts)")
+FIRST_LEADING = (
+    "no_keyframe_yet",
+    "leading picture of the stream's first keyframe (references frames from before the stream starts)",
+)
 
 Taint = tuple[str, str]  # (reason, cause) shared by the frames from here to the next keyframe
 
@@ -39,7 +41,7 @@ def _unkeyed(taint: Taint | None) -> bool:
 
 def plane_view(plane) -> np.ndarray:
     """A frame plane as an (h, w) uint8 array without copying (rows are line_size bytes apart)."""
-    return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, :plane.width]
+    return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
 
 
 def open_decoder(codec: str) -> av.VideoCodecContext:
@@ -141,9 +143,13 @@ class VideoDecoder:
         if _unkeyed(before):
             return Failure(index, stamp, *before)
         if not leading:
-            self._taint = ("corrupt_frame", f"later frames reference frame {index}, which did not decode, "
-                           "up to the next keyframe")
-        return Failure(index, stamp, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)")
+            self._taint = (
+                "corrupt_frame",
+                f"later frames reference frame {index}, which did not decode, up to the next keyframe",
+            )
+        return Failure(
+            index, stamp, "corrupt_frame", cause or f"frame {index}: no picture decoded (corrupt or truncated)"
+        )
 
     def _judge(self, index: int, frame: av.VideoFrame) -> Decoded | Failure:
         stamp = self._stamps[index]
@@ -152,8 +158,10 @@ class VideoDecoder:
             self._key, self._taint, before = (stamp, self._taint), None, None
         if frame.is_corrupt and not _unkeyed(before):
             if not leading:
-                self._taint = ("corrupt_frame", f"later frames reference frame {index}, which was damaged, "
-                               "up to the next keyframe")
+                self._taint = (
+                    "corrupt_frame",
+                    f"later frames reference frame {index}, which was damaged, up to the next keyframe",
+                )
             return Failure(index, stamp, "corrupt_frame", f"frame {index}: decoder reported a damaged picture")
         if before is not None:
             return Failure(index, stamp, *before)
@@ -166,5 +174,12 @@ class VideoDecoder:
         key = (int(frame.colorspace), 2 if full else 1)
         if key not in self._matrices:
             self._matrices[key] = yuv_to_bgr_matrix(*key)
-        return Decoded(index, stamp, "yuv420", (frame.width, frame.height),
-                       tuple(plane_view(p) for p in frame.planes[:3]), self._matrices[key], full)
+        return Decoded(
+            index,
+            stamp,
+            "yuv420",
+            (frame.width, frame.height),
+            tuple(plane_view(p) for p in frame.planes[:3]),
+            self._matrices[key],
+            full,
+        )

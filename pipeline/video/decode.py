@@ -1,16 +1,16 @@
 """Decode a log's image topic into pixel planes, one result per message, in file order.
 
-Input: an open :class:`~pipeline.logs.reader.LogReader` (any container the log layer reads) and
-the image topic. Output: an iterator of :class:`~pipeline.video.pictures.Decoded` or
-:class:`~pipeline.video.pictures.Failure` in increasing ``index`` order, where ``index`` is the
+Input: an open :class:`~fleetdata.pipeline.logs.reader.LogReader` (any container the log layer reads) and
+the image topic. Output: an iterator of :class:`~fleetdata.pipeline.video.pictures.Decoded` or
+:class:`~fleetdata.pipeline.video.pictures.Failure` in increasing ``index`` order, where ``index`` is the
 message's position on the topic in file order: the same count as TIMELINE.frame_index.
 
-Message kinds (the log layer's image table, :mod:`pipeline.logs.messages`):
+Message kinds (the log layer's image table, :mod:`fleetdata.pipeline.logs.messages`):
 - video (``foxglove_msgs/msg/CompressedVideo``, h264 / h265, one access unit per message): one
-  :class:`~pipeline.video.codec.VideoDecoder` for the whole stream, ``yuv420`` planes;
+  :class:`~fleetdata.pipeline.video.codec.VideoDecoder` for the whole stream, ``yuv420`` planes;
 - compressed stills (JPEG or PNG, kind read from the bytes; JPEG decoded strictly: a frame libjpeg
   warns about is corrupt): ``bgr``;
-- raw ``sensor_msgs/msg/Image``: :func:`pipeline.video.raw_image.decode_raw`.
+- raw ``sensor_msgs/msg/Image``: :func:`fleetdata.pipeline.video.raw_image.decode_raw`.
 
 Only indices in ``wanted`` are decoded for still images; video must decode every packet (each frame
 references earlier ones) but only wanted frames need their pixels. A message that does not
@@ -62,8 +62,9 @@ def decode_still(index: int, stamp_ns: int, data: bytes) -> Decoded | Failure:
     return Decoded(index, stamp_ns, "bgr", (image.shape[1], image.shape[0]), (image,))
 
 
-def _unusable(video: VideoDecoder | None, index: int, stamp_ns: int, reason: str, cause: str
-              ) -> list[Decoded | Failure]:
+def _unusable(
+    video: VideoDecoder | None, index: int, stamp_ns: int, reason: str, cause: str
+) -> list[Decoded | Failure]:
     """A message that gives no packet or image: through the video decoder once there is one (a gap
     in the stream taints what follows, and results stay in index order), else a Failure now."""
     if video is not None:
@@ -71,8 +72,9 @@ def _unusable(video: VideoDecoder | None, index: int, stamp_ns: int, reason: str
     return [Failure(index, stamp_ns, reason, cause)]
 
 
-def iter_frames(log: LogReader, topic: str, wanted: np.ndarray, progress: bool = False, where: str = ""
-                ) -> Iterator[Decoded | Failure]:
+def iter_frames(
+    log: LogReader, topic: str, wanted: np.ndarray, progress: bool = False, where: str = ""
+) -> Iterator[Decoded | Failure]:
     """Decode ``topic`` of an open log (see module docstring), yielding in increasing index order.
     ``wanted``: sorted message indices whose pixels are needed; reading stops after the last of
     them. A log that breaks off part-way raises LogBroken after everything before it was yielded."""
@@ -122,6 +124,11 @@ def _decode(msg: ImageMsg, video: VideoDecoder | None) -> list[Decoded | Failure
         return [decode_raw(msg.index, stamp, msg.data)]
     if video is None or not _decodable(msg.encoding):
         supported = sorted(f for f in VIDEO_FORMATS if _decodable(f))
-        return _unusable(video, msg.index, stamp, "unsupported_encoding", f"video format {msg.encoding!r} is not "
-                         f"supported here (supported: {supported})")
+        return _unusable(
+            video,
+            msg.index,
+            stamp,
+            "unsupported_encoding",
+            f"video format {msg.encoding!r} is not supported here (supported: {supported})",
+        )
     return video.send(msg.index, stamp, msg.data)

@@ -112,8 +112,12 @@ def decode_raw(index: int, stamp_ns: int, msg) -> Decoded | Failure:
     encoding = str(msg.encoding)
     enc = _BY_NAME.get(encoding.lower())
     if enc is None:
-        return Failure(index, stamp_ns, "unsupported_encoding", f"frame {index}: raw image encoding {encoding!r} "
-                       f"is not supported (supported: {', '.join(RAW_ENCODINGS)})")
+        return Failure(
+            index,
+            stamp_ns,
+            "unsupported_encoding",
+            f"frame {index}: raw image encoding {encoding!r} is not supported (supported: {', '.join(RAW_ENCODINGS)})",
+        )
     w, h, step = int(msg.width), int(msg.height), int(msg.step)
     data = _buffer(msg.data)
     problem = _size_problem(encoding, enc, w, h, step, data.size)

@@ -1,11 +1,11 @@
 """Video stage: one log and its episodes' timelines -> one frames table per episode, plus problems.
 
-Inputs: the log (any container :func:`pipeline.logs.open_log` reads), its dataset definition (image topic
+Inputs: the log (any container :func:`fleetdata.pipeline.logs.open_log` reads), its dataset definition (image topic
 candidates), ``(episode_id, TIMELINE table)`` pairs for the episodes cut from that log, the robot's
-calibration file (any format :func:`pipeline.video.calibration.load_calibration` reads; a dataset
-with ``camera.calibration: none`` gets :func:`pipeline.video.calibration.assumed_pinhole` per frame
-size instead), the target view (None: :func:`pipeline.video.view.default_view` of the camera, with the dataset's
-``camera.view_hfov_deg`` when set) and a :class:`MapCache`.
+calibration file (any format :func:`fleetdata.pipeline.video.calibration.load_calibration` reads; a dataset
+with ``camera.calibration: none`` gets :func:`fleetdata.pipeline.video.calibration.assumed_pinhole` per frame
+size instead), the target view (None: :func:`fleetdata.pipeline.video.view.default_view` of the
+camera, with the dataset's ``camera.view_hfov_deg`` when set) and a :class:`MapCache`.
 
 Outputs: ``out_dir/frames/<episode_id>.parquet`` for every episode given (FRAMES schema, rows in
 tick order, one per tick whose timeline ``frame_index`` >= 0 and whose frame decodes; ticks without
@@ -35,16 +35,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fleetdata.schemas.atomic import temp_path, write_parquet_atomic
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
-from fleetdata.pipeline.video.calibration import Calibration, CalibrationError, assumed_pinhole, load_calibration
 from fleetdata.pipeline.logs import LogBroken, LogError, open_log
 from fleetdata.pipeline.logs.topics import pick_topics
+from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.pipeline.video.calibration import Calibration, CalibrationError, assumed_pinhole, load_calibration
 from fleetdata.pipeline.video.decode import iter_frames
 from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.undistort import MapCache, RemapPlan
 from fleetdata.pipeline.video.view import TargetView, default_view
 from fleetdata.schemas import layout
+from fleetdata.schemas.atomic import temp_path, write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.validate import conform, schema_for
 
@@ -120,12 +120,21 @@ class _EpisodeFrames:
 
     def _table(self, sel: list[int]) -> pa.Table:
         n = len(sel)
-        return conform(pa.table({
-            "episode_id": pa.array([self.episode_id] * n, pa.string()),
-            "tick": self.tick[sel], "t_ns": self.t_ns[sel], "frame_offset_ns": self.offset_ns[sel],
-            "jpeg": pa.array([self.jpeg[k] for k in sel], pa.binary()),
-            "width": np.full(n, self.view.width_px, np.int16), "height": np.full(n, self.view.height_px, np.int16),
-            "view_id": pa.array([self.view.view_id] * n, pa.string())}), "frames")
+        return conform(
+            pa.table(
+                {
+                    "episode_id": pa.array([self.episode_id] * n, pa.string()),
+                    "tick": self.tick[sel],
+                    "t_ns": self.t_ns[sel],
+                    "frame_offset_ns": self.offset_ns[sel],
+                    "jpeg": pa.array([self.jpeg[k] for k in sel], pa.binary()),
+                    "width": np.full(n, self.view.width_px, np.int16),
+                    "height": np.full(n, self.view.height_px, np.int16),
+                    "view_id": pa.array([self.view.view_id] * n, pa.string()),
+                }
+            ),
+            "frames",
+        )
 
     def _flush(self, upto: int) -> None:
         sel = [k for k in range(self._next, upto) if self.jpeg[k] is not None]
@@ -198,8 +207,14 @@ def _episode_problems(source: str, ep: _EpisodeFrames) -> list[Problem]:
             fails = [ep.failure[k] for k in run]
             distinct = sorted({f.index for f in fails})
             by_index = {f.index: f for f in fails}
-            out.append(Problem(fails[0].reason, _span_detail(source, [by_index[i] for i in distinct], len(run)),
-                               int(ep.t_ns[run[0]]), int(ep.t_ns[run[-1]])))
+            out.append(
+                Problem(
+                    fails[0].reason,
+                    _span_detail(source, [by_index[i] for i in distinct], len(run)),
+                    int(ep.t_ns[run[0]]),
+                    int(ep.t_ns[run[-1]]),
+                )
+            )
             run.clear()
 
     for k, fail in enumerate(ep.failure):
@@ -228,8 +243,9 @@ def _quarantine(source: str, rows: list[tuple[str | None, Problem]]) -> pa.Table
     return quarantine_table(quarantine_rows(source, STAGE, rows))
 
 
-def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_dir: Path, reason: str,
-                    detail: str, view_id: str | None) -> VideoResult:
+def _whole_log_lost(
+    source: str, episodes: Sequence[tuple[str, pa.Table]], out_dir: Path, reason: str, detail: str, view_id: str | None
+) -> VideoResult:
     """Every episode gets an empty frames file and one problem: the log's frames are unusable."""
     rows: list[tuple[str | None, Problem]] = []
     paths = {}
@@ -237,16 +253,32 @@ def _whole_log_lost(source: str, episodes: Sequence[tuple[str, pa.Table]], out_d
         paths[ep_id] = out_dir / layout.FRAMES.format(episode_id=ep_id)
         write_empty_frames(paths[ep_id])
         t = timeline.column("t_ns").to_numpy()
-        rows.append((ep_id, Problem(reason, detail, int(t.min()) if len(t) else None, int(t.max()) if len(t) else None)))
+        rows.append(
+            (ep_id, Problem(reason, detail, int(t.min()) if len(t) else None, int(t.max()) if len(t) else None))
+        )
     lost = sum(int((tl.column("frame_index").to_numpy() >= 0).sum()) for _, tl in episodes)
-    return VideoResult({ep: 0 for ep in paths}, paths, view_id, [p for _, p in rows], _quarantine(source, rows),
-                       {"source": source, "episodes": len(paths), "frames": 0, "lost_ticks": lost})
+    return VideoResult(
+        {ep: 0 for ep in paths},
+        paths,
+        view_id,
+        [p for _, p in rows],
+        _quarantine(source, rows),
+        {"source": source, "episodes": len(paths), "frames": 0, "lost_ticks": lost},
+    )
 
 
-def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[tuple[str, pa.Table]],
-                  calibration_path: str | Path | None, view: TargetView | None, out_dir: str | Path,
-                  jpeg_quality: int = 90, cache: MapCache | None = None, source: str | None = None,
-                  progress: bool = False) -> VideoResult:
+def undistort_log(
+    log_path: str | Path,
+    dataset: DatasetDef,
+    episodes: Sequence[tuple[str, pa.Table]],
+    calibration_path: str | Path | None,
+    view: TargetView | None,
+    out_dir: str | Path,
+    jpeg_quality: int = 90,
+    cache: MapCache | None = None,
+    source: str | None = None,
+    progress: bool = False,
+) -> VideoResult:
     """Undistort and resize every frame the episodes' timelines point at (see the module docstring).
 
     ``source``: the log's dataset-relative identity for problem texts and quarantine rows (default:
@@ -265,13 +297,18 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
         else:
             calibration = load_calibration(calibration_path)
     except CalibrationError as exc:
-        reason = "bad_calibration" if calibration_path is not None and Path(calibration_path).exists() \
+        reason = (
+            "bad_calibration"
+            if calibration_path is not None and Path(calibration_path).exists()
             else "missing_calibration"
+        )
         return _whole_log_lost(source, episodes, out_dir, reason, f"{source}: {exc}", None)
     if view is None:  # the dataset's pinned field of view, else one derived from this camera
         pinned = dataset.camera.view_hfov_deg if dataset.camera else None
         # An assumed pinhole's default view depends on its field of view only, not on the frame size.
-        camera = calibration.camera if calibration else assumed_pinhole(640, 480, dataset.camera.assumed_hfov_deg).camera
+        camera = (
+            calibration.camera if calibration else assumed_pinhole(640, 480, dataset.camera.assumed_hfov_deg).camera
+        )
         view = default_view(camera, hfov_deg=pinned)
     try:
         log = open_log(log_path, source, dataset)
@@ -282,11 +319,22 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
             topic = pick_topics(log.topics, dataset.topics, ("image",), ("image",), source)["image"]
         except LogError as exc:
             return _whole_log_lost(source, episodes, out_dir, exc.reason, exc.detail, view.view_id)
-        eps = [_EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view)
-               for ep_id, tl in episodes]
+        eps = [
+            _EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view) for ep_id, tl in episodes
+        ]
         try:
-            unused = _stream(log, topic, eps, calibration, view, cache, jpeg_quality, source, progress,
-                             dataset.camera.assumed_hfov_deg if assumed else None)
+            unused = _stream(
+                log,
+                topic,
+                eps,
+                calibration,
+                view,
+                cache,
+                jpeg_quality,
+                source,
+                progress,
+                dataset.camera.assumed_hfov_deg if assumed else None,
+            )
         except BaseException:
             for ep in eps:
                 ep.discard()
@@ -295,15 +343,36 @@ def undistort_log(log_path: str | Path, dataset: DatasetDef, episodes: Sequence[
     rows += [(None, p) for p in _unused_problems(source, unused)]
     counts = {ep.episode_id: ep.close() for ep in eps}
     lost = sum(f is not None for ep in eps for f in ep.failure)
-    summary = {"source": source, "episodes": len(eps), "frames": sum(counts.values()), "lost_ticks": lost,
-               "seconds": round(time.perf_counter() - started, 3), "plans_built": cache.misses - misses_before}
-    return VideoResult(counts, {ep.episode_id: ep.path for ep in eps}, view.view_id, [p for _, p in rows],
-                       _quarantine(source, rows), summary)
+    summary = {
+        "source": source,
+        "episodes": len(eps),
+        "frames": sum(counts.values()),
+        "lost_ticks": lost,
+        "seconds": round(time.perf_counter() - started, 3),
+        "plans_built": cache.misses - misses_before,
+    }
+    return VideoResult(
+        counts,
+        {ep.episode_id: ep.path for ep in eps},
+        view.view_id,
+        [p for _, p in rows],
+        _quarantine(source, rows),
+        summary,
+    )
 
 
-def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration | None, view: TargetView,
-            cache: MapCache, jpeg_quality: int, source: str, progress: bool, assumed_hfov_deg: float | None
-            ) -> list[Failure]:
+def _stream(
+    log,
+    topic: str,
+    eps: list[_EpisodeFrames],
+    calibration: Calibration | None,
+    view: TargetView,
+    cache: MapCache,
+    jpeg_quality: int,
+    source: str,
+    progress: bool,
+    assumed_hfov_deg: float | None,
+) -> list[Failure]:
     """Decode the topic once, filling every episode's rows; returns the failures no tick uses.
     ``calibration`` None: the assumed pinhole of ``assumed_hfov_deg`` for each frame size."""
     rows = _Rows(eps)
@@ -320,8 +389,9 @@ def _stream(log, topic: str, eps: list[_EpisodeFrames], calibration: Calibration
                 key = (plan_layout(item.layout), item.size)
                 if key not in plans:  # one lookup per frame size and layout, not per frame
                     try:
-                        plans[key] = cache.plan(calibration or assumed_pinhole(*item.size, assumed_hfov_deg), view,
-                                                item.size, key[0])
+                        plans[key] = cache.plan(
+                            calibration or assumed_pinhole(*item.size, assumed_hfov_deg), view, item.size, key[0]
+                        )
                     except CalibrationError as exc:
                         plans[key] = exc
                 plan = plans[key]

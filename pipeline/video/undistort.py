@@ -57,8 +57,7 @@ _ATLAS_GAP_PX = 2  # border-value pixels between atlas levels: a bilinear read n
 SUPERSAMPLING = 2  # samples per output pixel and axis for luma / single-plane layouts
 
 
-def source_pixels(camera: CameraModel, mount: CameraMount | None, view: TargetView
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def source_pixels(camera: CameraModel, mount: CameraMount | None, view: TargetView) -> tuple[np.ndarray, np.ndarray]:
     """Where each view pixel centre looks in the source image: ((H, W, 2) float64 source (u, v) in
     full-resolution pixels, (H, W) bool valid). A dual fisheye uses its front lens only."""
     R_base_view = view.R_base_optical()
@@ -106,7 +105,7 @@ def mip_levels(src_uv: np.ndarray, valid: np.ndarray, max_level: int = _MAX_LEVE
     closest to the supersampled oracle on wide fisheye views of 1/f noise.
     """
     du_dx, du_dy, dv_dx, dv_dy = _jacobian(src_uv, valid)
-    frobenius_sq = du_dx ** 2 + du_dy ** 2 + dv_dx ** 2 + dv_dy ** 2
+    frobenius_sq = du_dx**2 + du_dy**2 + dv_dx**2 + dv_dy**2
     level = np.floor(0.5 * np.log2(np.nan_to_num(frobenius_sq, nan=0.0) / 6 + 2 / 3) + 0.5)
     return np.clip(level, 0, max_level).astype(np.int64)
 
@@ -156,7 +155,7 @@ class PlaneMap:
         """The cropped plane and its exact halvings (cv2.resize INTER_AREA fast path) in one image,
         ``fill`` between the levels; the crop itself (a view, no copy) when there is one level."""
         x0, y0, w, h = self.crop
-        crop = plane[y0:y0 + h, x0:x0 + w]
+        crop = plane[y0 : y0 + h, x0 : x0 + w]
         if self.levels == 0:
             return crop
         width, height = self.atlas_size
@@ -166,23 +165,28 @@ class PlaneMap:
         atlas[:, w:] = fill  # the gaps around the coarser levels; they are written over next
         previous = atlas[:h, :w]
         for k, (x, y) in enumerate(self.origins[1:], start=1):
-            level = atlas[y:y + (h >> k), x:x + (w >> k)]
+            level = atlas[y : y + (h >> k), x : x + (w >> k)]
             cv2.resize(previous, (w >> k, h >> k), dst=level, interpolation=cv2.INTER_AREA)
             previous = level
         return atlas
 
     def apply(self, plane: np.ndarray, fill: float | tuple[float, ...]) -> np.ndarray:
         """(H, W[, C]) uint8 source plane -> (H_out, W_out[, C]) uint8."""
-        out = cv2.remap(self.atlas(plane, fill), self.map_x, self.map_y, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
+        out = cv2.remap(
+            self.atlas(plane, fill),
+            self.map_x,
+            self.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=fill,
+        )
         if self.supersampling == 1:
             return out
         size = (out.shape[1] // self.supersampling, out.shape[0] // self.supersampling)
         return cv2.resize(out, size, interpolation=cv2.INTER_AREA)
 
 
-def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int], supersampling: int = 1
-              ) -> PlaneMap:
+def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int], supersampling: int = 1) -> PlaneMap:
     """Build the PlaneMap for one source plane of ``plane_size`` (w, h) from the source coordinates, in
     that plane's pixels (pixel centres at integers), of a grid ``supersampling`` x finer than the
     output in each axis ((S H_out, S W_out, 2), the centres of the S x S sub-pixels of each output pixel)."""
@@ -190,7 +194,7 @@ def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int]
     max_level = min(_MAX_LEVEL, max(0, int(math.log2(max(1, min(width, height) // 2)))))
     level = mip_levels(src_uv, valid, max_level)
     levels = int(level[valid].max()) if valid.any() else 0
-    step = 2 ** levels
+    step = 2**levels
     pad = step + 1.0  # bilinear support plus one coarsest-level pixel
     if valid.any():
         u, v = src_uv[..., 0][valid], src_uv[..., 1][valid]
@@ -201,7 +205,7 @@ def plane_map(src_uv: np.ndarray, valid: np.ndarray, plane_size: tuple[int, int]
         y0, h = _aligned_span(0, height, height, step)
     atlas_size, origins = _atlas_layout(w, h, levels)
     # Exact halvings map a pixel centre u to (u + 0.5) / 2 - 0.5; k of them to (u + 0.5) / 2**k - 0.5.
-    scale = 2.0 ** level
+    scale = 2.0**level
     lx = (src_uv[..., 0] - x0 + 0.5) / scale - 0.5
     ly = (src_uv[..., 1] - y0 + 0.5) / scale - 0.5
     # A bilinear read at [-1, n] touches only the level and the fill around it; past that it would
@@ -224,9 +228,9 @@ def yuv_to_bgr_matrix(colorspace: int = 2, color_range: int = 0) -> np.ndarray:
     kg = 1.0 - kr - kb
     y_gain, c_gain, y_off = (1.0, 1.0, 0.0) if color_range == 2 else (255 / 219, 255 / 224, 16.0)
     # Rows B, G, R in terms of (Y', Cb, Cr) with Y' = y_gain (Y - y_off), Cb = c_gain (U - 128), ...
-    rows = np.array([[1.0, 2 * (1 - kb), 0.0],
-                     [1.0, -2 * kb * (1 - kb) / kg, -2 * kr * (1 - kr) / kg],
-                     [1.0, 0.0, 2 * (1 - kr)]])
+    rows = np.array(
+        [[1.0, 2 * (1 - kb), 0.0], [1.0, -2 * kb * (1 - kb) / kg, -2 * kr * (1 - kr) / kg], [1.0, 0.0, 2 * (1 - kr)]]
+    )
     m = rows * np.array([y_gain, c_gain, c_gain])
     offset = -(m @ np.array([y_off, 128.0, 128.0]))
     return np.hstack([m, offset[:, None]])
@@ -241,8 +245,9 @@ class RemapPlan:
     view: TargetView
     planes: tuple[PlaneMap, ...]  # yuv420: (luma, chroma); bgr, gray: (image,)
 
-    def apply_yuv420(self, y: np.ndarray, u: np.ndarray, v: np.ndarray, bgr_matrix: np.ndarray,
-                     full_range: bool = False) -> np.ndarray:
+    def apply_yuv420(
+        self, y: np.ndarray, u: np.ndarray, v: np.ndarray, bgr_matrix: np.ndarray, full_range: bool = False
+    ) -> np.ndarray:
         """Y (H, W), U and V (H/2, W/2) uint8 planes -> (h, w, 3) uint8 BGR view."""
         luma, chroma = self.planes
         black = 0.0 if full_range else 16.0
@@ -266,8 +271,10 @@ def camera_for_frame(camera: CameraModel, frame_size: tuple[int, int]) -> Camera
         return camera
     scaled = camera.scaled(w / camera.width)
     if (scaled.width, scaled.height) != (w, h):
-        raise CalibrationError(f"calibration is for {camera.width}x{camera.height} images but the frames "
-                               f"are {w}x{h} (not a uniform resize)")
+        raise CalibrationError(
+            f"calibration is for {camera.width}x{camera.height} images but the frames "
+            f"are {w}x{h} (not a uniform resize)"
+        )
     return scaled
 
 
@@ -277,8 +284,9 @@ def supersampled(view: TargetView, factor: int) -> TargetView:
     return replace(view, width_px=view.width_px * factor, height_px=view.height_px * factor)
 
 
-def build_plan(camera: CameraModel, mount: CameraMount | None, view: TargetView, frame_size: tuple[int, int],
-               layout: str) -> RemapPlan:
+def build_plan(
+    camera: CameraModel, mount: CameraMount | None, view: TargetView, frame_size: tuple[int, int], layout: str
+) -> RemapPlan:
     """Plan the remap of ``layout`` frames of ``frame_size`` (w, h) into ``view`` (see module docstring)."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; known: {LAYOUTS}")

@@ -7,7 +7,7 @@ down by ``pitch_down_deg``. The physical mounting's pitch, roll and yaw therefor
 output, so frames from different robot instances (and lenses) are comparable. ``view_id`` is a hash
 of the definition, stored with every frame (FRAMES.view_id).
 
-Conventions are those of :mod:`pipeline.video.camera`: optical frame z forward, x right, y down;
+Conventions are those of :mod:`fleetdata.pipeline.video.camera`: optical frame z forward, x right, y down;
 pixel centres at integer (u, v) = (column, row); base frame REP-103 (x forward, y left, z up);
 pitch down positive, as ``CameraMount.pitch_rad``.
 """
@@ -120,8 +120,9 @@ def native_hfov_deg(camera: PinholeRadtan) -> float:
     return math.degrees(2 * float(half_angles.min()))
 
 
-def default_view(camera: CameraModel, pitch_down_deg: float = DEFAULT_PITCH_DOWN_DEG,
-                 hfov_deg: float | None = None) -> TargetView:
+def default_view(
+    camera: CameraModel, pitch_down_deg: float = DEFAULT_PITCH_DOWN_DEG, hfov_deg: float | None = None
+) -> TargetView:
     """The default view for a camera model: 120 degrees for fisheye lenses (the forward lens of a dual
     fisheye), the native field of view rounded down to 5 degrees for pinhole cameras; both overridable."""
     if hfov_deg is None:

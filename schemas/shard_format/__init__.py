@@ -36,13 +36,25 @@ from fleetdata.schemas.tables import CONTEXT_FRAMES, CONTEXT_TICKS, HORIZON_WAYP
 FORMATS = ("parquet", "wds")
 INDEX_NAME = "index.json"
 INDEX_VERSION = 1
-ARRAYS = {"traj_m": (HORIZON_WAYPOINTS, 3), "traj_norm": (HORIZON_WAYPOINTS, 3),
-          "vo": (CONTEXT_FRAMES - 1, 3), "goal_xy_m": (2,)}
+ARRAYS = {
+    "traj_m": (HORIZON_WAYPOINTS, 3),
+    "traj_norm": (HORIZON_WAYPOINTS, 3),
+    "vo": (CONTEXT_FRAMES - 1, 3),
+    "goal_xy_m": (2,),
+}
 FLAGS = ("stationary", "reversing", "near_intervention", "clipped")
 INT16S = ("context_distinct_frames", "anchor_id")  # per-target int16 lists
 MAX_FRAMES = 10_000  # per chunk: WebDataset frame member names have four digits
-META = ("chunk_id", "episode_id", "dataset_id", "embodiment_id", "robot_instance", "split", "first_tick",
-        "context_stride")
+META = (
+    "chunk_id",
+    "episode_id",
+    "dataset_id",
+    "embodiment_id",
+    "robot_instance",
+    "split",
+    "first_tick",
+    "context_stride",
+)
 
 TAR_BLOCK = 512
 
@@ -106,21 +118,30 @@ class Chunk:
         for name, shape in ARRAYS.items():
             a = getattr(self, name)
             if a.dtype != np.float32 or a.shape != (n, *shape):
-                raise ValueError(f"chunk {self.chunk_id}: {name} is {a.dtype}{list(a.shape)}, expected float32{[n, *shape]}")
+                raise ValueError(
+                    f"chunk {self.chunk_id}: {name} is {a.dtype}{list(a.shape)}, expected float32{[n, *shape]}"
+                )
         for name in (*FLAGS, *INT16S, "goal_source"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"chunk {self.chunk_id}: {name} has {len(getattr(self, name))} entries, expected {n}")
         distinct = self.context_distinct_frames
         if np.any(distinct < 1) or np.any(distinct > CONTEXT_FRAMES):
-            raise ValueError(f"chunk {self.chunk_id}: context_distinct_frames {distinct.tolist()} not all in "
-                             f"1..{CONTEXT_FRAMES}")
+            raise ValueError(
+                f"chunk {self.chunk_id}: context_distinct_frames {distinct.tolist()} not all in 1..{CONTEXT_FRAMES}"
+            )
         if not isinstance(self.context_stride, int) or self.context_stride < 1:
             raise ValueError(f"chunk {self.chunk_id}: context_stride {self.context_stride!r} is not an int >= 1")
         rel = self.target_ticks.astype(np.int64) - self.first_tick
-        if n == 0 or rel[0] < CONTEXT_TICKS * self.context_stride or np.any(np.diff(rel) <= 0) \
-                or rel[-1] != len(self.frames) - 1:
-            raise ValueError(f"chunk {self.chunk_id}: target ticks {self.target_ticks.tolist()} at context stride "
-                             f"{self.context_stride} do not fit {len(self.frames)} frames from tick {self.first_tick}")
+        if (
+            n == 0
+            or rel[0] < CONTEXT_TICKS * self.context_stride
+            or np.any(np.diff(rel) <= 0)
+            or rel[-1] != len(self.frames) - 1
+        ):
+            raise ValueError(
+                f"chunk {self.chunk_id}: target ticks {self.target_ticks.tolist()} at context stride "
+                f"{self.context_stride} do not fit {len(self.frames)} frames from tick {self.first_tick}"
+            )
 
 
 def crc32(data: bytes) -> int:

@@ -28,13 +28,19 @@ def chunks_from_table(table: pa.Table) -> list[Chunk]:
     cols = {name: table.column(name).combine_chunks() for name in table.column_names}
     for r in range(table.num_rows):
         meta = {name: cols[name][r].as_py() for name in META}
-        arrays = {name: _values(cols[name], r).flatten().to_numpy(zero_copy_only=False).reshape(-1, *shape)
-                  for name, shape in ARRAYS.items()}
-        chunk = Chunk(**meta, frames=tuple(_values(cols["frames"], r).to_pylist()),
-                      target_ticks=_values(cols["target_ticks"], r).to_numpy(zero_copy_only=False),
-                      **arrays, goal_source=tuple(_values(cols["goal_source"], r).to_pylist()),
-                      **{f: _values(cols[f], r).to_numpy(zero_copy_only=False) for f in (*FLAGS, *INT16S)},
-                      scale_m=cols["scale_m"][r].as_py())
+        arrays = {
+            name: _values(cols[name], r).flatten().to_numpy(zero_copy_only=False).reshape(-1, *shape)
+            for name, shape in ARRAYS.items()
+        }
+        chunk = Chunk(
+            **meta,
+            frames=tuple(_values(cols["frames"], r).to_pylist()),
+            target_ticks=_values(cols["target_ticks"], r).to_numpy(zero_copy_only=False),
+            **arrays,
+            goal_source=tuple(_values(cols["goal_source"], r).to_pylist()),
+            **{f: _values(cols[f], r).to_numpy(zero_copy_only=False) for f in (*FLAGS, *INT16S)},
+            scale_m=cols["scale_m"][r].as_py(),
+        )
         chunk.check()
         out.append(chunk)
     return out
@@ -46,7 +52,7 @@ def _from_npy(data: bytes, shape: tuple[int, ...]) -> np.ndarray:
     ``np.load``'s header parser (``ast``, which CPython 3.11 can trip in forked workers)."""
     nbytes = 4 * int(np.prod(shape))
     expected = npy_bytes(np.zeros(shape, "<f4"))
-    header = expected[:len(expected) - nbytes]
+    header = expected[: len(expected) - nbytes]
     if not data.startswith(header) or len(data) != len(expected):
         raise ValueError(f"not a float32 {list(shape)} .npy member")
     return np.frombuffer(data, "<f4", offset=len(header)).reshape(shape)
@@ -59,12 +65,16 @@ def chunk_from_members(members: Mapping[str, bytes], key: str) -> Chunk:
         raise ValueError(f"member {key}.json describes chunk {meta['chunk_id']!r}")
     n = len(meta["target_ticks"])
     arrays = {name: _from_npy(members[f"{key}.{name}.npy"], (n, *shape)) for name, shape in ARRAYS.items()}
-    chunk = Chunk(**{name: meta[name] for name in META},
-                  frames=tuple(members[f"{key}.frame{i:04d}.jpg"] for i in range(meta["n_frames"])),
-                  target_ticks=np.asarray(meta["target_ticks"], np.int32), **arrays,
-                  goal_source=tuple(meta["goal_source"]),
-                  **{f: np.asarray(meta[f], bool) for f in FLAGS}, **{f: np.asarray(meta[f], np.int16) for f in INT16S},
-                  scale_m=float(np.float32(meta["scale_m"])))
+    chunk = Chunk(
+        **{name: meta[name] for name in META},
+        frames=tuple(members[f"{key}.frame{i:04d}.jpg"] for i in range(meta["n_frames"])),
+        target_ticks=np.asarray(meta["target_ticks"], np.int32),
+        **arrays,
+        goal_source=tuple(meta["goal_source"]),
+        **{f: np.asarray(meta[f], bool) for f in FLAGS},
+        **{f: np.asarray(meta[f], np.int16) for f in INT16S},
+        scale_m=float(np.float32(meta["scale_m"])),
+    )
     chunk.check()
     return chunk
 
@@ -76,7 +86,7 @@ def iter_tar_members(buf: bytes) -> Iterator[tuple[str, bytes]]:
     whole run, so header checksums are not re-verified.)"""
     pos = 0
     while pos < len(buf):
-        header = buf[pos:pos + TAR_BLOCK]
+        header = buf[pos : pos + TAR_BLOCK]
         if len(header) < TAR_BLOCK or header[257:262] != b"ustar":
             raise ValueError(f"no USTAR header at byte {pos}")
         name = header[:100].split(b"\0", 1)[0].decode()
@@ -84,5 +94,5 @@ def iter_tar_members(buf: bytes) -> Iterator[tuple[str, bytes]]:
         start = pos + TAR_BLOCK
         if start + size > len(buf):
             raise ValueError(f"member {name} is cut short ({len(buf) - start} of {size} bytes)")
-        yield name, buf[start:start + size]
+        yield name, buf[start : start + size]
         pos = start + size + (-size % TAR_BLOCK)

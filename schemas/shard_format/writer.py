@@ -1,6 +1,6 @@
 """The shard formats' writer side: Chunks -> CHUNKS rows, tar members, ``index.json`` bytes.
 
-Every function is deterministic (same chunks, same bytes); :mod:`schemas.shard_format` states the
+Every function is deterministic (same chunks, same bytes); :mod:`fleetdata.schemas.shard_format` states the
 layout and :mod:`.reader` is the exact inverse.
 """
 
@@ -17,8 +17,8 @@ import pyarrow as pa
 from fleetdata.schemas.shard_format import ARRAYS, FLAGS, INDEX_VERSION, INT16S, META, TAR_BLOCK, Chunk
 from fleetdata.schemas.validate import conform
 
-
 # --- Parquet rows ---------------------------------------------------------------------------------
+
 
 def _nested(a: np.ndarray) -> pa.Array:
     """[n, ...] float32 -> one list<fixed_size_list<float32, prod(...)>> row."""
@@ -46,6 +46,7 @@ def chunks_table(chunks: Sequence[Chunk]) -> pa.Table:
 
 # --- WebDataset members ---------------------------------------------------------------------------
 
+
 def npy_bytes(a: np.ndarray) -> bytes:
     """``a`` as a little-endian float32 ``.npy`` member (the reader checks its header byte for byte)."""
     buf = io.BytesIO()
@@ -57,8 +58,12 @@ def chunk_members(chunk: Chunk) -> list[tuple[str, bytes]]:
     """The tar members of one chunk, in their fixed order."""
     key = chunk.chunk_id
     meta = {name: getattr(chunk, name) for name in META}
-    meta |= {"target_ticks": chunk.target_ticks.tolist(), "goal_source": list(chunk.goal_source),
-             "scale_m": chunk.scale_m, "n_frames": len(chunk.frames)}
+    meta |= {
+        "target_ticks": chunk.target_ticks.tolist(),
+        "goal_source": list(chunk.goal_source),
+        "scale_m": chunk.scale_m,
+        "n_frames": len(chunk.frames),
+    }
     meta |= {f: getattr(chunk, f).tolist() for f in (*FLAGS, *INT16S)}
     members = [(f"{key}.json", json.dumps(meta, sort_keys=True, separators=(",", ":")).encode())]
     members += [(f"{key}.{name}.npy", npy_bytes(getattr(chunk, name))) for name in ARRAYS]
@@ -83,6 +88,7 @@ def tar_end(size_so_far: int) -> bytes:
 
 
 # --- index ----------------------------------------------------------------------------------------
+
 
 def index_bytes(fmt: str, split: str, shards: Sequence[Mapping]) -> bytes:
     """``index.json`` of one ``<format>/<split>`` folder: compact, sorted keys, so same content, same bytes.
