@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.pipeline.geo import Rigid2D, fit_rigid_2d_windows, wgs84_to_enu
+from fleetdata.pipeline.geo import fit_rigid_2d_windows, wgs84_to_enu
 from fleetdata.pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
 from fleetdata.pipeline.problems import Problem
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S, takeover_runs
@@ -158,19 +158,14 @@ def _goals(x, y, yaw, lat, lon, t: np.ndarray, cfg: LabelConfig) -> GoalLabels:
     fits, count = fit_rigid_2d_windows(
         x, y, east, north, fix, np.maximum(centre - half, 0), np.minimum(centre + half + 1, n)
     )
-    gps = (
-        fix[g]
-        & (count >= cfg.gps_min_ticks)
-        & (fits.spread_m >= cfg.gps_min_spread_m)
-        & (fits.rms_m <= cfg.gps_max_rms_m)
-    )
+    enough = count >= cfg.gps_min_ticks
+    gps = fix[g] & enough & (fits.spread_m >= cfg.gps_min_spread_m) & (fits.rms_m <= cfg.gps_max_rms_m)
     if gps.any():
         # The GPS goal goes ENU -> odom through its window's fit; the robot's own pose stays
         # odometry, so only one noisy fix enters each goal.
-        one = Rigid2D(*(np.asarray(f)[gps] for f in (fits.theta_rad, fits.tx_m, fits.ty_m, fits.rms_m, fits.spread_m)))
-        gx, gy = one.invert(east[g[gps]], north[g[gps]])
-        goal[gps] = np.stack(in_robot_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx, gy), axis=1)
-    return GoalLabels(goal, gps, np.where(count >= cfg.gps_min_ticks, fits.rms_m, np.nan), fix[g], True)
+        gx, gy = fits.invert(east[g], north[g])
+        goal[gps] = np.stack(in_robot_frame(x[t[gps]], y[t[gps]], yaw[t[gps]], gx[gps], gy[gps]), axis=1)
+    return GoalLabels(goal, gps, np.where(enough, fits.rms_m, np.nan), fix[g], True)
 
 
 def _gps_problems(goals: GoalLabels, t_ns: np.ndarray, cfg: LabelConfig, ep_id: str) -> list[Problem]:

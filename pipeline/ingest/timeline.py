@@ -211,19 +211,23 @@ def _nearest(f_st: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _grid(start_ns: int, end_ns: int, f_st: np.ndarray, phase_aligned: bool, cfg: TimelineConfig) -> np.ndarray:
     """Tick times in [start_ns, end_ns], ``cfg.tick_ns`` apart, phase-aligned to the frames when asked."""
+    phase = _frame_phase(start_ns, end_ns, f_st, cfg) if phase_aligned else 0
+    return start_ns + phase + cfg.tick_ns * np.arange((end_ns - start_ns - phase) // cfg.tick_ns + 1, dtype=np.int64)
+
+
+def _frame_phase(start_ns: int, end_ns: int, f_st: np.ndarray, cfg: TimelineConfig) -> int:
+    """Offset in [0, tick_ns) of the grid from ``start_ns`` that minimises the median |frame offset|
+    (0 for a span under two ticks or without frames)."""
     n = (end_ns - start_ns) // cfg.tick_ns + 1
-    if not phase_aligned or n < 2:
-        return start_ns + cfg.tick_ns * np.arange(n, dtype=np.int64)
     inside = f_st[(f_st >= start_ns) & (f_st <= end_ns)]
-    if not len(inside):
-        return start_ns + cfg.tick_ns * np.arange(n, dtype=np.int64)
+    if n < 2 or not len(inside):
+        return 0
     picks = inside[np.unique(np.linspace(0, len(inside) - 1, cfg.phase_candidates).astype(np.int64))]
     phases = np.unique((picks - start_ns) % cfg.tick_ns)
     probe = np.unique(np.linspace(0, n - 2, cfg.phase_probe_ticks).astype(np.int64))  # n - 1 ticks fit every phase
     t = start_ns + phases[:, None] + cfg.tick_ns * probe[None, :]
     off = np.abs(f_st[_nearest(f_st, t.ravel())].reshape(t.shape) - t)
-    phase = int(phases[np.argmin(np.median(off, axis=1))])  # argmin: the first (earliest) of equal medians
-    return start_ns + phase + cfg.tick_ns * np.arange((end_ns - start_ns - phase) // cfg.tick_ns + 1, dtype=np.int64)
+    return int(phases[np.argmin(np.median(off, axis=1))])  # argmin: the first (earliest) of equal medians
 
 
 def build_timelines(

@@ -168,6 +168,29 @@ def instance_calibration(
     return {"robot_instance": robot_instance, "dataset": dataset, "camera": cam.to_dict(), "mount": mount.to_dict()}
 
 
+def _fleet_segment(
+    name: str, robot: str, duration_s: float, t0_ns: int, seed: tuple[int, ...], topics: Topics
+) -> LogSpec:
+    """A fleet segment: 20 Hz H.264 camera, 100 Hz odometry, 5 Hz GPS, interventions, in San Francisco."""
+    return LogSpec(
+        name=name,
+        dataset="fleet",
+        embodiment="fleet_delivery",
+        robot_instance=robot,
+        duration_s=duration_s,
+        t0_ns=t0_ns,
+        camera=SensorSpec(
+            topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10, drop_prob=0.002
+        ),
+        odom=SensorSpec(topics.odom, 100.0, stamp_jitter_ms=0.2, latency_ms=2),
+        gps=SensorSpec(topics.gps, 5.0, stamp_jitter_ms=2.0, latency_ms=20),
+        seed=seed,
+        with_interventions=True,
+        origin_lat_deg=37.7749,
+        origin_lon_deg=-122.4194,
+    )
+
+
 def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
     """Which logs a config produces: fleet segments from two robots plus one bag per public set
     (only ``cfg.datasets``' logs when set; each log's bytes do not depend on which others are made)."""
@@ -217,44 +240,18 @@ def plan_logs(cfg: SampleDataConfig) -> list[LogJob]:
     for k in range(n_seg):
         robot = FLEET_ROBOTS[k % len(FLEET_ROBOTS)]
         name = f"{robot}_seg{k:04d}"
-        spec = LogSpec(
-            name=name,
-            dataset="fleet",
-            embodiment="fleet_delivery",
-            robot_instance=robot,
-            duration_s=seg_s,
-            t0_ns=FLEET_T0_NS + k * 600_000_000_000,
-            camera=SensorSpec(
-                fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10, drop_prob=0.002
-            ),
-            odom=SensorSpec(fleet_topics.odom, 100.0, stamp_jitter_ms=0.2, latency_ms=2),
-            gps=SensorSpec(fleet_topics.gps, 5.0, stamp_jitter_ms=2.0, latency_ms=20),
-            seed=(cfg.seed, 2, k),
-            with_interventions=True,
-            origin_lat_deg=37.7749,
-            origin_lon_deg=-122.4194,
-        )
+        spec = _fleet_segment(name, robot, seg_s, FLEET_T0_NS + k * 600_000_000_000, (cfg.seed, 2, k), fleet_topics)
         jobs.append(LogJob(spec, "ros2_mcap", f"fleet/{robot}/{name}", fleet_topics, cal("fleet", robot)))
     long_name = f"{LONG_ROBOT}_long0000"
-    long_log = LogSpec(
-        name=long_name,
-        dataset="fleet",
-        embodiment="fleet_delivery",
-        robot_instance=LONG_ROBOT,
-        duration_s=LONG_LOG_S,
-        t0_ns=FLEET_T0_NS + 100 * 600_000_000_000,
-        camera=SensorSpec(
-            fleet_topics.image, 20.0, stamp_jitter_ms=1.0, latency_ms=45, latency_jitter_ms=10, drop_prob=0.002
+    long_log = replace(
+        _fleet_segment(
+            long_name, LONG_ROBOT, LONG_LOG_S, FLEET_T0_NS + 100 * 600_000_000_000, (cfg.seed, 4, 0), fleet_topics
         ),
         odom=SensorSpec(fleet_topics.odom, 50.0, stamp_jitter_ms=0.2, latency_ms=2),
         gps=SensorSpec(fleet_topics.gps, 2.5, stamp_jitter_ms=2.0, latency_ms=20),
-        seed=(cfg.seed, 4, 0),
-        with_interventions=True,
-        origin_lat_deg=37.7749,
-        origin_lon_deg=-122.4194,
         odom_drift=OdomDrift(speed_scale=0.02, yaw_rate_scale=0.03, yaw_rate_bias_radps=0.002),
-        gps_sigma_m=1.0 / math.sqrt(2),
-    )  # 1 m RMS horizontal error
+        gps_sigma_m=1.0 / math.sqrt(2),  # 1 m RMS horizontal error
+    )
     jobs.append(
         LogJob(long_log, "ros2_mcap", f"fleet_long/{LONG_ROBOT}/{long_name}", fleet_topics, cal("fleet", LONG_ROBOT))
     )
