@@ -55,6 +55,14 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    """A positive whole count, also in float notation (``2e7``)."""
+    value = _parse(text, float)
+    if value < 1 or value != int(value):
+        raise argparse.ArgumentTypeError(f"must be a whole number of at least 1, got {text}")
+    return int(value)
+
+
 def _positive_int(text: str) -> int:
     value = _parse(text, int)
     if value < 1:
@@ -217,18 +225,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
     results = {}
     names = BENCHES if args.name == "all" else [args.name]
     for name in names:
-        results[name] = _run_bench(name, args.quick, args.build)
+        results[name] = _run_bench(name, args)
     result = results if args.name == "all" else results[args.name]
     print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
     return 0
 
 
 BENCHES = ["video", "anchors", "loader", "e2e"]
+# Not in ``bench all``: ``scale`` plans 48,508 segments, ``plan`` projects a full build from measurements.
+EXTRA_BENCHES = ["scale", "plan"]
 # What ``sample-data --only`` takes: datasets and the folders their logs go in; gnm and fleet_long only on request.
 SAMPLE_DATASETS = ["fleet", "fleet_long", "scand", "scand_jackal", "scand_spot", "sacson", "gnm", "gnm_processed"]
 
 
-def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
+def _run_bench(name: str, args: argparse.Namespace) -> dict:
+    quick, build = args.quick, args.build
     if name == "video":
         from fleetdata.bench.video import run_bench as video_bench
 
@@ -237,6 +248,8 @@ def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
         from fleetdata.bench.anchors import QUICK_SIZES
         from fleetdata.bench.anchors import run_bench as anchors_bench
 
+        if args.n is not None:
+            return anchors_bench(sizes=(args.n,))
         return anchors_bench(sizes=QUICK_SIZES) if quick else anchors_bench()
     if name == "loader":
         from fleetdata.bench.loader import run_bench as loader_bench
@@ -248,6 +261,14 @@ def _run_bench(name: str, quick: bool, build: str | None = None) -> dict:
         from fleetdata.bench.e2e import run_bench as e2e_bench
 
         return e2e_bench(quick=quick)
+    if name == "scale":
+        from fleetdata.bench.scale import run_bench as scale_bench
+
+        return scale_bench(segments=args.segments, quick=quick)
+    if name == "plan":
+        from fleetdata.bench.plan import run_bench as plan_bench
+
+        return plan_bench(hours=args.hours, workers=args.workers, quick=quick, measured=args.measured)
     raise CliError(f"unknown benchmark {name!r}")
 
 
@@ -319,11 +340,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_check_table)
 
     p = sub.add_parser("bench", help="benchmarks; each prints one JSON object of side-by-side ratios")
-    p.add_argument("name", choices=["all", *BENCHES], help="which benchmark")
+    p.add_argument("name", choices=["all", *BENCHES, *EXTRA_BENCHES], help="which benchmark ('all': not scale, plan)")
     p.add_argument("--json", action="store_true", help="compact one-line JSON")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument(
         "--build", metavar="BUILD", help="loader: take a build's frames/ and samples/ instead of synthetic data"
+    )
+    p.add_argument("--n", type=_count, help="anchors: one size, e.g. 2e7 (SideWalks-300's sample count)")
+    p.add_argument("--segments", type=_count, default=48_508, help="scale: synthetic segments (default 48508)")
+    p.add_argument("--hours", type=_positive_float, default=300.0, help="plan: hours of video to build (default 300)")
+    p.add_argument("--workers", type=_positive_int, default=64, help="plan: dask workers (default 64)")
+    p.add_argument(
+        "--measured", metavar="JSON", help="plan: a saved `bench e2e --json` (and `bench scale`) output to project from"
     )
     p.set_defaults(func=cmd_bench)
     return parser
