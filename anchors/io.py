@@ -51,22 +51,26 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _block_digest(block: np.ndarray) -> bytes:
-    return hashlib.sha256(np.ascontiguousarray(block).tobytes()).digest()
+def _block_digest(block: np.ndarray, dtype: np.dtype | None = None) -> bytes:
+    block = np.ascontiguousarray(block, dtype=dtype)
+    return hashlib.sha256(block.tobytes()).digest()
 
 
-def trajectory_hash(X: Any) -> str:
+def trajectory_hash(X: Any, dtype: Any = None) -> str:
     """sha256 of an (N, ...) array's dtype, shape and values (numpy, or dask computed per
-    block); identical for the same values however the dask array is chunked."""
-    h = hashlib.sha256(f"{np.dtype(X.dtype).str}|{tuple(int(d) for d in X.shape)}".encode())
+    block); identical for the same values however the dask array is chunked. ``dtype``: hash
+    the values as cast to this dtype, one block at a time (e.g. float32 samples hashed as the
+    float64 array they equal, without the float64 copy); None: X's own dtype."""
+    dtype = np.dtype(X.dtype if dtype is None else dtype)
+    h = hashlib.sha256(f"{dtype.str}|{tuple(int(d) for d in X.shape)}".encode())
     n = int(X.shape[0])
     if hasattr(X, "dask"):
         import dask
 
         rows = X.rechunk({0: HASH_ROWS, **{a: -1 for a in range(1, X.ndim)}})
-        digests = dask.compute(*[dask.delayed(_block_digest)(b) for b in rows.to_delayed().ravel()])
+        digests = dask.compute(*[dask.delayed(_block_digest)(b, dtype) for b in rows.to_delayed().ravel()])
     else:
-        digests = [_block_digest(X[s : s + HASH_ROWS]) for s in range(0, n, HASH_ROWS)]
+        digests = [_block_digest(X[s : s + HASH_ROWS], dtype) for s in range(0, n, HASH_ROWS)]
     for d in digests:
         h.update(d)
     return h.hexdigest()

@@ -74,6 +74,13 @@ def feature_columns(horizon: int, use_theta: bool) -> np.ndarray | None:
     return np.array([3 * t + c for t in range(horizon) for c in (0, 1)], dtype=np.intp)
 
 
+def storage_dtype(dtype: np.dtype) -> np.dtype:
+    """dtype the feature rows are kept in: float32 input stays float32 (half the memory; every
+    block function computes in float64 on its block, and float32 -> float64 is exact, so the
+    fit equals the fit on a float64 copy bitwise); anything else becomes float64."""
+    return np.dtype(np.float32) if np.dtype(dtype) == np.float32 else np.dtype(np.float64)
+
+
 def default_size_min(n: int, k: int) -> int:
     """floor(N / (4K)): no anchor may stand for less than a quarter of an even share."""
     return n // (4 * k)
@@ -312,15 +319,16 @@ def fit_constrained_kmeans(
     squared centre shift is <= tol x mean feature variance (scikit-learn's rule). init_size,
     init_iter: see the module docstring (init_iter=0: plain k-means++ seeding). Work is done in
     row blocks of chunk_size on n_threads threads (default: all cores); the feature rows
-    (N, F) float64 are copied once. progress: tqdm bars on stderr. Raises ValueError for bad
-    shapes, NaN/inf, k > N or infeasible size bounds.
+    (N, F) are copied once, as float32 for float32 X (``storage_dtype``), else as float64.
+    progress: tqdm bars on stderr. Raises ValueError for bad shapes, NaN/inf, k > N or
+    infeasible size bounds.
     """
     X = np.asarray(X)
     check_trajectory_shape(X.shape)
     n, horizon = X.shape[0], X.shape[1]
     rows = X.reshape(n, 3 * horizon)
     cols = feature_columns(horizon, use_theta)
-    feats = np.ascontiguousarray(rows if cols is None else rows[:, cols], dtype=np.float64)
+    feats = np.ascontiguousarray(rows if cols is None else rows[:, cols], dtype=storage_dtype(X.dtype))
 
     def make_blocks(a: np.ndarray) -> NumpyBlocks:
         return NumpyBlocks(a, chunk_size, n_threads)

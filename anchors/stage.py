@@ -5,6 +5,11 @@ Reads ``samples/<episode_id>.parquet`` of the given episodes (schemas: samples; 
 under the build root: the anchor files of :mod:`fleetdata.anchors.io` in ``anchors/`` and
 ``anchors/assignment.parquet`` (episode_id, tick, anchor_id: the nearest anchor, the id the
 shards carry). No samples: nothing is written and :func:`run_anchors` returns None.
+
+Memory is bounded by the samples' numbers, not by Python objects: :func:`read_samples` counts the
+rows from the parquet footers, preallocates float32 arrays and streams one file (in record
+batches) at a time into them; the fit and the metrics convert to float64 one block at a time
+(float32 -> float64 is exact, so the results equal a fit on a float64 copy bitwise).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import pyarrow.parquet as pq
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.tables import HORIZON_WAYPOINTS
 
 from .io import FORMAT_VERSION, trajectory_hash, write_anchors
 from .kmeans import DEFAULT_K, fit_constrained_kmeans
@@ -29,7 +35,8 @@ from .metrics import evaluate_anchors
 # What the stage writes for the same samples changes with the anchor files' format.
 STAGE_VERSION = str(FORMAT_VERSION)
 
-_COLUMNS = ["episode_id", "tick", "dataset_id", "split", "traj_norm", "scale_m"]
+_COLUMNS = ["episode_id", "tick", "dataset_id", "traj_norm", "scale_m"]
+READ_BATCH_ROWS = 65_536  # rows per record batch read from a sample file
 
 
 @dataclass(frozen=True)
@@ -38,6 +45,73 @@ class AnchorsResult:
     anchors_sha256: str  # of anchors/anchors.npy: what the anchors' readers are keyed by
     scales_m: dict[str, float]  # dataset name -> the scale its samples were normalised with
     k: int
+
+
+@dataclass(frozen=True)
+class Samples:
+    """The columns of N samples the stage needs, rows in file order then file row order.
+
+    traj (N, T, 3) float32: traj_norm (normalised units); scale_m (N,) float32: metres per
+    normalised xy unit; dataset_id (N,) int16; episode_id (string) and tick (int32): arrow
+    chunked arrays (N,), the assignment's key columns, kept in arrow memory.
+    """
+
+    traj: np.ndarray
+    scale_m: np.ndarray
+    dataset_id: np.ndarray
+    episode_id: pa.ChunkedArray
+    tick: pa.ChunkedArray
+
+
+def count_rows(files: Sequence[Path]) -> list[int]:
+    """Rows of each parquet file, from its footer (no data is read)."""
+    return [pq.ParquetFile(f).metadata.num_rows for f in files]
+
+
+def read_samples(files: Sequence[Path], horizon: int = HORIZON_WAYPOINTS) -> Samples:
+    """Stream the sample files into preallocated arrays (see :class:`Samples`).
+
+    One record batch of one file is in memory besides the outputs. Raises ValueError when a
+    file holds other rows than its footer says (it changed while being read).
+    """
+    counts = count_rows(files)
+    n = sum(counts)
+    traj = np.empty((n, horizon, 3), dtype=np.float32)
+    scale = np.empty(n, dtype=np.float32)
+    dataset_id = np.empty(n, dtype=np.int16)
+    episode_id: list[pa.Array] = []
+    tick: list[pa.Array] = []
+    at = 0
+    for f, count in zip(files, counts):
+        start = at
+        for batch in pq.ParquetFile(f).iter_batches(batch_size=READ_BATCH_ROWS, columns=_COLUMNS):
+            m = batch.num_rows
+            if at + m > start + count:
+                raise ValueError(f"{f}: more rows than its footer's {count}")
+            flat = batch.column("traj_norm").flatten().to_numpy()
+            traj[at : at + m] = flat.reshape(m, horizon, 3)
+            scale[at : at + m] = batch.column("scale_m").to_numpy()
+            dataset_id[at : at + m] = batch.column("dataset_id").to_numpy()
+            episode_id.append(batch.column("episode_id"))
+            tick.append(batch.column("tick"))
+            at += m
+        if at != start + count:
+            raise ValueError(f"{f}: {at - start} rows, its footer says {count}")
+    return Samples(
+        traj=traj,
+        scale_m=scale,
+        dataset_id=dataset_id,
+        episode_id=pa.chunked_array(episode_id, type=pa.string()),
+        tick=pa.chunked_array(tick, type=pa.int32()),
+    )
+
+
+def _scales_m(samples: Samples, registry: Registry) -> dict[str, float]:
+    """Dataset name -> the scale of its first sample (one scale per dataset), as float64."""
+    names = {d.id: d.name for d in registry.datasets.values()}
+    ids = samples.dataset_id
+    uniq, first = np.unique(ids, return_index=True)
+    return {names[int(i)]: float(samples.scale_m[j]) for i, j in zip(uniq, first)}
 
 
 def run_anchors(
@@ -51,23 +125,22 @@ def run_anchors(
 ) -> AnchorsResult | None:
     """Fit, evaluate and write the anchors of the episodes' samples (module docstring)."""
     files = [root / layout.SAMPLES.format(episode_id=ep) for ep in episode_ids]
-    table = pa.concat_tables([pq.read_table(f, columns=_COLUMNS) for f in files]) if files else None
-    if table is None or table.num_rows == 0:
+    samples = read_samples(files)
+    traj = samples.traj
+    if len(traj) == 0:
         return None
-    traj = table.column("traj_norm").combine_chunks().flatten().to_numpy().reshape(-1, 20, 3).astype(np.float64)
-    scale = table.column("scale_m").to_numpy().astype(np.float64)
     # Fit on every sample (anchors are a vocabulary of motions, not a predictor; fitting on all
     # splits keeps size_min meaningful for the assignment that the shards carry).
     fit = fit_constrained_kmeans(traj, k=min(k, len(traj)), seed=seed, sample_size=sample_size)
-    evaluation = evaluate_anchors(traj, fit.anchors, fit.labels, scale)
-    names = {d.id: d.name for d in registry.datasets.values()}
-    ids = table.column("dataset_id").to_numpy()
-    scales_m = {names[int(i)]: float(scale[ids == i][0]) for i in np.unique(ids)}
-    written = write_anchors(root / layout.ANCHORS_DIR, fit, scales_m, evaluation, data_hash=trajectory_hash(traj))
+    evaluation = evaluate_anchors(traj, fit.anchors, fit.labels, samples.scale_m)
+    scales_m = _scales_m(samples, registry)
+    # The hash is of the float64 values, as the anchors.json of earlier builds recorded it.
+    data_hash = trajectory_hash(traj, dtype=np.float64)
+    written = write_anchors(root / layout.ANCHORS_DIR, fit, scales_m, evaluation, data_hash=data_hash)
     assignment = pa.table(
         {
-            "episode_id": table.column("episode_id"),
-            "tick": table.column("tick"),
+            "episode_id": samples.episode_id,
+            "tick": samples.tick,
             "anchor_id": pa.array(evaluation.nearest.astype(np.int16)),
         }
     )

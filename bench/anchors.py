@@ -1,20 +1,30 @@
 """Benchmark: our constrained K-means against scikit-learn KMeans and k-means-constrained.
 
-``run_bench(sizes, seed)`` generates synthetic normalised trajectories (``synthetic``), clusters
-their 20 x 2 xy features into K=64 with each method and returns one JSON-ready dict:
+``run_bench(sizes, seed)`` generates synthetic normalised trajectories (``synthetic``, float32
+like the samples' traj_norm), clusters their 20 x 2 xy features into K=64 with each method and
+returns one JSON-ready dict (N as a string key):
 - ours_s / sklearn_s: N -> seconds (wall clock, best of ``repeats`` alternating runs; every run
   is in ours_runs_s / sklearn_runs_s, process CPU seconds of the best in *_cpu_s);
-- kmc_s_2e4: k-means-constrained at the smallest size only (one run: it solves a min-cost flow
-  with N x K arcs per iteration and needs minutes at 2e4);
-- ours_vs_sklearn_1e6: our time over scikit-learn's at the largest size (also in CPU time);
-  kmc_vs_ours_2e4: k-means-constrained's time over ours at the smallest size;
-- min_cluster (per method and N) and min_cluster_ok: every run of ours honoured size_min;
+- ours_vs_sklearn / ours_vs_sklearn_cpu: N -> our time over scikit-learn's (wall, CPU);
+- kmc_s: N -> k-means-constrained's time at the smallest size, run only when that size is at
+  most ``KMC_MAX_N`` (it solves a min-cost flow with N x K arcs per iteration: minutes at 2e4,
+  hours far above); kmc_skipped says why it did not run (None when it ran); kmc_vs_ours: N ->
+  its time over ours;
+- peak_rss_gib / start_rss_gib: method -> N -> the process's resident memory at the peak of
+  that method's best run and when it started (GiB, sampled from /proc every ``RSS_POLL_S``;
+  both include the trajectories, 240 B a sample, that every method is handed);
+  max_rss_gib: the process's ru_maxrss at the end;
+- min_cluster (per method and N) against size_min (N -> floor(N / (4K))), and min_cluster_ok:
+  every run of ours honoured size_min;
 - cost (per method and N): the fitted objective, so speed is not bought with quality;
-- ours_no_init_refine_s: ours at the largest size without the seed refinement (init_iter=0);
+- ours_no_init_refine_s: ours at the largest size without the seed refinement (init_iter=0),
+  only when there are several sizes (an ablation, not worth another run at a single size);
 - settings and the machine's load average, since other work on the machine skews wall times.
 All methods get the same K, n_init=1, k-means++ seeding, max_iter and tol (scikit-learn's
-rule: summed squared centre shift <= tol x mean variance) and all CPU cores; ours and
-k-means-constrained the same size_min.
+rule: summed squared centre shift <= tol x mean variance), the same values (float32
+trajectories; scikit-learn gets them as float64, so that both compute in float64) and the same
+threads (``threads``: ours on that many block threads, scikit-learn's OpenMP limited to it);
+ours and k-means-constrained the same size_min.
 """
 
 from __future__ import annotations
@@ -22,11 +32,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
+import threading
 import time
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, fit_constrained_kmeans
 from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
@@ -36,80 +50,183 @@ MAX_ITER = 100
 TOL = 1e-4
 FULL_SIZES = (20_000, 100_000, 1_000_000)
 QUICK_SIZES = (2_000, 5_000, 10_000)
+KMC_MAX_N = 20_000  # k-means-constrained runs only at sizes up to this
+RSS_POLL_S = 0.01  # seconds between resident-memory samples
+GIB = 2**30
+
+
+def threads() -> int:
+    """Cores this process may run on: every method gets this many threads."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _rss_bytes() -> int:
+    """Resident memory of this process now (Linux /proc; elsewhere the peak so far)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+@dataclass(frozen=True)
+class Run:
+    """One timed run: wall and process CPU seconds, RSS (bytes) at its start and its peak, and
+    the method's summary (min_cluster, cost, iterations, ...)."""
+
+    wall: float
+    cpu: float
+    start_rss: int
+    peak_rss: int
+    detail: dict
+
+
+def _measure(fn: Callable[[], dict]) -> Run:
+    """Run fn() while a thread samples the RSS; returns the timing and fn's summary."""
+    start = _rss_bytes()
+    peak = [start]
+    done = threading.Event()
+
+    def poll() -> None:
+        while not done.wait(RSS_POLL_S):
+            peak[0] = max(peak[0], _rss_bytes())
+
+    sampler = threading.Thread(target=poll, daemon=True)
+    sampler.start()
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        detail = fn()
+    finally:
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        done.set()
+        sampler.join()
+    return Run(wall, cpu, start, max(peak[0], _rss_bytes()), detail)
 
 
 def _features(traj: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(traj[:, :, :2].reshape(traj.shape[0], -1))
+    """(N, 40) float64 xy features of float trajectories (N, 20, 3)."""
+    return np.ascontiguousarray(traj[:, :, :2].reshape(traj.shape[0], -1), dtype=np.float64)
 
 
-def _time(fn: Any) -> tuple[float, float, Any]:
-    """(wall seconds, process CPU seconds, result) of fn()."""
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = fn()
-    return time.perf_counter() - t0, time.process_time() - c0, out
-
-
-def _ours(traj: np.ndarray, seed: int, progress: bool, init_iter: int = DEFAULT_INIT_ITER) -> tuple[float, float, dict]:
-    wall, cpu, fit = _time(
-        lambda: fit_constrained_kmeans(
-            traj, K, seed=seed, max_iter=MAX_ITER, tol=TOL, init_iter=init_iter, progress=progress
+def _ours(traj: np.ndarray, seed: int, n_threads: int, progress: bool, init_iter: int = DEFAULT_INIT_ITER) -> Run:
+    def fit() -> dict:
+        f = fit_constrained_kmeans(
+            traj,
+            K,
+            seed=seed,
+            max_iter=MAX_ITER,
+            tol=TOL,
+            init_iter=init_iter,
+            n_threads=n_threads,
+            progress=progress,
         )
-    )
-    return (
-        wall,
-        cpu,
-        {
-            "min_cluster": int(fit.sizes.min()),
-            "cost": fit.cost,
-            "iterations": fit.iterations,
-            "ok": bool(fit.sizes.min() >= fit.size_min),
-        },
-    )
+        return {
+            "min_cluster": int(f.sizes.min()),
+            "cost": f.cost,
+            "iterations": f.iterations,
+            "ok": bool(f.sizes.min() >= f.size_min),
+        }
+
+    return _measure(fit)
 
 
-def _sklearn(feats: np.ndarray, seed: int) -> tuple[float, float, dict]:
+def _sklearn(traj: np.ndarray, seed: int, n_threads: int) -> Run:
     from sklearn.cluster import KMeans
 
-    km = KMeans(
-        n_clusters=K, init="k-means++", n_init=1, max_iter=MAX_ITER, tol=TOL, algorithm="lloyd", random_state=seed
-    )
-    wall, cpu, km = _time(lambda: km.fit(feats))
-    return (
-        wall,
-        cpu,
-        {
+    def fit() -> dict:
+        # A fresh float64 copy per run, centred in place (copy_x=False): scikit-learn's own
+        # copy would double its memory for nothing. Its time starts after the copy.
+        feats = _features(traj)
+        km = KMeans(
+            n_clusters=K,
+            init="k-means++",
+            n_init=1,
+            max_iter=MAX_ITER,
+            tol=TOL,
+            algorithm="lloyd",
+            random_state=seed,
+            copy_x=False,
+        )
+        t0, c0 = time.perf_counter(), time.process_time()
+        with threadpool_limits(limits=n_threads, user_api="openmp"):
+            km.fit(feats)
+        return {
             "min_cluster": int(np.bincount(km.labels_, minlength=K).min()),
             "cost": float(km.inertia_),
             "iterations": int(km.n_iter_),
-        },
-    )
+            "fit_s": (time.perf_counter() - t0, time.process_time() - c0),
+        }
+
+    return _fit_time(_measure(fit))
 
 
-def _kmc(feats: np.ndarray, seed: int, size_min: int) -> tuple[float, float, dict]:
+def _fit_time(run: Run) -> Run:
+    """The run with wall and CPU of the fit alone (detail['fit_s']), not the feature copy."""
+    wall, cpu = run.detail.pop("fit_s")
+    return Run(wall, cpu, run.start_rss, run.peak_rss, run.detail)
+
+
+def _kmc(traj: np.ndarray, seed: int, size_min: int) -> Run:
     from k_means_constrained import KMeansConstrained
 
-    km = KMeansConstrained(
-        n_clusters=K,
-        size_min=size_min,
-        init="k-means++",
-        n_init=1,
-        max_iter=MAX_ITER,
-        tol=TOL,
-        random_state=seed,
-        n_jobs=1,
-    )
-    wall, cpu, km = _time(lambda: km.fit(feats))
-    labels = km.labels_
-    cost = float(((feats - km.cluster_centers_[labels]) ** 2).sum())
-    return (
-        wall,
-        cpu,
-        {
+    feats = _features(traj)
+
+    def fit() -> dict:
+        km = KMeansConstrained(
+            n_clusters=K,
+            size_min=size_min,
+            init="k-means++",
+            n_init=1,
+            max_iter=MAX_ITER,
+            tol=TOL,
+            random_state=seed,
+            n_jobs=1,
+        )
+        km.fit(feats)
+        labels = km.labels_
+        return {
             "min_cluster": int(np.bincount(labels, minlength=K).min()),
-            "cost": cost,
+            "cost": float(((feats - km.cluster_centers_[labels]) ** 2).sum()),
             "iterations": int(getattr(km, "n_iter_", -1)),
-        },
-    )
+        }
+
+    return _measure(fit)
+
+
+def kmc_skip_reason(sizes: Sequence[int], kmc: bool) -> str | None:
+    """Why k-means-constrained does not run at the smallest size, or None when it does."""
+    if not kmc:
+        return "disabled (kmc=False / --no-kmc)"
+    if min(sizes) > KMC_MAX_N:
+        return f"smallest size {min(sizes)} > {KMC_MAX_N}: its N x K-arc min-cost flow would take hours"
+    return None
+
+
+def _best_runs(
+    traj: np.ndarray, seed: int, n_threads: int, repeats: int, progress: bool
+) -> tuple[dict[str, Run], dict[str, list[float]]]:
+    """Best run (least wall time) of ours and of scikit-learn, and every run's wall time."""
+    best: dict[str, Run] = {}
+    walls: dict[str, list[float]] = {"ours": [], "sklearn": []}
+    for _ in range(repeats):  # alternate, so a burst of load hits both alike
+        for method, fn in (
+            ("ours", lambda: _ours(traj, seed, n_threads, progress)),
+            ("sklearn", lambda: _sklearn(traj, seed, n_threads)),
+        ):
+            run = fn()
+            walls[method].append(run.wall)
+            if method not in best or run.wall < best[method].wall:
+                best[method] = run
+    return best, walls
+
+
+def _per_size(runs: dict[str, dict[str, Run]], field: Callable[[Run], Any]) -> dict:
+    """method -> N -> field(run)."""
+    return {m: {n: field(r) for n, r in per_n.items()} for m, per_n in runs.items()}
+
+
+def _ratio(a: dict[str, Run], b: dict[str, Run], field: str) -> dict[str, float]:
+    return {n: getattr(a[n], field) / getattr(b[n], field) for n in a if n in b}
 
 
 def run_bench(
@@ -118,74 +235,74 @@ def run_bench(
     """Run every method on every size (k-means-constrained on the smallest only); see module."""
     sizes = sorted(int(n) for n in sizes)
     t_start, load_start = time.perf_counter(), os.getloadavg()
-    runs: dict = {"ours": {}, "sklearn": {}}
-    cpu: dict = {"ours": {}, "sklearn": {}}
-    detail: dict = {"ours": {}, "sklearn": {}, "kmc": {}}
-    kmc_wall = kmc_cpu = None
+    n_threads = threads()
+    runs: dict[str, dict[str, Run]] = {"ours": {}, "sklearn": {}, "kmc": {}}
+    walls: dict[str, dict[str, list[float]]] = {"ours": {}, "sklearn": {}}
+    kmc_skipped = kmc_skip_reason(sizes, kmc)
+    plain = None
     for n in sizes:
-        traj = synthetic_trajectories(n, seed)
-        feats = _features(traj)
         key = str(n)
-        for method in ("ours", "sklearn"):
-            runs[method][key], cpu[method][key] = [], None
-        for _ in range(repeats):  # alternate, so a burst of load hits both alike
-            for method, fn in (
-                ("ours", lambda: _ours(traj, seed, progress)),
-                ("sklearn", lambda: _sklearn(feats, seed)),
-            ):
-                wall, c, d = fn()
-                if not runs[method][key] or wall < min(runs[method][key]):
-                    cpu[method][key], detail[method][key] = c, d
-                runs[method][key].append(wall)
-        if kmc and n == sizes[0]:
-            kmc_wall, kmc_cpu, detail["kmc"][key] = _kmc(feats, seed, default_size_min(n, K))
-    small, large = str(sizes[0]), str(sizes[-1])
-    traj = synthetic_trajectories(sizes[-1], seed)
-    plain_wall, plain_cpu, plain = _ours(traj, seed, progress, init_iter=0)
-    best = {m: {n: min(v) for n, v in r.items()} for m, r in runs.items()}
+        traj = synthetic_trajectories(n, seed, dtype=np.float32)
+        best, per_run = _best_runs(traj, seed, n_threads, repeats, progress)
+        for method in best:
+            runs[method][key], walls[method][key] = best[method], per_run[method]
+        if kmc_skipped is None and n == sizes[0]:
+            runs["kmc"][key] = _kmc(traj, seed, default_size_min(n, K))
+        if len(sizes) > 1 and n == sizes[-1]:
+            plain = _ours(traj, seed, n_threads, progress, init_iter=0)
+        del traj  # the next size's trajectories must not sit beside these
+    ours_runs = [*runs["ours"].values(), *([plain] if plain else [])]
     return {
-        "ours_s": best["ours"],
-        "sklearn_s": best["sklearn"],
-        "kmc_s_2e4": kmc_wall,
-        "ours_vs_sklearn_1e6": best["ours"][large] / best["sklearn"][large],
-        "kmc_vs_ours_2e4": None if kmc_wall is None else kmc_wall / best["ours"][small],
-        "min_cluster_ok": all(d["ok"] for d in detail["ours"].values()) and plain["ok"],
-        "ours_cpu_s": cpu["ours"],
-        "sklearn_cpu_s": cpu["sklearn"],
-        "kmc_cpu_s_2e4": kmc_cpu,
-        "ours_vs_sklearn_cpu_1e6": cpu["ours"][large] / cpu["sklearn"][large],
-        "ours_runs_s": runs["ours"],
-        "sklearn_runs_s": runs["sklearn"],
-        "ours_no_init_refine_s": {large: plain_wall},
-        "ours_no_init_refine_cpu_s": {large: plain_cpu},
-        "min_cluster": {m: {n: d["min_cluster"] for n, d in v.items()} for m, v in detail.items()},
+        "ours_s": _per_size(runs, lambda r: r.wall)["ours"],
+        "sklearn_s": _per_size(runs, lambda r: r.wall)["sklearn"],
+        "kmc_s": _per_size(runs, lambda r: r.wall)["kmc"],
+        "kmc_skipped": kmc_skipped,
+        "ours_vs_sklearn": _ratio(runs["ours"], runs["sklearn"], "wall"),
+        "ours_vs_sklearn_cpu": _ratio(runs["ours"], runs["sklearn"], "cpu"),
+        "kmc_vs_ours": _ratio(runs["kmc"], runs["ours"], "wall"),
+        "min_cluster_ok": all(r.detail["ok"] for r in ours_runs),
+        "ours_cpu_s": _per_size(runs, lambda r: r.cpu)["ours"],
+        "sklearn_cpu_s": _per_size(runs, lambda r: r.cpu)["sklearn"],
+        "kmc_cpu_s": _per_size(runs, lambda r: r.cpu)["kmc"],
+        "ours_runs_s": walls["ours"],
+        "sklearn_runs_s": walls["sklearn"],
+        "ours_no_init_refine_s": None if plain is None else {str(sizes[-1]): plain.wall},
+        "ours_no_init_refine_cpu_s": None if plain is None else {str(sizes[-1]): plain.cpu},
+        "peak_rss_gib": _per_size(runs, lambda r: r.peak_rss / GIB),
+        "start_rss_gib": _per_size(runs, lambda r: r.start_rss / GIB),
+        "max_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / GIB,
+        "min_cluster": _per_size(runs, lambda r: r.detail["min_cluster"]),
         "size_min": {str(n): default_size_min(n, K) for n in sizes},
-        "cost": {m: {n: d["cost"] for n, d in v.items()} for m, v in detail.items()},
-        "iterations": {m: {n: d["iterations"] for n, d in v.items()} for m, v in detail.items()},
-        "ratio_sizes": {"ours_vs_sklearn_1e6": int(large), "kmc_vs_ours_2e4": int(small)},
+        "cost": _per_size(runs, lambda r: r.detail["cost"]),
+        "iterations": _per_size(runs, lambda r: r.detail["iterations"]),
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         "elapsed_s": time.perf_counter() - t_start,
         "settings": {
             "k": K,
-            "features": "20 waypoints x (x, y), normalised, float64",
+            "features": "20 waypoints x (x, y), normalised; float32 data, float64 arithmetic",
             "seed": seed,
             "n_init": 1,
             "init": "k-means++",
             "max_iter": MAX_ITER,
             "tol": TOL,
             "repeats": repeats,
+            "threads": n_threads,
             "size_min": "floor(N / (4K)) for ours and k-means-constrained; none for sklearn",
             "ours": (
                 "fit_constrained_kmeans on all N rows (no sampling), exact constrained "
                 "assignment every iteration; k-means++ seeded on min(N, "
                 f"{DEFAULT_INIT_SIZE}) rows and, when N is larger, refined there by "
                 f"{DEFAULT_INIT_ITER} constrained Lloyd iterations (init_iter) before the "
-                "max_iter iterations on all rows"
+                "max_iter iterations on all rows; features kept float32, computed on in "
+                "float64 blocks"
             ),
-            "sklearn": "KMeans(algorithm='lloyd'), unconstrained, k-means++ on all rows",
+            "sklearn": (
+                "KMeans(algorithm='lloyd', copy_x=False), unconstrained, k-means++ on all rows, "
+                "float64 features (timed without building them), OpenMP limited to threads"
+            ),
             "kmc": (
                 "KMeansConstrained(n_jobs=1): min-cost flow over N x K arcs per iteration "
-                "(its arc costs are rounded Euclidean, not squared, distances)"
+                f"(its arc costs are rounded Euclidean, not squared, distances); only at N <= {KMC_MAX_N}"
             ),
             "cpu_count": os.cpu_count(),
             "timing": "wall clock; sizes smallest first",

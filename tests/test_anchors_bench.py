@@ -11,13 +11,18 @@ def test_bench_smoke(capsys):
     for key in (
         "ours_s",
         "sklearn_s",
-        "kmc_s_2e4",
-        "ours_vs_sklearn_1e6",
-        "kmc_vs_ours_2e4",
+        "kmc_s",
+        "kmc_skipped",
+        "ours_vs_sklearn",
+        "ours_vs_sklearn_cpu",
+        "kmc_vs_ours",
         "min_cluster_ok",
+        "peak_rss_gib",
         "settings",
     ):
         assert key in out
     assert set(out["ours_s"]) == {"700", "1000"} and set(out["sklearn_s"]) == {"700", "1000"}
+    assert set(out["kmc_s"]) == {"700"} and out["kmc_skipped"] is None
+    assert set(out["ours_no_init_refine_s"]) == {"1000"}
     assert out["min_cluster_ok"] is True
     assert out["min_cluster"]["kmc"]["700"] >= 700 // 256
