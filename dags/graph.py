@@ -28,6 +28,7 @@ from fleetdata.pipeline.preferences.stage import PREFERENCES_VERSION
 from fleetdata.pipeline.report.stage import REPORT_VERSION
 from fleetdata.pipeline.shards.stage import SHARDS_VERSION
 from fleetdata.pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
+from fleetdata.schemas.layout import NORMALIZATION
 from fleetdata.schemas.registry import Registry
 
 
@@ -44,6 +45,11 @@ class StageDef:
     takes_build: bool = False  # gets the build's identity (name, product, params) as ``build=``
     needs: tuple[str, ...] | None = None  # per-source: the same log's stages it reads (None: the previous one)
     priority: int | None = None  # among ready tasks, higher runs first (None: its position in the product)
+    # Reductions: stages besides ``after`` whose artefacts they read (a per-source task reads its
+    # own source's earlier tasks'); and their own earlier outputs read when present. Builds on
+    # object stores fetch exactly these for the task.
+    reads: tuple[str, ...] = ()
+    previous: tuple[str, ...] = ()
 
 
 STAGES: dict[str, StageDef] = {
@@ -56,7 +62,10 @@ STAGES: dict[str, StageDef] = {
         StageDef("video", VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
         # Labels come from poses only: they need the ingest, not the video, so they run beside it.
         StageDef("labels", LABELS_VERSION, st.labels_task, True, params_key=("labels",), needs=("ingest",)),
-        StageDef("normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",)),
+        # Scales once computed stay frozen: the task reads its previous normalization.json.
+        StageDef(
+            "normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",), previous=(NORMALIZATION,)
+        ),
         StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
         StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
         StageDef(
@@ -90,6 +99,7 @@ STAGES: dict[str, StageDef] = {
             st.report_task,
             False,
             after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"),
+            reads=("ingest", "video", "normalize"),  # timelines, frames, scales
             takes_build=True,
         ),
     )
@@ -126,7 +136,9 @@ class GraphBuilder:
         params: dict,
         registry: Registry,
         build_name: str = "",
+        stages: dict[str, StageDef] | None = None,
     ):
+        self.stages = STAGES if stages is None else stages
         self.product = product
         self.registry = registry
         self.build_name = build_name
@@ -140,12 +152,13 @@ class GraphBuilder:
 
     def tasks_for(self, name: str, results: dict[str, TaskResult]) -> list[Task]:
         """The tasks of stage ``name``; ``results`` must hold the result of a reduction it uses."""
-        stage = STAGES[name]
+        stage = self.stages[name]
         params = {k: self.params[k] for k in stage.params_key if k in self.params}
         if stage.takes_build:
             params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
         if not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
+            reads = tuple(t.key for s in stage.reads if s not in stage.after for t in self.by_stage.get(s, []))
             tasks = [
                 Task(
                     stage.name,
@@ -157,6 +170,8 @@ class GraphBuilder:
                     deps=deps,
                     tolerates_failed_upstream=True,
                     content_keyed=True,
+                    reads=reads,
+                    previous=stage.previous,
                 )
             ]
         else:
@@ -171,6 +186,7 @@ class GraphBuilder:
                 if used is not None:
                     part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
                     fp = f"{fp}:{part}"
+                deps = tuple(self._per_source[i][n].key for n in needs)
                 task = Task(
                     stage.name,
                     stage.version,
@@ -179,8 +195,10 @@ class GraphBuilder:
                     (ref, self.registry),
                     params,
                     fingerprint=fp,
-                    deps=tuple(self._per_source[i][n].key for n in needs),
+                    deps=deps,
                     unkeyed_deps=(used.key,) if used else (),
+                    reads=tuple(t.key for t in self._per_source[i].values() if t.key not in deps),
+                    previous=stage.previous,
                 )
                 self._per_source[i][name] = task
                 tasks.append(task)

@@ -10,6 +10,7 @@ whose marker ``.tasks/<stage>/<key>.json`` must agree with it.
 from __future__ import annotations
 
 import json
+import tempfile
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from fleetdata.dags.lock import LOCK_NAME
 from fleetdata.dags.tasks import Task, TaskResult
 from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.schemas.storage import Store
 from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
 from fleetdata.schemas.validate import SchemaError, validate_parquet
 
@@ -30,7 +31,9 @@ def code_version() -> str:
         return "unknown"
 
 
-def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Task], results: list[TaskResult]) -> dict:
+def write_manifest(
+    store: Store, spec, product, refs, fingerprints, tasks: list[Task], results: list[TaskResult]
+) -> dict:
     deps = {t.key: list(t.deps + t.unkeyed_deps) for t in tasks}
     artefacts = sorted(
         ({**a, "stage": r.stage, "task": r.key, "inputs": deps[r.key]} for r in results if r.ok for a in r.artefacts),
@@ -51,7 +54,7 @@ def write_manifest(root: Path, spec, product, refs, fingerprints, tasks: list[Ta
         "tasks": _completed(tasks, results),
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
     }
-    write_json_atomic(manifest, root / layout.MANIFEST)
+    store.write_bytes(layout.MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
     return manifest
 
 
@@ -63,46 +66,37 @@ def _completed(tasks: list[Task], results: list[TaskResult]) -> list[dict]:
     ]
 
 
-def _unlisted_in_folders(root: Path, manifest: dict) -> list[Path]:
+def _unlisted_in_folders(store: Store, manifest: dict) -> list[str]:
     """Files in the build's artefact folders (the top-level folders of listed artefacts) that the
     manifest does not list, sorted."""
     listed = {a["path"] for a in manifest["artefacts"]}
     folders = {a["path"].split("/")[0] for a in manifest["artefacts"] if "/" in a["path"]}
-    return [
-        p
-        for folder in sorted(folders)
-        for p in sorted((root / folder).rglob("*"))
-        if p.is_file() and p.relative_to(root).as_posix() not in listed
-    ]
+    return [rel for folder in sorted(folders) for rel in sorted(store.find(folder)) if rel not in listed]
 
 
-def prune_stale(root: Path, manifest: dict) -> list[str]:
+def prune_stale(store: Store, manifest: dict) -> list[str]:
     """Remove files in the build's artefact folders that the manifest no longer lists (e.g. the
     timelines of a source taken out of the spec); returns what was removed."""
-    removed = []
-    for p in _unlisted_in_folders(root, manifest):
-        p.unlink()
-        removed.append(p.relative_to(root).as_posix())
+    removed = _unlisted_in_folders(store, manifest)
+    for rel in removed:
+        store.rm(rel)
     return removed
 
 
-def _extra_files(root: Path, manifest: dict) -> list[str]:
+def _extra_files(store: Store, manifest: dict) -> list[str]:
     """Problems for files the manifest does not list: in its artefact folders, or at the build
     root other than the manifest itself and the lock (task markers live apart, in .tasks/)."""
     listed = {a["path"] for a in manifest["artefacts"]} | {layout.MANIFEST, LOCK_NAME}
-    top = [p for p in sorted(root.iterdir()) if p.is_file() and p.name not in listed]
-    return [
-        f"{p.relative_to(root).as_posix()}: not listed in the manifest"
-        for p in top + _unlisted_in_folders(root, manifest)
-    ]
+    top = [name for name in store.top_level_files() if name not in listed]
+    return [f"{rel}: not listed in the manifest" for rel in top + _unlisted_in_folders(store, manifest)]
 
 
-def _marker_problem(root: Path, stage: str, key: str, listed: set) -> str | None:
+def _marker_problem(store: Store, stage: str, key: str, listed: set) -> str | None:
     """What is wrong with one task's marker, if anything: missing, unreadable, or naming other
     artefacts or checksums than the manifest's ``listed`` ``(path, sha256)`` for that task."""
     rel = layout.TASK_MARKER.format(stage=stage, key=key)
     try:
-        record = json.loads((root / rel).read_text())
+        record = json.loads(store.read_bytes(rel))
         recorded = {(a["path"], a["sha256"]) for a in record["artefacts"]}
     except FileNotFoundError:
         return f"{rel}: task marker missing (stage {stage})"
@@ -114,7 +108,7 @@ def _marker_problem(root: Path, stage: str, key: str, listed: set) -> str | None
     return None
 
 
-def _marker_problems(root: Path, manifest: dict) -> list[str]:
+def _marker_problems(store: Store, manifest: dict) -> list[str]:
     """One problem per completed task whose marker is missing, unreadable or tampered (tasks that
     ran beside a failed upstream have none and are not listed; a manifest from before the task
     list lists none)."""
@@ -122,35 +116,45 @@ def _marker_problems(root: Path, manifest: dict) -> list[str]:
     for a in manifest["artefacts"]:
         if (a["stage"], a["task"]) in by_task:
             by_task[a["stage"], a["task"]].add((a["path"], a["sha256"]))
-    problems = (_marker_problem(root, stage, key, listed) for (stage, key), listed in sorted(by_task.items()))
+    problems = (_marker_problem(store, stage, key, listed) for (stage, key), listed in sorted(by_task.items()))
     return [p for p in problems if p]
 
 
-def validate_build(root: Path) -> list[str]:
-    """Problems with a build, one line each naming the file: missing or changed artefacts, schema
-    violations, row counts, files the manifest does not list, task markers missing, unreadable or
-    disagreeing with the manifest, and failed tasks. A clean build has none."""
+def validate_build(location: str | Path) -> list[str]:
+    """Problems with a build (a folder or URL), one line each naming the file: missing or changed
+    artefacts, schema violations, row counts, files the manifest does not list, task markers
+    missing, unreadable or disagreeing with the manifest, and failed tasks. A clean build has
+    none. Every artefact is read (on an object store, fetched one at a time)."""
+    store = Store(location)
     try:
-        manifest = json.loads((root / layout.MANIFEST).read_text())
+        manifest = json.loads(store.read_bytes(layout.MANIFEST))
     except (OSError, ValueError) as exc:
-        return [f"{root / layout.MANIFEST}: cannot read manifest: {exc}"]
+        return [f"{store.url_of(layout.MANIFEST)}: cannot read manifest: {exc}"]
     problems = []
-    for art in manifest["artefacts"]:
-        path = root / art["path"]
-        if not path.is_file():
-            problems.append(f"{art['path']}: missing (stage {art['stage']})")
-            continue
-        if file_sha256(path) != art["sha256"]:
-            problems.append(f"{art['path']}: sha256 differs from the manifest (stage {art['stage']})")
-        if art["kind"] in TABLES:
-            try:
-                rows = validate_parquet(path, art["kind"])
-            except SchemaError as exc:
-                problems.append(str(exc))
-                continue
-            if art["rows"] is not None and rows != art["rows"]:
-                problems.append(f"{art['path']}: {rows} rows, manifest says {art['rows']}")
-    problems += _extra_files(root, manifest) + _marker_problems(root, manifest)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-validate-") as tmp:
+        for art in manifest["artefacts"]:
+            problems += _artefact_problems(store, art, Path(tmp))
+    problems += _extra_files(store, manifest) + _marker_problems(store, manifest)
     for failure in manifest.get("failures", []):
         problems.append(f"build recorded a failed task: {failure['stage']} [{failure['label']}]: {failure['error']}")
+    return problems
+
+
+def _artefact_problems(store: Store, art: dict, scratch: Path) -> list[str]:
+    """One artefact's problems: missing, changed, or (tables) against its schema and row count."""
+    if not store.exists(art["path"]):
+        return [f"{art['path']}: missing (stage {art['stage']})"]
+    path = store.local / art["path"] if store.local is not None else scratch / "artefact"
+    if store.local is None:
+        store.get_file(art["path"], path)
+    problems = []
+    if file_sha256(path) != art["sha256"]:
+        problems.append(f"{art['path']}: sha256 differs from the manifest (stage {art['stage']})")
+    if art["kind"] in TABLES:
+        try:
+            rows = validate_parquet(path, art["kind"])
+        except SchemaError as exc:
+            return problems + [str(exc).replace(str(path), art["path"])]
+        if art["rows"] is not None and rows != art["rows"]:
+            problems.append(f"{art['path']}: {rows} rows, manifest says {art['rows']}")
     return problems

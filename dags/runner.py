@@ -1,10 +1,12 @@
 """Run a build spec's stage graph on dask.distributed.
 
-``run_build`` fingerprints every source (content hashes, in parallel), expands the product's graph
-into content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster
-sized to the machine, or an existing scheduler by address), shows a progress bar per stage, and
-finally writes ``BUILD/manifest.json``, all under the build folder's lock (:mod:`fleetdata.dags.lock`): a
-second build into the same folder fails at once, naming the first one's pid. Completed tasks are
+``run_build`` fingerprints every source (content hashes, in parallel, re-hashing only sources
+whose stat signature changed: :mod:`fleetdata.dags.fingerprints`), expands the product's graph into
+content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster sized
+to the machine, or an existing scheduler by address) in batches of sources per stage, shows a
+progress bar per stage, and finally writes ``BUILD/manifest.json``, all under the build's lock
+(:mod:`fleetdata.dags.lock`): a second build into the same build fails at once, naming the first
+one. The build may be a local folder or an object-store URL (workers then need no shared disk). Completed tasks are
 skipped after verifying their checksums; a SIGKILLed build re-runs only what had not
 completed; failed tasks are reported with their input and their dependants are not run, while
 reductions go on with what succeeded.
@@ -13,25 +15,31 @@ reductions go on with what succeeded.
 from __future__ import annotations
 
 import os
+import time
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import dask
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
-from fleetdata.dags.graph import PRODUCTS, STAGES, GraphBuilder
-from fleetdata.dags.lock import BuildLock
+from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
+from fleetdata.dags.graph import PRODUCTS, STAGES, GraphBuilder, Product, StageDef
+from fleetdata.dags.lock import build_lock
 from fleetdata.dags.manifest import prune_stale, write_manifest
-from fleetdata.dags.spec import load_spec, resolve_sources
-from fleetdata.dags.stages import source_fingerprint
-from fleetdata.dags.tasks import TaskResult, execute
+from fleetdata.dags.spec import BuildSpec, load_spec, resolve_sources
+from fleetdata.dags.tasks import Task, TaskResult, execute_batch
+from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
+from fleetdata.schemas.storage import Store
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at
 # fails in seconds, not after distributed's default of half a minute of retries.
 CONNECT_TIMEOUT_S = 5
+# Sources per cluster task at most (see batch_size): small enough that a batch of video tasks
+# still spreads over a cluster, large enough that dask's ~1 ms per task stays small.
+MAX_BATCH = 64
 
 
 class BuildArgumentError(ValueError):
@@ -45,8 +53,10 @@ class SchedulerUnreachable(RuntimeError):
 @dataclass(frozen=True)
 class BuildReport:
     results: list[TaskResult]
-    manifest_path: Path
+    manifest_path: str  # a local path or URL
     dashboard: str | None
+    # Seconds per phase (fingerprint, graph, submit, run, manifest) and source hashing counts.
+    timings: dict = field(default_factory=dict)
 
     @property
     def failed(self) -> list[TaskResult]:
@@ -87,27 +97,27 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
     return Client(cluster), cluster
 
 
-def _collect(futures: dict, results: dict[str, TaskResult], bars: dict, keys: list[str] | None = None) -> None:
-    """Wait for the tasks ``keys`` (None: every submitted task) and record their results."""
-    pending = [f for k, f in futures.items() if k not in results and (keys is None or k in keys)]
-    for fut in as_completed(pending):
-        r: TaskResult = fut.result()
-        results[r.key] = r
-        bars[r.stage].update(1)
+def batch_size(n_sources: int, n_workers: int) -> int:
+    """Sources per cluster task of a per-source stage: one each for small builds; enough that
+    every worker still gets about eight batches per stage, at most :data:`MAX_BATCH`."""
+    return max(1, min(MAX_BATCH, n_sources // (8 * max(1, n_workers))))
 
 
 def run_build(
     spec_path: Path,
-    out: Path,
+    out: str | Path,
     scheduler: str | None = None,
     workers: int | None = None,
     product: str | None = None,
     progress: bool = True,
     processes: bool = True,
     until: str | None = None,
+    rehash: bool = False,
 ) -> BuildReport:
-    """Build ``spec_path`` into ``out``; ``until``: stop after that stage (and what it needs);
-    ``processes=False`` runs the LocalCluster's workers as threads of this process (for debugging).
+    """Build ``spec_path`` into ``out`` (a folder or a URL: see :mod:`fleetdata.schemas.storage`);
+    ``until``: stop after that stage (and what it needs); ``processes=False`` runs the
+    LocalCluster's workers as threads of this process (for debugging); ``rehash``: read every
+    source and every done task's artefacts again instead of trusting unchanged signatures.
     Raises :class:`BuildArgumentError` for ``workers`` < 1 or an ``until`` the product lacks,
     :class:`SchedulerUnreachable` when nobody answers at ``scheduler``."""
     if workers is not None and workers < 1:
@@ -120,50 +130,139 @@ def run_build(
                 f"--until: stage {until!r} is not in product {prod.name!r} ({', '.join(prod.stages)})"
             )
         prod = replace(prod, stages=prod.stages[: prod.stages.index(until) + 1])
+    start = time.perf_counter()
     refs = resolve_sources(spec)
-    with BuildLock(out):
-        return _run_locked(spec, prod, refs, out, scheduler, workers, progress, processes)
+    discover_s = time.perf_counter() - start
+    report = run_product(spec, prod, refs, out, scheduler, workers, progress, processes, rehash)
+    report.timings["discover_s"] = round(discover_s, 3)
+    return report
+
+
+def run_product(
+    spec: BuildSpec,
+    prod: Product,
+    refs: list[SourceRef],
+    out: str | Path,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    processes: bool = True,
+    rehash: bool = False,
+    stages: dict[str, StageDef] = STAGES,
+) -> BuildReport:
+    """:func:`run_build` of ``refs`` for a resolved spec and product, under the build's lock;
+    ``stages``: the stage definitions the product names (the pipeline's by default)."""
+    store = Store(out)
+    with build_lock(store):
+        return _run_locked(spec, prod, refs, store, scheduler, workers, progress, processes, rehash, stages)
 
 
 def _run_locked(
-    spec, prod, refs, out: Path, scheduler: str | None, workers: int | None, progress: bool, processes: bool
+    spec, prod, refs, store: Store, scheduler, workers, progress: bool, processes: bool, rehash: bool, stages
 ) -> BuildReport:
-    """The build, with ``out``'s lock held: no other build's temporary files can be live there."""
-    remove_partial_files(out)
+    """The build, with its lock held: no other build's temporary files can be live there."""
+    if store.local is not None:
+        remove_partial_files(store.local)
+    timings: dict = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = round(now - clock, 3)
+        clock = now
+
     client, cluster = _client(scheduler, workers, processes)
     dashboard = client.dashboard_link if scheduler else None
     try:
-        fingerprints = client.gather(client.map(source_fingerprint, refs, registry=spec.registry, pure=False))
-        builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.registry, spec.name)
-        futures: dict = {}
-        results: dict[str, TaskResult] = {}
+        n_workers = max(1, sum(client.nthreads().values()))
+        lap("cluster_s")
+
+        def hash_many(batches):
+            return client.gather(client.map(content_hashes, batches, pure=False))
+
+        fingerprints, timings["sources"] = fingerprint_sources(refs, spec.registry, store, hash_many, rehash)
+        lap("fingerprint_s")
+        builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.registry, spec.name, stages)
+        size = batch_size(len(builder.sources), n_workers)
+        timings["batch_size"] = size
+        run = _Submission(client, store.url, rehash, progress)
         tasks = []
-        bars = {}
+        graph_s = 0.0
         for depth, name in enumerate(prod.stages):
-            used = STAGES[name].uses
+            used = stages[name].uses
             if used is not None:
                 # This stage's keys depend on that reduction's result: wait for it (only it).
-                _collect(futures, results, bars, [t.key for t in builder.by_stage[used]])
-            stage_tasks = builder.tasks_for(name, results)
+                run.wait([t.key for t in builder.by_stage[used]])
+            t0 = time.perf_counter()
+            stage_tasks = builder.tasks_for(name, run.results)
+            graph_s += time.perf_counter() - t0
             tasks += stage_tasks
-            bars[name] = tqdm(total=len(stage_tasks), desc=f"{name:>14s}", unit="task", disable=not progress)
-            priority = depth if STAGES[name].priority is None else STAGES[name].priority
-            for task in stage_tasks:
-                upstream = [futures[d] for d in task.deps + task.unkeyed_deps]
-                futures[task.key] = client.submit(
-                    execute, task, str(out), upstream, priority=priority, key=f"{task.stage}-{task.key}", pure=False
-                )
-        _collect(futures, results, bars)
-        for bar in bars.values():
-            bar.close()
+            priority = depth if stages[name].priority is None else stages[name].priority
+            groups = [stage_tasks[i : i + size] for i in range(0, len(stage_tasks), size)]
+            run.submit(name, groups if stages[name].per_source else [stage_tasks], priority)
+        timings["graph_s"] = round(graph_s, 3)
+        lap("submit_s")
+        run.wait(None)
+        lap("run_s")
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
-    ordered = [results[t.key] for t in tasks]
-    manifest = write_manifest(out, spec, prod, refs, fingerprints, tasks, ordered)
-    prune_stale(out, manifest)
-    return BuildReport(ordered, out / layout.MANIFEST, dashboard)
+    ordered = [run.results[t.key] for t in tasks]
+    clock = time.perf_counter()
+    manifest = write_manifest(store, spec, prod, refs, fingerprints, tasks, ordered)
+    prune_stale(store, manifest)
+    lap("manifest_s")
+    return BuildReport(ordered, store.url_of(layout.MANIFEST), dashboard, timings)
+
+
+class _Submission:
+    """The batches submitted so far, their results, and a progress bar per stage."""
+
+    def __init__(self, client: Client, root: str, rehash: bool, progress: bool):
+        self.client, self.root, self.rehash, self.progress = client, root, rehash, progress
+        self.batch_of: dict[str, object] = {}  # task key -> the future of the batch running it
+        self.pending: dict[str, tuple[object, str]] = {}  # future key -> (future, stage)
+        self.results: dict[str, TaskResult] = {}
+        self.bars: dict[str, tqdm] = {}
+
+    def submit(self, stage: str, groups: list[list[Task]], priority: int) -> None:
+        self.bars[stage] = tqdm(
+            total=sum(map(len, groups)), desc=f"{stage:>14s}", unit="task", disable=not self.progress
+        )
+        for group in groups:
+            needed = {k for t in group for k in (*t.deps, *t.unkeyed_deps, *t.reads)}
+            inputs = list({id(f): f for f in (self.batch_of[k] for k in sorted(needed))}.values())
+            fut = self.client.submit(
+                execute_batch,
+                group,
+                self.root,
+                inputs,
+                self.rehash,
+                priority=priority,
+                key=f"{stage}-{group[0].key}",
+                pure=False,
+            )
+            for t in group:
+                self.batch_of[t.key] = fut
+            self.pending[fut.key] = (fut, stage)
+
+    def wait(self, keys: list[str] | None) -> None:
+        """Wait for the batches running the tasks ``keys`` (None: every batch) and record results."""
+        if keys is None:
+            futs = [f for f, _ in self.pending.values()]
+        else:
+            futs = list({self.batch_of[k].key: self.batch_of[k] for k in keys if k not in self.results}.values())
+        for fut in as_completed(futs):
+            _, stage = self.pending.pop(fut.key)
+            batch: list[TaskResult] = fut.result()
+            for r in batch:
+                self.results[r.key] = r
+            self.bars[stage].update(len(batch))
+        if keys is None:
+            for bar in self.bars.values():
+                bar.close()
 
 
 def format_report(report: BuildReport) -> str:

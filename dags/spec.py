@@ -6,7 +6,8 @@ A spec is YAML::
     sources:
       - dataset: fleet                 # a name from schemas/datasets.yaml
         root: data/sample              # relative paths resolve against the working directory
-                                       # at load time (workers get absolute paths)
+                                       # at load time (workers get absolute paths); or an
+                                       # fsspec URL (s3://bucket/logs): workers fetch each log
         glob: "fleet/*/*"              # logs under root; the match relative to root is the
                                        # source identity (stable when the root moves)
         robot_instance: "{parent}"     # literal, or {parent} (log's parent folder) / {stem}
@@ -27,11 +28,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import fsspec
 import yaml
 
 from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.pipeline.problems import printable
 from fleetdata.schemas.registry import Registry, RegistryError, build_registry
+from fleetdata.schemas.storage import is_remote
 
 
 class SpecError(ValueError):
@@ -41,7 +44,7 @@ class SpecError(ValueError):
 @dataclass(frozen=True)
 class SourceSpec:
     dataset: str
-    root: Path
+    root: Path | str  # a local folder, or an fsspec URL (schemas.storage.is_remote)
     glob: str
     robot_instance: str
     calibration: str | None = None
@@ -93,7 +96,7 @@ def load_spec(path: Path) -> BuildSpec:
         sources.append(
             SourceSpec(
                 src["dataset"],
-                Path(src["root"]).resolve(),
+                str(src["root"]).rstrip("/") if is_remote(src["root"]) else Path(src["root"]).resolve(),
                 src["glob"],
                 str(src.get("robot_instance", f"{src['dataset']}-unknown")),
                 src.get("calibration"),
@@ -115,13 +118,34 @@ def source_identity(log: Path, root: Path) -> str:
 
 
 def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
-    """Every log the spec names, in a deterministic order (spec order, then sorted path)."""
+    """Every log the spec names, in a deterministic order (spec order, then sorted path); a
+    source under a URL root has URL strings as its path and calibration."""
     refs = []
     for src in spec.sources:
+        if isinstance(src.root, str):
+            refs += _remote_sources(src)
+            continue
         for log in sorted(src.root.glob(src.glob)):
             if log.name.startswith("."):
                 continue  # temporary files of an unfinished write
             robot = _template(src.robot_instance, log)
             cal = src.root / _template(src.calibration, log, robot) if src.calibration else None
             refs.append(SourceRef(log, source_identity(log, src.root), src.dataset, robot, cal))
+    return refs
+
+
+def _remote_sources(src: SourceSpec) -> list[SourceRef]:
+    """The logs matching ``src.glob`` under a URL root, as :func:`resolve_sources` names them."""
+    fs, root = fsspec.core.url_to_fs(src.root)
+    root = root.rstrip("/")
+    protocol = src.root.split("://", 1)[0]
+    refs = []
+    for match in sorted(fs.glob(f"{root}/{src.glob}")):
+        rel = match[len(root) + 1 :]
+        log = Path(rel)
+        if log.name.startswith("."):
+            continue
+        robot = _template(src.robot_instance, log)
+        cal = f"{src.root}/{_template(src.calibration, log, robot)}" if src.calibration else None
+        refs.append(SourceRef(f"{protocol}://{match}", printable(rel), src.dataset, robot, cal))
     return refs

@@ -11,8 +11,6 @@ only that dataset's tasks and the reductions over them.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 from pathlib import Path
 
@@ -22,7 +20,6 @@ import pyarrow.parquet as pq
 
 from fleetdata.anchors.stage import run_anchors
 from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
-from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, merge_tables, write_ingest_result
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
 from fleetdata.pipeline.labels import LabelConfig, label_episode
@@ -45,31 +42,6 @@ from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.registry import Registry
-
-
-def source_fingerprint(ref: SourceRef, registry: Registry) -> str:
-    """Content hash of everything a source's tasks read: the log, its calibration and the registry
-    entries of its dataset and embodiment (topics, camera view, normalisation, speed limits:
-    editing them re-runs that dataset's tasks)."""
-    dataset = registry.datasets.get(ref.dataset)
-    embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
-    h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
-    entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
-    h.update(json.dumps(entries, sort_keys=True, default=str).encode())
-    for path in (ref.path, ref.calibration):
-        h.update(_content_hash(path).encode())
-    return h.hexdigest()
-
-
-def _content_hash(path: Path | None) -> str:
-    """A file or folder's content hash; a stand-in naming why when it has none (absent,
-    unreadable): the ingest task then reports that file, and the rest of the build goes on."""
-    if path is None:
-        return "none"
-    try:
-        return tree_sha256(path) if path.exists() else "missing"
-    except OSError as exc:
-        return f"unreadable: {type(exc).__name__} {exc.errno}"
 
 
 def ingest_task(

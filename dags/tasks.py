@@ -7,26 +7,36 @@ A reduction (``content_keyed``) is also keyed by the content of its inputs: its 
 digest of every upstream artefact's checksum, and it is done only if that digest still holds and
 no upstream task was re-made in this run (a restored or changed input re-runs it).
 
-Executing a task (:func:`execute`) calls ``fn(ctx, *args, upstream=[payloads])``; the function
-writes its artefacts atomically under the build root and returns a :class:`TaskOutput`. The runner
-then hashes every artefact and writes the task's marker ``.tasks/<stage>/<key>.json`` last, so a
-task either completed (marker present, checksums match) or is re-run. A task that raises returns a
-failure record instead of raising, so the rest of the graph can go on.
+Executing a task (:func:`execute`) calls ``fn(root, *args, upstream=[results])``; the function
+writes its artefacts atomically under the local ``root`` and returns a :class:`TaskOutput`. The
+executor then hashes every artefact, publishes it and writes the task's marker
+``.tasks/<stage>/<key>.json`` last, so a task either completed (marker present, checksums match)
+or is re-run. The marker also records each artefact's signature (size and mtime_ns, or ETag), so
+a later run verifies a done task without reading its artefacts unless a signature changed.
+
+A build on an object store (:mod:`fleetdata.schemas.storage`) needs no shared disk: a task runs in a
+temporary local folder holding what it reads (its inputs' artefacts, fetched), and its outputs are
+uploaded one object at a time (each PUT atomic) before its marker, which is the task's commit, as
+the manifest is the build's. URL sources are fetched into that folder. A task that raises
+returns a failure record instead of raising, so the rest of the graph can go on.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import tempfile
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from fleetdata.pipeline.digest import file_sha256
+from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.schemas.storage import Store, fetch_tree, is_remote
 
 
 @dataclass(frozen=True)
@@ -57,6 +67,10 @@ class Task:
     unkeyed_deps: tuple[str, ...] = ()
     tolerates_failed_upstream: bool = False  # reductions go on with what succeeded
     content_keyed: bool = False  # reductions: done only while their inputs' content is unchanged
+    # Not in the key (what they hold is keyed through deps): tasks besides deps whose artefacts this
+    # one reads, and its own earlier outputs it reads when present (both fetched for remote builds).
+    reads: tuple[str, ...] = ()
+    previous: tuple[str, ...] = ()
 
     @property
     def key(self) -> str:
@@ -87,8 +101,9 @@ class TaskResult:
     seconds: float = 0.0
 
 
-def marker_path(root: Path, task: Task) -> Path:
-    return root / layout.TASK_MARKER.format(stage=task.stage, key=task.key)
+def marker_path(task: Task) -> str:
+    """The task's marker, relative to the build root."""
+    return layout.TASK_MARKER.format(stage=task.stage, key=task.key)
 
 
 def inputs_digest(upstream: list[TaskResult]) -> str:
@@ -97,45 +112,91 @@ def inputs_digest(upstream: list[TaskResult]) -> str:
     return hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:20]
 
 
-def _verified(root: Path, marker: Path, inputs: str | None) -> dict | None:
-    """The marker's record if every artefact it lists still has its checksum and it was made
-    from ``inputs`` (None: not content-keyed), else None."""
+def _verified(store: Store, marker: str, inputs: str | None, rehash: bool) -> tuple[dict | None, bool]:
+    """(the marker's record if every artefact it lists still has its checksum and it was made
+    from ``inputs`` (None: not content-keyed), else None; whether a recorded signature was stale).
+    An artefact whose signature equals the one recorded at writing is taken as unchanged without
+    reading it, unless ``rehash``; any other is hashed."""
     try:
-        record = json.loads(marker.read_text())
+        record = json.loads(store.read_bytes(marker))
     except (OSError, ValueError):
-        return None
+        return None, False
     if not isinstance(record, dict) or record.get("inputs") != inputs:
-        return None
+        return None, False
+    stats = record.setdefault("stats", {})
+    stale = False
     for art in record["artefacts"]:
-        p = root / art["path"]
-        if not p.is_file() or file_sha256(p) != art["sha256"]:
-            return None
-    return record
+        sig = store.signature(art["path"])
+        if sig is None:
+            return None, False
+        if rehash or stats.get(art["path"]) != sig:
+            if store.sha256(art["path"]) != art["sha256"]:
+                return None, False
+            stats[art["path"]], stale = sig, True
+    return record, stale
 
 
-def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
-    """Run a task unless a verified marker says it is done; never raises."""
+def _local_source(ref: SourceRef, folder: Path) -> SourceRef:
+    """``ref`` with its log and calibration copied from their URLs into ``folder`` (under their
+    own names: readers tell formats by them). One that cannot be fetched becomes a local path
+    with nothing there, which the ingest reports as a missing file."""
+
+    def fetch(location, sub: str):
+        if location is None or not is_remote(location):
+            return location
+        dest = folder / sub / str(location).rstrip("/").rsplit("/", 1)[-1]
+        try:
+            return fetch_tree(str(location), dest)
+        except OSError:
+            return dest
+
+    return replace(ref, path=fetch(ref.path, "log"), calibration=fetch(ref.calibration, "calibration"))
+
+
+@contextmanager
+def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
+    """(local build root, args) to run ``task`` in: the build itself when it is on a local disk;
+    else a temporary folder holding every artefact of ``inputs`` and the task's ``previous`` files,
+    fetched from the store. URL sources are fetched into it too."""
+    remote_sources = any(isinstance(a, SourceRef) and is_remote(a.path) for a in task.args)
+    if store.local is not None and not remote_sources:
+        yield store.local, task.args
+        return
+    with tempfile.TemporaryDirectory(prefix="fleetdata-task-") as tmp:
+        work = Path(tmp)
+        root = store.local if store.local is not None else work / "build"
+        if store.local is None:
+            root.mkdir()
+            wanted = sorted({a["path"] for r in inputs if r.ok for a in r.artefacts})
+            store.get_files(wanted + [rel for rel in task.previous if store.exists(rel)], root)
+        args = tuple(_local_source(a, work / "sources") if isinstance(a, SourceRef) else a for a in task.args)
+        yield root, args
+
+
+def _failure(task: Task, error: str, seconds: float = 0.0) -> TaskResult:
+    return TaskResult(task.key, task.stage, task.label, False, False, [], {}, error, seconds)
+
+
+def execute(
+    task: Task, root: str, upstream: list[TaskResult], reads: list[TaskResult] = (), rehash: bool = False
+) -> TaskResult:
+    """Run a task unless a verified marker says it is done; never raises. ``root``: the build's
+    location (path or URL); ``reads``: results of tasks besides ``upstream`` whose artefacts the
+    task reads; ``rehash``: verify done tasks' artefacts by content, not by signature."""
     failed = [u for u in upstream if not u.ok]
     if failed and not task.tolerates_failed_upstream:
-        return TaskResult(
-            task.key,
-            task.stage,
-            task.label,
-            False,
-            False,
-            [],
-            {},
-            f"not run: upstream {failed[0].stage} failed ({failed[0].error})",
-        )
-    root_path = Path(root)
-    marker = marker_path(root_path, task)
+        return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
+    store = Store(root)
+    marker = marker_path(task)
     start = time.perf_counter()
     inputs = inputs_digest(upstream) if task.content_keyed else None
     # An upstream re-made in this run was missing or changed before: what this reduction read
     # then is not known to be what is there now, so it re-runs even if the bytes came back equal.
     remade = task.content_keyed and any(not u.skipped for u in upstream)
-    record = _verified(root_path, marker, inputs) if marker.exists() and not remade else None
+    record, stale = (None, False) if remade else _verified(store, marker, inputs, rehash)
     if record is not None:
+        if stale:  # same bytes, new signatures (a copied build): record them, so the next run reads nothing
+            store.write_bytes(marker, _marker_bytes(record))
         return TaskResult(
             task.key,
             task.stage,
@@ -147,32 +208,52 @@ def execute(task: Task, root: str, upstream: list[TaskResult]) -> TaskResult:
             seconds=time.perf_counter() - start,
         )
     try:
-        out = task.fn(root_path, *task.args, upstream=upstream, **task.params)
-        artefacts = [
-            {"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(root_path / a.path)}
-            for a in out.artefacts
-        ]
+        with _workspace(store, task, [*upstream, *reads]) as (local_root, args):
+            out = task.fn(local_root, *args, upstream=upstream, **task.params)
+            artefacts = [
+                {"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(local_root / a.path)}
+                for a in out.artefacts
+            ]
+            stats = store.put_files(local_root, [a["path"] for a in artefacts])
     except Exception as exc:  # noqa: BLE001 - a failing task is reported, not fatal to the build
         detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-        return TaskResult(
-            task.key, task.stage, task.label, False, False, [], {}, f"{detail}{where}", time.perf_counter() - start
-        )
+        return _failure(task, f"{detail}{where}", time.perf_counter() - start)
     # Outputs made without some failed upstream are not final: no marker, so the next run redoes them.
     if not failed:
-        write_json_atomic(
-            {
-                "stage": task.stage,
-                "key": task.key,
-                "label": task.label,
-                "deps": list(task.deps),
-                "inputs": inputs,
-                "artefacts": artefacts,
-                "payload": out.payload,
-            },
-            marker,
-        )
+        record = {
+            "stage": task.stage,
+            "key": task.key,
+            "label": task.label,
+            "deps": list(task.deps),
+            "inputs": inputs,
+            "artefacts": artefacts,
+            "payload": out.payload,
+            "stats": stats,
+        }
+        store.write_bytes(marker, _marker_bytes(record))  # last: the task's commit
     return TaskResult(
         task.key, task.stage, task.label, True, False, artefacts, out.payload, seconds=time.perf_counter() - start
     )
+
+
+def _marker_bytes(record: dict) -> bytes:
+    return (json.dumps(record, indent=1, sort_keys=True) + "\n").encode()
+
+
+def execute_batch(
+    tasks: list[Task], root: str, inputs: list[list[TaskResult]], rehash: bool = False
+) -> list[TaskResult]:
+    """:func:`execute` each of ``tasks`` in order (one cluster task for many: dask's per-task
+    overhead would dominate at SideWalks-300's 48,508 segments); ``inputs``: the result lists of
+    the batches holding their ``deps``, ``unkeyed_deps`` and ``reads``."""
+    by_key = {r.key: r for batch in inputs for r in batch}
+    out = []
+    for task in tasks:
+        upstream = [by_key[k] for k in task.deps + task.unkeyed_deps]
+        reads = [by_key[k] for k in task.reads if k in by_key]
+        result = execute(task, root, upstream, reads, rehash)
+        by_key[task.key] = result
+        out.append(result)
+    return out

@@ -132,27 +132,32 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _local_root(text: str) -> Path:
-    """A build root given as a path or an fsspec URL; only local filesystems are supported yet."""
+    """A build root given as a path or a ``file://`` URL; the report needs a local build."""
     import fsspec.core
     from fsspec.implementations.local import LocalFileSystem
 
     fs, path = fsspec.core.url_to_fs(text)
     if not isinstance(fs, LocalFileSystem):
         raise CliError(
-            f"{text}: build roots on {fs.protocol!r} are not supported yet; build to a local path "
-            "and copy it (the build's manifest lets you verify the copy with `fleetdata validate`)"
+            f"{text}: this command needs a local build folder; copy the build from {fs.protocol!r} "
+            "first (`fleetdata validate` checks the copy)"
         )
     return Path(path)
 
 
-def cmd_build(args: argparse.Namespace) -> int:
-    import pyarrow.parquet as pq
+def _build_location(text: str) -> str | Path:
+    """A build given as a local folder (made, checked writable) or an object-store URL."""
+    from fleetdata.schemas.storage import is_remote
 
+    return text if is_remote(text) else _writable_dir(_local_root(text))
+
+
+def cmd_build(args: argparse.Namespace) -> int:
     from fleetdata.dags.lock import BuildLocked
     from fleetdata.dags.runner import BuildArgumentError, SchedulerUnreachable, format_report, run_build
     from fleetdata.dags.spec import SpecError
 
-    out = _writable_dir(_local_root(args.out))
+    out = _build_location(args.out)
     try:
         report = run_build(
             Path(args.spec),
@@ -162,10 +167,11 @@ def cmd_build(args: argparse.Namespace) -> int:
             product=args.product,
             progress=not args.quiet,
             until=args.until,
+            rehash=args.rehash,
         )
     except BuildArgumentError as exc:
         raise UsageError(str(exc)) from exc
-    except (SpecError, BuildLocked, SchedulerUnreachable) as exc:
+    except (SpecError, BuildLocked, SchedulerUnreachable, PermissionError) as exc:
         raise CliError(str(exc)) from exc
     if report.dashboard:
         print(f"dask dashboard: {report.dashboard}")
@@ -176,9 +182,10 @@ def cmd_build(args: argparse.Namespace) -> int:
         print(format_summary(merged[0].payload["summaries"]))
     print(format_report(report))
     print(f"manifest: {report.manifest_path}")
-    quarantined = pq.read_metadata(out / "quarantine.parquet").num_rows if (out / "quarantine.parquet").exists() else 0
+    merged = [r for r in report.results if r.stage == "quarantine" and r.ok]
+    quarantined = merged[0].payload["rows"] if merged else 0
     if quarantined:
-        print(f"{quarantined} quarantine row(s): {out / 'quarantine.parquet'}")
+        print(f"{quarantined} quarantine row(s): {report.manifest_path.rsplit('/', 1)[0]}/quarantine.parquet")
     if report.failed:
         return 1
     return 1 if args.strict and quarantined else 0
@@ -201,7 +208,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from fleetdata.dags.manifest import validate_build
 
-    problems = validate_build(_local_root(args.build))
+    problems = validate_build(args.build)
     for p in problems:
         print(p)
     if problems:
@@ -316,12 +323,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="run a build spec's stage graph on dask (incremental, resumable)")
     p.add_argument("spec", help="build spec YAML, e.g. dags/specs/demo.yaml")
-    p.add_argument("--out", required=True, help="build folder, e.g. build/demo")
+    p.add_argument("--out", required=True, help="build folder or object-store URL, e.g. build/demo, s3://bucket/demo")
     p.add_argument("--scheduler", help="address of an existing dask scheduler, e.g. tcp://host:8786")
     p.add_argument("--workers", type=_positive_int, help="LocalCluster worker processes (default: one per core)")
     p.add_argument("--product", choices=["pretrain", "fleet_sft", "preferences"], help="default: spec's, else pretrain")
     p.add_argument("--until", help="stop after this stage, e.g. anchors or shards")
     p.add_argument("--strict", action="store_true", help="exit 1 if anything was quarantined")
+    p.add_argument(
+        "--rehash",
+        action="store_true",
+        help="read every source and done task's files again (default: trust unchanged size+mtime/ETag)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
 
@@ -331,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("validate", help="re-check a build against its manifest and the schemas")
-    p.add_argument("build", help="build folder")
+    p.add_argument("build", help="build folder or object-store URL")
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("check-table", help="validate a Parquet file against a table schema in schemas/")

@@ -1,10 +1,13 @@
-"""Content hashes of files and folders (sha256, hex), read in 1 MiB blocks."""
+"""Content hashes of files and folders (sha256, hex), read in 1 MiB blocks; a folder or file may
+also be an fsspec URL (:mod:`fleetdata.schemas.storage`), with the same hash as a local copy."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 from pathlib import Path
+
+from fleetdata.schemas.storage import is_remote, tree_files
 
 
 def _update(h, path: Path) -> None:
@@ -19,8 +22,11 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def tree_sha256(path: Path) -> str:
-    """Hash of a file, or of a folder's files (names relative to it, sorted, then contents)."""
+def tree_sha256(path: Path | str) -> str:
+    """Hash of a file, or of a folder's files (names relative to it, sorted, then contents).
+    Raises FileNotFoundError for a URL with nothing there."""
+    if is_remote(path):
+        return _remote_tree_sha256(str(path))
     path = Path(path)
     if path.is_file():
         return file_sha256(path)
@@ -28,4 +34,18 @@ def tree_sha256(path: Path) -> str:
     for f in sorted(p for p in path.rglob("*") if p.is_file()):
         h.update(os.fsencode(f.relative_to(path).as_posix()) + b"\0")  # any file name, UTF-8 or not
         _update(h, f)
+    return h.hexdigest()
+
+
+def _remote_tree_sha256(url: str) -> str:
+    fs, root, files = tree_files(url)
+    if not files:
+        raise FileNotFoundError(url)
+    h = hashlib.sha256()
+    for name in sorted(files, key=lambda n: n.split("/")):  # the order of sorted local Paths
+        if name:
+            h.update(os.fsencode(name) + b"\0")
+        with fs.open(f"{root}/{name}" if name else root, "rb") as fh:
+            while block := fh.read(1 << 20):
+                h.update(block)
     return h.hexdigest()

@@ -25,6 +25,7 @@ one of train/val/test; ``{name}`` a shard file name (:func:`fleetdata.schemas.sh
     preferences/                           per fleet log; its sub-layout is pipeline.preferences.stage's
     report/                                index.html and its plots
     .tasks/{stage}/{key}.json              task completion markers (not artefacts)
+    .cache/sources.json                    the sources' stat cache (dags.fingerprints; not an artefact)
 
 ``fleetdata ingest`` writes the first four of these (timelines and the two merged tables).
 """
@@ -56,6 +57,7 @@ SHARDS = "{fmt}/{split}"  # fmt: one of schemas.shard_format.FORMATS
 SHARDS_QUARANTINE = "shards/quarantine.parquet"
 PREFERENCES_DIR = "preferences"
 REPORT_DIR = "report"
+SOURCE_STAT_CACHE = ".cache/sources.json"
 TASKS_DIR = ".tasks"
 TASK_MARKER = TASKS_DIR + "/{stage}/{key}.json"
 

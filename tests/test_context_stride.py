@@ -14,10 +14,11 @@ import pytest
 import yaml
 from test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
+from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import load_spec, resolve_sources
-from fleetdata.dags.stages import ingest_task, labels_task, source_fingerprint
+from fleetdata.dags.stages import ingest_task, labels_task
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.loaders import ChunkSamples
 from fleetdata.pipeline.preferences.stage import extract_preferences

@@ -196,7 +196,7 @@ def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, produc
 def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path):
     import dataclasses
 
-    from fleetdata.dags import stages
+    from fleetdata.dags import fingerprints as stages
     from fleetdata.pipeline.ingest.stage import SourceRef
     from fleetdata.schemas.registry import Registry, packaged_registry
 

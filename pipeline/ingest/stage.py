@@ -41,11 +41,12 @@ MERGE_VERSION = "1"
 
 @dataclass(frozen=True)
 class SourceRef:
-    path: Path
+    # Local paths, or fsspec URLs on a build's client: a task gets a local copy (dags.tasks).
+    path: Path | str
     source: str
     dataset: str
     robot_instance: str
-    calibration: Path | None = None
+    calibration: Path | str | None = None
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,154 @@
+"""Source fingerprints, re-hashing only what changed (a stat cache).
+
+A source's fingerprint, which every task of it is keyed by, hashes its identity (dataset, source,
+robot instance), its dataset's and embodiment's registry entries (topics, camera view,
+normalisation, speed limits: editing them re-runs that dataset's tasks) and the content hashes of
+its log and calibration (:func:`fleetdata.pipeline.digest.tree_sha256`).
+
+Content hashes are kept in the build's stat cache, ``.cache/sources.json``
+(:data:`fleetdata.schemas.layout.SOURCE_STAT_CACHE`): location -> [signature, sha256], the signature
+being :func:`fleetdata.schemas.storage.tree_signature`'s (sizes and mtime_ns on a local disk;
+sizes and ETags or version ids on an object store, from one listing per bucket). A location
+whose signature is unchanged keeps its hash without being read; ``rehash=True`` reads every
+location again. The locations to hash are hashed on the cluster, in batches.
+"""
+
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import fsspec
+
+from fleetdata.pipeline.digest import tree_sha256
+from fleetdata.pipeline.ingest.stage import SourceRef
+from fleetdata.schemas import layout
+from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.storage import Store, is_remote, object_signature, signature_digest, tree_signature
+
+HASH_BATCH = 64  # locations per hashing task: dask's per-task overhead would dominate small files
+
+
+def source_fingerprint(ref: SourceRef, registry: Registry, content: dict[str, str] | None = None) -> str:
+    """The fingerprint of ``ref`` (module docstring); ``content``: location -> content hash
+    (:func:`content_hash`) of its log and calibration (None: hash them now)."""
+    if content is None:
+        content = {str(loc): content_hash(str(loc)) for loc in (ref.path, ref.calibration) if loc is not None}
+    dataset = registry.datasets.get(ref.dataset)
+    embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
+    h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
+    entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
+    h.update(json.dumps(entries, sort_keys=True, default=str).encode())
+    for location in (ref.path, ref.calibration):
+        h.update((content[str(location)] if location is not None else "none").encode())
+    return h.hexdigest()
+
+
+def content_hash(location: str) -> str:
+    """A file or folder's content hash; a stand-in naming why when it has none (absent,
+    unreadable): the ingest task then reports that file, and the rest of the build goes on."""
+    try:
+        if not is_remote(location) and not Path(location).exists():
+            return "missing"
+        return tree_sha256(location)
+    except FileNotFoundError:
+        return "missing"
+    except OSError as exc:
+        return f"unreadable: {type(exc).__name__} {exc.errno}"
+
+
+def content_hashes(locations: Sequence[str]) -> list[str]:
+    """:func:`content_hash` of each location (one cluster task's batch)."""
+    return [content_hash(loc) for loc in locations]
+
+
+def _is_hash(value: str) -> bool:
+    return len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+
+
+def signatures(locations: Sequence[str]) -> dict[str, str | None]:
+    """Each location's tree signature (None: absent or unreadable); remote locations from one
+    listing of their common folder per bucket instead of one request each."""
+    out: dict[str, str | None] = {}
+    remote = [loc for loc in locations if is_remote(loc)]
+    for loc in locations:
+        if loc not in out and not is_remote(loc):
+            try:
+                out[loc] = tree_signature(loc)
+            except OSError:
+                out[loc] = None
+    by_bucket: dict[str, list[str]] = {}
+    for loc in remote:
+        proto, rest = loc.split("://", 1)
+        by_bucket.setdefault(f"{proto}://{rest.split('/', 1)[0]}", []).append(loc)
+    for locs in by_bucket.values():
+        out.update(_listed_signatures(sorted(set(locs))))
+    return out
+
+
+def _listed_signatures(locations: list[str]) -> dict[str, str | None]:
+    """Signatures of locations in one bucket, from a listing of their longest common folder."""
+    fs, _ = fsspec.core.url_to_fs(locations[0])
+    paths = [fsspec.core.url_to_fs(loc)[1].rstrip("/") for loc in locations]
+    common = paths[0].rsplit("/", 1)[0] if len(paths) == 1 else _common_folder(paths)
+    listing = fs.find(common, detail=True, withdirs=False)
+    names = sorted(n for n, info in listing.items() if info.get("type", "file") == "file")
+    out = {}
+    for loc, path in zip(locations, paths):
+        i = bisect.bisect_left(names, path)
+        entries = []
+        while i < len(names) and (names[i] == path or names[i].startswith(path + "/")):
+            entries.append([names[i][len(path) + 1 :], *object_signature(listing[names[i]])])
+            i += 1
+        out[loc] = signature_digest(sorted(entries, key=lambda e: e[0].split("/"))) if entries else None
+    return out
+
+
+def _common_folder(paths: list[str]) -> str:
+    parts = [p.split("/") for p in paths]
+    common = []
+    for level in zip(*parts):
+        if len(set(level)) != 1:
+            break
+        common.append(level[0])
+    return "/".join(common[: max(1, min(len(p) for p in parts) - 1)])
+
+
+def fingerprint_sources(
+    refs: Sequence[SourceRef],
+    registry: Registry,
+    store: Store,
+    hash_many: Callable[[list[list[str]]], list[list[str]]],
+    rehash: bool = False,
+) -> tuple[list[str], dict]:
+    """Every source's fingerprint, hashing only locations whose signature changed (module
+    docstring); ``hash_many`` runs :func:`content_hashes` over batches of locations (on the
+    cluster). Returns (fingerprints, counts: locations, hashed, cached); the cache is rewritten
+    when it changed."""
+    locations = sorted({str(loc) for r in refs for loc in (r.path, r.calibration) if loc is not None})
+    try:
+        cache = json.loads(store.read_bytes(layout.SOURCE_STAT_CACHE))
+    except (FileNotFoundError, ValueError):
+        cache = {}
+    sigs = signatures(locations)
+    content: dict[str, str] = {}
+    todo = []
+    for loc in locations:
+        entry = cache.get(loc)
+        if not rehash and sigs[loc] is not None and entry is not None and entry[0] == sigs[loc]:
+            content[loc] = entry[1]
+        else:
+            todo.append(loc)
+    batches = [todo[i : i + HASH_BATCH] for i in range(0, len(todo), HASH_BATCH)]
+    for batch, hashes in zip(batches, hash_many(batches) if batches else []):
+        content.update(zip(batch, hashes))
+    # Only real content hashes are kept: a missing or unreadable location is looked at again.
+    fresh = {loc: [sigs[loc], content[loc]] for loc in locations if sigs[loc] is not None and _is_hash(content[loc])}
+    if fresh != cache:
+        store.write_bytes(layout.SOURCE_STAT_CACHE, (json.dumps(fresh, indent=0, sort_keys=True) + "\n").encode())
+    counts = {"locations": len(locations), "hashed": len(todo), "cached": len(locations) - len(todo)}
+    return [source_fingerprint(r, registry, content) for r in refs], counts

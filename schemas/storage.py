@@ -1,0 +1,261 @@
+"""Where a build or a source lives: a local path or an fsspec URL (``s3://``, ``gs://``,
+``file://``), and the operations a build needs there, with semantics that hold on object stores.
+
+A :class:`Store` is a root location; its methods take paths relative to it (posix, ``/``):
+
+- ``write_bytes`` / ``put_file``: readers see the old file or the whole new one, never part of
+  one. A local file is written under a temporary name and renamed; on an object store each PUT is
+  atomic per object, so there is no rename (and no temporary object) there;
+- ``signature``: what names one version of a file without reading it, JSON-able: ``[size,
+  mtime_ns]`` on a local disk, ``[size, version]`` on an object store (its version id, else its
+  ETag or generation), None when the file is absent;
+- ``create_exclusive``: create only if absent (``O_EXCL``; ``If-None-Match: *`` on S3).
+
+Credentials and endpoints come from the environment or fsspec's configuration
+(``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``, ``FSSPEC_S3_*`` ...), as every process of a cluster
+has them; nothing here holds state beyond the fsspec filesystem instance.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import fsspec
+from fsspec.implementations.local import LocalFileSystem
+
+from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
+
+Signature = list  # [size, mtime_ns] or [size, version]: see the module docstring
+
+
+def is_remote(location: str | Path) -> bool:
+    """True for a URL whose filesystem is not the local disk (``s3://b/x``; not ``file://x``)."""
+    text = str(location)
+    return "://" in text and not isinstance(fsspec.core.url_to_fs(text)[0], LocalFileSystem)
+
+
+def local_path(location: str | Path) -> Path:
+    """A local location (path or ``file://`` URL) as an absolute Path."""
+    text = str(location)
+    return Path(fsspec.core.url_to_fs(text)[1] if text.startswith("file://") else text).absolute()
+
+
+def object_signature(info: dict) -> Signature:
+    """The signature of an object from its fsspec ``info`` / ``find(detail=True)`` entry."""
+    version = info.get("VersionId") or info.get("ETag") or info.get("etag") or info.get("generation")
+    if version is None:  # a filesystem with none of them: its modification time
+        version = str(info.get("mtime") or info.get("LastModified") or info.get("updated") or "")
+    return [int(info.get("size") or 0), str(version)]
+
+
+def file_signature(path: Path) -> Signature | None:
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
+
+
+class Store:
+    """A root location (see the module docstring); ``url`` is how it is named in messages."""
+
+    def __init__(self, location: str | Path):
+        if is_remote(location):
+            self.fs, self._root = fsspec.core.url_to_fs(str(location))
+            self._root = self._root.rstrip("/")
+            self.local: Path | None = None
+            self.url = f"{_protocol(self.fs)}://{self._root}"
+        else:
+            self.fs = None
+            self.local = local_path(location)
+            self.url = str(self.local)
+
+    def __repr__(self) -> str:
+        return f"Store({self.url!r})"
+
+    def full(self, rel: str) -> str:
+        """The fsspec path (no protocol) or local path of ``rel``."""
+        return str(self.local / rel) if self.local is not None else f"{self._root}/{rel}"
+
+    def url_of(self, rel: str) -> str:
+        return f"{self.url}/{rel}"
+
+    def exists(self, rel: str) -> bool:
+        return (self.local / rel).is_file() if self.local is not None else self.fs.isfile(self.full(rel))
+
+    def signature(self, rel: str) -> Signature | None:
+        if self.local is not None:
+            return file_signature(self.local / rel)
+        try:
+            return object_signature(self.fs.info(self.full(rel)))
+        except FileNotFoundError:
+            return None
+
+    def read_bytes(self, rel: str) -> bytes:
+        """Raises FileNotFoundError when absent."""
+        return (self.local / rel).read_bytes() if self.local is not None else self.fs.cat_file(self.full(rel))
+
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        if self.local is not None:
+            write_bytes_atomic(data, self.local / rel)
+        else:
+            self.fs.pipe_file(self.full(rel), data)
+
+    def create_exclusive(self, rel: str, data: bytes) -> bool:
+        """Write ``data`` only if ``rel`` is absent; False if it exists."""
+        try:
+            if self.local is not None:
+                (self.local / rel).parent.mkdir(parents=True, exist_ok=True)
+                with open(self.local / rel, "xb") as fh:
+                    fh.write(data)
+            else:
+                with self.fs.open(self.full(rel), "xb") as fh:
+                    fh.write(data)
+        except FileExistsError:
+            return False
+        return True
+
+    def put_file(self, local: Path, rel: str) -> Signature:
+        """Publish the local file ``local`` at ``rel``; returns its new signature."""
+        if self.local is not None:
+            target = self.local / rel
+            if Path(local).absolute() != target:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                tmp = temp_path(target)
+                try:
+                    with open(local, "rb") as src, open(tmp, "wb") as dst:
+                        while block := src.read(1 << 20):
+                            dst.write(block)
+                    os.replace(tmp, target)
+                except BaseException:
+                    tmp.unlink(missing_ok=True)
+                    raise
+            return file_signature(target)
+        self.fs.put_file(str(local), self.full(rel))
+        return self.signature(rel)
+
+    def get_file(self, rel: str, local: Path) -> None:
+        """Copy ``rel`` to the local path ``local`` (its folders made)."""
+        Path(local).parent.mkdir(parents=True, exist_ok=True)
+        if self.local is not None:
+            Path(local).write_bytes((self.local / rel).read_bytes())
+        else:
+            self.fs.get_file(self.full(rel), str(local))
+
+    def get_files(self, rels: list[str], local_root: Path) -> None:
+        """Copy each of ``rels`` to ``local_root / rel`` (concurrently on an object store)."""
+        if not rels:
+            return
+        for rel in rels:
+            (local_root / rel).parent.mkdir(parents=True, exist_ok=True)
+        if self.local is not None:
+            for rel in rels:
+                self.get_file(rel, local_root / rel)
+        else:
+            self.fs.get([self.full(r) for r in rels], [str(local_root / r) for r in rels])
+
+    def put_files(self, local_root: Path, rels: list[str]) -> dict[str, Signature]:
+        """Publish ``local_root / rel`` at each ``rel`` (each one atomically); their signatures."""
+        if self.local is not None:
+            return {rel: self.put_file(local_root / rel, rel) for rel in rels}
+        if rels:
+            self.fs.put([str(local_root / r) for r in rels], [self.full(r) for r in rels])
+        return {rel: self.signature(rel) for rel in rels}
+
+    def sha256(self, rel: str) -> str:
+        """The content hash of ``rel``, read in 1 MiB blocks."""
+        h = hashlib.sha256()
+        opener = open(self.local / rel, "rb") if self.local is not None else self.fs.open(self.full(rel), "rb")
+        with opener as fh:
+            while block := fh.read(1 << 20):
+                h.update(block)
+        return h.hexdigest()
+
+    def rm(self, rel: str) -> None:
+        if self.local is not None:
+            (self.local / rel).unlink(missing_ok=True)
+        elif self.fs.isfile(self.full(rel)):
+            self.fs.rm_file(self.full(rel))
+
+    def find(self, prefix: str = "") -> dict[str, Signature]:
+        """Every file under ``prefix`` (relative to the root; "" for all): rel path -> signature."""
+        if self.local is not None:
+            base = self.local / prefix if prefix else self.local
+            return {p.relative_to(self.local).as_posix(): file_signature(p) for p in _local_files(base)}
+        base = self.full(prefix) if prefix else self._root
+        if not self.fs.exists(base):
+            return {}
+        found = self.fs.find(base, detail=True)
+        return {
+            name[len(self._root) + 1 :]: object_signature(info)
+            for name, info in sorted(found.items())
+            if info.get("type", "file") == "file"
+        }
+
+    def top_level_files(self) -> list[str]:
+        """The names of the files directly under the root."""
+        if self.local is not None:
+            return sorted(p.name for p in self.local.iterdir() if p.is_file()) if self.local.is_dir() else []
+        if not self.fs.exists(self._root):
+            return []
+        return sorted(e["name"].rsplit("/", 1)[-1] for e in self.fs.ls(self._root, detail=True) if e["type"] == "file")
+
+
+def _local_files(base: Path) -> Iterator[Path]:
+    if base.is_dir():
+        yield from sorted(p for p in base.rglob("*") if p.is_file())
+
+
+def _protocol(fs) -> str:
+    return fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
+
+
+def tree_files(location: str) -> tuple[object, str, dict[str, dict]]:
+    """A remote file or folder's files: (fs, its path, {relative name ("" for the file itself):
+    fsspec info}); no files when absent."""
+    fs, path = fsspec.core.url_to_fs(location)
+    path = path.rstrip("/")
+    try:
+        found = fs.find(path, detail=True, withdirs=False)
+    except FileNotFoundError:
+        found = {}
+    files = {name[len(path) + 1 :]: info for name, info in found.items() if info.get("type", "file") == "file"}
+    if not files and fs.isfile(path):
+        files = {"": fs.info(path)}
+    return fs, path, files
+
+
+def tree_signature(location: str | Path) -> str | None:
+    """A digest of a file or folder's signatures (names, sizes, mtimes or versions): changes
+    whenever a file is added, removed or rewritten; None when nothing is there."""
+    if is_remote(location):
+        _, _, files = tree_files(str(location))
+        entries = [[name, *object_signature(files[name])] for name in sorted(files, key=lambda n: n.split("/"))]
+    else:
+        path = local_path(location)
+        if path.is_file():
+            entries = [["", *file_signature(path)]]
+        else:
+            entries = [[p.relative_to(path).as_posix(), *file_signature(p)] for p in _local_files(path)]
+    return signature_digest(entries) if entries else None
+
+
+def signature_digest(entries: list[list]) -> str:
+    """The digest of a tree's [name, *signature] entries, in the order of sorted local Paths."""
+    return hashlib.sha256(repr(entries).encode()).hexdigest()
+
+
+def fetch_tree(location: str, dest: Path) -> Path:
+    """Copy a remote file or folder to the local path ``dest``; returns ``dest``. Raises
+    FileNotFoundError when nothing is there."""
+    fs, path, files = tree_files(location)
+    if not files:
+        raise FileNotFoundError(location)
+    for name, _ in sorted(files.items()):
+        target = dest / name if name else dest
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fs.get_file(f"{path}/{name}" if name else path, str(target))
+    return dest
