@@ -188,7 +188,7 @@ def _run_locked(
         timings["batch_size"] = size
         run = _Submission(client, store.url, rehash, progress)
         tasks = []
-        graph_s = 0.0
+        graph_s = submit_s = 0.0
         for depth, name in enumerate(prod.stages):
             used = stages[name].uses
             if used is not None:
@@ -196,15 +196,17 @@ def _run_locked(
                 run.wait([t.key for t in builder.by_stage[used]])
             t0 = time.perf_counter()
             stage_tasks = builder.tasks_for(name, run.results)
-            graph_s += time.perf_counter() - t0
+            t1 = time.perf_counter()
             tasks += stage_tasks
             priority = depth if stages[name].priority is None else stages[name].priority
             groups = [stage_tasks[i : i + size] for i in range(0, len(stage_tasks), size)]
             run.submit(name, groups if stages[name].per_source else [stage_tasks], priority)
-        timings["graph_s"] = round(graph_s, 3)
-        lap("submit_s")
+            graph_s, submit_s = graph_s + t1 - t0, submit_s + time.perf_counter() - t1
         run.wait(None)
         lap("run_s")
+        # run_s: from the first submission to the last result, less building and submitting.
+        timings.update(graph_s=round(graph_s, 3), submit_s=round(submit_s, 3))
+        timings["run_s"] = round(timings["run_s"] - graph_s - submit_s, 3)
     finally:
         client.close()
         if cluster is not None:

@@ -31,6 +31,7 @@ import traceback
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 from fleetdata.pipeline.digest import file_sha256
@@ -72,7 +73,7 @@ class Task:
     reads: tuple[str, ...] = ()
     previous: tuple[str, ...] = ()
 
-    @property
+    @cached_property
     def key(self) -> str:
         blob = json.dumps(
             {

@@ -275,7 +275,10 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
     if name == "plan":
         from fleetdata.bench.plan import run_bench as plan_bench
 
-        return plan_bench(hours=args.hours, workers=args.workers, quick=quick, measured=args.measured)
+        try:
+            return plan_bench(hours=args.hours, workers=args.workers, quick=quick, measured=args.measured)
+        except ValueError as exc:  # an unusable --measured file
+            raise CliError(str(exc)) from exc
     raise CliError(f"unknown benchmark {name!r}")
 
 

@@ -24,11 +24,14 @@ import pytest
 import s3fs
 import yaml
 
+from fleetdata.dags.fingerprints import signatures
 from fleetdata.dags.lock import BuildLocked, ObjectLock
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
+from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.stream import ShardStream, StreamConfig
-from fleetdata.schemas.storage import Store
+from fleetdata.pipeline.digest import tree_sha256
+from fleetdata.schemas.storage import Store, tree_signature
 
 DEMO = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 # A fleet log set (MCAP, video, interventions) and a ROS1 bag set keep the test short.
@@ -216,3 +219,17 @@ def test_workers_without_the_clients_folders_build_into_s3(s3_sources, tmp_path:
     assert sorted(p.name for p in client_dir.iterdir()) == ["cluster.yaml"]  # nothing written beside the client
     for home in homes:  # each worker's task folders were temporary and are gone
         assert not list((home / "tmp").glob("fleetdata-task-*"))
+
+
+def test_remote_sources_hash_and_sign_like_their_local_copies(s3_sources, tmp_path: Path):
+    url, local = s3_sources
+    remote_refs = resolve_sources(load_spec(_spec(tmp_path, url, "remote")))
+    local_refs = resolve_sources(load_spec(_spec(tmp_path, str(local), "local")))
+    assert [r.source for r in remote_refs] == [r.source for r in local_refs] != []
+    assert any(r.path.endswith(".bag") for r in remote_refs) and any("fleet/" in r.path for r in remote_refs)
+    for r, lr in zip(remote_refs, local_refs):
+        assert tree_sha256(r.path) == tree_sha256(lr.path)
+    locations = [r.path for r in remote_refs] + [r.calibration for r in remote_refs]
+    listed = signatures(locations)  # one listing per bucket
+    assert listed == {loc: tree_signature(loc) for loc in locations}
+    assert signatures([f"{url}/scand/nothing.bag"]) == {f"{url}/scand/nothing.bag": None}
