@@ -107,7 +107,7 @@ def evaluate_anchors(
         per_block = [(p,) for p in scale_parts]
     else:
         blocks = NumpyBlocks(np.asarray(traj).reshape(n, 3 * horizon), chunk_size)
-        scale = np.asarray(scale_m, dtype=np.float64)
+        scale = np.asarray(scale_m)  # blocks convert to float64: no N-row float64 copy here
         if not (scale > 0).all():
             raise ValueError("scale_m must be positive metres per normalised unit")
         o = blocks.offsets
