@@ -276,10 +276,17 @@ def rescan_block(
     grown = np.flatnonzero(radius_new > radius_old)
     best_i = best.astype(np.intp)
     zmin_new = zmin.copy()
+    centers_g, shift_g = centers[grown], prices[grown] + radius_new[grown]
+    # Position of each cluster among the grown ones (-1: not grown), so that a row's own best
+    # cluster is masked by one scatter instead of a (G, piece) comparison.
+    slot = np.full(k, -1, dtype=np.intp)
+    slot[grown] = np.arange(grown.size)
     for s in range(0, x.shape[0] if grown.size else 0, SUBCHUNK):
         sl = slice(s, s + SUBCHUNK)
-        wg = _values(x[sl], centers[grown], prices[grown] + radius_new[grown])
-        wg[grown[:, None] == best_i[None, sl]] = np.inf
+        wg = _values(x[sl], centers_g, shift_g)
+        own = slot[best_i[sl]]
+        hit = np.flatnonzero(own >= 0)
+        wg[own[hit], hit] = np.inf
         np.minimum(zmin_new[sl], wg.min(axis=0), out=zmin_new[sl])
     newly = np.flatnonzero(~is_active & (zmin_new - w1 - radius_new[best_i] <= 0.0))
     wa = np.zeros((0, k))

@@ -25,6 +25,16 @@ rule: summed squared centre shift <= tol x mean variance), the same values (floa
 trajectories; scikit-learn gets them as float64, so that both compute in float64) and the same
 threads (``threads``: ours on that many block threads, scikit-learn's OpenMP limited to it);
 ours and k-means-constrained the same size_min.
+
+Where our time goes (cProfile, one thread, 1e6 rows, 30 iterations): about two thirds in the
+full scans, of which the float64 GEMM ``X @ C.T`` in cache-sized pieces (``blocks._values``) is
+~60% and the passes that turn its (K, piece) values into the best cluster, the runner-up bound
+and the active rows are the rest; a fifth in the partial rescans that widen a price's radius
+(one or two per iteration, distances to the grown clusters only); the sparse solve and the
+k-means++ seeding a few per cent each. scikit-learn's Lloyd iteration is the same GEMM plus a
+fused argmin, so at equal iterations (both usually stop at max_iter here) ours costs about 1.6
+to 2x its CPU time: the price of the exact size constraint. Computing the GEMM in float32 would
+halve it but change the results, which are kept bitwise identical for the same input.
 """
 
 from __future__ import annotations
