@@ -33,19 +33,29 @@ from fleetdata.schemas.storage import Store, is_remote, object_signature, signat
 HASH_BATCH = 64  # locations per hashing task: dask's per-task overhead would dominate small files
 
 
-def source_fingerprint(ref: SourceRef, registry: Registry, content: dict[str, str] | None = None) -> str:
+def source_fingerprint(
+    ref: SourceRef, registry: Registry, content: dict[str, str] | None = None, entries: dict | None = None
+) -> str:
     """The fingerprint of ``ref`` (module docstring); ``content``: location -> content hash
-    (:func:`content_hash`) of its log and calibration (None: hash them now)."""
+    (:func:`content_hash`) of its log and calibration (None: hash them now); ``entries``: a
+    memo of :func:`registry_entries` per dataset, for many sources at once."""
     if content is None:
         content = {str(loc): content_hash(str(loc)) for loc in (ref.path, ref.calibration) if loc is not None}
-    dataset = registry.datasets.get(ref.dataset)
-    embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
+    if entries is None or ref.dataset not in entries:
+        entries = {ref.dataset: registry_entries(registry, ref.dataset), **(entries or {})}
     h = hashlib.sha256(f"{ref.dataset}\0{ref.source}\0{ref.robot_instance}\0".encode())
-    entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
-    h.update(json.dumps(entries, sort_keys=True, default=str).encode())
+    h.update(entries[ref.dataset])
     for location in (ref.path, ref.calibration):
         h.update((content[str(location)] if location is not None else "none").encode())
     return h.hexdigest()
+
+
+def registry_entries(registry: Registry, dataset_name: str) -> bytes:
+    """The registry entries a dataset's sources are keyed by (its dataset and embodiment), as bytes."""
+    dataset = registry.datasets.get(dataset_name)
+    embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
+    entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
+    return json.dumps(entries, sort_keys=True, default=str).encode()
 
 
 def content_hash(location: str) -> str:
@@ -151,4 +161,5 @@ def fingerprint_sources(
     if fresh != cache:
         store.write_bytes(layout.SOURCE_STAT_CACHE, (json.dumps(fresh, indent=0, sort_keys=True) + "\n").encode())
     counts = {"locations": len(locations), "hashed": len(todo), "cached": len(locations) - len(todo)}
-    return [source_fingerprint(r, registry, content) for r in refs], counts
+    entries = {name: registry_entries(registry, name) for name in sorted({r.dataset for r in refs})}
+    return [source_fingerprint(r, registry, content, entries) for r in refs], counts

@@ -50,13 +50,16 @@ class StageDef:
     # object stores fetch exactly these for the task.
     reads: tuple[str, ...] = ()
     previous: tuple[str, ...] = ()
+    fetch_kinds: tuple[str, ...] | None = None  # reductions on object stores: fetch only these artefact kinds
 
 
 STAGES: dict[str, StageDef] = {
     s.name: s
     for s in (
         StageDef("ingest", INGEST_VERSION, st.ingest_task, True, params_key=("timeline", "split")),
-        StageDef("episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",)),
+        StageDef(
+            "episodes", MERGE_VERSION, st.merge_episodes_task, False, after=("ingest",), fetch_kinds=("episodes",)
+        ),
         # The long video tasks yield to every other ready task: the cheap stages and reductions that
         # run beside them then never wait for the whole video to finish.
         StageDef("video", VIDEO_VERSION, st.video_task, True, params_key=("video",), priority=-1),
@@ -92,6 +95,7 @@ STAGES: dict[str, StageDef] = {
             st.merge_quarantine_task,
             False,
             after=("ingest", "video", "labels", "samples", "shards", "preferences"),
+            fetch_kinds=("quarantine",),
         ),
         StageDef(
             "report",
@@ -172,6 +176,7 @@ class GraphBuilder:
                     content_keyed=True,
                     reads=reads,
                     previous=stage.previous,
+                    fetch_kinds=stage.fetch_kinds,
                 )
             ]
         else:

@@ -1,10 +1,10 @@
 """``BUILD/manifest.json``: every artefact of a build with its checksum, and checks against it.
 
 The manifest holds no times and no absolute paths, so two builds of the same inputs and
-parameters, on a laptop or on a cluster, write the same bytes. Per artefact: path (relative to the
-build root), sha256, rows, kind (a table name from ``schemas/`` or a file kind), producing stage,
-task key and the keys of the tasks it was computed from; and every completed task (stage, key),
-whose marker ``.tasks/<stage>/<key>.json`` must agree with it.
+parameters, on a laptop, on a cluster or on an object store, write the same bytes. Per artefact:
+path (relative to the build root), sha256, rows, kind (a table name from ``schemas/`` or a file
+kind), producing stage and task key; and every completed task (stage, key, the keys of the tasks
+it was computed from), whose marker ``.tasks/<stage>/<key>.json`` must agree with it.
 """
 
 from __future__ import annotations
@@ -34,9 +34,8 @@ def code_version() -> str:
 def write_manifest(
     store: Store, spec, product, refs, fingerprints, tasks: list[Task], results: list[TaskResult]
 ) -> dict:
-    deps = {t.key: list(t.deps + t.unkeyed_deps) for t in tasks}
     artefacts = sorted(
-        ({**a, "stage": r.stage, "task": r.key, "inputs": deps[r.key]} for r in results if r.ok for a in r.artefacts),
+        ({**a, "stage": r.stage, "task": r.key} for r in results if r.ok for a in r.artefacts),
         key=lambda a: a["path"],
     )
     manifest = {
@@ -59,10 +58,13 @@ def write_manifest(
 
 
 def _completed(tasks: list[Task], results: list[TaskResult]) -> list[dict]:
-    """The tasks that wrote a marker: succeeded with every upstream succeeded (see dags.tasks)."""
+    """The tasks that wrote a marker: succeeded with every upstream succeeded (see dags.tasks),
+    each with the keys of the tasks it was computed from."""
     ok = {r.key for r in results if r.ok}
     return [
-        {"stage": t.stage, "key": t.key} for t in tasks if t.key in ok and all(d in ok for d in t.deps + t.unkeyed_deps)
+        {"stage": t.stage, "key": t.key, "inputs": list(t.deps + t.unkeyed_deps)}
+        for t in tasks
+        if t.key in ok and all(d in ok for d in t.deps + t.unkeyed_deps)
     ]
 
 

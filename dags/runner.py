@@ -29,7 +29,7 @@ from fleetdata.dags.graph import PRODUCTS, STAGES, GraphBuilder, Product, StageD
 from fleetdata.dags.lock import build_lock
 from fleetdata.dags.manifest import prune_stale, write_manifest
 from fleetdata.dags.spec import BuildSpec, load_spec, resolve_sources
-from fleetdata.dags.tasks import Task, TaskResult, execute_batch
+from fleetdata.dags.tasks import Task, TaskResult, done_result, execute_batch
 from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
 from fleetdata.schemas.storage import Store
@@ -186,7 +186,7 @@ def _run_locked(
         builder = GraphBuilder(prod, refs, fingerprints, spec.params, spec.registry, spec.name, stages)
         size = batch_size(len(builder.sources), n_workers)
         timings["batch_size"] = size
-        run = _Submission(client, store.url, rehash, progress)
+        run = _Submission(client, store, rehash, progress)
         tasks = []
         graph_s = submit_s = 0.0
         for depth, name in enumerate(prod.stages):
@@ -220,33 +220,52 @@ def _run_locked(
 
 
 class _Submission:
-    """The batches submitted so far, their results, and a progress bar per stage."""
+    """The batches submitted so far, their results, and a progress bar per stage. On a local
+    disk a task whose inputs are known and done is verified here, not sent to the cluster: a
+    no-op rebuild submits nothing."""
 
-    def __init__(self, client: Client, root: str, rehash: bool, progress: bool):
-        self.client, self.root, self.rehash, self.progress = client, root, rehash, progress
+    def __init__(self, client: Client, store: Store, rehash: bool, progress: bool):
+        self.client, self.store, self.rehash, self.progress = client, store, rehash, progress
         self.batch_of: dict[str, object] = {}  # task key -> the future of the batch running it
         self.pending: dict[str, tuple[object, str]] = {}  # future key -> (future, stage)
         self.results: dict[str, TaskResult] = {}
         self.bars: dict[str, tqdm] = {}
 
+    def _done_here(self, task: Task) -> bool:
+        """Whether ``task`` was verified done here (its result recorded)."""
+        if self.store.local is None:
+            return False  # one request per marker and artefact: the workers do it in parallel
+        upstream = [self.results.get(k) for k in task.deps + task.unkeyed_deps]
+        if not all(u is not None and u.ok for u in upstream):
+            return False
+        result = done_result(task, self.store, upstream, self.rehash)
+        if result is not None:
+            self.results[task.key] = result
+        return result is not None
+
     def submit(self, stage: str, groups: list[list[Task]], priority: int) -> None:
-        self.bars[stage] = tqdm(
+        bar = self.bars[stage] = tqdm(
             total=sum(map(len, groups)), desc=f"{stage:>14s}", unit="task", disable=not self.progress
         )
         for group in groups:
-            needed = {k for t in group for k in (*t.deps, *t.unkeyed_deps, *t.reads)}
-            inputs = list({id(f): f for f in (self.batch_of[k] for k in sorted(needed))}.values())
+            todo = [t for t in group if not self._done_here(t)]
+            bar.update(len(group) - len(todo))
+            if not todo:
+                continue
+            needed = sorted({k for t in todo for k in (*t.deps, *t.unkeyed_deps, *t.reads)})
+            known = [self.results[k] for k in needed if k in self.results]
+            running = {id(f): f for f in (self.batch_of[k] for k in needed if k not in self.results)}
             fut = self.client.submit(
                 execute_batch,
-                group,
-                self.root,
-                inputs,
+                todo,
+                self.store.url,
+                [known, *running.values()],
                 self.rehash,
                 priority=priority,
-                key=f"{stage}-{group[0].key}",
+                key=f"{stage}-{todo[0].key}",
                 pure=False,
             )
-            for t in group:
+            for t in todo:
                 self.batch_of[t.key] = fut
             self.pending[fut.key] = (fut, stage)
 

@@ -72,6 +72,7 @@ class Task:
     # one reads, and its own earlier outputs it reads when present (both fetched for remote builds).
     reads: tuple[str, ...] = ()
     previous: tuple[str, ...] = ()
+    fetch_kinds: tuple[str, ...] | None = None  # fetch only the input artefacts of these kinds (None: all)
 
     @cached_property
     def key(self) -> str:
@@ -157,8 +158,8 @@ def _local_source(ref: SourceRef, folder: Path) -> SourceRef:
 @contextmanager
 def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
     """(local build root, args) to run ``task`` in: the build itself when it is on a local disk;
-    else a temporary folder holding every artefact of ``inputs`` and the task's ``previous`` files,
-    fetched from the store. URL sources are fetched into it too."""
+    else a temporary folder holding the artefacts of ``inputs`` (of the task's ``fetch_kinds``) and
+    the task's ``previous`` files, fetched from the store. URL sources are fetched into it too."""
     remote_sources = any(isinstance(a, SourceRef) and is_remote(a.path) for a in task.args)
     if store.local is not None and not remote_sources:
         yield store.local, task.args
@@ -168,7 +169,10 @@ def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
         root = store.local if store.local is not None else work / "build"
         if store.local is None:
             root.mkdir()
-            wanted = sorted({a["path"] for r in inputs if r.ok for a in r.artefacts})
+            kinds = task.fetch_kinds
+            wanted = sorted(
+                {a["path"] for r in inputs if r.ok for a in r.artefacts if kinds is None or a["kind"] in kinds}
+            )
             store.get_files(wanted + [rel for rel in task.previous if store.exists(rel)], root)
         args = tuple(_local_source(a, work / "sources") if isinstance(a, SourceRef) else a for a in task.args)
         yield root, args
@@ -176,6 +180,34 @@ def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
 
 def _failure(task: Task, error: str, seconds: float = 0.0) -> TaskResult:
     return TaskResult(task.key, task.stage, task.label, False, False, [], {}, error, seconds)
+
+
+def done_result(task: Task, store: Store, upstream: list[TaskResult], rehash: bool = False) -> TaskResult | None:
+    """The skipped result of ``task`` if its marker says it is done and its artefacts verify
+    (see :func:`_verified`), else None (run it). A content-keyed task is done only if made from
+    the same inputs and no upstream was re-made in this run."""
+    start = time.perf_counter()
+    inputs = inputs_digest(upstream) if task.content_keyed else None
+    # An upstream re-made in this run was missing or changed before: what this reduction read
+    # then is not known to be what is there now, so it re-runs even if the bytes came back equal.
+    if task.content_keyed and any(not u.skipped for u in upstream):
+        return None
+    marker = marker_path(task)
+    record, stale = _verified(store, marker, inputs, rehash)
+    if record is None:
+        return None
+    if stale:  # same bytes, new signatures (a copied build): record them, so the next run reads nothing
+        store.write_bytes(marker, _marker_bytes(record))
+    return TaskResult(
+        task.key,
+        task.stage,
+        task.label,
+        True,
+        True,
+        record["artefacts"],
+        record["payload"],
+        seconds=time.perf_counter() - start,
+    )
 
 
 def execute(
@@ -188,26 +220,12 @@ def execute(
     if failed and not task.tolerates_failed_upstream:
         return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
     store = Store(root)
-    marker = marker_path(task)
     start = time.perf_counter()
+    done = done_result(task, store, upstream, rehash)
+    if done is not None:
+        return done
+    marker = marker_path(task)
     inputs = inputs_digest(upstream) if task.content_keyed else None
-    # An upstream re-made in this run was missing or changed before: what this reduction read
-    # then is not known to be what is there now, so it re-runs even if the bytes came back equal.
-    remade = task.content_keyed and any(not u.skipped for u in upstream)
-    record, stale = (None, False) if remade else _verified(store, marker, inputs, rehash)
-    if record is not None:
-        if stale:  # same bytes, new signatures (a copied build): record them, so the next run reads nothing
-            store.write_bytes(marker, _marker_bytes(record))
-        return TaskResult(
-            task.key,
-            task.stage,
-            task.label,
-            True,
-            True,
-            record["artefacts"],
-            record["payload"],
-            seconds=time.perf_counter() - start,
-        )
     try:
         with _workspace(store, task, [*upstream, *reads]) as (local_root, args):
             out = task.fn(local_root, *args, upstream=upstream, **task.params)

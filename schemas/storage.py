@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterator
+import stat
 from pathlib import Path
 
 import fsspec
@@ -34,7 +34,9 @@ Signature = list  # [size, mtime_ns] or [size, version]: see the module docstrin
 def is_remote(location: str | Path) -> bool:
     """True for a URL whose filesystem is not the local disk (``s3://b/x``; not ``file://x``)."""
     text = str(location)
-    return "://" in text and not isinstance(fsspec.core.url_to_fs(text)[0], LocalFileSystem)
+    if "://" not in text or text.startswith("file://"):
+        return False
+    return not isinstance(fsspec.core.url_to_fs(text)[0], LocalFileSystem)
 
 
 def local_path(location: str | Path) -> Path:
@@ -51,7 +53,7 @@ def object_signature(info: dict) -> Signature:
     return [int(info.get("size") or 0), str(version)]
 
 
-def file_signature(path: Path) -> Signature | None:
+def file_signature(path: Path | str) -> Signature | None:
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -88,7 +90,7 @@ class Store:
 
     def signature(self, rel: str) -> Signature | None:
         if self.local is not None:
-            return file_signature(self.local / rel)
+            return file_signature(os.path.join(self.local, rel))  # str, not Path: called per artefact
         try:
             return object_signature(self.fs.info(self.full(rel)))
         except FileNotFoundError:
@@ -96,7 +98,10 @@ class Store:
 
     def read_bytes(self, rel: str) -> bytes:
         """Raises FileNotFoundError when absent."""
-        return (self.local / rel).read_bytes() if self.local is not None else self.fs.cat_file(self.full(rel))
+        if self.local is None:
+            return self.fs.cat_file(self.full(rel))
+        with open(os.path.join(self.local, rel), "rb") as fh:
+            return fh.read()
 
     def write_bytes(self, rel: str, data: bytes) -> None:
         if self.local is not None:
@@ -183,8 +188,8 @@ class Store:
     def find(self, prefix: str = "") -> dict[str, Signature]:
         """Every file under ``prefix`` (relative to the root; "" for all): rel path -> signature."""
         if self.local is not None:
-            base = self.local / prefix if prefix else self.local
-            return {p.relative_to(self.local).as_posix(): file_signature(p) for p in _local_files(base)}
+            lead = f"{prefix.rstrip('/')}/" if prefix else ""
+            return {lead + rel: sig for rel, _, sig in _local_tree(self.local / prefix if prefix else self.local)}
         base = self.full(prefix) if prefix else self._root
         if not self.fs.exists(base):
             return {}
@@ -204,9 +209,26 @@ class Store:
         return sorted(e["name"].rsplit("/", 1)[-1] for e in self.fs.ls(self._root, detail=True) if e["type"] == "file")
 
 
-def _local_files(base: Path) -> Iterator[Path]:
-    if base.is_dir():
-        yield from sorted(p for p in base.rglob("*") if p.is_file())
+def _local_tree(base: Path) -> list[tuple[str, str, Signature]]:
+    """(path relative to ``base``, absolute path, signature) of every file under ``base``, in the
+    order of sorted Paths. os.walk and plain strings: rglob and Path methods cost several times
+    more at a build's hundreds of thousands of files."""
+    if not base.is_dir():
+        return []
+    found = []
+    for folder, _, names in os.walk(base):
+        rel = os.path.relpath(folder, base)
+        parts = () if rel == "." else tuple(rel.split(os.sep))
+        found += [(parts + (n,), os.path.join(folder, n)) for n in names]
+    out = []
+    for parts, path in sorted(found):
+        try:
+            st = os.stat(path)
+        except OSError:
+            continue  # gone meanwhile, or a broken link: not a file
+        if stat.S_ISREG(st.st_mode):
+            out.append(("/".join(parts), path, [st.st_size, st.st_mtime_ns]))
+    return out
 
 
 def _protocol(fs) -> str:
@@ -239,7 +261,7 @@ def tree_signature(location: str | Path) -> str | None:
         if path.is_file():
             entries = [["", *file_signature(path)]]
         else:
-            entries = [[p.relative_to(path).as_posix(), *file_signature(p)] for p in _local_files(path)]
+            entries = [[rel, *sig] for rel, _, sig in _local_tree(path)]
     return signature_digest(entries) if entries else None
 
 
