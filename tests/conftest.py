@@ -21,3 +21,51 @@ def sample_manifest(sample_dir: Path) -> dict:
     import json
 
     return json.loads((sample_dir / "manifest.json").read_text())
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster():
+    """Start a real ``dask scheduler`` and one ``dask worker`` process per entry of ``workers``
+    (each a working folder, or None for this one; a folder also gets its own TMPDIR and HOME);
+    returns the scheduler's address once every worker joined. Stopped after the test."""
+    import os
+    import subprocess
+    import sys
+
+    procs: list[subprocess.Popen] = []
+
+    def start(workers: list[Path | None]) -> str:
+        from distributed import Client
+
+        port = free_port()
+        dask = str(Path(sys.executable).with_name("dask"))
+        env = dict(os.environ, PYTHONPATH=os.getcwd())
+        quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"]
+        procs.append(subprocess.Popen(scheduler, env=env, **quiet))
+        address = f"tcp://127.0.0.1:{port}"
+        for home in workers:
+            cmd = [dask, "worker", address, "--nthreads", "1", "--no-dashboard"]
+            worker_env = env
+            if home is not None:
+                (home / "tmp").mkdir(parents=True, exist_ok=True)
+                cmd += ["--local-directory", str(home)]
+                worker_env = dict(env, TMPDIR=str(home / "tmp"), HOME=str(home))
+            procs.append(subprocess.Popen(cmd, env=worker_env, cwd=home, **quiet))
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(len(workers), timeout=60)
+        return address
+
+    yield start
+    for p in procs[::-1]:
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=30)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -59,47 +58,11 @@ def test_two_builds_give_identical_manifests_and_validate(sample_dir: Path, tmp_
     assert (tmp_path / "a/manifest.json").read_bytes() == (tmp_path / "b/manifest.json").read_bytes()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Path, tmp_path: Path):
+def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Path, tmp_path: Path, dask_cluster):
     spec = _spec(tmp_path, sample_dir)
     local = run_build(spec, tmp_path / "local", workers=2, progress=False)
-    port = _free_port()
-    dask = str(Path(sys.executable).with_name("dask"))
-    env = dict(os.environ, PYTHONPATH=os.getcwd())
-    procs = [
-        subprocess.Popen(
-            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
-        )
-    ]
-    try:
-        address = f"tcp://127.0.0.1:{port}"
-        for _ in range(2):
-            procs.append(
-                subprocess.Popen(
-                    [dask, "worker", address, "--nthreads", "1", "--no-dashboard"],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                    env=env,
-                )
-            )
-        from distributed import Client
-
-        with Client(address, timeout=60) as c:
-            c.wait_for_workers(2, timeout=60)
-        remote = run_build(spec, tmp_path / "remote", scheduler=address, progress=False)
-    finally:
-        for p in procs[::-1]:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
+    address = dask_cluster([None, None])
+    remote = run_build(spec, tmp_path / "remote", scheduler=address, progress=False)
     assert not local.failed and not remote.failed
     assert (tmp_path / "local/manifest.json").read_bytes() == (tmp_path / "remote/manifest.json").read_bytes()
     # Targets the shards leave out (dropped camera frames) are quarantined, none silently.

@@ -23,7 +23,9 @@ from pathlib import Path
 import pytest
 import s3fs
 import yaml
+from conftest import free_port
 
+from fleetdata.cli import main
 from fleetdata.dags.fingerprints import signatures
 from fleetdata.dags.lock import BuildLocked, ObjectLock
 from fleetdata.dags.manifest import validate_build
@@ -36,12 +38,6 @@ from fleetdata.schemas.storage import Store, tree_signature
 DEMO = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 # A fleet log set (MCAP, video, interventions) and a ROS1 bag set keep the test short.
 DATASETS = ("fleet", "scand_jackal")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 60) -> None:
@@ -68,7 +64,7 @@ S3_ENV = {
 def s3_endpoint():
     """A moto S3 server on 127.0.0.1 for this module, its endpoint in the environment of this
     process and of every process it starts (workers find the store as a cluster's would)."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
         stdout=subprocess.DEVNULL,
@@ -124,7 +120,7 @@ def test_a_build_from_s3_into_s3_matches_the_local_build(s3_sources, tmp_path: P
     reference = run_build(_spec(tmp_path, str(local), "local"), tmp_path / "local", workers=2, progress=False)
     store = Store(build)
     assert store.read_bytes("manifest.json") == (tmp_path / "local/manifest.json").read_bytes()
-    assert validate_build(build) == []
+    assert validate_build(build) == [] and main(["validate", build]) == 0
     assert remote.timings["sources"]["hashed"] == remote.timings["sources"]["locations"] > 0
     assert not store.exists(".lock")
 
@@ -165,55 +161,21 @@ def test_a_second_build_into_the_same_url_is_refused(s3_endpoint):
     assert not store.exists(".lock")
 
 
-def test_workers_without_the_clients_folders_build_into_s3(s3_sources, tmp_path: Path):
+def test_workers_without_the_clients_folders_build_into_s3(s3_sources, tmp_path: Path, dask_cluster):
     """Scheduler and two workers as separate processes, each worker in its own working folder
     (and temporary folder); the client's spec and working folder are nowhere they can see."""
     url, _ = s3_sources
-    port = _free_port()
-    dask = str(Path(sys.executable).with_name("dask"))
-    env = dict(os.environ, PYTHONPATH=os.getcwd())
-    procs = [
-        subprocess.Popen(
-            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
-            cwd=tmp_path,
-        )
-    ]
-    homes = []
-    try:
-        _wait_for_port(port, procs[0])
-        address = f"tcp://127.0.0.1:{port}"
-        for i in range(2):
-            home = tmp_path / f"worker{i}"
-            (home / "tmp").mkdir(parents=True)
-            homes.append(home)
-            procs.append(
-                subprocess.Popen(
-                    [dask, "worker", address, "--nthreads", "1", "--no-dashboard", "--local-directory", str(home)],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                    env=dict(env, TMPDIR=str(home / "tmp"), HOME=str(home)),
-                    cwd=home,
-                )
-            )
-        from distributed import Client
+    homes = [tmp_path / "worker0", tmp_path / "worker1"]
+    address = dask_cluster(homes)
+    from distributed import Client
 
-        with Client(address, timeout=60) as c:
-            c.wait_for_workers(2, timeout=60)
-            where = sorted(c.run(os.getcwd).values())
-        assert where == sorted(str(h) for h in homes)
-        client_dir = tmp_path / "client"
-        client_dir.mkdir()
-        spec = _spec(client_dir, url, "cluster")
-        s3fs.S3FileSystem().mkdir("cluster-builds")
-        report = run_build(spec, "s3://cluster-builds/demo", scheduler=address, progress=False)
-    finally:
-        for p in procs[::-1]:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
+    with Client(address, timeout=60) as c:
+        assert sorted(c.run(os.getcwd).values()) == sorted(str(h) for h in homes)
+    client_dir = tmp_path / "client"
+    client_dir.mkdir()
+    spec = _spec(client_dir, url, "cluster")
+    s3fs.S3FileSystem().mkdir("cluster-builds")
+    report = run_build(spec, "s3://cluster-builds/demo", scheduler=address, progress=False)
     assert not report.failed, report.failed[:1]
     assert validate_build("s3://cluster-builds/demo") == []
     assert sorted(p.name for p in client_dir.iterdir()) == ["cluster.yaml"]  # nothing written beside the client
