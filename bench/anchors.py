@@ -33,8 +33,12 @@ and the active rows are the rest; a fifth in the partial rescans that widen a pr
 (one or two per iteration, distances to the grown clusters only); the sparse solve and the
 k-means++ seeding a few per cent each. scikit-learn's Lloyd iteration is the same GEMM plus a
 fused argmin, so at equal iterations (both usually stop at max_iter here) ours costs about 1.6
-to 2x its CPU time: the price of the exact size constraint. Computing the GEMM in float32 would
-halve it but change the results, which are kept bitwise identical for the same input.
+to 2x its CPU time: the price of the exact size constraint (measured on 2 shared cores: 1.8x
+CPU at 2e6 and 2e7). In wall time it is 2.2 to 2.5x: scikit-learn's OpenMP loop keeps both
+cores busy, while the sparse solve and the merges of the block results run on the main thread
+between block passes, so ours averages 1.1 to 1.6 busy cores (less when other jobs hold one).
+Computing the GEMM in float32 would halve it but change the results, which are kept bitwise
+identical for the same input.
 """
 
 from __future__ import annotations
