@@ -116,14 +116,14 @@ def test_cli_plan_from_a_measured_file_prints_the_documented_keys(tmp_path, caps
         (json.dumps({"e2e": MEASURED, "scale": [1]}), "'scale' must be"),
     ],
 )
-def test_a_bad_measured_file_is_a_clear_error_naming_it(tmp_path, content, why):
+def test_a_bad_measured_file_is_a_clear_error_naming_it(tmp_path, content, why, capsys):
     path = tmp_path / "bad.json"
     path.write_text(content)
-    with pytest.raises(ValueError, match="bad.json") as exc:
-        main(["bench", "plan", "--measured", str(path), "--json"])
-    assert why in str(exc.value)
+    assert main(["bench", "plan", "--measured", str(path), "--json"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("fleetdata: error: ") and "bad.json" in err and why in err and err.count("\n") == 1
 
 
-def test_a_missing_measured_file_is_a_clear_error(tmp_path):
-    with pytest.raises(ValueError, match="absent.json"):
-        main(["bench", "plan", "--measured", str(tmp_path / "absent.json")])
+def test_a_missing_measured_file_is_a_clear_error(tmp_path, capsys):
+    assert main(["bench", "plan", "--measured", str(tmp_path / "absent.json")]) == 1
+    assert "absent.json" in capsys.readouterr().err
