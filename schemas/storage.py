@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import stat
 from pathlib import Path
 
@@ -131,9 +132,7 @@ class Store:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 tmp = temp_path(target)
                 try:
-                    with open(local, "rb") as src, open(tmp, "wb") as dst:
-                        while block := src.read(1 << 20):
-                            dst.write(block)
+                    shutil.copyfile(local, tmp)
                     os.replace(tmp, target)
                 except BaseException:
                     tmp.unlink(missing_ok=True)
@@ -146,7 +145,7 @@ class Store:
         """Copy ``rel`` to the local path ``local`` (its folders made)."""
         Path(local).parent.mkdir(parents=True, exist_ok=True)
         if self.local is not None:
-            Path(local).write_bytes((self.local / rel).read_bytes())
+            shutil.copyfile(self.local / rel, local)
         else:
             self.fs.get_file(self.full(rel), str(local))
 
