@@ -27,8 +27,9 @@ import fsspec
 from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
+from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.registry import Registry
-from fleetdata.schemas.storage import Store, is_remote, object_signature, signature_digest, tree_signature
+from fleetdata.schemas.storage import Store, files_signature, is_remote, tree_signature
 
 HASH_BATCH = 64  # locations per hashing task: dask's per-task overhead would dominate small files
 
@@ -84,17 +85,16 @@ def signatures(locations: Sequence[str]) -> dict[str, str | None]:
     """Each location's tree signature (None: absent or unreadable); remote locations from one
     listing of their common folder per bucket instead of one request each."""
     out: dict[str, str | None] = {}
-    remote = [loc for loc in locations if is_remote(loc)]
-    for loc in locations:
-        if loc not in out and not is_remote(loc):
-            try:
-                out[loc] = tree_signature(loc)
-            except OSError:
-                out[loc] = None
     by_bucket: dict[str, list[str]] = {}
-    for loc in remote:
-        proto, rest = loc.split("://", 1)
-        by_bucket.setdefault(f"{proto}://{rest.split('/', 1)[0]}", []).append(loc)
+    for loc in locations:
+        if is_remote(loc):
+            proto, rest = loc.split("://", 1)
+            by_bucket.setdefault(f"{proto}://{rest.split('/', 1)[0]}", []).append(loc)
+            continue
+        try:
+            out[loc] = tree_signature(loc)
+        except OSError:
+            out[loc] = None
     for locs in by_bucket.values():
         out.update(_listed_signatures(sorted(set(locs))))
     return out
@@ -110,11 +110,11 @@ def _listed_signatures(locations: list[str]) -> dict[str, str | None]:
     out = {}
     for loc, path in zip(locations, paths):
         i = bisect.bisect_left(names, path)
-        entries = []
+        files = {}
         while i < len(names) and (names[i] == path or names[i].startswith(path + "/")):
-            entries.append([names[i][len(path) + 1 :], *object_signature(listing[names[i]])])
+            files[names[i][len(path) + 1 :]] = listing[names[i]]
             i += 1
-        out[loc] = signature_digest(sorted(entries, key=lambda e: e[0].split("/"))) if entries else None
+        out[loc] = files_signature(files)
     return out
 
 
@@ -159,7 +159,7 @@ def fingerprint_sources(
     # Only real content hashes are kept: a missing or unreadable location is looked at again.
     fresh = {loc: [sigs[loc], content[loc]] for loc in locations if sigs[loc] is not None and _is_hash(content[loc])}
     if fresh != cache:
-        store.write_bytes(layout.SOURCE_STAT_CACHE, (json.dumps(fresh, indent=0, sort_keys=True) + "\n").encode())
+        store.write_bytes(layout.SOURCE_STAT_CACHE, json_bytes(fresh))
     counts = {"locations": len(locations), "hashed": len(todo), "cached": len(locations) - len(todo)}
     entries = {name: registry_entries(registry, name) for name in sorted({r.dataset for r in refs})}
     return [source_fingerprint(r, registry, content, entries) for r in refs], counts

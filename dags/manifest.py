@@ -19,6 +19,7 @@ from fleetdata.dags.lock import LOCK_NAME
 from fleetdata.dags.tasks import Task, TaskResult
 from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
+from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.storage import Store
 from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
 from fleetdata.schemas.validate import SchemaError, validate_parquet
@@ -53,7 +54,7 @@ def write_manifest(
         "tasks": _completed(tasks, results),
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
     }
-    store.write_bytes(layout.MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    store.write_bytes(layout.MANIFEST, json_bytes(manifest))
     return manifest
 
 

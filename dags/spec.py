@@ -26,7 +26,7 @@ A spec is YAML::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePath, PurePosixPath
 
 import fsspec
 import yaml
@@ -107,45 +107,35 @@ def load_spec(path: Path) -> BuildSpec:
     )
 
 
-def _template(text: str, log: Path, robot_instance: str = "") -> str:
+def _template(text: str, log: PurePath, robot_instance: str = "") -> str:
     return text.format(parent=log.parent.name, stem=log.stem, name=log.name, robot_instance=robot_instance)
-
-
-def source_identity(log: Path, root: Path) -> str:
-    """The match relative to the root, as valid UTF-8: a file name that is not (bytes from another
-    locale) keeps its bytes, backslash-escaped, so it still names the file and stays unique."""
-    return printable(log.relative_to(root).as_posix())
 
 
 def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
     """Every log the spec names, in a deterministic order (spec order, then sorted path); a
-    source under a URL root has URL strings as its path and calibration."""
+    source under a URL root has URL strings as its path and calibration. Its identity is the
+    match relative to the root, as valid UTF-8: a file name that is not (bytes from another
+    locale) keeps its bytes, backslash-escaped, so it still names the file and stays unique."""
     refs = []
     for src in spec.sources:
-        if isinstance(src.root, str):
-            refs += _remote_sources(src)
-            continue
-        for log in sorted(src.root.glob(src.glob)):
-            if log.name.startswith("."):
+        for log, path, rel in _matches(src):
+            if path.name.startswith("."):
                 continue  # temporary files of an unfinished write
-            robot = _template(src.robot_instance, log)
-            cal = src.root / _template(src.calibration, log, robot) if src.calibration else None
-            refs.append(SourceRef(log, source_identity(log, src.root), src.dataset, robot, cal))
+            robot = _template(src.robot_instance, path)
+            cal = _below(src.root, _template(src.calibration, path, robot)) if src.calibration else None
+            refs.append(SourceRef(log, printable(rel), src.dataset, robot, cal))
     return refs
 
 
-def _remote_sources(src: SourceSpec) -> list[SourceRef]:
-    """The logs matching ``src.glob`` under a URL root, as :func:`resolve_sources` names them."""
+def _matches(src: SourceSpec) -> list[tuple[Path | str, PurePath, str]]:
+    """(log location, its path for the name templates, its posix path relative to the root) of
+    every match of ``src.glob``, sorted: a Path under a local root, a URL under a URL root."""
+    if not isinstance(src.root, str):
+        return [(log, log, log.relative_to(src.root).as_posix()) for log in sorted(src.root.glob(src.glob))]
     fs, root = fsspec.core.url_to_fs(src.root)
-    root = root.rstrip("/")
-    protocol = src.root.split("://", 1)[0]
-    refs = []
-    for match in sorted(fs.glob(f"{root}/{src.glob}")):
-        rel = match[len(root) + 1 :]
-        log = Path(rel)
-        if log.name.startswith("."):
-            continue
-        robot = _template(src.robot_instance, log)
-        cal = f"{src.root}/{_template(src.calibration, log, robot)}" if src.calibration else None
-        refs.append(SourceRef(f"{protocol}://{match}", printable(rel), src.dataset, robot, cal))
-    return refs
+    root, protocol = root.rstrip("/"), src.root.split("://", 1)[0]
+    return [(f"{protocol}://{m}", PurePosixPath(m), m[len(root) + 1 :]) for m in sorted(fs.glob(f"{root}/{src.glob}"))]
+
+
+def _below(root: Path | str, rel: str) -> Path | str:
+    return root / rel if isinstance(root, Path) else f"{root}/{rel}"

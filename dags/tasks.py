@@ -37,6 +37,7 @@ from pathlib import Path
 from fleetdata.pipeline.digest import file_sha256
 from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
+from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.storage import Store, fetch_tree, is_remote
 
 
@@ -186,8 +187,12 @@ def done_result(task: Task, store: Store, upstream: list[TaskResult], rehash: bo
     """The skipped result of ``task`` if its marker says it is done and its artefacts verify
     (see :func:`_verified`), else None (run it). A content-keyed task is done only if made from
     the same inputs and no upstream was re-made in this run."""
+    return _done(task, store, upstream, inputs_digest(upstream) if task.content_keyed else None, rehash)
+
+
+def _done(task: Task, store: Store, upstream: list[TaskResult], inputs: str | None, rehash: bool) -> TaskResult | None:
+    """:func:`done_result` given the task's ``inputs`` digest (None: not content-keyed)."""
     start = time.perf_counter()
-    inputs = inputs_digest(upstream) if task.content_keyed else None
     # An upstream re-made in this run was missing or changed before: what this reduction read
     # then is not known to be what is there now, so it re-runs even if the bytes came back equal.
     if task.content_keyed and any(not u.skipped for u in upstream):
@@ -197,7 +202,7 @@ def done_result(task: Task, store: Store, upstream: list[TaskResult], rehash: bo
     if record is None:
         return None
     if stale:  # same bytes, new signatures (a copied build): record them, so the next run reads nothing
-        store.write_bytes(marker, _marker_bytes(record))
+        store.write_bytes(marker, json_bytes(record))
     return TaskResult(
         task.key,
         task.stage,
@@ -221,11 +226,10 @@ def execute(
         return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
     store = Store(root)
     start = time.perf_counter()
-    done = done_result(task, store, upstream, rehash)
+    inputs = inputs_digest(upstream) if task.content_keyed else None
+    done = _done(task, store, upstream, inputs, rehash)
     if done is not None:
         return done
-    marker = marker_path(task)
-    inputs = inputs_digest(upstream) if task.content_keyed else None
     try:
         with _workspace(store, task, [*upstream, *reads]) as (local_root, args):
             out = task.fn(local_root, *args, upstream=upstream, **task.params)
@@ -251,14 +255,10 @@ def execute(
             "payload": out.payload,
             "stats": stats,
         }
-        store.write_bytes(marker, _marker_bytes(record))  # last: the task's commit
+        store.write_bytes(marker_path(task), json_bytes(record))  # last: the task's commit
     return TaskResult(
         task.key, task.stage, task.label, True, False, artefacts, out.payload, seconds=time.perf_counter() - start
     )
-
-
-def _marker_bytes(record: dict) -> bytes:
-    return (json.dumps(record, indent=1, sort_keys=True) + "\n").encode()
 
 
 def execute_batch(

@@ -271,7 +271,7 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
     if name == "scale":
         from fleetdata.bench.scale import run_bench as scale_bench
 
-        return scale_bench(segments=args.segments, quick=quick)
+        return scale_bench(**({} if args.segments is None else {"segments": args.segments}), quick=quick)
     if name == "plan":
         from fleetdata.bench.plan import run_bench as plan_bench
 
@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--build", metavar="BUILD", help="loader: take a build's frames/ and samples/ instead of synthetic data"
     )
     p.add_argument("--n", type=_count, help="anchors: one size, e.g. 2e7 (SideWalks-300's sample count)")
-    p.add_argument("--segments", type=_count, default=48_508, help="scale: synthetic segments (default 48508)")
+    p.add_argument("--segments", type=_count, help="scale: synthetic segments (default: SideWalks-300's 48508)")
     p.add_argument("--hours", type=_positive_float, default=300.0, help="plan: hours of video to build (default 300)")
     p.add_argument("--workers", type=_positive_int, default=64, help="plan: dask workers (default 64)")
     p.add_argument(

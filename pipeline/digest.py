@@ -7,13 +7,12 @@ import hashlib
 import os
 from pathlib import Path
 
-from fleetdata.schemas.storage import is_remote, tree_files
+from fleetdata.schemas.storage import hash_stream, is_remote, posix_order, tree_files
 
 
 def _update(h, path: Path) -> None:
     with path.open("rb") as fh:
-        while block := fh.read(1 << 20):
-            h.update(block)
+        hash_stream(h, fh)
 
 
 def file_sha256(path: Path) -> str:
@@ -42,10 +41,9 @@ def _remote_tree_sha256(url: str) -> str:
     if not files:
         raise FileNotFoundError(url)
     h = hashlib.sha256()
-    for name in sorted(files, key=lambda n: n.split("/")):  # the order of sorted local Paths
+    for name in sorted(files, key=posix_order):
         if name:
             h.update(os.fsencode(name) + b"\0")
         with fs.open(f"{root}/{name}" if name else root, "rb") as fh:
-            while block := fh.read(1 << 20):
-                h.update(block)
+            hash_stream(h, fh)
     return h.hexdigest()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,10 +38,19 @@ def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int | None
     _replace_with(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=row_group_size))
 
 
+def json_bytes(data: Any) -> bytes:
+    """The build's JSON form: sorted keys, one-space indent and a trailing newline, so the same
+    data gives the same bytes."""
+    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode()
+
+
 def write_json_atomic(data: Any, path: Path) -> None:
-    """Sorted keys and a trailing newline: the same data gives the same bytes."""
-    write_bytes_atomic((json.dumps(data, indent=1, sort_keys=True) + "\n").encode(), path)
+    write_bytes_atomic(json_bytes(data), path)
 
 
 def write_bytes_atomic(data: bytes, path: Path) -> None:
     _replace_with(path, lambda tmp: tmp.write_bytes(data))
+
+
+def copy_file_atomic(src: Path, path: Path) -> None:
+    _replace_with(path, lambda tmp: shutil.copyfile(src, tmp))

@@ -27,7 +27,7 @@ from pathlib import Path
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
+from fleetdata.schemas.atomic import copy_file_atomic, write_bytes_atomic
 
 Signature = list  # [size, mtime_ns] or [size, version]: see the module docstring
 
@@ -129,14 +129,7 @@ class Store:
         if self.local is not None:
             target = self.local / rel
             if Path(local).absolute() != target:
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = temp_path(target)
-                try:
-                    shutil.copyfile(local, tmp)
-                    os.replace(tmp, target)
-                except BaseException:
-                    tmp.unlink(missing_ok=True)
-                    raise
+                copy_file_atomic(local, target)
             return file_signature(target)
         self.fs.put_file(str(local), self.full(rel))
         return self.signature(rel)
@@ -151,14 +144,12 @@ class Store:
 
     def get_files(self, rels: list[str], local_root: Path) -> None:
         """Copy each of ``rels`` to ``local_root / rel`` (concurrently on an object store)."""
-        if not rels:
-            return
-        for rel in rels:
-            (local_root / rel).parent.mkdir(parents=True, exist_ok=True)
         if self.local is not None:
             for rel in rels:
                 self.get_file(rel, local_root / rel)
-        else:
+        elif rels:
+            for rel in rels:
+                (local_root / rel).parent.mkdir(parents=True, exist_ok=True)
             self.fs.get([self.full(r) for r in rels], [str(local_root / r) for r in rels])
 
     def put_files(self, local_root: Path, rels: list[str]) -> dict[str, Signature]:
@@ -174,8 +165,7 @@ class Store:
         h = hashlib.sha256()
         opener = open(self.local / rel, "rb") if self.local is not None else self.fs.open(self.full(rel), "rb")
         with opener as fh:
-            while block := fh.read(1 << 20):
-                h.update(block)
+            hash_stream(h, fh)
         return h.hexdigest()
 
     def rm(self, rel: str) -> None:
@@ -188,7 +178,7 @@ class Store:
         """Every file under ``prefix`` (relative to the root; "" for all): rel path -> signature."""
         if self.local is not None:
             lead = f"{prefix.rstrip('/')}/" if prefix else ""
-            return {lead + rel: sig for rel, _, sig in _local_tree(self.local / prefix if prefix else self.local)}
+            return {lead + rel: sig for rel, sig in _local_tree(self.local / prefix if prefix else self.local)}
         base = self.full(prefix) if prefix else self._root
         if not self.fs.exists(base):
             return {}
@@ -208,9 +198,9 @@ class Store:
         return sorted(e["name"].rsplit("/", 1)[-1] for e in self.fs.ls(self._root, detail=True) if e["type"] == "file")
 
 
-def _local_tree(base: Path) -> list[tuple[str, str, Signature]]:
-    """(path relative to ``base``, absolute path, signature) of every file under ``base``, in the
-    order of sorted Paths. os.walk and plain strings: rglob and Path methods cost several times
+def _local_tree(base: Path) -> list[tuple[str, Signature]]:
+    """(path relative to ``base``, signature) of every file under ``base``, in the order of
+    sorted Paths. os.walk and plain strings: rglob and Path methods cost several times
     more at a build's hundreds of thousands of files."""
     if not base.is_dir():
         return []
@@ -226,7 +216,7 @@ def _local_tree(base: Path) -> list[tuple[str, str, Signature]]:
         except OSError:
             continue  # gone meanwhile, or a broken link: not a file
         if stat.S_ISREG(st.st_mode):
-            out.append(("/".join(parts), path, [st.st_size, st.st_mtime_ns]))
+            out.append(("/".join(parts), [st.st_size, st.st_mtime_ns]))
     return out
 
 
@@ -253,20 +243,34 @@ def tree_signature(location: str | Path) -> str | None:
     """A digest of a file or folder's signatures (names, sizes, mtimes or versions): changes
     whenever a file is added, removed or rewritten; None when nothing is there."""
     if is_remote(location):
-        _, _, files = tree_files(str(location))
-        entries = [[name, *object_signature(files[name])] for name in sorted(files, key=lambda n: n.split("/"))]
-    else:
-        path = local_path(location)
-        if path.is_file():
-            entries = [["", *file_signature(path)]]
-        else:
-            entries = [[rel, *sig] for rel, _, sig in _local_tree(path)]
-    return signature_digest(entries) if entries else None
+        return files_signature(tree_files(str(location))[2])
+    path = local_path(location)
+    entries = [["", *file_signature(path)]] if path.is_file() else [[rel, *sig] for rel, sig in _local_tree(path)]
+    return _signature_digest(entries) if entries else None
 
 
-def signature_digest(entries: list[list]) -> str:
+def files_signature(files: dict[str, dict]) -> str | None:
+    """:func:`tree_signature` of a remote tree from its files' fsspec infos (relative name ->
+    info, as :func:`tree_files` gives them); None for no files."""
+    entries = [[name, *object_signature(files[name])] for name in sorted(files, key=posix_order)]
+    return _signature_digest(entries) if entries else None
+
+
+def _signature_digest(entries: list[list]) -> str:
     """The digest of a tree's [name, *signature] entries, in the order of sorted local Paths."""
     return hashlib.sha256(repr(entries).encode()).hexdigest()
+
+
+def posix_order(name: str) -> list[str]:
+    """Sort key putting relative posix names in the order of sorted local Paths (by component:
+    ``a/b`` before ``a.txt``), so remote and local trees list alike."""
+    return name.split("/")
+
+
+def hash_stream(h, fh) -> None:
+    """Feed the open binary file ``fh`` into the hash ``h`` in 1 MiB blocks."""
+    while block := fh.read(1 << 20):
+        h.update(block)
 
 
 def fetch_tree(location: str, dest: Path) -> Path:
@@ -275,7 +279,7 @@ def fetch_tree(location: str, dest: Path) -> Path:
     fs, path, files = tree_files(location)
     if not files:
         raise FileNotFoundError(location)
-    for name, _ in sorted(files.items()):
+    for name in sorted(files):
         target = dest / name if name else dest
         target.parent.mkdir(parents=True, exist_ok=True)
         fs.get_file(f"{path}/{name}" if name else path, str(target))
