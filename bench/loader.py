@@ -24,10 +24,13 @@ second of the training process plus its workers (``samples_per_cpu_s``), which d
 what else the machine runs. Ours is timed over whole epochs from the first request (worker
 start-up, pool fill and drain included); the baselines, whose cost per sample is the same
 throughout, in steady state after ``2 * workers`` untimed batches.
-Loaders take turns for ``rounds`` rounds; the median round counts. The training process runs
+Loaders take turns for ``rounds`` rounds (ceiling, ours, gnm, lerobot, then ours' other
+transports and formats); ``*_sps`` are the median rounds, and each ratio ``ours_vs_X`` is the
+median over rounds of ours' rate over X's in the same round (on a shared machine the load
+changes between rounds more than between two neighbouring runs). The training process runs
 torch on one thread during the runs (the workers own the cores), for every loader alike.
 
-Ceiling (``ceiling_sps``, and ``ours_vs_ceiling`` = ``ours_sps / ceiling_sps``): the work ours is
+Ceiling (``ceiling_sps``, and ``ours_vs_ceiling``, per round ours over ceiling): the work ours is
 required to do and nothing else, with no loader around it. Same shards and chunks, same samples
 in the same order (each worker slot's epoch-0 plan, :meth:`fleetdata.loaders.ShardStream.plan`,
 so the same shuffle and pool of ``buffer_chunks``), same number of processes (``workers``, or the
@@ -275,28 +278,30 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         # use, so a short window would miss decoding work. The baselines cost the same per sample
         # throughout; they get a steady-state window after 2 batches per worker.
         warmup = 2 * max(cfg.workers, 1)
+        # Run order within a round: each headline ratio's two sides run one after the other
+        # (ceiling, ours, gnm, lerobot), so a ratio of one round compares like moments.
         loaders = {  # name -> (make batches, timed samples, warm-up batches)
             "ours": (lambda: ours("wds", "auto"), None, 0),
-            "ours_parquet": (lambda: ours("parquet", "auto"), None, 0),
-            "ours_chunks": (lambda: ours("wds", "chunks"), None, 0),
-            "ours_samples": (lambda: ours("wds", "samples"), None, 0),
             "gnm": (lambda: _map_loader(GnmStyleDataset(tmp / "gnm", kept), cfg), cfg.baseline_samples, warmup),
             "lerobot": (
                 lambda: _map_loader(LeRobotStyleDataset(tmp / "lerobot", kept), cfg),
                 cfg.baseline_samples,
                 warmup,
             ),
+            "ours_parquet": (lambda: ours("parquet", "auto"), None, 0),
+            "ours_chunks": (lambda: ours("wds", "chunks"), None, 0),
+            "ours_samples": (lambda: ours("wds", "samples"), None, 0),
         }
         stream = ShardStream(str(tmp / "shards"), "train", fmt="wds", config=StreamConfig(seed=cfg.seed))
         shares = ceiling_shares(stream, cfg.workers, cfg.batch_size)
-        rounds: dict[str, list[tuple[float, float | None]]] = {name: [] for name in (*loaders, "ceiling")}
+        rounds: dict[str, list[tuple[float, float | None]]] = {name: [] for name in ("ceiling", *loaders)}
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the workers own the cores; the trainer's copies run on one thread, for every loader
         try:
             for _ in range(cfg.rounds):
+                rounds["ceiling"].append(_ceiling(shares, cfg.batch_size, cfg.workers == 0))
                 for name, (make, n, warm) in loaders.items():
                     rounds[name].append(_throughput(make(), n, warm))
-                rounds["ceiling"].append(_ceiling(shares, cfg.batch_size, cfg.workers == 0))
         finally:
             torch.set_num_threads(threads)
         del shares
@@ -308,8 +313,12 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         name: (float(np.median([c for _, c in v])) if all(c for _, c in v) else None) for name, v in rounds.items()
     }
 
-    def ratio(a: float | None, b: float | None) -> float | None:
-        return round(a / b, 2) if a and b else None
+    def ratio(a: str, b: str, per_cpu_s: bool = False) -> float | None:
+        """Median over rounds of a's rate over b's in the same round (a ratio of medians would pair
+        a quiet moment of one with a busy one of the other)."""
+        k = 1 if per_cpu_s else 0
+        pairs = [(ra[k], rb[k]) for ra, rb in zip(rounds[a], rounds[b])]
+        return round(float(np.median([x / y for x, y in pairs])), 2) if all(x and y for x, y in pairs) else None
 
     return {
         "ours_sps": round(sps["ours"], 1),
@@ -319,12 +328,13 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         "gnm_sps": round(sps["gnm"], 1),
         "lerobot_sps": round(sps["lerobot"], 1),
         "ceiling_sps": round(sps["ceiling"], 1),
-        "ours_vs_ceiling": ratio(sps["ours"], sps["ceiling"]),
-        "ours_vs_gnm": ratio(sps["ours"], sps["gnm"]),
-        "ours_vs_lerobot": ratio(sps["ours"], sps["lerobot"]),
+        "ours_vs_ceiling": ratio("ours", "ceiling"),
+        "ours_vs_gnm": ratio("ours", "gnm"),
+        "ours_vs_lerobot": ratio("ours", "lerobot"),
         "samples_per_cpu_s": {name: (round(v, 1) if v else None) for name, v in per_cpu.items()},
-        "ours_vs_gnm_per_cpu_s": ratio(per_cpu["ours"], per_cpu["gnm"]),
-        "ours_vs_lerobot_per_cpu_s": ratio(per_cpu["ours"], per_cpu["lerobot"]),
+        "ours_vs_ceiling_per_cpu_s": ratio("ours", "ceiling", per_cpu_s=True),
+        "ours_vs_gnm_per_cpu_s": ratio("ours", "gnm", per_cpu_s=True),
+        "ours_vs_lerobot_per_cpu_s": ratio("ours", "lerobot", per_cpu_s=True),
         "rounds_sps": {name: [round(w, 1) for w, _ in v] for name, v in rounds.items()},
         "data": {
             "source": str(build_dir) if build_dir else "synthetic",

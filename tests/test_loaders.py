@@ -396,7 +396,7 @@ def test_train_tiny_reports_the_data_wait_share(build, capsys):
 def test_loader_bench_reports_every_ratio(build):
     from fleetdata.bench.loader import BenchConfig, run_bench
 
-    cfg = BenchConfig(workers=0, rounds=1, baseline_samples=16, batch_size=8)
+    cfg = BenchConfig(workers=0, rounds=2, baseline_samples=16, batch_size=8)
     result = run_bench(build_dir=build, cfg=cfg)
     for key in (
         "ours_sps",
@@ -406,8 +406,13 @@ def test_loader_bench_reports_every_ratio(build):
         "ours_vs_gnm",
         "ours_vs_lerobot",
         "ours_vs_ceiling",
+        "ours_vs_ceiling_per_cpu_s",
     ):
         assert result[key] > 0, key
+    rounds = result["rounds_sps"]
+    for other in ("gnm", "lerobot", "ceiling"):  # each ratio pairs the two loaders' runs of one round
+        paired = np.median([a / b for a, b in zip(rounds["ours"], rounds[other])])
+        assert result[f"ours_vs_{other}"] == pytest.approx(paired, rel=0.01, abs=0.006), other
     assert (
         result["data"]["samples"]
         == pa.concat_tables(pq.read_table(p) for p in (build / "samples").glob("*.parquet")).num_rows - 11
