@@ -137,15 +137,21 @@ def load_views(root: Path) -> dict[str, ViewGeometry]:
     return views
 
 
+def _at_tick(path: Path, tick: int, column: str):
+    """``column`` of the row of ``tick`` in the per-episode table ``path``; None when the file or the row is absent."""
+    if not path.is_file():
+        return None
+    rows = rd.collect(pl.scan_parquet(path).filter(pl.col("tick") == tick).select(column))
+    return rows[column][0] if rows.height else None
+
+
 def frame_rgb(root: Path, episode_id: str, tick: int) -> np.ndarray | None:
     """The frame of ``tick`` as (H, W, 3) RGB uint8; None when frames/ has no row for it."""
     path = root / layout.FRAMES.format(episode_id=episode_id)
-    if not path.is_file():
+    jpeg = _at_tick(path, tick, "jpeg")
+    if jpeg is None:
         return None
-    rows = rd.collect(pl.scan_parquet(path).filter(pl.col("tick") == tick).select("jpeg"))
-    if rows.height == 0:
-        return None
-    bgr = cv2.imdecode(np.frombuffer(rows["jpeg"][0], np.uint8), cv2.IMREAD_COLOR)
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"{path.relative_to(root).as_posix()} tick {tick}: frame JPEG does not decode")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -215,11 +221,8 @@ def pick_samples(root: Path, episodes: pl.DataFrame, dataset_id: int, n: int, se
 
 
 def _sample_traj(root: Path, episode_id: str, tick: int) -> np.ndarray | None:
-    path = root / layout.SAMPLES.format(episode_id=episode_id)
-    if not path.is_file():
-        return None
-    rows = rd.collect(pl.scan_parquet(path).filter(pl.col("tick") == tick).select("traj_m"))
-    return _traj(rows["traj_m"][0].to_numpy()) if rows.height else None
+    traj = _at_tick(root / layout.SAMPLES.format(episode_id=episode_id), tick, "traj_m")
+    return None if traj is None else _traj(traj.to_numpy())
 
 
 # --- the report section -------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import polars as pl
@@ -154,18 +154,30 @@ def _panel_grid(fig: Figure, n: int, cols: int):
     return axes[:n]
 
 
-def fan_figure(fans: Mapping[str, np.ndarray], colours: Mapping[str, tuple]) -> bytes:
-    """Per dataset, its sampled 4 s trajectories (N, 20, 3) in metres from the robot at t."""
-    cols = min(4, len(fans))
-    fig = _figure(3.0 * cols, 3.4 * math.ceil(len(fans) / cols))
-    axes = _panel_grid(fig, len(fans), cols)
-    for ax, (dataset, traj) in zip(axes, fans.items()):
+def _top_view_panels(
+    trajs: Mapping[str, np.ndarray],
+    colours: Mapping[str, tuple],
+    panel_in: tuple[float, float],
+    alpha: float,
+    title: Callable[[str, int], str],
+) -> bytes:
+    """One top-view panel per dataset of its trajectories (N, 20, 3) in metres from the robot at t,
+    each drawn from the origin; ``panel_in`` (w, h) inches per panel, ``title(dataset, N)``."""
+    cols = min(4, len(trajs))
+    fig = _figure(panel_in[0] * cols, panel_in[1] * math.ceil(len(trajs) / cols))
+    axes = _panel_grid(fig, len(trajs), cols)
+    for ax, (dataset, traj) in zip(axes, trajs.items()):
         xy = np.concatenate([np.zeros((len(traj), 1, 2)), traj[:, :, :2]], axis=1)
         for path in xy:
-            ax.plot(path[:, 1], path[:, 0], color=_colour(colours, dataset), alpha=0.25, linewidth=0.8)
+            ax.plot(path[:, 1], path[:, 0], color=_colour(colours, dataset), alpha=alpha, linewidth=0.8)
         ax.plot([0], [0], marker="^", color="black", markersize=5)
-        _robot_axes(ax, f"{dataset} ({len(traj)} samples)")
+        _robot_axes(ax, title(dataset, len(traj)))
     return png_bytes(fig)
+
+
+def fan_figure(fans: Mapping[str, np.ndarray], colours: Mapping[str, tuple]) -> bytes:
+    """Per dataset, its sampled 4 s trajectories (N, 20, 3) in metres from the robot at t."""
+    return _top_view_panels(fans, colours, (3.0, 3.4), 0.25, lambda dataset, n: f"{dataset} ({n} samples)")
 
 
 def anchors_grid_figure(
@@ -334,16 +346,7 @@ def interventions_figure(by_robot: pl.DataFrame, count_column: str, label: str, 
 
 def gallery_anchors_figure(anchors_m: Mapping[str, np.ndarray], colours: Mapping[str, tuple]) -> bytes:
     """The K anchors (K, 20, 3) in metres overlaid in one small top-view panel per dataset (at its scale)."""
-    cols = min(4, len(anchors_m))
-    fig = _figure(2.6 * cols, 2.9 * math.ceil(len(anchors_m) / cols))
-    axes = _panel_grid(fig, len(anchors_m), cols)
-    for ax, (dataset, anchors) in zip(axes, anchors_m.items()):
-        xy = np.concatenate([np.zeros((len(anchors), 1, 2)), anchors[:, :, :2]], axis=1)
-        for path in xy:
-            ax.plot(path[:, 1], path[:, 0], color=_colour(colours, dataset), alpha=0.6, linewidth=0.8)
-        ax.plot([0], [0], marker="^", color="black", markersize=5)
-        _robot_axes(ax, f"{dataset}: {len(anchors)} anchors")
-    return png_bytes(fig)
+    return _top_view_panels(anchors_m, colours, (2.6, 2.9), 0.6, lambda dataset, k: f"{dataset}: {k} anchors")
 
 
 def contact_sheet_figure(images: Sequence[np.ndarray], titles: Sequence[str], cols: int = 4) -> bytes:
