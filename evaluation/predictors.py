@@ -73,26 +73,27 @@ def constant_velocity(samples: EvalSamples) -> Prediction:
     return Prediction(unicycle_rollout(v, w)[:, None], np.ones((len(samples), 1)))
 
 
-def anchors_in_metres(anchors_norm: np.ndarray, scale_m: np.ndarray) -> np.ndarray:
-    """(N, K, T, 3): the normalised anchors (K, T, 3) in metres and radians at each sample's scale."""
-    out = np.empty((len(scale_m), *np.shape(anchors_norm)))
-    for s in np.unique(scale_m):  # one scale per dataset: a handful of conversions
-        out[scale_m == s] = traj_in_metres(anchors_norm, float(s))
-    return out
+def anchors_by_scale(anchors_norm: np.ndarray, scale_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((S, K, T, 3) the normalised anchors (K, T, 3) in metres and radians at each of the S distinct
+    scales, (N,) each sample's index into it): one scale per dataset, a handful of conversions."""
+    scales, which = np.unique(scale_m, return_inverse=True)
+    metres = [traj_in_metres(anchors_norm, float(s)) for s in scales]
+    return np.array(metres).reshape(len(scales), *np.shape(anchors_norm)), which  # S = 0 for no samples
 
 
 def nearest_anchor_oracle(samples: EvalSamples, anchors_norm: np.ndarray, use_yaw: bool) -> Prediction:
     """K=1: the anchor (K_a, T, 3 normalised) the assignment rule gives each sample's traj_norm, in
     metres at its scale; score 1."""
     ids = nearest_anchor(samples.traj_norm, anchors_norm, use_yaw)
-    metres = anchors_in_metres(anchors_norm, samples.scale_m)
-    return Prediction(metres[np.arange(len(samples)), ids][:, None], np.ones((len(samples), 1)))
+    metres, which = anchors_by_scale(anchors_norm, samples.scale_m)
+    return Prediction(metres[which, ids][:, None], np.ones((len(samples), 1)))
 
 
 def anchor_prior(samples: EvalSamples, anchors_norm: np.ndarray, frequency: np.ndarray) -> Prediction:
     """K = every anchor, in metres at each sample's scale, scored by ``frequency`` (K,)."""
     scores = np.broadcast_to(np.asarray(frequency, np.float64), (len(samples), len(anchors_norm))).copy()
-    return Prediction(anchors_in_metres(anchors_norm, samples.scale_m), scores)
+    metres, which = anchors_by_scale(anchors_norm, samples.scale_m)
+    return Prediction(metres[which], scores)
 
 
 def read_anchors(build: Path) -> tuple[np.ndarray, bool]:
