@@ -229,10 +229,7 @@ def deployment_metrics(root: Path, min_takeover_s: float = MIN_TAKEOVER_S) -> di
     spans = rd.intervention_spans(root, episodes, min_takeover_s)
     days = episode_days(root, episodes, spans) if spans is not None else None
     if days is None:
-        days = pl.DataFrame(
-            schema={"episode_id": pl.String, "day": pl.String}
-            | {c: pl.Int64 if c in ("ticks", "interventions", "glitches") else pl.Float64 for c in SUMS}
-        )
+        days = pl.DataFrame(schema={"episode_id": pl.String, "day": pl.String} | dict.fromkeys(SUMS, pl.Int64))
     return metrics_from(days, episodes, min_takeover_s)
 
 
