@@ -6,7 +6,9 @@ splits only (:data:`fleetdata.schemas.tables.FITTED_SPLITS`: train; val, eval an
 shape an anchor), evaluates the fit per split (in-sample for train, held out for the others) and
 writes under the build root: the anchor files of :mod:`fleetdata.anchors.io` in ``anchors/`` and
 ``anchors/assignment.parquet`` (episode_id, tick, anchor_id: the nearest anchor of every sample of
-every split, the id the shards carry). No train samples: nothing is written and
+every split, the id the shards carry) and ``anchors/usage.parquet`` (dataset_id, split, anchor_id,
+count: samples per nearest anchor, what the report draws without reading every sample). No
+train samples: nothing is written and
 :func:`run_anchors` returns None.
 
 Memory is bounded by the samples' numbers, not by Python objects: :func:`read_samples` counts the
@@ -121,6 +123,34 @@ def _scales_m(samples: Samples, registry: Registry) -> dict[str, float]:
     return {names[int(i)]: float(samples.scale_m[j]) for i, j in zip(uniq, first)}
 
 
+def anchor_usage(
+    dataset_id: np.ndarray, nearest: np.ndarray, split_rows: Sequence[tuple[str, int]], k: int
+) -> pa.Table:
+    """Samples per (dataset_id, split, anchor_id), non-zero counts only, sorted by split (in
+    ``split_rows`` order), dataset and anchor: ``nearest`` and ``dataset_id`` are per sample,
+    the samples of each split a consecutive run of its ``split_rows`` length."""
+    cols: dict[str, list] = {"dataset_id": [], "split": [], "anchor_id": [], "count": []}
+    at = 0
+    for split, n in split_rows:
+        ds, ids = dataset_id[at : at + n], nearest[at : at + n].astype(np.int64)
+        at += n
+        for d in np.unique(ds).tolist():
+            counts = np.bincount(ids[ds == d], minlength=k)
+            used = np.flatnonzero(counts)
+            cols["dataset_id"] += [d] * len(used)
+            cols["split"] += [split] * len(used)
+            cols["anchor_id"] += used.tolist()
+            cols["count"] += counts[used].tolist()
+    return pa.table(
+        {
+            "dataset_id": pa.array(cols["dataset_id"], pa.int16()),
+            "split": pa.array(cols["split"], pa.string()),
+            "anchor_id": pa.array(cols["anchor_id"], pa.int16()),
+            "count": pa.array(cols["count"], pa.int64()),
+        }
+    )
+
+
 def run_anchors(
     root: Path,
     episodes_by_split: Mapping[str, Sequence[str]],
@@ -169,15 +199,13 @@ def run_anchors(
         metrics_by_split=by_split,
         fitted_on=fitted_on,
     )
-    assignment = pa.table(
-        {
-            "episode_id": samples.episode_id,
-            "tick": samples.tick,
-            "anchor_id": pa.array(np.concatenate(nearest).astype(np.int16)),
-        }
-    )
+    nearest_ids = np.concatenate(nearest).astype(np.int16)
+    assignment = pa.table({"episode_id": samples.episode_id, "tick": samples.tick, "anchor_id": pa.array(nearest_ids)})
     write_parquet_atomic(assignment, root / layout.ANCHOR_ASSIGNMENT)
+    usage = anchor_usage(samples.dataset_id, nearest_ids, [(s, counts[s]) for s in order], int(fit.anchors.shape[0]))
+    write_parquet_atomic(usage, root / layout.ANCHOR_USAGE)
     files_written = [(f"{layout.ANCHORS_DIR}/{p.name}", p.suffix.lstrip("."), None) for p in written.values()]
     files_written.append((layout.ANCHOR_ASSIGNMENT, "anchor_assignment", assignment.num_rows))
+    files_written.append((layout.ANCHOR_USAGE, "anchor_usage", usage.num_rows))
     digest = hashlib.sha256((root / layout.ANCHORS).read_bytes()).hexdigest()
     return AnchorsResult(files_written, digest, scales_m, int(fit.anchors.shape[0]), fitted_on)

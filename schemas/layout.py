@@ -20,7 +20,8 @@ one of train/val/eval/test (:data:`fleetdata.schemas.tables.SPLITS`); ``{name}``
     stats/normalization.json               per-dataset scales and statistics
     samples/{episode_id}.parquet           training samples (schemas: samples)
     anchors/                               anchors.npy, anchors_m.npz, anchors.json, assignment.npz
-                                           (anchors.io) and assignment.parquet (anchor id per sample)
+                                           (anchors.io), assignment.parquet (anchor id per sample)
+                                           and usage.parquet (samples per dataset, split and anchor)
     parquet/{split}/part-NNNNNN.parquet    shards of frame chunks (nothing else in the folder)
     wds/{split}/shard-NNNNNN.tar
     shards/{fmt}/{split}.index.json        each shard folder's chunk index (shard_format)
@@ -57,6 +58,7 @@ ANCHORS_DIR = "anchors"
 ANCHORS = ANCHORS_DIR + "/anchors.npy"
 ANCHORS_META = ANCHORS_DIR + "/anchors.json"
 ANCHOR_ASSIGNMENT = ANCHORS_DIR + "/assignment.parquet"
+ANCHOR_USAGE = ANCHORS_DIR + "/usage.parquet"
 SHARDS = "{fmt}/{split}"  # fmt: one of schemas.shard_format.FORMATS
 # Outside the shard folder: polars and Hugging Face datasets read every file of a folder they are given.
 SHARD_INDEX = "shards/{fmt}/{split}.index.json"

@@ -129,10 +129,32 @@ def test_run_anchors_writes_the_same_bytes_as_before(root, tmp_path):
     result = stage.run_anchors(root, {"train": list(EPISODES)}, REGISTRY, k=8)
     _old_run_anchors(root, tmp_path, k=8)
     new, old = _digests(root / layout.ANCHORS_DIR), _digests(tmp_path / layout.ANCHORS_DIR)
-    assert set(new) == {"anchors.json", "anchors.npy", "anchors_m.npz", "assignment.npz", "assignment.parquet"}
-    assert new == old
+    assert set(new) == {
+        "anchors.json",
+        "anchors.npy",
+        "anchors_m.npz",
+        "assignment.npz",
+        "assignment.parquet",
+        "usage.parquet",
+    }
+    assert {n: d for n, d in new.items() if n != "usage.parquet"} == old
     assert result.k == 8 and result.anchors_sha256 == new["anchors.npy"]
     assert result.scales_m == {"scand_jackal": 6.0, "sacson": 2.5}
+
+
+def test_usage_counts_every_sample_by_dataset_split_and_nearest_anchor(root):
+    stage.run_anchors(root, {"train": ["ep_a", "ep_c"], "eval": ["ep_b"], "test": ["ep_d"]}, REGISTRY, k=8)
+    assignment = pq.read_table(root / layout.ANCHOR_ASSIGNMENT).to_pylist()
+    expected: dict = {}
+    for row in assignment:
+        ep = row["episode_id"]
+        split = "train" if ep in ("ep_a", "ep_c") else "eval" if ep == "ep_b" else "test"
+        dataset = pq.read_table(root / layout.SAMPLES.format(episode_id=ep), columns=["dataset_id"])[0][0].as_py()
+        key = (dataset, split, row["anchor_id"])
+        expected[key] = expected.get(key, 0) + 1
+    usage = pq.read_table(root / layout.ANCHOR_USAGE).to_pylist()
+    assert {(u["dataset_id"], u["split"], u["anchor_id"]): u["count"] for u in usage} == expected
+    assert all(u["count"] > 0 for u in usage)
 
 
 def test_run_anchors_without_samples_writes_nothing(root, tmp_path):
