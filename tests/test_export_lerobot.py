@@ -379,14 +379,14 @@ def test_a_failed_export_leaves_the_old_output_and_no_temporary_folder(build, tm
     def broken(self, rgb):
         raise RuntimeError("encoder died")
 
-    monkeypatch.setattr(lerobot_video.Mp4Writer, "add", broken)
+    monkeypatch.setattr(lerobot_video.Mp4Writer, "add", broken)  # in this process: workers=1
     with pytest.raises(RuntimeError, match="encoder died"):
-        export_lerobot(build, tmp_path / "new")
+        export_lerobot(build, tmp_path / "new", workers=1)
     old = tmp_path / "old"
     old.mkdir()
     (old / "keep.txt").write_text("previous export")
     with pytest.raises(RuntimeError, match="encoder died"):
-        export_lerobot(build, old, overwrite=True)
+        export_lerobot(build, old, overwrite=True, workers=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old"] and (old / "keep.txt").read_text() == "previous export"
 
 

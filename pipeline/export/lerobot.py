@@ -14,17 +14,26 @@ have frames. Output: OUT, a LeRobot v3.0 dataset (layout and schema as in LeRobo
 
 One LeRobot episode per gapless run of framed ticks of a build episode (one per build episode
 unless a frame is missing), one frame per 20 Hz tick; the features, their units and frames are
-:data:`FEATURES` (docs/export.md has the table). Same build, same bytes. OUT is written in a
-temporary folder beside it and renamed into place at the end; a non-empty OUT is refused unless
-``overwrite``.
+:data:`FEATURES` (docs/export.md has the table). Same build, same bytes, for any worker count. OUT
+is written in a temporary folder beside it and renamed into place at the end; a non-empty OUT is
+refused unless ``overwrite``.
+
+In parallel: :func:`plan_layout` first assigns every episode its data and video file from the run
+lengths alone (pure), then each data file and each video file is one job on a process pool (the
+JPEG decoding and H.264 encoding, the per-episode statistics), and the parent writes the small
+rest (meta/episodes, stats.json, info.json, tasks.parquet) from the jobs' per-episode results.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +43,15 @@ import simplejpeg
 from tqdm import tqdm
 
 from fleetdata.pipeline.export import lerobot_stats as stats
-from fleetdata.pipeline.export.lerobot_source import Run, read_runs, select_episodes, split_rank
+from fleetdata.pipeline.export.lerobot_source import (
+    Run,
+    read_assignment,
+    read_run_extents,
+    read_run_jpegs,
+    read_runs,
+    select_episodes,
+    split_rank,
+)
 from fleetdata.pipeline.export.lerobot_video import SETTINGS, Mp4Writer
 from fleetdata.schemas import layout
 from fleetdata.schemas.registry import registry_from_document
@@ -44,7 +61,11 @@ CODEBASE_VERSION = "v3.0"
 FPS = TICK_HZ
 CHUNKS_SIZE = 1000  # files per chunk folder (LeRobot's DEFAULT_CHUNK_SIZE)
 DATA_FILES_SIZE_IN_MB = 100  # a data or episodes file is closed once it holds this much (LeRobot's defaults)
-VIDEO_FILES_SIZE_IN_MB = 200
+VIDEO_FILES_SIZE_IN_MB = 200  # recorded in info.json: the cap LeRobot's own writer uses when it appends
+# A video file is closed once it holds this many frames (15 min at 20 Hz; 200 MB at 11 KB a frame,
+# several times the sample data's rate). Frames, not encoded bytes: a byte limit makes each file's
+# first episode depend on encoding the file before it, so the files could only be written in turn.
+VIDEO_FILE_FRAMES = 18_000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -95,13 +116,55 @@ FEATURES = (
 DATA_FEATURES = tuple(f for f in FEATURES if f.dtype != "video")
 
 
+@dataclass(frozen=True)
+class Limits:
+    """When a file is closed (once it holds at least this much; an episode never spans two files)
+    and how many files a chunk folder holds. The defaults are the export's; smaller ones are
+    for tests and benchmarks that need many files from a small build."""
+
+    data_file_bytes: int = DATA_FILES_SIZE_IN_MB << 20  # Arrow bytes of the rows (a function of their count)
+    video_file_frames: int = VIDEO_FILE_FRAMES
+    episodes_file_bytes: int = DATA_FILES_SIZE_IN_MB << 20  # Arrow bytes of the meta/episodes rows
+    chunk_files: int = CHUNKS_SIZE
+
+
+LIMITS = Limits()
+
+
+@dataclass(frozen=True)
+class PlannedEpisode:
+    """Where one LeRobot episode goes: ``source`` indexes the selected build episodes, ``run`` is
+    the run's ordinal in that build episode; ``from_index`` its first frame's dataset index;
+    ``data_file`` and ``video_file`` (chunk, file) indices; ``video_from_frame`` its first frame's
+    index in the video file."""
+
+    episode_index: int
+    source: int
+    run: int
+    first_tick: int
+    length: int
+    task_index: int
+    from_index: int
+    data_file: tuple[int, int]
+    video_file: tuple[int, int]
+    video_from_frame: int
+
+
 def export_lerobot(
-    build: Path, out: Path, split: str = "train", progress: bool = False, overwrite: bool = False
+    build: Path,
+    out: Path,
+    split: str = "train",
+    progress: bool = False,
+    overwrite: bool = False,
+    workers: int | None = None,
+    limits: Limits = LIMITS,
 ) -> dict:
     """Write ``build``'s episodes of ``split`` ("all": every split) as a LeRobot v3.0 dataset in
-    ``out``. Returns a summary: ``episodes`` and ``frames`` exported, ``source_episodes`` (build
-    episodes used), ``files`` and ``bytes`` written. Raises FileExistsError for a non-empty
-    ``out`` without ``overwrite``, ValueError for a split the build lacks or one without frames."""
+    ``out``, with ``workers`` processes (None: one per CPU; 1: all in this process; the bytes do
+    not depend on it). Returns a summary: ``episodes`` and ``frames`` exported,
+    ``source_episodes`` (build episodes used), ``files`` and ``bytes`` written. Raises
+    FileExistsError for a non-empty ``out`` without ``overwrite``, ValueError for a split the
+    build lacks or one without frames; a job's error is raised here, with ``out`` untouched."""
     build, out = Path(build), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} is not empty (pass overwrite=True to replace it)")
@@ -110,29 +173,33 @@ def export_lerobot(
         raise ValueError(f"the build has no episodes with frames in split {split!r}")
     registry = registry_from_document(json.loads((build / layout.MANIFEST).read_text())["registry"], "manifest")
     embodiments = {e.id: e.name for e in registry.embodiments.values()}
+    tasks = [TASK.format(dataset=e["dataset"], embodiment=embodiments[e["embodiment_id"]]) for e in episodes]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        n_frames = sum(
-            pq.read_metadata(build / layout.FRAMES.format(episode_id=e["episode_id"])).num_rows for e in episodes
-        )
-        with tqdm(total=n_frames, unit="frame", disable=not progress, desc="export lerobot") as bar:
-            writer = _DatasetWriter(tmp)
-            for episode in episodes:
-                for run in read_runs(build, episode):
-                    task = TASK.format(dataset=episode["dataset"], embodiment=embodiments[episode["embodiment_id"]])
-                    writer.add(run, task)
-                    bar.update(len(run.ticks))
-            writer.finish(robot_type=",".join(sorted({embodiments[e["embodiment_id"]] for e in episodes})))
+        with _Pool(workers or os.cpu_count() or 1) as pool:
+            batches = [episodes[i : i + _PLAN_BATCH] for i in range(0, len(episodes), _PLAN_BATCH)]
+            extents = [e for part in pool.map(_run_extents, [(build, b) for b in batches]) for e in part]
+            planned, task_index = plan_layout(extents, tasks, limits)
+            video_jobs, data_jobs = _jobs(build, tmp, episodes, planned)
+            n_jobs = len(video_jobs) + len(data_jobs)
+            with tqdm(total=n_jobs, unit="file", disable=not progress, desc="export lerobot") as bar:
+                # video files first: they are the long jobs; with one, starting processes gains little
+                jobs = [*video_jobs, *data_jobs]
+                results = pool.map(_job, jobs, done=lambda: bar.update(1), inline=len(video_jobs) <= 1)
+        image_stats = [s for part in results[: len(video_jobs)] for s in part]
+        data_stats = [s for part in results[len(video_jobs) :] for s in part]
+        robot_type = ",".join(sorted({embodiments[e["embodiment_id"]] for e in episodes}))
+        _write_meta(tmp, episodes, planned, task_index, image_stats, data_stats, robot_type, limits)
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     files = sorted(p for p in out.rglob("*") if p.is_file())
     return {
-        "episodes": writer.n_episodes,
-        "frames": writer.n_frames,
+        "episodes": len(planned),
+        "frames": sum(p.length for p in planned),
         "source_episodes": len(episodes),
         "files": len(files),
         "bytes": sum(p.stat().st_size for p in files),
@@ -141,176 +208,279 @@ def export_lerobot(
 
 @dataclass
 class _Rolling:
-    """The chunk and file index of the file being filled, and the bytes it holds: a file is closed
-    once it holds ``limit_bytes`` (an episode never spans two files)."""
+    """The chunk and file index of the file being filled, and how much it holds: a file is closed
+    once it holds ``limit`` (an episode never spans two files)."""
 
-    limit_bytes: int
+    limit: int
+    chunk_files: int
     chunk_index: int = 0
     file_index: int = 0
-    bytes: int = 0
+    filled: int = 0
     open: bool = False
 
-    def full(self) -> bool:
-        return self.open and self.bytes >= self.limit_bytes
+    def add(self, amount: int) -> tuple[int, int, int, bool]:
+        """Put an episode of ``amount`` in the open file (opening one if none is): (chunk, file,
+        what the file held before it, whether that closed the file: it is full)."""
+        where = (self.chunk_index, self.file_index, self.filled)
+        self.filled += amount
+        self.open = True
+        closed = self.filled >= self.limit
+        if closed:
+            self.advance()
+        return (*where, closed)
 
     def advance(self) -> None:
         self.file_index += 1
-        if self.file_index == CHUNKS_SIZE:
+        if self.file_index == self.chunk_files:
             self.chunk_index, self.file_index = self.chunk_index + 1, 0
-        self.bytes, self.open = 0, False
+        self.filled, self.open = 0, False
 
 
-@dataclass
-class _DatasetWriter:
-    """Accumulates episodes into the data, video and episodes files under ``root``."""
+def plan_layout(
+    run_extents: Sequence[Sequence[tuple[int, int]]], tasks: Sequence[str], limits: Limits = LIMITS
+) -> tuple[list[PlannedEpisode], dict[str, int]]:
+    """Every LeRobot episode's place in the dataset, from the selected build episodes' runs
+    ((first tick, length) each: :func:`read_run_extents`) and task strings alone: episodes in order, a task index
+    per new task string, data files closed by their rows' Arrow bytes and video files by frames
+    (:class:`Limits`). Pure: the same lengths give the same plan. Returns (episodes, task index)."""
+    data = _Rolling(limits.data_file_bytes, limits.chunk_files)
+    video = _Rolling(limits.video_file_frames, limits.chunk_files)
+    task_index: dict[str, int] = {}
+    planned: list[PlannedEpisode] = []
+    n_frames = 0
+    for source, (runs, task) in enumerate(zip(run_extents, tasks, strict=True)):
+        for run, (first_tick, n) in enumerate(runs):
+            d_chunk, d_file, _, _ = data.add(_data_nbytes(n))
+            v_chunk, v_file, v_from, _ = video.add(n)
+            planned.append(
+                PlannedEpisode(
+                    episode_index=len(planned),
+                    source=source,
+                    run=run,
+                    first_tick=first_tick,
+                    length=n,
+                    task_index=task_index.setdefault(task, len(task_index)),
+                    from_index=n_frames,
+                    data_file=(d_chunk, d_file),
+                    video_file=(v_chunk, v_file),
+                    video_from_frame=v_from,
+                )
+            )
+            n_frames += n
+    return planned, task_index
 
+
+@dataclass(frozen=True)
+class _FileJob:
+    """One data or video file to write: ``path`` under ``root``, its episodes in order, each with
+    its build episode row."""
+
+    kind: str  # "data" or "video"
+    build: Path
     root: Path
-    n_episodes: int = 0
-    n_frames: int = 0
-    tasks: dict[str, int] = field(default_factory=dict)
-    splits: dict[str, list[int]] = field(default_factory=dict)
-    dataset_stats: dict[str, stats.Stats] = field(default_factory=dict)  # merged episode by episode
-    data: _Rolling = field(default_factory=lambda: _Rolling(DATA_FILES_SIZE_IN_MB << 20))
-    video: _Rolling = field(default_factory=lambda: _Rolling(VIDEO_FILES_SIZE_IN_MB << 20))
-    meta: _Rolling = field(default_factory=lambda: _Rolling(DATA_FILES_SIZE_IN_MB << 20))
-    _data_writer: pq.ParquetWriter | None = None
-    _video_writer: Mp4Writer | None = None
-    _meta_rows: list[pa.Table] = field(default_factory=list)
+    path: str
+    episodes: tuple[tuple[dict, PlannedEpisode], ...]
 
-    def add(self, run: Run, task: str) -> None:
-        n = len(run.ticks)
-        task_index = self.tasks.setdefault(task, len(self.tasks))
-        video_from_s, histogram = self._write_video(run)
-        columns = _data_columns(run, self.n_episodes, self.n_frames, task_index)
-        data_file = self._write_data(columns)
-        ep_stats = _episode_stats(columns, histogram, n)
-        row = {
-            "episode_index": self.n_episodes,
-            "tasks": [task],
-            "length": n,
-            "data/chunk_index": data_file[0],
-            "data/file_index": data_file[1],
-            "dataset_from_index": self.n_frames,
-            "dataset_to_index": self.n_frames + n,
-            f"videos/{VIDEO_KEY}/chunk_index": self.video.chunk_index,
-            f"videos/{VIDEO_KEY}/file_index": self.video.file_index,
-            f"videos/{VIDEO_KEY}/from_timestamp": video_from_s,
-            f"videos/{VIDEO_KEY}/to_timestamp": video_from_s + n / FPS,
-            **{f"stats/{key}/{name}": value for key, s in ep_stats.items() for name, value in stats.to_json(s).items()},
-            # where the episode comes from in the build
-            "fleetdata/episode_id": run.episode["episode_id"],
-            "fleetdata/first_tick": int(run.ticks[0]),
-            "fleetdata/dataset": run.episode["dataset"],
-            "fleetdata/robot_instance": run.episode["robot_instance"],
-            "fleetdata/split": run.episode["split"],
-        }
-        self._add_meta_row(row)
-        for key, s in ep_stats.items():
-            self.dataset_stats[key] = (
-                stats.merge_stats([self.dataset_stats[key], s]) if key in self.dataset_stats else s
-            )
-        self.splits.setdefault(run.episode["split"], []).append(self.n_episodes)
-        if self.video.full():
-            self._close_video()
-        self.n_episodes += 1
-        self.n_frames += n
 
-    def finish(self, robot_type: str) -> None:
-        self._close_video()
-        self._close_data()
-        self._flush_meta()
-        _write_tasks(self.root / TASKS_PATH, self.tasks)
-        # a label no row has (no samples at all) has no statistics
-        dataset_stats = {key: stats.to_json(s) for key, s in self.dataset_stats.items() if s["count"][0] > 0}
-        _write_json(self.root / STATS_PATH, dataset_stats)
-        _write_json(self.root / INFO_PATH, self._info(robot_type))
+def _jobs(build: Path, root: Path, episodes: list[dict], planned: list[PlannedEpisode]) -> tuple[list, list]:
+    """(video jobs, data jobs) in file order, one per file of the plan."""
+    by_file: dict[tuple[str, tuple[int, int]], list] = {}
+    for p in planned:
+        for kind, where in (("video", p.video_file), ("data", p.data_file)):
+            by_file.setdefault((kind, where), []).append((episodes[p.source], p))
+    jobs: dict[str, list[_FileJob]] = {"video": [], "data": []}
+    for (kind, (chunk, file)), members in by_file.items():
+        template = DATA_PATH if kind == "data" else VIDEO_PATH
+        path = template.format(video_key=VIDEO_KEY, chunk_index=chunk, file_index=file)
+        jobs[kind].append(_FileJob(kind, build, root, path, tuple(members)))
+    return jobs["video"], jobs["data"]
 
-    def _info(self, robot_type: str) -> dict:
-        return {
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": robot_type,
-            "total_episodes": self.n_episodes,
-            "total_frames": self.n_frames,
-            "total_tasks": len(self.tasks),
-            "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
-            "fps": FPS,
-            # episodes are ordered by split, so each split is one range
-            "splits": {
-                s: f"{idx[0]}:{idx[-1] + 1}" for s, idx in sorted(self.splits.items(), key=lambda kv: split_rank(kv[0]))
-            },
-            "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH,
-            "features": {f.key: _feature_info(f) for f in FEATURES},
-        }
 
-    def _write_video(self, run: Run) -> tuple[float, np.ndarray]:
-        """Encode the run's frames; (its first frame's time in the file in s, the (3, 256) pixel
-        histogram of its frames)."""
-        if self._video_writer is None:
-            path = self.root / VIDEO_PATH.format(
-                video_key=VIDEO_KEY, chunk_index=self.video.chunk_index, file_index=self.video.file_index
-            )
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._video_writer = Mp4Writer(path, FPS, IMAGE_WIDTH, IMAGE_HEIGHT)
-            self.video.open = True
-        writer = self._video_writer
-        from_s = writer.frames / FPS
+_PLAN_BATCH = 256  # build episodes per planning call: one pool round trip reads many tick columns
+
+
+def _run_extents(item: tuple[Path, list[dict]]) -> list[list[tuple[int, int]]]:
+    build, episodes = item
+    return [read_run_extents(build, e) for e in episodes]
+
+
+def _job(job: _FileJob) -> list:
+    return _write_video_file(job) if job.kind == "video" else _write_data_file(job)
+
+
+def _write_video_file(job: _FileJob) -> list[stats.Stats]:
+    """Encode the job's episodes' frames back to back into its MP4; each episode's image stats."""
+    path = job.root / job.path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = Mp4Writer(path, FPS, IMAGE_WIDTH, IMAGE_HEIGHT)
+    out, runs, runs_of = [], [], None
+    for episode, p in job.episodes:
+        if runs_of != episode["episode_id"]:  # an episode's runs are consecutive: read it once
+            runs, runs_of = read_run_jpegs(job.build, episode), episode["episode_id"]
+        jpegs = runs[p.run]
+        if writer.frames != p.video_from_frame or len(jpegs) != p.length:
+            raise RuntimeError(f"{job.path}: episode {p.episode_index} is not where the plan put it")
         histogram = np.zeros((3, 256), dtype=np.int64)
         writer.start_episode()
-        for jpeg in run.jpegs:
+        for jpeg in jpegs:
             rgb = simplejpeg.decode_jpeg(jpeg, colorspace="RGB")
             histogram += stats.pixel_histogram(rgb)
             writer.add(rgb)
-        self.video.bytes = writer.encoded_bytes
-        return from_s, histogram
+        out.append(stats.image_stats(histogram, p.length))
+    writer.close()
+    return out
 
-    def _close_video(self) -> None:
-        if self._video_writer is not None:
-            self._video_writer.close()
-            self._video_writer = None
-            self.video.advance()
 
-    def _write_data(self, columns: dict[str, np.ndarray]) -> tuple[int, int]:
-        """Append one episode's rows as one row group; (chunk, file) index it went to."""
-        table = _data_table(columns)
-        if self._data_writer is None:
-            path = self.root / DATA_PATH.format(chunk_index=self.data.chunk_index, file_index=self.data.file_index)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._data_writer = pq.ParquetWriter(path, table.schema, compression="snappy", use_dictionary=True)
-            self.data.open = True
-        self._data_writer.write_table(table)
-        self.data.bytes += table.nbytes
-        where = (self.data.chunk_index, self.data.file_index)
-        if self.data.full():
-            self._close_data()
-        return where
+def _write_data_file(job: _FileJob) -> list[dict[str, stats.Stats]]:
+    """Write the job's episodes' rows (one row group each) into its Parquet file; each
+    episode's data feature stats."""
+    path = job.root / job.path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assignment = read_assignment(job.build, [e["episode_id"] for e, _ in job.episodes])
+    out, runs, runs_of = [], [], None
+    writer: pq.ParquetWriter | None = None
+    try:
+        for episode, p in job.episodes:
+            if runs_of != episode["episode_id"]:
+                runs, runs_of = (
+                    list(read_runs(job.build, episode, jpegs=False, assignment=assignment)),
+                    episode["episode_id"],
+                )
+            columns = _data_columns(runs[p.run], p.episode_index, p.from_index, p.task_index)
+            table = _data_table(columns)
+            if table.nbytes != _data_nbytes(p.length):
+                raise RuntimeError(f"{job.path}: episode {p.episode_index}'s rows are not the size the plan assumed")
+            if writer is None:
+                writer = pq.ParquetWriter(path, table.schema, compression="snappy", use_dictionary=True)
+            writer.write_table(table)
+            out.append(_data_stats(columns))
+    finally:
+        if writer is not None:
+            writer.close()
+    return out
 
-    def _close_data(self) -> None:
-        if self._data_writer is not None:
-            self._data_writer.close()
-            self._data_writer = None
-            self.data.advance()
 
-    def _add_meta_row(self, row: dict) -> None:
-        row["meta/episodes/chunk_index"] = self.meta.chunk_index
-        row["meta/episodes/file_index"] = self.meta.file_index
+@lru_cache(maxsize=4096)
+def _data_nbytes(n: int) -> int:
+    """Arrow bytes of ``n`` data rows (fixed-width columns: a function of ``n`` only)."""
+    zeros = {f.key: np.zeros((n, *f.shape) if f.shape != (1,) else n, dtype=f.dtype) for f in DATA_FEATURES}
+    return _data_table(zeros).nbytes
+
+
+def _write_meta(
+    root: Path,
+    episodes: list[dict],
+    planned: list[PlannedEpisode],
+    task_index: dict[str, int],
+    image_stats: list[stats.Stats],
+    data_stats: list[dict[str, stats.Stats]],
+    robot_type: str,
+    limits: Limits,
+) -> None:
+    """The episodes files, tasks, stats.json and info.json from the plan and the jobs' per-episode
+    statistics (merged in episode order, so the sums are those of one pass)."""
+    tasks = list(task_index)
+    meta = _Rolling(limits.episodes_file_bytes, limits.chunk_files)
+    rows: list[pa.Table] = []
+    dataset_stats: dict[str, stats.Stats] = {}
+    splits: dict[str, list[int]] = {}
+    for p, image, data in zip(planned, image_stats, data_stats, strict=True):
+        source = episodes[p.source]
+        ep_stats = {VIDEO_KEY: image, **data}
+        video_from_s = p.video_from_frame / FPS
+        row = {
+            "episode_index": p.episode_index,
+            "tasks": [tasks[p.task_index]],
+            "length": p.length,
+            "data/chunk_index": p.data_file[0],
+            "data/file_index": p.data_file[1],
+            "dataset_from_index": p.from_index,
+            "dataset_to_index": p.from_index + p.length,
+            f"videos/{VIDEO_KEY}/chunk_index": p.video_file[0],
+            f"videos/{VIDEO_KEY}/file_index": p.video_file[1],
+            f"videos/{VIDEO_KEY}/from_timestamp": video_from_s,
+            f"videos/{VIDEO_KEY}/to_timestamp": video_from_s + p.length / FPS,
+            **{f"stats/{key}/{name}": value for key, s in ep_stats.items() for name, value in stats.to_json(s).items()},
+            # where the episode comes from in the build
+            "fleetdata/episode_id": source["episode_id"],
+            "fleetdata/first_tick": p.first_tick,
+            "fleetdata/dataset": source["dataset"],
+            "fleetdata/robot_instance": source["robot_instance"],
+            "fleetdata/split": source["split"],
+        }
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = meta.chunk_index, meta.file_index
         table = pa.Table.from_pylist([row])
-        self._meta_rows.append(table)
-        self.meta.open = True
-        self.meta.bytes += table.nbytes
-        if self.meta.full():
-            self._flush_meta()
+        rows.append(table)
+        chunk, file, _, closed = meta.add(table.nbytes)
+        if closed:
+            _write_episodes(root, rows, (chunk, file))
+            rows = []
+        for key, s in ep_stats.items():
+            dataset_stats[key] = stats.merge_stats([dataset_stats[key], s]) if key in dataset_stats else s
+        splits.setdefault(source["split"], []).append(p.episode_index)
+    if rows:
+        _write_episodes(root, rows, (meta.chunk_index, meta.file_index))
+    _write_tasks(root / TASKS_PATH, task_index)
+    # a label no row has (no samples at all) has no statistics
+    _write_json(root / STATS_PATH, {key: stats.to_json(s) for key, s in dataset_stats.items() if s["count"][0] > 0})
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": len(planned),
+        "total_frames": sum(p.length for p in planned),
+        "total_tasks": len(task_index),
+        "chunks_size": limits.chunk_files,
+        "data_files_size_in_mb": limits.data_file_bytes >> 20,
+        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+        "fps": FPS,
+        # episodes are ordered by split, so each split is one range
+        "splits": {s: f"{idx[0]}:{idx[-1] + 1}" for s, idx in sorted(splits.items(), key=lambda kv: split_rank(kv[0]))},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": {f.key: _feature_info(f) for f in FEATURES},
+    }
+    _write_json(root / INFO_PATH, info)
 
-    def _flush_meta(self) -> None:
-        if not self._meta_rows:
-            return
-        path = self.root / EPISODES_PATH.format(chunk_index=self.meta.chunk_index, file_index=self.meta.file_index)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.concat_tables(self._meta_rows).combine_chunks(), path, compression="snappy")
-        self._meta_rows = []
-        self.meta.advance()
+
+def _write_episodes(root: Path, rows: list[pa.Table], where: tuple[int, int]) -> None:
+    """One meta/episodes file of ``rows`` at (chunk, file) ``where``."""
+    path = root / EPISODES_PATH.format(chunk_index=where[0], file_index=where[1])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.concat_tables(rows).combine_chunks(), path, compression="snappy")
+
+
+class _Pool:
+    """``workers`` processes (spawned: safe beside threads), or this process for 1."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._executor: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> _Pool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def map(self, fn: Callable, items: list, done: Callable[[], object] = lambda: None, inline: bool = False) -> list:
+        """``fn(item)`` of each item, in item order (``inline``: in this process); ``done()``
+        after each. The first error is raised; the calls not yet started are cancelled, the
+        running ones end first."""
+        if self.workers <= 1 or len(items) <= 1 or inline:
+            results = []
+            for item in items:
+                results.append(fn(item))
+                done()
+            return results
+        if self._executor is None:
+            context = multiprocessing.get_context("spawn")
+            self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+        futures = [self._executor.submit(fn, item) for item in items]
+        for future in as_completed(futures):
+            future.result()  # raises the call's error
+            done()
+        return [f.result() for f in futures]
 
 
 def _data_columns(run: Run, episode_index: int, first_index: int, task_index: int) -> dict[str, np.ndarray]:
@@ -334,8 +504,9 @@ def _data_columns(run: Run, episode_index: int, first_index: int, task_index: in
     }
 
 
-def _episode_stats(columns: dict[str, np.ndarray], histogram: np.ndarray, n: int) -> dict[str, stats.Stats]:
-    out = {VIDEO_KEY: stats.image_stats(histogram, n)}
+def _data_stats(columns: dict[str, np.ndarray]) -> dict[str, stats.Stats]:
+    """One episode's statistics of each data feature (a masked one over its valid rows)."""
+    out = {}
     valid = columns["sample_valid"]
     for f in DATA_FEATURES:
         values = columns[f.key][valid] if f.masked else columns[f.key]

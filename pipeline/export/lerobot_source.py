@@ -70,26 +70,70 @@ def select_episodes(build: Path, split: str) -> list[dict]:
     return sorted(chosen, key=lambda r: (split_rank(r["split"]), r["dataset"], r["source"], r["segment_index"]))
 
 
-def read_runs(build: Path, episode: dict) -> Iterator[Run]:
-    """The runs of one build episode, in tick order."""
-    eid = episode["episode_id"]
-    frames = pq.read_table(build / layout.FRAMES.format(episode_id=eid), columns=["tick", "jpeg"]).sort_by("tick")
+def run_spans(ticks: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) row positions of the runs of consecutive values in sorted ``ticks``."""
+    breaks = np.flatnonzero(np.diff(ticks) != 1) + 1
+    return [(int(a), int(b)) for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(ticks)], strict=True)]
+
+
+def read_run_extents(build: Path, episode: dict) -> list[tuple[int, int]]:
+    """(first tick, length) of each run of one build episode, in tick order (reads its frames'
+    ticks only)."""
+    path = build / layout.FRAMES.format(episode_id=episode["episode_id"])
+    ticks = np.sort(pq.read_table(path, columns=["tick"]).column("tick").to_numpy().astype(np.int64))
+    return [(int(ticks[start]), stop - start) for start, stop in run_spans(ticks)]
+
+
+def read_run_jpegs(build: Path, episode: dict) -> list[list[bytes]]:
+    """The JPEGs of each run of one build episode, in tick order (reads its frames only)."""
+    path = build / layout.FRAMES.format(episode_id=episode["episode_id"])
+    frames = pq.read_table(path, columns=["tick", "jpeg"]).sort_by("tick")
     ticks = frames.column("tick").to_numpy().astype(np.int64)
     jpegs = frames.column("jpeg").to_pylist()
+    return [jpegs[start:stop] for start, stop in run_spans(ticks)]
+
+
+def read_assignment(build: Path, episode_ids: list[str]) -> dict[str, dict[int, int]] | None:
+    """The anchor stage's anchor id per tick of each of ``episode_ids`` (one read for all of
+    them), or None where the anchor stage has not run."""
+    path = build / layout.ANCHOR_ASSIGNMENT
+    if not path.is_file():
+        return None
+    table = pq.read_table(
+        path, columns=["episode_id", "tick", "anchor_id"], filters=[("episode_id", "in", sorted(set(episode_ids)))]
+    )
+    out: dict[str, dict[int, int]] = {eid: {} for eid in episode_ids}
+    for eid, tick, anchor in zip(
+        *(table.column(c).to_pylist() for c in ("episode_id", "tick", "anchor_id")), strict=True
+    ):
+        out[eid][tick] = anchor
+    return out
+
+
+def read_runs(
+    build: Path, episode: dict, jpegs: bool = True, assignment: dict[str, dict[int, int]] | None = None
+) -> Iterator[Run]:
+    """The runs of one build episode, in tick order. ``jpegs=False``: runs with no JPEGs (their
+    frames' ticks only are read). ``assignment``: :func:`read_assignment` of (at least) this
+    episode, read once for many episodes; None: read here where needed."""
+    eid = episode["episode_id"]
+    columns = ["tick", "jpeg"] if jpegs else ["tick"]
+    frames = pq.read_table(build / layout.FRAMES.format(episode_id=eid), columns=columns).sort_by("tick")
+    ticks = frames.column("tick").to_numpy().astype(np.int64)
+    frame_jpegs = frames.column("jpeg").to_pylist() if jpegs else None
     timeline = pq.read_table(
         build / layout.TIMELINE.format(episode_id=eid), columns=["tick", "x_m", "y_m", "yaw_rad", "v_mps", "w_radps"]
     ).sort_by("tick")
     row = _positions(timeline.column("tick").to_numpy(), ticks, f"timeline of episode {eid}")
     xyyaw = np.stack([timeline.column(c).to_numpy()[row] for c in ("x_m", "y_m", "yaw_rad")], axis=1)
     velocity = np.stack([timeline.column(c).to_numpy()[row] for c in ("v_mps", "w_radps")], axis=1)
-    labels = _labels(build, eid, ticks)
-    breaks = np.flatnonzero(np.diff(ticks) != 1) + 1
-    for start, stop in zip(np.r_[0, breaks], np.r_[breaks, len(ticks)], strict=True):
-        span = slice(int(start), int(stop))
+    labels = _labels(build, eid, ticks, assignment)
+    for start, stop in run_spans(ticks):
+        span = slice(start, stop)
         yield Run(
             episode=episode,
             ticks=ticks[span],
-            jpegs=jpegs[span],
+            jpegs=frame_jpegs[span] if frame_jpegs is not None else [],
             pose=relative_pose(xyyaw[span]),
             velocity=velocity[span].astype(np.float32),
             **{name: values[span] for name, values in labels.items()},
@@ -102,7 +146,9 @@ def relative_pose(xyyaw: np.ndarray) -> np.ndarray:
     return relative_poses(*xyyaw[0], xyyaw[:, 0], xyyaw[:, 1], xyyaw[:, 2]).astype(np.float32)
 
 
-def _labels(build: Path, eid: str, ticks: np.ndarray) -> dict[str, np.ndarray]:
+def _labels(
+    build: Path, eid: str, ticks: np.ndarray, assignment: dict[str, dict[int, int]] | None
+) -> dict[str, np.ndarray]:
     n = len(ticks)
     out = {
         "sample_valid": np.zeros(n, dtype=bool),
@@ -120,17 +166,25 @@ def _labels(build: Path, eid: str, ticks: np.ndarray) -> dict[str, np.ndarray]:
     out["future_trajectory_m"][at] = _fixed_lists(samples.column("traj_m")).reshape(-1, HORIZON_WAYPOINTS, 3)
     out["goal_xy_m"][at] = _fixed_lists(samples.column("goal_xy_m")).reshape(-1, 2)
     anchors = samples.column("anchor_id").fill_null(-1).to_numpy().astype(np.int64)
-    out["anchor_id"][at] = _assigned_anchors(build, eid, samples.column("tick").to_numpy(), anchors)
+    out["anchor_id"][at] = _assigned_anchors(build, eid, samples.column("tick").to_numpy(), anchors, assignment)
     return out
 
 
-def _assigned_anchors(build: Path, eid: str, sample_ticks: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+def _assigned_anchors(
+    build: Path,
+    eid: str,
+    sample_ticks: np.ndarray,
+    anchors: np.ndarray,
+    assignment: dict[str, dict[int, int]] | None,
+) -> np.ndarray:
     """The samples' anchor ids, from the anchor stage's assignment where a sample's own is null."""
-    path = build / layout.ANCHOR_ASSIGNMENT
-    if not path.is_file() or (anchors >= 0).all():
+    if (anchors >= 0).all():
         return anchors
-    table = pq.read_table(path, columns=["episode_id", "tick", "anchor_id"], filters=[("episode_id", "=", eid)])
-    assigned = dict(zip(table.column("tick").to_pylist(), table.column("anchor_id").to_pylist(), strict=True))
+    if assignment is None or eid not in assignment:
+        assignment = read_assignment(build, [eid])
+        if assignment is None:
+            return anchors
+    assigned = assignment[eid]
     return np.array([a if a >= 0 else assigned.get(int(t), -1) for t, a in zip(sample_ticks, anchors, strict=True)])
 
 
