@@ -15,7 +15,12 @@
 
 Reports ``build_vs_decode`` = build_s / decode_s (the build's cost over the one thing it cannot
 skip) and ``hours_per_core_hour`` = hours of 20 Hz video written as frames / (build hours x cores),
-with the per-stage task seconds of the build and its phases (``BuildReport.timings``).
+with the per-stage task seconds of the build (summed, ``stage_task_s``; the longest task,
+``stage_max_task_s``; the task count, ``stage_tasks``) and its phases (``BuildReport.timings``).
+
+``run_sizes((A, B))`` (``fleetdata bench e2e --sizes A,B --json``) runs it at each size in minutes
+and returns the runs side by side: ``bench plan --measured`` fits each stage's fixed and per-hour
+seconds from them.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import yaml
 
 from fleetdata.bench.video import HEIGHT, VIDEO_TOPIC, WIDTH, decode_all, read_packets
 from fleetdata.dags.runner import run_build
+from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
 RATE_HZ = 20.0
@@ -41,6 +47,19 @@ def _decode_s(logs: list[Path]) -> tuple[float, int]:
     start = time.perf_counter()
     frames = sum(decode_all(p, lambda frame: None) for p in packets)
     return time.perf_counter() - start, frames
+
+
+def stage_seconds(results: list[TaskResult]) -> tuple[dict[str, float], dict[str, float], dict[str, int]]:
+    """Per stage of a build's task results: (summed task seconds, the longest single task's
+    seconds, the number of tasks), keyed by stage name in the order the stages first appear."""
+    total_s: dict[str, float] = {}
+    longest_s: dict[str, float] = {}
+    tasks: dict[str, int] = {}
+    for r in results:
+        total_s[r.stage] = total_s.get(r.stage, 0.0) + r.seconds
+        longest_s[r.stage] = max(longest_s.get(r.stage, 0.0), r.seconds)
+        tasks[r.stage] = tasks.get(r.stage, 0) + 1
+    return total_s, longest_s, tasks
 
 
 def _spec(root: Path, path: Path) -> Path:
@@ -85,9 +104,7 @@ def run_bench(
             raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
         frames_out = sum(pq.read_metadata(p).num_rows for p in (tmp / "build" / "frames").glob("*.parquet"))
     decode_s = min(decode_before, decode_after)
-    stage_s: dict[str, float] = {}
-    for r in report.results:
-        stage_s[r.stage] = stage_s.get(r.stage, 0.0) + r.seconds
+    stage_s, stage_max_s, stage_tasks = stage_seconds(report.results)
     cores = os.cpu_count() or 1
     video_h = frames_out / RATE_HZ / 3600
     return {
@@ -99,6 +116,8 @@ def run_bench(
         "decode_fps": round(frames_in / decode_s, 1),
         "build_fps": round(frames_out / build_s, 1),
         "stage_task_s": {k: round(v, 2) for k, v in stage_s.items()},
+        "stage_max_task_s": {k: round(v, 2) for k, v in stage_max_s.items()},
+        "stage_tasks": stage_tasks,
         "build_timings": report.timings,  # cluster start, fingerprint, graph, submit, run, manifest (s)
         "data": {
             "logs": len(logs),
@@ -117,4 +136,32 @@ def run_bench(
         },
         "cpu_count": cores,
         "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
+
+
+def parse_sizes(text: str) -> tuple[float, ...]:
+    """The minutes of ``--sizes A,B``: two or more distinct positive numbers, sorted ascending.
+    Raises ValueError naming what is wrong."""
+    try:
+        sizes = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"--sizes {text!r}: expected comma-separated minutes, e.g. 1,4") from None
+    if len(sizes) < 2 or len(set(sizes)) != len(sizes) or min(sizes) <= 0:
+        raise ValueError(f"--sizes {text!r}: expected two or more distinct positive minutes, e.g. 1,4")
+    return tuple(sorted(sizes))
+
+
+def run_sizes(
+    sizes_minutes: tuple[float, ...], progress: bool = False, size: tuple[int, int] = (WIDTH, HEIGHT)
+) -> dict:
+    """:func:`run_bench` once per sample size (minutes of video), smallest first, one after another
+    in this process: ``{"sizes_minutes": [...], "runs": [each run's dict]}``, the input ``bench plan
+    --measured`` fits fixed and per-hour costs per stage from. Sizes up to
+    0.67 minutes make the same data (the generator's shortest set: two 20 s segments)."""
+    runs = [run_bench(progress=progress, minutes=m, size=size) for m in sizes_minutes]
+    return {
+        "sizes_minutes": list(sizes_minutes),
+        "runs": runs,
+        "cpu_count": os.cpu_count() or 1,
+        "notes": {"runs": "one bench e2e per size, smallest first, each in its own temporary folder"},
     }

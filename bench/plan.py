@@ -1,34 +1,52 @@
-"""Scale model: the wall time and cost of a full SideWalks-300 build on N dask workers, projected
-from measured per-stage throughputs.
+"""Scale model: the wall time, utilisation and cost of a full SideWalks-300 build on N dask workers,
+projected stage by stage from measured fixed and per-hour costs.
 
 ``run_bench(hours=300, workers=64, quick=False, measured=None, price=USD_PER_WORKER_HOUR) -> dict``
-(``fleetdata bench plan --json``) takes its measurements from ``measured``, a JSON file holding the
-output of ``fleetdata bench e2e --json`` or of ``bench all --json`` (its ``"e2e"`` key), optionally
-with ``"scale"`` (``bench scale --json``: its ``seconds_per_task``) and ``"anchors"`` (``bench
-anchors --n 2e7 --json``: its ``ours_s``) beside it; without a file it runs ``bench e2e`` now.
-:func:`project` is the model alone, a pure function of such a dict.
+(``fleetdata bench plan --json``) takes its measurements from ``measured``: one or more JSON files
+holding ``fleetdata bench e2e --sizes A,B --json`` (two sizes in one run), two ``bench e2e --json``
+outputs, or ``bench all --json`` (its ``"e2e"`` key); beside them, optionally, ``"scale"``
+(``bench scale --json``: ``seconds_per_task``, and ``reductions: {stage: seconds}`` measured at
+``segments``) and ``"anchors"`` (``bench anchors --n 2e7 --json``: ``ours_s``, ``ours_cpu_s``).
+Without a file it runs ``bench e2e`` at two quick sizes now. :func:`project` is the model alone, a
+pure function of such a dict.
 
-The model, stage by stage of the ``pretrain`` product of :mod:`fleetdata.dags.graph`:
+The model, stage by stage of the product's graph in :mod:`fleetdata.dags.graph` (whatever stages it
+has: each one's kind comes from its ``StageDef`` flags):
 
-- task seconds: the measured summed task seconds of each stage, scaled linearly from the hours of
-  video the measurement built to ``hours`` (every stage's input, logs, frames and samples, grows
-  with the hours); anchors from ``bench anchors`` at its largest size when given, scaled by samples;
-- stage wall seconds: a per-source stage (one task per ~22 s segment) spreads its task seconds over
-  min(workers, segments) workers; a reduction is one task on one worker, its task seconds;
-- build wall = max(critical path, work bound) + scheduler: the critical path is the longest chain
-  of stage wall seconds through the stages' dependencies (each stage a barrier); the work bound is
-  every task second over the workers (per-source stages that run side by side share the workers);
-  the scheduler dispatches every task one after another at ``seconds_per_task``;
+- fit: per stage, the summed task seconds of each measured size against its hours of video,
+  ``task_s(h) = fixed_s + per_hour_s * h`` by least squares (two sizes: the exact line); a negative
+  part is clamped to 0 and the stage says so (``clamped``); one size: a line through 0;
+- at the target: a per-source stage (one task per ~22 s segment) or a grouped stage (one task per
+  shard group, ``groups`` of them, sources hashed into groups) runs on ``parallel`` =
+  min(workers, tasks) workers; its fixed part is a per-worker warm-up (imports, first-task setup:
+  each of its workers pays the measured fixed seconds per measured worker once); its per-hour part
+  spreads over the tasks; a grouped stage waits for its most loaded group (balls-into-bins maximum)
+  in ceil(groups / workers) rounds. A reduction is one task on one worker: its fit, or where a
+  measurement at scale exists (``bench scale``'s ``reductions``, ``bench anchors``) the fit's fixed
+  part plus that measurement in place of the per-hour extrapolation;
+- schedule: a fluid simulation of the stages on ``workers`` workers: a stage starts when every stage
+  it waits for has finished (dependencies, and the runner's wait for a reduction another stage
+  ``uses`` before it submits the later stages), ready stages take free workers by the runner's
+  priority (later stages first, the video last), each up to the workers it can use. Wall = that
+  makespan + every task dispatched one after another at ``seconds_per_task``. Utilisation = busy
+  worker-seconds / (workers x wall). The two lower bounds are reported beside it: the critical path
+  (longest chain of stage walls alone) and the work bound (busy worker-seconds / workers); the
+  larger one names what bounds the build and the stage that dominates it;
 - cost: every worker is held (and paid) for the whole wall time, at a price per worker-hour.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
-from fleetdata.bench.e2e import run_bench as e2e_bench
-from fleetdata.dags.graph import PRODUCTS, STAGES
+import numpy as np
+
+from fleetdata.bench.e2e import run_sizes
+from fleetdata.dags.graph import PRODUCTS, STAGES, Product, StageDef
 
 # SideWalks-300: 300 h of 1920x1080 20 Hz fisheye H.264 in 48,508 segments from 281 robots.
 SIDEWALKS_HOURS = 300.0
@@ -38,6 +56,9 @@ SIDEWALKS_SAMPLES = 20_000_000  # the samples the anchors cluster (bench anchors
 SEGMENT_S = SIDEWALKS_HOURS * 3600 / SIDEWALKS_SEGMENTS  # ~22.3 s of video per segment
 RATE_HZ = 20.0
 PRODUCT = "pretrain"  # the product bench e2e builds
+DEFAULT_GROUPS = 64  # shards.groups: the grouped stages' task count
+# bench plan without --measured measures these sizes now (minutes; 30 s segments, so tasks grow with hours).
+SIZES_MINUTES, QUICK_SIZES_MINUTES = (1.0, 5.0), (1.0, 2.0)
 
 # One worker = one core: half of an AWS c7i.large (2 vCPU, on-demand us-east-1, $0.08925/h in
 # 2025), i.e. a 1-vCPU share; spot or reserved capacity costs a third to a half of it.
@@ -45,69 +66,170 @@ USD_PER_WORKER_HOUR = 0.0446
 # Dask's documented overhead per task (200 us to 1 ms); the upper end when bench scale is not given.
 DEFAULT_SECONDS_PER_TASK = 1e-3
 SWEEP_WORKERS = (8, 16, 32, 64, 128, 256)
+# Issue #28's done-when at 64 workers.
+GOAL_WALL_H, GOAL_UTILISATION, GOAL_WORKERS = 1.5, 0.7, 64
 
-# How each stage's task seconds grow with the build; all are taken as linear in the hours of video.
+# What each stage's cost grows with; a stage not named here gets its kind's description.
 SCALING = {
-    "ingest": "per segment: linear in hours of video (one task per segment)",
-    "video": "per segment: linear in frames decoded and remapped (one task per segment)",
-    "labels": "per segment: linear in ticks (one task per segment)",
-    "samples": "per segment: linear in samples (one task per segment)",
-    "preferences": "per segment: linear in ticks searched for takeovers (one task per segment)",
+    "ingest": "per segment: linear in hours of video",
+    "video": "per segment: linear in frames decoded and remapped",
+    "labels": "per segment: linear in ticks",
+    "samples": "per segment: linear in samples",
+    "preferences": "per segment: linear in ticks searched for takeovers",
+    "report_parts": "per segment: linear in its timeline, frames and samples (the report's partials)",
     "episodes": "one task: linear in segments (one episode table merged per segment)",
     "normalize": "one task: linear in segments (per-segment statistics merged)",
     "anchors": "one task: linear in samples (each k-means iteration visits every sample once)",
-    "shards": "one task: linear in frames (every frame written once per shard format)",
+    "shard_groups": "per shard group: linear in frames (every frame written once per shard format)",
+    "shards": "one task: linear in groups and parts (the split indexes merged)",
     "quarantine": "one task: linear in segments (one quarantine table merged per segment)",
-    "report": "one task: linear in samples and frames (its queries); its plots are fixed cost, so an upper bound",
+    "report": "one task: the merge of per-source partials plus fixed-cost plots",
+}
+KIND_SCALING = {
+    "per_source": "per segment: linear in hours of video",
+    "grouped": "per shard group: linear in hours of video",
+    "reduction": "one task: fixed part plus linear in hours of video",
 }
 
 
-def stage_graph(product: str = PRODUCT) -> dict[str, tuple[bool, tuple[str, ...]]]:
-    """Stage name -> (per_source, the stages it waits for), in the product's order (a topological
-    order), as :class:`fleetdata.dags.graph.GraphBuilder` wires them: a per-source stage waits for its
-    ``needs`` (by default the previous per-source stage) and the reduction it ``uses``; a reduction
-    for the stages it reduces."""
-    names = PRODUCTS[product].stages
-    graph: dict[str, tuple[bool, tuple[str, ...]]] = {}
+class Node(NamedTuple):
+    """A stage of the model's graph: ``kind`` (per_source | grouped | reduction), the stages it waits
+    for, and its priority among ready stages (higher first, as the runner orders them)."""
+
+    kind: str
+    deps: tuple[str, ...]
+    priority: int
+
+
+def stage_kind(stage: StageDef) -> str:
+    """per_source, grouped or reduction, from the stage's flags."""
+    if getattr(stage, "grouped", False) or getattr(stage, "group_count", None) is not None:
+        return "grouped"
+    return "per_source" if stage.per_source else "reduction"
+
+
+def default_groups(product: str = PRODUCT) -> int:
+    """The groups of the product's first grouped stage with default params (``shards.groups``), or
+    DEFAULT_GROUPS when it has none."""
+    for name in PRODUCTS[product].stages:
+        count = getattr(STAGES[name], "group_count", None)
+        if count is not None:
+            return int(count({}))
+    return DEFAULT_GROUPS
+
+
+def stage_graph(product: str | Product = PRODUCT, stages: dict[str, StageDef] | None = None) -> dict[str, Node]:
+    """Stage name -> :class:`Node`, in the product's order (a topological order), as the runner runs
+    them: a per-source stage waits for its ``needs`` (by default the previous per-source stage) and
+    the reduction it ``uses``; a grouped stage or reduction for the stages it reduces (``after``) and
+    reads; and every stage after one that ``uses`` a reduction for that reduction too (the runner
+    waits for it before submitting further)."""
+    prod = PRODUCTS[product] if isinstance(product, str) else product
+    defs = STAGES if stages is None else stages
+    names = prod.stages
+    graph: dict[str, Node] = {}
     last = None  # the latest per-source stage
-    for name in names:
-        stage = STAGES[name]
-        if stage.per_source:
+    waited: list[str] = []  # reductions the runner has waited for before submitting
+    for depth, name in enumerate(names):
+        stage = defs[name]
+        kind = stage_kind(stage)
+        if stage.uses and stage.uses in names and stage.uses not in waited:
+            waited.append(stage.uses)
+        if kind == "per_source":
             needs = stage.needs if stage.needs is not None else ((last,) if last else ())
-            graph[name] = (True, (*needs, *((stage.uses,) if stage.uses else ())))
+            deps = (*needs, *waited)
             last = name
         else:
-            graph[name] = (False, tuple(s for s in stage.after if s in names))
+            deps = (*stage.after, *stage.reads, *(stage.needs or ()), *waited)
+        deps = tuple(dict.fromkeys(d for d in deps if d in names and d != name))
+        graph[name] = Node(kind, deps, depth if stage.priority is None else stage.priority)
     return graph
 
 
-def _parts(measured: dict) -> tuple[dict, dict, dict]:
-    """(e2e, scale, anchors) of a measured dict: ``bench e2e`` output, or a dict holding it under
-    ``"e2e"``; ``scale`` and ``anchors`` are {} when absent. Raises ValueError if e2e's stage
-    seconds or built frames are missing."""
+@dataclass(frozen=True)
+class Fit:
+    """A stage's measured cost line: summed task seconds = fixed_s + per_hour_s x hours of video."""
+
+    fixed_s: float
+    per_hour_s: float
+    clamped: str | None  # which part was negative and set to 0, if any
+    points: tuple[tuple[float, float], ...]  # (hours, summed task seconds) measured
+
+
+def fit_line(points: list[tuple[float, float]]) -> Fit:
+    """Least-squares ``seconds = fixed_s + per_hour_s * hours`` through ``points`` (hours, seconds):
+    two points give the exact line, one a line through 0. A negative slope is clamped to 0 (the
+    fixed part is then the mean), a negative intercept to 0 (the slope then the least-squares line
+    through 0); ``clamped`` says which."""
+    hours = np.array([p[0] for p in points], dtype=np.float64)
+    secs = np.array([p[1] for p in points], dtype=np.float64)
+    pts = tuple((float(h), float(s)) for h, s in points)
+    if len(points) == 1:
+        return Fit(0.0, float(secs[0] / hours[0]), None, pts)
+    per_hour, fixed = np.polyfit(hours, secs, 1)
+    if per_hour < 0:
+        return Fit(float(secs.mean()), 0.0, f"per_hour_s {per_hour:.3g} < 0 set to 0 (fixed = mean)", pts)
+    if fixed < 0:
+        through_0 = float(hours @ secs / (hours @ hours))
+        return Fit(0.0, through_0, f"fixed_s {fixed:.3g} < 0 set to 0 (line through 0)", pts)
+    return Fit(float(fixed), float(per_hour), None, pts)
+
+
+def _runs(measured: dict) -> list[dict]:
+    """The bench e2e runs of a measured dict (``runs`` of ``bench e2e --sizes``, a list, one run, or
+    any of these under ``"e2e"``). Raises ValueError if there are none."""
+    e2e = measured.get("e2e", measured)
+    runs = e2e.get("runs") if isinstance(e2e, dict) and "runs" in e2e else e2e
+    runs = runs if isinstance(runs, list) else [runs]
+    if not runs or not all(isinstance(r, dict) and isinstance(r.get("stage_task_s"), dict) for r in runs):
+        raise ValueError(
+            "no bench e2e results: expected 'stage_task_s' (bench e2e --json), 'runs' (bench e2e --sizes) "
+            "or an 'e2e' key"
+        )
+    return runs
+
+
+def _hours(run: dict) -> float:
+    """Hours of 20 Hz video a bench e2e run built. Raises ValueError when it built none."""
+    frames = run.get("data", {}).get("frames_built", 0)
+    if not frames > 0:
+        raise ValueError("bench e2e results lack data.frames_built (> 0)")
+    return frames / RATE_HZ / 3600
+
+
+def _parts(measured: dict, graph: dict[str, Node]) -> tuple[list[dict], dict, dict]:
+    """(e2e runs sorted by hours built, scale, anchors) of a measured dict, checked: every stage of
+    ``graph`` measured in every run, sizes distinct by at least 10% of hours; ``scale`` and
+    ``anchors`` are {} when absent. Raises ValueError naming what is missing."""
     if not isinstance(measured, dict):
         raise ValueError("measured results must be a JSON object")
-    e2e = measured.get("e2e", measured)
-    if not isinstance(e2e, dict) or not isinstance(e2e.get("stage_task_s"), dict):
-        raise ValueError("no bench e2e results: expected 'stage_task_s' (bench e2e --json) or an 'e2e' key")
-    missing = [s for s in stage_graph() if s not in e2e["stage_task_s"]]
-    if missing:
-        raise ValueError(f"bench e2e results lack the task seconds of stages {', '.join(missing)}")
-    if not e2e.get("data", {}).get("frames_built", 0) > 0:
-        raise ValueError("bench e2e results lack data.frames_built (> 0)")
+    runs = sorted(_runs(measured), key=_hours)
+    for run in runs:
+        missing = [s for s in graph if s not in run["stage_task_s"]]
+        if missing:
+            raise ValueError(
+                f"bench e2e results lack the task seconds of stages {', '.join(missing)} (re-run bench e2e)"
+            )
+    hours = [_hours(r) for r in runs]
+    if any(b < 1.1 * a for a, b in zip(hours, hours[1:])):
+        raise ValueError(
+            f"bench e2e sizes built {', '.join(f'{h * 60:.2f}' for h in hours)} minutes: too close to fit a "
+            "fixed and a per-hour part (use sizes of 1 minute or more, e.g. --sizes 1,4)"
+        )
     extras = {k: measured.get(k) or {} for k in ("scale", "anchors")}
     bad = [k for k, v in extras.items() if not isinstance(v, dict)]
     if bad:
         raise ValueError(f"'{bad[0]}' must be a JSON object (the output of bench {bad[0]} --json)")
-    return e2e, extras["scale"], extras["anchors"]
+    return runs, extras["scale"], extras["anchors"]
 
 
-def _target(hours: float) -> dict:
+def _target(hours: float, groups: int) -> dict:
     """The build to project: SideWalks-300's segments, frames and samples, scaled to ``hours``."""
     return {
         "hours": hours,
         "segments": max(1, round(hours * 3600 / SEGMENT_S)),
         "segment_s": round(SEGMENT_S, 2),
+        "groups": groups,
         "frames": round(hours * 3600 * RATE_HZ),
         "samples": round(SIDEWALKS_SAMPLES * hours / SIDEWALKS_HOURS),
         "robots": SIDEWALKS_ROBOTS,
@@ -116,57 +238,147 @@ def _target(hours: float) -> dict:
     }
 
 
-def _anchors_fit_s(anchors: dict) -> tuple[int, float] | None:
-    """(samples, seconds) of ``bench anchors`` at its largest size, or None when not measured."""
+def max_load_factor(items: int, bins: int) -> float:
+    """The most loaded of ``bins`` bins over the mean when ``items`` are hashed into them uniformly:
+    1 + sqrt(2 ln(bins) / (items / bins)) (the balls-into-bins maximum for items >> bins log bins),
+    at most bins (every item in one bin) and 1 for one bin."""
+    if bins <= 1 or items <= 0:
+        return 1.0
+    return min(float(bins), 1.0 + math.sqrt(2.0 * math.log(bins) * bins / items))
+
+
+@dataclass(frozen=True)
+class Load:
+    """A stage at the target: its busy worker-seconds, its wall alone on the workers, the workers it
+    occupies at once, and where its numbers came from."""
+
+    kind: str
+    tasks: int
+    parallel: int
+    work_s: float
+    wall_s: float
+    fixed_s: float
+    per_hour_s: float
+    source: str
+
+
+def _measured_workers(runs: list[dict], stage: str) -> float:
+    """Mean workers a distributed stage ran on in the e2e runs: min(cores, its tasks)."""
+    return float(np.mean([min(r.get("cpu_count") or 1, r.get("stage_tasks", {}).get(stage, 1)) for r in runs]))
+
+
+def _at_scale(scale: dict, anchors: dict, target: dict) -> tuple[dict[str, tuple[float, float, str]], list[str]]:
+    """Stage -> (wall s, busy worker-s, source) measured at scale by bench scale's ``reductions``
+    (scaled linearly in segments from the segments it ran) and bench anchors (its largest size, scaled
+    linearly in samples), and notes on what was not used."""
+    out: dict[str, tuple[float, float, str]] = {}
+    notes: list[str] = []
+    reductions = scale.get("reductions") or {}
+    if reductions:
+        at = int(scale.get("segments") or SIDEWALKS_SEGMENTS)
+        factor = target["segments"] / at
+        for name, secs in reductions.items():
+            out[name] = (float(secs) * factor, float(secs) * factor, f"bench scale reductions at {at} segments")
     sizes = {int(float(n)): s for n, s in (anchors.get("ours_s") or {}).items()}
-    if not sizes:
-        return None
-    largest = max(sizes)
-    return largest, float(sizes[largest])
-
-
-def _task_s(e2e: dict, anchors: dict, target: dict) -> tuple[dict[str, float], list[str]]:
-    """Projected task seconds per stage at the target size, and the notes on where each came from."""
-    measured_h = e2e["data"]["frames_built"] / RATE_HZ / 3600
-    factor = target["hours"] / measured_h
-    task_s = {s: float(e2e["stage_task_s"][s]) * factor for s in stage_graph()}
-    notes = [f"every stage's measured task seconds x {factor:.1f} ({target['hours']} h / {measured_h:.4f} h built)"]
-    fit = _anchors_fit_s(anchors)
-    if fit is None:
-        notes.append(
-            "anchors: from the e2e build, scaled linearly; pass `bench anchors --n 2e7 --json` under an "
-            "'anchors' key for a measurement at SideWalks-300's sample count"
-        )
+    if sizes:
+        n = max(sizes)
+        wall = float(sizes[n]) * target["samples"] / n
+        cpu = float((anchors.get("ours_cpu_s") or {}).get(str(n), sizes[n])) * target["samples"] / n
+        out["anchors"] = (wall, max(wall, cpu), f"bench anchors at {n} samples (wall; cpu as busy seconds)")
     else:
-        samples, fit_s = fit
-        task_s["anchors"] = fit_s * target["samples"] / samples
-        notes.append(
-            f"anchors: bench anchors' fit at {samples} samples ({fit_s:.2f} s, up to 8 threads as in the build), x "
-            f"{target['samples'] / samples:.3g} to {target['samples']} samples; the stage's I/O not included"
+        notes.append("anchors: no bench anchors --n 2e7 given; its per-hour part extrapolated from e2e")
+    return out, notes
+
+
+def stage_loads(
+    runs: list[dict], scale: dict, anchors: dict, target: dict, graph: dict[str, Node], workers: int
+) -> tuple[dict[str, Load], dict[str, Fit], list[str]]:
+    """Each stage's :class:`Load` on ``workers`` workers at ``target``, its :class:`Fit`, and notes."""
+    fits = {s: fit_line([(_hours(r), float(r["stage_task_s"][s])) for r in runs]) for s in graph}
+    measured, notes = _at_scale(scale, anchors, target)
+    unknown = sorted(s for s in measured if s not in graph or graph[s].kind != "reduction")
+    if unknown:
+        notes.append(f"measured at scale but not reductions of the graph, ignored: {', '.join(unknown)}")
+    loads: dict[str, Load] = {}
+    for name, node in graph.items():
+        fit = fits[name]
+        variable_s = fit.per_hour_s * target["hours"]
+        source = "e2e fit" if len(runs) > 1 else "one e2e size: line through 0"
+        if node.kind == "reduction":
+            if name in measured:
+                wall_m, work_m, source = measured[name]
+                source = f"fixed: e2e fit; the rest: {source}"
+                wall, work = fit.fixed_s + wall_m, fit.fixed_s + work_m
+            else:
+                wall = work = fit.fixed_s + variable_s
+            loads[name] = Load(node.kind, 1, 1, work, wall, fit.fixed_s, fit.per_hour_s, source)
+            continue
+        tasks = target["segments"] if node.kind == "per_source" else min(target["groups"], target["segments"])
+        parallel = min(workers, tasks)
+        warmup_s = fit.fixed_s / _measured_workers(runs, name)  # paid once by each worker of the stage
+        longest_s = max(float(r.get("stage_max_task_s", {}).get(name, 0.0)) for r in runs)
+        if node.kind == "per_source":
+            spread_s = max(variable_s / parallel, longest_s)
+        else:
+            rounds = math.ceil(tasks / workers)
+            spread_s = rounds * variable_s / tasks * max_load_factor(target["segments"], tasks)
+        loads[name] = Load(
+            node.kind,
+            tasks,
+            parallel,
+            warmup_s * parallel + variable_s,
+            warmup_s + spread_s,
+            fit.fixed_s,
+            fit.per_hour_s,
+            source,
         )
-    if factor > 1000:
-        notes.append(
-            f"the scale factor {factor:.0f} also multiplies fixed costs (imports, tiny reads, the report's "
-            "plots): reductions are upper bounds; a longer bench e2e (5 min without --quick) tightens them"
-        )
-    return task_s, notes
+    return loads, fits, notes
 
 
-def _stage_wall_s(task_s: dict[str, float], workers: int, segments: int) -> dict[str, float]:
-    """Wall seconds of each stage alone: per-source stages over min(workers, segments) workers,
-    reductions as one task."""
-    graph = stage_graph()
-    spread = min(workers, segments)
-    return {s: task_s[s] / spread if graph[s][0] else task_s[s] for s in graph}
+def simulate(loads: dict[str, Load], graph: dict[str, Node], workers: int) -> dict[str, tuple[float, float]]:
+    """Stage -> (start s, end s) of a fluid schedule on ``workers`` workers: a stage is ready when
+    every stage it waits for has ended; ready stages take free workers by priority (higher first,
+    then product order), each up to ``work_s / wall_s`` at once (its width, stragglers included),
+    and run at the workers they hold until their busy seconds are done."""
+    left = {s: loads[s].work_s for s in graph}
+    order = {s: i for i, s in enumerate(graph)}
+    start: dict[str, float] = {}
+    end: dict[str, float] = {}
+    now = 0.0
+    while len(end) < len(graph):
+        ready = [s for s in graph if s not in end and all(d in end for d in graph[s].deps)]
+        if not ready:
+            raise ValueError("the stage graph has a cycle or a dependency outside the product")
+        for s in ready:
+            start.setdefault(s, now)
+        done = [s for s in ready if left[s] <= 0.0 or loads[s].wall_s <= 0.0]
+        for s in done:
+            end[s] = now
+        if done:
+            continue
+        free = float(workers)
+        held: dict[str, float] = {}
+        for s in sorted(ready, key=lambda s: (-graph[s].priority, order[s])):
+            held[s] = min(loads[s].work_s / loads[s].wall_s, free)
+            free -= held[s]
+        running = {s: w for s, w in held.items() if w > 0}
+        step = min(left[s] / w for s, w in running.items())
+        now += step
+        for s, w in running.items():
+            left[s] -= w * step
+            if left[s] <= 1e-9 * max(1.0, loads[s].work_s):
+                left[s] = 0.0
+                end[s] = now
+    return {s: (start[s], end[s]) for s in graph}
 
 
-def critical_path(wall_s: dict[str, float]) -> tuple[list[str], float]:
-    """The longest chain of stage wall seconds through the dependencies of :func:`stage_graph`
-    (each stage starts when every stage it waits for has finished): (its stages, its seconds)."""
+def critical_path(wall_s: dict[str, float], graph: dict[str, Node]) -> tuple[list[str], float]:
+    """The longest chain of stage wall seconds through the dependencies of ``graph`` (each stage
+    starts when every stage it waits for has finished): (its stages, its seconds)."""
     finish: dict[str, float] = {}
     before: dict[str, str | None] = {}
-    for name, (_, deps) in stage_graph().items():
-        prev = max(deps, key=lambda d: finish[d], default=None)
+    for name, node in graph.items():
+        prev = max(node.deps, key=lambda d: finish[d], default=None)
         before[name] = prev
         finish[name] = (finish[prev] if prev else 0.0) + wall_s[name]
     last: str | None = max(finish, key=lambda s: finish[s])
@@ -178,49 +390,58 @@ def critical_path(wall_s: dict[str, float]) -> tuple[list[str], float]:
     return path[::-1], end_s
 
 
-def _bottleneck(task_s: dict, wall_s: dict, path: list[str], work_bound: bool, spread: int) -> tuple[str, str]:
-    """(stage, one-line reason): the stage that takes the most worker time when the workers are
-    saturated, else the critical-path stage with the most wall seconds (``spread``: the workers a
-    per-source stage runs on)."""
-    graph = stage_graph()
+def _bottleneck(loads: dict[str, Load], path: list[str], work_bound: bool) -> tuple[str, str]:
+    """(stage, one-line reason): with the work bound the larger, the stage with the most busy
+    worker-seconds; else the critical-path stage with the most wall seconds."""
     if work_bound:
-        stage = max(task_s, key=lambda s: task_s[s])
-        share = task_s[stage] / sum(task_s.values())
-        return stage, f"workers saturated: {stage} is {share:.0%} of all task-hours; more workers shorten the build"
-    stage = max(path, key=lambda s: wall_s[s])
-    hours = wall_s[stage] / 3600
-    if graph[stage][0]:
-        return stage, f"critical path: {stage}'s segments take {hours:.2f} h spread over {spread} workers"
-    return stage, f"critical path: {stage} is one task of {hours:.2f} h that more workers do not shorten"
+        stage = max(loads, key=lambda s: loads[s].work_s)
+        share = loads[stage].work_s / sum(x.work_s for x in loads.values())
+        return stage, f"work bound: {stage} is {share:.0%} of all busy worker-hours; more workers shorten the build"
+    stage = max(path, key=lambda s: loads[s].wall_s)
+    load, hours = loads[stage], loads[stage].wall_s / 3600
+    if load.kind == "reduction":
+        return stage, f"critical path: {stage} is one task of {hours:.2f} h that more workers do not shorten"
+    return stage, f"critical path: {stage} takes {hours:.2f} h over its {load.parallel} workers ({load.tasks} tasks)"
 
 
-def _schedule(task_s: dict[str, float], target: dict, workers: int, seconds_per_task: float, price: float) -> dict:
-    """The build on ``workers`` workers: stage wall seconds, wall time, worker-hours, cost, bottleneck."""
-    wall_s = _stage_wall_s(task_s, workers, target["segments"])
-    path, path_s = critical_path(wall_s)
-    work_s = sum(task_s.values()) / workers
-    graph = stage_graph()
-    tasks = sum(target["segments"] if per_source else 1 for per_source, _ in graph.values())
+def _schedule(
+    runs: list[dict],
+    scale: dict,
+    anchors: dict,
+    target: dict,
+    graph: dict[str, Node],
+    workers: int,
+    seconds_per_task: float,
+    price: float,
+) -> tuple[dict, dict[str, Load], dict[str, tuple[float, float]], dict[str, Fit], list[str]]:
+    """The build on ``workers`` workers: its summary, each stage's load and (start, end), fits, notes."""
+    loads, fits, notes = stage_loads(runs, scale, anchors, target, graph, workers)
+    times = simulate(loads, graph, workers)
+    path, path_s = critical_path({s: x.wall_s for s, x in loads.items()}, graph)
+    busy_s = sum(x.work_s for x in loads.values())
+    work_s = busy_s / workers
+    tasks = sum(x.tasks for x in loads.values())
     scheduler_s = tasks * seconds_per_task
-    total_s = max(path_s, work_s) + scheduler_s
-    stage, reason = _bottleneck(task_s, wall_s, path, work_s > path_s, min(workers, target["segments"]))
+    total_s = max(end for _, end in times.values()) + scheduler_s
+    stage, reason = _bottleneck(loads, path, work_s > path_s)
     worker_h = workers * total_s / 3600
-    return {
+    summary = {
         "wall_s": total_s,
         "wall_h": total_s / 3600,
+        "utilisation": busy_s / (workers * total_s),
+        "busy_worker_hours": busy_s / 3600,
+        "worker_hours": worker_h,
+        "cost_usd": worker_h * price,
+        "limited_by": "work bound" if work_s > path_s else "critical path",
+        "bottleneck": stage,
+        "bottleneck_reason": reason,
         "critical_path": path,
         "critical_path_s": path_s,
         "work_bound_s": work_s,
         "scheduler_s": scheduler_s,
         "tasks": tasks,
-        "limited_by": "worker throughput" if work_s > path_s else "critical path",
-        "worker_hours": worker_h,
-        "utilisation": sum(task_s.values()) / 3600 / worker_h,
-        "cost_usd": worker_h * price,
-        "bottleneck": stage,
-        "bottleneck_reason": reason,
-        "stage_wall_s": wall_s,
     }
+    return summary, loads, times, fits, notes
 
 
 def _rounded(value):
@@ -229,7 +450,7 @@ def _rounded(value):
         return float(f"{value:.4g}")
     if isinstance(value, dict):
         return {k: _rounded(v) for k, v in value.items()}
-    if isinstance(value, list):
+    if isinstance(value, list | tuple):
         return [_rounded(v) for v in value]
     return value
 
@@ -240,74 +461,109 @@ def project(
     workers: int = 64,
     price: float = USD_PER_WORKER_HOUR,
     source: str = "given dict",
+    groups: int | None = None,
+    graph: dict[str, Node] | None = None,
 ) -> dict:
     """Project a build of ``hours`` hours of video on ``workers`` one-core workers at ``price`` USD per
-    worker-hour from ``measured`` (``bench e2e`` output, or a dict with it under ``"e2e"`` and
-    optionally ``"scale"`` and ``"anchors"``; see the module docstring). Returns a JSON-ready dict:
-    ``wall_h``, ``worker_hours``, ``cost_usd``, ``bottleneck`` (+ ``bottleneck_reason``), ``stages``
-    (per stage: projected ``task_h``, ``wall_s`` alone on the workers, ``share`` of the build's wall,
-    ``on_critical_path``, ``scaling``), the critical path, ``sweep`` (the same at other worker
-    counts, in order), ``measured`` (provenance, ``source`` naming where it came from) and ``assumptions``.
+    worker-hour with ``groups`` shard groups from ``measured`` (see the module docstring) over
+    ``graph`` (default: the pretrain product's). Returns a JSON-ready dict: ``wall_h``,
+    ``utilisation``, ``limited_by`` and ``bottleneck`` (+ ``bottleneck_reason``), ``stages`` (per
+    stage: kind, tasks, parallel workers, ``task_s`` busy worker-seconds, ``wall_s`` alone on the
+    workers, ``start_s``/``end_s`` in the schedule, ``fixed_s``/``per_hour_s`` and the measured
+    points, ``source``, ``clamped``, ``scaling``), the critical path, ``sweep`` (8 to 256 workers),
+    ``goal`` (issue #28's done-when), ``measured`` (provenance) and ``assumptions``.
     Raises ValueError when ``measured`` lacks what the model needs."""
-    e2e, scale, anchors = _parts(measured)
-    target = _target(hours)
-    task_s, notes = _task_s(e2e, anchors, target)
+    graph = stage_graph() if graph is None else graph
+    groups = default_groups() if groups is None else groups
+    runs, scale, anchors = _parts(measured, graph)
+    target = _target(hours, groups)
     if "seconds_per_task" in scale:
         seconds_per_task, per_task_from = float(scale["seconds_per_task"]), "bench scale (seconds_per_task)"
     else:
         seconds_per_task = DEFAULT_SECONDS_PER_TASK
         per_task_from = f"default {DEFAULT_SECONDS_PER_TASK} s: dask's documented per-task overhead, no bench scale"
-    run = _schedule(task_s, target, workers, seconds_per_task, price)
-    graph = stage_graph()
+    plan = lambda n: _schedule(runs, scale, anchors, target, graph, n, seconds_per_task, price)  # noqa: E731
+    run, loads, times, fits, notes = plan(workers)
     stages = {
         s: {
-            "per_source": graph[s][0],
-            "task_h": task_s[s] / 3600,
-            "wall_s": run["stage_wall_s"][s],
-            "share": run["stage_wall_s"][s] / run["wall_s"],
+            "kind": x.kind,
+            "tasks": x.tasks,
+            "parallel": x.parallel,
+            "task_s": x.work_s,
+            "wall_s": x.wall_s,
+            "start_s": times[s][0],
+            "end_s": times[s][1],
+            "fixed_s": x.fixed_s,
+            "per_hour_s": x.per_hour_s,
+            "measured_points_h_s": [list(p) for p in fits[s].points],
+            "clamped": fits[s].clamped,
+            "source": x.source,
             "on_critical_path": s in run["critical_path"],
-            "measured_task_s": e2e["stage_task_s"][s],
-            "scaling": SCALING[s],
+            "scaling": SCALING.get(s, KIND_SCALING[x.kind]),
         }
-        for s in graph
+        for s, x in loads.items()
     }
     # A list, not a dict keyed by worker count: it keeps its order in sorted-key JSON.
+    keep = ("wall_h", "utilisation", "worker_hours", "cost_usd", "limited_by", "bottleneck")
     sweep = [
-        {"workers": n}
-        | {
-            k: v
-            for k, v in _schedule(task_s, target, n, seconds_per_task, price).items()
-            if k in ("wall_h", "worker_hours", "cost_usd", "utilisation", "limited_by", "bottleneck")
-        }
-        for n in sorted({*SWEEP_WORKERS, workers})
+        {"workers": n} | {k: v for k, v in plan(n)[0].items() if k in keep} for n in sorted({*SWEEP_WORKERS, workers})
     ]
-    data = e2e["data"]
+    at = {row["workers"]: row for row in sweep}
+    goal_run = run if workers == GOAL_WORKERS else plan(GOAL_WORKERS)[0]
+    inputs_measured = len(runs) > 1 and bool(scale.get("reductions")) and bool(anchors.get("ours_s"))
+    wall_falls = at[2 * GOAL_WORKERS]["wall_h"] < at[GOAL_WORKERS]["wall_h"] if 2 * GOAL_WORKERS in at else None
+    goal = {
+        "workers": GOAL_WORKERS,
+        "wall_h": [goal_run["wall_h"], GOAL_WALL_H],
+        "utilisation": [goal_run["utilisation"], GOAL_UTILISATION],
+        "wall_falls_64_to_128": wall_falls,
+        "measured_inputs": inputs_measured,
+        "met": goal_run["wall_h"] <= GOAL_WALL_H and goal_run["utilisation"] >= GOAL_UTILISATION and bool(wall_falls),
+        "bounded_by": f"{goal_run['limited_by']}: {goal_run['bottleneck']}",
+    }
+    clamped = [f"{s}: {f.clamped}" for s, f in fits.items() if f.clamped]
     result = {
-        **{k: v for k, v in run.items() if k != "stage_wall_s"},
+        **run,
         "workers": workers,
         "usd_per_worker_hour": price,
         "target": target,
         "stages": stages,
         "sweep": sweep,
+        "goal": goal,
+        "clamped": clamped,
         "measured": {
             "source": source,
-            "cpu_count": e2e.get("cpu_count"),
-            "frames_built": data["frames_built"],
-            "video_minutes": data.get("video_minutes"),
-            "logs": data.get("logs"),
-            "build_s": e2e.get("build_s"),
-            "load_avg_1min": e2e.get("load_avg_1min"),
+            "sizes_h": [_hours(r) for r in runs],
+            "sizes_minutes": [r.get("data", {}).get("video_minutes") for r in runs],
+            "cpu_count": [r.get("cpu_count") for r in runs],
+            "frames_built": [r["data"]["frames_built"] for r in runs],
+            "build_s": [r.get("build_s") for r in runs],
+            "load_avg_1min": [r.get("load_avg_1min") for r in runs],
+            "scale_reductions": scale.get("reductions") or {},
+            "scale_segments": scale.get("segments"),
             "seconds_per_task": seconds_per_task,
             "seconds_per_task_from": per_task_from,
         },
         "assumptions": [
             *notes,
+            *(
+                [
+                    "one e2e size: fixed costs unknown, every stage linear in hours through 0 (fixed costs x the scale "
+                    "factor: an upper bound); measure two sizes with bench e2e --sizes 1,4"
+                ]
+                if len(runs) == 1
+                else []
+            ),
             "one worker = one core; measured task seconds are core-seconds (bench e2e runs one worker per core)",
-            "per-source stages: one task per segment, spread over min(workers, segments) workers",
-            "reductions: one task each on one worker; they do not parallelise",
-            "stages are barriers on the critical path (a per-source stage waits for all of the one before; "
-            "pessimistic where segments could pipeline)",
-            "wall = max(critical path, all task seconds / workers) + tasks x seconds_per_task (dispatch, serial)",
+            "per-source and grouped stages: their fixed part is a per-worker warm-up, paid once by each of "
+            "min(workers, tasks) workers; per-segment costs were measured on the sample set's 20-30 s segments "
+            f"(SideWalks-300's are {SEGMENT_S:.1f} s: per-segment overheads are then under-counted by up to 1.35x)",
+            f"grouped stages: {groups} groups, sources hashed into them; each round waits for the most loaded "
+            "group (balls-into-bins maximum)",
+            "reductions: one task each on one worker; a measurement at scale replaces its per-hour extrapolation",
+            "stages are barriers (a stage waits for all of the ones before it; pessimistic where segments could "
+            "pipeline); ready stages share the workers by the runner's priorities (fluid schedule)",
+            "wall = the schedule's makespan + tasks x seconds_per_task (dispatch, serial)",
             f"cost: all {workers} workers paid for the whole wall at {price} USD per worker-hour; "
             "storage, network and the scheduler's node not included",
             "inputs already on local or fast network disk; reading 300 h of H.264 is not timed separately",
@@ -316,14 +572,38 @@ def project(
     return _rounded(result)
 
 
-def load_measured(path: str | Path) -> dict:
-    """The measured results in the JSON file ``path``, checked for what :func:`project` needs.
-    Raises ValueError naming the file when it cannot be read, is not JSON or lacks e2e results."""
+def merge_measured(parts: list[dict]) -> dict:
+    """One measured dict from several files' contents: every file's e2e runs together, and the first
+    ``scale`` and ``anchors`` found (under those keys, or a file that is a bare ``bench scale`` or
+    ``bench anchors`` output). Raises ValueError if a part is not an object, or if there are no e2e runs."""
+    runs: list[dict] = []
+    extras: dict[str, dict] = {}
+    for part in parts:
+        if not isinstance(part, dict):
+            raise ValueError("measured results must be a JSON object")
+        bare = "anchors" if "ours_s" in part else "scale" if "first_build" in part else None
+        if bare is not None:
+            extras.setdefault(bare, part)
+            continue
+        runs += _runs(part)
+        for key in ("scale", "anchors"):
+            if part.get(key) is not None:
+                extras.setdefault(key, part[key])
+    if not runs:
+        raise ValueError("no bench e2e results among the files (bench e2e --sizes A,B --json)")
+    return {"e2e": {"runs": runs}, **extras}
+
+
+def load_measured(paths: str | Path | list[str | Path], graph: dict[str, Node] | None = None) -> dict:
+    """The measured results in the JSON file(s) ``paths``, merged (:func:`merge_measured`) and checked
+    for what :func:`project` needs. Raises ValueError naming the files when one cannot be read, is not
+    JSON or lacks e2e results."""
+    paths = [paths] if isinstance(paths, str | Path) else list(paths)
     try:
-        measured = json.loads(Path(path).read_text(encoding="utf-8"))
-        _parts(measured)
+        measured = merge_measured([json.loads(Path(p).read_text(encoding="utf-8")) for p in paths])
+        _parts(measured, stage_graph() if graph is None else graph)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
-        raise ValueError(f"{path}: not usable as bench plan measurements: {exc}") from exc
+        raise ValueError(f"{', '.join(map(str, paths))}: not usable as bench plan measurements: {exc}") from exc
     return measured
 
 
@@ -331,11 +611,15 @@ def run_bench(
     hours: float = SIDEWALKS_HOURS,
     workers: int = 64,
     quick: bool = False,
-    measured: str | None = None,
+    measured: str | Path | list[str | Path] | None = None,
     price: float = USD_PER_WORKER_HOUR,
+    groups: int | None = None,
 ) -> dict:
-    """:func:`project` from the file ``measured`` or, without one, from ``bench e2e`` run now
-    (``quick``: its 1-minute set, ~2 minutes)."""
+    """:func:`project` from the file(s) ``measured`` or, without one, from ``bench e2e`` run now at
+    two sizes of 1080p video (1 and 5 minutes; ``quick``: 1 and 2)."""
     if measured is not None:
-        return project(load_measured(measured), hours, workers, price, source=str(measured))
-    return project(e2e_bench(quick=quick), hours, workers, price, source=f"measured now (bench e2e, quick={quick})")
+        paths = [measured] if isinstance(measured, str | Path) else measured
+        return project(load_measured(paths), hours, workers, price, ", ".join(map(str, paths)), groups)
+    sizes = QUICK_SIZES_MINUTES if quick else SIZES_MINUTES
+    label = ",".join(f"{m:g}" for m in sizes)
+    return project(run_sizes(sizes), hours, workers, price, f"measured now (bench e2e --sizes {label})", groups)

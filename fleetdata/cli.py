@@ -57,6 +57,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _sizes(text: str) -> tuple[float, ...]:
+    """``--sizes A,B``: two or more distinct positive minutes."""
+    from fleetdata.bench.e2e import parse_sizes
+
+    try:
+        return parse_sizes(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _count(text: str) -> int:
     """A positive whole count, also in float notation (``2e7``)."""
     value = _parse(text, float)
@@ -291,7 +301,13 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     root = _build_dir(args.build)
     summary = _computed(
-        export_lerobot, root, Path(args.out), args.split, progress=not args.quiet, overwrite=args.overwrite
+        export_lerobot,
+        root,
+        Path(args.out),
+        args.split,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        workers=args.workers,
     )
     if args.json:
         print(json.dumps(summary, sort_keys=True))
@@ -331,7 +347,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 BENCHES = ["video", "anchors", "loader", "e2e"]
 # Not in ``bench all``: ``scale`` plans 48,508 segments, ``plan`` projects a full build from measurements.
-EXTRA_BENCHES = ["scale", "plan"]
+EXTRA_BENCHES = ["scale", "plan", "export"]  # export: builds a sample set, exports it with 1 and 2 workers
 # What ``sample-data --only`` takes: datasets and the folders their logs go in; gnm, fleet_long and
 # the release layouts (each one dataset, in a folder of its name) only on request.
 SAMPLE_DATASETS = [
@@ -368,17 +384,24 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
         return loader_bench(build_dir=build, quick=quick)
     if name == "e2e":
         from fleetdata.bench.e2e import run_bench as e2e_bench
+        from fleetdata.bench.e2e import run_sizes
 
-        return e2e_bench(quick=quick)
+        return e2e_bench(quick=quick) if args.sizes is None else run_sizes(args.sizes)
     if name == "scale":
         from fleetdata.bench.scale import run_bench as scale_bench
 
         return scale_bench(**({} if args.segments is None else {"segments": args.segments}), quick=quick)
+    if name == "export":
+        from fleetdata.bench.export import run_bench as export_bench
+
+        return export_bench(quick=quick)
     if name == "plan":
         from fleetdata.bench.plan import run_bench as plan_bench
 
         try:
-            return plan_bench(hours=args.hours, workers=args.workers, quick=quick, measured=args.measured)
+            return plan_bench(
+                hours=args.hours, workers=args.workers, quick=quick, measured=args.measured, groups=args.groups
+            )
         except ValueError as exc:  # an unusable --measured file
             raise CliError(str(exc)) from exc
     raise CliError(f"unknown benchmark {name!r}")
@@ -479,6 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=_positive_int, help="processes writing files (default: one per CPU; same bytes)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("show", help="draw one sample: its newest frame with the future trajectory projected")
@@ -504,8 +528,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hours", type=_positive_float, default=300.0, help="plan: hours of video to build (default 300)")
     p.add_argument("--workers", type=_positive_int, default=64, help="plan: dask workers (default 64)")
     p.add_argument(
-        "--measured", metavar="JSON", help="plan: a saved `bench e2e --json` (and `bench scale`) output to project from"
+        "--measured",
+        metavar="JSON",
+        action="append",
+        help="plan: a saved `bench e2e --sizes A,B --json` (or `bench all`) output, with `scale` and `anchors` "
+        "beside it; repeat it for several files (e.g. two e2e sizes)",
     )
+    p.add_argument("--groups", type=_positive_int, help="plan: shard groups (default: shards.groups' default, 64)")
+    p.add_argument("--sizes", type=_sizes, help="e2e: minutes of sample video per run, e.g. 1,4 (for bench plan)")
     p.set_defaults(func=cmd_bench)
     return parser
 
