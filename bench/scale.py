@@ -10,6 +10,10 @@ temporary folder:
    one worker per core. The first build hashes every source and runs every task; the second is a
    no-op rebuild (stat cache, every task verified by signature and skipped).
 
+3. times the build's serial reductions on synthetic inputs of that size
+   (:mod:`fleetdata.bench.scale_reductions`): ``reductions`` maps each reduction stage to its
+   seconds (what ``bench plan`` takes), ``reduction_details`` says what each one read.
+
 Each build runs in its own process, so each one's peak memory is its own. Per build: seconds of
 source discovery, cluster start, fingerprinting, graph construction, submission, running, the
 manifest (writing it and pruning), the total, and ``plan_submit_manifest_s`` (everything but
@@ -33,6 +37,7 @@ from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
+from fleetdata.bench.scale_reductions import run_reductions
 from fleetdata.dags.graph import PRODUCTS, STAGES
 from fleetdata.dags.runner import run_product
 from fleetdata.dags.spec import BuildSpec, SourceSpec, resolve_sources
@@ -45,6 +50,9 @@ SEGMENTS = 48_508
 ROBOTS = 281
 QUICK_SEGMENTS = 2_000
 GOAL_PLAN_S, GOAL_PLAN_GB, GOAL_NOOP_S = 120.0, 4.0, 60.0
+GOAL_REDUCTION_S = 60.0  # each reduction that stays one task, at SideWalks-300 size
+# bench scale_reductions' names -> the reduction stages they time (what bench plan reads).
+REDUCTION_STAGES = {"shards_index_merge": "shards", "quarantine_merge": "quarantine", "report_merge": "report"}
 
 
 def _write_sources(root: Path, segments: int) -> None:
@@ -67,12 +75,19 @@ def _reduction_task(root: Path, registry, *, upstream: list[TaskResult], stage: 
     return TaskOutput([Artefact(rel, "json")], {"scales": {}, "anchors_sha256": None, "scales_m": {}})
 
 
+def _group_task(root: Path, group: int, refs, registry, *, upstream: list[TaskResult], stage: str, **_) -> TaskOutput:
+    rel = f"scale/{stage}/{layout.group_name(group)}.json"
+    write_json_atomic({"group": group, "sources": len(refs), "upstream": len(upstream)}, root / rel)
+    return TaskOutput([Artefact(rel, "json")], {"group": group, "splits": {}, "quarantine": None})
+
+
 def metadata_only_stages() -> dict:
     """The pipeline's stage definitions with metadata-only functions (same graph, same keys)."""
-    return {
-        name: replace(s, fn=partial(_per_source_task if s.per_source else _reduction_task, stage=name))
-        for name, s in STAGES.items()
-    }
+
+    def stand_in(s) -> object:
+        return _per_source_task if s.per_source else _group_task if s.group_count else _reduction_task
+
+    return {name: replace(s, fn=partial(stand_in(s), stage=name)) for name, s in STAGES.items()}
 
 
 def _build(sources: str, out: str) -> dict:
@@ -130,6 +145,9 @@ def run_bench(segments: int = SEGMENTS, quick: bool = False, progress: bool = Fa
             print("bench scale: no-op rebuild", file=sys.stderr)
         noop = _in_fresh_process(tmp / "logs", tmp / "build")
         manifest_mb = (tmp / "build" / layout.MANIFEST).stat().st_size / 2**20
+    if progress:
+        print("bench scale: the reductions on synthetic inputs", file=sys.stderr)
+    details = run_reductions(segments)
     workers = os.cpu_count() or 1
     return {
         "segments": segments,
@@ -137,13 +155,17 @@ def run_bench(segments: int = SEGMENTS, quick: bool = False, progress: bool = Fa
         "noop_rebuild": noop,
         "seconds_per_task": round(first["run_s"] * workers / max(1, first["tasks"]), 6),
         "manifest_mb": round(manifest_mb, 1),
+        "reductions": {stage: details[name]["seconds"] for name, stage in REDUCTION_STAGES.items() if name in details},
+        "reduction_details": details,
         "goals": {
             "plan_submit_manifest_s": [first["plan_submit_manifest_s"], GOAL_PLAN_S],
             "peak_rss_client_gb": [first["peak_rss_client_gb"], GOAL_PLAN_GB],
             "noop_rebuild_s": [noop["total_s"], GOAL_NOOP_S],
+            "serial_reduction_s": [max(d["seconds"] for d in details.values()), GOAL_REDUCTION_S],
             "met": first["plan_submit_manifest_s"] < GOAL_PLAN_S
             and first["peak_rss_client_gb"] < GOAL_PLAN_GB
-            and noop["total_s"] < GOAL_NOOP_S,
+            and noop["total_s"] < GOAL_NOOP_S
+            and all(d["seconds"] < GOAL_REDUCTION_S for d in details.values()),
         },
         "notes": {
             "tasks": "the pretrain product's graph with metadata-only stage functions (one JSON artefact each)",

@@ -1,7 +1,9 @@
 """The stage graphs per product, declared as data, and their expansion into tasks.
 
 A :class:`StageDef` is either per source (one task per log, depending on the same log's tasks of
-the per-source stages it ``needs``, by default the previous one) or a reduction over the whole
+the per-source stages it ``needs``, by default the previous one), grouped (one task per group of
+sources, :func:`fleetdata.schemas.layout.shard_group`, depending on its sources' tasks of the
+stages it names; keyed also by the content of those inputs) or a reduction over the whole
 build (one task depending on every task of the stages it names; keyed also by the content of every
 input, see :mod:`fleetdata.dags.tasks`). A per-source stage may also read a reduction's result
 (``uses``): its key then takes only the part of that result it depends on (``keyed_by``), so a
@@ -25,10 +27,11 @@ from fleetdata.pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
 from fleetdata.pipeline.labels import LABELS_VERSION
 from fleetdata.pipeline.normalize import NORMALIZE_VERSION
 from fleetdata.pipeline.preferences.stage import PREFERENCES_VERSION
+from fleetdata.pipeline.report.partials import PARTS_VERSION
 from fleetdata.pipeline.report.stage import REPORT_VERSION
 from fleetdata.pipeline.shards.stage import SHARDS_VERSION
 from fleetdata.pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
-from fleetdata.schemas.layout import NORMALIZATION
+from fleetdata.schemas.layout import NORMALIZATION, group_name, shard_group
 from fleetdata.schemas.registry import Registry
 
 
@@ -40,8 +43,11 @@ class StageDef:
     per_source: bool
     after: tuple[str, ...] = ()  # reductions: the stages whose tasks they reduce
     params_key: tuple[str, ...] = ()  # which spec.params sections the stage takes
-    uses: str | None = None  # per-source stages: a reduction whose result they read
-    keyed_by: Callable[[dict, SourceRef], str] | None = None  # the part of that result they depend on
+    uses: str | None = None  # per-source and grouped stages: a reduction whose result they read
+    # The part of that result they depend on, given a per-source task's source or a group's sources.
+    keyed_by: Callable[[dict, SourceRef], str] | Callable[[dict, list[SourceRef]], str] | None = None
+    # Grouped stages: the number of groups, from the stage's params (one task per non-empty group).
+    group_count: Callable[[dict], int] | None = None
     takes_build: bool = False  # gets the build's identity (name, product, params) as ``build=``
     needs: tuple[str, ...] | None = None  # per-source: the same log's stages it reads (None: the previous one)
     priority: int | None = None  # among ready tasks, higher runs first (None: its position in the product)
@@ -71,13 +77,21 @@ STAGES: dict[str, StageDef] = {
         ),
         StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
         StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+        # One task per shard group, reading only its sources' frames and samples and the anchors.
         StageDef(
-            "shards",
+            "shard_groups",
             SHARDS_VERSION,
-            st.shards_task,
+            st.shard_group_task,
             False,
-            after=("episodes", "video", "samples", "anchors"),
+            after=("video", "samples"),
             params_key=("shards",),
+            uses="anchors",
+            keyed_by=st.shard_anchors_key,
+            group_count=st.shard_group_count,
+            fetch_kinds=("frames", "samples", "npy"),
+        ),
+        StageDef(
+            "shards", SHARDS_VERSION, st.shards_task, False, after=("shard_groups",), fetch_kinds=("shard_index",)
         ),
         StageDef(
             "preferences",
@@ -89,12 +103,21 @@ STAGES: dict[str, StageDef] = {
             keyed_by=st.anchors_key,
             needs=("samples", "video"),
         ),
+        # The report's statistics per source, so the report merges partials instead of reading frames.
+        StageDef(
+            "report_parts",
+            PARTS_VERSION,
+            st.report_parts_task,
+            True,
+            params_key=("labels",),
+            needs=("ingest", "video", "samples"),
+        ),
         StageDef(
             "quarantine",
             MERGE_VERSION,
             st.merge_quarantine_task,
             False,
-            after=("ingest", "video", "labels", "samples", "shards", "preferences"),
+            after=("ingest", "video", "labels", "samples", "shard_groups", "preferences", "report_parts"),
             fetch_kinds=("quarantine",),
         ),
         StageDef(
@@ -102,8 +125,19 @@ STAGES: dict[str, StageDef] = {
             REPORT_VERSION,
             st.report_task,
             False,
-            after=("episodes", "samples", "anchors", "shards", "preferences", "quarantine"),
-            reads=("ingest", "video", "normalize"),  # timelines, frames, scales
+            after=("episodes", "anchors", "shards", "preferences", "quarantine", "report_parts"),
+            reads=("normalize",),  # scales
+            # Partials and small tables only: no timeline, sample, frame or per-sample assignment file.
+            fetch_kinds=(
+                "report_part",
+                "episodes",
+                "quarantine",
+                "json",
+                "npy",
+                "anchor_usage",
+                "preference_pairs",
+                "interventions",
+            ),
             takes_build=True,
         ),
     )
@@ -117,12 +151,14 @@ class Product:
     datasets: tuple[str, ...] | None  # None: every dataset in the spec
 
 
-_SAMPLES = ("ingest", "episodes", "video", "labels", "normalize", "samples", "anchors")
+# The report's partials run beside the anchors: stages after a reduction they do not use would
+# otherwise wait for it (the runner expands a stage that uses one only once it is done).
+_SAMPLES = ("ingest", "episodes", "video", "labels", "normalize", "samples", "report_parts", "anchors")
 PRODUCTS: dict[str, Product] = {
     p.name: p
     for p in (
-        Product("pretrain", (*_SAMPLES, "shards", "preferences", "quarantine", "report"), None),
-        Product("fleet_sft", (*_SAMPLES, "shards", "quarantine", "report"), ("fleet",)),
+        Product("pretrain", (*_SAMPLES, "shard_groups", "shards", "preferences", "quarantine", "report"), None),
+        Product("fleet_sft", (*_SAMPLES, "shard_groups", "shards", "quarantine", "report"), ("fleet",)),
         Product("preferences", (*_SAMPLES, "preferences", "quarantine", "report"), ("fleet",)),
     )
 }
@@ -160,7 +196,9 @@ class GraphBuilder:
         params = {k: self.params[k] for k in stage.params_key if k in self.params}
         if stage.takes_build:
             params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
-        if not stage.per_source:
+        if stage.group_count is not None:
+            tasks = self._group_tasks(stage, params, results)
+        elif not stage.per_source:
             deps = tuple(t.key for s in stage.after for t in self.by_stage.get(s, []))
             reads = tuple(t.key for s in stage.reads if s not in stage.after for t in self.by_stage.get(s, []))
             tasks = [
@@ -209,4 +247,38 @@ class GraphBuilder:
                 tasks.append(task)
             self._last = name
         self.by_stage[name] = tasks
+        return tasks
+
+    def _group_tasks(self, stage: StageDef, params: dict, results: dict[str, TaskResult]) -> list[Task]:
+        """One task per non-empty group of sources, in group order; its deps are its sources'
+        tasks of ``stage.after``, in source order."""
+        n = stage.group_count(params)
+        members: dict[int, list[int]] = {}
+        for i, (ref, _) in enumerate(self.sources):
+            members.setdefault(shard_group(ref.dataset, ref.source, n), []).append(i)
+        used = self.by_stage[stage.uses][0] if stage.uses else None
+        used_result = results.get(used.key) if used else None
+        tasks = []
+        for group, idx in sorted(members.items()):
+            refs = [self.sources[i][0] for i in idx]
+            part = ""
+            if used is not None:
+                part = stage.keyed_by(used_result.payload, refs) if used_result and used_result.ok else "failed"
+            deps = tuple(self._per_source[i][s].key for i in idx for s in stage.after if s in self._per_source[i])
+            tasks.append(
+                Task(
+                    stage.name,
+                    stage.version,
+                    f"group {group_name(group)}",
+                    stage.fn,
+                    (group, tuple(refs), self.registry),
+                    params,
+                    fingerprint=part,
+                    deps=deps,
+                    unkeyed_deps=(used.key,) if used else (),
+                    tolerates_failed_upstream=True,
+                    content_keyed=True,
+                    fetch_kinds=stage.fetch_kinds,
+                )
+            )
         return tasks

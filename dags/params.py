@@ -23,6 +23,7 @@ from fleetdata.pipeline.ingest.stage import SplitConfig
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
 from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
+from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS
 from fleetdata.pipeline.shards.stage import ShardConfig
 
 PRODUCT_NAMES = ("pretrain", "fleet_sft", "preferences")  # dags.graph.PRODUCTS (tests check they agree)
@@ -48,6 +49,7 @@ class _Anchors:
 class _Shards:
     chunk_targets: int = ShardConfig.chunk_targets
     shard_bytes: int = ShardConfig.shard_bytes
+    groups: int = DEFAULT_GROUPS
 
     def __post_init__(self) -> None:
         ShardConfig(self.chunk_targets, self.shard_bytes)  # its range checks
@@ -75,6 +77,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "video.jpeg_quality": (1, 100),
     "shards.chunk_targets": (1, None),
     "shards.shard_bytes": (1, None),
+    "shards.groups": (1, None),
     "timeline.tick_ns": (1, None),
     "timeline.max_odom_gap_ns": (1, None),
     "timeline.odom_gap_periods": (1e-9, None),

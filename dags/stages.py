@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Collection
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +38,9 @@ from fleetdata.pipeline.normalize import (
 )
 from fleetdata.pipeline.preferences.stage import PreferenceConfig, extract_preferences, write_preferences
 from fleetdata.pipeline.problems import quarantine_rows, quarantine_table
+from fleetdata.pipeline.report.partials import write_source_partial
 from fleetdata.pipeline.report.stage import build_report
-from fleetdata.pipeline.shards.stage import run_shards
+from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes, run_shard_group
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
@@ -46,6 +48,8 @@ from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.registry import Registry
 from fleetdata.schemas.tables import FITTED_SPLITS, fitted_record
 from fleetdata.schemas.view import views_document
+
+READ_THREADS = 8  # files read at once by a reduction (I/O-bound on object stores and cold disks)
 
 
 def ingest_task(
@@ -112,10 +116,22 @@ def failed_task_rows(upstream: list[TaskResult], datasets: Collection[str] = ())
     ]
 
 
+def _read_tables(root: Path, rels: list[str]) -> list[pa.Table]:
+    """The Parquet files ``rels`` (under ``root``), in that order, read on a few threads: a
+    reduction over 48,508 segments reads that many small files, and pyarrow reads without the GIL."""
+    with ThreadPoolExecutor(READ_THREADS) as pool:
+        return list(pool.map(lambda rel: pq.read_table(root / rel), rels))
+
+
+def _rows(result: TaskResult, rel: str) -> int | None:
+    """The rows a task recorded for its artefact ``rel`` (None: not recorded)."""
+    return next((a.get("rows") for a in result.artefacts if a["path"] == rel), None)
+
+
 def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """``episodes.parquet``: every source's episodes, in source order."""
     ok = [r for r in upstream if r.ok]
-    episodes = merge_tables([pq.read_table(root / r.payload["episodes_table"]) for r in ok], "episodes")
+    episodes = merge_tables(_read_tables(root, [r.payload["episodes_table"] for r in ok]), "episodes")
     write_parquet_atomic(episodes, root / layout.EPISODES)
     return TaskOutput(
         [Artefact(layout.EPISODES, "episodes", episodes.num_rows)], {"summaries": [r.payload["summary"] for r in ok]}
@@ -123,8 +139,11 @@ def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskRe
 
 
 def merge_quarantine_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
-    """``quarantine.parquet``: every stage's quarantine rows plus one per failed task."""
-    parts = [pq.read_table(root / r.payload["quarantine"]) for r in upstream if r.ok and "quarantine" in r.payload]
+    """``quarantine.parquet``: every stage's quarantine rows plus one per failed task; parts their
+    tasks recorded as empty are not read (most are: one per source and stage)."""
+    rels = [r.payload["quarantine"] for r in upstream if r.ok and r.payload.get("quarantine")]
+    by_rel = {r.payload["quarantine"]: r for r in upstream if r.ok and r.payload.get("quarantine")}
+    parts = _read_tables(root, [rel for rel in rels if _rows(by_rel[rel], rel) != 0])
     failed = failed_task_rows(upstream, registry.datasets)
     if failed:
         parts.append(quarantine_table(failed))
@@ -284,18 +303,54 @@ def anchors_task(
     )
 
 
-def shards_task(
-    root: Path, registry: Registry, *, upstream: list[TaskResult], shards: dict | None = None
+def shard_group_count(params: dict) -> int:
+    """The shard groups of a build (``shards.groups``)."""
+    return int((params.get("shards") or {}).get("groups", DEFAULT_GROUPS))
+
+
+def shard_anchors_key(anchors_payload: dict, refs: list[SourceRef]) -> str:
+    """What a shard group depends on from the anchors: their bytes (each target's id is its
+    nearest anchor), not the other groups' assignments."""
+    return str(anchors_payload.get("anchors_sha256"))
+
+
+def shard_group_task(
+    root: Path,
+    group: int,
+    refs: tuple[SourceRef, ...],
+    registry: Registry,
+    *,
+    upstream: list[TaskResult],
+    shards: dict | None = None,
 ) -> TaskOutput:
-    """Every split's shards, with the anchor ids when the anchors task produced anchors
-    (:func:`fleetdata.pipeline.shards.stage.run_shards`)."""
-    anchors = next((r for r in upstream if r.ok and r.stage == "anchors"), None)
-    with_anchors = anchors is not None and bool(anchors.payload.get("anchors_sha256"))
+    """One shard group's shards of every split, its indexes and its left-out targets
+    (:func:`fleetdata.pipeline.shards.groups.run_shard_group`), from the episodes its sources'
+    succeeded samples tasks labelled; with the anchor ids when the anchors task produced anchors."""
+    sources = {f"{r.dataset}:{r.source}": r.source for r in refs}
+    labelled = [r for r in upstream if r.ok and r.stage == "samples"]
+    episodes = [(e["episode_id"], sources[r.label]) for r in labelled for e in r.payload["labelled"]]
+    anchors = next((r for r in upstream if r.stage == "anchors"), None)
+    with_anchors = anchors is not None and anchors.ok and bool(anchors.payload.get("anchors_sha256"))
     opts = {k: v for k, v in (shards or {}).items() if k in ("chunk_targets", "shard_bytes")}
-    result = run_shards(root, _labelled(upstream, "samples"), with_anchors, **opts)
+    result = run_shard_group(root, group, episodes, np.load(root / layout.ANCHORS) if with_anchors else None, **opts)
+    quarantine = next(path for path, kind, _ in result.written if kind == "quarantine")
     return TaskOutput(
-        [Artefact(*w) for w in result.written], {"splits": result.splits, "quarantine": layout.SHARDS_QUARANTINE}
+        [Artefact(*w) for w in result.written], {"group": group, "splits": result.splits, "quarantine": quarantine}
     )
+
+
+def shards_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
+    """Every split's shard index, the succeeded shard groups' indexes merged in group order; the
+    groups' chunk, sample and excluded-target counts summed per split."""
+    groups = [r for r in upstream if r.ok]
+    splits: dict[str, dict] = {}
+    for r in sorted(groups, key=lambda r: r.payload["group"]):
+        for split, counts in r.payload["splits"].items():
+            total = splits.setdefault(split, dict.fromkeys(counts, 0))
+            for k, v in counts.items():
+                total[k] += v
+    written = merge_shard_indexes(root, [r.payload["group"] for r in groups])
+    return TaskOutput([Artefact(*w) for w in written], {"splits": splits})
 
 
 def anchors_key(anchors_payload: dict, ref: SourceRef) -> str:
@@ -328,10 +383,23 @@ def preferences_task(
     return TaskOutput(arts, payload)
 
 
+def report_parts_task(
+    root: Path, ref: SourceRef, registry: Registry, *, upstream: list[TaskResult], labels: dict | None = None
+) -> TaskOutput:
+    """``report_parts/<source>.arrow``: the source's report partial (its timelines, samples and
+    frames reduced to mergeable statistics and a few candidates, :mod:`fleetdata.pipeline.report.partials`)."""
+    rows = pq.read_table(root / upstream[0].payload["episodes_table"]).to_pylist()
+    min_s = LabelConfig(**(labels or {})).min_intervention_s
+    rel = write_source_partial(root, ref.dataset, ref.source, rows, min_s)
+    return TaskOutput([Artefact(rel, "report_part")], {"partial": rel})
+
+
 def report_task(root: Path, registry: Registry, *, upstream: list[TaskResult], build: dict) -> TaskOutput:
-    """``report/index.html`` with plots and the numbers behind them; ``build`` identifies the
-    build (name, product, params) as its manifest will."""
-    summary = build_report(root, manifest=build, registry=registry)
+    """``report/index.html`` with plots and the numbers behind them, from the sources' report
+    partials (no timeline, sample or frame file is read); ``build`` identifies the build (name,
+    product, params) as its manifest will."""
+    parts = sorted(a["path"] for r in upstream if r.ok and r.stage == "report_parts" for a in r.artefacts)
+    summary = build_report(root, manifest=build, registry=registry, partials=parts)
     return TaskOutput(
         [Artefact(f"{layout.REPORT_DIR}/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
         {"sections": sorted(summary["sections"])},

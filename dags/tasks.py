@@ -202,11 +202,19 @@ def _failure(task: Task, error: str, seconds: float = 0.0) -> TaskResult:
     return TaskResult(task.key, task.stage, task.label, False, False, [], {}, error, seconds)
 
 
+def keyed_upstream(task: Task, upstream: list[TaskResult]) -> list[TaskResult]:
+    """The results of ``task.deps`` among ``upstream``: what a content-keyed task is keyed by (an
+    unkeyed dep's part that matters is in its fingerprint, so its other bytes re-run nothing)."""
+    deps = set(task.deps)
+    return [u for u in upstream if u.key in deps]
+
+
 def done_result(task: Task, store: Store, upstream: list[TaskResult], rehash: bool = False) -> TaskResult | None:
     """The skipped result of ``task`` if its marker says it is done and its artefacts verify
     (see :func:`_verified`), else None (run it). A content-keyed task is done only if made from
-    the same inputs and no upstream was re-made in this run."""
-    return _done(task, store, upstream, inputs_digest(upstream) if task.content_keyed else None, rehash)
+    the same inputs and no upstream it is keyed by was re-made in this run."""
+    keyed = keyed_upstream(task, upstream)
+    return _done(task, store, keyed, inputs_digest(keyed) if task.content_keyed else None, rehash)
 
 
 def _done(task: Task, store: Store, upstream: list[TaskResult], inputs: str | None, rehash: bool) -> TaskResult | None:
@@ -245,9 +253,10 @@ def execute(
         return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
     store = Store(root)
     start = time.perf_counter()
-    inputs = inputs_digest(upstream) if task.content_keyed else None
+    keyed = keyed_upstream(task, upstream)
+    inputs = inputs_digest(keyed) if task.content_keyed else None
     try:
-        done = _done(task, store, upstream, inputs, rehash)
+        done = _done(task, store, keyed, inputs, rehash)
     except Exception as exc:
         if (storage := storage_failure(exc)) is None:
             raise

@@ -1,7 +1,8 @@
 """The build folder's layout: every artefact's path relative to the build root, once.
 
 Templates are ``str.format`` strings (``TIMELINE.format(episode_id=...)``); :func:`pattern`
-turns one into a glob. ``{source}`` is a source's folder name, :func:`source_slug`; ``{split}``
+turns one into a glob. ``{source}`` is a source's folder name, :func:`source_slug`; ``{group}`` a shard group's
+five-digit number, :func:`shard_group`; ``{split}``
 one of train/val/eval/test (:data:`fleetdata.schemas.tables.SPLITS`); ``{name}`` a shard file name
 (:func:`fleetdata.schemas.shard_format.shard_name`)::
 
@@ -22,11 +23,14 @@ one of train/val/eval/test (:data:`fleetdata.schemas.tables.SPLITS`); ``{name}``
     anchors/                               anchors.npy, anchors_m.npz, anchors.json, assignment.npz
                                            (anchors.io), assignment.parquet (anchor id per sample)
                                            and usage.parquet (samples per dataset, split and anchor)
-    parquet/{split}/part-NNNNNN.parquet    shards of frame chunks (nothing else in the folder)
-    wds/{split}/shard-NNNNNN.tar
-    shards/{fmt}/{split}.index.json        each shard folder's chunk index (shard_format)
-    shards/quarantine.parquet              targets left out of the shards
+    parquet/{split}/part-GGGGG-NNNNNN.parquet  shards of frame chunks, group GGGGG's NNNNNN-th
+    wds/{split}/shard-GGGGG-NNNNNN.tar         (nothing else in the folder)
+    shards/{fmt}/{split}.index.json        each shard folder's chunk index (shard_format): the
+                                           groups' indexes, concatenated in group order
+    shards/groups/{group}/{fmt}/{split}.json  one shard group's index of its shards of a split
+    shards/groups/{group}/quarantine.parquet  targets of that group left out of the shards
     preferences/                           per fleet log; its sub-layout is pipeline.preferences.stage's
+    report_parts/{source}.arrow            one source's report partial (pipeline.report.partials)
     report/                                index.html and its plots
     .tasks/{stage}/{key}.json              task completion markers (not artefacts)
     .cache/sources.json                    the sources' stat cache (dags.fingerprints; not an artefact)
@@ -62,9 +66,11 @@ ANCHOR_USAGE = ANCHORS_DIR + "/usage.parquet"
 SHARDS = "{fmt}/{split}"  # fmt: one of schemas.shard_format.FORMATS
 # Outside the shard folder: polars and Hugging Face datasets read every file of a folder they are given.
 SHARD_INDEX = "shards/{fmt}/{split}.index.json"
-SHARDS_QUARANTINE = "shards/quarantine.parquet"
+SHARD_GROUP_INDEX = "shards/groups/{group}/{fmt}/{split}.json"
+SHARD_GROUP_QUARANTINE = "shards/groups/{group}/quarantine.parquet"
 PREFERENCES_DIR = "preferences"
 REPORT_DIR = "report"
+REPORT_PART = "report_parts/{source}.arrow"
 SOURCE_STAT_CACHE = ".cache/sources.json"
 TASKS_DIR = ".tasks"
 TASK_MARKER = TASKS_DIR + "/{stage}/{key}.json"
@@ -73,6 +79,17 @@ TASK_MARKER = TASKS_DIR + "/{stage}/{key}.json"
 def source_slug(dataset: str, source: str) -> str:
     """A source's folder name: a hash of its dataset and identity (identities hold slashes)."""
     return hashlib.sha256(f"{dataset}\0{source}".encode()).hexdigest()[:16]
+
+
+def shard_group(dataset: str, source: str, groups: int) -> int:
+    """The shard group of a source, 0 <= group < ``groups``: a bucket of its slug's hash, so a
+    source's group never depends on which other sources a build holds."""
+    return int(source_slug(dataset, source), 16) % groups
+
+
+def group_name(group: int) -> str:
+    """A shard group's ``{group}`` in paths and shard names: five digits."""
+    return f"{group:05d}"
 
 
 def pattern(template: str) -> str:

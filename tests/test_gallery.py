@@ -32,8 +32,8 @@ from fleetdata.pipeline.report.gallery import (
     gallery_section,
     ground_segments,
     load_views,
-    pick_samples,
 )
+from fleetdata.pipeline.report.partials import tick_hashes
 from fleetdata.pipeline.report.plots import dataset_colours
 from fleetdata.pipeline.video.camera import CameraMount, camera_from_dict
 from fleetdata.pipeline.video.view import DEFAULT_PITCH_DOWN_DEG, TargetView, default_view
@@ -280,13 +280,23 @@ def test_draw_sample_rejects_unknown_keys_saying_how_to_find_them(build: Path, t
     assert not (tmp_path / "x.png").exists()
 
 
+def _smallest_hashes(root: Path, episodes, dataset: str, n: int, seed: int) -> list[str]:
+    """The keys of the ``n`` samples with a frame of smallest seeded hash (independently of the report)."""
+    rows = []
+    for e in episodes.filter(episodes["dataset"] == dataset)["episode_id"].to_list():
+        ticks = set(pq.read_table(root / "samples" / f"{e}.parquet", columns=["tick"])["tick"].to_pylist())
+        framed = ticks & set(pq.read_table(root / "frames" / f"{e}.parquet", columns=["tick"])["tick"].to_pylist())
+        ordered = np.array(sorted(framed), np.int64)
+        rows += [(int(h), e, int(t)) for h, t in zip(tick_hashes(seed, e, ordered), ordered)]
+    return sorted(f"{e}_{t:06d}" for _, e, t in sorted(rows)[:n])
+
+
 def test_gallery_section_picks_real_samples_with_a_seed(build: Path):
+    """Per dataset, the 4 samples with a frame of smallest hash of (episode_id, tick), seeded."""
     names = rd.Names.from_registry(packaged_registry())
     episodes = rd.per_episode(build, names)
-    fleet = int(episodes.filter(episodes["dataset"] == "fleet")["dataset_id"][0])
-    picks = pick_samples(build, episodes, fleet, 4, GALLERY_SEED)
-    assert picks == pick_samples(build, episodes, fleet, 4, GALLERY_SEED) and len(picks) == 4
-    assert len(set(picks)) == 4 and picks != pick_samples(build, episodes, fleet, 4, GALLERY_SEED + 1)
+    picks = _smallest_hashes(build, episodes, "fleet", 4, GALLERY_SEED)
+    assert len(set(picks)) == 4 and picks != _smallest_hashes(build, episodes, "fleet", 4, GALLERY_SEED + 1)
     section = gallery_section(build, names, dataset_colours(names), episodes)
     assert {p.name for p in section.plots} == {"samples_fleet", "samples_scand_jackal"}  # no anchors, no pairs here
     listing = next(d.df for d in section.data if d.name == "picks")
@@ -295,4 +305,7 @@ def test_gallery_section_picks_real_samples_with_a_seed(build: Path):
     }
     assert listing.height == 8 and set(listing["key"]) <= samples and listing["lens_known"].all()
     assert (listing["truth_in_view"] > 0).all()
-    assert section.summary["samples"]["fleet"] == [f"{e}_{t:06d}" for e, t in picks]
+    assert section.summary["samples"]["fleet"] == picks
+    assert section.summary["samples"]["scand_jackal"] == _smallest_hashes(
+        build, episodes, "scand_jackal", 4, GALLERY_SEED
+    )

@@ -51,7 +51,9 @@ def test_every_artefact_of_a_build_lies_at_a_layout_path(sample_dir: Path, tmp_p
         layout.LABELS_QUARANTINE,
         layout.NORMALIZATION,
         layout.SAMPLES,
-        layout.SHARDS_QUARANTINE,
+        layout.SHARD_GROUP_QUARANTINE,
+        layout.SHARD_GROUP_INDEX,
+        layout.REPORT_PART,
     ]
     folders = [layout.ANCHORS_DIR, layout.SHARDS, layout.PREFERENCES_DIR, layout.REPORT_DIR]
     patterns = [layout.pattern(t) for t in files] + [layout.pattern(f) + "/*" for f in folders]

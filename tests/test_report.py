@@ -113,6 +113,9 @@ def _add_anchors(root: Path) -> None:
     )
 
 
+_JPEG = cv2.imencode(".jpg", np.full((128, 352, 3), 90, np.uint8))[1].tobytes()
+
+
 def _add_preferences(root: Path) -> None:
     """The preferences stage's layout: per log pairs/, interventions/ (one takeover per episode
     with control mode and one open at the log's start), quarantine/ (empty) and summary/."""
@@ -135,7 +138,7 @@ def _add_preferences(root: Path) -> None:
                 "h_plus": j,
                 "h_minus": 1,
                 "plan_age_ns": 100_000_000 * (j + 1),
-                "context_frames": [b"jpeg"] * 11,
+                "context_frames": [_JPEG] * 11,  # the gallery draws pairs on their newest context frame
             }
             for j in range(3)
         ]
@@ -313,12 +316,14 @@ def test_motion_histograms_and_stats_equal_numpy(builds, full_report):
             assert got == expected.tolist(), (quantity, dataset)
             s = stats[(dataset, quantity)]
             assert s["n"] == len(v) and s["min"] == v.min() and s["max"] == v.max()
-            assert s["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12)
+            # the report's means are of sums of values in whole micro-units (report partials): within 5e-7
+            assert s["mean"] == pytest.approx(v.mean(), rel=0, abs=5e-7)
 
 
 def test_sync_section_equals_the_timelines_and_samples(builds, full_report):
-    """Frame-offset quantiles (element floor(q·(n-1)) of the sorted values) and GPS-goal shares
-    equal numpy over the tables; the 20 Hz fleet camera's ticks sit on its frames."""
+    """Frame-offset quantiles (element floor(q·(n-1)) of the sorted values) within the report's
+    stated bound (half a sketch bin: its partials keep fine fixed bins, not the values) and GPS-goal
+    shares equal to numpy over the tables; the 20 Hz fleet camera's ticks sit on its frames."""
     root = builds[1]
     section = full_report["sections"]["sync"]
     ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
@@ -334,8 +339,10 @@ def test_sync_section_equals_the_timelines_and_samples(builds, full_report):
     for row in section["frame_offset_ms"]:
         v = np.sort(np.concatenate(offsets[row["dataset"]]))
         assert row["n"] == len(v) and row["max"] == pytest.approx(v.max(), rel=1e-12)
-        assert row["p50"] == pytest.approx(v[(len(v) - 1) // 2], rel=1e-12)
-        assert row["p90"] == pytest.approx(v[int(np.floor(0.9 * (len(v) - 1)))], rel=1e-12)
+        bound = section["quantile_error_bound"]["frame_offset_ms"]
+        assert bound == 0.005
+        assert abs(row["p50"] - v[(len(v) - 1) // 2]) <= bound + 1e-9
+        assert abs(row["p90"] - v[int(np.floor(0.9 * (len(v) - 1)))]) <= bound + 1e-9
     assert {r["dataset"]: r["p50"] for r in section["frame_offset_ms"]}["fleet"] <= 2.0
     for row in section["goals"]:
         g = np.concatenate(gps[row["dataset"]])

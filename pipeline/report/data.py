@@ -1,6 +1,9 @@
 """Report queries: the numbers behind every plot of the dataset report, from a build's tables.
 
-Every query is a polars lazy plan over the build's files (``pl.scan_parquet`` over the sorted file
+The per-tick and per-sample statistics (motion, sync, behaviour, fan, frames, interventions) come
+from the sources' report partials (:mod:`fleetdata.pipeline.report.partials`), which use the
+definitions below; what remains here reads the build's small tables. Every query is a polars lazy
+plan over the build's files (``pl.scan_parquet`` over the sorted file
 list, group_by/agg, collected with the streaming engine), so only the columns a query names are
 read and memory holds aggregates, not rows: a build far larger than memory is fine. Functions
 return small DataFrames in a fixed order (sorted: deterministic output), or None when their input
@@ -53,6 +56,7 @@ NORMALIZATION = layout.NORMALIZATION
 ANCHORS = layout.ANCHORS
 ANCHORS_META = layout.ANCHORS_META
 ASSIGNMENT = layout.ANCHOR_ASSIGNMENT
+USAGE = layout.ANCHOR_USAGE
 PREFERENCES = f"{layout.PREFERENCES_DIR}/**/*.parquet"
 
 #: every input the report reads, by the name the page and summary use
@@ -65,7 +69,7 @@ INPUTS = {
     "normalization": NORMALIZATION,
     "anchors": ANCHORS,
     "anchors_meta": ANCHORS_META,
-    "anchor_assignment": ASSIGNMENT,
+    "anchor_usage": USAGE,  # not assignment.parquet: a build on an object store does not fetch it for the report
     "preferences": PREFERENCES,
 }
 
@@ -149,8 +153,23 @@ def scan(root: Path, pattern: str) -> pl.LazyFrame | None:
     return pl.scan_parquet(files) if files else None
 
 
-def present_inputs(root: Path) -> dict[str, bool]:
-    return {name: bool(input_files(root, pattern)) for name, pattern in INPUTS.items()}
+#: the inputs the report learns about from the per-source partials, not from the files
+FROM_PARTIALS = ("timeline", "samples", "frames")
+
+
+def present_inputs(root: Path, from_partials: dict[str, bool]) -> dict[str, bool]:
+    """Which inputs the build holds: those of :data:`FROM_PARTIALS` as the partials say (the report
+    task's workspace holds no timeline, sample or frame file), the others from the files."""
+    return {
+        name: bool(from_partials.get(name)) if name in FROM_PARTIALS else bool(input_files(root, pattern))
+        for name, pattern in INPUTS.items()
+    }
+
+
+def read_parquet_rows(root: Path, rel: str, columns: list[str]) -> list[dict] | None:
+    """The rows of the table ``rel`` (those columns), None when it is not in the build."""
+    path = root / rel
+    return pq.read_table(path, columns=columns).to_pylist() if path.is_file() else None
 
 
 def read_json(root: Path, rel: str) -> dict | None:
@@ -226,81 +245,6 @@ def dataset_of_episodes(root: Path) -> pl.LazyFrame | None:
     return None if eps is None else eps.select("episode_id", "dataset_id")
 
 
-def timeline_motion(root: Path) -> pl.LazyFrame | None:
-    """Valid ticks: dataset_id, speed_mps, yaw_rate_radps."""
-    tl, eps = scan(root, TIMELINE), dataset_of_episodes(root)
-    if tl is None or eps is None:
-        return None
-    return (
-        tl.filter(pl.col("valid"))
-        .select("episode_id", "v_mps", "w_radps")
-        .join(eps, on="episode_id", how="inner")
-        .select(
-            "dataset_id",
-            pl.col("v_mps").cast(pl.Float64).alias("speed_mps"),
-            pl.col("w_radps").cast(pl.Float64).alias("yaw_rate_radps"),
-        )
-    )
-
-
-def frame_offsets(root: Path) -> pl.LazyFrame | None:
-    """Timeline ticks that hold a frame: dataset_id, frame_offset_ms (absolute)."""
-    tl, eps = scan(root, TIMELINE), dataset_of_episodes(root)
-    if tl is None or eps is None:
-        return None
-    return (
-        tl.filter(pl.col("frame_index") >= 0)
-        .select("episode_id", "frame_offset_ns")
-        .join(eps, on="episode_id", how="inner")
-        .select("dataset_id", (pl.col("frame_offset_ns").abs().cast(pl.Float64) / 1e6).alias("frame_offset_ms"))
-    )
-
-
-def goal_sources(root: Path) -> pl.LazyFrame | None:
-    """Samples: dataset_id, gps (the goal came from GPS), goal_fit_rms_m (null for odometry goals)."""
-    samples = scan(root, SAMPLES)
-    if samples is None:
-        return None
-    return samples.select(
-        "dataset_id", (pl.col("goal_source") == "gps").alias("gps"), pl.col("goal_fit_rms_m").cast(pl.Float64)
-    )
-
-
-def quantiles(lf: pl.LazyFrame, quantity: str, names: Names, qs: tuple[float, ...] = (0.5, 0.9, 0.99)) -> pl.DataFrame:
-    """Per dataset: n (finite values of ``quantity``), the quantiles ``qs`` and max. Quantile q is the
-    sorted values' element floor(q·(n-1)) (0-based; no interpolation: offsets can be bimodal)."""
-    v = pl.col(quantity).filter(pl.col(quantity).is_finite())
-    table = collect(
-        lf.group_by("dataset_id").agg(
-            v.len().cast(pl.Int64).alias("n"),
-            *(v.quantile(q, "lower").alias(f"p{round(q * 100)}") for q in qs),
-            v.max().alias("max"),
-        )
-    )
-    return (
-        table.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-        .sort("dataset_id")
-        .select("dataset", "n", *(f"p{round(q * 100)}" for q in qs), "max")
-    )
-
-
-def goal_share(lf: pl.LazyFrame, names: Names) -> pl.DataFrame:
-    """Per dataset: samples, gps_goals and gps_goal_share."""
-    table = collect(
-        lf.group_by("dataset_id").agg(
-            pl.len().cast(pl.Int64).alias("samples"), pl.col("gps").sum().cast(pl.Int64).alias("gps_goals")
-        )
-    )
-    return (
-        table.with_columns(
-            name_expr("dataset_id", names.datasets, "dataset"),
-            (pl.col("gps_goals") / pl.col("samples")).alias("gps_goal_share"),
-        )
-        .sort("dataset_id")
-        .select("dataset", "samples", "gps_goals", "gps_goal_share")
-    )
-
-
 def path_length_expr(column: str = "traj_m") -> pl.Expr:
     """Polyline length of the 20 waypoints from the origin, summed waypoint by waypoint."""
     total, px, py = None, pl.lit(0.0), pl.lit(0.0)
@@ -311,113 +255,6 @@ def path_length_expr(column: str = "traj_m") -> pl.Expr:
         total = seg if total is None else total + seg
         px, py = x, y
     return total
-
-
-def sample_motion(root: Path) -> pl.LazyFrame | None:
-    """Samples: dataset_id, path_length_4s_m, curvature_radpm (null below the minimum path)."""
-    samples = scan(root, SAMPLES)
-    if samples is None:
-        return None
-    yaw = pl.col("traj_m").arr.get(3 * HORIZON_WAYPOINTS - 1).cast(pl.Float64)
-    return samples.select("dataset_id", path_length_expr().alias("path_length_4s_m"), yaw.alias("yaw_4s_rad")).select(
-        "dataset_id",
-        "path_length_4s_m",
-        pl.when(pl.col("path_length_4s_m") >= CURVATURE_MIN_PATH_M)
-        .then(pl.col("yaw_4s_rad") / pl.col("path_length_4s_m"))
-        .otherwise(None)
-        .alias("curvature_radpm"),
-    )
-
-
-def histogram(lf: pl.LazyFrame, quantity: str, spec: BinSpec, names: Names) -> pl.DataFrame:
-    """Counts of ``quantity`` per dataset and bin, every bin listed (zeros included):
-    dataset, bin, lo, hi, count, share (of the dataset's finite values)."""
-    counts = collect(
-        lf.filter(pl.col(quantity).is_finite())
-        .group_by("dataset_id", spec.index(pl.col(quantity)).alias("bin"))
-        .agg(pl.len().cast(pl.Int64).alias("count"))
-    )
-    datasets = counts.select(pl.col("dataset_id").unique().sort())
-    full = (
-        datasets.join(spec.grid(), how="cross")
-        .join(counts, on=["dataset_id", "bin"], how="left")
-        .with_columns(pl.col("count").fill_null(0))
-    )
-    full = full.with_columns((pl.col("count") / pl.col("count").sum().over("dataset_id")).alias("share"))
-    return (
-        full.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-        .sort(["dataset_id", "bin"])
-        .select("dataset", "bin", "lo", "hi", "count", "share")
-    )
-
-
-def quantity_stats(lf: pl.LazyFrame, quantities: tuple[str, ...], names: Names) -> pl.DataFrame:
-    """Per dataset and quantity: n (finite values), mean, min, max; long format, sorted."""
-    parts = []
-    for q in quantities:
-        v = pl.col(q).filter(pl.col(q).is_finite())
-        parts.append(
-            lf.group_by("dataset_id").agg(
-                pl.lit(q).alias("quantity"),
-                v.len().cast(pl.Int64).alias("n"),
-                v.mean().alias("mean"),
-                v.min().alias("min"),
-                v.max().alias("max"),
-            )
-        )
-    stats = pl.concat([collect(p) for p in parts])
-    return (
-        stats.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-        .sort(["quantity", "dataset_id"])
-        .select("dataset", "quantity", "n", "mean", "min", "max")
-    )
-
-
-def behaviour(root: Path, names: Names) -> pl.DataFrame | None:
-    """Per dataset: samples and the shares flagged stationary, reversing, near an intervention,
-    clipped; stopped_tick_share: valid ticks slower than STOP_SPEED_MPS (null without timelines)."""
-    samples = scan(root, SAMPLES)
-    if samples is None:
-        return None
-    flags = ("stationary", "reversing", "near_intervention", "clipped")
-    out = collect(
-        samples.group_by("dataset_id").agg(
-            pl.len().cast(pl.Int64).alias("samples"),
-            *[pl.col(f).cast(pl.Float64).mean().alias(f"{f}_share") for f in flags],
-        )
-    )
-    ticks = timeline_motion(root)
-    if ticks is not None:
-        stopped = collect(
-            ticks.group_by("dataset_id").agg(
-                (pl.col("speed_mps").abs() < STOP_SPEED_MPS).cast(pl.Float64).mean().alias("stopped_tick_share")
-            )
-        )
-        out = out.join(stopped, on="dataset_id", how="left")
-    else:
-        out = out.with_columns(pl.lit(None, pl.Float64).alias("stopped_tick_share"))
-    return (
-        out.with_columns(name_expr("dataset_id", names.datasets, "dataset"))
-        .sort("dataset_id")
-        .select("dataset", "samples", *[f"{f}_share" for f in flags], "stopped_tick_share")
-    )
-
-
-def fan_samples(root: Path, samples_per_dataset: dict[int, int], target: int) -> pl.DataFrame | None:
-    """About ``target`` samples per dataset spread evenly over the build (every n-th row of the
-    dataset in file order): dataset_id, episode_id, tick, traj_m; sorted by dataset, episode, tick."""
-    samples = scan(root, SAMPLES)
-    if samples is None:
-        return None
-    strides = {d: max(1, n // target) for d, n in samples_per_dataset.items()}
-    stride = pl.col("dataset_id").replace_strict(strides, default=1, return_dtype=pl.Int64)
-    picked = collect(
-        samples.select("dataset_id", "episode_id", "tick", "traj_m")
-        .with_row_index("row")
-        .filter(pl.col("row").cast(pl.Int64) % stride == 0)
-        .drop("row")
-    )
-    return picked.sort(["dataset_id", "episode_id", "tick"]).group_by("dataset_id", maintain_order=True).head(target)
 
 
 # --- anchors ------------------------------------------------------------------------------------
@@ -435,16 +272,20 @@ def load_anchors(root: Path) -> np.ndarray | None:
 
 
 def anchor_usage(root: Path, names: Names) -> tuple[pl.DataFrame, str] | None:
-    """Samples per (dataset, anchor_id), from anchors/assignment.parquet, else from the samples'
-    non-null anchor_id; with the name of the source used. None when neither has assignments."""
-    assignment, eps = scan(root, ASSIGNMENT), dataset_of_episodes(root)
-    if assignment is not None and eps is not None:
-        rows, source = assignment.select("episode_id", "anchor_id").join(eps, on="episode_id", how="left"), ASSIGNMENT
-    else:
-        samples = scan(root, SAMPLES)
-        if samples is None:
-            return None
-        rows, source = samples.select("dataset_id", "anchor_id").filter(pl.col("anchor_id").is_not_null()), SAMPLES
+    """Samples per (dataset, anchor_id), from anchors/usage.parquet (the anchors stage's counts),
+    else anchors/assignment.parquet; with the name of the file used. None when neither has any."""
+    assignment, eps, usage_file = scan(root, ASSIGNMENT), dataset_of_episodes(root), scan(root, USAGE)
+    if usage_file is not None:
+        rows, source = usage_file.select("dataset_id", "anchor_id", "count"), USAGE
+        usage = collect(rows.group_by("dataset_id", "anchor_id").agg(pl.col("count").sum().cast(pl.Int64)))
+        usage = usage.with_columns(
+            name_expr("dataset_id", names.datasets, "dataset"), pl.col("anchor_id").cast(pl.Int64)
+        ).filter(pl.col("count") > 0)
+        if usage.height:
+            return usage.sort(["anchor_id", "dataset_id"]).select("dataset", "anchor_id", "count"), source
+    if assignment is None or eps is None:
+        return None  # the samples' anchor_id: the report's partials count those
+    rows, source = assignment.select("episode_id", "anchor_id").join(eps, on="episode_id", how="left"), ASSIGNMENT
     usage = collect(rows.group_by("dataset_id", "anchor_id").agg(pl.len().cast(pl.Int64).alias("count")))
     if usage.height == 0:
         return None
@@ -566,23 +407,33 @@ def intervention_spans(root: Path, episodes: pl.DataFrame, min_takeover_s: float
     tl = scan(root, TIMELINE)
     if tl is None:
         return None
-    manual = tl.filter(pl.col("control_mode") == CONTROL_MANUAL).select("episode_id", "tick")
-    keys = ["episode_id", "tick"]
-    starts = manual.join(manual.with_columns(pl.col("tick") + 1), on=keys, how="anti")
-    ends = manual.join(manual.with_columns(pl.col("tick") - 1), on=keys, how="anti")
-    starts, ends = (df.sort(keys) for df in pl.collect_all([starts, ends], engine="streaming"))
-    spans = pl.DataFrame({"episode_id": starts["episode_id"], "start_tick": starts["tick"], "end_tick": ends["tick"]})
-    n_ticks = spans["end_tick"] - spans["start_tick"] + 1
-    spans = spans.with_columns(
-        (n_ticks / TICK_HZ).alias("duration_s"),
-        pl.Series("kind", run_kinds(spans["start_tick"].to_numpy(), n_ticks.to_numpy(), min_takeover_s), pl.String),
-    )
+    spans = manual_spans(tl, min_takeover_s)
     meta = episodes.select("episode_id", "dataset", "robot_instance")
     return (
         spans.join(meta, on="episode_id", how="left")
         .select("episode_id", "dataset", "robot_instance", "start_tick", "end_tick", "duration_s", "kind")
         .sort(["episode_id", "start_tick"])
     )
+
+
+def manual_spans(timeline: pl.LazyFrame, min_takeover_s: float) -> pl.DataFrame:
+    """The manual runs of ``timeline`` (timeline rows: episode_id, tick, control_mode), as
+    :func:`intervention_spans` without the episode columns: episode_id, start_tick, end_tick,
+    duration_s, kind; sorted by episode and start."""
+    manual = timeline.filter(pl.col("control_mode") == CONTROL_MANUAL).select("episode_id", "tick")
+    keys = ["episode_id", "tick"]
+    starts = manual.join(manual.with_columns(pl.col("tick") + 1), on=keys, how="anti")
+    ends = manual.join(manual.with_columns(pl.col("tick") - 1), on=keys, how="anti")
+    starts, ends = (df.sort(keys) for df in pl.collect_all([starts, ends], engine="streaming"))
+    spans = pl.DataFrame(
+        {"episode_id": starts["episode_id"], "start_tick": starts["tick"], "end_tick": ends["tick"]},
+        schema={"episode_id": pl.String, "start_tick": pl.Int32, "end_tick": pl.Int32},
+    )
+    n_ticks = spans["end_tick"] - spans["start_tick"] + 1
+    return spans.with_columns(
+        (n_ticks / TICK_HZ).alias("duration_s"),
+        pl.Series("kind", run_kinds(spans["start_tick"].to_numpy(), n_ticks.to_numpy(), min_takeover_s), pl.String),
+    ).sort(["episode_id", "start_tick"])
 
 
 def interventions_by_robot(episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.DataFrame:
@@ -729,59 +580,3 @@ def preference_pairs(root: Path, names: Names) -> pl.DataFrame | None:
     return out.sort(["dataset_id", "robot_instance"]).select(
         "dataset", "robot_instance", "pairs", "distinct_anchor_share", "mean_plan_age_s"
     )
-
-
-# --- frames -------------------------------------------------------------------------------------
-
-
-def frames_by_view(root: Path, names: Names) -> pl.DataFrame | None:
-    """Frames per dataset, target view and image size (JPEG bytes are never read)."""
-    frames, eps = scan(root, FRAMES), dataset_of_episodes(root)
-    if frames is None or eps is None:
-        return None
-    out = collect(
-        frames.select("episode_id", "view_id", "width", "height")
-        .join(eps, on="episode_id", how="left")
-        .group_by("dataset_id", "view_id", "width", "height")
-        .agg(pl.len().cast(pl.Int64).alias("frames"))
-    )
-    return (
-        out.with_columns(
-            name_expr("dataset_id", names.datasets, "dataset"),
-            pl.col("width").cast(pl.Int64),
-            pl.col("height").cast(pl.Int64),
-        )
-        .sort(["dataset_id", "view_id", "width", "height"])
-        .select("dataset", "view_id", "width", "height", "frames")
-    )
-
-
-def contact_picks(episodes: pl.DataFrame, dataset: str, n: int) -> list[tuple[str, int, int]]:
-    """``n`` slots over a dataset's episodes that have frames, sorted by id and spread evenly:
-    (episode_id, slot index within the episode, slots given to that episode)."""
-    eps = episodes.filter((pl.col("dataset") == dataset) & (pl.col("frames") > 0))["episode_id"].sort().to_list()
-    if not eps:
-        return []
-    if len(eps) >= n:  # one frame each from n episodes spread over the sorted list
-        chosen = [eps[(2 * j + 1) * len(eps) // (2 * n)] for j in range(n)]
-    else:  # every episode, each giving several frames
-        chosen = [eps[j * len(eps) // n] for j in range(n)]
-    per, seen = Counter(chosen), Counter()
-    picks = []
-    for e in chosen:
-        picks.append((e, seen[e], per[e]))
-        seen[e] += 1
-    return picks
-
-
-def contact_frames(root: Path, picks: list[tuple[str, int, int]]) -> list[dict]:
-    """For each pick, the frame at quantile (slot + 0.5) / slots of its episode's frames:
-    episode_id, tick, width, height, jpeg. Reads one episode file at a time, two columns, then one row."""
-    out = []
-    for episode_id, slot, slots in picks:
-        lf = pl.scan_parquet(root / layout.FRAMES.format(episode_id=episode_id))
-        ticks = collect(lf.select("tick"))["tick"].sort()
-        tick = int(ticks[min(len(ticks) - 1, int((slot + 0.5) * len(ticks) / slots))])
-        row = collect(lf.filter(pl.col("tick") == tick).select("tick", "width", "height", "jpeg")).row(0, named=True)
-        out.append({"episode_id": episode_id, **row})
-    return out

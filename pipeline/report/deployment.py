@@ -108,9 +108,12 @@ def tick_cells(root: Path, episode_ids: list[str]) -> pl.LazyFrame | None:
     ascending within an episode's file, as the ingest writes them); a step joins rows of one
     episode with tick + 1."""
     tl = rd.scan(root, rd.TIMELINE)
-    if tl is None:
-        return None
-    tl = tl.select("episode_id", "tick", "t_ns", "x_m", "y_m", "control_mode").filter(
+    return None if tl is None else cells_of(tl, episode_ids)
+
+
+def cells_of(timeline: pl.LazyFrame, episode_ids: list[str]) -> pl.LazyFrame:
+    """:func:`tick_cells` of the timeline rows ``timeline`` (whole episodes, in file order)."""
+    tl = timeline.select("episode_id", "tick", "t_ns", "x_m", "y_m", "control_mode").filter(
         pl.col("episode_id").is_in(episode_ids)
     )
     follows = (pl.col("episode_id") == pl.col("episode_id").shift(1)) & (pl.col("tick") == pl.col("tick").shift(1) + 1)
@@ -150,10 +153,16 @@ def episode_days(root: Path, episodes: pl.DataFrame, spans: pl.DataFrame) -> pl.
     episode_id, day ("YYYY-MM-DD"), distance_um, manual_um, at_start_um, unknown_um (micrometres),
     ticks (basis), interventions, manual_ticks (of the takeovers beginning that day), glitches; all
     integers. None without a timeline."""
-    ids = episodes.filter(pl.col("has_control_mode"))["episode_id"].to_list()
-    cells = tick_cells(root, ids)
-    if cells is None:
+    tl = rd.scan(root, rd.TIMELINE)
+    if tl is None:
         return None
+    return days_of(tl, episodes.filter(pl.col("has_control_mode"))["episode_id"].to_list(), spans)
+
+
+def days_of(timeline: pl.LazyFrame, episode_ids: list[str], spans: pl.DataFrame) -> pl.DataFrame:
+    """:func:`episode_days` of the episodes ``episode_ids`` (those with control mode) of the
+    timeline rows ``timeline``, given their manual runs ``spans``."""
+    cells = cells_of(timeline, episode_ids)
     kind = pl.col("kind")
     known = pl.col("control_mode").is_in([CONTROL_AUTONOMOUS, CONTROL_MANUAL])
     first_of = lambda k: (pl.col("first") & (kind == k)).fill_null(False)  # noqa: E731

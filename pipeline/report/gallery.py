@@ -17,10 +17,12 @@ into the frame through the view geometry; segments are cut where they pass behin
 policy's plan x- :data:`PLAN_RGB`, the human's correction x+ :data:`HUMAN_RGB` (its valid
 waypoints only).
 
-Choice: per dataset, :data:`SAMPLES_PER_DATASET` samples drawn with a generator seeded by
-(:data:`GALLERY_SEED`, dataset id) over its episodes sorted by id (episodes first, then ticks that
-have a frame), so a dataset's picks do not move when another dataset changes; pairs: up to
-:data:`PAIRS_SHOWN` of all pairs sorted by pair id, seeded by :data:`GALLERY_SEED`.
+Choice: per dataset, the :data:`SAMPLES_PER_DATASET` samples with a frame of smallest hash of
+(episode_id, tick) seeded by :data:`GALLERY_SEED` (:mod:`fleetdata.pipeline.report.partials`: the
+first of the contact sheet's candidates), so a dataset's picks do not move when another dataset
+changes and do not depend on how the build's sources are grouped; their frames, trajectories and
+views come from the per-source partials; pairs: up to :data:`PAIRS_SHOWN` of all pairs sorted by
+pair id, seeded by :data:`GALLERY_SEED`, drawn on their newest context frame (the pairs table's).
 
 :func:`gallery_section` is the report's section; :func:`draw_sample` draws one sample to a PNG.
 """
@@ -37,7 +39,9 @@ import cv2
 import numpy as np
 import polars as pl
 
+from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.report import data as rd
+from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, absent
 from fleetdata.schemas import layout
@@ -193,36 +197,27 @@ def _pairs(root: Path, query) -> pl.DataFrame | None:
 # --- the choice ---------------------------------------------------------------------------------
 
 
-def pick_samples(root: Path, episodes: pl.DataFrame, dataset_id: int, n: int, seed: int) -> list[tuple[str, int]]:
-    """Up to ``n`` (episode_id, tick) samples of a dataset whose tick has a frame, seeded by
-    (seed, dataset_id): distinct episodes while there are enough, else every episode in turn."""
-    eps = (
-        episodes.filter((pl.col("dataset_id") == dataset_id) & (pl.col("samples") > 0) & (pl.col("frames") > 0))[
-            "episode_id"
-        ]
-        .sort()
-        .to_list()
-    )
-    rng = np.random.default_rng([seed, dataset_id])
-    if not eps:
-        return []
-    order = [eps[i] for i in rng.permutation(len(eps))]
-    slots = {e: 0 for e in sorted(order[:n])}
-    for j in range(min(n, len(eps)), n):  # fewer episodes than picks: several from each
-        slots[order[j % len(eps)]] += 1
-    picks = []
-    for e in slots:
-        ticks = pl.scan_parquet(root / layout.SAMPLES.format(episode_id=e)).select("tick")
-        framed = pl.scan_parquet(root / layout.FRAMES.format(episode_id=e)).select("tick")
-        candidates = rd.collect(ticks.join(framed, on="tick", how="semi"))["tick"].sort().to_numpy()
-        k = min(len(candidates), slots[e] + 1)
-        picks += [(e, int(t)) for t in np.sort(rng.choice(candidates, k, replace=False))]
-    return picks
-
-
 def _sample_traj(root: Path, episode_id: str, tick: int) -> np.ndarray | None:
     traj = _at_tick(root / layout.SAMPLES.format(episode_id=episode_id), tick, "traj_m")
     return None if traj is None else _traj(traj.to_numpy())
+
+
+def _decoded(jpeg: bytes, where: str) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{where}: frame JPEG does not decode")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _pair_frame(root: Path, pair_id: str) -> np.ndarray | None:
+    """The newest context frame (the pair's tick t) of pair ``pair_id``, from its preferences
+    table (so no frame file is read); None when it has none."""
+    files = rd.preference_files(root, "preference_pairs")
+    rows = rd.collect(
+        pl.scan_parquet(files).filter(pl.col("pair_id") == pair_id).select(pl.col("context_frames").list.last())
+    )
+    jpeg = rows["context_frames"][0] if rows.height else None
+    return None if jpeg is None else _decoded(jpeg, f"preferences pair {pair_id} context frame t")
 
 
 # --- the report section -------------------------------------------------------------------------
@@ -233,12 +228,17 @@ def _title(robot: str, key: str, visible: list) -> str:
     return f"{robot} · {key} · {shown}"
 
 
-def gallery_section(root: Path, names: rd.Names, colours: dict, episodes: pl.DataFrame | None) -> Section:
+def gallery_section(
+    root: Path, names: rd.Names, colours: dict, episodes: pl.DataFrame | None, parts: rpt.Partial | None = None
+) -> Section:
     """The gallery: per dataset a sheet of seeded samples with their ground-truth trajectory drawn,
-    a panel of the anchors in metres per dataset, and intervention pairs with x- and x+."""
+    a panel of the anchors in metres per dataset, and intervention pairs with x- and x+. The
+    samples, their frames and views come from the merged partial ``parts`` (default: the build's,
+    :func:`fleetdata.pipeline.report.partials.build_partials`)."""
     title = "Gallery: samples with their future drawn"
     intro = (
-        f"Per dataset, {SAMPLES_PER_DATASET} samples chosen with seed {GALLERY_SEED}: the newest context frame "
+        f"Per dataset, the {SAMPLES_PER_DATASET} samples with a frame of smallest hash of (episode, tick) seeded "
+        f"with {GALLERY_SEED}: the newest context frame "
         f"(the target tick t) with the ground-truth 4 s trajectory traj_m drawn where its waypoints touch the "
         f"ground (z = 0 in the robot frame at t), projected through the frame's view geometry "
         f"(video/<source>/views.json: the level pinhole view at the lens centre), drawn at {SCALE}x. Titles: "
@@ -246,20 +246,23 @@ def gallery_section(root: Path, names: rd.Names, colours: dict, episodes: pl.Dat
         f"image (of 20). Yellow: traj_m; red: the policy's logged plan x-; green: the human's executed x+ "
         f"(valid waypoints, up to the hand-back). Dots are waypoints, the big dot the last (t + 4 s)."
     )
-    if episodes is None or not rd.input_files(root, rd.FRAMES) or not rd.input_files(root, rd.SAMPLES):
+    if parts is None and episodes is not None:
+        parts = rpt.build_partials(root, LabelConfig().min_intervention_s)
+    inputs = parts.stats["inputs"] if parts is not None else {}
+    if episodes is None or not inputs.get("frames") or not inputs.get("samples"):
         return absent("gallery", title, intro, [rd.FRAMES, rd.SAMPLES])
-    views = load_views(root)
     robots = dict(episodes.select("episode_id", "robot_instance").iter_rows())
     plots, listing, summary = [], [], {"present": True, "seed": GALLERY_SEED, "samples": {}, "pairs": []}
-    for dataset_id in sorted(episodes["dataset_id"].unique().to_list()):
+    chosen = rpt.candidates(parts, "frame").group_by("dataset_id", maintain_order=True).head(SAMPLES_PER_DATASET)
+    for (dataset_id,), part in chosen.group_by("dataset_id", maintain_order=True):
         dataset = names.dataset(dataset_id)
         images, titles = [], []
-        for episode_id, tick in pick_samples(root, episodes, dataset_id, SAMPLES_PER_DATASET, GALLERY_SEED):
+        for pick in part.sort("episode_id", "tick").iter_rows(named=True):
+            episode_id, tick = pick["episode_id"], pick["tick"]
             key = sample_key(episode_id, tick)
-            view = views.get(episode_id)
-            image, visible = draw_overlays(
-                frame_rgb(root, episode_id, tick), view, [truth_overlay(_sample_traj(root, episode_id, tick))]
-            )
+            view = ViewGeometry.from_dict(json.loads(pick["view"])) if pick["view"] else None
+            rgb = _decoded(pick["jpeg"], f"{layout.FRAMES.format(episode_id=episode_id)} tick {tick}")
+            image, visible = draw_overlays(rgb, view, [truth_overlay(pick["traj_m"])])
             images.append(image)
             titles.append(_title(robots[episode_id], key, visible))
             listing.append(_listed("sample", dataset, key, robots[episode_id], view, visible[0], None, None))
@@ -291,11 +294,12 @@ def gallery_section(root: Path, names: rd.Names, colours: dict, episodes: pl.Dat
             np.random.default_rng(GALLERY_SEED).choice(pairs.height, min(PAIRS_SHOWN, pairs.height), replace=False)
         )
         images, titles = [], []
+        pair_views = {e: ViewGeometry.from_dict(json.loads(g)) for e, g in parts.stats["pair_views"]}
         for pair in (pairs.row(int(i), named=True) for i in chosen):
-            rgb = frame_rgb(root, pair["episode_id"], pair["tick"])
+            rgb = _pair_frame(root, pair["pair_id"])
             if rgb is None:
                 continue
-            view = views.get(pair["episode_id"])
+            view = pair_views.get(pair["episode_id"])
             image, visible = draw_overlays(rgb, view, pair_overlays(pair))
             images.append(image)
             titles.append(_title(pair["robot_instance"], pair["pair_id"], visible))

@@ -1,10 +1,13 @@
 """Report stage: what is in a build, at a glance, as ``report/index.html`` with PNG plots, the
 numbers behind each plot as CSV beside it, and ``summary.json`` for scripts.
 
-``build_report(build_dir, out_dir=None, progress=False) -> dict`` reads the build's tables
-(queries in :mod:`fleetdata.pipeline.report.data`, polars lazy + streaming, so a build larger than memory is
-fine), draws the plots (:mod:`fleetdata.pipeline.report.plots`, matplotlib Agg, no global state) and writes
-the page (:mod:`fleetdata.pipeline.report.page`). Sections, in order:
+``build_report(build_dir, out_dir=None, progress=False) -> dict`` merges the sources' report
+partials (:mod:`fleetdata.pipeline.report.partials`: every per-tick and per-sample statistic, and
+the frames it shows, so it opens no timeline, sample or frame file; its cost grows with the number
+of sources, not of frames), reads the build's small tables (queries in
+:mod:`fleetdata.pipeline.report.data`), draws the plots (:mod:`fleetdata.pipeline.report.plots`,
+matplotlib Agg, no global state) and writes the page (:mod:`fleetdata.pipeline.report.page`).
+Sections, in order:
 
 1. volume: hours, episodes, ticks, frames, samples per dataset / embodiment / robot / split
 2. motion: histograms of speed, yaw rate, 4 s path length and curvature per dataset; behaviour shares
@@ -44,6 +47,7 @@ from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import deployment as dm
 from fleetdata.pipeline.report import gallery
+from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
 from fleetdata.schemas.atomic import write_bytes_atomic, write_json_atomic
@@ -52,15 +56,20 @@ from fleetdata.schemas.registry import Registry, recorded_registry
 from fleetdata.schemas.tables import QUARANTINE_REASONS, TICK_HZ
 from fleetdata.schemas.trajectory import traj_in_metres
 
-REPORT_VERSION = "5"  # 2: the sync and goals section; 3: IR / NIR tables; 4: the gallery; 5: exact IR/NIR sums
-FAN_SAMPLES_PER_DATASET = 150
-CONTACT_FRAMES_PER_DATASET = 12
+# 2: the sync and goals section; 3: IR / NIR tables; 4: the gallery; 5: exact IR/NIR sums; 6: from
+# per-source partials: quantiles from a sketch (within half a bin), means of micro-unit sums (within
+# 5e-7), fan, contact-sheet and gallery picks by seeded hash of (episode_id, tick)
+REPORT_VERSION = "6"
+FAN_SAMPLES_PER_DATASET = rpt.FAN_CANDIDATES
+CONTACT_FRAMES_PER_DATASET = rpt.FRAME_CANDIDATES
 
 
 @dataclass(frozen=True)
 class Context:
     """What every section reads: the build root, registry names, dataset colours, and the
-    per-episode and behaviour tables several sections share (None when not in the build)."""
+    per-episode and behaviour tables several sections share (None when not in the build), and the
+    merged partial of the build's sources (:mod:`fleetdata.pipeline.report.partials`; None without
+    episodes)."""
 
     root: Path
     names: rd.Names
@@ -68,6 +77,7 @@ class Context:
     episodes: pl.DataFrame | None
     behaviour: pl.DataFrame | None
     manifest: dict
+    parts: rpt.Partial | None = None
 
 
 def _rows(df: pl.DataFrame | None) -> list[dict] | None:
@@ -120,8 +130,9 @@ def volume_section(ctx: Context) -> Section:
 def motion_section(ctx: Context) -> Section:
     """Speed, yaw-rate, path-length and curvature histograms per dataset, plus behaviour shares."""
     title = "Motion: speeds, turns and stops"
-    ticks, samples = rd.timeline_motion(ctx.root), rd.sample_motion(ctx.root)
-    if ticks is None and samples is None:
+    inputs = ctx.parts.stats["inputs"] if ctx.parts is not None else {}
+    ticks, samples = inputs.get("timeline", False), inputs.get("samples", False)
+    if not ticks and not samples:
         return absent(
             "motion",
             title,
@@ -129,12 +140,16 @@ def motion_section(ctx: Context) -> Section:
             [rd.TIMELINE, rd.SAMPLES],
         )
     sources = {"speed_mps": ticks, "yaw_rate_radps": ticks, "path_length_4s_m": samples, "curvature_radpm": samples}
-    hists = {q: rd.histogram(lf, q, rd.HISTOGRAMS[q], ctx.names) for q, lf in sources.items() if lf is not None}
+    hists = {q: rpt.histogram_table(ctx.parts, q, rd.HISTOGRAMS[q], ctx.names) for q, have in sources.items() if have}
+    hists = {q: h for q, h in hists.items() if h is not None}
     stats = pl.concat(
         [
-            rd.quantity_stats(lf, qs, ctx.names)
-            for lf, qs in ((ticks, ("speed_mps", "yaw_rate_radps")), (samples, ("path_length_4s_m", "curvature_radpm")))
-            if lf is not None
+            rpt.moments_table(ctx.parts, qs, basis, ctx.names)
+            for have, qs, basis in (
+                (ticks, ("speed_mps", "yaw_rate_radps"), "valid_ticks"),
+                (samples, ("path_length_4s_m", "curvature_radpm"), "samples"),
+            )
+            if have
         ]
     )
     intro = (
@@ -152,7 +167,7 @@ def motion_section(ctx: Context) -> Section:
             tuple(f"hist_{q}" for q in hists),
         )
     ]
-    tables = [Table("stats", "Per dataset and quantity: count, mean, min and max.", stats)]
+    tables = [Table("stats", "Per dataset and quantity: count, mean (within 5e-7), min and max.", stats)]
     if ctx.behaviour is not None:
         plots.append(
             Plot(
@@ -167,7 +182,7 @@ def motion_section(ctx: Context) -> Section:
         )
         tables.append(Table("behaviour", "Behaviour shares per dataset.", ctx.behaviour))
     bins = {q: {"lo": s.lo, "width": s.width, "n": s.n} for q, s in rd.HISTOGRAMS.items() if q in hists}
-    missing = [p for p, lf in ((rd.TIMELINE, ticks), (rd.SAMPLES, samples)) if lf is None]
+    missing = [p for p, have in ((rd.TIMELINE, ticks), (rd.SAMPLES, samples)) if not have]
     return Section(
         "motion",
         title,
@@ -184,7 +199,8 @@ def fan_section(ctx: Context) -> Section:
     """A fan of sampled 4 s future trajectories per dataset, in metres."""
     title = "Trajectories: a fan per dataset"
     intro = (
-        f"About {FAN_SAMPLES_PER_DATASET} samples per dataset, spread evenly over its rows; each line is the "
+        f"{FAN_SAMPLES_PER_DATASET} samples per dataset (those of smallest seeded hash of episode and tick); each "
+        f"line is the "
         f"4 s future (20 waypoints at 5 Hz) in the robot frame at t, drawn from above (forward up, left left)."
     )
     if ctx.episodes is None or ctx.episodes["samples"].null_count() == ctx.episodes.height:
@@ -198,7 +214,7 @@ def fan_section(ctx: Context) -> Section:
         return Section(
             "trajectories", title, intro + " This build has no samples.", summary={"present": True, "samples_drawn": {}}
         )
-    picked = rd.fan_samples(ctx.root, per_dataset, FAN_SAMPLES_PER_DATASET)
+    picked = rpt.candidates(ctx.parts, "fan").sort(["dataset_id", "episode_id", "tick"])
     fans, rows = {}, []
     for (dataset_id,), part in picked.group_by("dataset_id", maintain_order=True):
         name = ctx.names.dataset(dataset_id)
@@ -269,6 +285,8 @@ def anchors_section(ctx: Context) -> Section:
     title = "Anchors: shapes and usage"
     anchors = rd.load_anchors(ctx.root)
     found = rd.anchor_usage(ctx.root, ctx.names)
+    if found is None and ctx.parts is not None and (usage := rpt.anchor_usage_table(ctx.parts, ctx.names)) is not None:
+        found = usage, rd.SAMPLES
     intro = (
         "The anchors are normalised trajectories (dx/s_d, dy/s_d, dθ/π) shared by every dataset; in metres an "
         "anchor is as long as the dataset's scale s_d makes it, so each is drawn once per dataset. Usage is "
@@ -358,25 +376,31 @@ def anchors_section(ctx: Context) -> Section:
 def sync_section(ctx: Context) -> Section:
     """How far each tick's frame is from the tick, and where the goals came from."""
     title = "Sync and goals: frame offsets, GPS goals and their fits"
-    offsets, goals = rd.frame_offsets(ctx.root), rd.goal_sources(ctx.root)
+    inputs = ctx.parts.stats["inputs"] if ctx.parts is not None else {}
+    offsets, goals = inputs.get("timeline", False), inputs.get("samples", False)
     intro = (
         "Frame offset: |source frame time - tick time| over the timeline ticks that hold a frame (the grid of a "
         "camera at 20 Hz or faster is phase-aligned to it, so its offsets are its stamp jitter; a slower "
         "camera's frames are up to half its period off). GPS-goal share: samples whose goal is a GPS fix "
         "brought into odometry by a local fit (the rest are odometry goals); fit residual: that fit's RMS "
-        "(goal_fit_rms_m). Episodes whose GPS could not be used are quarantine rows (gps_unusable)."
+        "(goal_fit_rms_m). Episodes whose GPS could not be used are quarantine rows (gps_unusable). Quantiles "
+        f"come from a mergeable sketch: within half a bin of the exact value (bins of "
+        f"{rpt.SKETCH_WIDTHS['frame_offset_ms']} ms and {rpt.SKETCH_WIDTHS['goal_fit_rms_m']} m)."
     )
-    if offsets is None and goals is None:
+    if not offsets and not goals:
         return absent("sync", title, intro, [rd.TIMELINE, rd.SAMPLES])
     parts = {"frame_offset_ms": offsets, "goal_fit_rms_m": goals}
-    hists = {q: rd.histogram(lf, q, rd.SYNC_HISTOGRAMS[q], ctx.names) for q, lf in parts.items() if lf is not None}
-    tables, summary = [], {"present": True}
-    if offsets is not None:
-        summary["frame_offset_ms"] = rd.quantiles(offsets, "frame_offset_ms", ctx.names)
+    hists = {
+        q: rpt.histogram_table(ctx.parts, q, rd.SYNC_HISTOGRAMS[q], ctx.names) for q, have in parts.items() if have
+    }
+    hists = {q: h for q, h in hists.items() if h is not None}
+    tables, summary = [], {"present": True, "quantile_error_bound": {q: w / 2 for q, w in rpt.SKETCH_WIDTHS.items()}}
+    if offsets:
+        summary["frame_offset_ms"] = rpt.quantiles_table(ctx.parts, "frame_offset_ms", "framed", ctx.names)
         tables.append(Table("frame_offsets", "Per dataset: |frame offset| quantiles, ms.", summary["frame_offset_ms"]))
-    if goals is not None:
-        summary["goals"] = rd.goal_share(goals, ctx.names)
-        summary["goal_fit_rms_m"] = rd.quantiles(goals, "goal_fit_rms_m", ctx.names)
+    if goals:
+        summary["goals"] = rpt.goal_share_table(ctx.parts, ctx.names)
+        summary["goal_fit_rms_m"] = rpt.quantiles_table(ctx.parts, "goal_fit_rms_m", "samples", ctx.names)
         tables += [
             Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
             Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.", summary["goal_fit_rms_m"]),
@@ -388,7 +412,7 @@ def sync_section(ctx: Context) -> Section:
         "histograms of frame offsets and goal fit residuals",
         tuple(f"hist_{q}" for q in hists),
     )
-    missing = [p for p, lf in ((rd.TIMELINE, offsets), (rd.SAMPLES, goals)) if lf is None]
+    missing = [p for p, have in ((rd.TIMELINE, offsets), (rd.SAMPLES, goals)) if not have]
     return Section(
         "sync",
         title,
@@ -532,12 +556,12 @@ def interventions_section(ctx: Context) -> Section:
         f"(each tick holds half the step from the previous tick and half the step to the next); NIR = "
         f"takeovers per km; days are UTC dates of the tick times (source header-stamp clock)."
     )
-    spans = rd.intervention_spans(ctx.root, ctx.episodes, min_s) if ctx.episodes is not None else None
+    spans = rpt.spans_table(ctx.parts, ctx.episodes) if ctx.parts is not None and ctx.episodes is not None else None
     logged = rd.logged_interventions(ctx.root, ctx.names)
     pref_tables, pref_summary = _preferences_parts(ctx)
     missing = [] if pref_summary["present"] else ["preferences/"]
     if spans is None:
-        absent_inputs = [p for p in (rd.EPISODES, rd.TIMELINE) if not rd.input_files(ctx.root, p)]
+        absent_inputs = [rd.EPISODES] if ctx.episodes is None else [rd.TIMELINE]
         return Section(
             "interventions",
             title,
@@ -564,7 +588,7 @@ def interventions_section(ctx: Context) -> Section:
         "manual_s": float(takeovers["duration_s"].sum()),
         "glitches": int((spans["kind"] == GLITCH).sum()),
     }
-    days = dm.episode_days(ctx.root, ctx.episodes, spans)
+    days = rpt.days_table(ctx.parts)
     rates = {name: dm.rates(days, ctx.episodes, dm.VIEWS[name]) for name in ("by_robot", "by_day")}
     (overall,) = dm.rates(days, ctx.episodes, ()).to_dicts()
     summary["deployment"] = {"overall": overall, **{name: df.to_dicts() for name, df in rates.items()}}
@@ -635,10 +659,10 @@ def frames_section(ctx: Context) -> Section:
     """Frames per dataset and view, and a contact sheet of undistorted frames per dataset."""
     title = "Frames: example undistorted images"
     intro = (
-        f"Up to {CONTACT_FRAMES_PER_DATASET} frames per dataset from frames/, spread over its episodes (sorted "
-        f"by id), each from the middle of its share of the episode; titles give robot, episode and time."
+        f"Up to {CONTACT_FRAMES_PER_DATASET} frames per dataset from frames/, the ticks with a frame and a sample "
+        f"of smallest seeded hash of (episode, tick); titles give robot, episode and time."
     )
-    views = rd.frames_by_view(ctx.root, ctx.names) if ctx.episodes is not None else None
+    views = rpt.views_table(ctx.parts, ctx.names) if ctx.parts is not None and ctx.episodes is not None else None
     if views is None:
         return absent("frames", title, intro, [rd.FRAMES])
     if views.height == 0:
@@ -650,11 +674,10 @@ def frames_section(ctx: Context) -> Section:
         )
     plots, data, sheets = [], [], {}
     robots = dict(ctx.episodes.select("episode_id", "robot_instance").iter_rows())
-    for dataset in dict.fromkeys(views["dataset"].to_list()):
-        picks = rd.contact_picks(ctx.episodes, dataset, CONTACT_FRAMES_PER_DATASET)
-        frames = rd.contact_frames(ctx.root, picks)
-        if not frames:
-            continue
+    chosen = rpt.candidates(ctx.parts, "frame")
+    for (dataset_id,), part in chosen.group_by("dataset_id", maintain_order=True):
+        dataset = ctx.names.dataset(dataset_id)
+        frames = part.select("episode_id", "tick", "width", "height", "jpeg").to_dicts()
         images = [_decode_rgb(f["jpeg"], f"frames/{f['episode_id']}.parquet tick {f['tick']}") for f in frames]
         titles = [f"{robots[f['episode_id']]} · {f['episode_id'][:8]} · {f['tick'] / TICK_HZ:.1f} s" for f in frames]
         name = _slug(dataset)
@@ -697,7 +720,7 @@ def frames_section(ctx: Context) -> Section:
 
 def gallery_section(ctx: Context) -> Section:
     """Samples with their future trajectory drawn on the frame, the anchors, intervention pairs."""
-    return gallery.gallery_section(ctx.root, ctx.names, ctx.colours, ctx.episodes)
+    return gallery.gallery_section(ctx.root, ctx.names, ctx.colours, ctx.episodes, ctx.parts)
 
 
 SECTIONS: tuple[Callable[[Context], Section], ...] = (
@@ -755,6 +778,8 @@ def build_report(
     progress: bool = False,
     manifest: dict | None = None,
     registry: Registry | None = None,
+    partials: list[str] | None = None,
+    merged: rpt.Partial | None = None,
 ) -> dict:
     """Write the report of ``build_dir`` into ``out_dir`` (default ``build_dir/report``):
     index.html, PNG plots, CSV / JSON data, summary.json. Returns the summary dict.
@@ -762,7 +787,11 @@ def build_report(
     ``manifest``: the build's identity (build, product, schema_version, code, params); default:
     its manifest.json. The build DAG passes it, since its manifest is written after the report.
     ``registry``: names datasets and embodiments; default: the one the manifest records, else the
-    packaged one.
+    packaged one. ``partials``: the per-source partials to merge (paths relative to the build, the
+    build DAG's report_parts); default: each source's own, where it is still fresh, else computed
+    on the fly (:func:`fleetdata.pipeline.report.partials.build_partials`); ``merged``: instead, the
+    already merged partial of every source (a benchmark times the merge apart). Cost: reading and
+    merging one small partial per source plus drawing: independent of the number of frames.
 
     Raises FileNotFoundError when ``build_dir`` is not a directory; every other input may be absent.
     """
@@ -772,15 +801,17 @@ def build_report(
     out = Path(out_dir) if out_dir is not None else root / "report"
     manifest = manifest if manifest is not None else (rd.read_json(root, "manifest.json") or {})
     names = rd.Names.from_registry(registry if registry is not None else recorded_registry(manifest))
+    parts = merged if merged is not None else rpt.build_partials(root, min_takeover_s(manifest), partials)
+    behaviour = rpt.behaviour_table(parts, names) if parts is not None else None
     ctx = Context(
-        root, names, rp.dataset_colours(names), rd.per_episode(root, names), rd.behaviour(root, names), manifest
+        root, names, rp.dataset_colours(names), rpt.episode_table(root, names, parts), behaviour, manifest, parts
     )
     sections = [fn(ctx) for fn in tqdm(SECTIONS, desc="report", unit="section", disable=not progress)]
     files: dict[str, bytes] = {}
     for s in sections:
         files.update(s.files())
     meta = build_meta(root, manifest)
-    present = rd.present_inputs(root)
+    present = rd.present_inputs(root, parts.stats["inputs"] if parts is not None else {})
     summary = jsonable(
         {
             "report_version": REPORT_VERSION,

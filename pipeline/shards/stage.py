@@ -27,15 +27,14 @@ past ``shard_bytes``, and both formats cut at the same chunks, so part N and sha
 chunks. Same inputs and config give byte-identical files. Every file is written under a
 temporary name and renamed; shard files of this split left from an earlier, larger run are removed.
 
-:func:`run_shards` is the build's stage: every split of a build folder, with the anchor ids joined
-in and the left-out targets as quarantine rows.
+The build writes them per shard group (:mod:`fleetdata.pipeline.shards.groups`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,9 +44,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from fleetdata.pipeline.digest import file_sha256
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import temp_path, write_bytes_atomic, write_parquet_atomic
+from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
 from fleetdata.schemas.shard_format import (
     ARRAYS,
     FLAGS,
@@ -59,10 +57,11 @@ from fleetdata.schemas.shard_format import (
     shard_name,
 )
 from fleetdata.schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
-from fleetdata.schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH, SPLITS
+from fleetdata.schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_table
 
-SHARDS_VERSION = "5"  # stage version, for the DAG's task key: bump when the output for the same input changes
+# Stage version, for the DAG's task key: bump when the output for the same input changes (6: per shard group).
+SHARDS_VERSION = "6"
 _EPISODE_CONSTANT = (
     "dataset_id",
     "embodiment_id",
@@ -369,8 +368,12 @@ def write_shards(
     chunk_targets: int = ShardConfig.chunk_targets,
     shard_bytes: int = ShardConfig.shard_bytes,
     formats: tuple[str, ...] = FORMATS,
+    group: str | None = None,
 ) -> ShardReport:
-    """Write the shards of ``split`` (module docstring); return what was written, for the manifest."""
+    """Write the shards of ``split`` (module docstring); return what was written, for the manifest.
+    ``group`` (a :func:`fleetdata.schemas.layout.group_name`): write them as that shard group's,
+    named by it, with its index at ``layout.SHARD_GROUP_INDEX`` (the build merges the groups'
+    indexes), and remove only that group's shards left from an earlier, larger run."""
     cfg = ShardConfig(chunk_targets, shard_bytes, tuple(formats))
     out_dir = Path(out_dir)
     folders = {fmt: out_dir / layout.SHARDS.format(fmt=fmt, split=split) for fmt in cfg.formats}
@@ -398,7 +401,7 @@ def write_shards(
             if not open_shards:
                 payload = 0
                 n = len(written[cfg.formats[0]])
-                open_shards = {fmt: _ShardWriter(fmt, folders[fmt] / shard_name(fmt, n)) for fmt in cfg.formats}
+                open_shards = {fmt: _ShardWriter(fmt, folders[fmt] / shard_name(fmt, n, group)) for fmt in cfg.formats}
             for w in open_shards.values():
                 w.add(chunk)
             payload += size
@@ -406,10 +409,13 @@ def write_shards(
 
     shards, indexes = [], []
     for fmt in cfg.formats:
-        index = layout.SHARD_INDEX.format(fmt=fmt, split=split)
+        if group is None:
+            index = layout.SHARD_INDEX.format(fmt=fmt, split=split)
+        else:
+            index = layout.SHARD_GROUP_INDEX.format(group=group, fmt=fmt, split=split)
         write_bytes_atomic(index_bytes(fmt, split, written[fmt]), out_dir / index)
         names = {s["name"] for s in written[fmt]}
-        stale = "part-*.parquet" if fmt == "parquet" else "shard-*.tar"
+        stale = shard_name(fmt, 0, group).replace("000000", "*")
         for old in folders[fmt].glob(stale):
             if old.name not in names:
                 old.unlink()
@@ -429,76 +435,3 @@ def write_shards(
         sum(s["n_samples"] for s in first),
         tuple(spans),
     )
-
-
-# --- the build's shards ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class BuildShards:
-    written: list[tuple[str, str, int | None]]  # (path relative to the build root, kind, rows)
-    splits: dict[str, dict]  # split -> chunks, samples, excluded targets
-
-
-def run_shards(
-    root: Path,
-    episode_ids: Sequence[str],
-    with_anchors: bool,
-    *,
-    chunk_targets: int = ShardConfig.chunk_targets,
-    shard_bytes: int = ShardConfig.shard_bytes,
-) -> BuildShards:
-    """Every split's shards of a build (paths in :mod:`fleetdata.schemas.layout`) from its ``frames/`` and
-    the episodes' ``samples/``, with ``anchors/assignment.parquet``'s anchor ids joined in when
-    ``with_anchors``; the targets left out (a missing context frame, or one between two at a
-    context stride above 1) become ``shards/quarantine.parquet`` rows, named by their episode's
-    source in ``episodes.parquet``. Each chunk's context stride is its samples'."""
-    assignment = None
-    if with_anchors:
-        a = pq.read_table(root / layout.ANCHOR_ASSIGNMENT).to_pydict()
-        assignment = {(e, int(t)): int(k) for e, t, k in zip(a["episode_id"], a["tick"], a["anchor_id"])}
-    by_split: dict[str, list[str]] = {}
-    for ep in sorted(set(episode_ids)):  # an episode lies in one split: read each file once, for its split only
-        split = pq.read_table(root / layout.SAMPLES.format(episode_id=ep), columns=["split"]).column("split")
-        if len(split):
-            by_split.setdefault(split[0].as_py(), []).append(ep)
-
-    def samples_with_anchors(episodes: list[str]) -> Iterator[pa.Table]:
-        for ep in episodes:
-            t = pq.read_table(root / layout.SAMPLES.format(episode_id=ep))
-            if assignment is not None:
-                ids = [assignment.get((ep, int(k))) for k in t.column("tick").to_pylist()]
-                t = t.set_column(
-                    t.schema.get_field_index("anchor_id"), t.schema.field("anchor_id"), pa.array(ids, pa.int16())
-                )
-            yield t
-
-    episodes = pq.read_table(root / layout.EPISODES, columns=["episode_id", "source"]).to_pydict()
-    source_of = dict(zip(episodes["episode_id"], episodes["source"]))
-    written, counts, rows = [], {}, []
-    for split in SPLITS:
-        report = write_shards(
-            root / layout.FRAMES_DIR,
-            samples_with_anchors(by_split.get(split, [])),
-            root,
-            split,
-            chunk_targets=chunk_targets,
-            shard_bytes=shard_bytes,
-        )
-        written += [(s.path, "shard", s.n_samples) for s in report.shards]
-        written += [(p, "json", None) for p in report.indexes]
-        counts[split] = {"chunks": report.n_chunks, "samples": report.n_samples, "excluded": report.n_excluded}
-        for s in report.excluded_spans:
-            detail = (
-                f"episode {s.episode_id}: {s.n_targets} target(s) at ticks {s.first_tick}..{s.last_tick} "
-                f"left out of the {split} shards: {s.why}"
-            )
-            rows += quarantine_rows(
-                source_of.get(s.episode_id, s.episode_id),
-                "shards",
-                [(s.episode_id, Problem("missing_frame", detail, s.t_start_ns, s.t_end_ns))],
-            )
-    quarantine = quarantine_table(rows)
-    write_parquet_atomic(quarantine, root / layout.SHARDS_QUARANTINE)
-    written.append((layout.SHARDS_QUARANTINE, "quarantine", quarantine.num_rows))
-    return BuildShards(written, counts)

@@ -63,8 +63,11 @@ META = (
 TAR_BLOCK = 512
 
 
-def shard_name(fmt: str, index: int) -> str:
-    return f"part-{index:06d}.parquet" if fmt == "parquet" else f"shard-{index:06d}.tar"
+def shard_name(fmt: str, index: int, group: str | None = None) -> str:
+    """The ``index``-th shard file of a format folder, or of shard group ``group`` in it
+    (:func:`fleetdata.schemas.layout.group_name`): group shards sort by group, then index."""
+    stem = f"{index:06d}" if group is None else f"{group}-{index:06d}"
+    return f"part-{stem}.parquet" if fmt == "parquet" else f"shard-{stem}.tar"
 
 
 def context_slice(newest: int, stride: int) -> slice:
