@@ -3,6 +3,8 @@
 Public API (normalised units unless stated):
 - fit_constrained_kmeans(X (N, T, 3), k, size_min, size_max, seed, sample_size, ...) -> AnchorFit
 - fit_constrained_kmeans_dask(X: dask array (N, T, 3), ...) -> AnchorFit
+- fit_constrained_kmeans_cluster(client, block futures, block rows, T, ...) -> AnchorFit (the
+  passes as tasks on a dask.distributed cluster's workers; scatter_blocks puts rows there)
 - constrained_assign(X (N, F), centers (K, F), size_min, size_max) -> (labels, prices)
 - evaluate_anchors(traj, anchors, labels, scale_m) -> AnchorEvaluation (metrics in metres)
 - assign_nearest(traj, anchors) -> nearest anchor id per sample
@@ -14,7 +16,13 @@ Public API (normalised units unless stated):
 
 from .assign import constrained_assign
 from .io import trajectory_hash, write_anchors
-from .kmeans import AnchorFit, fit_constrained_kmeans, fit_constrained_kmeans_dask
+from .kmeans import (
+    AnchorFit,
+    fit_constrained_kmeans,
+    fit_constrained_kmeans_cluster,
+    fit_constrained_kmeans_dask,
+    scatter_blocks,
+)
 from .metrics import AnchorEvaluation, AnchorMetrics, assign_nearest, evaluate_anchors
 
 __all__ = [
@@ -25,7 +33,9 @@ __all__ = [
     "constrained_assign",
     "evaluate_anchors",
     "fit_constrained_kmeans",
+    "fit_constrained_kmeans_cluster",
     "fit_constrained_kmeans_dask",
+    "scatter_blocks",
     "trajectory_hash",
     "write_anchors",
 ]

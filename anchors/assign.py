@@ -18,11 +18,24 @@ Lloyd iteration or a fit on a sample) make one scan with few active rows the com
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
-from .blocks import DEFAULT_CHUNK_SIZE, Interior, NumpyBlocks, rescan_block, scan_block, sum_block
+from .blocks import (
+    DEFAULT_CHUNK_SIZE,
+    BlockSummary,
+    Interior,
+    NumpyBlocks,
+    active_features,
+    block_labels,
+    identity,
+    rescan_state,
+    scan_state,
+    sum_block,
+    summarize,
+)
 from .sparse import SparseProblem, SparseSolution, polish_prices, solve_sparse
 from .validate import check_features, resolve_sizes
 
@@ -42,24 +55,28 @@ ESCALATE = 4.0  # radius growth of a cluster that had to move past its radius
 class WarmStart:
     """What an earlier assignment tells the next one: prices (K,); radius (K,) or None (how
     far each price may move before a rescan, None: every row active on the first scan); and,
-    for the same rows only, labels (N,) with their per-cluster sums (K, F), and sum ||x||^2."""
+    for the same blocks only, label_blocks (per block: its labels, kept where the block is, see
+    ``Assignment``) with their per-cluster sums (K, F), and sum ||x||^2."""
 
     prices: np.ndarray
     radius: np.ndarray | None = None
-    labels: np.ndarray | None = None
+    label_blocks: list | None = None
     sums: np.ndarray | None = None
     sq_total: float | None = None
 
 
 @dataclass(frozen=True)
 class Assignment:
-    """labels (N,) cluster per row; prices (K,) dual prices (row i takes argmin_j c_ij - p_j up to
-    ties; p_j > 0 only at size_min, < 0 only at size_max); cost = sum_i c_i,l(i) (normalised units
-    squared); sizes (K,); sums (K, F): per-cluster sums of the rows (for the mean update);
-    scans / widenings: full and partial passes used; active: rows in the last sparse solve;
-    gap: final duality gap; next_radius (K,): radius suggested for a warm-started next call."""
+    """labels (N,) cluster per row (pulled from label_blocks, the per-block labels kept where
+    each block was scanned, on first use); prices (K,) dual prices (row i takes argmin_j
+    c_ij - p_j up to ties; p_j > 0 only at size_min, < 0 only at size_max); cost = sum_i
+    c_i,l(i) (normalised units squared); sizes (K,); sums (K, F): per-cluster sums of the rows
+    (for the mean update); scans / widenings: full and partial passes used; active: rows in
+    the last sparse solve; gap: final duality gap; next_radius (K,): radius suggested for a
+    warm-started next call."""
 
-    labels: np.ndarray
+    label_blocks: list
+    blocks: Any
     prices: np.ndarray
     cost: float
     sizes: np.ndarray
@@ -71,54 +88,53 @@ class Assignment:
     gap: float
     next_radius: np.ndarray
 
+    @cached_property
+    def labels(self) -> np.ndarray:
+        """(N,) labels of every row, in row order."""
+        return np.concatenate(self.blocks.pull(identity, self.label_blocks))
+
     def warm(self) -> WarmStart:
         """Warm start for the next assignment of the same rows."""
-        return WarmStart(self.prices, self.next_radius, self.labels, self.sums, self.sq_total)
+        return WarmStart(self.prices, self.next_radius, self.label_blocks, self.sums, self.sq_total)
 
 
 @dataclass(frozen=True)
 class _Active:
-    """Active rows of all blocks in block order: idx global row indices, cand, vals, floor as
-    in ``blocks.ActiveRows``; their rows stay in per-block pieces (x_parts, same order), since
-    only the few that end in another cluster than their best are ever read."""
+    """Active rows of all passes, pass by pass and in block order within a pass: idx global row
+    indices, cand, vals, floor as in ``blocks.ActiveRows``, best their best cluster; parts
+    (pass, block, count) says where each run of them came from (their features stay with the
+    blocks, since only the few that end in another cluster than their best are ever read)."""
 
     idx: np.ndarray
     cand: np.ndarray
     vals: np.ndarray
     floor: np.ndarray
-    x_parts: list
-
-    def rows(self, which: np.ndarray) -> np.ndarray:
-        """Feature rows of the active rows at sorted positions ``which`` of this order."""
-        starts = np.cumsum([0] + [len(x) for x in self.x_parts])
-        part = np.searchsorted(starts, which, side="right") - 1
-        pieces = [self.x_parts[p][which[part == p] - starts[p]] for p in np.unique(part)]
-        return np.concatenate(pieces) if pieces else np.zeros((0, self.x_parts[0].shape[1]))
+    best: np.ndarray
+    parts: list
 
 
 @dataclass(frozen=True)
 class _Scan:
-    """All block scans of one pass, concatenated in block order (see ``blocks.BlockScan``)."""
+    """One assignment's scan so far: per-block states (kept where each block is), the active
+    rows of every pass, the last pass's merged interior, sums and sq_total."""
 
-    best: np.ndarray
-    w1: np.ndarray
-    zmin: np.ndarray
-    is_active: np.ndarray
+    states: list
     active: _Active
     interior: Interior
     sums: np.ndarray
     sq_total: float
 
 
-def _concat_active(parts: list, offsets: list[int]) -> _Active:
-    """ActiveRows (or _Active) pieces, with their global row offsets, as one _Active."""
-    return _Active(
-        idx=np.concatenate([o + a.idx for a, o in zip(parts, offsets)]),
-        cand=np.concatenate([a.cand for a in parts]),
-        vals=np.concatenate([a.vals for a in parts]),
-        floor=np.concatenate([a.floor for a in parts]),
-        x_parts=[x for a in parts for x in (a.x_parts if isinstance(a, _Active) else [a.x])],
-    )
+def _concat_active(summaries: list[BlockSummary], offsets: np.ndarray, pass_no: int, prev: _Active | None) -> _Active:
+    """``prev`` followed by the rows one pass made active in every block (in block order)."""
+    parts = [] if prev is None else [prev]
+    fields = {
+        name: [getattr(p, name) for p in parts] + [getattr(b, name) for b in summaries]
+        for name in ("cand", "vals", "floor", "best")
+    }
+    idx = ([prev.idx] if prev else []) + [int(o) + b.idx for b, o in zip(summaries, offsets)]
+    where = (prev.parts if prev else []) + [(pass_no, i, b.idx.size) for i, b in enumerate(summaries)]
+    return _Active(idx=np.concatenate(idx), parts=where, **{k: np.concatenate(v) for k, v in fields.items()})
 
 
 def _merge_interior(parts: list[Interior]) -> Interior:
@@ -138,22 +154,17 @@ def _full_scan(
     validate: bool,
 ) -> _Scan:
     o = [int(v) for v in blocks.offsets]
-    hint = None if warm is None else warm.labels
+    hint = None if warm is None else warm.label_blocks
     known_sq = None if warm is None else warm.sq_total
-    per = [(o[i], None if hint is None else hint[o[i] : o[i + 1]]) for i in range(len(o) - 1)]
-    scans = blocks.map(scan_block, centers, p0, radius, n_cand, validate, known_sq is None, per_block=per)
-    active = _concat_active([s.active for s in scans], o[:-1])
-    is_active = np.zeros(blocks.n_rows, dtype=bool)
-    is_active[active.idx] = True
+    per = [(o[i], None if hint is None else hint[i]) for i in range(len(o) - 1)]
+    states = blocks.keep(scan_state, centers, p0, radius, n_cand, validate, known_sq is None, per_block=per)
+    scans = blocks.pull(summarize, states)
     sums = np.zeros_like(scans[0].sums) if hint is None else warm.sums.copy()
     for s in scans:
         sums += s.sums
     return _Scan(
-        best=np.concatenate([s.best for s in scans]),
-        w1=np.concatenate([s.w1 for s in scans]),
-        zmin=np.concatenate([s.zmin for s in scans]),
-        is_active=is_active,
-        active=active,
+        states=states,
+        active=_concat_active(scans, blocks.offsets, 0, None),
         interior=_merge_interior([s.interior for s in scans]),
         sums=sums,
         sq_total=known_sq if known_sq is not None else float(sum(s.sq_total for s in scans)),
@@ -168,38 +179,24 @@ def _widen(
     radius_old: np.ndarray,
     radius_new: np.ndarray,
     n_cand: int,
+    pass_no: int,
 ) -> _Scan:
     """Partial rescan: the same scan at a wider radius (see ``blocks.rescan_block``)."""
-    o = blocks.offsets
-    per = [
-        (
-            scan.best[o[i] : o[i + 1]],
-            scan.w1[o[i] : o[i + 1]],
-            scan.zmin[o[i] : o[i + 1]],
-            scan.is_active[o[i] : o[i + 1]],
-        )
-        for i in range(len(o) - 1)
-    ]
-    res = blocks.map(rescan_block, centers, p0, radius_old, radius_new, n_cand, per_block=per)
-    new = _concat_active([r[1] for r in res], [int(v) for v in o[:-1]])
-    is_active = scan.is_active.copy()
-    is_active[new.idx] = True
+    per = [(st,) for st in scan.states]
+    states = blocks.keep(rescan_state, centers, p0, radius_old, radius_new, n_cand, per_block=per)
+    res = blocks.pull(summarize, states)
     return _Scan(
-        best=scan.best,
-        w1=scan.w1,
-        zmin=np.concatenate([r[0] for r in res]),
-        is_active=is_active,
-        active=_concat_active([scan.active, new], [0, 0]),
-        interior=_merge_interior([r[2] for r in res]),
+        states=states,
+        active=_concat_active(res, blocks.offsets, pass_no, scan.active),
+        interior=_merge_interior([r.interior for r in res]),
         sums=scan.sums,
         sq_total=scan.sq_total,
     )
 
 
 def _problem(
-    scan: _Scan, p0: np.ndarray, start: np.ndarray, radius: np.ndarray | None, lo: int, hi: int
+    scan: _Scan, n: int, p0: np.ndarray, start: np.ndarray, radius: np.ndarray | None, lo: int, hi: int
 ) -> SparseProblem:
-    n = scan.best.shape[0]
     act = scan.active
     # cost of every row at its best cluster: the scale that sets the price overshoots
     best_cost = (
@@ -252,12 +249,12 @@ def assign_blocks(
         scan = _full_scan(blocks, centers, p0, radius, warm, n_cand, validate and attempt == 0)
         start = p0
         for widening in range(MAX_WIDENINGS + 1):
-            prob = _problem(scan, p0, start, radius, lo, hi)
+            prob = _problem(scan, blocks.n_rows, p0, start, radius, lo, hi)
             sol = solve_sparse(prob)
             if sol.certified or sol.failure != "radius" or widening == MAX_WIDENINGS:
                 break
             wider = _wider(sol, prob)
-            scan = _widen(blocks, scan, centers, p0, radius, wider, n_cand)
+            scan = _widen(blocks, scan, centers, p0, radius, wider, n_cand, widening + 1)
             radius, start = wider, sol.prices
             widenings += 1
         if sol.certified:
@@ -267,7 +264,7 @@ def assign_blocks(
         p0, radius, n_cand = _rescan_setup(sol, prob, radius, n_cand, k)
     if exact_prices:
         sol = polish_prices(sol, prob)
-    return _finish(sol, prob, scan, attempt + 1, widenings, p_start)
+    return _finish(blocks, sol, prob, scan, attempt + 1, widenings, p_start)
 
 
 def _wider(sol: SparseSolution, prob: SparseProblem) -> np.ndarray:
@@ -290,22 +287,54 @@ def _rescan_setup(
     return sol.prices, radius, n_cand
 
 
+def _moved_rows(blocks: Any, scan: _Scan, moved: np.ndarray, n_cols: int) -> np.ndarray:
+    """Features of the active rows at sorted positions ``moved`` of ``scan.active``'s order,
+    pulled from the blocks that keep them (only these rows travel)."""
+    counts = [c for _, _, c in scan.active.parts]
+    starts = np.cumsum([0] + counts)
+    part = np.searchsorted(starts, moved, side="right") - 1
+    wanted: list[list] = [[] for _ in scan.states]
+    order = []  # (part index, block, position in that block's reply), in part order
+    for q in np.unique(part):
+        pass_no, block, _ = scan.active.parts[q]
+        order.append((block, len(wanted[block])))
+        wanted[block].append((pass_no, moved[part == q] - starts[q]))
+    if not order:
+        return np.zeros((0, n_cols))
+    got = blocks.pull(active_features, scan.states, per_block=[(w,) for w in wanted])
+    return np.concatenate([got[b][j] for b, j in order])
+
+
 def _finish(
-    sol: SparseSolution, prob: SparseProblem, scan: _Scan, scans: int, widenings: int, p_start: np.ndarray
+    blocks: Any,
+    sol: SparseSolution,
+    prob: SparseProblem,
+    scan: _Scan,
+    scans: int,
+    widenings: int,
+    p_start: np.ndarray,
 ) -> Assignment:
     k = prob.p0.shape[0]
     act = scan.active
-    labels = scan.best.copy()
     pick = np.arange(act.idx.size), sol.slot
     chosen = prob.cand[pick]
-    labels[act.idx] = chosen
+    # Each block's labels are its best clusters with its active rows at their chosen ones.
+    offs = blocks.offsets
+    owner = np.searchsorted(offs, act.idx, side="right") - 1
+    by_block = np.argsort(owner, kind="stable")
+    cuts = np.searchsorted(owner[by_block], np.arange(len(offs)))
+    per = [
+        (act.idx[by_block[cuts[b] : cuts[b + 1]]] - offs[b], chosen[by_block[cuts[b] : cuts[b + 1]]])
+        for b in range(len(offs) - 1)
+    ]
+    label_blocks = blocks.keep(block_labels, per_block=[(st, *p) for st, p in zip(scan.states, per)], with_rows=False)
     cost = scan.sq_total + scan.interior.cost + float(prob.cost[pick].sum())
-    sizes = np.bincount(labels, minlength=k).astype(np.int64)
+    sizes = scan.interior.counts + np.bincount(chosen, minlength=k).astype(np.int64)
     # Sums by best cluster, corrected for the active rows that ended elsewhere.
-    moved = np.flatnonzero(chosen != scan.best[act.idx])
-    x_moved = act.rows(moved)
-    sums = scan.sums + sum_block(x_moved, chosen[moved], k)[0] - sum_block(x_moved, scan.best[act.idx][moved], k)[0]
-    n = labels.shape[0]
+    moved = np.flatnonzero(chosen != act.best)
+    x_moved = _moved_rows(blocks, scan, moved, scan.sums.shape[1])
+    sums = scan.sums + sum_block(x_moved, chosen[moved], k)[0] - sum_block(x_moved, act.best[moved], k)[0]
+    n = blocks.n_rows
     move = np.abs(sol.prices - p_start)
     per_row = abs(cost) / max(n, 1)
     floor = max(RADIUS_FLOOR_REL * per_row, RADIUS_SHARE * float(move.max()))
@@ -313,7 +342,8 @@ def _finish(
     # every later scan wide; a cluster that needs more room gets it by widening.
     radius = np.minimum(np.maximum(RADIUS_GROWTH * move, floor), RADIUS_CAP_REL * per_row)
     return Assignment(
-        labels=labels,
+        label_blocks=label_blocks,
+        blocks=blocks,
         prices=sol.prices,
         cost=cost,
         sizes=sizes,

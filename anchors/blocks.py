@@ -4,9 +4,15 @@ A data set is seen as consecutive row blocks of a 2-D float array (n_rows, n_col
 rows (N, F) for the clustering, or a trajectory array (N, T, 3) viewed as (N, 3T).
 ``NumpyBlocks`` slices an in-memory array into blocks of ``chunk_size`` rows; ``DaskBlocks``
 uses the row chunks of a dask array and runs every block as one dask task (threads locally, or
-the active dask.distributed client). Both hand the same block functions the same rows, and the
-driver merges block results in block order, so numpy and dask give bitwise-identical results
-when the dask row chunks equal ``chunk_size``.
+the active dask.distributed client); ``ClusterBlocks`` holds each block in a cluster worker's
+memory (a future) and runs every pass as one task per block there. All hand the same block
+functions the same rows, and the driver merges block results in block order, so they give
+bitwise-identical results for the same blocks (dask row chunks equal to ``chunk_size``).
+
+Besides ``map`` (results back to the driver), ``keep`` leaves each block's result where it was
+computed (this process's memory, or the worker's) and ``pull`` brings back a small function of
+kept results: an assignment keeps every block's scan state (``BlockState``) with the block and
+the driver only sees per-block summaries, so nothing N-sized is gathered or concatenated per pass.
 
 Block functions:
 - ``scan_block``: squared distances to the centres minus prices, per-row best cluster, and the
@@ -90,6 +96,14 @@ class BlockScan:
     active: ActiveRows
 
 
+def _piece64(rows: np.ndarray) -> np.ndarray:
+    """A piece of rows as C-contiguous float64. One memory layout for every caller (numpy view
+    or dask chunk): numpy's reductions pick their loops by layout, and identical inputs must
+    give bitwise-identical results. Converting per piece, not per block, keeps the float64
+    copy of float32 rows in cache (float32 -> float64 is exact: the same values either way)."""
+    return np.ascontiguousarray(rows, dtype=np.float64)
+
+
 def check_finite(rows: np.ndarray, offset: int = 0) -> None:
     """Raise ValueError naming the first row that holds NaN or inf."""
     bad = ~np.isfinite(rows).all(axis=1)
@@ -131,7 +145,8 @@ def _candidates(wa: np.ndarray, n_cand: int) -> tuple[np.ndarray, np.ndarray, np
 
 def _active_rows(x: np.ndarray, idx: np.ndarray, wa: np.ndarray, prices: np.ndarray, n_cand: int, k: int) -> ActiveRows:
     cand, vals, floor = _candidates(wa, n_cand)
-    return ActiveRows(idx=idx, cand=cand.astype(label_dtype(k)), vals=vals + prices[cand], floor=floor, x=x[idx])
+    x_act = _piece64(x[idx])
+    return ActiveRows(idx=idx, cand=cand.astype(label_dtype(k)), vals=vals + prices[cand], floor=floor, x=x_act)
 
 
 def _best(w: np.ndarray, w1: np.ndarray, hint: np.ndarray | None) -> np.ndarray:
@@ -214,9 +229,7 @@ def scan_block(
     """
     if validate:
         check_finite(rows, offset)
-    # One memory layout for every caller (numpy view or dask chunk): numpy's reductions pick
-    # their loops by layout, and identical inputs must give bitwise-identical results.
-    x = np.ascontiguousarray(rows, dtype=np.float64)
+    x = rows
     n, k = x.shape[0], centers.shape[0]
     best = np.empty(n, dtype=label_dtype(k))
     w1 = np.empty(n)
@@ -224,7 +237,7 @@ def scan_block(
     idx, vals = [], []
     sq_total = 0.0
     for s in range(0, n, SUBCHUNK):
-        xp = x[s : s + SUBCHUNK]
+        xp = _piece64(x[s : s + SUBCHUNK])
         hp = None if hint is None else hint[s : s + SUBCHUNK]
         b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius, hp)
         best[s : s + b.size], w1[s : s + b.size], zmin[s : s + b.size] = b, v1, zm
@@ -271,7 +284,7 @@ def rescan_block(
     (a lower bound: min(old zmin, min_{k in G, k != b} v_ik - R'_k)), the rows that become
     active, with their full candidate lists, and the new interior summary.
     """
-    x = np.ascontiguousarray(rows, dtype=np.float64)
+    x = rows
     k = centers.shape[0]
     grown = np.flatnonzero(radius_new > radius_old)
     best_i = best.astype(np.intp)
@@ -283,7 +296,7 @@ def rescan_block(
     slot[grown] = np.arange(grown.size)
     for s in range(0, x.shape[0] if grown.size else 0, SUBCHUNK):
         sl = slice(s, s + SUBCHUNK)
-        wg = _values(x[sl], centers_g, shift_g)
+        wg = _values(_piece64(x[sl]), centers_g, shift_g)
         own = slot[best_i[sl]]
         hit = np.flatnonzero(own >= 0)
         wg[own[hit], hit] = np.inf
@@ -291,7 +304,7 @@ def rescan_block(
     newly = np.flatnonzero(~is_active & (zmin_new - w1 - radius_new[best_i] <= 0.0))
     wa = np.zeros((0, k))
     if newly.size:
-        wa = _values(x[newly], centers, prices).T
+        wa = _values(_piece64(x[newly]), centers, prices).T
     now_active = is_active.copy()
     now_active[newly] = True
     return (
@@ -299,6 +312,90 @@ def rescan_block(
         _active_rows(x, newly, wa, prices, n_cand, k),
         _interior(best, w1, zmin_new, now_active, prices, radius_new),
     )
+
+
+@dataclass(frozen=True)
+class BlockState:
+    """What one block keeps between the passes of one assignment, where its scan ran (a
+    thread's result in this process, or a future on the cluster worker that holds the block):
+    best, w1, zmin, is_active (n,) as in ``BlockScan``; actives: the rows each pass made
+    active, in pass order (their features stay here: only the few that change cluster are
+    ever pulled); interior, sums, sq_total: the last pass's, as in ``BlockScan`` (sums and
+    sq_total None after a rescan)."""
+
+    best: np.ndarray
+    w1: np.ndarray
+    zmin: np.ndarray
+    is_active: np.ndarray
+    actives: tuple
+    interior: Interior
+    sums: np.ndarray | None
+    sq_total: float | None
+
+
+@dataclass(frozen=True)
+class BlockSummary:
+    """What the driver needs of a block after a pass: the rows this pass made active (idx
+    local, cand, vals, floor as in ``ActiveRows``, best: their best cluster; no features), and
+    the pass's interior, sums and sq_total (see ``BlockState``)."""
+
+    idx: np.ndarray
+    cand: np.ndarray
+    vals: np.ndarray
+    floor: np.ndarray
+    best: np.ndarray
+    interior: Interior
+    sums: np.ndarray | None
+    sq_total: float | None
+
+
+def scan_state(rows: np.ndarray, offset: int, hint: np.ndarray | None, *args: Any) -> BlockState:
+    """``scan_block`` (same arguments after ``hint``) kept as a ``BlockState``."""
+    scan = scan_block(rows, offset, hint, *args)
+    is_active = np.zeros(rows.shape[0], dtype=bool)
+    is_active[scan.active.idx] = True
+    return BlockState(scan.best, scan.w1, scan.zmin, is_active, (scan.active,), scan.interior, scan.sums, scan.sq_total)
+
+
+def rescan_state(
+    rows: np.ndarray,
+    state: BlockState,
+    centers: np.ndarray,
+    prices: np.ndarray,
+    radius_old: np.ndarray,
+    radius_new: np.ndarray,
+    n_cand: int,
+) -> BlockState:
+    """``rescan_block`` of a kept scan: the state at the wider radius."""
+    zmin, newly, interior = rescan_block(
+        rows, state.best, state.w1, state.zmin, state.is_active, centers, prices, radius_old, radius_new, n_cand
+    )
+    is_active = state.is_active.copy()
+    is_active[newly.idx] = True
+    return BlockState(state.best, state.w1, zmin, is_active, (*state.actives, newly), interior, None, None)
+
+
+def summarize(state: BlockState) -> BlockSummary:
+    """The driver's part of a block's state after its last pass."""
+    a = state.actives[-1]
+    return BlockSummary(a.idx, a.cand, a.vals, a.floor, state.best[a.idx], state.interior, state.sums, state.sq_total)
+
+
+def block_labels(state: BlockState, idx: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Labels of a block's rows: best, with the active rows ``idx`` (local) at ``chosen``."""
+    labels = state.best.copy()
+    labels[idx] = chosen
+    return labels
+
+
+def active_features(state: BlockState, wanted: Sequence[tuple[int, np.ndarray]]) -> list[np.ndarray]:
+    """Features of active rows: for each (pass, positions among that pass's active rows)."""
+    return [state.actives[p].x[pos] for p, pos in wanted]
+
+
+def identity(value: Any) -> Any:
+    """The value itself (pulls a kept result back as it is)."""
+    return value
 
 
 def sum_block(rows: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -323,8 +420,18 @@ class NumpyBlocks:
     def map(self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None) -> list:
         """[fn(block_i, *per_block[i], *args) for every block], in block order."""
 
+        return self.keep(fn, *args, per_block=per_block)
+
+    def keep(
+        self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None, with_rows: bool = True
+    ) -> list:
+        """``map``, its results kept where they were computed (here: the results themselves);
+        with_rows False: fn(*per_block[i], *args), without the block's rows."""
+
         def run(i: int) -> Any:
             extra = per_block[i] if per_block is not None else ()
+            if not with_rows:
+                return fn(*extra, *args)
             return fn(self.rows[self.offsets[i] : self.offsets[i + 1]], *extra, *args)
 
         n_blocks = len(self.offsets) - 1
@@ -336,6 +443,12 @@ class NumpyBlocks:
                 return [run(i) for i in range(n_blocks)]
             with ThreadPoolExecutor(self.n_threads) as pool:
                 return list(pool.map(run, range(n_blocks)))
+
+    def pull(
+        self, fn: Callable[..., Any], kept: Sequence[Any], *args: Any, per_block: Sequence[tuple] | None = None
+    ) -> list:
+        """[fn(kept_i, *per_block[i], *args)] in block order, for small fns of kept results."""
+        return [fn(h, *(per_block[i] if per_block is not None else ()), *args) for i, h in enumerate(kept)]
 
 
 class DaskBlocks:
@@ -361,3 +474,88 @@ class DaskBlocks:
         # One BLAS thread per task, as in NumpyBlocks: dask supplies the parallelism.
         with threadpool_limits(limits=1, user_api="blas"):
             return list(dask.compute(*tasks, scheduler=self.scheduler))
+
+    def keep(
+        self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None, with_rows: bool = True
+    ) -> list:
+        """Results come back to the client (as ``map``); without rows, computed here."""
+        if not with_rows:
+            return [fn(*(per_block[i] if per_block is not None else ()), *args) for i in range(len(self._blocks))]
+        return self.map(fn, *args, per_block=per_block)
+
+    pull = NumpyBlocks.pull
+
+
+def _one_blas_thread(fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args) with one BLAS thread, as NumpyBlocks runs its blocks (same bits; the cluster
+    supplies the parallelism)."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return fn(*args)
+
+
+def take_rows(rows: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """rows[idx] (a copy): block-local rows pulled to the driver."""
+    return rows[idx]
+
+
+class ClusterBlocks:
+    """Row blocks held in the memory of a dask.distributed cluster's workers: ``futures[i]``
+    is block i's rows (n_i, n_cols). Every pass is one task per block, which the scheduler
+    places where the block and its kept state are; only the results a driver needs (summaries,
+    a few rows) are gathered, in block order. With the same blocks as ``NumpyBlocks`` (its
+    chunk_size rows each but the last) every result equals NumpyBlocks' bitwise."""
+
+    def __init__(self, client: Any, futures: Sequence[Any], block_rows: Sequence[int]):
+        if len(futures) != len(block_rows) or not futures:
+            raise ValueError("ClusterBlocks needs one row count per block future, and at least one block")
+        self.client = client
+        self.futures = list(futures)
+        self.offsets = np.append(0, np.cumsum(block_rows)).astype(np.int64)
+        self.n_rows = int(self.offsets[-1])
+
+    def keep(
+        self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None, with_rows: bool = True
+    ) -> list:
+        """One task per block, fn(block_i, *per_block[i], *args) (without the block when
+        with_rows is False); returns the futures, whose results stay on the workers."""
+        submit = self.client.submit
+        return [
+            submit(
+                _one_blas_thread,
+                fn,
+                *((f,) if with_rows else ()),
+                *(per_block[i] if per_block is not None else ()),
+                *args,
+                pure=False,
+            )
+            for i, f in enumerate(self.futures)
+        ]
+
+    def map(self, fn: Callable[..., Any], *args: Any, per_block: Sequence[tuple] | None = None) -> list:
+        """Same contract as ``NumpyBlocks.map``: the results, gathered in block order."""
+        return self.client.gather(self.keep(fn, *args, per_block=per_block))
+
+    def pull(
+        self, fn: Callable[..., Any], kept: Sequence[Any], *args: Any, per_block: Sequence[tuple] | None = None
+    ) -> list:
+        """[fn(kept_i, *per_block[i], *args)] computed where kept_i is, gathered in block order."""
+        futs = [
+            self.client.submit(fn, h, *(per_block[i] if per_block is not None else ()), *args, pure=False)
+            for i, h in enumerate(kept)
+        ]
+        return self.client.gather(futs)
+
+    def take(self, idx: np.ndarray) -> np.ndarray:
+        """Rows at sorted global indices ``idx``, pulled from their blocks, in idx order."""
+        cuts = np.searchsorted(idx, self.offsets)
+        per = [(idx[cuts[b] : cuts[b + 1]] - self.offsets[b],) for b in range(len(self.futures))]
+        return np.concatenate(self.pull(take_rows, self.futures, per_block=per))
+
+    def derive(self, fn: Callable[..., Any], *args: Any) -> "ClusterBlocks":
+        """Blocks fn(block_i, *args) (same rows per block), computed and kept on the workers."""
+        return ClusterBlocks(self.client, self.keep(fn, *args), np.diff(self.offsets).tolist())
+
+
+def select_columns(rows: np.ndarray, cols: np.ndarray | None, dtype: np.dtype) -> np.ndarray:
+    """rows[:, cols] (all columns for None) as a C-contiguous array of ``dtype``."""
+    return np.ascontiguousarray(rows if cols is None else rows[:, cols], dtype=dtype)

@@ -64,7 +64,6 @@ def trajectory_hash(X: Any, dtype: Any = None) -> str:
     the values as cast to this dtype, one block at a time (e.g. float32 samples hashed as the
     float64 array they equal, without the float64 copy); None: X's own dtype."""
     dtype = np.dtype(X.dtype if dtype is None else dtype)
-    h = hashlib.sha256(f"{dtype.str}|{tuple(int(d) for d in X.shape)}".encode())
     n = int(X.shape[0])
     if hasattr(X, "dask"):
         import dask
@@ -73,6 +72,18 @@ def trajectory_hash(X: Any, dtype: Any = None) -> str:
         digests = dask.compute(*[dask.delayed(_block_digest)(b, dtype) for b in rows.to_delayed().ravel()])
     else:
         digests = [_block_digest(X[s : s + HASH_ROWS], dtype) for s in range(0, n, HASH_ROWS)]
+    return hash_of_digests(dtype, X.shape, digests)
+
+
+def block_digest(block: np.ndarray, dtype: Any = None) -> bytes:
+    """Digest of one HASH_ROWS-row block (the last may be shorter) as cast to ``dtype``, for
+    ``hash_of_digests`` (e.g. computed where the block is)."""
+    return _block_digest(block, None if dtype is None else np.dtype(dtype))
+
+
+def hash_of_digests(dtype: Any, shape: tuple, digests: list[bytes]) -> str:
+    """``trajectory_hash`` of an array of ``shape`` from its blocks' digests, in row order."""
+    h = hashlib.sha256(f"{np.dtype(dtype).str}|{tuple(int(d) for d in shape)}".encode())
     for d in digests:
         h.update(d)
     return h.hexdigest()

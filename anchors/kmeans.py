@@ -12,11 +12,16 @@ With ``sample_size`` < N the iterations run on a seeded random sample (size boun
 sample) and a final constrained pass assigns all N rows with the full bounds; otherwise they run
 on all rows and the final pass makes the labels consistent with the final centres.
 Deterministic for a seed: one numpy Generator draws the sample, the k-means++ subset and the
-k-means++ choices; every reduction merges block results in block order.
+k-means++ choices; every reduction merges block results in block order. Three entry points share
+the driver: in-memory rows on a thread pool (``fit_constrained_kmeans``), a dask array
+(``fit_constrained_kmeans_dask``) and blocks held by a dask.distributed cluster's workers
+(``fit_constrained_kmeans_cluster``, every pass one task per block on the workers); with the
+same blocks all three give the same bits.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .assign import Assignment, WarmStart, assign_blocks
-from .blocks import DEFAULT_CHUNK_SIZE, DaskBlocks, NumpyBlocks, sum_block
+from .blocks import DEFAULT_CHUNK_SIZE, ClusterBlocks, DaskBlocks, NumpyBlocks, select_columns, sum_block
 from .validate import check_features, check_trajectory_shape, resolve_sizes
 
 DEFAULT_K = 64
@@ -391,3 +396,67 @@ def fit_constrained_kmeans_dask(
     return _fit(
         data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
     )
+
+
+def _dtype_of(rows: np.ndarray) -> np.dtype:
+    return rows.dtype
+
+
+def fit_constrained_kmeans_cluster(
+    client: Any,
+    traj_blocks: Sequence[Any],
+    block_rows: Sequence[int],
+    horizon: int,
+    k: int = DEFAULT_K,
+    size_min: int | None = None,
+    size_max: int | None = None,
+    seed: int = 0,
+    sample_size: int | None = None,
+    max_iter: int = DEFAULT_MAX_ITER,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    *,
+    tol: float = DEFAULT_TOL,
+    use_theta: bool = False,
+    init_size: int = DEFAULT_INIT_SIZE,
+    init_iter: int = DEFAULT_INIT_ITER,
+    progress: bool = False,
+) -> AnchorFit:
+    """``fit_constrained_kmeans`` for trajectories held by a dask.distributed cluster.
+
+    traj_blocks[i]: a future of block i's rows (n_i, 3 * horizon), float32 or float64, in row
+    order; block_rows: the n_i, each chunk_size but the last (NumpyBlocks' blocks, so the fit
+    equals ``fit_constrained_kmeans`` of the concatenated rows bitwise). Every pass over the
+    rows is one task per block on the workers (``blocks.ClusterBlocks``): the rows and each
+    block's scan state stay there; the driver merges per-block summaries in block order, solves
+    the sparse problem and pulls only the rows it needs (the k-means++ subset, a sample, the
+    few active rows that change cluster). Raises ValueError on a block layout other than that.
+    """
+    rows_n = [int(r) for r in block_rows]
+    if not rows_n or any(r != chunk_size for r in rows_n[:-1]) or not 0 < rows_n[-1] <= chunk_size:
+        raise ValueError(f"blocks must hold {chunk_size} rows each (the last at most that), got {rows_n[:4]}...")
+    n = sum(rows_n)
+    check_trajectory_shape((n, horizon, 3))
+    raw = ClusterBlocks(client, traj_blocks, rows_n)
+    dtype = storage_dtype(raw.pull(_dtype_of, raw.futures[:1])[0])
+    feats = raw.derive(select_columns, feature_columns(horizon, use_theta), dtype)
+    data = _Data(
+        feats=feats,
+        raw=None if use_theta else raw,
+        take=feats.take,
+        make_blocks=lambda a: NumpyBlocks(a, chunk_size),
+        n=n,
+        horizon=horizon,
+    )
+    return _fit(
+        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
+    )
+
+
+def scatter_blocks(client: Any, X: np.ndarray, chunk_size: int = DEFAULT_CHUNK_SIZE) -> tuple[list, list[int]]:
+    """In-memory trajectories X (N, T, 3) as (futures, row counts) of chunk_size-row blocks of
+    (rows, 3T) on the cluster's workers, spread over them (for ``fit_constrained_kmeans_cluster``)."""
+    n = X.shape[0]
+    rows = np.asarray(X).reshape(n, -1)
+    parts = [np.ascontiguousarray(rows[s : s + chunk_size]) for s in range(0, n, chunk_size)]
+    # hash=False: fresh keys, so releasing an earlier scatter of equal rows cannot cancel these
+    return client.scatter(parts, hash=False), [p.shape[0] for p in parts]

@@ -102,7 +102,6 @@ def evaluate_anchors(
     if (labels is not None and labels.shape != (n,)) or tuple(scale_m.shape) != (n,):
         shapes = f"{None if labels is None else labels.shape} and {tuple(scale_m.shape)}"
         raise ValueError(f"labels and scale_m must have shape ({n},), got {shapes}")
-    k = anchors.shape[0]
     if hasattr(traj, "dask"):
         rows = traj.rechunk({1: -1, 2: -1}).reshape(n, 3 * horizon)
         blocks = DaskBlocks(rows, scheduler)
@@ -115,6 +114,17 @@ def evaluate_anchors(
             raise ValueError("scale_m must be positive metres per normalised unit")
         o = blocks.offsets
         per_block = [(scale[o[i] : o[i + 1]],) for i in range(len(o) - 1)]
+    return evaluate_blocks(blocks, per_block, anchors, labels, use_theta)
+
+
+def evaluate_blocks(
+    blocks: Any, per_block: list[tuple], anchors: np.ndarray, labels: np.ndarray | None, use_theta: bool = False
+) -> AnchorEvaluation:
+    """``evaluate_anchors`` over row blocks (NumpyBlocks, DaskBlocks or ClusterBlocks) of the
+    trajectories as (n, 3T) rows; per_block[i] = (scale_m of block i's rows,). Partial sums are
+    merged in block order, so the same blocks give the same bits wherever they run."""
+    anchors = np.asarray(anchors, dtype=np.float64)
+    n, k = int(blocks.n_rows), anchors.shape[0]
     parts = blocks.map(_metrics_block, anchors, use_theta, per_block=per_block)
     nearest = np.concatenate([p[4] for p in parts])
     sizes = None if labels is None else np.bincount(labels, minlength=k)

@@ -19,6 +19,9 @@ returns one JSON-ready dict (N as a string key):
 - cost (per method and N): the fitted objective, so speed is not bought with quality;
 - ours_no_init_refine_s: ours at the largest size without the seed refinement (init_iter=0),
   only when there are several sizes (an ablation, not worth another run at a single size);
+- cluster (only with ``cluster=True`` / ``--cluster``, at the smallest size; else None): N ->
+  ``cluster_run``: ours on a 2-worker LocalCluster (every block pass a task on the worker
+  processes) against ours in this process, wall seconds, their ratio and same_bytes;
 - settings and the machine's load average, since other work on the machine skews wall times.
 All methods get the same K, n_init=1, k-means++ seeding, max_iter and tol (scikit-learn's
 rule: summed squared centre shift <= tol x mean variance), the same values (float32
@@ -38,7 +41,11 @@ CPU at 2e6 and 2e7). In wall time it is 2.2 to 2.5x: scikit-learn's OpenMP loop 
 cores busy, while the sparse solve and the merges of the block results run on the main thread
 between block passes, so ours averages 1.1 to 1.6 busy cores (less when other jobs hold one).
 Computing the GEMM in float32 would halve it but change the results, which are kept bitwise
-identical for the same input.
+identical for the same input. Since issue #28 each block keeps its scan state (best cluster,
+margins, active rows and their features) where it was scanned and the driver merges only
+per-block summaries: no N-sized array is concatenated, copied or counted on the main thread per
+pass (at 2e7 that was ~0.7 GB of copies per Lloyd iteration), and float32 rows are widened to
+float64 per cache-sized piece instead of per block; the fitted bytes are unchanged.
 """
 
 from __future__ import annotations
@@ -65,6 +72,7 @@ TOL = 1e-4
 FULL_SIZES = (20_000, 100_000, 1_000_000)
 QUICK_SIZES = (2_000, 5_000, 10_000)
 KMC_MAX_N = 20_000  # k-means-constrained runs only at sizes up to this
+CLUSTER_WORKERS = 2  # worker processes of the cluster run (``cluster=True``)
 RSS_POLL_S = 0.01  # seconds between resident-memory samples
 GIB = 2**30
 
@@ -207,6 +215,35 @@ def _kmc(traj: np.ndarray, seed: int, size_min: int) -> Run:
     return _measure(fit)
 
 
+def cluster_run(traj: np.ndarray, seed: int, workers: int = CLUSTER_WORKERS) -> dict:
+    """Ours in this process and on a LocalCluster of ``workers`` single-thread worker
+    processes (``fit_constrained_kmeans_cluster``: every block pass a task on the workers),
+    side by side: wall seconds of each (the cluster's without starting it or scattering the
+    blocks), their ratio, and whether both fits have the same bytes."""
+    from distributed import Client, LocalCluster
+
+    from fleetdata.anchors.kmeans import fit_constrained_kmeans_cluster, scatter_blocks
+
+    kw = dict(seed=seed, max_iter=MAX_ITER, tol=TOL)
+    t0 = time.perf_counter()
+    here = fit_constrained_kmeans(traj, K, **kw)
+    here_s = time.perf_counter() - t0
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        with Client(cluster) as client:
+            futures, rows = scatter_blocks(client, traj)
+            t0 = time.perf_counter()
+            there = fit_constrained_kmeans_cluster(client, futures, rows, traj.shape[1], K, **kw)
+            there_s = time.perf_counter() - t0
+    same = all(getattr(here, a).tobytes() == getattr(there, a).tobytes() for a in ("anchors", "labels", "prices"))
+    return {
+        "workers": workers,
+        "in_process_s": here_s,
+        "cluster_s": there_s,
+        "cluster_vs_in_process": there_s / here_s,
+        "same_bytes": bool(same and here.cost == there.cost),
+    }
+
+
 def kmc_skip_reason(sizes: Sequence[int], kmc: bool) -> str | None:
     """Why k-means-constrained does not run at the smallest size, or None when it does."""
     if not kmc:
@@ -244,16 +281,22 @@ def _ratio(a: dict[str, Run], b: dict[str, Run], field: str) -> dict[str, float]
 
 
 def run_bench(
-    sizes: Sequence[int] = FULL_SIZES, seed: int = 0, kmc: bool = True, repeats: int = 1, progress: bool = False
+    sizes: Sequence[int] = FULL_SIZES,
+    seed: int = 0,
+    kmc: bool = True,
+    repeats: int = 1,
+    progress: bool = False,
+    cluster: bool = False,
 ) -> dict:
-    """Run every method on every size (k-means-constrained on the smallest only); see module."""
+    """Run every method on every size (k-means-constrained on the smallest only); see module.
+    cluster: also ``cluster_run`` at the smallest size (result field ``cluster``, else None)."""
     sizes = sorted(int(n) for n in sizes)
     t_start, load_start = time.perf_counter(), os.getloadavg()
     n_threads = threads()
     runs: dict[str, dict[str, Run]] = {"ours": {}, "sklearn": {}, "kmc": {}}
     walls: dict[str, dict[str, list[float]]] = {"ours": {}, "sklearn": {}}
     kmc_skipped = kmc_skip_reason(sizes, kmc)
-    plain = None
+    plain, cluster_result = None, None
     for n in sizes:
         key = str(n)
         traj = synthetic_trajectories(n, seed, dtype=np.float32)
@@ -264,6 +307,8 @@ def run_bench(
             runs["kmc"][key] = _kmc(traj, seed, default_size_min(n, K))
         if len(sizes) > 1 and n == sizes[-1]:
             plain = _ours(traj, seed, n_threads, progress, init_iter=0)
+        if cluster and n == sizes[0]:
+            cluster_result = {str(n): cluster_run(traj, seed)}
         del traj  # the next size's trajectories must not sit beside these
     ours_runs = [*runs["ours"].values(), *([plain] if plain else [])]
     return {
@@ -289,6 +334,7 @@ def run_bench(
         "size_min": {str(n): default_size_min(n, K) for n in sizes},
         "cost": _per_size(runs, lambda r: r.detail["cost"]),
         "iterations": _per_size(runs, lambda r: r.detail["iterations"]),
+        "cluster": cluster_result,
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         "elapsed_s": time.perf_counter() - t_start,
         "settings": {
@@ -341,9 +387,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="runs per method and size (best is reported; the full run with 1 takes about 6 minutes on 2 cores)",
     )
     parser.add_argument("--progress", action="store_true", help="tqdm bars on stderr")
+    parser.add_argument(
+        "--cluster",
+        action="store_true",
+        help=f"also ours on a {CLUSTER_WORKERS}-worker LocalCluster vs in process, at the smallest size",
+    )
     args = parser.parse_args(argv)
     sizes = args.sizes or (QUICK_SIZES if args.quick else FULL_SIZES)
-    result = run_bench(sizes, seed=args.seed, kmc=not args.no_kmc, repeats=args.repeats, progress=args.progress)
+    result = run_bench(
+        sizes, seed=args.seed, kmc=not args.no_kmc, repeats=args.repeats, progress=args.progress, cluster=args.cluster
+    )
     json.dump(result, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0
