@@ -370,12 +370,12 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
 
         return video_bench(quick=quick)
     if name == "anchors":
-        from fleetdata.bench.anchors import QUICK_SIZES
+        from fleetdata.bench.anchors import FULL_SIZES, QUICK_SIZES
         from fleetdata.bench.anchors import run_bench as anchors_bench
 
         if args.n is not None:
-            return anchors_bench(sizes=(args.n,))
-        return anchors_bench(sizes=QUICK_SIZES) if quick else anchors_bench()
+            return anchors_bench(sizes=(args.n,), cluster=args.cluster)
+        return anchors_bench(sizes=QUICK_SIZES if quick else FULL_SIZES, cluster=args.cluster)
     if name == "loader":
         from fleetdata.bench.loader import run_bench as loader_bench
 
@@ -535,6 +535,11 @@ def build_parser() -> argparse.ArgumentParser:
         "beside it; repeat it for several files (e.g. two e2e sizes)",
     )
     p.add_argument("--groups", type=_positive_int, help="plan: shard groups (default: shards.groups' default, 64)")
+    p.add_argument(
+        "--cluster",
+        action="store_true",
+        help="anchors: also fit the smallest size on a 2-worker LocalCluster (in-process vs cluster, same bytes)",
+    )
     p.add_argument("--sizes", type=_sizes, help="e2e: minutes of sample video per run, e.g. 1,4 (for bench plan)")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -42,7 +42,7 @@ def build(sample_dir: Path, tmp_path_factory) -> Path:
     stages = tuple(
         s
         for s in graph.PRODUCTS["pretrain"].stages[: graph.PRODUCTS["pretrain"].stages.index("anchors") + 1]
-        if s != "video"
+        if s not in ("video", "report_parts")
     )
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(graph.PRODUCTS, "pretrain", graph.Product("pretrain", stages, None))
