@@ -62,10 +62,11 @@ def stage_seconds(results: list[TaskResult]) -> tuple[dict[str, float], dict[str
     return total_s, longest_s, tasks
 
 
-def _spec(root: Path, path: Path) -> Path:
-    """A build spec naming the fleet logs under ``root`` (the demo spec's fleet source)."""
+def fleet_spec(root: Path, path: Path, name: str = "bench-e2e") -> Path:
+    """Write ``path``: a build spec named ``name`` of the fleet logs under ``root`` (the demo
+    spec's fleet source); returns ``path``."""
     spec = {
-        "name": "bench-e2e",
+        "name": name,
         "sources": [
             {
                 "dataset": "fleet",
@@ -94,7 +95,7 @@ def run_bench(
             progress=progress,
         )
         logs = sorted(p for p in (tmp / "data" / "fleet").glob("*/*") if p.is_dir())
-        spec = _spec(tmp / "data", tmp / "spec.yaml")
+        spec = fleet_spec(tmp / "data", tmp / "spec.yaml")
         decode_before, frames_in = _decode_s(logs)
         start = time.perf_counter()
         report = run_build(spec, tmp / "build", progress=progress)

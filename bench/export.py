@@ -18,8 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import yaml
-
+from fleetdata.bench.e2e import fleet_spec
 from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.export.lerobot import Limits, export_lerobot
 from fleetdata.pipeline.export.lerobot_source import read_run_extents, select_episodes
@@ -34,24 +33,6 @@ def _digest(root: Path) -> dict[str, str]:
     }
 
 
-def _spec(data: Path, path: Path) -> Path:
-    spec = {
-        "name": "bench-export",
-        "sources": [
-            {
-                "dataset": "fleet",
-                "root": str(data),
-                "glob": "fleet/*/*",
-                "robot_instance": "{parent}",
-                "calibration": "calibration/{robot_instance}.json",
-            }
-        ],
-        "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1, "eval": 0.1}},
-    }
-    path.write_text(yaml.safe_dump(spec, sort_keys=False))
-    return path
-
-
 def run_bench(quick: bool = False, minutes: float | None = None, video_files: int = 8) -> dict:
     """Run the benchmark (see the module docstring); one JSON-serialisable dict."""
     minutes = minutes or (1.0 if quick else 3.0)
@@ -61,7 +42,7 @@ def run_bench(quick: bool = False, minutes: float | None = None, video_files: in
             SampleDataConfig(out=tmp / "data", minutes=minutes, width=320, height=180, datasets=("fleet",)),
             progress=False,
         )
-        spec = _spec(tmp / "data", tmp / "spec.yaml")
+        spec = fleet_spec(tmp / "data", tmp / "spec.yaml", "bench-export")
         report = run_build(spec, tmp / "build", workers=2, progress=False, processes=False, until="anchors")
         if report.failed:
             raise RuntimeError("the benchmark's build failed")
