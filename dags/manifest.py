@@ -62,7 +62,7 @@ def write_manifest(
         },
         "failures": [{"stage": r.stage, "label": r.label, "error": r.error} for r in results if not r.ok],
     }
-    store.write_bytes(layout.MANIFEST, json_bytes(manifest))
+    store.write_bytes(layout.MANIFEST, json_bytes(manifest, compact=True))
     return manifest
 
 

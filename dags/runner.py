@@ -14,6 +14,8 @@ reductions go on with what succeeded.
 
 from __future__ import annotations
 
+import gc
+import logging
 import os
 import time
 from collections import Counter
@@ -40,6 +42,11 @@ CONNECT_TIMEOUT_S = 5
 # Sources per cluster task at most (see batch_size): small enough that a batch of video tasks
 # still spreads over a cluster, large enough that dask's ~1 ms per task stays small.
 MAX_BATCH = 64
+
+
+# Warnings about the cluster (a worker setting known to slow tasks): on stderr when nothing else
+# handles them (logging's last-resort handler prints the bare message).
+log = logging.getLogger(__name__)
 
 
 class BuildArgumentError(ValueError):
@@ -87,22 +94,75 @@ def remove_partial_files(root: Path) -> int:
     return n
 
 
+# dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker. Setting any glibc malloc
+# threshold turns its dynamic mmap threshold off, so every buffer over 128 KiB (a bag chunk read,
+# a decoded image) is mapped, zero-filled and unmapped anew: `bench stages` measured ingest tasks
+# at 2.1x their time alone. Workers get glibc's defaults, as the stage has alone.
+SLOW_WORKER_VARIABLES = ("MALLOC_TRIM_THRESHOLD_",)
+# Thread pools (BLAS, OpenMP) sized to the worker's share of the cores, as dask does for one per core.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def worker_environ(n_workers: int, cores: int | None = None) -> dict[str, str | None]:
+    """The ``distributed.nanny.pre-spawn-environ`` the build's LocalCluster of ``n_workers`` starts
+    its workers with on ``cores`` cores (default: this machine's): dask's own entries, less
+    :data:`SLOW_WORKER_VARIABLES` (None: unset), and each thread pool sized to cores // workers."""
+    threads = str(max(1, (cores or os.cpu_count() or 1) // max(1, n_workers)))
+    env = {k: None if v is None else str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()}
+    env.update({k: None for k in SLOW_WORKER_VARIABLES})
+    env.update({k: threads for k in THREAD_VARIABLES})
+    return env
+
+
+def slow_worker_settings(environs: dict[str, dict[str, str]]) -> list[str]:
+    """One line per worker setting known to slow tasks, given each worker's environment (by
+    address; only :data:`SLOW_WORKER_VARIABLES` need be present), naming the workers and the fix."""
+    lines = []
+    for var in SLOW_WORKER_VARIABLES:
+        slow = sorted(addr for addr, env in environs.items() if env.get(var) is not None)
+        if slow:
+            lines.append(
+                f"{len(slow)} of {len(environs)} dask worker(s) run with {var}={environs[slow[0]][var]} "
+                f"(e.g. {slow[0]}): glibc then maps every buffer over 128 KiB anew, which can make tasks several "
+                f"times slower; start the workers with `distributed.nanny.pre-spawn-environ.{var}: null` in their "
+                f"dask config (see the README's cluster recipe)"
+            )
+    return lines
+
+
+def _worker_settings() -> dict[str, str | None]:
+    """This worker's values of :data:`SLOW_WORKER_VARIABLES` (run on each worker)."""
+    return {k: os.environ.get(k) for k in SLOW_WORKER_VARIABLES}
+
+
 def _client(scheduler: str | None, workers: int | None, processes: bool) -> tuple[Client, LocalCluster | None]:
     if scheduler:
         try:
-            return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError) as exc:
             raise SchedulerUnreachable(
                 f"cannot reach the dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s: {exc}"
             ) from exc
-    n = workers or os.cpu_count() or 1
+        for line in slow_worker_settings(client.run(_worker_settings)):
+            log.warning(line)
+        return client, None
+    cluster = local_cluster(workers or os.cpu_count() or 1, processes)
+    return Client(cluster), cluster
+
+
+def local_cluster(n_workers: int, processes: bool = True, environ: dict[str, str | None] | None = None) -> LocalCluster:
+    """The LocalCluster a build starts: ``n_workers`` single-threaded workers (processes, or
+    threads of this process), started with ``environ`` (default :func:`worker_environ`)."""
     # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
     # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
-    with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
-        cluster = LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=processes, dashboard_address=None, silence_logs=40
+    config = {
+        "distributed.scheduler.worker-saturation": float("inf"),
+        "distributed.nanny.pre-spawn-environ": worker_environ(n_workers) if environ is None else environ,
+    }
+    with dask.config.set(config):
+        return LocalCluster(
+            n_workers=n_workers, threads_per_worker=1, processes=processes, dashboard_address=None, silence_logs=40
         )
-    return Client(cluster), cluster
 
 
 def batch_size(n_sources: int, n_workers: int) -> int:
@@ -233,6 +293,10 @@ def _run_locked(
             priority = depth if stages[name].priority is None else stages[name].priority
             groups = [stage_tasks[i : i + size] for i in range(0, len(stage_tasks), size)]
             run.submit(name, groups if stages[name].per_source else [stage_tasks], priority)
+            # The tasks and results so far live until the build ends: out of the cyclic GC's
+            # passes, which otherwise walk them all again and again (a fifth of a no-op rebuild
+            # at 48,508 segments). Unfrozen below, so they are collected as usual after.
+            gc.freeze()
             graph_s, submit_s = graph_s + t1 - t0, submit_s + time.perf_counter() - t1
         run.wait(None)
         lap("run_s")
@@ -240,6 +304,7 @@ def _run_locked(
         timings.update(graph_s=round(graph_s, 3), submit_s=round(submit_s, 3))
         timings["run_s"] = round(timings["run_s"] - graph_s - submit_s, 3)
     finally:
+        gc.unfreeze()
         client.close()
         if cluster is not None:
             cluster.close()

@@ -347,7 +347,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 BENCHES = ["video", "anchors", "loader", "e2e"]
 # Not in ``bench all``: ``scale`` plans 48,508 segments, ``plan`` projects a full build from measurements.
-EXTRA_BENCHES = ["scale", "plan", "export"]  # export: builds a sample set, exports it with 1 and 2 workers
+# export: builds a sample set, exports it with 1 and 2 workers; stages: each stage in a build vs alone
+EXTRA_BENCHES = ["scale", "plan", "export", "stages"]
 # What ``sample-data --only`` takes: datasets and the folders their logs go in; gnm, fleet_long and
 # the release layouts (each one dataset, in a folder of its name) only on request.
 SAMPLE_DATASETS = [
@@ -395,6 +396,10 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
         from fleetdata.bench.export import run_bench as export_bench
 
         return export_bench(quick=quick)
+    if name == "stages":
+        from fleetdata.bench.stages import run_bench as stages_bench
+
+        return stages_bench(quick=quick)
     if name == "plan":
         from fleetdata.bench.plan import run_bench as plan_bench
 

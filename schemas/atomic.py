@@ -38,10 +38,16 @@ def write_parquet_atomic(table: pa.Table, path: Path, row_group_size: int | None
     _replace_with(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", row_group_size=row_group_size))
 
 
-def json_bytes(data: Any) -> bytes:
-    """The build's JSON form: sorted keys, one-space indent and a trailing newline, so the same
-    data gives the same bytes."""
-    return (json.dumps(data, indent=1, sort_keys=True) + "\n").encode()
+def json_bytes(data: Any, compact: bool = False) -> bytes:
+    """The build's JSON form: sorted keys, one-space indent (none if ``compact``) and a trailing
+    newline, so the same data gives the same bytes. ``compact`` is for large documents that only
+    programs read (the manifest): Python's C encoder cannot indent, and is about 4x faster."""
+    text = (
+        json.dumps(data, sort_keys=True, separators=(",", ":"))
+        if compact
+        else json.dumps(data, indent=1, sort_keys=True)
+    )
+    return (text + "\n").encode()
 
 
 def write_json_atomic(data: Any, path: Path) -> None:

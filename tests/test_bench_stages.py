@@ -1,0 +1,52 @@
+"""``fleetdata bench stages``: its ROS1 re-chunking keeps every message, and a quick run reports
+a ratio per stage with both worker environments (timings are not asserted)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from rosbags.rosbag1 import Reader
+from rosbags.rosbag1.reader import decompressors
+
+from fleetdata.bench.stages import STAGES, rechunk_ros1_bag
+from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+
+
+def _messages(path: Path) -> tuple[list, list]:
+    with Reader(path) as reader:
+        conns = sorted((c.topic, c.msgtype, c.digest, c.msgdef.data) for c in reader.connections)
+        return conns, [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("scand")
+    generate(SampleDataConfig(out=out, minutes=0.34, width=320, height=180, datasets=("scand",)), progress=False)
+    return sorted((out / "scand").glob("jackal_*.bag"))[0]
+
+
+@pytest.mark.parametrize("compression", [None, "lz4"])
+def test_rechunking_keeps_every_message_in_fewer_larger_chunks(bag, tmp_path, compression):
+    copy = tmp_path / bag.name
+    copy.write_bytes(bag.read_bytes())
+    with Reader(bag) as reader:
+        before = len(reader.chunk_infos)
+    chunks = rechunk_ros1_bag(copy, chunk_bytes=4 << 20, compression=compression)
+    assert chunks < before
+    assert _messages(copy) == _messages(bag)
+    with Reader(copy) as reader:
+        assert {c.decompressor for c in reader.chunks.values()} == {decompressors[compression or "none"]}
+
+
+@pytest.mark.slow
+def test_quick_run_reports_every_stage_in_both_environments():
+    from fleetdata.bench.stages import run_bench
+
+    result = run_bench(quick=True)
+    for stage in STAGES:
+        for kind in ("build_vs_alone", "dask_env_build_vs_alone", "wrapper_vs_alone"):
+            assert result[f"{stage}_{kind}"] > 0
+    assert "MALLOC_TRIM_THRESHOLD_" not in result["worker_environ"]
+    assert result["dask_environ"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
+    assert [b["compression"] for b in result["data"]["ros1_bags"].values()] == ["none", "lz4"]
