@@ -6,19 +6,19 @@
    20 s at 640x360 with ``quick``) and a SCAND-style ROS1 bag of the same length written twice
    with large chunks (8 MiB, as real recorders write: :func:`rechunk_ros1_bag`), once plain and
    once LZ4-compressed;
-2. ``build``: two builds into new folders on one one-worker LocalCluster started as a build
-   starts its own (:func:`fleetdata.dags.runner.local_cluster`); the second one's summed task
-   seconds per stage count (its worker has imported what the stages use), the first one's excess
-   is ``first_use_s``, what a fresh worker pays once;
+2. ``build``: three builds into new folders on one one-worker LocalCluster started as a build
+   starts its own (:func:`fleetdata.dags.runner.local_cluster`); per stage the faster of the
+   second and third one's summed task seconds counts (the worker has imported what the stages
+   use), the first one's excess over it is ``first_use_s``, what a fresh worker pays once;
 3. ``dask_env``: the same on a LocalCluster started with dask's own nanny environment (what
    ``dask worker`` gives), for the before/after of the worker settings;
 4. ``alone``: every task of each per-source stage (ingest, video, labels, samples, preferences,
    report_parts) called in this process, one after another, on a copy of the build: the stage's
-   function and nothing else (no cluster, no marker, no hashing of its outputs); run once before
-   and once after step 5, the faster run counts (which makes the ratios harder to meet);
+   function and nothing else (no cluster, no marker, no hashing of its outputs);
 5. ``wrapper``: the same tasks through :func:`fleetdata.dags.tasks.execute` in this process (the
    function plus what the build adds around it: the done check, hashing every artefact, the
-   marker), on another copy with no markers.
+   marker), on a fresh copy with no markers. Steps 4 and 5 take turns three times and the fastest
+   pass of each counts per stage (as the build's side does: the same rule for both).
 
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
 ``<stage>_dask_env_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
@@ -50,6 +50,8 @@ from fleetdata.schemas.storage import Store
 STAGES = ("ingest", "video", "labels", "samples", "preferences", "report_parts")
 CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB, large bags use more
 GOAL = 1.1
+ROUNDS = 3  # in-process passes of each side; the fastest counts
+WARM_BUILDS = 2  # builds on a warm worker per environment; the fastest counts per stage
 
 
 def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: str | None = None) -> int:
@@ -168,12 +170,13 @@ def _build(spec: Path, out: Path, scheduler: str) -> dict[str, float]:
 
 
 def _cold_and_warm(spec: Path, tmp: Path, name: str, environ: dict | None) -> tuple[dict, dict]:
-    """(cold, warm) stage seconds: two builds into new folders on one one-worker LocalCluster
-    started with ``environ`` (None: the build's own), the first on a fresh worker process."""
+    """(cold, warm) stage seconds: builds into new folders on one one-worker LocalCluster started
+    with ``environ`` (None: the build's own): the first on a fresh worker process, then
+    :data:`WARM_BUILDS` more, the fastest of which counts per stage."""
     with local_cluster(1, environ=environ) as cluster:
         cold = _build(spec, tmp / f"{name}-cold", cluster.scheduler_address)
-        warm = _build(spec, tmp / f"{name}-warm", cluster.scheduler_address)
-    return cold, warm
+        warm = [_build(spec, tmp / f"{name}-warm{i}", cluster.scheduler_address) for i in range(WARM_BUILDS)]
+    return cold, {k: min(w.get(k, 0.0) for w in warm) for k in STAGES}
 
 
 def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
@@ -217,18 +220,21 @@ def run_bench(quick: bool = False) -> dict:
         spec = _spec(tmp / "data", tmp / "spec.yaml")
         cold, warm = _cold_and_warm(spec, tmp, "build", None)
         dask_cold, dask_warm = _cold_and_warm(spec, tmp, "dask-env", dask_environ)
-        report = run_build(spec, tmp / "build-warm", workers=1, progress=False)  # a no-op: its results
-        tasks = build_tasks(spec, tmp / "build-warm", report.results)
+        built = tmp / "build-warm0"
+        report = run_build(spec, built, workers=1, progress=False)  # a no-op: its results
+        tasks = build_tasks(spec, built, report.results)
         by_key = {r.key: r for r in report.results}
         alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
-        shutil.copytree(tmp / "build-warm", alone_root)
-        shutil.copytree(
-            tmp / "build-warm", wrapper_root, ignore=shutil.ignore_patterns(layout.TASK_MARKER.split("/")[0])
-        )
-        alone_runs = [_alone_s(tasks, by_key, alone_root)]
-        wrapper = _wrapper_s(tasks, by_key, wrapper_root)
-        alone_runs.append(_alone_s(tasks, by_key, alone_root))
+        shutil.copytree(built, alone_root)
+        markers = layout.TASK_MARKER.split("/")[0]
+        alone_runs, wrapper_runs = [], []
+        for _ in range(ROUNDS):  # taking turns: a slow moment of the machine costs both sides
+            alone_runs.append(_alone_s(tasks, by_key, alone_root))
+            shutil.rmtree(wrapper_root, ignore_errors=True)
+            shutil.copytree(built, wrapper_root, ignore=shutil.ignore_patterns(markers))
+            wrapper_runs.append(_wrapper_s(tasks, by_key, wrapper_root))
     alone = {k: min(run[k] for run in alone_runs) for k in STAGES}
+    wrapper = {k: min(run[k] for run in wrapper_runs) for k in STAGES}
     out: dict = {}
     for prefix, ratios in (
         ("build_vs_alone", _ratios(warm, alone)),
@@ -242,6 +248,7 @@ def run_bench(quick: bool = False) -> dict:
             "goal": {"build_vs_alone_max": GOAL, "met": bool(worst) and max(worst) <= GOAL},
             "alone_s": {k: round(v, 3) for k, v in alone.items()},
             "alone_runs_s": [{k: round(v, 3) for k, v in run.items()} for run in alone_runs],
+            "wrapper_runs_s": [{k: round(v, 3) for k, v in run.items()} for run in wrapper_runs],
             "wrapper_s": {k: round(v, 3) for k, v in wrapper.items()},
             "build_task_s": {k: round(warm.get(k, 0.0), 3) for k in STAGES},
             "dask_env_build_task_s": {k: round(dask_warm.get(k, 0.0), 3) for k in STAGES},
@@ -251,11 +258,13 @@ def run_bench(quick: bool = False) -> dict:
             "dask_environ": dask_environ,
             "data": data,
             "notes": {
-                "alone": "each stage's function on a copy of the build, in this process, in stage order; the "
-                "faster of a run before and a run after the wrapper's",
-                "wrapper": "dags.tasks.execute in this process: done check, artefact hashing, marker",
-                "build": "run_build on a one-worker LocalCluster started as builds start it, the second of two "
-                "builds on that worker (warm: its modules imported); summed task seconds",
+                "alone": f"each stage's function on a copy of the build, in this process, in stage order; the "
+                f"fastest of {ROUNDS} passes taking turns with the wrapper's",
+                "wrapper": f"dags.tasks.execute in this process (done check, artefact hashing, marker); fastest of "
+                f"{ROUNDS}",
+                "build": f"run_build on a one-worker LocalCluster started as builds start it: per stage the fastest "
+                f"of {WARM_BUILDS} builds after the first on that worker (warm: its modules imported); summed "
+                "task seconds",
                 "dask_env": "the same on a one-worker LocalCluster with dask's own nanny environment",
                 "first_use": "the first build's stage seconds less the second's: what a fresh worker pays once",
             },

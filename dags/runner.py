@@ -97,7 +97,7 @@ def remove_partial_files(root: Path) -> int:
 # dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker. Setting any glibc malloc
 # threshold turns its dynamic mmap threshold off, so every buffer over 128 KiB (a bag chunk read,
 # a decoded image) is mapped, zero-filled and unmapped anew: `bench stages` measured ingest tasks
-# at 2.1x their time alone. Workers get glibc's defaults, as the stage has alone.
+# at 2.2x their time alone with it, 1.6x without. Workers get glibc's defaults, as a stage alone has.
 SLOW_WORKER_VARIABLES = ("MALLOC_TRIM_THRESHOLD_",)
 # Thread pools (BLAS, OpenMP) sized to the worker's share of the cores, as dask does for one per core.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -161,7 +161,14 @@ def local_cluster(n_workers: int, processes: bool = True, environ: dict[str, str
     }
     with dask.config.set(config):
         return LocalCluster(
-            n_workers=n_workers, threads_per_worker=1, processes=processes, dashboard_address=None, silence_logs=40
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=processes,
+            dashboard_address=None,
+            # No dashboard, and its HTTP endpoints (health, metrics) on a free port rather than
+            # 8787, which a second build or any other dask on the machine may hold.
+            scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
+            silence_logs=40,
         )
 
 

@@ -1,15 +1,18 @@
-"""The build's workers run with the environment a stage has alone: glibc's own malloc thresholds
-(dask's nanny sets one that makes large buffers cost a mapping each) and thread pools sized to
-their share of the cores; a build on an existing cluster warns about workers that lack it."""
+"""The build's LocalCluster: its workers run with the environment a stage has alone (glibc's own
+malloc thresholds, since dask's nanny sets one that makes large buffers cost a mapping each, and
+thread pools sized to their share of the cores), a build on an existing cluster warns about
+workers that lack it, and the cluster leaves dask's usual port 8787 to others."""
 
 from __future__ import annotations
 
 import logging
+import socket
+import warnings
 
 import dask
 from distributed import LocalCluster
 
-from fleetdata.dags.runner import _client, _worker_settings, slow_worker_settings, worker_environ
+from fleetdata.dags.runner import _client, _worker_settings, local_cluster, slow_worker_settings, worker_environ
 
 
 def test_worker_environ_unsets_the_malloc_threshold_and_shares_the_cores():
@@ -51,3 +54,17 @@ def test_slow_worker_settings_counts_the_workers_with_a_slow_setting():
     (line,) = slow_worker_settings(environs)
     assert line.startswith("1 of 2 dask worker(s) run with MALLOC_TRIM_THRESHOLD_=65536 (e.g. tcp://b:1)")
     assert slow_worker_settings({"tcp://a:1": {"MALLOC_TRIM_THRESHOLD_": None}}) == []
+
+
+def test_the_builds_cluster_starts_quietly_while_port_8787_is_held():
+    with socket.socket() as held:
+        try:
+            held.bind(("", 8787))
+            held.listen()
+        except OSError:
+            pass  # someone else holds it: the same case
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with local_cluster(1, processes=False):
+                pass
+    assert not [w for w in caught if "8787" in str(w.message)]
