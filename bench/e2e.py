@@ -62,9 +62,9 @@ def stage_seconds(results: list[TaskResult]) -> tuple[dict[str, float], dict[str
     return total_s, longest_s, tasks
 
 
-def fleet_spec(root: Path, path: Path, name: str = "bench-e2e") -> Path:
+def fleet_spec(root: Path, path: Path, name: str = "bench-e2e", extra_sources: tuple[dict, ...] = ()) -> Path:
     """Write ``path``: a build spec named ``name`` of the fleet logs under ``root`` (the demo
-    spec's fleet source); returns ``path``."""
+    spec's fleet source) and ``extra_sources``; returns ``path``."""
     spec = {
         "name": name,
         "sources": [
@@ -74,7 +74,8 @@ def fleet_spec(root: Path, path: Path, name: str = "bench-e2e") -> Path:
                 "glob": "fleet/*/*",
                 "robot_instance": "{parent}",
                 "calibration": "calibration/{robot_instance}.json",
-            }
+            },
+            *extra_sources,
         ],
         "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1, "eval": 0.1}},
     }

@@ -34,10 +34,10 @@ import time
 from pathlib import Path
 
 import dask
-import yaml
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
+from fleetdata.bench.e2e import fleet_spec
 from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
 from fleetdata.dags.graph import PRODUCTS, GraphBuilder
 from fleetdata.dags.runner import local_cluster, run_build, worker_environ
@@ -86,28 +86,14 @@ def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: st
 
 def _spec(data: Path, path: Path) -> Path:
     """A spec of the fleet segments and the SCAND Jackal bags (the demo spec's sources for them)."""
-    spec = {
-        "name": "bench-stages",
-        "sources": [
-            {
-                "dataset": "fleet",
-                "root": str(data),
-                "glob": "fleet/*/*",
-                "robot_instance": "{parent}",
-                "calibration": "calibration/{robot_instance}.json",
-            },
-            {
-                "dataset": "scand_jackal",
-                "root": str(data),
-                "glob": "scand/jackal_*.bag",
-                "robot_instance": "jackal-01",
-                "calibration": "calibration/{robot_instance}.json",
-            },
-        ],
-        "params": {"split": {"seed": 0, "val": 0.1, "test": 0.1, "eval": 0.1}},
+    jackal = {
+        "dataset": "scand_jackal",
+        "root": str(data),
+        "glob": "scand/jackal_*.bag",
+        "robot_instance": "jackal-01",
+        "calibration": "calibration/{robot_instance}.json",
     }
-    path.write_text(yaml.safe_dump(spec, sort_keys=False))
-    return path
+    return fleet_spec(data, path, "bench-stages", (jackal,))
 
 
 def build_tasks(spec_path: Path, build: Path, results: list[TaskResult]) -> dict[str, list[Task]]:
