@@ -77,15 +77,9 @@ def ingest_task(
     )
 
 
-def _labelled_entries(upstream: list[TaskResult], stage: str | None = None) -> list[dict]:
-    """Every episode the succeeded upstream tasks (of ``stage``, if given) labelled: episode_id,
-    dataset, rows, split."""
-    return [e for r in upstream if r.ok and stage in (None, r.stage) for e in r.payload["labelled"]]
-
-
-def _labelled(upstream: list[TaskResult], stage: str | None = None) -> list[str]:
-    """The episode ids of :func:`_labelled_entries`."""
-    return [e["episode_id"] for e in _labelled_entries(upstream, stage)]
+def _labelled_entries(upstream: list[TaskResult]) -> list[dict]:
+    """Every episode the succeeded upstream tasks labelled: episode_id, dataset, rows, split."""
+    return [e for r in upstream if r.ok for e in r.payload["labelled"]]
 
 
 def _timeline(root: Path, episode_id: str) -> pa.Table:
@@ -141,9 +135,8 @@ def merge_episodes_task(root: Path, registry: Registry, *, upstream: list[TaskRe
 def merge_quarantine_task(root: Path, registry: Registry, *, upstream: list[TaskResult]) -> TaskOutput:
     """``quarantine.parquet``: every stage's quarantine rows plus one per failed task; parts their
     tasks recorded as empty are not read (most are: one per source and stage)."""
-    rels = [r.payload["quarantine"] for r in upstream if r.ok and r.payload.get("quarantine")]
-    by_rel = {r.payload["quarantine"]: r for r in upstream if r.ok and r.payload.get("quarantine")}
-    parts = _read_tables(root, [rel for rel in rels if _rows(by_rel[rel], rel) != 0])
+    written = [(r, r.payload.get("quarantine")) for r in upstream if r.ok]
+    parts = _read_tables(root, [rel for r, rel in written if rel and _rows(r, rel) != 0])
     failed = failed_task_rows(upstream, registry.datasets)
     if failed:
         parts.append(quarantine_table(failed))
