@@ -37,7 +37,7 @@ import dask
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
-from fleetdata.bench.e2e import fleet_spec
+from fleetdata.bench.e2e import fleet_spec, stage_seconds
 from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
 from fleetdata.dags.graph import PRODUCTS, GraphBuilder
 from fleetdata.dags.runner import local_cluster, run_build, worker_environ
@@ -144,25 +144,24 @@ def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root
     return out
 
 
-def _build(spec: Path, out: Path, scheduler: str) -> dict[str, float]:
-    """Summed task seconds per stage of a build of ``spec`` into ``out`` on ``scheduler``."""
+def _build(spec: Path, out: Path, scheduler: str) -> tuple[dict[str, float], list[TaskResult]]:
+    """(summed task seconds per stage, the task results) of a build of ``spec`` into ``out`` on
+    ``scheduler``."""
     report = run_build(spec, out, scheduler=scheduler, progress=False)
     if report.failed:
         raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
-    secs: dict[str, float] = {}
-    for r in report.results:
-        secs[r.stage] = secs.get(r.stage, 0.0) + r.seconds
-    return secs
+    return stage_seconds(report.results)[0], report.results
 
 
-def _cold_and_warm(spec: Path, tmp: Path, name: str, environ: dict | None) -> tuple[dict, dict]:
-    """(cold, warm) stage seconds: builds into new folders on one one-worker LocalCluster started
-    with ``environ`` (None: the build's own): the first on a fresh worker process, then
-    :data:`WARM_BUILDS` more, the fastest of which counts per stage."""
+def _cold_and_warm(spec: Path, tmp: Path, name: str, environ: dict | None) -> tuple[dict, dict, list[TaskResult]]:
+    """(cold, warm) stage seconds and the first warm build's results: builds into new folders
+    ``<name>-cold``, ``<name>-warm<i>`` on one one-worker LocalCluster started with ``environ``
+    (None: the build's own): the first on a fresh worker process, then :data:`WARM_BUILDS` more,
+    the fastest of which counts per stage."""
     with local_cluster(1, environ=environ) as cluster:
-        cold = _build(spec, tmp / f"{name}-cold", cluster.scheduler_address)
+        cold, _ = _build(spec, tmp / f"{name}-cold", cluster.scheduler_address)
         warm = [_build(spec, tmp / f"{name}-warm{i}", cluster.scheduler_address) for i in range(WARM_BUILDS)]
-    return cold, {k: min(w.get(k, 0.0) for w in warm) for k in STAGES}
+    return cold, {k: min(w[0].get(k, 0.0) for w in warm) for k in STAGES}, warm[0][1]
 
 
 def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
@@ -204,12 +203,11 @@ def run_bench(quick: bool = False) -> dict:
         tmp = Path(tmp)
         data = _inputs(tmp / "data", minutes, size)
         spec = _spec(tmp / "data", tmp / "spec.yaml")
-        cold, warm = _cold_and_warm(spec, tmp, "build", None)
-        dask_cold, dask_warm = _cold_and_warm(spec, tmp, "dask-env", dask_environ)
+        cold, warm, results = _cold_and_warm(spec, tmp, "build", None)
+        dask_cold, dask_warm, _ = _cold_and_warm(spec, tmp, "dask-env", dask_environ)
         built = tmp / "build-warm0"
-        report = run_build(spec, built, workers=1, progress=False)  # a no-op: its results
-        tasks = build_tasks(spec, built, report.results)
-        by_key = {r.key: r for r in report.results}
+        tasks = build_tasks(spec, built, results)
+        by_key = {r.key: r for r in results}
         alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
         shutil.copytree(built, alone_root)
         markers = layout.TASK_MARKER.split("/")[0]
