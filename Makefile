@@ -13,18 +13,18 @@ BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all lint bench clean
+.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all test-core lint lock bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
-setup: $(STAMP) ## create .venv and install fleetdata with pinned dependencies
+setup: $(STAMP) ## create .venv: fleetdata with the build and test extras, exactly the locked set (constraints.txt)
 
 sample-data: $(STAMP) ## generate the built-in sample fleet data into SAMPLE (MINUTES, SEED)
 	$(FD) sample-data $(SAMPLE) --seed $(SEED) --minutes $(MINUTES)
@@ -70,6 +70,30 @@ lint: $(STAMP) ## ruff: lint rules and formatting (the tree is kept clean under 
 
 test-all: $(STAMP) ## every test, slow ones included
 	$(PY) -m pytest -q -m '' $(PYTEST_ARGS)
+
+# The core install (pip install fleetdata: shard reader and numpy loaders, no torch, no pipeline) in
+# fresh venvs: Python 3.12 at the oldest versions pyproject.toml admits, Python 3.13 at the lock.
+PY312 ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12) $(shell command -v python3.12))
+PY313 ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.13*/bin/python3.13) $(shell command -v python3.13))
+# bin/pytest, not python -m pytest: the repository root on sys.path would shadow the installed package.
+CORE_TESTS := -q -p no:cacheprovider --noconftest -o addopts='' -m core tests/test_core_reader.py
+test-core: ## the core install's tests on Python 3.12 (oldest bounds) and 3.13 (locked set), in build/core-py*
+	@test -n "$(PY312)" -a -n "$(PY313)" || { echo "test-core needs python3.12 and python3.13 (PY312=, PY313=)"; exit 1; }
+	rm -rf build/core-py3.12 build/core-py3.13
+	$(PY312) -m venv build/core-py3.12
+	build/core-py3.12/bin/pip install --quiet -c constraints-oldest.txt . pytest
+	build/core-py3.12/bin/pytest $(CORE_TESTS)
+	$(PY313) -m venv build/core-py3.13
+	build/core-py3.13/bin/pip install --quiet -c constraints.txt . pytest
+	build/core-py3.13/bin/pytest $(CORE_TESTS)
+
+lock: ## rebuild .venv from pyproject.toml's ranges and write what it installed to constraints.txt
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m fleetdata.lockfile constraints.txt
+	touch $(STAMP)
 
 bench: $(STAMP) ## all benchmarks, JSON on stdout
 	$(FD) bench all --json

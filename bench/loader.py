@@ -76,8 +76,8 @@ from fleetdata.bench.loader_baselines import (
     write_lerobot_layout,
 )
 from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
+from fleetdata.loaders.chunks import ChunkReader, newest_frame
 from fleetdata.loaders.config import StreamConfig
-from fleetdata.loaders.read import ChunkReader, newest_frame
 from fleetdata.loaders.resume import ResumableLoader
 from fleetdata.loaders.stream import ShardStream
 from fleetdata.pipeline.shards.stage import ShardConfig, write_shards

@@ -1,5 +1,5 @@
 """Worker-assembled batches, for training on the CPU: each DataLoader worker cuts its batch's
-11-frame windows (:func:`fleetdata.loaders.read.context_window`) straight into a shared-memory ``obs``
+11-frame windows (:func:`fleetdata.loaders.chunks.context_window`) straight into a shared-memory ``obs``
 buffer that is recycled once the training loop has dropped the batch, so the training process
 copies no pixels at all.
 
@@ -32,8 +32,9 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from fleetdata.loaders.chunks import context_window
 from fleetdata.loaders.packed import FrameBuffers, pack_fields, unpack_labels
-from fleetdata.loaders.read import channels_first, context_window, new_frames
+from fleetdata.loaders.read import channels_first, new_frames
 from fleetdata.loaders.stream import ShardStream, Step
 from fleetdata.schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 

@@ -38,7 +38,7 @@ class StreamConfig:
     ``drop_remainder``: every worker of every rank gets exactly floor(N / slots) samples (equal
     step counts for DDP; up to slots - 1 samples per epoch are left out, others each epoch);
     otherwise every sample is used once and ranks differ by at most one sample per worker.
-    ``on_error``: ``raise`` a :class:`~fleetdata.loaders.read.ShardReadError` naming the shard, or ``skip``
+    ``on_error``: ``raise`` a :class:`~fleetdata.loaders.index.ShardReadError` naming the shard, or ``skip``
     the unreadable chunk's samples and count them."""
 
     seed: int = 0

@@ -7,7 +7,7 @@ is the build's ``shards/<format>/<split>.index.json`` (:data:`fleetdata.schemas.
 written by :mod:`fleetdata.pipeline.shards.stage`). :func:`load_index` reads each source's index
 into flat per-chunk arrays; chunk ``i`` of the result is
 ``(shard[i], pos[i])``: position ``pos`` in shard ``shards[shard[i]]``. Nothing else is read.
-An index file that is not valid (garbage, truncated) raises :class:`~fleetdata.loaders.read.ShardReadError`
+An index file that is not valid (garbage, truncated) raises :class:`ShardReadError`
 naming it; a valid index of another version or split raises :class:`ShardIndexError`.
 """
 
@@ -24,6 +24,10 @@ import numpy as np
 
 from fleetdata.schemas import layout
 from fleetdata.schemas.shard_format import FORMATS, INDEX_VERSION
+
+
+class ShardReadError(RuntimeError):
+    """A shard or shard index is missing, truncated or corrupt; the message names it (and the chunk, if known)."""
 
 
 class ShardIndexError(ValueError):
@@ -90,8 +94,6 @@ def _index_url(source: str, split: str, fmt: str | None) -> tuple[str, str]:
 
 def _garbage(url: str, exc: Exception) -> Exception:
     """The loaders' read error for an index file that is not what :mod:`fleetdata.pipeline.shards.stage` writes."""
-    from fleetdata.loaders.read import ShardReadError  # loaders.read imports this module
-
     return ShardReadError(f"{url}: not a readable shard index: {type(exc).__name__}: {exc}")
 
 

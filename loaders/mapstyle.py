@@ -13,8 +13,9 @@ from collections.abc import Sequence
 import numpy as np
 from torch.utils.data import Dataset
 
+from fleetdata.loaders.chunks import ChunkReader
 from fleetdata.loaders.index import ChunkIndex, load_index
-from fleetdata.loaders.read import ChunkReader, DecodedChunk, decode_chunk, make_sample
+from fleetdata.loaders.read import DecodedChunk, decode_chunk, make_sample
 
 
 class ChunkSamples(Dataset):

@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from fleetdata.loaders.read import channels_first, label_views, new_frames, newest_frame
+from fleetdata.loaders.chunks import newest_frame
+from fleetdata.loaders.read import channels_first, label_views, new_frames
 from fleetdata.loaders.stream import ShardStream, Step
 from fleetdata.schemas.shard_format import context_slice
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH

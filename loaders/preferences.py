@@ -38,7 +38,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from fleetdata.loaders.read import channels_first, decode_frames
+from fleetdata.loaders.chunks import decode_frames
+from fleetdata.loaders.read import channels_first
 from fleetdata.schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
 from fleetdata.schemas.trajectory import normalize_traj
 

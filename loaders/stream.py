@@ -31,10 +31,11 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import IterableDataset, get_worker_info
 
+from fleetdata.loaders.chunks import ChunkReader
 from fleetdata.loaders.config import StreamConfig
-from fleetdata.loaders.index import ChunkIndex, load_index
+from fleetdata.loaders.index import ChunkIndex, ShardReadError, load_index
 from fleetdata.loaders.plan import Plan, epoch_length, epoch_plan
-from fleetdata.loaders.read import ChunkReader, DecodedChunk, ShardReadError, decode_chunk, make_sample
+from fleetdata.loaders.read import DecodedChunk, decode_chunk, make_sample
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,10 @@ from importlib import metadata
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
+from fleetdata.lockfile import closure, pins
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,14 +71,16 @@ def test_the_wheel_holds_every_module_under_fleetdata_only(wheel: Path):
     } <= names
 
 
-def _runtime_site(tmp: Path) -> Path:
+def _runtime_site(tmp: Path, only: set[str] | None = None) -> Path:
     """A folder of links to this environment's installed distributions minus the test extra and
-    fleetdata itself: what `pip install fleetdata` would give, without downloading it again."""
+    fleetdata itself: what `pip install fleetdata[build]` would give, without downloading it again;
+    ``only``: just these distributions (canonical names)."""
     site = tmp / "deps"
     site.mkdir()
     skip = {"fleetdata", *TEST_EXTRA}
     for dist in metadata.distributions():
-        if dist.metadata["Name"].lower() in skip:
+        name = canonicalize_name(dist.metadata["Name"])
+        if name in skip or (only is not None and name not in only):
             continue
         for f in dist.files or ():
             top = f.parts[0]
@@ -87,7 +92,13 @@ def _runtime_site(tmp: Path) -> Path:
     return site
 
 
-def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel: Path, tmp_path: Path):
+def _core_requirements() -> list[Requirement]:
+    return [Requirement(r) for r in metadata.requires("fleetdata") or () if "extra ==" not in r]
+
+
+def _clean_python(wheel: Path, tmp_path: Path, only: set[str] | None = None):
+    """A venv holding the wheel and links to this environment's distributions (all but the test
+    extra, or ``only`` those), and a runner of its python outside the repository."""
     target = tmp_path / "site"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target), str(wheel)],
@@ -97,7 +108,7 @@ def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     (site_packages,) = (venv / "lib").glob("python3*/site-packages")
-    (site_packages / "fleetdata_test.pth").write_text(f"{target}\n{_runtime_site(tmp_path)}\n")
+    (site_packages / "fleetdata_test.pth").write_text(f"{target}\n{_runtime_site(tmp_path, only)}\n")
     python = venv / "bin" / "python"
     elsewhere = tmp_path / "cwd"  # not the repository: its folders must not be what gets imported
     elsewhere.mkdir()
@@ -105,6 +116,45 @@ def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel
     def run(*args: str, **kw) -> subprocess.CompletedProcess:
         return subprocess.run([str(python), *args], cwd=elsewhere, capture_output=True, text=True, timeout=600, **kw)
 
+    return target, run
+
+
+def test_the_core_install_reads_shards_without_the_pipeline(wheel: Path, tmp_path: Path):
+    core = {canonicalize_name(r.name) for r in _core_requirements()}
+    assert core == {"numpy", "pyarrow", "fsspec", "pyyaml", "simplejpeg"}
+    _, run = _clean_python(wheel, tmp_path, only=core)
+    probe = run(
+        "-c", "import fleetdata.loaders, fleetdata.schemas.shard_format.writer; print(fleetdata.loaders.load_index)"
+    )
+    assert probe.returncode == 0, probe.stderr
+    for name in ("av", "cv2", "dask", "rosbags", "ortools", "torch"):
+        assert run("-c", f"import {name}").returncode != 0, f"{name} is importable from the core install"
+    needs_torch = run("-c", "import fleetdata.loaders as L; L.ShardStream")
+    assert needs_torch.returncode != 0 and "pip install 'fleetdata[torch]'" in needs_torch.stderr
+    (tmp_path / "cwd" / "spec.yaml").write_text((REPO / "dags" / "specs" / "demo.yaml").read_text())
+    build = run("-m", "fleetdata", "build", "spec.yaml", "--out", "out")
+    assert build.returncode == 2 and build.stderr.strip().count("\n") == 0, build.stderr
+    assert "pip install 'fleetdata[build]'" in build.stderr
+
+
+def test_the_oldest_pins_are_the_core_lower_bounds():
+    oldest = pins(REPO / "constraints-oldest.txt")
+    bounds = {}
+    for req in _core_requirements():
+        (spec,) = [s for s in req.specifier if s.operator == ">="]
+        bounds[canonicalize_name(req.name)] = spec.version
+    assert oldest == bounds
+
+
+def test_the_lock_pins_exactly_what_is_installed():
+    """constraints.txt is what `make setup` installs: a dependency added to pyproject.toml without
+    `make lock` shows here as a package the lock does not pin."""
+    installed = {canonicalize_name(k): v for k, v in closure().items()}
+    assert pins(REPO / "constraints.txt") == installed
+
+
+def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel: Path, tmp_path: Path):
+    target, run = _clean_python(wheel, tmp_path)
     probe = run("-c", "import fleetdata.pipeline, fleetdata.cli, sys; print(fleetdata.pipeline.__file__)")
     assert probe.returncode == 0, probe.stderr
     assert probe.stdout.strip().startswith(str(target))

@@ -32,8 +32,6 @@ The build writes them per shard group (:mod:`fleetdata.pipeline.shards.groups`).
 
 from __future__ import annotations
 
-import hashlib
-import os
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,9 +41,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import temp_path, write_bytes_atomic
+from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.shard_format import (
     ARRAYS,
     FLAGS,
@@ -53,11 +50,10 @@ from fleetdata.schemas.shard_format import (
     MAX_FRAMES,
     Chunk,
     chunk_key,
-    crc32,
     shard_name,
 )
-from fleetdata.schemas.shard_format.writer import chunk_members, chunks_table, index_bytes, tar_end, tar_member
-from fleetdata.schemas.tables import CHUNKS, CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
+from fleetdata.schemas.shard_format.writer import ParquetShardWriter, TarShardWriter, index_bytes, shard_writer
+from fleetdata.schemas.tables import CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_table
 
 # Stage version, for the DAG's task key: bump when the output for the same input changes (6: per shard group).
@@ -296,69 +292,6 @@ def _episode_inputs(
         yield ep_id, table, frame_table
 
 
-# --- writers (I/O) --------------------------------------------------------------------------------
-
-
-class _ShardWriter:
-    """One open shard of one format; chunks are appended, ``close`` renames it into place."""
-
-    def __init__(self, fmt: str, path: Path):
-        self.fmt, self.path, self.tmp = fmt, path, temp_path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.chunks: dict[str, list] = {"n_targets": [], "dataset_id": [], "embodiment_id": []}
-        if fmt == "wds":
-            self.chunks |= {"offset": [], "size": [], "crc32": []}
-            self.file = open(self.tmp, "wb")
-            self.hash = hashlib.sha256()
-            self.size = 0
-        else:
-            # One row group per chunk: readers fetch a chunk by row-group index. JPEGs do not
-            # compress; statistics on binary frames would only bloat the footer.
-            self.writer = pq.ParquetWriter(
-                self.tmp,
-                CHUNKS,
-                compression={n: ("none" if n == "frames" else "zstd") for n in CHUNKS.names},
-                write_statistics=False,
-                write_page_checksum=True,
-            )
-
-    def add(self, chunk: Chunk) -> None:
-        for name in ("dataset_id", "embodiment_id"):
-            self.chunks[name].append(getattr(chunk, name))
-        self.chunks["n_targets"].append(chunk.n_targets)
-        if self.fmt == "wds":
-            block = b"".join(tar_member(name, data) for name, data in chunk_members(chunk))
-            self.chunks["offset"].append(self.size)
-            self.chunks["size"].append(len(block))
-            self.chunks["crc32"].append(crc32(block))
-            self._write(block)
-        else:
-            self.writer.write_table(chunks_table([chunk]))
-
-    def _write(self, data: bytes) -> None:
-        self.file.write(data)
-        self.hash.update(data)
-        self.size += len(data)
-
-    def close(self) -> dict:
-        if self.fmt == "wds":
-            self._write(tar_end(self.size))
-            self.file.close()
-            sha, size = self.hash.hexdigest(), self.size
-        else:
-            self.writer.close()
-            sha, size = file_sha256(self.tmp), self.tmp.stat().st_size
-        os.replace(self.tmp, self.path)
-        return {
-            "name": self.path.name,
-            "sha256": sha,
-            "bytes": size,
-            "n_chunks": len(self.chunks["n_targets"]),
-            "n_samples": int(sum(self.chunks["n_targets"])),
-            "chunks": self.chunks,
-        }
-
-
 def write_shards(
     frames: str | Path | Mapping[str, pa.Table],
     samples: str | Path | Iterable[pa.Table],
@@ -378,7 +311,7 @@ def write_shards(
     out_dir = Path(out_dir)
     folders = {fmt: out_dir / layout.SHARDS.format(fmt=fmt, split=split) for fmt in cfg.formats}
     written: dict[str, list[dict]] = {fmt: [] for fmt in cfg.formats}
-    open_shards: dict[str, _ShardWriter] = {}
+    open_shards: dict[str, ParquetShardWriter | TarShardWriter] = {}
     payload = 0
     spans: list[ExcludedSpan] = []
 
@@ -401,7 +334,7 @@ def write_shards(
             if not open_shards:
                 payload = 0
                 n = len(written[cfg.formats[0]])
-                open_shards = {fmt: _ShardWriter(fmt, folders[fmt] / shard_name(fmt, n, group)) for fmt in cfg.formats}
+                open_shards = {fmt: shard_writer(fmt, folders[fmt] / shard_name(fmt, n, group)) for fmt in cfg.formats}
             for w in open_shards.values():
                 w.add(chunk)
             payload += size

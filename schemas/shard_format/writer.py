@@ -1,20 +1,39 @@
-"""The shard formats' writer side: Chunks -> CHUNKS rows, tar members, shard index bytes.
+"""The shard formats' writer side: Chunks -> CHUNKS rows, tar members, shard files, shard index bytes.
 
 Every function is deterministic (same chunks, same bytes); :mod:`fleetdata.schemas.shard_format` states the
-layout and :mod:`.reader` is the exact inverse.
+layout and :mod:`.reader` is the exact inverse. :class:`ParquetShardWriter` and :class:`TarShardWriter`
+write one shard file each (:func:`shard_writer` picks one by format); ``close`` returns the shard's
+index entry for :func:`index_bytes`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import os
 import tarfile
 from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
-from fleetdata.schemas.shard_format import ARRAYS, EPISODE_FLOATS, FLAGS, INDEX_VERSION, INT16S, META, TAR_BLOCK, Chunk
+from fleetdata.schemas.atomic import temp_path
+from fleetdata.schemas.shard_format import (
+    ARRAYS,
+    EPISODE_FLOATS,
+    FLAGS,
+    INDEX_VERSION,
+    INT16S,
+    META,
+    TAR_BLOCK,
+    Chunk,
+    crc32,
+)
+from fleetdata.schemas.tables import CHUNKS
 from fleetdata.schemas.validate import conform
 
 # --- Parquet rows ---------------------------------------------------------------------------------
@@ -86,6 +105,128 @@ def tar_end(size_so_far: int) -> bytes:
     """End-of-archive blocks, padded to tar's 10 KiB record like ``tarfile`` does."""
     end = 2 * TAR_BLOCK
     return b"\0" * (end + (-(size_so_far + end) % tarfile.RECORDSIZE))
+
+
+# --- shard files ----------------------------------------------------------------------------------
+
+
+class _HashingFile:
+    """A write-only file that hashes and counts what goes through it (the shard's sha256 and size
+    without reading the file back)."""
+
+    def __init__(self, f: BinaryIO):
+        self.f, self.hash, self.size, self.closed = f, hashlib.sha256(), 0, False
+
+    def write(self, data) -> int:
+        data = bytes(data)
+        self.f.write(data)
+        self.hash.update(data)
+        self.size += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.size
+
+    def flush(self) -> None:
+        self.f.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.f.close()
+            self.closed = True
+
+
+class _ShardFile:
+    """One shard file being written under a temporary name; ``close`` renames it into place and
+    returns its index entry (name, sha256, bytes, counts, per-chunk lists)."""
+
+    chunk_fields: tuple[str, ...] = ("n_targets", "dataset_id", "embodiment_id")
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.tmp = temp_path(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.file = _HashingFile(open(self.tmp, "wb"))
+        self.chunks: dict[str, list] = {name: [] for name in self.chunk_fields}
+
+    def add(self, chunk: Chunk) -> None:
+        """Append ``chunk`` (chunks go in index order)."""
+        self.chunks["n_targets"].append(chunk.n_targets)
+        self.chunks["dataset_id"].append(chunk.dataset_id)
+        self.chunks["embodiment_id"].append(chunk.embodiment_id)
+
+    def _finish(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> dict:
+        self._finish()
+        self.file.close()
+        os.replace(self.tmp, self.path)
+        return {
+            "name": self.path.name,
+            "sha256": self.file.hash.hexdigest(),
+            "bytes": self.file.size,
+            "n_chunks": len(self.chunks["n_targets"]),
+            "n_samples": int(sum(self.chunks["n_targets"])),
+            "chunks": self.chunks,
+        }
+
+    def abort(self) -> None:
+        """Drop the shard: nothing half-written stays."""
+        self.file.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+class ParquetShardWriter(_ShardFile):
+    """A Parquet shard: one CHUNKS row group per chunk (readers fetch a chunk by row-group index),
+    data page checksums on."""
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        # JPEGs do not compress; statistics on binary frames would only bloat the footer.
+        self.writer = pq.ParquetWriter(
+            self.file,
+            CHUNKS,
+            compression={n: ("none" if n == "frames" else "zstd") for n in CHUNKS.names},
+            write_statistics=False,
+            write_page_checksum=True,
+        )
+
+    def add(self, chunk: Chunk) -> None:
+        super().add(chunk)
+        self.writer.write_table(chunks_table([chunk]))
+
+    def _finish(self) -> None:
+        self.writer.close()
+
+
+class TarShardWriter(_ShardFile):
+    """A WebDataset tar shard: each chunk's members (:func:`chunk_members`) as one block whose byte
+    range and crc32 go into the index."""
+
+    chunk_fields = (*_ShardFile.chunk_fields, "offset", "size", "crc32")
+
+    def add(self, chunk: Chunk) -> None:
+        super().add(chunk)
+        block = b"".join(tar_member(name, data) for name, data in chunk_members(chunk))
+        self.chunks["offset"].append(self.file.size)
+        self.chunks["size"].append(len(block))
+        self.chunks["crc32"].append(crc32(block))
+        self.file.write(block)
+
+    def _finish(self) -> None:
+        self.file.write(tar_end(self.file.size))
+
+
+SHARD_WRITERS: dict[str, type[_ShardFile]] = {"parquet": ParquetShardWriter, "wds": TarShardWriter}
+
+
+def shard_writer(fmt: str, path: str | Path) -> ParquetShardWriter | TarShardWriter:
+    """An open writer of one shard of format ``fmt`` (``parquet`` or ``wds``) at ``path``."""
+    try:
+        return SHARD_WRITERS[fmt](path)
+    except KeyError:
+        raise ValueError(f"unknown shard format {fmt!r}; expected one of {sorted(SHARD_WRITERS)}") from None
 
 
 # --- index ----------------------------------------------------------------------------------------
