@@ -7,7 +7,7 @@ Public API (normalised units unless stated):
   passes as tasks on a dask.distributed cluster's workers; scatter_blocks puts rows there)
 - constrained_assign(X (N, F), centers (K, F), size_min, size_max) -> (labels, prices)
 - evaluate_anchors(traj, anchors, labels, scale_m) -> AnchorEvaluation (metrics in metres)
-- assign_nearest(traj, anchors) -> nearest anchor id per sample
+- nearest anchor of a trajectory: fleetdata.schemas.trajectory.nearest_anchor (the one definition)
 - write_anchors(out_dir, fit, scales_m, evaluation, data_hash) -> written paths
 - trajectory_hash(X) -> sha256 hex
 - stage.run_anchors(build root, episode ids, registry, k, seed, sample_size) -> AnchorsResult: the
@@ -23,13 +23,12 @@ from .kmeans import (
     fit_constrained_kmeans_dask,
     scatter_blocks,
 )
-from .metrics import AnchorEvaluation, AnchorMetrics, assign_nearest, evaluate_anchors
+from .metrics import AnchorEvaluation, AnchorMetrics, evaluate_anchors
 
 __all__ = [
     "AnchorEvaluation",
     "AnchorFit",
     "AnchorMetrics",
-    "assign_nearest",
     "constrained_assign",
     "evaluate_anchors",
     "fit_constrained_kmeans",

@@ -123,7 +123,7 @@ def write_anchors(
         "format_version": FORMAT_VERSION,
         "k": k,
         "horizon": horizon,
-        "dims": "xy_theta" if fit.use_theta else "xy",
+        "dims": "xy_theta" if fit.use_yaw else "xy",
         "feature_dim": int(fit.centers.shape[1]),
         "units": {"anchors.npy": "normalised (xy / s_d, theta / pi)", "anchors_m.npz": "metres, radians (per dataset)"},
         "seed": fit.seed,

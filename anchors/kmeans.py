@@ -1,7 +1,7 @@
 """Size-constrained K-means over normalised trajectories, on numpy or dask.
 
 Input: trajectories (N, T, 3) (T = 20 waypoints of normalised dx, dy, dθ). Features are the T x 2
-xy values by default, or all T x 3 with ``use_theta``. Lloyd iterations alternate the exact
+xy values by default, or all T x 3 with ``use_yaw``. Lloyd iterations alternate the exact
 constrained assignment (``assign.assign_blocks``: same optimum as min-cost flow) with the mean
 update; prices carry over between iterations so each assignment is warm-started.
 
@@ -43,8 +43,8 @@ DEFAULT_INIT_ITER = 10  # constrained Lloyd iterations refining the seeds on tho
 class AnchorFit:
     """Result of a constrained K-means fit (all values in normalised units).
 
-    centers (K, F): fitted centres in feature space (F = 2T, or 3T with use_theta);
-    anchors (K, T, 3): anchor trajectories: xy (and θ with use_theta) from the centres, otherwise
+    centers (K, F): fitted centres in feature space (F = 2T, or 3T with use_yaw);
+    anchors (K, T, 3): anchor trajectories: xy (and θ with use_yaw) from the centres, otherwise
       θ is the mean θ of each anchor's members in the final assignment (0 for an empty cluster);
     labels (N,): constrained assignment of every input row; prices (K,): its dual prices;
     cost: sum of squared feature distances of the final assignment; sizes (K,): cluster sizes;
@@ -63,7 +63,7 @@ class AnchorFit:
     converged: bool
     k: int
     seed: int
-    use_theta: bool
+    use_yaw: bool
     size_min: int
     size_max: int | None
     n_samples: int
@@ -72,9 +72,9 @@ class AnchorFit:
     tol: float
 
 
-def feature_columns(horizon: int, use_theta: bool) -> np.ndarray | None:
+def feature_columns(horizon: int, use_yaw: bool) -> np.ndarray | None:
     """Columns of a flattened (T, 3) trajectory used as features; None means all of them."""
-    if use_theta:
+    if use_yaw:
         return None
     return np.array([3 * t + c for t in range(horizon) for c in (0, 1)], dtype=np.intp)
 
@@ -198,7 +198,7 @@ def _theta_means(raw: Any, labels: np.ndarray, k: int, horizon: int) -> np.ndarr
 @dataclass(frozen=True)
 class _Data:
     """One data set as the driver sees it: blocks over the feature rows (N, F), blocks over the
-    raw rows (N, 3T) for θ means (None with use_theta), a way to pull feature rows by index
+    raw rows (N, 3T) for θ means (None with use_yaw), a way to pull feature rows by index
     into memory, and a way to make in-memory blocks for a sample."""
 
     feats: Any
@@ -218,7 +218,7 @@ def _fit(
     sample_size: int | None,
     max_iter: int,
     tol: float,
-    use_theta: bool,
+    use_yaw: bool,
     init_size: int,
     init_iter: int,
     progress: bool,
@@ -290,7 +290,7 @@ def _fit(
         converged=run.converged,
         k=k,
         seed=seed,
-        use_theta=use_theta,
+        use_yaw=use_yaw,
         size_min=lo,
         size_max=size_max,
         n_samples=n,
@@ -311,7 +311,7 @@ def fit_constrained_kmeans(
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     *,
     tol: float = DEFAULT_TOL,
-    use_theta: bool = False,
+    use_yaw: bool = False,
     init_size: int = DEFAULT_INIT_SIZE,
     init_iter: int = DEFAULT_INIT_ITER,
     n_threads: int | None = None,
@@ -332,7 +332,7 @@ def fit_constrained_kmeans(
     check_trajectory_shape(X.shape)
     n, horizon = X.shape[0], X.shape[1]
     rows = X.reshape(n, 3 * horizon)
-    cols = feature_columns(horizon, use_theta)
+    cols = feature_columns(horizon, use_yaw)
     feats = np.ascontiguousarray(rows if cols is None else rows[:, cols], dtype=storage_dtype(X.dtype))
 
     def make_blocks(a: np.ndarray) -> NumpyBlocks:
@@ -340,15 +340,13 @@ def fit_constrained_kmeans(
 
     data = _Data(
         feats=make_blocks(feats),
-        raw=None if use_theta else make_blocks(rows),
+        raw=None if use_yaw else make_blocks(rows),
         take=feats.__getitem__,
         make_blocks=make_blocks,
         n=n,
         horizon=horizon,
     )
-    return _fit(
-        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
-    )
+    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_yaw, init_size, init_iter, progress)
 
 
 def fit_constrained_kmeans_dask(
@@ -361,7 +359,7 @@ def fit_constrained_kmeans_dask(
     max_iter: int = DEFAULT_MAX_ITER,
     *,
     tol: float = DEFAULT_TOL,
-    use_theta: bool = False,
+    use_yaw: bool = False,
     init_size: int = DEFAULT_INIT_SIZE,
     init_iter: int = DEFAULT_INIT_ITER,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
@@ -379,7 +377,7 @@ def fit_constrained_kmeans_dask(
     check_trajectory_shape(X.shape)
     n, horizon = int(X.shape[0]), int(X.shape[1])
     rows = X.rechunk({1: -1, 2: -1}).reshape(n, 3 * horizon)
-    cols = feature_columns(horizon, use_theta)
+    cols = feature_columns(horizon, use_yaw)
     feats = (rows if cols is None else rows[:, cols]).astype(np.float64)
 
     def take(idx: np.ndarray) -> np.ndarray:
@@ -387,15 +385,13 @@ def fit_constrained_kmeans_dask(
 
     data = _Data(
         feats=DaskBlocks(feats, scheduler),
-        raw=None if use_theta else DaskBlocks(rows, scheduler),
+        raw=None if use_yaw else DaskBlocks(rows, scheduler),
         take=take,
         make_blocks=lambda a: NumpyBlocks(a, chunk_size),
         n=n,
         horizon=horizon,
     )
-    return _fit(
-        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
-    )
+    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_yaw, init_size, init_iter, progress)
 
 
 def _dtype_of(rows: np.ndarray) -> np.dtype:
@@ -416,7 +412,7 @@ def fit_constrained_kmeans_cluster(
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     *,
     tol: float = DEFAULT_TOL,
-    use_theta: bool = False,
+    use_yaw: bool = False,
     init_size: int = DEFAULT_INIT_SIZE,
     init_iter: int = DEFAULT_INIT_ITER,
     progress: bool = False,
@@ -438,18 +434,16 @@ def fit_constrained_kmeans_cluster(
     check_trajectory_shape((n, horizon, 3))
     raw = ClusterBlocks(client, traj_blocks, rows_n)
     dtype = storage_dtype(raw.pull(_dtype_of, raw.futures[:1])[0])
-    feats = raw.derive(select_columns, feature_columns(horizon, use_theta), dtype)
+    feats = raw.derive(select_columns, feature_columns(horizon, use_yaw), dtype)
     data = _Data(
         feats=feats,
-        raw=None if use_theta else raw,
+        raw=None if use_yaw else raw,
         take=feats.take,
         make_blocks=lambda a: NumpyBlocks(a, chunk_size),
         n=n,
         horizon=horizon,
     )
-    return _fit(
-        data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_theta, init_size, init_iter, progress
-    )
+    return _fit(data, k, size_min, size_max, seed, sample_size, max_iter, tol, use_yaw, init_size, init_iter, progress)
 
 
 def scatter_blocks(client: Any, X: np.ndarray, chunk_size: int = DEFAULT_CHUNK_SIZE) -> tuple[list, list[int]]:

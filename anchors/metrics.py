@@ -7,7 +7,7 @@ metres per normalised xy unit of each sample (its dataset's s_d).
 Per sample: ADE_k = s_i * mean_t ||xy_it - a_kt||, FDE_k = s_i * ||xy_iT - a_kT|| (metres);
 minADE = min_k ADE_k, minFDE = min_k FDE_k (each minimised on its own, the usual definition).
 The "nearest" anchor of a sample is the unconstrained argmin of the clustering metric (squared
-normalised distance over xy, or xyθ with use_theta; :func:`fleetdata.schemas.trajectory.nearest_anchor`): the
+normalised distance over xy, or xyθ with use_yaw; :func:`fleetdata.schemas.trajectory.nearest_anchor`): the
 anchor id the data contract stores.
 Work is chunked; the (piece, K, T) distance block is float32 (centimetre-level error at most).
 """
@@ -55,7 +55,7 @@ class AnchorEvaluation:
 
 
 def _metrics_block(
-    rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray, use_theta: bool
+    rows: np.ndarray, scale: np.ndarray, anchors: np.ndarray, use_yaw: bool
 ) -> tuple[float, float, int, int, np.ndarray]:
     """Sums of minADE and minFDE, counts within 0.5 m and 1 m, and nearest ids of one block."""
     k, horizon = anchors.shape[0], anchors.shape[1]
@@ -75,7 +75,7 @@ def _metrics_block(
         sum_fde += float(fde.sum())
         n05 += int((ade <= 0.5).sum())
         n10 += int((ade <= 1.0).sum())
-        nearest[s : s + PIECE] = nearest_anchor(t, anchors, use_theta)
+        nearest[s : s + PIECE] = nearest_anchor(t, anchors, use_yaw)
     return sum_ade, sum_fde, n05, n10, nearest
 
 
@@ -84,7 +84,7 @@ def evaluate_anchors(
     anchors: np.ndarray,
     labels: np.ndarray | None,
     scale_m: Any,
-    use_theta: bool = False,
+    use_yaw: bool = False,
     chunk_size: int = 65_536,
     scheduler: Any = None,
 ) -> AnchorEvaluation:
@@ -114,18 +114,18 @@ def evaluate_anchors(
             raise ValueError("scale_m must be positive metres per normalised unit")
         o = blocks.offsets
         per_block = [(scale[o[i] : o[i + 1]],) for i in range(len(o) - 1)]
-    return evaluate_blocks(blocks, per_block, anchors, labels, use_theta)
+    return evaluate_blocks(blocks, per_block, anchors, labels, use_yaw)
 
 
 def evaluate_blocks(
-    blocks: Any, per_block: list[tuple], anchors: np.ndarray, labels: np.ndarray | None, use_theta: bool = False
+    blocks: Any, per_block: list[tuple], anchors: np.ndarray, labels: np.ndarray | None, use_yaw: bool = False
 ) -> AnchorEvaluation:
     """``evaluate_anchors`` over row blocks (NumpyBlocks, DaskBlocks or ClusterBlocks) of the
     trajectories as (n, 3T) rows; per_block[i] = (scale_m of block i's rows,). Partial sums are
     merged in block order, so the same blocks give the same bits wherever they run."""
     anchors = np.asarray(anchors, dtype=np.float64)
     n, k = int(blocks.n_rows), anchors.shape[0]
-    parts = blocks.map(_metrics_block, anchors, use_theta, per_block=per_block)
+    parts = blocks.map(_metrics_block, anchors, use_yaw, per_block=per_block)
     nearest = np.concatenate([p[4] for p in parts])
     sizes = None if labels is None else np.bincount(labels, minlength=k)
     near_counts = np.bincount(nearest, minlength=k)
@@ -141,12 +141,3 @@ def evaluate_blocks(
         nearest_count_max=int(near_counts.max()),
     )
     return AnchorEvaluation(metrics=metrics, nearest=nearest)
-
-
-def assign_nearest(traj: np.ndarray, anchors: np.ndarray, use_theta: bool = False) -> np.ndarray:
-    """Nearest anchor id (N,) of in-memory trajectories (N, T, 3) under the clustering metric
-    (ties to the lowest id)."""
-    traj = np.asarray(traj, dtype=np.float64)
-    check_trajectory_shape(traj.shape)
-    anchors = np.asarray(anchors, dtype=np.float64)
-    return nearest_anchor(traj, anchors, use_theta).astype(label_dtype(anchors.shape[0]))

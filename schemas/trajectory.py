@@ -71,10 +71,12 @@ def nearest_anchor(
     bool, the waypoints that count (None: all). Distance: squared Euclidean over the normalised
     xy of the counted waypoints (plus dθ/π when ``use_yaw``), the anchor clustering's metric,
     computed as a direct difference (no |x|² - 2x·a + |a|² expansion, whose cancellation could
-    flip near ties); ties go to the lower id."""
+    flip near ties); ties go to the lower id. Raises ValueError on shapes that do not match."""
     dims = 3 if use_yaw else 2
     traj = np.asarray(traj_norm, np.float64)
     anchors = np.asarray(anchors_norm, np.float64)
+    if anchors.ndim != 3 or anchors.shape[2] != 3 or len(anchors) == 0 or traj.shape[1:] != anchors.shape[1:]:
+        raise ValueError(f"anchors must be (K, T, 3) with K >= 1 for trajectories {traj.shape}, got {anchors.shape}")
     x = traj[..., :dims].reshape(len(traj), -1)
     a = anchors[..., :dims].reshape(len(anchors), -1)
     # Uncounted waypoints weigh 0 in every anchor's distance (the same 0 for each, so no bias).

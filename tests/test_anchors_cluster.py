@@ -47,7 +47,7 @@ def _same_fit(a, b):
     [
         dict(max_iter=15, init_size=1500),  # init refinement on a subset, then all rows
         dict(max_iter=6, sample_size=2500, size_max=700),  # a sample, then the full-data pass
-        dict(max_iter=6, use_theta=True, init_size=1500),
+        dict(max_iter=6, use_yaw=True, init_size=1500),
     ],
 )
 def test_cluster_fit_equals_in_process_fit_bitwise(client, traj, kw):

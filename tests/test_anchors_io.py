@@ -9,9 +9,10 @@ import pytest
 
 from fleetdata.anchors.io import trajectory_hash, write_anchors
 from fleetdata.anchors.kmeans import fit_constrained_kmeans
-from fleetdata.anchors.metrics import assign_nearest, evaluate_anchors
+from fleetdata.anchors.metrics import evaluate_anchors
 from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import atomic
+from fleetdata.schemas.trajectory import nearest_anchor
 from fleetdata.schemas.trajectory import traj_in_metres as anchors_in_metres
 
 
@@ -53,7 +54,7 @@ def test_metrics_match_brute_force(traj, fit, scale):
     assert np.array_equal(ev.nearest, nearest)
     assert m.nearest_count_min == np.bincount(nearest, minlength=8).min()
     assert m.cluster_size_min == fit.sizes.min() and m.cluster_size_max == fit.sizes.max()
-    assert np.array_equal(assign_nearest(traj, fit.anchors), nearest)
+    assert np.array_equal(nearest_anchor(traj, fit.anchors), nearest)
 
 
 def test_metrics_on_dask_match_numpy(traj, fit, scale):

@@ -22,8 +22,8 @@ def fit(traj):
     return fit_constrained_kmeans(traj, K, seed=7, chunk_size=1000, max_iter=40)
 
 
-def features(traj, use_theta=False):
-    cols = feature_columns(traj.shape[1], use_theta)
+def features(traj, use_yaw=False):
+    cols = feature_columns(traj.shape[1], use_yaw)
     flat = traj.reshape(len(traj), -1)
     return flat if cols is None else flat[:, cols]
 
@@ -85,7 +85,7 @@ def test_sampled_fit_assigns_every_row_within_bounds(traj):
 
 
 def test_theta_features(traj):
-    f = fit_constrained_kmeans(traj, 8, seed=2, use_theta=True, max_iter=20)
+    f = fit_constrained_kmeans(traj, 8, seed=2, use_yaw=True, max_iter=20)
     assert f.centers.shape == (8, 60)
     assert np.array_equal(f.anchors.reshape(8, -1), f.centers)
     assert f.sizes.min() >= f.size_min

@@ -186,10 +186,10 @@ def test_held_out_samples_shape_no_anchor_but_get_their_nearest(root, tmp_path):
         stage.run_anchors(root, {"holdout": train}, REGISTRY, k=8)
 
 
-@pytest.mark.parametrize("use_theta", [False, True])
-def test_float32_input_fits_bitwise_like_its_float64_copy(use_theta):
+@pytest.mark.parametrize("use_yaw", [False, True])
+def test_float32_input_fits_bitwise_like_its_float64_copy(use_yaw):
     traj = synthetic_trajectories(3000, seed=4, dtype=np.float32)
-    kw = dict(seed=1, max_iter=8, chunk_size=700, init_size=1000, use_theta=use_theta)
+    kw = dict(seed=1, max_iter=8, chunk_size=700, init_size=1000, use_yaw=use_yaw)
     a = fit_constrained_kmeans(traj, 12, **kw)
     b = fit_constrained_kmeans(traj.astype(np.float64), 12, **kw)
     for name in ("centers", "anchors", "labels", "prices", "sizes"):

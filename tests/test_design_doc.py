@@ -6,8 +6,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from repo_packages import FOLDERS
+
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "pipeline", "loaders", "anchors", "dags", "evaluation", "bench", "fleetdata")
 
 
 def _named_paths() -> set[Path]:
@@ -36,8 +37,6 @@ def _named_paths() -> set[Path]:
 
 def test_every_named_file_exists_and_every_module_is_named():
     named = _named_paths()
-    modules = {
-        p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py") if p.name not in ("__init__.py", "__main__.py")
-    }
+    modules = {p for pkg in FOLDERS for p in (REPO / pkg).rglob("*.py") if p.name not in ("__init__.py", "__main__.py")}
     unnamed = sorted(str(p.relative_to(REPO)) for p in modules if p not in named)
     assert not unnamed, f"modules docs/design.md does not place: {unnamed}"

@@ -10,9 +10,10 @@ import ast
 from pathlib import Path
 
 import pytest
+from repo_packages import SUBPACKAGES
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "pipeline", "anchors", "loaders", "evaluation", "dags", "bench")
+PACKAGES = SUBPACKAGES
 FORBIDDEN = {
     "schemas": {"pipeline", "dags", "loaders", "anchors", "evaluation", "bench", "cli"},
     "loaders": {"pipeline", "dags", "evaluation", "bench", "cli"},

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
+from repo_packages import FOLDERS, SUBPACKAGES
 
 from fleetdata.lockfile import closure, pins
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
 REPO = Path(__file__).resolve().parents[1]
-FOLDERS = ("pipeline", "schemas", "dags", "loaders", "anchors", "bench", "fleetdata")
 TEST_EXTRA = ("pytest", "pytest-timeout", "hypothesis", "k-means-constrained")
 
 
@@ -158,7 +158,7 @@ def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel
     probe = run("-c", "import fleetdata.pipeline, fleetdata.cli, sys; print(fleetdata.pipeline.__file__)")
     assert probe.returncode == 0, probe.stderr
     assert probe.stdout.strip().startswith(str(target))
-    for name in ("pipeline", "schemas", "loaders", "dags", "anchors", "pytest"):
+    for name in (*SUBPACKAGES, "pytest"):
         assert run("-c", f"import {name}").returncode != 0, f"{name} is importable from a clean install"
     sample = tmp_path / "sample"
     generate(

@@ -23,12 +23,11 @@ from fleetdata.pipeline.preferences.traj import (
     executed_trajectory,
     human_waypoints,
     mask_trajectory,
-    nearest_anchor,
     plan_covers,
     plan_trajectory,
 )
 from fleetdata.schemas.tables import INTERVENTIONS
-from fleetdata.schemas.trajectory import normalize_traj
+from fleetdata.schemas.trajectory import nearest_anchor, normalize_traj
 from fleetdata.schemas.validate import conform
 
 PERIOD_NS = 100_000_000  # the fleet's control topic runs at 10 Hz
@@ -183,14 +182,14 @@ def test_nearest_anchor_with_a_mask_ignores_the_masked_waypoints(n, k, use_yaw, 
     anchors = rng.uniform(-1, 1, (k, 20, 3))
     valid = np.arange(20)[None] < rng.integers(1, 21, (n, 1))
     noisy = np.where(valid[..., None], traj, rng.normal(0, 30, traj.shape))  # garbage where masked out
-    got = nearest_anchor(noisy, anchors, 4.0, use_yaw, valid)
+    got = nearest_anchor(normalize_traj(noisy, 4.0), anchors, use_yaw, valid)
     x = normalize_traj(traj, 4.0)
     dims = 3 if use_yaw else 2
     d = (((x[:, None, :, :dims] - anchors[None, :, :, :dims]) ** 2) * valid[:, None, :, None]).sum(axis=(2, 3))
     best = d.min(axis=1)
     assert np.all(d[np.arange(n), got] <= best + 1e-9 * (1 + best))
     assert np.array_equal(
-        nearest_anchor(traj, anchors, 4.0, use_yaw, np.ones((n, 20), bool)), nearest_anchor(traj, anchors, 4.0, use_yaw)
+        nearest_anchor(x, anchors, use_yaw, np.ones((n, 20), bool)), nearest_anchor(x, anchors, use_yaw)
     )
 
 
@@ -200,20 +199,19 @@ def test_nearest_anchor_matches_brute_force(n, k, use_yaw, seed):
     rng = np.random.default_rng(seed)
     traj = rng.normal(0, 3, (n, 20, 3))
     anchors = rng.uniform(-1, 1, (k, 20, 3))
-    got = nearest_anchor(traj, anchors, 4.0, use_yaw)
     x = normalize_traj(traj, 4.0)
+    got = nearest_anchor(x, anchors, use_yaw)
     dims = 3 if use_yaw else 2
     d = ((x[:, None, :, :dims] - anchors[None, :, :, :dims]) ** 2).sum(axis=(2, 3))
     best = d.min(axis=1, keepdims=True)
-    assert got.dtype == np.int16
     assert np.all(d[np.arange(n), got] <= best[:, 0] + 1e-9 * (1 + best[:, 0]))
 
 
 def test_nearest_anchor_rejects_bad_inputs():
     with pytest.raises(ValueError, match="anchors"):
-        nearest_anchor(np.zeros((1, 20, 3)), np.zeros((4, 10, 3)), 1.0)
-    with pytest.raises(ValueError, match="scale_m"):
-        nearest_anchor(np.zeros((1, 20, 3)), np.zeros((4, 20, 3)), 0.0)
+        nearest_anchor(np.zeros((1, 20, 3)), np.zeros((4, 10, 3)))
+    with pytest.raises(ValueError, match="anchors"):
+        nearest_anchor(np.zeros((1, 20, 3)), np.zeros((0, 20, 3)))
 
 
 def test_normalize_traj_clips_xy_only():

@@ -34,7 +34,7 @@ and ``outside_episode`` once per intervention, the others once per candidate tic
 frames are read last, only for candidates that passed every other check.
 
 Outputs (:func:`write_preferences`, all atomic, same inputs same bytes) under the preferences folder,
-per log ``KEY`` = :func:`log_key`: ``pairs/KEY.parquet`` (PREFERENCE_PAIRS, row groups of
+per log ``KEY`` = :func:`fleetdata.schemas.layout.source_slug`: ``pairs/KEY.parquet`` (PREFERENCE_PAIRS, row groups of
 ``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`fleetdata.pipeline.preferences.wds`),
 ``interventions/KEY.parquet`` (:data:`INTERVENTIONS`), ``quarantine/KEY.parquet`` (QUARANTINE,
 stage "preferences") and ``summary/KEY.json`` (:meth:`PreferenceResult.summary`: counts, skips by
@@ -44,7 +44,6 @@ exposure for :func:`fleetdata.pipeline.preferences.interventions.intervention_st
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -67,7 +66,6 @@ from fleetdata.pipeline.preferences.traj import (
     executed_trajectory,
     human_waypoints,
     mask_trajectory,
-    nearest_anchor,
     plan_covers,
     plan_trajectory,
 )
@@ -75,6 +73,7 @@ from fleetdata.pipeline.preferences.wds import write_pairs_tar
 from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S
+from fleetdata.schemas.layout import source_slug
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.tables import (
     CONTEXT_TICKS,
@@ -84,6 +83,7 @@ from fleetdata.schemas.tables import (
     TICK_NS,
     WAYPOINT_HZ,
 )
+from fleetdata.schemas.trajectory import nearest_anchor, normalize_traj
 from fleetdata.schemas.validate import conform
 
 STAGE = "preferences"
@@ -227,11 +227,6 @@ class _Pair:
     x_plus_valid: np.ndarray  # (20,) bool: waypoint at or before the hand-back
     x_minus_m: np.ndarray  # (20, 3)
     plan_age_ns: int
-
-
-def log_key(dataset: str, source: str) -> str:
-    """File stem of a log's outputs: hash of dataset and source identity (dot- and slash-free)."""
-    return hashlib.sha256(f"{dataset}\0{source}".encode()).hexdigest()[:16]
 
 
 def _plan_usable(plan: Plan, odom_frame: str) -> bool:
@@ -432,8 +427,8 @@ def preferences_from_streams(
     """The stage on already-read streams (module docstring). ``read_frames(episode_id, ticks)``
     returns the JPEGs it has of those ticks (None: pairs without frames); it is the only I/O.
     ``context_stride``: ticks between context frames (the dataset's)."""
-    if anchors is not None and scale_m is None:
-        raise ValueError("anchors need the dataset scale_m they were normalised with")
+    if anchors is not None and not (scale_m is not None and scale_m > 0):
+        raise ValueError(f"anchors need the positive dataset scale_m they were normalised with, got {scale_m}")
     if context_stride < 1:
         raise ValueError(f"context_stride must be >= 1, got {context_stride}")
     episodes = [_Episode.of(row, timelines[row["episode_id"]]) for row in episodes_rows]
@@ -447,14 +442,11 @@ def preferences_from_streams(
     kept, frames = _with_frames(found, read_frames, context_stride, skipped)
     pairs = [p for _, p in kept]
     if anchors is not None and pairs:
-        h_plus = nearest_anchor(
-            np.stack([p.x_plus_m for p in pairs]),
-            anchors,
-            scale_m,
-            cfg.anchor_use_yaw,
-            np.stack([p.x_plus_valid for p in pairs]),
-        )
-        h_minus = nearest_anchor(np.stack([p.x_minus_m for p in pairs]), anchors, scale_m, cfg.anchor_use_yaw)
+        x_plus = normalize_traj(np.stack([p.x_plus_m for p in pairs]), scale_m)
+        x_minus = normalize_traj(np.stack([p.x_minus_m for p in pairs]), scale_m)
+        valid = np.stack([p.x_plus_valid for p in pairs])
+        h_plus = nearest_anchor(x_plus, anchors, cfg.anchor_use_yaw, valid).astype(np.int16)
+        h_minus = nearest_anchor(x_minus, anchors, cfg.anchor_use_yaw).astype(np.int16)
     else:
         h_plus = h_minus = np.full(len(pairs), -1, np.int16)
     n_pairs = np.bincount(np.array([n for n, _ in kept], np.int64), minlength=len(interventions))
@@ -538,7 +530,7 @@ def write_preferences(
 ) -> list[WrittenFile]:
     """Write one log's outputs under ``out_dir`` (the preferences folder; layout in the module
     docstring); returns what was written, paths relative to ``out_dir``."""
-    key = log_key(result.dataset, result.source)
+    key = source_slug(result.dataset, result.source)  # the file stem: dot- and slash-free
     out_dir = Path(out_dir)
     files = [
         WrittenFile(f"pairs/{key}.parquet", "preference_pairs", result.pairs.num_rows),

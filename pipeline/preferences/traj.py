@@ -11,8 +11,7 @@ nanoseconds on the log's stamp clock.
 - :func:`plan_trajectory`: x- from a logged plan (odom-frame poses with times), linearly
   interpolated in x, y and unwrapped yaw at t+0.2k s;
 - :func:`ade_m`: average displacement error between two trajectories (xy only; optionally over
-  the waypoints of a mask);
-- :func:`nearest_anchor`: :func:`fleetdata.schemas.trajectory.nearest_anchor` for trajectories in metres.
+  the waypoints of a mask).
 """
 
 from __future__ import annotations
@@ -20,8 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS, TICK_NS, WAYPOINT_STRIDE_TICKS
-from fleetdata.schemas.trajectory import nearest_anchor as nearest_normalised
-from fleetdata.schemas.trajectory import normalize_traj, relative_poses
+from fleetdata.schemas.trajectory import relative_poses
 
 WAYPOINT_OFFSETS_NS = WAYPOINT_STRIDE_TICKS * TICK_NS * np.arange(1, HORIZON_WAYPOINTS + 1, dtype=np.int64)
 
@@ -83,22 +81,3 @@ def ade_m(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> floa
     one; every one without it) of the xy distance between two (20, 3)."""
     d = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])
     return float(d.mean() if valid is None else d[valid].mean())
-
-
-def nearest_anchor(
-    traj_m: np.ndarray, anchors_norm: np.ndarray, scale_m: float, use_yaw: bool = False, valid: np.ndarray | None = None
-) -> np.ndarray:
-    """Id of the nearest anchor for each trajectory: int16 (N,).
-
-    ``traj_m``: (N, 20, 3) in metres/radians; ``anchors_norm``: (K, 20, 3) normalised anchors;
-    ``scale_m``: the dataset scale the anchors were normalised with; ``valid``: (N, 20) bool, the
-    waypoints that count (None: all 20). The trajectories are normalised with ``scale_m`` and
-    matched by :func:`fleetdata.schemas.trajectory.nearest_anchor`, the anchor stage's own nearest
-    assignment."""
-    anchors = np.asarray(anchors_norm, np.float64)
-    if anchors.ndim != 3 or anchors.shape[1:] != (HORIZON_WAYPOINTS, 3) or len(anchors) == 0:
-        raise ValueError(f"anchors must be (K, {HORIZON_WAYPOINTS}, 3) with K >= 1, got {anchors.shape}")
-    if not scale_m > 0:
-        raise ValueError(f"scale_m must be positive, got {scale_m}")
-    x = normalize_traj(np.asarray(traj_m, np.float64).reshape(-1, HORIZON_WAYPOINTS, 3), scale_m)
-    return nearest_normalised(x, anchors, use_yaw, valid).astype(np.int16)
