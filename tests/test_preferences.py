@@ -22,7 +22,6 @@ import webdataset as wds
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.preferences import PreferencePairs
 from fleetdata.pipeline.ingest.stage import ingest_log
-from fleetdata.pipeline.preferences.interventions import intervention_stats
 from fleetdata.pipeline.preferences.read import read_log_streams
 from fleetdata.pipeline.preferences.stage import (
     SKIP_REASONS,
@@ -30,7 +29,6 @@ from fleetdata.pipeline.preferences.stage import (
     extract_preferences,
     frames_reader,
     preferences_from_streams,
-    read_interventions,
     write_preferences,
 )
 from fleetdata.pipeline.sample_data.truth import load_true_poses
@@ -312,17 +310,12 @@ def test_outputs_validate_are_deterministic_and_readable(fleet, tmp_path: Path):
     assert sample.x_plus_valid.dtype == torch.bool
     assert sample.x_plus_valid.tolist() == pairs.column("x_plus_valid")[0].as_py()
 
-    # Statistics over everything written.
-    table, exposure = read_interventions(out)
-    stats = intervention_stats(table, exposure)
-    assert stats["count"] == 2 and stats["by_robot"] == {"fleet-017": 1, "fleet-042": 1}
-    assert stats["exposure"]["hours"] == pytest.approx(2 * 399 / 20 / 3600)
-    assert 0 < stats["exposure"]["autonomous_km"] < stats["exposure"]["km"]
-    assert stats["per_km"] == pytest.approx(2 / stats["exposure"]["autonomous_km"])
-    assert stats["per_hour"] == pytest.approx(2 / stats["exposure"]["autonomous_hours"])
+    # Every takeover of the truth, once, with its duration.
+    table = pa.concat_tables(pq.read_table(p) for p in sorted((out / "interventions").glob("*.parquet")))
+    takeovers = table.filter(pc.invert(table.column("open_start")))
+    assert sorted(takeovers.column("robot_instance").to_pylist()) == ["fleet-017", "fleet-042"]
     durations = [(iv["end_ns"] - iv["start_ns"]) * 1e-9 for log in logs for iv in log.truth["interventions"]]
-    assert stats["duration_s"]["total"] == pytest.approx(sum(durations), abs=0.2)
-    assert json.dumps(stats)  # JSON-ready
+    assert sum(takeovers.column("duration_s").to_pylist()) == pytest.approx(sum(durations), abs=0.2)
 
 
 def test_bad_logs_give_problems_not_exceptions(fleet, sample_dir: Path, tmp_path: Path):

@@ -10,11 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetdata.pipeline.preferences.interventions import (
-    Exposure,
-    Intervention,
     detect_interventions,
-    exposure_of,
-    intervention_stats,
 )
 from fleetdata.pipeline.preferences.read import Plan, PlanKeeper
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
@@ -219,13 +215,7 @@ def test_normalize_traj_clips_xy_only():
     assert np.allclose(got[0, 0], [1.0, -1.0, 1.0])
 
 
-def test_stats_and_exposure():
-    t = T0 + np.arange(201) * 50_000_000
-    timeline = pa.table({"t_ns": t, "x_m": np.arange(201) * 0.05, "y_m": np.zeros(201)})  # 1 m/s for 10 s
-    ivs = [Intervention(int(t[40]), int(t[80]), 0, 0, False, False)]  # 2 s manual
-    exp = exposure_of([timeline], ivs)
-    assert exp.duration_s == pytest.approx(10.0) and exp.distance_m == pytest.approx(10.0)
-    assert exp.autonomous_duration_s == pytest.approx(8.0) and exp.autonomous_distance_m == pytest.approx(8.0)
+def test_the_interventions_table_needs_a_source():
     rows = [
         {
             "source": "a",
@@ -247,12 +237,6 @@ def test_stats_and_exposure():
         }
         for i, (r, d, o) in enumerate([("r1", 2.0, False), ("r2", 4.0, False), ("r1", 9.0, True)])
     ]
-    table = conform(pa.Table.from_pylist(rows, schema=INTERVENTIONS), "interventions")
-    stats = intervention_stats(table, exp + exp)
-    assert stats["count"] == 2 and stats["by_robot"] == {"r1": 1, "r2": 1}  # the open-start one is not a takeover
-    assert stats["per_km"] == pytest.approx(2 / 0.016) and stats["per_hour"] == pytest.approx(2 / (16 / 3600))
-    assert stats["duration_s"]["mean"] == pytest.approx(3.0) and stats["duration_s"]["max"] == pytest.approx(4.0)
-    none = intervention_stats(INTERVENTIONS.empty_table(), Exposure())
-    assert none["count"] == 0 and none["per_km"] is None and none["duration_s"]["mean"] is None
+    assert conform(pa.Table.from_pylist(rows, schema=INTERVENTIONS), "interventions").num_rows == 3
     with pytest.raises(ValueError, match="source"):
         conform(pa.Table.from_pylist([rows[0] | {"source": None}], schema=INTERVENTIONS), "interventions")

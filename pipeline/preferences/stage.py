@@ -38,15 +38,14 @@ per log ``KEY`` = :func:`fleetdata.schemas.layout.source_slug`: ``pairs/KEY.parq
 ``row_group_rows`` for random access), ``wds/KEY.tar`` (:mod:`fleetdata.pipeline.preferences.wds`),
 ``interventions/KEY.parquet`` (:data:`INTERVENTIONS`), ``quarantine/KEY.parquet`` (QUARANTINE,
 stage "preferences") and ``summary/KEY.json`` (:meth:`PreferenceResult.summary`: counts, skips by
-reason, exposure, stage version). :func:`read_interventions` gathers a folder's interventions and
-exposure for :func:`fleetdata.pipeline.preferences.interventions.intervention_stats`.
+reason, stage version). Intervention rates over driven distance and time are the deployment
+metrics' (:mod:`fleetdata.pipeline.report.deployment`), not this stage's.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,12 +53,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fleetdata.pipeline.ingest.read_log import ABSURD_MARGIN_NS
-from fleetdata.pipeline.preferences.interventions import (
-    Exposure,
-    Intervention,
-    detect_interventions,
-    exposure_of,
-)
+from fleetdata.pipeline.preferences.interventions import Intervention, detect_interventions
 from fleetdata.pipeline.preferences.read import LogStreams, Plan, read_log_streams
 from fleetdata.pipeline.preferences.traj import (
     ade_m,
@@ -87,9 +81,10 @@ from fleetdata.schemas.trajectory import nearest_anchor, normalize_traj
 from fleetdata.schemas.validate import conform
 
 STAGE = "preferences"
-PREFERENCES_VERSION = "3"  # 2: x+ masked at the hand-back (x_plus_valid), human_short; 3: a log without
+PREFERENCES_VERSION = "4"  # 2: x+ masked at the hand-back (x_plus_valid), human_short; 3: a log without
 # episodes is named by its source identity, not its file name (its rows and file keys change); control and
-# plan messages at absurd times are skipped (absurd_stamp); healthy logs unchanged
+# plan messages at absurd times are skipped (absurd_stamp); healthy logs unchanged; 4: the summary drops its
+# whole-step "exposure" (the deployment metrics' half-step rule is the one definition)
 PAIRS_ROW_GROUP_ROWS = 16
 SKIP_REASONS = {
     "open_start": "the log begins in manual: no takeover moment and no plan before it",
@@ -160,7 +155,6 @@ class PreferenceResult:
     interventions: pa.Table  # INTERVENTIONS
     skipped: dict[str, int]
     problems: pa.Table  # QUARANTINE, stage "preferences"
-    exposure: Exposure
 
     def summary(self) -> dict:
         return {
@@ -170,7 +164,6 @@ class PreferenceResult:
             "pairs": self.pairs.num_rows,
             "skipped": dict(self.skipped),
             "problems": self.problems.num_rows,
-            "exposure": asdict(self.exposure),
             "version": PREFERENCES_VERSION,
         }
 
@@ -458,7 +451,6 @@ def preferences_from_streams(
         _interventions_table(source, ids, interventions, placed, streams.plan_stamp_ns, n_pairs),
         skipped,
         _problems_table(source, streams.problems),
-        exposure_of((timelines[r["episode_id"]] for r in episodes_rows), interventions),
     )
 
 
@@ -545,15 +537,3 @@ def write_preferences(
     write_parquet_atomic(result.problems, out_dir / files[3].path)
     write_json_atomic(result.summary(), out_dir / files[4].path)
     return files
-
-
-def read_interventions(out_dir: Path) -> tuple[pa.Table, Exposure]:
-    """Every log's interventions under a preferences folder (in file-name order) and their summed
-    exposure: the inputs of :func:`fleetdata.pipeline.preferences.interventions.intervention_stats`."""
-    out_dir = Path(out_dir)
-    tables = [pq.read_table(p) for p in sorted((out_dir / "interventions").glob("*.parquet"))]
-    table = conform(pa.concat_tables(tables), "interventions") if tables else INTERVENTIONS.empty_table()
-    exposure = Exposure()
-    for p in sorted((out_dir / "summary").glob("*.json")):
-        exposure += Exposure(**json.loads(p.read_text())["exposure"])
-    return table, exposure
