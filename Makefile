@@ -13,7 +13,7 @@ BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all test-core lint lock bench clean
+.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all test-core lint typecheck lock bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -64,9 +64,14 @@ validate: $(STAMP) ## re-check BUILD against its manifest and the schemas
 test: $(STAMP) ## the default (fast) test suite
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-lint: $(STAMP) ## ruff: lint rules and formatting (the tree is kept clean under both)
+lint: $(STAMP) typecheck ## ruff (lint rules and formatting) and mypy (make typecheck): the tree is kept clean under all
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+
+# mypy cannot read the package-dir mapping from the editable install: fleetdata.typecheck checks a
+# symlink tree of the installed layout in build/typecheck (its cache there: a rerun takes seconds).
+typecheck: $(STAMP) ## mypy: strict on schemas/ and loaders/ (config in pyproject.toml [tool.mypy])
+	$(PY) -m fleetdata.typecheck
 
 test-all: $(STAMP) ## every test, slow ones included
 	$(PY) -m pytest -q -m '' $(PYTEST_ARGS)

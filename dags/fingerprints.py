@@ -1,7 +1,8 @@
 """Source fingerprints, re-hashing only what changed (a stat cache).
 
 A source's fingerprint, which every task of it is keyed by, hashes its identity (dataset, source,
-robot instance), its dataset's and embodiment's registry entries (topics, camera view,
+robot instance), the split and camera placement the spec gives it (if any: a change re-runs that
+source's tasks), its dataset's and embodiment's registry entries (topics, camera view,
 normalisation, speed limits: editing them re-runs that dataset's tasks) and the content hashes of
 its log and calibration (:func:`fleetdata.pipeline.digest.tree_sha256`).
 
@@ -50,6 +51,10 @@ def source_fingerprint(
         h.update((content[str(location)] if location is not None else "none").encode())
     for location in ref.companions:
         h.update(content[str(location)].encode())
+    if ref.split is not None:  # only then: the sources of specs that give no split keep their keys
+        h.update(f"\0split\0{ref.split}".encode())
+    if ref.camera is not None:  # likewise: a source's own camera placement (dags.spec)
+        h.update(b"\0camera\0" + json.dumps(dataclasses.asdict(ref.camera), sort_keys=True).encode())
     return h.hexdigest()
 
 
@@ -63,6 +68,10 @@ def registry_entries(registry: Registry, dataset_name: str) -> bytes:
     dataset = registry.datasets.get(dataset_name)
     embodiment = registry.embodiments.get(dataset.embodiment) if dataset else None
     entries = [dataclasses.asdict(e) if e else None for e in (dataset, embodiment)]
+    if entries[0] is not None:
+        # Keyed per source instead (SourceRef.split, resolved from it): so a dataset's split re-keys
+        # exactly the sources it decides, and builds from before the field existed keep their keys.
+        del entries[0]["split"]
     return json.dumps(entries, sort_keys=True, default=str).encode()
 
 

@@ -195,7 +195,9 @@ class GraphBuilder:
         stage = self.stages[name]
         params = {k: self.params[k] for k in stage.params_key if k in self.params}
         if stage.takes_build:
-            params["build"] = {"build": self.build_name, "product": self.product.name, "params": self.params}
+            from fleetdata.dags.manifest import build_identity  # manifest.py imports this module
+
+            params["build"] = build_identity(self.build_name, self.product, self.params)
         if stage.group_count is not None:
             tasks = self._group_tasks(stage, params, results)
         elif not stage.per_source:

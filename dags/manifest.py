@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import json
 import tempfile
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from fleetdata.dags.graph import STAGES
+from fleetdata import package_version
+from fleetdata.dags.graph import PRODUCTS, STAGES
 from fleetdata.dags.lock import LOCK_NAME
+from fleetdata.dags.stages import report_output
 from fleetdata.dags.tasks import Task, TaskResult
 from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
@@ -28,11 +29,19 @@ from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
 from fleetdata.schemas.validate import SchemaError, validate_parquet
 
 
-def code_version() -> str:
-    try:
-        return version("fleetdata")
-    except PackageNotFoundError:
-        return "unknown"
+def build_identity(name: str, product, params: dict) -> dict:
+    """What names a build, in its manifest and in its report (the report task gets it before the
+    manifest exists): build name, product, schema and code versions, the stages run (fewer than the
+    product's with ``--until``, then named in ``until``) and the parameters."""
+    whole = PRODUCTS[product.name].stages
+    return {
+        "build": name,
+        "product": product.name,
+        "schema_version": SCHEMA_VERSION,
+        "code": {"fleetdata": package_version(), "stages": {n: STAGES[n].version for n in product.stages}},
+        "until": None if tuple(product.stages) == tuple(whole) else product.stages[-1],
+        "params": params,
+    }
 
 
 def write_manifest(
@@ -43,11 +52,7 @@ def write_manifest(
         key=lambda a: a["path"],
     )
     manifest = {
-        "build": spec.name,
-        "product": product.name,
-        "schema_version": SCHEMA_VERSION,
-        "code": {"fleetdata": code_version(), "stages": {n: STAGES[n].version for n in product.stages}},
-        "params": spec.params,
+        **build_identity(spec.name, product, spec.params),
         "registry": spec.registry.document(),
         "sources": [
             {"dataset": r.dataset, "source": r.source, "robot_instance": r.robot_instance, "fingerprint": f}
@@ -64,6 +69,36 @@ def write_manifest(
     }
     store.write_bytes(layout.MANIFEST, json_bytes(manifest, compact=True))
     return manifest
+
+
+def record_report(location: str | Path, summary: dict) -> bool:
+    """After a standalone report of the build at ``location`` (``summary``: what
+    :func:`fleetdata.pipeline.report.stage.build_report` returned), point the manifest's report
+    artefacts and the report task's marker (where it wrote one) at the files just written, so
+    ``validate`` passes and the next build takes the report as done. Returns False (nothing
+    changed) when the build ran no report task (``--until`` an earlier stage: report/ is no artefact)."""
+    store = Store(location)
+    manifest = json.loads(store.read_bytes(layout.MANIFEST))
+    keys = [t["key"] for t in manifest.get("tasks", []) if t["stage"] == "report"]
+    keys += [a["task"] for a in manifest["artefacts"] if a["stage"] == "report"]  # a report made beside a failure
+    if not keys:
+        return False
+    output = report_output(summary)
+    artefacts = [
+        {"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": store.sha256(a.path)} for a in output.artefacts
+    ]
+    marker = layout.TASK_MARKER.format(stage="report", key=keys[0])
+    if store.exists(marker):
+        record = json.loads(store.read_bytes(marker))
+        stats = {a["path"]: store.signature(a["path"]) for a in artefacts}
+        record.update(artefacts=artefacts, payload=output.payload, stats=stats)
+        store.write_bytes(marker, json_bytes(record))
+    kept = [a for a in manifest["artefacts"] if a["stage"] != "report"]
+    manifest["artefacts"] = sorted(
+        kept + [{**a, "stage": "report", "task": keys[0]} for a in artefacts], key=lambda a: a["path"]
+    )
+    store.write_bytes(layout.MANIFEST, json_bytes(manifest, compact=True))  # last, as in a build
+    return True
 
 
 def _completed(tasks: list[Task], results: list[TaskResult]) -> list[dict]:

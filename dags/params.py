@@ -3,7 +3,7 @@
 Each section the stages take (``dags.graph``'s ``params_key``s) is a mapping of the fields of that
 stage's config: ``timeline`` (:class:`TimelineConfig`), ``split`` (:class:`SplitConfig`),
 ``labels`` (:class:`LabelConfig`), ``preferences`` (:class:`PreferenceConfig`), ``video``
-(``jpeg_quality``), ``anchors`` (``k``, ``seed``, ``sample_size``), ``shards``
+(``jpeg_quality``, ``min_view_coverage``), ``anchors`` (``k``, ``seed``, ``sample_size``), ``shards``
 (``chunk_targets``, ``shard_bytes``); and ``product``, a product's name. :func:`check_params`
 refuses an unknown section or key, a value of the wrong type, a number that is not finite or out
 of its range, and whatever the config's own ``__post_init__`` refuses, each as a
@@ -25,6 +25,7 @@ from fleetdata.pipeline.labels import LabelConfig
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS
 from fleetdata.pipeline.shards.stage import ShardConfig
+from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE
 
 PRODUCT_NAMES = ("pretrain", "fleet_sft", "preferences")  # dags.graph.PRODUCTS (tests check they agree)
 
@@ -36,6 +37,7 @@ class ParamError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class _Video:
     jpeg_quality: int = 90
+    min_view_coverage: float = MIN_VIEW_COVERAGE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +77,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "anchors.k": (1, None),
     "anchors.sample_size": (1, None),
     "video.jpeg_quality": (1, 100),
+    "video.min_view_coverage": (0, 1),
     "shards.chunk_targets": (1, None),
     "shards.shard_bytes": (1, None),
     "shards.groups": (1, None),

@@ -3,8 +3,8 @@
 ``run_build`` fingerprints every source (content hashes, in parallel, re-hashing only sources
 whose stat signature changed: :mod:`fleetdata.dags.fingerprints`), expands the product's graph into
 content-keyed tasks, submits them with their dependencies to a dask cluster (a LocalCluster sized
-to the machine, or an existing scheduler by address) in batches of sources per stage, shows a
-progress bar per stage, and finally writes ``BUILD/manifest.json``, all under the build's lock
+to the machine, or an existing scheduler by address) in batches of sources per stage, shows one
+progress bar line on a terminal, and finally writes ``BUILD/manifest.json``, all under the build's lock
 (:mod:`fleetdata.dags.lock`): a second build into the same build fails at once, naming the first
 one. The build may be a local folder or an object-store URL (workers then need no shared disk). Completed tasks are
 skipped after verifying their checksums; a SIGKILLed build re-runs only what had not
@@ -23,6 +23,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import dask
+import pyarrow as pa
+import pyarrow.parquet as pq
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
@@ -31,6 +33,7 @@ from fleetdata.dags.graph import PRODUCTS, STAGES, GraphBuilder, Product, StageD
 from fleetdata.dags.lock import build_lock
 from fleetdata.dags.manifest import prune_stale, write_manifest
 from fleetdata.dags.spec import BuildSpec, SpecError, check_output, load_spec, resolve_sources
+from fleetdata.dags.summary import BuildSummary, summarize
 from fleetdata.dags.tasks import STORAGE_FAILURE, Task, TaskResult, done_result, execute_batch
 from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
@@ -72,6 +75,7 @@ class BuildReport:
     dashboard: str | None
     # Seconds per phase (fingerprint, graph, submit, run, manifest) and source hashing counts.
     timings: dict = field(default_factory=dict)
+    summary: BuildSummary = BuildSummary()  # what the build lost (dags.summary)
 
     @property
     def failed(self) -> list[TaskResult]:
@@ -326,20 +330,49 @@ def _run_locked(
     manifest = write_manifest(store, spec, prod, refs, fingerprints, tasks, ordered)
     prune_stale(store, manifest)
     lap("manifest_s")
-    return BuildReport(ordered, store.url_of(layout.MANIFEST), dashboard, timings)
+    datasets = sorted({ref.dataset for ref, _ in builder.sources})
+    summary = summarize(_merged(store, ordered, "episodes"), _merged(store, ordered, "quarantine"), datasets)
+    return BuildReport(ordered, store.url_of(layout.MANIFEST), dashboard, timings, summary)
+
+
+def _merged(store: Store, results: list[TaskResult], stage: str) -> pa.Table | None:
+    """The table the reduction ``stage`` (episodes or quarantine) merged, with only the columns the
+    summary reads (a few MB at SideWalks-300 size); None when the stage did not run or failed."""
+    if not any(r.stage == stage and r.ok for r in results):
+        return None
+    rel, columns = {
+        "episodes": (layout.EPISODES, ["dataset", "split"]),
+        "quarantine": (layout.QUARANTINE, ["reason", "source"]),
+    }[stage]
+    return pq.read_table(pa.BufferReader(store.read_bytes(rel)), columns=columns)
 
 
 class _Submission:
-    """The batches submitted so far, their results, and a progress bar per stage. On a local
+    """The batches submitted so far, their results, and one progress bar line. On a local
     disk a task whose inputs are known and done is verified here, not sent to the cluster: a
-    no-op rebuild submits nothing."""
+    no-op rebuild submits nothing.
+
+    The bar counts every task submitted so far and is named after the first stage, in product
+    order, that has tasks left, with its tasks done (``video 3/12``): stages run side by side, so
+    a bar per stage would stack a dozen lines. It is drawn only on a terminal (stderr a TTY), never
+    into a log file."""
 
     def __init__(self, client: Client, store: Store, rehash: bool, progress: bool):
-        self.client, self.store, self.rehash, self.progress = client, store, rehash, progress
+        self.client, self.store, self.rehash = client, store, rehash
         self.batch_of: dict[str, object] = {}  # task key -> the future of the batch running it
         self.pending: dict[str, tuple[object, str]] = {}  # future key -> (future, stage)
         self.results: dict[str, TaskResult] = {}
-        self.bars: dict[str, tqdm] = {}
+        self.counts: dict[str, list[int]] = {}  # stage -> [tasks done, tasks], in submission order
+        # disable=None: tqdm's own rule, no bar when stderr is not a terminal (a log file, a pipe).
+        self.bar = tqdm(total=0, unit="task", disable=None if progress else True)
+
+    def _advance(self, stage: str, n: int) -> None:
+        self.counts[stage][0] += n
+        self.bar.update(n)
+        stage, (done, total) = next(
+            ((s, c) for s, c in self.counts.items() if c[0] < c[1]), (stage, self.counts[stage])
+        )
+        self.bar.set_description_str(f"{stage:>12s} {done}/{total}")
 
     def _done_here(self, task: Task) -> bool:
         """Whether ``task`` was verified done here (its result recorded)."""
@@ -354,12 +387,11 @@ class _Submission:
         return result is not None
 
     def submit(self, stage: str, groups: list[list[Task]], priority: int) -> None:
-        bar = self.bars[stage] = tqdm(
-            total=sum(map(len, groups)), desc=f"{stage:>14s}", unit="task", disable=not self.progress
-        )
+        self.counts[stage] = [0, sum(map(len, groups))]
+        self.bar.total += self.counts[stage][1]
         for group in groups:
             todo = [t for t in group if not self._done_here(t)]
-            bar.update(len(group) - len(todo))
+            self._advance(stage, len(group) - len(todo))
             if not todo:
                 continue
             needed = sorted({k for t in todo for k in (*t.deps, *t.unkeyed_deps, *t.reads)})
@@ -390,10 +422,9 @@ class _Submission:
             batch: list[TaskResult] = fut.result()
             for r in batch:
                 self.results[r.key] = r
-            self.bars[stage].update(len(batch))
+            self._advance(stage, len(batch))
         if keys is None:
-            for bar in self.bars.values():
-                bar.close()
+            self.bar.close()
 
 
 def format_report(report: BuildReport) -> str:

@@ -12,6 +12,12 @@ A spec is YAML::
                                        # source identity (stable when the root moves)
         robot_instance: "{parent}"     # literal, or {parent} (log's parent folder) / {stem}
         calibration: "calibration/{robot_instance}.json"   # relative to root
+        split: train                   # optional: every episode of these logs in this split, or
+        # split_list: splits/x.yaml    # a file of split -> [log identities] (relative to the spec)
+        camera:                        # optional: where these logs' camera sits and the view, for
+          mount: {z_m: 0.45, pitch_rad: 0.1}   # any calibration format (camera_info and Kalibr
+          view_pitch_down_deg: 5       # carry no mount); also view_hfov_deg. A calibration
+                                       # file's own mount still wins (fleetdata JSON, releases)
     params:
       split: {seed: 0, val: 0.1, test: 0.1, eval: 0.1}   # shares of episodes; train takes the rest
       timeline: {max_missing_ticks: 2}
@@ -20,7 +26,15 @@ A spec is YAML::
     datasets: {...}                    # of schemas/embodiments.yaml and schemas/datasets.yaml
 
 ``load_spec`` validates it (the registry layers included, see :mod:`fleetdata.schemas.registry`) and
-``resolve_sources`` expands the globs in sorted order.
+``resolve_sources`` expands the globs in sorted order. An unknown key anywhere is a :class:`SpecError`
+naming the file and the key.
+
+Splits: an episode's split is its source's ``split``, else the split its log's identity has in the
+source's ``split_list`` (a YAML or JSON mapping of split name -> list of identities, as the glob
+matches them relative to the root), else its dataset entry's ``split``, else the seeded hash of
+``params.split`` (:func:`fleetdata.pipeline.ingest.stage.split_of`). A log the glob matches that
+its split list does not name is a spec error (list it or narrow the glob); identities of the list
+that match no log are ignored (a list may cover a whole release of which only part is here).
 """
 
 from __future__ import annotations
@@ -35,8 +49,12 @@ from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.pipeline.logs.releases import release_companions
 from fleetdata.pipeline.problems import printable
 from fleetdata.schemas.bounded_yaml import YamlError, read_yaml
-from fleetdata.schemas.registry import Registry, RegistryError, build_registry
+from fleetdata.schemas.registry import CameraDef, DatasetDef, Registry, RegistryError, build_registry, camera_with_view
 from fleetdata.schemas.storage import is_remote, local_path, storage_failure
+from fleetdata.schemas.tables import SPLITS
+
+SPEC_KEYS = ("name", "sources", "params", "registry", "embodiments", "datasets")
+SOURCE_KEYS = ("dataset", "root", "glob", "robot_instance", "calibration", "split", "split_list", "camera")
 
 
 class SpecError(ValueError):
@@ -50,6 +68,10 @@ class SourceSpec:
     glob: str
     robot_instance: str
     calibration: str | None = None
+    split: str | None = None  # every episode of these logs in this split
+    split_list: dict[str, str] | None = None  # log identity -> split (an official split list)
+    split_list_path: Path | None = None  # the file it came from, for errors
+    camera: CameraDef | None = None  # the dataset's camera placed by the entry's camera: (mount, view)
 
 
 @dataclass(frozen=True)
@@ -81,6 +103,7 @@ def load_spec(path: Path, root: str | Path | None = None) -> BuildSpec:
         raise SpecError(str(exc)) from None
     if not isinstance(data, dict) or not isinstance(data.get("sources"), list) or not data["sources"]:
         raise SpecError(f"{path}: a build spec needs a non-empty 'sources' list")
+    _known_keys(path, "the spec", data, SPEC_KEYS)
     try:
         params = check_params(data.get("params"))
     except ParamError as exc:
@@ -91,9 +114,15 @@ def load_spec(path: Path, root: str | Path | None = None) -> BuildSpec:
     for i, src in enumerate(data["sources"]):
         if not isinstance(src, dict):
             raise SpecError(f"{path}: sources[{i}] is not a mapping")
+        _known_keys(path, f"sources[{i}]", src, SOURCE_KEYS)
         missing = [k for k in ("dataset", "root", "glob") if k not in src]
         if missing:
             raise SpecError(f"{path}: sources[{i}] lacks {', '.join(missing)}")
+        for key in ("dataset", "root", "glob", "robot_instance", "calibration"):
+            if src.get(key) is not None and not isinstance(src[key], str):
+                raise SpecError(f"{path}: sources[{i}] {key} must be a string, got {src[key]!r}")
+        for key, names in (("robot_instance", _TEMPLATE_NAMES[:-1]), ("calibration", _TEMPLATE_NAMES)):
+            _check_template(path, f"sources[{i}] {key}", src.get(key) or "", names)
         if Path(str(src["glob"])).is_absolute():
             raise SpecError(f"{path}: sources[{i}] glob {src['glob']!r} is absolute; globs are relative to 'root'")
         if ".." in PurePosixPath(str(src["glob"])).parts:
@@ -111,9 +140,70 @@ def load_spec(path: Path, root: str | Path | None = None) -> BuildSpec:
                 src["glob"],
                 str(src.get("robot_instance", f"{src['dataset']}-unknown")),
                 src.get("calibration"),
+                *_source_split(path, i, src),
+                camera=_source_camera(path, i, src, datasets[src["dataset"]]),
             )
         )
+    if not isinstance(data.get("name", ""), str):
+        raise SpecError(f"{path}: name must be a string, got {data['name']!r}")
     return BuildSpec(str(data.get("name", Path(path).stem)), tuple(sources), params, Path(path), registry)
+
+
+def _source_camera(path: Path, i: int, src: dict, dataset: DatasetDef) -> CameraDef | None:
+    """A source entry's ``camera:`` (mount, view_pitch_down_deg, view_hfov_deg) applied to its
+    dataset's camera, checked; None without one."""
+    if "camera" not in src:
+        return None
+    try:
+        return camera_with_view(dataset.camera, src["camera"], f"sources[{i}].camera")
+    except RegistryError as exc:
+        raise SpecError(f"{path}: {exc}") from None
+
+
+def _known_keys(path: Path, what: str, entry: dict, known: tuple[str, ...]) -> None:
+    unknown = sorted(str(k) for k in entry if k not in known)
+    if unknown:
+        raise SpecError(f"{path}: {what} has unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
+
+
+def _split_name(path: Path, where: str, split: object) -> str:
+    if split not in SPLITS:
+        raise SpecError(f"{path}: {where} {split!r} is not a split ({', '.join(SPLITS)})")
+    return split
+
+
+def _source_split(path: Path, i: int, src: dict) -> tuple[str | None, dict[str, str] | None, Path | None]:
+    """A source entry's ``split`` or ``split_list`` (read, relative to the spec), checked."""
+    if "split" in src and "split_list" in src:
+        raise SpecError(f"{path}: sources[{i}] gives both split and split_list; give one")
+    if "split" in src:
+        return _split_name(path, f"sources[{i}] split", src["split"]), None, None
+    if "split_list" not in src:
+        return None, None, None
+    if not isinstance(src["split_list"], str):
+        raise SpecError(f"{path}: sources[{i}] split_list must be a file path, got {src['split_list']!r}")
+    list_path = Path(path).parent / src["split_list"]
+    return None, read_split_list(list_path), list_path
+
+
+def read_split_list(path: Path) -> dict[str, str]:
+    """An official split list (a YAML or JSON mapping of split name -> list of log identities) as
+    identity -> split; SpecError naming the file for anything else, or an identity in two splits."""
+    try:
+        data = read_yaml(path, "split list")
+    except YamlError as exc:
+        raise SpecError(str(exc)) from None
+    if not isinstance(data, dict):
+        raise SpecError(f"{path}: a split list maps split names ({', '.join(SPLITS)}) to lists of log identities")
+    out: dict[str, str] = {}
+    for split, identities in data.items():
+        _split_name(path, "key", split)
+        if not isinstance(identities, list) or not all(isinstance(x, str) for x in identities):
+            raise SpecError(f"{path}: {split} must be a list of log identities (paths relative to the root)")
+        for identity in identities:
+            if out.setdefault(identity, split) != split:
+                raise SpecError(f"{path}: {identity!r} is in both {out[identity]} and {split}")
+    return out
 
 
 def _resolved_root(path: Path, i: int, root: str | Path) -> Path:
@@ -124,8 +214,21 @@ def _resolved_root(path: Path, i: int, root: str | Path) -> Path:
         raise SpecError(f"{path}: sources[{i}] root {str(root)!r} cannot be resolved: {exc}") from None
 
 
+# The names a source's robot_instance and calibration templates may use (robot_instance: not itself).
+_TEMPLATE_NAMES = ("parent", "stem", "name", "robot_instance")
+
+
 def _template(text: str, log: PurePath, robot_instance: str = "") -> str:
     return text.format(parent=log.parent.name, stem=log.stem, name=log.name, robot_instance=robot_instance)
+
+
+def _check_template(path: Path, where: str, text: str, names: tuple[str, ...]) -> None:
+    """A name template that formats with ``names`` only, else SpecError (a typo like ``{robot}``)."""
+    try:
+        text.format(**dict.fromkeys(names, ""))
+    except (KeyError, IndexError, ValueError) as exc:
+        what = f"unknown name {{{exc.args[0]}}}" if isinstance(exc, KeyError) else f"not a template: {exc}"
+        raise SpecError(f"{path}: {where} {text!r}: {what} (names: {', '.join(names)})") from None
 
 
 def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
@@ -135,6 +238,7 @@ def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
     locale) keeps its bytes, backslash-escaped, so it still names the file and stays unique."""
     refs = []
     for i, src in enumerate(spec.sources):
+        unlisted: list[str] = []
         if isinstance(src.root, Path) and not src.root.is_dir():
             what = "is not a folder" if src.root.exists() else "does not exist"
             raise SpecError(f"{spec.path}: sources[{i}] root {src.root} {what}")
@@ -157,7 +261,20 @@ def resolve_sources(spec: BuildSpec) -> list[SourceRef]:
             # Under the root as the log's own location spells it (a store may normalise the root).
             base = src.root if isinstance(log, Path) else str(log)[: len(str(log)) - len(rel)].rstrip("/")
             companions = tuple(_below(base, c.as_posix()) for c in release_companions(adapter, PurePosixPath(rel)))
-            refs.append(SourceRef(log, printable(rel), src.dataset, robot, cal, companions))
+            identity = printable(rel)
+            split = src.split
+            if src.split_list is not None:
+                split = src.split_list.get(identity)
+                if split is None:
+                    unlisted.append(identity)
+            elif split is None and spec.registry:
+                split = spec.registry.datasets[src.dataset].split
+            refs.append(SourceRef(log, identity, src.dataset, robot, cal, companions, split, src.camera))
+        if unlisted:
+            raise SpecError(
+                f"{spec.path}: sources[{i}]: {len(unlisted)} log(s) the glob matches are not in the split list "
+                f"{src.split_list_path} (e.g. {unlisted[0]!r}); list them or narrow the glob"
+            )
     return refs
 
 

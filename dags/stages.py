@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from collections.abc import Collection
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +42,7 @@ from fleetdata.pipeline.problems import quarantine_rows, quarantine_table
 from fleetdata.pipeline.report.partials import write_source_partial
 from fleetdata.pipeline.report.stage import build_report
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes, run_shard_group
-from fleetdata.pipeline.video.stage import undistort_log
+from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE, undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
@@ -158,6 +159,8 @@ def video_task(
     rows = pq.read_table(root / ingest["episodes_table"]).to_pylist()
     episodes = [(r["episode_id"], _timeline(root, r["episode_id"])) for r in rows]
     ds = registry.datasets[ref.dataset]
+    if ref.camera is not None:  # the spec placed this source's camera (sources[i].camera)
+        ds = replace(ds, camera=ref.camera)
     opts = video or {}
     result = undistort_log(
         ref.path,
@@ -169,6 +172,7 @@ def video_task(
         jpeg_quality=opts.get("jpeg_quality", 90),
         cache=MapCache(),
         source=ref.source,
+        min_coverage=opts.get("min_view_coverage", MIN_VIEW_COVERAGE),
     )
     part = layout.VIDEO_QUARANTINE.format(source=layout.source_slug(ref.dataset, ref.source))
     write_parquet_atomic(result.quarantine, root / part)
@@ -392,7 +396,15 @@ def report_task(root: Path, registry: Registry, *, upstream: list[TaskResult], b
     partials (no timeline, sample or frame file is read); ``build`` identifies the build (name,
     product, params) as its manifest will."""
     parts = sorted(a["path"] for r in upstream if r.ok and r.stage == "report_parts" for a in r.artefacts)
-    summary = build_report(root, manifest=build, registry=registry, partials=parts)
+    # the failures the manifest will list, so a section says which stage did not deliver its input
+    failures = [{"stage": r.stage, "label": r.label, "error": r.error} for r in upstream if not r.ok]
+    summary = build_report(root, manifest={**build, "failures": failures}, registry=registry, partials=parts)
+    return report_output(summary)
+
+
+def report_output(summary: dict) -> TaskOutput:
+    """The report task's artefacts (every file the report's ``summary`` lists) and payload; also
+    what a standalone ``fleetdata report`` records (:func:`fleetdata.dags.manifest.record_report`)."""
     return TaskOutput(
         [Artefact(f"{layout.REPORT_DIR}/{name}", name.rsplit(".", 1)[-1]) for name in summary["files"]],
         {"sections": sorted(summary["sections"])},

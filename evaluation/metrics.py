@@ -17,10 +17,14 @@ argmax go to the lowest candidate index. Definitions (d_kj = ||xy_kj - xy_j||, m
 - **minMOE** (degrees): the orientation error of the best (min-ADE) candidate after CityWalker
   (Liu et al., CVPR 2025; ai4ce/CityWalker ``pl_modules/citywalker_module.py`` ``test_step``): per
   waypoint the angle between the predicted and the true waypoint seen from the robot at t,
-  arccos(p̂·p / (max(|p̂|, ε)·max(|p|, ε))) with ε = 1e-8 (torch's ``cosine_similarity``), its
-  maximum over the waypoints (CityWalker's "MAOE": the mean over samples of the per-sample
-  maximum), counted only for samples whose true final waypoint is more than 1 m away (CityWalker's
-  filter: a direction to a point under the robot is undefined); NaN for the others.
+  arccos(p̂·p / (max(|p̂|, ε)·max(|p|, ε))) with ε = 1e-8 (torch's ``cosine_similarity``; computed
+  as atan2(|p̂×p|, p̂·p), the same angle without arccos's rounding near 0, and 90° for |p̂| < ε as
+  the ε rule gives), its maximum over the waypoints (CityWalker's "MAOE": the mean over samples of
+  the per-sample maximum), counted only for samples whose true final waypoint is more than 1 m away
+  (CityWalker's filter: a direction to a point under the robot is undefined); NaN for the others.
+  Unlike CityWalker, true waypoints closer to the robot than :data:`MOE_MIN_WAYPOINT_M` (0.1 m) are
+  left out of the maximum: their direction is undefined too (a robot starting from rest has
+  waypoints of zero length, which the ε rule scores 90° even when predicted exactly).
 - **Match** (Waymo ``IsMatch``): at the horizon T the candidate's xy error, rotated into the
   true pose's frame at T (by -dθ_T), splits into longitudinal (x) and lateral (y) parts; the
   candidate matches when |lateral| <= lateral_m·s and |longitudinal| <= longitudinal_m·s, s the
@@ -54,6 +58,9 @@ from fleetdata.schemas.tables import WAYPOINT_HZ
 
 ORIENTATION_EPS = 1e-8  # torch.nn.functional.cosine_similarity's default eps, as CityWalker computes it
 MOE_MIN_FINAL_M = 1.0  # CityWalker counts the orientation error only beyond this true final distance
+# True waypoints nearer than this have no direction (module docstring): left out of the maximum. The first
+# waypoint (0.2 s) of a robot moving at 0.5 m/s or more lies beyond it.
+MOE_MIN_WAYPOINT_M = 0.1
 
 # Waymo ClassifyTrack's constants (vehicle scale, applied unchanged to the 4 s horizon).
 STATIONARY_MAX_SPEED_MPS = 2.0
@@ -101,15 +108,17 @@ def displacement_errors(truth: np.ndarray, candidates: np.ndarray) -> tuple[np.n
 
 def orientation_error_deg(truth: np.ndarray, traj: np.ndarray) -> np.ndarray:
     """CityWalker's orientation error of one trajectory per sample (``traj`` (N, T, 3)): the largest
-    angle over the waypoints between predicted and true waypoint directions, degrees (N,); NaN where
-    the true final waypoint lies within 1 m of the robot (module docstring)."""
+    angle over the waypoints whose truth is at least :data:`MOE_MIN_WAYPOINT_M` from the robot
+    between predicted and true waypoint directions, degrees (N,); NaN where the true final waypoint
+    lies within 1 m of the robot (module docstring)."""
     p = np.asarray(truth, np.float64)[..., :2]
     q = np.asarray(traj, np.float64)[..., :2]
-    norms = np.maximum(np.linalg.norm(p, axis=-1), ORIENTATION_EPS) * np.maximum(
-        np.linalg.norm(q, axis=-1), ORIENTATION_EPS
-    )
-    cos = np.clip((p * q).sum(axis=-1) / norms, -1.0, 1.0)
-    worst = np.degrees(np.arccos(cos)).max(axis=1)
+    cross = np.abs(p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0])
+    angle = np.degrees(np.arctan2(cross, (p * q).sum(axis=-1)))
+    angle = np.where(np.linalg.norm(q, axis=-1) < ORIENTATION_EPS, 90.0, angle)  # cos = 0 / ε²: 90°
+    counted = np.linalg.norm(p, axis=-1) >= MOE_MIN_WAYPOINT_M
+    worst = np.where(counted, angle, -np.inf).max(axis=1)
+    # the final waypoint is counted wherever the sample is (it lies beyond 1 m), so worst is finite there
     return np.where(np.linalg.norm(p[:, -1], axis=-1) > MOE_MIN_FINAL_M, worst, np.nan)
 
 

@@ -8,7 +8,8 @@ or a predictions file (:mod:`fleetdata.evaluation.predictions`), computes every 
     {"split", "predictor" (name or null), "predictions" (path or null), "n_samples", "K",
      "overall": {minADE, minFDE, L2, minMOE, mAP, miss_rate, n, n_moe},
      "by_dataset": {name: {...}}, "by_embodiment": {name: {...}},
-     "thresholds": {...}, "definitions": {metric: one line}}
+     "thresholds": {...}, "definitions": {metric: one line},
+     "note": what a reference predictor's numbers mean (NOTES; null for the others and for files)}
 
 The speed at t that scales the match thresholds is |v| of the last context interval's unicycle
 (:func:`fleetdata.evaluation.predictors.current_motion`). Samples are predicted and scored in
@@ -34,12 +35,19 @@ DEFINITIONS = {
     "minFDE": "min over the K candidates of the xy L2 distance at the last waypoint (4 s), m (Waymo / nuScenes)",
     "L2": "the top-scored candidate's mean xy L2 distance over the 20 waypoints, m (horizon-averaged planning L2)",
     "minMOE": "orientation error of the min-ADE candidate: the largest angle over the waypoints between "
-    "predicted and true waypoint directions from the robot, deg; samples whose truth ends > 1 m away "
-    "(CityWalker, Liu et al. CVPR 2025, MAOE)",
+    "predicted and true waypoint directions from the robot, deg, skipping true waypoints within 0.1 m of it; "
+    "samples whose truth ends > 1 m away (CityWalker, Liu et al. CVPR 2025, MAOE)",
     "mAP": "Waymo Open Motion mAP at 4 s: per motion-type bucket AP of the score-ranked candidates (only the "
     "first match per sample is a true positive), mean over buckets with samples (Ettinger et al. ICCV 2021)",
     "miss_rate": "share of samples with no candidate within the speed-scaled lateral/longitudinal thresholds "
     "at 4 s (Waymo miss rate, its 3 s thresholds)",
+}
+# What a reader of a reference predictor's numbers must know (the report's "note", the table's last line).
+NOTES = {
+    "nearest_anchor": "nearest_anchor is an oracle of the anchors, not of the task: the one anchor nearest the "
+    "truth, so its error is how finely the 64 anchors (fitted on train, scaled per dataset) quantise this "
+    "split's trajectories. It can score below constant_velocity, which extrapolates each sample's own current "
+    "motion; it bounds methods that output one anchor as it is, not a policy that refines its anchor.",
 }
 BLOCK_SAMPLES = 4096  # samples evaluated at a time: K=64 float64 candidates of a block take ~126 MB
 _COLUMNS = ("n", "minADE", "minFDE", "L2", "minMOE", "mAP", "miss_rate")
@@ -101,6 +109,7 @@ def evaluate_build(
         "by_embodiment": _groups(m, samples.embodiment_id, embodiments),
         "thresholds": asdict(thresholds),
         "definitions": DEFINITIONS,
+        "note": NOTES.get(predictor),
     }
 
 
@@ -121,4 +130,6 @@ def render_table(report: dict) -> str:
     widths = [max(len(r[i]) for r in cells) for i in range(len(cells[0]))]
     lines = [f"split {report['split']} · {source} · K={report['K']} · {report['n_samples']} samples"]
     lines += ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    if report.get("note"):
+        lines.append(f"note: {report['note']}")
     return "\n".join(lines)

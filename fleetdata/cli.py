@@ -12,6 +12,7 @@ import os
 import sys
 from pathlib import Path
 
+from fleetdata import package_version
 from fleetdata.pipeline.sample_data.releases import SAMPLE_RELEASES
 
 
@@ -225,22 +226,28 @@ def cmd_build(args: argparse.Namespace) -> int:
             "--rehash re-reads their bytes"
         )
     print(f"manifest: {report.manifest_path}")
-    merged = [r for r in report.results if r.stage == "quarantine" and r.ok]
-    quarantined = merged[0].payload["rows"] if merged else 0
-    if quarantined:
-        print(f"{quarantined} quarantine row(s): {report.manifest_path.rsplit('/', 1)[0]}/quarantine.parquet")
+    from fleetdata.dags.summary import empty_datasets_error, summary_lines
+
+    for line in summary_lines(report.summary, f"{report.manifest_path.rsplit('/', 1)[0]}/quarantine.parquet"):
+        print(line)
     if report.failed:
         return 1
-    return 1 if args.strict and quarantined else 0
+    empty = empty_datasets_error(report.summary)
+    if empty:  # the build is complete, but a dataset the spec asked for gave nothing
+        raise CliError(empty)
+    return 1 if args.strict and report.summary.quarantined else 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from fleetdata.dags.manifest import record_report
     from fleetdata.pipeline.report.stage import build_report
 
     root = _local_root(args.build)
     if not root.is_dir():
         raise CliError(f"{args.build}: no such build folder")
     summary = build_report(root)
+    if (root / "manifest.json").is_file():
+        record_report(root, summary)  # so `fleetdata validate` still passes
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
@@ -335,9 +342,31 @@ def cmd_check_table(args: argparse.Namespace) -> int:
     return 0
 
 
+# The benchmarks each option of ``fleetdata bench`` is for (those without a default): given to a run
+# of none of them it would be silently ignored, so it is a usage error instead. ``--build`` is the
+# loader's only: the video benchmark times the remap of a 1920x1080 fisheye clip it generates, and a
+# build holds only the already remapped 352x128 frames.
+BENCH_OPTIONS = {
+    "build": ("loader",),
+    "n": ("anchors",),
+    "cluster": ("anchors",),
+    "segments": ("scale",),
+    "sizes": ("e2e",),
+    "measured": ("plan",),
+    "groups": ("plan",),
+}
+
+
+def _check_bench_options(args: argparse.Namespace, names: list[str]) -> None:
+    for option, benches in BENCH_OPTIONS.items():
+        if getattr(args, option) not in (None, False) and not set(benches) & set(names):
+            raise UsageError(f"--{option} is for `bench {' / '.join(benches)}` only, not `bench {args.name}`")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     results = {}
     names = BENCHES if args.name == "all" else [args.name]
+    _check_bench_options(args, names)
     for name in names:
         results[name] = _run_bench(name, args)
     result = results if args.name == "all" else results[args.name]
@@ -414,6 +443,7 @@ def _run_bench(name: str, args: argparse.Namespace) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fleetdata", description="Build navigation-policy training data from robot logs.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("sample-data", help="write realistic synthetic logs (SCAND, SACSoN, fleet MCAP) with truth")
@@ -456,7 +486,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_ingest)
 
-    p = sub.add_parser("build", help="run a build spec's stage graph on dask (incremental, resumable)")
+    p = sub.add_parser(
+        "build",
+        help="run a build spec's stage graph on dask (incremental, resumable)",
+        description="Run a build spec's stage graph on dask (incremental, resumable). The closing summary "
+        "counts quarantine rows per reason with the files that have most, and warns about a dataset with no "
+        "train episode. Exit status 1 when a task failed, when a dataset of the spec yielded no episode "
+        "(e.g. a mistyped topic quarantines every log as missing_topic), or with --strict when anything was "
+        "quarantined; 2 for a usage error.",
+    )
     p.add_argument("spec", help="build spec YAML, e.g. dags/specs/demo.yaml")
     p.add_argument("--out", required=True, help="build folder or object-store URL, e.g. build/demo, s3://bucket/demo")
     p.add_argument("--root", help=root_help)
@@ -470,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="read every source and done task's files again (default: trust unchanged size+mtime/ETag)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("report", help="write BUILD/report/index.html: plots and tables of what is in a build")
@@ -553,7 +591,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a reader that went away (`| head`) shows here, not at exit
+        return code
+    except BrokenPipeError:
+        # Python's documented way (library/signal, "Note on SIGPIPE"): stdout to devnull, so the
+        # interpreter's own flush at exit does not raise again, and exit status 1
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except ModuleNotFoundError as exc:
+        if (exc.name or "fleetdata").split(".")[0] == "fleetdata":
+            raise
+        # The core install (pip install fleetdata) reads shards; the other verbs need the pipeline.
+        print(
+            f"fleetdata: error: `fleetdata {args.command}` needs {exc.name}, which the core install does not "
+            "include: pip install 'fleetdata[build]'",
+            file=sys.stderr,
+        )
+        return 2
     except CliError as exc:
         message = " ".join(str(exc).split())  # one line, whatever the library's message held
         print(f"fleetdata: error: {message}", file=sys.stderr)

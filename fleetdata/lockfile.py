@@ -45,7 +45,7 @@ def closure(root: str = "fleetdata", extras: frozenset[str] = EXTRAS) -> dict[st
 
 def pins(path: Path) -> dict[str, str]:
     """The ``name==version`` lines of a constraints file, by canonical name."""
-    out = {}
+    out: dict[str, str] = {}
     for line in path.read_text().splitlines():
         line = line.split("#", 1)[0].strip()
         if line:

@@ -19,10 +19,16 @@ on first use, so the names above work without torch):
 """
 
 from importlib import import_module
+from typing import TYPE_CHECKING, Any
 
 from fleetdata.loaders.chunks import ChunkReader, chunk_labels, context_window, decode_frames
 from fleetdata.loaders.config import MixConfig, StreamConfig
 from fleetdata.loaders.index import ChunkIndex, ShardIndexError, ShardReadError, load_index
+
+if TYPE_CHECKING:  # the torch names' types, for checkers; at run time __getattr__ imports them
+    from fleetdata.loaders.mapstyle import ChunkSamples
+    from fleetdata.loaders.resume import ResumableLoader
+    from fleetdata.loaders.stream import ShardStream
 
 _TORCH_NAMES = {
     "ChunkSamples": "fleetdata.loaders.mapstyle",
@@ -31,7 +37,7 @@ _TORCH_NAMES = {
 }
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> Any:
     module = _TORCH_NAMES.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

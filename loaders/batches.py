@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from fleetdata.loaders.chunks import context_window
 from fleetdata.loaders.packed import FrameBuffers, pack_fields, unpack_labels
 from fleetdata.loaders.read import channels_first, new_frames
-from fleetdata.loaders.stream import ShardStream, Step
+from fleetdata.loaders.stream import ShardStream, Step, loaded
 from fleetdata.schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 MAX_BATCH_BUFFERS = 8  # per worker: prefetched batches, the one being filled and those the loop holds
@@ -62,7 +63,7 @@ class BatchBuffers:
         return len(self._buffers) - 1, buf
 
 
-class WorkerBatches(IterableDataset):
+class WorkerBatches(IterableDataset[dict[str, Any]]):
     """Batches of ``batch_size`` samples over ``stream``, windows cut in the worker
     (use with ``DataLoader(batch_size=None, collate_fn=as_sent)`` and a :class:`BatchReceiver`)."""
 
@@ -71,7 +72,7 @@ class WorkerBatches(IterableDataset):
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.stream, self.batch_size, self.free = stream, batch_size, free
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
         loader_worker = 0 if info is None else info.id
         cut = torch.zeros(1, dtype=torch.int64)  # batches cut so far: their chunks' last uses are done
@@ -80,17 +81,18 @@ class WorkerBatches(IterableDataset):
         steps: list[Step] = []
         sent: set[int] = set()  # recycled buffers the receiver holds already
 
-        def batch() -> dict:
+        def batch() -> dict[str, Any]:
             k, obs = buffers.take(len(steps))
             fresh = k < 0 or k not in sent
             sent.add(k)
             out = obs.numpy()
             for i, s in enumerate(steps):
-                window = context_window(s.chunk.chunk, s.target)
+                d = loaded(s)
+                window = context_window(d.chunk, s.target)
                 # Back to [11, H, W, 3], the frames' memory order: contiguous frames to copy.
-                np.copyto(out[i], s.chunk.frames.numpy()[window].transpose(0, 2, 3, 1))
+                np.copyto(out[i], d.frames.numpy()[window].transpose(0, 2, 3, 1))
                 if s.last:
-                    frames.release(s.chunk.frames, int(cut[0]))
+                    frames.release(d.frames, int(cut[0]))
             cut[0] += 1
             return pack_fields(steps) | {"obs": obs if fresh else None, "buffer": k, "loader_worker": loader_worker}
 
@@ -112,7 +114,7 @@ class BatchReceiver:
     def __init__(self, device: torch.device | str | None, free: torch.Tensor):
         self.device, self.free = torch.device(device or "cpu"), free
         self._mapped: dict[tuple[int, int], torch.Tensor] = {}  # every recycled buffer sent: each is sent once
-        self._lent: list[tuple[int, int, weakref.ref]] = []
+        self._lent: list[tuple[int, int, weakref.ref[np.ndarray]]] = []
 
     def _reclaim(self) -> None:
         still = []
@@ -123,7 +125,7 @@ class BatchReceiver:
                 still.append((w, k, ref))
         self._lent = still
 
-    def __call__(self, sent: dict) -> dict:
+    def __call__(self, sent: dict[str, Any]) -> dict[str, Any]:
         self._reclaim()
         batch, _, _ = unpack_labels(sent, self.device)
         w, k, obs = sent["loader_worker"], sent["buffer"], sent["obs"]

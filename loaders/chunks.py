@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Sequence
+from typing import Any
 
 import fsspec
 import numpy as np
@@ -37,9 +38,9 @@ class ChunkReader:
 
     def __init__(self, index: ChunkIndex, max_open: int = 4):
         self.index, self.max_open = index, max_open
-        self._open: OrderedDict[int, tuple] = OrderedDict()
+        self._open: OrderedDict[int, tuple[Any, Any]] = OrderedDict()  # shard -> (open file, ParquetFile or None)
 
-    def _shard(self, s: int) -> tuple:
+    def _shard(self, s: int) -> tuple[Any, Any]:
         if s in self._open:
             self._open.move_to_end(s)
             return self._open[s]

@@ -20,7 +20,7 @@ class MixConfig:
     weights: Mapping[int, float] = field(default_factory=dict)
     samples_per_epoch: int | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.by not in ("dataset", "embodiment"):
             raise ValueError(f"MixConfig.by must be 'dataset' or 'embodiment', got {self.by!r}")
         if not self.weights or any(w < 0 for w in self.weights.values()) or not sum(self.weights.values()) > 0:
@@ -48,7 +48,7 @@ class StreamConfig:
     mix: MixConfig | None = None
     on_error: Literal["raise", "skip"] = "raise"
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.buffer_chunks < 1:

@@ -18,6 +18,7 @@ import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import fsspec
 import numpy as np
@@ -97,7 +98,7 @@ def _garbage(url: str, exc: Exception) -> Exception:
     return ShardReadError(f"{url}: not a readable shard index: {type(exc).__name__}: {exc}")
 
 
-def _read_index(url: str) -> dict:
+def _read_index(url: str) -> dict[str, Any]:
     """The shard index at ``url`` as a JSON object; raises ``ShardReadError`` naming it otherwise."""
     try:
         with fsspec.open(url, "rb") as f:
@@ -114,7 +115,7 @@ def load_index(sources: str | Sequence[str], split: str = "train", fmt: str | No
     if fmt is not None and fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {FORMATS} or None, got {fmt!r}")
     shards: list[ShardRef] = []
-    cols: dict[str, list] = {
+    cols: dict[str, list[np.ndarray]] = {
         k: [] for k in ("shard", "pos", "n_targets", "dataset_id", "embodiment_id", "offset", "size", "crc32")
     }
     for source in [sources] if isinstance(sources, str) else list(sources):

@@ -9,6 +9,7 @@ access decodes one chunk per item. Use it with any sampler (e.g. ``DistributedSa
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from torch.utils.data import Dataset
@@ -18,7 +19,7 @@ from fleetdata.loaders.index import ChunkIndex, load_index
 from fleetdata.loaders.read import DecodedChunk, decode_chunk, make_sample
 
 
-class ChunkSamples(Dataset):
+class ChunkSamples(Dataset[dict[str, Any]]):
     def __init__(self, sources: str | Sequence[str], split: str = "val", fmt: str | None = "parquet"):
         self.index: ChunkIndex = load_index(sources, split, fmt)
         self._starts = np.concatenate([[0], np.cumsum(self.index.n_targets, dtype=np.int64)])
@@ -35,7 +36,7 @@ class ChunkSamples(Dataset):
         c = int(np.searchsorted(self._starts, i, side="right")) - 1
         return c, i - int(self._starts[c])
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, i: int) -> dict[str, Any]:
         c, j = self.locate(int(i))
         if self._cached is None or self._cached[0] != c:
             if self._reader is None:
@@ -44,6 +45,6 @@ class ChunkSamples(Dataset):
             self._cached = (c, decode_chunk(self._reader.read(c), url))
         return make_sample(self._cached[1], j)
 
-    def __getstate__(self) -> dict:
+    def __getstate__(self) -> dict[str, Any]:
         # Open files and decoded frames stay in the process that made them.
         return self.__dict__ | {"_reader": None, "_cached": None}

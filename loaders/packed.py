@@ -26,6 +26,7 @@ from __future__ import annotations
 import weakref
 from collections import deque
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,7 +34,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from fleetdata.loaders.chunks import newest_frame
 from fleetdata.loaders.read import channels_first, label_views, new_frames
-from fleetdata.loaders.stream import ShardStream, Step
+from fleetdata.loaders.stream import ShardStream, Step, loaded
 from fleetdata.schemas.shard_format import context_slice
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
@@ -41,7 +42,7 @@ _ROUTING = ("visit", "rel")  # transport only, not in the assembled batch
 RECENT_BUFFERS = 64  # released frame buffers the trainer keeps mapped, per loader iteration
 
 
-def as_sent(packed: dict) -> dict:
+def as_sent(packed: dict[str, Any]) -> dict[str, Any]:
     """DataLoader ``collate_fn`` for packed batches: keep the numpy label arrays as they are (the
     default would turn them into tensors, one shared-memory file each)."""
     return packed
@@ -84,7 +85,7 @@ class FrameBuffers:
         self._pending.append((batch, self._owner[frames.untyped_storage().data_ptr()]))
 
 
-class PackedBatches(IterableDataset):
+class PackedBatches(IterableDataset[dict[str, Any]]):
     """Packed batches of ``batch_size`` samples over ``stream``
     (use with ``DataLoader(batch_size=None, collate_fn=as_sent)``). With ``assembled`` (a shared
     int64 tensor, one zero per DataLoader worker, advanced by the :class:`ChunkAssembler` of the
@@ -95,18 +96,18 @@ class PackedBatches(IterableDataset):
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.stream, self.batch_size, self.assembled = stream, batch_size, assembled
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
         loader_worker = 0 if info is None else info.id
         buffers = None if self.assembled is None else FrameBuffers(self.assembled, loader_worker, info is not None)
         steps: list[Step] = []
         sent = 0
 
-        def batch() -> dict:
+        def batch() -> dict[str, Any]:
             if buffers is not None:
                 for s in steps:
                     if s.last:
-                        buffers.release(s.chunk.frames, sent)
+                        buffers.release(loaded(s).frames, sent)
             return pack(steps) | {"loader_worker": loader_worker}
 
         for step in self.stream.walk(shared_frames=True, alloc=None if buffers is None else buffers.alloc):
@@ -119,11 +120,12 @@ class PackedBatches(IterableDataset):
             yield batch()
 
 
-def pack_fields(steps: list[Step]) -> dict:
+def pack_fields(steps: list[Step]) -> dict[str, Any]:
     """``layout`` and ``fields`` of the steps' samples (module docstring), plus ``worker`` and ``episode_id``."""
-    first = steps[0].chunk
-    fields = {dtype: np.stack([s.chunk.rows[dtype][s.target] for s in steps]) for dtype in first.rows}
-    routing = np.array([[s.pos, s.visit, newest_frame(s.chunk.chunk, s.target)] for s in steps], np.int64)
+    chunks = [loaded(s) for s in steps]
+    first = chunks[0]
+    fields = {dtype: np.stack([d.rows[dtype][s.target] for s, d in zip(steps, chunks)]) for dtype in first.rows}
+    routing = np.array([[s.pos, s.visit, newest_frame(d.chunk, s.target)] for s, d in zip(steps, chunks)], np.int64)
     int64 = np.dtype(np.int64).str
     base = fields[int64].shape[1] if int64 in fields else 0
     fields[int64] = np.concatenate([fields[int64], routing], axis=1) if int64 in fields else routing
@@ -132,20 +134,20 @@ def pack_fields(steps: list[Step]) -> dict:
         "worker": steps[0].worker,
         "layout": layout,
         "fields": fields,
-        "episode_id": [s.chunk.chunk.episode_id for s in steps],
+        "episode_id": [d.chunk.episode_id for d in chunks],
     }
 
 
-def pack(steps: list[Step]) -> dict:
+def pack(steps: list[Step]) -> dict[str, Any]:
     """The packed batch of ``steps`` (consecutive steps of one worker, none skipped)."""
     return pack_fields(steps) | {
         "new_visits": [s.visit for s in steps if s.first],
-        "new_frames": [s.chunk.frames for s in steps if s.first],
+        "new_frames": [loaded(s).frames for s in steps if s.first],
         "release": [s.visit for s in steps if s.last],
     }
 
 
-def unpack_labels(packed: dict, device: torch.device) -> tuple[dict, list[int], list[slice]]:
+def unpack_labels(packed: dict[str, Any], device: torch.device) -> tuple[dict[str, Any], list[int], list[slice]]:
     """(the batch without ``obs``: labels contiguous on ``device``, ``pos`` and ``worker`` on the
     CPU, ``episode_id``; each sample's visit; each sample's context window in its chunk's frames).
     The routing is read on the host, so nothing waits for the device."""
@@ -173,7 +175,7 @@ class HostBuffers:
 
     def __init__(self, max_buffers: int = 4):
         self.max_buffers = max_buffers
-        self._pool: list[list] = []  # [buffer, weak reference to the view in use, or None]
+        self._pool: list[list[Any]] = []  # [buffer, weak reference to the view in use, or None]
 
     def empty(self, shape: tuple[int, ...]) -> torch.Tensor:
         """An uninitialised uint8 tensor of ``shape``."""
@@ -211,7 +213,7 @@ class ChunkAssembler:
     def live_chunks(self) -> int:
         return len(self._live)
 
-    def __call__(self, packed: dict) -> dict:
+    def __call__(self, packed: dict[str, Any]) -> dict[str, Any]:
         w = packed["worker"]
         for v, frames in zip(packed["new_visits"], packed["new_frames"]):
             # Kept as [F, H, W, 3]: the frames' memory order, so each window's frames are contiguous blocks.

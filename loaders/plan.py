@@ -31,10 +31,11 @@ epoch e is the number of draws of g in epochs 0..e-1.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from fleetdata.loaders.config import StreamConfig
+from fleetdata.loaders.config import MixConfig, StreamConfig
 from fleetdata.loaders.index import ChunkIndex
 
 _ORDER, _POOL, _MIX, _GROUP = 0, 1, 2, 3  # rng stream salts
@@ -96,7 +97,7 @@ def pool_plan(
     n = int(counts.sum())
     visit, target = np.empty(n, np.int64), np.empty(n, np.int32)
     u = rng.random(n)
-    pool: list[list] = []  # [visit, shuffled targets, next]
+    pool: list[list[Any]] = []  # [visit, shuffled targets, next]
     nxt = 0
     for i in range(n):
         while len(pool) < min(pool_size, 1 + i // _RAMP_DRAWS) and nxt < len(chunks):
@@ -145,9 +146,8 @@ def _take(plan: Plan, start: int, stop: int) -> Plan:
     return Plan(plan.visit_chunk, plan.visit[start:stop], plan.target[start:stop])
 
 
-def mix_groups(index: ChunkIndex, cfg: StreamConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mix_groups(index: ChunkIndex, mix: MixConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(group ids, probabilities, group id per chunk) of the mixing config; checks the ids exist."""
-    mix = cfg.mix
     gid = index.dataset_id if mix.by == "dataset" else index.embodiment_id
     ids = np.array(sorted(g for g, w in mix.weights.items() if w > 0), np.int64)
     missing = sorted(set(ids.tolist()) - set(np.unique(gid).tolist()))
@@ -165,7 +165,7 @@ def epoch_length(index: ChunkIndex, cfg: StreamConfig, slot: int, n_slots: int) 
     if cfg.mix is None:
         n = index.n_samples
     else:
-        ids, _, gid = mix_groups(index, cfg)
+        ids, _, gid = mix_groups(index, cfg.mix)
         n = cfg.mix.samples_per_epoch or int(index.n_targets[np.isin(gid, ids)].sum())
     start, end = span(n, slot, n_slots, cfg.drop_remainder)
     return end - start
@@ -177,7 +177,7 @@ def epoch_plan(index: ChunkIndex, cfg: StreamConfig, epoch: int, slot: int, n_sl
         raise ValueError(f"slot {slot} not in 0..{n_slots - 1}")
     if cfg.mix is None:
         return _subset_plan(index, np.arange(index.n_chunks), (epoch,), slot, n_slots, cfg.buffer_chunks, cfg)
-    ids, p, gid = mix_groups(index, cfg)
+    ids, p, gid = mix_groups(index, cfg.mix)
     length = epoch_length(index, cfg, slot, n_slots)
 
     def draws(e: int) -> np.ndarray:

@@ -30,9 +30,10 @@ import os
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
@@ -81,7 +82,7 @@ def decode_context(jpegs: Sequence[bytes], pair_id: str) -> torch.Tensor:
         raise ValueError(f"pair {pair_id}: context {exc}") from None
 
 
-class PreferencePairs(Dataset):
+class PreferencePairs(Dataset[PreferenceSample]):
     """Preference pairs of ``source`` (a preferences folder, a folder of pair files, or a list of
     files); see the module docstring. ``cache_row_groups``: row groups held per process."""
 
@@ -105,7 +106,7 @@ class PreferencePairs(Dataset):
         for pid in ids:
             h.update(pid.encode() + b"\0")
         self._fingerprint = h.hexdigest()[:16]
-        self._cache: OrderedDict = OrderedDict()
+        self._cache: OrderedDict[tuple[int, int], dict[str, Any]] = OrderedDict()  # (file, row group) -> columns
         self._pid = os.getpid()
 
     def fingerprint(self) -> str:
@@ -115,10 +116,10 @@ class PreferencePairs(Dataset):
     def __len__(self) -> int:
         return len(self._where)
 
-    def __getstate__(self) -> dict:
+    def __getstate__(self) -> dict[str, Any]:
         return self.__dict__ | {"_cache": OrderedDict()}  # open files stay in their process
 
-    def _row_group(self, f: int, g: int) -> dict:
+    def _row_group(self, f: int, g: int) -> dict[str, Any]:
         if self._pid != os.getpid():  # forked into a worker: do not share the parent's open files
             self._cache, self._pid = OrderedDict(), os.getpid()
         key = (f, g)
@@ -131,7 +132,7 @@ class PreferencePairs(Dataset):
             self._cache.popitem(last=False)
         return self._cache[key]
 
-    def _traj(self, flat) -> torch.Tensor:
+    def _traj(self, flat: npt.ArrayLike) -> torch.Tensor:
         a = np.asarray(flat, np.float64).reshape(HORIZON_WAYPOINTS, 3)
         return torch.from_numpy((normalize_traj(a, self.scale_m) if self.scale_m else a).astype(np.float32))
 
@@ -186,7 +187,7 @@ class PreferenceLoader:
         world_size: int | None = None,
         num_workers: int = 0,
         drop_remainder: bool = False,
-        **kwargs,
+        **kwargs: Any,
     ):
         bad = [k for k in _UNSUPPORTED if k in kwargs]
         if bad:
@@ -221,7 +222,7 @@ class PreferenceLoader:
         """Batches per epoch on this rank."""
         return -(-len(self.order()) // self.batch_size)
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         return {
             "epoch": self._epoch,
             "consumed": self._consumed,
@@ -233,7 +234,7 @@ class PreferenceLoader:
             "data": self.dataset.fingerprint(),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         mine = self.state_dict()
         for key in ("seed", "shuffle", "drop_remainder", "rank", "world_size", "data"):
             if state.get(key, False if key == "drop_remainder" else None) != mine[key]:

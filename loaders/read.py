@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -53,7 +54,7 @@ def new_frames(shape: tuple[int, ...], shared: bool) -> torch.Tensor:
     not): a 2 MB page faults once instead of 512 times and copies out of it miss the TLB less."""
     if not shared:
         return torch.from_numpy(np.empty(shape, np.uint8))
-    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    storage = torch.UntypedStorage._new_shared(math.prod(shape))  # type: ignore[no-untyped-call]  # torch leaves it unannotated
     return torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
 
 
@@ -75,8 +76,8 @@ def label_views(rows: Mapping[str, torch.Tensor], layout: LabelLayout) -> dict[s
             group = host[dtype]
             out[name] = torch.from_numpy(group[:, col : col + width].reshape(len(group), *shape))
         else:
-            group = rows[dtype]
-            out[name] = group[:, col : col + width].reshape(len(group), *shape)
+            tensor = rows[dtype]
+            out[name] = tensor[:, col : col + width].reshape(len(tensor), *shape)
     return out
 
 
@@ -103,9 +104,9 @@ def decode_chunk(
     return DecodedChunk(chunk, channels_first(hwc), labels, rows, layout)
 
 
-def make_sample(d: DecodedChunk, j: int) -> dict:
+def make_sample(d: DecodedChunk, j: int) -> dict[str, Any]:
     """Sample of target ``j`` of a decoded chunk (module docstring); ``obs`` is a view of its frames."""
-    sample = {name: value[j] for name, value in d.labels.items()}
+    sample: dict[str, Any] = {name: value[j] for name, value in d.labels.items()}
     sample["obs"] = d.frames[context_window(d.chunk, j)]
     sample["episode_id"] = d.chunk.episode_id
     return sample

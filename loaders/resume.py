@@ -26,6 +26,7 @@ a CPU ``device``, else ``chunks``. All give the same batches: every sample field
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader
@@ -54,7 +55,7 @@ class ResumableLoader:
         num_workers: int = 0,
         transport: str = "auto",
         device: torch.device | str | None = None,
-        **kwargs,
+        **kwargs: Any,
     ):
         if transport not in TRANSPORTS:
             raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
@@ -78,7 +79,7 @@ class ResumableLoader:
     def epoch(self) -> int:
         return self._epoch
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         return self.dataset.state_dict() | {
             "epoch": self._epoch,
             "consumed": list(self._consumed),
@@ -86,7 +87,7 @@ class ResumableLoader:
             "num_workers": self._workers,
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         self.dataset.load_state_dict(state)  # validates it against the data, plan and ranks
         if state["num_workers"] != self._workers and any(state["consumed"]):
             raise ValueError(
@@ -102,24 +103,24 @@ class ResumableLoader:
         """Batches per epoch on this rank (each worker's last batch may be partial)."""
         return sum(-(-self.dataset.worker_samples(w, self._workers) // self.batch_size) for w in range(self._workers))
 
-    def _batches(self) -> Iterator[dict]:
+    def _batches(self) -> Iterator[dict[str, Any]]:
         if self.transport == "chunks":
-            assembled = torch.zeros(self._workers, dtype=torch.int64).share_memory_()
+            assembled = torch.zeros(self._workers, dtype=torch.int64).share_memory_()  # type: ignore[no-untyped-call]  # unannotated in torch
             loader = DataLoader(
                 PackedBatches(self.dataset, self.batch_size, assembled),
                 batch_size=None,
                 num_workers=self.num_workers,
-                collate_fn=as_sent,
+                collate_fn=as_sent,  # type: ignore[arg-type]  # torch types it per list; batch_size=None: per item
                 **self.kwargs,
             )
             return map(ChunkAssembler(self.device, assembled), loader)
         if self.transport == "batches":
-            free = torch.zeros((self._workers, MAX_BATCH_BUFFERS), dtype=torch.int8).share_memory_()
+            free = torch.zeros((self._workers, MAX_BATCH_BUFFERS), dtype=torch.int8).share_memory_()  # type: ignore[no-untyped-call]  # unannotated in torch
             loader = DataLoader(
                 WorkerBatches(self.dataset, self.batch_size, free),
                 batch_size=None,
                 num_workers=self.num_workers,
-                collate_fn=as_sent,
+                collate_fn=as_sent,  # type: ignore[arg-type]  # torch types it per list; batch_size=None: per item
                 **self.kwargs,
             )
             return map(BatchReceiver(self.device, free), loader)
@@ -132,7 +133,7 @@ class ResumableLoader:
             for batch in loader
         )
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[dict[str, Any]]:
         self.dataset.load_state_dict(self.state_dict())
         for batch in self._batches():
             slot = int(torch.as_tensor(batch["worker"]).reshape(-1)[0])

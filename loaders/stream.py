@@ -24,7 +24,7 @@ import json
 import logging
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, replace
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -53,6 +53,13 @@ class Step(NamedTuple):
     last: bool
 
 
+def loaded(step: Step) -> DecodedChunk:
+    """The chunk of a step that was not skipped (the batchers keep only those)."""
+    if step.chunk is None:
+        raise ValueError(f"plan position {step.pos} of slot {step.worker} was skipped: it has no chunk")
+    return step.chunk
+
+
 def resolve_rank(rank: int | None, world_size: int | None) -> tuple[int, int]:
     """Explicit values win; otherwise torch.distributed's when initialised; otherwise (0, 1)."""
     if rank is None or world_size is None:
@@ -71,7 +78,7 @@ def _worker() -> tuple[int, int]:
     return (0, 1) if info is None else (info.id, info.num_workers)
 
 
-class ShardStream(IterableDataset):
+class ShardStream(IterableDataset[dict[str, Any]]):
     """Samples of ``split`` from ``sources`` (paths or fsspec URLs; see :func:`fleetdata.loaders.index.load_index`)."""
 
     def __init__(
@@ -123,7 +130,7 @@ class ShardStream(IterableDataset):
         cfg = json.dumps(asdict(replace(self.config, on_error="raise")), sort_keys=True, default=str)
         return hashlib.sha256(cfg.encode()).hexdigest()[:16]
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
         return {
             "epoch": self._epoch,
             "consumed": list(self._consumed),
@@ -135,7 +142,7 @@ class ShardStream(IterableDataset):
             "plan": self._plan_key(),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         mine = self.state_dict()
         for key in ("rank", "world_size", "data", "plan"):
             if state[key] != mine[key]:
@@ -193,7 +200,7 @@ class ShardStream(IterableDataset):
         if in_process:  # ran to the end: the next iteration is the next epoch
             self._epoch, self._consumed = self._epoch + 1, [0]
 
-    def __iter__(self) -> Iterator[dict]:
+    def __iter__(self) -> Iterator[dict[str, Any]]:
         for step in self.walk():
             if step.chunk is not None:
                 sample = make_sample(step.chunk, step.target)

@@ -22,6 +22,8 @@
 #                  set its frame period in ticks so the context frames are distinct
 #   heading:       pose (default): the pose's yaw is the robot's heading; travel: the pose turns
 #                  with something else (a head-worn camera), heading is the direction of travel
+#   split:         train | val | eval | test: every episode of the dataset in that split (absent:
+#                  params.split's seeded hash; a source's own split or split_list wins)
 # A build spec may add datasets (ids from 1000) or override these in its `datasets:` section.
 datasets:
   fleet:

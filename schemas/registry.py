@@ -11,12 +11,15 @@ new one with an id from ``USER_ID_MIN`` (1000) up; any other clash of ids or nam
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 from fleetdata.schemas.bounded_yaml import YamlError, load_yaml, read_yaml
+from fleetdata.schemas.tables import SPLITS
+from fleetdata.schemas.view import VIEW_HFOV_RANGE_DEG, VIEW_PITCH_RANGE_DEG
 
 
 class RegistryError(ValueError):
@@ -46,6 +49,11 @@ class CameraDef:
     view_pitch_down_deg: float | None = None  # the view's tilt below level (None: the view's default)
 
 
+# The camera keys that place the camera on the robot and choose the view, not the lens: what a spec's
+# source entry may set for its logs (a camera_info or Kalibr calibration carries no mount).
+CAMERA_VIEW_KEYS = ("mount", "view_pitch_down_deg", "view_hfov_deg")
+
+
 @dataclass(frozen=True)
 class NormalizationDef:
     quantile: float
@@ -64,6 +72,7 @@ class DatasetDef:
     tf_frames: tuple[str, str] | None = None  # (parent, child) when odometry comes from a tf topic
     context_stride: int = 1  # ticks between the 11 context frames (a slow camera: see DESIGN)
     heading: str = "pose"  # 'pose': yaw from the pose; 'travel': from the direction of travel (HEADINGS)
+    split: str | None = None  # every episode of the dataset in this split (None: params.split's hash; dags.spec)
 
 
 USER_ID_MIN = 1000  # ids from here up are the users' (build specs, user registry files)
@@ -76,6 +85,7 @@ ADAPTERS = ("ros1_bag", "ros2_mcap", "gnm_folder", *RELEASE_ADAPTERS)
 CALIBRATION_SOURCES = ("per_instance", "file", "none", "release")
 TOPIC_ROLES = ("image", "video", "odom", "gps", "control_mode", "plan")
 MOUNT_KEYS = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
+_CAMERA_KEYS = tuple(f.name for f in fields(CameraDef))
 # pose: the pose's own orientation is the robot's heading. travel: the pose's orientation is not the
 # body's (a head-worn camera turns with the head), so heading is the direction of travel.
 HEADINGS = ("pose", "travel")
@@ -89,6 +99,7 @@ _DATASET_KEYS = {
     "tf_frames",
     "context_stride",
     "heading",
+    "split",
 }
 
 
@@ -99,7 +110,7 @@ class Registry:
     datasets: dict[str, DatasetDef]
     embodiments: dict[str, Embodiment]
 
-    def document(self) -> dict:
+    def document(self) -> dict[str, Any]:
         """The registry in the registry files' own schema (JSON-ready; loads back with
         :func:`registry_from_document`)."""
         return {
@@ -108,7 +119,7 @@ class Registry:
         }
 
 
-def _dataset_document(ds: DatasetDef) -> dict:
+def _dataset_document(ds: DatasetDef) -> dict[str, Any]:
     doc = asdict(ds)
     del doc["name"]
     doc["topics"] = {role: list(names) for role, names in ds.topics.items()}
@@ -116,7 +127,7 @@ def _dataset_document(ds: DatasetDef) -> dict:
     return doc
 
 
-def _read_yaml(path: Path | None, default_name: str) -> dict:
+def _read_yaml(path: Path | None, default_name: str) -> dict[str, Any]:
     try:  # the bounded loader: a user's registry file is as hostile as a spec
         if path is None:
             text = resources.files("fleetdata.schemas").joinpath(default_name).read_text()
@@ -131,23 +142,55 @@ def _read_yaml(path: Path | None, default_name: str) -> dict:
     return data
 
 
-def _embodiment(row, where: str) -> Embodiment:
+def _check_keys(entry: dict[str, Any], config: type, what: str) -> None:
+    """``entry``'s keys against the dataclass ``config``'s fields: a RegistryError (``what`` names the
+    entry) for an unknown key or a missing required one, instead of Python's TypeError."""
+    known = [f.name for f in fields(config)]
+    required = [f.name for f in fields(config) if f.default is MISSING and f.default_factory is MISSING]
+    unknown = sorted(str(k) for k in entry if k not in known)
+    if unknown:
+        raise RegistryError(f"{what} has unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
+    missing = [k for k in required if k not in entry]
+    if missing:
+        raise RegistryError(f"{what} lacks {', '.join(missing)}")
+
+
+def _embodiment(row: Any, where: str) -> Embodiment:
     if not isinstance(row, dict):
         raise RegistryError(f"{where}: embodiment entry {row!r} is not a mapping")
+    _check_keys(row, Embodiment, f"{where}: embodiment {row.get('name', '?')!r}")
     try:
         return Embodiment(**row)
     except TypeError as exc:
         raise RegistryError(f"{where}: embodiment entry {row!r}: {exc}") from exc
 
 
-def _dataset(name: str, row, where: str) -> DatasetDef:
+def _dataset(name: str, row: Any, where: str) -> DatasetDef:
     if not isinstance(row, dict):
         raise RegistryError(f"{where}: dataset {name!r} is not a mapping")
     unknown = sorted(set(row) - _DATASET_KEYS)
     if unknown:
         raise RegistryError(f"{where}: dataset {name!r} has unknown key(s) {unknown} (known: {sorted(_DATASET_KEYS)})")
+    camera = row.get("camera")
+    if camera is not None and not isinstance(camera, dict):
+        raise RegistryError(f"{where}: dataset {name!r}: camera must be a mapping, got {camera!r}")
+    unknown = sorted(set(camera or {}) - set(_CAMERA_KEYS))
+    if unknown:
+        raise RegistryError(
+            f"{where}: dataset {name!r}: camera has unknown key(s) {unknown} (known: {list(_CAMERA_KEYS)})"
+        )
+    missing = [k for k in ("id", "adapter", "embodiment") if k not in row]
+    if missing:
+        raise RegistryError(f"{where}: dataset {name!r} lacks {', '.join(missing)}")
+    topics = row.get("topics") or {}
+    if not isinstance(topics, dict) or not all(
+        isinstance(names, list) and all(isinstance(n, str) for n in names) for names in topics.values()
+    ):
+        raise RegistryError(f"{where}: dataset {name!r}: topics must map roles to lists of topic names, got {topics!r}")
+    if isinstance(row.get("normalization"), dict):
+        _check_keys(row["normalization"], NormalizationDef, f"{where}: dataset {name!r}: normalization")
     try:
-        topics = {role: tuple(names) for role, names in (row.get("topics") or {}).items()}
+        topics = {role: tuple(names) for role, names in topics.items()}
         ds = DatasetDef(
             name=name,
             id=int(row["id"]),
@@ -159,6 +202,7 @@ def _dataset(name: str, row, where: str) -> DatasetDef:
             tf_frames=tuple(row["tf_frames"]) if row.get("tf_frames") else None,
             context_stride=int(row.get("context_stride", 1)),
             heading=str(row.get("heading", "pose")),
+            split=row.get("split"),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise RegistryError(f"{where}: dataset {name!r}: malformed entry ({type(exc).__name__}: {exc})") from exc
@@ -178,24 +222,60 @@ def _dataset(name: str, row, where: str) -> DatasetDef:
         )
     if ds.camera is not None and ds.camera.calibration == "none" and not ds.camera.assumed_hfov_deg:
         raise RegistryError(f"{where}: dataset {name!r}: camera.calibration 'none' needs camera.assumed_hfov_deg")
+    if ds.split is not None and ds.split not in SPLITS:
+        raise RegistryError(f"{where}: dataset {name!r}: split {ds.split!r} is not a split ({', '.join(SPLITS)})")
     if ds.heading not in HEADINGS:
         raise RegistryError(f"{where}: dataset {name!r}: heading must be one of {list(HEADINGS)}, got {ds.heading!r}")
-    mount = ds.camera.mount if ds.camera is not None else None
-    if mount is not None and (
-        not isinstance(mount, dict)
-        or not {"x_m", "y_m", "z_m"} <= set(mount) <= set(MOUNT_KEYS)
-        or not all(isinstance(v, int | float) and math.isfinite(v) for v in mount.values())
-    ):
-        raise RegistryError(
-            f"{where}: dataset {name!r}: camera.mount must map x_m, y_m, z_m (and optionally roll_rad, "
-            f"pitch_rad, yaw_rad) to finite numbers, got {mount!r}"
-        )
+    if ds.camera is not None:
+        _check_camera_view(ds.camera, f"{where}: dataset {name!r}: camera")
     if ds.context_stride < 1:
         raise RegistryError(f"{where}: dataset {name!r}: context_stride must be >= 1, got {ds.context_stride}")
     return ds
 
 
-def _merge(base: dict, entries: dict, kind: str, where: str, user: bool) -> dict:
+def _number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_camera_view(camera: CameraDef, where: str) -> None:
+    """The mount and view fields of ``camera`` (``where``: what to name in the error), or RegistryError."""
+    mount = camera.mount
+    if mount is not None and (
+        not isinstance(mount, dict)
+        or "z_m" not in mount
+        or not set(mount) <= set(MOUNT_KEYS)
+        or not all(_number(v) for v in mount.values())
+    ):
+        raise RegistryError(
+            f"{where}.mount must map z_m (the lens height; optionally x_m, y_m, roll_rad, pitch_rad, yaw_rad, "
+            f"each 0 when absent) to finite numbers, got {mount!r}"
+        )
+    for key, (low, high) in (("view_pitch_down_deg", VIEW_PITCH_RANGE_DEG), ("view_hfov_deg", VIEW_HFOV_RANGE_DEG)):
+        value = getattr(camera, key)
+        if value is not None and not (_number(value) and low < value < high):
+            raise RegistryError(f"{where}.{key} must be a number in ({low:g}, {high:g}) degrees, got {value!r}")
+
+
+def camera_with_view(camera: CameraDef | None, overrides: object, where: str) -> CameraDef:
+    """``camera`` (a dataset's) with a spec source's ``camera:`` entry applied: only the
+    :data:`CAMERA_VIEW_KEYS` (the mount replaces the dataset's whole mount). RegistryError naming
+    ``where`` for anything else, a malformed value, or a dataset without a camera."""
+    if not isinstance(overrides, Mapping) or not overrides:
+        raise RegistryError(f"{where} must be a mapping of {', '.join(CAMERA_VIEW_KEYS)}, got {overrides!r}")
+    unknown = sorted(set(overrides) - set(CAMERA_VIEW_KEYS))
+    if unknown:
+        raise RegistryError(
+            f"{where} has unknown key(s) {unknown}: a source sets only {list(CAMERA_VIEW_KEYS)} "
+            "(the lens model is the dataset's)"
+        )
+    if camera is None:
+        raise RegistryError(f"{where}: the dataset has no camera entry to place")
+    placed = replace(camera, **dict(overrides))
+    _check_camera_view(placed, where)
+    return placed
+
+
+def _merge(base: dict[str, Any], entries: dict[str, Any], kind: str, where: str, user: bool) -> dict[str, Any]:
     """``base`` plus ``entries`` (both name -> entry with ``.id``), checking ids and names.
 
     Within one layer ids and names are unique. A user entry either overrides a packaged one (same
@@ -226,7 +306,7 @@ def _merge(base: dict, entries: dict, kind: str, where: str, user: bool) -> dict
     return out
 
 
-def _layer(data: dict, where: str) -> tuple[dict[str, Embodiment], dict]:
+def _layer(data: dict[str, Any], where: str) -> tuple[dict[str, Embodiment], dict[str, Any]]:
     embodiments = data.get("embodiments") or []
     datasets = data.get("datasets") or {}
     if not isinstance(embodiments, list):
@@ -251,7 +331,7 @@ def _check_embodiments(datasets: dict[str, DatasetDef], embodiments: dict[str, E
             )
 
 
-def registry_from_document(data: dict, where: str, base: Registry | None = None) -> Registry:
+def registry_from_document(data: dict[str, Any], where: str, base: Registry | None = None) -> Registry:
     """``base`` (None: nothing) extended and overridden by one document in the registry files'
     schema (``embodiments:`` list, ``datasets:`` mapping); a base means its entries are the
     package's and the document's are the user's (ids from USER_ID_MIN for new ones)."""
@@ -274,14 +354,16 @@ def packaged_registry() -> Registry:
     return registry_from_document(data, "schemas/datasets.yaml")
 
 
-def recorded_registry(manifest: Mapping | None, where: str = "manifest.json") -> Registry:
+def recorded_registry(manifest: Mapping[str, Any] | None, where: str = "manifest.json") -> Registry:
     """The registry a build's manifest records (its ``registry``), else the packaged one (no
     manifest, or one from before manifests recorded it)."""
     recorded = (manifest or {}).get("registry")
     return registry_from_document(recorded, where) if recorded else packaged_registry()
 
 
-def build_registry(files: list[Path] = (), inline: dict | None = None, where: str = "build spec") -> Registry:
+def build_registry(
+    files: Sequence[Path] = (), inline: dict[str, Any] | None = None, where: str = "build spec"
+) -> Registry:
     """The packaged registry, then each user registry file in order, then ``inline`` (a spec's
     ``embodiments:`` / ``datasets:`` sections), each layer validated as the packaged files are."""
     registry = packaged_registry()

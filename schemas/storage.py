@@ -24,13 +24,18 @@ import os
 import shutil
 import stat
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO, TypeAlias
 
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
+from fsspec.spec import AbstractFileSystem
 
 from fleetdata.schemas.atomic import copy_file_atomic, write_bytes_atomic
 
-Signature = list  # [size, mtime_ns] or [size, version]: see the module docstring
+if TYPE_CHECKING:
+    from _hashlib import HASH
+
+Signature: TypeAlias = list[int | str]  # [size, mtime_ns] or [size, version]: see the module docstring
 
 
 # Errors no task can cause by its own data: the disk or quota is full, the folder is read-only.
@@ -55,11 +60,13 @@ def storage_failure(exc: BaseException) -> str | None:
 
 
 def _chain(exc: BaseException) -> list[BaseException]:
-    out, seen = [], set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        out.append(exc)
-        exc = exc.__cause__ or exc.__context__
+    out: list[BaseException] = []
+    seen: set[int] = set()
+    link: BaseException | None = exc
+    while link is not None and id(link) not in seen:
+        seen.add(id(link))
+        out.append(link)
+        link = link.__cause__ or link.__context__
     return out
 
 
@@ -77,7 +84,7 @@ def local_path(location: str | Path) -> Path:
     return Path(fsspec.core.url_to_fs(text)[1] if text.startswith("file://") else text).absolute()
 
 
-def object_signature(info: dict) -> Signature:
+def object_signature(info: dict[str, Any]) -> Signature:
     """The signature of an object from its fsspec ``info`` / ``find(detail=True)`` entry."""
     version = info.get("VersionId") or info.get("ETag") or info.get("etag") or info.get("generation")
     if version is None:  # a filesystem with none of them: its modification time
@@ -131,7 +138,8 @@ class Store:
     def read_bytes(self, rel: str) -> bytes:
         """Raises FileNotFoundError when absent."""
         if self.local is None:
-            return self.fs.cat_file(self.full(rel))
+            data: bytes = self.fs.cat_file(self.full(rel))
+            return data
         with open(os.path.join(self.local, rel), "rb") as fh:
             return fh.read()
 
@@ -155,8 +163,9 @@ class Store:
             return False
         return True
 
-    def put_file(self, local: Path, rel: str) -> Signature:
-        """Publish the local file ``local`` at ``rel``; returns its new signature."""
+    def put_file(self, local: Path, rel: str) -> Signature | None:
+        """Publish the local file ``local`` at ``rel``; returns its new signature (None only if
+        something removed it meanwhile)."""
         if self.local is not None:
             target = self.local / rel
             if Path(local).absolute() != target:
@@ -183,7 +192,7 @@ class Store:
                 (local_root / rel).parent.mkdir(parents=True, exist_ok=True)
             self.fs.get([self.full(r) for r in rels], [str(local_root / r) for r in rels])
 
-    def put_files(self, local_root: Path, rels: list[str]) -> dict[str, Signature]:
+    def put_files(self, local_root: Path, rels: list[str]) -> dict[str, Signature | None]:
         """Publish ``local_root / rel`` at each ``rel`` (each one atomically); their signatures."""
         if self.local is not None:
             return {rel: self.put_file(local_root / rel, rel) for rel in rels}
@@ -235,12 +244,12 @@ def _local_tree(base: Path) -> list[tuple[str, Signature]]:
     more at a build's hundreds of thousands of files."""
     if not base.is_dir():
         return []
-    found = []
+    found: list[tuple[tuple[str, ...], str]] = []
     for folder, _, names in os.walk(base):
         rel = os.path.relpath(folder, base)
         parts = () if rel == "." else tuple(rel.split(os.sep))
         found += [(parts + (n,), os.path.join(folder, n)) for n in names]
-    out = []
+    out: list[tuple[str, Signature]] = []
     for parts, path in sorted(found):
         try:
             st = os.stat(path)
@@ -251,11 +260,11 @@ def _local_tree(base: Path) -> list[tuple[str, Signature]]:
     return out
 
 
-def _protocol(fs) -> str:
+def _protocol(fs: AbstractFileSystem) -> str:
     return fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
 
 
-def tree_files(location: str) -> tuple[object, str, dict[str, dict]]:
+def tree_files(location: str) -> tuple[AbstractFileSystem, str, dict[str, dict[str, Any]]]:
     """A remote file or folder's files: (fs, its path, {relative name ("" for the file itself):
     fsspec info}); no files when absent."""
     fs, path = fsspec.core.url_to_fs(location)
@@ -276,18 +285,22 @@ def tree_signature(location: str | Path) -> str | None:
     if is_remote(location):
         return files_signature(tree_files(str(location))[2])
     path = local_path(location)
-    entries = [["", *file_signature(path)]] if path.is_file() else [[rel, *sig] for rel, sig in _local_tree(path)]
+    if path.is_file():
+        sig = file_signature(path)
+        entries = [["", *sig]] if sig is not None else []
+    else:
+        entries = [[rel, *sig] for rel, sig in _local_tree(path)]
     return _signature_digest(entries) if entries else None
 
 
-def files_signature(files: dict[str, dict]) -> str | None:
+def files_signature(files: dict[str, dict[str, Any]]) -> str | None:
     """:func:`tree_signature` of a remote tree from its files' fsspec infos (relative name ->
     info, as :func:`tree_files` gives them); None for no files."""
     entries = [[name, *object_signature(files[name])] for name in sorted(files, key=posix_order)]
     return _signature_digest(entries) if entries else None
 
 
-def _signature_digest(entries: list[list]) -> str:
+def _signature_digest(entries: list[list[int | str]]) -> str:
     """The digest of a tree's [name, *signature] entries, in the order of sorted local Paths."""
     return hashlib.sha256(repr(entries).encode()).hexdigest()
 
@@ -298,7 +311,7 @@ def posix_order(name: str) -> list[str]:
     return name.split("/")
 
 
-def hash_stream(h, fh) -> None:
+def hash_stream(h: HASH, fh: BinaryIO) -> None:
     """Feed the open binary file ``fh`` into the hash ``h`` in 1 MiB blocks."""
     while block := fh.read(1 << 20):
         h.update(block)

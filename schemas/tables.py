@@ -11,6 +11,8 @@ trajectories are flattened row-major ``[waypoint][dx, dy, dθ]``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import pyarrow as pa
 
 SCHEMA_VERSION = "1"
@@ -30,7 +32,7 @@ SPLITS = ("train", "val", "eval", "test")
 FITTED_SPLITS = ("train",)
 
 
-def fitted_record(episodes: int, samples: int) -> dict:
+def fitted_record(episodes: int, samples: int) -> dict[str, Any]:
     """What a fitted artefact saw (the manifest's ``fitted``, anchors.json's ``fitted_on``): the
     fitted splits and how many of their episodes and samples."""
     return {"splits": list(FITTED_SPLITS), "episodes": episodes, "samples": samples}
@@ -392,6 +394,9 @@ QUARANTINE_REASONS = {
     "teleport": "pose jump faster than the embodiment's speed limit",
     "too_short": "span shorter than context plus horizon",
     "corrupt_frame": "an image or video packet fails to decode",
+    "low_view_coverage": "the 352x128 view sees the source image with less than params.video.min_view_coverage of "
+    "its pixels (default 0.9; the detail gives the measured share): a camera mount or view pitch that does not suit "
+    "the camera, so that frame size's frames are not rendered",
     "no_keyframe_yet": "video frames before the stream's first keyframe (a recording that starts mid-GOP)",
     "unsupported_encoding": "an image encoding or video format no decoder here reads (named in the detail)",
     "gps_unusable": "an episode's GPS fixes disagree with its odometry (or leave the rotation unobservable) for "

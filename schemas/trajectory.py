@@ -19,18 +19,28 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 _PIECE_ROWS = 512  # rows per (rows, K, T·dims) difference block: ~2.6 MB at K=64, T=20, xy
 
 
-def in_robot_frame(x0_m, y0_m, yaw0_rad, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
+def in_robot_frame(
+    x0_m: npt.ArrayLike, y0_m: npt.ArrayLike, yaw0_rad: npt.ArrayLike, x_m: npt.ArrayLike, y_m: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     """Odom-frame points (x, y) in the robot frame at pose (x0, y0, yaw0) (REP-103; arrays broadcast)."""
     c, s = np.cos(yaw0_rad), np.sin(yaw0_rad)
     dx, dy = np.asarray(x_m) - x0_m, np.asarray(y_m) - y0_m
     return c * dx + s * dy, -s * dx + c * dy
 
 
-def relative_poses(x0_m, y0_m, yaw0_rad, x_m, y_m, yaw_rad) -> np.ndarray:
+def relative_poses(
+    x0_m: npt.ArrayLike,
+    y0_m: npt.ArrayLike,
+    yaw0_rad: npt.ArrayLike,
+    x_m: npt.ArrayLike,
+    y_m: npt.ArrayLike,
+    yaw_rad: npt.ArrayLike,
+) -> np.ndarray:
     """Odom-frame poses (x, y, yaw) in the robot frame at pose (x0, y0, yaw0): array (..., 3) of
     (dx, dy, dθ) with dθ = yaw - yaw0 (the caller keeps yaw continuous with yaw0)."""
     dx, dy = in_robot_frame(x0_m, y0_m, yaw0_rad, x_m, y_m)
@@ -45,9 +55,9 @@ def normalize_traj(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
     return out
 
 
-def exceeds_scale(traj_m: np.ndarray, scale_m: float) -> np.ndarray:
+def exceeds_scale(traj_m: np.ndarray, scale_m: float) -> npt.NDArray[np.bool_] | np.bool_:
     """Whether :func:`normalize_traj` clips each (T, 3) trajectory of ``traj_m`` (..., T, 3): some
-    |dx| or |dy| / scale_m > 1; bool (...)."""
+    |dx| or |dy| / scale_m > 1; bool (...), a numpy bool for a single trajectory."""
     return (np.abs(np.asarray(traj_m, np.float64)[..., :2] / scale_m) > 1.0).any(axis=(-2, -1))
 
 

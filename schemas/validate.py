@@ -73,7 +73,7 @@ def validate_parquet(path: str | Path, table_name: str) -> int:
     except (OSError, pa.ArrowException) as exc:
         raise SchemaError(f"{path}: cannot read as Parquet: {exc}") from exc
     validate_table(table, table_name, where=str(path))
-    return table.num_rows
+    return int(table.num_rows)
 
 
 def conform(table: pa.Table, table_name: str) -> pa.Table:

@@ -14,11 +14,21 @@ without the video stage's camera models:
 - ``width_px``, ``height_px``, ``view_id`` (FRAMES.view_id of the frames it made);
 - ``coverage``: the share of the view's pixels that see the source image through its lens, 0..1
   (1: no black band; less where the view looks past the image's edge or a fisheye's lens circle:
-  a mount or view pitch that does not suit the camera); None when no frame was rendered.
+  a mount or view pitch that does not suit the camera); None when no frame was rendered;
+- ``valid_boundary``: where coverage is below 1, the edge between the pixels that see the source
+  image and those that do not, as polylines of (u, v) view pixels (sub-pixel, in the pixel
+  convention above; the image's own edges are not part of it; a seeing region bounded only by
+  black pixels is a closed polyline, its first point repeated last); empty when every pixel sees it.
 
 The video stage writes one JSON document per source (``layout.VIDEO_VIEWS``):
-``{"version": 2, "episodes": {episode_id: ViewGeometry.to_dict(), ...}}`` (:func:`views_document`,
-:func:`views_from_document`; version 1 documents, without coverage, still read).
+``{"version": 3, "episodes": {episode_id: ViewGeometry.to_dict(), ...}}`` (:func:`views_document`,
+:func:`views_from_document`; version 1 documents, without coverage, and version 2 ones, without
+the boundary, still read).
+
+The view's field of view and tilt have the open ranges :data:`VIEW_HFOV_RANGE_DEG` and
+:data:`VIEW_PITCH_RANGE_DEG` (the registry checks a dataset's or a source's ``view_hfov_deg`` and
+``view_pitch_down_deg`` against them); its size is the data contract's 352x128 whatever the field
+of view, so a wider view only spreads the same pixels over more angle.
 """
 
 from __future__ import annotations
@@ -29,8 +39,12 @@ from typing import Any
 
 import numpy as np
 
-VIEWS_FORMAT_VERSION = 2
-_READABLE_VERSIONS = (1, 2)  # 1: before coverage
+VIEWS_FORMAT_VERSION = 3
+_READABLE_VERSIONS = (1, 2, 3)  # 1: before coverage; 2: before the valid-pixel boundary
+VIEW_HFOV_RANGE_DEG = (0.0, 180.0)  # open interval: a pinhole sees less than a half-space
+VIEW_PITCH_RANGE_DEG = (-90.0, 90.0)  # open interval: below straight down or up the view flips
+
+Polyline = tuple[tuple[float, float], ...]
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -53,6 +67,7 @@ class ViewGeometry:
     R_base_optical: Matrix3
     lens_base_m: tuple[float, float, float] | None
     coverage: float | None = None
+    valid_boundary: tuple[Polyline, ...] = ()
 
     def __post_init__(self) -> None:
         # Normalise to tuples of floats: equal geometry compares equal and round-trips JSON exactly.
@@ -69,6 +84,10 @@ class ViewGeometry:
             if not 0.0 <= float(self.coverage) <= 1.0:
                 raise ValueError(f"coverage must lie in [0, 1], got {self.coverage!r}")
             object.__setattr__(self, "coverage", float(self.coverage))
+        lines = tuple(tuple((float(u), float(v)) for u, v in line) for line in self.valid_boundary)
+        if any(len(line) < 2 or not np.isfinite(line).all() for line in lines):
+            raise ValueError("valid_boundary polylines need at least 2 finite (u, v) points each")
+        object.__setattr__(self, "valid_boundary", lines)
 
     def to_optical(self, points_base: np.ndarray) -> np.ndarray:
         """Robot-base points (N, 3), metres -> the same points in the optical frame (N, 3), metres.
@@ -76,7 +95,8 @@ class ViewGeometry:
         if self.lens_base_m is None:
             raise ValueError(f"view {self.view_id}: the lens position is unknown (no camera mounting)")
         p = np.asarray(points_base, dtype=np.float64).reshape(-1, 3) - np.asarray(self.lens_base_m)
-        return p @ np.asarray(self.R_base_optical)  # row-vector form of R^T p
+        out: np.ndarray = p @ np.asarray(self.R_base_optical)  # row-vector form of R^T p
+        return out
 
     def project_base_points(self, points_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Robot-base points (N, 3), metres -> pixels (N, 2) and validity (N,): in front of the lens
@@ -100,6 +120,7 @@ class ViewGeometry:
             "R_base_optical": [list(r) for r in self.R_base_optical],
             "lens_base_m": None if self.lens_base_m is None else list(self.lens_base_m),
             "coverage": self.coverage,
+            "valid_boundary": [[list(p) for p in line] for line in self.valid_boundary],
         }
 
     @classmethod
@@ -114,6 +135,7 @@ class ViewGeometry:
                 d["R_base_optical"],
                 d["lens_base_m"],
                 d.get("coverage"),
+                d.get("valid_boundary") or (),
             )
         except KeyError as exc:
             raise ValueError(f"view geometry lacks {exc.args[0]!r}") from None

@@ -80,6 +80,19 @@ def test_an_unreachable_scheduler_is_one_line_within_seconds(tmp_path: Path, cap
     assert "tcp://127.0.0.1:1" in _one_error_line(capsys.readouterr().err)
 
 
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["bench", "video", "--build", "b"], "--build is for `bench loader` only"),  # it has no build input
+        (["bench", "scale", "--n", "5"], "--n is for `bench anchors` only"),
+        (["bench", "loader", "--sizes", "1,2"], "--sizes is for `bench e2e` only"),
+    ],
+)
+def test_a_bench_option_the_benchmark_would_ignore_is_a_usage_error(capsys, argv, names):
+    assert main(argv) == 2
+    assert names in _one_error_line(capsys.readouterr().err)
+
+
 def test_relative_roots_resolve_on_the_client(tmp_path: Path, monkeypatch):
     (tmp_path / "data").mkdir()
     (tmp_path / "data/a.bag").write_bytes(b"")

@@ -197,6 +197,25 @@ def test_broken_predictions_files_are_refused(tmp_path: Path):
     assert candidates[1, 0, 19, 2] == 59.0
 
 
+def test_the_truth_as_predictions_scores_perfectly(build: Path, tmp_path: Path):
+    """Every metric's best value for the eval samples' own traj_m as the one candidate."""
+    samples = read_split(build, "eval")
+    path = tmp_path / "truth.parquet"
+    write_predictions(path, samples.keys, samples.traj_m[:, None], np.ones((len(samples), 1)))
+    report = evaluate_build(build, predictions=path)
+    for group in (report["overall"], *report["by_dataset"].values(), *report["by_embodiment"].values()):
+        assert [group[m] for m in ("minADE", "minFDE", "L2", "minMOE", "miss_rate")] == [0.0] * 5, group
+        assert group["mAP"] == 1.0 and group["n_moe"] > 0
+    assert report["note"] is None
+
+
+def test_the_oracle_says_why_it_can_score_below_constant_velocity(build: Path):
+    report = evaluate_build(build, "nearest_anchor")
+    assert "below constant_velocity" in report["note"]
+    assert render_table(report).splitlines()[-1] == f"note: {report['note']}"
+    assert evaluate_build(build, "constant_velocity")["note"] is None
+
+
 def test_the_cli_prints_the_metrics_as_json_and_as_a_table(build: Path, capsys):
     from fleetdata.cli import main
 

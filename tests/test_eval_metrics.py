@@ -96,6 +96,25 @@ def test_orientation_error_filter_and_zero_vectors():
     assert math.isnan(got[3])
 
 
+def test_waypoints_too_near_the_robot_have_no_orientation_error():
+    """A robot starting from rest: its first 5 true waypoints are the origin, then it drives off. The
+    truth itself scores 0 everywhere (the zero-length waypoints would score 90° by the ε rule); an
+    error at a skipped waypoint does not count, one at a counted waypoint does."""
+    start = STRAIGHT_10CM.copy()
+    start[:5] = 0.0
+    start[5, 0] = 0.05  # waypoint 6: 5 cm (skipped); then 0.1 m (counted) ... 1.4 m (> 1 m: the sample counts)
+    start[6:, 0] = 0.1 * np.arange(1, T - 5)
+    m = M.per_sample(start[None], start[None, None], np.ones((1, 1)), np.zeros(1))
+    assert m.min_moe_deg.tolist() == [0.0] and m.min_ade_m.tolist() == [0.0]
+    skipped = start.copy()
+    skipped[5, 1] = 0.05  # 45° off, at the 5 cm waypoint
+    counted = start.copy()
+    counted[6, 1] = 0.1  # 45° off, at the 10 cm waypoint
+    got = M.orientation_error_deg(np.stack([start, start]), np.stack([skipped, counted]))
+    np.testing.assert_allclose(got, [0.0, 45.0], atol=1e-12)
+    assert M.MOE_MIN_WAYPOINT_M == 0.1
+
+
 def test_min_moe_is_the_min_ade_candidates_and_none_when_nothing_counts():
     # K=2: candidate 0 is the truth +0.3 m sideways (ADE 0.3, angle atan(3) at j = 0); candidate 1 is
     # the truth stretched by 2 (ADE mean_j 0.1 (j+1) = 1.05, angle 0): minMOE follows candidate 0.

@@ -140,6 +140,26 @@ def test_info_json_has_every_v3_field_with_its_type(build, export, meta):
         assert info["features"][key] == {"dtype": dtype, "shape": [1], "names": None}
     video = info["features"][VIDEO_KEY]
     assert video["shape"] == [128, 352, 3] and video["names"] == ["height", "width", "channels"]
+    # LeRobot's get_video_info (datasets/video_utils.py) with its encoder config (configs/video.py):
+    # the stream's keys, has_audio, the encoder fields but vcodec as video.<field>, is_depth_map
+    assert video["info"] == {
+        "video.height": 128,
+        "video.width": 352,
+        "video.codec": "h264",
+        "video.pix_fmt": "yuv420p",
+        "video.fps": 20,
+        "video.channels": 3,
+        "has_audio": False,
+        "video.g": 20,
+        "video.crf": 20,
+        "video.preset": "veryfast",
+        "video.fast_decode": 0,
+        "video.video_backend": "pyav",
+        "video.extra_options": {"bf": 0},
+        "is_depth_map": False,
+    }
+    stream = ["video.height", "video.width", "video.codec", "video.pix_fmt", "video.fps", "video.channels"]
+    assert list(video["info"])[:7] == [*stream, "has_audio"] and list(video["info"])[-1] == "is_depth_map"
     # labels are no policy input: LeRobot feeds every observation.* feature to the policy
     assert [k for k in info["features"] if k.startswith("observation.")] == [VIDEO_KEY, "observation.state"]
 
@@ -367,7 +387,7 @@ def test_a_non_empty_output_is_replaced_only_with_overwrite(build, tmp_path: Pat
     out = tmp_path / "out"
     out.mkdir()  # an empty folder is fine
     first = export_lerobot(small, out)
-    with pytest.raises(FileExistsError):
+    with pytest.raises(FileExistsError, match="is not empty: give --overwrite to replace it"):
         export_lerobot(small, out)
     (out / "stale.txt").write_text("not part of the export")
     assert export_lerobot(small, out, overwrite=True) == first
@@ -485,4 +505,5 @@ def test_the_cli_exports_and_refuses_a_non_empty_output(build, tmp_path: Path, c
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == json.loads((out / "meta/info.json").read_text())["total_episodes"]
     assert main(["export", "lerobot", str(build), str(out), "--quiet"]) == 1
-    assert "not empty" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "not empty: give --overwrite" in err and "overwrite=True" not in err

@@ -148,7 +148,13 @@ def test_default_limits_write_the_pre_change_exporters_bytes(gappy: Path, tmp_pa
     before, after = _files(tmp_path / "old"), _files(tmp_path / "new")
     assert before.keys() == after.keys()
     for name in before:
-        assert before[name] == after[name], name
+        if name != "meta/info.json":
+            assert before[name] == after[name], name
+    # info.json changed since on purpose only in the video feature's info (LeRobot's keys, issue #30)
+    old_info, new_info = (json.loads(files["meta/info.json"]) for files in (before, after))
+    for info in (old_info, new_info):
+        del info["features"]["observation.images.front"]["info"]
+    assert old_info == new_info
 
 
 def test_a_failing_job_fails_the_export_and_leaves_nothing(gappy: Path, tmp_path: Path):

@@ -85,3 +85,6 @@ def test_every_dataset_view_sees_its_image(mixture):
             coverage[dataset_of[ep]] = min(coverage.get(dataset_of[ep], 1.0), view.coverage)
     assert sorted(coverage) == sorted(REGISTRY.datasets)
     assert min(coverage.values()) >= 0.98, coverage
+    # so the default params.video.min_view_coverage (0.9) drops none of them
+    reasons = set(pq.read_table(build / "quarantine.parquet", columns=["reason"]).column("reason").to_pylist())
+    assert "low_view_coverage" not in reasons, reasons

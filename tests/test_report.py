@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -21,9 +22,11 @@ import yaml
 
 from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.report.deployment import deployment_metrics
-from fleetdata.pipeline.report.stage import build_report
+from fleetdata.pipeline.report.gallery import TOP_VIEW_PX, context_strip, load_views, sample_tile, top_view
+from fleetdata.pipeline.report.partials import context_thumbnail
+from fleetdata.pipeline.report.stage import absence_reason, build_report
 from fleetdata.schemas.registry import load_datasets, load_embodiments
-from fleetdata.schemas.tables import FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
+from fleetdata.schemas.tables import CONTEXT_TICKS, FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
 from tests.faults import truncate
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
@@ -514,9 +517,113 @@ def test_a_build_without_frames_anchors_or_preferences_says_so(builds, bare_repo
     assert sections["interventions"]["preferences"] == {"present": False}
     assert sections["volume"]["total"]["frames"] is None
     page = (root / "report/index.html").read_text()
-    for missing in ("frames/*.parquet", "anchors/anchors.npy", "preferences/"):
-        assert re.search(r"Not in this build:[^<]*<code>" + re.escape(missing), page), missing
+    for missing, section in (("frames/*.parquet", "frames"), ("anchors/anchors.npy", "anchors"),
+                             ("preferences/", "interventions")):  # fmt: skip
+        # each with its reason: the manifest (copied from the full build) says those stages ran
+        assert re.search(r"<li><code>" + re.escape(missing) + r"</code>: the \w+ stage ran", page), missing
+        assert " stage ran" in sections[section]["why_missing"][missing]
     assert sorted(p.name for p in (root / "report").iterdir()) == bare_report["files"]
+
+
+MANIFEST = {"product": "pretrain", "code": {"stages": {s: "1" for s in ("ingest", "episodes", "video", "labels",
+            "normalize", "samples", "report_parts", "anchors", "shard_groups", "shards", "quarantine", "report")}},
+            "failures": []}  # fmt: skip
+
+
+def test_every_absent_input_says_why():
+    """Which stage did not deliver an input, and why: not in the product, stopped by --until,
+    failed, ran without train samples (the anchors), or no manifest at all."""
+    train = pl.DataFrame({"split": ["train", "eval"], "samples": [5, 3]})
+    no_train = pl.DataFrame({"split": ["val", "eval"], "samples": [5, 3]})
+    assert "not in product 'pretrain'" in absence_reason("preferences/", MANIFEST, train)
+    ran = {"ingest": "1", "episodes": "1", "video": "1", "samples": "1"}
+    until = {**MANIFEST, "code": {"stages": ran}, "until": "samples"}
+    assert absence_reason("anchors/anchors.npy", until, train).endswith("(fleetdata build --until samples)")
+    failed = {**MANIFEST, "failures": [{"stage": "anchors", "label": "all", "error": "ValueError: boom"}]}
+    assert "failed (1 task(s); first: all: ValueError: boom)" in absence_reason("anchors/anchors.npy", failed, train)
+    assert "no train episode has samples" in absence_reason("anchors/anchors.npy", MANIFEST, no_train)
+    assert "ran and wrote none" in absence_reason("anchors/anchors.npy", MANIFEST, train)
+    assert "no manifest.json" in absence_reason("frames/*.parquet", {}, None)
+
+
+def test_datasets_without_train_episodes_are_named_with_what_that_means(builds, full_report):
+    eps = _episodes(builds[1])
+    splits = defaultdict(Counter)
+    for e in eps:
+        splits[DATASET[e["dataset_id"]]][e["split"]] += 1
+    expected = sorted(d for d, c in splits.items() if not c["train"])
+    volume = full_report["sections"]["volume"]
+    assert sorted(volume["no_train"]) == expected
+    assert {r["dataset"]: {k: v for k, v in r.items() if k != "dataset" and v} for r in volume["splits"]} == splits
+    page = (builds[1] / "report/index.html").read_text()
+    for d in expected:
+        assert f"{d} has no train episode" in page and "no train shards" in page
+
+
+def test_view_coverage_per_dataset_equals_the_views_files(builds, full_report):
+    root = builds[1]
+    ds = {e["episode_id"]: DATASET[e["dataset_id"]] for e in _episodes(root)}
+    per = defaultdict(list)
+    for f in sorted((root / "video").glob("*/views.json")):
+        for e, v in json.loads(f.read_text())["episodes"].items():
+            if v.get("coverage") is not None and e in ds:
+                per[ds[e]].append(v["coverage"])
+    got = {r["dataset"]: r for r in full_report["sections"]["frames"]["coverage"]}
+    assert set(got) == set(per) and per
+    for d, values in per.items():
+        assert got[d]["episodes"] == len(values) and got[d]["min_coverage"] == min(values)
+        assert abs(got[d]["mean_coverage"] - np.mean(values)) <= 5e-7 + 1e-12
+        assert got[d]["partial_view_episodes"] == sum(v < 1 for v in values)
+    assert (root / "report/frames-coverage_bars.png").is_file() and (root / "report/frames-coverage.csv").is_file()
+
+
+def test_gallery_samples_name_goal_nearest_anchor_and_speed(builds, full_report):
+    """Each gallery sample's goal, nearest anchor (traj_norm against anchors.npy, as the shards
+    assign it) and speed (the timeline's v_mps at the tick) equal the build's files."""
+    root = builds[1]
+    anchors = np.load(root / "anchors/anchors.npy").astype(np.float64)
+    picks = [r for r in _csv(root / "report/gallery-picks.csv") if r["kind"] == "sample"]
+    assert picks
+    for r in picks:
+        episode_id, tick = r["key"].rsplit("_", 1)
+        s = next(x for x in pq.read_table(root / f"samples/{episode_id}.parquet").to_pylist() if x["tick"] == int(tick))
+        t = next(
+            x for x in pq.read_table(root / f"timeline/{episode_id}.parquet").to_pylist() if x["tick"] == int(tick)
+        )
+        traj = np.asarray(s["traj_norm"], np.float64).reshape(20, 3)
+        nearest = int((((traj[None, :, :2] - anchors[:, :, :2]) ** 2).sum(axis=(1, 2))).argmin())
+        assert int(r["nearest_anchor"]) == nearest
+        assert (float(r["goal_x_m"]), float(r["goal_y_m"])) == tuple(np.float32(s["goal_xy_m"]).tolist())
+        assert r["goal_source"] == s["goal_source"]
+        assert float(r["speed_mps"]) == float(np.float32(t["v_mps"]))
+        assert r["top_view"] == str(int(r["truth_in_view"] or 0) == 0).lower()
+
+
+def test_a_sample_with_no_waypoint_in_view_gets_the_top_view_and_its_context_strip(builds):
+    """A trajectory wholly behind the lens: nothing drawn on the frame, so the top view is inset;
+    the context strip holds the 11 thumbnails in order (missing frames grey)."""
+    root = builds[1]
+    view = next(iter(load_views(root).values()))
+    rgb = np.full((128, 352, 3), 90, np.uint8)
+    behind = np.zeros((20, 3))
+    behind[:, 0] = -np.linspace(0.2, 4.0, 20)  # reversing straight back
+    thumbs = [context_thumbnail(cv2.imencode(".jpg", np.full((128, 352, 3), 10 * i, np.uint8))[1].tobytes())
+              for i in range(11)]  # fmt: skip
+    pick = {"traj_m": behind.ravel(), "goal_xy_m": (-5.0, 0.0), "goal_source": "odometry", "speed_mps": -0.8,
+            "context": [*thumbs[:10], None], "context_stride": 2}  # fmt: skip
+    tile, visible = sample_tile(rgb, view, pick, 7)
+    assert visible == [0]
+    inset = tile[4 : 4 + TOP_VIEW_PX, 4 : 4 + TOP_VIEW_PX]
+    assert (inset == top_view(pick["traj_m"], pick["goal_xy_m"])).all()
+    assert tile.shape[1] == 352 * 2 and tile.shape[0] > 256 + 2 * 40
+    strip = context_strip(pick["context"], 2, tile.shape[1])
+    assert (tile[-strip.shape[0] :] == strip).all()
+    cells = (CONTEXT_TICKS + 2) // 2
+    cw = (tile.shape[1] - (cells - 1) * 2) // cells
+    assert strip[5, cw // 2, 0] < strip[5, cw + 2 + cw // 2, 0]  # older frames (darker) first
+    ch = round((128 // 3) * cw / (352 // 3))  # cells keep the thumbnails' aspect
+    top, left = ch + 13 + 2, (CONTEXT_TICKS % cells) * (cw + 2)  # the newest, missing frame: second row
+    assert (strip[top + ch // 2, left + cw // 2] == 200).all()
 
 
 def test_an_empty_build_gives_a_page_of_absent_sections(tmp_path: Path):
@@ -526,6 +633,28 @@ def test_an_empty_build_gives_a_page_of_absent_sections(tmp_path: Path):
     assert all(s["present"] is False for s in summary["sections"].values())
     assert summary["files"] == ["index.html", "summary.json"]
     assert (tmp_path / "build/report/index.html").read_text().count("Not in this build") == len(summary["sections"])
+
+
+def test_plots_with_nothing_to_draw_become_sentences(builds, tmp_path: Path):
+    """Timelines whose ticks are all invalid and hold no frame: no speed, yaw-rate or frame-offset
+    value to draw, so the motion and sync sections say so instead of drawing empty axes."""
+    root = tmp_path / "build"
+    (root / "timeline").mkdir(parents=True)
+    shutil.copy(builds[0] / "episodes.parquet", root)
+    for f in sorted((builds[0] / "timeline").glob("*.parquet")):
+        t = pq.read_table(f)
+        for name, value in (("valid", False), ("frame_index", -1)):
+            i = t.schema.get_field_index(name)
+            t = t.set_column(i, t.schema.field(i), pa.array([value] * t.num_rows, t.schema.field(i).type))
+        pq.write_table(t, root / "timeline" / f.name)
+    summary = build_report(root)
+    assert summary["notes"]["motion"] == [
+        "No valid tick or sample holds a finite speed, yaw rate or path: no histogram to draw."
+    ]
+    assert summary["notes"]["sync"] == ["No tick holds a frame and no sample a GPS goal: no histogram to draw."]
+    assert not [f for f in summary["files"] if f.startswith(("motion-", "sync-")) and f.endswith(".png")]
+    page = (root / "report/index.html").read_text()
+    assert all(html.escape(n) in page for n in (*summary["notes"]["motion"], *summary["notes"]["sync"]))
 
 
 def test_anchor_usage_falls_back_to_the_samples_anchor_id(builds, tmp_path: Path):
@@ -576,9 +705,16 @@ window.addEventListener('load', () => {
   const tables = [...document.querySelectorAll('table')].map(t => ({
     caption: t.closest('figure').querySelector('figcaption').textContent.slice(0, 40),
     rows: t.querySelectorAll('tbody tr').length}));
+  // what sticks out at this window width: past the page's right edge, or a table wider than its scroll box
+  const width = document.documentElement.clientWidth;
+  const overflow = [...document.querySelectorAll('table, figure, img, .scroll, p, li, h2')].map(e => ({
+    tag: e.tagName, cls: e.className, right: e.getBoundingClientRect().right,
+    hidden: e.scrollWidth - e.clientWidth, what: (e.getAttribute('src') || e.textContent).slice(0, 60)}))
+    .filter(o => o.right > width + 0.5 || (o.cls === 'scroll' && o.hidden > 1));
   const out = document.createElement('pre');
   out.id = 'report-check';
-  out.textContent = JSON.stringify({images, tables, sections: document.querySelectorAll('section').length});
+  out.textContent = JSON.stringify({images, tables, overflow, width,
+    page_width: document.documentElement.scrollWidth, sections: document.querySelectorAll('section').length});
   document.body.appendChild(out);
 });
 </script>"""
@@ -595,12 +731,19 @@ CHROMIUM_FLAGS = [
 ]  # containers often have a tiny /dev/shm
 
 
+LAPTOP_PX = 1366  # a common laptop screen's width
+SHOT_PX = 20_000  # tall enough for the test build's whole page
+
+
 def _chromium() -> str | None:
     return next((p for p in map(shutil.which, ("chromium", "chromium-browser")) if p), None)
 
 
 @pytest.mark.skipif(_chromium() is None, reason="no chromium binary on PATH (Debian: apt-get install chromium)")
 def test_page_renders_in_headless_chromium(builds, full_report, tmp_path: Path):
+    """At a common laptop width (1366 px): every image loads, and no table, figure or paragraph
+    sticks out of the page or hides columns in its scroll box; a screenshot at that width shows
+    nothing in the page's right margin (what the eye would see as a clipped table or label)."""
     site = tmp_path / "site"
     shutil.copytree(builds[1] / "report", site)
     page = (site / "index.html").read_text()
@@ -610,6 +753,7 @@ def test_page_renders_in_headless_chromium(builds, full_report, tmp_path: Path):
             _chromium(),
             *CHROMIUM_FLAGS,
             f"--user-data-dir={tmp_path / 'profile'}",
+            f"--window-size={LAPTOP_PX},900",
             "--dump-dom",
             (site / "check.html").as_uri(),
         ],
@@ -629,3 +773,24 @@ def test_page_renders_in_headless_chromium(builds, full_report, tmp_path: Path):
     assert set(gallery) == sheets | {"gallery-anchors.png", "gallery-pairs.png"}
     assert all(width > 0 for width in gallery.values())
     assert check["tables"] and [t for t in check["tables"] if t["rows"] == 0] == []
+    assert check["width"] <= LAPTOP_PX and check["page_width"] <= check["width"]
+    assert check["overflow"] == []
+    shot = tmp_path / "report.png"
+    subprocess.run(
+        [
+            _chromium(),
+            *CHROMIUM_FLAGS,
+            "--hide-scrollbars",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"--window-size={LAPTOP_PX},{SHOT_PX}",
+            f"--screenshot={shot}",
+            (site / "index.html").as_uri(),
+        ],
+        capture_output=True,
+        timeout=180,
+    )
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[1] == LAPTOP_PX
+    content = np.flatnonzero((image < 245).any(axis=(0, 2)))  # columns holding anything but white
+    # the page's body is centred at most 1120 px wide plus padding: nothing may reach into the margins
+    assert content.min() >= (LAPTOP_PX - 1120) / 2 - 30 and content.max() <= (LAPTOP_PX + 1120) / 2 + 30

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import random
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,11 +20,14 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from fleetdata.cli import main
 from fleetdata.dags import stages as st
 from fleetdata.dags.graph import STAGES
+from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.dags.tasks import Task, TaskResult, execute
 from fleetdata.pipeline.report import partials as rpt
+from fleetdata.pipeline.report import stage as report_stage
 from fleetdata.pipeline.report.data import HISTOGRAMS, STOP_SPEED_MPS
 from fleetdata.pipeline.report.stage import build_report, min_takeover_s
 from fleetdata.schemas import layout
@@ -160,15 +165,51 @@ def test_standalone_report_equals_the_builds_and_computes_missing_partials(build
     """``fleetdata report BUILD`` reads the partials the build wrote; without one (or with one no
     longer matching its files) it computes that source's partial on the fly: the same bytes."""
     manifest = json.loads((build / "manifest.json").read_text())
-    dag = {"build": manifest["build"], "product": manifest["product"], "params": manifest["params"]}
     expected = (build / "report/summary.json").read_bytes(), (build / "report/index.html").read_bytes()
     copy = tmp_path / "copy"
     shutil.copytree(build, copy, ignore=shutil.ignore_patterns("report"))
     first, second = sorted((copy / "report_parts").glob("*.arrow"))[:2]
     first.unlink()
     second.write_bytes(b"not a partial")
-    build_report(copy, tmp_path / "b", manifest=dag, registry=packaged_registry())
+    build_report(copy, tmp_path / "b", manifest=manifest, registry=packaged_registry())
     assert ((tmp_path / "b/summary.json").read_bytes(), (tmp_path / "b/index.html").read_bytes()) == expected
+
+
+def _report_files(root: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((root / "report").iterdir())}
+
+
+def test_fleetdata_report_writes_the_builds_bytes_and_validate_still_passes(build: Path, tmp_path: Path, monkeypatch):
+    """build, then ``fleetdata report``, then ``fleetdata validate``: the same files, byte for
+    byte (version fields filled in both), and a clean validate; a report that does differ (newer
+    report code, here its version) is recorded in the manifest and the report task's marker."""
+    copy = tmp_path / "b"
+    shutil.copytree(build, copy)
+    built = _report_files(copy)
+    meta = json.loads(built["summary.json"])["build"]
+    assert meta["fleetdata"] and meta["schema_version"] is not None
+    assert main(["report", str(copy)]) == 0
+    assert _report_files(copy) == built
+    assert main(["validate", str(copy)]) == 0
+    monkeypatch.setattr(report_stage, "REPORT_VERSION", "newer")
+    assert main(["report", str(copy)]) == 0
+    assert json.loads((copy / "report/summary.json").read_text())["report_version"] == "newer"
+    assert validate_build(copy) == []
+
+
+def test_report_json_into_a_closed_pipe_exits_without_a_traceback(build: Path, tmp_path: Path):
+    """``fleetdata report --json | head -c 10``: the reader is gone before the JSON is written."""
+    copy = tmp_path / "b"
+    shutil.copytree(build, copy)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetdata", "report", "--json", str(copy)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # before the report is done: its write meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 1
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
 
 
 # --- object stores ------------------------------------------------------------------------------
@@ -203,7 +244,7 @@ def test_on_an_object_store_the_report_task_fetches_no_timeline_sample_or_frame(
         "report",
         st.report_task,
         (packaged_registry(),),
-        {"build": {"build": manifest["build"], "product": manifest["product"], "params": manifest["params"]}},
+        {"build": {k: manifest[k] for k in ("build", "product", "schema_version", "code", "until", "params")}},
         deps=tuple(report["deps"]),
         tolerates_failed_upstream=True,
         content_keyed=True,

@@ -123,6 +123,19 @@ def _broken_specs(tmp: Path, logs: Path) -> dict[str, tuple[Path, str, list[str]
     add("matches_nothing", spec(sources=[_source(logs, "nothing/*.bag")]), "match no logs")
     add("out_inside_root", spec(), "is inside", "--out", str(logs / "build"))
     add("out_holds_root", spec(), "holds", "--out", str(logs.parent))
+    # Unknown or mistyped keys anywhere: one line naming the file and the key, never a Python TypeError.
+    jackal = _source(logs)
+    add("source_key_typo", spec(sources=[{**jackal, "calibraton": "x"}]), "sources[0] has unknown key(s) calibraton")
+    add("spec_key_typo", spec(param={}), "the spec has unknown key(s) param")
+    add("template_typo", spec(sources=[{**jackal, "robot_instance": "{robot}"}]), "unknown name {robot}")
+    add("glob_not_string", spec(sources=[{**jackal, "glob": 5}]), "sources[0] glob must be a string")
+    husky = {"id": 1000, "name": "husky", "description": "x", "max_speed_mps": 1, "max_yaw_rate_radps": 1}
+    add("embodiment_key", spec(embodiments=[{**husky, "wheels": 4}]), "embodiment 'husky' has unknown key(s) wheels")
+    add("embodiment_lacks", spec(embodiments=[{"id": 1000, "name": "husky"}]), "embodiment 'husky' lacks description")
+    entry = {"id": 1000, "adapter": "ros1_bag", "embodiment": "jackal", "topics": {"odom": ["/odom"]}}
+    add("normalization_key", spec(datasets={"d": {**entry, "normalization": {"quantile": 0.9, "scal_m": 1}}}), "scal_m")
+    add("topics_string", spec(datasets={"d": {**entry, "topics": {"odom": "/odom"}}}), "topics must map roles")
+    add("dataset_lacks", spec(datasets={"d": {"id": 1000, "embodiment": "jackal"}}), "dataset 'd' lacks adapter")
     (tmp / "bomb_registry.yaml").write_text(_laughs() + "embodiments: []\n")
     add("registry_laughs", spec(registry=["bomb_registry.yaml"]), "aliases expand")
     return cases
@@ -134,6 +147,8 @@ CASES = [
     *("timeline_zero_tick labels_bool labels_share anchors_k video_quality shards_targets prefs_offsets".split()),
     *("unknown_section unknown_product missing_root symlink_loop_root file_root dotdot_glob".split()),
     *("matches_nothing out_inside_root out_holds_root".split()),
+    *("source_key_typo spec_key_typo template_typo glob_not_string embodiment_key embodiment_lacks".split()),
+    *("normalization_key topics_string dataset_lacks".split()),
 ]
 
 
@@ -206,7 +221,7 @@ def test_a_full_disk_stops_the_build_and_a_rerun_finishes_it(logs: Path, tmp_pat
         assert not (disk / "b/manifest.json").exists() and not list((disk / "b").rglob(".*.tmp"))
         subprocess.run(["mount", "-o", "remount,size=300m", str(disk)], check=True)
         proc, _ = _cli("build", str(spec), "--out", str(disk / "b"), "--workers", "2", "--quiet")
-        assert proc.returncode == 0 and "quarantine row" not in proc.stdout, proc.stderr
+        assert proc.returncode == 0 and "quarantine:" not in proc.stdout, proc.stderr
         assert _cli("validate", str(disk / "b"))[0].returncode == 0
     finally:
         subprocess.run(["umount", str(disk)], check=True)

@@ -167,7 +167,7 @@ def export_lerobot(
     build lacks or one without frames; a job's error is raised here, with ``out`` untouched."""
     build, out = Path(build), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} is not empty (pass overwrite=True to replace it)")
+        raise FileExistsError(f"{out} is not empty: give --overwrite to replace it")
     episodes = select_episodes(build, split)
     if not episodes:
         raise ValueError(f"the build has no episodes with frames in split {split!r}")
@@ -536,6 +536,10 @@ def _data_table(columns: dict[str, np.ndarray]) -> pa.Table:
 def _feature_info(f: Feature) -> dict:
     info = {"dtype": f.dtype, "shape": list(f.shape), "names": f.names}
     if f.dtype == "video":
+        # The keys and order of LeRobot's get_video_info (datasets/video_utils.py) given the encoder
+        # config: what the stream says, has_audio, every VideoEncoderConfig field but vcodec as
+        # video.<field> (configs/video.py VIDEO_ENCODER_INFO_FIELD_NAMES), then is_depth_map, which
+        # LeRobot now writes unprefixed (it migrates a legacy video.is_depth_map to it).
         info["info"] = {
             "video.height": f.shape[0],
             "video.width": f.shape[1],
@@ -543,10 +547,13 @@ def _feature_info(f: Feature) -> dict:
             "video.pix_fmt": SETTINGS.pix_fmt,
             "video.fps": FPS,
             "video.channels": f.shape[2],
+            "has_audio": False,
             "video.g": SETTINGS.gop_frames,
             "video.crf": SETTINGS.crf,
             "video.preset": SETTINGS.preset,
-            "has_audio": False,
+            "video.fast_decode": 0,
+            "video.video_backend": "pyav",
+            "video.extra_options": dict(SETTINGS.extra_options),
             "is_depth_map": False,
         }
     return info

@@ -20,7 +20,9 @@ import numpy as np
 @dataclass(frozen=True)
 class VideoSettings:
     """H.264 encoding of the export: what ``meta/info.json`` records under the video feature's
-    ``info`` (``video.g``, ``video.crf``, ``video.preset``)."""
+    ``info`` as LeRobot records its ``VideoEncoderConfig`` (``video.g``, ``video.crf``,
+    ``video.preset``, ``video.extra_options``; the thread count is LeRobot's ``encoder_threads``,
+    which it does not record)."""
 
     codec: str = "libx264"
     pix_fmt: str = "yuv420p"
@@ -28,6 +30,9 @@ class VideoSettings:
     preset: str = "veryfast"  # 2x the speed of "medium" for 0.5 dB
     gop_frames: int = 20  # a keyframe every second at most (and at each episode start)
     threads: int = 1  # x264's output depends on its thread count: fixed for identical bytes
+    # Encoder options beyond LeRobot's fields: no B-frames, so decode order is presentation order and
+    # every frame's time is exact.
+    extra_options: tuple[tuple[str, int], ...] = (("bf", 0),)
 
 
 SETTINGS = VideoSettings()
@@ -51,7 +56,7 @@ class Mp4Writer:
             "crf": str(settings.crf),
             "preset": settings.preset,
             "g": str(settings.gop_frames),
-            "bf": "0",  # no B-frames: decode order is presentation order, every frame's time is exact
+            **{key: str(value) for key, value in settings.extra_options},
             "threads": str(settings.threads),
         }
         self._stream = self._container.add_stream(settings.codec, rate=fps, options=options)

@@ -37,7 +37,8 @@ def ingest_sources(
 ) -> list[dict]:
     """Ingest each source, write timelines, then the merged episodes and quarantine tables."""
     results: list[IngestResult] = []
-    for ref in tqdm(refs, desc="ingest", unit="log", disable=not progress):
+    # disable=None: tqdm's own rule, no bar when stderr is not a terminal (a log file, a pipe).
+    for ref in tqdm(refs, desc="ingest", unit="log", disable=None if progress else True):
         result = ingest_log(ref, datasets, embodiments, timeline_cfg, split_cfg)
         write_ingest_result(result, out_dir)
         results.append(result)

@@ -8,7 +8,8 @@ row naming the file and the reason. :func:`write_ingest_result` writes one resul
 ``fleetdata ingest`` and the build, call it); :func:`merge_tables` merges the sources' tables.
 
 Ids: ``episode_id`` = sha256 of (dataset, source identity, segment index), truncated to 16 hex;
-``split`` = a seeded hash of the episode id, so adding logs never moves existing episodes.
+``split`` = the source's own split when the spec gives it one (:attr:`SourceRef.split`), else a
+seeded hash of the episode id, so adding logs never moves existing episodes.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from fleetdata.pipeline.logs import LogError
 from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
-from fleetdata.schemas.registry import DatasetDef, Embodiment
+from fleetdata.schemas.registry import CameraDef, DatasetDef, Embodiment
 from fleetdata.schemas.validate import conform, schema_for
 
 STAGE = "ingest"
@@ -51,6 +52,12 @@ class SourceRef:
     # Further files the log's reader opens (a release layout's video beside its table, ...):
     # hashed and fetched with the log (pipeline.logs.releases).
     companions: tuple[Path | str, ...] = ()
+    # Every episode's split when the spec fixes it (a source's split or split list, a dataset's
+    # split: dags.spec); None: the seeded hash of params.split (split_of). In the source's fingerprint.
+    split: str | None = None
+    # The camera placed by the spec's source entry (its dataset's camera with the source's mount and
+    # view: dags.spec); None: the dataset's own. Read by the video stage; in the source's fingerprint.
+    camera: CameraDef | None = None
 
 
 @dataclass(frozen=True)
@@ -197,7 +204,7 @@ def ingest_log(
                 "has_control_mode": bool((ep.control_mode >= 0).any()),
                 "has_plan": "plan" in raw.topics,
                 "calibration_id": cal_id,
-                "split": split_of(ep_id, split_cfg),
+                "split": ref.split or split_of(ep_id, split_cfg),
             }
         )
     episodes = conform(pa.Table.from_pylist(rows, schema=schema_for("episodes")), "episodes") if rows else empty

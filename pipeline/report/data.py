@@ -136,6 +136,9 @@ HISTOGRAMS = {
 }
 INTERVENTION_BINS = BinSpec(0.0, 1.0, 60)
 SYNC_HISTOGRAMS = {"frame_offset_ms": BinSpec(0.0, 1.0, 60), "goal_fit_rms_m": BinSpec(0.0, 0.1, 30)}
+# episodes' view coverage (share of the view's pixels that see the source image): 1 % bins, the
+# last one [1.00, 1.01) holding exactly full views
+COVERAGE_BINS = BinSpec(0.0, 0.01, 101)
 
 
 def collect(lf: pl.LazyFrame) -> pl.DataFrame:

@@ -47,8 +47,8 @@ from fleetdata.pipeline.report.page import Data, Plot, Section, absent
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.shard_format import SAMPLE_KEY_FORMAT, parse_sample_key, sample_key
-from fleetdata.schemas.tables import HORIZON_WAYPOINTS, TICK_HZ
-from fleetdata.schemas.trajectory import traj_in_metres
+from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH, TICK_HZ
+from fleetdata.schemas.trajectory import nearest_anchor, traj_in_metres
 from fleetdata.schemas.view import ViewGeometry, views_from_document
 
 GALLERY_SEED = 19
@@ -59,6 +59,10 @@ NEAR_M = 0.05  # segments are cut this far in front of the lens (the pinhole div
 TRUTH_RGB = (255, 200, 0)
 PLAN_RGB = (235, 45, 45)
 HUMAN_RGB = (30, 215, 90)
+GOAL_RGB = (230, 60, 230)
+BOUNDARY_RGB = (0, 230, 255)  # the edge of the view's valid pixels (ViewGeometry.valid_boundary)
+TOP_VIEW_PX = 150  # the top-view inset drawn where no waypoint of the truth is in view
+TOP_VIEW_M = 5.0  # its half-width in metres (the trajectory and goal clamped to its edge)
 VIEWS = layout.pattern(layout.VIDEO_VIEWS)
 
 
@@ -111,9 +115,13 @@ def draw_overlays(
     rgb: np.ndarray, geometry: ViewGeometry | None, overlays: Sequence[Overlay]
 ) -> tuple[np.ndarray, list]:
     """The frame (H, W, 3) RGB uint8, SCALE times larger, with each overlay's ground path and
-    waypoint dots drawn; and per overlay the number of its waypoints inside the image (None when
+    waypoint dots drawn, and the edge of the view's valid pixels (:data:`BOUNDARY_RGB`) where its
+    coverage is below 1; and per overlay the number of its waypoints inside the image (None when
     ``geometry`` is None or its lens position is unknown: nothing can be placed)."""
     image = cv2.resize(rgb, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_LINEAR)
+    if geometry is not None and geometry.valid_boundary:  # coverage < 1: where the source image ends
+        edges = [_fixed(np.asarray(line)) for line in geometry.valid_boundary]
+        cv2.polylines(image, edges, False, BOUNDARY_RGB, 2, cv2.LINE_AA, shift=4)
     if geometry is None or geometry.lens_base_m is None:
         return image, [None] * len(overlays)
     visible = []
@@ -128,6 +136,119 @@ def draw_overlays(
             cv2.circle(image, tuple(p), (5 if last else 3) * 16, (0, 0, 0), 1, cv2.LINE_AA, shift=4)
         visible.append(int(inside.sum()))
     return image, visible
+
+
+def _goal(pick: dict) -> tuple[float | None, float | None]:
+    goal = pick.get("goal_xy_m")
+    return (None, None) if goal is None else (float(goal[0]), float(goal[1]))
+
+
+def _nearest(anchors: np.ndarray | None, traj_norm) -> int | None:
+    """The nearest anchor's id, as the shards assign it; None without anchors or traj_norm."""
+    if anchors is None or traj_norm is None:
+        return None
+    return int(nearest_anchor(_traj(traj_norm)[None], anchors)[0])
+
+
+def draw_goal(image: np.ndarray, geometry: ViewGeometry | None, goal_xy: tuple) -> str:
+    """The goal's ground point (gx, gy, 0) on the SCALE-times ``image`` (in place): a ring where it
+    is in view, a wedge at the image edge pointing to it where it lies in front but outside;
+    returns where it is: "in view", "off view" or "behind" ("" when unknown)."""
+    if geometry is None or geometry.lens_base_m is None or goal_xy[0] is None:
+        return ""
+    point = np.array([[goal_xy[0], goal_xy[1], 0.0]])
+    if geometry.to_optical(point)[0, 2] < NEAR_M:
+        return "behind"
+    uv, inside = geometry.project_base_points(point)
+    if inside[0]:
+        centre = tuple(_fixed(uv)[0])
+        cv2.circle(image, centre, 9 * 16, GOAL_RGB, 3, cv2.LINE_AA, shift=4)
+        cv2.circle(image, centre, 9 * 16, (0, 0, 0), 1, cv2.LINE_AA, shift=4)
+        return "in view"
+    h, w = image.shape[0] / SCALE, image.shape[1] / SCALE
+    edge = np.clip(uv[0], [0.0, 0.0], [w - 1.0, h - 1.0])
+    out = (uv[0] - edge) / max(float(np.linalg.norm(uv[0] - edge)), 1e-9)  # unit vector towards the goal
+    tip = (edge + 0.5) * SCALE - 0.5
+    base, side = tip - out * 16, np.array([-out[1], out[0]]) * 8
+    wedge = np.round(np.stack([tip, base + side, base - side]) * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(image, [wedge], GOAL_RGB, cv2.LINE_AA, 4)
+    cv2.polylines(image, [wedge], True, (0, 0, 0), 1, cv2.LINE_AA, 4)
+    return "off view"
+
+
+def top_view(traj_m, goal_xy: tuple) -> np.ndarray:
+    """A TOP_VIEW_PX square top view (forward up, left left, +-TOP_VIEW_M) of the trajectory from
+    the robot (triangle) and the goal (ring), RGB uint8: the fallback where the frame shows none."""
+    px = TOP_VIEW_PX
+    panel = np.full((px, px, 3), 255, np.uint8)
+    cv2.rectangle(panel, (0, 0), (px - 1, px - 1), (120, 120, 120), 1)
+    scale = (px / 2 - 8) / TOP_VIEW_M
+    origin = np.array([px / 2, px - 10.0])
+
+    def at(xy: np.ndarray) -> np.ndarray:  # (x forward, y left) metres -> pixels, clamped to the panel
+        uv = origin + np.stack([-xy[..., 1], -xy[..., 0]], axis=-1) * scale
+        return np.round(np.clip(uv, 2, px - 3) * 16).astype(np.int32)
+
+    path = at(np.concatenate([np.zeros((1, 2)), _traj(traj_m)[:, :2]]))
+    cv2.polylines(panel, [path.reshape(-1, 1, 2)], False, tuple(int(c * 0.8) for c in TRUTH_RGB), 2, cv2.LINE_AA, 4)
+    if goal_xy[0] is not None:
+        cv2.circle(panel, tuple(at(np.array(goal_xy))), 6 * 16, GOAL_RGB, 2, cv2.LINE_AA, shift=4)
+    tip = origin + np.array([[0, -7], [-5, 4], [5, 4]])
+    cv2.fillPoly(panel, [np.round(tip * 16).astype(np.int32).reshape(-1, 1, 2)], (0, 0, 0), cv2.LINE_AA, 4)
+    cv2.putText(
+        panel, f"top view, +-{TOP_VIEW_M:g} m", (5, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA
+    )
+    return panel
+
+
+def context_strip(thumbs: Sequence[bytes | None] | None, stride: int | None, width: int) -> np.ndarray:
+    """The context frames' thumbnails (oldest first) in two rows as wide as ``width``, each over
+    a label with its time before t; a grey cell where a frame is missing. RGB uint8."""
+    n, per_row, gap, label_px = CONTEXT_TICKS + 1, (CONTEXT_TICKS + 2) // 2, 2, 13
+    cw = (width - (per_row - 1) * gap) // per_row
+    cells = [None if t is None else cv2.imdecode(np.frombuffer(t, np.uint8), cv2.IMREAD_COLOR) for t in thumbs or []]
+    shape = next((c.shape for c in cells if c is not None), (IMAGE_HEIGHT, IMAGE_WIDTH))  # none: the contract's
+    ch = round(shape[0] * cw / shape[1])
+    strip = np.full((2 * (ch + label_px + gap), width, 3), 255, np.uint8)
+    for i in range(n):
+        top, left = (i // per_row) * (ch + label_px + gap), (i % per_row) * (cw + gap)
+        cell = cells[i] if i < len(cells) else None
+        if cell is None:
+            strip[top : top + ch, left : left + cw] = 200
+        else:
+            strip[top : top + ch, left : left + cw] = cv2.cvtColor(
+                cv2.resize(cell, (cw, ch), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB
+            )
+        label = "t" if i == n - 1 else (f"t - {(n - 1 - i) * stride / TICK_HZ:.2f} s" if stride else "")
+        cv2.putText(strip, label, (left + 2, top + ch + label_px - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1,
+                    cv2.LINE_AA)  # fmt: skip
+    return strip
+
+
+def sample_tile(rgb: np.ndarray, view: ViewGeometry | None, pick: dict, anchor: int | None) -> tuple[np.ndarray, list]:
+    """One gallery sample, RGB uint8: the frame at SCALE with the truth and the goal drawn (and,
+    when no truth waypoint is in view, the top-view inset), a line naming goal, nearest anchor and
+    speed, and the context strip; and the truth's waypoints in view (as :func:`draw_overlays`)."""
+    image, visible = draw_overlays(rgb, view, [truth_overlay(pick["traj_m"])])
+    goal = _goal(pick)
+    where = draw_goal(image, view, goal)
+    if visible[0] in (0, None):
+        image[4 : 4 + TOP_VIEW_PX, 4 : 4 + TOP_VIEW_PX] = top_view(pick["traj_m"], goal)
+    if goal[0] is None:
+        goal_text = "goal: none"
+    else:
+        side = "left" if goal[1] >= 0 else "right"
+        goal_text = f"goal ({pick['goal_source']}): {goal[0]:.1f} m ahead, {abs(goal[1]):.1f} m {side}"
+        goal_text += f", {where}" if where else ""
+    speed = pick.get("speed_mps")
+    parts = [
+        goal_text,
+        f"nearest anchor #{anchor}" if anchor is not None else "nearest anchor: no anchors",
+        f"{speed:.2f} m/s" if speed is not None else "speed: no timeline",
+    ]
+    legend = _legend(image.shape[1], [("  |  ".join(parts), (0, 0, 0))])
+    strip = context_strip(pick.get("context"), pick.get("context_stride"), image.shape[1])
+    return np.concatenate([image, legend, strip]), visible
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -244,7 +365,10 @@ def gallery_section(
         f"(video/<source>/views.json: the level pinhole view at the lens centre), drawn at {SCALE}x. Titles: "
         f"robot, sample key ({SAMPLE_KEY_FORMAT}: `fleetdata show BUILD KEY` draws it) and the waypoints inside the "
         f"image (of 20). Yellow: traj_m; red: the policy's logged plan x-; green: the human's executed x+ "
-        f"(valid waypoints, up to the hand-back). Dots are waypoints, the big dot the last (t + 4 s)."
+        f"(valid waypoints, up to the hand-back). Dots are waypoints, the big dot the last (t + 4 s). Magenta: "
+        f"the sample's goal (a ring; a wedge at the edge points to a goal outside the view). Below each "
+        f"sample: goal, nearest anchor id (of traj_norm, as the shards assign it), speed at t, and its 11 "
+        f"context frames; a sample with no waypoint in view gets a top view of its trajectory, inset."
     )
     if parts is None and episodes is not None:
         parts = rpt.build_partials(root, LabelConfig().min_intervention_s)
@@ -253,6 +377,7 @@ def gallery_section(
         return absent("gallery", title, intro, [rd.FRAMES, rd.SAMPLES])
     robots = dict(episodes.select("episode_id", "robot_instance").iter_rows())
     plots, listing, summary = [], [], {"present": True, "seed": GALLERY_SEED, "samples": {}, "pairs": []}
+    anchors = rd.load_anchors(root)
     chosen = rpt.candidates(parts, "frame").group_by("dataset_id", maintain_order=True).head(SAMPLES_PER_DATASET)
     for (dataset_id,), part in chosen.group_by("dataset_id", maintain_order=True):
         dataset = names.dataset(dataset_id)
@@ -262,10 +387,14 @@ def gallery_section(
             key = sample_key(episode_id, tick)
             view = ViewGeometry.from_dict(json.loads(pick["view"])) if pick["view"] else None
             rgb = _decoded(pick["jpeg"], f"{layout.FRAMES.format(episode_id=episode_id)} tick {tick}")
-            image, visible = draw_overlays(rgb, view, [truth_overlay(pick["traj_m"])])
+            anchor = _nearest(anchors, pick["traj_norm"])
+            image, visible = sample_tile(rgb, view, pick, anchor)
             images.append(image)
             titles.append(_title(robots[episode_id], key, visible))
-            listing.append(_listed("sample", dataset, key, robots[episode_id], view, visible[0], None, None))
+            listing.append(
+                _listed("sample", dataset, key, robots[episode_id], view, visible[0], None, None)
+                + (pick["goal_source"], *_goal(pick), anchor, pick["speed_mps"], visible[0] in (0, None))
+            )
             summary["samples"].setdefault(dataset, []).append(key)
         if images:
             name = re.sub(r"[^A-Za-z0-9_.-]", "_", dataset)
@@ -273,13 +402,15 @@ def gallery_section(
                 Plot(
                     f"samples_{name}",
                     rp.contact_sheet_figure(images, titles, cols=2),
-                    f"{dataset}: seeded samples, the ground-truth trajectory (yellow) on the frame of tick t.",
+                    f"{dataset}: seeded samples, the ground-truth trajectory (yellow) and the goal (magenta "
+                    f"ring) on the frame of tick t; below, goal, nearest anchor and speed, and the 11 context "
+                    f"frames, oldest first (seconds before t).",
                     f"{dataset} frames with their future trajectories drawn",
                     ("picks",),
                 )
             )
     missing = []
-    anchors, scales = rd.load_anchors(root), rd.dataset_scales(root)
+    scales = rd.dataset_scales(root)
     if anchors is not None and scales:
         in_m = {d: traj_in_metres(anchors, s) for d, s in scales.items()}
         caption = "The anchors in metres, one panel per dataset at its scale: " + ", ".join(
@@ -304,7 +435,9 @@ def gallery_section(
             images.append(image)
             titles.append(_title(pair["robot_instance"], pair["pair_id"], visible))
             dataset = names.dataset(pair["dataset_id"])
-            listing.append(_listed("pair", dataset, pair["pair_id"], pair["robot_instance"], view, None, *visible))
+            listing.append(
+                _listed("pair", dataset, pair["pair_id"], pair["robot_instance"], view, None, *visible) + (None,) * 6
+            )
             summary["pairs"].append(pair["pair_id"])
         if images:
             plots.append(
@@ -333,6 +466,12 @@ PICKS_SCHEMA = {
     "truth_in_view": pl.Int64,
     "plan_in_view": pl.Int64,
     "human_in_view": pl.Int64,
+    "goal_source": pl.String,
+    "goal_x_m": pl.Float64,
+    "goal_y_m": pl.Float64,
+    "nearest_anchor": pl.Int64,
+    "speed_mps": pl.Float64,
+    "top_view": pl.Boolean,  # no waypoint of the truth in view: the top-view inset drawn
 }
 
 
@@ -404,6 +543,8 @@ def draw_sample(build: Path, sample_key: str, out: Path) -> Path:
         overlays += pair_overlays(pair)
     image, visible = draw_overlays(rgb, views[episode_id], overlays)
     lines = [(f"{sample_key}  t = {tick / TICK_HZ:.2f} s", (0, 0, 0))]  # ASCII: cv2's fonts have no more
+    if views[episode_id].valid_boundary:
+        lines.append((f"edge of the source image (view coverage {views[episode_id].coverage:.1%})", BOUNDARY_RGB))
     if visible[0] is None:
         lines.append(("lens position unknown (no camera mounting): trajectories not drawn", (0, 0, 0)))
     else:

@@ -48,7 +48,9 @@ class Plot:
 
 @dataclass(frozen=True)
 class Section:
-    """One report section; ``missing`` lists inputs not in the build (shown as such)."""
+    """One report section; ``missing`` lists inputs not in the build (shown with the reason the
+    page is given for each); ``notes``: sentences shown where a plot would be when there is
+    nothing to draw, and other warnings (a dataset without train episodes)."""
 
     id: str
     title: str
@@ -58,6 +60,7 @@ class Section:
     data: tuple[Data, ...] = ()
     summary: dict = field(default_factory=dict)
     missing: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         names = [x.name for x in (*self.plots, *self.tables, *self.data)]
@@ -105,12 +108,17 @@ def format_cell(column: str, value) -> str:
     return html.escape(str(value))
 
 
+def header_html(column: str) -> str:
+    """A column name that may wrap after its underscores (so wide tables fit a laptop screen)."""
+    return "_<wbr>".join(html.escape(part) for part in column.split("_"))
+
+
 def table_html(table: Table, href: str) -> str:
     """The table (its first MAX_TABLE_ROWS rows) with caption and CSV link; no rows: a line saying so."""
     df = table.df
     if df.height == 0:
         return f'<p class="data">{html.escape(table.caption)} No rows. <a href="{href}">{href}</a></p>'
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in df.columns)
+    head = "".join(f"<th>{header_html(c)}</th>" for c in df.columns)
     body = "\n".join(
         "<tr>"
         + "".join(
@@ -140,18 +148,23 @@ def plot_html(section: Section, plot: Plot) -> str:
     )
 
 
-def section_html(number: int, section: Section) -> str:
+def _missing_html(missing: Sequence[str], reasons: Mapping[str, str]) -> str:
+    items = "".join(
+        f"<li><code>{html.escape(m)}</code>" + (f": {html.escape(reasons[m])}" if reasons.get(m) else "") + "</li>"
+        for m in missing
+    )
+    return f'<div class="absent">Not in this build:<ul>{items}</ul></div>'
+
+
+def section_html(number: int, section: Section, reasons: Mapping[str, str] | None = None) -> str:
     parts = [
         f'<section id="{section.id}">',
         f"<h2>{number}. {html.escape(section.title)}</h2>",
         f"<p>{html.escape(section.intro)}</p>",
     ]
     if section.missing:
-        parts.append(
-            '<p class="absent">Not in this build: '
-            + ", ".join(f"<code>{html.escape(m)}</code>" for m in section.missing)
-            + ".</p>"
-        )
+        parts.append(_missing_html(section.missing, reasons or {}))
+    parts += [f'<p class="note">{html.escape(n)}</p>' for n in section.notes]
     parts += [plot_html(section, p) for p in section.plots]
     parts += [table_html(t, section.file_of(t.name)) for t in section.tables]
     extra = [d for d in section.data if not any(d.name in p.data for p in section.plots)]
@@ -167,7 +180,7 @@ def section_html(number: int, section: Section) -> str:
 
 CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; color: #222; margin: 0 auto;
-       max-width: 1120px; padding: 1.5em; }
+       max-width: 1120px; padding: 1.5em; overflow-wrap: anywhere; }
 h1 { font-size: 1.6em; margin-bottom: 0.2em; }
 h2 { font-size: 1.25em; border-bottom: 1px solid #ddd; padding-bottom: 0.2em; margin-top: 2em; }
 .meta { color: #666; margin-top: 0; }
@@ -177,18 +190,28 @@ figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption { color: #555; font-size: 0.92em; }
 figure.table figcaption { padding-bottom: 0.3em; }
 table { border-collapse: collapse; font-size: 0.9em; }
-.scroll { overflow-x: auto; }
-th, td { border-bottom: 1px solid #e6e6e6; padding: 0.2em 0.7em; }
-th { background: #f6f6f6; text-align: left; }
+.scroll { overflow-x: auto; max-width: 100%; }
+th, td { border-bottom: 1px solid #e6e6e6; padding: 0.2em 0.5em; }
+th { background: #f6f6f6; text-align: left; vertical-align: bottom; overflow-wrap: normal; }
+td { overflow-wrap: normal; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
-.absent { background: #fff6e0; border-left: 3px solid #e0b050; padding: 0.4em 0.8em; }
+.absent, .note { background: #fff6e0; border-left: 3px solid #e0b050; padding: 0.4em 0.8em; }
+.absent ul { margin: 0.2em 0; padding-left: 1.4em; }
 .data { color: #555; }
 code { font-size: 0.95em; }
 """
 
 
-def render_page(title: str, meta: str, inputs: Mapping[str, bool], sections: Sequence[Section]) -> str:
-    """The whole page: header, inputs present, contents, then the sections in order."""
+def render_page(
+    title: str,
+    meta: str,
+    inputs: Mapping[str, bool],
+    sections: Sequence[Section],
+    reasons: Mapping[str, str] | None = None,
+) -> str:
+    """The whole page: header, inputs present, contents, then the sections in order; ``reasons``:
+    why each missing input (of ``inputs`` and the sections' ``missing``) is not in the build."""
+    reasons = reasons or {}
     toc = "\n".join(
         f'<li><a href="#{s.id}">{html.escape(s.title)}</a>'
         + (' <span class="meta">(not in this build)</span>' if s.missing and not s.plots else "")
@@ -197,10 +220,11 @@ def render_page(title: str, meta: str, inputs: Mapping[str, bool], sections: Seq
     )
     inputs_rows = "\n".join(
         f'<tr><td class="txt"><code>{html.escape(k)}</code></td>'
-        f'<td class="txt">{"present" if v else "not in this build"}</td></tr>'
+        f'<td class="txt">{"present" if v else "not in this build"}</td>'
+        f'<td class="txt">{"" if v else html.escape(reasons.get(k, ""))}</td></tr>'
         for k, v in inputs.items()
     )
-    body = "\n".join(section_html(i + 1, s) for i, s in enumerate(sections))
+    body = "\n".join(section_html(i + 1, s, reasons) for i, s in enumerate(sections))
     return f"""<!DOCTYPE html>
 <html lang="en">
 <head>
@@ -223,7 +247,7 @@ def render_page(title: str, meta: str, inputs: Mapping[str, bool], sections: Seq
 <figure class="table">
 <figcaption>Inputs read from the build. <a href="summary.json">summary.json</a></figcaption>
 <table>
-<thead><tr><th>input</th><th>status</th></tr></thead>
+<thead><tr><th>input</th><th>status</th><th>why not</th></tr></thead>
 <tbody>
 {inputs_rows}
 </tbody>

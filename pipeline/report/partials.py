@@ -41,6 +41,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import polars as pl
 import pyarrow as pa
@@ -50,9 +51,10 @@ from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import deployment as dm
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_bytes_atomic
-from fleetdata.schemas.tables import HORIZON_WAYPOINTS
+from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS
 
-PARTS_VERSION = "1"
+# 2: view coverage per dataset; the gallery candidates' goal, speed, traj_norm and context thumbnails
+PARTS_VERSION = "2"
 FAN_SEED, FRAME_SEED = 23, 19
 FAN_CANDIDATES = 150  # the report's fan: trajectories per dataset
 FRAME_CANDIDATES = 12  # the contact sheet: frames per dataset
@@ -66,8 +68,12 @@ FILES_KEY = b"fleetdata.report_part.files"
 MOTION = ("speed_mps", "yaw_rate_radps", "path_length_4s_m", "curvature_radpm")
 SYNC = ("frame_offset_ms", "goal_fit_rms_m")
 FLAGS = ("stationary", "reversing", "near_intervention", "clipped")
-COUNTS = ("samples", *FLAGS, "valid_ticks", "stopped_ticks", "gps_goals")
+# view_episodes: episodes whose views.json records a coverage; partial_view_episodes: those below 1
+COUNTS = ("samples", *FLAGS, "valid_ticks", "stopped_ticks", "gps_goals", "view_episodes", "partial_view_episodes")
 TRAJ = pa.list_(pa.float32(), HORIZON_WAYPOINTS * 3)
+# the gallery's context strip: each context frame as a JPEG thumbnail of 1/CONTEXT_THUMB_DIV the frame size
+CONTEXT_THUMB_DIV = 3
+CONTEXT_THUMB_QUALITY = 85
 CANDIDATES = pa.schema(
     [
         pa.field("dataset_id", pa.int16()),
@@ -80,6 +86,14 @@ CANDIDATES = pa.schema(
         pa.field("width", pa.int16()),
         pa.field("height", pa.int16()),
         pa.field("view", pa.string()),  # the episode's view geometry (schemas.view, to_dict) as JSON
+        # gallery candidates only (the first GALLERY_CANDIDATES frame rows per dataset of a source):
+        pa.field("traj_norm", TRAJ),  # for the nearest anchor, as the shards compute it
+        pa.field("goal_xy_m", pa.list_(pa.float32(), 2)),
+        pa.field("goal_source", pa.string()),
+        pa.field("speed_mps", pa.float32()),  # timeline v_mps at the tick
+        pa.field("context_stride", pa.int16()),
+        # thumbnails of the 11 context frames, oldest first (null where frames/ has no row for the tick)
+        pa.field("context", pa.list_(pa.binary())),
     ]
 )
 SORT_KEYS = [(k, "ascending") for k in ("dataset_id", "role", "hash", "episode_id", "tick")]
@@ -147,9 +161,18 @@ def _read(files: list[Path], columns: list[str]) -> pl.DataFrame | None:
     return pl.read_parquet(files, columns=columns) if files else None
 
 
-def _dataset_part(dataset_id: int, tl: pl.DataFrame | None, samples: pl.DataFrame | None, frames) -> dict:
-    """The per-dataset statistics of one dataset's rows of a source (any may be None: absent)."""
+def _dataset_part(
+    dataset_id: int, tl: pl.DataFrame | None, samples: pl.DataFrame | None, frames, coverage: Sequence[float] = ()
+) -> dict:
+    """The per-dataset statistics of one dataset's rows of a source (any may be None: absent);
+    ``coverage``: its episodes' view coverages (views.json; those that record one)."""
     out: dict = {"hist": {}, "moments": {}, "sketch": {}, "counts": dict.fromkeys(COUNTS, 0)}
+    if len(coverage):
+        cov = np.asarray(coverage, np.float64)
+        out["hist"]["view_coverage"] = _hist(cov, rd.COVERAGE_BINS)
+        out["moments"]["view_coverage"] = _moments(cov)
+        out["counts"]["view_episodes"] = len(cov)
+        out["counts"]["partial_view_episodes"] = int((cov < 1.0).sum())
     if tl is not None:
         valid = tl.filter(pl.col("valid"))
         speed = valid["v_mps"].cast(pl.Float64).to_numpy()
@@ -196,8 +219,12 @@ def _bottom(rows: pl.DataFrame, n: int) -> pl.DataFrame:
     return rows.sort("dataset_id", "hash", "episode_id", "tick").group_by("dataset_id", maintain_order=True).head(n)
 
 
-def _candidates(root: Path, samples: pl.DataFrame | None, frames: pl.DataFrame | None, views: Mapping) -> pa.Table:
-    """The source's fan and frame candidates (module docstring), JPEGs read for the chosen frames only."""
+def _candidates(
+    root: Path, samples: pl.DataFrame | None, frames: pl.DataFrame | None, views: Mapping, tl: pl.DataFrame | None
+) -> pa.Table:
+    """The source's fan and frame candidates (module docstring), JPEGs read for the chosen frames
+    only; the first :data:`GALLERY_CANDIDATES` frame rows per dataset also carry what the gallery
+    draws: traj_norm, goal, speed at the tick and the context frames' thumbnails."""
     if samples is None or samples.height == 0:
         return CANDIDATES.empty_table()
     keyed = samples.select("dataset_id", "episode_id", "tick", "traj_m").with_columns(
@@ -208,12 +235,32 @@ def _candidates(root: Path, samples: pl.DataFrame | None, frames: pl.DataFrame |
     if frames is not None and frames.height:
         framed = keyed.join(frames.select("episode_id", "tick", "width", "height"), on=["episode_id", "tick"])
         chosen = _bottom(framed.rename({"frame_hash": "hash"}), FRAME_CANDIDATES)
+        gallery = _gallery_rows(chosen, samples, tl)
+        context_ticks = {
+            (e, t - k * s)
+            for e, t, s in gallery.select("episode_id", "tick", "context_stride").iter_rows()
+            for k in range(CONTEXT_TICKS, -1, -1)
+        }
+        wanted: dict[str, set[int]] = {}
+        for e, t in [*chosen.select("episode_id", "tick").iter_rows(), *context_ticks]:
+            wanted.setdefault(e, set()).add(int(t))
         jpegs = {}
-        for (episode_id,), part in chosen.group_by("episode_id"):
+        for episode_id, ticks in sorted(wanted.items()):
             path = root / layout.FRAMES.format(episode_id=episode_id)
-            got = pl.read_parquet(path, columns=["tick", "jpeg"]).filter(pl.col("tick").is_in(part["tick"].implode()))
+            got = pl.read_parquet(path, columns=["tick", "jpeg"]).filter(pl.col("tick").is_in(sorted(ticks)))
             jpegs.update({(episode_id, int(t)): j for t, j in got.iter_rows()})
-        chosen = chosen.with_columns(
+        thumbs = {k: context_thumbnail(jpegs[k]) if k in jpegs else None for k in sorted(context_ticks)}
+        gallery = gallery.with_columns(
+            pl.Series(
+                "context",
+                [
+                    [thumbs[(e, t - k * s)] for k in range(CONTEXT_TICKS, -1, -1)]
+                    for e, t, s in gallery.select("episode_id", "tick", "context_stride").iter_rows()
+                ],
+                pl.List(pl.Binary),
+            )
+        )
+        chosen = chosen.join(gallery, on=["episode_id", "tick"], how="left", maintain_order="left").with_columns(
             pl.Series("jpeg", [jpegs[(e, t)] for e, t in chosen.select("episode_id", "tick").iter_rows()], pl.Binary),
             pl.Series(
                 "view",
@@ -225,6 +272,29 @@ def _candidates(root: Path, samples: pl.DataFrame | None, frames: pl.DataFrame |
         parts.append(chosen)
     table = pl.concat([p.drop("fan_hash", "frame_hash", strict=False) for p in parts], how="diagonal_relaxed")
     return _conform(table.to_arrow())
+
+
+def _gallery_rows(chosen: pl.DataFrame, samples: pl.DataFrame, tl: pl.DataFrame | None) -> pl.DataFrame:
+    """episode_id, tick and the gallery's columns (speed null without a timeline) of the first
+    GALLERY_CANDIDATES frame candidates per dataset (``chosen`` is in hash order per dataset)."""
+    first = chosen.group_by("dataset_id", maintain_order=True).head(GALLERY_CANDIDATES).select("episode_id", "tick")
+    cols = ("traj_norm", "goal_xy_m", "goal_source", "context_stride")
+    rows = first.join(samples.select("episode_id", "tick", *cols), on=["episode_id", "tick"], how="left")
+    if tl is None:
+        return rows.with_columns(pl.lit(None, pl.Float32).alias("speed_mps"))
+    speed = tl.select("episode_id", "tick", pl.col("v_mps").cast(pl.Float32).alias("speed_mps"))
+    return rows.join(speed, on=["episode_id", "tick"], how="left", maintain_order="left")
+
+
+def context_thumbnail(jpeg: bytes) -> bytes | None:
+    """A frame's JPEG at 1/CONTEXT_THUMB_DIV of its size (area-averaged) as JPEG: a context strip
+    cell; None when it does not decode (the gallery draws an empty cell)."""
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        return None
+    h, w = bgr.shape[:2]
+    small = cv2.resize(bgr, (w // CONTEXT_THUMB_DIV, h // CONTEXT_THUMB_DIV), interpolation=cv2.INTER_AREA)
+    return cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, CONTEXT_THUMB_QUALITY])[1].tobytes()
 
 
 def _hashes(seed: int, samples: pl.DataFrame) -> np.ndarray:
@@ -270,7 +340,7 @@ def source_partial(
     tl = _read(files["timeline"], ["episode_id", "tick", "t_ns", "valid", "v_mps", "w_radps", "frame_index",
                                    "frame_offset_ns", "control_mode", "x_m", "y_m"])  # fmt: skip
     samples = _read(files["samples"], ["episode_id", "dataset_id", "tick", "traj_m", "goal_source", "goal_fit_rms_m",
-                                       *FLAGS, "anchor_id"])  # fmt: skip
+                                       *FLAGS, "anchor_id", "traj_norm", "goal_xy_m", "context_stride"])  # fmt: skip
     frames = _read(files["frames"], ["episode_id", "tick", "view_id", "width", "height"])
     if tl is not None:
         tl = tl.join(dataset_of, on="episode_id", how="inner", maintain_order="left")
@@ -279,7 +349,12 @@ def source_partial(
     datasets = {}
     for d in sorted(set(dataset_of["dataset_id"].to_list())):
         pick = lambda df: None if df is None else df.filter(pl.col("dataset_id") == d)  # noqa: E731
-        datasets[str(d)] = _dataset_part(d, pick(tl), pick(samples), pick(frames))
+        coverage = [
+            views[e]["coverage"]
+            for e, de in dataset_of.iter_rows()
+            if de == d and views.get(e, {}).get("coverage") is not None
+        ]
+        datasets[str(d)] = _dataset_part(d, pick(tl), pick(samples), pick(frames), coverage)
     per_file = {k: {p.stem: p for p in v} for k, v in files.items()}
     row_counts = {
         k: (samples if k == "samples" else frames)["episode_id"].value_counts() if per_file[k] else None
@@ -312,7 +387,7 @@ def source_partial(
             if e["has_control_mode"] and e["episode_id"] in views
         ),
     }
-    return Partial(stats, _candidates(root, samples, frames, views), read)
+    return Partial(stats, _candidates(root, samples, frames, views, tl), read)
 
 
 # --- merging ------------------------------------------------------------------------------------
@@ -422,7 +497,31 @@ def _keep_smallest(tables: Sequence[pa.Table]) -> pa.Table:
     offsets = np.cumsum([0] + [t.num_rows for t in tables])
     which = np.searchsorted(offsets, kept, side="right") - 1
     taken = [tables[i].take(pa.array(kept[which == i] - offsets[i])) for i in np.unique(which)]
-    return pa.concat_tables(taken).sort_by(SORT_KEYS).combine_chunks()
+    return _gallery_only_first(pa.concat_tables(taken).sort_by(SORT_KEYS).combine_chunks())
+
+
+GALLERY_COLUMNS = ("traj_norm", "goal_xy_m", "goal_source", "speed_mps", "context_stride", "context")
+
+
+def _gallery_only_first(table: pa.Table) -> pa.Table:
+    """``table`` (in :data:`SORT_KEYS` order) with the gallery columns null past the first
+    GALLERY_CANDIDATES frame rows per dataset: each source keeps them for its own first rows, so
+    merged, only the overall first keep them, as in the partial of all the sources at once."""
+    frame = pc.equal(table.column("role"), "frame").to_numpy(zero_copy_only=False)
+    dataset = table.column("dataset_id").to_numpy()
+    rank = np.zeros(table.num_rows, np.int64)
+    for d in np.unique(dataset[frame]):
+        at = np.flatnonzero(frame & (dataset == d))
+        rank[at] = np.arange(len(at))
+    drop = frame & (rank >= GALLERY_CANDIDATES)
+    if not drop.any():
+        return table
+    keep = pa.array(~drop)
+    for name in GALLERY_COLUMNS:
+        i = table.schema.get_field_index(name)
+        column = table.column(name)
+        table = table.set_column(i, table.schema.field(i), pc.if_else(keep, column, pa.nulls(len(column), column.type)))
+    return table.combine_chunks()
 
 
 def merge_partials(parts: Iterable[Partial]) -> Partial | None:
@@ -698,6 +797,24 @@ def views_table(parts: Partial, names: rd.Names) -> pl.DataFrame | None:
     return _named(df, names).select("dataset", "view_id", "width", "height", "frames")
 
 
+def coverage_table(parts: Partial, names: rd.Names) -> pl.DataFrame:
+    """Per dataset whose views.json records a coverage: its episodes with one, their mean and
+    least coverage (share of view pixels that see the source image) and those below 100 %."""
+    rows = [
+        {
+            "dataset_id": d,
+            "episodes": e["counts"]["view_episodes"],
+            "mean_coverage": e["moments"]["view_coverage"][1] / MICRO / e["counts"]["view_episodes"],
+            "min_coverage": e["moments"]["view_coverage"][2],
+            "partial_view_episodes": e["counts"]["partial_view_episodes"],
+        }
+        for d, e in _has(parts, "view_episodes")
+    ]
+    schema = {"dataset_id": pl.Int16, "episodes": pl.Int64, "mean_coverage": pl.Float64, "min_coverage": pl.Float64,
+              "partial_view_episodes": pl.Int64}  # fmt: skip
+    return _named(pl.DataFrame(rows, schema=schema), names).select("dataset", *list(schema)[1:])
+
+
 def spans_table(parts: Partial, episodes: pl.DataFrame) -> pl.DataFrame | None:
     """As :func:`fleetdata.pipeline.report.data.intervention_spans`; None when no source had a timeline."""
     if not parts.stats["inputs"]["timeline"]:
@@ -732,7 +849,7 @@ def anchor_usage_table(parts: Partial, names: rd.Names) -> pl.DataFrame | None:
     rows = [
         {"dataset_id": d, "anchor_id": a, "count": n}
         for d, e in datasets_with(parts, "counts", "samples")
-        for a, n in zip(*(x.tolist() for x in e.get("anchor_ids", [[], []])))
+        for a, n in zip(*(np.asarray(x).tolist() for x in e.get("anchor_ids", [[], []])))  # none: no samples
     ]
     if not rows:
         return None

@@ -56,6 +56,11 @@ def _style(ax, title: str = "", xlabel: str = "", ylabel: str = "") -> None:
     ax.set_axisbelow(True)
 
 
+def _share_axis(ax) -> None:
+    """A y axis of shares from 0 (all-zero bars would otherwise get matplotlib's symmetric -0.05..0.05)."""
+    ax.set_ylim(0, max(ax.get_ylim()[1], 0.05))
+
+
 def _colour(colours: Mapping[str, tuple], dataset: str):
     return colours.get(dataset, GREY)
 
@@ -141,6 +146,7 @@ def behaviour_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> bytes
         )
     ax.set_xticks(x, [f.removesuffix("_share").replace("_", " ") for f in flags])
     _style(ax, "stops, reversals, interventions and clipping", "", "share")
+    _share_axis(ax)
     ax.legend(fontsize=FONT_PT - 1, frameon=False)
     return png_bytes(fig)
 
@@ -288,6 +294,7 @@ def normalization_figure(table: pl.DataFrame, colours: Mapping[str, tuple]) -> b
     )
     right.set_xticks(x, names)
     _style(right, "share of targets clipped to [-1, 1]", "", "share")
+    _share_axis(right)
     right.legend(fontsize=FONT_PT - 1, frameon=False)
     return png_bytes(fig)
 
@@ -341,6 +348,21 @@ def interventions_figure(by_robot: pl.DataFrame, count_column: str, label: str, 
     _zoom_to_counts(right, durations, "lo_s", "hi_s")
     right.yaxis.set_major_locator(MaxNLocator(integer=True))
     _style(right, f"{label}: durations", "duration (s)", "interventions")
+    return png_bytes(fig)
+
+
+def coverage_figure(table: pl.DataFrame, threshold: float, colours: Mapping[str, tuple]) -> bytes:
+    """Per dataset a bar of its episodes' mean view coverage, a dot at the least, and the build's
+    threshold below which an episode's frames are quarantined (dashed); the axis is 0..1."""
+    fig = _figure(11, max(1.6, 0.8 + 0.32 * table.height))
+    ax = fig.subplots()
+    names = table["dataset"].to_list()[::-1]
+    ax.barh(names, table["mean_coverage"].to_numpy()[::-1], color=[_colour(colours, n) for n in names], label="mean")
+    ax.scatter(table["min_coverage"].to_numpy()[::-1], names, color="black", zorder=3, s=16, label="least")
+    ax.axvline(threshold, color="#c44e52", linestyle="--", linewidth=1, label=f"min_view_coverage {threshold:g}")
+    ax.set_xlim(0, 1.0)
+    _style(ax, "view coverage per dataset: share of the view's pixels that see the source image", "share of pixels")
+    ax.legend(fontsize=FONT_PT - 1, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     return png_bytes(fig)
 
 

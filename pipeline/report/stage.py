@@ -50,16 +50,19 @@ from fleetdata.pipeline.report import gallery
 from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
+from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE
 from fleetdata.schemas.atomic import write_bytes_atomic, write_json_atomic
 from fleetdata.schemas.interventions import GLITCH, TAKEOVER
 from fleetdata.schemas.registry import Registry, recorded_registry
-from fleetdata.schemas.tables import QUARANTINE_REASONS, TICK_HZ
+from fleetdata.schemas.tables import QUARANTINE_REASONS, SPLITS, TICK_HZ
 from fleetdata.schemas.trajectory import traj_in_metres
 
 # 2: the sync and goals section; 3: IR / NIR tables; 4: the gallery; 5: exact IR/NIR sums; 6: from
 # per-source partials: quantiles from a sketch (within half a bin), means of micro-unit sums (within
 # 5e-7), fan, contact-sheet and gallery picks by seeded hash of (episode_id, tick)
-REPORT_VERSION = "6"
+# 7: fleetdata and schema versions in the build's report too; why each input is not in the build;
+# sentences instead of empty plots; per-dataset splits and view coverage; gallery goal, anchor, speed, context
+REPORT_VERSION = "7"
 FAN_SAMPLES_PER_DATASET = rpt.FAN_CANDIDATES
 CONTACT_FRAMES_PER_DATASET = rpt.FRAME_CANDIDATES
 
@@ -95,6 +98,11 @@ def volume_section(ctx: Context) -> Section:
     if ctx.episodes.height == 0:
         return Section("volume", title, "This build has no episodes.", summary={"present": True, "episodes": 0})
     tables = {key: rd.volume_by(ctx.episodes, key) for key in rd.GROUP_KEYS}
+    splits = split_table(ctx.episodes)
+    no_train = splits.filter(pl.col("train") == 0)
+    norm = rd.normalization_table(ctx.root, {})
+    scales = {r["dataset"]: r for r in norm.iter_rows(named=True)} if norm is not None else {}
+    notes = tuple(no_train_note(r, scales.get(r["dataset"])) for r in no_train.iter_rows(named=True))
     missing = [
         p
         for p, col in ((rd.FRAMES, "frames"), (rd.SAMPLES, "samples"))
@@ -112,18 +120,61 @@ def volume_section(ctx: Context) -> Section:
         "bar charts of hours per grouping",
         tuple(f"by_{k}" for k in tables),
     )
+    split_caption = (
+        "Episodes per dataset and split (splits are by episode hash, or as the spec names them); a dataset "
+        "without train episodes gets no anchors, no data-derived scale and no train shards."
+    )
     return Section(
         "volume",
         title,
         intro,
         (plot,),
-        tuple(Table(f"by_{k}", f"Per {k.replace('_', ' ')}.", t) for k, t in tables.items()),
+        (
+            *(Table(f"by_{k}", f"Per {k.replace('_', ' ')}.", t) for k, t in tables.items()),
+            Table("splits", split_caption, splits),
+        ),
         summary={
             "present": True,
             "total": rd.volume_total(ctx.episodes),
             **{f"by_{k}": t.to_dicts() for k, t in tables.items()},
+            "splits": splits.to_dicts(),
+            "no_train": no_train["dataset"].to_list(),
         },
         missing=tuple(missing),
+        notes=notes,
+    )
+
+
+def split_table(episodes: pl.DataFrame) -> pl.DataFrame:
+    """Per dataset (by registry id): its episodes in each split of :data:`SPLITS` (0 where none)."""
+    counts = {(d, sp): n for d, sp, n in episodes.group_by("dataset", "split").agg(pl.len()).iter_rows()}
+    order = episodes.select("dataset_id", "dataset").unique().sort("dataset_id")["dataset"].to_list()
+    return pl.DataFrame(
+        [{"dataset": d, **{sp: counts.get((d, sp), 0) for sp in SPLITS}} for d in order],
+        schema={"dataset": pl.String, **dict.fromkeys(SPLITS, pl.Int64)},
+    )
+
+
+SCALE_SOURCES = {
+    "embodiment_reach": "its embodiment's top speed times the 4 s horizon",
+    "config": "datasets.yaml (scale_m)",
+}
+
+
+def no_train_note(row: dict, scale: dict | None) -> str:
+    """What a dataset without train episodes (``row`` of :func:`split_table`) means for the build;
+    ``scale``: its row of the normalisation table (None without stats/normalization.json)."""
+    held = ", ".join(f"{row[sp]} {sp}" for sp in SPLITS if row[sp])
+    if scale is None or scale.get("scale_m") is None:
+        scaled = "its normalisation scale is not data-derived (no train targets)"
+    elif scale.get("scale_source") == "data":
+        scaled = f"its normalisation scale ({scale['scale_m']:.3g} m) is frozen from an earlier build's data"
+    else:
+        source = SCALE_SOURCES.get(scale.get("scale_source"), str(scale.get("scale_source")))
+        scaled = f"its normalisation scale {scale['scale_m']:.3g} m comes from {source}, not from its data"
+    return (
+        f"{row['dataset']} has no train episode (its episodes: {held}): no anchor is fitted on its samples, "
+        f"{scaled}, and it has no train shards. Give its sources a split in the spec to change that."
     )
 
 
@@ -158,17 +209,23 @@ def motion_section(ctx: Context) -> Section:
         f"4 s divided by the path length, for samples moving at least {rd.CURVATURE_MIN_PATH_M} m. "
         f"Histogram bins are fixed (see the CSVs); values beyond the range count in the outermost bins."
     )
-    plots = [
-        Plot(
-            "histograms",
-            rp.histograms_figure(hists, ctx.colours),
-            "Share of each dataset's values per bin (each dataset sums to 1).",
-            "histograms of speed, yaw rate, path length and curvature",
-            tuple(f"hist_{q}" for q in hists),
+    plots, notes = [], []
+    if hists:
+        plots.append(
+            Plot(
+                "histograms",
+                rp.histograms_figure(hists, ctx.colours),
+                "Share of each dataset's values per bin (each dataset sums to 1).",
+                "histograms of speed, yaw rate, path length and curvature",
+                tuple(f"hist_{q}" for q in hists),
+            )
         )
-    ]
+    else:
+        notes.append("No valid tick or sample holds a finite speed, yaw rate or path: no histogram to draw.")
     tables = [Table("stats", "Per dataset and quantity: count, mean (within 5e-7), min and max.", stats)]
-    if ctx.behaviour is not None:
+    if ctx.behaviour is not None and ctx.behaviour.height == 0:
+        notes.append("No samples: no behaviour shares to draw.")
+    elif ctx.behaviour is not None:
         plots.append(
             Plot(
                 "behaviour_bars",
@@ -192,6 +249,7 @@ def motion_section(ctx: Context) -> Section:
         tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
         {"present": True, "stats": stats.to_dicts(), "behaviour": _rows(ctx.behaviour), "bins": bins},
         tuple(missing),
+        tuple(notes),
     )
 
 
@@ -405,23 +463,31 @@ def sync_section(ctx: Context) -> Section:
             Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
             Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.", summary["goal_fit_rms_m"]),
         ]
-    plot = Plot(
-        "sync_histograms",
-        rp.histograms_figure(hists, ctx.colours),
-        "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
-        "histograms of frame offsets and goal fit residuals",
-        tuple(f"hist_{q}" for q in hists),
+    plots = tuple(
+        Plot(
+            "sync_histograms",
+            rp.histograms_figure(hists, ctx.colours),
+            "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
+            "histograms of frame offsets and goal fit residuals",
+            tuple(f"hist_{q}" for q in hists),
+        )
+        for _ in [hists]
+        if hists
     )
+    notes = () if hists else ("No tick holds a frame and no sample a GPS goal: no histogram to draw.",)
+    if hists and "goal_fit_rms_m" not in hists and goals:
+        notes = ("No sample has a GPS goal: only the frame offsets are drawn.",)
     missing = [p for p, have in ((rd.TIMELINE, offsets), (rd.SAMPLES, goals)) if not have]
     return Section(
         "sync",
         title,
         intro,
-        (plot,),
+        plots,
         tuple(tables),
         tuple(Data(f"hist_{q}", h) for q, h in hists.items()),
         {k: v.to_dicts() if isinstance(v, pl.DataFrame) else v for k, v in summary.items()},
         tuple(missing),
+        notes,
     )
 
 
@@ -606,13 +672,20 @@ def interventions_section(ctx: Context) -> Section:
         ("logged interventions", "logged") if logged is not None else ("timeline interventions", "interventions")
     )
     durations = rd.duration_histogram((logged if logged is not None else takeovers)["duration_s"])
-    plot = Plot(
-        "counts",
-        rp.interventions_figure(by_robot, column, source, durations),
-        f"{source.capitalize()} per robot instance and their durations (1 s bins; the last bin holds longer ones).",
-        "bar chart of interventions per robot and duration histogram",
-        ("by_robot", "durations"),
-    )
+    plots, notes = (), ()
+    if int(durations["count"].sum()):
+        plots = (
+            Plot(
+                "counts",
+                rp.interventions_figure(by_robot, column, source, durations),
+                f"{source.capitalize()} per robot instance and their durations (1 s bins; the last bin holds "
+                f"longer ones).",
+                "bar chart of interventions per robot and duration histogram",
+                ("by_robot", "durations"),
+            ),
+        )
+    else:
+        notes = (f"No {source} in this build: no counts or durations to draw.",)
     summary.update(by_robot=by_robot.to_dicts(), plotted=source, preferences=pref_summary)
     data = [Data("spans", spans), Data("durations", durations)]
     if logged is not None:
@@ -621,7 +694,7 @@ def interventions_section(ctx: Context) -> Section:
         "interventions",
         title,
         intro,
-        (plot,),
+        plots,
         (
             Table(
                 "by_robot",
@@ -641,6 +714,7 @@ def interventions_section(ctx: Context) -> Section:
         tuple(data),
         summary,
         tuple(missing),
+        notes,
     )
 
 
@@ -665,14 +739,18 @@ def frames_section(ctx: Context) -> Section:
     views = rpt.views_table(ctx.parts, ctx.names) if ctx.parts is not None and ctx.episodes is not None else None
     if views is None:
         return absent("frames", title, intro, [rd.FRAMES])
+    coverage_plots, coverage_tables, coverage_notes, coverage = _coverage_parts(ctx)
     if views.height == 0:
         return Section(
             "frames",
             title,
             intro + " frames/ holds no frames.",
-            summary={"present": True, "by_view": [], "contact_sheets": {}},
+            tuple(coverage_plots),
+            tuple(coverage_tables),
+            summary={"present": True, "by_view": [], "contact_sheets": {}, "coverage": coverage},
+            notes=tuple(coverage_notes),
         )
-    plots, data, sheets = [], [], {}
+    plots, data, sheets = list(coverage_plots), [], {}
     robots = dict(ctx.episodes.select("episode_id", "robot_instance").iter_rows())
     chosen = rpt.candidates(ctx.parts, "frame")
     for (dataset_id,), part in chosen.group_by("dataset_id", maintain_order=True):
@@ -712,10 +790,41 @@ def frames_section(ctx: Context) -> Section:
         title,
         intro,
         tuple(plots),
-        (Table("views", "Frames per dataset, target view and size.", views),),
+        (*coverage_tables, Table("views", "Frames per dataset, target view and size.", views)),
         tuple(data),
-        {"present": True, "by_view": views.to_dicts(), "contact_sheets": sheets},
+        {"present": True, "by_view": views.to_dicts(), "contact_sheets": sheets, "coverage": coverage},
+        notes=tuple(coverage_notes),
     )
+
+
+def min_view_coverage(manifest: dict) -> float:
+    """The build's ``params.video.min_view_coverage`` (default: the video stage's)."""
+    return float((manifest.get("params", {}).get("video") or {}).get("min_view_coverage", MIN_VIEW_COVERAGE))
+
+
+def _coverage_parts(ctx: Context) -> tuple[list[Plot], list[Table], list[str], list[dict]]:
+    """The view-coverage figure and table of the frames section (from the partials' views.json
+    coverages), a note where no episode records one, and the table's rows for the summary."""
+    table = rpt.coverage_table(ctx.parts, ctx.names)
+    if table.height == 0:
+        note = "No episode's views.json records a view coverage (a build from before the video stage measured it)."
+        return [], [], [note], []
+    threshold = min_view_coverage(ctx.manifest)
+    caption = (
+        f"Per dataset, the mean view coverage of its episodes (share of the 352x128 view's pixels that see the "
+        f"source image, from video/<source>/views.json) and the least (dot); episodes below "
+        f"min_view_coverage {threshold:g} (dashed) render no frames and are low_view_coverage quarantine rows."
+    )
+    figure = rp.coverage_figure(table, threshold, ctx.colours)
+    plot = Plot("coverage_bars", figure, caption, "view coverage per dataset", ("coverage",))
+    tables = [Table("coverage", "View coverage per dataset; partial_view_episodes: below 100 %.", table)]
+    notes = [
+        f"{r['dataset']}: {r['partial_view_episodes']} of {r['episodes']} episode(s) see the source image with only "
+        f"part of the view (least {100 * r['min_coverage']:.1f} %): black borders, or no frames below the threshold."
+        for r in table.iter_rows(named=True)
+        if r["partial_view_episodes"]
+    ]
+    return [plot], tables, notes, table.to_dicts()
 
 
 def gallery_section(ctx: Context) -> Section:
@@ -738,6 +847,55 @@ SECTIONS: tuple[Callable[[Context], Section], ...] = (
 
 
 # --- assembly -----------------------------------------------------------------------------------
+
+
+# the stage that writes each input, by the first part of its path
+STAGE_OF = {
+    "episodes.parquet": "episodes",
+    "timeline": "ingest",
+    "samples": "samples",
+    "frames": "video",
+    "quarantine.parquet": "quarantine",
+    "stats": "normalize",
+    "anchors": "anchors",
+    "preferences": "preferences",
+}
+
+
+def _stage_of(item: str) -> str | None:
+    return STAGE_OF.get(item.split(" ")[0].split("/")[0])
+
+
+def absence_reason(item: str, manifest: dict, episodes: pl.DataFrame | None) -> str:
+    """Why ``item`` (an input path as the page names it) is not in the build: the stage that
+    writes it did not run (the product lacks it, or ``--until`` stopped before it), it failed, or
+    it ran and wrote none (the anchors: no train samples); from the build's identity (its manifest,
+    or what the build DAG passes) and the episodes table. "" when the item is no stage's."""
+    stage = _stage_of(item)
+    if stage is None:
+        return ""
+    if not manifest:
+        return "no manifest.json (not a finished build), so which stages ran is not known"
+    ran = manifest.get("code", {}).get("stages") or {}
+    if ran and stage not in ran:
+        if manifest.get("until"):
+            until = manifest["until"]
+            return f"the {stage} stage did not run: the build stopped after {until} (fleetdata build --until {until})"
+        return f"the {stage} stage is not in product {manifest.get('product')!r} ({', '.join(sorted(ran))})"
+    failed = [f for f in manifest.get("failures", []) if f.get("stage") == stage]
+    if failed:
+        error = " ".join(str(failed[0].get("error", "")).split())[:200]
+        return f"the {stage} stage failed ({len(failed)} task(s); first: {failed[0].get('label')}: {error})"
+    if stage == "anchors" and episodes is not None:
+        with_samples = episodes.filter(pl.col("samples").fill_null(0) > 0)
+        if with_samples.filter(pl.col("split") == "train").height == 0:
+            return (
+                "the anchors stage fits on train samples only, and no train episode has samples (every episode "
+                "with samples fell in val, test or eval)"
+            )
+    if stage == "preferences":
+        return "the preferences stage ran and wrote no table: no fleet log here records control mode and a plan"
+    return f"the {stage} stage ran and wrote none (the quarantine section lists what it rejected)"
 
 
 def build_meta(root: Path, manifest: dict) -> dict:
@@ -812,19 +970,27 @@ def build_report(
         files.update(s.files())
     meta = build_meta(root, manifest)
     present = rd.present_inputs(root, parts.stats["inputs"] if parts is not None else {})
+    absent_items = [rd.INPUTS[k] for k, v in present.items() if not v] + [m for s in sections for m in s.missing]
+    reasons = {m: absence_reason(m, manifest, ctx.episodes) for m in absent_items}
     summary = jsonable(
         {
             "report_version": REPORT_VERSION,
             "build": meta,
             "inputs": present,
-            "sections": {s.id: s.summary for s in sections},
+            "absent": {rd.INPUTS[k]: reasons[rd.INPUTS[k]] for k, v in present.items() if not v},
+            "sections": {
+                s.id: {**s.summary, **({"why_missing": {m: reasons[m] for m in s.missing}} if s.missing else {})}
+                for s in sections
+            },
+            "notes": {s.id: list(s.notes) for s in sections if s.notes},
             "files": sorted([*files, "index.html", "summary.json"]),
         }
     )
     title = f"Dataset report: {meta['name']}"
     labels = {"product": "product", "schema_version": "schema", "fleetdata": "fleetdata"}
     line = " · ".join(f"{label} {meta[k]}" for k, label in labels.items() if meta[k] is not None)
-    files["index.html"] = render_page(title, line, {rd.INPUTS[k]: v for k, v in present.items()}, sections).encode()
+    inputs = {rd.INPUTS[k]: v for k, v in present.items()}
+    files["index.html"] = render_page(title, line, inputs, sections, reasons).encode()
     stale = previous_files(out) - set(summary["files"])
     for name, content in sorted(files.items()):
         write_bytes_atomic(content, out / name)

@@ -22,7 +22,11 @@ keyframe) loses only its ticks, reported as
 one ``corrupt_frame`` problem per span and episode naming the file, the source frames and the tick
 times (t_start_ns / t_end_ns: first and last tick that lost its frame); a damaged span no tick uses
 is still reported, without an episode, with its frame stamps. A missing calibration, unreadable log
-or missing topic loses the log's frames with one problem per episode.
+or missing topic loses the log's frames with one problem per episode. A view that sees less of the
+source image than ``min_coverage`` (:data:`MIN_VIEW_COVERAGE`) renders none of that frame size's
+frames: their ticks become ``low_view_coverage`` problems naming the file and the coverage (the
+views still record the geometry, coverage and valid-pixel boundary), so the shards leave the
+episode's targets out as for any lost frame.
 
 The log is read once for all its episodes, streaming: memory holds the decoder's frames (at most
 :data:`fleetdata.pipeline.video.overlap.DEPTH` of them waiting for their JPEG), the remap plan and at
@@ -70,9 +74,19 @@ from fleetdata.schemas.validate import conform, schema_for
 from fleetdata.schemas.view import ViewGeometry
 
 STAGE = "video"
-STAGE_VERSION = "4"  # 2: per-sample pyramid levels and 2x2 supersampling (issue #16): every frame changes;
-# 3: each episode's view geometry (views.json); 4: the view's coverage of the source image in views.json
+STAGE_VERSION = "5"  # 2: per-sample pyramid levels and 2x2 supersampling (issue #16): every frame changes;
+# 3: each episode's view geometry (views.json); 4: the view's coverage of the source image in views.json;
+# 5: low_view_coverage drops a log's frames below min_view_coverage; views.json records the valid boundary
 ROW_GROUP_ROWS = 256
+# The least share of a view's pixels that must see the source image (``params.video.min_view_coverage``):
+# below it the view is mostly black band (a mount or pitch that does not suit the camera), so its frames
+# are dropped as low_view_coverage. Every packaged dataset's sample renders at 0.98 or more
+# (tests/test_mixture.py); the GND sample camera_info taken as level under the default 15-degree view, 0.80.
+MIN_VIEW_COVERAGE = 0.9
+
+
+class LowCoverage(ValueError):
+    """A frame size whose view sees too little of the source image (the message says how much)."""
 
 
 @dataclass(frozen=True)
@@ -301,11 +315,15 @@ def undistort_log(
     cache: MapCache | None = None,
     source: str | None = None,
     progress: bool = False,
+    min_coverage: float = MIN_VIEW_COVERAGE,
 ) -> VideoResult:
     """Undistort and resize every frame the episodes' timelines point at (see the module docstring).
 
     ``source``: the log's dataset-relative identity for problem texts and quarantine rows (default:
     the file name). ``cache``: remap plans shared across calls (a fresh one when None).
+    ``min_coverage``: frames whose view sees less of the source image than this share are not
+    rendered; their ticks are ``low_view_coverage`` problems (one per episode and run of ticks,
+    naming the file and the measured coverage).
     """
     log_path, out_dir = Path(log_path), Path(out_dir)
     source = source or log_path.name
@@ -347,7 +365,7 @@ def undistort_log(
             _EpisodeFrames(ep_id, tl, out_dir / layout.FRAMES.format(episode_id=ep_id), view) for ep_id, tl in episodes
         ]
         try:
-            unused, coverage = _stream(
+            unused, coverage, boundary = _stream(
                 log,
                 topic,
                 eps,
@@ -359,6 +377,7 @@ def undistort_log(
                 progress,
                 dataset.camera.assumed_hfov_deg if assumed else None,
                 packaged_mount(dataset),
+                min_coverage,
             )
         except BaseException:
             for ep in eps:
@@ -385,7 +404,9 @@ def undistort_log(
         summary,
         # an assumed pinhole, or a calibration without a mounting: the lens position stays unknown
         {
-            ep.episode_id: view.geometry(calibration.mount if calibration else packaged_mount(dataset), coverage)
+            ep.episode_id: view.geometry(
+                calibration.mount if calibration else packaged_mount(dataset), coverage, boundary
+            )
             for ep in eps
         },
     )
@@ -394,9 +415,8 @@ def undistort_log(
 def packaged_mount(dataset: DatasetDef) -> CameraMount | None:
     """The dataset entry's ``camera.mount`` (for calibrations that carry none), or None."""
     mount = dataset.camera.mount if dataset.camera else None
-    return (
-        None if mount is None else CameraMount.from_dict({"roll_rad": 0.0, "pitch_rad": 0.0, "yaw_rad": 0.0, **mount})
-    )
+    zero = dict.fromkeys(("x_m", "y_m", "roll_rad", "pitch_rad", "yaw_rad"), 0.0)  # absent: 0 (registry)
+    return None if mount is None else CameraMount.from_dict({**zero, **mount})
 
 
 def dataset_view(dataset: DatasetDef, calibration: Calibration | None) -> TargetView:
@@ -429,11 +449,14 @@ def _stream(
     progress: bool,
     assumed_hfov_deg: float | None,
     assumed_mount: CameraMount | None,
-) -> tuple[list[Failure], float | None]:
-    """Decode the topic once, filling every episode's rows; returns the failures no tick uses and
-    the view's coverage of the source image (the least over the frame sizes rendered; None when no
-    frame was). ``calibration`` None: the assumed pinhole of ``assumed_hfov_deg`` for each frame
-    size, mounted at ``assumed_mount`` (the dataset's packaged mount; None: level at the base origin)."""
+    min_coverage: float,
+) -> tuple[list[Failure], float | None, tuple]:
+    """Decode the topic once, filling every episode's rows; returns the failures no tick uses, the
+    view's coverage of the source image (the least over the frame sizes planned; None when none was)
+    and that plan's valid-pixel boundary. ``calibration`` None: the assumed pinhole of
+    ``assumed_hfov_deg`` for each frame size, mounted at ``assumed_mount`` (the dataset's packaged
+    mount; None: level at the base origin). A frame size below ``min_coverage`` renders nothing:
+    its frames fail as low_view_coverage."""
     rows = _Rows(eps)
     wanted = np.unique(rows.index)
     unused: list[Failure] = []
@@ -457,6 +480,12 @@ def _stream(
         plan = plans[key]
         if isinstance(plan, CalibrationError):
             raise plan
+        if plan.coverage < min_coverage:
+            raise LowCoverage(
+                f"the view sees the {frame.size[0]}x{frame.size[1]} source image with {plan.coverage:.1%} of its "
+                f"pixels, below params.video.min_view_coverage {min_coverage:g} (a camera mount or view pitch that "
+                "does not suit this camera: give the source or dataset camera.mount / view_pitch_down_deg)"
+            )
         return encode_jpeg(render_view(plan, frame), jpeg_quality)
 
     def settle(entry: tuple[Decoded | Failure, list[tuple[int, int]]], job: Future | None) -> None:
@@ -466,6 +495,8 @@ def _stream(
                 jpeg = job.result()
             except CalibrationError as exc:
                 item = Failure(item.index, item.stamp_ns, "bad_calibration", str(exc))
+            except LowCoverage as exc:
+                item = Failure(item.index, item.stamp_ns, "low_view_coverage", str(exc))
             else:
                 for e, r in targets:
                     eps[e].jpeg[r] = jpeg
@@ -493,5 +524,8 @@ def _stream(
     for i in wanted[wanted > last].tolist():
         for e, r in rows.at(i):
             eps[e].failure[r] = Failure(i, None, "unreadable", cause)
-    coverages = [p.coverage for p in plans.values() if isinstance(p, RemapPlan)]
-    return unused, (min(coverages) if coverages else None)
+    planned = [p for p in plans.values() if isinstance(p, RemapPlan)]
+    if not planned:
+        return unused, None, ()
+    worst = min(planned, key=lambda p: p.coverage)  # the first of equals: plans keep frame order
+    return unused, worst.coverage, worst.boundary

@@ -49,6 +49,7 @@ import numpy as np
 from fleetdata.pipeline.video.calibration import Calibration, CalibrationError
 from fleetdata.pipeline.video.camera import CameraModel, CameraMount, DualFisheye
 from fleetdata.pipeline.video.view import TargetView
+from fleetdata.schemas.view import Polyline
 
 LAYOUTS = ("yuv420", "bgr", "gray")
 _OUTSIDE = -64.0  # map coordinate for rays that miss the source: far enough out for BORDER_CONSTANT
@@ -247,6 +248,7 @@ class RemapPlan:
     # Share of the view's (supersampled) pixel rays that land on the source image through the lens;
     # the rest render black (a view that looks past the image's edge or the lens circle).
     coverage: float = 1.0
+    boundary: tuple[Polyline, ...] = ()  # where those pixels end (valid_boundary); () at full coverage
 
     def apply_yuv420(
         self, y: np.ndarray, u: np.ndarray, v: np.ndarray, bgr_matrix: np.ndarray, full_range: bool = False
@@ -287,6 +289,44 @@ def supersampled(view: TargetView, factor: int) -> TargetView:
     return replace(view, width_px=view.width_px * factor, height_px=view.height_px * factor)
 
 
+def valid_boundary(valid: np.ndarray, factor: int = 1) -> tuple[Polyline, ...]:
+    """Where the True samples of ``valid`` (a view's per-sample mask at ``factor`` samples per view
+    pixel and axis) meet the False ones: polylines in view pixel coordinates (u, v), the outer
+    outlines of the True regions without their runs along the image's own edges (a region bounded
+    only by seeing pixels is one closed polyline, its first point repeated at the end), simplified
+    to within half a view pixel and rounded to 1/1000 px; () when every sample is valid (or none
+    is). Deterministic (OpenCV's border following, in its fixed scan order)."""
+    if valid.all() or not valid.any():
+        return ()
+    h, w = valid.shape
+    contours, _ = cv2.findContours(valid.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    lines = []
+    for contour in contours:
+        points = cv2.approxPolyDP(contour, 0.5 * factor, True).reshape(-1, 2)
+        nxt = np.roll(points, -1, axis=0)
+        # edge i (point i to i + 1) runs along the image's edge: both ends on the same side
+        along = ((points[:, 0] == nxt[:, 0]) & np.isin(points[:, 0], (0, w - 1))) | (
+            (points[:, 1] == nxt[:, 1]) & np.isin(points[:, 1], (0, h - 1))
+        )
+        if not along.any():
+            chains = [np.vstack([points, points[:1]])]
+        else:  # start after an edge along the image's edge; cut the ring at every such edge
+            start = int(np.flatnonzero(along)[-1]) + 1
+            order = np.roll(np.arange(len(points)), -start)
+            chains, chain = [], [points[order[0]]]
+            for i in order:
+                if along[i]:
+                    chains.append(np.array(chain))
+                    chain = [nxt[i]]
+                else:
+                    chain.append(nxt[i])
+        for chain in chains:
+            if len(chain) >= 2:
+                uv = np.round((chain.astype(np.float64) + 0.5) / factor - 0.5, 3)
+                lines.append(tuple((float(u), float(v)) for u, v in uv))
+    return tuple(lines)
+
+
 def build_plan(
     camera: CameraModel, mount: CameraMount | None, view: TargetView, frame_size: tuple[int, int], layout: str
 ) -> RemapPlan:
@@ -297,12 +337,12 @@ def build_plan(
     w, h = frame_size
     fine_uv, fine_valid = source_pixels(camera, mount, supersampled(view, SUPERSAMPLING))
     main = plane_map(fine_uv, fine_valid, (w, h), SUPERSAMPLING)
-    coverage = float(fine_valid.mean())
+    coverage, boundary = float(fine_valid.mean()), valid_boundary(fine_valid, SUPERSAMPLING)
     if layout != "yuv420":
-        return RemapPlan(layout, (w, h), view, (main,), coverage)
+        return RemapPlan(layout, (w, h), view, (main,), coverage, boundary)
     uv, valid = source_pixels(camera, mount, view)
     chroma = plane_map((uv + 0.5) / 2 - 0.5, valid, ((w + 1) // 2, (h + 1) // 2))
-    return RemapPlan(layout, (w, h), view, (main, chroma), coverage)
+    return RemapPlan(layout, (w, h), view, (main, chroma), coverage, boundary)
 
 
 class MapCache:

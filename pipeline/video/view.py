@@ -30,7 +30,7 @@ from fleetdata.pipeline.video.camera import (
     PinholeRadtan,
 )
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
-from fleetdata.schemas.view import ViewGeometry
+from fleetdata.schemas.view import VIEW_HFOV_RANGE_DEG, VIEW_PITCH_RANGE_DEG, Polyline, ViewGeometry
 
 VIEW_VERSION = 1  # bump when the meaning of a view definition changes (changes every view_id)
 FISHEYE_HFOV_DEG = 120.0
@@ -50,10 +50,9 @@ class TargetView:
     height_px: int = IMAGE_HEIGHT
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.hfov_deg < 180.0:
-            raise ValueError(f"hfov_deg must be in (0, 180), got {self.hfov_deg}")
-        if not -90.0 < self.pitch_down_deg < 90.0:
-            raise ValueError(f"pitch_down_deg must be in (-90, 90), got {self.pitch_down_deg}")
+        for name, (low, high) in (("hfov_deg", VIEW_HFOV_RANGE_DEG), ("pitch_down_deg", VIEW_PITCH_RANGE_DEG)):
+            if not low < getattr(self, name) < high:
+                raise ValueError(f"{name} must be in ({low:g}, {high:g}), got {getattr(self, name)}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"view size must be positive, got {self.width_px}x{self.height_px}")
 
@@ -94,12 +93,17 @@ class TargetView:
         u, v = np.meshgrid(np.arange(self.width_px, dtype=np.float64), np.arange(self.height_px, dtype=np.float64))
         return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
 
-    def geometry(self, mount: CameraMount | None, coverage: float | None = None) -> ViewGeometry:
+    def geometry(
+        self, mount: CameraMount | None, coverage: float | None = None, boundary: tuple[Polyline, ...] = ()
+    ) -> ViewGeometry:
         """The view as rendered for a camera at ``mount``: its pinhole camera placed at the lens centre
         (x_m, y_m, z_m; mount angles do not show in a level view). ``mount`` None: lens position
-        unknown. ``coverage``: the share of its pixels that saw the source image (None: unknown)."""
+        unknown. ``coverage``: the share of its pixels that saw the source image (None: unknown);
+        ``boundary``: where those pixels end (:func:`fleetdata.pipeline.video.undistort.valid_boundary`)."""
         lens = None if mount is None else (mount.x_m, mount.y_m, mount.z_m)
-        return ViewGeometry(self.view_id, self.width_px, self.height_px, self.K, self.R_base_optical(), lens, coverage)
+        return ViewGeometry(
+            self.view_id, self.width_px, self.height_px, self.K, self.R_base_optical(), lens, coverage, boundary
+        )
 
     def project_base_points(self, points_base: np.ndarray, mount: CameraMount) -> tuple[np.ndarray, np.ndarray]:
         """Robot-base points (N, 3), metres -> view pixels (N, 2) and validity (in front, inside the image),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Mapping
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -64,16 +65,22 @@ def chunk_from_members(members: Mapping[str, bytes], key: str) -> Chunk:
     if meta["chunk_id"] != key:
         raise ValueError(f"member {key}.json describes chunk {meta['chunk_id']!r}")
     n = len(meta["target_ticks"])
-    arrays = {name: _from_npy(members[f"{key}.{name}.npy"], (n, *shape)) for name, shape in ARRAYS.items()}
+    # Fields passed by name through **: mypy cannot match a dict's keys to Chunk's, so values are Any.
+    arrays: dict[str, Any] = {
+        name: _from_npy(members[f"{key}.{name}.npy"], (n, *shape)) for name, shape in ARRAYS.items()
+    }
+    flags: dict[str, Any] = {f: np.asarray(meta[f], bool) for f in FLAGS}
+    int16s: dict[str, Any] = {f: np.asarray(meta[f], np.int16) for f in INT16S}
+    floats: dict[str, Any] = {name: float(np.float32(meta[name])) for name in EPISODE_FLOATS}
     chunk = Chunk(
         **{name: meta[name] for name in META},
         frames=tuple(members[f"{key}.frame{i:04d}.jpg"] for i in range(meta["n_frames"])),
         target_ticks=np.asarray(meta["target_ticks"], np.int32),
         **arrays,
         goal_source=tuple(meta["goal_source"]),
-        **{f: np.asarray(meta[f], bool) for f in FLAGS},
-        **{f: np.asarray(meta[f], np.int16) for f in INT16S},
-        **{name: float(np.float32(meta[name])) for name in EPISODE_FLOATS},
+        **flags,
+        **int16s,
+        **floats,
     )
     chunk.check()
     return chunk

@@ -15,7 +15,7 @@ import os
 import tarfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 import pyarrow as pa
@@ -35,6 +35,9 @@ from fleetdata.schemas.shard_format import (
 )
 from fleetdata.schemas.tables import CHUNKS
 from fleetdata.schemas.validate import conform
+
+if TYPE_CHECKING:
+    from _typeshed import ReadableBuffer
 
 # --- Parquet rows ---------------------------------------------------------------------------------
 
@@ -117,7 +120,7 @@ class _HashingFile:
     def __init__(self, f: BinaryIO):
         self.f, self.hash, self.size, self.closed = f, hashlib.sha256(), 0, False
 
-    def write(self, data) -> int:
+    def write(self, data: ReadableBuffer) -> int:
         data = bytes(data)
         self.f.write(data)
         self.hash.update(data)
@@ -147,7 +150,7 @@ class _ShardFile:
         self.tmp = temp_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.file = _HashingFile(open(self.tmp, "wb"))
-        self.chunks: dict[str, list] = {name: [] for name in self.chunk_fields}
+        self.chunks: dict[str, list[int]] = {name: [] for name in self.chunk_fields}
 
     def add(self, chunk: Chunk) -> None:
         """Append ``chunk`` (chunks go in index order)."""
@@ -158,7 +161,7 @@ class _ShardFile:
     def _finish(self) -> None:
         raise NotImplementedError
 
-    def close(self) -> dict:
+    def close(self) -> dict[str, Any]:
         self._finish()
         self.file.close()
         os.replace(self.tmp, self.path)
@@ -218,7 +221,10 @@ class TarShardWriter(_ShardFile):
         self.file.write(tar_end(self.file.size))
 
 
-SHARD_WRITERS: dict[str, type[_ShardFile]] = {"parquet": ParquetShardWriter, "wds": TarShardWriter}
+SHARD_WRITERS: dict[str, type[ParquetShardWriter] | type[TarShardWriter]] = {
+    "parquet": ParquetShardWriter,
+    "wds": TarShardWriter,
+}
 
 
 def shard_writer(fmt: str, path: str | Path) -> ParquetShardWriter | TarShardWriter:
@@ -232,7 +238,7 @@ def shard_writer(fmt: str, path: str | Path) -> ParquetShardWriter | TarShardWri
 # --- index ----------------------------------------------------------------------------------------
 
 
-def index_bytes(fmt: str, split: str, shards: Sequence[Mapping]) -> bytes:
+def index_bytes(fmt: str, split: str, shards: Sequence[Mapping[str, Any]]) -> bytes:
     """The index of one ``<format>/<split>`` folder (``layout.SHARD_INDEX``): compact, sorted keys, so same
     content, same bytes.
     Each shard mapping has name, sha256, bytes, n_chunks, n_samples and ``chunks`` (per-chunk lists)."""
