@@ -463,17 +463,18 @@ def sync_section(ctx: Context) -> Section:
             Table("goal_sources", "Per dataset: samples and the share with a GPS goal.", summary["goals"]),
             Table("goal_fit_rms", "Per dataset: residual RMS of the GPS goals' fits, m.", summary["goal_fit_rms_m"]),
         ]
-    plots = tuple(
-        Plot(
-            "sync_histograms",
-            rp.histograms_figure(hists, ctx.colours),
-            "Share of each dataset's ticks per 1 ms of frame offset, and of its GPS goals per 0.1 m of fit residual.",
-            "histograms of frame offsets and goal fit residuals",
-            tuple(f"hist_{q}" for q in hists),
+    plots: tuple[Plot, ...] = ()
+    if hists:
+        plots = (
+            Plot(
+                "sync_histograms",
+                rp.histograms_figure(hists, ctx.colours),
+                "Share of each dataset's ticks per 1 ms of frame offset, "
+                "and of its GPS goals per 0.1 m of fit residual.",
+                "histograms of frame offsets and goal fit residuals",
+                tuple(f"hist_{q}" for q in hists),
+            ),
         )
-        for _ in [hists]
-        if hists
-    )
     notes = () if hists else ("No tick holds a frame and no sample a GPS goal: no histogram to draw.",)
     if hists and "goal_fit_rms_m" not in hists and goals:
         notes = ("No sample has a GPS goal: only the frame offsets are drawn.",)
