@@ -64,7 +64,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, fit_constrained_kmeans
-from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
+from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 
 K = 64
 MAX_ITER = 100

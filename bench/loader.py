@@ -3,7 +3,7 @@ the same data, in one run, through the same ``torch.utils.data.DataLoader`` sett
 batch size). ``fleetdata bench loader --json`` prints :func:`run_bench`'s dict.
 
 Data: ``build_dir``'s ``frames/`` and ``samples/`` (train split), or, when none is given, a
-synthetic set (:mod:`fleetdata.bench.synthetic_shards`) in a temporary folder. From it, in a temporary
+synthetic set (:mod:`fleetdata.pipeline.sample_data.synthetic_shards`) in a temporary folder. From it, in a temporary
 folder: our shards (both formats), one JPEG per frame (GNM) and one MP4 per episode (LeRobot).
 
 Loaders: ``ours`` is :class:`fleetdata.loaders.ResumableLoader` as shipped (WebDataset shards, default
@@ -75,11 +75,11 @@ from fleetdata.bench.loader_baselines import (
     write_gnm_layout,
     write_lerobot_layout,
 )
-from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.loaders.chunks import ChunkReader, newest_frame
 from fleetdata.loaders.config import StreamConfig
 from fleetdata.loaders.resume import ResumableLoader
 from fleetdata.loaders.stream import ShardStream
+from fleetdata.pipeline.sample_data.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.pipeline.shards.stage import ShardConfig, write_shards
 from fleetdata.schemas.shard_format import context_slice
 from fleetdata.schemas.tables import CONTEXT_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH

@@ -28,10 +28,10 @@ from pathlib import Path
 from fleetdata.bench.scale_report import run_report_merge
 from fleetdata.dags.stages import merge_quarantine_task
 from fleetdata.dags.tasks import TaskResult
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_bytes_atomic, write_parquet_atomic
+from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.shard_format import FORMATS, shard_name
 from fleetdata.schemas.shard_format.writer import index_bytes

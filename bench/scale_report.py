@@ -74,7 +74,7 @@ def _stats(episode_id: str, dataset_id: int, ticks: int, rng: np.random.Generato
     t0_ns = 1_700_000_000_000_000_000 + int(rng.integers(0, 30 * 86_400)) * 1_000_000_000
     day = time.strftime("%Y-%m-%d", time.gmtime(t0_ns // 1_000_000_000))
     return {
-        "version": rpt.PARTS_VERSION,
+        "version": rpt.STAGE_VERSION,
         "min_takeover_s": 1.0,
         "inputs": {"timeline": True, "samples": True, "frames": True},
         "episodes": [[episode_id, ticks, ticks - 90]],

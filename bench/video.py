@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.video.calibration import Calibration, load_calibration
@@ -70,6 +70,7 @@ from fleetdata.pipeline.video.undistort import (
 from fleetdata.pipeline.video.view import TargetView, default_view
 from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 
 WIDTH, HEIGHT = 1920, 1080
 JPEG_QUALITY = 90

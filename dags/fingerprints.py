@@ -26,10 +26,10 @@ from pathlib import Path
 import fsspec
 
 from fleetdata.pipeline.digest import tree_sha256
-from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.storage import Store, files_signature, is_remote, tree_signature
 
 HASH_BATCH = 64  # locations per hashing task: dask's per-task overhead would dominate small files

@@ -22,17 +22,18 @@ from dataclasses import dataclass
 from fleetdata.anchors.stage import STAGE_VERSION as ANCHORS_VERSION
 from fleetdata.dags import stages as st
 from fleetdata.dags.tasks import Task, TaskResult
-from fleetdata.pipeline.ingest.stage import MERGE_VERSION, SourceRef
+from fleetdata.pipeline.ingest.stage import MERGE_VERSION
 from fleetdata.pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
-from fleetdata.pipeline.labels import LABELS_VERSION
-from fleetdata.pipeline.normalize import NORMALIZE_VERSION
-from fleetdata.pipeline.preferences.stage import PREFERENCES_VERSION
-from fleetdata.pipeline.report.partials import PARTS_VERSION
-from fleetdata.pipeline.report.stage import REPORT_VERSION
-from fleetdata.pipeline.shards.stage import SHARDS_VERSION
+from fleetdata.pipeline.labels.stage import STAGE_VERSION as LABELS_VERSION
+from fleetdata.pipeline.normalize import STAGE_VERSION as NORMALIZE_VERSION
+from fleetdata.pipeline.preferences.stage import STAGE_VERSION as PREFERENCES_VERSION
+from fleetdata.pipeline.report.partials import STAGE_VERSION as PARTS_VERSION
+from fleetdata.pipeline.report.stage import STAGE_VERSION as REPORT_VERSION
+from fleetdata.pipeline.shards.stage import STAGE_VERSION as SHARDS_VERSION
 from fleetdata.pipeline.video.stage import STAGE_VERSION as VIDEO_VERSION
 from fleetdata.schemas.layout import NORMALIZATION, group_name, shard_group
 from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.sources import SourceRef
 
 
 @dataclass(frozen=True)

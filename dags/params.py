@@ -21,7 +21,7 @@ from collections.abc import Mapping
 
 from fleetdata.pipeline.ingest.stage import SplitConfig
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
-from fleetdata.pipeline.labels import LabelConfig
+from fleetdata.pipeline.labels.stage import LabelConfig
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS
 from fleetdata.pipeline.shards.stage import ShardConfig

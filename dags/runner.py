@@ -35,8 +35,8 @@ from fleetdata.dags.manifest import prune_stale, write_manifest
 from fleetdata.dags.spec import BuildSpec, SpecError, check_output, load_spec, resolve_sources
 from fleetdata.dags.summary import BuildSummary, summarize
 from fleetdata.dags.tasks import STORAGE_FAILURE, Task, TaskResult, done_result, execute_batch
-from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.storage import Store, storage_failure
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at

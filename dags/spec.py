@@ -45,11 +45,11 @@ from pathlib import Path, PurePath, PurePosixPath
 import fsspec
 
 from fleetdata.dags.params import ParamError, check_params
-from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.pipeline.logs.releases import release_companions
-from fleetdata.pipeline.problems import printable
 from fleetdata.schemas.bounded_yaml import YamlError, read_yaml
+from fleetdata.schemas.problems import printable
 from fleetdata.schemas.registry import CameraDef, DatasetDef, Registry, RegistryError, build_registry, camera_with_view
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.storage import is_remote, local_path, storage_failure
 from fleetdata.schemas.tables import SPLITS
 

@@ -23,9 +23,9 @@ import pyarrow.parquet as pq
 
 from fleetdata.anchors.stage import run_anchors
 from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
-from fleetdata.pipeline.ingest.stage import SourceRef, SplitConfig, ingest_log, merge_tables, write_ingest_result
+from fleetdata.pipeline.ingest.stage import SplitConfig, ingest_log, merge_tables, write_ingest_result
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
-from fleetdata.pipeline.labels import LabelConfig, label_episode
+from fleetdata.pipeline.labels.stage import LabelConfig, label_episode
 from fleetdata.pipeline.normalize import (
     compute_scales,
     horizon_reach_m,
@@ -38,7 +38,6 @@ from fleetdata.pipeline.normalize import (
     write_samples,
 )
 from fleetdata.pipeline.preferences.stage import PreferenceConfig, extract_preferences, write_preferences
-from fleetdata.pipeline.problems import quarantine_rows, quarantine_table
 from fleetdata.pipeline.report.partials import write_source_partial
 from fleetdata.pipeline.report.stage import build_report
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes, run_shard_group
@@ -46,7 +45,9 @@ from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE, undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.schemas.problems import quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import Registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import FITTED_SPLITS, fitted_record
 from fleetdata.schemas.view import views_document
 

@@ -35,9 +35,9 @@ from functools import cached_property
 from pathlib import Path
 
 from fleetdata.pipeline.digest import file_sha256
-from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import json_bytes
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.storage import Store, fetch_tree, is_remote, storage_failure
 
 

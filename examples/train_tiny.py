@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from fleetdata.bench.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.loaders import ResumableLoader, ShardStream, StreamConfig
+from fleetdata.pipeline.sample_data.synthetic_shards import synthetic_episodes, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
 
 

@@ -55,7 +55,7 @@ from fleetdata.schemas.tables import FITTED_SPLITS, HORIZON_TICKS, HORIZON_WAYPO
 from fleetdata.schemas.trajectory import exceeds_scale, normalize_traj
 from fleetdata.schemas.validate import conform
 
-NORMALIZE_VERSION = "1"
+STAGE_VERSION = "1"
 NORMALIZED_FIELDS = ("traj_norm", "scale_m", "clipped")
 RAW_SAMPLES = pa.schema(
     [f for f in SAMPLES if f.name not in NORMALIZED_FIELDS],
@@ -199,7 +199,7 @@ def stats_partial(
 def _params(cfg: NormalizeConfig) -> dict:
     """What makes partials mergeable: the same statistics version and histogram bins."""
     return {
-        "version": NORMALIZE_VERSION,
+        "version": STAGE_VERSION,
         "xy_bin_m": cfg.xy_bin_m,
         "yaw_bin_rad": cfg.yaw_bin_rad,
         "extent_bin_m": cfg.extent_bin_m,
@@ -364,7 +364,7 @@ def _scale_params(ds: DatasetDef, cfg: NormalizeConfig) -> dict:
         "quantile": ds.normalization.quantile,
         "extent": EXTENT,
         "extent_bin_m": cfg.extent_bin_m,
-        "version": NORMALIZE_VERSION,
+        "version": STAGE_VERSION,
         "fitted_on": list(FITTED_SPLITS),
     }
 
@@ -479,7 +479,7 @@ def normalization_report(
     for name, s in sorted(scales.items()):
         if name not in datasets:
             datasets[name] = {"dataset_id": s.dataset_id, "n_episodes": 0, "scale": asdict(s), "stats": None}
-    params = {"version": NORMALIZE_VERSION, **asdict(cfg)}
+    params = {"version": STAGE_VERSION, **asdict(cfg)}
     provenance = {
         name: [s.scale_m, s.scale_source, s.computed_from, s.scale_params] for name, s in sorted(scales.items())
     }

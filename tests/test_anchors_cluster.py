@@ -12,7 +12,7 @@ from distributed import Client, LocalCluster
 from fleetdata.anchors import stage
 from fleetdata.anchors.kmeans import fit_constrained_kmeans, fit_constrained_kmeans_cluster, scatter_blocks
 from fleetdata.bench import anchors as bench
-from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
+from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import layout
 from tests.test_anchors_scale import REGISTRY, _samples_table
 

@@ -7,7 +7,7 @@ import pytest
 
 from fleetdata.anchors.assign import constrained_assign
 from fleetdata.anchors.kmeans import feature_columns, fit_constrained_kmeans, fit_constrained_kmeans_dask
-from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
+from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 
 K = 16
 

@@ -15,7 +15,7 @@ from fleetdata.anchors.io import trajectory_hash, write_anchors
 from fleetdata.anchors.kmeans import fit_constrained_kmeans
 from fleetdata.anchors.metrics import evaluate_anchors
 from fleetdata.bench import anchors as bench
-from fleetdata.bench.synthetic_trajectories import synthetic_trajectories
+from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import layout, tables
 from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import packaged_registry
@@ -204,9 +204,9 @@ def test_hash_as_float64_equals_the_float64_copys_hash():
 
 
 def test_chunked_float32_generation_equals_rounding_the_float64_array(monkeypatch):
-    monkeypatch.setattr("fleetdata.bench.synthetic_trajectories.GEN_ROWS", 333)
+    monkeypatch.setattr("fleetdata.pipeline.sample_data.synthetic_trajectories.GEN_ROWS", 333)
     chunked = synthetic_trajectories(1000, seed=8, dtype=np.float32)
-    monkeypatch.setattr("fleetdata.bench.synthetic_trajectories.GEN_ROWS", 10**6)
+    monkeypatch.setattr("fleetdata.pipeline.sample_data.synthetic_trajectories.GEN_ROWS", 10**6)
     whole = synthetic_trajectories(1000, seed=8)
     assert whole.dtype == np.float64 and np.array_equal(chunked, whole.astype(np.float32))
 

@@ -160,8 +160,8 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
     import dataclasses
 
     from fleetdata.dags import fingerprints as stages
-    from fleetdata.pipeline.ingest.stage import SourceRef
     from fleetdata.schemas.registry import Registry, packaged_registry
+    from fleetdata.schemas.sources import SourceRef
 
     ref = SourceRef(
         sample_dir / "scand/jackal_000.bag",

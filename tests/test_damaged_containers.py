@@ -20,12 +20,13 @@ from rosbags.rosbag1 import ReaderError
 from rosbags.rosbag1 import Writer as Ros1Writer
 
 from fleetdata.pipeline.ingest.read_log import read_raw_log
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs import LogError, open_log
 from fleetdata.pipeline.logs.ros1_chunks import Ros1ChunksLog
 from fleetdata.pipeline.sample_data.messages import ros1_typestore
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 JACKAL = "scand/jackal_000.bag"

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from fleetdata.dags.fingerprints import fingerprint_sources, source_fingerprint
 from fleetdata.dags.tasks import Artefact, Task, TaskOutput, execute
-from fleetdata.pipeline.ingest.stage import SourceRef
 from fleetdata.schemas import layout
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.storage import Store
 
 

@@ -15,11 +15,12 @@ import yaml
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 
 REGISTRY = packaged_registry()

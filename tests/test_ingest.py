@@ -13,9 +13,10 @@ import pytest
 
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.validate import validate_parquet
 from tests.faults import rewrite_ros1, truncate
 

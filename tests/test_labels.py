@@ -17,7 +17,7 @@ import pytest
 
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
-from fleetdata.pipeline.labels import LabelConfig, label_episode
+from fleetdata.pipeline.labels.stage import LabelConfig, label_episode
 from fleetdata.pipeline.sample_data.logs import enu_to_wgs84
 from fleetdata.pipeline.sample_data.trajectory import Commands, TruePoses, integrate
 from fleetdata.pipeline.sample_data.truth import load_true_poses

@@ -17,10 +17,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
 from fleetdata.loaders.index import ChunkIndex, ShardRef
 from fleetdata.loaders.plan import epoch_plan
+from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
 
 FORMATS = ("wds", "parquet")

@@ -189,7 +189,8 @@ def test_a_stamp_beyond_int64_costs_only_its_message(sample_dir: Path, tmp_path:
 
 
 def test_all_nan_odometry_is_a_nan_pose_row(sample_dir: Path, tmp_path: Path):
-    from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+    from fleetdata.pipeline.ingest.stage import ingest_log
+    from fleetdata.schemas.sources import SourceRef
     from tests.faults import rewrite_ros1
 
     def nan(topic, recv, msg):

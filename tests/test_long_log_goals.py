@@ -16,7 +16,7 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.stages import ingest_task, labels_task
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.ingest.stage import ingest_log
-from fleetdata.pipeline.labels import LabelConfig, label_episode
+from fleetdata.pipeline.labels.stage import LabelConfig, label_episode
 from fleetdata.pipeline.sample_data.generate import LONG_ROBOT, SampleDataConfig, generate
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments, packaged_registry

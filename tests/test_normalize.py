@@ -19,7 +19,7 @@ from hypothesis.extra.numpy import arrays
 
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
-from fleetdata.pipeline.labels import label_episode
+from fleetdata.pipeline.labels.stage import label_episode
 from fleetdata.pipeline.normalize import (
     N_CHANNELS,
     NormalizeConfig,

@@ -23,7 +23,7 @@ import pytest
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.sample_data.messages import ros1_typestore
 from fleetdata.pipeline.video.pictures import Decoded, Failure
@@ -31,6 +31,7 @@ from fleetdata.pipeline.video.raw_image import RAW_ENCODINGS, decode_raw
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 
 W, H, PAD = 37, 23, 5  # odd sizes; rows padded by PAD junk bytes
 JUNK = 0xA5

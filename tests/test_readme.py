@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.dags.spec import load_spec
+from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
 
 README = Path(__file__).resolve().parents[1] / "README.md"

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.logs.messages import BadMsg, ImageMsg, PoseMsg
 from fleetdata.pipeline.logs.releases import release_companions
@@ -31,6 +31,7 @@ from fleetdata.pipeline.video.calibration import calibration_from_document
 from fleetdata.pipeline.video.camera import CameraMount, PinholeRadtan, camera_from_dict
 from fleetdata.pipeline.video.stage import dataset_view, undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 
 REGISTRY = packaged_registry()
 CODA = REGISTRY.datasets["coda"]

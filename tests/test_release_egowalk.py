@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs.errors import LogBroken
 from fleetdata.pipeline.logs.messages import ImageMsg, PoseMsg
 from fleetdata.pipeline.logs.releases import release_companions
@@ -25,6 +25,7 @@ from fleetdata.pipeline.sample_data.releases import egowalk as sample
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH, QUARANTINE_REASONS
 
 REGISTRY = packaged_registry()

@@ -14,7 +14,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs.messages import BadMsg, GpsMsg, ImageMsg, PoseMsg
 from fleetdata.pipeline.logs.releases.frodobots import READER
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, _posts_clear_of_path, generate
@@ -26,6 +26,7 @@ from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.pipeline.video.camera import CameraMount
 from fleetdata.pipeline.video.stage import dataset_view, packaged_mount, undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 
 REGISTRY = packaged_registry()
 DS = REGISTRY.datasets["frodobots"]

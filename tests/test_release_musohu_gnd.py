@@ -24,8 +24,8 @@ from rosbags.highlevel import AnyReader
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.ingest.heading import travel_heading
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
-from fleetdata.pipeline.labels import label_episode
+from fleetdata.pipeline.ingest.stage import ingest_log
+from fleetdata.pipeline.labels.stage import label_episode
 from fleetdata.pipeline.sample_data.generate import _posts_clear_of_path, generate, plan_logs
 from fleetdata.pipeline.sample_data.jobs import SampleDataConfig
 from fleetdata.pipeline.sample_data.logs import synthesize_log
@@ -37,6 +37,7 @@ from fleetdata.pipeline.video.calibration import load_calibration
 from fleetdata.pipeline.video.camera import CameraMount
 from fleetdata.pipeline.video.stage import dataset_view, packaged_mount, undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 from tests.faults import truncate
 
 REGISTRY = packaged_registry()

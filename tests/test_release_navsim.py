@@ -22,7 +22,7 @@ from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import load_spec, resolve_sources
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.ingest.timeline import TimelineConfig, odom_gap_limit_ns
 from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.logs.messages import BadMsg, ImageMsg, PoseMsg
@@ -37,6 +37,7 @@ from fleetdata.pipeline.video.calibration import calibration_from_document
 from fleetdata.pipeline.video.camera import CameraMount
 from fleetdata.pipeline.video.stage import dataset_view, undistort_log
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 
 REGISTRY = packaged_registry()
 NAVSIM = REGISTRY.datasets["navsim"]

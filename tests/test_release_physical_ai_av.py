@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from fleetdata.bench.video import fractal_noise, oracle_maps, oracle_view
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs.releases.physical_ai_av import (
     CAMERA,
     READER,
@@ -33,6 +33,7 @@ from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.pipeline.video.undistort import build_plan
 from fleetdata.pipeline.video.view import TargetView, default_view
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 
 REGISTRY = packaged_registry()
 PAI = REGISTRY.datasets["physical_ai_av"]

@@ -191,7 +191,7 @@ def test_fleetdata_report_writes_the_builds_bytes_and_validate_still_passes(buil
     assert main(["report", str(copy)]) == 0
     assert _report_files(copy) == built
     assert main(["validate", str(copy)]) == 0
-    monkeypatch.setattr(report_stage, "REPORT_VERSION", "newer")
+    monkeypatch.setattr(report_stage, "STAGE_VERSION", "newer")
     assert main(["report", str(copy)]) == 0
     assert json.loads((copy / "report/summary.json").read_text())["report_version"] == "newer"
     assert validate_build(copy) == []

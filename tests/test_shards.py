@@ -17,7 +17,7 @@ import webdataset as wds
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
+from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import MISSING_STRIDED, plan_chunks, write_shards
 from fleetdata.schemas.shard_format import context_slice
 from fleetdata.schemas.shard_format.reader import chunk_from_members, chunks_from_table

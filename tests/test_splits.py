@@ -14,8 +14,9 @@ import yaml
 
 from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.spec import SpecError, load_spec, resolve_sources
-from fleetdata.pipeline.ingest.stage import SourceRef, SplitConfig, episode_id, ingest_log, split_of
+from fleetdata.pipeline.ingest.stage import SplitConfig, episode_id, ingest_log, split_of
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import SPLITS
 
 IDS = [episode_id("fleet", f"fleet/robot-{i % 7}/log_{i:05d}", i % 3) for i in range(20_000)]

@@ -24,8 +24,9 @@ from fleetdata.dags.runner import run_build
 from fleetdata.dags.stages import failed_task_rows
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.ingest.read_log import ABSURD_MARGIN_NS, NS, read_raw_log, screen_gps, screen_stamps
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 from tests.fault_corpus import JACKAL, Fault
 from tests.fault_corpus_stamps import F_GPS, write_faults
 

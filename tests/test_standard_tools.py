@@ -11,8 +11,8 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.bench.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.loaders.index import ShardIndexError, load_index
+from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
 from fleetdata.schemas import layout
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS

@@ -20,7 +20,7 @@ from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
-from fleetdata.pipeline.ingest.stage import SourceRef, ingest_log
+from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
 from fleetdata.pipeline.video.calibration import load_calibration
@@ -29,6 +29,7 @@ from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.pipeline.video.view import TargetView, default_view
 from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_parquet
 from tests.faults import keyframe_messages

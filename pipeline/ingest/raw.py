@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.problems import Problem
 
 
 @dataclass(frozen=True)

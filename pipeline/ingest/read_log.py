@@ -52,7 +52,7 @@ from fleetdata.pipeline.logs.messages import (
     stamp_on,
 )
 from fleetdata.pipeline.logs.topics import pick_topics
-from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.problems import Problem
 from fleetdata.schemas.registry import DatasetDef
 
 READ_ROLES = ("image", "odom", "gps", "control_mode")

@@ -14,7 +14,6 @@ from tqdm import tqdm
 
 from fleetdata.pipeline.ingest.stage import (
     IngestResult,
-    SourceRef,
     SplitConfig,
     ingest_log,
     merge_tables,
@@ -24,6 +23,7 @@ from fleetdata.pipeline.ingest.timeline import TimelineConfig
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef, Embodiment
+from fleetdata.schemas.sources import SourceRef
 
 
 def ingest_sources(

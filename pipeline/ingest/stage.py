@@ -27,10 +27,11 @@ from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.pipeline.ingest.read_log import read_raw_log
 from fleetdata.pipeline.ingest.timeline import EpisodeTimeline, TimelineConfig, build_timelines
 from fleetdata.pipeline.logs import LogError
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_parquet_atomic
-from fleetdata.schemas.registry import CameraDef, DatasetDef, Embodiment
+from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
+from fleetdata.schemas.registry import DatasetDef, Embodiment
+from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.validate import conform, schema_for
 
 STAGE = "ingest"
@@ -39,25 +40,6 @@ STAGE_VERSION = "4"  # 2: the tick grid is phase-aligned to 20 Hz cameras; 3: th
 # The episodes and quarantine merges (:func:`merge_tables` in source order) concatenate tables as
 # they are: bump when what they write for the same inputs changes.
 MERGE_VERSION = "1"
-
-
-@dataclass(frozen=True)
-class SourceRef:
-    # Local paths, or fsspec URLs on a build's client: a task gets a local copy (dags.tasks).
-    path: Path | str
-    source: str
-    dataset: str
-    robot_instance: str
-    calibration: Path | str | None = None
-    # Further files the log's reader opens (a release layout's video beside its table, ...):
-    # hashed and fetched with the log (pipeline.logs.releases).
-    companions: tuple[Path | str, ...] = ()
-    # Every episode's split when the spec fixes it (a source's split or split list, a dataset's
-    # split: dags.spec); None: the seeded hash of params.split (split_of). In the source's fingerprint.
-    split: str | None = None
-    # The camera placed by the spec's source entry (its dataset's camera with the source's mount and
-    # view: dags.spec); None: the dataset's own. Read by the video stage; in the source's fingerprint.
-    camera: CameraDef | None = None
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetdata.pipeline.ingest.raw import RawLog
-from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.problems import Problem
 from fleetdata.schemas.tables import CONTROL_UNKNOWN, TICK_NS
 
 NS = 1_000_000_000

@@ -28,7 +28,7 @@ import numpy as np
 from fleetdata.pipeline.logs import LogBroken, LogError, open_log
 from fleetdata.pipeline.logs.messages import BadMsg, ControlMsg, PlanMsg, stamp_on
 from fleetdata.pipeline.logs.topics import missing_detail, pick_topics
-from fleetdata.pipeline.problems import Problem
+from fleetdata.schemas.problems import Problem
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.tables import CONTROL_MANUAL
 

@@ -64,10 +64,10 @@ from fleetdata.pipeline.preferences.traj import (
     plan_trajectory,
 )
 from fleetdata.pipeline.preferences.wds import write_pairs_tar
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S
 from fleetdata.schemas.layout import source_slug
+from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.tables import (
     CONTEXT_TICKS,
@@ -81,7 +81,7 @@ from fleetdata.schemas.trajectory import nearest_anchor, normalize_traj
 from fleetdata.schemas.validate import conform
 
 STAGE = "preferences"
-PREFERENCES_VERSION = "4"  # 2: x+ masked at the hand-back (x_plus_valid), human_short; 3: a log without
+STAGE_VERSION = "4"  # 2: x+ masked at the hand-back (x_plus_valid), human_short; 3: a log without
 # episodes is named by its source identity, not its file name (its rows and file keys change); control and
 # plan messages at absurd times are skipped (absurd_stamp); healthy logs unchanged; 4: the summary drops its
 # whole-step "exposure" (the deployment metrics' half-step rule is the one definition)
@@ -164,7 +164,7 @@ class PreferenceResult:
             "pairs": self.pairs.num_rows,
             "skipped": dict(self.skipped),
             "problems": self.problems.num_rows,
-            "version": PREFERENCES_VERSION,
+            "version": STAGE_VERSION,
         }
 
 

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 import polars as pl
 
-from fleetdata.pipeline.labels import LabelConfig
+from fleetdata.pipeline.labels.stage import LabelConfig
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp

@@ -54,7 +54,7 @@ from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS
 
 # 2: view coverage per dataset; the gallery candidates' goal, speed, traj_norm and context thumbnails
-PARTS_VERSION = "2"
+STAGE_VERSION = "2"
 FAN_SEED, FRAME_SEED = 23, 19
 FAN_CANDIDATES = 150  # the report's fan: trajectories per dataset
 FRAME_CANDIDATES = 12  # the contact sheet: frames per dataset
@@ -373,7 +373,7 @@ def source_partial(
         days = [list(r) for r in day_rows.select("episode_id", "day", *dm.SUMS).iter_rows()]
     read = tuple(sorted((p.relative_to(root).as_posix(), p.stat().st_size) for v in files.values() for p in v))
     stats = {
-        "version": PARTS_VERSION,
+        "version": STAGE_VERSION,
         "min_takeover_s": float(min_takeover_s),
         "inputs": {k: bool(v) for k, v in files.items()},
         "episodes": episode_rows,
@@ -887,7 +887,7 @@ def _fresh(root: Path, part: Partial, episode_ids: list[str], min_takeover_s: fl
     """Whether a partial read from the build still describes its source's files: same version and
     takeover threshold, same episodes, and exactly the files it read, at the sizes it read."""
     stats = part.stats
-    if stats.get("version") != PARTS_VERSION or stats.get("min_takeover_s") != float(min_takeover_s):
+    if stats.get("version") != STAGE_VERSION or stats.get("min_takeover_s") != float(min_takeover_s):
         return False
     if [r[0] for r in stats["episodes"]] != episode_ids:
         return False

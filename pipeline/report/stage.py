@@ -43,7 +43,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from fleetdata.pipeline.labels import LabelConfig
+from fleetdata.pipeline.labels.stage import LabelConfig
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import deployment as dm
 from fleetdata.pipeline.report import gallery
@@ -62,7 +62,7 @@ from fleetdata.schemas.trajectory import traj_in_metres
 # 5e-7), fan, contact-sheet and gallery picks by seeded hash of (episode_id, tick)
 # 7: fleetdata and schema versions in the build's report too; why each input is not in the build;
 # sentences instead of empty plots; per-dataset splits and view coverage; gallery goal, anchor, speed, context
-REPORT_VERSION = "7"
+STAGE_VERSION = "7"
 FAN_SAMPLES_PER_DATASET = rpt.FAN_CANDIDATES
 CONTACT_FRAMES_PER_DATASET = rpt.FRAME_CANDIDATES
 
@@ -975,7 +975,7 @@ def build_report(
     reasons = {m: absence_reason(m, manifest, ctx.episodes) for m in absent_items}
     summary = jsonable(
         {
-            "report_version": REPORT_VERSION,
+            "report_version": STAGE_VERSION,
             "build": meta,
             "inputs": present,
             "absent": {rd.INPUTS[k]: reasons[rd.INPUTS[k]] for k, v in present.items() if not v},

@@ -30,10 +30,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.pipeline.shards.stage import ShardConfig, write_shards
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import write_bytes_atomic, write_parquet_atomic
+from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.shard_format import FORMATS
 from fleetdata.schemas.shard_format.writer import index_bytes
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS, SPLITS

@@ -57,7 +57,7 @@ from fleetdata.schemas.tables import CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_table
 
 # Stage version, for the DAG's task key: bump when the output for the same input changes (6: per shard group).
-SHARDS_VERSION = "6"
+STAGE_VERSION = "6"
 _EPISODE_CONSTANT = (
     "dataset_id",
     "embodiment_id",

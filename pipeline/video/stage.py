@@ -52,7 +52,6 @@ import pyarrow.parquet as pq
 
 from fleetdata.pipeline.logs import LogBroken, LogError, open_log
 from fleetdata.pipeline.logs.topics import pick_topics
-from fleetdata.pipeline.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.pipeline.video.calibration import (
     Calibration,
     CalibrationError,
@@ -69,6 +68,7 @@ from fleetdata.pipeline.video.undistort import MapCache, RemapPlan
 from fleetdata.pipeline.video.view import DEFAULT_PITCH_DOWN_DEG, TargetView, default_view
 from fleetdata.schemas import layout
 from fleetdata.schemas.atomic import temp_path, write_parquet_atomic
+from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.validate import conform, schema_for
 from fleetdata.schemas.view import ViewGeometry

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import pyarrow as pa
 
@@ -33,7 +34,7 @@ def printable(text: str) -> str:
     return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
-def quarantine_rows(source: str, stage: str, problems: Iterable[tuple[str | None, Problem]]) -> list[dict]:
+def quarantine_rows(source: str, stage: str, problems: Iterable[tuple[str | None, Problem]]) -> list[dict[str, Any]]:
     """QUARANTINE rows (dicts) of ``(episode id or None, problem)`` pairs of one source and stage."""
     return [
         {
@@ -49,6 +50,6 @@ def quarantine_rows(source: str, stage: str, problems: Iterable[tuple[str | None
     ]
 
 
-def quarantine_table(rows: list[dict]) -> pa.Table:
+def quarantine_table(rows: list[dict[str, Any]]) -> pa.Table:
     """QUARANTINE rows as a table, checked against the schema."""
     return conform(pa.Table.from_pylist(rows, schema=schema_for("quarantine")), "quarantine")

@@ -25,7 +25,7 @@ Sample at tick t (frames REP-103: x forward, y left, θ counter-clockwise):
   or weight by them);
 - ``goal_xy_m``: the position at tick g = min(t + goal_horizon, last tick), in the robot frame at
   t. With GPS (``goal_source = "gps"``) it is the GPS fix at g, brought into odom by a local
-  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`fleetdata.pipeline.geo`) over the ticks with a fix
+  least-squares rigid fit of GPS (ENU) onto odometry (:mod:`fleetdata.pipeline.labels.geo`) over the ticks with a fix
   in a window of ``gps_window_s`` centred between t and g (odometry drifts, so one fit per episode
   fails on long logs), used only when that fit is well-conditioned and consistent and the fix at g
   exists; ``goal_fit_rms_m`` is that fit's residual RMS. Otherwise the odometry pose at g
@@ -51,10 +51,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.pipeline.geo import fit_rigid_2d_windows, wgs84_to_enu
+from fleetdata.pipeline.labels.geo import fit_rigid_2d_windows, wgs84_to_enu
 from fleetdata.pipeline.normalize import RAW_SAMPLES, NormalizeConfig, StatsPartial, stats_partial
-from fleetdata.pipeline.problems import Problem
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S, takeover_runs
+from fleetdata.schemas.problems import Problem
 from fleetdata.schemas.tables import (
     CONTEXT_TICKS,
     HORIZON_TICKS,
@@ -65,7 +65,7 @@ from fleetdata.schemas.tables import (
 )
 from fleetdata.schemas.trajectory import in_robot_frame, relative_poses
 
-LABELS_VERSION = "4"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m;
+STAGE_VERSION = "4"  # 2: context_stride, context_distinct_frames; 3: local GPS fits, goal_fit_rms_m;
 # 4: the source camera and pose rates
 _ROW_FIELDS = (
     "episode_id",
@@ -201,7 +201,7 @@ def _gps_problems(goals: GoalLabels, t_ns: np.ndarray, cfg: LabelConfig, ep_id: 
 
 def _hash_inputs(row: dict, timeline: pa.Table, cfg: LabelConfig, context_stride: int) -> str:
     """Content hash of everything the labels of an episode depend on."""
-    h = hashlib.sha256(f"labels:{LABELS_VERSION}\0".encode())
+    h = hashlib.sha256(f"labels:{STAGE_VERSION}\0".encode())
     h.update(
         json.dumps(
             {"cfg": asdict(cfg), "context_stride": context_stride, "row": {k: row[k] for k in _ROW_FIELDS}},
