@@ -337,13 +337,14 @@ def _run_locked(
 
 def _merged(store: Store, results: list[TaskResult], stage: str) -> pa.Table | None:
     """The table the reduction ``stage`` (episodes or quarantine) merged, with only the columns the
-    summary reads (a few MB at SideWalks-300 size); None when the stage did not run or failed."""
-    if not any(r.stage == stage and r.ok for r in results):
-        return None
+    summary reads (a few MB at SideWalks-300 size); None when the stage did not run, failed or
+    wrote no such table (the metadata-only stand-ins of ``bench scale``)."""
     rel, columns = {
         "episodes": (layout.EPISODES, ["dataset", "split"]),
         "quarantine": (layout.QUARANTINE, ["reason", "source"]),
     }[stage]
+    if not any(a["path"] == rel for r in results if r.stage == stage and r.ok for a in r.artefacts):
+        return None
     return pq.read_table(pa.BufferReader(store.read_bytes(rel)), columns=columns)
 
 
