@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.trajectory import traj_in_metres
+from fleetdata.storage.atomic import write_bytes_atomic
 
 from .kmeans import AnchorFit
 from .metrics import AnchorEvaluation, AnchorMetrics
@@ -36,7 +36,7 @@ HASH_ROWS = 65_536  # rows per hashed block; fixed, so the hash does not depend 
 
 
 def _write(path: Path, data: bytes) -> str:
-    """Write bytes atomically (:func:`fleetdata.schemas.atomic.write_bytes_atomic`); returns their sha256."""
+    """Write bytes atomically (:func:`fleetdata.storage.atomic.write_bytes_atomic`); returns their sha256."""
     write_bytes_atomic(data, path)
     return hashlib.sha256(data).hexdigest()
 

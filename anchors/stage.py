@@ -38,9 +38,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import Registry
 from fleetdata.schemas.tables import FITTED_SPLITS, HORIZON_WAYPOINTS, SPLITS, fitted_record
+from fleetdata.storage.atomic import write_parquet_atomic
 
 from .blocks import DEFAULT_CHUNK_SIZE, ClusterBlocks
 from .io import FORMAT_VERSION, HASH_ROWS, block_digest, hash_of_digests, trajectory_hash, write_anchors

@@ -43,8 +43,8 @@ from fleetdata.dags.runner import run_product
 from fleetdata.dags.spec import BuildSpec, SourceSpec, resolve_sources
 from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.storage.atomic import write_json_atomic
 
 SEGMENTS = 48_508
 ROBOTS = 281

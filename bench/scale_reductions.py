@@ -30,12 +30,12 @@ from fleetdata.dags.stages import merge_quarantine_task
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_bytes_atomic, write_parquet_atomic
 from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.shard_format import FORMATS, shard_name
 from fleetdata.schemas.shard_format.writer import index_bytes
 from fleetdata.schemas.tables import SPLITS
+from fleetdata.storage.atomic import write_bytes_atomic, write_parquet_atomic
 
 HOURS = 300.0
 TARGETS = int(HOURS * 3600 * 20)

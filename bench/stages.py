@@ -45,7 +45,7 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.tasks import Task, TaskResult, execute
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.schemas import layout
-from fleetdata.schemas.storage import Store
+from fleetdata.storage.store import Store
 
 STAGES = ("ingest", "video", "labels", "samples", "preferences", "report_parts")
 CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB, large bags use more

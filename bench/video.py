@@ -68,9 +68,9 @@ from fleetdata.pipeline.video.undistort import (
     yuv_to_bgr_matrix,
 )
 from fleetdata.pipeline.video.view import TargetView, default_view
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
+from fleetdata.storage.atomic import write_json_atomic
 
 WIDTH, HEIGHT = 1920, 1080
 JPEG_QUALITY = 90

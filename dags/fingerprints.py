@@ -4,11 +4,11 @@ A source's fingerprint, which every task of it is keyed by, hashes its identity 
 robot instance), the split and camera placement the spec gives it (if any: a change re-runs that
 source's tasks), its dataset's and embodiment's registry entries (topics, camera view,
 normalisation, speed limits: editing them re-runs that dataset's tasks) and the content hashes of
-its log and calibration (:func:`fleetdata.pipeline.digest.tree_sha256`).
+its log and calibration (:func:`fleetdata.storage.digest.tree_sha256`).
 
 Content hashes are kept in the build's stat cache, ``.cache/sources.json``
 (:data:`fleetdata.schemas.layout.SOURCE_STAT_CACHE`): location -> [signature, sha256], the signature
-being :func:`fleetdata.schemas.storage.tree_signature`'s (sizes and mtime_ns on a local disk;
+being :func:`fleetdata.storage.store.tree_signature`'s (sizes and mtime_ns on a local disk;
 sizes and ETags or version ids on an object store, from one listing per bucket). A location
 whose signature is unchanged keeps its hash without being read; ``rehash=True`` reads every
 location again. The locations to hash are hashed on the cluster, in batches.
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import fsspec
 
-from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.registry import Registry
 from fleetdata.schemas.sources import SourceRef
-from fleetdata.schemas.storage import Store, files_signature, is_remote, tree_signature
+from fleetdata.storage.atomic import json_bytes
+from fleetdata.storage.digest import tree_sha256
+from fleetdata.storage.store import Store, files_signature, is_remote, tree_signature
 
 HASH_BATCH = 64  # locations per hashing task: dask's per-task overhead would dominate small files
 

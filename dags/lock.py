@@ -17,7 +17,7 @@ import socket
 import time
 from pathlib import Path
 
-from fleetdata.schemas.storage import Store
+from fleetdata.storage.store import Store
 
 LOCK_NAME = ".lock"
 

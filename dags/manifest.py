@@ -21,12 +21,12 @@ from fleetdata.dags.graph import PRODUCTS, STAGES
 from fleetdata.dags.lock import LOCK_NAME
 from fleetdata.dags.stages import report_output
 from fleetdata.dags.tasks import Task, TaskResult
-from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import json_bytes
-from fleetdata.schemas.storage import Store
 from fleetdata.schemas.tables import SCHEMA_VERSION, TABLES
 from fleetdata.schemas.validate import SchemaError, validate_parquet
+from fleetdata.storage.atomic import json_bytes
+from fleetdata.storage.digest import file_sha256
+from fleetdata.storage.store import Store
 
 
 def build_identity(name: str, product, params: dict) -> dict:

@@ -37,7 +37,7 @@ from fleetdata.dags.summary import BuildSummary, summarize
 from fleetdata.dags.tasks import STORAGE_FAILURE, Task, TaskResult, done_result, execute_batch
 from fleetdata.schemas import layout
 from fleetdata.schemas.sources import SourceRef
-from fleetdata.schemas.storage import Store, storage_failure
+from fleetdata.storage.store import Store, storage_failure
 
 # How long to try reaching a ``--scheduler`` before giving up: an address nobody answers at
 # fails in seconds, not after distributed's default of half a minute of retries.
@@ -194,7 +194,7 @@ def run_build(
     rehash: bool = False,
     root: str | Path | None = None,
 ) -> BuildReport:
-    """Build ``spec_path`` into ``out`` (a folder or a URL: see :mod:`fleetdata.schemas.storage`);
+    """Build ``spec_path`` into ``out`` (a folder or a URL: see :mod:`fleetdata.storage.store`);
     ``until``: stop after that stage (and what it needs); ``processes=False`` runs the
     LocalCluster's workers as threads of this process (for debugging); ``rehash``: read every
     source and every done task's artefacts again instead of trusting unchanged signatures;

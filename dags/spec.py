@@ -50,8 +50,8 @@ from fleetdata.schemas.bounded_yaml import YamlError, read_yaml
 from fleetdata.schemas.problems import printable
 from fleetdata.schemas.registry import CameraDef, DatasetDef, Registry, RegistryError, build_registry, camera_with_view
 from fleetdata.schemas.sources import SourceRef
-from fleetdata.schemas.storage import is_remote, local_path, storage_failure
 from fleetdata.schemas.tables import SPLITS
+from fleetdata.storage.store import is_remote, local_path, storage_failure
 
 SPEC_KEYS = ("name", "sources", "params", "registry", "embodiments", "datasets")
 SOURCE_KEYS = ("dataset", "root", "glob", "robot_instance", "calibration", "split", "split_list", "camera")
@@ -64,7 +64,7 @@ class SpecError(ValueError):
 @dataclass(frozen=True)
 class SourceSpec:
     dataset: str
-    root: Path | str  # a local folder, or an fsspec URL (schemas.storage.is_remote)
+    root: Path | str  # a local folder, or an fsspec URL (storage.store.is_remote)
     glob: str
     robot_instance: str
     calibration: str | None = None

@@ -44,12 +44,12 @@ from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes
 from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE, undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.problems import quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import Registry
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import FITTED_SPLITS, fitted_record
 from fleetdata.schemas.view import views_document
+from fleetdata.storage.atomic import write_json_atomic, write_parquet_atomic
 
 READ_THREADS = 8  # files read at once by a reduction (I/O-bound on object stores and cold disks)
 

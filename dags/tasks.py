@@ -14,7 +14,7 @@ executor then hashes every artefact, publishes it and writes the task's marker
 or is re-run. The marker also records each artefact's signature (size and mtime_ns, or ETag), so
 a later run verifies a done task without reading its artefacts unless a signature changed.
 
-A build on an object store (:mod:`fleetdata.schemas.storage`) needs no shared disk: a task runs in a
+A build on an object store (:mod:`fleetdata.storage.store`) needs no shared disk: a task runs in a
 temporary local folder holding what it reads (its inputs' artefacts, fetched), and its outputs are
 uploaded one object at a time (each PUT atomic) before its marker, which is the task's commit, as
 the manifest is the build's. URL sources are fetched into that folder. A task that raises
@@ -34,11 +34,11 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
-from fleetdata.pipeline.digest import file_sha256
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import json_bytes
 from fleetdata.schemas.sources import SourceRef
-from fleetdata.schemas.storage import Store, fetch_tree, is_remote, storage_failure
+from fleetdata.storage.atomic import json_bytes
+from fleetdata.storage.digest import file_sha256
+from fleetdata.storage.store import Store, fetch_tree, is_remote, storage_failure
 
 
 @dataclass(frozen=True)
@@ -193,7 +193,7 @@ def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
         yield root, args
 
 
-# Starts the error of a task that failed for the build's storage (schemas.storage.storage_failure):
+# Starts the error of a task that failed for the build's storage (storage.store.storage_failure):
 # the runner ends the build with that one line instead of reporting a task failure.
 STORAGE_FAILURE = "build storage: "
 

@@ -18,8 +18,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS, PREDICTIONS
+from fleetdata.storage.atomic import write_parquet_atomic
 
 _VALUES = HORIZON_WAYPOINTS * 3  # values per candidate
 

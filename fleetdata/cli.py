@@ -161,7 +161,7 @@ def _local_root(text: str) -> Path:
 
 def _build_location(text: str) -> str | Path:
     """A build given as a local folder (made, checked writable) or an object-store URL."""
-    from fleetdata.schemas.storage import is_remote
+    from fleetdata.storage.store import is_remote
 
     return text if is_remote(text) else _writable_dir(_local_root(text))
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 TREE = REPO / "build" / "typecheck"
-STRICT_PACKAGES = ("fleetdata.schemas", "fleetdata.loaders")
+STRICT_PACKAGES = ("fleetdata.schemas", "fleetdata.loaders", "fleetdata.storage")
 
 
 def package_dirs(pyproject: Path) -> dict[str, str]:

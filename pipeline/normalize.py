@@ -49,11 +49,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.tables import FITTED_SPLITS, HORIZON_TICKS, HORIZON_WAYPOINTS, SAMPLES, TICK_HZ
 from fleetdata.schemas.trajectory import exceeds_scale, normalize_traj
 from fleetdata.schemas.validate import conform
+from fleetdata.storage.atomic import write_json_atomic, write_parquet_atomic
 
 STAGE_VERSION = "1"
 NORMALIZED_FIELDS = ("traj_norm", "scale_m", "clipped")

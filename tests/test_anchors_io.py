@@ -11,9 +11,9 @@ from fleetdata.anchors.io import trajectory_hash, write_anchors
 from fleetdata.anchors.kmeans import fit_constrained_kmeans
 from fleetdata.anchors.metrics import evaluate_anchors
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
-from fleetdata.schemas import atomic
 from fleetdata.schemas.trajectory import nearest_anchor
 from fleetdata.schemas.trajectory import traj_in_metres as anchors_in_metres
+from fleetdata.storage import atomic
 
 
 @pytest.fixture(scope="module")

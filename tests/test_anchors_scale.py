@@ -17,8 +17,8 @@ from fleetdata.anchors.metrics import evaluate_anchors
 from fleetdata.bench import anchors as bench
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import layout, tables
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import packaged_registry
+from fleetdata.storage.atomic import write_parquet_atomic
 
 REGISTRY = packaged_registry()
 EPISODES = {"ep_a": (420, 1, 6.0), "ep_b": (95, 2, 2.5), "ep_c": (0, 1, 6.0), "ep_d": (700, 3, 6.0)}

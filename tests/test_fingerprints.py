@@ -12,7 +12,7 @@ from fleetdata.dags.tasks import Artefact, Task, TaskOutput, execute
 from fleetdata.schemas import layout
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.sources import SourceRef
-from fleetdata.schemas.storage import Store
+from fleetdata.storage.store import Store
 
 
 def _hash_here(batches: list[list[str]]) -> list[list[str]]:

@@ -24,9 +24,9 @@ import pytest
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.video.stage import undistort_log
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
+from fleetdata.storage.atomic import write_json_atomic
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 LOG_S = 6.0

@@ -1,4 +1,4 @@
-"""The one-way package graph of DESIGN.md: ``schemas`` <- ``pipeline``, ``anchors``, ``loaders`` <-
+"""The one-way package graph of docs/design.md: ``storage`` <- ``schemas`` <- ``pipeline``, ``anchors``, ``loaders`` <-
 ``evaluation`` (which reads builds as the loaders do, never through the pipeline) and ``dags`` <- CLI
 and ``bench``, all under the one import root ``fleetdata``. Every import
 statement of every source file counts, function-level ones included (a lazy import is still a
@@ -15,6 +15,7 @@ from repo_packages import SUBPACKAGES
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = SUBPACKAGES
 FORBIDDEN = {
+    "storage": {"schemas", "pipeline", "dags", "loaders", "anchors", "evaluation", "bench", "cli"},
     "schemas": {"pipeline", "dags", "loaders", "anchors", "evaluation", "bench", "cli"},
     "loaders": {"pipeline", "dags", "evaluation", "bench", "cli"},
     "anchors": {"pipeline", "dags", "evaluation", "bench", "cli"},

@@ -32,8 +32,8 @@ from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.stream import ShardStream, StreamConfig
-from fleetdata.pipeline.digest import tree_sha256
-from fleetdata.schemas.storage import Store, tree_signature
+from fleetdata.storage.digest import tree_sha256
+from fleetdata.storage.store import Store, tree_signature
 
 DEMO = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 # A fleet log set (MCAP, video, interventions) and a ROS1 bag set keep the test short.

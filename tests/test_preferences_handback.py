@@ -15,9 +15,9 @@ from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.preferences.stage import PreferenceConfig, extract_preferences
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.sample_data.truth import load_true_poses
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
+from fleetdata.storage.atomic import write_json_atomic
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 LOG_S = 90.0  # room for about five takeovers per log

@@ -29,9 +29,9 @@ from fleetdata.pipeline.sample_data.messages import ros1_typestore
 from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.raw_image import RAW_ENCODINGS, decode_raw
 from fleetdata.pipeline.video.stage import undistort_log
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
+from fleetdata.storage.atomic import write_json_atomic
 
 W, H, PAD = 37, 23, 5  # odd sizes; rows padded by PAD junk bytes
 JUNK = 0xA5

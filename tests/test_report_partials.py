@@ -32,7 +32,7 @@ from fleetdata.pipeline.report.data import HISTOGRAMS, STOP_SPEED_MPS
 from fleetdata.pipeline.report.stage import build_report, min_takeover_s
 from fleetdata.schemas import layout
 from fleetdata.schemas.registry import load_datasets, packaged_registry
-from fleetdata.schemas.storage import Store
+from fleetdata.storage.store import Store
 
 DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 DATASETS = ("fleet", "scand_jackal")  # fleet: control mode, GPS goals; Jackal: a second dataset

@@ -1,8 +1,8 @@
-"""schemas.storage on a local disk (the object-store side runs against moto in test_object_store)."""
+"""storage.store on a local disk (the object-store side runs against moto in test_object_store)."""
 
 from pathlib import Path
 
-from fleetdata.schemas.storage import Store, is_remote, local_path, tree_signature
+from fleetdata.storage.store import Store, is_remote, local_path, tree_signature
 
 
 def test_locations_tell_local_from_remote(tmp_path: Path):

@@ -32,7 +32,7 @@ from fleetdata.pipeline.video.pictures import Decoded
 from fleetdata.pipeline.video.stage import encode_jpeg, plan_layout, render_view
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.pipeline.video.view import default_view
-from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.storage.atomic import write_json_atomic
 from tests.test_video_stage import VIDEO, Log, rewrite_video
 
 LOG_S = 6.0

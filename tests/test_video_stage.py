@@ -27,11 +27,11 @@ from fleetdata.pipeline.video.calibration import load_calibration
 from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.pipeline.video.view import TargetView, default_view
-from fleetdata.schemas.atomic import write_json_atomic
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_parquet
+from fleetdata.storage.atomic import write_json_atomic
 from tests.faults import keyframe_messages
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()

@@ -21,9 +21,9 @@ from fleetdata.pipeline.ingest.stage import (
 )
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.registry import DatasetDef, Embodiment
 from fleetdata.schemas.sources import SourceRef
+from fleetdata.storage.atomic import write_parquet_atomic
 
 
 def ingest_sources(

@@ -23,16 +23,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.pipeline.digest import tree_sha256
 from fleetdata.pipeline.ingest.read_log import read_raw_log
 from fleetdata.pipeline.ingest.timeline import EpisodeTimeline, TimelineConfig, build_timelines
 from fleetdata.pipeline.logs import LogError
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import DatasetDef, Embodiment
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.validate import conform, schema_for
+from fleetdata.storage.atomic import write_parquet_atomic
+from fleetdata.storage.digest import tree_sha256
 
 STAGE = "ingest"
 STAGE_VERSION = "4"  # 2: the tick grid is phase-aligned to 20 Hz cameras; 3: the eval split; 4: absurd

@@ -64,7 +64,6 @@ from fleetdata.pipeline.preferences.traj import (
     plan_trajectory,
 )
 from fleetdata.pipeline.preferences.wds import write_pairs_tar
-from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
 from fleetdata.schemas.interventions import MIN_TAKEOVER_S
 from fleetdata.schemas.layout import source_slug
 from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
@@ -79,6 +78,7 @@ from fleetdata.schemas.tables import (
 )
 from fleetdata.schemas.trajectory import nearest_anchor, normalize_traj
 from fleetdata.schemas.validate import conform
+from fleetdata.storage.atomic import write_json_atomic, write_parquet_atomic
 
 STAGE = "preferences"
 STAGE_VERSION = "4"  # 2: x+ masked at the hand-back (x_plus_valid), human_short; 3: a log without

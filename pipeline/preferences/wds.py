@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.schemas.atomic import temp_path
 from fleetdata.schemas.shard_format.writer import tar_end, tar_member
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS
+from fleetdata.storage.atomic import temp_path
 
 _META = (
     "pair_id",

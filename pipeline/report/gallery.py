@@ -45,11 +45,11 @@ from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, absent
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.shard_format import SAMPLE_KEY_FORMAT, parse_sample_key, sample_key
 from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS, IMAGE_HEIGHT, IMAGE_WIDTH, TICK_HZ
 from fleetdata.schemas.trajectory import nearest_anchor, traj_in_metres
 from fleetdata.schemas.view import ViewGeometry, views_from_document
+from fleetdata.storage.atomic import write_bytes_atomic
 
 GALLERY_SEED = 19
 SAMPLES_PER_DATASET = 4

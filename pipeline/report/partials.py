@@ -50,8 +50,8 @@ import pyarrow.compute as pc
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report import deployment as dm
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.tables import CONTEXT_TICKS, HORIZON_WAYPOINTS
+from fleetdata.storage.atomic import write_bytes_atomic
 
 # 2: view coverage per dataset; the gallery candidates' goal, speed, traj_norm and context thumbnails
 STAGE_VERSION = "2"

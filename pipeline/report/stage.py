@@ -51,11 +51,11 @@ from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
 from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE
-from fleetdata.schemas.atomic import write_bytes_atomic, write_json_atomic
 from fleetdata.schemas.interventions import GLITCH, TAKEOVER
 from fleetdata.schemas.registry import Registry, recorded_registry
 from fleetdata.schemas.tables import QUARANTINE_REASONS, SPLITS, TICK_HZ
 from fleetdata.schemas.trajectory import traj_in_metres
+from fleetdata.storage.atomic import write_bytes_atomic, write_json_atomic
 
 # 2: the sync and goals section; 3: IR / NIR tables; 4: the gallery; 5: exact IR/NIR sums; 6: from
 # per-source partials: quantiles from a sketch (within half a bin), means of micro-unit sums (within

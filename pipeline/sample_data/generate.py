@@ -53,7 +53,7 @@ from fleetdata.pipeline.sample_data.truth import truth_files, write_truth
 from fleetdata.pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
 from fleetdata.pipeline.video.calibration import assumed_pinhole
 from fleetdata.pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
-from fleetdata.schemas.atomic import write_json_atomic
+from fleetdata.storage.atomic import write_json_atomic
 
 GENERATOR = "fleetdata sample-data"  # the manifest's mark of a folder this generator made
 FLEET_SEGMENT_S = 30.0

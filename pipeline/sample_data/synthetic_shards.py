@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from fleetdata.schemas.atomic import write_parquet_atomic
 from fleetdata.schemas.tables import (
     CONTEXT_FRAMES,
     CONTEXT_TICKS,
@@ -31,6 +30,7 @@ from fleetdata.schemas.tables import (
     TICK_NS,
 )
 from fleetdata.schemas.validate import conform
+from fleetdata.storage.atomic import write_parquet_atomic
 
 PAN_PX = 3  # camera pan per tick
 

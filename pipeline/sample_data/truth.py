@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from fleetdata.pipeline.sample_data.logs import LogTruth
 from fleetdata.pipeline.sample_data.trajectory import TruePoses
-from fleetdata.schemas.atomic import write_json_atomic, write_parquet_atomic
+from fleetdata.storage.atomic import write_json_atomic, write_parquet_atomic
 
 
 def truth_files(name: str) -> dict[str, str]:

@@ -32,12 +32,12 @@ import pyarrow.parquet as pq
 
 from fleetdata.pipeline.shards.stage import ShardConfig, write_shards
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_bytes_atomic, write_parquet_atomic
 from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.shard_format import FORMATS
 from fleetdata.schemas.shard_format.writer import index_bytes
 from fleetdata.schemas.tables import HORIZON_WAYPOINTS, SPLITS
 from fleetdata.schemas.trajectory import nearest_anchor
+from fleetdata.storage.atomic import write_bytes_atomic, write_parquet_atomic
 
 DEFAULT_GROUPS = 64  # enough groups to keep 64 workers busy; a parameter, since it names files
 

@@ -42,7 +42,6 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import write_bytes_atomic
 from fleetdata.schemas.shard_format import (
     ARRAYS,
     FLAGS,
@@ -55,6 +54,7 @@ from fleetdata.schemas.shard_format import (
 from fleetdata.schemas.shard_format.writer import ParquetShardWriter, TarShardWriter, index_bytes, shard_writer
 from fleetdata.schemas.tables import CONTEXT_TICKS, IMAGE_HEIGHT, IMAGE_WIDTH
 from fleetdata.schemas.validate import validate_table
+from fleetdata.storage.atomic import write_bytes_atomic
 
 # Stage version, for the DAG's task key: bump when the output for the same input changes (6: per shard group).
 STAGE_VERSION = "6"

@@ -67,11 +67,11 @@ from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.undistort import MapCache, RemapPlan
 from fleetdata.pipeline.video.view import DEFAULT_PITCH_DOWN_DEG, TargetView, default_view
 from fleetdata.schemas import layout
-from fleetdata.schemas.atomic import temp_path, write_parquet_atomic
 from fleetdata.schemas.problems import Problem, quarantine_rows, quarantine_table
 from fleetdata.schemas.registry import DatasetDef
 from fleetdata.schemas.validate import conform, schema_for
 from fleetdata.schemas.view import ViewGeometry
+from fleetdata.storage.atomic import temp_path, write_parquet_atomic
 
 STAGE = "video"
 STAGE_VERSION = "5"  # 2: per-sample pyramid levels and 2x2 supersampling (issue #16): every frame changes;

@@ -21,7 +21,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fleetdata.schemas.atomic import temp_path
 from fleetdata.schemas.shard_format import (
     ARRAYS,
     EPISODE_FLOATS,
@@ -35,6 +34,7 @@ from fleetdata.schemas.shard_format import (
 )
 from fleetdata.schemas.tables import CHUNKS
 from fleetdata.schemas.validate import conform
+from fleetdata.storage.atomic import temp_path
 
 if TYPE_CHECKING:
     from _typeshed import ReadableBuffer

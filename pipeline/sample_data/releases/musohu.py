@@ -31,7 +31,7 @@ from fleetdata.pipeline.sample_data.jobs import LogJob, SampleDataConfig, log_se
 from fleetdata.pipeline.sample_data.logs import LogSpec, LogTruth, SensorSpec
 from fleetdata.pipeline.sample_data.render import Renderer
 from fleetdata.pipeline.sample_data.writers import Ros1Extras, Topics, camera_info_yaml, write_ros1_bag
-from fleetdata.schemas.atomic import write_bytes_atomic
+from fleetdata.storage.atomic import write_bytes_atomic
 
 FOLDER = "musohu"
 DATASET = "musohu"

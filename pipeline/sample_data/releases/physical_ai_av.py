@@ -47,7 +47,7 @@ from fleetdata.pipeline.sample_data.jobs import LogJob, SampleDataConfig, instan
 from fleetdata.pipeline.sample_data.logs import LogSpec, SensorSpec
 from fleetdata.pipeline.sample_data.writers import Topics
 from fleetdata.pipeline.video.camera import CameraMount, FTheta
-from fleetdata.schemas.atomic import write_parquet_atomic
+from fleetdata.storage.atomic import write_parquet_atomic
 
 FOLDER = "physical_ai_av"
 DATASET = "physical_ai_av"

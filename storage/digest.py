@@ -1,16 +1,20 @@
 """Content hashes of files and folders (sha256, hex), read in 1 MiB blocks; a folder or file may
-also be an fsspec URL (:mod:`fleetdata.schemas.storage`), with the same hash as a local copy."""
+also be an fsspec URL (:mod:`fleetdata.storage.store`), with the same hash as a local copy."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from fleetdata.schemas.storage import hash_stream, is_remote, posix_order, tree_files
+from fleetdata.storage.store import hash_stream, is_remote, posix_order, tree_files
+
+if TYPE_CHECKING:
+    from _hashlib import HASH
 
 
-def _update(h, path: Path) -> None:
+def _update(h: HASH, path: Path) -> None:
     with path.open("rb") as fh:
         hash_stream(h, fh)
 

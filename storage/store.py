@@ -30,7 +30,7 @@ import fsspec
 from fsspec.implementations.local import LocalFileSystem
 from fsspec.spec import AbstractFileSystem
 
-from fleetdata.schemas.atomic import copy_file_atomic, write_bytes_atomic
+from fleetdata.storage.atomic import copy_file_atomic, write_bytes_atomic
 
 if TYPE_CHECKING:
     from _hashlib import HASH
