@@ -81,7 +81,7 @@ test-all: $(STAMP) ## every test, slow ones included
 PY312 ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12) $(shell command -v python3.12))
 PY313 ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.13*/bin/python3.13) $(shell command -v python3.13))
 # bin/pytest, not python -m pytest: the repository root on sys.path would shadow the installed package.
-CORE_TESTS := -q -p no:cacheprovider --noconftest -o addopts='' -m core tests/test_core_reader.py
+CORE_TESTS := -q -p no:cacheprovider --noconftest -o addopts='' -m core tests/loaders/test_core_reader.py
 test-core: ## the core install's tests on Python 3.12 (oldest bounds) and 3.13 (locked set), in build/core-py*
 	@test -n "$(PY312)" -a -n "$(PY313)" || { echo "test-core needs python3.12 and python3.13 (PY312=, PY313=)"; exit 1; }
 	rm -rf build/core-py3.12 build/core-py3.13

@@ -164,7 +164,7 @@ datasets:
     # carries lens and mount; the mount here is only a fallback. A car's camera sits 1.4-1.5 m up
     # and sees the road far ahead: a 5 degree tilt keeps the hood out and the horizon in. The view
     # is 110 degrees wide: at the lens's full 120 the stretched pinhole edges reach 39.8 dB of the
-    # supersampled oracle, at 110 40.5 dB (tests/test_release_physical_ai_av.py).
+    # supersampled oracle, at 110 40.5 dB (tests/pipeline/logs/test_release_physical_ai_av.py).
     camera:
       model: ftheta
       rate_hz: 30

@@ -4,7 +4,7 @@ chunks that do not read, messages with an absurd receive time, empty messages.
 Every fault goes into an existing group folder (``bad_fleet/<robot>/``, ``bad_jackal/``), names
 prefixed ``containers_``. :func:`write_faults` returns the faults; :func:`expected_kept` says, per
 fault, how many messages of the video and odometry topics a reader must still give (the intact
-segment's counts less those of the damaged chunk), which tests/test_containers_hostile.py checks.
+segment's counts less those of the damaged chunk), which tests/pipeline/logs/test_containers_hostile.py checks.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ import pytest
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
-from tests.test_dag import _spec
+from tests.dags.test_dag import _spec
 
 
 @pytest.fixture(scope="module")

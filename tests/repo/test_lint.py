@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from repo_packages import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 RUFF = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
 
 

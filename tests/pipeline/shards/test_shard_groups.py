@@ -89,7 +89,7 @@ def test_groups_on_several_workers_and_an_added_log_match_one_worker(sample_dir:
     # Several workers, incrementally, give the shards, anchors and report data one worker gives
     # from scratch. Not the record of the scales' history: the grown build's scales were frozen
     # by its first run (stats/normalization.json says so, and the report's scales table with it).
-    # From scratch, one worker and several give the same manifest: tests/test_dag.py.
+    # From scratch, one worker and several give the same manifest: tests/dags/test_dag.py.
     one, three = tmp_path / "one", tmp_path / "three"
     folders = ("parquet", "wds", "shards", "anchors", "samples", "frames")
     assert _files(one, *folders) == _files(three, *folders)

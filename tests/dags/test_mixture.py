@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from repo_packages import REPO
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
@@ -20,7 +21,7 @@ from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate, 
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.view import views_from_document
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 SPEC = ROOT / "dags/specs/mixture.yaml"
 REGISTRY = packaged_registry()
 

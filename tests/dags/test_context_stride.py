@@ -12,7 +12,6 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
 from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.manifest import validate_build
@@ -23,6 +22,7 @@ from fleetdata.dags.tasks import TaskResult
 from fleetdata.loaders import ChunkSamples
 from fleetdata.pipeline.preferences.stage import extract_preferences
 from fleetdata.schemas.registry import build_registry, packaged_registry
+from tests.pipeline.preferences.test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
 
 
 def _jackal(stride: int) -> dict:

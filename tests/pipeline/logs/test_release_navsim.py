@@ -346,7 +346,7 @@ def test_the_fingerprint_covers_the_cam_f0_jpegs(release: Path, tmp_path: Path):
     assert source_fingerprint(ref, REGISTRY) != before
 
 
-@pytest.mark.slow  # tests/test_mixture.py builds a NAVSIM log with every other dataset in the default suite
+@pytest.mark.slow  # tests/dags/test_mixture.py builds a NAVSIM log with every other dataset in the default suite
 def test_a_navsim_log_builds_to_shards(release: Path, tmp_path: Path):
     spec = _spec(release, tmp_path)
     out = tmp_path / "build"

@@ -16,6 +16,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from repo_packages import REPO
 
 from fleetdata.loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
 from fleetdata.loaders.index import ChunkIndex, ShardRef
@@ -385,9 +386,7 @@ def test_a_broken_shard_can_be_skipped_and_counted(build, tmp_path, truth, fmt):
 
 
 def test_train_tiny_reports_the_data_wait_share(build, capsys):
-    main = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples/train_tiny.py"), run_name="train_tiny")[
-        "main"
-    ]
+    main = runpy.run_path(str(REPO / "examples/train_tiny.py"), run_name="train_tiny")["main"]
     assert main(["--build", str(build), "--steps", "3", "--batch-size", "2", "--workers", "0", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["steps"] == 3 and 0.0 <= report["data_wait_share"] <= 1.0 and np.isfinite(report["final_loss"])

@@ -14,12 +14,11 @@ from pathlib import Path
 import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
-from repo_packages import FOLDERS, SUBPACKAGES
+from repo_packages import FOLDERS, REPO, SUBPACKAGES
 
 from fleetdata.lockfile import closure, pins
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
-REPO = Path(__file__).resolve().parents[1]
 TEST_EXTRA = ("pytest", "pytest-timeout", "hypothesis", "k-means-constrained")
 
 

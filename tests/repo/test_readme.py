@@ -8,12 +8,13 @@ from pathlib import Path
 
 import pytest
 import yaml
+from repo_packages import REPO
 
 from fleetdata.dags.spec import load_spec
 from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = REPO / "README.md"
 
 
 def _blocks(language: str) -> list[str]:

@@ -17,6 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from repo_packages import REPO
 
 from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.export.lerobot import Limits, export_lerobot, plan_layout
@@ -114,7 +115,7 @@ def test_every_worker_count_writes_the_same_bytes(gappy: Path, tmp_path: Path):
 def _pre_change_exporter(tmp: Path):
     """The single-process exporter of commit :data:`PRE_CHANGE`, imported from git as package
     ``pre28_export`` (skips where the checkout has no such history)."""
-    repo = Path(__file__).resolve().parents[1]
+    repo = REPO
     package = tmp / "pre28_export"
     package.mkdir(parents=True)
     (package / "__init__.py").write_text("")

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from repo_packages import REPO
 from rosbags.rosbag2 import Reader as Ros2Reader
 
 from fleetdata.dags.manifest import validate_build
@@ -236,7 +237,7 @@ print(json.dumps({{"grown_mb": rss_mb() - before, "reasons": sorted({{r.reason f
 def test_bombs_do_not_allocate(packets: list[bytes], tmp_path: Path):
     """JPEG, PNG, raw and H.264 bombs in a fresh process: peak RSS grows by less than 64 MB
     (before the limit: the JPEG bomb took 10 GB, the H.264 one 1.3 GB)."""
-    root = Path(__file__).resolve().parents[1]
+    root = REPO
     (tmp_path / "packets.json").write_text(json.dumps([p.hex() for p in packets[:40]]))
     code = _MEMORY_PROBE.format(packets=str(tmp_path / "packets.json"))
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root)

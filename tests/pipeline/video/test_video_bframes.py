@@ -33,7 +33,7 @@ from fleetdata.pipeline.video.stage import encode_jpeg, plan_layout, render_view
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.pipeline.video.view import default_view
 from fleetdata.storage.atomic import write_json_atomic
-from tests.test_video_stage import VIDEO, Log, rewrite_video
+from tests.pipeline.video.test_video_stage import VIDEO, Log, rewrite_video
 
 LOG_S = 6.0
 BFRAMES = 3

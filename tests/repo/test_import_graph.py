@@ -10,9 +10,9 @@ import ast
 from pathlib import Path
 
 import pytest
-from repo_packages import SUBPACKAGES
+from repo_packages import REPO, SUBPACKAGES
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 PACKAGES = SUBPACKAGES
 FORBIDDEN = {
     "storage": {"schemas", "pipeline", "dags", "loaders", "anchors", "evaluation", "bench", "cli"},

@@ -6,9 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from repo_packages import FOLDERS
-
-REPO = Path(__file__).resolve().parents[1]
+from repo_packages import FOLDERS, REPO
 
 
 def _named_paths() -> set[Path]:

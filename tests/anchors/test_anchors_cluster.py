@@ -14,7 +14,7 @@ from fleetdata.anchors.kmeans import fit_constrained_kmeans, fit_constrained_kme
 from fleetdata.bench import anchors as bench
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import layout
-from tests.test_anchors_scale import REGISTRY, _samples_table
+from tests.anchors.test_anchors_scale import REGISTRY, _samples_table
 
 K = 12
 CHUNK = 700  # several blocks per worker at a small N
