@@ -70,7 +70,7 @@ lint: $(STAMP) typecheck ## ruff (lint rules and formatting) and mypy (make type
 
 # mypy cannot read the package-dir mapping from the editable install: fleetdata.typecheck checks a
 # symlink tree of the installed layout in build/typecheck (its cache there: a rerun takes seconds).
-typecheck: $(STAMP) ## mypy: strict on schemas/ and loaders/ (config in pyproject.toml [tool.mypy])
+typecheck: $(STAMP) ## mypy: strict on schemas/, loaders/ and storage/, mypy's defaults elsewhere (pyproject.toml [tool.mypy])
 	$(PY) -m fleetdata.typecheck
 
 test-all: $(STAMP) ## every test, slow ones included

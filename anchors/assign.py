@@ -141,7 +141,8 @@ def _merge_interior(parts: list[Interior]) -> Interior:
     excess = parts[0].excess.copy()
     for q in parts[1:]:
         np.minimum(excess, q.excess, out=excess)
-    return Interior(counts=sum(q.counts for q in parts), cost=float(sum(q.cost for q in parts)), excess=excess)
+    counts = sum((q.counts for q in parts), np.zeros_like(parts[0].counts))
+    return Interior(counts=counts, cost=float(sum(q.cost for q in parts)), excess=excess)
 
 
 def _full_scan(
@@ -159,7 +160,11 @@ def _full_scan(
     per = [(o[i], None if hint is None else hint[i]) for i in range(len(o) - 1)]
     states = blocks.keep(scan_state, centers, p0, radius, n_cand, validate, known_sq is None, per_block=per)
     scans = blocks.pull(summarize, states)
-    sums = np.zeros_like(scans[0].sums) if hint is None else warm.sums.copy()
+    if hint is None:
+        sums = np.zeros_like(scans[0].sums)
+    else:  # label_blocks come with their sums (Assignment.warm)
+        assert warm is not None and warm.sums is not None
+        sums = warm.sums.copy()
     for s in scans:
         sums += s.sums
     return _Scan(
@@ -253,6 +258,7 @@ def assign_blocks(
             sol = solve_sparse(prob)
             if sol.certified or sol.failure != "radius" or widening == MAX_WIDENINGS:
                 break
+            assert radius is not None  # "radius" failures need a scan radius (sparse._certify)
             wider = _wider(sol, prob)
             scan = _widen(blocks, scan, centers, p0, radius, wider, n_cand, widening + 1)
             radius, start = wider, sol.prices
@@ -270,10 +276,12 @@ def assign_blocks(
 def _wider(sol: SparseSolution, prob: SparseProblem) -> np.ndarray:
     """Radius after a solve that needed to move prices past it: stuck clusters and clusters
     that moved past their radius get ESCALATE times more room."""
+    radius = prob.radius
+    assert radius is not None  # only solves with a scan radius fail on it
     move = np.abs(sol.prices - prob.p0)
-    grow = move > prob.radius
+    grow = move > radius
     grow[sol.stuck] = True
-    return np.where(grow, np.maximum(ESCALATE * prob.radius, RADIUS_GROWTH * move), prob.radius)
+    return np.where(grow, np.maximum(ESCALATE * radius, RADIUS_GROWTH * move), radius)
 
 
 def _rescan_setup(

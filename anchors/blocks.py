@@ -234,19 +234,20 @@ def scan_block(
     best = np.empty(n, dtype=label_dtype(k))
     w1 = np.empty(n)
     zmin = np.empty(n)
-    idx, vals = [], []
+    idx_parts: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
     sq_total = 0.0
     for s in range(0, n, SUBCHUNK):
         xp = _piece64(x[s : s + SUBCHUNK])
         hp = None if hint is None else hint[s : s + SUBCHUNK]
         b, v1, zm, act, wa = _scan_piece(xp, centers, prices, radius, hp)
         best[s : s + b.size], w1[s : s + b.size], zmin[s : s + b.size] = b, v1, zm
-        idx.append(s + act)
+        idx_parts.append(s + act)
         vals.append(wa)
         if want_sq:
             sq_total += float(np.einsum("ij,ij->", xp, xp))
     wa = np.concatenate(vals) if vals else np.zeros((0, k))
-    idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.intp)
+    idx = np.concatenate(idx_parts) if idx_parts else np.zeros(0, dtype=np.intp)
     is_active = np.zeros(n, dtype=bool)
     is_active[idx] = True
     if hint is None:

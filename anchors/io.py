@@ -49,7 +49,8 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    # mypy matches **arrays against savez's keyword allow_pickle: bool; the keys are array names.
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
     return buf.getvalue()
 
 

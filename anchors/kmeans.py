@@ -132,7 +132,10 @@ def _tolerance(blocks: Any, tol: float) -> float:
 def _cluster_sums(blocks: Any, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     offs = blocks.offsets
     parts = blocks.map(sum_block, k, per_block=[(labels[offs[i] : offs[i + 1]],) for i in range(len(offs) - 1)])
-    return sum(p[0] for p in parts), sum(p[1] for p in parts)
+    # Summed from zero arrays, not sum()'s int 0 (the same bits), so the types are arrays.
+    sums = sum((p[0] for p in parts), np.zeros_like(parts[0][0]))
+    counts = sum((p[1] for p in parts), np.zeros_like(parts[0][1]))
+    return sums, counts
 
 
 @dataclass(frozen=True)

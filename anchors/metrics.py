@@ -102,6 +102,7 @@ def evaluate_anchors(
     if (labels is not None and labels.shape != (n,)) or tuple(scale_m.shape) != (n,):
         shapes = f"{None if labels is None else labels.shape} and {tuple(scale_m.shape)}"
         raise ValueError(f"labels and scale_m must have shape ({n},), got {shapes}")
+    blocks: DaskBlocks | NumpyBlocks
     if hasattr(traj, "dask"):
         rows = traj.rechunk({1: -1, 2: -1}).reshape(n, 3 * horizon)
         blocks = DaskBlocks(rows, scheduler)

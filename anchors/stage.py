@@ -222,7 +222,9 @@ def run_anchors(
     write_parquet_atomic(assignment, root / layout.ANCHOR_ASSIGNMENT)
     usage = anchor_usage(samples.dataset_id, nearest_ids, [(s, counts[s]) for s in order], int(fit.anchors.shape[0]))
     write_parquet_atomic(usage, root / layout.ANCHOR_USAGE)
-    files_written = [(f"{layout.ANCHORS_DIR}/{p.name}", p.suffix.lstrip("."), None) for p in written.values()]
+    files_written: list[tuple[str, str, int | None]] = [
+        (f"{layout.ANCHORS_DIR}/{p.name}", p.suffix.lstrip("."), None) for p in written.values()
+    ]
     files_written.append((layout.ANCHOR_ASSIGNMENT, "anchor_assignment", assignment.num_rows))
     files_written.append((layout.ANCHOR_USAGE, "anchor_usage", usage.num_rows))
     digest = hashlib.sha256((root / layout.ANCHORS).read_bytes()).hexdigest()
@@ -255,6 +257,7 @@ def _fit_here(
 ) -> tuple:
     """Fit, in-sample evaluation, held-out evaluations (split -> evaluation) and the data
     hash, in this process."""
+    assert samples.traj is not None  # read with its trajectories (read_samples' default)
     traj, scale = samples.traj[:n_fit], samples.scale_m[:n_fit]
     fit = fit_constrained_kmeans(traj, k=min(k, n_fit), seed=seed, sample_size=sample_size)
     evaluation = evaluate_anchors(traj, fit.anchors, fit.labels, scale)

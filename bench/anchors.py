@@ -224,15 +224,16 @@ def cluster_run(traj: np.ndarray, seed: int, workers: int = CLUSTER_WORKERS) -> 
 
     from fleetdata.anchors.kmeans import fit_constrained_kmeans_cluster, scatter_blocks
 
-    kw = dict(seed=seed, max_iter=MAX_ITER, tol=TOL)
     t0 = time.perf_counter()
-    here = fit_constrained_kmeans(traj, K, **kw)
+    here = fit_constrained_kmeans(traj, K, seed=seed, max_iter=MAX_ITER, tol=TOL)
     here_s = time.perf_counter() - t0
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         with Client(cluster) as client:
             futures, rows = scatter_blocks(client, traj)
             t0 = time.perf_counter()
-            there = fit_constrained_kmeans_cluster(client, futures, rows, traj.shape[1], K, **kw)
+            there = fit_constrained_kmeans_cluster(
+                client, futures, rows, traj.shape[1], K, seed=seed, max_iter=MAX_ITER, tol=TOL
+            )
             there_s = time.perf_counter() - t0
     same = all(getattr(here, a).tobytes() == getattr(there, a).tobytes() for a in ("anchors", "labels", "prices"))
     return {

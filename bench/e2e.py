@@ -89,8 +89,8 @@ def run_bench(
     """Run the benchmark (see the module docstring); returns one JSON-serialisable dict.
     ``minutes`` and ``size`` (width, height) override the video's length and size (tests)."""
     minutes = minutes or (1.0 if quick else 5.0)
-    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-e2e-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-e2e-") as tmp_name:
+        tmp = Path(tmp_name)
         generate(
             SampleDataConfig(out=tmp / "data", minutes=minutes, width=size[0], height=size[1], datasets=("fleet",)),
             progress=progress,

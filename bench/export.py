@@ -36,8 +36,8 @@ def _digest(root: Path) -> dict[str, str]:
 def run_bench(quick: bool = False, minutes: float | None = None, video_files: int = 8) -> dict:
     """Run the benchmark (see the module docstring); one JSON-serialisable dict."""
     minutes = minutes or (1.0 if quick else 3.0)
-    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-export-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-export-") as tmp_name:
+        tmp = Path(tmp_name)
         generate(
             SampleDataConfig(out=tmp / "data", minutes=minutes, width=320, height=180, datasets=("fleet",)),
             progress=False,

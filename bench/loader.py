@@ -121,7 +121,8 @@ def _cpu_seconds() -> float | None:
 def read_every_byte(t: torch.Tensor) -> torch.Tensor:
     """Read each byte of a dense tensor once, in memory order whatever its strides (a host-to-device
     copy reads memory the same way; ``reshape`` of a channels-last tensor would copy it first)."""
-    dense = t.permute(*sorted(range(t.dim()), key=lambda d: -t.stride(d)))
+    strides = t.stride()
+    dense = t.permute(*sorted(range(t.dim()), key=lambda d: -strides[d]))
     return dense.reshape(-1).view(torch.int64).sum()
 
 
@@ -146,8 +147,9 @@ def _throughput(batches: Iterable[dict], n_samples: int | None, warmup: int) -> 
     else:
         if n_samples is not None or start is None:
             raise ValueError("the loader ended before the timed samples")
+    assert start is not None  # set before the loop or at warm-up (else the loop raised)
     wall, cpu_end = time.perf_counter() - start, _cpu_seconds()
-    return seen / wall, (seen / (cpu_end - cpu) if cpu is not None and cpu_end > cpu else None)
+    return seen / wall, (seen / (cpu_end - cpu) if cpu is not None and cpu_end is not None and cpu_end > cpu else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,7 +242,7 @@ def _ceiling(shares: list[CeilingShare], batch_size: int, in_process: bool) -> t
             raise RuntimeError(f"ceiling process(es) failed with exit code(s) {failed}")
     wall, cpu_end = time.perf_counter() - start, _cpu_seconds()
     n = sum(s.samples for s in shares)
-    return n / wall, (n / (cpu_end - cpu) if cpu is not None and cpu_end > cpu else None)
+    return n / wall, (n / (cpu_end - cpu) if cpu is not None and cpu_end is not None and cpu_end > cpu else None)
 
 
 def _map_loader(ds, cfg: BenchConfig) -> Iterable[dict]:
@@ -253,8 +255,8 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
     """Samples/s of ours (WebDataset and Parquet shards), GNM-style, LeRobot-style and the
     ceiling (module docstring), and ratios."""
     cfg = cfg or (QUICK if quick else BenchConfig())
-    with tempfile.TemporaryDirectory(prefix="fleetdata-loader-bench-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-loader-bench-") as tmp_name:
+        tmp = Path(tmp_name)
         if build_dir is None:
             src = write_synthetic(tmp / "src", synthetic_episodes(cfg.episodes, cfg.ticks, cfg.seed), cfg.seed)
         else:
@@ -318,7 +320,8 @@ def run_bench(build_dir: str | Path | None = None, quick: bool = False, cfg: Ben
         a quiet moment of one with a busy one of the other)."""
         k = 1 if per_cpu_s else 0
         pairs = [(ra[k], rb[k]) for ra, rb in zip(rounds[a], rounds[b])]
-        return round(float(np.median([x / y for x, y in pairs])), 2) if all(x and y for x, y in pairs) else None
+        quotients = [x / y for x, y in pairs if x and y]
+        return round(float(np.median(quotients)), 2) if len(quotients) == len(pairs) else None
 
     return {
         "ours_sps": round(sps["ours"], 1),

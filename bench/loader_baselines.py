@@ -35,6 +35,14 @@ def context_ticks(t: int, stride: int) -> range:
     return range(t - CONTEXT_TICKS * stride, t + 1, stride)
 
 
+def _decode_rgb(jpeg: bytes, where: str) -> np.ndarray:
+    """The (H, W, 3) RGB pixels of one JPEG; ValueError naming ``where`` when it does not decode."""
+    rgb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR_RGB)
+    if rgb is None:
+        raise ValueError(f"{where}: not a decodable JPEG")
+    return rgb
+
+
 def complete_targets(frames: pa.Table, samples: pa.Table) -> pa.Table:
     """The samples whose 11 context frames all exist (what the shards keep, but for the rare target
     at a context stride above 1 that lacks only a frame between two)."""
@@ -105,8 +113,9 @@ class GnmStyleDataset(_BaselineDataset):
         ep, t = self.labels.episode[i], int(self.labels.tick[i])
         frames = []
         for tick in context_ticks(t, int(self.labels.stride[i])):
-            with open(self.root / ep / f"{tick}.jpg", "rb") as f:
-                img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR_RGB)
+            path = self.root / ep / f"{tick}.jpg"
+            with open(path, "rb") as f:
+                img = _decode_rgb(f.read(), str(path))
             frames.append(img.transpose(2, 0, 1))
         return self.labels.sample(i, np.stack(frames))
 
@@ -119,7 +128,7 @@ def write_lerobot_layout(frames: dict[str, pa.Table], root: Path, gop: int = 2, 
             stream.width, stream.height, stream.pix_fmt = 352, 128, "yuv420p"
             stream.time_base = Fraction(1, TICK_HZ)
             for tick, jpeg in zip(table.column("tick").to_pylist(), table.column("jpeg").to_pylist()):
-                rgb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR_RGB)
+                rgb = _decode_rgb(jpeg, f"episode {ep} tick {tick}")
                 frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
                 frame.pts, frame.time_base = tick, Fraction(1, TICK_HZ)
                 out.mux(stream.encode(frame))
@@ -136,6 +145,7 @@ class LeRobotStyleDataset(_BaselineDataset):
         frames: dict[int, np.ndarray] = {}
         with av.open(str(self.root / f"{ep}.mp4")) as container:
             stream = container.streams.video[0]
+            assert stream.time_base is not None  # a decoded MP4 stream has one
             container.seek(int(Fraction(first, TICK_HZ) / stream.time_base), stream=stream, backward=True)
             for frame in container.decode(stream):
                 tick = round(frame.time * TICK_HZ)

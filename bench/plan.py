@@ -381,12 +381,13 @@ def critical_path(wall_s: dict[str, float], graph: dict[str, Node]) -> tuple[lis
         prev = max(node.deps, key=lambda d: finish[d], default=None)
         before[name] = prev
         finish[name] = (finish[prev] if prev else 0.0) + wall_s[name]
-    last: str | None = max(finish, key=lambda s: finish[s])
+    last = max(finish, key=lambda s: finish[s])
     end_s = finish[last]
     path = []
-    while last is not None:
-        path.append(last)
-        last = before[last]
+    at: str | None = last
+    while at is not None:
+        path.append(at)
+        at = before[at]
     return path[::-1], end_s
 
 

@@ -31,6 +31,7 @@ import resource
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from functools import partial
@@ -38,7 +39,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from fleetdata.bench.scale_reductions import run_reductions
-from fleetdata.dags.graph import PRODUCTS, STAGES
+from fleetdata.dags.graph import PRODUCTS, STAGES, StageDef
 from fleetdata.dags.runner import run_product
 from fleetdata.dags.spec import BuildSpec, SourceSpec, resolve_sources
 from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
@@ -84,7 +85,7 @@ def _group_task(root: Path, group: int, refs, registry, *, upstream: list[TaskRe
 def metadata_only_stages() -> dict:
     """The pipeline's stage definitions with metadata-only functions (same graph, same keys)."""
 
-    def stand_in(s) -> object:
+    def stand_in(s: StageDef) -> Callable[..., TaskOutput]:
         return _per_source_task if s.per_source else _group_task if s.group_count else _reduction_task
 
     return {name: replace(s, fn=partial(stand_in(s), stage=name)) for name, s in STAGES.items()}
@@ -135,8 +136,8 @@ def run_bench(segments: int = SEGMENTS, quick: bool = False, progress: bool = Fa
     """Run the benchmark (see the module docstring); returns one JSON-serialisable dict."""
     if quick:
         segments = min(segments, QUICK_SEGMENTS)
-    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-scale-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-scale-") as tmp_name:
+        tmp = Path(tmp_name)
         _write_sources(tmp / "logs", segments)
         if progress:
             print(f"bench scale: {segments} sources written; first build", file=sys.stderr)

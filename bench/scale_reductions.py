@@ -24,6 +24,7 @@ import random
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from fleetdata.bench.scale_report import run_report_merge
 from fleetdata.dags.stages import merge_quarantine_task
@@ -49,7 +50,7 @@ SEED = 0
 
 def _shard(fmt: str, name: str, chunks: int, rng: random.Random) -> dict:
     sizes = [rng.randrange(900_000, 1_300_000) for _ in range(chunks)]
-    doc = {
+    doc: dict[str, Any] = {
         "name": name,
         "sha256": f"{rng.getrandbits(256):064x}",
         "bytes": sum(sizes) + 1024,

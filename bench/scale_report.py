@@ -212,6 +212,7 @@ def run_report_merge(
         start = time.perf_counter()
         merged = rpt.merge_files([root / p for p in paths])
         merge_s = time.perf_counter() - start
+        assert merged is not None  # None only for no files; the synthetic build has one per segment
         start = time.perf_counter()
         summary = build_report(root, manifest={"build": "bench", "product": "pretrain"}, merged=merged)
         report_s = time.perf_counter() - start

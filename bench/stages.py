@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import dask
+from rosbags.interfaces import ConnectionExtRosbag1
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
@@ -66,8 +67,10 @@ def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: st
         if compression is not None:
             writer.set_compression(Ros1Writer.CompressionFormat[compression.upper()])
         with writer:
-            out = {
-                c.id: writer.add_connection(
+            out = {}
+            for c in reader.connections:
+                assert isinstance(c.ext, ConnectionExtRosbag1)  # a ROS 1 bag's connections
+                out[c.id] = writer.add_connection(
                     c.topic,
                     c.msgtype,
                     msgdef=c.msgdef.data,
@@ -75,8 +78,6 @@ def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: st
                     callerid=c.ext.callerid,
                     latching=c.ext.latching,
                 )
-                for c in reader.connections
-            }
             for conn, t_ns, raw in reader.messages():
                 writer.write(out[conn.id], t_ns, raw)
     tmp.replace(path)
@@ -100,6 +101,7 @@ def build_tasks(spec_path: Path, build: Path, results: list[TaskResult]) -> dict
     """The tasks of every stage of ``spec_path``'s product, as the runner made them for the build
     at ``build`` whose ``results`` are given (same keys: same sources, fingerprints and results)."""
     spec = load_spec(spec_path)
+    assert spec.registry is not None  # load_spec always builds one
     product = PRODUCTS[spec.params.get("product", "pretrain")]
     refs = resolve_sources(spec)
     fingerprints, _ = fingerprint_sources(
@@ -199,8 +201,8 @@ def run_bench(quick: bool = False) -> dict:
     """Run the benchmark (see the module docstring); one JSON-serialisable dict."""
     minutes, size = (0.34, (640, 360)) if quick else (1.0, (1920, 1080))
     dask_environ = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()}
-    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-stages-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fleetdata-bench-stages-") as tmp_name:
+        tmp = Path(tmp_name)
         data = _inputs(tmp / "data", minutes, size)
         spec = _spec(tmp / "data", tmp / "spec.yaml")
         cold, warm, results = _cold_and_warm(spec, tmp, "build", None)

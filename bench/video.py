@@ -53,9 +53,10 @@ from tqdm import tqdm
 
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.logs import open_log
+from fleetdata.pipeline.logs.messages import ImageMsg
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, plan_logs, run_job
 from fleetdata.pipeline.video.calibration import Calibration, load_calibration
-from fleetdata.pipeline.video.camera import CameraModel, CameraMount
+from fleetdata.pipeline.video.camera import CameraModel, CameraMount, OpenCVFisheye
 from fleetdata.pipeline.video.codec import open_decoder, plane_view
 from fleetdata.pipeline.video.overlap import Overlap
 from fleetdata.pipeline.video.stage import undistort_log
@@ -97,8 +98,13 @@ def make_clip(out: Path, seconds: float, seed: int = 0) -> tuple[Path, Path, str
 
 def read_packets(log_dir: Path, topic: str = VIDEO_TOPIC) -> list[bytes]:
     """The payloads of a topic's CompressedVideo messages, in file order."""
+    packets: list[bytes] = []
     with open_log(log_dir, log_dir.name, load_datasets()["fleet"]) as log:
-        return [msg.data for _, msg in log.read({"image": topic})]
+        for _, msg in log.read({"image": topic}):
+            if not isinstance(msg, ImageMsg):
+                raise ValueError(f"{log_dir}: a {topic} message does not read as an image ({msg})")
+            packets.append(msg.data)
+    return packets
 
 
 def decode_all(packets: list[bytes], per_frame: Callable[[av.VideoFrame], None]) -> int:
@@ -135,8 +141,10 @@ OVERLAPPED = {"ours"}  # methods whose remap and JPEG run on the helper thread, 
 
 
 def _methods(calibration: Calibration, view: TargetView, plan: RemapPlan) -> dict[str, Callable]:
-    cam = calibration.camera
-    R, P = naive_rectification(calibration.mount, view, (WIDTH, HEIGHT))
+    cam, mount = calibration.camera, calibration.mount
+    if not isinstance(cam, OpenCVFisheye) or mount is None:
+        raise ValueError(f"{calibration.path}: the naive paths need an OpenCV fisheye camera and its mount")
+    R, P = naive_rectification(mount, view, (WIDTH, HEIGHT))
     maps = cv2.fisheye.initUndistortRectifyMap(cam.K, cam.D, R, P, (WIDTH, HEIGHT), cv2.CV_16SC2)
     matrix = yuv_to_bgr_matrix()  # the sample encoder's BT.601 limited range, what FFmpeg assumes too
     size = (view.width_px, view.height_px)
@@ -169,14 +177,16 @@ def _timed(packets: list[bytes], to_view: Callable | None, overlapped: bool = Fa
     if to_view is None:
         decode_all(packets, lambda frame: None)
     elif overlapped:
-        with Overlap() as ahead:
+        with Overlap[None]() as ahead:
 
             def submit(frame):
                 for _, job in ahead.put(None, partial(encode, frame)):
+                    assert job is not None  # every entry has a job
                     job.result()  # raises what the helper raised
 
             decode_all(packets, submit)
             for _, job in ahead.drain():
+                assert job is not None
                 job.result()
     else:
         decode_all(packets, encode)
@@ -216,7 +226,8 @@ def oracle_maps(
     sited as the remap plan sites it); rays that miss the lens or the image map outside the plane."""
     uv, valid = source_pixels(camera, mount, supersampled(view, ORACLE_SUPERSAMPLING))
     uv = (uv + 0.5) / plane_scale - 0.5
-    return tuple(np.where(valid, uv[..., i], -64.0).astype(np.float32) for i in (0, 1))
+    map_x, map_y = (np.where(valid, uv[..., i], -64.0).astype(np.float32) for i in (0, 1))
+    return map_x, map_y
 
 
 def oracle_view(

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from fleetdata.anchors.stage import STAGE_VERSION as ANCHORS_VERSION
 from fleetdata.dags import stages as st
@@ -45,8 +46,9 @@ class StageDef:
     after: tuple[str, ...] = ()  # reductions: the stages whose tasks they reduce
     params_key: tuple[str, ...] = ()  # which spec.params sections the stage takes
     uses: str | None = None  # per-source and grouped stages: a reduction whose result they read
-    # The part of that result they depend on, given a per-source task's source or a group's sources.
-    keyed_by: Callable[[dict, SourceRef], str] | Callable[[dict, list[SourceRef]], str] | None = None
+    # The part of that result they depend on, given a per-source task's source (a SourceRef) or a
+    # group's sources (a list of them); set with ``uses``.
+    keyed_by: Callable[[dict, Any], str] | None = None
     # Grouped stages: the number of groups, from the stage's params (one task per non-empty group).
     group_count: Callable[[dict], int] | None = None
     takes_build: bool = False  # gets the build's identity (name, product, params) as ``build=``
@@ -230,6 +232,7 @@ class GraphBuilder:
                 raise ValueError(f"stage {name!r} needs {', '.join(missing)}, which the product does not run first")
             for i, (ref, fp) in enumerate(self.sources):
                 if used is not None:
+                    assert stage.keyed_by is not None  # set with uses
                     part = stage.keyed_by(used_result.payload, ref) if used_result and used_result.ok else "failed"
                     fp = f"{fp}:{part}"
                 deps = tuple(self._per_source[i][n].key for n in needs)
@@ -255,6 +258,7 @@ class GraphBuilder:
     def _group_tasks(self, stage: StageDef, params: dict, results: dict[str, TaskResult]) -> list[Task]:
         """One task per non-empty group of sources, in group order; its deps are its sources'
         tasks of ``stage.after``, in source order."""
+        assert stage.group_count is not None  # a grouped stage
         n = stage.group_count(params)
         members: dict[int, list[int]] = {}
         for i, (ref, _) in enumerate(self.sources):
@@ -266,6 +270,7 @@ class GraphBuilder:
             refs = [self.sources[i][0] for i in idx]
             part = ""
             if used is not None:
+                assert stage.keyed_by is not None  # set with uses
                 part = stage.keyed_by(used_result.payload, refs) if used_result and used_result.ok else "failed"
             deps = tuple(self._per_source[i][s].key for i in idx for s in stage.after if s in self._per_source[i])
             tasks.append(

@@ -90,7 +90,7 @@ def record_report(location: str | Path, summary: dict) -> bool:
     marker = layout.TASK_MARKER.format(stage="report", key=keys[0])
     if store.exists(marker):
         record = json.loads(store.read_bytes(marker))
-        stats = {a["path"]: store.signature(a["path"]) for a in artefacts}
+        stats = {a.path: store.signature(a.path) for a in output.artefacts}
         record.update(artefacts=artefacts, payload=output.payload, stats=stats)
         store.write_bytes(marker, json_bytes(record))
     kept = [a for a in manifest["artefacts"] if a["stage"] != "report"]

@@ -3,7 +3,7 @@
 Each section the stages take (``dags.graph``'s ``params_key``s) is a mapping of the fields of that
 stage's config: ``timeline`` (:class:`TimelineConfig`), ``split`` (:class:`SplitConfig`),
 ``labels`` (:class:`LabelConfig`), ``preferences`` (:class:`PreferenceConfig`), ``video``
-(``jpeg_quality``, ``min_view_coverage``), ``anchors`` (``k``, ``seed``, ``sample_size``), ``shards``
+(:class:`VideoConfig`), ``anchors`` (``k``, ``seed``, ``sample_size``), ``shards``
 (``chunk_targets``, ``shard_bytes``); and ``product``, a product's name. :func:`check_params`
 refuses an unknown section or key, a value of the wrong type, a number that is not finite or out
 of its range, and whatever the config's own ``__post_init__`` refuses, each as a
@@ -19,13 +19,14 @@ import types
 import typing
 from collections.abc import Mapping
 
+from fleetdata.anchors.kmeans import DEFAULT_K
 from fleetdata.pipeline.ingest.stage import SplitConfig
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
 from fleetdata.pipeline.labels.stage import LabelConfig
 from fleetdata.pipeline.preferences.stage import PreferenceConfig
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS
 from fleetdata.pipeline.shards.stage import ShardConfig
-from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE
+from fleetdata.pipeline.video.stage import VideoConfig
 
 PRODUCT_NAMES = ("pretrain", "fleet_sft", "preferences")  # dags.graph.PRODUCTS (tests check they agree)
 
@@ -35,14 +36,8 @@ class ParamError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Video:
-    jpeg_quality: int = 90
-    min_view_coverage: float = MIN_VIEW_COVERAGE
-
-
-@dataclasses.dataclass(frozen=True)
 class _Anchors:
-    k: int = 64
+    k: int = DEFAULT_K
     seed: int = 0
     sample_size: int | None = None
 
@@ -62,7 +57,7 @@ SECTIONS: dict[str, type] = {
     "split": SplitConfig,
     "labels": LabelConfig,
     "preferences": PreferenceConfig,
-    "video": _Video,
+    "video": VideoConfig,
     "anchors": _Anchors,
     "shards": _Shards,
 }

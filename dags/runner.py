@@ -25,7 +25,8 @@ from pathlib import Path
 import dask
 import pyarrow as pa
 import pyarrow.parquet as pq
-from distributed import Client, LocalCluster, as_completed
+from dask.typing import Key
+from distributed import Client, Future, LocalCluster, as_completed
 from tqdm import tqdm
 
 from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
@@ -255,8 +256,10 @@ def run_product(
 
 def _causes(exc: BaseException) -> list[BaseException]:
     out: list[BaseException] = []
-    while (exc := exc.__cause__ or exc.__context__) is not None and exc not in out:
-        out.append(exc)
+    cause = exc.__cause__ or exc.__context__
+    while cause is not None and cause not in out:
+        out.append(cause)
+        cause = cause.__cause__ or cause.__context__
     return out
 
 
@@ -360,8 +363,8 @@ class _Submission:
 
     def __init__(self, client: Client, store: Store, rehash: bool, progress: bool):
         self.client, self.store, self.rehash = client, store, rehash
-        self.batch_of: dict[str, object] = {}  # task key -> the future of the batch running it
-        self.pending: dict[str, tuple[object, str]] = {}  # future key -> (future, stage)
+        self.batch_of: dict[str, Future] = {}  # task key -> the future of the batch running it
+        self.pending: dict[Key, tuple[Future, str]] = {}  # future key -> (future, stage)
         self.results: dict[str, TaskResult] = {}
         self.counts: dict[str, list[int]] = {}  # stage -> [tasks done, tasks], in submission order
         # disable=None: tqdm's own rule, no bar when stderr is not a terminal (a log file, a pipe).
@@ -379,8 +382,9 @@ class _Submission:
         """Whether ``task`` was verified done here (its result recorded)."""
         if self.store.local is None:
             return False  # one request per marker and artefact: the workers do it in parallel
-        upstream = [self.results.get(k) for k in task.deps + task.unkeyed_deps]
-        if not all(u is not None and u.ok for u in upstream):
+        keys = task.deps + task.unkeyed_deps
+        upstream = [u for u in (self.results.get(k) for k in keys) if u is not None and u.ok]
+        if len(upstream) != len(keys):
             return False
         result = done_result(task, self.store, upstream, self.rehash)
         if result is not None:

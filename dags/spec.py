@@ -283,11 +283,14 @@ def check_output(spec: BuildSpec, out: str | Path) -> None:
     a source of itself (or its pruning would delete sources)."""
     target = str(out).rstrip("/") if is_remote(out) else local_path(out).resolve()
     for i, src in enumerate(spec.sources):
-        if isinstance(src.root, Path) != isinstance(target, Path):
+        root = src.root
+        if isinstance(root, str) and isinstance(target, str):
+            a, b = f"{root}/", f"{target}/"
+            inside, holds = b.startswith(a), a.startswith(b)
+        elif isinstance(root, Path) and isinstance(target, Path):
+            inside, holds = root == target or root in target.parents, target in root.parents
+        else:  # a local folder and a URL never overlap
             continue
-        a, b = (f"{src.root}/", f"{target}/") if isinstance(target, str) else (src.root, target)
-        inside = b.startswith(a) if isinstance(a, str) else (a == b or a in b.parents)
-        holds = a.startswith(b) if isinstance(a, str) else b in a.parents
         if inside or holds:
             where = "is inside" if inside else "holds"
             raise SpecError(

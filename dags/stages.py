@@ -41,7 +41,7 @@ from fleetdata.pipeline.preferences.stage import PreferenceConfig, extract_prefe
 from fleetdata.pipeline.report.partials import write_source_partial
 from fleetdata.pipeline.report.stage import build_report
 from fleetdata.pipeline.shards.groups import DEFAULT_GROUPS, merge_shard_indexes, run_shard_group
-from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE, undistort_log
+from fleetdata.pipeline.video.stage import VideoConfig, undistort_log
 from fleetdata.pipeline.video.undistort import MapCache
 from fleetdata.schemas import layout
 from fleetdata.schemas.problems import quarantine_rows, quarantine_table
@@ -162,7 +162,7 @@ def video_task(
     ds = registry.datasets[ref.dataset]
     if ref.camera is not None:  # the spec placed this source's camera (sources[i].camera)
         ds = replace(ds, camera=ref.camera)
-    opts = video or {}
+    cfg = VideoConfig(**(video or {}))
     result = undistort_log(
         ref.path,
         ds,
@@ -170,10 +170,10 @@ def video_task(
         ref.calibration,
         None,
         root,
-        jpeg_quality=opts.get("jpeg_quality", 90),
+        jpeg_quality=cfg.jpeg_quality,
         cache=MapCache(),
         source=ref.source,
-        min_coverage=opts.get("min_view_coverage", MIN_VIEW_COVERAGE),
+        min_coverage=cfg.min_view_coverage,
     )
     part = layout.VIDEO_QUARANTINE.format(source=layout.source_slug(ref.dataset, ref.source))
     write_parquet_atomic(result.quarantine, root / part)
@@ -370,12 +370,12 @@ def preferences_task(
     scale = anchors.payload.get("scales_m", {}).get(ref.dataset)
     cfg = PreferenceConfig(**(preferences or {}))
     result = extract_preferences(
-        ref.path, ds, rows, timelines, root / layout.FRAMES_DIR, anchor_array, scale, cfg, source=ref.source
+        Path(ref.path), ds, rows, timelines, root / layout.FRAMES_DIR, anchor_array, scale, cfg, source=ref.source
     )
     written = write_preferences(result, root / layout.PREFERENCES_DIR)
     arts = [Artefact(f"{layout.PREFERENCES_DIR}/{w.path}", w.kind, w.rows) for w in written]
     quarantine = next((f"{layout.PREFERENCES_DIR}/{w.path}" for w in written if w.kind == "quarantine"), None)
-    payload = {"summary": result.summary()}
+    payload: dict[str, object] = {"summary": result.summary()}
     if quarantine:
         payload["quarantine"] = quarantine
     return TaskOutput(arts, payload)

@@ -28,7 +28,7 @@ import json
 import tempfile
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -243,7 +243,7 @@ def _done(task: Task, store: Store, upstream: list[TaskResult], inputs: str | No
 
 
 def execute(
-    task: Task, root: str, upstream: list[TaskResult], reads: list[TaskResult] = (), rehash: bool = False
+    task: Task, root: str, upstream: list[TaskResult], reads: Sequence[TaskResult] = (), rehash: bool = False
 ) -> TaskResult:
     """Run a task unless a verified marker says it is done; never raises. ``root``: the build's
     location (path or URL); ``reads``: results of tasks besides ``upstream`` whose artefacts the
@@ -270,7 +270,7 @@ def execute(
                 {"path": a.path, "kind": a.kind, "rows": a.rows, "sha256": file_sha256(local_root / a.path)}
                 for a in out.artefacts
             ]
-            stats = store.put_files(local_root, [a["path"] for a in artefacts])
+            stats = store.put_files(local_root, [a.path for a in out.artefacts])
     except Exception as exc:  # noqa: BLE001 - a failing task is reported, not fatal to the build
         if (storage := storage_failure(exc)) is not None:  # the build's disk or store, not the task
             return _failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)

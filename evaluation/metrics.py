@@ -255,7 +255,7 @@ def per_sample(
         min_fde_m=fde.min(axis=1),
         l2_m=ade[rows, scores.argmax(axis=1)],
         min_moe_deg=orientation_error_deg(truth, candidates[rows, best]),
-        miss=~match.any(axis=1),
+        miss=np.logical_not(match.any(axis=1)),
         motion_type=classify_motion(truth, speed_mps),
         scores=scores,
         true_positive=first_match_true_positives(match, scores),

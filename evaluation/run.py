@@ -83,6 +83,7 @@ def evaluate_build(
     if predictor is not None:
         predict = PREDICTORS[predictor](build)
     else:
+        assert predictions is not None  # exactly one of the two, checked above
         rows = read_predictions(predictions, list(samples.keys))
     parts = []
     for start in range(0, len(samples), BLOCK_SAMPLES):
@@ -109,7 +110,7 @@ def evaluate_build(
         "by_embodiment": _groups(m, samples.embodiment_id, embodiments),
         "thresholds": asdict(thresholds),
         "definitions": DEFINITIONS,
-        "note": NOTES.get(predictor),
+        "note": None if predictor is None else NOTES.get(predictor),
     }
 
 

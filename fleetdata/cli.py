@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TypeVar
 
 from fleetdata import package_version
 from fleetdata.pipeline.sample_data.releases import SAMPLE_RELEASES
@@ -43,7 +44,10 @@ def _writable_dir(path: Path) -> Path:
     return path
 
 
-def _parse(text: str, kind: type) -> int | float:
+_Number = TypeVar("_Number", int, float)
+
+
+def _parse(text: str, kind: type[_Number]) -> _Number:
     """``text`` as an int or float, or the argparse error saying what it is not."""
     try:
         return kind(text)
@@ -130,6 +134,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         spec = load_spec(Path(args.spec), args.root)
     except SpecError as exc:
         raise CliError(str(exc)) from exc
+    assert spec.registry is not None  # load_spec always builds one
     datasets, embodiments = spec.registry.datasets, spec.registry.embodiments
     refs = resolve_sources(spec)
     if not refs:

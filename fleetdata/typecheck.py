@@ -4,9 +4,10 @@ The top-level folders install under one import root (``pyproject.toml [tool.setu
 package-dir``: ``schemas/`` is ``fleetdata.schemas``), which mypy cannot see from the editable
 install. :func:`link_tree` mirrors that mapping as a tree of symlinks under ``build/typecheck``;
 ``python -m fleetdata.typecheck [MYPY ARGS]`` builds it and runs mypy there with the repository's
-``[tool.mypy]`` configuration (strict on ``fleetdata.schemas`` and ``fleetdata.loaders``) and its
-cache under ``build/``, so a second run only rechecks what changed. Without arguments it checks
-:data:`STRICT_PACKAGES`; the exit status is mypy's. A development tool: it checks the checkout
+``[tool.mypy]`` configuration and its cache under ``build/``, so a second run only rechecks what
+changed. Without arguments it checks the whole package: :data:`STRICT_PACKAGES` (the public API and
+the I/O under it) with every flag of ``mypy --strict``, the rest with mypy's defaults; the exit
+status is mypy's. A development tool: it checks the checkout
 this module lives in, with mypy from the ``test`` extra.
 """
 
@@ -45,9 +46,9 @@ def link_tree(repo: Path, tree: Path) -> Path:
 
 
 def mypy_args(argv: list[str]) -> list[str]:
-    """mypy's command line: the repository's configuration and cache, then ``argv`` or the strict
-    packages."""
-    targets = argv or [arg for pkg in STRICT_PACKAGES for arg in ("-p", pkg)]
+    """mypy's command line: the repository's configuration and cache, then ``argv`` or the whole
+    package."""
+    targets = argv or ["-p", "fleetdata"]
     return ["--config-file", str(REPO / "pyproject.toml"), "--cache-dir", str(TREE / ".mypy_cache"), *targets]
 
 

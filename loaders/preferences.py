@@ -36,11 +36,11 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow.parquet as pq
 import torch
-import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
 from fleetdata.loaders.chunks import decode_frames
 from fleetdata.loaders.read import channels_first
+from fleetdata.loaders.stream import resolve_rank
 from fleetdata.schemas.tables import CONTEXT_FRAMES, HORIZON_WAYPOINTS
 from fleetdata.schemas.trajectory import normalize_traj
 
@@ -159,17 +159,6 @@ def rank_order(
     return order[rank::world_size]
 
 
-def _resolve_rank(rank: int | None, world_size: int | None) -> tuple[int, int]:
-    """Explicit values win; otherwise torch.distributed's when initialised; otherwise (0, 1)."""
-    if (rank is None or world_size is None) and dist.is_available() and dist.is_initialized():
-        rank = dist.get_rank() if rank is None else rank
-        world_size = dist.get_world_size() if world_size is None else world_size
-    rank, world_size = rank or 0, world_size or 1
-    if not 0 <= rank < world_size:
-        raise ValueError(f"rank {rank} not in 0..{world_size - 1}")
-    return rank, world_size
-
-
 class PreferenceLoader:
     """``DataLoader`` over a :class:`PreferencePairs` with seeded shuffle, rank split and exact
     resume (module docstring). Yields :class:`PreferenceSample` batches. Extra keyword arguments go
@@ -196,7 +185,7 @@ class PreferenceLoader:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.dataset, self.batch_size, self.seed, self.shuffle = dataset, batch_size, seed, shuffle
         self.drop_remainder = drop_remainder
-        self.rank, self.world_size = _resolve_rank(rank, world_size)
+        self.rank, self.world_size = resolve_rank(rank, world_size)
         self.num_workers, self.kwargs = num_workers, kwargs
         self._epoch, self._consumed = 0, 0
 

@@ -391,11 +391,11 @@ def compute_scales(
     prev = (previous or {}).get("datasets", {})
     out: dict[str, DatasetScale] = {}
     for name, reach in sorted((reach_m or {}).items()):
-        ds = datasets[name]
-        configured = ds.normalization.scale_m is not None
-        scale = float(ds.normalization.scale_m) if configured else float(reach)
-        source = "config" if configured else "embodiment_reach"
-        out[name] = DatasetScale(name, ds.id, scale, source, False, None, _scale_params(ds, cfg), None, None)
+        entry = datasets[name]
+        configured = entry.normalization.scale_m
+        scale = float(configured) if configured is not None else float(reach)
+        source = "config" if configured is not None else "embodiment_reach"
+        out[name] = DatasetScale(name, entry.id, scale, source, False, None, _scale_params(entry, cfg), None, None)
     for name, p in merged.per_dataset.items():
         ds = datasets.get(name)
         if ds is None or ds.id != p.dataset_id:

@@ -522,7 +522,7 @@ def _data_table(columns: dict[str, np.ndarray]) -> pa.Table:
     for f in DATA_FEATURES:
         values = columns[f.key]
         array = pa.array(values.ravel(), type=pa.from_numpy_dtype(np.dtype(f.dtype)))
-        feature = {"dtype": f.dtype, "_type": "Value"}
+        feature: dict[str, object] = {"dtype": f.dtype, "_type": "Value"}
         if f.shape != (1,):
             for length in reversed(f.shape):
                 array = pa.FixedSizeListArray.from_arrays(array, length)

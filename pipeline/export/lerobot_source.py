@@ -143,7 +143,8 @@ def read_runs(
 def relative_pose(xyyaw: np.ndarray) -> np.ndarray:
     """(n, 3) odometry poses (x_m, y_m, yaw_rad in the odom frame) as poses in the robot frame
     of the first, float32: float64 differences first, so a far odom origin costs no precision."""
-    return relative_poses(*xyyaw[0], xyyaw[:, 0], xyyaw[:, 1], xyyaw[:, 2]).astype(np.float32)
+    x0_m, y0_m, yaw0_rad = xyyaw[0]
+    return relative_poses(x0_m, y0_m, yaw0_rad, xyyaw[:, 0], xyyaw[:, 1], xyyaw[:, 2]).astype(np.float32)
 
 
 def _labels(

@@ -59,7 +59,10 @@ class Mp4Writer:
             **{key: str(value) for key, value in settings.extra_options},
             "threads": str(settings.threads),
         }
-        self._stream = self._container.add_stream(settings.codec, rate=fps, options=options)
+        stream = self._container.add_stream(settings.codec, rate=fps, options=options)
+        # a codec named at run time is typed as any kind of stream: settings.codec is a video encoder
+        assert isinstance(stream, av.VideoStream)
+        self._stream = stream
         self._stream.width = width_px
         self._stream.height = height_px
         self._stream.pix_fmt = settings.pix_fmt

@@ -107,7 +107,7 @@ def read_raw_log(path: Path, ds: DatasetDef, source: str, robot_instance: str, s
         # parts of the container read past (a corrupt chunk, a garbled summary): one row each
         problems.extend(Problem(d.reason, d.detail, d.first_ns, d.last_ns) for d in log.damage())
     for (role, reason), msgs in bad.items():
-        span = [m.recv_ns for m in msgs if 0 <= m.recv_ns < NS_LIMIT] or [None]
+        span: list[int | None] = [m.recv_ns for m in msgs if 0 <= m.recv_ns < NS_LIMIT] or [None]
         problems.append(
             Problem(
                 reason,

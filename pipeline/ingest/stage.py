@@ -19,6 +19,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -135,22 +136,25 @@ def ingest_log(
     ds = datasets[ref.dataset]
     emb = embodiments[ds.embodiment]
     empty = conform(pa.Table.from_pylist([], schema=schema_for("episodes")), "episodes")
+    # Local paths, as a task gets them (dags.tasks); SourceRef also allows them as strings.
+    path = Path(ref.path)
+    calibration = None if ref.calibration is None else Path(ref.calibration)
     try:
-        if not ref.path.exists():
-            raise LogError("unreadable_file", f"{ref.source}: {ref.path} does not exist (or is a broken link)")
+        if not path.exists():
+            raise LogError("unreadable_file", f"{ref.source}: {path} does not exist (or is a broken link)")
         cal_id = ""
         if ds.camera is not None and ds.camera.calibration == "per_instance":
-            if ref.calibration is None or not ref.calibration.is_file():
+            if calibration is None or not calibration.is_file():
                 raise LogError(
                     "missing_calibration",
-                    f"{ref.source}: no calibration for robot {ref.robot_instance!r} (looked for {ref.calibration})",
+                    f"{ref.source}: no calibration for robot {ref.robot_instance!r} (looked for {calibration})",
                 )
-            cal_id = calibration_id(ref.calibration, ref.source)
+            cal_id = calibration_id(calibration, ref.source)
         try:
-            digest = tree_sha256(ref.path)
+            digest = tree_sha256(path)
         except OSError as exc:
-            raise LogError("unreadable_file", f"{ref.source}: cannot read {ref.path}: {exc}") from exc
-        raw = read_raw_log(ref.path, ds, ref.source, ref.robot_instance, digest)
+            raise LogError("unreadable_file", f"{ref.source}: cannot read {path}: {exc}") from exc
+        raw = read_raw_log(path, ds, ref.source, ref.robot_instance, digest)
     except LogError as err:
         q = _quarantine(ref, [Problem(err.reason, err.detail)])
         return IngestResult(
@@ -161,7 +165,7 @@ def ingest_log(
         )
     result = build_timelines(raw, emb.max_speed_mps, emb.max_yaw_rate_radps, timeline_cfg)
     timelines: dict[str, pa.Table] = {}
-    rows = []
+    rows: list[dict[str, Any]] = []
     for ep in result.episodes:
         ep_id = episode_id(ds.name, ref.source, ep.segment_index)
         timelines[ep_id] = _timeline_table(ep_id, ep)

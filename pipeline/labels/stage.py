@@ -253,7 +253,7 @@ def label_episode(
     ks = WAYPOINT_STRIDE_TICKS * np.arange(1, HORIZON_WAYPOINTS + 1)
     traj = _relative(x, y, yaw, t[:, None], t[:, None] + ks)  # (m, 20, 3)
     steps = _relative(x, y, yaw, t[:, None] + ks - WAYPOINT_STRIDE_TICKS, t[:, None] + ks)  # each 0.2 s interval
-    reversing = (steps[:, :, 0] < -cfg.reverse_step_m).any(axis=1)
+    reversing = np.any(steps[:, :, 0] < -cfg.reverse_step_m, axis=1)
     context = _context_ticks(t, context_stride)
     vo = _relative(x, y, yaw, context[:, :-1], context[:, 1:])  # (m, 10, 3)
     distinct = _distinct_frames(timeline.column("frame_index").to_numpy(), context)

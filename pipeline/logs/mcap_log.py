@@ -35,7 +35,7 @@ from __future__ import annotations
 import base64
 import json
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -204,7 +204,9 @@ def foxglove_fix(msg, recv_ns: int) -> GpsMsg:
     return GpsMsg(_stamp_ns(msg.timestamp), recv_ns, lat, lon, -1 if math.isnan(lat) or math.isnan(lon) else 0)
 
 
-def _records(role: str, msgtype: str, msg, recv_ns: int, index: int, tf_frames: tuple[str, str] | None) -> list[Record]:
+def _records(
+    role: str, msgtype: str, msg, recv_ns: int, index: int, tf_frames: tuple[str, str] | None
+) -> Sequence[Record]:
     """The records of one decoded message: Foxglove schemas here, ROS 2 types by the shared table."""
     if not msgtype.startswith("foxglove."):
         return ros_records(role, msgtype, msg, recv_ns, index, tf_frames)
@@ -221,7 +223,6 @@ class McapLog(LogReader):
 
     def __init__(self, path: Path, source: str):
         self.path, self.source = Path(path), source
-        self._mcap: McapFile | None = None
         try:
             self._mcap = McapFile(self.path)
         except CONTAINER_ERRORS as exc:
@@ -296,6 +297,4 @@ class McapLog(LogReader):
         )
 
     def close(self) -> None:
-        if self._mcap is not None:
-            self._mcap.close()
-            self._mcap = None
+        self._mcap.close()  # idempotent

@@ -340,12 +340,10 @@ class McapFile:
             yield from self._wanted(records, channel_ids, False)
 
     def close(self) -> None:
-        if getattr(self, "_mm", None) is not None:
+        """Idempotent: closing a closed mmap or file does nothing."""
+        if hasattr(self, "_mm"):  # not made when opening failed before the magic check
             self._mm.close()
-            self._mm = None
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        self._file.close()
 
 
 def file_damage(source: str, mcap: McapFile, cut: bool) -> list[LogDamage]:

@@ -23,8 +23,9 @@ Velocities are NaN where the message type carries none (the ingest derives them 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -53,7 +54,8 @@ ROLE_TYPES: dict[str, frozenset[str]] = {
     "plan": frozenset({"nav_msgs/msg/Path"}),
 }
 # CompressedVideo ``format`` values and the libavcodec decoder for each.
-VIDEO_FORMATS = {"h264": "h264", "avc": "h264", "h265": "hevc", "hevc": "hevc"}
+VideoCodec = Literal["h264", "hevc"]
+VIDEO_FORMATS: dict[str, VideoCodec] = {"h264": "h264", "avc": "h264", "h265": "hevc", "hevc": "hevc"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -234,7 +236,7 @@ def plan_msg(msg, recv_ns: int) -> PlanMsg:
 
 def ros_records(
     role: str, msgtype: str, msg, recv_ns: int, index: int, tf_frames: tuple[str, str] | None
-) -> list[Record]:
+) -> Sequence[Record]:
     """The records of one deserialised ROS message of ``role`` (``index``: its position on its topic)."""
     if role == "image":
         return [image_msg(index, recv_ns, msgtype, msg)]

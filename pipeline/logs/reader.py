@@ -13,11 +13,14 @@ if the container itself breaks off part-way, everything before is yielded and th
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 from fleetdata.pipeline.logs.errors import LogDamage
 from fleetdata.pipeline.logs.messages import BadMsg, ImageMsg, Record
+
+_Data = TypeVar("_Data", bytes, memoryview)
 
 
 class LogReader(ABC):
@@ -63,7 +66,7 @@ def message_records(
     kind: str,
     index: int,
     recv_ns: int,
-    decode: Callable[[], list[Record]],
+    decode: Callable[[], Sequence[Record]],
     errors: tuple[type[BaseException], ...],
     want_image: Callable[[int], bool] | None,
 ) -> Iterator[tuple[str, Record]]:
@@ -85,7 +88,7 @@ def message_records(
         yield role, record
 
 
-def nonempty(data: bytes | memoryview) -> bytes | memoryview:
+def nonempty(data: _Data) -> _Data:
     """``data``, or ValueError for a zero-length message: one BadMsg in every container (an empty
     protobuf would decode to a message of defaults, an empty CDR or ROS 1 one fails by luck)."""
     if not len(data):

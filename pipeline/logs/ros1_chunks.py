@@ -300,10 +300,12 @@ class Ros1ChunksLog(LogReader):
 
     def _bag_header(self) -> tuple[int, int]:
         """(offset after the bag header record, its index_pos); ValueError when not a v2.0 bag."""
-        self._file.seek(0)
-        if self._file.read(len(MAGIC)) != MAGIC:
+        file = self._file
+        assert file is not None  # called by __init__ once the file is open
+        file.seek(0)
+        if file.read(len(MAGIC)) != MAGIC:
             raise ValueError("the file does not start with '#ROSBAG V2.0'")
-        fields, data_at, data_len = _top_record(self._file, self._size, len(MAGIC))
+        fields, data_at, data_len = _top_record(file, self._size, len(MAGIC))
         if _op(fields) != OP_BAG_HEADER:
             raise ValueError("the first record is not the bag header")
         if fields.get("encryptor"):
@@ -330,6 +332,7 @@ class Ros1ChunksLog(LogReader):
         want_image: Callable[[int], bool] | None = None,
         tf_frames: tuple[str, str] | None = None,
     ) -> Iterator[tuple[str, Record]]:
+        assert self._file is not None, "read() after close()"
         role_of = {topic: role for role, topic in roles.items()}
         wanted = [cid for cid, c in self._connections.items() if c.topic in role_of]
         counts = dict.fromkeys(role_of, 0)

@@ -38,15 +38,17 @@ def ros1_file_order(reader: Ros1Reader, conns: list[Connection]) -> Iterator[tup
     """``(connection, receive ns, raw)`` of ``conns`` in file order, through an open rosbags bag
     reader's index: what its ``messages()`` reads, in (chunk position, offset) order instead of
     receive-time order (the record parsing below is rosbags' own, one chunk decompressed at a time)."""
+    bio = reader.bio
+    assert bio is not None  # an open reader's file
     entries = sorted(
         ((e.chunk_pos, e.offset, e.time, c) for c in conns for e in reader.indexes[c.id]), key=lambda t: t[:2]
     )
-    at, chunk = None, None
+    at, chunk = None, BytesIO()  # the first entry reads its chunk (at is None)
     for chunk_pos, offset, time, conn in entries:
         if chunk_pos != at:
             head = reader.chunks[chunk_pos]
-            reader.bio.seek(head.datapos)
-            at, chunk = chunk_pos, BytesIO(head.decompressor(read_bytes(reader.bio, head.datasize)))
+            bio.seek(head.datapos)
+            at, chunk = chunk_pos, BytesIO(head.decompressor(read_bytes(bio, head.datasize)))
         chunk.seek(offset)
         while (header := Header.read(chunk)).get_uint8("op") == RecordType.CONNECTION:
             chunk.seek(read_uint32(chunk), os.SEEK_CUR)
@@ -59,7 +61,7 @@ class RosbagsLog(LogReader):
     def __init__(self, path: Path, source: str):
         self.path, self.source = Path(path), source
         try:
-            self._reader = AnyReader([self.path])
+            self._reader: AnyReader | None = AnyReader([self.path])
             self._reader.open()
         except READ_ERRORS as exc:
             raise LogError(
@@ -73,13 +75,18 @@ class RosbagsLog(LogReader):
         want_image: Callable[[int], bool] | None = None,
         tf_frames: tuple[str, str] | None = None,
     ) -> Iterator[tuple[str, Record]]:
+        reader = self._reader
+        assert reader is not None, "read() after close()"
         role_of = {topic: role for role, topic in roles.items()}
-        conns = [c for c in self._reader.connections if c.topic in role_of]
+        conns = [c for c in reader.connections if c.topic in role_of]
         counts = dict.fromkeys(role_of, 0)
-        if self._reader.is2:
-            messages = self._reader.messages(connections=conns)
+        messages: Iterator[tuple[Connection, int, bytes]]
+        if reader.is2:
+            messages = reader.messages(connections=conns)
         else:
-            messages = ros1_file_order(self._reader.readers[0], conns)
+            bag = reader.readers[0]
+            assert isinstance(bag, Ros1Reader)  # AnyReader reads ROS 1 bags when not is2
+            messages = ros1_file_order(bag, conns)
         last_recv = None
         while True:
             try:
@@ -103,7 +110,7 @@ class RosbagsLog(LogReader):
                 index,
                 recv_ns,
                 lambda: ros_records(
-                    role, conn.msgtype, self._reader.deserialize(nonempty(raw), conn.msgtype), recv_ns, index, tf_frames
+                    role, conn.msgtype, reader.deserialize(nonempty(raw), conn.msgtype), recv_ns, index, tf_frames
                 ),
                 _MESSAGE_ERRORS,
                 want_image,

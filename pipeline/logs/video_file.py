@@ -39,7 +39,9 @@ class VideoPacket:
 
 def _length_prefixed(extradata: bytes | None) -> bool:
     """Whether the stream's extradata is an avcC / hvcC record (MP4 form), not Annex B start codes."""
-    return bool(extradata) and not extradata.startswith((b"\x00\x00\x01", b"\x00\x00\x00\x01"))
+    if not extradata:
+        return False
+    return not extradata.startswith((b"\x00\x00\x01", b"\x00\x00\x00\x01"))
 
 
 def video_encoding(path: Path, source: str) -> str:

@@ -93,7 +93,7 @@ class PlanKeeper:
             else:
                 self._starts.append(lo)
                 self._ends.append(stamp_ns)
-            still = deque()
+            still: deque[Plan] = deque()
             for p in self._pending:
                 if self._covered(p.stamp_ns):
                     self.kept[p.stamp_ns] = p
@@ -159,6 +159,7 @@ def read_log_streams(
                         control.append((stamp, msg.mode))
                         keeper.on_control(stamp, msg.mode == CONTROL_MANUAL)
                     else:
+                        assert isinstance(msg, PlanMsg)  # the only other topic read
                         plan = _plan(msg, clock)
                         plan_stamps.append(plan.stamp_ns)
                         keeper.on_plan(plan)
@@ -171,6 +172,7 @@ def read_log_streams(
     except LogError as exc:
         problems.append(Problem(exc.reason, exc.detail))
     for topic, stamps in absurd.items():
+        assert window_ns is not None  # stamps are only set aside against a window
         problems.append(
             Problem(
                 "absurd_stamp",

@@ -308,7 +308,8 @@ def _assign(
     interventions: Sequence[Intervention], episodes: Sequence[_Episode]
 ) -> list[tuple[_Episode, int, int] | None]:
     """Per intervention: (episode holding its start, start tick, index within that episode) or None."""
-    out, count = [], {}
+    out: list[tuple[_Episode, int, int] | None] = []
+    count: dict[str, int] = {}  # episode id -> its interventions so far
     for iv in interventions:
         hit = next(((ep, k) for ep in episodes if (k := ep.start_tick(iv.start_ns)) is not None), None)
         if hit is None:
@@ -435,6 +436,7 @@ def preferences_from_streams(
     kept, frames = _with_frames(found, read_frames, context_stride, skipped)
     pairs = [p for _, p in kept]
     if anchors is not None and pairs:
+        assert scale_m is not None  # checked with the anchors above
         x_plus = normalize_traj(np.stack([p.x_plus_m for p in pairs]), scale_m)
         x_minus = normalize_traj(np.stack([p.x_minus_m for p in pairs]), scale_m)
         valid = np.stack([p.x_plus_valid for p in pairs])

@@ -257,6 +257,7 @@ def path_length_expr(column: str = "traj_m") -> pl.Expr:
         seg = ((x - px) * (x - px) + (y - py) * (y - py)).sqrt()
         total = seg if total is None else total + seg
         px, py = x, y
+    assert total is not None  # HORIZON_WAYPOINTS > 0
     return total
 
 
@@ -425,9 +426,9 @@ def manual_spans(timeline: pl.LazyFrame, min_takeover_s: float) -> pl.DataFrame:
     duration_s, kind; sorted by episode and start."""
     manual = timeline.filter(pl.col("control_mode") == CONTROL_MANUAL).select("episode_id", "tick")
     keys = ["episode_id", "tick"]
-    starts = manual.join(manual.with_columns(pl.col("tick") + 1), on=keys, how="anti")
-    ends = manual.join(manual.with_columns(pl.col("tick") - 1), on=keys, how="anti")
-    starts, ends = (df.sort(keys) for df in pl.collect_all([starts, ends], engine="streaming"))
+    first = manual.join(manual.with_columns(pl.col("tick") + 1), on=keys, how="anti")  # a run's first tick
+    last = manual.join(manual.with_columns(pl.col("tick") - 1), on=keys, how="anti")
+    starts, ends = (df.sort(keys) for df in pl.collect_all([first, last], engine="streaming"))
     spans = pl.DataFrame(
         {"episode_id": starts["episode_id"], "start_tick": starts["tick"], "end_tick": ends["tick"]},
         schema={"episode_id": pl.String, "start_tick": pl.Int32, "end_tick": pl.Int32},

@@ -138,7 +138,7 @@ def draw_overlays(
     return image, visible
 
 
-def _goal(pick: dict) -> tuple[float | None, float | None]:
+def _goal(pick: dict) -> tuple[float, float] | tuple[None, None]:
     goal = pick.get("goal_xy_m")
     return (None, None) if goal is None else (float(goal[0]), float(goal[1]))
 
@@ -375,8 +375,10 @@ def gallery_section(
     inputs = parts.stats["inputs"] if parts is not None else {}
     if episodes is None or not inputs.get("frames") or not inputs.get("samples"):
         return absent("gallery", title, intro, [rd.FRAMES, rd.SAMPLES])
+    assert parts is not None  # the inputs checked above are its
     robots = dict(episodes.select("episode_id", "robot_instance").iter_rows())
-    plots, listing, summary = [], [], {"present": True, "seed": GALLERY_SEED, "samples": {}, "pairs": []}
+    plots, listing = [], []
+    summary: dict = {"present": True, "seed": GALLERY_SEED, "samples": {}, "pairs": []}
     anchors = rd.load_anchors(root)
     chosen = rpt.candidates(parts, "frame").group_by("dataset_id", maintain_order=True).head(SAMPLES_PER_DATASET)
     for (dataset_id,), part in chosen.group_by("dataset_id", maintain_order=True):
@@ -421,17 +423,17 @@ def gallery_section(
         missing.append(f"{rd.ANCHORS} and {rd.NORMALIZATION}")
     pairs = _pairs(root, lambda lf: lf.sort("pair_id"))
     if pairs is not None and pairs.height:
-        chosen = np.sort(
+        picked = np.sort(
             np.random.default_rng(GALLERY_SEED).choice(pairs.height, min(PAIRS_SHOWN, pairs.height), replace=False)
         )
         images, titles = [], []
         pair_views = {e: ViewGeometry.from_dict(json.loads(g)) for e, g in parts.stats["pair_views"]}
-        for pair in (pairs.row(int(i), named=True) for i in chosen):
-            rgb = _pair_frame(root, pair["pair_id"])
-            if rgb is None:
+        for pair in (pairs.row(int(i), named=True) for i in picked):
+            frame = _pair_frame(root, pair["pair_id"])
+            if frame is None:
                 continue
             view = pair_views.get(pair["episode_id"])
-            image, visible = draw_overlays(rgb, view, pair_overlays(pair))
+            image, visible = draw_overlays(frame, view, pair_overlays(pair))
             images.append(image)
             titles.append(_title(pair["robot_instance"], pair["pair_id"], visible))
             dataset = names.dataset(pair["dataset_id"])

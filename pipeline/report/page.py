@@ -63,13 +63,13 @@ class Section:
     notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        names = [x.name for x in (*self.plots, *self.tables, *self.data)]
+        names = [x.name for x in self.plots + self.tables + self.data]
         if len(names) != len(set(names)):
             raise ValueError(f"section {self.id!r}: plot, table and data names must be unique, got {names}")
 
     def file_of(self, name: str) -> str:
         """The file name of the section's table, data file or plot called ``name``."""
-        if any(x.name == name for x in (*self.tables, *self.data)):
+        if any(x.name == name for x in self.tables + self.data):
             return f"{self.id}-{name}.csv"
         if any(p.name == name for p in self.plots):
             return f"{self.id}-{name}.png"
@@ -78,7 +78,7 @@ class Section:
     def files(self) -> dict[str, bytes]:
         """Every file this section contributes, by file name."""
         out = {self.file_of(p.name): p.png for p in self.plots}
-        out.update({self.file_of(t.name): csv_bytes(t.df) for t in (*self.tables, *self.data)})
+        out.update({self.file_of(t.name): csv_bytes(t.df) for t in self.tables + self.data})
         return out
 
 

@@ -143,7 +143,7 @@ def _moments(values: np.ndarray) -> list:
     return [int(len(v)), int(np.round(v * MICRO).astype(np.int64).sum()), float(v.min()), float(v.max())]
 
 
-def _hist(values: np.ndarray, spec: rd.BinSpec) -> list[int]:
+def _hist(values: np.ndarray, spec: rd.BinSpec) -> np.ndarray:
     """Dense counts of the finite ``values`` in ``spec``'s bins (the same float64 binning as
     :meth:`BinSpec.index`)."""
     v = values[np.isfinite(values)]
@@ -356,9 +356,9 @@ def source_partial(
         ]
         datasets[str(d)] = _dataset_part(d, pick(tl), pick(samples), pick(frames), coverage)
     per_file = {k: {p.stem: p for p in v} for k, v in files.items()}
-    row_counts = {
-        k: (samples if k == "samples" else frames)["episode_id"].value_counts() if per_file[k] else None
-        for k in ("frames", "samples")
+    row_counts = {  # a table is None exactly when its input has no files
+        k: df["episode_id"].value_counts() if df is not None else None
+        for k, df in (("frames", frames), ("samples", samples))
     }
     counts = {k: dict(c.iter_rows()) if c is not None else {} for k, c in row_counts.items()}
     episode_rows = [
@@ -394,7 +394,7 @@ def source_partial(
 
 
 def _sum_arrays(arrays: list[np.ndarray]) -> np.ndarray:
-    return np.sum(np.stack(arrays), axis=0, dtype=np.int64)
+    return np.stack(arrays).sum(axis=0, dtype=np.int64)
 
 
 def _merge_moments(ms: list[list]) -> list:
@@ -426,7 +426,7 @@ def _merge_section(entries: list[dict], merge) -> dict:
 
 
 def _merge_dataset(entries: list[dict]) -> dict:
-    out = {
+    out: dict = {
         "hist": _merge_section([e["hist"] for e in entries], _sum_arrays),
         "moments": _merge_section([e["moments"] for e in entries], _merge_moments),
         "sketch": _merge_section([e["sketch"] for e in entries], _merge_sketch),
@@ -644,13 +644,16 @@ def merge_files(paths: Sequence[Path], batch: int = 512) -> Partial | None:
     rows["episodes"].sort(key=lambda r: r[0])
     for k in ("spans", "days", "pair_views"):
         rows[k].sort()
+    assert merged is not None  # paths is not empty
     return Partial({**merged.stats, **rows}, merged.candidates)
 
 
 # --- the report's tables from a merged partial ---------------------------------------------------
 
 
-def quantile_from_sketch(bins: Sequence[int], counts: Sequence[int], width: float, q: float, lo: float, hi: float):
+def quantile_from_sketch(
+    bins: Sequence[int], counts: Sequence[int], width: float, q: float, lo: float, hi: float
+) -> float:
     """The p-quantile of the sketch: the midpoint of the bin holding the element floor(q·(n-1))
     (0-based, ascending), clamped to [lo, hi] (the exact min and max): within width / 2."""
     cum = np.cumsum(np.asarray(counts, np.int64))
@@ -751,7 +754,10 @@ def quantiles_table(
         if (basis == "framed" and not n) or (basis != "framed" and not e["counts"][basis]):
             continue
         sketch = e["sketch"].get(quantity)
-        ps = {f"p{round(q * 100)}": quantile_from_sketch(*sketch, width, q, lo, hi) if n else None for q in qs}
+        ps = {
+            f"p{round(q * 100)}": quantile_from_sketch(sketch[0], sketch[1], width, q, lo, hi) if n else None
+            for q in qs
+        }
         rows.append({"dataset_id": d, "n": n, **ps, "max": hi})
     schema = {
         "dataset_id": pl.Int16,
@@ -780,7 +786,9 @@ def goal_share_table(parts: Partial, names: rd.Names) -> pl.DataFrame:
 
 def candidates(parts: Partial, role: str) -> pl.DataFrame:
     """The kept candidates of ``role``, in hash order per dataset (dataset_id ascending)."""
-    return pl.from_arrow(parts.candidates.filter(pc.equal(parts.candidates.column("role"), role)))
+    df = pl.from_arrow(parts.candidates.filter(pc.equal(parts.candidates.column("role"), role)))
+    assert isinstance(df, pl.DataFrame)  # from a Table
+    return df
 
 
 def views_table(parts: Partial, names: rd.Names) -> pl.DataFrame | None:
@@ -860,12 +868,12 @@ def anchor_usage_table(parts: Partial, names: rd.Names) -> pl.DataFrame | None:
 def episode_table(root: Path, names: rd.Names, parts: Partial | None) -> pl.DataFrame | None:
     """As :func:`fleetdata.pipeline.report.data.per_episode`, the frames / samples rows from the partials (null when no
     source had that input, 0 for an episode without rows)."""
-    eps = rd.scan(root, rd.EPISODES)
-    if eps is None:
+    scanned = rd.scan(root, rd.EPISODES)
+    if scanned is None:
         return None
     cols = ("episode_id", "dataset_id", "embodiment_id", "robot_instance", "split", "duration_s", "n_ticks",
             "has_control_mode")  # fmt: skip
-    eps = rd.collect(eps.select(*cols))
+    eps = rd.collect(scanned.select(*cols))
     rows = parts.stats["episodes"] if parts is not None else []
     counts = pl.DataFrame(rows, schema={"episode_id": pl.String, "frames": pl.Int64, "samples": pl.Int64}, orient="row")
     eps = eps.join(counts, on="episode_id", how="left")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Callable, Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 import polars as pl
@@ -42,7 +43,9 @@ def png_bytes(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-def _figure(width_in: float, height_in: float, layout: str | None = "constrained") -> Figure:
+def _figure(
+    width_in: float, height_in: float, layout: Literal["constrained", "compressed", "tight"] | None = "constrained"
+) -> Figure:
     """A figure, laid out by matplotlib unless ``layout`` is None (the figure places its axes itself)."""
     return Figure(figsize=(width_in, height_in), dpi=DPI, layout=layout)
 
@@ -97,7 +100,8 @@ def _zoom_to_counts(ax, table: pl.DataFrame, lo: str, hi: str) -> None:
     used = table.filter(pl.col("count") > 0)
     if used.height:
         pad = float(used[hi][0] - used[lo][0])
-        ax.set_xlim(float(used[lo].min()) - pad, float(used[hi].max()) + pad)
+        first, last = used.select(pl.col(lo).min(), pl.col(hi).max()).row(0)
+        ax.set_xlim(float(first) - pad, float(last) + pad)
 
 
 AXIS_LABELS = {

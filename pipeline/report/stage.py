@@ -50,7 +50,7 @@ from fleetdata.pipeline.report import gallery
 from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import plots as rp
 from fleetdata.pipeline.report.page import Data, Plot, Section, Table, absent, render_page
-from fleetdata.pipeline.video.stage import MIN_VIEW_COVERAGE
+from fleetdata.pipeline.video.stage import VideoConfig
 from fleetdata.schemas.interventions import GLITCH, TAKEOVER
 from fleetdata.schemas.registry import Registry, recorded_registry
 from fleetdata.schemas.tables import QUARANTINE_REASONS, SPLITS, TICK_HZ
@@ -170,7 +170,8 @@ def no_train_note(row: dict, scale: dict | None) -> str:
     elif scale.get("scale_source") == "data":
         scaled = f"its normalisation scale ({scale['scale_m']:.3g} m) is frozen from an earlier build's data"
     else:
-        source = SCALE_SOURCES.get(scale.get("scale_source"), str(scale.get("scale_source")))
+        named = str(scale.get("scale_source"))
+        source = SCALE_SOURCES.get(named, named)
         scaled = f"its normalisation scale {scale['scale_m']:.3g} m comes from {source}, not from its data"
     return (
         f"{row['dataset']} has no train episode (its episodes: {held}): no anchor is fitted on its samples, "
@@ -190,9 +191,10 @@ def motion_section(ctx: Context) -> Section:
             "Distributions of speed, yaw rate, 4 s path length and curvature.",
             [rd.TIMELINE, rd.SAMPLES],
         )
+    assert ctx.parts is not None  # the inputs are its
     sources = {"speed_mps": ticks, "yaw_rate_radps": ticks, "path_length_4s_m": samples, "curvature_radpm": samples}
-    hists = {q: rpt.histogram_table(ctx.parts, q, rd.HISTOGRAMS[q], ctx.names) for q, have in sources.items() if have}
-    hists = {q: h for q, h in hists.items() if h is not None}
+    drawn = {q: rpt.histogram_table(ctx.parts, q, rd.HISTOGRAMS[q], ctx.names) for q, have in sources.items() if have}
+    hists = {q: h for q, h in drawn.items() if h is not None}
     stats = pl.concat(
         [
             rpt.moments_table(ctx.parts, qs, basis, ctx.names)
@@ -272,6 +274,7 @@ def fan_section(ctx: Context) -> Section:
         return Section(
             "trajectories", title, intro + " This build has no samples.", summary={"present": True, "samples_drawn": {}}
         )
+    assert ctx.parts is not None  # the partial of the episodes
     picked = rpt.candidates(ctx.parts, "fan").sort(["dataset_id", "episode_id", "tick"])
     fans, rows = {}, []
     for (dataset_id,), part in picked.group_by("dataset_id", maintain_order=True):
@@ -312,8 +315,9 @@ def fan_section(ctx: Context) -> Section:
 
 def _usage_matrix(usage: pl.DataFrame, k: int) -> dict[str, np.ndarray]:
     """Per dataset (in table order), counts per anchor id 0..k-1."""
-    if usage["anchor_id"].max() >= k or usage["anchor_id"].min() < 0:
-        raise ValueError(f"anchor ids {usage['anchor_id'].min()}..{usage['anchor_id'].max()} outside 0..{k - 1}")
+    lo, hi = usage.select(pl.col("anchor_id").min().alias("lo"), pl.col("anchor_id").max().alias("hi")).row(0)
+    if hi >= k or lo < 0:
+        raise ValueError(f"anchor ids {lo}..{hi} outside 0..{k - 1}")
     out: dict[str, np.ndarray] = {}
     for (dataset,), part in usage.sort(["dataset", "anchor_id"]).group_by("dataset", maintain_order=True):
         counts = np.zeros(k, np.int64)
@@ -322,8 +326,13 @@ def _usage_matrix(usage: pl.DataFrame, k: int) -> dict[str, np.ndarray]:
     return out
 
 
+def _total_usage(matrix: dict[str, np.ndarray]) -> np.ndarray:
+    """Counts per anchor id over every dataset of a (non-empty) usage matrix."""
+    return np.stack(list(matrix.values())).sum(axis=0)
+
+
 def _evenness_table(matrix: dict[str, np.ndarray]) -> pl.DataFrame:
-    rows = [{"dataset": "all", **rd.usage_evenness(sum(matrix.values()))}]
+    rows = [{"dataset": "all", **rd.usage_evenness(_total_usage(matrix))}]
     rows += [{"dataset": d, **rd.usage_evenness(c)} for d, c in matrix.items()]
     return pl.DataFrame(rows)
 
@@ -352,9 +361,14 @@ def anchors_section(ctx: Context) -> Section:
     )
     if anchors is None and found is None:
         return absent("anchors", title, intro, [rd.ANCHORS, rd.ASSIGNMENT])
-    k = anchors.shape[0] if anchors is not None else int(found[0]["anchor_id"].max()) + 1
+    if anchors is not None:
+        k = anchors.shape[0]
+    else:
+        assert found is not None  # one of the two is present (above)
+        k = int(found[0].select(pl.col("anchor_id").max()).item()) + 1
     matrix = _usage_matrix(found[0], k) if found is not None else None
-    plots, tables, data, summary = [], [], [], {"present": True, "anchors": k}
+    plots, tables, data = [], [], []
+    summary: dict = {"present": True, "anchors": k}
     if anchors is not None:
         scales = rd.dataset_scales(ctx.root)
         in_m = {d: traj_in_metres(anchors, s) for d, s in scales.items()} or {"normalised units": anchors}
@@ -374,7 +388,7 @@ def anchors_section(ctx: Context) -> Section:
             ]
         )
         data.append(Data("geometry", geometry))
-        total = sum(matrix.values()) if matrix is not None else None
+        total = _total_usage(matrix) if matrix is not None else None
         drawn_from = ("geometry", "usage") if matrix is not None else ("geometry",)
         plots.append(
             Plot(
@@ -393,6 +407,7 @@ def anchors_section(ctx: Context) -> Section:
         )
         summary["scales_m"] = scales
     if matrix is not None:
+        assert found is not None  # matrix is of its table
         usage = found[0]
         data.append(Data("usage", usage))
         plots.append(
@@ -414,7 +429,7 @@ def anchors_section(ctx: Context) -> Section:
             )
         )
         summary.update(
-            usage_source=found[1], evenness=evenness.to_dicts(), counts=[int(c) for c in sum(matrix.values())]
+            usage_source=found[1], evenness=evenness.to_dicts(), counts=[int(c) for c in _total_usage(matrix)]
         )
     meta = rd.read_json(ctx.root, rd.ANCHORS_META)
     meta_table = _anchor_meta_table(meta) if isinstance(meta, dict) else None
@@ -447,12 +462,14 @@ def sync_section(ctx: Context) -> Section:
     )
     if not offsets and not goals:
         return absent("sync", title, intro, [rd.TIMELINE, rd.SAMPLES])
+    assert ctx.parts is not None  # the inputs are its
     parts = {"frame_offset_ms": offsets, "goal_fit_rms_m": goals}
-    hists = {
+    drawn = {
         q: rpt.histogram_table(ctx.parts, q, rd.SYNC_HISTOGRAMS[q], ctx.names) for q, have in parts.items() if have
     }
-    hists = {q: h for q, h in hists.items() if h is not None}
-    tables, summary = [], {"present": True, "quantile_error_bound": {q: w / 2 for q, w in rpt.SKETCH_WIDTHS.items()}}
+    hists = {q: h for q, h in drawn.items() if h is not None}
+    tables = []
+    summary: dict = {"present": True, "quantile_error_bound": {q: w / 2 for q, w in rpt.SKETCH_WIDTHS.items()}}
     if offsets:
         summary["frame_offset_ms"] = rpt.quantiles_table(ctx.parts, "frame_offset_ms", "framed", ctx.names)
         tables.append(Table("frame_offsets", "Per dataset: |frame offset| quantiles, ms.", summary["frame_offset_ms"]))
@@ -637,6 +654,7 @@ def interventions_section(ctx: Context) -> Section:
             summary={"present": False, "preferences": pref_summary},
             missing=tuple(absent_inputs + missing),
         )
+    assert ctx.parts is not None and ctx.episodes is not None  # spans are of them
     if not ctx.episodes["has_control_mode"].any():
         return Section(
             "interventions",
@@ -648,7 +666,7 @@ def interventions_section(ctx: Context) -> Section:
         )
     by_robot = rd.interventions_by_robot(ctx.episodes, spans)
     takeovers = spans.filter(pl.col("kind") == TAKEOVER)
-    summary = {
+    summary: dict = {
         "present": True,
         "min_takeover_s": min_s,
         "interventions": takeovers.height,
@@ -673,7 +691,8 @@ def interventions_section(ctx: Context) -> Section:
         ("logged interventions", "logged") if logged is not None else ("timeline interventions", "interventions")
     )
     durations = rd.duration_histogram((logged if logged is not None else takeovers)["duration_s"])
-    plots, notes = (), ()
+    plots: tuple[Plot, ...] = ()
+    notes: tuple[str, ...] = ()
     if int(durations["count"].sum()):
         plots = (
             Plot(
@@ -740,7 +759,8 @@ def frames_section(ctx: Context) -> Section:
     views = rpt.views_table(ctx.parts, ctx.names) if ctx.parts is not None and ctx.episodes is not None else None
     if views is None:
         return absent("frames", title, intro, [rd.FRAMES])
-    coverage_plots, coverage_tables, coverage_notes, coverage = _coverage_parts(ctx)
+    assert ctx.parts is not None and ctx.episodes is not None  # views are of them
+    coverage_plots, coverage_tables, coverage_notes, coverage = _coverage_parts(ctx, ctx.parts)
     if views.height == 0:
         return Section(
             "frames",
@@ -800,13 +820,13 @@ def frames_section(ctx: Context) -> Section:
 
 def min_view_coverage(manifest: dict) -> float:
     """The build's ``params.video.min_view_coverage`` (default: the video stage's)."""
-    return float((manifest.get("params", {}).get("video") or {}).get("min_view_coverage", MIN_VIEW_COVERAGE))
+    return float(VideoConfig(**(manifest.get("params", {}).get("video") or {})).min_view_coverage)
 
 
-def _coverage_parts(ctx: Context) -> tuple[list[Plot], list[Table], list[str], list[dict]]:
-    """The view-coverage figure and table of the frames section (from the partials' views.json
-    coverages), a note where no episode records one, and the table's rows for the summary."""
-    table = rpt.coverage_table(ctx.parts, ctx.names)
+def _coverage_parts(ctx: Context, parts: rpt.Partial) -> tuple[list[Plot], list[Table], list[str], list[dict]]:
+    """The view-coverage figure and table of the frames section (from the merged partial ``parts``'
+    views.json coverages), a note where no episode records one, and the table's rows for the summary."""
+    table = rpt.coverage_table(parts, ctx.names)
     if table.height == 0:
         note = "No episode's views.json records a view coverage (a build from before the video stage measured it)."
         return [], [], [note], []

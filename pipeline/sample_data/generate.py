@@ -52,7 +52,14 @@ from fleetdata.pipeline.sample_data.scene import make_scene
 from fleetdata.pipeline.sample_data.truth import truth_files, write_truth
 from fleetdata.pipeline.sample_data.writers import Topics, write_fleet_mcap, write_ros1_bag
 from fleetdata.pipeline.video.calibration import assumed_pinhole
-from fleetdata.pipeline.video.camera import CameraMount, DualFisheye, OpenCVFisheye, PinholeRadtan, camera_from_dict
+from fleetdata.pipeline.video.camera import (
+    CameraModel,
+    CameraMount,
+    DualFisheye,
+    OpenCVFisheye,
+    PinholeRadtan,
+    camera_from_dict,
+)
 from fleetdata.storage.atomic import write_json_atomic
 
 GENERATOR = "fleetdata sample-data"  # the manifest's mark of a folder this generator made
@@ -80,6 +87,7 @@ def instance_calibration(
     """Camera model and mounting of one robot instance, with instance-to-instance variation."""
     rng = instance_rng(seed, robot_instance)
     jit = lambda sigma: float(rng.normal(0.0, sigma))  # noqa: E731
+    cam: CameraModel
     if dataset == "fleet":
         w, h = fleet_size
         f = 0.29 * w * (1 + jit(0.02))

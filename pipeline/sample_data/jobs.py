@@ -73,7 +73,9 @@ def rectified_pinhole_calibration(
     cx = (w - 1) / 2 + float(rng.normal(0, 0.004 * w))
     cy = (h - 1) / 2 + float(rng.normal(0, 0.004 * w))
     camera = PinholeRadtan(w, h, f, f, cx, cy)
-    mount = CameraMount.from_dict(packaged_registry().datasets[dataset].camera.mount)
+    packaged = packaged_registry().datasets[dataset].camera
+    assert packaged is not None and packaged.mount is not None  # the datasets this serves pin their mount
+    mount = CameraMount.from_dict(packaged.mount)
     return {"robot_instance": robot_instance, "dataset": dataset, "camera": camera.to_dict(), "mount": mount.to_dict()}
 
 

@@ -13,6 +13,7 @@ Everything here is ground truth, produced deterministically from ``LogSpec.seed`
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -126,6 +127,12 @@ class LogTruth:
     plans: list[Plan] = field(default_factory=list)
     odom_poses: TruePoses | None = None  # what the odometry reports, when it drifts from ``poses``
 
+    def gps_fixes(self) -> tuple[Stamps, np.ndarray, np.ndarray, np.ndarray]:
+        """(stamps, gps_lat_deg, gps_lon_deg, gps_status) of a log with GPS; ValueError without."""
+        if self.gps is None or self.gps_lat_deg is None or self.gps_lon_deg is None or self.gps_status is None:
+            raise ValueError(f"log {self.spec.name!r} has no GPS")
+        return self.gps, self.gps_lat_deg, self.gps_lon_deg, self.gps_status
+
     @property
     def reported_odometry(self) -> TruePoses:
         """The track the odometry messages carry: ``poses`` itself unless the spec has drift."""
@@ -216,7 +223,7 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
     camera, dropped = _sensor_stamps(rng, spec.camera, spec.t0_ns, poses.t_end_ns)
     odom, _ = _sensor_stamps(rng, spec.odom, spec.t0_ns, poses.t_end_ns)
     odom_to_enu = (float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-500, 500)), float(rng.uniform(-500, 500)))
-    truth = dict(
+    truth: dict[str, Any] = dict(
         spec=spec,
         poses=poses,
         camera=camera,
@@ -234,6 +241,7 @@ def synthesize_log(spec: LogSpec) -> LogTruth:
 
 
 def _gps(rng: np.random.Generator, spec: LogSpec, poses: TruePoses, odom_to_enu) -> dict:
+    assert spec.gps is not None  # called for specs with GPS only
     stamps, _ = _sensor_stamps(rng, spec.gps, spec.t0_ns, poses.t_end_ns)
     x, y, _ = poses.at(stamps.stamp_ns)
     theta, e0, n0 = odom_to_enu

@@ -52,7 +52,8 @@ def _time(store: Typestore, t_ns: int):
 
 def header(store: Typestore, t_ns: int, frame_id: str, seq: int = 0):
     cls = store.types["std_msgs/msg/Header"]
-    if "seq" in cls.__dataclass_fields__:
+    # rosbags' generated types are dataclasses; its stubs type them as the MsgType protocol only.
+    if "seq" in cls.__dataclass_fields__:  # type: ignore[attr-defined]
         return cls(seq=seq, stamp=_time(store, t_ns), frame_id=frame_id)
     return cls(stamp=_time(store, t_ns), frame_id=frame_id)
 

@@ -362,7 +362,7 @@ def _object_table(scene: Scene) -> _Objects:
 
 
 def _post_fragments(
-    d: tuple[np.ndarray, ...], posts: _Objects, oz: float, sun: np.ndarray
+    d: tuple[np.ndarray, np.ndarray, np.ndarray], posts: _Objects, oz: float, sun: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rays d (each (n, k)) from the lens at height oz against posts (one per row, parameters (n,)):
     hit distance (inf for a miss) and shading factor, (n, k) each."""
@@ -374,7 +374,7 @@ def _post_fragments(
 
 
 def _pedestrian_fragments(
-    d: tuple[np.ndarray, ...], peds: _Objects, oz: float, sun: np.ndarray
+    d: tuple[np.ndarray, np.ndarray, np.ndarray], peds: _Objects, oz: float, sun: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """As _post_fragments for pedestrian boxes; their lower part (legs) is darker."""
     qx, qy, hx, hy, height = (a[:, None] for a in (peds.qx, peds.qy, peds.half_x, peds.half_y, peds.height))
@@ -537,11 +537,11 @@ class Renderer:
         for start in range(0, owner.size, _PAIRS_PER_CHUNK):
             o, b = owner[start : start + _PAIRS_PER_CHUNK], block[start : start + _PAIRS_PER_CHUNK]
             bx, by = blk.dx[b], blk.dy[b]
-            d = (c * bx - s * by, s * bx + c * by, blk.dz[b])  # (pairs, B*B), base -> world-aligned
+            dx, dy, dz = c * bx - s * by, s * bx + c * by, blk.dz[b]  # (pairs, B*B), base -> world-aligned
             split = int(np.searchsorted(o, n_posts))
             parts = [
-                _post_fragments(tuple(a[:split] for a in d), objects.take(o[:split]), oz, sun),
-                _pedestrian_fragments(tuple(a[split:] for a in d), objects.take(o[split:]), oz, sun),
+                _post_fragments((dx[:split], dy[:split], dz[:split]), objects.take(o[:split]), oz, sun),
+                _pedestrian_fragments((dx[split:], dy[split:], dz[split:]), objects.take(o[split:]), oz, sun),
             ]
             t = np.concatenate([p[0] for p in parts]).ravel()
             shade = np.concatenate([p[1] for p in parts]).ravel()

@@ -344,7 +344,7 @@ def _make_pedestrians(rng: np.random.Generator, scene: Scene) -> tuple[Pedestria
     for x, y in _sidewalk_points(rng, scene, n):
         speed = rng.uniform(0.8, 1.6)
         heading = rng.integers(4) * math.pi / 2  # people walk along the sidewalks
-        colour = tuple(int(c) for c in rng.integers(30, 230, 3))
+        b, g, r = (int(c) for c in rng.integers(30, 230, 3))
         peds.append(
             Pedestrian(
                 float(x),
@@ -354,7 +354,7 @@ def _make_pedestrians(rng: np.random.Generator, scene: Scene) -> tuple[Pedestria
                 0.45,
                 0.4,
                 float(rng.uniform(1.5, 1.9)),
-                colour,
+                (b, g, r),
             )
-        )  # type: ignore[arg-type]
+        )
     return tuple(peds)

@@ -86,7 +86,7 @@ def synthetic_trajectories(
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     params = _draw(n, seed, stop_share)
-    out = np.empty((n, HORIZON_STEPS, 3), dtype=dtype)
+    out: np.ndarray = np.empty((n, HORIZON_STEPS, 3), dtype=dtype)
     for s in range(0, n, GEN_ROWS):
         sl = slice(s, min(s + GEN_ROWS, n))
         out[sl] = _waypoints(params, sl, scale_m)

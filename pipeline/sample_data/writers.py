@@ -78,7 +78,7 @@ def _odom_msg(store, truth: LogTruth, i: int):
     x, y, yaw = odometry.at(t_ns)
     v, w = odometry.velocity_at(t_ns)
     # Odometry reports the wrapped heading, as a quaternion does.
-    return m.odometry(store, t_ns, i, x, y, float(np.angle(np.exp(1j * yaw))), v, w)
+    return m.odometry(store, t_ns, i, float(x), float(y), float(np.angle(np.exp(1j * yaw))), float(v), float(w))
 
 
 MCAP_CRC_AT = 1 + 8 + 3 * 8  # a chunk record's opcode and length, then start, end, uncompressed size
@@ -175,7 +175,14 @@ def _rig_odom_msg(store, truth: LogTruth, i: int, sensor_yaw_rad: Callable[[np.n
     off = sensor_yaw_rad(np.array([t_ns - 500_000, t_ns, t_ns + 500_000], dtype=np.int64))
     rig_yaw = float(yaw + off[1])
     return m.odometry(
-        store, t_ns, i, x, y, float(np.angle(np.exp(1j * rig_yaw))), v * np.cos(off[1]), w + (off[2] - off[0]) / 1e-3
+        store,
+        t_ns,
+        i,
+        float(x),
+        float(y),
+        float(np.angle(np.exp(1j * rig_yaw))),
+        float(v * np.cos(off[1])),
+        float(w + (off[2] - off[0]) / 1e-3),
     )
 
 
@@ -195,6 +202,7 @@ def write_ros1_bag(
     counts = {topics.image: 0, topics.odom: 0}
     streams = [truth.camera.recv_ns, truth.odom.recv_ns]
     if extras.gps_topic is not None:
+        assert truth.gps is not None  # a GPS topic is asked for logs with GPS only
         counts[extras.gps_topic] = 0
         streams.append(truth.gps.recv_ns)
     if extras.camera_info_topic is not None:
@@ -224,7 +232,7 @@ def write_ros1_bag(
                 if c_info is not None:
                     info = camera_info_msg(store, stamp, i, extras.image_frame_id, renderer.camera)
                     writer.write(c_info, recv_ns, store.serialize_ros1(info, CAMERA_INFO))
-                    counts[extras.camera_info_topic] += 1
+                    counts[c_info.topic] += 1
                 if on_frame:
                     on_frame()
             elif rank == 1:
@@ -236,9 +244,10 @@ def write_ros1_bag(
                 writer.write(c_odom, recv_ns, store.serialize_ros1(msg, m.ODOMETRY))
                 counts[topics.odom] += 1
             else:
+                assert c_gps is not None  # rank 2 is the GPS stream, there with its topic only
                 fix, _ = _fleet_msg(store, truth, 2, i)
                 writer.write(c_gps, recv_ns, store.serialize_ros1(fix, m.NAV_SAT_FIX))
-                counts[extras.gps_topic] += 1
+                counts[c_gps.topic] += 1
     _replace_atomically(tmp, path)
     return counts
 
@@ -301,16 +310,11 @@ def _fleet_msg(store, truth: LogTruth, rank: int, i: int) -> tuple[object, str]:
     if rank == 1:
         return _odom_msg(store, truth, i), m.ODOMETRY
     if rank == 2:
-        return m.nav_sat_fix(
-            store,
-            int(truth.gps.stamp_ns[i]),
-            i,
-            truth.gps_lat_deg[i],
-            truth.gps_lon_deg[i],
-            truth.gps_status[i],
-            truth.spec.gps_sigma_m,
-        ), m.NAV_SAT_FIX
+        gps, lat, lon, status = truth.gps_fixes()
+        fix = m.nav_sat_fix(store, int(gps.stamp_ns[i]), i, lat[i], lon[i], status[i], truth.spec.gps_sigma_m)
+        return fix, m.NAV_SAT_FIX
     if rank == 3:
+        assert truth.control is not None and truth.control_mode is not None  # a log with interventions
         return m.control_mode(store, int(truth.control.stamp_ns[i]), truth.control_mode[i]), m.CONTROL_MODE
     p = truth.plans[i]
     return m.path(store, p.stamp_ns, p.t_ns, p.x_m, p.y_m, p.yaw_rad), m.PATH
@@ -349,6 +353,7 @@ def write_fleet_mcap(
             writer.add_connection(topics.control_mode, m.CONTROL_MODE, typestore=store),
             writer.add_connection(topics.plan, m.PATH, typestore=store),
         ]
+        assert truth.gps is not None and truth.control is not None  # a fleet segment has both
         streams = (truth.camera.recv_ns, truth.odom.recv_ns, truth.gps.recv_ns, truth.control.recv_ns, plan_recv)
         for recv_ns, rank, i in _events(*streams):
             if rank == 0:

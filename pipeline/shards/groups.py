@@ -25,6 +25,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -77,7 +78,9 @@ def run_shard_group(
         table = pq.read_table(root / layout.SAMPLES.format(episode_id=ep))
         if table.num_rows:
             by_split.setdefault(table.column("split")[0].as_py(), []).append(table)
-    written, counts, rows = [], {}, []
+    written: list[tuple[str, str, int | None]] = []
+    counts: dict[str, dict] = {}
+    rows: list[dict[str, Any]] = []
     for split in SPLITS:
         tables = by_split.get(split, [])
         report = write_shards(
@@ -115,7 +118,7 @@ def merge_shard_indexes(
     """Write every split's ``layout.SHARD_INDEX`` of each format from the groups' indexes
     (``groups`` in any order: they are merged in group order); a split no group has shards of
     gets an empty index, as a build with no such episodes does. Returns what was written."""
-    written = []
+    written: list[tuple[str, str, int | None]] = []
     for fmt in formats:
         for split in SPLITS:
             shards: list = []

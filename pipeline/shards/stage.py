@@ -264,8 +264,10 @@ def _sample_tables(samples: str | Path | Iterable[pa.Table]) -> Iterator[tuple[s
                 raise ValueError(f"{path}: holds samples of other episodes than {path.stem}")
             yield path.stem, table
         return
+    # pa.Table is Any to mypy, so a str could be an Iterable[pa.Table]: the isinstance above rules it out
+    tables: Iterable[pa.Table] = samples
     seen: set[str] = set()
-    for table in samples:
+    for table in tables:
         for ep_id in sorted(table.column("episode_id").unique().to_pylist()):
             if ep_id in seen:
                 raise ValueError(f"samples of episode {ep_id} come in more than one table")

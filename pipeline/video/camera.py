@@ -30,12 +30,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, ClassVar, Self, Union, get_args
+from typing import Any, ClassVar, Self, TypeVar, Union, get_args
 
 import numpy as np
 
 _NEWTON_MAX_ITER = 60
 _NEWTON_TOL = 1e-15
+
+# Angles evaluated elementwise: an array of them, or one (a lens's half field of view).
+_Angles = TypeVar("_Angles", np.ndarray, np.float64)
 
 
 def _smallest_positive_root(coeffs_low_to_high: list[float], upper: float) -> float:
@@ -75,7 +78,7 @@ def _check_intrinsics(width: int, height: int, fx: float, fy: float) -> None:
         raise ValueError(f"focal lengths must be positive, got fx={fx}, fy={fy}")
 
 
-def _kwargs_from(cls: type, d: dict[str, Any]) -> dict[str, Any]:
+def _kwargs_from(cls: type[_SingleLens | DualFisheye | FTheta], d: dict[str, Any]) -> dict[str, Any]:
     """The constructor arguments in ``d``, a ``cls.to_dict()`` output; ValueError for another model or
     unknown keys."""
     model = cls.MODEL
@@ -187,7 +190,7 @@ class OpenCVFisheye(_SingleLens):
         """(k1, k2, k3, k4), as cv2.fisheye expects."""
         return np.array([self.k1, self.k2, self.k3, self.k4])
 
-    def _theta_d(self, theta: np.ndarray) -> np.ndarray:
+    def _theta_d(self, theta: _Angles) -> _Angles:
         t2 = theta * theta
         return theta * (1.0 + t2 * (self.k1 + t2 * (self.k2 + t2 * (self.k3 + t2 * self.k4))))
 
@@ -522,7 +525,7 @@ class FTheta:
         """Half field of view actually used (max_angle_rad resolved), radians."""
         return self._monotonic_angle_rad() if self.max_angle_rad is None else self.max_angle_rad
 
-    def radius_px(self, theta_rad: np.ndarray) -> np.ndarray:
+    def radius_px(self, theta_rad: np.ndarray | float) -> np.ndarray:
         """fw(theta): pixel radius of rays at ``theta_rad`` off the optical axis."""
         return _poly(self.fw_poly, np.asarray(theta_rad, dtype=np.float64))
 

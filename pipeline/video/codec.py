@@ -22,10 +22,12 @@ a corrupt_frame (:func:`fleetdata.pipeline.video.pictures.oversized`).
 from __future__ import annotations
 
 from collections import deque
+from typing import TypeGuard
 
 import av
 import numpy as np
 
+from fleetdata.pipeline.logs.messages import VideoCodec
 from fleetdata.pipeline.video.pictures import MAX_PIXELS, Decoded, Failure, oversized
 from fleetdata.pipeline.video.undistort import yuv_to_bgr_matrix
 
@@ -56,7 +58,7 @@ def holds_keyframe(codec: str, data: bytes) -> bool:
     return False
 
 
-def _unkeyed(taint: Taint | None) -> bool:
+def _unkeyed(taint: Taint | None) -> TypeGuard[Taint]:
     """Whether a taint says the stream has not reached its first keyframe (expected, not damage)."""
     return taint is not None and taint[0] == NO_KEYFRAME[0]
 
@@ -66,7 +68,7 @@ def plane_view(plane) -> np.ndarray:
     return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
 
 
-def open_decoder(codec: str, max_pixels: int = MAX_PIXELS) -> av.VideoCodecContext:
+def open_decoder(codec: VideoCodec, max_pixels: int = MAX_PIXELS) -> av.VideoCodecContext:
     """A single-threaded libavcodec decoder: the only setting whose damage detection is deterministic.
 
     Measured on a damaged H.264 stream: with frame threads FFmpeg reports a damaged packet's error
@@ -97,7 +99,7 @@ class VideoDecoder:
     more than ``MAX_B_FRAMES`` later out of one that does, or the stream ended. Finished pictures
     wait at most that long for a missing lower index."""
 
-    def __init__(self, codec: str, max_pixels: int = MAX_PIXELS):
+    def __init__(self, codec: VideoCodec, max_pixels: int = MAX_PIXELS):
         self.codec, self.max_pixels = codec, max_pixels
         self.ctx = open_decoder(codec, max_pixels)
         self._pending: deque[int] = deque()  # indices sent or skipped, not yet emitted (increasing)

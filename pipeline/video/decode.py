@@ -66,7 +66,7 @@ def decode_still(index: int, stamp_ns: int, data: bytes, max_pixels: int = MAX_P
         problem = f"{kind} does not decode cleanly ({type(exc).__name__}: {exc})"
     if problem is None and image is None:
         problem = f"{kind} does not decode"
-    if problem is not None:
+    if problem is not None or image is None:  # no image leaves a problem (above)
         return Failure(index, stamp_ns, "corrupt_frame", f"frame {index}: {problem}")
     return Decoded(index, stamp_ns, "bgr", (image.shape[1], image.shape[0]), (image,))
 
@@ -124,6 +124,7 @@ def iter_frames(
     bar = tqdm(total=last + 1, unit="frame", desc=f"video {where or topic}", disable=not progress)
     try:
         for _, msg in log.read({"image": topic}, want_image=wanted_set.__contains__):
+            assert isinstance(msg, ImageMsg | BadMsg)  # the image role's records
             if msg.index > last:
                 break
             bar.update(1)

@@ -81,8 +81,17 @@ ROW_GROUP_ROWS = 256
 # The least share of a view's pixels that must see the source image (``params.video.min_view_coverage``):
 # below it the view is mostly black band (a mount or pitch that does not suit the camera), so its frames
 # are dropped as low_view_coverage. Every packaged dataset's sample renders at 0.98 or more
-# (tests/test_mixture.py); the GND sample camera_info taken as level under the default 15-degree view, 0.80.
+# (tests/dags/test_mixture.py); the GND sample camera_info taken as level under the default 15-degree view, 0.80.
 MIN_VIEW_COVERAGE = 0.9
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """The spec's ``params.video``: the frames' JPEG quality (1-100) and the view coverage below
+    which an episode's frames are dropped (a share, 0-1)."""
+
+    jpeg_quality: int = 90
+    min_view_coverage: float = MIN_VIEW_COVERAGE
 
 
 class LowCoverage(ValueError):
@@ -113,7 +122,9 @@ def encode_jpeg(bgr: np.ndarray, quality: int) -> bytes:
 def render_view(plan: RemapPlan, frame: Decoded) -> np.ndarray:
     """A decoded frame through its remap plan: (h, w, 3) uint8 BGR target view."""
     if frame.layout == "yuv420":
-        return plan.apply_yuv420(*frame.planes, frame.bgr_matrix, frame.full_range)
+        y, u, v = frame.planes
+        assert frame.bgr_matrix is not None  # every yuv420 picture carries its colour transform
+        return plan.apply_yuv420(y, u, v, frame.bgr_matrix, frame.full_range)
     if frame.layout == "gray":
         return plan.apply_gray(frame.planes[0])
     out = plan.apply_bgr(frame.planes[0])
@@ -237,28 +248,28 @@ def _span_detail(source: str, failures: list[Failure], n_ticks: int | None) -> s
 def _episode_problems(source: str, ep: _EpisodeFrames) -> list[Problem]:
     """One problem per run of failed ticks with one reason (ticks without a frame index do not break a run)."""
     out: list[Problem] = []
-    run: list[int] = []
+    run: list[tuple[int, Failure]] = []  # (tick, its failure)
 
     def close_run() -> None:
         if run:
-            fails = [ep.failure[k] for k in run]
+            fails = [f for _, f in run]
             distinct = sorted({f.index for f in fails})
             by_index = {f.index: f for f in fails}
             out.append(
                 Problem(
                     fails[0].reason,
                     _span_detail(source, [by_index[i] for i in distinct], len(run)),
-                    int(ep.t_ns[run[0]]),
-                    int(ep.t_ns[run[-1]]),
+                    int(ep.t_ns[run[0][0]]),
+                    int(ep.t_ns[run[-1][0]]),
                 )
             )
             run.clear()
 
     for k, fail in enumerate(ep.failure):
-        if fail is None or (run and ep.failure[run[-1]].reason != fail.reason):
+        if fail is None or (run and run[-1][1].reason != fail.reason):
             close_run()
         if fail is not None:
-            run.append(k)
+            run.append((k, fail))
     close_run()
     return out
 
@@ -311,11 +322,11 @@ def undistort_log(
     calibration_path: str | Path | None,
     view: TargetView | None,
     out_dir: str | Path,
-    jpeg_quality: int = 90,
+    jpeg_quality: int = VideoConfig.jpeg_quality,
     cache: MapCache | None = None,
     source: str | None = None,
     progress: bool = False,
-    min_coverage: float = MIN_VIEW_COVERAGE,
+    min_coverage: float = VideoConfig.min_view_coverage,
 ) -> VideoResult:
     """Undistort and resize every frame the episodes' timelines point at (see the module docstring).
 
@@ -375,7 +386,7 @@ def undistort_log(
                 jpeg_quality,
                 source,
                 progress,
-                dataset.camera.assumed_hfov_deg if assumed else None,
+                dataset.camera.assumed_hfov_deg if assumed and dataset.camera else None,
                 packaged_mount(dataset),
                 min_coverage,
             )
@@ -383,7 +394,7 @@ def undistort_log(
             for ep in eps:
                 ep.discard()
             raise
-    rows = [(ep.episode_id, p) for ep in eps for p in _episode_problems(source, ep)]
+    rows: list[tuple[str | None, Problem]] = [(ep.episode_id, p) for ep in eps for p in _episode_problems(source, ep)]
     rows += [(None, p) for p in _unused_problems(source, unused)]
     counts = {ep.episode_id: ep.close() for ep in eps}
     lost = sum(f is not None for ep in eps for f in ep.failure)
@@ -424,7 +435,11 @@ def dataset_view(dataset: DatasetDef, calibration: Calibration | None) -> Target
     defaults derived from this camera (``calibration`` None: the dataset's assumed pinhole, whose
     default view depends on its field of view only, not on the frame size)."""
     cam = dataset.camera
-    camera = calibration.camera if calibration else assumed_pinhole(640, 480, cam.assumed_hfov_deg).camera
+    if calibration is None:
+        assert cam is not None and cam.assumed_hfov_deg is not None  # calibration 'none' (registry-checked)
+        camera = assumed_pinhole(640, 480, cam.assumed_hfov_deg).camera
+    else:
+        camera = calibration.camera
     pitch = cam.view_pitch_down_deg if cam and cam.view_pitch_down_deg is not None else DEFAULT_PITCH_DOWN_DEG
     return default_view(camera, pitch_down_deg=pitch, hfov_deg=cam.view_hfov_deg if cam else None)
 
@@ -435,6 +450,10 @@ def _release_calibration(log, source: str) -> Calibration:
     if doc is None:
         raise CalibrationError(f"{source}: the release carries no camera calibration")
     return calibration_from_document(doc, f"{source} (release calibration)")
+
+
+# A decoded item and the (episode, row) targets that use it, waiting for its JPEG.
+_Pending = tuple[Decoded | Failure, list[tuple[int, int]]]
 
 
 def _stream(
@@ -469,12 +488,12 @@ def _stream(
         key = (plan_layout(frame.layout), frame.size)
         if key not in plans:  # one lookup per frame size and layout, not per frame
             try:
-                plans[key] = cache.plan(
-                    calibration or assumed_pinhole(*frame.size, assumed_hfov_deg).with_mount(assumed_mount),
-                    view,
-                    frame.size,
-                    key[0],
-                )
+                if calibration is None:
+                    assert assumed_hfov_deg is not None  # see the docstring
+                    camera = assumed_pinhole(*frame.size, assumed_hfov_deg).with_mount(assumed_mount)
+                else:
+                    camera = calibration
+                plans[key] = cache.plan(camera, view, frame.size, key[0])
             except CalibrationError as exc:
                 plans[key] = exc
         plan = plans[key]
@@ -488,7 +507,7 @@ def _stream(
             )
         return encode_jpeg(render_view(plan, frame), jpeg_quality)
 
-    def settle(entry: tuple[Decoded | Failure, list[tuple[int, int]]], job: Future | None) -> None:
+    def settle(entry: _Pending, job: Future | None) -> None:
         item, targets = entry
         if job is not None:
             try:
@@ -509,7 +528,7 @@ def _stream(
             ep.advance(item.index)
 
     # Frame n renders and encodes on the helper thread while this one reads and decodes frame n + 1.
-    with Overlap() as ahead:
+    with Overlap[_Pending]() as ahead:
         try:
             for item in iter_frames(log, topic, wanted, progress, source):
                 last = item.index

@@ -320,9 +320,9 @@ def valid_boundary(valid: np.ndarray, factor: int = 1) -> tuple[Polyline, ...]:
                     chain = [nxt[i]]
                 else:
                     chain.append(nxt[i])
-        for chain in chains:
-            if len(chain) >= 2:
-                uv = np.round((chain.astype(np.float64) + 0.5) / factor - 0.5, 3)
+        for part in chains:
+            if len(part) >= 2:
+                uv = np.round((part.astype(np.float64) + 0.5) / factor - 0.5, 3)
                 lines.append(tuple((float(u), float(v)) for u, v in uv))
     return tuple(lines)
 

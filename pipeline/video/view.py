@@ -18,6 +18,7 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from fleetdata.pipeline.video.camera import (
     PinholeRadtan,
 )
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
-from fleetdata.schemas.view import VIEW_HFOV_RANGE_DEG, VIEW_PITCH_RANGE_DEG, Polyline, ViewGeometry
+from fleetdata.schemas.view import VIEW_HFOV_RANGE_DEG, VIEW_PITCH_RANGE_DEG, Matrix3, Polyline, ViewGeometry
 
 VIEW_VERSION = 1  # bump when the meaning of a view definition changes (changes every view_id)
 FISHEYE_HFOV_DEG = 120.0
@@ -101,9 +102,9 @@ class TargetView:
         unknown. ``coverage``: the share of its pixels that saw the source image (None: unknown);
         ``boundary``: where those pixels end (:func:`fleetdata.pipeline.video.undistort.valid_boundary`)."""
         lens = None if mount is None else (mount.x_m, mount.y_m, mount.z_m)
-        return ViewGeometry(
-            self.view_id, self.width_px, self.height_px, self.K, self.R_base_optical(), lens, coverage, boundary
-        )
+        # ViewGeometry normalises any finite 3x3 array to its Matrix3 tuples (its __post_init__).
+        K, R = cast(Matrix3, self.K), cast(Matrix3, self.R_base_optical())
+        return ViewGeometry(self.view_id, self.width_px, self.height_px, K, R, lens, coverage, boundary)
 
     def project_base_points(self, points_base: np.ndarray, mount: CameraMount) -> tuple[np.ndarray, np.ndarray]:
         """Robot-base points (N, 3), metres -> view pixels (N, 2) and validity (in front, inside the image),

@@ -25,7 +25,7 @@ MYPY = importlib.util.find_spec("mypy")
 
 
 def strict_package_modules() -> list[str]:
-    """Every module of schemas/ and loaders/ under its installed name."""
+    """Every module of the strict packages (schemas/, loaders/, storage/) under its installed name."""
     from fleetdata.typecheck import STRICT_PACKAGES, package_dirs
 
     folders = package_dirs(REPO / "pyproject.toml")
@@ -74,7 +74,7 @@ def test_the_typecheck_tree_mirrors_the_installed_layout(tmp_path):
 
 # Cold (no cache in build/typecheck, as in CI): ~40 s of CPU, 42 s on 2 idle cores, 90 s on busy ones; warm: ~2 s.
 @pytest.mark.skipif(MYPY is None, reason="mypy is in the test extra; not installed here")
-def test_mypy_is_clean_on_schemas_and_loaders():
+def test_mypy_is_clean_strict_on_the_public_api_and_by_default_elsewhere():
     run = subprocess.run(
         [sys.executable, "-m", "fleetdata.typecheck"], cwd=REPO, capture_output=True, text=True, timeout=600
     )

@@ -30,11 +30,12 @@ are imported on first use, so a build imports only the readers its datasets use.
 from __future__ import annotations
 
 import importlib
-from pathlib import PurePath
+from collections.abc import Callable
+from pathlib import Path, PurePath
 from types import ModuleType
 
 from fleetdata.pipeline.logs.reader import LogReader
-from fleetdata.schemas.registry import RELEASE_ADAPTERS
+from fleetdata.schemas.registry import RELEASE_ADAPTERS, DatasetDef
 
 
 def _module(adapter: str) -> ModuleType:
@@ -43,8 +44,8 @@ def _module(adapter: str) -> ModuleType:
     return importlib.import_module(f"{__name__}.{adapter}")
 
 
-def release_reader(adapter: str) -> type[LogReader]:
-    """The reader class of a release adapter."""
+def release_reader(adapter: str) -> Callable[[Path, str, DatasetDef], LogReader]:
+    """The reader class of a release adapter (called as ``READER(path, source, dataset)``)."""
     return _module(adapter).READER
 
 

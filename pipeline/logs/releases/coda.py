@@ -308,6 +308,7 @@ class CodaLog(LogReader):
             if kind == 0:
                 row = rows[k]
                 if isinstance(row, str):
+                    assert self.pose_path is not None  # the rows were read from it
                     yield (
                         role_of[POSE_TOPIC],
                         BadMsg(role_of[POSE_TOPIC], k, t_ns, f"{self.pose_path.name} row {k} {row}"),

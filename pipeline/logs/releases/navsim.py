@@ -228,7 +228,9 @@ class NavsimLog(LogReader):
         if isinstance(frame.pose, str):
             return BadMsg(role, i, frame.t_ns, f"frame {i}: {frame.pose}")
         x, y, yaw = frame.pose
-        v, w = (frame.v_mps, frame.w_radps) if self._velocities else (math.nan, math.nan)
+        v, w = math.nan, math.nan
+        if self._velocities and frame.v_mps is not None and frame.w_radps is not None:  # _parse sets both or neither
+            v, w = frame.v_mps, frame.w_radps
         return PoseMsg(frame.t_ns, frame.t_ns, x - self._origin[0], y - self._origin[1], yaw, v, w)
 
     def _image(self, i: int, frame: _Frame, role: str, want_image: Callable[[int], bool] | None) -> ImageMsg | BadMsg:

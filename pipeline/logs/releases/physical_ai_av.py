@@ -249,7 +249,9 @@ class PhysicalAiAvClip(LogReader):
         if IMAGE_TOPIC in role_of:
             stamps_us = self._frame_stamps_us()
             streams.append(((t, 1, rec) for t, rec in self._frames(stamps_us)))
-        roles_by_rank = {0: role_of.get(POSE_TOPIC), 1: role_of.get(IMAGE_TOPIC)}
+        roles_by_rank = {
+            rank: role_of[topic] for rank, topic in enumerate((POSE_TOPIC, IMAGE_TOPIC)) if topic in role_of
+        }
         # One clock: merge the streams by time (the video's own order is kept).
         for _, rank, record in heapq.merge(*streams, key=lambda item: (item[0], item[1])):
             yield roles_by_rank[rank], record

@@ -289,6 +289,7 @@ def write_log(
     tmp_calib = calib_dir.with_name(f".{seq}.tmp")
     shutil.rmtree(tmp_calib, ignore_errors=True)
     tmp_calib.mkdir(parents=True)
+    assert isinstance(camera, PinholeRadtan)  # CODa's camera (_camera)
     for name, text in calibration_files(camera, camera.width / FULL_W).items():
         (tmp_calib / name).write_text(text, encoding="utf-8")
     _replace_dir(tmp_calib, calib_dir)

@@ -209,9 +209,8 @@ def write_log(out: Path, job: LogJob, truth: LogTruth, renderer: Renderer, jpeg_
     n_gps = 0
     gps_rows = []
     if truth.gps is not None:
-        for t_ns, lat, lon, st in zip(
-            truth.gps.stamp_ns.tolist(), truth.gps_lat_deg.tolist(), truth.gps_lon_deg.tolist(), truth.gps_status
-        ):
+        gps, lat_deg, lon_deg, status = truth.gps_fixes()
+        for t_ns, lat, lon, st in zip(gps.stamp_ns.tolist(), lat_deg.tolist(), lon_deg.tolist(), status):
             if st >= 0:
                 gps_rows.append(f"{lat!r},{lon!r},{round(t_ns / 1e6)}")
         n_gps = len(gps_rows)
