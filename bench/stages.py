@@ -6,19 +6,23 @@
    20 s at 640x360 with ``quick``) and a SCAND-style ROS1 bag of the same length written twice
    with large chunks (8 MiB, as real recorders write: :func:`rechunk_ros1_bag`), once plain and
    once LZ4-compressed;
-2. ``build``: three builds into new folders on one one-worker LocalCluster started as a build
-   starts its own (:func:`fleetdata.dags.runner.local_cluster`); per stage the faster of the
-   second and third one's summed task seconds counts (the worker has imported what the stages
-   use), the first one's excess over it is ``first_use_s``, what a fresh worker pays once;
-3. ``dask_env``: the same on a LocalCluster started with dask's own nanny environment (what
-   ``dask worker`` gives), for the before/after of the worker settings;
-4. ``alone``: every task of each per-source stage (ingest, video, labels, samples, preferences,
-   report_parts) called in this process, one after another, on a copy of the build: the stage's
-   function and nothing else (no cluster, no marker, no hashing of its outputs);
-5. ``wrapper``: the same tasks through :func:`fleetdata.dags.tasks.execute` in this process (the
+2. two one-worker LocalClusters, started as a build starts its own
+   (:func:`fleetdata.dags.runner.local_cluster`): ``build`` with the build's worker environment and
+   ``dask_env`` with dask's own nanny environment (what ``dask worker`` gives), for the
+   before/after of the worker settings. A first build on each counts only as ``first_use_s`` (what
+   a fresh worker pays once: its excess over the warm builds' median);
+3. then :data:`ROUNDS` rounds, each: a build into a new folder on each cluster (summed task seconds
+   per stage); ``alone``, every task of each per-source stage (ingest, video, labels, samples,
+   preferences, report_parts) called in this process, one after another, on a copy of the build:
+   the stage's function and nothing else (no cluster, no marker, no hashing of its outputs); and
+   ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` in this process (the
    function plus what the build adds around it: the done check, hashing every artefact, the
-   marker), on a fresh copy with no markers. Steps 4 and 5 take turns three times and the fastest
-   pass of each counts per stage (as the build's side does: the same rule for both).
+   marker), on a fresh copy with no markers.
+
+Every side gets the same number of samples, taken in turns (each side first in turn, since the
+first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
+round, not a side. A ratio is the median over the rounds of that round's ratio (the two
+sides measured minutes apart at most).
 
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
 ``<stage>_dask_env_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
@@ -27,10 +31,14 @@ both worker environments, so a ratio can be traced to its cause.
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
+import statistics
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import dask
@@ -42,6 +50,7 @@ from fleetdata.bench.e2e import fleet_spec, stage_seconds
 from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
 from fleetdata.dags.graph import PRODUCTS, GraphBuilder
 from fleetdata.dags.runner import local_cluster, run_build, worker_environ
+from fleetdata.dags.runner import log as runner_log
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.tasks import Task, TaskResult, execute
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
@@ -51,8 +60,8 @@ from fleetdata.storage.store import Store
 STAGES = ("ingest", "video", "labels", "samples", "preferences", "report_parts")
 CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB, large bags use more
 GOAL = 1.1
-ROUNDS = 3  # in-process passes of each side; the fastest counts
-WARM_BUILDS = 2  # builds on a warm worker per environment; the fastest counts per stage
+ROUNDS = 5  # rounds of every side (3 with quick): each ratio is the median of the rounds' ratios
+SIDES = ("build", "dask_env", "alone", "wrapper")
 
 
 def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: str | None = None) -> int:
@@ -155,17 +164,6 @@ def _build(spec: Path, out: Path, scheduler: str) -> tuple[dict[str, float], lis
     return stage_seconds(report.results)[0], report.results
 
 
-def _cold_and_warm(spec: Path, tmp: Path, name: str, environ: dict | None) -> tuple[dict, dict, list[TaskResult]]:
-    """(cold, warm) stage seconds and the first warm build's results: builds into new folders
-    ``<name>-cold``, ``<name>-warm<i>`` on one one-worker LocalCluster started with ``environ``
-    (None: the build's own): the first on a fresh worker process, then :data:`WARM_BUILDS` more,
-    the fastest of which counts per stage."""
-    with local_cluster(1, environ=environ) as cluster:
-        cold, _ = _build(spec, tmp / f"{name}-cold", cluster.scheduler_address)
-        warm = [_build(spec, tmp / f"{name}-warm{i}", cluster.scheduler_address) for i in range(WARM_BUILDS)]
-    return cold, {k: min(w[0].get(k, 0.0) for w in warm) for k in STAGES}, warm[0][1]
-
-
 def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
     """Generate the benchmark's logs under ``data``; what they are."""
     generate(
@@ -193,66 +191,97 @@ def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
     }
 
 
-def _ratios(num: dict[str, float], den: dict[str, float]) -> dict[str, float | None]:
-    return {k: round(num.get(k, 0.0) / den[k], 3) if den[k] else None for k in STAGES}
+@contextmanager
+def _quiet(logger: logging.Logger) -> Iterator[None]:
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values))
+
+
+def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[str, float | None]:
+    """Per stage: the median over the rounds of ``side``'s seconds over ``alone``'s in that round."""
+    out: dict[str, float | None] = {}
+    for k in STAGES:
+        pairs = [(r.get(k, 0.0), a[k]) for r, a in zip(runs[side], runs["alone"], strict=True) if a[k]]
+        out[k] = round(_median([num / den for num, den in pairs]), 3) if pairs else None
+    return out
+
+
+def _rounded(seconds: dict[str, float]) -> dict[str, float]:
+    return {k: round(seconds.get(k, 0.0), 3) for k in STAGES}
 
 
 def run_bench(quick: bool = False) -> dict:
     """Run the benchmark (see the module docstring); one JSON-serialisable dict."""
     minutes, size = (0.34, (640, 360)) if quick else (1.0, (1920, 1080))
-    dask_environ = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()}
+    rounds = 3 if quick else ROUNDS
+    dask_environ: dict[str, str | None] = {
+        k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+    }
+    runs: dict[str, list[dict[str, float]]] = {side: [] for side in SIDES}
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-stages-") as tmp_name:
         tmp = Path(tmp_name)
         data = _inputs(tmp / "data", minutes, size)
         spec = _spec(tmp / "data", tmp / "spec.yaml")
-        cold, warm, results = _cold_and_warm(spec, tmp, "build", None)
-        dask_cold, dask_warm, _ = _cold_and_warm(spec, tmp, "dask-env", dask_environ)
-        built = tmp / "build-warm0"
-        tasks = build_tasks(spec, built, results)
-        by_key = {r.key: r for r in results}
-        alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
-        shutil.copytree(built, alone_root)
-        markers = layout.TASK_MARKER.split("/")[0]
-        alone_runs, wrapper_runs = [], []
-        for _ in range(ROUNDS):  # taking turns: a slow moment of the machine costs both sides
-            alone_runs.append(_alone_s(tasks, by_key, alone_root))
-            shutil.rmtree(wrapper_root, ignore_errors=True)
-            shutil.copytree(built, wrapper_root, ignore=shutil.ignore_patterns(markers))
-            wrapper_runs.append(_wrapper_s(tasks, by_key, wrapper_root))
-    alone = {k: min(run[k] for run in alone_runs) for k in STAGES}
-    wrapper = {k: min(run[k] for run in wrapper_runs) for k in STAGES}
+        # The dask_env worker runs with MALLOC_TRIM_THRESHOLD_ on purpose: no warning per build.
+        with _quiet(runner_log), local_cluster(1) as ours, local_cluster(1, environ=dask_environ) as theirs:
+            clusters = {"build": ours.scheduler_address, "dask_env": theirs.scheduler_address}
+            cold = {side: _build(spec, tmp / f"{side}-cold", address) for side, address in clusters.items()}
+            built = tmp / "build-cold"
+            results = cold["build"][1]
+            tasks = build_tasks(spec, built, results)
+            by_key = {r.key: r for r in results}
+            alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
+            shutil.copytree(built, alone_root)
+            markers = layout.TASK_MARKER.split("/")[0]
+            for i in range(rounds):
+                for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
+                    if side in clusters:
+                        runs[side].append(_build(spec, tmp / f"{side}-{i}", clusters[side])[0])
+                        shutil.rmtree(tmp / f"{side}-{i}")
+                    elif side == "alone":
+                        runs[side].append(_alone_s(tasks, by_key, alone_root))
+                    else:
+                        shutil.rmtree(wrapper_root, ignore_errors=True)
+                        shutil.copytree(built, wrapper_root, ignore=shutil.ignore_patterns(markers))
+                        runs[side].append(_wrapper_s(tasks, by_key, wrapper_root))
+    median = {side: {k: _median([r.get(k, 0.0) for r in runs[side]]) for k in STAGES} for side in SIDES}
     out: dict = {}
-    for prefix, ratios in (
-        ("build_vs_alone", _ratios(warm, alone)),
-        ("dask_env_build_vs_alone", _ratios(dask_warm, alone)),
-        ("wrapper_vs_alone", _ratios(wrapper, alone)),
+    for prefix, side in (
+        ("build_vs_alone", "build"),
+        ("dask_env_build_vs_alone", "dask_env"),
+        ("wrapper_vs_alone", "wrapper"),
     ):
-        out.update({f"{k}_{prefix}": v for k, v in ratios.items()})
+        out.update({f"{k}_{prefix}": v for k, v in _round_ratios(runs, side).items()})
     worst = [out[f"{n}_build_vs_alone"] for n in STAGES if out[f"{n}_build_vs_alone"] is not None]
     out.update(
         {
             "goal": {"build_vs_alone_max": GOAL, "met": bool(worst) and max(worst) <= GOAL},
-            "alone_s": {k: round(v, 3) for k, v in alone.items()},
-            "alone_runs_s": [{k: round(v, 3) for k, v in run.items()} for run in alone_runs],
-            "wrapper_runs_s": [{k: round(v, 3) for k, v in run.items()} for run in wrapper_runs],
-            "wrapper_s": {k: round(v, 3) for k, v in wrapper.items()},
-            "build_task_s": {k: round(warm.get(k, 0.0), 3) for k in STAGES},
-            "dask_env_build_task_s": {k: round(dask_warm.get(k, 0.0), 3) for k in STAGES},
-            "first_use_s": {k: round(cold.get(k, 0.0) - warm.get(k, 0.0), 3) for k in STAGES},
-            "dask_env_first_use_s": {k: round(dask_cold.get(k, 0.0) - dask_warm.get(k, 0.0), 3) for k in STAGES},
+            "rounds": rounds,
+            "median_s": {side: _rounded(median[side]) for side in SIDES},
+            "runs_s": {side: [_rounded(r) for r in runs[side]] for side in SIDES},
+            "first_use_s": {
+                side: _rounded({k: cold[side][0].get(k, 0.0) - median[side][k] for k in STAGES}) for side in clusters
+            },
             "worker_environ": {k: v for k, v in worker_environ(1).items() if v is not None},
             "dask_environ": dask_environ,
             "data": data,
             "notes": {
-                "alone": f"each stage's function on a copy of the build, in this process, in stage order; the "
-                f"fastest of {ROUNDS} passes taking turns with the wrapper's",
-                "wrapper": f"dags.tasks.execute in this process (done check, artefact hashing, marker); fastest of "
-                f"{ROUNDS}",
-                "build": f"run_build on a one-worker LocalCluster started as builds start it: per stage the fastest "
-                f"of {WARM_BUILDS} builds after the first on that worker (warm: its modules imported); summed "
-                "task seconds",
+                "build": "run_build on a one-worker LocalCluster started as builds start it (warm: a first build "
+                "on it came before); summed task seconds per stage",
                 "dask_env": "the same on a one-worker LocalCluster with dask's own nanny environment",
-                "first_use": "the first build's stage seconds less the second's: what a fresh worker pays once",
+                "alone": "each stage's function on a copy of the build, in this process, in stage order",
+                "wrapper": "dags.tasks.execute in this process (done check, artefact hashing, marker)",
+                "ratios": f"median over {rounds} rounds of the round's side/alone; each round runs every side once",
+                "first_use": "the first build's stage seconds less the warm builds' median: what a fresh worker "
+                "pays once",
             },
             "cpu_count": os.cpu_count() or 1,
             "load_avg_1min": round(os.getloadavg()[0], 2),
