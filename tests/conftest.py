@@ -1,10 +1,14 @@
-"""Shared fixtures: one small sample-data set per test session (reduced resolution, 20 s logs)."""
+"""Shared fixtures: one small sample-data set per test session (reduced resolution, 20 s logs) and
+``tiny_build``, the one way a test runs a build of it."""
 
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
+from fleetdata.dags.runner import BuildReport, run_build
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+from tests.builds import write_spec
 
 SMALL = dict(seed=3, minutes=0.34, width=320, height=180)
 
@@ -21,6 +25,44 @@ def sample_manifest(sample_dir: Path) -> dict:
     import json
 
     return json.loads((sample_dir / "manifest.json").read_text())
+
+
+class TinyBuild(NamedTuple):
+    spec: Path
+    out: Path | str
+    report: BuildReport
+
+
+@pytest.fixture(scope="session")
+def tiny_build(request, tmp_path_factory):
+    """``tiny_build(name, *, out, until, workers, product, processes, **spec)``: write the spec
+    ``tests.builds.write_spec(<a fresh folder>, name=name, **spec)`` (the demo sources under
+    ``sample_dir`` unless ``root`` or ``sources`` is given) and build it into ``out`` (default
+    ``<that folder>/build``) with ``run_build`` (no progress bar, 2 workers unless told). Returns
+    ``TinyBuild(spec, out, report)``. Session-scoped, so module fixtures use it too."""
+
+    def build(
+        name: str = "t",
+        *,
+        out: Path | str | None = None,
+        until: str | None = None,
+        workers: int = 2,
+        product: str | None = None,
+        processes: bool = True,
+        **spec,
+    ) -> TinyBuild:
+        if "root" not in spec and "sources" not in spec:
+            # asked for only here: a test that brings its own logs does not generate the sample
+            spec["root"] = request.getfixturevalue("sample_dir")
+        folder = tmp_path_factory.mktemp(name)
+        path = write_spec(folder, name=name, **spec)
+        out = folder / "build" if out is None else out
+        report = run_build(
+            path, out, workers=workers, product=product, progress=False, processes=processes, until=until
+        )
+        return TinyBuild(path, out, report)
+
+    return build
 
 
 def free_port() -> int:

@@ -38,6 +38,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
+from tests.builds import source
 from tests.faults import keyframe_messages, rewrite_ros1, truncate
 
 JACKAL, SACSON = "scand/jackal_000.bag", "sacson/sacson_000.bag"
@@ -68,16 +69,8 @@ GROUPS = [
 
 def corpus_sources(root: Path) -> list[dict]:
     """Build-spec sources covering every group of a corpus written under ``root``."""
-    return [
-        {
-            "dataset": ds,
-            "root": str(root),
-            "glob": glob,
-            "robot_instance": robot,
-            "calibration": "calibration/{robot_instance}.json",
-        }
-        for glob, ds, robot in GROUPS
-    ]
+    cal = "calibration/{robot_instance}.json"
+    return [source(ds, root, glob=glob, robot_instance=robot, calibration=cal) for glob, ds, robot in GROUPS]
 
 
 # ---------------------------------------------------------------------------------------- helpers

@@ -14,7 +14,7 @@ from fleetdata.anchors.kmeans import fit_constrained_kmeans, fit_constrained_kme
 from fleetdata.bench import anchors as bench
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 from fleetdata.schemas import layout
-from tests.anchors.test_anchors_scale import REGISTRY, _samples_table
+from tests.anchor_samples import REGISTRY, samples_table
 
 K = 12
 CHUNK = 700  # several blocks per worker at a small N
@@ -105,7 +105,7 @@ def test_stage_on_the_cluster_writes_the_in_process_bytes(client, tmp_path):
         for ep, (n, seed, scale) in episodes.items():
             path = tmp_path / where / layout.SAMPLES.format(episode_id=ep)
             path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(_samples_table(ep, n, seed, scale), path, row_group_size=8192)
+            pq.write_table(samples_table(ep, n, seed, scale), path, row_group_size=8192)
     splits = {"train": ["ep_x", "ep_y"], "test": ["ep_z"]}
     kw = dict(k=8, seed=2, sample_size=6000)
     here = stage.run_anchors(tmp_path / "here", splits, REGISTRY, **kw)

@@ -16,39 +16,11 @@ from fleetdata.anchors.kmeans import fit_constrained_kmeans
 from fleetdata.anchors.metrics import evaluate_anchors
 from fleetdata.bench import anchors as bench
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
-from fleetdata.schemas import layout, tables
-from fleetdata.schemas.registry import packaged_registry
+from fleetdata.schemas import layout
 from fleetdata.storage.atomic import write_parquet_atomic
+from tests.anchor_samples import REGISTRY, samples_table
 
-REGISTRY = packaged_registry()
 EPISODES = {"ep_a": (420, 1, 6.0), "ep_b": (95, 2, 2.5), "ep_c": (0, 1, 6.0), "ep_d": (700, 3, 6.0)}
-
-
-def _default(field: pa.Field, n: int) -> pa.Array:
-    """A column of n placeholder values of the field's type (the stage does not read them)."""
-    t = field.type
-    if pa.types.is_fixed_size_list(t):
-        return pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * t.list_size, np.float32)), t.list_size)
-    if pa.types.is_string(t):
-        return pa.array(["train"] * n, t)
-    if pa.types.is_boolean(t):
-        return pa.array(np.zeros(n, bool))
-    return pa.array(np.zeros(n), pa.float64()).cast(t)
-
-
-def _samples_table(episode_id: str, n: int, seed: int, scale_m: float) -> pa.Table:
-    """A samples table (schemas.tables.SAMPLES) of n rows with synthetic traj_norm."""
-    traj = synthetic_trajectories(n, seed, dtype=np.float32).reshape(n, 60)
-    ds = {6.0: REGISTRY.datasets["scand_jackal"].id, 2.5: REGISTRY.datasets["sacson"].id}[scale_m]
-    given = {
-        "episode_id": pa.array([episode_id] * n, pa.string()),
-        "tick": pa.array(np.arange(n, dtype=np.int32) * 3),
-        "dataset_id": pa.array(np.full(n, ds, np.int16)),
-        "traj_norm": pa.FixedSizeListArray.from_arrays(pa.array(traj.ravel()), traj.shape[1]),
-        "scale_m": pa.array(np.full(n, scale_m, np.float32)),
-    }
-    schema = tables.SAMPLES
-    return pa.Table.from_arrays([given[f.name] if f.name in given else _default(f, n) for f in schema], schema=schema)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +30,7 @@ def root(tmp_path_factory):
     for ep, (n, seed, scale) in EPISODES.items():
         path = out / layout.SAMPLES.format(episode_id=ep)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(_samples_table(ep, n, seed, scale), path, row_group_size=128)
+        pq.write_table(samples_table(ep, n, seed, scale), path, row_group_size=128)
     return out
 
 

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 from fleetdata.cli import main
 from fleetdata.dags.runner import BuildArgumentError, run_build
@@ -18,19 +17,12 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders import ShardReadError, load_index
 from fleetdata.pipeline.sample_data import generate as gen
 from fleetdata.pipeline.sample_data.generate import OutputFolderError, SampleDataConfig, check_output_folder, plan_logs
+from tests.builds import source, write_spec
 
 
 def _spec(tmp: Path, root: str = "data") -> Path:
-    path = tmp / "spec.yaml"
-    path.write_text(
-        yaml.safe_dump(
-            {
-                "name": "t",
-                "sources": [{"dataset": "scand_jackal", "root": root, "glob": "*.bag", "robot_instance": "jackal-01"}],
-            }
-        )
-    )
-    return path
+    """Every bag under ``root`` as SCAND Jackal logs, without calibration."""
+    return write_spec(tmp, sources=[source("scand_jackal", root, glob="*.bag", calibration=None)])
 
 
 def _one_error_line(text: str) -> str:
@@ -98,7 +90,7 @@ def test_relative_roots_resolve_on_the_client(tmp_path: Path, monkeypatch):
     (tmp_path / "data/a.bag").write_bytes(b"")
     spec = _spec(tmp_path)
     monkeypatch.chdir(tmp_path)
-    loaded = load_spec(Path("spec.yaml"))
+    loaded = load_spec(Path(spec.name))
     assert loaded.sources[0].root == tmp_path.resolve() / "data"
     monkeypatch.chdir("/")  # where the spec was loaded counts, not where the sources are listed
     [ref] = resolve_sources(loaded)

@@ -12,27 +12,11 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.lock import BuildLock, BuildLocked
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
-
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
-
-
-def _spec(tmp: Path, root: Path) -> Path:
-    path = tmp / "spec.yaml"
-    path.write_text(
-        yaml.safe_dump(
-            {
-                "name": "t",
-                "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]],
-                "params": DEMO_SPEC["params"],
-            }
-        )
-    )
-    return path
+from tests.builds import write_spec
 
 
 def _wait_for_holder(out: Path, proc: subprocess.Popen) -> None:
@@ -46,7 +30,7 @@ def _wait_for_holder(out: Path, proc: subprocess.Popen) -> None:
 
 
 def test_a_second_build_into_a_live_build_folder_refuses(sample_dir: Path, tmp_path: Path):
-    spec = _spec(tmp_path, sample_dir)
+    spec = write_spec(tmp_path, root=sample_dir)
     out = tmp_path / "build"
     cmd = [sys.executable, "-m", "fleetdata.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -12,11 +12,11 @@ from importlib.metadata import version
 from pathlib import Path
 
 import pyarrow as pa
-import yaml
 
 from fleetdata.cli import main
 from fleetdata.dags.summary import empty_datasets_error, summarize, summary_lines
 from fleetdata.schemas.registry import packaged_registry
+from tests.builds import source, write_spec
 
 
 def _quarantine(rows: list[tuple[str, str]]) -> pa.Table:
@@ -53,20 +53,10 @@ def test_a_mistyped_topic_and_an_eval_only_dataset_are_said_and_exit_1(sample_di
     shutil.copytree(sample_dir / "calibration", root / "calibration")
     typo = packaged_registry().document()["datasets"]["scand_jackal"]
     typo.update(id=1000, topics={**typo["topics"], "image": ["/camera/rgb/image_raw/compresed"]})
-    source = {"root": str(root), "robot_instance": "jackal-01", "calibration": "calibration/{robot_instance}.json"}
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "summary",
-                "datasets": {"jackal_typo": typo},
-                "sources": [
-                    {"dataset": "scand_jackal", "glob": "scand/*.bag", "split": "eval", **source},
-                    {"dataset": "jackal_typo", "glob": "typo/*.bag", **source},
-                ],
-            }
-        )
-    )
+    jackal = source("scand_jackal", root, glob="scand/*.bag", split="eval")
+    cal = "calibration/{robot_instance}.json"
+    typo_logs = source("jackal_typo", root, glob="typo/*.bag", robot_instance="jackal-01", calibration=cal)
+    spec = write_spec(tmp_path, name="summary", datasets={"jackal_typo": typo}, sources=[jackal, typo_logs])
     # Up to the quarantine merge: the report adds nothing to the summary and takes seconds. No
     # --quiet: stderr is not a terminal here, so no progress bar may reach it.
     argv = ["build", str(spec), "--out", str(tmp_path / "b"), "--workers", "1", "--until", "quarantine"]

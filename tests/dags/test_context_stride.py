@@ -11,18 +11,16 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
-from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.stages import ingest_task, labels_task
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.loaders import ChunkSamples
 from fleetdata.pipeline.preferences.stage import extract_preferences
 from fleetdata.schemas.registry import build_registry, packaged_registry
-from tests.pipeline.preferences.test_preferences import FLEET, _write_frames, fleet  # noqa: F401 (fleet is a fixture)
+from tests.builds import ALL_TRAIN, source_ref
+from tests.fleet_logs import FLEET, ingest_fleet_logs, write_frames
 
 
 def _jackal(stride: int) -> dict:
@@ -30,28 +28,9 @@ def _jackal(stride: int) -> dict:
     return packaged_registry().document()["datasets"]["scand_jackal"] | {"context_stride": stride}
 
 
-def _spec(path: Path, sample_dir: Path, stride: int) -> Path:
-    """A build of the sample SCAND Jackal log, its dataset entry overridden to ``stride``."""
-    path.write_text(
-        yaml.safe_dump(
-            {
-                "name": "strided",
-                "datasets": {"scand_jackal": _jackal(stride)},
-                "sources": [
-                    {
-                        "dataset": "scand_jackal",
-                        "root": str(sample_dir),
-                        "glob": "scand/jackal_*.bag",
-                        "robot_instance": "jackal-01",
-                        "calibration": "calibration/{robot_instance}.json",
-                    }
-                ],
-                "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}},
-            },
-            sort_keys=False,
-        )
-    )
-    return path
+def _strided(stride: int) -> dict:
+    """Spec overrides: the sample SCAND Jackal log, its dataset entry at ``stride``, all in train."""
+    return {"only": ["scand_jackal"], "datasets": {"scand_jackal": _jackal(stride)}, "params": ALL_TRAIN}
 
 
 def _decode(jpeg: bytes) -> np.ndarray:
@@ -59,9 +38,7 @@ def _decode(jpeg: bytes) -> np.ndarray:
 
 
 def test_the_labels_task_takes_the_stride_of_the_dataset_entry(sample_dir: Path, tmp_path: Path):
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
-    ref = next(r for r in resolve_sources(spec) if r.dataset == "scand_jackal")
+    ref = source_ref(sample_dir, "scand/jackal_000.bag")
     registry = build_registry(inline={"datasets": {"scand_jackal": _jackal(3)}})
     # The source fingerprint (the labels task's key) holds the entry: a changed stride re-labels.
     assert source_fingerprint(ref, registry) != source_fingerprint(ref, packaged_registry())
@@ -76,9 +53,9 @@ def test_the_labels_task_takes_the_stride_of_the_dataset_entry(sample_dir: Path,
 
 
 @pytest.mark.slow
-def test_a_strided_dataset_builds_validates_and_loads_strided_windows(sample_dir: Path, tmp_path: Path):
-    spec, out = _spec(tmp_path / "spec.yaml", sample_dir, 3), tmp_path / "build"
-    assert not run_build(spec, out, workers=2, progress=False).failed
+def test_a_strided_dataset_builds_validates_and_loads_strided_windows(tiny_build):
+    _, out, report = tiny_build("strided", **_strided(3))
+    assert not report.failed
     assert validate_build(out) == []
     samples = pq.read_table(out / "samples").to_pylist()
     assert samples and {s["context_stride"] for s in samples} == {3}
@@ -94,7 +71,7 @@ def test_a_strided_dataset_builds_validates_and_loads_strided_windows(sample_dir
         assert int(sample["context_stride"]) == 3 and np.array_equal(sample["obs"].numpy(), want)
 
     # A changed stride re-labels (and re-runs what depends on the labels), nothing upstream.
-    again = run_build(_spec(spec, sample_dir, 2), out, workers=2, progress=False)
+    again = tiny_build("strided", out=out, **_strided(2)).report
     assert not again.failed and validate_build(out) == []
     ran = {r.stage for r in again.results if not r.skipped}
     assert {"labels", "samples", "shards"} <= ran
@@ -108,8 +85,9 @@ def _pairs(log, frames_dir: Path, stride: int):
     )
 
 
-def test_preference_pairs_take_their_context_at_the_dataset_stride(fleet, tmp_path: Path):  # noqa: F811
-    logs, frames_dir = fleet
+def test_preference_pairs_take_their_context_at_the_dataset_stride(sample_dir: Path, tmp_path: Path):
+    frames_dir = tmp_path / "frames"
+    logs = ingest_fleet_logs(sample_dir, frames_dir)
     log = logs[0]
     base, strided = _pairs(log, frames_dir, 1), _pairs(log, frames_dir, 2)
     assert strided.pairs.num_rows == base.pairs.num_rows > 0
@@ -123,7 +101,7 @@ def test_preference_pairs_take_their_context_at_the_dataset_stride(fleet, tmp_pa
     t0 = base.pairs.column("tick")[0].as_py()
     ticks = np.arange(log.timelines[ep_id].num_rows)
     between, context = tmp_path / "between", tmp_path / "context"
-    _write_frames(between, ep_id, ticks[ticks != t0 - 3])
-    _write_frames(context, ep_id, ticks[ticks != t0 - 4])
+    write_frames(between, ep_id, ticks[ticks != t0 - 3])
+    write_frames(context, ep_id, ticks[ticks != t0 - 4])
     assert _pairs(log, between, 2).pairs.num_rows == base.pairs.num_rows
     assert _pairs(log, context, 2).skipped["context_missing"] == 1

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags import graph
 from fleetdata.dags.graph import Product, StageDef
@@ -20,19 +19,7 @@ from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
 from fleetdata.dags.stages import ingest_task
 from fleetdata.dags.tasks import TaskOutput
-
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
-
-
-def _spec(tmp: Path, root: Path, extra_sources: list[dict] | None = None) -> Path:
-    spec = {
-        "name": "t",
-        "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]] + (extra_sources or []),
-        "params": DEMO_SPEC["params"],
-    }
-    path = tmp / f"spec-{len(spec['sources'])}.yaml"
-    path.write_text(yaml.safe_dump(spec))
-    return path
+from tests.builds import source, source_ref, write_spec
 
 
 def _tmp_files(root: Path) -> list[Path]:
@@ -40,7 +27,7 @@ def _tmp_files(root: Path) -> list[Path]:
 
 
 def test_two_builds_give_identical_manifests_and_validate(sample_dir: Path, tmp_path: Path):
-    spec = _spec(tmp_path, sample_dir)
+    spec = write_spec(tmp_path, root=sample_dir)
     a = run_build(spec, tmp_path / "a", workers=2, progress=False)
     b = run_build(spec, tmp_path / "b", workers=1, progress=False)
     assert not a.failed and not b.failed
@@ -59,7 +46,7 @@ def test_two_builds_give_identical_manifests_and_validate(sample_dir: Path, tmp_
 
 
 def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Path, tmp_path: Path, dask_cluster):
-    spec = _spec(tmp_path, sample_dir)
+    spec = write_spec(tmp_path, root=sample_dir)
     local = run_build(spec, tmp_path / "local", workers=2, progress=False)
     address = dask_cluster([None, None])
     remote = run_build(spec, tmp_path / "remote", scheduler=address, progress=False)
@@ -74,10 +61,8 @@ def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Pa
     assert sum(int(r["detail"].split(": ", 1)[1].split(" ", 1)[0]) for r in spans) == left_out
 
 
-def test_sigkill_mid_build_then_rerun_completes_identically(sample_dir: Path, tmp_path: Path):
-    spec = _spec(tmp_path, sample_dir)
-    reference = tmp_path / "ref"
-    run_build(spec, reference, workers=1, progress=False)
+def test_sigkill_mid_build_then_rerun_completes_identically(tiny_build, tmp_path: Path):
+    spec, reference, _ = tiny_build(workers=1)
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "fleetdata.cli", "build", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -93,25 +78,16 @@ def test_sigkill_mid_build_then_rerun_completes_identically(sample_dir: Path, tm
     assert _tmp_files(out) == []
 
 
-def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: Path, tmp_path: Path):
+def test_adding_one_source_reruns_only_its_tasks_and_the_reductions(sample_dir: Path, tmp_path: Path, tiny_build):
     extra_root = tmp_path / "extra"
     (extra_root / "scand").mkdir(parents=True)
     shutil.copy(sample_dir / "scand/jackal_000.bag", extra_root / "scand/jackal_777.bag")
     shutil.copytree(sample_dir / "calibration", extra_root / "calibration")
     out = tmp_path / "inc"
-    first = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False)
+    first = tiny_build(out=out).report
     n_sources = sum(r.stage == "ingest" for r in first.results)
-    extra = [
-        {
-            "dataset": "scand_jackal",
-            "root": str(extra_root),
-            "glob": "scand/jackal_777.bag",
-            "robot_instance": "jackal-01",
-            "calibration": "calibration/{robot_instance}.json",
-        }
-    ]
-    second = run_build(_spec(tmp_path, sample_dir, extra), out, workers=2, progress=False)
-    counts = second.counts()
+    extra = [source("scand_jackal", extra_root, glob="scand/jackal_777.bag")]
+    counts = tiny_build(out=out, extra_sources=extra).report.counts()
     assert counts["ingest"]["ran"] == 1 and counts["ingest"]["skipped"] == n_sources
     assert counts["episodes"]["ran"] == 1 and counts["quarantine"]["ran"] == 1
     assert counts["video"]["ran"] == 1 and counts["video"]["skipped"] == n_sources
@@ -127,15 +103,14 @@ def _explode_on_spot(root: Path, ref, registry, *, upstream, **params) -> TaskOu
     return ingest_task(root, ref, registry, upstream=upstream, **params)
 
 
-def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_path: Path, monkeypatch):
+def test_a_failing_task_is_reported_and_the_rest_goes_on(tiny_build, monkeypatch):
     monkeypatch.setitem(
         graph.STAGES,
         "ingest",
         StageDef("ingest", "test-explode", _explode_on_spot, True, params_key=("timeline", "split")),
     )
     monkeypatch.setitem(graph.PRODUCTS, "pretrain", Product("pretrain", ("ingest", "episodes", "quarantine"), None))
-    out = tmp_path / "fail"
-    report = run_build(_spec(tmp_path, sample_dir), out, workers=2, progress=False, processes=False)
+    _, out, report = tiny_build(processes=False)
     failed = report.failed
     assert len(failed) == 1 and "spot_000.bag" in failed[0].label and "synthetic failure" in failed[0].error
     counts = report.counts()
@@ -148,12 +123,10 @@ def test_a_failing_task_is_reported_and_the_rest_goes_on(sample_dir: Path, tmp_p
 
 
 @pytest.mark.parametrize("product, datasets", [("fleet_sft", {"fleet"})])
-def test_products_select_their_datasets(sample_dir: Path, tmp_path: Path, product, datasets):
-    import pyarrow.parquet as pq
-
-    report = run_build(_spec(tmp_path, sample_dir), tmp_path / product, workers=1, product=product, progress=False)
+def test_products_select_their_datasets(tiny_build, product, datasets):
+    _, out, report = tiny_build(workers=1, product=product)
     assert not report.failed
-    assert {e["dataset"] for e in pq.read_table(tmp_path / product / "episodes.parquet").to_pylist()} == datasets
+    assert {e["dataset"] for e in pq.read_table(out / "episodes.parquet").to_pylist()} == datasets
 
 
 def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Path):
@@ -161,15 +134,8 @@ def test_a_source_fingerprint_covers_its_datasets_registry_entry(sample_dir: Pat
 
     from fleetdata.dags import fingerprints as stages
     from fleetdata.schemas.registry import Registry, packaged_registry
-    from fleetdata.schemas.sources import SourceRef
 
-    ref = SourceRef(
-        sample_dir / "scand/jackal_000.bag",
-        "scand/jackal_000.bag",
-        "scand_jackal",
-        "jackal-01",
-        sample_dir / "calibration/jackal-01.json",
-    )
+    ref = source_ref(sample_dir, "scand/jackal_000.bag")
     registry = packaged_registry()
     before = stages.source_fingerprint(ref, registry)
     datasets = registry.datasets

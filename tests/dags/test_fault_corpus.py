@@ -10,19 +10,17 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.schemas.tables import QUARANTINE_REASONS
 from tests import fault_corpus_containers, fault_corpus_decoders, fault_corpus_stamps
+from tests.builds import ALL_TRAIN_K8, source
 from tests.fault_corpus import JACKAL, SACSON, corpus_sources, make_corpus
 
 AREAS = (fault_corpus_decoders, fault_corpus_containers, fault_corpus_stamps)
 ROUND_ONE_AND_TWO = 39  # kinds of tests/fault_corpus.py itself (rounds one and two)
 
-PARAMS = {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}, "anchors": {"k": 8}}
 # Per-log artefact folders that depend on nothing but the log (samples/shards/anchors use data-derived scales).
 PER_LOG = ("timeline", "frames", "labels")
 PER_LOG_UNTIL = "labels"  # the reference build stops once the per-log artefacts are made
@@ -49,32 +47,12 @@ def _healthy(sample_dir: Path, gnm_dir: Path, root: Path) -> list[dict]:
         (shutil.copytree if src.is_dir() else shutil.copyfile)(src, root / rel)
     if not (root / "calibration").exists():
         shutil.copytree(sample_dir / "calibration", root / "calibration")
-    cal = "calibration/{robot_instance}.json"
     return [
-        {
-            "dataset": "scand_jackal",
-            "root": str(root),
-            "glob": JACKAL,
-            "robot_instance": "jackal-01",
-            "calibration": cal,
-        },
-        {"dataset": "sacson", "root": str(root), "glob": SACSON, "robot_instance": "sacson-01", "calibration": cal},
-        {
-            "dataset": "fleet",
-            "root": str(root),
-            "glob": str(seg.relative_to(sample_dir)),
-            "robot_instance": "{parent}",
-            "calibration": cal,
-        },
-        {"dataset": "gnm_processed", "root": str(root), "glob": "gnm/*", "robot_instance": "gnm-01"},
+        source("scand_jackal", root, glob=JACKAL),
+        source("sacson", root, glob=SACSON),
+        source("fleet", root, glob=str(seg.relative_to(sample_dir))),
+        source("gnm_processed", root, glob="gnm/*", robot_instance="gnm-01"),
     ]
-
-
-def _build(tmp: Path, name: str, sources: list[dict], until: str | None = None) -> tuple[Path, object]:
-    spec = tmp / f"{name}.yaml"
-    spec.write_text(yaml.safe_dump({"name": name, "sources": sources, "params": PARAMS}))
-    out = tmp / name
-    return out, run_build(spec, out, workers=2, progress=False, until=until)
 
 
 def _per_log_files(out: Path, episode_ids: set[str]) -> dict[str, bytes]:
@@ -87,16 +65,18 @@ def _per_log_files(out: Path, episode_ids: set[str]) -> dict[str, bytes]:
     return files
 
 
-def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, tmp_path: Path):
+def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, tmp_path: Path, tiny_build):
     healthy_root, root = tmp_path / "healthy", tmp_path / "root"
     healthy_root.mkdir()
-    clean_out, clean = _build(tmp_path, "clean", _healthy(sample_dir, gnm_dir, healthy_root), until=PER_LOG_UNTIL)
+    clean_sources = _healthy(sample_dir, gnm_dir, healthy_root)
+    _, clean_out, clean = tiny_build("clean", sources=clean_sources, params=ALL_TRAIN_K8, until=PER_LOG_UNTIL)
     assert not clean.failed, [r.error for r in clean.failed]
     faults = make_corpus(sample_dir, gnm_dir, root)
     for area in AREAS:
         faults += area.write_faults(sample_dir, gnm_dir, root)
     # Every area writes into fault_corpus's own group folders, so corpus_sources covers them all.
-    out, report = _build(tmp_path, "corpus", _healthy(sample_dir, gnm_dir, root) + corpus_sources(root))
+    sources = _healthy(sample_dir, gnm_dir, root) + corpus_sources(root)
+    _, out, report = tiny_build("corpus", sources=sources, params=ALL_TRAIN_K8)
     assert not report.failed, [r.error for r in report.failed]
     assert validate_build(out) == []
 

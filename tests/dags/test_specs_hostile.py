@@ -22,9 +22,10 @@ from fleetdata.cli import main
 from fleetdata.dags.graph import PRODUCTS
 from fleetdata.dags.params import PRODUCT_NAMES
 from fleetdata.schemas.bounded_yaml import YamlError, load_yaml
+from tests.builds import ALL_TRAIN, source, write_spec
 
 S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-SPLIT = {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}
+SPLIT = ALL_TRAIN["split"]
 
 
 def _laughs(levels: int = 9, width: int = 10) -> str:
@@ -55,21 +56,6 @@ def _one_error(proc: subprocess.CompletedProcess) -> str:
     return errors[0]
 
 
-def _source(root: str | Path, glob: str = "scand/jackal_*.bag") -> dict:
-    return {
-        "dataset": "scand_jackal",
-        "root": str(root),
-        "glob": glob,
-        "robot_instance": "jackal-01",
-        "calibration": "calibration/{robot_instance}.json",
-    }
-
-
-def _write_spec(path: Path, sources: list[dict], **extra) -> Path:
-    path.write_text(yaml.safe_dump({"name": "hostile", "sources": sources, "params": {"split": SPLIT}, **extra}))
-    return path
-
-
 @pytest.fixture(scope="module")
 def logs(sample_dir: Path, tmp_path_factory) -> Path:
     """A root holding one SCAND-Jackal bag and its calibration (a short build)."""
@@ -82,7 +68,7 @@ def logs(sample_dir: Path, tmp_path_factory) -> Path:
 
 def _broken_specs(tmp: Path, logs: Path) -> dict[str, tuple[Path, str, list[str]]]:
     """name -> (spec, what its error names, extra CLI args)."""
-    ok = [_source(logs)]
+    ok = [source("scand_jackal", logs)]
     cases: dict[str, tuple[Path, str, list[str]]] = {}
 
     def add(name: str, text: str | bytes, names: str, *args: str) -> None:
@@ -115,16 +101,16 @@ def _broken_specs(tmp: Path, logs: Path) -> dict[str, tuple[Path, str, list[str]
     add("prefs_offsets", spec(params={"preferences": {"pair_offsets_ticks": [3, 1]}}), "params.preferences")
     add("unknown_section", spec(params={"normalise": {}}), "params.normalise")
     add("unknown_product", spec(params={"product": "everything"}), "params.product")
-    add("missing_root", spec(sources=[_source(tmp / "nowhere")]), "does not exist")
+    add("missing_root", spec(sources=[source("scand_jackal", tmp / "nowhere")]), "does not exist")
     (tmp / "loop").symlink_to(tmp / "loop")
-    add("symlink_loop_root", spec(sources=[_source(tmp / "loop")]), "Symlink loop")
-    add("file_root", spec(sources=[_source(logs / "scand/jackal_000.bag")]), "is not a folder")
-    add("dotdot_glob", spec(sources=[_source(logs / "scand", "../scand/*.bag")]), "leaves its root")
-    add("matches_nothing", spec(sources=[_source(logs, "nothing/*.bag")]), "match no logs")
+    add("symlink_loop_root", spec(sources=[source("scand_jackal", tmp / "loop")]), "Symlink loop")
+    add("file_root", spec(sources=[source("scand_jackal", logs / "scand/jackal_000.bag")]), "is not a folder")
+    add("dotdot_glob", spec(sources=[source("scand_jackal", logs / "scand", glob="../scand/*.bag")]), "leaves its root")
+    add("matches_nothing", spec(sources=[source("scand_jackal", logs, glob="nothing/*.bag")]), "match no logs")
     add("out_inside_root", spec(), "is inside", "--out", str(logs / "build"))
     add("out_holds_root", spec(), "holds", "--out", str(logs.parent))
     # Unknown or mistyped keys anywhere: one line naming the file and the key, never a Python TypeError.
-    jackal = _source(logs)
+    jackal = source("scand_jackal", logs)
     add("source_key_typo", spec(sources=[{**jackal, "calibraton": "x"}]), "sources[0] has unknown key(s) calibraton")
     add("spec_key_typo", spec(param={}), "the spec has unknown key(s) param")
     add("template_typo", spec(sources=[{**jackal, "robot_instance": "{robot}"}]), "unknown name {robot}")
@@ -191,7 +177,7 @@ def test_the_product_names_agree_with_the_graph():
 
 
 def test_a_file_where_the_build_folder_goes_and_a_read_only_build(logs: Path, tmp_path: Path):
-    spec = _write_spec(tmp_path / "spec.yaml", [_source(logs)])
+    spec = write_spec(tmp_path, sources=[source("scand_jackal", logs)], params=ALL_TRAIN)
     (tmp_path / "plain").write_text("a file")
     proc, _ = _cli("build", str(spec), "--out", str(tmp_path / "plain/build"), "--quiet")
     assert "cannot write to" in _one_error(proc)
@@ -210,7 +196,7 @@ def test_a_file_where_the_build_folder_goes_and_a_read_only_build(logs: Path, tm
 def test_a_full_disk_stops_the_build_and_a_rerun_finishes_it(logs: Path, tmp_path: Path):
     """A 2 MiB tmpfs fills during the build: one line, no temporary file left, no manifest; the
     same build after the disk grows finishes and validates."""
-    spec = _write_spec(tmp_path / "spec.yaml", [_source(logs)])
+    spec = write_spec(tmp_path, sources=[source("scand_jackal", logs)], params=ALL_TRAIN)
     disk = tmp_path / "disk"
     disk.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True).returncode:
@@ -273,16 +259,17 @@ def moto():
 
 
 def test_a_missing_bucket_is_one_line(moto: _Moto, logs: Path, tmp_path: Path):
-    spec = _write_spec(tmp_path / "spec.yaml", [_source(logs)])
+    spec = write_spec(tmp_path, sources=[source("scand_jackal", logs)], params=ALL_TRAIN)
     proc, _ = _cli("build", str(spec), "--out", "s3://no-such-bucket/b", "--workers", "1", "--quiet", env=moto.env)
     assert "no such bucket" in _one_error(proc)
-    remote = _write_spec(tmp_path / "remote.yaml", [_source("s3://no-such-bucket/logs")])
+    remote_logs = [source("scand_jackal", "s3://no-such-bucket/logs")]
+    remote = write_spec(tmp_path, name="remote", sources=remote_logs, params=ALL_TRAIN)
     proc, _ = _cli("build", str(remote), "--out", str(tmp_path / "b"), "--workers", "1", "--quiet", env=moto.env)
     assert "does not exist" in _one_error(proc)
 
 
 def test_an_endpoint_that_is_down_is_one_line(logs: Path, tmp_path: Path):
-    spec = _write_spec(tmp_path / "spec.yaml", [_source(logs)])
+    spec = write_spec(tmp_path, sources=[source("scand_jackal", logs)], params=ALL_TRAIN)
     closed = {**S3_ENV, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{free_port()}"}  # nobody listens
     proc, seconds = _cli("build", str(spec), "--out", "s3://bucket/b", "--workers", "1", "--quiet", env=closed)
     assert "does not answer" in _one_error(proc) and seconds < 120
@@ -290,7 +277,7 @@ def test_an_endpoint_that_is_down_is_one_line(logs: Path, tmp_path: Path):
 
 @pytest.mark.slow
 def test_a_store_stopped_mid_build_is_one_line_and_a_rerun_finishes(moto: _Moto, logs: Path, tmp_path: Path):
-    spec = _write_spec(tmp_path / "spec.yaml", [_source(logs)])
+    spec = write_spec(tmp_path, sources=[source("scand_jackal", logs)], params=ALL_TRAIN)
     moto.mkbucket("mid")
     args = ["build", str(spec), "--out", "s3://mid/b", "--workers", "2", "--quiet"]
     build = subprocess.Popen(

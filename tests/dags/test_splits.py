@@ -16,8 +16,8 @@ from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.spec import SpecError, load_spec, resolve_sources
 from fleetdata.pipeline.ingest.stage import SplitConfig, episode_id, ingest_log, split_of
 from fleetdata.schemas.registry import packaged_registry
-from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import SPLITS
+from tests.builds import source_ref, write_spec
 
 IDS = [episode_id("fleet", f"fleet/robot-{i % 7}/log_{i:05d}", i % 3) for i in range(20_000)]
 
@@ -48,12 +48,6 @@ def test_impossible_shares_are_refused(shares):
 # Splits a spec gives: a source's `split`, its `split_list` (official lists), a dataset's `split`.
 
 
-def _spec_with(tmp: Path, sources: list[dict], **extra) -> Path:
-    path = tmp / "spec.yaml"
-    path.write_text(yaml.safe_dump({"name": "splits", "sources": sources, **extra}))
-    return path
-
-
 @pytest.fixture
 def logs(tmp_path: Path) -> Path:
     """Empty stand-ins for logs: resolving a spec's sources opens none of them."""
@@ -75,7 +69,7 @@ def test_a_source_a_split_list_and_a_dataset_fix_their_splits(logs: Path, tmp_pa
         {"dataset": "sacson", "root": str(logs), "glob": "sacson/*.bag"},
         {"dataset": "sacson", "root": str(logs), "glob": "sacson/*.bag", "split": "val"},  # the source's wins
     ]
-    spec = load_spec(_spec_with(tmp_path, sources, datasets={"sacson": {**sacson, "split": "train"}}))
+    spec = load_spec(write_spec(tmp_path, sources=sources, datasets={"sacson": {**sacson, "split": "train"}}))
     assert [(r.source, r.split) for r in resolve_sources(spec)] == [
         ("scand/jackal_000.bag", "eval"),
         ("scand/spot_000.bag", "train"),
@@ -84,7 +78,7 @@ def test_a_source_a_split_list_and_a_dataset_fix_their_splits(logs: Path, tmp_pa
         ("sacson/a.bag", "val"),
     ]
     # Without any, the seeded hash decides (split None), as before.
-    [plain] = resolve_sources(load_spec(_spec_with(tmp_path, sources[2:3])))
+    [plain] = resolve_sources(load_spec(write_spec(tmp_path, sources=sources[2:3])))
     assert plain.split is None
 
 
@@ -92,13 +86,7 @@ def test_a_given_split_keys_the_source_and_labels_every_episode(sample_dir: Path
     """A changed split re-runs the source's tasks (its fingerprint changes) and only then; the
     ingest writes the split into every episode, byte-identically run after run."""
     registry = packaged_registry()
-    ref = SourceRef(
-        sample_dir / "scand/jackal_000.bag",
-        "scand/jackal_000.bag",
-        "scand_jackal",
-        "jackal-01",
-        sample_dir / "calibration/jackal-01.json",
-    )
+    ref = source_ref(sample_dir, "scand/jackal_000.bag")
     content = {str(loc): "0" * 64 for loc in (ref.path, ref.calibration)}
     keys = {s: source_fingerprint(replace(ref, split=s), registry, content) for s in (None, "train", "eval")}
     assert len(set(keys.values())) == 3
@@ -127,7 +115,7 @@ def test_a_bad_split_is_one_spec_error_naming_it(logs: Path, tmp_path: Path, ent
         (tmp_path / "l.yaml").write_text(yaml.safe_dump(split_list))
     source = {"dataset": "scand_spot", "root": str(logs), "glob": "scand/spot_*.bag", **entry}
     with pytest.raises(SpecError) as exc:
-        resolve_sources(load_spec(_spec_with(tmp_path, [source])))
+        resolve_sources(load_spec(write_spec(tmp_path, sources=[source])))
     assert names in str(exc.value) and "\n" not in str(exc.value)
 
 
@@ -135,4 +123,4 @@ def test_a_dataset_split_that_is_no_split_is_a_registry_error(logs: Path, tmp_pa
     sacson = {**packaged_registry().document()["datasets"]["sacson"], "split": "holdout"}
     source = {"dataset": "sacson", "root": str(logs), "glob": "sacson/*.bag"}
     with pytest.raises(SpecError, match="dataset 'sacson': split 'holdout' is not a split"):
-        load_spec(_spec_with(tmp_path, [source], datasets={"sacson": sacson}))
+        load_spec(write_spec(tmp_path, sources=[source], datasets={"sacson": sacson}))

@@ -9,14 +9,13 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import SpecError, load_spec
+from tests.builds import ALL_TRAIN, source, write_spec
 
 
-def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tmp_path: Path):
+def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tmp_path: Path, tiny_build):
     root = tmp_path / "root"
     (root / "scand").mkdir(parents=True)
     (root / "calibration").mkdir()
@@ -28,26 +27,7 @@ def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tm
     (root / "scand/dir.bag").mkdir()  # a folder where a bag should be
     with open(os.path.join(os.fsencode(root / "scand"), b"latin1_\xe9.bag"), "wb") as fh:  # not UTF-8
         fh.write(bag)
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "odd",
-                "sources": [
-                    {
-                        "dataset": "scand_jackal",
-                        "root": str(root),
-                        "glob": "scand/*.bag",
-                        "robot_instance": "jackal-01",
-                        "calibration": "calibration/{robot_instance}.json",
-                    }
-                ],
-                "params": {"split": {"val": 0.0, "test": 0.0, "eval": 0.0}},
-            }
-        )
-    )
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=2, progress=False)
+    _, out, report = tiny_build("odd", sources=[source("scand_jackal", root, glob="scand/*.bag")], params=ALL_TRAIN)
     assert not report.failed, [r.error for r in report.failed]
     assert validate_build(out) == []
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()
@@ -64,7 +44,6 @@ def test_odd_files_under_a_source_root_cost_only_themselves(sample_dir: Path, tm
 
 
 def test_an_absolute_glob_is_a_spec_error(tmp_path: Path):
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"sources": [{"dataset": "fleet", "root": str(tmp_path), "glob": "/data/*"}]}))
+    spec = write_spec(tmp_path, sources=[source("fleet", tmp_path, glob="/data/*")])
     with pytest.raises(SpecError, match="absolute"):
         load_spec(spec)

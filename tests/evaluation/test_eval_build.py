@@ -11,10 +11,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags import graph
-from fleetdata.dags.runner import run_build
 from fleetdata.evaluation import run
 from fleetdata.evaluation.predictions import PredictionsError, read_predictions, write_predictions
 from fleetdata.evaluation.predictors import PREDICTORS
@@ -22,7 +20,6 @@ from fleetdata.evaluation.run import evaluate_build, render_table
 from fleetdata.evaluation.samples import read_split
 from fleetdata.schemas.registry import packaged_registry
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 # Seed 8 puts the session sample data's scand_jackal and scand_spot episodes in eval and the two fleet
 # episodes and sacson in train (val and test empty): two datasets and embodiments to group by.
 SPLIT = {"seed": 8, "val": 0.0, "test": 0.0, "eval": 0.4}
@@ -32,12 +29,7 @@ EMBODIMENT = {d.name: d.embodiment for d in packaged_registry().datasets.values(
 
 
 @pytest.fixture(scope="module")
-def build(sample_dir: Path, tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("eval")
-    spec = tmp / "spec.yaml"
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]
-    spec.write_text(yaml.safe_dump({"name": "eval-test", "sources": sources, "params": {"split": SPLIT}}))
-    out = tmp / "build"
+def build(tiny_build) -> Path:
     # The samples and anchors need no frames: a product without the video stage builds in seconds.
     stages = tuple(
         s
@@ -46,7 +38,7 @@ def build(sample_dir: Path, tmp_path_factory) -> Path:
     )
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(graph.PRODUCTS, "pretrain", graph.Product("pretrain", stages, None))
-        report = run_build(spec, out, workers=1, progress=False, processes=False)
+        _, out, report = tiny_build("eval-test", params={"split": SPLIT}, workers=1, processes=False)
     assert not report.failed
     return out
 

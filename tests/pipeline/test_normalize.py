@@ -17,7 +17,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
 from fleetdata.pipeline.labels.stage import label_episode
 from fleetdata.pipeline.normalize import (
@@ -41,19 +40,15 @@ from fleetdata.pipeline.normalize import (
 )
 from fleetdata.schemas.registry import NormalizationDef, load_datasets, load_embodiments
 from fleetdata.schemas.validate import validate_parquet
+from tests.builds import sample_refs
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
-
-
-def _refs(sample_dir: Path):
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    return resolve_sources(replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources)))
 
 
 @pytest.fixture(scope="module")
 def ingested(sample_dir: Path, tmp_path_factory) -> dict[str, Path]:
     """'all': every sample source; 'before': the same minus one fleet segment and the SACSoN bag."""
-    refs = _refs(sample_dir)
+    refs = sample_refs(sample_dir)
     before = [r for r in refs if r.dataset != "sacson" and not r.source.endswith("seg0001")]
     assert len(before) == len(refs) - 2
     out = {}

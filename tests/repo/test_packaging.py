@@ -3,7 +3,6 @@ a build that runs from a clean environment holding only the runtime dependencies
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from repo_packages import FOLDERS, REPO, SUBPACKAGES
 
 from fleetdata.lockfile import closure, pins
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
+from tests.builds import source, write_spec
 
 TEST_EXTRA = ("pytest", "pytest-timeout", "hypothesis", "k-means-constrained")
 
@@ -164,24 +164,9 @@ def test_a_clean_install_builds_a_small_spec_and_has_no_top_level_packages(wheel
         SampleDataConfig(out=sample, seed=1, minutes=0.34, width=160, height=90, datasets=("scand_spot",)),
         progress=False,
     )
-    spec = tmp_path / "spot.yaml"
-    spec.write_text(
-        json.dumps(
-            {
-                "name": "spot",
-                "sources": [
-                    {
-                        "dataset": "scand_spot",
-                        "root": str(sample),
-                        "glob": "scand/spot_*.bag",
-                        "robot_instance": "spot-01",
-                        "calibration": "calibration/{robot_instance}.json",
-                    }
-                ],
-                "params": {"anchors": {"k": 4}},
-            }
-        )
-    )
+    # the default split seed (the demo spec's shares) and 4 anchors for one short log
+    params = {"split": {"seed": 0}, "anchors": {"k": 4}}
+    spec = write_spec(tmp_path, name="spot", sources=[source("scand_spot", sample)], params=params)
     build = run("-m", "fleetdata", "build", str(spec), "--out", str(tmp_path / "out"), "--workers", "1", "--quiet")
     assert build.returncode == 0, build.stdout + build.stderr
     assert run("-m", "fleetdata", "validate", str(tmp_path / "out")).returncode == 0

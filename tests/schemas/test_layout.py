@@ -5,14 +5,8 @@ from __future__ import annotations
 
 import json
 from fnmatch import fnmatchcase
-from pathlib import Path
 
-import yaml
-
-from fleetdata.dags.runner import run_build
 from fleetdata.schemas import layout
-
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 
 
 def test_templates_format_and_glob():
@@ -25,18 +19,8 @@ def test_templates_format_and_glob():
     assert layout.source_slug("fleet", "a/b") == "8fff57fa48cf7526"
 
 
-def test_every_artefact_of_a_build_lies_at_a_layout_path(sample_dir: Path, tmp_path: Path):
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "t",
-                "params": DEMO_SPEC["params"],
-                "sources": [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]],
-            }
-        )
-    )
-    run_build(spec, tmp_path / "b", workers=1, progress=False)
+def test_every_artefact_of_a_build_lies_at_a_layout_path(tiny_build):
+    out = tiny_build(workers=1).out
     files = [
         layout.EPISODES,
         layout.QUARANTINE,
@@ -57,7 +41,7 @@ def test_every_artefact_of_a_build_lies_at_a_layout_path(sample_dir: Path, tmp_p
     ]
     folders = [layout.ANCHORS_DIR, layout.SHARDS, layout.PREFERENCES_DIR, layout.REPORT_DIR]
     patterns = [layout.pattern(t) for t in files] + [layout.pattern(f) + "/*" for f in folders]
-    manifest = json.loads((tmp_path / "b" / layout.MANIFEST).read_text())
+    manifest = json.loads((out / layout.MANIFEST).read_text())
     stray = [a["path"] for a in manifest["artefacts"] if not any(fnmatchcase(a["path"], p) for p in patterns)]
     assert not stray
     assert {layout.EPISODES, layout.QUARANTINE, layout.NORMALIZATION, layout.ANCHOR_ASSIGNMENT} <= {

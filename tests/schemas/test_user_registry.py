@@ -13,11 +13,11 @@ from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import SpecError, load_spec
 from fleetdata.pipeline.sample_data.logs import enu_to_wgs84
 from fleetdata.pipeline.sample_data.messages import NAV_SAT_FIX, nav_sat_fix, ros1_typestore
 from fleetdata.schemas.registry import RegistryError, build_registry, packaged_registry
+from tests.builds import ALL_TRAIN, source, write_spec
 
 HUSKY_IMAGE, HUSKY_ODOM, HUSKY_GPS = "/camera/image_color/compressed", "/husky_velocity_controller/odom", "/fix"
 HUSKY = {
@@ -68,41 +68,27 @@ def husky_bag(jackal_bag: Path, out: Path) -> None:
             writer.write(gps, recv + 1, store.serialize_ros1(fix, NAV_SAT_FIX))
 
 
-def _write_spec(path: Path, sample_dir: Path, husky_root: Path, dataset: dict) -> Path:
-    spec = {
+def _husky(sample_dir: Path, husky_root: Path, dataset: dict) -> dict:
+    """Spec overrides: the Husky bags under ``husky_root`` as the inline dataset ``dataset`` (its
+    embodiment HUSKY inline too) beside the sample's SCAND Jackal bags, every episode in train."""
+    cal = "calibration/{robot_instance}.json"
+    husky = source("husky_outdoor", husky_root, glob="*.bag", robot_instance="husky-01", calibration=cal)
+    return {
         "name": "husky",
         "embodiments": [HUSKY],
         "datasets": {"husky_outdoor": dataset},
-        "sources": [
-            {
-                "dataset": "husky_outdoor",
-                "root": str(husky_root),
-                "glob": "*.bag",
-                "robot_instance": "husky-01",
-                "calibration": "calibration/{robot_instance}.json",
-            },
-            {
-                "dataset": "scand_jackal",
-                "root": str(sample_dir),
-                "glob": "scand/jackal_*.bag",
-                "robot_instance": "jackal-01",
-                "calibration": "calibration/{robot_instance}.json",
-            },
-        ],
-        "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}},
+        "sources": [husky, source("scand_jackal", sample_dir)],
+        "params": ALL_TRAIN,
     }
-    path.write_text(yaml.safe_dump(spec, sort_keys=False))
-    return path
 
 
-def test_a_new_robot_builds_to_shards_by_config_alone(sample_dir: Path, tmp_path: Path):
+def test_a_new_robot_builds_to_shards_by_config_alone(sample_dir: Path, tmp_path: Path, tiny_build):
     husky_root = tmp_path / "husky"
     (husky_root / "calibration").mkdir(parents=True)
     husky_bag(sample_dir / "scand/jackal_000.bag", husky_root / "husky_000.bag")
     (husky_root / "calibration/husky-01.json").write_bytes((sample_dir / "calibration/jackal-01.json").read_bytes())
-    spec = _write_spec(tmp_path / "spec.yaml", sample_dir, husky_root, HUSKY_DATASET)
     out = tmp_path / "build"
-    report = run_build(spec, out, workers=2, progress=False)
+    report = tiny_build(out=out, **_husky(sample_dir, husky_root, HUSKY_DATASET)).report
     assert not report.failed
     assert validate_build(out) == []
     episodes = pq.read_table(out / "episodes.parquet").to_pylist()
@@ -118,8 +104,7 @@ def test_a_new_robot_builds_to_shards_by_config_alone(sample_dir: Path, tmp_path
 
     # Editing the inline entry re-runs that dataset's tasks only (and the reductions).
     edited = dict(HUSKY_DATASET, camera=dict(HUSKY_DATASET["camera"], view_hfov_deg=55))
-    _write_spec(spec, sample_dir, husky_root, edited)
-    again = run_build(spec, out, workers=2, progress=False)
+    again = tiny_build(out=out, **_husky(sample_dir, husky_root, edited)).report
     assert not again.failed
     for r in again.results:
         if ":" in r.label:  # per-source tasks are labelled dataset:source
@@ -158,24 +143,11 @@ def test_a_spec_names_registry_files_relative_to_itself(sample_dir: Path, tmp_pa
     (tmp_path / "robots/husky.yaml").write_text(
         yaml.safe_dump({"embodiments": [HUSKY], "datasets": {"husky_outdoor": HUSKY_DATASET}})
     )
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "registry": ["robots/husky.yaml"],
-                "sources": [{"dataset": "husky_outdoor", "root": str(tmp_path), "glob": "*.bag"}],
-            }
-        )
-    )
-    loaded = load_spec(spec)
+    husky = [source("husky_outdoor", tmp_path, glob="*.bag")]
+    loaded = load_spec(write_spec(tmp_path, registry=["robots/husky.yaml"], sources=husky))
     assert loaded.registry.embodiments["husky"].id == 1000 and loaded.sources[0].dataset == "husky_outdoor"
-    spec.write_text(
-        yaml.safe_dump(
-            {"registry": ["robots/missing.yaml"], "sources": [{"dataset": "fleet", "root": str(tmp_path), "glob": "*"}]}
-        )
-    )
+    fleet = [source("fleet", tmp_path, glob="*")]
     with pytest.raises(SpecError, match="missing.yaml"):
-        load_spec(spec)
-    spec.write_text(yaml.safe_dump({"sources": [{"dataset": "husky_outdoor", "root": str(tmp_path), "glob": "*"}]}))
+        load_spec(write_spec(tmp_path, registry=["robots/missing.yaml"], sources=fleet))
     with pytest.raises(SpecError, match="unknown dataset 'husky_outdoor'"):
-        load_spec(spec)
+        load_spec(write_spec(tmp_path, sources=husky))

@@ -11,17 +11,14 @@ import pytest
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
-from tests.dags.test_dag import _spec
 
 
 @pytest.fixture(scope="module")
-def built(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
+def built(tiny_build) -> tuple[Path, Path]:
     """(spec, build) of the sample spec, built once; tests mutate copies of it."""
-    tmp = tmp_path_factory.mktemp("validate")
-    spec = _spec(tmp, sample_dir)
-    report = run_build(spec, tmp / "build", workers=2, progress=False)
+    spec, out, report = tiny_build("validate")
     assert not report.failed
-    return spec, tmp / "build"
+    return spec, out
 
 
 def _copy(build: Path, tmp_path: Path) -> Path:

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import pytest
 import s3fs
-import yaml
 from conftest import free_port
 
 from fleetdata.cli import main
@@ -34,8 +33,8 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.stream import ShardStream, StreamConfig
 from fleetdata.storage.digest import tree_sha256
 from fleetdata.storage.store import Store, tree_signature
+from tests.builds import write_spec
 
-DEMO = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 # A fleet log set (MCAP, video, interventions) and a ROS1 bag set keep the test short.
 DATASETS = ("fleet", "scand_jackal")
 
@@ -88,17 +87,6 @@ def s3_endpoint():
         s3fs.S3FileSystem.clear_instance_cache()
 
 
-def _spec(tmp: Path, root: str, name: str) -> Path:
-    spec = {
-        "name": "objstore",
-        "sources": [dict(s, root=root) for s in DEMO["sources"] if s["dataset"] in DATASETS],
-        "params": DEMO["params"],
-    }
-    path = tmp / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(spec))
-    return path
-
-
 @pytest.fixture(scope="module")
 def s3_sources(s3_endpoint, sample_dir: Path, tmp_path_factory) -> tuple[str, Path]:
     """(the URL of a copy of the fleet and SCAND-Jackal sample logs in a bucket, a local copy)."""
@@ -111,13 +99,13 @@ def s3_sources(s3_endpoint, sample_dir: Path, tmp_path_factory) -> tuple[str, Pa
     return "s3://fleet-logs/data", local
 
 
-def test_a_build_from_s3_into_s3_matches_the_local_build(s3_sources, tmp_path: Path):
+def test_a_build_from_s3_into_s3_matches_the_local_build(s3_sources, tmp_path: Path, tiny_build):
     url, local = s3_sources
     build = "s3://fleet-builds/demo"
     s3fs.S3FileSystem().mkdir("fleet-builds")
-    remote = run_build(_spec(tmp_path, url, "remote"), build, workers=2, progress=False)
+    spec, _, remote = tiny_build("objstore", root=url, only=DATASETS, out=build)
     assert not remote.failed, remote.failed[:1]
-    reference = run_build(_spec(tmp_path, str(local), "local"), tmp_path / "local", workers=2, progress=False)
+    reference = tiny_build("objstore", root=local, only=DATASETS, out=tmp_path / "local").report
     store = Store(build)
     assert store.read_bytes("manifest.json") == (tmp_path / "local/manifest.json").read_bytes()
     assert validate_build(build) == [] and main(["validate", build]) == 0
@@ -132,14 +120,14 @@ def test_a_build_from_s3_into_s3_matches_the_local_build(s3_sources, tmp_path: P
     assert stream(build) == stream(str(tmp_path / "local")) != []
 
     # A no-op rebuild: nothing read again (ETags unchanged), every task skipped.
-    again = run_build(_spec(tmp_path, url, "remote"), build, workers=2, progress=False)
+    again = run_build(spec, build, workers=2, progress=False)
     assert again.timings["sources"]["hashed"] == 0 and all(r.skipped for r in again.results)
 
     # A damaged artefact is found by validate and re-made by the next build.
     victim = next(p for p in store.find("timeline"))
     store.write_bytes(victim, store.read_bytes(victim)[:-10])
     assert any(victim in p for p in validate_build(build))
-    fixed = run_build(_spec(tmp_path, url, "remote"), build, workers=2, progress=False)
+    fixed = run_build(spec, build, workers=2, progress=False)
     assert any(not r.skipped for r in fixed.results) and not fixed.failed
     assert validate_build(build) == []
     assert reference.results and not reference.failed
@@ -173,20 +161,20 @@ def test_workers_without_the_clients_folders_build_into_s3(s3_sources, tmp_path:
         assert sorted(c.run(os.getcwd).values()) == sorted(str(h) for h in homes)
     client_dir = tmp_path / "client"
     client_dir.mkdir()
-    spec = _spec(client_dir, url, "cluster")
+    spec = write_spec(client_dir, root=url, only=DATASETS, name="objstore")
     s3fs.S3FileSystem().mkdir("cluster-builds")
     report = run_build(spec, "s3://cluster-builds/demo", scheduler=address, progress=False)
     assert not report.failed, report.failed[:1]
     assert validate_build("s3://cluster-builds/demo") == []
-    assert sorted(p.name for p in client_dir.iterdir()) == ["cluster.yaml"]  # nothing written beside the client
+    assert sorted(p.name for p in client_dir.iterdir()) == ["objstore.yaml"]  # nothing written beside the client
     for home in homes:  # each worker's task folders were temporary and are gone
         assert not list((home / "tmp").glob("fleetdata-task-*"))
 
 
 def test_remote_sources_hash_and_sign_like_their_local_copies(s3_sources, tmp_path: Path):
     url, local = s3_sources
-    remote_refs = resolve_sources(load_spec(_spec(tmp_path, url, "remote")))
-    local_refs = resolve_sources(load_spec(_spec(tmp_path, str(local), "local")))
+    remote_refs = resolve_sources(load_spec(write_spec(tmp_path, root=url, only=DATASETS, name="objstore")))
+    local_refs = resolve_sources(load_spec(write_spec(tmp_path, root=local, only=DATASETS, name="objstore")))
     assert [r.source for r in remote_refs] == [r.source for r in local_refs] != []
     assert any(r.path.endswith(".bag") for r in remote_refs) and any("fleet/" in r.path for r in remote_refs)
     for r, lr in zip(remote_refs, local_refs):

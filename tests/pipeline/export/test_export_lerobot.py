@@ -18,13 +18,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import simplejpeg
-import yaml
 
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.export import lerobot_stats, lerobot_video
 from fleetdata.pipeline.export.lerobot import export_lerobot
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 VIDEO_KEY = "observation.images.front"
 # LeRobot v3's fixed parts (lerobot/datasets/utils.py, lerobot/utils/constants.py DEFAULT_FEATURES)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -70,15 +67,12 @@ LABELS = ("future_trajectory", "goal", "anchor_id")  # meaningful where sample_v
 
 
 @pytest.fixture(scope="module")
-def build(sample_dir: Path, tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("lerobot")
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"] if s["dataset"] in ("fleet", "scand_jackal")]
-    spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "lerobot-test", "sources": sources, "params": DEMO_SPEC["params"]}))
+def build(tiny_build) -> Path:
     # threads, not processes: a small build does not pay for starting worker processes
     until = "anchors"  # frames, samples and anchors are all the export reads
-    assert not run_build(spec, tmp / "build", workers=2, progress=False, processes=False, until=until).failed
-    return tmp / "build"
+    _, out, report = tiny_build("lerobot-test", only=["fleet", "scand_jackal"], processes=False, until=until)
+    assert not report.failed
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -16,13 +16,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-import yaml
 from repo_packages import REPO
 
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.export.lerobot import Limits, export_lerobot, plan_layout
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 PRE_CHANGE = "d78391a"  # the last commit with the single-process exporter
 EXPORT_MODULES = ("lerobot", "lerobot_source", "lerobot_stats", "lerobot_video")
 # small enough that the gappy build below fills several files of each kind and two chunks
@@ -30,13 +27,10 @@ SMALL = Limits(data_file_bytes=60_000, video_file_frames=150, episodes_file_byte
 
 
 @pytest.fixture(scope="module")
-def build(sample_dir: Path, tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("export-parallel")
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"] if s["dataset"] in ("fleet", "scand_jackal")]
-    spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "export-parallel", "sources": sources, "params": DEMO_SPEC["params"]}))
-    assert not run_build(spec, tmp / "build", workers=2, progress=False, processes=False, until="anchors").failed
-    return tmp / "build"
+def build(tiny_build) -> Path:
+    _, out, report = tiny_build("export-parallel", only=["fleet", "scand_jackal"], processes=False, until="anchors")
+    assert not report.failed
+    return out
 
 
 @pytest.fixture(scope="module")

@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.validate import validate_parquet
+from tests.builds import sample_refs, source, source_ref, write_spec
 from tests.faults import rewrite_ros1, truncate
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
@@ -26,16 +25,10 @@ ODOM = "/jackal_velocity_controller/odom"
 IMAGE = "/camera/rgb/image_raw/compressed"
 
 
-def _refs(sample_dir: Path) -> list[SourceRef]:
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
-    return resolve_sources(spec)
-
-
 @pytest.fixture(scope="module")
 def clean_build(sample_dir: Path, tmp_path_factory) -> tuple[Path, list[SourceRef]]:
     out = tmp_path_factory.mktemp("ingest")
-    refs = _refs(sample_dir)
+    refs = sample_refs(sample_dir)
     ingest_sources(refs, DATASETS, EMBODIMENTS, out, progress=False)
     return out, refs
 
@@ -267,19 +260,20 @@ def test_episode_ids_do_not_depend_on_where_the_data_lives(sample_dir: Path, tmp
     moved = tmp_path / "elsewhere"
     shutil.copytree(sample_dir / "scand", moved / "scand")
     shutil.copytree(sample_dir / "calibration", moved / "calibration")
-    a = ingest_log(
-        SourceRef(
-            sample_dir / JACKAL, JACKAL, "scand_jackal", "jackal-01", sample_dir / "calibration" / "jackal-01.json"
-        ),
-        DATASETS,
-        EMBODIMENTS,
-    )
-    b = ingest_log(
-        SourceRef(moved / JACKAL, JACKAL, "scand_jackal", "jackal-01", moved / "calibration" / "jackal-01.json"),
-        DATASETS,
-        EMBODIMENTS,
-    )
+    a = ingest_log(source_ref(sample_dir, JACKAL), DATASETS, EMBODIMENTS)
+    b = ingest_log(source_ref(moved, JACKAL), DATASETS, EMBODIMENTS)
     assert a.episodes.equals(b.episodes)
+
+
+def test_a_source_whose_paths_are_strings_ingests_as_with_paths(sample_dir: Path):
+    # SourceRef allows str paths (a spec's URL roots give them); a local one reads the same log.
+    cal = sample_dir / "calibration" / "jackal-01.json"
+    a = ingest_log(SourceRef(sample_dir / JACKAL, JACKAL, "scand_jackal", "jackal-01", cal), DATASETS, EMBODIMENTS)
+    b = ingest_log(
+        SourceRef(str(sample_dir / JACKAL), JACKAL, "scand_jackal", "jackal-01", str(cal)), DATASETS, EMBODIMENTS
+    )
+    assert a.episodes.num_rows > 0 and a.episodes.equals(b.episodes)
+    assert a.quarantine.equals(b.quarantine)
 
 
 def test_a_bag_larger_than_the_memory_limit_is_streamed(sample_dir: Path, tmp_path: Path):
@@ -321,36 +315,12 @@ def test_cli_ingest_prints_summary_and_strict_fails_on_quarantine(sample_dir: Pa
     import subprocess
     import sys
 
-    import yaml
-
     broken = tmp_path / "root"
     (broken / "scand").mkdir(parents=True)
     truncate(sample_dir / JACKAL, broken / "scand/jackal_000.bag", 0.5)
     shutil.copytree(sample_dir / "calibration", broken / "calibration")
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "s",
-                "sources": [
-                    {
-                        "dataset": "scand_spot",
-                        "root": str(sample_dir),
-                        "glob": "scand/spot_*.bag",
-                        "robot_instance": "spot-01",
-                        "calibration": "calibration/{robot_instance}.json",
-                    },
-                    {
-                        "dataset": "scand_jackal",
-                        "root": str(broken),
-                        "glob": "scand/*.bag",
-                        "robot_instance": "jackal-01",
-                        "calibration": "calibration/{robot_instance}.json",
-                    },
-                ],
-            }
-        )
-    )
+    sources = [source("scand_spot", sample_dir), source("scand_jackal", broken, glob="scand/*.bag")]
+    spec = write_spec(tmp_path, name="s", sources=sources)
 
     def run(*extra):
         return subprocess.run(

@@ -17,16 +17,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.stages import failed_task_rows
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.ingest.read_log import ABSURD_MARGIN_NS, NS, read_raw_log, screen_gps, screen_stamps
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
+from tests.builds import ALL_TRAIN_K8, source
 from tests.fault_corpus import JACKAL, Fault
 from tests.fault_corpus_stamps import F_GPS, write_faults
 
@@ -164,7 +163,7 @@ def test_a_failed_per_source_task_names_its_source_as_the_stages_do():
 
 @pytest.mark.slow
 def test_a_build_gives_each_kind_its_reason_and_every_row_one_spelling_of_its_source(
-    corpus, sample_dir: Path, tmp_path: Path
+    corpus, sample_dir: Path, tiny_build
 ):
     root, faults = corpus
     seg = _fleet_seg(sample_dir)
@@ -172,20 +171,13 @@ def test_a_build_gives_each_kind_its_reason_and_every_row_one_spelling_of_its_so
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         if not (root / rel).exists():
             (shutil.copytree if src.is_dir() else shutil.copyfile)(src, root / rel)
-    cal = "calibration/{robot_instance}.json"
     sources = [
-        {"dataset": "scand_jackal", "root": str(root), "glob": "scand/*.bag", "robot_instance": "jackal-01"},
-        {"dataset": "scand_jackal", "root": str(root), "glob": "bad_jackal/*", "robot_instance": "jackal-01"},
-        {"dataset": "fleet", "root": str(root), "glob": "fleet/*/*", "robot_instance": "{parent}"},
-        {"dataset": "fleet", "root": str(root), "glob": "bad_fleet/*/*", "robot_instance": "{parent}"},
+        source("scand_jackal", root, glob="scand/*.bag"),
+        source("scand_jackal", root, glob="bad_jackal/*"),
+        source("fleet", root, glob="fleet/*/*"),
+        source("fleet", root, glob="bad_fleet/*/*"),
     ]
-    spec = tmp_path / "stamps.yaml"
-    params = {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}, "anchors": {"k": 8}}
-    spec.write_text(
-        yaml.safe_dump({"name": "stamps", "sources": [dict(s, calibration=cal) for s in sources], "params": params})
-    )
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=2, progress=False)
+    _, out, report = tiny_build("stamps", sources=sources, params=ALL_TRAIN_K8)
     assert not report.failed, [r.error for r in report.failed]
     assert validate_build(out) == []
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()

@@ -7,7 +7,6 @@ times, never from the pipeline's own timeline.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.run import ingest_sources
 from fleetdata.pipeline.labels.stage import LabelConfig, label_episode
 from fleetdata.pipeline.sample_data.logs import enu_to_wgs84
@@ -24,6 +22,7 @@ from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.tables import TICK_NS
 from fleetdata.schemas.validate import conform
+from tests.builds import sample_refs
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
 T0 = 1_700_000_000_000_000_000
@@ -85,9 +84,7 @@ def assert_close_to_truth(
 def labelled(sample_dir: Path, sample_manifest, tmp_path_factory) -> list[dict]:
     """Every sample-data episode ingested and labelled, with its truth."""
     out = tmp_path_factory.mktemp("labels_ingest")
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
-    ingest_sources(resolve_sources(spec), DATASETS, EMBODIMENTS, out, progress=False)
+    ingest_sources(sample_refs(sample_dir), DATASETS, EMBODIMENTS, out, progress=False)
     names = {log["path"]: log["name"] for log in sample_manifest["logs"]}
     eps = []
     for row in pq.read_table(out / "episodes.parquet").to_pylist():

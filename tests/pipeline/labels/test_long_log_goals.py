@@ -5,7 +5,6 @@ RMS error), checked against the generator's true poses."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,15 +20,15 @@ from fleetdata.pipeline.sample_data.generate import LONG_ROBOT, SampleDataConfig
 from fleetdata.pipeline.sample_data.truth import load_true_poses
 from fleetdata.schemas.registry import load_datasets, load_embodiments, packaged_registry
 from fleetdata.schemas.tables import TICK_NS
+from tests.builds import source, write_spec
 
 
 @pytest.fixture(scope="module")
 def long_log(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("long")
     generate(SampleDataConfig(out=out, seed=3, width=192, height=108, datasets=("fleet_long",)), progress=False)
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    fleet = replace(spec.sources[0], root=out, glob="fleet_long/*/*")
-    (ref,) = resolve_sources(replace(spec, sources=(fleet,)))
+    spec = write_spec(tmp_path_factory.mktemp("long-spec"), sources=[source("fleet", out, glob="fleet_long/*/*")])
+    (ref,) = resolve_sources(load_spec(spec))
     ingested = ingest_log(ref, load_datasets(), load_embodiments())
     (row,) = ingested.episodes.to_pylist()
     (log,) = json.loads((out / "manifest.json").read_text())["logs"]

@@ -11,10 +11,8 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.pipeline.sample_data.truth import load_true_poses
@@ -22,6 +20,7 @@ from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH
+from tests.builds import ALL_TRAIN, source
 
 REGISTRY = packaged_registry()
 GNM = REGISTRY.datasets["gnm_processed"]
@@ -90,21 +89,9 @@ def test_gnm_frames_go_through_the_video_stage(gnm_dir: Path, tmp_path: Path):
     assert 40 < img.mean() < 220 and abs(float(img[:, :, 0].mean()) - float(src[:, :, 0].mean())) < 40
 
 
-def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tmp_path: Path):
-    spec = tmp_path / "gnm.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "gnm",
-                "sources": [
-                    {"dataset": "gnm_processed", "root": str(gnm_dir), "glob": "gnm/*", "robot_instance": "gnm-01"}
-                ],
-                "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}},
-            }
-        )
-    )
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=1, progress=False)
+def test_a_gnm_folder_builds_to_shards(gnm_dir: Path, tiny_build):
+    gnm = source("gnm_processed", gnm_dir, glob="gnm/*", robot_instance="gnm-01")
+    _, out, report = tiny_build("gnm", sources=[gnm], params=ALL_TRAIN, workers=1)
     assert not report.failed, report.failed
     assert validate_build(out) == []
     quarantine = pq.read_table(out / "quarantine.parquet").to_pylist()

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import fsspec
 import pytest
-import yaml
 
 from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.spec import load_spec, resolve_sources
@@ -18,6 +17,7 @@ from fleetdata.dags.tasks import _local_source
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.schemas.registry import packaged_registry
+from tests.builds import source, write_spec
 
 REGISTRY = packaged_registry()
 ROOT_URL = "memory://companions/release"
@@ -36,10 +36,8 @@ def remote_release(tmp_path_factory) -> Path:
 
 
 def _refs(tmp_path: Path):
-    spec = tmp_path / "spec.yaml"
-    source = {"dataset": "egowalk", "root": ROOT_URL, "glob": "egowalk/data/*.parquet", "robot_instance": "w-01"}
-    spec.write_text(yaml.safe_dump({"name": "companions", "sources": [source]}))
-    return resolve_sources(load_spec(spec))
+    egowalk = source("egowalk", ROOT_URL, glob="egowalk/data/*.parquet", robot_instance="w-01")
+    return resolve_sources(load_spec(write_spec(tmp_path, name="companions", sources=[egowalk])))
 
 
 def test_the_spec_names_the_companions_and_the_fingerprint_covers_them(remote_release, tmp_path):

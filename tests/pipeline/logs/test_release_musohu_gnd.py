@@ -18,11 +18,9 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 from rosbags.highlevel import AnyReader
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.ingest.heading import travel_heading
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.labels.stage import label_episode
@@ -38,6 +36,7 @@ from fleetdata.pipeline.video.camera import CameraMount
 from fleetdata.pipeline.video.stage import dataset_view, packaged_mount, undistort_log
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.sources import SourceRef
+from tests.builds import ALL_TRAIN, source
 from tests.faults import truncate
 
 REGISTRY = packaged_registry()
@@ -217,22 +216,12 @@ def test_labels_have_gps_goals_for_gnd_and_follow_travel_for_musohu(sample: Path
 
 
 @pytest.mark.slow
-def test_a_build_of_both_validates(sample: Path, tmp_path: Path):
+def test_a_build_of_both_validates(sample: Path, tiny_build):
+    cal = "{dataset}/camera_info/{{robot_instance}}.yaml"
     sources = [
-        {
-            "dataset": ds,
-            "root": str(sample),
-            "glob": f"{ds}/*.bag",
-            "robot_instance": LOGS[ds][2],
-            "calibration": f"{ds}/camera_info/{{robot_instance}}.yaml",
-        }
-        for ds in LOGS
+        source(d, sample, glob=f"{d}/*.bag", robot_instance=LOGS[d][2], calibration=cal.format(dataset=d)) for d in LOGS
     ]
-    spec = tmp_path / "spec.yaml"
-    split = {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}
-    spec.write_text(yaml.safe_dump({"name": "musohu_gnd", "sources": sources, "params": {"split": split}}))
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=1, progress=False)
+    _, out, report = tiny_build("musohu_gnd", sources=sources, params=ALL_TRAIN, workers=1)
     assert not report.failed, report.failed
     assert validate_build(out) == []
     assert pq.read_table(out / "quarantine.parquet").num_rows == 0

@@ -16,11 +16,9 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.fingerprints import source_fingerprint
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.ingest.timeline import TimelineConfig, odom_gap_limit_ns
@@ -38,6 +36,7 @@ from fleetdata.pipeline.video.camera import CameraMount
 from fleetdata.pipeline.video.stage import dataset_view, undistort_log
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.sources import SourceRef
+from tests.builds import ALL_TRAIN, source, write_spec
 
 REGISTRY = packaged_registry()
 NAVSIM = REGISTRY.datasets["navsim"]
@@ -327,18 +326,16 @@ def test_regeneration_is_byte_identical(release: Path, tmp_path: Path):
     assert digests(tmp_path) == digests(release) and len(digests(release)) == 41
 
 
-def _spec(release: Path, tmp_path: Path) -> Path:
-    """A build spec of the sample, with the source block the README gives for NAVSIM."""
-    spec = tmp_path / "navsim.yaml"
-    source = {"dataset": "navsim", "root": str(release), "glob": "navsim/navsim_logs/*/*.pkl", "robot_instance": ROBOT}
-    params = {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}}
-    spec.write_text(yaml.safe_dump({"name": "navsim", "sources": [source], "params": params}))
-    return spec
+def _navsim(release: Path) -> dict:
+    """Spec overrides: the sample under ``release`` with the source block the README gives for
+    NAVSIM, every episode in train."""
+    navsim = source("navsim", release, glob="navsim/navsim_logs/*/*.pkl", robot_instance=ROBOT)
+    return {"name": "navsim", "sources": [navsim], "params": ALL_TRAIN}
 
 
 def test_the_fingerprint_covers_the_cam_f0_jpegs(release: Path, tmp_path: Path):
     root = _copy(release, tmp_path / "data")
-    (ref,) = resolve_sources(load_spec(_spec(root, tmp_path)))
+    (ref,) = resolve_sources(load_spec(write_spec(tmp_path, **_navsim(root))))
     assert ref.path == root / REL and ref.companions == (root / BLOBS / LOG / "CAM_F0",)
     before = source_fingerprint(ref, REGISTRY)
     jpeg = sorted((root / BLOBS / LOG / "CAM_F0").glob("*.jpg"))[5]
@@ -347,10 +344,8 @@ def test_the_fingerprint_covers_the_cam_f0_jpegs(release: Path, tmp_path: Path):
 
 
 @pytest.mark.slow  # tests/dags/test_mixture.py builds a NAVSIM log with every other dataset in the default suite
-def test_a_navsim_log_builds_to_shards(release: Path, tmp_path: Path):
-    spec = _spec(release, tmp_path)
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=1, progress=False)
+def test_a_navsim_log_builds_to_shards(release: Path, tiny_build):
+    _, out, report = tiny_build(workers=1, **_navsim(release))
     assert not report.failed, report.failed
     assert validate_build(out) == []
     quarantine = pq.read_table(out / "quarantine.parquet").to_pylist()

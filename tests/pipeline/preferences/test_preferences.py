@@ -3,7 +3,6 @@ the debounced glitch, x+ / x- geometry, every skip reason, outputs (Parquet, Web
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import shutil
@@ -19,9 +18,7 @@ import pytest
 import torch
 import webdataset as wds
 
-from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.loaders.preferences import PreferencePairs
-from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.pipeline.preferences.read import read_log_streams
 from fleetdata.pipeline.preferences.stage import (
     SKIP_REASONS,
@@ -31,74 +28,20 @@ from fleetdata.pipeline.preferences.stage import (
     preferences_from_streams,
     write_preferences,
 )
-from fleetdata.pipeline.sample_data.truth import load_true_poses
-from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.tables import IMAGE_HEIGHT, IMAGE_WIDTH, INTERVENTIONS
 from fleetdata.schemas.trajectory import normalize_traj
 from fleetdata.schemas.validate import validate_parquet
+from tests.fleet_logs import FLEET, Log, ingest_fleet_logs, tick_jpeg, write_frames
 
-DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
-FLEET = DATASETS["fleet"]
 TICK_NS = 50_000_000
 MAX_AGE_NS = PreferenceConfig().max_plan_age_ns
-
-
-def _tick_jpeg(tick: int) -> bytes:
-    """A 352x128 frame whose colour encodes its tick, so context order can be checked."""
-    img = np.zeros((IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
-    img[:, :, 2], img[:, :, 1] = (tick * 7) % 256, (tick // 16) * 8 % 256
-    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-
-
-def _write_frames(frames_dir: Path, ep_id: str, ticks: np.ndarray) -> None:
-    frames_dir.mkdir(parents=True, exist_ok=True)
-    pq.write_table(
-        pa.table(
-            {
-                "episode_id": [ep_id] * len(ticks),
-                "tick": pa.array(ticks, pa.int32()),
-                "jpeg": [_tick_jpeg(int(t)) for t in ticks],
-            }
-        ),
-        frames_dir / f"{ep_id}.parquet",
-        row_group_size=64,
-    )
-
-
-@dataclasses.dataclass
-class Log:
-    ref: object
-    name: str
-    episodes: list[dict]
-    timelines: dict[str, pa.Table]
-    truth: dict
-    poses: object
-    plans: pa.Table
 
 
 @pytest.fixture(scope="module")
 def fleet(sample_dir: Path, tmp_path_factory) -> tuple[list[Log], Path]:
     """The sample's fleet logs ingested, and a frames folder with every tick's (synthetic) frame."""
-    spec = load_spec(Path("dags/specs/demo.yaml"))
-    spec = replace(spec, sources=tuple(replace(s, root=sample_dir) for s in spec.sources))
     frames_dir = tmp_path_factory.mktemp("frames")
-    logs = []
-    for ref in (r for r in resolve_sources(spec) if r.dataset == "fleet"):
-        res = ingest_log(ref, DATASETS, EMBODIMENTS)
-        name = Path(ref.source).name
-        for ep_id, tl in res.timelines.items():
-            _write_frames(frames_dir, ep_id, tl.column("tick").to_numpy())
-        logs.append(
-            Log(
-                ref,
-                name,
-                res.episodes.to_pylist(),
-                res.timelines,
-                json.loads((sample_dir / "truth" / f"{name}.json").read_text()),
-                load_true_poses(sample_dir / "truth" / f"{name}.poses.parquet"),
-                pq.read_table(sample_dir / "truth" / f"{name}.plans.parquet"),
-            )
-        )
+    logs = ingest_fleet_logs(sample_dir, frames_dir)
     assert len(logs) == 2 and all(log.truth["interventions"] for log in logs)
     return logs, frames_dir
 
@@ -228,7 +171,7 @@ def test_skipped_pairs_are_counted_by_reason(fleet, tmp_path: Path):
     # A context frame is missing (and, separately, the timeline marks a context tick invalid).
     holes = tmp_path / "holes"
     ticks = np.arange(log.timelines[ep_id].num_rows)
-    _write_frames(holes, ep_id, ticks[ticks != start_tick - 3])
+    write_frames(holes, ep_id, ticks[ticks != start_tick - 3])
     assert _extract(log, holes).skipped["context_missing"] == 1
     valid = log.timelines[ep_id].column("valid").to_numpy().copy()
     valid[start_tick - 5] = False
@@ -340,5 +283,5 @@ def test_frames_reader_reads_only_what_is_asked(fleet):
     logs, frames_dir = fleet
     ep_id = logs[0].episodes[0]["episode_id"]
     got = frames_reader(frames_dir)(ep_id, np.array([5, 6, 7, 100000]))
-    assert sorted(got) == [5, 6, 7] and got[6] == _tick_jpeg(6)
+    assert sorted(got) == [5, 6, 7] and got[6] == tick_jpeg(6)
     assert frames_reader(frames_dir)("nope", np.array([1])) == {}

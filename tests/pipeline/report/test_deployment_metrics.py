@@ -11,9 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.preferences.read import read_log_streams
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report.deployment import deployment_metrics, deployment_table
@@ -176,15 +174,10 @@ def test_a_build_without_control_mode_has_no_rates(tmp_path: Path):
 
 
 @pytest.fixture(scope="module")
-def fleet_build(sample_dir: Path, tmp_path_factory) -> Path:
+def fleet_build(tiny_build) -> Path:
     """A real build (to the episodes: all the metrics read) of the sample's fleet logs."""
-    demo = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
-    fleet = [dict(s, root=str(sample_dir)) for s in demo["sources"] if s["dataset"] == "fleet"]
-    tmp = tmp_path_factory.mktemp("deployment")
-    spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "deployment", "sources": fleet, "params": demo["params"]}))
-    out = tmp / "build"
-    assert not run_build(spec, out, workers=2, progress=False, processes=False, until="episodes").failed
+    _, out, report = tiny_build("deployment", only=["fleet"], processes=False, until="episodes")
+    assert not report.failed
     return out
 
 

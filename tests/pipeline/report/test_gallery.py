@@ -15,9 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.report import data as rd
 from fleetdata.pipeline.report.gallery import (
     GALLERY_SEED,
@@ -42,20 +40,15 @@ from fleetdata.schemas.registry import load_datasets, packaged_registry
 from fleetdata.schemas.tables import PREFERENCE_PAIRS
 from fleetdata.schemas.view import ViewGeometry, views_document, views_from_document
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 DATASETS = ("fleet", "scand_jackal")  # a fisheye and a pinhole camera, both mounted off-centre and tilted
 
 
 @pytest.fixture(scope="module")
-def build(sample_dir: Path, tmp_path_factory) -> Path:
+def build(tiny_build) -> Path:
     """A real build of the fleet and Jackal logs up to the samples (frames and views.json included)."""
-    tmp = tmp_path_factory.mktemp("gallery")
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"] if s["dataset"] in DATASETS]
-    spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "gallery", "params": DEMO_SPEC["params"], "sources": sources}))
-    report = run_build(spec, tmp / "b", workers=2, progress=False, processes=False, until="samples")
+    _, out, report = tiny_build("gallery", only=DATASETS, processes=False, until="samples")
     assert not report.failed
-    return tmp / "b"
+    return out
 
 
 def _episodes(root: Path) -> list[dict]:

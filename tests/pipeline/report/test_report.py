@@ -18,40 +18,22 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.report.deployment import deployment_metrics
 from fleetdata.pipeline.report.gallery import TOP_VIEW_PX, context_strip, load_views, sample_tile, top_view
 from fleetdata.pipeline.report.partials import context_thumbnail
 from fleetdata.pipeline.report.stage import absence_reason, build_report
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.tables import CONTEXT_TICKS, FRAMES, INTERVENTIONS, PREFERENCE_PAIRS, QUARANTINE, TICK_HZ
+from tests.builds import source
 from tests.faults import truncate
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 DATASET = {d.id: d.name for d in load_datasets().values()}
 EMBODIMENT = {e.id: e.name for e in load_embodiments().values()}
 K = 64
 
 
 # --- fixtures: a real build (with a broken log), with and without frames, anchors and preferences ---
-
-
-def _spec(tmp: Path, sample_dir: Path, extra_root: Path) -> Path:
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"]]
-    sources.append(
-        {
-            "dataset": "scand_jackal",
-            "root": str(extra_root),
-            "glob": "scand/jackal_*.bag",
-            "robot_instance": "jackal-01",
-            "calibration": "calibration/{robot_instance}.json",
-        }
-    )
-    path = tmp / "spec.yaml"
-    path.write_text(yaml.safe_dump({"name": "report-test", "sources": sources, "params": DEMO_SPEC["params"]}))
-    return path
 
 
 def _add_frames(root: Path) -> None:
@@ -197,7 +179,7 @@ LATER_STAGES = ("frames", "anchors", "preferences")  # folders other stages are 
 
 
 @pytest.fixture(scope="module")
-def builds(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
+def builds(sample_dir: Path, tmp_path_factory, tiny_build) -> tuple[Path, Path]:
     """(bare: a real build without frames/, anchors/ and preferences/; full: the real build with
     each of them, synthesised where the pipeline does not make it yet; preferences/ always
     synthetic, since the tests check its exact contents)."""
@@ -208,7 +190,8 @@ def builds(sample_dir: Path, tmp_path_factory) -> tuple[Path, Path]:
     shutil.copytree(sample_dir / "calibration", extra / "calibration")
     full = tmp / "full"
     # threads, not processes: a small build does not pay for starting worker processes
-    assert not run_build(_spec(tmp, sample_dir, extra), full, workers=2, progress=False, processes=False).failed
+    extra_sources = [source("scand_jackal", extra)]
+    assert not tiny_build("report-test", out=full, extra_sources=extra_sources, processes=False).report.failed
     bare = tmp / "bare"
     shutil.copytree(full, bare, ignore=lambda folder, names: LATER_STAGES if Path(folder) == full else ())
     if not (full / "frames").is_dir():

@@ -18,13 +18,11 @@ import fsspec
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.cli import main
 from fleetdata.dags import stages as st
 from fleetdata.dags.graph import STAGES
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.tasks import Task, TaskResult, execute
 from fleetdata.pipeline.report import partials as rpt
 from fleetdata.pipeline.report import stage as report_stage
@@ -34,20 +32,16 @@ from fleetdata.schemas import layout
 from fleetdata.schemas.registry import load_datasets, packaged_registry
 from fleetdata.storage.store import Store
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 DATASETS = ("fleet", "scand_jackal")  # fleet: control mode, GPS goals; Jackal: a second dataset
 NAME = {d.id: d.name for d in load_datasets().values()}
 
 
 @pytest.fixture(scope="module")
-def build(sample_dir: Path, tmp_path_factory) -> Path:
+def build(tiny_build) -> Path:
     """A real pipeline build (report_parts and report included) of the fleet and Jackal logs."""
-    tmp = tmp_path_factory.mktemp("partials")
-    sources = [dict(s, root=str(sample_dir)) for s in DEMO_SPEC["sources"] if s["dataset"] in DATASETS]
-    spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "partials", "params": DEMO_SPEC["params"], "sources": sources}))
-    assert not run_build(spec, tmp / "b", workers=2, progress=False, processes=False).failed
-    return tmp / "b"
+    _, out, report = tiny_build("partials", only=DATASETS, processes=False)
+    assert not report.failed
+    return out
 
 
 def _parts(root: Path) -> list[rpt.Partial]:

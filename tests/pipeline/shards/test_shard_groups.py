@@ -9,25 +9,18 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.runner import run_build
 from fleetdata.loaders.index import load_index
 from fleetdata.pipeline.ingest.stage import SplitConfig, split_of
 from fleetdata.schemas import layout
 
-DEMO_SPEC = yaml.safe_load(Path("dags/specs/demo.yaml").read_text())
 GROUPS = 3  # fewer groups than sources: a group holds several sources
 
 
-def _spec(tmp: Path, root: Path, seed: int, name: str) -> Path:
-    params = dict(DEMO_SPEC["params"])
-    params["split"] = dict(params["split"], seed=seed)
-    params["shards"] = dict(params.get("shards", {}), groups=GROUPS)
-    spec = {"name": "t", "sources": [dict(s, root=str(root)) for s in DEMO_SPEC["sources"]], "params": params}
-    path = tmp / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(spec))
-    return path
+def _params(seed: int) -> dict:
+    """The demo spec's params with split seed ``seed`` and GROUPS shard groups."""
+    return {"split": {"seed": seed}, "shards": {"groups": GROUPS}}
 
 
 def _files(root: Path, *folders: str) -> dict[str, bytes]:
@@ -39,13 +32,13 @@ def _files(root: Path, *folders: str) -> dict[str, bytes]:
     }
 
 
-def _held_out_log(sample_dir: Path, tmp: Path) -> tuple[int, str, str]:
+def _held_out_log(tiny_build) -> tuple[int, str, str]:
     """(a split seed, a log, its dataset) such that every episode of that log is held out of
     train under the seed while its dataset keeps train episodes: adding that log changes no
     scale and no anchor, so only its own group may re-run."""
-    probe = run_build(_spec(tmp, sample_dir, 0, "probe"), tmp / "probe", workers=1, progress=False, until="episodes")
-    assert not probe.failed
-    episodes = pq.read_table(tmp / "probe" / layout.EPISODES, columns=["episode_id", "dataset", "source"]).to_pylist()
+    _, probe, report = tiny_build(params=_params(0), workers=1, until="episodes")
+    assert not report.failed
+    episodes = pq.read_table(probe / layout.EPISODES, columns=["episode_id", "dataset", "source"]).to_pylist()
     for seed in range(200):
         split = {e["episode_id"]: split_of(e["episode_id"], SplitConfig(seed=seed)) for e in episodes}
         for e in episodes:
@@ -58,17 +51,16 @@ def _held_out_log(sample_dir: Path, tmp: Path) -> tuple[int, str, str]:
     pytest.fail("no split seed holds a whole log out of train")
 
 
-def test_groups_on_several_workers_and_an_added_log_match_one_worker(sample_dir: Path, tmp_path: Path):
-    seed, log, dataset = _held_out_log(sample_dir, tmp_path)
-    full = run_build(_spec(tmp_path, sample_dir, seed, "full"), tmp_path / "one", workers=1, progress=False)
-    assert not full.failed
+def test_groups_on_several_workers_and_an_added_log_match_one_worker(sample_dir: Path, tmp_path: Path, tiny_build):
+    seed, log, dataset = _held_out_log(tiny_build)
+    assert not tiny_build(params=_params(seed), out=tmp_path / "one", workers=1).report.failed
 
     # The same logs less one, on three worker processes; then the log comes back.
     root = tmp_path / "logs"
     shutil.copytree(sample_dir, root)
     (root / log).rename(tmp_path / "held")
-    spec = _spec(tmp_path, root, seed, "grown")
-    assert not run_build(spec, tmp_path / "three", workers=3, progress=False).failed
+    spec, _, first = tiny_build(root=root, params=_params(seed), out=tmp_path / "three", workers=3)
+    assert not first.failed
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "three").glob("*/*/*-*") if p.suffix in (".parquet", ".tar")}
     (tmp_path / "held").rename(root / log)
     grown = run_build(spec, tmp_path / "three", workers=3, progress=False)
@@ -101,9 +93,8 @@ def test_groups_on_several_workers_and_an_added_log_match_one_worker(sample_dir:
     assert report(one) and report(one) == report(three)
 
 
-def test_the_merged_index_is_the_groups_shards_in_group_order(sample_dir: Path, tmp_path: Path):
-    out = tmp_path / "b"
-    report = run_build(_spec(tmp_path, sample_dir, 11, "b"), out, workers=2, progress=False, until="shards")
+def test_the_merged_index_is_the_groups_shards_in_group_order(tiny_build):
+    _, out, report = tiny_build(params=_params(11), until="shards")
     assert not report.failed
     groups = sorted(r.payload["group"] for r in report.results if r.stage == "shard_groups")
     assert len(groups) > 1

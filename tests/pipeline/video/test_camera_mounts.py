@@ -15,11 +15,9 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.params import ParamError, check_params
-from fleetdata.dags.runner import run_build
 from fleetdata.dags.spec import SpecError, load_spec
 from fleetdata.pipeline.report.gallery import BOUNDARY_RGB, SCALE, draw_overlays, frame_rgb, load_views, truth_overlay
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
@@ -29,6 +27,7 @@ from fleetdata.schemas import layout
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.shard_format import sample_key
 from fleetdata.schemas.view import ViewGeometry, views_from_document
+from tests.builds import ALL_TRAIN, source, write_spec
 
 GND = packaged_registry().datasets["gnd"]
 MOUNT = {"x_m": 0.18, "z_m": 0.45, "pitch_rad": 0.10}  # the GND sample camera's true mount
@@ -45,26 +44,16 @@ def _dataset(dataset_id: int) -> dict:
     }
 
 
-def _spec(tmp: Path, root: Path, cameras: dict[str, dict | None]) -> Path:
+def _mounts(root: Path, cameras: dict[str, dict | None]) -> dict:
+    """Spec overrides: the GND sample log under ``root`` once per entry of ``cameras``, each its own
+    dataset (``_dataset``) with that source ``camera`` (None: none given), every episode in train."""
     sources = []
     for name, camera in cameras.items():
-        source = {
-            "dataset": name,
-            "root": str(root),
-            "glob": "gnd/*.bag",
-            "robot_instance": gnd.ROBOT,
-            "calibration": "gnd/camera_info/{robot_instance}.yaml",
-        }
-        sources.append(source if camera is None else {**source, "camera": camera})
-    spec = {
-        "name": "camera_info_mounts",
-        "datasets": {name: _dataset(1000 + i) for i, name in enumerate(cameras)},
-        "sources": sources,
-        "params": {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}},
-    }
-    path = tmp / "spec.yaml"
-    path.write_text(yaml.safe_dump(spec, sort_keys=False))
-    return path
+        fields = {} if camera is None else {"camera": camera}
+        cal = "gnd/camera_info/{robot_instance}.yaml"
+        sources.append(source(name, root, glob="gnd/*.bag", robot_instance=gnd.ROBOT, calibration=cal, **fields))
+    datasets = {name: _dataset(1000 + i) for i, name in enumerate(cameras)}
+    return {"name": "camera_info_mounts", "datasets": datasets, "sources": sources, "params": ALL_TRAIN}
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +64,11 @@ def sample(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def build(sample: Path, tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("mounts")
+def build(sample: Path, tiny_build) -> Path:
     mounted = {"mount": MOUNT, "view_pitch_down_deg": 5}
     tilted = {"mount": {"z_m": 0.45, "pitch_rad": 0.10}}  # under the default 15-degree view: 98.8 % seen
-    spec = _spec(tmp, sample, {"gnd_mounted": mounted, "gnd_level": None, "gnd_tilted": tilted})
-    out = tmp / "build"
-    report = run_build(spec, out, workers=1, progress=False)
+    cameras = {"gnd_mounted": mounted, "gnd_level": None, "gnd_tilted": tilted}
+    _, out, report = tiny_build(workers=1, **_mounts(sample, cameras))
     assert not report.failed, report.failed
     return out
 
@@ -190,7 +177,7 @@ def test_fleetdata_show_outlines_the_valid_pixels_below_full_coverage(build: Pat
 
 def _spec_error(tmp_path: Path, sample_root: Path, camera) -> str:
     with pytest.raises(SpecError) as exc:
-        load_spec(_spec(tmp_path, sample_root, {"gnd_x": camera}))
+        load_spec(write_spec(tmp_path, **_mounts(sample_root, {"gnd_x": camera})))
     message = str(exc.value)
     assert "\n" not in message and "sources[0].camera" in message, message
     return message
@@ -212,7 +199,7 @@ def test_a_bad_source_camera_is_a_one_line_spec_error(tmp_path: Path, camera, sa
 
 
 def test_a_source_camera_replaces_the_datasets_mount_and_view(tmp_path: Path):
-    spec = load_spec(_spec(tmp_path, tmp_path, {"gnd_x": {"mount": {"z_m": 1.2}, "view_hfov_deg": 70}}))
+    spec = load_spec(write_spec(tmp_path, **_mounts(tmp_path, {"gnd_x": {"mount": {"z_m": 1.2}, "view_hfov_deg": 70}})))
     camera = spec.sources[0].camera
     assert camera.mount == {"z_m": 1.2} and camera.view_hfov_deg == 70 and camera.model == "pinhole_radtan"
 

@@ -16,12 +16,10 @@ from types import SimpleNamespace
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import yaml
 from repo_packages import REPO
 from rosbags.rosbag2 import Reader as Ros2Reader
 
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
 from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.pipeline.sample_data.messages import ros2_typestore
@@ -31,10 +29,9 @@ from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.raw_image import decode_raw
 from fleetdata.schemas.registry import load_datasets
 from tests import fault_corpus_decoders as corpus
+from tests.builds import ALL_TRAIN_K8
 from tests.fault_corpus import F_VIDEO, J_IMAGE, JACKAL, corpus_sources
 from tests.faults import keyframe_messages
-
-PARAMS = {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}, "anchors": {"k": 8}}
 
 
 @pytest.fixture(scope="module")
@@ -251,7 +248,7 @@ def test_bombs_do_not_allocate(packets: list[bytes], tmp_path: Path):
 
 
 @pytest.mark.slow  # one build of 15 damaged logs: ~1.5 min of CPU
-def test_decoder_faults_cost_only_themselves(sample_dir: Path, gnm_dir: Path, tmp_path: Path):
+def test_decoder_faults_cost_only_themselves(sample_dir: Path, gnm_dir: Path, tmp_path: Path, tiny_build):
     """The decoder faults beside one healthy Jackal bag in one build: each its reason, no failed
     task, the build validates, and the healthy bag keeps every frame."""
     root = tmp_path / "root"
@@ -262,10 +259,7 @@ def test_decoder_faults_cost_only_themselves(sample_dir: Path, gnm_dir: Path, tm
     groups = {"bad_jackal/*", "bad_fleet/*/*", "bad_gnm/*"}
     sources = [s for s in corpus_sources(root) if s["glob"] in groups]
     sources.append({**sources[0], "glob": JACKAL})
-    spec = tmp_path / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"name": "decoders", "sources": sources, "params": PARAMS}))
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=2, progress=False)
+    _, out, report = tiny_build("decoders", sources=sources, params=ALL_TRAIN_K8)
     assert not report.failed, [r.error for r in report.failed]
     assert validate_build(out) == []
     rows = pq.read_table(out / "quarantine.parquet").to_pylist()

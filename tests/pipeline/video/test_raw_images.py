@@ -32,6 +32,7 @@ from fleetdata.pipeline.video.stage import undistort_log
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.storage.atomic import write_json_atomic
+from tests.builds import ALL_TRAIN_K8, source
 
 W, H, PAD = 37, 23, 5  # odd sizes; rows padded by PAD junk bytes
 JUNK = 0xA5
@@ -369,40 +370,19 @@ def test_raw_bag_gives_the_jpeg_paths_frames(jackal: Jackal, jpeg_frames: list[d
         assert cv2.PSNR(a, b) > (28 if encoding.startswith("bayer") else 40), encoding
 
 
-def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Path):
+def test_raw_bags_in_every_encoding_build_to_shards(jackal: Jackal, tmp_path: Path, tiny_build):
     """One build over one re-published bag per encoding: every log gives episodes, frames for every
     tick with a frame, and training samples in the shards; validate passes."""
-    import yaml
-
     from fleetdata.dags.manifest import validate_build
-    from fleetdata.dags.runner import run_build
 
     raw = tmp_path / "raw"
     (raw / "calibration").mkdir(parents=True)
     (raw / "calibration" / f"{jackal.robot}.json").write_bytes(jackal.calibration.read_bytes())
     for encoding in STAGE_ENCODINGS:
         republish_raw(jackal.path, raw / f"{encoding}.bag", encoding)
-    spec = tmp_path / "raw.yaml"
-    spec.write_text(
-        yaml.safe_dump(
-            {
-                "name": "raw",
-                "sources": [
-                    {
-                        "dataset": "scand_jackal",
-                        "root": str(raw),
-                        "glob": "*.bag",
-                        "robot_instance": jackal.robot,
-                        "calibration": "calibration/{robot_instance}.json",
-                    }
-                ],
-                # 14 copies of one log: K=64 constrained anchors over their identical samples take minutes.
-                "params": {"split": {"val": 0.0, "test": 0.0, "eval": 0.0}, "anchors": {"k": 8}},
-            }
-        )
-    )
-    out = tmp_path / "build"
-    report = run_build(spec, out, workers=2, progress=False)
+    # 14 copies of one log: K=64 constrained anchors over their identical samples take minutes.
+    raw_logs = [source("scand_jackal", raw, glob="*.bag", robot_instance=jackal.robot)]
+    _, out, report = tiny_build("raw", sources=raw_logs, params=ALL_TRAIN_K8)
     assert not report.failed and validate_build(out) == []
     assert [q for q in pq.read_table(out / "quarantine.parquet").to_pylist() if q["reason"] != "missing_frame"] == []
     episodes = pq.read_table(out / "episodes.parquet").to_pylist()
