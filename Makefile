@@ -13,7 +13,7 @@ BUILD   ?= build/demo
 PYTEST_ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all test-core lint typecheck lock bench clean
+.PHONY: help setup demo mixture sample-data build anchors shards stats validate train-smoke test test-all test-ci-slow test-core lint typecheck lock bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -75,6 +75,12 @@ typecheck: $(STAMP) ## mypy: strict on schemas/, loaders/ and storage/, mypy's d
 
 test-all: $(STAMP) ## every test, slow ones included
 	$(PY) -m pytest -q -m '' $(PYTEST_ARGS)
+
+# The slow cases that fit CI's time after `make test` (about 1.5 min on 2 cores): the many-seed fuzz
+# and the strided-dataset build. The rest of `slow` (real-store failures, bench quick runs) stays in test-all.
+CI_SLOW_TESTS := tests/pipeline/test_fuzz.py tests/dags/test_context_stride.py
+test-ci-slow: $(STAMP) ## the slow cases CI runs too: fuzz (many seeds), context stride
+	$(PY) -m pytest -q -m slow $(CI_SLOW_TESTS) $(PYTEST_ARGS)
 
 # The core install (pip install fleetdata: shard reader and numpy loaders, no torch, no pipeline) in
 # fresh venvs: Python 3.12 at the oldest versions pyproject.toml admits, Python 3.13 at the lock.
