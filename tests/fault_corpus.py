@@ -33,12 +33,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 from rosbags.rosbag2 import Reader as Ros2Reader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
+from fleetdata.dags.manifest import validate_build
 from fleetdata.pipeline.sample_data.messages import ros1_typestore, ros2_typestore
-from tests.builds import source
+from tests.builds import ALL_TRAIN_K8, source
 from tests.faults import keyframe_messages, rewrite_ros1, truncate
 
 JACKAL, SACSON = "scand/jackal_000.bag", "sacson/sacson_000.bag"
@@ -439,3 +441,18 @@ def make_corpus(sample_dir: Path, gnm_dir: Path, root: Path) -> list[Fault]:
     faults += _fleet_faults(sample_dir, root)
     faults += _gnm_faults(gnm_dir, root)
     return faults
+
+
+def build_reasons(tiny_build, name: str, sources: list[dict]) -> tuple[Path, list[dict], dict[str, set[str]]]:
+    """Build ``sources`` (every episode train, 8 anchors) as ``name`` with the ``tiny_build``
+    fixture; checks that no task failed, the build validates and no quarantine row is
+    ``task_failed``. Returns (the build, its quarantine rows, each source's set of reasons)."""
+    _, out, report = tiny_build(name, sources=sources, params=ALL_TRAIN_K8)
+    assert not report.failed, [r.error for r in report.failed]
+    assert validate_build(out) == []
+    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
+    assert "task_failed" not in {r["reason"] for r in rows}
+    by_source: dict[str, set[str]] = {}
+    for r in rows:
+        by_source.setdefault(r["source"], set()).add(r["reason"])
+    return out, rows, by_source

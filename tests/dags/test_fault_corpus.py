@@ -11,12 +11,11 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.dags.manifest import validate_build
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.schemas.tables import QUARANTINE_REASONS
 from tests import fault_corpus_containers, fault_corpus_decoders, fault_corpus_stamps
 from tests.builds import ALL_TRAIN_K8, source
-from tests.fault_corpus import JACKAL, SACSON, corpus_sources, make_corpus
+from tests.fault_corpus import JACKAL, SACSON, build_reasons, corpus_sources, make_corpus
 
 AREAS = (fault_corpus_decoders, fault_corpus_containers, fault_corpus_stamps)
 ROUND_ONE_AND_TWO = 39  # kinds of tests/fault_corpus.py itself (rounds one and two)
@@ -76,15 +75,7 @@ def test_every_damaged_input_costs_only_itself(sample_dir: Path, gnm_dir: Path, 
         faults += area.write_faults(sample_dir, gnm_dir, root)
     # Every area writes into fault_corpus's own group folders, so corpus_sources covers them all.
     sources = _healthy(sample_dir, gnm_dir, root) + corpus_sources(root)
-    _, out, report = tiny_build("corpus", sources=sources, params=ALL_TRAIN_K8)
-    assert not report.failed, [r.error for r in report.failed]
-    assert validate_build(out) == []
-
-    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
-    assert "task_failed" not in {r["reason"] for r in rows}
-    by_source: dict[str, set[str]] = {}
-    for r in rows:
-        by_source.setdefault(r["source"], set()).add(r["reason"])
+    out, _, by_source = build_reasons(tiny_build, "corpus", sources)
     wrong = {
         f.path: (f.reason, sorted(by_source.get(f.path, ())))
         for f in faults

@@ -18,15 +18,14 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.stages import failed_task_rows
 from fleetdata.dags.tasks import TaskResult
 from fleetdata.pipeline.ingest.read_log import ABSURD_MARGIN_NS, NS, read_raw_log, screen_gps, screen_stamps
 from fleetdata.pipeline.ingest.stage import ingest_log
 from fleetdata.schemas.registry import load_datasets, load_embodiments
 from fleetdata.schemas.sources import SourceRef
-from tests.builds import ALL_TRAIN_K8, source
-from tests.fault_corpus import JACKAL, Fault
+from tests.builds import source
+from tests.fault_corpus import JACKAL, Fault, build_reasons
 from tests.fault_corpus_stamps import F_GPS, write_faults
 
 DATASETS, EMBODIMENTS = load_datasets(), load_embodiments()
@@ -177,14 +176,7 @@ def test_a_build_gives_each_kind_its_reason_and_every_row_one_spelling_of_its_so
         source("fleet", root, glob="fleet/*/*"),
         source("fleet", root, glob="bad_fleet/*/*"),
     ]
-    _, out, report = tiny_build("stamps", sources=sources, params=ALL_TRAIN_K8)
-    assert not report.failed, [r.error for r in report.failed]
-    assert validate_build(out) == []
-    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
-    assert "task_failed" not in {r["reason"] for r in rows}
-    by_source: dict[str, set[str]] = {}
-    for r in rows:
-        by_source.setdefault(r["source"], set()).add(r["reason"])
+    out, rows, by_source = build_reasons(tiny_build, "stamps", sources)
     assert {f.path: f.reason for f in faults if f.reason not in by_source.get(f.path, set())} == {}
     identities = {JACKAL, str(seg.relative_to(sample_dir))} | {f.path for f in faults}
     assert {r["source"] for r in rows} <= identities

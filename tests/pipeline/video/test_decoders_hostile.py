@@ -14,12 +14,10 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 from repo_packages import REPO
 from rosbags.rosbag2 import Reader as Ros2Reader
 
-from fleetdata.dags.manifest import validate_build
 from fleetdata.pipeline.logs import open_log
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.pipeline.sample_data.messages import ros2_typestore
@@ -29,8 +27,7 @@ from fleetdata.pipeline.video.pictures import Decoded, Failure
 from fleetdata.pipeline.video.raw_image import decode_raw
 from fleetdata.schemas.registry import load_datasets
 from tests import fault_corpus_decoders as corpus
-from tests.builds import ALL_TRAIN_K8
-from tests.fault_corpus import F_VIDEO, J_IMAGE, JACKAL, corpus_sources
+from tests.fault_corpus import F_VIDEO, J_IMAGE, JACKAL, build_reasons, corpus_sources
 from tests.faults import keyframe_messages
 
 
@@ -259,14 +256,7 @@ def test_decoder_faults_cost_only_themselves(sample_dir: Path, gnm_dir: Path, tm
     groups = {"bad_jackal/*", "bad_fleet/*/*", "bad_gnm/*"}
     sources = [s for s in corpus_sources(root) if s["glob"] in groups]
     sources.append({**sources[0], "glob": JACKAL})
-    _, out, report = tiny_build("decoders", sources=sources, params=ALL_TRAIN_K8)
-    assert not report.failed, [r.error for r in report.failed]
-    assert validate_build(out) == []
-    rows = pq.read_table(out / "quarantine.parquet").to_pylist()
-    assert "task_failed" not in {r["reason"] for r in rows}
-    by_source: dict[str, set[str]] = {}
-    for r in rows:
-        by_source.setdefault(r["source"], set()).add(r["reason"])
+    _, _, by_source = build_reasons(tiny_build, "decoders", sources)
     wrong = {f.path: sorted(by_source.get(f.path, ())) for f in faults if f.reason not in by_source.get(f.path, ())}
     assert not wrong, wrong
     assert JACKAL not in by_source
