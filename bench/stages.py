@@ -24,6 +24,10 @@ first pass after another side's meets colder caches), so a slow moment of a shar
 round, not a side. A ratio is the median over the rounds of that round's ratio (the two
 sides measured minutes apart at most).
 
+Each ratio also comes as ``<stage>_<ratio>_cpu``, the same over the CPU time of the thread that ran
+the tasks (``TaskResult.cpu_seconds``, ``time.thread_time`` in this process): a wall ratio above
+its CPU ratio is time spent waiting (for the GIL, the cores, the disk), not work.
+
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
 ``<stage>_dask_env_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
 both worker environments, so a ratio can be traced to its cause.
@@ -40,6 +44,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeAlias
 
 import dask
 from rosbags.interfaces import ConnectionExtRosbag1
@@ -129,39 +134,45 @@ def _upstream(task: Task, by_key: dict[str, TaskResult]) -> list[TaskResult]:
     return [by_key[k] for k in task.deps + task.unkeyed_deps]
 
 
-def _alone_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> dict[str, float]:
+Seconds: TypeAlias = tuple[dict[str, float], dict[str, float]]  # (wall, thread CPU) seconds per stage
+
+
+def _alone_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> Seconds:
     """Seconds of each stage's functions called directly on ``root``, stage after stage."""
-    out = {}
+    wall, cpu = {}, {}
     for name in STAGES:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         for task in tasks.get(name, []):
             task.fn(root, *task.args, upstream=_upstream(task, by_key), **task.params)
-        out[name] = time.perf_counter() - start
-    return out
+        wall[name], cpu[name] = time.perf_counter() - start, time.thread_time() - cpu_start
+    return wall, cpu
 
 
-def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> dict[str, float]:
+def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> Seconds:
     """Seconds of each stage's tasks through :func:`execute` in this process on ``root`` (a
     build without markers, so every task runs)."""
-    out = {}
+    wall, cpu = {}, {}
     for name in STAGES:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         for task in tasks.get(name, []):
             reads = [by_key[k] for k in task.reads if k in by_key]
             result = execute(task, str(root), _upstream(task, by_key), reads)
             if not result.ok:
                 raise RuntimeError(f"{name} [{task.label}] failed in this process: {result.error}")
-        out[name] = time.perf_counter() - start
-    return out
+        wall[name], cpu[name] = time.perf_counter() - start, time.thread_time() - cpu_start
+    return wall, cpu
 
 
-def _build(spec: Path, out: Path, scheduler: str) -> tuple[dict[str, float], list[TaskResult]]:
-    """(summed task seconds per stage, the task results) of a build of ``spec`` into ``out`` on
-    ``scheduler``."""
+def _build(spec: Path, out: Path, scheduler: str) -> tuple[Seconds, list[TaskResult]]:
+    """(summed task seconds per stage, wall and thread CPU; the task results) of a build of
+    ``spec`` into ``out`` on ``scheduler``."""
     report = run_build(spec, out, scheduler=scheduler, progress=False)
     if report.failed:
         raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
-    return stage_seconds(report.results)[0], report.results
+    cpu: dict[str, float] = {}
+    for r in report.results:
+        cpu[r.stage] = cpu.get(r.stage, 0.0) + r.cpu_seconds
+    return (stage_seconds(report.results)[0], cpu), report.results
 
 
 def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
@@ -226,6 +237,7 @@ def run_bench(quick: bool = False) -> dict:
         k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
     }
     runs: dict[str, list[dict[str, float]]] = {side: [] for side in SIDES}
+    cpu_runs: dict[str, list[dict[str, float]]] = {side: [] for side in SIDES}  # thread CPU seconds
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-stages-") as tmp_name:
         tmp = Path(tmp_name)
         data = _inputs(tmp / "data", minutes, size)
@@ -244,14 +256,16 @@ def run_bench(quick: bool = False) -> dict:
             for i in range(rounds):
                 for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
                     if side in clusters:
-                        runs[side].append(_build(spec, tmp / f"{side}-{i}", clusters[side])[0])
+                        seconds = _build(spec, tmp / f"{side}-{i}", clusters[side])[0]
                         shutil.rmtree(tmp / f"{side}-{i}")
                     elif side == "alone":
-                        runs[side].append(_alone_s(tasks, by_key, alone_root))
+                        seconds = _alone_s(tasks, by_key, alone_root)
                     else:
                         shutil.rmtree(wrapper_root, ignore_errors=True)
                         shutil.copytree(built, wrapper_root, ignore=shutil.ignore_patterns(markers))
-                        runs[side].append(_wrapper_s(tasks, by_key, wrapper_root))
+                        seconds = _wrapper_s(tasks, by_key, wrapper_root)
+                    runs[side].append(seconds[0])
+                    cpu_runs[side].append(seconds[1])
     median = {side: {k: _median([r.get(k, 0.0) for r in runs[side]]) for k in STAGES} for side in SIDES}
     out: dict = {}
     for prefix, side in (
@@ -260,6 +274,7 @@ def run_bench(quick: bool = False) -> dict:
         ("wrapper_vs_alone", "wrapper"),
     ):
         out.update({f"{k}_{prefix}": v for k, v in _round_ratios(runs, side).items()})
+        out.update({f"{k}_{prefix}_cpu": v for k, v in _round_ratios(cpu_runs, side).items()})
     worst = [out[f"{n}_build_vs_alone"] for n in STAGES if out[f"{n}_build_vs_alone"] is not None]
     out.update(
         {
@@ -267,8 +282,9 @@ def run_bench(quick: bool = False) -> dict:
             "rounds": rounds,
             "median_s": {side: _rounded(median[side]) for side in SIDES},
             "runs_s": {side: [_rounded(r) for r in runs[side]] for side in SIDES},
+            "cpu_runs_s": {side: [_rounded(r) for r in cpu_runs[side]] for side in SIDES},
             "first_use_s": {
-                side: _rounded({k: cold[side][0].get(k, 0.0) - median[side][k] for k in STAGES}) for side in clusters
+                side: _rounded({k: cold[side][0][0].get(k, 0.0) - median[side][k] for k in STAGES}) for side in clusters
             },
             "worker_environ": {k: v for k, v in worker_environ(1).items() if v is not None},
             "dask_environ": dask_environ,

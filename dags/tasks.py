@@ -102,6 +102,7 @@ class TaskResult:
     payload: dict
     error: str = ""
     seconds: float = 0.0
+    cpu_seconds: float = 0.0  # CPU time of the thread that ran it (time.thread_time): work, not waiting
 
 
 def marker_path(task: Task) -> str:
@@ -252,7 +253,7 @@ def execute(
     if failed and not task.tolerates_failed_upstream:
         return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
     store = Store(root)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.thread_time()
     keyed = keyed_upstream(task, upstream)
     inputs = inputs_digest(keyed) if task.content_keyed else None
     try:
@@ -297,7 +298,15 @@ def execute(
                 raise
             return _failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
     return TaskResult(
-        task.key, task.stage, task.label, True, False, artefacts, out.payload, seconds=time.perf_counter() - start
+        task.key,
+        task.stage,
+        task.label,
+        True,
+        False,
+        artefacts,
+        out.payload,
+        seconds=time.perf_counter() - start,
+        cpu_seconds=time.thread_time() - cpu_start,
     )
 
 
