@@ -41,7 +41,7 @@ import shutil
 import statistics
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeAlias
@@ -137,30 +137,37 @@ def _upstream(task: Task, by_key: dict[str, TaskResult]) -> list[TaskResult]:
 Seconds: TypeAlias = tuple[dict[str, float], dict[str, float]]  # (wall, thread CPU) seconds per stage
 
 
-def _alone_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> Seconds:
-    """Seconds of each stage's functions called directly on ``root``, stage after stage."""
+def _timed(tasks: dict[str, list[Task]], run: Callable[[Task], None]) -> Seconds:
+    """Seconds of ``run`` over each stage's tasks in this thread, stage after stage."""
     wall, cpu = {}, {}
     for name in STAGES:
         start, cpu_start = time.perf_counter(), time.thread_time()
         for task in tasks.get(name, []):
-            task.fn(root, *task.args, upstream=_upstream(task, by_key), **task.params)
+            run(task)
         wall[name], cpu[name] = time.perf_counter() - start, time.thread_time() - cpu_start
     return wall, cpu
+
+
+def _alone_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> Seconds:
+    """Seconds of each stage's functions called directly on ``root``, stage after stage."""
+
+    def run(task: Task) -> None:
+        task.fn(root, *task.args, upstream=_upstream(task, by_key), **task.params)
+
+    return _timed(tasks, run)
 
 
 def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root: Path) -> Seconds:
     """Seconds of each stage's tasks through :func:`execute` in this process on ``root`` (a
     build without markers, so every task runs)."""
-    wall, cpu = {}, {}
-    for name in STAGES:
-        start, cpu_start = time.perf_counter(), time.thread_time()
-        for task in tasks.get(name, []):
-            reads = [by_key[k] for k in task.reads if k in by_key]
-            result = execute(task, str(root), _upstream(task, by_key), reads)
-            if not result.ok:
-                raise RuntimeError(f"{name} [{task.label}] failed in this process: {result.error}")
-        wall[name], cpu[name] = time.perf_counter() - start, time.thread_time() - cpu_start
-    return wall, cpu
+
+    def run(task: Task) -> None:
+        reads = [by_key[k] for k in task.reads if k in by_key]
+        result = execute(task, str(root), _upstream(task, by_key), reads)
+        if not result.ok:
+            raise RuntimeError(f"{task.stage} [{task.label}] failed in this process: {result.error}")
+
+    return _timed(tasks, run)
 
 
 def _build(spec: Path, out: Path, scheduler: str) -> tuple[Seconds, list[TaskResult]]:

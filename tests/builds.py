@@ -16,11 +16,12 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import yaml
+from repo_packages import REPO
 
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.schemas.sources import SourceRef
 
-DEMO_SPEC = Path(__file__).resolve().parents[1] / "dags/specs/demo.yaml"
+DEMO_SPEC = REPO / "dags/specs/demo.yaml"
 _DEMO = yaml.safe_load(DEMO_SPEC.read_text())
 # params: every episode in train (one log is then enough for anchors, fitted scales, train shards)
 ALL_TRAIN = {"split": {"seed": 0, "val": 0.0, "test": 0.0, "eval": 0.0}}
