@@ -16,10 +16,10 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import yaml
-from repo_packages import REPO
 
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.schemas.sources import SourceRef
+from tests.repo_packages import REPO
 
 DEMO_SPEC = REPO / "dags/specs/demo.yaml"
 _DEMO = yaml.safe_load(DEMO_SPEC.read_text())

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from repo_packages import REPO
 
 from fleetdata.dags.manifest import validate_build
 from fleetdata.dags.runner import run_build
@@ -20,6 +19,7 @@ from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate, plan_logs
 from fleetdata.schemas.registry import packaged_registry
 from fleetdata.schemas.view import views_from_document
+from tests.repo_packages import REPO
 
 ROOT = REPO
 SPEC = ROOT / "dags/specs/mixture.yaml"

@@ -16,13 +16,13 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from repo_packages import REPO
 
 from fleetdata.loaders import ChunkSamples, MixConfig, ResumableLoader, ShardReadError, ShardStream, StreamConfig
 from fleetdata.loaders.index import ChunkIndex, ShardRef
 from fleetdata.loaders.plan import epoch_plan
 from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
+from tests.repo_packages import REPO
 
 FORMATS = ("wds", "parquet")
 # (dataset_id, embodiment_id) per episode: datasets 0, 1, 2; embodiments 0, 1.

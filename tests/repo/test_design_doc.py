@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from repo_packages import FOLDERS, REPO
+from tests.repo_packages import FOLDERS, REPO
 
 
 def _named_paths() -> set[Path]:

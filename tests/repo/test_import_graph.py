@@ -10,7 +10,8 @@ import ast
 from pathlib import Path
 
 import pytest
-from repo_packages import REPO, SUBPACKAGES
+
+from tests.repo_packages import REPO, SUBPACKAGES
 
 ROOT = REPO
 PACKAGES = SUBPACKAGES

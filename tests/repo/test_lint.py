@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from repo_packages import REPO
+
+from tests.repo_packages import REPO
 
 RUFF = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
-from repo_packages import FOLDERS, REPO, SUBPACKAGES
 
 from fleetdata.lockfile import closure, pins
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from tests.builds import source, write_spec
+from tests.repo_packages import FOLDERS, REPO, SUBPACKAGES
 
 TEST_EXTRA = ("pytest", "pytest-timeout", "hypothesis", "k-means-constrained")
 

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 import yaml
-from repo_packages import REPO
 
 from fleetdata.dags.spec import load_spec
 from fleetdata.pipeline.sample_data.synthetic_shards import SyntheticEpisode, episode_id, write_synthetic
 from fleetdata.pipeline.shards.stage import write_shards
+from tests.repo_packages import REPO
 
 README = REPO / "README.md"
 

@@ -16,9 +16,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from repo_packages import REPO
 
 from fleetdata.pipeline.export.lerobot import Limits, export_lerobot, plan_layout
+from tests.repo_packages import REPO
 
 PRE_CHANGE = "d78391a"  # the last commit with the single-process exporter
 EXPORT_MODULES = ("lerobot", "lerobot_source", "lerobot_stats", "lerobot_video")

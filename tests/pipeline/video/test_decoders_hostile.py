@@ -15,7 +15,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from repo_packages import REPO
 from rosbags.rosbag2 import Reader as Ros2Reader
 
 from fleetdata.pipeline.logs import open_log
@@ -29,6 +28,7 @@ from fleetdata.schemas.registry import load_datasets
 from tests import fault_corpus_decoders as corpus
 from tests.fault_corpus import F_VIDEO, J_IMAGE, JACKAL, build_reasons, corpus_sources
 from tests.faults import keyframe_messages
+from tests.repo_packages import REPO
 
 
 @pytest.fixture(scope="module")
