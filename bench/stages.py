@@ -11,21 +11,26 @@
    ``dask_env`` with dask's own nanny environment (what ``dask worker`` gives), for the
    before/after of the worker settings. A first build on each counts only as ``first_use_s`` (what
    a fresh worker pays once: its excess over the warm builds' median);
-3. then :data:`ROUNDS` rounds, each: a build into a new folder on each cluster (summed task seconds
+3. then rounds (below), each: a build into a new folder on each cluster (summed task seconds
    per stage); ``alone``, every task of each per-source stage (ingest, video, labels, samples,
    preferences, report_parts) called in this process, one after another, on a copy of the build:
    the stage's function and nothing else (no cluster, no marker, no hashing of its outputs); and
-   ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` in this process (the
-   function plus what the build adds around it: the done check, hashing every artefact, the
-   marker), on a fresh copy with no markers.
+   ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` (the function plus
+   what the build adds around it: the done check, hashing every artefact, the marker), on a fresh
+   copy with no markers. Both run in one warm standalone process with no dask in it, as
+   ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
+   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker).
 
 Every side gets the same number of samples, taken in turns (each side first in turn, since the
 first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
-round, not a side. A ratio is the median over the rounds of that round's ratio (the two
-sides measured minutes apart at most).
+round, not a side. After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that re-run
+every measured stage but video (:data:`RERUN`): each build starts from a copy of the first build
+without those stages' markers, so the worker re-runs their tasks (and the reductions after them)
+and finds the video done; the standalone sides run the same tasks. A ratio is the median over the
+rounds that ran the stage of that round's ratio (the two sides measured seconds to minutes apart).
 
 Each ratio also comes as ``<stage>_<ratio>_cpu``, the same over the CPU time of the thread that ran
-the tasks (``TaskResult.cpu_seconds``, ``time.thread_time`` in this process): a wall ratio above
+the tasks (``TaskResult.cpu_seconds``, ``time.thread_time`` where they ran): a wall ratio above
 its CPU ratio is time spent waiting (for the GIL, the cores, the disk), not work.
 
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
@@ -36,12 +41,14 @@ both worker environments, so a ratio can be traced to its cause.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import shutil
 import statistics
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeAlias
@@ -63,9 +70,13 @@ from fleetdata.schemas import layout
 from fleetdata.storage.store import Store
 
 STAGES = ("ingest", "video", "labels", "samples", "preferences", "report_parts")
+# Stages a partial round re-runs: all but video, which takes four fifths of a build. They take
+# 0.1-1.5 s a build here, where one sample scatters by a quarter, so they need many more samples.
+RERUN = tuple(s for s in STAGES if s != "video")
 CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB, large bags use more
 GOAL = 1.1
-ROUNDS = 5  # rounds of every side (3 with quick): each ratio is the median of the rounds' ratios
+ROUNDS = 3  # full rounds of every side (2 with quick); video's ratios come from these alone
+PARTIAL_ROUNDS = 12  # then rounds re-running only RERUN (4 with quick); ratios are medians over all
 SIDES = ("build", "dask_env", "alone", "wrapper")
 
 
@@ -223,23 +234,34 @@ def _median(values: list[float]) -> float:
     return float(statistics.median(values))
 
 
+def _without_markers(build: Path, stages: tuple[str, ...]) -> Callable[[str, list[str]], list[str]]:
+    """A :func:`shutil.copytree` ``ignore`` that leaves out the task markers of ``stages`` in ``build``."""
+    markers = build / layout.TASKS_DIR
+
+    def ignore(folder: str, names: list[str]) -> list[str]:
+        return [n for n in names if n in stages] if Path(folder) == markers else []
+
+    return ignore
+
+
 def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[str, float | None]:
-    """Per stage: the median over the rounds of ``side``'s seconds over ``alone``'s in that round."""
+    """Per stage: the median over the rounds that ran it of ``side``'s seconds over ``alone``'s in
+    that round."""
     out: dict[str, float | None] = {}
     for k in STAGES:
-        pairs = [(r.get(k, 0.0), a[k]) for r, a in zip(runs[side], runs["alone"], strict=True) if a[k]]
+        pairs = [(r[k], a[k]) for r, a in zip(runs[side], runs["alone"], strict=True) if a.get(k)]
         out[k] = round(_median([num / den for num, den in pairs]), 3) if pairs else None
     return out
 
 
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
-    return {k: round(seconds.get(k, 0.0), 3) for k in STAGES}
+    return {k: round(v, 3) for k, v in seconds.items()}
 
 
 def run_bench(quick: bool = False) -> dict:
     """Run the benchmark (see the module docstring); one JSON-serialisable dict."""
     minutes, size = (0.34, (640, 360)) if quick else (1.0, (1920, 1080))
-    rounds = 3 if quick else ROUNDS
+    full, partial = (2, 4) if quick else (ROUNDS, PARTIAL_ROUNDS)
     dask_environ: dict[str, str | None] = {
         k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
     }
@@ -250,7 +272,12 @@ def run_bench(quick: bool = False) -> dict:
         data = _inputs(tmp / "data", minutes, size)
         spec = _spec(tmp / "data", tmp / "spec.yaml")
         # The dask_env worker runs with MALLOC_TRIM_THRESHOLD_ on purpose: no warning per build.
-        with _quiet(runner_log), local_cluster(1) as ours, local_cluster(1, environ=dask_environ) as theirs:
+        with (
+            _quiet(runner_log),
+            local_cluster(1) as ours,
+            local_cluster(1, environ=dask_environ) as theirs,
+            ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone,
+        ):
             clusters = {"build": ours.scheduler_address, "dask_env": theirs.scheduler_address}
             cold = {side: _build(spec, tmp / f"{side}-cold", address) for side, address in clusters.items()}
             built = tmp / "build-cold"
@@ -259,21 +286,29 @@ def run_bench(quick: bool = False) -> dict:
             by_key = {r.key: r for r in results}
             alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
             shutil.copytree(built, alone_root)
-            markers = layout.TASK_MARKER.split("/")[0]
-            for i in range(rounds):
+            first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
+            partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
+            for i in range(full + partial):
+                rerun = STAGES if i < full else RERUN
                 for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
                     if side in clusters:
-                        seconds = _build(spec, tmp / f"{side}-{i}", clusters[side])[0]
-                        shutil.rmtree(tmp / f"{side}-{i}")
+                        out_i = tmp / f"{side}-{i}"
+                        if i >= full:  # a partial round: the first build less the markers of RERUN
+                            shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
+                        seconds = _build(spec, out_i, clusters[side])[0]
+                        shutil.rmtree(out_i)
                     elif side == "alone":
-                        seconds = _alone_s(tasks, by_key, alone_root)
+                        seconds = standalone.submit(_alone_s, partial_tasks if i >= full else tasks, by_key, alone_root)
+                        seconds = seconds.result()
                     else:
                         shutil.rmtree(wrapper_root, ignore_errors=True)
-                        shutil.copytree(built, wrapper_root, ignore=shutil.ignore_patterns(markers))
-                        seconds = _wrapper_s(tasks, by_key, wrapper_root)
-                    runs[side].append(seconds[0])
-                    cpu_runs[side].append(seconds[1])
-    median = {side: {k: _median([r.get(k, 0.0) for r in runs[side]]) for k in STAGES} for side in SIDES}
+                        shutil.copytree(built, wrapper_root, ignore=_without_markers(built, STAGES))
+                        seconds = standalone.submit(
+                            _wrapper_s, partial_tasks if i >= full else tasks, by_key, wrapper_root
+                        ).result()
+                    runs[side].append({k: seconds[0][k] for k in rerun})
+                    cpu_runs[side].append({k: seconds[1][k] for k in rerun})
+    median = {side: {k: _median([r[k] for r in runs[side] if k in r]) for k in STAGES} for side in SIDES}
     out: dict = {}
     for prefix, side in (
         ("build_vs_alone", "build"),
@@ -286,12 +321,16 @@ def run_bench(quick: bool = False) -> dict:
     out.update(
         {
             "goal": {"build_vs_alone_max": GOAL, "met": bool(worst) and max(worst) <= GOAL},
-            "rounds": rounds,
+            "rounds": {"full": full, "partial": partial, "partial_reruns": list(RERUN)},
             "median_s": {side: _rounded(median[side]) for side in SIDES},
             "runs_s": {side: [_rounded(r) for r in runs[side]] for side in SIDES},
             "cpu_runs_s": {side: [_rounded(r) for r in cpu_runs[side]] for side in SIDES},
             "first_use_s": {
-                side: _rounded({k: cold[side][0][0].get(k, 0.0) - median[side][k] for k in STAGES}) for side in clusters
+                **{
+                    side: _rounded({k: cold[side][0][0].get(k, 0.0) - median[side][k] for k in STAGES})
+                    for side in clusters
+                },
+                "alone": _rounded({k: first_alone[k] - median["alone"][k] for k in STAGES}),
             },
             "worker_environ": {k: v for k, v in worker_environ(1).items() if v is not None},
             "dask_environ": dask_environ,
@@ -300,11 +339,13 @@ def run_bench(quick: bool = False) -> dict:
                 "build": "run_build on a one-worker LocalCluster started as builds start it (warm: a first build "
                 "on it came before); summed task seconds per stage",
                 "dask_env": "the same on a one-worker LocalCluster with dask's own nanny environment",
-                "alone": "each stage's function on a copy of the build, in this process, in stage order",
-                "wrapper": "dags.tasks.execute in this process (done check, artefact hashing, marker)",
-                "ratios": f"median over {rounds} rounds of the round's side/alone; each round runs every side once",
-                "first_use": "the first build's stage seconds less the warm builds' median: what a fresh worker "
-                "pays once",
+                "alone": "each stage's function on a copy of the build, in stage order, in a warm standalone process "
+                "without dask",
+                "wrapper": "dags.tasks.execute in that process (done check, artefact hashing, marker)",
+                "ratios": f"median of the round's side/alone over the {full} full rounds and, for every stage but "
+                f"video, the {partial} partial ones; each round runs every side once",
+                "first_use": "the first build's (or standalone pass's) stage seconds less the warm median: what a "
+                "fresh worker or process pays once",
             },
             "cpu_count": os.cpu_count() or 1,
             "load_avg_1min": round(os.getloadavg()[0], 2),

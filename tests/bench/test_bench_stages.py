@@ -50,3 +50,10 @@ def test_quick_run_reports_every_stage_in_both_environments():
     assert "MALLOC_TRIM_THRESHOLD_" not in result["worker_environ"]
     assert result["dask_environ"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
     assert [b["compression"] for b in result["data"]["ros1_bags"].values()] == ["none", "lz4"]
+    # Video runs in the full rounds only, every other stage in the partial ones too.
+    rounds = result["rounds"]
+    for side in ("build", "dask_env", "alone", "wrapper"):
+        runs = result["runs_s"][side]
+        assert len(runs) == rounds["full"] + rounds["partial"]
+        assert sum("video" in r for r in runs) == rounds["full"]
+        assert all(r[s] > 0 for r in runs for s in rounds["partial_reruns"])
