@@ -289,7 +289,7 @@ def run_bench(quick: bool = False) -> dict:
             first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
             for i in range(full + partial):
-                rerun = STAGES if i < full else RERUN
+                rerun, round_tasks = (STAGES, tasks) if i < full else (RERUN, partial_tasks)
                 for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
                     if side in clusters:
                         out_i = tmp / f"{side}-{i}"
@@ -298,14 +298,11 @@ def run_bench(quick: bool = False) -> dict:
                         seconds = _build(spec, out_i, clusters[side])[0]
                         shutil.rmtree(out_i)
                     elif side == "alone":
-                        seconds = standalone.submit(_alone_s, partial_tasks if i >= full else tasks, by_key, alone_root)
-                        seconds = seconds.result()
+                        seconds = standalone.submit(_alone_s, round_tasks, by_key, alone_root).result()
                     else:
                         shutil.rmtree(wrapper_root, ignore_errors=True)
                         shutil.copytree(built, wrapper_root, ignore=_without_markers(built, STAGES))
-                        seconds = standalone.submit(
-                            _wrapper_s, partial_tasks if i >= full else tasks, by_key, wrapper_root
-                        ).result()
+                        seconds = standalone.submit(_wrapper_s, round_tasks, by_key, wrapper_root).result()
                     runs[side].append({k: seconds[0][k] for k in rerun})
                     cpu_runs[side].append({k: seconds[1][k] for k in rerun})
     median = {side: {k: _median([r[k] for r in runs[side] if k in r]) for k in STAGES} for side in SIDES}
