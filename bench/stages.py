@@ -13,7 +13,7 @@
    a fresh worker pays once: its excess over the warm builds' median);
 3. then rounds (below), each: a build into a new folder on each cluster (summed task seconds
    per stage); ``alone``, every task of each per-source stage (ingest, video, labels, samples,
-   preferences, report_parts) called in this process, one after another, on a copy of the build:
+   preferences, report_parts) called one after another on a copy of the build:
    the stage's function and nothing else (no cluster, no marker, no hashing of its outputs); and
    ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` (the function plus
    what the build adds around it: the done check, hashing every artefact, the marker), on a fresh
