@@ -19,7 +19,10 @@
    what the build adds around it: the done check, hashing every artefact, the marker), on a fresh
    copy with no markers. Both run in one warm standalone process with no dask in it, as
    ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
-   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker).
+   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker). It
+   has this process's environment (not the variables the clusters' nannies set) and the build
+   worker's hash seed (:func:`_standalone`), so the two sides differ in where they run and nothing
+   else.
 
 Every side gets the same number of samples, taken in turns (each side first in turn, since the
 first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
@@ -35,7 +38,8 @@ its CPU ratio is time spent waiting (for the GIL, the cores, the disk), not work
 
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
 ``<stage>_dask_env_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
-both worker environments, so a ratio can be traced to its cause.
+each side's environment variables (``environ``: malloc, thread pools, hash seed) as read in its own
+process, so a ratio can be traced to its cause.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from pathlib import Path
 from typing import TypeAlias
 
 import dask
+from distributed import Client, LocalCluster
 from rosbags.interfaces import ConnectionExtRosbag1
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
@@ -61,7 +66,14 @@ from rosbags.rosbag1 import Writer as Ros1Writer
 from fleetdata.bench.e2e import fleet_spec, stage_seconds
 from fleetdata.dags.fingerprints import content_hashes, fingerprint_sources
 from fleetdata.dags.graph import PRODUCTS, GraphBuilder
-from fleetdata.dags.runner import local_cluster, run_build, worker_environ
+from fleetdata.dags.runner import (
+    SLOW_WORKER_VARIABLES,
+    THREAD_VARIABLES,
+    local_cluster,
+    run_build,
+    spawn_environ,
+    worker_settings,
+)
 from fleetdata.dags.runner import log as runner_log
 from fleetdata.dags.spec import load_spec, resolve_sources
 from fleetdata.dags.tasks import Task, TaskResult, execute
@@ -254,6 +266,35 @@ def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[st
     return out
 
 
+ENVIRON = (*SLOW_WORKER_VARIABLES, *THREAD_VARIABLES, "PYTHONHASHSEED")  # what each side's JSON shows
+
+
+def _environs(clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor) -> dict[str, dict[str, str]]:
+    """Each side's values of :data:`ENVIRON`, read in its own process (set ones only): the worker
+    of each cluster, and ``alone`` for the standalone process (wrapper runs there too)."""
+    out = {}
+    for side, cluster in clusters.items():
+        with Client(cluster) as client:
+            (out[side],) = client.run(worker_settings, ENVIRON).values()
+    out["alone"] = standalone.submit(worker_settings, ENVIRON).result()
+    return {side: {k: v for k, v in env.items() if v is not None} for side, env in out.items()}
+
+
+@contextmanager
+def _standalone(cluster: LocalCluster) -> Iterator[ProcessPoolExecutor]:
+    """A process without dask, started now with the hash seed of ``cluster``'s worker, to run the
+    standalone sides in. Each seed lays out dicts and sets its own way: four processes alike but for
+    a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their median,
+    preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within 0.98-1.03)
+    with one seed, so a worker and a standalone process with two seeds differ by a draw."""
+    with Client(cluster) as client:
+        (seed,) = client.run(worker_settings, ("PYTHONHASHSEED",)).values()
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone:
+        with spawn_environ(seed):
+            standalone.submit(int).result()  # starts its process here, with that seed
+        yield standalone
+
+
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
     return {k: round(v, 3) for k, v in seconds.items()}
 
@@ -276,9 +317,10 @@ def run_bench(quick: bool = False) -> dict:
             _quiet(runner_log),
             local_cluster(1) as ours,
             local_cluster(1, environ=dask_environ) as theirs,
-            ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone,
+            _standalone(ours) as standalone,
         ):
             clusters = {"build": ours.scheduler_address, "dask_env": theirs.scheduler_address}
+            environs = _environs({"build": ours, "dask_env": theirs}, standalone)
             cold = {side: _build(spec, tmp / f"{side}-cold", address) for side, address in clusters.items()}
             built = tmp / "build-cold"
             results = cold["build"][1]
@@ -329,8 +371,7 @@ def run_bench(quick: bool = False) -> dict:
                 },
                 "alone": _rounded({k: first_alone[k] - median["alone"][k] for k in STAGES}),
             },
-            "worker_environ": {k: v for k, v in worker_environ(1).items() if v is not None},
-            "dask_environ": dask_environ,
+            "environ": environs,
             "data": data,
             "notes": {
                 "build": "run_build on a one-worker LocalCluster started as builds start it (warm: a first build "

@@ -19,6 +19,8 @@ import logging
 import os
 import time
 from collections import Counter
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -135,9 +137,32 @@ def slow_worker_settings(environs: dict[str, dict[str, str]]) -> list[str]:
     return lines
 
 
-def _worker_settings() -> dict[str, str | None]:
-    """This worker's values of :data:`SLOW_WORKER_VARIABLES` (run on each worker)."""
-    return {k: os.environ.get(k) for k in SLOW_WORKER_VARIABLES}
+def worker_settings(names: tuple[str, ...] = SLOW_WORKER_VARIABLES) -> dict[str, str | None]:
+    """This process's values of the environment variables ``names`` (None: unset); run on each
+    worker to check it."""
+    return {k: os.environ.get(k) for k in names}
+
+
+@contextmanager
+def spawn_environ(env: Mapping[str, str | None]) -> Iterator[None]:
+    """Inside the block, this process's environment has ``env``'s variables set (None: removed),
+    for the processes it starts there to inherit; after it, the environment is as before, whatever
+    the block set. dask's nanny copies its pre-spawn variables into the environment of the process
+    that starts it, workers inherit that environment, and an entry the config unsets only goes
+    unset: so an earlier cluster's (or the shell's) MALLOC_TRIM_THRESHOLD_ reached our workers,
+    and dask's reached every process this one started afterwards."""
+    saved = dict(os.environ)
+    for k, v in env.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    try:
+        yield
+    finally:
+        for k in set(os.environ) - set(saved):
+            del os.environ[k]
+        os.environ.update({k: v for k, v in saved.items() if os.environ.get(k) != v})
 
 
 def _client(scheduler: str | None, workers: int | None, processes: bool) -> tuple[Client, LocalCluster | None]:
@@ -148,7 +173,7 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
             raise SchedulerUnreachable(
                 f"cannot reach the dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s: {exc}"
             ) from exc
-        for line in slow_worker_settings(client.run(_worker_settings)):
+        for line in slow_worker_settings(client.run(worker_settings)):
             log.warning(line)
         return client, None
     cluster = local_cluster(workers or os.cpu_count() or 1, processes)
@@ -157,14 +182,14 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
 
 def local_cluster(n_workers: int, processes: bool = True, environ: dict[str, str | None] | None = None) -> LocalCluster:
     """The LocalCluster a build starts: ``n_workers`` single-threaded workers (processes, or
-    threads of this process), started with ``environ`` (default :func:`worker_environ`)."""
+    threads of this process), started with ``environ`` (default :func:`worker_environ`); this
+    process's environment is left as it was (:func:`spawn_environ`)."""
     # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
     # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
-    config = {
-        "distributed.scheduler.worker-saturation": float("inf"),
-        "distributed.nanny.pre-spawn-environ": worker_environ(n_workers) if environ is None else environ,
-    }
-    with dask.config.set(config):
+    env = worker_environ(n_workers) if environ is None else environ
+    config = {"distributed.scheduler.worker-saturation": float("inf"), "distributed.nanny.pre-spawn-environ": env}
+    # Only the unset entries: a variable the shell sets still wins over the config, as in dask.
+    with dask.config.set(config), spawn_environ({k: None for k, v in env.items() if v is None}):
         return LocalCluster(
             n_workers=n_workers,
             threads_per_worker=1,

@@ -3,6 +3,7 @@ a ratio per stage with both worker environments (timings are not asserted)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -47,8 +48,14 @@ def test_quick_run_reports_every_stage_in_both_environments():
     for stage in STAGES:
         for kind in ("build_vs_alone", "dask_env_build_vs_alone", "wrapper_vs_alone"):
             assert result[f"{stage}_{kind}"] > 0
-    assert "MALLOC_TRIM_THRESHOLD_" not in result["worker_environ"]
-    assert result["dask_environ"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
+    # As each side's process has it: dask's nanny sets its variables in the process that starts
+    # the clusters, and the standalone side, started after them, inherited them once.
+    environ = result["environ"]
+    assert environ["dask_env"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
+    assert "MALLOC_TRIM_THRESHOLD_" not in environ["build"]
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        assert "MALLOC_TRIM_THRESHOLD_" not in environ["alone"]
+    assert environ["alone"]["PYTHONHASHSEED"] == environ["build"]["PYTHONHASHSEED"]
     assert [b["compression"] for b in result["data"]["ros1_bags"].values()] == ["none", "lz4"]
     # Video runs in the full rounds only, every other stage in the partial ones too.
     rounds = result["rounds"]

@@ -6,13 +6,21 @@ workers that lack it, and the cluster leaves dask's usual port 8787 to others.""
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import warnings
 
 import dask
-from distributed import LocalCluster
+from distributed import Client, LocalCluster
 
-from fleetdata.dags.runner import _client, _worker_settings, local_cluster, slow_worker_settings, worker_environ
+from fleetdata.dags.runner import (
+    THREAD_VARIABLES,
+    _client,
+    local_cluster,
+    slow_worker_settings,
+    worker_environ,
+    worker_settings,
+)
 
 
 def test_worker_environ_unsets_the_malloc_threshold_and_shares_the_cores():
@@ -29,11 +37,36 @@ def test_the_builds_local_cluster_starts_workers_without_the_threshold(monkeypat
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     client, cluster = _client(None, 1, True)
     try:
-        (env,) = client.run(_worker_settings).values()
+        (env,) = client.run(worker_settings).values()
         assert env == {"MALLOC_TRIM_THRESHOLD_": None}
     finally:
         client.close()
         cluster.close()
+
+
+def test_the_threshold_this_process_carries_does_not_reach_the_workers_and_stays_here(monkeypatch):
+    # As the shell, or an earlier cluster's nanny in this process, leaves it.
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    before = dict(os.environ)
+    with local_cluster(1) as cluster, Client(cluster) as client:
+        (env,) = client.run(worker_settings, ("MALLOC_TRIM_THRESHOLD_", *THREAD_VARIABLES)).values()
+    assert env["MALLOC_TRIM_THRESHOLD_"] is None
+    assert {env[k] for k in THREAD_VARIABLES} == {worker_environ(1)["OMP_NUM_THREADS"]}
+    # The nanny set its variables (PYTHONHASHSEED too) here to spawn the worker: all undone.
+    assert dict(os.environ) == before
+
+
+def test_a_cluster_started_after_one_with_dasks_environment_gets_its_own(monkeypatch):
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    daskish = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()}
+    with local_cluster(1, environ=daskish) as theirs, local_cluster(1) as ours:
+        assert "MALLOC_TRIM_THRESHOLD_" not in os.environ
+        with Client(theirs) as client:
+            (env,) = client.run(worker_settings).values()
+            assert env == {"MALLOC_TRIM_THRESHOLD_": "65536"}
+        with Client(ours) as client:
+            (env,) = client.run(worker_settings).values()
+            assert env == {"MALLOC_TRIM_THRESHOLD_": None}
 
 
 def test_a_build_on_a_cluster_with_the_threshold_warns_naming_the_fix(monkeypatch, caplog):
