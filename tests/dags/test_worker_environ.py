@@ -47,6 +47,8 @@ def test_the_builds_local_cluster_starts_workers_without_the_threshold(monkeypat
 def test_the_threshold_this_process_carries_does_not_reach_the_workers_and_stays_here(monkeypatch):
     # As the shell, or an earlier cluster's nanny in this process, leaves it.
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    for name in THREAD_VARIABLES:  # set here, they would win over the config (an earlier plain LocalCluster sets them)
+        monkeypatch.delenv(name, raising=False)
     before = dict(os.environ)
     with local_cluster(1) as cluster, Client(cluster) as client:
         (env,) = client.run(worker_settings, ("MALLOC_TRIM_THRESHOLD_", *THREAD_VARIABLES)).values()
