@@ -269,13 +269,17 @@ def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[st
 ENVIRON = (*SLOW_WORKER_VARIABLES, *THREAD_VARIABLES, "PYTHONHASHSEED")  # what each side's JSON shows
 
 
+def _worker_environ(cluster: LocalCluster) -> dict[str, str | None]:
+    """The values of :data:`ENVIRON` in the one worker of ``cluster``."""
+    with Client(cluster) as client:
+        (env,) = client.run(worker_settings, ENVIRON).values()
+    return env
+
+
 def _environs(clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor) -> dict[str, dict[str, str]]:
     """Each side's values of :data:`ENVIRON`, read in its own process (set ones only): the worker
     of each cluster, and ``alone`` for the standalone process (wrapper runs there too)."""
-    out = {}
-    for side, cluster in clusters.items():
-        with Client(cluster) as client:
-            (out[side],) = client.run(worker_settings, ENVIRON).values()
+    out = {side: _worker_environ(cluster) for side, cluster in clusters.items()}
     out["alone"] = standalone.submit(worker_settings, ENVIRON).result()
     return {side: {k: v for k, v in env.items() if v is not None} for side, env in out.items()}
 
@@ -287,8 +291,7 @@ def _standalone(cluster: LocalCluster) -> Iterator[ProcessPoolExecutor]:
     a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their median,
     preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within 0.98-1.03)
     with one seed, so a worker and a standalone process with two seeds differ by a draw."""
-    with Client(cluster) as client:
-        (seed,) = client.run(worker_settings, ("PYTHONHASHSEED",)).values()
+    seed = {"PYTHONHASHSEED": _worker_environ(cluster)["PYTHONHASHSEED"]}
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone:
         with spawn_environ(seed):
             standalone.submit(int).result()  # starts its process here, with that seed
