@@ -7,10 +7,12 @@
    with large chunks (8 MiB, as real recorders write: :func:`rechunk_ros1_bag`), once plain and
    once LZ4-compressed;
 2. two one-worker LocalClusters, started as a build starts its own
-   (:func:`fleetdata.dags.runner.local_cluster`): ``build`` with the build's worker environment and
-   ``dask_env`` with dask's own nanny environment (what ``dask worker`` gives), for the
-   before/after of the worker settings. A first build on each counts only as ``first_use_s`` (what
-   a fresh worker pays once: its excess over the warm builds' median);
+   (:func:`fleetdata.dags.runner.local_cluster`): ``build`` with the build's worker environment,
+   its tasks in a process the worker spawns (:mod:`fleetdata.dags.task_process`), and
+   ``dask_worker`` as ``dask worker`` starts one: dask's own nanny environment and a daemonic
+   process, so the tasks run in the worker's thread, for the before/after of the worker settings.
+   A first build on each counts only as ``first_use_s`` (what a fresh worker pays once: its excess
+   over the warm builds' median);
 3. then rounds (below), each: a build into a new folder on each cluster (summed task seconds
    per stage); ``alone``, every task of each per-source stage (ingest, video, labels, samples,
    preferences, report_parts) called one after another on a copy of the build:
@@ -37,7 +39,7 @@ the tasks (``TaskResult.cpu_seconds``, ``time.thread_time`` where they ran): a w
 its CPU ratio is time spent waiting (for the GIL, the cores, the disk), not work.
 
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
-``<stage>_dask_env_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
+``<stage>_dask_worker_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
 each side's environment variables (``environ``: malloc, thread pools, hash seed) as read in its own
 process, so a ratio can be traced to its cause.
 """
@@ -76,6 +78,7 @@ from fleetdata.dags.runner import (
 )
 from fleetdata.dags.runner import log as runner_log
 from fleetdata.dags.spec import load_spec, resolve_sources
+from fleetdata.dags.task_process import TaskProcesses, in_task_process, task_process_kind
 from fleetdata.dags.tasks import Task, TaskResult, execute
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 from fleetdata.schemas import layout
@@ -89,7 +92,7 @@ CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB,
 GOAL = 1.1
 ROUNDS = 3  # full rounds of every side (2 with quick); video's ratios come from these alone
 PARTIAL_ROUNDS = 12  # then rounds re-running only RERUN (4 with quick); ratios are medians over all
-SIDES = ("build", "dask_env", "alone", "wrapper")
+SIDES = ("build", "dask_worker", "alone", "wrapper")
 
 
 def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: str | None = None) -> int:
@@ -270,10 +273,18 @@ ENVIRON = (*SLOW_WORKER_VARIABLES, *THREAD_VARIABLES, "PYTHONHASHSEED")  # what 
 
 
 def _worker_environ(cluster: LocalCluster) -> dict[str, str | None]:
-    """The values of :data:`ENVIRON` in the one worker of ``cluster``."""
+    """The values of :data:`ENVIRON` where the one worker of ``cluster`` runs a build's tasks."""
     with Client(cluster) as client:
-        (env,) = client.run(worker_settings, ENVIRON).values()
-    return env
+        client.register_plugin(TaskProcesses())
+        return client.submit(in_task_process, worker_settings, ENVIRON, pure=False).result()
+
+
+def _task_process(cluster: LocalCluster) -> str:
+    """Where the one worker of ``cluster`` runs a build's tasks (:func:`task_process_kind`)."""
+    with Client(cluster) as client:
+        client.register_plugin(TaskProcesses())
+        (kind,) = client.run(task_process_kind).values()
+    return kind
 
 
 def _environs(clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor) -> dict[str, dict[str, str]]:
@@ -315,15 +326,16 @@ def run_bench(quick: bool = False) -> dict:
         tmp = Path(tmp_name)
         data = _inputs(tmp / "data", minutes, size)
         spec = _spec(tmp / "data", tmp / "spec.yaml")
-        # The dask_env worker runs with MALLOC_TRIM_THRESHOLD_ on purpose: no warning per build.
+        # The dask_worker side runs with MALLOC_TRIM_THRESHOLD_, in threads, on purpose: no warnings per build.
         with (
             _quiet(runner_log),
             local_cluster(1) as ours,
-            local_cluster(1, environ=dask_environ) as theirs,
+            local_cluster(1, environ=dask_environ, daemon=True) as theirs,
             _standalone(ours) as standalone,
         ):
-            clusters = {"build": ours.scheduler_address, "dask_env": theirs.scheduler_address}
-            environs = _environs({"build": ours, "dask_env": theirs}, standalone)
+            clusters = {"build": ours.scheduler_address, "dask_worker": theirs.scheduler_address}
+            environs = _environs({"build": ours, "dask_worker": theirs}, standalone)
+            task_processes = {"build": _task_process(ours), "dask_worker": _task_process(theirs)}
             cold = {side: _build(spec, tmp / f"{side}-cold", address) for side, address in clusters.items()}
             built = tmp / "build-cold"
             results = cold["build"][1]
@@ -354,7 +366,7 @@ def run_bench(quick: bool = False) -> dict:
     out: dict = {}
     for prefix, side in (
         ("build_vs_alone", "build"),
-        ("dask_env_build_vs_alone", "dask_env"),
+        ("dask_worker_build_vs_alone", "dask_worker"),
         ("wrapper_vs_alone", "wrapper"),
     ):
         out.update({f"{k}_{prefix}": v for k, v in _round_ratios(runs, side).items()})
@@ -375,11 +387,13 @@ def run_bench(quick: bool = False) -> dict:
                 "alone": _rounded({k: first_alone[k] - median["alone"][k] for k in STAGES}),
             },
             "environ": environs,
+            "task_process": task_processes,
             "data": data,
             "notes": {
                 "build": "run_build on a one-worker LocalCluster started as builds start it (warm: a first build "
                 "on it came before); summed task seconds per stage",
-                "dask_env": "the same on a one-worker LocalCluster with dask's own nanny environment",
+                "dask_worker": "the same on a one-worker LocalCluster started as `dask worker` starts one: dask's "
+                "own nanny environment, a daemonic process, so tasks run in the worker's thread",
                 "alone": "each stage's function on a copy of the build, in stage order, in a warm standalone process "
                 "without dask",
                 "wrapper": "dags.tasks.execute in that process (done check, artefact hashing, marker)",

@@ -60,6 +60,9 @@ class StageDef:
     reads: tuple[str, ...] = ()
     previous: tuple[str, ...] = ()
     fetch_kinds: tuple[str, ...] | None = None  # reductions on object stores: fetch only these artefact kinds
+    # Runs in its worker's thread, not a task process (dags.task_process): it sends tasks of its
+    # own to the cluster (the anchors' per-block passes).
+    on_worker: bool = False
 
 
 STAGES: dict[str, StageDef] = {
@@ -79,7 +82,15 @@ STAGES: dict[str, StageDef] = {
             "normalize", NORMALIZE_VERSION, st.normalize_task, False, after=("labels",), previous=(NORMALIZATION,)
         ),
         StageDef("samples", NORMALIZE_VERSION, st.samples_task, True, uses="normalize", keyed_by=st.scale_key),
-        StageDef("anchors", ANCHORS_VERSION, st.anchors_task, False, after=("samples",), params_key=("anchors",)),
+        StageDef(
+            "anchors",
+            ANCHORS_VERSION,
+            st.anchors_task,
+            False,
+            after=("samples",),
+            params_key=("anchors",),
+            on_worker=True,
+        ),
         # One task per shard group, reading only its sources' frames and samples and the anchors.
         StageDef(
             "shard_groups",
@@ -220,6 +231,7 @@ class GraphBuilder:
                     reads=reads,
                     previous=stage.previous,
                     fetch_kinds=stage.fetch_kinds,
+                    on_worker=stage.on_worker,
                 )
             ]
         else:
@@ -248,6 +260,7 @@ class GraphBuilder:
                     unkeyed_deps=(used.key,) if used else (),
                     reads=tuple(t.key for t in self._per_source[i].values() if t.key not in deps),
                     previous=stage.previous,
+                    on_worker=stage.on_worker,
                 )
                 self._per_source[i][name] = task
                 tasks.append(task)
@@ -287,6 +300,7 @@ class GraphBuilder:
                     tolerates_failed_upstream=True,
                     content_keyed=True,
                     fetch_kinds=stage.fetch_kinds,
+                    on_worker=stage.on_worker,
                 )
             )
         return tasks

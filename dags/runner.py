@@ -37,7 +37,13 @@ from fleetdata.dags.lock import build_lock
 from fleetdata.dags.manifest import prune_stale, write_manifest
 from fleetdata.dags.spec import BuildSpec, SpecError, check_output, load_spec, resolve_sources
 from fleetdata.dags.summary import BuildSummary, summarize
-from fleetdata.dags.tasks import STORAGE_FAILURE, Task, TaskResult, done_result, execute_batch
+from fleetdata.dags.task_process import (
+    TaskProcesses,
+    execute_batch_in_process,
+    task_process_kind,
+    thread_workers_warning,
+)
+from fleetdata.dags.tasks import STORAGE_FAILURE, Task, TaskResult, done_result
 from fleetdata.schemas import layout
 from fleetdata.schemas.sources import SourceRef
 from fleetdata.storage.store import Store, storage_failure
@@ -173,21 +179,32 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
             raise SchedulerUnreachable(
                 f"cannot reach the dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s: {exc}"
             ) from exc
-        for line in slow_worker_settings(client.run(worker_settings)):
+        client.register_plugin(TaskProcesses())
+        warning = thread_workers_warning(client.run(task_process_kind))
+        for line in [*slow_worker_settings(client.run(worker_settings)), *([warning] if warning else [])]:
             log.warning(line)
         return client, None
     cluster = local_cluster(workers or os.cpu_count() or 1, processes)
-    return Client(cluster), cluster
+    client = Client(cluster)
+    client.register_plugin(TaskProcesses(processes))  # threads of this process (to debug) run tasks in themselves
+    return client, cluster
 
 
-def local_cluster(n_workers: int, processes: bool = True, environ: dict[str, str | None] | None = None) -> LocalCluster:
-    """The LocalCluster a build starts: ``n_workers`` single-threaded workers (processes, or
-    threads of this process), started with ``environ`` (default :func:`worker_environ`); this
-    process's environment is left as it was (:func:`spawn_environ`)."""
+def local_cluster(
+    n_workers: int, processes: bool = True, environ: dict[str, str | None] | None = None, daemon: bool = False
+) -> LocalCluster:
+    """The LocalCluster a build starts: ``n_workers`` single-threaded workers (processes that may
+    start processes of their own, unless ``daemon``, or threads of this process), started with
+    ``environ`` (default :func:`worker_environ`); this process's environment is left as it was
+    (:func:`spawn_environ`)."""
     # Every ready task goes to a worker at once (no root-task queuing), so the workers, not the
     # scheduler's queue, order ready tasks by priority: see the stage priorities in dags.graph.
     env = worker_environ(n_workers) if environ is None else environ
-    config = {"distributed.scheduler.worker-saturation": float("inf"), "distributed.nanny.pre-spawn-environ": env}
+    config = {
+        "distributed.scheduler.worker-saturation": float("inf"),
+        "distributed.nanny.pre-spawn-environ": env,
+        "distributed.worker.daemon": daemon,  # False: a worker may start its task processes (dags.task_process)
+    }
     # Only the unset entries: a variable the shell sets still wins over the config, as in dask.
     with dask.config.set(config), spawn_environ({k: None for k, v in env.items() if v is None}):
         return LocalCluster(
@@ -428,7 +445,7 @@ class _Submission:
             known = [self.results[k] for k in needed if k in self.results]
             running = {id(f): f for f in (self.batch_of[k] for k in needed if k not in self.results)}
             fut = self.client.submit(
-                execute_batch,
+                execute_batch_in_process,
                 todo,
                 self.store.url,
                 [known, *running.values()],

@@ -74,6 +74,7 @@ class Task:
     reads: tuple[str, ...] = ()
     previous: tuple[str, ...] = ()
     fetch_kinds: tuple[str, ...] | None = None  # fetch only the input artefacts of these kinds (None: all)
+    on_worker: bool = False  # run in the worker's thread, not a task process (StageDef.on_worker)
 
     @cached_property
     def key(self) -> str:
@@ -199,7 +200,8 @@ def _workspace(store: Store, task: Task, inputs: list[TaskResult]):
 STORAGE_FAILURE = "build storage: "
 
 
-def _failure(task: Task, error: str, seconds: float = 0.0) -> TaskResult:
+def failure(task: Task, error: str, seconds: float = 0.0) -> TaskResult:
+    """The result of ``task`` failed with ``error``."""
     return TaskResult(task.key, task.stage, task.label, False, False, [], {}, error, seconds)
 
 
@@ -251,7 +253,7 @@ def execute(
     task reads; ``rehash``: verify done tasks' artefacts by content, not by signature."""
     failed = [u for u in upstream if not u.ok]
     if failed and not task.tolerates_failed_upstream:
-        return _failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
+        return failure(task, f"not run: upstream {failed[0].stage} failed ({failed[0].error})")
     store = Store(root)
     start, cpu_start = time.perf_counter(), time.thread_time()
     keyed = keyed_upstream(task, upstream)
@@ -261,7 +263,7 @@ def execute(
     except Exception as exc:
         if (storage := storage_failure(exc)) is None:
             raise
-        return _failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
+        return failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
     if done is not None:
         return done
     try:
@@ -274,11 +276,11 @@ def execute(
             stats = store.put_files(local_root, [a.path for a in out.artefacts])
     except Exception as exc:  # noqa: BLE001 - a failing task is reported, not fatal to the build
         if (storage := storage_failure(exc)) is not None:  # the build's disk or store, not the task
-            return _failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
+            return failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
         detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-        return _failure(task, f"{detail}{where}", time.perf_counter() - start)
+        return failure(task, f"{detail}{where}", time.perf_counter() - start)
     # Outputs made without some failed upstream are not final: no marker, so the next run redoes them.
     if not failed:
         record = {
@@ -296,7 +298,7 @@ def execute(
         except Exception as exc:
             if (storage := storage_failure(exc)) is None:
                 raise
-            return _failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
+            return failure(task, f"{STORAGE_FAILURE}{storage}", time.perf_counter() - start)
     return TaskResult(
         task.key,
         task.stage,

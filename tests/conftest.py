@@ -89,7 +89,8 @@ def dask_cluster():
 
         port = free_port()
         dask = str(Path(sys.executable).with_name("dask"))
-        env = dict(os.environ, PYTHONPATH=os.getcwd())
+        # As the README's cluster recipe starts them: workers that may start their task processes.
+        env = dict(os.environ, PYTHONPATH=os.getcwd(), DASK_DISTRIBUTED__WORKER__DAEMON="False")
         quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"]
         procs.append(subprocess.Popen(scheduler, env=env, **quiet))

@@ -1,5 +1,5 @@
 """``fleetdata bench stages``: its ROS1 re-chunking keeps every message, and a quick run reports
-a ratio per stage with both worker environments (timings are not asserted)."""
+a ratio per stage with both kinds of worker (timings are not asserted)."""
 
 from __future__ import annotations
 
@@ -41,17 +41,18 @@ def test_rechunking_keeps_every_message_in_fewer_larger_chunks(bag, tmp_path, co
 
 
 @pytest.mark.slow
-def test_quick_run_reports_every_stage_in_both_environments():
+def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
     from fleetdata.bench.stages import run_bench
 
     result = run_bench(quick=True)
     for stage in STAGES:
-        for kind in ("build_vs_alone", "dask_env_build_vs_alone", "wrapper_vs_alone"):
+        for kind in ("build_vs_alone", "dask_worker_build_vs_alone", "wrapper_vs_alone"):
             assert result[f"{stage}_{kind}"] > 0
     # As each side's process has it: dask's nanny sets its variables in the process that starts
     # the clusters, and the standalone side, started after them, inherited them once.
     environ = result["environ"]
-    assert environ["dask_env"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
+    assert environ["dask_worker"]["MALLOC_TRIM_THRESHOLD_"] == "65536"
+    assert result["task_process"] == {"build": "processes", "dask_worker": "threads"}
     assert "MALLOC_TRIM_THRESHOLD_" not in environ["build"]
     if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
         assert "MALLOC_TRIM_THRESHOLD_" not in environ["alone"]
@@ -59,7 +60,7 @@ def test_quick_run_reports_every_stage_in_both_environments():
     assert [b["compression"] for b in result["data"]["ros1_bags"].values()] == ["none", "lz4"]
     # Video runs in the full rounds only, every other stage in the partial ones too.
     rounds = result["rounds"]
-    for side in ("build", "dask_env", "alone", "wrapper"):
+    for side in ("build", "dask_worker", "alone", "wrapper"):
         runs = result["runs_s"][side]
         assert len(runs) == rounds["full"] + rounds["partial"]
         assert sum("video" in r for r in runs) == rounds["full"]

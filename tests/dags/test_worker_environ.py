@@ -79,7 +79,7 @@ def test_a_build_on_a_cluster_with_the_threshold_warns_naming_the_fix(monkeypatc
             client, none = _client(cluster.scheduler_address, None, True)
             client.close()
     assert none is None
-    (line,) = [r.getMessage() for r in caplog.records if r.name == "fleetdata.dags.runner"]
+    (line,) = [r.getMessage() for r in caplog.records if "MALLOC_TRIM_THRESHOLD_" in r.getMessage()]
     assert "1 of 1 dask worker(s) run with MALLOC_TRIM_THRESHOLD_=65536" in line
     assert "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null" in line
 
