@@ -15,11 +15,11 @@
    over the warm builds' median);
 3. then rounds (below), each: a build into a new folder on each cluster (summed task seconds
    per stage); ``alone``, every task of each per-source stage (ingest, video, labels, samples,
-   preferences, report_parts) called one after another on a copy of the build:
-   the stage's function and nothing else (no cluster, no marker, no hashing of its outputs); and
-   ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` (the function plus
-   what the build adds around it: the done check, hashing every artefact, the marker), on a fresh
-   copy with no markers. Both run in one warm standalone process with no dask in it, as
+   preferences, report_parts) called one after another on a fresh copy of the build without its
+   markers: the stage's function and nothing else (no cluster, no marker, no hashing of its
+   outputs); and ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` (the
+   function plus what the build adds around it: the done check, hashing every artefact, the
+   marker), on such a copy too. Both run in one warm standalone process with no dask in it, as
    ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
    schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker). It
    has this process's environment (not the variables the clusters' nannies set) and the build
@@ -341,7 +341,7 @@ def run_bench(quick: bool = False) -> dict:
             results = cold["build"][1]
             tasks = build_tasks(spec, built, results)
             by_key = {r.key: r for r in results}
-            alone_root, wrapper_root = tmp / "alone", tmp / "wrapper"
+            alone_root = tmp / "alone"  # the standalone sides' copy of the build
             shutil.copytree(built, alone_root)
             first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
@@ -354,12 +354,12 @@ def run_bench(quick: bool = False) -> dict:
                             shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
                         seconds = _build(spec, out_i, clusters[side])[0]
                         shutil.rmtree(out_i)
-                    elif side == "alone":
-                        seconds = standalone.submit(_alone_s, round_tasks, by_key, alone_root).result()
-                    else:
-                        shutil.rmtree(wrapper_root, ignore_errors=True)
-                        shutil.copytree(built, wrapper_root, ignore=_without_markers(built, STAGES))
-                        seconds = standalone.submit(_wrapper_s, round_tasks, by_key, wrapper_root).result()
+                    else:  # on a fresh copy, as the builds: alone on one folder rewritten round after round
+                        # ran slower than the wrapper on fresh copies, which does more (ingest 0.83)
+                        shutil.rmtree(alone_root, ignore_errors=True)
+                        shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
+                        run = _alone_s if side == "alone" else _wrapper_s
+                        seconds = standalone.submit(run, round_tasks, by_key, alone_root).result()
                     runs[side].append({k: seconds[0][k] for k in rerun})
                     cpu_runs[side].append({k: seconds[1][k] for k in rerun})
     median = {side: {k: _median([r[k] for r in runs[side] if k in r]) for k in STAGES} for side in SIDES}
