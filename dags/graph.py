@@ -22,6 +22,7 @@ from typing import Any
 
 from fleetdata.anchors.stage import STAGE_VERSION as ANCHORS_VERSION
 from fleetdata.dags import stages as st
+from fleetdata.dags.anchors_task import anchors_task
 from fleetdata.dags.tasks import Task, TaskResult
 from fleetdata.pipeline.ingest.stage import MERGE_VERSION
 from fleetdata.pipeline.ingest.stage import STAGE_VERSION as INGEST_VERSION
@@ -85,7 +86,7 @@ STAGES: dict[str, StageDef] = {
         StageDef(
             "anchors",
             ANCHORS_VERSION,
-            st.anchors_task,
+            anchors_task,
             False,
             after=("samples",),
             params_key=("anchors",),

@@ -40,6 +40,7 @@ from fleetdata.dags.summary import BuildSummary, summarize
 from fleetdata.dags.task_process import (
     TaskProcesses,
     execute_batch_in_process,
+    pickled_tasks,
     task_process_kind,
     thread_workers_warning,
 )
@@ -446,10 +447,11 @@ class _Submission:
             running = {id(f): f for f in (self.batch_of[k] for k in needed if k not in self.results)}
             fut = self.client.submit(
                 execute_batch_in_process,
-                todo,
+                pickled_tasks(todo),
                 self.store.url,
                 [known, *running.values()],
                 self.rehash,
+                any(t.on_worker for t in todo),
                 priority=priority,
                 key=f"{stage}-{todo[0].key}",
                 pure=False,

@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fleetdata.anchors.stage import run_anchors
+from fleetdata.dags.anchors_task import labelled_entries
 from fleetdata.dags.tasks import Artefact, TaskOutput, TaskResult
 from fleetdata.pipeline.ingest.stage import SplitConfig, ingest_log, merge_tables, write_ingest_result
 from fleetdata.pipeline.ingest.timeline import TimelineConfig
@@ -77,11 +77,6 @@ def ingest_task(
             "quarantine": layout.INGEST_QUARANTINE.format(source=slug),
         },
     )
-
-
-def _labelled_entries(upstream: list[TaskResult]) -> list[dict]:
-    """Every episode the succeeded upstream tasks labelled: episode_id, dataset, rows, split."""
-    return [e for r in upstream if r.ok for e in r.payload["labelled"]]
 
 
 def _timeline(root: Path, episode_id: str) -> pa.Table:
@@ -228,7 +223,7 @@ def normalize_task(root: Path, registry: Registry, *, upstream: list[TaskResult]
     """Merge the train episodes' stats partials (no other split feeds a scale); per-dataset scales
     (config override, else frozen from the previous ``stats/normalization.json``, else computed; a
     dataset with samples in no train episode: its embodiment's horizon reach); write that file."""
-    entries = _labelled_entries(upstream)
+    entries = labelled_entries(upstream)
     train = [e for e in entries if e["split"] in FITTED_SPLITS]
     partials = [
         partial_from_json(json.loads((root / layout.LABEL_STATS.format(episode_id=e["episode_id"])).read_text()))
@@ -275,29 +270,6 @@ def samples_task(root: Path, ref: SourceRef, registry: Registry, *, upstream: li
         arts.append(Artefact(rel, "samples", table.num_rows))
     return TaskOutput(
         arts, {"episodes_table": labels.payload["episodes_table"], "labelled": labels.payload["labelled"]}
-    )
-
-
-def anchors_task(
-    root: Path, registry: Registry, *, upstream: list[TaskResult], anchors: dict | None = None
-) -> TaskOutput:
-    """The anchors of the train episodes' samples, and every labelled episode's nearest anchor
-    (:mod:`fleetdata.anchors.stage`)."""
-    opts = {k: v for k, v in (anchors or {}).items() if k in ("k", "seed", "sample_size")}
-    by_split: dict[str, list[str]] = {}
-    for e in _labelled_entries(upstream):
-        by_split.setdefault(e["split"], []).append(e["episode_id"])
-    result = run_anchors(root, by_split, registry, **opts)
-    if result is None:
-        return TaskOutput([], {"anchors_sha256": None, "scales_m": {}})
-    return TaskOutput(
-        [Artefact(*w) for w in result.written],
-        {
-            "anchors_sha256": result.anchors_sha256,
-            "scales_m": result.scales_m,
-            "k": result.k,
-            "fitted_on": result.fitted_on,
-        },
     )
 
 

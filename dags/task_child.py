@@ -8,6 +8,8 @@ from typing import Any
 
 import cloudpickle
 
+from fleetdata.dags.tasks import TaskResult, execute_batch
+
 
 def import_stages() -> None:
     """Imports what every task needs: the stages and their libraries (a new process's first call)."""
@@ -18,3 +20,8 @@ def run_call(call: bytes) -> Any:
     """``fn(*args)`` of ``call``, a cloudpickled ``(fn, args)``."""
     fn, args = cloudpickle.loads(call)
     return fn(*args)
+
+
+def execute_pickled(tasks: list[bytes], root: str, inputs: list[list[TaskResult]], rehash: bool) -> list[TaskResult]:
+    """:func:`fleetdata.dags.tasks.execute_batch` of ``tasks``, each a cloudpickled :class:`Task`."""
+    return execute_batch([cloudpickle.loads(t) for t in tasks], root, inputs, rehash)

@@ -6,7 +6,8 @@ as many spawned processes as the worker has threads, at once (their imports over
 fingerprinting); they inherit the worker's environment and live as long as the worker, from build
 to build. :func:`in_task_process` (called in a worker's thread) runs a function there: function and
 arguments are pickled there with cloudpickle, as dask ships tasks, and the result back: tens of KB for a
-batch of tasks. :func:`execute_batch_in_process` runs a batch of tasks so; where a process dies
+batch of tasks. :func:`execute_batch_in_process` runs a batch of tasks so, pickled by the client
+(the worker itself then never imports the stages); where a process dies
 while it runs one (a decoder's crash, the kernel's OOM killer), each task of the batch is retried
 alone in a new process, and a task whose process dies again fails with :data:`PROCESS_DIED`: the
 others, and the worker, carry on. A batch of an ``on_worker`` stage's tasks (the anchors, which
@@ -33,8 +34,8 @@ from typing import Any
 import cloudpickle
 from distributed import Worker, WorkerPlugin, get_worker
 
-from fleetdata.dags.task_child import import_stages, run_call
-from fleetdata.dags.tasks import Task, TaskResult, execute_batch, failure
+from fleetdata.dags.task_child import execute_pickled, import_stages, run_call
+from fleetdata.dags.tasks import Task, TaskResult, failure
 
 PROCESSES, THREADS = "processes", "threads"
 # The error of a task whose process died twice running it, the second time alone.
@@ -111,25 +112,32 @@ def in_task_process(fn: Callable[..., Any], *args: Any) -> Any:
 
 
 def execute_batch_in_process(
-    tasks: list[Task], root: str, inputs: list[list[TaskResult]], rehash: bool = False
+    tasks: list[bytes], root: str, inputs: list[list[TaskResult]], rehash: bool = False, on_worker: bool = False
 ) -> list[TaskResult]:
-    """:func:`fleetdata.dags.tasks.execute_batch` in a task process (in this thread for a batch
-    with an ``on_worker`` task). Where a process dies, each task is run again alone (those done
-    meanwhile find their markers), and one whose process dies again fails with :data:`PROCESS_DIED`."""
-    if any(t.on_worker for t in tasks):
-        return execute_batch(tasks, root, inputs, rehash)
+    """:func:`fleetdata.dags.tasks.execute_batch` of ``tasks``, each a cloudpickled :class:`Task`
+    (:func:`pickled_tasks`), in a task process; ``on_worker``: in this thread. The worker passes
+    the tasks on unread, so only its task processes import the stages' libraries (4 s of CPU
+    each here). Where a process dies, each task is run again alone (those done meanwhile find
+    their markers), and one whose process dies again fails with :data:`PROCESS_DIED`."""
+    if on_worker:
+        return execute_pickled(tasks, root, inputs, rehash)
     try:
-        return in_task_process(execute_batch, tasks, root, inputs, rehash)
+        return in_task_process(execute_pickled, tasks, root, inputs, rehash)
     except BrokenProcessPool:
         pass
     out: list[TaskResult] = []
     for task in tasks:
         try:
-            (result,) = in_task_process(execute_batch, [task], root, [*inputs, out], rehash)
+            (result,) = in_task_process(execute_pickled, [task], root, [*inputs, out], rehash)
         except BrokenProcessPool:
-            result = failure(task, PROCESS_DIED)
+            result = failure(cloudpickle.loads(task), PROCESS_DIED)
         out.append(result)
     return out
+
+
+def pickled_tasks(tasks: list[Task]) -> list[bytes]:
+    """``tasks`` as :func:`execute_batch_in_process` takes them."""
+    return [cloudpickle.dumps(t) for t in tasks]
 
 
 def thread_workers_warning(kinds: dict[str, str]) -> str | None:

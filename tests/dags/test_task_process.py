@@ -22,6 +22,7 @@ from fleetdata.dags.task_process import (
     THREADS,
     execute_batch_in_process,
     in_task_process,
+    pickled_tasks,
     task_process_kind,
     thread_workers_warning,
 )
@@ -76,7 +77,7 @@ def test_a_task_whose_process_dies_fails_alone_and_the_next_gets_a_new_process(t
         first = _run(client, _where)[0]
         with pytest.raises(BrokenProcessPool):
             _run(client, os.kill, first, signal.SIGKILL)
-        results = client.submit(execute_batch_in_process, tasks, str(tmp_path), [], pure=False).result()
+        results = client.submit(execute_batch_in_process, pickled_tasks(tasks), str(tmp_path), [], pure=False).result()
         assert [r.ok for r in results] == [True, False, True]
         assert results[1].error == PROCESS_DIED and results[1].label == "task 1"
         assert first not in {r.payload.get("pid") for r in results}
