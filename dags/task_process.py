@@ -68,6 +68,16 @@ class _RespawningPool(Executor):
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
 
+    def terminate(self) -> None:
+        """Stops the processes now, a task they run included: none writes after its worker closed."""
+        # ProcessPoolExecutor gains terminate_workers() only in Python 3.14.
+        processes = list(self._pool._processes.values())  # type: ignore[attr-defined]
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join()
+
 
 class TaskProcesses(WorkerPlugin):
     """Gives each worker its task processes (see the module docstring)."""
@@ -84,8 +94,10 @@ class TaskProcesses(WorkerPlugin):
             self.pool = _RespawningPool(worker.state.nthreads)
 
     def teardown(self, worker: Worker) -> None:
+        # A closing worker (the build ended, or was interrupted) stops a task still running: the
+        # build's lock is released after it, and its task processes must not outlive it.
         if self.pool is not None:
-            self.pool.shutdown()
+            self.pool.terminate()
 
 
 def _pool(worker: Worker) -> _RespawningPool | None:

@@ -9,9 +9,11 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import time
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+import psutil
 import pytest
 from distributed import Client, LocalCluster
 
@@ -85,6 +87,22 @@ def test_a_task_whose_process_dies_fails_alone_and_the_next_gets_a_new_process(t
     finally:
         client.close()
         cluster.close()
+
+
+def test_a_closing_worker_stops_its_task_processes_with_a_task_still_running():
+    # An interrupted build closes its cluster and then releases its lock: nothing of it may write on.
+    client, cluster = _client(None, 1, True)
+    try:
+        pid = _run(client, _where)[0]
+        client.submit(in_task_process, time.sleep, 120, pure=False)
+        time.sleep(2)  # the sleep is running in that process
+        assert psutil.pid_exists(pid)
+    finally:
+        client.close()
+        start = time.monotonic()
+        cluster.close()
+    assert time.monotonic() - start < 60  # not after the task's 120 s
+    assert not psutil.pid_exists(pid)
 
 
 def test_daemonic_workers_run_tasks_in_their_threads_and_a_build_on_them_warns(caplog):
