@@ -68,15 +68,20 @@ class _RespawningPool(Executor):
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
 
-    def terminate(self) -> None:
-        """Stops the processes now, a task they run included: none writes after its worker closed."""
-        # ProcessPoolExecutor gains terminate_workers() only in Python 3.14.
+    def stop(self, grace_s: float = 1.0) -> None:
+        """Shuts the pool down; a task still running after ``grace_s`` is killed, so that none
+        writes after its worker closed (well within the 5 s after which dask's nanny kills a
+        closing worker, and its task processes would live on)."""
+        # ProcessPoolExecutor gains terminate_workers() only in Python 3.14. Killing idle
+        # processes instead of shutting down leaks its queues' semaphores (a warning at exit).
         processes = list(self._pool._processes.values())  # type: ignore[attr-defined]
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            process.join()
+        closing = threading.Thread(target=self._pool.shutdown, kwargs={"wait": True, "cancel_futures": True})
+        closing.start()
+        closing.join(grace_s)
+        if closing.is_alive():
+            for process in processes:
+                process.terminate()
+            closing.join()
 
 
 class TaskProcesses(WorkerPlugin):
@@ -97,7 +102,7 @@ class TaskProcesses(WorkerPlugin):
         # A closing worker (the build ended, or was interrupted) stops a task still running: the
         # build's lock is released after it, and its task processes must not outlive it.
         if self.pool is not None:
-            self.pool.terminate()
+            self.pool.stop()
 
 
 def _pool(worker: Worker) -> _RespawningPool | None:
