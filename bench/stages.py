@@ -272,27 +272,26 @@ def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[st
 ENVIRON = (*SLOW_WORKER_VARIABLES, *THREAD_VARIABLES, "PYTHONHASHSEED")  # what each side's JSON shows
 
 
-def _worker_environ(cluster: LocalCluster) -> dict[str, str | None]:
-    """The values of :data:`ENVIRON` where the one worker of ``cluster`` runs a build's tasks."""
-    with Client(cluster) as client:
-        client.register_plugin(TaskProcesses())
-        return client.submit(in_task_process, worker_settings, ENVIRON, pure=False).result()
-
-
-def _task_process(cluster: LocalCluster) -> str:
-    """Where the one worker of ``cluster`` runs a build's tasks (:func:`task_process_kind`)."""
+def _worker_side(cluster: LocalCluster) -> tuple[dict[str, str | None], str]:
+    """Where the one worker of ``cluster`` runs a build's tasks: the values of :data:`ENVIRON`
+    there, and :func:`task_process_kind`."""
     with Client(cluster) as client:
         client.register_plugin(TaskProcesses())
         (kind,) = client.run(task_process_kind).values()
-    return kind
+        return client.submit(in_task_process, worker_settings, ENVIRON, pure=False).result(), kind
 
 
-def _environs(clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor) -> dict[str, dict[str, str]]:
-    """Each side's values of :data:`ENVIRON`, read in its own process (set ones only): the worker
-    of each cluster, and ``alone`` for the standalone process (wrapper runs there too)."""
-    out = {side: _worker_environ(cluster) for side, cluster in clusters.items()}
+def _environs(
+    clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor
+) -> tuple[dict[str, dict[str, str]], dict[str, str]]:
+    """Each side's values of :data:`ENVIRON`, read in its own process (set ones only): where the
+    worker of each cluster runs tasks, and ``alone`` for the standalone process (wrapper runs there
+    too); and each cluster's :func:`task_process_kind`."""
+    sides = {side: _worker_side(cluster) for side, cluster in clusters.items()}
+    out = {side: env for side, (env, _) in sides.items()}
     out["alone"] = standalone.submit(worker_settings, ENVIRON).result()
-    return {side: {k: v for k, v in env.items() if v is not None} for side, env in out.items()}
+    environs = {side: {k: v for k, v in env.items() if v is not None} for side, env in out.items()}
+    return environs, {side: kind for side, (_, kind) in sides.items()}
 
 
 @contextmanager
@@ -302,7 +301,7 @@ def _standalone(cluster: LocalCluster) -> Iterator[ProcessPoolExecutor]:
     a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their median,
     preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within 0.98-1.03)
     with one seed, so a worker and a standalone process with two seeds differ by a draw."""
-    seed = {"PYTHONHASHSEED": _worker_environ(cluster)["PYTHONHASHSEED"]}
+    seed = {"PYTHONHASHSEED": _worker_side(cluster)[0]["PYTHONHASHSEED"]}
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone:
         with spawn_environ(seed):
             standalone.submit(int).result()  # starts its process here, with that seed
@@ -334,8 +333,7 @@ def run_bench(quick: bool = False) -> dict:
             _standalone(ours) as standalone,
         ):
             clusters = {"build": ours.scheduler_address, "dask_worker": theirs.scheduler_address}
-            environs = _environs({"build": ours, "dask_worker": theirs}, standalone)
-            task_processes = {"build": _task_process(ours), "dask_worker": _task_process(theirs)}
+            environs, task_processes = _environs({"build": ours, "dask_worker": theirs}, standalone)
             cold = {side: _build(spec, tmp / f"{side}-cold", address) for side, address in clusters.items()}
             built = tmp / "build-cold"
             results = cold["build"][1]

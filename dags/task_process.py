@@ -27,7 +27,7 @@ from __future__ import annotations
 import multiprocessing
 import threading
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
@@ -42,7 +42,7 @@ PROCESSES, THREADS = "processes", "threads"
 PROCESS_DIED = "its process died while running it (a crash in native code, or killed: out of memory?)"
 
 
-class _RespawningPool(Executor):
+class _RespawningPool:
     """``n`` spawned processes; after one died (the pool is broken), the next submit starts new ones."""
 
     def __init__(self, n: int):
@@ -64,9 +64,6 @@ class _RespawningPool(Executor):
                 self._pool.shutdown(wait=False)
                 self._pool = self._start()
                 return self._pool.submit(fn, *args, **kwargs)
-
-    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
-        self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
 
     def stop(self, grace_s: float = 1.0) -> None:
         """Shuts the pool down; a task still running after ``grace_s`` is killed, so that none
