@@ -27,17 +27,33 @@ Memory per block is O(chunk_size x K); nothing N x K is ever built.
 
 from __future__ import annotations
 
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, ContextManager, Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 DEFAULT_CHUNK_SIZE = 65_536  # rows per block (one dask task, one thread-pool job)
 SUBCHUNK = 4_096  # rows per piece inside a block, sized for the CPU cache
+
+
+@functools.cache
+def _thread_pools() -> ThreadpoolController:
+    """This process's thread-pool libraries, inspected once. ``threadpool_limits`` inspects every
+    loaded library on each call: 10 ms in a process with the pipeline's libraries loaded, 56 calls
+    per anchors fit, which made it 3.4x slower (0.80 s against 0.23 s). scikit-learn keeps one
+    controller per process for the same reason (``sklearn.utils.fixes``). The BLAS the block
+    passes use is numpy's, loaded with numpy, so it is there before the first pass."""
+    return ThreadpoolController()
+
+
+def _one_blas_thread() -> ContextManager:
+    """A context in which BLAS runs on one thread (the block passes supply the parallelism)."""
+    return _thread_pools().limit(limits=1, user_api="blas")
 
 
 def label_dtype(k: int) -> np.dtype:
@@ -439,7 +455,7 @@ class NumpyBlocks:
         # numpy and BLAS release the GIL, so threads over blocks use every core. BLAS gets one
         # thread per block (its own threads spin on these small GEMMs and oversubscribe the
         # cores). Results are collected in block order: the schedule cannot change them.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with _one_blas_thread():
             if self.n_threads == 1 or n_blocks == 1:
                 return [run(i) for i in range(n_blocks)]
             with ThreadPoolExecutor(self.n_threads) as pool:
@@ -473,7 +489,7 @@ class DaskBlocks:
             for i, b in enumerate(self._blocks)
         ]
         # One BLAS thread per task, as in NumpyBlocks: dask supplies the parallelism.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with _one_blas_thread():
             return list(dask.compute(*tasks, scheduler=self.scheduler))
 
     def keep(
@@ -487,10 +503,10 @@ class DaskBlocks:
     pull = NumpyBlocks.pull
 
 
-def _one_blas_thread(fn: Callable[..., Any], *args: Any) -> Any:
+def _call_one_blas_thread(fn: Callable[..., Any], *args: Any) -> Any:
     """fn(*args) with one BLAS thread, as NumpyBlocks runs its blocks (same bits; the cluster
     supplies the parallelism)."""
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _one_blas_thread():
         return fn(*args)
 
 
@@ -522,7 +538,7 @@ class ClusterBlocks:
         submit = self.client.submit
         return [
             submit(
-                _one_blas_thread,
+                _call_one_blas_thread,
                 fn,
                 *((f,) if with_rows else ()),
                 *(per_block[i] if per_block is not None else ()),

@@ -5,6 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from ortools.graph.python.min_cost_flow import SimpleMinCostFlow
+from threadpoolctl import threadpool_info
 
 from fleetdata.anchors.assign import WarmStart, assign_blocks, constrained_assign
 from fleetdata.anchors.blocks import NumpyBlocks
@@ -147,3 +148,17 @@ def test_bad_input_raises():
         constrained_assign(X, np.ones((2, 3)))
     with pytest.raises(ValueError, match="shape"):
         constrained_assign(np.ones(10), X[:2])
+
+
+def test_block_passes_run_blas_on_one_thread_and_restore_it():
+    """Each block pass gets one BLAS thread (the blocks supply the parallelism), every pass, and
+    the process's BLAS threads are as they were afterwards."""
+
+    def blas_threads(*_):
+        return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+    before = blas_threads()
+    blocks = NumpyBlocks(np.zeros((10, 2)), chunk_size=4, n_threads=2)
+    for _ in range(3):
+        assert blocks.keep(blas_threads) == [[1]] * 3
+    assert blas_threads() == before
