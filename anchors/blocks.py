@@ -51,7 +51,7 @@ def _thread_pools() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def _one_blas_thread() -> ContextManager:
+def one_blas_thread() -> ContextManager:
     """A context in which BLAS runs on one thread (the block passes supply the parallelism)."""
     return _thread_pools().limit(limits=1, user_api="blas")
 
@@ -455,7 +455,7 @@ class NumpyBlocks:
         # numpy and BLAS release the GIL, so threads over blocks use every core. BLAS gets one
         # thread per block (its own threads spin on these small GEMMs and oversubscribe the
         # cores). Results are collected in block order: the schedule cannot change them.
-        with _one_blas_thread():
+        with one_blas_thread():
             if self.n_threads == 1 or n_blocks == 1:
                 return [run(i) for i in range(n_blocks)]
             with ThreadPoolExecutor(self.n_threads) as pool:
@@ -489,7 +489,7 @@ class DaskBlocks:
             for i, b in enumerate(self._blocks)
         ]
         # One BLAS thread per task, as in NumpyBlocks: dask supplies the parallelism.
-        with _one_blas_thread():
+        with one_blas_thread():
             return list(dask.compute(*tasks, scheduler=self.scheduler))
 
     def keep(
@@ -506,7 +506,7 @@ class DaskBlocks:
 def _call_one_blas_thread(fn: Callable[..., Any], *args: Any) -> Any:
     """fn(*args) with one BLAS thread, as NumpyBlocks runs its blocks (same bits; the cluster
     supplies the parallelism)."""
-    with _one_blas_thread():
+    with one_blas_thread():
         return fn(*args)
 
 

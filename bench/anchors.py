@@ -22,6 +22,10 @@ returns one JSON-ready dict (N as a string key):
 - cluster (only with ``cluster=True`` / ``--cluster``, at the smallest size; else None): N ->
   ``cluster_run``: ours on a 2-worker LocalCluster (every block pass a task on the worker
   processes) against ours in this process, wall seconds, their ratio and same_bytes;
+- thread_pools: what limiting BLAS to one thread costs per block pass, in this process with the
+  pipeline's stages loaded (as a task process has them): ``threadpool_limits`` (which inspects
+  every loaded library each call) against ``blocks.one_blas_thread`` (one inspection per process),
+  milliseconds a call and their ratio;
 - settings and the machine's load average, since other work on the machine skews wall times.
 All methods get the same K, n_init=1, k-means++ seeding, max_iter and tol (scikit-learn's
 rule: summed squared centre shift <= tol x mean variance), the same values (float32
@@ -63,6 +67,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from fleetdata.anchors.blocks import one_blas_thread
+from fleetdata.anchors.blocks import one_blas_thread
 from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, fit_constrained_kmeans
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 
@@ -245,6 +251,32 @@ def cluster_run(traj: np.ndarray, seed: int, workers: int = CLUSTER_WORKERS) -> 
     }
 
 
+def thread_pool_limits_ms(calls: int = 20) -> dict:
+    """Milliseconds a call of each way to give BLAS one thread, alternating, with the pipeline's
+    stages imported; see the module docstring."""
+    import fleetdata.dags.stages  # noqa: F401 - the libraries a task process has loaded
+
+    def per_call(limit: Callable[[], Any]) -> float:
+        start = time.perf_counter()
+        with limit():
+            pass
+        return (time.perf_counter() - start) * 1e3
+
+    one_blas_thread()  # its one inspection, as the first block pass pays it
+    inspect_each: list[float] = []
+    inspect_once: list[float] = []
+    for _ in range(calls):
+        inspect_each.append(per_call(lambda: threadpool_limits(limits=1, user_api="blas")))
+        inspect_once.append(per_call(one_blas_thread))
+    each, once = float(np.median(inspect_each)), float(np.median(inspect_once))
+    return {
+        "threadpool_limits_ms": round(each, 3),
+        "one_blas_thread_ms": round(once, 4),
+        "threadpool_limits_vs_one_blas_thread": round(each / once, 1),
+        "shared_objects": len({line.split()[-1] for line in open("/proc/self/maps") if ".so" in line}),
+    }
+
+
 def kmc_skip_reason(sizes: Sequence[int], kmc: bool) -> str | None:
     """Why k-means-constrained does not run at the smallest size, or None when it does."""
     if not kmc:
@@ -336,6 +368,7 @@ def run_bench(
         "cost": _per_size(runs, lambda r: r.detail["cost"]),
         "iterations": _per_size(runs, lambda r: r.detail["iterations"]),
         "cluster": cluster_result,
+        "thread_pools": thread_pool_limits_ms(),
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         "elapsed_s": time.perf_counter() - t_start,
         "settings": {

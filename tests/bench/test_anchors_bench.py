@@ -26,3 +26,5 @@ def test_bench_smoke(capsys):
     assert set(out["ours_no_init_refine_s"]) == {"1000"}
     assert out["min_cluster_ok"] is True
     assert out["min_cluster"]["kmc"]["700"] >= 700 // 256
+    pools = out["thread_pools"]
+    assert pools["threadpool_limits_ms"] > 0 and pools["one_blas_thread_ms"] > 0 and pools["shared_objects"] > 0
