@@ -30,8 +30,10 @@ Every side gets the same number of samples, taken in turns (each side first in t
 first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
 round, not a side. After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that re-run
 every measured stage but video (:data:`RERUN`): each build starts from a copy of the first build
-without those stages' markers, so the worker re-runs their tasks (and the reductions after them)
-and finds the video done; the standalone sides run the same tasks. A ratio is the median over the
+without those stages' markers and stops after the last of them (``--until``), so the worker
+re-runs their tasks and the reductions between them and finds the video done, and the report,
+which a partial build would spend over half its time on, is left out; the standalone sides run
+the same tasks. A ratio is the median over the
 rounds that ran the stage of that round's ratio (the two sides measured seconds to minutes apart).
 
 Each ratio also comes as ``<stage>_<ratio>_cpu``, the same over the CPU time of the thread that ran
@@ -91,7 +93,9 @@ RERUN = tuple(s for s in STAGES if s != "video")
 CHUNK_BYTES = 8 << 20  # a recorder's chunk: rosbag record's default is 768 KiB, large bags use more
 GOAL = 1.1
 ROUNDS = 3  # full rounds of every side (2 with quick); video's ratios come from these alone
-PARTIAL_ROUNDS = 12  # then rounds re-running only RERUN (4 with quick); ratios are medians over all
+# Then rounds re-running only RERUN (4 with quick); ratios are medians over all. The small stages'
+# tasks take 10-150 ms and their per-round ratios scatter by a quarter, so they need many.
+PARTIAL_ROUNDS = 24
 SIDES = ("build", "dask_worker", "alone", "wrapper")
 
 
@@ -196,10 +200,10 @@ def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root
     return _timed(tasks, run)
 
 
-def _build(spec: Path, out: Path, scheduler: str) -> tuple[Seconds, list[TaskResult]]:
+def _build(spec: Path, out: Path, scheduler: str, until: str | None = None) -> tuple[Seconds, list[TaskResult]]:
     """(summed task seconds per stage, wall and thread CPU; the task results) of a build of
-    ``spec`` into ``out`` on ``scheduler``."""
-    report = run_build(spec, out, scheduler=scheduler, progress=False)
+    ``spec`` into ``out`` on ``scheduler``, up to stage ``until`` (None: all)."""
+    report = run_build(spec, out, scheduler=scheduler, progress=False, until=until)
     if report.failed:
         raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
     cpu: dict[str, float] = {}
@@ -343,14 +347,18 @@ def run_bench(quick: bool = False) -> dict:
             shutil.copytree(built, alone_root)
             first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
+            order = PRODUCTS[load_spec(spec).params.get("product", "pretrain")].stages
+            last_rerun = max(RERUN, key=order.index)
             for i in range(full + partial):
                 rerun, round_tasks = (STAGES, tasks) if i < full else (RERUN, partial_tasks)
                 for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
                     if side in clusters:
                         out_i = tmp / f"{side}-{i}"
+                        until = None
                         if i >= full:  # a partial round: the first build less the markers of RERUN
                             shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
-                        seconds = _build(spec, out_i, clusters[side])[0]
+                            until = last_rerun
+                        seconds = _build(spec, out_i, clusters[side], until)[0]
                         shutil.rmtree(out_i)
                     else:  # on a fresh copy, as the builds: alone on one folder rewritten round after round
                         # ran slower than the wrapper on fresh copies, which does more (ingest 0.83)
@@ -373,7 +381,7 @@ def run_bench(quick: bool = False) -> dict:
     out.update(
         {
             "goal": {"build_vs_alone_max": GOAL, "met": bool(worst) and max(worst) <= GOAL},
-            "rounds": {"full": full, "partial": partial, "partial_reruns": list(RERUN)},
+            "rounds": {"full": full, "partial": partial, "partial_reruns": list(RERUN), "partial_until": last_rerun},
             "median_s": {side: _rounded(median[side]) for side in SIDES},
             "runs_s": {side: [_rounded(r) for r in runs[side]] for side in SIDES},
             "cpu_runs_s": {side: [_rounded(r) for r in cpu_runs[side]] for side in SIDES},
@@ -396,7 +404,7 @@ def run_bench(quick: bool = False) -> dict:
                 "without dask",
                 "wrapper": "dags.tasks.execute in that process (done check, artefact hashing, marker)",
                 "ratios": f"median of the round's side/alone over the {full} full rounds and, for every stage but "
-                f"video, the {partial} partial ones; each round runs every side once",
+                f"video, the {partial} partial ones (builds up to {last_rerun}); each round runs every side once",
                 "first_use": "the first build's (or standalone pass's) stage seconds less the warm median: what a "
                 "fresh worker or process pays once",
             },

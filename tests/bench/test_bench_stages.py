@@ -65,3 +65,4 @@ def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
         assert len(runs) == rounds["full"] + rounds["partial"]
         assert sum("video" in r for r in runs) == rounds["full"]
         assert all(r[s] > 0 for r in runs for s in rounds["partial_reruns"])
+    assert rounds["partial_until"] == "preferences"  # the last re-run stage: the partial builds skip the report
