@@ -68,7 +68,6 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from fleetdata.anchors.blocks import one_blas_thread
-from fleetdata.anchors.blocks import one_blas_thread
 from fleetdata.anchors.kmeans import DEFAULT_INIT_ITER, DEFAULT_INIT_SIZE, default_size_min, fit_constrained_kmeans
 from fleetdata.pipeline.sample_data.synthetic_trajectories import synthetic_trajectories
 
