@@ -26,7 +26,9 @@
    worker's hash seed (:func:`_standalone`), so the two sides differ in where they run and nothing
    else.
 
-Every side gets the same number of samples, taken in turns (each side first in turn, since the
+Before each side is timed, ``os.sync()`` writes what the last side and this one's copy left
+dirty, so the kernel's writeback of one side's files is not charged to the next. Every side gets
+the same number of samples, taken in turns (each side first in turn, since the
 first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
 round, not a side. After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that re-run
 every measured stage but video (:data:`RERUN`): each build starts from a copy of the first build
@@ -358,6 +360,7 @@ def run_bench(quick: bool = False) -> dict:
                         if i >= full:  # a partial round: the first build less the markers of RERUN
                             shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
                             until = last_rerun
+                        os.sync()  # the copy's and the last side's writes reach the disk untimed
                         seconds = _build(spec, out_i, clusters[side], until)[0]
                         shutil.rmtree(out_i)
                     else:  # on a fresh copy, as the builds: alone on one folder rewritten round after round
@@ -365,6 +368,7 @@ def run_bench(quick: bool = False) -> dict:
                         shutil.rmtree(alone_root, ignore_errors=True)
                         shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
                         run = _alone_s if side == "alone" else _wrapper_s
+                        os.sync()
                         seconds = standalone.submit(run, round_tasks, by_key, alone_root).result()
                     runs[side].append({k: seconds[0][k] for k in rerun})
                     cpu_runs[side].append({k: seconds[1][k] for k in rerun})
