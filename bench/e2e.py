@@ -14,7 +14,10 @@
    stage (ingest, video, labels, ..., shards in both formats, preferences, report) and the manifest.
 
 Reports ``build_vs_decode`` = build_s / decode_s (the build's cost over the one thing it cannot
-skip) and ``hours_per_core_hour`` = hours of 20 Hz video written as frames / (build hours x cores),
+skip); ``build_vs_decode_bracketed``, the build over the mean of the decode runs before and after it
+(a machine whose speed drifts during the run moves both sides alike; the faster run alone sits a
+few per cent low on a noisy machine, where one build is held to the best of two decodes); and
+``hours_per_core_hour`` = hours of 20 Hz video written as frames / (build hours x cores),
 with the per-stage task seconds of the build (summed, ``stage_task_s``; the longest task,
 ``stage_max_task_s``; the task count, ``stage_tasks``) and its phases (``BuildReport.timings``).
 
@@ -113,6 +116,7 @@ def run_bench(
         "build_s": round(build_s, 2),
         "decode_s": round(decode_s, 2),
         "build_vs_decode": round(build_s / decode_s, 3),
+        "build_vs_decode_bracketed": round(build_s / ((decode_before + decode_after) / 2), 3),
         "hours_per_core_hour": round(video_h / (build_s / 3600 * cores), 3),
         "decode_runs_s": [round(decode_before, 2), round(decode_after, 2)],
         "decode_fps": round(frames_in / decode_s, 1),

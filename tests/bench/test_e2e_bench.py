@@ -16,6 +16,9 @@ def test_e2e_bench_builds_the_generated_logs_and_reports_its_ratios():
     assert abs(data["frames_built"] - data["frames_in"]) <= 0.01 * data["frames_in"]  # a tick may reuse a frame
     assert result["build_vs_decode"] == pytest.approx(result["build_s"] / result["decode_s"], rel=0.05)
     assert result["decode_s"] == min(result["decode_runs_s"])
+    mean_decode_s = sum(result["decode_runs_s"]) / 2
+    assert result["build_vs_decode_bracketed"] == pytest.approx(result["build_s"] / mean_decode_s, rel=0.05)
+    assert result["build_vs_decode_bracketed"] <= result["build_vs_decode"]
     assert result["hours_per_core_hour"] > 0 and set(result["stage_task_s"]) >= {"ingest", "video", "shards", "report"}
 
 
