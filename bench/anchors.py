@@ -62,6 +62,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -261,18 +262,20 @@ def thread_pool_limits_ms(calls: int = 20) -> dict:
             pass
         return (time.perf_counter() - start) * 1e3
 
-    one_blas_thread()  # its one inspection, as the first block pass pays it
+    with one_blas_thread():  # its one inspection, as the first block pass pays it
+        pass
     inspect_each: list[float] = []
     inspect_once: list[float] = []
     for _ in range(calls):
         inspect_each.append(per_call(lambda: threadpool_limits(limits=1, user_api="blas")))
         inspect_once.append(per_call(one_blas_thread))
     each, once = float(np.median(inspect_each)), float(np.median(inspect_once))
+    maps = Path("/proc/self/maps").read_text()
     return {
         "threadpool_limits_ms": round(each, 3),
         "one_blas_thread_ms": round(once, 4),
         "threadpool_limits_vs_one_blas_thread": round(each / once, 1),
-        "shared_objects": len({line.split()[-1] for line in open("/proc/self/maps") if ".so" in line}),
+        "shared_objects": len({line.split()[-1] for line in maps.splitlines() if ".so" in line}),
     }
 
 

@@ -144,8 +144,9 @@ def _spec(data: Path, path: Path) -> Path:
 
 
 def build_tasks(spec_path: Path, build: Path, results: list[TaskResult]) -> dict[str, list[Task]]:
-    """The tasks of every stage of ``spec_path``'s product, as the runner made them for the build
-    at ``build`` whose ``results`` are given (same keys: same sources, fingerprints and results)."""
+    """The tasks of every stage of ``spec_path``'s product, in product order, as the runner made them
+    for the build at ``build`` whose ``results`` are given (same keys: same sources, fingerprints and
+    results)."""
     spec = load_spec(spec_path)
     assert spec.registry is not None  # load_spec always builds one
     product = PRODUCTS[spec.params.get("product", "pretrain")]
@@ -349,17 +350,14 @@ def run_bench(quick: bool = False) -> dict:
             shutil.copytree(built, alone_root)
             first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
-            order = PRODUCTS[load_spec(spec).params.get("product", "pretrain")].stages
-            last_rerun = max(RERUN, key=order.index)
+            last_rerun = max(RERUN, key=list(tasks).index)  # tasks come in product order
             for i in range(full + partial):
-                rerun, round_tasks = (STAGES, tasks) if i < full else (RERUN, partial_tasks)
+                rerun, round_tasks, until = (STAGES, tasks, None) if i < full else (RERUN, partial_tasks, last_rerun)
                 for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
                     if side in clusters:
                         out_i = tmp / f"{side}-{i}"
-                        until = None
                         if i >= full:  # a partial round: the first build less the markers of RERUN
                             shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
-                            until = last_rerun
                         os.sync()  # the copy's and the last side's writes reach the disk untimed
                         seconds = _build(spec, out_i, clusters[side], until)[0]
                         shutil.rmtree(out_i)
