@@ -19,24 +19,29 @@
    markers: the stage's function and nothing else (no cluster, no marker, no hashing of its
    outputs); and ``wrapper``, the same tasks through :func:`fleetdata.dags.tasks.execute` (the
    function plus what the build adds around it: the done check, hashing every artefact, the
-   marker), on such a copy too. Both run in one warm standalone process with no dask in it, as
-   ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
-   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker). It
-   has this process's environment (not the variables the clusters' nannies set) and the build
-   worker's hash seed (:func:`_standalone`), so the two sides differ in where they run and nothing
-   else.
+   marker), on such a copy too. Each runs in a warm standalone process of its own with no dask
+   in it, as ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
+   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker), and
+   not in one process for both, where the pass that came second ran code the first had just warmed
+   (below). Each has this process's environment (not the variables the clusters' nannies set) and
+   the build worker's hash seed (:func:`_standalone`), so the sides differ in where they run and
+   nothing else.
 
 Before each side is timed, ``os.sync()`` writes what the last side and this one's copy left
 dirty, so the kernel's writeback of one side's files is not charged to the next. Every side gets
-the same number of samples, taken in turns (each side first in turn, since the
-first pass after another side's meets colder caches), so a slow moment of a shared machine costs a
-round, not a side. After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that re-run
-every measured stage but video (:data:`RERUN`): each build starts from a copy of the first build
-without those stages' markers and stops after the last of them (``--until``), so the worker
+the same number of samples, taken in turns, so a slow moment of a shared machine costs a round,
+not a side. The rounds take the sides in the orders of a balanced Latin square
+(:func:`side_orders`): in every four rounds each side runs first once, and runs right after each
+other side in one of them, since a pass meets the caches and disk its predecessor left (the
+rotation this replaced ran the build after the wrapper, and alone after the dask_worker build, in
+three rounds of four). After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that
+re-run every measured stage but video (:data:`RERUN`): each build starts from a copy of the first
+build without those stages' markers and stops after the last of them (``--until``), so the worker
 re-runs their tasks and the reductions between them and finds the video done, and the report,
 which a partial build would spend over half its time on, is left out; the standalone sides run
-the same tasks. A ratio is the median over the
-rounds that ran the stage of that round's ratio (the two sides measured seconds to minutes apart).
+the same tasks. A ratio is the median over the rounds that ran the stage of that round's ratio
+(the two sides measured seconds to minutes apart), and ``ci90`` gives its 90 % bootstrap interval
+over the rounds (:func:`median_ci90`): how far another run on this machine may read.
 
 Each ratio also comes as ``<stage>_<ratio>_cpu``, the same over the CPU time of the thread that ran
 the tasks (``TaskResult.cpu_seconds``, ``time.thread_time`` where they ran): a wall ratio above
@@ -59,11 +64,12 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import TypeAlias
 
 import dask
+import numpy as np
 from distributed import Client, LocalCluster
 from rosbags.interfaces import ConnectionExtRosbag1
 from rosbags.rosbag1 import Reader as Ros1Reader
@@ -99,6 +105,25 @@ ROUNDS = 3  # full rounds of every side (2 with quick); video's ratios come from
 # tasks take 10-150 ms and their per-round ratios scatter by a quarter, so they need many.
 PARTIAL_ROUNDS = 24
 SIDES = ("build", "dask_worker", "alone", "wrapper")
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def side_orders(n: int) -> list[list[int]]:
+    """A balanced Latin square of ``n`` (even) sides, as rows of side indices: each side is in
+    each position once, and each ordered pair of sides is adjacent in exactly one row (Williams,
+    1949: first row 0, 1, n-1, 2, n-2, ...; row r adds r modulo n)."""
+    if n % 2:
+        raise ValueError(f"a balanced Latin square needs an even number of sides, not {n}")
+    first = [0] + [(j + 1) // 2 if j % 2 else n - j // 2 for j in range(1, n)]
+    return [[(x + r) % n for x in first] for r in range(n)]
+
+
+def median_ci90(values: list[float], seed: int = 0) -> tuple[float, float]:
+    """The 5th and 95th percentiles of the median of ``values`` resampled with replacement
+    (:data:`BOOTSTRAP_RESAMPLES` times, from ``seed``: the same values give the same interval)."""
+    samples = np.random.default_rng(seed).choice(np.asarray(values, float), (BOOTSTRAP_RESAMPLES, len(values)))
+    lo, hi = np.percentile(np.median(samples, axis=1), [5, 95])
+    return float(lo), float(hi)
 
 
 def rechunk_ros1_bag(path: Path, chunk_bytes: int = CHUNK_BYTES, compression: str | None = None) -> int:
@@ -203,6 +228,13 @@ def _wrapper_s(tasks: dict[str, list[Task]], by_key: dict[str, TaskResult], root
     return _timed(tasks, run)
 
 
+# The standalone sides, each in a process of its own (:func:`_standalone`), and the pass each times.
+STANDALONE: dict[str, Callable[[dict[str, list[Task]], dict[str, TaskResult], Path], Seconds]] = {
+    "alone": _alone_s,
+    "wrapper": _wrapper_s,
+}
+
+
 def _build(spec: Path, out: Path, scheduler: str, until: str | None = None) -> tuple[Seconds, list[TaskResult]]:
     """(summed task seconds per stage, wall and thread CPU; the task results) of a build of
     ``spec`` into ``out`` on ``scheduler``, up to stage ``until`` (None: all)."""
@@ -266,14 +298,9 @@ def _without_markers(build: Path, stages: tuple[str, ...]) -> Callable[[str, lis
     return ignore
 
 
-def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[str, float | None]:
-    """Per stage: the median over the rounds that ran it of ``side``'s seconds over ``alone``'s in
-    that round."""
-    out: dict[str, float | None] = {}
-    for k in STAGES:
-        pairs = [(r[k], a[k]) for r, a in zip(runs[side], runs["alone"], strict=True) if a.get(k)]
-        out[k] = round(_median([num / den for num, den in pairs]), 3) if pairs else None
-    return out
+def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[str, list[float]]:
+    """Per stage: ``side``'s seconds over ``alone``'s in each round that ran it."""
+    return {k: [r[k] / a[k] for r, a in zip(runs[side], runs["alone"], strict=True) if a.get(k)] for k in STAGES}
 
 
 ENVIRON = (*SLOW_WORKER_VARIABLES, *THREAD_VARIABLES, "PYTHONHASHSEED")  # what each side's JSON shows
@@ -289,30 +316,38 @@ def _worker_side(cluster: LocalCluster) -> tuple[dict[str, str | None], str]:
 
 
 def _environs(
-    clusters: dict[str, LocalCluster], standalone: ProcessPoolExecutor
+    clusters: dict[str, LocalCluster], standalone: dict[str, ProcessPoolExecutor]
 ) -> tuple[dict[str, dict[str, str]], dict[str, str]]:
     """Each side's values of :data:`ENVIRON`, read in its own process (set ones only): where the
-    worker of each cluster runs tasks, and ``alone`` for the standalone process (wrapper runs there
-    too); and each cluster's :func:`task_process_kind`."""
+    worker of each cluster runs tasks, and each standalone side's process; and each cluster's
+    :func:`task_process_kind`."""
     sides = {side: _worker_side(cluster) for side, cluster in clusters.items()}
     out = {side: env for side, (env, _) in sides.items()}
-    out["alone"] = standalone.submit(worker_settings, ENVIRON).result()
+    out.update({side: process.submit(worker_settings, ENVIRON).result() for side, process in standalone.items()})
     environs = {side: {k: v for k, v in env.items() if v is not None} for side, env in out.items()}
     return environs, {side: kind for side, (_, kind) in sides.items()}
 
 
 @contextmanager
-def _standalone(cluster: LocalCluster) -> Iterator[ProcessPoolExecutor]:
-    """A process without dask, started now with the hash seed of ``cluster``'s worker, to run the
-    standalone sides in. Each seed lays out dicts and sets its own way: four processes alike but for
-    a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their median,
-    preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within 0.98-1.03)
-    with one seed, so a worker and a standalone process with two seeds differ by a draw."""
+def _standalone(cluster: LocalCluster) -> Iterator[dict[str, ProcessPoolExecutor]]:
+    """Per standalone side (:data:`STANDALONE`), a process without dask, started now with the hash
+    seed of ``cluster``'s worker, to run that side in. When one process ran both, the pass that
+    came right after the other read up to a sixth faster (run 5's samples: alone after the wrapper
+    0.085-0.088 s, after a build 0.097-0.101 s), a head start the build's task process, which runs
+    no other side, never has. Each seed lays out dicts and sets its own way: four processes alike
+    but for a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their
+    median, preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within
+    0.98-1.03) with one seed, so a worker and a standalone process with two seeds differ by a draw."""
     seed = {"PYTHONHASHSEED": _worker_side(cluster)[0]["PYTHONHASHSEED"]}
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as standalone:
-        with spawn_environ(seed):
-            standalone.submit(int).result()  # starts its process here, with that seed
-        yield standalone
+    with ExitStack() as stack:
+        processes = {}
+        for side in STANDALONE:
+            processes[side] = stack.enter_context(
+                ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            )
+            with spawn_environ(seed):
+                processes[side].submit(int).result()  # starts its process here, with that seed
+        yield processes
 
 
 def _rounded(seconds: dict[str, float]) -> dict[str, float]:
@@ -347,13 +382,17 @@ def run_bench(quick: bool = False) -> dict:
             tasks = build_tasks(spec, built, results)
             by_key = {r.key: r for r in results}
             alone_root = tmp / "alone"  # the standalone sides' copy of the build
-            shutil.copytree(built, alone_root)
-            first_alone = standalone.submit(_alone_s, tasks, by_key, alone_root).result()[0]
+            first_pass = {}  # each standalone process's first pass: untimed, as the clusters' first builds
+            for side, pass_s in STANDALONE.items():
+                shutil.rmtree(alone_root, ignore_errors=True)
+                shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
+                first_pass[side] = standalone[side].submit(pass_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
             last_rerun = max(RERUN, key=list(tasks).index)  # tasks come in product order
+            orders = side_orders(len(SIDES))
             for i in range(full + partial):
                 rerun, round_tasks, until = (STAGES, tasks, None) if i < full else (RERUN, partial_tasks, last_rerun)
-                for side in SIDES[i % len(SIDES) :] + SIDES[: i % len(SIDES)]:  # each side first in turn
+                for side in (SIDES[j] for j in orders[i % len(orders)]):
                     if side in clusters:
                         out_i = tmp / f"{side}-{i}"
                         if i >= full:  # a partial round: the first build less the markers of RERUN
@@ -365,25 +404,36 @@ def run_bench(quick: bool = False) -> dict:
                         # ran slower than the wrapper on fresh copies, which does more (ingest 0.83)
                         shutil.rmtree(alone_root, ignore_errors=True)
                         shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
-                        run = _alone_s if side == "alone" else _wrapper_s
                         os.sync()
-                        seconds = standalone.submit(run, round_tasks, by_key, alone_root).result()
+                        seconds = standalone[side].submit(STANDALONE[side], round_tasks, by_key, alone_root).result()
                     runs[side].append({k: seconds[0][k] for k in rerun})
                     cpu_runs[side].append({k: seconds[1][k] for k in rerun})
     median = {side: {k: _median([r[k] for r in runs[side] if k in r]) for k in STAGES} for side in SIDES}
     out: dict = {}
+    ci90: dict[str, list[float]] = {}
     for prefix, side in (
         ("build_vs_alone", "build"),
         ("dask_worker_build_vs_alone", "dask_worker"),
         ("wrapper_vs_alone", "wrapper"),
     ):
-        out.update({f"{k}_{prefix}": v for k, v in _round_ratios(runs, side).items()})
-        out.update({f"{k}_{prefix}_cpu": v for k, v in _round_ratios(cpu_runs, side).items()})
+        for k, ratios in _round_ratios(runs, side).items():
+            out[f"{k}_{prefix}"] = round(_median(ratios), 3) if ratios else None
+            if ratios:
+                ci90[f"{k}_{prefix}"] = [round(x, 3) for x in median_ci90(ratios)]
+        for k, ratios in _round_ratios(cpu_runs, side).items():
+            out[f"{k}_{prefix}_cpu"] = round(_median(ratios), 3) if ratios else None
     worst = [out[f"{n}_build_vs_alone"] for n in STAGES if out[f"{n}_build_vs_alone"] is not None]
     out.update(
         {
             "goal": {"build_vs_alone_max": GOAL, "met": bool(worst) and max(worst) <= GOAL},
-            "rounds": {"full": full, "partial": partial, "partial_reruns": list(RERUN), "partial_until": last_rerun},
+            "ci90": ci90,
+            "rounds": {
+                "full": full,
+                "partial": partial,
+                "partial_reruns": list(RERUN),
+                "partial_until": last_rerun,
+                "side_orders": [[SIDES[j] for j in row] for row in orders],
+            },
             "median_s": {side: _rounded(median[side]) for side in SIDES},
             "runs_s": {side: [_rounded(r) for r in runs[side]] for side in SIDES},
             "cpu_runs_s": {side: [_rounded(r) for r in cpu_runs[side]] for side in SIDES},
@@ -392,7 +442,10 @@ def run_bench(quick: bool = False) -> dict:
                     side: _rounded({k: cold[side][0][0].get(k, 0.0) - median[side][k] for k in STAGES})
                     for side in clusters
                 },
-                "alone": _rounded({k: first_alone[k] - median["alone"][k] for k in STAGES}),
+                **{
+                    side: _rounded({k: first[k] - median[side][k] for k in STAGES})
+                    for side, first in first_pass.items()
+                },
             },
             "environ": environs,
             "task_process": task_processes,
@@ -404,9 +457,11 @@ def run_bench(quick: bool = False) -> dict:
                 "own nanny environment, a daemonic process, so tasks run in the worker's thread",
                 "alone": "each stage's function on a copy of the build, in stage order, in a warm standalone process "
                 "without dask",
-                "wrapper": "dags.tasks.execute in that process (done check, artefact hashing, marker)",
+                "wrapper": "dags.tasks.execute (done check, artefact hashing, marker) so, in a standalone process of "
+                "its own",
                 "ratios": f"median of the round's side/alone over the {full} full rounds and, for every stage but "
-                f"video, the {partial} partial ones (builds up to {last_rerun}); each round runs every side once",
+                f"video, the {partial} partial ones (builds up to {last_rerun}); each round runs every side once, "
+                "in the orders of rounds.side_orders, in turn; ci90: the median's 90 % bootstrap interval",
                 "first_use": "the first build's (or standalone pass's) stage seconds less the warm median: what a "
                 "fresh worker or process pays once",
             },

@@ -1,5 +1,6 @@
-"""``fleetdata bench stages``: its ROS1 re-chunking keeps every message, and a quick run reports
-a ratio per stage with both kinds of worker (timings are not asserted)."""
+"""``fleetdata bench stages``: its ROS1 re-chunking keeps every message, its rounds' side orders
+are balanced, its intervals are reproducible, and a quick run reports a ratio per stage with both
+kinds of worker (timings are not asserted)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 from rosbags.rosbag1 import Reader
 from rosbags.rosbag1.reader import decompressors
 
-from fleetdata.bench.stages import STAGES, rechunk_ros1_bag
+from fleetdata.bench.stages import SIDES, STAGES, median_ci90, rechunk_ros1_bag, side_orders
 from fleetdata.pipeline.sample_data.generate import SampleDataConfig, generate
 
 
@@ -40,6 +41,30 @@ def test_rechunking_keeps_every_message_in_fewer_larger_chunks(bag, tmp_path, co
         assert {c.decompressor for c in reader.chunks.values()} == {decompressors[compression or "none"]}
 
 
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_side_orders_put_each_side_in_each_place_once_and_after_each_other_side_once(n):
+    rows = side_orders(n)
+    assert all(sorted(row) == list(range(n)) for row in rows)
+    assert all(sorted(column) == list(range(n)) for column in zip(*rows))
+    pairs = [(a, b) for row in rows for a, b in zip(row, row[1:])]
+    assert sorted(pairs) == [(a, b) for a in range(n) for b in range(n) if a != b]
+
+
+def test_side_orders_refuse_an_odd_number_of_sides():
+    with pytest.raises(ValueError, match="even number"):
+        side_orders(3)
+
+
+def test_median_interval_is_reproducible_and_brackets_the_median():
+    values = [0.9, 1.3, 1.0, 1.1, 0.95, 1.2, 1.05, 1.02, 0.98, 1.6, 1.01]
+    lo, hi = median_ci90(values)
+    assert (lo, hi) == median_ci90(values)
+    assert lo < 1.02 < hi  # the median
+    assert 0.9 < lo and hi < 1.6
+    assert median_ci90([1.07] * 9) == (1.07, 1.07)
+    assert median_ci90(values, seed=1) != (lo, hi)
+
+
 @pytest.mark.slow
 def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
     from fleetdata.bench.stages import run_bench
@@ -56,7 +81,9 @@ def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
     assert "MALLOC_TRIM_THRESHOLD_" not in environ["build"]
     if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
         assert "MALLOC_TRIM_THRESHOLD_" not in environ["alone"]
-    assert environ["alone"]["PYTHONHASHSEED"] == environ["build"]["PYTHONHASHSEED"]
+    seeds = {side: environ[side]["PYTHONHASHSEED"] for side in ("build", "alone", "wrapper")}
+    assert len(set(seeds.values())) == 1, seeds
+    assert set(result["first_use_s"]) == {"build", "dask_worker", "alone", "wrapper"}
     assert [b["compression"] for b in result["data"]["ros1_bags"].values()] == ["none", "lz4"]
     # Video runs in the full rounds only, every other stage in the partial ones too.
     rounds = result["rounds"]
@@ -66,3 +93,7 @@ def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
         assert sum("video" in r for r in runs) == rounds["full"]
         assert all(r[s] > 0 for r in runs for s in rounds["partial_reruns"])
     assert rounds["partial_until"] == "preferences"  # the last re-run stage: the partial builds skip the report
+    assert rounds["side_orders"] == [[SIDES[j] for j in row] for row in side_orders(len(SIDES))]
+    for stage in STAGES:
+        lo, hi = result["ci90"][f"{stage}_build_vs_alone"]
+        assert 0 < lo <= hi
