@@ -21,11 +21,9 @@
    function plus what the build adds around it: the done check, hashing every artefact, the
    marker), on such a copy too. Each runs in a warm standalone process of its own with no dask
    in it, as ``fleetdata ingest`` runs a stage: not in this one, whose threads serve both clusters'
-   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker), and
-   not in one process for both, where the pass that came second ran code the first had just warmed
-   (below). Each has this process's environment (not the variables the clusters' nannies set) and
-   the build worker's hash seed (:func:`_standalone`), so the sides differ in where they run and
-   nothing else.
+   schedulers and clients (measured: the same tasks ran 2-25 % slower here than in a worker). Each
+   has this process's environment (not the variables the clusters' nannies set) and the build
+   worker's hash seed (:func:`_standalone`), so the sides differ in where they run and nothing else.
 
 Before each side is timed, ``os.sync()`` writes what the last side and this one's copy left
 dirty, so the kernel's writeback of one side's files is not charged to the next. Every side gets
@@ -331,13 +329,15 @@ def _environs(
 @contextmanager
 def _standalone(cluster: LocalCluster) -> Iterator[dict[str, ProcessPoolExecutor]]:
     """Per standalone side (:data:`STANDALONE`), a process without dask, started now with the hash
-    seed of ``cluster``'s worker, to run that side in. When one process ran both, the pass that
-    came right after the other read up to a sixth faster (run 5's samples: alone after the wrapper
-    0.085-0.088 s, after a build 0.097-0.101 s), a head start the build's task process, which runs
-    no other side, never has. Each seed lays out dicts and sets its own way: four processes alike
-    but for a random seed ran the same tasks persistently apart here (ingest 0.90-1.09 of their
-    median, preferences 0.93-1.09, 10 rounds), and within 0.95-1.05 (the small stages within
-    0.98-1.03) with one seed, so a worker and a standalone process with two seeds differ by a draw."""
+    seed of ``cluster``'s worker, to run that side in: as the build's task process runs no other
+    side, no side's process has just run another's passes. (With one process for both, alone read
+    0.085-0.088 s of samples after the wrapper and 0.097-0.101 s after a build; with one each, it
+    still read 0.077-0.086 s after the wrapper and 0.101-0.117 s after a build: what a pass meets is
+    the machine its predecessor left, hence the balanced orders.) Each seed lays out dicts and sets
+    its own way: four processes alike but for a random seed ran the same tasks persistently apart
+    here (ingest 0.90-1.09 of their median, preferences 0.93-1.09, 10 rounds), and within 0.95-1.05
+    (the small stages within 0.98-1.03) with one seed, so a worker and a standalone process with two
+    seeds differ by a draw."""
     seed = {"PYTHONHASHSEED": _worker_side(cluster)[0]["PYTHONHASHSEED"]}
     with ExitStack() as stack:
         processes = {}
