@@ -296,6 +296,13 @@ def _without_markers(build: Path, stages: tuple[str, ...]) -> Callable[[str, lis
     return ignore
 
 
+def _fresh_copy(build: Path, root: Path) -> None:
+    """``root`` becomes a copy of ``build`` without any stage's markers (what was there goes), for a
+    standalone pass to run every task on."""
+    shutil.rmtree(root, ignore_errors=True)
+    shutil.copytree(build, root, ignore=_without_markers(build, STAGES))
+
+
 def _round_ratios(runs: dict[str, list[dict[str, float]]], side: str) -> dict[str, list[float]]:
     """Per stage: ``side``'s seconds over ``alone``'s in each round that ran it."""
     return {k: [r[k] / a[k] for r, a in zip(runs[side], runs["alone"], strict=True) if a.get(k)] for k in STAGES}
@@ -384,8 +391,7 @@ def run_bench(quick: bool = False) -> dict:
             alone_root = tmp / "alone"  # the standalone sides' copy of the build
             first_pass = {}  # each standalone process's first pass: untimed, as the clusters' first builds
             for side, pass_s in STANDALONE.items():
-                shutil.rmtree(alone_root, ignore_errors=True)
-                shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
+                _fresh_copy(built, alone_root)
                 first_pass[side] = standalone[side].submit(pass_s, tasks, by_key, alone_root).result()[0]
             partial_tasks = {k: v for k, v in tasks.items() if k != "video"}
             last_rerun = max(RERUN, key=list(tasks).index)  # tasks come in product order
@@ -402,8 +408,7 @@ def run_bench(quick: bool = False) -> dict:
                         shutil.rmtree(out_i)
                     else:  # on a fresh copy, as the builds: alone on one folder rewritten round after round
                         # ran slower than the wrapper on fresh copies, which does more (ingest 0.83)
-                        shutil.rmtree(alone_root, ignore_errors=True)
-                        shutil.copytree(built, alone_root, ignore=_without_markers(built, STAGES))
+                        _fresh_copy(built, alone_root)
                         os.sync()
                         seconds = standalone[side].submit(STANDALONE[side], round_tasks, by_key, alone_root).result()
                     runs[side].append({k: seconds[0][k] for k in rerun})
