@@ -28,13 +28,17 @@
 Before each side is timed, ``os.sync()`` writes what the last side and this one's copy left
 dirty, so the kernel's writeback of one side's files is not charged to the next. Every side gets
 the same number of samples, taken in turns, so a slow moment of a shared machine costs a round,
-not a side. The rounds take the sides in the orders of a balanced Latin square
-(:func:`side_orders`): in every four rounds each side runs first once, and runs right after each
-other side in one of them, since a pass meets the caches and disk its predecessor left (the
-rotation this replaced ran the build after the wrapper, and alone after the dask_worker build, in
-three rounds of four). After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` that
-re-run every measured stage but video (:data:`RERUN`): each build starts from a copy of the first
-build without those stages' markers and stops after the last of them (``--until``), so the worker
+not a side. A pass meets the machine its predecessor left, so the rounds take the sides in the
+orders of a strongly balanced cycle (:func:`side_orders`): each round starts with the side the
+last one ended with, and in every eight rounds each side runs right after each side, itself
+included, twice. (The balanced Latin square this replaced balanced the pairs within its rows
+only: its rows' boundaries ran alone after the wrapper in half its passes, and the build after
+the dask_worker build in half of its own; over two runs alone read samples 14 % faster after the
+wrapper than after either build.)
+
+After the :data:`ROUNDS` full rounds come :data:`PARTIAL_ROUNDS` (three whole cycles) that re-run
+every measured stage but video (:data:`RERUN`): each build starts from a copy of the first build
+without those stages' markers and stops after the last of them (``--until``), so the worker
 re-runs their tasks and the reductions between them and finds the video done, and the report,
 which a partial build would spend over half its time on, is left out; the standalone sides run
 the same tasks. A ratio is the median over the rounds that ran the stage of that round's ratio
@@ -53,6 +57,7 @@ process, so a ratio can be traced to its cause.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import multiprocessing
 import os
@@ -101,19 +106,53 @@ GOAL = 1.1
 ROUNDS = 3  # full rounds of every side (2 with quick); video's ratios come from these alone
 # Then rounds re-running only RERUN (4 with quick); ratios are medians over all. The small stages'
 # tasks take 10-150 ms and their per-round ratios scatter by a quarter, so they need many.
-PARTIAL_ROUNDS = 24
+PARTIAL_ROUNDS = 24  # three cycles of side_orders(4)
 SIDES = ("build", "dask_worker", "alone", "wrapper")
 BOOTSTRAP_RESAMPLES = 2000
 
 
 def side_orders(n: int) -> list[list[int]]:
-    """A balanced Latin square of ``n`` (even) sides, as rows of side indices: each side is in
-    each position once, and each ordered pair of sides is adjacent in exactly one row (Williams,
-    1949: first row 0, 1, n-1, 2, n-2, ...; row r adds r modulo n)."""
-    if n % 2:
-        raise ValueError(f"a balanced Latin square needs an even number of sides, not {n}")
-    first = [0] + [(j + 1) // 2 if j % 2 else n - j // 2 for j in range(1, n)]
-    return [[(x + r) % n for x in first] for r in range(n)]
+    """A strongly balanced cycle of ``2 * n`` rounds of ``n`` sides, as rows of side indices, for
+    rounds taken one after another, the last row followed by the first again: each row starts with
+    the side the row before ended with, so over the cycle each side runs right after each side,
+    itself included, exactly twice (twice after each other side within rows, twice after itself
+    across rows), and each side is in each position twice. The first row is 0..n-1; the rest is
+    the lexicographically first such cycle (a depth-first search: instant for the benchmark's
+    four sides). A balanced Latin square would leave each row's first side without a balanced
+    predecessor: taken in a cycle, its rows' boundaries add pairs of their own. Raises
+    ValueError where no such cycle exists (``n`` = 1 has none)."""
+    rows = [tuple(range(n))]
+    pairs = {(a, b): 0 for a in range(n) for b in range(n) if a != b}
+    places = {(i, x): 0 for i in range(n) for x in range(n)}
+
+    def count(row: tuple[int, ...], step: int) -> None:
+        for a, b in zip(row, row[1:]):
+            pairs[a, b] += step
+        for i, x in enumerate(row):
+            places[i, x] += step
+
+    def fits(row: tuple[int, ...]) -> bool:
+        return all(pairs[a, b] < 2 for a, b in zip(row, row[1:])) and all(places[i, x] < 2 for i, x in enumerate(row))
+
+    def extend() -> bool:
+        if len(rows) == 2 * n:
+            return rows[-1][-1] == rows[0][0]
+        for row in itertools.permutations(range(n)):
+            if row[0] == rows[-1][-1] and fits(row):
+                count(row, 1)
+                rows.append(row)
+                if extend():
+                    return True
+                rows.pop()
+                count(row, -1)
+        return False
+
+    if n < 2:
+        raise ValueError(f"a strongly balanced cycle needs at least two sides, not {n}")
+    count(rows[0], 1)
+    if not extend():
+        raise ValueError(f"no strongly balanced cycle of {2 * n} rounds of {n} sides")
+    return [list(row) for row in rows]
 
 
 def median_ci90(values: list[float], seed: int = 0) -> tuple[float, float]:

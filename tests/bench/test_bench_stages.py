@@ -1,10 +1,11 @@
 """``fleetdata bench stages``: its ROS1 re-chunking keeps every message, its rounds' side orders
-are balanced, its intervals are reproducible, and a quick run reports a ratio per stage with both
+are strongly balanced, its intervals are reproducible, and a quick run reports a ratio per stage with both
 kinds of worker (timings are not asserted)."""
 
 from __future__ import annotations
 
 import os
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -41,18 +42,21 @@ def test_rechunking_keeps_every_message_in_fewer_larger_chunks(bag, tmp_path, co
         assert {c.decompressor for c in reader.chunks.values()} == {decompressors[compression or "none"]}
 
 
-@pytest.mark.parametrize("n", [2, 4, 6])
-def test_side_orders_put_each_side_in_each_place_once_and_after_each_other_side_once(n):
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_side_orders_run_each_side_after_each_side_itself_included_twice_in_each_place_twice(n):
     rows = side_orders(n)
+    assert len(rows) == 2 * n
+    assert rows[0] == list(range(n))
     assert all(sorted(row) == list(range(n)) for row in rows)
-    assert all(sorted(column) == list(range(n)) for column in zip(*rows))
-    pairs = [(a, b) for row in rows for a, b in zip(row, row[1:])]
-    assert sorted(pairs) == [(a, b) for a in range(n) for b in range(n) if a != b]
+    assert all(sorted(column) == sorted(2 * list(range(n))) for column in zip(*rows))
+    sequence = [side for row in rows for side in row]
+    after = Counter(zip(sequence, sequence[1:] + sequence[:1]))  # the cycle: the last row runs before the first
+    assert after == {(a, b): 2 for a in range(n) for b in range(n)}
 
 
-def test_side_orders_refuse_an_odd_number_of_sides():
-    with pytest.raises(ValueError, match="even number"):
-        side_orders(3)
+def test_side_orders_refuse_a_single_side():
+    with pytest.raises(ValueError, match="at least two sides"):
+        side_orders(1)
 
 
 def test_median_interval_is_reproducible_and_brackets_the_median():
