@@ -4,9 +4,11 @@
 ``--scheduler``'s workers, and on any worker that joins later). On each worker it starts a pool of
 as many spawned processes as the worker has threads, at once (their imports overlap the build's
 fingerprinting); they inherit the worker's environment and live as long as the worker, from build
-to build. :func:`in_task_process` (called in a worker's thread) runs a function there: function and
-arguments are pickled there with cloudpickle, as dask ships tasks, and the result back: tens of KB for a
-batch of tasks. :func:`execute_batch_in_process` runs a batch of tasks so, pickled by the client
+to build, and end within a second of its death where it cannot stop them (killed outright:
+:func:`fleetdata.dags.task_child.exit_with_parent`). :func:`in_task_process` (called in a
+worker's thread) runs a function there: function and arguments are pickled there with
+cloudpickle, as dask ships tasks, and the result back: tens of KB for a batch of tasks.
+:func:`execute_batch_in_process` runs a batch of tasks so, pickled by the client
 (the worker itself then never imports the stages); where a process dies
 while it runs one (a decoder's crash, the kernel's OOM killer), each task of the batch is retried
 alone in a new process, and a task whose process dies again fails with :data:`PROCESS_DIED`: the
@@ -25,6 +27,7 @@ second, and its heap holds dask's objects. ``bench stages`` measures the differe
 from __future__ import annotations
 
 import multiprocessing
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -34,7 +37,7 @@ from typing import Any
 import cloudpickle
 from distributed import Worker, WorkerPlugin, get_worker
 
-from fleetdata.dags.task_child import execute_pickled, import_stages, run_call
+from fleetdata.dags.task_child import execute_pickled, exit_with_parent, import_stages, run_call
 from fleetdata.dags.tasks import Task, TaskResult, failure
 
 PROCESSES, THREADS = "processes", "threads"
@@ -51,7 +54,12 @@ class _RespawningPool:
         self._pool = self._start()
 
     def _start(self) -> ProcessPoolExecutor:
-        pool = ProcessPoolExecutor(self._n, mp_context=multiprocessing.get_context("spawn"))
+        pool = ProcessPoolExecutor(
+            self._n,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=exit_with_parent,
+            initargs=(os.getpid(),),
+        )
         for _ in range(self._n):
             pool.submit(import_stages)
         return pool

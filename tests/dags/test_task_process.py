@@ -105,6 +105,32 @@ def test_a_closing_worker_stops_its_task_processes_with_a_task_still_running():
     assert not psutil.pid_exists(pid)
 
 
+def _gone(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def test_a_killed_workers_task_processes_end_with_it_a_task_still_running():
+    # SIGKILL (the kernel's OOM killer, a scheduler's hard kill) leaves the worker no teardown: its
+    # pool's processes would wait for work for good, and one running a task would go on writing.
+    client, cluster = _client(None, 1, True)
+    try:
+        worker = _worker_pid(client)
+        pid = _run(client, _where)[0]
+        client.submit(in_task_process, time.sleep, 120, pure=False)
+        time.sleep(2)  # the sleep is running in that process
+        os.kill(worker, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _gone(pid), "the killed worker's task process lives on"
+    finally:
+        client.close()
+        cluster.close()
+
+
 def test_daemonic_workers_run_tasks_in_their_threads_and_a_build_on_them_warns(caplog):
     # dask's defaults, as `dask worker` starts them: daemonic processes may not start processes
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
