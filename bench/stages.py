@@ -52,7 +52,10 @@ its CPU ratio is time spent waiting (for the GIL, the cores, the disk), not work
 Reports per stage ``<stage>_build_vs_alone`` = build task-s / alone s (the goal is <= 1.1),
 ``<stage>_dask_worker_build_vs_alone`` and ``<stage>_wrapper_vs_alone``, the seconds of each side, and
 each side's environment variables (``environ``: malloc, thread pools, hash seed) as read in its own
-process, so a ratio can be traced to its cause.
+process, so a ratio can be traced to its cause; and ``client_cpu_ms_per_task``, per cluster, the CPU
+this process (the build's client, and its cluster's scheduler) spent over a partial build per task
+the cluster ran: what dask's messages cost beside the tasks, which on a machine with few cores lands
+inside them.
 """
 
 from __future__ import annotations
@@ -272,16 +275,20 @@ STANDALONE: dict[str, Callable[[dict[str, list[Task]], dict[str, TaskResult], Pa
 }
 
 
-def _build(spec: Path, out: Path, scheduler: str, until: str | None = None) -> tuple[Seconds, list[TaskResult]]:
-    """(summed task seconds per stage, wall and thread CPU; the task results) of a build of
-    ``spec`` into ``out`` on ``scheduler``, up to stage ``until`` (None: all)."""
+def _build(spec: Path, out: Path, scheduler: str, until: str | None = None) -> tuple[Seconds, list[TaskResult], float]:
+    """(summed task seconds per stage, wall and thread CPU; the task results; the CPU seconds of
+    this process, the build's client and here its scheduler too, per task the cluster ran) of a
+    build of ``spec`` into ``out`` on ``scheduler``, up to stage ``until`` (None: all)."""
+    client_start = time.process_time()
     report = run_build(spec, out, scheduler=scheduler, progress=False, until=until)
+    client_s = time.process_time() - client_start
     if report.failed:
         raise RuntimeError(f"the benchmark build failed: {report.failed[0].stage}: {report.failed[0].error}")
     cpu: dict[str, float] = {}
     for r in report.results:
         cpu[r.stage] = cpu.get(r.stage, 0.0) + r.cpu_seconds
-    return (stage_seconds(report.results)[0], cpu), report.results
+    ran = sum(not r.skipped for r in report.results)
+    return (stage_seconds(report.results)[0], cpu), report.results, client_s / max(1, ran)
 
 
 def _inputs(data: Path, minutes: float, size: tuple[int, int]) -> dict:
@@ -409,6 +416,7 @@ def run_bench(quick: bool = False) -> dict:
     }
     runs: dict[str, list[dict[str, float]]] = {side: [] for side in SIDES}
     cpu_runs: dict[str, list[dict[str, float]]] = {side: [] for side in SIDES}  # thread CPU seconds
+    client_cpu_per_task: dict[str, list[float]] = {side: [] for side in ("build", "dask_worker")}
     with tempfile.TemporaryDirectory(prefix="fleetdata-bench-stages-") as tmp_name:
         tmp = Path(tmp_name)
         data = _inputs(tmp / "data", minutes, size)
@@ -443,7 +451,9 @@ def run_bench(quick: bool = False) -> dict:
                         if i >= full:  # a partial round: the first build less the markers of RERUN
                             shutil.copytree(built, out_i, ignore=_without_markers(built, RERUN))
                         os.sync()  # the copy's and the last side's writes reach the disk untimed
-                        seconds = _build(spec, out_i, clusters[side], until)[0]
+                        seconds, _, client_cpu = _build(spec, out_i, clusters[side], until)
+                        if i >= full:
+                            client_cpu_per_task[side].append(client_cpu)
                         shutil.rmtree(out_i)
                     else:  # on a fresh copy, as the builds: alone on one folder rewritten round after round
                         # ran slower than the wrapper on fresh copies, which does more (ingest 0.83)
@@ -491,6 +501,9 @@ def run_bench(quick: bool = False) -> dict:
                     for side, first in first_pass.items()
                 },
             },
+            "client_cpu_ms_per_task": {
+                side: round(_median(v) * 1e3, 3) for side, v in client_cpu_per_task.items() if v
+            },
             "environ": environs,
             "task_process": task_processes,
             "data": data,
@@ -506,6 +519,8 @@ def run_bench(quick: bool = False) -> dict:
                 "ratios": f"median of the round's side/alone over the {full} full rounds and, for every stage but "
                 f"video, the {partial} partial ones (builds up to {last_rerun}); each round runs every side once, "
                 "in the orders of rounds.side_orders, in turn; ci90: the median's 90 % bootstrap interval",
+                "client_cpu": "CPU of this process (the build's client and its cluster's scheduler) over a "
+                "partial build, per task the cluster ran: median over the partial rounds",
                 "first_use": "the first build's (or standalone pass's) stage seconds less the warm median: what a "
                 "fresh worker or process pays once",
             },

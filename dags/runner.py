@@ -399,15 +399,23 @@ class _Submission:
     disk a task whose inputs are known and done is verified here, not sent to the cluster: a
     no-op rebuild submits nothing.
 
+    A stage's batches go to the scheduler in one message (``Client.map``), and results come back
+    only when the build needs them: a reduction's, whose result the next stage's keys depend on
+    (with it, every batch done by then), and the rest at the end, in one gather each time. A
+    batch's result, once done, stays on its worker until then, and a later batch reading it gets
+    it from there. Measured (``bench stages``' notes): a message and a gather per batch cost the
+    scheduler's and client's process and the worker 3-4 ms of CPU per batch, beside the task
+    they interrupt; on a 2-core machine that ran inside the stage's own tasks.
+
     The bar counts every task submitted so far and is named after the first stage, in product
     order, that has tasks left, with its tasks done (``video 3/12``): stages run side by side, so
     a bar per stage would stack a dozen lines. It is drawn only on a terminal (stderr a TTY), never
-    into a log file."""
+    into a log file. It counts a batch when it is done, before its result comes back."""
 
     def __init__(self, client: Client, store: Store, rehash: bool, progress: bool):
         self.client, self.store, self.rehash = client, store, rehash
         self.batch_of: dict[str, Future] = {}  # task key -> the future of the batch running it
-        self.pending: dict[Key, tuple[Future, str]] = {}  # future key -> (future, stage)
+        self.pending: dict[Key, _Batch] = {}  # future key -> its batch, until its result is here
         self.results: dict[str, TaskResult] = {}
         self.counts: dict[str, list[int]] = {}  # stage -> [tasks done, tasks], in submission order
         # disable=None: tqdm's own rule, no bar when stderr is not a terminal (a log file, a pipe).
@@ -437,6 +445,8 @@ class _Submission:
     def submit(self, stage: str, groups: list[list[Task]], priority: int) -> None:
         self.counts[stage] = [0, sum(map(len, groups))]
         self.bar.total += self.counts[stage][1]
+        batches: list[list[Task]] = []
+        inputs: list[list] = []  # per batch: the results it needs that are here, then the futures of the others
         for group in groups:
             todo = [t for t in group if not self._done_here(t)]
             self._advance(stage, len(group) - len(todo))
@@ -445,35 +455,59 @@ class _Submission:
             needed = sorted({k for t in todo for k in (*t.deps, *t.unkeyed_deps, *t.reads)})
             known = [self.results[k] for k in needed if k in self.results]
             running = {id(f): f for f in (self.batch_of[k] for k in needed if k not in self.results)}
-            fut = self.client.submit(
-                execute_batch_in_process,
-                pickled_tasks(todo),
-                self.store.url,
-                [known, *running.values()],
-                self.rehash,
-                any(t.on_worker for t in todo),
-                priority=priority,
-                key=f"{stage}-{todo[0].key}",
-                pure=False,
-            )
+            batches.append(todo)
+            inputs.append([known, *running.values()])
+        if not batches:
+            return
+        n = len(batches)
+        futs = self.client.map(
+            execute_batch_in_process,
+            [pickled_tasks(todo) for todo in batches],
+            [self.store.url] * n,
+            inputs,
+            [self.rehash] * n,
+            [any(t.on_worker for t in todo) for todo in batches],
+            priority=priority,
+            key=[f"{stage}-{todo[0].key}" for todo in batches],
+            pure=False,
+        )
+        for fut, todo in zip(futs, batches, strict=True):
             for t in todo:
                 self.batch_of[t.key] = fut
-            self.pending[fut.key] = (fut, stage)
+            self.pending[fut.key] = _Batch(fut, stage, len(todo))
 
     def wait(self, keys: list[str] | None) -> None:
-        """Wait for the batches running the tasks ``keys`` (None: every batch) and record results."""
+        """Wait for the batches running the tasks ``keys`` (None: every batch), then record the
+        results of every batch done by then."""
         if keys is None:
-            futs = [f for f, _ in self.pending.values()]
+            futs = [b.future for b in self.pending.values()]
         else:
             futs = list({self.batch_of[k].key: self.batch_of[k] for k in keys if k not in self.results}.values())
-        for fut in as_completed(futs):
-            _, stage = self.pending.pop(fut.key)
-            batch: list[TaskResult] = fut.result()
+        for fut in as_completed(futs):  # only that it is done: no result moves
+            self._count(self.pending[fut.key])
+        done = [b for b in self.pending.values() if b.future.done()]
+        for b, batch in zip(done, self.client.gather([b.future for b in done]), strict=True):
+            del self.pending[b.future.key]
+            self._count(b)
             for r in batch:
                 self.results[r.key] = r
-            self._advance(stage, len(batch))
         if keys is None:
             self.bar.close()
+
+    def _count(self, batch: _Batch) -> None:
+        if not batch.counted:
+            batch.counted = True
+            self._advance(batch.stage, batch.tasks)
+
+
+@dataclass
+class _Batch:
+    """A batch submitted whose result is not here yet."""
+
+    future: Future
+    stage: str
+    tasks: int
+    counted: bool = False  # in the bar's count
 
 
 def format_report(report: BuildReport) -> str:

@@ -98,6 +98,8 @@ def test_quick_run_reports_every_stage_on_both_kinds_of_worker():
         assert all(r[s] > 0 for r in runs for s in rounds["partial_reruns"])
     assert rounds["partial_until"] == "preferences"  # the last re-run stage: the partial builds skip the report
     assert rounds["side_orders"] == [[SIDES[j] for j in row] for row in side_orders(len(SIDES))]
+    assert set(result["client_cpu_ms_per_task"]) == {"build", "dask_worker"}
+    assert all(ms > 0 for ms in result["client_cpu_ms_per_task"].values())
     for stage in STAGES:
         lo, hi = result["ci90"][f"{stage}_build_vs_alone"]
         assert 0 < lo <= hi

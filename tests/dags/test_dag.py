@@ -12,11 +12,13 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from distributed import Client
+from distributed.diagnostics.plugin import SchedulerPlugin
 
 from fleetdata.dags import graph
 from fleetdata.dags.graph import Product, StageDef
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import run_build
+from fleetdata.dags.runner import local_cluster, run_build
 from fleetdata.dags.stages import ingest_task
 from fleetdata.dags.tasks import TaskOutput
 from tests.builds import source, source_ref, write_spec
@@ -59,6 +61,51 @@ def test_build_on_a_real_scheduler_with_two_workers_matches_local(sample_dir: Pa
     spans = [r for r in rows if r["stage"] == "shards"]
     assert all(r["reason"] == "missing_frame" and r["episode_id"] and r["t_start_ns"] <= r["t_end_ns"] for r in spans)
     assert sum(int(r["detail"].split(": ", 1)[1].split(" ", 1)[0]) for r in spans) == left_out
+
+
+class _GraphMessages(SchedulerPlugin):
+    """Records the keys of each update-graph message the scheduler gets."""
+
+    name = "test-graph-messages"
+
+    def __init__(self):
+        self.messages: list[set[str]] = []
+
+    def update_graph(self, scheduler, *, keys, **kwargs):
+        self.messages.append({str(k) for k in keys})
+
+
+def test_a_stage_reaches_the_scheduler_in_one_message_and_results_return_in_one_gather_per_wait(
+    tiny_build, sample_dir: Path, tmp_path: Path, monkeypatch
+):
+    gathers = []
+    real_gather = Client._gather
+
+    def counted(self, *args, **kwargs):
+        gathers.append(args)
+        return real_gather(self, *args, **kwargs)
+
+    reference = tiny_build(workers=1, until="samples")
+    with local_cluster(1) as cluster, Client(cluster) as client:
+        client.register_plugin(_GraphMessages())
+        monkeypatch.setattr(Client, "_gather", counted)
+        report = run_build(
+            reference.spec, tmp_path / "b", scheduler=cluster.scheduler_address, progress=False, until="samples"
+        )
+        messages = cluster.scheduler.plugins[_GraphMessages.name].messages
+    assert not report.failed
+    assert (tmp_path / "b/manifest.json").read_bytes() == (reference.out / "manifest.json").read_bytes()
+    per_stage = {}
+    for keys in messages:
+        for stage in {k.rsplit("-", 1)[0] for k in keys}:
+            per_stage[stage] = per_stage.get(stage, 0) + 1
+    batches = {
+        s: sum(k.startswith(f"{s}-") for m in messages for k in m) for s in ("ingest", "video", "labels", "samples")
+    }
+    assert min(batches.values()) >= 2, batches  # several batches a stage, or one message proves nothing
+    assert all(per_stage[s] == 1 for s in batches), per_stage
+    # One gather for the fingerprints, one when samples wait for normalize, one at the end: not one a batch.
+    assert len(gathers) == 3, len(gathers)
 
 
 def test_sigkill_mid_build_then_rerun_completes_identically(tiny_build, tmp_path: Path):
