@@ -484,6 +484,8 @@ class _Submission:
         else:
             futs = list({self.batch_of[k].key: self.batch_of[k] for k in keys if k not in self.results}.values())
         for fut in as_completed(futs):  # only that it is done: no result moves
+            if fut.status == "error":
+                fut.result()  # raises it now: a batch raises only for a bug of ours, or a worker lost for good
             self._count(self.pending[fut.key])
         done = [b for b in self.pending.values() if b.future.done()]
         for b, batch in zip(done, self.client.gather([b.future for b in done]), strict=True):
