@@ -55,6 +55,10 @@ CONNECT_TIMEOUT_S = 5
 # Sources per cluster task at most (see batch_size): small enough that a batch of video tasks
 # still spreads over a cluster, large enough that dask's ~1 ms per task stays small.
 MAX_BATCH = 64
+# Batches per message to the scheduler at most: a stage's batches go in as few messages as that
+# allows, each sent as soon as it is made, so the workers start while the rest is pickled, and
+# none is a graph of hundreds of MB (64 tasks a batch pickle to about 0.4 MB).
+MESSAGE_BATCHES = 16
 
 
 # Warnings about the cluster (a worker setting known to slow tasks): on stderr when nothing else
@@ -399,13 +403,14 @@ class _Submission:
     disk a task whose inputs are known and done is verified here, not sent to the cluster: a
     no-op rebuild submits nothing.
 
-    A stage's batches go to the scheduler in one message (``Client.map``), and results come back
-    only when the build needs them: a reduction's, whose result the next stage's keys depend on
-    (with it, every batch done by then), and the rest at the end, in one gather each time. A
-    batch's result, once done, stays on its worker until then, and a later batch reading it gets
-    it from there. Measured (``bench stages``' notes): a message and a gather per batch cost the
-    scheduler's and client's process and the worker 3-4 ms of CPU per batch, beside the task
-    they interrupt; on a 2-core machine that ran inside the stage's own tasks.
+    A stage's batches go to the scheduler in messages of up to :data:`MESSAGE_BATCHES`
+    (``Client.map``), and results come back only when the build needs them: a reduction's, whose
+    result the next stage's keys depend on, and the rest at the end, one gather each time. A
+    batch's result stays on its worker until then, and a later batch reading it gets it from
+    there, so no message carries thousands of results. A message per batch and a gather per result
+    cost the client's process (with a LocalCluster's scheduler) and the worker 3-4 ms of CPU a
+    batch: on a 2-core machine, dask's CPU inside samples' 20 ms tasks fell from 15 to 3 ms a task
+    without them, and ``bench stages``' ``client_cpu_ms_per_task`` from 20 to 12 ms.
 
     The bar counts every task submitted so far and is named after the first stage, in product
     order, that has tasks left, with its tasks done (``video 3/12``): stages run side by side, so
@@ -457,8 +462,14 @@ class _Submission:
             running = {id(f): f for f in (self.batch_of[k] for k in needed if k not in self.results)}
             batches.append(todo)
             inputs.append([known, *running.values()])
-        if not batches:
-            return
+            if len(batches) == MESSAGE_BATCHES:
+                self._send(stage, batches, inputs, priority)
+                batches, inputs = [], []
+        if batches:
+            self._send(stage, batches, inputs, priority)
+
+    def _send(self, stage: str, batches: list[list[Task]], inputs: list[list], priority: int) -> None:
+        """``batches`` of ``stage`` to the scheduler in one message."""
         n = len(batches)
         futs = self.client.map(
             execute_batch_in_process,
@@ -477,8 +488,8 @@ class _Submission:
             self.pending[fut.key] = _Batch(fut, stage, len(todo))
 
     def wait(self, keys: list[str] | None) -> None:
-        """Wait for the batches running the tasks ``keys`` (None: every batch), then record the
-        results of every batch done by then."""
+        """Wait for the batches running the tasks ``keys`` (None: every batch), then record their
+        results, fetched in one gather."""
         if keys is None:
             futs = [b.future for b in self.pending.values()]
         else:
@@ -486,30 +497,23 @@ class _Submission:
         for fut in as_completed(futs):  # only that it is done: no result moves
             if fut.status == "error":
                 fut.result()  # raises it now: a batch raises only for a bug of ours, or a worker lost for good
-            self._count(self.pending[fut.key])
-        done = [b for b in self.pending.values() if b.future.done()]
-        for b, batch in zip(done, self.client.gather([b.future for b in done]), strict=True):
-            del self.pending[b.future.key]
-            self._count(b)
-            for r in batch:
+            batch = self.pending[fut.key]
+            self._advance(batch.stage, batch.tasks)
+        for fut, results in zip(futs, self.client.gather(futs), strict=True):
+            del self.pending[fut.key]
+            for r in results:
                 self.results[r.key] = r
         if keys is None:
             self.bar.close()
 
-    def _count(self, batch: _Batch) -> None:
-        if not batch.counted:
-            batch.counted = True
-            self._advance(batch.stage, batch.tasks)
 
-
-@dataclass
+@dataclass(frozen=True)
 class _Batch:
     """A batch submitted whose result is not here yet."""
 
     future: Future
     stage: str
     tasks: int
-    counted: bool = False  # in the bar's count
 
 
 def format_report(report: BuildReport) -> str:
