@@ -18,7 +18,7 @@ from distributed.diagnostics.plugin import SchedulerPlugin
 from fleetdata.dags import graph
 from fleetdata.dags.graph import Product, StageDef
 from fleetdata.dags.manifest import validate_build
-from fleetdata.dags.runner import local_cluster, run_build
+from fleetdata.dags.runner import MESSAGE_BATCHES, local_cluster, run_build
 from fleetdata.dags.stages import ingest_task
 from fleetdata.dags.tasks import TaskOutput
 from tests.builds import source, source_ref, write_spec
@@ -102,7 +102,8 @@ def test_a_stage_reaches_the_scheduler_in_one_message_and_results_return_in_one_
     batches = {
         s: sum(k.startswith(f"{s}-") for m in messages for k in m) for s in ("ingest", "video", "labels", "samples")
     }
-    assert min(batches.values()) >= 2, batches  # several batches a stage, or one message proves nothing
+    # Several batches a stage, or one message proves nothing; up to MESSAGE_BATCHES go in one.
+    assert 2 <= min(batches.values()) and max(batches.values()) <= MESSAGE_BATCHES, batches
     assert all(per_stage[s] == 1 for s in batches), per_stage
     # One gather for the fingerprints, one when samples wait for normalize, one at the end: not one a batch.
     assert len(gathers) == 3, len(gathers)
