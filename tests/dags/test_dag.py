@@ -76,7 +76,7 @@ class _GraphMessages(SchedulerPlugin):
 
 
 def test_a_stage_reaches_the_scheduler_in_one_message_and_results_return_in_one_gather_per_wait(
-    tiny_build, sample_dir: Path, tmp_path: Path, monkeypatch
+    tiny_build, tmp_path: Path, monkeypatch
 ):
     gathers = []
     real_gather = Client._gather
